@@ -1,0 +1,830 @@
+//! The SRIF Studio desktop application (egui + eframe, wgpu).
+//!
+//! Long work (loading, automatic alignment, file dialogs) runs on worker threads that send
+//! one message back; the UI drains the channel every frame and never blocks.
+
+pub mod screenshot;
+pub mod viewport;
+
+use crate::geometry::align::{icp_align, pca_align};
+use crate::geometry::io::{LoadOptions, LoadedMesh, load_mesh, save_mesh};
+use crate::geometry::transform::{Alignment, CenterMode, NormalizedMesh};
+use crate::render::camera::OrbitCamera;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, Sender, channel};
+use std::sync::Arc;
+use viewport::{Layout, SceneKey, ViewSettings, ViewShading, Viewport};
+
+/// Which input a thing belongs to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Role {
+    Source,
+    Target,
+}
+
+impl Role {
+    pub fn label(self) -> &'static str {
+        match self {
+            Role::Source => "Source",
+            Role::Target => "Target",
+        }
+    }
+}
+
+/// What persists between runs (eframe storage) and goes into alignment files.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(default)]
+pub struct StudioState {
+    pub source_path: Option<PathBuf>,
+    pub target_path: Option<PathBuf>,
+    pub alignment: Alignment,
+    pub view: ViewSettings,
+    pub camera: OrbitCamera,
+    pub weld: bool,
+}
+
+impl Default for StudioState {
+    fn default() -> Self {
+        StudioState {
+            source_path: None,
+            target_path: None,
+            alignment: Alignment::default(),
+            view: ViewSettings::default(),
+            camera: OrbitCamera::default(),
+            weld: true,
+        }
+    }
+}
+
+/// An input shape: as read, and normalised into the unit sphere.
+pub struct Shape {
+    pub loaded: LoadedMesh,
+    pub normalized: NormalizedMesh,
+    /// Changes whenever the geometry does, so the GPU copy knows when to refresh.
+    pub generation: u64,
+}
+
+static GENERATION: AtomicU64 = AtomicU64::new(1);
+
+/// Read, validate and normalise a shape (runs on a worker thread).
+pub fn load_shape(path: &Path, weld: bool) -> Result<Shape, String> {
+    let loaded = load_mesh(path, &LoadOptions { weld, weld_tolerance: 0.0 }).map_err(|e| e.to_string())?;
+    let normalized = NormalizedMesh::new(&loaded.mesh, CenterMode::BoundingBox)
+        .ok_or_else(|| format!("{}: cannot normalise (zero extent)", path.display()))?;
+    Ok(Shape { loaded, normalized, generation: GENERATION.fetch_add(1, Ordering::Relaxed) })
+}
+
+/// How the app starts.
+#[derive(Clone, Debug, Default)]
+pub struct AppOptions {
+    pub source: Option<PathBuf>,
+    pub target: Option<PathBuf>,
+    /// Restore the last session's state from eframe storage.
+    pub restore_state: bool,
+    /// Load the inputs before the first frame (screenshots, tests) instead of in the background.
+    pub blocking_load: bool,
+    /// Overrides for the view (screenshots).
+    pub view: Option<ViewSettings>,
+    pub alignment: Option<Alignment>,
+}
+
+/// The bundled demo pair: two teapots from different packages (see assets/README.md).
+pub fn demo_pair() -> Option<(PathBuf, PathBuf)> {
+    let candidates = [
+        std::env::var_os("SRIF_ASSETS").map(PathBuf::from),
+        std::env::current_exe().ok().and_then(|e| e.parent().map(|d| d.join("assets"))),
+        std::env::current_exe().ok().and_then(|e| e.parent()?.parent()?.parent().map(|d| d.join("assets"))),
+        Some(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets")),
+        Some(PathBuf::from("assets")),
+    ];
+    candidates.into_iter().flatten().find_map(|dir| {
+        let (a, b) = (dir.join("teapot_a.obj"), dir.join("teapot_b.obj"));
+        (a.is_file() && b.is_file()).then_some((a, b))
+    })
+}
+
+enum JobResult {
+    Loaded { role: Role, path: PathBuf, result: Result<Shape, String> },
+    AutoAlign { method: &'static str, result: Result<(Alignment, String), String> },
+    PickedFile { purpose: FilePurpose, path: Option<PathBuf> },
+    Saved { what: String, result: Result<(), String> },
+}
+
+#[derive(Clone, Copy, Debug)]
+enum FilePurpose {
+    Open(Role),
+    SaveAlignment,
+    LoadAlignment,
+    ExportTarget,
+}
+
+struct RunningJob {
+    id: u64,
+    label: String,
+    cancelled: Arc<AtomicBool>,
+}
+
+/// The application.
+pub struct StudioApp {
+    pub state: StudioState,
+    pub source: Option<Shape>,
+    pub target: Option<Shape>,
+    viewport: Option<Viewport>,
+    gpu_error: Option<String>,
+    jobs_tx: Sender<(u64, JobResult)>,
+    jobs_rx: Receiver<(u64, JobResult)>,
+    running: Vec<RunningJob>,
+    next_job: u64,
+    /// Messages for the user, newest last; errors stay until dismissed.
+    pub messages: Vec<(bool, String)>,
+    viewport_rect: Option<egui::Rect>,
+    frame_ms: f32,
+    last_frame: Option<std::time::Instant>,
+}
+
+impl StudioApp {
+    pub fn new(cc: &eframe::CreationContext<'_>, options: AppOptions) -> StudioApp {
+        let mut state = if options.restore_state {
+            cc.storage.and_then(|s| eframe::get_value::<StudioState>(s, eframe::APP_KEY)).unwrap_or_default()
+        } else {
+            StudioState::default()
+        };
+        if let Some(v) = options.view {
+            state.view = v;
+        }
+        if let Some(a) = options.alignment {
+            state.alignment = a;
+        }
+        if options.source.is_some() || options.target.is_some() {
+            state.source_path = options.source.clone();
+            state.target_path = options.target.clone();
+        }
+        if state.source_path.is_none()
+            && state.target_path.is_none()
+            && let Some((a, b)) = demo_pair()
+        {
+            state.source_path = Some(a);
+            state.target_path = Some(b);
+        }
+        let (viewport, gpu_error) = match &cc.wgpu_render_state {
+            Some(rs) => (Some(Viewport::new(rs)), None),
+            None => (None, Some("no wgpu device: the 3D viewport is off".to_string())),
+        };
+        let (jobs_tx, jobs_rx) = channel();
+        let mut app = StudioApp {
+            state,
+            source: None,
+            target: None,
+            viewport,
+            gpu_error,
+            jobs_tx,
+            jobs_rx,
+            running: Vec::new(),
+            next_job: 1,
+            messages: Vec::new(),
+            viewport_rect: None,
+            frame_ms: 0.0,
+            last_frame: None,
+        };
+        for role in [Role::Source, Role::Target] {
+            if let Some(path) = app.path_of(role).cloned() {
+                if options.blocking_load {
+                    let result = load_shape(&path, app.state.weld);
+                    app.apply_loaded(role, path, result);
+                } else {
+                    app.start_load(role, path);
+                }
+            }
+        }
+        app
+    }
+
+    fn path_of(&self, role: Role) -> Option<&PathBuf> {
+        match role {
+            Role::Source => self.state.source_path.as_ref(),
+            Role::Target => self.state.target_path.as_ref(),
+        }
+    }
+
+    pub fn shape(&self, role: Role) -> Option<&Shape> {
+        match role {
+            Role::Source => self.source.as_ref(),
+            Role::Target => self.target.as_ref(),
+        }
+    }
+
+    /// The target's current world-from-normalised transform.
+    pub fn target_transform(&self) -> glam::Mat4 {
+        glam::Mat4::from(self.state.alignment.to_affine())
+    }
+
+    pub fn is_busy(&self) -> bool {
+        !self.running.is_empty()
+    }
+
+    fn info(&mut self, msg: impl Into<String>) {
+        self.messages.push((false, msg.into()));
+    }
+    fn error(&mut self, msg: impl Into<String>) {
+        let msg = msg.into();
+        log::error!("{msg}");
+        self.messages.push((true, msg));
+    }
+
+    /// Run `work` on a worker thread; a panic inside becomes an error message, not a crash.
+    fn spawn_job<F>(&mut self, label: impl Into<String>, work: F)
+    where
+        F: FnOnce(&AtomicBool) -> JobResult + Send + 'static,
+    {
+        let id = self.next_job;
+        self.next_job += 1;
+        let cancelled = Arc::new(AtomicBool::new(false));
+        let label = label.into();
+        self.running.push(RunningJob { id, label: label.clone(), cancelled: cancelled.clone() });
+        let tx = self.jobs_tx.clone();
+        let spawned = std::thread::Builder::new().name(format!("job-{id}")).spawn(move || {
+            let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| work(&cancelled)));
+            let result = outcome.unwrap_or_else(|panic| {
+                let text = panic
+                    .downcast_ref::<String>()
+                    .cloned()
+                    .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+                    .unwrap_or_else(|| "unknown".into());
+                JobResult::Saved { what: label, result: Err(format!("internal error: {text}")) }
+            });
+            let _ = tx.send((id, result));
+        });
+        if let Err(e) = spawned {
+            self.running.retain(|j| j.id != id);
+            self.error(format!("cannot start a worker thread: {e}"));
+        }
+    }
+
+    pub fn start_load(&mut self, role: Role, path: PathBuf) {
+        let weld = self.state.weld;
+        let label = format!("Loading {} {}", role.label().to_lowercase(), path.display());
+        self.spawn_job(label, move |_| {
+            let result = load_shape(&path, weld);
+            JobResult::Loaded { role, path, result }
+        });
+    }
+
+    fn apply_loaded(&mut self, role: Role, path: PathBuf, result: Result<Shape, String>) {
+        match result {
+            Ok(shape) => {
+                let r = &shape.loaded.report;
+                self.info(format!("{}: {} ({} vertices, {} faces)", role.label(), path.display(), r.vertices, r.faces));
+                match role {
+                    Role::Source => {
+                        self.state.source_path = Some(path);
+                        self.source = Some(shape);
+                    }
+                    Role::Target => {
+                        self.state.target_path = Some(path);
+                        self.target = Some(shape);
+                    }
+                }
+            }
+            // The shape that was there stays: a bad file loses nothing.
+            Err(e) => self.error(e),
+        }
+    }
+
+    fn drain_jobs(&mut self) {
+        while let Ok((id, result)) = self.jobs_rx.try_recv() {
+            let Some(pos) = self.running.iter().position(|j| j.id == id) else { continue };
+            let job = self.running.remove(pos);
+            if job.cancelled.load(Ordering::Relaxed) {
+                self.info(format!("{}: cancelled", job.label));
+                continue;
+            }
+            match result {
+                JobResult::Loaded { role, path, result } => self.apply_loaded(role, path, result),
+                JobResult::AutoAlign { method, result } => match result {
+                    Ok((a, summary)) => {
+                        self.state.alignment = a;
+                        self.info(format!("{method}: {summary}"));
+                    }
+                    Err(e) => self.error(format!("{method}: {e}")),
+                },
+                JobResult::PickedFile { purpose, path: Some(path) } => self.file_picked(purpose, path),
+                JobResult::PickedFile { path: None, .. } => {}
+                JobResult::Saved { what, result } => match result {
+                    Ok(()) => self.info(format!("saved {what}")),
+                    Err(e) => self.error(format!("{what}: {e}")),
+                },
+            }
+        }
+    }
+
+    fn cancel_jobs(&mut self) {
+        for j in &self.running {
+            j.cancelled.store(true, Ordering::Relaxed);
+        }
+    }
+
+    fn pick_file(&mut self, purpose: FilePurpose) {
+        let save = matches!(purpose, FilePurpose::SaveAlignment | FilePurpose::ExportTarget);
+        self.spawn_job("File dialog", move |_| {
+            let mut dialog = rfd::FileDialog::new();
+            dialog = match purpose {
+                FilePurpose::Open(_) => dialog.add_filter("Meshes", &["obj", "ply", "off", "glb", "gltf"]),
+                FilePurpose::SaveAlignment | FilePurpose::LoadAlignment => dialog.add_filter("Alignment", &["json"]),
+                FilePurpose::ExportTarget => dialog.add_filter("Meshes", &["obj", "ply", "off", "glb"]),
+            };
+            let path = if save { dialog.save_file() } else { dialog.pick_file() };
+            JobResult::PickedFile { purpose, path }
+        });
+    }
+
+    fn file_picked(&mut self, purpose: FilePurpose, path: PathBuf) {
+        match purpose {
+            FilePurpose::Open(role) => self.start_load(role, path),
+            FilePurpose::SaveAlignment => {
+                let alignment = self.state.alignment;
+                self.spawn_job("Saving alignment", move |_| JobResult::Saved {
+                    what: path.display().to_string(),
+                    result: save_alignment(&path, &alignment),
+                });
+            }
+            FilePurpose::LoadAlignment => match load_alignment(&path) {
+                Ok(a) => {
+                    self.state.alignment = a;
+                    self.info(format!("alignment read from {}", path.display()));
+                }
+                Err(e) => self.error(e),
+            },
+            FilePurpose::ExportTarget => {
+                let Some(t) = &self.target else {
+                    self.error("no target to export");
+                    return;
+                };
+                let mesh = self.state.alignment.apply_to_mesh(&t.normalized.mesh);
+                self.spawn_job("Exporting target", move |_| JobResult::Saved {
+                    what: path.display().to_string(),
+                    result: save_mesh(&mesh, &path).map_err(|e| e.to_string()),
+                });
+            }
+        }
+    }
+
+    fn start_auto_align(&mut self, icp: bool) {
+        let (Some(s), Some(t)) = (&self.source, &self.target) else {
+            self.error("automatic alignment needs both a source and a target");
+            return;
+        };
+        let src = s.normalized.mesh.positions.clone();
+        let tgt = t.normalized.mesh.positions.clone();
+        let current = self.state.alignment;
+        let method = if icp { "ICP" } else { "PCA" };
+        self.spawn_job(format!("{method} alignment"), move |_| {
+            let result = if icp {
+                icp_align(&src, &tgt, &current, 60, false)
+                    .map(|r| (r.alignment, format!("RMS {:.4} -> {:.4} in {} iterations", r.rms_before, r.rms_after, r.iterations)))
+                    .ok_or_else(|| "not enough points".to_string())
+            } else {
+                pca_align(&src, &tgt, &current).map(|a| (a, "principal axes matched".to_string())).ok_or_else(|| "not enough points".to_string())
+            };
+            JobResult::AutoAlign { method, result }
+        });
+    }
+
+    fn handle_dropped_files(&mut self, ctx: &egui::Context) {
+        let (dropped, pointer) = ctx.input(|i| (i.raw.dropped_files.clone(), i.pointer.latest_pos()));
+        let paths: Vec<PathBuf> = dropped
+            .iter()
+            .map(|f| f.path().to_path_buf())
+            .filter(|p| !p.as_os_str().is_empty())
+            .collect();
+        match paths.as_slice() {
+            [] => {}
+            [one] => {
+                // Empty slot first; else the half of the viewport it was dropped on.
+                let role = if self.source.is_none() {
+                    Role::Source
+                } else if self.target.is_none() {
+                    Role::Target
+                } else {
+                    match (pointer, self.viewport_rect) {
+                        (Some(p), Some(r)) if p.x < r.center().x => Role::Source,
+                        _ => Role::Target,
+                    }
+                };
+                self.start_load(role, one.clone());
+            }
+            [a, b, ..] => {
+                self.start_load(Role::Source, a.clone());
+                self.start_load(Role::Target, b.clone());
+            }
+        }
+    }
+
+    fn height_range(&self) -> (f32, f32) {
+        let affine = self.state.alignment.to_affine();
+        let mut lo = f32::INFINITY;
+        let mut hi = f32::NEG_INFINITY;
+        if let Some(s) = &self.source {
+            for p in &s.normalized.mesh.positions {
+                lo = lo.min(p.z);
+                hi = hi.max(p.z);
+            }
+        }
+        if let Some(t) = &self.target {
+            for p in &t.normalized.mesh.positions {
+                let z = affine.transform_point3(*p).z;
+                lo = lo.min(z);
+                hi = hi.max(z);
+            }
+        }
+        if lo < hi { (lo, hi) } else { (-1.0, 1.0) }
+    }
+
+    fn menu_bar(&mut self, ui: &mut egui::Ui) {
+        egui::MenuBar::new().ui(ui, |ui| {
+            ui.menu_button("File", |ui| {
+                if ui.button("Open source...").clicked() {
+                    self.pick_file(FilePurpose::Open(Role::Source));
+                    ui.close();
+                }
+                if ui.button("Open target...").clicked() {
+                    self.pick_file(FilePurpose::Open(Role::Target));
+                    ui.close();
+                }
+                if ui.button("Open demo pair").clicked() {
+                    match demo_pair() {
+                        Some((a, b)) => {
+                            self.start_load(Role::Source, a);
+                            self.start_load(Role::Target, b);
+                        }
+                        None => self.error("demo meshes not found (set SRIF_ASSETS to the assets folder)"),
+                    }
+                    ui.close();
+                }
+                if ui.button("Swap source and target").clicked() {
+                    std::mem::swap(&mut self.source, &mut self.target);
+                    std::mem::swap(&mut self.state.source_path, &mut self.state.target_path);
+                    self.state.alignment = Alignment::default();
+                    ui.close();
+                }
+                ui.separator();
+                if ui.button("Save alignment...").clicked() {
+                    self.pick_file(FilePurpose::SaveAlignment);
+                    ui.close();
+                }
+                if ui.button("Load alignment...").clicked() {
+                    self.pick_file(FilePurpose::LoadAlignment);
+                    ui.close();
+                }
+                if ui.button("Export aligned target...").clicked() {
+                    self.pick_file(FilePurpose::ExportTarget);
+                    ui.close();
+                }
+                ui.separator();
+                if ui.button("Quit").clicked() {
+                    ui.ctx().send_viewport_cmd(egui::ViewportCommand::Close);
+                }
+            });
+            ui.menu_button("View", |ui| {
+                ui.radio_value(&mut self.state.view.layout, Layout::SideBySide, "Side by side");
+                ui.radio_value(&mut self.state.view.layout, Layout::Overlay, "Overlay");
+                ui.separator();
+                for s in ViewShading::ALL {
+                    ui.radio_value(&mut self.state.view.shading, s, s.label());
+                }
+                ui.checkbox(&mut self.state.view.wireframe, "Wireframe");
+                ui.separator();
+                if ui.button("Fit to view").clicked() {
+                    self.state.camera.fit(glam::Vec3::ZERO, 1.0);
+                    ui.close();
+                }
+            });
+        });
+    }
+
+    fn inputs_panel(&mut self, ui: &mut egui::Ui) {
+        ui.heading("Inputs");
+        for role in [Role::Source, Role::Target] {
+            let tint = match role {
+                Role::Source => viewport::SOURCE_TINT,
+                Role::Target => viewport::TARGET_TINT,
+            };
+            let color = egui::Color32::from_rgb((tint[0] * 255.0) as u8, (tint[1] * 255.0) as u8, (tint[2] * 255.0) as u8);
+            egui::CollapsingHeader::new(egui::RichText::new(role.label()).color(color).strong())
+                .id_salt(role.label())
+                .default_open(true)
+                .show(ui, |ui| match self.shape(role) {
+                    None => {
+                        ui.label("not loaded");
+                    }
+                    Some(shape) => {
+                        let r = &shape.loaded.report;
+                        egui::Grid::new(format!("{}-grid", role.label())).num_columns(2).show(ui, |ui| {
+                            ui.label("name");
+                            ui.label(&shape.loaded.mesh.name);
+                            ui.end_row();
+                            ui.label("file");
+                            ui.label(shape.loaded.path.file_name().and_then(|n| n.to_str()).unwrap_or("?"))
+                                .on_hover_text(shape.loaded.path.display().to_string());
+                            ui.end_row();
+                            ui.label("format");
+                            ui.label(shape.loaded.format.name());
+                            ui.end_row();
+                            ui.label("vertices");
+                            ui.label(r.vertices.to_string());
+                            ui.end_row();
+                            ui.label("faces");
+                            ui.label(r.faces.to_string());
+                            ui.end_row();
+                            ui.label("components");
+                            ui.label(r.components.to_string());
+                            ui.end_row();
+                            ui.label("bbox");
+                            let [a, b] = [r.bbox_min, r.bbox_max];
+                            ui.label(format!("{:.3} {:.3} {:.3}\n{:.3} {:.3} {:.3}", a[0], a[1], a[2], b[0], b[1], b[2]));
+                            ui.end_row();
+                            ui.label("attributes");
+                            let mut attrs = Vec::new();
+                            for (has, name) in [(r.has_normals, "normals"), (r.has_uvs, "UVs"), (r.has_colors, "colours"), (r.has_texture, "texture")] {
+                                if has {
+                                    attrs.push(name);
+                                }
+                            }
+                            ui.label(if attrs.is_empty() { "none".to_string() } else { attrs.join(", ") });
+                            ui.end_row();
+                        });
+                        for w in &r.warnings {
+                            ui.colored_label(egui::Color32::from_rgb(240, 190, 80), format!("! {w}"));
+                        }
+                    }
+                });
+        }
+        let mut weld = self.state.weld;
+        if ui.checkbox(&mut weld, "Weld duplicate vertices").on_hover_text("Merge vertices at identical positions (reloads both inputs)").changed() {
+            self.state.weld = weld;
+            for role in [Role::Source, Role::Target] {
+                if let Some(p) = self.path_of(role).cloned() {
+                    self.start_load(role, p);
+                }
+            }
+        }
+    }
+
+    fn alignment_panel(&mut self, ui: &mut egui::Ui) {
+        ui.heading("Alignment");
+        ui.label("Target relative to source (normalised space)");
+        let a = &mut self.state.alignment;
+        for (k, axis) in ["X", "Y", "Z"].iter().enumerate() {
+            ui.horizontal(|ui| {
+                ui.add(egui::Slider::new(&mut a.euler_deg[k], -180.0..=180.0).suffix("°").text(format!("Rotate {axis}")));
+            });
+        }
+        ui.horizontal(|ui| {
+            ui.label("90° snaps:");
+            for (k, axis) in ["X", "Y", "Z"].iter().enumerate() {
+                if ui.small_button(format!("{axis}-")).on_hover_text(format!("-90° about world {axis}")).clicked() {
+                    a.snap_quarter_turn(k, false);
+                }
+                if ui.small_button(format!("{axis}+")).on_hover_text(format!("+90° about world {axis}")).clicked() {
+                    a.snap_quarter_turn(k, true);
+                }
+            }
+        });
+        ui.horizontal(|ui| {
+            ui.label("Flip:");
+            ui.checkbox(&mut a.flip[0], "X");
+            ui.checkbox(&mut a.flip[1], "Y");
+            ui.checkbox(&mut a.flip[2], "Z");
+        });
+        ui.horizontal(|ui| {
+            ui.label("Translate");
+            for (k, axis) in ["x", "y", "z"].iter().enumerate() {
+                let label = ui.label(*axis);
+                ui.add(egui::DragValue::new(&mut a.translation[k]).speed(0.005).max_decimals(3)).labelled_by(label.id);
+            }
+        });
+        ui.add(egui::Slider::new(&mut a.scale, 0.1..=10.0).logarithmic(true).text("Scale"));
+        let mut auto = None;
+        let ready = self.source.is_some() && self.target.is_some();
+        ui.horizontal(|ui| {
+            if ui.button("Reset").clicked() {
+                *a = Alignment::default();
+            }
+            if ui.add_enabled(ready, egui::Button::new("Auto: PCA")).on_hover_text("Match principal axes, best of four sign choices").clicked() {
+                auto = Some(false);
+            }
+            if ui.add_enabled(ready, egui::Button::new("Auto: ICP")).on_hover_text("Iterative closest point from the current alignment").clicked() {
+                auto = Some(true);
+            }
+        });
+        if let Some(icp) = auto {
+            self.start_auto_align(icp);
+        }
+    }
+
+    fn view_toolbar(&mut self, ui: &mut egui::Ui) {
+        ui.horizontal(|ui| {
+            ui.selectable_value(&mut self.state.view.layout, Layout::SideBySide, "Side by side");
+            ui.selectable_value(&mut self.state.view.layout, Layout::Overlay, "Overlay");
+            ui.separator();
+            egui::ComboBox::from_label("Shading")
+                .selected_text(self.state.view.shading.label())
+                .show_ui(ui, |ui| {
+                    for s in ViewShading::ALL {
+                        ui.selectable_value(&mut self.state.view.shading, s, s.label());
+                    }
+                });
+            ui.checkbox(&mut self.state.view.wireframe, "Wireframe");
+            if self.state.view.layout == Layout::Overlay {
+                ui.add(egui::Slider::new(&mut self.state.view.target_opacity, 0.05..=1.0).text("Target opacity"));
+            }
+            if ui.button("Fit").clicked() {
+                self.state.camera.fit(glam::Vec3::ZERO, 1.0);
+            }
+        });
+    }
+
+    fn viewport_ui(&mut self, ui: &mut egui::Ui) {
+        let rect = ui.available_rect_before_wrap();
+        let response = ui.allocate_rect(rect, egui::Sense::click_and_drag());
+        self.viewport_rect = Some(rect);
+        // Camera: left-drag orbits, right/middle-drag (or shift) pans, scroll zooms, double-click fits.
+        let shift = ui.input(|i| i.modifiers.shift);
+        if response.dragged_by(egui::PointerButton::Primary) && !shift {
+            let d = response.drag_delta();
+            self.state.camera.orbit(d.x, d.y);
+        } else if response.dragged_by(egui::PointerButton::Secondary)
+            || response.dragged_by(egui::PointerButton::Middle)
+            || (response.dragged_by(egui::PointerButton::Primary) && shift)
+        {
+            let d = response.drag_delta();
+            self.state.camera.pan(d.x, d.y, rect.height());
+        }
+        if response.hovered() {
+            let scroll = ui.input(|i| i.smooth_scroll_delta.y);
+            if scroll != 0.0 {
+                self.state.camera.zoom((-scroll * 0.002).exp());
+            }
+        }
+        if response.double_clicked() {
+            self.state.camera.fit(glam::Vec3::ZERO, 1.0);
+        }
+        let painter = ui.painter_at(rect);
+        painter.rect_filled(rect, 0.0, egui::Color32::from_rgb(14, 15, 19));
+        let height_range = self.height_range();
+        let Some(vp) = self.viewport.as_mut() else {
+            let msg = self.gpu_error.clone().unwrap_or_default();
+            painter.text(rect.center(), egui::Align2::CENTER_CENTER, msg, egui::FontId::proportional(16.0), egui::Color32::LIGHT_RED);
+            return;
+        };
+        let mut upload_errors = Vec::new();
+        for (is_source, shape) in [(true, self.source.as_ref()), (false, self.target.as_ref())] {
+            if let Err(e) = vp.sync_mesh(is_source, shape.map_or(0, |s| s.generation), shape.map(|s| &s.normalized.mesh)) {
+                upload_errors.push(e.to_string());
+            }
+        }
+        let ppp = ui.ctx().pixels_per_point();
+        let panes = if self.state.view.layout == Layout::SideBySide { 2.0 } else { 1.0 };
+        let pane_w = rect.width() / panes;
+        let size_px = [((pane_w * ppp).round() as u32).clamp(1, 4096), ((rect.height() * ppp).round() as u32).clamp(1, 4096)];
+        let key = SceneKey {
+            camera: self.state.camera,
+            target_from_model: glam::Mat4::from(self.state.alignment.to_affine()),
+            settings: self.state.view,
+            source_generation: self.source.as_ref().map_or(0, |s| s.generation),
+            target_generation: self.target.as_ref().map_or(0, |s| s.generation),
+            size_px,
+            height_range,
+        };
+        match vp.frame(key) {
+            Ok(textures) => {
+                let uv = egui::Rect::from_min_max(egui::pos2(0.0, 0.0), egui::pos2(1.0, 1.0));
+                for (i, tex) in textures.iter().enumerate() {
+                    let pane = egui::Rect::from_min_size(rect.min + egui::vec2(i as f32 * pane_w, 0.0), egui::vec2(pane_w, rect.height()));
+                    painter.image(*tex, pane, uv, egui::Color32::WHITE);
+                }
+                let caption = egui::FontId::proportional(14.0);
+                let grey = egui::Color32::from_gray(200);
+                if self.state.view.layout == Layout::SideBySide {
+                    painter.text(rect.min + egui::vec2(10.0, 8.0), egui::Align2::LEFT_TOP, "Source", caption.clone(), grey);
+                    painter.text(rect.min + egui::vec2(pane_w + 10.0, 8.0), egui::Align2::LEFT_TOP, "Target (aligned)", caption.clone(), grey);
+                    painter.vline(rect.min.x + pane_w, rect.y_range(), egui::Stroke::new(1.0, egui::Color32::from_gray(60)));
+                } else {
+                    painter.text(rect.min + egui::vec2(10.0, 8.0), egui::Align2::LEFT_TOP, "Source + target (overlay)", caption.clone(), grey);
+                }
+                if self.state.view.shading == ViewShading::Height {
+                    color_bar(&painter, rect, height_range);
+                }
+            }
+            Err(e) => upload_errors.push(e.to_string()),
+        }
+        for e in upload_errors {
+            painter.text(rect.center(), egui::Align2::CENTER_CENTER, &e, egui::FontId::proportional(14.0), egui::Color32::LIGHT_RED);
+        }
+    }
+
+    fn status_bar(&mut self, ui: &mut egui::Ui) {
+        ui.horizontal(|ui| {
+            match &self.viewport {
+                Some(vp) => ui.label(format!("GPU: {}", vp.gpu.adapter_summary())),
+                None => ui.colored_label(egui::Color32::LIGHT_RED, self.gpu_error.clone().unwrap_or_default()),
+            };
+            ui.separator();
+            let render_ms = self.viewport.as_ref().map_or(0.0, |v| v.last_render_ms);
+            ui.label(format!("frame {:.1} ms, render {:.1} ms", self.frame_ms, render_ms));
+            if !self.running.is_empty() {
+                ui.separator();
+                ui.spinner();
+                let labels: Vec<&str> = self.running.iter().map(|j| j.label.as_str()).collect();
+                ui.label(labels.join("; "));
+                if ui.small_button("Cancel").clicked() {
+                    self.cancel_jobs();
+                }
+            }
+            if let Some((is_error, msg)) = self.messages.last() {
+                ui.separator();
+                let color = if *is_error { egui::Color32::LIGHT_RED } else { ui.visuals().text_color() };
+                ui.colored_label(color, msg);
+                if *is_error && ui.small_button("x").on_hover_text("Dismiss").clicked() {
+                    self.messages.pop();
+                }
+            }
+        });
+    }
+}
+
+/// A vertical turbo colour bar with the z range, at the viewport's right edge.
+fn color_bar(painter: &egui::Painter, rect: egui::Rect, (lo, hi): (f32, f32)) {
+    let bar = egui::Rect::from_min_size(egui::pos2(rect.max.x - 38.0, rect.min.y + 40.0), egui::vec2(14.0, (rect.height() - 80.0).max(20.0)));
+    let mut mesh = egui::Mesh::default();
+    let steps = 32;
+    for i in 0..=steps {
+        let t = i as f32 / steps as f32;
+        let y = bar.max.y - t * bar.height();
+        let c = viewport::turbo(t);
+        mesh.colored_vertex(egui::pos2(bar.min.x, y), c);
+        mesh.colored_vertex(egui::pos2(bar.max.x, y), c);
+        if i > 0 {
+            let k = (2 * i) as u32;
+            mesh.add_triangle(k - 2, k - 1, k);
+            mesh.add_triangle(k - 1, k + 1, k);
+        }
+    }
+    painter.add(egui::Shape::mesh(mesh));
+    let font = egui::FontId::monospace(11.0);
+    let c = egui::Color32::from_gray(210);
+    painter.text(bar.center_top() - egui::vec2(8.0, 4.0), egui::Align2::CENTER_BOTTOM, format!("z {hi:.2}"), font.clone(), c);
+    painter.text(bar.center_bottom() + egui::vec2(-8.0, 4.0), egui::Align2::CENTER_TOP, format!("z {lo:.2}"), font, c);
+}
+
+/// Write an alignment as JSON (atomically).
+pub fn save_alignment(path: &Path, alignment: &Alignment) -> Result<(), String> {
+    let json = serde_json::to_string_pretty(alignment).map_err(|e| e.to_string())?;
+    crate::geometry::io::atomic_write(path, |w| std::io::Write::write_all(w, json.as_bytes()))
+        .map_err(|e| format!("{}: {e}", path.display()))
+}
+
+/// Read an alignment written by [`save_alignment`].
+pub fn load_alignment(path: &Path) -> Result<Alignment, String> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let a: Alignment = serde_json::from_str(&text).map_err(|e| format!("{}: not an alignment file: {e}", path.display()))?;
+    let finite = a.euler_deg.iter().chain(&a.translation).all(|v| v.is_finite()) && a.scale.is_finite() && a.scale > 0.0;
+    if !finite {
+        return Err(format!("{}: alignment has non-finite values or a non-positive scale", path.display()));
+    }
+    Ok(a)
+}
+
+impl eframe::App for StudioApp {
+    fn ui(&mut self, ui: &mut egui::Ui, _frame: &mut eframe::Frame) {
+        let now = std::time::Instant::now();
+        if let Some(prev) = self.last_frame {
+            self.frame_ms = 0.9 * self.frame_ms + 0.1 * (now - prev).as_secs_f32() * 1000.0;
+        }
+        self.last_frame = Some(now);
+        self.drain_jobs();
+        let ctx = ui.ctx().clone();
+        self.handle_dropped_files(&ctx);
+        egui::Panel::top("menu").show(ui, |ui| self.menu_bar(ui));
+        egui::Panel::bottom("status").show(ui, |ui| self.status_bar(ui));
+        egui::Panel::left("inputs").resizable(true).default_size(300.0).show(ui, |ui| {
+            egui::ScrollArea::vertical().show(ui, |ui| {
+                self.inputs_panel(ui);
+                ui.separator();
+                self.alignment_panel(ui);
+            });
+        });
+        egui::CentralPanel::default().show(ui, |ui| {
+            self.view_toolbar(ui);
+            self.viewport_ui(ui);
+        });
+        if self.is_busy() {
+            ctx.request_repaint_after(std::time::Duration::from_millis(50));
+        }
+    }
+
+    fn save(&mut self, storage: &mut dyn eframe::Storage) {
+        eframe::set_value(storage, eframe::APP_KEY, &self.state);
+    }
+}

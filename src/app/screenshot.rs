@@ -1,0 +1,34 @@
+//! Headless screenshots of the whole app window: the app runs inside egui_kittest's
+//! harness on a wgpu device of its own (lavapipe where there is no GPU), so no display is
+//! needed.
+
+use super::{AppOptions, StudioApp};
+use egui_kittest::Harness;
+
+/// Build a harness around the real app. `steps` frames run before the caller looks.
+pub fn app_harness(options: AppOptions, width: f32, height: f32) -> Harness<'static, StudioApp> {
+    let mut harness = Harness::builder()
+        .with_size(egui::vec2(width, height))
+        .with_pixels_per_point(1.0)
+        .with_render_cursor(false)
+        .with_max_steps(200)
+        .wgpu()
+        .build_eframe(move |cc| StudioApp::new(cc, options));
+    harness.run_steps(4);
+    harness
+}
+
+/// Render the app's window to an image.
+pub fn screenshot(options: AppOptions, width: f32, height: f32) -> Result<image::RgbaImage, String> {
+    let mut harness = app_harness(options, width, height);
+    // Let background jobs (there are none with blocking loads) and layout settle.
+    for _ in 0..100 {
+        if !harness.state().is_busy() {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        harness.step();
+    }
+    harness.run_steps(3);
+    harness.render()
+}

@@ -1,0 +1,220 @@
+//! The 3D viewport: renders the scene offscreen with the shared wgpu device and shows the
+//! result as an egui texture (egui's own pass has no depth buffer, so 3D is never drawn
+//! into it directly).
+
+use crate::geometry::Mesh;
+use crate::render::camera::OrbitCamera;
+use crate::render::{DrawItem, DrawStyle, GpuContext, GpuMesh, MeshRenderer, OffscreenTarget, RenderError, Shading};
+use egui::mutex::RwLock;
+use glam::Mat4;
+use serde::{Deserialize, Serialize};
+use std::sync::Arc;
+
+/// Source and target next to each other, or the target over the source.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+pub enum Layout {
+    #[default]
+    SideBySide,
+    Overlay,
+}
+
+/// Shading as offered in the UI (points are a way of drawing, not a colouring, to the
+/// renderer; to a user they are one more mode).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+pub enum ViewShading {
+    #[default]
+    Lit,
+    Flat,
+    Height,
+    Normals,
+    Points,
+}
+
+impl ViewShading {
+    pub const ALL: [ViewShading; 5] =
+        [ViewShading::Lit, ViewShading::Flat, ViewShading::Height, ViewShading::Normals, ViewShading::Points];
+    pub fn label(self) -> &'static str {
+        match self {
+            ViewShading::Lit => "Lit",
+            ViewShading::Flat => "Flat",
+            ViewShading::Height => "Height (z)",
+            ViewShading::Normals => "Normals",
+            ViewShading::Points => "Points",
+        }
+    }
+}
+
+/// How the viewport draws things; saved with the app state.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ViewSettings {
+    pub layout: Layout,
+    pub shading: ViewShading,
+    pub wireframe: bool,
+    pub target_opacity: f32,
+    pub point_radius_px: f32,
+}
+
+impl Default for ViewSettings {
+    fn default() -> Self {
+        ViewSettings { layout: Layout::SideBySide, shading: ViewShading::Lit, wireframe: false, target_opacity: 0.5, point_radius_px: 2.5 }
+    }
+}
+
+pub const SOURCE_TINT: [f32; 3] = [0.96, 0.74, 0.42];
+pub const TARGET_TINT: [f32; 3] = [0.45, 0.68, 0.96];
+pub const BACKGROUND: [f64; 4] = [0.055, 0.06, 0.075, 1.0];
+
+/// Everything that decides what the viewport shows: when it is unchanged, the last frame
+/// is shown again instead of re-rendering (software rasterising is not free).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SceneKey {
+    pub camera: OrbitCamera,
+    pub target_from_model: Mat4,
+    pub settings: ViewSettings,
+    pub source_generation: u64,
+    pub target_generation: u64,
+    pub size_px: [u32; 2],
+    pub height_range: (f32, f32),
+}
+
+struct Pane {
+    target: OffscreenTarget,
+    texture_id: egui::TextureId,
+}
+
+/// GPU state of the viewport.
+pub struct Viewport {
+    pub gpu: GpuContext,
+    renderer: MeshRenderer,
+    egui_renderer: Arc<RwLock<egui_wgpu::Renderer>>,
+    panes: Vec<Pane>,
+    source_mesh: Option<(u64, GpuMesh)>,
+    target_mesh: Option<(u64, GpuMesh)>,
+    last_key: Option<SceneKey>,
+    pub last_render_ms: f32,
+}
+
+impl Viewport {
+    pub fn new(render_state: &egui_wgpu::RenderState) -> Viewport {
+        let gpu = GpuContext {
+            device: render_state.device.clone(),
+            queue: render_state.queue.clone(),
+            adapter_info: render_state.adapter.get_info(),
+        };
+        // egui samples user textures as sRGB, so render into an sRGB target.
+        let renderer = MeshRenderer::new(&gpu, wgpu::TextureFormat::Rgba8UnormSrgb, 4);
+        Viewport {
+            gpu,
+            renderer,
+            egui_renderer: render_state.renderer.clone(),
+            panes: Vec::new(),
+            source_mesh: None,
+            target_mesh: None,
+            last_key: None,
+            last_render_ms: 0.0,
+        }
+    }
+
+    /// Upload a mesh if its generation changed. Errors (e.g. too large for the GPU) leave
+    /// the previous upload in place.
+    pub fn sync_mesh(&mut self, is_source: bool, generation: u64, mesh: Option<&Mesh>) -> Result<(), RenderError> {
+        let slot = if is_source { &mut self.source_mesh } else { &mut self.target_mesh };
+        match mesh {
+            None => *slot = None,
+            Some(m) => {
+                if slot.as_ref().map(|(g, _)| *g) != Some(generation) {
+                    let uploaded = GpuMesh::new(&self.gpu, m)?;
+                    *slot = Some((generation, uploaded));
+                    self.last_key = None;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn ensure_panes(&mut self, count: usize, width: u32, height: u32) -> Result<(), RenderError> {
+        let ok = self.panes.len() == count && self.panes.iter().all(|p| p.target.width == width && p.target.height == height);
+        if ok {
+            return Ok(());
+        }
+        let mut egui_renderer = self.egui_renderer.write();
+        for pane in self.panes.drain(..) {
+            egui_renderer.free_texture(&pane.texture_id);
+        }
+        for _ in 0..count {
+            let target = self.renderer.create_target(&self.gpu, width, height)?;
+            let texture_id = egui_renderer.register_native_texture(&self.gpu.device, target.color_view(), wgpu::FilterMode::Linear);
+            self.panes.push(Pane { target, texture_id });
+        }
+        self.last_key = None;
+        Ok(())
+    }
+
+    /// Render (when anything changed) and return one texture per pane.
+    pub fn frame(&mut self, key: SceneKey) -> Result<Vec<egui::TextureId>, RenderError> {
+        let panes = match key.settings.layout {
+            Layout::SideBySide => 2,
+            Layout::Overlay => 1,
+        };
+        let [w, h] = key.size_px;
+        self.ensure_panes(panes, w.max(1), h.max(1))?;
+        if self.last_key != Some(key) {
+            let started = std::time::Instant::now();
+            let s = key.settings;
+            let base = DrawStyle {
+                shading: match s.shading {
+                    ViewShading::Lit | ViewShading::Points => Shading::Lit,
+                    ViewShading::Flat => Shading::Flat,
+                    ViewShading::Height => Shading::Height,
+                    ViewShading::Normals => Shading::Normals,
+                },
+                wireframe: s.wireframe,
+                height_range: key.height_range,
+                point_radius_px: s.point_radius_px,
+                as_points: s.shading == ViewShading::Points,
+                ..Default::default()
+            };
+            let source_item = self.source_mesh.as_ref().map(|(_, m)| DrawItem {
+                mesh: m,
+                world_from_model: Mat4::IDENTITY,
+                style: DrawStyle { tint: [SOURCE_TINT[0], SOURCE_TINT[1], SOURCE_TINT[2], 1.0], ..base },
+            });
+            let target_alpha = if s.layout == Layout::Overlay { s.target_opacity.clamp(0.05, 1.0) } else { 1.0 };
+            let target_item = self.target_mesh.as_ref().map(|(_, m)| DrawItem {
+                mesh: m,
+                world_from_model: key.target_from_model,
+                style: DrawStyle { tint: [TARGET_TINT[0], TARGET_TINT[1], TARGET_TINT[2], target_alpha], ..base },
+            });
+            let aspect = w as f32 / h.max(1) as f32;
+            let cam = key.camera.matrices(aspect);
+            match s.layout {
+                Layout::Overlay => {
+                    let items: Vec<DrawItem> = source_item.into_iter().chain(target_item).collect();
+                    self.renderer.render(&self.gpu, &self.panes[0].target, &cam, &items, BACKGROUND);
+                }
+                Layout::SideBySide => {
+                    let left: Vec<DrawItem> = source_item.into_iter().collect();
+                    let right: Vec<DrawItem> = target_item.into_iter().collect();
+                    self.renderer.render(&self.gpu, &self.panes[0].target, &cam, &left, BACKGROUND);
+                    self.renderer.render(&self.gpu, &self.panes[1].target, &cam, &right, BACKGROUND);
+                }
+            }
+            self.last_render_ms = started.elapsed().as_secs_f32() * 1000.0;
+            self.last_key = Some(key);
+        }
+        Ok(self.panes.iter().map(|p| p.texture_id).collect())
+    }
+}
+
+/// CPU copy of the shader's turbo map, for the colour bar.
+pub fn turbo(t: f32) -> egui::Color32 {
+    let t = t.clamp(0.0, 1.0);
+    let (t2, t3) = (t * t, t * t * t);
+    let (t4, t5) = (t2 * t2, t2 * t3);
+    let r = 0.135_721_38 + 4.615_392_6 * t - 42.660_324 * t2 + 132.131_08 * t3 - 152.942_4 * t4 + 59.286_38 * t5;
+    let g = 0.091_402_61 + 2.194_188_4 * t + 4.842_966_6 * t2 - 14.185_033 * t3 + 4.277_298_6 * t4 + 2.829_566 * t5;
+    let b = 0.106_673_3 + 12.641_946 * t - 60.582_05 * t2 + 110.362_77 * t3 - 89.903_11 * t4 + 27.348_25 * t5;
+    let q = |v: f32| (v.clamp(0.0, 1.0) * 255.0).round() as u8;
+    egui::Color32::from_rgb(q(r), q(g), q(b))
+}

@@ -1,0 +1,107 @@
+//! Benchmarks printed by `srif bench`: mesh loading and viewport frame times on the adapter
+//! at hand. Figures, not pass/fail: speed targets live here, not in unit tests.
+
+use crate::geometry::Mesh;
+use crate::geometry::io::{LoadOptions, load_mesh, save_mesh};
+use crate::render::camera::OrbitCamera;
+use crate::render::{DrawItem, DrawStyle, GpuContext, GpuMesh, MeshRenderer, Shading, wait_idle};
+use glam::{Mat4, Vec3};
+use std::time::Instant;
+
+/// A torus with about `triangles` triangles (a closed, smooth surface with both curvatures).
+pub fn torus(triangles: usize) -> Mesh {
+    let n = ((triangles as f64 / 2.0).sqrt() as usize).max(3);
+    let (rings, sides) = (n * 2, n.div_ceil(2).max(3));
+    let (big, small) = (0.7f32, 0.3f32);
+    let mut m = Mesh { name: format!("torus{triangles}"), ..Default::default() };
+    for i in 0..rings {
+        let u = i as f32 / rings as f32 * std::f32::consts::TAU;
+        for j in 0..sides {
+            let v = j as f32 / sides as f32 * std::f32::consts::TAU;
+            let r = big + small * v.cos();
+            m.positions.push(Vec3::new(r * u.cos(), small * v.sin(), r * u.sin()));
+        }
+    }
+    for i in 0..rings {
+        for j in 0..sides {
+            let a = (i * sides + j) as u32;
+            let b = (((i + 1) % rings) * sides + j) as u32;
+            let c = (((i + 1) % rings) * sides + (j + 1) % sides) as u32;
+            let d = (i * sides + (j + 1) % sides) as u32;
+            m.faces.push([a, b, c]);
+            m.faces.push([a, c, d]);
+        }
+    }
+    m
+}
+
+fn time<T>(f: impl FnOnce() -> T) -> (T, f64) {
+    let t = Instant::now();
+    let r = f();
+    (r, t.elapsed().as_secs_f64())
+}
+
+/// Run the benchmarks and print a table. `quick` uses smaller sizes (for smoke runs).
+pub fn run(quick: bool) -> anyhow::Result<()> {
+    let dir = tempfile_dir()?;
+    let big = if quick { 100_000 } else { 1_000_000 };
+    println!("== mesh loading ({big}-triangle torus)");
+    let mesh = torus(big);
+    println!("   {} vertices, {} triangles", mesh.vertex_count(), mesh.face_count());
+    for ext in ["obj", "ply", "off", "glb"] {
+        let path = dir.join(format!("bench.{ext}"));
+        let (written, w) = time(|| save_mesh(&mesh, &path));
+        written?;
+        let size = std::fs::metadata(&path).map(|m| m.len()).unwrap_or(0);
+        let (loaded, r) = time(|| load_mesh(&path, &LoadOptions::default()));
+        let loaded = loaded?;
+        println!(
+            "   {ext:>4}: write {:7.3} s, load+validate {:7.3} s ({:.1} MB, {:.2} M tri/s)",
+            w,
+            r,
+            size as f64 / 1e6,
+            loaded.mesh.face_count() as f64 / r / 1e6
+        );
+    }
+    let ctx = GpuContext::headless()?;
+    println!("== viewport frame time on {}", ctx.adapter_summary());
+    let renderer = MeshRenderer::new(&ctx, wgpu::TextureFormat::Rgba8UnormSrgb, 4);
+    let target = renderer.create_target(&ctx, 1280, 800)?;
+    let sizes: &[usize] = if quick { &[10_000, 100_000] } else { &[100_000, 1_000_000] };
+    for &tris in sizes {
+        let m = torus(tris);
+        let (gpu_mesh, upload) = time(|| GpuMesh::new(&ctx, &m));
+        let gpu_mesh = gpu_mesh?;
+        let mut camera = OrbitCamera::default();
+        let frames = if quick { 5 } else { 20 };
+        for wire in [false, true] {
+            let style = DrawStyle { shading: Shading::Lit, wireframe: wire, ..Default::default() };
+            // Warm-up frame: pipeline and driver start-up costs are not frame time.
+            let items = [DrawItem { mesh: &gpu_mesh, world_from_model: Mat4::IDENTITY, style }];
+            renderer.render(&ctx, &target, &camera.matrices(1.6), &items, [0.0, 0.0, 0.0, 1.0]);
+            wait_idle(&ctx);
+            let ((), secs) = time(|| {
+                for _ in 0..frames {
+                    camera.orbit(5.0, 0.0);
+                    renderer.render(&ctx, &target, &camera.matrices(1.6), &items, [0.0, 0.0, 0.0, 1.0]);
+                    wait_idle(&ctx);
+                }
+            });
+            println!(
+                "   {:>9} triangles{}: {:7.1} ms/frame at 1280x800 MSAA4 (upload {:.0} ms)",
+                gpu_mesh.triangle_count(),
+                if wire { " + wireframe" } else { "" },
+                secs * 1000.0 / frames as f64,
+                upload * 1000.0
+            );
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(())
+}
+
+fn tempfile_dir() -> anyhow::Result<std::path::PathBuf> {
+    let dir = std::env::temp_dir().join(format!("srif-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    Ok(dir)
+}

@@ -1,0 +1,553 @@
+//! GPU rendering with wgpu: offscreen colour + depth targets (MSAA), mesh and point
+//! pipelines, read-back. Knows nothing of egui: the app hands it a device (eframe's, so one
+//! device is shared) and shows the resulting texture; tests and the CLI make their own.
+
+pub mod camera;
+
+use crate::geometry::Mesh;
+use camera::CameraMatrices;
+use glam::{Mat3, Mat4, Vec3};
+use wgpu::util::DeviceExt;
+
+/// What can go wrong on the GPU side.
+#[derive(Debug, thiserror::Error)]
+pub enum RenderError {
+    #[error("no GPU adapter found (install Mesa's Vulkan driver, e.g. mesa-vulkan-drivers): {0}")]
+    NoAdapter(String),
+    #[error("the GPU device could not be created: {0}")]
+    Device(String),
+    #[error("{what} needs {needed} bytes, but this GPU allows at most {limit} bytes per buffer")]
+    TooLarge { what: String, needed: u64, limit: u64 },
+    #[error("render target size {width}x{height} is outside 1..={max}")]
+    BadSize { width: u32, height: u32, max: u32 },
+    #[error("reading the image back from the GPU failed: {0}")]
+    Readback(String),
+}
+
+/// A device and queue, with what the adapter calls itself.
+#[derive(Clone)]
+pub struct GpuContext {
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub adapter_info: wgpu::AdapterInfo,
+}
+
+impl GpuContext {
+    /// A device of our own, with no window: for the CLI, benchmarks and tests.
+    /// Honours WGPU_BACKEND / WGPU_ADAPTER_NAME; falls back to a software adapter.
+    pub fn headless() -> Result<GpuContext, RenderError> {
+        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+        let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
+            power_preference: wgpu::PowerPreference::HighPerformance,
+            force_fallback_adapter: false,
+            compatible_surface: None,
+            ..Default::default()
+        }))
+        .or_else(|_| {
+            pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
+                power_preference: wgpu::PowerPreference::LowPower,
+                force_fallback_adapter: true,
+                compatible_surface: None,
+                ..Default::default()
+            }))
+        })
+        .map_err(|e| RenderError::NoAdapter(e.to_string()))?;
+        let limits = wgpu::Limits::default().using_resolution(adapter.limits());
+        let limits = wgpu::Limits { max_buffer_size: adapter.limits().max_buffer_size, ..limits };
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("srif headless device"),
+            required_limits: limits,
+            ..Default::default()
+        }))
+        .map_err(|e| RenderError::Device(e.to_string()))?;
+        Ok(GpuContext { device, queue, adapter_info: adapter.get_info() })
+    }
+
+    /// A one-line description such as "llvmpipe (LLVM 15.0.6, 256 bits) (Vulkan, Cpu)".
+    pub fn adapter_summary(&self) -> String {
+        let i = &self.adapter_info;
+        format!("{} ({:?}, {:?})", i.name, i.backend, i.device_type)
+    }
+}
+
+/// How a surface is coloured.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, Default)]
+pub enum Shading {
+    /// Smooth normals, a head light.
+    #[default]
+    Lit,
+    /// Per-face normals from screen-space derivatives.
+    Flat,
+    /// Turbo colour map over world z, lit.
+    Height,
+    /// World normals as RGB.
+    Normals,
+    /// Vertex colour times tint, no lighting (exact colours, e.g. for colour codes).
+    Unlit,
+}
+
+impl Shading {
+    fn code(self) -> f32 {
+        match self {
+            Shading::Lit => 0.0,
+            Shading::Flat => 1.0,
+            Shading::Height => 2.0,
+            Shading::Normals => 3.0,
+            Shading::Unlit => 4.0,
+        }
+    }
+}
+
+/// Per-draw appearance.
+#[derive(Clone, Copy, Debug)]
+pub struct DrawStyle {
+    pub shading: Shading,
+    pub wireframe: bool,
+    /// rgb multiplies the vertex colour, a is opacity (< 1 draws blended, after opaque items).
+    pub tint: [f32; 4],
+    /// World-z range mapped onto the height colour map.
+    pub height_range: (f32, f32),
+    pub point_radius_px: f32,
+    pub wire_width_px: f32,
+    /// Draw the vertices as discs instead of the triangles.
+    pub as_points: bool,
+}
+
+impl Default for DrawStyle {
+    fn default() -> Self {
+        DrawStyle {
+            shading: Shading::Lit,
+            wireframe: false,
+            tint: [1.0; 4],
+            height_range: (-1.0, 1.0),
+            point_radius_px: 2.5,
+            wire_width_px: 0.8,
+            as_points: false,
+        }
+    }
+}
+
+/// One mesh to draw with a model transform.
+pub struct DrawItem<'a> {
+    pub mesh: &'a GpuMesh,
+    pub world_from_model: Mat4,
+    pub style: DrawStyle,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct GpuVertex {
+    position: [f32; 3],
+    normal: [f32; 3],
+    color: [f32; 3],
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct DrawUniforms {
+    clip_from_world: [[f32; 4]; 4],
+    world_from_model: [[f32; 4]; 4],
+    normal_from_model: [[f32; 4]; 4],
+    eye_world: [f32; 4],
+    tint: [f32; 4],
+    params: [f32; 4],
+    viewport: [f32; 4],
+}
+
+/// Uniform blocks are bound at 256-byte offsets (the WebGPU minimum alignment); the block is
+/// exactly that size.
+const UNIFORM_STRIDE: u64 = 256;
+const _: () = assert!(std::mem::size_of::<DrawUniforms>() as u64 == UNIFORM_STRIDE);
+
+/// A mesh uploaded to the GPU: an unindexed triangle list (three vertices per face, so the
+/// shader knows each corner's barycentric coordinate) and the vertices as a point list.
+pub struct GpuMesh {
+    triangles: Option<wgpu::Buffer>,
+    triangle_vertex_count: u32,
+    points: wgpu::Buffer,
+    point_count: u32,
+    faces: Vec<[u32; 3]>,
+    colors: Vec<[f32; 3]>,
+}
+
+impl GpuMesh {
+    pub fn new(ctx: &GpuContext, mesh: &Mesh) -> Result<GpuMesh, RenderError> {
+        let colors = mesh.colors.clone().unwrap_or_else(|| vec![[1.0; 3]; mesh.positions.len()]);
+        let normals = mesh.normals_or_computed();
+        let limit = ctx.device.limits().max_buffer_size;
+        let stride = std::mem::size_of::<GpuVertex>() as u64;
+        let needed = mesh.faces.len() as u64 * 3 * stride;
+        if needed > limit {
+            return Err(RenderError::TooLarge { what: format!("a mesh of {} triangles", mesh.faces.len()), needed, limit });
+        }
+        let mut gm = GpuMesh {
+            triangles: None,
+            triangle_vertex_count: 0,
+            points: ctx.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("mesh points"),
+                size: (mesh.positions.len().max(1) as u64) * stride,
+                usage: wgpu::BufferUsages::VERTEX | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            }),
+            point_count: mesh.positions.len() as u32,
+            faces: mesh.faces.clone(),
+            colors,
+        };
+        if !mesh.faces.is_empty() {
+            gm.triangles = Some(ctx.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("mesh triangles"),
+                size: needed,
+                usage: wgpu::BufferUsages::VERTEX | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            }));
+            gm.triangle_vertex_count = mesh.faces.len() as u32 * 3;
+        }
+        gm.update_positions(ctx, &mesh.positions, &normals);
+        Ok(gm)
+    }
+
+    /// Replace the vertex positions and normals (same vertex count and faces): what
+    /// animating a deformation needs, without rebuilding buffers.
+    pub fn update_positions(&mut self, ctx: &GpuContext, positions: &[Vec3], normals: &[Vec3]) {
+        if positions.len() != self.point_count as usize || normals.len() != positions.len() {
+            log::warn!("update_positions: {} positions for a mesh of {} vertices", positions.len(), self.point_count);
+            return;
+        }
+        let vertex = |i: u32| {
+            let i = i as usize;
+            GpuVertex { position: positions[i].to_array(), normal: normals[i].to_array(), color: self.colors[i] }
+        };
+        let points: Vec<GpuVertex> = (0..self.point_count).map(vertex).collect();
+        ctx.queue.write_buffer(&self.points, 0, bytemuck::cast_slice(&points));
+        if let Some(tri) = &self.triangles {
+            let corners: Vec<GpuVertex> = self.faces.iter().flat_map(|f| f.map(vertex)).collect();
+            ctx.queue.write_buffer(tri, 0, bytemuck::cast_slice(&corners));
+        }
+    }
+
+    pub fn vertex_count(&self) -> u32 {
+        self.point_count
+    }
+    pub fn triangle_count(&self) -> u32 {
+        self.triangle_vertex_count / 3
+    }
+}
+
+/// A colour + depth render target, multisampled, resolved into a texture that can be read
+/// back or shown (the app registers it with egui).
+pub struct OffscreenTarget {
+    pub width: u32,
+    pub height: u32,
+    msaa_color: Option<wgpu::TextureView>,
+    color: wgpu::Texture,
+    color_view: wgpu::TextureView,
+    depth_view: wgpu::TextureView,
+}
+
+impl OffscreenTarget {
+    pub fn color_texture(&self) -> &wgpu::Texture {
+        &self.color
+    }
+    pub fn color_view(&self) -> &wgpu::TextureView {
+        &self.color_view
+    }
+}
+
+/// Pipelines for one colour format and sample count.
+pub struct MeshRenderer {
+    color_format: wgpu::TextureFormat,
+    sample_count: u32,
+    bind_group_layout: wgpu::BindGroupLayout,
+    triangles_opaque: wgpu::RenderPipeline,
+    triangles_blended: wgpu::RenderPipeline,
+    points_opaque: wgpu::RenderPipeline,
+    points_blended: wgpu::RenderPipeline,
+}
+
+pub const DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;
+
+impl MeshRenderer {
+    /// `color_format`: Rgba8UnormSrgb to show in egui, Rgba8Unorm for exact colour codes.
+    pub fn new(ctx: &GpuContext, color_format: wgpu::TextureFormat, sample_count: u32) -> MeshRenderer {
+        let device = &ctx.device;
+        let shader = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some("mesh.wgsl"),
+            source: wgpu::ShaderSource::Wgsl(include_str!("../../shaders/mesh.wgsl").into()),
+        });
+        let bind_group_layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some("draw uniforms"),
+            entries: &[wgpu::BindGroupLayoutEntry {
+                binding: 0,
+                visibility: wgpu::ShaderStages::VERTEX_FRAGMENT,
+                ty: wgpu::BindingType::Buffer {
+                    ty: wgpu::BufferBindingType::Uniform,
+                    has_dynamic_offset: true,
+                    min_binding_size: wgpu::BufferSize::new(UNIFORM_STRIDE),
+                },
+                count: None,
+            }],
+        });
+        let layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some("mesh pipeline layout"),
+            bind_group_layouts: &[Some(&bind_group_layout)],
+            immediate_size: 0,
+        });
+        let attributes = wgpu::vertex_attr_array![0 => Float32x3, 1 => Float32x3, 2 => Float32x3];
+        let make = |points: bool, blended: bool| {
+            let buffers = [Some(wgpu::VertexBufferLayout {
+                array_stride: std::mem::size_of::<GpuVertex>() as u64,
+                // Points: one instance per vertex, six quad corners from the vertex index.
+                step_mode: if points { wgpu::VertexStepMode::Instance } else { wgpu::VertexStepMode::Vertex },
+                attributes: &attributes,
+            })];
+            let targets = [Some(wgpu::ColorTargetState {
+                format: color_format,
+                blend: blended.then_some(wgpu::BlendState::ALPHA_BLENDING),
+                write_mask: wgpu::ColorWrites::ALL,
+            })];
+            device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+                label: Some(match (points, blended) {
+                    (false, false) => "triangles opaque",
+                    (false, true) => "triangles blended",
+                    (true, false) => "points opaque",
+                    (true, true) => "points blended",
+                }),
+                layout: Some(&layout),
+                vertex: wgpu::VertexState {
+                    module: &shader,
+                    entry_point: Some(if points { "vs_points" } else { "vs_triangles" }),
+                    compilation_options: Default::default(),
+                    buffers: &buffers,
+                },
+                primitive: wgpu::PrimitiveState {
+                    topology: wgpu::PrimitiveTopology::TriangleList,
+                    // Scanned and mirrored meshes have inconsistent winding: draw both sides.
+                    cull_mode: None,
+                    ..Default::default()
+                },
+                depth_stencil: Some(wgpu::DepthStencilState {
+                    format: DEPTH_FORMAT,
+                    // Blended surfaces are tested against, but do not occlude, what is behind.
+                    depth_write_enabled: Some(!blended),
+                    depth_compare: Some(wgpu::CompareFunction::Less),
+                    stencil: Default::default(),
+                    bias: Default::default(),
+                }),
+                multisample: wgpu::MultisampleState { count: sample_count, ..Default::default() },
+                fragment: Some(wgpu::FragmentState {
+                    module: &shader,
+                    entry_point: Some(if points { "fs_points" } else { "fs_triangles" }),
+                    compilation_options: Default::default(),
+                    targets: &targets,
+                }),
+                multiview_mask: None,
+                cache: None,
+            })
+        };
+        MeshRenderer {
+            color_format,
+            sample_count,
+            bind_group_layout: bind_group_layout.clone(),
+            triangles_opaque: make(false, false),
+            triangles_blended: make(false, true),
+            points_opaque: make(true, false),
+            points_blended: make(true, true),
+        }
+    }
+
+    pub fn color_format(&self) -> wgpu::TextureFormat {
+        self.color_format
+    }
+
+    pub fn create_target(&self, ctx: &GpuContext, width: u32, height: u32) -> Result<OffscreenTarget, RenderError> {
+        let max = ctx.device.limits().max_texture_dimension_2d;
+        if width == 0 || height == 0 || width > max || height > max {
+            return Err(RenderError::BadSize { width, height, max });
+        }
+        let size = wgpu::Extent3d { width, height, depth_or_array_layers: 1 };
+        let tex = |label: &str, format, samples, usage| {
+            ctx.device.create_texture(&wgpu::TextureDescriptor {
+                label: Some(label),
+                size,
+                mip_level_count: 1,
+                sample_count: samples,
+                dimension: wgpu::TextureDimension::D2,
+                format,
+                usage,
+                view_formats: &[],
+            })
+        };
+        let color = tex(
+            "offscreen colour",
+            self.color_format,
+            1,
+            wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_SRC,
+        );
+        let msaa_color = (self.sample_count > 1).then(|| {
+            tex("offscreen colour msaa", self.color_format, self.sample_count, wgpu::TextureUsages::RENDER_ATTACHMENT)
+                .create_view(&Default::default())
+        });
+        let depth = tex("offscreen depth", DEPTH_FORMAT, self.sample_count, wgpu::TextureUsages::RENDER_ATTACHMENT);
+        Ok(OffscreenTarget {
+            width,
+            height,
+            msaa_color,
+            color_view: color.create_view(&Default::default()),
+            color,
+            depth_view: depth.create_view(&Default::default()),
+        })
+    }
+
+    /// Draw `items` into `target` (opaque ones first, then blended ones in order) and submit.
+    pub fn render(&self, ctx: &GpuContext, target: &OffscreenTarget, camera: &CameraMatrices, items: &[DrawItem], clear: [f64; 4]) {
+        let uniforms: Vec<DrawUniforms> = items
+            .iter()
+            .map(|item| {
+                let normal = Mat3::from_mat4(item.world_from_model).inverse().transpose();
+                let s = &item.style;
+                DrawUniforms {
+                    clip_from_world: camera.clip_from_world.to_cols_array_2d(),
+                    world_from_model: item.world_from_model.to_cols_array_2d(),
+                    normal_from_model: Mat4::from_mat3(normal).to_cols_array_2d(),
+                    eye_world: camera.eye.extend(1.0).to_array(),
+                    tint: s.tint,
+                    params: [s.shading.code(), if s.wireframe { 1.0 } else { 0.0 }, s.height_range.0, s.height_range.1],
+                    viewport: [target.width as f32, target.height as f32, s.point_radius_px, s.wire_width_px],
+                }
+            })
+            .collect();
+        let uniform_buffer = (!uniforms.is_empty()).then(|| {
+            ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some("draw uniforms"),
+                contents: bytemuck::cast_slice(&uniforms),
+                usage: wgpu::BufferUsages::UNIFORM,
+            })
+        });
+        let bind_group = uniform_buffer.as_ref().map(|buf| {
+            ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some("draw uniforms"),
+                layout: &self.bind_group_layout,
+                entries: &[wgpu::BindGroupEntry {
+                    binding: 0,
+                    resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                        buffer: buf,
+                        offset: 0,
+                        size: wgpu::BufferSize::new(UNIFORM_STRIDE),
+                    }),
+                }],
+            })
+        });
+        let mut encoder = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("offscreen render") });
+        {
+            let (view, resolve) = match &target.msaa_color {
+                Some(msaa) => (msaa, Some(&target.color_view)),
+                None => (&target.color_view, None),
+            };
+            let mut pass = encoder.begin_render_pass(&wgpu::RenderPassDescriptor {
+                label: Some("offscreen pass"),
+                color_attachments: &[Some(wgpu::RenderPassColorAttachment {
+                    view,
+                    depth_slice: None,
+                    resolve_target: resolve,
+                    ops: wgpu::Operations {
+                        load: wgpu::LoadOp::Clear(wgpu::Color { r: clear[0], g: clear[1], b: clear[2], a: clear[3] }),
+                        store: wgpu::StoreOp::Store,
+                    },
+                })],
+                depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
+                    view: &target.depth_view,
+                    depth_ops: Some(wgpu::Operations { load: wgpu::LoadOp::Clear(1.0), store: wgpu::StoreOp::Discard }),
+                    stencil_ops: None,
+                }),
+                timestamp_writes: None,
+                occlusion_query_set: None,
+                multiview_mask: None,
+            });
+            if let Some(bg) = &bind_group {
+                let opaque = items.iter().enumerate().filter(|(_, it)| it.style.tint[3] >= 1.0);
+                let blended = items.iter().enumerate().filter(|(_, it)| it.style.tint[3] < 1.0);
+                for (i, item) in opaque.chain(blended) {
+                    let blend = item.style.tint[3] < 1.0;
+                    pass.set_bind_group(0, bg, &[(i as u64 * UNIFORM_STRIDE) as u32]);
+                    let m = item.mesh;
+                    if item.style.as_points || m.triangles.is_none() {
+                        if m.point_count == 0 {
+                            continue;
+                        }
+                        pass.set_pipeline(if blend { &self.points_blended } else { &self.points_opaque });
+                        pass.set_vertex_buffer(0, m.points.slice(..));
+                        pass.draw(0..6, 0..m.point_count);
+                    } else if let Some(tri) = &m.triangles {
+                        pass.set_pipeline(if blend { &self.triangles_blended } else { &self.triangles_opaque });
+                        pass.set_vertex_buffer(0, tri.slice(..));
+                        pass.draw(0..m.triangle_vertex_count, 0..1);
+                    }
+                }
+            }
+        }
+        ctx.queue.submit([encoder.finish()]);
+    }
+
+    /// Copy the resolved colour back to the CPU (blocks until the GPU is done).
+    pub fn read_rgba(&self, ctx: &GpuContext, target: &OffscreenTarget) -> Result<image::RgbaImage, RenderError> {
+        read_texture_rgba8(ctx, &target.color, target.width, target.height)
+    }
+}
+
+/// Read a 4-byte-per-texel 2D texture (RGBA8 or BGRA8) back to the CPU as RGBA.
+pub fn read_texture_rgba8(ctx: &GpuContext, texture: &wgpu::Texture, width: u32, height: u32) -> Result<image::RgbaImage, RenderError> {
+    let bytes = read_texture_raw(ctx, texture, width, height, 4)?;
+    let mut img = image::RgbaImage::from_raw(width, height, bytes).ok_or_else(|| RenderError::Readback("size mismatch".into()))?;
+    if matches!(texture.format(), wgpu::TextureFormat::Bgra8Unorm | wgpu::TextureFormat::Bgra8UnormSrgb) {
+        for p in img.pixels_mut() {
+            p.0.swap(0, 2);
+        }
+    }
+    Ok(img)
+}
+
+/// Raw texel bytes, rows tightly packed.
+pub fn read_texture_raw(ctx: &GpuContext, texture: &wgpu::Texture, width: u32, height: u32, bytes_per_texel: u32) -> Result<Vec<u8>, RenderError> {
+    let unpadded = width * bytes_per_texel;
+    // Copies must use rows aligned to 256 bytes.
+    let padded = unpadded.div_ceil(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT) * wgpu::COPY_BYTES_PER_ROW_ALIGNMENT;
+    let buffer = ctx.device.create_buffer(&wgpu::BufferDescriptor {
+        label: Some("readback"),
+        size: padded as u64 * height as u64,
+        usage: wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::MAP_READ,
+        mapped_at_creation: false,
+    });
+    let mut encoder = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("readback") });
+    encoder.copy_texture_to_buffer(
+        wgpu::TexelCopyTextureInfo { texture, mip_level: 0, origin: wgpu::Origin3d::ZERO, aspect: wgpu::TextureAspect::All },
+        wgpu::TexelCopyBufferInfo {
+            buffer: &buffer,
+            layout: wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some(padded), rows_per_image: Some(height) },
+        },
+        wgpu::Extent3d { width, height, depth_or_array_layers: 1 },
+    );
+    ctx.queue.submit([encoder.finish()]);
+    let (tx, rx) = std::sync::mpsc::channel();
+    buffer.slice(..).map_async(wgpu::MapMode::Read, move |r| {
+        let _ = tx.send(r);
+    });
+    ctx.device
+        .poll(wgpu::PollType::wait_indefinitely())
+        .map_err(|e| RenderError::Readback(e.to_string()))?;
+    rx.recv()
+        .map_err(|e| RenderError::Readback(e.to_string()))?
+        .map_err(|e| RenderError::Readback(e.to_string()))?;
+    let data = buffer.get_mapped_range(..).map_err(|e| RenderError::Readback(e.to_string()))?;
+    let mut out = Vec::with_capacity((unpadded * height) as usize);
+    for row in data.chunks_exact(padded as usize) {
+        out.extend_from_slice(&row[..unpadded as usize]);
+    }
+    drop(data);
+    buffer.unmap();
+    Ok(out)
+}
+
+/// Wait for all submitted GPU work (benchmarks time whole frames with it).
+pub fn wait_idle(ctx: &GpuContext) {
+    let _ = ctx.device.poll(wgpu::PollType::wait_indefinitely());
+}
