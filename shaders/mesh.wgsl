@@ -25,6 +25,8 @@ const MODE_FLAT: u32 = 1u;
 const MODE_HEIGHT: u32 = 2u;
 const MODE_NORMALS: u32 = 3u;
 const MODE_UNLIT: u32 = 4u;
+// Base colour times a plain head-light diffuse term: the lit variant of SRIF's colour-coded views.
+const MODE_DIFFUSE: u32 = 5u;
 
 struct VertexIn {
     @location(0) position: vec3<f32>,
@@ -39,6 +41,8 @@ struct VertexOut {
     @location(2) color: vec3<f32>,
     @location(3) bary: vec3<f32>,
     @location(4) corner: vec2<f32>,
+    // Distance along the camera's viewing axis (clip w of a perspective projection).
+    @location(5) view_depth: f32,
 };
 
 @vertex
@@ -52,6 +56,7 @@ fn vs_triangles(v: VertexIn, @builtin(vertex_index) vertex_index: u32) -> Vertex
     let k = vertex_index % 3u;
     out.bary = vec3<f32>(f32(k == 0u), f32(k == 1u), f32(k == 2u));
     out.corner = vec2<f32>(0.0);
+    out.view_depth = out.clip.w;
     return out;
 }
 
@@ -74,6 +79,7 @@ fn vs_points(v: VertexIn, @builtin(vertex_index) vertex_index: u32) -> VertexOut
     out.color = v.color;
     out.bary = vec3<f32>(1.0);
     out.corner = c;
+    out.view_depth = clip.w;
     return out;
 }
 
@@ -103,6 +109,9 @@ fn shade(mode: u32, base: vec3<f32>, n_in: vec3<f32>, world_pos: vec3<f32>) -> v
     }
     if (mode == MODE_UNLIT) {
         return base;
+    }
+    if (mode == MODE_DIFFUSE) {
+        return base * (0.3 + 0.7 * max(dot(n, view_dir), 0.0));
     }
     var albedo = base;
     if (mode == MODE_HEIGHT) {
@@ -151,4 +160,11 @@ fn fs_points(in: VertexOut) -> @location(0) vec4<f32> {
     var rgb = shade(select(mode, MODE_LIT, mode == MODE_FLAT), in.color * u.tint.rgb, in.world_normal, in.world_pos);
     rgb = rgb * (1.0 - 0.35 * r2);
     return vec4<f32>(rgb, u.tint.a);
+}
+
+// Depth maps: the viewing-axis distance of the nearest surface, 0 where nothing was hit
+// (the target is cleared to 0).
+@fragment
+fn fs_depth(in: VertexOut) -> @location(0) vec4<f32> {
+    return vec4<f32>(in.view_depth, 0.0, 0.0, 1.0);
 }

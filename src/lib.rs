@@ -8,4 +8,5 @@
 pub mod app;
 pub mod bench;
 pub mod geometry;
+pub mod pipeline;
 pub mod render;

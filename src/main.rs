@@ -3,8 +3,13 @@
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
 use srif_studio::app::{AppOptions, StudioApp, load_alignment, screenshot::screenshot, viewport};
+use srif_studio::app::load_shape;
 use srif_studio::geometry::io::{LoadOptions, load_mesh, save_mesh};
-use std::path::PathBuf;
+use srif_studio::geometry::transform::Alignment;
+use srif_studio::pipeline::views::{self, ViewsSettings};
+use srif_studio::render::GpuContext;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
 
 #[derive(Parser)]
 #[command(name = "srif", version, about = "SRIF Studio: semantic shape registration and morphing")]
@@ -35,6 +40,76 @@ enum ShadingArg {
     Points,
 }
 
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum TabArg {
+    Viewport,
+    Views,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum ViewShadingArg {
+    Lit,
+    Unlit,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum CodeArg {
+    Paper,
+    Reference,
+}
+
+/// How the inputs are prepared: welding and the target's alignment (as the app does it).
+#[derive(clap::Args)]
+struct InputArgs {
+    /// Keep duplicate vertices (the app welds them by default).
+    #[arg(long)]
+    no_weld: bool,
+    /// Alignment JSON saved by the app; the flags below override its fields.
+    #[arg(long)]
+    alignment: Option<PathBuf>,
+    /// Rotation of the target in degrees, X,Y,Z (intrinsic XYZ, as the app's sliders).
+    #[arg(long, value_delimiter = ',', num_args = 3, allow_negative_numbers = true)]
+    rotate: Option<Vec<f32>>,
+    /// Axes to flip, e.g. "x" or "yz".
+    #[arg(long)]
+    flip: Option<String>,
+    /// Translation of the target, X,Y,Z (normalised units).
+    #[arg(long, value_delimiter = ',', num_args = 3, allow_negative_numbers = true)]
+    translate: Option<Vec<f32>>,
+    /// Uniform scale of the target.
+    #[arg(long)]
+    scale: Option<f32>,
+}
+
+impl InputArgs {
+    fn alignment(&self) -> Result<Alignment> {
+        let mut a = match &self.alignment {
+            Some(p) => load_alignment(p).map_err(anyhow::Error::msg)?,
+            None => Alignment::default(),
+        };
+        if let Some(r) = &self.rotate {
+            a.euler_deg = [r[0], r[1], r[2]];
+        }
+        if let Some(f) = &self.flip {
+            let f = f.to_ascii_lowercase();
+            if let Some(c) = f.chars().find(|c| !"xyz".contains(*c)) {
+                bail!("--flip takes the letters x, y and z, not '{c}'");
+            }
+            a.flip = [f.contains('x'), f.contains('y'), f.contains('z')];
+        }
+        if let Some(t) = &self.translate {
+            a.translation = [t[0], t[1], t[2]];
+        }
+        if let Some(s) = self.scale {
+            if !(s.is_finite() && s > 0.0) {
+                bail!("--scale must be a positive number");
+            }
+            a.scale = s;
+        }
+        Ok(a)
+    }
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Render the app window to a PNG without a display.
@@ -56,6 +131,37 @@ enum Command {
         /// Alignment JSON (as saved by the app) to apply to the target.
         #[arg(long)]
         alignment: Option<PathBuf>,
+        /// Which central tab to show.
+        #[arg(long, value_enum, default_value_t = TabArg::Viewport)]
+        tab: TabArg,
+        /// Draw the views stage's cameras in the 3D view.
+        #[arg(long)]
+        cameras: bool,
+        /// Number of views for the views tab.
+        #[arg(long, default_value_t = 16)]
+        views: usize,
+    },
+    /// Stage 1: render K height-coded views, depth maps and masks of both shapes.
+    Render {
+        source: PathBuf,
+        target: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Number of views: 4, 8, 16 (the reference's subset) or 32.
+        #[arg(long, default_value_t = 16)]
+        views: usize,
+        /// Image side in pixels (up to 2048).
+        #[arg(long, default_value_t = 512)]
+        size: u32,
+        #[arg(long, value_enum, default_value_t = ViewShadingArg::Lit)]
+        shading: ViewShadingArg,
+        /// Height colour code: the paper's (divisor 256) or the reference code's (255).
+        #[arg(long, value_enum, default_value_t = CodeArg::Paper)]
+        code: CodeArg,
+        #[arg(long)]
+        no_antialias: bool,
+        #[command(flatten)]
+        inputs: InputArgs,
     },
     /// Print what a mesh file holds and what is odd about it.
     Info {
@@ -86,7 +192,7 @@ fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
         None => run_app(cli.source, cli.target, !cli.fresh),
-        Some(Command::Screenshot { out, source, target, width, height, layout, shading, wireframe, alignment }) => {
+        Some(Command::Screenshot { out, source, target, width, height, layout, shading, wireframe, alignment, tab, cameras, views: view_count }) => {
             if source.is_some() != target.is_some() {
                 bail!("give both SRC and TGT, or neither for the demo pair");
             }
@@ -106,7 +212,21 @@ fn main() -> Result<()> {
                 ..Default::default()
             };
             let alignment = alignment.map(|p| load_alignment(&p)).transpose().map_err(anyhow::Error::msg)?;
-            let options = AppOptions { source, target, restore_state: false, blocking_load: true, view: Some(view), alignment };
+            let tab = match tab {
+                TabArg::Viewport => srif_studio::app::CentralTab::Viewport,
+                TabArg::Views => srif_studio::app::CentralTab::Views,
+            };
+            let options = AppOptions {
+                source,
+                target,
+                restore_state: false,
+                blocking_load: true,
+                view: Some(view),
+                alignment,
+                tab: Some(tab),
+                views: Some(ViewsSettings { views: view_count, ..Default::default() }),
+                show_cameras: cameras,
+            };
             let image = screenshot(options, width as f32, height as f32).map_err(anyhow::Error::msg)?;
             srif_studio::geometry::io::atomic_write(&out, |w| {
                 image.write_to(w, image::ImageFormat::Png).map_err(|e| std::io::Error::other(e.to_string()))
@@ -114,6 +234,22 @@ fn main() -> Result<()> {
             .with_context(|| format!("writing {}", out.display()))?;
             println!("wrote {} ({}x{})", out.display(), image.width(), image.height());
             Ok(())
+        }
+        Some(Command::Render { source, target, out, views, size, shading, code, no_antialias, inputs }) => {
+            let settings = ViewsSettings {
+                views,
+                size,
+                shading: match shading {
+                    ViewShadingArg::Lit => views::ViewShading::Lit,
+                    ViewShadingArg::Unlit => views::ViewShading::Unlit,
+                },
+                code: match code {
+                    CodeArg::Paper => views::HeightCode::Paper,
+                    CodeArg::Reference => views::HeightCode::Reference,
+                },
+                antialias: !no_antialias,
+            };
+            run_render(&source, &target, &out, &settings, &inputs)
         }
         Some(Command::Info { file, weld, json }) => {
             let loaded = load_mesh(&file, &LoadOptions { weld, weld_tolerance: 0.0 })?;
@@ -142,6 +278,36 @@ fn main() -> Result<()> {
         }
         Some(Command::Bench { quick }) => srif_studio::bench::run(quick),
     }
+}
+
+fn run_render(source: &Path, target: &Path, out: &Path, settings: &ViewsSettings, inputs: &InputArgs) -> Result<()> {
+    let alignment = inputs.alignment()?;
+    let weld = !inputs.no_weld;
+    let src = load_shape(source, weld).map_err(anyhow::Error::msg)?;
+    let tgt = load_shape(target, weld).map_err(anyhow::Error::msg)?;
+    let ctx = GpuContext::headless()?;
+    eprintln!("rendering on {}", ctx.adapter_summary());
+    let bar = indicatif::ProgressBar::new(2 * settings.views as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} images  {elapsed_precise}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let result = views::render_views(
+        &ctx,
+        &src.normalized.mesh,
+        &tgt.aligned(&alignment),
+        settings,
+        &mut |done, _| bar.set_position(done as u64),
+        &AtomicBool::new(false),
+    )?;
+    bar.finish_and_clear();
+    let frame = |s: &srif_studio::pipeline::inputs::Shape, a: Option<Alignment>| views::ShapeFrame {
+        path: Some(s.loaded.path.clone()),
+        normalization: s.normalized.normalization,
+        alignment: a,
+    };
+    views::write_views(&result, out, &frame(&src, None), &frame(&tgt, Some(alignment)))?;
+    println!("wrote {} views of both shapes to {}", result.cameras.len(), out.display());
+    Ok(())
 }
 
 fn run_app(source: Option<PathBuf>, target: Option<PathBuf>, restore: bool) -> Result<()> {

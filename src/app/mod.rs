@@ -5,17 +5,22 @@
 
 pub mod screenshot;
 pub mod viewport;
+pub mod views_tab;
 
 use crate::geometry::align::{icp_align, pca_align};
-use crate::geometry::io::{LoadOptions, LoadedMesh, load_mesh, save_mesh};
-use crate::geometry::transform::{Alignment, CenterMode, NormalizedMesh};
+use crate::geometry::io::save_mesh;
+pub use crate::pipeline::inputs::{Shape, load_shape};
+use crate::geometry::transform::Alignment;
 use crate::render::camera::OrbitCamera;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, Sender, channel};
 use std::sync::Arc;
+use crate::pipeline::views::{ShapeFrame, ViewsResult, ViewsSettings, render_views, write_views};
+use crate::render::GpuContext;
 use viewport::{Layout, SceneKey, ViewSettings, ViewShading, Viewport};
+use views_tab::{ViewsAction, ViewsKey, ViewsStage};
 
 /// Which input a thing belongs to.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -43,6 +48,18 @@ pub struct StudioState {
     pub view: ViewSettings,
     pub camera: OrbitCamera,
     pub weld: bool,
+    pub views: ViewsSettings,
+    pub views_auto: bool,
+    pub show_cameras: bool,
+    pub tab: CentralTab,
+}
+
+/// What the central area shows.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+pub enum CentralTab {
+    #[default]
+    Viewport,
+    Views,
 }
 
 impl Default for StudioState {
@@ -54,26 +71,12 @@ impl Default for StudioState {
             view: ViewSettings::default(),
             camera: OrbitCamera::default(),
             weld: true,
+            views: ViewsSettings::default(),
+            views_auto: true,
+            show_cameras: false,
+            tab: CentralTab::Viewport,
         }
     }
-}
-
-/// An input shape: as read, and normalised into the unit sphere.
-pub struct Shape {
-    pub loaded: LoadedMesh,
-    pub normalized: NormalizedMesh,
-    /// Changes whenever the geometry does, so the GPU copy knows when to refresh.
-    pub generation: u64,
-}
-
-static GENERATION: AtomicU64 = AtomicU64::new(1);
-
-/// Read, validate and normalise a shape (runs on a worker thread).
-pub fn load_shape(path: &Path, weld: bool) -> Result<Shape, String> {
-    let loaded = load_mesh(path, &LoadOptions { weld, weld_tolerance: 0.0 }).map_err(|e| e.to_string())?;
-    let normalized = NormalizedMesh::new(&loaded.mesh, CenterMode::BoundingBox)
-        .ok_or_else(|| format!("{}: cannot normalise (zero extent)", path.display()))?;
-    Ok(Shape { loaded, normalized, generation: GENERATION.fetch_add(1, Ordering::Relaxed) })
 }
 
 /// How the app starts.
@@ -88,6 +91,9 @@ pub struct AppOptions {
     /// Overrides for the view (screenshots).
     pub view: Option<ViewSettings>,
     pub alignment: Option<Alignment>,
+    pub tab: Option<CentralTab>,
+    pub views: Option<ViewsSettings>,
+    pub show_cameras: bool,
 }
 
 /// The bundled demo pair: two teapots from different packages (see assets/README.md).
@@ -110,6 +116,7 @@ enum JobResult {
     AutoAlign { method: &'static str, result: Result<(Alignment, String), String> },
     PickedFile { purpose: FilePurpose, path: Option<PathBuf> },
     Saved { what: String, result: Result<(), String> },
+    Views { key: ViewsKey, result: Result<ViewsResult, String> },
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -118,12 +125,36 @@ enum FilePurpose {
     SaveAlignment,
     LoadAlignment,
     ExportTarget,
+    SaveViews,
 }
 
 struct RunningJob {
     id: u64,
     label: String,
+    ctl: JobCtl,
+}
+
+/// What a worker sees of its job: the cancel flag and where to report progress.
+#[derive(Clone, Default)]
+pub struct JobCtl {
     cancelled: Arc<AtomicBool>,
+    /// Progress in millionths of the whole.
+    progress: Arc<std::sync::atomic::AtomicU32>,
+}
+
+impl JobCtl {
+    pub fn cancel_flag(&self) -> &AtomicBool {
+        &self.cancelled
+    }
+    pub fn is_cancelled(&self) -> bool {
+        self.cancelled.load(Ordering::Relaxed)
+    }
+    pub fn set_progress(&self, fraction: f32) {
+        self.progress.store((fraction.clamp(0.0, 1.0) * 1e6) as u32, Ordering::Relaxed);
+    }
+    pub fn progress(&self) -> f32 {
+        self.progress.load(Ordering::Relaxed) as f32 / 1e6
+    }
 }
 
 /// The application.
@@ -139,6 +170,7 @@ pub struct StudioApp {
     next_job: u64,
     /// Messages for the user, newest last; errors stay until dismissed.
     pub messages: Vec<(bool, String)>,
+    pub views: ViewsStage,
     viewport_rect: Option<egui::Rect>,
     frame_ms: f32,
     last_frame: Option<std::time::Instant>,
@@ -156,6 +188,16 @@ impl StudioApp {
         }
         if let Some(a) = options.alignment {
             state.alignment = a;
+        }
+        if let Some(t) = options.tab {
+            state.tab = t;
+        }
+        if let Some(v) = options.views {
+            state.views = v;
+        }
+        if options.show_cameras {
+            state.show_cameras = true;
+            state.camera.fit(glam::Vec3::ZERO, 3.9);
         }
         if options.source.is_some() || options.target.is_some() {
             state.source_path = options.source.clone();
@@ -184,6 +226,7 @@ impl StudioApp {
             running: Vec::new(),
             next_job: 1,
             messages: Vec::new(),
+            views: ViewsStage::default(),
             viewport_rect: None,
             frame_ms: 0.0,
             last_frame: None,
@@ -220,8 +263,9 @@ impl StudioApp {
         glam::Mat4::from(self.state.alignment.to_affine())
     }
 
+    /// Work in flight or about to start (a debounced re-render).
     pub fn is_busy(&self) -> bool {
-        !self.running.is_empty()
+        !self.running.is_empty() || self.views.is_waiting()
     }
 
     fn info(&mut self, msg: impl Into<String>) {
@@ -236,16 +280,16 @@ impl StudioApp {
     /// Run `work` on a worker thread; a panic inside becomes an error message, not a crash.
     fn spawn_job<F>(&mut self, label: impl Into<String>, work: F)
     where
-        F: FnOnce(&AtomicBool) -> JobResult + Send + 'static,
+        F: FnOnce(&JobCtl) -> JobResult + Send + 'static,
     {
         let id = self.next_job;
         self.next_job += 1;
-        let cancelled = Arc::new(AtomicBool::new(false));
+        let ctl = JobCtl::default();
         let label = label.into();
-        self.running.push(RunningJob { id, label: label.clone(), cancelled: cancelled.clone() });
+        self.running.push(RunningJob { id, label: label.clone(), ctl: ctl.clone() });
         let tx = self.jobs_tx.clone();
         let spawned = std::thread::Builder::new().name(format!("job-{id}")).spawn(move || {
-            let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| work(&cancelled)));
+            let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| work(&ctl)));
             let result = outcome.unwrap_or_else(|panic| {
                 let text = panic
                     .downcast_ref::<String>()
@@ -292,11 +336,27 @@ impl StudioApp {
         }
     }
 
-    fn drain_jobs(&mut self) {
+    fn drain_jobs(&mut self, ctx: &egui::Context) {
         while let Ok((id, result)) = self.jobs_rx.try_recv() {
             let Some(pos) = self.running.iter().position(|j| j.id == id) else { continue };
             let job = self.running.remove(pos);
-            if job.cancelled.load(Ordering::Relaxed) {
+            if self.views.running.is_some_and(|(vid, _)| vid == id) {
+                self.views.running = None;
+            }
+            if let JobResult::Views { key, result } = result {
+                match result {
+                    Ok(r) if !job.ctl.is_cancelled() => {
+                        let n = r.cameras.len();
+                        self.views.accept(ctx, key, r);
+                        self.info(format!("rendered {n} views of both shapes"));
+                    }
+                    Ok(_) => {}
+                    Err(e) if !job.ctl.is_cancelled() => self.error(format!("views: {e}")),
+                    Err(_) => {}
+                }
+                continue;
+            }
+            if job.ctl.is_cancelled() {
                 self.info(format!("{}: cancelled", job.label));
                 continue;
             }
@@ -315,13 +375,14 @@ impl StudioApp {
                     Ok(()) => self.info(format!("saved {what}")),
                     Err(e) => self.error(format!("{what}: {e}")),
                 },
+                JobResult::Views { .. } => {}
             }
         }
     }
 
     fn cancel_jobs(&mut self) {
         for j in &self.running {
-            j.cancelled.store(true, Ordering::Relaxed);
+            j.ctl.cancelled.store(true, Ordering::Relaxed);
         }
     }
 
@@ -333,8 +394,15 @@ impl StudioApp {
                 FilePurpose::Open(_) => dialog.add_filter("Meshes", &["obj", "ply", "off", "glb", "gltf"]),
                 FilePurpose::SaveAlignment | FilePurpose::LoadAlignment => dialog.add_filter("Alignment", &["json"]),
                 FilePurpose::ExportTarget => dialog.add_filter("Meshes", &["obj", "ply", "off", "glb"]),
+                FilePurpose::SaveViews => dialog,
             };
-            let path = if save { dialog.save_file() } else { dialog.pick_file() };
+            let path = if matches!(purpose, FilePurpose::SaveViews) {
+                dialog.pick_folder()
+            } else if save {
+                dialog.save_file()
+            } else {
+                dialog.pick_file()
+            };
             JobResult::PickedFile { purpose, path }
         });
     }
@@ -356,6 +424,23 @@ impl StudioApp {
                 }
                 Err(e) => self.error(e),
             },
+            FilePurpose::SaveViews => {
+                let (Some(result), Some(s), Some(t)) = (self.views.result.clone(), &self.source, &self.target) else {
+                    self.error("no views to save");
+                    return;
+                };
+                let frame = |sh: &Shape, a: Option<Alignment>| ShapeFrame {
+                    path: Some(sh.loaded.path.clone()),
+                    normalization: sh.normalized.normalization,
+                    alignment: a,
+                };
+                let alignment = self.views.result_key.map(|k| k.alignment).unwrap_or(self.state.alignment);
+                let (sf, tf) = (frame(s, None), frame(t, Some(alignment)));
+                self.spawn_job("Saving views", move |_| JobResult::Saved {
+                    what: path.display().to_string(),
+                    result: write_views(&result, &path, &sf, &tf).map_err(|e| e.to_string()),
+                });
+            }
             FilePurpose::ExportTarget => {
                 let Some(t) = &self.target else {
                     self.error("no target to export");
@@ -439,6 +524,57 @@ impl StudioApp {
             }
         }
         if lo < hi { (lo, hi) } else { (-1.0, 1.0) }
+    }
+
+    /// What the views stage would be rendered from now (None until both inputs are loaded).
+    pub fn views_key(&self) -> Option<ViewsKey> {
+        let (s, t) = (self.source.as_ref()?, self.target.as_ref()?);
+        Some(ViewsKey { source_generation: s.generation, target_generation: t.generation, alignment: self.state.alignment, settings: self.state.views })
+    }
+
+    /// Start, cancel or wait for the background views render.
+    pub fn update_views(&mut self, force: bool) {
+        let key = self.views_key();
+        match self.views.plan(key, self.state.views_auto, force, std::time::Instant::now()) {
+            ViewsAction::None => {}
+            ViewsAction::CancelRunning(id) => {
+                if let Some(j) = self.running.iter().find(|j| j.id == id) {
+                    j.ctl.cancelled.store(true, Ordering::Relaxed);
+                }
+            }
+            ViewsAction::Start(key) => {
+                let (Some(s), Some(t)) = (&self.source, &self.target) else { return };
+                let source = s.normalized.mesh.clone();
+                let target = t.aligned(&key.alignment);
+                // The viewport's device when there is one: one device for the whole app.
+                let gpu = self.viewport.as_ref().map(|v| v.gpu.clone());
+                let id = self.next_job;
+                self.spawn_job(format!("Rendering {} views", key.settings.views), move |ctl| {
+                    let result = (|| {
+                        let gpu = match gpu {
+                            Some(g) => g,
+                            None => GpuContext::headless().map_err(|e| e.to_string())?,
+                        };
+                        render_views(&gpu, &source, &target, &key.settings, &mut |done, total| ctl.set_progress(done as f32 / total as f32), ctl.cancel_flag())
+                            .map_err(|e| e.to_string())
+                    })();
+                    JobResult::Views { key, result }
+                });
+                self.views.running = Some((id, key));
+            }
+        }
+    }
+
+    /// Put the 3D camera where view `v` of the last render was.
+    pub fn go_to_view(&mut self, v: usize) {
+        let Some(cam) = self.views.cameras().get(v).copied() else { return };
+        let r = cam.eye.length();
+        let c = &mut self.state.camera;
+        c.target = glam::Vec3::ZERO;
+        c.distance = r;
+        c.pitch = (cam.eye.y / r).clamp(-1.0, 1.0).asin();
+        c.yaw = cam.eye.x.atan2(cam.eye.z);
+        c.fov_y_deg = cam.fov_y_deg;
     }
 
     fn menu_bar(&mut self, ui: &mut egui::Ui) {
@@ -624,7 +760,7 @@ impl StudioApp {
     }
 
     fn view_toolbar(&mut self, ui: &mut egui::Ui) {
-        ui.horizontal(|ui| {
+        ui.horizontal_wrapped(|ui| {
             ui.selectable_value(&mut self.state.view.layout, Layout::SideBySide, "Side by side");
             ui.selectable_value(&mut self.state.view.layout, Layout::Overlay, "Overlay");
             ui.separator();
@@ -639,8 +775,17 @@ impl StudioApp {
             if self.state.view.layout == Layout::Overlay {
                 ui.add(egui::Slider::new(&mut self.state.view.target_opacity, 0.05..=1.0).text("Target opacity"));
             }
+            let has_cameras = !self.views.cameras().is_empty();
+            let toggled = ui
+                .add_enabled(has_cameras, egui::Checkbox::new(&mut self.state.show_cameras, "Cameras"))
+                .on_hover_text("Draw the views stage's camera frustums")
+                .changed();
+            if toggled && self.state.show_cameras {
+                self.state.camera.fit(glam::Vec3::ZERO, 3.9);
+            }
             if ui.button("Fit").clicked() {
-                self.state.camera.fit(glam::Vec3::ZERO, 1.0);
+                let radius = if self.state.show_cameras && has_cameras { 3.9 } else { 1.0 };
+                self.state.camera.fit(glam::Vec3::ZERO, radius);
             }
         });
     }
@@ -684,6 +829,15 @@ impl StudioApp {
                 upload_errors.push(e.to_string());
             }
         }
+        let cameras_generation = if self.state.show_cameras && !self.views.cameras().is_empty() { self.views.cameras_generation } else { 0 };
+        if cameras_generation != 0 {
+            let mesh = views_tab::frustum_mesh(self.views.cameras(), self.views.selected);
+            if let Err(e) = vp.sync_cameras(cameras_generation, Some(&mesh)) {
+                upload_errors.push(e.to_string());
+            }
+        } else if let Err(e) = vp.sync_cameras(0, None) {
+            upload_errors.push(e.to_string());
+        }
         let ppp = ui.ctx().pixels_per_point();
         let panes = if self.state.view.layout == Layout::SideBySide { 2.0 } else { 1.0 };
         let pane_w = rect.width() / panes;
@@ -696,6 +850,7 @@ impl StudioApp {
             target_generation: self.target.as_ref().map_or(0, |s| s.generation),
             size_px,
             height_range,
+            cameras_generation,
         };
         match vp.frame(key) {
             Ok(textures) => {
@@ -738,6 +893,9 @@ impl StudioApp {
                 ui.spinner();
                 let labels: Vec<&str> = self.running.iter().map(|j| j.label.as_str()).collect();
                 ui.label(labels.join("; "));
+                if let Some(p) = self.running.iter().map(|j| j.ctl.progress()).find(|&p| p > 0.0) {
+                    ui.add(egui::ProgressBar::new(p).desired_width(120.0).show_percentage());
+                }
                 if ui.small_button("Cancel").clicked() {
                     self.cancel_jobs();
                 }
@@ -803,8 +961,9 @@ impl eframe::App for StudioApp {
             self.frame_ms = 0.9 * self.frame_ms + 0.1 * (now - prev).as_secs_f32() * 1000.0;
         }
         self.last_frame = Some(now);
-        self.drain_jobs();
         let ctx = ui.ctx().clone();
+        self.drain_jobs(&ctx);
+        self.update_views(false);
         self.handle_dropped_files(&ctx);
         egui::Panel::top("menu").show(ui, |ui| self.menu_bar(ui));
         egui::Panel::bottom("status").show(ui, |ui| self.status_bar(ui));
@@ -816,9 +975,56 @@ impl eframe::App for StudioApp {
             });
         });
         egui::CentralPanel::default().show(ui, |ui| {
-            self.view_toolbar(ui);
-            self.viewport_ui(ui);
+            ui.horizontal(|ui| {
+                ui.selectable_value(&mut self.state.tab, CentralTab::Viewport, "3D view");
+                let stale = self.views.is_stale(self.views_key());
+                let views_label = if stale { "Views (stale)" } else { "Views" };
+                ui.selectable_value(&mut self.state.tab, CentralTab::Views, views_label);
+            });
+            ui.separator();
+            match self.state.tab {
+                CentralTab::Viewport => {
+                    self.view_toolbar(ui);
+                    self.viewport_ui(ui);
+                }
+                CentralTab::Views => {
+                    let stale = self.views.is_stale(self.views_key());
+                    let progress = self.views.running.and_then(|(id, _)| self.running.iter().find(|j| j.id == id)).map(|j| j.ctl.progress());
+                    // Thumbnails on the left, the 3D view on the right, so a click on a
+                    // thumbnail visibly moves the camera.
+                    let full = ui.available_rect_before_wrap();
+                    let split = full.min.x + full.width() * 0.55;
+                    let left = egui::Rect::from_min_max(full.min, egui::pos2(split - 4.0, full.max.y));
+                    let right = egui::Rect::from_min_max(egui::pos2(split + 4.0, full.min.y), full.max);
+                    let mut settings = self.state.views;
+                    let mut auto = self.state.views_auto;
+                    let resp = ui
+                        .scope_builder(egui::UiBuilder::new().max_rect(left), |ui| {
+                            views_tab::views_tab_ui(ui, &mut self.views, &mut settings, &mut auto, stale, progress)
+                        })
+                        .inner;
+                    self.state.views = settings;
+                    self.state.views_auto = auto;
+                    ui.scope_builder(egui::UiBuilder::new().max_rect(right), |ui| {
+                        self.view_toolbar(ui);
+                        self.viewport_ui(ui);
+                    });
+                    if resp.render_now {
+                        self.update_views(true);
+                    }
+                    if resp.save {
+                        self.pick_file(FilePurpose::SaveViews);
+                    }
+                    if let Some(v) = resp.go_to_view {
+                        self.state.show_cameras = true;
+                        self.go_to_view(v);
+                    }
+                }
+            }
         });
+        if self.views.is_waiting() {
+            ctx.request_repaint_after(std::time::Duration::from_millis(100));
+        }
         if self.is_busy() {
             ctx.request_repaint_after(std::time::Duration::from_millis(50));
         }

@@ -22,13 +22,17 @@ pub fn app_harness(options: AppOptions, width: f32, height: f32) -> Harness<'sta
 pub fn screenshot(options: AppOptions, width: f32, height: f32) -> Result<image::RgbaImage, String> {
     let mut harness = app_harness(options, width, height);
     // Let background jobs (there are none with blocking loads) and layout settle.
-    for _ in 0..100 {
-        if !harness.state().is_busy() {
-            break;
-        }
+    settle(&mut harness, std::time::Duration::from_secs(60));
+    harness.run_steps(3);
+    harness.render()
+}
+
+/// Step the app until no background work is left (or `limit` passes).
+pub fn settle(harness: &mut Harness<'static, StudioApp>, limit: std::time::Duration) {
+    let start = std::time::Instant::now();
+    while harness.state().is_busy() && start.elapsed() < limit {
         std::thread::sleep(std::time::Duration::from_millis(20));
         harness.step();
     }
-    harness.run_steps(3);
-    harness.render()
+    harness.run_steps(2);
 }

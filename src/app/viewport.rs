@@ -76,6 +76,8 @@ pub struct SceneKey {
     pub target_generation: u64,
     pub size_px: [u32; 2],
     pub height_range: (f32, f32),
+    /// 0 when no camera frustums are drawn.
+    pub cameras_generation: u64,
 }
 
 struct Pane {
@@ -91,6 +93,7 @@ pub struct Viewport {
     panes: Vec<Pane>,
     source_mesh: Option<(u64, GpuMesh)>,
     target_mesh: Option<(u64, GpuMesh)>,
+    cameras_mesh: Option<(u64, GpuMesh)>,
     last_key: Option<SceneKey>,
     pub last_render_ms: f32,
 }
@@ -111,6 +114,7 @@ impl Viewport {
             panes: Vec::new(),
             source_mesh: None,
             target_mesh: None,
+            cameras_mesh: None,
             last_key: None,
             last_render_ms: 0.0,
         }
@@ -126,6 +130,20 @@ impl Viewport {
                 if slot.as_ref().map(|(g, _)| *g) != Some(generation) {
                     let uploaded = GpuMesh::new(&self.gpu, m)?;
                     *slot = Some((generation, uploaded));
+                    self.last_key = None;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The camera frustums to draw (None hides them).
+    pub fn sync_cameras(&mut self, generation: u64, mesh: Option<&Mesh>) -> Result<(), RenderError> {
+        match mesh {
+            None => self.cameras_mesh = None,
+            Some(m) => {
+                if self.cameras_mesh.as_ref().map(|(g, _)| *g) != Some(generation) {
+                    self.cameras_mesh = Some((generation, GpuMesh::new(&self.gpu, m)?));
                     self.last_key = None;
                 }
             }
@@ -188,14 +206,21 @@ impl Viewport {
             });
             let aspect = w as f32 / h.max(1) as f32;
             let cam = key.camera.matrices(aspect);
+            let cameras_item = || {
+                self.cameras_mesh.as_ref().filter(|_| key.cameras_generation != 0).map(|(_, m)| DrawItem {
+                    mesh: m,
+                    world_from_model: Mat4::IDENTITY,
+                    style: DrawStyle { shading: Shading::Unlit, wireframe: true, wire_width_px: 1.0, tint: [1.0, 1.0, 1.0, 0.3], ..Default::default() },
+                })
+            };
             match s.layout {
                 Layout::Overlay => {
-                    let items: Vec<DrawItem> = source_item.into_iter().chain(target_item).collect();
+                    let items: Vec<DrawItem> = source_item.into_iter().chain(target_item).chain(cameras_item()).collect();
                     self.renderer.render(&self.gpu, &self.panes[0].target, &cam, &items, BACKGROUND);
                 }
                 Layout::SideBySide => {
-                    let left: Vec<DrawItem> = source_item.into_iter().collect();
-                    let right: Vec<DrawItem> = target_item.into_iter().collect();
+                    let left: Vec<DrawItem> = source_item.into_iter().chain(cameras_item()).collect();
+                    let right: Vec<DrawItem> = target_item.into_iter().chain(cameras_item()).collect();
                     self.renderer.render(&self.gpu, &self.panes[0].target, &cam, &left, BACKGROUND);
                     self.renderer.render(&self.gpu, &self.panes[1].target, &cam, &right, BACKGROUND);
                 }

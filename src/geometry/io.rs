@@ -156,80 +156,166 @@ pub fn load_mesh(path: &Path, options: &LoadOptions) -> Result<LoadedMesh, MeshI
 
 // ---------------------------------------------------------------- OBJ
 
+/// OBJ reader. Vertices keep the file's order: ground-truth correspondences between OBJ files
+/// are "vertex i matches vertex i", and tobj renumbers vertices by first use in a face (and
+/// drops vertices no face uses), so only the MTL library is read with tobj. A position used
+/// with different texture coordinates or normals (a seam) gets extra vertices appended after
+/// the file's own, so indices below the file's vertex count always mean file vertices.
 fn read_obj(path: &Path, notes: &mut Vec<String>) -> Result<Mesh, MeshIoError> {
-    let opts = tobj::LoadOptions { single_index: true, triangulate: true, ignore_points: true, ignore_lines: true, ..Default::default() };
-    let (models, materials) = tobj::load_obj(path, &opts).map_err(|e| match e {
-        tobj::LoadError::OpenFileFailed => MeshIoError::Io {
-            path: path.to_path_buf(),
-            source: std::io::Error::new(std::io::ErrorKind::NotFound, "cannot open file"),
-        },
-        tobj::LoadError::FaceVertexOutOfBounds => {
-            parse_err(path, Format::Obj, "a face refers to a vertex that does not exist")
+    let file = fs::File::open(path).map_err(io_err(path))?;
+    let mut positions: Vec<Vec3> = Vec::new();
+    let mut colors: Vec<[f32; 3]> = Vec::new();
+    let mut tex: Vec<Vec2> = Vec::new();
+    let mut norms: Vec<Vec3> = Vec::new();
+    // Faces as corners (position, texcoord, normal), indices already 0-based.
+    let mut corners: Vec<[(usize, Option<usize>, Option<usize>); 3]> = Vec::new();
+    let mut mtllibs: Vec<String> = Vec::new();
+    let mut first_material: Option<String> = None;
+    let mut name = String::new();
+    let bad = |line_no: usize, what: &str| parse_err(path, Format::Obj, format!("line {line_no}: {what}"));
+    for (line_idx, line) in BufReader::new(file).split(b'\n').enumerate() {
+        let line_no = line_idx + 1;
+        let raw = line.map_err(io_err(path))?;
+        let text = String::from_utf8_lossy(&raw);
+        let content = text.split('#').next().unwrap_or("").trim();
+        if content.is_empty() {
+            continue;
         }
-        other => parse_err(path, Format::Obj, other.to_string()),
-    })?;
-    let materials = match materials {
-        Ok(m) => m,
-        Err(e) => {
-            notes.push(format!("material library not read ({e})"));
-            Vec::new()
-        }
-    };
-    let mut mesh = Mesh::default();
-    let (mut any_normals, mut any_uvs, mut any_colors) = (true, true, true);
-    for model in &models {
-        let m = &model.mesh;
-        any_normals &= m.normals.len() == m.positions.len();
-        any_uvs &= m.texcoords.len() / 2 == m.positions.len() / 3;
-        any_colors &= m.vertex_color.len() == m.positions.len();
-    }
-    let mut normals = Vec::new();
-    let mut uvs = Vec::new();
-    let mut colors = Vec::new();
-    let mut material_ids = Vec::new();
-    for model in &models {
-        let m = &model.mesh;
-        let base = mesh.positions.len() as u32;
-        let count = m.positions.len() / 3;
-        mesh.positions.extend(m.positions.chunks_exact(3).map(|c| Vec3::new(c[0], c[1], c[2])));
-        if any_normals {
-            normals.extend(m.normals.chunks_exact(3).map(|c| Vec3::new(c[0], c[1], c[2])));
-        }
-        if any_uvs {
-            uvs.extend(m.texcoords.chunks_exact(2).map(|c| Vec2::new(c[0], c[1])));
-        }
-        if any_colors {
-            colors.extend(m.vertex_color.chunks_exact(3).map(|c| [c[0], c[1], c[2]]));
-        }
-        for tri in m.indices.chunks_exact(3) {
-            if tri.iter().any(|&i| i as usize >= count) {
-                return Err(parse_err(path, Format::Obj, "a face refers to a vertex that does not exist"));
+        let mut toks = content.split_whitespace();
+        let keyword = toks.next().unwrap_or("");
+        let nums = |toks: std::str::SplitWhitespace, n: usize| -> Option<Vec<f32>> {
+            let v: Vec<f32> = toks.map(|t| t.parse::<f32>()).collect::<Result<_, _>>().ok()?;
+            (v.len() >= n).then_some(v)
+        };
+        match keyword {
+            "v" => {
+                let v = nums(toks, 3).ok_or_else(|| bad(line_no, "a vertex needs three numbers"))?;
+                positions.push(Vec3::new(v[0], v[1], v[2]));
+                if v.len() >= 6 {
+                    colors.push([v[3], v[4], v[5]]);
+                }
             }
-            mesh.faces.push([base + tri[0], base + tri[1], base + tri[2]]);
+            "vt" => {
+                let v = nums(toks, 1).ok_or_else(|| bad(line_no, "bad texture coordinate"))?;
+                tex.push(Vec2::new(v[0], v.get(1).copied().unwrap_or(0.0)));
+            }
+            "vn" => {
+                let v = nums(toks, 3).ok_or_else(|| bad(line_no, "a normal needs three numbers"))?;
+                norms.push(Vec3::new(v[0], v[1], v[2]));
+            }
+            "f" => {
+                let mut poly = Vec::new();
+                for t in toks {
+                    let mut parts = t.split('/');
+                    // OBJ indices are 1-based; negative ones count back from the latest element.
+                    let resolve = |s: Option<&str>, count: usize| -> Result<Option<usize>, MeshIoError> {
+                        match s {
+                            None | Some("") => Ok(None),
+                            Some(s) => {
+                                let i: i64 = s.parse().map_err(|_| bad(line_no, &format!("bad index '{s}'")))?;
+                                let idx = if i > 0 { i - 1 } else { count as i64 + i };
+                                if i == 0 || idx < 0 || idx as usize >= count {
+                                    return Err(parse_err(
+                                        path,
+                                        Format::Obj,
+                                        format!("line {line_no}: a face refers to a vertex that does not exist (index {i}, {count} defined)"),
+                                    ));
+                                }
+                                Ok(Some(idx as usize))
+                            }
+                        }
+                    };
+                    let p = resolve(parts.next(), positions.len())?.ok_or_else(|| bad(line_no, "face corner without a vertex"))?;
+                    let t_idx = resolve(parts.next(), tex.len())?;
+                    let n_idx = resolve(parts.next(), norms.len())?;
+                    poly.push((p, t_idx, n_idx));
+                }
+                if poly.len() < 3 {
+                    return Err(bad(line_no, "a face needs at least three corners"));
+                }
+                for k in 1..poly.len() - 1 {
+                    corners.push([poly[0], poly[k], poly[k + 1]]);
+                }
+            }
+            "mtllib" => mtllibs.extend(toks.map(str::to_string)),
+            "usemtl" => {
+                if first_material.is_none() {
+                    first_material = toks.next().map(str::to_string);
+                }
+            }
+            "o" if name.is_empty() => name = toks.collect::<Vec<_>>().join(" "),
+            // Groups, smoothing groups, lines, points, curves: nothing registration uses.
+            _ => {}
         }
-        if let Some(id) = m.material_id {
-            material_ids.push(id);
+    }
+    let file_vertices = positions.len();
+    let all_uv = !corners.is_empty() && !tex.is_empty() && corners.iter().flatten().all(|c| c.1.is_some());
+    let all_n = !corners.is_empty() && !norms.is_empty() && corners.iter().flatten().all(|c| c.2.is_some());
+    let mut vertex_uv: Vec<Option<usize>> = vec![None; file_vertices];
+    let mut vertex_n: Vec<Option<usize>> = vec![None; file_vertices];
+    let mut claimed = vec![false; file_vertices];
+    let mut extra: std::collections::HashMap<(usize, Option<usize>, Option<usize>), u32> = std::collections::HashMap::new();
+    let mut mesh = Mesh { name, ..Default::default() };
+    mesh.positions = positions;
+    let mut faces = Vec::with_capacity(corners.len());
+    for tri in &corners {
+        let mut f = [0u32; 3];
+        for (k, &(p, t, n)) in tri.iter().enumerate() {
+            let (t, n) = (if all_uv { t } else { None }, if all_n { n } else { None });
+            if !claimed[p] {
+                claimed[p] = true;
+                vertex_uv[p] = t;
+                vertex_n[p] = n;
+                f[k] = p as u32;
+            } else if vertex_uv[p] == t && vertex_n[p] == n {
+                f[k] = p as u32;
+            } else {
+                let next = mesh.positions.len() as u32;
+                let idx = *extra.entry((p, t, n)).or_insert(next);
+                if idx == next {
+                    let pos = mesh.positions[p];
+                    mesh.positions.push(pos);
+                    if !colors.is_empty() && colors.len() == file_vertices {
+                        colors.push(colors[p]);
+                    }
+                    vertex_uv.push(t);
+                    vertex_n.push(n);
+                }
+                f[k] = idx;
+            }
+        }
+        faces.push(f);
+    }
+    mesh.faces = faces;
+    if all_uv {
+        mesh.uvs = Some(vertex_uv.iter().map(|t| t.map_or(Vec2::ZERO, |i| tex[i])).collect());
+    }
+    if all_n {
+        mesh.normals = Some(vertex_n.iter().map(|n| n.map_or(Vec3::Z, |i| norms[i].normalize_or(Vec3::Z))).collect());
+    }
+    if !colors.is_empty() {
+        if colors.len() == mesh.positions.len() {
+            mesh.colors = Some(colors);
+        } else {
+            notes.push("vertex colours on only some vertices: ignored".into());
         }
     }
-    // tobj calls objects without an `o` line "unnamed_object": the file name says more.
-    if models.len() == 1 && models[0].name != "unnamed_object" {
-        mesh.name = models[0].name.clone();
-    }
-    if !mesh.positions.is_empty() {
-        mesh.normals = (any_normals && !normals.is_empty()).then_some(normals);
-        mesh.uvs = (any_uvs && !uvs.is_empty()).then_some(uvs);
-        mesh.colors = (any_colors && !colors.is_empty()).then_some(colors);
-    }
-    // The first material with a diffuse map gives the texture (one texture per mesh).
+    // The material library: the first material with a diffuse map gives the texture.
     let dir = path.parent().unwrap_or(Path::new("."));
-    let texture_name = material_ids
+    let mut materials = Vec::new();
+    for lib in &mtllibs {
+        match tobj::load_mtl(dir.join(lib)) {
+            Ok((m, _)) => materials.extend(m),
+            Err(e) => notes.push(format!("material library {lib} not read ({e})")),
+        }
+    }
+    let texture_name = materials
         .iter()
-        .copied()
-        .chain(0..materials.len())
-        .filter_map(|id| materials.get(id)?.diffuse_texture.clone())
-        .next();
-    if let Some(name) = texture_name {
-        let tex_path = dir.join(name.trim());
+        .filter(|m| first_material.as_deref().is_none_or(|f| f == m.name))
+        .chain(materials.iter())
+        .find_map(|m| m.diffuse_texture.clone());
+    if let Some(tex_name) = texture_name {
+        let tex_path = dir.join(tex_name.trim());
         match image::open(&tex_path) {
             Ok(img) => mesh.texture = Some(Texture { source_path: Some(tex_path), image: img.to_rgba8() }),
             Err(e) => notes.push(format!("diffuse texture {} not loaded: {e}", tex_path.display())),

@@ -140,16 +140,15 @@ impl Alignment {
         let angle = if positive { 90f32 } else { -90f32 }.to_radians();
         let q = Quat::from_axis_angle(Vec3::AXES[axis], angle) * self.rotation();
         self.set_rotation(q);
+        // Round away float noise so a snap shows 90.0, not 89.99999.
+        self.euler_deg = self.euler_deg.map(|d| {
+            let r = (d * 1000.0).round() / 1000.0;
+            if r <= -180.0 { r + 360.0 } else { r }
+        });
     }
     pub fn set_rotation(&mut self, q: Quat) {
         let (x, y, z) = q.normalize().to_euler(EulerRot::XYZ);
-        // Round away float noise so a 90° snap shows 90.0, not 89.99999.
-        let clean = |a: f32| {
-            let d = a.to_degrees();
-            let r = (d * 1000.0).round() / 1000.0;
-            if r <= -180.0 { r + 360.0 } else { r }
-        };
-        self.euler_deg = [clean(x), clean(y), clean(z)];
+        self.euler_deg = [x.to_degrees(), y.to_degrees(), z.to_degrees()];
     }
     pub fn apply(&self, p: Vec3) -> Vec3 {
         self.to_affine().transform_point3(p)

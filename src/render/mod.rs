@@ -84,6 +84,8 @@ pub enum Shading {
     Normals,
     /// Vertex colour times tint, no lighting (exact colours, e.g. for colour codes).
     Unlit,
+    /// Vertex colour times a plain head-light diffuse term, no specular.
+    Diffuse,
 }
 
 impl Shading {
@@ -94,6 +96,7 @@ impl Shading {
             Shading::Height => 2.0,
             Shading::Normals => 3.0,
             Shading::Unlit => 4.0,
+            Shading::Diffuse => 5.0,
         }
     }
 }
@@ -274,19 +277,7 @@ impl MeshRenderer {
             label: Some("mesh.wgsl"),
             source: wgpu::ShaderSource::Wgsl(include_str!("../../shaders/mesh.wgsl").into()),
         });
-        let bind_group_layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-            label: Some("draw uniforms"),
-            entries: &[wgpu::BindGroupLayoutEntry {
-                binding: 0,
-                visibility: wgpu::ShaderStages::VERTEX_FRAGMENT,
-                ty: wgpu::BindingType::Buffer {
-                    ty: wgpu::BufferBindingType::Uniform,
-                    has_dynamic_offset: true,
-                    min_binding_size: wgpu::BufferSize::new(UNIFORM_STRIDE),
-                },
-                count: None,
-            }],
-        });
+        let bind_group_layout = uniform_layout(device);
         let layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
             label: Some("mesh pipeline layout"),
             bind_group_layouts: &[Some(&bind_group_layout)],
@@ -400,43 +391,7 @@ impl MeshRenderer {
 
     /// Draw `items` into `target` (opaque ones first, then blended ones in order) and submit.
     pub fn render(&self, ctx: &GpuContext, target: &OffscreenTarget, camera: &CameraMatrices, items: &[DrawItem], clear: [f64; 4]) {
-        let uniforms: Vec<DrawUniforms> = items
-            .iter()
-            .map(|item| {
-                let normal = Mat3::from_mat4(item.world_from_model).inverse().transpose();
-                let s = &item.style;
-                DrawUniforms {
-                    clip_from_world: camera.clip_from_world.to_cols_array_2d(),
-                    world_from_model: item.world_from_model.to_cols_array_2d(),
-                    normal_from_model: Mat4::from_mat3(normal).to_cols_array_2d(),
-                    eye_world: camera.eye.extend(1.0).to_array(),
-                    tint: s.tint,
-                    params: [s.shading.code(), if s.wireframe { 1.0 } else { 0.0 }, s.height_range.0, s.height_range.1],
-                    viewport: [target.width as f32, target.height as f32, s.point_radius_px, s.wire_width_px],
-                }
-            })
-            .collect();
-        let uniform_buffer = (!uniforms.is_empty()).then(|| {
-            ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                label: Some("draw uniforms"),
-                contents: bytemuck::cast_slice(&uniforms),
-                usage: wgpu::BufferUsages::UNIFORM,
-            })
-        });
-        let bind_group = uniform_buffer.as_ref().map(|buf| {
-            ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
-                label: Some("draw uniforms"),
-                layout: &self.bind_group_layout,
-                entries: &[wgpu::BindGroupEntry {
-                    binding: 0,
-                    resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                        buffer: buf,
-                        offset: 0,
-                        size: wgpu::BufferSize::new(UNIFORM_STRIDE),
-                    }),
-                }],
-            })
-        });
+        let bind_group = uniform_bind_group(ctx, &self.bind_group_layout, camera, items, target.width, target.height);
         let mut encoder = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("offscreen render") });
         {
             let (view, resolve) = match &target.msaa_color {
@@ -491,6 +446,179 @@ impl MeshRenderer {
     /// Copy the resolved colour back to the CPU (blocks until the GPU is done).
     pub fn read_rgba(&self, ctx: &GpuContext, target: &OffscreenTarget) -> Result<image::RgbaImage, RenderError> {
         read_texture_rgba8(ctx, &target.color, target.width, target.height)
+    }
+}
+
+fn uniform_layout(device: &wgpu::Device) -> wgpu::BindGroupLayout {
+    device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+        label: Some("draw uniforms"),
+        entries: &[wgpu::BindGroupLayoutEntry {
+            binding: 0,
+            visibility: wgpu::ShaderStages::VERTEX_FRAGMENT,
+            ty: wgpu::BindingType::Buffer {
+                ty: wgpu::BufferBindingType::Uniform,
+                has_dynamic_offset: true,
+                min_binding_size: wgpu::BufferSize::new(UNIFORM_STRIDE),
+            },
+            count: None,
+        }],
+    })
+}
+
+/// One uniform block per item, bound with dynamic offsets; None when there is nothing to draw.
+fn uniform_bind_group(
+    ctx: &GpuContext,
+    layout: &wgpu::BindGroupLayout,
+    camera: &CameraMatrices,
+    items: &[DrawItem],
+    width: u32,
+    height: u32,
+) -> Option<wgpu::BindGroup> {
+    if items.is_empty() {
+        return None;
+    }
+    let uniforms: Vec<DrawUniforms> = items
+        .iter()
+        .map(|item| {
+            let normal = Mat3::from_mat4(item.world_from_model).inverse().transpose();
+            let s = &item.style;
+            DrawUniforms {
+                clip_from_world: camera.clip_from_world.to_cols_array_2d(),
+                world_from_model: item.world_from_model.to_cols_array_2d(),
+                normal_from_model: Mat4::from_mat3(normal).to_cols_array_2d(),
+                eye_world: camera.eye.extend(1.0).to_array(),
+                tint: s.tint,
+                params: [s.shading.code(), if s.wireframe { 1.0 } else { 0.0 }, s.height_range.0, s.height_range.1],
+                viewport: [width as f32, height as f32, s.point_radius_px, s.wire_width_px],
+            }
+        })
+        .collect();
+    let buffer = ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+        label: Some("draw uniforms"),
+        contents: bytemuck::cast_slice(&uniforms),
+        usage: wgpu::BufferUsages::UNIFORM,
+    });
+    Some(ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+        label: Some("draw uniforms"),
+        layout,
+        entries: &[wgpu::BindGroupEntry {
+            binding: 0,
+            resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding { buffer: &buffer, offset: 0, size: wgpu::BufferSize::new(UNIFORM_STRIDE) }),
+        }],
+    }))
+}
+
+/// Renders depth maps: per pixel, the distance along the camera's viewing axis of the nearest
+/// surface (0 where nothing was hit). One sample per pixel: averaging depths across a
+/// silhouette would invent points between foreground and background.
+pub struct DepthRenderer {
+    bind_group_layout: wgpu::BindGroupLayout,
+    pipeline: wgpu::RenderPipeline,
+}
+
+impl DepthRenderer {
+    pub fn new(ctx: &GpuContext) -> DepthRenderer {
+        let device = &ctx.device;
+        let shader = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some("mesh.wgsl (depth)"),
+            source: wgpu::ShaderSource::Wgsl(include_str!("../../shaders/mesh.wgsl").into()),
+        });
+        let bind_group_layout = uniform_layout(device);
+        let layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some("depth pipeline layout"),
+            bind_group_layouts: &[Some(&bind_group_layout)],
+            immediate_size: 0,
+        });
+        let attributes = wgpu::vertex_attr_array![0 => Float32x3, 1 => Float32x3, 2 => Float32x3];
+        let buffers = [Some(wgpu::VertexBufferLayout {
+            array_stride: std::mem::size_of::<GpuVertex>() as u64,
+            step_mode: wgpu::VertexStepMode::Vertex,
+            attributes: &attributes,
+        })];
+        let targets = [Some(wgpu::ColorTargetState { format: wgpu::TextureFormat::R32Float, blend: None, write_mask: wgpu::ColorWrites::ALL })];
+        let pipeline = device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+            label: Some("depth map"),
+            layout: Some(&layout),
+            vertex: wgpu::VertexState { module: &shader, entry_point: Some("vs_triangles"), compilation_options: Default::default(), buffers: &buffers },
+            primitive: wgpu::PrimitiveState { topology: wgpu::PrimitiveTopology::TriangleList, cull_mode: None, ..Default::default() },
+            depth_stencil: Some(wgpu::DepthStencilState {
+                format: DEPTH_FORMAT,
+                depth_write_enabled: Some(true),
+                depth_compare: Some(wgpu::CompareFunction::Less),
+                stencil: Default::default(),
+                bias: Default::default(),
+            }),
+            multisample: Default::default(),
+            fragment: Some(wgpu::FragmentState { module: &shader, entry_point: Some("fs_depth"), compilation_options: Default::default(), targets: &targets }),
+            multiview_mask: None,
+            cache: None,
+        });
+        DepthRenderer { bind_group_layout, pipeline }
+    }
+
+    /// Render and read back a `width` x `height` depth map, rows top to bottom.
+    pub fn render(&self, ctx: &GpuContext, width: u32, height: u32, camera: &CameraMatrices, items: &[DrawItem]) -> Result<Vec<f32>, RenderError> {
+        let max = ctx.device.limits().max_texture_dimension_2d;
+        if width == 0 || height == 0 || width > max || height > max {
+            return Err(RenderError::BadSize { width, height, max });
+        }
+        let size = wgpu::Extent3d { width, height, depth_or_array_layers: 1 };
+        let color = ctx.device.create_texture(&wgpu::TextureDescriptor {
+            label: Some("depth map"),
+            size,
+            mip_level_count: 1,
+            sample_count: 1,
+            dimension: wgpu::TextureDimension::D2,
+            format: wgpu::TextureFormat::R32Float,
+            usage: wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC,
+            view_formats: &[],
+        });
+        let zbuf = ctx.device.create_texture(&wgpu::TextureDescriptor {
+            label: Some("depth map z-buffer"),
+            size,
+            mip_level_count: 1,
+            sample_count: 1,
+            dimension: wgpu::TextureDimension::D2,
+            format: DEPTH_FORMAT,
+            usage: wgpu::TextureUsages::RENDER_ATTACHMENT,
+            view_formats: &[],
+        });
+        let (color_view, z_view) = (color.create_view(&Default::default()), zbuf.create_view(&Default::default()));
+        let bind_group = uniform_bind_group(ctx, &self.bind_group_layout, camera, items, width, height);
+        let mut encoder = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("depth map") });
+        {
+            let mut pass = encoder.begin_render_pass(&wgpu::RenderPassDescriptor {
+                label: Some("depth map pass"),
+                color_attachments: &[Some(wgpu::RenderPassColorAttachment {
+                    view: &color_view,
+                    depth_slice: None,
+                    resolve_target: None,
+                    ops: wgpu::Operations { load: wgpu::LoadOp::Clear(wgpu::Color::TRANSPARENT), store: wgpu::StoreOp::Store },
+                })],
+                depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
+                    view: &z_view,
+                    depth_ops: Some(wgpu::Operations { load: wgpu::LoadOp::Clear(1.0), store: wgpu::StoreOp::Discard }),
+                    stencil_ops: None,
+                }),
+                timestamp_writes: None,
+                occlusion_query_set: None,
+                multiview_mask: None,
+            });
+            if let Some(bg) = &bind_group {
+                pass.set_pipeline(&self.pipeline);
+                for (i, item) in items.iter().enumerate() {
+                    if let Some(tri) = &item.mesh.triangles {
+                        pass.set_bind_group(0, bg, &[(i as u64 * UNIFORM_STRIDE) as u32]);
+                        pass.set_vertex_buffer(0, tri.slice(..));
+                        pass.draw(0..item.mesh.triangle_vertex_count, 0..1);
+                    }
+                }
+            }
+        }
+        ctx.queue.submit([encoder.finish()]);
+        let bytes = read_texture_raw(ctx, &color, width, height, 4)?;
+        // A Vec<u8> need not be 4-byte aligned, so no cast_slice here.
+        Ok(bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
     }
 }
 

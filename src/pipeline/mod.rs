@@ -1,0 +1,4 @@
+//! The SRIF pipeline stages: pure computation (the GPU only where a stage renders), no UI.
+
+pub mod inputs;
+pub mod views;

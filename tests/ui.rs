@@ -1,0 +1,82 @@
+//! The real app in egui_kittest, rendered with wgpu (lavapipe in CI).
+
+use egui_kittest::kittest::Queryable;
+use srif_studio::app::screenshot::app_harness;
+use srif_studio::app::{AppOptions, Role};
+use std::path::Path;
+
+fn demo_options() -> AppOptions {
+    AppOptions { blocking_load: true, ..Default::default() }
+}
+
+#[test]
+fn app_opens_on_demo_pair_and_shows_panels() {
+    let harness = app_harness(demo_options(), 1280.0, 800.0);
+    for label in ["Inputs", "Alignment", "Source", "Target", "Side by side", "Overlay", "Wireframe"] {
+        assert!(harness.query_by_label(label).is_some(), "no widget labelled {label}");
+    }
+    let app = harness.state();
+    assert_eq!(app.source.as_ref().map(|s| s.loaded.mesh.vertex_count()), Some(529), "welded teapot_a");
+    assert_eq!(app.target.as_ref().map(|s| s.loaded.mesh.vertex_count()), Some(529));
+    // The status bar names the adapter.
+    assert!(harness.query_by_label_contains("GPU: ").is_some());
+}
+
+#[test]
+fn alignment_slider_and_snap_change_the_target_transform() {
+    let mut harness = app_harness(demo_options(), 1280.0, 800.0);
+    let before = harness.state().target_transform();
+    harness.get_by_role_and_label(egui::accesskit::Role::Slider, "Rotate X").set_value_accesskit(45.0);
+    harness.run_steps(3);
+    let app = harness.state();
+    assert!((app.state.alignment.euler_deg[0] - 45.0).abs() < 1e-3, "{:?}", app.state.alignment.euler_deg);
+    let after = app.target_transform();
+    assert!(!after.abs_diff_eq(before, 1e-4), "transform changed");
+    let expected = glam::Mat4::from_rotation_x(45f32.to_radians());
+    assert!(after.abs_diff_eq(expected, 1e-5), "{after} vs {expected}");
+
+    // The alignment panel may sit below the fold of the scrolling side panel.
+    harness.get_by_label("Reset").scroll_to_me();
+    harness.run_steps(2);
+    harness.get_by_label("Reset").click_accesskit();
+    harness.run_steps(2);
+    assert!(harness.state().state.alignment.is_identity());
+    harness.get_by_label("Y+").scroll_to_me();
+    harness.run_steps(2);
+    harness.get_by_label("Y+").click_accesskit();
+    harness.run_steps(2);
+    let t = harness.state().target_transform();
+    assert!(t.transform_point3(glam::Vec3::X).abs_diff_eq(-glam::Vec3::Z, 1e-5), "+90 about Y maps x to -z");
+}
+
+#[test]
+fn a_bad_file_keeps_the_loaded_shape_and_reports_the_error() {
+    let mut harness = app_harness(demo_options(), 1280.0, 800.0);
+    let bad = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/nan.obj");
+    harness.state_mut().start_load(Role::Target, bad);
+    for _ in 0..200 {
+        harness.step();
+        if !harness.state().is_busy() {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    harness.run_steps(2);
+    let app = harness.state();
+    assert_eq!(app.target.as_ref().map(|s| s.loaded.path.file_name().unwrap().to_str().unwrap()), Some("teapot_b.obj"));
+    let (is_error, msg) = app.messages.last().expect("a message");
+    assert!(*is_error && msg.contains("nan.obj") && msg.contains("non-finite"), "{msg}");
+    assert!(harness.query_by_label_contains("non-finite").is_some(), "the error is on screen");
+}
+
+#[test]
+fn main_window_snapshot() {
+    let mut harness = app_harness(demo_options(), 1280.0, 800.0);
+    harness.run_steps(2);
+    // The status bar holds timings and absolute paths, which differ between runs and clones.
+    let status = harness.query_by_label_contains("GPU: ").map(|n| n.rect());
+    if let Some(r) = status {
+        harness.mask(egui::Rect::from_min_max(egui::pos2(0.0, r.min.y - 4.0), egui::pos2(1280.0, 800.0)));
+    }
+    harness.snapshot("main_window");
+}
