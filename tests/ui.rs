@@ -64,8 +64,9 @@ fn a_bad_file_keeps_the_loaded_shape_and_reports_the_error() {
     harness.run_steps(2);
     let app = harness.state();
     assert_eq!(app.target.as_ref().map(|s| s.loaded.path.file_name().unwrap().to_str().unwrap()), Some("teapot_b.obj"));
-    let (is_error, msg) = app.messages.last().expect("a message");
-    assert!(*is_error && msg.contains("nan.obj") && msg.contains("non-finite"), "{msg}");
+    let errors: Vec<&String> = app.messages.iter().filter(|(e, _)| *e).map(|(_, m)| m).collect();
+    assert_eq!(errors.len(), 1, "{errors:?}");
+    assert!(errors[0].contains("nan.obj") && errors[0].contains("non-finite"), "{}", errors[0]);
     assert!(harness.query_by_label_contains("non-finite").is_some(), "the error is on screen");
 }
 
@@ -79,4 +80,38 @@ fn main_window_snapshot() {
         harness.mask(egui::Rect::from_min_max(egui::pos2(0.0, r.min.y - 4.0), egui::pos2(1280.0, 800.0)));
     }
     harness.snapshot("main_window");
+}
+
+#[test]
+fn views_tab_renders_in_background_and_a_thumbnail_moves_the_camera() {
+    use srif_studio::app::CentralTab;
+    use srif_studio::app::screenshot::settle;
+    use srif_studio::pipeline::views::{ViewsSettings, fibonacci_eye};
+    let options = AppOptions {
+        tab: Some(CentralTab::Views),
+        views: Some(ViewsSettings { views: 4, size: 64, ..Default::default() }),
+        ..demo_options()
+    };
+    let mut harness = app_harness(options, 1280.0, 800.0);
+    settle(&mut harness, std::time::Duration::from_secs(60));
+    let cams: Vec<usize> = harness.state().views.cameras().iter().map(|c| c.index).collect();
+    assert_eq!(cams.len(), 4, "four views rendered in the background");
+    let key = harness.state().views_key();
+    assert!(!harness.state().views.is_stale(key));
+
+    let second = cams[1];
+    harness.get_by_label(&format!("camera {second:02} target")).click_accesskit();
+    harness.run_steps(3);
+    let eye = harness.state().state.camera.eye();
+    assert!(eye.distance(fibonacci_eye(second)) < 1e-3, "3D camera moved to view {second}: {eye}");
+    assert!(harness.query_by_label(&format!("Camera {second:02}")).is_some(), "the enlarged pair opens");
+
+    // A new alignment makes the views stale, and they are rendered again.
+    harness.get_by_role_and_label(egui::accesskit::Role::Slider, "Rotate Y").set_value_accesskit(30.0);
+    harness.run_steps(2);
+    assert!(harness.state().views.is_stale(harness.state().views_key()));
+    settle(&mut harness, std::time::Duration::from_secs(60));
+    let app = harness.state();
+    assert!(!app.views.is_stale(app.views_key()));
+    assert_eq!(app.views.result_key.unwrap().alignment.euler_deg[1], 30.0);
 }

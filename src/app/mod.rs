@@ -900,12 +900,15 @@ impl StudioApp {
                     self.cancel_jobs();
                 }
             }
-            if let Some((is_error, msg)) = self.messages.last() {
+            // An error stays in view until dismissed, even when later news arrives.
+            let shown = self.messages.iter().rposition(|(e, _)| *e).or(self.messages.len().checked_sub(1));
+            if let Some(i) = shown {
+                let (is_error, msg) = self.messages[i].clone();
                 ui.separator();
-                let color = if *is_error { egui::Color32::LIGHT_RED } else { ui.visuals().text_color() };
+                let color = if is_error { egui::Color32::LIGHT_RED } else { ui.visuals().text_color() };
                 ui.colored_label(color, msg);
-                if *is_error && ui.small_button("x").on_hover_text("Dismiss").clicked() {
-                    self.messages.pop();
+                if is_error && ui.small_button("x").on_hover_text("Dismiss").clicked() {
+                    self.messages[i].0 = false;
                 }
             }
         });

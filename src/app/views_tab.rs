@@ -217,8 +217,10 @@ pub fn views_tab_ui(ui: &mut egui::Ui, stage: &mut ViewsStage, settings: &mut Vi
                     ui.vertical(|ui| {
                         ui.label(format!("camera {:02}", cam.index));
                         let hover = format!("camera {:02}: eye ({:.2}, {:.2}, {:.2})", cam.index, cam.eye.x, cam.eye.y, cam.eye.z);
-                        for tex in [src, tgt] {
+                        for (which, tex) in [("source", src), ("target", tgt)] {
+                            let name = format!("camera {:02} {which}", cam.index);
                             let r = ui.add(egui::Image::new((tex.id(), egui::vec2(thumb, thumb))).sense(egui::Sense::click())).on_hover_text(&hover);
+                            r.widget_info(|| egui::WidgetInfo::labeled(egui::Role::Button, true, &name));
                             if r.clicked() {
                                 stage.selected = Some(v);
                                 stage.cameras_generation += 1;
