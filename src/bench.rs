@@ -96,6 +96,18 @@ pub fn run(quick: bool) -> anyhow::Result<()> {
             );
         }
     }
+    // Stage 1 on the bundled pair.
+    if let Some((a, b)) = crate::app::demo_pair() {
+        let src = crate::pipeline::inputs::load_shape(&a, true).map_err(anyhow::Error::msg)?;
+        let tgt = crate::pipeline::inputs::load_shape(&b, true).map_err(anyhow::Error::msg)?;
+        let settings = crate::pipeline::views::ViewsSettings::default();
+        let never = std::sync::atomic::AtomicBool::new(false);
+        let run = || crate::pipeline::views::render_views(&ctx, &src.normalized.mesh, &tgt.normalized.mesh, &settings, &mut |_, _| {}, &never);
+        run()?; // warm-up: shader compilation
+        let (r, secs) = time(run);
+        r?;
+        println!("== stage 1: {} views x 2 shapes at {}px (colour + depth, read back): {:.2} s", settings.views, settings.size, secs);
+    }
     let _ = std::fs::remove_dir_all(&dir);
     Ok(())
 }

@@ -68,13 +68,13 @@ struct InputArgs {
     #[arg(long)]
     alignment: Option<PathBuf>,
     /// Rotation of the target in degrees, X,Y,Z (intrinsic XYZ, as the app's sliders).
-    #[arg(long, value_delimiter = ',', num_args = 3, allow_negative_numbers = true)]
+    #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
     rotate: Option<Vec<f32>>,
     /// Axes to flip, e.g. "x" or "yz".
     #[arg(long)]
     flip: Option<String>,
     /// Translation of the target, X,Y,Z (normalised units).
-    #[arg(long, value_delimiter = ',', num_args = 3, allow_negative_numbers = true)]
+    #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
     translate: Option<Vec<f32>>,
     /// Uniform scale of the target.
     #[arg(long)]
@@ -87,8 +87,14 @@ impl InputArgs {
             Some(p) => load_alignment(p).map_err(anyhow::Error::msg)?,
             None => Alignment::default(),
         };
+        let triple = |v: &[f32], flag: &str| -> Result<[f32; 3]> {
+            match v {
+                [x, y, z] if v.iter().all(|c| c.is_finite()) => Ok([*x, *y, *z]),
+                _ => bail!("--{flag} takes three finite numbers: X,Y,Z"),
+            }
+        };
         if let Some(r) = &self.rotate {
-            a.euler_deg = [r[0], r[1], r[2]];
+            a.euler_deg = triple(r, "rotate")?;
         }
         if let Some(f) = &self.flip {
             let f = f.to_ascii_lowercase();
@@ -98,7 +104,7 @@ impl InputArgs {
             a.flip = [f.contains('x'), f.contains('y'), f.contains('z')];
         }
         if let Some(t) = &self.translate {
-            a.translation = [t[0], t[1], t[2]];
+            a.translation = triple(t, "translate")?;
         }
         if let Some(s) = self.scale {
             if !(s.is_finite() && s > 0.0) {

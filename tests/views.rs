@@ -260,3 +260,41 @@ fn bad_settings_and_cancel_are_errors() {
     let small = ViewsSettings { views: 4, size: 32, ..Default::default() };
     assert!(matches!(render_views(&ctx, &mesh, &mesh, &small, &mut |_, _| {}, &cancelled), Err(ViewsError::Cancelled)));
 }
+
+#[test]
+fn render_command_applies_alignment_flags_and_writes_the_stage() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_srif"))
+        .args(["render"])
+        .arg(root.join("assets/teapot_a.obj"))
+        .arg(root.join("assets/teapot_b.obj"))
+        .args(["--views", "4", "--size", "64", "--rotate", "0,90,0", "--flip", "x", "--out"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join("cameras.json")).unwrap()).unwrap();
+    assert_eq!(json["views"].as_array().unwrap().len(), 4);
+    assert_eq!(json["target"]["alignment"]["euler_deg"][1].as_f64(), Some(90.0));
+    assert_eq!(json["target"]["alignment"]["flip"][0].as_bool(), Some(true));
+    assert!(json["source"]["alignment"].is_null());
+    // The target rendered rotated: its views differ from the source's, which an unaligned
+    // render of this near-identical pair would not show.
+    let a = image::open(dir.path().join("src_mask00.png")).unwrap().to_luma8();
+    let b = image::open(dir.path().join("tgt_mask00.png")).unwrap().to_luma8();
+    let differing = a.pixels().zip(b.pixels()).filter(|(p, q)| p.0 != q.0).count();
+    assert!(differing > 200, "{differing} mask pixels differ");
+    // Bad input is a clear error, not a crash.
+    let bad = std::process::Command::new(env!("CARGO_BIN_EXE_srif"))
+        .args(["render"])
+        .arg(root.join("tests/data/nan.obj"))
+        .arg(root.join("assets/teapot_b.obj"))
+        .arg("--out")
+        .arg(dir.path().join("bad"))
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("nan.obj") && err.contains("non-finite"), "{err}");
+}
