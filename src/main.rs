@@ -6,6 +6,9 @@ use srif_studio::app::{AppOptions, StudioApp, load_alignment, screenshot::screen
 use srif_studio::app::load_shape;
 use srif_studio::geometry::io::{LoadOptions, load_mesh, save_mesh};
 use srif_studio::geometry::transform::Alignment;
+use srif_studio::pipeline::flow::ode::Solver;
+use srif_studio::pipeline::flow::{FlowSettings, Regulariser};
+use srif_studio::pipeline::register::{RegisterOptions, register};
 use srif_studio::pipeline::views::{self, ViewsSettings};
 use srif_studio::render::GpuContext;
 use std::path::{Path, PathBuf};
@@ -38,6 +41,12 @@ enum ShadingArg {
     Height,
     Normals,
     Points,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum RegArg {
+    Arap,
+    Edge,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -169,6 +178,40 @@ enum Command {
         #[command(flatten)]
         inputs: InputArgs,
     },
+    /// Stage 4: fit the flow from source to target (through guidance clouds) and write the
+    /// registered mesh, the correspondences and the trajectory.
+    Register {
+        source: PathBuf,
+        target: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Folder of intermediate PLY clouds (sorted by the frame number in their names).
+        #[arg(long)]
+        guidance: Option<PathBuf>,
+        #[arg(long, default_value_t = 4000)]
+        steps: usize,
+        /// Training points (farthest point sampling of the source).
+        #[arg(long, default_value_t = 1000)]
+        points: usize,
+        /// Hidden width (the reference uses 512; 128 is the CPU default).
+        #[arg(long, default_value_t = 128)]
+        hidden: usize,
+        #[arg(long, default_value_t = 1e-3)]
+        lr: f64,
+        /// Regulariser: arap (the paper) or edge (the reference code).
+        #[arg(long, value_enum, default_value_t = RegArg::Arap)]
+        regulariser: RegArg,
+        /// Adaptive Dormand–Prince instead of RK4 with 8 steps.
+        #[arg(long)]
+        dopri5: bool,
+        /// Non-rigid refinement onto the target after the flow (not built yet).
+        #[arg(long)]
+        no_refine: bool,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[command(flatten)]
+        inputs: InputArgs,
+    },
     /// Print what a mesh file holds and what is odd about it.
     Info {
         file: PathBuf,
@@ -256,6 +299,59 @@ fn main() -> Result<()> {
                 antialias: !no_antialias,
             };
             run_render(&source, &target, &out, &settings, &inputs)
+        }
+        Some(Command::Register { source, target, out, guidance, steps, points, hidden, lr, regulariser, dopri5, no_refine, seed, inputs }) => {
+            let flow = FlowSettings {
+                steps,
+                points,
+                hidden,
+                learning_rate: lr,
+                decay_every: steps / 2,
+                regulariser: match regulariser {
+                    RegArg::Arap => Regulariser::Arap,
+                    RegArg::Edge => Regulariser::Edge,
+                },
+                solver: if dopri5 { Solver::Dopri5 { atol: 1e-5, rtol: 1e-5, max_steps: 1000 } } else { Solver::default() },
+                seed,
+                ..Default::default()
+            };
+            if !no_refine {
+                eprintln!("note: non-rigid refinement is not built yet; writing the flow's result (as with --no-refine)");
+            }
+            let options = RegisterOptions { flow, guidance, alignment: inputs.alignment()?, ..Default::default() };
+            let weld = !inputs.no_weld;
+            let src = load_shape(&source, weld).map_err(anyhow::Error::msg)?;
+            let tgt = load_shape(&target, weld).map_err(anyhow::Error::msg)?;
+            let bar = indicatif::ProgressBar::new(steps as u64);
+            bar.set_style(
+                indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} steps {elapsed_precise} (eta {eta}) {msg}")
+                    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+            );
+            let result = register(
+                &src,
+                &tgt,
+                &options,
+                &out,
+                &mut |p, _| {
+                    bar.set_position(p.step as u64);
+                    bar.set_message(format!(
+                        "loss {:.5} | CD tgt {:.5} src {:.5} inter {:.5} | reg {:.5} | T {:.3}",
+                        p.total, p.chamfer_target, p.chamfer_source, p.chamfer_intermediate, p.regulariser, p.end_time
+                    ));
+                },
+                &AtomicBool::new(false),
+            )?;
+            bar.finish_and_clear();
+            let last = result.outcome.history.last().copied().unwrap_or_default();
+            println!(
+                "trained {} steps in {:.1} s: final loss {:.5} (Chamfer to target {:.5}); wrote {}",
+                result.outcome.history.len(),
+                result.outcome.seconds,
+                last.total,
+                last.chamfer_target,
+                out.display()
+            );
+            Ok(())
         }
         Some(Command::Info { file, weld, json }) => {
             let loaded = load_mesh(&file, &LoadOptions { weld, weld_tolerance: 0.0 })?;

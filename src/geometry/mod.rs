@@ -3,6 +3,7 @@
 //! Pure computation: nothing here knows about the GPU or the UI.
 
 pub mod align;
+pub mod sampling;
 pub mod spatial;
 pub mod io;
 pub mod transform;

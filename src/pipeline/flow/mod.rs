@@ -1,0 +1,258 @@
+//! Stage 4: a continuous normalizing flow f(y, t) that carries the source's vertices through
+//! the intermediate point clouds to the target.
+//!
+//! Time convention: the morph parameter s runs from 0 (source) to 1 (target); the network sees
+//! t = s·T with a learnable end time T, so dx/ds = T·f(x, sT). (The reference integrates from
+//! t = T down to 0 with the source at T; the two are the same flow with time reversed.)
+
+pub mod loss;
+pub mod net;
+pub mod ode;
+pub mod weights;
+
+use crate::geometry::sampling::farthest_point_sampling;
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::prelude::*;
+use glam::Vec3;
+use loss::{CloudTarget, Neighbourhood, arap_energy, chamfer, edge_energy, points_tensor, tensor_points};
+use net::FlowNet;
+use ode::{Solver, integrate};
+use serde::{Deserialize, Serialize};
+use std::sync::atomic::{AtomicBool, Ordering};
+use weights::FlowWeights;
+
+/// Which shape-preserving term regularises the flow.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Regulariser {
+    /// As-rigid-as-possible against the source shape, per-vertex best-fit rotations (the paper).
+    #[default]
+    Arap,
+    /// Sum of squared neighbour distances (what the reference code computes under that name).
+    Edge,
+}
+
+/// Everything that shapes a training run.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct FlowSettings {
+    /// Width of the hidden layers (the reference uses 512).
+    pub hidden: usize,
+    /// ConcatSquash layers: 4 gives 3 -> H -> H -> H -> 3.
+    pub layers: usize,
+    pub steps: usize,
+    pub learning_rate: f64,
+    /// Multiply the learning rate by `decay_factor` every `decay_every` steps (0: never).
+    pub decay_every: usize,
+    pub decay_factor: f64,
+    /// Training points chosen from the source by farthest point sampling (each guidance cloud
+    /// is sampled to the same count).
+    pub points: usize,
+    pub regulariser: Regulariser,
+    pub regulariser_weight: f32,
+    /// Chamfer weight at the two ends (source and target); intermediates weigh 1.
+    pub end_weight: f32,
+    /// Neighbours per point of the regulariser.
+    pub neighbours: usize,
+    pub solver: Solver,
+    pub learn_end_time: bool,
+    pub seed: u64,
+    /// Hand a snapshot of the network to the progress callback this often (0: never).
+    pub preview_every: usize,
+}
+
+impl Default for FlowSettings {
+    fn default() -> Self {
+        FlowSettings {
+            hidden: 128,
+            layers: 4,
+            steps: 4000,
+            learning_rate: 1e-3,
+            decay_every: 2000,
+            decay_factor: 0.1,
+            points: 1000,
+            regulariser: Regulariser::Arap,
+            regulariser_weight: 2.0,
+            end_weight: 10.0,
+            neighbours: 18,
+            solver: Solver::default(),
+            learn_end_time: true,
+            seed: 0,
+            preview_every: 100,
+        }
+    }
+}
+
+/// A point cloud the flow should pass through at morph time `time` (0 < time < 1).
+#[derive(Clone, Debug)]
+pub struct GuidanceCloud {
+    pub time: f32,
+    pub points: Vec<Vec3>,
+}
+
+/// Loss terms after one step.
+#[derive(Clone, Copy, Debug, Default, Serialize)]
+pub struct TrainProgress {
+    pub step: usize,
+    pub steps: usize,
+    pub total: f32,
+    pub chamfer_source: f32,
+    pub chamfer_target: f32,
+    pub chamfer_intermediate: f32,
+    pub regulariser: f32,
+    pub end_time: f32,
+    pub learning_rate: f64,
+    pub evaluations: usize,
+}
+
+/// What a training run produced.
+#[derive(Clone, Debug)]
+pub struct TrainOutcome {
+    pub weights: FlowWeights,
+    pub history: Vec<TrainProgress>,
+    pub cancelled: bool,
+    pub seconds: f64,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum FlowError {
+    #[error("{0}")]
+    BadInput(String),
+    #[error("integration failed: {0}")]
+    Ode(#[from] ode::OdeError),
+    #[error("the loss became non-finite at step {0} (try a lower learning rate)")]
+    Diverged(usize),
+}
+
+fn scalar(t: Tensor<1>) -> f32 {
+    t.into_data().try_to_vec::<f32>().ok().and_then(|v| v.first().copied()).unwrap_or(f32::NAN)
+}
+
+/// Fit the flow. `source` and `target` are in normalised space (the target aligned);
+/// `source_faces` give the regulariser mesh neighbourhoods when every vertex is trained.
+pub fn train_flow(
+    source: &[Vec3],
+    source_faces: &[[u32; 3]],
+    target: &[Vec3],
+    guidance: &[GuidanceCloud],
+    settings: &FlowSettings,
+    on_progress: &mut dyn FnMut(&TrainProgress, Option<&FlowWeights>),
+    cancel: &AtomicBool,
+) -> Result<TrainOutcome, FlowError> {
+    if source.len() < 4 || target.len() < 4 {
+        return Err(FlowError::BadInput("source and target need at least 4 points each".into()));
+    }
+    if settings.hidden == 0 || settings.hidden > 4096 || settings.points == 0 {
+        return Err(FlowError::BadInput(format!("hidden size {} / points {}: out of range", settings.hidden, settings.points)));
+    }
+    if let Some(g) = guidance.iter().find(|g| !(g.time > 0.0 && g.time < 1.0) || g.points.is_empty()) {
+        return Err(FlowError::BadInput(format!("guidance cloud at time {} must lie strictly between 0 and 1 and hold points", g.time)));
+    }
+    let started = std::time::Instant::now();
+    let device = Device::default().autodiff();
+    let mut net = FlowNet::new(settings.hidden, settings.layers, settings.seed, &device);
+    let mut optimizer = AdamConfig::new().with_epsilon(1e-8).init();
+
+    let sample = |pts: &[Vec3]| -> Vec<Vec3> { farthest_point_sampling(pts, settings.points, 0).into_iter().map(|i| pts[i]).collect() };
+    let all_vertices = settings.points >= source.len();
+    let train_src = sample(source);
+    let nb = if all_vertices && !source_faces.is_empty() {
+        Neighbourhood::mesh(&train_src, source_faces, settings.neighbours, &device)
+    } else {
+        Neighbourhood::knn(&train_src, settings.neighbours, &device)
+    };
+    let src_tensor = points_tensor(&train_src, &device);
+    let cloud = |pts: Vec<Vec3>| CloudTarget::new(pts, &device).ok_or_else(|| FlowError::BadInput("empty cloud".into()));
+    let source_target = cloud(train_src.clone())?;
+    let target_target = cloud(sample(target))?;
+    let mut sorted: Vec<&GuidanceCloud> = guidance.iter().collect();
+    sorted.sort_by(|a, b| a.time.total_cmp(&b.time));
+    let inter_targets: Vec<CloudTarget> = sorted.iter().map(|g| cloud(sample(&g.points))).collect::<Result<_, _>>()?;
+    let mut times = vec![0.0f32];
+    times.extend(sorted.iter().map(|g| g.time));
+    times.push(1.0);
+
+    let mut history = Vec::with_capacity(settings.steps);
+    let mut cancelled = false;
+    for step in 0..settings.steps {
+        if cancel.load(Ordering::Relaxed) {
+            cancelled = true;
+            break;
+        }
+        let lr = if settings.decay_every > 0 {
+            settings.learning_rate * settings.decay_factor.powi((step / settings.decay_every) as i32)
+        } else {
+            settings.learning_rate
+        };
+        let end_time = if settings.learn_end_time { net.end_time() } else { net.end_time().detach() };
+        let end_time_2d = end_time.clone().unsqueeze_dim::<2>(0);
+        let f = |x: Tensor<2>, s: f32| net.velocity(x, end_time.clone() * s) * end_time_2d.clone();
+        let x0 = net.to_flow_space(src_tensor.clone());
+        let (states, stats) = integrate(&f, x0, &times, &settings.solver)?;
+        let ys: Vec<Tensor<2>> = states.into_iter().map(|x| net.from_flow_space(x)).collect();
+        let last = ys.len() - 1;
+        let cd_source = chamfer(ys[0].clone(), &source_target);
+        let cd_target = chamfer(ys[last].clone(), &target_target);
+        let mut cd_inter: Option<Tensor<1>> = None;
+        for (k, t) in inter_targets.iter().enumerate() {
+            let c = chamfer(ys[k + 1].clone(), t);
+            cd_inter = Some(match cd_inter {
+                None => c,
+                Some(acc) => acc + c,
+            });
+        }
+        let mut reg: Option<Tensor<1>> = None;
+        for y in &ys {
+            let r = match settings.regulariser {
+                Regulariser::Arap => arap_energy(y.clone(), &nb),
+                Regulariser::Edge => edge_energy(y.clone(), &nb),
+            };
+            reg = Some(match reg {
+                None => r,
+                Some(acc) => acc + r,
+            });
+        }
+        let reg = reg.map(|r| r / ys.len() as f32);
+        let mut total = cd_source.clone() * settings.end_weight + cd_target.clone() * settings.end_weight;
+        if let Some(c) = &cd_inter {
+            total = total + c.clone();
+        }
+        if let Some(r) = &reg {
+            total = total + r.clone() * settings.regulariser_weight;
+        }
+        let progress = TrainProgress {
+            step: step + 1,
+            steps: settings.steps,
+            total: scalar(total.clone().detach()),
+            chamfer_source: scalar(cd_source.detach()),
+            chamfer_target: scalar(cd_target.detach()),
+            chamfer_intermediate: cd_inter.map_or(0.0, |c| scalar(c.detach())),
+            regulariser: reg.map_or(0.0, |r| scalar(r.detach())),
+            end_time: scalar(end_time.clone().detach()),
+            learning_rate: lr,
+            evaluations: stats.evaluations,
+        };
+        if !progress.total.is_finite() {
+            return Err(FlowError::Diverged(step));
+        }
+        let grads = total.backward();
+        let grads = GradientsParams::from_grads(grads, &net);
+        net = optimizer.step(lr, net, grads);
+        let preview = (settings.preview_every > 0 && (step + 1) % settings.preview_every == 0).then(|| net.snapshot());
+        on_progress(&progress, preview.as_ref());
+        history.push(progress);
+    }
+    Ok(TrainOutcome { weights: net.snapshot(), history, cancelled, seconds: started.elapsed().as_secs_f64() })
+}
+
+/// Evaluate the trained flow's states at `times` for `points` on the burn side (used by tests
+/// to check the plain evaluator against the training graph).
+pub fn states_with_net(net: &FlowNet, points: &[Vec3], times: &[f32], solver: &Solver) -> Result<Vec<Vec<Vec3>>, FlowError> {
+    let device = Device::default().autodiff();
+    let end_time = net.end_time();
+    let end_time_2d = end_time.clone().unsqueeze_dim::<2>(0);
+    let f = |x: Tensor<2>, s: f32| net.velocity(x, end_time.clone() * s) * end_time_2d.clone();
+    let x0 = net.to_flow_space(points_tensor(points, &device));
+    let (states, _) = integrate(&f, x0, times, solver)?;
+    Ok(states.into_iter().map(|x| tensor_points(&net.from_flow_space(x))).collect())
+}

@@ -1,0 +1,217 @@
+//! The registration run: guidance clouds in, a trained flow, the registered source mesh,
+//! dense correspondences and the trajectory out, all as files.
+
+use super::flow::weights::FlowWeights;
+use super::flow::{FlowError, FlowSettings, GuidanceCloud, TrainOutcome, TrainProgress, train_flow};
+use super::inputs::Shape;
+use crate::geometry::Mesh;
+use crate::geometry::io::{LoadOptions, PlyEncoding, atomic_write, load_mesh, save_mesh, save_ply};
+use crate::geometry::sampling::{farthest_point_sampling, remove_outliers};
+use crate::geometry::spatial::PointIndex;
+use crate::geometry::transform::Alignment;
+use glam::{Affine3A, Vec3};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+
+#[derive(Debug, thiserror::Error)]
+pub enum RegisterError {
+    #[error("{}: {message}", path.display())]
+    File { path: PathBuf, message: String },
+    #[error(transparent)]
+    Flow(#[from] FlowError),
+    #[error("{0}")]
+    BadInput(String),
+}
+
+fn file_err(path: &Path, e: impl std::fmt::Display) -> RegisterError {
+    RegisterError::File { path: path.to_path_buf(), message: e.to_string() }
+}
+
+/// The frame number in a file name: the last run of digits ("inter_12.ply" -> 12).
+pub fn frame_number(name: &str) -> Option<u64> {
+    let stem = name.rsplit_once('.').map_or(name, |(s, _)| s);
+    let digits: String = stem.chars().rev().skip_while(|c| !c.is_ascii_digit()).take_while(|c| c.is_ascii_digit()).collect();
+    digits.chars().rev().collect::<String>().parse().ok()
+}
+
+/// Read a folder of PLY clouds as guidance: sorted by frame number (never by directory
+/// order), each cleaned with the 10-NN outlier filter (mean + 2σ) and resampled by farthest
+/// point sampling to `count` points, then spread evenly over 0 < s < 1.
+pub fn load_guidance(dir: &Path, count: usize) -> Result<Vec<GuidanceCloud>, RegisterError> {
+    let entries = std::fs::read_dir(dir).map_err(|e| file_err(dir, e))?;
+    let mut files: Vec<(u64, PathBuf)> = Vec::new();
+    for entry in entries {
+        let path = entry.map_err(|e| file_err(dir, e))?.path();
+        let is_ply = path.extension().and_then(|e| e.to_str()).is_some_and(|e| e.eq_ignore_ascii_case("ply"));
+        if !is_ply {
+            continue;
+        }
+        let name = path.file_name().and_then(|n| n.to_str()).unwrap_or_default().to_string();
+        let frame = frame_number(&name).ok_or_else(|| file_err(&path, "no frame number in the file name"))?;
+        files.push((frame, path));
+    }
+    files.sort();
+    if let Some(w) = files.windows(2).find(|w| w[0].0 == w[1].0) {
+        return Err(file_err(&w[1].1, format!("frame {} appears twice", w[1].0)));
+    }
+    let n = files.len();
+    files
+        .into_iter()
+        .enumerate()
+        .map(|(k, (_, path))| {
+            let cloud = load_mesh(&path, &LoadOptions::default()).map_err(|e| RegisterError::BadInput(e.to_string()))?;
+            Ok(GuidanceCloud { time: (k + 1) as f32 / (n + 1) as f32, points: clean_cloud(&cloud.mesh.positions, count) })
+        })
+        .collect()
+}
+
+/// 10-NN outlier filter (mean + 2σ), then farthest point sampling to `count` points.
+pub fn clean_cloud(points: &[Vec3], count: usize) -> Vec<Vec3> {
+    let kept: Vec<Vec3> = remove_outliers(points, 10, 2.0).into_iter().map(|i| points[i]).collect();
+    farthest_point_sampling(&kept, count, 0).into_iter().map(|i| kept[i]).collect()
+}
+
+/// Nearest-vertex maps both ways: s2t[i] = target vertex nearest deformed source vertex i,
+/// t2s[j] = deformed source vertex nearest target vertex j.
+pub fn correspondence(deformed_source: &[Vec3], target: &[Vec3]) -> Option<(Vec<usize>, Vec<usize>)> {
+    let ti = PointIndex::new(target)?;
+    let si = PointIndex::new(deformed_source)?;
+    Some((
+        ti.nearest_all(deformed_source).into_iter().map(|(i, _)| i).collect(),
+        si.nearest_all(target).into_iter().map(|(i, _)| i).collect(),
+    ))
+}
+
+/// One index per line.
+pub fn write_map(path: &Path, map: &[usize]) -> Result<(), RegisterError> {
+    atomic_write(path, |w| {
+        for i in map {
+            std::io::Write::write_all(w, format!("{i}\n").as_bytes())?;
+        }
+        Ok(())
+    })
+    .map_err(|e| file_err(path, e))
+}
+
+/// Read a map written by [`write_map`] (or any file of one 0-based index per line).
+pub fn read_map(path: &Path, max_index: usize) -> Result<Vec<usize>, RegisterError> {
+    let text = std::fs::read_to_string(path).map_err(|e| file_err(path, e))?;
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(n, l)| {
+            let i: usize = l.trim().parse().map_err(|_| file_err(path, format!("line {}: not an index: '{l}'", n + 1)))?;
+            if i >= max_index {
+                return Err(file_err(path, format!("line {}: index {i} out of range (< {max_index})", n + 1)));
+            }
+            Ok(i)
+        })
+        .collect()
+}
+
+/// Everything a registration run needs besides the inputs.
+#[derive(Clone, Debug)]
+pub struct RegisterOptions {
+    pub flow: FlowSettings,
+    pub guidance: Option<PathBuf>,
+    pub alignment: Alignment,
+    /// Morph times at which the trajectory is written.
+    pub trajectory_times: Vec<f32>,
+    pub inference_steps_per_unit: usize,
+}
+
+impl Default for RegisterOptions {
+    fn default() -> Self {
+        RegisterOptions {
+            flow: FlowSettings::default(),
+            guidance: None,
+            alignment: Alignment::default(),
+            trajectory_times: vec![0.0, 0.25, 0.5, 0.75, 1.0],
+            inference_steps_per_unit: 16,
+        }
+    }
+}
+
+/// What a registration run produced (also written to its directory).
+pub struct RegisterResult {
+    pub outcome: TrainOutcome,
+    /// Deformed source vertices at s = 1, normalised (aligned-target) space.
+    pub deformed: Vec<Vec3>,
+    pub source_to_target: Vec<usize>,
+    pub target_to_source: Vec<usize>,
+}
+
+/// Train on `source` -> `target` (target aligned by `options.alignment`) and write the stage
+/// directory: `flow.safetensors` + `flow.json`, `registered.obj` / `.ply` (source faces,
+/// deformed positions, the target's original frame), `s2t.txt`, `t2s.txt`,
+/// `trajectory_s{XXX}.ply`, `report.json`.
+pub fn register(
+    source: &Shape,
+    target: &Shape,
+    options: &RegisterOptions,
+    out: &Path,
+    on_progress: &mut dyn FnMut(&TrainProgress, Option<&FlowWeights>),
+    cancel: &AtomicBool,
+) -> Result<RegisterResult, RegisterError> {
+    std::fs::create_dir_all(out).map_err(|e| file_err(out, e))?;
+    let src = &source.normalized.mesh;
+    let tgt_mesh = target.aligned(&options.alignment);
+    let guidance = match &options.guidance {
+        Some(dir) => load_guidance(dir, src.vertex_count())?,
+        None => Vec::new(),
+    };
+    let outcome = train_flow(&src.positions, &src.faces, &tgt_mesh.positions, &guidance, &options.flow, on_progress, cancel)?;
+    let w = &outcome.weights;
+    let mut times = options.trajectory_times.clone();
+    times.retain(|t| (0.0..=1.0).contains(t));
+    if !times.contains(&1.0) {
+        times.push(1.0);
+    }
+    times.sort_by(f32::total_cmp);
+    times.dedup();
+    let trajectory = w.trajectory(&src.positions, &times, options.inference_steps_per_unit);
+    let deformed = trajectory.last().cloned().unwrap_or_default();
+    let (s2t, t2s) = correspondence(&deformed, &tgt_mesh.positions).ok_or_else(|| RegisterError::BadInput("empty shapes".into()))?;
+
+    // Back to the target's original frame: undo the alignment, then the normalisation.
+    let aligned_from_normalized = options.alignment.to_affine();
+    let original_from_aligned: Affine3A = target.normalized.original_from_normalized().to_affine() * aligned_from_normalized.inverse();
+    let to_original = |pts: &[Vec3]| -> Vec<Vec3> { pts.iter().map(|&p| original_from_aligned.transform_point3(p)).collect() };
+    let registered = Mesh {
+        name: format!("{}_registered", source.loaded.mesh.name),
+        positions: to_original(&deformed),
+        faces: src.faces.clone(),
+        uvs: source.loaded.mesh.uvs.clone().filter(|u| u.len() == src.vertex_count()),
+        ..Default::default()
+    };
+    w.save(&out.join("flow.safetensors"), &out.join("flow.json")).map_err(|e| file_err(out, e))?;
+    save_mesh(&registered, &out.join("registered.obj")).map_err(|e| file_err(out, e))?;
+    save_ply(&registered, &out.join("registered.ply"), PlyEncoding::BinaryLittleEndian).map_err(|e| file_err(out, e))?;
+    write_map(&out.join("s2t.txt"), &s2t)?;
+    write_map(&out.join("t2s.txt"), &t2s)?;
+    for (t, pts) in times.iter().zip(&trajectory) {
+        let m = Mesh { name: format!("s{t:.3}"), positions: to_original(pts), faces: src.faces.clone(), ..Default::default() };
+        save_ply(&m, &out.join(format!("trajectory_s{:03}.ply", (t * 100.0).round() as u32)), PlyEncoding::BinaryLittleEndian)
+            .map_err(|e| file_err(out, e))?;
+    }
+    let last = outcome.history.last().copied().unwrap_or_default();
+    let report = serde_json::json!({
+        "format": "srif-register/1",
+        "source": source.loaded.path, "target": target.loaded.path,
+        "alignment": options.alignment,
+        "settings": options.flow,
+        "guidance_clouds": guidance.len(),
+        "guidance_times": guidance.iter().map(|g| g.time).collect::<Vec<_>>(),
+        "steps_done": outcome.history.len(),
+        "cancelled": outcome.cancelled,
+        "seconds": outcome.seconds,
+        "final": last,
+        "end_time": w.end_time,
+        "trajectory_times": times,
+        "frames": "registered.* and trajectory_*.ply are in the target's original frame",
+    });
+    let report_path = out.join("report.json");
+    let text = serde_json::to_string_pretty(&report).map_err(|e| file_err(&report_path, e))?;
+    atomic_write(&report_path, |w| std::io::Write::write_all(w, text.as_bytes())).map_err(|e| file_err(&report_path, e))?;
+    Ok(RegisterResult { outcome, deformed, source_to_target: s2t, target_to_source: t2s })
+}

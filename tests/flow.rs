@@ -1,0 +1,306 @@
+//! Stage 4: Chamfer, solvers, gradients, weights, guidance input and training on real data.
+
+use burn::prelude::*;
+use burn::tensor::TensorData;
+use glam::{Quat, Vec3};
+use srif_studio::geometry::Mesh;
+use srif_studio::geometry::align::icp_align;
+use srif_studio::geometry::io::{LoadOptions, PlyEncoding, load_mesh, save_ply};
+use srif_studio::geometry::transform::{Alignment, CenterMode, NormalizedMesh};
+use srif_studio::pipeline::flow::loss::{CloudTarget, Neighbourhood, arap_energy, chamfer, points_tensor};
+use srif_studio::pipeline::flow::net::{FlowNet, SeededRng};
+use srif_studio::pipeline::flow::ode::{Solver, integrate};
+use srif_studio::pipeline::flow::weights::FlowWeights;
+use srif_studio::pipeline::flow::*;
+use srif_studio::pipeline::register::{frame_number, load_guidance, read_map};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn normalized(path: &Path) -> Mesh {
+    let m = load_mesh(path, &LoadOptions::default()).unwrap().mesh;
+    NormalizedMesh::new(&m, CenterMode::BoundingBox).unwrap().mesh
+}
+
+fn random_points(n: usize, seed: u64) -> Vec<Vec3> {
+    let mut r = SeededRng::new(seed);
+    (0..n).map(|_| Vec3::new(r.uniform(1.0), r.uniform(1.0), r.uniform(1.0))).collect()
+}
+
+fn device() -> Device {
+    Device::default().autodiff()
+}
+
+fn scalar(t: Tensor<1>) -> f32 {
+    t.into_data().try_to_vec::<f32>().unwrap()[0]
+}
+
+#[test]
+fn chamfer_matches_brute_force_and_finite_differences() {
+    let dev = device();
+    let pred = random_points(40, 1);
+    let target = random_points(30, 2);
+    let brute = |a: &[Vec3], b: &[Vec3]| a.iter().map(|p| b.iter().map(|q| p.distance_squared(*q)).fold(f32::MAX, f32::min)).sum::<f32>() / a.len() as f32;
+    let expected = brute(&pred, &target) + brute(&target, &pred);
+    let tgt = CloudTarget::new(target.clone(), &dev).unwrap();
+    let x = points_tensor(&pred, &dev).require_grad();
+    let loss = chamfer(x.clone(), &tgt);
+    assert!((scalar(loss.clone()) - expected).abs() < 1e-5, "{} vs {expected}", scalar(loss.clone()));
+    let grads = loss.backward();
+    let g: Vec<f32> = x.grad(&grads).unwrap().into_data().try_to_vec::<f32>().unwrap();
+    let eps = 1e-3f32;
+    for k in [0usize, 7, 31, 64, 100, 119] {
+        let (i, c) = (k / 3, k % 3);
+        let mut plus = pred.clone();
+        plus[i][c] += eps;
+        let mut minus = pred.clone();
+        minus[i][c] -= eps;
+        let fd = ((brute(&plus, &target) + brute(&target, &plus)) - (brute(&minus, &target) + brute(&target, &minus))) / (2.0 * eps);
+        assert!((fd - g[k]).abs() < 2e-3 + 0.02 * fd.abs(), "coordinate {k}: autodiff {} vs finite differences {fd}", g[k]);
+    }
+}
+
+/// y' = A y with A a rotation about z plus a decay along z: y(s) = exp(A s) y0 in closed form.
+#[test]
+fn solvers_integrate_a_linear_ode_to_its_closed_form() {
+    let dev = device();
+    // Rows of A^T, so that x A^T = (A x^T)^T.
+    let a_t = Tensor::<2>::from_data(TensorData::new(vec![0.0f32, 1.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, -0.5], [3, 3]), &dev);
+    let f = |x: Tensor<2>, _s: f32| x.matmul(a_t.clone());
+    let y0 = vec![Vec3::new(1.0, 0.0, 1.0), Vec3::new(0.3, -0.7, 2.0)];
+    let closed = |p: Vec3, s: f32| Vec3::new(p.x * s.cos() - p.y * s.sin(), p.x * s.sin() + p.y * s.cos(), p.z * (-0.5 * s).exp());
+    let times = [0.0f32, 0.5, 1.0, 2.0];
+    for (solver, tol) in [(Solver::Rk4 { steps_per_unit: 8 }, 2e-5), (Solver::Dopri5 { atol: 1e-6, rtol: 1e-6, max_steps: 500 }, 2e-5)] {
+        let (states, stats) = integrate(&f, points_tensor(&y0, &dev), &times, &solver).unwrap();
+        for (state, &t) in states.iter().zip(&times) {
+            let got = srif_studio::pipeline::flow::loss::tensor_points(state);
+            for (g, p) in got.iter().zip(&y0) {
+                assert!(g.distance(closed(*p, t)) < tol, "{solver:?} at s = {t}: {g} vs {}", closed(*p, t));
+            }
+        }
+        assert!(stats.accepted > 0);
+    }
+    assert!(integrate(&f, points_tensor(&y0, &dev), &[0.5, 0.2], &Solver::default()).is_err(), "times must ascend");
+}
+
+#[test]
+fn the_flow_is_invertible_and_the_plain_evaluator_matches_the_training_graph() {
+    let net = FlowNet::new(16, 4, 7, &device());
+    let w = net.snapshot();
+    let pts = random_points(50, 3);
+    let mut x: Vec<Vec3> = pts.iter().map(|&p| w.to_flow_space(p)).collect();
+    w.integrate_flow_space(&mut x, 0.0, 1.0, 32);
+    let moved = x.clone();
+    w.integrate_flow_space(&mut x, 1.0, 0.0, 32);
+    let back: Vec<Vec3> = x.iter().map(|&p| w.from_flow_space(p)).collect();
+    let err = back.iter().zip(&pts).map(|(a, b)| a.distance(*b)).fold(0.0f32, f32::max);
+    let travel = moved.iter().zip(&pts).map(|(a, b)| a.distance(*b)).fold(0.0f32, f32::max);
+    assert!(travel > 0.01, "the random flow moves points ({travel})");
+    assert!(err < 1e-5, "forward then backward returns the start: {err}");
+    let times = [0.0, 0.4, 1.0];
+    let plain = w.trajectory(&pts, &times, 8);
+    let burn_side = states_with_net(&net, &pts, &times, &Solver::Rk4 { steps_per_unit: 8 }).unwrap();
+    for (a, b) in plain.iter().flatten().zip(burn_side.iter().flatten()) {
+        assert!(a.distance(*b) < 1e-5, "{a} vs {b}");
+    }
+}
+
+/// The training loss as a function of the network (no backward), for finite differences.
+fn loss_of(net: &FlowNet, src: &[Vec3], tgt: &CloudTarget, nb: &Neighbourhood) -> Tensor<1> {
+    let dev = device();
+    let end = net.end_time();
+    let end2 = end.clone().unsqueeze_dim::<2>(0);
+    let f = |x: Tensor<2>, s: f32| net.velocity(x, end.clone() * s) * end2.clone();
+    let (states, _) = integrate(&f, net.to_flow_space(points_tensor(src, &dev)), &[0.0, 1.0], &Solver::Rk4 { steps_per_unit: 4 }).unwrap();
+    let y = net.from_flow_space(states[1].clone());
+    chamfer(y.clone(), tgt) * 10.0 + arap_energy(y, nb) * 2.0
+}
+
+#[test]
+fn loss_gradient_matches_finite_differences_on_a_tiny_network() {
+    let dev = device();
+    let src = random_points(24, 4);
+    let tgt_pts: Vec<Vec3> = src.iter().map(|p| *p * 1.2 + Vec3::new(0.1, 0.0, -0.05)).collect();
+    let tgt = CloudTarget::new(tgt_pts, &dev).unwrap();
+    let nb = Neighbourhood::knn(&src, 6, &dev);
+    let net = FlowNet::new(4, 3, 11, &dev);
+    let loss = loss_of(&net, &src, &tgt, &nb);
+    let w0 = net.layer_weight(0).unwrap();
+    let grads = loss.backward();
+    let g: Vec<f32> = w0.grad(&grads).unwrap().into_data().try_to_vec::<f32>().unwrap();
+    let base = net.snapshot();
+    let eps = 2e-3f32;
+    let mut checked = 0;
+    for k in 0..base.layers[0].w.len() {
+        let eval = |delta: f32| {
+            let mut w = base.clone();
+            w.layers[0].w[k] += delta;
+            scalar(loss_of(&FlowNet::from_weights(&w, &dev), &src, &tgt, &nb))
+        };
+        let fd = (eval(eps) - eval(-eps)) / (2.0 * eps);
+        if fd.abs() < 1e-3 {
+            continue;
+        }
+        checked += 1;
+        assert!((fd - g[k]).abs() < 0.05 * fd.abs() + 1e-3, "weight {k}: autodiff {} vs finite differences {fd}", g[k]);
+    }
+    assert!(checked >= 6, "{checked} weights with a measurable gradient");
+}
+
+#[test]
+fn weights_round_trip_through_safetensors_and_bad_files_are_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let w = FlowNet::new(8, 4, 5, &device()).snapshot();
+    let (wp, cp) = (dir.path().join("flow.safetensors"), dir.path().join("flow.json"));
+    w.save(&wp, &cp).unwrap();
+    assert_eq!(FlowWeights::load(&wp).unwrap(), w);
+    let config: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&cp).unwrap()).unwrap();
+    assert_eq!(config["hidden"], 8);
+    std::fs::write(dir.path().join("bad.safetensors"), b"not a tensor file").unwrap();
+    assert!(FlowWeights::load(&dir.path().join("bad.safetensors")).is_err());
+    assert!(FlowWeights::load(&dir.path().join("missing.safetensors")).is_err());
+}
+
+#[test]
+fn guidance_folder_is_read_in_frame_order_and_cleaned() {
+    assert_eq!(frame_number("inter_12.ply"), Some(12));
+    assert_eq!(frame_number("frame7b.ply"), Some(7));
+    assert_eq!(frame_number("cloud.ply"), None);
+    let dir = tempfile::tempdir().unwrap();
+    // Directory order and name order both differ from frame order: 1, 2, 10.
+    for (frame, x) in [(10, 3.0f32), (2, 2.0), (1, 1.0)] {
+        let mut pts = random_points(300, frame as u64);
+        for p in &mut pts {
+            p.x += x * 10.0;
+        }
+        pts.push(Vec3::new(x * 10.0 + 50.0, 40.0, 40.0)); // a far outlier
+        let m = Mesh { positions: pts, ..Default::default() };
+        save_ply(&m, &dir.path().join(format!("inter_{frame}.ply")), PlyEncoding::BinaryLittleEndian).unwrap();
+    }
+    let g = load_guidance(dir.path(), 100).unwrap();
+    assert_eq!(g.len(), 3);
+    assert_eq!(g.iter().map(|c| c.time).collect::<Vec<_>>(), vec![0.25, 0.5, 0.75]);
+    for (k, cloud) in g.iter().enumerate() {
+        assert_eq!(cloud.points.len(), 100, "resampled to the requested count");
+        let mean_x = cloud.points.iter().map(|p| p.x).sum::<f32>() / 100.0;
+        assert!((mean_x - (k as f32 + 1.0) * 10.0).abs() < 1.0, "cloud {k} is frame {}", k + 1);
+        assert!(cloud.points.iter().all(|p| p.y < 2.0), "the outlier was removed");
+    }
+}
+
+fn mean_error(a: &[Vec3], b: &[Vec3]) -> f32 {
+    a.iter().zip(b).map(|(p, q)| p.distance(*q)).sum::<f32>() / a.len() as f32
+}
+
+fn quick_settings(steps: usize, points: usize) -> FlowSettings {
+    FlowSettings { steps, points, hidden: 48, decay_every: steps * 3 / 4, preview_every: 0, ..Default::default() }
+}
+
+#[test]
+fn training_registers_a_twisted_copy_of_a_real_mesh() {
+    let src = normalized(&root().join("assets/teapot_b.obj"));
+    // A smooth twist about y plus a bend, applied in part at the guidance times: same vertex
+    // order throughout, so the answer is known.
+    let warp = |p: Vec3, a: f32| {
+        let twisted = Quat::from_rotation_y(0.6 * a * p.y) * p;
+        twisted + Vec3::new(0.0, 0.15 * a * twisted.x * twisted.x, 0.0)
+    };
+    let tgt: Vec<Vec3> = src.positions.iter().map(|&p| warp(p, 1.0)).collect();
+    let guidance: Vec<GuidanceCloud> =
+        [0.25f32, 0.5, 0.75].iter().map(|&s| GuidanceCloud { time: s, points: src.positions.iter().map(|&p| warp(p, s)).collect() }).collect();
+    let before = mean_error(&src.positions, &tgt);
+    let settings = FlowSettings { learning_rate: 5e-3, ..quick_settings(150, 300) };
+    let mut results = Vec::new();
+    for g in [&[][..], &guidance[..]] {
+        let out = train_flow(&src.positions, &src.faces, &tgt, g, &settings, &mut |_, _| {}, &AtomicBool::new(false)).unwrap();
+        let first = out.history.first().unwrap().chamfer_target;
+        let last = out.history.last().unwrap().chamfer_target;
+        let after = mean_error(&out.weights.deform(&src.positions, 1.0, 16), &tgt);
+        let halfway = mean_error(&out.weights.deform(&src.positions, 0.5, 16), &guidance[1].points);
+        eprintln!(
+            "twist with {} guidance clouds: Chamfer {first:.5} -> {last:.5}, vertex error {before:.4} -> {after:.4}, at s = 0.5 {halfway:.4} ({:.1} s)",
+            g.len(),
+            out.seconds
+        );
+        assert!(last < 0.5 * first, "Chamfer to the target drops: {first} -> {last}");
+        assert!(after < 0.9 * before, "vertices move towards their true positions: {before} -> {after}");
+        results.push((after, halfway));
+    }
+    assert!(results[1].1 < results[0].1, "guidance clouds pull the middle of the morph onto the half-way shape: {results:?}");
+}
+
+#[test]
+fn training_on_the_wuson_pose_pair_beats_rigid_registration() {
+    let src = normalized(&root().join("tests/data/gt-dev/wuson_anim0_bind.obj"));
+    let tgt = normalized(&root().join("tests/data/gt-dev/wuson_anim0_t02.obj"));
+    let identity = mean_error(&src.positions, &tgt.positions);
+    // Without a flow, the best a rigid motion does (ICP, source onto target).
+    let icp = icp_align(&tgt.positions, &src.positions, &Alignment::default(), 50, false).unwrap();
+    let rigid: Vec<Vec3> = src.positions.iter().map(|&p| icp.alignment.apply(p)).collect();
+    let rigid_err = mean_error(&rigid, &tgt.positions);
+    let out = train_flow(&src.positions, &src.faces, &tgt.positions, &[], &quick_settings(150, 400), &mut |_, _| {}, &AtomicBool::new(false)).unwrap();
+    let moved = out.weights.deform(&src.positions, 1.0, 16);
+    let flow_err = mean_error(&moved, &tgt.positions);
+    let (first, last) = (out.history[0].chamfer_target, out.history.last().unwrap().chamfer_target);
+    eprintln!("wuson: identity {identity:.4}, rigid ICP {rigid_err:.4}, flow {flow_err:.4}; Chamfer {first:.5} -> {last:.5} ({:.1} s)", out.seconds);
+    assert!(last < 0.5 * first, "Chamfer drops: {first} -> {last}");
+    assert!(flow_err < 0.9 * identity.min(rigid_err), "flow {flow_err} vs identity {identity} and rigid {rigid_err}");
+}
+
+#[test]
+fn training_reports_progress_and_cancels() {
+    let src = random_points(60, 9);
+    let tgt: Vec<Vec3> = src.iter().map(|p| *p + Vec3::X * 0.1).collect();
+    let cancel = AtomicBool::new(false);
+    let mut seen = Vec::new();
+    let settings = FlowSettings { preview_every: 2, ..quick_settings(50, 60) };
+    let out = train_flow(&src, &[], &tgt, &[], &settings, &mut |p, preview| {
+        seen.push((p.step, preview.is_some()));
+        if p.step == 5 {
+            cancel.store(true, Ordering::Relaxed);
+        }
+    }, &cancel)
+    .unwrap();
+    assert!(out.cancelled);
+    assert_eq!(out.history.len(), 5);
+    assert_eq!(seen, vec![(1, false), (2, true), (3, false), (4, true), (5, false)]);
+    // The same seed gives the same run.
+    let a = train_flow(&src, &[], &tgt, &[], &quick_settings(3, 60), &mut |_, _| {}, &AtomicBool::new(false)).unwrap();
+    let b = train_flow(&src, &[], &tgt, &[], &quick_settings(3, 60), &mut |_, _| {}, &AtomicBool::new(false)).unwrap();
+    assert_eq!(a.weights, b.weights, "deterministic with a seed");
+    let bad = [GuidanceCloud { time: 1.5, points: src.clone() }];
+    assert!(train_flow(&src, &[], &tgt, &bad, &quick_settings(3, 60), &mut |_, _| {}, &AtomicBool::new(false)).is_err());
+}
+
+#[test]
+fn register_command_writes_the_stage_directory() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (root().join("tests/data/gt-dev/wuson_anim0_bind.obj"), root().join("tests/data/gt-dev/wuson_anim0_t01.obj"));
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_srif"))
+        .arg("register")
+        .arg(&a)
+        .arg(&b)
+        .args(["--steps", "4", "--points", "120", "--hidden", "16", "--no-weld", "--no-refine", "--out"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    for f in ["flow.safetensors", "flow.json", "registered.obj", "registered.ply", "s2t.txt", "t2s.txt", "report.json", "trajectory_s000.ply", "trajectory_s100.ply"] {
+        assert!(dir.path().join(f).is_file(), "{f}");
+    }
+    let src = load_mesh(&a, &LoadOptions::default()).unwrap().mesh;
+    let reg = load_mesh(&dir.path().join("registered.obj"), &LoadOptions::default()).unwrap().mesh;
+    assert_eq!(reg.faces, src.faces, "the source's triangulation");
+    assert_eq!(read_map(&dir.path().join("s2t.txt"), src.vertex_count()).unwrap().len(), src.vertex_count());
+    assert_eq!(read_map(&dir.path().join("t2s.txt"), src.vertex_count()).unwrap().len(), src.vertex_count());
+    // In the target's original frame: the trajectory's start is the source mapped into that
+    // frame, so its bounding box is close to the target's (the shapes have similar extents).
+    let tgt = load_mesh(&b, &LoadOptions::default()).unwrap().mesh;
+    let (rb, tb) = (reg.bbox().unwrap(), tgt.bbox().unwrap());
+    assert!(rb.center().distance(tb.center()) < 0.2 * tb.size().length(), "{rb:?} vs {tb:?}");
+    let w = FlowWeights::load(&dir.path().join("flow.safetensors")).unwrap();
+    assert_eq!(w.hidden(), 16);
+}
