@@ -41,6 +41,27 @@ fn time<T>(f: impl FnOnce() -> T) -> (T, f64) {
     (r, t.elapsed().as_secs_f64())
 }
 
+/// Training step time of the flow for several point counts and widths (RK4, 8 steps, ARAP).
+pub fn flow_steps(quick: bool) -> anyhow::Result<()> {
+    use crate::pipeline::flow::{FlowSettings, train_flow};
+    let target_mesh = torus(20_000);
+    let source: Vec<Vec3> = target_mesh.positions.iter().map(|p| *p * 0.9).collect();
+    let never = std::sync::atomic::AtomicBool::new(false);
+    let points: &[usize] = if quick { &[500] } else { &[1000, 2000, 5000] };
+    let hidden: &[usize] = if quick { &[64] } else { &[128, 256, 512] };
+    println!("== flow training step (RK4 8 steps = 32 evaluations, ARAP, burn flex CPU backend)");
+    for &n in points {
+        for &h in hidden {
+            let steps = if quick { 3 } else { 6 };
+            let settings = FlowSettings { steps, points: n, hidden: h, preview_every: 0, ..Default::default() };
+            let out = train_flow(&source, &[], &target_mesh.positions, &[], &settings, &mut |_, _| {}, &never)?;
+            // The first step pays for allocations; time the rest.
+            println!("   N = {n:5}, H = {h:3}: {:8.1} ms/step", out.seconds * 1000.0 / steps as f64);
+        }
+    }
+    Ok(())
+}
+
 /// Run the benchmarks and print a table. `quick` uses smaller sizes (for smoke runs).
 pub fn run(quick: bool) -> anyhow::Result<()> {
     let dir = tempfile_dir()?;

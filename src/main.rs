@@ -233,6 +233,9 @@ enum Command {
         /// Smaller sizes, for a quick check.
         #[arg(long)]
         quick: bool,
+        /// Only the flow training-step benchmark.
+        #[arg(long)]
+        flow: bool,
     },
 }
 
@@ -378,7 +381,12 @@ fn main() -> Result<()> {
             println!("wrote {} ({} vertices, {} faces)", output.display(), loaded.mesh.vertex_count(), loaded.mesh.face_count());
             Ok(())
         }
-        Some(Command::Bench { quick }) => srif_studio::bench::run(quick),
+        Some(Command::Bench { quick, flow }) => {
+            if !flow {
+                srif_studio::bench::run(quick)?;
+            }
+            srif_studio::bench::flow_steps(quick)
+        }
     }
 }
 
