@@ -8,6 +8,7 @@ use srif_studio::geometry::io::{LoadOptions, load_mesh, save_mesh};
 use srif_studio::geometry::transform::Alignment;
 use srif_studio::pipeline::flow::ode::Solver;
 use srif_studio::pipeline::flow::{FlowSettings, Regulariser};
+use srif_studio::pipeline::refine::RefineSettings;
 use srif_studio::pipeline::register::{RegisterOptions, register};
 use srif_studio::pipeline::views::{self, ViewsSettings};
 use srif_studio::render::GpuContext;
@@ -204,7 +205,7 @@ enum Command {
         /// Adaptive Dormand–Prince instead of RK4 with 8 steps.
         #[arg(long)]
         dopri5: bool,
-        /// Non-rigid refinement onto the target after the flow (not built yet).
+        /// Skip the non-rigid refinement onto the target after the flow.
         #[arg(long)]
         no_refine: bool,
         #[arg(long, default_value_t = 0)]
@@ -318,10 +319,13 @@ fn main() -> Result<()> {
                 seed,
                 ..Default::default()
             };
-            if !no_refine {
-                eprintln!("note: non-rigid refinement is not built yet; writing the flow's result (as with --no-refine)");
-            }
-            let options = RegisterOptions { flow, guidance, alignment: inputs.alignment()?, ..Default::default() };
+            let options = RegisterOptions {
+                flow,
+                guidance,
+                alignment: inputs.alignment()?,
+                refine: (!no_refine).then(RefineSettings::default),
+                ..Default::default()
+            };
             let weld = !inputs.no_weld;
             let src = load_shape(&source, weld).map_err(anyhow::Error::msg)?;
             let tgt = load_shape(&target, weld).map_err(anyhow::Error::msg)?;
@@ -346,6 +350,9 @@ fn main() -> Result<()> {
             )?;
             bar.finish_and_clear();
             let last = result.outcome.history.last().copied().unwrap_or_default();
+            if let Some(r) = &result.refinement {
+                println!("refinement: Chamfer {:.6} -> {:.6} in {} iterations", r.chamfer_before, r.chamfer_after, r.iterations);
+            }
             println!(
                 "trained {} steps in {:.1} s: final loss {:.5} (Chamfer to target {:.5}); wrote {}",
                 result.outcome.history.len(),

@@ -12,6 +12,7 @@ use srif_studio::pipeline::flow::net::{FlowNet, SeededRng};
 use srif_studio::pipeline::flow::ode::{Solver, integrate};
 use srif_studio::pipeline::flow::weights::FlowWeights;
 use srif_studio::pipeline::flow::*;
+use srif_studio::pipeline::refine::{RefineSettings, refine};
 use srif_studio::pipeline::register::{frame_number, load_guidance, read_map};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -248,6 +249,14 @@ fn training_on_the_wuson_pose_pair_beats_rigid_registration() {
     eprintln!("wuson: identity {identity:.4}, rigid ICP {rigid_err:.4}, flow {flow_err:.4}; Chamfer {first:.5} -> {last:.5} ({:.1} s)", out.seconds);
     assert!(last < 0.5 * first, "Chamfer drops: {first} -> {last}");
     assert!(flow_err < 0.9 * identity.min(rigid_err), "flow {flow_err} vs identity {identity} and rigid {rigid_err}");
+    // Refinement after the flow, as `register` runs it.
+    let refined = refine(&moved, &tgt.positions, &RefineSettings::default(), &AtomicBool::new(false)).unwrap();
+    let refined_err = mean_error(&refined.positions, &tgt.positions);
+    // And refinement alone, without the flow, from the source as it is.
+    let alone = refine(&src.positions, &tgt.positions, &RefineSettings::default(), &AtomicBool::new(false)).unwrap();
+    let alone_err = mean_error(&alone.positions, &tgt.positions);
+    eprintln!("wuson: flow + refinement {refined_err:.4}, refinement alone {alone_err:.4}");
+    assert!(refined_err < flow_err, "refinement improves on the flow: {flow_err} -> {refined_err}");
 }
 
 #[test]
@@ -283,12 +292,12 @@ fn register_command_writes_the_stage_directory() {
         .arg("register")
         .arg(&a)
         .arg(&b)
-        .args(["--steps", "4", "--points", "120", "--hidden", "16", "--no-weld", "--no-refine", "--out"])
+        .args(["--steps", "4", "--points", "120", "--hidden", "16", "--no-weld", "--out"])
         .arg(dir.path())
         .output()
         .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    for f in ["flow.safetensors", "flow.json", "registered.obj", "registered.ply", "s2t.txt", "t2s.txt", "report.json", "trajectory_s000.ply", "trajectory_s100.ply"] {
+    for f in ["flow.safetensors", "flow.json", "registered.obj", "flow_result.ply", "registered.ply", "s2t.txt", "t2s.txt", "report.json", "trajectory_s000.ply", "trajectory_s100.ply"] {
         assert!(dir.path().join(f).is_file(), "{f}");
     }
     let src = load_mesh(&a, &LoadOptions::default()).unwrap().mesh;
@@ -303,4 +312,37 @@ fn register_command_writes_the_stage_directory() {
     assert!(rb.center().distance(tb.center()) < 0.2 * tb.size().length(), "{rb:?} vs {tb:?}");
     let w = FlowWeights::load(&dir.path().join("flow.safetensors")).unwrap();
     assert_eq!(w.hidden(), 16);
+}
+
+#[test]
+fn refinement_pulls_a_mesh_onto_the_target_and_keeps_it_smooth() {
+    let src = normalized(&root().join("assets/teapot_b.obj"));
+    let warp = |p: Vec3| {
+        let twisted = Quat::from_rotation_y(0.5 * p.y) * p;
+        twisted + Vec3::new(0.05, 0.1 * twisted.x * twisted.x, 0.0)
+    };
+    let tgt: Vec<Vec3> = src.positions.iter().map(|&p| warp(p)).collect();
+    let before = mean_error(&src.positions, &tgt);
+    let settings = RefineSettings { iterations: 200, ..Default::default() };
+    let out = refine(&src.positions, &tgt, &settings, &AtomicBool::new(false)).unwrap();
+    let after = mean_error(&out.positions, &tgt);
+    // Edge lengths stay close to the source's: the graph deforms smoothly.
+    let mut distortion = 0.0f32;
+    let mut edges = 0;
+    for f in &src.faces {
+        for k in 0..3 {
+            let (a, b) = (f[k] as usize, f[(k + 1) % 3] as usize);
+            let l0 = src.positions[a].distance(src.positions[b]);
+            if l0 > 1e-6 {
+                distortion += (out.positions[a].distance(out.positions[b]) / l0 - 1.0).abs();
+                edges += 1;
+            }
+        }
+    }
+    let distortion = distortion / edges as f32;
+    eprintln!("refine: Chamfer {:.5} -> {:.5}, vertex error {before:.4} -> {after:.4}, mean edge-length change {:.3}", out.chamfer_before, out.chamfer_after, distortion);
+    assert!(out.chamfer_after < 0.3 * out.chamfer_before, "{} -> {}", out.chamfer_before, out.chamfer_after);
+    assert!(after < 0.7 * before, "vertices approach their true positions: {before} -> {after}");
+    assert!(distortion < 0.15, "edge lengths change by {distortion} on average");
+    assert!(refine(&src.positions[..2], &tgt, &settings, &AtomicBool::new(false)).is_none(), "too few points");
 }

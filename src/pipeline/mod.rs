@@ -2,5 +2,6 @@
 
 pub mod flow;
 pub mod inputs;
+pub mod refine;
 pub mod register;
 pub mod views;

@@ -4,6 +4,7 @@
 use super::flow::weights::FlowWeights;
 use super::flow::{FlowError, FlowSettings, GuidanceCloud, TrainOutcome, TrainProgress, train_flow};
 use super::inputs::Shape;
+use super::refine::{RefineOutcome, RefineSettings, refine};
 use crate::geometry::Mesh;
 use crate::geometry::io::{LoadOptions, PlyEncoding, atomic_write, load_mesh, save_mesh, save_ply};
 use crate::geometry::sampling::{farthest_point_sampling, remove_outliers};
@@ -118,6 +119,8 @@ pub struct RegisterOptions {
     /// Morph times at which the trajectory is written.
     pub trajectory_times: Vec<f32>,
     pub inference_steps_per_unit: usize,
+    /// Non-rigid refinement onto the target after the flow (None: the flow's result as is).
+    pub refine: Option<RefineSettings>,
 }
 
 impl Default for RegisterOptions {
@@ -128,6 +131,7 @@ impl Default for RegisterOptions {
             alignment: Alignment::default(),
             trajectory_times: vec![0.0, 0.25, 0.5, 0.75, 1.0],
             inference_steps_per_unit: 16,
+            refine: Some(RefineSettings::default()),
         }
     }
 }
@@ -139,6 +143,9 @@ pub struct RegisterResult {
     pub deformed: Vec<Vec3>,
     pub source_to_target: Vec<usize>,
     pub target_to_source: Vec<usize>,
+    /// The flow's own result at s = 1 when refinement moved it on.
+    pub flow_only: Vec<Vec3>,
+    pub refinement: Option<RefineOutcome>,
 }
 
 /// Train on `source` -> `target` (target aligned by `options.alignment`) and write the stage
@@ -170,7 +177,12 @@ pub fn register(
     times.sort_by(f32::total_cmp);
     times.dedup();
     let trajectory = w.trajectory(&src.positions, &times, options.inference_steps_per_unit);
-    let deformed = trajectory.last().cloned().unwrap_or_default();
+    let flow_only = trajectory.last().cloned().unwrap_or_default();
+    let refinement = match &options.refine {
+        Some(r) if !outcome.cancelled => refine(&flow_only, &tgt_mesh.positions, r, cancel),
+        _ => None,
+    };
+    let deformed = refinement.as_ref().map_or_else(|| flow_only.clone(), |r| r.positions.clone());
     let (s2t, t2s) = correspondence(&deformed, &tgt_mesh.positions).ok_or_else(|| RegisterError::BadInput("empty shapes".into()))?;
 
     // Back to the target's original frame: undo the alignment, then the normalisation.
@@ -187,6 +199,10 @@ pub fn register(
     w.save(&out.join("flow.safetensors"), &out.join("flow.json")).map_err(|e| file_err(out, e))?;
     save_mesh(&registered, &out.join("registered.obj")).map_err(|e| file_err(out, e))?;
     save_ply(&registered, &out.join("registered.ply"), PlyEncoding::BinaryLittleEndian).map_err(|e| file_err(out, e))?;
+    if refinement.is_some() {
+        let flow_mesh = Mesh { positions: to_original(&flow_only), ..registered.clone() };
+        save_ply(&flow_mesh, &out.join("flow_result.ply"), PlyEncoding::BinaryLittleEndian).map_err(|e| file_err(out, e))?;
+    }
     write_map(&out.join("s2t.txt"), &s2t)?;
     write_map(&out.join("t2s.txt"), &t2s)?;
     for (t, pts) in times.iter().zip(&trajectory) {
@@ -207,11 +223,17 @@ pub fn register(
         "seconds": outcome.seconds,
         "final": last,
         "end_time": w.end_time,
+        "refinement": refinement.as_ref().map(|r| serde_json::json!({
+            "settings": options.refine,
+            "chamfer_before": r.chamfer_before,
+            "chamfer_after": r.chamfer_after,
+            "iterations": r.iterations,
+        })),
         "trajectory_times": times,
         "frames": "registered.* and trajectory_*.ply are in the target's original frame",
     });
     let report_path = out.join("report.json");
     let text = serde_json::to_string_pretty(&report).map_err(|e| file_err(&report_path, e))?;
     atomic_write(&report_path, |w| std::io::Write::write_all(w, text.as_bytes())).map_err(|e| file_err(&report_path, e))?;
-    Ok(RegisterResult { outcome, deformed, source_to_target: s2t, target_to_source: t2s })
+    Ok(RegisterResult { outcome, deformed, source_to_target: s2t, target_to_source: t2s, flow_only, refinement })
 }
