@@ -42,7 +42,12 @@ fn time<T>(f: impl FnOnce() -> T) -> (T, f64) {
 }
 
 /// Training step time of the flow for several point counts and widths (RK4, 8 steps, ARAP).
-pub fn flow_steps(quick: bool) -> anyhow::Result<()> {
+pub fn flow_steps(quick: bool, compare: Option<&std::path::Path>) -> anyhow::Result<()> {
+    // Timings of the same step in PyTorch (bench/torch_flow.py), keyed "N,H".
+    let torch: Option<std::collections::HashMap<String, f64>> = match compare {
+        Some(p) => Some(serde_json::from_str(&std::fs::read_to_string(p)?)?),
+        None => None,
+    };
     use crate::pipeline::flow::{FlowSettings, train_flow};
     let target_mesh = torus(20_000);
     let source: Vec<Vec3> = target_mesh.positions.iter().map(|p| *p * 0.9).collect();
@@ -56,7 +61,11 @@ pub fn flow_steps(quick: bool) -> anyhow::Result<()> {
             let settings = FlowSettings { steps, points: n, hidden: h, preview_every: 0, ..Default::default() };
             let out = train_flow(&source, &[], &target_mesh.positions, &[], &settings, &mut |_, _| {}, &never)?;
             // The first step pays for allocations; time the rest.
-            println!("   N = {n:5}, H = {h:3}: {:8.1} ms/step", out.seconds * 1000.0 / steps as f64);
+            let ms = out.seconds * 1000.0 / steps as f64;
+            match torch.as_ref().and_then(|t| t.get(&format!("{n},{h}"))) {
+                Some(&t) => println!("   N = {n:5}, H = {h:3}: {ms:8.1} ms/step, PyTorch {t:8.1} ms/step, ratio (PyTorch / ours) {:.2}", t / ms),
+                None => println!("   N = {n:5}, H = {h:3}: {ms:8.1} ms/step"),
+            }
         }
     }
     Ok(())

@@ -237,6 +237,9 @@ enum Command {
         /// Only the flow training-step benchmark.
         #[arg(long)]
         flow: bool,
+        /// JSON of PyTorch timings written by bench/torch_flow.py: print ratios.
+        #[arg(long)]
+        compare: Option<PathBuf>,
     },
 }
 
@@ -388,11 +391,11 @@ fn main() -> Result<()> {
             println!("wrote {} ({} vertices, {} faces)", output.display(), loaded.mesh.vertex_count(), loaded.mesh.face_count());
             Ok(())
         }
-        Some(Command::Bench { quick, flow }) => {
+        Some(Command::Bench { quick, flow, compare }) => {
             if !flow {
                 srif_studio::bench::run(quick)?;
             }
-            srif_studio::bench::flow_steps(quick)
+            srif_studio::bench::flow_steps(quick, compare.as_deref())
         }
     }
 }
