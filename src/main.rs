@@ -282,6 +282,8 @@ fn main() -> Result<()> {
                 tab: Some(tab),
                 views: Some(ViewsSettings { views: view_count, ..Default::default() }),
                 show_cameras: cameras,
+                flow: None,
+                views_auto: None,
             };
             let image = screenshot(options, width as f32, height as f32).map_err(anyhow::Error::msg)?;
             srif_studio::geometry::io::atomic_write(&out, |w| {

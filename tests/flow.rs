@@ -346,3 +346,29 @@ fn refinement_pulls_a_mesh_onto_the_target_and_keeps_it_smooth() {
     assert!(distortion < 0.15, "edge lengths change by {distortion} on average");
     assert!(refine(&src.positions[..2], &tgt, &settings, &AtomicBool::new(false)).is_none(), "too few points");
 }
+
+#[test]
+fn hermite_cached_trajectory_matches_exact_integration() {
+    use srif_studio::pipeline::trajectory::TrajectoryCache;
+    let net = FlowNet::new(32, 4, 21, &device());
+    let mut w = net.snapshot();
+    w.end_time = 1.5; // a flow that travels far enough to make interpolation matter
+    let pts = normalized(&root().join("assets/teapot_b.obj")).positions;
+    let cache = TrajectoryCache::build(&w, &pts, 17, 64);
+    let mut rng = SeededRng::new(5);
+    let mut worst = 0.0f32;
+    let mut travel = 0.0f32;
+    for _ in 0..6 {
+        let s = rng.next_f32();
+        let exact = w.deform(&pts, s, 256);
+        let cached = cache.sample(s);
+        worst = worst.max(exact.iter().zip(&cached).map(|(a, b)| a.distance(*b)).fold(0.0, f32::max));
+        travel = travel.max(exact.iter().zip(&pts).map(|(a, b)| a.distance(*b)).fold(0.0, f32::max));
+    }
+    eprintln!("Hermite cache: worst error {worst:.2e} for a flow moving points up to {travel:.3}");
+    assert!(travel > 0.05, "the flow moves points ({travel})");
+    assert!(worst < 1e-3, "cached positions match exact integration: {worst}");
+    // The ends are the cached samples themselves.
+    assert_eq!(cache.sample(0.0), cache.positions[0]);
+    assert_eq!(cache.sample(1.0), *cache.positions.last().unwrap());
+}

@@ -72,7 +72,9 @@ fn a_bad_file_keeps_the_loaded_shape_and_reports_the_error() {
 
 #[test]
 fn main_window_snapshot() {
-    let mut harness = app_harness(demo_options(), 1280.0, 800.0);
+    // No background rendering: a stage's state must not depend on how fast this machine is.
+    let options = AppOptions { views_auto: Some(false), ..demo_options() };
+    let mut harness = app_harness(options, 1280.0, 800.0);
     harness.run_steps(2);
     // The status bar holds timings and absolute paths, which differ between runs and clones.
     let status = harness.query_by_label_contains("GPU: ").map(|n| n.rect());
@@ -114,4 +116,61 @@ fn views_tab_renders_in_background_and_a_thumbnail_moves_the_camera() {
     let app = harness.state();
     assert!(!app.views.is_stale(app.views_key()));
     assert_eq!(app.views.result_key.unwrap().alignment.euler_deg[1], 30.0);
+}
+
+#[test]
+fn pipeline_trains_a_flow_with_live_progress_and_the_timeline_moves_the_source() {
+    use srif_studio::app::screenshot::settle;
+    use srif_studio::pipeline::flow::FlowSettings;
+    let tiny = FlowSettings { steps: 30, points: 80, hidden: 8, preview_every: 5, decay_every: 0, ..Default::default() };
+    let options = AppOptions { flow: Some(tiny), ..demo_options() };
+    let mut harness = app_harness(options, 1400.0, 860.0);
+    harness.get_by_label("Run flow").click_accesskit();
+    // Live progress while it trains.
+    let mut saw_progress = false;
+    for _ in 0..2000 {
+        harness.step();
+        if harness.state().flow.running.is_some() && harness.state().flow.progress.is_some() {
+            saw_progress = harness.query_by_label_contains("step ").is_some();
+            if saw_progress {
+                break;
+            }
+        }
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    assert!(saw_progress, "the pipeline panel shows progress while the flow trains");
+    settle(&mut harness, std::time::Duration::from_secs(120));
+    assert!(harness.state().flow.finished && harness.state().flow.cache.is_some(), "the flow finished");
+
+    // Scrubbing the timeline changes the displayed geometry.
+    harness.get_by_role_and_label(egui::accesskit::Role::Slider, "t").set_value_accesskit(0.0);
+    harness.run_steps(2);
+    let at0 = harness.state().shown_source.clone().expect("a posed source");
+    harness.get_by_role_and_label(egui::accesskit::Role::Slider, "t").set_value_accesskit(1.0);
+    harness.run_steps(2);
+    let at1 = harness.state().shown_source.clone().unwrap();
+    let moved = at0.iter().zip(&at1).map(|(a, b)| a.distance(*b)).fold(0.0f32, f32::max);
+    assert!(moved > 1e-3, "t = 1 shows another shape than t = 0 ({moved})");
+    // Play advances t.
+    harness.get_by_role_and_label(egui::accesskit::Role::Slider, "t").set_value_accesskit(0.0);
+    harness.run_steps(1);
+    harness.get_by_label("Play").click_accesskit();
+    harness.run_steps(10);
+    assert!(harness.state().state.timeline.t > 0.0, "playing moves t");
+
+    // A long run is cancelled from the panel.
+    harness.state_mut().state.flow.steps = 100_000;
+    harness.get_by_label("Run flow").click_accesskit();
+    for _ in 0..2000 {
+        harness.step();
+        if harness.state().flow.progress.is_some_and(|p| p.steps == 100_000) {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    harness.get_by_label("Cancel flow").click_accesskit();
+    settle(&mut harness, std::time::Duration::from_secs(60));
+    let app = harness.state();
+    assert!(app.flow.running.is_none() && !app.flow.finished, "cancel stops the run");
+    assert!(app.flow.progress.is_some_and(|p| p.step < 100_000));
 }

@@ -3,6 +3,7 @@
 //! Long work (loading, automatic alignment, file dialogs) runs on worker threads that send
 //! one message back; the UI drains the channel every frame and never blocks.
 
+pub mod flow_stage;
 pub mod screenshot;
 pub mod viewport;
 pub mod views_tab;
@@ -21,6 +22,10 @@ use crate::pipeline::views::{ShapeFrame, ViewsResult, ViewsSettings, render_view
 use crate::render::GpuContext;
 use viewport::{Layout, SceneKey, ViewSettings, ViewShading, Viewport};
 use views_tab::{ViewsAction, ViewsKey, ViewsStage};
+use crate::pipeline::flow::weights::FlowWeights;
+use crate::pipeline::flow::{FlowSettings, train_flow};
+use crate::pipeline::trajectory::TrajectoryCache;
+use flow_stage::{FlowKey, FlowMessage, FlowStage, Timeline};
 
 /// Which input a thing belongs to.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -52,6 +57,14 @@ pub struct StudioState {
     pub views_auto: bool,
     pub show_cameras: bool,
     pub tab: CentralTab,
+    pub flow: FlowSettings,
+    pub timeline: Timeline,
+}
+
+/// Flow settings sized for interactive use on a CPU (the method's 4000 steps on 1000 points
+/// take about half an hour on two cores; the panel changes them).
+pub fn interactive_flow_settings() -> FlowSettings {
+    FlowSettings { steps: 600, points: 400, hidden: 64, decay_every: 300, preview_every: 25, ..FlowSettings::default() }
 }
 
 /// What the central area shows.
@@ -75,6 +88,8 @@ impl Default for StudioState {
             views_auto: true,
             show_cameras: false,
             tab: CentralTab::Viewport,
+            flow: interactive_flow_settings(),
+            timeline: Timeline::default(),
         }
     }
 }
@@ -94,6 +109,9 @@ pub struct AppOptions {
     pub tab: Option<CentralTab>,
     pub views: Option<ViewsSettings>,
     pub show_cameras: bool,
+    pub flow: Option<FlowSettings>,
+    /// Override the views stage's automatic re-rendering.
+    pub views_auto: Option<bool>,
 }
 
 /// The bundled demo pair: two teapots from different packages (see assets/README.md).
@@ -117,6 +135,7 @@ enum JobResult {
     PickedFile { purpose: FilePurpose, path: Option<PathBuf> },
     Saved { what: String, result: Result<(), String> },
     Views { key: ViewsKey, result: Result<ViewsResult, String> },
+    Flow { key: FlowKey, result: Result<(FlowWeights, TrajectoryCache, bool), String> },
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -171,6 +190,10 @@ pub struct StudioApp {
     /// Messages for the user, newest last; errors stay until dismissed.
     pub messages: Vec<(bool, String)>,
     pub views: ViewsStage,
+    pub flow: FlowStage,
+    /// The source as shown: deformed by the flow at the timeline's t (None: at rest).
+    pub shown_source: Option<Vec<glam::Vec3>>,
+    shown_pose: Option<(u64, u64, f32)>,
     viewport_rect: Option<egui::Rect>,
     frame_ms: f32,
     last_frame: Option<std::time::Instant>,
@@ -194,6 +217,12 @@ impl StudioApp {
         }
         if let Some(v) = options.views {
             state.views = v;
+        }
+        if let Some(f) = options.flow {
+            state.flow = f;
+        }
+        if let Some(a) = options.views_auto {
+            state.views_auto = a;
         }
         if options.show_cameras {
             state.show_cameras = true;
@@ -227,6 +256,9 @@ impl StudioApp {
             next_job: 1,
             messages: Vec::new(),
             views: ViewsStage::default(),
+            flow: FlowStage::default(),
+            shown_source: None,
+            shown_pose: None,
             viewport_rect: None,
             frame_ms: 0.0,
             last_frame: None,
@@ -343,6 +375,24 @@ impl StudioApp {
             if self.views.running.is_some_and(|(vid, _)| vid == id) {
                 self.views.running = None;
             }
+            if self.flow.running.is_some_and(|(fid, _)| fid == id) {
+                self.flow.running = None;
+            }
+            if let JobResult::Flow { key, result } = result {
+                match result {
+                    Ok((w, cache, cancelled)) => {
+                        self.flow.accept(key, w, cache);
+                        if cancelled {
+                            self.flow.finished = false;
+                            self.info("flow: cancelled; showing the network as it was");
+                        } else {
+                            self.info("flow trained");
+                        }
+                    }
+                    Err(e) => self.error(format!("flow: {e}")),
+                }
+                continue;
+            }
             if let JobResult::Views { key, result } = result {
                 match result {
                     Ok(r) if !job.ctl.is_cancelled() => {
@@ -375,7 +425,7 @@ impl StudioApp {
                     Ok(()) => self.info(format!("saved {what}")),
                     Err(e) => self.error(format!("{what}: {e}")),
                 },
-                JobResult::Views { .. } => {}
+                JobResult::Views { .. } | JobResult::Flow { .. } => {}
             }
         }
     }
@@ -562,6 +612,75 @@ impl StudioApp {
                 });
                 self.views.running = Some((id, key));
             }
+        }
+    }
+
+    pub fn flow_key(&self) -> Option<FlowKey> {
+        let (s, t) = (self.source.as_ref()?, self.target.as_ref()?);
+        Some(FlowKey { source_generation: s.generation, target_generation: t.generation, alignment: self.state.alignment, settings: self.state.flow })
+    }
+
+    /// Train the flow on a worker; losses and previews stream back through the stage's channel.
+    pub fn start_flow(&mut self) {
+        let Some(key) = self.flow_key() else {
+            self.error("the flow needs a source and a target");
+            return;
+        };
+        if self.flow.running.is_some() {
+            return;
+        }
+        let (Some(s), Some(t)) = (&self.source, &self.target) else { return };
+        let source = s.normalized.mesh.clone();
+        let target = t.aligned(&key.alignment).positions;
+        let tx = self.flow.tx.clone();
+        let id = self.next_job;
+        self.spawn_job("Training the flow", move |ctl| {
+            let mut on_progress = |p: &crate::pipeline::flow::TrainProgress, preview: Option<&FlowWeights>| {
+                ctl.set_progress(p.step as f32 / p.steps.max(1) as f32);
+                let _ = tx.send(FlowMessage::Progress(*p));
+                if let Some(w) = preview {
+                    // A coarse cache is enough to watch the flow take shape.
+                    let cache = TrajectoryCache::build(w, &source.positions, 5, 16);
+                    let _ = tx.send(FlowMessage::Preview(Arc::new(w.clone()), Arc::new(cache)));
+                }
+            };
+            let result = train_flow(&source.positions, &source.faces, &target, &[], &key.settings, &mut on_progress, ctl.cancel_flag())
+                .map(|out| {
+                    let cache = TrajectoryCache::build(&out.weights, &source.positions, 33, 32);
+                    (out.weights, cache, out.cancelled)
+                })
+                .map_err(|e| e.to_string());
+            JobResult::Flow { key, result }
+        });
+        self.flow.start(id, key);
+    }
+
+    pub fn cancel_flow(&mut self) {
+        if let Some((id, _)) = self.flow.running
+            && let Some(j) = self.running.iter().find(|j| j.id == id)
+        {
+            j.ctl.cancelled.store(true, Ordering::Relaxed);
+        }
+    }
+
+    /// Deform the shown source to the timeline's t when the cache or t changed.
+    fn update_pose(&mut self) {
+        let (Some(cache), Some(s)) = (self.flow.cache.clone(), self.source.as_ref()) else {
+            self.shown_source = None;
+            self.shown_pose = None;
+            return;
+        };
+        if cache.vertex_count() != s.normalized.mesh.vertex_count() {
+            return;
+        }
+        let pose = (self.flow.cache_generation, s.generation, self.state.timeline.t);
+        if self.shown_pose == Some(pose) {
+            return;
+        }
+        self.shown_source = Some(cache.sample(self.state.timeline.t));
+        self.shown_pose = Some(pose);
+        if let Some(vp) = self.viewport.as_mut() {
+            vp.invalidate_source_pose();
         }
     }
 
@@ -829,6 +948,9 @@ impl StudioApp {
                 upload_errors.push(e.to_string());
             }
         }
+        if let (Some(pts), Some(s)) = (&self.shown_source, &self.source) {
+            vp.pose_source(pts, &s.normalized.mesh.faces, self.shown_pose.map_or(0, |p| p.0));
+        }
         let cameras_generation = if self.state.show_cameras && !self.views.cameras().is_empty() { self.views.cameras_generation } else { 0 };
         if cameras_generation != 0 {
             let mesh = views_tab::frustum_mesh(self.views.cameras(), self.views.selected);
@@ -966,10 +1088,55 @@ impl eframe::App for StudioApp {
         self.last_frame = Some(now);
         let ctx = ui.ctx().clone();
         self.drain_jobs(&ctx);
+        self.flow.drain();
         self.update_views(false);
+        let dt = ctx.input(|i| i.stable_dt).min(0.1);
+        self.state.timeline.apply(dt);
+        if self.state.timeline.playing {
+            ctx.request_repaint();
+        }
+        self.update_pose();
         self.handle_dropped_files(&ctx);
         egui::Panel::top("menu").show(ui, |ui| self.menu_bar(ui));
         egui::Panel::bottom("status").show(ui, |ui| self.status_bar(ui));
+        egui::Panel::bottom("timeline").show(ui, |ui| {
+            let available = self.flow.cache.is_some();
+            flow_stage::timeline_ui(ui, &mut self.state.timeline, available);
+        });
+        let views_state = if self.views.running.is_some() {
+            ("running", egui::Color32::LIGHT_BLUE)
+        } else if self.views.result.is_none() {
+            ("not run", egui::Color32::GRAY)
+        } else if self.views.is_stale(self.views_key()) {
+            ("stale", egui::Color32::from_rgb(240, 190, 80))
+        } else {
+            ("done", egui::Color32::LIGHT_GREEN)
+        };
+        let flow_state = if self.flow.running.is_some() {
+            ("running", egui::Color32::LIGHT_BLUE)
+        } else if self.flow.weights.is_none() {
+            ("not run", egui::Color32::GRAY)
+        } else if !self.flow.finished {
+            ("cancelled", egui::Color32::from_rgb(240, 190, 80))
+        } else if self.flow.is_stale(self.flow_key()) {
+            ("stale", egui::Color32::from_rgb(240, 190, 80))
+        } else {
+            ("done", egui::Color32::LIGHT_GREEN)
+        };
+        let mut flow_settings = self.state.flow;
+        let pr = egui::Panel::right("pipeline").resizable(true).default_size(260.0).show(ui, |ui| {
+            egui::ScrollArea::vertical().show(ui, |ui| flow_stage::pipeline_ui(ui, &self.flow, &mut flow_settings, views_state, flow_state)).inner
+        });
+        self.state.flow = flow_settings;
+        if pr.inner.run_flow {
+            self.start_flow();
+        }
+        if pr.inner.cancel_flow {
+            self.cancel_flow();
+        }
+        if pr.inner.run_views {
+            self.update_views(true);
+        }
         egui::Panel::left("inputs").resizable(true).default_size(300.0).show(ui, |ui| {
             egui::ScrollArea::vertical().show(ui, |ui| {
                 self.inputs_panel(ui);

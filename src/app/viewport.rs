@@ -94,6 +94,9 @@ pub struct Viewport {
     source_mesh: Option<(u64, GpuMesh)>,
     target_mesh: Option<(u64, GpuMesh)>,
     cameras_mesh: Option<(u64, GpuMesh)>,
+    /// Whether the uploaded source carries the current pose (re-uploads reset it to rest).
+    source_posed: bool,
+    pose_counter: u64,
     last_key: Option<SceneKey>,
     pub last_render_ms: f32,
 }
@@ -115,6 +118,8 @@ impl Viewport {
             source_mesh: None,
             target_mesh: None,
             cameras_mesh: None,
+            source_posed: false,
+            pose_counter: 0,
             last_key: None,
             last_render_ms: 0.0,
         }
@@ -131,10 +136,33 @@ impl Viewport {
                     let uploaded = GpuMesh::new(&self.gpu, m)?;
                     *slot = Some((generation, uploaded));
                     self.last_key = None;
+                    if is_source {
+                        self.source_posed = false;
+                    }
                 }
             }
         }
         Ok(())
+    }
+
+    /// The shown pose changed: upload it on the next `pose_source`.
+    pub fn invalidate_source_pose(&mut self) {
+        self.source_posed = false;
+    }
+
+    /// Show the source at `positions` (same vertices, its own faces for the normals).
+    pub fn pose_source(&mut self, positions: &[glam::Vec3], faces: &[[u32; 3]], _generation: u64) {
+        if self.source_posed {
+            return;
+        }
+        if let Some((_, m)) = self.source_mesh.as_mut() {
+            let mesh = Mesh { positions: positions.to_vec(), faces: faces.to_vec(), ..Default::default() };
+            let normals = mesh.compute_vertex_normals();
+            m.update_positions(&self.gpu, positions, &normals);
+            self.source_posed = true;
+            self.pose_counter += 1;
+            self.last_key = None;
+        }
     }
 
     /// The camera frustums to draw (None hides them).

@@ -4,4 +4,5 @@ pub mod flow;
 pub mod inputs;
 pub mod refine;
 pub mod register;
+pub mod trajectory;
 pub mod views;
