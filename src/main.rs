@@ -156,6 +156,12 @@ enum Command {
         /// Number of views for the views tab.
         #[arg(long, default_value_t = 16)]
         views: usize,
+        /// Train the flow for this many steps before the screenshot.
+        #[arg(long)]
+        flow_steps: Option<usize>,
+        /// The timeline's t.
+        #[arg(long)]
+        time: Option<f32>,
     },
     /// Stage 1: render K height-coded views, depth maps and masks of both shapes.
     Render {
@@ -248,7 +254,7 @@ fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
         None => run_app(cli.source, cli.target, !cli.fresh),
-        Some(Command::Screenshot { out, source, target, width, height, layout, shading, wireframe, alignment, tab, cameras, views: view_count }) => {
+        Some(Command::Screenshot { out, source, target, width, height, layout, shading, wireframe, alignment, tab, cameras, views: view_count, flow_steps, time }) => {
             if source.is_some() != target.is_some() {
                 bail!("give both SRC and TGT, or neither for the demo pair");
             }
@@ -282,8 +288,10 @@ fn main() -> Result<()> {
                 tab: Some(tab),
                 views: Some(ViewsSettings { views: view_count, ..Default::default() }),
                 show_cameras: cameras,
-                flow: None,
+                flow: flow_steps.map(|steps| FlowSettings { steps, decay_every: steps / 2, ..srif_studio::app::interactive_flow_settings() }),
                 views_auto: None,
+                run_flow: flow_steps.is_some(),
+                time,
             };
             let image = screenshot(options, width as f32, height as f32).map_err(anyhow::Error::msg)?;
             srif_studio::geometry::io::atomic_write(&out, |w| {

@@ -112,6 +112,10 @@ pub struct AppOptions {
     pub flow: Option<FlowSettings>,
     /// Override the views stage's automatic re-rendering.
     pub views_auto: Option<bool>,
+    /// Start training the flow right away (screenshots of the timeline).
+    pub run_flow: bool,
+    /// The timeline's starting t.
+    pub time: Option<f32>,
 }
 
 /// The bundled demo pair: two teapots from different packages (see assets/README.md).
@@ -224,6 +228,10 @@ impl StudioApp {
         if let Some(a) = options.views_auto {
             state.views_auto = a;
         }
+        if let Some(t) = options.time {
+            state.timeline.t = t.clamp(0.0, 1.0);
+            state.timeline.playing = false;
+        }
         if options.show_cameras {
             state.show_cameras = true;
             state.camera.fit(glam::Vec3::ZERO, 3.9);
@@ -272,6 +280,9 @@ impl StudioApp {
                     app.start_load(role, path);
                 }
             }
+        }
+        if options.run_flow {
+            app.start_flow();
         }
         app
     }
