@@ -211,9 +211,13 @@ pub fn register(
             .map_err(|e| file_err(out, e))?;
     }
     let last = outcome.history.last().copied().unwrap_or_default();
+    let rows = glam::Mat4::from(original_from_aligned).transpose().to_cols_array_2d();
     let report = serde_json::json!({
         "format": "srif-register/1",
         "source": source.loaded.path, "target": target.loaded.path,
+        "source_welded": source.loaded.report.warnings.iter().any(|w| matches!(w, crate::geometry::Warning::Welded { .. })),
+        "source_vertices": src.vertex_count(),
+        "original_from_aligned": rows,
         "alignment": options.alignment,
         "settings": options.flow,
         "guidance_clouds": guidance.len(),
