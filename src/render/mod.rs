@@ -273,16 +273,7 @@ impl MeshRenderer {
     /// `color_format`: Rgba8UnormSrgb to show in egui, Rgba8Unorm for exact colour codes.
     pub fn new(ctx: &GpuContext, color_format: wgpu::TextureFormat, sample_count: u32) -> MeshRenderer {
         let device = &ctx.device;
-        let shader = device.create_shader_module(wgpu::ShaderModuleDescriptor {
-            label: Some("mesh.wgsl"),
-            source: wgpu::ShaderSource::Wgsl(include_str!("../../shaders/mesh.wgsl").into()),
-        });
-        let bind_group_layout = uniform_layout(device);
-        let layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-            label: Some("mesh pipeline layout"),
-            bind_group_layouts: &[Some(&bind_group_layout)],
-            immediate_size: 0,
-        });
+        let (shader, bind_group_layout, layout) = mesh_shader_and_layout(device, "mesh");
         let attributes = wgpu::vertex_attr_array![0 => Float32x3, 1 => Float32x3, 2 => Float32x3];
         let make = |points: bool, blended: bool| {
             let buffers = [Some(wgpu::VertexBufferLayout {
@@ -449,6 +440,21 @@ impl MeshRenderer {
     }
 }
 
+/// mesh.wgsl, the per-draw uniform layout and a pipeline layout using it.
+fn mesh_shader_and_layout(device: &wgpu::Device, label: &str) -> (wgpu::ShaderModule, wgpu::BindGroupLayout, wgpu::PipelineLayout) {
+    let shader = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+        label: Some(&format!("mesh.wgsl ({label})")),
+        source: wgpu::ShaderSource::Wgsl(include_str!("../../shaders/mesh.wgsl").into()),
+    });
+    let bind_group_layout = uniform_layout(device);
+    let layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+        label: Some(&format!("{label} pipeline layout")),
+        bind_group_layouts: &[Some(&bind_group_layout)],
+        immediate_size: 0,
+    });
+    (shader, bind_group_layout, layout)
+}
+
 fn uniform_layout(device: &wgpu::Device) -> wgpu::BindGroupLayout {
     device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
         label: Some("draw uniforms"),
@@ -519,16 +525,7 @@ pub struct DepthRenderer {
 impl DepthRenderer {
     pub fn new(ctx: &GpuContext) -> DepthRenderer {
         let device = &ctx.device;
-        let shader = device.create_shader_module(wgpu::ShaderModuleDescriptor {
-            label: Some("mesh.wgsl (depth)"),
-            source: wgpu::ShaderSource::Wgsl(include_str!("../../shaders/mesh.wgsl").into()),
-        });
-        let bind_group_layout = uniform_layout(device);
-        let layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-            label: Some("depth pipeline layout"),
-            bind_group_layouts: &[Some(&bind_group_layout)],
-            immediate_size: 0,
-        });
+        let (shader, bind_group_layout, layout) = mesh_shader_and_layout(device, "depth");
         let attributes = wgpu::vertex_attr_array![0 => Float32x3, 1 => Float32x3, 2 => Float32x3];
         let buffers = [Some(wgpu::VertexBufferLayout {
             array_stride: std::mem::size_of::<GpuVertex>() as u64,
