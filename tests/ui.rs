@@ -151,6 +151,10 @@ fn pipeline_trains_a_flow_with_live_progress_and_the_timeline_moves_the_source()
     let at1 = harness.state().shown_source.clone().unwrap();
     let moved = at0.iter().zip(&at1).map(|(a, b)| a.distance(*b)).fold(0.0f32, f32::max);
     assert!(moved > 1e-3, "t = 1 shows another shape than t = 0 ({moved})");
+    // What File -> Export deformed source writes: the source's faces at the shown positions.
+    let exported = harness.state().deformed_source_mesh().expect("a deformed source to export");
+    let source = &harness.state().source.as_ref().unwrap().loaded.mesh;
+    assert_eq!((exported.vertex_count(), &exported.faces), (source.vertex_count(), &source.faces));
     // Play advances t.
     harness.get_by_role_and_label(egui::accesskit::Role::Slider, "t").set_value_accesskit(0.0);
     harness.run_steps(1);

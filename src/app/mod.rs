@@ -149,6 +149,7 @@ enum FilePurpose {
     LoadAlignment,
     ExportTarget,
     SaveViews,
+    ExportDeformed,
 }
 
 struct RunningJob {
@@ -448,13 +449,13 @@ impl StudioApp {
     }
 
     fn pick_file(&mut self, purpose: FilePurpose) {
-        let save = matches!(purpose, FilePurpose::SaveAlignment | FilePurpose::ExportTarget);
+        let save = matches!(purpose, FilePurpose::SaveAlignment | FilePurpose::ExportTarget | FilePurpose::ExportDeformed);
         self.spawn_job("File dialog", move |_| {
             let mut dialog = rfd::FileDialog::new();
             dialog = match purpose {
                 FilePurpose::Open(_) => dialog.add_filter("Meshes", &["obj", "ply", "off", "glb", "gltf"]),
                 FilePurpose::SaveAlignment | FilePurpose::LoadAlignment => dialog.add_filter("Alignment", &["json"]),
-                FilePurpose::ExportTarget => dialog.add_filter("Meshes", &["obj", "ply", "off", "glb"]),
+                FilePurpose::ExportTarget | FilePurpose::ExportDeformed => dialog.add_filter("Meshes", &["obj", "ply", "off", "glb"]),
                 FilePurpose::SaveViews => dialog,
             };
             let path = if matches!(purpose, FilePurpose::SaveViews) {
@@ -502,6 +503,15 @@ impl StudioApp {
                     result: write_views(&result, &path, &sf, &tf).map_err(|e| e.to_string()),
                 });
             }
+            FilePurpose::ExportDeformed => match self.deformed_source_mesh() {
+                Some(mesh) => {
+                    self.spawn_job("Exporting the deformed source", move |_| JobResult::Saved {
+                        what: path.display().to_string(),
+                        result: save_mesh(&mesh, &path).map_err(|e| e.to_string()),
+                    });
+                }
+                None => self.error("nothing to export: train the flow first"),
+            },
             FilePurpose::ExportTarget => {
                 let Some(t) = &self.target else {
                     self.error("no target to export");
@@ -695,6 +705,21 @@ impl StudioApp {
         }
     }
 
+    /// The source's mesh at the timeline's t, in the target's original frame (None without a flow).
+    pub fn deformed_source_mesh(&self) -> Option<crate::geometry::Mesh> {
+        let (pts, s, t) = (self.shown_source.as_ref()?, self.source.as_ref()?, self.target.as_ref()?);
+        let original_from_aligned = t.normalized.original_from_normalized().to_affine() * self.state.alignment.to_affine().inverse();
+        let src = &s.loaded.mesh;
+        Some(crate::geometry::Mesh {
+            name: format!("{}_t{:03}", src.name, (self.state.timeline.t * 100.0).round() as i32),
+            positions: pts.iter().map(|&p| original_from_aligned.transform_point3(p)).collect(),
+            faces: src.faces.clone(),
+            uvs: src.uvs.clone().filter(|u| u.len() == pts.len()),
+            texture: src.texture.clone(),
+            ..Default::default()
+        })
+    }
+
     /// Put the 3D camera where view `v` of the last render was.
     pub fn go_to_view(&mut self, v: usize) {
         let Some(cam) = self.views.cameras().get(v).copied() else { return };
@@ -745,6 +770,10 @@ impl StudioApp {
                 }
                 if ui.button("Export aligned target...").clicked() {
                     self.pick_file(FilePurpose::ExportTarget);
+                    ui.close();
+                }
+                if ui.add_enabled(self.shown_source.is_some(), egui::Button::new("Export deformed source at t...")).clicked() {
+                    self.pick_file(FilePurpose::ExportDeformed);
                     ui.close();
                 }
                 ui.separator();
