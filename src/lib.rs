@@ -7,6 +7,7 @@
 
 pub mod app;
 pub mod bench;
+pub mod eval;
 pub mod geometry;
 pub mod pipeline;
 pub mod render;

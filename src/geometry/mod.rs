@@ -6,6 +6,7 @@ pub mod align;
 pub mod sampling;
 pub mod spatial;
 pub mod io;
+pub mod primitives;
 pub mod transform;
 pub mod validate;
 
