@@ -989,7 +989,7 @@ impl StudioApp {
             }
         }
         if let (Some(pts), Some(s)) = (&self.shown_source, &self.source) {
-            vp.pose_source(pts, &s.normalized.mesh.faces, self.shown_pose.map_or(0, |p| p.0));
+            vp.pose_source(pts, &s.normalized.mesh.faces);
         }
         let cameras_generation = if self.state.show_cameras && !self.views.cameras().is_empty() { self.views.cameras_generation } else { 0 };
         if cameras_generation != 0 {

@@ -96,7 +96,6 @@ pub struct Viewport {
     cameras_mesh: Option<(u64, GpuMesh)>,
     /// Whether the uploaded source carries the current pose (re-uploads reset it to rest).
     source_posed: bool,
-    pose_counter: u64,
     last_key: Option<SceneKey>,
     pub last_render_ms: f32,
 }
@@ -119,7 +118,6 @@ impl Viewport {
             target_mesh: None,
             cameras_mesh: None,
             source_posed: false,
-            pose_counter: 0,
             last_key: None,
             last_render_ms: 0.0,
         }
@@ -151,7 +149,7 @@ impl Viewport {
     }
 
     /// Show the source at `positions` (same vertices, its own faces for the normals).
-    pub fn pose_source(&mut self, positions: &[glam::Vec3], faces: &[[u32; 3]], _generation: u64) {
+    pub fn pose_source(&mut self, positions: &[glam::Vec3], faces: &[[u32; 3]]) {
         if self.source_posed {
             return;
         }
@@ -160,7 +158,6 @@ impl Viewport {
             let normals = mesh.compute_vertex_normals();
             m.update_positions(&self.gpu, positions, &normals);
             self.source_posed = true;
-            self.pose_counter += 1;
             self.last_key = None;
         }
     }

@@ -809,6 +809,8 @@ pub struct GlbBuilder {
     pub bin: Vec<u8>,
     pub buffer_views: Vec<serde_json::Value>,
     pub accessors: Vec<serde_json::Value>,
+    /// Other top-level entries (materials, textures, images, samplers), merged in by `finish`.
+    pub top_level: serde_json::Map<String, serde_json::Value>,
 }
 
 impl Default for GlbBuilder {
@@ -819,7 +821,7 @@ impl Default for GlbBuilder {
 
 impl GlbBuilder {
     pub fn new() -> Self {
-        GlbBuilder { bin: Vec::new(), buffer_views: Vec::new(), accessors: Vec::new() }
+        GlbBuilder { bin: Vec::new(), buffer_views: Vec::new(), accessors: Vec::new(), top_level: serde_json::Map::new() }
     }
     fn align(&mut self) {
         while self.bin.len() % 4 != 0 {
@@ -872,9 +874,13 @@ impl GlbBuilder {
         }));
         self.accessors.len() - 1
     }
-    /// Serialise with the given document (its `buffers`, `bufferViews`, `accessors` are filled in).
+    /// Serialise with the given document (its `buffers`, `bufferViews`, `accessors` and the
+    /// collected top-level entries are filled in).
     pub fn finish(mut self, mut doc: serde_json::Value) -> Vec<u8> {
         self.align();
+        if let Some(d) = doc.as_object_mut() {
+            d.extend(std::mem::take(&mut self.top_level));
+        }
         doc["buffers"] = serde_json::json!([{ "byteLength": self.bin.len() }]);
         doc["bufferViews"] = serde_json::Value::Array(self.buffer_views);
         doc["accessors"] = serde_json::Value::Array(self.accessors);
@@ -897,9 +903,9 @@ impl GlbBuilder {
     }
 }
 
-/// The glTF primitive, material and image entries for a mesh, written into `builder`.
-/// Returns (primitive JSON, materials, textures, images, samplers).
-pub fn gltf_primitive(mesh: &Mesh, builder: &mut GlbBuilder) -> (serde_json::Value, serde_json::Value) {
+/// The glTF primitive of a mesh, written into `builder` with its material (and texture, image
+/// and sampler, which go into the builder's top-level entries). Returns the primitive JSON.
+pub fn gltf_primitive(mesh: &Mesh, builder: &mut GlbBuilder) -> serde_json::Value {
     let flat = |v: &[Vec3]| v.iter().flat_map(|p| p.to_array()).collect::<Vec<f32>>();
     let pos = builder.add_f32(&flat(&mesh.positions), 3, true);
     let mut attributes = serde_json::json!({ "POSITION": pos });
@@ -923,39 +929,32 @@ pub fn gltf_primitive(mesh: &Mesh, builder: &mut GlbBuilder) -> (serde_json::Val
         prim["mode"] = 4.into();
     }
     let mut pbr = serde_json::json!({ "baseColorFactor": [1.0, 1.0, 1.0, 1.0], "metallicFactor": 0.0, "roughnessFactor": 1.0 });
-    let mut material_extra = serde_json::json!({});
     if let Some(tex) = &mesh.texture {
         let mut png = Vec::new();
         if tex.image.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).is_ok() {
             let view = builder.add_view(&png, None);
             pbr["baseColorTexture"] = serde_json::json!({ "index": 0 });
-            material_extra = serde_json::json!({
-                "images": [{ "bufferView": view, "mimeType": "image/png" }],
-                "textures": [{ "source": 0, "sampler": 0 }],
-                "samplers": [{ "magFilter": 9729, "minFilter": 9987 }],
-            });
+            let top = &mut builder.top_level;
+            top.insert("images".into(), serde_json::json!([{ "bufferView": view, "mimeType": "image/png" }]));
+            top.insert("textures".into(), serde_json::json!([{ "source": 0, "sampler": 0 }]));
+            top.insert("samplers".into(), serde_json::json!([{ "magFilter": 9729, "minFilter": 9987 }]));
         }
     }
     let material = serde_json::json!({ "pbrMetallicRoughness": pbr, "doubleSided": true });
-    material_extra["materials"] = serde_json::json!([material]);
-    (prim, material_extra)
+    builder.top_level.insert("materials".into(), serde_json::json!([material]));
+    prim
 }
 
 fn write_glb(mesh: &Mesh, path: &Path) -> Result<(), MeshIoError> {
     let mut builder = GlbBuilder::new();
-    let (prim, extra) = gltf_primitive(mesh, &mut builder);
-    let mut doc = serde_json::json!({
+    let prim = gltf_primitive(mesh, &mut builder);
+    let doc = serde_json::json!({
         "asset": { "version": "2.0", "generator": "SRIF Studio" },
         "scene": 0,
         "scenes": [{ "nodes": [0] }],
         "nodes": [{ "mesh": 0, "name": mesh.name }],
         "meshes": [{ "name": mesh.name, "primitives": [prim] }],
     });
-    if let (Some(d), Some(e)) = (doc.as_object_mut(), extra.as_object()) {
-        for (k, v) in e {
-            d.insert(k.clone(), v.clone());
-        }
-    }
     let bytes = builder.finish(doc);
     atomic_write(path, |w| w.write_all(&bytes)).map_err(io_err(path))
 }

@@ -1,6 +1,5 @@
 //! Point-set sampling and clean-up: farthest point sampling, k-NN outlier removal.
 
-use super::spatial::PointIndex;
 use glam::Vec3;
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
@@ -76,9 +75,4 @@ pub fn remove_outliers(points: &[Vec3], k: usize, sigmas: f32) -> Vec<usize> {
     let var = d.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n;
     let limit = (mean + sigmas as f64 * var.sqrt()) as f32;
     (0..points.len()).filter(|&i| d[i] < limit || d[i] <= mean as f32).collect()
-}
-
-/// The index of the nearest point of `index` for every query, and the squared distance.
-pub fn nearest_map(index: &PointIndex, queries: &[Vec3]) -> Vec<(usize, f32)> {
-    index.nearest_all(queries)
 }

@@ -119,7 +119,7 @@ pub fn write_morph_glb(run: &RunDir, path: &Path, frames: usize, seconds: f32) -
     base.normals = None;
     base.colors = None;
     let mut b = GlbBuilder::new();
-    let (mut prim, extra) = gltf_primitive(&base, &mut b);
+    let mut prim = gltf_primitive(&base, &mut b);
     let mut targets = Vec::new();
     for shape in &shapes[1..] {
         let delta: Vec<f32> = shape.iter().zip(&shapes[0]).flat_map(|(p, q)| (*p - *q).to_array()).collect();
@@ -137,7 +137,7 @@ pub fn write_morph_glb(run: &RunDir, path: &Path, frames: usize, seconds: f32) -
     }
     let input = b.add_f32(&key_times, 1, true);
     let output = b.add_f32(&weights, 1, false);
-    let mut doc = serde_json::json!({
+    let doc = serde_json::json!({
         "asset": { "version": "2.0", "generator": "SRIF Studio" },
         "scene": 0,
         "scenes": [{ "nodes": [0] }],
@@ -149,11 +149,6 @@ pub fn write_morph_glb(run: &RunDir, path: &Path, frames: usize, seconds: f32) -
             "channels": [{ "sampler": 0, "target": { "node": 0, "path": "weights" } }],
         }],
     });
-    if let (Some(d), Some(e)) = (doc.as_object_mut(), extra.as_object()) {
-        for (k, v) in e {
-            d.insert(k.clone(), v.clone());
-        }
-    }
     let bytes = b.finish(doc);
     atomic_write(path, |w| std::io::Write::write_all(w, &bytes)).map_err(|e| file_err(path, e))
 }

@@ -4,7 +4,7 @@
 //! against a data term (nearest target points, refreshed periodically), Chamfer distance, ARAP
 //! between neighbouring nodes and rotation smoothness.
 
-use super::flow::loss::{CloudTarget, chamfer, points_tensor, tensor_points};
+use super::flow::loss::{CloudTarget, chamfer, index_tensor as ints, points_tensor, tensor_points};
 use crate::geometry::sampling::farthest_point_sampling;
 use crate::geometry::spatial::PointIndex;
 use burn::module::{Module, Param};
@@ -58,10 +58,6 @@ impl Default for RefineSettings {
 struct NodeParams {
     axis_angle: Param<Tensor<2>>,
     translation: Param<Tensor<2>>,
-}
-
-fn ints(idx: &[usize], device: &Device) -> Tensor<1, Int> {
-    Tensor::<1, Int>::from_data(TensorData::new(idx.iter().map(|&i| i as i64).collect::<Vec<_>>(), [idx.len()]), device)
 }
 
 fn column(t: &Tensor<2>, c: usize) -> Tensor<2> {

@@ -342,10 +342,7 @@ impl MeshRenderer {
     }
 
     pub fn create_target(&self, ctx: &GpuContext, width: u32, height: u32) -> Result<OffscreenTarget, RenderError> {
-        let max = ctx.device.limits().max_texture_dimension_2d;
-        if width == 0 || height == 0 || width > max || height > max {
-            return Err(RenderError::BadSize { width, height, max });
-        }
+        check_target_size(ctx, width, height)?;
         let size = wgpu::Extent3d { width, height, depth_or_array_layers: 1 };
         let tex = |label: &str, format, samples, usage| {
             ctx.device.create_texture(&wgpu::TextureDescriptor {
@@ -438,6 +435,14 @@ impl MeshRenderer {
     pub fn read_rgba(&self, ctx: &GpuContext, target: &OffscreenTarget) -> Result<image::RgbaImage, RenderError> {
         read_texture_rgba8(ctx, &target.color, target.width, target.height)
     }
+}
+
+fn check_target_size(ctx: &GpuContext, width: u32, height: u32) -> Result<(), RenderError> {
+    let max = ctx.device.limits().max_texture_dimension_2d;
+    if width == 0 || height == 0 || width > max || height > max {
+        return Err(RenderError::BadSize { width, height, max });
+    }
+    Ok(())
 }
 
 /// mesh.wgsl, the per-draw uniform layout and a pipeline layout using it.
@@ -555,10 +560,7 @@ impl DepthRenderer {
 
     /// Render and read back a `width` x `height` depth map, rows top to bottom.
     pub fn render(&self, ctx: &GpuContext, width: u32, height: u32, camera: &CameraMatrices, items: &[DrawItem]) -> Result<Vec<f32>, RenderError> {
-        let max = ctx.device.limits().max_texture_dimension_2d;
-        if width == 0 || height == 0 || width > max || height > max {
-            return Err(RenderError::BadSize { width, height, max });
-        }
+        check_target_size(ctx, width, height)?;
         let size = wgpu::Extent3d { width, height, depth_or_array_layers: 1 };
         let color = ctx.device.create_texture(&wgpu::TextureDescriptor {
             label: Some("depth map"),

@@ -19,7 +19,12 @@ pub fn tensor_points(t: &Tensor<2>) -> Vec<Vec3> {
     v.chunks_exact(3).map(|c| Vec3::new(c[0], c[1], c[2])).collect()
 }
 
-fn index_tensor(idx: &[usize], device: &Device) -> Tensor<1, Int> {
+/// A 1-element tensor's value (NaN when it cannot be read).
+pub fn scalar(t: Tensor<1>) -> f32 {
+    t.into_data().try_to_vec::<f32>().ok().and_then(|v| v.first().copied()).unwrap_or(f32::NAN)
+}
+
+pub fn index_tensor(idx: &[usize], device: &Device) -> Tensor<1, Int> {
     let v: Vec<i64> = idx.iter().map(|&i| i as i64).collect();
     Tensor::<1, Int>::from_data(TensorData::new(v, [idx.len()]), device)
 }

@@ -14,7 +14,7 @@ use crate::geometry::sampling::farthest_point_sampling;
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::prelude::*;
 use glam::Vec3;
-use loss::{CloudTarget, Neighbourhood, arap_energy, chamfer, edge_energy, points_tensor, tensor_points};
+use loss::{CloudTarget, Neighbourhood, arap_energy, chamfer, edge_energy, points_tensor, scalar, tensor_points};
 use net::FlowNet;
 use ode::{Solver, integrate};
 use serde::{Deserialize, Serialize};
@@ -122,10 +122,6 @@ pub enum FlowError {
     Ode(#[from] ode::OdeError),
     #[error("the loss became non-finite at step {0} (try a lower learning rate)")]
     Diverged(usize),
-}
-
-fn scalar(t: Tensor<1>) -> f32 {
-    t.into_data().try_to_vec::<f32>().ok().and_then(|v| v.first().copied()).unwrap_or(f32::NAN)
 }
 
 /// Fit the flow. `source` and `target` are in normalised space (the target aligned);

@@ -1,6 +1,7 @@
 //! ODE integration on burn tensors, recorded by autodiff (backpropagation through the solver):
 //! fixed-step RK4 and adaptive Dormand–Prince 5(4).
 
+use super::loss::scalar;
 use burn::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -96,10 +97,6 @@ const A: [&[f32]; 7] = [
 ];
 /// Fifth-order weights minus the embedded fourth-order ones: the local error estimate.
 const E: [f32; 7] = [71.0 / 57600.0, 0.0, -71.0 / 16695.0, 71.0 / 1920.0, -17253.0 / 339200.0, 22.0 / 525.0, -1.0 / 40.0];
-
-fn scalar(t: Tensor<1>) -> f32 {
-    t.into_data().try_to_vec::<f32>().ok().and_then(|v| v.first().copied()).unwrap_or(f32::NAN)
-}
 
 #[allow(clippy::too_many_arguments)]
 fn dopri5_segment(
