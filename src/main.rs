@@ -12,6 +12,7 @@ use srif_studio::pipeline::refine::RefineSettings;
 use srif_studio::pipeline::register::{RegisterOptions, register};
 use srif_studio::pipeline::views::{self, ViewsSettings};
 use srif_studio::render::GpuContext;
+use srif_studio::eval::harness::EvalSettings;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 
@@ -27,6 +28,9 @@ struct Cli {
     /// Start fresh instead of restoring the last session's state.
     #[arg(long)]
     fresh: bool,
+    /// Open a session folder (saved with File > Save session).
+    #[arg(long)]
+    session: Option<PathBuf>,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -162,6 +166,9 @@ enum Command {
         /// The timeline's t.
         #[arg(long)]
         time: Option<f32>,
+        /// Open a session folder first.
+        #[arg(long)]
+        session: Option<PathBuf>,
     },
     /// Stage 1: render K height-coded views, depth maps and masks of both shapes.
     Render {
@@ -246,6 +253,39 @@ enum Command {
         #[arg(long, default_value_t = 480)]
         size: u32,
     },
+    /// Score registrations on pairs with ground truth (the paper's metrics): runs this
+    /// project's registration on every pair and scores any other method's maps given with
+    /// --maps; writes results.csv, results.md, curves.png and curves/<pair>.png.
+    Eval {
+        /// Pair list: "source target [gt-map | source-landmarks target-landmarks]" per line.
+        pairs: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Another method's maps, NAME=DIR with DIR/<source>__<target>/s2t.txt (+ t2s.txt,
+        /// time.txt), as bench/peers/run_peers.py writes them. Repeatable.
+        #[arg(long)]
+        maps: Vec<String>,
+        /// Only score the --maps, do not run this project's registration.
+        #[arg(long)]
+        no_register: bool,
+        /// Evaluation points per pair when the ground truth is dense.
+        #[arg(long, default_value_t = 200)]
+        samples: usize,
+        /// Landmark files count vertices from 1.
+        #[arg(long)]
+        one_based: bool,
+        #[arg(long, default_value_t = 4000)]
+        steps: usize,
+        #[arg(long, default_value_t = 1000)]
+        points: usize,
+        #[arg(long, default_value_t = 128)]
+        hidden: usize,
+        /// Also score the flow alone (without the refinement onto the target).
+        #[arg(long)]
+        no_refine: bool,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
     /// Print what a mesh file holds and what is odd about it.
     Info {
         file: PathBuf,
@@ -280,8 +320,8 @@ fn main() -> Result<()> {
     env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("warn")).init();
     let cli = Cli::parse();
     match cli.command {
-        None => run_app(cli.source, cli.target, !cli.fresh),
-        Some(Command::Screenshot { out, source, target, width, height, layout, shading, wireframe, alignment, tab, cameras, views: view_count, flow_steps, time }) => {
+        None => run_app(cli.source, cli.target, !cli.fresh, cli.session),
+        Some(Command::Screenshot { out, source, target, width, height, layout, shading, wireframe, alignment, tab, cameras, views: view_count, flow_steps, time, session }) => {
             if source.is_some() != target.is_some() {
                 bail!("give both SRC and TGT, or neither for the demo pair");
             }
@@ -319,6 +359,7 @@ fn main() -> Result<()> {
                 views_auto: None,
                 run_flow: flow_steps.is_some(),
                 time,
+                session,
             };
             let image = screenshot(options, width as f32, height as f32).map_err(anyhow::Error::msg)?;
             srif_studio::geometry::io::atomic_write(&out, |w| {
@@ -438,6 +479,12 @@ fn main() -> Result<()> {
             }
             Ok(())
         }
+        Some(Command::Eval { pairs, out, maps, no_register, samples, one_based, steps, points, hidden, no_refine, seed }) => {
+            run_eval(&pairs, &out, &maps, no_register, EvalSettings { samples, one_based_landmarks: one_based, ..Default::default() }, || {
+                let flow = FlowSettings { steps, points, hidden, decay_every: (steps / 2).max(1), seed, ..Default::default() };
+                RegisterOptions { flow, refine: (!no_refine).then(RefineSettings::default), ..Default::default() }
+            })
+        }
         Some(Command::Info { file, weld, json }) => {
             let loaded = load_mesh(&file, &LoadOptions { weld, weld_tolerance: 0.0 })?;
             if json {
@@ -472,6 +519,85 @@ fn main() -> Result<()> {
     }
 }
 
+fn run_eval(pairs: &Path, out: &Path, maps: &[String], no_register: bool, settings: EvalSettings, options: impl Fn() -> RegisterOptions) -> Result<()> {
+    use srif_studio::eval::dataset::read_pair_list;
+    use srif_studio::eval::harness::{load_pair, read_method_maps, register_pair, score_map, write_outputs};
+    let list = read_pair_list(pairs)?;
+    let peers: Vec<(String, PathBuf)> = maps
+        .iter()
+        .map(|m| match m.split_once('=') {
+            Some((name, dir)) if !name.is_empty() && !dir.is_empty() => Ok((name.to_string(), PathBuf::from(dir))),
+            _ => Err(anyhow::anyhow!("--maps takes NAME=DIR, not '{m}'")),
+        })
+        .collect::<Result<_>>()?;
+    if no_register && peers.is_empty() {
+        bail!("nothing to score: --no-register without --maps");
+    }
+    let options = options();
+    let method = if options.refine.is_some() { "srif" } else { "srif (flow only)" };
+    let mut scores = Vec::new();
+    let mut failures = Vec::new();
+    for (k, spec) in list.iter().enumerate() {
+        let name = spec.name();
+        eprintln!("[{}/{}] {name}", k + 1, list.len());
+        let data = match load_pair(spec, &settings) {
+            Ok(d) => d,
+            Err(e) => {
+                eprintln!("  skipped: {e}");
+                failures.push(format!("{name}: {e}"));
+                continue;
+            }
+        };
+        if !no_register {
+            let bar = indicatif::ProgressBar::new(options.flow.steps as u64);
+            bar.set_style(
+                indicatif::ProgressStyle::with_template("  {bar:30} {pos}/{len} steps {elapsed_precise} {msg}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+            );
+            let run = register_pair(
+                spec,
+                &options,
+                &out.join("runs").join(&name),
+                &mut |p, _| {
+                    bar.set_position(p.step as u64);
+                    bar.set_message(format!("loss {:.5}", p.total));
+                },
+                &AtomicBool::new(false),
+            );
+            bar.finish_and_clear();
+            match run {
+                Ok((s2t, t2s, seconds)) => {
+                    let s = score_map(&data, method, &s2t, Some(&t2s), Some(seconds), &settings);
+                    eprintln!("  {method}: mean error {:.4}, {:.1} s", s.mean_error, seconds);
+                    scores.push(s);
+                }
+                Err(e) => {
+                    eprintln!("  {method} failed: {e}");
+                    failures.push(format!("{method} on {name}: {e}"));
+                }
+            }
+        }
+        for (peer, dir) in &peers {
+            match read_method_maps(dir, &data) {
+                Ok((s2t, t2s, seconds)) => {
+                    let s = score_map(&data, peer, &s2t, t2s.as_deref(), seconds, &settings);
+                    eprintln!("  {peer}: mean error {:.4}", s.mean_error);
+                    scores.push(s);
+                }
+                Err(e) => {
+                    eprintln!("  {peer}: no maps: {e}");
+                    failures.push(format!("{peer} on {name}: {e}"));
+                }
+            }
+        }
+    }
+    if scores.is_empty() {
+        bail!("no pair could be scored:\n{}", failures.join("\n"));
+    }
+    write_outputs(out, &scores, &settings, &failures)?;
+    println!("scored {} maps on {} pairs; wrote {}", scores.len(), list.len(), out.join("results.md").display());
+    Ok(())
+}
+
 fn run_render(source: &Path, target: &Path, out: &Path, settings: &ViewsSettings, inputs: &InputArgs) -> Result<()> {
     let alignment = inputs.alignment()?;
     let weld = !inputs.no_weld;
@@ -502,11 +628,11 @@ fn run_render(source: &Path, target: &Path, out: &Path, settings: &ViewsSettings
     Ok(())
 }
 
-fn run_app(source: Option<PathBuf>, target: Option<PathBuf>, restore: bool) -> Result<()> {
+fn run_app(source: Option<PathBuf>, target: Option<PathBuf>, restore: bool, session: Option<PathBuf>) -> Result<()> {
     if source.is_some() != target.is_some() {
         bail!("give both SRC and TGT, or neither for the demo pair");
     }
-    let options = AppOptions { source, target, restore_state: restore, ..Default::default() };
+    let options = AppOptions { source, target, restore_state: restore, session, ..Default::default() };
     let native = eframe::NativeOptions {
         viewport: egui::ViewportBuilder::default().with_inner_size([1400.0, 860.0]).with_title("SRIF Studio").with_drag_and_drop(true),
         renderer: eframe::Renderer::Wgpu,

@@ -178,3 +178,107 @@ fn pipeline_trains_a_flow_with_live_progress_and_the_timeline_moves_the_source()
     assert!(app.flow.running.is_none() && !app.flow.finished, "cancel stops the run");
     assert!(app.flow.progress.is_some_and(|p| p.step < 100_000));
 }
+
+fn wait_until(harness: &mut egui_kittest::Harness<'static, srif_studio::app::StudioApp>, what: &str, done: impl Fn(&srif_studio::app::StudioApp) -> bool) {
+    let start = std::time::Instant::now();
+    while !done(harness.state()) {
+        assert!(start.elapsed() < std::time::Duration::from_secs(180), "timed out waiting for {what}");
+        harness.step();
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    harness.run_steps(2);
+}
+
+/// Save a session with a trained flow, open it in a fresh app (no retraining), scrub it, take
+/// it away with `srif export`'s reader; then break it in the ways users do.
+#[test]
+fn sessions_round_trip_and_broken_sessions_open_with_clear_messages() {
+    use srif_studio::pipeline::flow::FlowSettings;
+    let dir = tempfile::tempdir().unwrap();
+    // Inputs in a folder of our own, so one can be edited later.
+    let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets");
+    let (src, tgt) = (dir.path().join("a.obj"), dir.path().join("b.obj"));
+    std::fs::copy(assets.join("teapot_a.obj"), &src).unwrap();
+    std::fs::copy(assets.join("teapot_b.obj"), &tgt).unwrap();
+    let tiny = FlowSettings { steps: 25, points: 80, hidden: 8, preview_every: 0, decay_every: 12, ..Default::default() };
+    let alignment = srif_studio::geometry::transform::Alignment { euler_deg: [10.0, 0.0, 0.0], ..Default::default() };
+    let options = AppOptions {
+        source: Some(src.clone()),
+        target: Some(tgt.clone()),
+        flow: Some(tiny),
+        alignment: Some(alignment),
+        views_auto: Some(false),
+        run_flow: true,
+        ..demo_options()
+    };
+    let mut harness = app_harness(options, 1400.0, 860.0);
+    wait_until(&mut harness, "the flow", |a| a.flow.finished);
+    harness.state_mut().state.timeline.t = 0.3;
+    let session = dir.path().join("session");
+    harness.state_mut().save_session(session.clone(), false);
+    wait_until(&mut harness, "the save", |a| !a.is_busy());
+    assert!(harness.state().messages.iter().any(|(e, m)| !e && m.contains("session saved")), "{:?}", harness.state().messages);
+    for f in ["session.json", "flow.safetensors", "flow.json", "report.json"] {
+        assert!(session.join(f).is_file(), "{f}");
+    }
+    let trained = harness.state().flow.weights.clone().unwrap();
+    drop(harness);
+
+    // Open: everything back, nothing retrained, and the slider moves the restored flow.
+    let reopen = || AppOptions { session: Some(session.clone()), views_auto: Some(false), ..demo_options() };
+    let mut harness = app_harness(reopen(), 1400.0, 860.0);
+    wait_until(&mut harness, "the restored flow", |a| a.flow.cache.is_some());
+    {
+        let app = harness.state();
+        assert_eq!(app.state.alignment, alignment);
+        assert_eq!(app.state.flow, tiny);
+        assert!((app.state.timeline.t - 0.3).abs() < 1e-6);
+        assert_eq!(app.state.source_path.as_deref(), Some(std::path::absolute(&src).unwrap().as_path()));
+        assert_eq!(**app.flow.weights.as_ref().unwrap(), *trained, "the same network, not a retrained one");
+        assert!(app.flow.progress.is_none(), "no training ran");
+        assert!(!app.flow.is_stale(app.flow_key()), "inputs unchanged: the flow is current");
+    }
+    harness.get_by_role_and_label(egui::accesskit::Role::Slider, "t").set_value_accesskit(0.0);
+    harness.run_steps(2);
+    let at0 = harness.state().shown_source.clone().expect("a posed source");
+    harness.get_by_role_and_label(egui::accesskit::Role::Slider, "t").set_value_accesskit(1.0);
+    harness.run_steps(2);
+    let at1 = harness.state().shown_source.clone().unwrap();
+    assert!(at0.iter().zip(&at1).any(|(a, b)| a.distance(*b) > 1e-3), "moving the slider changes the displayed geometry");
+    drop(harness);
+    // A session folder is a run directory for `srif export`.
+    let run = srif_studio::pipeline::export::RunDir::open(&session).unwrap();
+    assert_eq!(run.mesh_at(1.0).vertex_count(), 529);
+
+    // An input that changed since saving: the flow comes back marked stale.
+    let mut text = std::fs::read_to_string(&src).unwrap();
+    text.push_str("\n# edited\n");
+    std::fs::write(&src, text).unwrap();
+    let mut harness = app_harness(reopen(), 1400.0, 860.0);
+    wait_until(&mut harness, "the restored flow", |a| a.flow.cache.is_some());
+    let app = harness.state();
+    assert!(app.flow.is_stale(app.flow_key()), "stale after the source changed");
+    assert!(app.messages.iter().any(|(e, m)| *e && m.contains("changed since the session was saved")), "{:?}", app.messages);
+    drop(harness);
+
+    // A missing stage file: the rest loads, the flow is "not run", and the message says why.
+    std::fs::remove_file(session.join("flow.safetensors")).unwrap();
+    let json = std::fs::read_to_string(session.join("session.json")).unwrap();
+    let mut v: serde_json::Value = serde_json::from_str(&json).unwrap();
+    v["state"]["view"] = serde_json::json!("not a view");
+    std::fs::write(session.join("session.json"), serde_json::to_string(&v).unwrap()).unwrap();
+    let mut harness = app_harness(reopen(), 1400.0, 860.0);
+    wait_until(&mut harness, "the inputs", |a| a.source.is_some() && a.target.is_some() && !a.is_busy());
+    let app = harness.state();
+    assert!(app.flow.weights.is_none());
+    let errors: Vec<&String> = app.messages.iter().filter(|(e, _)| *e).map(|(_, m)| m).collect();
+    assert!(errors.iter().any(|m| m.contains("flow") && m.contains("flow.safetensors") && m.contains("run again")), "{errors:?}");
+    assert!(errors.iter().any(|m| m.contains("state.view")), "{errors:?}");
+    assert_eq!(app.state.alignment, alignment, "valid fields still load");
+    drop(harness);
+
+    // Not a session at all: a clear error, and the app runs on.
+    std::fs::write(session.join("session.json"), "{ not json").unwrap();
+    let harness = app_harness(reopen(), 1400.0, 860.0);
+    assert!(harness.state().messages.iter().any(|(e, m)| *e && m.contains("corrupt session file")), "{:?}", harness.state().messages);
+}

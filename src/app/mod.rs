@@ -5,6 +5,7 @@
 
 pub mod flow_stage;
 pub mod screenshot;
+pub mod session;
 pub mod viewport;
 pub mod views_tab;
 
@@ -116,6 +117,8 @@ pub struct AppOptions {
     pub run_flow: bool,
     /// The timeline's starting t.
     pub time: Option<f32>,
+    /// Open this session folder (its state replaces the restored one).
+    pub session: Option<PathBuf>,
 }
 
 /// The bundled demo pair: two teapots from different packages (see assets/README.md).
@@ -140,6 +143,10 @@ enum JobResult {
     Saved { what: String, result: Result<(), String> },
     Views { key: ViewsKey, result: Result<ViewsResult, String> },
     Flow { key: FlowKey, result: Result<(FlowWeights, TrajectoryCache, bool), String> },
+    /// A flow read from a session, with its trajectory cache (finished = training completed).
+    RestoredFlow { key: FlowKey, result: Result<(FlowWeights, TrajectoryCache, bool), String> },
+    SessionSaved { dir: PathBuf, quiet: bool, result: Result<String, String> },
+    Exported { what: String, result: Result<String, String> },
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -150,6 +157,12 @@ enum FilePurpose {
     ExportTarget,
     SaveViews,
     ExportDeformed,
+    OpenSession,
+    SaveSessionAs,
+    ExportMorphGlb,
+    ExportGif,
+    ExportPngSweep,
+    ExportMaps,
 }
 
 struct RunningJob {
@@ -202,6 +215,15 @@ pub struct StudioApp {
     viewport_rect: Option<egui::Rect>,
     frame_ms: f32,
     last_frame: Option<std::time::Instant>,
+    /// The session folder that Save and autosave write to.
+    pub session_dir: Option<PathBuf>,
+    /// A flow read from a session, waiting for both inputs to load (current = not stale).
+    pending_flow: Option<(FlowWeights, session::FlowRecord, bool)>,
+    /// What the last session save wrote (state JSON, flow cache generation) and when.
+    autosaved: Option<(String, u64)>,
+    last_autosave: std::time::Instant,
+    saving_session: bool,
+    blocking: bool,
 }
 
 impl StudioApp {
@@ -211,6 +233,24 @@ impl StudioApp {
         } else {
             StudioState::default()
         };
+        let mut early_messages: Vec<(bool, String)> = Vec::new();
+        let mut pending_flow = None;
+        let mut session_dir = None;
+        if let Some(dir) = &options.session {
+            match session::read_session(dir) {
+                Ok(ls) => {
+                    let current = ls.flow_is_current();
+                    state = ls.state.clone();
+                    for p in &ls.problems {
+                        early_messages.push((true, format!("session: {p}")));
+                    }
+                    early_messages.push((false, format!("session {} opened", dir.display())));
+                    pending_flow = ls.flow.map(|(w, r)| (w, r, current));
+                    session_dir = Some(dir.clone());
+                }
+                Err(e) => early_messages.push((true, e)),
+            }
+        }
         if let Some(v) = options.view {
             state.view = v;
         }
@@ -271,7 +311,14 @@ impl StudioApp {
             viewport_rect: None,
             frame_ms: 0.0,
             last_frame: None,
+            session_dir,
+            pending_flow,
+            autosaved: None,
+            last_autosave: std::time::Instant::now(),
+            saving_session: false,
+            blocking: options.blocking_load,
         };
+        app.messages.extend(early_messages);
         for role in [Role::Source, Role::Target] {
             if let Some(path) = app.path_of(role).cloned() {
                 if options.blocking_load {
@@ -282,10 +329,144 @@ impl StudioApp {
                 }
             }
         }
+        app.restore_pending_flow();
         if options.run_flow {
             app.start_flow();
         }
         app
+    }
+
+    /// Once both inputs are in, turn a flow read from a session into the flow stage's result
+    /// (the trajectory cache is built on a worker unless loading blocks).
+    fn restore_pending_flow(&mut self) {
+        if self.pending_flow.is_none() || self.source.is_none() || self.target.is_none() {
+            return;
+        }
+        let Some((weights, record, current)) = self.pending_flow.take() else { return };
+        let Some(mut key) = self.flow_key() else { return };
+        if !current {
+            // A key no input has: the stage shows the flow, marked stale.
+            key.source_generation = 0;
+            key.settings = record.settings;
+            key.alignment = record.alignment;
+        }
+        let Some(s) = &self.source else { return };
+        let points = s.normalized.mesh.positions.clone();
+        let finished = record.finished;
+        let build = move || {
+            let cache = TrajectoryCache::build(&weights, &points, 33, 32);
+            (weights, cache, finished)
+        };
+        if self.blocking {
+            let (w, cache, finished) = build();
+            self.accept_restored_flow(key, w, cache, finished);
+        } else {
+            self.spawn_job("Restoring the flow", move |_| JobResult::RestoredFlow { key, result: Ok(build()) });
+        }
+    }
+
+    fn accept_restored_flow(&mut self, key: FlowKey, w: FlowWeights, cache: TrajectoryCache, finished: bool) {
+        self.flow.accept(key, w, cache);
+        self.flow.finished = finished;
+        let stale = self.flow.is_stale(self.flow_key());
+        self.info(if stale { "flow restored from the session (stale: its inputs or settings changed)" } else { "flow restored from the session" });
+    }
+
+    /// Save the session to `dir` on a worker (quiet: an autosave, no message on success).
+    pub fn save_session(&mut self, dir: PathBuf, quiet: bool) {
+        if self.saving_session {
+            return;
+        }
+        let state = self.state.clone();
+        let flow = match (&self.flow.weights, self.flow.key) {
+            (Some(w), Some(k)) if self.flow.running.is_none() => Some((w.clone(), k.settings, k.alignment, self.flow.finished)),
+            _ => None,
+        };
+        let (source_welded, source_vertices) = self.source.as_ref().map_or((false, 0), |s| {
+            (s.loaded.report.warnings.iter().any(|w| matches!(w, crate::geometry::Warning::Welded { .. })), s.normalized.mesh.vertex_count())
+        });
+        let original_from_aligned = self.target.as_ref().map_or(glam::Affine3A::IDENTITY, |t| {
+            t.normalized.original_from_normalized().to_affine() * self.state.alignment.to_affine().inverse()
+        });
+        let frame = |sh: &Shape, a: Option<Alignment>| ShapeFrame { path: Some(sh.loaded.path.clone()), normalization: sh.normalized.normalization, alignment: a };
+        let views = match (self.views.result.clone(), &self.source, &self.target) {
+            (Some(r), Some(s), Some(t)) => Some((r, frame(s, None), frame(t, Some(self.views.result_key.map(|k| k.alignment).unwrap_or(self.state.alignment))))),
+            _ => None,
+        };
+        self.saving_session = true;
+        self.autosaved = Some((serde_json::to_string(&self.state).unwrap_or_default(), self.flow.cache_generation));
+        self.last_autosave = std::time::Instant::now();
+        self.spawn_job(if quiet { "Autosaving the session" } else { "Saving the session" }, move |_| {
+            let outputs = session::SessionOutputs {
+                flow: flow.as_ref().map(|(w, s, a, f)| (&**w, *s, *a, *f)),
+                source_welded,
+                source_vertices,
+                original_from_aligned,
+                views: views.as_ref().map(|(r, s, t)| (&**r, s.clone(), t.clone())),
+            };
+            let result = session::save_session(&dir, &state, &outputs).map(|f| {
+                format!("{} (flow {}, views {})", dir.display(), if f.flow.is_some() { "saved" } else { "none" }, if f.views.is_some() { "saved" } else { "none" })
+            });
+            JobResult::SessionSaved { dir, quiet, result }
+        });
+    }
+
+    /// Autosave every 10 s while a session folder is set and something changed.
+    fn autosave(&mut self) {
+        let Some(dir) = self.session_dir.clone() else { return };
+        if self.last_autosave.elapsed() < std::time::Duration::from_secs(10) || self.flow.running.is_some() || self.saving_session {
+            return;
+        }
+        let now = (serde_json::to_string(&self.state).unwrap_or_default(), self.flow.cache_generation);
+        if self.autosaved.as_ref() != Some(&now) {
+            self.save_session(dir, true);
+        } else {
+            self.last_autosave = std::time::Instant::now();
+        }
+    }
+
+    /// Open a session folder: its state, its inputs (loaded anew) and its flow.
+    pub fn open_session(&mut self, dir: PathBuf) {
+        match session::read_session(&dir) {
+            Ok(ls) => {
+                let current = ls.flow_is_current();
+                for p in &ls.problems {
+                    self.error(format!("session: {p}"));
+                }
+                self.state = ls.state.clone();
+                self.flow = FlowStage::default();
+                self.shown_source = None;
+                self.pending_flow = ls.flow.map(|(w, r)| (w, r, current));
+                self.source = None;
+                self.target = None;
+                for role in [Role::Source, Role::Target] {
+                    if let Some(p) = self.path_of(role).cloned() {
+                        self.start_load(role, p);
+                    }
+                }
+                self.autosaved = Some((serde_json::to_string(&self.state).unwrap_or_default(), 0));
+                self.session_dir = Some(dir.clone());
+                self.info(format!("session {} opened", dir.display()));
+            }
+            Err(e) => self.error(e),
+        }
+    }
+
+    /// The current flow as a run, for the exporters (the source is read again from its file).
+    fn current_run(&self) -> Result<crate::pipeline::export::RunDir, String> {
+        let (Some(w), Some(s), Some(t)) = (&self.flow.weights, &self.source, &self.target) else {
+            return Err("nothing to export: train the flow first".into());
+        };
+        let original_from_aligned = t.normalized.original_from_normalized().to_affine() * self.state.alignment.to_affine().inverse();
+        let source = load_shape(&s.loaded.path, self.state.weld)?;
+        Ok(crate::pipeline::export::RunDir {
+            dir: PathBuf::new(),
+            source,
+            weights: (**w).clone(),
+            original_from_aligned,
+            refinement_offset: None,
+            steps_per_unit: 16,
+        })
     }
 
     fn path_of(&self, role: Role) -> Option<&PathBuf> {
@@ -405,6 +586,26 @@ impl StudioApp {
                 }
                 continue;
             }
+            if let JobResult::RestoredFlow { key, result } = result {
+                match result {
+                    Ok((w, cache, finished)) => self.accept_restored_flow(key, w, cache, finished),
+                    Err(e) => self.error(format!("flow: {e}")),
+                }
+                continue;
+            }
+            if let JobResult::SessionSaved { dir, quiet, result } = result {
+                self.saving_session = false;
+                match result {
+                    Ok(summary) => {
+                        if !quiet {
+                            self.info(format!("session saved: {summary}"));
+                        }
+                        self.session_dir = Some(dir);
+                    }
+                    Err(e) => self.error(format!("session not saved: {e}")),
+                }
+                continue;
+            }
             if let JobResult::Views { key, result } = result {
                 match result {
                     Ok(r) if !job.ctl.is_cancelled() => {
@@ -437,7 +638,11 @@ impl StudioApp {
                     Ok(()) => self.info(format!("saved {what}")),
                     Err(e) => self.error(format!("{what}: {e}")),
                 },
-                JobResult::Views { .. } | JobResult::Flow { .. } => {}
+                JobResult::Exported { what, result } => match result {
+                    Ok(summary) => self.info(format!("{what}: {summary}")),
+                    Err(e) => self.error(format!("{what}: {e}")),
+                },
+                JobResult::Views { .. } | JobResult::Flow { .. } | JobResult::RestoredFlow { .. } | JobResult::SessionSaved { .. } => {}
             }
         }
     }
@@ -449,16 +654,23 @@ impl StudioApp {
     }
 
     fn pick_file(&mut self, purpose: FilePurpose) {
-        let save = matches!(purpose, FilePurpose::SaveAlignment | FilePurpose::ExportTarget | FilePurpose::ExportDeformed);
+        let save = matches!(
+            purpose,
+            FilePurpose::SaveAlignment | FilePurpose::ExportTarget | FilePurpose::ExportDeformed | FilePurpose::ExportMorphGlb | FilePurpose::ExportGif | FilePurpose::ExportMaps
+        );
+        let folder = matches!(purpose, FilePurpose::SaveViews | FilePurpose::OpenSession | FilePurpose::SaveSessionAs | FilePurpose::ExportPngSweep);
         self.spawn_job("File dialog", move |_| {
             let mut dialog = rfd::FileDialog::new();
             dialog = match purpose {
                 FilePurpose::Open(_) => dialog.add_filter("Meshes", &["obj", "ply", "off", "glb", "gltf"]),
                 FilePurpose::SaveAlignment | FilePurpose::LoadAlignment => dialog.add_filter("Alignment", &["json"]),
                 FilePurpose::ExportTarget | FilePurpose::ExportDeformed => dialog.add_filter("Meshes", &["obj", "ply", "off", "glb"]),
-                FilePurpose::SaveViews => dialog,
+                FilePurpose::ExportMorphGlb => dialog.add_filter("glTF binary", &["glb"]),
+                FilePurpose::ExportGif => dialog.add_filter("Animated GIF", &["gif"]),
+                FilePurpose::ExportMaps => dialog.add_filter("Map (one index per line)", &["txt"]),
+                FilePurpose::SaveViews | FilePurpose::OpenSession | FilePurpose::SaveSessionAs | FilePurpose::ExportPngSweep => dialog,
             };
-            let path = if matches!(purpose, FilePurpose::SaveViews) {
+            let path = if folder {
                 dialog.pick_folder()
             } else if save {
                 dialog.save_file()
@@ -512,6 +724,62 @@ impl StudioApp {
                 }
                 None => self.error("nothing to export: train the flow first"),
             },
+            FilePurpose::OpenSession => self.open_session(path),
+            FilePurpose::SaveSessionAs => self.save_session(path, false),
+            FilePurpose::ExportMorphGlb | FilePurpose::ExportGif | FilePurpose::ExportPngSweep => {
+                let run = match self.current_run() {
+                    Ok(r) => r,
+                    Err(e) => return self.error(e),
+                };
+                let what = path.display().to_string();
+                self.spawn_job(format!("Exporting {what}"), move |ctl| {
+                    use crate::pipeline::export::{render_sweep, write_gif, write_morph_glb};
+                    let frames = 24;
+                    let result = (|| -> Result<String, String> {
+                        match purpose {
+                            FilePurpose::ExportMorphGlb => {
+                                write_morph_glb(&run, &path, frames, 3.0).map_err(|e| e.to_string())?;
+                                Ok(format!("{} morph targets, 3 s animation", frames - 1))
+                            }
+                            _ => {
+                                ctl.set_progress(0.1);
+                                let images = render_sweep(&run, frames, 480, 480).map_err(|e| e.to_string())?;
+                                ctl.set_progress(0.8);
+                                if matches!(purpose, FilePurpose::ExportGif) {
+                                    write_gif(&images, &path, 3000 / frames as u32).map_err(|e| e.to_string())?;
+                                } else {
+                                    std::fs::create_dir_all(&path).map_err(|e| e.to_string())?;
+                                    for (k, img) in images.iter().enumerate() {
+                                        let p = path.join(format!("frame_{k:03}.png"));
+                                        crate::geometry::io::atomic_write(&p, |w| img.write_to(w, image::ImageFormat::Png).map_err(|e| std::io::Error::other(e.to_string())))
+                                            .map_err(|e| format!("{}: {e}", p.display()))?;
+                                    }
+                                }
+                                Ok(format!("{} frames", images.len()))
+                            }
+                        }
+                    })();
+                    JobResult::Exported { what, result }
+                });
+            }
+            FilePurpose::ExportMaps => {
+                let (Some(shown), Some(t)) = (&self.shown_source, &self.target) else {
+                    return self.error("no maps yet: train the flow first");
+                };
+                let deformed = shown.clone();
+                let target = t.aligned(&self.state.alignment).positions;
+                let what = path.display().to_string();
+                self.spawn_job("Exporting the maps", move |_| {
+                    let result = (|| -> Result<String, String> {
+                        let (s2t, t2s) = crate::pipeline::register::correspondence(&deformed, &target).ok_or("empty shapes")?;
+                        let t2s_path = path.with_file_name(format!("{}_t2s.txt", path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default()));
+                        crate::pipeline::register::write_map(&path, &s2t).map_err(|e| e.to_string())?;
+                        crate::pipeline::register::write_map(&t2s_path, &t2s).map_err(|e| e.to_string())?;
+                        Ok(format!("source-to-target ({} lines) and {} ({} lines), nearest vertices at the current t", s2t.len(), t2s_path.display(), t2s.len()))
+                    })();
+                    JobResult::Exported { what, result }
+                });
+            }
             FilePurpose::ExportTarget => {
                 let Some(t) = &self.target else {
                     self.error("no target to export");
@@ -753,6 +1021,25 @@ impl StudioApp {
                     }
                     ui.close();
                 }
+                if ui.button("Open session...").clicked() {
+                    self.pick_file(FilePurpose::OpenSession);
+                    ui.close();
+                }
+                let save_label = match &self.session_dir {
+                    Some(d) => format!("Save session ({})", d.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()),
+                    None => "Save session".to_string(),
+                };
+                if ui.add_enabled(self.session_dir.is_some(), egui::Button::new(save_label)).clicked() {
+                    if let Some(d) = self.session_dir.clone() {
+                        self.save_session(d, false);
+                    }
+                    ui.close();
+                }
+                if ui.button("Save session as...").clicked() {
+                    self.pick_file(FilePurpose::SaveSessionAs);
+                    ui.close();
+                }
+                ui.separator();
                 if ui.button("Swap source and target").clicked() {
                     std::mem::swap(&mut self.source, &mut self.target);
                     std::mem::swap(&mut self.state.source_path, &mut self.state.target_path);
@@ -772,10 +1059,24 @@ impl StudioApp {
                     self.pick_file(FilePurpose::ExportTarget);
                     ui.close();
                 }
-                if ui.add_enabled(self.shown_source.is_some(), egui::Button::new("Export deformed source at t...")).clicked() {
-                    self.pick_file(FilePurpose::ExportDeformed);
-                    ui.close();
-                }
+                let has_flow = self.shown_source.is_some();
+                ui.menu_button("Export", |ui| {
+                    for (label, purpose) in [
+                        ("Deformed source at t (OBJ/PLY/GLB)...", FilePurpose::ExportDeformed),
+                        ("Whole morph as glTF (GLB, morph targets + animation)...", FilePurpose::ExportMorphGlb),
+                        ("t-sweep as animated GIF...", FilePurpose::ExportGif),
+                        ("t-sweep as PNG frames (folder)...", FilePurpose::ExportPngSweep),
+                        ("Correspondence maps at t (s2t + t2s)...", FilePurpose::ExportMaps),
+                    ] {
+                        if ui.add_enabled(has_flow, egui::Button::new(label)).clicked() {
+                            self.pick_file(purpose);
+                            ui.close();
+                        }
+                    }
+                    if !has_flow {
+                        ui.label("Train the flow (Pipeline panel) to export the morph.");
+                    }
+                });
                 ui.separator();
                 if ui.button("Quit").clicked() {
                     ui.ctx().send_viewport_cmd(egui::ViewportCommand::Close);
@@ -1128,6 +1429,8 @@ impl eframe::App for StudioApp {
         self.last_frame = Some(now);
         let ctx = ui.ctx().clone();
         self.drain_jobs(&ctx);
+        self.restore_pending_flow();
+        self.autosave();
         self.flow.drain();
         self.update_views(false);
         let dt = ctx.input(|i| i.stable_dt).min(0.1);

@@ -2,6 +2,10 @@
 //! error normalised by sqrt(area), cumulative error curve, coverage, bijectivity, Dirichlet
 //! energy), with geodesic distances from the heat method.
 
+pub mod dataset;
+pub mod harness;
+pub mod plot;
+
 use crate::geometry::Mesh;
 use faer::linalg::solvers::Solve;
 use faer::sparse::{SparseColMat, Triplet};
@@ -22,6 +26,13 @@ fn cot(a: DVec3, b: DVec3) -> f64 {
     if c < 1e-300 { 0.0 } else { a.dot(b) / c }
 }
 
+/// Heat time factor used by the evaluation: t = factor × (mean edge length)². Crane et al.
+/// suggest 1; on the MakeHuman body (edges from 0.003 to 0.65, mean 0.10) factor 1 gives a
+/// 13 % mean relative error against exact geodesics, 3 gives 1.8 % and 10 gives 3.4 % (the
+/// same numbers potpourri3d's non-robust solver gives), while on regular meshes 3 costs
+/// little (tests/eval.rs measures both).
+pub const HEAT_TIME_FACTOR: f64 = 3.0;
+
 /// Geodesic distances on a triangle mesh by the heat method (Crane, Weischedel and Wardetzky):
 /// diffuse heat from a source for a short time, normalise its gradient, and recover the
 /// distance from a Poisson equation. Both systems are factorised once (sparse Cholesky).
@@ -31,6 +42,9 @@ pub struct HeatGeodesics {
     heat: faer::sparse::linalg::solvers::Llt<usize, f64>,
     poisson: faer::sparse::linalg::solvers::Llt<usize, f64>,
     area: f64,
+    /// Connected component of each vertex: heat never crosses between components, so
+    /// distances to other components are infinite.
+    components: Vec<usize>,
 }
 
 impl HeatGeodesics {
@@ -73,14 +87,29 @@ impl HeatGeodesics {
             let m = SparseColMat::<usize, f64>::try_new_from_triplets(n, n, tr).map_err(|e| EvalError::Factorisation(format!("{e:?}")))?;
             m.sp_cholesky(faer::Side::Lower).map_err(|e| EvalError::Factorisation(e.to_string()))
         };
-        Ok(HeatGeodesics { heat: build(&heat_triplets)?, poisson: build(&poisson_triplets)?, positions, faces, area })
+        let components = mesh.component_labels();
+        Ok(HeatGeodesics { heat: build(&heat_triplets)?, poisson: build(&poisson_triplets)?, positions, faces, area, components })
     }
 
     pub fn area(&self) -> f64 {
         self.area
     }
 
-    /// Distance from vertex `source` to every vertex (0 at the source).
+    pub fn vertex_count(&self) -> usize {
+        self.positions.len()
+    }
+
+    pub fn position(&self, i: usize) -> DVec3 {
+        self.positions[i]
+    }
+
+    /// Whether two vertices lie on the same connected component.
+    pub fn connected(&self, a: usize, b: usize) -> bool {
+        self.components.get(a).is_some_and(|c| Some(c) == self.components.get(b))
+    }
+
+    /// Distance from vertex `source` to every vertex (0 at the source, infinite on other
+    /// connected components).
     pub fn distances_from(&self, source: usize) -> Vec<f64> {
         let n = self.positions.len();
         let rhs = faer::col::Col::<f64>::from_fn(n, |i| if i == source { 1.0 } else { 0.0 });
@@ -116,15 +145,18 @@ impl HeatGeodesics {
         }
         let rhs = faer::col::Col::<f64>::from_fn(n, |i| div[i]);
         let phi = self.poisson.solve(&rhs);
-        let mut d: Vec<f64> = (0..n).map(|i| phi[i]).collect();
+        let mine = self.components[source];
+        let mut d: Vec<f64> = (0..n).map(|i| if self.components[i] == mine { phi[i] } else { f64::INFINITY }).collect();
         let base = d[source];
-        for v in &mut d {
+        let (mut sum, mut count) = (0.0, 0usize);
+        for v in d.iter_mut().filter(|v| v.is_finite()) {
             *v -= base;
+            sum += *v;
+            count += 1;
         }
         // The sign depends on the Laplacian's convention: distances grow away from the source.
-        let mean = d.iter().sum::<f64>() / n as f64;
-        if mean < 0.0 {
-            for v in &mut d {
+        if sum / (count.max(1) as f64) < 0.0 {
+            for v in d.iter_mut().filter(|v| v.is_finite()) {
                 *v = -*v;
             }
         }
@@ -156,7 +188,9 @@ pub fn bijectivity(source: &Mesh, target: &Mesh, s2t: &[usize], t2s: &[usize]) -
 
 /// Dirichlet energy of the map seen as the function p ↦ position of f(p) on the target:
 /// ½ Σ_edges w_ij |f(p_i) − f(p_j)|² with cotangent weights of the source, divided by the
-/// source's area so that it does not depend on the mesh's scale or resolution.
+/// target's area. Cotangent weights do not change when the source is scaled, and the sum
+/// scales with the target's area, so the value depends on neither shape's scale; the
+/// identity of a mesh onto itself gives exactly 1, and a jagged map gives more.
 pub fn dirichlet_energy(source: &Mesh, target: &Mesh, s2t: &[usize]) -> f64 {
     let mut e = 0.0;
     for f in &source.faces {
@@ -169,23 +203,59 @@ pub fn dirichlet_energy(source: &Mesh, target: &Mesh, s2t: &[usize]) -> f64 {
             e += 0.5 * w * d.length_squared();
         }
     }
-    e / (source.area() as f64).max(1e-300)
+    e / (target.area() as f64).max(1e-300)
 }
 
 /// Landmark (or dense) geodesic error: for each pair (p, q) with p on the source and q its true
-/// match on the target, d_T(f(p), q) / sqrt(area(T)).
-pub fn geodesic_errors(geodesics: &HeatGeodesics, s2t: &[usize], pairs: &[(usize, usize)]) -> Vec<f64> {
+/// match on the target, d_T(f(p), q) / sqrt(area(T)). Where f(p) lands on another connected
+/// component than q there is no geodesic; the Euclidean distance stands in (a lower bound),
+/// and [`GeodesicErrors::cross_component`] counts how often that happened.
+pub fn geodesic_errors(geodesics: &HeatGeodesics, s2t: &[usize], pairs: &[(usize, usize)]) -> GeodesicErrors {
     let norm = geodesics.area().sqrt().max(1e-300);
-    pairs
-        .iter()
-        .map(|&(p, q)| {
-            let d = geodesics.distances_from(q);
-            s2t.get(p).and_then(|&fp| d.get(fp)).copied().unwrap_or(f64::NAN).max(0.0) / norm
-        })
-        .collect()
+    let n = geodesics.vertex_count();
+    let mut cross_component = 0;
+    let mut missing = 0;
+    // One heat solve per distinct true match q.
+    let mut by_target: std::collections::BTreeMap<usize, Vec<usize>> = std::collections::BTreeMap::new();
+    for (k, &(_, q)) in pairs.iter().enumerate() {
+        by_target.entry(q).or_default().push(k);
+    }
+    let mut errors = vec![f64::NAN; pairs.len()];
+    for (&q, ks) in &by_target {
+        if q >= n {
+            missing += ks.len();
+            continue;
+        }
+        let d = geodesics.distances_from(q);
+        for &k in ks {
+            let p = pairs[k].0;
+            let Some(&fp) = s2t.get(p).filter(|&&fp| fp < n) else {
+                missing += 1;
+                continue;
+            };
+            errors[k] = if d[fp].is_finite() {
+                d[fp].max(0.0) / norm
+            } else {
+                cross_component += 1;
+                geodesics.position(fp).distance(geodesics.position(q)) / norm
+            };
+        }
+    }
+    GeodesicErrors { errors, cross_component, missing }
+}
+
+/// Per-pair errors of [`geodesic_errors`] (NaN where the map or the truth has no entry).
+#[derive(Clone, Debug, Default)]
+pub struct GeodesicErrors {
+    pub errors: Vec<f64>,
+    /// Matches that landed on another connected component than the true one.
+    pub cross_component: usize,
+    /// Pairs whose source vertex has no entry in the map (or an out-of-range one).
+    pub missing: usize,
 }
 
 /// Fraction of errors within each threshold (the cumulative error curve).
+/// NaN errors (no match) count as misses at every threshold.
 pub fn cumulative_curve(errors: &[f64], thresholds: &[f64]) -> Vec<f64> {
     thresholds.iter().map(|&t| errors.iter().filter(|&&e| e <= t).count() as f64 / errors.len().max(1) as f64).collect()
 }

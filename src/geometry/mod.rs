@@ -116,6 +116,12 @@ impl Mesh {
     /// Number of connected components (vertices joined by faces; isolated vertices count
     /// as their own component, so a point cloud has one component per point).
     pub fn connected_components(&self) -> usize {
+        let labels = self.component_labels();
+        labels.iter().copied().max().map_or(0, |m| m + 1)
+    }
+
+    /// Component label of every vertex, 0..components, numbered in order of first vertex.
+    pub fn component_labels(&self) -> Vec<usize> {
         let n = self.positions.len();
         let mut parent: Vec<u32> = (0..n as u32).collect();
         fn find(parent: &mut [u32], mut x: u32) -> u32 {
@@ -134,7 +140,18 @@ impl Mesh {
                 }
             }
         }
-        (0..n as u32).filter(|&i| find(&mut parent, i) == i).count()
+        let mut label_of_root = vec![usize::MAX; n];
+        let mut next = 0;
+        (0..n as u32)
+            .map(|i| {
+                let r = find(&mut parent, i) as usize;
+                if label_of_root[r] == usize::MAX {
+                    label_of_root[r] = next;
+                    next += 1;
+                }
+                label_of_root[r]
+            })
+            .collect()
     }
 
     /// Merge vertices whose positions are within `tolerance` of each other (0 merges only

@@ -1,0 +1,310 @@
+//! The benchmark harness behind `srif eval`: load a pair with its ground truth, score maps
+//! (this project's registration or a peer's files) with the paper's metrics, and write the
+//! CSV, Markdown and PNG outputs.
+
+use super::dataset::{GroundTruth, PairSpec, read_landmarks};
+use super::{EvalError, HeatGeodesics, bijectivity, coverage, cumulative_curve, dirichlet_energy, geodesic_errors};
+use crate::geometry::Mesh;
+use crate::geometry::io::{LoadOptions, atomic_write, load_mesh};
+use crate::geometry::sampling::farthest_point_sampling;
+use crate::pipeline::register::read_map;
+use std::path::Path;
+
+/// Evaluation settings that do not depend on the method.
+#[derive(Clone, Debug)]
+pub struct EvalSettings {
+    /// With a dense ground truth (identity or a map file), the errors are measured at this
+    /// many source vertices spread by farthest point sampling (each needs one heat solve).
+    pub samples: usize,
+    /// Landmark files count from 1.
+    pub one_based_landmarks: bool,
+    /// Thresholds of the cumulative error curve (normalised geodesic error).
+    pub thresholds: Vec<f64>,
+}
+
+impl Default for EvalSettings {
+    fn default() -> Self {
+        EvalSettings { samples: 200, one_based_landmarks: false, thresholds: (0..=100).map(|k| k as f64 * 0.0025).collect() }
+    }
+}
+
+/// A pair ready to score: both meshes as their files order the vertices (no welding, so the
+/// ground truth's indices stay valid), the target's geodesics and the evaluation pairs.
+pub struct PairData {
+    pub spec: PairSpec,
+    pub source: Mesh,
+    pub target: Mesh,
+    pub geodesics: HeatGeodesics,
+    /// (source vertex, its true target vertex).
+    pub truth: Vec<(usize, usize)>,
+}
+
+pub fn load_pair(spec: &PairSpec, settings: &EvalSettings) -> Result<PairData, EvalError> {
+    let load = |p: &Path| load_mesh(p, &LoadOptions::default()).map(|l| l.mesh).map_err(|e| EvalError::Bad(e.to_string()));
+    let source = load(&spec.source)?;
+    let target = load(&spec.target)?;
+    let (ns, nt) = (source.vertex_count(), target.vertex_count());
+    let dense = |gt: Vec<usize>| -> Vec<(usize, usize)> {
+        let picks = farthest_point_sampling(&source.positions, settings.samples.min(ns), 0);
+        picks.into_iter().map(|p| (p, gt[p])).collect()
+    };
+    let truth = match &spec.truth {
+        GroundTruth::Identity => {
+            if ns != nt {
+                return Err(EvalError::Bad(format!(
+                    "{}: without a ground-truth file the meshes must share their vertex order, but they have {ns} and {nt} vertices",
+                    spec.name()
+                )));
+            }
+            dense((0..ns).collect())
+        }
+        GroundTruth::Map(path) => {
+            let gt = read_map(path, nt).map_err(|e| EvalError::Bad(e.to_string()))?;
+            if gt.len() != ns {
+                return Err(EvalError::Bad(format!("{}: {} entries for {ns} source vertices", path.display(), gt.len())));
+            }
+            dense(gt)
+        }
+        GroundTruth::Landmarks { source: ls, target: lt } => {
+            let a = read_landmarks(ls, &source, settings.one_based_landmarks)?;
+            let b = read_landmarks(lt, &target, settings.one_based_landmarks)?;
+            if a.len() != b.len() {
+                return Err(EvalError::Bad(format!("{} has {} landmarks but {} has {}", ls.display(), a.len(), lt.display(), b.len())));
+            }
+            a.into_iter().zip(b).collect()
+        }
+    };
+    let geodesics = HeatGeodesics::new(&target, super::HEAT_TIME_FACTOR)?;
+    Ok(PairData { spec: spec.clone(), source, target, geodesics, truth })
+}
+
+/// One method's scores on one pair.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct MapScore {
+    pub method: String,
+    pub pair: String,
+    pub seconds: Option<f64>,
+    pub landmarks: usize,
+    pub mean_error: f64,
+    pub median_error: f64,
+    /// Share of matches with a normalised geodesic error under 0.05.
+    pub under_005: f64,
+    pub coverage: f64,
+    /// None when the method gave no target-to-source map.
+    pub bijectivity: Option<f64>,
+    pub dirichlet: f64,
+    /// Matches that landed on a different connected component than the truth.
+    pub cross_component: usize,
+    pub missing: usize,
+    #[serde(skip)]
+    pub curve: Vec<f64>,
+}
+
+pub fn score_map(data: &PairData, method: &str, s2t: &[usize], t2s: Option<&[usize]>, seconds: Option<f64>, settings: &EvalSettings) -> MapScore {
+    let g = geodesic_errors(&data.geodesics, s2t, &data.truth);
+    let mut finite: Vec<f64> = g.errors.iter().copied().filter(|e| e.is_finite()).collect();
+    finite.sort_by(f64::total_cmp);
+    let mean = if finite.is_empty() { f64::NAN } else { finite.iter().sum::<f64>() / finite.len() as f64 };
+    let median = finite.get(finite.len() / 2).copied().unwrap_or(f64::NAN);
+    let under = cumulative_curve(&g.errors, &[0.05])[0];
+    MapScore {
+        method: method.to_string(),
+        pair: data.spec.name(),
+        seconds,
+        landmarks: data.truth.len(),
+        mean_error: mean,
+        median_error: median,
+        under_005: under,
+        coverage: coverage(s2t, data.target.vertex_count()),
+        bijectivity: t2s.map(|t2s| bijectivity(&data.source, &data.target, s2t, t2s)),
+        dirichlet: dirichlet_energy(&data.source, &data.target, s2t),
+        cross_component: g.cross_component,
+        missing: g.missing,
+        curve: cumulative_curve(&g.errors, &settings.thresholds),
+    }
+}
+
+/// Read a method's maps for a pair from `dir/<pair>/s2t.txt` (required), `t2s.txt` and
+/// `time.txt` (optional), as bench/peers/run_peers.py writes them.
+pub fn read_method_maps(dir: &Path, data: &PairData) -> Result<(Vec<usize>, Option<Vec<usize>>, Option<f64>), EvalError> {
+    let pair_dir = dir.join(data.spec.name());
+    if let Ok(why) = std::fs::read_to_string(pair_dir.join("failed.txt")) {
+        return Err(EvalError::Bad(format!("the method failed on this pair: {}", why.trim())));
+    }
+    let bad = |e: crate::pipeline::register::RegisterError| EvalError::Bad(e.to_string());
+    let s2t = read_map(&pair_dir.join("s2t.txt"), data.target.vertex_count()).map_err(bad)?;
+    if s2t.len() != data.source.vertex_count() {
+        return Err(EvalError::Bad(format!(
+            "{}: {} entries for {} source vertices",
+            pair_dir.join("s2t.txt").display(),
+            s2t.len(),
+            data.source.vertex_count()
+        )));
+    }
+    let t2s_path = pair_dir.join("t2s.txt");
+    let t2s = if t2s_path.exists() {
+        let m = read_map(&t2s_path, data.source.vertex_count()).map_err(bad)?;
+        (m.len() == data.target.vertex_count()).then_some(m)
+    } else {
+        None
+    };
+    let seconds = std::fs::read_to_string(pair_dir.join("time.txt")).ok().and_then(|t| t.trim().parse().ok());
+    Ok((s2t, t2s, seconds))
+}
+
+fn fmt_opt(v: Option<f64>, digits: usize) -> String {
+    v.map_or_else(|| "-".into(), |v| format!("{v:.digits$}"))
+}
+
+/// Per-method means over the pairs it was scored on.
+pub struct MethodSummary {
+    pub method: String,
+    pub pairs: usize,
+    pub seconds: Option<f64>,
+    pub mean_error: f64,
+    pub under_005: f64,
+    pub coverage: f64,
+    pub bijectivity: Option<f64>,
+    pub dirichlet: f64,
+    pub curve: Vec<f64>,
+}
+
+pub fn summarise(scores: &[MapScore]) -> Vec<MethodSummary> {
+    let mut methods: Vec<String> = Vec::new();
+    for s in scores {
+        if !methods.contains(&s.method) {
+            methods.push(s.method.clone());
+        }
+    }
+    methods
+        .into_iter()
+        .map(|m| {
+            let rows: Vec<&MapScore> = scores.iter().filter(|s| s.method == m).collect();
+            let n = rows.len() as f64;
+            let mean = |f: &dyn Fn(&MapScore) -> f64| rows.iter().map(|r| f(r)).sum::<f64>() / n;
+            let mean_opt = |f: &dyn Fn(&MapScore) -> Option<f64>| -> Option<f64> {
+                let v: Option<Vec<f64>> = rows.iter().map(|r| f(r)).collect();
+                v.map(|v| v.iter().sum::<f64>() / n)
+            };
+            let len = rows.first().map_or(0, |r| r.curve.len());
+            let curve = (0..len).map(|k| rows.iter().map(|r| r.curve[k]).sum::<f64>() / n).collect();
+            MethodSummary {
+                pairs: rows.len(),
+                seconds: mean_opt(&|r| r.seconds),
+                mean_error: mean(&|r| r.mean_error),
+                under_005: mean(&|r| r.under_005),
+                coverage: mean(&|r| r.coverage),
+                bijectivity: mean_opt(&|r| r.bijectivity),
+                dirichlet: mean(&|r| r.dirichlet),
+                curve,
+                method: m,
+            }
+        })
+        .collect()
+}
+
+fn io_err(path: &Path, e: impl std::fmt::Display) -> EvalError {
+    EvalError::Bad(format!("{}: {e}", path.display()))
+}
+
+/// Write `results.csv` (one row per method and pair), `results.md` (summary and per-pair
+/// tables), `curves.png` (mean cumulative curve per method) and `curves/<pair>.png`.
+pub fn write_outputs(out: &Path, scores: &[MapScore], settings: &EvalSettings, failures: &[String]) -> Result<(), EvalError> {
+    std::fs::create_dir_all(out.join("curves")).map_err(|e| io_err(out, e))?;
+    let csv_path = out.join("results.csv");
+    let mut csv = String::from("method,pair,seconds,landmarks,mean_error,median_error,under_0.05,coverage,bijectivity,dirichlet,cross_component,missing\n");
+    for s in scores {
+        csv += &format!(
+            "{},{},{},{},{:.6},{:.6},{:.4},{:.4},{},{:.4},{},{}\n",
+            s.method,
+            s.pair,
+            fmt_opt(s.seconds, 2),
+            s.landmarks,
+            s.mean_error,
+            s.median_error,
+            s.under_005,
+            s.coverage,
+            fmt_opt(s.bijectivity, 6),
+            s.dirichlet,
+            s.cross_component,
+            s.missing
+        );
+    }
+    atomic_write(&csv_path, |w| std::io::Write::write_all(w, csv.as_bytes())).map_err(|e| io_err(&csv_path, e))?;
+
+    let summary = summarise(scores);
+    let mut md = String::from("| method | pairs | time (s) | mean error | share < 0.05 | coverage | bijectivity | Dirichlet |\n|---|---|---|---|---|---|---|---|\n");
+    for m in &summary {
+        md += &format!(
+            "| {} | {} | {} | {:.4} | {:.1} % | {:.3} | {} | {:.3} |\n",
+            m.method,
+            m.pairs,
+            fmt_opt(m.seconds, 1),
+            m.mean_error,
+            100.0 * m.under_005,
+            m.coverage,
+            fmt_opt(m.bijectivity, 4),
+            m.dirichlet
+        );
+    }
+    md += "\nErrors are geodesic distances on the target between the mapped point and the true match, divided by sqrt(area of the target), averaged over the evaluation points of each pair, then over pairs. Coverage: share of target vertices hit by the source-to-target map. Bijectivity: mean round-trip displacement S->T->S and T->S->T over sqrt(area) (0 is a bijection). Dirichlet: energy of the map's target coordinates with the source's cotangent weights, over the target's area.\n\n";
+    md += "| pair | method | time (s) | points | mean error | median | share < 0.05 | coverage | bijectivity | cross-component |\n|---|---|---|---|---|---|---|---|---|---|\n";
+    for s in scores {
+        md += &format!(
+            "| {} | {} | {} | {} | {:.4} | {:.4} | {:.1} % | {:.3} | {} | {} |\n",
+            s.pair,
+            s.method,
+            fmt_opt(s.seconds, 1),
+            s.landmarks,
+            s.mean_error,
+            s.median_error,
+            100.0 * s.under_005,
+            s.coverage,
+            fmt_opt(s.bijectivity, 4),
+            s.cross_component
+        );
+    }
+    if !failures.is_empty() {
+        md += "\nNot scored:\n\n";
+        for f in failures {
+            md += &format!("- {f}\n");
+        }
+    }
+    let md_path = out.join("results.md");
+    atomic_write(&md_path, |w| std::io::Write::write_all(w, md.as_bytes())).map_err(|e| io_err(&md_path, e))?;
+
+    let all: Vec<(String, Vec<f64>)> = summary.iter().map(|m| (m.method.clone(), m.curve.clone())).collect();
+    super::plot::write_curves_png(&out.join("curves.png"), "Cumulative geodesic error, mean over pairs", &settings.thresholds, &all)?;
+    let mut pairs: Vec<&str> = Vec::new();
+    for s in scores {
+        if !pairs.contains(&s.pair.as_str()) {
+            pairs.push(&s.pair);
+        }
+    }
+    for p in pairs {
+        let curves: Vec<(String, Vec<f64>)> = scores.iter().filter(|s| s.pair == p).map(|s| (s.method.clone(), s.curve.clone())).collect();
+        super::plot::write_curves_png(&out.join("curves").join(format!("{p}.png")), p, &settings.thresholds, &curves)?;
+    }
+    Ok(())
+}
+
+/// Run this project's registration on a pair (no welding, so the maps index the files'
+/// vertices) and write the run to `run_dir`; returns the maps and the wall time.
+pub fn register_pair(
+    spec: &PairSpec,
+    options: &crate::pipeline::register::RegisterOptions,
+    run_dir: &Path,
+    on_progress: &mut dyn FnMut(&crate::pipeline::flow::TrainProgress, Option<&crate::pipeline::flow::weights::FlowWeights>),
+    cancel: &std::sync::atomic::AtomicBool,
+) -> Result<(Vec<usize>, Vec<usize>, f64), EvalError> {
+    use crate::pipeline::inputs::load_shape;
+    let start = std::time::Instant::now();
+    let source = load_shape(&spec.source, false).map_err(EvalError::Bad)?;
+    let target = load_shape(&spec.target, false).map_err(EvalError::Bad)?;
+    let result = crate::pipeline::register::register(&source, &target, options, run_dir, on_progress, cancel)
+        .map_err(|e| EvalError::Bad(e.to_string()))?;
+    if result.outcome.cancelled {
+        return Err(EvalError::Bad("cancelled".into()));
+    }
+    Ok((result.source_to_target, result.target_to_source, start.elapsed().as_secs_f64()))
+}
