@@ -19,6 +19,9 @@ struct DrawUniforms {
 };
 
 @group(0) @binding(0) var<uniform> u: DrawUniforms;
+// The surface texture of MODE_TEXTURED (a 1x1 white image otherwise).
+@group(1) @binding(0) var surface_texture: texture_2d<f32>;
+@group(1) @binding(1) var surface_sampler: sampler;
 
 const MODE_LIT: u32 = 0u;
 const MODE_FLAT: u32 = 1u;
@@ -27,6 +30,11 @@ const MODE_NORMALS: u32 = 3u;
 const MODE_UNLIT: u32 = 4u;
 // Base colour times a plain head-light diffuse term: the lit variant of SRIF's colour-coded views.
 const MODE_DIFFUSE: u32 = 5u;
+// The vertex colour's r, g carry a UV: a checkerboard (MODE_CHECKER) or the texture
+// (MODE_TEXTURED) at that UV is the albedo, lit like MODE_LIT.
+const MODE_CHECKER: u32 = 6u;
+const MODE_TEXTURED: u32 = 7u;
+const CHECKER_CELLS: f32 = 10.0;
 
 struct VertexIn {
     @location(0) position: vec3<f32>,
@@ -133,12 +141,25 @@ fn fs_triangles(in: VertexOut) -> @location(0) vec4<f32> {
     let dpx = dpdx(in.world_pos);
     let dpy = dpdy(in.world_pos);
     let bary_width = fwidth(in.bary);
+    // Texture lookups need uniform control flow too (implicit derivatives); the image's row 0
+    // is its top, UV v = 0 its bottom.
+    let uv = in.color.xy;
+    let texel = textureSample(surface_texture, surface_sampler, vec2<f32>(uv.x, 1.0 - uv.y)).rgb;
     let mode = u32(u.params.x + 0.5);
     var n = in.world_normal;
     if (mode == MODE_FLAT) {
         n = cross(dpx, dpy);
     }
-    var rgb = shade(mode, in.color * u.tint.rgb, n, in.world_pos);
+    var base = in.color;
+    if (mode == MODE_CHECKER) {
+        let cell = floor(uv * CHECKER_CELLS);
+        let odd = (i32(cell.x) + i32(cell.y)) % 2 != 0;
+        // Linear-space values of the checkerboard image in pipeline/transfer.rs.
+        base = select(vec3<f32>(0.80, 0.79, 0.73), vec3<f32>(0.019, 0.089, 0.51), odd);
+    } else if (mode == MODE_TEXTURED) {
+        base = texel;
+    }
+    var rgb = shade(mode, base * u.tint.rgb, n, in.world_pos);
     if (u.params.y > 0.5) {
         // Distance to the nearest edge in pixels, from the barycentric coordinates.
         let d = in.bary / max(bary_width, vec3<f32>(1e-6));

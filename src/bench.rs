@@ -107,7 +107,7 @@ pub fn run(quick: bool) -> anyhow::Result<()> {
         for wire in [false, true] {
             let style = DrawStyle { shading: Shading::Lit, wireframe: wire, ..Default::default() };
             // Warm-up frame: pipeline and driver start-up costs are not frame time.
-            let items = [DrawItem { mesh: &gpu_mesh, world_from_model: Mat4::IDENTITY, style }];
+            let items = [DrawItem { mesh: &gpu_mesh, world_from_model: Mat4::IDENTITY, style, texture: None }];
             renderer.render(&ctx, &target, &camera.matrices(1.6), &items, [0.0, 0.0, 0.0, 1.0]);
             wait_idle(&ctx);
             let ((), secs) = time(|| {

@@ -46,6 +46,9 @@ enum ShadingArg {
     Height,
     Normals,
     Points,
+    TextureTransfer,
+    PositionTransfer,
+    GtError,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -169,6 +172,15 @@ enum Command {
         /// Open a session folder first.
         #[arg(long)]
         session: Option<PathBuf>,
+        /// Ground-truth map (target vertex per source vertex) for --shading gt-error.
+        #[arg(long)]
+        gt: Option<PathBuf>,
+        /// Keep duplicate vertices (ground-truth maps index the file's vertices).
+        #[arg(long)]
+        no_weld: bool,
+        /// Click here (x,y in window pixels) before the screenshot: marks a vertex and its match.
+        #[arg(long, value_delimiter = ',')]
+        click: Option<Vec<f32>>,
     },
     /// Stage 1: render K height-coded views, depth maps and masks of both shapes.
     Render {
@@ -321,7 +333,7 @@ fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
         None => run_app(cli.source, cli.target, !cli.fresh, cli.session),
-        Some(Command::Screenshot { out, source, target, width, height, layout, shading, wireframe, alignment, tab, cameras, views: view_count, flow_steps, time, session }) => {
+        Some(Command::Screenshot { out, source, target, width, height, layout, shading, wireframe, alignment, tab, cameras, views: view_count, flow_steps, time, session, gt, no_weld, click }) => {
             if source.is_some() != target.is_some() {
                 bail!("give both SRC and TGT, or neither for the demo pair");
             }
@@ -336,6 +348,9 @@ fn main() -> Result<()> {
                     ShadingArg::Height => viewport::ViewShading::Height,
                     ShadingArg::Normals => viewport::ViewShading::Normals,
                     ShadingArg::Points => viewport::ViewShading::Points,
+                    ShadingArg::TextureTransfer => viewport::ViewShading::TextureTransfer,
+                    ShadingArg::PositionTransfer => viewport::ViewShading::PositionTransfer,
+                    ShadingArg::GtError => viewport::ViewShading::GroundTruthError,
                 },
                 wireframe,
                 ..Default::default()
@@ -360,6 +375,13 @@ fn main() -> Result<()> {
                 run_flow: flow_steps.is_some(),
                 time,
                 session,
+                ground_truth: gt,
+                weld: no_weld.then_some(false),
+                click: match click.as_deref() {
+                    None => None,
+                    Some([x, y]) => Some((*x, *y)),
+                    Some(_) => bail!("--click takes X,Y"),
+                },
             };
             let image = screenshot(options, width as f32, height as f32).map_err(anyhow::Error::msg)?;
             srif_studio::geometry::io::atomic_write(&out, |w| {

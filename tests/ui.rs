@@ -282,3 +282,74 @@ fn sessions_round_trip_and_broken_sessions_open_with_clear_messages() {
     let harness = app_harness(reopen(), 1400.0, 860.0);
     assert!(harness.state().messages.iter().any(|(e, m)| *e && m.contains("corrupt session file")), "{:?}", harness.state().messages);
 }
+
+/// The texture-transfer views on a ground-truth pair: the target wears the source's UVs
+/// through the flow's T->S map, the error view measures against the truth, a click marks a
+/// match, and File > Export writes the morph, the sweep and the maps.
+#[test]
+fn texture_transfer_views_picking_and_exports_from_the_app() {
+    use srif_studio::app::FilePurpose;
+    use srif_studio::app::viewport::ViewShading;
+    use srif_studio::pipeline::flow::FlowSettings;
+    use srif_studio::pipeline::transfer::{pull_back, source_uvs};
+    let gt = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/gt-dev");
+    let dir = tempfile::tempdir().unwrap();
+    let identity = dir.path().join("identity.txt");
+    std::fs::write(&identity, (0..2117).map(|i| format!("{i}\n")).collect::<String>()).unwrap();
+    let options = AppOptions {
+        source: Some(gt.join("wuson_anim0_bind.obj")),
+        target: Some(gt.join("wuson_anim0_t01.obj")),
+        weld: Some(false),
+        flow: Some(FlowSettings { steps: 30, points: 150, hidden: 16, preview_every: 0, decay_every: 15, ..Default::default() }),
+        views_auto: Some(false),
+        run_flow: true,
+        ..demo_options()
+    };
+    let mut harness = app_harness(options, 1400.0, 860.0);
+    wait_until(&mut harness, "the flow", |a| a.flow.finished);
+    harness.state_mut().load_ground_truth(&identity).unwrap();
+    harness.state_mut().state.view.shading = ViewShading::TextureTransfer;
+    harness.run_steps(3);
+    let maps = harness.state_mut().transfer_maps().expect("maps from the flow");
+    let display = harness.state_mut().transfer_display().expect("a transfer display");
+    let src = harness.state().source.as_ref().unwrap().normalized.mesh.clone();
+    let (uvs, own) = source_uvs(&src);
+    assert!(!own);
+    let expected = pull_back(&maps.1, &uvs, glam::Vec2::splat(-1.0));
+    let shown: Vec<glam::Vec2> = display.target.colors.as_ref().unwrap().iter().map(|c| glam::Vec2::new(c[0], c[1])).collect();
+    assert_eq!(shown, expected, "the target wears the source's UVs through T->S");
+    assert!(harness.query_by_label_contains("pulled back through").is_none(), "captions are painted, not widgets");
+
+    harness.state_mut().state.view.shading = ViewShading::GroundTruthError;
+    harness.run_steps(2);
+    let d = harness.state_mut().transfer_display().unwrap();
+    let mean = d.mean_error.expect("an error with a ground truth");
+    assert!(mean.is_finite() && mean > 0.0 && mean < 0.5, "{mean}");
+
+    // Click the middle of the left pane: a source vertex, and its match on the target.
+    let rect = harness.state().viewport_rect().expect("a viewport");
+    let left_mid = egui::pos2(rect.min.x + rect.width() * 0.25, rect.center().y);
+    harness.state_mut().click_viewport(left_mid);
+    harness.run_steps(2);
+    let pick = harness.state().picked.expect("the click hit the source");
+    assert!(pick.on_source);
+    assert_eq!(pick.target_vertex, maps.0[pick.source_vertex]);
+
+    // File > Export, with the dialog's answer given directly.
+    let glb = dir.path().join("morph.glb");
+    let gif = dir.path().join("sweep.gif");
+    let s2t = dir.path().join("maps.txt");
+    harness.state_mut().file_picked(FilePurpose::ExportMorphGlb, glb.clone());
+    harness.state_mut().file_picked(FilePurpose::ExportGif, gif.clone());
+    harness.state_mut().file_picked(FilePurpose::ExportMaps, s2t.clone());
+    wait_until(&mut harness, "the exports", |a| !a.is_busy());
+    let errors: Vec<&String> = harness.state().messages.iter().filter(|(e, _)| *e).map(|(_, m)| m).collect();
+    assert!(errors.is_empty(), "{errors:?}");
+    let (doc, _, _) = gltf::import(&glb).unwrap();
+    let mesh = doc.meshes().next().unwrap();
+    assert_eq!(mesh.primitives().next().unwrap().morph_targets().count(), 23);
+    let frames = image::codecs::gif::GifDecoder::new(std::io::BufReader::new(std::fs::File::open(&gif).unwrap())).unwrap();
+    assert_eq!(image::AnimationDecoder::into_frames(frames).count(), 24);
+    assert_eq!(std::fs::read_to_string(&s2t).unwrap().lines().count(), 2117);
+    assert_eq!(std::fs::read_to_string(dir.path().join("maps_t2s.txt")).unwrap().lines().count(), 2117);
+}

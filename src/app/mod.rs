@@ -119,6 +119,12 @@ pub struct AppOptions {
     pub time: Option<f32>,
     /// Open this session folder (its state replaces the restored one).
     pub session: Option<PathBuf>,
+    /// A ground-truth map to load once the shapes are in.
+    pub ground_truth: Option<PathBuf>,
+    /// Override welding of the inputs.
+    pub weld: Option<bool>,
+    /// Click the viewport at this window position once the flow is trained (screenshots).
+    pub click: Option<(f32, f32)>,
 }
 
 /// The bundled demo pair: two teapots from different packages (see assets/README.md).
@@ -150,7 +156,7 @@ enum JobResult {
 }
 
 #[derive(Clone, Copy, Debug)]
-enum FilePurpose {
+pub enum FilePurpose {
     Open(Role),
     SaveAlignment,
     LoadAlignment,
@@ -163,6 +169,7 @@ enum FilePurpose {
     ExportGif,
     ExportPngSweep,
     ExportMaps,
+    LoadGroundTruth,
 }
 
 struct RunningJob {
@@ -224,6 +231,41 @@ pub struct StudioApp {
     last_autosave: std::time::Instant,
     saving_session: bool,
     blocking: bool,
+    /// Nearest-vertex maps (s2t, t2s) of the flow's end state, and what they were made from.
+    transfer_maps: Option<(TransferKey, Arc<(Vec<usize>, Vec<usize>)>)>,
+    /// Meshes coloured for the transfer views, memoised by what they depend on.
+    transfer_display: Option<(u64, Arc<TransferDisplay>)>,
+    /// A ground-truth map loaded by the user: target vertex of every source vertex.
+    pub ground_truth: Option<(PathBuf, Vec<usize>)>,
+    /// The vertex clicked last: (on the source?, vertex), and its match on the other shape.
+    pub picked: Option<Pick>,
+    /// A click to apply once the flow is there (AppOptions::click).
+    pending_click: Option<(f32, f32)>,
+}
+
+/// What the transfer maps were computed from.
+type TransferKey = (u64, u64, Alignment);
+
+/// A clicked vertex and its match through the current maps.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Pick {
+    pub on_source: bool,
+    pub source_vertex: usize,
+    pub target_vertex: usize,
+}
+
+/// Source and target coloured for a transfer view.
+pub struct TransferDisplay {
+    pub source: crate::geometry::Mesh,
+    pub target: crate::geometry::Mesh,
+    pub surface: viewport::Surface,
+    pub texture: Option<image::RgbaImage>,
+    pub source_caption: String,
+    pub target_caption: String,
+    /// The error colour bar's top value, in the error view.
+    pub error_max: Option<f32>,
+    /// Mean target error, in the error view with a map.
+    pub mean_error: Option<f32>,
 }
 
 impl StudioApp {
@@ -268,6 +310,9 @@ impl StudioApp {
         }
         if let Some(a) = options.views_auto {
             state.views_auto = a;
+        }
+        if let Some(w) = options.weld {
+            state.weld = w;
         }
         if let Some(t) = options.time {
             state.timeline.t = t.clamp(0.0, 1.0);
@@ -317,6 +362,11 @@ impl StudioApp {
             last_autosave: std::time::Instant::now(),
             saving_session: false,
             blocking: options.blocking_load,
+            transfer_maps: None,
+            transfer_display: None,
+            ground_truth: None,
+            picked: None,
+            pending_click: None,
         };
         app.messages.extend(early_messages);
         for role in [Role::Source, Role::Target] {
@@ -333,6 +383,12 @@ impl StudioApp {
         if options.run_flow {
             app.start_flow();
         }
+        if let Some(p) = &options.ground_truth
+            && let Err(e) = app.load_ground_truth(p)
+        {
+            app.error(e);
+        }
+        app.pending_click = options.click;
         app
     }
 
@@ -667,7 +723,7 @@ impl StudioApp {
                 FilePurpose::ExportTarget | FilePurpose::ExportDeformed => dialog.add_filter("Meshes", &["obj", "ply", "off", "glb"]),
                 FilePurpose::ExportMorphGlb => dialog.add_filter("glTF binary", &["glb"]),
                 FilePurpose::ExportGif => dialog.add_filter("Animated GIF", &["gif"]),
-                FilePurpose::ExportMaps => dialog.add_filter("Map (one index per line)", &["txt"]),
+                FilePurpose::ExportMaps | FilePurpose::LoadGroundTruth => dialog.add_filter("Map (one index per line)", &["txt"]),
                 FilePurpose::SaveViews | FilePurpose::OpenSession | FilePurpose::SaveSessionAs | FilePurpose::ExportPngSweep => dialog,
             };
             let path = if folder {
@@ -681,7 +737,8 @@ impl StudioApp {
         });
     }
 
-    fn file_picked(&mut self, purpose: FilePurpose, path: PathBuf) {
+    /// What happens when a file dialog returns `path` (tests and scripts call it directly).
+    pub fn file_picked(&mut self, purpose: FilePurpose, path: PathBuf) {
         match purpose {
             FilePurpose::Open(role) => self.start_load(role, path),
             FilePurpose::SaveAlignment => {
@@ -725,6 +782,11 @@ impl StudioApp {
                 None => self.error("nothing to export: train the flow first"),
             },
             FilePurpose::OpenSession => self.open_session(path),
+            FilePurpose::LoadGroundTruth => {
+                if let Err(e) = self.load_ground_truth(&path) {
+                    self.error(e);
+                }
+            }
             FilePurpose::SaveSessionAs => self.save_session(path, false),
             FilePurpose::ExportMorphGlb | FilePurpose::ExportGif | FilePurpose::ExportPngSweep => {
                 let run = match self.current_run() {
@@ -988,6 +1050,200 @@ impl StudioApp {
         })
     }
 
+    /// Read a ground-truth map (target vertex of every source vertex) for the error view.
+    pub fn load_ground_truth(&mut self, path: &Path) -> Result<(), String> {
+        let (Some(s), Some(t)) = (&self.source, &self.target) else { return Err("load both shapes before a ground-truth map".into()) };
+        let map = crate::pipeline::register::read_map(path, t.normalized.mesh.vertex_count()).map_err(|e| e.to_string())?;
+        if map.len() != s.normalized.mesh.vertex_count() {
+            return Err(format!(
+                "{}: {} entries, but the source has {} vertices{}",
+                path.display(),
+                map.len(),
+                s.normalized.mesh.vertex_count(),
+                if self.state.weld { " (welding changed the vertex count: turn welding off for ground-truth work)" } else { "" }
+            ));
+        }
+        self.info(format!("ground truth: {} ({} entries)", path.display(), map.len()));
+        self.ground_truth = Some((path.to_path_buf(), map));
+        self.state.view.shading = ViewShading::GroundTruthError;
+        Ok(())
+    }
+
+    /// The maps of the flow's end state (None without a flow).
+    pub fn transfer_maps(&mut self) -> Option<Arc<(Vec<usize>, Vec<usize>)>> {
+        let (cache, t) = (self.flow.cache.as_ref()?, self.target.as_ref()?);
+        let key = (self.flow.cache_generation, t.generation, self.state.alignment);
+        if let Some((k, m)) = &self.transfer_maps
+            && *k == key
+        {
+            return Some(m.clone());
+        }
+        let deformed = cache.sample(1.0);
+        let maps = Arc::new(crate::pipeline::register::correspondence(&deformed, &t.aligned(&self.state.alignment).positions)?);
+        self.transfer_maps = Some((key, maps.clone()));
+        Some(maps)
+    }
+
+    /// The coloured meshes of the current transfer view (None in the other views).
+    pub fn transfer_display(&mut self) -> Option<Arc<TransferDisplay>> {
+        use crate::pipeline::transfer::{position_colors, pull_back, source_uvs, target_errors};
+        use std::hash::{Hash, Hasher};
+        let mode = self.state.view.shading;
+        if !mode.is_transfer() {
+            return None;
+        }
+        let maps = self.transfer_maps();
+        let (s, t) = (self.source.as_ref()?, self.target.as_ref()?);
+        let mut h = std::collections::hash_map::DefaultHasher::new();
+        (mode as u8, s.generation, t.generation, self.transfer_maps.as_ref().map(|(k, _)| k.0), self.ground_truth.as_ref().map(|g| g.0.clone())).hash(&mut h);
+        // High bit set: never equal to a plain shape generation.
+        let key = h.finish() | (1 << 63);
+        if let Some((k, d)) = &self.transfer_display
+            && *k == key
+        {
+            return Some(d.clone());
+        }
+        let src = &s.normalized.mesh;
+        let tgt = &t.normalized.mesh;
+        let grey = [0.55f32; 3];
+        let with_colors = |m: &crate::geometry::Mesh, c: Vec<[f32; 3]>| crate::geometry::Mesh { colors: Some(c), ..m.clone() };
+        let (t2s, s2t) = match &maps {
+            Some(m) => (Some(&m.1), Some(&m.0)),
+            None => (None, None),
+        };
+        let no_map = "Target: train the flow to see the transfer".to_string();
+        let display = match mode {
+            ViewShading::TextureTransfer => {
+                let (uvs, own) = source_uvs(src);
+                let texture = if own { s.loaded.mesh.texture.as_ref().map(|t| t.image.clone()) } else { None };
+                let surface = if texture.is_some() { viewport::Surface::Textured } else { viewport::Surface::Checker };
+                let as_color = |uv: &[glam::Vec2]| uv.iter().map(|u| [u.x, u.y, 0.0]).collect::<Vec<_>>();
+                let target_uv = t2s.map(|m| pull_back(m, &uvs, glam::Vec2::new(-1.0, -1.0)));
+                TransferDisplay {
+                    source: with_colors(src, as_color(&uvs)),
+                    target: with_colors(tgt, target_uv.as_deref().map_or_else(|| vec![[0.05, 0.05, 0.0]; tgt.vertex_count()], as_color)),
+                    surface,
+                    texture,
+                    source_caption: format!("Source: {}", if own { "its own UVs" } else { "checker on principal-axis UVs" }),
+                    target_caption: if t2s.is_some() { "Target: pulled back through T->S".into() } else { no_map },
+                    error_max: None,
+                    mean_error: None,
+                }
+            }
+            ViewShading::PositionTransfer => {
+                let colors = position_colors(&src.positions);
+                TransferDisplay {
+                    target: with_colors(tgt, t2s.map_or_else(|| vec![grey; tgt.vertex_count()], |m| pull_back(m, &colors, grey))),
+                    source: with_colors(src, colors),
+                    surface: viewport::Surface::Colors,
+                    texture: None,
+                    source_caption: "Source: colour by position".into(),
+                    target_caption: if t2s.is_some() { "Target: pulled back through T->S".into() } else { no_map },
+                    error_max: None,
+                    mean_error: None,
+                }
+            }
+            _ => {
+                let error_max = 0.25f32;
+                let to_color = |e: f32| {
+                    if e.is_finite() {
+                        let c = viewport::turbo(e / error_max);
+                        [c.r(), c.g(), c.b()].map(|v| (v as f32 / 255.0).powf(2.2))
+                    } else {
+                        grey
+                    }
+                };
+                let gt = self.ground_truth.as_ref().map(|g| &g.1);
+                let (target_colors, source_colors, mean, caption) = match (gt, t2s, s2t) {
+                    (Some(gt), Some(t2s), Some(s2t)) => {
+                        let aligned = t.aligned(&self.state.alignment);
+                        let e = target_errors(&aligned, t2s, gt);
+                        // The source's own view of it: where each source vertex's match lands vs its truth.
+                        let norm = aligned.area().sqrt().max(1e-30);
+                        let es: Vec<f32> = s2t
+                            .iter()
+                            .zip(gt)
+                            .map(|(&a, &b)| match (aligned.positions.get(a), aligned.positions.get(b)) {
+                                (Some(p), Some(q)) => p.distance(*q) / norm,
+                                _ => f32::NAN,
+                            })
+                            .collect();
+                        let finite: Vec<f32> = e.iter().copied().filter(|v| v.is_finite()).collect();
+                        let mean = finite.iter().sum::<f32>() / finite.len().max(1) as f32;
+                        (e.into_iter().map(to_color).collect(), es.into_iter().map(to_color).collect(), Some(mean), format!("Target: error vs ground truth (mean {mean:.4})"))
+                    }
+                    (None, _, _) => (vec![grey; tgt.vertex_count()], vec![grey; src.vertex_count()], None, "Load a ground-truth map (File menu)".to_string()),
+                    _ => (vec![grey; tgt.vertex_count()], vec![grey; src.vertex_count()], None, no_map),
+                };
+                TransferDisplay {
+                    source: with_colors(src, source_colors),
+                    target: with_colors(tgt, target_colors),
+                    surface: viewport::Surface::Colors,
+                    texture: None,
+                    source_caption: "Source: error of its match".into(),
+                    target_caption: caption,
+                    error_max: Some(error_max),
+                    mean_error: mean,
+                }
+            }
+        };
+        let d = Arc::new(display);
+        self.transfer_display = Some((key, d.clone()));
+        Some(d)
+    }
+
+    /// A click in the viewport at `pos`: the nearest vertex of the surface under it, and its
+    /// match on the other shape through the current maps.
+    fn pick_at(&mut self, pos: egui::Pos2, rect: egui::Rect) {
+        let Some(maps) = self.transfer_maps() else {
+            self.info("train the flow to see matches");
+            return;
+        };
+        let (Some(s), Some(t)) = (&self.source, &self.target) else { return };
+        let side = self.state.view.layout == Layout::SideBySide;
+        let pane_w = if side { rect.width() / 2.0 } else { rect.width() };
+        let in_right = side && pos.x >= rect.min.x + pane_w;
+        let pane_min = egui::pos2(if in_right { rect.min.x + pane_w } else { rect.min.x }, rect.min.y);
+        let ndc = glam::Vec2::new(2.0 * (pos.x - pane_min.x) / pane_w - 1.0, 1.0 - 2.0 * (pos.y - pane_min.y) / rect.height());
+        let cam = self.state.camera.matrices(pane_w / rect.height().max(1.0));
+        let world_from_clip = cam.clip_from_world.inverse();
+        let near = world_from_clip.project_point3(ndc.extend(0.0));
+        let far = world_from_clip.project_point3(ndc.extend(1.0));
+        let dir = (far - near).normalize_or_zero();
+        let source_positions = self.shown_source.clone().unwrap_or_else(|| s.normalized.mesh.positions.clone());
+        let target_positions = t.aligned(&self.state.alignment).positions;
+        let hit_source = (!in_right).then(|| ray_nearest_vertex(near, dir, &source_positions, &s.normalized.mesh.faces)).flatten();
+        let hit_target = (in_right || !side).then(|| ray_nearest_vertex(near, dir, &target_positions, &t.normalized.mesh.faces)).flatten();
+        let pick = match (hit_source, hit_target) {
+            (Some((ds, i)), Some((dt, _))) if ds <= dt => Some(Pick { on_source: true, source_vertex: i, target_vertex: maps.0[i] }),
+            (Some((_, i)), None) => Some(Pick { on_source: true, source_vertex: i, target_vertex: maps.0[i] }),
+            (_, Some((_, j))) => Some(Pick { on_source: false, source_vertex: maps.1[j], target_vertex: j }),
+            (None, None) => None,
+        };
+        self.picked = pick;
+        if let Some(p) = pick {
+            self.info(format!(
+                "picked {} vertex {}: matches {} vertex {}",
+                if p.on_source { "source" } else { "target" },
+                if p.on_source { p.source_vertex } else { p.target_vertex },
+                if p.on_source { "target" } else { "source" },
+                if p.on_source { p.target_vertex } else { p.source_vertex }
+            ));
+        }
+    }
+
+    /// Where the viewport was last laid out (window coordinates).
+    pub fn viewport_rect(&self) -> Option<egui::Rect> {
+        self.viewport_rect
+    }
+
+    /// A click in the viewport at a window position (what a mouse click does).
+    pub fn click_viewport(&mut self, pos: egui::Pos2) {
+        if let Some(rect) = self.viewport_rect {
+            self.pick_at(pos, rect);
+        }
+    }
+
     /// Put the 3D camera where view `v` of the last render was.
     pub fn go_to_view(&mut self, v: usize) {
         let Some(cam) = self.views.cameras().get(v).copied() else { return };
@@ -1053,6 +1309,10 @@ impl StudioApp {
                 }
                 if ui.button("Load alignment...").clicked() {
                     self.pick_file(FilePurpose::LoadAlignment);
+                    ui.close();
+                }
+                if ui.button("Load ground-truth map...").on_hover_text("A file of target vertex indices, one per source vertex").clicked() {
+                    self.pick_file(FilePurpose::LoadGroundTruth);
                     ui.close();
                 }
                 if ui.button("Export aligned target...").clicked() {
@@ -1274,7 +1534,18 @@ impl StudioApp {
         }
         if response.double_clicked() {
             self.state.camera.fit(glam::Vec3::ZERO, 1.0);
+        } else if response.clicked()
+            && let Some(pos) = response.interact_pointer_pos()
+        {
+            self.pick_at(pos, rect);
         }
+        if let Some((x, y)) = self.pending_click
+            && self.flow.finished
+        {
+            self.pending_click = None;
+            self.pick_at(egui::pos2(x, y), rect);
+        }
+        let display = self.transfer_display();
         let painter = ui.painter_at(rect);
         painter.rect_filled(rect, 0.0, egui::Color32::from_rgb(14, 15, 19));
         let height_range = self.height_range();
@@ -1284,11 +1555,44 @@ impl StudioApp {
             return;
         };
         let mut upload_errors = Vec::new();
-        for (is_source, shape) in [(true, self.source.as_ref()), (false, self.target.as_ref())] {
-            if let Err(e) = vp.sync_mesh(is_source, shape.map_or(0, |s| s.generation), shape.map(|s| &s.normalized.mesh)) {
-                upload_errors.push(e.to_string());
+        let display_key = self.transfer_display.as_ref().map_or(0, |(k, _)| *k);
+        match &display {
+            Some(d) => {
+                for (is_source, mesh) in [(true, &d.source), (false, &d.target)] {
+                    if let Err(e) = vp.sync_mesh(is_source, display_key, Some(mesh)) {
+                        upload_errors.push(e.to_string());
+                    }
+                }
+            }
+            None => {
+                for (is_source, shape) in [(true, self.source.as_ref()), (false, self.target.as_ref())] {
+                    if let Err(e) = vp.sync_mesh(is_source, shape.map_or(0, |s| s.generation), shape.map(|s| &s.normalized.mesh)) {
+                        upload_errors.push(e.to_string());
+                    }
+                }
             }
         }
+        if let Err(e) = vp.sync_texture(display_key, display.as_ref().and_then(|d| d.texture.as_ref())) {
+            upload_errors.push(e.to_string());
+        }
+        let markers_generation = match (self.picked, &self.source, &self.target) {
+            (Some(p), Some(s), Some(t)) => {
+                let sp = self.shown_source.as_ref().and_then(|v| v.get(p.source_vertex)).or_else(|| s.normalized.mesh.positions.get(p.source_vertex)).copied();
+                let tp = t.normalized.mesh.positions.get(p.target_vertex).copied();
+                match (sp, tp) {
+                    (Some(sp), Some(tp)) => {
+                        // Changes with the pick and with the pose the source marker sits on.
+                        let g = 1 + (p.source_vertex as u64) * 1_000_003 + p.target_vertex as u64 + ((sp.x.to_bits() as u64) << 20);
+                        if let Err(e) = vp.sync_markers(g, Some((&[sp], &[tp]))) {
+                            upload_errors.push(e.to_string());
+                        }
+                        g
+                    }
+                    _ => 0,
+                }
+            }
+            _ => 0,
+        };
         if let (Some(pts), Some(s)) = (&self.shown_source, &self.source) {
             vp.pose_source(pts, &s.normalized.mesh.faces);
         }
@@ -1314,6 +1618,9 @@ impl StudioApp {
             size_px,
             height_range,
             cameras_generation,
+            surface: display.as_ref().map_or(viewport::Surface::Role, |d| d.surface),
+            texture_generation: display_key,
+            markers_generation,
         };
         match vp.frame(key) {
             Ok(textures) => {
@@ -1324,15 +1631,22 @@ impl StudioApp {
                 }
                 let caption = egui::FontId::proportional(14.0);
                 let grey = egui::Color32::from_gray(200);
+                let (source_caption, target_caption) = match &display {
+                    Some(d) => (d.source_caption.as_str(), d.target_caption.as_str()),
+                    None => ("Source", "Target (aligned)"),
+                };
                 if self.state.view.layout == Layout::SideBySide {
-                    painter.text(rect.min + egui::vec2(10.0, 8.0), egui::Align2::LEFT_TOP, "Source", caption.clone(), grey);
-                    painter.text(rect.min + egui::vec2(pane_w + 10.0, 8.0), egui::Align2::LEFT_TOP, "Target (aligned)", caption.clone(), grey);
+                    painter.text(rect.min + egui::vec2(10.0, 8.0), egui::Align2::LEFT_TOP, source_caption, caption.clone(), grey);
+                    painter.text(rect.min + egui::vec2(pane_w + 10.0, 8.0), egui::Align2::LEFT_TOP, target_caption, caption.clone(), grey);
                     painter.vline(rect.min.x + pane_w, rect.y_range(), egui::Stroke::new(1.0, egui::Color32::from_gray(60)));
                 } else {
                     painter.text(rect.min + egui::vec2(10.0, 8.0), egui::Align2::LEFT_TOP, "Source + target (overlay)", caption.clone(), grey);
                 }
                 if self.state.view.shading == ViewShading::Height {
-                    color_bar(&painter, rect, height_range);
+                    color_bar(&painter, rect, height_range, "z");
+                }
+                if let Some(max) = display.as_ref().and_then(|d| d.error_max) {
+                    color_bar(&painter, rect, (0.0, max), "err");
                 }
             }
             Err(e) => upload_errors.push(e.to_string()),
@@ -1379,7 +1693,7 @@ impl StudioApp {
 }
 
 /// A vertical turbo colour bar with the z range, at the viewport's right edge.
-fn color_bar(painter: &egui::Painter, rect: egui::Rect, (lo, hi): (f32, f32)) {
+fn color_bar(painter: &egui::Painter, rect: egui::Rect, (lo, hi): (f32, f32), quantity: &str) {
     let bar = egui::Rect::from_min_size(egui::pos2(rect.max.x - 38.0, rect.min.y + 40.0), egui::vec2(14.0, (rect.height() - 80.0).max(20.0)));
     let mut mesh = egui::Mesh::default();
     let steps = 32;
@@ -1398,8 +1712,44 @@ fn color_bar(painter: &egui::Painter, rect: egui::Rect, (lo, hi): (f32, f32)) {
     painter.add(egui::Shape::mesh(mesh));
     let font = egui::FontId::monospace(11.0);
     let c = egui::Color32::from_gray(210);
-    painter.text(bar.center_top() - egui::vec2(8.0, 4.0), egui::Align2::CENTER_BOTTOM, format!("z {hi:.2}"), font.clone(), c);
-    painter.text(bar.center_bottom() + egui::vec2(-8.0, 4.0), egui::Align2::CENTER_TOP, format!("z {lo:.2}"), font, c);
+    painter.text(bar.center_top() - egui::vec2(8.0, 4.0), egui::Align2::CENTER_BOTTOM, format!("{quantity} {hi:.2}"), font.clone(), c);
+    painter.text(bar.center_bottom() + egui::vec2(-8.0, 4.0), egui::Align2::CENTER_TOP, format!("{quantity} {lo:.2}"), font, c);
+}
+
+/// The vertex nearest to where a ray first hits the mesh: (distance along the ray, vertex).
+/// Brute force over the faces (Moller-Trumbore): a click is rare, and this stays well under a
+/// frame for meshes of a few hundred thousand faces.
+pub fn ray_nearest_vertex(origin: glam::Vec3, dir: glam::Vec3, positions: &[glam::Vec3], faces: &[[u32; 3]]) -> Option<(f32, usize)> {
+    let mut best: Option<(f32, [u32; 3], f32, f32)> = None;
+    for f in faces {
+        let (Some(&a), Some(&b), Some(&c)) = (positions.get(f[0] as usize), positions.get(f[1] as usize), positions.get(f[2] as usize)) else { continue };
+        let (e1, e2) = (b - a, c - a);
+        let p = dir.cross(e2);
+        let det = e1.dot(p);
+        if det.abs() < 1e-12 {
+            continue;
+        }
+        let inv = 1.0 / det;
+        let s = origin - a;
+        let u = s.dot(p) * inv;
+        if !(0.0..=1.0).contains(&u) {
+            continue;
+        }
+        let q = s.cross(e1);
+        let v = dir.dot(q) * inv;
+        if v < 0.0 || u + v > 1.0 {
+            continue;
+        }
+        let d = e2.dot(q) * inv;
+        if d > 0.0 && best.is_none_or(|(bd, ..)| d < bd) {
+            best = Some((d, *f, u, v));
+        }
+    }
+    let (d, f, u, v) = best?;
+    // The corner with the largest barycentric weight.
+    let w = [1.0 - u - v, u, v];
+    let k = (0..3).max_by(|&i, &j| w[i].total_cmp(&w[j])).unwrap_or(0);
+    Some((d, f[k] as usize))
 }
 
 /// Write an alignment as JSON (atomically).

@@ -28,11 +28,26 @@ pub enum ViewShading {
     Height,
     Normals,
     Points,
+    /// The source's texture (or a checkerboard on principal-axis UVs), and on the target the
+    /// same texture pulled back through the target-to-source map.
+    TextureTransfer,
+    /// A colour per source position, pulled back onto the target the same way.
+    PositionTransfer,
+    /// Per-vertex error against a loaded ground-truth map, with a colour bar.
+    GroundTruthError,
 }
 
 impl ViewShading {
-    pub const ALL: [ViewShading; 5] =
-        [ViewShading::Lit, ViewShading::Flat, ViewShading::Height, ViewShading::Normals, ViewShading::Points];
+    pub const ALL: [ViewShading; 8] = [
+        ViewShading::Lit,
+        ViewShading::Flat,
+        ViewShading::Height,
+        ViewShading::Normals,
+        ViewShading::Points,
+        ViewShading::TextureTransfer,
+        ViewShading::PositionTransfer,
+        ViewShading::GroundTruthError,
+    ];
     pub fn label(self) -> &'static str {
         match self {
             ViewShading::Lit => "Lit",
@@ -40,8 +55,29 @@ impl ViewShading {
             ViewShading::Height => "Height (z)",
             ViewShading::Normals => "Normals",
             ViewShading::Points => "Points",
+            ViewShading::TextureTransfer => "Texture transfer",
+            ViewShading::PositionTransfer => "Position colours transfer",
+            ViewShading::GroundTruthError => "Error vs ground truth",
         }
     }
+    /// Modes whose colours come from the correspondence, not from the shape alone.
+    pub fn is_transfer(self) -> bool {
+        matches!(self, ViewShading::TextureTransfer | ViewShading::PositionTransfer | ViewShading::GroundTruthError)
+    }
+}
+
+/// Where the surface colour comes from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Surface {
+    /// The role's tint (source orange, target blue).
+    #[default]
+    Role,
+    /// Vertex colours carry UVs: a checkerboard per fragment.
+    Checker,
+    /// Vertex colours carry UVs: the uploaded texture.
+    Textured,
+    /// Vertex colours as they are.
+    Colors,
 }
 
 /// How the viewport draws things; saved with the app state.
@@ -78,6 +114,10 @@ pub struct SceneKey {
     pub height_range: (f32, f32),
     /// 0 when no camera frustums are drawn.
     pub cameras_generation: u64,
+    pub surface: Surface,
+    pub texture_generation: u64,
+    /// 0 when no picked points are marked.
+    pub markers_generation: u64,
 }
 
 struct Pane {
@@ -94,6 +134,9 @@ pub struct Viewport {
     source_mesh: Option<(u64, GpuMesh)>,
     target_mesh: Option<(u64, GpuMesh)>,
     cameras_mesh: Option<(u64, GpuMesh)>,
+    texture: Option<(u64, crate::render::GpuTexture)>,
+    /// Marked points: on the source (left pane) and on the target (right pane).
+    markers: Option<(u64, GpuMesh, GpuMesh)>,
     /// Whether the uploaded source carries the current pose (re-uploads reset it to rest).
     source_posed: bool,
     last_key: Option<SceneKey>,
@@ -117,6 +160,8 @@ impl Viewport {
             source_mesh: None,
             target_mesh: None,
             cameras_mesh: None,
+            texture: None,
+            markers: None,
             source_posed: false,
             last_key: None,
             last_render_ms: 0.0,
@@ -176,6 +221,35 @@ impl Viewport {
         Ok(())
     }
 
+    /// The image [`Surface::Textured`] samples (None removes it).
+    pub fn sync_texture(&mut self, generation: u64, image: Option<&image::RgbaImage>) -> Result<(), RenderError> {
+        match image {
+            None => self.texture = None,
+            Some(img) => {
+                if self.texture.as_ref().map(|(g, _)| *g) != Some(generation) {
+                    self.texture = Some((generation, self.renderer.create_texture(&self.gpu, img)?));
+                    self.last_key = None;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Points to mark on the source and on the target (model space of each), drawn as discs.
+    pub fn sync_markers(&mut self, generation: u64, points: Option<(&[glam::Vec3], &[glam::Vec3])>) -> Result<(), RenderError> {
+        match points {
+            None => self.markers = None,
+            Some((s, t)) => {
+                if self.markers.as_ref().map(|(g, _, _)| *g) != Some(generation) {
+                    let cloud = |p: &[glam::Vec3]| Mesh { positions: p.to_vec(), colors: Some(vec![[1.0, 0.1, 0.6]; p.len()]), ..Default::default() };
+                    self.markers = Some((generation, GpuMesh::new(&self.gpu, &cloud(s))?, GpuMesh::new(&self.gpu, &cloud(t))?));
+                    self.last_key = None;
+                }
+            }
+        }
+        Ok(())
+    }
+
     fn ensure_panes(&mut self, count: usize, width: u32, height: u32) -> Result<(), RenderError> {
         let ok = self.panes.len() == count && self.panes.iter().all(|p| p.target.width == width && p.target.height == height);
         if ok {
@@ -211,6 +285,12 @@ impl Viewport {
                     ViewShading::Flat => Shading::Flat,
                     ViewShading::Height => Shading::Height,
                     ViewShading::Normals => Shading::Normals,
+                    ViewShading::TextureTransfer | ViewShading::PositionTransfer | ViewShading::GroundTruthError => match key.surface {
+                        Surface::Checker => Shading::Checker,
+                        Surface::Textured => Shading::Textured,
+                        Surface::Colors => Shading::Diffuse,
+                        Surface::Role => Shading::Lit,
+                    },
                 },
                 wireframe: s.wireframe,
                 height_range: key.height_range,
@@ -218,16 +298,35 @@ impl Viewport {
                 as_points: s.shading == ViewShading::Points,
                 ..Default::default()
             };
+            // Transferred colours are shown as they are; the role tints would distort them.
+            let plain = key.surface != Surface::Role && s.shading.is_transfer();
+            let (stint, ttint) = if plain { ([1.0; 3], [1.0; 3]) } else { (SOURCE_TINT, TARGET_TINT) };
+            let texture = self.texture.as_ref().map(|(_, t)| t);
             let source_item = self.source_mesh.as_ref().map(|(_, m)| DrawItem {
                 mesh: m,
                 world_from_model: Mat4::IDENTITY,
-                style: DrawStyle { tint: [SOURCE_TINT[0], SOURCE_TINT[1], SOURCE_TINT[2], 1.0], ..base },
+                style: DrawStyle { tint: [stint[0], stint[1], stint[2], 1.0], ..base },
+                texture,
             });
             let target_alpha = if s.layout == Layout::Overlay { s.target_opacity.clamp(0.05, 1.0) } else { 1.0 };
             let target_item = self.target_mesh.as_ref().map(|(_, m)| DrawItem {
                 mesh: m,
                 world_from_model: key.target_from_model,
-                style: DrawStyle { tint: [TARGET_TINT[0], TARGET_TINT[1], TARGET_TINT[2], target_alpha], ..base },
+                style: DrawStyle { tint: [ttint[0], ttint[1], ttint[2], target_alpha], ..base },
+                texture,
+            });
+            let marker_style = DrawStyle { shading: Shading::Unlit, as_points: true, point_radius_px: 7.0, ..Default::default() };
+            let source_marker = self.markers.as_ref().filter(|_| key.markers_generation != 0).map(|(_, m, _)| DrawItem {
+                mesh: m,
+                world_from_model: Mat4::IDENTITY,
+                style: marker_style,
+                texture: None,
+            });
+            let target_marker = self.markers.as_ref().filter(|_| key.markers_generation != 0).map(|(_, _, m)| DrawItem {
+                mesh: m,
+                world_from_model: key.target_from_model,
+                style: marker_style,
+                texture: None,
             });
             let aspect = w as f32 / h.max(1) as f32;
             let cam = key.camera.matrices(aspect);
@@ -236,16 +335,18 @@ impl Viewport {
                     mesh: m,
                     world_from_model: Mat4::IDENTITY,
                     style: DrawStyle { shading: Shading::Unlit, wireframe: true, wire_width_px: 1.0, tint: [1.0, 1.0, 1.0, 0.3], ..Default::default() },
+                    texture: None,
                 })
             };
             match s.layout {
                 Layout::Overlay => {
-                    let items: Vec<DrawItem> = source_item.into_iter().chain(target_item).chain(cameras_item()).collect();
+                    let items: Vec<DrawItem> =
+                        source_item.into_iter().chain(target_item).chain(source_marker).chain(target_marker).chain(cameras_item()).collect();
                     self.renderer.render(&self.gpu, &self.panes[0].target, &cam, &items, BACKGROUND);
                 }
                 Layout::SideBySide => {
-                    let left: Vec<DrawItem> = source_item.into_iter().chain(cameras_item()).collect();
-                    let right: Vec<DrawItem> = target_item.into_iter().chain(cameras_item()).collect();
+                    let left: Vec<DrawItem> = source_item.into_iter().chain(source_marker).chain(cameras_item()).collect();
+                    let right: Vec<DrawItem> = target_item.into_iter().chain(target_marker).chain(cameras_item()).collect();
                     self.renderer.render(&self.gpu, &self.panes[0].target, &cam, &left, BACKGROUND);
                     self.renderer.render(&self.gpu, &self.panes[1].target, &cam, &right, BACKGROUND);
                 }

@@ -179,7 +179,7 @@ pub fn render_sweep(run: &RunDir, frames: usize, width: u32, height: u32) -> Res
         }
         let Some(g) = gpu_mesh.as_ref() else { continue };
         let style = DrawStyle { shading: Shading::Lit, tint: [0.96, 0.74, 0.42, 1.0], ..Default::default() };
-        renderer.render(&ctx, &target, &matrices, &[DrawItem { mesh: g, world_from_model: Mat4::IDENTITY, style }], [0.055, 0.06, 0.075, 1.0]);
+        renderer.render(&ctx, &target, &matrices, &[DrawItem { mesh: g, world_from_model: Mat4::IDENTITY, style, texture: None }], [0.055, 0.06, 0.075, 1.0]);
         out.push(renderer.read_rgba(&ctx, &target).map_err(|e| ExportError::Bad(e.to_string()))?);
     }
     Ok(out)

@@ -6,4 +6,5 @@ pub mod inputs;
 pub mod refine;
 pub mod register;
 pub mod trajectory;
+pub mod transfer;
 pub mod views;

@@ -286,7 +286,7 @@ pub fn render_views(
             if cancel.load(Ordering::Relaxed) {
                 return Err(ViewsError::Cancelled);
             }
-            let items = [DrawItem { mesh: &gpu_mesh, world_from_model: Mat4::IDENTITY, style }];
+            let items = [DrawItem { mesh: &gpu_mesh, world_from_model: Mat4::IDENTITY, style, texture: None }];
             let m = cam.matrices();
             color_renderer.render(ctx, &target_px, &m, &items, [0.0, 0.0, 0.0, 1.0]);
             out.color.push(color_renderer.read_rgba(ctx, &target_px)?);

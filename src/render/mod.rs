@@ -86,6 +86,11 @@ pub enum Shading {
     Unlit,
     /// Vertex colour times a plain head-light diffuse term, no specular.
     Diffuse,
+    /// A checkerboard on the UV carried in the vertex colour's first two channels, lit
+    /// (evaluated per fragment, so cells stay crisp on coarse meshes).
+    Checker,
+    /// The draw's texture sampled at the UV in the vertex colour's first two channels, lit.
+    Textured,
 }
 
 impl Shading {
@@ -97,6 +102,8 @@ impl Shading {
             Shading::Normals => 3.0,
             Shading::Unlit => 4.0,
             Shading::Diffuse => 5.0,
+            Shading::Checker => 6.0,
+            Shading::Textured => 7.0,
         }
     }
 }
@@ -135,6 +142,15 @@ pub struct DrawItem<'a> {
     pub mesh: &'a GpuMesh,
     pub world_from_model: Mat4,
     pub style: DrawStyle,
+    /// What [`Shading::Textured`] samples (None: plain white).
+    pub texture: Option<&'a GpuTexture>,
+}
+
+/// An image on the GPU with its sampler, ready for [`Shading::Textured`].
+pub struct GpuTexture {
+    bind_group: wgpu::BindGroup,
+    pub width: u32,
+    pub height: u32,
 }
 
 #[repr(C)]
@@ -261,6 +277,10 @@ pub struct MeshRenderer {
     color_format: wgpu::TextureFormat,
     sample_count: u32,
     bind_group_layout: wgpu::BindGroupLayout,
+    texture_layout: wgpu::BindGroupLayout,
+    sampler: wgpu::Sampler,
+    /// Bound when an item has no texture (the layout always has the slot).
+    white: GpuTexture,
     triangles_opaque: wgpu::RenderPipeline,
     triangles_blended: wgpu::RenderPipeline,
     points_opaque: wgpu::RenderPipeline,
@@ -273,8 +293,19 @@ impl MeshRenderer {
     /// `color_format`: Rgba8UnormSrgb to show in egui, Rgba8Unorm for exact colour codes.
     pub fn new(ctx: &GpuContext, color_format: wgpu::TextureFormat, sample_count: u32) -> MeshRenderer {
         let device = &ctx.device;
-        let (shader, bind_group_layout, layout) = mesh_shader_and_layout(device, "mesh");
+        let texture_layout = texture_layout(device);
+        let (shader, bind_group_layout, layout) = mesh_shader_and_layout(device, "mesh", Some(&texture_layout));
         let attributes = wgpu::vertex_attr_array![0 => Float32x3, 1 => Float32x3, 2 => Float32x3];
+        // Repeat: UVs outside [0, 1] tile, as modelling tools show them.
+        let sampler = device.create_sampler(&wgpu::SamplerDescriptor {
+            label: Some("surface texture"),
+            address_mode_u: wgpu::AddressMode::Repeat,
+            address_mode_v: wgpu::AddressMode::Repeat,
+            mag_filter: wgpu::FilterMode::Linear,
+            min_filter: wgpu::FilterMode::Linear,
+            ..Default::default()
+        });
+        let white = make_texture(ctx, &texture_layout, &sampler, &image::RgbaImage::from_pixel(1, 1, image::Rgba([255; 4])));
         let make = |points: bool, blended: bool| {
             let buffers = [Some(wgpu::VertexBufferLayout {
                 array_stride: std::mem::size_of::<GpuVertex>() as u64,
@@ -330,6 +361,9 @@ impl MeshRenderer {
             color_format,
             sample_count,
             bind_group_layout: bind_group_layout.clone(),
+            texture_layout,
+            sampler,
+            white,
             triangles_opaque: make(false, false),
             triangles_blended: make(false, true),
             points_opaque: make(true, false),
@@ -339,6 +373,19 @@ impl MeshRenderer {
 
     pub fn color_format(&self) -> wgpu::TextureFormat {
         self.color_format
+    }
+
+    /// Upload an sRGB image for [`Shading::Textured`] (too large for the device: an error).
+    pub fn create_texture(&self, ctx: &GpuContext, image: &image::RgbaImage) -> Result<GpuTexture, RenderError> {
+        let max = ctx.device.limits().max_texture_dimension_2d;
+        if image.width() == 0 || image.height() == 0 || image.width() > max || image.height() > max {
+            return Err(RenderError::TooLarge {
+                what: format!("a {}x{} texture", image.width(), image.height()),
+                needed: image.width().max(image.height()) as u64,
+                limit: max as u64,
+            });
+        }
+        Ok(make_texture(ctx, &self.texture_layout, &self.sampler, image))
     }
 
     pub fn create_target(&self, ctx: &GpuContext, width: u32, height: u32) -> Result<OffscreenTarget, RenderError> {
@@ -412,6 +459,7 @@ impl MeshRenderer {
                 for (i, item) in opaque.chain(blended) {
                     let blend = item.style.tint[3] < 1.0;
                     pass.set_bind_group(0, bg, &[(i as u64 * UNIFORM_STRIDE) as u32]);
+                    pass.set_bind_group(1, &item.texture.unwrap_or(&self.white).bind_group, &[]);
                     let m = item.mesh;
                     if item.style.as_points || m.triangles.is_none() {
                         if m.point_count == 0 {
@@ -446,7 +494,61 @@ fn check_target_size(ctx: &GpuContext, width: u32, height: u32) -> Result<(), Re
 }
 
 /// mesh.wgsl, the per-draw uniform layout and a pipeline layout using it.
-fn mesh_shader_and_layout(device: &wgpu::Device, label: &str) -> (wgpu::ShaderModule, wgpu::BindGroupLayout, wgpu::PipelineLayout) {
+fn texture_layout(device: &wgpu::Device) -> wgpu::BindGroupLayout {
+    device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+        label: Some("surface texture"),
+        entries: &[
+            wgpu::BindGroupLayoutEntry {
+                binding: 0,
+                visibility: wgpu::ShaderStages::FRAGMENT,
+                ty: wgpu::BindingType::Texture {
+                    sample_type: wgpu::TextureSampleType::Float { filterable: true },
+                    view_dimension: wgpu::TextureViewDimension::D2,
+                    multisampled: false,
+                },
+                count: None,
+            },
+            wgpu::BindGroupLayoutEntry {
+                binding: 1,
+                visibility: wgpu::ShaderStages::FRAGMENT,
+                ty: wgpu::BindingType::Sampler(wgpu::SamplerBindingType::Filtering),
+                count: None,
+            },
+        ],
+    })
+}
+
+fn make_texture(ctx: &GpuContext, layout: &wgpu::BindGroupLayout, sampler: &wgpu::Sampler, image: &image::RgbaImage) -> GpuTexture {
+    let size = wgpu::Extent3d { width: image.width(), height: image.height(), depth_or_array_layers: 1 };
+    let texture = ctx.device.create_texture(&wgpu::TextureDescriptor {
+        label: Some("surface texture"),
+        size,
+        mip_level_count: 1,
+        sample_count: 1,
+        dimension: wgpu::TextureDimension::D2,
+        format: wgpu::TextureFormat::Rgba8UnormSrgb,
+        usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
+        view_formats: &[],
+    });
+    ctx.queue.write_texture(
+        wgpu::TexelCopyTextureInfo { texture: &texture, mip_level: 0, origin: wgpu::Origin3d::ZERO, aspect: wgpu::TextureAspect::All },
+        image.as_raw(),
+        wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some(4 * image.width()), rows_per_image: Some(image.height()) },
+        size,
+    );
+    let view = texture.create_view(&Default::default());
+    let bind_group = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+        label: Some("surface texture"),
+        layout,
+        entries: &[
+            wgpu::BindGroupEntry { binding: 0, resource: wgpu::BindingResource::TextureView(&view) },
+            wgpu::BindGroupEntry { binding: 1, resource: wgpu::BindingResource::Sampler(sampler) },
+        ],
+    });
+    GpuTexture { bind_group, width: image.width(), height: image.height() }
+}
+
+fn mesh_shader_and_layout(device: &wgpu::Device, label: &str, textures: Option<&wgpu::BindGroupLayout>) -> (wgpu::ShaderModule, wgpu::BindGroupLayout, wgpu::PipelineLayout) {
     let shader = device.create_shader_module(wgpu::ShaderModuleDescriptor {
         label: Some(&format!("mesh.wgsl ({label})")),
         source: wgpu::ShaderSource::Wgsl(include_str!("../../shaders/mesh.wgsl").into()),
@@ -454,7 +556,7 @@ fn mesh_shader_and_layout(device: &wgpu::Device, label: &str) -> (wgpu::ShaderMo
     let bind_group_layout = uniform_layout(device);
     let layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
         label: Some(&format!("{label} pipeline layout")),
-        bind_group_layouts: &[Some(&bind_group_layout)],
+        bind_group_layouts: &[Some(&bind_group_layout), textures],
         immediate_size: 0,
     });
     (shader, bind_group_layout, layout)
@@ -530,7 +632,8 @@ pub struct DepthRenderer {
 impl DepthRenderer {
     pub fn new(ctx: &GpuContext) -> DepthRenderer {
         let device = &ctx.device;
-        let (shader, bind_group_layout, layout) = mesh_shader_and_layout(device, "depth");
+        // The depth pass samples no texture: its layout has the uniforms only.
+        let (shader, bind_group_layout, layout) = mesh_shader_and_layout(device, "depth", None);
         let attributes = wgpu::vertex_attr_array![0 => Float32x3, 1 => Float32x3, 2 => Float32x3];
         let buffers = [Some(wgpu::VertexBufferLayout {
             array_stride: std::mem::size_of::<GpuVertex>() as u64,
