@@ -1147,7 +1147,7 @@ impl StudioApp {
                 let error_max = 0.25f32;
                 let to_color = |e: f32| {
                     if e.is_finite() {
-                        let c = viewport::turbo(e / error_max);
+                        let c = viewport::error_color(e / error_max);
                         [c.r(), c.g(), c.b()].map(|v| (v as f32 / 255.0).powf(2.2))
                     } else {
                         grey
@@ -1643,10 +1643,10 @@ impl StudioApp {
                     painter.text(rect.min + egui::vec2(10.0, 8.0), egui::Align2::LEFT_TOP, "Source + target (overlay)", caption.clone(), grey);
                 }
                 if self.state.view.shading == ViewShading::Height {
-                    color_bar(&painter, rect, height_range, "z");
+                    color_bar(&painter, rect, height_range, "z", viewport::turbo);
                 }
                 if let Some(max) = display.as_ref().and_then(|d| d.error_max) {
-                    color_bar(&painter, rect, (0.0, max), "err");
+                    color_bar(&painter, rect, (0.0, max), "err", viewport::error_color);
                 }
             }
             Err(e) => upload_errors.push(e.to_string()),
@@ -1693,14 +1693,14 @@ impl StudioApp {
 }
 
 /// A vertical turbo colour bar with the z range, at the viewport's right edge.
-fn color_bar(painter: &egui::Painter, rect: egui::Rect, (lo, hi): (f32, f32), quantity: &str) {
+fn color_bar(painter: &egui::Painter, rect: egui::Rect, (lo, hi): (f32, f32), quantity: &str, map: fn(f32) -> egui::Color32) {
     let bar = egui::Rect::from_min_size(egui::pos2(rect.max.x - 38.0, rect.min.y + 40.0), egui::vec2(14.0, (rect.height() - 80.0).max(20.0)));
     let mut mesh = egui::Mesh::default();
     let steps = 32;
     for i in 0..=steps {
         let t = i as f32 / steps as f32;
         let y = bar.max.y - t * bar.height();
-        let c = viewport::turbo(t);
+        let c = map(t);
         mesh.colored_vertex(egui::pos2(bar.min.x, y), c);
         mesh.colored_vertex(egui::pos2(bar.max.x, y), c);
         if i > 0 {

@@ -358,6 +358,12 @@ impl Viewport {
     }
 }
 
+/// The error colour map: turbo from its blue on, so that zero error stays visible against the
+/// dark background (turbo starts near black).
+pub fn error_color(t: f32) -> egui::Color32 {
+    turbo(0.18 + 0.82 * t.clamp(0.0, 1.0))
+}
+
 /// CPU copy of the shader's turbo map, for the colour bar.
 pub fn turbo(t: f32) -> egui::Color32 {
     let t = t.clamp(0.0, 1.0);

@@ -273,7 +273,14 @@ pub fn write_outputs(out: &Path, scores: &[MapScore], settings: &EvalSettings, f
     let md_path = out.join("results.md");
     atomic_write(&md_path, |w| std::io::Write::write_all(w, md.as_bytes())).map_err(|e| io_err(&md_path, e))?;
 
-    let all: Vec<(String, Vec<f64>)> = summary.iter().map(|m| (m.method.clone(), m.curve.clone())).collect();
+    let most = summary.iter().map(|m| m.pairs).max().unwrap_or(0);
+    let all: Vec<(String, Vec<f64>)> = summary
+        .iter()
+        .map(|m| {
+            let name = if m.pairs < most { format!("{} ({} of {most} pairs)", m.method, m.pairs) } else { m.method.clone() };
+            (name, m.curve.clone())
+        })
+        .collect();
     super::plot::write_curves_png(&out.join("curves.png"), "Cumulative geodesic error, mean over pairs", &settings.thresholds, &all)?;
     let mut pairs: Vec<&str> = Vec::new();
     for s in scores {
@@ -306,5 +313,9 @@ pub fn register_pair(
     if result.outcome.cancelled {
         return Err(EvalError::Bad("cancelled".into()));
     }
-    Ok((result.source_to_target, result.target_to_source, start.elapsed().as_secs_f64()))
+    let seconds = start.elapsed().as_secs_f64();
+    // The run folder then scores again with `--maps NAME=RUNS --no-register`, time included.
+    let time_path = run_dir.join("time.txt");
+    atomic_write(&time_path, |w| std::io::Write::write_all(w, format!("{seconds:.3}\n").as_bytes())).map_err(|e| io_err(&time_path, e))?;
+    Ok((result.source_to_target, result.target_to_source, seconds))
 }
