@@ -178,6 +178,9 @@ enum Command {
         /// Keep duplicate vertices (ground-truth maps index the file's vertices).
         #[arg(long)]
         no_weld: bool,
+        /// Do not refine after the flow (--flow-steps).
+        #[arg(long)]
+        no_refine: bool,
         /// Click here (x,y in window pixels) before the screenshot: marks a vertex and its match.
         #[arg(long, value_delimiter = ',')]
         click: Option<Vec<f32>>,
@@ -333,7 +336,7 @@ fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
         None => run_app(cli.source, cli.target, !cli.fresh, cli.session),
-        Some(Command::Screenshot { out, source, target, width, height, layout, shading, wireframe, alignment, tab, cameras, views: view_count, flow_steps, time, session, gt, no_weld, click }) => {
+        Some(Command::Screenshot { out, source, target, width, height, layout, shading, wireframe, alignment, tab, cameras, views: view_count, flow_steps, time, session, gt, no_weld, click, no_refine }) => {
             if source.is_some() != target.is_some() {
                 bail!("give both SRC and TGT, or neither for the demo pair");
             }
@@ -377,6 +380,7 @@ fn main() -> Result<()> {
                 session,
                 ground_truth: gt,
                 weld: no_weld.then_some(false),
+                refine_after_flow: no_refine.then_some(false),
                 click: match click.as_deref() {
                     None => None,
                     Some([x, y]) => Some((*x, *y)),

@@ -212,13 +212,13 @@ fn sessions_round_trip_and_broken_sessions_open_with_clear_messages() {
         ..demo_options()
     };
     let mut harness = app_harness(options, 1400.0, 860.0);
-    wait_until(&mut harness, "the flow", |a| a.flow.finished);
+    wait_until(&mut harness, "the flow and its refinement", |a| a.flow.finished && a.flow.is_refined());
     harness.state_mut().state.timeline.t = 0.3;
     let session = dir.path().join("session");
     harness.state_mut().save_session(session.clone(), false);
     wait_until(&mut harness, "the save", |a| !a.is_busy());
     assert!(harness.state().messages.iter().any(|(e, m)| !e && m.contains("session saved")), "{:?}", harness.state().messages);
-    for f in ["session.json", "flow.safetensors", "flow.json", "report.json"] {
+    for f in ["session.json", "flow.safetensors", "flow.json", "report.json", "registered.ply", "flow_result.ply"] {
         assert!(session.join(f).is_file(), "{f}");
     }
     let trained = harness.state().flow.weights.clone().unwrap();
@@ -237,6 +237,7 @@ fn sessions_round_trip_and_broken_sessions_open_with_clear_messages() {
         assert_eq!(**app.flow.weights.as_ref().unwrap(), *trained, "the same network, not a retrained one");
         assert!(app.flow.progress.is_none(), "no training ran");
         assert!(!app.flow.is_stale(app.flow_key()), "inputs unchanged: the flow is current");
+        assert!(app.flow.is_refined(), "the refinement came back too");
     }
     harness.get_by_role_and_label(egui::accesskit::Role::Slider, "t").set_value_accesskit(0.0);
     harness.run_steps(2);
@@ -249,6 +250,7 @@ fn sessions_round_trip_and_broken_sessions_open_with_clear_messages() {
     // A session folder is a run directory for `srif export`.
     let run = srif_studio::pipeline::export::RunDir::open(&session).unwrap();
     assert_eq!(run.mesh_at(1.0).vertex_count(), 529);
+    assert!(run.refinement_offset.is_some(), "srif export blends the session's refinement in");
 
     // An input that changed since saving: the flow comes back marked stale.
     let mut text = std::fs::read_to_string(&src).unwrap();
@@ -307,6 +309,16 @@ fn texture_transfer_views_picking_and_exports_from_the_app() {
     };
     let mut harness = app_harness(options, 1400.0, 860.0);
     wait_until(&mut harness, "the flow", |a| a.flow.finished);
+    assert!(harness.query_by_label("5 Refine").is_some(), "stage 5 is listed");
+    wait_until(&mut harness, "the refinement", |a| a.flow.is_refined());
+    // At t = 1 the source sits on the refined end state; the maps come from it.
+    harness.get_by_role_and_label(egui::accesskit::Role::Slider, "t").set_value_accesskit(1.0);
+    harness.run_steps(2);
+    let refined = harness.state().flow.refined.as_ref().unwrap().1.clone();
+    let shown = harness.state().shown_source.clone().unwrap();
+    assert!(shown.iter().zip(refined.iter()).all(|(a, b)| a.distance(*b) < 1e-5), "t = 1 shows the refined mesh");
+    let (before, after, _) = harness.state().flow.refine_report.unwrap();
+    assert!(after < before, "refinement lowers the Chamfer distance: {before} -> {after}");
     harness.state_mut().load_ground_truth(&identity).unwrap();
     harness.state_mut().state.view.shading = ViewShading::TextureTransfer;
     harness.run_steps(3);

@@ -106,12 +106,33 @@ pub struct FlowStage {
     pub losses: Vec<(usize, f32)>,
     pub tx: Sender<FlowMessage>,
     rx: Receiver<FlowMessage>,
+    /// Stage 5: the flow's end state refined onto the target (normalised, aligned frame), and
+    /// the cache generation it was computed from (stale once the flow changes).
+    pub refined: Option<(u64, Arc<Vec<glam::Vec3>>)>,
+    /// Job id of a running refinement.
+    pub refine_running: Option<u64>,
+    /// Chamfer before and after, iterations of the last refinement.
+    pub refine_report: Option<(f32, f32, usize)>,
 }
 
 impl Default for FlowStage {
     fn default() -> Self {
         let (tx, rx) = channel();
-        FlowStage { weights: None, cache: None, cache_generation: 0, key: None, finished: false, running: None, progress: None, losses: Vec::new(), tx, rx }
+        FlowStage {
+            weights: None,
+            cache: None,
+            cache_generation: 0,
+            key: None,
+            finished: false,
+            running: None,
+            progress: None,
+            losses: Vec::new(),
+            tx,
+            rx,
+            refined: None,
+            refine_running: None,
+            refine_report: None,
+        }
     }
 }
 
@@ -154,6 +175,30 @@ impl FlowStage {
     pub fn is_stale(&self, current: Option<FlowKey>) -> bool {
         self.finished && self.key != current
     }
+
+    /// The refinement's correction at t = 1 (refined minus the flow's end), when it belongs to
+    /// the current flow: the morph blends it in linearly over t, as `srif export` does.
+    pub fn refinement_offset(&self) -> Option<Vec<glam::Vec3>> {
+        let (generation, refined) = self.refined.as_ref()?;
+        let cache = self.cache.as_ref()?;
+        if *generation != self.cache_generation || refined.len() != cache.vertex_count() {
+            return None;
+        }
+        Some(refined.iter().zip(cache.sample(1.0)).map(|(r, f)| *r - f).collect())
+    }
+
+    /// The end state the correspondences come from: refined when that is current.
+    pub fn end_positions(&self) -> Option<Vec<glam::Vec3>> {
+        match &self.refined {
+            Some((g, r)) if *g == self.cache_generation && self.cache.as_ref().is_some_and(|c| c.vertex_count() == r.len()) => Some(r.to_vec()),
+            _ => self.cache.as_ref().map(|c| c.sample(1.0)),
+        }
+    }
+
+    /// Whether the current flow has its refinement.
+    pub fn is_refined(&self) -> bool {
+        self.refined.as_ref().is_some_and(|(g, _)| *g == self.cache_generation)
+    }
 }
 
 /// What the user asked for in the pipeline panel.
@@ -162,6 +207,7 @@ pub struct PipelineResponse {
     pub run_flow: bool,
     pub cancel_flow: bool,
     pub run_views: bool,
+    pub run_refine: bool,
 }
 
 fn stage_row(ui: &mut egui::Ui, name: &str, state: &str, color: egui::Color32) {
@@ -173,13 +219,30 @@ fn stage_row(ui: &mut egui::Ui, name: &str, state: &str, color: egui::Color32) {
 
 /// The pipeline panel: every stage with its state; the flow's settings, run/cancel, progress
 /// and loss curve.
-pub fn pipeline_ui(ui: &mut egui::Ui, stage: &FlowStage, settings: &mut FlowSettings, views_state: (&str, egui::Color32), flow_state: (&str, egui::Color32)) -> PipelineResponse {
+pub fn pipeline_ui(
+    ui: &mut egui::Ui,
+    stage: &FlowStage,
+    settings: &mut FlowSettings,
+    refine_after_flow: &mut bool,
+    views_state: (&str, egui::Color32),
+    flow_state: (&str, egui::Color32),
+) -> PipelineResponse {
     let mut r = PipelineResponse::default();
     ui.heading("Pipeline");
     stage_row(ui, "1 Views", views_state.0, views_state.1);
     stage_row(ui, "2 Morph", "not built yet", egui::Color32::GRAY);
     stage_row(ui, "3 Splats", "not built yet", egui::Color32::GRAY);
     stage_row(ui, "4 Flow", flow_state.0, flow_state.1);
+    let refine_state = if stage.refine_running.is_some() {
+        ("running", egui::Color32::LIGHT_BLUE)
+    } else if stage.is_refined() {
+        ("done", egui::Color32::LIGHT_GREEN)
+    } else if stage.refined.is_some() {
+        ("stale", egui::Color32::from_rgb(240, 190, 80))
+    } else {
+        ("not run", egui::Color32::GRAY)
+    };
+    stage_row(ui, "5 Refine", refine_state.0, refine_state.1);
     ui.separator();
     ui.label(egui::RichText::new("Flow settings").strong());
     egui::Grid::new("flow-settings").num_columns(2).show(ui, |ui| {
@@ -234,6 +297,21 @@ pub fn pipeline_ui(ui: &mut egui::Ui, stage: &FlowStage, settings: &mut FlowSett
     }
     if stage.losses.len() > 1 {
         loss_plot(ui, &stage.losses);
+    }
+    ui.separator();
+    ui.label(egui::RichText::new("Refinement").strong());
+    ui.checkbox(refine_after_flow, "Refine after the flow");
+    ui.horizontal(|ui| {
+        let can = stage.finished && stage.running.is_none() && stage.refine_running.is_none();
+        if ui.add_enabled(can, egui::Button::new("Run refinement")).clicked() {
+            r.run_refine = true;
+        }
+        if stage.refine_running.is_some() {
+            ui.spinner();
+        }
+    });
+    if let Some((before, after, iterations)) = stage.refine_report {
+        ui.label(format!("Chamfer {before:.5} -> {after:.5} ({iterations} iterations)"));
     }
     r
 }

@@ -60,6 +60,8 @@ pub struct StudioState {
     pub tab: CentralTab,
     pub flow: FlowSettings,
     pub timeline: Timeline,
+    /// Run stage 5 (non-rigid refinement onto the target) when the flow finishes.
+    pub refine_after_flow: bool,
 }
 
 /// Flow settings sized for interactive use on a CPU (the method's 4000 steps on 1000 points
@@ -91,6 +93,7 @@ impl Default for StudioState {
             tab: CentralTab::Viewport,
             flow: interactive_flow_settings(),
             timeline: Timeline::default(),
+            refine_after_flow: true,
         }
     }
 }
@@ -125,6 +128,8 @@ pub struct AppOptions {
     pub weld: Option<bool>,
     /// Click the viewport at this window position once the flow is trained (screenshots).
     pub click: Option<(f32, f32)>,
+    /// Override whether the refinement runs after the flow.
+    pub refine_after_flow: Option<bool>,
 }
 
 /// The bundled demo pair: two teapots from different packages (see assets/README.md).
@@ -152,6 +157,8 @@ enum JobResult {
     /// A flow read from a session, with its trajectory cache (finished = training completed).
     RestoredFlow { key: FlowKey, result: Result<(FlowWeights, TrajectoryCache, bool), String> },
     SessionSaved { dir: PathBuf, quiet: bool, result: Result<String, String> },
+    /// Stage 5 finished for the flow with this cache generation.
+    Refined { generation: u64, result: Option<crate::pipeline::refine::RefineOutcome> },
     Exported { what: String, result: Result<String, String> },
 }
 
@@ -218,7 +225,7 @@ pub struct StudioApp {
     pub flow: FlowStage,
     /// The source as shown: deformed by the flow at the timeline's t (None: at rest).
     pub shown_source: Option<Vec<glam::Vec3>>,
-    shown_pose: Option<(u64, u64, f32)>,
+    shown_pose: Option<(u64, u64, f32, bool)>,
     viewport_rect: Option<egui::Rect>,
     frame_ms: f32,
     last_frame: Option<std::time::Instant>,
@@ -226,6 +233,8 @@ pub struct StudioApp {
     pub session_dir: Option<PathBuf>,
     /// A flow read from a session, waiting for both inputs to load (current = not stale).
     pending_flow: Option<(FlowWeights, session::FlowRecord, bool)>,
+    /// The refined end state that came with it (the target's original frame).
+    pending_refined: Option<Vec<glam::Vec3>>,
     /// What the last session save wrote (state JSON, flow cache generation) and when.
     autosaved: Option<(String, u64)>,
     last_autosave: std::time::Instant,
@@ -277,6 +286,7 @@ impl StudioApp {
         };
         let mut early_messages: Vec<(bool, String)> = Vec::new();
         let mut pending_flow = None;
+        let mut pending_refined = None;
         let mut session_dir = None;
         if let Some(dir) = &options.session {
             match session::read_session(dir) {
@@ -288,6 +298,7 @@ impl StudioApp {
                     }
                     early_messages.push((false, format!("session {} opened", dir.display())));
                     pending_flow = ls.flow.map(|(w, r)| (w, r, current));
+                    pending_refined = ls.refined.filter(|_| current);
                     session_dir = Some(dir.clone());
                 }
                 Err(e) => early_messages.push((true, e)),
@@ -313,6 +324,9 @@ impl StudioApp {
         }
         if let Some(w) = options.weld {
             state.weld = w;
+        }
+        if let Some(r) = options.refine_after_flow {
+            state.refine_after_flow = r;
         }
         if let Some(t) = options.time {
             state.timeline.t = t.clamp(0.0, 1.0);
@@ -358,6 +372,7 @@ impl StudioApp {
             last_frame: None,
             session_dir,
             pending_flow,
+            pending_refined,
             autosaved: None,
             last_autosave: std::time::Instant::now(),
             saving_session: false,
@@ -424,6 +439,13 @@ impl StudioApp {
     fn accept_restored_flow(&mut self, key: FlowKey, w: FlowWeights, cache: TrajectoryCache, finished: bool) {
         self.flow.accept(key, w, cache);
         self.flow.finished = finished;
+        if let (Some(refined), Some(t)) = (self.pending_refined.take(), &self.target) {
+            let aligned_from_original = (t.normalized.original_from_normalized().to_affine() * self.state.alignment.to_affine().inverse()).inverse();
+            let r: Vec<glam::Vec3> = refined.iter().map(|&p| aligned_from_original.transform_point3(p)).collect();
+            if self.flow.cache.as_ref().is_some_and(|c| c.vertex_count() == r.len()) {
+                self.flow.refined = Some((self.flow.cache_generation, Arc::new(r)));
+            }
+        }
         let stale = self.flow.is_stale(self.flow_key());
         self.info(if stale { "flow restored from the session (stale: its inputs or settings changed)" } else { "flow restored from the session" });
     }
@@ -449,8 +471,12 @@ impl StudioApp {
             (Some(r), Some(s), Some(t)) => Some((r, frame(s, None), frame(t, Some(self.views.result_key.map(|k| k.alignment).unwrap_or(self.state.alignment))))),
             _ => None,
         };
+        let refined = match (&self.flow.refined, &self.flow.cache, &self.source) {
+            (Some((_, r)), Some(c), Some(s)) if self.flow.is_refined() => Some((r.to_vec(), c.sample(1.0), s.normalized.mesh.faces.clone())),
+            _ => None,
+        };
         self.saving_session = true;
-        self.autosaved = Some((serde_json::to_string(&self.state).unwrap_or_default(), self.flow.cache_generation));
+        self.autosaved = Some((serde_json::to_string(&self.state).unwrap_or_default(), self.flow.cache_generation * 2 + u64::from(self.flow.is_refined())));
         self.last_autosave = std::time::Instant::now();
         self.spawn_job(if quiet { "Autosaving the session" } else { "Saving the session" }, move |_| {
             let outputs = session::SessionOutputs {
@@ -459,6 +485,7 @@ impl StudioApp {
                 source_vertices,
                 original_from_aligned,
                 views: views.as_ref().map(|(r, s, t)| (&**r, s.clone(), t.clone())),
+                refined,
             };
             let result = session::save_session(&dir, &state, &outputs).map(|f| {
                 format!("{} (flow {}, views {})", dir.display(), if f.flow.is_some() { "saved" } else { "none" }, if f.views.is_some() { "saved" } else { "none" })
@@ -473,7 +500,10 @@ impl StudioApp {
         if self.last_autosave.elapsed() < std::time::Duration::from_secs(10) || self.flow.running.is_some() || self.saving_session {
             return;
         }
-        let now = (serde_json::to_string(&self.state).unwrap_or_default(), self.flow.cache_generation);
+        let now = (serde_json::to_string(&self.state).unwrap_or_default(), self.flow.cache_generation * 2 + u64::from(self.flow.is_refined()));
+        if self.flow.refine_running.is_some() {
+            return;
+        }
         if self.autosaved.as_ref() != Some(&now) {
             self.save_session(dir, true);
         } else {
@@ -493,6 +523,7 @@ impl StudioApp {
                 self.flow = FlowStage::default();
                 self.shown_source = None;
                 self.pending_flow = ls.flow.map(|(w, r)| (w, r, current));
+                self.pending_refined = ls.refined.filter(|_| current);
                 self.source = None;
                 self.target = None;
                 for role in [Role::Source, Role::Target] {
@@ -515,12 +546,14 @@ impl StudioApp {
         };
         let original_from_aligned = t.normalized.original_from_normalized().to_affine() * self.state.alignment.to_affine().inverse();
         let source = load_shape(&s.loaded.path, self.state.weld)?;
+        // The refinement's correction, as a vector field in the target's original frame.
+        let refinement_offset = self.flow.refinement_offset().map(|off| off.iter().map(|&d| original_from_aligned.transform_vector3(d)).collect());
         Ok(crate::pipeline::export::RunDir {
             dir: PathBuf::new(),
             source,
             weights: (**w).clone(),
             original_from_aligned,
-            refinement_offset: None,
+            refinement_offset,
             steps_per_unit: 16,
         })
     }
@@ -636,9 +669,26 @@ impl StudioApp {
                             self.info("flow: cancelled; showing the network as it was");
                         } else {
                             self.info("flow trained");
+                            if self.state.refine_after_flow {
+                                self.start_refine();
+                            }
                         }
                     }
                     Err(e) => self.error(format!("flow: {e}")),
+                }
+                continue;
+            }
+            if let JobResult::Refined { generation, result } = result {
+                self.flow.refine_running = None;
+                match result {
+                    Some(r) if !r.cancelled => {
+                        self.flow.refine_report = Some((r.chamfer_before, r.chamfer_after, r.iterations));
+                        self.info(format!("refinement: Chamfer {:.5} -> {:.5} in {} iterations", r.chamfer_before, r.chamfer_after, r.iterations));
+                        self.flow.refined = Some((generation, Arc::new(r.positions)));
+                        self.shown_pose = None;
+                    }
+                    Some(_) => self.info("refinement: cancelled"),
+                    None => self.error("refinement: the shapes are too small to refine"),
                 }
                 continue;
             }
@@ -698,7 +748,7 @@ impl StudioApp {
                     Ok(summary) => self.info(format!("{what}: {summary}")),
                     Err(e) => self.error(format!("{what}: {e}")),
                 },
-                JobResult::Views { .. } | JobResult::Flow { .. } | JobResult::RestoredFlow { .. } | JobResult::SessionSaved { .. } => {}
+                JobResult::Views { .. } | JobResult::Flow { .. } | JobResult::RestoredFlow { .. } | JobResult::SessionSaved { .. } | JobResult::Refined { .. } => {}
             }
         }
     }
@@ -1006,6 +1056,26 @@ impl StudioApp {
         self.flow.start(id, key);
     }
 
+    /// Stage 5 on a worker: the flow's end state refined onto the aligned target.
+    pub fn start_refine(&mut self) {
+        let (Some(cache), Some(t)) = (self.flow.cache.clone(), &self.target) else {
+            self.error("the refinement needs a trained flow");
+            return;
+        };
+        if self.flow.refine_running.is_some() {
+            return;
+        }
+        let generation = self.flow.cache_generation;
+        let target = t.aligned(&self.state.alignment).positions;
+        let id = self.next_job;
+        self.spawn_job("Refining onto the target", move |ctl| {
+            let end = cache.sample(1.0);
+            let result = crate::pipeline::refine::refine(&end, &target, &crate::pipeline::refine::RefineSettings::default(), ctl.cancel_flag());
+            JobResult::Refined { generation, result }
+        });
+        self.flow.refine_running = Some(id);
+    }
+
     pub fn cancel_flow(&mut self) {
         if let Some((id, _)) = self.flow.running
             && let Some(j) = self.running.iter().find(|j| j.id == id)
@@ -1024,11 +1094,18 @@ impl StudioApp {
         if cache.vertex_count() != s.normalized.mesh.vertex_count() {
             return;
         }
-        let pose = (self.flow.cache_generation, s.generation, self.state.timeline.t);
+        let pose = (self.flow.cache_generation, s.generation, self.state.timeline.t, self.flow.is_refined());
         if self.shown_pose == Some(pose) {
             return;
         }
-        self.shown_source = Some(cache.sample(self.state.timeline.t));
+        let t = self.state.timeline.t;
+        let mut positions = cache.sample(t);
+        if let Some(offset) = self.flow.refinement_offset() {
+            for (p, d) in positions.iter_mut().zip(offset) {
+                *p += t * d;
+            }
+        }
+        self.shown_source = Some(positions);
         self.shown_pose = Some(pose);
         if let Some(vp) = self.viewport.as_mut() {
             vp.invalidate_source_pose();
@@ -1071,14 +1148,14 @@ impl StudioApp {
 
     /// The maps of the flow's end state (None without a flow).
     pub fn transfer_maps(&mut self) -> Option<Arc<(Vec<usize>, Vec<usize>)>> {
-        let (cache, t) = (self.flow.cache.as_ref()?, self.target.as_ref()?);
-        let key = (self.flow.cache_generation, t.generation, self.state.alignment);
+        let t = self.target.as_ref()?;
+        let key = (self.flow.cache_generation * 2 + u64::from(self.flow.is_refined()), t.generation, self.state.alignment);
         if let Some((k, m)) = &self.transfer_maps
             && *k == key
         {
             return Some(m.clone());
         }
-        let deformed = cache.sample(1.0);
+        let deformed = self.flow.end_positions()?;
         let maps = Arc::new(crate::pipeline::register::correspondence(&deformed, &t.aligned(&self.state.alignment).positions)?);
         self.transfer_maps = Some((key, maps.clone()));
         Some(maps)
@@ -1817,10 +1894,15 @@ impl eframe::App for StudioApp {
             ("done", egui::Color32::LIGHT_GREEN)
         };
         let mut flow_settings = self.state.flow;
+        let mut refine_after = self.state.refine_after_flow;
         let pr = egui::Panel::right("pipeline").resizable(true).default_size(260.0).show(ui, |ui| {
-            egui::ScrollArea::vertical().show(ui, |ui| flow_stage::pipeline_ui(ui, &self.flow, &mut flow_settings, views_state, flow_state)).inner
+            egui::ScrollArea::vertical().show(ui, |ui| flow_stage::pipeline_ui(ui, &self.flow, &mut flow_settings, &mut refine_after, views_state, flow_state)).inner
         });
         self.state.flow = flow_settings;
+        self.state.refine_after_flow = refine_after;
+        if pr.inner.run_refine {
+            self.start_refine();
+        }
         if pr.inner.run_flow {
             self.start_flow();
         }

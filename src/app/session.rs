@@ -39,6 +39,9 @@ pub struct FlowRecord {
     pub target_sha256: String,
     /// False when training was cancelled before the last step.
     pub finished: bool,
+    /// The refined end state (stage 5), relative, in the target's original frame.
+    #[serde(default)]
+    pub refined: Option<String>,
 }
 
 /// The file's layout.
@@ -69,6 +72,8 @@ pub struct SessionOutputs<'a> {
     pub source_vertices: usize,
     pub original_from_aligned: glam::Affine3A,
     pub views: Option<(&'a crate::pipeline::views::ViewsResult, crate::pipeline::views::ShapeFrame, crate::pipeline::views::ShapeFrame)>,
+    /// Stage 5: (refined end, the flow's end), normalised aligned frame, with the source's faces.
+    pub refined: Option<(Vec<glam::Vec3>, Vec<glam::Vec3>, Vec<[u32; 3]>)>,
 }
 
 /// Write a session folder. Stage files first, `session.json` last (atomically), so a crash
@@ -91,7 +96,17 @@ pub fn save_session(dir: &Path, state: &StudioState, outputs: &SessionOutputs<'_
             source_sha256: s.sha256.clone(),
             target_sha256: t.sha256.clone(),
             finished,
+            refined: None,
         });
+        if let (Some((refined, flow_end, faces)), Some(rec)) = (&outputs.refined, flow.as_mut()) {
+            // As `srif register` writes them, so `srif export` blends the refinement in too.
+            use crate::geometry::io::{PlyEncoding, save_ply};
+            let to_original = |p: &[glam::Vec3]| p.iter().map(|&q| outputs.original_from_aligned.transform_point3(q)).collect::<Vec<_>>();
+            let mesh = |p: &[glam::Vec3]| crate::geometry::Mesh { positions: to_original(p), faces: faces.clone(), ..Default::default() };
+            save_ply(&mesh(refined), &dir.join("registered.ply"), PlyEncoding::BinaryLittleEndian).map_err(|e| e.to_string())?;
+            save_ply(&mesh(flow_end), &dir.join("flow_result.ply"), PlyEncoding::BinaryLittleEndian).map_err(|e| e.to_string())?;
+            rec.refined = Some("registered.ply".into());
+        }
         let rows = glam::Mat4::from(outputs.original_from_aligned).transpose().to_cols_array_2d();
         let report = serde_json::json!({
             "format": "srif-register/1",
@@ -133,6 +148,8 @@ pub struct LoadedSession {
     pub dir: PathBuf,
     pub state: StudioState,
     pub flow: Option<(FlowWeights, FlowRecord)>,
+    /// The refined end state in the target's original frame, when the session has one.
+    pub refined: Option<Vec<glam::Vec3>>,
     /// Inputs whose file is missing or changed since saving (source, target).
     pub input_changed: [bool; 2],
     /// One line per thing that could not be restored.
@@ -212,12 +229,20 @@ pub fn read_session(dir: &Path) -> Result<LoadedSession, String> {
             None
         }
     };
+    let mut refined = None;
+    if let Some(rel) = flow.as_ref().and_then(|(_, r)| r.refined.clone()) {
+        let path = dir.join(&rel);
+        match crate::geometry::io::load_mesh(&path, &crate::geometry::io::LoadOptions::default()) {
+            Ok(m) => refined = Some(m.mesh.positions),
+            Err(e) => problems.push(format!("refinement: {e}; stage 5 must be run again")),
+        }
+    }
     if let Some(v) = value["views"].as_str()
         && !dir.join(v).is_dir()
     {
         problems.push(format!("views: folder {v} missing; the views are rendered again"));
     }
-    Ok(LoadedSession { dir: dir.to_path_buf(), state, flow, input_changed, problems })
+    Ok(LoadedSession { dir: dir.to_path_buf(), state, flow, refined, input_changed, problems })
 }
 
 impl LoadedSession {
