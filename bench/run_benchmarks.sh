@@ -1,14 +1,23 @@
 #!/usr/bin/env bash
-# Reproduce BENCHMARKS.md: peers (Python venv), this project's registration with and without
-# the refinement, then one table over everything. Run from the repository root.
+# Reproduce BENCHMARKS.md: the peers (Python, own virtual environment), this project's
+# registration with and without the refinement, then one table over everything.
+# Run from the repository root after `cargo build --release`.
+#   SKIP_PEERS=1   reuse the maps in bench/peers/out
+#   PYTHON=...     a Python with bench/peers/requirements.txt installed
 set -euo pipefail
 SRIF=${SRIF:-target/release/srif}
 SETTINGS=${SETTINGS:---steps 500 --points 500 --hidden 64}
 PEERS=bench/peers/out
-if [ ! -d "$PEERS/pyfm" ]; then
-  python3 -m venv bench/peers/.venv
-  bench/peers/.venv/bin/pip install -r bench/peers/requirements.txt
-  bench/peers/.venv/bin/python bench/peers/run_peers.py bench/pairs.txt "$PEERS"
+if [ -z "${SKIP_PEERS:-}" ]; then
+  if [ -z "${PYTHON:-}" ]; then
+    [ -x bench/peers/.venv/bin/python ] || {
+      python3 -m venv bench/peers/.venv
+      bench/peers/.venv/bin/pip install -r bench/peers/requirements.txt
+    }
+    PYTHON=bench/peers/.venv/bin/python
+  fi
+  rm -rf "$PEERS"
+  "$PYTHON" bench/peers/run_peers.py bench/pairs.txt "$PEERS"
 fi
 # shellcheck disable=SC2086
 "$SRIF" eval bench/pairs.txt --out bench/results/srif $SETTINGS

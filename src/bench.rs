@@ -72,7 +72,41 @@ pub fn flow_steps(quick: bool, compare: Option<&std::path::Path>) -> anyhow::Res
 }
 
 /// Run the benchmarks and print a table. `quick` uses smaller sizes (for smoke runs).
+/// Scrubbing a large mesh: one Hermite sample of the trajectory cache against an exact
+/// integration of the flow to the same t (what the app does per frame, and once playback stops).
+pub fn scrubbing(quick: bool) -> anyhow::Result<()> {
+    use crate::pipeline::flow::net::FlowNet;
+    use crate::pipeline::trajectory::TrajectoryCache;
+    // torus(k) has about k / 2 vertices.
+    let mesh = torus(if quick { 20_000 } else { 100_000 });
+    let points = &mesh.positions;
+    let weights = FlowNet::new(128, 4, 1, &burn::prelude::Device::default()).snapshot();
+    println!("== scrubbing {} vertices (flow H = 128, 4 layers)", points.len());
+    let (cache, build) = time(|| TrajectoryCache::build(&weights, points, 33, 32));
+    println!("   trajectory cache, 33 samples: {build:.2} s (once per trained flow, on a worker)");
+    let times: Vec<f32> = (0..50).map(|k| (k as f32 * 0.618_034).fract()).collect();
+    let (_, hermite) = time(|| {
+        for &t in &times {
+            std::hint::black_box(cache.sample(t));
+        }
+    });
+    let hermite_ms = hermite * 1000.0 / times.len() as f64;
+    let (_, exact) = time(|| {
+        for &t in &times[..5] {
+            std::hint::black_box(weights.deform(points, t, 16));
+        }
+    });
+    let exact_ms = exact * 1000.0 / 5.0;
+    println!(
+        "   per frame: Hermite sample {hermite_ms:.2} ms, exact RK4 (16 steps per unit) {exact_ms:.1} ms; ratio {:.0}x; 60 Hz budget 16.7 ms: {}",
+        exact_ms / hermite_ms.max(1e-9),
+        if hermite_ms < 16.7 { "met" } else { "missed" }
+    );
+    Ok(())
+}
+
 pub fn run(quick: bool) -> anyhow::Result<()> {
+    scrubbing(quick)?;
     let dir = tempfile_dir()?;
     let big = if quick { 100_000 } else { 1_000_000 };
     println!("== mesh loading ({big}-triangle torus)");

@@ -325,6 +325,9 @@ enum Command {
         /// Only the flow training-step benchmark.
         #[arg(long)]
         flow: bool,
+        /// Only the scrubbing benchmark (trajectory cache against exact integration).
+        #[arg(long)]
+        scrub: bool,
         /// JSON of PyTorch timings written by bench/torch_flow.py: print ratios.
         #[arg(long)]
         compare: Option<PathBuf>,
@@ -536,7 +539,10 @@ fn main() -> Result<()> {
             println!("wrote {} ({} vertices, {} faces)", output.display(), loaded.mesh.vertex_count(), loaded.mesh.face_count());
             Ok(())
         }
-        Some(Command::Bench { quick, flow, compare }) => {
+        Some(Command::Bench { quick, flow, scrub, compare }) => {
+            if scrub {
+                return srif_studio::bench::scrubbing(quick);
+            }
             if !flow {
                 srif_studio::bench::run(quick)?;
             }

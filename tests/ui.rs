@@ -317,6 +317,23 @@ fn texture_transfer_views_picking_and_exports_from_the_app() {
     let refined = harness.state().flow.refined.as_ref().unwrap().1.clone();
     let shown = harness.state().shown_source.clone().unwrap();
     assert!(shown.iter().zip(refined.iter()).all(|(a, b)| a.distance(*b) < 1e-5), "t = 1 shows the refined mesh");
+    // Once t rests, the exact integration replaces the cache's interpolation.
+    harness.get_by_role_and_label(egui::accesskit::Role::Slider, "t").set_value_accesskit(0.5);
+    harness.run_steps(3);
+    assert_eq!(harness.state().state.timeline.t, 0.5);
+    let hermite = harness.state().shown_source.clone().unwrap();
+    assert!(harness.state().exact_pose.is_none());
+    wait_until(&mut harness, "the exact pose", |a| a.exact_pose.is_some());
+    let app = harness.state();
+    let points = &app.source.as_ref().unwrap().normalized.mesh.positions;
+    let offset = app.flow.refinement_offset().unwrap();
+    let exact: Vec<glam::Vec3> = app.flow.weights.as_ref().unwrap().deform(points, 0.5, 32).iter().zip(&offset).map(|(p, d)| *p + 0.5 * *d).collect();
+    let shown = app.shown_source.as_ref().unwrap();
+    assert!(shown.iter().zip(&exact).all(|(a, b)| a.distance(*b) < 1e-5), "the exact pose is shown");
+    let gap = hermite.iter().zip(&exact).map(|(a, b)| a.distance(*b)).fold(0.0f32, f32::max);
+    assert!(gap < 1e-3, "and the Hermite sample was close to it: {gap}");
+    harness.get_by_role_and_label(egui::accesskit::Role::Slider, "t").set_value_accesskit(1.0);
+    harness.run_steps(2);
     let (before, after, _) = harness.state().flow.refine_report.unwrap();
     assert!(after < before, "refinement lowers the Chamfer distance: {before} -> {after}");
     harness.state_mut().load_ground_truth(&identity).unwrap();

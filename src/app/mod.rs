@@ -157,6 +157,8 @@ enum JobResult {
     /// A flow read from a session, with its trajectory cache (finished = training completed).
     RestoredFlow { key: FlowKey, result: Result<(FlowWeights, TrajectoryCache, bool), String> },
     SessionSaved { dir: PathBuf, quiet: bool, result: Result<String, String> },
+    /// The exact (integrated) pose for a shown pose, replacing its Hermite approximation.
+    ExactPose { pose: (u64, u64, f32, bool), positions: Vec<glam::Vec3> },
     /// Stage 5 finished for the flow with this cache generation.
     Refined { generation: u64, result: Option<crate::pipeline::refine::RefineOutcome> },
     Exported { what: String, result: Result<String, String> },
@@ -250,6 +252,11 @@ pub struct StudioApp {
     pub picked: Option<Pick>,
     /// A click to apply once the flow is there (AppOptions::click).
     pending_click: Option<(f32, f32)>,
+    /// The pose whose exact positions are shown (None: the Hermite sample is shown), when the
+    /// shown pose last changed, and whether an exact evaluation is running.
+    pub exact_pose: Option<(u64, u64, f32, bool)>,
+    pose_changed_at: std::time::Instant,
+    exact_running: bool,
 }
 
 /// What the transfer maps were computed from.
@@ -382,6 +389,9 @@ impl StudioApp {
             ground_truth: None,
             picked: None,
             pending_click: None,
+            exact_pose: None,
+            pose_changed_at: std::time::Instant::now(),
+            exact_running: false,
         };
         app.messages.extend(early_messages);
         for role in [Role::Source, Role::Target] {
@@ -678,6 +688,17 @@ impl StudioApp {
                 }
                 continue;
             }
+            if let JobResult::ExactPose { pose, positions } = result {
+                self.exact_running = false;
+                if self.shown_pose == Some(pose) && self.shown_source.as_ref().is_some_and(|p| p.len() == positions.len()) {
+                    self.shown_source = Some(positions);
+                    self.exact_pose = Some(pose);
+                    if let Some(vp) = self.viewport.as_mut() {
+                        vp.invalidate_source_pose();
+                    }
+                }
+                continue;
+            }
             if let JobResult::Refined { generation, result } = result {
                 self.flow.refine_running = None;
                 match result {
@@ -748,7 +769,7 @@ impl StudioApp {
                     Ok(summary) => self.info(format!("{what}: {summary}")),
                     Err(e) => self.error(format!("{what}: {e}")),
                 },
-                JobResult::Views { .. } | JobResult::Flow { .. } | JobResult::RestoredFlow { .. } | JobResult::SessionSaved { .. } | JobResult::Refined { .. } => {}
+                JobResult::Views { .. } | JobResult::Flow { .. } | JobResult::RestoredFlow { .. } | JobResult::SessionSaved { .. } | JobResult::Refined { .. } | JobResult::ExactPose { .. } => {}
             }
         }
     }
@@ -1107,9 +1128,39 @@ impl StudioApp {
         }
         self.shown_source = Some(positions);
         self.shown_pose = Some(pose);
+        self.exact_pose = None;
+        self.pose_changed_at = std::time::Instant::now();
         if let Some(vp) = self.viewport.as_mut() {
             vp.invalidate_source_pose();
         }
+    }
+
+    /// Once t has rested for a moment (not playing, not scrubbing), integrate the flow exactly
+    /// to t on a worker and show that instead of the cache's interpolation.
+    fn refine_pose_when_idle(&mut self, ctx: &egui::Context) {
+        let Some(pose) = self.shown_pose else { return };
+        if self.exact_pose == Some(pose) || self.exact_running || self.state.timeline.playing || self.flow.running.is_some() {
+            return;
+        }
+        let rest = std::time::Duration::from_millis(150);
+        if self.pose_changed_at.elapsed() < rest {
+            ctx.request_repaint_after(rest);
+            return;
+        }
+        let (Some(w), Some(s)) = (self.flow.weights.clone(), &self.source) else { return };
+        let points = s.normalized.mesh.positions.clone();
+        let offset = self.flow.refinement_offset();
+        let t = pose.2;
+        self.exact_running = true;
+        self.spawn_job("Exact pose", move |_| {
+            let mut positions = w.deform(&points, t, 32);
+            if let Some(off) = offset {
+                for (p, d) in positions.iter_mut().zip(off) {
+                    *p += t * d;
+                }
+            }
+            JobResult::ExactPose { pose, positions }
+        });
     }
 
     /// The source's mesh at the timeline's t, in the target's original frame (None without a flow).
@@ -1221,17 +1272,16 @@ impl StudioApp {
                 }
             }
             _ => {
-                let error_max = 0.25f32;
-                let to_color = |e: f32| {
+                let to_color = |e: f32, max: f32| {
                     if e.is_finite() {
-                        let c = viewport::error_color(e / error_max);
+                        let c = viewport::error_color(e / max);
                         [c.r(), c.g(), c.b()].map(|v| (v as f32 / 255.0).powf(2.2))
                     } else {
                         grey
                     }
                 };
                 let gt = self.ground_truth.as_ref().map(|g| &g.1);
-                let (target_colors, source_colors, mean, caption) = match (gt, t2s, s2t) {
+                let (target_colors, source_colors, mean, caption, error_max) = match (gt, t2s, s2t) {
                     (Some(gt), Some(t2s), Some(s2t)) => {
                         let aligned = t.aligned(&self.state.alignment);
                         let e = target_errors(&aligned, t2s, gt);
@@ -1245,12 +1295,23 @@ impl StudioApp {
                                 _ => f32::NAN,
                             })
                             .collect();
-                        let finite: Vec<f32> = e.iter().copied().filter(|v| v.is_finite()).collect();
+                        let mut finite: Vec<f32> = e.iter().copied().filter(|v| v.is_finite()).collect();
                         let mean = finite.iter().sum::<f32>() / finite.len().max(1) as f32;
-                        (e.into_iter().map(to_color).collect(), es.into_iter().map(to_color).collect(), Some(mean), format!("Target: error vs ground truth (mean {mean:.4})"))
+                        // The colour bar spans a round number just above the 98th percentile, so
+                        // the usual errors spread over the colours and outliers saturate.
+                        finite.sort_by(f32::total_cmp);
+                        let p98 = finite.get(finite.len() * 98 / 100).copied().unwrap_or(0.0);
+                        let max = [0.01f32, 0.02, 0.05, 0.1, 0.25, 0.5, 1.0].into_iter().find(|&m| m >= p98).unwrap_or(1.0);
+                        (
+                            e.into_iter().map(|v| to_color(v, max)).collect(),
+                            es.into_iter().map(|v| to_color(v, max)).collect(),
+                            Some(mean),
+                            format!("Target: error vs ground truth (mean {mean:.4})"),
+                            max,
+                        )
                     }
-                    (None, _, _) => (vec![grey; tgt.vertex_count()], vec![grey; src.vertex_count()], None, "Load a ground-truth map (File menu)".to_string()),
-                    _ => (vec![grey; tgt.vertex_count()], vec![grey; src.vertex_count()], None, no_map),
+                    (None, _, _) => (vec![grey; tgt.vertex_count()], vec![grey; src.vertex_count()], None, "Load a ground-truth map (File menu)".to_string(), 0.25),
+                    _ => (vec![grey; tgt.vertex_count()], vec![grey; src.vertex_count()], None, no_map, 0.25),
                 };
                 TransferDisplay {
                     source: with_colors(src, source_colors),
@@ -1866,6 +1927,7 @@ impl eframe::App for StudioApp {
             ctx.request_repaint();
         }
         self.update_pose();
+        self.refine_pose_when_idle(&ctx);
         self.handle_dropped_files(&ctx);
         egui::Panel::top("menu").show(ui, |ui| self.menu_bar(ui));
         egui::Panel::bottom("status").show(ui, |ui| self.status_bar(ui));

@@ -25,7 +25,11 @@ pub fn write_curves_png(path: &Path, title: &str, thresholds: &[f64], curves: &[
     {
         let root = BitMapBackend::with_buffer(&mut buffer, (w, h)).into_drawing_area();
         root.fill(&WHITE).map_err(plot_err)?;
-        let x_max = thresholds.last().copied().unwrap_or(0.25).max(1e-6);
+        // Zoom to where the curves end: just past the first threshold at which every curve has
+        // reached 1 (at least 0.05, at most the last threshold).
+        let last = thresholds.last().copied().unwrap_or(0.25).max(1e-6);
+        let done = (0..thresholds.len()).find(|&k| curves.iter().all(|(_, f)| f.get(k).is_some_and(|&v| v >= 0.999)));
+        let x_max = done.map_or(last, |k| (thresholds[k] * 1.25).clamp(0.05, last));
         let mut chart = ChartBuilder::on(&root)
             .caption(title, (FONT, 20))
             .margin(14)
@@ -43,7 +47,7 @@ pub fn write_curves_png(path: &Path, title: &str, thresholds: &[f64], curves: &[
             .map_err(plot_err)?;
         for (k, (name, fractions)) in curves.iter().enumerate() {
             let color = Palette99::pick(k).to_rgba();
-            let points: Vec<(f64, f64)> = thresholds.iter().copied().zip(fractions.iter().copied()).collect();
+            let points: Vec<(f64, f64)> = thresholds.iter().copied().zip(fractions.iter().copied()).filter(|&(x, _)| x <= x_max + 1e-12).collect();
             chart
                 .draw_series(LineSeries::new(points, color.stroke_width(3)))
                 .map_err(plot_err)?
