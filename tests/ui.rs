@@ -207,18 +207,20 @@ fn sessions_round_trip_and_broken_sessions_open_with_clear_messages() {
         target: Some(tgt.clone()),
         flow: Some(tiny),
         alignment: Some(alignment),
+        views: Some(srif_studio::pipeline::views::ViewsSettings { views: 4, size: 64, ..Default::default() }),
         views_auto: Some(false),
         run_flow: true,
         ..demo_options()
     };
     let mut harness = app_harness(options, 1400.0, 860.0);
-    wait_until(&mut harness, "the flow and its refinement", |a| a.flow.finished && a.flow.is_refined());
+    harness.state_mut().update_views(true);
+    wait_until(&mut harness, "the flow, its refinement and the views", |a| a.flow.finished && a.flow.is_refined() && a.views.result.is_some());
     harness.state_mut().state.timeline.t = 0.3;
     let session = dir.path().join("session");
     harness.state_mut().save_session(session.clone(), false);
     wait_until(&mut harness, "the save", |a| !a.is_busy());
     assert!(harness.state().messages.iter().any(|(e, m)| !e && m.contains("session saved")), "{:?}", harness.state().messages);
-    for f in ["session.json", "flow.safetensors", "flow.json", "report.json", "registered.ply", "flow_result.ply"] {
+    for f in ["session.json", "flow.safetensors", "flow.json", "report.json", "registered.ply", "flow_result.ply", "views/cameras.json", "views/src_view00.png"] {
         assert!(session.join(f).is_file(), "{f}");
     }
     let trained = harness.state().flow.weights.clone().unwrap();
@@ -238,6 +240,11 @@ fn sessions_round_trip_and_broken_sessions_open_with_clear_messages() {
         assert!(app.flow.progress.is_none(), "no training ran");
         assert!(!app.flow.is_stale(app.flow_key()), "inputs unchanged: the flow is current");
         assert!(app.flow.is_refined(), "the refinement came back too");
+        // The views come back from their files: automatic rendering is off and none ran.
+        let views = app.views.result.as_ref().expect("the views restored");
+        assert_eq!(views.cameras.len(), 4);
+        assert!(!app.views.is_stale(app.views_key()));
+        assert!(app.messages.iter().any(|(_, m)| m.contains("views restored")), "{:?}", app.messages);
     }
     harness.get_by_role_and_label(egui::accesskit::Role::Slider, "t").set_value_accesskit(0.0);
     harness.run_steps(2);

@@ -247,6 +247,17 @@ fn stage_directory_holds_images_depths_masks_and_cameras() {
     // Background is black in colour, 0 in depth and mask.
     let img = image::open(dir.path().join(format!("src_view{:02}.png", result.cameras[0].index))).unwrap().to_rgba8();
     assert_eq!(img.get_pixel(0, 0).0, [0, 0, 0, 255]);
+    // The whole directory reads back (what sessions do instead of rendering again).
+    let (back, _) = srif_studio::pipeline::views::read_views(dir.path()).unwrap();
+    assert_eq!(back.cameras, result.cameras);
+    assert_eq!(back.settings, result.settings);
+    assert_eq!(back.source.color, result.source.color, "colour images bit for bit");
+    assert_eq!(back.target.z_range, result.target.z_range);
+    let worst = back.target.depth.iter().flatten().zip(result.target.depth.iter().flatten()).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+    assert!(worst <= 0.5 / DEPTH_SCALE + 1e-6, "{worst}");
+    std::fs::remove_file(dir.path().join(format!("tgt_depth{:02}.png", result.cameras[2].index))).unwrap();
+    let err = srif_studio::pipeline::views::read_views(dir.path()).unwrap_err().to_string();
+    assert!(err.contains("tgt_depth"), "{err}");
 }
 
 #[test]

@@ -237,6 +237,8 @@ pub struct StudioApp {
     pending_flow: Option<(FlowWeights, session::FlowRecord, bool)>,
     /// The refined end state that came with it (the target's original frame).
     pending_refined: Option<Vec<glam::Vec3>>,
+    /// Views read from a session, shown once both inputs are in (no re-render).
+    pending_views: Option<crate::pipeline::views::ViewsResult>,
     /// What the last session save wrote (state JSON, flow cache generation) and when.
     autosaved: Option<(String, u64)>,
     last_autosave: std::time::Instant,
@@ -294,6 +296,7 @@ impl StudioApp {
         let mut early_messages: Vec<(bool, String)> = Vec::new();
         let mut pending_flow = None;
         let mut pending_refined = None;
+        let mut pending_views = None;
         let mut session_dir = None;
         if let Some(dir) = &options.session {
             match session::read_session(dir) {
@@ -306,6 +309,7 @@ impl StudioApp {
                     early_messages.push((false, format!("session {} opened", dir.display())));
                     pending_flow = ls.flow.map(|(w, r)| (w, r, current));
                     pending_refined = ls.refined.filter(|_| current);
+                    pending_views = ls.views;
                     session_dir = Some(dir.clone());
                 }
                 Err(e) => early_messages.push((true, e)),
@@ -380,6 +384,7 @@ impl StudioApp {
             session_dir,
             pending_flow,
             pending_refined,
+            pending_views,
             autosaved: None,
             last_autosave: std::time::Instant::now(),
             saving_session: false,
@@ -534,6 +539,8 @@ impl StudioApp {
                 self.shown_source = None;
                 self.pending_flow = ls.flow.map(|(w, r)| (w, r, current));
                 self.pending_refined = ls.refined.filter(|_| current);
+                self.pending_views = ls.views;
+                self.views = ViewsStage::default();
                 self.source = None;
                 self.target = None;
                 for role in [Role::Source, Role::Target] {
@@ -1918,6 +1925,13 @@ impl eframe::App for StudioApp {
         let ctx = ui.ctx().clone();
         self.drain_jobs(&ctx);
         self.restore_pending_flow();
+        if self.pending_views.is_some()
+            && let Some(key) = self.views_key()
+            && let Some(result) = self.pending_views.take()
+        {
+            self.views.accept(&ctx, key, result);
+            self.info("views restored from the session");
+        }
         self.autosave();
         self.flow.drain();
         self.update_views(false);

@@ -150,6 +150,8 @@ pub struct LoadedSession {
     pub flow: Option<(FlowWeights, FlowRecord)>,
     /// The refined end state in the target's original frame, when the session has one.
     pub refined: Option<Vec<glam::Vec3>>,
+    /// The views stage's renders, when they were saved and the inputs are unchanged.
+    pub views: Option<crate::pipeline::views::ViewsResult>,
     /// Inputs whose file is missing or changed since saving (source, target).
     pub input_changed: [bool; 2],
     /// One line per thing that could not be restored.
@@ -237,12 +239,19 @@ pub fn read_session(dir: &Path) -> Result<LoadedSession, String> {
             Err(e) => problems.push(format!("refinement: {e}; stage 5 must be run again")),
         }
     }
-    if let Some(v) = value["views"].as_str()
-        && !dir.join(v).is_dir()
-    {
-        problems.push(format!("views: folder {v} missing; the views are rendered again"));
+    let mut views = None;
+    if let Some(v) = value["views"].as_str() {
+        match crate::pipeline::views::read_views(&dir.join(v)) {
+            Ok((result, alignment)) => {
+                // Renders of changed inputs, another alignment or other settings are not reused.
+                if !input_changed.iter().any(|&c| c) && alignment == Some(state.alignment) && result.settings == state.views {
+                    views = Some(result);
+                }
+            }
+            Err(e) => problems.push(format!("views: {e}; the views are rendered again")),
+        }
     }
-    Ok(LoadedSession { dir: dir.to_path_buf(), state, flow, refined, input_changed, problems })
+    Ok(LoadedSession { dir: dir.to_path_buf(), state, flow, refined, views, input_changed, problems })
 }
 
 impl LoadedSession {

@@ -391,3 +391,46 @@ pub fn read_depth_png(path: &Path) -> Result<(u32, u32, Vec<f32>), ViewsError> {
     let (w, h) = img.dimensions();
     Ok((w, h, img.pixels().map(|p| p.0[0] as f32 / DEPTH_SCALE).collect()))
 }
+
+/// Read a stage directory written by [`write_views`] back (depths come back quantised to
+/// 1 / DEPTH_SCALE). Returns the result and the target's alignment recorded with it.
+pub fn read_views(dir: &Path) -> Result<(ViewsResult, Option<crate::geometry::transform::Alignment>), ViewsError> {
+    let path = dir.join("cameras.json");
+    let bad = |msg: String| ViewsError::BadSettings(format!("{}: {msg}", path.display()));
+    let text = std::fs::read_to_string(&path).map_err(|e| ViewsError::Io { path: path.clone(), source: e })?;
+    let doc: serde_json::Value = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
+    let settings: ViewsSettings = serde_json::from_value(doc["settings"].clone()).map_err(|e| bad(format!("settings: {e}")))?;
+    let alignment = serde_json::from_value(doc["target"]["alignment"].clone()).ok();
+    let z_range = |shape: &str| -> Result<(f32, f32), ViewsError> {
+        let z = doc[shape]["z_range"].as_array().ok_or_else(|| bad(format!("{shape}.z_range missing")))?;
+        match (z.first().and_then(|v| v.as_f64()), z.get(1).and_then(|v| v.as_f64())) {
+            (Some(a), Some(b)) => Ok((a as f32, b as f32)),
+            _ => Err(bad(format!("{shape}.z_range is not two numbers"))),
+        }
+    };
+    let views = doc["views"].as_array().ok_or_else(|| bad("views missing".into()))?;
+    let mut result = ViewsResult {
+        settings,
+        cameras: Vec::new(),
+        source: ShapeViews { color: Vec::new(), depth: Vec::new(), z_range: z_range("source")? },
+        target: ShapeViews { color: Vec::new(), depth: Vec::new(), z_range: z_range("target")? },
+    };
+    for v in views {
+        let index = v["index"].as_u64().filter(|&i| i < 32).ok_or_else(|| bad("a view without a valid index".into()))? as usize;
+        let cam = ViewCamera::fibonacci(index, settings.size, settings.size);
+        for (prefix, shape) in [("src", &mut result.source), ("tgt", &mut result.target)] {
+            let color_path = dir.join(format!("{prefix}_view{index:02}.png"));
+            let color = image::open(&color_path)
+                .map_err(|e| ViewsError::Io { path: color_path.clone(), source: std::io::Error::other(e.to_string()) })?
+                .to_rgba8();
+            let (w, h, depth) = read_depth_png(&dir.join(format!("{prefix}_depth{index:02}.png")))?;
+            if color.dimensions() != (cam.width, cam.height) || (w, h) != (cam.width, cam.height) {
+                return Err(bad(format!("view {index}: images are not {}x{}", cam.width, cam.height)));
+            }
+            shape.color.push(color);
+            shape.depth.push(depth);
+        }
+        result.cameras.push(cam);
+    }
+    Ok((result, alignment))
+}
