@@ -75,6 +75,48 @@ enum CodeArg {
     Reference,
 }
 
+/// The flow's training settings, shared by `register` and `eval`.
+#[derive(clap::Args)]
+struct FlowArgs {
+    #[arg(long, default_value_t = 4000)]
+    steps: usize,
+    /// Training points (farthest point sampling of the source).
+    #[arg(long, default_value_t = 1000)]
+    points: usize,
+    /// Hidden width (the reference uses 512; 128 is the CPU default).
+    #[arg(long, default_value_t = 128)]
+    hidden: usize,
+    #[arg(long, default_value_t = 1e-3)]
+    lr: f64,
+    /// Regulariser: arap (the paper) or edge (the reference code).
+    #[arg(long, value_enum, default_value_t = RegArg::Arap)]
+    regulariser: RegArg,
+    /// Adaptive Dormand–Prince instead of RK4 with 8 steps.
+    #[arg(long)]
+    dopri5: bool,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+impl FlowArgs {
+    fn settings(&self) -> FlowSettings {
+        FlowSettings {
+            steps: self.steps,
+            points: self.points,
+            hidden: self.hidden,
+            learning_rate: self.lr,
+            decay_every: (self.steps / 2).max(1),
+            regulariser: match self.regulariser {
+                RegArg::Arap => Regulariser::Arap,
+                RegArg::Edge => Regulariser::Edge,
+            },
+            solver: if self.dopri5 { Solver::Dopri5 { atol: 1e-5, rtol: 1e-5, max_steps: 1000 } } else { Solver::default() },
+            seed: self.seed,
+            ..Default::default()
+        }
+    }
+}
+
 /// How the inputs are prepared: welding and the target's alignment (as the app does it).
 #[derive(clap::Args)]
 struct InputArgs {
@@ -217,27 +259,11 @@ enum Command {
         /// Folder of intermediate PLY clouds (sorted by the frame number in their names).
         #[arg(long)]
         guidance: Option<PathBuf>,
-        #[arg(long, default_value_t = 4000)]
-        steps: usize,
-        /// Training points (farthest point sampling of the source).
-        #[arg(long, default_value_t = 1000)]
-        points: usize,
-        /// Hidden width (the reference uses 512; 128 is the CPU default).
-        #[arg(long, default_value_t = 128)]
-        hidden: usize,
-        #[arg(long, default_value_t = 1e-3)]
-        lr: f64,
-        /// Regulariser: arap (the paper) or edge (the reference code).
-        #[arg(long, value_enum, default_value_t = RegArg::Arap)]
-        regulariser: RegArg,
-        /// Adaptive Dormand–Prince instead of RK4 with 8 steps.
-        #[arg(long)]
-        dopri5: bool,
+        #[command(flatten)]
+        flow: FlowArgs,
         /// Skip the non-rigid refinement onto the target after the flow.
         #[arg(long)]
         no_refine: bool,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
         #[command(flatten)]
         inputs: InputArgs,
     },
@@ -289,17 +315,11 @@ enum Command {
         /// Landmark files count vertices from 1.
         #[arg(long)]
         one_based: bool,
-        #[arg(long, default_value_t = 4000)]
-        steps: usize,
-        #[arg(long, default_value_t = 1000)]
-        points: usize,
-        #[arg(long, default_value_t = 128)]
-        hidden: usize,
-        /// Also score the flow alone (without the refinement onto the target).
+        /// Score the flow alone (without the refinement onto the target).
         #[arg(long)]
         no_refine: bool,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
+        #[command(flatten)]
+        flow: FlowArgs,
     },
     /// Print what a mesh file holds and what is odd about it.
     Info {
@@ -414,21 +434,9 @@ fn main() -> Result<()> {
             };
             run_render(&source, &target, &out, &settings, &inputs)
         }
-        Some(Command::Register { source, target, out, guidance, steps, points, hidden, lr, regulariser, dopri5, no_refine, seed, inputs }) => {
-            let flow = FlowSettings {
-                steps,
-                points,
-                hidden,
-                learning_rate: lr,
-                decay_every: steps / 2,
-                regulariser: match regulariser {
-                    RegArg::Arap => Regulariser::Arap,
-                    RegArg::Edge => Regulariser::Edge,
-                },
-                solver: if dopri5 { Solver::Dopri5 { atol: 1e-5, rtol: 1e-5, max_steps: 1000 } } else { Solver::default() },
-                seed,
-                ..Default::default()
-            };
+        Some(Command::Register { source, target, out, guidance, flow, no_refine, inputs }) => {
+            let steps = flow.steps;
+            let flow = flow.settings();
             let options = RegisterOptions {
                 flow,
                 guidance,
@@ -508,10 +516,11 @@ fn main() -> Result<()> {
             }
             Ok(())
         }
-        Some(Command::Eval { pairs, out, maps, no_register, samples, one_based, steps, points, hidden, no_refine, seed }) => {
-            run_eval(&pairs, &out, &maps, no_register, EvalSettings { samples, one_based_landmarks: one_based, ..Default::default() }, || {
-                let flow = FlowSettings { steps, points, hidden, decay_every: (steps / 2).max(1), seed, ..Default::default() };
-                RegisterOptions { flow, refine: (!no_refine).then(RefineSettings::default), ..Default::default() }
+        Some(Command::Eval { pairs, out, maps, no_register, samples, one_based, no_refine, flow }) => {
+            run_eval(&pairs, &out, &maps, no_register, EvalSettings { samples, one_based_landmarks: one_based, ..Default::default() }, || RegisterOptions {
+                flow: flow.settings(),
+                refine: (!no_refine).then(RefineSettings::default),
+                ..Default::default()
             })
         }
         Some(Command::Info { file, weld, json }) => {

@@ -10,29 +10,18 @@ compare vertex by vertex.
 import json
 import sys
 
+import os
+
 import numpy as np
 import pygeodesic.geodesic as geodesic
 
-
-def read_obj(path):
-    verts, faces = [], []
-    with open(path) as f:
-        for line in f:
-            parts = line.split()
-            if not parts:
-                continue
-            if parts[0] == "v":
-                verts.append([float(x) for x in parts[1:4]])
-            elif parts[0] == "f":
-                idx = [int(p.split("/")[0]) - 1 for p in parts[1:]]
-                for k in range(1, len(idx) - 1):
-                    faces.append([idx[0], idx[k], idx[k + 1]])
-    return np.array(verts, dtype=np.float64), np.array(faces, dtype=np.int32)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from run_peers import read_mesh  # noqa: E402  (the file's own vertex order)
 
 
 def main():
     mesh_path, out_path = sys.argv[1], sys.argv[2]
-    verts, faces = read_obj(mesh_path)
+    verts, faces = read_mesh(mesh_path)
     rng = np.random.default_rng(7)
     sources = sorted(rng.choice(len(verts), size=4, replace=False).tolist())
     probes = sorted(rng.choice(len(verts), size=600, replace=False).tolist())
@@ -51,7 +40,6 @@ def main():
     }
     with open(out_path + ".tmp", "w") as f:
         json.dump(fixture, f)
-    import os
     os.replace(out_path + ".tmp", out_path)
     print(f"wrote {out_path}: {len(sources)} sources x {len(probes)} probes")
 
