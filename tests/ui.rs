@@ -388,4 +388,17 @@ fn texture_transfer_views_picking_and_exports_from_the_app() {
     assert_eq!(image::AnimationDecoder::into_frames(frames).count(), 24);
     assert_eq!(std::fs::read_to_string(&s2t).unwrap().lines().count(), 2117);
     assert_eq!(std::fs::read_to_string(dir.path().join("maps_t2s.txt")).unwrap().lines().count(), 2117);
+
+    // Another source (another vertex count) under the old flow: no maps, no panic on any view.
+    let teapot = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/teapot_a.obj");
+    harness.state_mut().start_load(Role::Source, teapot);
+    wait_until(&mut harness, "the new source", |a| a.source.as_ref().is_some_and(|s| s.loaded.mesh.name.contains("teapot")) && !a.is_busy());
+    for mode in [ViewShading::TextureTransfer, ViewShading::PositionTransfer, ViewShading::GroundTruthError] {
+        harness.state_mut().state.view.shading = mode;
+        harness.run_steps(2);
+        assert!(harness.state_mut().transfer_maps().is_none(), "the old flow's maps are for another source");
+        assert!(harness.state().deformed_source_mesh().is_none(), "nothing to export for this source");
+        harness.state_mut().click_viewport(left_mid);
+        harness.run_steps(2);
+    }
 }

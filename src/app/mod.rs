@@ -1120,6 +1120,9 @@ impl StudioApp {
             return;
         };
         if cache.vertex_count() != s.normalized.mesh.vertex_count() {
+            // A flow trained on another source: nothing of it can be shown on this one.
+            self.shown_source = None;
+            self.shown_pose = None;
             return;
         }
         let pose = (self.flow.cache_generation, s.generation, self.state.timeline.t, self.flow.is_refined());
@@ -1206,8 +1209,12 @@ impl StudioApp {
 
     /// The maps of the flow's end state (None without a flow).
     pub fn transfer_maps(&mut self) -> Option<Arc<(Vec<usize>, Vec<usize>)>> {
-        let t = self.target.as_ref()?;
-        let key = (self.flow.cache_generation * 2 + u64::from(self.flow.is_refined()), t.generation, self.state.alignment);
+        let (s, t) = (self.source.as_ref()?, self.target.as_ref()?);
+        // A flow of another source (reloaded since) has no maps for this one.
+        if self.flow.cache.as_ref()?.vertex_count() != s.normalized.mesh.vertex_count() {
+            return None;
+        }
+        let key = (self.flow.cache_generation * 2 + u64::from(self.flow.is_refined()), s.generation * 1_000_003 + t.generation, self.state.alignment);
         if let Some((k, m)) = &self.transfer_maps
             && *k == key
         {
@@ -1230,7 +1237,8 @@ impl StudioApp {
         let maps = self.transfer_maps();
         let (s, t) = (self.source.as_ref()?, self.target.as_ref()?);
         let mut h = std::collections::hash_map::DefaultHasher::new();
-        (mode as u8, s.generation, t.generation, self.transfer_maps.as_ref().map(|(k, _)| k.0), self.ground_truth.as_ref().map(|g| g.0.clone())).hash(&mut h);
+        let maps_key = maps.as_ref().and(self.transfer_maps.as_ref().map(|(k, _)| k.0));
+        (mode as u8, s.generation, t.generation, maps_key, self.ground_truth.as_ref().map(|g| g.0.clone())).hash(&mut h);
         // High bit set: never equal to a plain shape generation.
         let key = h.finish() | (1 << 63);
         if let Some((k, d)) = &self.transfer_display
@@ -1359,10 +1367,12 @@ impl StudioApp {
         let target_positions = t.aligned(&self.state.alignment).positions;
         let hit_source = (!in_right).then(|| ray_nearest_vertex(near, dir, &source_positions, &s.normalized.mesh.faces)).flatten();
         let hit_target = (in_right || !side).then(|| ray_nearest_vertex(near, dir, &target_positions, &t.normalized.mesh.faces)).flatten();
+        let from_source = |i: usize| maps.0.get(i).map(|&j| Pick { on_source: true, source_vertex: i, target_vertex: j });
+        let from_target = |j: usize| maps.1.get(j).map(|&i| Pick { on_source: false, source_vertex: i, target_vertex: j });
         let pick = match (hit_source, hit_target) {
-            (Some((ds, i)), Some((dt, _))) if ds <= dt => Some(Pick { on_source: true, source_vertex: i, target_vertex: maps.0[i] }),
-            (Some((_, i)), None) => Some(Pick { on_source: true, source_vertex: i, target_vertex: maps.0[i] }),
-            (_, Some((_, j))) => Some(Pick { on_source: false, source_vertex: maps.1[j], target_vertex: j }),
+            (Some((ds, i)), Some((dt, _))) if ds <= dt => from_source(i),
+            (Some((_, i)), None) => from_source(i),
+            (_, Some((_, j))) => from_target(j),
             (None, None) => None,
         };
         self.picked = pick;

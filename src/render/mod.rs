@@ -191,7 +191,9 @@ pub struct GpuMesh {
 
 impl GpuMesh {
     pub fn new(ctx: &GpuContext, mesh: &Mesh) -> Result<GpuMesh, RenderError> {
-        let colors = mesh.colors.clone().unwrap_or_else(|| vec![[1.0; 3]; mesh.positions.len()]);
+        // Colours that do not match the vertices (a stale attribute) fall back to white
+        // rather than indexing out of range later.
+        let colors = mesh.colors.clone().filter(|c| c.len() == mesh.positions.len()).unwrap_or_else(|| vec![[1.0; 3]; mesh.positions.len()]);
         let normals = mesh.normals_or_computed();
         let limit = ctx.device.limits().max_buffer_size;
         let stride = std::mem::size_of::<GpuVertex>() as u64;
