@@ -208,6 +208,7 @@ pub struct PipelineResponse {
     pub cancel_flow: bool,
     pub run_views: bool,
     pub run_refine: bool,
+    pub cancel_refine: bool,
 }
 
 fn stage_row(ui: &mut egui::Ui, name: &str, state: &str, color: egui::Color32) {
@@ -305,6 +306,9 @@ pub fn pipeline_ui(
         let can = stage.finished && stage.running.is_none() && stage.refine_running.is_none();
         if ui.add_enabled(can, egui::Button::new("Run refinement")).clicked() {
             r.run_refine = true;
+        }
+        if ui.add_enabled(stage.refine_running.is_some(), egui::Button::new("Cancel refinement")).clicked() {
+            r.cancel_refine = true;
         }
         if stage.refine_running.is_some() {
             ui.spinner();

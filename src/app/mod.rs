@@ -1989,6 +1989,12 @@ impl eframe::App for StudioApp {
         if pr.inner.run_refine {
             self.start_refine();
         }
+        if pr.inner.cancel_refine
+            && let Some(id) = self.flow.refine_running
+            && let Some(j) = self.running.iter().find(|j| j.id == id)
+        {
+            j.ctl.cancelled.store(true, Ordering::Relaxed);
+        }
         if pr.inner.run_flow {
             self.start_flow();
         }
