@@ -372,3 +372,28 @@ fn hermite_cached_trajectory_matches_exact_integration() {
     assert_eq!(cache.sample(0.0), cache.positions[0]);
     assert_eq!(cache.sample(1.0), *cache.positions.last().unwrap());
 }
+
+/// The exp-based tanh of the network (faster than glibc's tanhf) is tanh, stays finite for any
+/// input, and so does its gradient.
+#[test]
+fn tanh_via_exp_is_tanh_with_finite_gradients() {
+    use burn::prelude::*;
+    use burn::tensor::TensorData;
+    use srif_studio::pipeline::flow::net;
+    use srif_studio::pipeline::flow::weights;
+    let xs: Vec<f32> = (-400..=400).map(|k| k as f32 * 0.05).chain([-1e30, -100.0, 44.5, 100.0, 1e30]).collect();
+    for &x in &xs {
+        assert!((weights::tanh_via_exp(x) - x.tanh()).abs() < 2e-7, "{x}: {} vs {}", weights::tanh_via_exp(x), x.tanh());
+    }
+    let device = Device::default().autodiff();
+    let t = Tensor::<2>::from_data(TensorData::new(xs.clone(), [1, xs.len()]), &device).require_grad();
+    let y = net::tanh_via_exp(t.clone());
+    let out: Vec<f32> = y.clone().into_data().try_to_vec::<f32>().unwrap();
+    let grads = y.sum().backward();
+    let g: Vec<f32> = t.grad(&grads).unwrap().into_data().try_to_vec::<f32>().unwrap();
+    for ((&x, &o), &d) in xs.iter().zip(&out).zip(&g) {
+        assert!((o - x.tanh()).abs() < 2e-7, "{x}");
+        let exact = 1.0 - x.tanh() * x.tanh();
+        assert!(d.is_finite() && (d - exact).abs() < 1e-5, "d/dx at {x}: {d} vs {exact}");
+    }
+}

@@ -24,6 +24,23 @@ impl ConcatSquash {
         let gate = sigmoid(self.gate_w.val() * t.clone() + self.gate_b.val());
         linear * gate.unsqueeze_dim(0) + (self.hyper_w.val() * t).unsqueeze_dim(0)
     }
+
+    /// The same layer with the network's tanh folded into cheap weight-side operations, so that
+    /// each hidden activation is one `sigmoid` over the N x H activations (see
+    /// [`FlowNet::velocity`]): with `input_is_sigmoid` the input is s where the true input is
+    /// h = 2s - 1, and h W + b = s (2W) + (b - 1ᵀW); `out_scale` multiplies the output through
+    /// the gate and the time term.
+    fn forward_folded(&self, x: Tensor<2>, t: Tensor<1>, input_is_sigmoid: bool, out_scale: f32) -> Tensor<2> {
+        let linear = if input_is_sigmoid {
+            let w = self.w.val();
+            let bias = self.b.val().unsqueeze_dim(0) - w.clone().sum_dim(0);
+            x.matmul(w.mul_scalar(2.0)) + bias
+        } else {
+            x.matmul(self.w.val()) + self.b.val().unsqueeze_dim(0)
+        };
+        let gate = sigmoid(self.gate_w.val() * t.clone() + self.gate_b.val()).mul_scalar(out_scale);
+        linear * gate.unsqueeze_dim(0) + (self.hyper_w.val() * t).mul_scalar(out_scale).unsqueeze_dim(0)
+    }
 }
 
 /// The whole flow.
@@ -156,14 +173,21 @@ impl FlowNet {
         self.log_end_time.val().exp()
     }
 
-    /// f(x, t) in flow space.
+    /// f(x, t) in flow space: ConcatSquash layers with tanh between them.
+    ///
+    /// tanh(z) = 2 sigmoid(2z) - 1, and the affine parts fold into the layers around it (the 2z
+    /// into the gate and time term before, the 2s - 1 into the weights and bias after), so each
+    /// activation is a single `sigmoid` pass. A profile of a training step had glibc's scalar
+    /// `tanhf` (and its `expm1f`) at half the time; burn flex's sigmoid is one fused op on `expf`
+    /// whose backward needs only its output, and the folding adds no N x H passes.
     pub fn velocity(&self, x: Tensor<2>, t: Tensor<1>) -> Tensor<2> {
         let last = self.layers.len() - 1;
         let mut h = x;
         for (i, layer) in self.layers.iter().enumerate() {
-            h = layer.forward(h, t.clone());
+            let out_scale = if i < last { 2.0 } else { 1.0 };
+            h = layer.forward_folded(h, t.clone(), i > 0, out_scale);
             if i < last {
-                h = h.tanh();
+                h = sigmoid(h);
             }
         }
         h
@@ -181,4 +205,9 @@ impl FlowNet {
     pub fn layer_weight(&self, i: usize) -> Option<Tensor<2>> {
         self.layers.get(i).map(|l| l.w.val())
     }
+}
+
+/// tanh as 2 sigmoid(2x) - 1 on a tensor: the activation [`FlowNet::velocity`] computes, unfolded.
+pub fn tanh_via_exp(x: Tensor<2>) -> Tensor<2> {
+    sigmoid(x.mul_scalar(2.0)).mul_scalar(2.0).sub_scalar(1.0)
 }

@@ -84,7 +84,7 @@ impl FlowWeights {
             layer.forward(a, t, b);
             if i < last {
                 for v in b.iter_mut() {
-                    *v = v.tanh();
+                    *v = tanh_via_exp(*v);
                 }
             }
             std::mem::swap(a, b);
@@ -239,4 +239,13 @@ impl FlowWeights {
         }
         Ok(FlowWeights { layers, in_log_scale, in_shift, out_log_scale, out_shift, end_time: t[0] })
     }
+}
+
+/// The same tanh as the training graph's (see `net::tanh_via_exp`), and for the same reason:
+/// `f32::tanh` is glibc's scalar `tanhf`, several times slower than `f32::exp`.
+#[inline]
+pub fn tanh_via_exp(x: f32) -> f32 {
+    // 2 sigmoid(2x) - 1, with the sigmoid written so that exp never overflows.
+    let s = if x >= 0.0 { 1.0 / (1.0 + (-2.0 * x).exp()) } else { let e = (2.0 * x).exp(); e / (1.0 + e) };
+    2.0 * s - 1.0
 }
