@@ -143,12 +143,7 @@ fn pipeline_trains_a_flow_with_live_progress_and_the_timeline_moves_the_source()
     assert!(harness.state().flow.finished && harness.state().flow.cache.is_some(), "the flow finished");
 
     // Scrubbing the timeline changes the displayed geometry.
-    harness.get_by_role_and_label(egui::accesskit::Role::Slider, "t").set_value_accesskit(0.0);
-    harness.run_steps(2);
-    let at0 = harness.state().shown_source.clone().expect("a posed source");
-    harness.get_by_role_and_label(egui::accesskit::Role::Slider, "t").set_value_accesskit(1.0);
-    harness.run_steps(2);
-    let at1 = harness.state().shown_source.clone().unwrap();
+    let (at0, at1) = shown_at_both_ends(&mut harness);
     let moved = at0.iter().zip(&at1).map(|(a, b)| a.distance(*b)).fold(0.0f32, f32::max);
     assert!(moved > 1e-3, "t = 1 shows another shape than t = 0 ({moved})");
     // What File -> Export deformed source writes: the source's faces at the shown positions.
@@ -177,6 +172,16 @@ fn pipeline_trains_a_flow_with_live_progress_and_the_timeline_moves_the_source()
     let app = harness.state();
     assert!(app.flow.running.is_none() && !app.flow.finished, "cancel stops the run");
     assert!(app.flow.progress.is_some_and(|p| p.step < 100_000));
+}
+
+/// The source as shown with the t slider moved to 0, then to 1.
+fn shown_at_both_ends(harness: &mut egui_kittest::Harness<'static, srif_studio::app::StudioApp>) -> (Vec<glam::Vec3>, Vec<glam::Vec3>) {
+    let mut at = |t: f64| {
+        harness.get_by_role_and_label(egui::accesskit::Role::Slider, "t").set_value_accesskit(t);
+        harness.run_steps(2);
+        harness.state().shown_source.clone().expect("a posed source")
+    };
+    (at(0.0), at(1.0))
 }
 
 fn wait_until(harness: &mut egui_kittest::Harness<'static, srif_studio::app::StudioApp>, what: &str, done: impl Fn(&srif_studio::app::StudioApp) -> bool) {
@@ -246,12 +251,7 @@ fn sessions_round_trip_and_broken_sessions_open_with_clear_messages() {
         assert!(!app.views.is_stale(app.views_key()));
         assert!(app.messages.iter().any(|(_, m)| m.contains("views restored")), "{:?}", app.messages);
     }
-    harness.get_by_role_and_label(egui::accesskit::Role::Slider, "t").set_value_accesskit(0.0);
-    harness.run_steps(2);
-    let at0 = harness.state().shown_source.clone().expect("a posed source");
-    harness.get_by_role_and_label(egui::accesskit::Role::Slider, "t").set_value_accesskit(1.0);
-    harness.run_steps(2);
-    let at1 = harness.state().shown_source.clone().unwrap();
+    let (at0, at1) = shown_at_both_ends(&mut harness);
     assert!(at0.iter().zip(&at1).any(|(a, b)| a.distance(*b) > 1e-3), "moving the slider changes the displayed geometry");
     drop(harness);
     // A session folder is a run directory for `srif export`.

@@ -195,6 +195,11 @@ impl FlowStage {
         }
     }
 
+    /// Changes whenever the shown result does: a new flow cache, or its refinement arriving.
+    pub fn result_generation(&self) -> u64 {
+        self.cache_generation * 2 + u64::from(self.is_refined())
+    }
+
     /// Whether the current flow has its refinement.
     pub fn is_refined(&self) -> bool {
         self.refined.as_ref().is_some_and(|(g, _)| *g == self.cache_generation)

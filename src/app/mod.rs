@@ -132,6 +132,53 @@ pub struct AppOptions {
     pub refine_after_flow: Option<bool>,
 }
 
+/// What the start-up options change in the state (screenshots, tests, the command line).
+fn apply_options(state: &mut StudioState, options: &AppOptions) {
+    if let Some(v) = options.view {
+        state.view = v;
+    }
+    if let Some(a) = options.alignment {
+        state.alignment = a;
+    }
+    if let Some(t) = options.tab {
+        state.tab = t;
+    }
+    if let Some(v) = options.views {
+        state.views = v;
+    }
+    if let Some(f) = options.flow {
+        state.flow = f;
+    }
+    if let Some(a) = options.views_auto {
+        state.views_auto = a;
+    }
+    if let Some(w) = options.weld {
+        state.weld = w;
+    }
+    if let Some(r) = options.refine_after_flow {
+        state.refine_after_flow = r;
+    }
+    if let Some(t) = options.time {
+        state.timeline.t = t.clamp(0.0, 1.0);
+        state.timeline.playing = false;
+    }
+    if options.show_cameras {
+        state.show_cameras = true;
+        state.camera.fit(glam::Vec3::ZERO, 3.9);
+    }
+    if options.source.is_some() || options.target.is_some() {
+        state.source_path = options.source.clone();
+        state.target_path = options.target.clone();
+    }
+    if state.source_path.is_none()
+        && state.target_path.is_none()
+        && let Some((a, b)) = demo_pair()
+    {
+        state.source_path = Some(a);
+        state.target_path = Some(b);
+    }
+}
+
 /// The bundled demo pair: two teapots from different packages (see assets/README.md).
 pub fn demo_pair() -> Option<(PathBuf, PathBuf)> {
     let candidates = [
@@ -288,76 +335,11 @@ pub struct TransferDisplay {
 
 impl StudioApp {
     pub fn new(cc: &eframe::CreationContext<'_>, options: AppOptions) -> StudioApp {
-        let mut state = if options.restore_state {
+        let state = if options.restore_state {
             cc.storage.and_then(|s| eframe::get_value::<StudioState>(s, eframe::APP_KEY)).unwrap_or_default()
         } else {
             StudioState::default()
         };
-        let mut early_messages: Vec<(bool, String)> = Vec::new();
-        let mut pending_flow = None;
-        let mut pending_refined = None;
-        let mut pending_views = None;
-        let mut session_dir = None;
-        if let Some(dir) = &options.session {
-            match session::read_session(dir) {
-                Ok(ls) => {
-                    let current = ls.flow_is_current();
-                    state = ls.state.clone();
-                    for p in &ls.problems {
-                        early_messages.push((true, format!("session: {p}")));
-                    }
-                    early_messages.push((false, format!("session {} opened", dir.display())));
-                    pending_flow = ls.flow.map(|(w, r)| (w, r, current));
-                    pending_refined = ls.refined.filter(|_| current);
-                    pending_views = ls.views;
-                    session_dir = Some(dir.clone());
-                }
-                Err(e) => early_messages.push((true, e)),
-            }
-        }
-        if let Some(v) = options.view {
-            state.view = v;
-        }
-        if let Some(a) = options.alignment {
-            state.alignment = a;
-        }
-        if let Some(t) = options.tab {
-            state.tab = t;
-        }
-        if let Some(v) = options.views {
-            state.views = v;
-        }
-        if let Some(f) = options.flow {
-            state.flow = f;
-        }
-        if let Some(a) = options.views_auto {
-            state.views_auto = a;
-        }
-        if let Some(w) = options.weld {
-            state.weld = w;
-        }
-        if let Some(r) = options.refine_after_flow {
-            state.refine_after_flow = r;
-        }
-        if let Some(t) = options.time {
-            state.timeline.t = t.clamp(0.0, 1.0);
-            state.timeline.playing = false;
-        }
-        if options.show_cameras {
-            state.show_cameras = true;
-            state.camera.fit(glam::Vec3::ZERO, 3.9);
-        }
-        if options.source.is_some() || options.target.is_some() {
-            state.source_path = options.source.clone();
-            state.target_path = options.target.clone();
-        }
-        if state.source_path.is_none()
-            && state.target_path.is_none()
-            && let Some((a, b)) = demo_pair()
-        {
-            state.source_path = Some(a);
-            state.target_path = Some(b);
-        }
         let (viewport, gpu_error) = match &cc.wgpu_render_state {
             Some(rs) => (Some(Viewport::new(rs)), None),
             None => (None, Some("no wgpu device: the 3D viewport is off".to_string())),
@@ -381,10 +363,10 @@ impl StudioApp {
             viewport_rect: None,
             frame_ms: 0.0,
             last_frame: None,
-            session_dir,
-            pending_flow,
-            pending_refined,
-            pending_views,
+            session_dir: None,
+            pending_flow: None,
+            pending_refined: None,
+            pending_views: None,
             autosaved: None,
             last_autosave: std::time::Instant::now(),
             saving_session: false,
@@ -398,7 +380,14 @@ impl StudioApp {
             pose_changed_at: std::time::Instant::now(),
             exact_running: false,
         };
-        app.messages.extend(early_messages);
+        // A session's state replaces the restored one; the options override both.
+        if let Some(dir) = &options.session {
+            match session::read_session(dir) {
+                Ok(ls) => app.adopt_session(dir.clone(), ls),
+                Err(e) => app.error(e),
+            }
+        }
+        apply_options(&mut app.state, &options);
         for role in [Role::Source, Role::Target] {
             if let Some(path) = app.path_of(role).cloned() {
                 if options.blocking_load {
@@ -455,7 +444,7 @@ impl StudioApp {
         self.flow.accept(key, w, cache);
         self.flow.finished = finished;
         if let (Some(refined), Some(t)) = (self.pending_refined.take(), &self.target) {
-            let aligned_from_original = (t.normalized.original_from_normalized().to_affine() * self.state.alignment.to_affine().inverse()).inverse();
+            let aligned_from_original = t.original_from_aligned(&self.state.alignment).inverse();
             let r: Vec<glam::Vec3> = refined.iter().map(|&p| aligned_from_original.transform_point3(p)).collect();
             if self.flow.cache.as_ref().is_some_and(|c| c.vertex_count() == r.len()) {
                 self.flow.refined = Some((self.flow.cache_generation, Arc::new(r)));
@@ -479,7 +468,7 @@ impl StudioApp {
             (s.loaded.report.warnings.iter().any(|w| matches!(w, crate::geometry::Warning::Welded { .. })), s.normalized.mesh.vertex_count())
         });
         let original_from_aligned = self.target.as_ref().map_or(glam::Affine3A::IDENTITY, |t| {
-            t.normalized.original_from_normalized().to_affine() * self.state.alignment.to_affine().inverse()
+            t.original_from_aligned(&self.state.alignment)
         });
         let frame = |sh: &Shape, a: Option<Alignment>| ShapeFrame { path: Some(sh.loaded.path.clone()), normalization: sh.normalized.normalization, alignment: a };
         let views = match (self.views.result.clone(), &self.source, &self.target) {
@@ -491,7 +480,7 @@ impl StudioApp {
             _ => None,
         };
         self.saving_session = true;
-        self.autosaved = Some((serde_json::to_string(&self.state).unwrap_or_default(), self.flow.cache_generation * 2 + u64::from(self.flow.is_refined())));
+        self.autosaved = Some((serde_json::to_string(&self.state).unwrap_or_default(), self.flow.result_generation()));
         self.last_autosave = std::time::Instant::now();
         self.spawn_job(if quiet { "Autosaving the session" } else { "Saving the session" }, move |_| {
             let outputs = session::SessionOutputs {
@@ -515,7 +504,7 @@ impl StudioApp {
         if self.last_autosave.elapsed() < std::time::Duration::from_secs(10) || self.flow.running.is_some() || self.saving_session {
             return;
         }
-        let now = (serde_json::to_string(&self.state).unwrap_or_default(), self.flow.cache_generation * 2 + u64::from(self.flow.is_refined()));
+        let now = (serde_json::to_string(&self.state).unwrap_or_default(), self.flow.result_generation());
         if self.flow.refine_running.is_some() {
             return;
         }
@@ -526,31 +515,37 @@ impl StudioApp {
         }
     }
 
+    /// Take what a session held: its state, the stage results that wait for the inputs, its
+    /// folder for saving; what could not be restored becomes messages.
+    fn adopt_session(&mut self, dir: PathBuf, ls: session::LoadedSession) {
+        let current = ls.flow_is_current();
+        for p in &ls.problems {
+            self.error(format!("session: {p}"));
+        }
+        self.state = ls.state;
+        self.pending_flow = ls.flow.map(|(w, r)| (w, r, current));
+        self.pending_refined = ls.refined.filter(|_| current);
+        self.pending_views = ls.views;
+        self.info(format!("session {} opened", dir.display()));
+        self.session_dir = Some(dir);
+    }
+
     /// Open a session folder: its state, its inputs (loaded anew) and its flow.
     pub fn open_session(&mut self, dir: PathBuf) {
         match session::read_session(&dir) {
             Ok(ls) => {
-                let current = ls.flow_is_current();
-                for p in &ls.problems {
-                    self.error(format!("session: {p}"));
-                }
-                self.state = ls.state.clone();
                 self.flow = FlowStage::default();
-                self.shown_source = None;
-                self.pending_flow = ls.flow.map(|(w, r)| (w, r, current));
-                self.pending_refined = ls.refined.filter(|_| current);
-                self.pending_views = ls.views;
                 self.views = ViewsStage::default();
+                self.shown_source = None;
                 self.source = None;
                 self.target = None;
+                self.adopt_session(dir, ls);
                 for role in [Role::Source, Role::Target] {
                     if let Some(p) = self.path_of(role).cloned() {
                         self.start_load(role, p);
                     }
                 }
                 self.autosaved = Some((serde_json::to_string(&self.state).unwrap_or_default(), 0));
-                self.session_dir = Some(dir.clone());
-                self.info(format!("session {} opened", dir.display()));
             }
             Err(e) => self.error(e),
         }
@@ -561,7 +556,7 @@ impl StudioApp {
         let (Some(w), Some(s), Some(t)) = (&self.flow.weights, &self.source, &self.target) else {
             return Err("nothing to export: train the flow first".into());
         };
-        let original_from_aligned = t.normalized.original_from_normalized().to_affine() * self.state.alignment.to_affine().inverse();
+        let original_from_aligned = t.original_from_aligned(&self.state.alignment);
         let source = load_shape(&s.loaded.path, self.state.weld)?;
         // The refinement's correction, as a vector field in the target's original frame.
         let refinement_offset = self.flow.refinement_offset().map(|off| off.iter().map(|&d| original_from_aligned.transform_vector3(d)).collect());
@@ -1176,7 +1171,7 @@ impl StudioApp {
     /// The source's mesh at the timeline's t, in the target's original frame (None without a flow).
     pub fn deformed_source_mesh(&self) -> Option<crate::geometry::Mesh> {
         let (pts, s, t) = (self.shown_source.as_ref()?, self.source.as_ref()?, self.target.as_ref()?);
-        let original_from_aligned = t.normalized.original_from_normalized().to_affine() * self.state.alignment.to_affine().inverse();
+        let original_from_aligned = t.original_from_aligned(&self.state.alignment);
         let src = &s.loaded.mesh;
         Some(crate::geometry::Mesh {
             name: format!("{}_t{:03}", src.name, (self.state.timeline.t * 100.0).round() as i32),
@@ -1214,7 +1209,7 @@ impl StudioApp {
         if self.flow.cache.as_ref()?.vertex_count() != s.normalized.mesh.vertex_count() {
             return None;
         }
-        let key = (self.flow.cache_generation * 2 + u64::from(self.flow.is_refined()), s.generation * 1_000_003 + t.generation, self.state.alignment);
+        let key = (self.flow.result_generation(), s.generation * 1_000_003 + t.generation, self.state.alignment);
         if let Some((k, m)) = &self.transfer_maps
             && *k == key
         {

@@ -30,4 +30,10 @@ impl Shape {
     pub fn aligned(&self, alignment: &Alignment) -> Mesh {
         alignment.apply_to_mesh(&self.normalized.mesh)
     }
+
+    /// This shape's original frame from the normalised, aligned frame the stages work in
+    /// (undo the alignment, then the normalisation): where results on the target go back to.
+    pub fn original_from_aligned(&self, alignment: &Alignment) -> glam::Affine3A {
+        self.normalized.original_from_normalized().to_affine() * alignment.to_affine().inverse()
+    }
 }

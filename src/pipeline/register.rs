@@ -10,7 +10,7 @@ use crate::geometry::io::{LoadOptions, PlyEncoding, atomic_write, load_mesh, sav
 use crate::geometry::sampling::{farthest_point_sampling, remove_outliers};
 use crate::geometry::spatial::PointIndex;
 use crate::geometry::transform::Alignment;
-use glam::{Affine3A, Vec3};
+use glam::Vec3;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 
@@ -185,9 +185,7 @@ pub fn register(
     let deformed = refinement.as_ref().map_or_else(|| flow_only.clone(), |r| r.positions.clone());
     let (s2t, t2s) = correspondence(&deformed, &tgt_mesh.positions).ok_or_else(|| RegisterError::BadInput("empty shapes".into()))?;
 
-    // Back to the target's original frame: undo the alignment, then the normalisation.
-    let aligned_from_normalized = options.alignment.to_affine();
-    let original_from_aligned: Affine3A = target.normalized.original_from_normalized().to_affine() * aligned_from_normalized.inverse();
+    let original_from_aligned = target.original_from_aligned(&options.alignment);
     let to_original = |pts: &[Vec3]| -> Vec<Vec3> { pts.iter().map(|&p| original_from_aligned.transform_point3(p)).collect() };
     let registered = Mesh {
         name: format!("{}_registered", source.loaded.mesh.name),
