@@ -465,7 +465,7 @@ impl StudioApp {
             _ => None,
         };
         let (source_welded, source_vertices) = self.source.as_ref().map_or((false, 0), |s| {
-            (s.loaded.report.warnings.iter().any(|w| matches!(w, crate::geometry::Warning::Welded { .. })), s.normalized.mesh.vertex_count())
+            (s.loaded.report.was_welded(), s.normalized.mesh.vertex_count())
         });
         let original_from_aligned = self.target.as_ref().map_or(glam::Affine3A::IDENTITY, |t| {
             t.original_from_aligned(&self.state.alignment)

@@ -64,6 +64,13 @@ pub struct MeshReport {
     pub warnings: Vec<Warning>,
 }
 
+impl MeshReport {
+    /// Whether loading merged duplicate vertices (so vertex indices are no longer the file's).
+    pub fn was_welded(&self) -> bool {
+        self.warnings.iter().any(|w| matches!(w, Warning::Welded { .. }))
+    }
+}
+
 /// Hard checks: any failure makes the mesh unusable.
 pub fn check(mesh: &Mesh) -> Result<(), InvalidMesh> {
     let n = mesh.positions.len();

@@ -213,7 +213,7 @@ pub fn register(
     let report = serde_json::json!({
         "format": "srif-register/1",
         "source": source.loaded.path, "target": target.loaded.path,
-        "source_welded": source.loaded.report.warnings.iter().any(|w| matches!(w, crate::geometry::Warning::Welded { .. })),
+        "source_welded": source.loaded.report.was_welded(),
         "source_vertices": src.vertex_count(),
         "original_from_aligned": rows,
         "alignment": options.alignment,
