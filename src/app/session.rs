@@ -262,3 +262,120 @@ impl LoadedSession {
         })
     }
 }
+
+// ---------------------------------------------------------------- the document's sessions
+
+use super::document::Document;
+use super::jobs::{JobRunner, completion};
+
+impl Document {
+    /// Save the session to `dir` on a worker (quiet: an autosave, no message on success).
+    pub fn save_session(&mut self, jobs: &mut JobRunner<Document>, dir: PathBuf, quiet: bool) {
+        if self.saving_session {
+            return;
+        }
+        let state = self.state.clone();
+        let flow = match (&self.flow.weights, self.flow.result_key) {
+            (Some(w), Some(k)) if self.flow.running.is_none() => Some((w.clone(), k.settings, k.alignment, self.flow.finished)),
+            _ => None,
+        };
+        let (source_welded, source_vertices) = self.source.as_ref().map_or((false, 0), |s| (s.loaded.report.was_welded(), s.normalized.mesh.vertex_count()));
+        let original_from_aligned = self.target.as_ref().map_or(glam::Affine3A::IDENTITY, |t| t.original_from_aligned(&self.state.alignment));
+        let views = super::stages::views::shape_frames(self);
+        let refined = match (&self.flow.refined, &self.flow.cache, &self.source) {
+            (Some((_, r)), Some(c), Some(s)) if self.flow.is_refined() => Some((r.to_vec(), c.sample(1.0), s.normalized.mesh.faces.clone())),
+            _ => None,
+        };
+        self.saving_session = true;
+        self.autosaved = Some((serde_json::to_string(&self.state).unwrap_or_default(), self.flow.result_generation()));
+        self.last_autosave = std::time::Instant::now();
+        let started = self.spawn(jobs, if quiet { "Autosaving the session" } else { "Saving the session" }, move |_| {
+            let outputs = SessionOutputs {
+                flow: flow.as_ref().map(|(w, s, a, f)| (&**w, *s, *a, *f)),
+                source_welded,
+                source_vertices,
+                original_from_aligned,
+                views: views.as_ref().map(|(r, s, t)| (&**r, s.clone(), t.clone())),
+                refined,
+            };
+            let result = save_session(&dir, &state, &outputs).map(|f| {
+                format!("{} (flow {}, views {})", dir.display(), if f.flow.is_some() { "saved" } else { "none" }, if f.views.is_some() { "saved" } else { "none" })
+            });
+            completion(move |doc: &mut Document, _| {
+                doc.saving_session = false;
+                match result {
+                    Ok(summary) => {
+                        if !quiet {
+                            doc.info(format!("session saved: {summary}"));
+                        }
+                        doc.session_dir = Some(dir);
+                    }
+                    Err(e) => doc.error(format!("session not saved: {e}")),
+                }
+            })
+        });
+        if started.is_none() {
+            self.saving_session = false;
+        }
+    }
+
+    /// Autosave every 10 s while a session folder is set and something changed (never while
+    /// a stage that the session holds is running).
+    pub fn autosave(&mut self, jobs: &mut JobRunner<Document>) {
+        let Some(dir) = self.session_dir.clone() else { return };
+        if self.last_autosave.elapsed() < std::time::Duration::from_secs(10) || self.flow.running.is_some() || self.refine.running.is_some() || self.saving_session {
+            return;
+        }
+        let now = (serde_json::to_string(&self.state).unwrap_or_default(), self.flow.result_generation());
+        if self.autosaved.as_ref() != Some(&now) {
+            self.save_session(jobs, dir, true);
+        } else {
+            self.last_autosave = std::time::Instant::now();
+        }
+    }
+
+    /// Take what a session held: its state, its stage results (restored once the inputs are
+    /// in), its folder for saving; what could not be restored becomes messages.
+    pub fn adopt_session(&mut self, dir: PathBuf, ls: LoadedSession) {
+        for p in &ls.problems {
+            self.error(format!("session: {p}"));
+        }
+        self.state = ls.state.clone();
+        self.restoring = Some(ls);
+        self.info(format!("session {} opened", dir.display()));
+        self.session_dir = Some(dir);
+    }
+
+    /// Open a session folder: its state, its inputs (loaded anew) and its stage results.
+    pub fn open_session(&mut self, jobs: &mut JobRunner<Document>, dir: PathBuf) {
+        match read_session(&dir) {
+            Ok(ls) => {
+                self.flow = Default::default();
+                self.views = Default::default();
+                self.refine = Default::default();
+                self.shown_source = None;
+                self.source = None;
+                self.target = None;
+                self.adopt_session(dir, ls);
+                for role in [super::Role::Source, super::Role::Target] {
+                    if let Some(p) = self.path_of(role).cloned() {
+                        self.start_load(jobs, role, p);
+                    }
+                }
+                self.autosaved = Some((serde_json::to_string(&self.state).unwrap_or_default(), 0));
+            }
+            Err(e) => self.error(e),
+        }
+    }
+
+    /// Once both inputs are in, every stage takes its result from the session being restored:
+    /// done if its key still matches, stale otherwise, not run if its files were missing.
+    pub fn restore_when_ready(&mut self, jobs: &mut JobRunner<Document>) {
+        if self.restoring.is_none() || self.source.is_none() || self.target.is_none() {
+            return;
+        }
+        let Some(mut ls) = self.restoring.take() else { return };
+        super::stages::views::restore_from_session(self, &mut ls);
+        super::stages::flow::restore_from_session(self, jobs, &mut ls);
+    }
+}

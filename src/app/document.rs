@@ -1,0 +1,489 @@
+//! The document: everything the app is about, without egui. The inputs (paths, loaded shapes,
+//! alignment), every stage's slot, the timeline and the posed source, the transfer maps, the
+//! session folder, the messages. The UI reads it and sends [`Command`]s; the commands and the
+//! completions of the jobs they start are what change it.
+
+use super::jobs::{Completion, JobEnd, JobId, JobRunner, completion};
+use super::stage::{AnyStage, Stage, StageSlot, StageStatus, start_stage};
+use super::stages::flow::{FlowKey, FlowStage};
+use super::stages::refine::RefineStage;
+use super::stages::views::{ViewsKey, ViewsStage};
+use super::timeline::TimeCommand;
+use super::{CentralTab, Role, StudioState, session};
+use crate::geometry::align::{icp_align, pca_align};
+use crate::geometry::transform::Alignment;
+pub use crate::pipeline::inputs::{Shape, load_shape};
+use crate::render::GpuContext;
+use crate::render::camera::OrbitCamera;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+/// A clicked vertex and its match through the current maps.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Pick {
+    pub on_source: bool,
+    pub source_vertex: usize,
+    pub target_vertex: usize,
+}
+
+/// What the UI asks the document to do. Applied once per frame, in order.
+#[derive(Clone, Debug)]
+pub enum Command {
+    Load(Role, PathBuf),
+    LoadDemoPair,
+    SetAlignment(Alignment),
+    AutoAlign { icp: bool },
+    SetWeld(bool),
+    SwapInputs,
+    /// Run a stage by its id (views re-render at once, whatever the debounce says).
+    RunStage(&'static str),
+    CancelStage(&'static str),
+    CancelAllJobs,
+    Time(TimeCommand),
+    SetTimelineOptions { looping: bool, speed: f32 },
+    SetView(super::view::ViewSettings),
+    SetCamera(OrbitCamera),
+    SetShowCameras(bool),
+    SetTab(CentralTab),
+    SetViewsSettings { settings: crate::pipeline::views::ViewsSettings, auto: bool },
+    SetFlowSettings(crate::pipeline::flow::FlowSettings),
+    SetRefineAfterFlow(bool),
+    /// Put the 3D camera where view `v` of the last render was (and show the frustums).
+    GoToView(usize),
+    /// A click on the viewport: pane-relative NDC and which pane (see [`Document::pick`]).
+    Pick { ndc: glam::Vec2, aspect: f32, right_pane: bool },
+    PickFile(super::files::FilePurpose),
+    FilePicked(super::files::FilePurpose, PathBuf),
+    OpenSession(PathBuf),
+    SaveSession { dir: PathBuf, quiet: bool },
+    DismissMessage(usize),
+}
+
+/// The app's document.
+pub struct Document {
+    /// Paths, alignment, stage settings and the UI layout: what sessions and eframe persist.
+    pub state: StudioState,
+    pub source: Option<Shape>,
+    pub target: Option<Shape>,
+    /// Messages for the user, newest last; errors stay until dismissed.
+    pub messages: Vec<(bool, String)>,
+    /// Stage 1.
+    pub views: StageSlot<ViewsStage>,
+    /// Stage 4.
+    pub flow: StageSlot<FlowStage>,
+    /// Stage 5 (its result lives with the flow's, which it corrects).
+    pub refine: StageSlot<RefineStage>,
+    /// Stages added through the public slot API, listed after the built-in ones.
+    pub extra: Vec<Box<dyn AnyStage>>,
+    /// The source as shown: deformed by the flow at the timeline's t (None: at rest).
+    pub shown_source: Option<Vec<glam::Vec3>>,
+    /// The pose `shown_source` holds: (flow cache generation, source generation, t, refined).
+    pub shown_pose: Option<(u64, u64, f32, bool)>,
+    /// The pose whose exact positions are shown (None: the Hermite sample is shown).
+    pub exact_pose: Option<(u64, u64, f32, bool)>,
+    pub(crate) pose_changed_at: std::time::Instant,
+    pub(crate) exact_running: bool,
+    /// Bumped whenever `shown_source` changes, so the viewport re-uploads it.
+    pub pose_generation: u64,
+    /// A ground-truth map loaded by the user: target vertex of every source vertex.
+    pub ground_truth: Option<(PathBuf, Vec<usize>)>,
+    /// The vertex clicked last and its match on the other shape.
+    pub picked: Option<Pick>,
+    pub(crate) transfer_maps: Option<(super::transfer::TransferKey, Arc<(Vec<usize>, Vec<usize>)>)>,
+    pub(crate) transfer_display: Option<(u64, Arc<super::transfer::TransferDisplay>)>,
+    /// The session folder that Save and autosave write to.
+    pub session_dir: Option<PathBuf>,
+    /// A session whose stage results wait for both inputs to load.
+    pub(crate) restoring: Option<session::LoadedSession>,
+    /// What the last session save wrote (state JSON, flow result generation) and when.
+    pub(crate) autosaved: Option<(String, u64)>,
+    pub(crate) last_autosave: std::time::Instant,
+    pub(crate) saving_session: bool,
+    /// Load and restore on the calling thread (screenshots, tests).
+    pub blocking: bool,
+    /// The device stages render with (the viewport's, so the app has one device); None
+    /// makes a headless one per job.
+    pub gpu: Option<GpuContext>,
+    /// Commands raised by completions (e.g. "refine after the flow"), run next frame.
+    pub(crate) queued: Vec<Command>,
+}
+
+impl Document {
+    pub fn new(state: StudioState, blocking: bool, gpu: Option<GpuContext>) -> Document {
+        Document {
+            state,
+            source: None,
+            target: None,
+            messages: Vec::new(),
+            views: StageSlot::default(),
+            flow: StageSlot::default(),
+            refine: StageSlot::default(),
+            extra: Vec::new(),
+            shown_source: None,
+            shown_pose: None,
+            exact_pose: None,
+            pose_changed_at: std::time::Instant::now(),
+            exact_running: false,
+            pose_generation: 0,
+            ground_truth: None,
+            picked: None,
+            transfer_maps: None,
+            transfer_display: None,
+            session_dir: None,
+            restoring: None,
+            autosaved: None,
+            last_autosave: std::time::Instant::now(),
+            saving_session: false,
+            blocking,
+            gpu,
+            queued: Vec::new(),
+        }
+    }
+
+    pub fn info(&mut self, msg: impl Into<String>) {
+        self.messages.push((false, msg.into()));
+    }
+
+    pub fn error(&mut self, msg: impl Into<String>) {
+        let msg = msg.into();
+        log::error!("{msg}");
+        self.messages.push((true, msg));
+    }
+
+    /// What a panicking job becomes.
+    pub fn panic_completion(message: String) -> Completion<Document> {
+        completion(move |doc: &mut Document, _| doc.error(message))
+    }
+
+    pub fn path_of(&self, role: Role) -> Option<&PathBuf> {
+        match role {
+            Role::Source => self.state.source_path.as_ref(),
+            Role::Target => self.state.target_path.as_ref(),
+        }
+    }
+
+    pub fn shape(&self, role: Role) -> Option<&Shape> {
+        match role {
+            Role::Source => self.source.as_ref(),
+            Role::Target => self.target.as_ref(),
+        }
+    }
+
+    /// The target's current world-from-normalised transform.
+    pub fn target_transform(&self) -> glam::Mat4 {
+        glam::Mat4::from(self.state.alignment.to_affine())
+    }
+
+    /// What the views stage would be rendered from now (None until both inputs are loaded).
+    pub fn views_key(&self) -> Option<ViewsKey> {
+        ViewsStage::current_key(self)
+    }
+
+    /// What the flow would be trained from now.
+    pub fn flow_key(&self) -> Option<FlowKey> {
+        FlowStage::current_key(self)
+    }
+
+    /// Add a stage through the public slot API; it is listed in the pipeline panel after the
+    /// built-in ones and runs like them.
+    pub fn add_stage<S: Stage>(&mut self) {
+        if S::slot(self).is_none() {
+            self.extra.push(Box::new(StageSlot::<S>::default()));
+        }
+    }
+
+    /// Every stage for the pipeline panel: id, label, status, job.
+    pub fn stage_rows(&self) -> Vec<(&'static str, &'static str, StageStatus, Option<JobId>, Option<String>)> {
+        let builtin: [&dyn AnyStage; 3] = [&self.views, &self.flow, &self.refine];
+        builtin
+            .into_iter()
+            .chain(self.extra.iter().map(|s| &**s))
+            .map(|s| (s.id(), s.label(), s.status(self), s.job(), s.progress_text()))
+            .collect()
+    }
+
+    fn any_stage(&self, id: &str) -> Option<&dyn AnyStage> {
+        let builtin: [&dyn AnyStage; 3] = [&self.views, &self.flow, &self.refine];
+        builtin.into_iter().chain(self.extra.iter().map(|s| &**s)).find(|s| s.id() == id)
+    }
+
+    /// Take what the running stages streamed since the last frame.
+    pub fn drain_stage_messages(&mut self) {
+        self.views.drain();
+        self.flow.drain();
+        self.refine.drain();
+        for s in &mut self.extra {
+            s.drain();
+        }
+    }
+
+    /// Work in flight or about to start (a debounced re-render).
+    pub fn is_busy(&self, jobs: &JobRunner<Document>) -> bool {
+        !jobs.is_idle() || self.views.is_waiting() || !self.queued.is_empty()
+    }
+
+    /// Spawn a job; a thread that cannot start becomes an error message.
+    pub fn spawn<F>(&mut self, jobs: &mut JobRunner<Document>, label: impl Into<String>, work: F) -> Option<JobId>
+    where
+        F: FnOnce(&super::jobs::JobCtl) -> Completion<Document> + Send + 'static,
+    {
+        match jobs.spawn(label, work) {
+            Ok(id) => Some(id),
+            Err(e) => {
+                self.error(e);
+                None
+            }
+        }
+    }
+
+    /// Apply one command.
+    pub fn apply(&mut self, command: Command, jobs: &mut JobRunner<Document>) {
+        match command {
+            Command::Load(role, path) => self.start_load(jobs, role, path),
+            Command::LoadDemoPair => match super::demo_pair() {
+                Some((a, b)) => {
+                    self.start_load(jobs, Role::Source, a);
+                    self.start_load(jobs, Role::Target, b);
+                }
+                None => self.error("demo meshes not found (set SRIF_ASSETS to the assets folder)"),
+            },
+            Command::SetAlignment(a) => self.state.alignment = a,
+            Command::AutoAlign { icp } => self.start_auto_align(jobs, icp),
+            Command::SetWeld(weld) => {
+                self.state.weld = weld;
+                for role in [Role::Source, Role::Target] {
+                    if let Some(p) = self.path_of(role).cloned() {
+                        self.start_load(jobs, role, p);
+                    }
+                }
+            }
+            Command::SwapInputs => {
+                std::mem::swap(&mut self.source, &mut self.target);
+                std::mem::swap(&mut self.state.source_path, &mut self.state.target_path);
+                self.state.alignment = Alignment::default();
+            }
+            Command::RunStage(id) => self.run_stage(jobs, id),
+            Command::CancelStage(id) => {
+                if let Some(job) = self.any_stage(id).and_then(|s| s.job()) {
+                    jobs.cancel(job);
+                }
+            }
+            Command::CancelAllJobs => jobs.cancel_all(),
+            Command::Time(c) => self.state.timeline.command(c),
+            Command::SetTimelineOptions { looping, speed } => {
+                self.state.timeline.looping = looping;
+                self.state.timeline.speed = speed;
+            }
+            Command::SetView(v) => self.state.view = v,
+            Command::SetCamera(c) => self.state.camera = c,
+            Command::SetShowCameras(show) => {
+                if show && !self.state.show_cameras {
+                    self.state.camera.fit(glam::Vec3::ZERO, 3.9);
+                }
+                self.state.show_cameras = show;
+            }
+            Command::SetTab(t) => self.state.tab = t,
+            Command::SetViewsSettings { settings, auto } => {
+                self.state.views = settings;
+                self.state.views_auto = auto;
+            }
+            Command::SetFlowSettings(f) => self.state.flow = f,
+            Command::SetRefineAfterFlow(r) => self.state.refine_after_flow = r,
+            Command::GoToView(v) => {
+                self.state.show_cameras = true;
+                self.go_to_view(v);
+            }
+            Command::Pick { ndc, aspect, right_pane } => self.pick(ndc, aspect, right_pane),
+            Command::PickFile(purpose) => super::files::pick_file(self, jobs, purpose),
+            Command::FilePicked(purpose, path) => super::files::file_picked(self, jobs, purpose, path),
+            Command::OpenSession(dir) => self.open_session(jobs, dir),
+            Command::SaveSession { dir, quiet } => self.save_session(jobs, dir, quiet),
+            Command::DismissMessage(i) => {
+                if let Some(m) = self.messages.get_mut(i) {
+                    m.0 = false;
+                }
+            }
+        }
+    }
+
+    /// Start a stage by id. The views stage renders now (its automatic re-render is planned
+    /// each frame by [`Document::update_views`]).
+    pub fn run_stage(&mut self, jobs: &mut JobRunner<Document>, id: &str) {
+        let result = match id {
+            ViewsStage::ID => {
+                self.update_views(jobs, true);
+                return;
+            }
+            FlowStage::ID => {
+                if self.flow.running.is_some() {
+                    return;
+                }
+                start_stage::<FlowStage>(self, jobs)
+            }
+            RefineStage::ID => {
+                if self.refine.running.is_some() {
+                    return;
+                }
+                start_stage::<RefineStage>(self, jobs)
+            }
+            _ => match self.extra.iter().find(|s| s.id() == id).map(|s| s.starter()) {
+                Some(start) => start(self, jobs),
+                None => Err(format!("no stage named {id}")),
+            },
+        };
+        if let Err(e) = result {
+            self.error(e);
+        }
+    }
+
+    /// Start, cancel or wait for the background views render (`force`: render now).
+    pub fn update_views(&mut self, jobs: &mut JobRunner<Document>, force: bool) {
+        use super::stages::views::ViewsAction;
+        let key = self.views_key();
+        let running = self.views.running.clone();
+        match self.views.data.plan(key, running, self.views.result_key.clone(), self.state.views_auto, force, std::time::Instant::now()) {
+            ViewsAction::None => {}
+            ViewsAction::CancelRunning(id) => jobs.cancel(id),
+            ViewsAction::Start => {
+                if let Err(e) = start_stage::<ViewsStage>(self, jobs) {
+                    self.error(e);
+                }
+            }
+        }
+    }
+
+    pub fn start_load(&mut self, jobs: &mut JobRunner<Document>, role: Role, path: PathBuf) {
+        let weld = self.state.weld;
+        if self.blocking {
+            let result = load_shape(&path, weld);
+            self.apply_loaded(role, path, result);
+            return;
+        }
+        let label = format!("Loading {} {}", role.label().to_lowercase(), path.display());
+        self.spawn(jobs, label, move |_| {
+            let result = load_shape(&path, weld);
+            completion(move |doc: &mut Document, end: &JobEnd| {
+                if end.cancelled {
+                    doc.info(format!("{}: cancelled", end.label));
+                } else {
+                    doc.apply_loaded(role, path, result);
+                }
+            })
+        });
+    }
+
+    pub fn apply_loaded(&mut self, role: Role, path: PathBuf, result: Result<Shape, String>) {
+        match result {
+            Ok(shape) => {
+                let r = &shape.loaded.report;
+                self.info(format!("{}: {} ({} vertices, {} faces)", role.label(), path.display(), r.vertices, r.faces));
+                match role {
+                    Role::Source => {
+                        self.state.source_path = Some(path);
+                        self.source = Some(shape);
+                    }
+                    Role::Target => {
+                        self.state.target_path = Some(path);
+                        self.target = Some(shape);
+                    }
+                }
+            }
+            // The shape that was there stays: a bad file loses nothing.
+            Err(e) => self.error(e),
+        }
+    }
+
+    fn start_auto_align(&mut self, jobs: &mut JobRunner<Document>, icp: bool) {
+        let (Some(s), Some(t)) = (&self.source, &self.target) else {
+            self.error("automatic alignment needs both a source and a target");
+            return;
+        };
+        let src = s.normalized.mesh.positions.clone();
+        let tgt = t.normalized.mesh.positions.clone();
+        let current = self.state.alignment;
+        let method = if icp { "ICP" } else { "PCA" };
+        self.spawn(jobs, format!("{method} alignment"), move |_| {
+            let result = if icp {
+                icp_align(&src, &tgt, &current, 60, false)
+                    .map(|r| (r.alignment, format!("RMS {:.4} -> {:.4} in {} iterations", r.rms_before, r.rms_after, r.iterations)))
+                    .ok_or_else(|| "not enough points".to_string())
+            } else {
+                pca_align(&src, &tgt, &current).map(|a| (a, "principal axes matched".to_string())).ok_or_else(|| "not enough points".to_string())
+            };
+            completion(move |doc: &mut Document, end: &JobEnd| match result {
+                _ if end.cancelled => doc.info(format!("{}: cancelled", end.label)),
+                Ok((a, summary)) => {
+                    doc.state.alignment = a;
+                    doc.info(format!("{method}: {summary}"));
+                }
+                Err(e) => doc.error(format!("{method}: {e}")),
+            })
+        });
+    }
+
+    /// The z range of both shapes (the target aligned), for the height colour map.
+    pub fn height_range(&self) -> (f32, f32) {
+        let affine = self.state.alignment.to_affine();
+        let mut lo = f32::INFINITY;
+        let mut hi = f32::NEG_INFINITY;
+        if let Some(s) = &self.source {
+            for p in &s.normalized.mesh.positions {
+                lo = lo.min(p.z);
+                hi = hi.max(p.z);
+            }
+        }
+        if let Some(t) = &self.target {
+            for p in &t.normalized.mesh.positions {
+                let z = affine.transform_point3(*p).z;
+                lo = lo.min(z);
+                hi = hi.max(z);
+            }
+        }
+        if lo < hi { (lo, hi) } else { (-1.0, 1.0) }
+    }
+
+    /// Put the 3D camera where view `v` of the last render was.
+    pub fn go_to_view(&mut self, v: usize) {
+        let Some(cam) = self.views.cameras().get(v).copied() else { return };
+        let r = cam.eye.length();
+        let c = &mut self.state.camera;
+        c.target = glam::Vec3::ZERO;
+        c.distance = r;
+        c.pitch = (cam.eye.y / r).clamp(-1.0, 1.0).asin();
+        c.yaw = cam.eye.x.atan2(cam.eye.z);
+        c.fov_y_deg = cam.fov_y_deg;
+    }
+
+    /// The source's mesh at the timeline's t, in the target's original frame (None without a flow).
+    pub fn deformed_source_mesh(&self) -> Option<crate::geometry::Mesh> {
+        let (pts, s, t) = (self.shown_source.as_ref()?, self.source.as_ref()?, self.target.as_ref()?);
+        let original_from_aligned = t.original_from_aligned(&self.state.alignment);
+        let src = &s.loaded.mesh;
+        Some(crate::geometry::Mesh {
+            name: format!("{}_t{:03}", src.name, (self.state.timeline.t * 100.0).round() as i32),
+            positions: pts.iter().map(|&p| original_from_aligned.transform_point3(p)).collect(),
+            faces: src.faces.clone(),
+            uvs: src.uvs.clone().filter(|u| u.len() == pts.len()),
+            texture: src.texture.clone(),
+            ..Default::default()
+        })
+    }
+
+    /// Everything that happens once per frame before the UI is drawn: finished jobs, streamed
+    /// messages, queued commands, session restores, the debounced views render, the timeline
+    /// and the posed source.
+    /// Returns how long to wait for the next frame when something waits on time.
+    pub fn tick(&mut self, jobs: &mut JobRunner<Document>, dt: f32) -> Option<std::time::Duration> {
+        jobs.apply_finished(self);
+        self.drain_stage_messages();
+        for c in std::mem::take(&mut self.queued) {
+            self.apply(c, jobs);
+        }
+        self.restore_when_ready(jobs);
+        self.autosave(jobs);
+        self.update_views(jobs, false);
+        self.state.timeline.apply(dt);
+        self.update_pose();
+        self.refine_pose_when_idle(jobs)
+    }
+}

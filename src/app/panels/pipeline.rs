@@ -1,0 +1,171 @@
+//! The pipeline panel: every stage's slot with its state (listed generically, so a stage
+//! added through the slot API shows up with its progress and cancel), then the flow's
+//! settings, run/cancel, progress and loss curve, and the refinement.
+
+use crate::app::document::{Command, Document};
+use crate::app::jobs::JobRunner;
+use crate::app::stage::{Stage, StageStatus};
+use crate::app::stages::flow::FlowStage;
+use crate::app::stages::refine::RefineStage;
+use crate::app::stages::views::ViewsStage;
+use crate::pipeline::flow::Regulariser;
+use crate::pipeline::flow::ode::Solver;
+
+const AMBER: egui::Color32 = egui::Color32::from_rgb(240, 190, 80);
+
+pub fn status_color(status: &StageStatus) -> egui::Color32 {
+    match status {
+        StageStatus::NotRun => egui::Color32::GRAY,
+        StageStatus::Running => egui::Color32::LIGHT_BLUE,
+        StageStatus::Done => egui::Color32::LIGHT_GREEN,
+        StageStatus::Stale | StageStatus::Cancelled => AMBER,
+        StageStatus::Failed(_) => egui::Color32::LIGHT_RED,
+    }
+}
+
+fn stage_row(ui: &mut egui::Ui, name: &str, state: &str, color: egui::Color32) -> egui::Response {
+    ui.horizontal(|ui| {
+        ui.label(egui::RichText::new(name).strong());
+        ui.with_layout(egui::Layout::right_to_left(egui::Align::Center), |ui| ui.colored_label(color, state));
+    })
+    .response
+}
+
+/// The stages that are part of the method but not built yet, by the position they take.
+const NOT_BUILT: [(usize, &str); 2] = [(1, "2 Morph"), (1, "3 Splats")];
+
+pub fn pipeline_panel(ui: &mut egui::Ui, doc: &Document, jobs: &JobRunner<Document>, out: &mut Vec<Command>) {
+    ui.heading("Pipeline");
+    let rows = doc.stage_rows();
+    for (k, (id, label, status, job, progress_text)) in rows.iter().enumerate() {
+        for (at, name) in NOT_BUILT {
+            if k == at {
+                stage_row(ui, name, "not built yet", egui::Color32::GRAY);
+            }
+        }
+        let row = stage_row(ui, label, status.label(), status_color(status));
+        if let StageStatus::Failed(e) = status {
+            row.on_hover_text(e.as_str());
+        }
+        // Built-in stages have their own controls below; added ones get generic ones here.
+        if [ViewsStage::ID, FlowStage::ID, RefineStage::ID].contains(id) {
+            continue;
+        }
+        ui.horizontal(|ui| {
+            if ui.add_enabled(job.is_none(), egui::Button::new(format!("Run {id}"))).clicked() {
+                out.push(Command::RunStage(id));
+            }
+            if ui.add_enabled(job.is_some(), egui::Button::new(format!("Cancel {id}"))).clicked() {
+                out.push(Command::CancelStage(id));
+            }
+        });
+        if let Some(p) = job.and_then(|j| jobs.progress(j)) {
+            let text = progress_text.clone().unwrap_or_else(|| format!("{label} {:.0}%", p * 100.0));
+            ui.add(egui::ProgressBar::new(p).text(text));
+        }
+    }
+    let mut settings = doc.state.flow;
+    ui.separator();
+    ui.label(egui::RichText::new("Flow settings").strong());
+    egui::Grid::new("flow-settings").num_columns(2).show(ui, |ui| {
+        let l = ui.label("steps");
+        ui.add(egui::DragValue::new(&mut settings.steps).range(1..=20000)).labelled_by(l.id);
+        ui.end_row();
+        let l = ui.label("training points");
+        ui.add(egui::DragValue::new(&mut settings.points).range(16..=20000)).labelled_by(l.id);
+        ui.end_row();
+        let l = ui.label("hidden width");
+        ui.add(egui::DragValue::new(&mut settings.hidden).range(4..=1024)).labelled_by(l.id);
+        ui.end_row();
+        let l = ui.label("learning rate");
+        ui.add(egui::DragValue::new(&mut settings.learning_rate).range(1e-5..=1e-1).speed(1e-4)).labelled_by(l.id);
+        ui.end_row();
+        let l = ui.label("seed");
+        ui.add(egui::DragValue::new(&mut settings.seed)).labelled_by(l.id);
+        ui.end_row();
+    });
+    ui.horizontal(|ui| {
+        ui.radio_value(&mut settings.regulariser, Regulariser::Arap, "ARAP");
+        ui.radio_value(&mut settings.regulariser, Regulariser::Edge, "Edge (reference)");
+    });
+    ui.horizontal(|ui| {
+        let rk4 = matches!(settings.solver, Solver::Rk4 { .. });
+        if ui.radio(rk4, "RK4").clicked() {
+            settings.solver = Solver::Rk4 { steps_per_unit: 8 };
+        }
+        if ui.radio(!rk4, "Dormand-Prince").clicked() {
+            settings.solver = Solver::Dopri5 { atol: 1e-5, rtol: 1e-5, max_steps: 1000 };
+        }
+    });
+    settings.decay_every = settings.steps / 2;
+    settings.decay_every = settings.steps / 2;
+    if settings != doc.state.flow {
+        out.push(Command::SetFlowSettings(settings));
+    }
+    let flow = &doc.flow;
+    ui.horizontal(|ui| {
+        if ui.add_enabled(flow.running.is_none(), egui::Button::new("Run flow")).clicked() {
+            out.push(Command::RunStage(FlowStage::ID));
+        }
+        if ui.add_enabled(flow.running.is_some(), egui::Button::new("Cancel flow")).clicked() {
+            out.push(Command::CancelStage(FlowStage::ID));
+        }
+        if ui.button("Render views").clicked() {
+            out.push(Command::RunStage(ViewsStage::ID));
+        }
+    });
+    if let Some(p) = &flow.progress {
+        let frac = p.step as f32 / p.steps.max(1) as f32;
+        ui.add(egui::ProgressBar::new(frac).text(format!("step {}/{}", p.step, p.steps)));
+        ui.label(format!(
+            "loss {:.5}\nChamfer: target {:.5}, source {:.5}, intermediates {:.5}\nregulariser {:.5}, T {:.3}, lr {:.1e}",
+            p.total, p.chamfer_target, p.chamfer_source, p.chamfer_intermediate, p.regulariser, p.end_time, p.learning_rate
+        ));
+    }
+    if flow.losses.len() > 1 {
+        loss_plot(ui, &flow.losses);
+    }
+    ui.separator();
+    ui.label(egui::RichText::new("Refinement").strong());
+    let mut refine_after = doc.state.refine_after_flow;
+    if ui.checkbox(&mut refine_after, "Refine after the flow").changed() {
+        out.push(Command::SetRefineAfterFlow(refine_after));
+    }
+    let refining = doc.refine.running.is_some();
+    ui.horizontal(|ui| {
+        let can = flow.finished && flow.running.is_none() && !refining;
+        if ui.add_enabled(can, egui::Button::new("Run refinement")).clicked() {
+            out.push(Command::RunStage(RefineStage::ID));
+        }
+        if ui.add_enabled(refining, egui::Button::new("Cancel refinement")).clicked() {
+            out.push(Command::CancelStage(RefineStage::ID));
+        }
+        if refining {
+            ui.spinner();
+        }
+    });
+    if let Some((before, after, iterations)) = flow.refine_report {
+        ui.label(format!("Chamfer {before:.5} -> {after:.5} ({iterations} iterations)"));
+    }
+}
+
+/// Total loss against step, log scale.
+fn loss_plot(ui: &mut egui::Ui, losses: &[(usize, f32)]) {
+    let (rect, _) = ui.allocate_exact_size(egui::vec2(ui.available_width(), 90.0), egui::Sense::hover());
+    let painter = ui.painter_at(rect);
+    painter.rect_filled(rect, 2.0, ui.visuals().extreme_bg_color);
+    let logs: Vec<f32> = losses.iter().map(|&(_, l)| l.max(1e-12).log10()).collect();
+    let (lo, hi) = logs.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
+    let span = (hi - lo).max(1e-3);
+    let last_step = losses.last().map_or(1, |l| l.0).max(1) as f32;
+    let pts: Vec<egui::Pos2> = losses
+        .iter()
+        .zip(&logs)
+        .map(|(&(s, _), &v)| egui::pos2(rect.min.x + rect.width() * s as f32 / last_step, rect.max.y - 4.0 - (rect.height() - 8.0) * (v - lo) / span))
+        .collect();
+    painter.add(egui::Shape::line(pts, egui::Stroke::new(1.5, egui::Color32::from_rgb(120, 200, 255))));
+    let font = egui::FontId::monospace(10.0);
+    painter.text(rect.left_top() + egui::vec2(4.0, 2.0), egui::Align2::LEFT_TOP, format!("{:.1e}", 10f32.powf(hi)), font.clone(), egui::Color32::GRAY);
+    painter.text(rect.left_bottom() + egui::vec2(4.0, -2.0), egui::Align2::LEFT_BOTTOM, format!("{:.1e}  (loss, log scale)", 10f32.powf(lo)), font, egui::Color32::GRAY);
+}
+

@@ -1,0 +1,222 @@
+//! Stage 4 in the app: the flow. Training runs on a worker that streams loss terms and
+//! preview snapshots (with a coarse trajectory cache) to the slot, which takes them once per
+//! frame; the finished network comes with a full trajectory cache for scrubbing. The flow's
+//! data also holds stage 5's refined end state, since that is a correction of this result.
+
+use crate::app::document::{Command, Document};
+use crate::app::jobs::{JobEnd, JobRunner, completion};
+use crate::app::session::LoadedSession;
+use crate::app::stage::{Accepted, Stage, StageSlot, StageWork};
+use crate::geometry::transform::Alignment;
+use crate::pipeline::flow::weights::FlowWeights;
+use crate::pipeline::flow::{FlowSettings, TrainProgress, train_flow};
+use crate::pipeline::trajectory::TrajectoryCache;
+use std::sync::Arc;
+use std::sync::mpsc::Sender;
+
+/// What a flow result was trained from.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FlowKey {
+    pub source_generation: u64,
+    pub target_generation: u64,
+    pub alignment: Alignment,
+    pub settings: FlowSettings,
+}
+
+/// Streamed from the training worker.
+pub enum FlowMessage {
+    Progress(TrainProgress),
+    Preview(Arc<FlowWeights>, Arc<TrajectoryCache>),
+}
+
+/// The flow stage's results.
+#[derive(Default)]
+pub struct FlowStage {
+    pub weights: Option<Arc<FlowWeights>>,
+    pub cache: Option<Arc<TrajectoryCache>>,
+    /// Bumped whenever `cache` changes.
+    pub cache_generation: u64,
+    /// Total loss per step of the current (or last) run.
+    pub losses: Vec<(usize, f32)>,
+    /// Stage 5: the flow's end state refined onto the target (normalised, aligned frame), and
+    /// the cache generation it was computed from (stale once the flow changes).
+    pub refined: Option<(u64, Arc<Vec<glam::Vec3>>)>,
+    /// Chamfer before and after, iterations of the last refinement.
+    pub refine_report: Option<(f32, f32, usize)>,
+}
+
+/// A finished run: the network, its trajectory cache, and whether it was cancelled part-way.
+pub struct FlowOutput {
+    pub weights: FlowWeights,
+    pub cache: TrajectoryCache,
+    pub cancelled: bool,
+}
+
+impl FlowStage {
+    fn take(&mut self, weights: FlowWeights, cache: TrajectoryCache) {
+        self.weights = Some(Arc::new(weights));
+        self.cache = Some(Arc::new(cache));
+        self.cache_generation += 1;
+    }
+
+    /// The refinement's correction at t = 1 (refined minus the flow's end), when it belongs to
+    /// the current flow: the morph blends it in linearly over t, as `srif export` does.
+    pub fn refinement_offset(&self) -> Option<Vec<glam::Vec3>> {
+        let (generation, refined) = self.refined.as_ref()?;
+        let cache = self.cache.as_ref()?;
+        if *generation != self.cache_generation || refined.len() != cache.vertex_count() {
+            return None;
+        }
+        Some(refined.iter().zip(cache.sample(1.0)).map(|(r, f)| *r - f).collect())
+    }
+
+    /// The end state the correspondences come from: refined when that is current.
+    pub fn end_positions(&self) -> Option<Vec<glam::Vec3>> {
+        match &self.refined {
+            Some((g, r)) if *g == self.cache_generation && self.cache.as_ref().is_some_and(|c| c.vertex_count() == r.len()) => Some(r.to_vec()),
+            _ => self.cache.as_ref().map(|c| c.sample(1.0)),
+        }
+    }
+
+    /// Changes whenever the shown result does: a new flow cache, or its refinement arriving.
+    pub fn result_generation(&self) -> u64 {
+        self.cache_generation * 2 + u64::from(self.is_refined())
+    }
+
+    /// Whether the current flow has its refinement.
+    pub fn is_refined(&self) -> bool {
+        self.refined.as_ref().is_some_and(|(g, _)| *g == self.cache_generation)
+    }
+}
+
+impl Stage for FlowStage {
+    type Key = FlowKey;
+    type Output = FlowOutput;
+    type Message = FlowMessage;
+    type Progress = TrainProgress;
+    const ID: &'static str = "flow";
+    const LABEL: &'static str = "4 Flow";
+
+    fn job_label(_key: &FlowKey) -> String {
+        "Training the flow".into()
+    }
+
+    fn current_key(doc: &Document) -> Option<FlowKey> {
+        let (s, t) = (doc.source.as_ref()?, doc.target.as_ref()?);
+        Some(FlowKey { source_generation: s.generation, target_generation: t.generation, alignment: doc.state.alignment, settings: doc.state.flow })
+    }
+    fn slot(doc: &Document) -> Option<&StageSlot<Self>> {
+        Some(&doc.flow)
+    }
+    fn slot_mut(doc: &mut Document) -> Option<&mut StageSlot<Self>> {
+        Some(&mut doc.flow)
+    }
+
+    fn prepare(doc: &Document, key: &FlowKey, tx: Sender<FlowMessage>) -> Result<StageWork<Self>, String> {
+        let (Some(s), Some(t)) = (&doc.source, &doc.target) else { return Err("the flow needs a source and a target".into()) };
+        let source = s.normalized.mesh.clone();
+        let target = t.aligned(&key.alignment).positions;
+        let settings = key.settings;
+        Ok(Box::new(move |ctl| {
+            let mut on_progress = |p: &TrainProgress, preview: Option<&FlowWeights>| {
+                ctl.set_progress(p.step as f32 / p.steps.max(1) as f32);
+                let _ = tx.send(FlowMessage::Progress(*p));
+                if let Some(w) = preview {
+                    // A coarse cache is enough to watch the flow take shape.
+                    let cache = TrajectoryCache::build(w, &source.positions, 5, 16);
+                    let _ = tx.send(FlowMessage::Preview(Arc::new(w.clone()), Arc::new(cache)));
+                }
+            };
+            let out = train_flow(&source.positions, &source.faces, &target, &[], &settings, &mut on_progress, ctl.cancel_flag()).map_err(|e| e.to_string())?;
+            let cache = TrajectoryCache::build(&out.weights, &source.positions, 33, 32);
+            Ok(FlowOutput { weights: out.weights, cache, cancelled: out.cancelled })
+        }))
+    }
+
+    fn accept(doc: &mut Document, _key: &FlowKey, output: FlowOutput, _end: &JobEnd) -> Accepted {
+        doc.flow.data.take(output.weights, output.cache);
+        if output.cancelled {
+            doc.info("flow: cancelled; showing the network as it was");
+            Accepted::Partial
+        } else {
+            doc.info("flow trained");
+            if doc.state.refine_after_flow {
+                doc.queued.push(Command::RunStage(super::refine::RefineStage::ID));
+            }
+            Accepted::Complete
+        }
+    }
+
+    fn receive(slot: &mut StageSlot<Self>, message: FlowMessage) {
+        match message {
+            FlowMessage::Progress(p) => {
+                slot.data.losses.push((p.step, p.total));
+                slot.progress = Some(p);
+            }
+            FlowMessage::Preview(w, c) => {
+                // Previews of a run that was replaced are dropped with it.
+                if slot.running.is_some() {
+                    slot.data.weights = Some(w);
+                    slot.data.cache = Some(c);
+                    slot.data.cache_generation += 1;
+                }
+            }
+        }
+    }
+
+    fn on_start(slot: &mut StageSlot<Self>) {
+        slot.data.losses.clear();
+    }
+
+    fn progress_text(p: &TrainProgress) -> Option<String> {
+        Some(format!("step {}/{}", p.step, p.steps))
+    }
+}
+
+/// A flow read from a session: its trajectory cache is built (on a worker unless loading
+/// blocks), then the slot is done with it if the session's key still matches, else stale.
+pub fn restore_from_session(doc: &mut Document, jobs: &mut JobRunner<Document>, session: &mut LoadedSession) {
+    let current = session.flow_is_current();
+    let Some((weights, record)) = session.flow.take() else { return };
+    let refined = session.refined.take().filter(|_| current);
+    let Some(mut key) = FlowStage::current_key(doc) else { return };
+    if !current {
+        // A key no input has: the stage shows the flow, marked stale.
+        key.source_generation = 0;
+        key.settings = record.settings;
+        key.alignment = record.alignment;
+    }
+    let Some(s) = &doc.source else { return };
+    let points = s.normalized.mesh.positions.clone();
+    let finished = record.finished;
+    let build = move || {
+        let cache = TrajectoryCache::build(&weights, &points, 33, 32);
+        (weights, cache)
+    };
+    if doc.blocking {
+        let (w, cache) = build();
+        accept_restored(doc, key, w, cache, finished, refined);
+    } else {
+        doc.spawn(jobs, "Restoring the flow", move |_| {
+            let (w, cache) = build();
+            completion(move |doc: &mut Document, _| accept_restored(doc, key, w, cache, finished, refined))
+        });
+    }
+}
+
+fn accept_restored(doc: &mut Document, key: FlowKey, w: FlowWeights, cache: TrajectoryCache, finished: bool, refined: Option<Vec<glam::Vec3>>) {
+    doc.flow.data.take(w, cache);
+    doc.flow.restore(key, true);
+    doc.flow.finished = finished;
+    if let (Some(refined), Some(t)) = (refined, &doc.target) {
+        let aligned_from_original = t.original_from_aligned(&doc.state.alignment).inverse();
+        let r: Vec<glam::Vec3> = refined.iter().map(|&p| aligned_from_original.transform_point3(p)).collect();
+        if doc.flow.cache.as_ref().is_some_and(|c| c.vertex_count() == r.len()) {
+            let generation = doc.flow.cache_generation;
+            doc.flow.data.refined = Some((generation, Arc::new(r)));
+            doc.refine.restore(generation, true);
+        }
+    }
+    let stale = doc.flow.is_stale(doc.flow_key());
+    doc.info(if stale { "flow restored from the session (stale: its inputs or settings changed)" } else { "flow restored from the session" });
+}

@@ -1,0 +1,71 @@
+//! Stage 5 in the app: the flow's end state refined onto the aligned target (an embedded
+//! deformation graph, as `srif register` runs it). Its key is the flow result it corrects, so
+//! a new flow makes it stale; its result is kept with the flow's (`FlowStage::refined`), which
+//! blends it in over t.
+
+use crate::app::document::Document;
+use crate::app::jobs::JobEnd;
+use crate::app::stage::{Accepted, Stage, StageSlot, StageWork};
+use crate::pipeline::refine::{RefineOutcome, RefineSettings, refine};
+use std::sync::Arc;
+use std::sync::mpsc::Sender;
+
+/// Stage 5 keeps no data of its own: see the module comment.
+#[derive(Default)]
+pub struct RefineStage;
+
+impl Stage for RefineStage {
+    /// The flow cache generation it refines.
+    type Key = u64;
+    type Output = Option<RefineOutcome>;
+    type Message = ();
+    type Progress = ();
+    const ID: &'static str = "refine";
+    const LABEL: &'static str = "5 Refine";
+
+    fn job_label(_key: &u64) -> String {
+        "Refining onto the target".into()
+    }
+
+    fn current_key(doc: &Document) -> Option<u64> {
+        // Only a finished flow is refined.
+        (doc.flow.cache.is_some() && doc.flow.finished && doc.flow.running.is_none()).then_some(doc.flow.cache_generation)
+    }
+    fn slot(doc: &Document) -> Option<&StageSlot<Self>> {
+        Some(&doc.refine)
+    }
+    fn slot_mut(doc: &mut Document) -> Option<&mut StageSlot<Self>> {
+        Some(&mut doc.refine)
+    }
+
+    fn prepare(doc: &Document, _key: &u64, _events: Sender<()>) -> Result<StageWork<Self>, String> {
+        let (Some(cache), Some(t)) = (doc.flow.cache.clone(), &doc.target) else {
+            return Err("the refinement needs a trained flow".into());
+        };
+        let target = t.aligned(&doc.state.alignment).positions;
+        Ok(Box::new(move |ctl| {
+            let end = cache.sample(1.0);
+            Ok(refine(&end, &target, &RefineSettings::default(), ctl.cancel_flag()))
+        }))
+    }
+
+    fn accept(doc: &mut Document, key: &u64, output: Option<RefineOutcome>, _end: &JobEnd) -> Accepted {
+        match output {
+            Some(r) if !r.cancelled => {
+                doc.flow.data.refine_report = Some((r.chamfer_before, r.chamfer_after, r.iterations));
+                doc.info(format!("refinement: Chamfer {:.5} -> {:.5} in {} iterations", r.chamfer_before, r.chamfer_after, r.iterations));
+                doc.flow.data.refined = Some((*key, Arc::new(r.positions)));
+                doc.shown_pose = None;
+                Accepted::Complete
+            }
+            Some(_) => {
+                doc.info("refinement: cancelled");
+                Accepted::Discarded
+            }
+            None => {
+                doc.error("refinement: the shapes are too small to refine");
+                Accepted::Discarded
+            }
+        }
+    }
+}

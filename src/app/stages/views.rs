@@ -1,0 +1,204 @@
+//! Stage 1 in the app: the K source and target renders, re-rendered in the background when
+//! the inputs, the alignment or the settings change (debounced), with the camera frustums for
+//! the 3D view.
+
+use crate::app::document::Document;
+use crate::app::jobs::JobEnd;
+use crate::app::session::LoadedSession;
+use crate::app::stage::{Accepted, Stage, StageSlot, StageWork};
+use crate::geometry::Mesh;
+use crate::geometry::transform::Alignment;
+use crate::pipeline::views::{ShapeFrame, ViewCamera, ViewsResult, ViewsSettings, render_views};
+use crate::render::GpuContext;
+use glam::Vec3;
+use std::sync::Arc;
+use std::sync::mpsc::Sender;
+use std::time::{Duration, Instant};
+
+/// What a views result was rendered from; a result whose key differs from the current one is stale.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ViewsKey {
+    pub source_generation: u64,
+    pub target_generation: u64,
+    pub alignment: Alignment,
+    pub settings: ViewsSettings,
+}
+
+/// Wait this long after the last change before re-rendering (dragging a slider changes the
+/// alignment every frame).
+const DEBOUNCE: Duration = Duration::from_millis(400);
+
+/// The views stage's results.
+pub struct ViewsStage {
+    pub result: Option<Arc<ViewsResult>>,
+    /// Bumped with every new result (thumbnails and frustums follow it).
+    pub generation: u64,
+    pending: Option<(ViewsKey, Instant)>,
+}
+
+impl Default for ViewsStage {
+    fn default() -> Self {
+        ViewsStage { result: None, generation: 1, pending: None }
+    }
+}
+
+/// What the stage wants done this frame.
+pub enum ViewsAction {
+    None,
+    Start,
+    CancelRunning(u64),
+}
+
+impl ViewsStage {
+    /// Decide whether to start, cancel or wait. `auto` re-renders on changes; `force` now.
+    pub fn plan(
+        &mut self,
+        current: Option<ViewsKey>,
+        running: Option<(u64, ViewsKey)>,
+        result_key: Option<ViewsKey>,
+        auto: bool,
+        force: bool,
+        now: Instant,
+    ) -> ViewsAction {
+        let Some(current) = current else { return ViewsAction::None };
+        if let Some((id, key)) = running {
+            // An outdated job is cancelled; its replacement starts once it has stopped.
+            return if key != current && (auto || force) { ViewsAction::CancelRunning(id) } else { ViewsAction::None };
+        }
+        if force {
+            self.pending = None;
+            return ViewsAction::Start;
+        }
+        if !auto || result_key == Some(current) {
+            self.pending = None;
+            return ViewsAction::None;
+        }
+        match self.pending {
+            Some((key, since)) if key == current => {
+                if now.duration_since(since) >= DEBOUNCE {
+                    self.pending = None;
+                    ViewsAction::Start
+                } else {
+                    ViewsAction::None
+                }
+            }
+            _ => {
+                self.pending = Some((current, now));
+                ViewsAction::None
+            }
+        }
+    }
+
+    pub fn is_waiting(&self) -> bool {
+        self.pending.is_some()
+    }
+
+    pub fn cameras(&self) -> &[ViewCamera] {
+        self.result.as_ref().map_or(&[], |r| &r.cameras)
+    }
+
+    fn take(&mut self, result: ViewsResult) {
+        self.result = Some(Arc::new(result));
+        self.generation += 1;
+    }
+}
+
+impl Stage for ViewsStage {
+    type Key = ViewsKey;
+    type Output = ViewsResult;
+    type Message = ();
+    type Progress = ();
+    const ID: &'static str = "views";
+    const LABEL: &'static str = "1 Views";
+
+    fn job_label(key: &ViewsKey) -> String {
+        format!("Rendering {} views", key.settings.views)
+    }
+
+    fn current_key(doc: &Document) -> Option<ViewsKey> {
+        let (s, t) = (doc.source.as_ref()?, doc.target.as_ref()?);
+        Some(ViewsKey { source_generation: s.generation, target_generation: t.generation, alignment: doc.state.alignment, settings: doc.state.views })
+    }
+    fn slot(doc: &Document) -> Option<&StageSlot<Self>> {
+        Some(&doc.views)
+    }
+    fn slot_mut(doc: &mut Document) -> Option<&mut StageSlot<Self>> {
+        Some(&mut doc.views)
+    }
+
+    fn prepare(doc: &Document, key: &ViewsKey, _events: Sender<()>) -> Result<StageWork<Self>, String> {
+        let (Some(s), Some(t)) = (&doc.source, &doc.target) else { return Err("views need a source and a target".into()) };
+        let source = s.normalized.mesh.clone();
+        let target = t.aligned(&key.alignment);
+        let gpu = doc.gpu.clone();
+        let settings = key.settings;
+        Ok(Box::new(move |ctl| {
+            let gpu = match gpu {
+                Some(g) => g,
+                None => GpuContext::headless().map_err(|e| e.to_string())?,
+            };
+            render_views(&gpu, &source, &target, &settings, &mut |done, total| ctl.set_progress(done as f32 / total as f32), ctl.cancel_flag())
+                .map_err(|e| e.to_string())
+        }))
+    }
+
+    fn accept(doc: &mut Document, _key: &ViewsKey, output: ViewsResult, end: &JobEnd) -> Accepted {
+        // A cancelled render is outdated (its replacement starts next frame): nothing to say.
+        if end.cancelled {
+            return Accepted::Discarded;
+        }
+        let n = output.cameras.len();
+        doc.views.data.take(output);
+        doc.info(format!("rendered {n} views of both shapes"));
+        Accepted::Complete
+    }
+}
+
+/// Views read from a session: done without re-rendering when the inputs are unchanged (the
+/// session reader only returns views whose alignment and settings match).
+pub fn restore_from_session(doc: &mut Document, session: &mut LoadedSession) {
+    let Some(key) = ViewsStage::current_key(doc) else { return };
+    if let Some(result) = session.views.take() {
+        doc.views.data.take(result);
+        doc.views.restore(key, true);
+        doc.info("views restored from the session");
+    }
+}
+
+/// The frames the views are written with (the target's alignment as rendered).
+pub fn shape_frames(doc: &Document) -> Option<(Arc<ViewsResult>, ShapeFrame, ShapeFrame)> {
+    let (result, s, t) = (doc.views.result.clone()?, doc.source.as_ref()?, doc.target.as_ref()?);
+    let frame = |sh: &crate::pipeline::inputs::Shape, a: Option<Alignment>| ShapeFrame { path: Some(sh.loaded.path.clone()), normalization: sh.normalized.normalization, alignment: a };
+    let alignment = doc.views.result_key.map(|k| k.alignment).unwrap_or(doc.state.alignment);
+    Some((result, frame(s, None), frame(t, Some(alignment))))
+}
+
+/// A mesh of small pyramids, one per camera (apex at the eye), for drawing the camera set in
+/// the 3D viewport. The selected one is yellow.
+pub fn frustum_mesh(cameras: &[ViewCamera], selected: Option<usize>) -> Mesh {
+    let mut m = Mesh { name: "cameras".into(), ..Default::default() };
+    let mut colors = Vec::new();
+    let length = 0.6f32;
+    for (i, cam) in cameras.iter().enumerate() {
+        let world = cam.world_from_camera_gl();
+        let (right, up, forward) = (world.x_axis.truncate(), world.y_axis.truncate(), -world.z_axis.truncate());
+        let half_h = length * (0.5 * cam.fov_y_deg.to_radians()).tan();
+        let half_w = half_h * cam.width as f32 / cam.height as f32;
+        let base = cam.eye + forward * length;
+        let base_index = m.positions.len() as u32;
+        m.positions.push(cam.eye);
+        for (sx, sy) in [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)] {
+            m.positions.push(base + right * (sx * half_w) + up * (sy * half_h));
+        }
+        for k in 0..4u32 {
+            m.faces.push([base_index, base_index + 1 + k, base_index + 1 + (k + 1) % 4]);
+        }
+        m.faces.push([base_index + 1, base_index + 2, base_index + 3]);
+        m.faces.push([base_index + 1, base_index + 3, base_index + 4]);
+        let c = if selected == Some(i) { [1.0, 0.85, 0.2] } else { [0.75, 0.78, 0.85] };
+        colors.extend(std::iter::repeat_n(c, 5));
+    }
+    m.normals = Some(vec![Vec3::Z; m.positions.len()]);
+    m.colors = Some(colors);
+    m
+}

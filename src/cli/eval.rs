@@ -1,0 +1,124 @@
+//! `srif eval`: registrations scored against ground truth with the paper's metrics.
+
+use super::FlowArgs;
+use anyhow::{Result, bail};
+use srif_studio::eval::harness::EvalSettings;
+use srif_studio::pipeline::refine::RefineSettings;
+use srif_studio::pipeline::register::RegisterOptions;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+
+#[derive(clap::Args)]
+pub struct EvalArgs {
+    /// Pair list: "source target [gt-map | source-landmarks target-landmarks]" per line.
+    pub pairs: PathBuf,
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Another method's maps, NAME=DIR with DIR/<source>__<target>/s2t.txt (+ t2s.txt,
+    /// time.txt), as bench/peers/run_peers.py writes them. Repeatable.
+    #[arg(long)]
+    pub maps: Vec<String>,
+    /// Only score the --maps, do not run this project's registration.
+    #[arg(long)]
+    pub no_register: bool,
+    /// Evaluation points per pair when the ground truth is dense.
+    #[arg(long, default_value_t = 200)]
+    pub samples: usize,
+    /// Landmark files count vertices from 1.
+    #[arg(long)]
+    pub one_based: bool,
+    /// Score the flow alone (without the refinement onto the target).
+    #[arg(long)]
+    pub no_refine: bool,
+    #[command(flatten)]
+    pub flow: FlowArgs,
+}
+
+pub fn run(args: EvalArgs) -> Result<()> {
+    let EvalArgs { pairs, out, maps, no_register, samples, one_based, no_refine, flow } = args;
+    run_eval(&pairs, &out, &maps, no_register, EvalSettings { samples, one_based_landmarks: one_based, ..Default::default() }, || RegisterOptions {
+        flow: flow.settings(),
+        refine: (!no_refine).then(RefineSettings::default),
+        ..Default::default()
+    })
+}
+
+fn run_eval(pairs: &Path, out: &Path, maps: &[String], no_register: bool, settings: EvalSettings, options: impl Fn() -> RegisterOptions) -> Result<()> {
+    use srif_studio::eval::dataset::read_pair_list;
+    use srif_studio::eval::harness::{load_pair, read_method_maps, register_pair, score_map, write_outputs};
+    let list = read_pair_list(pairs)?;
+    let peers: Vec<(String, PathBuf)> = maps
+        .iter()
+        .map(|m| match m.split_once('=') {
+            Some((name, dir)) if !name.is_empty() && !dir.is_empty() => Ok((name.to_string(), PathBuf::from(dir))),
+            _ => Err(anyhow::anyhow!("--maps takes NAME=DIR, not '{m}'")),
+        })
+        .collect::<Result<_>>()?;
+    if no_register && peers.is_empty() {
+        bail!("nothing to score: --no-register without --maps");
+    }
+    let options = options();
+    let method = if options.refine.is_some() { "srif" } else { "srif (flow only)" };
+    let mut scores = Vec::new();
+    let mut failures = Vec::new();
+    for (k, spec) in list.iter().enumerate() {
+        let name = spec.name();
+        eprintln!("[{}/{}] {name}", k + 1, list.len());
+        let data = match load_pair(spec, &settings) {
+            Ok(d) => d,
+            Err(e) => {
+                eprintln!("  skipped: {e}");
+                failures.push(format!("{name}: {e}"));
+                continue;
+            }
+        };
+        if !no_register {
+            let bar = indicatif::ProgressBar::new(options.flow.steps as u64);
+            bar.set_style(
+                indicatif::ProgressStyle::with_template("  {bar:30} {pos}/{len} steps {elapsed_precise} {msg}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+            );
+            let run = register_pair(
+                spec,
+                &options,
+                &out.join("runs").join(&name),
+                &mut |p, _| {
+                    bar.set_position(p.step as u64);
+                    bar.set_message(format!("loss {:.5}", p.total));
+                },
+                &AtomicBool::new(false),
+            );
+            bar.finish_and_clear();
+            match run {
+                Ok((s2t, t2s, seconds)) => {
+                    let s = score_map(&data, method, &s2t, Some(&t2s), Some(seconds), &settings);
+                    eprintln!("  {method}: mean error {:.4}, {:.1} s", s.mean_error, seconds);
+                    scores.push(s);
+                }
+                Err(e) => {
+                    eprintln!("  {method} failed: {e}");
+                    failures.push(format!("{method} on {name}: {e}"));
+                }
+            }
+        }
+        for (peer, dir) in &peers {
+            match read_method_maps(dir, &data) {
+                Ok((s2t, t2s, seconds)) => {
+                    let s = score_map(&data, peer, &s2t, t2s.as_deref(), seconds, &settings);
+                    eprintln!("  {peer}: mean error {:.4}", s.mean_error);
+                    scores.push(s);
+                }
+                Err(e) => {
+                    eprintln!("  {peer}: no maps: {e}");
+                    failures.push(format!("{peer} on {name}: {e}"));
+                }
+            }
+        }
+    }
+    if scores.is_empty() {
+        bail!("no pair could be scored:\n{}", failures.join("\n"));
+    }
+    write_outputs(out, &scores, &settings, &failures)?;
+    println!("scored {} maps on {} pairs; wrote {}", scores.len(), list.len(), out.join("results.md").display());
+    Ok(())
+}
+

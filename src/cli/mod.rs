@@ -1,0 +1,168 @@
+//! The command line's subcommands, one module each; `main.rs` only parses and dispatches.
+//! What several commands share (the flow's settings, how the inputs are prepared, value
+//! enums, PNG writing) lives here.
+
+pub mod app;
+pub mod bench;
+pub mod eval;
+pub mod export;
+pub mod mesh;
+pub mod register;
+pub mod render;
+pub mod screenshot;
+
+use anyhow::{Context, Result, bail};
+use srif_studio::app::load_alignment;
+use srif_studio::geometry::transform::Alignment;
+use srif_studio::pipeline::flow::ode::Solver;
+use srif_studio::pipeline::flow::{FlowSettings, Regulariser};
+use std::path::{Path, PathBuf};
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+pub enum LayoutArg {
+    SideBySide,
+    Overlay,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+pub enum ShadingArg {
+    Lit,
+    Flat,
+    Height,
+    Normals,
+    Points,
+    TextureTransfer,
+    PositionTransfer,
+    GtError,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+pub enum RegArg {
+    Arap,
+    Edge,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+pub enum TabArg {
+    Viewport,
+    Views,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+pub enum ViewShadingArg {
+    Lit,
+    Unlit,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+pub enum CodeArg {
+    Paper,
+    Reference,
+}
+
+/// The flow's training settings, shared by `register` and `eval`.
+#[derive(clap::Args)]
+pub struct FlowArgs {
+    #[arg(long, default_value_t = 4000)]
+    pub steps: usize,
+    /// Training points (farthest point sampling of the source).
+    #[arg(long, default_value_t = 1000)]
+    pub points: usize,
+    /// Hidden width (the reference uses 512; 128 is the CPU default).
+    #[arg(long, default_value_t = 128)]
+    pub hidden: usize,
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f64,
+    /// Regulariser: arap (the paper) or edge (the reference code).
+    #[arg(long, value_enum, default_value_t = RegArg::Arap)]
+    pub regulariser: RegArg,
+    /// Adaptive Dormand–Prince instead of RK4 with 8 steps.
+    #[arg(long)]
+    pub dopri5: bool,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+impl FlowArgs {
+    pub fn settings(&self) -> FlowSettings {
+        FlowSettings {
+            steps: self.steps,
+            points: self.points,
+            hidden: self.hidden,
+            learning_rate: self.lr,
+            decay_every: (self.steps / 2).max(1),
+            regulariser: match self.regulariser {
+                RegArg::Arap => Regulariser::Arap,
+                RegArg::Edge => Regulariser::Edge,
+            },
+            solver: if self.dopri5 { Solver::Dopri5 { atol: 1e-5, rtol: 1e-5, max_steps: 1000 } } else { Solver::default() },
+            seed: self.seed,
+            ..Default::default()
+        }
+    }
+}
+
+/// How the inputs are prepared: welding and the target's alignment (as the app does it).
+#[derive(clap::Args)]
+pub struct InputArgs {
+    /// Keep duplicate vertices (the app welds them by default).
+    #[arg(long)]
+    pub no_weld: bool,
+    /// Alignment JSON saved by the app; the flags below override its fields.
+    #[arg(long)]
+    pub alignment: Option<PathBuf>,
+    /// Rotation of the target in degrees, X,Y,Z (intrinsic XYZ, as the app's sliders).
+    #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
+    pub rotate: Option<Vec<f32>>,
+    /// Axes to flip, e.g. "x" or "yz".
+    #[arg(long)]
+    pub flip: Option<String>,
+    /// Translation of the target, X,Y,Z (normalised units).
+    #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
+    pub translate: Option<Vec<f32>>,
+    /// Uniform scale of the target.
+    #[arg(long)]
+    pub scale: Option<f32>,
+}
+
+impl InputArgs {
+    pub fn alignment(&self) -> Result<Alignment> {
+        let mut a = match &self.alignment {
+            Some(p) => load_alignment(p).map_err(anyhow::Error::msg)?,
+            None => Alignment::default(),
+        };
+        let triple = |v: &[f32], flag: &str| -> Result<[f32; 3]> {
+            match v {
+                [x, y, z] if v.iter().all(|c| c.is_finite()) => Ok([*x, *y, *z]),
+                _ => bail!("--{flag} takes three finite numbers: X,Y,Z"),
+            }
+        };
+        if let Some(r) = &self.rotate {
+            a.euler_deg = triple(r, "rotate")?;
+        }
+        if let Some(f) = &self.flip {
+            let f = f.to_ascii_lowercase();
+            if let Some(c) = f.chars().find(|c| !"xyz".contains(*c)) {
+                bail!("--flip takes the letters x, y and z, not '{c}'");
+            }
+            a.flip = [f.contains('x'), f.contains('y'), f.contains('z')];
+        }
+        if let Some(t) = &self.translate {
+            a.translation = triple(t, "translate")?;
+        }
+        if let Some(s) = self.scale {
+            if !(s.is_finite() && s > 0.0) {
+                bail!("--scale must be a positive number");
+            }
+            a.scale = s;
+        }
+        Ok(a)
+    }
+}
+
+
+/// Write an image as PNG, atomically.
+pub fn write_png(image: &image::RgbaImage, path: &Path) -> Result<()> {
+    srif_studio::geometry::io::atomic_write(path, |w| image.write_to(w, image::ImageFormat::Png).map_err(|e| std::io::Error::other(e.to_string())))
+        .with_context(|| format!("writing {}", path.display()))
+}

@@ -1,0 +1,76 @@
+//! `srif register`: stage 4, the flow (and the refinement) from source to target.
+
+use super::{FlowArgs, InputArgs};
+use anyhow::Result;
+use srif_studio::app::load_shape;
+use srif_studio::pipeline::refine::RefineSettings;
+use srif_studio::pipeline::register::{RegisterOptions, register};
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+
+#[derive(clap::Args)]
+pub struct RegisterArgs {
+    pub source: PathBuf,
+    pub target: PathBuf,
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Folder of intermediate PLY clouds (sorted by the frame number in their names).
+    #[arg(long)]
+    pub guidance: Option<PathBuf>,
+    #[command(flatten)]
+    pub flow: FlowArgs,
+    /// Skip the non-rigid refinement onto the target after the flow.
+    #[arg(long)]
+    pub no_refine: bool,
+    #[command(flatten)]
+    pub inputs: InputArgs,
+}
+
+pub fn run(args: RegisterArgs) -> Result<()> {
+    let RegisterArgs { source, target, out, guidance, flow, no_refine, inputs } = args;
+    let steps = flow.steps;
+    let flow = flow.settings();
+    let options = RegisterOptions {
+        flow,
+        guidance,
+        alignment: inputs.alignment()?,
+        refine: (!no_refine).then(RefineSettings::default),
+        ..Default::default()
+    };
+    let weld = !inputs.no_weld;
+    let src = load_shape(&source, weld).map_err(anyhow::Error::msg)?;
+    let tgt = load_shape(&target, weld).map_err(anyhow::Error::msg)?;
+    let bar = indicatif::ProgressBar::new(steps as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} steps {elapsed_precise} (eta {eta}) {msg}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let result = register(
+        &src,
+        &tgt,
+        &options,
+        &out,
+        &mut |p, _| {
+            bar.set_position(p.step as u64);
+            bar.set_message(format!(
+                "loss {:.5} | CD tgt {:.5} src {:.5} inter {:.5} | reg {:.5} | T {:.3}",
+                p.total, p.chamfer_target, p.chamfer_source, p.chamfer_intermediate, p.regulariser, p.end_time
+            ));
+        },
+        &AtomicBool::new(false),
+    )?;
+    bar.finish_and_clear();
+    let last = result.outcome.history.last().copied().unwrap_or_default();
+    if let Some(r) = &result.refinement {
+        println!("refinement: Chamfer {:.6} -> {:.6} in {} iterations", r.chamfer_before, r.chamfer_after, r.iterations);
+    }
+    println!(
+        "trained {} steps in {:.1} s: final loss {:.5} (Chamfer to target {:.5}); wrote {}",
+        result.outcome.history.len(),
+        result.outcome.seconds,
+        last.total,
+        last.chamfer_target,
+        out.display()
+    );
+    Ok(())
+}

@@ -1,0 +1,117 @@
+//! `srif screenshot`: the real app rendered to a PNG without a display.
+
+use super::{LayoutArg, ShadingArg, TabArg, write_png};
+use anyhow::{Result, bail};
+use srif_studio::app::{AppOptions, load_alignment, screenshot::screenshot, viewport};
+use srif_studio::pipeline::flow::FlowSettings;
+use srif_studio::pipeline::views::ViewsSettings;
+use std::path::PathBuf;
+
+#[derive(clap::Args)]
+pub struct ScreenshotArgs {
+    #[arg(long)]
+    pub out: PathBuf,
+    pub source: Option<PathBuf>,
+    pub target: Option<PathBuf>,
+    #[arg(long, default_value_t = 1400)]
+    pub width: u32,
+    #[arg(long, default_value_t = 860)]
+    pub height: u32,
+    #[arg(long, value_enum, default_value_t = LayoutArg::SideBySide)]
+    pub layout: LayoutArg,
+    #[arg(long, value_enum, default_value_t = ShadingArg::Lit)]
+    pub shading: ShadingArg,
+    #[arg(long)]
+    pub wireframe: bool,
+    /// Alignment JSON (as saved by the app) to apply to the target.
+    #[arg(long)]
+    pub alignment: Option<PathBuf>,
+    /// Which central tab to show.
+    #[arg(long, value_enum, default_value_t = TabArg::Viewport)]
+    pub tab: TabArg,
+    /// Draw the views stage's cameras in the 3D view.
+    #[arg(long)]
+    pub cameras: bool,
+    /// Number of views for the views tab.
+    #[arg(long, default_value_t = 16)]
+    pub views: usize,
+    /// Train the flow for this many steps before the screenshot.
+    #[arg(long)]
+    pub flow_steps: Option<usize>,
+    /// The timeline's t.
+    #[arg(long)]
+    pub time: Option<f32>,
+    /// Open a session folder first.
+    #[arg(long)]
+    pub session: Option<PathBuf>,
+    /// Ground-truth map (target vertex per source vertex) for --shading gt-error.
+    #[arg(long)]
+    pub gt: Option<PathBuf>,
+    /// Keep duplicate vertices (ground-truth maps index the file's vertices).
+    #[arg(long)]
+    pub no_weld: bool,
+    /// Do not refine after the flow (--flow-steps).
+    #[arg(long)]
+    pub no_refine: bool,
+    /// Click here (x,y in window pixels) before the screenshot: marks a vertex and its match.
+    #[arg(long, value_delimiter = ',')]
+    pub click: Option<Vec<f32>>,
+}
+
+pub fn run(args: ScreenshotArgs) -> Result<()> {
+    let ScreenshotArgs { out, source, target, width, height, layout, shading, wireframe, alignment, tab, cameras, views: view_count, flow_steps, time, session, gt, no_weld, click, no_refine } = args;
+    if source.is_some() != target.is_some() {
+        bail!("give both SRC and TGT, or neither for the demo pair");
+    }
+    let view = viewport::ViewSettings {
+        layout: match layout {
+            LayoutArg::SideBySide => viewport::Layout::SideBySide,
+            LayoutArg::Overlay => viewport::Layout::Overlay,
+        },
+        shading: match shading {
+            ShadingArg::Lit => viewport::ViewShading::Lit,
+            ShadingArg::Flat => viewport::ViewShading::Flat,
+            ShadingArg::Height => viewport::ViewShading::Height,
+            ShadingArg::Normals => viewport::ViewShading::Normals,
+            ShadingArg::Points => viewport::ViewShading::Points,
+            ShadingArg::TextureTransfer => viewport::ViewShading::TextureTransfer,
+            ShadingArg::PositionTransfer => viewport::ViewShading::PositionTransfer,
+            ShadingArg::GtError => viewport::ViewShading::GroundTruthError,
+        },
+        wireframe,
+        ..Default::default()
+    };
+    let alignment = alignment.map(|p| load_alignment(&p)).transpose().map_err(anyhow::Error::msg)?;
+    let tab = match tab {
+        TabArg::Viewport => srif_studio::app::CentralTab::Viewport,
+        TabArg::Views => srif_studio::app::CentralTab::Views,
+    };
+    let options = AppOptions {
+        source,
+        target,
+        restore_state: false,
+        blocking_load: true,
+        view: Some(view),
+        alignment,
+        tab: Some(tab),
+        views: Some(ViewsSettings { views: view_count, ..Default::default() }),
+        show_cameras: cameras,
+        flow: flow_steps.map(|steps| FlowSettings { steps, decay_every: steps / 2, ..srif_studio::app::interactive_flow_settings() }),
+        views_auto: None,
+        run_flow: flow_steps.is_some(),
+        time,
+        session,
+        ground_truth: gt,
+        weld: no_weld.then_some(false),
+        refine_after_flow: no_refine.then_some(false),
+        click: match click.as_deref() {
+            None => None,
+            Some([x, y]) => Some((*x, *y)),
+            Some(_) => bail!("--click takes X,Y"),
+        },
+    };
+    let image = screenshot(options, width as f32, height as f32).map_err(anyhow::Error::msg)?;
+    write_png(&image, &out)?;
+    println!("wrote {} ({}x{})", out.display(), image.width(), image.height());
+    Ok(())
+}

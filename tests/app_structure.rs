@@ -1,0 +1,219 @@
+//! The app's structure: a stage added through the public slot API runs in the pipeline panel
+//! like the built-in ones (progress, cancel, stale after an input change), the job runner, and
+//! a session written before the restructure still opens.
+
+use egui_kittest::kittest::Queryable;
+use srif_studio::app::document::Document;
+use srif_studio::app::jobs::{JobEnd, JobRunner, completion};
+use srif_studio::app::screenshot::app_harness;
+use srif_studio::app::stage::{Accepted, Stage, StageSlot, StageStatus, StageWork};
+use srif_studio::app::{AppOptions, StudioApp};
+use srif_studio::geometry::transform::Alignment;
+use std::path::Path;
+use std::sync::mpsc::Sender;
+
+/// A stage that is not part of the method: counts the source's vertices slowly, streaming
+/// its step, and honours cancel.
+#[derive(Default)]
+struct DummyStage {
+    counted: Option<usize>,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+struct DummyKey {
+    source_generation: u64,
+    alignment: Alignment,
+    steps: usize,
+}
+
+/// How many 10 ms steps a run takes (set per test through the key's source).
+static STEPS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(5);
+
+impl Stage for DummyStage {
+    type Key = DummyKey;
+    type Output = usize;
+    type Message = usize;
+    type Progress = (usize, usize);
+    const ID: &'static str = "dummy";
+    const LABEL: &'static str = "6 Dummy";
+
+    fn current_key(doc: &Document) -> Option<DummyKey> {
+        let s = doc.source.as_ref()?;
+        Some(DummyKey { source_generation: s.generation, alignment: doc.state.alignment, steps: STEPS.load(std::sync::atomic::Ordering::Relaxed) })
+    }
+
+    fn prepare(doc: &Document, key: &DummyKey, events: Sender<usize>) -> Result<StageWork<Self>, String> {
+        let n = doc.source.as_ref().ok_or("no source")?.normalized.mesh.vertex_count();
+        let steps = key.steps;
+        Ok(Box::new(move |ctl| {
+            for step in 1..=steps {
+                if ctl.is_cancelled() {
+                    return Err("cancelled".into());
+                }
+                std::thread::sleep(std::time::Duration::from_millis(10));
+                ctl.set_progress(step as f32 / steps as f32);
+                let _ = events.send(step);
+            }
+            Ok(n)
+        }))
+    }
+
+    fn accept(doc: &mut Document, _key: &DummyKey, output: usize, _end: &JobEnd) -> Accepted {
+        let Some(slot) = DummyStage::slot_mut(doc) else { return Accepted::Discarded };
+        slot.data.counted = Some(output);
+        Accepted::Complete
+    }
+
+    fn receive(slot: &mut StageSlot<Self>, step: usize) {
+        slot.progress = Some((step, STEPS.load(std::sync::atomic::Ordering::Relaxed)));
+    }
+
+    fn progress_text(p: &(usize, usize)) -> Option<String> {
+        Some(format!("dummy step {}/{}", p.0, p.1))
+    }
+}
+
+fn dummy_status(app: &StudioApp) -> StageStatus {
+    DummyStage::slot(&app.doc).map(|s| s.status(DummyStage::current_key(&app.doc))).expect("the dummy stage is there")
+}
+
+fn step_until(harness: &mut egui_kittest::Harness<'static, StudioApp>, what: &str, done: impl Fn(&mut egui_kittest::Harness<'static, StudioApp>) -> bool) {
+    let start = std::time::Instant::now();
+    while !done(harness) {
+        assert!(start.elapsed() < std::time::Duration::from_secs(120), "timed out waiting for {what}");
+        harness.step();
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+}
+
+#[test]
+fn a_stage_added_through_the_slot_api_runs_shows_progress_cancels_and_goes_stale() {
+    let options = AppOptions { blocking_load: true, views_auto: Some(false), ..Default::default() };
+    let mut harness = app_harness(options, 1280.0, 900.0);
+    harness.state_mut().add_stage::<DummyStage>();
+    harness.run_steps(2);
+    assert!(harness.query_by_label("6 Dummy").is_some(), "the panel lists the added stage");
+    assert_eq!(dummy_status(harness.state()), StageStatus::NotRun);
+
+    // A long run: progress streams into the panel, then Cancel stops it.
+    STEPS.store(2000, std::sync::atomic::Ordering::Relaxed);
+    harness.get_by_label("Run dummy").click_accesskit();
+    step_until(&mut harness, "streamed progress", |h| h.query_by_label_contains("dummy step").is_some());
+    assert_eq!(dummy_status(harness.state()), StageStatus::Running);
+    harness.get_by_label("Cancel dummy").click_accesskit();
+    step_until(&mut harness, "the cancel", |h| !h.state().is_busy());
+    harness.run_steps(2);
+    assert_eq!(dummy_status(harness.state()), StageStatus::Cancelled);
+    assert!(harness.query_by_label("cancelled").is_some(), "the row says so");
+    assert!(DummyStage::slot(&harness.state().doc).unwrap().counted.is_none());
+
+    // A short run to the end: done, with its result.
+    STEPS.store(5, std::sync::atomic::Ordering::Relaxed);
+    harness.get_by_label("Run dummy").click_accesskit();
+    step_until(&mut harness, "the run", |h| !h.state().is_busy() && DummyStage::slot(&h.state().doc).unwrap().counted.is_some());
+    harness.run_steps(2);
+    assert_eq!(dummy_status(harness.state()), StageStatus::Done);
+    assert_eq!(DummyStage::slot(&harness.state().doc).unwrap().counted, Some(529));
+    assert!(harness.query_by_label("done").is_some());
+
+    // An input change makes it stale: nothing tracked it by hand.
+    harness.get_by_role_and_label(egui::accesskit::Role::Slider, "Rotate Z").set_value_accesskit(20.0);
+    harness.run_steps(3);
+    assert_eq!(dummy_status(harness.state()), StageStatus::Stale);
+    assert!(harness.query_by_label("stale").is_some());
+    // And the rows the method has are all still listed, in order.
+    let rows: Vec<&str> = harness.state().doc.stage_rows().iter().map(|r| r.1).collect();
+    assert_eq!(rows, ["1 Views", "4 Flow", "5 Refine", "6 Dummy"]);
+}
+
+#[test]
+fn the_job_runner_applies_completions_in_order_reports_progress_cancels_and_survives_panics() {
+    #[derive(Default)]
+    struct Log(Vec<String>);
+    let mut jobs: JobRunner<Log> = JobRunner::new(|m| completion(move |log: &mut Log, _| log.0.push(m)));
+    let mut log = Log::default();
+    let slow = jobs
+        .spawn("slow", |ctl| {
+            while !ctl.is_cancelled() {
+                ctl.set_progress(0.5);
+                std::thread::sleep(std::time::Duration::from_millis(2));
+            }
+            completion(|log: &mut Log, end: &JobEnd| log.0.push(format!("slow cancelled={}", end.cancelled)))
+        })
+        .unwrap();
+    jobs.spawn("panics", |_| panic!("boom")).unwrap();
+    let start = std::time::Instant::now();
+    while jobs.progress(slow).unwrap_or(0.0) < 0.5 {
+        assert!(start.elapsed().as_secs() < 10);
+        std::thread::sleep(std::time::Duration::from_millis(1));
+    }
+    jobs.cancel(slow);
+    while !jobs.is_idle() {
+        assert!(start.elapsed().as_secs() < 10);
+        jobs.apply_finished(&mut log);
+        std::thread::sleep(std::time::Duration::from_millis(1));
+    }
+    assert!(log.0.iter().any(|m| m == "slow cancelled=true"), "{:?}", log.0);
+    assert!(log.0.iter().any(|m| m.contains("panics: internal error: boom")), "{:?}", log.0);
+    assert_eq!(jobs.progress(slow), None, "a finished job has no progress");
+}
+
+/// Copy the fixture session (written by the app before the restructure) to a folder of its
+/// own, with its input paths pointing at this checkout's assets (as a user who moved the
+/// folder would fix them; the recorded hashes are untouched).
+fn fixture_session(dir: &Path) -> std::path::PathBuf {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let fixture = root.join("tests/data/session-v1");
+    let session = dir.join("session");
+    std::fs::create_dir_all(session.join("views")).unwrap();
+    for entry in walk(&fixture) {
+        let rel = entry.strip_prefix(&fixture).unwrap();
+        std::fs::copy(&entry, session.join(rel)).unwrap();
+    }
+    let text = std::fs::read_to_string(session.join("session.json")).unwrap();
+    let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    for (key, file) in [("source", "teapot_a.obj"), ("target", "teapot_b.obj")] {
+        let p = root.join("assets").join(file);
+        v[key]["path"] = serde_json::json!(p);
+        v["state"][format!("{key}_path")] = serde_json::json!(p);
+    }
+    std::fs::write(session.join("session.json"), serde_json::to_string_pretty(&v).unwrap()).unwrap();
+    session
+}
+
+fn walk(dir: &Path) -> Vec<std::path::PathBuf> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_dir() { out.extend(walk(&p)) } else { out.push(p) }
+    }
+    out
+}
+
+#[test]
+fn a_session_written_before_the_restructure_still_opens() {
+    use srif_studio::pipeline::flow::weights::FlowWeights;
+    let dir = tempfile::tempdir().unwrap();
+    let session = fixture_session(dir.path());
+    let saved = FlowWeights::load(&session.join("flow.safetensors")).unwrap();
+    let options = AppOptions { session: Some(session.clone()), views_auto: Some(false), blocking_load: true, ..Default::default() };
+    let mut harness = app_harness(options, 1400.0, 860.0);
+    step_until(&mut harness, "the restored flow", |h| h.state().flow.cache.is_some() && !h.state().is_busy());
+    let app = harness.state();
+    let errors: Vec<&String> = app.messages.iter().filter(|(e, _)| *e).map(|(_, m)| m).collect();
+    assert!(errors.is_empty(), "{errors:?}");
+    assert_eq!(app.state.alignment.euler_deg, [10.0, 0.0, 0.0]);
+    assert!((app.state.timeline.t - 0.4).abs() < 1e-6);
+    assert_eq!(**app.flow.weights.as_ref().unwrap(), saved, "the saved network, not a retrained one");
+    assert!(app.flow.progress.is_none(), "nothing trained");
+    assert_eq!(app.flow.status(app.flow_key()), StageStatus::Done);
+    assert!(app.flow.is_refined(), "stage 5 came back");
+    assert_eq!(app.refine.status(srif_studio::app::stages::refine::RefineStage::current_key(&app.doc)), StageStatus::Done);
+    assert_eq!(app.views.status(app.views_key()), StageStatus::Done);
+    assert_eq!(app.views.cameras().len(), 4);
+    assert_eq!(harness.query_all_by_label("done").count(), 3, "views, flow and refine rows say done");
+    // The restored flow moves the source.
+    let shown = app.shown_source.clone().expect("a posed source at t = 0.4");
+    let rest = &app.source.as_ref().unwrap().normalized.mesh.positions;
+    assert!(shown.iter().zip(rest).any(|(a, b)| a.distance(*b) > 1e-4));
+}
