@@ -181,3 +181,27 @@ fn tempfile_dir() -> anyhow::Result<std::path::PathBuf> {
     std::fs::create_dir_all(&dir)?;
     Ok(dir)
 }
+
+/// Stage 2: the classical morpher on the bundled pair, 16 views x 10 frames at 256² and 512²
+/// (views rendered first on the adapter at hand; only the morph is timed).
+pub fn morph(quick: bool) -> anyhow::Result<()> {
+    use crate::pipeline::morph::classical::ClassicalMorpher;
+    use crate::pipeline::morph::morph_views;
+    use crate::pipeline::views::{ViewsSettings, render_views};
+    let (a, b) = crate::app::demo_pair().ok_or_else(|| anyhow::anyhow!("the demo pair is not found (set SRIF_ASSETS)"))?;
+    let src = crate::pipeline::inputs::load_shape(&a, true).map_err(anyhow::Error::msg)?;
+    let tgt = crate::pipeline::inputs::load_shape(&b, true).map_err(anyhow::Error::msg)?;
+    let gpu = GpuContext::headless()?;
+    let never = std::sync::atomic::AtomicBool::new(false);
+    println!("== stage 2, classical morpher: 16 views x 10 frames, {} threads", rayon::current_num_threads());
+    let sizes: &[u32] = if quick { &[128] } else { &[256, 512] };
+    for &size in sizes {
+        let settings = ViewsSettings { views: 16, size, ..Default::default() };
+        let views = render_views(&gpu, &src.normalized.mesh, &tgt.aligned(&Default::default()), &settings, &mut |_, _| {}, &never)?;
+        let (result, seconds) = time(|| morph_views(&views, &ClassicalMorpher::default(), 10, &|_, _| {}, &never));
+        let result = result?;
+        let goal = if size == 256 { "  (goal: under 20 s)" } else { "" };
+        println!("{size}x{size}: {seconds:.2} s for {} views x {} frames{goal}", result.views.len(), result.frame_count());
+    }
+    Ok(())
+}

@@ -30,6 +30,11 @@ enum Command {
     Screenshot(cli::screenshot::ScreenshotArgs),
     /// Stage 1: render K height-coded views, depth maps and masks of both shapes.
     Render(cli::render::RenderArgs),
+    /// Stage 2: morph every view's source render into its target render (F frames, both
+    /// renders included), or import a morph made elsewhere; writes a morph folder.
+    Morph(cli::morph::MorphArgs),
+    /// Write a morph folder as the SC-GS (Nerfies) dataset or as the reference's .npy.
+    MorphExport(cli::morph::MorphExportArgs),
     /// Stage 4: fit the flow from source to target (through guidance clouds) and write the
     /// registered mesh, the correspondences and the trajectory.
     Register(cli::register::RegisterArgs),
@@ -54,6 +59,8 @@ fn main() -> Result<()> {
         None => cli::app::run_app(cli.source, cli.target, !cli.fresh, cli.session),
         Some(Command::Screenshot(a)) => cli::screenshot::run(a),
         Some(Command::Render(a)) => cli::render::run(a),
+        Some(Command::Morph(a)) => cli::morph::run(a),
+        Some(Command::MorphExport(a)) => cli::morph::run_export(a),
         Some(Command::Register(a)) => cli::register::run(a),
         Some(Command::Export(a)) => cli::export::run(a),
         Some(Command::Eval(a)) => cli::eval::run(a),

@@ -123,7 +123,7 @@ fn a_stage_added_through_the_slot_api_runs_shows_progress_cancels_and_goes_stale
     assert!(harness.query_by_label("stale").is_some());
     // And the rows the method has are all still listed, in order.
     let rows: Vec<&str> = harness.state().doc.stage_rows().iter().map(|r| r.1).collect();
-    assert_eq!(rows, ["1 Views", "4 Flow", "5 Refine", "6 Dummy"]);
+    assert_eq!(rows, ["1 Views", "2 Morph", "4 Flow", "5 Refine", "6 Dummy"]);
 }
 
 #[test]

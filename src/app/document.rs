@@ -6,6 +6,7 @@
 use super::jobs::{Completion, JobEnd, JobId, JobRunner, completion};
 use super::stage::{AnyStage, Stage, StageSlot, StageStatus, start_stage};
 use super::stages::flow::{FlowKey, FlowStage};
+use super::stages::morph::MorphStage;
 use super::stages::refine::RefineStage;
 use super::stages::views::{ViewsKey, ViewsStage};
 use super::timeline::TimeCommand;
@@ -48,6 +49,7 @@ pub enum Command {
     SetViewsSettings { settings: crate::pipeline::views::ViewsSettings, auto: bool },
     SetFlowSettings(crate::pipeline::flow::FlowSettings),
     SetRefineAfterFlow(bool),
+    SetMorphSettings(super::stages::morph::MorphSettings),
     /// Put the 3D camera where view `v` of the last render was (and show the frustums).
     GoToView(usize),
     /// A click on the viewport: pane-relative NDC and which pane (see [`Document::pick`]).
@@ -69,6 +71,8 @@ pub struct Document {
     pub messages: Vec<(bool, String)>,
     /// Stage 1.
     pub views: StageSlot<ViewsStage>,
+    /// Stage 2.
+    pub morph: StageSlot<MorphStage>,
     /// Stage 4.
     pub flow: StageSlot<FlowStage>,
     /// Stage 5 (its result lives with the flow's, which it corrects).
@@ -104,6 +108,8 @@ pub struct Document {
     /// The device stages render with (the viewport's, so the app has one device); None
     /// makes a headless one per job.
     pub gpu: Option<GpuContext>,
+    /// Stages to start as soon as their inputs are there (start-up options).
+    pub run_when_ready: Vec<&'static str>,
     /// Commands raised by completions (e.g. "refine after the flow"), run next frame.
     pub(crate) queued: Vec<Command>,
 }
@@ -116,6 +122,7 @@ impl Document {
             target: None,
             messages: Vec::new(),
             views: StageSlot::default(),
+            morph: StageSlot::default(),
             flow: StageSlot::default(),
             refine: StageSlot::default(),
             extra: Vec::new(),
@@ -137,6 +144,7 @@ impl Document {
             blocking,
             gpu,
             queued: Vec::new(),
+            run_when_ready: Vec::new(),
         }
     }
 
@@ -194,7 +202,7 @@ impl Document {
 
     /// Every stage for the pipeline panel: id, label, status, job.
     pub fn stage_rows(&self) -> Vec<(&'static str, &'static str, StageStatus, Option<JobId>, Option<String>)> {
-        let builtin: [&dyn AnyStage; 3] = [&self.views, &self.flow, &self.refine];
+        let builtin: [&dyn AnyStage; 4] = [&self.views, &self.morph, &self.flow, &self.refine];
         builtin
             .into_iter()
             .chain(self.extra.iter().map(|s| &**s))
@@ -203,13 +211,14 @@ impl Document {
     }
 
     fn any_stage(&self, id: &str) -> Option<&dyn AnyStage> {
-        let builtin: [&dyn AnyStage; 3] = [&self.views, &self.flow, &self.refine];
+        let builtin: [&dyn AnyStage; 4] = [&self.views, &self.morph, &self.flow, &self.refine];
         builtin.into_iter().chain(self.extra.iter().map(|s| &**s)).find(|s| s.id() == id)
     }
 
     /// Take what the running stages streamed since the last frame.
     pub fn drain_stage_messages(&mut self) {
         self.views.drain();
+        self.morph.drain();
         self.flow.drain();
         self.refine.drain();
         for s in &mut self.extra {
@@ -219,7 +228,7 @@ impl Document {
 
     /// Work in flight or about to start (a debounced re-render).
     pub fn is_busy(&self, jobs: &JobRunner<Document>) -> bool {
-        !jobs.is_idle() || self.views.is_waiting() || !self.queued.is_empty()
+        !jobs.is_idle() || self.views.is_waiting() || !self.queued.is_empty() || !self.run_when_ready.is_empty()
     }
 
     /// Spawn a job; a thread that cannot start becomes an error message.
@@ -289,6 +298,7 @@ impl Document {
             }
             Command::SetFlowSettings(f) => self.state.flow = f,
             Command::SetRefineAfterFlow(r) => self.state.refine_after_flow = r,
+            Command::SetMorphSettings(m) => self.state.morph = m,
             Command::GoToView(v) => {
                 self.state.show_cameras = true;
                 self.go_to_view(v);
@@ -319,6 +329,12 @@ impl Document {
                     return;
                 }
                 start_stage::<FlowStage>(self, jobs)
+            }
+            MorphStage::ID => {
+                if self.morph.running.is_some() {
+                    return;
+                }
+                start_stage::<MorphStage>(self, jobs)
             }
             RefineStage::ID => {
                 if self.refine.running.is_some() {
@@ -482,8 +498,25 @@ impl Document {
         self.restore_when_ready(jobs);
         self.autosave(jobs);
         self.update_views(jobs, false);
+        self.start_when_ready(jobs);
         self.state.timeline.apply(dt);
         self.update_pose();
         self.refine_pose_when_idle(jobs)
+    }
+
+    /// Start the stages waiting in `run_when_ready` whose inputs have arrived.
+    fn start_when_ready(&mut self, jobs: &mut JobRunner<Document>) {
+        let waiting = std::mem::take(&mut self.run_when_ready);
+        for id in waiting {
+            let ready = match id {
+                MorphStage::ID => MorphStage::current_key(self).is_some() && self.views.running.is_none(),
+                _ => true,
+            };
+            if ready {
+                self.run_stage(jobs, id);
+            } else {
+                self.run_when_ready.push(id);
+            }
+        }
     }
 }

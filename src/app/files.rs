@@ -25,6 +25,12 @@ pub enum FilePurpose {
     ExportPngSweep,
     ExportMaps,
     LoadGroundTruth,
+    /// A morph folder for the import morpher.
+    ImportMorph,
+    /// The reference's .npy for the import morpher.
+    ImportMorphNpy,
+    SaveMorph,
+    ExportScgs,
 }
 
 /// A completion that reports a save.
@@ -70,7 +76,10 @@ pub fn pick_file(doc: &mut Document, jobs: &mut JobRunner<Document>, purpose: Fi
         purpose,
         FilePurpose::SaveAlignment | FilePurpose::ExportTarget | FilePurpose::ExportDeformed | FilePurpose::ExportMorphGlb | FilePurpose::ExportGif | FilePurpose::ExportMaps
     );
-    let folder = matches!(purpose, FilePurpose::SaveViews | FilePurpose::OpenSession | FilePurpose::SaveSessionAs | FilePurpose::ExportPngSweep);
+    let folder = matches!(
+        purpose,
+        FilePurpose::SaveViews | FilePurpose::OpenSession | FilePurpose::SaveSessionAs | FilePurpose::ExportPngSweep | FilePurpose::ImportMorph | FilePurpose::SaveMorph | FilePurpose::ExportScgs
+    );
     doc.spawn(jobs, "File dialog", move |_| {
         let mut dialog = rfd::FileDialog::new();
         dialog = match purpose {
@@ -80,7 +89,14 @@ pub fn pick_file(doc: &mut Document, jobs: &mut JobRunner<Document>, purpose: Fi
             FilePurpose::ExportMorphGlb => dialog.add_filter("glTF binary", &["glb"]),
             FilePurpose::ExportGif => dialog.add_filter("Animated GIF", &["gif"]),
             FilePurpose::ExportMaps | FilePurpose::LoadGroundTruth => dialog.add_filter("Map (one index per line)", &["txt"]),
-            FilePurpose::SaveViews | FilePurpose::OpenSession | FilePurpose::SaveSessionAs | FilePurpose::ExportPngSweep => dialog,
+            FilePurpose::ImportMorphNpy => dialog.add_filter("NumPy array [frames, views, H, W, 3]", &["npy"]),
+            FilePurpose::SaveViews
+            | FilePurpose::OpenSession
+            | FilePurpose::SaveSessionAs
+            | FilePurpose::ExportPngSweep
+            | FilePurpose::ImportMorph
+            | FilePurpose::SaveMorph
+            | FilePurpose::ExportScgs => dialog,
         };
         let path = if folder {
             dialog.pick_folder()
@@ -135,6 +151,28 @@ pub fn file_picked(doc: &mut Document, jobs: &mut JobRunner<Document>, purpose: 
             None => doc.error("nothing to export: train the flow first"),
         },
         FilePurpose::OpenSession => doc.open_session(jobs, path),
+        FilePurpose::ImportMorph | FilePurpose::ImportMorphNpy => {
+            doc.state.morph.morpher = super::stages::morph::MorpherChoice::Import(path);
+            doc.run_stage(jobs, "morph");
+        }
+        FilePurpose::SaveMorph | FilePurpose::ExportScgs => {
+            let (Some(morph), Some(frames), Some(s)) = (doc.morph.result.clone(), super::stages::views::shape_frames(doc), &doc.source) else {
+                return doc.error("no morph to save: run the morph stage first");
+            };
+            let points = s.normalized.mesh.positions.clone();
+            let what = path.display().to_string();
+            doc.spawn(jobs, format!("Writing {what}"), move |_| {
+                let result = if matches!(purpose, FilePurpose::SaveMorph) {
+                    crate::pipeline::morph::write_morph(&morph, &path, None)
+                        .map_err(|e| e.to_string())
+                        .and_then(|_| crate::pipeline::views::write_cameras_json(&frames.0, &path, &frames.1, &frames.2).map_err(|e| e.to_string()))
+                        .map(|_| format!("{} views x {} frames", morph.views.len(), morph.frame_count()))
+                } else {
+                    crate::pipeline::morph::scgs::write_scgs(&morph, &path, &points).map(|_| "SC-GS (Nerfies) dataset".to_string()).map_err(|e| e.to_string())
+                };
+                exported(what, result)
+            });
+        }
         FilePurpose::LoadGroundTruth => {
             if let Err(e) = doc.load_ground_truth(&path) {
                 doc.error(e);

@@ -66,6 +66,7 @@ pub struct StudioState {
     pub weld: bool,
     pub views: ViewsSettings,
     pub views_auto: bool,
+    pub morph: stages::morph::MorphSettings,
     pub show_cameras: bool,
     pub tab: CentralTab,
     pub flow: FlowSettings,
@@ -86,6 +87,7 @@ pub enum CentralTab {
     #[default]
     Viewport,
     Views,
+    Morph,
 }
 
 impl Default for StudioState {
@@ -99,6 +101,7 @@ impl Default for StudioState {
             weld: true,
             views: ViewsSettings::default(),
             views_auto: true,
+            morph: stages::morph::MorphSettings::default(),
             show_cameras: false,
             tab: CentralTab::Viewport,
             flow: interactive_flow_settings(),
@@ -126,6 +129,8 @@ pub struct AppOptions {
     pub flow: Option<FlowSettings>,
     /// Override the views stage's automatic re-rendering.
     pub views_auto: Option<bool>,
+    /// Run the morph stage as soon as current views exist (screenshots of the Morph tab).
+    pub run_morph: bool,
     /// Start training the flow right away (screenshots of the timeline).
     pub run_flow: bool,
     /// The timeline's starting t.
@@ -209,6 +214,7 @@ pub fn demo_pair() -> Option<(PathBuf, PathBuf)> {
 pub struct UiState {
     pub viewport: ViewportUi,
     pub views_tab: ViewsTabState,
+    pub morph_tab: panels::morph_tab::MorphTabState,
     frame_ms: f32,
     last_frame: Option<std::time::Instant>,
 }
@@ -264,6 +270,9 @@ impl StudioApp {
             }
         }
         app.doc.restore_when_ready(&mut app.jobs);
+        if options.run_morph {
+            app.doc.run_when_ready.push(stages::morph::MorphStage::ID);
+        }
         if options.run_flow {
             app.execute(Command::RunStage(stages::flow::FlowStage::ID));
         }
@@ -409,6 +418,8 @@ impl eframe::App for StudioApp {
                 ui.selectable_value(&mut tab, CentralTab::Viewport, "3D view");
                 let stale = self.doc.views.is_stale(self.doc.views_key());
                 ui.selectable_value(&mut tab, CentralTab::Views, if stale { "Views (stale)" } else { "Views" });
+                let morph_stale = self.doc.morph.is_stale(stages::morph::MorphStage::current_key(&self.doc));
+                ui.selectable_value(&mut tab, CentralTab::Morph, if morph_stale { "Morph (stale)" } else { "Morph" });
             });
             if tab != self.doc.state.tab {
                 out.push(Command::SetTab(tab));
@@ -416,8 +427,9 @@ impl eframe::App for StudioApp {
             ui.separator();
             match self.doc.state.tab {
                 CentralTab::Viewport => self.view_3d(ui, &display, &mut out),
-                CentralTab::Views => {
-                    let progress = self.doc.views.job().and_then(|id| self.jobs.progress(id));
+                CentralTab::Views | CentralTab::Morph => {
+                    let job = if self.doc.state.tab == CentralTab::Views { self.doc.views.job() } else { self.doc.morph.job() };
+                    let progress = job.and_then(|id| self.jobs.progress(id));
                     // Thumbnails on the left, the 3D view on the right, so a click on a
                     // thumbnail visibly moves the camera.
                     let full = ui.available_rect_before_wrap();
@@ -425,7 +437,11 @@ impl eframe::App for StudioApp {
                     let left = egui::Rect::from_min_max(full.min, egui::pos2(split - 4.0, full.max.y));
                     let right = egui::Rect::from_min_max(egui::pos2(split + 4.0, full.min.y), full.max);
                     ui.scope_builder(egui::UiBuilder::new().max_rect(left), |ui| {
-                        panels::views_tab::views_tab(ui, &self.doc, &mut self.ui.views_tab, progress, &mut out)
+                        if self.doc.state.tab == CentralTab::Views {
+                            panels::views_tab::views_tab(ui, &self.doc, &mut self.ui.views_tab, progress, &mut out)
+                        } else {
+                            panels::morph_tab::morph_tab(ui, &self.doc, &mut self.ui.morph_tab, progress, &mut out)
+                        }
                     });
                     ui.scope_builder(egui::UiBuilder::new().max_rect(right), |ui| self.view_3d(ui, &display, &mut out));
                 }

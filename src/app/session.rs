@@ -56,6 +56,9 @@ pub struct SessionFile {
     pub flow: Option<FlowRecord>,
     /// The views stage's images (relative folder), when they were rendered.
     pub views: Option<String>,
+    /// The morph stage's folder (relative), when there is a morph. Absent in older sessions.
+    #[serde(default)]
+    pub morph: Option<String>,
 }
 
 /// SHA-256 of a file's bytes, hex.
@@ -74,6 +77,8 @@ pub struct SessionOutputs<'a> {
     pub views: Option<(&'a crate::pipeline::views::ViewsResult, crate::pipeline::views::ShapeFrame, crate::pipeline::views::ShapeFrame)>,
     /// Stage 5: (refined end, the flow's end), normalised aligned frame, with the source's faces.
     pub refined: Option<(Vec<glam::Vec3>, Vec<glam::Vec3>, Vec<[u32; 3]>)>,
+    /// Stage 2's frames (saved with the views' cameras.json beside them).
+    pub morph: Option<&'a crate::pipeline::morph::MorphResult>,
 }
 
 /// Write a session folder. Stage files first, `session.json` last (atomically), so a crash
@@ -128,6 +133,13 @@ pub fn save_session(dir: &Path, state: &StudioState, outputs: &SessionOutputs<'_
         crate::pipeline::views::write_views(result, &dir.join("views"), sf, tf).map_err(|e| e.to_string())?;
         views = Some("views".to_string());
     }
+    let mut morph = None;
+    if let (Some(m), Some((result, sf, tf))) = (outputs.morph, &outputs.views) {
+        let mdir = dir.join("morph");
+        crate::pipeline::morph::write_morph(m, &mdir, None).map_err(|e| e.to_string())?;
+        crate::pipeline::views::write_cameras_json(result, &mdir, sf, tf).map_err(|e| e.to_string())?;
+        morph = Some("morph".to_string());
+    }
     let file = SessionFile {
         format: SESSION_FORMAT.into(),
         saved_unix_seconds: std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs()),
@@ -136,6 +148,7 @@ pub fn save_session(dir: &Path, state: &StudioState, outputs: &SessionOutputs<'_
         state: state.clone(),
         flow,
         views,
+        morph,
     };
     let text = serde_json::to_string_pretty(&file).map_err(|e| e.to_string())?;
     let path = dir.join(SESSION_FILE);
@@ -152,6 +165,8 @@ pub struct LoadedSession {
     pub refined: Option<Vec<glam::Vec3>>,
     /// The views stage's renders, when they were saved and the inputs are unchanged.
     pub views: Option<crate::pipeline::views::ViewsResult>,
+    /// The morph stage's frames, when they were saved.
+    pub morph: Option<crate::pipeline::morph::MorphResult>,
     /// Inputs whose file is missing or changed since saving (source, target).
     pub input_changed: [bool; 2],
     /// One line per thing that could not be restored.
@@ -251,7 +266,14 @@ pub fn read_session(dir: &Path) -> Result<LoadedSession, String> {
             Err(e) => problems.push(format!("views: {e}; the views are rendered again")),
         }
     }
-    Ok(LoadedSession { dir: dir.to_path_buf(), state, flow, refined, views, input_changed, problems })
+    let mut morph = None;
+    if let Some(m) = value["morph"].as_str() {
+        match crate::pipeline::morph::read_morph(&dir.join(m)) {
+            Ok(r) => morph = Some(r),
+            Err(e) => problems.push(format!("morph: {e}; stage 2 must be run again")),
+        }
+    }
+    Ok(LoadedSession { dir: dir.to_path_buf(), state, flow, refined, views, morph, input_changed, problems })
 }
 
 impl LoadedSession {
@@ -282,12 +304,13 @@ impl Document {
         let (source_welded, source_vertices) = self.source.as_ref().map_or((false, 0), |s| (s.loaded.report.was_welded(), s.normalized.mesh.vertex_count()));
         let original_from_aligned = self.target.as_ref().map_or(glam::Affine3A::IDENTITY, |t| t.original_from_aligned(&self.state.alignment));
         let views = super::stages::views::shape_frames(self);
+        let morph = self.morph.result.clone();
         let refined = match (&self.flow.refined, &self.flow.cache, &self.source) {
             (Some((_, r)), Some(c), Some(s)) if self.flow.is_refined() => Some((r.to_vec(), c.sample(1.0), s.normalized.mesh.faces.clone())),
             _ => None,
         };
         self.saving_session = true;
-        self.autosaved = Some((serde_json::to_string(&self.state).unwrap_or_default(), self.flow.result_generation()));
+        self.autosaved = Some((serde_json::to_string(&self.state).unwrap_or_default(), self.flow.result_generation() + (self.morph.generation << 32)));
         self.last_autosave = std::time::Instant::now();
         let started = self.spawn(jobs, if quiet { "Autosaving the session" } else { "Saving the session" }, move |_| {
             let outputs = SessionOutputs {
@@ -297,6 +320,7 @@ impl Document {
                 original_from_aligned,
                 views: views.as_ref().map(|(r, s, t)| (&**r, s.clone(), t.clone())),
                 refined,
+                morph: morph.as_deref(),
             };
             let result = save_session(&dir, &state, &outputs).map(|f| {
                 format!("{} (flow {}, views {})", dir.display(), if f.flow.is_some() { "saved" } else { "none" }, if f.views.is_some() { "saved" } else { "none" })
@@ -323,10 +347,10 @@ impl Document {
     /// a stage that the session holds is running).
     pub fn autosave(&mut self, jobs: &mut JobRunner<Document>) {
         let Some(dir) = self.session_dir.clone() else { return };
-        if self.last_autosave.elapsed() < std::time::Duration::from_secs(10) || self.flow.running.is_some() || self.refine.running.is_some() || self.saving_session {
+        if self.last_autosave.elapsed() < std::time::Duration::from_secs(10) || self.flow.running.is_some() || self.refine.running.is_some() || self.morph.running.is_some() || self.saving_session {
             return;
         }
-        let now = (serde_json::to_string(&self.state).unwrap_or_default(), self.flow.result_generation());
+        let now = (serde_json::to_string(&self.state).unwrap_or_default(), self.flow.result_generation() + (self.morph.generation << 32));
         if self.autosaved.as_ref() != Some(&now) {
             self.save_session(jobs, dir, true);
         } else {
@@ -353,6 +377,7 @@ impl Document {
                 self.flow = Default::default();
                 self.views = Default::default();
                 self.refine = Default::default();
+                self.morph = Default::default();
                 self.shown_source = None;
                 self.source = None;
                 self.target = None;
@@ -376,6 +401,7 @@ impl Document {
         }
         let Some(mut ls) = self.restoring.take() else { return };
         super::stages::views::restore_from_session(self, &mut ls);
+        super::stages::morph::restore_from_session(self, &mut ls);
         super::stages::flow::restore_from_session(self, jobs, &mut ls);
     }
 }

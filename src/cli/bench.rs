@@ -14,13 +14,19 @@ pub struct BenchArgs {
     /// Only the scrubbing benchmark (trajectory cache against exact integration).
     #[arg(long)]
     pub scrub: bool,
+    /// Only the morph benchmark (stage 2, 16 views x 10 frames at 256² and 512²).
+    #[arg(long)]
+    pub morph: bool,
     /// JSON of PyTorch timings written by bench/torch_flow.py: print ratios.
     #[arg(long)]
     pub compare: Option<PathBuf>,
 }
 
 pub fn run(args: BenchArgs) -> Result<()> {
-    let BenchArgs { quick, flow, scrub, compare } = args;
+    let BenchArgs { quick, flow, scrub, morph, compare } = args;
+    if morph {
+        return srif_studio::bench::morph(quick);
+    }
     if scrub {
         return srif_studio::bench::scrubbing(quick);
     }

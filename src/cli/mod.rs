@@ -7,6 +7,7 @@ pub mod bench;
 pub mod eval;
 pub mod export;
 pub mod mesh;
+pub mod morph;
 pub mod register;
 pub mod render;
 pub mod screenshot;
@@ -46,6 +47,7 @@ pub enum RegArg {
 pub enum TabArg {
     Viewport,
     Views,
+    Morph,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]

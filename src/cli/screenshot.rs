@@ -32,6 +32,12 @@ pub struct ScreenshotArgs {
     /// Draw the views stage's cameras in the 3D view.
     #[arg(long)]
     pub cameras: bool,
+    /// Run the morph stage (classical) once the views are rendered.
+    #[arg(long)]
+    pub morph: bool,
+    /// Image side of the views (and so of the morph frames).
+    #[arg(long, default_value_t = 512)]
+    pub size: u32,
     /// Number of views for the views tab.
     #[arg(long, default_value_t = 16)]
     pub views: usize,
@@ -59,7 +65,7 @@ pub struct ScreenshotArgs {
 }
 
 pub fn run(args: ScreenshotArgs) -> Result<()> {
-    let ScreenshotArgs { out, source, target, width, height, layout, shading, wireframe, alignment, tab, cameras, views: view_count, flow_steps, time, session, gt, no_weld, click, no_refine } = args;
+    let ScreenshotArgs { out, source, target, width, height, layout, shading, wireframe, alignment, tab, cameras, morph, size, views: view_count, flow_steps, time, session, gt, no_weld, click, no_refine } = args;
     if source.is_some() != target.is_some() {
         bail!("give both SRC and TGT, or neither for the demo pair");
     }
@@ -85,6 +91,7 @@ pub fn run(args: ScreenshotArgs) -> Result<()> {
     let tab = match tab {
         TabArg::Viewport => srif_studio::app::CentralTab::Viewport,
         TabArg::Views => srif_studio::app::CentralTab::Views,
+        TabArg::Morph => srif_studio::app::CentralTab::Morph,
     };
     let options = AppOptions {
         source,
@@ -94,7 +101,8 @@ pub fn run(args: ScreenshotArgs) -> Result<()> {
         view: Some(view),
         alignment,
         tab: Some(tab),
-        views: Some(ViewsSettings { views: view_count, ..Default::default() }),
+        views: Some(ViewsSettings { views: view_count, size, ..Default::default() }),
+        run_morph: morph,
         show_cameras: cameras,
         flow: flow_steps.map(|steps| FlowSettings { steps, decay_every: steps / 2, ..srif_studio::app::interactive_flow_settings() }),
         views_auto: None,

@@ -3,6 +3,7 @@
 pub mod export;
 pub mod flow;
 pub mod inputs;
+pub mod morph;
 pub mod refine;
 pub mod register;
 pub mod trajectory;

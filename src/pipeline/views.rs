@@ -326,24 +326,43 @@ pub fn write_views(result: &ViewsResult, dir: &Path, source: &ShapeFrame, target
     let png = |path: &Path, img: &dyn Fn(&mut std::io::BufWriter<std::fs::File>) -> image::ImageResult<()>| {
         atomic_write(path, |w| img(w).map_err(|e| std::io::Error::other(e.to_string()))).map_err(io(path))
     };
-    let mut views_json = Vec::new();
     for (v, cam) in result.cameras.iter().enumerate() {
         let (w, h) = (cam.width, cam.height);
-        let mut files = serde_json::Map::new();
         for (prefix, shape) in [("src", &result.source), ("tgt", &result.target)] {
-            let color = dir.join(format!("{prefix}_view{:02}.png", cam.index));
+            let color = dir.join(view_file_name(prefix, "view", cam.index));
             png(&color, &|wr| shape.color[v].write_to(wr, image::ImageFormat::Png))?;
             let depth16 = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_fn(w, h, |x, y| {
                 let d = shape.depth[v][(y * w + x) as usize];
                 image::Luma([(d * DEPTH_SCALE).round().clamp(0.0, 65535.0) as u16])
             });
-            let depth = dir.join(format!("{prefix}_depth{:02}.png", cam.index));
+            let depth = dir.join(view_file_name(prefix, "depth", cam.index));
             png(&depth, &|wr| depth16.write_to(wr, image::ImageFormat::Png))?;
-            let mask = dir.join(format!("{prefix}_mask{:02}.png", cam.index));
+            let mask = dir.join(view_file_name(prefix, "mask", cam.index));
             let m = shape.mask(v, w, h);
             png(&mask, &|wr| m.write_to(wr, image::ImageFormat::Png))?;
-            for (kind, p) in [("color", &color), ("depth", &depth), ("mask", &mask)] {
-                files.insert(format!("{prefix}_{kind}"), p.file_name().and_then(|n| n.to_str()).unwrap_or_default().into());
+        }
+    }
+    write_cameras_json(result, dir, source, target)
+}
+
+/// `src_view07.png`, `tgt_depth07.png`, ...: the stage directory's file names.
+pub fn view_file_name(prefix: &str, kind: &str, index: usize) -> String {
+    format!("{prefix}_{kind}{index:02}.png")
+}
+
+/// Write only the stage directory's `cameras.json` (e.g. into a morph folder, which carries
+/// stage 1's cameras unchanged).
+pub fn write_cameras_json(result: &ViewsResult, dir: &Path, source: &ShapeFrame, target: &ShapeFrame) -> Result<(), ViewsError> {
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |e: std::io::Error| ViewsError::Io { path, source: e }
+    };
+    let mut views_json = Vec::new();
+    for cam in &result.cameras {
+        let mut files = serde_json::Map::new();
+        for prefix in ["src", "tgt"] {
+            for (kind, stem) in [("color", "view"), ("depth", "depth"), ("mask", "mask")] {
+                files.insert(format!("{prefix}_{kind}"), view_file_name(prefix, stem, cam.index).into());
             }
         }
         let k = cam.intrinsics();

@@ -32,6 +32,8 @@ pub fn menu_bar(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
                 out.push(Command::PickFile(FilePurpose::LoadGroundTruth));
                 ui.close();
             }
+            item(ui, out, "Import morph folder...", Command::PickFile(FilePurpose::ImportMorph));
+            item(ui, out, "Import morph .npy...", Command::PickFile(FilePurpose::ImportMorphNpy));
             if ui.button("Export aligned target...").clicked() {
                 out.push(Command::PickFile(FilePurpose::ExportTarget));
                 ui.close();
@@ -52,6 +54,14 @@ pub fn menu_bar(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
                 }
                 if !has_flow {
                     ui.label("Train the flow (Pipeline panel) to export the morph.");
+                }
+                ui.separator();
+                let has_morph = doc.morph.result.is_some();
+                for (label, purpose) in [("Morph frames as a morph folder...", FilePurpose::SaveMorph), ("Morph frames as an SC-GS dataset...", FilePurpose::ExportScgs)] {
+                    if ui.add_enabled(has_morph, egui::Button::new(label)).clicked() {
+                        out.push(Command::PickFile(purpose));
+                        ui.close();
+                    }
                 }
             });
             ui.separator();

@@ -4,6 +4,7 @@
 pub mod alignment;
 pub mod inputs;
 pub mod menu;
+pub mod morph_tab;
 pub mod pipeline;
 pub mod status;
 pub mod timeline;

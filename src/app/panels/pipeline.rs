@@ -32,7 +32,7 @@ fn stage_row(ui: &mut egui::Ui, name: &str, state: &str, color: egui::Color32) -
 }
 
 /// The stages that are part of the method but not built yet, by the position they take.
-const NOT_BUILT: [(usize, &str); 2] = [(1, "2 Morph"), (1, "3 Splats")];
+const NOT_BUILT: [(usize, &str); 1] = [(2, "3 Splats")];
 
 pub fn pipeline_panel(ui: &mut egui::Ui, doc: &Document, jobs: &JobRunner<Document>, out: &mut Vec<Command>) {
     ui.heading("Pipeline");

@@ -6,7 +6,8 @@ use crate::app::timeline::TimeCommand;
 
 pub fn timeline_bar(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
     let timeline = &doc.state.timeline;
-    let available = doc.flow.cache.is_some();
+    // The flow moves the source over t; the morph tab shows its frames at t.
+    let available = doc.flow.cache.is_some() || doc.morph.result.is_some();
     ui.add_enabled_ui(available, |ui| {
         ui.horizontal(|ui| {
             let mut time = |c: TimeCommand| out.push(Command::Time(c));
@@ -40,6 +41,6 @@ pub fn timeline_bar(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
         });
     });
     if !available {
-        ui.label("The timeline needs a trained flow: run the flow stage in the pipeline panel.");
+        ui.label("The timeline needs a morph or a trained flow: run them in the pipeline panel.");
     }
 }

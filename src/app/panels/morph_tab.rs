@@ -1,0 +1,193 @@
+//! The Morph tab: stage 2's K views at the timeline's t (the nearest frame, or a blend of the
+//! two neighbouring frames), hover for the camera and frame, click a view for its filmstrip of
+//! all F frames (and to move the 3D camera there); the stage's settings, run and progress.
+
+use crate::app::document::{Command, Document};
+use crate::app::files::FilePurpose;
+use crate::app::stage::{Stage, StageSlot};
+use crate::app::stages::morph::{MorphStage, MorpherChoice};
+use crate::pipeline::morph::MorphResult;
+
+/// The tab's own state: textures per view and frame (made once per result), the blended
+/// textures for the current t, the selection.
+#[derive(Default)]
+pub struct MorphTabState {
+    generation: u64,
+    frames: Vec<Vec<egui::TextureHandle>>,
+    blended: Vec<egui::TextureHandle>,
+    blended_at: Option<(u64, u32)>,
+    /// Show a blend of the two frames around t instead of the nearest one.
+    pub blend: bool,
+    pub selected: Option<usize>,
+}
+
+/// Which frames (and weight of the second) show at `t`.
+pub fn frames_at(result: &MorphResult, t: f32, blend: bool) -> (usize, usize, f32) {
+    if !blend {
+        let j = result.nearest_frame(t);
+        return (j, j, 0.0);
+    }
+    let a = &result.alphas;
+    let k = a.iter().rposition(|&x| x <= t).unwrap_or(0).min(a.len().saturating_sub(2));
+    let span = (a[k + 1] - a[k]).max(1e-6);
+    (k, k + 1, ((t - a[k]) / span).clamp(0.0, 1.0))
+}
+
+impl MorphTabState {
+    fn sync(&mut self, ctx: &egui::Context, morph: &StageSlot<MorphStage>) {
+        if self.generation == morph.generation {
+            return;
+        }
+        self.generation = morph.generation;
+        self.blended_at = None;
+        self.blended.clear();
+        let Some(result) = &morph.result else {
+            self.frames.clear();
+            return;
+        };
+        self.frames = result
+            .views
+            .iter()
+            .map(|v| {
+                v.frames
+                    .iter()
+                    .enumerate()
+                    .map(|(j, img)| {
+                        let size = [img.width() as usize, img.height() as usize];
+                        ctx.load_texture(format!("morph_view{:02}_frame{j:02}", v.camera.index), egui::ColorImage::from_rgba_unmultiplied(size, img.as_raw()), egui::TextureOptions::LINEAR)
+                    })
+                    .collect()
+            })
+            .collect();
+        if self.selected.is_some_and(|s| s >= result.views.len()) {
+            self.selected = None;
+        }
+    }
+
+    /// The blended images at t (made when t or the result changes).
+    fn blend_textures(&mut self, ctx: &egui::Context, result: &MorphResult, t: f32) {
+        let key = (self.generation, t.to_bits());
+        if self.blended_at == Some(key) {
+            return;
+        }
+        self.blended_at = Some(key);
+        let (a, b, w) = frames_at(result, t, true);
+        self.blended = result
+            .views
+            .iter()
+            .map(|v| {
+                let (fa, fb) = (&v.frames[a], &v.frames[b]);
+                let img = image::RgbaImage::from_fn(fa.width(), fa.height(), |x, y| {
+                    let (p, q) = (fa.get_pixel(x, y).0, fb.get_pixel(x, y).0);
+                    image::Rgba([0, 1, 2, 3].map(|k| ((1.0 - w) * p[k] as f32 + w * q[k] as f32).round() as u8))
+                });
+                ctx.load_texture(format!("morph_blend{:02}", v.camera.index), egui::ColorImage::from_rgba_unmultiplied([img.width() as usize, img.height() as usize], img.as_raw()), egui::TextureOptions::LINEAR)
+            })
+            .collect();
+    }
+}
+
+pub fn morph_tab(ui: &mut egui::Ui, doc: &Document, tab: &mut MorphTabState, progress: Option<f32>, out: &mut Vec<Command>) {
+    tab.sync(ui.ctx(), &doc.morph);
+    let mut settings = doc.state.morph.clone();
+    ui.horizontal_wrapped(|ui| {
+        let l = ui.label("frames");
+        ui.add(egui::DragValue::new(&mut settings.frames).range(2..=64)).labelled_by(l.id);
+        ui.separator();
+        if ui.radio(settings.morpher == MorpherChoice::Classical, "Classical (optical flow)").clicked() {
+            settings.morpher = MorpherChoice::Classical;
+        }
+        let import_label = match &settings.morpher {
+            MorpherChoice::Import(p) => format!("Import: {}", p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()),
+            MorpherChoice::Classical => "Import...".to_string(),
+        };
+        if ui.radio(matches!(settings.morpher, MorpherChoice::Import(_)), import_label).on_hover_text("A morph folder (File > Import morph...) or the reference's .npy").clicked() {
+            out.push(Command::PickFile(FilePurpose::ImportMorph));
+        }
+        ui.separator();
+        let running = doc.morph.running.is_some();
+        if ui.add_enabled(!running, egui::Button::new("Morph now")).clicked() {
+            out.push(Command::RunStage(MorphStage::ID));
+        }
+        if ui.add_enabled(running, egui::Button::new("Stop morph")).clicked() {
+            out.push(Command::CancelStage(MorphStage::ID));
+        }
+        ui.checkbox(&mut tab.blend, "Blend neighbouring frames");
+    });
+    // The frame count is part of the settings; the morpher choice changes through the dialog.
+    if settings.frames != doc.state.morph.frames || (settings.morpher != doc.state.morph.morpher && settings.morpher == MorpherChoice::Classical) {
+        out.push(Command::SetMorphSettings(settings));
+    }
+    if let Some(p) = progress {
+        ui.add(egui::ProgressBar::new(p).show_percentage().text(format!("morphing views {:.0}%", p * 100.0)));
+    } else if doc.morph.is_stale(MorphStage::current_key(doc)) {
+        ui.colored_label(egui::Color32::from_rgb(240, 190, 80), "Stale: the views or the morph settings changed since this morph was made.");
+    }
+    let Some(result) = doc.morph.result.clone() else {
+        ui.label(if doc.views.result.is_some() { "No morph yet: Morph now (or Run morph in the pipeline panel)." } else { "No morph yet: render the views first (Views tab)." });
+        return;
+    };
+    let t = doc.state.timeline.t;
+    let (a, b, w) = frames_at(&result, t, tab.blend);
+    if tab.blend {
+        tab.blend_textures(ui.ctx(), &result, t);
+    }
+    ui.label(if tab.blend && a != b {
+        format!("t = {t:.2}: frames {a} and {b} blended ({:.0} % of {b}); {} views x {} frames, {}", w * 100.0, result.views.len(), result.frame_count(), result.morpher)
+    } else {
+        format!("t = {t:.2}: frame {a} of {} (alpha {:.2}); {} views, {}", result.frame_count(), result.alphas[a], result.views.len(), result.morpher)
+    });
+    let thumb = 104.0;
+    let columns = ((ui.available_width() / (thumb + 16.0)).floor() as usize).max(1);
+    egui::ScrollArea::vertical().auto_shrink([false, false]).id_salt("morph-grid").show(ui, |ui| {
+        egui::Grid::new("morph-grid").spacing([6.0, 6.0]).show(ui, |ui| {
+            for (v, view) in result.views.iter().enumerate() {
+                if v > 0 && v % columns == 0 {
+                    ui.end_row();
+                }
+                let tex = if tab.blend { tab.blended.get(v) } else { tab.frames.get(v).and_then(|f| f.get(a)) };
+                let Some(tex) = tex else { continue };
+                let selected = tab.selected == Some(v);
+                let stroke = if selected { egui::Stroke::new(2.0, egui::Color32::from_rgb(255, 215, 50)) } else { ui.visuals().widgets.noninteractive.bg_stroke };
+                egui::Frame::group(ui.style()).stroke(stroke).show(ui, |ui| {
+                    ui.vertical(|ui| {
+                        ui.label(format!("camera {:02}", view.camera.index));
+                        let name = format!("morph camera {:02}", view.camera.index);
+                        let hover = format!("camera {:02}, frame {a} of {} (alpha {:.2})", view.camera.index, result.frame_count(), result.alphas[a]);
+                        let r = ui.add(egui::Image::new((tex.id(), egui::vec2(thumb, thumb))).sense(egui::Sense::click())).on_hover_text(hover);
+                        r.widget_info(|| egui::WidgetInfo::labeled(egui::Role::Button, true, &name));
+                        if r.clicked() {
+                            tab.selected = Some(v);
+                            // The morph's camera v is the views stage's camera v (same order).
+                            if let Some(k) = doc.views.cameras().iter().position(|c| c.index == view.camera.index) {
+                                out.push(Command::GoToView(k));
+                            }
+                        }
+                    });
+                });
+            }
+        });
+    });
+    if let Some(v) = tab.selected
+        && let (Some(view), Some(textures)) = (result.views.get(v), tab.frames.get(v))
+    {
+        let mut open = true;
+        egui::Window::new(format!("Filmstrip: camera {:02}", view.camera.index)).open(&mut open).resizable(true).default_width(640.0).show(ui.ctx(), |ui| {
+            egui::ScrollArea::horizontal().show(ui, |ui| {
+                ui.horizontal(|ui| {
+                    for (j, tex) in textures.iter().enumerate() {
+                        ui.vertical(|ui| {
+                            let current = j == a || (tab.blend && j == b);
+                            let text = egui::RichText::new(format!("{j}: {:.2}", result.alphas[j]));
+                            ui.label(if current { text.strong().color(egui::Color32::from_rgb(255, 215, 50)) } else { text });
+                            ui.image((tex.id(), egui::vec2(120.0, 120.0)));
+                        });
+                    }
+                });
+            });
+        });
+        if !open {
+            tab.selected = None;
+        }
+    }
+}

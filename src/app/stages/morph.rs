@@ -1,0 +1,140 @@
+//! Stage 2 in the app: the in-between images of every view, made from the views stage's
+//! renders by the classical morpher, or imported (a morph folder or the reference's `.npy`).
+//! Its key is the views result it was made from plus its own settings, so new views make it
+//! stale.
+
+use crate::app::document::Document;
+use crate::app::jobs::JobEnd;
+use crate::app::session::LoadedSession;
+use crate::app::stage::{Accepted, Stage, StageSlot, StageWork};
+use crate::app::stages::views::ViewsKey;
+use crate::pipeline::morph::classical::ClassicalMorpher;
+use crate::pipeline::morph::import::{ImportSource, import};
+use crate::pipeline::morph::{MorphResult, morph_views};
+use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::mpsc::Sender;
+
+/// Which morpher the stage runs.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
+pub enum MorpherChoice {
+    #[default]
+    Classical,
+    /// A morph folder (with morph.json) or a reference `.npy` (16-camera subset order).
+    Import(PathBuf),
+}
+
+/// The morph stage's settings (saved with the app state).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct MorphSettings {
+    pub frames: usize,
+    pub morpher: MorpherChoice,
+}
+
+impl Default for MorphSettings {
+    fn default() -> Self {
+        MorphSettings { frames: 10, morpher: MorpherChoice::Classical }
+    }
+}
+
+/// What a morph was made from.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MorphKey {
+    pub views: ViewsKey,
+    pub settings: MorphSettings,
+}
+
+/// The morph stage's results.
+pub struct MorphStage {
+    pub result: Option<Arc<MorphResult>>,
+    /// Bumped with every new result (the tab's textures follow it).
+    pub generation: u64,
+}
+
+impl Default for MorphStage {
+    fn default() -> Self {
+        MorphStage { result: None, generation: 1 }
+    }
+}
+
+impl MorphStage {
+    pub fn take(&mut self, result: MorphResult) {
+        self.result = Some(Arc::new(result));
+        self.generation += 1;
+    }
+}
+
+impl Stage for MorphStage {
+    type Key = MorphKey;
+    type Output = MorphResult;
+    type Message = ();
+    type Progress = ();
+    const ID: &'static str = "morph";
+    const LABEL: &'static str = "2 Morph";
+
+    fn current_key(doc: &Document) -> Option<MorphKey> {
+        // Morphs are made from views that are current.
+        let views = doc.views.result_key.filter(|k| Some(*k) == doc.views_key() && doc.views.result.is_some())?;
+        Some(MorphKey { views, settings: doc.state.morph.clone() })
+    }
+    fn slot(doc: &Document) -> Option<&StageSlot<Self>> {
+        Some(&doc.morph)
+    }
+    fn slot_mut(doc: &mut Document) -> Option<&mut StageSlot<Self>> {
+        Some(&mut doc.morph)
+    }
+
+    fn prepare(doc: &Document, key: &MorphKey, _events: Sender<()>) -> Result<StageWork<Self>, String> {
+        let views = doc.views.result.clone().ok_or("render the views first")?;
+        let settings = key.settings.clone();
+        Ok(Box::new(move |ctl| match &settings.morpher {
+            MorpherChoice::Classical => {
+                let morpher = ClassicalMorpher::default();
+                morph_views(&views, &morpher, settings.frames, &|done, total| ctl.set_progress(done as f32 / total.max(1) as f32), ctl.cancel_flag()).map_err(|e| e.to_string())
+            }
+            MorpherChoice::Import(path) => {
+                let source = if path.is_dir() { ImportSource::MorphFolder(path.clone()) } else { ImportSource::Npy { path: path.clone(), views: Some(views.cameras.iter().map(|c| c.index).collect()) } };
+                let r = import(&source).map_err(|e| e.to_string())?;
+                let cams: Vec<usize> = r.views.iter().map(|v| v.camera.index).collect();
+                let expected: Vec<usize> = views.cameras.iter().map(|c| c.index).collect();
+                if cams != expected {
+                    return Err(format!("{}: views {cams:?}, the rendered views are {expected:?}", path.display()));
+                }
+                if r.size != [views.settings.size, views.settings.size] {
+                    return Err(format!("{}: frames are {}x{}, the views {}x{}", path.display(), r.size[0], r.size[1], views.settings.size, views.settings.size));
+                }
+                Ok(r)
+            }
+        }))
+    }
+
+    fn accept(doc: &mut Document, _key: &MorphKey, output: MorphResult, end: &JobEnd) -> Accepted {
+        if end.cancelled {
+            return Accepted::Discarded;
+        }
+        doc.info(format!("morph: {} views x {} frames ({})", output.views.len(), output.frame_count(), output.morpher));
+        doc.morph.data.take(output);
+        Accepted::Complete
+    }
+}
+
+/// A morph read from a session: done if the views came back current and the settings match.
+pub fn restore_from_session(doc: &mut Document, session: &mut LoadedSession) {
+    let Some(result) = session.morph.take() else { return };
+    let key = MorphStage::current_key(doc);
+    doc.morph.data.take(result);
+    match key {
+        Some(k) => doc.morph.restore(k, true),
+        None => {
+            // No current views to key it to: shown, but stale.
+            let views = doc.views.result_key.or_else(|| doc.views_key());
+            if let Some(mut v) = views {
+                v.source_generation = 0;
+                doc.morph.restore(MorphKey { views: v, settings: doc.state.morph.clone() }, true);
+            }
+        }
+    }
+    doc.info("morph restored from the session");
+}

@@ -1,0 +1,91 @@
+//! Stage 2 in the app: the morph stage runs on the views, the Morph tab follows the timeline,
+//! a thumbnail opens its filmstrip and moves the camera, sessions keep the morph, and new views
+//! make it stale.
+
+use egui_kittest::kittest::Queryable;
+use srif_studio::app::screenshot::{app_harness, settle};
+use srif_studio::app::stage::{Stage, StageStatus};
+use srif_studio::app::stages::morph::MorphStage;
+use srif_studio::app::{AppOptions, CentralTab, StudioApp};
+use srif_studio::pipeline::views::{ViewsSettings, fibonacci_eye};
+use std::path::Path;
+
+fn morph_status(app: &StudioApp) -> StageStatus {
+    app.morph.status(MorphStage::current_key(&app.doc))
+}
+
+fn set_t(harness: &mut egui_kittest::Harness<'static, StudioApp>, t: f64) {
+    harness.get_by_role_and_label(egui::accesskit::Role::Slider, "t").set_value_accesskit(t);
+    harness.run_steps(3);
+}
+
+#[test]
+fn the_morph_tab_follows_the_timeline_and_sessions_keep_the_morph() {
+    let dir = tempfile::tempdir().unwrap();
+    let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets");
+    let (src, tgt) = (dir.path().join("a.obj"), dir.path().join("b.obj"));
+    std::fs::copy(assets.join("teapot_a.obj"), &src).unwrap();
+    std::fs::copy(assets.join("teapot_b.obj"), &tgt).unwrap();
+    let options = AppOptions {
+        source: Some(src),
+        target: Some(tgt),
+        blocking_load: true,
+        tab: Some(CentralTab::Morph),
+        views: Some(ViewsSettings { views: 4, size: 64, ..Default::default() }),
+        run_morph: true,
+        ..Default::default()
+    };
+    let mut harness = app_harness(options, 1400.0, 860.0);
+    settle(&mut harness, std::time::Duration::from_secs(120));
+    assert_eq!(morph_status(harness.state()), StageStatus::Done, "{:?}", harness.state().messages);
+    {
+        let app = harness.state();
+        let morph = app.morph.result.clone().expect("a morph");
+        let views = app.views.result.clone().unwrap();
+        assert_eq!((morph.views.len(), morph.frame_count()), (4, 10));
+        for (v, m) in morph.views.iter().enumerate() {
+            assert_eq!(m.frames[0], views.source.color[v], "frame 0 is the source render");
+            assert_eq!(m.frames[9], views.target.color[v], "the last frame is the target render");
+        }
+    }
+    // The timeline works without a flow and the tab shows the frame at t.
+    set_t(&mut harness, 1.0);
+    assert!(harness.query_by_label_contains("frame 9 of 10").is_some(), "t = 1 shows the last frame");
+    set_t(&mut harness, 0.0);
+    assert!(harness.query_by_label_contains("frame 0 of 10").is_some());
+    set_t(&mut harness, 0.5);
+    assert!(harness.query_by_label_contains("frame 4 of 10").is_some());
+
+    // A thumbnail opens its filmstrip and moves the 3D camera to that view.
+    let cam = harness.state().morph.result.as_ref().unwrap().views[2].camera.index;
+    harness.get_by_label(&format!("morph camera {cam:02}")).click_accesskit();
+    harness.run_steps(3);
+    assert!(harness.query_by_label(&format!("Filmstrip: camera {cam:02}")).is_some());
+    assert!(harness.state().state.camera.eye().distance(fibonacci_eye(cam)) < 1e-3);
+
+    // Saved and opened again: the same frames, done, nothing recomputed.
+    let session = dir.path().join("session");
+    harness.state_mut().save_session(session.clone(), false);
+    settle(&mut harness, std::time::Duration::from_secs(60));
+    assert!(session.join("morph/morph.json").is_file() && session.join("morph/cameras.json").is_file());
+    let saved = harness.state().morph.result.clone().unwrap();
+
+    // New views (another alignment) make the morph stale.
+    harness.get_by_role_and_label(egui::accesskit::Role::Slider, "Rotate Y").set_value_accesskit(30.0);
+    harness.run_steps(2);
+    assert!(matches!(morph_status(harness.state()), StageStatus::Stale));
+    assert!(harness.query_by_label("Morph (stale)").is_some());
+    drop(harness);
+
+    let options = AppOptions { session: Some(session), views_auto: Some(false), blocking_load: true, ..Default::default() };
+    let mut harness = app_harness(options, 1400.0, 860.0);
+    settle(&mut harness, std::time::Duration::from_secs(60));
+    let app = harness.state();
+    assert!(app.messages.iter().any(|(_, m)| m.contains("morph restored")), "{:?}", app.messages);
+    assert_eq!(morph_status(app), StageStatus::Done);
+    let back = app.morph.result.clone().unwrap();
+    for (a, b) in back.views.iter().zip(&saved.views) {
+        assert_eq!(a.frames, b.frames);
+    }
+    assert!(app.jobs.running().is_empty());
+}
