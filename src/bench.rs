@@ -52,19 +52,38 @@ pub fn flow_steps(quick: bool, compare: Option<&std::path::Path>) -> anyhow::Res
     let target_mesh = torus(20_000);
     let source: Vec<Vec3> = target_mesh.positions.iter().map(|p| *p * 0.9).collect();
     let never = std::sync::atomic::AtomicBool::new(false);
-    let points: &[usize] = if quick { &[500] } else { &[1000, 2000, 5000] };
-    let hidden: &[usize] = if quick { &[64] } else { &[128, 256, 512] };
-    println!("== flow training step (RK4 8 steps = 32 evaluations, ARAP, burn flex CPU backend)");
+    let points: &[usize] = if quick { &[1000] } else { &[1000, 2000, 5000] };
+    let hidden: &[usize] = if quick { &[128] } else { &[128, 256, 512] };
+    use crate::pipeline::flow::Trainer;
+    // Nominal f32 peak of this machine: cores x 2 FMA units x 16 lanes (AVX-512) x 2 flops x clock.
+    let cores = rayon::current_num_threads() as f64;
+    let ghz = std::fs::read_to_string("/proc/cpuinfo").ok().and_then(|c| c.lines().find(|l| l.starts_with("cpu MHz")).and_then(|l| l.split(':').nth(1)?.trim().parse::<f64>().ok())).unwrap_or(2600.0) / 1000.0;
+    let peak = cores * 2.0 * 16.0 * 2.0 * ghz;
+    let with_burn = std::env::var_os("SRIF_BENCH_BURN").is_some();
+    println!("== flow training step (RK4 8 steps = 32 evaluations, ARAP); fast path{}; nominal peak {peak:.0} GFLOP/s ({cores} cores, {ghz:.2} GHz, AVX-512)", if with_burn { " and burn flex" } else { "" });
     for &n in points {
         for &h in hidden {
             let steps = if quick { 3 } else { 6 };
-            let settings = FlowSettings { steps, points: n, hidden: h, preview_every: 0, ..Default::default() };
-            let out = train_flow(&source, &[], &target_mesh.positions, &[], &settings, &mut |_, _| {}, &never)?;
-            // The first step pays for allocations; time the rest.
-            let ms = out.seconds * 1000.0 / steps as f64;
+            let time_step = |trainer, steps: usize| -> anyhow::Result<f64> {
+                // One extra step pays for the first allocations; the rest are timed.
+                let settings = FlowSettings { steps: steps + 1, points: n, hidden: h, preview_every: 0, trainer, ..Default::default() };
+                let mut first = None;
+                let started = std::time::Instant::now();
+                train_flow(&source, &[], &target_mesh.positions, &[], &settings, &mut |p, _| {
+                    if p.step == 1 {
+                        first = Some(started.elapsed().as_secs_f64());
+                    }
+                }, &never)?;
+                Ok((started.elapsed().as_secs_f64() - first.unwrap_or(0.0)) * 1000.0 / steps as f64)
+            };
+            let ms = time_step(Trainer::Fast, steps)?;
+            // Useful FLOPs: forward (32 evaluations of the four layers' products) and its backward (2x).
+            let forward = 32.0 * 2.0 * n as f64 * (3.0 * h as f64 + 2.0 * (h * h) as f64 + 3.0 * h as f64);
+            let gflops = 3.0 * forward / (ms * 1e-3) / 1e9;
+            let burn = if with_burn { format!(", burn {:8.1} ms", time_step(Trainer::Burn, 2)?) } else { String::new() };
             match torch.as_ref().and_then(|t| t.get(&format!("{n},{h}"))) {
-                Some(&t) => println!("   N = {n:5}, H = {h:3}: {ms:8.1} ms/step, PyTorch {t:8.1} ms/step, ratio (PyTorch / ours) {:.2}", t / ms),
-                None => println!("   N = {n:5}, H = {h:3}: {ms:8.1} ms/step"),
+                Some(&t) => println!("   N = {n:5}, H = {h:3}: {ms:8.1} ms/step{burn}, PyTorch {t:8.1} ms/step, PyTorch / ours {:.2}, {gflops:.0} GFLOP/s ({:.0} % of peak)", t / ms, 100.0 * gflops / peak),
+                None => println!("   N = {n:5}, H = {h:3}: {ms:8.1} ms/step{burn}, {gflops:.0} GFLOP/s ({:.0} % of peak)", 100.0 * gflops / peak),
             }
         }
     }

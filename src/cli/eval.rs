@@ -75,7 +75,7 @@ fn run_eval(pairs: &Path, out: &Path, maps: &[String], no_register: bool, settin
         if !no_register {
             let bar = indicatif::ProgressBar::new(options.flow.steps as u64);
             bar.set_style(
-                indicatif::ProgressStyle::with_template("  {bar:30} {pos}/{len} steps {elapsed_precise} {msg}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+                indicatif::ProgressStyle::with_template("  {bar:30} {pos}/{len} steps {elapsed_precise} (eta {eta}) {msg}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
             );
             let run = register_pair(
                 spec,

@@ -19,28 +19,15 @@ impl TrajectoryCache {
     pub fn build(weights: &FlowWeights, points: &[Vec3], samples: usize, steps_per_unit: usize) -> TrajectoryCache {
         let samples = samples.max(2);
         let times: Vec<f32> = (0..samples).map(|i| i as f32 / (samples - 1) as f32).collect();
-        let mut x: Vec<Vec3> = points.iter().map(|&p| weights.to_flow_space(p)).collect();
+        let x: Vec<f32> = points.iter().flat_map(|&p| weights.to_flow_space(p).to_array()).collect();
         let out_scale = Vec3::from(weights.out_log_scale).exp();
-        let mut positions = Vec::with_capacity(samples);
-        let mut velocities = Vec::with_capacity(samples);
-        let mut s = 0.0f32;
-        for &t in &times {
-            if t > s {
-                let n = ((t - s) * steps_per_unit as f32).ceil().max(1.0) as usize;
-                weights.integrate_flow_space(&mut x, s, t, n);
-                s = t;
-            }
-            positions.push(x.iter().map(|&p| weights.from_flow_space(p)).collect());
-            // dy/ds = exp(out_log_scale) ⊙ T f(x, T s).
-            let v: Vec<Vec3> = x
-                .par_iter()
-                .map_init(
-                    || (Vec::new(), Vec::new()),
-                    |(a, b), &p| out_scale * weights.velocity_flow_space(p, weights.end_time * t, a, b) * weights.end_time,
-                )
-                .collect();
-            velocities.push(v);
-        }
+        // One pass per block of points through every sample time (batched kernels, every core).
+        let net = super::flow::fast::FastNet::from_weights(weights);
+        let (states, flow_velocities) = super::flow::fast::states_and_velocities(&net, &x, &times, steps_per_unit);
+        let to_vec3 = |v: &[f32]| v.chunks_exact(3).map(|c| Vec3::new(c[0], c[1], c[2])).collect::<Vec<_>>();
+        let positions: Vec<Vec<Vec3>> = states.iter().map(|s| to_vec3(s).into_iter().map(|p| weights.from_flow_space(p)).collect()).collect();
+        // dy/ds = exp(out_log_scale) ⊙ T f(x, T s).
+        let velocities: Vec<Vec<Vec3>> = flow_velocities.iter().map(|v| to_vec3(v).into_iter().map(|v| out_scale * v).collect()).collect();
         TrajectoryCache { times, positions, velocities }
     }
 

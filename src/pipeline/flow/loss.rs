@@ -132,17 +132,33 @@ pub fn edge_energy(x: Tensor<2>, nb: &Neighbourhood) -> Tensor<1> {
 /// neighbourhood (found on the values, then held fixed: the usual local step of ARAP).
 pub fn arap_energy(x: Tensor<2>, nb: &Neighbourhood) -> Tensor<1> {
     let device = x.device();
-    let current = tensor_points(&x);
     let n = nb.point_count();
-    // Covariance of each neighbourhood: M_i = sum_j e'_ij e_ij^T.
+    let rotations = best_fit_rotations(&tensor_points(&x), nb);
+    let rotated: Vec<f32> = nb
+        .pairs
+        .iter()
+        .flat_map(|&(i, j)| {
+            let e = nb.rest[i] - nb.rest[j];
+            let r = rotations[i] * nalgebra::Vector3::new(e.x, e.y, e.z);
+            [r.x, r.y, r.z]
+        })
+        .collect();
+    let rotated = Tensor::<2>::from_data(TensorData::new(rotated, [nb.pairs.len(), 3]), &device);
+    let edges = x.clone().select(0, nb.i.clone()) - x.select(0, nb.j.clone());
+    (edges - rotated).powi_scalar(2).sum() / n.max(1) as f32
+}
+
+/// Each point's best-fit rotation of its rest neighbourhood onto its current one (Kabsch via
+/// SVD of M_i = sum_j e'_ij e_ij^T, reflections flipped out): ARAP's local step.
+pub fn best_fit_rotations(current: &[Vec3], nb: &Neighbourhood) -> Vec<Matrix3<f32>> {
+    let n = nb.point_count();
     let mut cov = vec![Matrix3::<f32>::zeros(); n];
     for &(i, j) in &nb.pairs {
         let e_now = current[i] - current[j];
         let e_rest = nb.rest[i] - nb.rest[j];
         cov[i] += nalgebra::Vector3::new(e_now.x, e_now.y, e_now.z) * nalgebra::Vector3::new(e_rest.x, e_rest.y, e_rest.z).transpose();
     }
-    let rotations: Vec<Matrix3<f32>> = cov
-        .par_iter()
+    cov.par_iter()
         .map(|m| {
             let svd = m.svd(true, true);
             match (svd.u, svd.v_t) {
@@ -159,17 +175,5 @@ pub fn arap_energy(x: Tensor<2>, nb: &Neighbourhood) -> Tensor<1> {
                 _ => Matrix3::identity(),
             }
         })
-        .collect();
-    let rotated: Vec<f32> = nb
-        .pairs
-        .iter()
-        .flat_map(|&(i, j)| {
-            let e = nb.rest[i] - nb.rest[j];
-            let r = rotations[i] * nalgebra::Vector3::new(e.x, e.y, e.z);
-            [r.x, r.y, r.z]
-        })
-        .collect();
-    let rotated = Tensor::<2>::from_data(TensorData::new(rotated, [nb.pairs.len(), 3]), &device);
-    let edges = x.clone().select(0, nb.i.clone()) - x.select(0, nb.j.clone());
-    (edges - rotated).powi_scalar(2).sum() / n.max(1) as f32
+        .collect()
 }

@@ -5,6 +5,7 @@
 //! t = s·T with a learnable end time T, so dx/ds = T·f(x, sT). (The reference integrates from
 //! t = T down to 0 with the source at T; the two are the same flow with time reversed.)
 
+pub mod fast;
 pub mod loss;
 pub mod net;
 pub mod ode;
@@ -30,6 +31,17 @@ pub enum Regulariser {
     Arap,
     /// Sum of squared neighbour distances (what the reference code computes under that name).
     Edge,
+}
+
+/// Which implementation trains the flow.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Trainer {
+    /// The hand-written forward and backward (`fast`): fixed-step RK4 only.
+    #[default]
+    Fast,
+    /// burn's autodiff through the solver: the reference, and the path for Dormand-Prince.
+    Burn,
 }
 
 /// Everything that shapes a training run.
@@ -59,6 +71,8 @@ pub struct FlowSettings {
     pub seed: u64,
     /// Hand a snapshot of the network to the progress callback this often (0: never).
     pub preview_every: usize,
+    /// Fast (RK4) or burn; Dormand-Prince always trains with burn.
+    pub trainer: Trainer,
 }
 
 impl Default for FlowSettings {
@@ -79,6 +93,7 @@ impl Default for FlowSettings {
             learn_end_time: true,
             seed: 0,
             preview_every: 100,
+            trainer: Trainer::Fast,
         }
     }
 }
@@ -144,30 +159,81 @@ pub fn train_flow(
     if let Some(g) = guidance.iter().find(|g| !(g.time > 0.0 && g.time < 1.0) || g.points.is_empty()) {
         return Err(FlowError::BadInput(format!("guidance cloud at time {} must lie strictly between 0 and 1 and hold points", g.time)));
     }
-    let started = std::time::Instant::now();
-    let device = Device::default().autodiff();
-    let mut net = FlowNet::new(settings.hidden, settings.layers, settings.seed, &device);
-    let mut optimizer = AdamConfig::new().with_epsilon(1e-8).init();
+    match (settings.trainer, fast::supports(&settings.solver)) {
+        (Trainer::Fast, Some(steps_per_unit)) => train_flow_fast(source, source_faces, target, guidance, settings, steps_per_unit, on_progress, cancel),
+        _ => train_flow_burn(source, source_faces, target, guidance, settings, on_progress, cancel),
+    }
+}
 
+/// What both trainers fit to: the training points, their neighbourhoods and the clouds.
+struct Problem {
+    train_src: Vec<Vec3>,
+    target: Vec<Vec3>,
+    intermediates: Vec<Vec<Vec3>>,
+    times: Vec<f32>,
+    neighbourhood: Neighbourhood,
+}
+
+fn problem(source: &[Vec3], source_faces: &[[u32; 3]], target: &[Vec3], guidance: &[GuidanceCloud], settings: &FlowSettings, device: &Device) -> Problem {
     let sample = |pts: &[Vec3]| -> Vec<Vec3> { farthest_point_sampling(pts, settings.points, 0).into_iter().map(|i| pts[i]).collect() };
     let all_vertices = settings.points >= source.len();
     let train_src = sample(source);
-    let nb = if all_vertices && !source_faces.is_empty() {
-        Neighbourhood::mesh(&train_src, source_faces, settings.neighbours, &device)
+    let neighbourhood = if all_vertices && !source_faces.is_empty() {
+        Neighbourhood::mesh(&train_src, source_faces, settings.neighbours, device)
     } else {
-        Neighbourhood::knn(&train_src, settings.neighbours, &device)
+        Neighbourhood::knn(&train_src, settings.neighbours, device)
     };
-    let src_tensor = points_tensor(&train_src, &device);
-    let cloud = |pts: Vec<Vec3>| CloudTarget::new(pts, &device).ok_or_else(|| FlowError::BadInput("empty cloud".into()));
-    let source_target = cloud(train_src.clone())?;
-    let target_target = cloud(sample(target))?;
     let mut sorted: Vec<&GuidanceCloud> = guidance.iter().collect();
     sorted.sort_by(|a, b| a.time.total_cmp(&b.time));
-    let inter_targets: Vec<CloudTarget> = sorted.iter().map(|g| cloud(sample(&g.points))).collect::<Result<_, _>>()?;
     let mut times = vec![0.0f32];
     times.extend(sorted.iter().map(|g| g.time));
     times.push(1.0);
+    Problem { intermediates: sorted.iter().map(|g| sample(&g.points)).collect(), target: sample(target), train_src, times, neighbourhood }
+}
 
+/// The learning rate at `step` (step decay).
+fn learning_rate(settings: &FlowSettings, step: usize) -> f64 {
+    if settings.decay_every > 0 {
+        settings.learning_rate * settings.decay_factor.powi((step / settings.decay_every) as i32)
+    } else {
+        settings.learning_rate
+    }
+}
+
+/// Training with the hand-written forward and backward ([`fast`]).
+#[allow(clippy::too_many_arguments)]
+fn train_flow_fast(
+    source: &[Vec3],
+    source_faces: &[[u32; 3]],
+    target: &[Vec3],
+    guidance: &[GuidanceCloud],
+    settings: &FlowSettings,
+    steps_per_unit: usize,
+    on_progress: &mut dyn FnMut(&TrainProgress, Option<&FlowWeights>),
+    cancel: &AtomicBool,
+) -> Result<TrainOutcome, FlowError> {
+    let started = std::time::Instant::now();
+    let device = Device::default();
+    let pb = problem(source, source_faces, target, guidance, settings, &device);
+    let mut net = fast::FastNet::from_weights(&FlowNet::new(settings.hidden, settings.layers, settings.seed, &device).snapshot());
+    let cloud = |pts: Vec<Vec3>| fast::Cloud::new(pts).ok_or_else(|| FlowError::BadInput("empty cloud".into()));
+    let source_target = cloud(pb.train_src.clone())?;
+    let target_cloud = cloud(pb.target.clone())?;
+    let intermediates: Vec<fast::Cloud> = pb.intermediates.iter().map(|p| cloud(p.clone())).collect::<Result<_, _>>()?;
+    let batch = fast::Batch {
+        source: &pb.train_src,
+        source_target: &source_target,
+        target: &target_cloud,
+        intermediates: &intermediates,
+        times: &pb.times,
+        neighbourhood: &pb.neighbourhood,
+        arap: settings.regulariser == Regulariser::Arap,
+        end_weight: settings.end_weight,
+        regulariser_weight: settings.regulariser_weight,
+        learn_end_time: settings.learn_end_time,
+        steps_per_unit,
+    };
+    let mut adam = fast::Adam::new(net.params.len());
     let mut history = Vec::with_capacity(settings.steps);
     let mut cancelled = false;
     for step in 0..settings.steps {
@@ -175,59 +241,135 @@ pub fn train_flow(
             cancelled = true;
             break;
         }
-        let lr = if settings.decay_every > 0 {
-            settings.learning_rate * settings.decay_factor.powi((step / settings.decay_every) as i32)
-        } else {
-            settings.learning_rate
-        };
-        let end_time = if settings.learn_end_time { net.end_time() } else { net.end_time().detach() };
-        let end_time_2d = end_time.clone().unsqueeze_dim::<2>(0);
-        let f = |x: Tensor<2>, s: f32| net.velocity(x, end_time.clone() * s) * end_time_2d.clone();
-        let x0 = net.to_flow_space(src_tensor.clone());
-        let (states, stats) = integrate(&f, x0, &times, &settings.solver)?;
-        let ys: Vec<Tensor<2>> = states.into_iter().map(|x| net.from_flow_space(x)).collect();
-        let last = ys.len() - 1;
-        let cd_source = chamfer(ys[0].clone(), &source_target);
-        let cd_target = chamfer(ys[last].clone(), &target_target);
-        let mut cd_inter: Option<Tensor<1>> = None;
-        for (k, t) in inter_targets.iter().enumerate() {
-            let c = chamfer(ys[k + 1].clone(), t);
-            cd_inter = Some(match cd_inter {
-                None => c,
-                Some(acc) => acc + c,
-            });
-        }
-        let mut reg: Option<Tensor<1>> = None;
-        for y in &ys {
-            let r = match settings.regulariser {
-                Regulariser::Arap => arap_energy(y.clone(), &nb),
-                Regulariser::Edge => edge_energy(y.clone(), &nb),
-            };
-            reg = Some(match reg {
-                None => r,
-                Some(acc) => acc + r,
-            });
-        }
-        let reg = reg.map(|r| r / ys.len() as f32);
-        let mut total = cd_source.clone() * settings.end_weight + cd_target.clone() * settings.end_weight;
-        if let Some(c) = &cd_inter {
-            total = total + c.clone();
-        }
-        if let Some(r) = &reg {
-            total = total + r.clone() * settings.regulariser_weight;
-        }
+        let lr = learning_rate(settings, step);
+        let end_time = net.end_time();
+        let lg = fast::loss_and_gradient(&net, &batch);
         let progress = TrainProgress {
             step: step + 1,
             steps: settings.steps,
-            total: scalar(total.clone().detach()),
-            chamfer_source: scalar(cd_source.detach()),
-            chamfer_target: scalar(cd_target.detach()),
-            chamfer_intermediate: cd_inter.map_or(0.0, |c| scalar(c.detach())),
-            regulariser: reg.map_or(0.0, |r| scalar(r.detach())),
-            end_time: scalar(end_time.clone().detach()),
+            total: lg.total,
+            chamfer_source: lg.chamfer_source,
+            chamfer_target: lg.chamfer_target,
+            chamfer_intermediate: lg.chamfer_intermediate,
+            regulariser: lg.regulariser,
+            end_time,
             learning_rate: lr,
-            evaluations: stats.evaluations,
+            evaluations: lg.evaluations,
         };
+        if !progress.total.is_finite() || lg.gradient.iter().any(|g| !g.is_finite()) {
+            return Err(FlowError::Diverged(step));
+        }
+        adam.step(&mut net.params, &lg.gradient, lr as f32);
+        let preview = (settings.preview_every > 0 && (step + 1) % settings.preview_every == 0).then(|| net.to_weights());
+        on_progress(&progress, preview.as_ref());
+        history.push(progress);
+    }
+    Ok(TrainOutcome { weights: net.to_weights(), history, cancelled, seconds: started.elapsed().as_secs_f64() })
+}
+
+/// The burn side of one training problem: tensors and clouds built once.
+struct BurnProblem {
+    src_tensor: Tensor<2>,
+    source_target: CloudTarget,
+    target: CloudTarget,
+    intermediates: Vec<CloudTarget>,
+    times: Vec<f32>,
+    neighbourhood: Neighbourhood,
+}
+
+impl BurnProblem {
+    fn new(pb: Problem, device: &Device) -> Result<BurnProblem, FlowError> {
+        let cloud = |pts: Vec<Vec3>| CloudTarget::new(pts, device).ok_or_else(|| FlowError::BadInput("empty cloud".into()));
+        Ok(BurnProblem {
+            src_tensor: points_tensor(&pb.train_src, device),
+            source_target: cloud(pb.train_src)?,
+            target: cloud(pb.target)?,
+            intermediates: pb.intermediates.into_iter().map(cloud).collect::<Result<_, _>>()?,
+            times: pb.times,
+            neighbourhood: pb.neighbourhood,
+        })
+    }
+}
+
+/// The training loss on the burn graph, with its terms as numbers.
+fn burn_loss(net: &FlowNet, bp: &BurnProblem, settings: &FlowSettings) -> Result<(Tensor<1>, TrainProgress), FlowError> {
+    let end_time = if settings.learn_end_time { net.end_time() } else { net.end_time().detach() };
+    let end_time_2d = end_time.clone().unsqueeze_dim::<2>(0);
+    let f = |x: Tensor<2>, s: f32| net.velocity(x, end_time.clone() * s) * end_time_2d.clone();
+    let x0 = net.to_flow_space(bp.src_tensor.clone());
+    let (states, stats) = integrate(&f, x0, &bp.times, &settings.solver)?;
+    let ys: Vec<Tensor<2>> = states.into_iter().map(|x| net.from_flow_space(x)).collect();
+    let last = ys.len() - 1;
+    let cd_source = chamfer(ys[0].clone(), &bp.source_target);
+    let cd_target = chamfer(ys[last].clone(), &bp.target);
+    let mut cd_inter: Option<Tensor<1>> = None;
+    for (k, t) in bp.intermediates.iter().enumerate() {
+        let c = chamfer(ys[k + 1].clone(), t);
+        cd_inter = Some(match cd_inter {
+            None => c,
+            Some(acc) => acc + c,
+        });
+    }
+    let mut reg: Option<Tensor<1>> = None;
+    for y in &ys {
+        let r = match settings.regulariser {
+            Regulariser::Arap => arap_energy(y.clone(), &bp.neighbourhood),
+            Regulariser::Edge => edge_energy(y.clone(), &bp.neighbourhood),
+        };
+        reg = Some(match reg {
+            None => r,
+            Some(acc) => acc + r,
+        });
+    }
+    let reg = reg.map(|r| r / ys.len() as f32);
+    let mut total = cd_source.clone() * settings.end_weight + cd_target.clone() * settings.end_weight;
+    if let Some(c) = &cd_inter {
+        total = total + c.clone();
+    }
+    if let Some(r) = &reg {
+        total = total + r.clone() * settings.regulariser_weight;
+    }
+    let progress = TrainProgress {
+        step: 0,
+        steps: settings.steps,
+        total: scalar(total.clone().detach()),
+        chamfer_source: scalar(cd_source.detach()),
+        chamfer_target: scalar(cd_target.detach()),
+        chamfer_intermediate: cd_inter.map_or(0.0, |c| scalar(c.detach())),
+        regulariser: reg.map_or(0.0, |r| scalar(r.detach())),
+        end_time: scalar(end_time.detach()),
+        learning_rate: 0.0,
+        evaluations: stats.evaluations,
+    };
+    Ok((total, progress))
+}
+
+/// Training through burn's autodiff (the reference path).
+pub fn train_flow_burn(
+    source: &[Vec3],
+    source_faces: &[[u32; 3]],
+    target: &[Vec3],
+    guidance: &[GuidanceCloud],
+    settings: &FlowSettings,
+    on_progress: &mut dyn FnMut(&TrainProgress, Option<&FlowWeights>),
+    cancel: &AtomicBool,
+) -> Result<TrainOutcome, FlowError> {
+    let started = std::time::Instant::now();
+    let device = Device::default().autodiff();
+    let mut net = FlowNet::new(settings.hidden, settings.layers, settings.seed, &device);
+    let mut optimizer = AdamConfig::new().with_epsilon(1e-8).init();
+    let bp = BurnProblem::new(problem(source, source_faces, target, guidance, settings, &device), &device)?;
+    let mut history = Vec::with_capacity(settings.steps);
+    let mut cancelled = false;
+    for step in 0..settings.steps {
+        if cancel.load(Ordering::Relaxed) {
+            cancelled = true;
+            break;
+        }
+        let lr = learning_rate(settings, step);
+        let (total, mut progress) = burn_loss(&net, &bp, settings)?;
+        progress.step = step + 1;
+        progress.learning_rate = lr;
         if !progress.total.is_finite() {
             return Err(FlowError::Diverged(step));
         }
@@ -239,6 +381,45 @@ pub fn train_flow(
         history.push(progress);
     }
     Ok(TrainOutcome { weights: net.snapshot(), history, cancelled, seconds: started.elapsed().as_secs_f64() })
+}
+
+/// One loss evaluation and every parameter's gradient on both paths, for the same weights and
+/// training problem: (burn's loss terms and flat gradient, the fast path's). The flat order is
+/// [`fast::Layout`]'s (per layer w, b, gate_w, gate_b, hyper_w; then the affines and log T).
+pub fn compare_gradients(
+    weights: &FlowWeights,
+    source: &[Vec3],
+    source_faces: &[[u32; 3]],
+    target: &[Vec3],
+    guidance: &[GuidanceCloud],
+    settings: &FlowSettings,
+) -> Result<((TrainProgress, Vec<f32>), fast::LossAndGradient), FlowError> {
+    let device = Device::default().autodiff();
+    let net = FlowNet::from_weights(weights, &device);
+    let bp = BurnProblem::new(problem(source, source_faces, target, guidance, settings, &device), &device)?;
+    let (total, progress) = burn_loss(&net, &bp, settings)?;
+    let grads = total.backward();
+    let burn_grad = net.flat_gradient(&grads);
+    let pb = problem(source, source_faces, target, guidance, settings, &device);
+    let steps_per_unit = fast::supports(&settings.solver).ok_or_else(|| FlowError::BadInput("the fast path runs RK4 only".into()))?;
+    let cloud = |pts: Vec<Vec3>| fast::Cloud::new(pts).ok_or_else(|| FlowError::BadInput("empty cloud".into()));
+    let (source_target, target_cloud) = (cloud(pb.train_src.clone())?, cloud(pb.target.clone())?);
+    let intermediates: Vec<fast::Cloud> = pb.intermediates.iter().map(|p| cloud(p.clone())).collect::<Result<_, _>>()?;
+    let batch = fast::Batch {
+        source: &pb.train_src,
+        source_target: &source_target,
+        target: &target_cloud,
+        intermediates: &intermediates,
+        times: &pb.times,
+        neighbourhood: &pb.neighbourhood,
+        arap: settings.regulariser == Regulariser::Arap,
+        end_weight: settings.end_weight,
+        regulariser_weight: settings.regulariser_weight,
+        learn_end_time: settings.learn_end_time,
+        steps_per_unit,
+    };
+    let fast_result = fast::loss_and_gradient(&fast::FastNet::from_weights(weights), &batch);
+    Ok(((progress, burn_grad), fast_result))
 }
 
 /// Evaluate the trained flow's states at `times` for `points` on the burn side (used by tests

@@ -201,6 +201,30 @@ impl FlowNet {
         x * self.out_log_scale.val().exp().unsqueeze_dim(0) + self.out_shift.val().unsqueeze_dim(0)
     }
 
+    /// Every parameter's gradient from a backward pass, flat in [`super::fast::Layout`]'s order
+    /// (zeros where a parameter took no part).
+    pub fn flat_gradient(&self, grads: &burn::tensor::Gradients) -> Vec<f32> {
+        let mut out = Vec::new();
+        let push2 = |p: &Param<Tensor<2>>, out: &mut Vec<f32>| {
+            let n = p.val().dims().iter().product::<usize>();
+            out.extend(p.val().grad(grads).and_then(|g| g.into_data().try_to_vec::<f32>().ok()).unwrap_or_else(|| vec![0.0; n]));
+        };
+        let push1 = |p: &Param<Tensor<1>>, out: &mut Vec<f32>| {
+            let n = p.val().dims()[0];
+            out.extend(p.val().grad(grads).and_then(|g| g.into_data().try_to_vec::<f32>().ok()).unwrap_or_else(|| vec![0.0; n]));
+        };
+        for l in &self.layers {
+            push2(&l.w, &mut out);
+            for p in [&l.b, &l.gate_w, &l.gate_b, &l.hyper_w] {
+                push1(p, &mut out);
+            }
+        }
+        for p in [&self.in_log_scale, &self.in_shift, &self.out_log_scale, &self.out_shift, &self.log_end_time] {
+            push1(p, &mut out);
+        }
+        out
+    }
+
     /// Layer `i`'s weight matrix as a tracked tensor (its gradient can be read from a backward pass).
     pub fn layer_weight(&self, i: usize) -> Option<Tensor<2>> {
         self.layers.get(i).map(|l| l.w.val())

@@ -3,7 +3,6 @@
 //! framework, so a saved flow loads without it.
 
 use glam::Vec3;
-use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::Path;
@@ -101,26 +100,21 @@ impl FlowWeights {
     }
 
     /// Integrate points (in flow space) over s in [s0, s1] with `steps` RK4 steps, where
-    /// dx/ds = T f(x, T s).
+    /// dx/ds = T f(x, T s): batched matrix kernels on every core ([`super::fast`]).
     pub fn integrate_flow_space(&self, x: &mut [Vec3], s0: f32, s1: f32, steps: usize) {
-        let steps = steps.max(1);
-        let h = (s1 - s0) / steps as f32;
-        let big_t = self.end_time;
-        x.par_chunks_mut(256).for_each(|chunk| {
-            let (mut a, mut b) = (Vec::new(), Vec::new());
-            let mut f = |p: Vec3, s: f32| self.velocity_flow_space(p, big_t * s, &mut a, &mut b) * big_t;
-            for p in chunk.iter_mut() {
-                let mut s = s0;
-                for _ in 0..steps {
-                    let k1 = f(*p, s);
-                    let k2 = f(*p + 0.5 * h * k1, s + 0.5 * h);
-                    let k3 = f(*p + 0.5 * h * k2, s + 0.5 * h);
-                    let k4 = f(*p + h * k3, s + h);
-                    *p += h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4);
-                    s += h;
-                }
-            }
-        });
+        let net = super::fast::FastNet::from_weights(self);
+        let mut flat: Vec<f32> = x.iter().flat_map(|p| p.to_array()).collect();
+        super::fast::integrate_range(&net, &mut flat, s0, s1, steps);
+        for (p, c) in x.iter_mut().zip(flat.chunks_exact(3)) {
+            *p = Vec3::new(c[0], c[1], c[2]);
+        }
+    }
+
+    /// dx/ds = T f(x, T s) for many flow-space points at once.
+    pub fn velocities_flow_space(&self, x: &[Vec3], s: f32) -> Vec<Vec3> {
+        let net = super::fast::FastNet::from_weights(self);
+        let flat: Vec<f32> = x.iter().flat_map(|p| p.to_array()).collect();
+        super::fast::velocities(&net, &flat, s).chunks_exact(3).map(|c| Vec3::new(c[0], c[1], c[2])).collect()
     }
 
     /// Where the flow carries `points` (source space) at each of `times` (s in [0, 1],

@@ -1,0 +1,88 @@
+//! The fast training path against the burn reference: the same weights and batch give the same
+//! loss and the same gradient for every parameter, and training curves stay close.
+
+use glam::Vec3;
+use srif_studio::geometry::primitives::icosphere;
+use srif_studio::pipeline::flow::net::FlowNet;
+use srif_studio::pipeline::flow::{FlowSettings, GuidanceCloud, Regulariser, Trainer, compare_gradients, train_flow};
+use std::sync::atomic::AtomicBool;
+
+/// A sphere and a bent, stretched copy of it, and an intermediate cloud halfway.
+fn shapes() -> (Vec<Vec3>, Vec<[u32; 3]>, Vec<Vec3>, Vec<GuidanceCloud>) {
+    let sphere = icosphere(2);
+    let bend = |p: Vec3, a: f32| Vec3::new(p.x * (1.0 + 0.3 * a), p.y + a * 0.4 * p.x * p.x, p.z * (1.0 - 0.2 * a)) + Vec3::new(0.1 * a, 0.0, 0.0);
+    let target: Vec<Vec3> = sphere.positions.iter().map(|&p| bend(p, 1.0)).collect();
+    let mid: Vec<Vec3> = sphere.positions.iter().map(|&p| bend(p, 0.5)).collect();
+    (sphere.positions.clone(), sphere.faces.clone(), target, vec![GuidanceCloud { time: 0.4, points: mid }])
+}
+
+/// Initial weights with the affines and T moved off their identity values, so every
+/// parameter's gradient is generic.
+fn weights(hidden: usize) -> srif_studio::pipeline::flow::weights::FlowWeights {
+    let device = burn::prelude::Device::default();
+    let mut w = FlowNet::new(hidden, 4, 3, &device).snapshot();
+    w.in_log_scale = [0.1, -0.05, 0.2];
+    w.in_shift = [0.02, -0.03, 0.01];
+    w.out_log_scale = [-0.1, 0.05, 0.0];
+    w.out_shift = [0.01, 0.0, -0.02];
+    w.end_time = 0.7;
+    w
+}
+
+fn check(settings: &FlowSettings, what: &str) {
+    let (source, faces, target, guidance) = shapes();
+    let w = weights(settings.hidden);
+    let ((burn_terms, burn_grad), fast) = compare_gradients(&w, &source, &faces, &target, &guidance, settings).unwrap();
+    let rel = |a: f32, b: f32| (a - b).abs() / a.abs().max(b.abs()).max(1e-12);
+    assert!(rel(burn_terms.total, fast.total) < 1e-4, "{what}: loss {} vs {}", burn_terms.total, fast.total);
+    assert!(rel(burn_terms.regulariser, fast.regulariser) < 1e-4, "{what}: regulariser");
+    assert!(rel(burn_terms.chamfer_intermediate, fast.chamfer_intermediate) < 1e-4, "{what}: intermediate Chamfer");
+    assert_eq!(burn_grad.len(), fast.gradient.len());
+    // Every gradient entry against burn's, relative to the largest entry of its parameter
+    // block's scale (entries near zero carry only rounding).
+    let scale = burn_grad.iter().fold(0.0f32, |m, g| m.max(g.abs()));
+    let mut worst = (0.0f32, 0usize);
+    for (k, (b, f)) in burn_grad.iter().zip(&fast.gradient).enumerate() {
+        let e = (b - f).abs() / (b.abs().max(f.abs()) + 1e-3 * scale);
+        if e > worst.0 {
+            worst = (e, k);
+        }
+    }
+    assert!(worst.0 < 1e-3, "{what}: gradient {} burn {} fast {} (relative {})", worst.1, burn_grad[worst.1], fast.gradient[worst.1], worst.0);
+    let norm = |v: &[f32]| v.iter().map(|x| (x * x) as f64).sum::<f64>().sqrt();
+    let diff: Vec<f32> = burn_grad.iter().zip(&fast.gradient).map(|(a, b)| a - b).collect();
+    assert!(norm(&diff) / norm(&burn_grad) < 1e-4, "{what}: whole gradient relative error {}", norm(&diff) / norm(&burn_grad));
+    let last = burn_grad.len() - 1;
+    assert!(burn_grad[last].abs() > 0.0 && rel(burn_grad[last], fast.gradient[last]) < 1e-3, "{what}: d/d log T {} vs {}", burn_grad[last], fast.gradient[last]);
+}
+
+#[test]
+fn the_fast_path_gives_burns_loss_and_gradient_with_arap() {
+    let settings = FlowSettings { hidden: 24, points: 120, steps: 1, ..Default::default() };
+    check(&settings, "ARAP, k-NN neighbourhoods");
+}
+
+#[test]
+fn the_fast_path_gives_burns_loss_and_gradient_with_the_edge_energy_on_mesh_rings() {
+    // Every vertex trains, so the regulariser uses the mesh's one-rings.
+    let settings = FlowSettings { hidden: 16, points: 100_000, regulariser: Regulariser::Edge, ..Default::default() };
+    check(&settings, "edge energy, mesh rings");
+}
+
+#[test]
+fn fast_and_burn_training_curves_stay_close() {
+    let (source, faces, target, guidance) = shapes();
+    let base = FlowSettings { hidden: 16, points: 100, steps: 150, decay_every: 100, preview_every: 0, ..Default::default() };
+    let run = |trainer| {
+        let settings = FlowSettings { trainer, ..base };
+        train_flow(&source, &faces, &target, &guidance, &settings, &mut |_, _| {}, &AtomicBool::new(false)).unwrap()
+    };
+    let (fast, burn) = (run(Trainer::Fast), run(Trainer::Burn));
+    assert!(fast.history.len() == 150 && burn.history.len() == 150);
+    for step in [0, 10, 50, 100, 149] {
+        let (a, b) = (fast.history[step].total, burn.history[step].total);
+        assert!((a - b).abs() / b < 0.05, "step {step}: fast {a} vs burn {b}");
+    }
+    let (first, last) = (fast.history[0].total, fast.history[149].total);
+    assert!(last < 0.8 * first, "the fast path trains: {first} -> {last}");
+}
