@@ -5,7 +5,9 @@
 use crate::app::document::{Command, Document};
 use crate::app::jobs::JobRunner;
 use crate::app::stage::{Stage, StageStatus};
+use crate::app::files::FilePurpose;
 use crate::app::stages::flow::FlowStage;
+use crate::app::stages::morph::{MorphStage, MorpherChoice};
 use crate::app::stages::refine::RefineStage;
 use crate::app::stages::views::ViewsStage;
 use crate::pipeline::flow::Regulariser;
@@ -50,6 +52,9 @@ pub fn pipeline_panel(ui: &mut egui::Ui, doc: &Document, jobs: &JobRunner<Docume
         // Built-in stages have their own controls below; added ones get generic ones here.
         if [ViewsStage::ID, FlowStage::ID, RefineStage::ID].contains(id) {
             continue;
+        }
+        if *id == MorphStage::ID {
+            morph_settings(ui, doc, out);
         }
         ui.horizontal(|ui| {
             if ui.add_enabled(job.is_none(), egui::Button::new(format!("Run {id}"))).clicked() {
@@ -169,3 +174,24 @@ fn loss_plot(ui: &mut egui::Ui, losses: &[(usize, f32)]) {
     painter.text(rect.left_bottom() + egui::vec2(4.0, -2.0), egui::Align2::LEFT_BOTTOM, format!("{:.1e}  (loss, log scale)", 10f32.powf(lo)), font, egui::Color32::GRAY);
 }
 
+
+/// Row 2's settings: frames per view and the morpher (the import one asks for its source).
+fn morph_settings(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
+    let mut settings = doc.state.morph.clone();
+    ui.horizontal(|ui| {
+        let l = ui.label("morph frames");
+        ui.add(egui::DragValue::new(&mut settings.frames).range(2..=64)).labelled_by(l.id);
+        let classical = settings.morpher == MorpherChoice::Classical;
+        egui::ComboBox::from_label("morpher").selected_text(if classical { "classical" } else { "import" }).show_ui(ui, |ui| {
+            if ui.selectable_label(classical, "classical").clicked() {
+                settings.morpher = MorpherChoice::Classical;
+            }
+            if ui.selectable_label(!classical, "import...").clicked() {
+                out.push(Command::PickFile(FilePurpose::ImportMorph));
+            }
+        });
+    });
+    if settings != doc.state.morph {
+        out.push(Command::SetMorphSettings(settings));
+    }
+}

@@ -191,6 +191,42 @@ fn problem(source: &[Vec3], source_faces: &[[u32; 3]], target: &[Vec3], guidance
     Problem { intermediates: sorted.iter().map(|g| sample(&g.points)).collect(), target: sample(target), train_src, times, neighbourhood }
 }
 
+/// The fast path's side of one training problem: the clouds with their indices.
+struct FastProblem {
+    pb: Problem,
+    source_target: fast::Cloud,
+    target: fast::Cloud,
+    intermediates: Vec<fast::Cloud>,
+}
+
+impl FastProblem {
+    fn new(pb: Problem) -> Result<FastProblem, FlowError> {
+        let cloud = |pts: Vec<Vec3>| fast::Cloud::new(pts).ok_or_else(|| FlowError::BadInput("empty cloud".into()));
+        Ok(FastProblem {
+            source_target: cloud(pb.train_src.clone())?,
+            target: cloud(pb.target.clone())?,
+            intermediates: pb.intermediates.iter().map(|p| cloud(p.clone())).collect::<Result<_, _>>()?,
+            pb,
+        })
+    }
+
+    fn batch(&self, settings: &FlowSettings, steps_per_unit: usize) -> fast::Batch<'_> {
+        fast::Batch {
+            source: &self.pb.train_src,
+            source_target: &self.source_target,
+            target: &self.target,
+            intermediates: &self.intermediates,
+            times: &self.pb.times,
+            neighbourhood: &self.pb.neighbourhood,
+            arap: settings.regulariser == Regulariser::Arap,
+            end_weight: settings.end_weight,
+            regulariser_weight: settings.regulariser_weight,
+            learn_end_time: settings.learn_end_time,
+            steps_per_unit,
+        }
+    }
+}
+
 /// The learning rate at `step` (step decay).
 fn learning_rate(settings: &FlowSettings, step: usize) -> f64 {
     if settings.decay_every > 0 {
@@ -214,25 +250,9 @@ fn train_flow_fast(
 ) -> Result<TrainOutcome, FlowError> {
     let started = std::time::Instant::now();
     let device = Device::default();
-    let pb = problem(source, source_faces, target, guidance, settings, &device);
+    let fp = FastProblem::new(problem(source, source_faces, target, guidance, settings, &device))?;
+    let batch = fp.batch(settings, steps_per_unit);
     let mut net = fast::FastNet::from_weights(&FlowNet::new(settings.hidden, settings.layers, settings.seed, &device).snapshot());
-    let cloud = |pts: Vec<Vec3>| fast::Cloud::new(pts).ok_or_else(|| FlowError::BadInput("empty cloud".into()));
-    let source_target = cloud(pb.train_src.clone())?;
-    let target_cloud = cloud(pb.target.clone())?;
-    let intermediates: Vec<fast::Cloud> = pb.intermediates.iter().map(|p| cloud(p.clone())).collect::<Result<_, _>>()?;
-    let batch = fast::Batch {
-        source: &pb.train_src,
-        source_target: &source_target,
-        target: &target_cloud,
-        intermediates: &intermediates,
-        times: &pb.times,
-        neighbourhood: &pb.neighbourhood,
-        arap: settings.regulariser == Regulariser::Arap,
-        end_weight: settings.end_weight,
-        regulariser_weight: settings.regulariser_weight,
-        learn_end_time: settings.learn_end_time,
-        steps_per_unit,
-    };
     let mut adam = fast::Adam::new(net.params.len());
     let mut history = Vec::with_capacity(settings.steps);
     let mut cancelled = false;
@@ -400,25 +420,9 @@ pub fn compare_gradients(
     let (total, progress) = burn_loss(&net, &bp, settings)?;
     let grads = total.backward();
     let burn_grad = net.flat_gradient(&grads);
-    let pb = problem(source, source_faces, target, guidance, settings, &device);
     let steps_per_unit = fast::supports(&settings.solver).ok_or_else(|| FlowError::BadInput("the fast path runs RK4 only".into()))?;
-    let cloud = |pts: Vec<Vec3>| fast::Cloud::new(pts).ok_or_else(|| FlowError::BadInput("empty cloud".into()));
-    let (source_target, target_cloud) = (cloud(pb.train_src.clone())?, cloud(pb.target.clone())?);
-    let intermediates: Vec<fast::Cloud> = pb.intermediates.iter().map(|p| cloud(p.clone())).collect::<Result<_, _>>()?;
-    let batch = fast::Batch {
-        source: &pb.train_src,
-        source_target: &source_target,
-        target: &target_cloud,
-        intermediates: &intermediates,
-        times: &pb.times,
-        neighbourhood: &pb.neighbourhood,
-        arap: settings.regulariser == Regulariser::Arap,
-        end_weight: settings.end_weight,
-        regulariser_weight: settings.regulariser_weight,
-        learn_end_time: settings.learn_end_time,
-        steps_per_unit,
-    };
-    let fast_result = fast::loss_and_gradient(&fast::FastNet::from_weights(weights), &batch);
+    let fp = FastProblem::new(problem(source, source_faces, target, guidance, settings, &device))?;
+    let fast_result = fast::loss_and_gradient(&fast::FastNet::from_weights(weights), &fp.batch(settings, steps_per_unit));
     Ok(((progress, burn_grad), fast_result))
 }
 
