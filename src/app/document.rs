@@ -215,6 +215,13 @@ impl Document {
         builtin.into_iter().chain(self.extra.iter().map(|s| &**s)).find(|s| s.id() == id)
     }
 
+    /// Every stage's session saver, in pipeline order (the refinement saves with the flow).
+    pub fn session_savers(&self) -> Vec<super::session::SessionSaver> {
+        let mut savers = vec![ViewsStage::session_save(self), MorphStage::session_save(self), FlowStage::session_save(self)];
+        savers.extend(self.extra.iter().map(|s| s.saver(self)));
+        savers.into_iter().flatten().collect()
+    }
+
     /// Take what the running stages streamed since the last frame.
     pub fn drain_stage_messages(&mut self) {
         self.views.drain();

@@ -12,7 +12,6 @@ use super::StudioState;
 use crate::geometry::io::atomic_write;
 use crate::geometry::transform::Alignment;
 use crate::pipeline::flow::FlowSettings;
-use crate::pipeline::flow::weights::FlowWeights;
 use serde::{Deserialize, Serialize};
 use sha2::Digest;
 use std::path::{Path, PathBuf};
@@ -44,7 +43,8 @@ pub struct FlowRecord {
     pub refined: Option<String>,
 }
 
-/// The file's layout.
+/// The file's layout. Each stage keeps its record under its own key (`views`, `morph`, `flow`:
+/// what sessions have always held there), written and read by the stage itself.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct SessionFile {
     pub format: String,
@@ -53,12 +53,9 @@ pub struct SessionFile {
     pub target: Option<InputRecord>,
     /// Paths, alignment, stage settings and the UI layout (view, camera, tab, timeline).
     pub state: StudioState,
-    pub flow: Option<FlowRecord>,
-    /// The views stage's images (relative folder), when they were rendered.
-    pub views: Option<String>,
-    /// The morph stage's folder (relative), when there is a morph. Absent in older sessions.
-    #[serde(default)]
-    pub morph: Option<String>,
+    /// Stage records by stage key.
+    #[serde(flatten)]
+    pub stages: serde_json::Map<String, serde_json::Value>,
 }
 
 /// SHA-256 of a file's bytes, hex.
@@ -67,78 +64,33 @@ pub fn file_sha256(path: &Path) -> Result<String, String> {
     Ok(sha2::Sha256::digest(&bytes).iter().map(|b| format!("{b:02x}")).collect())
 }
 
-/// What is saved besides the state: the trained flow and the transform back to the target's
-/// original frame (for the run-directory `report.json`).
-pub struct SessionOutputs<'a> {
-    pub flow: Option<(&'a FlowWeights, FlowSettings, Alignment, bool)>,
-    pub source_welded: bool,
-    pub source_vertices: usize,
-    pub original_from_aligned: glam::Affine3A,
-    pub views: Option<(&'a crate::pipeline::views::ViewsResult, crate::pipeline::views::ShapeFrame, crate::pipeline::views::ShapeFrame)>,
-    /// Stage 5: (refined end, the flow's end), normalised aligned frame, with the source's faces.
-    pub refined: Option<(Vec<glam::Vec3>, Vec<glam::Vec3>, Vec<[u32; 3]>)>,
-    /// Stage 2's frames (saved with the views' cameras.json beside them).
-    pub morph: Option<&'a crate::pipeline::morph::MorphResult>,
+/// What a stage's saver sees: the folder and the inputs as recorded (path and hash).
+pub struct SaveContext<'a> {
+    pub dir: &'a Path,
+    pub source: Option<&'a InputRecord>,
+    pub target: Option<&'a InputRecord>,
 }
+
+/// A stage's part of a save, made on the UI thread from the document and run on the saving
+/// worker: writes the stage's files into the folder and returns its record (key, JSON) for
+/// `session.json`, or None when there is nothing to keep.
+pub type SessionSaver = Box<dyn FnOnce(&SaveContext) -> Result<Option<(&'static str, serde_json::Value)>, String> + Send>;
 
 /// Write a session folder. Stage files first, `session.json` last (atomically), so a crash
 /// mid-save leaves the previous `session.json` pointing at complete files.
-pub fn save_session(dir: &Path, state: &StudioState, outputs: &SessionOutputs<'_>) -> Result<SessionFile, String> {
+pub fn save_session(dir: &Path, state: &StudioState, savers: Vec<SessionSaver>) -> Result<SessionFile, String> {
     std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
     let record = |p: &Option<PathBuf>| -> Result<Option<InputRecord>, String> {
         p.as_ref().map(|p| Ok(InputRecord { path: std::path::absolute(p).unwrap_or_else(|_| p.clone()), sha256: file_sha256(p)? })).transpose()
     };
     let source = record(&state.source_path)?;
     let target = record(&state.target_path)?;
-    let mut flow = None;
-    if let (Some((w, settings, alignment, finished)), Some(s), Some(t)) = (outputs.flow, &source, &target) {
-        w.save(&dir.join("flow.safetensors"), &dir.join("flow.json")).map_err(|e| e.to_string())?;
-        flow = Some(FlowRecord {
-            weights: "flow.safetensors".into(),
-            config: "flow.json".into(),
-            settings,
-            alignment,
-            source_sha256: s.sha256.clone(),
-            target_sha256: t.sha256.clone(),
-            finished,
-            refined: None,
-        });
-        if let (Some((refined, flow_end, faces)), Some(rec)) = (&outputs.refined, flow.as_mut()) {
-            // As `srif register` writes them, so `srif export` blends the refinement in too.
-            use crate::geometry::io::{PlyEncoding, save_ply};
-            let to_original = |p: &[glam::Vec3]| p.iter().map(|&q| outputs.original_from_aligned.transform_point3(q)).collect::<Vec<_>>();
-            let mesh = |p: &[glam::Vec3]| crate::geometry::Mesh { positions: to_original(p), faces: faces.clone(), ..Default::default() };
-            save_ply(&mesh(refined), &dir.join("registered.ply"), PlyEncoding::BinaryLittleEndian).map_err(|e| e.to_string())?;
-            save_ply(&mesh(flow_end), &dir.join("flow_result.ply"), PlyEncoding::BinaryLittleEndian).map_err(|e| e.to_string())?;
-            rec.refined = Some("registered.ply".into());
+    let ctx = SaveContext { dir, source: source.as_ref(), target: target.as_ref() };
+    let mut stages = serde_json::Map::new();
+    for saver in savers {
+        if let Some((key, value)) = saver(&ctx)? {
+            stages.insert(key.to_string(), value);
         }
-        let rows = glam::Mat4::from(outputs.original_from_aligned).transpose().to_cols_array_2d();
-        let report = serde_json::json!({
-            "format": "srif-register/1",
-            "written_by": "SRIF Studio session",
-            "source": s.path,
-            "target": t.path,
-            "source_welded": outputs.source_welded,
-            "source_vertices": outputs.source_vertices,
-            "original_from_aligned": rows,
-            "alignment": alignment,
-            "settings": settings,
-        });
-        let text = serde_json::to_string_pretty(&report).map_err(|e| e.to_string())?;
-        let path = dir.join("report.json");
-        atomic_write(&path, |w| std::io::Write::write_all(w, text.as_bytes())).map_err(|e| format!("{}: {e}", path.display()))?;
-    }
-    let mut views = None;
-    if let Some((result, sf, tf)) = &outputs.views {
-        crate::pipeline::views::write_views(result, &dir.join("views"), sf, tf).map_err(|e| e.to_string())?;
-        views = Some("views".to_string());
-    }
-    let mut morph = None;
-    if let (Some(m), Some((result, sf, tf))) = (outputs.morph, &outputs.views) {
-        let mdir = dir.join("morph");
-        crate::pipeline::morph::write_morph(m, &mdir, None).map_err(|e| e.to_string())?;
-        crate::pipeline::views::write_cameras_json(result, &mdir, sf, tf).map_err(|e| e.to_string())?;
-        morph = Some("morph".to_string());
     }
     let file = SessionFile {
         format: SESSION_FORMAT.into(),
@@ -146,9 +98,7 @@ pub fn save_session(dir: &Path, state: &StudioState, outputs: &SessionOutputs<'_
         source,
         target,
         state: state.clone(),
-        flow,
-        views,
-        morph,
+        stages,
     };
     let text = serde_json::to_string_pretty(&file).map_err(|e| e.to_string())?;
     let path = dir.join(SESSION_FILE);
@@ -156,21 +106,29 @@ pub fn save_session(dir: &Path, state: &StudioState, outputs: &SessionOutputs<'_
     Ok(file)
 }
 
-/// A session as read back: what was valid, and what was not.
+/// Write a JSON file atomically (for the stages' savers).
+pub fn write_json(path: &Path, value: &serde_json::Value) -> Result<(), String> {
+    let text = serde_json::to_string_pretty(value).map_err(|e| e.to_string())?;
+    atomic_write(path, |w| std::io::Write::write_all(w, text.as_bytes())).map_err(|e| format!("{}: {e}", path.display()))
+}
+
+/// A session as read back: its state, its raw file (each stage reads its own record from it
+/// when it is restored), which inputs changed, and what could not be read.
 pub struct LoadedSession {
     pub dir: PathBuf,
     pub state: StudioState,
-    pub flow: Option<(FlowWeights, FlowRecord)>,
-    /// The refined end state in the target's original frame, when the session has one.
-    pub refined: Option<Vec<glam::Vec3>>,
-    /// The views stage's renders, when they were saved and the inputs are unchanged.
-    pub views: Option<crate::pipeline::views::ViewsResult>,
-    /// The morph stage's frames, when they were saved.
-    pub morph: Option<crate::pipeline::morph::MorphResult>,
+    pub value: serde_json::Value,
     /// Inputs whose file is missing or changed since saving (source, target).
     pub input_changed: [bool; 2],
     /// One line per thing that could not be restored.
     pub problems: Vec<String>,
+}
+
+impl LoadedSession {
+    /// Whether either input changed since saving.
+    pub fn inputs_changed(&self) -> bool {
+        self.input_changed.iter().any(|&c| c)
+    }
 }
 
 /// Fields of `value` merged one by one into `T::default()`: a field that does not parse
@@ -229,60 +187,7 @@ pub fn read_session(dir: &Path) -> Result<LoadedSession, String> {
             state.target_path = Some(p);
         }
     }
-    let flow = match serde_json::from_value::<Option<FlowRecord>>(value["flow"].clone()) {
-        Ok(Some(rec)) => {
-            let weights_path = dir.join(&rec.weights);
-            match FlowWeights::load(&weights_path) {
-                Ok(w) => Some((w, rec)),
-                Err(e) => {
-                    problems.push(format!("flow: {e}; the flow stage must be run again"));
-                    None
-                }
-            }
-        }
-        Ok(None) => None,
-        Err(e) => {
-            problems.push(format!("flow: record not valid ({e}); the flow stage must be run again"));
-            None
-        }
-    };
-    let mut refined = None;
-    if let Some(rel) = flow.as_ref().and_then(|(_, r)| r.refined.clone()) {
-        let path = dir.join(&rel);
-        match crate::geometry::io::load_mesh(&path, &crate::geometry::io::LoadOptions::default()) {
-            Ok(m) => refined = Some(m.mesh.positions),
-            Err(e) => problems.push(format!("refinement: {e}; stage 5 must be run again")),
-        }
-    }
-    let mut views = None;
-    if let Some(v) = value["views"].as_str() {
-        match crate::pipeline::views::read_views(&dir.join(v)) {
-            Ok((result, alignment)) => {
-                // Renders of changed inputs, another alignment or other settings are not reused.
-                if !input_changed.iter().any(|&c| c) && alignment == Some(state.alignment) && result.settings == state.views {
-                    views = Some(result);
-                }
-            }
-            Err(e) => problems.push(format!("views: {e}; the views are rendered again")),
-        }
-    }
-    let mut morph = None;
-    if let Some(m) = value["morph"].as_str() {
-        match crate::pipeline::morph::read_morph(&dir.join(m)) {
-            Ok(r) => morph = Some(r),
-            Err(e) => problems.push(format!("morph: {e}; stage 2 must be run again")),
-        }
-    }
-    Ok(LoadedSession { dir: dir.to_path_buf(), state, flow, refined, views, morph, input_changed, problems })
-}
-
-impl LoadedSession {
-    /// Whether the saved flow still matches the inputs, alignment and settings it was trained on.
-    pub fn flow_is_current(&self) -> bool {
-        self.flow.as_ref().is_some_and(|(_, r)| {
-            !self.input_changed.iter().any(|&c| c) && r.alignment == self.state.alignment && r.settings == self.state.flow && r.finished
-        })
-    }
+    Ok(LoadedSession { dir: dir.to_path_buf(), state, value, input_changed, problems })
 }
 
 // ---------------------------------------------------------------- the document's sessions
@@ -297,33 +202,14 @@ impl Document {
             return;
         }
         let state = self.state.clone();
-        let flow = match (&self.flow.weights, self.flow.result_key) {
-            (Some(w), Some(k)) if self.flow.running.is_none() => Some((w.clone(), k.settings, k.alignment, self.flow.finished)),
-            _ => None,
-        };
-        let (source_welded, source_vertices) = self.source.as_ref().map_or((false, 0), |s| (s.loaded.report.was_welded(), s.normalized.mesh.vertex_count()));
-        let original_from_aligned = self.target.as_ref().map_or(glam::Affine3A::IDENTITY, |t| t.original_from_aligned(&self.state.alignment));
-        let views = super::stages::views::shape_frames(self);
-        let morph = self.morph.result.clone();
-        let refined = match (&self.flow.refined, &self.flow.cache, &self.source) {
-            (Some((_, r)), Some(c), Some(s)) if self.flow.is_refined() => Some((r.to_vec(), c.sample(1.0), s.normalized.mesh.faces.clone())),
-            _ => None,
-        };
+        let savers = self.session_savers();
         self.saving_session = true;
         self.autosaved = Some((serde_json::to_string(&self.state).unwrap_or_default(), self.flow.result_generation() + (self.morph.generation << 32)));
         self.last_autosave = std::time::Instant::now();
         let started = self.spawn(jobs, if quiet { "Autosaving the session" } else { "Saving the session" }, move |_| {
-            let outputs = SessionOutputs {
-                flow: flow.as_ref().map(|(w, s, a, f)| (&**w, *s, *a, *f)),
-                source_welded,
-                source_vertices,
-                original_from_aligned,
-                views: views.as_ref().map(|(r, s, t)| (&**r, s.clone(), t.clone())),
-                refined,
-                morph: morph.as_deref(),
-            };
-            let result = save_session(&dir, &state, &outputs).map(|f| {
-                format!("{} (flow {}, views {})", dir.display(), if f.flow.is_some() { "saved" } else { "none" }, if f.views.is_some() { "saved" } else { "none" })
+            let result = save_session(&dir, &state, savers).map(|f| {
+                let kept: Vec<&str> = f.stages.keys().map(|k| k.as_str()).collect();
+                format!("{} ({})", dir.display(), if kept.is_empty() { "no stage results".to_string() } else { kept.join(", ") })
             });
             completion(move |doc: &mut Document, _| {
                 doc.saving_session = false;
@@ -399,9 +285,14 @@ impl Document {
         if self.restoring.is_none() || self.source.is_none() || self.target.is_none() {
             return;
         }
-        let Some(mut ls) = self.restoring.take() else { return };
-        super::stages::views::restore_from_session(self, &mut ls);
-        super::stages::morph::restore_from_session(self, &mut ls);
-        super::stages::flow::restore_from_session(self, jobs, &mut ls);
+        let Some(ls) = self.restoring.take() else { return };
+        use super::stage::Stage;
+        super::stages::views::ViewsStage::session_restore(self, jobs, &ls);
+        super::stages::morph::MorphStage::session_restore(self, jobs, &ls);
+        super::stages::flow::FlowStage::session_restore(self, jobs, &ls);
+        let extra: Vec<_> = self.extra.iter().map(|s| s.restorer()).collect();
+        for restore in extra {
+            restore(self, jobs, &ls);
+        }
     }
 }

@@ -7,6 +7,7 @@
 
 use super::document::Document;
 use super::jobs::{JobCtl, JobEnd, JobId, JobRunner, completion};
+use super::session::{LoadedSession, SessionSaver};
 use std::any::Any;
 use std::sync::mpsc::{Receiver, Sender, channel};
 
@@ -85,6 +86,14 @@ pub trait Stage: Default + Send + 'static {
     fn on_start(_slot: &mut StageSlot<Self>) {}
     /// One streamed message (called once per frame for each).
     fn receive(_slot: &mut StageSlot<Self>, _message: Self::Message) {}
+    /// This stage's part of a session save: made from the document now, run on the saving
+    /// worker (files into the folder, a record for `session.json`). None: nothing to keep.
+    fn session_save(_doc: &Document) -> Option<SessionSaver> {
+        None
+    }
+    /// Take this stage's result back from a session once the inputs are in: done if the key
+    /// it was made from still matches, stale otherwise; a problem becomes a message.
+    fn session_restore(_doc: &mut Document, _jobs: &mut JobRunner<Document>, _session: &LoadedSession) {}
     /// A one-line summary of the streamed progress for the panel.
     fn progress_text(_progress: &Self::Progress) -> Option<String> {
         None
@@ -244,6 +253,10 @@ pub trait AnyStage: Send {
     fn job(&self) -> Option<JobId>;
     fn progress_text(&self) -> Option<String>;
     fn drain(&mut self);
+    /// This stage's session saver (see [`Stage::session_save`]).
+    fn saver(&self, doc: &Document) -> Option<SessionSaver>;
+    /// This stage's session restore (see [`Stage::session_restore`]).
+    fn restorer(&self) -> fn(&mut Document, &mut JobRunner<Document>, &LoadedSession);
     /// Start this stage (a function of the document, so it can borrow it whole).
     fn starter(&self) -> fn(&mut Document, &mut JobRunner<Document>) -> Result<JobId, String>;
     fn as_any(&self) -> &dyn Any;
@@ -271,6 +284,12 @@ impl<S: Stage> AnyStage for StageSlot<S> {
     }
     fn starter(&self) -> fn(&mut Document, &mut JobRunner<Document>) -> Result<JobId, String> {
         start_stage::<S>
+    }
+    fn saver(&self, doc: &Document) -> Option<SessionSaver> {
+        S::session_save(doc)
+    }
+    fn restorer(&self) -> fn(&mut Document, &mut JobRunner<Document>, &LoadedSession) {
+        S::session_restore
     }
     fn as_any(&self) -> &dyn Any {
         self

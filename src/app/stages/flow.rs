@@ -5,7 +5,7 @@
 
 use crate::app::document::{Command, Document};
 use crate::app::jobs::{JobEnd, JobRunner, completion};
-use crate::app::session::LoadedSession;
+use crate::app::session::{FlowRecord, LoadedSession, SessionSaver};
 use crate::app::stage::{Accepted, Stage, StageSlot, StageWork};
 use crate::geometry::transform::Alignment;
 use crate::pipeline::flow::weights::FlowWeights;
@@ -147,6 +147,105 @@ impl Stage for FlowStage {
         }
     }
 
+    /// `flow.safetensors` + `flow.json`, the refined end state (`registered.ply`,
+    /// `flow_result.ply`) and `report.json`, as `srif register` writes them, so `srif export`
+    /// reads a session folder as a run; record "flow" ([`FlowRecord`]).
+    fn session_save(doc: &Document) -> Option<SessionSaver> {
+        let (w, key) = (doc.flow.weights.clone()?, doc.flow.result_key?);
+        if doc.flow.running.is_some() {
+            return None;
+        }
+        let finished = doc.flow.finished;
+        let (s, t) = (doc.source.as_ref()?, doc.target.as_ref()?);
+        let (source_welded, source_vertices) = (s.loaded.report.was_welded(), s.normalized.mesh.vertex_count());
+        let original_from_aligned = t.original_from_aligned(&doc.state.alignment);
+        let refined = match (&doc.flow.refined, &doc.flow.cache) {
+            (Some((_, r)), Some(c)) if doc.flow.is_refined() => Some((r.to_vec(), c.sample(1.0), s.normalized.mesh.faces.clone())),
+            _ => None,
+        };
+        Some(Box::new(move |ctx| {
+            let (Some(src), Some(tgt)) = (ctx.source, ctx.target) else { return Ok(None) };
+            let dir = ctx.dir;
+            w.save(&dir.join("flow.safetensors"), &dir.join("flow.json")).map_err(|e| e.to_string())?;
+            let mut record = FlowRecord {
+                weights: "flow.safetensors".into(),
+                config: "flow.json".into(),
+                settings: key.settings,
+                alignment: key.alignment,
+                source_sha256: src.sha256.clone(),
+                target_sha256: tgt.sha256.clone(),
+                finished,
+                refined: None,
+            };
+            if let Some((refined, flow_end, faces)) = &refined {
+                use crate::geometry::io::{PlyEncoding, save_ply};
+                let mesh = |p: &[glam::Vec3]| crate::geometry::Mesh { positions: p.iter().map(|&q| original_from_aligned.transform_point3(q)).collect(), faces: faces.clone(), ..Default::default() };
+                save_ply(&mesh(refined), &dir.join("registered.ply"), PlyEncoding::BinaryLittleEndian).map_err(|e| e.to_string())?;
+                save_ply(&mesh(flow_end), &dir.join("flow_result.ply"), PlyEncoding::BinaryLittleEndian).map_err(|e| e.to_string())?;
+                record.refined = Some("registered.ply".into());
+            }
+            let report = serde_json::json!({
+                "format": "srif-register/1",
+                "written_by": "SRIF Studio session",
+                "source": src.path,
+                "target": tgt.path,
+                "source_welded": source_welded,
+                "source_vertices": source_vertices,
+                "original_from_aligned": glam::Mat4::from(original_from_aligned).transpose().to_cols_array_2d(),
+                "alignment": key.alignment,
+                "settings": key.settings,
+            });
+            crate::app::session::write_json(&dir.join("report.json"), &report)?;
+            Ok(Some(("flow", serde_json::to_value(&record).map_err(|e| e.to_string())?)))
+        }))
+    }
+
+    /// The network comes back with its trajectory cache rebuilt (on a worker unless loading
+    /// blocks): done if the inputs, alignment and settings it was trained on still hold, stale
+    /// otherwise; the refinement with it when the flow is current.
+    fn session_restore(doc: &mut Document, jobs: &mut JobRunner<Document>, session: &LoadedSession) {
+        let record = match serde_json::from_value::<Option<FlowRecord>>(session.value["flow"].clone()) {
+            Ok(Some(r)) => r,
+            Ok(None) => return,
+            Err(e) => return doc.error(format!("session: flow: record not valid ({e}); the flow stage must be run again")),
+        };
+        let weights = match FlowWeights::load(&session.dir.join(&record.weights)) {
+            Ok(w) => w,
+            Err(e) => return doc.error(format!("session: flow: {e}; the flow stage must be run again")),
+        };
+        let current = !session.inputs_changed() && record.alignment == doc.state.alignment && record.settings == doc.state.flow && record.finished;
+        let mut refined = None;
+        if let Some(rel) = &record.refined {
+            match crate::geometry::io::load_mesh(&session.dir.join(rel), &crate::geometry::io::LoadOptions::default()) {
+                Ok(m) => refined = Some(m.mesh.positions).filter(|_| current),
+                Err(e) => doc.error(format!("session: refinement: {e}; stage 5 must be run again")),
+            }
+        }
+        let Some(mut key) = FlowStage::current_key(doc) else { return };
+        if !current {
+            // A key no input has: the stage shows the flow, marked stale.
+            key.source_generation = 0;
+            key.settings = record.settings;
+            key.alignment = record.alignment;
+        }
+        let Some(s) = &doc.source else { return };
+        let points = s.normalized.mesh.positions.clone();
+        let finished = record.finished;
+        let build = move || {
+            let cache = TrajectoryCache::build(&weights, &points, 33, 32);
+            (weights, cache)
+        };
+        if doc.blocking {
+            let (w, cache) = build();
+            accept_restored(doc, key, w, cache, finished, refined);
+        } else {
+            doc.spawn(jobs, "Restoring the flow", move |_| {
+                let (w, cache) = build();
+                completion(move |doc: &mut Document, _| accept_restored(doc, key, w, cache, finished, refined))
+            });
+        }
+    }
+
     fn receive(slot: &mut StageSlot<Self>, message: FlowMessage) {
         match message {
             FlowMessage::Progress(p) => {
@@ -170,37 +269,6 @@ impl Stage for FlowStage {
 
     fn progress_text(p: &TrainProgress) -> Option<String> {
         Some(format!("step {}/{}", p.step, p.steps))
-    }
-}
-
-/// A flow read from a session: its trajectory cache is built (on a worker unless loading
-/// blocks), then the slot is done with it if the session's key still matches, else stale.
-pub fn restore_from_session(doc: &mut Document, jobs: &mut JobRunner<Document>, session: &mut LoadedSession) {
-    let current = session.flow_is_current();
-    let Some((weights, record)) = session.flow.take() else { return };
-    let refined = session.refined.take().filter(|_| current);
-    let Some(mut key) = FlowStage::current_key(doc) else { return };
-    if !current {
-        // A key no input has: the stage shows the flow, marked stale.
-        key.source_generation = 0;
-        key.settings = record.settings;
-        key.alignment = record.alignment;
-    }
-    let Some(s) = &doc.source else { return };
-    let points = s.normalized.mesh.positions.clone();
-    let finished = record.finished;
-    let build = move || {
-        let cache = TrajectoryCache::build(&weights, &points, 33, 32);
-        (weights, cache)
-    };
-    if doc.blocking {
-        let (w, cache) = build();
-        accept_restored(doc, key, w, cache, finished, refined);
-    } else {
-        doc.spawn(jobs, "Restoring the flow", move |_| {
-            let (w, cache) = build();
-            completion(move |doc: &mut Document, _| accept_restored(doc, key, w, cache, finished, refined))
-        });
     }
 }
 

@@ -5,7 +5,8 @@
 
 use crate::app::document::Document;
 use crate::app::jobs::JobEnd;
-use crate::app::session::LoadedSession;
+use crate::app::jobs::JobRunner;
+use crate::app::session::{LoadedSession, SessionSaver};
 use crate::app::stage::{Accepted, Stage, StageSlot, StageWork};
 use crate::app::stages::views::ViewsKey;
 use crate::pipeline::morph::classical::ClassicalMorpher;
@@ -110,6 +111,40 @@ impl Stage for MorphStage {
         }))
     }
 
+    /// `morph/`: a morph folder (with the views' cameras.json); record "morph" (the folder).
+    fn session_save(doc: &Document) -> Option<SessionSaver> {
+        let morph = doc.morph.result.clone()?;
+        let (views, sf, tf) = crate::app::stages::views::shape_frames(doc)?;
+        Some(Box::new(move |ctx| {
+            let dir = ctx.dir.join("morph");
+            crate::pipeline::morph::write_morph(&morph, &dir, None).map_err(|e| e.to_string())?;
+            crate::pipeline::views::write_cameras_json(&views, &dir, &sf, &tf).map_err(|e| e.to_string())?;
+            Ok(Some(("morph", serde_json::json!("morph"))))
+        }))
+    }
+
+    /// Done if the views came back current and the settings match; shown but stale otherwise.
+    fn session_restore(doc: &mut Document, _jobs: &mut JobRunner<Document>, session: &LoadedSession) {
+        let Some(rel) = session.value["morph"].as_str() else { return };
+        let result = match crate::pipeline::morph::read_morph(&session.dir.join(rel)) {
+            Ok(r) => r,
+            Err(e) => return doc.error(format!("session: morph: {e}; stage 2 must be run again")),
+        };
+        let key = MorphStage::current_key(doc);
+        doc.morph.data.take(result);
+        match key {
+            Some(k) => doc.morph.restore(k, true),
+            None => {
+                // No current views to key it to: a key no input has.
+                if let Some(mut v) = doc.views.result_key.or_else(|| doc.views_key()) {
+                    v.source_generation = 0;
+                    doc.morph.restore(MorphKey { views: v, settings: doc.state.morph.clone() }, true);
+                }
+            }
+        }
+        doc.info("morph restored from the session");
+    }
+
     fn accept(doc: &mut Document, _key: &MorphKey, output: MorphResult, end: &JobEnd) -> Accepted {
         if end.cancelled {
             return Accepted::Discarded;
@@ -118,23 +153,4 @@ impl Stage for MorphStage {
         doc.morph.data.take(output);
         Accepted::Complete
     }
-}
-
-/// A morph read from a session: done if the views came back current and the settings match.
-pub fn restore_from_session(doc: &mut Document, session: &mut LoadedSession) {
-    let Some(result) = session.morph.take() else { return };
-    let key = MorphStage::current_key(doc);
-    doc.morph.data.take(result);
-    match key {
-        Some(k) => doc.morph.restore(k, true),
-        None => {
-            // No current views to key it to: shown, but stale.
-            let views = doc.views.result_key.or_else(|| doc.views_key());
-            if let Some(mut v) = views {
-                v.source_generation = 0;
-                doc.morph.restore(MorphKey { views: v, settings: doc.state.morph.clone() }, true);
-            }
-        }
-    }
-    doc.info("morph restored from the session");
 }

@@ -4,11 +4,12 @@
 
 use crate::app::document::Document;
 use crate::app::jobs::JobEnd;
-use crate::app::session::LoadedSession;
+use crate::app::jobs::JobRunner;
+use crate::app::session::{LoadedSession, SessionSaver};
 use crate::app::stage::{Accepted, Stage, StageSlot, StageWork};
 use crate::geometry::Mesh;
 use crate::geometry::transform::Alignment;
-use crate::pipeline::views::{ShapeFrame, ViewCamera, ViewsResult, ViewsSettings, render_views};
+use crate::pipeline::views::{ShapeFrame, ViewCamera, ViewsResult, ViewsSettings, read_views, render_views};
 use crate::render::GpuContext;
 use glam::Vec3;
 use std::sync::Arc;
@@ -142,6 +143,32 @@ impl Stage for ViewsStage {
         }))
     }
 
+    /// `views/`: the stage directory as `srif render` writes it; record "views" (the folder).
+    fn session_save(doc: &Document) -> Option<SessionSaver> {
+        let (result, sf, tf) = shape_frames(doc)?;
+        Some(Box::new(move |ctx| {
+            crate::pipeline::views::write_views(&result, &ctx.dir.join("views"), &sf, &tf).map_err(|e| e.to_string())?;
+            Ok(Some(("views", serde_json::json!("views"))))
+        }))
+    }
+
+    /// Renders of changed inputs, another alignment or other settings are not reused: the
+    /// views are rendered again instead.
+    fn session_restore(doc: &mut Document, _jobs: &mut JobRunner<Document>, session: &LoadedSession) {
+        let Some(rel) = session.value["views"].as_str() else { return };
+        let Some(key) = ViewsStage::current_key(doc) else { return };
+        match read_views(&session.dir.join(rel)) {
+            Ok((result, alignment)) => {
+                if !session.inputs_changed() && alignment == Some(doc.state.alignment) && result.settings == doc.state.views {
+                    doc.views.data.take(result);
+                    doc.views.restore(key, true);
+                    doc.info("views restored from the session");
+                }
+            }
+            Err(e) => doc.error(format!("session: views: {e}; the views are rendered again")),
+        }
+    }
+
     fn accept(doc: &mut Document, _key: &ViewsKey, output: ViewsResult, end: &JobEnd) -> Accepted {
         // A cancelled render is outdated (its replacement starts next frame): nothing to say.
         if end.cancelled {
@@ -151,17 +178,6 @@ impl Stage for ViewsStage {
         doc.views.data.take(output);
         doc.info(format!("rendered {n} views of both shapes"));
         Accepted::Complete
-    }
-}
-
-/// Views read from a session: done without re-rendering when the inputs are unchanged (the
-/// session reader only returns views whose alignment and settings match).
-pub fn restore_from_session(doc: &mut Document, session: &mut LoadedSession) {
-    let Some(key) = ViewsStage::current_key(doc) else { return };
-    if let Some(result) = session.views.take() {
-        doc.views.data.take(result);
-        doc.views.restore(key, true);
-        doc.info("views restored from the session");
     }
 }
 
