@@ -1,0 +1,245 @@
+//! The fast path's training step: the losses (Chamfer with k-d trees, ARAP or edge energy)
+//! with their gradients between the forward and the backward sweep, and Adam.
+
+use super::super::loss::{Neighbourhood, best_fit_rotations};
+use super::{BLOCK, BlockForward, FastNet, Scratch, block_forward, keeps_activations, rk4_backward, rk4_grid};
+use crate::geometry::spatial::PointIndex;
+use glam::Vec3;
+use rayon::prelude::*;
+
+/// One evaluation of the loss and of every parameter's gradient.
+pub struct LossAndGradient {
+    pub total: f32,
+    pub chamfer_source: f32,
+    pub chamfer_target: f32,
+    pub chamfer_intermediate: f32,
+    pub regulariser: f32,
+    pub gradient: Vec<f32>,
+    pub evaluations: usize,
+}
+
+/// A cloud to match, with its index.
+pub struct Cloud {
+    pub points: Vec<Vec3>,
+    index: PointIndex,
+}
+
+impl Cloud {
+    pub fn new(points: Vec<Vec3>) -> Option<Cloud> {
+        let index = PointIndex::new(&points)?;
+        Some(Cloud { points, index })
+    }
+}
+
+/// Squared Chamfer (mean both ways) of `pred` to `target`, adding `weight` x its gradient.
+fn chamfer(pred: &[Vec3], target: &Cloud, weight: f32, grad: &mut [Vec3]) -> f32 {
+    let n = pred.len() as f32;
+    let m = target.points.len() as f32;
+    let to_target = target.index.nearest_all(pred);
+    let mut forward = 0.0f64;
+    for (i, &(j, _)) in to_target.iter().enumerate() {
+        let d = pred[i] - target.points[j];
+        forward += d.length_squared() as f64;
+        grad[i] += weight * 2.0 * d / n;
+    }
+    let Some(pred_index) = PointIndex::new(pred) else { return (forward / n as f64) as f32 };
+    let to_pred = pred_index.nearest_all(&target.points);
+    let mut backward = 0.0f64;
+    for (j, &(i, _)) in to_pred.iter().enumerate() {
+        let d = pred[i] - target.points[j];
+        backward += d.length_squared() as f64;
+        grad[i] += weight * 2.0 * d / m;
+    }
+    (forward / n as f64 + backward / m as f64) as f32
+}
+
+/// The ARAP (or edge) energy of `x` over `nb`, adding `weight` x its gradient.
+fn regulariser(x: &[Vec3], nb: &Neighbourhood, arap: bool, weight: f32, grad: &mut [Vec3]) -> f32 {
+    let n = nb.point_count().max(1) as f32;
+    let rotations = arap.then(|| best_fit_rotations(x, nb));
+    let mut e = 0.0f64;
+    for &(i, j) in &nb.pairs {
+        let mut r = x[i] - x[j];
+        if let Some(rot) = &rotations {
+            let rest = nb.rest[i] - nb.rest[j];
+            let v = rot[i] * nalgebra::Vector3::new(rest.x, rest.y, rest.z);
+            r -= Vec3::new(v.x, v.y, v.z);
+        }
+        e += r.length_squared() as f64;
+        let g = weight * 2.0 * r / n;
+        grad[i] += g;
+        grad[j] -= g;
+    }
+    (e / n as f64) as f32
+}
+
+fn to_vec3(v: &[f32]) -> Vec<Vec3> {
+    v.chunks_exact(3).map(|c| Vec3::new(c[0], c[1], c[2])).collect()
+}
+
+/// What one training step is evaluated on.
+pub struct Batch<'a> {
+    pub source: &'a [Vec3],
+    pub source_target: &'a Cloud,
+    pub target: &'a Cloud,
+    pub intermediates: &'a [Cloud],
+    /// Output times: 0, the intermediates', 1.
+    pub times: &'a [f32],
+    pub neighbourhood: &'a Neighbourhood,
+    pub arap: bool,
+    pub end_weight: f32,
+    pub regulariser_weight: f32,
+    pub learn_end_time: bool,
+    pub steps_per_unit: usize,
+}
+
+/// The training loss and its gradient with respect to every parameter.
+pub fn loss_and_gradient(net: &FastNet, batch: &Batch) -> LossAndGradient {
+    let p = &net.params;
+    let lay = &net.layout;
+    let grid = rk4_grid(batch.times, batch.steps_per_unit);
+    let ils = [p[lay.in_log_scale], p[lay.in_log_scale + 1], p[lay.in_log_scale + 2]];
+    let ish = [p[lay.in_shift], p[lay.in_shift + 1], p[lay.in_shift + 2]];
+    let ols = [p[lay.out_log_scale], p[lay.out_log_scale + 1], p[lay.out_log_scale + 2]];
+    let osh = [p[lay.out_shift], p[lay.out_shift + 1], p[lay.out_shift + 2]];
+    let x0: Vec<f32> = batch.source.iter().flat_map(|q| (0..3).map(move |a| (q[a] - ish[a]) * (-ils[a]).exp())).collect();
+    let keep = keeps_activations(net, batch.source.len(), &grid);
+    let blocks: Vec<(std::ops::Range<usize>, BlockForward)> = x0
+        .par_chunks(BLOCK * 3)
+        .enumerate()
+        .map(|(b, chunk)| (b * BLOCK..b * BLOCK + chunk.len() / 3, block_forward(net, chunk, &grid, keep)))
+        .collect();
+    let k_states = batch.times.len();
+    let last = k_states - 1;
+    // States in shape space, and the losses' gradients with respect to them.
+    let ys: Vec<Vec<Vec3>> = (0..k_states)
+        .map(|k| {
+            let flat: Vec<f32> = blocks.iter().flat_map(|(_, b)| b.states[k].iter().copied()).collect();
+            to_vec3(&flat).into_iter().map(|x| Vec3::new(x.x * ols[0].exp() + osh[0], x.y * ols[1].exp() + osh[1], x.z * ols[2].exp() + osh[2])).collect()
+        })
+        .collect();
+    let n = batch.source.len();
+    let reg_weight = batch.regulariser_weight / k_states as f32;
+    let per_state: Vec<(f32, f32, Vec<Vec3>)> = (0..k_states)
+        .into_par_iter()
+        .map(|k| {
+            let mut g = vec![Vec3::ZERO; n];
+            let cd = if k == 0 {
+                chamfer(&ys[k], batch.source_target, batch.end_weight, &mut g)
+            } else if k == last {
+                chamfer(&ys[k], batch.target, batch.end_weight, &mut g)
+            } else {
+                chamfer(&ys[k], &batch.intermediates[k - 1], 1.0, &mut g)
+            };
+            let reg = regulariser(&ys[k], batch.neighbourhood, batch.arap, reg_weight, &mut g);
+            (cd, reg, g)
+        })
+        .collect();
+    let mut grad = vec![0.0f32; lay.len];
+    let (mut cd_src, mut cd_tgt, mut cd_inter, mut reg_sum) = (0.0, 0.0, 0.0, 0.0);
+    for (k, (cd, reg, _)) in per_state.iter().enumerate() {
+        if k == 0 {
+            cd_src = *cd;
+        } else if k == last {
+            cd_tgt = *cd;
+        } else {
+            cd_inter += *cd;
+        }
+        reg_sum += *reg;
+    }
+    let reg_mean = reg_sum / k_states as f32;
+    // Through the output affine: y = x exp(ols) + osh.
+    let flow_grads: Vec<Vec<f32>> = per_state
+        .iter()
+        .enumerate()
+        .map(|(k, (_, _, g))| {
+            let mut out = Vec::with_capacity(n * 3);
+            for (i, gi) in g.iter().enumerate() {
+                for a in 0..3 {
+                    let x = (ys[k][i][a] - osh[a]) / ols[a].exp();
+                    grad[lay.out_log_scale + a] += gi[a] * x * ols[a].exp();
+                    grad[lay.out_shift + a] += gi[a];
+                    out.push(gi[a] * ols[a].exp());
+                }
+            }
+            out
+        })
+        .collect();
+    // Backward sweep, block by block on every core.
+    let block_grads: Vec<(Vec<f32>, Vec<f32>, f32)> = blocks
+        .par_iter()
+        .map(|(range, fwd)| {
+            let bn = range.len();
+            let mut sc = Scratch::new(bn, net);
+            let mut g = vec![0.0f32; lay.len];
+            let mut adj = vec![0.0f32; bn * 3];
+            let mut d_big_t = 0.0f32;
+            for k in (0..k_states).rev() {
+                let dk = &flow_grads[k][range.start * 3..range.end * 3];
+                for (a, d) in adj.iter_mut().zip(dk) {
+                    *a += d;
+                }
+                let (s0, steps, h) = grid[k];
+                for step in (0..steps).rev() {
+                    d_big_t += rk4_backward(net, bn, &fwd.step_starts[k][step], s0 + step as f32 * h, h, &mut adj, &mut g, &mut sc, fwd.kept[k].get(step));
+                }
+            }
+            (g, adj, d_big_t)
+        })
+        .collect();
+    let mut d_big_t = 0.0f32;
+    let mut adj0 = Vec::with_capacity(n * 3);
+    for (g, adj, dt) in block_grads {
+        for (a, b) in grad.iter_mut().zip(&g) {
+            *a += b;
+        }
+        adj0.extend(adj);
+        d_big_t += dt;
+    }
+    // Through the input affine: x0 = (y0 - ish) exp(-ils).
+    for i in 0..n {
+        for a in 0..3 {
+            let d = adj0[i * 3 + a];
+            grad[lay.in_shift + a] += -d * (-ils[a]).exp();
+            grad[lay.in_log_scale + a] += -d * x0[i * 3 + a];
+        }
+    }
+    grad[lay.log_end_time] = if batch.learn_end_time { d_big_t * net.end_time() } else { 0.0 };
+    let evaluations = grid.iter().map(|g| 4 * g.1).sum();
+    LossAndGradient {
+        total: batch.end_weight * (cd_src + cd_tgt) + cd_inter + batch.regulariser_weight * reg_mean,
+        chamfer_source: cd_src,
+        chamfer_target: cd_tgt,
+        chamfer_intermediate: cd_inter,
+        regulariser: reg_mean,
+        gradient: grad,
+        evaluations,
+    }
+}
+
+/// Adam, as burn's optimiser runs it (bias-corrected moments, epsilon outside the root).
+pub struct Adam {
+    m: Vec<f32>,
+    v: Vec<f32>,
+    step: i32,
+    pub beta1: f32,
+    pub beta2: f32,
+    pub epsilon: f32,
+}
+
+impl Adam {
+    pub fn new(len: usize) -> Adam {
+        Adam { m: vec![0.0; len], v: vec![0.0; len], step: 0, beta1: 0.9, beta2: 0.999, epsilon: 1e-8 }
+    }
+    pub fn step(&mut self, params: &mut [f32], grad: &[f32], lr: f32) {
+        self.step += 1;
+        let (c1, c2) = (1.0 - self.beta1.powi(self.step), 1.0 - self.beta2.powi(self.step));
+        for i in 0..params.len() {
+            self.m[i] = self.beta1 * self.m[i] + (1.0 - self.beta1) * grad[i];
+            self.v[i] = self.beta2 * self.v[i] + (1.0 - self.beta2) * grad[i] * grad[i];
+            let (mh, vh) = (self.m[i] / c1, self.v[i] / c2);
+            params[i] -= lr * mh / (vh.sqrt() + self.epsilon);
+        }
+    }
+}
+
