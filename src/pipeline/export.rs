@@ -135,8 +135,10 @@ pub fn write_morph_glb(run: &RunDir, path: &Path, frames: usize, seconds: f32) -
             weights.push(if k > 0 && j == k - 1 { 1.0f32 } else { 0.0 });
         }
     }
-    let input = b.add_f32(&key_times, 1, true);
-    let output = b.add_f32(&weights, 1, false);
+    // Keyframes live in views without a target (not ARRAY_BUFFER): the validator's
+    // BUFFER_VIEW_TARGET_OVERRIDE otherwise.
+    let input = b.add_f32_untargeted(&key_times, 1, true);
+    let output = b.add_f32_untargeted(&weights, 1, false);
     let doc = serde_json::json!({
         "asset": { "version": "2.0", "generator": "SRIF Studio" },
         "scene": 0,

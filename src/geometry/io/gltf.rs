@@ -162,9 +162,18 @@ impl GlbBuilder {
         self.buffer_views.push(v);
         self.buffer_views.len() - 1
     }
-    /// Append float vectors (VEC2/VEC3/SCALAR by `components`); returns the accessor index.
+    /// Append float vertex attributes (VEC2/VEC3/SCALAR by `components`) in a view targeted
+    /// at ARRAY_BUFFER; returns the accessor index.
     pub fn add_f32(&mut self, data: &[f32], components: usize, with_bounds: bool) -> usize {
-        let view = self.add_view(bytemuck::cast_slice(data), Some(34962));
+        self.add_f32_in_view(data, components, with_bounds, Some(34962))
+    }
+    /// Append float data that is not a vertex attribute (animation keyframes and values): its
+    /// view has no target, as glTF requires for data a sampler reads.
+    pub fn add_f32_untargeted(&mut self, data: &[f32], components: usize, with_bounds: bool) -> usize {
+        self.add_f32_in_view(data, components, with_bounds, None)
+    }
+    fn add_f32_in_view(&mut self, data: &[f32], components: usize, with_bounds: bool, target: Option<u32>) -> usize {
+        let view = self.add_view(bytemuck::cast_slice(data), target);
         let kind = match components {
             1 => "SCALAR",
             2 => "VEC2",
