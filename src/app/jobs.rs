@@ -145,10 +145,6 @@ impl<T: 'static> JobRunner<T> {
         }
     }
 
-    pub fn is_running(&self, id: JobId) -> bool {
-        self.running.iter().any(|j| j.id == id)
-    }
-
     /// Progress of a running job (None once it has finished).
     pub fn progress(&self, id: JobId) -> Option<f32> {
         self.running.iter().find(|j| j.id == id).map(|j| j.ctl.progress())

@@ -20,25 +20,6 @@ pub struct LayerWeights {
     pub hyper_w: Vec<f32>,
 }
 
-impl LayerWeights {
-    fn forward(&self, x: &[f32], t: f32, out: &mut Vec<f32>) {
-        out.clear();
-        out.extend_from_slice(&self.b);
-        for (i, &xi) in x.iter().enumerate() {
-            if xi != 0.0 {
-                let row = &self.w[i * self.outputs..(i + 1) * self.outputs];
-                for (o, &w) in out.iter_mut().zip(row) {
-                    *o += xi * w;
-                }
-            }
-        }
-        for k in 0..self.outputs {
-            let gate = 1.0 / (1.0 + (-(self.gate_w[k] * t + self.gate_b[k])).exp());
-            out[k] = out[k] * gate + self.hyper_w[k] * t;
-        }
-    }
-}
-
 /// Architecture and fixed settings saved next to the weights.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct FlowConfig {
@@ -74,23 +55,6 @@ impl FlowWeights {
         self.layers.first().map_or(0, |l| l.outputs)
     }
 
-    /// Velocity of the ODE in flow space: f(x, t).
-    pub fn velocity_flow_space(&self, x: Vec3, t: f32, a: &mut Vec<f32>, b: &mut Vec<f32>) -> Vec3 {
-        a.clear();
-        a.extend_from_slice(&x.to_array());
-        let last = self.layers.len().saturating_sub(1);
-        for (i, layer) in self.layers.iter().enumerate() {
-            layer.forward(a, t, b);
-            if i < last {
-                for v in b.iter_mut() {
-                    *v = tanh_via_exp(*v);
-                }
-            }
-            std::mem::swap(a, b);
-        }
-        Vec3::new(a[0], a[1], a[2])
-    }
-
     pub fn to_flow_space(&self, y: Vec3) -> Vec3 {
         let s = Vec3::from(self.in_log_scale);
         (y - Vec3::from(self.in_shift)) * (-s).exp()
@@ -108,13 +72,6 @@ impl FlowWeights {
         for (p, c) in x.iter_mut().zip(flat.chunks_exact(3)) {
             *p = Vec3::new(c[0], c[1], c[2]);
         }
-    }
-
-    /// dx/ds = T f(x, T s) for many flow-space points at once.
-    pub fn velocities_flow_space(&self, x: &[Vec3], s: f32) -> Vec<Vec3> {
-        let net = super::fast::FastNet::from_weights(self);
-        let flat: Vec<f32> = x.iter().flat_map(|p| p.to_array()).collect();
-        super::fast::velocities(&net, &flat, s).chunks_exact(3).map(|c| Vec3::new(c[0], c[1], c[2])).collect()
     }
 
     /// Where the flow carries `points` (source space) at each of `times` (s in [0, 1],

@@ -470,13 +470,6 @@ fn block_forward(net: &FastNet, x0: &[f32], grid: &[(f32, usize, f32)], keep: bo
     BlockForward { states, step_starts, kept }
 }
 
-/// Integrate `x0` (flow space, flat n x 3) to every output time: blocks on every core.
-pub fn integrate(net: &FastNet, x0: &[f32], times: &[f32], steps_per_unit: usize) -> Vec<Vec<f32>> {
-    let grid = rk4_grid(times, steps_per_unit);
-    let blocks: Vec<BlockForward> = x0.par_chunks(BLOCK * 3).map(|b| block_forward(net, b, &grid, false)).collect();
-    (0..times.len()).map(|k| blocks.iter().flat_map(|b| b.states[k].iter().copied()).collect()).collect()
-}
-
 /// Whether the fast path covers these settings (fixed-step RK4).
 pub fn supports(solver: &Solver) -> Option<usize> {
     match solver {
@@ -497,17 +490,6 @@ pub fn integrate_range(net: &FastNet, x: &mut [f32], s0: f32, s1: f32, steps: us
             rk4_forward(net, n, chunk, s0 + k as f32 * h, h, &mut sc);
         }
     });
-}
-
-/// F(x, s) = T f(x, sT) for flat flow-space points, blocks on every core.
-pub fn velocities(net: &FastNet, x: &[f32], s: f32) -> Vec<f32> {
-    let mut out = vec![0.0f32; x.len()];
-    out.par_chunks_mut(BLOCK * 3).zip(x.par_chunks(BLOCK * 3)).for_each(|(o, chunk)| {
-        let n = chunk.len() / 3;
-        let mut acts = Scratch::new(n, net).acts.into_iter().next().unwrap_or_default();
-        evaluate(net, n, chunk, s, &mut acts, o);
-    });
-    out
 }
 
 /// Flow-space states and velocities F(x, s) of flat points at every time of `times` (ascending,
