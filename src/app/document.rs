@@ -202,17 +202,17 @@ impl Document {
 
     /// Every stage for the pipeline panel: id, label, status, job.
     pub fn stage_rows(&self) -> Vec<(&'static str, &'static str, StageStatus, Option<JobId>, Option<String>)> {
+        self.stages().map(|s| (s.id(), s.label(), s.status(self), s.job(), s.progress_text())).collect()
+    }
+
+    /// Every stage in pipeline order: the built-in ones, then the added ones.
+    fn stages(&self) -> impl Iterator<Item = &dyn AnyStage> {
         let builtin: [&dyn AnyStage; 4] = [&self.views, &self.morph, &self.flow, &self.refine];
-        builtin
-            .into_iter()
-            .chain(self.extra.iter().map(|s| &**s))
-            .map(|s| (s.id(), s.label(), s.status(self), s.job(), s.progress_text()))
-            .collect()
+        builtin.into_iter().chain(self.extra.iter().map(|s| &**s))
     }
 
     fn any_stage(&self, id: &str) -> Option<&dyn AnyStage> {
-        let builtin: [&dyn AnyStage; 4] = [&self.views, &self.morph, &self.flow, &self.refine];
-        builtin.into_iter().chain(self.extra.iter().map(|s| &**s)).find(|s| s.id() == id)
+        self.stages().find(|s| s.id() == id)
     }
 
     /// Every stage's session saver, in pipeline order (the refinement saves with the flow).
@@ -326,33 +326,14 @@ impl Document {
     /// Start a stage by id. The views stage renders now (its automatic re-render is planned
     /// each frame by [`Document::update_views`]).
     pub fn run_stage(&mut self, jobs: &mut JobRunner<Document>, id: &str) {
-        let result = match id {
-            ViewsStage::ID => {
-                self.update_views(jobs, true);
-                return;
-            }
-            FlowStage::ID => {
-                if self.flow.running.is_some() {
-                    return;
-                }
-                start_stage::<FlowStage>(self, jobs)
-            }
-            MorphStage::ID => {
-                if self.morph.running.is_some() {
-                    return;
-                }
-                start_stage::<MorphStage>(self, jobs)
-            }
-            RefineStage::ID => {
-                if self.refine.running.is_some() {
-                    return;
-                }
-                start_stage::<RefineStage>(self, jobs)
-            }
-            _ => match self.extra.iter().find(|s| s.id() == id).map(|s| s.starter()) {
-                Some(start) => start(self, jobs),
-                None => Err(format!("no stage named {id}")),
-            },
+        if id == ViewsStage::ID {
+            self.update_views(jobs, true);
+            return;
+        }
+        // A stage already running answers with its job (see `start_stage`).
+        let result = match self.any_stage(id).map(|s| s.starter()) {
+            Some(start) => start(self, jobs),
+            None => Err(format!("no stage named {id}")),
         };
         if let Err(e) = result {
             self.error(e);

@@ -187,13 +187,15 @@ impl<S: Stage> StageSlot<S> {
 /// Start a stage's run on a worker for the document's current key. Returns the job, or why
 /// it could not start (the slot's error says so too).
 pub fn start_stage<S: Stage>(doc: &mut Document, jobs: &mut JobRunner<Document>) -> Result<JobId, String> {
+    let Some(slot) = S::slot(doc) else { return Err(format!("{}: no such stage", S::ID)) };
+    // A run in flight is the answer to a second start, whatever its inputs are doing now.
+    if let Some(id) = slot.job() {
+        return Ok(id);
+    }
     let Some(key) = S::current_key(doc) else {
         return Err(format!("{}: its inputs are not there yet", S::LABEL));
     };
     let Some(slot) = S::slot(doc) else { return Err(format!("{}: no such stage", S::ID)) };
-    if let Some(id) = slot.job() {
-        return Ok(id);
-    }
     let work = S::prepare(doc, &key, slot.tx.clone())?;
     let job_key = key.clone();
     let id = jobs.spawn(S::job_label(&key), move |ctl| {
