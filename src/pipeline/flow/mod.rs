@@ -254,18 +254,11 @@ fn train_flow_fast(
     let batch = fp.batch(settings, steps_per_unit);
     let mut net = fast::FastNet::from_weights(&FlowNet::new(settings.hidden, settings.layers, settings.seed, &device).snapshot());
     let mut adam = fast::Adam::new(net.params.len());
-    let mut history = Vec::with_capacity(settings.steps);
-    let mut cancelled = false;
-    for step in 0..settings.steps {
-        if cancel.load(Ordering::Relaxed) {
-            cancelled = true;
-            break;
-        }
-        let lr = learning_rate(settings, step);
+    let (history, cancelled) = training_loop(settings, on_progress, cancel, &mut |lr, preview| {
         let end_time = net.end_time();
         let lg = fast::loss_and_gradient(&net, &batch);
         let progress = TrainProgress {
-            step: step + 1,
+            step: 0,
             steps: settings.steps,
             total: lg.total,
             chamfer_source: lg.chamfer_source,
@@ -277,14 +270,41 @@ fn train_flow_fast(
             evaluations: lg.evaluations,
         };
         if !progress.total.is_finite() || lg.gradient.iter().any(|g| !g.is_finite()) {
-            return Err(FlowError::Diverged(step));
+            return Ok(None);
         }
         adam.step(&mut net.params, &lg.gradient, lr as f32);
-        let preview = (settings.preview_every > 0 && (step + 1) % settings.preview_every == 0).then(|| net.to_weights());
+        Ok(Some((progress, preview.then(|| net.to_weights()))))
+    })?;
+    Ok(TrainOutcome { weights: net.to_weights(), history, cancelled, seconds: started.elapsed().as_secs_f64() })
+}
+
+/// One training step as a trainer runs it: given the learning rate and whether a preview is
+/// wanted, the step's loss terms (and the updated network's snapshot when asked), or None when
+/// the loss or its gradient is not finite.
+type TrainStep<'a> = dyn FnMut(f64, bool) -> Result<Option<(TrainProgress, Option<FlowWeights>)>, FlowError> + 'a;
+
+/// What both trainers share around their step: cancel, the learning-rate schedule, step
+/// numbers, divergence, previews, history. Returns the history and whether it was cancelled.
+fn training_loop(
+    settings: &FlowSettings,
+    on_progress: &mut dyn FnMut(&TrainProgress, Option<&FlowWeights>),
+    cancel: &AtomicBool,
+    step_fn: &mut TrainStep<'_>,
+) -> Result<(Vec<TrainProgress>, bool), FlowError> {
+    let mut history = Vec::with_capacity(settings.steps);
+    for step in 0..settings.steps {
+        if cancel.load(Ordering::Relaxed) {
+            return Ok((history, true));
+        }
+        let lr = learning_rate(settings, step);
+        let wants_preview = settings.preview_every > 0 && (step + 1) % settings.preview_every == 0;
+        let Some((mut progress, preview)) = step_fn(lr, wants_preview)? else { return Err(FlowError::Diverged(step)) };
+        progress.step = step + 1;
+        progress.learning_rate = lr;
         on_progress(&progress, preview.as_ref());
         history.push(progress);
     }
-    Ok(TrainOutcome { weights: net.to_weights(), history, cancelled, seconds: started.elapsed().as_secs_f64() })
+    Ok((history, false))
 }
 
 /// The burn side of one training problem: tensors and clouds built once.
@@ -364,8 +384,8 @@ fn burn_loss(net: &FlowNet, bp: &BurnProblem, settings: &FlowSettings) -> Result
     Ok((total, progress))
 }
 
-/// Training through burn's autodiff (the reference path).
-pub fn train_flow_burn(
+/// Training through burn's autodiff (the reference path); [`train_flow`] checks the inputs.
+fn train_flow_burn(
     source: &[Vec3],
     source_faces: &[[u32; 3]],
     target: &[Vec3],
@@ -376,31 +396,24 @@ pub fn train_flow_burn(
 ) -> Result<TrainOutcome, FlowError> {
     let started = std::time::Instant::now();
     let device = Device::default().autodiff();
-    let mut net = FlowNet::new(settings.hidden, settings.layers, settings.seed, &device);
+    // In an Option because burn's optimiser takes the network by value and hands back the new one.
+    let mut net = Some(FlowNet::new(settings.hidden, settings.layers, settings.seed, &device));
     let mut optimizer = AdamConfig::new().with_epsilon(1e-8).init();
     let bp = BurnProblem::new(problem(source, source_faces, target, guidance, settings, &device), &device)?;
-    let mut history = Vec::with_capacity(settings.steps);
-    let mut cancelled = false;
-    for step in 0..settings.steps {
-        if cancel.load(Ordering::Relaxed) {
-            cancelled = true;
-            break;
-        }
-        let lr = learning_rate(settings, step);
-        let (total, mut progress) = burn_loss(&net, &bp, settings)?;
-        progress.step = step + 1;
-        progress.learning_rate = lr;
+    let (history, cancelled) = training_loop(settings, on_progress, cancel, &mut |lr, preview| {
+        let current = net.take().ok_or_else(|| FlowError::BadInput("the network was lost in a failed step".into()))?;
+        let (total, progress) = burn_loss(&current, &bp, settings)?;
         if !progress.total.is_finite() {
-            return Err(FlowError::Diverged(step));
+            return Ok(None);
         }
-        let grads = total.backward();
-        let grads = GradientsParams::from_grads(grads, &net);
-        net = optimizer.step(lr, net, grads);
-        let preview = (settings.preview_every > 0 && (step + 1) % settings.preview_every == 0).then(|| net.snapshot());
-        on_progress(&progress, preview.as_ref());
-        history.push(progress);
-    }
-    Ok(TrainOutcome { weights: net.snapshot(), history, cancelled, seconds: started.elapsed().as_secs_f64() })
+        let grads = GradientsParams::from_grads(total.backward(), &current);
+        let updated = optimizer.step(lr, current, grads);
+        let snapshot = preview.then(|| updated.snapshot());
+        net = Some(updated);
+        Ok(Some((progress, snapshot)))
+    })?;
+    let weights = net.map(|n| n.snapshot()).ok_or_else(|| FlowError::BadInput("the network was lost in a failed step".into()))?;
+    Ok(TrainOutcome { weights, history, cancelled, seconds: started.elapsed().as_secs_f64() })
 }
 
 /// One loss evaluation and every parameter's gradient on both paths, for the same weights and

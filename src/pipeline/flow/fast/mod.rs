@@ -10,7 +10,7 @@
 //! backward sweep recomputes each RK4 step's activations from the step's start state instead
 //! of keeping all 32 evaluations' activations (memory stays N x H per block).
 //!
-//! The burn path (`train_flow_burn`) stays as the reference: the tests check that both give
+//! The burn path (`Trainer::Burn`) stays as the reference: the tests check that both give
 //! the same loss and gradients on the same weights and batch, and close training curves.
 
 use super::ode::Solver;
