@@ -55,6 +55,14 @@ fn the_morph_tab_follows_the_timeline_and_sessions_keep_the_morph() {
     assert!(harness.query_by_label_contains("frame 0 of 10").is_some());
     set_t(&mut harness, 0.5);
     assert!(harness.query_by_label_contains("frame 4 of 10").is_some());
+    // Blending the two neighbouring frames, as t moves (the same textures refilled).
+    harness.get_by_label("Blend neighbouring frames").click_accesskit();
+    harness.run_steps(2);
+    assert!(harness.query_by_label_contains("frames 4 and 5 blended").is_some());
+    set_t(&mut harness, 0.6);
+    assert!(harness.query_by_label_contains("frames 5 and 6 blended").is_some());
+    harness.get_by_label("Blend neighbouring frames").click_accesskit();
+    set_t(&mut harness, 0.5);
 
     // A thumbnail opens its filmstrip and moves the 3D camera to that view.
     let cam = harness.state().morph.result.as_ref().unwrap().views[2].camera.index;

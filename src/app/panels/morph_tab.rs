@@ -72,7 +72,7 @@ impl MorphTabState {
         }
         self.blended_at = Some(key);
         let (a, b, w) = frames_at(result, t, true);
-        self.blended = result
+        let images: Vec<(usize, egui::ColorImage)> = result
             .views
             .iter()
             .map(|v| {
@@ -81,9 +81,17 @@ impl MorphTabState {
                     let (p, q) = (fa.get_pixel(x, y).0, fb.get_pixel(x, y).0);
                     image::Rgba([0, 1, 2, 3].map(|k| ((1.0 - w) * p[k] as f32 + w * q[k] as f32).round() as u8))
                 });
-                ctx.load_texture(format!("morph_blend{:02}", v.camera.index), egui::ColorImage::from_rgba_unmultiplied([img.width() as usize, img.height() as usize], img.as_raw()), egui::TextureOptions::LINEAR)
+                (v.camera.index, egui::ColorImage::from_rgba_unmultiplied([img.width() as usize, img.height() as usize], img.as_raw()))
             })
             .collect();
+        // Scrubbing changes t every frame: refill the textures there are rather than make new ones.
+        if self.blended.len() == images.len() {
+            for (tex, (_, img)) in self.blended.iter_mut().zip(images) {
+                tex.set(img, egui::TextureOptions::LINEAR);
+            }
+        } else {
+            self.blended = images.into_iter().map(|(index, img)| ctx.load_texture(format!("morph_blend{index:02}"), img, egui::TextureOptions::LINEAR)).collect();
+        }
     }
 }
 
