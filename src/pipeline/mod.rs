@@ -5,6 +5,7 @@ pub mod flow;
 pub mod inputs;
 pub mod morph;
 pub mod refine;
+pub mod splats;
 pub mod register;
 pub mod trajectory;
 pub mod transfer;

@@ -1,0 +1,151 @@
+//! Stage 3: a dynamic 3-D Gaussian splatting scene fitted to the morph frames of every view
+//! (SC-GS style: Gaussians at the source's vertices, carried over time by sparse control
+//! nodes), then a clean surface cloud per frame for the flow.
+//!
+//! The splat folder (this stage's output): `splats/frame{jj}.ply` (3DGS layout, one per morph
+//! frame), `model.safetensors` (evaluate any t), `clouds/frame{jj}.ply` (every frame's surface
+//! cloud), `guidance/frame{jj}.ply` (the interior frames only, which is what `srif register
+//! --guidance` spreads over 0 < s < 1), `report.json` (settings, losses, PSNR per view and frame,
+//! point counts, timings; written last, so a folder with a report is complete).
+
+pub mod extract;
+pub mod io;
+pub mod loss;
+pub mod model;
+pub mod raster;
+pub mod train;
+
+use crate::geometry::Mesh;
+use crate::geometry::io::{PlyEncoding, atomic_write, save_ply};
+use crate::pipeline::morph::MorphResult;
+use extract::{ExtractCounts, ExtractSettings, extract_cloud};
+use glam::Vec3;
+use io::{GaussianCloud, save_model, write_gaussian_ply};
+use model::SplatModel;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+use std::time::Instant;
+use train::{FitTargets, SplatProgress, SplatSettings, fit, init_model};
+
+pub const SPLATS_FORMAT: &str = "srif-splats/1";
+
+#[derive(Debug, thiserror::Error)]
+pub enum SplatError {
+    #[error("{}: {message}", path.display())]
+    File { path: PathBuf, message: String },
+    #[error("{0}")]
+    Invalid(String),
+    #[error("the fit diverged at iteration {0} (non-finite loss)")]
+    Diverged(usize),
+    #[error("cancelled")]
+    Cancelled,
+}
+
+impl SplatError {
+    pub fn file(path: &Path, message: impl Into<String>) -> SplatError {
+        SplatError::File { path: path.to_path_buf(), message: message.into() }
+    }
+}
+
+/// Everything stage 3 produced.
+pub struct SplatsResult {
+    pub model: SplatModel,
+    /// One surface cloud per morph frame (normalised space, as the views).
+    pub clouds: Vec<Vec<Vec3>>,
+    pub counts: Vec<ExtractCounts>,
+    pub times: Vec<f32>,
+    pub psnr: Vec<Vec<f32>>,
+    pub report: serde_json::Value,
+}
+
+/// Fit, extract and (when `out` is given) write the splat folder.
+pub fn run_splats(
+    morph: &MorphResult,
+    source_normalized: &[Vec3],
+    settings: &SplatSettings,
+    extract: &ExtractSettings,
+    out: Option<&Path>,
+    on_progress: &mut dyn FnMut(&SplatProgress, Option<&SplatModel>),
+    cancel: &AtomicBool,
+) -> Result<SplatsResult, SplatError> {
+    settings.validate()?;
+    let started = Instant::now();
+    let targets = FitTargets::new(morph, settings.size);
+    let model = init_model(source_normalized, &targets, settings)?;
+    let initial_gaussians = model.len();
+    let fitted = fit(model, &targets, settings, on_progress, cancel)?;
+    let extract_started = Instant::now();
+    let count = source_normalized.len();
+    let mut clouds = Vec::new();
+    let mut counts = Vec::new();
+    for f in 0..targets.frames() {
+        if cancel.load(std::sync::atomic::Ordering::Relaxed) {
+            return Err(SplatError::Cancelled);
+        }
+        let c = extract_cloud(&fitted.model, &targets, f, count, extract);
+        on_progress(
+            &SplatProgress { phase: train::SplatPhase::Extract, iteration: f + 1, total: targets.frames(), loss: 0.0, psnr: 0.0, gaussians: fitted.model.len(), seconds: started.elapsed().as_secs_f32() },
+            None,
+        );
+        counts.push(c.counts);
+        clouds.push(c.points);
+    }
+    let extract_seconds = extract_started.elapsed().as_secs_f32();
+    let mean_psnr = {
+        let all: Vec<f32> = fitted.psnr.iter().flatten().copied().collect();
+        all.iter().sum::<f32>() / all.len().max(1) as f32
+    };
+    let report = serde_json::json!({
+        "format": SPLATS_FORMAT,
+        "settings": settings,
+        "extract": extract,
+        "views": morph.views.iter().map(|v| v.camera.index).collect::<Vec<_>>(),
+        "times": targets.times,
+        "gaussians_initial": initial_gaussians,
+        "gaussians_final": fitted.model.len(),
+        "pruned": fitted.pruned,
+        "nodes": fitted.model.nodes.len(),
+        "network_parameters": fitted.model.net.parameter_count(),
+        "psnr_mean": mean_psnr,
+        "psnr": fitted.psnr,
+        "history": fitted.history,
+        "cloud_counts": counts,
+        "seconds": { "fit": fitted.seconds, "per_iteration": fitted.seconds_per_iteration, "extract": extract_seconds, "total": started.elapsed().as_secs_f32() },
+        "space": "normalised (the views' frame: source normalised, target normalised and aligned)",
+    });
+    let result = SplatsResult { model: fitted.model, clouds, counts, times: targets.times.clone(), psnr: fitted.psnr, report };
+    if let Some(dir) = out {
+        write_splats(&result, dir)?;
+    }
+    Ok(result)
+}
+
+/// Write the splat folder; `report.json` last.
+pub fn write_splats(result: &SplatsResult, dir: &Path) -> Result<(), SplatError> {
+    let mkdir = |d: &Path| std::fs::create_dir_all(d).map_err(|e| SplatError::file(d, e.to_string()));
+    for sub in ["splats", "clouds", "guidance"] {
+        mkdir(&dir.join(sub))?;
+    }
+    let frames = result.times.len();
+    for (f, &t) in result.times.iter().enumerate() {
+        write_gaussian_ply(&GaussianCloud::from_model(&result.model, Some(t)), &dir.join("splats").join(format!("frame{f:02}.ply")))?;
+        let mesh = Mesh { name: format!("frame{f:02}"), positions: result.clouds[f].clone(), ..Default::default() };
+        let cloud_path = dir.join("clouds").join(format!("frame{f:02}.ply"));
+        save_ply(&mesh, &cloud_path, PlyEncoding::BinaryLittleEndian).map_err(|e| SplatError::file(&cloud_path, e.to_string()))?;
+        if f > 0 && f + 1 < frames {
+            let g = dir.join("guidance").join(format!("frame{f:02}.ply"));
+            save_ply(&mesh, &g, PlyEncoding::BinaryLittleEndian).map_err(|e| SplatError::file(&g, e.to_string()))?;
+        }
+    }
+    save_model(&result.model, &dir.join("model.safetensors"))?;
+    let path = dir.join("report.json");
+    let text = serde_json::to_string_pretty(&result.report).map_err(|e| SplatError::Invalid(e.to_string()))?;
+    atomic_write(&path, |w| std::io::Write::write_all(w, text.as_bytes())).map_err(|e| SplatError::file(&path, e.to_string()))
+}
+
+/// The source's normalisation recorded in a morph or views folder's cameras.json, if any.
+pub fn source_normalization(dir: &Path) -> Option<crate::geometry::transform::Similarity> {
+    let text = std::fs::read_to_string(dir.join("cameras.json")).ok()?;
+    let doc: serde_json::Value = serde_json::from_str(&text).ok()?;
+    serde_json::from_value(doc["source"]["normalized_from_original"].clone()).ok()
+}

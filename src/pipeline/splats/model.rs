@@ -1,0 +1,437 @@
+//! The dynamic Gaussian model (SC-GS style): canonical Gaussians, sparse control nodes that
+//! carry them, and a small time-conditioned MLP giving every node a rotation and translation
+//! at time t. Forward and hand-written backward.
+
+use super::raster::{Splat, SplatGrad, normalize_quat, normalize_quat_backward, quat_to_mat, quat_to_mat_backward};
+use crate::pipeline::flow::net::SeededRng;
+use glam::{Mat3, Vec3};
+use rayon::prelude::*;
+
+/// The SH degree-0 constant: colour = 0.5 + C0 · f_dc (the 3DGS PLY convention).
+pub const SH_C0: f32 = 0.282_094_8;
+
+pub fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// One fully connected layer, weights row-major (outputs × inputs).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Dense {
+    pub inputs: usize,
+    pub outputs: usize,
+    pub weight: Vec<f32>,
+    pub bias: Vec<f32>,
+}
+
+impl Dense {
+    fn new(inputs: usize, outputs: usize, init_scale: f32, rng: &mut SeededRng) -> Dense {
+        let weight = (0..inputs * outputs).map(|_| rng.uniform(init_scale)).collect();
+        Dense { inputs, outputs, weight, bias: vec![0.0; outputs] }
+    }
+    /// rows × inputs -> rows × outputs.
+    fn forward(&self, x: &[f32], rows: usize) -> Vec<f32> {
+        let mut y = vec![0.0f32; rows * self.outputs];
+        y.par_chunks_mut(self.outputs).enumerate().for_each(|(r, out)| {
+            let xi = &x[r * self.inputs..(r + 1) * self.inputs];
+            for (o, v) in out.iter_mut().enumerate() {
+                let w = &self.weight[o * self.inputs..(o + 1) * self.inputs];
+                *v = self.bias[o] + w.iter().zip(xi).map(|(a, b)| a * b).sum::<f32>();
+            }
+        });
+        y
+    }
+}
+
+/// The time-conditioned node network: [PE(node position), PE(t)] -> (Δq (4), translation (3)).
+#[derive(Clone, Debug, PartialEq)]
+pub struct DeformNet {
+    pub position_frequencies: usize,
+    pub time_frequencies: usize,
+    pub layers: Vec<Dense>,
+}
+
+/// [x, sin(2^i π x), cos(2^i π x)] per component.
+fn encode(values: &[f32], frequencies: usize, out: &mut Vec<f32>) {
+    out.extend_from_slice(values);
+    for i in 0..frequencies {
+        let f = (1u32 << i) as f32 * std::f32::consts::PI;
+        for &v in values {
+            out.push((f * v).sin());
+            out.push((f * v).cos());
+        }
+    }
+}
+
+impl DeformNet {
+    pub fn new(hidden: usize, depth: usize, seed: u64) -> DeformNet {
+        let (pf, tf) = (6, 6);
+        let inputs = 3 * (1 + 2 * pf) + (1 + 2 * tf);
+        let mut rng = SeededRng::new(seed);
+        let mut layers = Vec::new();
+        let mut width = inputs;
+        for _ in 0..depth {
+            layers.push(Dense::new(width, hidden, (6.0 / (width + hidden) as f32).sqrt(), &mut rng));
+            width = hidden;
+        }
+        // A near-zero head, so training starts from the rest pose (SC-GS inits its heads at ~1e-5).
+        layers.push(Dense::new(width, 7, 1e-4, &mut rng));
+        DeformNet { position_frequencies: pf, time_frequencies: tf, layers }
+    }
+    pub fn input_width(&self) -> usize {
+        3 * (1 + 2 * self.position_frequencies) + (1 + 2 * self.time_frequencies)
+    }
+    fn inputs(&self, nodes: &[Vec3], t: f32) -> Vec<f32> {
+        let mut x = Vec::with_capacity(nodes.len() * self.input_width());
+        for p in nodes {
+            encode(&p.to_array(), self.position_frequencies, &mut x);
+            encode(&[t], self.time_frequencies, &mut x);
+        }
+        x
+    }
+    /// Activations of every layer (input first, pre-ReLU values kept for the backward).
+    fn forward(&self, nodes: &[Vec3], t: f32) -> Vec<Vec<f32>> {
+        let rows = nodes.len();
+        let mut acts = vec![self.inputs(nodes, t)];
+        for (l, layer) in self.layers.iter().enumerate() {
+            let mut y = layer.forward(&acts[l], rows);
+            if l + 1 < self.layers.len() {
+                y.iter_mut().for_each(|v| *v = v.max(0.0));
+            }
+            acts.push(y);
+        }
+        acts
+    }
+    /// Parameter gradients from dLoss/d(output) (rows × 7).
+    fn backward(&self, acts: &[Vec<f32>], d_out: Vec<f32>, rows: usize) -> Vec<(Vec<f32>, Vec<f32>)> {
+        let mut grads: Vec<(Vec<f32>, Vec<f32>)> = Vec::with_capacity(self.layers.len());
+        let mut d_y = d_out;
+        for (l, layer) in self.layers.iter().enumerate().rev() {
+            let x = &acts[l];
+            let (ni, no) = (layer.inputs, layer.outputs);
+            let mut dw = vec![0.0f32; ni * no];
+            dw.par_chunks_mut(ni).enumerate().for_each(|(o, row)| {
+                for r in 0..rows {
+                    let g = d_y[r * no + o];
+                    if g != 0.0 {
+                        for (w, xv) in row.iter_mut().zip(&x[r * ni..(r + 1) * ni]) {
+                            *w += g * xv;
+                        }
+                    }
+                }
+            });
+            let mut db = vec![0.0f32; no];
+            for r in 0..rows {
+                for o in 0..no {
+                    db[o] += d_y[r * no + o];
+                }
+            }
+            if l > 0 {
+                let mut d_x = vec![0.0f32; rows * ni];
+                d_x.par_chunks_mut(ni).enumerate().for_each(|(r, dx)| {
+                    for o in 0..no {
+                        let g = d_y[r * no + o];
+                        if g != 0.0 {
+                            for (d, w) in dx.iter_mut().zip(&layer.weight[o * ni..(o + 1) * ni]) {
+                                *d += g * w;
+                            }
+                        }
+                    }
+                    // Through the ReLU of the layer below.
+                    for (d, a) in dx.iter_mut().zip(&x[r * ni..(r + 1) * ni]) {
+                        if *a <= 0.0 {
+                            *d = 0.0;
+                        }
+                    }
+                });
+                d_y = d_x;
+            }
+            grads.push((dw, db));
+        }
+        grads.reverse();
+        grads
+    }
+    pub fn parameter_count(&self) -> usize {
+        self.layers.iter().map(|l| l.weight.len() + l.bias.len()).sum()
+    }
+}
+
+/// Canonical Gaussians, nodes and network: everything needed to evaluate the scene at any t.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SplatModel {
+    pub means: Vec<Vec3>,
+    pub log_scales: Vec<Vec3>,
+    /// Unnormalised quaternions (w, x, y, z).
+    pub rotations: Vec<[f32; 4]>,
+    pub opacity_logits: Vec<f32>,
+    pub f_dc: Vec<Vec3>,
+    pub nodes: Vec<Vec3>,
+    pub node_log_radius: Vec<f32>,
+    /// Each Gaussian's 3 nearest nodes.
+    pub binding: Vec<[u32; 3]>,
+    /// Each node's nearest other nodes (for the ARAP term).
+    pub node_neighbours: Vec<Vec<u32>>,
+    pub net: DeformNet,
+}
+
+/// Per node at time t: unit rotation, its matrix, translation.
+#[derive(Clone, Debug)]
+pub struct NodeMotion {
+    pub raw: Vec<[f32; 4]>,
+    pub rotation: Vec<[f32; 4]>,
+    pub matrix: Vec<Mat3>,
+    pub translation: Vec<Vec3>,
+}
+
+/// What the backward pass keeps of a forward.
+pub struct DeformCache {
+    pub t: Option<f32>,
+    acts: Vec<Vec<f32>>,
+    motion: Option<NodeMotion>,
+}
+
+/// Gradients with the model's shapes.
+#[derive(Clone, Debug, Default)]
+pub struct ModelGrad {
+    pub means: Vec<Vec3>,
+    pub log_scales: Vec<Vec3>,
+    pub rotations: Vec<[f32; 4]>,
+    pub opacity_logits: Vec<f32>,
+    pub f_dc: Vec<Vec3>,
+    pub node_log_radius: Vec<f32>,
+    pub net: Vec<(Vec<f32>, Vec<f32>)>,
+    /// The ARAP energy that was added (0 when none).
+    pub arap: f32,
+}
+
+/// Per-Gaussian gradient contributions to its three nodes.
+#[derive(Clone, Copy, Default)]
+struct NodeShare {
+    d_translation: [Vec3; 3],
+    d_matrix: [Mat3; 3],
+    d_quat: [[f32; 4]; 3],
+    d_log_radius: [f32; 3],
+}
+
+impl SplatModel {
+    pub fn len(&self) -> usize {
+        self.means.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.means.is_empty()
+    }
+
+    /// Node rotations and translations at time t.
+    pub fn node_motion(&self, t: f32) -> (NodeMotion, Vec<Vec<f32>>) {
+        let acts = self.net.forward(&self.nodes, t);
+        let out = &acts[acts.len() - 1];
+        let m = self.nodes.len();
+        let mut motion = NodeMotion { raw: Vec::with_capacity(m), rotation: Vec::with_capacity(m), matrix: Vec::with_capacity(m), translation: Vec::with_capacity(m) };
+        for k in 0..m {
+            let o = &out[k * 7..k * 7 + 7];
+            let raw = [1.0 + o[0], o[1], o[2], o[3]];
+            let q = normalize_quat(raw);
+            motion.raw.push(raw);
+            motion.rotation.push(q);
+            motion.matrix.push(quat_to_mat(q));
+            motion.translation.push(Vec3::new(o[4], o[5], o[6]));
+        }
+        (motion, acts)
+    }
+
+    /// Binding weights of Gaussian i: normalised exp(-d²/2r²) and the squared distances.
+    fn weights(&self, i: usize) -> ([f32; 3], [f32; 3]) {
+        let x = self.means[i];
+        let mut d2 = [0.0f32; 3];
+        let mut loge = [0.0f32; 3];
+        for (k, &n) in self.binding[i].iter().enumerate() {
+            d2[k] = x.distance_squared(self.nodes[n as usize]);
+            let r = self.node_log_radius[n as usize].exp();
+            loge[k] = -d2[k] / (2.0 * r * r);
+        }
+        let top = loge.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
+        let e = [(loge[0] - top).exp(), (loge[1] - top).exp(), (loge[2] - top).exp()];
+        let s = e[0] + e[1] + e[2];
+        ([e[0] / s, e[1] / s, e[2] / s], d2)
+    }
+
+    fn canonical_splat(&self, i: usize) -> Splat {
+        Splat {
+            mean: self.means[i],
+            scale: Vec3::new(self.log_scales[i].x.exp(), self.log_scales[i].y.exp(), self.log_scales[i].z.exp()),
+            rotation: quat_to_mat(normalize_quat(self.rotations[i])),
+            opacity: sigmoid(self.opacity_logits[i]),
+            color: Vec3::splat(0.5) + SH_C0 * self.f_dc[i],
+        }
+    }
+
+    /// The Gaussians at time t (None: the canonical, undeformed scene).
+    pub fn splats(&self, t: Option<f32>) -> (Vec<Splat>, DeformCache) {
+        let Some(time) = t else {
+            let splats = (0..self.len()).into_par_iter().map(|i| self.canonical_splat(i)).collect();
+            return (splats, DeformCache { t: None, acts: Vec::new(), motion: None });
+        };
+        let (motion, acts) = self.node_motion(time);
+        let splats = (0..self.len())
+            .into_par_iter()
+            .map(|i| {
+                let mut s = self.canonical_splat(i);
+                let (w, _) = self.weights(i);
+                let x = self.means[i];
+                let mut moved = Vec3::ZERO;
+                let mut blend = [0.0f32; 4];
+                for (k, &n) in self.binding[i].iter().enumerate() {
+                    let n = n as usize;
+                    let p = self.nodes[n];
+                    moved += w[k] * (motion.matrix[n] * (x - p) + p + motion.translation[n]);
+                    for c in 0..4 {
+                        blend[c] += w[k] * motion.rotation[n][c];
+                    }
+                }
+                s.mean = moved;
+                s.rotation = quat_to_mat(normalize_quat(blend)) * s.rotation;
+                s
+            })
+            .collect();
+        (splats, DeformCache { t: Some(time), acts, motion: Some(motion) })
+    }
+
+    /// Gradients of every parameter from the rasteriser's per-splat gradients, plus the node
+    /// ARAP term `arap_weight · mean ‖(p'_k - p'_j) - R_k (p_k - p_j)‖²` at the cache's time.
+    pub fn backward(&self, cache: &DeformCache, grads: &[SplatGrad], arap_weight: f32) -> ModelGrad {
+        let n = self.len();
+        let shares: Vec<(Vec3, [f32; 4], Vec3, f32, Vec3, Option<NodeShare>)> = (0..n)
+            .into_par_iter()
+            .map(|i| {
+                let g = &grads[i];
+                let scale = Vec3::new(self.log_scales[i].x.exp(), self.log_scales[i].y.exp(), self.log_scales[i].z.exp());
+                let d_log_scale = g.scale * scale;
+                let op = sigmoid(self.opacity_logits[i]);
+                let d_logit = g.opacity * op * (1.0 - op);
+                let d_fdc = g.color * SH_C0;
+                let qc = normalize_quat(self.rotations[i]);
+                let Some(motion) = &cache.motion else {
+                    let d_q = normalize_quat_backward(self.rotations[i], quat_to_mat_backward(qc, &g.rotation));
+                    return (g.mean, d_q, d_log_scale, d_logit, d_fdc, None);
+                };
+                let (w, d2) = self.weights(i);
+                let x = self.means[i];
+                let mut blend = [0.0f32; 4];
+                for (k, &nk) in self.binding[i].iter().enumerate() {
+                    for c in 0..4 {
+                        blend[c] += w[k] * motion.rotation[nk as usize][c];
+                    }
+                }
+                let qb = normalize_quat(blend);
+                let rb = quat_to_mat(qb);
+                let rc = quat_to_mat(qc);
+                // R' = Rb Rc.
+                let d_rc = rb.transpose() * g.rotation;
+                let d_rb = g.rotation * rc.transpose();
+                let d_blend = normalize_quat_backward(blend, quat_to_mat_backward(qb, &d_rb));
+                let d_q = normalize_quat_backward(self.rotations[i], quat_to_mat_backward(qc, &d_rc));
+                let mut d_x = Vec3::ZERO;
+                let mut share = NodeShare::default();
+                let mut g_w = [0.0f32; 3];
+                for (k, &nk) in self.binding[i].iter().enumerate() {
+                    let nk = nk as usize;
+                    let p = self.nodes[nk];
+                    let r = motion.matrix[nk];
+                    let y = r * (x - p) + p + motion.translation[nk];
+                    let q = motion.rotation[nk];
+                    g_w[k] = g.mean.dot(y) + (0..4).map(|c| d_blend[c] * q[c]).sum::<f32>();
+                    share.d_translation[k] = w[k] * g.mean;
+                    let dx = x - p;
+                    share.d_matrix[k] = Mat3::from_cols(g.mean * (w[k] * dx.x), g.mean * (w[k] * dx.y), g.mean * (w[k] * dx.z));
+                    share.d_quat[k] = [w[k] * d_blend[0], w[k] * d_blend[1], w[k] * d_blend[2], w[k] * d_blend[3]];
+                    d_x += w[k] * (r.transpose() * g.mean);
+                }
+                // Softmax-style weights: dlog e_k = w_k (g_k - Σ w_j g_j).
+                let mean_g = w[0] * g_w[0] + w[1] * g_w[1] + w[2] * g_w[2];
+                for (k, &nk) in self.binding[i].iter().enumerate() {
+                    let nk = nk as usize;
+                    let r2 = (2.0 * self.node_log_radius[nk]).exp();
+                    let d_loge = w[k] * (g_w[k] - mean_g);
+                    d_x += d_loge * (-(x - self.nodes[nk]) / r2);
+                    share.d_log_radius[k] = d_loge * d2[k] / r2;
+                }
+                (d_x, d_q, d_log_scale, d_logit, d_fdc, Some(share))
+            })
+            .collect();
+        let mut out = ModelGrad {
+            means: Vec::with_capacity(n),
+            log_scales: Vec::with_capacity(n),
+            rotations: Vec::with_capacity(n),
+            opacity_logits: Vec::with_capacity(n),
+            f_dc: Vec::with_capacity(n),
+            node_log_radius: vec![0.0; self.nodes.len()],
+            net: Vec::new(),
+            arap: 0.0,
+        };
+        let m = self.nodes.len();
+        let mut d_t = vec![Vec3::ZERO; m];
+        let mut d_r = vec![Mat3::ZERO; m];
+        let mut d_qn = vec![[0.0f32; 4]; m];
+        for (i, (dx, dq, ds, dl, dc, share)) in shares.into_iter().enumerate() {
+            out.means.push(dx);
+            out.rotations.push(dq);
+            out.log_scales.push(ds);
+            out.opacity_logits.push(dl);
+            out.f_dc.push(dc);
+            if let Some(s) = share {
+                for (k, &nk) in self.binding[i].iter().enumerate() {
+                    let nk = nk as usize;
+                    d_t[nk] += s.d_translation[k];
+                    d_r[nk] += s.d_matrix[k];
+                    for c in 0..4 {
+                        d_qn[nk][c] += s.d_quat[k][c];
+                    }
+                    out.node_log_radius[nk] += s.d_log_radius[k];
+                }
+            }
+        }
+        let Some(motion) = &cache.motion else { return out };
+        if arap_weight > 0.0 {
+            out.arap = self.arap(motion, arap_weight, Some((&mut d_t, &mut d_r)));
+        }
+        // Node outputs: raw = [1 + o0, o1, o2, o3], q = raw/|raw|, R = R(q), T = o4..6.
+        let mut d_out = vec![0.0f32; m * 7];
+        for k in 0..m {
+            let mut dq = quat_to_mat_backward(motion.rotation[k], &d_r[k]);
+            for c in 0..4 {
+                dq[c] += d_qn[k][c];
+            }
+            let d_raw = normalize_quat_backward(motion.raw[k], dq);
+            d_out[k * 7..k * 7 + 4].copy_from_slice(&d_raw);
+            d_out[k * 7 + 4..k * 7 + 7].copy_from_slice(&d_t[k].to_array());
+        }
+        out.net = self.net.backward(&cache.acts, d_out, m);
+        out
+    }
+
+    /// The node ARAP energy (times `weight`), adding its gradient into `grads` when given.
+    pub fn arap(&self, motion: &NodeMotion, weight: f32, grads: Option<(&mut Vec<Vec3>, &mut Vec<Mat3>)>) -> f32 {
+        let edges: usize = self.node_neighbours.iter().map(|n| n.len()).sum();
+        if edges == 0 {
+            return 0.0;
+        }
+        let scale = weight / edges as f32;
+        let mut energy = 0.0f32;
+        let mut grads = grads;
+        for (k, nbrs) in self.node_neighbours.iter().enumerate() {
+            for &j in nbrs {
+                let j = j as usize;
+                let rest = self.nodes[k] - self.nodes[j];
+                let moved = (self.nodes[k] + motion.translation[k]) - (self.nodes[j] + motion.translation[j]);
+                let r = moved - motion.matrix[k] * rest;
+                energy += r.length_squared();
+                if let Some((d_t, d_r)) = grads.as_mut() {
+                    let g = 2.0 * scale * r;
+                    d_t[k] += g;
+                    d_t[j] -= g;
+                    d_r[k] -= Mat3::from_cols(g * rest.x, g * rest.y, g * rest.z);
+                }
+            }
+        }
+        energy * scale
+    }
+}

@@ -1,0 +1,480 @@
+//! Fitting the dynamic Gaussians to a morph: a static warm-up on frame 0 (the source's own
+//! renders), then the dynamic fit over every view and frame, with Adam and pruning.
+
+use super::SplatError;
+use super::loss::{ImageLoss, LossWeights, Planes, image_loss, psnr};
+use super::model::{DeformNet, ModelGrad, SH_C0, SplatModel};
+use super::raster::{RasterCamera, RasterSettings, backward, render};
+use crate::geometry::sampling::farthest_point_sampling;
+use crate::pipeline::flow::net::SeededRng;
+use crate::pipeline::morph::MorphResult;
+use glam::Vec3;
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use serde::{Deserialize, Serialize};
+use std::num::NonZeroUsize;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+/// Everything the fit runs with.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct SplatSettings {
+    /// Dynamic-phase iterations (one view of one frame each).
+    pub iterations: usize,
+    /// Static warm-up iterations on frame 0.
+    pub warmup: usize,
+    /// Cap on the Gaussian count (farthest point sampling of the source's vertices).
+    pub gaussians: usize,
+    pub nodes: usize,
+    /// Square resolution the frames are fitted at.
+    pub size: u32,
+    pub hidden: usize,
+    pub depth: usize,
+    pub loss: LossWeights,
+    /// Node ARAP weight at the start; it decays log-linearly to a tenth by the end.
+    pub arap: f32,
+    pub lr_means: f32,
+    pub lr_scales: f32,
+    pub lr_rotations: f32,
+    pub lr_opacity: f32,
+    pub lr_color: f32,
+    pub lr_network: f32,
+    pub lr_radius: f32,
+    pub prune_every: usize,
+    pub prune_opacity: f32,
+    pub seed: u64,
+    /// Send a model snapshot with the progress every this many iterations (0: never).
+    pub snapshot_every: usize,
+}
+
+impl Default for SplatSettings {
+    fn default() -> Self {
+        SplatSettings {
+            iterations: 3000,
+            warmup: 400,
+            gaussians: 10_000,
+            nodes: 256,
+            size: 128,
+            hidden: 64,
+            depth: 3,
+            loss: LossWeights::default(),
+            arap: 1.0,
+            lr_means: 4e-4,
+            lr_scales: 5e-3,
+            lr_rotations: 1e-3,
+            lr_opacity: 0.05,
+            lr_color: 5e-3,
+            lr_network: 1e-3,
+            lr_radius: 1e-3,
+            prune_every: 500,
+            prune_opacity: 0.005,
+            seed: 0,
+            snapshot_every: 100,
+        }
+    }
+}
+
+impl SplatSettings {
+    /// Check before a long run starts.
+    pub fn validate(&self) -> Result<(), SplatError> {
+        let bad = |m: String| Err(SplatError::Invalid(m));
+        if self.gaussians == 0 || self.gaussians > 2_000_000 {
+            return bad(format!("{} Gaussians: choose 1 to 2,000,000", self.gaussians));
+        }
+        if self.nodes < 3 || self.nodes > 20_000 {
+            return bad(format!("{} nodes: choose 3 to 20,000", self.nodes));
+        }
+        if !(8..=2048).contains(&self.size) {
+            return bad(format!("size {}: choose 8 to 2048", self.size));
+        }
+        if self.hidden == 0 || self.hidden > 1024 || self.depth == 0 || self.depth > 8 {
+            return bad("network: hidden 1..1024, depth 1..8".into());
+        }
+        let lrs = [self.lr_means, self.lr_scales, self.lr_rotations, self.lr_opacity, self.lr_color, self.lr_network, self.lr_radius, self.arap, self.loss.ssim, self.loss.mask];
+        if lrs.iter().any(|v| !v.is_finite() || *v < 0.0) || self.loss.ssim > 1.0 {
+            return bad("learning rates and weights must be finite and non-negative (SSIM weight at most 1)".into());
+        }
+        Ok(())
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SplatPhase {
+    Warmup,
+    Dynamic,
+    Extract,
+}
+
+/// Streamed while fitting.
+#[derive(Clone, Debug)]
+pub struct SplatProgress {
+    pub phase: SplatPhase,
+    /// Iterations done in all phases, of `total`.
+    pub iteration: usize,
+    pub total: usize,
+    /// Mean loss over the last few iterations.
+    pub loss: f32,
+    pub psnr: f32,
+    pub gaussians: usize,
+    pub seconds: f32,
+}
+
+/// One logged point of the loss curve.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq)]
+pub struct SplatLogEntry {
+    pub iteration: usize,
+    pub loss: f32,
+    pub l1: f32,
+    pub ssim: f32,
+    pub mask: f32,
+    pub psnr: f32,
+    pub arap: f32,
+}
+
+/// A finished fit.
+pub struct SplatFit {
+    pub model: SplatModel,
+    pub history: Vec<SplatLogEntry>,
+    /// psnr[view][frame] of the final model.
+    pub psnr: Vec<Vec<f32>>,
+    pub seconds: f32,
+    pub seconds_per_iteration: f32,
+    pub pruned: usize,
+}
+
+/// The frames a fit is scored against, at the fit's size.
+pub struct FitTargets {
+    pub cameras: Vec<RasterCamera>,
+    /// [view][frame]
+    pub images: Vec<Vec<Planes>>,
+    pub masks: Vec<Vec<Vec<f32>>>,
+    pub times: Vec<f32>,
+}
+
+impl FitTargets {
+    pub fn new(morph: &MorphResult, size: u32) -> FitTargets {
+        let mut images = Vec::new();
+        let mut masks = Vec::new();
+        let mut cameras = Vec::new();
+        for view in &morph.views {
+            cameras.push(RasterCamera::from_view(&view.camera, size, size));
+            let resize = |img: &image::RgbaImage| {
+                if img.dimensions() == (size, size) { img.clone() } else { image::imageops::resize(img, size, size, image::imageops::FilterType::Triangle) }
+            };
+            images.push(view.frames.iter().map(|f| Planes::from_rgba8(&resize(f))).collect());
+            masks.push(
+                view.masks
+                    .iter()
+                    .map(|m| {
+                        let m = if m.dimensions() == (size, size) { m.clone() } else { image::imageops::resize(m, size, size, image::imageops::FilterType::Triangle) };
+                        m.pixels().map(|p| p.0[0] as f32 / 255.0).collect()
+                    })
+                    .collect(),
+            );
+        }
+        FitTargets { cameras, images, masks, times: morph.alphas.clone() }
+    }
+    pub fn frames(&self) -> usize {
+        self.times.len()
+    }
+}
+
+/// Adam state for one parameter buffer.
+struct Adam {
+    m: Vec<f32>,
+    v: Vec<f32>,
+}
+
+impl Adam {
+    fn new(n: usize) -> Adam {
+        Adam { m: vec![0.0; n], v: vec![0.0; n] }
+    }
+    fn step(&mut self, params: &mut [f32], grads: &[f32], lr: f32, step: usize) {
+        let (b1, b2, eps) = (0.9f32, 0.999f32, 1e-15f32);
+        let c1 = 1.0 - b1.powi(step as i32);
+        let c2 = 1.0 - b2.powi(step as i32);
+        for i in 0..params.len() {
+            let g = grads[i];
+            if !g.is_finite() {
+                continue;
+            }
+            self.m[i] = b1 * self.m[i] + (1.0 - b1) * g;
+            self.v[i] = b2 * self.v[i] + (1.0 - b2) * g * g;
+            params[i] -= lr * (self.m[i] / c1) / ((self.v[i] / c2).sqrt() + eps);
+        }
+    }
+    fn retain(&mut self, stride: usize, keep: &[bool]) {
+        for buf in [&mut self.m, &mut self.v] {
+            let mut out = Vec::with_capacity(buf.len());
+            for (i, k) in keep.iter().enumerate() {
+                if *k {
+                    out.extend_from_slice(&buf[i * stride..(i + 1) * stride]);
+                }
+            }
+            *buf = out;
+        }
+    }
+}
+
+fn flat3(v: &mut [Vec3]) -> &mut [f32] {
+    bytemuck::cast_slice_mut(v)
+}
+
+/// k nearest of `queries` among `points` (indices), the point itself excluded when `skip_self`.
+fn knn(points: &[Vec3], queries: &[Vec3], k: usize, skip_self: bool) -> Vec<Vec<u32>> {
+    let raw: Vec<[f32; 3]> = points.iter().map(|p| p.to_array()).collect();
+    let Ok(tree) = ImmutableKdTree::<f32, 3>::new_from_slice(&raw) else { return vec![Vec::new(); queries.len()] };
+    let want = NonZeroUsize::new((k + usize::from(skip_self)).min(points.len())).unwrap_or(NonZeroUsize::MIN);
+    queries
+        .iter()
+        .enumerate()
+        .map(|(qi, q)| {
+            tree.query(&q.to_array())
+                .nearest_n::<SquaredEuclidean<f32>>(want)
+                .execute()
+                .into_iter()
+                .map(|r| r.item as u32)
+                .filter(|&i| !skip_self || i as usize != qi)
+                .take(k)
+                .collect()
+        })
+        .collect()
+}
+
+/// The initial model: Gaussians at (a farthest-point sample of) the source's vertices, sized by
+/// their neighbours' distance and coloured by what frame 0 shows there; nodes by farthest
+/// point sampling of the Gaussians.
+pub fn init_model(source: &[Vec3], targets: &FitTargets, settings: &SplatSettings) -> Result<SplatModel, SplatError> {
+    let finite: Vec<Vec3> = source.iter().copied().filter(|p| p.is_finite()).collect();
+    if finite.len() < 4 {
+        return Err(SplatError::Invalid(format!("the source has {} usable vertices; splats need at least 4", finite.len())));
+    }
+    let chosen = farthest_point_sampling(&finite, settings.gaussians, 0);
+    let means: Vec<Vec3> = chosen.iter().map(|&i| finite[i]).collect();
+    let n = means.len();
+    let nn = knn(&means, &means, 3, true);
+    let log_scales = nn
+        .iter()
+        .zip(&means)
+        .map(|(nb, p)| {
+            let d2 = nb.iter().map(|&j| p.distance_squared(means[j as usize])).sum::<f32>() / nb.len().max(1) as f32;
+            Vec3::splat(d2.sqrt().clamp(1e-4, 0.2).ln())
+        })
+        .collect();
+    // Colour seen at frame 0 where each Gaussian projects inside the mask.
+    let f_dc = means
+        .iter()
+        .map(|&p| {
+            let (mut sum, mut count) = (Vec3::ZERO, 0.0f32);
+            for (v, cam) in targets.cameras.iter().enumerate() {
+                let c = cam.camera_from_world * p + cam.translation;
+                if c.z <= 0.0 {
+                    continue;
+                }
+                let (u, w) = (cam.focal * c.x / c.z + cam.cx, cam.focal * c.y / c.z + cam.cy);
+                if u < 0.0 || w < 0.0 || u >= cam.width as f32 || w >= cam.height as f32 {
+                    continue;
+                }
+                let idx = w as usize * cam.width as usize + u as usize;
+                if targets.masks[v][0][idx] > 0.5 {
+                    let img = &targets.images[v][0];
+                    sum += Vec3::new(img.channels[0][idx], img.channels[1][idx], img.channels[2][idx]);
+                    count += 1.0;
+                }
+            }
+            let c = if count > 0.0 { sum / count } else { Vec3::splat(0.5) };
+            (c - Vec3::splat(0.5)) / SH_C0
+        })
+        .collect();
+    let node_idx = farthest_point_sampling(&means, settings.nodes.min(n), 0);
+    let nodes: Vec<Vec3> = node_idx.iter().map(|&i| means[i]).collect();
+    let range = crate::geometry::Aabb::from_points(&means).map_or(1.0, |b| b.size().length());
+    let binding = knn(&nodes, &means, 3, false)
+        .into_iter()
+        .map(|nb| {
+            let mut b = [0u32; 3];
+            for k in 0..3 {
+                b[k] = *nb.get(k).or(nb.first()).unwrap_or(&0);
+            }
+            b
+        })
+        .collect();
+    let node_neighbours = knn(&nodes, &nodes, 6, true);
+    let initial_opacity = 0.3f32;
+    Ok(SplatModel {
+        log_scales,
+        rotations: vec![[1.0, 0.0, 0.0, 0.0]; n],
+        opacity_logits: vec![(initial_opacity / (1.0 - initial_opacity)).ln(); n],
+        f_dc,
+        node_log_radius: vec![(0.1 * range).max(1e-3).ln(); nodes.len()],
+        nodes,
+        binding,
+        node_neighbours,
+        net: DeformNet::new(settings.hidden, settings.depth, settings.seed),
+        means,
+    })
+}
+
+struct Optimiser {
+    means: Adam,
+    scales: Adam,
+    rotations: Adam,
+    opacity: Adam,
+    color: Adam,
+    radius: Adam,
+    net: Vec<(Adam, Adam)>,
+    step: usize,
+}
+
+impl Optimiser {
+    fn new(model: &SplatModel) -> Optimiser {
+        let n = model.len();
+        Optimiser {
+            means: Adam::new(3 * n),
+            scales: Adam::new(3 * n),
+            rotations: Adam::new(4 * n),
+            opacity: Adam::new(n),
+            color: Adam::new(3 * n),
+            radius: Adam::new(model.nodes.len()),
+            net: model.net.layers.iter().map(|l| (Adam::new(l.weight.len()), Adam::new(l.bias.len()))).collect(),
+            step: 0,
+        }
+    }
+    fn apply(&mut self, model: &mut SplatModel, g: &mut ModelGrad, s: &SplatSettings, lr_means: f32, dynamic: bool) {
+        self.step += 1;
+        let t = self.step;
+        self.means.step(flat3(&mut model.means), flat3(&mut g.means), lr_means, t);
+        self.scales.step(flat3(&mut model.log_scales), flat3(&mut g.log_scales), s.lr_scales, t);
+        self.rotations.step(bytemuck::cast_slice_mut(&mut model.rotations), bytemuck::cast_slice(&g.rotations), s.lr_rotations, t);
+        self.opacity.step(&mut model.opacity_logits, &g.opacity_logits, s.lr_opacity, t);
+        self.color.step(flat3(&mut model.f_dc), flat3(&mut g.f_dc), s.lr_color, t);
+        if dynamic {
+            self.radius.step(&mut model.node_log_radius, &g.node_log_radius, s.lr_radius, t);
+            for ((layer, (aw, ab)), (dw, db)) in model.net.layers.iter_mut().zip(&mut self.net).zip(&g.net) {
+                aw.step(&mut layer.weight, dw, s.lr_network, t);
+                ab.step(&mut layer.bias, db, s.lr_network, t);
+            }
+        }
+        for l in &mut model.log_scales {
+            *l = l.clamp(Vec3::splat(-12.0), Vec3::splat(0.0));
+        }
+    }
+    /// Drop near-transparent Gaussians (keeping at least one). Returns how many went.
+    fn prune(&mut self, model: &mut SplatModel, threshold: f32) -> usize {
+        let logit = (threshold / (1.0 - threshold)).ln();
+        let keep: Vec<bool> = model.opacity_logits.iter().map(|&o| o >= logit).collect();
+        let kept = keep.iter().filter(|k| **k).count();
+        if kept == 0 || kept == keep.len() {
+            return 0;
+        }
+        fn filter<T: Copy>(v: &mut Vec<T>, keep: &[bool]) {
+            let mut i = 0;
+            v.retain(|_| {
+                i += 1;
+                keep[i - 1]
+            });
+        }
+        filter(&mut model.means, &keep);
+        filter(&mut model.log_scales, &keep);
+        filter(&mut model.rotations, &keep);
+        filter(&mut model.opacity_logits, &keep);
+        filter(&mut model.f_dc, &keep);
+        filter(&mut model.binding, &keep);
+        self.means.retain(3, &keep);
+        self.scales.retain(3, &keep);
+        self.rotations.retain(4, &keep);
+        self.opacity.retain(1, &keep);
+        self.color.retain(3, &keep);
+        keep.len() - kept
+    }
+}
+
+/// One render + loss + backward of view `v`, frame `f` (`dynamic`: deformed at the frame's t).
+pub fn loss_and_grad(model: &SplatModel, targets: &FitTargets, v: usize, f: usize, dynamic: bool, weights: &LossWeights, arap: f32, raster: &RasterSettings) -> (ImageLoss, f32, ModelGrad) {
+    let (splats, cache) = model.splats(dynamic.then(|| targets.times[f]));
+    let cam = &targets.cameras[v];
+    let out = render(cam, &splats, raster);
+    let loss = image_loss(&out.color, &out.alpha, &targets.images[v][f], &targets.masks[v][f], weights);
+    let p = psnr(&out.color, &targets.images[v][f]);
+    let grads = backward(cam, &splats, raster, &out, &loss.d_color, &loss.d_alpha);
+    let g = model.backward(&cache, &grads, if dynamic { arap } else { 0.0 });
+    (loss, p, g)
+}
+
+/// Fit a model to the targets, starting from `model`.
+pub fn fit(
+    mut model: SplatModel,
+    targets: &FitTargets,
+    settings: &SplatSettings,
+    on_progress: &mut dyn FnMut(&SplatProgress, Option<&SplatModel>),
+    cancel: &AtomicBool,
+) -> Result<SplatFit, SplatError> {
+    settings.validate()?;
+    let raster = RasterSettings::default();
+    let mut opt = Optimiser::new(&model);
+    let mut rng = SeededRng::new(settings.seed ^ 0x5EED);
+    let start = Instant::now();
+    let total = settings.warmup + settings.iterations;
+    let views = targets.cameras.len();
+    let frames = targets.frames();
+    if views == 0 || frames == 0 {
+        return Err(SplatError::Invalid("the morph has no frames".into()));
+    }
+    let mut history = Vec::new();
+    let mut recent: Vec<(f32, f32)> = Vec::new();
+    let mut pruned = 0;
+    for it in 0..total {
+        if cancel.load(Ordering::Relaxed) {
+            return Err(SplatError::Cancelled);
+        }
+        let dynamic = it >= settings.warmup;
+        let v = ((rng.next_f32() * views as f32) as usize).min(views - 1);
+        let f = if dynamic { ((rng.next_f32() * frames as f32) as usize).min(frames - 1) } else { 0 };
+        let progress_in_phase = if dynamic { (it - settings.warmup) as f32 / settings.iterations.max(1) as f32 } else { 0.0 };
+        let arap = settings.arap * 0.1f32.powf(progress_in_phase);
+        let (loss, p, mut g) = loss_and_grad(&model, targets, v, f, dynamic, &settings.loss, arap, &raster);
+        if !loss.total.is_finite() {
+            return Err(SplatError::Diverged(it));
+        }
+        // Means: exponential decay to 1% over the whole run (3DGS's schedule shape).
+        let lr_means = settings.lr_means * 0.01f32.powf(it as f32 / total.max(1) as f32);
+        opt.apply(&mut model, &mut g, settings, lr_means, dynamic);
+        recent.push((loss.total, p));
+        if recent.len() > 20 {
+            recent.remove(0);
+        }
+        if it % 10 == 0 || it + 1 == total {
+            history.push(SplatLogEntry { iteration: it, loss: loss.total, l1: loss.l1, ssim: loss.ssim, mask: loss.mask, psnr: p, arap: g.arap });
+        }
+        if settings.prune_every > 0 && (it + 1) % settings.prune_every == 0 && it + 1 < total {
+            pruned += opt.prune(&mut model, settings.prune_opacity);
+        }
+        let snapshot = settings.snapshot_every > 0 && ((it + 1) % settings.snapshot_every == 0 || it + 1 == total);
+        let n = recent.len() as f32;
+        let progress = SplatProgress {
+            phase: if dynamic { SplatPhase::Dynamic } else { SplatPhase::Warmup },
+            iteration: it + 1,
+            total,
+            loss: recent.iter().map(|r| r.0).sum::<f32>() / n,
+            psnr: recent.iter().map(|r| r.1).sum::<f32>() / n,
+            gaussians: model.len(),
+            seconds: start.elapsed().as_secs_f32(),
+        };
+        on_progress(&progress, snapshot.then_some(&model));
+    }
+    let seconds = start.elapsed().as_secs_f32();
+    let psnr_table = evaluate_psnr(&model, targets, &raster);
+    Ok(SplatFit { model, history, psnr: psnr_table, seconds, seconds_per_iteration: seconds / total.max(1) as f32, pruned })
+}
+
+/// PSNR of every view and frame.
+pub fn evaluate_psnr(model: &SplatModel, targets: &FitTargets, raster: &RasterSettings) -> Vec<Vec<f32>> {
+    let per_frame: Vec<Vec<super::raster::Splat>> = targets.times.iter().map(|&t| model.splats(Some(t)).0).collect();
+    targets
+        .cameras
+        .iter()
+        .enumerate()
+        .map(|(v, cam)| per_frame.iter().enumerate().map(|(f, splats)| psnr(&render(cam, splats, raster).color, &targets.images[v][f])).collect())
+        .collect()
+}

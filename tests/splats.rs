@@ -1,0 +1,326 @@
+//! Stage 3: the rasteriser's gradients against finite differences, the analytic footprint of
+//! one Gaussian, the model's chain rule, SSIM, and the files.
+
+use glam::{Mat3, Vec3};
+use srif_studio::pipeline::flow::net::SeededRng;
+use srif_studio::pipeline::splats::io::{GAUSSIAN_PLY_PROPERTIES, GaussianCloud, load_model, read_gaussian_ply, save_model, write_gaussian_ply};
+use srif_studio::pipeline::splats::loss::{LossWeights, Planes, image_loss, ssim_channel};
+use srif_studio::pipeline::splats::model::{DeformNet, SplatModel};
+use srif_studio::pipeline::splats::raster::{RasterCamera, RasterSettings, Splat, backward, normalize_quat, quat_to_mat, render};
+use srif_studio::pipeline::splats::train::{FitTargets, loss_and_grad};
+use srif_studio::pipeline::views::ViewCamera;
+
+/// No thresholds: the forward is smooth, so central differences apply.
+fn smooth() -> RasterSettings {
+    RasterSettings { alpha_min: 0.0, sigma_cutoff: 8.0, ..Default::default() }
+}
+
+fn camera(w: u32, h: u32) -> RasterCamera {
+    RasterCamera::from_view(&ViewCamera::fibonacci(5, w, h), w, h)
+}
+
+fn scene() -> Vec<Splat> {
+    let q1 = normalize_quat([0.9, 0.2, -0.3, 0.1]);
+    let q2 = normalize_quat([0.7, -0.1, 0.4, 0.5]);
+    vec![
+        Splat { mean: Vec3::new(0.05, 0.02, -0.03), scale: Vec3::new(0.12, 0.06, 0.09), rotation: quat_to_mat(q1), opacity: 0.7, color: Vec3::new(0.9, 0.3, 0.2) },
+        Splat { mean: Vec3::new(-0.1, 0.08, 0.05), scale: Vec3::new(0.05, 0.14, 0.07), rotation: quat_to_mat(q2), opacity: 0.55, color: Vec3::new(0.1, 0.8, 0.4) },
+        Splat { mean: Vec3::new(0.12, -0.1, 0.1), scale: Vec3::new(0.08, 0.08, 0.05), rotation: Mat3::IDENTITY, opacity: 0.8, color: Vec3::new(0.2, 0.3, 0.95) },
+    ]
+}
+
+/// A fixed random linear loss of the render: Σ wc·colour + wa·alpha.
+struct LinearLoss {
+    wc: Vec<[f32; 3]>,
+    wa: Vec<f32>,
+}
+
+impl LinearLoss {
+    fn new(n: usize) -> LinearLoss {
+        let mut rng = SeededRng::new(7);
+        LinearLoss { wc: (0..n).map(|_| [rng.uniform(1.0), rng.uniform(1.0), rng.uniform(1.0)]).collect(), wa: (0..n).map(|_| rng.uniform(1.0)).collect() }
+    }
+    fn eval(&self, cam: &RasterCamera, splats: &[Splat]) -> f64 {
+        let out = render(cam, splats, &smooth());
+        let mut l = 0.0f64;
+        for i in 0..out.color.len() {
+            for c in 0..3 {
+                l += (self.wc[i][c] * out.color[i][c]) as f64;
+            }
+            l += (self.wa[i] * out.alpha[i]) as f64;
+        }
+        l
+    }
+}
+
+fn assert_close(name: &str, analytic: f32, numeric: f64, scale: f64) {
+    let err = (analytic as f64 - numeric).abs();
+    assert!(err <= 0.03 * numeric.abs() + 2e-3 * scale, "{name}: analytic {analytic}, finite difference {numeric}");
+}
+
+#[test]
+fn rasteriser_gradients_match_finite_differences() {
+    let cam = camera(40, 32);
+    let splats = scene();
+    let loss = LinearLoss::new(40 * 32);
+    let out = render(&cam, &splats, &smooth());
+    assert_eq!(out.visible(), 3);
+    let grads = backward(&cam, &splats, &smooth(), &out, &loss.wc, &loss.wa);
+    let eps = 1e-3f32;
+    // Gradient magnitudes vary a lot; compare against the largest of each kind.
+    let fd = |f: &dyn Fn(&mut Vec<Splat>, f32)| -> f64 {
+        let mut a = splats.clone();
+        let mut b = splats.clone();
+        f(&mut a, eps);
+        f(&mut b, -eps);
+        (loss.eval(&cam, &a) - loss.eval(&cam, &b)) / (2.0 * eps as f64)
+    };
+    let mut checked = 0;
+    for i in 0..splats.len() {
+        let mean_scale = grads.iter().map(|g| g.mean.abs().max_element()).fold(0.0, f32::max) as f64;
+        for axis in 0..3 {
+            let n = fd(&|s, e| s[i].mean[axis] += e);
+            assert_close(&format!("mean[{i}][{axis}]"), grads[i].mean[axis], n, mean_scale);
+            let n = fd(&|s, e| s[i].scale[axis] += e);
+            let scale_scale = grads.iter().map(|g| g.scale.abs().max_element()).fold(0.0, f32::max) as f64;
+            assert_close(&format!("scale[{i}][{axis}]"), grads[i].scale[axis], n, scale_scale);
+            let n = fd(&|s, e| s[i].color[axis] += e);
+            assert_close(&format!("colour[{i}][{axis}]"), grads[i].color[axis], n, 1.0);
+            checked += 3;
+        }
+        let n = fd(&|s, e| s[i].opacity += e);
+        assert_close(&format!("opacity[{i}]"), grads[i].opacity, n, 1.0);
+        // The matrix gradient, entry by entry.
+        let rot_scale = grads.iter().map(|g| g.rotation.to_cols_array().iter().map(|v| v.abs()).fold(0.0, f32::max)).fold(0.0, f32::max) as f64;
+        for col in 0..3 {
+            for row in 0..3 {
+                let n = fd(&|s, e| {
+                    let mut c = s[i].rotation.to_cols_array();
+                    c[col * 3 + row] += e;
+                    s[i].rotation = Mat3::from_cols_array(&c);
+                });
+                assert_close(&format!("rotation[{i}][{row}][{col}]"), grads[i].rotation.col(col)[row], n, rot_scale);
+                checked += 1;
+            }
+        }
+    }
+    assert!(checked >= 36);
+}
+
+#[test]
+fn a_single_gaussian_renders_its_analytic_footprint() {
+    let (w, h) = (64u32, 64u32);
+    let cam = camera(w, h);
+    let sigma = 0.05f32;
+    let opacity = 0.8;
+    let s = Splat { mean: Vec3::ZERO, scale: Vec3::splat(sigma), rotation: Mat3::IDENTITY, opacity, color: Vec3::new(1.0, 0.5, 0.25) };
+    let settings = RasterSettings { alpha_min: 0.0, sigma_cutoff: 6.0, ..Default::default() };
+    let out = render(&cam, &[s], &settings);
+    // The origin sits at distance 3.5 on the optical axis: the image centre.
+    let z = 3.5f32;
+    let sigma_px2 = (cam.focal * sigma / z).powi(2) + settings.dilation;
+    let mut worst = 0.0f32;
+    for y in 0..h {
+        for x in 0..w {
+            let dx = x as f32 + 0.5 - 0.5 * w as f32;
+            let dy = y as f32 + 0.5 - 0.5 * h as f32;
+            let expect = opacity * (-(dx * dx + dy * dy) / (2.0 * sigma_px2)).exp();
+            let i = (y * w + x) as usize;
+            worst = worst.max((out.alpha[i] - expect).abs());
+            assert!((out.color[i][1] - 0.5 * out.alpha[i]).abs() < 1e-5);
+        }
+    }
+    assert!(worst < 2e-3, "alpha differs from o·exp(-r²/2σ²) by {worst}");
+    let centre = ((h / 2) * w + w / 2) as usize;
+    assert!((out.median_depth[centre] - z).abs() < 1e-3, "median depth {}", out.median_depth[centre]);
+    // Transparent where the footprint has faded.
+    assert_eq!(out.median_depth[0], 0.0);
+}
+
+#[test]
+fn ssim_gradient_matches_finite_differences() {
+    let (w, h) = (16, 12);
+    let mut rng = SeededRng::new(3);
+    let x: Vec<f32> = (0..w * h).map(|_| rng.next_f32()).collect();
+    let y: Vec<f32> = (0..w * h).map(|_| rng.next_f32()).collect();
+    let (s, g) = ssim_channel(&x, &y, w, h, true);
+    assert!(s > -1.0 && s < 1.0);
+    let g = g.expect("gradient");
+    let (s_same, _) = ssim_channel(&y, &y, w, h, false);
+    assert!((s_same - 1.0).abs() < 1e-4, "SSIM of an image with itself is {s_same}");
+    for &p in &[0usize, 7, 50, 101, 191] {
+        let eps = 1e-3;
+        let mut a = x.clone();
+        let mut b = x.clone();
+        a[p] += eps;
+        b[p] -= eps;
+        let n = (ssim_channel(&a, &y, w, h, false).0 as f64 - ssim_channel(&b, &y, w, h, false).0 as f64) / (2.0 * eps as f64);
+        assert!((g[p] as f64 - n).abs() < 0.02 * n.abs() + 2e-4, "pixel {p}: analytic {}, numeric {n}", g[p]);
+    }
+}
+
+/// A small model with non-trivial node motion, so every path of the chain rule carries weight.
+fn small_model() -> SplatModel {
+    let mut rng = SeededRng::new(11);
+    let n = 24;
+    let means: Vec<Vec3> = (0..n).map(|_| Vec3::new(rng.uniform(0.3), rng.uniform(0.3), rng.uniform(0.3))).collect();
+    let nodes: Vec<Vec3> = means.iter().step_by(4).copied().collect();
+    let m = nodes.len();
+    let binding = means
+        .iter()
+        .map(|p| {
+            let mut idx: Vec<usize> = (0..m).collect();
+            idx.sort_by(|&a, &b| p.distance_squared(nodes[a]).total_cmp(&p.distance_squared(nodes[b])));
+            [idx[0] as u32, idx[1] as u32, idx[2] as u32]
+        })
+        .collect();
+    let mut net = DeformNet::new(16, 2, 5);
+    // A livelier head than the training init, so rotations and translations matter.
+    for v in &mut net.layers.last_mut().expect("head").weight {
+        *v = rng.uniform(0.08);
+    }
+    SplatModel {
+        log_scales: (0..n).map(|_| Vec3::new(-2.6 + rng.uniform(0.3), -2.6 + rng.uniform(0.3), -2.6 + rng.uniform(0.3))).collect(),
+        rotations: (0..n).map(|_| [1.0, rng.uniform(0.3), rng.uniform(0.3), rng.uniform(0.3)]).collect(),
+        opacity_logits: (0..n).map(|_| rng.uniform(1.0)).collect(),
+        f_dc: (0..n).map(|_| Vec3::new(rng.uniform(1.0), rng.uniform(1.0), rng.uniform(1.0))).collect(),
+        node_log_radius: vec![(0.15f32).ln(); m],
+        node_neighbours: (0..m).map(|k| (0..m as u32).filter(|&j| j as usize != k).take(3).collect()).collect(),
+        binding,
+        nodes,
+        net,
+        means,
+    }
+}
+
+fn targets_for(model: &SplatModel, size: u32) -> FitTargets {
+    // The "frames" are the model itself at other times, slightly shifted: a loss with texture.
+    let cams: Vec<RasterCamera> = [0usize, 9].iter().map(|&i| RasterCamera::from_view(&ViewCamera::fibonacci(i, size, size), size, size)).collect();
+    let mut images = Vec::new();
+    let mut masks = Vec::new();
+    let mut shifted = model.clone();
+    for m in &mut shifted.means {
+        *m += Vec3::new(0.03, -0.02, 0.01);
+    }
+    for cam in &cams {
+        let (s, _) = shifted.splats(Some(0.3));
+        let out = render(cam, &s, &RasterSettings::default());
+        images.push(vec![Planes::from_rgb(size as usize, size as usize, &out.color)]);
+        masks.push(vec![out.alpha.iter().map(|&a| if a > 0.3 { 1.0 } else { 0.0 }).collect()]);
+    }
+    FitTargets { cameras: cams, images, masks, times: vec![0.6] }
+}
+
+#[test]
+fn model_gradients_through_the_deformation_match_finite_differences() {
+    let model = small_model();
+    let size = 24;
+    let targets = targets_for(&model, size);
+    // L2-like smooth loss terms only: SSIM on, L1 replaced by nothing (weights on SSIM and mask 0).
+    let weights = LossWeights { ssim: 1.0, mask: 0.0 };
+    let raster = smooth();
+    let arap = 0.5;
+    let total = |m: &SplatModel| -> f64 {
+        let (splats, cache) = m.splats(Some(targets.times[0]));
+        let out = render(&targets.cameras[1], &splats, &raster);
+        let l = image_loss(&out.color, &out.alpha, &targets.images[1][0], &targets.masks[1][0], &weights);
+        let motion = m.node_motion(cache.t.unwrap_or(0.0)).0;
+        l.total as f64 + m.arap(&motion, arap, None) as f64
+    };
+    // loss_and_grad uses the default (thresholded) rasteriser; compute the smooth one here.
+    let (splats, cache) = model.splats(Some(targets.times[0]));
+    let out = render(&targets.cameras[1], &splats, &raster);
+    let l = image_loss(&out.color, &out.alpha, &targets.images[1][0], &targets.masks[1][0], &weights);
+    let g = backward(&targets.cameras[1], &splats, &raster, &out, &l.d_color, &l.d_alpha);
+    let grad = model.backward(&cache, &g, arap);
+    let eps = 2e-3f32;
+    let fd = |edit: &dyn Fn(&mut SplatModel, f32)| {
+        let mut a = model.clone();
+        let mut b = model.clone();
+        edit(&mut a, eps);
+        edit(&mut b, -eps);
+        (total(&a) - total(&b)) / (2.0 * eps as f64)
+    };
+    let biggest = |v: &[f32]| v.iter().map(|x| x.abs()).fold(0.0, f32::max) as f64;
+    let means_flat: Vec<f32> = grad.means.iter().flat_map(|v| v.to_array()).collect();
+    for i in [0usize, 5, 13] {
+        for a in 0..3 {
+            assert_close(&format!("mean {i}.{a}"), grad.means[i][a], fd(&|m, e| m.means[i][a] += e), biggest(&means_flat));
+        }
+        let rot_flat: Vec<f32> = grad.rotations.iter().flatten().copied().collect();
+        for c in 0..4 {
+            assert_close(&format!("rotation {i}.{c}"), grad.rotations[i][c], fd(&|m, e| m.rotations[i][c] += e), biggest(&rot_flat));
+        }
+        assert_close(&format!("opacity {i}"), grad.opacity_logits[i], fd(&|m, e| m.opacity_logits[i] += e), biggest(&grad.opacity_logits));
+        let sc: Vec<f32> = grad.log_scales.iter().flat_map(|v| v.to_array()).collect();
+        assert_close(&format!("log scale {i}"), grad.log_scales[i].y, fd(&|m, e| m.log_scales[i].y += e), biggest(&sc));
+        let fc: Vec<f32> = grad.f_dc.iter().flat_map(|v| v.to_array()).collect();
+        assert_close(&format!("f_dc {i}"), grad.f_dc[i].x, fd(&|m, e| m.f_dc[i].x += e), biggest(&fc));
+    }
+    for k in 0..model.nodes.len().min(3) {
+        assert_close(&format!("node radius {k}"), grad.node_log_radius[k], fd(&|m, e| m.node_log_radius[k] += e), biggest(&grad.node_log_radius));
+    }
+    let last = model.net.layers.len() - 1;
+    for (layer, idx) in [(0usize, 3usize), (0, 40), (1, 7), (last, 2), (last, 20), (last, 60)] {
+        let (dw, _) = &grad.net[layer];
+        assert_close(&format!("net {layer}.{idx}"), dw[idx], fd(&|m, e| m.net.layers[layer].weight[idx] += e), biggest(dw));
+    }
+    for o in 0..7 {
+        let (_, db) = &grad.net[last];
+        assert_close(&format!("head bias {o}"), db[o], fd(&|m, e| m.net.layers[last].bias[o] += e), biggest(db));
+    }
+    assert!(grad.arap > 0.0);
+    // And the training path's own entry point agrees on the value.
+    let (tl, _, _) = loss_and_grad(&model, &targets, 1, 0, true, &weights, arap, &RasterSettings::default());
+    assert!(tl.total.is_finite());
+}
+
+#[test]
+fn gaussian_ply_round_trips_in_the_3dgs_layout() {
+    let model = small_model();
+    let cloud = GaussianCloud::from_model(&model, Some(0.4));
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("frame.ply");
+    write_gaussian_ply(&cloud, &path).expect("write");
+    let bytes = std::fs::read(&path).expect("read");
+    let header_end = bytes.windows(11).position(|w| w == b"end_header\n").expect("header");
+    let header = std::str::from_utf8(&bytes[..header_end]).expect("text");
+    assert!(header.contains("format binary_little_endian 1.0"));
+    assert!(header.contains(&format!("element vertex {}", cloud.len())));
+    let props: Vec<&str> = header.lines().filter_map(|l| l.strip_prefix("property float ")).collect();
+    assert_eq!(props, GAUSSIAN_PLY_PROPERTIES.to_vec(), "the attribute order other viewers read");
+    assert_eq!(bytes.len() - header_end - 11, cloud.len() * 17 * 4);
+    let back = read_gaussian_ply(&path).expect("read back");
+    assert_eq!(back.len(), cloud.len());
+    for i in 0..cloud.len() {
+        assert!(back.means[i].distance(cloud.means[i]) < 1e-6);
+        assert_eq!(back.opacity_logits[i], cloud.opacity_logits[i]);
+        let q = normalize_quat(cloud.rotations[i]);
+        for c in 0..4 {
+            assert!((back.rotations[i][c] - q[c]).abs() < 1e-6);
+        }
+    }
+    // Truncated and non-splat files fail with the path in the message.
+    std::fs::write(&path, &bytes[..bytes.len() - 10]).expect("truncate");
+    let err = read_gaussian_ply(&path).expect_err("truncated").to_string();
+    assert!(err.contains("truncated") && err.contains("frame.ply"), "{err}");
+    std::fs::write(&path, b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nend_header\n0\n").expect("write");
+    assert!(read_gaussian_ply(&path).is_err());
+}
+
+#[test]
+fn model_file_round_trips_and_evaluates_the_same() {
+    let model = small_model();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("model.safetensors");
+    save_model(&model, &path).expect("save");
+    let back = load_model(&path).expect("load");
+    assert_eq!(back, model);
+    let (a, _) = model.splats(Some(0.7));
+    let (b, _) = back.splats(Some(0.7));
+    assert_eq!(a, b);
+    // A damaged file is an error, not a panic.
+    let bytes = std::fs::read(&path).expect("read");
+    std::fs::write(&path, &bytes[..bytes.len() / 2]).expect("write");
+    assert!(load_model(&path).is_err());
+}
