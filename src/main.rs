@@ -35,6 +35,9 @@ enum Command {
     Morph(cli::morph::MorphArgs),
     /// Write a morph folder as the SC-GS (Nerfies) dataset or as the reference's .npy.
     MorphExport(cli::morph::MorphExportArgs),
+    /// Stage 3: fit dynamic Gaussians to a morph folder and extract a surface cloud per frame
+    /// (the flow's guidance), or import clouds made elsewhere.
+    Splats(cli::splats::SplatsArgs),
     /// Stage 4: fit the flow from source to target (through guidance clouds) and write the
     /// registered mesh, the correspondences and the trajectory.
     Register(cli::register::RegisterArgs),
@@ -61,6 +64,7 @@ fn main() -> Result<()> {
         Some(Command::Render(a)) => cli::render::run(a),
         Some(Command::Morph(a)) => cli::morph::run(a),
         Some(Command::MorphExport(a)) => cli::morph::run_export(a),
+        Some(Command::Splats(a)) => cli::splats::run(a),
         Some(Command::Register(a)) => cli::register::run(a),
         Some(Command::Export(a)) => cli::export::run(a),
         Some(Command::Eval(a)) => cli::eval::run(a),

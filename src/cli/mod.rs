@@ -11,6 +11,7 @@ pub mod morph;
 pub mod register;
 pub mod render;
 pub mod screenshot;
+pub mod splats;
 
 use anyhow::{Context, Result, bail};
 use srif_studio::app::load_alignment;

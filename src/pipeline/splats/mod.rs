@@ -55,6 +55,9 @@ pub struct SplatsResult {
     pub counts: Vec<ExtractCounts>,
     pub times: Vec<f32>,
     pub psnr: Vec<Vec<f32>>,
+    /// The fit's cameras (at its size) and their indices among the 32.
+    pub cameras: Vec<raster::RasterCamera>,
+    pub view_indices: Vec<usize>,
     pub report: serde_json::Value,
 }
 
@@ -62,6 +65,7 @@ pub struct SplatsResult {
 pub fn run_splats(
     morph: &MorphResult,
     source_normalized: &[Vec3],
+    source_faces: &[[u32; 3]],
     settings: &SplatSettings,
     extract: &ExtractSettings,
     out: Option<&Path>,
@@ -71,7 +75,8 @@ pub fn run_splats(
     settings.validate()?;
     let started = Instant::now();
     let targets = FitTargets::new(morph, settings.size);
-    let model = init_model(source_normalized, &targets, settings)?;
+    let start_points = train::initial_points(source_normalized, source_faces, settings.gaussians, settings.seed);
+    let model = init_model(&start_points, &targets, settings)?;
     let initial_gaussians = model.len();
     let fitted = fit(model, &targets, settings, on_progress, cancel)?;
     let extract_started = Instant::now();
@@ -113,7 +118,16 @@ pub fn run_splats(
         "seconds": { "fit": fitted.seconds, "per_iteration": fitted.seconds_per_iteration, "extract": extract_seconds, "total": started.elapsed().as_secs_f32() },
         "space": "normalised (the views' frame: source normalised, target normalised and aligned)",
     });
-    let result = SplatsResult { model: fitted.model, clouds, counts, times: targets.times.clone(), psnr: fitted.psnr, report };
+    let result = SplatsResult {
+        model: fitted.model,
+        clouds,
+        counts,
+        times: targets.times.clone(),
+        psnr: fitted.psnr,
+        cameras: targets.cameras.clone(),
+        view_indices: morph.views.iter().map(|v| v.camera.index).collect(),
+        report,
+    };
     if let Some(dir) = out {
         write_splats(&result, dir)?;
     }
@@ -138,9 +152,39 @@ pub fn write_splats(result: &SplatsResult, dir: &Path) -> Result<(), SplatError>
         }
     }
     save_model(&result.model, &dir.join("model.safetensors"))?;
+    write_renders(result, dir)?;
     let path = dir.join("report.json");
     let text = serde_json::to_string_pretty(&result.report).map_err(|e| SplatError::Invalid(e.to_string()))?;
     atomic_write(&path, |w| std::io::Write::write_all(w, text.as_bytes())).map_err(|e| SplatError::file(&path, e.to_string()))
+}
+
+/// `renders/view{ii}/frame{jj}.png`: the fitted model seen from every view at every frame, to
+/// compare with the morph's own frames.
+fn write_renders(result: &SplatsResult, dir: &Path) -> Result<(), SplatError> {
+    let raster = raster::RasterSettings::default();
+    for (v, cam) in result.cameras.iter().enumerate() {
+        let vdir = dir.join("renders").join(format!("view{:02}", result.view_indices[v]));
+        std::fs::create_dir_all(&vdir).map_err(|e| SplatError::file(&vdir, e.to_string()))?;
+        for (f, &t) in result.times.iter().enumerate() {
+            let (splats, _) = result.model.splats(Some(t));
+            let img = render_image(cam, &splats, &raster);
+            let path = vdir.join(format!("frame{f:02}.png"));
+            atomic_write(&path, |w| img.write_to(w, image::ImageFormat::Png).map_err(|e| std::io::Error::other(e.to_string())))
+                .map_err(|e| SplatError::file(&path, e.to_string()))?;
+        }
+    }
+    Ok(())
+}
+
+/// A render as an RGBA image (alpha = coverage).
+pub fn render_image(cam: &raster::RasterCamera, splats: &[raster::Splat], settings: &raster::RasterSettings) -> image::RgbaImage {
+    let out = raster::render(cam, splats, settings);
+    let q = |v: f32| (v.clamp(0.0, 1.0) * 255.0).round() as u8;
+    image::RgbaImage::from_fn(cam.width, cam.height, |x, y| {
+        let i = (y * cam.width + x) as usize;
+        let c = out.color[i];
+        image::Rgba([q(c[0]), q(c[1]), q(c[2]), q(out.alpha[i])])
+    })
 }
 
 /// The source's normalisation recorded in a morph or views folder's cameras.json, if any.

@@ -242,9 +242,47 @@ fn knn(points: &[Vec3], queries: &[Vec3], k: usize, skip_self: bool) -> Vec<Vec<
         .collect()
 }
 
-/// The initial model: Gaussians at (a farthest-point sample of) the source's vertices, sized by
-/// their neighbours' distance and coloured by what frame 0 shows there; nodes by farthest
-/// point sampling of the Gaussians.
+/// Where the Gaussians start: the source's vertices, and when there are fewer than `cap` of them,
+/// also points spread over its triangles by area (deterministic), so a coarse mesh still gets
+/// enough Gaussians to cover its renders.
+pub fn initial_points(positions: &[Vec3], faces: &[[u32; 3]], cap: usize, seed: u64) -> Vec<Vec3> {
+    let mut points: Vec<Vec3> = positions.iter().copied().filter(|p| p.is_finite()).collect();
+    if points.len() >= cap || faces.is_empty() {
+        return points;
+    }
+    let tri = |f: &[u32; 3]| -> Option<[Vec3; 3]> {
+        let g = |i: u32| positions.get(i as usize).copied().filter(|p| p.is_finite());
+        Some([g(f[0])?, g(f[1])?, g(f[2])?])
+    };
+    let mut cumulative = Vec::with_capacity(faces.len());
+    let mut total = 0.0f64;
+    for f in faces {
+        let area = tri(f).map_or(0.0, |[a, b, c]| 0.5 * (b - a).cross(c - a).length() as f64);
+        total += area;
+        cumulative.push(total);
+    }
+    if total <= 0.0 {
+        return points;
+    }
+    let mut rng = SeededRng::new(seed ^ 0xA5EA);
+    // Twice the missing count, so farthest point sampling can then spread them evenly.
+    let extra = 2 * (cap - points.len());
+    for _ in 0..extra {
+        let r = rng.next_f32() as f64 * total;
+        let k = cumulative.partition_point(|&c| c < r).min(faces.len() - 1);
+        let Some([a, b, c]) = tri(&faces[k]) else { continue };
+        let (mut u, mut v) = (rng.next_f32(), rng.next_f32());
+        if u + v > 1.0 {
+            (u, v) = (1.0 - u, 1.0 - v);
+        }
+        points.push(a + u * (b - a) + v * (c - a));
+    }
+    points
+}
+
+/// The initial model: Gaussians at (a farthest-point sample of) `source` points (see
+/// [`initial_points`]), sized by their neighbours' distance and coloured by what frame 0 shows
+/// there; nodes by farthest point sampling of the Gaussians.
 pub fn init_model(source: &[Vec3], targets: &FitTargets, settings: &SplatSettings) -> Result<SplatModel, SplatError> {
     let finite: Vec<Vec3> = source.iter().copied().filter(|p| p.is_finite()).collect();
     if finite.len() < 4 {

@@ -1,0 +1,154 @@
+//! `srif splats` (stage 3: dynamic Gaussians fitted to a morph folder, surface clouds per frame)
+//! and its import of point clouds made elsewhere (e.g. by the official SC-GS).
+
+use anyhow::{Context, Result, bail};
+use srif_studio::app::load_shape;
+use srif_studio::geometry::Mesh;
+use srif_studio::geometry::io::{PlyEncoding, atomic_write, save_ply};
+use srif_studio::pipeline::morph::read_morph;
+use srif_studio::pipeline::register::{clean_cloud, frame_number};
+use srif_studio::pipeline::splats::extract::ExtractSettings;
+use srif_studio::pipeline::splats::train::{SplatPhase, SplatSettings};
+use srif_studio::pipeline::splats::{run_splats, source_normalization};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+
+#[derive(clap::Args)]
+pub struct SplatsArgs {
+    /// A morph folder (`srif morph`'s output). Not needed with --import.
+    pub morph: Option<PathBuf>,
+    /// The source mesh: the Gaussians start at its vertices, and the clouds get its vertex count.
+    #[arg(long)]
+    pub source: PathBuf,
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Dynamic-phase iterations (one view of one frame each).
+    #[arg(long, default_value_t = SplatSettings::default().iterations)]
+    pub iterations: usize,
+    /// Static warm-up iterations on frame 0.
+    #[arg(long, default_value_t = SplatSettings::default().warmup)]
+    pub warmup: usize,
+    /// Cap on the number of Gaussians.
+    #[arg(long, default_value_t = SplatSettings::default().gaussians)]
+    pub gaussians: usize,
+    /// Control nodes.
+    #[arg(long, default_value_t = SplatSettings::default().nodes)]
+    pub nodes: usize,
+    /// Side of the (square) images the fit uses; frames are resized to it.
+    #[arg(long, default_value_t = SplatSettings::default().size)]
+    pub size: u32,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Instead of fitting: a folder of per-frame point clouds (PLY, frame number in the name,
+    /// e.g. from the official SC-GS), cleaned and resampled into OUT/guidance.
+    #[arg(long)]
+    pub import: Option<PathBuf>,
+    /// With --import: the clouds are in the source mesh's original frame; normalise them with
+    /// the source's normalisation (from --cameras, or recomputed from the mesh).
+    #[arg(long)]
+    pub original_frame: bool,
+    /// With --import: a cameras.json recording the source's normalisation.
+    #[arg(long)]
+    pub cameras: Option<PathBuf>,
+    /// Do not weld duplicate vertices of the source (the app welds them).
+    #[arg(long)]
+    pub no_weld: bool,
+}
+
+impl SplatsArgs {
+    pub fn settings(&self) -> SplatSettings {
+        SplatSettings { iterations: self.iterations, warmup: self.warmup, gaussians: self.gaussians, nodes: self.nodes, size: self.size, seed: self.seed, ..Default::default() }
+    }
+}
+
+/// The source's vertices in the views' normalised frame: with the normalisation recorded in
+/// `dir`/cameras.json when there is one, so they match the renders exactly.
+pub fn normalized_source(source: &Path, dir: Option<&Path>, weld: bool) -> Result<(Vec<glam::Vec3>, Vec<[u32; 3]>)> {
+    let shape = load_shape(source, weld).map_err(anyhow::Error::msg)?;
+    let positions = match dir.and_then(source_normalization) {
+        Some(sim) => shape.loaded.mesh.positions.iter().map(|&p| sim.apply(p)).collect(),
+        None => shape.normalized.mesh.positions.clone(),
+    };
+    Ok((positions, shape.loaded.mesh.faces.clone()))
+}
+
+pub fn run(args: SplatsArgs) -> Result<()> {
+    if let Some(dir) = &args.import {
+        return import_clouds(&args, dir);
+    }
+    let Some(morph_dir) = &args.morph else { bail!("give a morph folder (or --import DIR)") };
+    let morph = read_morph(morph_dir).with_context(|| format!("reading the morph in {}", morph_dir.display()))?;
+    let (source, faces) = normalized_source(&args.source, Some(morph_dir), !args.no_weld)?;
+    let settings = args.settings();
+    let bar = indicatif::ProgressBar::new((settings.warmup + settings.iterations) as u64);
+    bar.set_style(indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} {msg} {elapsed_precise}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+    let cancel = AtomicBool::new(false);
+    let result = run_splats(
+        &morph,
+        &source,
+        &faces,
+        &settings,
+        &ExtractSettings::default(),
+        Some(&args.out),
+        &mut |p, _| match p.phase {
+            SplatPhase::Extract => bar.set_message(format!("extracting frame {}/{}", p.iteration, p.total)),
+            _ => {
+                bar.set_position(p.iteration as u64);
+                if p.iteration % 20 == 0 {
+                    bar.set_message(format!("{:?} loss {:.4} PSNR {:.1} dB, {} Gaussians", p.phase, p.loss, p.psnr, p.gaussians));
+                }
+            }
+        },
+        &cancel,
+    )?;
+    bar.finish_and_clear();
+    let mean_psnr = result.report["psnr_mean"].as_f64().unwrap_or(0.0);
+    println!(
+        "{} Gaussians, {} nodes, mean PSNR {:.2} dB over {} views x {} frames; {} clouds of {} points; wrote {}",
+        result.model.len(),
+        result.model.nodes.len(),
+        mean_psnr,
+        result.psnr.len(),
+        result.times.len(),
+        result.clouds.len(),
+        result.clouds.first().map_or(0, |c| c.len()),
+        args.out.display()
+    );
+    Ok(())
+}
+
+fn import_clouds(args: &SplatsArgs, dir: &Path) -> Result<()> {
+    let shape = load_shape(&args.source, !args.no_weld).map_err(anyhow::Error::msg)?;
+    let count = shape.normalized.mesh.vertex_count();
+    let normalise = if args.original_frame {
+        Some(args.cameras.as_deref().and_then(|c| source_normalization(c.parent().unwrap_or(Path::new(".")))).unwrap_or(shape.normalized.normalization))
+    } else {
+        None
+    };
+    let mut files: Vec<(u64, PathBuf)> = std::fs::read_dir(dir)
+        .with_context(|| format!("reading {}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().and_then(|e| e.to_str()).is_some_and(|e| e.eq_ignore_ascii_case("ply")))
+        .filter_map(|p| Some((frame_number(p.file_name()?.to_str()?)?, p)))
+        .collect();
+    files.sort();
+    if files.is_empty() {
+        bail!("{}: no PLY clouds with a frame number in their names", dir.display());
+    }
+    let out = args.out.join("guidance");
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let mut report = Vec::new();
+    for (frame, path) in &files {
+        let cloud = srif_studio::geometry::io::load_mesh(path, &Default::default()).with_context(|| format!("reading {}", path.display()))?;
+        let pts: Vec<glam::Vec3> = cloud.mesh.positions.iter().map(|&p| normalise.map_or(p, |s| s.apply(p))).collect();
+        let cleaned = clean_cloud(&pts, count);
+        let mesh = Mesh { name: format!("frame{frame:02}"), positions: cleaned.clone(), ..Default::default() };
+        save_ply(&mesh, &out.join(format!("frame{frame:02}.ply")), PlyEncoding::BinaryLittleEndian)?;
+        report.push(serde_json::json!({ "frame": frame, "file": path, "points_in": pts.len(), "points_out": cleaned.len() }));
+    }
+    let doc = serde_json::json!({ "format": "srif-splats-import/1", "clouds": report, "normalised": args.original_frame });
+    let path = args.out.join("import.json");
+    atomic_write(&path, |w| std::io::Write::write_all(w, serde_json::to_string_pretty(&doc).unwrap_or_default().as_bytes()))?;
+    println!("imported {} clouds ({} points each) into {}", files.len(), count, out.display());
+    Ok(())
+}
