@@ -224,3 +224,61 @@ pub fn morph(quick: bool) -> anyhow::Result<()> {
     }
     Ok(())
 }
+
+/// Stage 3: the splat rasteriser's forward + backward for one view at 128² with 10k Gaussians
+/// (goal: under 80 ms on 2 cores), then the demo-sized reconstruction end to end (16 views x 10
+/// frames at 128², 10k Gaussians; goal: under 10 minutes).
+pub fn splats(quick: bool) -> anyhow::Result<()> {
+    use crate::pipeline::morph::classical::ClassicalMorpher;
+    use crate::pipeline::morph::morph_views;
+    use crate::pipeline::splats::extract::ExtractSettings;
+    use crate::pipeline::splats::loss::image_loss;
+    use crate::pipeline::splats::raster::{RasterSettings, backward, render};
+    use crate::pipeline::splats::train::{FitTargets, SplatSettings, init_model, initial_points};
+    use crate::pipeline::views::{ViewsSettings, render_views};
+    let (a, b) = crate::app::demo_pair().ok_or_else(|| anyhow::anyhow!("the demo pair is not found (set SRIF_ASSETS)"))?;
+    let src = crate::pipeline::inputs::load_shape(&a, true).map_err(anyhow::Error::msg)?;
+    let tgt = crate::pipeline::inputs::load_shape(&b, true).map_err(anyhow::Error::msg)?;
+    let gpu = GpuContext::headless()?;
+    let never = std::sync::atomic::AtomicBool::new(false);
+    let views = render_views(&gpu, &src.normalized.mesh, &tgt.aligned(&Default::default()), &ViewsSettings { views: 16, size: 256, ..Default::default() }, &mut |_, _| {}, &never)?;
+    let morph = morph_views(&views, &ClassicalMorpher::default(), 10, &|_, _| {}, &never)?;
+    println!("== stage 3, splats: {} threads", rayon::current_num_threads());
+    let settings = SplatSettings { gaussians: 10_000, size: 128, iterations: if quick { 200 } else { SplatSettings::default().iterations }, ..Default::default() };
+    let targets = FitTargets::new(&morph, settings.size);
+    let m = &src.normalized.mesh;
+    let model = init_model(&initial_points(&m.positions, &m.faces, settings.gaussians, 0), &targets, &settings)?;
+    let (splats, _) = model.splats(Some(0.5));
+    let raster = RasterSettings::default();
+    let reps = if quick { 5 } else { 30 };
+    let mut fwd = Vec::new();
+    let mut bwd = Vec::new();
+    for r in 0..reps {
+        let v = r % targets.cameras.len();
+        let cam = &targets.cameras[v];
+        let t0 = std::time::Instant::now();
+        let out = render(cam, &splats, &raster);
+        fwd.push(t0.elapsed().as_secs_f64());
+        let loss = image_loss(&out.color, &out.alpha, &targets.images[v][5], &targets.masks[v][5], &settings.loss);
+        let t1 = std::time::Instant::now();
+        let _ = backward(cam, &splats, &raster, &out, &loss.d_color, &loss.d_alpha);
+        bwd.push(t1.elapsed().as_secs_f64());
+    }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2] * 1e3
+    };
+    let (f, b) = (median(&mut fwd), median(&mut bwd));
+    println!("rasteriser at 128², {} Gaussians: forward {f:.1} ms + backward {b:.1} ms = {:.1} ms per view (goal: under 80 ms)", model.len(), f + b);
+    let (result, seconds) = time(|| crate::pipeline::splats::run_splats(&morph, &m.positions, &m.faces, &settings, &ExtractSettings::default(), None, &mut |_, _| {}, &never));
+    let result = result?;
+    let per = result.report["seconds"]["per_iteration"].as_f64().unwrap_or(0.0) * 1e3;
+    println!(
+        "reconstruction, 16 views x 10 frames at 128², {} iterations (+{} warm-up): {seconds:.1} s ({per:.0} ms an iteration, everything included), mean PSNR {:.2} dB{}",
+        settings.iterations,
+        settings.warmup,
+        result.report["psnr_mean"].as_f64().unwrap_or(0.0),
+        if quick { "" } else { " (goal: under 10 minutes)" }
+    );
+    Ok(())
+}

@@ -38,6 +38,9 @@ enum Command {
     /// Stage 3: fit dynamic Gaussians to a morph folder and extract a surface cloud per frame
     /// (the flow's guidance), or import clouds made elsewhere.
     Splats(cli::splats::SplatsArgs),
+    /// Every stage in order (views, morph, splats, flow + refinement) into subfolders of OUT;
+    /// stages whose folder is up to date are skipped, so an interrupted run resumes.
+    Run(cli::run::RunArgs),
     /// Stage 4: fit the flow from source to target (through guidance clouds) and write the
     /// registered mesh, the correspondences and the trajectory.
     Register(cli::register::RegisterArgs),
@@ -65,6 +68,7 @@ fn main() -> Result<()> {
         Some(Command::Morph(a)) => cli::morph::run(a),
         Some(Command::MorphExport(a)) => cli::morph::run_export(a),
         Some(Command::Splats(a)) => cli::splats::run(a),
+        Some(Command::Run(a)) => cli::run::run(a),
         Some(Command::Register(a)) => cli::register::run(a),
         Some(Command::Export(a)) => cli::export::run(a),
         Some(Command::Eval(a)) => cli::eval::run(a),

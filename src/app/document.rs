@@ -50,6 +50,9 @@ pub enum Command {
     SetFlowSettings(crate::pipeline::flow::FlowSettings),
     SetRefineAfterFlow(bool),
     SetMorphSettings(super::stages::morph::MorphSettings),
+    SetSplatSettings(crate::pipeline::splats::train::SplatSettings),
+    /// Run views, morph, splats and flow in order (each waits for the one before).
+    RunAll,
     /// Put the 3D camera where view `v` of the last render was (and show the frustums).
     GoToView(usize),
     /// A click on the viewport: pane-relative NDC and which pane (see [`Document::pick`]).
@@ -73,6 +76,7 @@ pub struct Document {
     pub views: StageSlot<ViewsStage>,
     /// Stage 2.
     pub morph: StageSlot<MorphStage>,
+    pub splats: StageSlot<super::stages::splats::SplatsStage>,
     /// Stage 4.
     pub flow: StageSlot<FlowStage>,
     /// Stage 5 (its result lives with the flow's, which it corrects).
@@ -114,6 +118,12 @@ pub struct Document {
     pub(crate) queued: Vec<Command>,
 }
 
+/// Run all queued the flow after the splats: hold it while they are queued or running.
+fn waiting_for_splats(doc: &Document) -> bool {
+    use super::stages::splats::SplatsStage;
+    doc.splats.running.is_some() || doc.run_when_ready.contains(&SplatsStage::ID)
+}
+
 impl Document {
     pub fn new(state: StudioState, blocking: bool, gpu: Option<GpuContext>) -> Document {
         Document {
@@ -123,6 +133,7 @@ impl Document {
             messages: Vec::new(),
             views: StageSlot::default(),
             morph: StageSlot::default(),
+            splats: StageSlot::default(),
             flow: StageSlot::default(),
             refine: StageSlot::default(),
             extra: Vec::new(),
@@ -207,7 +218,7 @@ impl Document {
 
     /// Every stage in pipeline order: the built-in ones, then the added ones.
     fn stages(&self) -> impl Iterator<Item = &dyn AnyStage> {
-        let builtin: [&dyn AnyStage; 4] = [&self.views, &self.morph, &self.flow, &self.refine];
+        let builtin: [&dyn AnyStage; 5] = [&self.views, &self.morph, &self.splats, &self.flow, &self.refine];
         builtin.into_iter().chain(self.extra.iter().map(|s| &**s))
     }
 
@@ -217,7 +228,7 @@ impl Document {
 
     /// Every stage's session saver, in pipeline order (the refinement saves with the flow).
     pub fn session_savers(&self) -> Vec<super::session::SessionSaver> {
-        let mut savers = vec![ViewsStage::session_save(self), MorphStage::session_save(self), FlowStage::session_save(self)];
+        let mut savers = vec![ViewsStage::session_save(self), MorphStage::session_save(self), super::stages::splats::SplatsStage::session_save(self), FlowStage::session_save(self)];
         savers.extend(self.extra.iter().map(|s| s.saver(self)));
         savers.into_iter().flatten().collect()
     }
@@ -226,6 +237,7 @@ impl Document {
     pub fn drain_stage_messages(&mut self) {
         self.views.drain();
         self.morph.drain();
+        self.splats.drain();
         self.flow.drain();
         self.refine.drain();
         for s in &mut self.extra {
@@ -306,6 +318,16 @@ impl Document {
             Command::SetFlowSettings(f) => self.state.flow = f,
             Command::SetRefineAfterFlow(r) => self.state.refine_after_flow = r,
             Command::SetMorphSettings(m) => self.state.morph = m,
+            Command::SetSplatSettings(s) => self.state.splats = s,
+            Command::RunAll => {
+                // Each stage starts once the one before it has a current result.
+                self.update_views(jobs, self.views.result_key != self.views_key() || self.views.result.is_none());
+                for id in [MorphStage::ID, super::stages::splats::SplatsStage::ID, FlowStage::ID] {
+                    if !self.run_when_ready.contains(&id) {
+                        self.run_when_ready.push(id);
+                    }
+                }
+            }
             Command::GoToView(v) => {
                 self.state.show_cameras = true;
                 self.go_to_view(v);
@@ -498,6 +520,12 @@ impl Document {
         for id in waiting {
             let ready = match id {
                 MorphStage::ID => MorphStage::current_key(self).is_some() && self.views.running.is_none(),
+                super::stages::splats::SplatsStage::ID => {
+                    use super::stages::splats::SplatsStage;
+                    // Wait while the morph runs or has yet to start.
+                    SplatsStage::current_key(self).is_some() && self.morph.running.is_none() && !self.run_when_ready.contains(&MorphStage::ID)
+                }
+                FlowStage::ID if waiting_for_splats(self) => false,
                 _ => true,
             };
             if ready {

@@ -67,6 +67,7 @@ pub struct StudioState {
     pub views: ViewsSettings,
     pub views_auto: bool,
     pub morph: stages::morph::MorphSettings,
+    pub splats: crate::pipeline::splats::train::SplatSettings,
     pub show_cameras: bool,
     pub tab: CentralTab,
     pub flow: FlowSettings,
@@ -88,6 +89,7 @@ pub enum CentralTab {
     Viewport,
     Views,
     Morph,
+    Splats,
 }
 
 impl Default for StudioState {
@@ -102,6 +104,7 @@ impl Default for StudioState {
             views: ViewsSettings::default(),
             views_auto: true,
             morph: stages::morph::MorphSettings::default(),
+            splats: stages::splats::interactive_splat_settings(),
             show_cameras: false,
             tab: CentralTab::Viewport,
             flow: interactive_flow_settings(),
@@ -131,6 +134,8 @@ pub struct AppOptions {
     pub views_auto: Option<bool>,
     /// Run the morph stage as soon as current views exist (screenshots of the Morph tab).
     pub run_morph: bool,
+    /// Fit the splats with these settings once the morph is there (runs the morph too).
+    pub run_splats: Option<crate::pipeline::splats::train::SplatSettings>,
     /// Start training the flow right away (screenshots of the timeline).
     pub run_flow: bool,
     /// The timeline's starting t.
@@ -213,6 +218,7 @@ pub fn demo_pair() -> Option<(PathBuf, PathBuf)> {
 #[derive(Default)]
 pub struct UiState {
     pub viewport: ViewportUi,
+    pub splats_tab: panels::splats_tab::SplatsTabState,
     pub views_tab: ViewsTabState,
     pub morph_tab: panels::morph_tab::MorphTabState,
     frame_ms: f32,
@@ -270,8 +276,12 @@ impl StudioApp {
             }
         }
         app.doc.restore_when_ready(&mut app.jobs);
-        if options.run_morph {
+        if options.run_morph || options.run_splats.is_some() {
             app.doc.run_when_ready.push(stages::morph::MorphStage::ID);
+        }
+        if let Some(s) = &options.run_splats {
+            app.doc.state.splats = s.clone();
+            app.doc.run_when_ready.push(stages::splats::SplatsStage::ID);
         }
         if options.run_flow {
             app.execute(Command::RunStage(stages::flow::FlowStage::ID));
@@ -420,6 +430,8 @@ impl eframe::App for StudioApp {
                 ui.selectable_value(&mut tab, CentralTab::Views, if stale { "Views (stale)" } else { "Views" });
                 let morph_stale = self.doc.morph.is_stale(stages::morph::MorphStage::current_key(&self.doc));
                 ui.selectable_value(&mut tab, CentralTab::Morph, if morph_stale { "Morph (stale)" } else { "Morph" });
+                let splats_stale = self.doc.splats.is_stale(stages::splats::SplatsStage::current_key(&self.doc));
+                ui.selectable_value(&mut tab, CentralTab::Splats, if splats_stale { "Splats (stale)" } else { "Splats" });
             });
             if tab != self.doc.state.tab {
                 out.push(Command::SetTab(tab));
@@ -427,8 +439,12 @@ impl eframe::App for StudioApp {
             ui.separator();
             match self.doc.state.tab {
                 CentralTab::Viewport => self.view_3d(ui, &display, &mut out),
-                CentralTab::Views | CentralTab::Morph => {
-                    let job = if self.doc.state.tab == CentralTab::Views { self.doc.views.job() } else { self.doc.morph.job() };
+                CentralTab::Views | CentralTab::Morph | CentralTab::Splats => {
+                    let job = match self.doc.state.tab {
+                        CentralTab::Views => self.doc.views.job(),
+                        CentralTab::Morph => self.doc.morph.job(),
+                        _ => self.doc.splats.job(),
+                    };
                     let progress = job.and_then(|id| self.jobs.progress(id));
                     // Thumbnails on the left, the 3D view on the right, so a click on a
                     // thumbnail visibly moves the camera.
@@ -437,10 +453,10 @@ impl eframe::App for StudioApp {
                     let left = egui::Rect::from_min_max(full.min, egui::pos2(split - 4.0, full.max.y));
                     let right = egui::Rect::from_min_max(egui::pos2(split + 4.0, full.min.y), full.max);
                     ui.scope_builder(egui::UiBuilder::new().max_rect(left), |ui| {
-                        if self.doc.state.tab == CentralTab::Views {
-                            panels::views_tab::views_tab(ui, &self.doc, &mut self.ui.views_tab, progress, &mut out)
-                        } else {
-                            panels::morph_tab::morph_tab(ui, &self.doc, &mut self.ui.morph_tab, progress, &mut out)
+                        match self.doc.state.tab {
+                            CentralTab::Views => panels::views_tab::views_tab(ui, &self.doc, &mut self.ui.views_tab, progress, &mut out),
+                            CentralTab::Morph => panels::morph_tab::morph_tab(ui, &self.doc, &mut self.ui.morph_tab, progress, &mut out),
+                            _ => panels::splats_tab::splats_tab(ui, &self.doc, &mut self.ui.splats_tab, progress, &mut out),
                         }
                     });
                     ui.scope_builder(egui::UiBuilder::new().max_rect(right), |ui| self.view_3d(ui, &display, &mut out));

@@ -289,6 +289,7 @@ impl Document {
         use super::stage::Stage;
         super::stages::views::ViewsStage::session_restore(self, jobs, &ls);
         super::stages::morph::MorphStage::session_restore(self, jobs, &ls);
+        super::stages::splats::SplatsStage::session_restore(self, jobs, &ls);
         super::stages::flow::FlowStage::session_restore(self, jobs, &ls);
         let extra: Vec<_> = self.extra.iter().map(|s| s.restorer()).collect();
         for restore in extra {

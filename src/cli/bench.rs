@@ -17,13 +17,20 @@ pub struct BenchArgs {
     /// Only the morph benchmark (stage 2, 16 views x 10 frames at 256² and 512²).
     #[arg(long)]
     pub morph: bool,
+    /// Only the splat benchmark (stage 3: rasteriser forward+backward at 128² with 10k
+    /// Gaussians, and the demo-sized reconstruction end to end).
+    #[arg(long)]
+    pub splats: bool,
     /// JSON of PyTorch timings written by bench/torch_flow.py: print ratios.
     #[arg(long)]
     pub compare: Option<PathBuf>,
 }
 
 pub fn run(args: BenchArgs) -> Result<()> {
-    let BenchArgs { quick, flow, scrub, morph, compare } = args;
+    let BenchArgs { quick, flow, scrub, morph, splats, compare } = args;
+    if splats {
+        return srif_studio::bench::splats(quick);
+    }
     if morph {
         return srif_studio::bench::morph(quick);
     }

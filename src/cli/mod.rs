@@ -10,6 +10,7 @@ pub mod mesh;
 pub mod morph;
 pub mod register;
 pub mod render;
+pub mod run;
 pub mod screenshot;
 pub mod splats;
 
@@ -49,6 +50,7 @@ pub enum TabArg {
     Viewport,
     Views,
     Morph,
+    Splats,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]

@@ -35,6 +35,9 @@ pub struct ScreenshotArgs {
     /// Run the morph stage (classical) once the views are rendered.
     #[arg(long)]
     pub morph: bool,
+    /// Fit the splats for this many iterations (after the morph, which this implies).
+    #[arg(long)]
+    pub splats: Option<usize>,
     /// Image side of the views (and so of the morph frames).
     #[arg(long, default_value_t = 512)]
     pub size: u32,
@@ -65,7 +68,7 @@ pub struct ScreenshotArgs {
 }
 
 pub fn run(args: ScreenshotArgs) -> Result<()> {
-    let ScreenshotArgs { out, source, target, width, height, layout, shading, wireframe, alignment, tab, cameras, morph, size, views: view_count, flow_steps, time, session, gt, no_weld, click, no_refine } = args;
+    let ScreenshotArgs { out, source, target, width, height, layout, shading, wireframe, alignment, tab, cameras, morph, splats, size, views: view_count, flow_steps, time, session, gt, no_weld, click, no_refine } = args;
     if source.is_some() != target.is_some() {
         bail!("give both SRC and TGT, or neither for the demo pair");
     }
@@ -92,6 +95,7 @@ pub fn run(args: ScreenshotArgs) -> Result<()> {
         TabArg::Viewport => srif_studio::app::CentralTab::Viewport,
         TabArg::Views => srif_studio::app::CentralTab::Views,
         TabArg::Morph => srif_studio::app::CentralTab::Morph,
+        TabArg::Splats => srif_studio::app::CentralTab::Splats,
     };
     let options = AppOptions {
         source,
@@ -103,6 +107,7 @@ pub fn run(args: ScreenshotArgs) -> Result<()> {
         tab: Some(tab),
         views: Some(ViewsSettings { views: view_count, size, ..Default::default() }),
         run_morph: morph,
+        run_splats: splats.map(|iterations| srif_studio::pipeline::splats::train::SplatSettings { iterations, ..srif_studio::app::stages::splats::interactive_splat_settings() }),
         show_cameras: cameras,
         flow: flow_steps.map(|steps| FlowSettings { steps, decay_every: steps / 2, ..srif_studio::app::interactive_flow_settings() }),
         views_auto: None,

@@ -3,6 +3,7 @@
 //! device is shared) and shows the resulting texture; tests and the CLI make their own.
 
 pub mod camera;
+pub mod splats;
 
 use crate::geometry::Mesh;
 use camera::CameraMatrices;
@@ -266,6 +267,16 @@ pub struct OffscreenTarget {
 }
 
 impl OffscreenTarget {
+    /// The colour attachment to draw into and, with multisampling, the view it resolves to.
+    pub(crate) fn attachments(&self) -> (&wgpu::TextureView, Option<&wgpu::TextureView>) {
+        match &self.msaa_color {
+            Some(msaa) => (msaa, Some(&self.color_view)),
+            None => (&self.color_view, None),
+        }
+    }
+    pub(crate) fn depth(&self) -> &wgpu::TextureView {
+        &self.depth_view
+    }
     pub fn color_texture(&self) -> &wgpu::Texture {
         &self.color
     }

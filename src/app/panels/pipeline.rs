@@ -33,18 +33,14 @@ fn stage_row(ui: &mut egui::Ui, name: &str, state: &str, color: egui::Color32) -
     .response
 }
 
-/// The stages that are part of the method but not built yet, by the position they take.
-const NOT_BUILT: [(usize, &str); 1] = [(2, "3 Splats")];
-
 pub fn pipeline_panel(ui: &mut egui::Ui, doc: &Document, jobs: &JobRunner<Document>, out: &mut Vec<Command>) {
     ui.heading("Pipeline");
+    let busy = doc.stage_rows().iter().any(|r| r.3.is_some()) || !doc.run_when_ready.is_empty();
+    if ui.add_enabled(!busy, egui::Button::new("Run all")).on_hover_text("Views, morph, splats and flow in order, each when the one before is done").clicked() {
+        out.push(Command::RunAll);
+    }
     let rows = doc.stage_rows();
-    for (k, (id, label, status, job, progress_text)) in rows.iter().enumerate() {
-        for (at, name) in NOT_BUILT {
-            if k == at {
-                stage_row(ui, name, "not built yet", egui::Color32::GRAY);
-            }
-        }
+    for (id, label, status, job, progress_text) in rows.iter() {
         let row = stage_row(ui, label, status.label(), status_color(status));
         if let StageStatus::Failed(e) = status {
             row.on_hover_text(e.as_str());

@@ -21,6 +21,8 @@ pub struct FlowKey {
     pub target_generation: u64,
     pub alignment: Alignment,
     pub settings: FlowSettings,
+    /// The splat result whose clouds guide the flow (its generation), when stage 3 is current.
+    pub guidance: Option<u64>,
 }
 
 /// Streamed from the training worker.
@@ -103,7 +105,9 @@ impl Stage for FlowStage {
 
     fn current_key(doc: &Document) -> Option<FlowKey> {
         let (s, t) = (doc.source.as_ref()?, doc.target.as_ref()?);
-        Some(FlowKey { source_generation: s.generation, target_generation: t.generation, alignment: doc.state.alignment, settings: doc.state.flow })
+        let splats_current = doc.splats.result.is_some() && doc.splats.finished && doc.splats.result_key.is_some() && doc.splats.result_key == super::splats::SplatsStage::current_key(doc);
+        let guidance = splats_current.then_some(doc.splats.result_id);
+        Some(FlowKey { source_generation: s.generation, target_generation: t.generation, alignment: doc.state.alignment, settings: doc.state.flow, guidance })
     }
     fn slot(doc: &Document) -> Option<&StageSlot<Self>> {
         Some(&doc.flow)
@@ -117,6 +121,7 @@ impl Stage for FlowStage {
         let source = s.normalized.mesh.clone();
         let target = t.aligned(&key.alignment).positions;
         let settings = key.settings;
+        let guidance = if key.guidance.is_some() { doc.splats.result.as_ref().map(|r| r.guidance()).unwrap_or_default() } else { Vec::new() };
         Ok(Box::new(move |ctl| {
             let mut on_progress = |p: &TrainProgress, preview: Option<&FlowWeights>| {
                 ctl.set_progress(p.step as f32 / p.steps.max(1) as f32);
@@ -127,7 +132,7 @@ impl Stage for FlowStage {
                     let _ = tx.send(FlowMessage::Preview(Arc::new(w.clone()), Arc::new(cache)));
                 }
             };
-            let out = train_flow(&source.positions, &source.faces, &target, &[], &settings, &mut on_progress, ctl.cancel_flag()).map_err(|e| e.to_string())?;
+            let out = train_flow(&source.positions, &source.faces, &target, &guidance, &settings, &mut on_progress, ctl.cancel_flag()).map_err(|e| e.to_string())?;
             let cache = TrajectoryCache::build(&out.weights, &source.positions, 33, 32);
             Ok(FlowOutput { weights: out.weights, cache, cancelled: out.cancelled })
         }))

@@ -193,3 +193,40 @@ pub fn source_normalization(dir: &Path) -> Option<crate::geometry::transform::Si
     let doc: serde_json::Value = serde_json::from_str(&text).ok()?;
     serde_json::from_value(doc["source"]["normalized_from_original"].clone()).ok()
 }
+
+/// Read a splat folder written by [`write_splats`] back (model, clouds, report).
+pub fn read_splats(dir: &Path) -> Result<SplatsResult, SplatError> {
+    let report_path = dir.join("report.json");
+    let text = std::fs::read_to_string(&report_path).map_err(|e| SplatError::file(&report_path, e.to_string()))?;
+    let report: serde_json::Value = serde_json::from_str(&text).map_err(|e| SplatError::file(&report_path, format!("not JSON: {e}")))?;
+    let bad = |m: &str| SplatError::file(&report_path, m.to_string());
+    if report["format"].as_str() != Some(SPLATS_FORMAT) {
+        return Err(bad("not a splat report"));
+    }
+    let model = io::load_model(&dir.join("model.safetensors"))?;
+    let times: Vec<f32> = serde_json::from_value(report["times"].clone()).map_err(|_| bad("times missing"))?;
+    let views: Vec<usize> = serde_json::from_value(report["views"].clone()).map_err(|_| bad("views missing"))?;
+    if views.iter().any(|&v| v >= 32) || times.is_empty() {
+        return Err(bad("views must be camera indices 0..31 and there must be frames"));
+    }
+    let settings: SplatSettings = serde_json::from_value(report["settings"].clone()).map_err(|_| bad("settings missing"))?;
+    let psnr: Vec<Vec<f32>> = serde_json::from_value(report["psnr"].clone()).unwrap_or_default();
+    let counts: Vec<ExtractCounts> = serde_json::from_value(report["cloud_counts"].clone()).unwrap_or_default();
+    let mut clouds = Vec::new();
+    for f in 0..times.len() {
+        let path = dir.join("clouds").join(format!("frame{f:02}.ply"));
+        let mesh = crate::geometry::io::load_mesh(&path, &Default::default()).map_err(|e| SplatError::file(&path, e.to_string()))?;
+        clouds.push(mesh.mesh.positions);
+    }
+    let size = settings.size;
+    let cameras = views.iter().map(|&i| raster::RasterCamera::from_view(&crate::pipeline::views::ViewCamera::fibonacci(i, size, size), size, size)).collect();
+    Ok(SplatsResult { model, clouds, counts, times, psnr, cameras, view_indices: views, report })
+}
+
+impl SplatsResult {
+    /// The interior frames' clouds as the flow's guidance (the two ends are the shapes).
+    pub fn guidance(&self) -> Vec<crate::pipeline::flow::GuidanceCloud> {
+        let n = self.times.len();
+        (1..n.saturating_sub(1)).map(|f| crate::pipeline::flow::GuidanceCloud { time: self.times[f], points: self.clouds[f].clone() }).collect()
+    }
+}

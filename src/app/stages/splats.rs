@@ -1,0 +1,157 @@
+//! Stage 3 in the app: dynamic Gaussians fitted to the morph, and a surface cloud per frame.
+//! The fit streams progress and model snapshots (the Splats tab shows the model as it learns);
+//! the clouds become the flow's guidance. Its key is the morph it was fitted to plus its own
+//! settings, so a new morph makes it stale.
+
+use crate::app::document::Document;
+use crate::app::jobs::{JobEnd, JobRunner};
+use crate::app::session::{LoadedSession, SessionSaver};
+use crate::app::stage::{Accepted, Stage, StageSlot, StageWork};
+use crate::app::stages::morph::{MorphKey, MorphStage};
+use crate::pipeline::splats::extract::ExtractSettings;
+use crate::pipeline::splats::model::SplatModel;
+use crate::pipeline::splats::train::{SplatPhase, SplatProgress, SplatSettings};
+use crate::pipeline::splats::{SplatsResult, read_splats, run_splats, write_splats};
+use std::sync::Arc;
+use std::sync::mpsc::Sender;
+
+/// Splat settings sized for the app on a CPU (about two minutes on two cores).
+pub fn interactive_splat_settings() -> SplatSettings {
+    SplatSettings { iterations: 1200, warmup: 200, gaussians: 6000, snapshot_every: 50, ..SplatSettings::default() }
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct SplatsKey {
+    pub morph: MorphKey,
+    pub settings: SplatSettings,
+}
+
+pub enum SplatsMessage {
+    Progress(SplatProgress),
+    Snapshot(Arc<SplatModel>),
+}
+
+#[derive(Default)]
+pub struct SplatsStage {
+    pub result: Option<Arc<SplatsResult>>,
+    /// The model as it is while a fit runs.
+    pub live: Option<Arc<SplatModel>>,
+    /// Bumped with every new result or snapshot.
+    pub generation: u64,
+    /// (iteration, loss) of the current or last fit.
+    pub losses: Vec<(usize, f32)>,
+    /// Bumped only when `result` changes (the flow's key follows it).
+    pub result_id: u64,
+}
+
+impl SplatsStage {
+    /// The model to show: the live snapshot while fitting, else the result's.
+    pub fn model(&self) -> Option<&SplatModel> {
+        self.live.as_deref().or(self.result.as_ref().map(|r| &r.model))
+    }
+}
+
+impl Stage for SplatsStage {
+    type Key = SplatsKey;
+    type Output = SplatsResult;
+    type Message = SplatsMessage;
+    type Progress = SplatProgress;
+    const ID: &'static str = "splats";
+    const LABEL: &'static str = "3 Splats";
+
+    fn job_label(_key: &SplatsKey) -> String {
+        "Fitting the splats".into()
+    }
+    fn current_key(doc: &Document) -> Option<SplatsKey> {
+        let morph = doc.morph.result_key.clone().filter(|k| Some(k) == MorphStage::current_key(doc).as_ref() && doc.morph.result.is_some() && doc.morph.finished)?;
+        Some(SplatsKey { morph, settings: doc.state.splats.clone() })
+    }
+    fn slot(doc: &Document) -> Option<&StageSlot<Self>> {
+        Some(&doc.splats)
+    }
+    fn slot_mut(doc: &mut Document) -> Option<&mut StageSlot<Self>> {
+        Some(&mut doc.splats)
+    }
+    fn prepare(doc: &Document, key: &SplatsKey, tx: Sender<SplatsMessage>) -> Result<StageWork<Self>, String> {
+        let morph = doc.morph.result.clone().ok_or("morph the views first")?;
+        let source = doc.source.as_ref().ok_or("the splats need the source")?.normalized.mesh.clone();
+        let settings = key.settings.clone();
+        Ok(Box::new(move |ctl| {
+            let mut on_progress = |p: &SplatProgress, snapshot: Option<&SplatModel>| {
+                let fraction = match p.phase {
+                    SplatPhase::Extract => 0.95 + 0.05 * p.iteration as f32 / p.total.max(1) as f32,
+                    _ => 0.95 * p.iteration as f32 / p.total.max(1) as f32,
+                };
+                ctl.set_progress(fraction);
+                let _ = tx.send(SplatsMessage::Progress(p.clone()));
+                if let Some(m) = snapshot {
+                    let _ = tx.send(SplatsMessage::Snapshot(Arc::new(m.clone())));
+                }
+            };
+            run_splats(&morph, &source.positions, &source.faces, &settings, &ExtractSettings::default(), None, &mut on_progress, ctl.cancel_flag()).map_err(|e| e.to_string())
+        }))
+    }
+    fn on_start(slot: &mut StageSlot<Self>) {
+        slot.data.losses.clear();
+    }
+    fn receive(slot: &mut StageSlot<Self>, message: SplatsMessage) {
+        match message {
+            SplatsMessage::Progress(p) => {
+                if p.phase != SplatPhase::Extract {
+                    slot.data.losses.push((p.iteration, p.loss));
+                }
+                slot.progress = Some(p);
+            }
+            SplatsMessage::Snapshot(m) => {
+                slot.data.live = Some(m);
+                slot.data.generation += 1;
+            }
+        }
+    }
+    fn progress_text(p: &SplatProgress) -> Option<String> {
+        Some(match p.phase {
+            SplatPhase::Extract => format!("clouds: frame {}/{}", p.iteration, p.total),
+            phase => format!("{} {}/{} · PSNR {:.1} dB · {} Gaussians", if phase == SplatPhase::Warmup { "warm-up" } else { "fit" }, p.iteration, p.total, p.psnr, p.gaussians),
+        })
+    }
+    fn accept(doc: &mut Document, _key: &SplatsKey, output: SplatsResult, end: &JobEnd) -> Accepted {
+        doc.splats.data.live = None;
+        doc.splats.data.generation += 1;
+        if end.cancelled {
+            return Accepted::Discarded;
+        }
+        let psnr = output.report["psnr_mean"].as_f64().unwrap_or(0.0);
+        doc.info(format!("splats: {} Gaussians, mean PSNR {psnr:.1} dB, {} clouds of {} points", output.model.len(), output.clouds.len(), output.clouds.first().map_or(0, |c| c.len())));
+        doc.splats.data.result = Some(Arc::new(output));
+        doc.splats.data.result_id += 1;
+        Accepted::Complete
+    }
+    /// `splats/`: the splat folder (the same files `srif splats` writes); record "splats".
+    fn session_save(doc: &Document) -> Option<SessionSaver> {
+        let result = doc.splats.result.clone()?;
+        if !doc.splats.finished {
+            return None;
+        }
+        Some(Box::new(move |ctx| {
+            write_splats(&result, &ctx.dir.join("splats")).map_err(|e| e.to_string())?;
+            Ok(Some(("splats", serde_json::json!("splats"))))
+        }))
+    }
+    fn session_restore(doc: &mut Document, _jobs: &mut JobRunner<Document>, session: &LoadedSession) {
+        let Some(rel) = session.value["splats"].as_str() else { return };
+        match read_splats(&session.dir.join(rel)) {
+            Ok(r) => {
+                doc.splats.data.result = Some(Arc::new(r));
+                doc.splats.data.generation += 1;
+                doc.splats.data.result_id += 1;
+                // Current if the morph came back current and the settings match; stale otherwise.
+                let key = SplatsStage::current_key(doc).or_else(|| doc.morph.result_key.clone().map(|morph| SplatsKey { morph, settings: SplatSettings { seed: u64::MAX, ..doc.state.splats.clone() } }));
+                if let Some(k) = key {
+                    doc.splats.restore(k, true);
+                }
+                doc.info("splats restored from the session");
+            }
+            Err(e) => doc.error(format!("session: splats: {e}; stage 3 must be run again")),
+        }
+    }
+}

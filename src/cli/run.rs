@@ -1,0 +1,320 @@
+//! `srif run SRC TGT --out DIR`: every stage in order (views -> morph -> splats and their
+//! guidance clouds -> flow and refinement) into subfolders of DIR. A stage whose inputs and
+//! settings match what its folder already holds is skipped, so a run cut short (Ctrl-C, a
+//! crash) resumes where it stopped: each folder's `stage.json` (the key of what made it) is
+//! written after everything else in it, and a folder whose files no longer read back is redone.
+
+use super::InputArgs;
+use super::splats::normalized_source;
+use anyhow::{Context, Result};
+use sha2::{Digest, Sha256};
+use srif_studio::app::load_shape;
+use srif_studio::geometry::io::atomic_write;
+use srif_studio::pipeline::flow::FlowSettings;
+use srif_studio::pipeline::morph::classical::ClassicalMorpher;
+use srif_studio::pipeline::morph::{Morpher, morph_views, read_morph, write_morph};
+use srif_studio::pipeline::refine::RefineSettings;
+use srif_studio::pipeline::register::{RegisterOptions, register};
+use srif_studio::pipeline::splats::extract::ExtractSettings;
+use srif_studio::pipeline::splats::io::load_model;
+use srif_studio::pipeline::splats::run_splats;
+use srif_studio::pipeline::splats::train::{SplatPhase, SplatSettings};
+use srif_studio::pipeline::views::{self, ViewsSettings, read_views};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+use std::time::Instant;
+
+#[derive(clap::Args)]
+pub struct RunArgs {
+    pub source: PathBuf,
+    pub target: PathBuf,
+    #[arg(long)]
+    pub out: PathBuf,
+    /// The method's full settings (512² views, 4000 flow steps of width 512, a longer splat
+    /// fit at 256²): hours on a laptop CPU instead of about ten minutes.
+    #[arg(long)]
+    pub full: bool,
+    /// Views to render (4, 8, 16 or 32).
+    #[arg(long)]
+    pub views: Option<usize>,
+    /// Side of the rendered views and morph frames.
+    #[arg(long)]
+    pub size: Option<u32>,
+    /// Morph frames per view, both ends included.
+    #[arg(long, default_value_t = 10)]
+    pub frames: usize,
+    #[arg(long)]
+    pub splat_iterations: Option<usize>,
+    #[arg(long)]
+    pub splat_warmup: Option<usize>,
+    #[arg(long)]
+    pub nodes: Option<usize>,
+    #[arg(long)]
+    pub gaussians: Option<usize>,
+    /// Side of the images the splats are fitted at.
+    #[arg(long)]
+    pub splat_size: Option<u32>,
+    #[arg(long)]
+    pub flow_steps: Option<usize>,
+    #[arg(long)]
+    pub flow_hidden: Option<usize>,
+    /// Redo every stage even when its folder is up to date.
+    #[arg(long)]
+    pub force: bool,
+    #[command(flatten)]
+    pub inputs: InputArgs,
+}
+
+/// Every stage's settings, resolved from the flags.
+struct Plan {
+    views: ViewsSettings,
+    frames: usize,
+    splats: SplatSettings,
+    flow: FlowSettings,
+}
+
+impl RunArgs {
+    fn plan(&self) -> Plan {
+        let (size, splat_size, iterations, steps, hidden) = if self.full { (512, 256, 20_000, 4000, 512) } else { (256, 128, 2500, 800, 128) };
+        let views = ViewsSettings { views: self.views.unwrap_or(16), size: self.size.unwrap_or(size), ..Default::default() };
+        let splats = SplatSettings {
+            iterations: self.splat_iterations.unwrap_or(iterations),
+            warmup: self.splat_warmup.unwrap_or(SplatSettings::default().warmup),
+            nodes: self.nodes.unwrap_or(SplatSettings::default().nodes),
+            gaussians: self.gaussians.unwrap_or(10_000),
+            size: self.splat_size.unwrap_or(splat_size),
+            ..Default::default()
+        };
+        let steps = self.flow_steps.unwrap_or(steps);
+        let flow = FlowSettings { steps, hidden: self.flow_hidden.unwrap_or(hidden), decay_every: (steps / 2).max(1), preview_every: 0, ..Default::default() };
+        Plan { views, frames: self.frames, splats, flow }
+    }
+}
+
+fn key_of(parts: &[&[u8]]) -> String {
+    let mut h = Sha256::new();
+    for p in parts {
+        h.update((p.len() as u64).to_le_bytes());
+        h.update(p);
+    }
+    format!("{:x}", h.finalize())
+}
+
+fn json_bytes<T: serde::Serialize>(v: &T) -> Vec<u8> {
+    serde_json::to_vec(v).unwrap_or_default()
+}
+
+/// The key recorded in a stage folder, if the folder is complete.
+fn recorded_key(dir: &Path) -> Option<String> {
+    let text = std::fs::read_to_string(dir.join("stage.json")).ok()?;
+    let doc: serde_json::Value = serde_json::from_str(&text).ok()?;
+    doc["key"].as_str().map(str::to_string)
+}
+
+fn record(dir: &Path, key: &str, seconds: f64) -> Result<()> {
+    let doc = serde_json::json!({ "format": "srif-stage/1", "key": key, "seconds": seconds });
+    let path = dir.join("stage.json");
+    atomic_write(&path, |w| std::io::Write::write_all(w, serde_json::to_string_pretty(&doc).unwrap_or_default().as_bytes()))
+        .with_context(|| format!("writing {}", path.display()))
+}
+
+/// What happened to one stage.
+#[derive(serde::Serialize)]
+struct StageReport {
+    stage: &'static str,
+    folder: PathBuf,
+    /// "ran", or "skipped" (up to date).
+    status: &'static str,
+    /// Why a stage that had a folder ran again.
+    reason: Option<String>,
+    seconds: f64,
+    figures: serde_json::Value,
+}
+
+/// Run `work` into `dir` unless `dir` holds a complete result for `key` that `check` reads back.
+fn stage(
+    name: &'static str,
+    dir: &Path,
+    key: &str,
+    force: bool,
+    check: impl Fn(&Path) -> Result<serde_json::Value>,
+    work: impl FnOnce(&Path) -> Result<serde_json::Value>,
+) -> Result<StageReport> {
+    let mut reason = None;
+    if !force && let Some(found) = recorded_key(dir) {
+        if found == key {
+            match check(dir) {
+                Ok(figures) => {
+                    println!("{name}: up to date in {}, skipped", dir.display());
+                    return Ok(StageReport { stage: name, folder: dir.to_path_buf(), status: "skipped", reason: None, seconds: 0.0, figures });
+                }
+                Err(e) => reason = Some(format!("its files do not read back: {e:#}")),
+            }
+        } else {
+            reason = Some("inputs or settings changed".into());
+        }
+    }
+    if let Some(r) = &reason {
+        println!("{name}: redoing ({r})");
+    }
+    // A stale stage.json must not vouch for a half-rewritten folder.
+    let _ = std::fs::remove_file(dir.join("stage.json"));
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let started = Instant::now();
+    let figures = work(dir).with_context(|| format!("stage {name}"))?;
+    let seconds = started.elapsed().as_secs_f64();
+    record(dir, key, seconds)?;
+    println!("{name}: done in {seconds:.1} s");
+    Ok(StageReport { stage: name, folder: dir.to_path_buf(), status: "ran", reason, seconds, figures })
+}
+
+fn bar(len: u64, what: &str) -> indicatif::ProgressBar {
+    let b = indicatif::ProgressBar::new(len);
+    b.set_style(indicatif::ProgressStyle::with_template(&format!("{what:>8} {{bar:40}} {{pos}}/{{len}} {{elapsed_precise}} {{msg}}")).unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+    b
+}
+
+pub fn run(args: RunArgs) -> Result<()> {
+    let plan = args.plan();
+    let alignment = args.inputs.alignment()?;
+    let weld = !args.inputs.no_weld;
+    let read = |p: &Path| std::fs::read(p).with_context(|| format!("reading {}", p.display()));
+    let (src_bytes, tgt_bytes) = (read(&args.source)?, read(&args.target)?);
+    let cancel = AtomicBool::new(false);
+    let started = Instant::now();
+    let mut reports = Vec::new();
+
+    let views_dir = args.out.join("views");
+    let views_key = key_of(&[b"views", &src_bytes, &tgt_bytes, &json_bytes(&alignment), &[u8::from(weld)], &json_bytes(&plan.views)]);
+    reports.push(stage(
+        "views",
+        &views_dir,
+        &views_key,
+        args.force,
+        |d| {
+            let (v, _) = read_views(d)?;
+            Ok(serde_json::json!({ "views": v.cameras.len(), "size": v.settings.size }))
+        },
+        |d| {
+            let src = load_shape(&args.source, weld).map_err(anyhow::Error::msg)?;
+            let tgt = load_shape(&args.target, weld).map_err(anyhow::Error::msg)?;
+            let ctx = srif_studio::render::GpuContext::headless()?;
+            let b = bar(2 * plan.views.views as u64, "views");
+            let result = views::render_views(&ctx, &src.normalized.mesh, &tgt.aligned(&alignment), &plan.views, &mut |done, _| b.set_position(done as u64), &cancel)?;
+            b.finish_and_clear();
+            let frame = |s: &srif_studio::pipeline::inputs::Shape, a| views::ShapeFrame { path: Some(s.loaded.path.clone()), normalization: s.normalized.normalization, alignment: a };
+            views::write_views(&result, d, &frame(&src, None), &frame(&tgt, Some(alignment)))?;
+            Ok(serde_json::json!({ "views": result.cameras.len(), "size": plan.views.size }))
+        },
+    )?);
+
+    let morph_dir = args.out.join("morph");
+    let morpher = ClassicalMorpher::default();
+    let morph_key = key_of(&[b"morph", views_key.as_bytes(), &plan.frames.to_le_bytes(), &json_bytes(&morpher.settings())]);
+    reports.push(stage(
+        "morph",
+        &morph_dir,
+        &morph_key,
+        args.force,
+        |d| {
+            let m = read_morph(d)?;
+            Ok(serde_json::json!({ "views": m.views.len(), "frames": m.frame_count(), "morpher": m.morpher }))
+        },
+        |d| {
+            let (v, _) = read_views(&views_dir)?;
+            let b = bar(v.cameras.len() as u64, "morph");
+            let m = morph_views(&v, &morpher as &dyn Morpher, plan.frames, &|done, _| b.set_position(done as u64), &cancel)?;
+            b.finish_and_clear();
+            write_morph(&m, d, Some(&views_dir.join("cameras.json")))?;
+            Ok(serde_json::json!({ "views": m.views.len(), "frames": m.frame_count(), "morpher": m.morpher }))
+        },
+    )?);
+
+    let splats_dir = args.out.join("splats");
+    let extract = ExtractSettings::default();
+    let splats_key = key_of(&[b"splats", morph_key.as_bytes(), &json_bytes(&plan.splats), &json_bytes(&extract)]);
+    let frames = plan.frames;
+    reports.push(stage(
+        "splats",
+        &splats_dir,
+        &splats_key,
+        args.force,
+        |d| {
+            let model = load_model(&d.join("model.safetensors"))?;
+            let guidance = std::fs::read_dir(d.join("guidance"))?.count();
+            anyhow::ensure!(guidance == frames.saturating_sub(2), "{guidance} guidance clouds, expected {}", frames.saturating_sub(2));
+            let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d.join("report.json"))?)?;
+            Ok(serde_json::json!({ "gaussians": model.len(), "psnr_mean": report["psnr_mean"], "guidance_clouds": guidance }))
+        },
+        |d| {
+            let morph = read_morph(&morph_dir)?;
+            let (source, faces) = normalized_source(&args.source, Some(&morph_dir), weld)?;
+            let b = bar((plan.splats.warmup + plan.splats.iterations) as u64, "splats");
+            let r = run_splats(
+                &morph,
+                &source,
+                &faces,
+                &plan.splats,
+                &extract,
+                Some(d),
+                &mut |p, _| match p.phase {
+                    SplatPhase::Extract => b.set_message(format!("clouds {}/{}", p.iteration, p.total)),
+                    _ => {
+                        b.set_position(p.iteration as u64);
+                        if p.iteration % 25 == 0 {
+                            b.set_message(format!("PSNR {:.1} dB", p.psnr));
+                        }
+                    }
+                },
+                &cancel,
+            )?;
+            b.finish_and_clear();
+            Ok(serde_json::json!({ "gaussians": r.model.len(), "psnr_mean": r.report["psnr_mean"], "guidance_clouds": r.clouds.len().saturating_sub(2), "seconds": r.report["seconds"] }))
+        },
+    )?);
+
+    let register_dir = args.out.join("register");
+    let refine = RefineSettings::default();
+    let register_key = key_of(&[b"register", splats_key.as_bytes(), &json_bytes(&plan.flow), &json_bytes(&refine)]);
+    reports.push(stage(
+        "flow",
+        &register_dir,
+        &register_key,
+        args.force,
+        |d| {
+            let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d.join("report.json"))?)?;
+            srif_studio::geometry::io::load_mesh(&d.join("registered.ply"), &Default::default())?;
+            srif_studio::pipeline::flow::weights::FlowWeights::load(&d.join("flow.safetensors"))?;
+            Ok(serde_json::json!({ "final": report["final"], "refinement": report["refinement"], "guidance_clouds": report["guidance_clouds"] }))
+        },
+        |d| {
+            let src = load_shape(&args.source, weld).map_err(anyhow::Error::msg)?;
+            let tgt = load_shape(&args.target, weld).map_err(anyhow::Error::msg)?;
+            let options = RegisterOptions { flow: plan.flow.clone(), guidance: Some(splats_dir.join("guidance")), alignment, refine: Some(refine), ..Default::default() };
+            let b = bar(plan.flow.steps as u64, "flow");
+            let r = register(&src, &tgt, &options, d, &mut |p, _| b.set_position(p.step as u64), &cancel)?;
+            b.finish_and_clear();
+            let last = r.outcome.history.last().copied().unwrap_or_default();
+            Ok(serde_json::json!({
+                "final": { "total": last.total, "chamfer_target": last.chamfer_target, "chamfer_intermediate": last.chamfer_intermediate },
+                "refinement": r.refinement.as_ref().map(|x| serde_json::json!({ "chamfer_before": x.chamfer_before, "chamfer_after": x.chamfer_after })),
+            }))
+        },
+    )?);
+
+    let total = started.elapsed().as_secs_f64();
+    let doc = serde_json::json!({
+        "format": "srif-run/1",
+        "source": args.source,
+        "target": args.target,
+        "full_settings": args.full,
+        "settings": { "views": plan.views, "frames": plan.frames, "splats": plan.splats, "flow": plan.flow },
+        "stages": reports,
+        "seconds": total,
+        "result": register_dir.join("registered.obj"),
+    });
+    let path = args.out.join("report.json");
+    atomic_write(&path, |w| std::io::Write::write_all(w, serde_json::to_string_pretty(&doc).unwrap_or_default().as_bytes())).with_context(|| format!("writing {}", path.display()))?;
+    println!("all stages done in {total:.1} s; result {}; report {}", register_dir.join("registered.obj").display(), path.display());
+    Ok(())
+}

@@ -1,0 +1,56 @@
+//! The viewport's wgpu splat renderer draws what the training rasteriser computes.
+
+use glam::Vec3;
+use srif_studio::pipeline::flow::net::SeededRng;
+use srif_studio::pipeline::splats::raster::{RasterCamera, RasterSettings, Splat, normalize_quat, quat_to_mat, render};
+use srif_studio::pipeline::views::ViewCamera;
+use srif_studio::render::splats::{SplatCamera, SplatRenderer};
+use srif_studio::render::{GpuContext, MeshRenderer};
+
+#[test]
+fn the_wgpu_splats_match_the_cpu_rasteriser() {
+    let ctx = GpuContext::headless().expect("a wgpu adapter (lavapipe in CI)");
+    let size = 96u32;
+    let view = ViewCamera::fibonacci(7, size, size);
+    let mut rng = SeededRng::new(21);
+    let splats: Vec<Splat> = (0..300)
+        .map(|_| Splat {
+            mean: Vec3::new(rng.uniform(0.5), rng.uniform(0.5), rng.uniform(0.5)),
+            scale: Vec3::new(0.02 + 0.05 * rng.next_f32(), 0.02 + 0.05 * rng.next_f32(), 0.01 + 0.03 * rng.next_f32()),
+            rotation: quat_to_mat(normalize_quat([1.0, rng.uniform(1.0), rng.uniform(1.0), rng.uniform(1.0)])),
+            opacity: 0.2 + 0.7 * rng.next_f32(),
+            color: Vec3::new(rng.next_f32(), rng.next_f32(), rng.next_f32()),
+        })
+        .collect();
+    let cpu = render(&RasterCamera::from_view(&view, size, size), &splats, &RasterSettings::default());
+    // A plain (not sRGB) target without multisampling, so values compare directly.
+    let meshes = MeshRenderer::new(&ctx, wgpu::TextureFormat::Rgba8Unorm, 1);
+    let target = meshes.create_target(&ctx, size, size).expect("target");
+    let mut renderer = SplatRenderer::new(&ctx, wgpu::TextureFormat::Rgba8Unorm, 1);
+    let camera = SplatCamera { view_from_world: view.camera_from_world_gl(), fov_y_rad: view.fov_y_deg.to_radians(), near: 0.2, far: 20.0 };
+    renderer.render(&ctx, &target, &camera, &splats, [0.0, 0.0, 0.0, 0.0]);
+    let gpu = meshes.read_rgba(&ctx, &target).expect("read back");
+    let (mut sum, mut worst, mut covered) = (0.0f64, 0.0f32, 0);
+    for y in 0..size {
+        for x in 0..size {
+            let i = (y * size + x) as usize;
+            let p = gpu.get_pixel(x, y).0;
+            for c in 0..3 {
+                let d = (p[c] as f32 / 255.0 - cpu.color[i][c].clamp(0.0, 1.0)).abs();
+                sum += d as f64;
+                worst = worst.max(d);
+            }
+            let da = (p[3] as f32 / 255.0 - cpu.alpha[i]).abs();
+            worst = worst.max(da);
+            if cpu.alpha[i] > 0.5 {
+                covered += 1;
+            }
+        }
+    }
+    let mean = sum / (3.0 * (size * size) as f64);
+    println!("mean {mean}, worst {worst}, covered {covered}");
+    assert!(covered > 500, "the scene should cover the image centre ({covered} pixels)");
+    // Differences: 8-bit blending on the GPU, and the CPU's stop at transmittance 1e-4.
+    assert!(mean < 0.005 && worst < 0.06, "GPU and CPU splats differ: mean {mean}, worst {worst}");
+
+}
