@@ -16,8 +16,8 @@ fn app_opens_on_demo_pair_and_shows_panels() {
         assert!(harness.query_by_label(label).is_some(), "no widget labelled {label}");
     }
     let app = harness.state();
-    assert_eq!(app.source.as_ref().map(|s| s.loaded.mesh.vertex_count()), Some(529), "welded teapot_a");
-    assert_eq!(app.target.as_ref().map(|s| s.loaded.mesh.vertex_count()), Some(529));
+    assert_eq!(app.source.as_ref().map(|s| s.loaded.mesh.vertex_count()), Some(2903), "welded cow");
+    assert_eq!(app.target.as_ref().map(|s| s.loaded.mesh.vertex_count()), Some(6200), "bull");
     // The status bar names the adapter.
     assert!(harness.query_by_label_contains("GPU: ").is_some());
 }
@@ -63,7 +63,7 @@ fn a_bad_file_keeps_the_loaded_shape_and_reports_the_error() {
     }
     harness.run_steps(2);
     let app = harness.state();
-    assert_eq!(app.target.as_ref().map(|s| s.loaded.path.file_name().unwrap().to_str().unwrap()), Some("teapot_b.obj"));
+    assert_eq!(app.target.as_ref().map(|s| s.loaded.path.file_name().unwrap().to_str().unwrap()), Some("bull.obj"));
     let errors: Vec<&String> = app.messages.iter().filter(|(e, _)| *e).map(|(_, m)| m).collect();
     assert_eq!(errors.len(), 1, "{errors:?}");
     assert!(errors[0].contains("nan.obj") && errors[0].contains("non-finite"), "{}", errors[0]);

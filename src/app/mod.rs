@@ -199,7 +199,8 @@ fn apply_options(state: &mut StudioState, options: &AppOptions) {
     }
 }
 
-/// The bundled demo pair: two teapots from different packages (see assets/README.md).
+/// The bundled demo pair: a cow and a bull (CGAL's demo meshes, CC0; see assets/README.md),
+/// two different shapes so every stage has something to show.
 pub fn demo_pair() -> Option<(PathBuf, PathBuf)> {
     let candidates = [
         std::env::var_os("SRIF_ASSETS").map(PathBuf::from),
@@ -209,7 +210,7 @@ pub fn demo_pair() -> Option<(PathBuf, PathBuf)> {
         Some(PathBuf::from("assets")),
     ];
     candidates.into_iter().flatten().find_map(|dir| {
-        let (a, b) = (dir.join("teapot_a.obj"), dir.join("teapot_b.obj"));
+        let (a, b) = (dir.join("cow.obj"), dir.join("bull.obj"));
         (a.is_file() && b.is_file()).then_some((a, b))
     })
 }

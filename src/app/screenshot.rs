@@ -22,7 +22,8 @@ pub fn app_harness(options: AppOptions, width: f32, height: f32) -> Harness<'sta
 pub fn screenshot(options: AppOptions, width: f32, height: f32) -> Result<image::RgbaImage, String> {
     let mut harness = app_harness(options, width, height);
     // Let background jobs (there are none with blocking loads) and layout settle.
-    settle(&mut harness, std::time::Duration::from_secs(60));
+    // Long enough for a demo-sized splat fit or flow; the jobs themselves are bounded by their settings.
+    settle(&mut harness, std::time::Duration::from_secs(900));
     harness.run_steps(3);
     harness.render()
 }

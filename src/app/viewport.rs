@@ -28,6 +28,8 @@ pub struct SceneKey {
     pub texture_generation: u64,
     /// 0 when no picked points are marked.
     pub markers_generation: u64,
+    /// 0 when the source pane shows the source; else the Gaussians of `sync_splats`.
+    pub splats_generation: u64,
 }
 
 struct Pane {
@@ -51,6 +53,8 @@ pub struct Viewport {
     source_posed: bool,
     last_key: Option<SceneKey>,
     pub last_render_ms: f32,
+    splat_renderer: crate::render::splats::SplatRenderer,
+    splats: Option<(u64, Vec<crate::pipeline::splats::raster::Splat>)>,
 }
 
 impl Viewport {
@@ -62,6 +66,7 @@ impl Viewport {
         };
         // egui samples user textures as sRGB, so render into an sRGB target.
         let renderer = MeshRenderer::new(&gpu, wgpu::TextureFormat::Rgba8UnormSrgb, 4);
+        let splat_renderer = crate::render::splats::SplatRenderer::new(&gpu, wgpu::TextureFormat::Rgba8UnormSrgb, 4);
         Viewport {
             gpu,
             renderer,
@@ -75,6 +80,17 @@ impl Viewport {
             source_posed: false,
             last_key: None,
             last_render_ms: 0.0,
+            splat_renderer,
+            splats: None,
+        }
+    }
+
+    /// The Gaussians the source pane shows when the scene key asks for them (made by `make`
+    /// only when `generation` changed).
+    pub fn sync_splats(&mut self, generation: u64, make: impl FnOnce() -> Vec<crate::pipeline::splats::raster::Splat>) {
+        if self.splats.as_ref().map(|(g, _)| *g) != Some(generation) {
+            self.splats = Some((generation, make()));
+            self.last_key = None;
         }
     }
 
@@ -248,6 +264,27 @@ impl Viewport {
                     texture: None,
                 })
             };
+            let splats = self.splats.as_ref().filter(|(g, _)| key.splats_generation != 0 && *g == key.splats_generation).map(|(_, s)| s);
+            if let Some(splats) = splats {
+                let camera = crate::render::splats::SplatCamera {
+                    view_from_world: key.camera.view_from_world(),
+                    // As OrbitCamera::matrices: a tall pane keeps the angle horizontally.
+                    fov_y_rad: {
+                        let half = 0.5 * key.camera.fov_y_deg.to_radians();
+                        if aspect < 1.0 { 2.0 * (half.tan() / aspect).atan() } else { 2.0 * half }
+                    },
+                    near: (key.camera.distance * 0.01).max(1e-3),
+                    far: key.camera.distance * 10.0 + 10.0,
+                };
+                self.splat_renderer.render(&self.gpu, &self.panes[0].target, &camera, splats, [0.0, 0.0, 0.0, 1.0]);
+                if let Layout::SideBySide = s.layout {
+                    let right: Vec<DrawItem> = target_item.into_iter().chain(target_marker).collect();
+                    self.renderer.render(&self.gpu, &self.panes[1].target, &cam, &right, BACKGROUND);
+                }
+                self.last_render_ms = started.elapsed().as_secs_f32() * 1000.0;
+                self.last_key = Some(key);
+                return Ok(self.panes.iter().map(|p| p.texture_id).collect());
+            }
             match s.layout {
                 Layout::Overlay => {
                     let items: Vec<DrawItem> =

@@ -177,6 +177,16 @@ pub fn viewport_panel(ui: &mut egui::Ui, doc: &Document, display: Option<Arc<Tra
     } else if let Err(e) = vp.sync_cameras(0, None) {
         upload_errors.push(e.to_string());
     }
+    // On the Splats tab the source pane shows stage 3's Gaussians at the timeline's t (live
+    // while the fit runs); the target pane stays the target.
+    let splats_generation = match (doc.state.tab, doc.splats.model()) {
+        (crate::app::CentralTab::Splats, Some(model)) => {
+            let g = 1 + (doc.splats.generation << 32) + doc.state.timeline.t.to_bits() as u64 % (1 << 31);
+            vp.sync_splats(g, || model.splats(Some(doc.state.timeline.t)).0);
+            g
+        }
+        _ => 0,
+    };
     let ppp = ui.ctx().pixels_per_point();
     let panes = if doc.state.view.layout == Layout::SideBySide { 2.0 } else { 1.0 };
     let pane_w = rect.width() / panes;
@@ -193,6 +203,7 @@ pub fn viewport_panel(ui: &mut egui::Ui, doc: &Document, display: Option<Arc<Tra
         surface: display.as_ref().map_or(Surface::Role, |d| d.surface),
         texture_generation: display_key,
         markers_generation,
+        splats_generation,
     };
     match vp.frame(key) {
         Ok(textures) => {
