@@ -113,7 +113,7 @@ fn a_stage_added_through_the_slot_api_runs_shows_progress_cancels_and_goes_stale
     step_until(&mut harness, "the run", |h| !h.state().is_busy() && DummyStage::slot(&h.state().doc).unwrap().counted.is_some());
     harness.run_steps(2);
     assert_eq!(dummy_status(harness.state()), StageStatus::Done);
-    assert_eq!(DummyStage::slot(&harness.state().doc).unwrap().counted, Some(529));
+    assert_eq!(DummyStage::slot(&harness.state().doc).unwrap().counted, Some(2903), "the welded cow's vertices");
     assert!(harness.query_by_label("done").is_some());
 
     // An input change makes it stale: nothing tracked it by hand.
@@ -123,7 +123,7 @@ fn a_stage_added_through_the_slot_api_runs_shows_progress_cancels_and_goes_stale
     assert!(harness.query_by_label("stale").is_some());
     // And the rows the method has are all still listed, in order.
     let rows: Vec<&str> = harness.state().doc.stage_rows().iter().map(|r| r.1).collect();
-    assert_eq!(rows, ["1 Views", "2 Morph", "4 Flow", "5 Refine", "6 Dummy"]);
+    assert_eq!(rows, ["1 Views", "2 Morph", "3 Splats", "4 Flow", "5 Refine", "6 Dummy"]);
 }
 
 #[test]
