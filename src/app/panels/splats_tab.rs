@@ -114,7 +114,8 @@ pub fn splats_tab(ui: &mut egui::Ui, doc: &Document, tab: &mut SplatsTabState, p
             ui.vertical(|ui| {
                 ui.label(title);
                 let r = ui.image((tex.id(), egui::vec2(side, side)));
-                r.widget_info(|| egui::WidgetInfo::labeled(egui::Role::Image, true, title));
+                let name = format!("{} at t", title.to_lowercase());
+                r.widget_info(|| egui::WidgetInfo::labeled(egui::Role::Image, true, &name));
                 if title == "Splats"
                     && tab.show_cloud
                     && let Some(result) = &doc.splats.result

@@ -1,0 +1,95 @@
+//! Stage 3 in the app: Run all takes views -> morph -> splats -> flow in order, the splats
+//! stream snapshots while fitting, the flow trains through the splats' clouds, the Splats tab
+//! shows the Gaussians at t beside the morph frame, sessions keep the fit, and new settings
+//! make it stale.
+
+use egui_kittest::kittest::Queryable;
+use srif_studio::app::document::Command;
+use srif_studio::app::screenshot::{app_harness, settle};
+use srif_studio::app::stage::{Stage, StageStatus};
+use srif_studio::app::stages::splats::SplatsStage;
+use srif_studio::app::{AppOptions, CentralTab, StudioApp};
+use srif_studio::pipeline::flow::FlowSettings;
+use srif_studio::pipeline::splats::train::SplatSettings;
+use srif_studio::pipeline::views::ViewsSettings;
+use std::path::Path;
+
+fn splats_status(app: &StudioApp) -> StageStatus {
+    app.splats.status(SplatsStage::current_key(&app.doc))
+}
+
+fn tiny_splats() -> SplatSettings {
+    SplatSettings { iterations: 60, warmup: 10, gaussians: 300, nodes: 16, size: 32, snapshot_every: 10, ..SplatSettings::default() }
+}
+
+#[test]
+fn run_all_fits_the_splats_between_morph_and_flow_and_sessions_keep_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets");
+    let (src, tgt) = (dir.path().join("a.obj"), dir.path().join("b.obj"));
+    std::fs::copy(assets.join("teapot_a.obj"), &src).unwrap();
+    std::fs::copy(assets.join("teapot_b.obj"), &tgt).unwrap();
+    let options = AppOptions {
+        source: Some(src),
+        target: Some(tgt),
+        blocking_load: true,
+        tab: Some(CentralTab::Splats),
+        views: Some(ViewsSettings { views: 4, size: 48, ..Default::default() }),
+        views_auto: Some(false),
+        flow: Some(FlowSettings { steps: 15, points: 100, hidden: 16, preview_every: 0, ..FlowSettings::default() }),
+        refine_after_flow: Some(false),
+        ..Default::default()
+    };
+    let mut harness = app_harness(options, 1400.0, 860.0);
+    harness.state_mut().execute(Command::SetSplatSettings(tiny_splats()));
+    let mut morph = harness.state().state.morph.clone();
+    morph.frames = 4;
+    harness.state_mut().execute(Command::SetMorphSettings(morph));
+    harness.run_steps(2);
+    assert!(harness.query_by_label_contains("No morph yet").is_some(), "the tab says what it waits for");
+    harness.get_by_label("Run all").click_accesskit();
+    harness.run_steps(2);
+    settle(&mut harness, std::time::Duration::from_secs(300));
+    harness.run_steps(3);
+    let app = harness.state();
+    assert_eq!(splats_status(app), StageStatus::Done, "{:?}", app.messages);
+    let result = app.splats.result.clone().expect("a splat result");
+    assert_eq!(result.clouds.len(), 4, "a cloud per morph frame");
+    assert!(result.clouds.iter().all(|c| c.len() == app.source.as_ref().unwrap().normalized.mesh.vertex_count()));
+    assert!(app.splats.generation > 3, "snapshots streamed while fitting (generation {})", app.splats.generation);
+    assert!(app.splats.losses.len() >= 60, "the loss of every iteration reached the slot");
+    // The flow ran after the splats, through their two interior clouds.
+    let flow_key = app.flow.result_key.expect("the flow ran");
+    assert_eq!(flow_key.guidance, Some(app.splats.result_id));
+    assert!(app.flow.weights.is_some());
+    // The tab: the morph frame and the splats at t, with the cloud on request.
+    assert!(harness.query_by_label("morph frame at t").is_some() && harness.query_by_label("splats at t").is_some());
+    assert!(harness.query_by_label_contains("300 Gaussians").is_some() || harness.query_by_label_contains(" Gaussians, 16 nodes").is_some());
+    harness.get_by_label("Surface cloud").click_accesskit();
+    harness.run_steps(2);
+    assert!(harness.query_by_label_contains("inside the other views' masks").is_some());
+
+    // Saved and opened again: the same model, done, nothing recomputed.
+    let session = dir.path().join("session");
+    harness.state_mut().save_session(session.clone(), false);
+    settle(&mut harness, std::time::Duration::from_secs(60));
+    for f in ["splats/model.safetensors", "splats/report.json", "splats/splats/frame00.ply", "splats/guidance/frame01.ply"] {
+        assert!(session.join(f).is_file(), "{f} missing from the session");
+    }
+    let saved = result.model.clone();
+    // Other splat settings make the fit stale.
+    harness.state_mut().execute(Command::SetSplatSettings(SplatSettings { iterations: 61, ..tiny_splats() }));
+    harness.run_steps(2);
+    assert_eq!(splats_status(harness.state()), StageStatus::Stale);
+    assert!(harness.query_by_label("Splats (stale)").is_some());
+    drop(harness);
+
+    let options = AppOptions { session: Some(session), views_auto: Some(false), blocking_load: true, ..Default::default() };
+    let mut harness = app_harness(options, 1400.0, 860.0);
+    settle(&mut harness, std::time::Duration::from_secs(60));
+    let app = harness.state();
+    assert!(app.messages.iter().any(|(_, m)| m.contains("splats restored")), "{:?}", app.messages);
+    assert_eq!(splats_status(app), StageStatus::Done);
+    assert_eq!(app.splats.result.as_ref().unwrap().model, saved);
+    assert!(app.jobs.running().is_empty());
+}
