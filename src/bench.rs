@@ -201,16 +201,21 @@ fn tempfile_dir() -> anyhow::Result<std::path::PathBuf> {
     Ok(dir)
 }
 
-/// Stage 2: the classical morpher on the bundled pair, 16 views x 10 frames at 256² and 512²
+/// The demo pair loaded and welded, and a headless device for its views.
+fn demo_inputs() -> anyhow::Result<(crate::pipeline::inputs::Shape, crate::pipeline::inputs::Shape, GpuContext)> {
+    let (a, b) = crate::app::demo_pair().ok_or_else(|| anyhow::anyhow!("the demo pair is not found (set SRIF_ASSETS)"))?;
+    let src = crate::pipeline::inputs::load_shape(&a, true).map_err(anyhow::Error::msg)?;
+    let tgt = crate::pipeline::inputs::load_shape(&b, true).map_err(anyhow::Error::msg)?;
+    Ok((src, tgt, GpuContext::headless()?))
+}
+
+/// Stage 2: the classical morpher on the bundled pair (the cow and the bull), 16 views x 10 frames at 256² and 512²
 /// (views rendered first on the adapter at hand; only the morph is timed).
 pub fn morph(quick: bool) -> anyhow::Result<()> {
     use crate::pipeline::morph::classical::ClassicalMorpher;
     use crate::pipeline::morph::morph_views;
     use crate::pipeline::views::{ViewsSettings, render_views};
-    let (a, b) = crate::app::demo_pair().ok_or_else(|| anyhow::anyhow!("the demo pair is not found (set SRIF_ASSETS)"))?;
-    let src = crate::pipeline::inputs::load_shape(&a, true).map_err(anyhow::Error::msg)?;
-    let tgt = crate::pipeline::inputs::load_shape(&b, true).map_err(anyhow::Error::msg)?;
-    let gpu = GpuContext::headless()?;
+    let (src, tgt, gpu) = demo_inputs()?;
     let never = std::sync::atomic::AtomicBool::new(false);
     println!("== stage 2, classical morpher: 16 views x 10 frames, {} threads", rayon::current_num_threads());
     let sizes: &[u32] = if quick { &[128] } else { &[256, 512] };
@@ -236,10 +241,7 @@ pub fn splats(quick: bool) -> anyhow::Result<()> {
     use crate::pipeline::splats::raster::{RasterSettings, backward, render};
     use crate::pipeline::splats::train::{FitTargets, SplatSettings, init_model, initial_points};
     use crate::pipeline::views::{ViewsSettings, render_views};
-    let (a, b) = crate::app::demo_pair().ok_or_else(|| anyhow::anyhow!("the demo pair is not found (set SRIF_ASSETS)"))?;
-    let src = crate::pipeline::inputs::load_shape(&a, true).map_err(anyhow::Error::msg)?;
-    let tgt = crate::pipeline::inputs::load_shape(&b, true).map_err(anyhow::Error::msg)?;
-    let gpu = GpuContext::headless()?;
+    let (src, tgt, gpu) = demo_inputs()?;
     let never = std::sync::atomic::AtomicBool::new(false);
     let views = render_views(&gpu, &src.normalized.mesh, &tgt.aligned(&Default::default()), &ViewsSettings { views: 16, size: 256, ..Default::default() }, &mut |_, _| {}, &never)?;
     let morph = morph_views(&views, &ClassicalMorpher::default(), 10, &|_, _| {}, &never)?;

@@ -192,13 +192,39 @@ fn project(cam: &RasterCamera, s: &Splat, settings: &RasterSettings) -> Option<P
     Some(Projected { center: [u, v], conic, depth: t.z, tiles: [x0, x1, y0, y1] })
 }
 
-#[inline]
-fn power_at(p: &Projected, px: f32, py: f32) -> (f32, f32, f32) {
-    let dx = px - p.center[0];
-    let dy = py - p.center[1];
-    let [a, b, c] = p.conic;
-    (-0.5 * (a * dx * dx + c * dy * dy) - b * dx * dy, dx, dy)
+/// What the per-pixel loops read of one Gaussian, packed per tile so they walk memory in order.
+#[derive(Clone, Copy)]
+struct Packed {
+    cx: f32,
+    cy: f32,
+    a: f32,
+    b: f32,
+    c: f32,
+    opacity: f32,
+    /// Below this power the alpha is under `alpha_min`: skipped without an exp.
+    power_min: f32,
+    depth: f32,
+    color: Vec3,
 }
+
+fn pack(list: &[u32], projected: &[Option<Projected>], splats: &[Splat], settings: &RasterSettings) -> Vec<Option<Packed>> {
+    list.iter()
+        .map(|&gi| {
+            let p = projected[gi as usize].as_ref()?;
+            let s = &splats[gi as usize];
+            let power_min = if settings.alpha_min > 0.0 && s.opacity > 0.0 { (settings.alpha_min / s.opacity).ln() } else { f32::NEG_INFINITY };
+            Some(Packed { cx: p.center[0], cy: p.center[1], a: p.conic[0], b: p.conic[1], c: p.conic[2], opacity: s.opacity, power_min, depth: p.depth, color: s.color })
+        })
+        .collect()
+}
+
+#[inline]
+fn packed_power(p: &Packed, px: f32, py: f32) -> (f32, f32, f32) {
+    let dx = px - p.cx;
+    let dy = py - p.cy;
+    (-0.5 * (p.a * dx * dx + p.c * dy * dy) - p.b * dx * dy, dx, dy)
+}
+
 
 /// Render `splats` from `cam`.
 pub fn render(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -> RenderOutput {
@@ -231,6 +257,7 @@ pub fn render(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -
         .map(|(tile, list)| {
             let (tx, ty) = (tile as u32 % tiles_x, tile as u32 / tiles_x);
             let mut pixels = Vec::with_capacity((TILE * TILE) as usize);
+            let packed = pack(list, &projected, splats, settings);
             for y in ty * TILE..((ty + 1) * TILE).min(cam.height) {
                 for x in tx * TILE..((tx + 1) * TILE).min(cam.width) {
                     let (px, py) = (x as f32 + 0.5, y as f32 + 0.5);
@@ -238,25 +265,21 @@ pub fn render(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -
                     let mut c = [0.0f32; 3];
                     let mut median = 0.0f32;
                     let mut last = 0u32;
-                    for (k, &gi) in list.iter().enumerate() {
-                        let Some(p) = &projected[gi as usize] else { continue };
-                        let (power, _, _) = power_at(p, px, py);
-                        if power > 0.0 {
+                    for (k, p) in packed.iter().enumerate() {
+                        let Some(p) = p else { continue };
+                        let (power, _, _) = packed_power(p, px, py);
+                        if power > 0.0 || power < p.power_min {
                             continue;
                         }
-                        let s = &splats[gi as usize];
-                        let alpha = (s.opacity * power.exp()).min(ALPHA_MAX);
-                        if alpha < settings.alpha_min {
-                            continue;
-                        }
+                        let alpha = (p.opacity * power.exp()).min(ALPHA_MAX);
                         let next_t = t * (1.0 - alpha);
                         if next_t < T_MIN {
                             break;
                         }
                         let weight = alpha * t;
-                        c[0] += weight * s.color.x;
-                        c[1] += weight * s.color.y;
-                        c[2] += weight * s.color.z;
+                        c[0] += weight * p.color.x;
+                        c[1] += weight * p.color.y;
+                        c[2] += weight * p.color.z;
                         if t >= 0.5 && next_t < 0.5 {
                             median = p.depth;
                         }
@@ -316,6 +339,7 @@ pub fn backward(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings,
                 return grads;
             }
             let (tx, ty) = (tile as u32 % tiles_x, tile as u32 / tiles_x);
+            let packed = pack(list, &out.projected, splats, settings);
             for y in ty * TILE..((ty + 1) * TILE).min(cam.height) {
                 for x in tx * TILE..((tx + 1) * TILE).min(cam.width) {
                     let pix = y as usize * w + x as usize;
@@ -327,31 +351,26 @@ pub fn backward(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings,
                     // Σ over contributors behind the current one of colour × weight.
                     let mut behind = Vec3::ZERO;
                     for k in (0..out.last[pix] as usize).rev() {
-                        let gi = list[k] as usize;
-                        let Some(p) = &out.projected[gi] else { continue };
-                        let (power, dx, dy) = power_at(p, px, py);
-                        if power > 0.0 {
+                        let Some(p) = &packed[k] else { continue };
+                        let (power, dx, dy) = packed_power(p, px, py);
+                        if power > 0.0 || power < p.power_min {
                             continue;
                         }
-                        let s = &splats[gi];
                         let g = power.exp();
-                        let raw = s.opacity * g;
+                        let raw = p.opacity * g;
                         let alpha = raw.min(ALPHA_MAX);
-                        if alpha < settings.alpha_min {
-                            continue;
-                        }
                         t /= 1.0 - alpha;
                         let weight = alpha * t;
                         let entry = &mut grads[k];
                         entry.color += dc * weight;
-                        let d_alpha_k = dc.dot(s.color * t - behind / (1.0 - alpha)) + da * t_final / (1.0 - alpha);
-                        behind += s.color * weight;
+                        let d_alpha_k = dc.dot(p.color * t - behind / (1.0 - alpha)) + da * t_final / (1.0 - alpha);
+                        behind += p.color * weight;
                         if raw >= ALPHA_MAX {
                             continue;
                         }
                         entry.opacity += d_alpha_k * g;
-                        let d_power = d_alpha_k * s.opacity * g;
-                        let [a, b, c] = p.conic;
+                        let d_power = d_alpha_k * p.opacity * g;
+                        let (a, b, c) = (p.a, p.b, p.c);
                         entry.center[0] += d_power * (a * dx + b * dy);
                         entry.center[1] += d_power * (b * dx + c * dy);
                         entry.conic[0] += d_power * (-0.5 * dx * dx);
