@@ -2,7 +2,17 @@
 //! builder shared with the morph export.
 
 use super::*;
+
+/// Read a glTF or GLB file. The gltf crate's validation can index out of bounds on some
+/// malformed files (found by tests/fuzz.rs); such a panic becomes this file's parse error.
 pub(super) fn read_gltf(path: &Path, format: Format, notes: &mut Vec<String>) -> Result<Mesh, MeshIoError> {
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| read_gltf_checked(path, format, notes))) {
+        Ok(result) => result,
+        Err(_) => Err(parse_err(path, format, "malformed glTF: the parser stopped on an inconsistent document".to_string())),
+    }
+}
+
+fn read_gltf_checked(path: &Path, format: Format, notes: &mut Vec<String>) -> Result<Mesh, MeshIoError> {
     let (doc, buffers, images) = ::gltf::import(path).map_err(|e| match e {
         ::gltf::Error::Io(source) => MeshIoError::Io { path: path.to_path_buf(), source },
         other => parse_err(path, format, other.to_string()),
