@@ -76,3 +76,79 @@ fn run_resumes_and_redoes_only_what_is_damaged() {
     assert_eq!((s[2].1.as_str(), s[3].1.as_str()), ("skipped", "ran"));
     assert!(fourth["stages"][3]["reason"].as_str().unwrap_or("").contains("changed"));
 }
+
+#[test]
+fn commands_that_could_not_do_what_was_asked_exit_non_zero_naming_the_file() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let nan = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/nan.obj");
+    let srif = |args: &[&std::ffi::OsStr]| {
+        let o = Command::new(env!("CARGO_BIN_EXE_srif")).args(args).output().expect("srif runs");
+        (o.status.success(), String::from_utf8_lossy(&o.stderr).into_owned())
+    };
+    let shot = dir.path().join("shot.png");
+    let (ok, err) = srif(&["screenshot".as_ref(), "--out".as_ref(), shot.as_os_str(), nan.as_os_str(), asset("teapot_b.obj").as_os_str()]);
+    assert!(!ok, "a screenshot whose source did not load must fail");
+    assert!(err.contains("nan.obj") && err.contains("non-finite"), "{err}");
+    let missing = dir.path().join("no_such_morph");
+    let (ok, err) = srif(&["splats".as_ref(), missing.as_os_str(), "--source".as_ref(), asset("teapot_a.obj").as_os_str(), "--out".as_ref(), dir.path().join("o").as_os_str()]);
+    assert!(!ok);
+    assert!(err.contains("no_such_morph"), "{err}");
+    let (ok, err) = srif(&["run".as_ref(), nan.as_os_str(), asset("teapot_b.obj").as_os_str(), "--out".as_ref(), dir.path().join("r").as_os_str()]);
+    assert!(!ok);
+    assert!(err.contains("nan.obj"), "{err}");
+}
+
+/// Every stage folder that claims to be complete (has its stage.json) reads back.
+fn complete_stages_read_back(out: &Path) -> usize {
+    let mut complete = 0;
+    if out.join("views/stage.json").is_file() {
+        srif_studio::pipeline::views::read_views(&out.join("views")).expect("complete views read back");
+        complete += 1;
+    }
+    if out.join("morph/stage.json").is_file() {
+        srif_studio::pipeline::morph::read_morph(&out.join("morph")).expect("complete morph reads back");
+        complete += 1;
+    }
+    if out.join("splats/stage.json").is_file() {
+        srif_studio::pipeline::splats::read_splats(&out.join("splats")).expect("complete splats read back");
+        complete += 1;
+    }
+    if out.join("register/stage.json").is_file() {
+        srif_studio::pipeline::flow::weights::FlowWeights::load(&out.join("register/flow.safetensors")).expect("complete flow reads back");
+        complete += 1;
+    }
+    complete
+}
+
+#[test]
+fn kill_9_at_random_moments_leaves_every_finished_stage_readable_and_the_run_resumes() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = dir.path().join("pair");
+    let args = |c: &mut Command| {
+        c.args(["run"]).arg(asset("teapot_a.obj")).arg(asset("teapot_b.obj")).arg("--out").arg(&out);
+        c.args(["--views", "4", "--size", "48", "--frames", "4", "--splat-iterations", "1500", "--splat-warmup", "20", "--gaussians", "400", "--nodes", "16"]);
+        c.args(["--splat-size", "32", "--flow-steps", "40", "--flow-hidden", "16"]);
+    };
+    let mut rng = srif_studio::pipeline::flow::net::SeededRng::new(99);
+    let mut seen = Vec::new();
+    for _ in 0..5 {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_srif"));
+        args(&mut c);
+        let mut child = c.stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().expect("spawn");
+        std::thread::sleep(std::time::Duration::from_millis(50 + (rng.next_f32() * 1200.0) as u64));
+        // SIGKILL: no destructor, no flush, nothing gets to tidy up.
+        let _ = child.kill();
+        let _ = child.wait();
+        seen.push(complete_stages_read_back(&out));
+    }
+    let mut c = Command::new(env!("CARGO_BIN_EXE_srif"));
+    args(&mut c);
+    let o = c.output().expect("srif runs");
+    assert!(o.status.success(), "the run after the kills failed: {}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(complete_stages_read_back(&out), 4);
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).expect("report")).expect("json");
+    let skipped = report["stages"].as_array().expect("stages").iter().filter(|s| s["status"] == "skipped").count();
+    // What was complete before the last kill is not redone.
+    assert!(skipped >= *seen.iter().max().unwrap_or(&0), "skipped {skipped}, complete before: {seen:?}");
+    println!("complete stages after each kill: {seen:?}; skipped on resume: {skipped}");
+}

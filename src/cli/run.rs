@@ -75,7 +75,7 @@ struct Plan {
 
 impl RunArgs {
     fn plan(&self) -> Plan {
-        let (size, splat_size, iterations, steps, hidden) = if self.full { (512, 256, 20_000, 4000, 512) } else { (256, 128, 2500, 800, 128) };
+        let (size, splat_size, iterations, steps, hidden) = if self.full { (512, 256, 20_000, 4000, 512) } else { (256, 128, 6000, 800, 128) };
         let views = ViewsSettings { views: self.views.unwrap_or(16), size: self.size.unwrap_or(size), ..Default::default() };
         let splats = SplatSettings {
             iterations: self.splat_iterations.unwrap_or(iterations),

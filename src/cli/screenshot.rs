@@ -2,7 +2,7 @@
 
 use super::{LayoutArg, ShadingArg, TabArg, write_png};
 use anyhow::{Result, bail};
-use srif_studio::app::{AppOptions, load_alignment, screenshot::screenshot, viewport};
+use srif_studio::app::{AppOptions, load_alignment, screenshot::screenshot_with_errors, viewport};
 use srif_studio::pipeline::flow::FlowSettings;
 use srif_studio::pipeline::views::ViewsSettings;
 use std::path::PathBuf;
@@ -123,8 +123,12 @@ pub fn run(args: ScreenshotArgs) -> Result<()> {
             Some(_) => bail!("--click takes X,Y"),
         },
     };
-    let image = screenshot(options, width as f32, height as f32).map_err(anyhow::Error::msg)?;
+    let (image, errors) = screenshot_with_errors(options, width as f32, height as f32).map_err(anyhow::Error::msg)?;
     write_png(&image, &out)?;
     println!("wrote {} ({}x{})", out.display(), image.width(), image.height());
+    // The picture exists, but it is not what was asked for: say why and fail.
+    if let Some(first) = errors.first() {
+        bail!("{first}{}", if errors.len() > 1 { format!(" (and {} more errors)", errors.len() - 1) } else { String::new() });
+    }
     Ok(())
 }

@@ -15,9 +15,9 @@ use crate::pipeline::splats::{SplatsResult, read_splats, run_splats, write_splat
 use std::sync::Arc;
 use std::sync::mpsc::Sender;
 
-/// Splat settings sized for the app on a CPU (about two minutes on two cores).
+/// Splat settings sized for the app on a CPU (about a minute and a half on two cores).
 pub fn interactive_splat_settings() -> SplatSettings {
-    SplatSettings { iterations: 1200, warmup: 200, gaussians: 6000, snapshot_every: 50, ..SplatSettings::default() }
+    SplatSettings { iterations: 2000, warmup: 300, gaussians: 8000, snapshot_every: 50, ..SplatSettings::default() }
 }
 
 #[derive(Clone, Debug, PartialEq)]
