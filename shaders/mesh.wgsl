@@ -189,3 +189,15 @@ fn fs_points(in: VertexOut) -> @location(0) vec4<f32> {
 fn fs_depth(in: VertexOut) -> @location(0) vec4<f32> {
     return vec4<f32>(in.view_depth, 0.0, 0.0, 1.0);
 }
+
+// Where R32Float is not renderable (OpenGL): the depth as 32-bit fixed point over 0..32, one
+// byte per RGBA8 channel (least significant in r), each an exact multiple of 1/255.
+const DEPTH_PACK_RANGE: f32 = 32.0;
+
+@fragment
+fn fs_depth_packed(in: VertexOut) -> @location(0) vec4<f32> {
+    let unit = clamp(in.view_depth / DEPTH_PACK_RANGE, 0.0, 1.0);
+    // 24 significant bits are all f32 carries; the low byte stays 0.
+    let v = u32(unit * 16777215.0) << 8u;
+    return vec4<f32>(f32(v & 255u), f32((v >> 8u) & 255u), f32((v >> 16u) & 255u), f32(v >> 24u)) / 255.0;
+}

@@ -8,8 +8,19 @@ use srif_studio::render::splats::{SplatCamera, SplatRenderer};
 use srif_studio::render::{GpuContext, MeshRenderer};
 
 #[test]
-fn the_wgpu_splats_match_the_cpu_rasteriser() {
-    let ctx = GpuContext::headless().expect("a wgpu adapter (lavapipe in CI)");
+fn the_wgpu_splats_match_the_cpu_rasteriser_on_every_backend() {
+    let mut tried = 0;
+    for backends in [wgpu::Backends::VULKAN, wgpu::Backends::GL, wgpu::Backends::METAL, wgpu::Backends::DX12] {
+        if let Ok(ctx) = GpuContext::headless_on(backends) {
+            check(&ctx);
+            tried += 1;
+        }
+    }
+    assert!(tried > 0, "no adapter on any backend");
+}
+
+fn check(ctx: &GpuContext) {
+    let ctx = ctx.clone();
     let size = 96u32;
     let view = ViewCamera::fibonacci(7, size, size);
     let mut rng = SeededRng::new(21);
@@ -48,9 +59,9 @@ fn the_wgpu_splats_match_the_cpu_rasteriser() {
         }
     }
     let mean = sum / (3.0 * (size * size) as f64);
-    println!("mean {mean}, worst {worst}, covered {covered}");
+    println!("{}: mean {mean}, worst {worst}, covered {covered}", ctx.adapter_summary());
     assert!(covered > 500, "the scene should cover the image centre ({covered} pixels)");
     // Differences: 8-bit blending on the GPU, and the CPU's stop at transmittance 1e-4.
-    assert!(mean < 0.005 && worst < 0.06, "GPU and CPU splats differ: mean {mean}, worst {worst}");
+    assert!(mean < 0.005 && worst < 0.06, "{}: GPU and CPU splats differ: mean {mean}, worst {worst}", ctx.adapter_summary());
 
 }

@@ -59,11 +59,7 @@ pub struct Viewport {
 
 impl Viewport {
     pub fn new(render_state: &egui_wgpu::RenderState) -> Viewport {
-        let gpu = GpuContext {
-            device: render_state.device.clone(),
-            queue: render_state.queue.clone(),
-            adapter_info: render_state.adapter.get_info(),
-        };
+        let gpu = GpuContext::from_adapter(&render_state.adapter, render_state.device.clone(), render_state.queue.clone());
         // egui samples user textures as sRGB, so render into an sRGB target.
         let renderer = MeshRenderer::new(&gpu, wgpu::TextureFormat::Rgba8UnormSrgb, 4);
         let splat_renderer = crate::render::splats::SplatRenderer::new(&gpu, wgpu::TextureFormat::Rgba8UnormSrgb, 4);

@@ -261,6 +261,28 @@ pub fn render_views(
     }
     let indices = view_subset(settings.views)?;
     let cameras: Vec<ViewCamera> = indices.iter().map(|&i| ViewCamera::fibonacci(i, settings.size, settings.size)).collect();
+    // A wgpu error anywhere in the stage (validation, out of memory) is the stage's error.
+    let mut outcome: Option<Result<ViewsResult, ViewsError>> = None;
+    let scoped = crate::render::gpu_scope(ctx, || {
+        outcome = Some(render_views_unscoped(ctx, source, target, settings, cameras, progress, cancel));
+        Ok(())
+    });
+    match (scoped, outcome) {
+        (Err(e), _) => Err(e.into()),
+        (Ok(()), Some(r)) => r,
+        (Ok(()), None) => Err(ViewsError::Cancelled),
+    }
+}
+
+fn render_views_unscoped(
+    ctx: &GpuContext,
+    source: &Mesh,
+    target: &Mesh,
+    settings: &ViewsSettings,
+    cameras: Vec<ViewCamera>,
+    progress: &mut dyn FnMut(usize, usize),
+    cancel: &AtomicBool,
+) -> Result<ViewsResult, ViewsError> {
     let color_renderer = MeshRenderer::new(ctx, wgpu::TextureFormat::Rgba8Unorm, if settings.antialias { 4 } else { 1 });
     let depth_renderer = DepthRenderer::new(ctx);
     let target_px = color_renderer.create_target(ctx, settings.size, settings.size)?;

@@ -23,6 +23,22 @@ pub enum RenderError {
     BadSize { width: u32, height: u32, max: u32 },
     #[error("reading the image back from the GPU failed: {0}")]
     Readback(String),
+    #[error("the GPU reported an error: {0}")]
+    Gpu(String),
+}
+
+/// Run `work` inside validation and out-of-memory error scopes (on this thread), so a wgpu
+/// error in it is this call's error rather than a panic of wgpu's default handler.
+pub fn gpu_scope<T>(ctx: &GpuContext, work: impl FnOnce() -> Result<T, RenderError>) -> Result<T, RenderError> {
+    let oom = ctx.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+    let validation = ctx.device.push_error_scope(wgpu::ErrorFilter::Validation);
+    let result = work();
+    let validation = pollster::block_on(validation.pop());
+    let oom = pollster::block_on(oom.pop());
+    if let Some(e) = validation.or(oom) {
+        return Err(RenderError::Gpu(e.to_string()));
+    }
+    result
 }
 
 /// A device and queue, with what the adapter calls itself.
@@ -31,13 +47,39 @@ pub struct GpuContext {
     pub device: wgpu::Device,
     pub queue: wgpu::Queue,
     pub adapter_info: wgpu::AdapterInfo,
+    /// Whether R32Float can be a render target here (not on OpenGL ES / Mesa's GL backend);
+    /// depth maps are packed into RGBA8 where it cannot.
+    pub float_targets: bool,
+}
+
+impl GpuContext {
+    /// Wrap a device someone else made (eframe's), asking its adapter what it can render to.
+    pub fn from_adapter(adapter: &wgpu::Adapter, device: wgpu::Device, queue: wgpu::Queue) -> GpuContext {
+        let float_targets = adapter.get_texture_format_features(wgpu::TextureFormat::R32Float).allowed_usages.contains(wgpu::TextureUsages::RENDER_ATTACHMENT);
+        // Errors outside a `gpu_scope` (the viewport's frames) are logged, not panicked on:
+        // the UI keeps running and the frame shows what it can.
+        device.on_uncaptured_error(std::sync::Arc::new(|e: wgpu::Error| log::error!("wgpu: {e}")));
+        GpuContext { device, queue, adapter_info: adapter.get_info(), float_targets }
+    }
 }
 
 impl GpuContext {
     /// A device of our own, with no window: for the CLI, benchmarks and tests.
     /// Honours WGPU_BACKEND / WGPU_ADAPTER_NAME; falls back to a software adapter.
     pub fn headless() -> Result<GpuContext, RenderError> {
-        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+        Self::headless_with(wgpu::InstanceDescriptor::new_without_display_handle_from_env())
+    }
+
+    /// A headless device on the given backends only (e.g. to check that GL renders what
+    /// Vulkan does).
+    pub fn headless_on(backends: wgpu::Backends) -> Result<GpuContext, RenderError> {
+        let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
+        desc.backends = backends;
+        Self::headless_with(desc)
+    }
+
+    fn headless_with(desc: wgpu::InstanceDescriptor) -> Result<GpuContext, RenderError> {
+        let instance = wgpu::Instance::new(desc);
         let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
             power_preference: wgpu::PowerPreference::HighPerformance,
             force_fallback_adapter: false,
@@ -61,7 +103,7 @@ impl GpuContext {
             ..Default::default()
         }))
         .map_err(|e| RenderError::Device(e.to_string()))?;
-        Ok(GpuContext { device, queue, adapter_info: adapter.get_info() })
+        Ok(GpuContext::from_adapter(&adapter, device, queue))
     }
 
     /// A one-line description such as "llvmpipe (LLVM 15.0.6, 256 bits) (Vulkan, Cpu)".
@@ -640,7 +682,12 @@ fn uniform_bind_group(
 pub struct DepthRenderer {
     bind_group_layout: wgpu::BindGroupLayout,
     pipeline: wgpu::RenderPipeline,
+    /// R32Float, or RGBA8 holding the depth as 32-bit fixed point where floats cannot be rendered.
+    format: wgpu::TextureFormat,
 }
+
+/// Depths packed into RGBA8 cover 0..DEPTH_PACK_RANGE (the cameras sit at 3.5; far is 20).
+pub const DEPTH_PACK_RANGE: f32 = 32.0;
 
 impl DepthRenderer {
     pub fn new(ctx: &GpuContext) -> DepthRenderer {
@@ -653,7 +700,8 @@ impl DepthRenderer {
             step_mode: wgpu::VertexStepMode::Vertex,
             attributes: &attributes,
         })];
-        let targets = [Some(wgpu::ColorTargetState { format: wgpu::TextureFormat::R32Float, blend: None, write_mask: wgpu::ColorWrites::ALL })];
+        let format = if ctx.float_targets { wgpu::TextureFormat::R32Float } else { wgpu::TextureFormat::Rgba8Unorm };
+        let targets = [Some(wgpu::ColorTargetState { format, blend: None, write_mask: wgpu::ColorWrites::ALL })];
         let pipeline = device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
             label: Some("depth map"),
             layout: Some(&layout),
@@ -667,11 +715,16 @@ impl DepthRenderer {
                 bias: Default::default(),
             }),
             multisample: Default::default(),
-            fragment: Some(wgpu::FragmentState { module: &shader, entry_point: Some("fs_depth"), compilation_options: Default::default(), targets: &targets }),
+            fragment: Some(wgpu::FragmentState {
+                module: &shader,
+                entry_point: Some(if ctx.float_targets { "fs_depth" } else { "fs_depth_packed" }),
+                compilation_options: Default::default(),
+                targets: &targets,
+            }),
             multiview_mask: None,
             cache: None,
         });
-        DepthRenderer { bind_group_layout, pipeline }
+        DepthRenderer { bind_group_layout, pipeline, format }
     }
 
     /// Render and read back a `width` x `height` depth map, rows top to bottom.
@@ -684,7 +737,7 @@ impl DepthRenderer {
             mip_level_count: 1,
             sample_count: 1,
             dimension: wgpu::TextureDimension::D2,
-            format: wgpu::TextureFormat::R32Float,
+            format: self.format,
             usage: wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC,
             view_formats: &[],
         });
@@ -733,7 +786,11 @@ impl DepthRenderer {
         ctx.queue.submit([encoder.finish()]);
         let bytes = read_texture_raw(ctx, &color, width, height, 4)?;
         // A Vec<u8> need not be 4-byte aligned, so no cast_slice here.
-        Ok(bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+        if self.format == wgpu::TextureFormat::R32Float {
+            return Ok(bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect());
+        }
+        // Packed: little-endian 32-bit fixed point of depth / DEPTH_PACK_RANGE (see fs_depth_packed).
+        Ok(bytes.chunks_exact(4).map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]) as f32 / u32::MAX as f32 * DEPTH_PACK_RANGE).collect())
     }
 }
 
