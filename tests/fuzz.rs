@@ -193,3 +193,75 @@ fn mutated_splat_files_and_morph_folders_fail_cleanly() {
         }
     }
 }
+
+#[test]
+fn mutated_sessions_open_with_errors_or_warnings_and_never_panic() {
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/session-v1");
+    let dir = tempfile::tempdir().expect("tempdir");
+    let session = dir.path().join("session");
+    std::fs::create_dir_all(session.join("views")).expect("mkdir");
+    let copy_all = || {
+        for entry in std::fs::read_dir(&fixture).expect("fixture") {
+            let p = entry.expect("entry").path();
+            if p.is_file() {
+                std::fs::copy(&p, session.join(p.file_name().expect("name"))).expect("copy");
+            }
+        }
+        for entry in std::fs::read_dir(fixture.join("views")).expect("views") {
+            let p = entry.expect("entry").path();
+            std::fs::copy(&p, session.join("views").join(p.file_name().expect("name"))).expect("copy");
+        }
+    };
+    let json = std::fs::read(fixture.join("session.json")).expect("session.json");
+    let mut rng = SeededRng::new(5);
+    let files = ["flow.safetensors", "flow.json", "report.json", "registered.ply", "flow_result.ply"];
+    for case in 0..300 {
+        copy_all();
+        match case % 3 {
+            0 => std::fs::write(session.join("session.json"), mutate(&json, &mut rng)).expect("write"),
+            1 => {
+                let f = session.join(files[pick(&mut rng, files.len())]);
+                let bytes = std::fs::read(&f).expect("read");
+                std::fs::write(&f, mutate(&bytes, &mut rng)).expect("write");
+            }
+            _ => {
+                let _ = std::fs::remove_file(session.join(files[pick(&mut rng, files.len())]));
+            }
+        }
+        match std::panic::catch_unwind(|| srif_studio::app::session::read_session(&session)) {
+            Err(_) => panic!("case {case}: reading the session panicked"),
+            Ok(Err(e)) => assert!(!e.is_empty()),
+            Ok(Ok(_)) => {}
+        }
+    }
+}
+
+#[test]
+fn the_app_opens_damaged_sessions_with_messages() {
+    use srif_studio::app::AppOptions;
+    use srif_studio::app::screenshot::{app_harness, settle};
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/session-v1");
+    let mut rng = SeededRng::new(17);
+    let files = ["flow.safetensors", "flow.json", "report.json", "registered.ply", "session.json"];
+    for case in 0..10 {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let session = dir.path().join("s");
+        std::fs::create_dir_all(session.join("views")).expect("mkdir");
+        for entry in std::fs::read_dir(&fixture).expect("fixture").chain(std::fs::read_dir(fixture.join("views")).expect("views")) {
+            let p = entry.expect("entry").path();
+            if p.is_file() {
+                let rel = p.strip_prefix(&fixture).expect("inside");
+                std::fs::copy(&p, session.join(rel)).expect("copy");
+            }
+        }
+        let f = session.join(files[case % files.len()]);
+        let bytes = std::fs::read(&f).expect("read");
+        std::fs::write(&f, mutate(&bytes, &mut rng)).expect("write");
+        let options = AppOptions { session: Some(session), views_auto: Some(false), blocking_load: true, ..Default::default() };
+        let mut harness = app_harness(options, 1000.0, 700.0);
+        settle(&mut harness, std::time::Duration::from_secs(60));
+        harness.run_steps(2);
+        // Either it restored something or it said why; the app is still there either way.
+        assert!(!harness.state().messages.is_empty(), "case {case}: no message at all");
+    }
+}

@@ -152,3 +152,26 @@ fn kill_9_at_random_moments_leaves_every_finished_stage_readable_and_the_run_res
     assert!(skipped >= *seen.iter().max().unwrap_or(&0), "skipped {skipped}, complete before: {seen:?}");
     println!("complete stages after each kill: {seen:?}; skipped on resume: {skipped}");
 }
+
+#[test]
+fn no_adapter_is_one_line_naming_what_to_install() {
+    // Metal does not exist on Linux (and GL/Vulkan are not asked for): no adapter at all.
+    if cfg!(target_os = "macos") {
+        return;
+    }
+    let dir = tempfile::tempdir().expect("tempdir");
+    for args in [vec!["render", "--views", "4", "--size", "32"], vec!["screenshot"]] {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_srif"));
+        c.arg(args[0]);
+        if args[0] == "render" {
+            c.arg(asset("teapot_a.obj")).arg(asset("teapot_b.obj")).arg("--out").arg(dir.path().join("v")).args(&args[1..]);
+        } else {
+            c.arg("--out").arg(dir.path().join("s.png"));
+        }
+        let o = c.env("WGPU_BACKEND", "metal").output().expect("srif runs");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{}: exit 0 without an adapter", args[0]);
+        assert!(err.contains("no GPU adapter") && err.contains("mesa"), "{}: {err}", args[0]);
+        assert!(!err.contains("panicked"), "{}: {err}", args[0]);
+    }
+}
