@@ -265,3 +265,51 @@ fn the_app_opens_damaged_sessions_with_messages() {
         assert!(!harness.state().messages.is_empty(), "case {case}: no message at all");
     }
 }
+
+#[test]
+fn mutated_npy_morphs_and_guidance_clouds_fail_cleanly() {
+    use srif_studio::pipeline::morph::import::{read_npy, write_npy};
+    use srif_studio::pipeline::morph::{MorphFrames, MorphResult};
+    use srif_studio::pipeline::views::ViewCamera;
+    let dir = tempfile::tempdir().expect("tempdir");
+    // A real .npy as the reference packs it: [frames, views, H, W, 3].
+    let views: Vec<MorphFrames> = [0usize, 5]
+        .iter()
+        .map(|&i| {
+            let frames: Vec<image::RgbaImage> = (0..3).map(|j| image::RgbaImage::from_fn(8, 8, |x, y| image::Rgba([(x * 30) as u8, (y * 30) as u8, (j * 80) as u8, 255]))).collect();
+            let masks = frames.iter().map(srif_studio::pipeline::morph::mask_of).collect();
+            MorphFrames { camera: ViewCamera::fibonacci(i, 8, 8), frames, masks }
+        })
+        .collect();
+    let morph = MorphResult { views, alphas: vec![0.0, 0.5, 1.0], morpher: "test".into(), settings: serde_json::json!({}), size: [8, 8] };
+    let seed = dir.path().join("seed.npy");
+    write_npy(&morph, &seed).expect("npy");
+    let bytes = std::fs::read(&seed).expect("read");
+    assert!(read_npy(&seed, Some(&[0, 5])).is_ok());
+    let mut rng = SeededRng::new(8);
+    for case in 0..400 {
+        let path = dir.path().join(format!("m{case}.npy"));
+        std::fs::write(&path, mutate(&bytes, &mut rng)).expect("write");
+        match std::panic::catch_unwind(|| read_npy(&path, Some(&[0, 5]))) {
+            Err(_) => panic!("case {case}: the .npy reader panicked"),
+            Ok(Ok(_)) => {}
+            Ok(Err(e)) => assert!(e.to_string().contains(&format!("m{case}.npy")), "{e}"),
+        }
+    }
+    // Guidance folders with one mutated cloud: an error naming it, or clouds that are usable.
+    let gdir = dir.path().join("guidance");
+    std::fs::create_dir_all(&gdir).expect("mkdir");
+    let cloud = srif_studio::geometry::Mesh { positions: (0..200).map(|i| glam::Vec3::new((i as f32 * 0.37).sin(), (i as f32 * 0.11).cos(), i as f32 * 0.005)).collect(), ..Default::default() };
+    for f in 1..3 {
+        save_ply(&cloud, &gdir.join(format!("frame{f:02}.ply")), PlyEncoding::BinaryLittleEndian).expect("ply");
+    }
+    let good = std::fs::read(gdir.join("frame01.ply")).expect("read");
+    for case in 0..200 {
+        std::fs::write(gdir.join("frame01.ply"), mutate(&good, &mut rng)).expect("write");
+        match std::panic::catch_unwind(|| srif_studio::pipeline::register::load_guidance(&gdir, 100)) {
+            Err(_) => panic!("case {case}: loading guidance panicked"),
+            Ok(Ok(clouds)) => assert!(clouds.iter().all(|c| c.points.iter().all(|p| p.is_finite()))),
+            Ok(Err(e)) => assert!(e.to_string().contains("frame01.ply"), "{e}"),
+        }
+    }
+}

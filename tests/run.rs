@@ -175,3 +175,35 @@ fn no_adapter_is_one_line_naming_what_to_install() {
         assert!(!err.contains("panicked"), "{}: {err}", args[0]);
     }
 }
+
+#[test]
+fn kill_9_during_register_leaves_the_earlier_outputs_readable() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = dir.path().join("reg");
+    let register = |steps: &str| {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_srif"));
+        c.arg("register").arg(asset("teapot_a.obj")).arg(asset("teapot_b.obj")).arg("--out").arg(&out);
+        c.args(["--steps", steps, "--points", "200", "--hidden", "16"]);
+        c
+    };
+    let o = register("5").output().expect("srif runs");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let readable = || {
+        srif_studio::pipeline::flow::weights::FlowWeights::load(&out.join("flow.safetensors")).expect("flow.safetensors reads back");
+        load_mesh_ok(&out.join("registered.obj"));
+        load_mesh_ok(&out.join("registered.ply"));
+        let _: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).expect("report")).expect("report is JSON");
+    };
+    let mut rng = srif_studio::pipeline::flow::net::SeededRng::new(3);
+    for _ in 0..4 {
+        let mut child = register("60").stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().expect("spawn");
+        std::thread::sleep(std::time::Duration::from_millis(100 + (rng.next_f32() * 1500.0) as u64));
+        let _ = child.kill();
+        let _ = child.wait();
+        readable();
+    }
+}
+
+fn load_mesh_ok(path: &Path) {
+    srif_studio::geometry::io::load_mesh(path, &Default::default()).unwrap_or_else(|e| panic!("{} does not read back: {e}", path.display()));
+}
