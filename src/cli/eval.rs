@@ -3,6 +3,7 @@
 use super::FlowArgs;
 use anyhow::{Result, bail};
 use srif_studio::eval::harness::EvalSettings;
+use srif_studio::eval::shard::Shard;
 use srif_studio::pipeline::refine::RefineSettings;
 use srif_studio::pipeline::register::RegisterOptions;
 use std::path::{Path, PathBuf};
@@ -11,9 +12,19 @@ use std::sync::atomic::AtomicBool;
 #[derive(clap::Args)]
 pub struct EvalArgs {
     /// Pair list: "source target [gt-map | source-landmarks target-landmarks]" per line.
-    pub pairs: PathBuf,
+    #[arg(required_unless_present = "merge")]
+    pub pairs: Option<PathBuf>,
+    #[arg(long, required_unless_present = "merge")]
+    pub out: Option<PathBuf>,
+    /// Run only shard K of N (pair i goes to shard i mod N + 1), or "slurm" for the array
+    /// task's own (SLURM_ARRAY_TASK_ID / SLURM_ARRAY_TASK_COUNT). Shards write one result per
+    /// pair; `--merge DIR` writes the tables. Without it the whole list runs and is merged.
     #[arg(long)]
-    pub out: PathBuf,
+    pub shard: Option<String>,
+    /// Write the tables and plots of an evaluation folder from its per-pair results (the
+    /// shards' output), listing the pairs that have none yet.
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["pairs", "shard"])]
+    pub merge: Option<PathBuf>,
     /// Another method's maps, NAME=DIR with DIR/<source>__<target>/s2t.txt (+ t2s.txt,
     /// time.txt), as bench/peers/run_peers.py writes them. Repeatable.
     #[arg(long)]
@@ -35,17 +46,35 @@ pub struct EvalArgs {
 }
 
 pub fn run(args: EvalArgs) -> Result<()> {
-    let EvalArgs { pairs, out, maps, no_register, samples, one_based, no_refine, flow } = args;
-    run_eval(&pairs, &out, &maps, no_register, EvalSettings { samples, one_based_landmarks: one_based, ..Default::default() }, || RegisterOptions {
+    let EvalArgs { pairs, out, shard, merge, maps, no_register, samples, one_based, no_refine, flow } = args;
+    if let Some(dir) = merge {
+        return merge_and_report(&dir);
+    }
+    let (Some(pairs), Some(out)) = (pairs, out) else { bail!("give PAIRS and --out (or --merge DIR)") };
+    let shard = match shard.as_deref() {
+        None => Shard::ALL,
+        Some(s) => Shard::parse(s, &|k| std::env::var(k).ok())?,
+    };
+    run_eval(&pairs, &out, shard, &maps, no_register, EvalSettings { samples, one_based_landmarks: one_based, ..Default::default() }, || RegisterOptions {
         flow: flow.settings(),
         refine: (!no_refine).then(RefineSettings::default),
         ..Default::default()
     })
 }
 
-fn run_eval(pairs: &Path, out: &Path, maps: &[String], no_register: bool, settings: EvalSettings, options: impl Fn() -> RegisterOptions) -> Result<()> {
+fn merge_and_report(out: &Path) -> Result<()> {
+    let m = srif_studio::eval::shard::merge(out)?;
+    if !m.missing.is_empty() {
+        eprintln!("{} pairs have no result yet: {}", m.missing.len(), m.missing.join(", "));
+    }
+    println!("merged {} scores from {} pairs; wrote {}", m.scores, m.pairs_done, out.join("results.md").display());
+    Ok(())
+}
+
+fn run_eval(pairs: &Path, out: &Path, shard: Shard, maps: &[String], no_register: bool, settings: EvalSettings, options: impl Fn() -> RegisterOptions) -> Result<()> {
     use srif_studio::eval::dataset::read_pair_list;
-    use srif_studio::eval::harness::{load_pair, read_method_maps, register_pair, score_map, write_outputs};
+    use srif_studio::eval::harness::{load_pair, read_method_maps, register_pair, score_map};
+    use srif_studio::eval::shard::{Plan, new_pair_result, read_pair_result, write_pair_result, write_plan};
     let list = read_pair_list(pairs)?;
     let peers: Vec<(String, PathBuf)> = maps
         .iter()
@@ -59,16 +88,33 @@ fn run_eval(pairs: &Path, out: &Path, maps: &[String], no_register: bool, settin
     }
     let options = options();
     let method = if options.refine.is_some() { "srif" } else { "srif (flow only)" };
-    let mut scores = Vec::new();
-    let mut failures = Vec::new();
+    let plan = Plan::new(
+        list.iter().map(|s| s.name()).collect(),
+        settings.clone(),
+        serde_json::json!({ "flow": options.flow, "refine": options.refine, "register": !no_register, "maps": peers }),
+    );
+    write_plan(out, &plan)?;
+    let mut ran = 0;
     for (k, spec) in list.iter().enumerate() {
+        if !shard.owns(k) {
+            continue;
+        }
         let name = spec.name();
         eprintln!("[{}/{}] {name}", k + 1, list.len());
+        // A requeued or preempted task picks up where it stopped.
+        if read_pair_result(out, &name, &plan.key)?.is_some() {
+            eprintln!("  done before, skipped");
+            continue;
+        }
+        ran += 1;
+        let mut scores = Vec::new();
+        let mut failures = Vec::new();
         let data = match load_pair(spec, &settings) {
             Ok(d) => d,
             Err(e) => {
-                eprintln!("  skipped: {e}");
+                eprintln!("  not scored: {e}");
                 failures.push(format!("{name}: {e}"));
+                write_pair_result(out, &new_pair_result(&plan, &name, scores, failures))?;
                 continue;
             }
         };
@@ -113,12 +159,13 @@ fn run_eval(pairs: &Path, out: &Path, maps: &[String], no_register: bool, settin
                 }
             }
         }
+        // A failure is this pair's result too: the shard goes on.
+        write_pair_result(out, &new_pair_result(&plan, &name, scores, failures))?;
     }
-    if scores.is_empty() {
-        bail!("no pair could be scored:\n{}", failures.join("\n"));
+    if shard.count > 1 {
+        println!("shard {}/{}: {ran} pairs run; merge with: srif eval --merge {}", shard.index, shard.count, out.display());
+        return Ok(());
     }
-    write_outputs(out, &scores, &settings, &failures)?;
-    println!("scored {} maps on {} pairs; wrote {}", scores.len(), list.len(), out.join("results.md").display());
-    Ok(())
+    merge_and_report(out)
 }
 

@@ -11,7 +11,7 @@ use crate::pipeline::register::read_map;
 use std::path::Path;
 
 /// Evaluation settings that do not depend on the method.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize, PartialEq)]
 pub struct EvalSettings {
     /// With a dense ground truth (identity or a map file), the errors are measured at this
     /// many source vertices spread by farthest point sampling (each needs one heat solve).
@@ -78,14 +78,27 @@ pub fn load_pair(spec: &PairSpec, settings: &EvalSettings) -> Result<PairData, E
     Ok(PairData { spec: spec.clone(), source, target, geodesics, truth })
 }
 
+/// NaN (no finite error) stored as null in JSON and read back as NaN.
+mod nan_as_null {
+    use serde::{Deserialize, Deserializer, Serializer};
+    pub fn serialize<S: Serializer>(v: &f64, s: S) -> Result<S::Ok, S::Error> {
+        if v.is_finite() { s.serialize_f64(*v) } else { s.serialize_none() }
+    }
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+        Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+    }
+}
+
 /// One method's scores on one pair.
-#[derive(Clone, Debug, serde::Serialize)]
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize, PartialEq)]
 pub struct MapScore {
     pub method: String,
     pub pair: String,
     pub seconds: Option<f64>,
     pub landmarks: usize,
+    #[serde(with = "nan_as_null")]
     pub mean_error: f64,
+    #[serde(with = "nan_as_null")]
     pub median_error: f64,
     /// Share of matches with a normalised geodesic error under 0.05.
     pub under_005: f64,
@@ -96,7 +109,7 @@ pub struct MapScore {
     /// Matches that landed on a different connected component than the truth.
     pub cross_component: usize,
     pub missing: usize,
-    #[serde(skip)]
+    /// The cumulative error curve at the settings' thresholds.
     pub curve: Vec<f64>,
 }
 

@@ -5,6 +5,7 @@
 pub mod dataset;
 pub mod harness;
 pub mod plot;
+pub mod shard;
 
 use crate::geometry::Mesh;
 use faer::linalg::solvers::Solve;
