@@ -91,5 +91,7 @@ fn run_all_fits_the_splats_between_morph_and_flow_and_sessions_keep_them() {
     assert!(app.messages.iter().any(|(_, m)| m.contains("splats restored")), "{:?}", app.messages);
     assert_eq!(splats_status(app), StageStatus::Done);
     assert_eq!(app.splats.result.as_ref().unwrap().model, saved);
-    assert!(app.jobs.running().is_empty());
+    // Nothing refitted or retrained (the idle exact-pose job of the timeline may be running).
+    let labels: Vec<&str> = app.jobs.running().iter().map(|j| j.label.as_str()).collect();
+    assert!(app.splats.running.is_none() && app.flow.running.is_none() && app.morph.running.is_none() && app.views.running.is_none(), "running: {labels:?}");
 }
