@@ -7,8 +7,8 @@ use srif_studio::app::load_shape;
 use srif_studio::pipeline::morph::classical::ClassicalMorpher;
 use srif_studio::pipeline::morph::import::{ImportSource, import, parse_views, write_npy};
 use srif_studio::pipeline::morph::{Morpher, morph_views, read_morph, scgs::write_scgs, write_morph};
-use srif_studio::pipeline::views::{self, ViewsSettings, read_views};
-use std::path::{Path, PathBuf};
+use srif_studio::pipeline::views::{ViewsSettings, read_views};
+use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -61,7 +61,8 @@ pub fn run(args: MorphArgs) -> Result<()> {
             // Render the views first, into OUT/views, as `srif render` would.
             let views_dir = args.out.join("views");
             let settings = ViewsSettings { views: args.render_views, size: args.size, ..Default::default() };
-            render_into(source, target, &views_dir, &settings, &args.input)?;
+            let ctx = srif_studio::render::GpuContext::headless()?;
+            super::render::render_and_write(&ctx, source, target, &views_dir, &settings, args.input.alignment()?, !args.input.no_weld, &mut |_, _| {})?;
             let (v, _) = read_views(&views_dir)?;
             (Some(v), Some(views_dir.join("cameras.json")))
         }
@@ -101,18 +102,6 @@ pub fn run(args: MorphArgs) -> Result<()> {
     };
     write_morph(&result, &args.out, cameras_json.as_deref().filter(|p| p.is_file()))?;
     println!("wrote {} views x {} frames ({}) to {}", result.views.len(), result.frame_count(), result.morpher, args.out.display());
-    Ok(())
-}
-
-fn render_into(source: &Path, target: &Path, out: &Path, settings: &ViewsSettings, inputs: &InputArgs) -> Result<()> {
-    let alignment = inputs.alignment()?;
-    let weld = !inputs.no_weld;
-    let src = load_shape(source, weld).map_err(anyhow::Error::msg)?;
-    let tgt = load_shape(target, weld).map_err(anyhow::Error::msg)?;
-    let ctx = srif_studio::render::GpuContext::headless()?;
-    let result = views::render_views(&ctx, &src.normalized.mesh, &tgt.aligned(&alignment), settings, &mut |_, _| {}, &AtomicBool::new(false))?;
-    let frame = |s: &srif_studio::pipeline::inputs::Shape, a| views::ShapeFrame { path: Some(s.loaded.path.clone()), normalization: s.normalized.normalization, alignment: a };
-    views::write_views(&result, out, &frame(&src, None), &frame(&tgt, Some(alignment)))?;
     Ok(())
 }
 

@@ -19,7 +19,7 @@ use srif_studio::pipeline::splats::extract::ExtractSettings;
 use srif_studio::pipeline::splats::io::load_model;
 use srif_studio::pipeline::splats::run_splats;
 use srif_studio::pipeline::splats::train::{SplatPhase, SplatSettings};
-use srif_studio::pipeline::views::{self, ViewsSettings, read_views};
+use srif_studio::pipeline::views::{ViewsSettings, read_views};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
@@ -196,14 +196,10 @@ pub fn run(args: RunArgs) -> Result<()> {
             Ok(serde_json::json!({ "views": v.cameras.len(), "size": v.settings.size }))
         },
         |d| {
-            let src = load_shape(&args.source, weld).map_err(anyhow::Error::msg)?;
-            let tgt = load_shape(&args.target, weld).map_err(anyhow::Error::msg)?;
             let ctx = srif_studio::render::GpuContext::headless()?;
             let b = bar(2 * plan.views.views as u64, "views");
-            let result = views::render_views(&ctx, &src.normalized.mesh, &tgt.aligned(&alignment), &plan.views, &mut |done, _| b.set_position(done as u64), &cancel)?;
+            let result = super::render::render_and_write(&ctx, &args.source, &args.target, d, &plan.views, alignment, weld, &mut |done, _| b.set_position(done as u64))?;
             b.finish_and_clear();
-            let frame = |s: &srif_studio::pipeline::inputs::Shape, a| views::ShapeFrame { path: Some(s.loaded.path.clone()), normalization: s.normalized.normalization, alignment: a };
-            views::write_views(&result, d, &frame(&src, None), &frame(&tgt, Some(alignment)))?;
             Ok(serde_json::json!({ "views": result.cameras.len(), "size": plan.views.size }))
         },
     )?);
