@@ -50,7 +50,7 @@ fn a_wgpu_error_is_an_error_not_a_panic() {
     // Inside a scope: the call's error, naming what went wrong.
     let r = srif_studio::render::gpu_scope(&ctx, || {
         let _ = huge();
-        Ok(())
+        Ok::<(), srif_studio::render::RenderError>(())
     });
     let e = r.expect_err("a buffer over the device's limit").to_string();
     assert!(e.contains("GPU reported an error"), "{e}");
@@ -58,7 +58,7 @@ fn a_wgpu_error_is_an_error_not_a_panic() {
     let _ = huge();
     let after = srif_studio::render::gpu_scope(&ctx, || {
         let _ = ctx.device.create_buffer(&wgpu::BufferDescriptor { label: Some("fine"), size: 256, usage: wgpu::BufferUsages::VERTEX, mapped_at_creation: false });
-        Ok(())
+        Ok::<(), srif_studio::render::RenderError>(())
     });
     assert!(after.is_ok(), "{after:?}");
 }

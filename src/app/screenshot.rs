@@ -24,20 +24,16 @@ pub fn screenshot_with_errors(options: AppOptions, width: f32, height: f32) -> R
     // egui_kittest panics when it finds no adapter: ask first, with the error that says why.
     crate::render::GpuContext::headless().map_err(|e| e.to_string())?;
     let mut harness = app_harness(options, width, height);
+    // Long enough for a demo-sized splat fit or flow; the jobs themselves are bounded by their settings.
     settle(&mut harness, std::time::Duration::from_secs(900));
     harness.run_steps(3);
     let errors = harness.state().doc.messages.iter().filter(|(error, _)| *error).map(|(_, m)| m.clone()).collect();
     Ok((harness.render()?, errors))
 }
 
-/// Render the app's window to an image.
+/// Render the app's window to an image (the errors it showed are dropped).
 pub fn screenshot(options: AppOptions, width: f32, height: f32) -> Result<image::RgbaImage, String> {
-    let mut harness = app_harness(options, width, height);
-    // Let background jobs (there are none with blocking loads) and layout settle.
-    // Long enough for a demo-sized splat fit or flow; the jobs themselves are bounded by their settings.
-    settle(&mut harness, std::time::Duration::from_secs(900));
-    harness.run_steps(3);
-    harness.render()
+    screenshot_with_errors(options, width, height).map(|(image, _)| image)
 }
 
 /// Step the app until no background work is left (or `limit` passes).

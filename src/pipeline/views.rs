@@ -262,16 +262,7 @@ pub fn render_views(
     let indices = view_subset(settings.views)?;
     let cameras: Vec<ViewCamera> = indices.iter().map(|&i| ViewCamera::fibonacci(i, settings.size, settings.size)).collect();
     // A wgpu error anywhere in the stage (validation, out of memory) is the stage's error.
-    let mut outcome: Option<Result<ViewsResult, ViewsError>> = None;
-    let scoped = crate::render::gpu_scope(ctx, || {
-        outcome = Some(render_views_unscoped(ctx, source, target, settings, cameras, progress, cancel));
-        Ok(())
-    });
-    match (scoped, outcome) {
-        (Err(e), _) => Err(e.into()),
-        (Ok(()), Some(r)) => r,
-        (Ok(()), None) => Err(ViewsError::Cancelled),
-    }
+    crate::render::gpu_scope(ctx, || render_views_unscoped(ctx, source, target, settings, cameras, progress, cancel))
 }
 
 fn render_views_unscoped(

@@ -29,14 +29,14 @@ pub enum RenderError {
 
 /// Run `work` inside validation and out-of-memory error scopes (on this thread), so a wgpu
 /// error in it is this call's error rather than a panic of wgpu's default handler.
-pub fn gpu_scope<T>(ctx: &GpuContext, work: impl FnOnce() -> Result<T, RenderError>) -> Result<T, RenderError> {
+pub fn gpu_scope<T, E: From<RenderError>>(ctx: &GpuContext, work: impl FnOnce() -> Result<T, E>) -> Result<T, E> {
     let oom = ctx.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
     let validation = ctx.device.push_error_scope(wgpu::ErrorFilter::Validation);
     let result = work();
     let validation = pollster::block_on(validation.pop());
     let oom = pollster::block_on(oom.pop());
     if let Some(e) = validation.or(oom) {
-        return Err(RenderError::Gpu(e.to_string()));
+        return Err(RenderError::Gpu(e.to_string()).into());
     }
     result
 }

@@ -123,12 +123,7 @@ pub fn splats_tab(ui: &mut egui::Ui, doc: &Document, tab: &mut SplatsTabState, p
                 {
                     let painter = ui.painter_at(r.rect);
                     let scale = side / size as f32;
-                    for &p in cloud {
-                        let c = cam.camera_from_world * p + cam.translation;
-                        if c.z <= 0.0 {
-                            continue;
-                        }
-                        let (u, v) = (cam.focal * c.x / c.z + cam.cx, cam.focal * c.y / c.z + cam.cy);
+                    for (u, v) in cloud.iter().filter_map(|&p| cam.project(p)) {
                         painter.circle_filled(r.rect.min + egui::vec2(u * scale, v * scale), 1.2, egui::Color32::from_rgb(80, 230, 255));
                     }
                 }

@@ -102,11 +102,7 @@ pub fn extract_cloud(model: &SplatModel, targets: &FitTargets, frame: usize, cou
                         if u == v {
                             continue;
                         }
-                        let c = cam.camera_from_world * p + cam.translation;
-                        if c.z <= 0.0 {
-                            continue;
-                        }
-                        let (px, py) = (cam.focal * c.x / c.z + cam.cx, cam.focal * c.y / c.z + cam.cy);
+                        let Some((px, py)) = cam.project(p) else { continue };
                         let (w, h) = (cam.width as usize, cam.height as usize);
                         if px < 0.0 || py < 0.0 || px >= w as f32 || py >= h as f32 {
                             continue;

@@ -33,7 +33,10 @@ impl GaussianCloud {
     }
     /// The model's Gaussians at time t (None: canonical).
     pub fn from_model(model: &SplatModel, t: Option<f32>) -> GaussianCloud {
-        let (splats, _) = model.splats(t);
+        Self::from_splats(model, &model.splats(t).0)
+    }
+    /// The model's Gaussians as already evaluated (`splats` from [`SplatModel::splats`]).
+    pub fn from_splats(model: &SplatModel, splats: &[super::raster::Splat]) -> GaussianCloud {
         GaussianCloud {
             means: splats.iter().map(|s| s.mean).collect(),
             f_dc: model.f_dc.clone(),

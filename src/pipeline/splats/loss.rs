@@ -38,27 +38,21 @@ fn window() -> [f32; 11] {
 /// Separable blur with zero padding ("same" size). The window is symmetric, so this is also its
 /// own adjoint, which the backward pass relies on.
 fn blur(src: &[f32], w: usize, h: usize, k: &[f32; 11]) -> Vec<f32> {
-    let mut tmp = vec![0.0f32; w * h];
-    for y in 0..h {
-        for x in 0..w {
-            let mut s = 0.0;
-            for (i, kv) in k.iter().enumerate() {
-                let xx = x as isize + i as isize - 5;
-                if xx >= 0 && (xx as usize) < w {
-                    s += kv * src[y * w + xx as usize];
-                }
-            }
-            tmp[y * w + x] = s;
-        }
-    }
+    blur_axis(&blur_axis(src, w, h, k, true), w, h, k, false)
+}
+
+/// One 1-D pass of [`blur`], along rows (`horizontal`) or columns.
+fn blur_axis(src: &[f32], w: usize, h: usize, k: &[f32; 11], horizontal: bool) -> Vec<f32> {
+    let (len, step) = if horizontal { (w, 1) } else { (h, w) };
     let mut out = vec![0.0f32; w * h];
     for y in 0..h {
         for x in 0..w {
+            let (at, base) = if horizontal { (x, y * w) } else { (y, x) };
             let mut s = 0.0;
             for (i, kv) in k.iter().enumerate() {
-                let yy = y as isize + i as isize - 5;
-                if yy >= 0 && (yy as usize) < h {
-                    s += kv * tmp[yy as usize * w + x];
+                let p = at as isize + i as isize - 5;
+                if p >= 0 && (p as usize) < len {
+                    s += kv * src[base + p as usize * step];
                 }
             }
             out[y * w + x] = s;

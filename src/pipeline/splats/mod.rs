@@ -141,8 +141,10 @@ pub fn write_splats(result: &SplatsResult, dir: &Path) -> Result<(), SplatError>
         mkdir(&dir.join(sub))?;
     }
     let frames = result.times.len();
-    for (f, &t) in result.times.iter().enumerate() {
-        write_gaussian_ply(&GaussianCloud::from_model(&result.model, Some(t)), &dir.join("splats").join(format!("frame{f:02}.ply")))?;
+    // Each frame's Gaussians once, for its PLY and its renders.
+    let per_frame: Vec<Vec<raster::Splat>> = result.times.iter().map(|&t| result.model.splats(Some(t)).0).collect();
+    for (f, splats) in per_frame.iter().enumerate() {
+        write_gaussian_ply(&GaussianCloud::from_splats(&result.model, splats), &dir.join("splats").join(format!("frame{f:02}.ply")))?;
         let mesh = Mesh { name: format!("frame{f:02}"), positions: result.clouds[f].clone(), ..Default::default() };
         let cloud_path = dir.join("clouds").join(format!("frame{f:02}.ply"));
         save_ply(&mesh, &cloud_path, PlyEncoding::BinaryLittleEndian).map_err(|e| SplatError::file(&cloud_path, e.to_string()))?;
@@ -152,7 +154,7 @@ pub fn write_splats(result: &SplatsResult, dir: &Path) -> Result<(), SplatError>
         }
     }
     save_model(&result.model, &dir.join("model.safetensors"))?;
-    write_renders(result, dir)?;
+    write_renders(result, &per_frame, dir)?;
     let path = dir.join("report.json");
     let text = serde_json::to_string_pretty(&result.report).map_err(|e| SplatError::Invalid(e.to_string()))?;
     atomic_write(&path, |w| std::io::Write::write_all(w, text.as_bytes())).map_err(|e| SplatError::file(&path, e.to_string()))
@@ -160,14 +162,13 @@ pub fn write_splats(result: &SplatsResult, dir: &Path) -> Result<(), SplatError>
 
 /// `renders/view{ii}/frame{jj}.png`: the fitted model seen from every view at every frame, to
 /// compare with the morph's own frames.
-fn write_renders(result: &SplatsResult, dir: &Path) -> Result<(), SplatError> {
+fn write_renders(result: &SplatsResult, per_frame: &[Vec<raster::Splat>], dir: &Path) -> Result<(), SplatError> {
     let raster = raster::RasterSettings::default();
     for (v, cam) in result.cameras.iter().enumerate() {
         let vdir = dir.join("renders").join(format!("view{:02}", result.view_indices[v]));
         std::fs::create_dir_all(&vdir).map_err(|e| SplatError::file(&vdir, e.to_string()))?;
-        for (f, &t) in result.times.iter().enumerate() {
-            let (splats, _) = result.model.splats(Some(t));
-            let img = render_image(cam, &splats, &raster);
+        for (f, splats) in per_frame.iter().enumerate() {
+            let img = render_image(cam, splats, &raster);
             let path = vdir.join(format!("frame{f:02}.png"));
             atomic_write(&path, |w| img.write_to(w, image::ImageFormat::Png).map_err(|e| std::io::Error::other(e.to_string())))
                 .map_err(|e| SplatError::file(&path, e.to_string()))?;

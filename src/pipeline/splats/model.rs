@@ -254,6 +254,17 @@ impl SplatModel {
         ([e[0] / s, e[1] / s, e[2] / s], d2)
     }
 
+    /// Σ_k w_k q_k over Gaussian i's nodes (unnormalised).
+    fn blended_rotation(&self, i: usize, w: &[f32; 3], motion: &NodeMotion) -> [f32; 4] {
+        let mut blend = [0.0f32; 4];
+        for (k, &n) in self.binding[i].iter().enumerate() {
+            for c in 0..4 {
+                blend[c] += w[k] * motion.rotation[n as usize][c];
+            }
+        }
+        blend
+    }
+
     fn canonical_splat(&self, i: usize) -> Splat {
         Splat {
             mean: self.means[i],
@@ -278,15 +289,12 @@ impl SplatModel {
                 let (w, _) = self.weights(i);
                 let x = self.means[i];
                 let mut moved = Vec3::ZERO;
-                let mut blend = [0.0f32; 4];
                 for (k, &n) in self.binding[i].iter().enumerate() {
                     let n = n as usize;
                     let p = self.nodes[n];
                     moved += w[k] * (motion.matrix[n] * (x - p) + p + motion.translation[n]);
-                    for c in 0..4 {
-                        blend[c] += w[k] * motion.rotation[n][c];
-                    }
                 }
+                let blend = self.blended_rotation(i, &w, &motion);
                 s.mean = moved;
                 s.rotation = quat_to_mat(normalize_quat(blend)) * s.rotation;
                 s
@@ -315,12 +323,7 @@ impl SplatModel {
                 };
                 let (w, d2) = self.weights(i);
                 let x = self.means[i];
-                let mut blend = [0.0f32; 4];
-                for (k, &nk) in self.binding[i].iter().enumerate() {
-                    for c in 0..4 {
-                        blend[c] += w[k] * motion.rotation[nk as usize][c];
-                    }
-                }
+                let blend = self.blended_rotation(i, &w, motion);
                 let qb = normalize_quat(blend);
                 let rb = quat_to_mat(qb);
                 let rc = quat_to_mat(qc);

@@ -83,6 +83,12 @@ impl RasterCamera {
             height,
         }
     }
+    /// Pixel coordinates (x right, y down; pixel centres at +0.5) of a world point in front of
+    /// the camera.
+    pub fn project(&self, p: Vec3) -> Option<(f32, f32)> {
+        let c = self.camera_from_world * p + self.translation;
+        (c.z > 0.0).then(|| (self.focal * c.x / c.z + self.cx, self.focal * c.y / c.z + self.cy))
+    }
     fn tan_half_fov(&self) -> (f32, f32) {
         (0.5 * self.width as f32 / self.focal, 0.5 * self.height as f32 / self.focal)
     }
@@ -159,18 +165,35 @@ fn covariance3(s: &Splat) -> Mat3 {
     m * m.transpose()
 }
 
-fn project(cam: &RasterCamera, s: &Splat, settings: &RasterSettings) -> Option<Projected> {
+/// The EWA projection of one Gaussian, shared by the forward and the backward pass: its
+/// camera-space mean, the Jacobian there, the rows of T = J W, its 3-D covariance and the
+/// dilated 2-D covariance (x, y; y, z).
+struct Footprint {
+    t: Vec3,
+    j: Jacobian,
+    t0: Vec3,
+    t1: Vec3,
+    sigma: Mat3,
+    x: f32,
+    y: f32,
+    z: f32,
+}
+
+fn footprint(cam: &RasterCamera, s: &Splat, settings: &RasterSettings) -> Footprint {
     let t = cam.camera_from_world * s.mean + cam.translation;
-    if t.z < settings.near || !t.is_finite() {
-        return None;
-    }
     let j = jacobian(cam, t);
-    let w = cam.camera_from_world;
-    // Rows of T = J W.
-    let wt = w.transpose();
+    let wt = cam.camera_from_world.transpose();
     let (t0, t1) = (wt * j.r0, wt * j.r1);
     let sigma = covariance3(s);
     let (x, y, z) = (t0.dot(sigma * t0) + settings.dilation, t0.dot(sigma * t1), t1.dot(sigma * t1) + settings.dilation);
+    Footprint { t, j, t0, t1, sigma, x, y, z }
+}
+
+fn project(cam: &RasterCamera, s: &Splat, settings: &RasterSettings) -> Option<Projected> {
+    let Footprint { t, x, y, z, .. } = footprint(cam, s, settings);
+    if t.z < settings.near || !t.is_finite() {
+        return None;
+    }
     let det = x * z - y * y;
     if det <= 0.0 || !det.is_finite() {
         return None;
@@ -409,12 +432,8 @@ pub fn backward(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings,
 /// From image-space gradients to the Gaussian's parameters, through the EWA projection.
 fn backward_projection(cam: &RasterCamera, s: &Splat, settings: &RasterSettings, g: &Grad2d) -> SplatGrad {
     let w = cam.camera_from_world;
-    let t = w * s.mean + cam.translation;
-    let j = jacobian(cam, t);
     let wt = w.transpose();
-    let (t0, t1) = (wt * j.r0, wt * j.r1);
-    let sigma = covariance3(s);
-    let (x, y, z) = (t0.dot(sigma * t0) + settings.dilation, t0.dot(sigma * t1), t1.dot(sigma * t1) + settings.dilation);
+    let Footprint { t, j, t0, t1, sigma, x, y, z } = footprint(cam, s, settings);
     let det = x * z - y * y;
     let (qa, qb, qc) = (z / det, -y / det, x / det);
     // Conic gradient as a symmetric matrix (b appears twice in dᵀQd), then dΣ2 = -Q dQ Q.

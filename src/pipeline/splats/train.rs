@@ -306,11 +306,7 @@ pub fn init_model(source: &[Vec3], targets: &FitTargets, settings: &SplatSetting
         .map(|&p| {
             let (mut sum, mut count) = (Vec3::ZERO, 0.0f32);
             for (v, cam) in targets.cameras.iter().enumerate() {
-                let c = cam.camera_from_world * p + cam.translation;
-                if c.z <= 0.0 {
-                    continue;
-                }
-                let (u, w) = (cam.focal * c.x / c.z + cam.cx, cam.focal * c.y / c.z + cam.cy);
+                let Some((u, w)) = cam.project(p) else { continue };
                 if u < 0.0 || w < 0.0 || u >= cam.width as f32 || w >= cam.height as f32 {
                     continue;
                 }
