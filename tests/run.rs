@@ -82,7 +82,8 @@ fn commands_that_could_not_do_what_was_asked_exit_non_zero_naming_the_file() {
     let dir = tempfile::tempdir().expect("tempdir");
     let nan = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/nan.obj");
     let srif = |args: &[&std::ffi::OsStr]| {
-        let o = Command::new(env!("CARGO_BIN_EXE_srif")).args(args).output().expect("srif runs");
+        // With backtraces asked for, as many developers' shells have: still one line.
+        let o = Command::new(env!("CARGO_BIN_EXE_srif")).args(args).env("RUST_BACKTRACE", "1").output().expect("srif runs");
         (o.status.success(), String::from_utf8_lossy(&o.stderr).into_owned())
     };
     let shot = dir.path().join("shot.png");
@@ -93,6 +94,15 @@ fn commands_that_could_not_do_what_was_asked_exit_non_zero_naming_the_file() {
     let (ok, err) = srif(&["splats".as_ref(), missing.as_os_str(), "--source".as_ref(), asset("teapot_a.obj").as_os_str(), "--out".as_ref(), dir.path().join("o").as_os_str()]);
     assert!(!ok);
     assert!(err.contains("no_such_morph"), "{err}");
+    assert!(err.starts_with("error: ") && err.trim_end().lines().count() == 1, "not one line: {err}");
+    // An output that cannot be written: the file and the OS's reason, once.
+    let blocked = dir.path().join("not_a_dir");
+    std::fs::write(&blocked, "a file").expect("write");
+    let out_obj = blocked.join("x.obj");
+    let (ok, err) = srif(&["convert".as_ref(), asset("teapot_a.obj").as_os_str(), out_obj.as_os_str()]);
+    assert!(!ok);
+    assert!(err.contains("not_a_dir/x.obj") && err.trim_end().lines().count() == 1, "{err}");
+    assert_eq!(err.matches("Not a directory").count(), 1, "the cause repeated: {err}");
     let (ok, err) = srif(&["run".as_ref(), nan.as_os_str(), asset("teapot_b.obj").as_os_str(), "--out".as_ref(), dir.path().join("r").as_os_str()]);
     assert!(!ok);
     assert!(err.contains("nan.obj"), "{err}");

@@ -28,6 +28,7 @@ pub use transfer::{TransferDisplay, ray_nearest_vertex};
 use crate::geometry::transform::Alignment;
 use crate::pipeline::flow::FlowSettings;
 use crate::pipeline::views::ViewsSettings;
+use crate::render::GpuContext;
 use crate::render::camera::OrbitCamera;
 use jobs::JobRunner;
 use stage::Stage;
@@ -296,6 +297,22 @@ impl StudioApp {
         app
     }
 
+    /// The viewport's GPU device (eframe's), while the viewport is on.
+    pub fn gpu(&self) -> Option<&GpuContext> {
+        self.viewport.as_ref().map(|v| &v.gpu)
+    }
+
+    /// After a device loss the viewport's resources are gone: turn the viewport off and say
+    /// so, once. Stages that need a GPU make a new device of their own
+    /// ([`GpuContext::working_or_new`]); the lost one cannot come back in this process.
+    fn check_device(&mut self) {
+        let Some(reason) = self.viewport.as_ref().and_then(|v| v.gpu.lost_reason()) else { return };
+        self.viewport = None;
+        let msg = format!("the GPU device was lost ({reason}): the 3D view is off until SRIF Studio restarts; stages render on a new device");
+        self.ui.viewport.gpu_error = Some(msg.clone());
+        self.doc.error(msg);
+    }
+
     /// Apply a command now (what the panels' commands go through once per frame).
     pub fn execute(&mut self, command: Command) {
         self.doc.apply(command, &mut self.jobs);
@@ -394,6 +411,7 @@ impl eframe::App for StudioApp {
         }
         self.ui.last_frame = Some(now);
         let ctx = ui.ctx().clone();
+        self.check_device();
         let dt = ctx.input(|i| i.stable_dt).min(0.1);
         if let Some(wait) = self.doc.tick(&mut self.jobs, dt) {
             ctx.request_repaint_after(wait);

@@ -53,6 +53,9 @@ pub struct SessionFile {
     pub target: Option<InputRecord>,
     /// Paths, alignment, stage settings and the UI layout (view, camera, tab, timeline).
     pub state: StudioState,
+    /// The folder's entries this save wrote (anything else in it is the user's and is kept).
+    #[serde(default)]
+    pub files: Vec<String>,
     /// Stage records by stage key.
     #[serde(flatten)]
     pub stages: serde_json::Map<String, serde_json::Value>,
@@ -76,10 +79,57 @@ pub struct SaveContext<'a> {
 /// `session.json`, or None when there is nothing to keep.
 pub type SessionSaver = Box<dyn FnOnce(&SaveContext) -> Result<Option<(&'static str, serde_json::Value)>, String> + Send>;
 
-/// Write a session folder. Stage files first, `session.json` last (atomically), so a crash
-/// mid-save leaves the previous `session.json` pointing at complete files.
+/// Where a save writes before it swaps folders, and where the previous folder waits meanwhile.
+const SAVING_SUFFIX: &str = "srif-saving";
+const OLD_SUFFIX: &str = "srif-old";
+
+fn sibling(dir: &Path, suffix: &str) -> Result<PathBuf, String> {
+    let name = dir.file_name().ok_or_else(|| format!("{}: not a folder name a session can have", dir.display()))?;
+    Ok(dir.with_file_name(format!("{}.{suffix}", name.to_string_lossy())))
+}
+
+fn io(path: &Path) -> impl Fn(std::io::Error) -> String + '_ {
+    move |e| format!("{}: {e}", path.display())
+}
+
+/// Write a session folder so that a crash or `kill -9` at any moment leaves a complete session,
+/// the previous one or the new one, never a mix. The new folder is written beside the old
+/// (`NAME.srif-saving`, `session.json` last), then the two are swapped by renames (the old one
+/// waits as `NAME.srif-old`); files in the old folder that the last save did not write (the
+/// user's own) are moved into the new one before the old is removed. A save killed part-way is
+/// finished or undone by the next read or save ([`recover_session_folder`]).
 pub fn save_session(dir: &Path, state: &StudioState, savers: Vec<SessionSaver>) -> Result<SessionFile, String> {
-    std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    let dir = std::path::absolute(dir).map_err(io(dir))?;
+    recover_session_folder(&dir)?;
+    if dir.is_dir() && !dir.join(SESSION_FILE).is_file() && std::fs::read_dir(&dir).map_err(io(&dir))?.next().is_some() {
+        return Err(format!("{}: a folder with other files in it; save the session into an empty folder or a session folder", dir.display()));
+    }
+    let saving = sibling(&dir, SAVING_SUFFIX)?;
+    if saving.exists() {
+        std::fs::remove_dir_all(&saving).map_err(io(&saving))?;
+    }
+    std::fs::create_dir_all(&saving).map_err(io(&saving))?;
+    let written = write_session_into(&saving, state, savers);
+    let file = match written {
+        Ok(f) => f,
+        Err(e) => {
+            let _ = std::fs::remove_dir_all(&saving);
+            return Err(e);
+        }
+    };
+    if dir.exists() {
+        let old = sibling(&dir, OLD_SUFFIX)?;
+        std::fs::rename(&dir, &old).map_err(io(&dir))?;
+        std::fs::rename(&saving, &dir).map_err(io(&dir))?;
+        retire_old_folder(&old, &dir)?;
+    } else {
+        std::fs::rename(&saving, &dir).map_err(io(&dir))?;
+    }
+    Ok(file)
+}
+
+/// The stage files, then `session.json` listing them, into `dir`.
+fn write_session_into(dir: &Path, state: &StudioState, savers: Vec<SessionSaver>) -> Result<SessionFile, String> {
     let record = |p: &Option<PathBuf>| -> Result<Option<InputRecord>, String> {
         p.as_ref().map(|p| Ok(InputRecord { path: std::path::absolute(p).unwrap_or_else(|_| p.clone()), sha256: file_sha256(p)? })).transpose()
     };
@@ -92,18 +142,59 @@ pub fn save_session(dir: &Path, state: &StudioState, savers: Vec<SessionSaver>) 
             stages.insert(key.to_string(), value);
         }
     }
+    let mut files: Vec<String> = std::fs::read_dir(dir).map_err(io(dir))?.filter_map(|e| e.ok()).map(|e| e.file_name().to_string_lossy().into_owned()).collect();
+    files.sort();
     let file = SessionFile {
         format: SESSION_FORMAT.into(),
         saved_unix_seconds: std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs()),
         source,
         target,
         state: state.clone(),
+        files,
         stages,
     };
     let text = serde_json::to_string_pretty(&file).map_err(|e| e.to_string())?;
     let path = dir.join(SESSION_FILE);
-    atomic_write(&path, |w| std::io::Write::write_all(w, text.as_bytes())).map_err(|e| format!("{}: {e}", path.display()))?;
+    atomic_write(&path, |w| std::io::Write::write_all(w, text.as_bytes())).map_err(io(&path))?;
     Ok(file)
+}
+
+/// Move the user's files (what the old save did not write) from the old folder into the new
+/// one, then remove the old folder.
+fn retire_old_folder(old: &Path, dir: &Path) -> Result<(), String> {
+    let ours: Vec<String> = std::fs::read_to_string(old.join(SESSION_FILE))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| serde_json::from_value(v["files"].clone()).ok())
+        .unwrap_or_default();
+    for entry in std::fs::read_dir(old).map_err(io(old))?.filter_map(|e| e.ok()) {
+        let name = entry.file_name();
+        let name_str = name.to_string_lossy();
+        if name_str == SESSION_FILE || ours.iter().any(|o| *o == name_str) || dir.join(&name).exists() {
+            continue;
+        }
+        std::fs::rename(entry.path(), dir.join(&name)).map_err(io(&entry.path()))?;
+    }
+    std::fs::remove_dir_all(old).map_err(io(old))
+}
+
+/// Finish or undo a save that was killed part-way: a folder whose swap did not happen gets the
+/// complete one back (the new one when its `session.json` was written, else the old one), and
+/// an old folder left after a swap hands back the user's files and goes.
+pub fn recover_session_folder(dir: &Path) -> Result<(), String> {
+    let dir = std::path::absolute(dir).map_err(io(dir))?;
+    let (saving, old) = (sibling(&dir, SAVING_SUFFIX)?, sibling(&dir, OLD_SUFFIX)?);
+    if !dir.exists() {
+        if saving.join(SESSION_FILE).is_file() {
+            std::fs::rename(&saving, &dir).map_err(io(&dir))?;
+        } else if old.join(SESSION_FILE).is_file() {
+            std::fs::rename(&old, &dir).map_err(io(&dir))?;
+        }
+    }
+    if old.is_dir() && dir.join(SESSION_FILE).is_file() {
+        retire_old_folder(&old, &dir)?;
+    }
+    Ok(())
 }
 
 /// Write a JSON file atomically (for the stages' savers).
@@ -154,6 +245,10 @@ fn lenient<T: Serialize + serde::de::DeserializeOwned + Default>(value: &serde_j
 
 /// Read a session folder. Fails only when there is no readable `session.json` at all.
 pub fn read_session(dir: &Path) -> Result<LoadedSession, String> {
+    // A save killed part-way is finished or undone first (an error here leaves it as it is).
+    if let Err(e) = recover_session_folder(dir) {
+        log::warn!("recovering the session folder: {e}");
+    }
     let path = dir.join(SESSION_FILE);
     let text = std::fs::read_to_string(&path).map_err(|e| format!("{}: not a session folder ({e})", dir.display()))?;
     let value: serde_json::Value = serde_json::from_str(&text).map_err(|e| format!("{}: corrupt session file: {e}", path.display()))?;

@@ -25,16 +25,26 @@ pub enum RenderError {
     Readback(String),
     #[error("the GPU reported an error: {0}")]
     Gpu(String),
+    #[error("the GPU device was lost ({0}); a new device is made for the next stage")]
+    DeviceLost(String),
 }
 
 /// Run `work` inside validation and out-of-memory error scopes (on this thread), so a wgpu
 /// error in it is this call's error rather than a panic of wgpu's default handler.
+/// A lost device (driver reset, GPU removed, `destroy`) fails the call with
+/// [`RenderError::DeviceLost`] before or after the work, whatever the work itself returned.
 pub fn gpu_scope<T, E: From<RenderError>>(ctx: &GpuContext, work: impl FnOnce() -> Result<T, E>) -> Result<T, E> {
+    if let Some(reason) = ctx.lost_reason() {
+        return Err(RenderError::DeviceLost(reason).into());
+    }
     let oom = ctx.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
     let validation = ctx.device.push_error_scope(wgpu::ErrorFilter::Validation);
     let result = work();
     let validation = pollster::block_on(validation.pop());
     let oom = pollster::block_on(oom.pop());
+    if let Some(reason) = ctx.lost_reason() {
+        return Err(RenderError::DeviceLost(reason).into());
+    }
     if let Some(e) = validation.or(oom) {
         return Err(RenderError::Gpu(e.to_string()).into());
     }
@@ -50,6 +60,8 @@ pub struct GpuContext {
     /// Whether R32Float can be a render target here (not on OpenGL ES / Mesa's GL backend);
     /// depth maps are packed into RGBA8 where it cannot.
     pub float_targets: bool,
+    /// Why the device was lost, once wgpu says it was (shared by every clone).
+    lost: std::sync::Arc<std::sync::Mutex<Option<String>>>,
 }
 
 impl GpuContext {
@@ -59,7 +71,40 @@ impl GpuContext {
         // Errors outside a `gpu_scope` (the viewport's frames) are logged, not panicked on:
         // the UI keeps running and the frame shows what it can.
         device.on_uncaptured_error(std::sync::Arc::new(|e: wgpu::Error| log::error!("wgpu: {e}")));
-        GpuContext { device, queue, adapter_info: adapter.get_info(), float_targets }
+        let lost = std::sync::Arc::new(std::sync::Mutex::new(None));
+        let flag = lost.clone();
+        device.set_device_lost_callback(move |reason, message| {
+            let why = match reason {
+                wgpu::DeviceLostReason::Destroyed => "destroyed".to_string(),
+                wgpu::DeviceLostReason::Unknown if message.is_empty() => "unknown reason".to_string(),
+                wgpu::DeviceLostReason::Unknown => message,
+            };
+            log::error!("wgpu: the device was lost: {why}");
+            if let Ok(mut slot) = flag.lock() {
+                slot.get_or_insert(why);
+            }
+        });
+        GpuContext { device, queue, adapter_info: adapter.get_info(), float_targets, lost }
+    }
+
+    /// Why the device was lost, or None while it works.
+    pub fn lost_reason(&self) -> Option<String> {
+        // wgpu calls the device-lost callback from its maintenance step, so let it run
+        // (non-blocking; errors here are the loss itself, which the callback reports).
+        let _ = self.device.poll(wgpu::PollType::Poll);
+        self.lost.lock().ok().and_then(|l| l.clone())
+    }
+
+    /// This context while its device works; after a loss, a new headless device (the lost
+    /// one cannot come back).
+    pub fn working_or_new(&self) -> Result<GpuContext, RenderError> {
+        match self.lost_reason() {
+            None => Ok(self.clone()),
+            Some(reason) => {
+                log::warn!("making a new GPU device: the last one was lost ({reason})");
+                GpuContext::headless()
+            }
+        }
     }
 }
 

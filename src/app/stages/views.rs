@@ -134,8 +134,9 @@ impl Stage for ViewsStage {
         let gpu = doc.gpu.clone();
         let settings = key.settings;
         Ok(Box::new(move |ctl| {
+            // The app's device, unless it was lost: then a new one of our own.
             let gpu = match gpu {
-                Some(g) => g,
+                Some(g) => g.working_or_new().map_err(|e| e.to_string())?,
                 None => GpuContext::headless().map_err(|e| e.to_string())?,
             };
             render_views(&gpu, &source, &target, &settings, &mut |done, total| ctl.set_progress(done as f32 / total as f32), ctl.cancel_flag())
