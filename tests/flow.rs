@@ -397,3 +397,24 @@ fn tanh_via_exp_is_tanh_with_finite_gradients() {
         assert!(d.is_finite() && (d - exact).abs() < 1e-5, "d/dx at {x}: {d} vs {exact}");
     }
 }
+
+#[test]
+fn the_stiff_start_falls_linearly_to_the_regulariser_weight() {
+    let s = FlowSettings { steps: 100, regulariser_weight: 2.0, stiff_start: 10.0, stiff_fraction: 0.5, ..FlowSettings::default() };
+    assert!((regulariser_weight(&s, 0) - 20.0).abs() < 1e-5);
+    assert!((regulariser_weight(&s, 25) - 11.0).abs() < 1e-5, "{}", regulariser_weight(&s, 25));
+    for step in [50, 51, 99] {
+        assert!((regulariser_weight(&s, step) - 2.0).abs() < 1e-5);
+    }
+    let off = FlowSettings { steps: 100, ..FlowSettings::default() };
+    assert!((0..100).all(|k| (regulariser_weight(&off, k) - off.regulariser_weight).abs() < 1e-6), "1 is off");
+    // Both trainers train with it (a few steps each, finite and recorded).
+    let src = random_points(60, 3);
+    let tgt: Vec<Vec3> = src.iter().map(|p| *p * 1.1).collect();
+    for trainer in [Trainer::Fast, Trainer::Burn] {
+        let settings = FlowSettings { steps: 6, points: 60, hidden: 16, stiff_start: 50.0, trainer, preview_every: 0, ..FlowSettings::default() };
+        let out = train_flow(&src, &[], &tgt, &[], &settings, &mut |_, _| {}, &AtomicBool::new(false)).expect("trains");
+        assert_eq!(out.history.len(), 6);
+        assert!(out.history.iter().all(|h| h.total.is_finite()));
+    }
+}

@@ -272,3 +272,59 @@ fn obj_keeps_file_vertex_order_and_splits_seams_after_file_vertices() {
     assert_eq!(welded.mesh.faces[2], [3, 0, 2], "the seam copy folds back into file vertex 4");
     assert!(welded.report.warnings.contains(&Warning::UnreferencedVertices(1)));
 }
+
+#[test]
+fn matched_area_gives_the_target_the_sources_area_and_centroid() {
+    // The straight and the bent tube: one isometric shape, normalised by different boxes.
+    let load = |name: &str| {
+        let m = load_mesh(&data(&format!("gt-synth/{name}.obj")), &LoadOptions { weld: false, weld_tolerance: 0.0 }).expect(name).mesh;
+        NormalizedMesh::new(&m, CenterMode::BoundingBox).expect("normalise").mesh
+    };
+    let (straight, bent) = (load("tube_straight"), load("tube_bent"));
+    let ratio = bent.area() / straight.area();
+    assert!(ratio > 1.1, "per-shape normalisation scales the two poses differently (area ratio {ratio})");
+    let turned = Alignment { euler_deg: [0.0, 30.0, 0.0], flip: [true, false, false], scale: 0.7, translation: [0.3, 0.0, 0.0] };
+    let matched = turned.with_matched_area(&straight, &bent).expect("areas");
+    assert_eq!((matched.euler_deg, matched.flip), (turned.euler_deg, turned.flip), "rotation and flips kept");
+    let aligned = matched.apply_to_mesh(&bent);
+    assert!((aligned.area() / straight.area() - 1.0).abs() < 1e-4, "areas {} vs {}", aligned.area(), straight.area());
+    let centroid = |m: &Mesh| {
+        let (mut a, mut c) = (0.0f32, Vec3::ZERO);
+        for f in &m.faces {
+            let [p, q, r] = f.map(|i| m.positions[i as usize]);
+            let w = 0.5 * (q - p).cross(r - p).length();
+            a += w;
+            c += w * (p + q + r) / 3.0;
+        }
+        c / a
+    };
+    assert!(centroid(&aligned).distance(centroid(&straight)) < 1e-4);
+    assert!(Alignment::default().with_matched_area(&straight, &Mesh::default()).is_none(), "no area: None");
+}
+
+#[test]
+fn the_synthetic_pairs_are_ground_truth_pairs() {
+    // Same vertex order and faces, so ground truth is the identity. The figure's parts move
+    // rigidly; the rope's rings change a little with the curvature they slide to; the tube is
+    // skinned, so it shrinks on the inside of its joints as skinned meshes do (mean and worst
+    // relative change of an edge's length, as measured when they were made).
+    for (a, b, mean_limit, worst_limit) in [("tube_straight", "tube_bent", 0.03, 0.18), ("rope_a", "rope_slid", 0.015, 0.05), ("figure_a", "figure_b", 1e-4, 1e-3)] {
+        let load = |n: &str| load_mesh(&data(&format!("gt-synth/{n}.obj")), &LoadOptions { weld: false, weld_tolerance: 0.0 }).expect(n).mesh;
+        let (ma, mb) = (load(a), load(b));
+        assert_eq!(ma.faces, mb.faces, "{a}/{b}: the same triangulation");
+        let changes: Vec<f32> = ma
+            .faces
+            .iter()
+            .flat_map(|f| [(f[0], f[1]), (f[1], f[2]), (f[2], f[0])])
+            .map(|(i, j)| {
+                let la = ma.positions[i as usize].distance(ma.positions[j as usize]);
+                let lb = mb.positions[i as usize].distance(mb.positions[j as usize]);
+                (lb / la - 1.0).abs()
+            })
+            .collect();
+        let mean = changes.iter().sum::<f32>() / changes.len() as f32;
+        let worst = changes.iter().copied().fold(0.0f32, f32::max);
+        assert!(mean < mean_limit && worst < worst_limit, "{a}/{b}: edges change length by {:.2} % on average, {:.1} % at worst", mean * 100.0, worst * 100.0);
+        assert!(ma.positions.iter().zip(&mb.positions).any(|(p, q)| p.distance(*q) > 0.1), "{a}/{b}: the pose changes");
+    }
+}

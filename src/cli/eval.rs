@@ -41,12 +41,15 @@ pub struct EvalArgs {
     /// Score the flow alone (without the refinement onto the target).
     #[arg(long)]
     pub no_refine: bool,
+    /// Scale and centre each target to its source's surface area and centroid first.
+    #[arg(long)]
+    pub match_area: bool,
     #[command(flatten)]
     pub flow: FlowArgs,
 }
 
 pub fn run(args: EvalArgs) -> Result<()> {
-    let EvalArgs { pairs, out, shard, merge, maps, no_register, samples, one_based, no_refine, flow } = args;
+    let EvalArgs { pairs, out, shard, merge, maps, no_register, samples, one_based, no_refine, match_area, flow } = args;
     if let Some(dir) = merge {
         return merge_and_report(&dir);
     }
@@ -58,6 +61,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
     run_eval(&pairs, &out, shard, &maps, no_register, EvalSettings { samples, one_based_landmarks: one_based, ..Default::default() }, || RegisterOptions {
         flow: flow.settings(),
         refine: (!no_refine).then(RefineSettings::default),
+        match_area,
         ..Default::default()
     })
 }

@@ -81,6 +81,18 @@ pub struct FlowArgs {
     /// Regulariser: arap (the paper) or edge (the reference code).
     #[arg(long, value_enum, default_value_t = RegArg::Arap)]
     pub regulariser: RegArg,
+    /// Weight of the regulariser against the Chamfer terms (default: the app's, 2).
+    #[arg(long)]
+    pub regulariser_weight: Option<f32>,
+    /// Neighbours per training point in the regulariser (default 18, the reference's).
+    #[arg(long)]
+    pub neighbours: Option<usize>,
+    /// A stiff start: the regulariser weighs this many times more at the first step, falling
+    /// linearly to its weight by --stiff-fraction of the steps (1: off).
+    #[arg(long)]
+    pub stiff_start: Option<f32>,
+    #[arg(long)]
+    pub stiff_fraction: Option<f32>,
     /// Adaptive Dormand–Prince instead of RK4 with 8 steps.
     #[arg(long)]
     pub dopri5: bool,
@@ -102,6 +114,10 @@ impl FlowArgs {
             },
             solver: if self.dopri5 { Solver::Dopri5 { atol: 1e-5, rtol: 1e-5, max_steps: 1000 } } else { Solver::default() },
             seed: self.seed,
+            regulariser_weight: self.regulariser_weight.unwrap_or(FlowSettings::default().regulariser_weight),
+            neighbours: self.neighbours.unwrap_or(FlowSettings::default().neighbours),
+            stiff_start: self.stiff_start.unwrap_or(FlowSettings::default().stiff_start),
+            stiff_fraction: self.stiff_fraction.unwrap_or(FlowSettings::default().stiff_fraction),
             ..Default::default()
         }
     }

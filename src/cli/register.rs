@@ -22,12 +22,16 @@ pub struct RegisterArgs {
     /// Skip the non-rigid refinement onto the target after the flow.
     #[arg(long)]
     pub no_refine: bool,
+    /// Scale and centre the target to the source's surface area and centroid first (after
+    /// the alignment's rotation and flips).
+    #[arg(long)]
+    pub match_area: bool,
     #[command(flatten)]
     pub inputs: InputArgs,
 }
 
 pub fn run(args: RegisterArgs) -> Result<()> {
-    let RegisterArgs { source, target, out, guidance, flow, no_refine, inputs } = args;
+    let RegisterArgs { source, target, out, guidance, flow, no_refine, match_area, inputs } = args;
     let steps = flow.steps;
     let flow = flow.settings();
     let options = RegisterOptions {
@@ -35,6 +39,7 @@ pub fn run(args: RegisterArgs) -> Result<()> {
         guidance,
         alignment: inputs.alignment()?,
         refine: (!no_refine).then(RefineSettings::default),
+        match_area,
         ..Default::default()
     };
     let weld = !inputs.no_weld;

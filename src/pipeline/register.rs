@@ -121,6 +121,9 @@ pub struct RegisterOptions {
     pub inference_steps_per_unit: usize,
     /// Non-rigid refinement onto the target after the flow (None: the flow's result as is).
     pub refine: Option<RefineSettings>,
+    /// Rescale and recentre the aligned target to the source's surface area and centroid
+    /// ([`Alignment::with_matched_area`]) before training.
+    pub match_area: bool,
 }
 
 impl Default for RegisterOptions {
@@ -132,6 +135,7 @@ impl Default for RegisterOptions {
             trajectory_times: vec![0.0, 0.25, 0.5, 0.75, 1.0],
             inference_steps_per_unit: 16,
             refine: Some(RefineSettings::default()),
+            match_area: false,
         }
     }
 }
@@ -162,7 +166,11 @@ pub fn register(
 ) -> Result<RegisterResult, RegisterError> {
     std::fs::create_dir_all(out).map_err(|e| file_err(out, e))?;
     let src = &source.normalized.mesh;
-    let tgt_mesh = target.aligned(&options.alignment);
+    let alignment = match options.match_area {
+        true => options.alignment.with_matched_area(src, &target.normalized.mesh).ok_or_else(|| RegisterError::BadInput("a shape without surface area".into()))?,
+        false => options.alignment,
+    };
+    let tgt_mesh = target.aligned(&alignment);
     let guidance = match &options.guidance {
         Some(dir) => load_guidance(dir, src.vertex_count())?,
         None => Vec::new(),
@@ -185,7 +193,7 @@ pub fn register(
     let deformed = refinement.as_ref().map_or_else(|| flow_only.clone(), |r| r.positions.clone());
     let (s2t, t2s) = correspondence(&deformed, &tgt_mesh.positions).ok_or_else(|| RegisterError::BadInput("empty shapes".into()))?;
 
-    let original_from_aligned = target.original_from_aligned(&options.alignment);
+    let original_from_aligned = target.original_from_aligned(&alignment);
     let to_original = |pts: &[Vec3]| -> Vec<Vec3> { pts.iter().map(|&p| original_from_aligned.transform_point3(p)).collect() };
     let registered = Mesh {
         name: format!("{}_registered", source.loaded.mesh.name),
@@ -216,7 +224,7 @@ pub fn register(
         "source_welded": source.loaded.report.was_welded(),
         "source_vertices": src.vertex_count(),
         "original_from_aligned": rows,
-        "alignment": options.alignment,
+        "alignment": alignment,
         "settings": options.flow,
         "guidance_clouds": guidance.len(),
         "guidance_times": guidance.iter().map(|g| g.time).collect::<Vec<_>>(),

@@ -73,6 +73,12 @@ pub struct FlowSettings {
     pub preview_every: usize,
     /// Fast (RK4) or burn; Dormand-Prince always trains with burn.
     pub trainer: Trainer,
+    /// A stiff start: the regulariser weighs this many times more at step 0, falling linearly
+    /// to its weight at `stiff_fraction` of the steps (1: constant). Like non-rigid ICP's
+    /// stiffness schedule, it makes the first moves nearly rigid, so a pull at one end moves the
+    /// whole shape instead of stretching the end (the flow's sliding on thin shapes).
+    pub stiff_start: f32,
+    pub stiff_fraction: f32,
 }
 
 impl Default for FlowSettings {
@@ -94,6 +100,8 @@ impl Default for FlowSettings {
             seed: 0,
             preview_every: 100,
             trainer: Trainer::Fast,
+            stiff_start: 1.0,
+            stiff_fraction: 0.5,
         }
     }
 }
@@ -227,6 +235,13 @@ impl FastProblem {
     }
 }
 
+/// The regulariser's weight at `step` (the stiff start, then the set weight).
+pub fn regulariser_weight(settings: &FlowSettings, step: usize) -> f32 {
+    let end = (settings.stiff_fraction.clamp(0.0, 1.0) * settings.steps as f32).max(1.0);
+    let left = (1.0 - step as f32 / end).max(0.0);
+    settings.regulariser_weight * (1.0 + (settings.stiff_start.max(0.0) - 1.0) * left)
+}
+
 /// The learning rate at `step` (step decay).
 fn learning_rate(settings: &FlowSettings, step: usize) -> f64 {
     if settings.decay_every > 0 {
@@ -251,11 +266,14 @@ fn train_flow_fast(
     let started = std::time::Instant::now();
     let device = Device::default();
     let fp = FastProblem::new(problem(source, source_faces, target, guidance, settings, &device))?;
-    let batch = fp.batch(settings, steps_per_unit);
+    let mut batch = fp.batch(settings, steps_per_unit);
     let mut net = fast::FastNet::from_weights(&FlowNet::new(settings.hidden, settings.layers, settings.seed, &device).snapshot());
     let mut adam = fast::Adam::new(net.params.len());
+    let mut step = 0;
     let (history, cancelled) = training_loop(settings, on_progress, cancel, &mut |lr, preview| {
         let end_time = net.end_time();
+        batch.regulariser_weight = regulariser_weight(settings, step);
+        step += 1;
         let lg = fast::loss_and_gradient(&net, &batch);
         let progress = TrainProgress {
             step: 0,
@@ -400,9 +418,12 @@ fn train_flow_burn(
     let mut net = Some(FlowNet::new(settings.hidden, settings.layers, settings.seed, &device));
     let mut optimizer = AdamConfig::new().with_epsilon(1e-8).init();
     let bp = BurnProblem::new(problem(source, source_faces, target, guidance, settings, &device), &device)?;
+    let mut step = 0;
     let (history, cancelled) = training_loop(settings, on_progress, cancel, &mut |lr, preview| {
         let current = net.take().ok_or_else(|| FlowError::BadInput("the network was lost in a failed step".into()))?;
-        let (total, progress) = burn_loss(&current, &bp, settings)?;
+        let at_step = FlowSettings { regulariser_weight: regulariser_weight(settings, step), ..*settings };
+        step += 1;
+        let (total, progress) = burn_loss(&current, &bp, &at_step)?;
         if !progress.total.is_finite() {
             return Ok(None);
         }
