@@ -2,6 +2,8 @@
 //! like the built-in ones (progress, cancel, stale after an input change), the job runner, and
 //! a session written before the restructure still opens.
 
+mod common;
+
 use egui_kittest::kittest::Queryable;
 use srif_studio::app::document::Document;
 use srif_studio::app::jobs::{JobEnd, JobRunner, completion};
@@ -88,6 +90,9 @@ fn step_until(harness: &mut egui_kittest::Harness<'static, StudioApp>, what: &st
 
 #[test]
 fn a_stage_added_through_the_slot_api_runs_shows_progress_cancels_and_goes_stale() {
+    if !common::have_gpu() {
+        return;
+    }
     let options = AppOptions { blocking_load: true, views_auto: Some(false), ..Default::default() };
     let mut harness = app_harness(options, 1280.0, 900.0);
     harness.state_mut().add_stage::<DummyStage>();
@@ -192,6 +197,9 @@ fn walk(dir: &Path) -> Vec<std::path::PathBuf> {
 
 #[test]
 fn a_session_written_before_the_restructure_still_opens() {
+    if !common::have_gpu() {
+        return;
+    }
     use srif_studio::pipeline::flow::weights::FlowWeights;
     let dir = tempfile::tempdir().unwrap();
     let session = fixture_session(dir.path());

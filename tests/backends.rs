@@ -2,6 +2,8 @@
 //! CI): stage 1's colour, depth maps and masks and the splat renderer agree across backends.
 //! On GL, R32Float is not renderable, so depth maps go through the RGBA8-packed path.
 
+mod common;
+
 use srif_studio::geometry::io::{LoadOptions, load_mesh};
 use srif_studio::geometry::transform::{CenterMode, NormalizedMesh};
 use srif_studio::pipeline::views::{ViewsSettings, render_views};
@@ -43,6 +45,9 @@ fn views_render_the_same_on_every_backend() {
 
 #[test]
 fn a_wgpu_error_is_an_error_not_a_panic() {
+    if !common::have_gpu() {
+        return;
+    }
     let ctx = GpuContext::headless().expect("a wgpu adapter (lavapipe in CI)");
     let huge = || {
         ctx.device.create_buffer(&wgpu::BufferDescriptor { label: Some("too big"), size: 1 << 62, usage: wgpu::BufferUsages::VERTEX, mapped_at_creation: false })

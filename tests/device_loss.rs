@@ -3,6 +3,8 @@
 //! naming the loss, never a panic; the next stage run makes a new device; the app turns its
 //! viewport off, says why, and keeps working.
 
+mod common;
+
 use srif_studio::app::screenshot::{app_harness, settle};
 use srif_studio::app::stage::{Stage, StageStatus};
 use srif_studio::app::stages::views::ViewsStage;
@@ -10,7 +12,7 @@ use srif_studio::app::{AppOptions, StudioApp};
 use srif_studio::geometry::io::{LoadOptions, load_mesh};
 use srif_studio::geometry::transform::{CenterMode, NormalizedMesh};
 use srif_studio::pipeline::views::{ViewsSettings, render_views};
-use srif_studio::render::{GpuContext, RenderError};
+use srif_studio::render::RenderError;
 use std::path::Path;
 use std::sync::atomic::AtomicBool;
 
@@ -21,10 +23,7 @@ fn teapot() -> srif_studio::geometry::Mesh {
 
 #[test]
 fn a_lost_device_fails_the_stage_and_a_new_device_renders() {
-    let Ok(ctx) = GpuContext::headless() else {
-        eprintln!("skipped: no GPU adapter");
-        return;
-    };
+    let Some(ctx) = common::gpu() else { return };
     let mesh = teapot();
     let settings = ViewsSettings { views: 4, size: 32, ..Default::default() };
     let no = AtomicBool::new(false);
@@ -46,8 +45,7 @@ fn a_lost_device_fails_the_stage_and_a_new_device_renders() {
 
 #[test]
 fn the_app_turns_its_viewport_off_after_a_device_loss_and_the_views_still_render() {
-    if GpuContext::headless().is_err() {
-        eprintln!("skipped: no GPU adapter");
+    if !common::have_gpu() {
         return;
     }
     let dir = tempfile::tempdir().expect("tempdir");

@@ -1,5 +1,7 @@
 //! Taking a registration away: meshes at t, the morph as glTF, GIF and PNG sweeps.
 
+mod common;
+
 use image::AnimationDecoder;
 use srif_studio::geometry::io::{LoadOptions, load_mesh};
 use std::path::PathBuf;
@@ -16,6 +18,9 @@ fn srif(args: &[&str], paths: &[&PathBuf]) -> std::process::Output {
 
 #[test]
 fn export_writes_meshes_morph_glb_gif_and_png_frames() {
+    if !common::have_gpu() {
+        return;
+    }
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");

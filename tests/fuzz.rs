@@ -2,6 +2,8 @@
 //! an error naming the file. Mutations: bit flips, truncation, duplicated byte ranges, huge
 //! counts in headers, NaN/Inf/overflowing numbers, negative and huge indices.
 
+mod common;
+
 use srif_studio::geometry::io::{LoadOptions, PlyEncoding, load_mesh, save_mesh, save_ply};
 use srif_studio::pipeline::flow::net::SeededRng;
 use std::path::{Path, PathBuf};
@@ -238,6 +240,9 @@ fn mutated_sessions_open_with_errors_or_warnings_and_never_panic() {
 
 #[test]
 fn the_app_opens_damaged_sessions_with_messages() {
+    if !common::have_gpu() {
+        return;
+    }
     use srif_studio::app::AppOptions;
     use srif_studio::app::screenshot::{app_harness, settle};
     let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/session-v1");

@@ -1,5 +1,7 @@
 //! Offscreen rendering on the adapter at hand (lavapipe in CI): read back and measure.
 
+mod common;
+
 use glam::{Mat4, Vec3};
 use srif_studio::geometry::Mesh;
 use srif_studio::geometry::primitives::icosphere;
@@ -27,6 +29,9 @@ fn unlit() -> DrawStyle {
 
 #[test]
 fn background_colour_is_exact() {
+    if !common::have_gpu() {
+        return;
+    }
     let ctx = GpuContext::headless().expect("a wgpu adapter (lavapipe in CI)");
     let r = MeshRenderer::new(&ctx, FORMAT, 4);
     let target = r.create_target(&ctx, 64, 48).unwrap();
@@ -38,7 +43,7 @@ fn background_colour_is_exact() {
 
 #[test]
 fn sphere_silhouette_area_matches_analytic_value() {
-    let ctx = GpuContext::headless().unwrap();
+    let Some(ctx) = common::gpu() else { return };
     let r = MeshRenderer::new(&ctx, FORMAT, 4);
     let (w, h) = (256u32, 256u32);
     let target = r.create_target(&ctx, w, h).unwrap();
@@ -59,7 +64,7 @@ fn sphere_silhouette_area_matches_analytic_value() {
 
 #[test]
 fn nearer_triangle_occludes_farther_whatever_the_draw_order() {
-    let ctx = GpuContext::headless().unwrap();
+    let Some(ctx) = common::gpu() else { return };
     let r = MeshRenderer::new(&ctx, FORMAT, 1);
     let target = r.create_target(&ctx, 32, 32).unwrap();
     let near = GpuMesh::new(&ctx, &quad(0.5, 0.2, [1.0, 0.0, 0.0])).unwrap();
@@ -77,7 +82,7 @@ fn nearer_triangle_occludes_farther_whatever_the_draw_order() {
 
 #[test]
 fn model_transform_and_points_mode_draw_where_expected() {
-    let ctx = GpuContext::headless().unwrap();
+    let Some(ctx) = common::gpu() else { return };
     let r = MeshRenderer::new(&ctx, FORMAT, 1);
     let target = r.create_target(&ctx, 64, 64).unwrap();
     let q = GpuMesh::new(&ctx, &quad(0.0, 0.2, [0.0, 0.0, 1.0])).unwrap();
@@ -100,7 +105,7 @@ fn model_transform_and_points_mode_draw_where_expected() {
 
 #[test]
 fn bad_target_sizes_are_errors() {
-    let ctx = GpuContext::headless().unwrap();
+    let Some(ctx) = common::gpu() else { return };
     let r = MeshRenderer::new(&ctx, FORMAT, 4);
     assert!(matches!(r.create_target(&ctx, 0, 10), Err(RenderError::BadSize { .. })));
     assert!(matches!(r.create_target(&ctx, 1_000_000, 10), Err(RenderError::BadSize { .. })));
@@ -109,7 +114,7 @@ fn bad_target_sizes_are_errors() {
 /// Textured and checker shading read the UV carried in the vertex colour, per fragment.
 #[test]
 fn textured_and_checker_shading_sample_per_fragment() {
-    let ctx = GpuContext::headless().unwrap();
+    let Some(ctx) = common::gpu() else { return };
     let r = MeshRenderer::new(&ctx, FORMAT, 1);
     let (w, h) = (64u32, 64u32);
     let target = r.create_target(&ctx, w, h).unwrap();

@@ -1,6 +1,8 @@
 //! `srif run`: every stage into its folder, a second run skips them all, and a stage whose
 //! files are damaged is redone (and only from there on).
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -32,6 +34,9 @@ fn statuses(report: &serde_json::Value) -> Vec<(String, String)> {
 
 #[test]
 fn run_resumes_and_redoes_only_what_is_damaged() {
+    if !common::have_gpu() {
+        return;
+    }
     let dir = tempfile::tempdir().expect("tempdir");
     let out = dir.path().join("pair");
     let (first, _) = run(&out);
@@ -79,6 +84,9 @@ fn run_resumes_and_redoes_only_what_is_damaged() {
 
 #[test]
 fn commands_that_could_not_do_what_was_asked_exit_non_zero_naming_the_file() {
+    if !common::have_gpu() {
+        return;
+    }
     let dir = tempfile::tempdir().expect("tempdir");
     let nan = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/nan.obj");
     let srif = |args: &[&std::ffi::OsStr]| {
@@ -132,6 +140,9 @@ fn complete_stages_read_back(out: &Path) -> usize {
 
 #[test]
 fn kill_9_at_random_moments_leaves_every_finished_stage_readable_and_the_run_resumes() {
+    if !common::have_gpu() {
+        return;
+    }
     let dir = tempfile::tempdir().expect("tempdir");
     let out = dir.path().join("pair");
     let args = |c: &mut Command| {

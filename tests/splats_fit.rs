@@ -3,6 +3,8 @@
 //! extracted cloud compared with the true mesh at that time; then the flow with and without
 //! those clouds as guidance.
 
+mod common;
+
 use glam::Vec3;
 use srif_studio::geometry::Mesh;
 use srif_studio::geometry::io::{LoadOptions, load_mesh};
@@ -66,6 +68,9 @@ fn surface(mesh: &Mesh, count: usize) -> Vec<Vec3> {
 
 #[test]
 fn a_known_motion_is_reconstructed_frame_by_frame_and_guides_the_flow() {
+    if !common::have_gpu() {
+        return;
+    }
     let truth = sequence();
     let ctx = GpuContext::headless().expect("a wgpu adapter (lavapipe in CI)");
     let size = 64;

@@ -1,5 +1,7 @@
 //! The real app in egui_kittest, rendered with wgpu (lavapipe in CI).
 
+mod common;
+
 use egui_kittest::kittest::Queryable;
 use srif_studio::app::screenshot::app_harness;
 use srif_studio::app::{AppOptions, Role};
@@ -11,6 +13,9 @@ fn demo_options() -> AppOptions {
 
 #[test]
 fn app_opens_on_demo_pair_and_shows_panels() {
+    if !common::have_gpu() {
+        return;
+    }
     let harness = app_harness(demo_options(), 1280.0, 800.0);
     for label in ["Inputs", "Alignment", "Source", "Target", "Side by side", "Overlay", "Wireframe"] {
         assert!(harness.query_by_label(label).is_some(), "no widget labelled {label}");
@@ -24,6 +29,9 @@ fn app_opens_on_demo_pair_and_shows_panels() {
 
 #[test]
 fn alignment_slider_and_snap_change_the_target_transform() {
+    if !common::have_gpu() {
+        return;
+    }
     let mut harness = app_harness(demo_options(), 1280.0, 800.0);
     let before = harness.state().target_transform();
     harness.get_by_role_and_label(egui::accesskit::Role::Slider, "Rotate X").set_value_accesskit(45.0);
@@ -51,6 +59,9 @@ fn alignment_slider_and_snap_change_the_target_transform() {
 
 #[test]
 fn a_bad_file_keeps_the_loaded_shape_and_reports_the_error() {
+    if !common::have_gpu() {
+        return;
+    }
     let mut harness = app_harness(demo_options(), 1280.0, 800.0);
     let bad = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/nan.obj");
     harness.state_mut().start_load(Role::Target, bad);
@@ -72,6 +83,9 @@ fn a_bad_file_keeps_the_loaded_shape_and_reports_the_error() {
 
 #[test]
 fn main_window_snapshot() {
+    if !common::have_gpu() {
+        return;
+    }
     // No background rendering: a stage's state must not depend on how fast this machine is.
     let options = AppOptions { views_auto: Some(false), ..demo_options() };
     let mut harness = app_harness(options, 1280.0, 800.0);
@@ -86,6 +100,9 @@ fn main_window_snapshot() {
 
 #[test]
 fn views_tab_renders_in_background_and_a_thumbnail_moves_the_camera() {
+    if !common::have_gpu() {
+        return;
+    }
     use srif_studio::app::CentralTab;
     use srif_studio::app::screenshot::settle;
     use srif_studio::pipeline::views::{ViewsSettings, fibonacci_eye};
@@ -120,6 +137,9 @@ fn views_tab_renders_in_background_and_a_thumbnail_moves_the_camera() {
 
 #[test]
 fn pipeline_trains_a_flow_with_live_progress_and_the_timeline_moves_the_source() {
+    if !common::have_gpu() {
+        return;
+    }
     use srif_studio::app::screenshot::settle;
     use srif_studio::pipeline::flow::FlowSettings;
     let tiny = FlowSettings { steps: 30, points: 80, hidden: 8, preview_every: 5, decay_every: 0, ..Default::default() };
@@ -198,6 +218,9 @@ fn wait_until(harness: &mut egui_kittest::Harness<'static, srif_studio::app::Stu
 /// it away with `srif export`'s reader; then break it in the ways users do.
 #[test]
 fn sessions_round_trip_and_broken_sessions_open_with_clear_messages() {
+    if !common::have_gpu() {
+        return;
+    }
     use srif_studio::pipeline::flow::FlowSettings;
     let dir = tempfile::tempdir().unwrap();
     // Inputs in a folder of our own, so one can be edited later.
@@ -297,6 +320,9 @@ fn sessions_round_trip_and_broken_sessions_open_with_clear_messages() {
 /// match, and File > Export writes the morph, the sweep and the maps.
 #[test]
 fn texture_transfer_views_picking_and_exports_from_the_app() {
+    if !common::have_gpu() {
+        return;
+    }
     use srif_studio::app::FilePurpose;
     use srif_studio::app::viewport::ViewShading;
     use srif_studio::pipeline::flow::FlowSettings;

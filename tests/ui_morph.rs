@@ -2,6 +2,8 @@
 //! a thumbnail opens its filmstrip and moves the camera, sessions keep the morph, and new views
 //! make it stale.
 
+mod common;
+
 use egui_kittest::kittest::Queryable;
 use srif_studio::app::screenshot::{app_harness, settle};
 use srif_studio::app::stage::{Stage, StageStatus};
@@ -21,6 +23,9 @@ fn set_t(harness: &mut egui_kittest::Harness<'static, StudioApp>, t: f64) {
 
 #[test]
 fn the_morph_tab_follows_the_timeline_and_sessions_keep_the_morph() {
+    if !common::have_gpu() {
+        return;
+    }
     let dir = tempfile::tempdir().unwrap();
     let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets");
     let (src, tgt) = (dir.path().join("a.obj"), dir.path().join("b.obj"));

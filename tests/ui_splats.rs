@@ -3,6 +3,8 @@
 //! shows the Gaussians at t beside the morph frame, sessions keep the fit, and new settings
 //! make it stale.
 
+mod common;
+
 use egui_kittest::kittest::Queryable;
 use srif_studio::app::document::Command;
 use srif_studio::app::screenshot::{app_harness, settle};
@@ -24,6 +26,9 @@ fn tiny_splats() -> SplatSettings {
 
 #[test]
 fn run_all_fits_the_splats_between_morph_and_flow_and_sessions_keep_them() {
+    if !common::have_gpu() {
+        return;
+    }
     let dir = tempfile::tempdir().unwrap();
     let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets");
     let (src, tgt) = (dir.path().join("a.obj"), dir.path().join("b.obj"));

@@ -1,5 +1,7 @@
 //! Stage 1: cameras, the height colour code, and renders checked against geometry.
 
+mod common;
+
 use glam::Vec3;
 use srif_studio::geometry::io::{LoadOptions, load_mesh};
 use srif_studio::geometry::spatial::PointIndex;
@@ -122,6 +124,9 @@ fn render(settings: ViewsSettings) -> (Mesh, ViewsResult) {
 
 #[test]
 fn unlit_render_decodes_to_the_height_of_the_surface_hit() {
+    if !common::have_gpu() {
+        return;
+    }
     let settings = ViewsSettings { views: 4, size: 192, shading: ViewShading::Unlit, ..Default::default() };
     let (_, result) = render(settings);
     let (zmin, zmax) = result.source.z_range;
@@ -164,6 +169,9 @@ fn unlit_render_decodes_to_the_height_of_the_surface_hit() {
 
 #[test]
 fn depth_maps_unproject_onto_the_mesh_surface() {
+    if !common::have_gpu() {
+        return;
+    }
     let settings = ViewsSettings { views: 16, size: 128, shading: ViewShading::Lit, ..Default::default() };
     let (mesh, result) = render(settings);
     let mut cloud = Vec::new();
@@ -221,6 +229,9 @@ fn sample_surface(mesh: &Mesh, n: usize) -> Vec<Vec3> {
 
 #[test]
 fn stage_directory_holds_images_depths_masks_and_cameras() {
+    if !common::have_gpu() {
+        return;
+    }
     let settings = ViewsSettings { views: 4, size: 64, ..Default::default() };
     let (_, result) = render(settings);
     let dir = tempfile::tempdir().unwrap();
@@ -262,7 +273,7 @@ fn stage_directory_holds_images_depths_masks_and_cameras() {
 
 #[test]
 fn bad_settings_and_cancel_are_errors() {
-    let ctx = GpuContext::headless().unwrap();
+    let Some(ctx) = common::gpu() else { return };
     let mesh = teapot();
     let never = AtomicBool::new(false);
     let too_big = ViewsSettings { size: 4096, ..Default::default() };
@@ -274,6 +285,9 @@ fn bad_settings_and_cancel_are_errors() {
 
 #[test]
 fn render_command_applies_alignment_flags_and_writes_the_stage() {
+    if !common::have_gpu() {
+        return;
+    }
     let dir = tempfile::tempdir().unwrap();
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_srif"))
