@@ -2,8 +2,9 @@
 //! tanh between layers, per-axis affines, learnable end time, fixed-step RK4): a hand-written
 //! forward and backward.
 //!
-//! Why it is fast: the matrix products go through the `gemm` crate (faer's, with AVX2/AVX-512
-//! kernels picked at run time); the gate, time term and tanh are one pass over each N x H block
+//! Why it is fast: the matrix products go through the `gemm` crate (faer's, with AVX2 and, with
+//! its `x86-v4` feature, AVX-512 kernels, picked at run time by what the CPU has; AVX-512 made
+//! the H 256-512 rows 1.3-1.7x faster here); the gate, time term and tanh are one pass over each N x H block
 //! with a branch-free exp the compiler vectorises; the points are split into blocks that rayon
 //! runs on every core, since a point's trajectory depends on no other point (only the losses
 //! couple them, and those are computed between the forward and the backward sweep). The
@@ -21,8 +22,13 @@ use rayon::prelude::*;
 mod train;
 pub use train::{Adam, Batch, Cloud, LossAndGradient, loss_and_gradient};
 
-/// Points per block: large enough for the matrix kernels, small enough to spread over cores.
-const BLOCK: usize = 256;
+/// Points per block: the points split evenly over the cores, at most 512 (the matrix
+/// kernels' sweet spot here: 512 gave 48 ms a step at N 1000 / H 128 against 55 ms for 256,
+/// fewer and longer parallel sections) and at least 64 (smaller blocks cost more in overhead
+/// than a second core gains).
+pub(crate) fn block_size(points: usize) -> usize {
+    points.div_ceil(rayon::current_num_threads().max(1)).clamp(64, 512)
+}
 
 /// Where each parameter lives in the flat parameter (and gradient) vector.
 #[derive(Clone, Debug)]
@@ -483,7 +489,8 @@ pub fn supports(solver: &Solver) -> Option<usize> {
 pub fn integrate_range(net: &FastNet, x: &mut [f32], s0: f32, s1: f32, steps: usize) {
     let steps = steps.max(1);
     let h = (s1 - s0) / steps as f32;
-    x.par_chunks_mut(BLOCK * 3).for_each(|chunk| {
+    let block = block_size(x.len() / 3);
+    x.par_chunks_mut(block * 3).for_each(|chunk| {
         let n = chunk.len() / 3;
         let mut sc = Scratch::new(n, net);
         for k in 0..steps {
@@ -497,8 +504,9 @@ pub fn integrate_range(net: &FastNet, x: &mut [f32], s0: f32, s1: f32, steps: us
 /// the times with one scratch space (the timeline's trajectory cache).
 pub fn states_and_velocities(net: &FastNet, x0: &[f32], times: &[f32], steps_per_unit: usize) -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
     let grid = rk4_grid(times, steps_per_unit);
+    let block = block_size(x0.len() / 3);
     let per_block: Vec<(Vec<Vec<f32>>, Vec<Vec<f32>>)> = x0
-        .par_chunks(BLOCK * 3)
+        .par_chunks(block * 3)
         .map(|chunk| {
             let n = chunk.len() / 3;
             let mut sc = Scratch::new(n, net);

@@ -2,7 +2,7 @@
 //! with their gradients between the forward and the backward sweep, and Adam.
 
 use super::super::loss::{Neighbourhood, best_fit_rotations};
-use super::{BLOCK, BlockForward, FastNet, Scratch, block_forward, keeps_activations, rk4_backward, rk4_grid};
+use super::{BlockForward, block_size, FastNet, Scratch, block_forward, keeps_activations, rk4_backward, rk4_grid};
 use crate::geometry::spatial::PointIndex;
 use glam::Vec3;
 use rayon::prelude::*;
@@ -105,9 +105,12 @@ pub fn loss_and_gradient(net: &FastNet, batch: &Batch) -> LossAndGradient {
     let x0: Vec<f32> = batch.source.iter().flat_map(|q| (0..3).map(move |a| (q[a] - ish[a]) * (-ils[a]).exp())).collect();
     let keep = keeps_activations(net, batch.source.len(), &grid);
     let blocks: Vec<(std::ops::Range<usize>, BlockForward)> = x0
-        .par_chunks(BLOCK * 3)
+        .par_chunks(block_size(batch.source.len()) * 3)
         .enumerate()
-        .map(|(b, chunk)| (b * BLOCK..b * BLOCK + chunk.len() / 3, block_forward(net, chunk, &grid, keep)))
+        .map(|(b, chunk)| {
+            let block = block_size(batch.source.len());
+            (b * block..b * block + chunk.len() / 3, block_forward(net, chunk, &grid, keep))
+        })
         .collect();
     let k_states = batch.times.len();
     let last = k_states - 1;
