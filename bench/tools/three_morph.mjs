@@ -26,10 +26,20 @@ async function writeAtomic(file, data) {
 
 let chromium = null;
 let profile = null;
+let finishing = false;
 async function finish(code, message) {
+    if (finishing) return;
+    finishing = true;
     if (message) console.error(message);
-    if (chromium) chromium.kill("SIGKILL");
-    if (profile) await rm(profile, { recursive: true, force: true });
+    if (chromium) {
+        // Chromium runs as a process group (browser, renderer, GPU helper): kill all of it and
+        // wait for the browser to go, so nothing writes into the profile while it is removed.
+        const exited = new Promise((resolve) => { chromium.once("exit", resolve); setTimeout(resolve, 5000); });
+        try { process.kill(-chromium.pid, "SIGKILL"); } catch { chromium.kill("SIGKILL"); }
+        if (chromium.exitCode === null && chromium.signalCode === null) await exited;
+    }
+    // Best effort: a leftover temporary profile must not turn a result into a failure.
+    if (profile) await rm(profile, { recursive: true, force: true, maxRetries: 10, retryDelay: 100 }).catch(() => {});
     process.exit(code);
 }
 
@@ -72,10 +82,10 @@ server.listen(0, "127.0.0.1", async () => {
     const args = ["--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--no-first-run", "--mute-audio",
         "--use-angle=swiftshader", "--enable-unsafe-swiftshader", `--user-data-dir=${profile}`,
         `http://127.0.0.1:${port}/?t=${encodeURIComponent(t)}`];
-    chromium = spawn(browser, args, { stdio: ["ignore", "ignore", "pipe"] });
+    chromium = spawn(browser, args, { stdio: ["ignore", "ignore", "pipe"], detached: true });
     let stderr = "";
     chromium.stderr.on("data", (d) => { stderr = (stderr + d).slice(-4000); });
     chromium.on("error", (e) => finish(1, `could not start ${browser}: ${e.message}`));
-    chromium.on("exit", (code) => { if (code !== null && code !== 0) finish(1, `${browser} exited with ${code}: ${stderr}`); });
+    chromium.on("exit", (code) => { if (!finishing && code !== null && code !== 0) finish(1, `${browser} exited with ${code}: ${stderr}`); });
     setTimeout(() => finish(1, `no result from the page in 120 s; chromium said: ${stderr}`), 120000);
 });
