@@ -51,6 +51,14 @@ fn max_abs_difference(a: &[[f64; 3]], b: &[[f64; 3]]) -> f64 {
     a.iter().zip(b).flat_map(|(p, q)| (0..3).map(move |k| (p[k] - q[k]).abs())).fold(0.0, f64::max)
 }
 
+/// teapot_a with UVs and a 16×16 base-colour image.
+fn textured_teapot() -> Mesh {
+    let mut mesh: Mesh = load_mesh(&root().join("assets/teapot_a.obj"), &LoadOptions { weld: true, weld_tolerance: 0.0 }).expect("teapot").mesh;
+    mesh.uvs = Some(mesh.positions.iter().map(|p| glam::Vec2::new(p.x.fract().abs(), p.y.fract().abs())).collect());
+    mesh.texture = Some(Texture { source_path: None, image: image::RgbaImage::from_fn(16, 16, |x, y| image::Rgba([(x * 16) as u8, (y * 16) as u8, 128, 255])) });
+    mesh
+}
+
 /// A registration of a textured teapot (UVs, a 16×16 base-colour image) onto the other
 /// teapot, exported as the OBJ at t = 0, at t = 0.5 (with MTL and texture) and as the morph GLB
 /// with `frames` frames (odd, so t = 0.5 is a keyframe).
@@ -64,9 +72,7 @@ struct Exports {
 fn textured_teapot_exports(frames: usize) -> Exports {
     let dir = tempfile::tempdir().expect("tempdir");
     let d = dir.path().to_path_buf();
-    let mut mesh: Mesh = load_mesh(&root().join("assets/teapot_a.obj"), &LoadOptions { weld: true, weld_tolerance: 0.0 }).expect("teapot").mesh;
-    mesh.uvs = Some(mesh.positions.iter().map(|p| glam::Vec2::new(p.x.fract().abs(), p.y.fract().abs())).collect());
-    mesh.texture = Some(Texture { source_path: None, image: image::RgbaImage::from_fn(16, 16, |x, y| image::Rgba([(x * 16) as u8, (y * 16) as u8, 128, 255])) });
+    let mesh = textured_teapot();
     let source = d.join("textured_source.obj");
     save_mesh(&mesh, &source).expect("textured obj");
     let run = d.join("run");
@@ -194,9 +200,7 @@ fn every_glb_we_write_passes_the_khronos_validator() {
     let at_t_glb = d.join("at_t.glb");
     srif(&["convert".as_ref(), at_t.as_os_str(), at_t_glb.as_os_str()]);
     // 3. A textured mesh (UVs and a base-colour image), as File > Export writes with a texture.
-    let mut mesh: Mesh = load_mesh(&a, &LoadOptions { weld: true, weld_tolerance: 0.0 }).expect("teapot").mesh;
-    mesh.uvs = Some(mesh.positions.iter().map(|p| glam::Vec2::new(p.x.fract().abs(), p.y.fract().abs())).collect());
-    mesh.texture = Some(Texture { source_path: None, image: image::RgbaImage::from_fn(16, 16, |x, y| image::Rgba([(x * 16) as u8, (y * 16) as u8, 128, 255])) });
+    let mesh = textured_teapot();
     let textured = d.join("textured.glb");
     save_mesh(&mesh, &textured).expect("textured glb");
     // 4. The splat stage has no GLB; a point cloud does.
@@ -258,5 +262,4 @@ fn splat_frames_read_in_plyfile_with_the_3dgs_attribute_names() {
     let n = q.iter().map(|v| v * v).sum::<f64>().sqrt();
     assert!((first["rot_0"].as_f64().unwrap_or(0.0) - q[0] / n).abs() < 1e-6);
     assert!((first["rot_3"].as_f64().unwrap_or(0.0) - q[3] / n).abs() < 1e-6);
-    let _ = Path::new("");
 }

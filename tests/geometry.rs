@@ -288,17 +288,9 @@ fn matched_area_gives_the_target_the_sources_area_and_centroid() {
     assert_eq!((matched.euler_deg, matched.flip), (turned.euler_deg, turned.flip), "rotation and flips kept");
     let aligned = matched.apply_to_mesh(&bent);
     assert!((aligned.area() / straight.area() - 1.0).abs() < 1e-4, "areas {} vs {}", aligned.area(), straight.area());
-    let centroid = |m: &Mesh| {
-        let (mut a, mut c) = (0.0f32, Vec3::ZERO);
-        for f in &m.faces {
-            let [p, q, r] = f.map(|i| m.positions[i as usize]);
-            let w = 0.5 * (q - p).cross(r - p).length();
-            a += w;
-            c += w * (p + q + r) / 3.0;
-        }
-        c / a
-    };
-    assert!(centroid(&aligned).distance(centroid(&straight)) < 1e-4);
+    let (_, aligned_centroid) = aligned.area_and_centroid().expect("area");
+    let (_, source_centroid) = straight.area_and_centroid().expect("area");
+    assert!(aligned_centroid.distance(source_centroid) < 1e-4);
     assert!(Alignment::default().with_matched_area(&straight, &Mesh::default()).is_none(), "no area: None");
 }
 

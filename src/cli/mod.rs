@@ -102,6 +102,7 @@ pub struct FlowArgs {
 
 impl FlowArgs {
     pub fn settings(&self) -> FlowSettings {
+        let defaults = FlowSettings::default();
         FlowSettings {
             steps: self.steps,
             points: self.points,
@@ -114,11 +115,11 @@ impl FlowArgs {
             },
             solver: if self.dopri5 { Solver::Dopri5 { atol: 1e-5, rtol: 1e-5, max_steps: 1000 } } else { Solver::default() },
             seed: self.seed,
-            regulariser_weight: self.regulariser_weight.unwrap_or(FlowSettings::default().regulariser_weight),
-            neighbours: self.neighbours.unwrap_or(FlowSettings::default().neighbours),
-            stiff_start: self.stiff_start.unwrap_or(FlowSettings::default().stiff_start),
-            stiff_fraction: self.stiff_fraction.unwrap_or(FlowSettings::default().stiff_fraction),
-            ..Default::default()
+            regulariser_weight: self.regulariser_weight.unwrap_or(defaults.regulariser_weight),
+            neighbours: self.neighbours.unwrap_or(defaults.neighbours),
+            stiff_start: self.stiff_start.unwrap_or(defaults.stiff_start),
+            stiff_fraction: self.stiff_fraction.unwrap_or(defaults.stiff_fraction),
+            ..defaults
         }
     }
 }

@@ -102,6 +102,18 @@ impl Mesh {
         }
     }
 
+    /// Surface area and area-weighted centroid (summed in f64); None without area.
+    pub fn area_and_centroid(&self) -> Option<(f32, Vec3)> {
+        let (mut area, mut moment) = (0.0f64, glam::DVec3::ZERO);
+        for f in &self.faces {
+            let [a, b, c] = f.map(|i| self.positions[i as usize].as_dvec3());
+            let w = 0.5 * (b - a).cross(c - a).length();
+            area += w;
+            moment += w * (a + b + c) / 3.0;
+        }
+        (area > 0.0 && area.is_finite()).then(|| (area as f32, (moment / area).as_vec3()))
+    }
+
     /// Total surface area.
     pub fn area(&self) -> f32 {
         self.faces

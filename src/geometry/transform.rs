@@ -153,22 +153,23 @@ impl Alignment {
     pub fn apply(&self, p: Vec3) -> Vec3 {
         self.to_affine().transform_point3(p)
     }
-    /// Apply to a mesh: positions and normals (inverse transpose), and winding when mirrored.
     /// This alignment with its scale and translation chosen so that the aligned target has
     /// the source's surface area and area-weighted centroid (rotation and flips kept). Each
     /// shape is normalised into the unit sphere by its own bounding box, so two poses of one
     /// shape (a bent and a straight tube) come out at different scales; matching the areas
-    /// undoes that for isometric pairs.
+    /// undoes that for isometric pairs. Rotations and flips keep areas, and a similarity moves
+    /// the area-weighted centroid with the points, so the target's own area and centroid
+    /// suffice: no transformed copy of the mesh is needed.
     pub fn with_matched_area(&self, source: &Mesh, target: &Mesh) -> Option<Alignment> {
-        let (sa, sc) = area_and_centroid(source)?;
-        let unscaled = Alignment { scale: 1.0, translation: [0.0; 3], ..*self };
-        let (ta, _) = area_and_centroid(&unscaled.apply_to_mesh(target))?;
-        let scale = (sa / ta).sqrt();
+        let (source_area, source_centroid) = source.area_and_centroid()?;
+        let (target_area, target_centroid) = target.area_and_centroid()?;
+        let scale = (source_area / target_area).sqrt();
         let scaled = Alignment { scale, translation: [0.0; 3], ..*self };
-        let (_, tc) = area_and_centroid(&scaled.apply_to_mesh(target))?;
-        scale.is_finite().then(|| Alignment { scale, translation: (sc - tc).to_array(), ..*self })
+        let translation = source_centroid - scaled.apply(target_centroid);
+        scale.is_finite().then(|| Alignment { scale, translation: translation.to_array(), ..*self })
     }
 
+    /// Apply to a mesh: positions and normals (inverse transpose), and winding when mirrored.
     pub fn apply_to_mesh(&self, mesh: &Mesh) -> Mesh {
         let affine = self.to_affine();
         let normal_matrix = Mat3::from(affine.matrix3).inverse().transpose();
@@ -186,14 +187,3 @@ impl Alignment {
     }
 }
 
-/// Surface area and area-weighted centroid; None for a mesh without area.
-fn area_and_centroid(mesh: &Mesh) -> Option<(f32, Vec3)> {
-    let (mut area, mut moment) = (0.0f64, glam::DVec3::ZERO);
-    for f in &mesh.faces {
-        let [a, b, c] = f.map(|i| mesh.positions[i as usize].as_dvec3());
-        let w = 0.5 * (b - a).cross(c - a).length();
-        area += w;
-        moment += w * (a + b + c) / 3.0;
-    }
-    (area > 0.0 && area.is_finite()).then(|| (area as f32, (moment / area).as_vec3()))
-}

@@ -269,11 +269,9 @@ fn train_flow_fast(
     let mut batch = fp.batch(settings, steps_per_unit);
     let mut net = fast::FastNet::from_weights(&FlowNet::new(settings.hidden, settings.layers, settings.seed, &device).snapshot());
     let mut adam = fast::Adam::new(net.params.len());
-    let mut step = 0;
-    let (history, cancelled) = training_loop(settings, on_progress, cancel, &mut |lr, preview| {
+    let (history, cancelled) = training_loop(settings, on_progress, cancel, &mut |step, lr, preview| {
         let end_time = net.end_time();
         batch.regulariser_weight = regulariser_weight(settings, step);
-        step += 1;
         let lg = fast::loss_and_gradient(&net, &batch);
         let progress = TrainProgress {
             step: 0,
@@ -296,10 +294,10 @@ fn train_flow_fast(
     Ok(TrainOutcome { weights: net.to_weights(), history, cancelled, seconds: started.elapsed().as_secs_f64() })
 }
 
-/// One training step as a trainer runs it: given the learning rate and whether a preview is
+/// One training step as a trainer runs it: given the step number, the learning rate and whether a preview is
 /// wanted, the step's loss terms (and the updated network's snapshot when asked), or None when
 /// the loss or its gradient is not finite.
-type TrainStep<'a> = dyn FnMut(f64, bool) -> Result<Option<(TrainProgress, Option<FlowWeights>)>, FlowError> + 'a;
+type TrainStep<'a> = dyn FnMut(usize, f64, bool) -> Result<Option<(TrainProgress, Option<FlowWeights>)>, FlowError> + 'a;
 
 /// What both trainers share around their step: cancel, the learning-rate schedule, step
 /// numbers, divergence, previews, history. Returns the history and whether it was cancelled.
@@ -316,7 +314,7 @@ fn training_loop(
         }
         let lr = learning_rate(settings, step);
         let wants_preview = settings.preview_every > 0 && (step + 1) % settings.preview_every == 0;
-        let Some((mut progress, preview)) = step_fn(lr, wants_preview)? else { return Err(FlowError::Diverged(step)) };
+        let Some((mut progress, preview)) = step_fn(step, lr, wants_preview)? else { return Err(FlowError::Diverged(step)) };
         progress.step = step + 1;
         progress.learning_rate = lr;
         on_progress(&progress, preview.as_ref());
@@ -418,11 +416,9 @@ fn train_flow_burn(
     let mut net = Some(FlowNet::new(settings.hidden, settings.layers, settings.seed, &device));
     let mut optimizer = AdamConfig::new().with_epsilon(1e-8).init();
     let bp = BurnProblem::new(problem(source, source_faces, target, guidance, settings, &device), &device)?;
-    let mut step = 0;
-    let (history, cancelled) = training_loop(settings, on_progress, cancel, &mut |lr, preview| {
+    let (history, cancelled) = training_loop(settings, on_progress, cancel, &mut |step, lr, preview| {
         let current = net.take().ok_or_else(|| FlowError::BadInput("the network was lost in a failed step".into()))?;
         let at_step = FlowSettings { regulariser_weight: regulariser_weight(settings, step), ..*settings };
-        step += 1;
         let (total, progress) = burn_loss(&current, &bp, &at_step)?;
         if !progress.total.is_finite() {
             return Ok(None);

@@ -2,7 +2,7 @@
 //! with their gradients between the forward and the backward sweep, and Adam.
 
 use super::super::loss::{Neighbourhood, best_fit_rotations};
-use super::{BlockForward, block_size, FastNet, Scratch, block_forward, keeps_activations, rk4_backward, rk4_grid};
+use super::{BlockForward, FastNet, Scratch, block_forward, block_size, keeps_activations, rk4_backward, rk4_grid};
 use crate::geometry::spatial::PointIndex;
 use glam::Vec3;
 use rayon::prelude::*;
@@ -104,13 +104,11 @@ pub fn loss_and_gradient(net: &FastNet, batch: &Batch) -> LossAndGradient {
     let osh = [p[lay.out_shift], p[lay.out_shift + 1], p[lay.out_shift + 2]];
     let x0: Vec<f32> = batch.source.iter().flat_map(|q| (0..3).map(move |a| (q[a] - ish[a]) * (-ils[a]).exp())).collect();
     let keep = keeps_activations(net, batch.source.len(), &grid);
+    let block = block_size(batch.source.len());
     let blocks: Vec<(std::ops::Range<usize>, BlockForward)> = x0
-        .par_chunks(block_size(batch.source.len()) * 3)
+        .par_chunks(block * 3)
         .enumerate()
-        .map(|(b, chunk)| {
-            let block = block_size(batch.source.len());
-            (b * block..b * block + chunk.len() / 3, block_forward(net, chunk, &grid, keep))
-        })
+        .map(|(b, chunk)| (b * block..b * block + chunk.len() / 3, block_forward(net, chunk, &grid, keep)))
         .collect();
     let k_states = batch.times.len();
     let last = k_states - 1;
