@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Reproduce BENCHMARKS.md: the peers (Python, own virtual environment), this project's
-# registration with and without the refinement, then one table over everything.
+# registration (defaults; the flow alone; the deformation-graph refinement; the reference's
+# edge energy instead of ARAP), then one table over everything.
 # Run from the repository root after `cargo build --release`.
 #   SKIP_PEERS=1   reuse the maps in bench/peers/out
 #   PYTHON=...     a Python with bench/peers/requirements.txt installed
@@ -20,14 +21,23 @@ if [ -z "${SKIP_PEERS:-}" ]; then
   rm -rf "$PEERS"
   "$PYTHON" bench/peers/run_peers.py bench/pairs.txt "$PEERS"
 fi
+# Each run starts clean (srif eval refuses a folder that holds another evaluation).
+rm -rf bench/results/srif bench/results/srif-flow-only bench/results/srif-graph bench/results/srif-edge
+rm -rf bench/results/plan.json bench/results/pairs bench/results/long/plan.json bench/results/long/pairs
 # shellcheck disable=SC2086
 "$SRIF" eval bench/pairs.txt --out bench/results/srif $SETTINGS
 # shellcheck disable=SC2086
 "$SRIF" eval bench/pairs.txt --out bench/results/srif-flow-only --no-refine $SETTINGS
+# shellcheck disable=SC2086
+"$SRIF" eval bench/pairs.txt --out bench/results/srif-graph --refine-method graph $SETTINGS
+# shellcheck disable=SC2086
+"$SRIF" eval bench/pairs.txt --out bench/results/srif-edge --regulariser edge $SETTINGS
 "$SRIF" eval bench/pairs.txt --out bench/results --no-register \
   --maps "srif=bench/results/srif/runs" --maps "srif-flow-only=bench/results/srif-flow-only/runs" \
+  --maps "srif-graph=bench/results/srif-graph/runs" --maps "srif-edge=bench/results/srif-edge/runs" \
   --maps "pyfm=$PEERS/pyfm" --maps "cpd=$PEERS/cpd" --maps "nicp=$PEERS/nicp" --maps "nicp-sumner=$PEERS/nicp-sumner"
 if [ -n "${LONG:-}" ]; then
+  rm -rf bench/results/long-flow-only
   "$SRIF" eval bench/pairs_long.txt --out bench/results/long-flow-only --no-refine --steps 2000 --points 1000 --hidden 128
   "$SRIF" eval bench/pairs_long.txt --out bench/results/long --no-register \
     --maps "srif-2000-flow-only=bench/results/long-flow-only/runs" --maps "srif=bench/results/srif/runs" \

@@ -1,10 +1,9 @@
 //! `srif eval`: registrations scored against ground truth with the paper's metrics.
 
-use super::FlowArgs;
+use super::{FlowArgs, RefineArgs};
 use anyhow::{Result, bail};
 use srif_studio::eval::harness::EvalSettings;
 use srif_studio::eval::shard::Shard;
-use srif_studio::pipeline::refine::RefineSettings;
 use srif_studio::pipeline::register::RegisterOptions;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
@@ -38,9 +37,8 @@ pub struct EvalArgs {
     /// Landmark files count vertices from 1.
     #[arg(long)]
     pub one_based: bool,
-    /// Score the flow alone (without the refinement onto the target).
-    #[arg(long)]
-    pub no_refine: bool,
+    #[command(flatten)]
+    pub refine: RefineArgs,
     /// Scale and centre each target to its source's surface area and centroid first.
     #[arg(long)]
     pub match_area: bool,
@@ -49,7 +47,7 @@ pub struct EvalArgs {
 }
 
 pub fn run(args: EvalArgs) -> Result<()> {
-    let EvalArgs { pairs, out, shard, merge, maps, no_register, samples, one_based, no_refine, match_area, flow } = args;
+    let EvalArgs { pairs, out, shard, merge, maps, no_register, samples, one_based, refine, match_area, flow } = args;
     if let Some(dir) = merge {
         return merge_and_report(&dir);
     }
@@ -60,7 +58,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
     };
     run_eval(&pairs, &out, shard, &maps, no_register, EvalSettings { samples, one_based_landmarks: one_based, ..Default::default() }, || RegisterOptions {
         flow: flow.settings(),
-        refine: (!no_refine).then(RefineSettings::default),
+        refine: refine.settings(),
         match_area,
         ..Default::default()
     })

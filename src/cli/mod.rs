@@ -19,6 +19,7 @@ use srif_studio::app::load_alignment;
 use srif_studio::geometry::transform::Alignment;
 use srif_studio::pipeline::flow::ode::Solver;
 use srif_studio::pipeline::flow::{FlowSettings, Regulariser};
+use srif_studio::pipeline::refine::{ArapIcpSettings, RefineMethod, RefineSettings};
 use std::path::{Path, PathBuf};
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -43,6 +44,12 @@ pub enum ShadingArg {
 pub enum RegArg {
     Arap,
     Edge,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+pub enum RefineMethodArg {
+    Graph,
+    ArapIcp,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -121,6 +128,61 @@ impl FlowArgs {
             stiff_fraction: self.stiff_fraction.unwrap_or(defaults.stiff_fraction),
             ..defaults
         }
+    }
+}
+
+/// The refinement after the flow, shared by `register` and `eval`.
+#[derive(clap::Args)]
+pub struct RefineArgs {
+    /// Skip the non-rigid refinement onto the target after the flow (score the flow alone).
+    #[arg(long)]
+    pub no_refine: bool,
+    /// graph: the reference's embedded deformation graph on the flow's output; arap-icp:
+    /// non-rigid ICP on the mesh, as rigid as possible to the source, stiffness falling.
+    #[arg(long, value_enum)]
+    pub refine_method: Option<RefineMethodArg>,
+    /// arap-icp: ARAP weight against the data term at the first and last stage.
+    #[arg(long)]
+    pub stiffness_start: Option<f64>,
+    #[arg(long)]
+    pub stiffness_end: Option<f64>,
+    /// arap-icp: stiffness stages and rounds per stage.
+    #[arg(long)]
+    pub refine_stages: Option<usize>,
+    #[arg(long)]
+    pub refine_iterations: Option<usize>,
+    /// arap-icp: weight of the target-to-source pulls against the source-to-target ones.
+    #[arg(long)]
+    pub reverse_weight: Option<f64>,
+    /// arap-icp: pulls longer than this (unit-sphere units) are dropped.
+    #[arg(long)]
+    pub max_pull: Option<f32>,
+}
+
+impl RefineArgs {
+    pub fn settings(&self) -> Option<RefineSettings> {
+        if self.no_refine {
+            return None;
+        }
+        let defaults = RefineSettings::default();
+        let a = defaults.arap_icp;
+        Some(RefineSettings {
+            method: match self.refine_method {
+                None => defaults.method,
+                Some(RefineMethodArg::Graph) => RefineMethod::Graph,
+                Some(RefineMethodArg::ArapIcp) => RefineMethod::ArapIcp,
+            },
+            arap_icp: ArapIcpSettings {
+                stiffness_start: self.stiffness_start.unwrap_or(a.stiffness_start),
+                stiffness_end: self.stiffness_end.unwrap_or(a.stiffness_end),
+                stages: self.refine_stages.unwrap_or(a.stages),
+                iterations_per_stage: self.refine_iterations.unwrap_or(a.iterations_per_stage),
+                reverse_weight: self.reverse_weight.unwrap_or(a.reverse_weight),
+                max_pull: self.max_pull.unwrap_or(a.max_pull),
+                ..a
+            },
+            ..defaults
+        })
     }
 }
 

@@ -1,9 +1,8 @@
 //! `srif register`: stage 4, the flow (and the refinement) from source to target.
 
-use super::{FlowArgs, InputArgs};
+use super::{FlowArgs, InputArgs, RefineArgs};
 use anyhow::Result;
 use srif_studio::app::load_shape;
-use srif_studio::pipeline::refine::RefineSettings;
 use srif_studio::pipeline::register::{RegisterOptions, register};
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
@@ -19,9 +18,8 @@ pub struct RegisterArgs {
     pub guidance: Option<PathBuf>,
     #[command(flatten)]
     pub flow: FlowArgs,
-    /// Skip the non-rigid refinement onto the target after the flow.
-    #[arg(long)]
-    pub no_refine: bool,
+    #[command(flatten)]
+    pub refine: RefineArgs,
     /// Scale and centre the target to the source's surface area and centroid first (after
     /// the alignment's rotation and flips).
     #[arg(long)]
@@ -31,14 +29,14 @@ pub struct RegisterArgs {
 }
 
 pub fn run(args: RegisterArgs) -> Result<()> {
-    let RegisterArgs { source, target, out, guidance, flow, no_refine, match_area, inputs } = args;
+    let RegisterArgs { source, target, out, guidance, flow, refine, match_area, inputs } = args;
     let steps = flow.steps;
     let flow = flow.settings();
     let options = RegisterOptions {
         flow,
         guidance,
         alignment: inputs.alignment()?,
-        refine: (!no_refine).then(RefineSettings::default),
+        refine: refine.settings(),
         match_area,
         ..Default::default()
     };

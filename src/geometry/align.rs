@@ -148,3 +148,18 @@ pub fn icp_align(source: &[Vec3], target: &[Vec3], current: &Alignment, iteratio
     let rms_after = rms(&align);
     Some(IcpResult { alignment: align, iterations: done, rms_before, rms_after })
 }
+
+/// The rotation nearest to `m` (Kabsch: U V^T from its SVD, with the last column of U flipped
+/// when that would be a reflection); the identity when the SVD fails. ARAP's local step.
+pub fn nearest_rotation<T: nalgebra::RealField + Copy>(m: &Matrix3<T>) -> Matrix3<T> {
+    let svd = m.svd(true, true);
+    let (Some(u), Some(vt)) = (svd.u, svd.v_t) else { return Matrix3::identity() };
+    let r = u * vt;
+    if r.determinant() >= T::zero() {
+        return r;
+    }
+    let mut flipped = u;
+    let c = -flipped.column(2);
+    flipped.set_column(2, &c);
+    flipped * vt
+}

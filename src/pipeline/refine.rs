@@ -17,6 +17,23 @@ use serde::{Deserialize, Serialize};
 use std::num::NonZeroUsize;
 use std::sync::atomic::{AtomicBool, Ordering};
 
+pub mod arap_icp;
+pub use arap_icp::ArapIcpSettings;
+
+/// Which refinement runs after the flow.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RefineMethod {
+    /// Embedded deformation graph on the flow's output, Adam on data + Chamfer + node ARAP
+    /// (the reference implementation's refinement).
+    Graph,
+    /// Non-rigid ICP on the mesh: ARAP to the source's rest shape, closest surface points both
+    /// ways, falling stiffness, exact sparse solves ([`arap_icp`]). The default: it wins on
+    /// every benchmark pair (BENCHMARKS.md, issue #17).
+    #[default]
+    ArapIcp,
+}
+
 /// Settings of the refinement (the reference's weights: 0.01 data, 1 ARAP, 1 Chamfer, 0.2
 /// rotation smoothness; Adam 5e-3; nearest neighbours refreshed every 100 iterations).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -35,6 +52,9 @@ pub struct RefineSettings {
     pub refresh_every: usize,
     /// Gaussian width of the vertex-node weights, in multiples of the mean node spacing.
     pub sigma_spacing: f32,
+    pub method: RefineMethod,
+    /// Settings of [`RefineMethod::ArapIcp`].
+    pub arap_icp: ArapIcpSettings,
 }
 
 impl Default for RefineSettings {
@@ -50,6 +70,8 @@ impl Default for RefineSettings {
             smooth_weight: 0.2,
             refresh_every: 100,
             sigma_spacing: 20.0,
+            method: RefineMethod::default(),
+            arap_icp: ArapIcpSettings::default(),
         }
     }
 }
@@ -99,7 +121,31 @@ pub struct RefineOutcome {
     pub cancelled: bool,
 }
 
-/// Deform `vertices` (the flow's output) onto `target`.
+/// Refine the flow's output `start` onto the target mesh by `settings.method`. `rest` and
+/// `faces` are the source mesh before the flow (ARAP-ICP keeps its shape; a source point
+/// cloud, with no faces, falls back to the deformation graph).
+pub fn refine_mesh(
+    rest: &[Vec3],
+    faces: &[[u32; 3]],
+    start: &[Vec3],
+    target: &[Vec3],
+    target_faces: &[[u32; 3]],
+    settings: &RefineSettings,
+    cancel: &AtomicBool,
+) -> Option<RefineOutcome> {
+    if settings.method == RefineMethod::Graph || faces.is_empty() || rest.len() != start.len() {
+        return refine(start, target, settings, cancel);
+    }
+    if start.len() < 4 || target.len() < 4 {
+        return None;
+    }
+    let chamfer_before = crate::geometry::spatial::chamfer_squared(start, target)?;
+    let out = arap_icp::arap_icp(rest, faces, start, target, target_faces, &settings.arap_icp, cancel)?;
+    let chamfer_after = crate::geometry::spatial::chamfer_squared(&out.positions, target)?;
+    Some(RefineOutcome { positions: out.positions, chamfer_before, chamfer_after, iterations: out.iterations, cancelled: out.cancelled })
+}
+
+/// Deform `vertices` (the flow's output) onto `target` with the embedded deformation graph.
 pub fn refine(vertices: &[Vec3], target: &[Vec3], settings: &RefineSettings, cancel: &AtomicBool) -> Option<RefineOutcome> {
     let n = vertices.len();
     if n < 4 || target.len() < 4 {

@@ -4,7 +4,7 @@
 use super::flow::weights::FlowWeights;
 use super::flow::{FlowError, FlowSettings, GuidanceCloud, TrainOutcome, TrainProgress, train_flow};
 use super::inputs::Shape;
-use super::refine::{RefineOutcome, RefineSettings, refine};
+use super::refine::{RefineOutcome, RefineSettings, refine_mesh};
 use crate::geometry::Mesh;
 use crate::geometry::io::{LoadOptions, PlyEncoding, atomic_write, load_mesh, save_mesh, save_ply};
 use crate::geometry::sampling::{farthest_point_sampling, remove_outliers};
@@ -187,7 +187,7 @@ pub fn register(
     let trajectory = w.trajectory(&src.positions, &times, options.inference_steps_per_unit);
     let flow_only = trajectory.last().cloned().unwrap_or_default();
     let refinement = match &options.refine {
-        Some(r) if !outcome.cancelled => refine(&flow_only, &tgt_mesh.positions, r, cancel),
+        Some(r) if !outcome.cancelled => refine_mesh(&src.positions, &src.faces, &flow_only, &tgt_mesh.positions, &tgt_mesh.faces, r, cancel),
         _ => None,
     };
     let deformed = refinement.as_ref().map_or_else(|| flow_only.clone(), |r| r.positions.clone());

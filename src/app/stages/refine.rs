@@ -1,12 +1,12 @@
-//! Stage 5 in the app: the flow's end state refined onto the aligned target (an embedded
-//! deformation graph, as `srif register` runs it). Its key is the flow result it corrects, so
+//! Stage 5 in the app: the flow's end state refined onto the aligned target, as `srif register`
+//! runs it (ARAP-ICP on the source mesh by default). Its key is the flow result it corrects, so
 //! a new flow makes it stale; its result is kept with the flow's (`FlowStage::refined`), which
 //! blends it in over t.
 
 use crate::app::document::Document;
 use crate::app::jobs::JobEnd;
 use crate::app::stage::{Accepted, Stage, StageSlot, StageWork};
-use crate::pipeline::refine::{RefineOutcome, RefineSettings, refine};
+use crate::pipeline::refine::{RefineOutcome, RefineSettings, refine_mesh};
 use std::sync::Arc;
 use std::sync::mpsc::Sender;
 
@@ -39,13 +39,14 @@ impl Stage for RefineStage {
     }
 
     fn prepare(doc: &Document, _key: &u64, _events: Sender<()>) -> Result<StageWork<Self>, String> {
-        let (Some(cache), Some(t)) = (doc.flow.cache.clone(), &doc.target) else {
+        let (Some(cache), Some(s), Some(t)) = (doc.flow.cache.clone(), &doc.source, &doc.target) else {
             return Err("the refinement needs a trained flow".into());
         };
-        let target = t.aligned(&doc.state.alignment).positions;
+        let source = s.normalized.mesh.clone();
+        let target = t.aligned(&doc.state.alignment);
         Ok(Box::new(move |ctl| {
             let end = cache.sample(1.0);
-            Ok(refine(&end, &target, &RefineSettings::default(), ctl.cancel_flag()))
+            Ok(refine_mesh(&source.positions, &source.faces, &end, &target.positions, &target.faces, &RefineSettings::default(), ctl.cancel_flag()))
         }))
     }
 

@@ -158,22 +158,5 @@ pub fn best_fit_rotations(current: &[Vec3], nb: &Neighbourhood) -> Vec<Matrix3<f
         let e_rest = nb.rest[i] - nb.rest[j];
         cov[i] += nalgebra::Vector3::new(e_now.x, e_now.y, e_now.z) * nalgebra::Vector3::new(e_rest.x, e_rest.y, e_rest.z).transpose();
     }
-    cov.par_iter()
-        .map(|m| {
-            let svd = m.svd(true, true);
-            match (svd.u, svd.v_t) {
-                (Some(u), Some(vt)) => {
-                    let mut r = u * vt;
-                    if r.determinant() < 0.0 {
-                        let mut u2 = u;
-                        let c = -u2.column(2);
-                        u2.set_column(2, &c);
-                        r = u2 * vt;
-                    }
-                    r
-                }
-                _ => Matrix3::identity(),
-            }
-        })
-        .collect()
+    cov.par_iter().map(crate::geometry::align::nearest_rotation).collect()
 }

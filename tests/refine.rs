@@ -1,0 +1,172 @@
+//! The refinement after the flow: closest points on surfaces, ARAP-ICP on the mesh, and the
+//! sliding case of issue #17 (a rope slid along its own curve), which the deformation graph
+//! does not recover and ARAP-ICP does.
+
+use glam::{Quat, Vec3};
+use srif_studio::app::load_shape;
+use srif_studio::geometry::Mesh;
+use srif_studio::geometry::primitives::icosphere;
+use srif_studio::geometry::spatial::{SurfaceIndex, closest_point_on_triangle};
+use srif_studio::pipeline::refine::arap_icp::{ArapIcpSettings, arap_icp, mesh_edges};
+use srif_studio::pipeline::refine::{RefineMethod, RefineSettings, refine, refine_mesh};
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+
+fn data(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data").join(name)
+}
+
+fn mean_distance(a: &[Vec3], b: &[Vec3]) -> f32 {
+    a.iter().zip(b).map(|(p, q)| p.distance(*q)).sum::<f32>() / a.len() as f32
+}
+
+#[test]
+fn closest_points_on_a_triangle_in_every_region() {
+    let (a, b, c) = (Vec3::ZERO, Vec3::X, Vec3::Y);
+    let cases = [
+        (Vec3::new(0.2, 0.2, 1.0), Vec3::new(0.2, 0.2, 0.0)), // above the face
+        (Vec3::new(-1.0, -1.0, 0.5), a),                      // beyond vertex a
+        (Vec3::new(2.0, -0.5, 0.0), b),                       // beyond vertex b
+        (Vec3::new(-0.5, 3.0, 0.0), c),                       // beyond vertex c
+        (Vec3::new(0.5, -1.0, 0.0), Vec3::new(0.5, 0.0, 0.0)), // beyond edge ab
+        (Vec3::new(-1.0, 0.3, 0.0), Vec3::new(0.0, 0.3, 0.0)), // beyond edge ac
+        (Vec3::new(1.0, 1.0, 0.0), Vec3::new(0.5, 0.5, 0.0)), // beyond edge bc
+    ];
+    for (p, want) in cases {
+        let (got, w) = closest_point_on_triangle(p, a, b, c);
+        assert!(got.distance(want) < 1e-6, "{p}: {got} != {want}");
+        let from_weights = a * w[0] + b * w[1] + c * w[2];
+        assert!(from_weights.distance(got) < 1e-6 && (w.iter().sum::<f32>() - 1.0).abs() < 1e-6 && w.iter().all(|&x| x >= -1e-6), "{w:?}");
+    }
+    // A degenerate (zero-area) triangle gives one of its points, not NaN.
+    let (got, w) = closest_point_on_triangle(Vec3::new(0.3, 1.0, 0.0), a, Vec3::X, Vec3::X * 2.0);
+    assert!(got.is_finite() && w.iter().all(|x| x.is_finite()));
+}
+
+#[test]
+fn surface_index_matches_brute_force_on_a_sphere() {
+    let sphere = icosphere(3);
+    let index = SurfaceIndex::new(&sphere.positions, &sphere.faces).unwrap();
+    let mut rng = 12345u64;
+    let mut next = || {
+        rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        ((rng >> 33) as f32 / (1u64 << 31) as f32) * 2.0 - 1.0
+    };
+    let mut vertex_gap = 0.0f32;
+    for _ in 0..300 {
+        let q = Vec3::new(next(), next(), next()).normalize_or(Vec3::X) * (0.9 + 0.2 * next().abs());
+        let got = index.closest(q);
+        let brute = sphere
+            .faces
+            .iter()
+            .map(|f| closest_point_on_triangle(q, sphere.positions[f[0] as usize], sphere.positions[f[1] as usize], sphere.positions[f[2] as usize]).0)
+            .min_by(|x, y| x.distance_squared(q).total_cmp(&y.distance_squared(q)))
+            .unwrap();
+        assert!((got.point.distance(q) - brute.distance(q)).abs() < 1e-5, "{q}: {} vs {}", got.point.distance(q), brute.distance(q));
+        let w = got.weights;
+        let from_weights: Vec3 = (0..3).map(|k| sphere.positions[got.vertices[k]] * w[k]).sum();
+        assert!(from_weights.distance(got.point) < 1e-5);
+        let nearest_vertex = sphere.positions.iter().map(|p| p.distance(q)).fold(f32::MAX, f32::min);
+        vertex_gap += nearest_vertex - got.point.distance(q);
+    }
+    assert!(vertex_gap > 0.0, "the surface is closer than the vertex grid");
+    // Without faces the index is the nearest vertex.
+    let cloud = SurfaceIndex::new(&sphere.positions, &[]).unwrap();
+    let p = cloud.closest(Vec3::new(0.0, 0.0, 2.0));
+    assert_eq!(p.weights, [1.0, 0.0, 0.0]);
+    assert!(sphere.positions.contains(&p.point));
+}
+
+#[test]
+fn mesh_edges_are_unique_and_undirected() {
+    let edges = mesh_edges(4, &[[0, 1, 2], [2, 1, 3], [3, 3, 1], [0, 9, 1]]);
+    assert_eq!(edges, vec![(0, 1), (0, 2), (1, 2), (1, 3), (2, 3)]);
+}
+
+/// A rigid motion costs ARAP nothing, so ARAP-ICP must find one that is small enough for
+/// closest points to see it; and a mesh already on its target stays there.
+#[test]
+fn arap_icp_recovers_a_small_rigid_motion_and_keeps_a_perfect_fit() {
+    let sphere = icosphere(3);
+    let squashed: Vec<Vec3> = sphere.positions.iter().map(|p| *p * Vec3::new(1.0, 0.6, 0.8)).collect();
+    let motion = |p: Vec3| Quat::from_rotation_z(0.12) * p + Vec3::new(0.05, -0.03, 0.02);
+    let target: Vec<Vec3> = squashed.iter().map(|&p| motion(p)).collect();
+    let cancel = AtomicBool::new(false);
+    let out = arap_icp(&squashed, &sphere.faces, &squashed, &target, &sphere.faces, &ArapIcpSettings::default(), &cancel).unwrap();
+    let before = mean_distance(&squashed, &target);
+    let after = mean_distance(&out.positions, &target);
+    eprintln!("rigid motion: per-vertex error {before:.4} -> {after:.5} in {} rounds", out.iterations);
+    assert!(after < 0.05 * before, "{before} -> {after}");
+    let still = arap_icp(&target, &sphere.faces, &target, &target, &sphere.faces, &ArapIcpSettings::default(), &cancel).unwrap();
+    assert!(mean_distance(&still.positions, &target) < 1e-5);
+    // A cancelled run stops before its first round and says so.
+    let cancelled = arap_icp(&squashed, &sphere.faces, &squashed, &target, &sphere.faces, &ArapIcpSettings::default(), &AtomicBool::new(true)).unwrap();
+    assert!(cancelled.cancelled && cancelled.iterations == 0);
+}
+
+/// Parts that nothing pulls (a far component of the source with no target near it, an
+/// isolated vertex) stay finite and in place: pulls longer than `max_pull` are dropped and the
+/// damping keeps the system definite.
+#[test]
+fn arap_icp_keeps_unmatched_parts_finite() {
+    let sphere = icosphere(2);
+    let n = sphere.positions.len() as u32;
+    let mut positions = sphere.positions.clone();
+    positions.extend(sphere.positions.iter().map(|p| *p + Vec3::new(10.0, 0.0, 0.0)));
+    positions.push(Vec3::new(0.0, 50.0, 0.0));
+    let mut faces = sphere.faces.clone();
+    faces.extend(sphere.faces.iter().map(|f| f.map(|i| i + n)));
+    let target: Vec<Vec3> = sphere.positions.iter().map(|p| *p * 1.1).collect();
+    let out = arap_icp(&positions, &faces, &positions, &target, &sphere.faces, &ArapIcpSettings::default(), &AtomicBool::new(false)).unwrap();
+    assert!(out.positions.iter().all(|p| p.is_finite()));
+    assert!(out.positions.last().unwrap().distance(Vec3::new(0.0, 50.0, 0.0)) < 1e-3, "{}", out.positions.last().unwrap());
+    let far_moved = mean_distance(&out.positions[n as usize..2 * n as usize], &positions[n as usize..2 * n as usize]);
+    assert!(far_moved < 1e-3, "the far sphere stays: {far_moved}");
+    let near = mean_distance(&out.positions[..n as usize], &target);
+    assert!(near < 0.01, "the near sphere reaches the target: {near}");
+    assert!(arap_icp(&[], &[], &[], &target, &[], &ArapIcpSettings::default(), &AtomicBool::new(false)).is_none());
+}
+
+/// Issue #17's sliding case, reproduced: a rope slid 4 % of its length along its own curve
+/// (tests/data/gt-synth, same vertex order). Started from the source itself, the deformation
+/// graph (the refinement before ARAP-ICP) leaves the rope where it was, stretched at the ends;
+/// ARAP-ICP slides it.
+#[test]
+fn the_slid_rope_is_recovered_by_arap_icp_and_not_by_the_graph() {
+    let source = load_shape(&data("gt-synth/rope_a.obj"), true).unwrap();
+    let target = load_shape(&data("gt-synth/rope_slid.obj"), true).unwrap();
+    let (s, t): (&Mesh, Mesh) = (&source.normalized.mesh, target.aligned(&Default::default()));
+    assert_eq!(s.vertex_count(), t.vertex_count());
+    let cancel = AtomicBool::new(false);
+    let start = mean_distance(&s.positions, &t.positions);
+    let icp = refine_mesh(&s.positions, &s.faces, &s.positions, &t.positions, &t.faces, &RefineSettings::default(), &cancel).unwrap();
+    let graph = refine(&s.positions, &t.positions, &RefineSettings { method: RefineMethod::Graph, ..Default::default() }, &cancel).unwrap();
+    let (icp_err, graph_err) = (mean_distance(&icp.positions, &t.positions), mean_distance(&graph.positions, &t.positions));
+    eprintln!("rope: per-vertex error {start:.4} at the start, graph {graph_err:.4}, ARAP-ICP {icp_err:.4}");
+    assert!(icp_err < 0.004, "ARAP-ICP slides the rope: {start} -> {icp_err}");
+    assert!(graph_err > 0.01, "the graph does not: {start} -> {graph_err}");
+    assert!(icp.chamfer_after < icp.chamfer_before);
+}
+
+/// The whole registration at small settings on the rope, scored by `srif eval` with the
+/// paper's metric (mean geodesic error over sqrt(area)): it stays under 0.01 (the graph
+/// refinement gave 0.064 to 0.098 at the bench settings; pyFM 0.0021, NICP 0.025).
+#[test]
+fn srif_eval_keeps_the_slid_rope_under_a_hundredth() {
+    let dir = tempfile::tempdir().unwrap();
+    let list = dir.path().join("pairs.txt");
+    std::fs::write(&list, format!("{} {}\n", data("gt-synth/rope_a.obj").display(), data("gt-synth/rope_slid.obj").display())).unwrap();
+    let out = dir.path().join("eval");
+    let status = std::process::Command::new(env!("CARGO_BIN_EXE_srif"))
+        .args(["eval", list.to_str().unwrap(), "--out", out.to_str().unwrap()])
+        .args(["--steps", "150", "--points", "300", "--hidden", "32", "--samples", "100"])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
+    let row: Vec<&str> = csv.lines().nth(1).unwrap().split(',').collect();
+    assert_eq!(row[0], "srif", "{csv}");
+    let error: f64 = row[4].parse().unwrap();
+    eprintln!("rope, srif eval at 150 steps: mean geodesic error {error:.4}");
+    assert!(error < 0.01, "{csv}");
+}
