@@ -7,6 +7,7 @@
 //! `cameras.json` (stage 1's, unchanged), `view{ii}/frame{jj}.png` and `view{ii}/mask{jj}.png`.
 
 pub mod classical;
+pub mod diffusion;
 pub mod flow2d;
 pub mod import;
 pub mod scgs;
