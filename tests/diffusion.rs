@@ -1,7 +1,9 @@
-//! The diffusion morpher's schedules and samplers (issue #13): tables against values computed
-//! by hand (and with NumPy in float64), the PLMS multistep coefficients read off one-hot noise
-//! predictions, and round trips with an exact noise oracle.
+//! The diffusion morpher's parts that need no network (issue #13). Schedules and samplers:
+//! tables against values computed by hand (and with NumPy in float64), the PLMS multistep
+//! coefficients read off one-hot noise predictions, round trips with an exact noise oracle.
+//! Interpolation: slerp and AdaIN against closed forms and their endpoint behaviour.
 
+use srif_studio::pipeline::morph::diffusion::interpolate::{channel_mean_std, lerp, slerp, slerp_adain};
 use srif_studio::pipeline::morph::diffusion::scheduler::*;
 
 fn sd() -> NoiseSchedule {
@@ -173,4 +175,63 @@ fn configs_read_and_refused() {
     let e = ScheduleConfig::load(&path).unwrap_err().to_string();
     assert!(e.contains("scheduler_config.json") && e.contains("not a scheduler config"), "{e}");
     assert!(ScheduleConfig::load(&dir.path().join("missing.json")).is_err());
+}
+
+#[test]
+fn slerp_follows_the_great_circle() {
+    // Orthogonal unit vectors: the midpoint is (e1 + e2) / sqrt(2), a third of the way is
+    // (cos 30°, sin 30°).
+    let (e1, e2) = (vec![1.0f32, 0.0, 0.0], vec![0.0f32, 1.0, 0.0]);
+    let mid = slerp(&e1, &e2, 0.5);
+    let h = std::f32::consts::FRAC_1_SQRT_2;
+    assert!((mid[0] - h).abs() < 1e-6 && (mid[1] - h).abs() < 1e-6 && mid[2] == 0.0, "{mid:?}");
+    let third = slerp(&e1, &e2, 1.0 / 3.0);
+    assert!((third[0] - 0.8660254).abs() < 1e-6 && (third[1] - 0.5).abs() < 1e-6, "{third:?}");
+    // The ends are the inputs exactly, and equal norms are kept along the way.
+    let a: Vec<f32> = (0..64).map(|i| (i as f32 * 0.7).sin()).collect();
+    let b: Vec<f32> = (0..64).map(|i| (i as f32 * 1.3 + 0.4).cos()).collect();
+    let norm = |v: &[f32]| v.iter().map(|x| x * x).sum::<f32>().sqrt();
+    let b_scaled: Vec<f32> = b.iter().map(|x| x * norm(&a) / norm(&b)).collect();
+    assert_eq!(slerp(&a, &b, 0.0), a);
+    let end = slerp(&a, &b, 1.0);
+    assert!(end.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-6));
+    for alpha in [0.1, 0.37, 0.8] {
+        let v = slerp(&a, &b_scaled, alpha);
+        assert!((norm(&v) - norm(&a)).abs() < 1e-4 * norm(&a), "alpha {alpha}: {} vs {}", norm(&v), norm(&a));
+    }
+    // Parallel latents do not divide by zero (the cosine is clamped).
+    let same = slerp(&a, &a, 0.5);
+    assert!(same.iter().all(|x| x.is_finite()));
+    assert!(same.iter().zip(&a).all(|(x, y)| (x - y).abs() < 1e-3), "the same latent stays put");
+}
+
+#[test]
+fn adain_gives_each_channel_the_blended_statistics() {
+    let channels = 4;
+    let plane = 64;
+    let p0: Vec<f32> = (0..channels * plane).map(|i| (i as f32 * 0.31).sin() * (1.0 + (i / plane) as f32) + (i / plane) as f32).collect();
+    let p1: Vec<f32> = (0..channels * plane).map(|i| (i as f32 * 0.77).cos() * 0.5 - (i / plane) as f32 * 0.3).collect();
+    let (s0, s1) = (channel_mean_std(&p0, channels), channel_mean_std(&p1, channels));
+    // The statistics themselves, by hand for one channel: unbiased variance + 1e-5.
+    let c0 = &p0[..plane];
+    let m: f64 = c0.iter().map(|&v| v as f64).sum::<f64>() / plane as f64;
+    let var: f64 = c0.iter().map(|&v| (v as f64 - m).powi(2)).sum::<f64>() / (plane - 1) as f64;
+    assert!((s0[0].0 - m).abs() < 1e-12 && (s0[0].1 - (var + 1e-5).sqrt()).abs() < 1e-12);
+    for alpha in [0.0, 0.3, 1.0] {
+        let out = slerp_adain(&p0, &p1, channels, alpha);
+        for (c, got) in channel_mean_std(&out, channels).iter().enumerate() {
+            let want_mean = (1.0 - alpha) * s0[c].0 + alpha * s1[c].0;
+            let want_std = (1.0 - alpha) * s0[c].1 + alpha * s1[c].1;
+            assert!((got.0 - want_mean).abs() < 1e-5, "alpha {alpha} channel {c}: mean {} vs {want_mean}", got.0);
+            // Instance norm uses the biased variance, the statistics the unbiased one: the std
+            // comes out larger by sqrt(n / (n - 1)), 0.8 % for 64 values.
+            let ratio = got.1 / want_std;
+            assert!((ratio - (plane as f64 / (plane - 1) as f64).sqrt()).abs() < 1e-3, "alpha {alpha} channel {c}: std ratio {ratio}");
+        }
+    }
+    // At alpha 0 AdaIN returns the source latent up to that same factor about each mean.
+    let out = slerp_adain(&p0, &p1, channels, 0.0);
+    let worst = out.iter().zip(&p0).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+    assert!(worst < 0.05, "{worst}");
+    assert_eq!(lerp(&[1.0, 2.0], &[3.0, -2.0], 0.25), vec![1.5, 1.0]);
 }
