@@ -6,6 +6,7 @@
 #   SKIP_PEERS=1   reuse the maps in bench/peers/out
 #   PYTHON=...     a Python with bench/peers/requirements.txt installed
 #   LONG=1         also the longer-training flow on bench/pairs_long.txt
+#   DEFAULTS=1     also srif at the CLI's own defaults (4000 steps; ~35 min here)
 set -euo pipefail
 SRIF=${SRIF:-target/release/srif}
 SETTINGS=${SETTINGS:---steps 500 --points 500 --hidden 64}
@@ -36,6 +37,10 @@ rm -rf bench/results/plan.json bench/results/pairs bench/results/long/plan.json 
   --maps "srif=bench/results/srif/runs" --maps "srif-flow-only=bench/results/srif-flow-only/runs" \
   --maps "srif-graph=bench/results/srif-graph/runs" --maps "srif-edge=bench/results/srif-edge/runs" \
   --maps "pyfm=$PEERS/pyfm" --maps "cpd=$PEERS/cpd" --maps "nicp=$PEERS/nicp" --maps "nicp-sumner=$PEERS/nicp-sumner"
+if [ -n "${DEFAULTS:-}" ]; then
+  rm -rf bench/results/srif-defaults
+  "$SRIF" eval bench/pairs.txt --out bench/results/srif-defaults
+fi
 if [ -n "${LONG:-}" ]; then
   rm -rf bench/results/long-flow-only
   "$SRIF" eval bench/pairs_long.txt --out bench/results/long-flow-only --no-refine --steps 2000 --points 1000 --hidden 128
