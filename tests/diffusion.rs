@@ -10,6 +10,20 @@ fn sd() -> NoiseSchedule {
     NoiseSchedule::new(&ScheduleConfig::sd21_base()).unwrap()
 }
 
+/// A clean latent and the noise an oracle model always predicts.
+fn oracle() -> (Vec<f32>, Vec<f32>) {
+    ((0..16).map(|i| (i as f32 * 0.37).sin()).collect(), (0..16).map(|i| (i as f32 * 1.91).cos()).collect())
+}
+
+/// x_t = sqrt(a) x0 + sqrt(1 - a) n.
+fn noisy(x0: &[f32], noise: &[f32], a: f64) -> Vec<f32> {
+    scale_add(x0, a.sqrt(), noise, (1.0 - a).sqrt())
+}
+
+fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+}
+
 #[test]
 fn scaled_linear_schedule_of_sd21_base() {
     let s = sd();
@@ -104,10 +118,8 @@ fn plms_multistep_coefficients() {
 fn oracle_round_trips() {
     let s = sd();
     let steps = 50;
-    let x0: Vec<f32> = (0..16).map(|i| (i as f32 * 0.37).sin()).collect();
-    let noise: Vec<f32> = (0..16).map(|i| (i as f32 * 1.91).cos()).collect();
-    let at = |a: f64| x0.scale_add(a.sqrt(), &noise, (1.0 - a).sqrt());
-    let max_err = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max);
+    let (x0, noise) = oracle();
+    let at = |a: f64| noisy(&x0, &noise, a);
     // Inversion starts below the first timestep, at the final alpha (step 1 - 20 < 0).
     let clean = at(s.final_alpha_cumprod);
     let times = s.timesteps(Sampler::Ddim, steps);
@@ -116,14 +128,14 @@ fn oracle_round_trips() {
         x = invert_step(&s, Sampler::Ddim, steps, &noise, t, &x);
     }
     let top = at(s.alpha(981));
-    assert!(max_err(&x, &top) < 1e-4, "DDIM inversion: {}", max_err(&x, &top));
+    assert!(max_abs_diff(&x, &top) < 1e-4, "DDIM inversion: {}", max_abs_diff(&x, &top));
     for sampler in [Sampler::Ddim, Sampler::Pndm] {
         let mut x = top.clone();
         let mut state = SamplerState::new(sampler, steps);
         for &t in &s.timesteps(sampler, steps) {
             x = state.step(&s, &noise, t, &x);
         }
-        assert!(max_err(&x, &clean) < 1e-4, "{sampler:?} sampling: {}", max_err(&x, &clean));
+        assert!(max_abs_diff(&x, &clean) < 1e-4, "{sampler:?} sampling: {}", max_abs_diff(&x, &clean));
     }
 }
 
@@ -134,9 +146,8 @@ fn oracle_round_trips() {
 fn reference_inversion_steps_twice_at_the_repeated_timestep() {
     let s = sd();
     let steps = 50;
-    let x0: Vec<f32> = (0..16).map(|i| (i as f32 * 0.37).sin()).collect();
-    let noise: Vec<f32> = (0..16).map(|i| (i as f32 * 1.91).cos()).collect();
-    let clean = x0.scale_add(s.final_alpha_cumprod.sqrt(), &noise, (1.0 - s.final_alpha_cumprod).sqrt());
+    let (x0, noise) = oracle();
+    let clean = noisy(&x0, &noise, s.final_alpha_cumprod);
     let mut reference = clean.clone();
     for &t in s.timesteps(Sampler::Pndm, steps).iter().rev() {
         reference = invert_step(&s, Sampler::Pndm, steps, &noise, t, &reference);
@@ -148,10 +159,9 @@ fn reference_inversion_steps_twice_at_the_repeated_timestep() {
             by_hand = s.ddim_move(&by_hand, &noise, 941, 961);
         }
     }
-    let gap = reference.iter().zip(&by_hand).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+    let gap = max_abs_diff(&reference, &by_hand);
     assert!(gap < 1e-5, "{gap}");
-    let top = x0.scale_add(s.alpha(981).sqrt(), &noise, (1.0 - s.alpha(981)).sqrt());
-    let overshoot = reference.iter().zip(&top).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+    let overshoot = max_abs_diff(&reference, &noisy(&x0, &noise, s.alpha(981)));
     assert!(overshoot > 1e-3, "the doubled step moves it off the oracle: {overshoot}");
 }
 
@@ -231,7 +241,7 @@ fn adain_gives_each_channel_the_blended_statistics() {
     }
     // At alpha 0 AdaIN returns the source latent up to that same factor about each mean.
     let out = slerp_adain(&p0, &p1, channels, 0.0);
-    let worst = out.iter().zip(&p0).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+    let worst = max_abs_diff(&out, &p0);
     assert!(worst < 0.05, "{worst}");
     assert_eq!(lerp(&[1.0, 2.0], &[3.0, -2.0], 0.25), vec![1.5, 1.0]);
 }

@@ -6,6 +6,7 @@
 use crate::app::document::Document;
 use crate::app::jobs::JobEnd;
 use crate::app::stage::{Accepted, Stage, StageSlot, StageWork};
+use crate::geometry::Mesh;
 use crate::pipeline::refine::{RefineOutcome, RefineSettings, refine_mesh};
 use std::sync::Arc;
 use std::sync::mpsc::Sender;
@@ -42,11 +43,12 @@ impl Stage for RefineStage {
         let (Some(cache), Some(s), Some(t)) = (doc.flow.cache.clone(), &doc.source, &doc.target) else {
             return Err("the refinement needs a trained flow".into());
         };
-        let source = s.normalized.mesh.clone();
-        let target = t.aligned(&doc.state.alignment);
+        // Only positions and faces go to the worker: textures and attributes are not needed.
+        let (rest, faces) = (s.normalized.mesh.positions.clone(), s.normalized.mesh.faces.clone());
+        let Mesh { positions: target_positions, faces: target_faces, .. } = t.aligned(&doc.state.alignment);
         Ok(Box::new(move |ctl| {
             let end = cache.sample(1.0);
-            Ok(refine_mesh(&source.positions, &source.faces, &end, &target.positions, &target.faces, &RefineSettings::default(), ctl.cancel_flag()))
+            Ok(refine_mesh(&rest, &faces, &end, &target_positions, &target_faces, &RefineSettings::default(), ctl.cancel_flag()))
         }))
     }
 

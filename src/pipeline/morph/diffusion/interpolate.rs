@@ -6,6 +6,14 @@
 //!
 //! Latents are channel-major, `channels` planes of equal size (one image's [C, H, W]).
 
+use super::scheduler::scale_add;
+
+/// Mean of a plane and its sum of squared deviations from it.
+fn mean_and_deviation(plane: &[f32]) -> (f64, f64) {
+    let mean = plane.iter().map(|&v| v as f64).sum::<f64>() / plane.len() as f64;
+    (mean, plane.iter().map(|&v| (v as f64 - mean).powi(2)).sum())
+}
+
 /// Mean and standard deviation of each channel plane: the std from the unbiased variance plus
 /// 1e-5, as DiffMorpher's `calc_mean_std` computes it.
 pub fn channel_mean_std(latent: &[f32], channels: usize) -> Vec<(f64, f64)> {
@@ -14,10 +22,8 @@ pub fn channel_mean_std(latent: &[f32], channels: usize) -> Vec<(f64, f64)> {
         .chunks(plane.max(1))
         .take(channels)
         .map(|c| {
-            let n = c.len() as f64;
-            let mean = c.iter().map(|&v| v as f64).sum::<f64>() / n;
-            let var = c.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
-            (mean, (var + 1e-5).sqrt())
+            let (mean, deviation) = mean_and_deviation(c);
+            (mean, (deviation / (c.len() as f64 - 1.0).max(1.0) + 1e-5).sqrt())
         })
         .collect()
 }
@@ -42,9 +48,8 @@ pub fn slerp_adain(p0: &[f32], p1: &[f32], channels: usize, alpha: f64) -> Vec<f
     let mut out = slerp(p0, p1, alpha);
     let plane = out.len() / channels.max(1);
     for (c, chunk) in out.chunks_mut(plane.max(1)).take(channels).enumerate() {
-        let n = chunk.len() as f64;
-        let mean = chunk.iter().map(|&v| v as f64).sum::<f64>() / n;
-        let var = chunk.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n;
+        let (mean, deviation) = mean_and_deviation(chunk);
+        let var = deviation / chunk.len() as f64;
         let target_mean = (1.0 - alpha) * s0[c].0 + alpha * s1[c].0;
         let target_std = (1.0 - alpha) * s0[c].1 + alpha * s1[c].1;
         let scale = target_std / (var + 1e-5).sqrt();
@@ -57,5 +62,5 @@ pub fn slerp_adain(p0: &[f32], p1: &[f32], channels: usize, alpha: f64) -> Vec<f
 
 /// (1 − alpha)·a + alpha·b, element by element (text embeddings, LoRA factors).
 pub fn lerp(a: &[f32], b: &[f32], alpha: f64) -> Vec<f32> {
-    a.iter().zip(b).map(|(&x, &y)| ((1.0 - alpha) * x as f64 + alpha * y as f64) as f32).collect()
+    scale_add(a, 1.0 - alpha, b, alpha)
 }

@@ -20,8 +20,13 @@ pub trait Latent: Clone {
 
 impl Latent for Vec<f32> {
     fn scale_add(&self, a: f64, other: &Self, b: f64) -> Self {
-        self.iter().zip(other).map(|(x, y)| (a * *x as f64 + b * *y as f64) as f32).collect()
+        scale_add(self, a, other, b)
     }
+}
+
+/// a·x + b·y element by element, in f64 (the latent blends, the samplers on host latents).
+pub fn scale_add(x: &[f32], a: f64, y: &[f32], b: f64) -> Vec<f32> {
+    x.iter().zip(y).map(|(&u, &v)| (a * u as f64 + b * v as f64) as f32).collect()
 }
 
 #[derive(Debug, thiserror::Error)]
