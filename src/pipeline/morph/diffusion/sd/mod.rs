@@ -1,0 +1,71 @@
+//! Stable Diffusion's networks in burn, read from the user's diffusers folder (`unet/`, `vae/`,
+//! `text_encoder/`, `scheduler/`, each with its `config.json`; weights as safetensors). The
+//! structs follow diffusers' and transformers' modules so that every parameter is read under
+//! its checkpoint key; a folder of another model fails on the first key or shape that does not
+//! fit. Everything runs on whatever burn device it is loaded on (flex on the CPU here).
+
+pub mod clip;
+pub mod lora;
+pub mod nn;
+pub mod tiny;
+pub mod unet;
+pub mod vae;
+pub mod weights;
+
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, thiserror::Error)]
+pub enum SdError {
+    #[error("{path}: {message}")]
+    File { path: PathBuf, message: String },
+    #[error("{path}: field '{key}': {message}")]
+    Config { path: PathBuf, key: String, message: String },
+    #[error("{path}: no tensor '{key}' (the weights do not match the config, or are of another model)")]
+    MissingKey { path: PathBuf, key: String },
+    #[error("{path}: tensor '{key}' is not used by this model (the weights do not match the config, or are of another model)")]
+    UnexpectedKey { path: PathBuf, key: String },
+    #[error("{path}: tensor '{key}' has shape {found:?}, the config needs {expected:?}")]
+    Shape { path: PathBuf, key: String, expected: Vec<usize>, found: Vec<usize> },
+    #[error("{0}")]
+    Unsupported(String),
+    #[error(transparent)]
+    Schedule(#[from] super::scheduler::ScheduleError),
+}
+
+/// The networks and the noise schedule of one model folder.
+pub struct StableDiffusion {
+    pub root: PathBuf,
+    pub unet: unet::Unet,
+    pub vae: vae::Vae,
+    pub text_encoder: clip::TextEncoder,
+    pub schedule: super::scheduler::ScheduleConfig,
+}
+
+impl StableDiffusion {
+    /// Loads every component, checking first that the folder has the diffusers layout.
+    pub fn load(root: &Path, device: &burn::prelude::Device) -> Result<StableDiffusion, SdError> {
+        for part in ["unet", "vae", "text_encoder", "scheduler"] {
+            let dir = root.join(part);
+            if !dir.is_dir() {
+                return Err(SdError::File {
+                    path: root.to_path_buf(),
+                    message: format!("no '{part}/' folder: expected a diffusers model folder (unet/, vae/, text_encoder/, tokenizer/, scheduler/)"),
+                });
+            }
+        }
+        let schedule = super::scheduler::ScheduleConfig::load(&root.join("scheduler").join("scheduler_config.json"))?;
+        let vae = vae::Vae::load(&root.join("vae"), device)?;
+        let text_encoder = clip::TextEncoder::load(&root.join("text_encoder"), device)?;
+        let unet = unet::Unet::load(&root.join("unet"), device)?;
+        if unet.config.cross_attention_dim != text_encoder.config.hidden_size {
+            return Err(SdError::Unsupported(format!(
+                "the UNet attends to {}-wide text states, the text encoder gives {}",
+                unet.config.cross_attention_dim, text_encoder.config.hidden_size
+            )));
+        }
+        if unet.config.in_channels != vae.config.latent_channels {
+            return Err(SdError::Unsupported(format!("the UNet takes {} latent channels, the VAE makes {}", unet.config.in_channels, vae.config.latent_channels)));
+        }
+        Ok(StableDiffusion { root: root.to_path_buf(), unet, vae, text_encoder, schedule })
+    }
+}

@@ -1,0 +1,153 @@
+//! A tiny random Stable Diffusion model in the exact diffusers folder layout, for tests,
+//! benchmarks and the parity script (`bench/diffusion_parity.py` loads the same folder with
+//! diffusers and transformers, which is what checks the key names independently): a UNet
+//! with two blocks of 32 and 64 channels on 8x8 latents, a VAE for 16x16 images, a two-layer
+//! text encoder, the SD 2.1-base scheduler config. Every tensor is drawn from one seed, so
+//! the same seed writes the same files.
+
+use super::SdError;
+use super::clip::{TextConfig, TextEncoder};
+use super::unet::{Unet, UnetConfig};
+use super::vae::{Vae, VaeConfig};
+use super::weights::{Weights, write_safetensors};
+use burn::prelude::Device;
+use serde_json::json;
+use std::path::Path;
+
+/// Text tokens the tiny text encoder reads (its `vocab_size`).
+pub const TINY_VOCAB: usize = 1000;
+
+fn unet_config() -> serde_json::Value {
+    json!({
+        "_class_name": "UNet2DConditionModel",
+        "_diffusers_version": "0.17.1",
+        "act_fn": "silu",
+        "attention_head_dim": [2, 4],
+        "block_out_channels": [32, 64],
+        "center_input_sample": false,
+        "cross_attention_dim": 32,
+        "down_block_types": ["CrossAttnDownBlock2D", "DownBlock2D"],
+        "downsample_padding": 1,
+        "dual_cross_attention": false,
+        "flip_sin_to_cos": true,
+        "freq_shift": 0,
+        "in_channels": 4,
+        "layers_per_block": 2,
+        "mid_block_scale_factor": 1,
+        "norm_eps": 1e-05,
+        "norm_num_groups": 8,
+        "out_channels": 4,
+        "sample_size": 8,
+        "up_block_types": ["UpBlock2D", "CrossAttnUpBlock2D"],
+        "use_linear_projection": true,
+        "upcast_attention": false
+    })
+}
+
+fn vae_config() -> serde_json::Value {
+    json!({
+        "_class_name": "AutoencoderKL",
+        "_diffusers_version": "0.17.1",
+        "act_fn": "silu",
+        "block_out_channels": [32, 64],
+        "down_block_types": ["DownEncoderBlock2D", "DownEncoderBlock2D"],
+        "in_channels": 3,
+        "latent_channels": 4,
+        "layers_per_block": 1,
+        "norm_num_groups": 8,
+        "out_channels": 3,
+        "sample_size": 16,
+        "scaling_factor": 0.18215,
+        "up_block_types": ["UpDecoderBlock2D", "UpDecoderBlock2D"]
+    })
+}
+
+fn text_config() -> serde_json::Value {
+    json!({
+        "architectures": ["CLIPTextModel"],
+        "model_type": "clip_text_model",
+        "attention_dropout": 0.0,
+        "bos_token_id": 0,
+        "eos_token_id": 2,
+        "pad_token_id": 1,
+        "hidden_act": "gelu",
+        "hidden_size": 32,
+        "initializer_factor": 1.0,
+        "initializer_range": 0.02,
+        "intermediate_size": 64,
+        "layer_norm_eps": 1e-05,
+        "max_position_embeddings": 77,
+        "num_attention_heads": 4,
+        "num_hidden_layers": 2,
+        "projection_dim": 32,
+        "torch_dtype": "float32",
+        "vocab_size": TINY_VOCAB
+    })
+}
+
+/// SD 2.1-base's scheduler (PNDM with PLMS steps only).
+fn scheduler_config() -> serde_json::Value {
+    json!({
+        "_class_name": "PNDMScheduler",
+        "_diffusers_version": "0.17.1",
+        "beta_end": 0.012,
+        "beta_schedule": "scaled_linear",
+        "beta_start": 0.00085,
+        "clip_sample": false,
+        "num_train_timesteps": 1000,
+        "prediction_type": "epsilon",
+        "set_alpha_to_one": false,
+        "skip_prk_steps": true,
+        "steps_offset": 1,
+        "trained_betas": null
+    })
+}
+
+fn model_index() -> serde_json::Value {
+    json!({
+        "_class_name": "StableDiffusionPipeline",
+        "_diffusers_version": "0.17.1",
+        "feature_extractor": [null, null],
+        "requires_safety_checker": false,
+        "safety_checker": [null, null],
+        "scheduler": ["diffusers", "PNDMScheduler"],
+        "text_encoder": ["transformers", "CLIPTextModel"],
+        "tokenizer": ["transformers", "CLIPTokenizer"],
+        "unet": ["diffusers", "UNet2DConditionModel"],
+        "vae": ["diffusers", "AutoencoderKL"]
+    })
+}
+
+fn write_json(path: &Path, value: &serde_json::Value) -> Result<(), SdError> {
+    let text = serde_json::to_string_pretty(value).map_err(|e| SdError::File { path: path.to_path_buf(), message: e.to_string() })?;
+    crate::geometry::io::atomic_write(path, |f| std::io::Write::write_all(f, text.as_bytes())).map_err(|e| SdError::File { path: path.to_path_buf(), message: e.to_string() })
+}
+
+fn make_dir(dir: &Path) -> Result<(), SdError> {
+    std::fs::create_dir_all(dir).map_err(|e| SdError::File { path: dir.to_path_buf(), message: e.to_string() })
+}
+
+/// Writes the tiny model under `root` (created if needed).
+pub fn write_tiny_model(root: &Path, seed: u64) -> Result<(), SdError> {
+    let device = Device::default();
+    write_json(&root.join("model_index.json"), &model_index())?;
+    for (part, config) in [("unet", unet_config()), ("vae", vae_config()), ("text_encoder", text_config())] {
+        let dir = root.join(part);
+        make_dir(&dir)?;
+        write_json(&dir.join("config.json"), &config)?;
+    }
+    make_dir(&root.join("scheduler"))?;
+    write_json(&root.join("scheduler").join("scheduler_config.json"), &scheduler_config())?;
+
+    // Each network is built once from invented tensors; what it asked for is what is written.
+    let mut w = Weights::random(seed, &device);
+    Unet::from_weights(UnetConfig::load(&root.join("unet"))?, &mut w)?;
+    write_safetensors(&root.join("unet").join("diffusion_pytorch_model.safetensors"), &w.into_invented())?;
+    let mut w = Weights::random(seed.wrapping_add(1), &device);
+    Vae::from_weights(VaeConfig::load(&root.join("vae"))?, &mut w)?;
+    write_safetensors(&root.join("vae").join("diffusion_pytorch_model.safetensors"), &w.into_invented())?;
+    let mut w = Weights::random(seed.wrapping_add(2), &device);
+    TextEncoder::from_weights(TextConfig::load(&root.join("text_encoder"))?, &mut w)?;
+    write_safetensors(&root.join("text_encoder").join("model.safetensors"), &w.into_invented())?;
+    Ok(())
+}
