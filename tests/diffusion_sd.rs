@@ -16,7 +16,7 @@ use std::sync::Arc;
 
 fn tiny() -> tempfile::TempDir {
     let dir = tempfile::tempdir().unwrap();
-    write_tiny_model(dir.path(), 7).unwrap();
+    write_tiny_model(dir.path(), srif_studio::pipeline::morph::diffusion::sd::tiny::TINY_SEED).unwrap();
     dir
 }
 
@@ -35,16 +35,8 @@ fn seeded<const D: usize>(shape: [usize; D], seed: u64, device: &Device) -> Tens
     Tensor::<D>::from_data(TensorData::new(data, shape), device)
 }
 
-/// A LoRA whose up factors are non-zero too, so that it changes the model.
 fn random_lora(unet: &Unet, seed: u64, device: &Device) -> UnetLora {
-    let mut lora = UnetLora::new(unet, 4, seed, device);
-    for (i, a) in lora.attentions.iter_mut().enumerate() {
-        for (j, l) in [&mut a.to_q, &mut a.to_k, &mut a.to_v, &mut a.to_out].into_iter().enumerate() {
-            let dims = l.up.val().dims();
-            l.up = burn::module::Param::from_tensor(seeded(dims, seed * 100 + (i * 4 + j) as u64, device).mul_scalar(0.05));
-        }
-    }
-    lora
+    UnetLora::random(unet, 4, seed, 0.05, device)
 }
 
 #[test]
@@ -278,4 +270,27 @@ fn read_all(path: &Path) -> Vec<(String, Vec<usize>, Vec<f32>)> {
         .collect();
     out.sort_by(|a, b| a.0.cmp(&b.0));
     out
+}
+
+#[test]
+fn vae_reads_the_older_attention_key_names() {
+    // SD 2.1's own VAE file names the mid-block attention query/key/value/proj_attn.
+    let dir = tiny();
+    let device = Device::default();
+    let vae_dir = dir.path().join("vae");
+    let image = seeded([1, 3, 16, 16], 11, &device).mul_scalar(0.5);
+    let before = values(srif_studio::pipeline::morph::diffusion::sd::vae::Vae::load(&vae_dir, &device).unwrap().encode(image.clone()));
+    let path = vae_dir.join("diffusion_pytorch_model.safetensors");
+    let renamed: Vec<_> = read_all(&path)
+        .into_iter()
+        .map(|(k, s, v)| {
+            let k = k.replace("attentions.0.to_q.", "attentions.0.query.").replace("attentions.0.to_k.", "attentions.0.key.");
+            let k = k.replace("attentions.0.to_v.", "attentions.0.value.").replace("attentions.0.to_out.0.", "attentions.0.proj_attn.");
+            (k, s, v)
+        })
+        .collect();
+    assert!(renamed.iter().any(|(k, _, _)| k == "encoder.mid_block.attentions.0.proj_attn.weight"));
+    write_safetensors(&path, &renamed).unwrap();
+    let after = values(srif_studio::pipeline::morph::diffusion::sd::vae::Vae::load(&vae_dir, &device).unwrap().encode(image));
+    assert_eq!(max_abs_diff(&before, &after), 0.0);
 }

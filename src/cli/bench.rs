@@ -24,10 +24,21 @@ pub struct BenchArgs {
     /// JSON of PyTorch timings written by bench/torch_flow.py: print ratios.
     #[arg(long)]
     pub compare: Option<PathBuf>,
+    /// Write the tiny random Stable Diffusion model the tests use (diffusers layout) and the
+    /// parity inputs into this folder, then stop (for bench/diffusion_parity.py).
+    #[arg(long, value_name = "DIR")]
+    pub write_tiny_model: Option<PathBuf>,
 }
 
 pub fn run(args: BenchArgs) -> Result<()> {
-    let BenchArgs { quick, flow, scrub, morph, splats, compare } = args;
+    let BenchArgs { quick, flow, scrub, morph, splats, compare, write_tiny_model } = args;
+    if let Some(dir) = write_tiny_model {
+        use srif_studio::pipeline::morph::diffusion::sd::tiny;
+        tiny::write_tiny_model(&dir, tiny::TINY_SEED)?;
+        tiny::write_parity_inputs(&dir)?;
+        println!("wrote the tiny model (seed {}) and parity inputs to {}", tiny::TINY_SEED, dir.display());
+        return Ok(());
+    }
     if splats {
         return srif_studio::bench::splats(quick);
     }

@@ -80,6 +80,21 @@ impl UnetLora {
         UnetLora { attentions }
     }
 
+    /// A LoRA whose up factors are non-zero too (uniform, up to `up_scale`), so that it
+    /// changes the model: for tests and the parity fixture, where a fresh one would add zero.
+    pub fn random(unet: &Unet, rank: usize, seed: u64, up_scale: f32, device: &Device) -> UnetLora {
+        let mut lora = UnetLora::new(unet, rank, seed, device);
+        let mut rng = SeededRng::new(seed ^ 0x5eed);
+        for attention in &mut lora.attentions {
+            for layer in [&mut attention.to_q, &mut attention.to_k, &mut attention.to_v, &mut attention.to_out] {
+                let dims = layer.up.val().dims();
+                let values = (0..dims[0] * dims[1]).map(|_| rng.uniform(up_scale)).collect();
+                layer.up = param(values, dims, device);
+            }
+        }
+        lora
+    }
+
     pub fn rank(&self) -> usize {
         self.attentions.first().map(|a| a.to_q.down.val().dims()[1]).unwrap_or(0)
     }

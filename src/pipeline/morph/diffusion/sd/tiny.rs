@@ -127,9 +127,43 @@ fn make_dir(dir: &Path) -> Result<(), SdError> {
     std::fs::create_dir_all(dir).map_err(|e| SdError::File { path: dir.to_path_buf(), message: e.to_string() })
 }
 
+/// The seed the tests and the committed parity fixture use.
+pub const TINY_SEED: u64 = 7;
+
+/// Inputs for the parity check (`bench/diffusion_parity.py`), written beside the tiny model in
+/// `parity/`: a non-zero LoRA in diffusers' attention-processor layout, and `inputs.safetensors`
+/// with a latent [1, 4, 8, 8], text states [1, 77, 32], token ids [1, 77] (as f32), an image
+/// [1, 3, 16, 16] in [-1, 1], a second latent, and four noise predictions for scheduler steps.
+pub fn write_parity_inputs(root: &Path) -> Result<(), SdError> {
+    let device = Device::default();
+    let dir = root.join("parity");
+    make_dir(&dir)?;
+    let unet = Unet::load(&root.join("unet"), &device)?;
+    super::lora::UnetLora::random(&unet, 4, TINY_SEED, 0.05, &device).save(&unet, &dir.join("lora.safetensors"))?;
+    let wave = |shape: &[usize], phase: f64, amplitude: f64| -> (String, Vec<usize>, Vec<f32>) {
+        let n: usize = shape.iter().product();
+        let values = (0..n).map(|i| ((i as f64 * 0.618_034 + phase).sin() * amplitude + (i as f64 * 0.137 + 2.0 * phase).cos() * 0.3 * amplitude) as f32).collect();
+        (String::new(), shape.to_vec(), values)
+    };
+    let named = |name: &str, t: (String, Vec<usize>, Vec<f32>)| (name.to_string(), t.1, t.2);
+    let ids: Vec<f32> = (0..77).map(|i| if i == 0 { 0.0 } else { ((i * 37 + 11) % (TINY_VOCAB - 3) + 3) as f32 }).collect();
+    let mut tensors = vec![
+        named("latent", wave(&[1, 4, 8, 8], 0.1, 1.0)),
+        named("latent_b", wave(&[1, 4, 8, 8], 1.3, 0.8)),
+        named("context", wave(&[1, 77, 32], 0.7, 1.0)),
+        ("ids".to_string(), vec![1, 77], ids),
+        named("image", wave(&[1, 3, 16, 16], 2.1, 0.7)),
+    ];
+    for k in 0..4 {
+        tensors.push(named(&format!("eps_{k}"), wave(&[1, 4, 8, 8], 3.0 + k as f64, 1.0)));
+    }
+    write_safetensors(&dir.join("inputs.safetensors"), &tensors)
+}
+
 /// Writes the tiny model under `root` (created if needed).
 pub fn write_tiny_model(root: &Path, seed: u64) -> Result<(), SdError> {
     let device = Device::default();
+    make_dir(root)?;
     write_json(&root.join("model_index.json"), &model_index())?;
     for (part, config) in [("unet", unet_config()), ("vae", vae_config()), ("text_encoder", text_config())] {
         let dir = root.join(part);

@@ -64,8 +64,9 @@ struct PixelAttention {
 
 impl PixelAttention {
     fn load(w: &mut Weights, prefix: &str, channels: usize, groups: usize) -> Result<PixelAttention, SdError> {
-        // The newer names when the file has them, else the older ones SD 2.1's files carry.
-        let old = !w.contains(&format!("{prefix}.to_q.weight"));
+        // The older names when the file has them (SD 2.1's files do), else the newer ones
+        // (what diffusers 0.17 and later build and save).
+        let old = w.contains(&format!("{prefix}.query.weight"));
         let names = if old { ["query", "key", "value", "proj_attn"] } else { ["to_q", "to_k", "to_v", "to_out.0"] };
         let mut layer = |n: &str| Linear::load(w, &format!("{prefix}.{n}"), channels, channels, true);
         let (q, k, v, out) = (layer(names[0])?, layer(names[1])?, layer(names[2])?, layer(names[3])?);

@@ -216,7 +216,9 @@ pub fn write_safetensors(path: &Path, tensors: &[(String, Vec<usize>, Vec<f32>)]
         .map(|((name, shape, _), b)| safetensors::tensor::TensorView::new(Dtype::F32, shape.clone(), b).map(|v| (name.clone(), v)))
         .collect::<Result<Vec<_>, _>>()
         .map_err(|e| fail(e.to_string()))?;
-    let file = safetensors::serialize(views, None).map_err(|e| fail(e.to_string()))?;
+    // transformers refuses safetensors files without this marker.
+    let metadata = std::collections::HashMap::from([("format".to_string(), "pt".to_string())]);
+    let file = safetensors::serialize(views, Some(metadata)).map_err(|e| fail(e.to_string()))?;
     crate::geometry::io::atomic_write(path, |f| std::io::Write::write_all(f, &file)).map_err(|e| fail(e.to_string()))
 }
 
