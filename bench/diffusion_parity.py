@@ -29,13 +29,22 @@ import os
 import torch
 from safetensors.torch import load_file, save_file
 from diffusers import AutoencoderKL, DDIMScheduler, PNDMScheduler, UNet2DConditionModel
-from transformers import CLIPTextModel
+from transformers import CLIPTextModel, CLIPTokenizer
 
 WEIGHT_FILES = [
     "unet/diffusion_pytorch_model.safetensors",
     "vae/diffusion_pytorch_model.safetensors",
     "text_encoder/model.safetensors",
     "parity/lora.safetensors",
+]
+
+
+PROMPTS = [
+    "a photo of a cow",
+    "  The  SHAPE,   of a cow!  ",
+    "photos: shapes & cows 42 times, the shape's outline",
+    "",
+    " ".join(["cow shape"] * 50),
 ]
 
 
@@ -106,6 +115,14 @@ def main():
     check_keys(text, os.path.join(root, WEIGHT_FILES[2]))
     out["text_hidden"] = text(inputs["ids"].long())[0]
 
+    # Prompts through the slow CLIPTokenizer, as DiffMorpher calls it (padding to 77); the
+    # long one also with truncation, which DiffMorpher does not ask for (it would fail).
+    tokenizer = CLIPTokenizer.from_pretrained(os.path.join(root, "tokenizer"))
+    for i, prompt in enumerate(PROMPTS):
+        ids = tokenizer(prompt, padding="max_length", max_length=77, truncation=True).input_ids
+        out[f"tokens_{i}"] = torch.tensor(ids, dtype=torch.float32)
+        out[f"tokens_raw_{i}"] = torch.tensor(tokenizer(prompt).input_ids, dtype=torch.float32)
+
     config_dir = os.path.join(root, "scheduler")
     for name, cls in (("pndm", PNDMScheduler), ("ddim", DDIMScheduler)):
         scheduler = cls.from_pretrained(config_dir)
@@ -126,6 +143,7 @@ def main():
     for k, v in load_file(os.path.join(root, "parity", "lora.safetensors")).items():
         out[f"lora.{k}"] = v
     metadata = {path: sha256(os.path.join(root, path)) for path in WEIGHT_FILES[:3]}
+    metadata["prompts"] = "\n".join(PROMPTS)
     metadata["diffusers"] = __import__("diffusers").__version__
     metadata["transformers"] = __import__("transformers").__version__
     metadata["torch"] = torch.__version__

@@ -16,6 +16,7 @@ use srif_studio::pipeline::morph::diffusion::scheduler::{NoiseSchedule, Sampler,
 use srif_studio::pipeline::morph::diffusion::sd::StableDiffusion;
 use srif_studio::pipeline::morph::diffusion::sd::lora::UnetLora;
 use srif_studio::pipeline::morph::diffusion::sd::tiny::{TINY_SEED, write_tiny_model};
+use srif_studio::pipeline::morph::diffusion::sd::tokenizer::ClipTokenizer;
 use srif_studio::pipeline::morph::diffusion::sd::unet::AttnControl;
 use srif_studio::pipeline::morph::diffusion::sd::weights::write_safetensors;
 use std::collections::BTreeMap;
@@ -122,5 +123,21 @@ fn schedulers_and_interpolation_match_the_reference() {
     let latent_b = fx.get("input.latent_b").1.clone();
     for (alpha, key) in [(0.3, "slerp_adain_3"), (0.5, "slerp_adain_5")] {
         compare(key, &slerp_adain(&latent, &latent_b, 4, alpha), &fx.get(key).1);
+    }
+}
+
+#[test]
+fn tokenizer_matches_transformers_clip_tokenizer() {
+    let fx = fixture();
+    let dir = tempfile::tempdir().unwrap();
+    write_tiny_model(dir.path(), TINY_SEED).unwrap();
+    let tokenizer = ClipTokenizer::load(&dir.path().join("tokenizer")).unwrap();
+    assert_eq!(tokenizer.pad_id, 0, "SD 2.x pads with '!', the first byte symbol");
+    let prompts: Vec<&str> = fx.metadata["prompts"].split('\n').collect();
+    assert_eq!(prompts.len(), 5);
+    for (i, prompt) in prompts.iter().enumerate() {
+        let as_ids = |key: String| -> Vec<u32> { fx.get(&key).1.iter().map(|&v| v as u32).collect() };
+        assert_eq!(tokenizer.tokens(prompt).unwrap(), as_ids(format!("tokens_raw_{i}")), "tokens of '{prompt}'");
+        assert_eq!(tokenizer.encode(prompt).unwrap(), as_ids(format!("tokens_{i}")), "padded ids of '{prompt}'");
     }
 }

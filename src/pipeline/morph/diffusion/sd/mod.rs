@@ -8,6 +8,7 @@ pub mod clip;
 pub mod lora;
 pub mod nn;
 pub mod tiny;
+pub mod tokenizer;
 pub mod unet;
 pub mod vae;
 pub mod weights;
@@ -38,13 +39,14 @@ pub struct StableDiffusion {
     pub unet: unet::Unet,
     pub vae: vae::Vae,
     pub text_encoder: clip::TextEncoder,
+    pub tokenizer: tokenizer::ClipTokenizer,
     pub schedule: super::scheduler::ScheduleConfig,
 }
 
 impl StableDiffusion {
     /// Loads every component, checking first that the folder has the diffusers layout.
     pub fn load(root: &Path, device: &burn::prelude::Device) -> Result<StableDiffusion, SdError> {
-        for part in ["unet", "vae", "text_encoder", "scheduler"] {
+        for part in ["unet", "vae", "text_encoder", "tokenizer", "scheduler"] {
             let dir = root.join(part);
             if !dir.is_dir() {
                 return Err(SdError::File {
@@ -56,6 +58,10 @@ impl StableDiffusion {
         let schedule = super::scheduler::ScheduleConfig::load(&root.join("scheduler").join("scheduler_config.json"))?;
         let vae = vae::Vae::load(&root.join("vae"), device)?;
         let text_encoder = clip::TextEncoder::load(&root.join("text_encoder"), device)?;
+        let tokenizer = tokenizer::ClipTokenizer::load(&root.join("tokenizer"))?;
+        if tokenizer.max_length > text_encoder.config.max_positions {
+            return Err(SdError::Unsupported(format!("the tokenizer pads to {} tokens, the text encoder reads {}", tokenizer.max_length, text_encoder.config.max_positions)));
+        }
         let unet = unet::Unet::load(&root.join("unet"), device)?;
         if unet.config.cross_attention_dim != text_encoder.config.hidden_size {
             return Err(SdError::Unsupported(format!(
@@ -66,6 +72,6 @@ impl StableDiffusion {
         if unet.config.in_channels != vae.config.latent_channels {
             return Err(SdError::Unsupported(format!("the UNet takes {} latent channels, the VAE makes {}", unet.config.in_channels, vae.config.latent_channels)));
         }
-        Ok(StableDiffusion { root: root.to_path_buf(), unet, vae, text_encoder, schedule })
+        Ok(StableDiffusion { root: root.to_path_buf(), unet, vae, text_encoder, tokenizer, schedule })
     }
 }

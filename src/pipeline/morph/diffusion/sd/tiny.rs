@@ -170,6 +170,9 @@ pub fn write_tiny_model(root: &Path, seed: u64) -> Result<(), SdError> {
         make_dir(&dir)?;
         write_json(&dir.join("config.json"), &config)?;
     }
+    // A few merges, so that some words are one token and others several.
+    let merges = [("c", "o"), ("co", "w</w>"), ("o", "f</w>"), ("s", "h"), ("a", "p"), ("ap", "e</w>"), ("sh", "ape</w>"), ("p", "h"), ("o", "t"), ("ot", "o</w>"), ("ph", "oto</w>"), ("t", "h"), ("th", "e</w>")];
+    super::tokenizer::write_clip_tokenizer(&root.join("tokenizer"), &merges, "!")?;
     make_dir(&root.join("scheduler"))?;
     write_json(&root.join("scheduler").join("scheduler_config.json"), &scheduler_config())?;
 
