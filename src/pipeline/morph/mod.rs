@@ -77,9 +77,13 @@ impl MorphResult {
     }
 }
 
-/// K view pairs in, K sequences out, with progress (views done, views) and cancel.
+/// K view pairs in, K sequences out, with progress (done, total) and cancel.
 pub trait Morpher: Sync {
     fn name(&self) -> &'static str;
+    /// What the progress counts ("views"; the diffusion morpher counts UNet calls).
+    fn progress_unit(&self) -> &'static str {
+        "views"
+    }
     /// What it ran with, for morph.json.
     fn settings(&self) -> serde_json::Value;
     fn morph(&self, pairs: &[ViewPair], alphas: &[f32], progress: &(dyn Fn(usize, usize) + Sync), cancel: &AtomicBool) -> Result<Vec<MorphFrames>, MorphError>;

@@ -5,5 +5,6 @@
 //! to come.
 
 pub mod interpolate;
+pub mod morpher;
 pub mod scheduler;
 pub mod sd;

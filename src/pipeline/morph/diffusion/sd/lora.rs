@@ -53,6 +53,12 @@ pub struct UnetLora {
     pub attentions: Vec<AttentionLora>,
 }
 
+/// A parameter that tracks no gradient (`Param::from_tensor` would make it trainable, which
+/// burn refuses for a tensor computed from others).
+fn constant(tensor: Tensor<2>) -> Param<Tensor<2>> {
+    Param::initialized(burn::module::ParamId::new(), tensor.detach().set_require_grad(false))
+}
+
 fn param(values: Vec<f32>, shape: [usize; 2], device: &Device) -> Param<Tensor<2>> {
     Param::from_tensor(Tensor::<2>::from_data(TensorData::new(values, shape), device))
 }
@@ -100,9 +106,10 @@ impl UnetLora {
     }
 
     /// Every tensor of `a` and `b` blended as (1 - alpha) a + alpha b (up and down factors
-    /// separately, as DiffMorpher does); both must come from the same UNet and rank.
+    /// separately, as DiffMorpher does); both must come from the same UNet and rank. The
+    /// blend tracks no gradient.
     pub fn lerp(a: &UnetLora, b: &UnetLora, alpha: f64) -> UnetLora {
-        let blend = |x: &Param<Tensor<2>>, y: &Param<Tensor<2>>| Param::from_tensor(x.val().mul_scalar(1.0 - alpha) + y.val().mul_scalar(alpha));
+        let blend = |x: &Param<Tensor<2>>, y: &Param<Tensor<2>>| constant(x.val().mul_scalar(1.0 - alpha) + y.val().mul_scalar(alpha));
         let layer = |x: &LoraLinear, y: &LoraLinear| LoraLinear { down: blend(&x.down, &y.down), up: blend(&x.up, &y.up) };
         UnetLora {
             attentions: a
@@ -116,7 +123,7 @@ impl UnetLora {
 
     /// A copy whose tensors track no gradient (for inference after training).
     pub fn frozen(&self) -> UnetLora {
-        let fix = |p: &Param<Tensor<2>>| Param::from_tensor(p.val().detach().set_require_grad(false));
+        let fix = |p: &Param<Tensor<2>>| constant(p.val());
         let layer = |l: &LoraLinear| LoraLinear { down: fix(&l.down), up: fix(&l.up) };
         UnetLora {
             attentions: self.attentions.iter().map(|a| AttentionLora { to_q: layer(&a.to_q), to_k: layer(&a.to_k), to_v: layer(&a.to_v), to_out: layer(&a.to_out) }).collect(),

@@ -175,6 +175,12 @@ impl Vae {
     /// Images [B, 3, H, W] in [-1, 1] (H and W multiples of [`VaeConfig::downscale`]) to
     /// latents: the posterior mean times the scaling factor.
     pub fn encode(&self, image: Tensor<4>) -> Tensor<4> {
+        self.encode_distribution(image).0
+    }
+
+    /// The posterior's mean and standard deviation, both times the scaling factor (the log
+    /// variance clamped to [-30, 20] as diffusers does).
+    pub fn encode_distribution(&self, image: Tensor<4>) -> (Tensor<4>, Tensor<4>) {
         let mut h = self.enc_conv_in.forward(image);
         for stage in &self.enc_down {
             for resnet in &stage.resnets {
@@ -186,7 +192,10 @@ impl Vae {
         }
         h = self.enc_mid.forward(h);
         let moments = self.quant_conv.forward(self.enc_conv_out.forward(silu(self.enc_norm_out.forward(h))));
-        moments.narrow(1, 0, self.config.latent_channels).mul_scalar(self.config.scaling_factor)
+        let latent = self.config.latent_channels;
+        let mean = moments.clone().narrow(1, 0, latent).mul_scalar(self.config.scaling_factor);
+        let std = moments.narrow(1, latent, latent).clamp(-30.0, 20.0).mul_scalar(0.5).exp().mul_scalar(self.config.scaling_factor);
+        (mean, std)
     }
 
     /// Latents back to images in about [-1, 1].

@@ -1,0 +1,149 @@
+//! The diffusion morpher end to end on the tiny random model (issue #13): LoRA training lowers
+//! its loss, inversion followed by sampling comes back near the start latent, a whole morph of
+//! one view pair is deterministic for a seed with the renders as its end frames, cancel stops
+//! it, and a folder that is not a model is refused by name.
+
+use burn::prelude::*;
+use srif_studio::pipeline::morph::diffusion::morpher::{DiffusionMorpher, DiffusionSettings, calls_per_pair};
+use srif_studio::pipeline::morph::diffusion::scheduler::Sampler;
+use srif_studio::pipeline::morph::diffusion::sd::tiny::{TINY_SEED, write_tiny_model};
+use srif_studio::pipeline::morph::{MorphError, Morpher, ViewPair};
+use srif_studio::pipeline::views::ViewCamera;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+
+fn tiny_morpher(dir: &std::path::Path, settings: DiffusionSettings) -> DiffusionMorpher {
+    write_tiny_model(dir, TINY_SEED).unwrap();
+    DiffusionMorpher::load(DiffusionSettings { model: dir.to_path_buf(), ..settings }).unwrap()
+}
+
+/// A grey-ramp disc (source) or square (target) on black, like the height-coded renders.
+fn render(square: bool, side: u32) -> image::RgbaImage {
+    image::RgbaImage::from_fn(side, side, |x, y| {
+        let (u, v) = (x as f32 / side as f32 - 0.5, y as f32 / side as f32 - 0.5);
+        let inside = if square { u.abs() < 0.3 && v.abs() < 0.3 } else { u * u + v * v < 0.12 };
+        let level = (255.0 * (0.3 + y as f32 / side as f32 * 0.7)) as u8;
+        if inside { image::Rgba([level, level, 255 - level, 255]) } else { image::Rgba([0, 0, 0, 255]) }
+    })
+}
+
+fn pair() -> ViewPair {
+    let camera = ViewCamera::fibonacci(0, 24, 24);
+    ViewPair { camera, source: render(false, 24), target: render(true, 24) }
+}
+
+fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().try_to_vec::<f32>().unwrap()
+}
+
+#[test]
+fn lora_training_lowers_the_loss() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = tiny_morpher(dir.path(), DiffusionSettings { lora_steps: 60, lora_rank: 4, lora_lr: 3e-3, ..Default::default() });
+    let image = m.image_tensor(&pair().source);
+    let latent = m.latent_of(&image);
+    let embedding = m.text_embedding("a photo of a cow").unwrap();
+    let (lora, losses) = m.train_lora(&image, &embedding, 3, &mut || Ok(())).unwrap();
+    assert_eq!(losses.len(), 60);
+    assert!(losses.iter().all(|l| l.is_finite()));
+    let fresh = m.fresh_lora(4);
+    // The same fixed draws before and after: the fit must have improved.
+    let (before, after) = (m.lora_loss(&latent, &embedding, &fresh, 99, 24), m.lora_loss(&latent, &embedding, &lora, 99, 24));
+    println!("LoRA loss on fixed draws: {before:.4} -> {after:.4}");
+    assert!(after < 0.97 * before, "{before} -> {after}");
+}
+
+/// The tiny model with its noise prediction made to depend weakly on the latent (conv_out
+/// scaled down), as a trained model's does between neighbouring timesteps: with the random
+/// weights as they are, eps changes so much from one step to the next that no inversion can
+/// be undone (DDIM inversion assumes eps(x_t) ~ eps(x_t-1)).
+fn smooth_tiny_morpher(dir: &std::path::Path, settings: DiffusionSettings) -> DiffusionMorpher {
+    write_tiny_model(dir, TINY_SEED).unwrap();
+    let path = dir.join("unet/diffusion_pytorch_model.safetensors");
+    let bytes = std::fs::read(&path).unwrap();
+    let file = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let tensors: Vec<(String, Vec<usize>, Vec<f32>)> = file
+        .tensors()
+        .into_iter()
+        .map(|(k, v)| {
+            let scale = if k == "conv_out.weight" { 0.02 } else { 1.0 };
+            let values = v.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]) * scale).collect();
+            (k, v.shape().to_vec(), values)
+        })
+        .collect();
+    srif_studio::pipeline::morph::diffusion::sd::weights::write_safetensors(&path, &tensors).unwrap();
+    DiffusionMorpher::load(DiffusionSettings { model: dir.to_path_buf(), ..settings }).unwrap()
+}
+
+#[test]
+fn inversion_then_sampling_returns_near_the_start() {
+    let dir = tempfile::tempdir().unwrap();
+    // Measured: DDIM 0.018; PNDM 0.22, because DiffMorpher's inversion steps to the repeated
+    // timestep twice while PLMS sampling steps from it once.
+    for (sampler, bound) in [(Sampler::Ddim, 0.03), (Sampler::Pndm, 0.3)] {
+        let m = smooth_tiny_morpher(dir.path(), DiffusionSettings { sampler, inference_steps: 50, ..Default::default() });
+        let latent = m.latent_of(&m.image_tensor(&pair().target));
+        let embedding = m.text_embedding("shape").unwrap();
+        let lora = m.fresh_lora(4);
+        let noise = m.invert(latent.clone(), &embedding, &lora, &mut || Ok(())).unwrap();
+        let back = m.sample(noise.clone(), &embedding, &lora, &mut srif_studio::pipeline::morph::diffusion::sd::unet::AttnControl::Plain, usize::MAX, &mut || Ok(())).unwrap();
+        let (z, n, b) = (values(latent), values(noise), values(back));
+        let norm = |v: &[f32]| v.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt();
+        let moved = norm(&z.iter().zip(&n).map(|(a, b)| a - b).collect::<Vec<_>>()) / norm(&z);
+        let error = norm(&z.iter().zip(&b).map(|(a, b)| a - b).collect::<Vec<_>>()) / norm(&z);
+        println!("{sampler:?}: the noise is {moved:.2} away (relative), the round trip {error:.4}");
+        assert!(moved > 0.5, "inversion adds noise");
+        assert!(error < bound, "{sampler:?}: round trip error {error}");
+    }
+}
+
+#[test]
+fn a_morph_is_deterministic_with_the_renders_at_its_ends() {
+    let dir = tempfile::tempdir().unwrap();
+    let settings = DiffusionSettings { lora_steps: 4, lora_rank: 4, inference_steps: 8, prompt_source: "a cow".into(), prompt_target: "a shape".into(), ..Default::default() };
+    let m = tiny_morpher(dir.path(), settings.clone());
+    let alphas = [0.0, 0.4, 0.7, 1.0];
+    let calls = AtomicUsize::new(0);
+    let total = AtomicUsize::new(0);
+    let progress = |done: usize, all: usize| {
+        calls.store(done, Ordering::Relaxed);
+        total.store(all, Ordering::Relaxed);
+    };
+    let cancel = AtomicBool::new(false);
+    let p = pair();
+    let first = m.morph(std::slice::from_ref(&p), &alphas, &progress, &cancel).unwrap();
+    assert_eq!(m.progress_unit(), "UNet calls");
+    let expected = calls_per_pair(&settings, 2);
+    assert_eq!((calls.load(Ordering::Relaxed), total.load(Ordering::Relaxed)), (expected, expected));
+    let frames = &first[0].frames;
+    assert_eq!(frames.len(), 4);
+    assert_eq!(frames[0], p.source);
+    assert_eq!(frames[3], p.target);
+    assert!(frames[1..3].iter().all(|f| f.dimensions() == (24, 24)));
+    assert_ne!(frames[1], frames[2], "different alphas give different frames");
+    assert_eq!(first[0].masks.len(), 4);
+    let second = m.morph(std::slice::from_ref(&p), &alphas, &|_, _| {}, &cancel).unwrap();
+    assert_eq!(second[0].frames, first[0].frames, "same seed, same frames");
+
+    let other = tiny_morpher(dir.path(), DiffusionSettings { seed: 5, ..settings });
+    let third = other.morph(std::slice::from_ref(&p), &alphas, &|_, _| {}, &cancel).unwrap();
+    assert_ne!(third[0].frames[1], first[0].frames[1], "another seed, another LoRA fit");
+}
+
+#[test]
+fn cancel_stops_and_bad_folders_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = tiny_morpher(dir.path(), DiffusionSettings { lora_steps: 50, inference_steps: 8, lora_rank: 4, ..Default::default() });
+    let cancel = AtomicBool::new(false);
+    let result = m.morph(&[pair()], &[0.0, 0.5, 1.0], &|done, _| {
+        if done == 3 {
+            cancel.store(true, Ordering::Relaxed);
+        }
+    }, &cancel);
+    assert!(matches!(result, Err(MorphError::Cancelled)));
+
+    let empty = tempfile::tempdir().unwrap();
+    let err = DiffusionMorpher::load(DiffusionSettings { model: empty.path().to_path_buf(), ..Default::default() }).err().unwrap();
+    assert!(err.to_string().contains("no 'unet/' folder"), "{err}");
+    let err = DiffusionMorpher::load(DiffusionSettings { model: dir.path().to_path_buf(), inference_steps: 0, ..Default::default() }).err().unwrap();
+    assert!(err.to_string().contains("must be positive"), "{err}");
+}
