@@ -284,3 +284,63 @@ pub fn splats(quick: bool) -> anyhow::Result<()> {
     );
     Ok(())
 }
+
+/// A disc (`square` false) or a square with a height ramp on black, like the views' renders.
+fn synthetic_render(square: bool, side: u32) -> image::RgbaImage {
+    image::RgbaImage::from_fn(side, side, |x, y| {
+        let (u, v) = (x as f32 / side as f32 - 0.5, y as f32 / side as f32 - 0.5);
+        let inside = if square { u.abs() < 0.3 && v.abs() < 0.3 } else { u * u + v * v < 0.12 };
+        let level = (255.0 * (0.3 + y as f32 / side as f32 * 0.7)) as u8;
+        image::Rgba(if inside { [level, level, 255 - level, 255] } else { [0, 0, 0, 255] })
+    })
+}
+
+/// The diffusion morpher (issue #13) on `model` (default: the tiny random model the tests use,
+/// written to a temporary folder): one UNet call, one LoRA training step, and a whole view
+/// pair at DiffMorpher's settings (10 frames), on the device burn runs on here.
+pub fn diffusion(model: Option<&std::path::Path>, quick: bool) -> anyhow::Result<()> {
+    use crate::pipeline::morph::diffusion::morpher::{DiffusionMorpher, DiffusionSettings, calls_per_pair};
+    use crate::pipeline::morph::diffusion::sd::unet::AttnControl;
+    use crate::pipeline::morph::{Morpher, ViewPair};
+    let tiny_dir = std::env::temp_dir().join(format!("srif-bench-tiny-sd-{}", std::process::id()));
+    let (root, label) = match model {
+        Some(m) => (m.to_path_buf(), m.display().to_string()),
+        None => {
+            crate::pipeline::morph::diffusion::sd::tiny::write_tiny_model(&tiny_dir, crate::pipeline::morph::diffusion::sd::tiny::TINY_SEED)?;
+            (tiny_dir.clone(), "the tiny test model".to_string())
+        }
+    };
+    let (m, load_s) = time(|| DiffusionMorpher::load(DiffusionSettings { model: root.clone(), ..Default::default() }));
+    let m = m?;
+    let side = m.image_size() as u32;
+    println!("== diffusion morpher: {label}, {side}x{side} images, burn device {:?}, {} threads; loaded in {load_s:.2} s", burn::prelude::Device::default(), rayon::current_num_threads());
+    let never = std::sync::atomic::AtomicBool::new(false);
+    let source = synthetic_render(false, side);
+    let image = m.image_tensor(&source);
+    let embedding = m.text_embedding("")?;
+    let latent = m.latent_of(&image);
+    let lora = m.fresh_lora(16);
+    let reps = if quick { 2 } else { 5 };
+    let (_, unet_s) = time(|| m.sample(latent.clone(), &embedding, &lora, &mut AttnControl::Plain, reps, &mut || Ok(())));
+    let unet_call = unet_s / reps as f64;
+    println!("one UNet call (guidance 1, batch 1): {:.1} ms", unet_call * 1e3);
+    let trainer = DiffusionMorpher::load(DiffusionSettings { model: root.clone(), lora_steps: reps, ..Default::default() })?;
+    let (_, lora_s) = time(|| trainer.train_lora(&image, &embedding, 0, &mut || Ok(())));
+    let lora_step = lora_s / reps as f64;
+    println!("one LoRA step (rank 16, forward + backward + AdamW): {:.1} ms", lora_step * 1e3);
+    let settings = DiffusionSettings::default();
+    let calls = calls_per_pair(&settings, 8);
+    let estimate = 2.0 * settings.lora_steps as f64 * lora_step + (calls - 2 * settings.lora_steps) as f64 * unet_call;
+    println!("a view pair at DiffMorpher's settings (10 frames: {calls} UNet calls, 400 of them LoRA steps): {estimate:.1} s estimated from these");
+    if !quick && model.is_none() {
+        let pair = ViewPair { camera: crate::pipeline::views::ViewCamera::fibonacci(0, side, side), source, target: synthetic_render(true, side) };
+        let alphas: Vec<f32> = (0..10).map(|j| j as f32 / 9.0).collect();
+        let (frames, pair_s) = time(|| m.morph(std::slice::from_ref(&pair), &alphas, &|_, _| {}, &never));
+        frames?;
+        println!("a view pair measured end to end: {pair_s:.1} s; 16 views: {:.0} s", 16.0 * pair_s);
+    } else {
+        println!("16 views: {:.0} s estimated ({:.1} h)", 16.0 * estimate, 16.0 * estimate / 3600.0);
+    }
+    let _ = std::fs::remove_dir_all(&tiny_dir);
+    Ok(())
+}

@@ -3,6 +3,8 @@
 //! one view pair is deterministic for a seed with the renders as its end frames, cancel stops
 //! it, and a folder that is not a model is refused by name.
 
+mod common;
+
 use burn::prelude::*;
 use srif_studio::pipeline::morph::diffusion::morpher::{DiffusionMorpher, DiffusionSettings, calls_per_pair};
 use srif_studio::pipeline::morph::diffusion::scheduler::Sampler;
@@ -146,4 +148,39 @@ fn cancel_stops_and_bad_folders_are_refused() {
     assert!(err.to_string().contains("no 'unet/' folder"), "{err}");
     let err = DiffusionMorpher::load(DiffusionSettings { model: dir.path().to_path_buf(), inference_steps: 0, ..Default::default() }).err().unwrap();
     assert!(err.to_string().contains("must be positive"), "{err}");
+}
+
+#[test]
+fn srif_morph_with_the_diffusion_morpher() {
+    if !common::have_gpu() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let model = dir.path().join("sd");
+    write_tiny_model(&model, TINY_SEED).unwrap();
+    let assets = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets");
+    let srif = |extra: &[&str]| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_srif"))
+            .arg("morph")
+            .arg(assets.join("teapot_a.obj"))
+            .arg(assets.join("teapot_b.obj"))
+            .arg("--out")
+            .arg(dir.path().join("out"))
+            .args(["--render-views", "4", "--size", "32", "--frames", "3", "--morpher", "diffusion"])
+            .args(extra)
+            .env("XDG_RUNTIME_DIR", std::env::var("XDG_RUNTIME_DIR").unwrap_or_else(|_| "/tmp".into()))
+            .output()
+            .unwrap()
+    };
+    let o = srif(&[]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--morpher diffusion needs --model"), "{}", String::from_utf8_lossy(&o.stderr));
+    let model_arg = model.display().to_string();
+    let o = srif(&["--model", &model_arg, "--lora-steps", "2", "--inference-steps", "4", "--lora-rank", "4", "--sampler", "ddim", "--prompt-source", "a teapot"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let morph = srif_studio::pipeline::morph::read_morph(&dir.path().join("out")).unwrap();
+    assert_eq!((morph.morpher.as_str(), morph.views.len(), morph.frame_count()), ("diffusion", 4, 3));
+    assert_eq!(morph.settings["sampler"], "ddim");
+    assert_eq!(morph.settings["prompt_source"], "a teapot");
+    assert_eq!(morph.settings["lora_steps"], 2);
 }

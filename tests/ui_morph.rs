@@ -102,3 +102,61 @@ fn the_morph_tab_follows_the_timeline_and_sessions_keep_the_morph() {
     }
     assert!(app.jobs.running().is_empty());
 }
+
+#[test]
+fn the_diffusion_morpher_runs_in_the_app_on_a_tiny_model() {
+    if !common::have_gpu() {
+        return;
+    }
+    use srif_studio::app::document::Command;
+    use srif_studio::app::files::FilePurpose;
+    use srif_studio::app::stages::morph::MorpherChoice;
+    let dir = tempfile::tempdir().unwrap();
+    let model = dir.path().join("tiny-sd");
+    srif_studio::pipeline::morph::diffusion::sd::tiny::write_tiny_model(&model, 7).unwrap();
+    let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets");
+    let options = AppOptions {
+        source: Some(assets.join("teapot_a.obj")),
+        target: Some(assets.join("teapot_b.obj")),
+        blocking_load: true,
+        tab: Some(CentralTab::Morph),
+        views: Some(ViewsSettings { views: 4, size: 32, ..Default::default() }),
+        ..Default::default()
+    };
+    let mut harness = app_harness(options, 1400.0, 860.0);
+    settle(&mut harness, std::time::Duration::from_secs(60));
+    // Picking the model folder selects the diffusion morpher without starting it.
+    harness.state_mut().file_picked(FilePurpose::DiffusionModel, model.clone());
+    harness.run_steps(3);
+    let MorpherChoice::Diffusion(mut settings) = harness.state().state.morph.morpher.clone() else { panic!("the diffusion morpher is chosen") };
+    assert_eq!(settings.model, model);
+    assert!(harness.state().morph.running.is_none());
+    assert!(harness.query_by_label("source prompt").is_some(), "its settings are shown");
+    // Small settings for the test, then Morph now.
+    settings.lora_steps = 3;
+    settings.inference_steps = 6;
+    settings.lora_rank = 4;
+    let mut morph = harness.state().state.morph.clone();
+    morph.frames = 3;
+    morph.morpher = MorpherChoice::Diffusion(settings);
+    harness.state_mut().execute(Command::SetMorphSettings(morph));
+    harness.get_by_label("Morph now").click_accesskit();
+    harness.run_steps(2);
+    settle(&mut harness, std::time::Duration::from_secs(120));
+    let app = harness.state();
+    assert_eq!(morph_status(app), StageStatus::Done, "{:?}", app.messages);
+    let result = app.morph.result.clone().unwrap();
+    assert_eq!((result.morpher.as_str(), result.views.len(), result.frame_count()), ("diffusion", 4, 3));
+    assert_eq!(result.views[0].frames[0], app.views.result.as_ref().unwrap().source.color[0]);
+
+    // A folder that is not a model: a clear message, no panic, the old result kept.
+    let mut morph = app.state.morph.clone();
+    morph.morpher = MorpherChoice::Diffusion(srif_studio::pipeline::morph::diffusion::morpher::DiffusionSettings { model: dir.path().join("nothing"), ..Default::default() });
+    harness.state_mut().execute(Command::SetMorphSettings(morph));
+    harness.get_by_label("Morph now").click_accesskit();
+    harness.run_steps(2);
+    settle(&mut harness, std::time::Duration::from_secs(30));
+    let app = harness.state();
+    assert!(app.messages.iter().any(|(_, m)| m.contains("diffusion morpher") && m.contains("no 'unet/' folder")), "{:?}", app.messages);
+    assert!(app.morph.result.is_some());
+}

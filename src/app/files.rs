@@ -31,6 +31,8 @@ pub enum FilePurpose {
     ImportMorphNpy,
     SaveMorph,
     ExportScgs,
+    /// A diffusers Stable Diffusion folder for the diffusion morpher.
+    DiffusionModel,
 }
 
 /// A completion that reports a save.
@@ -78,7 +80,7 @@ pub fn pick_file(doc: &mut Document, jobs: &mut JobRunner<Document>, purpose: Fi
     );
     let folder = matches!(
         purpose,
-        FilePurpose::SaveViews | FilePurpose::OpenSession | FilePurpose::SaveSessionAs | FilePurpose::ExportPngSweep | FilePurpose::ImportMorph | FilePurpose::SaveMorph | FilePurpose::ExportScgs
+        FilePurpose::SaveViews | FilePurpose::OpenSession | FilePurpose::SaveSessionAs | FilePurpose::ExportPngSweep | FilePurpose::ImportMorph | FilePurpose::SaveMorph | FilePurpose::ExportScgs | FilePurpose::DiffusionModel
     );
     doc.spawn(jobs, "File dialog", move |_| {
         let mut dialog = rfd::FileDialog::new();
@@ -96,7 +98,8 @@ pub fn pick_file(doc: &mut Document, jobs: &mut JobRunner<Document>, purpose: Fi
             | FilePurpose::ExportPngSweep
             | FilePurpose::ImportMorph
             | FilePurpose::SaveMorph
-            | FilePurpose::ExportScgs => dialog,
+            | FilePurpose::ExportScgs
+            | FilePurpose::DiffusionModel => dialog,
         };
         let path = if folder {
             dialog.pick_folder()
@@ -151,6 +154,17 @@ pub fn file_picked(doc: &mut Document, jobs: &mut JobRunner<Document>, purpose: 
             None => doc.error("nothing to export: train the flow first"),
         },
         FilePurpose::OpenSession => doc.open_session(jobs, path),
+        FilePurpose::DiffusionModel => {
+            // Keep the other diffusion settings when only the model changes; nothing runs yet
+            // (a diffusion morph is long: the user starts it).
+            let mut settings = match &doc.state.morph.morpher {
+                super::stages::morph::MorpherChoice::Diffusion(s) => s.clone(),
+                _ => Default::default(),
+            };
+            settings.model = path.clone();
+            doc.state.morph.morpher = super::stages::morph::MorpherChoice::Diffusion(settings);
+            doc.info(format!("diffusion morpher: model {}", path.display()));
+        }
         FilePurpose::ImportMorph | FilePurpose::ImportMorphNpy => {
             doc.state.morph.morpher = super::stages::morph::MorpherChoice::Import(path);
             doc.run_stage(jobs, "morph");

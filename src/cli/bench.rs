@@ -24,6 +24,13 @@ pub struct BenchArgs {
     /// JSON of PyTorch timings written by bench/torch_flow.py: print ratios.
     #[arg(long)]
     pub compare: Option<PathBuf>,
+    /// Only the diffusion morpher benchmark (one UNet call, one LoRA step, a view pair), on
+    /// --model or the tiny test model.
+    #[arg(long)]
+    pub diffusion: bool,
+    /// With --diffusion: a diffusers Stable Diffusion folder.
+    #[arg(long, value_name = "SD_DIR")]
+    pub model: Option<PathBuf>,
     /// Write the tiny random Stable Diffusion model the tests use (diffusers layout) and the
     /// parity inputs into this folder, then stop (for bench/diffusion_parity.py).
     #[arg(long, value_name = "DIR")]
@@ -31,7 +38,10 @@ pub struct BenchArgs {
 }
 
 pub fn run(args: BenchArgs) -> Result<()> {
-    let BenchArgs { quick, flow, scrub, morph, splats, compare, write_tiny_model } = args;
+    let BenchArgs { quick, flow, scrub, morph, splats, compare, diffusion, model, write_tiny_model } = args;
+    if diffusion {
+        return srif_studio::bench::diffusion(model.as_deref(), quick);
+    }
     if let Some(dir) = write_tiny_model {
         use srif_studio::pipeline::morph::diffusion::sd::tiny;
         tiny::write_tiny_model(&dir, tiny::TINY_SEED)?;

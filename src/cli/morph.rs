@@ -5,16 +5,114 @@ use super::InputArgs;
 use anyhow::{Context, Result, bail};
 use srif_studio::app::load_shape;
 use srif_studio::pipeline::morph::classical::ClassicalMorpher;
+use srif_studio::pipeline::morph::diffusion::morpher::{DiffusionMorpher, DiffusionSettings};
+use srif_studio::pipeline::morph::diffusion::scheduler::Sampler;
 use srif_studio::pipeline::morph::import::{ImportSource, import, parse_views, write_npy};
 use srif_studio::pipeline::morph::{Morpher, morph_views, read_morph, scgs::write_scgs, write_morph};
 use srif_studio::pipeline::views::{ViewsSettings, read_views};
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
 
-#[derive(Clone, Copy, clap::ValueEnum)]
+#[derive(Clone, Copy, PartialEq, clap::ValueEnum)]
 pub enum MorpherArg {
     Classical,
+    /// DiffMorpher on a Stable Diffusion model (--model).
+    Diffusion,
     Import,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+pub enum SamplerArg {
+    /// PLMS over PNDM's timesteps, as DiffMorpher runs SD 2.1-base (the reference's results).
+    Pndm,
+    /// Deterministic DDIM, as the paper describes it.
+    Ddim,
+}
+
+/// The diffusion morpher's settings (DiffMorpher's defaults).
+#[derive(clap::Args, Clone)]
+pub struct DiffusionArgs {
+    /// With --morpher diffusion: a diffusers Stable Diffusion folder (unet/, vae/, text_encoder/,
+    /// tokenizer/, scheduler/; safetensors), e.g. stabilityai/stable-diffusion-2-1-base.
+    #[arg(long, value_name = "SD_DIR")]
+    pub model: Option<PathBuf>,
+    /// Prompt describing the source renders.
+    #[arg(long, default_value = "")]
+    pub prompt_source: String,
+    /// Prompt describing the target renders.
+    #[arg(long, default_value = "")]
+    pub prompt_target: String,
+    #[arg(long, value_enum, default_value_t = SamplerArg::Pndm)]
+    pub sampler: SamplerArg,
+    #[arg(long, default_value_t = 50)]
+    pub inference_steps: usize,
+    /// LoRA training steps per render.
+    #[arg(long, default_value_t = 200)]
+    pub lora_steps: usize,
+    #[arg(long, default_value_t = 16)]
+    pub lora_rank: usize,
+    #[arg(long, default_value_t = 2e-4)]
+    pub lora_lr: f64,
+    /// Share of the sampling calls whose self-attention uses the endpoints' (DiffMorpher's lambda).
+    #[arg(long, default_value_t = 0.6)]
+    pub attention_lambda: f64,
+    /// Plain slerp of the inverted noises, without AdaIN.
+    #[arg(long)]
+    pub no_adain: bool,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+/// The morpher a command asked for, its settings known before any model is loaded (so that a
+/// resumed `srif run` can key the stage without loading Stable Diffusion).
+pub enum MorpherChoice {
+    Classical(ClassicalMorpher),
+    Diffusion(DiffusionSettings),
+}
+
+impl MorpherChoice {
+    pub fn new(kind: MorpherArg, d: &DiffusionArgs) -> Result<MorpherChoice> {
+        Ok(match kind {
+            MorpherArg::Diffusion => {
+                let Some(model) = &d.model else { bail!("--morpher diffusion needs --model SD_DIR: a diffusers Stable Diffusion folder (see the README)") };
+                MorpherChoice::Diffusion(DiffusionSettings {
+                    model: model.clone(),
+                    prompt_source: d.prompt_source.clone(),
+                    prompt_target: d.prompt_target.clone(),
+                    sampler: match d.sampler {
+                        SamplerArg::Pndm => Sampler::Pndm,
+                        SamplerArg::Ddim => Sampler::Ddim,
+                    },
+                    inference_steps: d.inference_steps,
+                    lora_steps: d.lora_steps,
+                    lora_rank: d.lora_rank,
+                    lora_lr: d.lora_lr,
+                    attention_lambda: d.attention_lambda,
+                    adain: !d.no_adain,
+                    seed: d.seed,
+                })
+            }
+            _ => MorpherChoice::Classical(ClassicalMorpher::default()),
+        })
+    }
+
+    pub fn settings_json(&self) -> serde_json::Value {
+        match self {
+            MorpherChoice::Classical(m) => m.settings(),
+            MorpherChoice::Diffusion(s) => serde_json::to_value(s).unwrap_or_default(),
+        }
+    }
+
+    /// The morpher itself (for diffusion: the model loaded and checked).
+    pub fn build(self) -> Result<Box<dyn Morpher>> {
+        Ok(match self {
+            MorpherChoice::Classical(m) => Box::new(m),
+            MorpherChoice::Diffusion(s) => {
+                let model = s.model.display().to_string();
+                Box::new(DiffusionMorpher::load(s).with_context(|| format!("loading the Stable Diffusion model in {model}"))?)
+            }
+        })
+    }
 }
 
 #[derive(clap::Args)]
@@ -29,6 +127,8 @@ pub struct MorphArgs {
     pub frames: usize,
     #[arg(long, value_enum, default_value_t = MorpherArg::Classical)]
     pub morpher: MorpherArg,
+    #[command(flatten)]
+    pub diffusion: DiffusionArgs,
     /// With --morpher import: a reference `.npy`, a morph folder, or a folder of per-view frame folders.
     #[arg(long)]
     pub from: Option<PathBuf>,
@@ -45,13 +145,18 @@ pub struct MorphArgs {
     pub input: InputArgs,
 }
 
-fn progress_bar(len: u64, what: &str) -> indicatif::ProgressBar {
+pub fn progress_bar(len: u64, what: &str) -> indicatif::ProgressBar {
     let bar = indicatif::ProgressBar::new(len);
     bar.set_style(indicatif::ProgressStyle::with_template(&format!("{{bar:40}} {{pos}}/{{len}} {what} {{elapsed_precise}}")).unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
     bar
 }
 
 pub fn run(args: MorphArgs) -> Result<()> {
+    // Settings are checked before anything is rendered.
+    let choice = match args.morpher {
+        MorpherArg::Import => None,
+        kind => Some(MorpherChoice::new(kind, &args.diffusion)?),
+    };
     let (views_result, cameras_json) = match args.inputs.as_slice() {
         [dir] => {
             let (v, _) = read_views(dir).with_context(|| format!("reading the views in {}", dir.display()))?;
@@ -69,16 +174,19 @@ pub fn run(args: MorphArgs) -> Result<()> {
         _ => bail!("give a views folder, or SRC and TGT"),
     };
     let cancel = AtomicBool::new(false);
-    let result = match args.morpher {
-        MorpherArg::Classical => {
-            let Some(views) = &views_result else { bail!("the classical morpher needs views") };
-            let bar = progress_bar(views.cameras.len() as u64, "views");
-            let morpher = ClassicalMorpher::default();
-            let r = morph_views(views, &morpher as &dyn Morpher, args.frames, &|done, _| bar.set_position(done as u64), &cancel)?;
+    let result = match choice {
+        Some(choice) => {
+            let Some(views) = &views_result else { bail!("morphing needs views") };
+            let morpher = choice.build()?;
+            let bar = progress_bar(0, morpher.progress_unit());
+            let r = morph_views(views, morpher.as_ref(), args.frames, &|done, total| {
+                bar.set_length(total as u64);
+                bar.set_position(done as u64)
+            }, &cancel)?;
             bar.finish_and_clear();
             r
         }
-        MorpherArg::Import => {
+        None => {
             let Some(from) = &args.from else { bail!("--morpher import needs --from PATH") };
             let views = args.views.as_deref().map(parse_views).transpose()?;
             let source = if from.is_file() {

@@ -11,8 +11,8 @@ use sha2::{Digest, Sha256};
 use srif_studio::app::load_shape;
 use srif_studio::geometry::io::atomic_write;
 use srif_studio::pipeline::flow::FlowSettings;
-use srif_studio::pipeline::morph::classical::ClassicalMorpher;
-use srif_studio::pipeline::morph::{Morpher, morph_views, read_morph, write_morph};
+use super::morph::{DiffusionArgs, MorpherArg, MorpherChoice};
+use srif_studio::pipeline::morph::{morph_views, read_morph, write_morph};
 use srif_studio::pipeline::refine::RefineSettings;
 use srif_studio::pipeline::register::{RegisterOptions, register};
 use srif_studio::pipeline::splats::extract::ExtractSettings;
@@ -43,6 +43,10 @@ pub struct RunArgs {
     /// Morph frames per view, both ends included.
     #[arg(long, default_value_t = 10)]
     pub frames: usize,
+    #[arg(long, value_enum, default_value_t = MorpherArg::Classical)]
+    pub morpher: MorpherArg,
+    #[command(flatten)]
+    pub diffusion: DiffusionArgs,
     #[arg(long)]
     pub splat_iterations: Option<usize>,
     #[arg(long)]
@@ -176,6 +180,11 @@ fn bar(len: u64, what: &str) -> indicatif::ProgressBar {
 
 pub fn run(args: RunArgs) -> Result<()> {
     let plan = args.plan();
+    // The morpher's settings are checked before anything runs.
+    if args.morpher == MorpherArg::Import {
+        anyhow::bail!("srif run morphs with --morpher classical or diffusion; import a morph with `srif morph --morpher import` and run the later stages from it");
+    }
+    let choice = MorpherChoice::new(args.morpher, &args.diffusion)?;
     let alignment = args.inputs.alignment()?;
     let weld = !args.inputs.no_weld;
     let read = |p: &Path| std::fs::read(p).with_context(|| format!("reading {}", p.display()));
@@ -205,8 +214,8 @@ pub fn run(args: RunArgs) -> Result<()> {
     )?);
 
     let morph_dir = args.out.join("morph");
-    let morpher = ClassicalMorpher::default();
-    let morph_key = key_of(&[b"morph", views_key.as_bytes(), &plan.frames.to_le_bytes(), &json_bytes(&morpher.settings())]);
+    let morph_key = key_of(&[b"morph", views_key.as_bytes(), &plan.frames.to_le_bytes(), &json_bytes(&choice.settings_json())]);
+    let mut choice = Some(choice);
     reports.push(stage(
         "morph",
         &morph_dir,
@@ -218,8 +227,12 @@ pub fn run(args: RunArgs) -> Result<()> {
         },
         |d| {
             let (v, _) = read_views(&views_dir)?;
-            let b = bar(v.cameras.len() as u64, "morph");
-            let m = morph_views(&v, &morpher as &dyn Morpher, plan.frames, &|done, _| b.set_position(done as u64), &cancel)?;
+            let morpher = choice.take().context("the morph stage ran twice")?.build()?;
+            let b = bar(0, morpher.progress_unit());
+            let m = morph_views(&v, morpher.as_ref(), plan.frames, &|done, total| {
+                b.set_length(total as u64);
+                b.set_position(done as u64)
+            }, &cancel)?;
             b.finish_and_clear();
             write_morph(&m, d, Some(&views_dir.join("cameras.json")))?;
             Ok(serde_json::json!({ "views": m.views.len(), "frames": m.frame_count(), "morpher": m.morpher }))

@@ -6,6 +6,8 @@ use crate::app::document::{Command, Document};
 use crate::app::files::FilePurpose;
 use crate::app::stage::{Stage, StageSlot};
 use crate::app::stages::morph::{MorphStage, MorpherChoice};
+use crate::pipeline::morph::diffusion::morpher::DiffusionSettings;
+use crate::pipeline::morph::diffusion::scheduler::Sampler;
 use crate::pipeline::morph::MorphResult;
 
 /// The tab's own state: textures per view and frame (made once per result), the blended
@@ -95,6 +97,41 @@ impl MorphTabState {
     }
 }
 
+/// The diffusion morpher's settings: model folder, prompts, sampler, step counts.
+fn diffusion_controls(ui: &mut egui::Ui, d: &mut DiffusionSettings, out: &mut Vec<Command>) {
+    ui.horizontal_wrapped(|ui| {
+        ui.label(format!("model: {}", d.model.display()));
+        if ui.button("Change...").clicked() {
+            out.push(Command::PickFile(FilePurpose::DiffusionModel));
+        }
+        ui.separator();
+        let l = ui.label("source prompt");
+        ui.add(egui::TextEdit::singleline(&mut d.prompt_source).desired_width(140.0)).labelled_by(l.id);
+        let l = ui.label("target prompt");
+        ui.add(egui::TextEdit::singleline(&mut d.prompt_target).desired_width(140.0)).labelled_by(l.id);
+    });
+    ui.horizontal_wrapped(|ui| {
+        egui::ComboBox::from_label("sampler").selected_text(match d.sampler {
+            Sampler::Pndm => "PNDM (reference)",
+            Sampler::Ddim => "DDIM (paper)",
+        }).show_ui(ui, |ui| {
+            ui.selectable_value(&mut d.sampler, Sampler::Pndm, "PNDM (reference)");
+            ui.selectable_value(&mut d.sampler, Sampler::Ddim, "DDIM (paper)");
+        });
+        let l = ui.label("steps");
+        ui.add(egui::DragValue::new(&mut d.inference_steps).range(1..=200)).labelled_by(l.id);
+        let l = ui.label("LoRA steps");
+        ui.add(egui::DragValue::new(&mut d.lora_steps).range(0..=2000)).labelled_by(l.id);
+        let l = ui.label("LoRA rank");
+        ui.add(egui::DragValue::new(&mut d.lora_rank).range(1..=128)).labelled_by(l.id);
+        let l = ui.label("attention lambda");
+        ui.add(egui::DragValue::new(&mut d.attention_lambda).range(0.0..=1.0).speed(0.01)).labelled_by(l.id);
+        ui.checkbox(&mut d.adain, "AdaIN");
+        let l = ui.label("seed");
+        ui.add(egui::DragValue::new(&mut d.seed)).labelled_by(l.id);
+    });
+}
+
 pub fn morph_tab(ui: &mut egui::Ui, doc: &Document, tab: &mut MorphTabState, progress: Option<f32>, out: &mut Vec<Command>) {
     tab.sync(ui.ctx(), &doc.morph);
     let mut settings = doc.state.morph.clone();
@@ -107,10 +144,19 @@ pub fn morph_tab(ui: &mut egui::Ui, doc: &Document, tab: &mut MorphTabState, pro
         }
         let import_label = match &settings.morpher {
             MorpherChoice::Import(p) => format!("Import: {}", p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()),
-            MorpherChoice::Classical => "Import...".to_string(),
+            _ => "Import...".to_string(),
         };
         if ui.radio(matches!(settings.morpher, MorpherChoice::Import(_)), import_label).on_hover_text("A morph folder (File > Import morph...) or the reference's .npy").clicked() {
             out.push(Command::PickFile(FilePurpose::ImportMorph));
+        }
+        let diffusion = matches!(settings.morpher, MorpherChoice::Diffusion(_));
+        if ui
+            .radio(diffusion, "Diffusion (DiffMorpher)...")
+            .on_hover_text("Stable Diffusion + LoRA, as the paper: pick a diffusers model folder (e.g. stable-diffusion-2-1-base). Slow without a GPU.")
+            .clicked()
+            && !diffusion
+        {
+            out.push(Command::PickFile(FilePurpose::DiffusionModel));
         }
         ui.separator();
         let running = doc.morph.running.is_some();
@@ -122,12 +168,15 @@ pub fn morph_tab(ui: &mut egui::Ui, doc: &Document, tab: &mut MorphTabState, pro
         }
         ui.checkbox(&mut tab.blend, "Blend neighbouring frames");
     });
-    // The frame count is part of the settings; the morpher choice changes through the dialog.
-    if settings.frames != doc.state.morph.frames || (settings.morpher != doc.state.morph.morpher && settings.morpher == MorpherChoice::Classical) {
+    if let MorpherChoice::Diffusion(d) = &mut settings.morpher {
+        diffusion_controls(ui, d, out);
+    }
+    // Frames and the diffusion settings change here; the import source only through its dialog.
+    if settings != doc.state.morph && !matches!(settings.morpher, MorpherChoice::Import(_)) {
         out.push(Command::SetMorphSettings(settings));
     }
     if let Some(p) = progress {
-        ui.add(egui::ProgressBar::new(p).show_percentage().text(format!("morphing views {:.0}%", p * 100.0)));
+        ui.add(egui::ProgressBar::new(p).show_percentage().text(format!("morphing {:.0}%", p * 100.0)));
     } else if doc.morph.is_stale(MorphStage::current_key(doc)) {
         ui.colored_label(egui::Color32::from_rgb(240, 190, 80), "Stale: the views or the morph settings changed since this morph was made.");
     }

@@ -177,12 +177,19 @@ fn morph_settings(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
     ui.horizontal(|ui| {
         let l = ui.label("morph frames");
         ui.add(egui::DragValue::new(&mut settings.frames).range(2..=64)).labelled_by(l.id);
-        let classical = settings.morpher == MorpherChoice::Classical;
-        egui::ComboBox::from_label("morpher").selected_text(if classical { "classical" } else { "import" }).show_ui(ui, |ui| {
-            if ui.selectable_label(classical, "classical").clicked() {
+        let name = match settings.morpher {
+            MorpherChoice::Classical => "classical",
+            MorpherChoice::Import(_) => "import",
+            MorpherChoice::Diffusion(_) => "diffusion",
+        };
+        egui::ComboBox::from_label("morpher").selected_text(name).show_ui(ui, |ui| {
+            if ui.selectable_label(name == "classical", "classical").clicked() {
                 settings.morpher = MorpherChoice::Classical;
             }
-            if ui.selectable_label(!classical, "import...").clicked() {
+            if ui.selectable_label(name == "diffusion", "diffusion (SD folder)...").clicked() && name != "diffusion" {
+                out.push(Command::PickFile(FilePurpose::DiffusionModel));
+            }
+            if ui.selectable_label(name == "import", "import...").clicked() {
                 out.push(Command::PickFile(FilePurpose::ImportMorph));
             }
         });

@@ -1,5 +1,5 @@
 //! Stage 2 in the app: the in-between images of every view, made from the views stage's
-//! renders by the classical morpher, or imported (a morph folder or the reference's `.npy`).
+//! renders by the classical morpher or the diffusion morpher (DiffMorpher), or imported (a morph folder or the reference's `.npy`).
 //! Its key is the views result it was made from plus its own settings, so new views make it
 //! stale.
 
@@ -10,6 +10,7 @@ use crate::app::session::{LoadedSession, SessionSaver};
 use crate::app::stage::{Accepted, Stage, StageSlot, StageWork};
 use crate::app::stages::views::ViewsKey;
 use crate::pipeline::morph::classical::ClassicalMorpher;
+use crate::pipeline::morph::diffusion::morpher::{DiffusionMorpher, DiffusionSettings};
 use crate::pipeline::morph::import::{ImportSource, import};
 use crate::pipeline::morph::{MorphResult, morph_views};
 use serde::{Deserialize, Serialize};
@@ -24,6 +25,8 @@ pub enum MorpherChoice {
     Classical,
     /// A morph folder (with morph.json) or a reference `.npy` (16-camera subset order).
     Import(PathBuf),
+    /// DiffMorpher on the Stable Diffusion folder in the settings.
+    Diffusion(DiffusionSettings),
 }
 
 /// The morph stage's settings (saved with the app state).
@@ -93,6 +96,11 @@ impl Stage for MorphStage {
         Ok(Box::new(move |ctl| match &settings.morpher {
             MorpherChoice::Classical => {
                 let morpher = ClassicalMorpher::default();
+                morph_views(&views, &morpher, settings.frames, &|done, total| ctl.set_progress(done as f32 / total.max(1) as f32), ctl.cancel_flag()).map_err(|e| e.to_string())
+            }
+            MorpherChoice::Diffusion(diffusion) => {
+                // Loading Stable Diffusion takes a while too: it happens here, off the UI thread.
+                let morpher = DiffusionMorpher::load(diffusion.clone()).map_err(|e| format!("diffusion morpher: {e}"))?;
                 morph_views(&views, &morpher, settings.frames, &|done, total| ctl.set_progress(done as f32 / total.max(1) as f32), ctl.cancel_flag()).map_err(|e| e.to_string())
             }
             MorpherChoice::Import(path) => {
