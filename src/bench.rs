@@ -298,13 +298,18 @@ fn synthetic_render(square: bool, side: u32) -> image::RgbaImage {
 /// The diffusion morpher (issue #13) on `model` (default: the tiny random model the tests use,
 /// written to a temporary folder): one UNet call, one LoRA training step, and a whole view
 /// pair at DiffMorpher's settings (10 frames), on the device burn runs on here.
-pub fn diffusion(model: Option<&std::path::Path>, quick: bool) -> anyhow::Result<()> {
+pub fn diffusion(model: Option<&std::path::Path>, sd21_shaped: bool, quick: bool) -> anyhow::Result<()> {
     use crate::pipeline::morph::diffusion::morpher::{DiffusionMorpher, DiffusionSettings, calls_per_pair};
     use crate::pipeline::morph::diffusion::sd::unet::AttnControl;
     use crate::pipeline::morph::{Morpher, ViewPair};
     let tiny_dir = std::env::temp_dir().join(format!("srif-bench-tiny-sd-{}", std::process::id()));
     let (root, label) = match model {
         Some(m) => (m.to_path_buf(), m.display().to_string()),
+        None if sd21_shaped => {
+            println!("writing a random model shaped like SD 2.1-base to {} (about 5 GB)", tiny_dir.display());
+            crate::pipeline::morph::diffusion::sd::tiny::write_sd21_shaped_model(&tiny_dir, 0)?;
+            (tiny_dir.clone(), "a random model with SD 2.1-base's configuration".to_string())
+        }
         None => {
             crate::pipeline::morph::diffusion::sd::tiny::write_tiny_model(&tiny_dir, crate::pipeline::morph::diffusion::sd::tiny::TINY_SEED)?;
             (tiny_dir.clone(), "the tiny test model".to_string())
@@ -332,7 +337,7 @@ pub fn diffusion(model: Option<&std::path::Path>, quick: bool) -> anyhow::Result
     let calls = calls_per_pair(&settings, 8);
     let estimate = 2.0 * settings.lora_steps as f64 * lora_step + (calls - 2 * settings.lora_steps) as f64 * unet_call;
     println!("a view pair at DiffMorpher's settings (10 frames: {calls} UNet calls, 400 of them LoRA steps): {estimate:.1} s estimated from these");
-    if !quick && model.is_none() {
+    if !quick && model.is_none() && !sd21_shaped {
         let pair = ViewPair { camera: crate::pipeline::views::ViewCamera::fibonacci(0, side, side), source, target: synthetic_render(true, side) };
         let alphas: Vec<f32> = (0..10).map(|j| j as f32 / 9.0).collect();
         let (frames, pair_s) = time(|| m.morph(std::slice::from_ref(&pair), &alphas, &|_, _| {}, &never));

@@ -184,3 +184,48 @@ fn srif_morph_with_the_diffusion_morpher() {
     assert_eq!(morph.settings["prompt_source"], "a teapot");
     assert_eq!(morph.settings["lora_steps"], 2);
 }
+
+fn grey(level: u8) -> image::RgbaImage {
+    image::RgbaImage::from_pixel(8, 8, image::Rgba([level, level, level, 255]))
+}
+
+#[test]
+fn reschedule_spreads_the_change_evenly() {
+    use srif_studio::pipeline::morph::diffusion::morpher::reschedule;
+    let alphas = [0.0, 1.0 / 3.0, 2.0 / 3.0, 1.0];
+    // Frames changing evenly keep their alphas.
+    let even: Vec<_> = [0u8, 60, 120, 180].into_iter().map(grey).collect();
+    for (a, b) in reschedule(&alphas, &even).iter().zip(&alphas) {
+        assert!((a - b).abs() < 1e-6, "{a} vs {b}");
+    }
+    // All the change in the first third: the new alphas crowd into it. Squared differences
+    // (0.8)^2 = 0.64, then 0.0004 and 0.0004: cumulative 0, 0.64, 0.6404, 0.6408 of 0.6408.
+    let front: Vec<_> = [0u8, 204, 209, 214].into_iter().map(grey).collect();
+    let moved = reschedule(&alphas, &front);
+    let d = |a: f64, b: f64| ((a - b) / 255.0).powi(2);
+    let c = [0.0, d(204.0, 0.0), d(204.0, 0.0) + d(209.0, 204.0), d(204.0, 0.0) + d(209.0, 204.0) + d(214.0, 209.0)];
+    let expected_1 = (c[3] / 3.0) / c[1] / 3.0;
+    let expected_2 = (2.0 * c[3] / 3.0) / c[1] / 3.0;
+    assert_eq!(moved[0], 0.0);
+    assert!((moved[3] - 1.0).abs() < 1e-6);
+    assert!((moved[1] as f64 - expected_1).abs() < 1e-6, "{moved:?}");
+    assert!((moved[2] as f64 - expected_2).abs() < 1e-6, "{moved:?}");
+    // Identical frames: nothing to spread.
+    assert_eq!(reschedule(&alphas, &[grey(9), grey(9), grey(9), grey(9)]), alphas.to_vec());
+}
+
+#[test]
+fn a_rescheduled_morph_records_each_views_alphas() {
+    let dir = tempfile::tempdir().unwrap();
+    let settings = DiffusionSettings { lora_steps: 2, lora_rank: 4, inference_steps: 4, reschedule: true, ..Default::default() };
+    let m = tiny_morpher(dir.path(), settings.clone());
+    let alphas = [0.0, 0.25, 0.5, 0.75, 1.0];
+    let last = AtomicUsize::new(0);
+    let out = m.morph(&[pair()], &alphas, &|done, _| last.store(done, Ordering::Relaxed), &AtomicBool::new(false)).unwrap();
+    assert_eq!(last.load(Ordering::Relaxed), calls_per_pair(&settings, 3), "two sampling passes counted");
+    assert_eq!(out[0].frames.len(), 5);
+    let recorded = m.settings()["view_alphas"][0]["alphas"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect::<Vec<_>>();
+    assert_eq!(recorded.len(), 5);
+    assert_eq!((recorded[0], recorded[4]), (0.0, 1.0));
+    assert!(recorded.windows(2).all(|w| w[0] <= w[1]), "{recorded:?}");
+}

@@ -31,6 +31,10 @@ pub struct BenchArgs {
     /// With --diffusion: a diffusers Stable Diffusion folder.
     #[arg(long, value_name = "SD_DIR")]
     pub model: Option<PathBuf>,
+    /// With --diffusion and no --model: a random model with SD 2.1-base's configuration (the
+    /// real cost without the real weights; about 5 GB written to the temporary folder).
+    #[arg(long)]
+    pub sd21_shaped: bool,
     /// Write the tiny random Stable Diffusion model the tests use (diffusers layout) and the
     /// parity inputs into this folder, then stop (for bench/diffusion_parity.py).
     #[arg(long, value_name = "DIR")]
@@ -38,9 +42,9 @@ pub struct BenchArgs {
 }
 
 pub fn run(args: BenchArgs) -> Result<()> {
-    let BenchArgs { quick, flow, scrub, morph, splats, compare, diffusion, model, write_tiny_model } = args;
+    let BenchArgs { quick, flow, scrub, morph, splats, compare, diffusion, model, sd21_shaped, write_tiny_model } = args;
     if diffusion {
-        return srif_studio::bench::diffusion(model.as_deref(), quick);
+        return srif_studio::bench::diffusion(model.as_deref(), sd21_shaped, quick);
     }
     if let Some(dir) = write_tiny_model {
         use srif_studio::pipeline::morph::diffusion::sd::tiny;

@@ -59,6 +59,10 @@ pub struct DiffusionArgs {
     /// Plain slerp of the inverted noises, without AdaIN.
     #[arg(long)]
     pub no_adain: bool,
+    /// A second pass at alphas that spread the change between frames evenly (DiffMorpher's
+    /// reschedule, with MSE in place of LPIPS); twice the sampling.
+    #[arg(long)]
+    pub reschedule: bool,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
 }
@@ -89,6 +93,7 @@ impl MorpherChoice {
                     lora_lr: d.lora_lr,
                     attention_lambda: d.attention_lambda,
                     adain: !d.no_adain,
+                    reschedule: d.reschedule,
                     seed: d.seed,
                 })
             }

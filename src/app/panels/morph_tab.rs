@@ -127,6 +127,7 @@ fn diffusion_controls(ui: &mut egui::Ui, d: &mut DiffusionSettings, out: &mut Ve
         let l = ui.label("attention lambda");
         ui.add(egui::DragValue::new(&mut d.attention_lambda).range(0.0..=1.0).speed(0.01)).labelled_by(l.id);
         ui.checkbox(&mut d.adain, "AdaIN");
+        ui.checkbox(&mut d.reschedule, "reschedule").on_hover_text("A second pass at alphas that spread the change between frames evenly (MSE in place of LPIPS)");
         let l = ui.label("seed");
         ui.add(egui::DragValue::new(&mut d.seed)).labelled_by(l.id);
     });

@@ -46,6 +46,9 @@ pub struct DiffusionSettings {
     pub attention_lambda: f64,
     /// AdaIN of the slerped noise to the blended channel statistics.
     pub adain: bool,
+    /// DiffMorpher's optional second pass at alphas that spread the change between
+    /// consecutive frames evenly (MSE in place of its LPIPS); twice the sampling.
+    pub reschedule: bool,
     pub seed: u64,
 }
 
@@ -62,6 +65,7 @@ impl Default for DiffusionSettings {
             lora_lr: 2e-4,
             attention_lambda: 0.6,
             adain: true,
+            reschedule: false,
             seed: 0,
         }
     }
@@ -74,7 +78,8 @@ pub fn calls_per_pair(settings: &DiffusionSettings, in_betweens: usize) -> usize
         Sampler::Ddim => settings.inference_steps,
     };
     let recorded = injected_calls(settings).min(sampling);
-    2 * settings.lora_steps + 2 * sampling + 2 * recorded + in_betweens * sampling
+    let passes = if settings.reschedule { 2 } else { 1 };
+    2 * settings.lora_steps + 2 * sampling + 2 * recorded + passes * in_betweens * sampling
 }
 
 /// DiffMorpher injects while the call index is below 50 x lambda (for 50 steps: 30 calls).
@@ -117,6 +122,8 @@ fn sd_error(e: SdError) -> MorphError {
 
 pub struct DiffusionMorpher {
     pub settings: DiffusionSettings,
+    /// (camera, alphas) of each view of the last morph, when rescheduled.
+    view_alphas: std::sync::Mutex<Vec<(usize, Vec<f32>)>>,
     model: StableDiffusion,
     schedule: NoiseSchedule,
     device: Device,
@@ -132,7 +139,7 @@ impl DiffusionMorpher {
         let device = Device::default().autodiff();
         let model = StableDiffusion::load(&settings.model, &device)?;
         let schedule = NoiseSchedule::new(&model.schedule)?;
-        Ok(DiffusionMorpher { settings, model, schedule, device })
+        Ok(DiffusionMorpher { settings, model, schedule, device, view_alphas: Default::default() })
     }
 
     /// The image side the model works at (e.g. 512 for SD 2.1-base).
@@ -257,43 +264,101 @@ impl DiffusionMorpher {
         Ok(x)
     }
 
-    /// The in-between images of one pair at `alphas` (all strictly between 0 and 1).
-    fn morph_pair(&self, pair: &ViewPair, alphas: &[f32], seed: u64, calls: &mut Calls) -> Result<(Vec<image::RgbaImage>, [Vec<f32>; 2]), MorphError> {
+    /// Everything a pair's frames are sampled from: LoRAs fitted to both renders, their
+    /// inverted noises and the endpoints' self-attention recordings.
+    fn prepare(&self, pair: &ViewPair, seed: u64, calls: &mut Calls) -> Result<PreparedPair, MorphError> {
         let s = &self.settings;
-        let emb = [self.text_embedding(&s.prompt_source).map_err(sd_error)?, self.text_embedding(&s.prompt_target).map_err(sd_error)?];
+        let embeddings = [self.text_embedding(&s.prompt_source).map_err(sd_error)?, self.text_embedding(&s.prompt_target).map_err(sd_error)?];
         let images = [self.image_tensor(&pair.source), self.image_tensor(&pair.target)];
-        let (lora_a, loss_a) = self.train_lora(&images[0], &emb[0], seed, &mut || calls.tick())?;
-        let (lora_b, loss_b) = self.train_lora(&images[1], &emb[1], seed.wrapping_add(1), &mut || calls.tick())?;
+        let (lora_a, _) = self.train_lora(&images[0], &embeddings[0], seed, &mut || calls.tick())?;
+        let (lora_b, _) = self.train_lora(&images[1], &embeddings[1], seed.wrapping_add(1), &mut || calls.tick())?;
         let loras = [lora_a, lora_b];
         let mut noises = Vec::new();
         for k in 0..2 {
             let latent = self.latent_of(&images[k]);
-            noises.push(self.invert(latent, &emb[k], &loras[k], &mut || calls.tick())?);
+            noises.push(self.invert(latent, &embeddings[k], &loras[k], &mut || calls.tick())?);
         }
         // The endpoints' self-attention inputs, recorded over the calls that will be injected.
         let inject = injected_calls(s);
         let mut records = Vec::new();
         for k in 0..2 {
             let mut control = AttnControl::record(inject);
-            self.sample(noises[k].clone(), &emb[k], &loras[k], &mut control, inject, &mut || calls.tick())?;
+            self.sample(noises[k].clone(), &embeddings[k], &loras[k], &mut control, inject, &mut || calls.tick())?;
             records.push(Arc::new(control.into_record().unwrap_or_default()));
         }
-        let channels = noises[0].dims()[1];
+        let shape = noises[0].dims();
         let host = |t: &Tensor<4>| t.clone().into_data().try_to_vec::<f32>().unwrap_or_default();
-        let (n0, n1) = (host(&noises[0]), host(&noises[1]));
+        let noises = [host(&noises[0]), host(&noises[1])];
+        let records = [records[0].clone(), records[1].clone()];
+        Ok(PreparedPair { embeddings, loras, noises, shape, records })
+    }
+
+    /// The in-between images of a prepared pair at `alphas` (all strictly between 0 and 1).
+    fn generate(&self, p: &PreparedPair, alphas: &[f32], size: (u32, u32), calls: &mut Calls) -> Result<Vec<image::RgbaImage>, MorphError> {
         let mut frames = Vec::new();
         for &alpha in alphas {
             let alpha = alpha as f64;
-            let blended = if s.adain { super::interpolate::slerp_adain(&n0, &n1, channels, alpha) } else { super::interpolate::slerp(&n0, &n1, alpha) };
-            let noise = Tensor::<4>::from_data(TensorData::new(blended, noises[0].dims()), &self.device);
-            let lora = UnetLora::lerp(&loras[0], &loras[1], alpha).frozen();
-            let embedding = emb[0].clone().mul_scalar(1.0 - alpha) + emb[1].clone().mul_scalar(alpha);
-            let mut control = AttnControl::inject(records[0].clone(), records[1].clone(), alpha);
+            let blended = if self.settings.adain {
+                super::interpolate::slerp_adain(&p.noises[0], &p.noises[1], p.shape[1], alpha)
+            } else {
+                super::interpolate::slerp(&p.noises[0], &p.noises[1], alpha)
+            };
+            let noise = Tensor::<4>::from_data(TensorData::new(blended, p.shape), &self.device);
+            let lora = UnetLora::lerp(&p.loras[0], &p.loras[1], alpha);
+            let embedding = p.embeddings[0].clone().mul_scalar(1.0 - alpha) + p.embeddings[1].clone().mul_scalar(alpha);
+            let mut control = AttnControl::inject(p.records[0].clone(), p.records[1].clone(), alpha);
             let latent = self.sample(noise, &embedding, &lora, &mut control, usize::MAX, &mut || calls.tick())?;
-            frames.push(self.to_image(self.model.vae.decode(latent), pair.source.width(), pair.source.height()));
+            frames.push(self.to_image(self.model.vae.decode(latent), size.0, size.1));
         }
-        Ok((frames, [loss_a, loss_b]))
+        Ok(frames)
     }
+}
+
+struct PreparedPair {
+    embeddings: [Tensor<3>; 2],
+    loras: [UnetLora; 2],
+    noises: [Vec<f32>; 2],
+    shape: [usize; 4],
+    records: [Arc<super::sd::unet::AttnRecord>; 2],
+}
+
+/// Mean squared difference of two images' RGB in [0, 1]: the distance the reschedule uses in
+/// place of LPIPS (whose AlexNet weights are not here; DiffMorpher's own code keeps MSE as the
+/// commented-out alternative).
+fn image_distance(a: &image::RgbaImage, b: &image::RgbaImage) -> f64 {
+    let b = if a.dimensions() == b.dimensions() { b.clone() } else { image::imageops::resize(b, a.width(), a.height(), image::imageops::FilterType::Triangle) };
+    let sum: f64 = a.pixels().zip(b.pixels()).map(|(p, q)| (0..3).map(|c| ((p.0[c] as f64 - q.0[c] as f64) / 255.0).powi(2)).sum::<f64>()).sum();
+    sum / (3.0 * a.width() as f64 * a.height() as f64).max(1.0)
+}
+
+/// DiffMorpher's reschedule: given frames at `alphas` (ends included, increasing), the alphas at
+/// which the cumulative distance between consecutive frames is spread evenly (piecewise-linear
+/// inverse of the normalised cumulative distance). Returns the uniform alphas back when every
+/// frame is the same.
+pub fn reschedule(alphas: &[f32], frames: &[image::RgbaImage]) -> Vec<f32> {
+    let n = alphas.len().min(frames.len());
+    if n < 3 {
+        return alphas.to_vec();
+    }
+    let mut cumulative = vec![0.0f64];
+    for w in frames[..n].windows(2) {
+        let last = *cumulative.last().unwrap_or(&0.0);
+        cumulative.push(last + image_distance(&w[0], &w[1]));
+    }
+    let total = cumulative[n - 1];
+    if !(total > 0.0) {
+        return alphas.to_vec();
+    }
+    (0..n)
+        .map(|j| {
+            let y = j as f64 / (n - 1) as f64 * total;
+            // The segment [k, k+1] whose cumulative distances bracket y (zero-length ones skipped).
+            let k = (0..n - 1).find(|&k| cumulative[k + 1] >= y && cumulative[k + 1] > cumulative[k]).unwrap_or(n - 2);
+            let (y0, y1) = (cumulative[k], cumulative[k + 1]);
+            let f = if y1 > y0 { ((y - y0) / (y1 - y0)).clamp(0.0, 1.0) } else { 0.0 };
+            (alphas[k] as f64 + f * (alphas[k + 1] - alphas[k]) as f64) as f32
+        })
+        .collect()
 }
 
 impl Morpher for DiffusionMorpher {
@@ -301,8 +366,15 @@ impl Morpher for DiffusionMorpher {
         "diffusion"
     }
 
+    /// The settings, and with the reschedule each view's alphas of the last morph.
     fn settings(&self) -> serde_json::Value {
-        serde_json::to_value(&self.settings).unwrap_or_default()
+        let mut value = serde_json::to_value(&self.settings).unwrap_or_default();
+        if self.settings.reschedule
+            && let Ok(all) = self.view_alphas.lock()
+        {
+            value["view_alphas"] = serde_json::json!(all.iter().map(|(camera, a)| serde_json::json!({"camera": camera, "alphas": a})).collect::<Vec<_>>());
+        }
+        value
     }
 
     fn progress_unit(&self) -> &'static str {
@@ -314,16 +386,36 @@ impl Morpher for DiffusionMorpher {
         let inner: Vec<f32> = alphas.iter().copied().filter(|&a| a > 0.0 && a < 1.0).collect();
         let per_pair = calls_per_pair(&self.settings, inner.len());
         let total = per_pair * pairs.len();
+        if let Ok(mut all) = self.view_alphas.lock() {
+            all.clear();
+        }
         let mut out = Vec::new();
         for (v, pair) in pairs.iter().enumerate() {
             let report = |done: usize| progress(v * per_pair + done, total);
             let mut calls = Calls { done: 0, report: &report, cancel };
-            let (generated, _) = self.morph_pair(pair, &inner, self.settings.seed.wrapping_add(1000 * v as u64), &mut calls)?;
-            let mut generated = generated.into_iter();
-            let frames: Vec<image::RgbaImage> = alphas
-                .iter()
-                .map(|&a| if a <= 0.0 { pair.source.clone() } else if a >= 1.0 { pair.target.clone() } else { generated.next().unwrap_or_else(|| pair.source.clone()) })
-                .collect();
+            let prepared = self.prepare(pair, self.settings.seed.wrapping_add(1000 * v as u64), &mut calls)?;
+            let size = (pair.source.width(), pair.source.height());
+            let with_ends = |generated: Vec<image::RgbaImage>| -> Vec<image::RgbaImage> {
+                let mut generated = generated.into_iter();
+                alphas
+                    .iter()
+                    .map(|&a| if a <= 0.0 { pair.source.clone() } else if a >= 1.0 { pair.target.clone() } else { generated.next().unwrap_or_else(|| pair.source.clone()) })
+                    .collect()
+            };
+            let mut frames = with_ends(self.generate(&prepared, &inner, size, &mut calls)?);
+            let mut used = alphas.to_vec();
+            if self.settings.reschedule {
+                // Frame j stays at time j / (F - 1); its alpha moves so that the frames change
+                // evenly, and is recorded per view in morph.json's settings.
+                used = reschedule(alphas, &frames);
+                let moved: Vec<f32> = used.iter().copied().filter(|&a| a > 0.0 && a < 1.0).collect();
+                if moved.len() == inner.len() {
+                    frames = with_ends(self.generate(&prepared, &moved, size, &mut calls)?);
+                }
+            }
+            if let Ok(mut all) = self.view_alphas.lock() {
+                all.push((pair.camera.index, used));
+            }
             let masks = frames.iter().map(mask_of).collect();
             out.push(MorphFrames { camera: pair.camera, frames, masks });
         }

@@ -162,10 +162,48 @@ pub fn write_parity_inputs(root: &Path) -> Result<(), SdError> {
 
 /// Writes the tiny model under `root` (created if needed).
 pub fn write_tiny_model(root: &Path, seed: u64) -> Result<(), SdError> {
+    write_random_model(root, [unet_config(), vae_config(), text_config()], seed)
+}
+
+/// A random model with Stable Diffusion 2.1-base's configuration (865M UNet parameters, the
+/// 23-layer OpenCLIP text tower): the real model's cost without its weights, for benchmarks.
+/// About 5 GB on disk.
+pub fn write_sd21_shaped_model(root: &Path, seed: u64) -> Result<(), SdError> {
+    let mut unet = unet_config();
+    for (k, v) in [
+        ("attention_head_dim", json!([5, 10, 20, 20])),
+        ("block_out_channels", json!([320, 640, 1280, 1280])),
+        ("cross_attention_dim", json!(1024)),
+        ("down_block_types", json!(["CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "DownBlock2D"])),
+        ("up_block_types", json!(["UpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D"])),
+        ("norm_num_groups", json!(32)),
+        ("sample_size", json!(64)),
+    ] {
+        unet[k] = v;
+    }
+    let mut vae = vae_config();
+    for (k, v) in [
+        ("block_out_channels", json!([128, 256, 512, 512])),
+        ("down_block_types", json!(["DownEncoderBlock2D", "DownEncoderBlock2D", "DownEncoderBlock2D", "DownEncoderBlock2D"])),
+        ("up_block_types", json!(["UpDecoderBlock2D", "UpDecoderBlock2D", "UpDecoderBlock2D", "UpDecoderBlock2D"])),
+        ("layers_per_block", json!(2)),
+        ("norm_num_groups", json!(32)),
+        ("sample_size", json!(512)),
+    ] {
+        vae[k] = v;
+    }
+    let mut text = text_config();
+    for (k, v) in [("hidden_size", json!(1024)), ("intermediate_size", json!(4096)), ("num_hidden_layers", json!(23)), ("num_attention_heads", json!(16)), ("projection_dim", json!(512)), ("vocab_size", json!(49408))] {
+        text[k] = v;
+    }
+    write_random_model(root, [unet, vae, text], seed)
+}
+
+fn write_random_model(root: &Path, [unet, vae, text]: [serde_json::Value; 3], seed: u64) -> Result<(), SdError> {
     let device = Device::default();
     make_dir(root)?;
     write_json(&root.join("model_index.json"), &model_index())?;
-    for (part, config) in [("unet", unet_config()), ("vae", vae_config()), ("text_encoder", text_config())] {
+    for (part, config) in [("unet", unet), ("vae", vae), ("text_encoder", text)] {
         let dir = root.join(part);
         make_dir(&dir)?;
         write_json(&dir.join("config.json"), &config)?;
