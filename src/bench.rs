@@ -318,7 +318,7 @@ pub fn diffusion(model: Option<&std::path::Path>, sd21_shaped: bool, quick: bool
     let (m, load_s) = time(|| DiffusionMorpher::load(DiffusionSettings { model: root.clone(), ..Default::default() }));
     let m = m?;
     let side = m.image_size() as u32;
-    println!("== diffusion morpher: {label}, {side}x{side} images, burn device {:?}, {} threads; loaded in {load_s:.2} s", burn::prelude::Device::default(), rayon::current_num_threads());
+    println!("== diffusion morpher: {label}, {side}x{side} images, burn device {:?}, {} threads; loaded in {load_s:.2} s", crate::pipeline::burn_device().map_err(anyhow::Error::msg)?, rayon::current_num_threads());
     let never = std::sync::atomic::AtomicBool::new(false);
     let source = synthetic_render(false, side);
     let image = m.image_tensor(&source);

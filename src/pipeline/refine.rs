@@ -151,7 +151,8 @@ pub fn refine(vertices: &[Vec3], target: &[Vec3], settings: &RefineSettings, can
     if n < 4 || target.len() < 4 {
         return None;
     }
-    let device = Device::default().autodiff();
+    // An unusable BURN_DEVICE leaves the shape as it is (the caller reports no refinement).
+    let device = crate::pipeline::burn_device().ok()?.autodiff();
     let m = settings.nodes.clamp(4, (n / 2).max(4));
     let node_idx = farthest_point_sampling(vertices, m, 0);
     let nodes: Vec<Vec3> = node_idx.iter().map(|&i| vertices[i]).collect();

@@ -264,7 +264,7 @@ fn train_flow_fast(
     cancel: &AtomicBool,
 ) -> Result<TrainOutcome, FlowError> {
     let started = std::time::Instant::now();
-    let device = Device::default();
+    let device = crate::pipeline::burn_device().map_err(FlowError::BadInput)?;
     let fp = FastProblem::new(problem(source, source_faces, target, guidance, settings, &device))?;
     let mut batch = fp.batch(settings, steps_per_unit);
     let mut net = fast::FastNet::from_weights(&FlowNet::new(settings.hidden, settings.layers, settings.seed, &device).snapshot());
@@ -411,7 +411,7 @@ fn train_flow_burn(
     cancel: &AtomicBool,
 ) -> Result<TrainOutcome, FlowError> {
     let started = std::time::Instant::now();
-    let device = Device::default().autodiff();
+    let device = crate::pipeline::burn_device().map_err(FlowError::BadInput)?.autodiff();
     // In an Option because burn's optimiser takes the network by value and hands back the new one.
     let mut net = Some(FlowNet::new(settings.hidden, settings.layers, settings.seed, &device));
     let mut optimizer = AdamConfig::new().with_epsilon(1e-8).init();
@@ -444,7 +444,7 @@ pub fn compare_gradients(
     guidance: &[GuidanceCloud],
     settings: &FlowSettings,
 ) -> Result<((TrainProgress, Vec<f32>), fast::LossAndGradient), FlowError> {
-    let device = Device::default().autodiff();
+    let device = crate::pipeline::burn_device().map_err(FlowError::BadInput)?.autodiff();
     let net = FlowNet::from_weights(weights, &device);
     let bp = BurnProblem::new(problem(source, source_faces, target, guidance, settings, &device), &device)?;
     let (total, progress) = burn_loss(&net, &bp, settings)?;
@@ -459,7 +459,7 @@ pub fn compare_gradients(
 /// Evaluate the trained flow's states at `times` for `points` on the burn side (used by tests
 /// to check the plain evaluator against the training graph).
 pub fn states_with_net(net: &FlowNet, points: &[Vec3], times: &[f32], solver: &Solver) -> Result<Vec<Vec<Vec3>>, FlowError> {
-    let device = Device::default().autodiff();
+    let device = crate::pipeline::burn_device().map_err(FlowError::BadInput)?.autodiff();
     let end_time = net.end_time();
     let end_time_2d = end_time.clone().unsqueeze_dim::<2>(0);
     let f = |x: Tensor<2>, s: f32| net.velocity(x, end_time.clone() * s) * end_time_2d.clone();

@@ -136,7 +136,7 @@ impl DiffusionMorpher {
         if settings.inference_steps == 0 || settings.lora_rank == 0 || !(0.0..=1.0).contains(&settings.attention_lambda) || !(settings.lora_lr >= 0.0) {
             return Err(SdError::Unsupported("inference steps and LoRA rank must be positive, lambda in [0, 1], the learning rate not negative".into()));
         }
-        let device = Device::default().autodiff();
+        let device = crate::pipeline::burn_device().map_err(SdError::Unsupported)?.autodiff();
         let model = StableDiffusion::load(&settings.model, &device)?;
         let schedule = NoiseSchedule::new(&model.schedule)?;
         Ok(DiffusionMorpher { settings, model, schedule, device, view_alphas: Default::default() })

@@ -10,7 +10,6 @@ use super::clip::{TextConfig, TextEncoder};
 use super::unet::{Unet, UnetConfig};
 use super::vae::{Vae, VaeConfig};
 use super::weights::{Weights, write_safetensors};
-use burn::prelude::Device;
 use serde_json::json;
 use std::path::Path;
 
@@ -135,7 +134,7 @@ pub const TINY_SEED: u64 = 7;
 /// with a latent [1, 4, 8, 8], text states [1, 77, 32], token ids [1, 77] (as f32), an image
 /// [1, 3, 16, 16] in [-1, 1], a second latent, and four noise predictions for scheduler steps.
 pub fn write_parity_inputs(root: &Path) -> Result<(), SdError> {
-    let device = Device::default();
+    let device = crate::pipeline::burn_device().map_err(SdError::Unsupported)?;
     let dir = root.join("parity");
     make_dir(&dir)?;
     let unet = Unet::load(&root.join("unet"), &device)?;
@@ -200,7 +199,7 @@ pub fn write_sd21_shaped_model(root: &Path, seed: u64) -> Result<(), SdError> {
 }
 
 fn write_random_model(root: &Path, [unet, vae, text]: [serde_json::Value; 3], seed: u64) -> Result<(), SdError> {
-    let device = Device::default();
+    let device = crate::pipeline::burn_device().map_err(SdError::Unsupported)?;
     make_dir(root)?;
     write_json(&root.join("model_index.json"), &model_index())?;
     for (part, config) in [("unet", unet), ("vae", vae), ("text_encoder", text)] {
