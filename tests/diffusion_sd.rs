@@ -239,6 +239,8 @@ fn broken_folders_give_clear_errors() {
     // A config this port does not implement, named by field.
     std::fs::write(&config_path, config.replace("\"UpBlock2D\"", "\"AttnUpBlock2D\"")).unwrap();
     assert!(expect_err(root).contains("'up_block_types'"));
+    std::fs::write(&config_path, config.replace("\"block_out_channels\": [\n    32,\n    64\n  ]", "\"block_out_channels\": []")).unwrap();
+    assert!(expect_err(root).contains("'block_out_channels': missing, empty"), "{}", expect_err(root));
     std::fs::write(&config_path, "{ not json").unwrap();
     assert!(expect_err(root).contains("not JSON"));
     std::fs::write(&config_path, &config).unwrap();

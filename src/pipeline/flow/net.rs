@@ -70,6 +70,11 @@ impl SeededRng {
     pub fn uniform(&mut self, bound: f32) -> f32 {
         (2.0 * self.next_f32() - 1.0) * bound
     }
+    /// A standard normal sample (Box-Muller from two uniforms).
+    pub fn normal(&mut self) -> f32 {
+        let u1 = self.next_f32().max(1e-7);
+        (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * self.next_f32()).cos()
+    }
 }
 
 fn tensor1(v: &[f32], device: &Device) -> Tensor<1> {

@@ -87,14 +87,8 @@ fn injected_calls(settings: &DiffusionSettings) -> usize {
     (settings.inference_steps as f64 * settings.attention_lambda).ceil() as usize
 }
 
-/// A standard normal sample (Box-Muller) from the seeded generator.
-fn normal(rng: &mut SeededRng) -> f32 {
-    let u1 = rng.next_f32().max(1e-7);
-    (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * rng.next_f32()).cos()
-}
-
 fn noise_like(shape: [usize; 4], rng: &mut SeededRng, device: &Device) -> Tensor<4> {
-    let values: Vec<f32> = (0..shape.iter().product()).map(|_| normal(rng)).collect();
+    let values: Vec<f32> = (0..shape.iter().product()).map(|_| rng.normal()).collect();
     Tensor::<4>::from_data(TensorData::new(values, shape), device)
 }
 
@@ -133,7 +127,7 @@ impl DiffusionMorpher {
     /// Loads the model onto the default device with autodiff (LoRA training needs it; frozen
     /// weights carry no gradient state).
     pub fn load(settings: DiffusionSettings) -> Result<DiffusionMorpher, SdError> {
-        if settings.inference_steps == 0 || settings.lora_rank == 0 || !(0.0..=1.0).contains(&settings.attention_lambda) || !(settings.lora_lr >= 0.0) {
+        if settings.inference_steps == 0 || settings.lora_rank == 0 || !(0.0..=1.0).contains(&settings.attention_lambda) || settings.lora_lr.is_nan() || settings.lora_lr < 0.0 {
             return Err(SdError::Unsupported("inference steps and LoRA rank must be positive, lambda in [0, 1], the learning rate not negative".into()));
         }
         let device = crate::pipeline::burn_device().map_err(SdError::Unsupported)?.autodiff();
@@ -346,7 +340,7 @@ pub fn reschedule(alphas: &[f32], frames: &[image::RgbaImage]) -> Vec<f32> {
         cumulative.push(last + image_distance(&w[0], &w[1]));
     }
     let total = cumulative[n - 1];
-    if !(total > 0.0) {
+    if total.is_nan() || total <= 0.0 {
         return alphas.to_vec();
     }
     (0..n)

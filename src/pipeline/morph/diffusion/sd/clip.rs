@@ -42,7 +42,7 @@ impl TextConfig {
             quick_gelu,
             layer_norm_eps: c.f64("layer_norm_eps", Some(1e-5))?,
         };
-        if config.hidden_size % config.heads != 0 {
+        if !config.hidden_size.is_multiple_of(config.heads) {
             return Err(SdError::Config { path: c.path, key: "num_attention_heads".into(), message: format!("hidden_size {} does not split into {} heads", config.hidden_size, config.heads) });
         }
         Ok(config)
@@ -70,11 +70,7 @@ pub struct TextEncoder {
 
 impl TextEncoder {
     pub fn load(dir: &Path, device: &Device) -> Result<TextEncoder, SdError> {
-        let config = TextConfig::load(dir)?;
-        let mut weights = Weights::load(dir, device)?;
-        let encoder = Self::from_weights(config, &mut weights)?;
-        weights.finish()?;
-        Ok(encoder)
+        super::weights::load_component(dir, device, TextConfig::load, Self::from_weights)
     }
 
     pub fn from_weights(config: TextConfig, w: &mut Weights) -> Result<TextEncoder, SdError> {

@@ -63,19 +63,12 @@ fn param(values: Vec<f32>, shape: [usize; 2], device: &Device) -> Param<Tensor<2
     Param::from_tensor(Tensor::<2>::from_data(TensorData::new(values, shape), device))
 }
 
-/// A standard normal sample from two uniforms (Box-Muller), for a seeded initialisation.
-fn normal(rng: &mut SeededRng) -> f32 {
-    let u1 = rng.next_f32().max(1e-7);
-    let u2 = rng.next_f32();
-    (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
-}
-
 impl UnetLora {
     /// A fresh LoRA of this rank for `unet`: down N(0, 1/rank²), up zero (diffusers' init).
     pub fn new(unet: &Unet, rank: usize, seed: u64, device: &Device) -> UnetLora {
         let mut rng = SeededRng::new(seed);
         let mut layer = |d_in: usize, d_out: usize| {
-            let down: Vec<f32> = (0..d_in * rank).map(|_| normal(&mut rng) / rank as f32).collect();
+            let down: Vec<f32> = (0..d_in * rank).map(|_| rng.normal() / rank as f32).collect();
             LoraLinear { down: param(down, [d_in, rank], device), up: param(vec![0.0; rank * d_out], [rank, d_out], device) }
         };
         let attentions = unet

@@ -63,7 +63,7 @@ pub struct GroupNorm {
 
 impl GroupNorm {
     pub fn load(w: &mut Weights, prefix: &str, groups: usize, channels: usize, eps: f64) -> Result<GroupNorm, SdError> {
-        if groups == 0 || channels % groups != 0 {
+        if groups == 0 || !channels.is_multiple_of(groups) {
             return Err(SdError::Unsupported(format!("{prefix}: {channels} channels do not split into {groups} groups")));
         }
         Ok(GroupNorm { weight: w.take(&format!("{prefix}.weight"), [channels])?, bias: w.take(&format!("{prefix}.bias"), [channels])?, groups, eps })

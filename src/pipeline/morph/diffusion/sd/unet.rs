@@ -393,11 +393,7 @@ pub struct Unet {
 impl Unet {
     /// Reads `dir/config.json` and the weights; every tensor of the file must be used.
     pub fn load(dir: &Path, device: &Device) -> Result<Unet, SdError> {
-        let config = UnetConfig::load(dir)?;
-        let mut weights = Weights::load(dir, device)?;
-        let unet = Self::from_weights(config, &mut weights)?;
-        weights.finish()?;
-        Ok(unet)
+        super::weights::load_component(dir, device, UnetConfig::load, Self::from_weights)
     }
 
     pub fn from_weights(config: UnetConfig, w: &mut Weights) -> Result<Unet, SdError> {
@@ -413,9 +409,9 @@ impl Unet {
 
         let mut down = Vec::new();
         let mut out_channels = ch[0];
-        for i in 0..blocks {
+        for (i, &block_channels) in ch.iter().enumerate() {
             let in_channels = out_channels;
-            out_channels = ch[i];
+            out_channels = block_channels;
             let mut resnets = Vec::new();
             let mut attentions = Vec::new();
             for j in 0..config.layers_per_block {
@@ -492,7 +488,7 @@ impl Unet {
     /// embeddings [B, L, cross_attention_dim].
     pub fn forward(&self, sample: Tensor<4>, timestep: f64, context: &Tensor<3>, lora: Option<&UnetLora>, control: &mut AttnControl) -> Tensor<4> {
         let mut record_call: Vec<Option<Tensor<3>>> = vec![None; self.record_slots];
-        let out = match control {
+        match control {
             AttnControl::Plain => self.run(sample, timestep, context, lora, &mut CallMode::Plain),
             AttnControl::Record(record) => {
                 if record.calls.len() < record.limit {
@@ -511,8 +507,7 @@ impl Unet {
                 *call += 1;
                 out
             }
-        };
-        out
+        }
     }
 
     fn run(&self, sample: Tensor<4>, timestep: f64, context: &Tensor<3>, lora: Option<&UnetLora>, mode: &mut CallMode) -> Tensor<4> {

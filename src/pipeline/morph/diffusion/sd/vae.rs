@@ -124,11 +124,7 @@ pub struct Vae {
 
 impl Vae {
     pub fn load(dir: &Path, device: &Device) -> Result<Vae, SdError> {
-        let config = VaeConfig::load(dir)?;
-        let mut weights = Weights::load(dir, device)?;
-        let vae = Self::from_weights(config, &mut weights)?;
-        weights.finish()?;
-        Ok(vae)
+        super::weights::load_component(dir, device, VaeConfig::load, Self::from_weights)
     }
 
     pub fn from_weights(config: VaeConfig, w: &mut Weights) -> Result<Vae, SdError> {
@@ -138,9 +134,9 @@ impl Vae {
         let enc_conv_in = Conv2d::load(w, "encoder.conv_in", config.in_channels, ch[0], 3, 1, 1)?;
         let mut enc_down = Vec::new();
         let mut out = ch[0];
-        for i in 0..blocks {
+        for (i, &block_channels) in ch.iter().enumerate() {
             let c_in = out;
-            out = ch[i];
+            out = block_channels;
             let resnets = (0..config.layers_per_block)
                 .map(|j| ResnetBlock::load(w, &format!("encoder.down_blocks.{i}.resnets.{j}"), if j == 0 { c_in } else { out }, out, None, groups, 1e-6))
                 .collect::<Result<_, _>>()?;
@@ -158,9 +154,9 @@ impl Vae {
         let reversed: Vec<usize> = ch.iter().rev().copied().collect();
         let mut dec_up = Vec::new();
         let mut out = reversed[0];
-        for i in 0..blocks {
+        for (i, &block_channels) in reversed.iter().enumerate() {
             let c_in = out;
-            out = reversed[i];
+            out = block_channels;
             let resnets = (0..config.layers_per_block + 1)
                 .map(|j| ResnetBlock::load(w, &format!("decoder.up_blocks.{i}.resnets.{j}"), if j == 0 { c_in } else { out }, out, None, groups, 1e-6))
                 .collect::<Result<_, _>>()?;

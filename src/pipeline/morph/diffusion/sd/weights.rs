@@ -74,8 +74,9 @@ impl ComponentConfig {
         list.iter().map(|v| v.as_str().map(str::to_string).ok_or_else(|| self.bad(key, format!("{v}: expected a string")))).collect()
     }
 
+    /// A non-empty list of positive integers.
     pub fn usizes(&self, key: &str) -> Result<Vec<usize>, SdError> {
-        let list = self.field(key).and_then(|v| v.as_array()).ok_or_else(|| self.bad(key, "missing or not a list"))?;
+        let list = self.field(key).and_then(|v| v.as_array()).filter(|l| !l.is_empty()).ok_or_else(|| self.bad(key, "missing, empty or not a list"))?;
         list.iter()
             .map(|v| v.as_u64().map(|n| n as usize).filter(|&n| n > 0).ok_or_else(|| self.bad(key, format!("{v}: expected a positive integer"))))
             .collect()
@@ -111,6 +112,9 @@ struct Entry {
     values: Vec<f32>,
 }
 
+/// A tensor as written: name, shape, row-major values.
+pub type NamedTensor = (String, Vec<usize>, Vec<f32>);
+
 /// The tensors of one safetensors file, taken by name.
 pub struct Weights {
     path: PathBuf,
@@ -118,7 +122,7 @@ pub struct Weights {
     device: Device,
     /// When set, `take` makes up every tensor it is asked for (seeded) and keeps a copy: how
     /// the tiny test models get the exact keys and shapes the networks read.
-    random: Option<(SeededRng, Vec<(String, Vec<usize>, Vec<f32>)>)>,
+    random: Option<(SeededRng, Vec<NamedTensor>)>,
 }
 
 impl Weights {
@@ -161,7 +165,7 @@ impl Weights {
     }
 
     /// The tensors a random source handed out, in request order.
-    pub fn into_invented(self) -> Vec<(String, Vec<usize>, Vec<f32>)> {
+    pub fn into_invented(self) -> Vec<NamedTensor> {
         self.random.map(|(_, made)| made).unwrap_or_default()
     }
 
@@ -206,8 +210,22 @@ impl Weights {
     }
 }
 
+/// A network from a component folder: its config, then its weights, every tensor used.
+pub fn load_component<C, T>(
+    dir: &Path,
+    device: &Device,
+    config: impl FnOnce(&Path) -> Result<C, SdError>,
+    build: impl FnOnce(C, &mut Weights) -> Result<T, SdError>,
+) -> Result<T, SdError> {
+    let config = config(dir)?;
+    let mut weights = Weights::load(dir, device)?;
+    let network = build(config, &mut weights)?;
+    weights.finish()?;
+    Ok(network)
+}
+
 /// Writes f32 tensors (name, shape, row-major values) as one safetensors file, atomically.
-pub fn write_safetensors(path: &Path, tensors: &[(String, Vec<usize>, Vec<f32>)]) -> Result<(), SdError> {
+pub fn write_safetensors(path: &Path, tensors: &[NamedTensor]) -> Result<(), SdError> {
     let fail = |message: String| SdError::File { path: path.to_path_buf(), message };
     let bytes: Vec<Vec<u8>> = tensors.iter().map(|(_, _, v)| v.iter().flat_map(|x| x.to_le_bytes()).collect()).collect();
     let views = tensors
