@@ -13,8 +13,7 @@ files, as one safetensors file that tests/diffusion_parity.rs compares against.
 Regenerate (from the repository root):
 
     python3 -m venv bench/.venv-diffusion
-    bench/.venv-diffusion/bin/pip install torch==2.15.0 diffusers==0.17.1 \
-        huggingface_hub==0.25.2 transformers==4.46.3 safetensors
+    bench/.venv-diffusion/bin/pip install -r bench/diffusion_requirements.txt
     cargo run --release -- bench --write-tiny-model /tmp/tiny-sd
     bench/.venv-diffusion/bin/python bench/diffusion_parity.py /tmp/tiny-sd \
         --out tests/data/diffusion_parity.safetensors

@@ -337,7 +337,8 @@ pub fn diffusion(model: Option<&std::path::Path>, sd21_shaped: bool, quick: bool
     let calls = calls_per_pair(&settings, 8);
     let estimate = 2.0 * settings.lora_steps as f64 * lora_step + (calls - 2 * settings.lora_steps) as f64 * unet_call;
     println!("a view pair at DiffMorpher's settings (10 frames: {calls} UNet calls, 400 of them LoRA steps): {estimate:.1} s estimated from these");
-    if !quick && model.is_none() && !sd21_shaped {
+    if !quick {
+        // Hours on a CPU at SD's size (the estimate above says how long); --quick skips it.
         let pair = ViewPair { camera: crate::pipeline::views::ViewCamera::fibonacci(0, side, side), source, target: synthetic_render(true, side) };
         let alphas: Vec<f32> = (0..10).map(|j| j as f32 / 9.0).collect();
         let (frames, pair_s) = time(|| m.morph(std::slice::from_ref(&pair), &alphas, &|_, _| {}, &never));
