@@ -61,6 +61,7 @@ pub fn flow_steps(quick: bool, compare: Option<&std::path::Path>) -> anyhow::Res
     let peak = cores * 2.0 * 16.0 * 2.0 * ghz;
     let with_burn = std::env::var_os("SRIF_BENCH_BURN").is_some();
     println!("== flow training step (RK4 8 steps = 32 evaluations, ARAP); fast path{}; nominal peak {peak:.0} GFLOP/s ({cores} cores, {ghz:.2} GHz, AVX-512)", if with_burn { " and burn flex" } else { "" });
+    matmul_kernels(quick, peak);
     for &n in points {
         for &h in hidden {
             let steps = if quick { 3 } else { 6 };
@@ -88,6 +89,42 @@ pub fn flow_steps(quick: bool, compare: Option<&std::path::Path>) -> anyhow::Res
         }
     }
     Ok(())
+}
+
+/// The hidden layers' product (512 points x H by H x H, the shape of one block's forward) on
+/// the f32 kernel (`gemm`) and on the AMX bf16x3 kernel, one core, in GFLOP/s.
+fn matmul_kernels(quick: bool, peak: f64) {
+    use crate::pipeline::flow::fast::amx;
+    let widths: &[usize] = if quick { &[128] } else { &[128, 256, 512] };
+    let one_core = peak / rayon::current_num_threads().max(1) as f64;
+    println!("   matrix kernel, 512 x H by H x H on one core (f32 AVX-512 peak {one_core:.0} GFLOP/s):");
+    for &h in widths {
+        let n = 512;
+        let a: Vec<f32> = (0..n * h).map(|i| ((i * 7919) % 1000) as f32 / 1000.0 - 0.5).collect();
+        let b: Vec<f32> = (0..h * h).map(|i| ((i * 104_729) % 1000) as f32 / 1000.0 - 0.5).collect();
+        let mut c = vec![0.0f32; n * h];
+        let reps = if quick { 5 } else { 40 };
+        let flops = 2.0 * (n * h * h) as f64 * reps as f64;
+        let (_, f32_s) = time(|| {
+            for _ in 0..reps {
+                // SAFETY: row-major n x h, h x h and n x h buffers of the lengths above.
+                unsafe {
+                    gemm::gemm(n, h, h, c.as_mut_ptr(), 1, h as isize, false, a.as_ptr(), 1, h as isize, b.as_ptr(), 1, h as isize, 1.0, 1.0, false, false, false, gemm::Parallelism::None);
+                }
+            }
+        });
+        let amx_line = if amx::available() {
+            let (_, amx_s) = time(|| {
+                for _ in 0..reps {
+                    amx::matmul(n, h, h, amx::Left::Plain(amx::MatRef { data: &a, rs: h, cs: 1 }), amx::Right::Data(amx::MatRef { data: &b, rs: h, cs: 1 }), &mut c, h, false);
+                }
+            });
+            format!("AMX bf16x3 {:.0} GFLOP/s ({:.2}x)", flops / amx_s / 1e9, f32_s / amx_s)
+        } else {
+            "AMX: not on this CPU".to_string()
+        };
+        println!("     H = {h:3}: f32 {:.0} GFLOP/s, {amx_line}", flops / f32_s / 1e9);
+    }
 }
 
 /// Run the benchmarks and print a table. `quick` uses smaller sizes (for smoke runs).

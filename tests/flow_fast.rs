@@ -52,6 +52,7 @@ fn check(settings: &FlowSettings, what: &str) {
     let norm = |v: &[f32]| v.iter().map(|x| (x * x) as f64).sum::<f64>().sqrt();
     let diff: Vec<f32> = burn_grad.iter().zip(&fast.gradient).map(|(a, b)| a - b).collect();
     assert!(norm(&diff) / norm(&burn_grad) < 1e-4, "{what}: whole gradient relative error {}", norm(&diff) / norm(&burn_grad));
+    eprintln!("{what}: worst entry {:.2e}, whole gradient {:.2e}", worst.0, norm(&diff) / norm(&burn_grad));
     let last = burn_grad.len() - 1;
     assert!(burn_grad[last].abs() > 0.0 && rel(burn_grad[last], fast.gradient[last]) < 1e-3, "{what}: d/d log T {} vs {}", burn_grad[last], fast.gradient[last]);
 }
@@ -85,4 +86,12 @@ fn fast_and_burn_training_curves_stay_close() {
     }
     let (first, last) = (fast.history[0].total, fast.history[149].total);
     assert!(last < 0.8 * first, "the fast path trains: {first} -> {last}");
+}
+
+#[test]
+fn the_fast_path_gives_burns_loss_and_gradient_at_width_256() {
+    // Wide enough that the hidden products run on the AMX kernel where the CPU has it.
+    assert!(256 >= srif_studio::pipeline::flow::fast::AMX_MIN_WIDTH);
+    let settings = FlowSettings { hidden: 256, points: 200, steps: 1, ..Default::default() };
+    check(&settings, "ARAP, width 256");
 }

@@ -19,6 +19,7 @@ use super::weights::{FlowWeights, LayerWeights};
 use gemm::{Parallelism, gemm};
 use rayon::prelude::*;
 
+pub mod amx;
 mod train;
 pub use train::{Adam, Batch, Cloud, LossAndGradient, loss_and_gradient};
 
@@ -210,9 +211,25 @@ fn tanh_backward_generic(d: &mut [f32], h: &[f32]) {
 }
 dispatch!(tanh_backward_generic, tanh_backward_wide, fn tanh_backward(d: &mut [f32], h: &[f32]));
 
+/// The narrowest weight matrix whose products go to the AMX kernel (where the CPU has it).
+/// Measured on this machine's two cores, whole training steps A/B: at H 256 and 512 AMX was
+/// 1.04-1.37x faster than the f32 kernels on every row; at H 128 it was slower or level on
+/// two runs of three (the products are a smaller share of the step there, and packing each
+/// operand three times costs about what the tiles save).
+pub const AMX_MIN_WIDTH: usize = 256;
+
+/// Whether a product with `points` rows over a `width_in` x `width_out` weight matrix goes to
+/// the AMX kernel: the 3-wide first and last layers and narrow networks stay on f32.
+fn on_amx(points: usize, width_in: usize, width_out: usize) -> bool {
+    points >= 32 && width_in >= AMX_MIN_WIDTH && width_out >= AMX_MIN_WIDTH && amx::available()
+}
+
 /// out (n x m) = a (n x k) · b (k x m), or += with `accumulate`. Row-major.
 fn matmul(n: usize, k: usize, m: usize, a: &[f32], b: &[f32], out: &mut [f32], accumulate: bool) {
     debug_assert!(a.len() >= n * k && b.len() >= k * m && out.len() >= n * m);
+    if on_amx(n, k, m) {
+        return amx::matmul(n, k, m, amx::Left::Plain(amx::MatRef { data: a, rs: k, cs: 1 }), amx::Right::Weights(amx::MatRef { data: b, rs: m, cs: 1 }), out, m, accumulate);
+    }
     // SAFETY: the slices hold the n x k, k x m and n x m row-major matrices the strides describe.
     unsafe {
         gemm(n, m, k, out.as_mut_ptr(), 1, m as isize, accumulate, a.as_ptr(), 1, k as isize, b.as_ptr(), 1, m as isize, 1.0, 1.0, false, false, false, Parallelism::None);
@@ -221,6 +238,9 @@ fn matmul(n: usize, k: usize, m: usize, a: &[f32], b: &[f32], out: &mut [f32], a
 
 /// out (k x m) += aᵀ · b, with a (n x k) and b (n x m).
 fn matmul_at_b(n: usize, k: usize, m: usize, a: &[f32], b: &[f32], out: &mut [f32]) {
+    if on_amx(n, k, m) {
+        return amx::matmul(k, n, m, amx::Left::Transposed { x: a, ld: k }, amx::Right::Data(amx::MatRef { data: b, rs: m, cs: 1 }), out, m, true);
+    }
     // SAFETY: aᵀ is read through swapped strides of the same n x k buffer.
     unsafe {
         gemm(k, m, n, out.as_mut_ptr(), 1, m as isize, true, a.as_ptr(), k as isize, 1, b.as_ptr(), 1, m as isize, 1.0, 1.0, false, false, false, Parallelism::None);
@@ -229,6 +249,9 @@ fn matmul_at_b(n: usize, k: usize, m: usize, a: &[f32], b: &[f32], out: &mut [f3
 
 /// out (n x k) = a (n x m) · bᵀ, with b (k x m).
 fn matmul_a_bt(n: usize, m: usize, k: usize, a: &[f32], b: &[f32], out: &mut [f32]) {
+    if on_amx(n, m, k) {
+        return amx::matmul(n, m, k, amx::Left::Plain(amx::MatRef { data: a, rs: m, cs: 1 }), amx::Right::Weights(amx::MatRef { data: b, rs: 1, cs: m }), out, k, false);
+    }
     // SAFETY: bᵀ is read through swapped strides of the same k x m buffer.
     unsafe {
         gemm(n, k, m, out.as_mut_ptr(), 1, k as isize, false, a.as_ptr(), 1, m as isize, b.as_ptr(), m as isize, 1, 1.0, 1.0, false, false, false, Parallelism::None);
