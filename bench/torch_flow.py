@@ -7,8 +7,8 @@ best-fit rotations over 18 nearest neighbours, weight 2), Adam 1e-3, on the same
 (a torus of 20,000 vertices as target, shrunk by 0.9 as source, farthest point sampled to N).
 
     python3 -m venv bench/.venv && bench/.venv/bin/pip install torch torchdiffeq
-    bench/.venv/bin/python bench/torch_flow.py --out bench/torch_flow.json
-    cargo run --release -- bench --flow --compare bench/torch_flow.json
+    bench/.venv/bin/python bench/torch_flow.py --rounds 3 --out bench/torch_flow.json
+    cargo run --release -- bench --flow --rounds 3 --compare bench/torch_flow.json
 
 Writes {"N,H": milliseconds per step} for the sizes below.
 """
@@ -114,14 +114,20 @@ def step_time(n, hidden, steps=6):
     net = Flow(hidden)
     opt = torch.optim.Adam(net.parameters(), lr=1e-3, eps=1e-8)
     times = torch.tensor([0.0, 1.0])
-    start = time.perf_counter()
-    for _ in range(steps):
+
+    def one_step():
         ys = net(source, times)
         loss = 10 * chamfer(ys[0], source) + 10 * chamfer(ys[-1], target)
         loss = loss + 2 * sum(arap(y, source, nbr) for y in ys) / len(ys)
         opt.zero_grad()
         loss.backward()
         opt.step()
+
+    # One untimed step first, as srif bench does: it pays for the first allocations.
+    one_step()
+    start = time.perf_counter()
+    for _ in range(steps):
+        one_step()
     return (time.perf_counter() - start) * 1000.0 / steps
 
 
@@ -129,12 +135,15 @@ def main():
     p = argparse.ArgumentParser()
     p.add_argument("--out", default="bench/torch_flow.json")
     p.add_argument("--threads", type=int, default=2)
+    # The machine's timings move by 10-30 % between minutes: the fastest of a few rounds is
+    # what `srif bench --flow --rounds R` reports too.
+    p.add_argument("--rounds", type=int, default=1)
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     result = {}
     for n in (1000, 2000, 5000):
         for h in (128, 256, 512):
-            ms = step_time(n, h)
+            ms = min(step_time(n, h) for _ in range(max(args.rounds, 1)))
             result[f"{n},{h}"] = ms
             print(f"N = {n:5}, H = {h:3}: {ms:8.1f} ms/step", flush=True)
     with open(args.out, "w") as f:

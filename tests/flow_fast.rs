@@ -91,7 +91,6 @@ fn fast_and_burn_training_curves_stay_close() {
 #[test]
 fn the_fast_path_gives_burns_loss_and_gradient_at_width_256() {
     // Wide enough that the hidden products run on the AMX kernel where the CPU has it.
-    assert!(256 >= srif_studio::pipeline::flow::fast::AMX_MIN_WIDTH);
-    let settings = FlowSettings { hidden: 256, points: 200, steps: 1, ..Default::default() };
+    let settings = FlowSettings { hidden: srif_studio::pipeline::flow::fast::AMX_MIN_WIDTH, points: 200, steps: 1, ..Default::default() };
     check(&settings, "ARAP, width 256");
 }

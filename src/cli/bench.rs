@@ -24,6 +24,9 @@ pub struct BenchArgs {
     /// JSON of PyTorch timings written by bench/torch_flow.py: print ratios.
     #[arg(long)]
     pub compare: Option<PathBuf>,
+    /// With --flow: measure each row this many times (alternating the AMX and f32-only kernels where the CPU has AMX) and report the fastest
+    #[arg(long, default_value_t = 1)]
+    pub rounds: usize,
     /// Only the diffusion morpher benchmark (one UNet call, one LoRA step, a view pair), on
     /// --model or the tiny test model.
     #[arg(long)]
@@ -42,7 +45,7 @@ pub struct BenchArgs {
 }
 
 pub fn run(args: BenchArgs) -> Result<()> {
-    let BenchArgs { quick, flow, scrub, morph, splats, compare, diffusion, model, sd21_shaped, write_tiny_model } = args;
+    let BenchArgs { quick, flow, scrub, morph, splats, compare, rounds, diffusion, model, sd21_shaped, write_tiny_model } = args;
     if diffusion {
         return srif_studio::bench::diffusion(model.as_deref(), sd21_shaped, quick);
     }
@@ -65,5 +68,5 @@ pub fn run(args: BenchArgs) -> Result<()> {
     if !flow {
         srif_studio::bench::run(quick)?;
     }
-    srif_studio::bench::flow_steps(quick, compare.as_deref())
+    srif_studio::bench::flow_steps(quick, compare.as_deref(), rounds)
 }

@@ -19,9 +19,22 @@ mod imp {
     use std::arch::asm;
     use std::cell::RefCell;
     use std::sync::OnceLock;
+    use std::sync::atomic::{AtomicBool, Ordering};
+
+    static TURNED_OFF: AtomicBool = AtomicBool::new(false);
+
+    /// Turn the AMX path off or back on for this process (the benchmark's A/B runs; results
+    /// agree to about 1e-5 either way, so switching between steps is harmless).
+    pub fn set_enabled(on: bool) {
+        TURNED_OFF.store(!on, Ordering::Relaxed);
+    }
 
     /// Whether this CPU and kernel run AMX-BF16, and the user did not turn it off.
     pub fn available() -> bool {
+        supported() && !TURNED_OFF.load(Ordering::Relaxed)
+    }
+
+    fn supported() -> bool {
         static AVAILABLE: OnceLock<bool> = OnceLock::new();
         *AVAILABLE.get_or_init(|| {
             if std::env::var("SRIF_FLOW_GEMM").is_ok_and(|v| v.eq_ignore_ascii_case("f32")) {
@@ -330,6 +343,7 @@ mod imp {
 
     /// C (m x n, row-major, row stride ldc) = A B, or += with `accumulate`. Only call when
     /// [`available`] said yes.
+    #[allow(clippy::too_many_arguments)] // the shape, two operands and the output's layout
     pub fn matmul(m: usize, k: usize, n: usize, a_src: Left, b_src: Right, c: &mut [f32], ldc: usize, accumulate: bool) {
         assert!(available(), "the AMX path was called on a machine without it");
         let (mp, kp, np) = (m.div_ceil(32) * 32, k.div_ceil(32) * 32, n.div_ceil(32) * 32);
@@ -442,6 +456,7 @@ mod imp {
     pub fn available() -> bool {
         false
     }
+    pub fn set_enabled(_: bool) {}
     #[derive(Clone, Copy)]
     pub struct MatRef<'a> {
         pub data: &'a [f32],
@@ -462,4 +477,4 @@ mod imp {
     }
 }
 
-pub use imp::{Left, MatRef, Right, available, matmul};
+pub use imp::{Left, MatRef, Right, available, matmul, set_enabled};
