@@ -20,6 +20,11 @@ fn relative_error(c: &[f32], reference: &[f64]) -> f64 {
     c.iter().zip(reference).map(|(a, b)| (*a as f64 - b).abs()).fold(0.0, f64::max) / scale
 }
 
+/// A (m x k) B (k x n) in f64, both row-major.
+fn product_f64(m: usize, k: usize, n: usize, a: &[f32], b: &[f32]) -> Vec<f64> {
+    (0..m * n).map(|q| (0..k).map(|p| a[(q / n) * k + p] as f64 * b[p * n + q % n] as f64).sum()).collect()
+}
+
 #[test]
 fn amx_products_match_f64_for_every_layout() {
     if !amx::available() {
@@ -32,13 +37,8 @@ fn amx_products_match_f64_for_every_layout() {
         let b = lcg(2 + n as u64, k * n);
         let c0 = lcg(3, m * n);
         // Plain A (m x k) and B (k x n), accumulating onto c0.
-        let mut reference = vec![0.0f64; m * n];
-        for i in 0..m {
-            for j in 0..n {
-                let dot: f64 = (0..k).map(|p| a[i * k + p] as f64 * b[p * n + j] as f64).sum();
-                reference[i * n + j] = c0[i * n + j] as f64 + dot;
-            }
-        }
+        let plain = product_f64(m, k, n, &a, &b);
+        let reference: Vec<f64> = plain.iter().zip(&c0).map(|(p, c)| p + *c as f64).collect();
         let mut c = c0.clone();
         amx::matmul(m, k, n, Left::Plain(MatRef { data: &a, rs: k, cs: 1 }), Right::Data(MatRef { data: &b, rs: n, cs: 1 }), &mut c, n, true);
         let e = relative_error(&c, &reference);
@@ -48,7 +48,6 @@ fn amx_products_match_f64_for_every_layout() {
         let y: Vec<f32> = (0..n * k).map(|q| b[(q % k) * n + q / k]).collect();
         let mut c = vec![f32::NAN; m * n];
         amx::matmul(m, k, n, Left::Transposed { x: &x, ld: m }, Right::Data(MatRef { data: &y, rs: 1, cs: k }), &mut c, n, false);
-        let plain: Vec<f64> = reference.iter().zip(&c0).map(|(r, c)| r - *c as f64).collect();
         let e = relative_error(&c, &plain);
         assert!(e < 3e-5, "{m}x{k}x{n} transposed: relative error {e}");
     }
@@ -96,12 +95,7 @@ fn kept_weights_are_repacked_when_they_change_in_place() {
     for round in 0..3 {
         let mut c = vec![0.0f32; m * n];
         amx::matmul(m, k, n, Left::Plain(MatRef { data: &a, rs: k, cs: 1 }), Right::Weights(MatRef { data: &w, rs: n, cs: 1 }), &mut c, n, false);
-        let mut reference = vec![0.0f64; m * n];
-        for i in 0..m {
-            for j in 0..n {
-                reference[i * n + j] = (0..k).map(|p| a[i * k + p] as f64 * w[p * n + j] as f64).sum();
-            }
-        }
+        let reference = product_f64(m, k, n, &a, &w);
         let e = relative_error(&c, &reference);
         assert!(e < 3e-5, "round {round}: relative error {e}");
         // One entry changed, as one Adam step might leave most of a matrix alone.

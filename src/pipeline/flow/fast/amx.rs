@@ -14,8 +14,51 @@
 //! tile registers only to a process that asks (`arch_prctl(ARCH_REQ_XCOMP_PERM)`), once;
 //! [`available`] asks and says whether the path can run. `SRIF_FLOW_GEMM=f32` turns it off.
 
+/// A read-only matrix view: element (i, j) at `data[i * rs + j * cs]`.
+#[derive(Clone, Copy)]
+pub struct MatRef<'a> {
+    pub data: &'a [f32],
+    pub rs: usize,
+    pub cs: usize,
+}
+
+/// Where A comes from.
+pub enum Left<'a> {
+    Plain(MatRef<'a>),
+    /// Xᵀ for X (k x m) row-major with row stride `ld`.
+    Transposed { x: &'a [f32], ld: usize },
+}
+
+/// The right-hand side, and whether it is a weight matrix worth keeping packed.
+#[derive(Clone, Copy)]
+pub enum Right<'a> {
+    Data(MatRef<'a>),
+    Weights(MatRef<'a>),
+}
+
+// Only the AMX path copies (the other platform has no kernel to feed).
+#[cfg_attr(not(all(target_arch = "x86_64", target_os = "linux")), allow(dead_code))]
+impl MatRef<'_> {
+    /// The k x n matrix this view shows, row-major, into `out` (a 16 x 16 block at a time, so
+    /// both sides stay in cache when the view is transposed).
+    fn copy_row_major(&self, k: usize, n: usize, out: &mut Vec<f32>) {
+        out.clear();
+        out.resize(k * n, 0.0);
+        for r0 in (0..k).step_by(16) {
+            for j0 in (0..n).step_by(16) {
+                for j in j0..(j0 + 16).min(n) {
+                    for r in r0..(r0 + 16).min(k) {
+                        out[r * n + j] = self.data[r * self.rs + j * self.cs];
+                    }
+                }
+            }
+        }
+    }
+}
+
 #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
 mod imp {
+    use super::{Left, MatRef, Right};
     use std::arch::asm;
     use std::cell::RefCell;
     use std::sync::OnceLock;
@@ -59,13 +102,6 @@ mod imp {
         })
     }
 
-    /// A read-only matrix view: element (i, j) at `data[i * rs + j * cs]`.
-    #[derive(Clone, Copy)]
-    pub struct MatRef<'a> {
-        pub data: &'a [f32],
-        pub rs: usize,
-        pub cs: usize,
-    }
 
     use std::arch::x86_64::*;
 
@@ -306,39 +342,14 @@ mod imp {
         static BUFFERS: RefCell<Buffers> = const { RefCell::new(Buffers { a: Vec::new(), b: Vec::new(), c: Vec::new(), copy: Vec::new(), weights: Vec::new() }) };
     }
 
-    /// B'' from any layout: row-major directly, anything else through a row-major copy (a
-    /// 16 x 16 block at a time, so both sides stay in cache).
+    /// B'' from any layout: row-major directly, anything else through a row-major copy.
     fn pack_right(k: usize, n: usize, b: MatRef, kp: usize, np: usize, out: &mut [u32], copy: &mut Vec<f32>) {
         // SAFETY (both calls): matmul checked AVX-512F/BW before coming here.
         if b.cs == 1 {
             return unsafe { pack_b(k, n, b.data, b.rs, kp, np, out) };
         }
-        copy.clear();
-        copy.resize(k * n, 0.0);
-        for r0 in (0..k).step_by(16) {
-            for j0 in (0..n).step_by(16) {
-                for j in j0..(j0 + 16).min(n) {
-                    for r in r0..(r0 + 16).min(k) {
-                        copy[r * n + j] = b.data[r * b.rs + j * b.cs];
-                    }
-                }
-            }
-        }
+        b.copy_row_major(k, n, copy);
         unsafe { pack_b(k, n, copy, n, kp, np, out) }
-    }
-
-    /// Where A comes from.
-    pub enum Left<'a> {
-        Plain(MatRef<'a>),
-        /// Xᵀ for X (k x m) row-major with row stride `ld`.
-        Transposed { x: &'a [f32], ld: usize },
-    }
-
-    /// The right-hand side, and whether it is a weight matrix worth keeping packed.
-    #[derive(Clone, Copy)]
-    pub enum Right<'a> {
-        Data(MatRef<'a>),
-        Weights(MatRef<'a>),
     }
 
     /// C (m x n, row-major, row stride ldc) = A B, or += with `accumulate`. Only call when
@@ -355,8 +366,7 @@ mod imp {
                 match a_src {
                     Left::Plain(a_src) if a_src.cs == 1 => pack_a(m, k, a_src.data, a_src.rs, mp, kp, std::slice::from_raw_parts_mut(a.as_mut_ptr().cast::<u16>(), a.len() * 2)),
                     Left::Plain(a_src) => {
-                        copy.clear();
-                        copy.extend((0..m).flat_map(|i| (0..k).map(move |j| a_src.data[i * a_src.rs + j * a_src.cs])));
+                        a_src.copy_row_major(m, k, copy);
                         pack_a(m, k, copy, k, mp, kp, std::slice::from_raw_parts_mut(a.as_mut_ptr().cast::<u16>(), a.len() * 2));
                     }
                     Left::Transposed { x, ld } => pack_a_transposed(m, k, x, ld, mp, kp, a),
@@ -457,24 +467,10 @@ mod imp {
         false
     }
     pub fn set_enabled(_: bool) {}
-    #[derive(Clone, Copy)]
-    pub struct MatRef<'a> {
-        pub data: &'a [f32],
-        pub rs: usize,
-        pub cs: usize,
-    }
-    pub enum Left<'a> {
-        Plain(MatRef<'a>),
-        Transposed { x: &'a [f32], ld: usize },
-    }
-    #[derive(Clone, Copy)]
-    pub enum Right<'a> {
-        Data(MatRef<'a>),
-        Weights(MatRef<'a>),
-    }
+    use super::{Left, Right};
     pub fn matmul(_: usize, _: usize, _: usize, _: Left, _: Right, _: &mut [f32], _: usize, _: bool) {
         unreachable!("available() is false on this platform")
     }
 }
 
-pub use imp::{Left, MatRef, Right, available, matmul, set_enabled};
+pub use imp::{available, matmul, set_enabled};
