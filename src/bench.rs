@@ -42,7 +42,8 @@ fn time<T>(f: impl FnOnce() -> T) -> (T, f64) {
 }
 
 /// Training step time of the flow for several point counts and widths (RK4, 8 steps, ARAP).
-pub fn flow_steps(quick: bool, compare: Option<&std::path::Path>, rounds: usize) -> anyhow::Result<()> {
+/// `rows`: (N, H) pairs to measure instead of the whole table (empty: all of it).
+pub fn flow_steps(quick: bool, compare: Option<&std::path::Path>, rounds: usize, rows: &[(usize, usize)]) -> anyhow::Result<()> {
     // Timings of the same step in PyTorch (bench/torch_flow.py), keyed "N,H".
     let torch: Option<std::collections::HashMap<String, f64>> = match compare {
         Some(p) => Some(serde_json::from_str(&std::fs::read_to_string(p)?)?),
@@ -61,50 +62,52 @@ pub fn flow_steps(quick: bool, compare: Option<&std::path::Path>, rounds: usize)
     let peak = cores * 2.0 * 16.0 * 2.0 * ghz;
     let with_burn = std::env::var_os("SRIF_BENCH_BURN").is_some();
     println!("== flow training step (RK4 8 steps = 32 evaluations, ARAP); fast path{}; nominal peak {peak:.0} GFLOP/s ({cores} cores, {ghz:.2} GHz, AVX-512)", if with_burn { " and burn flex" } else { "" });
-    matmul_kernels(quick, peak);
+    if rows.is_empty() {
+        matmul_kernels(quick, peak);
+    }
     use crate::pipeline::flow::fast::amx;
     // This machine's timings move by 10-30 % from one minute to the next, so each row is
     // measured `rounds` times, alternating the default kernels with the f32-only ones where
     // the CPU has AMX, and the fastest of each is reported.
-    let ab = amx::available();
+    // SRIF_BENCH_DEFAULT_ONLY: skip the f32-only runs (for profiling the default kernels alone).
+    let ab = amx::available() && std::env::var_os("SRIF_BENCH_DEFAULT_ONLY").is_none();
     if ab {
         println!("   each row: fastest of {rounds} rounds; 'default' uses AMX for widths >= {}, 'f32' the gemm crate only", crate::pipeline::flow::fast::AMX_MIN_WIDTH);
     }
-    for &n in points {
-        for &h in hidden {
-            let steps = if quick { 3 } else { 6 };
-            let time_step = |trainer, steps: usize| -> anyhow::Result<f64> {
-                // One extra step pays for the first allocations; the rest are timed.
-                let settings = FlowSettings { steps: steps + 1, points: n, hidden: h, preview_every: 0, trainer, ..Default::default() };
-                let mut first = None;
-                let started = std::time::Instant::now();
-                train_flow(&source, &[], &target_mesh.positions, &[], &settings, &mut |p, _| {
-                    if p.step == 1 {
-                        first = Some(started.elapsed().as_secs_f64());
-                    }
-                }, &never)?;
-                Ok((started.elapsed().as_secs_f64() - first.unwrap_or(0.0)) * 1000.0 / steps as f64)
-            };
-            let (mut best, mut best_f32) = (f64::INFINITY, f64::INFINITY);
-            for _ in 0..rounds.max(1) {
-                best = best.min(time_step(Trainer::Fast, steps)?);
-                if ab {
-                    amx::set_enabled(false);
-                    let t = time_step(Trainer::Fast, steps);
-                    amx::set_enabled(true);
-                    best_f32 = best_f32.min(t?);
+    let table: Vec<(usize, usize)> = if rows.is_empty() { points.iter().flat_map(|&n| hidden.iter().map(move |&h| (n, h))).collect() } else { rows.to_vec() };
+    for &(n, h) in &table {
+        let steps = if quick { 3 } else { 6 };
+        let time_step = |trainer, steps: usize| -> anyhow::Result<f64> {
+            // One extra step pays for the first allocations; the rest are timed.
+            let settings = FlowSettings { steps: steps + 1, points: n, hidden: h, preview_every: 0, trainer, ..Default::default() };
+            let mut first = None;
+            let started = std::time::Instant::now();
+            train_flow(&source, &[], &target_mesh.positions, &[], &settings, &mut |p, _| {
+                if p.step == 1 {
+                    first = Some(started.elapsed().as_secs_f64());
                 }
+            }, &never)?;
+            Ok((started.elapsed().as_secs_f64() - first.unwrap_or(0.0)) * 1000.0 / steps as f64)
+        };
+        let (mut best, mut best_f32) = (f64::INFINITY, f64::INFINITY);
+        for _ in 0..rounds.max(1) {
+            best = best.min(time_step(Trainer::Fast, steps)?);
+            if ab {
+                amx::set_enabled(false);
+                let t = time_step(Trainer::Fast, steps);
+                amx::set_enabled(true);
+                best_f32 = best_f32.min(t?);
             }
-            let ms = best;
-            // Useful FLOPs: forward (32 evaluations of the four layers' products) and its backward (2x).
-            let forward = 32.0 * 2.0 * n as f64 * (3.0 * h as f64 + 2.0 * (h * h) as f64 + 3.0 * h as f64);
-            let gflops = 3.0 * forward / (ms * 1e-3) / 1e9;
-            let burn = if with_burn { format!(", burn {:8.1} ms", time_step(Trainer::Burn, 2)?) } else { String::new() };
-            let f32_only = if ab { format!(" (f32 only {best_f32:.1} ms)") } else { String::new() };
-            match torch.as_ref().and_then(|t| t.get(&format!("{n},{h}"))) {
-                Some(&t) => println!("   N = {n:5}, H = {h:3}: {ms:8.1} ms/step{f32_only}{burn}, PyTorch {t:8.1} ms/step, PyTorch / ours {:.2}, {gflops:.0} GFLOP/s ({:.0} % of f32 peak)", t / ms, 100.0 * gflops / peak),
-                None => println!("   N = {n:5}, H = {h:3}: {ms:8.1} ms/step{f32_only}{burn}, {gflops:.0} GFLOP/s ({:.0} % of f32 peak)", 100.0 * gflops / peak),
-            }
+        }
+        let ms = best;
+        // Useful FLOPs: forward (32 evaluations of the four layers' products) and its backward (2x).
+        let forward = 32.0 * 2.0 * n as f64 * (3.0 * h as f64 + 2.0 * (h * h) as f64 + 3.0 * h as f64);
+        let gflops = 3.0 * forward / (ms * 1e-3) / 1e9;
+        let burn = if with_burn { format!(", burn {:8.1} ms", time_step(Trainer::Burn, 2)?) } else { String::new() };
+        let f32_only = if ab { format!(" (f32 only {best_f32:.1} ms)") } else { String::new() };
+        match torch.as_ref().and_then(|t| t.get(&format!("{n},{h}"))) {
+            Some(&t) => println!("   N = {n:5}, H = {h:3}: {ms:8.1} ms/step{f32_only}{burn}, PyTorch {t:8.1} ms/step, PyTorch / ours {:.2}, {gflops:.0} GFLOP/s ({:.0} % of f32 peak)", t / ms, 100.0 * gflops / peak),
+            None => println!("   N = {n:5}, H = {h:3}: {ms:8.1} ms/step{f32_only}{burn}, {gflops:.0} GFLOP/s ({:.0} % of f32 peak)", 100.0 * gflops / peak),
         }
     }
     Ok(())

@@ -27,6 +27,9 @@ pub struct BenchArgs {
     /// With --flow: measure each row this many times (alternating the AMX and f32-only kernels where the CPU has AMX) and report the fastest
     #[arg(long, default_value_t = 1)]
     pub rounds: usize,
+    /// With --flow: measure only this row of the table, as N,H (repeatable; e.g. --row 2000,512).
+    #[arg(long = "row", value_name = "N,H", value_parser = parse_row)]
+    pub rows: Vec<(usize, usize)>,
     /// Only the diffusion morpher benchmark (one UNet call, one LoRA step, a view pair), on
     /// --model or the tiny test model.
     #[arg(long)]
@@ -44,8 +47,14 @@ pub struct BenchArgs {
     pub write_tiny_model: Option<PathBuf>,
 }
 
+fn parse_row(text: &str) -> Result<(usize, usize), String> {
+    let (n, h) = text.split_once(',').ok_or_else(|| format!("'{text}': expected N,H (points and hidden width), e.g. 2000,512"))?;
+    let parse = |v: &str| v.trim().parse::<usize>().map_err(|e| format!("'{v}' in '{text}': {e}"));
+    Ok((parse(n)?, parse(h)?))
+}
+
 pub fn run(args: BenchArgs) -> Result<()> {
-    let BenchArgs { quick, flow, scrub, morph, splats, compare, rounds, diffusion, model, sd21_shaped, write_tiny_model } = args;
+    let BenchArgs { quick, flow, scrub, morph, splats, compare, rounds, rows, diffusion, model, sd21_shaped, write_tiny_model } = args;
     if diffusion {
         return srif_studio::bench::diffusion(model.as_deref(), sd21_shaped, quick);
     }
@@ -68,5 +77,5 @@ pub fn run(args: BenchArgs) -> Result<()> {
     if !flow {
         srif_studio::bench::run(quick)?;
     }
-    srif_studio::bench::flow_steps(quick, compare.as_deref(), rounds)
+    srif_studio::bench::flow_steps(quick, compare.as_deref(), rounds, &rows)
 }
