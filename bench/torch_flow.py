@@ -14,6 +14,7 @@ Writes {"N,H": milliseconds per step} for the sizes below.
 """
 import argparse
 import json
+import os
 import math
 import time
 
@@ -138,16 +139,27 @@ def main():
     # The machine's timings move by 10-30 % between minutes: the fastest of a few rounds is
     # what `srif bench --flow --rounds R` reports too.
     p.add_argument("--rounds", type=int, default=1)
+    # Only these rows (N,H; repeatable): `srif bench --flow --torch-python` runs one row at a
+    # time, alternating with its own rounds. The other rows already in --out are kept.
+    p.add_argument("--row", action="append", default=[])
     args = p.parse_args()
     torch.set_num_threads(args.threads)
+    rows = [tuple(int(v) for v in r.split(",")) for r in args.row] or [(n, h) for n in (1000, 2000, 5000) for h in (128, 256, 512)]
     result = {}
-    for n in (1000, 2000, 5000):
-        for h in (128, 256, 512):
-            ms = min(step_time(n, h) for _ in range(max(args.rounds, 1)))
-            result[f"{n},{h}"] = ms
-            print(f"N = {n:5}, H = {h:3}: {ms:8.1f} ms/step", flush=True)
-    with open(args.out, "w") as f:
+    if args.row:
+        try:
+            with open(args.out) as f:
+                result = json.load(f)
+        except (OSError, ValueError):
+            result = {}
+    for n, h in rows:
+        ms = min(step_time(n, h) for _ in range(max(args.rounds, 1)))
+        result[f"{n},{h}"] = ms
+        print(f"N = {n:5}, H = {h:3}: {ms:8.1f} ms/step", flush=True)
+    tmp = args.out + ".tmp"
+    with open(tmp, "w") as f:
         json.dump(result, f, indent=1)
+    os.replace(tmp, args.out)
 
 
 if __name__ == "__main__":

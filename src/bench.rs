@@ -43,7 +43,8 @@ fn time<T>(f: impl FnOnce() -> T) -> (T, f64) {
 
 /// Training step time of the flow for several point counts and widths (RK4, 8 steps, ARAP).
 /// `rows`: (N, H) pairs to measure instead of the whole table (empty: all of it).
-pub fn flow_steps(quick: bool, compare: Option<&std::path::Path>, rounds: usize, rows: &[(usize, usize)]) -> anyhow::Result<()> {
+/// `torch_python`: run bench/torch_flow.py with it for each row in every round (alternating).
+pub fn flow_steps(quick: bool, compare: Option<&std::path::Path>, torch_python: Option<&std::path::Path>, rounds: usize, rows: &[(usize, usize)]) -> anyhow::Result<()> {
     // Timings of the same step in PyTorch (bench/torch_flow.py), keyed "N,H".
     let torch: Option<std::collections::HashMap<String, f64>> = match compare {
         Some(p) => Some(serde_json::from_str(&std::fs::read_to_string(p)?)?),
@@ -89,8 +90,11 @@ pub fn flow_steps(quick: bool, compare: Option<&std::path::Path>, rounds: usize,
             }, &never)?;
             Ok((started.elapsed().as_secs_f64() - first.unwrap_or(0.0)) * 1000.0 / steps as f64)
         };
-        let (mut best, mut best_f32) = (f64::INFINITY, f64::INFINITY);
+        let (mut best, mut best_f32, mut best_torch) = (f64::INFINITY, f64::INFINITY, f64::INFINITY);
         for _ in 0..rounds.max(1) {
+            if let Some(python) = torch_python {
+                best_torch = best_torch.min(torch_step(python, n, h)?);
+            }
             best = best.min(time_step(Trainer::Fast, steps)?);
             if ab {
                 amx::set_enabled(false);
@@ -105,12 +109,25 @@ pub fn flow_steps(quick: bool, compare: Option<&std::path::Path>, rounds: usize,
         let gflops = 3.0 * forward / (ms * 1e-3) / 1e9;
         let burn = if with_burn { format!(", burn {:8.1} ms", time_step(Trainer::Burn, 2)?) } else { String::new() };
         let f32_only = if ab { format!(" (f32 only {best_f32:.1} ms)") } else { String::new() };
-        match torch.as_ref().and_then(|t| t.get(&format!("{n},{h}"))) {
-            Some(&t) => println!("   N = {n:5}, H = {h:3}: {ms:8.1} ms/step{f32_only}{burn}, PyTorch {t:8.1} ms/step, PyTorch / ours {:.2}, {gflops:.0} GFLOP/s ({:.0} % of f32 peak)", t / ms, 100.0 * gflops / peak),
+        let torch_ms = if best_torch.is_finite() { Some(best_torch) } else { torch.as_ref().and_then(|t| t.get(&format!("{n},{h}")).copied()) };
+        match torch_ms {
+            Some(t) => println!("   N = {n:5}, H = {h:3}: {ms:8.1} ms/step{f32_only}{burn}, PyTorch {t:8.1} ms/step, PyTorch / ours {:.2}, {gflops:.0} GFLOP/s ({:.0} % of f32 peak)", t / ms, 100.0 * gflops / peak),
             None => println!("   N = {n:5}, H = {h:3}: {ms:8.1} ms/step{f32_only}{burn}, {gflops:.0} GFLOP/s ({:.0} % of f32 peak)", 100.0 * gflops / peak),
         }
     }
     Ok(())
+}
+
+/// One row of bench/torch_flow.py (PyTorch's step on the same problem), in ms a step.
+fn torch_step(python: &std::path::Path, n: usize, h: usize) -> anyhow::Result<f64> {
+    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("bench/torch_flow.py");
+    let out = std::env::temp_dir().join(format!("srif-torch-row-{}.json", std::process::id()));
+    let _ = std::fs::remove_file(&out);
+    let status = std::process::Command::new(python).arg(&script).arg("--row").arg(format!("{n},{h}")).arg("--out").arg(&out).stdout(std::process::Stdio::null()).status().map_err(|e| anyhow::anyhow!("could not run {} {}: {e}", python.display(), script.display()))?;
+    anyhow::ensure!(status.success(), "{} {} --row {n},{h} failed ({status})", python.display(), script.display());
+    let rows: std::collections::HashMap<String, f64> = serde_json::from_str(&std::fs::read_to_string(&out)?)?;
+    let _ = std::fs::remove_file(&out);
+    rows.get(&format!("{n},{h}")).copied().ok_or_else(|| anyhow::anyhow!("bench/torch_flow.py wrote no row {n},{h}"))
 }
 
 /// The hidden layers' product (512 points x H by H x H, the shape of one block's forward) on

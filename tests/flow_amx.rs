@@ -102,3 +102,30 @@ fn kept_weights_are_repacked_when_they_change_in_place() {
         w[round * 7] += 0.5;
     }
 }
+
+#[test]
+fn frozen_scopes_reuse_packings_and_new_scopes_see_changes() {
+    if !amx::available() {
+        eprintln!("no AMX on this machine: the kernel is not used here");
+        return;
+    }
+    // Inside one scope the packing of W is reused without comparing W again; a change made
+    // between scopes (as Adam's step between two training steps) must show in the next one,
+    // whether the next product runs in a scope or outside any.
+    let (m, k, n) = (64, 256, 96);
+    let a = lcg(31, m * k);
+    let mut w = lcg(32, k * n);
+    let product = |w: &[f32]| {
+        let mut c = vec![0.0f32; m * n];
+        amx::matmul(m, k, n, Left::Plain(MatRef { data: &a, rs: k, cs: 1 }), Right::Weights(MatRef { data: w, rs: n, cs: 1 }), &mut c, n, false);
+        relative_error(&c, &product_f64(m, k, n, &a, w))
+    };
+    for round in 0..3 {
+        let errors = amx::with_weights_frozen(|| [product(&w), product(&w)]);
+        assert!(errors.iter().all(|&e| e < 3e-5), "round {round} in a scope: relative errors {errors:?}");
+        w[round * 11 + 3] -= 0.75;
+        let e = product(&w);
+        assert!(e < 3e-5, "round {round} outside a scope: relative error {e}");
+        w[round * 5 + 1] += 0.5;
+    }
+}

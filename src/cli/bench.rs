@@ -27,6 +27,11 @@ pub struct BenchArgs {
     /// With --flow: measure each row this many times (alternating the AMX and f32-only kernels where the CPU has AMX) and report the fastest
     #[arg(long, default_value_t = 1)]
     pub rounds: usize,
+    /// With --flow: run PyTorch's step (bench/torch_flow.py, with this Python) for each row in
+    /// every round, alternating with ours, and compare the fastest of each (this machine's
+    /// timings drift between minutes, so figures taken apart are not comparable).
+    #[arg(long, value_name = "PYTHON")]
+    pub torch_python: Option<PathBuf>,
     /// With --flow: measure only this row of the table, as N,H (repeatable; e.g. --row 2000,512).
     #[arg(long = "row", value_name = "N,H", value_parser = parse_row)]
     pub rows: Vec<(usize, usize)>,
@@ -54,7 +59,7 @@ fn parse_row(text: &str) -> Result<(usize, usize), String> {
 }
 
 pub fn run(args: BenchArgs) -> Result<()> {
-    let BenchArgs { quick, flow, scrub, morph, splats, compare, rounds, rows, diffusion, model, sd21_shaped, write_tiny_model } = args;
+    let BenchArgs { quick, flow, scrub, morph, splats, compare, rounds, rows, torch_python, diffusion, model, sd21_shaped, write_tiny_model } = args;
     if diffusion {
         return srif_studio::bench::diffusion(model.as_deref(), sd21_shaped, quick);
     }
@@ -77,5 +82,5 @@ pub fn run(args: BenchArgs) -> Result<()> {
     if !flow {
         srif_studio::bench::run(quick)?;
     }
-    srif_studio::bench::flow_steps(quick, compare.as_deref(), rounds, &rows)
+    srif_studio::bench::flow_steps(quick, compare.as_deref(), torch_python.as_deref(), rounds, &rows)
 }

@@ -269,10 +269,11 @@ fn train_flow_fast(
     let mut batch = fp.batch(settings, steps_per_unit);
     let mut net = fast::FastNet::from_weights(&FlowNet::new(settings.hidden, settings.layers, settings.seed, &device).snapshot());
     let mut adam = fast::Adam::new(net.params.len());
+    let mut workspace = fast::Workspace::default();
     let (history, cancelled) = training_loop(settings, on_progress, cancel, &mut |step, lr, preview| {
         let end_time = net.end_time();
         batch.regulariser_weight = regulariser_weight(settings, step);
-        let lg = fast::loss_and_gradient(&net, &batch);
+        let lg = fast::loss_and_gradient_in(&net, &batch, &mut workspace);
         let progress = TrainProgress {
             step: 0,
             steps: settings.steps,

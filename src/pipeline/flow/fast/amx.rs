@@ -149,7 +149,7 @@ mod imp {
     #[target_feature(enable = "avx512f,avx512bw,avx2,fma")]
     fn pack_a(m: usize, k: usize, a: &[f32], rs: usize, mp: usize, kp: usize, out: &mut [u16]) {
         let sections = kp / 32;
-        let chunks = 3 * sections;
+        let chunks = 2 * sections;
         for i in 0..mp {
             let (g, r) = (i / 16, i % 16);
             for c in 0..sections {
@@ -161,47 +161,77 @@ mod imp {
                     let (h, l) = (narrow(hi), narrow(lo));
                     // SAFETY: each destination is 16 u16 inside `out` (sized by the caller).
                     unsafe {
-                        _mm256_storeu_si256(out[at(c)..at(c) + 16].as_mut_ptr().cast(), h);
-                        _mm256_storeu_si256(out[at(sections + c)..at(sections + c) + 16].as_mut_ptr().cast(), h);
-                        _mm256_storeu_si256(out[at(2 * sections + c)..at(2 * sections + c) + 16].as_mut_ptr().cast(), l);
+                        _mm256_storeu_si256(out[at(2 * c)..at(2 * c) + 16].as_mut_ptr().cast(), h);
+                        _mm256_storeu_si256(out[at(2 * c + 1)..at(2 * c + 1) + 16].as_mut_ptr().cast(), l);
                     }
                 }
             }
         }
     }
 
-    /// Tile words of (even, odd) pairs for 16 tile rows at one word column: `words` holds 16
-    /// u32 per tile row, so the 16 lanes go 16 words apart.
+    /// The 16 x 16 transpose of 32-bit words: `rows[w]` lane `r` becomes `out[r]` lane `w`.
+    /// Three rounds of in-lane unpacks and 128-bit lane shuffles (64 instructions) instead of
+    /// 16 scatters, which cost a cycle or more per word: the transposed packing took a tenth
+    /// of the training step at H 512 with scatters.
     #[inline(always)]
-    fn scatter_column(tile: &mut [u32], column: usize, v: __m512i) {
-        assert!(tile.len() >= 256 && column < 16);
-        // SAFETY: lanes go to tile[r * 16 + column] for r < 16, inside the 256-word tile.
+    fn transpose16(rows: &[__m512i; 16]) -> [__m512i; 16] {
+        // SAFETY (all intrinsics here): AVX-512F in the callers.
         unsafe {
-            let index = _mm512_add_epi32(_mm512_mullo_epi32(_mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0), _mm512_set1_epi32(16)), _mm512_set1_epi32(column as i32));
-            _mm512_i32scatter_epi32::<4>(tile.as_mut_ptr().cast(), index, v);
+            // t[2k], t[2k+1]: rows 2k and 2k+1 interleaved (low and high pairs of each lane).
+            let t: [__m512i; 16] = std::array::from_fn(|q| {
+                let (a, b) = (rows[q & !1], rows[q | 1]);
+                if q % 2 == 0 { _mm512_unpacklo_epi32(a, b) } else { _mm512_unpackhi_epi32(a, b) }
+            });
+            // u[4g + e], lane L: word column 4L + e of rows 4g..4g+3.
+            let u: [__m512i; 16] = std::array::from_fn(|q| {
+                let (g, e) = (q / 4, q % 4);
+                let (a, b) = (t[4 * g + (e / 2)], t[4 * g + 2 + (e / 2)]);
+                if e % 2 == 0 { _mm512_unpacklo_epi64(a, b) } else { _mm512_unpackhi_epi64(a, b) }
+            });
+            let mut out = [_mm512_setzero_si512(); 16];
+            for e in 0..4 {
+                // Lanes 0 and 2 (even) or 1 and 3 (odd) of rows 0-7, and of rows 8-15.
+                let v_even = _mm512_shuffle_i32x4::<0x88>(u[e], u[4 + e]);
+                let v_odd = _mm512_shuffle_i32x4::<0xDD>(u[e], u[4 + e]);
+                let w_even = _mm512_shuffle_i32x4::<0x88>(u[8 + e], u[12 + e]);
+                let w_odd = _mm512_shuffle_i32x4::<0xDD>(u[8 + e], u[12 + e]);
+                out[e] = _mm512_shuffle_i32x4::<0x88>(v_even, w_even);
+                out[8 + e] = _mm512_shuffle_i32x4::<0xDD>(v_even, w_even);
+                out[4 + e] = _mm512_shuffle_i32x4::<0x88>(v_odd, w_odd);
+                out[12 + e] = _mm512_shuffle_i32x4::<0xDD>(v_odd, w_odd);
+            }
+            out
         }
     }
 
     /// A'' for A = Xᵀ, X (k x m) row-major at row stride `ld` (the weight gradient's input):
-    /// two rows of X (two consecutive K values) give one word column of a tile, 16 rows deep.
+    /// two rows of X (two consecutive K values) give one word column of a tile, 16 rows deep;
+    /// 16 such columns are transposed into the tile's 16 rows.
     #[target_feature(enable = "avx512f,avx512bw,avx2,fma")]
     fn pack_a_transposed(m: usize, k: usize, x: &[f32], ld: usize, mp: usize, kp: usize, out: &mut [u32]) {
         let sections = kp / 32;
-        let chunks = 3 * sections;
+        let chunks = 2 * sections;
         for g in 0..mp / 16 {
             let i = g * 16;
             for c in 0..sections {
                 let tile = |chunk: usize| (g * chunks + chunk) * 256;
+                let mut hi = [_mm512_setzero_si512(); 16];
+                let mut lo = [_mm512_setzero_si512(); 16];
                 for w in 0..16 {
                     let j = c * 32 + 2 * w;
                     let row = |j: usize| if j < k && i < m { load16(&x[j * ld + i..j * ld + m]) } else { _mm512_setzero_ps() };
                     let (h0, l0) = split16(row(j));
                     let (h1, l1) = split16(row(j + 1));
-                    let (hi, lo) = (pair(h0, h1), pair(l0, l1));
-                    let (t0, t1, t2) = (tile(c), tile(sections + c), tile(2 * sections + c));
-                    scatter_column(&mut out[t0..t0 + 256], w, hi);
-                    scatter_column(&mut out[t1..t1 + 256], w, hi);
-                    scatter_column(&mut out[t2..t2 + 256], w, lo);
+                    (hi[w], lo[w]) = (pair(h0, h1), pair(l0, l1));
+                }
+                let (hi, lo) = (transpose16(&hi), transpose16(&lo));
+                let (t0, t1) = (tile(2 * c), tile(2 * c + 1));
+                for r in 0..16 {
+                    // SAFETY: each destination is one 16-word tile row inside `out`.
+                    unsafe {
+                        _mm512_storeu_si512(out[t0 + r * 16..t0 + r * 16 + 16].as_mut_ptr().cast(), hi[r]);
+                        _mm512_storeu_si512(out[t1 + r * 16..t1 + r * 16 + 16].as_mut_ptr().cast(), lo[r]);
+                    }
                 }
             }
         }
@@ -211,7 +241,7 @@ mod imp {
     #[target_feature(enable = "avx512f,avx512bw,avx2,fma")]
     fn pack_b(k: usize, n: usize, b: &[f32], rs: usize, kp: usize, np: usize, out: &mut [u32]) {
         let sections = kp / 32;
-        let chunks = 3 * sections;
+        let chunks = 2 * sections;
         for g in 0..np / 16 {
             let j = g * 16;
             for p in 0..kp / 2 {
@@ -223,9 +253,8 @@ mod imp {
                 let at = |chunk: usize| ((g * chunks + chunk) * 16 + pr) * 16;
                 // SAFETY: each destination is one 16-word tile row inside `out`.
                 unsafe {
-                    _mm512_storeu_si512(out[at(c)..at(c) + 16].as_mut_ptr().cast(), pair(h0, h1));
-                    _mm512_storeu_si512(out[at(sections + c)..at(sections + c) + 16].as_mut_ptr().cast(), pair(l0, l1));
-                    _mm512_storeu_si512(out[at(2 * sections + c)..at(2 * sections + c) + 16].as_mut_ptr().cast(), pair(h0, h1));
+                    _mm512_storeu_si512(out[at(2 * c)..at(2 * c) + 16].as_mut_ptr().cast(), pair(h0, h1));
+                    _mm512_storeu_si512(out[at(2 * c + 1)..at(2 * c + 1) + 16].as_mut_ptr().cast(), pair(l0, l1));
                 }
             }
         }
@@ -247,63 +276,88 @@ mod imp {
         TileConfig(c)
     };
 
-    /// Adds A'' B'' over `chunks` chunks to one 32 x 32 block of C, kept as f32 at `c32`
-    /// (row-major, rows 128 bytes apart).
+    /// The tile kernel: C (a 32 x 32 block of f32, rows `stride` bytes apart at `c`) +=
+    /// A_hi B_hi + A_lo B_hi + A_hi B_lo over `sections` 32-deep slices of K. `$init` says how
+    /// the four accumulator tiles start: loaded from C, or zero (then C is only written).
     ///
-    /// SAFETY: the tile configuration is loaded; `a0`/`a1` point at a tile of the block's two
-    /// row groups in A'' and `b0`/`b1` at one of its two column groups in B'', each with
-    /// `chunks` consecutive 1 KB tiles readable; `c32` holds 1024 floats.
-    #[inline(always)]
-    unsafe fn block(a0: *const u16, a1: *const u16, b0: *const u16, b1: *const u16, chunks: usize, c32: *mut f32) {
-        unsafe {
-            asm!(
-                "tileloadd tmm0, [{c} + {sc}*1]",
-                "tileloadd tmm1, [{c} + {sc}*1 + 64]",
-                "tileloadd tmm2, [{c2} + {sc}*1]",
-                "tileloadd tmm3, [{c2} + {sc}*1 + 64]",
-                "2:",
-                "tileloadd tmm4, [{a0} + {s}*1]",
-                "tileloadd tmm6, [{b0} + {s}*1]",
-                "tileloadd tmm7, [{b1} + {s}*1]",
-                "tdpbf16ps tmm0, tmm4, tmm6",
-                "tileloadd tmm5, [{a1} + {s}*1]",
-                "tdpbf16ps tmm1, tmm4, tmm7",
-                "tdpbf16ps tmm2, tmm5, tmm6",
-                "tdpbf16ps tmm3, tmm5, tmm7",
-                "add {a0}, 1024",
-                "add {a1}, 1024",
-                "add {b0}, 1024",
-                "add {b1}, 1024",
-                "dec {n}",
-                "jnz 2b",
-                "tilestored [{c} + {sc}*1], tmm0",
-                "tilestored [{c} + {sc}*1 + 64], tmm1",
-                "tilestored [{c2} + {sc}*1], tmm2",
-                "tilestored [{c2} + {sc}*1 + 64], tmm3",
-                a0 = inout(reg) a0 => _,
-                a1 = inout(reg) a1 => _,
-                b0 = inout(reg) b0 => _,
-                b1 = inout(reg) b1 => _,
-                s = in(reg) 64usize,
-                n = inout(reg) chunks => _,
-                c = in(reg) c32,
-                c2 = in(reg) c32.add(16 * 32),
-                sc = in(reg) 128usize,
-                options(nostack),
-            );
-        }
+    /// Per slice: 12 tile products from 10 tile loads (the hi tiles are loaded once for two
+    /// products each), and A, the operand that streams from L2 while B stays in L1, is loaded
+    /// 4 times instead of the 6 a K three times as long would need.
+    macro_rules! tile_block {
+        ($name:ident, $($init:literal),*) => {
+            /// SAFETY: the tile configuration is loaded; `a0`/`a1` point at the first hi tile
+            /// of the block's two row groups in A'' and `b0`/`b1` at that of its two column
+            /// groups in B'', each followed by `sections` (hi, lo) pairs of 1 KB tiles; `c`
+            /// holds 32 rows of 32 floats, `stride` bytes apart.
+            #[inline(always)]
+            unsafe fn $name(a0: *const u16, a1: *const u16, b0: *const u16, b1: *const u16, sections: usize, c: *mut f32, stride: usize) {
+                unsafe {
+                    asm!(
+                        $($init,)*
+                        "2:",
+                        // hi x hi
+                        "tileloadd tmm4, [{a0} + {s}*1]",
+                        "tileloadd tmm6, [{b0} + {s}*1]",
+                        "tileloadd tmm7, [{b1} + {s}*1]",
+                        "tdpbf16ps tmm0, tmm4, tmm6",
+                        "tileloadd tmm5, [{a1} + {s}*1]",
+                        "tdpbf16ps tmm1, tmm4, tmm7",
+                        "tdpbf16ps tmm2, tmm5, tmm6",
+                        "tdpbf16ps tmm3, tmm5, tmm7",
+                        // lo x hi: B_hi stays
+                        "tileloadd tmm4, [{a0} + {s}*1 + 1024]",
+                        "tdpbf16ps tmm0, tmm4, tmm6",
+                        "tdpbf16ps tmm1, tmm4, tmm7",
+                        "tileloadd tmm5, [{a1} + {s}*1 + 1024]",
+                        "tdpbf16ps tmm2, tmm5, tmm6",
+                        "tdpbf16ps tmm3, tmm5, tmm7",
+                        // hi x lo: A_hi again, B_lo
+                        "tileloadd tmm6, [{b0} + {s}*1 + 1024]",
+                        "tileloadd tmm7, [{b1} + {s}*1 + 1024]",
+                        "tileloadd tmm4, [{a0} + {s}*1]",
+                        "tdpbf16ps tmm0, tmm4, tmm6",
+                        "tdpbf16ps tmm1, tmm4, tmm7",
+                        "tileloadd tmm5, [{a1} + {s}*1]",
+                        "tdpbf16ps tmm2, tmm5, tmm6",
+                        "tdpbf16ps tmm3, tmm5, tmm7",
+                        "add {a0}, 2048",
+                        "add {a1}, 2048",
+                        "add {b0}, 2048",
+                        "add {b1}, 2048",
+                        "dec {n}",
+                        "jnz 2b",
+                        "tilestored [{c} + {sc}*1], tmm0",
+                        "tilestored [{c} + {sc}*1 + 64], tmm1",
+                        "tilestored [{c2} + {sc}*1], tmm2",
+                        "tilestored [{c2} + {sc}*1 + 64], tmm3",
+                        a0 = inout(reg) a0 => _,
+                        a1 = inout(reg) a1 => _,
+                        b0 = inout(reg) b0 => _,
+                        b1 = inout(reg) b1 => _,
+                        s = in(reg) 64usize,
+                        n = inout(reg) sections => _,
+                        c = in(reg) c,
+                        c2 = in(reg) c.byte_add(16 * stride),
+                        sc = in(reg) stride,
+                        options(nostack),
+                    );
+                }
+            }
+        };
     }
+    tile_block!(block_onto, "tileloadd tmm0, [{c} + {sc}*1]", "tileloadd tmm1, [{c} + {sc}*1 + 64]", "tileloadd tmm2, [{c2} + {sc}*1]", "tileloadd tmm3, [{c2} + {sc}*1 + 64]");
+    tile_block!(block_fresh, "tilezero tmm0", "tilezero tmm1", "tilezero tmm2", "tilezero tmm3");
 
-    /// Chunks of K' per pass: the B'' piece of a 32-column panel (2 x 8 KB) stays in L1 while
-    /// the A'' piece of every row group (8 KB each) streams from L2. Without the split, A'' and
-    /// B'' at H 512 (1.5 MB each) left L2. Measured at 512 x H x H: 8 was best (4, 12, 24 and
-    /// 48 were 2-20 % slower).
-    const CHUNKS_PER_PASS: usize = 8;
+    /// 32-deep slices of K per pass: the B'' piece of a 32-column panel (hi and lo, 2 x 2 x 4 KB)
+    /// stays in L1 while the A'' piece of every row group streams from L2; C waits in memory
+    /// between passes. Without the split, A'' and B'' at H 512 left L2.
+    /// (Measured at 512-1000 x 512 x 512: 3 to 6 within noise of each other, 2 and 8 slower.)
+    const SECTIONS_PER_PASS: usize = 4;
 
     struct Buffers {
         a: Vec<u32>,
         b: Vec<u32>,
-        /// C in 32 x 32 blocks while the passes over K' accumulate.
+        /// C's blocks over its edges (32 x 32 each) while the passes over K accumulate.
         c: Vec<f32>,
         /// A row-major copy of an operand given in another layout.
         copy: Vec<f32>,
@@ -317,6 +371,8 @@ mod imp {
     /// values are compared bit for bit on every use (Adam changes W in place between steps).
     struct PackedWeights {
         key: (usize, usize, usize, usize, usize),
+        /// The [`with_weights_frozen`] scope it was packed or last checked in (0: none).
+        epoch: u64,
         source: Vec<u32>,
         packed: Vec<u32>,
     }
@@ -336,6 +392,24 @@ mod imp {
         &mut v[off..off + len]
     }
 
+    static NEXT_EPOCH: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
+
+    thread_local! {
+        static FROZEN: std::cell::Cell<u64> = const { std::cell::Cell::new(0) };
+    }
+
+    /// Runs `f` on this thread in a scope where the weight matrices given as [`Right::Weights`]
+    /// cannot change (the caller holds them borrowed immutably for the whole call): a packing
+    /// made or checked in the scope is then reused without comparing its source again. The
+    /// comparison reads 2 MB at H 512, about as much as the L2 holds, before every product.
+    pub fn with_weights_frozen<R>(f: impl FnOnce() -> R) -> R {
+        let epoch = NEXT_EPOCH.fetch_add(1, Ordering::Relaxed);
+        let outer = FROZEN.replace(epoch);
+        let out = f();
+        FROZEN.set(outer);
+        out
+    }
+
     thread_local! {
         // Reused across calls: the packed operands are up to a few MB, and fresh allocations
         // that size come from mmap and fault in page by page.
@@ -352,15 +426,44 @@ mod imp {
         unsafe { pack_b(k, n, copy, n, kp, np, out) }
     }
 
+    /// Seconds per call (best of `reps`) of: pack_a, pack_a_transposed, pack_b, the tile kernel on
+    /// packed operands, and a whole product against cached weights (a measuring aid).
+    #[cfg(test)]
+    pub fn micro_times(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], reps: usize) -> [f64; 5] {
+        let (mp, kp, np) = (m.div_ceil(32) * 32, k.div_ceil(32) * 32, n.div_ceil(32) * 32);
+        let best = |f: &mut dyn FnMut()| (0..reps).map(|_| { let t = std::time::Instant::now(); f(); t.elapsed().as_secs_f64() }).fold(f64::INFINITY, f64::min);
+        let mut abuf: Vec<u32> = Vec::new();
+        let mut bbuf: Vec<u32> = Vec::new();
+        let pa = aligned(&mut abuf, mp * kp).to_vec();
+        let mut pa = pa;
+        let mut pb = aligned(&mut bbuf, kp * np).to_vec();
+        let t0 = best(&mut || unsafe { pack_a(m, k, a, k, mp, kp, std::slice::from_raw_parts_mut(pa.as_mut_ptr().cast::<u16>(), pa.len() * 2)) });
+        let t1 = best(&mut || unsafe { pack_a_transposed(m, k, a, m, mp, kp, &mut pa) });
+        let t2 = best(&mut || unsafe { pack_b(k, n, b, n, kp, np, &mut pb) });
+        let mut c = vec![0.0f32; m * n];
+        let t4 = best(&mut || matmul(m, k, n, Left::Plain(MatRef { data: a, rs: k, cs: 1 }), Right::Weights(MatRef { data: b, rs: n, cs: 1 }), &mut c, n, false));
+        [t0, t1, t2, t4 - t0, t4]
+    }
+
     /// C (m x n, row-major, row stride ldc) = A B, or += with `accumulate`. Only call when
     /// [`available`] said yes.
     #[allow(clippy::too_many_arguments)] // the shape, two operands and the output's layout
     pub fn matmul(m: usize, k: usize, n: usize, a_src: Left, b_src: Right, c: &mut [f32], ldc: usize, accumulate: bool) {
         assert!(available(), "the AMX path was called on a machine without it");
+        if m == 0 || n == 0 {
+            return;
+        }
+        assert!(ldc >= n && c.len() >= (m - 1) * ldc + n, "C is smaller than {m} x {n} at row stride {ldc}");
+        if k == 0 {
+            if !accumulate {
+                (0..m).for_each(|r| c[r * ldc..r * ldc + n].fill(0.0));
+            }
+            return;
+        }
         let (mp, kp, np) = (m.div_ceil(32) * 32, k.div_ceil(32) * 32, n.div_ceil(32) * 32);
         BUFFERS.with_borrow_mut(|bufs| {
             let Buffers { a: a_buf, b: b_buf, c: c_buf, copy, weights } = bufs;
-            let a = aligned(a_buf, mp * 3 * kp / 2);
+            let a = aligned(a_buf, mp * kp);
             // SAFETY: available() checked AVX-512F/BW and AMX; the buffers are sized here.
             unsafe {
                 match a_src {
@@ -374,7 +477,7 @@ mod imp {
             }
             let b_packed: &[u32] = match b_src {
                 Right::Data(b) => {
-                    let out = aligned(b_buf, 3 * kp * np / 2);
+                    let out = aligned(b_buf, kp * np);
                     pack_right(k, n, b, kp, np, out, copy);
                     out
                 }
@@ -382,14 +485,20 @@ mod imp {
                     let span = &b.data[..(k - 1) * b.rs + (n - 1) * b.cs + 1];
                     let key = (span.as_ptr() as usize, b.rs, b.cs, k, n);
                     let same = |w: &PackedWeights| w.key == key && w.source.len() == span.len() && w.source.iter().zip(span).all(|(s, v)| *s == v.to_bits());
-                    let at = match weights.iter().position(same) {
-                        Some(at) => at,
+                    let epoch = FROZEN.get();
+                    let unchanged = |w: &PackedWeights| epoch != 0 && w.epoch == epoch && w.key == key;
+                    let at = match weights.iter().position(unchanged).or_else(|| weights.iter().position(same)) {
+                        Some(at) => {
+                            weights[at].epoch = epoch;
+                            at
+                        }
                         None => {
-                            let mut entry = if weights.len() >= KEPT_WEIGHTS { weights.pop().expect("full") } else { PackedWeights { key, source: Vec::new(), packed: Vec::new() } };
+                            let mut entry = if weights.len() >= KEPT_WEIGHTS { weights.pop().expect("full") } else { PackedWeights { key, epoch, source: Vec::new(), packed: Vec::new() } };
                             entry.key = key;
+                            entry.epoch = epoch;
                             entry.source.clear();
                             entry.source.extend(span.iter().map(|v| v.to_bits()));
-                            pack_right(k, n, b, kp, np, aligned(&mut entry.packed, 3 * kp * np / 2), copy);
+                            pack_right(k, n, b, kp, np, aligned(&mut entry.packed, kp * np), copy);
                             weights.push(entry);
                             weights.len() - 1
                         }
@@ -397,60 +506,53 @@ mod imp {
                     // Most recent first.
                     weights[..=at].rotate_right(1);
                     let entry = &mut weights[0];
-                    aligned(&mut entry.packed, 3 * kp * np / 2)
+                    aligned(&mut entry.packed, kp * np)
                 }
             };
             // SAFETY: as above; the tile loads stay inside the packed buffers (sizes above).
             unsafe {
                 asm!("ldtilecfg [{}]", in(reg) CONFIG.0.as_ptr(), options(nostack, readonly));
-                let chunks = 3 * kp / 32;
-                let tile_row = chunks * 512;
+                let sections = kp / 32;
+                // One row group's tiles (u16 units): a hi and a lo tile per section.
+                let tile_row = 2 * sections * 512;
                 let (a_tiles, b_tiles) = (a.as_ptr().cast::<u16>(), b_packed.as_ptr().cast::<u16>());
-                // C's 32 x 32 block at (mb, nb) into the output.
-                let write_out = |c: &mut [f32], mb: usize, nb: usize, c32: &[f32]| {
-                    let (rows, cols) = ((m - mb).min(32), (n - nb).min(32));
-                    for r in 0..rows {
-                        let dst = &mut c[(mb + r) * ldc + nb..(mb + r) * ldc + nb + cols];
-                        let src = &c32[r * 32..r * 32 + cols];
-                        if accumulate {
-                            dst.iter_mut().zip(src).for_each(|(d, s)| *d += s);
-                        } else {
-                            dst.copy_from_slice(src);
-                        }
-                    }
-                };
-                if chunks <= 2 * CHUNKS_PER_PASS {
-                    // Short K': one pass, each block straight out (no block buffer to clear,
-                    // reload and copy, which cost as much as the products at H 128).
-                    let mut c32 = [0.0f32; 1024];
+                // C accumulates block by block in a buffer (each 32 x 32 block contiguous: tile
+                // rows 128 bytes apart; tiles kept in C itself, rows 2 KB apart at H 512, ran
+                // 1.7x slower from cache-set conflicts), starting from zero tiles in the first
+                // pass (no buffer to clear), and goes into C at the end.
+                let blocks = aligned(c_buf, mp * np);
+                let slot = |mb: usize, nb: usize| (mb / 32 * (np / 32) + nb / 32) * 1024;
+                // Short K: one pass; else passes of SECTIONS_PER_PASS with each pass's B''
+                // panel piece kept in L1.
+                let per_pass = if sections <= 2 * SECTIONS_PER_PASS { sections } else { SECTIONS_PER_PASS };
+                let blocks_ptr = blocks.as_mut_ptr();
+                for k0 in (0..sections).step_by(per_pass) {
+                    let pass = per_pass.min(sections - k0);
                     for nb in (0..np).step_by(32) {
-                        let b0 = b_tiles.add(nb / 16 * tile_row);
+                        let b0 = b_tiles.add(nb / 16 * tile_row + k0 * 1024);
                         for mb in (0..mp).step_by(32) {
-                            let a0 = a_tiles.add(mb / 16 * tile_row);
-                            c32.fill(0.0);
-                            block(a0, a0.add(tile_row), b0, b0.add(tile_row), chunks, c32.as_mut_ptr());
-                            if mb < m && nb < n {
-                                write_out(c, mb, nb, &c32);
+                            let a0 = a_tiles.add(mb / 16 * tile_row + k0 * 1024);
+                            let (a1, b1, at) = (a0.add(tile_row), b0.add(tile_row), blocks_ptr.add(slot(mb, nb)));
+                            if k0 == 0 {
+                                block_fresh(a0, a1, b0, b1, pass, at, 128);
+                            } else {
+                                block_onto(a0, a1, b0, b1, pass, at, 128);
                             }
                         }
                     }
-                } else {
-                    let blocks = aligned(c_buf, mp * np);
-                    blocks.fill(0.0);
-                    for k0 in (0..chunks).step_by(CHUNKS_PER_PASS) {
-                        let pass = CHUNKS_PER_PASS.min(chunks - k0);
-                        for nb in (0..np).step_by(32) {
-                            let b0 = b_tiles.add(nb / 16 * tile_row + k0 * 512);
-                            for mb in (0..mp).step_by(32) {
-                                let a0 = a_tiles.add(mb / 16 * tile_row + k0 * 512);
-                                let c32 = blocks.as_mut_ptr().add((mb / 32 * (np / 32) + nb / 32) * 1024);
-                                block(a0, a0.add(tile_row), b0, b0.add(tile_row), pass, c32);
+                }
+                for mb in (0..m).step_by(32) {
+                    for nb in (0..n).step_by(32) {
+                        let (rows, cols) = ((m - mb).min(32), (n - nb).min(32));
+                        let c32 = &blocks[slot(mb, nb)..slot(mb, nb) + 1024];
+                        for r in 0..rows {
+                            let dst = &mut c[(mb + r) * ldc + nb..(mb + r) * ldc + nb + cols];
+                            let src = &c32[r * 32..r * 32 + cols];
+                            if accumulate {
+                                dst.iter_mut().zip(src).for_each(|(d, s)| *d += s);
+                            } else {
+                                dst.copy_from_slice(src);
                             }
-                        }
-                    }
-                    for mb in (0..m).step_by(32) {
-                        for nb in (0..n).step_by(32) {
-                            write_out(c, mb, nb, &blocks[(mb / 32 * (np / 32) + nb / 32) * 1024..][..1024]);
                         }
                     }
                 }
@@ -467,10 +569,30 @@ mod imp {
         false
     }
     pub fn set_enabled(_: bool) {}
+    pub fn with_weights_frozen<R>(f: impl FnOnce() -> R) -> R {
+        f()
+    }
     use super::{Left, Right};
     pub fn matmul(_: usize, _: usize, _: usize, _: Left, _: Right, _: &mut [f32], _: usize, _: bool) {
         unreachable!("available() is false on this platform")
     }
 }
 
-pub use imp::{available, matmul, set_enabled};
+pub use imp::{available, matmul, set_enabled, with_weights_frozen};
+
+#[cfg(all(test, target_arch = "x86_64", target_os = "linux"))]
+mod micro {
+    use super::imp::*;
+    #[test]
+    #[ignore]
+    fn amx_micro() {
+        if !super::available() { return; }
+        for &(m, k, n) in &[(500usize, 512usize, 512usize), (512, 512, 512), (500, 512, 512), (512, 512, 512), (480, 512, 512), (256, 512, 512), (1000, 512, 512), (512, 1000, 512)] {
+            let a: Vec<f32> = (0..m * k).map(|i| ((i * 7919) % 1000) as f32 / 1000.0 - 0.5).collect();
+            let b: Vec<f32> = (0..k * n).map(|i| ((i * 104_729) % 1000) as f32 / 1000.0 - 0.5).collect();
+            let r = micro_times(m, k, n, &a, &b, 30);
+            let flops = 2.0 * (m * k * n) as f64;
+            println!("{m}x{k}x{n}: pack_a {:.3} ms, pack_a_t {:.3} ms, pack_b {:.3} ms, kernel {:.3} ms ({:.0} GFLOP/s f32-equiv), whole(weights) {:.3} ms ({:.0})", r[0]*1e3, r[1]*1e3, r[2]*1e3, r[3]*1e3, flops / r[3] / 1e9, r[4]*1e3, flops / r[4] / 1e9);
+        }
+    }
+}

@@ -21,7 +21,7 @@ use rayon::prelude::*;
 
 pub mod amx;
 mod train;
-pub use train::{Adam, Batch, Cloud, LossAndGradient, loss_and_gradient};
+pub use train::{Adam, Batch, Cloud, LossAndGradient, loss_and_gradient, loss_and_gradient_in};
 
 /// Points per block: the points split evenly over the cores, at most 512 (the matrix
 /// kernels' sweet spot here: 512 gave 48 ms a step at N 1000 / H 128 against 55 ms for 256,
@@ -401,6 +401,13 @@ pub fn rk4_grid(times: &[f32], steps_per_unit: usize) -> Vec<(f32, usize, f32)> 
 /// One RK4 step forward (stage activations kept in `sc`); returns the new state in `y`.
 fn rk4_forward(net: &FastNet, n: usize, y: &mut [f32], s: f32, h: f32, sc: &mut Scratch) {
     let Scratch { acts, stage_in, k, .. } = sc;
+    rk4_forward_into(net, n, y, s, h, acts, stage_in, k);
+}
+
+/// One RK4 step forward with the stage activations written into `acts` (a kept step's own
+/// storage during training, so nothing is copied afterwards).
+#[allow(clippy::too_many_arguments)]
+fn rk4_forward_into(net: &FastNet, n: usize, y: &mut [f32], s: f32, h: f32, acts: &mut [Activations; 4], stage_in: &mut [f32], k: &mut [Vec<f32>; 4]) {
     let coeff = [0.0, 0.5 * h, 0.5 * h, h];
     let offsets = [0.0, 0.5 * h, 0.5 * h, h];
     for stage in 0..4 {
@@ -457,46 +464,112 @@ fn rk4_backward(net: &FastNet, n: usize, y0: &[f32], s: f32, h: f32, adj: &mut [
     d_big_t
 }
 
-/// The states of one block at the output times (flow space), and every step's start state.
-struct BlockForward {
+/// One block's storage for a training step: the states at the output times (flow space),
+/// every RK4 step's start state, every step's stage activations when memory allows (else the
+/// backward recomputes them) and the scratch space. It lives in a [`Workspace`] and is reused
+/// from one training step to the next: at H 512 the kept activations are hundreds of MB a
+/// step, and allocating (page faults) and copying them cost about a tenth of the step.
+struct BlockStore {
+    points: usize,
+    widths: Vec<(usize, usize)>,
     states: Vec<Vec<f32>>,
     step_starts: Vec<Vec<Vec<f32>>>,
-    /// Every step's stage activations, when memory allows (else the backward recomputes them).
     kept: Vec<Vec<[Activations; 4]>>,
+    scratch: Scratch,
 }
 
-/// Keep the forward activations for the backward when they fit in this many bytes in all.
-const KEEP_BYTES: usize = 768 << 20;
+impl BlockStore {
+    fn new(net: &FastNet, points: usize) -> BlockStore {
+        BlockStore { points, widths: widths(net), states: Vec::new(), step_starts: Vec::new(), kept: Vec::new(), scratch: Scratch::new(points, net) }
+    }
+}
 
-/// Whether a step of `points` points keeps its activations (see [`KEEP_BYTES`]).
+fn widths(net: &FastNet) -> Vec<(usize, usize)> {
+    net.layout.layers.iter().map(|l| (l.inputs, l.outputs)).collect()
+}
+
+/// The buffers training steps reuse (one [`BlockStore`] per block of points); a trainer keeps
+/// one for its whole run. Buffers that no longer fit the step's shape are replaced.
+#[derive(Default)]
+pub struct Workspace {
+    blocks: Vec<BlockStore>,
+}
+
+impl Workspace {
+    /// One store per block, block `i` holding `sizes[i]` points, shaped for `net`.
+    fn blocks_for(&mut self, net: &FastNet, sizes: &[usize]) -> &mut [BlockStore] {
+        let w = widths(net);
+        self.blocks.truncate(sizes.len());
+        for (i, &n) in sizes.iter().enumerate() {
+            if i == self.blocks.len() {
+                self.blocks.push(BlockStore::new(net, n));
+            } else if self.blocks[i].points != n || self.blocks[i].widths != w {
+                self.blocks[i] = BlockStore::new(net, n);
+            }
+        }
+        &mut self.blocks
+    }
+}
+
+/// Keep the forward activations for the backward when they fit in this many bytes in all:
+/// 3 GB, or a quarter of the memory available when the first step runs if that is less
+/// (`SRIF_FLOW_KEEP_MB` overrides it). Keeping them saves the backward's recomputation of the
+/// forward (a third of the products); PyTorch's autograd always keeps them. At N 2000 / H 512
+/// they take 790 MB, at N 5000 / H 512 2 GB.
+fn keep_bytes() -> usize {
+    static KEEP: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    *KEEP.get_or_init(|| {
+        if let Some(mb) = std::env::var("SRIF_FLOW_KEEP_MB").ok().and_then(|v| v.trim().parse::<usize>().ok()) {
+            return mb << 20;
+        }
+        let available = std::fs::read_to_string("/proc/meminfo").ok().and_then(|m| {
+            let line = m.lines().find(|l| l.starts_with("MemAvailable:"))?;
+            line.split_whitespace().nth(1)?.parse::<usize>().ok().map(|kb| kb << 10)
+        });
+        // Without /proc/meminfo (other platforms) the old, smaller cap.
+        available.map_or(768 << 20, |bytes| (bytes / 4).min(3 << 30))
+    })
+}
+
+/// Whether a step of `points` points keeps its activations (see [`keep_bytes`]).
 fn keeps_activations(net: &FastNet, points: usize, grid: &[(f32, usize, f32)]) -> bool {
     let per_point: usize = net.layout.layers.iter().map(|l| l.inputs + l.outputs).sum::<usize>() * 4 + 3 * 4;
     let steps: usize = grid.iter().map(|g| g.1).sum();
-    points * per_point * steps * 4 <= KEEP_BYTES
+    points * per_point * steps * 4 <= keep_bytes()
 }
 
-fn block_forward(net: &FastNet, x0: &[f32], grid: &[(f32, usize, f32)], keep: bool) -> BlockForward {
-    let n = x0.len() / 3;
-    let mut sc = Scratch::new(n, net);
-    let mut y = x0.to_vec();
-    let mut states = Vec::with_capacity(grid.len());
-    let mut step_starts = Vec::with_capacity(grid.len());
-    let mut kept = Vec::with_capacity(grid.len());
-    for &(s0, steps, h) in grid {
-        let mut starts = Vec::with_capacity(steps);
-        let mut acts = Vec::new();
-        for k in 0..steps {
-            starts.push(y.clone());
-            rk4_forward(net, n, &mut y, s0 + k as f32 * h, h, &mut sc);
-            if keep {
-                acts.push(sc.acts.clone());
-            }
-        }
-        step_starts.push(starts);
-        kept.push(acts);
-        states.push(y.clone());
+/// Resize `v` to `len` buffers, making new ones with `make` (existing ones are kept).
+fn resize_with<T>(v: &mut Vec<T>, len: usize, make: impl Fn() -> T) {
+    v.truncate(len);
+    while v.len() < len {
+        v.push(make());
     }
-    BlockForward { states, step_starts, kept }
+}
+
+fn block_forward(net: &FastNet, x0: &[f32], grid: &[(f32, usize, f32)], keep: bool, store: &mut BlockStore) {
+    amx::with_weights_frozen(|| block_forward_frozen(net, x0, grid, keep, store))
+}
+
+fn block_forward_frozen(net: &FastNet, x0: &[f32], grid: &[(f32, usize, f32)], keep: bool, store: &mut BlockStore) {
+    let n = x0.len() / 3;
+    let BlockStore { states, step_starts, kept, scratch, .. } = store;
+    let mut y = x0.to_vec();
+    resize_with(states, grid.len(), Vec::new);
+    resize_with(step_starts, grid.len(), Vec::new);
+    resize_with(kept, grid.len(), Vec::new);
+    for (g, &(s0, steps, h)) in grid.iter().enumerate() {
+        resize_with(&mut step_starts[g], steps, Vec::new);
+        resize_with(&mut kept[g], if keep { steps } else { 0 }, || scratch.acts.clone());
+        for k in 0..steps {
+            step_starts[g][k].clear();
+            step_starts[g][k].extend_from_slice(&y);
+            let Scratch { acts, stage_in, k: stages, .. } = scratch;
+            let acts = if keep { &mut kept[g][k] } else { acts };
+            rk4_forward_into(net, n, &mut y, s0 + k as f32 * h, h, acts, stage_in, stages);
+        }
+        states[g].clear();
+        states[g].extend_from_slice(&y);
+    }
 }
 
 /// Whether the fast path covers these settings (fixed-step RK4).
@@ -516,9 +589,11 @@ pub fn integrate_range(net: &FastNet, x: &mut [f32], s0: f32, s1: f32, steps: us
     x.par_chunks_mut(block * 3).for_each(|chunk| {
         let n = chunk.len() / 3;
         let mut sc = Scratch::new(n, net);
-        for k in 0..steps {
-            rk4_forward(net, n, chunk, s0 + k as f32 * h, h, &mut sc);
-        }
+        amx::with_weights_frozen(|| {
+            for k in 0..steps {
+                rk4_forward(net, n, chunk, s0 + k as f32 * h, h, &mut sc);
+            }
+        });
     });
 }
 
@@ -530,7 +605,7 @@ pub fn states_and_velocities(net: &FastNet, x0: &[f32], times: &[f32], steps_per
     let block = block_size(x0.len() / 3);
     let per_block: Vec<(Vec<Vec<f32>>, Vec<Vec<f32>>)> = x0
         .par_chunks(block * 3)
-        .map(|chunk| {
+        .map(|chunk| amx::with_weights_frozen(|| {
             let n = chunk.len() / 3;
             let mut sc = Scratch::new(n, net);
             let mut y = chunk.to_vec();
@@ -545,7 +620,7 @@ pub fn states_and_velocities(net: &FastNet, x0: &[f32], times: &[f32], steps_per
                 velocities.push(v);
             }
             (states, velocities)
-        })
+        }))
         .collect();
     let gather = |pick: &dyn Fn(&(Vec<Vec<f32>>, Vec<Vec<f32>>)) -> &Vec<Vec<f32>>, k: usize| -> Vec<f32> { per_block.iter().flat_map(|b| pick(b)[k].iter().copied()).collect() };
     let states = (0..times.len()).map(|k| gather(&|b| &b.0, k)).collect();

@@ -2,7 +2,7 @@
 //! with their gradients between the forward and the backward sweep, and Adam.
 
 use super::super::loss::{Neighbourhood, best_fit_rotations};
-use super::{BlockForward, FastNet, Scratch, block_forward, block_size, keeps_activations, rk4_backward, rk4_grid};
+use super::{FastNet, Workspace, block_forward, block_size, keeps_activations, rk4_backward, rk4_grid};
 use crate::geometry::spatial::PointIndex;
 use glam::Vec3;
 use rayon::prelude::*;
@@ -95,6 +95,12 @@ pub struct Batch<'a> {
 
 /// The training loss and its gradient with respect to every parameter.
 pub fn loss_and_gradient(net: &FastNet, batch: &Batch) -> LossAndGradient {
+    loss_and_gradient_in(net, batch, &mut Workspace::default())
+}
+
+/// [`loss_and_gradient`] with the buffers of `workspace` (kept by a trainer from one step to
+/// the next, so the step allocates and faults in nothing).
+pub fn loss_and_gradient_in(net: &FastNet, batch: &Batch, workspace: &mut Workspace) -> LossAndGradient {
     let p = &net.params;
     let lay = &net.layout;
     let grid = rk4_grid(batch.times, batch.steps_per_unit);
@@ -105,11 +111,10 @@ pub fn loss_and_gradient(net: &FastNet, batch: &Batch) -> LossAndGradient {
     let x0: Vec<f32> = batch.source.iter().flat_map(|q| (0..3).map(move |a| (q[a] - ish[a]) * (-ils[a]).exp())).collect();
     let keep = keeps_activations(net, batch.source.len(), &grid);
     let block = block_size(batch.source.len());
-    let blocks: Vec<(std::ops::Range<usize>, BlockForward)> = x0
-        .par_chunks(block * 3)
-        .enumerate()
-        .map(|(b, chunk)| (b * block..b * block + chunk.len() / 3, block_forward(net, chunk, &grid, keep)))
-        .collect();
+    let sizes: Vec<usize> = x0.chunks(block * 3).map(|c| c.len() / 3).collect();
+    let blocks: Vec<(std::ops::Range<usize>, &mut super::BlockStore)> = workspace.blocks_for(net, &sizes).iter_mut().enumerate().map(|(b, store)| (b * block..b * block + store.points, store)).collect();
+    let mut blocks = blocks;
+    blocks.par_iter_mut().for_each(|(range, store)| block_forward(net, &x0[range.start * 3..range.end * 3], &grid, keep, store));
     let k_states = batch.times.len();
     let last = k_states - 1;
     // States in shape space, and the losses' gradients with respect to them.
@@ -168,10 +173,9 @@ pub fn loss_and_gradient(net: &FastNet, batch: &Batch) -> LossAndGradient {
         .collect();
     // Backward sweep, block by block on every core.
     let block_grads: Vec<(Vec<f32>, Vec<f32>, f32)> = blocks
-        .par_iter()
-        .map(|(range, fwd)| {
+        .par_iter_mut()
+        .map(|(range, fwd)| super::amx::with_weights_frozen(|| {
             let bn = range.len();
-            let mut sc = Scratch::new(bn, net);
             let mut g = vec![0.0f32; lay.len];
             let mut adj = vec![0.0f32; bn * 3];
             let mut d_big_t = 0.0f32;
@@ -182,11 +186,12 @@ pub fn loss_and_gradient(net: &FastNet, batch: &Batch) -> LossAndGradient {
                 }
                 let (s0, steps, h) = grid[k];
                 for step in (0..steps).rev() {
-                    d_big_t += rk4_backward(net, bn, &fwd.step_starts[k][step], s0 + step as f32 * h, h, &mut adj, &mut g, &mut sc, fwd.kept[k].get(step));
+                    let super::BlockStore { step_starts, kept, scratch, .. } = &mut **fwd;
+                    d_big_t += rk4_backward(net, bn, &step_starts[k][step], s0 + step as f32 * h, h, &mut adj, &mut g, scratch, kept[k].get(step));
                 }
             }
             (g, adj, d_big_t)
-        })
+        }))
         .collect();
     let mut d_big_t = 0.0f32;
     let mut adj0 = Vec::with_capacity(n * 3);
