@@ -89,8 +89,12 @@ fn fast_and_burn_training_curves_stay_close() {
 }
 
 #[test]
-fn the_fast_path_gives_burns_loss_and_gradient_at_width_256() {
-    // Wide enough that the hidden products run on the AMX kernel where the CPU has it.
-    let settings = FlowSettings { hidden: srif_studio::pipeline::flow::fast::AMX_MIN_WIDTH, points: 200, steps: 1, ..Default::default() };
-    check(&settings, "ARAP, width 256");
+fn the_fast_path_gives_burns_loss_and_gradient_at_the_amx_widths() {
+    // Wide enough that the hidden products run on the AMX kernel where the CPU has it: the
+    // narrowest such width (one pass over K) and twice it (two passes).
+    let narrowest = srif_studio::pipeline::flow::fast::AMX_MIN_WIDTH;
+    for hidden in [narrowest, 2 * narrowest] {
+        let settings = FlowSettings { hidden, points: 200, steps: 1, ..Default::default() };
+        check(&settings, &format!("ARAP, width {hidden}"));
+    }
 }

@@ -426,25 +426,6 @@ mod imp {
         unsafe { pack_b(k, n, copy, n, kp, np, out) }
     }
 
-    /// Seconds per call (best of `reps`) of: pack_a, pack_a_transposed, pack_b, the tile kernel on
-    /// packed operands, and a whole product against cached weights (a measuring aid).
-    #[cfg(test)]
-    pub fn micro_times(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], reps: usize) -> [f64; 5] {
-        let (mp, kp, np) = (m.div_ceil(32) * 32, k.div_ceil(32) * 32, n.div_ceil(32) * 32);
-        let best = |f: &mut dyn FnMut()| (0..reps).map(|_| { let t = std::time::Instant::now(); f(); t.elapsed().as_secs_f64() }).fold(f64::INFINITY, f64::min);
-        let mut abuf: Vec<u32> = Vec::new();
-        let mut bbuf: Vec<u32> = Vec::new();
-        let pa = aligned(&mut abuf, mp * kp).to_vec();
-        let mut pa = pa;
-        let mut pb = aligned(&mut bbuf, kp * np).to_vec();
-        let t0 = best(&mut || unsafe { pack_a(m, k, a, k, mp, kp, std::slice::from_raw_parts_mut(pa.as_mut_ptr().cast::<u16>(), pa.len() * 2)) });
-        let t1 = best(&mut || unsafe { pack_a_transposed(m, k, a, m, mp, kp, &mut pa) });
-        let t2 = best(&mut || unsafe { pack_b(k, n, b, n, kp, np, &mut pb) });
-        let mut c = vec![0.0f32; m * n];
-        let t4 = best(&mut || matmul(m, k, n, Left::Plain(MatRef { data: a, rs: k, cs: 1 }), Right::Weights(MatRef { data: b, rs: n, cs: 1 }), &mut c, n, false));
-        [t0, t1, t2, t4 - t0, t4]
-    }
-
     /// C (m x n, row-major, row stride ldc) = A B, or += with `accumulate`. Only call when
     /// [`available`] said yes.
     #[allow(clippy::too_many_arguments)] // the shape, two operands and the output's layout
@@ -522,9 +503,9 @@ mod imp {
                 // pass (no buffer to clear), and goes into C at the end.
                 let blocks = aligned(c_buf, mp * np);
                 let slot = |mb: usize, nb: usize| (mb / 32 * (np / 32) + nb / 32) * 1024;
-                // Short K: one pass; else passes of SECTIONS_PER_PASS with each pass's B''
-                // panel piece kept in L1.
-                let per_pass = if sections <= 2 * SECTIONS_PER_PASS { sections } else { SECTIONS_PER_PASS };
+                // Short K (H 128): one pass; else passes of SECTIONS_PER_PASS with each pass's
+                // B'' panel piece kept in L1 (at H 256 two passes were 8 % faster a step than one).
+                let per_pass = if sections <= SECTIONS_PER_PASS { sections } else { SECTIONS_PER_PASS };
                 let blocks_ptr = blocks.as_mut_ptr();
                 for k0 in (0..sections).step_by(per_pass) {
                     let pass = per_pass.min(sections - k0);
@@ -580,19 +561,3 @@ mod imp {
 
 pub use imp::{available, matmul, set_enabled, with_weights_frozen};
 
-#[cfg(all(test, target_arch = "x86_64", target_os = "linux"))]
-mod micro {
-    use super::imp::*;
-    #[test]
-    #[ignore]
-    fn amx_micro() {
-        if !super::available() { return; }
-        for &(m, k, n) in &[(500usize, 512usize, 512usize), (512, 512, 512), (500, 512, 512), (512, 512, 512), (480, 512, 512), (256, 512, 512), (1000, 512, 512), (512, 1000, 512)] {
-            let a: Vec<f32> = (0..m * k).map(|i| ((i * 7919) % 1000) as f32 / 1000.0 - 0.5).collect();
-            let b: Vec<f32> = (0..k * n).map(|i| ((i * 104_729) % 1000) as f32 / 1000.0 - 0.5).collect();
-            let r = micro_times(m, k, n, &a, &b, 30);
-            let flops = 2.0 * (m * k * n) as f64;
-            println!("{m}x{k}x{n}: pack_a {:.3} ms, pack_a_t {:.3} ms, pack_b {:.3} ms, kernel {:.3} ms ({:.0} GFLOP/s f32-equiv), whole(weights) {:.3} ms ({:.0})", r[0]*1e3, r[1]*1e3, r[2]*1e3, r[3]*1e3, flops / r[3] / 1e9, r[4]*1e3, flops / r[4] / 1e9);
-        }
-    }
-}

@@ -212,11 +212,11 @@ fn tanh_backward_generic(d: &mut [f32], h: &[f32]) {
 dispatch!(tanh_backward_generic, tanh_backward_wide, fn tanh_backward(d: &mut [f32], h: &[f32]));
 
 /// The narrowest weight matrix whose products go to the AMX kernel (where the CPU has it).
-/// Measured on this machine's two cores, whole training steps A/B: at H 256 and 512 AMX was
-/// 1.04-1.37x faster than the f32 kernels on every row; at H 128 it was slower or level on
-/// two runs of three (the products are a smaller share of the step there, and packing each
-/// operand three times costs about what the tiles save).
-pub const AMX_MIN_WIDTH: usize = 256;
+/// Measured on this machine's two cores, whole training steps A/B in alternation: with the
+/// two-thirds packing (hi tiles loaded once for two products) AMX at H 128 was 1.0-1.3x
+/// faster than the f32 kernels (N 1000 and 2000); with the older three-copy packing it had
+/// been slower or level there, hence 256 before. Below 128 the products are too small a share.
+pub const AMX_MIN_WIDTH: usize = 128;
 
 /// Whether a product with `points` rows over a `width_in` x `width_out` weight matrix goes to
 /// the AMX kernel: the 3-wide first and last layers and narrow networks stay on f32.
