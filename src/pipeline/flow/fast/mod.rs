@@ -213,8 +213,8 @@ dispatch!(tanh_backward_generic, tanh_backward_wide, fn tanh_backward(d: &mut [f
 
 /// The narrowest weight matrix whose products go to the AMX kernel (where the CPU has it).
 /// Measured on this machine's two cores, whole training steps A/B in alternation: with the
-/// two-thirds packing (hi tiles loaded once for two products) AMX at H 128 was 1.0-1.3x
-/// faster than the f32 kernels (N 1000 and 2000); with the older three-copy packing it had
+/// two-thirds packing (hi tiles loaded once for two products) AMX at H 128 was level to 1.3x
+/// faster than the f32 kernels (N 1000 and 2000; 0.92-1.03x in one table run); with the older three-copy packing it had
 /// been slower or level there, hence 256 before. Below 128 the products are too small a share.
 pub const AMX_MIN_WIDTH: usize = 128;
 
