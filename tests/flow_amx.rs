@@ -14,6 +14,16 @@ fn lcg(seed: u64, len: usize) -> Vec<f32> {
         .collect()
 }
 
+/// Whether this machine lacks AMX (then the flow uses the f32 kernels, which
+/// tests/flow_fast.rs covers, and there is nothing here to check); says so.
+fn no_amx() -> bool {
+    let missing = !amx::available();
+    if missing {
+        eprintln!("no AMX on this machine: the kernel is not used here");
+    }
+    missing
+}
+
 /// max |C - C_ref| / max |C_ref| over the whole output.
 fn relative_error(c: &[f32], reference: &[f64]) -> f64 {
     let scale = reference.iter().fold(0.0f64, |m, v| m.max(v.abs()));
@@ -27,9 +37,7 @@ fn product_f64(m: usize, k: usize, n: usize, a: &[f32], b: &[f32]) -> Vec<f64> {
 
 #[test]
 fn amx_products_match_f64_for_every_layout() {
-    if !amx::available() {
-        // Nothing to check: the flow then uses the f32 kernels (tests/flow_fast.rs).
-        eprintln!("no AMX on this machine: the kernel is not used here");
+    if no_amx() {
         return;
     }
     for &(m, k, n) in &[(32, 32, 32), (37, 45, 70), (512, 128, 128), (100, 256, 33), (64, 1000, 96)] {
@@ -55,8 +63,7 @@ fn amx_products_match_f64_for_every_layout() {
 
 #[test]
 fn the_split_is_far_more_accurate_than_bf16_alone() {
-    if !amx::available() {
-        eprintln!("no AMX on this machine: the kernel is not used here");
+    if no_amx() {
         return;
     }
     // A sum of products whose terms cancel: bf16 alone (8 mantissa bits) is off by about 1e-2
@@ -83,8 +90,7 @@ fn the_split_is_far_more_accurate_than_bf16_alone() {
 
 #[test]
 fn kept_weights_are_repacked_when_they_change_in_place() {
-    if !amx::available() {
-        eprintln!("no AMX on this machine: the kernel is not used here");
+    if no_amx() {
         return;
     }
     // The kernel keeps packed weight matrices between calls; an optimiser changes them in
@@ -105,8 +111,7 @@ fn kept_weights_are_repacked_when_they_change_in_place() {
 
 #[test]
 fn frozen_scopes_reuse_packings_and_new_scopes_see_changes() {
-    if !amx::available() {
-        eprintln!("no AMX on this machine: the kernel is not used here");
+    if no_amx() {
         return;
     }
     // Inside one scope the packing of W is reused without comparing W again; a change made
