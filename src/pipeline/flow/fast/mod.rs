@@ -214,8 +214,9 @@ dispatch!(tanh_backward_generic, tanh_backward_wide, fn tanh_backward(d: &mut [f
 /// The narrowest weight matrix whose products go to the AMX kernel (where the CPU has it).
 /// Measured on this machine's two cores, whole training steps A/B in alternation: with the
 /// two-thirds packing (hi tiles loaded once for two products) AMX at H 128 was level to 1.3x
-/// faster than the f32 kernels (N 1000 and 2000; 0.92-1.03x in one table run); with the older three-copy packing it had
-/// been slower or level there, hence 256 before. Below 128 the products are too small a share.
+/// faster than the f32 kernels (N 1000 and 2000; 0.92-1.03x in one table run); with the older
+/// three-copy packing it had been slower or level there, hence 256 before. Below 128 the
+/// products are too small a share.
 pub const AMX_MIN_WIDTH: usize = 128;
 
 /// Whether a product with `points` rows over a `width_in` x `width_out` weight matrix goes to
@@ -538,14 +539,6 @@ fn keeps_activations(net: &FastNet, points: usize, grid: &[(f32, usize, f32)]) -
     points * per_point * steps * 4 <= keep_bytes()
 }
 
-/// Resize `v` to `len` buffers, making new ones with `make` (existing ones are kept).
-fn resize_with<T>(v: &mut Vec<T>, len: usize, make: impl Fn() -> T) {
-    v.truncate(len);
-    while v.len() < len {
-        v.push(make());
-    }
-}
-
 fn block_forward(net: &FastNet, x0: &[f32], grid: &[(f32, usize, f32)], keep: bool, store: &mut BlockStore) {
     amx::with_weights_frozen(|| block_forward_frozen(net, x0, grid, keep, store))
 }
@@ -554,12 +547,12 @@ fn block_forward_frozen(net: &FastNet, x0: &[f32], grid: &[(f32, usize, f32)], k
     let n = x0.len() / 3;
     let BlockStore { states, step_starts, kept, scratch, .. } = store;
     let mut y = x0.to_vec();
-    resize_with(states, grid.len(), Vec::new);
-    resize_with(step_starts, grid.len(), Vec::new);
-    resize_with(kept, grid.len(), Vec::new);
+    states.resize_with(grid.len(), Vec::new);
+    step_starts.resize_with(grid.len(), Vec::new);
+    kept.resize_with(grid.len(), Vec::new);
     for (g, &(s0, steps, h)) in grid.iter().enumerate() {
-        resize_with(&mut step_starts[g], steps, Vec::new);
-        resize_with(&mut kept[g], if keep { steps } else { 0 }, || scratch.acts.clone());
+        step_starts[g].resize_with(steps, Vec::new);
+        kept[g].resize_with(if keep { steps } else { 0 }, || scratch.acts.clone());
         for k in 0..steps {
             step_starts[g][k].clear();
             step_starts[g][k].extend_from_slice(&y);

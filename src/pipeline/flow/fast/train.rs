@@ -112,8 +112,7 @@ pub fn loss_and_gradient_in(net: &FastNet, batch: &Batch, workspace: &mut Worksp
     let keep = keeps_activations(net, batch.source.len(), &grid);
     let block = block_size(batch.source.len());
     let sizes: Vec<usize> = x0.chunks(block * 3).map(|c| c.len() / 3).collect();
-    let blocks: Vec<(std::ops::Range<usize>, &mut super::BlockStore)> = workspace.blocks_for(net, &sizes).iter_mut().enumerate().map(|(b, store)| (b * block..b * block + store.points, store)).collect();
-    let mut blocks = blocks;
+    let mut blocks: Vec<(std::ops::Range<usize>, &mut super::BlockStore)> = workspace.blocks_for(net, &sizes).iter_mut().enumerate().map(|(b, store)| (b * block..b * block + store.points, store)).collect();
     blocks.par_iter_mut().for_each(|(range, store)| block_forward(net, &x0[range.start * 3..range.end * 3], &grid, keep, store));
     let k_states = batch.times.len();
     let last = k_states - 1;
