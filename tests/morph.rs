@@ -270,3 +270,37 @@ fn the_scgs_export_has_the_reference_layout_and_cameras() {
     let v: Vec<f32> = npy.into_vec().unwrap();
     assert_eq!(&v[..3], &[0.1, 0.2, 0.3]);
 }
+
+/// A disc cut by the frame's edge slides into the frame: with the small-piece clean-up off, the
+/// coherent blend's in-betweens are one piece each, growing from the cut disc's area to the whole
+/// disc's and moving steadily; the old splat blend brings the cut part back as fragments.
+#[test]
+fn a_shape_cut_by_the_frame_edge_morphs_without_fragments() {
+    use srif_studio::pipeline::morph::classical::{Blend, mask_components};
+    use srif_studio::pipeline::morph::flow2d::FlowParams;
+    let (a, b) = (disc(150.0, 80.0, 30.0), disc(60.0, 80.0, 30.0));
+    let pair = ViewPair { camera: ViewCamera::fibonacci(0, SIZE, SIZE), source: a.clone(), target: b.clone() };
+    let alphas = default_alphas(5).unwrap();
+    let pieces = |mask: &image::GrayImage| {
+        let on: Vec<bool> = mask.pixels().map(|p| p.0[0] > 127).collect();
+        mask_components(&on, SIZE as usize, SIZE as usize).1.len()
+    };
+    let raw = ClassicalMorpher { min_component: 0.0, ..Default::default() };
+    assert_eq!(raw.blend, Blend::Coherent);
+    let m = raw.morph(std::slice::from_ref(&pair), &alphas, &|_, _| {}, &AtomicBool::new(false)).unwrap().remove(0);
+    let (area_a, _) = silhouette(&non_black(&a));
+    let (area_b, _) = silhouette(&non_black(&b));
+    let mut last_x = f32::INFINITY;
+    for j in 1..4 {
+        assert_eq!(pieces(&m.masks[j]), 1, "frame {j}");
+        let (area, centroid) = silhouette(&m.masks[j]);
+        assert!(area > 0.95 * area_a && area < 1.05 * area_b, "frame {j}: area {area}, the ends {area_a} and {area_b}");
+        // Steadily: each frame's centre a fair part of the way on from the last.
+        assert!(centroid.x < last_x - 10.0 && (centroid.y - 80.0).abs() < 2.0, "frame {j}: centroid {centroid}");
+        last_x = centroid.x;
+    }
+    let old = ClassicalMorpher { blend: Blend::Splat, min_component: 0.0, params: FlowParams { edge_is_boundary: false, affine_start: false, ..Default::default() } };
+    let m = old.morph(&[pair], &alphas, &|_, _| {}, &AtomicBool::new(false)).unwrap().remove(0);
+    let old_pieces: Vec<usize> = (1..4).map(|j| pieces(&m.masks[j])).collect();
+    assert!(old_pieces.iter().any(|&p| p > 1), "the first morpher's in-betweens were one piece each here too: {old_pieces:?}");
+}

@@ -21,6 +21,17 @@ pub struct BenchArgs {
     /// Gaussians, and the demo-sized reconstruction end to end).
     #[arg(long)]
     pub splats: bool,
+    /// Only the known-answer morph and splat fidelity benchmark (stages 2-3 on pairs whose
+    /// in-between shapes are known: 16 views at 128², 5 frames).
+    #[arg(long)]
+    pub morph_fidelity: bool,
+    /// With --morph-fidelity: also fit splats (stage 3 defaults) to the perfect in-between
+    /// renders and to the classical morph of each pair, and score their surface clouds (minutes).
+    #[arg(long)]
+    pub with_splats: bool,
+    /// With --morph-fidelity: write every figure as JSON here.
+    #[arg(long, value_name = "FILE")]
+    pub json: Option<PathBuf>,
     /// JSON of PyTorch timings written by bench/torch_flow.py: print ratios.
     #[arg(long)]
     pub compare: Option<PathBuf>,
@@ -59,7 +70,10 @@ fn parse_row(text: &str) -> Result<(usize, usize), String> {
 }
 
 pub fn run(args: BenchArgs) -> Result<()> {
-    let BenchArgs { quick, flow, scrub, morph, splats, compare, rounds, rows, torch_python, diffusion, model, sd21_shaped, write_tiny_model } = args;
+    let BenchArgs { quick, flow, scrub, morph, splats, morph_fidelity, with_splats, json, compare, rounds, rows, torch_python, diffusion, model, sd21_shaped, write_tiny_model } = args;
+    if morph_fidelity {
+        return super::fidelity::run(quick, with_splats, json.as_deref());
+    }
     if diffusion {
         return srif_studio::bench::diffusion(model.as_deref(), sd21_shaped, quick);
     }

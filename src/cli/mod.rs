@@ -6,6 +6,7 @@ pub mod app;
 pub mod bench;
 pub mod eval;
 pub mod export;
+pub mod fidelity;
 pub mod mesh;
 pub mod morph;
 pub mod register;

@@ -4,7 +4,7 @@
 use super::InputArgs;
 use anyhow::{Context, Result, bail};
 use srif_studio::app::load_shape;
-use srif_studio::pipeline::morph::classical::ClassicalMorpher;
+use srif_studio::pipeline::morph::classical::{Blend, ClassicalMorpher};
 use srif_studio::pipeline::morph::diffusion::morpher::{DiffusionMorpher, DiffusionSettings};
 use srif_studio::pipeline::morph::diffusion::scheduler::Sampler;
 use srif_studio::pipeline::morph::import::{ImportSource, import, parse_views, write_npy};
@@ -27,6 +27,26 @@ pub enum SamplerArg {
     Pndm,
     /// Deterministic DDIM, as the paper describes it.
     Ddim,
+}
+
+/// The classical morpher's settings.
+#[derive(clap::Args, Clone)]
+pub struct ClassicalArgs {
+    /// With --morpher classical: how in-betweens are made. coherent: one map for the frame and
+    /// the silhouette interpolated as a shape; splat: the first morpher's average of both
+    /// images forward-splatted along their own flows (shows both shapes where the flows disagree).
+    #[arg(long, value_enum, default_value_t = Blend::Coherent)]
+    pub blend: Blend,
+    /// With --morpher classical: mask pieces smaller than this share of the largest piece are
+    /// dropped (0 keeps every piece).
+    #[arg(long, default_value_t = ClassicalMorpher::default().min_component)]
+    pub min_component: f32,
+}
+
+impl ClassicalArgs {
+    pub fn morpher(&self) -> ClassicalMorpher {
+        ClassicalMorpher { blend: self.blend, min_component: self.min_component, ..Default::default() }
+    }
 }
 
 /// The diffusion morpher's settings (DiffMorpher's defaults).
@@ -75,7 +95,10 @@ pub enum MorpherChoice {
 }
 
 impl MorpherChoice {
-    pub fn new(kind: MorpherArg, d: &DiffusionArgs) -> Result<MorpherChoice> {
+    pub fn new(kind: MorpherArg, d: &DiffusionArgs, c: &ClassicalArgs) -> Result<MorpherChoice> {
+        if !(0.0..1.0).contains(&c.min_component) {
+            bail!("--min-component {}: choose a share in [0, 1)", c.min_component);
+        }
         Ok(match kind {
             MorpherArg::Diffusion => {
                 let Some(model) = &d.model else { bail!("--morpher diffusion needs --model SD_DIR: a diffusers Stable Diffusion folder (see the README)") };
@@ -97,7 +120,7 @@ impl MorpherChoice {
                     seed: d.seed,
                 })
             }
-            _ => MorpherChoice::Classical(ClassicalMorpher::default()),
+            _ => MorpherChoice::Classical(c.morpher()),
         })
     }
 
@@ -134,6 +157,8 @@ pub struct MorphArgs {
     pub morpher: MorpherArg,
     #[command(flatten)]
     pub diffusion: DiffusionArgs,
+    #[command(flatten)]
+    pub classical: ClassicalArgs,
     /// With --morpher import: a reference `.npy`, a morph folder, or a folder of per-view frame folders.
     #[arg(long)]
     pub from: Option<PathBuf>,
@@ -160,7 +185,7 @@ pub fn run(args: MorphArgs) -> Result<()> {
     // Settings are checked before anything is rendered.
     let choice = match args.morpher {
         MorpherArg::Import => None,
-        kind => Some(MorpherChoice::new(kind, &args.diffusion)?),
+        kind => Some(MorpherChoice::new(kind, &args.diffusion, &args.classical)?),
     };
     let (views_result, cameras_json) = match args.inputs.as_slice() {
         [dir] => {

@@ -11,7 +11,7 @@ use sha2::{Digest, Sha256};
 use srif_studio::app::load_shape;
 use srif_studio::geometry::io::atomic_write;
 use srif_studio::pipeline::flow::FlowSettings;
-use super::morph::{DiffusionArgs, MorpherArg, MorpherChoice};
+use super::morph::{ClassicalArgs, DiffusionArgs, MorpherArg, MorpherChoice};
 use srif_studio::pipeline::morph::{morph_views, read_morph, write_morph};
 use srif_studio::pipeline::refine::RefineSettings;
 use srif_studio::pipeline::register::{RegisterOptions, register};
@@ -47,6 +47,8 @@ pub struct RunArgs {
     pub morpher: MorpherArg,
     #[command(flatten)]
     pub diffusion: DiffusionArgs,
+    #[command(flatten)]
+    pub classical: ClassicalArgs,
     #[arg(long)]
     pub splat_iterations: Option<usize>,
     #[arg(long)]
@@ -184,7 +186,7 @@ pub fn run(args: RunArgs) -> Result<()> {
     if args.morpher == MorpherArg::Import {
         anyhow::bail!("srif run morphs with --morpher classical or diffusion; import a morph with `srif morph --morpher import` and run the later stages from it");
     }
-    let choice = MorpherChoice::new(args.morpher, &args.diffusion)?;
+    let choice = MorpherChoice::new(args.morpher, &args.diffusion, &args.classical)?;
     let alignment = args.inputs.alignment()?;
     let weld = !args.inputs.no_weld;
     let read = |p: &Path| std::fs::read(p).with_context(|| format!("reading {}", p.display()));

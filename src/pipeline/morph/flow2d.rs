@@ -37,6 +37,7 @@ pub struct Features {
 
 /// How the flow is estimated.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
 pub struct FlowParams {
     /// Smoothness weight (larger: smoother fields).
     pub smoothness: f32,
@@ -49,11 +50,18 @@ pub struct FlowParams {
     /// Forward-backward disagreement (pixels, plus this share of the flow's length) above
     /// which a pixel's flow is replaced by its neighbours'.
     pub consistency_px: f32,
+    /// Silhouettes cut by the frame end at its edge (see [`signed_distance`]); false: the
+    /// first morpher's distances, bounded by the background in the frame only.
+    pub edge_is_boundary: bool,
+    /// Start the coarsest level from a global affine map between the two silhouettes (their
+    /// centroids and second moments; the rotation chosen by the feature match), instead of
+    /// from zero: coarse-to-fine linearisation alone falls short of large moves.
+    pub affine_start: bool,
 }
 
 impl Default for FlowParams {
     fn default() -> Self {
-        FlowParams { smoothness: 3.0, warps: 3, iterations: 40, coarsest: 12, consistency_px: 1.0 }
+        FlowParams { smoothness: 3.0, warps: 3, iterations: 40, coarsest: 12, consistency_px: 1.0, edge_is_boundary: true, affine_start: true }
     }
 }
 
@@ -124,14 +132,28 @@ fn distance_to(inside: &[bool], w: usize, h: usize) -> Vec<f32> {
 }
 
 /// Signed distance to the silhouette's boundary: positive inside, negative outside (pixels).
-pub fn signed_distance(mask: &[bool], w: usize, h: usize) -> Vec<f32> {
+/// `edge_is_boundary`: a silhouette cut by the frame ends at the frame's edge (its inside
+/// distances count to the edge as well as to the background); otherwise only the background
+/// pixels in the frame bound it, and a shape that fills the frame has its deepest inside at the
+/// edges, far from where its boundary really is.
+pub fn signed_distance(mask: &[bool], w: usize, h: usize, edge_is_boundary: bool) -> Vec<f32> {
     if !mask.iter().any(|&m| m) {
         return vec![-((w + h) as f32); w * h];
     }
     let outside: Vec<bool> = mask.iter().map(|&m| !m).collect();
     let to_inside = distance_to(mask, w, h);
     let to_outside = distance_to(&outside, w, h);
-    to_inside.iter().zip(&to_outside).map(|(&a, &b)| if b > 0.0 { b - 0.5 } else { -(a - 0.5) }).collect()
+    (0..w * h)
+        .map(|i| {
+            let (a, mut b) = (to_inside[i], to_outside[i]);
+            if edge_is_boundary && b > 0.0 {
+                // The first pixel beyond the frame is one step past the edge pixel.
+                let (x, y) = (i % w, i / w);
+                b = b.min((x + 1).min(w - x).min(y + 1).min(h - y) as f32);
+            }
+            if b > 0.0 { b - 0.5 } else { -(a - 0.5) }
+        })
+        .collect()
 }
 
 /// A pixel is foreground when it is not (almost) black.
@@ -142,9 +164,9 @@ pub fn foreground(rgba: &image::RgbaImage) -> Vec<bool> {
 /// The feature planes the flow matches: signed distance (weight 1, pixel units), the height
 /// code's coarse channel and the luminance (scaled so a shape's range of values spans about
 /// as much as its size in pixels).
-pub fn features(rgba: &image::RgbaImage, mask: &[bool]) -> Features {
+pub fn features(rgba: &image::RgbaImage, mask: &[bool], edge_is_boundary: bool) -> Features {
     let (w, h) = (rgba.width() as usize, rgba.height() as usize);
-    let sdf = signed_distance(mask, w, h);
+    let sdf = signed_distance(mask, w, h, edge_is_boundary);
     let scale = 0.25 * w.min(h) as f32;
     let red: Vec<f32> = rgba.pixels().map(|p| p.0[0] as f32 / 255.0 * scale).collect();
     let luma: Vec<f32> = rgba.pixels().map(|p| (0.299 * p.0[0] as f32 + 0.587 * p.0[1] as f32 + 0.114 * p.0[2] as f32) / 255.0 * scale).collect();
@@ -181,7 +203,8 @@ fn downsample(f: &Features) -> Features {
 }
 
 /// The flow from `a` to `b`: pixel x of `a` corresponds to x + flow(x) in `b`.
-pub fn estimate_flow(a: &Features, b: &Features, params: &FlowParams, cancel: &std::sync::atomic::AtomicBool) -> Option<FlowField> {
+/// `start`: a map from `a` to `b` the coarsest level starts from (zero flow without one).
+pub fn estimate_flow(a: &Features, b: &Features, params: &FlowParams, start: Option<&Affine2>, cancel: &std::sync::atomic::AtomicBool) -> Option<FlowField> {
     assert_eq!((a.width, a.height), (b.width, b.height));
     let mut pyramid = vec![(a.clone(), b.clone())];
     while pyramid.last().is_some_and(|(p, _)| p.width.min(p.height) / 2 >= params.coarsest) {
@@ -194,9 +217,10 @@ pub fn estimate_flow(a: &Features, b: &Features, params: &FlowParams, cancel: &s
             return None;
         }
         let (w, h) = (fa.width, fa.height);
-        let mut f = match flow {
-            None => FlowField::zeros(w, h),
-            Some(prev) => upsample(&prev, w, h),
+        let mut f = match (flow, start) {
+            (None, None) => FlowField::zeros(w, h),
+            (None, Some(map)) => map.flow_field(w, h, a.width as f32 / w as f32, a.height as f32 / h as f32),
+            (Some(prev), _) => upsample(&prev, w, h),
         };
         for _ in 0..params.warps {
             refine_level(fa, fb, &mut f, params);
@@ -334,4 +358,134 @@ pub fn fill_inconsistent(flow: &mut FlowField, bad: &[bool], sweeps: usize) {
             }
         }
     }
+}
+
+/// A plane affine map x -> m x + t (pixel coordinates).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Affine2 {
+    /// Row-major.
+    pub m: [[f32; 2]; 2],
+    pub t: [f32; 2],
+}
+
+impl Affine2 {
+    pub const IDENTITY: Affine2 = Affine2 { m: [[1.0, 0.0], [0.0, 1.0]], t: [0.0, 0.0] };
+
+    pub fn apply(&self, x: f32, y: f32) -> (f32, f32) {
+        (self.m[0][0] * x + self.m[0][1] * y + self.t[0], self.m[1][0] * x + self.m[1][1] * y + self.t[1])
+    }
+
+    pub fn inverse(&self) -> Option<Affine2> {
+        let inv = inverse2(self.m)?;
+        let t = [-(inv[0][0] * self.t[0] + inv[0][1] * self.t[1]), -(inv[1][0] * self.t[0] + inv[1][1] * self.t[1])];
+        Some(Affine2 { m: inv, t })
+    }
+
+    /// The map as a flow field at a level `scale_x`, `scale_y` times coarser than the full
+    /// image (pixel centres mapped to full-resolution coordinates and back).
+    pub fn flow_field(&self, w: usize, h: usize, scale_x: f32, scale_y: f32) -> FlowField {
+        let mut f = FlowField::zeros(w, h);
+        for y in 0..h {
+            for x in 0..w {
+                let (fx, fy) = ((x as f32 + 0.5) * scale_x - 0.5, (y as f32 + 0.5) * scale_y - 0.5);
+                let (gx, gy) = self.apply(fx, fy);
+                f.u[y * w + x] = (gx - fx) / scale_x;
+                f.v[y * w + x] = (gy - fy) / scale_y;
+            }
+        }
+        f
+    }
+}
+
+fn inverse2(m: [[f32; 2]; 2]) -> Option<[[f32; 2]; 2]> {
+    let det = m[0][0] * m[1][1] - m[0][1] * m[1][0];
+    if det.abs() < 1e-12 || !det.is_finite() {
+        return None;
+    }
+    Some([[m[1][1] / det, -m[0][1] / det], [-m[1][0] / det, m[0][0] / det]])
+}
+
+fn mul2(a: [[f32; 2]; 2], b: [[f32; 2]; 2]) -> [[f32; 2]; 2] {
+    [[a[0][0] * b[0][0] + a[0][1] * b[1][0], a[0][0] * b[0][1] + a[0][1] * b[1][1]], [a[1][0] * b[0][0] + a[1][1] * b[1][0], a[1][0] * b[0][1] + a[1][1] * b[1][1]]]
+}
+
+/// The square root of a symmetric positive definite 2x2 matrix (closed form).
+fn sqrt_spd2(c: [[f32; 2]; 2]) -> Option<[[f32; 2]; 2]> {
+    let det = c[0][0] * c[1][1] - c[0][1] * c[1][0];
+    if det <= 0.0 || !det.is_finite() {
+        return None;
+    }
+    let s = det.sqrt();
+    let t = (c[0][0] + c[1][1] + 2.0 * s).sqrt();
+    Some([[(c[0][0] + s) / t, c[0][1] / t], [c[1][0] / t, (c[1][1] + s) / t]])
+}
+
+/// Centroid and covariance of a silhouette's pixels (None for under 3 pixels).
+fn moments(mask: &[bool], w: usize) -> Option<([f32; 2], [[f32; 2]; 2])> {
+    let (mut n, mut sx, mut sy) = (0f64, 0f64, 0f64);
+    for (i, _) in mask.iter().enumerate().filter(|(_, m)| **m) {
+        n += 1.0;
+        sx += (i % w) as f64;
+        sy += (i / w) as f64;
+    }
+    if n < 3.0 {
+        return None;
+    }
+    let (cx, cy) = (sx / n, sy / n);
+    let (mut xx, mut xy, mut yy) = (0f64, 0f64, 0f64);
+    for (i, _) in mask.iter().enumerate().filter(|(_, m)| **m) {
+        let (dx, dy) = ((i % w) as f64 - cx, (i / w) as f64 - cy);
+        xx += dx * dx;
+        xy += dx * dy;
+        yy += dy * dy;
+    }
+    // A pixel's own extent (1/12 each way) keeps a one-pixel-wide line invertible.
+    let c = [[(xx / n + 1.0 / 12.0) as f32, (xy / n) as f32], [(xy / n) as f32, (yy / n + 1.0 / 12.0) as f32]];
+    Some(([cx as f32, cy as f32], c))
+}
+
+/// How badly `b` warped by `map` matches `a` on `a`'s silhouette (weighted squared feature
+/// differences, every other pixel; the background says little about which way a shape turned).
+fn match_cost(a: &Features, b: &Features, mask_a: &[bool], map: &Affine2) -> f64 {
+    let (w, h) = (a.width, a.height);
+    let mut cost = 0f64;
+    for y in (0..h).step_by(2) {
+        for x in (0..w).step_by(2) {
+            if !mask_a[y * w + x] {
+                continue;
+            }
+            let (mx, my) = map.apply(x as f32, y as f32);
+            for ((pa, weight), (pb, _)) in a.planes.iter().zip(&b.planes) {
+                let d = bilinear(pb, w, h, mx, my) - pa[y * w + x];
+                cost += (weight * d * d) as f64;
+            }
+        }
+    }
+    cost
+}
+
+/// A global map from silhouette `mask_a` to `mask_b`: centroid to centroid, A's second moments
+/// to B's (m = B^1/2 R A^-1/2 for covariances A and B), the rotation R chosen in 10-degree steps
+/// within a quarter turn either way (the views of a pre-aligned pair never turn over) by the
+/// feature match on A's silhouette, a larger turn paying a little so ties go to the smaller one.
+/// None when the identity matches better or a silhouette is empty.
+pub fn silhouette_affine(a: &Features, b: &Features, mask_a: &[bool], mask_b: &[bool]) -> Option<Affine2> {
+    let w = a.width;
+    let (ca, cov_a) = moments(mask_a, w)?;
+    let (cb, cov_b) = moments(mask_b, w)?;
+    let inv_sqrt_a = inverse2(sqrt_spd2(cov_a)?)?;
+    let sqrt_b = sqrt_spd2(cov_b)?;
+    let mut best: Option<(f64, Affine2)> = None;
+    for step in -9i32..=9 {
+        let (sin, cos) = (step as f32 * 10f32.to_radians()).sin_cos();
+        let m = mul2(mul2(sqrt_b, [[cos, -sin], [sin, cos]]), inv_sqrt_a);
+        let t = [cb[0] - (m[0][0] * ca[0] + m[0][1] * ca[1]), cb[1] - (m[1][0] * ca[0] + m[1][1] * ca[1])];
+        let map = Affine2 { m, t };
+        let cost = match_cost(a, b, mask_a, &map) * (1.0 + 0.02 * step.unsigned_abs() as f64);
+        if best.as_ref().is_none_or(|(c, _)| cost < *c) {
+            best = Some((cost, map));
+        }
+    }
+    let (cost, map) = best?;
+    (cost < match_cost(a, b, mask_a, &Affine2::IDENTITY)).then_some(map)
 }

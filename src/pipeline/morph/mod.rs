@@ -8,6 +8,7 @@
 
 pub mod classical;
 pub mod diffusion;
+pub mod fidelity;
 pub mod flow2d;
 pub mod import;
 pub mod scgs;

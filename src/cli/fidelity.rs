@@ -1,0 +1,126 @@
+//! `srif bench --morph-fidelity`: stages 2 and 3 on pairs whose in-between shapes are known
+//! (`pipeline::morph::fidelity`), at the sizes the issue measured (16 views at 128², 5 frames).
+
+use anyhow::Result;
+use srif_studio::pipeline::morph::MorphResult;
+use srif_studio::pipeline::morph::classical::{Blend, ClassicalMorpher};
+use srif_studio::pipeline::morph::flow2d::FlowParams;
+use srif_studio::pipeline::morph::fidelity::{CloudFidelity, FrameFidelity, KnownPair, KnownRenders, cloud_fidelity, render_known, summarize};
+use srif_studio::pipeline::splats::extract::ExtractSettings;
+use srif_studio::pipeline::splats::run_splats;
+use srif_studio::pipeline::splats::train::SplatSettings;
+use srif_studio::pipeline::views::ViewsSettings;
+use std::path::Path;
+use std::sync::atomic::AtomicBool;
+
+fn known_pairs(quick: bool) -> Vec<KnownPair> {
+    let sub = if quick { 3 } else { 4 };
+    let mut pairs = vec![KnownPair::ellipsoids(sub), KnownPair::translated(sub), KnownPair::rotated(sub)];
+    // A same-topology pose pair (the bundled Wuson test meshes, each normalised as the pipeline
+    // normalises its inputs): its vertex lerp is a sensible in-between.
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/gt-dev");
+    let load = |name: &str| srif_studio::pipeline::inputs::load_shape(&dir.join(name), false).map(|s| s.normalized.mesh);
+    match (load("wuson_anim0_bind.obj"), load("wuson_anim0_t00.obj")) {
+        (Ok(a), Ok(b)) => match KnownPair::lerp("wuson lerp", &a, &b) {
+            Ok(p) => pairs.push(p),
+            Err(e) => eprintln!("skipping the Wuson pair: {e}"),
+        },
+        (Err(e), _) | (_, Err(e)) => eprintln!("skipping the Wuson pair: {e}"),
+    }
+    pairs
+}
+
+fn print_frames(label: &str, scores: &[FrameFidelity]) {
+    println!("  {label}");
+    println!("    frame  alpha  IoU mean  IoU min  pieces max  stray max  area ratio  colour err");
+    for s in summarize(scores) {
+        println!("    {:>5}  {:>5.2}  {:>8.3}  {:>7.3}  {:>10}  {:>8.2}%  {:>10.3}  {:>10.3}", s.frame, s.alpha, s.iou_mean, s.iou_min, s.components_max, 100.0 * s.stray_max, s.area_ratio_mean, s.colour_error_mean);
+    }
+}
+
+fn clouds(renders: &KnownRenders, pair: &KnownPair, morph: &MorphResult, quick: bool) -> Result<(Vec<CloudFidelity>, f32, f32)> {
+    let source = pair.source();
+    let settings = if quick { SplatSettings { iterations: 300, warmup: 100, gaussians: 3000, ..Default::default() } } else { SplatSettings::default() };
+    let started = std::time::Instant::now();
+    let result = run_splats(morph, &source.positions, &source.faces, &settings, &ExtractSettings::default(), None, &mut |_, _| {}, &AtomicBool::new(false))?;
+    let seconds = started.elapsed().as_secs_f32();
+    let mut out = Vec::new();
+    for (j, cloud) in result.clouds.iter().enumerate() {
+        out.push(cloud_fidelity(cloud, &pair.at(renders.alphas[j]))?);
+    }
+    Ok((out, result.report["psnr_mean"].as_f64().unwrap_or(0.0) as f32, seconds))
+}
+
+fn print_clouds(label: &str, c: &[CloudFidelity], psnr: f32, seconds: f32) {
+    println!("  splats on {label}: mean PSNR {psnr:.2} dB, {seconds:.0} s");
+    println!("    frame  points  cloud->surface  surface->cloud  worst surface->cloud");
+    for (j, f) in c.iter().enumerate() {
+        println!("    {j:>5}  {:>6}  {:>14.4}  {:>14.4}  {:>20.4}", f.points, f.to_surface, f.from_surface, f.from_surface_max);
+    }
+}
+
+pub fn run(quick: bool, with_splats: bool, json: Option<&Path>) -> Result<()> {
+    let ctx = srif_studio::render::GpuContext::headless()?;
+    let (views, size) = if quick { (8, 96) } else { (16, 128) };
+    let settings = ViewsSettings { views, size, ..Default::default() };
+    let alphas = [0.0, 0.25, 0.5, 0.75, 1.0];
+    println!("== stages 2-3 on known answers: {views} views at {size}², {} frames, {} threads", alphas.len(), rayon::current_num_threads());
+    let mut report = Vec::new();
+    for pair in known_pairs(quick) {
+        println!("{}:", pair.name);
+        let renders = render_known(&ctx, &pair, &settings, &alphas)?;
+        let unmorphed = MorphResult { views: renders.perfect_morph().views.into_iter().map(|mut v| {
+            // The source render at every frame: what a morph must beat.
+            let (f0, m0) = (v.frames[0].clone(), v.masks[0].clone());
+            v.frames.iter_mut().for_each(|f| *f = f0.clone());
+            v.masks.iter_mut().for_each(|m| *m = m0.clone());
+            v
+        }).collect(), ..renders.perfect_morph() };
+        let mut entry = serde_json::json!({ "pair": pair.name, "views": views, "size": size, "alphas": alphas });
+        let scores = renders.score(&unmorphed)?;
+        print_frames("no morph (the source render at every frame)", &scores);
+        entry["unmorphed"] = serde_json::to_value(&scores)?;
+        let mut coherent_morph = None;
+        for blend in [Blend::Splat, Blend::Coherent] {
+            // The splat blend as the first morpher ran it (no frame-edge bound, no affine start).
+            let new = blend == Blend::Coherent;
+            let params = FlowParams { edge_is_boundary: new, affine_start: new, ..Default::default() };
+            let morpher = ClassicalMorpher { blend, params, ..Default::default() };
+            let started = std::time::Instant::now();
+            let morph = renders.morph(&morpher)?;
+            let seconds = started.elapsed().as_secs_f32();
+            let scores = renders.score(&morph)?;
+            let name = serde_json::to_value(blend)?.as_str().unwrap_or("?").to_string();
+            print_frames(&format!("classical, {name} blend ({seconds:.1} s)"), &scores);
+            if pair.name == "ellipsoids" {
+                println!("    middle frame per view (camera: IoU / pieces):");
+                let line: Vec<String> = scores.iter().filter(|s| s.frame == 2).map(|s| format!("{:02}: {:.3}/{}", s.view, s.iou, s.components)).collect();
+                for chunk in line.chunks(8) {
+                    println!("      {}", chunk.join("  "));
+                }
+            }
+            entry[format!("classical_{name}")] = serde_json::to_value(&scores)?;
+            if blend == Blend::Coherent {
+                coherent_morph = Some(morph);
+            }
+        }
+        if with_splats {
+            let perfect = renders.perfect_morph();
+            let (c, psnr, seconds) = clouds(&renders, &pair, &perfect, quick)?;
+            print_clouds("the true in-between renders", &c, psnr, seconds);
+            entry["clouds_perfect"] = serde_json::json!({ "frames": c, "psnr_mean": psnr, "seconds": seconds });
+            if let Some(m) = &coherent_morph {
+                let (c, psnr, seconds) = clouds(&renders, &pair, m, quick)?;
+                print_clouds("the classical (coherent) morph", &c, psnr, seconds);
+                entry["clouds_classical"] = serde_json::json!({ "frames": c, "psnr_mean": psnr, "seconds": seconds });
+            }
+        }
+        report.push(entry);
+    }
+    if let Some(path) = json {
+        let text = serde_json::to_string_pretty(&report)?;
+        srif_studio::geometry::io::atomic_write(path, |w| std::io::Write::write_all(w, text.as_bytes()))?;
+        println!("figures written to {}", path.display());
+    }
+    Ok(())
+}

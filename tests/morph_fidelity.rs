@@ -1,0 +1,118 @@
+//! The known-answer harness for stages 2-3 (issue #28) at small sizes: the scores themselves,
+//! and the classical morph's in-betweens against the true in-between renders of known pairs.
+
+mod common;
+
+use glam::Vec3;
+use srif_studio::geometry::Mesh;
+use srif_studio::pipeline::morph::classical::{Blend, ClassicalMorpher, drop_small_components, mask_components};
+use srif_studio::pipeline::morph::fidelity::{KnownPair, cloud_fidelity, frame_fidelity, render_known, summarize};
+use srif_studio::pipeline::views::ViewsSettings;
+
+fn disc_image(side: u32, discs: &[(f32, f32, f32)]) -> (image::RgbaImage, image::GrayImage) {
+    let inside = |x: u32, y: u32| discs.iter().any(|&(cx, cy, r)| (x as f32 + 0.5 - cx).powi(2) + (y as f32 + 0.5 - cy).powi(2) <= r * r);
+    let img = image::RgbaImage::from_fn(side, side, |x, y| image::Rgba(if inside(x, y) { [200, 200, 100, 255] } else { [0, 0, 0, 255] }));
+    let mask = image::GrayImage::from_fn(side, side, |x, y| image::Luma([if inside(x, y) { 255 } else { 0 }]));
+    (img, mask)
+}
+
+#[test]
+fn frame_scores_measure_overlap_pieces_stray_area_and_colour() {
+    let (truth, truth_mask) = disc_image(100, &[(50.0, 50.0, 20.0)]);
+    let same = frame_fidelity(&truth, &truth_mask, &truth, &truth_mask);
+    assert!((same.iou - 1.0).abs() < 1e-6 && same.components == 1 && same.stray == 0.0 && same.colour_error == 0.0, "{same:?}");
+    // The same disc moved by its radius: IoU of two unit discs a radius apart is
+    // (2 acos(1/2) - sqrt(3)/2) / (2 pi - that) = 0.243.
+    let (moved, moved_mask) = disc_image(100, &[(70.0, 50.0, 20.0)]);
+    let m = frame_fidelity(&moved, &moved_mask, &truth, &truth_mask);
+    assert!((m.iou - 0.243).abs() < 0.02, "moved disc IoU {}", m.iou);
+    // The truth's disc with a ghost beside it: two pieces, the ghost's area as stray.
+    let (ghost, ghost_mask) = disc_image(100, &[(50.0, 50.0, 20.0), (88.0, 88.0, 6.0)]);
+    let g = frame_fidelity(&ghost, &ghost_mask, &truth, &truth_mask);
+    assert_eq!(g.components, 2);
+    let expected = (6.0f32 * 6.0) / (20.0 * 20.0);
+    assert!((g.stray - expected).abs() < 0.02, "stray {} vs {expected}", g.stray);
+    // A frame that misses the shape pays its colour.
+    let (empty, empty_mask) = disc_image(100, &[]);
+    let e = frame_fidelity(&empty, &empty_mask, &truth, &truth_mask);
+    assert!(e.iou == 0.0 && e.colour_error > 0.5, "{e:?}");
+}
+
+#[test]
+fn small_pieces_are_dropped_and_large_ones_kept() {
+    let (_, mask) = disc_image(80, &[(30.0, 30.0, 15.0), (70.0, 70.0, 2.0), (70.0, 20.0, 8.0)]);
+    let mut on: Vec<bool> = mask.pixels().map(|p| p.0[0] > 0).collect();
+    let (_, areas) = mask_components(&on, 80, 80);
+    assert_eq!(areas.len(), 3);
+    drop_small_components(&mut on, 80, 80, 0.05);
+    let (_, areas) = mask_components(&on, 80, 80);
+    // The 2-pixel disc is under 5 % of the largest, the 8-pixel one is not.
+    assert_eq!(areas.len(), 2, "{areas:?}");
+}
+
+#[test]
+fn cloud_scores_are_zero_on_the_surface_and_grow_with_an_offset() {
+    let sphere = srif_studio::geometry::primitives::icosphere(3);
+    let exact = cloud_fidelity(&sphere.positions, &sphere).expect("score");
+    assert!(exact.to_surface < 1e-5 && exact.from_surface < 1e-5, "{exact:?}");
+    let grown: Vec<Vec3> = sphere.positions.iter().map(|&p| p * 1.05).collect();
+    let off = cloud_fidelity(&grown, &sphere).expect("score");
+    assert!((off.to_surface - 0.05).abs() < 0.005 && (off.from_surface - 0.05).abs() < 0.005, "{off:?}");
+    // Half the sphere: accurate but not covering.
+    let half: Vec<Vec3> = sphere.positions.iter().copied().filter(|p| p.x > 0.0).collect();
+    let h = cloud_fidelity(&half, &sphere).expect("score");
+    assert!(h.to_surface < 1e-5 && h.from_surface_max > 0.9, "{h:?}");
+    assert!(cloud_fidelity(&[], &sphere).is_err());
+}
+
+#[test]
+fn lerp_pairs_need_one_topology() {
+    let a = srif_studio::geometry::primitives::icosphere(2);
+    let b = srif_studio::geometry::primitives::icosphere(1);
+    assert!(KnownPair::lerp("mismatch", &a, &b).is_err());
+    let moved = Mesh { positions: a.positions.iter().map(|&p| p + Vec3::X).collect(), ..a.clone() };
+    let pair = KnownPair::lerp("moved", &a, &moved).expect("same topology");
+    let mid = pair.at(0.5);
+    assert!(mid.positions.iter().zip(&a.positions).all(|(m, p)| (*m - (*p + 0.5 * Vec3::X)).length() < 1e-6));
+}
+
+/// The ellipsoid pair of the issue (a sphere and the sphere scaled to (1, 0.45, 0.45)) at 16
+/// views, smaller images: the coherent blend's middle frame is one shape matching the truth in
+/// every view, and the old splat blend's is not as good.
+#[test]
+fn the_ellipsoid_middle_frame_is_one_shape_matching_the_truth() {
+    let Some(ctx) = common::gpu() else { return };
+    let settings = ViewsSettings { views: 16, size: 96, ..Default::default() };
+    let alphas = [0.0, 0.5, 1.0];
+    let renders = render_known(&ctx, &KnownPair::ellipsoids(3), &settings, &alphas).expect("render");
+    let coherent = renders.score(&renders.morph(&ClassicalMorpher::default()).expect("morph")).expect("score");
+    let splat = renders.score(&renders.morph(&ClassicalMorpher { blend: Blend::Splat, ..Default::default() }).expect("morph")).expect("score");
+    for s in coherent.iter().filter(|s| s.frame == 1) {
+        println!("view {:02}: IoU {:.3}, {} pieces, stray {:.4}, colour {:.3}", s.view, s.iou, s.components, s.stray, s.colour_error);
+        assert!(s.iou >= 0.92, "view {}: middle IoU {}", s.view, s.iou);
+        assert!(s.components <= 2 && s.stray < 0.005, "view {}: {} pieces, stray {}", s.view, s.components, s.stray);
+    }
+    let (c, p) = (summarize(&coherent)[1], summarize(&splat)[1]);
+    println!("middle frame: coherent IoU mean {:.3} min {:.3}; splat IoU mean {:.3} min {:.3}, {} pieces at most", c.iou_mean, c.iou_min, p.iou_mean, p.iou_min, p.components_max);
+    assert!(c.iou_min > p.iou_min, "the coherent blend ({}) should beat the splat blend ({}) in its worst view", c.iou_min, p.iou_min);
+    // The ends are the renders themselves.
+    assert!(coherent.iter().filter(|s| s.frame != 1).all(|s| s.iou > 0.999));
+}
+
+/// A shape moved and a shape turned: every in-between frame overlaps the true one well and stays
+/// in one piece.
+#[test]
+fn moved_and_turned_shapes_morph_through_their_true_in_betweens() {
+    let Some(ctx) = common::gpu() else { return };
+    let settings = ViewsSettings { views: 8, size: 96, ..Default::default() };
+    let alphas = [0.0, 0.25, 0.5, 0.75, 1.0];
+    for pair in [KnownPair::translated(3), KnownPair::rotated(3)] {
+        let renders = render_known(&ctx, &pair, &settings, &alphas).expect("render");
+        let scores = renders.score(&renders.morph(&ClassicalMorpher::default()).expect("morph")).expect("score");
+        for s in summarize(&scores) {
+            println!("{} frame {}: IoU mean {:.3} min {:.3}, pieces {}, stray {:.4}", pair.name, s.frame, s.iou_mean, s.iou_min, s.components_max, s.stray_max);
+            assert!(s.iou_mean > 0.8 && s.iou_min > 0.7, "{} frame {}: IoU mean {} min {}", pair.name, s.frame, s.iou_mean, s.iou_min);
+            assert!(s.components_max <= 2 && s.stray_max < 0.005, "{} frame {}: {} pieces, stray {}", pair.name, s.frame, s.components_max, s.stray_max);
+        }
+    }
+}
