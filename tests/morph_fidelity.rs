@@ -116,3 +116,47 @@ fn moved_and_turned_shapes_morph_through_their_true_in_betweens() {
         }
     }
 }
+
+/// `srif morph` records what the classical morpher ran with, and the first morpher's settings stay
+/// reachable by flags; a share out of range is refused before anything renders.
+#[test]
+fn srif_morph_records_the_blend_and_keeps_the_first_morpher_reachable() {
+    if !common::have_gpu() {
+        return;
+    }
+    let dir = tempfile::tempdir().expect("tempdir");
+    let assets = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets");
+    let srif = |out: &str, extra: &[&str]| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_srif"))
+            .arg("morph")
+            .arg(assets.join("teapot_a.obj"))
+            .arg(assets.join("teapot_b.obj"))
+            .arg("--out")
+            .arg(dir.path().join(out))
+            .args(["--render-views", "4", "--size", "48", "--frames", "3"])
+            .args(extra)
+            .env("XDG_RUNTIME_DIR", std::env::var("XDG_RUNTIME_DIR").unwrap_or_else(|_| "/tmp".into()))
+            .output()
+            .expect("srif runs")
+    };
+    let o = srif("new", &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let new = srif_studio::pipeline::morph::read_morph(&dir.path().join("new")).expect("morph folder");
+    assert_eq!(new.settings["blend"], "coherent");
+    assert_eq!(new.settings["edge_is_boundary"], true);
+    assert_eq!(new.settings["affine_start"], true);
+    assert_eq!(new.settings["smoothness"], 3.0);
+    let o = srif("old", &["--blend", "splat", "--open-frame-edge", "--no-affine-start"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let old = srif_studio::pipeline::morph::read_morph(&dir.path().join("old")).expect("morph folder");
+    assert_eq!(old.settings["blend"], "splat");
+    assert_eq!(old.settings["edge_is_boundary"], false);
+    assert_eq!(old.settings["affine_start"], false);
+    // The ends are the renders either way; the in-betweens differ.
+    assert_eq!(old.views[0].frames[0], new.views[0].frames[0]);
+    assert_ne!(old.views[0].frames[1], new.views[0].frames[1]);
+    let o = srif("bad", &["--min-component", "1.5"]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--min-component"), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(!dir.path().join("bad").exists(), "nothing is written for a refused setting");
+}

@@ -5,6 +5,7 @@ use super::InputArgs;
 use anyhow::{Context, Result, bail};
 use srif_studio::app::load_shape;
 use srif_studio::pipeline::morph::classical::{Blend, ClassicalMorpher};
+use srif_studio::pipeline::morph::flow2d::FlowParams;
 use srif_studio::pipeline::morph::diffusion::morpher::{DiffusionMorpher, DiffusionSettings};
 use srif_studio::pipeline::morph::diffusion::scheduler::Sampler;
 use srif_studio::pipeline::morph::import::{ImportSource, import, parse_views, write_npy};
@@ -41,11 +42,21 @@ pub struct ClassicalArgs {
     /// dropped (0 keeps every piece).
     #[arg(long, default_value_t = ClassicalMorpher::default().min_component)]
     pub min_component: f32,
+    /// With --morpher classical: a silhouette cut by the frame is bounded by the background in
+    /// the frame only, not by the frame's edge (as the first morpher did).
+    #[arg(long)]
+    pub open_frame_edge: bool,
+    /// With --morpher classical: start the optical flow from zero instead of from the affine map
+    /// between the two silhouettes' moments (as the first morpher did).
+    #[arg(long)]
+    pub no_affine_start: bool,
 }
 
 impl ClassicalArgs {
+    /// `--blend splat --open-frame-edge --no-affine-start` is the first morpher.
     pub fn morpher(&self) -> ClassicalMorpher {
-        ClassicalMorpher { blend: self.blend, min_component: self.min_component, ..Default::default() }
+        let params = FlowParams { edge_is_boundary: !self.open_frame_edge, affine_start: !self.no_affine_start, ..Default::default() };
+        ClassicalMorpher { blend: self.blend, min_component: self.min_component, params }
     }
 }
 
