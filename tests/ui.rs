@@ -95,7 +95,11 @@ fn main_window_snapshot() {
     if let Some(r) = status {
         harness.mask(egui::Rect::from_min_max(egui::pos2(0.0, r.min.y - 4.0), egui::pos2(1280.0, 800.0)));
     }
-    harness.snapshot("main_window");
+    // llvmpipe shades a little differently on AVX2-only CPUs (AMD EPYC: 480 pixels past the default
+    // 0.6 colour distance, 11 past 1.0, none past 2.0 against the AVX-512 machine that blessed the
+    // picture), so pixels may differ by up to 1.0 and 64 may differ more; a changed word or panel
+    // moves hundreds of pixels by far more than that.
+    harness.snapshot_options("main_window", &egui_kittest::SnapshotOptions::new().threshold(1.0).failed_pixel_count_threshold(64));
 }
 
 #[test]

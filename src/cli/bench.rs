@@ -29,6 +29,10 @@ pub struct BenchArgs {
     /// renders and to the classical morph of each pair, and score their surface clouds (minutes).
     #[arg(long)]
     pub with_splats: bool,
+    /// With --morph-fidelity: only the pairs whose names contain this (ellipsoids, translated,
+    /// rotated, wuson).
+    #[arg(long, value_name = "NAME")]
+    pub pair: Option<String>,
     /// With --morph-fidelity: write every figure as JSON here.
     #[arg(long, value_name = "FILE")]
     pub json: Option<PathBuf>,
@@ -70,9 +74,9 @@ fn parse_row(text: &str) -> Result<(usize, usize), String> {
 }
 
 pub fn run(args: BenchArgs) -> Result<()> {
-    let BenchArgs { quick, flow, scrub, morph, splats, morph_fidelity, with_splats, json, compare, rounds, rows, torch_python, diffusion, model, sd21_shaped, write_tiny_model } = args;
+    let BenchArgs { quick, flow, scrub, morph, splats, morph_fidelity, with_splats, pair, json, compare, rounds, rows, torch_python, diffusion, model, sd21_shaped, write_tiny_model } = args;
     if morph_fidelity {
-        return super::fidelity::run(quick, with_splats, json.as_deref());
+        return super::fidelity::run(quick, with_splats, pair.as_deref(), json.as_deref());
     }
     if diffusion {
         return srif_studio::bench::diffusion(model.as_deref(), sd21_shaped, quick);

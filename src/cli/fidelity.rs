@@ -59,7 +59,7 @@ fn print_clouds(label: &str, c: &[CloudFidelity], psnr: f32, seconds: f32) {
     }
 }
 
-pub fn run(quick: bool, with_splats: bool, json: Option<&Path>) -> Result<()> {
+pub fn run(quick: bool, with_splats: bool, only: Option<&str>, json: Option<&Path>) -> Result<()> {
     let ctx = srif_studio::render::GpuContext::headless()?;
     let (views, size) = if quick { (8, 96) } else { (16, 128) };
     let settings = ViewsSettings { views, size, ..Default::default() };
@@ -67,6 +67,9 @@ pub fn run(quick: bool, with_splats: bool, json: Option<&Path>) -> Result<()> {
     println!("== stages 2-3 on known answers: {views} views at {size}², {} frames, {} threads", alphas.len(), rayon::current_num_threads());
     let mut report = Vec::new();
     for pair in known_pairs(quick) {
+        if only.is_some_and(|name| !pair.name.contains(name)) {
+            continue;
+        }
         println!("{}:", pair.name);
         let renders = render_known(&ctx, &pair, &settings, &alphas)?;
         let unmorphed = MorphResult { views: renders.perfect_morph().views.into_iter().map(|mut v| {
