@@ -277,7 +277,6 @@ fn the_scgs_export_has_the_reference_layout_and_cameras() {
 #[test]
 fn a_shape_cut_by_the_frame_edge_morphs_without_fragments() {
     use srif_studio::pipeline::morph::classical::{Blend, mask_components};
-    use srif_studio::pipeline::morph::flow2d::FlowParams;
     let (a, b) = (disc(150.0, 80.0, 30.0), disc(60.0, 80.0, 30.0));
     let pair = ViewPair { camera: ViewCamera::fibonacci(0, SIZE, SIZE), source: a.clone(), target: b.clone() };
     let alphas = default_alphas(5).unwrap();
@@ -299,7 +298,7 @@ fn a_shape_cut_by_the_frame_edge_morphs_without_fragments() {
         assert!(centroid.x < last_x - 10.0 && (centroid.y - 80.0).abs() < 2.0, "frame {j}: centroid {centroid}");
         last_x = centroid.x;
     }
-    let old = ClassicalMorpher { blend: Blend::Splat, min_component: 0.0, params: FlowParams { edge_is_boundary: false, affine_start: false, ..Default::default() } };
+    let old = ClassicalMorpher::first_morpher();
     let m = old.morph(&[pair], &alphas, &|_, _| {}, &AtomicBool::new(false)).unwrap().remove(0);
     let old_pieces: Vec<usize> = (1..4).map(|j| pieces(&m.masks[j])).collect();
     assert!(old_pieces.iter().any(|&p| p > 1), "the first morpher's in-betweens were one piece each here too: {old_pieces:?}");

@@ -99,7 +99,7 @@ fn main_window_snapshot() {
     // 0.6 colour distance, 11 past 1.0, none past 2.0 against the AVX-512 machine that blessed the
     // picture), so pixels may differ by up to 1.0 and 64 may differ more; a changed word or panel
     // moves hundreds of pixels by far more than that.
-    harness.snapshot_options("main_window", &egui_kittest::SnapshotOptions::new().threshold(1.0).failed_pixel_count_threshold(64));
+    harness.snapshot_options("main_window", &egui_kittest::SnapshotOptions::new().threshold(1.0).max_failed_pixels(64));
 }
 
 #[test]

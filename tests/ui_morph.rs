@@ -69,6 +69,19 @@ fn the_morph_tab_follows_the_timeline_and_sessions_keep_the_morph() {
     harness.get_by_label("Blend neighbouring frames").click_accesskit();
     set_t(&mut harness, 0.5);
 
+    // The first morpher is one switch away, and back.
+    use srif_studio::pipeline::morph::classical::ClassicalMorpher;
+    assert_eq!(harness.state().state.morph.classical, ClassicalMorpher::default());
+    harness.get_by_label("Coherent in-betweens").click_accesskit();
+    harness.run_steps(2);
+    assert_eq!(harness.state().state.morph.classical, ClassicalMorpher::first_morpher());
+    assert_ne!(morph_status(harness.state()), StageStatus::Done, "new settings: the morph is not current");
+    harness.get_by_label("Coherent in-betweens").click_accesskit();
+    harness.run_steps(2);
+    assert_eq!(harness.state().state.morph.classical, ClassicalMorpher::default());
+    settle(&mut harness, std::time::Duration::from_secs(120));
+    assert_eq!(morph_status(harness.state()), StageStatus::Done);
+
     // A thumbnail opens its filmstrip and moves the 3D camera to that view.
     let cam = harness.state().morph.result.as_ref().unwrap().views[2].camera.index;
     harness.get_by_label(&format!("morph camera {cam:02}")).click_accesskit();

@@ -4,7 +4,6 @@
 use anyhow::Result;
 use srif_studio::pipeline::morph::MorphResult;
 use srif_studio::pipeline::morph::classical::{Blend, ClassicalMorpher};
-use srif_studio::pipeline::morph::flow2d::FlowParams;
 use srif_studio::pipeline::morph::fidelity::{CloudFidelity, FrameFidelity, KnownPair, KnownRenders, cloud_fidelity, render_known, summarize};
 use srif_studio::pipeline::splats::extract::ExtractSettings;
 use srif_studio::pipeline::splats::run_splats;
@@ -39,6 +38,20 @@ fn print_frames(label: &str, scores: &[FrameFidelity]) {
 }
 
 fn clouds(renders: &KnownRenders, pair: &KnownPair, morph: &MorphResult, quick: bool) -> Result<(Vec<CloudFidelity>, f32, f32)> {
+    // An exact cloud of the same size (points spread over the true surface away from its
+    // vertices, farthest-point sampled to the source's count), for scale: what perfect
+    // extraction would score.
+    for (j, &alpha) in renders.alphas.iter().enumerate() {
+        let truth = pair.at(alpha);
+        let n = pair.source().positions.len();
+        let spread = srif_studio::pipeline::splats::train::initial_points(&truth.positions, &truth.faces, 4 * n, 7);
+        let off_vertices = &spread[truth.positions.len().min(spread.len())..];
+        let exact: Vec<glam::Vec3> = srif_studio::geometry::sampling::farthest_point_sampling(off_vertices, n, 0).into_iter().map(|i| off_vertices[i]).collect();
+        let e = cloud_fidelity(&exact, &truth)?;
+        if j == 0 || j + 1 == renders.alphas.len() {
+            println!("    exact cloud at frame {j}: cloud->surface {:.4}, surface->cloud {:.4}", e.to_surface, e.from_surface);
+        }
+    }
     let source = pair.source();
     let settings = if quick { SplatSettings { iterations: 300, warmup: 100, gaussians: 3000, ..Default::default() } } else { SplatSettings::default() };
     let started = std::time::Instant::now();
@@ -47,6 +60,8 @@ fn clouds(renders: &KnownRenders, pair: &KnownPair, morph: &MorphResult, quick: 
     let mut out = Vec::new();
     for (j, cloud) in result.clouds.iter().enumerate() {
         out.push(cloud_fidelity(cloud, &pair.at(renders.alphas[j]))?);
+        let c = &result.counts[j];
+        println!("    frame {j} extraction: {} unprojected, {} inside the masks, {} voxels, {} inliers, {} sampled", c.unprojected, c.inside_masks, c.voxels, c.inliers, c.sampled);
     }
     Ok((out, result.report["psnr_mean"].as_f64().unwrap_or(0.0) as f32, seconds))
 }
@@ -86,9 +101,7 @@ pub fn run(quick: bool, with_splats: bool, only: Option<&str>, json: Option<&Pat
         let mut coherent_morph = None;
         for blend in [Blend::Splat, Blend::Coherent] {
             // The splat blend as the first morpher ran it (no frame-edge bound, no affine start).
-            let new = blend == Blend::Coherent;
-            let params = FlowParams { edge_is_boundary: new, affine_start: new, ..Default::default() };
-            let morpher = ClassicalMorpher { blend, params, ..Default::default() };
+            let morpher = if blend == Blend::Coherent { ClassicalMorpher::default() } else { ClassicalMorpher::first_morpher() };
             let started = std::time::Instant::now();
             let morph = renders.morph(&morpher)?;
             let seconds = started.elapsed().as_secs_f32();

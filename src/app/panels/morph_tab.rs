@@ -9,6 +9,7 @@ use crate::app::stages::morph::{MorphStage, MorpherChoice};
 use crate::pipeline::morph::diffusion::morpher::DiffusionSettings;
 use crate::pipeline::morph::diffusion::scheduler::Sampler;
 use crate::pipeline::morph::MorphResult;
+use crate::pipeline::morph::classical::{Blend, ClassicalMorpher};
 
 /// The tab's own state: textures per view and frame (made once per result), the blended
 /// textures for the current t, the selection.
@@ -168,6 +169,13 @@ pub fn morph_tab(ui: &mut egui::Ui, doc: &Document, tab: &mut MorphTabState, pro
             out.push(Command::CancelStage(MorphStage::ID));
         }
         ui.checkbox(&mut tab.blend, "Blend neighbouring frames");
+        if settings.morpher == MorpherChoice::Classical {
+            // One switch between today's in-betweens and the first morpher's, for comparison.
+            let mut coherent = settings.classical.blend == Blend::Coherent;
+            if ui.checkbox(&mut coherent, "Coherent in-betweens").on_hover_text("One map per frame and the silhouette interpolated as a shape (off: the first morpher's average of both renders splatted along their own flows, which shows both shapes where the flows disagree)").changed() {
+                settings.classical = if coherent { ClassicalMorpher::default() } else { ClassicalMorpher::first_morpher() };
+            }
+        }
     });
     if let MorpherChoice::Diffusion(d) = &mut settings.morpher {
         diffusion_controls(ui, d, out);

@@ -35,11 +35,13 @@ pub enum MorpherChoice {
 pub struct MorphSettings {
     pub frames: usize,
     pub morpher: MorpherChoice,
+    /// What the classical morpher runs with (app states saved before it existed get the default).
+    pub classical: ClassicalMorpher,
 }
 
 impl Default for MorphSettings {
     fn default() -> Self {
-        MorphSettings { frames: 10, morpher: MorpherChoice::Classical }
+        MorphSettings { frames: 10, morpher: MorpherChoice::Classical, classical: ClassicalMorpher::default() }
     }
 }
 
@@ -95,7 +97,7 @@ impl Stage for MorphStage {
         let settings = key.settings.clone();
         Ok(Box::new(move |ctl| match &settings.morpher {
             MorpherChoice::Classical => {
-                let morpher = ClassicalMorpher::default();
+                let morpher = settings.classical;
                 morph_views(&views, &morpher, settings.frames, &|done, total| ctl.set_progress(done as f32 / total.max(1) as f32), ctl.cancel_flag()).map_err(|e| e.to_string())
             }
             MorpherChoice::Diffusion(diffusion) => {

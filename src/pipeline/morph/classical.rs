@@ -326,6 +326,12 @@ pub fn coherent_blend_at(a: &ShapePlanes, b: &ShapePlanes, flows: &PairFlows, al
 }
 
 impl ClassicalMorpher {
+    /// The morpher before issue #28: the splat blend, silhouettes bounded by the background in
+    /// the frame only, the flow started from zero.
+    pub fn first_morpher() -> ClassicalMorpher {
+        ClassicalMorpher { blend: Blend::Splat, params: FlowParams { edge_is_boundary: false, affine_start: false, ..FlowParams::default() }, ..ClassicalMorpher::default() }
+    }
+
     /// Every frame of one view pair at `alphas` (the ends are the renders themselves when their
     /// alphas are 0 and 1).
     pub fn morph_pair(&self, pair: &ViewPair, alphas: &[f32], cancel: &AtomicBool) -> Option<MorphFrames> {
