@@ -57,14 +57,18 @@ pub fn flow_steps(quick: bool, compare: Option<&std::path::Path>, torch_python: 
     let points: &[usize] = if quick { &[1000] } else { &[1000, 2000, 5000] };
     let hidden: &[usize] = if quick { &[128] } else { &[128, 256, 512] };
     use crate::pipeline::flow::Trainer;
-    // Nominal f32 peak of this machine: cores x 2 FMA units x 16 lanes (AVX-512) x 2 flops x clock.
-    let cores = rayon::current_num_threads() as f64;
-    let ghz = std::fs::read_to_string("/proc/cpuinfo").ok().and_then(|c| c.lines().find(|l| l.starts_with("cpu MHz")).and_then(|l| l.split(':').nth(1)?.trim().parse::<f64>().ok())).unwrap_or(2600.0) / 1000.0;
-    let peak = cores * 2.0 * 16.0 * 2.0 * ghz;
+    let cpu = CpuPeak::here();
+    let peak = cpu.gflops;
     let with_burn = std::env::var_os("SRIF_BENCH_BURN").is_some();
-    println!("== flow training step (RK4 8 steps = 32 evaluations, ARAP); fast path{}; nominal peak {peak:.0} GFLOP/s ({cores} cores, {ghz:.2} GHz, AVX-512)", if with_burn { " and burn flex" } else { "" });
+    println!(
+        "== flow training step (RK4 8 steps = 32 evaluations, ARAP); fast path{}; nominal f32 peak {peak:.0} GFLOP/s ({} cores, {:.2} GHz, {})",
+        if with_burn { " and burn flex" } else { "" },
+        cpu.cores,
+        cpu.ghz,
+        cpu.isa
+    );
     if rows.is_empty() {
-        matmul_kernels(quick, peak);
+        matmul_kernels(quick, &cpu);
     }
     use crate::pipeline::flow::fast::amx;
     // This machine's timings move by 10-30 % from one minute to the next, so each row is
@@ -118,6 +122,49 @@ pub fn flow_steps(quick: bool, compare: Option<&std::path::Path>, torch_python: 
     Ok(())
 }
 
+/// The nominal f32 peak of the cores this process uses: cores x 2 FMA units x the vector
+/// width's f32 lanes (16 with AVX-512, 8 with AVX2 + FMA, 4 otherwise) x 2 flops x the clock
+/// /proc/cpuinfo reports. Nominal: an AVX-512 core that splits 512-bit work in two halves (AMD
+/// Zen 4) reaches half of it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CpuPeak {
+    pub cores: usize,
+    pub ghz: f64,
+    /// The widest f32 vector unit found: "AVX-512", "AVX2", or "SSE/NEON".
+    pub isa: &'static str,
+    pub lanes: usize,
+    pub gflops: f64,
+}
+
+impl CpuPeak {
+    pub fn here() -> CpuPeak {
+        let cores = rayon::current_num_threads();
+        let ghz = std::fs::read_to_string("/proc/cpuinfo")
+            .ok()
+            .and_then(|c| c.lines().find(|l| l.starts_with("cpu MHz")).and_then(|l| l.split(':').nth(1)?.trim().parse::<f64>().ok()))
+            .unwrap_or(2600.0)
+            / 1000.0;
+        let (isa, lanes) = vector_unit();
+        CpuPeak { cores, ghz, isa, lanes, gflops: cores as f64 * 2.0 * lanes as f64 * 2.0 * ghz }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+fn vector_unit() -> (&'static str, usize) {
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        ("AVX-512", 16)
+    } else if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        ("AVX2", 8)
+    } else {
+        ("SSE/NEON", 4)
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn vector_unit() -> (&'static str, usize) {
+    ("SSE/NEON", 4)
+}
+
 /// One row of bench/torch_flow.py (PyTorch's step on the same problem), in ms a step.
 fn torch_step(python: &std::path::Path, n: usize, h: usize) -> anyhow::Result<f64> {
     let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("bench/torch_flow.py");
@@ -132,11 +179,12 @@ fn torch_step(python: &std::path::Path, n: usize, h: usize) -> anyhow::Result<f6
 
 /// The hidden layers' product (512 points x H by H x H, the shape of one block's forward) on
 /// the f32 kernel (`gemm`) and on the AMX bf16x3 kernel, one core, in GFLOP/s.
-fn matmul_kernels(quick: bool, peak: f64) {
+fn matmul_kernels(quick: bool, cpu: &CpuPeak) {
+    let peak = cpu.gflops;
     use crate::pipeline::flow::fast::amx;
     let widths: &[usize] = if quick { &[128] } else { &[128, 256, 512] };
     let one_core = peak / rayon::current_num_threads().max(1) as f64;
-    println!("   matrix kernel, 512 x H by H x H on one core (f32 AVX-512 peak {one_core:.0} GFLOP/s):");
+    println!("   matrix kernel, 512 x H by H x H on one core (f32 {} peak {one_core:.0} GFLOP/s):", cpu.isa);
     for &h in widths {
         let n = 512;
         let a: Vec<f32> = (0..n * h).map(|i| ((i * 7919) % 1000) as f32 / 1000.0 - 0.5).collect();
