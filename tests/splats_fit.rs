@@ -115,6 +115,13 @@ fn a_known_motion_is_reconstructed_frame_by_frame_and_guides_the_flow() {
     let psnr = result.report["psnr_mean"].as_f64().expect("psnr");
     println!("mean PSNR {psnr:.2} dB, {} Gaussians", result.model.len());
     assert!(psnr > 20.0, "the fit does not reproduce its frames: {psnr} dB");
+    // The report scores every frame's silhouette too (the worst view per frame).
+    let iou: Vec<f64> = result.report["mask_iou_min_per_frame"].as_array().expect("mask IoU per frame").iter().map(|v| v.as_f64().expect("number")).collect();
+    println!("mask IoU, worst view per frame: {iou:.3?}");
+    assert_eq!(iou.len(), FRAMES);
+    assert!(iou.iter().all(|&x| x > 0.8 && x <= 1.0), "a frame's silhouette is lost: {iou:?}");
+    assert_eq!(result.report["mask_iou"].as_array().map(|a| a.len()), Some(morph.views.len()));
+    assert_eq!(result.report["psnr_mean_per_frame"].as_array().map(|a| a.len()), Some(FRAMES));
 
     // Each frame's cloud sits on that frame's true surface (sampled densely), and the later
     // frames' clouds are nearer their own frame than the source's shape: the motion is there.

@@ -63,6 +63,8 @@ fn clouds(renders: &KnownRenders, pair: &KnownPair, morph: &MorphResult, quick: 
         let c = &result.counts[j];
         println!("    frame {j} extraction: {} unprojected, {} inside the masks, {} voxels, {} inliers, {} sampled", c.unprojected, c.inside_masks, c.voxels, c.inliers, c.sampled);
     }
+    let per_frame = |key: &str| -> Vec<String> { result.report[key].as_array().map(|a| a.iter().map(|v| format!("{:.3}", v.as_f64().unwrap_or(0.0))).collect()).unwrap_or_default() };
+    println!("    per frame: PSNR mean {} dB; mask IoU, worst view {}", per_frame("psnr_mean_per_frame").join(" "), per_frame("mask_iou_min_per_frame").join(" "));
     Ok((out, result.report["psnr_mean"].as_f64().unwrap_or(0.0) as f32, seconds))
 }
 

@@ -113,6 +113,10 @@ pub fn run_splats(
         "network_parameters": fitted.model.net.parameter_count(),
         "psnr_mean": mean_psnr,
         "psnr": fitted.psnr,
+        "mask_iou": fitted.mask_iou,
+        // Per frame, the worst view: a part lost in some frames shows here as a number.
+        "mask_iou_min_per_frame": (0..targets.frames()).map(|f| fitted.mask_iou.iter().map(|row| row.get(f).copied().unwrap_or(0.0)).fold(1.0f32, f32::min)).collect::<Vec<_>>(),
+        "psnr_mean_per_frame": (0..targets.frames()).map(|f| { let col: Vec<f32> = fitted.psnr.iter().filter_map(|row| row.get(f).copied()).collect(); col.iter().sum::<f32>() / col.len().max(1) as f32 }).collect::<Vec<_>>(),
         "history": fitted.history,
         "cloud_counts": counts,
         "seconds": { "fit": fitted.seconds, "per_iteration": fitted.seconds_per_iteration, "extract": extract_seconds, "total": started.elapsed().as_secs_f32() },

@@ -138,6 +138,8 @@ pub struct SplatFit {
     pub history: Vec<SplatLogEntry>,
     /// psnr[view][frame] of the final model.
     pub psnr: Vec<Vec<f32>>,
+    /// mask_iou[view][frame] of the final model (rendered alpha > 0.5 against the mask).
+    pub mask_iou: Vec<Vec<f32>>,
     pub seconds: f32,
     pub seconds_per_iteration: f32,
     pub pruned: usize,
@@ -498,17 +500,37 @@ pub fn fit(
         on_progress(&progress, snapshot.then_some(&model));
     }
     let seconds = start.elapsed().as_secs_f32();
-    let psnr_table = evaluate_psnr(&model, targets, &raster);
-    Ok(SplatFit { model, history, psnr: psnr_table, seconds, seconds_per_iteration: seconds / total.max(1) as f32, pruned })
+    let (psnr_table, mask_iou) = evaluate(&model, targets, &raster);
+    Ok(SplatFit { model, history, psnr: psnr_table, mask_iou, seconds, seconds_per_iteration: seconds / total.max(1) as f32, pruned })
 }
 
 /// PSNR of every view and frame.
 pub fn evaluate_psnr(model: &SplatModel, targets: &FitTargets, raster: &RasterSettings) -> Vec<Vec<f32>> {
+    evaluate(model, targets, raster).0
+}
+
+/// PSNR and mask IoU (rendered alpha > 0.5 against the frame's mask > 0.5) of every view and
+/// frame: [view][frame] each. A part the fit lost (a leg in the later frames) shows in the IoU.
+pub fn evaluate(model: &SplatModel, targets: &FitTargets, raster: &RasterSettings) -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
     let per_frame: Vec<Vec<super::raster::Splat>> = targets.times.iter().map(|&t| model.splats(Some(t)).0).collect();
-    targets
-        .cameras
-        .iter()
-        .enumerate()
-        .map(|(v, cam)| per_frame.iter().enumerate().map(|(f, splats)| psnr(&render(cam, splats, raster).color, &targets.images[v][f])).collect())
-        .collect()
+    let mut psnr_table = Vec::with_capacity(targets.cameras.len());
+    let mut iou_table = Vec::with_capacity(targets.cameras.len());
+    for (v, cam) in targets.cameras.iter().enumerate() {
+        let mut psnr_row = Vec::with_capacity(per_frame.len());
+        let mut iou_row = Vec::with_capacity(per_frame.len());
+        for (f, splats) in per_frame.iter().enumerate() {
+            let out = render(cam, splats, raster);
+            psnr_row.push(psnr(&out.color, &targets.images[v][f]));
+            let (mut inter, mut union) = (0usize, 0usize);
+            for (a, m) in out.alpha.iter().zip(&targets.masks[v][f]) {
+                let (x, y) = (*a > 0.5, *m > 0.5);
+                inter += usize::from(x && y);
+                union += usize::from(x || y);
+            }
+            iou_row.push(if union == 0 { 1.0 } else { inter as f32 / union as f32 });
+        }
+        psnr_table.push(psnr_row);
+        iou_table.push(iou_row);
+    }
+    (psnr_table, iou_table)
 }
