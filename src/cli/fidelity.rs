@@ -89,13 +89,13 @@ pub fn run(quick: bool, with_splats: bool, only: Option<&str>, json: Option<&Pat
         }
         println!("{}:", pair.name);
         let renders = render_known(&ctx, &pair, &settings, &alphas)?;
-        let unmorphed = MorphResult { views: renders.perfect_morph().views.into_iter().map(|mut v| {
-            // The source render at every frame: what a morph must beat.
+        // The source render at every frame: what a morph must beat.
+        let mut unmorphed = renders.perfect_morph();
+        for v in &mut unmorphed.views {
             let (f0, m0) = (v.frames[0].clone(), v.masks[0].clone());
             v.frames.iter_mut().for_each(|f| *f = f0.clone());
             v.masks.iter_mut().for_each(|m| *m = m0.clone());
-            v
-        }).collect(), ..renders.perfect_morph() };
+        }
         let mut entry = serde_json::json!({ "pair": pair.name, "views": views, "size": size, "alphas": alphas });
         let scores = renders.score(&unmorphed)?;
         print_frames("no morph (the source render at every frame)", &scores);

@@ -256,30 +256,64 @@ pub fn render_views(
     progress: &mut dyn FnMut(usize, usize),
     cancel: &AtomicBool,
 ) -> Result<ViewsResult, ViewsError> {
+    let cameras = cameras_for(settings)?;
+    // A wgpu error anywhere in the stage (validation, out of memory) is the stage's error.
+    crate::render::gpu_scope(ctx, || {
+        let renderers = ViewRenderers::new(ctx, settings)?;
+        let total = cameras.len() * 2;
+        let mut done = 0;
+        let source_views = renderers.shape_views(ctx, source, "source", settings, &cameras, &mut done, total, progress, cancel)?;
+        let target_views = renderers.shape_views(ctx, target, "target", settings, &cameras, &mut done, total, progress, cancel)?;
+        Ok(ViewsResult { settings: *settings, cameras, source: source_views, target: target_views })
+    })
+}
+
+/// Render K views of one shape, as [`render_views`] renders each of its two (for shapes that
+/// are not a pair: the known in-betweens of the fidelity harness).
+pub fn render_shape_views(ctx: &GpuContext, mesh: &Mesh, settings: &ViewsSettings, cancel: &AtomicBool) -> Result<ShapeViews, ViewsError> {
+    let cameras = cameras_for(settings)?;
+    crate::render::gpu_scope(ctx, || {
+        let renderers = ViewRenderers::new(ctx, settings)?;
+        let mut done = 0;
+        renderers.shape_views(ctx, mesh, "source", settings, &cameras, &mut done, cameras.len(), &mut |_, _| {}, cancel)
+    })
+}
+
+fn cameras_for(settings: &ViewsSettings) -> Result<Vec<ViewCamera>, ViewsError> {
     if settings.size == 0 || settings.size > MAX_SIZE {
         return Err(ViewsError::BadSettings(format!("image size {}: choose 1..={MAX_SIZE}", settings.size)));
     }
     let indices = view_subset(settings.views)?;
-    let cameras: Vec<ViewCamera> = indices.iter().map(|&i| ViewCamera::fibonacci(i, settings.size, settings.size)).collect();
-    // A wgpu error anywhere in the stage (validation, out of memory) is the stage's error.
-    crate::render::gpu_scope(ctx, || render_views_unscoped(ctx, source, target, settings, cameras, progress, cancel))
+    Ok(indices.iter().map(|&i| ViewCamera::fibonacci(i, settings.size, settings.size)).collect())
 }
 
-fn render_views_unscoped(
-    ctx: &GpuContext,
-    source: &Mesh,
-    target: &Mesh,
-    settings: &ViewsSettings,
-    cameras: Vec<ViewCamera>,
-    progress: &mut dyn FnMut(usize, usize),
-    cancel: &AtomicBool,
-) -> Result<ViewsResult, ViewsError> {
-    let color_renderer = MeshRenderer::new(ctx, wgpu::TextureFormat::Rgba8Unorm, if settings.antialias { 4 } else { 1 });
-    let depth_renderer = DepthRenderer::new(ctx);
-    let target_px = color_renderer.create_target(ctx, settings.size, settings.size)?;
-    let total = cameras.len() * 2;
-    let mut done = 0;
-    let mut shape_views = |mesh: &Mesh, which: &'static str, done: &mut usize| -> Result<ShapeViews, ViewsError> {
+/// The colour and depth renderers of the views stage and their shared colour target.
+struct ViewRenderers {
+    color: MeshRenderer,
+    depth: DepthRenderer,
+    target_px: crate::render::OffscreenTarget,
+}
+
+impl ViewRenderers {
+    fn new(ctx: &GpuContext, settings: &ViewsSettings) -> Result<ViewRenderers, ViewsError> {
+        let color = MeshRenderer::new(ctx, wgpu::TextureFormat::Rgba8Unorm, if settings.antialias { 4 } else { 1 });
+        let target_px = color.create_target(ctx, settings.size, settings.size)?;
+        Ok(ViewRenderers { color, depth: DepthRenderer::new(ctx), target_px })
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn shape_views(
+        &self,
+        ctx: &GpuContext,
+        mesh: &Mesh,
+        which: &'static str,
+        settings: &ViewsSettings,
+        cameras: &[ViewCamera],
+        done: &mut usize,
+        total: usize,
+        progress: &mut dyn FnMut(usize, usize),
+        cancel: &AtomicBool,
+    ) -> Result<ShapeViews, ViewsError> {
         if mesh.positions.is_empty() {
             return Err(ViewsError::EmptyShape(which));
         }
@@ -295,23 +329,20 @@ fn render_views_unscoped(
             ..Default::default()
         };
         let mut out = ShapeViews { color: Vec::new(), depth: Vec::new(), z_range };
-        for cam in &cameras {
+        for cam in cameras {
             if cancel.load(Ordering::Relaxed) {
                 return Err(ViewsError::Cancelled);
             }
             let items = [DrawItem { mesh: &gpu_mesh, world_from_model: Mat4::IDENTITY, style, texture: None }];
             let m = cam.matrices();
-            color_renderer.render(ctx, &target_px, &m, &items, [0.0, 0.0, 0.0, 1.0]);
-            out.color.push(color_renderer.read_rgba(ctx, &target_px)?);
-            out.depth.push(depth_renderer.render(ctx, cam.width, cam.height, &m, &items)?);
+            self.color.render(ctx, &self.target_px, &m, &items, [0.0, 0.0, 0.0, 1.0]);
+            out.color.push(self.color.read_rgba(ctx, &self.target_px)?);
+            out.depth.push(self.depth.render(ctx, cam.width, cam.height, &m, &items)?);
             *done += 1;
             progress(*done, total);
         }
         Ok(out)
-    };
-    let source_views = shape_views(source, "source", &mut done)?;
-    let target_views = shape_views(target, "target", &mut done)?;
-    Ok(ViewsResult { settings: *settings, cameras, source: source_views, target: target_views })
+    }
 }
 
 /// What `write_views` records about each input, so results map back to the original frames.

@@ -7,7 +7,7 @@
 //! averaged) is kept for comparison: where the flows disagree it shows both shapes as ghosts.
 //! Deterministic; views run in parallel.
 
-use super::flow2d::{FlowField, FlowParams, bilinear, estimate_flow, features, fill_inconsistent, foreground, inconsistent, signed_distance, silhouette_affine};
+use super::flow2d::{FlowField, FlowParams, bilinear, estimate_flow, features, fill_inconsistent, foreground, inconsistent, invertible_inverse, signed_distance, silhouette_affine};
 use super::{MorphError, MorphFrames, Morpher, ViewPair};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -55,7 +55,7 @@ pub fn pair_flows(a: &image::RgbaImage, b: &image::RgbaImage, params: &FlowParam
     let (ma, mb) = (foreground(a), foreground(b));
     let (fa, fb) = (features(a, &ma, params.edge_is_boundary), features(b, &mb, params.edge_is_boundary));
     let start = if params.affine_start { silhouette_affine(&fa, &fb, &ma, &mb) } else { None };
-    let back = start.and_then(|m| m.inverse());
+    let back = start.as_ref().and_then(invertible_inverse);
     let mut ab = estimate_flow(&fa, &fb, params, start.as_ref(), cancel)?;
     let mut ba = estimate_flow(&fb, &fa, params, back.as_ref(), cancel)?;
     let bad_ab = inconsistent(&ab, &ba, params);
@@ -173,8 +173,8 @@ impl ShapePlanes {
         // recoloured from the interior too; a silhouette too thin for that seeds with all of it.
         let interior: Vec<usize> = (0..w * h).filter(|&i| sdf[i] >= 1.0).collect();
         let seeds = if interior.is_empty() { (0..w * h).filter(|&i| mask[i]).collect() } else { interior };
+        let c = img.as_raw();
         for i in seeds {
-            let c = img.as_raw();
             for k in 0..3 {
                 rgb[k][i] = c[4 * i + k] as f32;
             }

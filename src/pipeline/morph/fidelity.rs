@@ -9,7 +9,7 @@
 use super::{MorphError, MorphFrames, MorphResult, Morpher, mask_of, view_pairs};
 use crate::geometry::Mesh;
 use crate::geometry::spatial::{PointIndex, SurfaceIndex};
-use crate::pipeline::views::{ShapeViews, ViewsError, ViewsResult, ViewsSettings, render_views};
+use crate::pipeline::views::{ShapeViews, ViewsError, ViewsResult, ViewsSettings, render_shape_views, render_views};
 use crate::render::GpuContext;
 use glam::{Quat, Vec3};
 use serde::Serialize;
@@ -123,10 +123,7 @@ pub fn render_known(ctx: &GpuContext, pair: &KnownPair, settings: &ViewsSettings
     let views = render_views(ctx, &pair.source(), &pair.target(), settings, &mut |_, _| {}, &never)?;
     let mut truth = Vec::with_capacity(alphas.len());
     for &alpha in alphas {
-        let shape = pair.at(alpha);
-        // The renderer draws two shapes; the second is the same one (its result is dropped).
-        let r = render_views(ctx, &shape, &shape, settings, &mut |_, _| {}, &never)?;
-        truth.push(r.source);
+        truth.push(render_shape_views(ctx, &pair.at(alpha), settings, &never)?);
     }
     Ok(KnownRenders { views, truth, alphas: alphas.to_vec() })
 }

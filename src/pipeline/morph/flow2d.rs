@@ -6,6 +6,8 @@
 //! code's coarse height channel and the shading. A forward-backward check marks pixels where
 //! the two directions disagree; those are filled smoothly from their consistent neighbours.
 
+use glam::{Affine2, Mat2, Vec2};
+
 /// A flow field: per pixel, where it lands in the other image, minus where it is.
 #[derive(Clone, Debug)]
 pub struct FlowField {
@@ -219,7 +221,7 @@ pub fn estimate_flow(a: &Features, b: &Features, params: &FlowParams, start: Opt
         let (w, h) = (fa.width, fa.height);
         let mut f = match (flow, start) {
             (None, None) => FlowField::zeros(w, h),
-            (None, Some(map)) => map.flow_field(w, h, a.width as f32 / w as f32, a.height as f32 / h as f32),
+            (None, Some(map)) => affine_flow_field(map, w, h, a.width as f32 / w as f32, a.height as f32 / h as f32),
             (Some(prev), _) => upsample(&prev, w, h),
         };
         for _ in 0..params.warps {
@@ -360,68 +362,51 @@ pub fn fill_inconsistent(flow: &mut FlowField, bad: &[bool], sweeps: usize) {
     }
 }
 
-/// A plane affine map x -> m x + t (pixel coordinates).
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Affine2 {
-    /// Row-major.
-    pub m: [[f32; 2]; 2],
-    pub t: [f32; 2],
-}
-
-impl Affine2 {
-    pub const IDENTITY: Affine2 = Affine2 { m: [[1.0, 0.0], [0.0, 1.0]], t: [0.0, 0.0] };
-
-    pub fn apply(&self, x: f32, y: f32) -> (f32, f32) {
-        (self.m[0][0] * x + self.m[0][1] * y + self.t[0], self.m[1][0] * x + self.m[1][1] * y + self.t[1])
-    }
-
-    pub fn inverse(&self) -> Option<Affine2> {
-        let inv = inverse2(self.m)?;
-        let t = [-(inv[0][0] * self.t[0] + inv[0][1] * self.t[1]), -(inv[1][0] * self.t[0] + inv[1][1] * self.t[1])];
-        Some(Affine2 { m: inv, t })
-    }
-
-    /// The map as a flow field at a level `scale_x`, `scale_y` times coarser than the full
-    /// image (pixel centres mapped to full-resolution coordinates and back).
-    pub fn flow_field(&self, w: usize, h: usize, scale_x: f32, scale_y: f32) -> FlowField {
-        let mut f = FlowField::zeros(w, h);
-        for y in 0..h {
-            for x in 0..w {
-                let (fx, fy) = ((x as f32 + 0.5) * scale_x - 0.5, (y as f32 + 0.5) * scale_y - 0.5);
-                let (gx, gy) = self.apply(fx, fy);
-                f.u[y * w + x] = (gx - fx) / scale_x;
-                f.v[y * w + x] = (gy - fy) / scale_y;
-            }
+/// A plane affine map (pixel coordinates) as a flow field at a level `scale_x`, `scale_y`
+/// times coarser than the full image (pixel centres mapped to full-resolution coordinates and
+/// back).
+pub fn affine_flow_field(map: &Affine2, w: usize, h: usize, scale_x: f32, scale_y: f32) -> FlowField {
+    let mut f = FlowField::zeros(w, h);
+    for y in 0..h {
+        for x in 0..w {
+            let full = Vec2::new((x as f32 + 0.5) * scale_x - 0.5, (y as f32 + 0.5) * scale_y - 0.5);
+            let d = map.transform_point2(full) - full;
+            f.u[y * w + x] = d.x / scale_x;
+            f.v[y * w + x] = d.y / scale_y;
         }
-        f
     }
+    f
 }
 
-fn inverse2(m: [[f32; 2]; 2]) -> Option<[[f32; 2]; 2]> {
-    let det = m[0][0] * m[1][1] - m[0][1] * m[1][0];
+/// The inverse of a map whose linear part is far from singular.
+pub fn invertible_inverse(map: &Affine2) -> Option<Affine2> {
+    let det = map.matrix2.determinant();
     if det.abs() < 1e-12 || !det.is_finite() {
         return None;
     }
-    Some([[m[1][1] / det, -m[0][1] / det], [-m[1][0] / det, m[0][0] / det]])
+    let inverse = inverse_by_division(map.matrix2, det);
+    Some(Affine2::from_mat2_translation(inverse, -(inverse * map.translation)))
 }
 
-fn mul2(a: [[f32; 2]; 2], b: [[f32; 2]; 2]) -> [[f32; 2]; 2] {
-    [[a[0][0] * b[0][0] + a[0][1] * b[1][0], a[0][0] * b[0][1] + a[0][1] * b[1][1]], [a[1][0] * b[0][0] + a[1][1] * b[1][0], a[1][0] * b[0][1] + a[1][1] * b[1][1]]]
+/// The adjugate divided by the determinant (not multiplied by its reciprocal, as
+/// `Mat2::inverse` does): the rounding the figures in BENCHMARKS.md were made with.
+fn inverse_by_division(m: Mat2, det: f32) -> Mat2 {
+    Mat2::from_cols(Vec2::new(m.y_axis.y / det, -m.x_axis.y / det), Vec2::new(-m.y_axis.x / det, m.x_axis.x / det))
 }
 
 /// The square root of a symmetric positive definite 2x2 matrix (closed form).
-fn sqrt_spd2(c: [[f32; 2]; 2]) -> Option<[[f32; 2]; 2]> {
-    let det = c[0][0] * c[1][1] - c[0][1] * c[1][0];
+fn sqrt_spd2(c: Mat2) -> Option<Mat2> {
+    let det = c.determinant();
     if det <= 0.0 || !det.is_finite() {
         return None;
     }
     let s = det.sqrt();
-    let t = (c[0][0] + c[1][1] + 2.0 * s).sqrt();
-    Some([[(c[0][0] + s) / t, c[0][1] / t], [c[1][0] / t, (c[1][1] + s) / t]])
+    let t = (c.x_axis.x + c.y_axis.y + 2.0 * s).sqrt();
+    Some(Mat2::from_cols(Vec2::new(c.x_axis.x + s, c.x_axis.y) / t, Vec2::new(c.y_axis.x, c.y_axis.y + s) / t))
 }
 
 /// Centroid and covariance of a silhouette's pixels (None for under 3 pixels).
-fn moments(mask: &[bool], w: usize) -> Option<([f32; 2], [[f32; 2]; 2])> {
+fn moments(mask: &[bool], w: usize) -> Option<(Vec2, Mat2)> {
     let (mut n, mut sx, mut sy) = (0f64, 0f64, 0f64);
     for (i, _) in mask.iter().enumerate().filter(|(_, m)| **m) {
         n += 1.0;
@@ -440,8 +425,8 @@ fn moments(mask: &[bool], w: usize) -> Option<([f32; 2], [[f32; 2]; 2])> {
         yy += dy * dy;
     }
     // A pixel's own extent (1/12 each way) keeps a one-pixel-wide line invertible.
-    let c = [[(xx / n + 1.0 / 12.0) as f32, (xy / n) as f32], [(xy / n) as f32, (yy / n + 1.0 / 12.0) as f32]];
-    Some(([cx as f32, cy as f32], c))
+    let c = Mat2::from_cols(Vec2::new((xx / n + 1.0 / 12.0) as f32, (xy / n) as f32), Vec2::new((xy / n) as f32, (yy / n + 1.0 / 12.0) as f32));
+    Some((Vec2::new(cx as f32, cy as f32), c))
 }
 
 /// How badly `b` warped by `map` matches `a` on `a`'s silhouette (weighted squared feature
@@ -454,9 +439,9 @@ fn match_cost(a: &Features, b: &Features, mask_a: &[bool], map: &Affine2) -> f64
             if !mask_a[y * w + x] {
                 continue;
             }
-            let (mx, my) = map.apply(x as f32, y as f32);
+            let m = map.transform_point2(Vec2::new(x as f32, y as f32));
             for ((pa, weight), (pb, _)) in a.planes.iter().zip(&b.planes) {
-                let d = bilinear(pb, w, h, mx, my) - pa[y * w + x];
+                let d = bilinear(pb, w, h, m.x, m.y) - pa[y * w + x];
                 cost += (weight * d * d) as f64;
             }
         }
@@ -473,14 +458,13 @@ pub fn silhouette_affine(a: &Features, b: &Features, mask_a: &[bool], mask_b: &[
     let w = a.width;
     let (ca, cov_a) = moments(mask_a, w)?;
     let (cb, cov_b) = moments(mask_b, w)?;
-    let inv_sqrt_a = inverse2(sqrt_spd2(cov_a)?)?;
+    let sqrt_a = sqrt_spd2(cov_a)?;
     let sqrt_b = sqrt_spd2(cov_b)?;
+    let inv_sqrt_a = inverse_by_division(sqrt_a, sqrt_a.determinant());
     let mut best: Option<(f64, Affine2)> = None;
     for step in -9i32..=9 {
-        let (sin, cos) = (step as f32 * 10f32.to_radians()).sin_cos();
-        let m = mul2(mul2(sqrt_b, [[cos, -sin], [sin, cos]]), inv_sqrt_a);
-        let t = [cb[0] - (m[0][0] * ca[0] + m[0][1] * ca[1]), cb[1] - (m[1][0] * ca[0] + m[1][1] * ca[1])];
-        let map = Affine2 { m, t };
+        let m = sqrt_b * Mat2::from_angle(step as f32 * 10f32.to_radians()) * inv_sqrt_a;
+        let map = Affine2::from_mat2_translation(m, cb - m * ca);
         let cost = match_cost(a, b, mask_a, &map) * (1.0 + 0.02 * step.unsigned_abs() as f64);
         if best.as_ref().is_none_or(|(c, _)| cost < *c) {
             best = Some((cost, map));
