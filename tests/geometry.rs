@@ -121,6 +121,38 @@ fn teapot_welds_from_792_to_529_vertices() {
     assert!(welded.report.warnings.contains(&Warning::Welded { removed: 263 }));
     let other = load_mesh(&asset("teapot_b.obj"), &LoadOptions::default()).unwrap();
     assert_eq!(other.mesh.vertex_count(), 529);
+    // What welding did is kept, so results can go back to the file's vertex order.
+    let order = welded.file_order.as_ref().expect("a file order after welding");
+    assert_eq!((order.file_vertices(), order.first_file_vertex.len()), (792, 529));
+    assert_eq!(order.file.faces, raw.mesh.faces);
+    for (i, &w) in order.welded_of.iter().enumerate() {
+        assert_eq!(raw.mesh.positions[i], welded.mesh.positions[w as usize], "file vertex {i}");
+    }
+    assert_eq!(order.to_file(&welded.mesh.positions), raw.mesh.positions);
+    assert_eq!(order.to_welded(&raw.mesh.positions), welded.mesh.positions);
+    assert!(other.file_order.is_none() && raw.file_order.is_none());
+}
+
+#[test]
+fn maps_between_welded_meshes_go_back_to_the_files_vertex_order() {
+    use srif_studio::geometry::map_in_file_order;
+    // File a: 4 vertices, vertex 3 repeats vertex 1. File b: 3 vertices, vertex 0 repeats 2.
+    let quad = |positions: Vec<Vec3>, faces: Vec<[u32; 3]>| Mesh { positions, faces, ..Default::default() };
+    let (p, q, r) = (Vec3::ZERO, Vec3::X, Vec3::Y);
+    let mut a = quad(vec![p, q, r, q], vec![[0, 1, 2], [0, 2, 3]]);
+    let mut b = quad(vec![r, p, r, q], vec![[1, 3, 2], [1, 3, 0]]);
+    let oa = a.weld_keeping_file_order(0.0).expect("a welds");
+    let ob = b.weld_keeping_file_order(0.0).expect("b welds");
+    assert_eq!((a.vertex_count(), b.vertex_count()), (3, 3));
+    assert_eq!(oa.welded_of, vec![0, 1, 2, 1]);
+    assert_eq!(ob.welded_of, vec![0, 1, 0, 2]);
+    // Welded a -> welded b: a's (p, q, r) to b's (p = 1, q = 2, r = 0).
+    let welded_map = vec![1, 2, 0];
+    let file_map = map_in_file_order(&welded_map, Some(&oa), Some(&ob));
+    // Every file vertex of a, twins included, to the first file vertex of b at that position.
+    assert_eq!(file_map, vec![1, 3, 0, 3]);
+    assert_eq!(map_in_file_order(&welded_map, None, None), welded_map);
+    assert_eq!(oa.file_mesh("a", &a.positions).positions, vec![p, q, r, q]);
 }
 
 #[test]

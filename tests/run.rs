@@ -48,6 +48,13 @@ fn run_resumes_and_redoes_only_what_is_damaged() {
     // Two interior frames of four: the flow trained through both clouds.
     let reg: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("register/report.json")).expect("register report")).expect("json");
     assert_eq!(reg["guidance_clouds"], 2);
+    // teapot_a's OBJ repeats vertices (792 in the file, welded to 529 inside): the results are
+    // written per vertex of the file.
+    let file_vertices = srif_studio::pipeline::inputs::load_shape(&asset("teapot_a.obj"), false).expect("teapot").loaded.mesh.vertex_count();
+    assert_eq!(file_vertices, 792);
+    assert_eq!(std::fs::read_to_string(out.join("register/s2t.txt")).expect("s2t").lines().count(), file_vertices);
+    let registered = srif_studio::geometry::io::load_mesh(&out.join("register/registered.obj"), &Default::default()).expect("registered").mesh;
+    assert_eq!(registered.vertex_count(), file_vertices);
 
     let (second, stdout) = run(&out);
     assert!(statuses(&second).iter().all(|(_, s)| s == "skipped"), "a second run redid work: {stdout}");

@@ -171,9 +171,16 @@ fn pipeline_trains_a_flow_with_live_progress_and_the_timeline_moves_the_source()
     let moved = at0.iter().zip(&at1).map(|(a, b)| a.distance(*b)).fold(0.0f32, f32::max);
     assert!(moved > 1e-3, "t = 1 shows another shape than t = 0 ({moved})");
     // What File -> Export deformed source writes: the source's faces at the shown positions.
+    // The demo cow's OBJ repeats a vertex, which the app welds on load; the export is still in
+    // the file's own vertex order (vertex i of the export is the file's vertex i).
     let exported = harness.state().deformed_source_mesh().expect("a deformed source to export");
-    let source = &harness.state().source.as_ref().unwrap().loaded.mesh;
-    assert_eq!((exported.vertex_count(), &exported.faces), (source.vertex_count(), &source.faces));
+    let loaded = &harness.state().source.as_ref().unwrap().loaded;
+    let order = loaded.file_order.as_ref().expect("the demo cow has a repeated vertex");
+    assert_eq!(order.file_vertices(), loaded.mesh.vertex_count() + 1);
+    assert_eq!((exported.vertex_count(), &exported.faces), (order.file_vertices(), &order.file.faces));
+    for (i, &w) in order.welded_of.iter().enumerate() {
+        assert_eq!(exported.positions[i], exported.positions[order.first_file_vertex[w as usize] as usize], "file vertex {i} and its twin");
+    }
     // Play advances t.
     harness.get_by_role_and_label(egui::accesskit::Role::Slider, "t").set_value_accesskit(0.0);
     harness.run_steps(1);
@@ -283,7 +290,8 @@ fn sessions_round_trip_and_broken_sessions_open_with_clear_messages() {
     drop(harness);
     // A session folder is a run directory for `srif export`.
     let run = srif_studio::pipeline::export::RunDir::open(&session).unwrap();
-    assert_eq!(run.mesh_at(1.0).vertex_count(), 529);
+    // In the teapot file's own vertex order (792 vertices in the file, 529 once welded).
+    assert_eq!(run.mesh_at(1.0).vertex_count(), 792);
     assert!(run.refinement_offset.is_some(), "srif export blends the session's refinement in");
 
     // An input that changed since saving: the flow comes back marked stale.

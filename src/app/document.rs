@@ -485,9 +485,15 @@ impl Document {
         let (pts, s, t) = (self.shown_source.as_ref()?, self.source.as_ref()?, self.target.as_ref()?);
         let original_from_aligned = t.original_from_aligned(&self.state.alignment);
         let src = &s.loaded.mesh;
+        let name = format!("{}_t{:03}", src.name, (self.state.timeline.t * 100.0).round() as i32);
+        let positions: Vec<glam::Vec3> = pts.iter().map(|&p| original_from_aligned.transform_point3(p)).collect();
+        // In the source file's own vertex order (the app welds on load).
+        if let Some(order) = &s.loaded.file_order {
+            return Some(order.file_mesh(&name, &positions));
+        }
         Some(crate::geometry::Mesh {
-            name: format!("{}_t{:03}", src.name, (self.state.timeline.t * 100.0).round() as i32),
-            positions: pts.iter().map(|&p| original_from_aligned.transform_point3(p)).collect(),
+            name,
+            positions,
             faces: src.faces.clone(),
             uvs: src.uvs.clone().filter(|u| u.len() == pts.len()),
             texture: src.texture.clone(),

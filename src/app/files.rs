@@ -235,10 +235,14 @@ pub fn file_picked(doc: &mut Document, jobs: &mut JobRunner<Document>, purpose: 
             };
             let deformed = shown.clone();
             let target = t.aligned(&doc.state.alignment).positions;
+            // Written between the two files' own vertex orders (the app welds on load).
+            let orders = (doc.source.as_ref().and_then(|s| s.loaded.file_order.clone()), t.loaded.file_order.clone());
             let what = path.display().to_string();
             doc.spawn(jobs, "Exporting the maps", move |_| {
                 let result = (|| -> Result<String, String> {
                     let (s2t, t2s) = crate::pipeline::register::correspondence(&deformed, &target).ok_or("empty shapes")?;
+                    let s2t = crate::geometry::map_in_file_order(&s2t, orders.0.as_ref(), orders.1.as_ref());
+                    let t2s = crate::geometry::map_in_file_order(&t2s, orders.1.as_ref(), orders.0.as_ref());
                     let t2s_path = path.with_file_name(format!("{}_t2s.txt", path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default()));
                     crate::pipeline::register::write_map(&path, &s2t).map_err(|e| e.to_string())?;
                     crate::pipeline::register::write_map(&t2s_path, &t2s).map_err(|e| e.to_string())?;

@@ -38,6 +38,53 @@ pub struct Mesh {
     pub texture: Option<Texture>,
 }
 
+/// How a welded mesh's vertices relate to the file's, so every per-vertex result (positions,
+/// correspondence maps) can be written in the file's own vertex order: a user's map, texture or
+/// ground truth is indexed by the file, not by our welding.
+#[derive(Clone, Debug)]
+pub struct FileOrder {
+    /// For each vertex of the file, its vertex in the welded mesh.
+    pub welded_of: Vec<u32>,
+    /// For each welded vertex, the first file vertex merged into it.
+    pub first_file_vertex: Vec<u32>,
+    /// The mesh as the file has it (its faces, UVs and seams).
+    pub file: Mesh,
+}
+
+impl FileOrder {
+    pub fn file_vertices(&self) -> usize {
+        self.welded_of.len()
+    }
+    /// Per-vertex values of the welded mesh, one per file vertex (a repeated vertex gets its
+    /// twin's value).
+    pub fn to_file<T: Copy>(&self, welded: &[T]) -> Vec<T> {
+        self.welded_of.iter().filter_map(|&w| welded.get(w as usize).copied()).collect()
+    }
+    /// Per-vertex values of the file, one per welded vertex (the first file vertex's).
+    pub fn to_welded<T: Copy>(&self, file: &[T]) -> Vec<T> {
+        self.first_file_vertex.iter().filter_map(|&i| file.get(i as usize).copied()).collect()
+    }
+    /// A welded index as a file index (the first file vertex merged into it).
+    pub fn file_index(&self, welded: usize) -> usize {
+        self.first_file_vertex.get(welded).map_or(welded, |&i| i as usize)
+    }
+    /// The file's mesh with the welded mesh's per-vertex `positions` (faces, UVs, texture of the
+    /// file; normals and colours dropped, as they belonged to the old positions).
+    pub fn file_mesh(&self, name: &str, positions: &[Vec3]) -> Mesh {
+        Mesh { name: name.to_string(), positions: self.to_file(positions), faces: self.file.faces.clone(), uvs: self.file.uvs.clone(), texture: self.file.texture.clone(), ..Default::default() }
+    }
+}
+
+/// A map between two welded meshes (`map[i]` = the vertex of `to` that vertex i of `from` goes
+/// to), rewritten between the files' own vertex orders; `None` stands for a mesh not welded.
+pub fn map_in_file_order(map: &[usize], from: Option<&FileOrder>, to: Option<&FileOrder>) -> Vec<usize> {
+    let to_file = |w: usize| to.map_or(w, |o| o.file_index(w));
+    match from {
+        Some(o) => o.welded_of.iter().map(|&w| map.get(w as usize).map_or(0, |&j| to_file(j))).collect(),
+        None => map.iter().map(|&j| to_file(j)).collect(),
+    }
+}
+
 /// Axis-aligned bounding box.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Aabb {
@@ -171,7 +218,14 @@ impl Mesh {
     /// Per-vertex attributes keep the first vertex's value, so UV seams are lost: welding
     /// is what the registration wants (one vertex per surface point), not what texturing wants.
     pub fn weld(&mut self, tolerance: f32) -> usize {
+        self.weld_keeping_file_order(tolerance).map_or(0, |order| order.file_vertices() - self.positions.len())
+    }
+
+    /// [`Mesh::weld`], returning how the file's vertices map to the welded ones (None when
+    /// nothing merged), so per-vertex results can be written back in the file's own order.
+    pub fn weld_keeping_file_order(&mut self, tolerance: f32) -> Option<FileOrder> {
         use std::collections::HashMap;
+        let file = self.clone();
         let cell = if tolerance > 0.0 { tolerance } else { f32::MIN_POSITIVE };
         let key = |p: Vec3| -> (i64, i64, i64) {
             if tolerance > 0.0 {
@@ -217,7 +271,7 @@ impl Mesh {
         }
         let removed = self.positions.len() - kept.len();
         if removed == 0 {
-            return 0;
+            return None;
         }
         self.positions = kept.iter().map(|&i| self.positions[i]).collect();
         if let Some(n) = &self.normals {
@@ -240,7 +294,7 @@ impl Mesh {
             .map(|f| f.map(|i| remap[i as usize]))
             .filter(|f| f[0] != f[1] && f[1] != f[2] && f[0] != f[2])
             .collect();
-        removed
+        Some(FileOrder { welded_of: remap, first_file_vertex: kept.iter().map(|&i| i as u32).collect(), file })
     }
 
     /// A copy with every position mapped through `sim` (normals rotated accordingly).

@@ -60,8 +60,13 @@ impl RunDir {
         let mut run = RunDir { dir: dir.to_path_buf(), source, weights, original_from_aligned, refinement_offset: None, steps_per_unit: 16 };
         let (registered, flow_only) = (dir.join("registered.ply"), dir.join("flow_result.ply"));
         if registered.is_file() && flow_only.is_file() {
-            let a = load_mesh(&registered, &LoadOptions::default()).map_err(|e| ExportError::Bad(e.to_string()))?.mesh.positions;
-            let b = load_mesh(&flow_only, &LoadOptions::default()).map_err(|e| ExportError::Bad(e.to_string()))?.mesh.positions;
+            let welded = |p: Vec<Vec3>| match &run.source.loaded.file_order {
+                // Written in the file's vertex order (runs of before it: in the welded order).
+                Some(order) if p.len() == order.file_vertices() => order.to_welded(&p),
+                _ => p,
+            };
+            let a = welded(load_mesh(&registered, &LoadOptions::default()).map_err(|e| ExportError::Bad(e.to_string()))?.mesh.positions);
+            let b = welded(load_mesh(&flow_only, &LoadOptions::default()).map_err(|e| ExportError::Bad(e.to_string()))?.mesh.positions);
             if a.len() == b.len() && a.len() == run.source.normalized.mesh.vertex_count() {
                 run.refinement_offset = Some(a.iter().zip(&b).map(|(p, q)| *p - *q).collect());
             }
@@ -93,9 +98,13 @@ impl RunDir {
         out
     }
 
-    /// The source's mesh (faces, UVs, texture) with positions at t.
+    /// The source's mesh (faces, UVs, texture) with positions at t, in the source file's own
+    /// vertex order.
     pub fn mesh_at(&self, t: f32) -> Mesh {
         let src = &self.source.loaded.mesh;
+        if let Some(order) = &self.source.loaded.file_order {
+            return order.file_mesh(&format!("{}_t{:03}", src.name, (t * 100.0).round() as i32), &self.positions_at(t));
+        }
         Mesh {
             name: format!("{}_t{:03}", src.name, (t * 100.0).round() as i32),
             positions: self.positions_at(t),
@@ -113,8 +122,16 @@ impl RunDir {
 pub fn write_morph_glb(run: &RunDir, path: &Path, frames: usize, seconds: f32) -> Result<(), ExportError> {
     let frames = frames.max(2);
     let times: Vec<f32> = (0..frames).map(|k| k as f32 / (frames - 1) as f32).collect();
-    let shapes = run.sweep(&times);
-    let mut base = run.source.loaded.mesh.clone();
+    let mut shapes = run.sweep(&times);
+    // In the source file's vertex order, as every per-vertex file this writes.
+    let mut base = match &run.source.loaded.file_order {
+        Some(order) => {
+            let base = order.file_mesh(&run.source.loaded.mesh.name, &shapes[0]);
+            shapes = shapes.iter().map(|s| order.to_file(s)).collect();
+            base
+        }
+        None => run.source.loaded.mesh.clone(),
+    };
     base.positions = shapes[0].clone();
     base.normals = None;
     base.colors = None;

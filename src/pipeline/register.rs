@@ -195,24 +195,28 @@ pub fn register(
 
     let original_from_aligned = target.original_from_aligned(&alignment);
     let to_original = |pts: &[Vec3]| -> Vec<Vec3> { pts.iter().map(|&p| original_from_aligned.transform_point3(p)).collect() };
-    let registered = Mesh {
-        name: format!("{}_registered", source.loaded.mesh.name),
-        positions: to_original(&deformed),
-        faces: src.faces.clone(),
-        uvs: source.loaded.mesh.uvs.clone().filter(|u| u.len() == src.vertex_count()),
-        ..Default::default()
+    // Every file this writes is in the input files' own vertex order (welding is internal): line
+    // i of s2t.txt and vertex i of registered.obj are the source file's vertex i.
+    let src_order = source.loaded.file_order.as_ref();
+    let in_file_order = |name: String, pts: &[Vec3]| -> Mesh {
+        match src_order {
+            Some(order) => order.file_mesh(&name, &to_original(pts)),
+            None => Mesh { name, positions: to_original(pts), faces: src.faces.clone(), uvs: source.loaded.mesh.uvs.clone().filter(|u| u.len() == src.vertex_count()), ..Default::default() },
+        }
     };
+    let registered = in_file_order(format!("{}_registered", source.loaded.mesh.name), &deformed);
     w.save(&out.join("flow.safetensors"), &out.join("flow.json")).map_err(|e| file_err(out, e))?;
     save_mesh(&registered, &out.join("registered.obj")).map_err(|e| file_err(out, e))?;
     save_ply(&registered, &out.join("registered.ply"), PlyEncoding::BinaryLittleEndian).map_err(|e| file_err(out, e))?;
     if refinement.is_some() {
-        let flow_mesh = Mesh { positions: to_original(&flow_only), ..registered.clone() };
+        let flow_mesh = in_file_order(registered.name.clone(), &flow_only);
         save_ply(&flow_mesh, &out.join("flow_result.ply"), PlyEncoding::BinaryLittleEndian).map_err(|e| file_err(out, e))?;
     }
-    write_map(&out.join("s2t.txt"), &s2t)?;
-    write_map(&out.join("t2s.txt"), &t2s)?;
+    let tgt_order = target.loaded.file_order.as_ref();
+    write_map(&out.join("s2t.txt"), &crate::geometry::map_in_file_order(&s2t, src_order, tgt_order))?;
+    write_map(&out.join("t2s.txt"), &crate::geometry::map_in_file_order(&t2s, tgt_order, src_order))?;
     for (t, pts) in times.iter().zip(&trajectory) {
-        let m = Mesh { name: format!("s{t:.3}"), positions: to_original(pts), faces: src.faces.clone(), ..Default::default() };
+        let m = Mesh { uvs: None, texture: None, ..in_file_order(format!("s{t:.3}"), pts) };
         save_ply(&m, &out.join(format!("trajectory_s{:03}.ply", (t * 100.0).round() as u32)), PlyEncoding::BinaryLittleEndian)
             .map_err(|e| file_err(out, e))?;
     }
@@ -223,6 +227,9 @@ pub fn register(
         "source": source.loaded.path, "target": target.loaded.path,
         "source_welded": source.loaded.report.was_welded(),
         "source_vertices": src.vertex_count(),
+        // What the per-vertex files are indexed by.
+        "file_vertices": { "source": src_order.map_or(src.vertex_count(), |o| o.file_vertices()), "target": tgt_order.map_or(tgt_mesh.vertex_count(), |o| o.file_vertices()) },
+        "vertex_order": "the input files' own (welded vertices written once per file vertex)",
         "original_from_aligned": rows,
         "alignment": alignment,
         "settings": options.flow,

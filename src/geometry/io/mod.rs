@@ -115,6 +115,8 @@ pub struct LoadedMesh {
     pub format: Format,
     pub mesh: Mesh,
     pub report: MeshReport,
+    /// When loading welded vertices: how the file's vertices map to `mesh`'s.
+    pub file_order: Option<super::FileOrder>,
 }
 
 pub(super) fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> MeshIoError + '_ {
@@ -157,13 +159,14 @@ pub fn load_mesh(path: &Path, options: &LoadOptions) -> Result<LoadedMesh, MeshI
         mesh.name = path.file_stem().and_then(|s| s.to_str()).unwrap_or("mesh").to_string();
     }
     validate::check(&mesh).map_err(|problem| MeshIoError::Invalid { path: path.to_path_buf(), problem })?;
-    let removed = if options.weld { mesh.weld(options.weld_tolerance) } else { 0 };
+    let file_order = if options.weld { mesh.weld_keeping_file_order(options.weld_tolerance) } else { None };
+    let removed = file_order.as_ref().map_or(0, |o| o.file_vertices() - mesh.positions.len());
     let mut report = validate::report(&mesh);
     if removed > 0 {
         report.warnings.push(Warning::Welded { removed });
     }
     report.warnings.extend(notes.into_iter().map(Warning::Note));
-    Ok(LoadedMesh { path: path.to_path_buf(), format, mesh, report })
+    Ok(LoadedMesh { path: path.to_path_buf(), format, mesh, report, file_order })
 }
 
 // ---------------------------------------------------------------- saving
