@@ -160,3 +160,38 @@ fn srif_morph_records_the_blend_and_keeps_the_first_morpher_reachable() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("--min-component"), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(!dir.path().join("bad").exists(), "nothing is written for a refused setting");
 }
+
+/// Multi-view consistency: renders of one shape per frame make a visual hull that explains every
+/// view; a frame where one view's in-between disagrees with the others does not, and only that
+/// frame's figure drops.
+#[test]
+fn renders_of_one_shape_are_consistent_and_a_view_that_disagrees_is_not() {
+    use srif_studio::pipeline::morph::consistency::morph_consistency;
+    use srif_studio::pipeline::splats::consistency_grid;
+    let Some(ctx) = common::gpu() else { return };
+    let settings = ViewsSettings { views: 8, size: 64, ..Default::default() };
+    let renders = render_known(&ctx, &KnownPair::lerp("wuson", &wuson(0), &wuson(1)).expect("pair"), &settings, &[0.0, 0.5, 1.0]).expect("render");
+    let perfect = renders.perfect_morph();
+    let size = 64;
+    let truth = morph_consistency(&perfect, size, consistency_grid(size));
+    for c in &truth {
+        println!("alpha {:.2}: {} hull cells, IoU min {:.3} mean {:.3}", c.alpha, c.hull_cells, c.iou_min, c.iou_mean);
+        assert!(c.iou_min >= 0.93 && c.hull_cells > 100, "renders of one shape: {c:?}");
+    }
+    // View 0's middle mask slid sideways by a tenth of the image: no solid explains it and the
+    // other seven views at once.
+    let mut broken = perfect.clone();
+    let m = broken.views[0].masks[1].clone();
+    broken.views[0].masks[1] = image::GrayImage::from_fn(m.width(), m.height(), |x, y| if x >= 6 { *m.get_pixel(x - 6, y) } else { image::Luma([0]) });
+    let bad = morph_consistency(&broken, size, consistency_grid(size));
+    println!("one view disagreeing: IoU min {:.3} (was {:.3})", bad[1].iou_min, truth[1].iou_min);
+    assert!(bad[1].iou_min < truth[1].iou_min - 0.05, "{:?} vs {:?}", bad[1], truth[1]);
+    assert_eq!(bad[0], truth[0]);
+    assert_eq!(bad[2], truth[2]);
+}
+
+fn wuson(pose: usize) -> Mesh {
+    let path = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(format!("tests/data/gt-dev/wuson_anim0_t{pose:02}.obj"));
+    // Normalised into the unit sphere, as the pipeline does (the hull's grid covers it).
+    srif_studio::pipeline::inputs::load_shape(&path, false).expect("wuson").normalized.mesh
+}

@@ -11,6 +11,10 @@ fn asset(name: &str) -> PathBuf {
 }
 
 fn run(out: &Path) -> (serde_json::Value, String) {
+    run_with(out, &[])
+}
+
+fn run_with(out: &Path, extra: &[&str]) -> (serde_json::Value, String) {
     let o = Command::new(env!("CARGO_BIN_EXE_srif"))
         .args(["run"])
         .arg(asset("teapot_a.obj"))
@@ -19,6 +23,7 @@ fn run(out: &Path) -> (serde_json::Value, String) {
         .arg(out)
         .args(["--views", "4", "--size", "48", "--frames", "4", "--splat-iterations", "40", "--splat-warmup", "10", "--gaussians", "300", "--nodes", "16"])
         .args(["--splat-size", "32", "--flow-steps", "12", "--flow-hidden", "16"])
+        .args(extra)
         .env("XDG_RUNTIME_DIR", std::env::var("XDG_RUNTIME_DIR").unwrap_or_else(|_| "/tmp".into()))
         .output()
         .expect("srif runs");
@@ -234,4 +239,37 @@ fn kill_9_during_register_leaves_the_earlier_outputs_readable() {
 
 fn load_mesh_ok(path: &Path) {
     srif_studio::geometry::io::load_mesh(path, &Default::default()).unwrap_or_else(|e| panic!("{} does not read back: {e}", path.display()));
+}
+
+/// The splat fit's behaviours each have a flag (the t = 0 anchor on by default, the others off,
+/// as the figures decided); the splat report and the model file record what ran.
+#[test]
+fn splat_behaviour_flags_reach_the_fit_and_are_recorded() {
+    if !common::have_gpu() {
+        return;
+    }
+    use srif_studio::pipeline::splats::io::load_model;
+    let dir = tempfile::tempdir().expect("tempdir");
+    let settings = |out: &Path| -> serde_json::Value {
+        let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("splats/report.json")).expect("splat report")).expect("json");
+        report["settings"].clone()
+    };
+    let default = dir.path().join("default");
+    run(&default);
+    let s = settings(&default);
+    assert_eq!((s["anchor_start"].as_bool(), s["colour_over_time"].as_bool(), s["densify_every"].as_u64(), s["end_frame_weight"].as_f64()), (Some(true), Some(false), Some(0), Some(1.0)), "{s}");
+    let model = load_model(&default.join("splats/model.safetensors")).expect("model");
+    assert_eq!(model.net.anchor_time, Some(0.0));
+    assert!(model.f_dc_rate.is_none());
+    // The anchored warp leaves frame 0 exactly at rest.
+    let (rest, at_zero) = (model.splats(None).0, model.splats(Some(0.0)).0);
+    assert!(rest.iter().zip(&at_zero).all(|(a, b)| a.mean.distance(b.mean) < 1e-5));
+
+    let old = dir.path().join("old");
+    run_with(&old, &["--free-start", "--colour-over-time", "--densify", "--end-frame-weight", "2"]);
+    let s = settings(&old);
+    assert_eq!((s["anchor_start"].as_bool(), s["colour_over_time"].as_bool(), s["densify_every"].as_u64(), s["end_frame_weight"].as_f64()), (Some(false), Some(true), Some(250), Some(2.0)), "{s}");
+    let model = load_model(&old.join("splats/model.safetensors")).expect("model");
+    assert_eq!(model.net.anchor_time, None);
+    assert!(model.f_dc_rate.is_some());
 }

@@ -55,7 +55,9 @@ impl LinearLoss {
 
 fn assert_close(name: &str, analytic: f32, numeric: f64, scale: f64) {
     let err = (analytic as f64 - numeric).abs();
-    assert!(err <= 0.03 * numeric.abs() + 2e-3 * scale, "{name}: analytic {analytic}, finite difference {numeric}");
+    // The losses are f32 (about 1e-7 relative): a central difference over 2 eps = 4e-3 cannot
+    // resolve gradients much below 3e-5, hence the absolute floor.
+    assert!(err <= 0.03 * numeric.abs() + 2e-3 * scale + 3e-5, "{name}: analytic {analytic}, finite difference {numeric}");
 }
 
 #[test]
@@ -184,6 +186,7 @@ fn small_model() -> SplatModel {
         rotations: (0..n).map(|_| [1.0, rng.uniform(0.3), rng.uniform(0.3), rng.uniform(0.3)]).collect(),
         opacity_logits: (0..n).map(|_| rng.uniform(1.0)).collect(),
         f_dc: (0..n).map(|_| Vec3::new(rng.uniform(1.0), rng.uniform(1.0), rng.uniform(1.0))).collect(),
+        f_dc_rate: None,
         node_log_radius: vec![(0.15f32).ln(); m],
         node_neighbours: (0..m).map(|k| (0..m as u32).filter(|&j| j as usize != k).take(3).collect()).collect(),
         binding,
@@ -213,7 +216,29 @@ fn targets_for(model: &SplatModel, size: u32) -> FitTargets {
 
 #[test]
 fn model_gradients_through_the_deformation_match_finite_differences() {
-    let model = small_model();
+    check_model_gradients(small_model());
+}
+
+#[test]
+fn anchored_model_gradients_match_finite_differences_and_the_anchor_is_the_rest_pose() {
+    let mut model = small_model();
+    model.net = model.net.anchored_at(Some(0.1));
+    // With colours that change over t too (their gradient is checked below).
+    let mut rng = SeededRng::new(4);
+    model.f_dc_rate = Some((0..model.len()).map(|_| Vec3::new(rng.uniform(0.5), rng.uniform(0.5), rng.uniform(0.5))).collect());
+    // At the anchor every Gaussian sits exactly where it is at rest, turned by nothing.
+    let (rest, _) = model.splats(None);
+    let (at_anchor, _) = model.splats(Some(0.1));
+    for (a, b) in rest.iter().zip(&at_anchor) {
+        assert!(a.mean.distance(b.mean) < 1e-6 && a.rotation.abs_diff_eq(b.rotation, 1e-6), "{a:?} vs {b:?}");
+    }
+    // Away from it the same network does move them (the anchor does not freeze the warp).
+    let (later, _) = model.splats(Some(0.6));
+    assert!(rest.iter().zip(&later).any(|(a, b)| a.mean.distance(b.mean) > 1e-3));
+    check_model_gradients(model);
+}
+
+fn check_model_gradients(model: SplatModel) {
     let size = 24;
     let targets = targets_for(&model, size);
     // L2-like smooth loss terms only: SSIM on, L1 replaced by nothing (weights on SSIM and mask 0).
@@ -256,6 +281,10 @@ fn model_gradients_through_the_deformation_match_finite_differences() {
         assert_close(&format!("log scale {i}"), grad.log_scales[i].y, fd(&|m, e| m.log_scales[i].y += e), biggest(&sc));
         let fc: Vec<f32> = grad.f_dc.iter().flat_map(|v| v.to_array()).collect();
         assert_close(&format!("f_dc {i}"), grad.f_dc[i].x, fd(&|m, e| m.f_dc[i].x += e), biggest(&fc));
+        if model.f_dc_rate.is_some() {
+            let rc: Vec<f32> = grad.f_dc_rate.iter().flat_map(|v| v.to_array()).collect();
+            assert_close(&format!("f_dc_rate {i}"), grad.f_dc_rate[i].y, fd(&|m, e| m.f_dc_rate.as_mut().expect("rate")[i].y += e), biggest(&rc));
+        }
     }
     for k in 0..model.nodes.len().min(3) {
         assert_close(&format!("node radius {k}"), grad.node_log_radius[k], fd(&|m, e| m.node_log_radius[k] += e), biggest(&grad.node_log_radius));
@@ -319,8 +348,66 @@ fn model_file_round_trips_and_evaluates_the_same() {
     let (a, _) = model.splats(Some(0.7));
     let (b, _) = back.splats(Some(0.7));
     assert_eq!(a, b);
+    // An anchored model keeps its anchor (it changes every frame's warp), and colours that
+    // change over t keep their rate.
+    let mut anchored = model.clone();
+    anchored.net = anchored.net.anchored_at(Some(0.0));
+    anchored.f_dc_rate = Some(vec![Vec3::new(0.2, -0.1, 0.3); anchored.len()]);
+    save_model(&anchored, &path).expect("save anchored");
+    let back = load_model(&path).expect("load anchored");
+    assert_eq!(back.net.anchor_time, Some(0.0));
+    assert_eq!(back.f_dc_rate, anchored.f_dc_rate);
+    assert_eq!(back.splats(Some(0.7)).0, anchored.splats(Some(0.7)).0);
+    assert_ne!(anchored.splats(Some(0.7)).0, a);
+
     // A damaged file is an error, not a panic.
     let bytes = std::fs::read(&path).expect("read");
     std::fs::write(&path, &bytes[..bytes.len() / 2]).expect("write");
     assert!(load_model(&path).is_err());
+}
+
+#[test]
+fn densification_adds_gaussians_where_the_frames_need_them_and_the_fit_improves() {
+    use srif_studio::pipeline::splats::train::{SplatSettings, fit, init_model};
+    // The frames: 400 small, strongly coloured Gaussians in a slab, seen by four cameras.
+    let mut rng = SeededRng::new(3);
+    let n = 400;
+    let mut truth = small_model();
+    truth.means = (0..n).map(|_| Vec3::new(rng.uniform(0.5), rng.uniform(0.5), rng.uniform(0.1))).collect();
+    truth.log_scales = vec![Vec3::splat(0.03f32.ln()); n];
+    truth.rotations = vec![[1.0, 0.0, 0.0, 0.0]; n];
+    truth.opacity_logits = vec![3.0; n];
+    truth.f_dc = (0..n).map(|_| Vec3::new(rng.uniform(1.7), rng.uniform(1.7), rng.uniform(1.7))).collect();
+    truth.binding = vec![[0, 1, 2]; n];
+    let size = 32;
+    let cams: Vec<RasterCamera> = [0usize, 5, 9, 14].iter().map(|&i| RasterCamera::from_view(&ViewCamera::fibonacci(i, size, size), size, size)).collect();
+    let (splats, _) = truth.splats(None);
+    let mut images = Vec::new();
+    let mut masks = Vec::new();
+    for cam in &cams {
+        let out = render(cam, &splats, &RasterSettings::default());
+        let image = Planes::from_rgb(size as usize, size as usize, &out.color);
+        let mask: Vec<f32> = out.alpha.iter().map(|&a| if a > 0.5 { 1.0 } else { 0.0 }).collect();
+        images.push(vec![image.clone(), image]);
+        masks.push(vec![mask.clone(), mask]);
+    }
+    let targets = FitTargets { cameras: cams, images, masks, times: vec![0.0, 1.0] };
+    // The fit starts from a tenth of them: most of the slab's colour has no Gaussian of its own.
+    let start: Vec<Vec3> = truth.means.iter().step_by(10).copied().collect();
+    let base = SplatSettings { iterations: 500, warmup: 50, gaussians: start.len(), nodes: 8, size, hidden: 16, depth: 1, snapshot_every: 0, prune_every: 0, densify_every: 50, densify_until: 0.8, densify_max_ratio: 4.0, ..Default::default() };
+    let run = |settings: &SplatSettings| {
+        let model = init_model(&start, &targets, settings).expect("init");
+        fit(model, &targets, settings, &mut |_, _| {}, &std::sync::atomic::AtomicBool::new(false)).expect("fit")
+    };
+    let plain = run(&SplatSettings { densify_every: 0, ..base.clone() });
+    let dense = run(&base);
+    let mean = |t: &[Vec<f32>]| t.iter().flatten().sum::<f32>() / t.iter().flatten().count() as f32;
+    let (p0, p1) = (mean(&plain.psnr), mean(&dense.psnr));
+    eprintln!("plain {} Gaussians {p0:.2} dB; densified {} (+{} cloned, {} split) {p1:.2} dB", plain.model.len(), dense.model.len(), dense.cloned, dense.split);
+    assert_eq!(plain.cloned + plain.split, 0, "densification off adds nothing");
+    assert_eq!(plain.model.len(), start.len());
+    assert!(dense.cloned + dense.split > 0, "densification on adds Gaussians");
+    assert!(dense.model.len() > start.len() && dense.model.len() <= 4 * start.len(), "{} Gaussians, cap {}", dense.model.len(), 4 * start.len());
+    assert_eq!(dense.model.binding.len(), dense.model.len());
+    assert!(p1 > p0 + 1.0, "densified {p1:.2} dB vs plain {p0:.2} dB");
 }

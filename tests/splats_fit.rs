@@ -122,6 +122,11 @@ fn a_known_motion_is_reconstructed_frame_by_frame_and_guides_the_flow() {
     assert!(iou.iter().all(|&x| x > 0.8 && x <= 1.0), "a frame's silhouette is lost: {iou:?}");
     assert_eq!(result.report["mask_iou"].as_array().map(|a| a.len()), Some(morph.views.len()));
     assert_eq!(result.report["psnr_mean_per_frame"].as_array().map(|a| a.len()), Some(FRAMES));
+    // The frames are renders of one shape each, so the morph itself is consistent: its hull
+    // explains every view (the ceiling the fit's IoU is read against).
+    let ceiling: Vec<f64> = result.report["morph_consistency_min_per_frame"].as_array().expect("consistency per frame").iter().map(|v| v.as_f64().expect("number")).collect();
+    println!("morph consistency, worst view per frame: {ceiling:.3?}");
+    assert!(ceiling.len() == FRAMES && ceiling.iter().all(|&c| c > 0.9), "{ceiling:?}");
 
     // Each frame's cloud sits on that frame's true surface (sampled densely), and the later
     // frames' clouds are nearer their own frame than the source's shape: the motion is there.

@@ -64,6 +64,12 @@ pub enum Command {
     DismissMessage(usize),
 }
 
+/// Source-to-target and target-to-source vertex maps, shared with the worker that made them.
+pub type TransferMaps = (Vec<usize>, Vec<usize>);
+
+/// One row of the pipeline panel: stage name, its label, status, its running job, a detail.
+pub type StageRow = (&'static str, &'static str, StageStatus, Option<JobId>, Option<String>);
+
 /// The app's document.
 pub struct Document {
     /// Paths, alignment, stage settings and the UI layout: what sessions and eframe persist.
@@ -97,7 +103,7 @@ pub struct Document {
     pub ground_truth: Option<(PathBuf, Vec<usize>)>,
     /// The vertex clicked last and its match on the other shape.
     pub picked: Option<Pick>,
-    pub(crate) transfer_maps: Option<(super::transfer::TransferKey, Arc<(Vec<usize>, Vec<usize>)>)>,
+    pub(crate) transfer_maps: Option<(super::transfer::TransferKey, Arc<TransferMaps>)>,
     pub(crate) transfer_display: Option<(u64, Arc<super::transfer::TransferDisplay>)>,
     /// The session folder that Save and autosave write to.
     pub session_dir: Option<PathBuf>,
@@ -212,7 +218,7 @@ impl Document {
     }
 
     /// Every stage for the pipeline panel: id, label, status, job.
-    pub fn stage_rows(&self) -> Vec<(&'static str, &'static str, StageStatus, Option<JobId>, Option<String>)> {
+    pub fn stage_rows(&self) -> Vec<StageRow> {
         self.stages().map(|s| (s.id(), s.label(), s.status(self), s.job(), s.progress_text())).collect()
     }
 
@@ -366,8 +372,8 @@ impl Document {
     pub fn update_views(&mut self, jobs: &mut JobRunner<Document>, force: bool) {
         use super::stages::views::ViewsAction;
         let key = self.views_key();
-        let running = self.views.running.clone();
-        match self.views.data.plan(key, running, self.views.result_key.clone(), self.state.views_auto, force, std::time::Instant::now()) {
+        let running = self.views.running;
+        match self.views.data.plan(key, running, self.views.result_key, self.state.views_auto, force, std::time::Instant::now()) {
             ViewsAction::None => {}
             ViewsAction::CancelRunning(id) => jobs.cancel(id),
             ViewsAction::Start => {

@@ -29,6 +29,14 @@ pub struct BenchArgs {
     /// renders and to the classical morph of each pair, and score their surface clouds (minutes).
     #[arg(long)]
     pub with_splats: bool,
+    /// With --with-splats: fit only to the true in-between renders (not to the morph as well).
+    #[arg(long)]
+    pub perfect_only: bool,
+    /// With --with-splats: the fit's seed (one run is not a figure: compare seeds).
+    #[arg(long, default_value_t = 0)]
+    pub splat_seed: u64,
+    #[command(flatten)]
+    pub splat_behaviour: super::splats::SplatBehaviourArgs,
     /// With --morph-fidelity: only the pairs whose names contain this (ellipsoids, translated,
     /// rotated, wuson).
     #[arg(long, value_name = "NAME")]
@@ -74,9 +82,10 @@ fn parse_row(text: &str) -> Result<(usize, usize), String> {
 }
 
 pub fn run(args: BenchArgs) -> Result<()> {
-    let BenchArgs { quick, flow, scrub, morph, splats, morph_fidelity, with_splats, pair, json, compare, rounds, rows, torch_python, diffusion, model, sd21_shaped, write_tiny_model } = args;
+    let BenchArgs { quick, flow, scrub, morph, splats, morph_fidelity, with_splats, perfect_only, splat_seed, splat_behaviour, pair, json, compare, rounds, rows, torch_python, diffusion, model, sd21_shaped, write_tiny_model } = args;
     if morph_fidelity {
-        return super::fidelity::run(quick, with_splats, pair.as_deref(), json.as_deref());
+        let splats = with_splats.then_some(super::fidelity::SplatRuns { perfect_only, seed: splat_seed, behaviour: splat_behaviour });
+        return super::fidelity::run(quick, splats.as_ref(), pair.as_deref(), json.as_deref());
     }
     if diffusion {
         return srif_studio::bench::diffusion(model.as_deref(), sd21_shaped, quick);

@@ -37,7 +37,14 @@ fn print_frames(label: &str, scores: &[FrameFidelity]) {
     }
 }
 
-fn clouds(renders: &KnownRenders, pair: &KnownPair, morph: &MorphResult, quick: bool) -> Result<(Vec<CloudFidelity>, f32, f32)> {
+/// What `--with-splats` fits.
+pub struct SplatRuns {
+    pub perfect_only: bool,
+    pub seed: u64,
+    pub behaviour: super::splats::SplatBehaviourArgs,
+}
+
+fn clouds(renders: &KnownRenders, pair: &KnownPair, morph: &MorphResult, quick: bool, runs: &SplatRuns) -> Result<(Vec<CloudFidelity>, f32, f32)> {
     // An exact cloud of the same size (points spread over the true surface away from its
     // vertices, farthest-point sampled to the source's count), for scale: what perfect
     // extraction would score.
@@ -53,7 +60,7 @@ fn clouds(renders: &KnownRenders, pair: &KnownPair, morph: &MorphResult, quick: 
         }
     }
     let source = pair.source();
-    let settings = if quick { SplatSettings { iterations: 300, warmup: 100, gaussians: 3000, ..Default::default() } } else { SplatSettings::default() };
+    let settings = runs.behaviour.apply(if quick { SplatSettings { iterations: 300, warmup: 100, gaussians: 3000, seed: runs.seed, ..Default::default() } } else { SplatSettings { seed: runs.seed, ..Default::default() } });
     let started = std::time::Instant::now();
     let result = run_splats(morph, &source.positions, &source.faces, &settings, &ExtractSettings::default(), None, &mut |_, _| {}, &AtomicBool::new(false))?;
     let seconds = started.elapsed().as_secs_f32();
@@ -64,7 +71,7 @@ fn clouds(renders: &KnownRenders, pair: &KnownPair, morph: &MorphResult, quick: 
         println!("    frame {j} extraction: {} unprojected, {} inside the masks, {} voxels, {} inliers, {} sampled", c.unprojected, c.inside_masks, c.voxels, c.inliers, c.sampled);
     }
     let per_frame = |key: &str| -> Vec<String> { result.report[key].as_array().map(|a| a.iter().map(|v| format!("{:.3}", v.as_f64().unwrap_or(0.0))).collect()).unwrap_or_default() };
-    println!("    per frame: PSNR mean {} dB; mask IoU, worst view {}", per_frame("psnr_mean_per_frame").join(" "), per_frame("mask_iou_min_per_frame").join(" "));
+    println!("    per frame: PSNR mean {} dB; mask IoU, worst view {} (the morph's consistency {})", per_frame("psnr_mean_per_frame").join(" "), per_frame("mask_iou_min_per_frame").join(" "), per_frame("morph_consistency_min_per_frame").join(" "));
     Ok((out, result.report["psnr_mean"].as_f64().unwrap_or(0.0) as f32, seconds))
 }
 
@@ -76,7 +83,7 @@ fn print_clouds(label: &str, c: &[CloudFidelity], psnr: f32, seconds: f32) {
     }
 }
 
-pub fn run(quick: bool, with_splats: bool, only: Option<&str>, json: Option<&Path>) -> Result<()> {
+pub fn run(quick: bool, splats: Option<&SplatRuns>, only: Option<&str>, json: Option<&Path>) -> Result<()> {
     let ctx = srif_studio::render::GpuContext::headless()?;
     let (views, size) = if quick { (8, 96) } else { (16, 128) };
     let settings = ViewsSettings { views, size, ..Default::default() };
@@ -122,13 +129,13 @@ pub fn run(quick: bool, with_splats: bool, only: Option<&str>, json: Option<&Pat
                 coherent_morph = Some(morph);
             }
         }
-        if with_splats {
+        if let Some(runs) = splats {
             let perfect = renders.perfect_morph();
-            let (c, psnr, seconds) = clouds(&renders, &pair, &perfect, quick)?;
+            let (c, psnr, seconds) = clouds(&renders, &pair, &perfect, quick, runs)?;
             print_clouds("the true in-between renders", &c, psnr, seconds);
             entry["clouds_perfect"] = serde_json::json!({ "frames": c, "psnr_mean": psnr, "seconds": seconds });
-            if let Some(m) = &coherent_morph {
-                let (c, psnr, seconds) = clouds(&renders, &pair, m, quick)?;
+            if let Some(m) = coherent_morph.as_ref().filter(|_| !runs.perfect_only) {
+                let (c, psnr, seconds) = clouds(&renders, &pair, m, quick, runs)?;
                 print_clouds("the classical (coherent) morph", &c, psnr, seconds);
                 entry["clouds_classical"] = serde_json::json!({ "frames": c, "psnr_mean": psnr, "seconds": seconds });
             }

@@ -251,6 +251,13 @@ pub fn run(args: MorphArgs) -> Result<()> {
     };
     write_morph(&result, &args.out, cameras_json.as_deref().filter(|p| p.is_file()))?;
     println!("wrote {} views x {} frames ({}) to {}", result.views.len(), result.frame_count(), result.morpher, args.out.display());
+    // At the splat fit's default size: the ceiling of the mask IoU stage 3 can reach per frame.
+    let size = srif_studio::pipeline::splats::train::SplatSettings::default().size;
+    let consistency = srif_studio::pipeline::morph::consistency::morph_consistency(&result, size, srif_studio::pipeline::splats::consistency_grid(size));
+    println!(
+        "multi-view consistency per frame (worst view's IoU with the views' visual hull, at {size}²; the most one 3-D shape can reach): {}",
+        consistency.iter().map(|c| format!("{:.2}", c.iou_min)).collect::<Vec<_>>().join(" ")
+    );
     Ok(())
 }
 

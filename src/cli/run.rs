@@ -60,6 +60,8 @@ pub struct RunArgs {
     /// Side of the images the splats are fitted at.
     #[arg(long)]
     pub splat_size: Option<u32>,
+    #[command(flatten)]
+    pub splat_behaviour: super::splats::SplatBehaviourArgs,
     #[arg(long)]
     pub flow_steps: Option<usize>,
     #[arg(long)]
@@ -83,14 +85,14 @@ impl RunArgs {
     fn plan(&self) -> Plan {
         let (size, splat_size, iterations, steps, hidden) = if self.full { (512, 256, 20_000, 4000, 512) } else { (256, 128, 6000, 800, 128) };
         let views = ViewsSettings { views: self.views.unwrap_or(16), size: self.size.unwrap_or(size), ..Default::default() };
-        let splats = SplatSettings {
+        let splats = self.splat_behaviour.apply(SplatSettings {
             iterations: self.splat_iterations.unwrap_or(iterations),
             warmup: self.splat_warmup.unwrap_or(SplatSettings::default().warmup),
             nodes: self.nodes.unwrap_or(SplatSettings::default().nodes),
             gaussians: self.gaussians.unwrap_or(10_000),
             size: self.splat_size.unwrap_or(splat_size),
             ..Default::default()
-        };
+        });
         let steps = self.flow_steps.unwrap_or(steps);
         let flow = FlowSettings { steps, hidden: self.flow_hidden.unwrap_or(hidden), decay_every: (steps / 2).max(1), preview_every: 0, ..Default::default() };
         Plan { views, frames: self.frames, splats, flow }
@@ -301,7 +303,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         |d| {
             let src = load_shape(&args.source, weld).map_err(anyhow::Error::msg)?;
             let tgt = load_shape(&args.target, weld).map_err(anyhow::Error::msg)?;
-            let options = RegisterOptions { flow: plan.flow.clone(), guidance: Some(splats_dir.join("guidance")), alignment, refine: Some(refine), ..Default::default() };
+            let options = RegisterOptions { flow: plan.flow, guidance: Some(splats_dir.join("guidance")), alignment, refine: Some(refine), ..Default::default() };
             let b = bar(plan.flow.steps as u64, "flow");
             let r = register(&src, &tgt, &options, d, &mut |p, _| b.set_position(p.step as u64), &cancel)?;
             b.finish_and_clear();

@@ -53,11 +53,51 @@ pub struct SplatsArgs {
     /// Do not weld duplicate vertices of the source (the app welds them).
     #[arg(long)]
     pub no_weld: bool,
+    #[command(flatten)]
+    pub behaviour: SplatBehaviourArgs,
+}
+
+/// Switches back to the fit's earlier behaviour (shared by `srif splats` and `srif run`).
+#[derive(clap::Args, Clone, Debug, Default)]
+pub struct SplatBehaviourArgs {
+    /// Leave the warp at frame 0 free (the fit before the t = 0 anchor; SC-GS's own model).
+    #[arg(long)]
+    pub free_start: bool,
+    /// Let each Gaussian's colour change linearly over t (the frames are height codes, which
+    /// change as a Gaussian moves between the shapes' height ranges).
+    #[arg(long)]
+    pub colour_over_time: bool,
+    /// Densify (3DGS's clone and split of Gaussians with large screen-space gradients) every 250
+    /// iterations over the first half of the fit, up to 1.5x the Gaussians.
+    #[arg(long)]
+    pub densify: bool,
+    /// How much more often the fit draws the first and last frame than each in-between (1: all
+    /// frames alike, the fit before this setting).
+    #[arg(long, value_name = "W")]
+    pub end_frame_weight: Option<f32>,
+}
+
+impl SplatBehaviourArgs {
+    pub fn apply(&self, mut settings: SplatSettings) -> SplatSettings {
+        if self.free_start {
+            settings.anchor_start = false;
+        }
+        if self.densify {
+            settings.densify_every = 250;
+        }
+        if self.colour_over_time {
+            settings.colour_over_time = true;
+        }
+        if let Some(w) = self.end_frame_weight {
+            settings.end_frame_weight = w;
+        }
+        settings
+    }
 }
 
 impl SplatsArgs {
     pub fn settings(&self) -> SplatSettings {
-        SplatSettings { iterations: self.iterations, warmup: self.warmup, gaussians: self.gaussians, nodes: self.nodes, size: self.size, seed: self.seed, ..Default::default() }
+        self.behaviour.apply(SplatSettings { iterations: self.iterations, warmup: self.warmup, gaussians: self.gaussians, nodes: self.nodes, size: self.size, seed: self.seed, ..Default::default() })
     }
 }
 
@@ -102,6 +142,11 @@ pub fn run(args: SplatsArgs) -> Result<()> {
         &cancel,
     )?;
     bar.finish_and_clear();
+    let per_frame = |key: &str| -> String {
+        result.report[key].as_array().map(|a| a.iter().map(|v| format!("{:.2}", v.as_f64().unwrap_or(0.0))).collect::<Vec<_>>().join(" ")).unwrap_or_default()
+    };
+    println!("per frame, worst view: mask IoU {}", per_frame("mask_iou_min_per_frame"));
+    println!("  the morph's own consistency (the most one shape can reach) {}", per_frame("morph_consistency_min_per_frame"));
     let mean_psnr = result.report["psnr_mean"].as_f64().unwrap_or(0.0);
     println!(
         "{} Gaussians, {} nodes, mean PSNR {:.2} dB over {} views x {} frames; {} clouds of {} points; wrote {}",

@@ -139,7 +139,10 @@ pub fn score_map(data: &PairData, method: &str, s2t: &[usize], t2s: Option<&[usi
 
 /// Read a method's maps for a pair from `dir/<pair>/s2t.txt` (required), `t2s.txt` and
 /// `time.txt` (optional), as bench/peers/run_peers.py writes them.
-pub fn read_method_maps(dir: &Path, data: &PairData) -> Result<(Vec<usize>, Option<Vec<usize>>, Option<f64>), EvalError> {
+/// A method's s2t map, its t2s map if it wrote one, and its seconds if it recorded them.
+pub type MethodMaps = (Vec<usize>, Option<Vec<usize>>, Option<f64>);
+
+pub fn read_method_maps(dir: &Path, data: &PairData) -> Result<MethodMaps, EvalError> {
     let pair_dir = dir.join(data.spec.name());
     if let Ok(why) = std::fs::read_to_string(pair_dir.join("failed.txt")) {
         return Err(EvalError::Bad(format!("the method failed on this pair: {}", why.trim())));

@@ -86,6 +86,6 @@ pub fn target_errors(target: &Mesh, t2s: &[usize], gt_s2t: &[usize]) -> Vec<f32>
 pub fn checkerboard(size: u32, cells: u32) -> image::RgbaImage {
     let cell = (size / cells.max(1)).max(1);
     image::RgbaImage::from_fn(size, size, |x, y| {
-        if ((x / cell) + (y / cell)) % 2 == 0 { image::Rgba([232, 230, 222, 255]) } else { image::Rgba([38, 84, 190, 255]) }
+        if ((x / cell) + (y / cell)).is_multiple_of(2) { image::Rgba([232, 230, 222, 255]) } else { image::Rgba([38, 84, 190, 255]) }
     })
 }

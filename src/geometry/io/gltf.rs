@@ -156,7 +156,7 @@ impl GlbBuilder {
         GlbBuilder { bin: Vec::new(), buffer_views: Vec::new(), accessors: Vec::new(), top_level: serde_json::Map::new() }
     }
     fn align(&mut self) {
-        while self.bin.len() % 4 != 0 {
+        while !self.bin.len().is_multiple_of(4) {
             self.bin.push(0);
         }
     }
@@ -226,7 +226,7 @@ impl GlbBuilder {
         doc["bufferViews"] = serde_json::Value::Array(self.buffer_views);
         doc["accessors"] = serde_json::Value::Array(self.accessors);
         let mut json = serde_json::to_vec(&doc).unwrap_or_default();
-        while json.len() % 4 != 0 {
+        while !json.len().is_multiple_of(4) {
             json.push(b' ');
         }
         let total = 12 + 8 + json.len() + 8 + self.bin.len();

@@ -14,7 +14,9 @@ pub(super) fn read_obj(path: &Path, notes: &mut Vec<String>) -> Result<Mesh, Mes
     let mut tex: Vec<Vec2> = Vec::new();
     let mut norms: Vec<Vec3> = Vec::new();
     // Faces as corners (position, texcoord, normal), indices already 0-based.
-    let mut corners: Vec<[(usize, Option<usize>, Option<usize>); 3]> = Vec::new();
+    // Per face corner: position, UV and normal indices.
+    type Corner = (usize, Option<usize>, Option<usize>);
+    let mut corners: Vec<[Corner; 3]> = Vec::new();
     let mut mtllibs: Vec<String> = Vec::new();
     let mut first_material: Option<String> = None;
     let mut name = String::new();
@@ -84,11 +86,10 @@ pub(super) fn read_obj(path: &Path, notes: &mut Vec<String>) -> Result<Mesh, Mes
                 }
             }
             "mtllib" => mtllibs.extend(toks.map(str::to_string)),
-            "usemtl" => {
-                if first_material.is_none() {
+            "usemtl"
+                if first_material.is_none() => {
                     first_material = toks.next().map(str::to_string);
                 }
-            }
             "o" if name.is_empty() => name = toks.collect::<Vec<_>>().join(" "),
             // Groups, smoothing groups, lines, points, curves: nothing registration uses.
             _ => {}

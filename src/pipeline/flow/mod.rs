@@ -244,8 +244,8 @@ pub fn regulariser_weight(settings: &FlowSettings, step: usize) -> f32 {
 
 /// The learning rate at `step` (step decay).
 fn learning_rate(settings: &FlowSettings, step: usize) -> f64 {
-    if settings.decay_every > 0 {
-        settings.learning_rate * settings.decay_factor.powi((step / settings.decay_every) as i32)
+    if let Some(decays) = step.checked_div(settings.decay_every) {
+        settings.learning_rate * settings.decay_factor.powi(decays as i32)
     } else {
         settings.learning_rate
     }

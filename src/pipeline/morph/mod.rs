@@ -7,6 +7,7 @@
 //! `cameras.json` (stage 1's, unchanged), `view{ii}/frame{jj}.png` and `view{ii}/mask{jj}.png`.
 
 pub mod classical;
+pub mod consistency;
 pub mod diffusion;
 pub mod fidelity;
 pub mod flow2d;

@@ -39,7 +39,8 @@ impl GaussianCloud {
     pub fn from_splats(model: &SplatModel, splats: &[super::raster::Splat]) -> GaussianCloud {
         GaussianCloud {
             means: splats.iter().map(|s| s.mean).collect(),
-            f_dc: model.f_dc.clone(),
+            // The colour as evaluated (it changes over t when the model has a colour rate).
+            f_dc: splats.iter().map(|s| (s.color - glam::Vec3::splat(0.5)) / super::model::SH_C0).collect(),
             opacity_logits: model.opacity_logits.clone(),
             log_scales: model.log_scales.clone(),
             rotations: splats.iter().map(|s| {
@@ -99,11 +100,10 @@ pub fn read_gaussian_ply(path: &Path) -> Result<GaussianCloud, SplatError> {
                 count = Some(n.parse().map_err(|_| bad(format!("vertex count {n}")))?);
                 in_vertex = true;
             }
-            ["element", ..] => {
-                if in_vertex || count.is_none() {
+            ["element", ..]
+                if (in_vertex || count.is_none()) => {
                     return Err(bad("the vertex element must come first".into()));
                 }
-            }
             ["property", ty, name] if in_vertex => {
                 if *ty != "float" && *ty != "float32" {
                     return Err(bad(format!("property {name} is {ty}; splat properties are float")));
@@ -158,6 +158,9 @@ pub fn save_model(model: &SplatModel, path: &Path) -> Result<(), SplatError> {
     tensors.push(("gaussians.rotations".into(), vec![n, 4], model.rotations.iter().flatten().copied().collect()));
     tensors.push(("gaussians.opacity_logits".into(), vec![n], model.opacity_logits.clone()));
     tensors.push(("gaussians.f_dc".into(), vec![n, 3], vec3s(&model.f_dc)));
+    if let Some(rate) = &model.f_dc_rate {
+        tensors.push(("gaussians.f_dc_rate".into(), vec![n, 3], vec3s(rate)));
+    }
     tensors.push(("gaussians.binding".into(), vec![n, 3], model.binding.iter().flatten().map(|&i| i as f32).collect()));
     tensors.push(("nodes.positions".into(), vec![m, 3], vec3s(&model.nodes)));
     tensors.push(("nodes.log_radius".into(), vec![m], model.node_log_radius.clone()));
@@ -177,7 +180,10 @@ pub fn save_model(model: &SplatModel, path: &Path) -> Result<(), SplatError> {
     meta.insert("format".to_string(), MODEL_FORMAT.to_string());
     meta.insert("position_frequencies".to_string(), model.net.position_frequencies.to_string());
     meta.insert("time_frequencies".to_string(), model.net.time_frequencies.to_string());
-    meta.insert("layout".to_string(), "rotations wxyz unnormalised; colour = 0.5 + 0.2820948 f_dc; opacity = sigmoid(logit); scale = exp(log); warp x' = sum_k w_k (R_k (x - p_k) + p_k + T_k) with the net's [PE(p_k), PE(t)] -> (dq, T)".to_string());
+    if let Some(t0) = model.net.anchor_time {
+        meta.insert("anchor_time".to_string(), t0.to_string());
+    }
+    meta.insert("layout".to_string(), "rotations wxyz unnormalised; colour = 0.5 + 0.2820948 (f_dc + t f_dc_rate); opacity = sigmoid(logit); scale = exp(log); warp x' = sum_k w_k (R_k (x - p_k) + p_k + T_k) with the net's [PE(p_k), PE(t)] -> (dq, T), minus its output at anchor_time when that is set".to_string());
     let out = safetensors::serialize(views, Some(meta)).map_err(|e| SplatError::file(path, e.to_string()))?;
     atomic_write(path, |w| w.write_all(&out)).map_err(|e| SplatError::file(path, e.to_string()))
 }
@@ -193,6 +199,11 @@ pub fn load_model(path: &Path) -> Result<SplatModel, SplatError> {
     }
     let freq = |k: &str| meta.get(k).and_then(|v| v.parse::<usize>().ok()).filter(|&f| f <= 16).ok_or_else(|| bad(format!("{k} missing")));
     let (pf, tf) = (freq("position_frequencies")?, freq("time_frequencies")?);
+    // Models written before the anchor existed have none (their warp is the net's output).
+    let anchor_time = match meta.get("anchor_time") {
+        None => None,
+        Some(v) => Some(v.parse::<f32>().ok().filter(|t| t.is_finite()).ok_or_else(|| bad(format!("anchor_time {v:?} is not a number")))?),
+    };
     let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| bad(e.to_string()))?;
     let get = |name: &str, cols: Option<usize>| -> Result<(Vec<usize>, Vec<f32>), SplatError> {
         let view = st.tensor(name).map_err(|_| bad(format!("missing tensor {name}")))?;
@@ -225,6 +236,15 @@ pub fn load_model(path: &Path) -> Result<SplatModel, SplatError> {
     check("gaussians.opacity_logits", &opacity, n)?;
     let f_dc = get("gaussians.f_dc", Some(3))?.1;
     check("gaussians.f_dc", &f_dc, 3 * n)?;
+    // Models written before the colour rate existed have constant colours.
+    let f_dc_rate = match st.tensor("gaussians.f_dc_rate") {
+        Ok(_) => {
+            let rate = get("gaussians.f_dc_rate", Some(3))?.1;
+            check("gaussians.f_dc_rate", &rate, 3 * n)?;
+            Some(v3(rate))
+        }
+        Err(_) => None,
+    };
     let binding = get("gaussians.binding", Some(3))?.1;
     check("gaussians.binding", &binding, 3 * n)?;
     if binding.iter().any(|&b| b < 0.0 || b as usize >= m || b.fract() != 0.0) {
@@ -261,10 +281,11 @@ pub fn load_model(path: &Path) -> Result<SplatModel, SplatError> {
         rotations: rotations.chunks_exact(4).map(|c| [c[0], c[1], c[2], c[3]]).collect(),
         opacity_logits: opacity,
         f_dc: v3(f_dc),
+        f_dc_rate,
         nodes: v3(m_shape.1),
         node_log_radius: radius,
         binding: binding.chunks_exact(3).map(|c| [c[0] as u32, c[1] as u32, c[2] as u32]).collect(),
         node_neighbours: if k == 0 { vec![Vec::new(); m] } else { nbrs.chunks(k).map(|c| c.iter().filter(|&&v| v >= 0.0).map(|&v| v as u32).collect()).collect() },
-        net: DeformNet { position_frequencies: pf, time_frequencies: tf, layers },
+        net: DeformNet { position_frequencies: pf, time_frequencies: tf, layers, anchor_time },
     })
 }

@@ -96,6 +96,9 @@ pub fn run_splats(
         clouds.push(c.points);
     }
     let extract_seconds = extract_started.elapsed().as_secs_f32();
+    // What any one solid could reach on each frame's masks (see morph::consistency): the fit's
+    // mask IoU read against it tells a lost part apart from views no shape explains.
+    let consistency = crate::pipeline::morph::consistency::morph_consistency(morph, settings.size, consistency_grid(settings.size));
     let mean_psnr = {
         let all: Vec<f32> = fitted.psnr.iter().flatten().copied().collect();
         all.iter().sum::<f32>() / all.len().max(1) as f32
@@ -109,6 +112,8 @@ pub fn run_splats(
         "gaussians_initial": initial_gaussians,
         "gaussians_final": fitted.model.len(),
         "pruned": fitted.pruned,
+        "cloned": fitted.cloned,
+        "split": fitted.split,
         "nodes": fitted.model.nodes.len(),
         "network_parameters": fitted.model.net.parameter_count(),
         "psnr_mean": mean_psnr,
@@ -116,6 +121,8 @@ pub fn run_splats(
         "mask_iou": fitted.mask_iou,
         // Per frame, the worst view: a part lost in some frames shows here as a number.
         "mask_iou_min_per_frame": (0..targets.frames()).map(|f| fitted.mask_iou.iter().map(|row| row.get(f).copied().unwrap_or(0.0)).fold(1.0f32, f32::min)).collect::<Vec<_>>(),
+        "morph_consistency": (0..morph.views.len()).map(|v| consistency.iter().map(|c| c.iou.get(v).copied().unwrap_or(0.0)).collect::<Vec<_>>()).collect::<Vec<_>>(),
+        "morph_consistency_min_per_frame": consistency.iter().map(|c| c.iou_min).collect::<Vec<_>>(),
         "psnr_mean_per_frame": (0..targets.frames()).map(|f| { let col: Vec<f32> = fitted.psnr.iter().filter_map(|row| row.get(f).copied()).collect(); col.iter().sum::<f32>() / col.len().max(1) as f32 }).collect::<Vec<_>>(),
         "history": fitted.history,
         "cloud_counts": counts,
@@ -136,6 +143,13 @@ pub fn run_splats(
         write_splats(&result, dir)?;
     }
     Ok(result)
+}
+
+/// The hull grid for the consistency figures at a fit of `size`²: a cell a little finer than a
+/// pixel at the origin (the views' 30° field of view at radius 3.5), so the projected hull has
+/// no holes and the end frames (renders of one shape) score about 0.99.
+pub fn consistency_grid(size: u32) -> usize {
+    (size as usize * 5 / 4).clamp(16, 512)
 }
 
 /// Write the splat folder; `report.json` last.

@@ -48,6 +48,11 @@ pub struct DeformNet {
     pub position_frequencies: usize,
     pub time_frequencies: usize,
     pub layers: Vec<Dense>,
+    /// When set, the warp is the network's output at t minus its output at this time, so the
+    /// scene at the anchor is exactly the canonical one. Stage 3 anchors t = 0: frame 0 is the
+    /// source's own render, and a free warp there lets the in-betweens pull the source frame
+    /// away from what the warm-up fitted (cow -> bull: frame 0 fell from 28 to 21 dB).
+    pub anchor_time: Option<f32>,
 }
 
 /// [x, sin(2^i π x), cos(2^i π x)] per component.
@@ -75,7 +80,11 @@ impl DeformNet {
         }
         // A near-zero head, so training starts from the rest pose (SC-GS inits its heads at ~1e-5).
         layers.push(Dense::new(width, 7, 1e-4, &mut rng));
-        DeformNet { position_frequencies: pf, time_frequencies: tf, layers }
+        DeformNet { position_frequencies: pf, time_frequencies: tf, layers, anchor_time: None }
+    }
+    /// The same network with its warp held to the identity at `t` (see [`DeformNet::anchor_time`]).
+    pub fn anchored_at(self, t: Option<f32>) -> DeformNet {
+        DeformNet { anchor_time: t, ..self }
     }
     pub fn input_width(&self) -> usize {
         3 * (1 + 2 * self.position_frequencies) + (1 + 2 * self.time_frequencies)
@@ -164,6 +173,10 @@ pub struct SplatModel {
     pub rotations: Vec<[f32; 4]>,
     pub opacity_logits: Vec<f32>,
     pub f_dc: Vec<Vec3>,
+    /// When set, each Gaussian's colour changes linearly over the morph: f_dc + t · rate. The
+    /// frames are height codes, and a Gaussian that moves from one shape's height range into
+    /// the other's must change colour; a constant one cannot show the target's own code.
+    pub f_dc_rate: Option<Vec<Vec3>>,
     pub nodes: Vec<Vec3>,
     pub node_log_radius: Vec<f32>,
     /// Each Gaussian's 3 nearest nodes.
@@ -172,6 +185,9 @@ pub struct SplatModel {
     pub node_neighbours: Vec<Vec<u32>>,
     pub net: DeformNet,
 }
+
+/// Every layer's activations of the node network, input first.
+type Activations = Vec<Vec<f32>>;
 
 /// Per node at time t: unit rotation, its matrix, translation.
 #[derive(Clone, Debug)]
@@ -186,6 +202,8 @@ pub struct NodeMotion {
 pub struct DeformCache {
     pub t: Option<f32>,
     acts: Vec<Vec<f32>>,
+    /// The network's activations at the anchor time, when the net is anchored.
+    anchor_acts: Option<Vec<Vec<f32>>>,
     motion: Option<NodeMotion>,
 }
 
@@ -197,10 +215,15 @@ pub struct ModelGrad {
     pub rotations: Vec<[f32; 4]>,
     pub opacity_logits: Vec<f32>,
     pub f_dc: Vec<Vec3>,
+    /// Empty unless the model has a colour rate and the pass was at a time.
+    pub f_dc_rate: Vec<Vec3>,
     pub node_log_radius: Vec<f32>,
     pub net: Vec<(Vec<f32>, Vec<f32>)>,
     /// The ARAP energy that was added (0 when none).
     pub arap: f32,
+    /// Per Gaussian, |dLoss/d(projected centre)| in NDC units, or None when it was out of view
+    /// (filled by the fit's loss step; densification averages it over the views that saw it).
+    pub screen: Vec<Option<f32>>,
 }
 
 /// Per-Gaussian gradient contributions to its three nodes.
@@ -222,8 +245,20 @@ impl SplatModel {
 
     /// Node rotations and translations at time t.
     pub fn node_motion(&self, t: f32) -> (NodeMotion, Vec<Vec<f32>>) {
+        let (motion, acts, _) = self.node_motion_with_anchor(t);
+        (motion, acts)
+    }
+
+    /// [`SplatModel::node_motion`] and, for an anchored net, the activations at the anchor.
+    fn node_motion_with_anchor(&self, t: f32) -> (NodeMotion, Activations, Option<Activations>) {
         let acts = self.net.forward(&self.nodes, t);
-        let out = &acts[acts.len() - 1];
+        let anchor_acts = self.net.anchor_time.map(|t0| self.net.forward(&self.nodes, t0));
+        let mut out = acts[acts.len() - 1].clone();
+        if let Some(a) = &anchor_acts {
+            for (o, o0) in out.iter_mut().zip(&a[a.len() - 1]) {
+                *o -= o0;
+            }
+        }
         let m = self.nodes.len();
         let mut motion = NodeMotion { raw: Vec::with_capacity(m), rotation: Vec::with_capacity(m), matrix: Vec::with_capacity(m), translation: Vec::with_capacity(m) };
         for k in 0..m {
@@ -235,7 +270,7 @@ impl SplatModel {
             motion.matrix.push(quat_to_mat(q));
             motion.translation.push(Vec3::new(o[4], o[5], o[6]));
         }
-        (motion, acts)
+        (motion, acts, anchor_acts)
     }
 
     /// Binding weights of Gaussian i: normalised exp(-d²/2r²) and the squared distances.
@@ -279,9 +314,9 @@ impl SplatModel {
     pub fn splats(&self, t: Option<f32>) -> (Vec<Splat>, DeformCache) {
         let Some(time) = t else {
             let splats = (0..self.len()).into_par_iter().map(|i| self.canonical_splat(i)).collect();
-            return (splats, DeformCache { t: None, acts: Vec::new(), motion: None });
+            return (splats, DeformCache { t: None, acts: Vec::new(), anchor_acts: None, motion: None });
         };
-        let (motion, acts) = self.node_motion(time);
+        let (motion, acts, anchor_acts) = self.node_motion_with_anchor(time);
         let splats = (0..self.len())
             .into_par_iter()
             .map(|i| {
@@ -297,17 +332,22 @@ impl SplatModel {
                 let blend = self.blended_rotation(i, &w, &motion);
                 s.mean = moved;
                 s.rotation = quat_to_mat(normalize_quat(blend)) * s.rotation;
+                if let Some(rate) = &self.f_dc_rate {
+                    s.color += SH_C0 * time * rate[i];
+                }
                 s
             })
             .collect();
-        (splats, DeformCache { t: Some(time), acts, motion: Some(motion) })
+        (splats, DeformCache { t: Some(time), acts, anchor_acts, motion: Some(motion) })
     }
 
     /// Gradients of every parameter from the rasteriser's per-splat gradients, plus the node
     /// ARAP term `arap_weight · mean ‖(p'_k - p'_j) - R_k (p_k - p_j)‖²` at the cache's time.
     pub fn backward(&self, cache: &DeformCache, grads: &[SplatGrad], arap_weight: f32) -> ModelGrad {
         let n = self.len();
-        let shares: Vec<(Vec3, [f32; 4], Vec3, f32, Vec3, Option<NodeShare>)> = (0..n)
+        // Per Gaussian: d mean, d rotation, d log scale, d opacity logit, d colour, node shares.
+        type GaussianShare = (Vec3, [f32; 4], Vec3, f32, Vec3, Option<NodeShare>);
+        let shares: Vec<GaussianShare> = (0..n)
             .into_par_iter()
             .map(|i| {
                 let g = &grads[i];
@@ -366,9 +406,11 @@ impl SplatModel {
             rotations: Vec::with_capacity(n),
             opacity_logits: Vec::with_capacity(n),
             f_dc: Vec::with_capacity(n),
+            f_dc_rate: Vec::new(),
             node_log_radius: vec![0.0; self.nodes.len()],
             net: Vec::new(),
             arap: 0.0,
+            screen: Vec::new(),
         };
         let m = self.nodes.len();
         let mut d_t = vec![Vec3::ZERO; m];
@@ -392,6 +434,9 @@ impl SplatModel {
                 }
             }
         }
+        if let (Some(t), Some(_)) = (cache.t, &self.f_dc_rate) {
+            out.f_dc_rate = out.f_dc.iter().map(|&d| d * t).collect();
+        }
         let Some(motion) = &cache.motion else { return out };
         if arap_weight > 0.0 {
             out.arap = self.arap(motion, arap_weight, Some((&mut d_t, &mut d_r)));
@@ -407,7 +452,20 @@ impl SplatModel {
             d_out[k * 7..k * 7 + 4].copy_from_slice(&d_raw);
             d_out[k * 7 + 4..k * 7 + 7].copy_from_slice(&d_t[k].to_array());
         }
-        out.net = self.net.backward(&cache.acts, d_out, m);
+        out.net = match &cache.anchor_acts {
+            // out = net(t) - net(t0): the anchor's pass gets the opposite gradient.
+            Some(anchor) => {
+                let negated: Vec<f32> = d_out.iter().map(|g| -g).collect();
+                let at_anchor = self.net.backward(anchor, negated, m);
+                let mut at_t = self.net.backward(&cache.acts, d_out, m);
+                for ((w, b), (w0, b0)) in at_t.iter_mut().zip(&at_anchor) {
+                    w.iter_mut().zip(w0).for_each(|(a, c)| *a += c);
+                    b.iter_mut().zip(b0).for_each(|(a, c)| *a += c);
+                }
+                at_t
+            }
+            None => self.net.backward(&cache.acts, d_out, m),
+        };
         out
     }
 

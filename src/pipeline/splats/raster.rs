@@ -36,6 +36,8 @@ pub struct SplatGrad {
     pub rotation: Mat3,
     pub opacity: f32,
     pub color: Vec3,
+    /// dLoss/d(the projected centre, pixels): what 3DGS's densification accumulates.
+    pub screen: [f32; 2],
 }
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -127,6 +129,10 @@ impl RenderOutput {
     /// How many Gaussians were in view.
     pub fn visible(&self) -> usize {
         self.projected.iter().filter(|p| p.is_some()).count()
+    }
+    /// Whether Gaussian i was in view (projected in front of the camera, inside the frame).
+    pub fn is_visible(&self, i: usize) -> bool {
+        self.projected.get(i).is_some_and(|p| p.is_some())
     }
 }
 
@@ -481,7 +487,7 @@ fn backward_projection(cam: &RasterCamera, s: &Splat, settings: &RasterSettings,
         d_scale[k] = d_m.col(k).dot(s.rotation.col(k));
         cols[k] = d_m.col(k) * s.scale[k];
     }
-    SplatGrad { mean: d_mean, scale: d_scale, rotation: Mat3::from_cols(cols[0], cols[1], cols[2]), opacity: g.opacity, color: g.color }
+    SplatGrad { mean: d_mean, scale: d_scale, rotation: Mat3::from_cols(cols[0], cols[1], cols[2]), opacity: g.opacity, color: g.color, screen: g.center }
 }
 
 fn outer(a: Vec3, b: Vec3) -> Mat3 {

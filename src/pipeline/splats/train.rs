@@ -45,6 +45,38 @@ pub struct SplatSettings {
     pub seed: u64,
     /// Send a model snapshot with the progress every this many iterations (0: never).
     pub snapshot_every: usize,
+    /// Hold the warp at frame 0's time to the identity (frame 0 is the source's own render). A
+    /// report written before this setting existed ran without it, hence false when missing.
+    #[serde(default)]
+    pub anchor_start: bool,
+    /// Each Gaussian's colour may change linearly over t (see `SplatModel::f_dc_rate`). Off by
+    /// default: measured on the known-answer pair it let colour explain what the geometry
+    /// should, and the clouds came out further from the surface (BENCHMARKS.md).
+    #[serde(default)]
+    pub colour_over_time: bool,
+    /// How much more often the dynamic phase draws the first and last frame than an in-between
+    /// one (1: all alike, what reports written before this setting ran). The end frames are
+    /// renders of the two shapes, so they agree across views; the in-betweens were morphed view
+    /// by view and do not (see `morph::consistency`).
+    #[serde(default = "unit_weight")]
+    pub end_frame_weight: f32,
+    /// Densification (3DGS style): every this many dynamic iterations, Gaussians whose mean
+    /// screen-space gradient is large are cloned (small ones) or split in two (large ones).
+    /// 0: never, the default (measured: no gain on the known-answer pair for a third more
+    /// Gaussians, see BENCHMARKS.md; `srif splats --densify` turns it on at every 250).
+    #[serde(default)]
+    pub densify_every: usize,
+    /// Densify until this share of the dynamic phase (3DGS: 15k of 30k iterations).
+    pub densify_until: f32,
+    /// Mean screen-space gradient (of the loss in NDC units, per time seen) above which a
+    /// Gaussian is densified (3DGS: 0.0002 on its mean-normalised loss).
+    pub densify_grad: f32,
+    /// Cap on the Gaussians densification may add, as a multiple of the initial count.
+    pub densify_max_ratio: f32,
+}
+
+fn unit_weight() -> f32 {
+    1.0
 }
 
 impl Default for SplatSettings {
@@ -70,6 +102,13 @@ impl Default for SplatSettings {
             prune_opacity: 0.005,
             seed: 0,
             snapshot_every: 100,
+            anchor_start: true,
+            colour_over_time: false,
+            end_frame_weight: 1.0,
+            densify_every: 0,
+            densify_until: 0.5,
+            densify_grad: 2e-4,
+            densify_max_ratio: 1.5,
         }
     }
 }
@@ -93,6 +132,13 @@ impl SplatSettings {
         let lrs = [self.lr_means, self.lr_scales, self.lr_rotations, self.lr_opacity, self.lr_color, self.lr_network, self.lr_radius, self.arap, self.loss.ssim, self.loss.mask];
         if lrs.iter().any(|v| !v.is_finite() || *v < 0.0) || self.loss.ssim > 1.0 {
             return bad("learning rates and weights must be finite and non-negative (SSIM weight at most 1)".into());
+        }
+        if !(self.end_frame_weight.is_finite() && (0.0..=100.0).contains(&self.end_frame_weight)) {
+            return bad(format!("end-frame weight {}: choose 0 to 100", self.end_frame_weight));
+        }
+        let threshold_ok = self.densify_grad.is_finite() && self.densify_grad >= 0.0;
+        if !threshold_ok || !(0.0..=1.0).contains(&self.densify_until) || !(1.0..=16.0).contains(&self.densify_max_ratio) {
+            return bad("densification: gradient threshold finite and non-negative, until in 0..1, max ratio 1..16".into());
         }
         Ok(())
     }
@@ -143,6 +189,9 @@ pub struct SplatFit {
     pub seconds: f32,
     pub seconds_per_iteration: f32,
     pub pruned: usize,
+    /// Gaussians densification cloned, and split in two.
+    pub cloned: usize,
+    pub split: usize,
 }
 
 /// The frames a fit is scored against, at the fit's size.
@@ -196,6 +245,7 @@ impl Adam {
         let (b1, b2, eps) = (0.9f32, 0.999f32, 1e-15f32);
         let c1 = 1.0 - b1.powi(step as i32);
         let c2 = 1.0 - b2.powi(step as i32);
+        debug_assert!(self.m.len() == params.len() && grads.len() == params.len(), "Adam state out of step with its parameters");
         for i in 0..params.len() {
             let g = grads[i];
             if !g.is_finite() {
@@ -207,11 +257,18 @@ impl Adam {
         }
     }
     fn retain(&mut self, stride: usize, keep: &[bool]) {
+        let from: Vec<Option<usize>> = keep.iter().enumerate().filter(|(_, k)| **k).map(|(i, _)| Some(i)).collect();
+        self.gather(stride, &from);
+    }
+    /// Rebuild the state for a new set of Gaussians: entry j takes old entry `from[j]`'s
+    /// moments, or starts at zero (a Gaussian densification made).
+    fn gather(&mut self, stride: usize, from: &[Option<usize>]) {
         for buf in [&mut self.m, &mut self.v] {
-            let mut out = Vec::with_capacity(buf.len());
-            for (i, k) in keep.iter().enumerate() {
-                if *k {
-                    out.extend_from_slice(&buf[i * stride..(i + 1) * stride]);
+            let mut out = Vec::with_capacity(from.len() * stride);
+            for f in from {
+                match f {
+                    Some(i) => out.extend_from_slice(&buf[i * stride..(i + 1) * stride]),
+                    None => out.extend(std::iter::repeat_n(0.0, stride)),
                 }
             }
             *buf = out;
@@ -236,7 +293,7 @@ fn knn(points: &[Vec3], queries: &[Vec3], k: usize, skip_self: bool) -> Vec<Vec<
                 .nearest_n::<SquaredEuclidean<f32>>(want)
                 .execute()
                 .into_iter()
-                .map(|r| r.item as u32)
+                .map(|r| r.item)
                 .filter(|&i| !skip_self || i as usize != qi)
                 .take(k)
                 .collect()
@@ -342,12 +399,13 @@ pub fn init_model(source: &[Vec3], targets: &FitTargets, settings: &SplatSetting
         log_scales,
         rotations: vec![[1.0, 0.0, 0.0, 0.0]; n],
         opacity_logits: vec![(initial_opacity / (1.0 - initial_opacity)).ln(); n],
+        f_dc_rate: settings.colour_over_time.then(|| vec![Vec3::ZERO; n]),
         f_dc,
         node_log_radius: vec![(0.1 * range).max(1e-3).ln(); nodes.len()],
         nodes,
         binding,
         node_neighbours,
-        net: DeformNet::new(settings.hidden, settings.depth, settings.seed),
+        net: DeformNet::new(settings.hidden, settings.depth, settings.seed).anchored_at(if settings.anchor_start { targets.times.first().copied() } else { None }),
         means,
     })
 }
@@ -358,6 +416,7 @@ struct Optimiser {
     rotations: Adam,
     opacity: Adam,
     color: Adam,
+    color_rate: Adam,
     radius: Adam,
     net: Vec<(Adam, Adam)>,
     step: usize,
@@ -372,6 +431,7 @@ impl Optimiser {
             rotations: Adam::new(4 * n),
             opacity: Adam::new(n),
             color: Adam::new(3 * n),
+            color_rate: Adam::new(if model.f_dc_rate.is_some() { 3 * n } else { 0 }),
             radius: Adam::new(model.nodes.len()),
             net: model.net.layers.iter().map(|l| (Adam::new(l.weight.len()), Adam::new(l.bias.len()))).collect(),
             step: 0,
@@ -386,6 +446,9 @@ impl Optimiser {
         self.opacity.step(&mut model.opacity_logits, &g.opacity_logits, s.lr_opacity, t);
         self.color.step(flat3(&mut model.f_dc), flat3(&mut g.f_dc), s.lr_color, t);
         if dynamic {
+            if let Some(rate) = model.f_dc_rate.as_mut().filter(|_| !g.f_dc_rate.is_empty()) {
+                self.color_rate.step(flat3(rate), flat3(&mut g.f_dc_rate), s.lr_color, t);
+            }
             self.radius.step(&mut model.node_log_radius, &g.node_log_radius, s.lr_radius, t);
             for ((layer, (aw, ab)), (dw, db)) in model.net.layers.iter_mut().zip(&mut self.net).zip(&g.net) {
                 aw.step(&mut layer.weight, dw, s.lr_network, t);
@@ -404,6 +467,56 @@ impl Optimiser {
         if kept == 0 || kept == keep.len() {
             return 0;
         }
+        self.remove(model, &keep);
+        keep.len() - kept
+    }
+
+    /// 3DGS's densification on the canonical Gaussians: each chosen Gaussian whose largest axis
+    /// is at most `split_above` is cloned in place (an under-covered region gets more
+    /// Gaussians); a larger one is replaced by two drawn from itself, each 1/1.6 its size (a
+    /// Gaussian stretched over detail it cannot follow). New Gaussians keep their parent's node
+    /// binding and start with fresh optimiser moments. Returns (cloned, split).
+    fn densify(&mut self, model: &mut SplatModel, chosen: &[usize], split_above: f32, rng: &mut SeededRng) -> (usize, usize) {
+        let n = model.len();
+        let mut is_split = vec![false; n];
+        let mut from: Vec<Option<usize>> = (0..n).map(Some).collect();
+        let (mut cloned, mut split) = (0, 0);
+        for &i in chosen {
+            let scale = model.log_scales[i].map(f32::exp);
+            if scale.max_element() <= split_above {
+                push_copy(model, i, model.means[i], model.log_scales[i]);
+                from.push(None);
+                cloned += 1;
+            } else {
+                let rotation = super::raster::quat_to_mat(super::raster::normalize_quat(model.rotations[i]));
+                let smaller = model.log_scales[i] - Vec3::splat(1.6f32.ln());
+                for _ in 0..2 {
+                    let offset = rotation * (scale * Vec3::new(rng.normal(), rng.normal(), rng.normal()));
+                    push_copy(model, i, model.means[i] + offset, smaller);
+                    from.push(None);
+                }
+                is_split[i] = true;
+                split += 1;
+            }
+        }
+        // The new Gaussians' moments, then the split parents dropped from every buffer.
+        self.means.gather(3, &from);
+        self.scales.gather(3, &from);
+        self.rotations.gather(4, &from);
+        self.opacity.gather(1, &from);
+        self.color.gather(3, &from);
+        if model.f_dc_rate.is_some() {
+            self.color_rate.gather(3, &from);
+        }
+        if split > 0 {
+            let keep: Vec<bool> = (0..model.len()).map(|j| j >= n || !is_split[j]).collect();
+            self.remove(model, &keep);
+        }
+        (cloned, split)
+    }
+
+    /// Drop the Gaussians whose `keep` is false from the model and every optimiser buffer.
+    fn remove(&mut self, model: &mut SplatModel, keep: &[bool]) {
         fn filter<T: Copy>(v: &mut Vec<T>, keep: &[bool]) {
             let mut i = 0;
             v.retain(|_| {
@@ -411,18 +524,63 @@ impl Optimiser {
                 keep[i - 1]
             });
         }
-        filter(&mut model.means, &keep);
-        filter(&mut model.log_scales, &keep);
-        filter(&mut model.rotations, &keep);
-        filter(&mut model.opacity_logits, &keep);
-        filter(&mut model.f_dc, &keep);
-        filter(&mut model.binding, &keep);
-        self.means.retain(3, &keep);
-        self.scales.retain(3, &keep);
-        self.rotations.retain(4, &keep);
-        self.opacity.retain(1, &keep);
-        self.color.retain(3, &keep);
-        keep.len() - kept
+        filter(&mut model.means, keep);
+        filter(&mut model.log_scales, keep);
+        filter(&mut model.rotations, keep);
+        filter(&mut model.opacity_logits, keep);
+        filter(&mut model.f_dc, keep);
+        if let Some(rate) = model.f_dc_rate.as_mut() {
+            filter(rate, keep);
+            self.color_rate.retain(3, keep);
+        }
+        filter(&mut model.binding, keep);
+        self.means.retain(3, keep);
+        self.scales.retain(3, keep);
+        self.rotations.retain(4, keep);
+        self.opacity.retain(1, keep);
+        self.color.retain(3, keep);
+    }
+}
+
+/// Append a copy of Gaussian `i` at `mean` with `log_scale` (its node binding kept).
+fn push_copy(model: &mut SplatModel, i: usize, mean: Vec3, log_scale: Vec3) {
+    model.means.push(mean);
+    model.log_scales.push(log_scale);
+    model.rotations.push(model.rotations[i]);
+    model.opacity_logits.push(model.opacity_logits[i]);
+    model.f_dc.push(model.f_dc[i]);
+    if let Some(rate) = model.f_dc_rate.as_mut() {
+        let r = rate[i];
+        rate.push(r);
+    }
+    model.binding.push(model.binding[i]);
+}
+
+/// Screen-space gradients gathered between densification steps (3DGS's
+/// `xyz_gradient_accum` / `denom`).
+struct GradientStats {
+    sum: Vec<f32>,
+    seen: Vec<u32>,
+}
+
+impl GradientStats {
+    fn new(n: usize) -> GradientStats {
+        GradientStats { sum: vec![0.0; n], seen: vec![0; n] }
+    }
+    fn add(&mut self, screen: &[Option<f32>]) {
+        for (i, g) in screen.iter().enumerate() {
+            if let (Some(g), Some(sum)) = (g, self.sum.get_mut(i)) {
+                *sum += g;
+                self.seen[i] += 1;
+            }
+        }
+    }
+    /// The Gaussians whose mean gradient exceeds `threshold`, largest first, at most `budget`.
+    fn chosen(&self, threshold: f32, budget: usize) -> Vec<usize> {
+        let mut over: Vec<(usize, f32)> = self.sum.iter().zip(&self.seen).enumerate().filter(|(_, (_, n))| **n > 0).map(|(i, (s, n))| (i, s / *n as f32)).filter(|(_, m)| *m > threshold).collect();
+        over.sort_by(|a, b| b.1.total_cmp(&a.1));
+        over.truncate(budget);
+        over.into_iter().map(|(i, _)| i).collect()
     }
 }
 
@@ -434,8 +592,27 @@ pub fn loss_and_grad(model: &SplatModel, targets: &FitTargets, v: usize, f: usiz
     let loss = image_loss(&out.color, &out.alpha, &targets.images[v][f], &targets.masks[v][f], weights);
     let p = psnr(&out.color, &targets.images[v][f]);
     let grads = backward(cam, &splats, raster, &out, &loss.d_color, &loss.d_alpha);
-    let g = model.backward(&cache, &grads, if dynamic { arap } else { 0.0 });
+    let mut g = model.backward(&cache, &grads, if dynamic { arap } else { 0.0 });
+    // NDC spans 2 over the frame, so d/d(ndc) = d/d(pixel) · side / 2.
+    let (hx, hy) = (0.5 * cam.width as f32, 0.5 * cam.height as f32);
+    g.screen = grads.iter().enumerate().map(|(i, s)| out.is_visible(i).then(|| (s.screen[0] * hx).hypot(s.screen[1] * hy))).collect();
     (loss, p, g)
+}
+
+/// A frame index with the first and last `end_weight` times as likely as each in-between.
+fn draw_frame(rng: &mut SeededRng, frames: usize, end_weight: f32) -> usize {
+    if frames <= 2 || end_weight == 1.0 {
+        return ((rng.next_f32() * frames as f32) as usize).min(frames - 1);
+    }
+    let total = 2.0 * end_weight + (frames - 2) as f32;
+    let r = rng.next_f32() * total;
+    if r < end_weight {
+        0
+    } else if r < 2.0 * end_weight {
+        frames - 1
+    } else {
+        (1 + (r - 2.0 * end_weight) as usize).min(frames - 2)
+    }
 }
 
 /// Fit a model to the targets, starting from `model`.
@@ -460,13 +637,19 @@ pub fn fit(
     let mut history = Vec::new();
     let mut recent: Vec<(f32, f32)> = Vec::new();
     let mut pruned = 0;
+    let densify_cap = (model.len() as f32 * settings.densify_max_ratio.max(1.0)) as usize;
+    let mut stats = GradientStats::new(model.len());
+    let (mut cloned, mut split) = (0usize, 0usize);
+    // Split rather than clone a Gaussian wider than two pixels at the cameras' distance: finer
+    // than that a split cannot add detail the frames resolve (3DGS uses 1 % of the scene).
+    let split_above = targets.cameras.first().map_or(0.01, |c| 2.0 * c.translation.length() / c.focal.max(1e-6));
     for it in 0..total {
         if cancel.load(Ordering::Relaxed) {
             return Err(SplatError::Cancelled);
         }
         let dynamic = it >= settings.warmup;
         let v = ((rng.next_f32() * views as f32) as usize).min(views - 1);
-        let f = if dynamic { ((rng.next_f32() * frames as f32) as usize).min(frames - 1) } else { 0 };
+        let f = if dynamic { draw_frame(&mut rng, frames, settings.end_frame_weight) } else { 0 };
         let progress_in_phase = if dynamic { (it - settings.warmup) as f32 / settings.iterations.max(1) as f32 } else { 0.0 };
         let arap = settings.arap * 0.1f32.powf(progress_in_phase);
         let (loss, p, mut g) = loss_and_grad(&model, targets, v, f, dynamic, &settings.loss, arap, &raster);
@@ -476,6 +659,17 @@ pub fn fit(
         // Means: exponential decay to 1% over the whole run (3DGS's schedule shape).
         let lr_means = settings.lr_means * 0.01f32.powf(it as f32 / total.max(1) as f32);
         opt.apply(&mut model, &mut g, settings, lr_means, dynamic);
+        if dynamic && settings.densify_every > 0 {
+            stats.add(&g.screen);
+            let step = it + 1 - settings.warmup;
+            if step.is_multiple_of(settings.densify_every) && progress_in_phase < settings.densify_until && it + 1 < total {
+                let chosen = stats.chosen(settings.densify_grad, densify_cap.saturating_sub(model.len()));
+                let (c, sp) = opt.densify(&mut model, &chosen, split_above, &mut rng);
+                cloned += c;
+                split += sp;
+                stats = GradientStats::new(model.len());
+            }
+        }
         recent.push((loss.total, p));
         if recent.len() > 20 {
             recent.remove(0);
@@ -485,6 +679,7 @@ pub fn fit(
         }
         if settings.prune_every > 0 && (it + 1) % settings.prune_every == 0 && it + 1 < total {
             pruned += opt.prune(&mut model, settings.prune_opacity);
+            stats = GradientStats::new(model.len());
         }
         let snapshot = settings.snapshot_every > 0 && ((it + 1) % settings.snapshot_every == 0 || it + 1 == total);
         let n = recent.len() as f32;
@@ -501,7 +696,7 @@ pub fn fit(
     }
     let seconds = start.elapsed().as_secs_f32();
     let (psnr_table, mask_iou) = evaluate(&model, targets, &raster);
-    Ok(SplatFit { model, history, psnr: psnr_table, mask_iou, seconds, seconds_per_iteration: seconds / total.max(1) as f32, pruned })
+    Ok(SplatFit { model, history, psnr: psnr_table, mask_iou, seconds, seconds_per_iteration: seconds / total.max(1) as f32, pruned, cloned, split })
 }
 
 /// PSNR of every view and frame.
@@ -533,4 +728,30 @@ pub fn evaluate(model: &SplatModel, targets: &FitTargets, raster: &RasterSetting
         iou_table.push(iou_row);
     }
     (psnr_table, iou_table)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn end_frames_are_drawn_as_often_as_their_weight_says() {
+        let mut rng = SeededRng::new(9);
+        let (frames, draws) = (6usize, 60_000usize);
+        for weight in [1.0f32, 3.0] {
+            let mut counts = vec![0usize; frames];
+            for _ in 0..draws {
+                counts[draw_frame(&mut rng, frames, weight)] += 1;
+            }
+            let total = 2.0 * weight + (frames - 2) as f32;
+            for (f, &c) in counts.iter().enumerate() {
+                let want = if f == 0 || f + 1 == frames { weight } else { 1.0 } / total;
+                let got = c as f32 / draws as f32;
+                assert!((got - want).abs() < 0.01, "weight {weight}, frame {f}: {got} vs {want}");
+            }
+        }
+        // Two frames or fewer: both ends only.
+        assert!((0..100).all(|_| draw_frame(&mut rng, 2, 5.0) < 2));
+        assert_eq!(draw_frame(&mut rng, 1, 5.0), 0);
+    }
 }

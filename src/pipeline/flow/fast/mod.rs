@@ -596,7 +596,8 @@ pub fn integrate_range(net: &FastNet, x: &mut [f32], s0: f32, s1: f32, steps: us
 pub fn states_and_velocities(net: &FastNet, x0: &[f32], times: &[f32], steps_per_unit: usize) -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
     let grid = rk4_grid(times, steps_per_unit);
     let block = block_size(x0.len() / 3);
-    let per_block: Vec<(Vec<Vec<f32>>, Vec<Vec<f32>>)> = x0
+    type BlockGrads = (Vec<Vec<f32>>, Vec<Vec<f32>>);
+    let per_block: Vec<BlockGrads> = x0
         .par_chunks(block * 3)
         .map(|chunk| amx::with_weights_frozen(|| {
             let n = chunk.len() / 3;
@@ -615,7 +616,7 @@ pub fn states_and_velocities(net: &FastNet, x0: &[f32], times: &[f32], steps_per
             (states, velocities)
         }))
         .collect();
-    let gather = |pick: &dyn Fn(&(Vec<Vec<f32>>, Vec<Vec<f32>>)) -> &Vec<Vec<f32>>, k: usize| -> Vec<f32> { per_block.iter().flat_map(|b| pick(b)[k].iter().copied()).collect() };
+    let gather = |pick: &dyn Fn(&BlockGrads) -> &Vec<Vec<f32>>, k: usize| -> Vec<f32> { per_block.iter().flat_map(|b| pick(b)[k].iter().copied()).collect() };
     let states = (0..times.len()).map(|k| gather(&|b| &b.0, k)).collect();
     let velocities = (0..times.len()).map(|k| gather(&|b| &b.1, k)).collect();
     (states, velocities)
