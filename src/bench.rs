@@ -44,7 +44,13 @@ fn time<T>(f: impl FnOnce() -> T) -> (T, f64) {
 /// Training step time of the flow for several point counts and widths (RK4, 8 steps, ARAP).
 /// `rows`: (N, H) pairs to measure instead of the whole table (empty: all of it).
 /// `torch_python`: run bench/torch_flow.py with it for each row in every round (alternating).
-pub fn flow_steps(quick: bool, compare: Option<&std::path::Path>, torch_python: Option<&std::path::Path>, rounds: usize, rows: &[(usize, usize)]) -> anyhow::Result<()> {
+pub fn flow_steps(
+    quick: bool,
+    compare: Option<&std::path::Path>,
+    torch_python: Option<&std::path::Path>,
+    rounds: usize,
+    rows: &[(usize, usize)],
+) -> anyhow::Result<()> {
     // Timings of the same step in PyTorch (bench/torch_flow.py), keyed "N,H".
     let torch: Option<std::collections::HashMap<String, f64>> = match compare {
         Some(p) => Some(serde_json::from_str(&std::fs::read_to_string(p)?)?),
@@ -77,21 +83,43 @@ pub fn flow_steps(quick: bool, compare: Option<&std::path::Path>, torch_python: 
     // SRIF_BENCH_DEFAULT_ONLY: skip the f32-only runs (for profiling the default kernels alone).
     let ab = amx::available() && std::env::var_os("SRIF_BENCH_DEFAULT_ONLY").is_none();
     if ab {
-        println!("   each row: fastest of {rounds} rounds; 'default' uses AMX for widths >= {}, 'f32' the gemm crate only", crate::pipeline::flow::fast::AMX_MIN_WIDTH);
+        println!(
+            "   each row: fastest of {rounds} rounds; 'default' uses AMX for widths >= {}, 'f32' the gemm crate only",
+            crate::pipeline::flow::fast::AMX_MIN_WIDTH
+        );
     }
-    let table: Vec<(usize, usize)> = if rows.is_empty() { points.iter().flat_map(|&n| hidden.iter().map(move |&h| (n, h))).collect() } else { rows.to_vec() };
+    let table: Vec<(usize, usize)> = if rows.is_empty() {
+        points.iter().flat_map(|&n| hidden.iter().map(move |&h| (n, h))).collect()
+    } else {
+        rows.to_vec()
+    };
     for &(n, h) in &table {
         let steps = if quick { 3 } else { 6 };
         let time_step = |trainer, steps: usize| -> anyhow::Result<f64> {
             // One extra step pays for the first allocations; the rest are timed.
-            let settings = FlowSettings { steps: steps + 1, points: n, hidden: h, preview_every: 0, trainer, ..Default::default() };
+            let settings = FlowSettings {
+                steps: steps + 1,
+                points: n,
+                hidden: h,
+                preview_every: 0,
+                trainer,
+                ..Default::default()
+            };
             let mut first = None;
             let started = std::time::Instant::now();
-            train_flow(&source, &[], &target_mesh.positions, &[], &settings, &mut |p, _| {
-                if p.step == 1 {
-                    first = Some(started.elapsed().as_secs_f64());
-                }
-            }, &never)?;
+            train_flow(
+                &source,
+                &[],
+                &target_mesh.positions,
+                &[],
+                &settings,
+                &mut |p, _| {
+                    if p.step == 1 {
+                        first = Some(started.elapsed().as_secs_f64());
+                    }
+                },
+                &never,
+            )?;
             Ok((started.elapsed().as_secs_f64() - first.unwrap_or(0.0)) * 1000.0 / steps as f64)
         };
         let (mut best, mut best_f32, mut best_torch) = (f64::INFINITY, f64::INFINITY, f64::INFINITY);
@@ -113,10 +141,21 @@ pub fn flow_steps(quick: bool, compare: Option<&std::path::Path>, torch_python: 
         let gflops = 3.0 * forward / (ms * 1e-3) / 1e9;
         let burn = if with_burn { format!(", burn {:8.1} ms", time_step(Trainer::Burn, 2)?) } else { String::new() };
         let f32_only = if ab { format!(" (f32 only {best_f32:.1} ms)") } else { String::new() };
-        let torch_ms = if best_torch.is_finite() { Some(best_torch) } else { torch.as_ref().and_then(|t| t.get(&format!("{n},{h}")).copied()) };
+        let torch_ms = if best_torch.is_finite() {
+            Some(best_torch)
+        } else {
+            torch.as_ref().and_then(|t| t.get(&format!("{n},{h}")).copied())
+        };
         match torch_ms {
-            Some(t) => println!("   N = {n:5}, H = {h:3}: {ms:8.1} ms/step{f32_only}{burn}, PyTorch {t:8.1} ms/step, PyTorch / ours {:.2}, {gflops:.0} GFLOP/s ({:.0} % of f32 peak)", t / ms, 100.0 * gflops / peak),
-            None => println!("   N = {n:5}, H = {h:3}: {ms:8.1} ms/step{f32_only}{burn}, {gflops:.0} GFLOP/s ({:.0} % of f32 peak)", 100.0 * gflops / peak),
+            Some(t) => println!(
+                "   N = {n:5}, H = {h:3}: {ms:8.1} ms/step{f32_only}{burn}, PyTorch {t:8.1} ms/step, PyTorch / ours {:.2}, {gflops:.0} GFLOP/s ({:.0} % of f32 peak)",
+                t / ms,
+                100.0 * gflops / peak
+            ),
+            None => println!(
+                "   N = {n:5}, H = {h:3}: {ms:8.1} ms/step{f32_only}{burn}, {gflops:.0} GFLOP/s ({:.0} % of f32 peak)",
+                100.0 * gflops / peak
+            ),
         }
     }
     Ok(())
@@ -141,7 +180,11 @@ impl CpuPeak {
         let cores = rayon::current_num_threads();
         let ghz = std::fs::read_to_string("/proc/cpuinfo")
             .ok()
-            .and_then(|c| c.lines().find(|l| l.starts_with("cpu MHz")).and_then(|l| l.split(':').nth(1)?.trim().parse::<f64>().ok()))
+            .and_then(|c| {
+                c.lines()
+                    .find(|l| l.starts_with("cpu MHz"))
+                    .and_then(|l| l.split(':').nth(1)?.trim().parse::<f64>().ok())
+            })
             .unwrap_or(2600.0)
             / 1000.0;
         let (isa, lanes) = vector_unit();
@@ -170,7 +213,15 @@ fn torch_step(python: &std::path::Path, n: usize, h: usize) -> anyhow::Result<f6
     let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("bench/torch_flow.py");
     let out = std::env::temp_dir().join(format!("srif-torch-row-{}.json", std::process::id()));
     let _ = std::fs::remove_file(&out);
-    let status = std::process::Command::new(python).arg(&script).arg("--row").arg(format!("{n},{h}")).arg("--out").arg(&out).stdout(std::process::Stdio::null()).status().map_err(|e| anyhow::anyhow!("could not run {} {}: {e}", python.display(), script.display()))?;
+    let status = std::process::Command::new(python)
+        .arg(&script)
+        .arg("--row")
+        .arg(format!("{n},{h}"))
+        .arg("--out")
+        .arg(&out)
+        .stdout(std::process::Stdio::null())
+        .status()
+        .map_err(|e| anyhow::anyhow!("could not run {} {}: {e}", python.display(), script.display()))?;
     anyhow::ensure!(status.success(), "{} {} --row {n},{h} failed ({status})", python.display(), script.display());
     let rows: std::collections::HashMap<String, f64> = serde_json::from_str(&std::fs::read_to_string(&out)?)?;
     let _ = std::fs::remove_file(&out);
@@ -196,14 +247,43 @@ fn matmul_kernels(quick: bool, cpu: &CpuPeak) {
             for _ in 0..reps {
                 // SAFETY: row-major n x h, h x h and n x h buffers of the lengths above.
                 unsafe {
-                    gemm::gemm(n, h, h, c.as_mut_ptr(), 1, h as isize, false, a.as_ptr(), 1, h as isize, b.as_ptr(), 1, h as isize, 1.0, 1.0, false, false, false, gemm::Parallelism::None);
+                    gemm::gemm(
+                        n,
+                        h,
+                        h,
+                        c.as_mut_ptr(),
+                        1,
+                        h as isize,
+                        false,
+                        a.as_ptr(),
+                        1,
+                        h as isize,
+                        b.as_ptr(),
+                        1,
+                        h as isize,
+                        1.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::None,
+                    );
                 }
             }
         });
         let amx_line = if amx::available() {
             let (_, amx_s) = time(|| {
                 for _ in 0..reps {
-                    amx::matmul(n, h, h, amx::Left::Plain(amx::MatRef { data: &a, rs: h, cs: 1 }), amx::Right::Data(amx::MatRef { data: &b, rs: h, cs: 1 }), &mut c, h, false);
+                    amx::matmul(
+                        n,
+                        h,
+                        h,
+                        amx::Left::Plain(amx::MatRef { data: &a, rs: h, cs: 1 }),
+                        amx::Right::Data(amx::MatRef { data: &b, rs: h, cs: 1 }),
+                        &mut c,
+                        h,
+                        false,
+                    );
                 }
             });
             format!("AMX bf16x3 {:.0} GFLOP/s ({:.2}x)", flops / amx_s / 1e9, f32_s / amx_s)
@@ -309,11 +389,23 @@ pub fn run(quick: bool) -> anyhow::Result<()> {
         let tgt = crate::pipeline::inputs::load_shape(&b, true).map_err(anyhow::Error::msg)?;
         let settings = crate::pipeline::views::ViewsSettings::default();
         let never = std::sync::atomic::AtomicBool::new(false);
-        let run = || crate::pipeline::views::render_views(&ctx, &src.normalized.mesh, &tgt.normalized.mesh, &settings, &mut |_, _| {}, &never);
+        let run = || {
+            crate::pipeline::views::render_views(
+                &ctx,
+                &src.normalized.mesh,
+                &tgt.normalized.mesh,
+                &settings,
+                &mut |_, _| {},
+                &never,
+            )
+        };
         run()?; // warm-up: shader compilation
         let (r, secs) = time(run);
         r?;
-        println!("== stage 1: {} views x 2 shapes at {}px (colour + depth, read back): {:.2} s", settings.views, settings.size, secs);
+        println!(
+            "== stage 1: {} views x 2 shapes at {}px (colour + depth, read back): {:.2} s",
+            settings.views, settings.size, secs
+        );
     }
     let _ = std::fs::remove_dir_all(&dir);
     Ok(())
@@ -327,7 +419,8 @@ fn tempfile_dir() -> anyhow::Result<std::path::PathBuf> {
 
 /// The demo pair loaded and welded, and a headless device for its views.
 fn demo_inputs() -> anyhow::Result<(crate::pipeline::inputs::Shape, crate::pipeline::inputs::Shape, GpuContext)> {
-    let (a, b) = crate::app::demo_pair().ok_or_else(|| anyhow::anyhow!("the demo pair is not found (set SRIF_ASSETS)"))?;
+    let (a, b) =
+        crate::app::demo_pair().ok_or_else(|| anyhow::anyhow!("the demo pair is not found (set SRIF_ASSETS)"))?;
     let src = crate::pipeline::inputs::load_shape(&a, true).map_err(anyhow::Error::msg)?;
     let tgt = crate::pipeline::inputs::load_shape(&b, true).map_err(anyhow::Error::msg)?;
     Ok((src, tgt, GpuContext::headless()?))
@@ -345,11 +438,22 @@ pub fn morph(quick: bool) -> anyhow::Result<()> {
     let sizes: &[u32] = if quick { &[128] } else { &[256, 512] };
     for &size in sizes {
         let settings = ViewsSettings { views: 16, size, ..Default::default() };
-        let views = render_views(&gpu, &src.normalized.mesh, &tgt.aligned(&Default::default()), &settings, &mut |_, _| {}, &never)?;
+        let views = render_views(
+            &gpu,
+            &src.normalized.mesh,
+            &tgt.aligned(&Default::default()),
+            &settings,
+            &mut |_, _| {},
+            &never,
+        )?;
         let (result, seconds) = time(|| morph_views(&views, &ClassicalMorpher::default(), 10, &|_, _| {}, &never));
         let result = result?;
         let goal = if size == 256 { "  (goal: under 20 s)" } else { "" };
-        println!("{size}x{size}: {seconds:.2} s for {} views x {} frames{goal}", result.views.len(), result.frame_count());
+        println!(
+            "{size}x{size}: {seconds:.2} s for {} views x {} frames{goal}",
+            result.views.len(),
+            result.frame_count()
+        );
     }
     Ok(())
 }
@@ -367,10 +471,22 @@ pub fn splats(quick: bool) -> anyhow::Result<()> {
     use crate::pipeline::views::{ViewsSettings, render_views};
     let (src, tgt, gpu) = demo_inputs()?;
     let never = std::sync::atomic::AtomicBool::new(false);
-    let views = render_views(&gpu, &src.normalized.mesh, &tgt.aligned(&Default::default()), &ViewsSettings { views: 16, size: 256, ..Default::default() }, &mut |_, _| {}, &never)?;
+    let views = render_views(
+        &gpu,
+        &src.normalized.mesh,
+        &tgt.aligned(&Default::default()),
+        &ViewsSettings { views: 16, size: 256, ..Default::default() },
+        &mut |_, _| {},
+        &never,
+    )?;
     let morph = morph_views(&views, &ClassicalMorpher::default(), 10, &|_, _| {}, &never)?;
     println!("== stage 3, splats: {} threads", rayon::current_num_threads());
-    let settings = SplatSettings { gaussians: 10_000, size: 128, iterations: if quick { 200 } else { SplatSettings::default().iterations }, ..Default::default() };
+    let settings = SplatSettings {
+        gaussians: 10_000,
+        size: 128,
+        iterations: if quick { 200 } else { SplatSettings::default().iterations },
+        ..Default::default()
+    };
     let targets = FitTargets::new(&morph, settings.size);
     let m = &src.normalized.mesh;
     let model = init_model(&initial_points(&m.positions, &m.faces, settings.gaussians, 0), &targets, &settings)?;
@@ -395,8 +511,23 @@ pub fn splats(quick: bool) -> anyhow::Result<()> {
         v[v.len() / 2] * 1e3
     };
     let (f, b) = (median(&mut fwd), median(&mut bwd));
-    println!("rasteriser at 128², {} Gaussians: forward {f:.1} ms + backward {b:.1} ms = {:.1} ms per view (goal: under 80 ms)", model.len(), f + b);
-    let (result, seconds) = time(|| crate::pipeline::splats::run_splats(&morph, &m.positions, &m.faces, &settings, &ExtractSettings::default(), None, &mut |_, _| {}, &never));
+    println!(
+        "rasteriser at 128², {} Gaussians: forward {f:.1} ms + backward {b:.1} ms = {:.1} ms per view (goal: under 80 ms)",
+        model.len(),
+        f + b
+    );
+    let (result, seconds) = time(|| {
+        crate::pipeline::splats::run_splats(
+            &morph,
+            &m.positions,
+            &m.faces,
+            &settings,
+            &ExtractSettings::default(),
+            None,
+            &mut |_, _| {},
+            &never,
+        )
+    });
     let result = result?;
     let per = result.report["seconds"]["per_iteration"].as_f64().unwrap_or(0.0) * 1e3;
     println!(
@@ -435,14 +566,21 @@ pub fn diffusion(model: Option<&std::path::Path>, sd21_shaped: bool, quick: bool
             (tiny_dir.clone(), "a random model with SD 2.1-base's configuration".to_string())
         }
         None => {
-            crate::pipeline::morph::diffusion::sd::tiny::write_tiny_model(&tiny_dir, crate::pipeline::morph::diffusion::sd::tiny::TINY_SEED)?;
+            crate::pipeline::morph::diffusion::sd::tiny::write_tiny_model(
+                &tiny_dir,
+                crate::pipeline::morph::diffusion::sd::tiny::TINY_SEED,
+            )?;
             (tiny_dir.clone(), "the tiny test model".to_string())
         }
     };
     let (m, load_s) = time(|| DiffusionMorpher::load(DiffusionSettings { model: root.clone(), ..Default::default() }));
     let m = m?;
     let side = m.image_size() as u32;
-    println!("== diffusion morpher: {label}, {side}x{side} images, burn device {:?}, {} threads; loaded in {load_s:.2} s", crate::pipeline::burn_device().map_err(anyhow::Error::msg)?, rayon::current_num_threads());
+    println!(
+        "== diffusion morpher: {label}, {side}x{side} images, burn device {:?}, {} threads; loaded in {load_s:.2} s",
+        crate::pipeline::burn_device().map_err(anyhow::Error::msg)?,
+        rayon::current_num_threads()
+    );
     let never = std::sync::atomic::AtomicBool::new(false);
     let source = synthetic_render(false, side);
     let image = m.image_tensor(&source);
@@ -450,20 +588,28 @@ pub fn diffusion(model: Option<&std::path::Path>, sd21_shaped: bool, quick: bool
     let latent = m.latent_of(&image);
     let lora = m.fresh_lora(16);
     let reps = if quick { 2 } else { 5 };
-    let (_, unet_s) = time(|| m.sample(latent.clone(), &embedding, &lora, &mut AttnControl::Plain, reps, &mut || Ok(())));
+    let (_, unet_s) =
+        time(|| m.sample(latent.clone(), &embedding, &lora, &mut AttnControl::Plain, reps, &mut || Ok(())));
     let unet_call = unet_s / reps as f64;
     println!("one UNet call (guidance 1, batch 1): {:.1} ms", unet_call * 1e3);
-    let trainer = DiffusionMorpher::load(DiffusionSettings { model: root.clone(), lora_steps: reps, ..Default::default() })?;
+    let trainer =
+        DiffusionMorpher::load(DiffusionSettings { model: root.clone(), lora_steps: reps, ..Default::default() })?;
     let (_, lora_s) = time(|| trainer.train_lora(&image, &embedding, 0, &mut || Ok(())));
     let lora_step = lora_s / reps as f64;
     println!("one LoRA step (rank 16, forward + backward + AdamW): {:.1} ms", lora_step * 1e3);
     let settings = DiffusionSettings::default();
     let calls = calls_per_pair(&settings, 8);
     let estimate = 2.0 * settings.lora_steps as f64 * lora_step + (calls - 2 * settings.lora_steps) as f64 * unet_call;
-    println!("a view pair at DiffMorpher's settings (10 frames: {calls} UNet calls, 400 of them LoRA steps): {estimate:.1} s estimated from these");
+    println!(
+        "a view pair at DiffMorpher's settings (10 frames: {calls} UNet calls, 400 of them LoRA steps): {estimate:.1} s estimated from these"
+    );
     if !quick {
         // Hours on a CPU at SD's size (the estimate above says how long); --quick skips it.
-        let pair = ViewPair { camera: crate::pipeline::views::ViewCamera::fibonacci(0, side, side), source, target: synthetic_render(true, side) };
+        let pair = ViewPair {
+            camera: crate::pipeline::views::ViewCamera::fibonacci(0, side, side),
+            source,
+            target: synthetic_render(true, side),
+        };
         let alphas: Vec<f32> = (0..10).map(|j| j as f32 / 9.0).collect();
         let (frames, pair_s) = time(|| m.morph(std::slice::from_ref(&pair), &alphas, &|_, _| {}, &never));
         frames?;

@@ -41,7 +41,11 @@ impl Stage for DummyStage {
 
     fn current_key(doc: &Document) -> Option<DummyKey> {
         let s = doc.source.as_ref()?;
-        Some(DummyKey { source_generation: s.generation, alignment: doc.state.alignment, steps: STEPS.load(std::sync::atomic::Ordering::Relaxed) })
+        Some(DummyKey {
+            source_generation: s.generation,
+            alignment: doc.state.alignment,
+            steps: STEPS.load(std::sync::atomic::Ordering::Relaxed),
+        })
     }
 
     fn prepare(doc: &Document, key: &DummyKey, events: Sender<usize>) -> Result<StageWork<Self>, String> {
@@ -79,7 +83,11 @@ fn dummy_status(app: &StudioApp) -> StageStatus {
     DummyStage::slot(&app.doc).map(|s| s.status(DummyStage::current_key(&app.doc))).expect("the dummy stage is there")
 }
 
-fn step_until(harness: &mut egui_kittest::Harness<'static, StudioApp>, what: &str, done: impl Fn(&mut egui_kittest::Harness<'static, StudioApp>) -> bool) {
+fn step_until(
+    harness: &mut egui_kittest::Harness<'static, StudioApp>,
+    what: &str,
+    done: impl Fn(&mut egui_kittest::Harness<'static, StudioApp>) -> bool,
+) {
     let start = std::time::Instant::now();
     while !done(harness) {
         assert!(start.elapsed() < std::time::Duration::from_secs(120), "timed out waiting for {what}");
@@ -115,7 +123,9 @@ fn a_stage_added_through_the_slot_api_runs_shows_progress_cancels_and_goes_stale
     // A short run to the end: done, with its result.
     STEPS.store(5, std::sync::atomic::Ordering::Relaxed);
     harness.get_by_label("Run dummy").click_accesskit();
-    step_until(&mut harness, "the run", |h| !h.state().is_busy() && DummyStage::slot(&h.state().doc).unwrap().counted.is_some());
+    step_until(&mut harness, "the run", |h| {
+        !h.state().is_busy() && DummyStage::slot(&h.state().doc).unwrap().counted.is_some()
+    });
     harness.run_steps(2);
     assert_eq!(dummy_status(harness.state()), StageStatus::Done);
     assert_eq!(DummyStage::slot(&harness.state().doc).unwrap().counted, Some(2903), "the welded cow's vertices");
@@ -204,7 +214,12 @@ fn a_session_written_before_the_restructure_still_opens() {
     let dir = tempfile::tempdir().unwrap();
     let session = fixture_session(dir.path());
     let saved = FlowWeights::load(&session.join("flow.safetensors")).unwrap();
-    let options = AppOptions { session: Some(session.clone()), views_auto: Some(false), blocking_load: true, ..Default::default() };
+    let options = AppOptions {
+        session: Some(session.clone()),
+        views_auto: Some(false),
+        blocking_load: true,
+        ..Default::default()
+    };
     let mut harness = app_harness(options, 1400.0, 860.0);
     step_until(&mut harness, "the restored flow", |h| h.state().flow.cache.is_some() && !h.state().is_busy());
     let app = harness.state();
@@ -216,7 +231,10 @@ fn a_session_written_before_the_restructure_still_opens() {
     assert!(app.flow.progress.is_none(), "nothing trained");
     assert_eq!(app.flow.status(app.flow_key()), StageStatus::Done);
     assert!(app.flow.is_refined(), "stage 5 came back");
-    assert_eq!(app.refine.status(srif_studio::app::stages::refine::RefineStage::current_key(&app.doc)), StageStatus::Done);
+    assert_eq!(
+        app.refine.status(srif_studio::app::stages::refine::RefineStage::current_key(&app.doc)),
+        StageStatus::Done
+    );
     assert_eq!(app.views.status(app.views_key()), StageStatus::Done);
     assert_eq!(app.views.cameras().len(), 4);
     assert_eq!(harness.query_all_by_label("done").count(), 3, "views, flow and refine rows say done");

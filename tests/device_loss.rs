@@ -17,7 +17,12 @@ use std::path::Path;
 use std::sync::atomic::AtomicBool;
 
 fn teapot() -> srif_studio::geometry::Mesh {
-    let mesh = load_mesh(&Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/teapot_a.obj"), &LoadOptions { weld: true, weld_tolerance: 0.0 }).expect("teapot").mesh;
+    let mesh = load_mesh(
+        &Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/teapot_a.obj"),
+        &LoadOptions { weld: true, weld_tolerance: 0.0 },
+    )
+    .expect("teapot")
+    .mesh;
     NormalizedMesh::new(&mesh, CenterMode::BoundingBox).expect("normalise").mesh
 }
 
@@ -33,9 +38,11 @@ fn a_lost_device_fails_the_stage_and_a_new_device_renders() {
     assert_eq!(ctx.lost_reason().as_deref(), Some("destroyed"), "wgpu reported the loss");
     let clone = ctx.clone();
     assert!(clone.lost_reason().is_some(), "every clone sees the loss");
-    let err = render_views(&clone, &mesh, &mesh, &settings, &mut |_, _| {}, &no).expect_err("a lost device cannot render");
+    let err =
+        render_views(&clone, &mesh, &mesh, &settings, &mut |_, _| {}, &no).expect_err("a lost device cannot render");
     assert!(err.to_string().contains("device was lost"), "{err}");
-    let err = srif_studio::render::gpu_scope(&ctx, || Ok::<_, RenderError>(())).expect_err("a scope on a lost device fails");
+    let err =
+        srif_studio::render::gpu_scope(&ctx, || Ok::<_, RenderError>(())).expect_err("a scope on a lost device fails");
     assert!(matches!(err, RenderError::DeviceLost(_)), "{err}");
     let fresh = ctx.working_or_new().expect("a new device");
     assert!(fresh.lost_reason().is_none());
@@ -75,7 +82,8 @@ fn the_app_turns_its_viewport_off_after_a_device_loss_and_the_views_still_render
     harness.run_steps(2);
     let app = harness.state();
     assert!(app.gpu().is_none(), "the viewport is off");
-    let said: Vec<&String> = app.doc.messages.iter().filter(|(error, m)| *error && m.contains("device was lost")).map(|(_, m)| m).collect();
+    let said: Vec<&String> =
+        app.doc.messages.iter().filter(|(error, m)| *error && m.contains("device was lost")).map(|(_, m)| m).collect();
     assert_eq!(said.len(), 1, "one message about the loss: {:?}", app.doc.messages);
     // The views stage still runs, on a new device of its own.
     harness.state_mut().update_views(true);

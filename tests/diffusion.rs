@@ -38,7 +38,12 @@ fn scaled_linear_schedule_of_sd21_base() {
     }
     assert_eq!(s.final_alpha_cumprod, s.alphas_cumprod[0], "set_alpha_to_one is false");
     assert_eq!(s.alpha(-19), s.alphas_cumprod[0]);
-    let linear = NoiseSchedule::new(&ScheduleConfig { beta_schedule: "linear".into(), set_alpha_to_one: true, ..ScheduleConfig::sd21_base() }).unwrap();
+    let linear = NoiseSchedule::new(&ScheduleConfig {
+        beta_schedule: "linear".into(),
+        set_alpha_to_one: true,
+        ..ScheduleConfig::sd21_base()
+    })
+    .unwrap();
     assert!((linear.alphas_cumprod[1] - 0.99915 * (1.0 - (0.00085 + 0.01115 / 999.0))).abs() < 1e-12);
     assert_eq!(linear.final_alpha_cumprod, 1.0);
 }
@@ -219,8 +224,11 @@ fn slerp_follows_the_great_circle() {
 fn adain_gives_each_channel_the_blended_statistics() {
     let channels = 4;
     let plane = 64;
-    let p0: Vec<f32> = (0..channels * plane).map(|i| (i as f32 * 0.31).sin() * (1.0 + (i / plane) as f32) + (i / plane) as f32).collect();
-    let p1: Vec<f32> = (0..channels * plane).map(|i| (i as f32 * 0.77).cos() * 0.5 - (i / plane) as f32 * 0.3).collect();
+    let p0: Vec<f32> = (0..channels * plane)
+        .map(|i| (i as f32 * 0.31).sin() * (1.0 + (i / plane) as f32) + (i / plane) as f32)
+        .collect();
+    let p1: Vec<f32> =
+        (0..channels * plane).map(|i| (i as f32 * 0.77).cos() * 0.5 - (i / plane) as f32 * 0.3).collect();
     let (s0, s1) = (channel_mean_std(&p0, channels), channel_mean_std(&p1, channels));
     // The statistics themselves, by hand for one channel: unbiased variance + 1e-5.
     let c0 = &p0[..plane];
@@ -236,7 +244,10 @@ fn adain_gives_each_channel_the_blended_statistics() {
             // Instance norm uses the biased variance, the statistics the unbiased one: the std
             // comes out larger by sqrt(n / (n - 1)), 0.8 % for 64 values.
             let ratio = got.1 / want_std;
-            assert!((ratio - (plane as f64 / (plane - 1) as f64).sqrt()).abs() < 1e-3, "alpha {alpha} channel {c}: std ratio {ratio}");
+            assert!(
+                (ratio - (plane as f64 / (plane - 1) as f64).sqrt()).abs() < 1e-3,
+                "alpha {alpha} channel {c}: std ratio {ratio}"
+            );
         }
     }
     // At alpha 0 AdaIN returns the source latent up to that same factor about each mean.

@@ -40,7 +40,10 @@ fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
 #[test]
 fn lora_training_lowers_the_loss() {
     let dir = tempfile::tempdir().unwrap();
-    let m = tiny_morpher(dir.path(), DiffusionSettings { lora_steps: 60, lora_rank: 4, lora_lr: 3e-3, ..Default::default() });
+    let m = tiny_morpher(
+        dir.path(),
+        DiffusionSettings { lora_steps: 60, lora_rank: 4, lora_lr: 3e-3, ..Default::default() },
+    );
     let image = m.image_tensor(&pair().source);
     let latent = m.latent_of(&image);
     let embedding = m.text_embedding("a photo of a cow").unwrap();
@@ -49,7 +52,8 @@ fn lora_training_lowers_the_loss() {
     assert!(losses.iter().all(|l| l.is_finite()));
     let fresh = m.fresh_lora(4);
     // The same fixed draws before and after: the fit must have improved.
-    let (before, after) = (m.lora_loss(&latent, &embedding, &fresh, 99, 24), m.lora_loss(&latent, &embedding, &lora, 99, 24));
+    let (before, after) =
+        (m.lora_loss(&latent, &embedding, &fresh, 99, 24), m.lora_loss(&latent, &embedding, &lora, 99, 24));
     println!("LoRA loss on fixed draws: {before:.4} -> {after:.4}");
     assert!(after < 0.97 * before, "{before} -> {after}");
 }
@@ -68,7 +72,8 @@ fn smooth_tiny_morpher(dir: &std::path::Path, settings: DiffusionSettings) -> Di
         .into_iter()
         .map(|(k, v)| {
             let scale = if k == "conv_out.weight" { 0.02 } else { 1.0 };
-            let values = v.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]) * scale).collect();
+            let values =
+                v.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]) * scale).collect();
             (k, v.shape().to_vec(), values)
         })
         .collect();
@@ -82,12 +87,22 @@ fn inversion_then_sampling_returns_near_the_start() {
     // Measured: DDIM 0.018; PNDM 0.22, because DiffMorpher's inversion steps to the repeated
     // timestep twice while PLMS sampling steps from it once.
     for (sampler, bound) in [(Sampler::Ddim, 0.03), (Sampler::Pndm, 0.3)] {
-        let m = smooth_tiny_morpher(dir.path(), DiffusionSettings { sampler, inference_steps: 50, ..Default::default() });
+        let m =
+            smooth_tiny_morpher(dir.path(), DiffusionSettings { sampler, inference_steps: 50, ..Default::default() });
         let latent = m.latent_of(&m.image_tensor(&pair().target));
         let embedding = m.text_embedding("shape").unwrap();
         let lora = m.fresh_lora(4);
         let noise = m.invert(latent.clone(), &embedding, &lora, &mut || Ok(())).unwrap();
-        let back = m.sample(noise.clone(), &embedding, &lora, &mut srif_studio::pipeline::morph::diffusion::sd::unet::AttnControl::Plain, usize::MAX, &mut || Ok(())).unwrap();
+        let back = m
+            .sample(
+                noise.clone(),
+                &embedding,
+                &lora,
+                &mut srif_studio::pipeline::morph::diffusion::sd::unet::AttnControl::Plain,
+                usize::MAX,
+                &mut || Ok(()),
+            )
+            .unwrap();
         let (z, n, b) = (values(latent), values(noise), values(back));
         let norm = |v: &[f32]| v.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt();
         let moved = norm(&z.iter().zip(&n).map(|(a, b)| a - b).collect::<Vec<_>>()) / norm(&z);
@@ -101,7 +116,14 @@ fn inversion_then_sampling_returns_near_the_start() {
 #[test]
 fn a_morph_is_deterministic_with_the_renders_at_its_ends() {
     let dir = tempfile::tempdir().unwrap();
-    let settings = DiffusionSettings { lora_steps: 4, lora_rank: 4, inference_steps: 8, prompt_source: "a cow".into(), prompt_target: "a shape".into(), ..Default::default() };
+    let settings = DiffusionSettings {
+        lora_steps: 4,
+        lora_rank: 4,
+        inference_steps: 8,
+        prompt_source: "a cow".into(),
+        prompt_target: "a shape".into(),
+        ..Default::default()
+    };
     let m = tiny_morpher(dir.path(), settings.clone());
     let alphas = [0.0, 0.4, 0.7, 1.0];
     let calls = AtomicUsize::new(0);
@@ -134,19 +156,35 @@ fn a_morph_is_deterministic_with_the_renders_at_its_ends() {
 #[test]
 fn cancel_stops_and_bad_folders_are_refused() {
     let dir = tempfile::tempdir().unwrap();
-    let m = tiny_morpher(dir.path(), DiffusionSettings { lora_steps: 50, inference_steps: 8, lora_rank: 4, ..Default::default() });
+    let m = tiny_morpher(
+        dir.path(),
+        DiffusionSettings { lora_steps: 50, inference_steps: 8, lora_rank: 4, ..Default::default() },
+    );
     let cancel = AtomicBool::new(false);
-    let result = m.morph(&[pair()], &[0.0, 0.5, 1.0], &|done, _| {
-        if done == 3 {
-            cancel.store(true, Ordering::Relaxed);
-        }
-    }, &cancel);
+    let result = m.morph(
+        &[pair()],
+        &[0.0, 0.5, 1.0],
+        &|done, _| {
+            if done == 3 {
+                cancel.store(true, Ordering::Relaxed);
+            }
+        },
+        &cancel,
+    );
     assert!(matches!(result, Err(MorphError::Cancelled)));
 
     let empty = tempfile::tempdir().unwrap();
-    let err = DiffusionMorpher::load(DiffusionSettings { model: empty.path().to_path_buf(), ..Default::default() }).err().unwrap();
+    let err = DiffusionMorpher::load(DiffusionSettings { model: empty.path().to_path_buf(), ..Default::default() })
+        .err()
+        .unwrap();
     assert!(err.to_string().contains("no 'unet/' folder"), "{err}");
-    let err = DiffusionMorpher::load(DiffusionSettings { model: dir.path().to_path_buf(), inference_steps: 0, ..Default::default() }).err().unwrap();
+    let err = DiffusionMorpher::load(DiffusionSettings {
+        model: dir.path().to_path_buf(),
+        inference_steps: 0,
+        ..Default::default()
+    })
+    .err()
+    .unwrap();
     assert!(err.to_string().contains("must be positive"), "{err}");
 }
 
@@ -174,9 +212,26 @@ fn srif_morph_with_the_diffusion_morpher() {
     };
     let o = srif(&[]);
     assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("--morpher diffusion needs --model"), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("--morpher diffusion needs --model"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     let model_arg = model.display().to_string();
-    let o = srif(&["--model", &model_arg, "--lora-steps", "2", "--inference-steps", "4", "--lora-rank", "4", "--sampler", "ddim", "--prompt-source", "a teapot"]);
+    let o = srif(&[
+        "--model",
+        &model_arg,
+        "--lora-steps",
+        "2",
+        "--inference-steps",
+        "4",
+        "--lora-rank",
+        "4",
+        "--sampler",
+        "ddim",
+        "--prompt-source",
+        "a teapot",
+    ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let morph = srif_studio::pipeline::morph::read_morph(&dir.path().join("out")).unwrap();
     assert_eq!((morph.morpher.as_str(), morph.views.len(), morph.frame_count()), ("diffusion", 4, 3));
@@ -217,14 +272,21 @@ fn reschedule_spreads_the_change_evenly() {
 #[test]
 fn a_rescheduled_morph_records_each_views_alphas() {
     let dir = tempfile::tempdir().unwrap();
-    let settings = DiffusionSettings { lora_steps: 2, lora_rank: 4, inference_steps: 4, reschedule: true, ..Default::default() };
+    let settings =
+        DiffusionSettings { lora_steps: 2, lora_rank: 4, inference_steps: 4, reschedule: true, ..Default::default() };
     let m = tiny_morpher(dir.path(), settings.clone());
     let alphas = [0.0, 0.25, 0.5, 0.75, 1.0];
     let last = AtomicUsize::new(0);
-    let out = m.morph(&[pair()], &alphas, &|done, _| last.store(done, Ordering::Relaxed), &AtomicBool::new(false)).unwrap();
+    let out =
+        m.morph(&[pair()], &alphas, &|done, _| last.store(done, Ordering::Relaxed), &AtomicBool::new(false)).unwrap();
     assert_eq!(last.load(Ordering::Relaxed), calls_per_pair(&settings, 3), "two sampling passes counted");
     assert_eq!(out[0].frames.len(), 5);
-    let recorded = m.settings()["view_alphas"][0]["alphas"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect::<Vec<_>>();
+    let recorded = m.settings()["view_alphas"][0]["alphas"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect::<Vec<_>>();
     assert_eq!(recorded.len(), 5);
     assert_eq!((recorded[0], recorded[4]), (0.0, 1.0));
     assert!(recorded.windows(2).all(|w| w[0] <= w[1]), "{recorded:?}");

@@ -37,7 +37,15 @@ fn fixture() -> Fixture {
     let tensors = file
         .tensors()
         .into_iter()
-        .map(|(k, v)| (k, (v.shape().to_vec(), v.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())))
+        .map(|(k, v)| {
+            (
+                k,
+                (
+                    v.shape().to_vec(),
+                    v.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect(),
+                ),
+            )
+        })
         .collect();
     Fixture { tensors, metadata }
 }
@@ -74,9 +82,17 @@ fn networks_match_diffusers_and_transformers() {
     let fx = fixture();
     let dir = tempfile::tempdir().unwrap();
     write_tiny_model(dir.path(), TINY_SEED).unwrap();
-    for file in ["unet/diffusion_pytorch_model.safetensors", "vae/diffusion_pytorch_model.safetensors", "text_encoder/model.safetensors"] {
+    for file in [
+        "unet/diffusion_pytorch_model.safetensors",
+        "vae/diffusion_pytorch_model.safetensors",
+        "text_encoder/model.safetensors",
+    ] {
         let hash = format!("{:x}", Sha256::digest(std::fs::read(dir.path().join(file)).unwrap()));
-        assert_eq!(Some(&hash), fx.metadata.get(file), "{file} differs from the tiny model the fixture was made from: regenerate it (bench/diffusion_parity.py)");
+        assert_eq!(
+            Some(&hash),
+            fx.metadata.get(file),
+            "{file} differs from the tiny model the fixture was made from: regenerate it (bench/diffusion_parity.py)"
+        );
     }
     let device = Device::default();
     let sd = StableDiffusion::load(dir.path(), &device).unwrap();
@@ -87,15 +103,21 @@ fn networks_match_diffusers_and_transformers() {
         compare(&format!("unet t={t}"), &ours, &fx.get(&format!("unet_t{t}")).1);
     }
     // The LoRA as diffusers read it, written back to a file of its own and loaded by us.
-    let lora_tensors: Vec<(String, Vec<usize>, Vec<f32>)> =
-        fx.tensors.iter().filter_map(|(k, (s, v))| k.strip_prefix("lora.").map(|name| (name.to_string(), s.clone(), v.clone()))).collect();
+    let lora_tensors: Vec<(String, Vec<usize>, Vec<f32>)> = fx
+        .tensors
+        .iter()
+        .filter_map(|(k, (s, v))| k.strip_prefix("lora.").map(|name| (name.to_string(), s.clone(), v.clone())))
+        .collect();
     let lora_path = dir.path().join("lora.safetensors");
     write_safetensors(&lora_path, &lora_tensors).unwrap();
     let lora = UnetLora::load(&sd.unet, &lora_path, &device).unwrap();
     let ours = values(sd.unet.forward(latent.clone(), 500.0, &context, Some(&lora), &mut AttnControl::Plain));
     compare("unet + LoRA t=500", &ours, &fx.get("unet_lora_t500").1);
     let without = &fx.get("unet_t500").1;
-    assert!(fx.get("unet_lora_t500").1.iter().zip(without).any(|(a, b)| (a - b).abs() > 1e-3), "the LoRA changes the reference output");
+    assert!(
+        fx.get("unet_lora_t500").1.iter().zip(without).any(|(a, b)| (a - b).abs() > 1e-3),
+        "the LoRA changes the reference output"
+    );
 
     compare("vae encode", &values(sd.vae.encode(fx.tensor("input.image", &device))), &fx.get("vae_latent").1);
     compare("vae decode", &values(sd.vae.decode(latent)), &fx.get("vae_decoded").1);

@@ -50,7 +50,12 @@ fn tiny_model_loads_with_every_key_used() {
     // attentions each. Only up-block self-attentions are recorded.
     assert_eq!(sd.unet.attention_names.len(), 12);
     assert_eq!(sd.unet.record_slots, 3);
-    assert!(sd.unet.attention_names.iter().any(|(n, _, kv)| n == "up_blocks.1.attentions.2.transformer_blocks.0.attn2" && *kv == 32));
+    assert!(
+        sd.unet
+            .attention_names
+            .iter()
+            .any(|(n, _, kv)| n == "up_blocks.1.attentions.2.transformer_blocks.0.attn2" && *kv == 32)
+    );
 
     let latent = seeded([1, 4, 8, 8], 1, &device);
     let ids: Vec<u32> = (0..77).map(|i| (i * 13 % TINY_VOCAB) as u32).collect();
@@ -97,7 +102,8 @@ fn zero_lora_is_the_base_model_and_blends_reproduce_their_ends() {
     let unet = Unet::load(&dir.path().join("unet"), &device).unwrap();
     let latent = seeded([1, 4, 8, 8], 3, &device);
     let context = seeded([1, 77, 32], 4, &device);
-    let run = |lora: Option<&UnetLora>| values(unet.forward(latent.clone(), 301.0, &context, lora, &mut AttnControl::Plain));
+    let run =
+        |lora: Option<&UnetLora>| values(unet.forward(latent.clone(), 301.0, &context, lora, &mut AttnControl::Plain));
     let base = run(None);
     let fresh = UnetLora::new(&unet, 16, 0, &device);
     assert_eq!(fresh.rank(), 16);
@@ -136,7 +142,14 @@ fn recorded_attention_injected_at_alpha_zero_reproduces_the_plain_run() {
         let mut outs = Vec::new();
         for &t in &steps {
             outs.push(values(unet.forward(x.clone(), t, &context, None, &mut control)));
-            assert_eq!(max_abs_diff(outs.last().unwrap(), &values(unet.forward(x.clone(), t, &context, None, &mut AttnControl::Plain))), 0.0, "recording changes nothing");
+            assert_eq!(
+                max_abs_diff(
+                    outs.last().unwrap(),
+                    &values(unet.forward(x.clone(), t, &context, None, &mut AttnControl::Plain))
+                ),
+                0.0,
+                "recording changes nothing"
+            );
         }
         let record = control.into_record().unwrap();
         assert_eq!(record.calls.len(), 2);
@@ -174,19 +187,24 @@ fn lora_gradients_match_finite_differences() {
     let latent = seeded([1, 4, 8, 8], 8, &device);
     let context = seeded([1, 77, 32], 9, &device);
     let weights = Tensor::<4>::random([1, 4, 8, 8], Distribution::Normal(0.0, 1.0), &device).detach();
-    let loss_of = |lora: &UnetLora| (unet.forward(latent.clone(), 400.0, &context, Some(lora), &mut AttnControl::Plain) * weights.clone()).sum();
+    let loss_of = |lora: &UnetLora| {
+        (unet.forward(latent.clone(), 400.0, &context, Some(lora), &mut AttnControl::Plain) * weights.clone()).sum()
+    };
     let lora = random_lora(&unet, 3, &device);
     let grads = loss_of(&lora).backward();
     // Entries of a down-block, the mid-block and an up-block attention, down and up factors.
     let mut checked = 0;
     for (attention, up) in [(0usize, false), (0, true), (5, true), (9, false), (11, true)] {
-        let layer = |l: &UnetLora| if up { l.attentions[attention].to_v.up.val() } else { l.attentions[attention].to_v.down.val() };
+        let layer = |l: &UnetLora| {
+            if up { l.attentions[attention].to_v.up.val() } else { l.attentions[attention].to_v.down.val() }
+        };
         let grad = values(layer(&lora).grad(&grads).expect("a LoRA factor gets a gradient"));
         // The entry with the largest gradient, where f32 differences are meaningful.
         let (index, &g) = grad.iter().enumerate().max_by(|a, b| a.1.abs().total_cmp(&b.1.abs())).unwrap();
         let shift = |delta: f32| {
             let mut moved = random_lora(&unet, 3, &device);
-            let target = if up { &mut moved.attentions[attention].to_v.up } else { &mut moved.attentions[attention].to_v.down };
+            let target =
+                if up { &mut moved.attentions[attention].to_v.up } else { &mut moved.attentions[attention].to_v.down };
             let mut v = values(target.val());
             v[index] += delta;
             let dims = target.val().dims();
@@ -195,7 +213,10 @@ fn lora_gradients_match_finite_differences() {
         };
         let h = 1e-2;
         let numeric = (shift(h) - shift(-h)) / (2.0 * h as f64);
-        assert!((numeric - g as f64).abs() <= 0.02 * (g as f64).abs() + 1e-3, "attention {attention} up {up}: autodiff {g}, finite difference {numeric}");
+        assert!(
+            (numeric - g as f64).abs() <= 0.02 * (g as f64).abs() + 1e-3,
+            "attention {attention} up {up}: autodiff {g}, finite difference {numeric}"
+        );
         checked += 1;
     }
     assert_eq!(checked, 5);
@@ -226,7 +247,10 @@ fn broken_folders_give_clear_errors() {
     // Weights of another model: the VAE's file in the UNet's folder.
     std::fs::copy(root.join("vae/diffusion_pytorch_model.safetensors"), &unet_weights).unwrap();
     let message = expect_err(root);
-    assert!(message.contains("no tensor 'conv_in.weight'") || message.contains("tensor 'conv_in.weight' has shape"), "{message}");
+    assert!(
+        message.contains("no tensor 'conv_in.weight'") || message.contains("tensor 'conv_in.weight' has shape"),
+        "{message}"
+    );
     std::fs::write(&unet_weights, &saved).unwrap();
     assert!(StableDiffusion::load(root, &Device::default()).is_ok());
 
@@ -239,7 +263,11 @@ fn broken_folders_give_clear_errors() {
     // A config this port does not implement, named by field.
     std::fs::write(&config_path, config.replace("\"UpBlock2D\"", "\"AttnUpBlock2D\"")).unwrap();
     assert!(expect_err(root).contains("'up_block_types'"));
-    std::fs::write(&config_path, config.replace("\"block_out_channels\": [\n    32,\n    64\n  ]", "\"block_out_channels\": []")).unwrap();
+    std::fs::write(
+        &config_path,
+        config.replace("\"block_out_channels\": [\n    32,\n    64\n  ]", "\"block_out_channels\": []"),
+    )
+    .unwrap();
     assert!(expect_err(root).contains("'block_out_channels': missing, empty"), "{}", expect_err(root));
     std::fs::write(&config_path, "{ not json").unwrap();
     assert!(expect_err(root).contains("not JSON"));
@@ -252,7 +280,10 @@ fn broken_folders_give_clear_errors() {
     tensors.extend(extra);
     write_safetensors(&text_weights, &tensors).unwrap();
     assert!(expect_err(root).contains("'text_model.encoder.layers.2.mlp.fc1.weight' is not used"));
-    let tensors: Vec<_> = read_all(&text_weights).into_iter().filter(|(k, _, _)| k != "text_model.final_layer_norm.bias" && !k.contains("layers.2")).collect();
+    let tensors: Vec<_> = read_all(&text_weights)
+        .into_iter()
+        .filter(|(k, _, _)| k != "text_model.final_layer_norm.bias" && !k.contains("layers.2"))
+        .collect();
     write_safetensors(&text_weights, &tensors).unwrap();
     assert!(expect_err(root).contains("no tensor 'text_model.final_layer_norm.bias'"));
     // NaN weights.
@@ -268,7 +299,13 @@ fn read_all(path: &Path) -> Vec<(String, Vec<usize>, Vec<f32>)> {
     let mut out: Vec<_> = file
         .tensors()
         .into_iter()
-        .map(|(k, v)| (k, v.shape().to_vec(), v.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()))
+        .map(|(k, v)| {
+            (
+                k,
+                v.shape().to_vec(),
+                v.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect(),
+            )
+        })
         .collect();
     out.sort_by(|a, b| a.0.cmp(&b.0));
     out
@@ -281,18 +318,25 @@ fn vae_reads_the_older_attention_key_names() {
     let device = Device::default();
     let vae_dir = dir.path().join("vae");
     let image = seeded([1, 3, 16, 16], 11, &device).mul_scalar(0.5);
-    let before = values(srif_studio::pipeline::morph::diffusion::sd::vae::Vae::load(&vae_dir, &device).unwrap().encode(image.clone()));
+    let before = values(
+        srif_studio::pipeline::morph::diffusion::sd::vae::Vae::load(&vae_dir, &device).unwrap().encode(image.clone()),
+    );
     let path = vae_dir.join("diffusion_pytorch_model.safetensors");
     let renamed: Vec<_> = read_all(&path)
         .into_iter()
         .map(|(k, s, v)| {
-            let k = k.replace("attentions.0.to_q.", "attentions.0.query.").replace("attentions.0.to_k.", "attentions.0.key.");
-            let k = k.replace("attentions.0.to_v.", "attentions.0.value.").replace("attentions.0.to_out.0.", "attentions.0.proj_attn.");
+            let k = k
+                .replace("attentions.0.to_q.", "attentions.0.query.")
+                .replace("attentions.0.to_k.", "attentions.0.key.");
+            let k = k
+                .replace("attentions.0.to_v.", "attentions.0.value.")
+                .replace("attentions.0.to_out.0.", "attentions.0.proj_attn.");
             (k, s, v)
         })
         .collect();
     assert!(renamed.iter().any(|(k, _, _)| k == "encoder.mid_block.attentions.0.proj_attn.weight"));
     write_safetensors(&path, &renamed).unwrap();
-    let after = values(srif_studio::pipeline::morph::diffusion::sd::vae::Vae::load(&vae_dir, &device).unwrap().encode(image));
+    let after =
+        values(srif_studio::pipeline::morph::diffusion::sd::vae::Vae::load(&vae_dir, &device).unwrap().encode(image));
     assert_eq!(max_abs_diff(&before, &after), 0.0);
 }

@@ -32,7 +32,9 @@ fn heat_geodesics_on_a_sphere_match_great_circle_distance() {
     let g = HeatGeodesics::new(&m, HEAT_TIME_FACTOR).unwrap();
     let d = g.distances_from(0);
     let p0 = m.positions[0];
-    let err: f64 = m.positions.iter().zip(&d).map(|(p, &di)| (di - (p.dot(p0).clamp(-1.0, 1.0) as f64).acos()).abs()).sum::<f64>() / m.positions.len() as f64;
+    let err: f64 =
+        m.positions.iter().zip(&d).map(|(p, &di)| (di - (p.dot(p0).clamp(-1.0, 1.0) as f64).acos()).abs()).sum::<f64>()
+            / m.positions.len() as f64;
     eprintln!("sphere: mean absolute error {err:.4} (of distances up to pi)");
     assert!(err / std::f64::consts::PI < 0.02, "mean error {err}");
     assert!((g.area() - 4.0 * std::f64::consts::PI).abs() < 0.05 * 4.0 * std::f64::consts::PI);
@@ -56,7 +58,13 @@ fn metrics_of_known_maps() {
     assert_eq!(dirichlet_energy(&m, &m, &constant), 0.0);
     assert!(bijectivity(&m, &m, &constant, &constant) > 0.1);
     // A map onto the antipode: every error is half the great circle over sqrt(area).
-    let antipode: Vec<usize> = m.positions.iter().map(|p| m.positions.iter().enumerate().min_by(|a, b| a.1.distance(-*p).total_cmp(&b.1.distance(-*p))).unwrap().0).collect();
+    let antipode: Vec<usize> = m
+        .positions
+        .iter()
+        .map(|p| {
+            m.positions.iter().enumerate().min_by(|a, b| a.1.distance(-*p).total_cmp(&b.1.distance(-*p))).unwrap().0
+        })
+        .collect();
     let e = geodesic_errors(&g, &antipode, &pairs).errors;
     let expected = std::f64::consts::PI / (4.0 * std::f64::consts::PI).sqrt();
     let mean = e.iter().sum::<f64>() / e.len() as f64;
@@ -74,11 +82,13 @@ fn data(name: &str) -> std::path::PathBuf {
 #[test]
 fn heat_geodesics_match_exact_geodesics_on_a_body() {
     use srif_studio::geometry::io::{LoadOptions, load_mesh};
-    let fixture: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(data("gt-dev/mh_base_exact_geodesics.json")).unwrap()).unwrap();
+    let fixture: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(data("gt-dev/mh_base_exact_geodesics.json")).unwrap()).unwrap();
     let mesh = load_mesh(&data("gt-dev/mh_base.obj"), &LoadOptions::default()).unwrap().mesh;
     assert_eq!(mesh.vertex_count() as u64, fixture["vertices"].as_u64().unwrap());
     let g = HeatGeodesics::new(&mesh, HEAT_TIME_FACTOR).unwrap();
-    let probes: Vec<usize> = fixture["probes"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).collect();
+    let probes: Vec<usize> =
+        fixture["probes"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).collect();
     let (mut rel_sum, mut count, mut worst_mean) = (0.0, 0, 0.0f64);
     for (s, row) in fixture["sources"].as_array().unwrap().iter().zip(fixture["distances"].as_array().unwrap()) {
         let d = g.distances_from(s.as_u64().unwrap() as usize);
@@ -97,7 +107,11 @@ fn heat_geodesics_match_exact_geodesics_on_a_body() {
         count += n;
     }
     let mean = rel_sum / count as f64;
-    eprintln!("MakeHuman body: heat vs exact geodesics, mean relative error {:.2}% (worst source {:.2}%)", 100.0 * mean, 100.0 * worst_mean);
+    eprintln!(
+        "MakeHuman body: heat vs exact geodesics, mean relative error {:.2}% (worst source {:.2}%)",
+        100.0 * mean,
+        100.0 * worst_mean
+    );
     assert!(mean < 0.05, "mean relative error {mean}");
     assert!(worst_mean < 0.08, "worst per-source mean relative error {worst_mean}");
 }
@@ -131,7 +145,8 @@ fn pair_lists_and_landmark_files() {
     use srif_studio::eval::dataset::*;
     let dir = tempfile::tempdir().unwrap();
     let list = dir.path().join("pairs.txt");
-    std::fs::write(&list, "# header\na.obj b.obj\n\n/abs/c.off d.off gt.txt  # dense truth\n1.off 2.off 1.vts 2.vts\n").unwrap();
+    std::fs::write(&list, "# header\na.obj b.obj\n\n/abs/c.off d.off gt.txt  # dense truth\n1.off 2.off 1.vts 2.vts\n")
+        .unwrap();
     let pairs = read_pair_list(&list).unwrap();
     assert_eq!(pairs.len(), 3);
     assert_eq!(pairs[0].source, dir.path().join("a.obj"));
@@ -193,7 +208,13 @@ fn srif_eval_on_a_two_pair_list_writes_every_output() {
         .status()
         .unwrap();
     assert!(status.success());
-    for f in ["results.csv", "results.md", "curves.png", "curves/wuson_anim0_bind__wuson_anim0_t00.png", "runs/wuson_anim0_bind__wuson_anim0_t02/registered.obj"] {
+    for f in [
+        "results.csv",
+        "results.md",
+        "curves.png",
+        "curves/wuson_anim0_bind__wuson_anim0_t00.png",
+        "runs/wuson_anim0_bind__wuson_anim0_t02/registered.obj",
+    ] {
         assert!(out.join(f).is_file(), "{f} missing");
     }
     let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();

@@ -14,7 +14,10 @@ fn data(name: &str) -> PathBuf {
 fn pair_list(dir: &Path) -> PathBuf {
     let gt = data("gt-dev");
     let list = dir.join("pairs.txt");
-    let lines: String = ["t00", "t01", "t02"].iter().map(|t| format!("{0}/wuson_anim0_bind.obj {0}/wuson_anim0_{t}.obj\n", gt.display())).collect();
+    let lines: String = ["t00", "t01", "t02"]
+        .iter()
+        .map(|t| format!("{0}/wuson_anim0_bind.obj {0}/wuson_anim0_{t}.obj\n", gt.display()))
+        .collect();
     std::fs::write(&list, lines).expect("pairs");
     list
 }
@@ -40,7 +43,10 @@ fn merge(out: &Path) -> (bool, String) {
 /// results.csv without the wall-time column.
 fn rows(out: &Path) -> Vec<String> {
     let csv = std::fs::read_to_string(out.join("results.csv")).expect("results.csv");
-    csv.lines().skip(1).map(|l| l.split(',').enumerate().filter(|(i, _)| *i != 2).map(|(_, v)| v).collect::<Vec<_>>().join(",")).collect()
+    csv.lines()
+        .skip(1)
+        .map(|l| l.split(',').enumerate().filter(|(i, _)| *i != 2).map(|(_, v)| v).collect::<Vec<_>>().join(","))
+        .collect()
 }
 
 #[test]
@@ -104,7 +110,14 @@ fn shards_merge_into_the_unsharded_table() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("other settings"), "{}", String::from_utf8_lossy(&o.stderr));
     // A failing pair is its result: the shard goes on.
     let broken = dir.path().join("broken.txt");
-    std::fs::write(&broken, format!("{0}/wuson_anim0_bind.obj {0}/no_such.obj\n{0}/wuson_anim0_bind.obj {0}/wuson_anim0_t00.obj\n", data("gt-dev").display())).expect("list");
+    std::fs::write(
+        &broken,
+        format!(
+            "{0}/wuson_anim0_bind.obj {0}/no_such.obj\n{0}/wuson_anim0_bind.obj {0}/wuson_anim0_t00.obj\n",
+            data("gt-dev").display()
+        ),
+    )
+    .expect("list");
     let out = dir.path().join("broken");
     let (ok, log) = eval(&broken, &out, &[]);
     assert!(ok, "{log}");

@@ -24,7 +24,8 @@ fn export_writes_meshes_morph_glb_gif_and_png_frames() {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    let (a, b) = (root.join("tests/data/gt-dev/wuson_anim0_bind.obj"), root.join("tests/data/gt-dev/wuson_anim0_t03.obj"));
+    let (a, b) =
+        (root.join("tests/data/gt-dev/wuson_anim0_bind.obj"), root.join("tests/data/gt-dev/wuson_anim0_t03.obj"));
     let out = Command::new(env!("CARGO_BIN_EXE_srif"))
         .arg("register")
         .arg(&a)
@@ -35,7 +36,12 @@ fn export_writes_meshes_morph_glb_gif_and_png_frames() {
         .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
 
-    let (obj, glb, gif, pngs) = (dir.path().join("t1.obj"), dir.path().join("morph.glb"), dir.path().join("sweep.gif"), dir.path().join("frames"));
+    let (obj, glb, gif, pngs) = (
+        dir.path().join("t1.obj"),
+        dir.path().join("morph.glb"),
+        dir.path().join("sweep.gif"),
+        dir.path().join("frames"),
+    );
     let out = srif(&["export"], &[&run]);
     assert!(!out.status.success(), "nothing to export is an error");
     let out = Command::new(env!("CARGO_BIN_EXE_srif"))
@@ -57,7 +63,8 @@ fn export_writes_meshes_morph_glb_gif_and_png_frames() {
     let exported = load_mesh(&obj, &LoadOptions::default()).unwrap().mesh;
     let registered = load_mesh(&run.join("registered.obj"), &LoadOptions::default()).unwrap().mesh;
     assert_eq!(exported.faces, registered.faces);
-    let worst = exported.positions.iter().zip(&registered.positions).map(|(p, q)| p.distance(*q)).fold(0.0f32, f32::max);
+    let worst =
+        exported.positions.iter().zip(&registered.positions).map(|(p, q)| p.distance(*q)).fold(0.0f32, f32::max);
     assert!(worst < 1e-4, "t = 1 equals registered.obj ({worst})");
 
     // The GLB parses back with 4 morph targets and a 5-keyframe animation.
@@ -71,7 +78,8 @@ fn export_writes_meshes_morph_glb_gif_and_png_frames() {
     assert_eq!(reader.read_inputs().unwrap().count(), 5);
 
     // The GIF has the requested frames, and so does the PNG folder; the morph moves.
-    let decoder = image::codecs::gif::GifDecoder::new(std::io::BufReader::new(std::fs::File::open(&gif).unwrap())).unwrap();
+    let decoder =
+        image::codecs::gif::GifDecoder::new(std::io::BufReader::new(std::fs::File::open(&gif).unwrap())).unwrap();
     let frames = decoder.into_frames().collect_frames().unwrap();
     assert_eq!(frames.len(), 5);
     assert_eq!(std::fs::read_dir(&pngs).unwrap().count(), 5);
@@ -109,7 +117,9 @@ fn register_and_export_write_per_vertex_results_in_the_files_vertex_order() {
         .output()
         .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let read_map = |name: &str| -> Vec<usize> { std::fs::read_to_string(run.join(name)).unwrap().lines().map(|l| l.trim().parse().unwrap()).collect() };
+    let read_map = |name: &str| -> Vec<usize> {
+        std::fs::read_to_string(run.join(name)).unwrap().lines().map(|l| l.trim().parse().unwrap()).collect()
+    };
     let (s2t, t2s) = (read_map("s2t.txt"), read_map("t2s.txt"));
     assert_eq!(s2t.len(), file_vertices, "one line per vertex of the source file");
     assert_eq!(t2s.len(), target_vertices);
@@ -124,15 +134,23 @@ fn register_and_export_write_per_vertex_results_in_the_files_vertex_order() {
     }
     // t2s names file vertices: the first of each welded group.
     assert!(t2s.iter().all(|&i| order.first_file_vertex[order.welded_of[i] as usize] as usize == i));
-    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("report.json")).unwrap()).unwrap();
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("report.json")).unwrap()).unwrap();
     assert_eq!(report["file_vertices"]["source"].as_u64(), Some(file_vertices as u64));
 
     // The export at t = 1 is the registered mesh, in the same order.
     let obj = dir.path().join("t1.obj");
-    let out = Command::new(env!("CARGO_BIN_EXE_srif")).arg("export").arg(&run).args(["--t", "1", "--obj"]).arg(&obj).output().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_srif"))
+        .arg("export")
+        .arg(&run)
+        .args(["--t", "1", "--obj"])
+        .arg(&obj)
+        .output()
+        .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let exported = load_mesh(&obj, &LoadOptions::default()).unwrap().mesh;
     assert_eq!((exported.vertex_count(), &exported.faces), (file_vertices, &registered.faces));
-    let worst = exported.positions.iter().zip(&registered.positions).map(|(p, q)| p.distance(*q)).fold(0.0f32, f32::max);
+    let worst =
+        exported.positions.iter().zip(&registered.positions).map(|(p, q)| p.distance(*q)).fold(0.0f32, f32::max);
     assert!(worst < 1e-3, "export at t = 1 differs from registered.obj by {worst}");
 }

@@ -16,7 +16,11 @@ fn root() -> PathBuf {
 }
 
 fn srif(args: &[&std::ffi::OsStr]) {
-    let o = Command::new(env!("CARGO_BIN_EXE_srif")).args(args).env("XDG_RUNTIME_DIR", std::env::var("XDG_RUNTIME_DIR").unwrap_or_else(|_| "/tmp".into())).output().expect("srif runs");
+    let o = Command::new(env!("CARGO_BIN_EXE_srif"))
+        .args(args)
+        .env("XDG_RUNTIME_DIR", std::env::var("XDG_RUNTIME_DIR").unwrap_or_else(|_| "/tmp".into()))
+        .output()
+        .expect("srif runs");
     assert!(o.status.success(), "srif {args:?}: {}", String::from_utf8_lossy(&o.stderr));
 }
 
@@ -53,9 +57,15 @@ fn max_abs_difference(a: &[[f64; 3]], b: &[[f64; 3]]) -> f64 {
 
 /// teapot_a with UVs and a 16×16 base-colour image.
 fn textured_teapot() -> Mesh {
-    let mut mesh: Mesh = load_mesh(&root().join("assets/teapot_a.obj"), &LoadOptions { weld: true, weld_tolerance: 0.0 }).expect("teapot").mesh;
+    let mut mesh: Mesh =
+        load_mesh(&root().join("assets/teapot_a.obj"), &LoadOptions { weld: true, weld_tolerance: 0.0 })
+            .expect("teapot")
+            .mesh;
     mesh.uvs = Some(mesh.positions.iter().map(|p| glam::Vec2::new(p.x.fract().abs(), p.y.fract().abs())).collect());
-    mesh.texture = Some(Texture { source_path: None, image: image::RgbaImage::from_fn(16, 16, |x, y| image::Rgba([(x * 16) as u8, (y * 16) as u8, 128, 255])) });
+    mesh.texture = Some(Texture {
+        source_path: None,
+        image: image::RgbaImage::from_fn(16, 16, |x, y| image::Rgba([(x * 16) as u8, (y * 16) as u8, 128, 255])),
+    });
     mesh
 }
 
@@ -77,12 +87,35 @@ fn textured_teapot_exports(frames: usize) -> Exports {
     save_mesh(&mesh, &source).expect("textured obj");
     let run = d.join("run");
     let target = root().join("assets/teapot_b.obj");
-    srif(&["register".as_ref(), source.as_os_str(), target.as_os_str(), "--out".as_ref(), run.as_os_str(), "--steps".as_ref(), "30".as_ref(), "--points".as_ref(), "200".as_ref(), "--hidden".as_ref(), "16".as_ref()]);
+    srif(&[
+        "register".as_ref(),
+        source.as_os_str(),
+        target.as_os_str(),
+        "--out".as_ref(),
+        run.as_os_str(),
+        "--steps".as_ref(),
+        "30".as_ref(),
+        "--points".as_ref(),
+        "200".as_ref(),
+        "--hidden".as_ref(),
+        "16".as_ref(),
+    ]);
     let out = d.join("out");
     std::fs::create_dir_all(&out).expect("mkdir");
     let (at_zero, at_half, morph) = (out.join("at_zero.obj"), out.join("at_half.obj"), out.join("morph.glb"));
     let frames = frames.to_string();
-    srif(&["export".as_ref(), run.as_os_str(), "--glb".as_ref(), morph.as_os_str(), "--frames".as_ref(), frames.as_ref(), "--t".as_ref(), "0.5".as_ref(), "--obj".as_ref(), at_half.as_os_str()]);
+    srif(&[
+        "export".as_ref(),
+        run.as_os_str(),
+        "--glb".as_ref(),
+        morph.as_os_str(),
+        "--frames".as_ref(),
+        frames.as_ref(),
+        "--t".as_ref(),
+        "0.5".as_ref(),
+        "--obj".as_ref(),
+        at_half.as_os_str(),
+    ]);
     srif(&["export".as_ref(), run.as_os_str(), "--t".as_ref(), "0".as_ref(), "--obj".as_ref(), at_zero.as_os_str()]);
     Exports { _dir: dir, at_zero, at_half, morph }
 }
@@ -91,21 +124,36 @@ fn textured_teapot_exports(frames: usize) -> Exports {
 fn three_js_plays_the_morph_glb_to_the_mesh_we_export_at_half() {
     let chromium = std::env::var("CHROMIUM").unwrap_or_else(|_| "chromium".into());
     if !(have("node", runs("node", "--version"), "node")
-        && have("three", root().join("bench/tools/node_modules/three/build/three.module.js").is_file(), "bench/tools/node_modules/three")
+        && have(
+            "three",
+            root().join("bench/tools/node_modules/three/build/three.module.js").is_file(),
+            "bench/tools/node_modules/three",
+        )
         && have("chromium", runs(&chromium, "--version"), "chromium"))
     {
         return;
     }
     let e = textured_teapot_exports(5);
     let out = e.morph.parent().expect("dir").to_path_buf();
-    let o = Command::new("node").arg(root().join("bench/tools/three_morph.mjs")).arg(&e.morph).arg("0.5").arg(&out).output().expect("node runs");
+    let o = Command::new("node")
+        .arg(root().join("bench/tools/three_morph.mjs"))
+        .arg(&e.morph)
+        .arg("0.5")
+        .arg(&out)
+        .output()
+        .expect("node runs");
     assert!(o.status.success(), "three_morph.mjs: {}", String::from_utf8_lossy(&o.stderr));
-    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("three_result.json")).expect("result")).expect("json");
-    println!("three.js r{}: clip {} of {} s at {} s, influences {}", r["three_revision"], r["clip"], r["duration"], r["time"], r["influences"]);
+    let r: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("three_result.json")).expect("result")).expect("json");
+    println!(
+        "three.js r{}: clip {} of {} s at {} s, influences {}",
+        r["three_revision"], r["clip"], r["duration"], r["time"], r["influences"]
+    );
     assert_eq!(r["morph_targets"], 4);
     assert!((r["duration"].as_f64().unwrap_or(0.0) - 3.0).abs() < 1e-6, "{}", r["duration"]);
     // t = 0.5 is keyframe 2 of 5: the second target fully on, the others off.
-    let influences: Vec<f64> = r["influences"].as_array().expect("influences").iter().filter_map(|v| v.as_f64()).collect();
+    let influences: Vec<f64> =
+        r["influences"].as_array().expect("influences").iter().filter_map(|v| v.as_f64()).collect();
     assert_eq!(influences.len(), 4);
     for (j, w) in influences.iter().enumerate() {
         assert!((w - if j == 1 { 1.0 } else { 0.0 }).abs() < 1e-4, "influences {influences:?}");
@@ -116,7 +164,9 @@ fn three_js_plays_the_morph_glb_to_the_mesh_we_export_at_half() {
     assert_eq!(three.len(), ours.len(), "vertex count");
     let error = max_abs_difference(&three, &ours);
     let moved = max_abs_difference(&obj_vertices(&e.at_zero), &ours);
-    println!("three.js at t = 0.5 vs srif export --t 0.5: max |difference| {error:.2e} (the shape moves {moved:.3} from t = 0)");
+    println!(
+        "three.js at t = 0.5 vs srif export --t 0.5: max |difference| {error:.2e} (the shape moves {moved:.3} from t = 0)"
+    );
     assert!(moved > 1e-3, "the morph hardly moves ({moved}), so this test would prove nothing");
     assert!(error < 1e-5, "three.js's vertices differ from the exported mesh by {error}");
     // The picture has the shape in it: a good share of pixels differ from the background.
@@ -151,7 +201,16 @@ fn blender_imports_the_textured_obj_and_the_morph_glb() {
     let text = std::fs::read_to_string(&e.at_half).expect("obj");
     let faces = text.lines().filter(|l| l.starts_with("f ")).count();
     let (obj, glb) = (&r["obj"], &r["glb"]);
-    println!("Blender {}: OBJ {} vertices, UVs {}, images {}; GLB shape keys {}, frames {} at {} fps", r["blender"], obj["vertices"], obj["uv_layers"], obj["images"], glb["shape_keys"], glb["frame_range"], glb["fps"]);
+    println!(
+        "Blender {}: OBJ {} vertices, UVs {}, images {}; GLB shape keys {}, frames {} at {} fps",
+        r["blender"],
+        obj["vertices"],
+        obj["uv_layers"],
+        obj["images"],
+        glb["shape_keys"],
+        glb["frame_range"],
+        glb["fps"]
+    );
     for m in [obj, glb] {
         assert_eq!(m["vertices"].as_u64(), Some(ours.len() as u64));
         assert_eq!(m["faces"].as_u64(), Some(faces as u64));
@@ -171,7 +230,12 @@ fn blender_imports_the_textured_obj_and_the_morph_glb() {
     assert!(((range[1] - range[0]) - 3.0 * fps).abs() < 1.0, "frame range {range:?} at {fps} fps");
     // Played to t = 0.5, Blender's GLB is the OBJ we export at t = 0.5 (both turned Z-up).
     let blender_positions = |m: &serde_json::Value| -> Vec<[f64; 3]> {
-        m["positions"].as_array().expect("positions").iter().map(|p| [0, 1, 2].map(|k| p[k].as_f64().unwrap_or(f64::NAN))).collect()
+        m["positions"]
+            .as_array()
+            .expect("positions")
+            .iter()
+            .map(|p| [0, 1, 2].map(|k| p[k].as_f64().unwrap_or(f64::NAN)))
+            .collect()
     };
     let ours_z_up: Vec<[f64; 3]> = ours.iter().map(|p| [p[0], -p[2], p[1]]).collect();
     let obj_error = max_abs_difference(&blender_positions(obj), &ours_z_up);
@@ -181,7 +245,13 @@ fn blender_imports_the_textured_obj_and_the_morph_glb() {
 }
 #[test]
 fn every_glb_we_write_passes_the_khronos_validator() {
-    if !(have("node", runs("node", "--version"), "node") && have("gltf-validator", root().join("bench/tools/node_modules/gltf-validator").is_dir(), "bench/tools/node_modules/gltf-validator")) {
+    if !(have("node", runs("node", "--version"), "node")
+        && have(
+            "gltf-validator",
+            root().join("bench/tools/node_modules/gltf-validator").is_dir(),
+            "bench/tools/node_modules/gltf-validator",
+        ))
+    {
         return;
     }
     let dir = tempfile::tempdir().expect("tempdir");
@@ -193,10 +263,33 @@ fn every_glb_we_write_passes_the_khronos_validator() {
     srif(&["convert".as_ref(), a.as_os_str(), converted.as_os_str()]);
     // 2. A registration's morph (morph targets + animation) and the mesh at t.
     let run = d.join("run");
-    srif(&["register".as_ref(), a.as_os_str(), b.as_os_str(), "--out".as_ref(), run.as_os_str(), "--steps".as_ref(), "5".as_ref(), "--points".as_ref(), "100".as_ref(), "--hidden".as_ref(), "16".as_ref()]);
+    srif(&[
+        "register".as_ref(),
+        a.as_os_str(),
+        b.as_os_str(),
+        "--out".as_ref(),
+        run.as_os_str(),
+        "--steps".as_ref(),
+        "5".as_ref(),
+        "--points".as_ref(),
+        "100".as_ref(),
+        "--hidden".as_ref(),
+        "16".as_ref(),
+    ]);
     let morph = d.join("morph.glb");
     let at_t = d.join("at_t.obj");
-    srif(&["export".as_ref(), run.as_os_str(), "--glb".as_ref(), morph.as_os_str(), "--frames".as_ref(), "6".as_ref(), "--t".as_ref(), "0.5".as_ref(), "--obj".as_ref(), at_t.as_os_str()]);
+    srif(&[
+        "export".as_ref(),
+        run.as_os_str(),
+        "--glb".as_ref(),
+        morph.as_os_str(),
+        "--frames".as_ref(),
+        "6".as_ref(),
+        "--t".as_ref(),
+        "0.5".as_ref(),
+        "--obj".as_ref(),
+        at_t.as_os_str(),
+    ]);
     let at_t_glb = d.join("at_t.glb");
     srif(&["convert".as_ref(), at_t.as_os_str(), at_t_glb.as_os_str()]);
     // 3. A textured mesh (UVs and a base-colour image), as File > Export writes with a texture.
@@ -215,16 +308,29 @@ fn every_glb_we_write_passes_the_khronos_validator() {
     // 5. The morph of a textured source (morph targets, animation, UVs and its image).
     let textured_exports = textured_teapot_exports(5);
     let files = [&converted, &morph, &at_t_glb, &textured, &points, &textured_exports.morph, &broken];
-    let o = Command::new("node").arg(root().join("bench/tools/validate_gltf.mjs")).args(files.iter().map(|p| p.as_os_str())).output().expect("node runs");
+    let o = Command::new("node")
+        .arg(root().join("bench/tools/validate_gltf.mjs"))
+        .args(files.iter().map(|p| p.as_os_str()))
+        .output()
+        .expect("node runs");
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let text = String::from_utf8_lossy(&o.stdout);
     let reports: Vec<serde_json::Value> = text.lines().map(|l| serde_json::from_str(l).expect("a JSON line")).collect();
     assert_eq!(reports.len(), files.len(), "{text}");
     let (broken_report, reports) = reports.split_last().expect("reports");
-    assert!(broken_report["errors"].as_u64().unwrap_or(0) > 0, "the validator passed a truncated file: {broken_report}");
+    assert!(
+        broken_report["errors"].as_u64().unwrap_or(0) > 0,
+        "the validator passed a truncated file: {broken_report}"
+    );
     for r in reports {
         println!("{r}");
-        assert_eq!((r["errors"].as_u64(), r["warnings"].as_u64()), (Some(0), Some(0)), "{}: {}", r["file"], r["messages"]);
+        assert_eq!(
+            (r["errors"].as_u64(), r["warnings"].as_u64()),
+            (Some(0), Some(0)),
+            "{}: {}",
+            r["file"],
+            r["messages"]
+        );
     }
 }
 
@@ -245,7 +351,11 @@ fn splat_frames_read_in_plyfile_with_the_3dgs_attribute_names() {
     };
     let path = dir.path().join("frame00.ply");
     write_gaussian_ply(&cloud, &path).expect("write");
-    let o = Command::new("python3").arg(root().join("bench/tools/read_splat_ply.py")).arg(&path).output().expect("python runs");
+    let o = Command::new("python3")
+        .arg(root().join("bench/tools/read_splat_ply.py"))
+        .arg(&path)
+        .output()
+        .expect("python runs");
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let r: serde_json::Value = serde_json::from_slice(&o.stdout).expect("json");
     assert_eq!(r["count"], 40);

@@ -44,7 +44,10 @@ fn chamfer_matches_brute_force_and_finite_differences() {
     let dev = device();
     let pred = random_points(40, 1);
     let target = random_points(30, 2);
-    let brute = |a: &[Vec3], b: &[Vec3]| a.iter().map(|p| b.iter().map(|q| p.distance_squared(*q)).fold(f32::MAX, f32::min)).sum::<f32>() / a.len() as f32;
+    let brute = |a: &[Vec3], b: &[Vec3]| {
+        a.iter().map(|p| b.iter().map(|q| p.distance_squared(*q)).fold(f32::MAX, f32::min)).sum::<f32>()
+            / a.len() as f32
+    };
     let expected = brute(&pred, &target) + brute(&target, &pred);
     let tgt = CloudTarget::new(target.clone(), &dev).unwrap();
     let x = points_tensor(&pred, &dev).require_grad();
@@ -59,8 +62,13 @@ fn chamfer_matches_brute_force_and_finite_differences() {
         plus[i][c] += eps;
         let mut minus = pred.clone();
         minus[i][c] -= eps;
-        let fd = ((brute(&plus, &target) + brute(&target, &plus)) - (brute(&minus, &target) + brute(&target, &minus))) / (2.0 * eps);
-        assert!((fd - g[k]).abs() < 2e-3 + 0.02 * fd.abs(), "coordinate {k}: autodiff {} vs finite differences {fd}", g[k]);
+        let fd = ((brute(&plus, &target) + brute(&target, &plus)) - (brute(&minus, &target) + brute(&target, &minus)))
+            / (2.0 * eps);
+        assert!(
+            (fd - g[k]).abs() < 2e-3 + 0.02 * fd.abs(),
+            "coordinate {k}: autodiff {} vs finite differences {fd}",
+            g[k]
+        );
     }
 }
 
@@ -69,12 +77,17 @@ fn chamfer_matches_brute_force_and_finite_differences() {
 fn solvers_integrate_a_linear_ode_to_its_closed_form() {
     let dev = device();
     // Rows of A^T, so that x A^T = (A x^T)^T.
-    let a_t = Tensor::<2>::from_data(TensorData::new(vec![0.0f32, 1.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, -0.5], [3, 3]), &dev);
+    let a_t =
+        Tensor::<2>::from_data(TensorData::new(vec![0.0f32, 1.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, -0.5], [3, 3]), &dev);
     let f = |x: Tensor<2>, _s: f32| x.matmul(a_t.clone());
     let y0 = vec![Vec3::new(1.0, 0.0, 1.0), Vec3::new(0.3, -0.7, 2.0)];
-    let closed = |p: Vec3, s: f32| Vec3::new(p.x * s.cos() - p.y * s.sin(), p.x * s.sin() + p.y * s.cos(), p.z * (-0.5 * s).exp());
+    let closed = |p: Vec3, s: f32| {
+        Vec3::new(p.x * s.cos() - p.y * s.sin(), p.x * s.sin() + p.y * s.cos(), p.z * (-0.5 * s).exp())
+    };
     let times = [0.0f32, 0.5, 1.0, 2.0];
-    for (solver, tol) in [(Solver::Rk4 { steps_per_unit: 8 }, 2e-5), (Solver::Dopri5 { atol: 1e-6, rtol: 1e-6, max_steps: 500 }, 2e-5)] {
+    for (solver, tol) in
+        [(Solver::Rk4 { steps_per_unit: 8 }, 2e-5), (Solver::Dopri5 { atol: 1e-6, rtol: 1e-6, max_steps: 500 }, 2e-5)]
+    {
         let (states, stats) = integrate(&f, points_tensor(&y0, &dev), &times, &solver).unwrap();
         for (state, &t) in states.iter().zip(&times) {
             let got = srif_studio::pipeline::flow::loss::tensor_points(state);
@@ -115,7 +128,9 @@ fn loss_of(net: &FlowNet, src: &[Vec3], tgt: &CloudTarget, nb: &Neighbourhood) -
     let end = net.end_time();
     let end2 = end.clone().unsqueeze_dim::<2>(0);
     let f = |x: Tensor<2>, s: f32| net.velocity(x, end.clone() * s) * end2.clone();
-    let (states, _) = integrate(&f, net.to_flow_space(points_tensor(src, &dev)), &[0.0, 1.0], &Solver::Rk4 { steps_per_unit: 4 }).unwrap();
+    let (states, _) =
+        integrate(&f, net.to_flow_space(points_tensor(src, &dev)), &[0.0, 1.0], &Solver::Rk4 { steps_per_unit: 4 })
+            .unwrap();
     let y = net.from_flow_space(states[1].clone());
     chamfer(y.clone(), tgt) * 10.0 + arap_energy(y, nb) * 2.0
 }
@@ -210,13 +225,16 @@ fn training_registers_a_twisted_copy_of_a_real_mesh() {
         twisted + Vec3::new(0.0, 0.15 * a * twisted.x * twisted.x, 0.0)
     };
     let tgt: Vec<Vec3> = src.positions.iter().map(|&p| warp(p, 1.0)).collect();
-    let guidance: Vec<GuidanceCloud> =
-        [0.25f32, 0.5, 0.75].iter().map(|&s| GuidanceCloud { time: s, points: src.positions.iter().map(|&p| warp(p, s)).collect() }).collect();
+    let guidance: Vec<GuidanceCloud> = [0.25f32, 0.5, 0.75]
+        .iter()
+        .map(|&s| GuidanceCloud { time: s, points: src.positions.iter().map(|&p| warp(p, s)).collect() })
+        .collect();
     let before = mean_error(&src.positions, &tgt);
     let settings = FlowSettings { learning_rate: 5e-3, ..quick_settings(150, 300) };
     let mut results = Vec::new();
     for g in [&[][..], &guidance[..]] {
-        let out = train_flow(&src.positions, &src.faces, &tgt, g, &settings, &mut |_, _| {}, &AtomicBool::new(false)).unwrap();
+        let out = train_flow(&src.positions, &src.faces, &tgt, g, &settings, &mut |_, _| {}, &AtomicBool::new(false))
+            .unwrap();
         let first = out.history.first().unwrap().chamfer_target;
         let last = out.history.last().unwrap().chamfer_target;
         let after = mean_error(&out.weights.deform(&src.positions, 1.0, 16), &tgt);
@@ -230,7 +248,10 @@ fn training_registers_a_twisted_copy_of_a_real_mesh() {
         assert!(after < 0.9 * before, "vertices move towards their true positions: {before} -> {after}");
         results.push((after, halfway));
     }
-    assert!(results[1].1 < results[0].1, "guidance clouds pull the middle of the morph onto the half-way shape: {results:?}");
+    assert!(
+        results[1].1 < results[0].1,
+        "guidance clouds pull the middle of the morph onto the half-way shape: {results:?}"
+    );
 }
 
 #[test]
@@ -242,11 +263,23 @@ fn training_on_the_wuson_pose_pair_beats_rigid_registration() {
     let icp = icp_align(&tgt.positions, &src.positions, &Alignment::default(), 50, false).unwrap();
     let rigid: Vec<Vec3> = src.positions.iter().map(|&p| icp.alignment.apply(p)).collect();
     let rigid_err = mean_error(&rigid, &tgt.positions);
-    let out = train_flow(&src.positions, &src.faces, &tgt.positions, &[], &quick_settings(150, 400), &mut |_, _| {}, &AtomicBool::new(false)).unwrap();
+    let out = train_flow(
+        &src.positions,
+        &src.faces,
+        &tgt.positions,
+        &[],
+        &quick_settings(150, 400),
+        &mut |_, _| {},
+        &AtomicBool::new(false),
+    )
+    .unwrap();
     let moved = out.weights.deform(&src.positions, 1.0, 16);
     let flow_err = mean_error(&moved, &tgt.positions);
     let (first, last) = (out.history[0].chamfer_target, out.history.last().unwrap().chamfer_target);
-    eprintln!("wuson: identity {identity:.4}, rigid ICP {rigid_err:.4}, flow {flow_err:.4}; Chamfer {first:.5} -> {last:.5} ({:.1} s)", out.seconds);
+    eprintln!(
+        "wuson: identity {identity:.4}, rigid ICP {rigid_err:.4}, flow {flow_err:.4}; Chamfer {first:.5} -> {last:.5} ({:.1} s)",
+        out.seconds
+    );
     assert!(last < 0.5 * first, "Chamfer drops: {first} -> {last}");
     assert!(flow_err < 0.9 * identity.min(rigid_err), "flow {flow_err} vs identity {identity} and rigid {rigid_err}");
     // Refinement after the flow, as `register` runs it.
@@ -266,12 +299,20 @@ fn training_reports_progress_and_cancels() {
     let cancel = AtomicBool::new(false);
     let mut seen = Vec::new();
     let settings = FlowSettings { preview_every: 2, ..quick_settings(50, 60) };
-    let out = train_flow(&src, &[], &tgt, &[], &settings, &mut |p, preview| {
-        seen.push((p.step, preview.is_some()));
-        if p.step == 5 {
-            cancel.store(true, Ordering::Relaxed);
-        }
-    }, &cancel)
+    let out = train_flow(
+        &src,
+        &[],
+        &tgt,
+        &[],
+        &settings,
+        &mut |p, preview| {
+            seen.push((p.step, preview.is_some()));
+            if p.step == 5 {
+                cancel.store(true, Ordering::Relaxed);
+            }
+        },
+        &cancel,
+    )
     .unwrap();
     assert!(out.cancelled);
     assert_eq!(out.history.len(), 5);
@@ -281,13 +322,16 @@ fn training_reports_progress_and_cancels() {
     let b = train_flow(&src, &[], &tgt, &[], &quick_settings(3, 60), &mut |_, _| {}, &AtomicBool::new(false)).unwrap();
     assert_eq!(a.weights, b.weights, "deterministic with a seed");
     let bad = [GuidanceCloud { time: 1.5, points: src.clone() }];
-    assert!(train_flow(&src, &[], &tgt, &bad, &quick_settings(3, 60), &mut |_, _| {}, &AtomicBool::new(false)).is_err());
+    assert!(
+        train_flow(&src, &[], &tgt, &bad, &quick_settings(3, 60), &mut |_, _| {}, &AtomicBool::new(false)).is_err()
+    );
 }
 
 #[test]
 fn register_command_writes_the_stage_directory() {
     let dir = tempfile::tempdir().unwrap();
-    let (a, b) = (root().join("tests/data/gt-dev/wuson_anim0_bind.obj"), root().join("tests/data/gt-dev/wuson_anim0_t01.obj"));
+    let (a, b) =
+        (root().join("tests/data/gt-dev/wuson_anim0_bind.obj"), root().join("tests/data/gt-dev/wuson_anim0_t01.obj"));
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_srif"))
         .arg("register")
         .arg(&a)
@@ -297,7 +341,18 @@ fn register_command_writes_the_stage_directory() {
         .output()
         .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    for f in ["flow.safetensors", "flow.json", "registered.obj", "flow_result.ply", "registered.ply", "s2t.txt", "t2s.txt", "report.json", "trajectory_s000.ply", "trajectory_s100.ply"] {
+    for f in [
+        "flow.safetensors",
+        "flow.json",
+        "registered.obj",
+        "flow_result.ply",
+        "registered.ply",
+        "s2t.txt",
+        "t2s.txt",
+        "report.json",
+        "trajectory_s000.ply",
+        "trajectory_s100.ply",
+    ] {
         assert!(dir.path().join(f).is_file(), "{f}");
     }
     let src = load_mesh(&a, &LoadOptions::default()).unwrap().mesh;
@@ -340,7 +395,10 @@ fn refinement_pulls_a_mesh_onto_the_target_and_keeps_it_smooth() {
         }
     }
     let distortion = distortion / edges as f32;
-    eprintln!("refine: Chamfer {:.5} -> {:.5}, vertex error {before:.4} -> {after:.4}, mean edge-length change {:.3}", out.chamfer_before, out.chamfer_after, distortion);
+    eprintln!(
+        "refine: Chamfer {:.5} -> {:.5}, vertex error {before:.4} -> {after:.4}, mean edge-length change {:.3}",
+        out.chamfer_before, out.chamfer_after, distortion
+    );
     assert!(out.chamfer_after < 0.3 * out.chamfer_before, "{} -> {}", out.chamfer_before, out.chamfer_after);
     assert!(after < 0.7 * before, "vertices approach their true positions: {before} -> {after}");
     assert!(distortion < 0.15, "edge lengths change by {distortion} on average");
@@ -383,7 +441,12 @@ fn tanh_via_exp_is_tanh_with_finite_gradients() {
     use srif_studio::pipeline::flow::weights;
     let xs: Vec<f32> = (-400..=400).map(|k| k as f32 * 0.05).chain([-1e30, -100.0, 44.5, 100.0, 1e30]).collect();
     for &x in &xs {
-        assert!((weights::tanh_via_exp(x) - x.tanh()).abs() < 2e-7, "{x}: {} vs {}", weights::tanh_via_exp(x), x.tanh());
+        assert!(
+            (weights::tanh_via_exp(x) - x.tanh()).abs() < 2e-7,
+            "{x}: {} vs {}",
+            weights::tanh_via_exp(x),
+            x.tanh()
+        );
     }
     let device = Device::default().autodiff();
     let t = Tensor::<2>::from_data(TensorData::new(xs.clone(), [1, xs.len()]), &device).require_grad();
@@ -400,7 +463,13 @@ fn tanh_via_exp_is_tanh_with_finite_gradients() {
 
 #[test]
 fn the_stiff_start_falls_linearly_to_the_regulariser_weight() {
-    let s = FlowSettings { steps: 100, regulariser_weight: 2.0, stiff_start: 10.0, stiff_fraction: 0.5, ..FlowSettings::default() };
+    let s = FlowSettings {
+        steps: 100,
+        regulariser_weight: 2.0,
+        stiff_start: 10.0,
+        stiff_fraction: 0.5,
+        ..FlowSettings::default()
+    };
     assert!((regulariser_weight(&s, 0) - 20.0).abs() < 1e-5);
     assert!((regulariser_weight(&s, 25) - 11.0).abs() < 1e-5, "{}", regulariser_weight(&s, 25));
     for step in [50, 51, 99] {
@@ -412,7 +481,15 @@ fn the_stiff_start_falls_linearly_to_the_regulariser_weight() {
     let src = random_points(60, 3);
     let tgt: Vec<Vec3> = src.iter().map(|p| *p * 1.1).collect();
     for trainer in [Trainer::Fast, Trainer::Burn] {
-        let settings = FlowSettings { steps: 6, points: 60, hidden: 16, stiff_start: 50.0, trainer, preview_every: 0, ..FlowSettings::default() };
+        let settings = FlowSettings {
+            steps: 6,
+            points: 60,
+            hidden: 16,
+            stiff_start: 50.0,
+            trainer,
+            preview_every: 0,
+            ..FlowSettings::default()
+        };
         let out = train_flow(&src, &[], &tgt, &[], &settings, &mut |_, _| {}, &AtomicBool::new(false)).expect("trains");
         assert_eq!(out.history.len(), 6);
         assert!(out.history.iter().all(|h| h.total.is_finite()));

@@ -48,14 +48,32 @@ fn amx_products_match_f64_for_every_layout() {
         let plain = product_f64(m, k, n, &a, &b);
         let reference: Vec<f64> = plain.iter().zip(&c0).map(|(p, c)| p + *c as f64).collect();
         let mut c = c0.clone();
-        amx::matmul(m, k, n, Left::Plain(MatRef { data: &a, rs: k, cs: 1 }), Right::Data(MatRef { data: &b, rs: n, cs: 1 }), &mut c, n, true);
+        amx::matmul(
+            m,
+            k,
+            n,
+            Left::Plain(MatRef { data: &a, rs: k, cs: 1 }),
+            Right::Data(MatRef { data: &b, rs: n, cs: 1 }),
+            &mut c,
+            n,
+            true,
+        );
         let e = relative_error(&c, &reference);
         assert!(e < 3e-5, "{m}x{k}x{n} plain: relative error {e}");
         // A given as Xᵀ (X is k x m) and B as Yᵀ (Y is n x k), overwriting.
         let x: Vec<f32> = (0..k * m).map(|q| a[(q % m) * k + q / m]).collect();
         let y: Vec<f32> = (0..n * k).map(|q| b[(q % k) * n + q / k]).collect();
         let mut c = vec![f32::NAN; m * n];
-        amx::matmul(m, k, n, Left::Transposed { x: &x, ld: m }, Right::Data(MatRef { data: &y, rs: 1, cs: k }), &mut c, n, false);
+        amx::matmul(
+            m,
+            k,
+            n,
+            Left::Transposed { x: &x, ld: m },
+            Right::Data(MatRef { data: &y, rs: 1, cs: k }),
+            &mut c,
+            n,
+            false,
+        );
         let e = relative_error(&c, &plain);
         assert!(e < 3e-5, "{m}x{k}x{n} transposed: relative error {e}");
     }
@@ -72,7 +90,16 @@ fn the_split_is_far_more_accurate_than_bf16_alone() {
     let a = lcg(11, m * k);
     let b = lcg(12, k * n);
     let mut c = vec![0.0f32; m * n];
-    amx::matmul(m, k, n, Left::Plain(MatRef { data: &a, rs: k, cs: 1 }), Right::Data(MatRef { data: &b, rs: n, cs: 1 }), &mut c, n, false);
+    amx::matmul(
+        m,
+        k,
+        n,
+        Left::Plain(MatRef { data: &a, rs: k, cs: 1 }),
+        Right::Data(MatRef { data: &b, rs: n, cs: 1 }),
+        &mut c,
+        n,
+        false,
+    );
     let bf = |x: f32| f32::from_bits(x.to_bits() & 0xFFFF_0000);
     let (mut split_err, mut bf16_err, mut scale) = (0.0f64, 0.0f64, 0.0f64);
     for i in 0..m {
@@ -100,7 +127,16 @@ fn kept_weights_are_repacked_when_they_change_in_place() {
     let mut w = lcg(22, k * n);
     for round in 0..3 {
         let mut c = vec![0.0f32; m * n];
-        amx::matmul(m, k, n, Left::Plain(MatRef { data: &a, rs: k, cs: 1 }), Right::Weights(MatRef { data: &w, rs: n, cs: 1 }), &mut c, n, false);
+        amx::matmul(
+            m,
+            k,
+            n,
+            Left::Plain(MatRef { data: &a, rs: k, cs: 1 }),
+            Right::Weights(MatRef { data: &w, rs: n, cs: 1 }),
+            &mut c,
+            n,
+            false,
+        );
         let reference = product_f64(m, k, n, &a, &w);
         let e = relative_error(&c, &reference);
         assert!(e < 3e-5, "round {round}: relative error {e}");
@@ -122,7 +158,16 @@ fn frozen_scopes_reuse_packings_and_new_scopes_see_changes() {
     let mut w = lcg(32, k * n);
     let product = |w: &[f32]| {
         let mut c = vec![0.0f32; m * n];
-        amx::matmul(m, k, n, Left::Plain(MatRef { data: &a, rs: k, cs: 1 }), Right::Weights(MatRef { data: w, rs: n, cs: 1 }), &mut c, n, false);
+        amx::matmul(
+            m,
+            k,
+            n,
+            Left::Plain(MatRef { data: &a, rs: k, cs: 1 }),
+            Right::Weights(MatRef { data: w, rs: n, cs: 1 }),
+            &mut c,
+            n,
+            false,
+        );
         relative_error(&c, &product_f64(m, k, n, &a, w))
     };
     for round in 0..3 {

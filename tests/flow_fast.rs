@@ -10,7 +10,10 @@ use std::sync::atomic::AtomicBool;
 /// A sphere and a bent, stretched copy of it, and an intermediate cloud halfway.
 fn shapes() -> (Vec<Vec3>, Vec<[u32; 3]>, Vec<Vec3>, Vec<GuidanceCloud>) {
     let sphere = icosphere(2);
-    let bend = |p: Vec3, a: f32| Vec3::new(p.x * (1.0 + 0.3 * a), p.y + a * 0.4 * p.x * p.x, p.z * (1.0 - 0.2 * a)) + Vec3::new(0.1 * a, 0.0, 0.0);
+    let bend = |p: Vec3, a: f32| {
+        Vec3::new(p.x * (1.0 + 0.3 * a), p.y + a * 0.4 * p.x * p.x, p.z * (1.0 - 0.2 * a))
+            + Vec3::new(0.1 * a, 0.0, 0.0)
+    };
     let target: Vec<Vec3> = sphere.positions.iter().map(|&p| bend(p, 1.0)).collect();
     let mid: Vec<Vec3> = sphere.positions.iter().map(|&p| bend(p, 0.5)).collect();
     (sphere.positions.clone(), sphere.faces.clone(), target, vec![GuidanceCloud { time: 0.4, points: mid }])
@@ -48,13 +51,29 @@ fn check(settings: &FlowSettings, what: &str) {
             worst = (e, k);
         }
     }
-    assert!(worst.0 < 1e-3, "{what}: gradient {} burn {} fast {} (relative {})", worst.1, burn_grad[worst.1], fast.gradient[worst.1], worst.0);
+    assert!(
+        worst.0 < 1e-3,
+        "{what}: gradient {} burn {} fast {} (relative {})",
+        worst.1,
+        burn_grad[worst.1],
+        fast.gradient[worst.1],
+        worst.0
+    );
     let norm = |v: &[f32]| v.iter().map(|x| (x * x) as f64).sum::<f64>().sqrt();
     let diff: Vec<f32> = burn_grad.iter().zip(&fast.gradient).map(|(a, b)| a - b).collect();
-    assert!(norm(&diff) / norm(&burn_grad) < 1e-4, "{what}: whole gradient relative error {}", norm(&diff) / norm(&burn_grad));
+    assert!(
+        norm(&diff) / norm(&burn_grad) < 1e-4,
+        "{what}: whole gradient relative error {}",
+        norm(&diff) / norm(&burn_grad)
+    );
     eprintln!("{what}: worst entry {:.2e}, whole gradient {:.2e}", worst.0, norm(&diff) / norm(&burn_grad));
     let last = burn_grad.len() - 1;
-    assert!(burn_grad[last].abs() > 0.0 && rel(burn_grad[last], fast.gradient[last]) < 1e-3, "{what}: d/d log T {} vs {}", burn_grad[last], fast.gradient[last]);
+    assert!(
+        burn_grad[last].abs() > 0.0 && rel(burn_grad[last], fast.gradient[last]) < 1e-3,
+        "{what}: d/d log T {} vs {}",
+        burn_grad[last],
+        fast.gradient[last]
+    );
 }
 
 #[test]
@@ -73,7 +92,8 @@ fn the_fast_path_gives_burns_loss_and_gradient_with_the_edge_energy_on_mesh_ring
 #[test]
 fn fast_and_burn_training_curves_stay_close() {
     let (source, faces, target, guidance) = shapes();
-    let base = FlowSettings { hidden: 16, points: 100, steps: 150, decay_every: 100, preview_every: 0, ..Default::default() };
+    let base =
+        FlowSettings { hidden: 16, points: 100, steps: 150, decay_every: 100, preview_every: 0, ..Default::default() };
     let run = |trainer| {
         let settings = FlowSettings { trainer, ..base };
         train_flow(&source, &faces, &target, &guidance, &settings, &mut |_, _| {}, &AtomicBool::new(false)).unwrap()

@@ -17,7 +17,8 @@ fn pick(rng: &mut SeededRng, n: usize) -> usize {
 }
 
 /// Numbers that break parsers and allocators.
-const NASTY: [&str; 10] = ["nan", "inf", "-inf", "1e39", "-1", "2147483647", "4294967296", "99999999999999999999", "-2147483648", "0"];
+const NASTY: [&str; 10] =
+    ["nan", "inf", "-inf", "1e39", "-1", "2147483647", "4294967296", "99999999999999999999", "-2147483648", "0"];
 
 /// One seeded mutation of `bytes`.
 fn mutate(bytes: &[u8], rng: &mut SeededRng) -> Vec<u8> {
@@ -42,7 +43,8 @@ fn mutate(bytes: &[u8], rng: &mut SeededRng) -> Vec<u8> {
         }
         3 | 4 => {
             // Replace a run of digits (a count, an index or a coordinate) with a nasty number.
-            let digits: Vec<usize> = (0..b.len()).filter(|&i| b[i].is_ascii_digit() && (i == 0 || !b[i - 1].is_ascii_digit())).collect();
+            let digits: Vec<usize> =
+                (0..b.len()).filter(|&i| b[i].is_ascii_digit() && (i == 0 || !b[i - 1].is_ascii_digit())).collect();
             if digits.is_empty() {
                 return b;
             }
@@ -71,7 +73,8 @@ fn mutate(bytes: &[u8], rng: &mut SeededRng) -> Vec<u8> {
 
 /// Seeds of every format: real files, small enough for thousands of cases.
 fn seeds(dir: &Path) -> Vec<(String, Vec<u8>)> {
-    let teapot = load_mesh(&asset("teapot_a.obj"), &LoadOptions { weld: true, weld_tolerance: 0.0 }).expect("teapot").mesh;
+    let teapot =
+        load_mesh(&asset("teapot_a.obj"), &LoadOptions { weld: true, weld_tolerance: 0.0 }).expect("teapot").mesh;
     let mut out = vec![("teapot.obj".to_string(), std::fs::read(asset("teapot_a.obj")).expect("obj"))];
     let ply_bin = dir.join("seed_bin.ply");
     save_ply(&teapot, &ply_bin, PlyEncoding::BinaryLittleEndian).expect("ply");
@@ -99,19 +102,30 @@ fn mutated_mesh_files_give_errors_naming_the_file_and_never_panic() {
             let mutated = mutate(bytes, &mut rng);
             let path = dir.path().join(format!("case{case}_{name}"));
             std::fs::write(&path, &mutated).expect("write");
-            let result = std::panic::catch_unwind(|| load_mesh(&path, &LoadOptions { weld: case % 2 == 0, weld_tolerance: 0.0 }));
+            let result = std::panic::catch_unwind(|| {
+                load_mesh(&path, &LoadOptions { weld: case % 2 == 0, weld_tolerance: 0.0 })
+            });
             match result {
                 Err(_) => panic!("{name} case {case}: the loader panicked (input kept at {})", path.display()),
                 Ok(Ok(m)) => {
                     // Whatever loads is usable: finite coordinates, faces inside the vertex list.
                     let n = m.mesh.positions.len() as u32;
-                    assert!(m.mesh.positions.iter().all(|p| p.is_finite()), "{name} case {case}: non-finite coordinates loaded");
-                    assert!(m.mesh.faces.iter().flatten().all(|&i| i < n), "{name} case {case}: a face index out of range loaded");
+                    assert!(
+                        m.mesh.positions.iter().all(|p| p.is_finite()),
+                        "{name} case {case}: non-finite coordinates loaded"
+                    );
+                    assert!(
+                        m.mesh.faces.iter().flatten().all(|&i| i < n),
+                        "{name} case {case}: a face index out of range loaded"
+                    );
                     loaded += 1;
                 }
                 Ok(Err(e)) => {
                     let msg = e.to_string();
-                    assert!(msg.contains(&format!("case{case}_{name}")), "{name} case {case}: the error does not name the file: {msg}");
+                    assert!(
+                        msg.contains(&format!("case{case}_{name}")),
+                        "{name} case {case}: the error does not name the file: {msg}"
+                    );
                     failed += 1;
                 }
             }
@@ -252,7 +266,10 @@ fn the_app_opens_damaged_sessions_with_messages() {
         let dir = tempfile::tempdir().expect("tempdir");
         let session = dir.path().join("s");
         std::fs::create_dir_all(session.join("views")).expect("mkdir");
-        for entry in std::fs::read_dir(&fixture).expect("fixture").chain(std::fs::read_dir(fixture.join("views")).expect("views")) {
+        for entry in std::fs::read_dir(&fixture)
+            .expect("fixture")
+            .chain(std::fs::read_dir(fixture.join("views")).expect("views"))
+        {
             let p = entry.expect("entry").path();
             if p.is_file() {
                 let rel = p.strip_prefix(&fixture).expect("inside");
@@ -262,7 +279,8 @@ fn the_app_opens_damaged_sessions_with_messages() {
         let f = session.join(files[case % files.len()]);
         let bytes = std::fs::read(&f).expect("read");
         std::fs::write(&f, mutate(&bytes, &mut rng)).expect("write");
-        let options = AppOptions { session: Some(session), views_auto: Some(false), blocking_load: true, ..Default::default() };
+        let options =
+            AppOptions { session: Some(session), views_auto: Some(false), blocking_load: true, ..Default::default() };
         let mut harness = app_harness(options, 1000.0, 700.0);
         settle(&mut harness, std::time::Duration::from_secs(60));
         harness.run_steps(2);
@@ -281,12 +299,24 @@ fn mutated_npy_morphs_and_guidance_clouds_fail_cleanly() {
     let views: Vec<MorphFrames> = [0usize, 5]
         .iter()
         .map(|&i| {
-            let frames: Vec<image::RgbaImage> = (0..3).map(|j| image::RgbaImage::from_fn(8, 8, |x, y| image::Rgba([(x * 30) as u8, (y * 30) as u8, (j * 80) as u8, 255]))).collect();
+            let frames: Vec<image::RgbaImage> = (0..3)
+                .map(|j| {
+                    image::RgbaImage::from_fn(8, 8, |x, y| {
+                        image::Rgba([(x * 30) as u8, (y * 30) as u8, (j * 80) as u8, 255])
+                    })
+                })
+                .collect();
             let masks = frames.iter().map(srif_studio::pipeline::morph::mask_of).collect();
             MorphFrames { camera: ViewCamera::fibonacci(i, 8, 8), frames, masks }
         })
         .collect();
-    let morph = MorphResult { views, alphas: vec![0.0, 0.5, 1.0], morpher: "test".into(), settings: serde_json::json!({}), size: [8, 8] };
+    let morph = MorphResult {
+        views,
+        alphas: vec![0.0, 0.5, 1.0],
+        morpher: "test".into(),
+        settings: serde_json::json!({}),
+        size: [8, 8],
+    };
     let seed = dir.path().join("seed.npy");
     write_npy(&morph, &seed).expect("npy");
     let bytes = std::fs::read(&seed).expect("read");
@@ -304,7 +334,12 @@ fn mutated_npy_morphs_and_guidance_clouds_fail_cleanly() {
     // Guidance folders with one mutated cloud: an error naming it, or clouds that are usable.
     let gdir = dir.path().join("guidance");
     std::fs::create_dir_all(&gdir).expect("mkdir");
-    let cloud = srif_studio::geometry::Mesh { positions: (0..200).map(|i| glam::Vec3::new((i as f32 * 0.37).sin(), (i as f32 * 0.11).cos(), i as f32 * 0.005)).collect(), ..Default::default() };
+    let cloud = srif_studio::geometry::Mesh {
+        positions: (0..200)
+            .map(|i| glam::Vec3::new((i as f32 * 0.37).sin(), (i as f32 * 0.11).cos(), i as f32 * 0.005))
+            .collect(),
+        ..Default::default()
+    };
     for f in 1..3 {
         save_ply(&cloud, &gdir.join(format!("frame{f:02}.ply")), PlyEncoding::BinaryLittleEndian).expect("ply");
     }

@@ -171,7 +171,10 @@ fn malformed_files_give_clear_errors() {
     let bad = err("bad_index.obj");
     assert!(bad.to_string().contains("vertex that does not exist"), "{bad}");
     match err("bad_index.off") {
-        MeshIoError::Invalid { problem: InvalidMesh::FaceIndexOutOfRange { face: 0, index: 7, vertex_count: 3 }, .. } => {}
+        MeshIoError::Invalid {
+            problem: InvalidMesh::FaceIndexOutOfRange { face: 0, index: 7, vertex_count: 3 },
+            ..
+        } => {}
         e => panic!("bad_index.off: {e}"),
     }
     assert!(matches!(err("truncated.ply"), MeshIoError::Parse { format: "PLY", .. }));
@@ -209,7 +212,11 @@ fn failed_write_leaves_no_file_and_overwrite_is_whole() {
     small.faces.truncate(3);
     save_mesh(&small, &path).unwrap();
     assert_eq!(load_mesh(&path, &LoadOptions::default()).unwrap().mesh.face_count(), 3);
-    let leftovers: Vec<_> = std::fs::read_dir(dir.path()).unwrap().flatten().filter(|e| e.file_name().to_string_lossy().ends_with(".tmp")).collect();
+    let leftovers: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().ends_with(".tmp"))
+        .collect();
     assert!(leftovers.is_empty(), "temporary files are renamed or removed");
 }
 
@@ -272,9 +279,14 @@ fn pca_and_icp_recover_a_rigid_motion() {
 
 #[test]
 fn chamfer_matches_brute_force() {
-    let a: Vec<Vec3> = (0..200).map(|i| Vec3::new((i as f32 * 0.37).sin(), (i as f32 * 0.11).cos(), (i % 7) as f32 * 0.1)).collect();
-    let b: Vec<Vec3> = (0..150).map(|i| Vec3::new((i as f32 * 0.23).cos(), (i as f32 * 0.41).sin(), (i % 5) as f32 * 0.2)).collect();
-    let brute = |x: &[Vec3], y: &[Vec3]| x.iter().map(|p| y.iter().map(|q| p.distance_squared(*q)).fold(f32::MAX, f32::min) as f64).sum::<f64>() / x.len() as f64;
+    let a: Vec<Vec3> =
+        (0..200).map(|i| Vec3::new((i as f32 * 0.37).sin(), (i as f32 * 0.11).cos(), (i % 7) as f32 * 0.1)).collect();
+    let b: Vec<Vec3> =
+        (0..150).map(|i| Vec3::new((i as f32 * 0.23).cos(), (i as f32 * 0.41).sin(), (i % 5) as f32 * 0.2)).collect();
+    let brute = |x: &[Vec3], y: &[Vec3]| {
+        x.iter().map(|p| y.iter().map(|q| p.distance_squared(*q)).fold(f32::MAX, f32::min) as f64).sum::<f64>()
+            / x.len() as f64
+    };
     let expected = (brute(&a, &b) + brute(&b, &a)) as f32;
     let got = spatial::chamfer_squared(&a, &b).unwrap();
     assert!((got - expected).abs() < 1e-5 * expected.max(1.0), "{got} vs {expected}");
@@ -309,13 +321,16 @@ fn obj_keeps_file_vertex_order_and_splits_seams_after_file_vertices() {
 fn matched_area_gives_the_target_the_sources_area_and_centroid() {
     // The straight and the bent tube: one isometric shape, normalised by different boxes.
     let load = |name: &str| {
-        let m = load_mesh(&data(&format!("gt-synth/{name}.obj")), &LoadOptions { weld: false, weld_tolerance: 0.0 }).expect(name).mesh;
+        let m = load_mesh(&data(&format!("gt-synth/{name}.obj")), &LoadOptions { weld: false, weld_tolerance: 0.0 })
+            .expect(name)
+            .mesh;
         NormalizedMesh::new(&m, CenterMode::BoundingBox).expect("normalise").mesh
     };
     let (straight, bent) = (load("tube_straight"), load("tube_bent"));
     let ratio = bent.area() / straight.area();
     assert!(ratio > 1.1, "per-shape normalisation scales the two poses differently (area ratio {ratio})");
-    let turned = Alignment { euler_deg: [0.0, 30.0, 0.0], flip: [true, false, false], scale: 0.7, translation: [0.3, 0.0, 0.0] };
+    let turned =
+        Alignment { euler_deg: [0.0, 30.0, 0.0], flip: [true, false, false], scale: 0.7, translation: [0.3, 0.0, 0.0] };
     let matched = turned.with_matched_area(&straight, &bent).expect("areas");
     assert_eq!((matched.euler_deg, matched.flip), (turned.euler_deg, turned.flip), "rotation and flips kept");
     let aligned = matched.apply_to_mesh(&bent);
@@ -332,8 +347,16 @@ fn the_synthetic_pairs_are_ground_truth_pairs() {
     // rigidly; the rope's rings change a little with the curvature they slide to; the tube is
     // skinned, so it shrinks on the inside of its joints as skinned meshes do (mean and worst
     // relative change of an edge's length, as measured when they were made).
-    for (a, b, mean_limit, worst_limit) in [("tube_straight", "tube_bent", 0.03, 0.18), ("rope_a", "rope_slid", 0.015, 0.05), ("figure_a", "figure_b", 1e-4, 1e-3)] {
-        let load = |n: &str| load_mesh(&data(&format!("gt-synth/{n}.obj")), &LoadOptions { weld: false, weld_tolerance: 0.0 }).expect(n).mesh;
+    for (a, b, mean_limit, worst_limit) in [
+        ("tube_straight", "tube_bent", 0.03, 0.18),
+        ("rope_a", "rope_slid", 0.015, 0.05),
+        ("figure_a", "figure_b", 1e-4, 1e-3),
+    ] {
+        let load = |n: &str| {
+            load_mesh(&data(&format!("gt-synth/{n}.obj")), &LoadOptions { weld: false, weld_tolerance: 0.0 })
+                .expect(n)
+                .mesh
+        };
         let (ma, mb) = (load(a), load(b));
         assert_eq!(ma.faces, mb.faces, "{a}/{b}: the same triangulation");
         let changes: Vec<f32> = ma
@@ -348,7 +371,12 @@ fn the_synthetic_pairs_are_ground_truth_pairs() {
             .collect();
         let mean = changes.iter().sum::<f32>() / changes.len() as f32;
         let worst = changes.iter().copied().fold(0.0f32, f32::max);
-        assert!(mean < mean_limit && worst < worst_limit, "{a}/{b}: edges change length by {:.2} % on average, {:.1} % at worst", mean * 100.0, worst * 100.0);
+        assert!(
+            mean < mean_limit && worst < worst_limit,
+            "{a}/{b}: edges change length by {:.2} % on average, {:.1} % at worst",
+            mean * 100.0,
+            worst * 100.0
+        );
         assert!(ma.positions.iter().zip(&mb.positions).any(|(p, q)| p.distance(*q) > 0.1), "{a}/{b}: the pose changes");
     }
 }

@@ -10,7 +10,8 @@ fn the_morph_glb_keeps_animation_data_out_of_vertex_buffer_views() {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    let (a, b) = (root.join("tests/data/gt-dev/wuson_anim0_bind.obj"), root.join("tests/data/gt-dev/wuson_anim0_t01.obj"));
+    let (a, b) =
+        (root.join("tests/data/gt-dev/wuson_anim0_bind.obj"), root.join("tests/data/gt-dev/wuson_anim0_t01.obj"));
     let out = Command::new(env!("CARGO_BIN_EXE_srif"))
         .arg("register")
         .args([&a, &b])
@@ -20,7 +21,13 @@ fn the_morph_glb_keeps_animation_data_out_of_vertex_buffer_views() {
         .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let glb = dir.path().join("morph.glb");
-    let out = Command::new(env!("CARGO_BIN_EXE_srif")).arg("export").arg(&run).args(["--frames", "4", "--glb"]).arg(&glb).output().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_srif"))
+        .arg("export")
+        .arg(&run)
+        .args(["--frames", "4", "--glb"])
+        .arg(&glb)
+        .output()
+        .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let doc = gltf::Gltf::open(&glb).unwrap();
     let anim = doc.animations().next().expect("an animation");

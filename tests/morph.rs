@@ -3,7 +3,9 @@
 
 use srif_studio::pipeline::morph::classical::ClassicalMorpher;
 use srif_studio::pipeline::morph::import::{ImportSource, import, read_folders, read_npy, write_npy};
-use srif_studio::pipeline::morph::{MorphFrames, MorphResult, Morpher, ViewPair, default_alphas, read_morph, scgs::write_scgs, write_morph};
+use srif_studio::pipeline::morph::{
+    MorphFrames, MorphResult, Morpher, ViewPair, default_alphas, read_morph, scgs::write_scgs, write_morph,
+};
 use srif_studio::pipeline::views::ViewCamera;
 use std::sync::atomic::AtomicBool;
 
@@ -66,7 +68,13 @@ fn cross_dissolve(a: &image::RgbaImage, b: &image::RgbaImage) -> image::RgbaImag
     })
 }
 
-fn check_halfway(a: &image::RgbaImage, b: &image::RgbaImage, expected_area: f32, expected_centroid: glam::Vec2, what: &str) {
+fn check_halfway(
+    a: &image::RgbaImage,
+    b: &image::RgbaImage,
+    expected_area: f32,
+    expected_centroid: glam::Vec2,
+    what: &str,
+) {
     let m = morph_pair(a, b, 3);
     assert_eq!(&m.frames[0], a, "{what}: frame 0 is the source image bit for bit");
     assert_eq!(&m.frames[2], b, "{what}: the last frame is the target image bit for bit");
@@ -78,7 +86,10 @@ fn check_halfway(a: &image::RgbaImage, b: &image::RgbaImage, expected_area: f32,
     assert!((frame_area / area - 1.0).abs() < 0.02, "{what}: frame {frame_area} vs mask {area}");
     // A cross-dissolve fails the same test: both shapes show, half bright.
     let (cd_area, cd_centroid) = silhouette(&non_black(&cross_dissolve(a, b)));
-    assert!((cd_area / expected_area - 1.0).abs() > 0.05 || cd_centroid.distance(expected_centroid) > 2.0, "{what}: a cross-dissolve would pass ({cd_area})");
+    assert!(
+        (cd_area / expected_area - 1.0).abs() > 0.05 || cd_centroid.distance(expected_centroid) > 2.0,
+        "{what}: a cross-dissolve would pass ({cd_area})"
+    );
 }
 
 #[test]
@@ -99,12 +110,19 @@ fn small_result(frames: usize, views: &[usize]) -> MorphResult {
         .iter()
         .enumerate()
         .map(|(k, &cam)| {
-            let fr: Vec<image::RgbaImage> = (0..frames).map(|j| disc(40.0 + 10.0 * j as f32, 50.0 + k as f32, 15.0)).collect();
+            let fr: Vec<image::RgbaImage> =
+                (0..frames).map(|j| disc(40.0 + 10.0 * j as f32, 50.0 + k as f32, 15.0)).collect();
             let ms = fr.iter().map(non_black).collect();
             MorphFrames { camera: ViewCamera::fibonacci(cam, SIZE, SIZE), frames: fr, masks: ms }
         })
         .collect();
-    MorphResult { views, alphas: default_alphas(frames).unwrap(), morpher: "test".into(), settings: serde_json::json!({}), size: [SIZE, SIZE] }
+    MorphResult {
+        views,
+        alphas: default_alphas(frames).unwrap(),
+        morpher: "test".into(),
+        settings: serde_json::json!({}),
+        size: [SIZE, SIZE],
+    }
 }
 
 #[test]
@@ -173,11 +191,13 @@ fn malformed_imports_give_errors_naming_the_file() {
         let mut file = std::fs::File::create(&p).unwrap();
         let n: u64 = shape.iter().product();
         if f32s {
-            let mut w = npyz::WriteOptions::<f32>::new().default_dtype().shape(shape).writer(&mut file).begin_nd().unwrap();
+            let mut w =
+                npyz::WriteOptions::<f32>::new().default_dtype().shape(shape).writer(&mut file).begin_nd().unwrap();
             w.extend((0..n).map(|_| 0.5f32)).unwrap();
             w.finish().unwrap();
         } else {
-            let mut w = npyz::WriteOptions::<u8>::new().default_dtype().shape(shape).writer(&mut file).begin_nd().unwrap();
+            let mut w =
+                npyz::WriteOptions::<u8>::new().default_dtype().shape(shape).writer(&mut file).begin_nd().unwrap();
             w.extend((0..n).map(|_| 7u8)).unwrap();
             w.finish().unwrap();
         }
@@ -205,7 +225,10 @@ fn malformed_imports_give_errors_naming_the_file() {
     let mut header = bytes[..at].to_vec();
     header.extend_from_slice(new);
     header.extend_from_slice(&bytes[at + old.len()..newline - (new.len() - old.len())]);
-    assert!(bytes[newline - (new.len() - old.len())..newline].iter().all(|&c| c == b' '), "the padding absorbs the longer shape");
+    assert!(
+        bytes[newline - (new.len() - old.len())..newline].iter().all(|&c| c == b' '),
+        "the padding absorbs the longer shape"
+    );
     header.extend_from_slice(&bytes[newline..]);
     std::fs::write(&p, &header).unwrap();
     let e = err(read_npy(&p, Some(&(0..9).collect::<Vec<_>>())));
@@ -246,7 +269,9 @@ fn the_scgs_export_has_the_reference_layout_and_cameras() {
     let r = small_result(3, &[0, 5]);
     let points = vec![glam::Vec3::new(0.1, 0.2, 0.3); 7];
     write_scgs(&r, dir.path(), &points).unwrap();
-    let json = |p: &str| -> serde_json::Value { serde_json::from_str(&std::fs::read_to_string(dir.path().join(p)).unwrap()).unwrap() };
+    let json = |p: &str| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join(p)).unwrap()).unwrap()
+    };
     let ds = json("dataset.json");
     assert_eq!(ds["count"], 6);
     assert_eq!(ds["train_ids"].as_array().unwrap().len(), 6);
@@ -257,7 +282,9 @@ fn the_scgs_export_has_the_reference_layout_and_cameras() {
     assert!((focal - 80.0 / 15f64.to_radians().tan()).abs() < 1e-6, "focal = W/2 / tan 15°: {focal}");
     assert_eq!(cam["principal_point"], serde_json::json!([80.0, 80.0]));
     // The orientation's third row is the viewing direction: from the eye to the origin.
-    let eye = glam::Vec3::from_slice(&cam["position"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect::<Vec<_>>());
+    let eye = glam::Vec3::from_slice(
+        &cam["position"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect::<Vec<_>>(),
+    );
     let fwd: Vec<f32> = cam["orientation"][2].as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect();
     assert!(glam::Vec3::from_slice(&fwd).distance(-eye.normalize()) < 1e-5);
     assert_eq!(eye, ViewCamera::fibonacci(5, SIZE, SIZE).eye);
@@ -301,5 +328,8 @@ fn a_shape_cut_by_the_frame_edge_morphs_without_fragments() {
     let old = ClassicalMorpher::first_morpher();
     let m = old.morph(&[pair], &alphas, &|_, _| {}, &AtomicBool::new(false)).unwrap().remove(0);
     let old_pieces: Vec<usize> = (1..4).map(|j| pieces(&m.masks[j])).collect();
-    assert!(old_pieces.iter().any(|&p| p > 1), "the first morpher's in-betweens were one piece each here too: {old_pieces:?}");
+    assert!(
+        old_pieces.iter().any(|&p| p > 1),
+        "the first morpher's in-betweens were one piece each here too: {old_pieces:?}"
+    );
 }

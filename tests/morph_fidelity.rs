@@ -10,8 +10,12 @@ use srif_studio::pipeline::morph::fidelity::{KnownPair, cloud_fidelity, frame_fi
 use srif_studio::pipeline::views::ViewsSettings;
 
 fn disc_image(side: u32, discs: &[(f32, f32, f32)]) -> (image::RgbaImage, image::GrayImage) {
-    let inside = |x: u32, y: u32| discs.iter().any(|&(cx, cy, r)| (x as f32 + 0.5 - cx).powi(2) + (y as f32 + 0.5 - cy).powi(2) <= r * r);
-    let img = image::RgbaImage::from_fn(side, side, |x, y| image::Rgba(if inside(x, y) { [200, 200, 100, 255] } else { [0, 0, 0, 255] }));
+    let inside = |x: u32, y: u32| {
+        discs.iter().any(|&(cx, cy, r)| (x as f32 + 0.5 - cx).powi(2) + (y as f32 + 0.5 - cy).powi(2) <= r * r)
+    };
+    let img = image::RgbaImage::from_fn(side, side, |x, y| {
+        image::Rgba(if inside(x, y) { [200, 200, 100, 255] } else { [0, 0, 0, 255] })
+    });
     let mask = image::GrayImage::from_fn(side, side, |x, y| image::Luma([if inside(x, y) { 255 } else { 0 }]));
     (img, mask)
 }
@@ -20,7 +24,10 @@ fn disc_image(side: u32, discs: &[(f32, f32, f32)]) -> (image::RgbaImage, image:
 fn frame_scores_measure_overlap_pieces_stray_area_and_colour() {
     let (truth, truth_mask) = disc_image(100, &[(50.0, 50.0, 20.0)]);
     let same = frame_fidelity(&truth, &truth_mask, &truth, &truth_mask);
-    assert!((same.iou - 1.0).abs() < 1e-6 && same.components == 1 && same.stray == 0.0 && same.colour_error == 0.0, "{same:?}");
+    assert!(
+        (same.iou - 1.0).abs() < 1e-6 && same.components == 1 && same.stray == 0.0 && same.colour_error == 0.0,
+        "{same:?}"
+    );
     // The same disc moved by its radius: IoU of two unit discs a radius apart is
     // (2 acos(1/2) - sqrt(3)/2) / (2 pi - that) = 0.243.
     let (moved, moved_mask) = disc_image(100, &[(70.0, 50.0, 20.0)]);
@@ -86,15 +93,28 @@ fn the_ellipsoid_middle_frame_is_one_shape_matching_the_truth() {
     let alphas = [0.0, 0.5, 1.0];
     let renders = render_known(&ctx, &KnownPair::ellipsoids(3), &settings, &alphas).expect("render");
     let coherent = renders.score(&renders.morph(&ClassicalMorpher::default()).expect("morph")).expect("score");
-    let splat = renders.score(&renders.morph(&ClassicalMorpher { blend: Blend::Splat, ..Default::default() }).expect("morph")).expect("score");
+    let splat = renders
+        .score(&renders.morph(&ClassicalMorpher { blend: Blend::Splat, ..Default::default() }).expect("morph"))
+        .expect("score");
     for s in coherent.iter().filter(|s| s.frame == 1) {
-        println!("view {:02}: IoU {:.3}, {} pieces, stray {:.4}, colour {:.3}", s.view, s.iou, s.components, s.stray, s.colour_error);
+        println!(
+            "view {:02}: IoU {:.3}, {} pieces, stray {:.4}, colour {:.3}",
+            s.view, s.iou, s.components, s.stray, s.colour_error
+        );
         assert!(s.iou >= 0.92, "view {}: middle IoU {}", s.view, s.iou);
         assert!(s.components <= 2 && s.stray < 0.005, "view {}: {} pieces, stray {}", s.view, s.components, s.stray);
     }
     let (c, p) = (summarize(&coherent)[1], summarize(&splat)[1]);
-    println!("middle frame: coherent IoU mean {:.3} min {:.3}; splat IoU mean {:.3} min {:.3}, {} pieces at most", c.iou_mean, c.iou_min, p.iou_mean, p.iou_min, p.components_max);
-    assert!(c.iou_min > p.iou_min, "the coherent blend ({}) should beat the splat blend ({}) in its worst view", c.iou_min, p.iou_min);
+    println!(
+        "middle frame: coherent IoU mean {:.3} min {:.3}; splat IoU mean {:.3} min {:.3}, {} pieces at most",
+        c.iou_mean, c.iou_min, p.iou_mean, p.iou_min, p.components_max
+    );
+    assert!(
+        c.iou_min > p.iou_min,
+        "the coherent blend ({}) should beat the splat blend ({}) in its worst view",
+        c.iou_min,
+        p.iou_min
+    );
     // The ends are the renders themselves.
     assert!(coherent.iter().filter(|s| s.frame != 1).all(|s| s.iou > 0.999));
 }
@@ -110,9 +130,26 @@ fn moved_and_turned_shapes_morph_through_their_true_in_betweens() {
         let renders = render_known(&ctx, &pair, &settings, &alphas).expect("render");
         let scores = renders.score(&renders.morph(&ClassicalMorpher::default()).expect("morph")).expect("score");
         for s in summarize(&scores) {
-            println!("{} frame {}: IoU mean {:.3} min {:.3}, pieces {}, stray {:.4}", pair.name, s.frame, s.iou_mean, s.iou_min, s.components_max, s.stray_max);
-            assert!(s.iou_mean > 0.8 && s.iou_min > 0.7, "{} frame {}: IoU mean {} min {}", pair.name, s.frame, s.iou_mean, s.iou_min);
-            assert!(s.components_max <= 2 && s.stray_max < 0.005, "{} frame {}: {} pieces, stray {}", pair.name, s.frame, s.components_max, s.stray_max);
+            println!(
+                "{} frame {}: IoU mean {:.3} min {:.3}, pieces {}, stray {:.4}",
+                pair.name, s.frame, s.iou_mean, s.iou_min, s.components_max, s.stray_max
+            );
+            assert!(
+                s.iou_mean > 0.8 && s.iou_min > 0.7,
+                "{} frame {}: IoU mean {} min {}",
+                pair.name,
+                s.frame,
+                s.iou_mean,
+                s.iou_min
+            );
+            assert!(
+                s.components_max <= 2 && s.stray_max < 0.005,
+                "{} frame {}: {} pieces, stray {}",
+                pair.name,
+                s.frame,
+                s.components_max,
+                s.stray_max
+            );
         }
     }
 }
@@ -170,7 +207,9 @@ fn renders_of_one_shape_are_consistent_and_a_view_that_disagrees_is_not() {
     use srif_studio::pipeline::splats::consistency_grid;
     let Some(ctx) = common::gpu() else { return };
     let settings = ViewsSettings { views: 8, size: 64, ..Default::default() };
-    let renders = render_known(&ctx, &KnownPair::lerp("wuson", &wuson(0), &wuson(1)).expect("pair"), &settings, &[0.0, 0.5, 1.0]).expect("render");
+    let renders =
+        render_known(&ctx, &KnownPair::lerp("wuson", &wuson(0), &wuson(1)).expect("pair"), &settings, &[0.0, 0.5, 1.0])
+            .expect("render");
     let perfect = renders.perfect_morph();
     let size = 64;
     let truth = morph_consistency(&perfect, size, consistency_grid(size));
@@ -182,7 +221,9 @@ fn renders_of_one_shape_are_consistent_and_a_view_that_disagrees_is_not() {
     // other seven views at once.
     let mut broken = perfect.clone();
     let m = broken.views[0].masks[1].clone();
-    broken.views[0].masks[1] = image::GrayImage::from_fn(m.width(), m.height(), |x, y| if x >= 6 { *m.get_pixel(x - 6, y) } else { image::Luma([0]) });
+    broken.views[0].masks[1] = image::GrayImage::from_fn(m.width(), m.height(), |x, y| {
+        if x >= 6 { *m.get_pixel(x - 6, y) } else { image::Luma([0]) }
+    });
     let bad = morph_consistency(&broken, size, consistency_grid(size));
     println!("one view disagreeing: IoU min {:.3} (was {:.3})", bad[1].iou_min, truth[1].iou_min);
     assert!(bad[1].iou_min < truth[1].iou_min - 0.05, "{:?} vs {:?}", bad[1], truth[1]);
@@ -191,7 +232,8 @@ fn renders_of_one_shape_are_consistent_and_a_view_that_disagrees_is_not() {
 }
 
 fn wuson(pose: usize) -> Mesh {
-    let path = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(format!("tests/data/gt-dev/wuson_anim0_t{pose:02}.obj"));
+    let path = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join(format!("tests/data/gt-dev/wuson_anim0_t{pose:02}.obj"));
     // Normalised into the unit sphere, as the pipeline does (the hull's grid covers it).
     srif_studio::pipeline::inputs::load_shape(&path, false).expect("wuson").normalized.mesh
 }

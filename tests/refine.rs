@@ -36,7 +36,12 @@ fn closest_points_on_a_triangle_in_every_region() {
         let (got, w) = closest_point_on_triangle(p, a, b, c);
         assert!(got.distance(want) < 1e-6, "{p}: {got} != {want}");
         let from_weights = a * w[0] + b * w[1] + c * w[2];
-        assert!(from_weights.distance(got) < 1e-6 && (w.iter().sum::<f32>() - 1.0).abs() < 1e-6 && w.iter().all(|&x| x >= -1e-6), "{w:?}");
+        assert!(
+            from_weights.distance(got) < 1e-6
+                && (w.iter().sum::<f32>() - 1.0).abs() < 1e-6
+                && w.iter().all(|&x| x >= -1e-6),
+            "{w:?}"
+        );
     }
     // A degenerate (zero-area) triangle gives one of its points, not NaN.
     let (got, w) = closest_point_on_triangle(Vec3::new(0.3, 1.0, 0.0), a, Vec3::X, Vec3::X * 2.0);
@@ -59,10 +64,23 @@ fn surface_index_matches_brute_force_on_a_sphere() {
         let brute = sphere
             .faces
             .iter()
-            .map(|f| closest_point_on_triangle(q, sphere.positions[f[0] as usize], sphere.positions[f[1] as usize], sphere.positions[f[2] as usize]).0)
+            .map(|f| {
+                closest_point_on_triangle(
+                    q,
+                    sphere.positions[f[0] as usize],
+                    sphere.positions[f[1] as usize],
+                    sphere.positions[f[2] as usize],
+                )
+                .0
+            })
             .min_by(|x, y| x.distance_squared(q).total_cmp(&y.distance_squared(q)))
             .unwrap();
-        assert!((got.point.distance(q) - brute.distance(q)).abs() < 1e-5, "{q}: {} vs {}", got.point.distance(q), brute.distance(q));
+        assert!(
+            (got.point.distance(q) - brute.distance(q)).abs() < 1e-5,
+            "{q}: {} vs {}",
+            got.point.distance(q),
+            brute.distance(q)
+        );
         let w = got.weights;
         let from_weights: Vec3 = (0..3).map(|k| sphere.positions[got.vertices[k]] * w[k]).sum();
         assert!(from_weights.distance(got.point) < 1e-5);
@@ -92,15 +110,27 @@ fn arap_icp_recovers_a_small_rigid_motion_and_keeps_a_perfect_fit() {
     let motion = |p: Vec3| Quat::from_rotation_z(0.12) * p + Vec3::new(0.05, -0.03, 0.02);
     let target: Vec<Vec3> = squashed.iter().map(|&p| motion(p)).collect();
     let cancel = AtomicBool::new(false);
-    let out = arap_icp(&squashed, &sphere.faces, &squashed, &target, &sphere.faces, &ArapIcpSettings::default(), &cancel).unwrap();
+    let out =
+        arap_icp(&squashed, &sphere.faces, &squashed, &target, &sphere.faces, &ArapIcpSettings::default(), &cancel)
+            .unwrap();
     let before = mean_distance(&squashed, &target);
     let after = mean_distance(&out.positions, &target);
     eprintln!("rigid motion: per-vertex error {before:.4} -> {after:.5} in {} rounds", out.iterations);
     assert!(after < 0.05 * before, "{before} -> {after}");
-    let still = arap_icp(&target, &sphere.faces, &target, &target, &sphere.faces, &ArapIcpSettings::default(), &cancel).unwrap();
+    let still = arap_icp(&target, &sphere.faces, &target, &target, &sphere.faces, &ArapIcpSettings::default(), &cancel)
+        .unwrap();
     assert!(mean_distance(&still.positions, &target) < 1e-5);
     // A cancelled run stops before its first round and says so.
-    let cancelled = arap_icp(&squashed, &sphere.faces, &squashed, &target, &sphere.faces, &ArapIcpSettings::default(), &AtomicBool::new(true)).unwrap();
+    let cancelled = arap_icp(
+        &squashed,
+        &sphere.faces,
+        &squashed,
+        &target,
+        &sphere.faces,
+        &ArapIcpSettings::default(),
+        &AtomicBool::new(true),
+    )
+    .unwrap();
     assert!(cancelled.cancelled && cancelled.iterations == 0);
 }
 
@@ -117,9 +147,22 @@ fn arap_icp_keeps_unmatched_parts_finite() {
     let mut faces = sphere.faces.clone();
     faces.extend(sphere.faces.iter().map(|f| f.map(|i| i + n)));
     let target: Vec<Vec3> = sphere.positions.iter().map(|p| *p * 1.1).collect();
-    let out = arap_icp(&positions, &faces, &positions, &target, &sphere.faces, &ArapIcpSettings::default(), &AtomicBool::new(false)).unwrap();
+    let out = arap_icp(
+        &positions,
+        &faces,
+        &positions,
+        &target,
+        &sphere.faces,
+        &ArapIcpSettings::default(),
+        &AtomicBool::new(false),
+    )
+    .unwrap();
     assert!(out.positions.iter().all(|p| p.is_finite()));
-    assert!(out.positions.last().unwrap().distance(Vec3::new(0.0, 50.0, 0.0)) < 1e-3, "{}", out.positions.last().unwrap());
+    assert!(
+        out.positions.last().unwrap().distance(Vec3::new(0.0, 50.0, 0.0)) < 1e-3,
+        "{}",
+        out.positions.last().unwrap()
+    );
     let far_moved = mean_distance(&out.positions[n as usize..2 * n as usize], &positions[n as usize..2 * n as usize]);
     assert!(far_moved < 1e-3, "the far sphere stays: {far_moved}");
     let near = mean_distance(&out.positions[..n as usize], &target);
@@ -139,9 +182,18 @@ fn the_slid_rope_is_recovered_by_arap_icp_and_not_by_the_graph() {
     assert_eq!(s.vertex_count(), t.vertex_count());
     let cancel = AtomicBool::new(false);
     let start = mean_distance(&s.positions, &t.positions);
-    let icp = refine_mesh(&s.positions, &s.faces, &s.positions, &t.positions, &t.faces, &RefineSettings::default(), &cancel).unwrap();
-    let graph = refine(&s.positions, &t.positions, &RefineSettings { method: RefineMethod::Graph, ..Default::default() }, &cancel).unwrap();
-    let (icp_err, graph_err) = (mean_distance(&icp.positions, &t.positions), mean_distance(&graph.positions, &t.positions));
+    let icp =
+        refine_mesh(&s.positions, &s.faces, &s.positions, &t.positions, &t.faces, &RefineSettings::default(), &cancel)
+            .unwrap();
+    let graph = refine(
+        &s.positions,
+        &t.positions,
+        &RefineSettings { method: RefineMethod::Graph, ..Default::default() },
+        &cancel,
+    )
+    .unwrap();
+    let (icp_err, graph_err) =
+        (mean_distance(&icp.positions, &t.positions), mean_distance(&graph.positions, &t.positions));
     eprintln!("rope: per-vertex error {start:.4} at the start, graph {graph_err:.4}, ARAP-ICP {icp_err:.4}");
     assert!(icp_err < 0.004, "ARAP-ICP slides the rope: {start} -> {icp_err}");
     assert!(graph_err > 0.01, "the graph does not: {start} -> {graph_err}");
@@ -155,7 +207,11 @@ fn the_slid_rope_is_recovered_by_arap_icp_and_not_by_the_graph() {
 fn srif_eval_keeps_the_slid_rope_under_a_hundredth() {
     let dir = tempfile::tempdir().unwrap();
     let list = dir.path().join("pairs.txt");
-    std::fs::write(&list, format!("{} {}\n", data("gt-synth/rope_a.obj").display(), data("gt-synth/rope_slid.obj").display())).unwrap();
+    std::fs::write(
+        &list,
+        format!("{} {}\n", data("gt-synth/rope_a.obj").display(), data("gt-synth/rope_slid.obj").display()),
+    )
+    .unwrap();
     let out = dir.path().join("eval");
     let status = std::process::Command::new(env!("CARGO_BIN_EXE_srif"))
         .args(["eval", list.to_str().unwrap(), "--out", out.to_str().unwrap()])

@@ -12,7 +12,12 @@ const FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8Unorm;
 
 fn quad(z: f32, half: f32, color: [f32; 3]) -> Mesh {
     Mesh {
-        positions: vec![Vec3::new(-half, -half, z), Vec3::new(half, -half, z), Vec3::new(half, half, z), Vec3::new(-half, half, z)],
+        positions: vec![
+            Vec3::new(-half, -half, z),
+            Vec3::new(half, -half, z),
+            Vec3::new(half, half, z),
+            Vec3::new(-half, half, z),
+        ],
         faces: vec![[0, 1, 2], [0, 2, 3]],
         colors: Some(vec![color; 4]),
         ..Default::default()
@@ -20,7 +25,11 @@ fn quad(z: f32, half: f32, color: [f32; 3]) -> Mesh {
 }
 
 fn camera(eye: Vec3, fov_deg: f32, aspect: f32) -> CameraMatrices {
-    CameraMatrices { clip_from_world: clip_from_view(fov_deg.to_radians(), aspect, 0.1, 100.0) * view_from_world(eye, Vec3::ZERO, Vec3::Y), eye }
+    CameraMatrices {
+        clip_from_world: clip_from_view(fov_deg.to_radians(), aspect, 0.1, 100.0)
+            * view_from_world(eye, Vec3::ZERO, Vec3::Y),
+        eye,
+    }
 }
 
 fn unlit() -> DrawStyle {
@@ -51,7 +60,13 @@ fn sphere_silhouette_area_matches_analytic_value() {
     sphere.colors = Some(vec![[1.0, 1.0, 1.0]; sphere.positions.len()]);
     let gm = GpuMesh::new(&ctx, &sphere).unwrap();
     let (d, fov) = (5.0f32, 30f32);
-    r.render(&ctx, &target, &camera(Vec3::new(0.0, 0.0, d), fov, 1.0), &[DrawItem { mesh: &gm, world_from_model: Mat4::IDENTITY, style: unlit(), texture: None }], [0.0, 0.0, 0.0, 1.0]);
+    r.render(
+        &ctx,
+        &target,
+        &camera(Vec3::new(0.0, 0.0, d), fov, 1.0),
+        &[DrawItem { mesh: &gm, world_from_model: Mat4::IDENTITY, style: unlit(), texture: None }],
+        [0.0, 0.0, 0.0, 1.0],
+    );
     let img = r.read_rgba(&ctx, &target).unwrap();
     // MSAA edge pixels count by coverage.
     let covered: f64 = img.pixels().map(|p| p.0[0] as f64 / 255.0).sum();
@@ -71,7 +86,10 @@ fn nearer_triangle_occludes_farther_whatever_the_draw_order() {
     let far = GpuMesh::new(&ctx, &quad(-0.5, 0.6, [0.0, 1.0, 0.0])).unwrap();
     let cam = camera(Vec3::new(0.0, 0.0, 4.0), 30.0, 1.0);
     for order in [[&near, &far], [&far, &near]] {
-        let items: Vec<DrawItem> = order.iter().map(|m| DrawItem { mesh: m, world_from_model: Mat4::IDENTITY, style: unlit(), texture: None }).collect();
+        let items: Vec<DrawItem> = order
+            .iter()
+            .map(|m| DrawItem { mesh: m, world_from_model: Mat4::IDENTITY, style: unlit(), texture: None })
+            .collect();
         r.render(&ctx, &target, &cam, &items, [0.0, 0.0, 0.0, 1.0]);
         let img = r.read_rgba(&ctx, &target).unwrap();
         assert_eq!(img.get_pixel(16, 16).0, [255, 0, 0, 255], "centre shows the near red quad");
@@ -89,14 +107,27 @@ fn model_transform_and_points_mode_draw_where_expected() {
     let cam = camera(Vec3::new(0.0, 0.0, 4.0), 30.0, 1.0);
     // Move the quad to the right: the centre becomes background, the right half blue.
     let moved = Mat4::from_translation(Vec3::new(0.6, 0.0, 0.0));
-    r.render(&ctx, &target, &cam, &[DrawItem { mesh: &q, world_from_model: moved, style: unlit(), texture: None }], [0.0, 0.0, 0.0, 1.0]);
+    r.render(
+        &ctx,
+        &target,
+        &cam,
+        &[DrawItem { mesh: &q, world_from_model: moved, style: unlit(), texture: None }],
+        [0.0, 0.0, 0.0, 1.0],
+    );
     let img = r.read_rgba(&ctx, &target).unwrap();
     assert_eq!(img.get_pixel(32, 32).0, [0, 0, 0, 255]);
-    let blue_right = (0..64).flat_map(|y| (40..64).map(move |x| (x, y))).filter(|&(x, y)| img.get_pixel(x, y).0[2] > 200).count();
+    let blue_right =
+        (0..64).flat_map(|y| (40..64).map(move |x| (x, y))).filter(|&(x, y)| img.get_pixel(x, y).0[2] > 200).count();
     assert!(blue_right > 20, "{blue_right}");
     // Points: four discs, one per vertex, nothing between them.
     let style = DrawStyle { as_points: true, point_radius_px: 3.0, ..unlit() };
-    r.render(&ctx, &target, &cam, &[DrawItem { mesh: &q, world_from_model: Mat4::IDENTITY, style, texture: None }], [0.0, 0.0, 0.0, 1.0]);
+    r.render(
+        &ctx,
+        &target,
+        &cam,
+        &[DrawItem { mesh: &q, world_from_model: Mat4::IDENTITY, style, texture: None }],
+        [0.0, 0.0, 0.0, 1.0],
+    );
     let img = r.read_rgba(&ctx, &target).unwrap();
     assert_eq!(img.get_pixel(32, 32).0, [0, 0, 0, 255], "no fill between the points");
     let lit = img.pixels().filter(|p| p.0[2] > 0).count();
@@ -133,7 +164,13 @@ fn textured_and_checker_shading_sample_per_fragment() {
     let d = 1.0 / (15f32.to_radians().tan());
     let cam = camera(Vec3::new(0.0, 0.0, d), 30.0, 1.0);
     let style = DrawStyle { shading: Shading::Textured, ..Default::default() };
-    r.render(&ctx, &target, &cam, &[DrawItem { mesh: &gm, world_from_model: Mat4::IDENTITY, style, texture: Some(&tex) }], [0.0, 0.0, 0.0, 1.0]);
+    r.render(
+        &ctx,
+        &target,
+        &cam,
+        &[DrawItem { mesh: &gm, world_from_model: Mat4::IDENTITY, style, texture: Some(&tex) }],
+        [0.0, 0.0, 0.0, 1.0],
+    );
     let out = r.read_rgba(&ctx, &target).unwrap();
     let dominant = |x: u32, y: u32| {
         let p = out.get_pixel(x, y).0;
@@ -145,14 +182,26 @@ fn textured_and_checker_shading_sample_per_fragment() {
     assert_eq!(dominant(8, 56), [false, false, true], "bottom left is blue");
     assert_eq!(dominant(56, 56), [true, true, true], "bottom right is white");
     // Without a texture the same draw samples plain white: lit grey, no colour.
-    r.render(&ctx, &target, &cam, &[DrawItem { mesh: &gm, world_from_model: Mat4::IDENTITY, style, texture: None }], [0.0, 0.0, 0.0, 1.0]);
+    r.render(
+        &ctx,
+        &target,
+        &cam,
+        &[DrawItem { mesh: &gm, world_from_model: Mat4::IDENTITY, style, texture: None }],
+        [0.0, 0.0, 0.0, 1.0],
+    );
     let plain = r.read_rgba(&ctx, &target).unwrap();
     let p = plain.get_pixel(32, 32).0;
     assert!(p[0] > 100 && p[0] == p[1] && p[1] == p[2], "{p:?}");
 
     // Checker: 10 cells per UV unit, alternating; neighbouring cells differ, diagonal ones match.
     let style = DrawStyle { shading: Shading::Checker, ..Default::default() };
-    r.render(&ctx, &target, &cam, &[DrawItem { mesh: &gm, world_from_model: Mat4::IDENTITY, style, texture: None }], [0.0, 0.0, 0.0, 1.0]);
+    r.render(
+        &ctx,
+        &target,
+        &cam,
+        &[DrawItem { mesh: &gm, world_from_model: Mat4::IDENTITY, style, texture: None }],
+        [0.0, 0.0, 0.0, 1.0],
+    );
     let c = r.read_rgba(&ctx, &target).unwrap();
     let cell = 64.0 / 10.0;
     let at = |i: u32, j: u32| c.get_pixel(((i as f32 + 0.5) * cell) as u32, ((j as f32 + 0.5) * cell) as u32).0;

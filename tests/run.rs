@@ -21,7 +21,22 @@ fn run_with(out: &Path, extra: &[&str]) -> (serde_json::Value, String) {
         .arg(asset("teapot_b.obj"))
         .arg("--out")
         .arg(out)
-        .args(["--views", "4", "--size", "48", "--frames", "4", "--splat-iterations", "40", "--splat-warmup", "10", "--gaussians", "300", "--nodes", "16"])
+        .args([
+            "--views",
+            "4",
+            "--size",
+            "48",
+            "--frames",
+            "4",
+            "--splat-iterations",
+            "40",
+            "--splat-warmup",
+            "10",
+            "--gaussians",
+            "300",
+            "--nodes",
+            "16",
+        ])
         .args(["--splat-size", "32", "--flow-steps", "12", "--flow-hidden", "16"])
         .args(extra)
         .env("XDG_RUNTIME_DIR", std::env::var("XDG_RUNTIME_DIR").unwrap_or_else(|_| "/tmp".into()))
@@ -29,12 +44,18 @@ fn run_with(out: &Path, extra: &[&str]) -> (serde_json::Value, String) {
         .expect("srif runs");
     let stdout = String::from_utf8_lossy(&o.stdout).into_owned();
     assert!(o.status.success(), "srif run failed:\n{stdout}\n{}", String::from_utf8_lossy(&o.stderr));
-    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).expect("report")).expect("json");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).expect("report")).expect("json");
     (report, stdout)
 }
 
 fn statuses(report: &serde_json::Value) -> Vec<(String, String)> {
-    report["stages"].as_array().expect("stages").iter().map(|s| (s["stage"].as_str().unwrap_or("").to_string(), s["status"].as_str().unwrap_or("").to_string())).collect()
+    report["stages"]
+        .as_array()
+        .expect("stages")
+        .iter()
+        .map(|s| (s["stage"].as_str().unwrap_or("").to_string(), s["status"].as_str().unwrap_or("").to_string()))
+        .collect()
 }
 
 #[test]
@@ -47,18 +68,34 @@ fn run_resumes_and_redoes_only_what_is_damaged() {
     let (first, _) = run(&out);
     let names: Vec<String> = statuses(&first).into_iter().map(|(n, s)| format!("{n}:{s}")).collect();
     assert_eq!(names, ["views:ran", "morph:ran", "splats:ran", "flow:ran"]);
-    for f in ["views/cameras.json", "morph/morph.json", "splats/model.safetensors", "splats/splats/frame01.ply", "splats/guidance/frame01.ply", "register/registered.obj", "register/report.json"] {
+    for f in [
+        "views/cameras.json",
+        "morph/morph.json",
+        "splats/model.safetensors",
+        "splats/splats/frame01.ply",
+        "splats/guidance/frame01.ply",
+        "register/registered.obj",
+        "register/report.json",
+    ] {
         assert!(out.join(f).is_file(), "{f} missing");
     }
     // Two interior frames of four: the flow trained through both clouds.
-    let reg: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("register/report.json")).expect("register report")).expect("json");
+    let reg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("register/report.json")).expect("register report"))
+            .expect("json");
     assert_eq!(reg["guidance_clouds"], 2);
     // teapot_a's OBJ repeats vertices (792 in the file, welded to 529 inside): the results are
     // written per vertex of the file.
-    let file_vertices = srif_studio::pipeline::inputs::load_shape(&asset("teapot_a.obj"), false).expect("teapot").loaded.mesh.vertex_count();
+    let file_vertices = srif_studio::pipeline::inputs::load_shape(&asset("teapot_a.obj"), false)
+        .expect("teapot")
+        .loaded
+        .mesh
+        .vertex_count();
     assert_eq!(file_vertices, 792);
     assert_eq!(std::fs::read_to_string(out.join("register/s2t.txt")).expect("s2t").lines().count(), file_vertices);
-    let registered = srif_studio::geometry::io::load_mesh(&out.join("register/registered.obj"), &Default::default()).expect("registered").mesh;
+    let registered = srif_studio::geometry::io::load_mesh(&out.join("register/registered.obj"), &Default::default())
+        .expect("registered")
+        .mesh;
     assert_eq!(registered.vertex_count(), file_vertices);
 
     let (second, stdout) = run(&out);
@@ -83,12 +120,28 @@ fn run_resumes_and_redoes_only_what_is_damaged() {
         .arg(asset("teapot_b.obj"))
         .arg("--out")
         .arg(&out)
-        .args(["--views", "4", "--size", "48", "--frames", "4", "--splat-iterations", "40", "--splat-warmup", "10", "--gaussians", "300", "--nodes", "16"])
+        .args([
+            "--views",
+            "4",
+            "--size",
+            "48",
+            "--frames",
+            "4",
+            "--splat-iterations",
+            "40",
+            "--splat-warmup",
+            "10",
+            "--gaussians",
+            "300",
+            "--nodes",
+            "16",
+        ])
         .args(["--splat-size", "32", "--flow-steps", "13", "--flow-hidden", "16"])
         .output()
         .expect("srif runs");
     assert!(o.status.success());
-    let fourth: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).expect("report")).expect("json");
+    let fourth: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).expect("report")).expect("json");
     let s = statuses(&fourth);
     assert_eq!((s[2].1.as_str(), s[3].1.as_str()), ("skipped", "ran"));
     assert!(fourth["stages"][3]["reason"].as_str().unwrap_or("").contains("changed"));
@@ -103,15 +156,29 @@ fn commands_that_could_not_do_what_was_asked_exit_non_zero_naming_the_file() {
     let nan = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/nan.obj");
     let srif = |args: &[&std::ffi::OsStr]| {
         // With backtraces asked for, as many developers' shells have: still one line.
-        let o = Command::new(env!("CARGO_BIN_EXE_srif")).args(args).env("RUST_BACKTRACE", "1").output().expect("srif runs");
+        let o =
+            Command::new(env!("CARGO_BIN_EXE_srif")).args(args).env("RUST_BACKTRACE", "1").output().expect("srif runs");
         (o.status.success(), String::from_utf8_lossy(&o.stderr).into_owned())
     };
     let shot = dir.path().join("shot.png");
-    let (ok, err) = srif(&["screenshot".as_ref(), "--out".as_ref(), shot.as_os_str(), nan.as_os_str(), asset("teapot_b.obj").as_os_str()]);
+    let (ok, err) = srif(&[
+        "screenshot".as_ref(),
+        "--out".as_ref(),
+        shot.as_os_str(),
+        nan.as_os_str(),
+        asset("teapot_b.obj").as_os_str(),
+    ]);
     assert!(!ok, "a screenshot whose source did not load must fail");
     assert!(err.contains("nan.obj") && err.contains("non-finite"), "{err}");
     let missing = dir.path().join("no_such_morph");
-    let (ok, err) = srif(&["splats".as_ref(), missing.as_os_str(), "--source".as_ref(), asset("teapot_a.obj").as_os_str(), "--out".as_ref(), dir.path().join("o").as_os_str()]);
+    let (ok, err) = srif(&[
+        "splats".as_ref(),
+        missing.as_os_str(),
+        "--source".as_ref(),
+        asset("teapot_a.obj").as_os_str(),
+        "--out".as_ref(),
+        dir.path().join("o").as_os_str(),
+    ]);
     assert!(!ok);
     assert!(err.contains("no_such_morph"), "{err}");
     assert!(err.starts_with("error: ") && err.trim_end().lines().count() == 1, "not one line: {err}");
@@ -123,7 +190,13 @@ fn commands_that_could_not_do_what_was_asked_exit_non_zero_naming_the_file() {
     assert!(!ok);
     assert!(err.contains("not_a_dir/x.obj") && err.trim_end().lines().count() == 1, "{err}");
     assert_eq!(err.matches("Not a directory").count(), 1, "the cause repeated: {err}");
-    let (ok, err) = srif(&["run".as_ref(), nan.as_os_str(), asset("teapot_b.obj").as_os_str(), "--out".as_ref(), dir.path().join("r").as_os_str()]);
+    let (ok, err) = srif(&[
+        "run".as_ref(),
+        nan.as_os_str(),
+        asset("teapot_b.obj").as_os_str(),
+        "--out".as_ref(),
+        dir.path().join("r").as_os_str(),
+    ]);
     assert!(!ok);
     assert!(err.contains("nan.obj"), "{err}");
 }
@@ -144,7 +217,8 @@ fn complete_stages_read_back(out: &Path) -> usize {
         complete += 1;
     }
     if out.join("register/stage.json").is_file() {
-        srif_studio::pipeline::flow::weights::FlowWeights::load(&out.join("register/flow.safetensors")).expect("complete flow reads back");
+        srif_studio::pipeline::flow::weights::FlowWeights::load(&out.join("register/flow.safetensors"))
+            .expect("complete flow reads back");
         complete += 1;
     }
     complete
@@ -159,7 +233,22 @@ fn kill_9_at_random_moments_leaves_every_finished_stage_readable_and_the_run_res
     let out = dir.path().join("pair");
     let args = |c: &mut Command| {
         c.args(["run"]).arg(asset("teapot_a.obj")).arg(asset("teapot_b.obj")).arg("--out").arg(&out);
-        c.args(["--views", "4", "--size", "48", "--frames", "4", "--splat-iterations", "1500", "--splat-warmup", "20", "--gaussians", "400", "--nodes", "16"]);
+        c.args([
+            "--views",
+            "4",
+            "--size",
+            "48",
+            "--frames",
+            "4",
+            "--splat-iterations",
+            "1500",
+            "--splat-warmup",
+            "20",
+            "--gaussians",
+            "400",
+            "--nodes",
+            "16",
+        ]);
         c.args(["--splat-size", "32", "--flow-steps", "40", "--flow-hidden", "16"]);
     };
     let mut rng = srif_studio::pipeline::flow::net::SeededRng::new(99);
@@ -167,7 +256,8 @@ fn kill_9_at_random_moments_leaves_every_finished_stage_readable_and_the_run_res
     for _ in 0..5 {
         let mut c = Command::new(env!("CARGO_BIN_EXE_srif"));
         args(&mut c);
-        let mut child = c.stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().expect("spawn");
+        let mut child =
+            c.stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().expect("spawn");
         std::thread::sleep(std::time::Duration::from_millis(50 + (rng.next_f32() * 1200.0) as u64));
         // SIGKILL: no destructor, no flush, nothing gets to tidy up.
         let _ = child.kill();
@@ -179,7 +269,8 @@ fn kill_9_at_random_moments_leaves_every_finished_stage_readable_and_the_run_res
     let o = c.output().expect("srif runs");
     assert!(o.status.success(), "the run after the kills failed: {}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(complete_stages_read_back(&out), 4);
-    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).expect("report")).expect("json");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).expect("report")).expect("json");
     let skipped = report["stages"].as_array().expect("stages").iter().filter(|s| s["status"] == "skipped").count();
     // What was complete before the last kill is not redone.
     assert!(skipped >= *seen.iter().max().unwrap_or(&0), "skipped {skipped}, complete before: {seen:?}");
@@ -197,7 +288,11 @@ fn no_adapter_is_one_line_naming_what_to_install() {
         let mut c = Command::new(env!("CARGO_BIN_EXE_srif"));
         c.arg(args[0]);
         if args[0] == "render" {
-            c.arg(asset("teapot_a.obj")).arg(asset("teapot_b.obj")).arg("--out").arg(dir.path().join("v")).args(&args[1..]);
+            c.arg(asset("teapot_a.obj"))
+                .arg(asset("teapot_b.obj"))
+                .arg("--out")
+                .arg(dir.path().join("v"))
+                .args(&args[1..]);
         } else {
             c.arg("--out").arg(dir.path().join("s.png"));
         }
@@ -222,14 +317,21 @@ fn kill_9_during_register_leaves_the_earlier_outputs_readable() {
     let o = register("5").output().expect("srif runs");
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let readable = || {
-        srif_studio::pipeline::flow::weights::FlowWeights::load(&out.join("flow.safetensors")).expect("flow.safetensors reads back");
+        srif_studio::pipeline::flow::weights::FlowWeights::load(&out.join("flow.safetensors"))
+            .expect("flow.safetensors reads back");
         load_mesh_ok(&out.join("registered.obj"));
         load_mesh_ok(&out.join("registered.ply"));
-        let _: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).expect("report")).expect("report is JSON");
+        let _: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).expect("report"))
+                .expect("report is JSON");
     };
     let mut rng = srif_studio::pipeline::flow::net::SeededRng::new(3);
     for _ in 0..4 {
-        let mut child = register("60").stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().expect("spawn");
+        let mut child = register("60")
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .expect("spawn");
         std::thread::sleep(std::time::Duration::from_millis(100 + (rng.next_f32() * 1500.0) as u64));
         let _ = child.kill();
         let _ = child.wait();
@@ -238,7 +340,8 @@ fn kill_9_during_register_leaves_the_earlier_outputs_readable() {
 }
 
 fn load_mesh_ok(path: &Path) {
-    srif_studio::geometry::io::load_mesh(path, &Default::default()).unwrap_or_else(|e| panic!("{} does not read back: {e}", path.display()));
+    srif_studio::geometry::io::load_mesh(path, &Default::default())
+        .unwrap_or_else(|e| panic!("{} does not read back: {e}", path.display()));
 }
 
 /// The splat fit's behaviours each have a flag (the t = 0 anchor on by default, the others off,
@@ -251,13 +354,24 @@ fn splat_behaviour_flags_reach_the_fit_and_are_recorded() {
     use srif_studio::pipeline::splats::io::load_model;
     let dir = tempfile::tempdir().expect("tempdir");
     let settings = |out: &Path| -> serde_json::Value {
-        let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("splats/report.json")).expect("splat report")).expect("json");
+        let report: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("splats/report.json")).expect("splat report"))
+                .expect("json");
         report["settings"].clone()
     };
     let default = dir.path().join("default");
     run(&default);
     let s = settings(&default);
-    assert_eq!((s["anchor_start"].as_bool(), s["colour_over_time"].as_bool(), s["densify_every"].as_u64(), s["end_frame_weight"].as_f64()), (Some(true), Some(false), Some(0), Some(1.0)), "{s}");
+    assert_eq!(
+        (
+            s["anchor_start"].as_bool(),
+            s["colour_over_time"].as_bool(),
+            s["densify_every"].as_u64(),
+            s["end_frame_weight"].as_f64()
+        ),
+        (Some(true), Some(false), Some(0), Some(1.0)),
+        "{s}"
+    );
     let model = load_model(&default.join("splats/model.safetensors")).expect("model");
     assert_eq!(model.net.anchor_time, Some(0.0));
     assert!(model.f_dc_rate.is_none());
@@ -268,7 +382,16 @@ fn splat_behaviour_flags_reach_the_fit_and_are_recorded() {
     let old = dir.path().join("old");
     run_with(&old, &["--free-start", "--colour-over-time", "--densify", "--end-frame-weight", "2"]);
     let s = settings(&old);
-    assert_eq!((s["anchor_start"].as_bool(), s["colour_over_time"].as_bool(), s["densify_every"].as_u64(), s["end_frame_weight"].as_f64()), (Some(false), Some(true), Some(250), Some(2.0)), "{s}");
+    assert_eq!(
+        (
+            s["anchor_start"].as_bool(),
+            s["colour_over_time"].as_bool(),
+            s["densify_every"].as_u64(),
+            s["end_frame_weight"].as_f64()
+        ),
+        (Some(false), Some(true), Some(250), Some(2.0)),
+        "{s}"
+    );
     let model = load_model(&old.join("splats/model.safetensors")).expect("model");
     assert_eq!(model.net.anchor_time, None);
     assert!(model.f_dc_rate.is_some());

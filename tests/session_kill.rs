@@ -15,7 +15,8 @@ fn savers(generation: u64) -> Vec<SessionSaver> {
     let first: SessionSaver = Box::new(move |ctx| {
         std::fs::write(ctx.dir.join("a.txt"), format!("generation {generation}")).map_err(|e| e.to_string())?;
         std::fs::create_dir_all(ctx.dir.join("stage")).map_err(|e| e.to_string())?;
-        std::fs::write(ctx.dir.join("stage/b.bin"), vec![(generation % 251) as u8; 4 << 20]).map_err(|e| e.to_string())?;
+        std::fs::write(ctx.dir.join("stage/b.bin"), vec![(generation % 251) as u8; 4 << 20])
+            .map_err(|e| e.to_string())?;
         Ok(Some(("gen", serde_json::json!(generation))))
     });
     let second: SessionSaver = Box::new(move |ctx| {
@@ -31,10 +32,17 @@ fn check(dir: &Path) -> u64 {
     let generation = session.value["gen"].as_u64().expect("a generation");
     assert_eq!(session.value["also"]["gen"].as_u64(), Some(generation));
     for f in ["a.txt", "c.txt"] {
-        assert_eq!(std::fs::read_to_string(dir.join(f)).expect(f), format!("generation {generation}"), "{f} is from another save");
+        assert_eq!(
+            std::fs::read_to_string(dir.join(f)).expect(f),
+            format!("generation {generation}"),
+            "{f} is from another save"
+        );
     }
     let big = std::fs::read(dir.join("stage/b.bin")).expect("b.bin");
-    assert!(big.len() == 4 << 20 && big.iter().all(|&b| b == (generation % 251) as u8), "stage/b.bin is from another save or cut short");
+    assert!(
+        big.len() == 4 << 20 && big.iter().all(|&b| b == (generation % 251) as u8),
+        "stage/b.bin is from another save or cut short"
+    );
     assert_eq!(std::fs::read_to_string(dir.join("notes.txt")).expect("the user's file is kept"), "mine");
     generation
 }
@@ -84,7 +92,12 @@ fn kill_9_during_a_session_save_leaves_a_complete_session() {
     let last = check(&dir);
     save_session(&dir, &StudioState::default(), savers(last + 1)).expect("save after the kills");
     assert_eq!(check(&dir), last + 1);
-    let leftovers: Vec<String> = std::fs::read_dir(tmp.path()).expect("list").filter_map(|e| e.ok()).map(|e| e.file_name().to_string_lossy().into_owned()).filter(|n| n != "session").collect();
+    let leftovers: Vec<String> = std::fs::read_dir(tmp.path())
+        .expect("list")
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n != "session")
+        .collect();
     assert!(leftovers.is_empty(), "left beside the session: {leftovers:?}");
 }
 
@@ -94,6 +107,10 @@ fn saving_into_a_folder_of_other_files_is_refused_and_touches_nothing() {
     std::fs::write(tmp.path().join("mesh.obj"), "v 0 0 0").expect("write");
     let err = save_session(tmp.path(), &StudioState::default(), savers(1)).expect_err("refused");
     assert!(err.contains("other files"), "{err}");
-    let names: Vec<String> = std::fs::read_dir(tmp.path()).expect("list").filter_map(|e| e.ok()).map(|e| e.file_name().to_string_lossy().into_owned()).collect();
+    let names: Vec<String> = std::fs::read_dir(tmp.path())
+        .expect("list")
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .collect();
     assert_eq!(names, ["mesh.obj"]);
 }

@@ -3,10 +3,14 @@
 
 use glam::{Mat3, Vec3};
 use srif_studio::pipeline::flow::net::SeededRng;
-use srif_studio::pipeline::splats::io::{GAUSSIAN_PLY_PROPERTIES, GaussianCloud, load_model, read_gaussian_ply, save_model, write_gaussian_ply};
+use srif_studio::pipeline::splats::io::{
+    GAUSSIAN_PLY_PROPERTIES, GaussianCloud, load_model, read_gaussian_ply, save_model, write_gaussian_ply,
+};
 use srif_studio::pipeline::splats::loss::{LossWeights, Planes, image_loss, ssim_channel};
 use srif_studio::pipeline::splats::model::{DeformNet, SplatModel};
-use srif_studio::pipeline::splats::raster::{RasterCamera, RasterSettings, Splat, backward, normalize_quat, quat_to_mat, render};
+use srif_studio::pipeline::splats::raster::{
+    RasterCamera, RasterSettings, Splat, backward, normalize_quat, quat_to_mat, render,
+};
 use srif_studio::pipeline::splats::train::{FitTargets, loss_and_grad};
 use srif_studio::pipeline::views::ViewCamera;
 
@@ -23,9 +27,27 @@ fn scene() -> Vec<Splat> {
     let q1 = normalize_quat([0.9, 0.2, -0.3, 0.1]);
     let q2 = normalize_quat([0.7, -0.1, 0.4, 0.5]);
     vec![
-        Splat { mean: Vec3::new(0.05, 0.02, -0.03), scale: Vec3::new(0.12, 0.06, 0.09), rotation: quat_to_mat(q1), opacity: 0.7, color: Vec3::new(0.9, 0.3, 0.2) },
-        Splat { mean: Vec3::new(-0.1, 0.08, 0.05), scale: Vec3::new(0.05, 0.14, 0.07), rotation: quat_to_mat(q2), opacity: 0.55, color: Vec3::new(0.1, 0.8, 0.4) },
-        Splat { mean: Vec3::new(0.12, -0.1, 0.1), scale: Vec3::new(0.08, 0.08, 0.05), rotation: Mat3::IDENTITY, opacity: 0.8, color: Vec3::new(0.2, 0.3, 0.95) },
+        Splat {
+            mean: Vec3::new(0.05, 0.02, -0.03),
+            scale: Vec3::new(0.12, 0.06, 0.09),
+            rotation: quat_to_mat(q1),
+            opacity: 0.7,
+            color: Vec3::new(0.9, 0.3, 0.2),
+        },
+        Splat {
+            mean: Vec3::new(-0.1, 0.08, 0.05),
+            scale: Vec3::new(0.05, 0.14, 0.07),
+            rotation: quat_to_mat(q2),
+            opacity: 0.55,
+            color: Vec3::new(0.1, 0.8, 0.4),
+        },
+        Splat {
+            mean: Vec3::new(0.12, -0.1, 0.1),
+            scale: Vec3::new(0.08, 0.08, 0.05),
+            rotation: Mat3::IDENTITY,
+            opacity: 0.8,
+            color: Vec3::new(0.2, 0.3, 0.95),
+        },
     ]
 }
 
@@ -38,7 +60,10 @@ struct LinearLoss {
 impl LinearLoss {
     fn new(n: usize) -> LinearLoss {
         let mut rng = SeededRng::new(7);
-        LinearLoss { wc: (0..n).map(|_| [rng.uniform(1.0), rng.uniform(1.0), rng.uniform(1.0)]).collect(), wa: (0..n).map(|_| rng.uniform(1.0)).collect() }
+        LinearLoss {
+            wc: (0..n).map(|_| [rng.uniform(1.0), rng.uniform(1.0), rng.uniform(1.0)]).collect(),
+            wa: (0..n).map(|_| rng.uniform(1.0)).collect(),
+        }
     }
     fn eval(&self, cam: &RasterCamera, splats: &[Splat]) -> f64 {
         let out = render(cam, splats, &smooth());
@@ -57,7 +82,10 @@ fn assert_close(name: &str, analytic: f32, numeric: f64, scale: f64) {
     let err = (analytic as f64 - numeric).abs();
     // The losses are f32 (about 1e-7 relative): a central difference over 2 eps = 4e-3 cannot
     // resolve gradients much below 3e-5, hence the absolute floor.
-    assert!(err <= 0.03 * numeric.abs() + 2e-3 * scale + 3e-5, "{name}: analytic {analytic}, finite difference {numeric}");
+    assert!(
+        err <= 0.03 * numeric.abs() + 2e-3 * scale + 3e-5,
+        "{name}: analytic {analytic}, finite difference {numeric}"
+    );
 }
 
 #[test]
@@ -93,7 +121,10 @@ fn rasteriser_gradients_match_finite_differences() {
         let n = fd(&|s, e| s[i].opacity += e);
         assert_close(&format!("opacity[{i}]"), grads[i].opacity, n, 1.0);
         // The matrix gradient, entry by entry.
-        let rot_scale = grads.iter().map(|g| g.rotation.to_cols_array().iter().map(|v| v.abs()).fold(0.0, f32::max)).fold(0.0, f32::max) as f64;
+        let rot_scale = grads
+            .iter()
+            .map(|g| g.rotation.to_cols_array().iter().map(|v| v.abs()).fold(0.0, f32::max))
+            .fold(0.0, f32::max) as f64;
         for col in 0..3 {
             for row in 0..3 {
                 let n = fd(&|s, e| {
@@ -115,7 +146,13 @@ fn a_single_gaussian_renders_its_analytic_footprint() {
     let cam = camera(w, h);
     let sigma = 0.05f32;
     let opacity = 0.8;
-    let s = Splat { mean: Vec3::ZERO, scale: Vec3::splat(sigma), rotation: Mat3::IDENTITY, opacity, color: Vec3::new(1.0, 0.5, 0.25) };
+    let s = Splat {
+        mean: Vec3::ZERO,
+        scale: Vec3::splat(sigma),
+        rotation: Mat3::IDENTITY,
+        opacity,
+        color: Vec3::new(1.0, 0.5, 0.25),
+    };
     let settings = RasterSettings { alpha_min: 0.0, sigma_cutoff: 6.0, ..Default::default() };
     let out = render(&cam, &[s], &settings);
     // The origin sits at distance 3.5 on the optical axis: the image centre.
@@ -156,7 +193,8 @@ fn ssim_gradient_matches_finite_differences() {
         let mut b = x.clone();
         a[p] += eps;
         b[p] -= eps;
-        let n = (ssim_channel(&a, &y, w, h, false).0 as f64 - ssim_channel(&b, &y, w, h, false).0 as f64) / (2.0 * eps as f64);
+        let n = (ssim_channel(&a, &y, w, h, false).0 as f64 - ssim_channel(&b, &y, w, h, false).0 as f64)
+            / (2.0 * eps as f64);
         assert!((g[p] as f64 - n).abs() < 0.02 * n.abs() + 2e-4, "pixel {p}: analytic {}, numeric {n}", g[p]);
     }
 }
@@ -182,7 +220,9 @@ fn small_model() -> SplatModel {
         *v = rng.uniform(0.08);
     }
     SplatModel {
-        log_scales: (0..n).map(|_| Vec3::new(-2.6 + rng.uniform(0.3), -2.6 + rng.uniform(0.3), -2.6 + rng.uniform(0.3))).collect(),
+        log_scales: (0..n)
+            .map(|_| Vec3::new(-2.6 + rng.uniform(0.3), -2.6 + rng.uniform(0.3), -2.6 + rng.uniform(0.3)))
+            .collect(),
         rotations: (0..n).map(|_| [1.0, rng.uniform(0.3), rng.uniform(0.3), rng.uniform(0.3)]).collect(),
         opacity_logits: (0..n).map(|_| rng.uniform(1.0)).collect(),
         f_dc: (0..n).map(|_| Vec3::new(rng.uniform(1.0), rng.uniform(1.0), rng.uniform(1.0))).collect(),
@@ -198,7 +238,10 @@ fn small_model() -> SplatModel {
 
 fn targets_for(model: &SplatModel, size: u32) -> FitTargets {
     // The "frames" are the model itself at other times, slightly shifted: a loss with texture.
-    let cams: Vec<RasterCamera> = [0usize, 9].iter().map(|&i| RasterCamera::from_view(&ViewCamera::fibonacci(i, size, size), size, size)).collect();
+    let cams: Vec<RasterCamera> = [0usize, 9]
+        .iter()
+        .map(|&i| RasterCamera::from_view(&ViewCamera::fibonacci(i, size, size), size, size))
+        .collect();
     let mut images = Vec::new();
     let mut masks = Vec::new();
     let mut shifted = model.clone();
@@ -225,7 +268,8 @@ fn anchored_model_gradients_match_finite_differences_and_the_anchor_is_the_rest_
     model.net = model.net.anchored_at(Some(0.1));
     // With colours that change over t too (their gradient is checked below).
     let mut rng = SeededRng::new(4);
-    model.f_dc_rate = Some((0..model.len()).map(|_| Vec3::new(rng.uniform(0.5), rng.uniform(0.5), rng.uniform(0.5))).collect());
+    model.f_dc_rate =
+        Some((0..model.len()).map(|_| Vec3::new(rng.uniform(0.5), rng.uniform(0.5), rng.uniform(0.5))).collect());
     // At the anchor every Gaussian sits exactly where it is at rest, turned by nothing.
     let (rest, _) = model.splats(None);
     let (at_anchor, _) = model.splats(Some(0.1));
@@ -270,29 +314,59 @@ fn check_model_gradients(model: SplatModel) {
     let means_flat: Vec<f32> = grad.means.iter().flat_map(|v| v.to_array()).collect();
     for i in [0usize, 5, 13] {
         for a in 0..3 {
-            assert_close(&format!("mean {i}.{a}"), grad.means[i][a], fd(&|m, e| m.means[i][a] += e), biggest(&means_flat));
+            assert_close(
+                &format!("mean {i}.{a}"),
+                grad.means[i][a],
+                fd(&|m, e| m.means[i][a] += e),
+                biggest(&means_flat),
+            );
         }
         let rot_flat: Vec<f32> = grad.rotations.iter().flatten().copied().collect();
         for c in 0..4 {
-            assert_close(&format!("rotation {i}.{c}"), grad.rotations[i][c], fd(&|m, e| m.rotations[i][c] += e), biggest(&rot_flat));
+            assert_close(
+                &format!("rotation {i}.{c}"),
+                grad.rotations[i][c],
+                fd(&|m, e| m.rotations[i][c] += e),
+                biggest(&rot_flat),
+            );
         }
-        assert_close(&format!("opacity {i}"), grad.opacity_logits[i], fd(&|m, e| m.opacity_logits[i] += e), biggest(&grad.opacity_logits));
+        assert_close(
+            &format!("opacity {i}"),
+            grad.opacity_logits[i],
+            fd(&|m, e| m.opacity_logits[i] += e),
+            biggest(&grad.opacity_logits),
+        );
         let sc: Vec<f32> = grad.log_scales.iter().flat_map(|v| v.to_array()).collect();
         assert_close(&format!("log scale {i}"), grad.log_scales[i].y, fd(&|m, e| m.log_scales[i].y += e), biggest(&sc));
         let fc: Vec<f32> = grad.f_dc.iter().flat_map(|v| v.to_array()).collect();
         assert_close(&format!("f_dc {i}"), grad.f_dc[i].x, fd(&|m, e| m.f_dc[i].x += e), biggest(&fc));
         if model.f_dc_rate.is_some() {
             let rc: Vec<f32> = grad.f_dc_rate.iter().flat_map(|v| v.to_array()).collect();
-            assert_close(&format!("f_dc_rate {i}"), grad.f_dc_rate[i].y, fd(&|m, e| m.f_dc_rate.as_mut().expect("rate")[i].y += e), biggest(&rc));
+            assert_close(
+                &format!("f_dc_rate {i}"),
+                grad.f_dc_rate[i].y,
+                fd(&|m, e| m.f_dc_rate.as_mut().expect("rate")[i].y += e),
+                biggest(&rc),
+            );
         }
     }
     for k in 0..model.nodes.len().min(3) {
-        assert_close(&format!("node radius {k}"), grad.node_log_radius[k], fd(&|m, e| m.node_log_radius[k] += e), biggest(&grad.node_log_radius));
+        assert_close(
+            &format!("node radius {k}"),
+            grad.node_log_radius[k],
+            fd(&|m, e| m.node_log_radius[k] += e),
+            biggest(&grad.node_log_radius),
+        );
     }
     let last = model.net.layers.len() - 1;
     for (layer, idx) in [(0usize, 3usize), (0, 40), (1, 7), (last, 2), (last, 20), (last, 60)] {
         let (dw, _) = &grad.net[layer];
-        assert_close(&format!("net {layer}.{idx}"), dw[idx], fd(&|m, e| m.net.layers[layer].weight[idx] += e), biggest(dw));
+        assert_close(
+            &format!("net {layer}.{idx}"),
+            dw[idx],
+            fd(&|m, e| m.net.layers[layer].weight[idx] += e),
+            biggest(dw),
+        );
     }
     for o in 0..7 {
         let (_, db) = &grad.net[last];
@@ -333,7 +407,8 @@ fn gaussian_ply_round_trips_in_the_3dgs_layout() {
     std::fs::write(&path, &bytes[..bytes.len() - 10]).expect("truncate");
     let err = read_gaussian_ply(&path).expect_err("truncated").to_string();
     assert!(err.contains("truncated") && err.contains("frame.ply"), "{err}");
-    std::fs::write(&path, b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nend_header\n0\n").expect("write");
+    std::fs::write(&path, b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nend_header\n0\n")
+        .expect("write");
     assert!(read_gaussian_ply(&path).is_err());
 }
 
@@ -380,7 +455,10 @@ fn densification_adds_gaussians_where_the_frames_need_them_and_the_fit_improves(
     truth.f_dc = (0..n).map(|_| Vec3::new(rng.uniform(1.7), rng.uniform(1.7), rng.uniform(1.7))).collect();
     truth.binding = vec![[0, 1, 2]; n];
     let size = 32;
-    let cams: Vec<RasterCamera> = [0usize, 5, 9, 14].iter().map(|&i| RasterCamera::from_view(&ViewCamera::fibonacci(i, size, size), size, size)).collect();
+    let cams: Vec<RasterCamera> = [0usize, 5, 9, 14]
+        .iter()
+        .map(|&i| RasterCamera::from_view(&ViewCamera::fibonacci(i, size, size), size, size))
+        .collect();
     let (splats, _) = truth.splats(None);
     let mut images = Vec::new();
     let mut masks = Vec::new();
@@ -394,7 +472,21 @@ fn densification_adds_gaussians_where_the_frames_need_them_and_the_fit_improves(
     let targets = FitTargets { cameras: cams, images, masks, times: vec![0.0, 1.0] };
     // The fit starts from a tenth of them: most of the slab's colour has no Gaussian of its own.
     let start: Vec<Vec3> = truth.means.iter().step_by(10).copied().collect();
-    let base = SplatSettings { iterations: 500, warmup: 50, gaussians: start.len(), nodes: 8, size, hidden: 16, depth: 1, snapshot_every: 0, prune_every: 0, densify_every: 50, densify_until: 0.8, densify_max_ratio: 4.0, ..Default::default() };
+    let base = SplatSettings {
+        iterations: 500,
+        warmup: 50,
+        gaussians: start.len(),
+        nodes: 8,
+        size,
+        hidden: 16,
+        depth: 1,
+        snapshot_every: 0,
+        prune_every: 0,
+        densify_every: 50,
+        densify_until: 0.8,
+        densify_max_ratio: 4.0,
+        ..Default::default()
+    };
     let run = |settings: &SplatSettings| {
         let model = init_model(&start, &targets, settings).expect("init");
         fit(model, &targets, settings, &mut |_, _| {}, &std::sync::atomic::AtomicBool::new(false)).expect("fit")
@@ -403,11 +495,22 @@ fn densification_adds_gaussians_where_the_frames_need_them_and_the_fit_improves(
     let dense = run(&base);
     let mean = |t: &[Vec<f32>]| t.iter().flatten().sum::<f32>() / t.iter().flatten().count() as f32;
     let (p0, p1) = (mean(&plain.psnr), mean(&dense.psnr));
-    eprintln!("plain {} Gaussians {p0:.2} dB; densified {} (+{} cloned, {} split) {p1:.2} dB", plain.model.len(), dense.model.len(), dense.cloned, dense.split);
+    eprintln!(
+        "plain {} Gaussians {p0:.2} dB; densified {} (+{} cloned, {} split) {p1:.2} dB",
+        plain.model.len(),
+        dense.model.len(),
+        dense.cloned,
+        dense.split
+    );
     assert_eq!(plain.cloned + plain.split, 0, "densification off adds nothing");
     assert_eq!(plain.model.len(), start.len());
     assert!(dense.cloned + dense.split > 0, "densification on adds Gaussians");
-    assert!(dense.model.len() > start.len() && dense.model.len() <= 4 * start.len(), "{} Gaussians, cap {}", dense.model.len(), 4 * start.len());
+    assert!(
+        dense.model.len() > start.len() && dense.model.len() <= 4 * start.len(),
+        "{} Gaussians, cap {}",
+        dense.model.len(),
+        4 * start.len()
+    );
     assert_eq!(dense.model.binding.len(), dense.model.len());
     assert!(p1 > p0 + 1.0, "densified {p1:.2} dB vs plain {p0:.2} dB");
 }

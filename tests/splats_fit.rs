@@ -46,10 +46,14 @@ fn sequence() -> Vec<Mesh> {
 /// frame (they share faces), so distances between frames measure motion only.
 fn surface(mesh: &Mesh, count: usize) -> Vec<Vec3> {
     let mut rng = srif_studio::pipeline::flow::net::SeededRng::new(1);
-    let areas: Vec<f32> = mesh.faces.iter().map(|f| {
-        let [a, b, c] = f.map(|i| mesh.positions[i as usize]);
-        0.5 * (b - a).cross(c - a).length()
-    }).collect();
+    let areas: Vec<f32> = mesh
+        .faces
+        .iter()
+        .map(|f| {
+            let [a, b, c] = f.map(|i| mesh.positions[i as usize]);
+            0.5 * (b - a).cross(c - a).length()
+        })
+        .collect();
     let total: f32 = areas.iter().sum();
     let mut out = Vec::with_capacity(count);
     for (f, area) in mesh.faces.iter().zip(&areas) {
@@ -86,7 +90,13 @@ fn a_known_motion_is_reconstructed_frame_by_frame_and_guides_the_flow() {
             per_view[v].frames.push(r.source.color[v].clone());
         }
     }
-    let morph = MorphResult { views: per_view, alphas: default_alphas(FRAMES).expect("alphas"), morpher: "truth".into(), settings: serde_json::json!({}), size: [size, size] };
+    let morph = MorphResult {
+        views: per_view,
+        alphas: default_alphas(FRAMES).expect("alphas"),
+        morpher: "truth".into(),
+        settings: serde_json::json!({}),
+        size: [size, size],
+    };
     {
         use srif_studio::pipeline::splats::raster::RasterCamera;
         for v in 0..2 {
@@ -96,27 +106,62 @@ fn a_known_motion_is_reconstructed_frame_by_frame_and_guides_the_flow() {
                 let c = cam.camera_from_world * *p + cam.translation;
                 let (u, w) = (cam.focal * c.x / c.z + cam.cx, cam.focal * c.y / c.z + cam.cy);
                 total += 1;
-                if u >= 0.0 && w >= 0.0 && (u as u32) < size && (w as u32) < size && morph.views[v].masks[0].get_pixel(u as u32, w as u32).0[0] > 0 {
+                if u >= 0.0
+                    && w >= 0.0
+                    && (u as u32) < size
+                    && (w as u32) < size
+                    && morph.views[v].masks[0].get_pixel(u as u32, w as u32).0[0] > 0
+                {
                     inside += 1;
                 }
             }
             // The rasteriser's cameras agree with the renderer's: the vertices land on the mask.
-            assert!(inside as f32 > 0.95 * total as f32, "view {v}: only {inside}/{total} vertices project inside the mask");
+            assert!(
+                inside as f32 > 0.95 * total as f32,
+                "view {v}: only {inside}/{total} vertices project inside the mask"
+            );
         }
     }
-    let settings = SplatSettings { iterations: 900, warmup: 150, gaussians: 3000, nodes: 96, size, hidden: 32, depth: 2, snapshot_every: 0, ..Default::default() };
+    let settings = SplatSettings {
+        iterations: 900,
+        warmup: 150,
+        gaussians: 3000,
+        nodes: 96,
+        size,
+        hidden: 32,
+        depth: 2,
+        snapshot_every: 0,
+        ..Default::default()
+    };
     let dir = tempfile::tempdir().expect("tempdir");
     let source = &truth[0];
-    let result = run_splats(&morph, &source.positions, &source.faces, &settings, &ExtractSettings::default(), Some(dir.path()), &mut |_, _| {}, &AtomicBool::new(false)).expect("fit");
+    let result = run_splats(
+        &morph,
+        &source.positions,
+        &source.faces,
+        &settings,
+        &ExtractSettings::default(),
+        Some(dir.path()),
+        &mut |_, _| {},
+        &AtomicBool::new(false),
+    )
+    .expect("fit");
     if let Some(keep) = std::env::var_os("SRIF_KEEP_TEST_OUTPUT") {
-        srif_studio::pipeline::morph::write_morph(&morph, &PathBuf::from(&keep).join("morph"), None).expect("write morph");
-        srif_studio::pipeline::splats::write_splats(&result, &PathBuf::from(&keep).join("splats")).expect("write splats");
+        srif_studio::pipeline::morph::write_morph(&morph, &PathBuf::from(&keep).join("morph"), None)
+            .expect("write morph");
+        srif_studio::pipeline::splats::write_splats(&result, &PathBuf::from(&keep).join("splats"))
+            .expect("write splats");
     }
     let psnr = result.report["psnr_mean"].as_f64().expect("psnr");
     println!("mean PSNR {psnr:.2} dB, {} Gaussians", result.model.len());
     assert!(psnr > 20.0, "the fit does not reproduce its frames: {psnr} dB");
     // The report scores every frame's silhouette too (the worst view per frame).
-    let iou: Vec<f64> = result.report["mask_iou_min_per_frame"].as_array().expect("mask IoU per frame").iter().map(|v| v.as_f64().expect("number")).collect();
+    let iou: Vec<f64> = result.report["mask_iou_min_per_frame"]
+        .as_array()
+        .expect("mask IoU per frame")
+        .iter()
+        .map(|v| v.as_f64().expect("number"))
+        .collect();
     println!("mask IoU, worst view per frame: {iou:.3?}");
     assert_eq!(iou.len(), FRAMES);
     assert!(iou.iter().all(|&x| x > 0.8 && x <= 1.0), "a frame's silhouette is lost: {iou:?}");
@@ -124,7 +169,12 @@ fn a_known_motion_is_reconstructed_frame_by_frame_and_guides_the_flow() {
     assert_eq!(result.report["psnr_mean_per_frame"].as_array().map(|a| a.len()), Some(FRAMES));
     // The frames are renders of one shape each, so the morph itself is consistent: its hull
     // explains every view (the ceiling the fit's IoU is read against).
-    let ceiling: Vec<f64> = result.report["morph_consistency_min_per_frame"].as_array().expect("consistency per frame").iter().map(|v| v.as_f64().expect("number")).collect();
+    let ceiling: Vec<f64> = result.report["morph_consistency_min_per_frame"]
+        .as_array()
+        .expect("consistency per frame")
+        .iter()
+        .map(|v| v.as_f64().expect("number"))
+        .collect();
     println!("morph consistency, worst view per frame: {ceiling:.3?}");
     assert!(ceiling.len() == FRAMES && ceiling.iter().all(|&c| c > 0.9), "{ceiling:?}");
 
@@ -143,12 +193,17 @@ fn a_known_motion_is_reconstructed_frame_by_frame_and_guides_the_flow() {
         let accuracy = one_sided(cloud, &true_surface);
         let to_source = chamfer_squared(cloud, &source_surface).expect("chamfer");
         let motion = chamfer_squared(&source_surface, &true_surface).expect("chamfer");
-        println!("frame {f}: Chamfer {cd:.5} (cloud to surface {accuracy:.5}); the cloud to the source {to_source:.5}; true motion {motion:.5}");
+        println!(
+            "frame {f}: Chamfer {cd:.5} (cloud to surface {accuracy:.5}); the cloud to the source {to_source:.5}; true motion {motion:.5}"
+        );
         // RMS 0.055 from the surface: under two pixels' footprint at 64² (0.029 units a pixel).
         assert!(accuracy < 3e-3, "frame {f}: cloud points are {accuracy} (mean squared) off the true surface");
         assert!(cd < 8e-3, "frame {f}: Chamfer {cd} to the true shape");
         if f >= 6 {
-            assert!(cd < to_source, "frame {f}: the cloud is nearer the source ({to_source}) than its own frame ({cd})");
+            assert!(
+                cd < to_source,
+                "frame {f}: the cloud is nearer the source ({to_source}) than its own frame ({cd})"
+            );
         }
     }
     // Files: every frame as 3DGS PLY, the interior frames as guidance.
@@ -166,9 +221,14 @@ fn a_known_motion_is_reconstructed_frame_by_frame_and_guides_the_flow() {
     let cancel = AtomicBool::new(false);
     let times: Vec<f32> = (1..FRAMES - 1).map(|f| result.times[f]).collect();
     let error = |g: &[GuidanceCloud]| -> f32 {
-        let out = train_flow(&source.positions, &source.faces, &target.positions, g, &flow, &mut |_, _| {}, &cancel).expect("flow");
+        let out = train_flow(&source.positions, &source.faces, &target.positions, g, &flow, &mut |_, _| {}, &cancel)
+            .expect("flow");
         let traj = out.weights.trajectory(&source.positions, &times, 16);
-        traj.iter().zip(1..FRAMES - 1).map(|(pts, f)| chamfer_squared(pts, &truth[f].positions).expect("chamfer")).sum::<f32>() / times.len() as f32
+        traj.iter()
+            .zip(1..FRAMES - 1)
+            .map(|(pts, f)| chamfer_squared(pts, &truth[f].positions).expect("chamfer"))
+            .sum::<f32>()
+            / times.len() as f32
     };
     let guided = error(&guidance);
     let unguided = error(&[]);

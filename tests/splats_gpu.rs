@@ -38,7 +38,12 @@ fn check(ctx: &GpuContext) {
     let meshes = MeshRenderer::new(&ctx, wgpu::TextureFormat::Rgba8Unorm, 1);
     let target = meshes.create_target(&ctx, size, size).expect("target");
     let mut renderer = SplatRenderer::new(&ctx, wgpu::TextureFormat::Rgba8Unorm, 1);
-    let camera = SplatCamera { view_from_world: view.camera_from_world_gl(), fov_y_rad: view.fov_y_deg.to_radians(), near: 0.2, far: 20.0 };
+    let camera = SplatCamera {
+        view_from_world: view.camera_from_world_gl(),
+        fov_y_rad: view.fov_y_deg.to_radians(),
+        near: 0.2,
+        far: 20.0,
+    };
     renderer.render(&ctx, &target, &camera, &splats, [0.0, 0.0, 0.0, 0.0]);
     let gpu = meshes.read_rgba(&ctx, &target).expect("read back");
     let (mut sum, mut worst, mut covered) = (0.0f64, 0.0f32, 0);
@@ -62,6 +67,9 @@ fn check(ctx: &GpuContext) {
     println!("{}: mean {mean}, worst {worst}, covered {covered}", ctx.adapter_summary());
     assert!(covered > 500, "the scene should cover the image centre ({covered} pixels)");
     // Differences: 8-bit blending on the GPU, and the CPU's stop at transmittance 1e-4.
-    assert!(mean < 0.005 && worst < 0.06, "{}: GPU and CPU splats differ: mean {mean}, worst {worst}", ctx.adapter_summary());
-
+    assert!(
+        mean < 0.005 && worst < 0.06,
+        "{}: GPU and CPU splats differ: mean {mean}, worst {worst}",
+        ctx.adapter_summary()
+    );
 }

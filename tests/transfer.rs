@@ -37,7 +37,11 @@ fn identity_map_on_a_gt_pair_reproduces_the_source_uvs_exactly() {
 #[test]
 fn principal_axis_uvs_span_the_unit_square_along_the_longest_axis() {
     // A box 4 x 2 x 1: u runs along x (the longest axis), v along y, square cells.
-    let pts: Vec<Vec3> = (0..=8).flat_map(|i| (0..=4).flat_map(move |j| (0..=2).map(move |k| Vec3::new(i as f32 * 0.5, j as f32 * 0.5, k as f32 * 0.5)))).collect();
+    let pts: Vec<Vec3> = (0..=8)
+        .flat_map(|i| {
+            (0..=4).flat_map(move |j| (0..=2).map(move |k| Vec3::new(i as f32 * 0.5, j as f32 * 0.5, k as f32 * 0.5)))
+        })
+        .collect();
     let uv = principal_axis_uvs(&pts);
     let (umin, umax) = uv.iter().fold((f32::MAX, f32::MIN), |(a, b), t| (a.min(t.x), b.max(t.x)));
     let (vmin, vmax) = uv.iter().fold((f32::MAX, f32::MIN), |(a, b), t| (a.min(t.y), b.max(t.y)));

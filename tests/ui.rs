@@ -146,7 +146,8 @@ fn pipeline_trains_a_flow_with_live_progress_and_the_timeline_moves_the_source()
     }
     use srif_studio::app::screenshot::settle;
     use srif_studio::pipeline::flow::FlowSettings;
-    let tiny = FlowSettings { steps: 30, points: 80, hidden: 8, preview_every: 5, decay_every: 0, ..Default::default() };
+    let tiny =
+        FlowSettings { steps: 30, points: 80, hidden: 8, preview_every: 5, decay_every: 0, ..Default::default() };
     let options = AppOptions { flow: Some(tiny), ..demo_options() };
     let mut harness = app_harness(options, 1400.0, 860.0);
     harness.get_by_label("Run flow").click_accesskit();
@@ -179,7 +180,10 @@ fn pipeline_trains_a_flow_with_live_progress_and_the_timeline_moves_the_source()
     assert_eq!(order.file_vertices(), loaded.mesh.vertex_count() + 1);
     assert_eq!((exported.vertex_count(), &exported.faces), (order.file_vertices(), &order.file.faces));
     for (i, &w) in order.welded_of.iter().enumerate() {
-        assert_eq!(exported.positions[i], exported.positions[order.first_file_vertex[w as usize] as usize], "file vertex {i} and its twin");
+        assert_eq!(
+            exported.positions[i], exported.positions[order.first_file_vertex[w as usize] as usize],
+            "file vertex {i} and its twin"
+        );
     }
     // Play advances t.
     harness.get_by_role_and_label(egui::accesskit::Role::Slider, "t").set_value_accesskit(0.0);
@@ -206,7 +210,9 @@ fn pipeline_trains_a_flow_with_live_progress_and_the_timeline_moves_the_source()
 }
 
 /// The source as shown with the t slider moved to 0, then to 1.
-fn shown_at_both_ends(harness: &mut egui_kittest::Harness<'static, srif_studio::app::StudioApp>) -> (Vec<glam::Vec3>, Vec<glam::Vec3>) {
+fn shown_at_both_ends(
+    harness: &mut egui_kittest::Harness<'static, srif_studio::app::StudioApp>,
+) -> (Vec<glam::Vec3>, Vec<glam::Vec3>) {
     let mut at = |t: f64| {
         harness.get_by_role_and_label(egui::accesskit::Role::Slider, "t").set_value_accesskit(t);
         harness.run_steps(2);
@@ -215,7 +221,11 @@ fn shown_at_both_ends(harness: &mut egui_kittest::Harness<'static, srif_studio::
     (at(0.0), at(1.0))
 }
 
-fn wait_until(harness: &mut egui_kittest::Harness<'static, srif_studio::app::StudioApp>, what: &str, done: impl Fn(&srif_studio::app::StudioApp) -> bool) {
+fn wait_until(
+    harness: &mut egui_kittest::Harness<'static, srif_studio::app::StudioApp>,
+    what: &str,
+    done: impl Fn(&srif_studio::app::StudioApp) -> bool,
+) {
     let start = std::time::Instant::now();
     while !done(harness.state()) {
         assert!(start.elapsed() < std::time::Duration::from_secs(180), "timed out waiting for {what}");
@@ -239,7 +249,8 @@ fn sessions_round_trip_and_broken_sessions_open_with_clear_messages() {
     let (src, tgt) = (dir.path().join("a.obj"), dir.path().join("b.obj"));
     std::fs::copy(assets.join("teapot_a.obj"), &src).unwrap();
     std::fs::copy(assets.join("teapot_b.obj"), &tgt).unwrap();
-    let tiny = FlowSettings { steps: 25, points: 80, hidden: 8, preview_every: 0, decay_every: 12, ..Default::default() };
+    let tiny =
+        FlowSettings { steps: 25, points: 80, hidden: 8, preview_every: 0, decay_every: 12, ..Default::default() };
     let alignment = srif_studio::geometry::transform::Alignment { euler_deg: [10.0, 0.0, 0.0], ..Default::default() };
     let options = AppOptions {
         source: Some(src.clone()),
@@ -253,13 +264,28 @@ fn sessions_round_trip_and_broken_sessions_open_with_clear_messages() {
     };
     let mut harness = app_harness(options, 1400.0, 860.0);
     harness.state_mut().update_views(true);
-    wait_until(&mut harness, "the flow, its refinement and the views", |a| a.flow.finished && a.flow.is_refined() && a.views.result.is_some());
+    wait_until(&mut harness, "the flow, its refinement and the views", |a| {
+        a.flow.finished && a.flow.is_refined() && a.views.result.is_some()
+    });
     harness.state_mut().state.timeline.t = 0.3;
     let session = dir.path().join("session");
     harness.state_mut().save_session(session.clone(), false);
     wait_until(&mut harness, "the save", |a| !a.is_busy());
-    assert!(harness.state().messages.iter().any(|(e, m)| !e && m.contains("session saved")), "{:?}", harness.state().messages);
-    for f in ["session.json", "flow.safetensors", "flow.json", "report.json", "registered.ply", "flow_result.ply", "views/cameras.json", "views/src_view00.png"] {
+    assert!(
+        harness.state().messages.iter().any(|(e, m)| !e && m.contains("session saved")),
+        "{:?}",
+        harness.state().messages
+    );
+    for f in [
+        "session.json",
+        "flow.safetensors",
+        "flow.json",
+        "report.json",
+        "registered.ply",
+        "flow_result.ply",
+        "views/cameras.json",
+        "views/src_view00.png",
+    ] {
         assert!(session.join(f).is_file(), "{f}");
     }
     let trained = harness.state().flow.weights.clone().unwrap();
@@ -286,7 +312,10 @@ fn sessions_round_trip_and_broken_sessions_open_with_clear_messages() {
         assert!(app.messages.iter().any(|(_, m)| m.contains("views restored")), "{:?}", app.messages);
     }
     let (at0, at1) = shown_at_both_ends(&mut harness);
-    assert!(at0.iter().zip(&at1).any(|(a, b)| a.distance(*b) > 1e-3), "moving the slider changes the displayed geometry");
+    assert!(
+        at0.iter().zip(&at1).any(|(a, b)| a.distance(*b) > 1e-3),
+        "moving the slider changes the displayed geometry"
+    );
     drop(harness);
     // A session folder is a run directory for `srif export`.
     let run = srif_studio::pipeline::export::RunDir::open(&session).unwrap();
@@ -302,7 +331,11 @@ fn sessions_round_trip_and_broken_sessions_open_with_clear_messages() {
     wait_until(&mut harness, "the restored flow", |a| a.flow.cache.is_some());
     let app = harness.state();
     assert!(app.flow.is_stale(app.flow_key()), "stale after the source changed");
-    assert!(app.messages.iter().any(|(e, m)| *e && m.contains("changed since the session was saved")), "{:?}", app.messages);
+    assert!(
+        app.messages.iter().any(|(e, m)| *e && m.contains("changed since the session was saved")),
+        "{:?}",
+        app.messages
+    );
     drop(harness);
 
     // A missing stage file: the rest loads, the flow is "not run", and the message says why.
@@ -316,7 +349,10 @@ fn sessions_round_trip_and_broken_sessions_open_with_clear_messages() {
     let app = harness.state();
     assert!(app.flow.weights.is_none());
     let errors: Vec<&String> = app.messages.iter().filter(|(e, _)| *e).map(|(_, m)| m).collect();
-    assert!(errors.iter().any(|m| m.contains("flow") && m.contains("flow.safetensors") && m.contains("run again")), "{errors:?}");
+    assert!(
+        errors.iter().any(|m| m.contains("flow") && m.contains("flow.safetensors") && m.contains("run again")),
+        "{errors:?}"
+    );
     assert!(errors.iter().any(|m| m.contains("state.view")), "{errors:?}");
     assert_eq!(app.state.alignment, alignment, "valid fields still load");
     drop(harness);
@@ -324,7 +360,11 @@ fn sessions_round_trip_and_broken_sessions_open_with_clear_messages() {
     // Not a session at all: a clear error, and the app runs on.
     std::fs::write(session.join("session.json"), "{ not json").unwrap();
     let harness = app_harness(reopen(), 1400.0, 860.0);
-    assert!(harness.state().messages.iter().any(|(e, m)| *e && m.contains("corrupt session file")), "{:?}", harness.state().messages);
+    assert!(
+        harness.state().messages.iter().any(|(e, m)| *e && m.contains("corrupt session file")),
+        "{:?}",
+        harness.state().messages
+    );
 }
 
 /// The texture-transfer views on a ground-truth pair: the target wears the source's UVs
@@ -347,7 +387,14 @@ fn texture_transfer_views_picking_and_exports_from_the_app() {
         source: Some(gt.join("wuson_anim0_bind.obj")),
         target: Some(gt.join("wuson_anim0_t01.obj")),
         weld: Some(false),
-        flow: Some(FlowSettings { steps: 30, points: 150, hidden: 16, preview_every: 0, decay_every: 15, ..Default::default() }),
+        flow: Some(FlowSettings {
+            steps: 30,
+            points: 150,
+            hidden: 16,
+            preview_every: 0,
+            decay_every: 15,
+            ..Default::default()
+        }),
         views_auto: Some(false),
         run_flow: true,
         ..demo_options()
@@ -372,7 +419,16 @@ fn texture_transfer_views_picking_and_exports_from_the_app() {
     let app = harness.state();
     let points = &app.source.as_ref().unwrap().normalized.mesh.positions;
     let offset = app.flow.refinement_offset().unwrap();
-    let exact: Vec<glam::Vec3> = app.flow.weights.as_ref().unwrap().deform(points, 0.5, 32).iter().zip(&offset).map(|(p, d)| *p + 0.5 * *d).collect();
+    let exact: Vec<glam::Vec3> = app
+        .flow
+        .weights
+        .as_ref()
+        .unwrap()
+        .deform(points, 0.5, 32)
+        .iter()
+        .zip(&offset)
+        .map(|(p, d)| *p + 0.5 * *d)
+        .collect();
     let shown = app.shown_source.as_ref().unwrap();
     assert!(shown.iter().zip(&exact).all(|(a, b)| a.distance(*b) < 1e-5), "the exact pose is shown");
     let gap = hermite.iter().zip(&exact).map(|(a, b)| a.distance(*b)).fold(0.0f32, f32::max);
@@ -390,7 +446,8 @@ fn texture_transfer_views_picking_and_exports_from_the_app() {
     let (uvs, own) = source_uvs(&src);
     assert!(!own);
     let expected = pull_back(&maps.1, &uvs, glam::Vec2::splat(-1.0));
-    let shown: Vec<glam::Vec2> = display.target.colors.as_ref().unwrap().iter().map(|c| glam::Vec2::new(c[0], c[1])).collect();
+    let shown: Vec<glam::Vec2> =
+        display.target.colors.as_ref().unwrap().iter().map(|c| glam::Vec2::new(c[0], c[1])).collect();
     assert_eq!(shown, expected, "the target wears the source's UVs through T->S");
     assert!(harness.query_by_label_contains("pulled back through").is_none(), "captions are painted, not widgets");
 
@@ -422,7 +479,8 @@ fn texture_transfer_views_picking_and_exports_from_the_app() {
     let (doc, _, _) = gltf::import(&glb).unwrap();
     let mesh = doc.meshes().next().unwrap();
     assert_eq!(mesh.primitives().next().unwrap().morph_targets().count(), 23);
-    let frames = image::codecs::gif::GifDecoder::new(std::io::BufReader::new(std::fs::File::open(&gif).unwrap())).unwrap();
+    let frames =
+        image::codecs::gif::GifDecoder::new(std::io::BufReader::new(std::fs::File::open(&gif).unwrap())).unwrap();
     assert_eq!(image::AnimationDecoder::into_frames(frames).count(), 24);
     assert_eq!(std::fs::read_to_string(&s2t).unwrap().lines().count(), 2117);
     assert_eq!(std::fs::read_to_string(dir.path().join("maps_t2s.txt")).unwrap().lines().count(), 2117);
@@ -430,7 +488,9 @@ fn texture_transfer_views_picking_and_exports_from_the_app() {
     // Another source (another vertex count) under the old flow: no maps, no panic on any view.
     let teapot = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/teapot_a.obj");
     harness.state_mut().start_load(Role::Source, teapot);
-    wait_until(&mut harness, "the new source", |a| a.source.as_ref().is_some_and(|s| s.loaded.mesh.name.contains("teapot")) && !a.is_busy());
+    wait_until(&mut harness, "the new source", |a| {
+        a.source.as_ref().is_some_and(|s| s.loaded.mesh.name.contains("teapot")) && !a.is_busy()
+    });
     for mode in [ViewShading::TextureTransfer, ViewShading::PositionTransfer, ViewShading::GroundTruthError] {
         harness.state_mut().state.view.shading = mode;
         harness.run_steps(2);

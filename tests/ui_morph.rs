@@ -103,7 +103,8 @@ fn the_morph_tab_follows_the_timeline_and_sessions_keep_the_morph() {
     assert!(harness.query_by_label("Morph (stale)").is_some());
     drop(harness);
 
-    let options = AppOptions { session: Some(session), views_auto: Some(false), blocking_load: true, ..Default::default() };
+    let options =
+        AppOptions { session: Some(session), views_auto: Some(false), blocking_load: true, ..Default::default() };
     let mut harness = app_harness(options, 1400.0, 860.0);
     settle(&mut harness, std::time::Duration::from_secs(60));
     let app = harness.state();
@@ -141,7 +142,9 @@ fn the_diffusion_morpher_runs_in_the_app_on_a_tiny_model() {
     // Picking the model folder selects the diffusion morpher without starting it.
     harness.state_mut().file_picked(FilePurpose::DiffusionModel, model.clone());
     harness.run_steps(3);
-    let MorpherChoice::Diffusion(mut settings) = harness.state().state.morph.morpher.clone() else { panic!("the diffusion morpher is chosen") };
+    let MorpherChoice::Diffusion(mut settings) = harness.state().state.morph.morpher.clone() else {
+        panic!("the diffusion morpher is chosen")
+    };
     assert_eq!(settings.model, model);
     assert!(harness.state().morph.running.is_none());
     assert!(harness.query_by_label("source prompt").is_some(), "its settings are shown");
@@ -164,12 +167,19 @@ fn the_diffusion_morpher_runs_in_the_app_on_a_tiny_model() {
 
     // A folder that is not a model: a clear message, no panic, the old result kept.
     let mut morph = app.state.morph.clone();
-    morph.morpher = MorpherChoice::Diffusion(srif_studio::pipeline::morph::diffusion::morpher::DiffusionSettings { model: dir.path().join("nothing"), ..Default::default() });
+    morph.morpher = MorpherChoice::Diffusion(srif_studio::pipeline::morph::diffusion::morpher::DiffusionSettings {
+        model: dir.path().join("nothing"),
+        ..Default::default()
+    });
     harness.state_mut().execute(Command::SetMorphSettings(morph));
     harness.get_by_label("Morph now").click_accesskit();
     harness.run_steps(2);
     settle(&mut harness, std::time::Duration::from_secs(30));
     let app = harness.state();
-    assert!(app.messages.iter().any(|(_, m)| m.contains("diffusion morpher") && m.contains("no 'unet/' folder")), "{:?}", app.messages);
+    assert!(
+        app.messages.iter().any(|(_, m)| m.contains("diffusion morpher") && m.contains("no 'unet/' folder")),
+        "{:?}",
+        app.messages
+    );
     assert!(app.morph.result.is_some());
 }

@@ -21,7 +21,15 @@ fn splats_status(app: &StudioApp) -> StageStatus {
 }
 
 fn tiny_splats() -> SplatSettings {
-    SplatSettings { iterations: 60, warmup: 10, gaussians: 300, nodes: 16, size: 32, snapshot_every: 10, ..SplatSettings::default() }
+    SplatSettings {
+        iterations: 60,
+        warmup: 10,
+        gaussians: 300,
+        nodes: 16,
+        size: 32,
+        snapshot_every: 10,
+        ..SplatSettings::default()
+    }
 }
 
 #[test]
@@ -69,7 +77,10 @@ fn run_all_fits_the_splats_between_morph_and_flow_and_sessions_keep_them() {
     assert!(app.flow.weights.is_some());
     // The tab: the morph frame and the splats at t, with the cloud on request.
     assert!(harness.query_by_label("morph frame at t").is_some() && harness.query_by_label("splats at t").is_some());
-    assert!(harness.query_by_label_contains("300 Gaussians").is_some() || harness.query_by_label_contains(" Gaussians, 16 nodes").is_some());
+    assert!(
+        harness.query_by_label_contains("300 Gaussians").is_some()
+            || harness.query_by_label_contains(" Gaussians, 16 nodes").is_some()
+    );
     harness.get_by_label("Surface cloud").click_accesskit();
     harness.run_steps(2);
     assert!(harness.query_by_label_contains("inside the other views' masks").is_some());
@@ -78,7 +89,9 @@ fn run_all_fits_the_splats_between_morph_and_flow_and_sessions_keep_them() {
     let session = dir.path().join("session");
     harness.state_mut().save_session(session.clone(), false);
     settle(&mut harness, std::time::Duration::from_secs(60));
-    for f in ["splats/model.safetensors", "splats/report.json", "splats/splats/frame00.ply", "splats/guidance/frame01.ply"] {
+    for f in
+        ["splats/model.safetensors", "splats/report.json", "splats/splats/frame00.ply", "splats/guidance/frame01.ply"]
+    {
         assert!(session.join(f).is_file(), "{f} missing from the session");
     }
     let saved = result.model.clone();
@@ -89,7 +102,8 @@ fn run_all_fits_the_splats_between_morph_and_flow_and_sessions_keep_them() {
     assert!(harness.query_by_label("Splats (stale)").is_some());
     drop(harness);
 
-    let options = AppOptions { session: Some(session), views_auto: Some(false), blocking_load: true, ..Default::default() };
+    let options =
+        AppOptions { session: Some(session), views_auto: Some(false), blocking_load: true, ..Default::default() };
     let mut harness = app_harness(options, 1400.0, 860.0);
     settle(&mut harness, std::time::Duration::from_secs(60));
     let app = harness.state();
@@ -98,5 +112,11 @@ fn run_all_fits_the_splats_between_morph_and_flow_and_sessions_keep_them() {
     assert_eq!(app.splats.result.as_ref().unwrap().model, saved);
     // Nothing refitted or retrained (the idle exact-pose job of the timeline may be running).
     let labels: Vec<&str> = app.jobs.running().iter().map(|j| j.label.as_str()).collect();
-    assert!(app.splats.running.is_none() && app.flow.running.is_none() && app.morph.running.is_none() && app.views.running.is_none(), "running: {labels:?}");
+    assert!(
+        app.splats.running.is_none()
+            && app.flow.running.is_none()
+            && app.morph.running.is_none()
+            && app.views.running.is_none(),
+        "running: {labels:?}"
+    );
 }

@@ -3,10 +3,10 @@
 mod common;
 
 use glam::Vec3;
+use srif_studio::geometry::Mesh;
 use srif_studio::geometry::io::{LoadOptions, load_mesh};
 use srif_studio::geometry::spatial::PointIndex;
 use srif_studio::geometry::transform::{CenterMode, NormalizedMesh, Similarity};
-use srif_studio::geometry::Mesh;
 use srif_studio::pipeline::views::*;
 use srif_studio::render::GpuContext;
 use std::path::Path;
@@ -51,20 +51,27 @@ fn cameras_follow_the_fibonacci_formula_and_look_at_the_origin() {
         let k = i as f64 + 0.5;
         let phi = (1.0 - 2.0 * k / 32.0).acos();
         let theta = std::f64::consts::PI * (1.0 + 5f64.sqrt()) * k;
-        let expected = 3.5 * Vec3::new((theta.cos() * phi.sin()) as f32, (theta.sin() * phi.sin()) as f32, phi.cos() as f32);
+        let expected =
+            3.5 * Vec3::new((theta.cos() * phi.sin()) as f32, (theta.sin() * phi.sin()) as f32, phi.cos() as f32);
         let cam = ViewCamera::fibonacci(i, 512, 512);
         assert!(cam.eye.distance(expected) < 1e-5, "camera {i}");
         // OpenGL: -Z is the viewing direction; OpenCV: +Z.
         let forward_gl = -cam.world_from_camera_gl().z_axis.truncate();
         let forward_cv = cam.world_from_camera_cv().z_axis.truncate();
         let to_origin = (-cam.eye).normalize();
-        assert!(forward_gl.distance(to_origin) < 1e-5 && forward_cv.distance(to_origin) < 1e-5, "camera {i} looks at the origin");
+        assert!(
+            forward_gl.distance(to_origin) < 1e-5 && forward_cv.distance(to_origin) < 1e-5,
+            "camera {i} looks at the origin"
+        );
         assert!(cam.world_from_camera_cv().y_axis.truncate().dot(Vec3::Y) <= 1e-6, "OpenCV +y points down-ish");
         // The origin projects to the principal point.
         let (u, v, d) = cam.project(Vec3::ZERO);
         assert!((u - 256.0).abs() < 1e-3 && (v - 256.0).abs() < 1e-3 && (d - 3.5).abs() < 1e-5);
     }
-    assert!((ViewCamera::fibonacci(0, 512, 512).focal_px() - 955.405).abs() < 0.01, "the reference's SC-GS focal length");
+    assert!(
+        (ViewCamera::fibonacci(0, 512, 512).focal_px() - 955.405).abs() < 0.01,
+        "the reference's SC-GS focal length"
+    );
 }
 
 #[test]
@@ -86,7 +93,10 @@ fn every_camera_sees_the_whole_inscribed_sphere() {
             // farthest from the optical axis in angle.
             for d in &dirs {
                 let (u, v, depth) = cam.project(*d * r);
-                assert!(depth > 0.0 && (0.0..=512.0).contains(&u) && (0.0..=512.0).contains(&v), "camera {i} misses {d}");
+                assert!(
+                    depth > 0.0 && (0.0..=512.0).contains(&u) && (0.0..=512.0).contains(&v),
+                    "camera {i} misses {d}"
+                );
             }
         }
     }
@@ -142,10 +152,12 @@ fn unlit_render_decodes_to_the_height_of_the_surface_hit() {
                 let d = at(x, y);
                 // Inner pixels only: at silhouettes MSAA mixes in the black background, and
                 // across depth jumps it mixes two surfaces.
-                let inner = (-1..=1).all(|dy| (-1..=1).all(|dx| {
-                    let e = at(x + dx, y + dy);
-                    e > 0.0 && (e - d).abs() < 0.01
-                }));
+                let inner = (-1..=1).all(|dy| {
+                    (-1..=1).all(|dx| {
+                        let e = at(x + dx, y + dy);
+                        e > 0.0 && (e - d).abs() < 0.01
+                    })
+                });
                 if !inner {
                     continue;
                 }
@@ -200,10 +212,14 @@ fn depth_maps_unproject_onto_the_mesh_surface() {
 }
 
 fn sample_surface(mesh: &Mesh, n: usize) -> Vec<Vec3> {
-    let areas: Vec<f32> = mesh.faces.iter().map(|f| {
-        let [a, b, c] = f.map(|i| mesh.positions[i as usize]);
-        0.5 * (b - a).cross(c - a).length()
-    }).collect();
+    let areas: Vec<f32> = mesh
+        .faces
+        .iter()
+        .map(|f| {
+            let [a, b, c] = f.map(|i| mesh.positions[i as usize]);
+            0.5 * (b - a).cross(c - a).length()
+        })
+        .collect();
     let total: f32 = areas.iter().sum();
     let mut out = Vec::with_capacity(n);
     let mut state = 0x2545_f491_4f6c_dd1du64;
@@ -244,7 +260,8 @@ fn stage_directory_holds_images_depths_masks_and_cameras() {
             }
         }
     }
-    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join("cameras.json")).unwrap()).unwrap();
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("cameras.json")).unwrap()).unwrap();
     let views = json["views"].as_array().unwrap();
     assert_eq!(views.len(), 4);
     let k = &views[0]["intrinsics"];
@@ -264,7 +281,14 @@ fn stage_directory_holds_images_depths_masks_and_cameras() {
     assert_eq!(back.settings, result.settings);
     assert_eq!(back.source.color, result.source.color, "colour images bit for bit");
     assert_eq!(back.target.z_range, result.target.z_range);
-    let worst = back.target.depth.iter().flatten().zip(result.target.depth.iter().flatten()).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+    let worst = back
+        .target
+        .depth
+        .iter()
+        .flatten()
+        .zip(result.target.depth.iter().flatten())
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
     assert!(worst <= 0.5 / DEPTH_SCALE + 1e-6, "{worst}");
     std::fs::remove_file(dir.path().join(format!("tgt_depth{:02}.png", result.cameras[2].index))).unwrap();
     let err = srif_studio::pipeline::views::read_views(dir.path()).unwrap_err().to_string();
@@ -277,7 +301,10 @@ fn bad_settings_and_cancel_are_errors() {
     let mesh = teapot();
     let never = AtomicBool::new(false);
     let too_big = ViewsSettings { size: 4096, ..Default::default() };
-    assert!(matches!(render_views(&ctx, &mesh, &mesh, &too_big, &mut |_, _| {}, &never), Err(ViewsError::BadSettings(_))));
+    assert!(matches!(
+        render_views(&ctx, &mesh, &mesh, &too_big, &mut |_, _| {}, &never),
+        Err(ViewsError::BadSettings(_))
+    ));
     let cancelled = AtomicBool::new(true);
     let small = ViewsSettings { views: 4, size: 32, ..Default::default() };
     assert!(matches!(render_views(&ctx, &mesh, &mesh, &small, &mut |_, _| {}, &cancelled), Err(ViewsError::Cancelled)));
@@ -299,7 +326,8 @@ fn render_command_applies_alignment_flags_and_writes_the_stage() {
         .output()
         .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join("cameras.json")).unwrap()).unwrap();
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("cameras.json")).unwrap()).unwrap();
     assert_eq!(json["views"].as_array().unwrap().len(), 4);
     assert_eq!(json["target"]["alignment"]["euler_deg"][1].as_f64(), Some(90.0));
     assert_eq!(json["target"]["alignment"]["flip"][0].as_bool(), Some(true));

@@ -33,7 +33,9 @@ pub enum Command {
     Load(Role, PathBuf),
     LoadDemoPair,
     SetAlignment(Alignment),
-    AutoAlign { icp: bool },
+    AutoAlign {
+        icp: bool,
+    },
     SetWeld(bool),
     SwapInputs,
     /// Run a stage by its id (views re-render at once, whatever the debounce says).
@@ -41,12 +43,18 @@ pub enum Command {
     CancelStage(&'static str),
     CancelAllJobs,
     Time(TimeCommand),
-    SetTimelineOptions { looping: bool, speed: f32 },
+    SetTimelineOptions {
+        looping: bool,
+        speed: f32,
+    },
     SetView(super::view::ViewSettings),
     SetCamera(OrbitCamera),
     SetShowCameras(bool),
     SetTab(CentralTab),
-    SetViewsSettings { settings: crate::pipeline::views::ViewsSettings, auto: bool },
+    SetViewsSettings {
+        settings: crate::pipeline::views::ViewsSettings,
+        auto: bool,
+    },
     SetFlowSettings(crate::pipeline::flow::FlowSettings),
     SetRefineAfterFlow(bool),
     SetMorphSettings(super::stages::morph::MorphSettings),
@@ -56,11 +64,18 @@ pub enum Command {
     /// Put the 3D camera where view `v` of the last render was (and show the frustums).
     GoToView(usize),
     /// A click on the viewport: pane-relative NDC and which pane (see [`Document::pick`]).
-    Pick { ndc: glam::Vec2, aspect: f32, right_pane: bool },
+    Pick {
+        ndc: glam::Vec2,
+        aspect: f32,
+        right_pane: bool,
+    },
     PickFile(super::files::FilePurpose),
     FilePicked(super::files::FilePurpose, PathBuf),
     OpenSession(PathBuf),
-    SaveSession { dir: PathBuf, quiet: bool },
+    SaveSession {
+        dir: PathBuf,
+        quiet: bool,
+    },
     DismissMessage(usize),
 }
 
@@ -234,7 +249,12 @@ impl Document {
 
     /// Every stage's session saver, in pipeline order (the refinement saves with the flow).
     pub fn session_savers(&self) -> Vec<super::session::SessionSaver> {
-        let mut savers = vec![ViewsStage::session_save(self), MorphStage::session_save(self), super::stages::splats::SplatsStage::session_save(self), FlowStage::session_save(self)];
+        let mut savers = vec![
+            ViewsStage::session_save(self),
+            MorphStage::session_save(self),
+            super::stages::splats::SplatsStage::session_save(self),
+            FlowStage::session_save(self),
+        ];
         savers.extend(self.extra.iter().map(|s| s.saver(self)));
         savers.into_iter().flatten().collect()
     }
@@ -373,7 +393,14 @@ impl Document {
         use super::stages::views::ViewsAction;
         let key = self.views_key();
         let running = self.views.running;
-        match self.views.data.plan(key, running, self.views.result_key, self.state.views_auto, force, std::time::Instant::now()) {
+        match self.views.data.plan(
+            key,
+            running,
+            self.views.result_key,
+            self.state.views_auto,
+            force,
+            std::time::Instant::now(),
+        ) {
             ViewsAction::None => {}
             ViewsAction::CancelRunning(id) => jobs.cancel(id),
             ViewsAction::Start => {
@@ -437,10 +464,17 @@ impl Document {
         self.spawn(jobs, format!("{method} alignment"), move |_| {
             let result = if icp {
                 icp_align(&src, &tgt, &current, 60, false)
-                    .map(|r| (r.alignment, format!("RMS {:.4} -> {:.4} in {} iterations", r.rms_before, r.rms_after, r.iterations)))
+                    .map(|r| {
+                        (
+                            r.alignment,
+                            format!("RMS {:.4} -> {:.4} in {} iterations", r.rms_before, r.rms_after, r.iterations),
+                        )
+                    })
                     .ok_or_else(|| "not enough points".to_string())
             } else {
-                pca_align(&src, &tgt, &current).map(|a| (a, "principal axes matched".to_string())).ok_or_else(|| "not enough points".to_string())
+                pca_align(&src, &tgt, &current)
+                    .map(|a| (a, "principal axes matched".to_string()))
+                    .ok_or_else(|| "not enough points".to_string())
             };
             completion(move |doc: &mut Document, end: &JobEnd| match result {
                 _ if end.cancelled => doc.info(format!("{}: cancelled", end.label)),
@@ -535,7 +569,9 @@ impl Document {
                 super::stages::splats::SplatsStage::ID => {
                     use super::stages::splats::SplatsStage;
                     // Wait while the morph runs or has yet to start.
-                    SplatsStage::current_key(self).is_some() && self.morph.running.is_none() && !self.run_when_ready.contains(&MorphStage::ID)
+                    SplatsStage::current_key(self).is_some()
+                        && self.morph.running.is_none()
+                        && !self.run_when_ready.contains(&MorphStage::ID)
                 }
                 FlowStage::ID if waiting_for_splats(self) => false,
                 _ => true,

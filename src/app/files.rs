@@ -61,7 +61,10 @@ fn current_run(doc: &Document) -> Result<crate::pipeline::export::RunDir, String
     let original_from_aligned = t.original_from_aligned(&doc.state.alignment);
     let source = load_shape(&s.loaded.path, doc.state.weld)?;
     // The refinement's correction, as a vector field in the target's original frame.
-    let refinement_offset = doc.flow.refinement_offset().map(|off| off.iter().map(|&d| original_from_aligned.transform_vector3(d)).collect());
+    let refinement_offset = doc
+        .flow
+        .refinement_offset()
+        .map(|off| off.iter().map(|&d| original_from_aligned.transform_vector3(d)).collect());
     Ok(crate::pipeline::export::RunDir {
         dir: PathBuf::new(),
         source,
@@ -72,25 +75,40 @@ fn current_run(doc: &Document) -> Result<crate::pipeline::export::RunDir, String
     })
 }
 
-
 pub fn pick_file(doc: &mut Document, jobs: &mut JobRunner<Document>, purpose: FilePurpose) {
     let save = matches!(
         purpose,
-        FilePurpose::SaveAlignment | FilePurpose::ExportTarget | FilePurpose::ExportDeformed | FilePurpose::ExportMorphGlb | FilePurpose::ExportGif | FilePurpose::ExportMaps
+        FilePurpose::SaveAlignment
+            | FilePurpose::ExportTarget
+            | FilePurpose::ExportDeformed
+            | FilePurpose::ExportMorphGlb
+            | FilePurpose::ExportGif
+            | FilePurpose::ExportMaps
     );
     let folder = matches!(
         purpose,
-        FilePurpose::SaveViews | FilePurpose::OpenSession | FilePurpose::SaveSessionAs | FilePurpose::ExportPngSweep | FilePurpose::ImportMorph | FilePurpose::SaveMorph | FilePurpose::ExportScgs | FilePurpose::DiffusionModel
+        FilePurpose::SaveViews
+            | FilePurpose::OpenSession
+            | FilePurpose::SaveSessionAs
+            | FilePurpose::ExportPngSweep
+            | FilePurpose::ImportMorph
+            | FilePurpose::SaveMorph
+            | FilePurpose::ExportScgs
+            | FilePurpose::DiffusionModel
     );
     doc.spawn(jobs, "File dialog", move |_| {
         let mut dialog = rfd::FileDialog::new();
         dialog = match purpose {
             FilePurpose::Open(_) => dialog.add_filter("Meshes", &["obj", "ply", "off", "glb", "gltf"]),
             FilePurpose::SaveAlignment | FilePurpose::LoadAlignment => dialog.add_filter("Alignment", &["json"]),
-            FilePurpose::ExportTarget | FilePurpose::ExportDeformed => dialog.add_filter("Meshes", &["obj", "ply", "off", "glb"]),
+            FilePurpose::ExportTarget | FilePurpose::ExportDeformed => {
+                dialog.add_filter("Meshes", &["obj", "ply", "off", "glb"])
+            }
             FilePurpose::ExportMorphGlb => dialog.add_filter("glTF binary", &["glb"]),
             FilePurpose::ExportGif => dialog.add_filter("Animated GIF", &["gif"]),
-            FilePurpose::ExportMaps | FilePurpose::LoadGroundTruth => dialog.add_filter("Map (one index per line)", &["txt"]),
+            FilePurpose::ExportMaps | FilePurpose::LoadGroundTruth => {
+                dialog.add_filter("Map (one index per line)", &["txt"])
+            }
             FilePurpose::ImportMorphNpy => dialog.add_filter("NumPy array [frames, views, H, W, 3]", &["npy"]),
             FilePurpose::SaveViews
             | FilePurpose::OpenSession
@@ -170,7 +188,9 @@ pub fn file_picked(doc: &mut Document, jobs: &mut JobRunner<Document>, purpose: 
             doc.run_stage(jobs, "morph");
         }
         FilePurpose::SaveMorph | FilePurpose::ExportScgs => {
-            let (Some(morph), Some(frames), Some(s)) = (doc.morph.result.clone(), super::stages::views::shape_frames(doc), &doc.source) else {
+            let (Some(morph), Some(frames), Some(s)) =
+                (doc.morph.result.clone(), super::stages::views::shape_frames(doc), &doc.source)
+            else {
                 return doc.error("no morph to save: run the morph stage first");
             };
             let points = s.normalized.mesh.positions.clone();
@@ -179,10 +199,15 @@ pub fn file_picked(doc: &mut Document, jobs: &mut JobRunner<Document>, purpose: 
                 let result = if matches!(purpose, FilePurpose::SaveMorph) {
                     crate::pipeline::morph::write_morph(&morph, &path, None)
                         .map_err(|e| e.to_string())
-                        .and_then(|_| crate::pipeline::views::write_cameras_json(&frames.0, &path, &frames.1, &frames.2).map_err(|e| e.to_string()))
+                        .and_then(|_| {
+                            crate::pipeline::views::write_cameras_json(&frames.0, &path, &frames.1, &frames.2)
+                                .map_err(|e| e.to_string())
+                        })
                         .map(|_| format!("{} views x {} frames", morph.views.len(), morph.frame_count()))
                 } else {
-                    crate::pipeline::morph::scgs::write_scgs(&morph, &path, &points).map(|_| "SC-GS (Nerfies) dataset".to_string()).map_err(|e| e.to_string())
+                    crate::pipeline::morph::scgs::write_scgs(&morph, &path, &points)
+                        .map(|_| "SC-GS (Nerfies) dataset".to_string())
+                        .map_err(|e| e.to_string())
                 };
                 exported(what, result)
             });
@@ -218,8 +243,11 @@ pub fn file_picked(doc: &mut Document, jobs: &mut JobRunner<Document>, purpose: 
                                 std::fs::create_dir_all(&path).map_err(|e| e.to_string())?;
                                 for (k, img) in images.iter().enumerate() {
                                     let p = path.join(format!("frame_{k:03}.png"));
-                                    crate::geometry::io::atomic_write(&p, |w| img.write_to(w, image::ImageFormat::Png).map_err(|e| std::io::Error::other(e.to_string())))
-                                        .map_err(|e| format!("{}: {e}", p.display()))?;
+                                    crate::geometry::io::atomic_write(&p, |w| {
+                                        img.write_to(w, image::ImageFormat::Png)
+                                            .map_err(|e| std::io::Error::other(e.to_string()))
+                                    })
+                                    .map_err(|e| format!("{}: {e}", p.display()))?;
                                 }
                             }
                             Ok(format!("{} frames", images.len()))
@@ -240,13 +268,22 @@ pub fn file_picked(doc: &mut Document, jobs: &mut JobRunner<Document>, purpose: 
             let what = path.display().to_string();
             doc.spawn(jobs, "Exporting the maps", move |_| {
                 let result = (|| -> Result<String, String> {
-                    let (s2t, t2s) = crate::pipeline::register::correspondence(&deformed, &target).ok_or("empty shapes")?;
+                    let (s2t, t2s) =
+                        crate::pipeline::register::correspondence(&deformed, &target).ok_or("empty shapes")?;
                     let s2t = crate::geometry::map_in_file_order(&s2t, orders.0.as_ref(), orders.1.as_ref());
                     let t2s = crate::geometry::map_in_file_order(&t2s, orders.1.as_ref(), orders.0.as_ref());
-                    let t2s_path = path.with_file_name(format!("{}_t2s.txt", path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default()));
+                    let t2s_path = path.with_file_name(format!(
+                        "{}_t2s.txt",
+                        path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default()
+                    ));
                     crate::pipeline::register::write_map(&path, &s2t).map_err(|e| e.to_string())?;
                     crate::pipeline::register::write_map(&t2s_path, &t2s).map_err(|e| e.to_string())?;
-                    Ok(format!("source-to-target ({} lines) and {} ({} lines), nearest vertices at the current t", s2t.len(), t2s_path.display(), t2s.len()))
+                    Ok(format!(
+                        "source-to-target ({} lines) and {} ({} lines), nearest vertices at the current t",
+                        s2t.len(),
+                        t2s_path.display(),
+                        t2s.len()
+                    ))
                 })();
                 exported(what, result)
             });
@@ -275,11 +312,12 @@ pub fn save_alignment(path: &Path, alignment: &Alignment) -> Result<(), String> 
 /// Read an alignment written by [`save_alignment`].
 pub fn load_alignment(path: &Path) -> Result<Alignment, String> {
     let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    let a: Alignment = serde_json::from_str(&text).map_err(|e| format!("{}: not an alignment file: {e}", path.display()))?;
-    let finite = a.euler_deg.iter().chain(&a.translation).all(|v| v.is_finite()) && a.scale.is_finite() && a.scale > 0.0;
+    let a: Alignment =
+        serde_json::from_str(&text).map_err(|e| format!("{}: not an alignment file: {e}", path.display()))?;
+    let finite =
+        a.euler_deg.iter().chain(&a.translation).all(|v| v.is_finite()) && a.scale.is_finite() && a.scale > 0.0;
     if !finite {
         return Err(format!("{}: alignment has non-finite values or a non-positive scale", path.display()));
     }
     Ok(a)
 }
-

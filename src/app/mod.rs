@@ -21,22 +21,22 @@ pub mod transfer;
 pub mod view;
 pub mod viewport;
 
-pub use crate::pipeline::inputs::{Shape, load_shape};
-pub use document::{Command, Document, Pick};
-pub use files::{FilePurpose, load_alignment, save_alignment};
-pub use transfer::{TransferDisplay, ray_nearest_vertex};
 use crate::geometry::transform::Alignment;
 use crate::pipeline::flow::FlowSettings;
+pub use crate::pipeline::inputs::{Shape, load_shape};
 use crate::pipeline::views::ViewsSettings;
 use crate::render::GpuContext;
 use crate::render::camera::OrbitCamera;
+pub use document::{Command, Document, Pick};
+pub use files::{FilePurpose, load_alignment, save_alignment};
 use jobs::JobRunner;
-use stage::Stage;
 use panels::viewport3d::ViewportUi;
 use panels::views_tab::ViewsTabState;
 use serde::{Deserialize, Serialize};
+use stage::Stage;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
+pub use transfer::{TransferDisplay, ray_nearest_vertex};
 use viewport::Viewport;
 
 /// Which input a thing belongs to.
@@ -262,7 +262,12 @@ impl StudioApp {
             None => (None, Some("no wgpu device: the 3D viewport is off".to_string())),
         };
         let gpu = viewport.as_ref().map(|v| v.gpu.clone());
-        let mut app = StudioApp { doc: Document::new(state, options.blocking_load, gpu), ui: UiState::default(), jobs: JobRunner::new(Document::panic_completion), viewport };
+        let mut app = StudioApp {
+            doc: Document::new(state, options.blocking_load, gpu),
+            ui: UiState::default(),
+            jobs: JobRunner::new(Document::panic_completion),
+            viewport,
+        };
         app.ui.viewport.gpu_error = gpu_error;
         // A session's state replaces the restored one; the options override both.
         if let Some(dir) = &options.session {
@@ -308,7 +313,9 @@ impl StudioApp {
     fn check_device(&mut self) {
         let Some(reason) = self.viewport.as_ref().and_then(|v| v.gpu.lost_reason()) else { return };
         self.viewport = None;
-        let msg = format!("the GPU device was lost ({reason}): the 3D view is off until SRIF Studio restarts; stages render on a new device");
+        let msg = format!(
+            "the GPU device was lost ({reason}): the 3D view is off until SRIF Studio restarts; stages render on a new device"
+        );
         self.ui.viewport.gpu_error = Some(msg.clone());
         self.doc.error(msg);
     }
@@ -371,7 +378,8 @@ impl StudioApp {
 
     fn handle_dropped_files(&mut self, ctx: &egui::Context, out: &mut Vec<Command>) {
         let (dropped, pointer) = ctx.input(|i| (i.raw.dropped_files.clone(), i.pointer.latest_pos()));
-        let paths: Vec<PathBuf> = dropped.iter().map(|f| f.path().to_path_buf()).filter(|p| !p.as_os_str().is_empty()).collect();
+        let paths: Vec<PathBuf> =
+            dropped.iter().map(|f| f.path().to_path_buf()).filter(|p| !p.as_os_str().is_empty()).collect();
         match paths.as_slice() {
             [] => {}
             [one] => {
@@ -399,7 +407,15 @@ impl StudioApp {
     fn view_3d(&mut self, ui: &mut egui::Ui, display: &Option<Arc<TransferDisplay>>, out: &mut Vec<Command>) {
         panels::viewport3d::view_toolbar(ui, &self.doc, out);
         let selected = self.ui.views_tab.selected;
-        panels::viewport3d::viewport_panel(ui, &self.doc, display.clone(), self.viewport.as_mut(), &mut self.ui.viewport, selected, out);
+        panels::viewport3d::viewport_panel(
+            ui,
+            &self.doc,
+            display.clone(),
+            self.viewport.as_mut(),
+            &mut self.ui.viewport,
+            selected,
+            out,
+        );
     }
 }
 
@@ -429,10 +445,13 @@ impl eframe::App for StudioApp {
             None => Err(self.ui.viewport.gpu_error.clone().unwrap_or_default()),
         };
         let render_ms = self.viewport.as_ref().map_or(0.0, |v| v.last_render_ms);
-        egui::Panel::bottom("status").show(ui, |ui| panels::status::status_bar(ui, &self.doc, &self.jobs, gpu, self.ui.frame_ms, render_ms, &mut out));
+        egui::Panel::bottom("status").show(ui, |ui| {
+            panels::status::status_bar(ui, &self.doc, &self.jobs, gpu, self.ui.frame_ms, render_ms, &mut out)
+        });
         egui::Panel::bottom("timeline").show(ui, |ui| panels::timeline::timeline_bar(ui, &self.doc, &mut out));
         egui::Panel::right("pipeline").resizable(true).default_size(260.0).show(ui, |ui| {
-            egui::ScrollArea::vertical().show(ui, |ui| panels::pipeline::pipeline_panel(ui, &self.doc, &self.jobs, &mut out));
+            egui::ScrollArea::vertical()
+                .show(ui, |ui| panels::pipeline::pipeline_panel(ui, &self.doc, &self.jobs, &mut out));
         });
         egui::Panel::left("inputs").resizable(true).default_size(300.0).show(ui, |ui| {
             egui::ScrollArea::vertical().show(ui, |ui| {
@@ -450,7 +469,11 @@ impl eframe::App for StudioApp {
                 let morph_stale = self.doc.morph.is_stale(stages::morph::MorphStage::current_key(&self.doc));
                 ui.selectable_value(&mut tab, CentralTab::Morph, if morph_stale { "Morph (stale)" } else { "Morph" });
                 let splats_stale = self.doc.splats.is_stale(stages::splats::SplatsStage::current_key(&self.doc));
-                ui.selectable_value(&mut tab, CentralTab::Splats, if splats_stale { "Splats (stale)" } else { "Splats" });
+                ui.selectable_value(
+                    &mut tab,
+                    CentralTab::Splats,
+                    if splats_stale { "Splats (stale)" } else { "Splats" },
+                );
             });
             if tab != self.doc.state.tab {
                 out.push(Command::SetTab(tab));
@@ -471,12 +494,14 @@ impl eframe::App for StudioApp {
                     let split = full.min.x + full.width() * 0.55;
                     let left = egui::Rect::from_min_max(full.min, egui::pos2(split - 4.0, full.max.y));
                     let right = egui::Rect::from_min_max(egui::pos2(split + 4.0, full.min.y), full.max);
-                    ui.scope_builder(egui::UiBuilder::new().max_rect(left), |ui| {
-                        match self.doc.state.tab {
-                            CentralTab::Views => panels::views_tab::views_tab(ui, &self.doc, &mut self.ui.views_tab, progress, &mut out),
-                            CentralTab::Morph => panels::morph_tab::morph_tab(ui, &self.doc, &mut self.ui.morph_tab, progress, &mut out),
-                            _ => panels::splats_tab::splats_tab(ui, &self.doc, &mut self.ui.splats_tab, progress, &mut out),
+                    ui.scope_builder(egui::UiBuilder::new().max_rect(left), |ui| match self.doc.state.tab {
+                        CentralTab::Views => {
+                            panels::views_tab::views_tab(ui, &self.doc, &mut self.ui.views_tab, progress, &mut out)
                         }
+                        CentralTab::Morph => {
+                            panels::morph_tab::morph_tab(ui, &self.doc, &mut self.ui.morph_tab, progress, &mut out)
+                        }
+                        _ => panels::splats_tab::splats_tab(ui, &self.doc, &mut self.ui.splats_tab, progress, &mut out),
                     });
                     ui.scope_builder(egui::UiBuilder::new().max_rect(right), |ui| self.view_3d(ui, &display, &mut out));
                 }

@@ -50,7 +50,11 @@ impl Document {
     /// Returns how long to wait before asking again, when it is still waiting.
     pub fn refine_pose_when_idle(&mut self, jobs: &mut JobRunner<Document>) -> Option<std::time::Duration> {
         let pose = self.shown_pose?;
-        if self.exact_pose == Some(pose) || self.exact_running || self.state.timeline.playing || self.flow.running.is_some() {
+        if self.exact_pose == Some(pose)
+            || self.exact_running
+            || self.state.timeline.playing
+            || self.flow.running.is_some()
+        {
             return None;
         }
         let rest = std::time::Duration::from_millis(150);
@@ -72,7 +76,8 @@ impl Document {
             completion(move |doc: &mut Document, _| {
                 doc.exact_running = false;
                 // Only if the same pose is still shown: t may have moved on meanwhile.
-                if doc.shown_pose == Some(pose) && doc.shown_source.as_ref().is_some_and(|p| p.len() == positions.len()) {
+                if doc.shown_pose == Some(pose) && doc.shown_source.as_ref().is_some_and(|p| p.len() == positions.len())
+                {
                     doc.set_shown(Some(positions));
                     doc.exact_pose = Some(pose);
                 }

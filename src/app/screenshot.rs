@@ -20,7 +20,11 @@ pub fn app_harness(options: AppOptions, width: f32, height: f32) -> Harness<'sta
 
 /// Render the app's window to an image, with the error messages the app showed meanwhile (a
 /// file that did not load, a stage that failed), so a script can tell a partial picture.
-pub fn screenshot_with_errors(options: AppOptions, width: f32, height: f32) -> Result<(image::RgbaImage, Vec<String>), String> {
+pub fn screenshot_with_errors(
+    options: AppOptions,
+    width: f32,
+    height: f32,
+) -> Result<(image::RgbaImage, Vec<String>), String> {
     // egui_kittest panics when it finds no adapter: ask first, with the error that says why.
     crate::render::GpuContext::headless().map_err(|e| e.to_string())?;
     let mut harness = app_harness(options, width, height);

@@ -77,7 +77,8 @@ pub struct SaveContext<'a> {
 /// A stage's part of a save, made on the UI thread from the document and run on the saving
 /// worker: writes the stage's files into the folder and returns its record (key, JSON) for
 /// `session.json`, or None when there is nothing to keep.
-pub type SessionSaver = Box<dyn FnOnce(&SaveContext) -> Result<Option<(&'static str, serde_json::Value)>, String> + Send>;
+pub type SessionSaver =
+    Box<dyn FnOnce(&SaveContext) -> Result<Option<(&'static str, serde_json::Value)>, String> + Send>;
 
 /// Where a save writes before it swaps folders, and where the previous folder waits meanwhile.
 const SAVING_SUFFIX: &str = "srif-saving";
@@ -101,8 +102,12 @@ fn io(path: &Path) -> impl Fn(std::io::Error) -> String + '_ {
 pub fn save_session(dir: &Path, state: &StudioState, savers: Vec<SessionSaver>) -> Result<SessionFile, String> {
     let dir = std::path::absolute(dir).map_err(io(dir))?;
     recover_session_folder(&dir)?;
-    if dir.is_dir() && !dir.join(SESSION_FILE).is_file() && std::fs::read_dir(&dir).map_err(io(&dir))?.next().is_some() {
-        return Err(format!("{}: a folder with other files in it; save the session into an empty folder or a session folder", dir.display()));
+    if dir.is_dir() && !dir.join(SESSION_FILE).is_file() && std::fs::read_dir(&dir).map_err(io(&dir))?.next().is_some()
+    {
+        return Err(format!(
+            "{}: a folder with other files in it; save the session into an empty folder or a session folder",
+            dir.display()
+        ));
     }
     let saving = sibling(&dir, SAVING_SUFFIX)?;
     if saving.exists() {
@@ -131,7 +136,11 @@ pub fn save_session(dir: &Path, state: &StudioState, savers: Vec<SessionSaver>) 
 /// The stage files, then `session.json` listing them, into `dir`.
 fn write_session_into(dir: &Path, state: &StudioState, savers: Vec<SessionSaver>) -> Result<SessionFile, String> {
     let record = |p: &Option<PathBuf>| -> Result<Option<InputRecord>, String> {
-        p.as_ref().map(|p| Ok(InputRecord { path: std::path::absolute(p).unwrap_or_else(|_| p.clone()), sha256: file_sha256(p)? })).transpose()
+        p.as_ref()
+            .map(|p| {
+                Ok(InputRecord { path: std::path::absolute(p).unwrap_or_else(|_| p.clone()), sha256: file_sha256(p)? })
+            })
+            .transpose()
     };
     let source = record(&state.source_path)?;
     let target = record(&state.target_path)?;
@@ -142,11 +151,17 @@ fn write_session_into(dir: &Path, state: &StudioState, savers: Vec<SessionSaver>
             stages.insert(key.to_string(), value);
         }
     }
-    let mut files: Vec<String> = std::fs::read_dir(dir).map_err(io(dir))?.filter_map(|e| e.ok()).map(|e| e.file_name().to_string_lossy().into_owned()).collect();
+    let mut files: Vec<String> = std::fs::read_dir(dir)
+        .map_err(io(dir))?
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .collect();
     files.sort();
     let file = SessionFile {
         format: SESSION_FORMAT.into(),
-        saved_unix_seconds: std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs()),
+        saved_unix_seconds: std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_secs()),
         source,
         target,
         state: state.clone(),
@@ -200,7 +215,8 @@ pub fn recover_session_folder(dir: &Path) -> Result<(), String> {
 /// Write a JSON file atomically (for the stages' savers).
 pub fn write_json(path: &Path, value: &serde_json::Value) -> Result<(), String> {
     let text = serde_json::to_string_pretty(value).map_err(|e| e.to_string())?;
-    atomic_write(path, |w| std::io::Write::write_all(w, text.as_bytes())).map_err(|e| format!("{}: {e}", path.display()))
+    atomic_write(path, |w| std::io::Write::write_all(w, text.as_bytes()))
+        .map_err(|e| format!("{}: {e}", path.display()))
 }
 
 /// A session as read back: its state, its raw file (each stage reads its own record from it
@@ -224,7 +240,11 @@ impl LoadedSession {
 
 /// Fields of `value` merged one by one into `T::default()`: a field that does not parse
 /// keeps its default and is named in `problems`.
-fn lenient<T: Serialize + serde::de::DeserializeOwned + Default>(value: &serde_json::Value, what: &str, problems: &mut Vec<String>) -> T {
+fn lenient<T: Serialize + serde::de::DeserializeOwned + Default>(
+    value: &serde_json::Value,
+    what: &str,
+    problems: &mut Vec<String>,
+) -> T {
     let Ok(serde_json::Value::Object(mut merged)) = serde_json::to_value(T::default()) else { return T::default() };
     let Some(fields) = value.as_object() else {
         problems.push(format!("{what}: not an object; defaults used"));
@@ -251,7 +271,8 @@ pub fn read_session(dir: &Path) -> Result<LoadedSession, String> {
     }
     let path = dir.join(SESSION_FILE);
     let text = std::fs::read_to_string(&path).map_err(|e| format!("{}: not a session folder ({e})", dir.display()))?;
-    let value: serde_json::Value = serde_json::from_str(&text).map_err(|e| format!("{}: corrupt session file: {e}", path.display()))?;
+    let value: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| format!("{}: corrupt session file: {e}", path.display()))?;
     let mut problems = Vec::new();
     if value["format"].as_str() != Some(SESSION_FORMAT) {
         problems.push(format!("format is {}, expected {SESSION_FORMAT}; reading what matches", value["format"]));
@@ -267,7 +288,10 @@ pub fn read_session(dir: &Path) -> Result<LoadedSession, String> {
         match file_sha256(&p) {
             Ok(h) if h == rec.sha256 => current_hash[k] = Some(h),
             Ok(h) => {
-                problems.push(format!("{key}: {} changed since the session was saved; stages trained on it are stale", p.display()));
+                problems.push(format!(
+                    "{key}: {} changed since the session was saved; stages trained on it are stale",
+                    p.display()
+                ));
                 input_changed[k] = true;
                 current_hash[k] = Some(h);
             }
@@ -299,26 +323,34 @@ impl Document {
         let state = self.state.clone();
         let savers = self.session_savers();
         self.saving_session = true;
-        self.autosaved = Some((serde_json::to_string(&self.state).unwrap_or_default(), self.flow.result_generation() + (self.morph.generation << 32)));
+        self.autosaved = Some((
+            serde_json::to_string(&self.state).unwrap_or_default(),
+            self.flow.result_generation() + (self.morph.generation << 32),
+        ));
         self.last_autosave = std::time::Instant::now();
-        let started = self.spawn(jobs, if quiet { "Autosaving the session" } else { "Saving the session" }, move |_| {
-            let result = save_session(&dir, &state, savers).map(|f| {
-                let kept: Vec<&str> = f.stages.keys().map(|k| k.as_str()).collect();
-                format!("{} ({})", dir.display(), if kept.is_empty() { "no stage results".to_string() } else { kept.join(", ") })
-            });
-            completion(move |doc: &mut Document, _| {
-                doc.saving_session = false;
-                match result {
-                    Ok(summary) => {
-                        if !quiet {
-                            doc.info(format!("session saved: {summary}"));
+        let started =
+            self.spawn(jobs, if quiet { "Autosaving the session" } else { "Saving the session" }, move |_| {
+                let result = save_session(&dir, &state, savers).map(|f| {
+                    let kept: Vec<&str> = f.stages.keys().map(|k| k.as_str()).collect();
+                    format!(
+                        "{} ({})",
+                        dir.display(),
+                        if kept.is_empty() { "no stage results".to_string() } else { kept.join(", ") }
+                    )
+                });
+                completion(move |doc: &mut Document, _| {
+                    doc.saving_session = false;
+                    match result {
+                        Ok(summary) => {
+                            if !quiet {
+                                doc.info(format!("session saved: {summary}"));
+                            }
+                            doc.session_dir = Some(dir);
                         }
-                        doc.session_dir = Some(dir);
+                        Err(e) => doc.error(format!("session not saved: {e}")),
                     }
-                    Err(e) => doc.error(format!("session not saved: {e}")),
-                }
-            })
-        });
+                })
+            });
         if started.is_none() {
             self.saving_session = false;
         }
@@ -328,10 +360,18 @@ impl Document {
     /// a stage that the session holds is running).
     pub fn autosave(&mut self, jobs: &mut JobRunner<Document>) {
         let Some(dir) = self.session_dir.clone() else { return };
-        if self.last_autosave.elapsed() < std::time::Duration::from_secs(10) || self.flow.running.is_some() || self.refine.running.is_some() || self.morph.running.is_some() || self.saving_session {
+        if self.last_autosave.elapsed() < std::time::Duration::from_secs(10)
+            || self.flow.running.is_some()
+            || self.refine.running.is_some()
+            || self.morph.running.is_some()
+            || self.saving_session
+        {
             return;
         }
-        let now = (serde_json::to_string(&self.state).unwrap_or_default(), self.flow.result_generation() + (self.morph.generation << 32));
+        let now = (
+            serde_json::to_string(&self.state).unwrap_or_default(),
+            self.flow.result_generation() + (self.morph.generation << 32),
+        );
         if self.autosaved.as_ref() != Some(&now) {
             self.save_session(jobs, dir, true);
         } else {

@@ -123,7 +123,17 @@ pub struct StageSlot<S: Stage> {
 impl<S: Stage> Default for StageSlot<S> {
     fn default() -> Self {
         let (tx, rx) = channel();
-        StageSlot { data: S::default(), result_key: None, finished: false, running: None, progress: None, error: None, cancelled: false, tx, rx }
+        StageSlot {
+            data: S::default(),
+            result_key: None,
+            finished: false,
+            running: None,
+            progress: None,
+            error: None,
+            cancelled: false,
+            tx,
+            rx,
+        }
     }
 }
 

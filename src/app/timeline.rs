@@ -68,4 +68,3 @@ impl Timeline {
         self.t != before
     }
 }
-

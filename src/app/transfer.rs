@@ -40,7 +40,10 @@ impl Document {
             return Some(m.clone());
         }
         let deformed = self.flow.end_positions()?;
-        let maps = Arc::new(crate::pipeline::register::correspondence(&deformed, &t.aligned(&self.state.alignment).positions)?);
+        let maps = Arc::new(crate::pipeline::register::correspondence(
+            &deformed,
+            &t.aligned(&self.state.alignment).positions,
+        )?);
         self.transfer_maps = Some((key, maps.clone()));
         Some(maps)
     }
@@ -57,7 +60,8 @@ impl Document {
         let (s, t) = (self.source.as_ref()?, self.target.as_ref()?);
         let mut h = std::collections::hash_map::DefaultHasher::new();
         let maps_key = maps.as_ref().and(self.transfer_maps.as_ref().map(|(k, _)| k.0));
-        (mode as u8, s.generation, t.generation, maps_key, self.ground_truth.as_ref().map(|g| g.0.clone())).hash(&mut h);
+        (mode as u8, s.generation, t.generation, maps_key, self.ground_truth.as_ref().map(|g| g.0.clone()))
+            .hash(&mut h);
         // High bit set: never equal to a plain shape generation.
         let key = h.finish() | (1 << 63);
         if let Some((k, d)) = &self.transfer_display
@@ -68,7 +72,8 @@ impl Document {
         let src = &s.normalized.mesh;
         let tgt = &t.normalized.mesh;
         let grey = [0.55f32; 3];
-        let with_colors = |m: &crate::geometry::Mesh, c: Vec<[f32; 3]>| crate::geometry::Mesh { colors: Some(c), ..m.clone() };
+        let with_colors =
+            |m: &crate::geometry::Mesh, c: Vec<[f32; 3]>| crate::geometry::Mesh { colors: Some(c), ..m.clone() };
         let (t2s, s2t) = match &maps {
             Some(m) => (Some(&m.1), Some(&m.0)),
             None => (None, None),
@@ -83,10 +88,16 @@ impl Document {
                 let target_uv = t2s.map(|m| pull_back(m, &uvs, glam::Vec2::new(-1.0, -1.0)));
                 TransferDisplay {
                     source: with_colors(src, as_color(&uvs)),
-                    target: with_colors(tgt, target_uv.as_deref().map_or_else(|| vec![[0.05, 0.05, 0.0]; tgt.vertex_count()], as_color)),
+                    target: with_colors(
+                        tgt,
+                        target_uv.as_deref().map_or_else(|| vec![[0.05, 0.05, 0.0]; tgt.vertex_count()], as_color),
+                    ),
                     surface,
                     texture,
-                    source_caption: format!("Source: {}", if own { "its own UVs" } else { "checker on principal-axis UVs" }),
+                    source_caption: format!(
+                        "Source: {}",
+                        if own { "its own UVs" } else { "checker on principal-axis UVs" }
+                    ),
                     target_caption: if t2s.is_some() { "Target: pulled back through T->S".into() } else { no_map },
                     error_max: None,
                     mean_error: None,
@@ -95,7 +106,10 @@ impl Document {
             ViewShading::PositionTransfer => {
                 let colors = position_colors(&src.positions);
                 TransferDisplay {
-                    target: with_colors(tgt, t2s.map_or_else(|| vec![grey; tgt.vertex_count()], |m| pull_back(m, &colors, grey))),
+                    target: with_colors(
+                        tgt,
+                        t2s.map_or_else(|| vec![grey; tgt.vertex_count()], |m| pull_back(m, &colors, grey)),
+                    ),
                     source: with_colors(src, colors),
                     surface: Surface::Colors,
                     texture: None,
@@ -107,11 +121,7 @@ impl Document {
             }
             _ => {
                 let to_color = |e: f32, max: f32| {
-                    if e.is_finite() {
-                        error_rgb(e / max).map(|v| (v as f32 / 255.0).powf(2.2))
-                    } else {
-                        grey
-                    }
+                    if e.is_finite() { error_rgb(e / max).map(|v| (v as f32 / 255.0).powf(2.2)) } else { grey }
                 };
                 let gt = self.ground_truth.as_ref().map(|g| &g.1);
                 let (target_colors, source_colors, mean, caption, error_max) = match (gt, t2s, s2t) {
@@ -134,7 +144,8 @@ impl Document {
                         // the usual errors spread over the colours and outliers saturate.
                         finite.sort_by(f32::total_cmp);
                         let p98 = finite.get(finite.len() * 98 / 100).copied().unwrap_or(0.0);
-                        let max = [0.01f32, 0.02, 0.05, 0.1, 0.25, 0.5, 1.0].into_iter().find(|&m| m >= p98).unwrap_or(1.0);
+                        let max =
+                            [0.01f32, 0.02, 0.05, 0.1, 0.25, 0.5, 1.0].into_iter().find(|&m| m >= p98).unwrap_or(1.0);
                         (
                             e.into_iter().map(|v| to_color(v, max)).collect(),
                             es.into_iter().map(|v| to_color(v, max)).collect(),
@@ -143,7 +154,13 @@ impl Document {
                             max,
                         )
                     }
-                    (None, _, _) => (vec![grey; tgt.vertex_count()], vec![grey; src.vertex_count()], None, "Load a ground-truth map (File menu)".to_string(), 0.25),
+                    (None, _, _) => (
+                        vec![grey; tgt.vertex_count()],
+                        vec![grey; src.vertex_count()],
+                        None,
+                        "Load a ground-truth map (File menu)".to_string(),
+                        0.25,
+                    ),
                     _ => (vec![grey; tgt.vertex_count()], vec![grey; src.vertex_count()], None, no_map, 0.25),
                 };
                 TransferDisplay {
@@ -185,10 +202,15 @@ impl Document {
         let dir = (far - near).normalize_or_zero();
         let source_positions = self.shown_source.clone().unwrap_or_else(|| s.normalized.mesh.positions.clone());
         let target_positions = t.aligned(&self.state.alignment).positions;
-        let hit_source = (!in_right).then(|| ray_nearest_vertex(near, dir, &source_positions, &s.normalized.mesh.faces)).flatten();
-        let hit_target = (in_right || !side).then(|| ray_nearest_vertex(near, dir, &target_positions, &t.normalized.mesh.faces)).flatten();
-        let from_source = |i: usize| maps.0.get(i).map(|&j| Pick { on_source: true, source_vertex: i, target_vertex: j });
-        let from_target = |j: usize| maps.1.get(j).map(|&i| Pick { on_source: false, source_vertex: i, target_vertex: j });
+        let hit_source =
+            (!in_right).then(|| ray_nearest_vertex(near, dir, &source_positions, &s.normalized.mesh.faces)).flatten();
+        let hit_target = (in_right || !side)
+            .then(|| ray_nearest_vertex(near, dir, &target_positions, &t.normalized.mesh.faces))
+            .flatten();
+        let from_source =
+            |i: usize| maps.0.get(i).map(|&j| Pick { on_source: true, source_vertex: i, target_vertex: j });
+        let from_target =
+            |j: usize| maps.1.get(j).map(|&i| Pick { on_source: false, source_vertex: i, target_vertex: j });
         let pick = match (hit_source, hit_target) {
             (Some((ds, i)), Some((dt, _))) if ds <= dt => from_source(i),
             (Some((_, i)), None) => from_source(i),
@@ -209,15 +231,22 @@ impl Document {
 
     /// Read a ground-truth map (target vertex of every source vertex) for the error view.
     pub fn load_ground_truth(&mut self, path: &Path) -> Result<(), String> {
-        let (Some(s), Some(t)) = (&self.source, &self.target) else { return Err("load both shapes before a ground-truth map".into()) };
-        let map = crate::pipeline::register::read_map(path, t.normalized.mesh.vertex_count()).map_err(|e| e.to_string())?;
+        let (Some(s), Some(t)) = (&self.source, &self.target) else {
+            return Err("load both shapes before a ground-truth map".into());
+        };
+        let map =
+            crate::pipeline::register::read_map(path, t.normalized.mesh.vertex_count()).map_err(|e| e.to_string())?;
         if map.len() != s.normalized.mesh.vertex_count() {
             return Err(format!(
                 "{}: {} entries, but the source has {} vertices{}",
                 path.display(),
                 map.len(),
                 s.normalized.mesh.vertex_count(),
-                if self.state.weld { " (welding changed the vertex count: turn welding off for ground-truth work)" } else { "" }
+                if self.state.weld {
+                    " (welding changed the vertex count: turn welding off for ground-truth work)"
+                } else {
+                    ""
+                }
             ));
         }
         self.info(format!("ground truth: {} ({} entries)", path.display(), map.len()));
@@ -230,10 +259,19 @@ impl Document {
 /// The vertex nearest to where a ray first hits the mesh: (distance along the ray, vertex).
 /// Brute force over the faces (Moller-Trumbore): a click is rare, and this stays well under a
 /// frame for meshes of a few hundred thousand faces.
-pub fn ray_nearest_vertex(origin: glam::Vec3, dir: glam::Vec3, positions: &[glam::Vec3], faces: &[[u32; 3]]) -> Option<(f32, usize)> {
+pub fn ray_nearest_vertex(
+    origin: glam::Vec3,
+    dir: glam::Vec3,
+    positions: &[glam::Vec3],
+    faces: &[[u32; 3]],
+) -> Option<(f32, usize)> {
     let mut best: Option<(f32, [u32; 3], f32, f32)> = None;
     for f in faces {
-        let (Some(&a), Some(&b), Some(&c)) = (positions.get(f[0] as usize), positions.get(f[1] as usize), positions.get(f[2] as usize)) else { continue };
+        let (Some(&a), Some(&b), Some(&c)) =
+            (positions.get(f[0] as usize), positions.get(f[1] as usize), positions.get(f[2] as usize))
+        else {
+            continue;
+        };
         let (e1, e2) = (b - a, c - a);
         let p = dir.cross(e2);
         let det = e1.dot(p);
@@ -262,4 +300,3 @@ pub fn ray_nearest_vertex(origin: glam::Vec3, dir: glam::Vec3, positions: &[glam
     let k = (0..3).max_by(|&i, &j| w[i].total_cmp(&w[j])).unwrap_or(0);
     Some((d, f[k] as usize))
 }
-

@@ -86,7 +86,13 @@ pub struct ViewSettings {
 
 impl Default for ViewSettings {
     fn default() -> Self {
-        ViewSettings { layout: Layout::SideBySide, shading: ViewShading::Lit, wireframe: false, target_opacity: 0.5, point_radius_px: 2.5 }
+        ViewSettings {
+            layout: Layout::SideBySide,
+            shading: ViewShading::Lit,
+            wireframe: false,
+            target_opacity: 0.5,
+            point_radius_px: 2.5,
+        }
     }
 }
 

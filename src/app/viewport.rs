@@ -59,7 +59,8 @@ pub struct Viewport {
 
 impl Viewport {
     pub fn new(render_state: &egui_wgpu::RenderState) -> Viewport {
-        let gpu = GpuContext::from_adapter(&render_state.adapter, render_state.device.clone(), render_state.queue.clone());
+        let gpu =
+            GpuContext::from_adapter(&render_state.adapter, render_state.device.clone(), render_state.queue.clone());
         // egui samples user textures as sRGB, so render into an sRGB target.
         let renderer = MeshRenderer::new(&gpu, wgpu::TextureFormat::Rgba8UnormSrgb, 4);
         let splat_renderer = crate::render::splats::SplatRenderer::new(&gpu, wgpu::TextureFormat::Rgba8UnormSrgb, 4);
@@ -158,13 +159,22 @@ impl Viewport {
     }
 
     /// Points to mark on the source and on the target (model space of each), drawn as discs.
-    pub fn sync_markers(&mut self, generation: u64, points: Option<(&[glam::Vec3], &[glam::Vec3])>) -> Result<(), RenderError> {
+    pub fn sync_markers(
+        &mut self,
+        generation: u64,
+        points: Option<(&[glam::Vec3], &[glam::Vec3])>,
+    ) -> Result<(), RenderError> {
         match points {
             None => self.markers = None,
             Some((s, t)) => {
                 if self.markers.as_ref().map(|(g, _, _)| *g) != Some(generation) {
-                    let cloud = |p: &[glam::Vec3]| Mesh { positions: p.to_vec(), colors: Some(vec![[1.0, 0.1, 0.6]; p.len()]), ..Default::default() };
-                    self.markers = Some((generation, GpuMesh::new(&self.gpu, &cloud(s))?, GpuMesh::new(&self.gpu, &cloud(t))?));
+                    let cloud = |p: &[glam::Vec3]| Mesh {
+                        positions: p.to_vec(),
+                        colors: Some(vec![[1.0, 0.1, 0.6]; p.len()]),
+                        ..Default::default()
+                    };
+                    self.markers =
+                        Some((generation, GpuMesh::new(&self.gpu, &cloud(s))?, GpuMesh::new(&self.gpu, &cloud(t))?));
                     self.last_key = None;
                 }
             }
@@ -173,7 +183,8 @@ impl Viewport {
     }
 
     fn ensure_panes(&mut self, count: usize, width: u32, height: u32) -> Result<(), RenderError> {
-        let ok = self.panes.len() == count && self.panes.iter().all(|p| p.target.width == width && p.target.height == height);
+        let ok = self.panes.len() == count
+            && self.panes.iter().all(|p| p.target.width == width && p.target.height == height);
         if ok {
             return Ok(());
         }
@@ -183,7 +194,8 @@ impl Viewport {
         }
         for _ in 0..count {
             let target = self.renderer.create_target(&self.gpu, width, height)?;
-            let texture_id = egui_renderer.register_native_texture(&self.gpu.device, target.color_view(), wgpu::FilterMode::Linear);
+            let texture_id =
+                egui_renderer.register_native_texture(&self.gpu.device, target.color_view(), wgpu::FilterMode::Linear);
             self.panes.push(Pane { target, texture_id });
         }
         self.last_key = None;
@@ -207,12 +219,14 @@ impl Viewport {
                     ViewShading::Flat => Shading::Flat,
                     ViewShading::Height => Shading::Height,
                     ViewShading::Normals => Shading::Normals,
-                    ViewShading::TextureTransfer | ViewShading::PositionTransfer | ViewShading::GroundTruthError => match key.surface {
-                        Surface::Checker => Shading::Checker,
-                        Surface::Textured => Shading::Textured,
-                        Surface::Colors => Shading::Diffuse,
-                        Surface::Role => Shading::Lit,
-                    },
+                    ViewShading::TextureTransfer | ViewShading::PositionTransfer | ViewShading::GroundTruthError => {
+                        match key.surface {
+                            Surface::Checker => Shading::Checker,
+                            Surface::Textured => Shading::Textured,
+                            Surface::Colors => Shading::Diffuse,
+                            Surface::Role => Shading::Lit,
+                        }
+                    }
                 },
                 wireframe: s.wireframe,
                 height_range: key.height_range,
@@ -237,18 +251,13 @@ impl Viewport {
                 style: DrawStyle { tint: [ttint[0], ttint[1], ttint[2], target_alpha], ..base },
                 texture,
             });
-            let marker_style = DrawStyle { shading: Shading::Unlit, as_points: true, point_radius_px: 7.0, ..Default::default() };
-            let source_marker = self.markers.as_ref().filter(|_| key.markers_generation != 0).map(|(_, m, _)| DrawItem {
-                mesh: m,
-                world_from_model: Mat4::IDENTITY,
-                style: marker_style,
-                texture: None,
+            let marker_style =
+                DrawStyle { shading: Shading::Unlit, as_points: true, point_radius_px: 7.0, ..Default::default() };
+            let source_marker = self.markers.as_ref().filter(|_| key.markers_generation != 0).map(|(_, m, _)| {
+                DrawItem { mesh: m, world_from_model: Mat4::IDENTITY, style: marker_style, texture: None }
             });
-            let target_marker = self.markers.as_ref().filter(|_| key.markers_generation != 0).map(|(_, _, m)| DrawItem {
-                mesh: m,
-                world_from_model: key.target_from_model,
-                style: marker_style,
-                texture: None,
+            let target_marker = self.markers.as_ref().filter(|_| key.markers_generation != 0).map(|(_, _, m)| {
+                DrawItem { mesh: m, world_from_model: key.target_from_model, style: marker_style, texture: None }
             });
             let aspect = w as f32 / h.max(1) as f32;
             let cam = key.camera.matrices(aspect);
@@ -256,11 +265,21 @@ impl Viewport {
                 self.cameras_mesh.as_ref().filter(|_| key.cameras_generation != 0).map(|(_, m)| DrawItem {
                     mesh: m,
                     world_from_model: Mat4::IDENTITY,
-                    style: DrawStyle { shading: Shading::Unlit, wireframe: true, wire_width_px: 1.0, tint: [1.0, 1.0, 1.0, 0.3], ..Default::default() },
+                    style: DrawStyle {
+                        shading: Shading::Unlit,
+                        wireframe: true,
+                        wire_width_px: 1.0,
+                        tint: [1.0, 1.0, 1.0, 0.3],
+                        ..Default::default()
+                    },
                     texture: None,
                 })
             };
-            let splats = self.splats.as_ref().filter(|(g, _)| key.splats_generation != 0 && *g == key.splats_generation).map(|(_, s)| s);
+            let splats = self
+                .splats
+                .as_ref()
+                .filter(|(g, _)| key.splats_generation != 0 && *g == key.splats_generation)
+                .map(|(_, s)| s);
             if let Some(splats) = splats {
                 let camera = crate::render::splats::SplatCamera {
                     view_from_world: key.camera.view_from_world(),
@@ -283,13 +302,20 @@ impl Viewport {
             }
             match s.layout {
                 Layout::Overlay => {
-                    let items: Vec<DrawItem> =
-                        source_item.into_iter().chain(target_item).chain(source_marker).chain(target_marker).chain(cameras_item()).collect();
+                    let items: Vec<DrawItem> = source_item
+                        .into_iter()
+                        .chain(target_item)
+                        .chain(source_marker)
+                        .chain(target_marker)
+                        .chain(cameras_item())
+                        .collect();
                     self.renderer.render(&self.gpu, &self.panes[0].target, &cam, &items, BACKGROUND);
                 }
                 Layout::SideBySide => {
-                    let left: Vec<DrawItem> = source_item.into_iter().chain(source_marker).chain(cameras_item()).collect();
-                    let right: Vec<DrawItem> = target_item.into_iter().chain(target_marker).chain(cameras_item()).collect();
+                    let left: Vec<DrawItem> =
+                        source_item.into_iter().chain(source_marker).chain(cameras_item()).collect();
+                    let right: Vec<DrawItem> =
+                        target_item.into_iter().chain(target_marker).chain(cameras_item()).collect();
                     self.renderer.render(&self.gpu, &self.panes[0].target, &cam, &left, BACKGROUND);
                     self.renderer.render(&self.gpu, &self.panes[1].target, &cam, &right, BACKGROUND);
                 }

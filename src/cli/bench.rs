@@ -76,15 +76,42 @@ pub struct BenchArgs {
 }
 
 fn parse_row(text: &str) -> Result<(usize, usize), String> {
-    let (n, h) = text.split_once(',').ok_or_else(|| format!("'{text}': expected N,H (points and hidden width), e.g. 2000,512"))?;
+    let (n, h) = text
+        .split_once(',')
+        .ok_or_else(|| format!("'{text}': expected N,H (points and hidden width), e.g. 2000,512"))?;
     let parse = |v: &str| v.trim().parse::<usize>().map_err(|e| format!("'{v}' in '{text}': {e}"));
     Ok((parse(n)?, parse(h)?))
 }
 
 pub fn run(args: BenchArgs) -> Result<()> {
-    let BenchArgs { quick, flow, scrub, morph, splats, morph_fidelity, with_splats, perfect_only, splat_seed, splat_behaviour, pair, json, compare, rounds, rows, torch_python, diffusion, model, sd21_shaped, write_tiny_model } = args;
+    let BenchArgs {
+        quick,
+        flow,
+        scrub,
+        morph,
+        splats,
+        morph_fidelity,
+        with_splats,
+        perfect_only,
+        splat_seed,
+        splat_behaviour,
+        pair,
+        json,
+        compare,
+        rounds,
+        rows,
+        torch_python,
+        diffusion,
+        model,
+        sd21_shaped,
+        write_tiny_model,
+    } = args;
     if morph_fidelity {
-        let splats = with_splats.then_some(super::fidelity::SplatRuns { perfect_only, seed: splat_seed, behaviour: splat_behaviour });
+        let splats = with_splats.then_some(super::fidelity::SplatRuns {
+            perfect_only,
+            seed: splat_seed,
+            behaviour: splat_behaviour,
+        });
         return super::fidelity::run(quick, splats.as_ref(), pair.as_deref(), json.as_deref());
     }
     if diffusion {

@@ -56,12 +56,15 @@ pub fn run(args: EvalArgs) -> Result<()> {
         None => Shard::ALL,
         Some(s) => Shard::parse(s, &|k| std::env::var(k).ok())?,
     };
-    run_eval(&pairs, &out, shard, &maps, no_register, EvalSettings { samples, one_based_landmarks: one_based, ..Default::default() }, || RegisterOptions {
-        flow: flow.settings(),
-        refine: refine.settings(),
-        match_area,
-        ..Default::default()
-    })
+    run_eval(
+        &pairs,
+        &out,
+        shard,
+        &maps,
+        no_register,
+        EvalSettings { samples, one_based_landmarks: one_based, ..Default::default() },
+        || RegisterOptions { flow: flow.settings(), refine: refine.settings(), match_area, ..Default::default() },
+    )
 }
 
 fn merge_and_report(out: &Path) -> Result<()> {
@@ -73,7 +76,15 @@ fn merge_and_report(out: &Path) -> Result<()> {
     Ok(())
 }
 
-fn run_eval(pairs: &Path, out: &Path, shard: Shard, maps: &[String], no_register: bool, settings: EvalSettings, options: impl Fn() -> RegisterOptions) -> Result<()> {
+fn run_eval(
+    pairs: &Path,
+    out: &Path,
+    shard: Shard,
+    maps: &[String],
+    no_register: bool,
+    settings: EvalSettings,
+    options: impl Fn() -> RegisterOptions,
+) -> Result<()> {
     use srif_studio::eval::dataset::read_pair_list;
     use srif_studio::eval::harness::{load_pair, read_method_maps, register_pair, score_map};
     use srif_studio::eval::shard::{Plan, new_pair_result, read_pair_result, write_pair_result, write_plan};
@@ -123,7 +134,10 @@ fn run_eval(pairs: &Path, out: &Path, shard: Shard, maps: &[String], no_register
         if !no_register {
             let bar = indicatif::ProgressBar::new(options.flow.steps as u64);
             bar.set_style(
-                indicatif::ProgressStyle::with_template("  {bar:30} {pos}/{len} steps {elapsed_precise} (eta {eta}) {msg}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+                indicatif::ProgressStyle::with_template(
+                    "  {bar:30} {pos}/{len} steps {elapsed_precise} (eta {eta}) {msg}",
+                )
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
             );
             let run = register_pair(
                 spec,
@@ -165,9 +179,13 @@ fn run_eval(pairs: &Path, out: &Path, shard: Shard, maps: &[String], no_register
         write_pair_result(out, &new_pair_result(&plan, &name, scores, failures))?;
     }
     if shard.count > 1 {
-        println!("shard {}/{}: {ran} pairs run; merge with: srif eval --merge {}", shard.index, shard.count, out.display());
+        println!(
+            "shard {}/{}: {ran} pairs run; merge with: srif eval --merge {}",
+            shard.index,
+            shard.count,
+            out.display()
+        );
         return Ok(());
     }
     merge_and_report(out)
 }
-

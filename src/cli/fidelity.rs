@@ -4,7 +4,9 @@
 use anyhow::Result;
 use srif_studio::pipeline::morph::MorphResult;
 use srif_studio::pipeline::morph::classical::{Blend, ClassicalMorpher};
-use srif_studio::pipeline::morph::fidelity::{CloudFidelity, FrameFidelity, KnownPair, KnownRenders, cloud_fidelity, render_known, summarize};
+use srif_studio::pipeline::morph::fidelity::{
+    CloudFidelity, FrameFidelity, KnownPair, KnownRenders, cloud_fidelity, render_known, summarize,
+};
 use srif_studio::pipeline::splats::extract::ExtractSettings;
 use srif_studio::pipeline::splats::run_splats;
 use srif_studio::pipeline::splats::train::SplatSettings;
@@ -18,7 +20,8 @@ fn known_pairs(quick: bool) -> Vec<KnownPair> {
     // A same-topology pose pair (the bundled Wuson test meshes, each normalised as the pipeline
     // normalises its inputs): its vertex lerp is a sensible in-between.
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/gt-dev");
-    let load = |name: &str| srif_studio::pipeline::inputs::load_shape(&dir.join(name), false).map(|s| s.normalized.mesh);
+    let load =
+        |name: &str| srif_studio::pipeline::inputs::load_shape(&dir.join(name), false).map(|s| s.normalized.mesh);
     match (load("wuson_anim0_bind.obj"), load("wuson_anim0_t00.obj")) {
         (Ok(a), Ok(b)) => match KnownPair::lerp("wuson lerp", &a, &b) {
             Ok(p) => pairs.push(p),
@@ -33,7 +36,17 @@ fn print_frames(label: &str, scores: &[FrameFidelity]) {
     println!("  {label}");
     println!("    frame  alpha  IoU mean  IoU min  pieces max  stray max  area ratio  colour err");
     for s in summarize(scores) {
-        println!("    {:>5}  {:>5.2}  {:>8.3}  {:>7.3}  {:>10}  {:>8.2}%  {:>10.3}  {:>10.3}", s.frame, s.alpha, s.iou_mean, s.iou_min, s.components_max, 100.0 * s.stray_max, s.area_ratio_mean, s.colour_error_mean);
+        println!(
+            "    {:>5}  {:>5.2}  {:>8.3}  {:>7.3}  {:>10}  {:>8.2}%  {:>10.3}  {:>10.3}",
+            s.frame,
+            s.alpha,
+            s.iou_mean,
+            s.iou_min,
+            s.components_max,
+            100.0 * s.stray_max,
+            s.area_ratio_mean,
+            s.colour_error_mean
+        );
     }
 }
 
@@ -44,7 +57,13 @@ pub struct SplatRuns {
     pub behaviour: super::splats::SplatBehaviourArgs,
 }
 
-fn clouds(renders: &KnownRenders, pair: &KnownPair, morph: &MorphResult, quick: bool, runs: &SplatRuns) -> Result<(Vec<CloudFidelity>, f32, f32)> {
+fn clouds(
+    renders: &KnownRenders,
+    pair: &KnownPair,
+    morph: &MorphResult,
+    quick: bool,
+    runs: &SplatRuns,
+) -> Result<(Vec<CloudFidelity>, f32, f32)> {
     // An exact cloud of the same size (points spread over the true surface away from its
     // vertices, farthest-point sampled to the source's count), for scale: what perfect
     // extraction would score.
@@ -53,25 +72,57 @@ fn clouds(renders: &KnownRenders, pair: &KnownPair, morph: &MorphResult, quick: 
         let n = pair.source().positions.len();
         let spread = srif_studio::pipeline::splats::train::initial_points(&truth.positions, &truth.faces, 4 * n, 7);
         let off_vertices = &spread[truth.positions.len().min(spread.len())..];
-        let exact: Vec<glam::Vec3> = srif_studio::geometry::sampling::farthest_point_sampling(off_vertices, n, 0).into_iter().map(|i| off_vertices[i]).collect();
+        let exact: Vec<glam::Vec3> = srif_studio::geometry::sampling::farthest_point_sampling(off_vertices, n, 0)
+            .into_iter()
+            .map(|i| off_vertices[i])
+            .collect();
         let e = cloud_fidelity(&exact, &truth)?;
         if j == 0 || j + 1 == renders.alphas.len() {
-            println!("    exact cloud at frame {j}: cloud->surface {:.4}, surface->cloud {:.4}", e.to_surface, e.from_surface);
+            println!(
+                "    exact cloud at frame {j}: cloud->surface {:.4}, surface->cloud {:.4}",
+                e.to_surface, e.from_surface
+            );
         }
     }
     let source = pair.source();
-    let settings = runs.behaviour.apply(if quick { SplatSettings { iterations: 300, warmup: 100, gaussians: 3000, seed: runs.seed, ..Default::default() } } else { SplatSettings { seed: runs.seed, ..Default::default() } });
+    let settings = runs.behaviour.apply(if quick {
+        SplatSettings { iterations: 300, warmup: 100, gaussians: 3000, seed: runs.seed, ..Default::default() }
+    } else {
+        SplatSettings { seed: runs.seed, ..Default::default() }
+    });
     let started = std::time::Instant::now();
-    let result = run_splats(morph, &source.positions, &source.faces, &settings, &ExtractSettings::default(), None, &mut |_, _| {}, &AtomicBool::new(false))?;
+    let result = run_splats(
+        morph,
+        &source.positions,
+        &source.faces,
+        &settings,
+        &ExtractSettings::default(),
+        None,
+        &mut |_, _| {},
+        &AtomicBool::new(false),
+    )?;
     let seconds = started.elapsed().as_secs_f32();
     let mut out = Vec::new();
     for (j, cloud) in result.clouds.iter().enumerate() {
         out.push(cloud_fidelity(cloud, &pair.at(renders.alphas[j]))?);
         let c = &result.counts[j];
-        println!("    frame {j} extraction: {} unprojected, {} inside the masks, {} voxels, {} inliers, {} sampled", c.unprojected, c.inside_masks, c.voxels, c.inliers, c.sampled);
+        println!(
+            "    frame {j} extraction: {} unprojected, {} inside the masks, {} voxels, {} inliers, {} sampled",
+            c.unprojected, c.inside_masks, c.voxels, c.inliers, c.sampled
+        );
     }
-    let per_frame = |key: &str| -> Vec<String> { result.report[key].as_array().map(|a| a.iter().map(|v| format!("{:.3}", v.as_f64().unwrap_or(0.0))).collect()).unwrap_or_default() };
-    println!("    per frame: PSNR mean {} dB; mask IoU, worst view {} (the morph's consistency {})", per_frame("psnr_mean_per_frame").join(" "), per_frame("mask_iou_min_per_frame").join(" "), per_frame("morph_consistency_min_per_frame").join(" "));
+    let per_frame = |key: &str| -> Vec<String> {
+        result.report[key]
+            .as_array()
+            .map(|a| a.iter().map(|v| format!("{:.3}", v.as_f64().unwrap_or(0.0))).collect())
+            .unwrap_or_default()
+    };
+    println!(
+        "    per frame: PSNR mean {} dB; mask IoU, worst view {} (the morph's consistency {})",
+        per_frame("psnr_mean_per_frame").join(" "),
+        per_frame("mask_iou_min_per_frame").join(" "),
+        per_frame("morph_consistency_min_per_frame").join(" ")
+    );
     Ok((out, result.report["psnr_mean"].as_f64().unwrap_or(0.0) as f32, seconds))
 }
 
@@ -79,7 +130,10 @@ fn print_clouds(label: &str, c: &[CloudFidelity], psnr: f32, seconds: f32) {
     println!("  splats on {label}: mean PSNR {psnr:.2} dB, {seconds:.0} s");
     println!("    frame  points  cloud->surface  surface->cloud  worst surface->cloud");
     for (j, f) in c.iter().enumerate() {
-        println!("    {j:>5}  {:>6}  {:>14.4}  {:>14.4}  {:>20.4}", f.points, f.to_surface, f.from_surface, f.from_surface_max);
+        println!(
+            "    {j:>5}  {:>6}  {:>14.4}  {:>14.4}  {:>20.4}",
+            f.points, f.to_surface, f.from_surface, f.from_surface_max
+        );
     }
 }
 
@@ -88,7 +142,11 @@ pub fn run(quick: bool, splats: Option<&SplatRuns>, only: Option<&str>, json: Op
     let (views, size) = if quick { (8, 96) } else { (16, 128) };
     let settings = ViewsSettings { views, size, ..Default::default() };
     let alphas = [0.0, 0.25, 0.5, 0.75, 1.0];
-    println!("== stages 2-3 on known answers: {views} views at {size}², {} frames, {} threads", alphas.len(), rayon::current_num_threads());
+    println!(
+        "== stages 2-3 on known answers: {views} views at {size}², {} frames, {} threads",
+        alphas.len(),
+        rayon::current_num_threads()
+    );
     let mut report = Vec::new();
     for pair in known_pairs(quick) {
         if only.is_some_and(|name| !pair.name.contains(name)) {
@@ -110,7 +168,8 @@ pub fn run(quick: bool, splats: Option<&SplatRuns>, only: Option<&str>, json: Op
         let mut coherent_morph = None;
         for blend in [Blend::Splat, Blend::Coherent] {
             // The splat blend as the first morpher ran it (no frame-edge bound, no affine start).
-            let morpher = if blend == Blend::Coherent { ClassicalMorpher::default() } else { ClassicalMorpher::first_morpher() };
+            let morpher =
+                if blend == Blend::Coherent { ClassicalMorpher::default() } else { ClassicalMorpher::first_morpher() };
             let started = std::time::Instant::now();
             let morph = renders.morph(&morpher)?;
             let seconds = started.elapsed().as_secs_f32();
@@ -119,7 +178,11 @@ pub fn run(quick: bool, splats: Option<&SplatRuns>, only: Option<&str>, json: Op
             print_frames(&format!("classical, {name} blend ({seconds:.1} s)"), &scores);
             if pair.name == "ellipsoids" {
                 println!("    middle frame per view (camera: IoU / pieces):");
-                let line: Vec<String> = scores.iter().filter(|s| s.frame == 2).map(|s| format!("{:02}: {:.3}/{}", s.view, s.iou, s.components)).collect();
+                let line: Vec<String> = scores
+                    .iter()
+                    .filter(|s| s.frame == 2)
+                    .map(|s| format!("{:02}: {:.3}/{}", s.view, s.iou, s.components))
+                    .collect();
                 for chunk in line.chunks(8) {
                     println!("      {}", chunk.join("  "));
                 }

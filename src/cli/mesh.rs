@@ -47,6 +47,11 @@ pub fn run_convert(args: ConvertArgs) -> Result<()> {
     let ConvertArgs { input, output, weld } = args;
     let loaded = load_mesh(&input, &LoadOptions { weld, weld_tolerance: 0.0 })?;
     save_mesh(&loaded.mesh, &output)?;
-    println!("wrote {} ({} vertices, {} faces)", output.display(), loaded.mesh.vertex_count(), loaded.mesh.face_count());
+    println!(
+        "wrote {} ({} vertices, {} faces)",
+        output.display(),
+        loaded.mesh.vertex_count(),
+        loaded.mesh.face_count()
+    );
     Ok(())
 }

@@ -121,7 +121,11 @@ impl FlowArgs {
                 RegArg::Arap => Regulariser::Arap,
                 RegArg::Edge => Regulariser::Edge,
             },
-            solver: if self.dopri5 { Solver::Dopri5 { atol: 1e-5, rtol: 1e-5, max_steps: 1000 } } else { Solver::default() },
+            solver: if self.dopri5 {
+                Solver::Dopri5 { atol: 1e-5, rtol: 1e-5, max_steps: 1000 }
+            } else {
+                Solver::default()
+            },
             seed: self.seed,
             regulariser_weight: self.regulariser_weight.unwrap_or(defaults.regulariser_weight),
             neighbours: self.neighbours.unwrap_or(defaults.neighbours),
@@ -245,9 +249,10 @@ impl InputArgs {
     }
 }
 
-
 /// Write an image as PNG, atomically.
 pub fn write_png(image: &image::RgbaImage, path: &Path) -> Result<()> {
-    srif_studio::geometry::io::atomic_write(path, |w| image.write_to(w, image::ImageFormat::Png).map_err(|e| std::io::Error::other(e.to_string())))
-        .with_context(|| format!("writing {}", path.display()))
+    srif_studio::geometry::io::atomic_write(path, |w| {
+        image.write_to(w, image::ImageFormat::Png).map_err(|e| std::io::Error::other(e.to_string()))
+    })
+    .with_context(|| format!("writing {}", path.display()))
 }

@@ -5,9 +5,9 @@ use super::InputArgs;
 use anyhow::{Context, Result, bail};
 use srif_studio::app::load_shape;
 use srif_studio::pipeline::morph::classical::{Blend, ClassicalMorpher};
-use srif_studio::pipeline::morph::flow2d::FlowParams;
 use srif_studio::pipeline::morph::diffusion::morpher::{DiffusionMorpher, DiffusionSettings};
 use srif_studio::pipeline::morph::diffusion::scheduler::Sampler;
+use srif_studio::pipeline::morph::flow2d::FlowParams;
 use srif_studio::pipeline::morph::import::{ImportSource, import, parse_views, write_npy};
 use srif_studio::pipeline::morph::{Morpher, morph_views, read_morph, scgs::write_scgs, write_morph};
 use srif_studio::pipeline::views::{ViewsSettings, read_views};
@@ -55,7 +55,11 @@ pub struct ClassicalArgs {
 impl ClassicalArgs {
     /// `--blend splat --open-frame-edge --no-affine-start` is the first morpher.
     pub fn morpher(&self) -> ClassicalMorpher {
-        let params = FlowParams { edge_is_boundary: !self.open_frame_edge, affine_start: !self.no_affine_start, ..Default::default() };
+        let params = FlowParams {
+            edge_is_boundary: !self.open_frame_edge,
+            affine_start: !self.no_affine_start,
+            ..Default::default()
+        };
         ClassicalMorpher { blend: self.blend, min_component: self.min_component, params }
     }
 }
@@ -112,7 +116,11 @@ impl MorpherChoice {
         }
         Ok(match kind {
             MorpherArg::Diffusion => {
-                let Some(model) = &d.model else { bail!("--morpher diffusion needs --model SD_DIR: a diffusers Stable Diffusion folder (see the README)") };
+                let Some(model) = &d.model else {
+                    bail!(
+                        "--morpher diffusion needs --model SD_DIR: a diffusers Stable Diffusion folder (see the README)"
+                    )
+                };
                 MorpherChoice::Diffusion(DiffusionSettings {
                     model: model.clone(),
                     prompt_source: d.prompt_source.clone(),
@@ -148,7 +156,10 @@ impl MorpherChoice {
             MorpherChoice::Classical(m) => Box::new(m),
             MorpherChoice::Diffusion(s) => {
                 let model = s.model.display().to_string();
-                Box::new(DiffusionMorpher::load(s).with_context(|| format!("loading the Stable Diffusion model in {model}"))?)
+                Box::new(
+                    DiffusionMorpher::load(s)
+                        .with_context(|| format!("loading the Stable Diffusion model in {model}"))?,
+                )
             }
         })
     }
@@ -188,7 +199,10 @@ pub struct MorphArgs {
 
 pub fn progress_bar(len: u64, what: &str) -> indicatif::ProgressBar {
     let bar = indicatif::ProgressBar::new(len);
-    bar.set_style(indicatif::ProgressStyle::with_template(&format!("{{bar:40}} {{pos}}/{{len}} {what} {{elapsed_precise}}")).unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(&format!("{{bar:40}} {{pos}}/{{len}} {what} {{elapsed_precise}}"))
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
     bar
 }
 
@@ -208,7 +222,16 @@ pub fn run(args: MorphArgs) -> Result<()> {
             let views_dir = args.out.join("views");
             let settings = ViewsSettings { views: args.render_views, size: args.size, ..Default::default() };
             let ctx = srif_studio::render::GpuContext::headless()?;
-            super::render::render_and_write(&ctx, source, target, &views_dir, &settings, args.input.alignment()?, !args.input.no_weld, &mut |_, _| {})?;
+            super::render::render_and_write(
+                &ctx,
+                source,
+                target,
+                &views_dir,
+                &settings,
+                args.input.alignment()?,
+                !args.input.no_weld,
+                &mut |_, _| {},
+            )?;
             let (v, _) = read_views(&views_dir)?;
             (Some(v), Some(views_dir.join("cameras.json")))
         }
@@ -220,10 +243,16 @@ pub fn run(args: MorphArgs) -> Result<()> {
             let Some(views) = &views_result else { bail!("morphing needs views") };
             let morpher = choice.build()?;
             let bar = progress_bar(0, morpher.progress_unit());
-            let r = morph_views(views, morpher.as_ref(), args.frames, &|done, total| {
-                bar.set_length(total as u64);
-                bar.set_position(done as u64)
-            }, &cancel)?;
+            let r = morph_views(
+                views,
+                morpher.as_ref(),
+                args.frames,
+                &|done, total| {
+                    bar.set_length(total as u64);
+                    bar.set_position(done as u64)
+                },
+                &cancel,
+            )?;
             bar.finish_and_clear();
             r
         }
@@ -235,25 +264,47 @@ pub fn run(args: MorphArgs) -> Result<()> {
             } else if from.join("morph.json").is_file() {
                 ImportSource::MorphFolder(from.clone())
             } else {
-                let mut folders: Vec<PathBuf> = std::fs::read_dir(from).with_context(|| format!("reading {}", from.display()))?.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.is_dir()).collect();
+                let mut folders: Vec<PathBuf> = std::fs::read_dir(from)
+                    .with_context(|| format!("reading {}", from.display()))?
+                    .filter_map(|e| e.ok().map(|e| e.path()))
+                    .filter(|p| p.is_dir())
+                    .collect();
                 folders.sort();
-                let Some(views) = views else { bail!("importing frame folders needs --views: the camera index of each folder (in name order)") };
+                let Some(views) = views else {
+                    bail!("importing frame folders needs --views: the camera index of each folder (in name order)")
+                };
                 ImportSource::Folders { folders, views }
             };
             let r = import(&source)?;
             if let Some(v) = &views_result
                 && [v.settings.size, v.settings.size] != r.size
             {
-                bail!("the imported frames are {}x{}, the views {}x{}", r.size[0], r.size[1], v.settings.size, v.settings.size);
+                bail!(
+                    "the imported frames are {}x{}, the views {}x{}",
+                    r.size[0],
+                    r.size[1],
+                    v.settings.size,
+                    v.settings.size
+                );
             }
             r
         }
     };
     write_morph(&result, &args.out, cameras_json.as_deref().filter(|p| p.is_file()))?;
-    println!("wrote {} views x {} frames ({}) to {}", result.views.len(), result.frame_count(), result.morpher, args.out.display());
+    println!(
+        "wrote {} views x {} frames ({}) to {}",
+        result.views.len(),
+        result.frame_count(),
+        result.morpher,
+        args.out.display()
+    );
     // At the splat fit's default size: the ceiling of the mask IoU stage 3 can reach per frame.
     let size = srif_studio::pipeline::splats::train::SplatSettings::default().size;
-    let consistency = srif_studio::pipeline::morph::consistency::morph_consistency(&result, size, srif_studio::pipeline::splats::consistency_grid(size));
+    let consistency = srif_studio::pipeline::morph::consistency::morph_consistency(
+        &result,
+        size,
+        srif_studio::pipeline::splats::consistency_grid(size),
+    );
     println!(
         "multi-view consistency per frame (worst view's IoU with the views' visual hull, at {size}²; the most one 3-D shape can reach): {}",
         consistency.iter().map(|c| format!("{:.2}", c.iou_min)).collect::<Vec<_>>().join(" ")

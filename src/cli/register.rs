@@ -65,7 +65,10 @@ pub fn run(args: RegisterArgs) -> Result<()> {
     bar.finish_and_clear();
     let last = result.outcome.history.last().copied().unwrap_or_default();
     if let Some(r) = &result.refinement {
-        println!("refinement: Chamfer {:.6} -> {:.6} in {} iterations", r.chamfer_before, r.chamfer_after, r.iterations);
+        println!(
+            "refinement: Chamfer {:.6} -> {:.6} in {} iterations",
+            r.chamfer_before, r.chamfer_after, r.iterations
+        );
     }
     println!(
         "trained {} steps in {:.1} s: final loss {:.5} (Chamfer to target {:.5}); wrote {}",

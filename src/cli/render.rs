@@ -55,9 +55,13 @@ fn run_render(source: &Path, target: &Path, out: &Path, settings: &ViewsSettings
     eprintln!("rendering on {}", ctx.adapter_summary());
     let bar = indicatif::ProgressBar::new(2 * settings.views as u64);
     bar.set_style(
-        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} images  {elapsed_precise}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} images  {elapsed_precise}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
-    let result = render_and_write(&ctx, source, target, out, settings, inputs.alignment()?, !inputs.no_weld, &mut |done, _| bar.set_position(done as u64))?;
+    let result =
+        render_and_write(&ctx, source, target, out, settings, inputs.alignment()?, !inputs.no_weld, &mut |done, _| {
+            bar.set_position(done as u64)
+        })?;
     bar.finish_and_clear();
     println!("wrote {} views of both shapes to {}", result.cameras.len(), out.display());
     Ok(())
@@ -77,7 +81,14 @@ pub fn render_and_write(
 ) -> Result<views::ViewsResult> {
     let src = load_shape(source, weld).map_err(anyhow::Error::msg)?;
     let tgt = load_shape(target, weld).map_err(anyhow::Error::msg)?;
-    let result = views::render_views(ctx, &src.normalized.mesh, &tgt.aligned(&alignment), settings, progress, &AtomicBool::new(false))?;
+    let result = views::render_views(
+        ctx,
+        &src.normalized.mesh,
+        &tgt.aligned(&alignment),
+        settings,
+        progress,
+        &AtomicBool::new(false),
+    )?;
     let frame = |s: &srif_studio::pipeline::inputs::Shape, a: Option<Alignment>| views::ShapeFrame {
         path: Some(s.loaded.path.clone()),
         normalization: s.normalized.normalization,

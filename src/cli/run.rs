@@ -5,13 +5,13 @@
 //! written after everything else in it, and a folder whose files no longer read back is redone.
 
 use super::InputArgs;
+use super::morph::{ClassicalArgs, DiffusionArgs, MorpherArg, MorpherChoice};
 use super::splats::normalized_source;
 use anyhow::{Context, Result};
 use sha2::{Digest, Sha256};
 use srif_studio::app::load_shape;
 use srif_studio::geometry::io::atomic_write;
 use srif_studio::pipeline::flow::FlowSettings;
-use super::morph::{ClassicalArgs, DiffusionArgs, MorpherArg, MorpherChoice};
 use srif_studio::pipeline::morph::{morph_views, read_morph, write_morph};
 use srif_studio::pipeline::refine::RefineSettings;
 use srif_studio::pipeline::register::{RegisterOptions, register};
@@ -83,8 +83,10 @@ struct Plan {
 
 impl RunArgs {
     fn plan(&self) -> Plan {
-        let (size, splat_size, iterations, steps, hidden) = if self.full { (512, 256, 20_000, 4000, 512) } else { (256, 128, 6000, 800, 128) };
-        let views = ViewsSettings { views: self.views.unwrap_or(16), size: self.size.unwrap_or(size), ..Default::default() };
+        let (size, splat_size, iterations, steps, hidden) =
+            if self.full { (512, 256, 20_000, 4000, 512) } else { (256, 128, 6000, 800, 128) };
+        let views =
+            ViewsSettings { views: self.views.unwrap_or(16), size: self.size.unwrap_or(size), ..Default::default() };
         let splats = self.splat_behaviour.apply(SplatSettings {
             iterations: self.splat_iterations.unwrap_or(iterations),
             warmup: self.splat_warmup.unwrap_or(SplatSettings::default().warmup),
@@ -94,7 +96,13 @@ impl RunArgs {
             ..Default::default()
         });
         let steps = self.flow_steps.unwrap_or(steps);
-        let flow = FlowSettings { steps, hidden: self.flow_hidden.unwrap_or(hidden), decay_every: (steps / 2).max(1), preview_every: 0, ..Default::default() };
+        let flow = FlowSettings {
+            steps,
+            hidden: self.flow_hidden.unwrap_or(hidden),
+            decay_every: (steps / 2).max(1),
+            preview_every: 0,
+            ..Default::default()
+        };
         Plan { views, frames: self.frames, splats, flow }
     }
 }
@@ -122,8 +130,10 @@ fn recorded_key(dir: &Path) -> Option<String> {
 fn record(dir: &Path, key: &str, seconds: f64) -> Result<()> {
     let doc = serde_json::json!({ "format": "srif-stage/1", "key": key, "seconds": seconds });
     let path = dir.join("stage.json");
-    atomic_write(&path, |w| std::io::Write::write_all(w, serde_json::to_string_pretty(&doc).unwrap_or_default().as_bytes()))
-        .with_context(|| format!("writing {}", path.display()))
+    atomic_write(&path, |w| {
+        std::io::Write::write_all(w, serde_json::to_string_pretty(&doc).unwrap_or_default().as_bytes())
+    })
+    .with_context(|| format!("writing {}", path.display()))
 }
 
 /// What happened to one stage.
@@ -154,7 +164,14 @@ fn stage(
             match check(dir) {
                 Ok(figures) => {
                     println!("{name}: up to date in {}, skipped", dir.display());
-                    return Ok(StageReport { stage: name, folder: dir.to_path_buf(), status: "skipped", reason: None, seconds: 0.0, figures });
+                    return Ok(StageReport {
+                        stage: name,
+                        folder: dir.to_path_buf(),
+                        status: "skipped",
+                        reason: None,
+                        seconds: 0.0,
+                        figures,
+                    });
                 }
                 Err(e) => reason = Some(format!("its files do not read back: {e:#}")),
             }
@@ -178,7 +195,12 @@ fn stage(
 
 fn bar(len: u64, what: &str) -> indicatif::ProgressBar {
     let b = indicatif::ProgressBar::new(len);
-    b.set_style(indicatif::ProgressStyle::with_template(&format!("{what:>8} {{bar:40}} {{pos}}/{{len}} {{elapsed_precise}} {{msg}}")).unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+    b.set_style(
+        indicatif::ProgressStyle::with_template(&format!(
+            "{what:>8} {{bar:40}} {{pos}}/{{len}} {{elapsed_precise}} {{msg}}"
+        ))
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
     b
 }
 
@@ -186,7 +208,9 @@ pub fn run(args: RunArgs) -> Result<()> {
     let plan = args.plan();
     // The morpher's settings are checked before anything runs.
     if args.morpher == MorpherArg::Import {
-        anyhow::bail!("srif run morphs with --morpher classical or diffusion; import a morph with `srif morph --morpher import` and run the later stages from it");
+        anyhow::bail!(
+            "srif run morphs with --morpher classical or diffusion; import a morph with `srif morph --morpher import` and run the later stages from it"
+        );
     }
     let choice = MorpherChoice::new(args.morpher, &args.diffusion, &args.classical)?;
     let alignment = args.inputs.alignment()?;
@@ -198,7 +222,14 @@ pub fn run(args: RunArgs) -> Result<()> {
     let mut reports = Vec::new();
 
     let views_dir = args.out.join("views");
-    let views_key = key_of(&[b"views", &src_bytes, &tgt_bytes, &json_bytes(&alignment), &[u8::from(weld)], &json_bytes(&plan.views)]);
+    let views_key = key_of(&[
+        b"views",
+        &src_bytes,
+        &tgt_bytes,
+        &json_bytes(&alignment),
+        &[u8::from(weld)],
+        &json_bytes(&plan.views),
+    ]);
     reports.push(stage(
         "views",
         &views_dir,
@@ -211,14 +242,24 @@ pub fn run(args: RunArgs) -> Result<()> {
         |d| {
             let ctx = srif_studio::render::GpuContext::headless()?;
             let b = bar(2 * plan.views.views as u64, "views");
-            let result = super::render::render_and_write(&ctx, &args.source, &args.target, d, &plan.views, alignment, weld, &mut |done, _| b.set_position(done as u64))?;
+            let result = super::render::render_and_write(
+                &ctx,
+                &args.source,
+                &args.target,
+                d,
+                &plan.views,
+                alignment,
+                weld,
+                &mut |done, _| b.set_position(done as u64),
+            )?;
             b.finish_and_clear();
             Ok(serde_json::json!({ "views": result.cameras.len(), "size": plan.views.size }))
         },
     )?);
 
     let morph_dir = args.out.join("morph");
-    let morph_key = key_of(&[b"morph", views_key.as_bytes(), &plan.frames.to_le_bytes(), &json_bytes(&choice.settings_json())]);
+    let morph_key =
+        key_of(&[b"morph", views_key.as_bytes(), &plan.frames.to_le_bytes(), &json_bytes(&choice.settings_json())]);
     let mut choice = Some(choice);
     reports.push(stage(
         "morph",
@@ -233,10 +274,16 @@ pub fn run(args: RunArgs) -> Result<()> {
             let (v, _) = read_views(&views_dir)?;
             let morpher = choice.take().context("the morph stage ran twice")?.build()?;
             let b = bar(0, morpher.progress_unit());
-            let m = morph_views(&v, morpher.as_ref(), plan.frames, &|done, total| {
-                b.set_length(total as u64);
-                b.set_position(done as u64)
-            }, &cancel)?;
+            let m = morph_views(
+                &v,
+                morpher.as_ref(),
+                plan.frames,
+                &|done, total| {
+                    b.set_length(total as u64);
+                    b.set_position(done as u64)
+                },
+                &cancel,
+            )?;
             b.finish_and_clear();
             write_morph(&m, d, Some(&views_dir.join("cameras.json")))?;
             Ok(serde_json::json!({ "views": m.views.len(), "frames": m.frame_count(), "morpher": m.morpher }))
@@ -327,7 +374,14 @@ pub fn run(args: RunArgs) -> Result<()> {
         "result": register_dir.join("registered.obj"),
     });
     let path = args.out.join("report.json");
-    atomic_write(&path, |w| std::io::Write::write_all(w, serde_json::to_string_pretty(&doc).unwrap_or_default().as_bytes())).with_context(|| format!("writing {}", path.display()))?;
-    println!("all stages done in {total:.1} s; result {}; report {}", register_dir.join("registered.obj").display(), path.display());
+    atomic_write(&path, |w| {
+        std::io::Write::write_all(w, serde_json::to_string_pretty(&doc).unwrap_or_default().as_bytes())
+    })
+    .with_context(|| format!("writing {}", path.display()))?;
+    println!(
+        "all stages done in {total:.1} s; result {}; report {}",
+        register_dir.join("registered.obj").display(),
+        path.display()
+    );
     Ok(())
 }

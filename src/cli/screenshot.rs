@@ -68,7 +68,30 @@ pub struct ScreenshotArgs {
 }
 
 pub fn run(args: ScreenshotArgs) -> Result<()> {
-    let ScreenshotArgs { out, source, target, width, height, layout, shading, wireframe, alignment, tab, cameras, morph, splats, size, views: view_count, flow_steps, time, session, gt, no_weld, click, no_refine } = args;
+    let ScreenshotArgs {
+        out,
+        source,
+        target,
+        width,
+        height,
+        layout,
+        shading,
+        wireframe,
+        alignment,
+        tab,
+        cameras,
+        morph,
+        splats,
+        size,
+        views: view_count,
+        flow_steps,
+        time,
+        session,
+        gt,
+        no_weld,
+        click,
+        no_refine,
+    } = args;
     if source.is_some() != target.is_some() {
         bail!("give both SRC and TGT, or neither for the demo pair");
     }
@@ -107,9 +130,16 @@ pub fn run(args: ScreenshotArgs) -> Result<()> {
         tab: Some(tab),
         views: Some(ViewsSettings { views: view_count, size, ..Default::default() }),
         run_morph: morph,
-        run_splats: splats.map(|iterations| srif_studio::pipeline::splats::train::SplatSettings { iterations, ..srif_studio::app::stages::splats::interactive_splat_settings() }),
+        run_splats: splats.map(|iterations| srif_studio::pipeline::splats::train::SplatSettings {
+            iterations,
+            ..srif_studio::app::stages::splats::interactive_splat_settings()
+        }),
         show_cameras: cameras,
-        flow: flow_steps.map(|steps| FlowSettings { steps, decay_every: steps / 2, ..srif_studio::app::interactive_flow_settings() }),
+        flow: flow_steps.map(|steps| FlowSettings {
+            steps,
+            decay_every: steps / 2,
+            ..srif_studio::app::interactive_flow_settings()
+        }),
         views_auto: None,
         run_flow: flow_steps.is_some(),
         time,
@@ -128,7 +158,10 @@ pub fn run(args: ScreenshotArgs) -> Result<()> {
     println!("wrote {} ({}x{})", out.display(), image.width(), image.height());
     // The picture exists, but it is not what was asked for: say why and fail.
     if let Some(first) = errors.first() {
-        bail!("{first}{}", if errors.len() > 1 { format!(" (and {} more errors)", errors.len() - 1) } else { String::new() });
+        bail!(
+            "{first}{}",
+            if errors.len() > 1 { format!(" (and {} more errors)", errors.len() - 1) } else { String::new() }
+        );
     }
     Ok(())
 }

@@ -97,7 +97,15 @@ impl SplatBehaviourArgs {
 
 impl SplatsArgs {
     pub fn settings(&self) -> SplatSettings {
-        self.behaviour.apply(SplatSettings { iterations: self.iterations, warmup: self.warmup, gaussians: self.gaussians, nodes: self.nodes, size: self.size, seed: self.seed, ..Default::default() })
+        self.behaviour.apply(SplatSettings {
+            iterations: self.iterations,
+            warmup: self.warmup,
+            gaussians: self.gaussians,
+            nodes: self.nodes,
+            size: self.size,
+            seed: self.seed,
+            ..Default::default()
+        })
     }
 }
 
@@ -121,7 +129,10 @@ pub fn run(args: SplatsArgs) -> Result<()> {
     let (source, faces) = normalized_source(&args.source, Some(morph_dir), !args.no_weld)?;
     let settings = args.settings();
     let bar = indicatif::ProgressBar::new((settings.warmup + settings.iterations) as u64);
-    bar.set_style(indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} {msg} {elapsed_precise}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} {msg} {elapsed_precise}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
     let cancel = AtomicBool::new(false);
     let result = run_splats(
         &morph,
@@ -135,7 +146,10 @@ pub fn run(args: SplatsArgs) -> Result<()> {
             _ => {
                 bar.set_position(p.iteration as u64);
                 if p.iteration % 20 == 0 {
-                    bar.set_message(format!("{:?} loss {:.4} PSNR {:.1} dB, {} Gaussians", p.phase, p.loss, p.psnr, p.gaussians));
+                    bar.set_message(format!(
+                        "{:?} loss {:.4} PSNR {:.1} dB, {} Gaussians",
+                        p.phase, p.loss, p.psnr, p.gaussians
+                    ));
                 }
             }
         },
@@ -143,10 +157,16 @@ pub fn run(args: SplatsArgs) -> Result<()> {
     )?;
     bar.finish_and_clear();
     let per_frame = |key: &str| -> String {
-        result.report[key].as_array().map(|a| a.iter().map(|v| format!("{:.2}", v.as_f64().unwrap_or(0.0))).collect::<Vec<_>>().join(" ")).unwrap_or_default()
+        result.report[key]
+            .as_array()
+            .map(|a| a.iter().map(|v| format!("{:.2}", v.as_f64().unwrap_or(0.0))).collect::<Vec<_>>().join(" "))
+            .unwrap_or_default()
     };
     println!("per frame, worst view: mask IoU {}", per_frame("mask_iou_min_per_frame"));
-    println!("  the morph's own consistency (the most one shape can reach) {}", per_frame("morph_consistency_min_per_frame"));
+    println!(
+        "  the morph's own consistency (the most one shape can reach) {}",
+        per_frame("morph_consistency_min_per_frame")
+    );
     let mean_psnr = result.report["psnr_mean"].as_f64().unwrap_or(0.0);
     println!(
         "{} Gaussians, {} nodes, mean PSNR {:.2} dB over {} views x {} frames; {} clouds of {} points; wrote {}",
@@ -166,7 +186,12 @@ fn import_clouds(args: &SplatsArgs, dir: &Path) -> Result<()> {
     let shape = load_shape(&args.source, !args.no_weld).map_err(anyhow::Error::msg)?;
     let count = shape.normalized.mesh.vertex_count();
     let normalise = if args.original_frame {
-        Some(args.cameras.as_deref().and_then(|c| source_normalization(c.parent().unwrap_or(Path::new(".")))).unwrap_or(shape.normalized.normalization))
+        Some(
+            args.cameras
+                .as_deref()
+                .and_then(|c| source_normalization(c.parent().unwrap_or(Path::new("."))))
+                .unwrap_or(shape.normalized.normalization),
+        )
     } else {
         None
     };
@@ -184,16 +209,22 @@ fn import_clouds(args: &SplatsArgs, dir: &Path) -> Result<()> {
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let mut report = Vec::new();
     for (frame, path) in &files {
-        let cloud = srif_studio::geometry::io::load_mesh(path, &Default::default()).with_context(|| format!("reading {}", path.display()))?;
+        let cloud = srif_studio::geometry::io::load_mesh(path, &Default::default())
+            .with_context(|| format!("reading {}", path.display()))?;
         let pts: Vec<glam::Vec3> = cloud.mesh.positions.iter().map(|&p| normalise.map_or(p, |s| s.apply(p))).collect();
         let cleaned = clean_cloud(&pts, count);
         let mesh = Mesh { name: format!("frame{frame:02}"), positions: cleaned.clone(), ..Default::default() };
         save_ply(&mesh, &out.join(format!("frame{frame:02}.ply")), PlyEncoding::BinaryLittleEndian)?;
-        report.push(serde_json::json!({ "frame": frame, "file": path, "points_in": pts.len(), "points_out": cleaned.len() }));
+        report.push(
+            serde_json::json!({ "frame": frame, "file": path, "points_in": pts.len(), "points_out": cleaned.len() }),
+        );
     }
-    let doc = serde_json::json!({ "format": "srif-splats-import/1", "clouds": report, "normalised": args.original_frame });
+    let doc =
+        serde_json::json!({ "format": "srif-splats-import/1", "clouds": report, "normalised": args.original_frame });
     let path = args.out.join("import.json");
-    atomic_write(&path, |w| std::io::Write::write_all(w, serde_json::to_string_pretty(&doc).unwrap_or_default().as_bytes()))?;
+    atomic_write(&path, |w| {
+        std::io::Write::write_all(w, serde_json::to_string_pretty(&doc).unwrap_or_default().as_bytes())
+    })?;
     println!("imported {} clouds ({} points each) into {}", files.len(), count, out.display());
     Ok(())
 }

@@ -117,7 +117,12 @@ pub fn read_landmarks(path: &Path, mesh: &Mesh, one_based: bool) -> Result<Vec<u
         };
         let is_int = |v: f64| v.fract() == 0.0;
         let vertex = match nums.as_slice() {
-            [f, b @ ..] if b.len() == 3 && is_int(*f) && (b.iter().sum::<f64>() - 1.0).abs() < 1e-3 && b.iter().all(|w| (-1e-6..=1.0 + 1e-6).contains(w)) => {
+            [f, b @ ..]
+                if b.len() == 3
+                    && is_int(*f)
+                    && (b.iter().sum::<f64>() - 1.0).abs() < 1e-3
+                    && b.iter().all(|w| (-1e-6..=1.0 + 1e-6).contains(w)) =>
+            {
                 let face = mesh.faces[as_index(*f, "face", mesh.faces.len())?];
                 let k = (0..3).max_by(|&a, &c| b[a].total_cmp(&b[c])).unwrap_or(0);
                 face[k] as usize

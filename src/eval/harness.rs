@@ -24,7 +24,11 @@ pub struct EvalSettings {
 
 impl Default for EvalSettings {
     fn default() -> Self {
-        EvalSettings { samples: 200, one_based_landmarks: false, thresholds: (0..=100).map(|k| k as f64 * 0.0025).collect() }
+        EvalSettings {
+            samples: 200,
+            one_based_landmarks: false,
+            thresholds: (0..=100).map(|k| k as f64 * 0.0025).collect(),
+        }
     }
 }
 
@@ -40,7 +44,8 @@ pub struct PairData {
 }
 
 pub fn load_pair(spec: &PairSpec, settings: &EvalSettings) -> Result<PairData, EvalError> {
-    let load = |p: &Path| load_mesh(p, &LoadOptions::default()).map(|l| l.mesh).map_err(|e| EvalError::Bad(e.to_string()));
+    let load =
+        |p: &Path| load_mesh(p, &LoadOptions::default()).map(|l| l.mesh).map_err(|e| EvalError::Bad(e.to_string()));
     let source = load(&spec.source)?;
     let target = load(&spec.target)?;
     let (ns, nt) = (source.vertex_count(), target.vertex_count());
@@ -61,7 +66,11 @@ pub fn load_pair(spec: &PairSpec, settings: &EvalSettings) -> Result<PairData, E
         GroundTruth::Map(path) => {
             let gt = read_map(path, nt).map_err(|e| EvalError::Bad(e.to_string()))?;
             if gt.len() != ns {
-                return Err(EvalError::Bad(format!("{}: {} entries for {ns} source vertices", path.display(), gt.len())));
+                return Err(EvalError::Bad(format!(
+                    "{}: {} entries for {ns} source vertices",
+                    path.display(),
+                    gt.len()
+                )));
             }
             dense(gt)
         }
@@ -69,7 +78,13 @@ pub fn load_pair(spec: &PairSpec, settings: &EvalSettings) -> Result<PairData, E
             let a = read_landmarks(ls, &source, settings.one_based_landmarks)?;
             let b = read_landmarks(lt, &target, settings.one_based_landmarks)?;
             if a.len() != b.len() {
-                return Err(EvalError::Bad(format!("{} has {} landmarks but {} has {}", ls.display(), a.len(), lt.display(), b.len())));
+                return Err(EvalError::Bad(format!(
+                    "{} has {} landmarks but {} has {}",
+                    ls.display(),
+                    a.len(),
+                    lt.display(),
+                    b.len()
+                )));
             }
             a.into_iter().zip(b).collect()
         }
@@ -113,7 +128,14 @@ pub struct MapScore {
     pub curve: Vec<f64>,
 }
 
-pub fn score_map(data: &PairData, method: &str, s2t: &[usize], t2s: Option<&[usize]>, seconds: Option<f64>, settings: &EvalSettings) -> MapScore {
+pub fn score_map(
+    data: &PairData,
+    method: &str,
+    s2t: &[usize],
+    t2s: Option<&[usize]>,
+    seconds: Option<f64>,
+    settings: &EvalSettings,
+) -> MapScore {
     let g = geodesic_errors(&data.geodesics, s2t, &data.truth);
     let mut finite: Vec<f64> = g.errors.iter().copied().filter(|e| e.is_finite()).collect();
     finite.sort_by(f64::total_cmp);
@@ -225,10 +247,17 @@ fn io_err(path: &Path, e: impl std::fmt::Display) -> EvalError {
 
 /// Write `results.csv` (one row per method and pair), `results.md` (summary and per-pair
 /// tables), `curves.png` (mean cumulative curve per method) and `curves/<pair>.png`.
-pub fn write_outputs(out: &Path, scores: &[MapScore], settings: &EvalSettings, failures: &[String]) -> Result<(), EvalError> {
+pub fn write_outputs(
+    out: &Path,
+    scores: &[MapScore],
+    settings: &EvalSettings,
+    failures: &[String],
+) -> Result<(), EvalError> {
     std::fs::create_dir_all(out.join("curves")).map_err(|e| io_err(out, e))?;
     let csv_path = out.join("results.csv");
-    let mut csv = String::from("method,pair,seconds,landmarks,mean_error,median_error,under_0.05,coverage,bijectivity,dirichlet,cross_component,missing\n");
+    let mut csv = String::from(
+        "method,pair,seconds,landmarks,mean_error,median_error,under_0.05,coverage,bijectivity,dirichlet,cross_component,missing\n",
+    );
     for s in scores {
         csv += &format!(
             "{},{},{},{},{:.6},{:.6},{:.4},{:.4},{},{:.4},{},{}\n",
@@ -249,7 +278,9 @@ pub fn write_outputs(out: &Path, scores: &[MapScore], settings: &EvalSettings, f
     atomic_write(&csv_path, |w| std::io::Write::write_all(w, csv.as_bytes())).map_err(|e| io_err(&csv_path, e))?;
 
     let summary = summarise(scores);
-    let mut md = String::from("| method | pairs | time (s) | mean error | share < 0.05 | coverage | bijectivity | Dirichlet |\n|---|---|---|---|---|---|---|---|\n");
+    let mut md = String::from(
+        "| method | pairs | time (s) | mean error | share < 0.05 | coverage | bijectivity | Dirichlet |\n|---|---|---|---|---|---|---|---|\n",
+    );
     for m in &summary {
         md += &format!(
             "| {} | {} | {} | {:.4} | {:.1} % | {:.3} | {} | {:.3} |\n",
@@ -293,11 +324,17 @@ pub fn write_outputs(out: &Path, scores: &[MapScore], settings: &EvalSettings, f
     let all: Vec<(String, Vec<f64>)> = summary
         .iter()
         .map(|m| {
-            let name = if m.pairs < most { format!("{} ({} of {most} pairs)", m.method, m.pairs) } else { m.method.clone() };
+            let name =
+                if m.pairs < most { format!("{} ({} of {most} pairs)", m.method, m.pairs) } else { m.method.clone() };
             (name, m.curve.clone())
         })
         .collect();
-    super::plot::write_curves_png(&out.join("curves.png"), "Cumulative geodesic error, mean over pairs", &settings.thresholds, &all)?;
+    super::plot::write_curves_png(
+        &out.join("curves.png"),
+        "Cumulative geodesic error, mean over pairs",
+        &settings.thresholds,
+        &all,
+    )?;
     let mut pairs: Vec<&str> = Vec::new();
     for s in scores {
         if !pairs.contains(&s.pair.as_str()) {
@@ -305,7 +342,8 @@ pub fn write_outputs(out: &Path, scores: &[MapScore], settings: &EvalSettings, f
         }
     }
     for p in pairs {
-        let curves: Vec<(String, Vec<f64>)> = scores.iter().filter(|s| s.pair == p).map(|s| (s.method.clone(), s.curve.clone())).collect();
+        let curves: Vec<(String, Vec<f64>)> =
+            scores.iter().filter(|s| s.pair == p).map(|s| (s.method.clone(), s.curve.clone())).collect();
         super::plot::write_curves_png(&out.join("curves").join(format!("{p}.png")), p, &settings.thresholds, &curves)?;
     }
     Ok(())
@@ -317,7 +355,10 @@ pub fn register_pair(
     spec: &PairSpec,
     options: &crate::pipeline::register::RegisterOptions,
     run_dir: &Path,
-    on_progress: &mut dyn FnMut(&crate::pipeline::flow::TrainProgress, Option<&crate::pipeline::flow::weights::FlowWeights>),
+    on_progress: &mut dyn FnMut(
+        &crate::pipeline::flow::TrainProgress,
+        Option<&crate::pipeline::flow::weights::FlowWeights>,
+    ),
     cancel: &std::sync::atomic::AtomicBool,
 ) -> Result<(Vec<usize>, Vec<usize>, f64), EvalError> {
     use crate::pipeline::inputs::load_shape;
@@ -332,6 +373,7 @@ pub fn register_pair(
     let seconds = start.elapsed().as_secs_f64();
     // The run folder then scores again with `--maps NAME=RUNS --no-register`, time included.
     let time_path = run_dir.join("time.txt");
-    atomic_write(&time_path, |w| std::io::Write::write_all(w, format!("{seconds:.3}\n").as_bytes())).map_err(|e| io_err(&time_path, e))?;
+    atomic_write(&time_path, |w| std::io::Write::write_all(w, format!("{seconds:.3}\n").as_bytes()))
+        .map_err(|e| io_err(&time_path, e))?;
     Ok((result.source_to_target, result.target_to_source, seconds))
 }

@@ -80,16 +80,29 @@ impl HeatGeodesics {
         }
         let h = edge_sum / (3 * faces.len()) as f64;
         let t = time_factor * h * h;
-        let heat_triplets: Vec<Triplet<usize, usize, f64>> =
-            l.iter().map(|e| Triplet::new(e.row, e.col, t * e.val)).chain((0..n).map(|i| Triplet::new(i, i, mass[i]))).collect();
+        let heat_triplets: Vec<Triplet<usize, usize, f64>> = l
+            .iter()
+            .map(|e| Triplet::new(e.row, e.col, t * e.val))
+            .chain((0..n).map(|i| Triplet::new(i, i, mass[i])))
+            .collect();
         // L is singular (constants): a tiny mass term pins the free constant.
-        let poisson_triplets: Vec<Triplet<usize, usize, f64>> = l.iter().copied().chain((0..n).map(|i| Triplet::new(i, i, 1e-9 * mass[i]))).collect();
-        let build = |tr: &[Triplet<usize, usize, f64>]| -> Result<faer::sparse::linalg::solvers::Llt<usize, f64>, EvalError> {
-            let m = SparseColMat::<usize, f64>::try_new_from_triplets(n, n, tr).map_err(|e| EvalError::Factorisation(format!("{e:?}")))?;
-            m.sp_cholesky(faer::Side::Lower).map_err(|e| EvalError::Factorisation(e.to_string()))
-        };
+        let poisson_triplets: Vec<Triplet<usize, usize, f64>> =
+            l.iter().copied().chain((0..n).map(|i| Triplet::new(i, i, 1e-9 * mass[i]))).collect();
+        let build =
+            |tr: &[Triplet<usize, usize, f64>]| -> Result<faer::sparse::linalg::solvers::Llt<usize, f64>, EvalError> {
+                let m = SparseColMat::<usize, f64>::try_new_from_triplets(n, n, tr)
+                    .map_err(|e| EvalError::Factorisation(format!("{e:?}")))?;
+                m.sp_cholesky(faer::Side::Lower).map_err(|e| EvalError::Factorisation(e.to_string()))
+            };
         let components = mesh.component_labels();
-        Ok(HeatGeodesics { heat: build(&heat_triplets)?, poisson: build(&poisson_triplets)?, positions, faces, area, components })
+        Ok(HeatGeodesics {
+            heat: build(&heat_triplets)?,
+            poisson: build(&poisson_triplets)?,
+            positions,
+            faces,
+            area,
+            components,
+        })
     }
 
     pub fn area(&self) -> f64 {
@@ -181,7 +194,11 @@ pub fn coverage(s2t: &[usize], target_vertices: usize) -> f64 {
 pub fn bijectivity(source: &Mesh, target: &Mesh, s2t: &[usize], t2s: &[usize]) -> f64 {
     let trip = |m: &Mesh, there: &[usize], back: &[usize]| {
         let norm = (m.area() as f64).sqrt().max(1e-300);
-        let sum: f64 = there.iter().enumerate().filter_map(|(i, &j)| back.get(j).map(|&k| m.positions[i].distance(m.positions[k]) as f64)).sum();
+        let sum: f64 = there
+            .iter()
+            .enumerate()
+            .filter_map(|(i, &j)| back.get(j).map(|&k| m.positions[i].distance(m.positions[k]) as f64))
+            .sum();
         sum / there.len().max(1) as f64 / norm
     };
     0.5 * (trip(source, s2t, t2s) + trip(target, t2s, s2t))

@@ -15,7 +15,12 @@ fn plot_err(e: impl std::fmt::Display) -> EvalError {
 }
 
 /// Draw one curve per (name, fractions at `thresholds`) and write a PNG atomically.
-pub fn write_curves_png(path: &Path, title: &str, thresholds: &[f64], curves: &[(String, Vec<f64>)]) -> Result<(), EvalError> {
+pub fn write_curves_png(
+    path: &Path,
+    title: &str,
+    thresholds: &[f64],
+    curves: &[(String, Vec<f64>)],
+) -> Result<(), EvalError> {
     REGISTER_FONT.call_once(|| {
         // The font is compiled in; registering it cannot fail for a valid TTF.
         let _ = plotters::style::register_font(FONT, FontStyle::Normal, epaint_default_fonts::UBUNTU_LIGHT);
@@ -47,7 +52,12 @@ pub fn write_curves_png(path: &Path, title: &str, thresholds: &[f64], curves: &[
             .map_err(plot_err)?;
         for (k, (name, fractions)) in curves.iter().enumerate() {
             let color = Palette99::pick(k).to_rgba();
-            let points: Vec<(f64, f64)> = thresholds.iter().copied().zip(fractions.iter().copied()).filter(|&(x, _)| x <= x_max + 1e-12).collect();
+            let points: Vec<(f64, f64)> = thresholds
+                .iter()
+                .copied()
+                .zip(fractions.iter().copied())
+                .filter(|&(x, _)| x <= x_max + 1e-12)
+                .collect();
             chart
                 .draw_series(LineSeries::new(points, color.stroke_width(3)))
                 .map_err(plot_err)?
@@ -65,6 +75,8 @@ pub fn write_curves_png(path: &Path, title: &str, thresholds: &[f64], curves: &[
         root.present().map_err(plot_err)?;
     }
     let img = image::RgbImage::from_raw(w, h, buffer).ok_or_else(|| plot_err("buffer size"))?;
-    atomic_write(path, |out| img.write_to(out, image::ImageFormat::Png).map_err(|e| std::io::Error::other(e.to_string())))
-        .map_err(|e| EvalError::Bad(format!("{}: {e}", path.display())))
+    atomic_write(path, |out| {
+        img.write_to(out, image::ImageFormat::Png).map_err(|e| std::io::Error::other(e.to_string()))
+    })
+    .map_err(|e| EvalError::Bad(format!("{}: {e}", path.display())))
 }

@@ -32,14 +32,21 @@ impl Shard {
         let bad = |m: String| EvalError::Bad(format!("--shard {text}: {m}"));
         if text == "slurm" {
             let get = |k: &str| -> Result<usize, EvalError> {
-                env(k).ok_or_else(|| bad(format!("{k} is not set (not inside a Slurm array task?)")))?.trim().parse().map_err(|_| bad(format!("{k} is not a number")))
+                env(k)
+                    .ok_or_else(|| bad(format!("{k} is not set (not inside a Slurm array task?)")))?
+                    .trim()
+                    .parse()
+                    .map_err(|_| bad(format!("{k} is not a number")))
             };
             let (id, count) = (get("SLURM_ARRAY_TASK_ID")?, get("SLURM_ARRAY_TASK_COUNT")?);
             let min = env("SLURM_ARRAY_TASK_MIN").and_then(|v| v.trim().parse().ok()).unwrap_or(1usize);
             return Shard::new(id + 1 - min.min(id + 1), count).map_err(|e| bad(e.to_string()));
         }
         let (k, n) = text.split_once('/').ok_or_else(|| bad("write K/N, e.g. 2/8, or slurm".into()))?;
-        let (k, n) = (k.trim().parse().map_err(|_| bad("K is not a number".into()))?, n.trim().parse().map_err(|_| bad("N is not a number".into()))?);
+        let (k, n) = (
+            k.trim().parse().map_err(|_| bad("K is not a number".into()))?,
+            n.trim().parse().map_err(|_| bad("N is not a number".into()))?,
+        );
         Shard::new(k, n).map_err(|e| bad(e.to_string()))
     }
     pub fn new(index: usize, count: usize) -> Result<Shard, EvalError> {
@@ -101,7 +108,10 @@ pub fn write_plan(out: &Path, plan: &Plan) -> Result<(), EvalError> {
         && let Ok(found) = serde_json::from_str::<Plan>(&text)
         && found.key != plan.key
     {
-        return Err(io(&path, "holds an evaluation with other settings or another pair list; use another --out (or delete it)"));
+        return Err(io(
+            &path,
+            "holds an evaluation with other settings or another pair list; use another --out (or delete it)",
+        ));
     }
     std::fs::create_dir_all(out.join("pairs")).map_err(|e| io(out, e))?;
     let text = serde_json::to_string_pretty(plan).map_err(|e| io(&path, e))?;

@@ -92,7 +92,13 @@ pub struct IcpResult {
 /// Point-to-point ICP: the aligned target's points are pulled onto their nearest source
 /// points; each step solves the best rotation + translation (+ uniform scale when
 /// `with_scale`) in closed form (Umeyama). Starts from `current`.
-pub fn icp_align(source: &[Vec3], target: &[Vec3], current: &Alignment, iterations: usize, with_scale: bool) -> Option<IcpResult> {
+pub fn icp_align(
+    source: &[Vec3],
+    target: &[Vec3],
+    current: &Alignment,
+    iterations: usize,
+    with_scale: bool,
+) -> Option<IcpResult> {
     let src = stride_subsample(source, SAMPLE * 4);
     let index = PointIndex::new(&src)?;
     let tgt = stride_subsample(target, SAMPLE);

@@ -3,10 +3,10 @@
 //! Pure computation: nothing here knows about the GPU or the UI.
 
 pub mod align;
-pub mod sampling;
-pub mod spatial;
 pub mod io;
 pub mod primitives;
+pub mod sampling;
+pub mod spatial;
 pub mod transform;
 pub mod validate;
 
@@ -71,7 +71,14 @@ impl FileOrder {
     /// The file's mesh with the welded mesh's per-vertex `positions` (faces, UVs, texture of the
     /// file; normals and colours dropped, as they belonged to the old positions).
     pub fn file_mesh(&self, name: &str, positions: &[Vec3]) -> Mesh {
-        Mesh { name: name.to_string(), positions: self.to_file(positions), faces: self.file.faces.clone(), uvs: self.file.uvs.clone(), texture: self.file.texture.clone(), ..Default::default() }
+        Mesh {
+            name: name.to_string(),
+            positions: self.to_file(positions),
+            faces: self.file.faces.clone(),
+            uvs: self.file.uvs.clone(),
+            texture: self.file.texture.clone(),
+            ..Default::default()
+        }
     }
 }
 

@@ -90,7 +90,10 @@ pub fn closest_point_on_triangle(p: Vec3, a: Vec3, b: Vec3, c: Vec3) -> (Vec3, [
     let denom = va + vb + vc;
     if denom.abs() < 1e-30 {
         // Degenerate triangle: its nearest vertex.
-        let best = [(a, 0), (b, 1), (c, 2)].into_iter().min_by(|x, y| x.0.distance_squared(p).total_cmp(&y.0.distance_squared(p))).map_or(0, |x| x.1);
+        let best = [(a, 0), (b, 1), (c, 2)]
+            .into_iter()
+            .min_by(|x, y| x.0.distance_squared(p).total_cmp(&y.0.distance_squared(p)))
+            .map_or(0, |x| x.1);
         let mut bary = [0.0; 3];
         bary[best] = 1.0;
         return ([a, b, c][best], bary);
@@ -147,7 +150,12 @@ impl<'a> SurfaceIndex<'a> {
 
     /// The closest surface point to `q` on the triangles around its 3 nearest vertices.
     pub fn closest(&self, q: Vec3) -> SurfacePoint {
-        let nearest = self.vertex_index.tree.query(&q.to_array()).nearest_n::<SquaredEuclidean<f32>>(std::num::NonZeroUsize::new(3).unwrap_or(std::num::NonZeroUsize::MIN)).execute();
+        let nearest = self
+            .vertex_index
+            .tree
+            .query(&q.to_array())
+            .nearest_n::<SquaredEuclidean<f32>>(std::num::NonZeroUsize::new(3).unwrap_or(std::num::NonZeroUsize::MIN))
+            .execute();
         let first = nearest.first().map_or(0, |r| r.item as usize);
         let mut best = SurfacePoint { vertices: [first; 3], weights: [1.0, 0.0, 0.0], point: self.positions[first] };
         let mut best_d = best.point.distance_squared(q);
@@ -155,7 +163,8 @@ impl<'a> SurfaceIndex<'a> {
             let v = r.item as usize;
             for &fi in &self.incident[self.offsets[v]..self.offsets[v + 1]] {
                 let f = self.faces[fi as usize].map(|i| i as usize);
-                let (p, w) = closest_point_on_triangle(q, self.positions[f[0]], self.positions[f[1]], self.positions[f[2]]);
+                let (p, w) =
+                    closest_point_on_triangle(q, self.positions[f[0]], self.positions[f[1]], self.positions[f[2]]);
                 let d = p.distance_squared(q);
                 if d < best_d {
                     best_d = d;

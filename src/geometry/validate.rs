@@ -28,7 +28,9 @@ pub enum Warning {
     UnreferencedVertices(usize),
     MultipleComponents(usize),
     PointCloud,
-    Welded { removed: usize },
+    Welded {
+        removed: usize,
+    },
     /// A loader remark (e.g. a texture that could not be read).
     Note(String),
 }

@@ -38,7 +38,8 @@ pub struct RunDir {
 impl RunDir {
     pub fn open(dir: &Path) -> Result<RunDir, ExportError> {
         let report_path = dir.join("report.json");
-        let text = std::fs::read_to_string(&report_path).map_err(|e| file_err(&report_path, format!("not a registration run directory ({e})")))?;
+        let text = std::fs::read_to_string(&report_path)
+            .map_err(|e| file_err(&report_path, format!("not a registration run directory ({e})")))?;
         let report: serde_json::Value = serde_json::from_str(&text).map_err(|e| file_err(&report_path, e))?;
         let source_path = report["source"].as_str().ok_or_else(|| file_err(&report_path, "no source path"))?;
         let weld = report["source_welded"].as_bool().unwrap_or(false);
@@ -46,9 +47,14 @@ impl RunDir {
         if let Some(n) = report["source_vertices"].as_u64()
             && n as usize != source.normalized.mesh.vertex_count()
         {
-            return Err(file_err(Path::new(source_path), format!("has {} vertices now, the run had {n}", source.normalized.mesh.vertex_count())));
+            return Err(file_err(
+                Path::new(source_path),
+                format!("has {} vertices now, the run had {n}", source.normalized.mesh.vertex_count()),
+            ));
         }
-        let rows = report["original_from_aligned"].as_array().ok_or_else(|| file_err(&report_path, "no original_from_aligned"))?;
+        let rows = report["original_from_aligned"]
+            .as_array()
+            .ok_or_else(|| file_err(&report_path, "no original_from_aligned"))?;
         let mut m = [[0f32; 4]; 4];
         for (r, row) in rows.iter().enumerate().take(4) {
             for c in 0..4 {
@@ -57,7 +63,14 @@ impl RunDir {
         }
         let original_from_aligned = Affine3A::from_mat4(Mat4::from_cols_array_2d(&m).transpose());
         let weights = FlowWeights::load(&dir.join("flow.safetensors")).map_err(|e| ExportError::Bad(e.to_string()))?;
-        let mut run = RunDir { dir: dir.to_path_buf(), source, weights, original_from_aligned, refinement_offset: None, steps_per_unit: 16 };
+        let mut run = RunDir {
+            dir: dir.to_path_buf(),
+            source,
+            weights,
+            original_from_aligned,
+            refinement_offset: None,
+            steps_per_unit: 16,
+        };
         let (registered, flow_only) = (dir.join("registered.ply"), dir.join("flow_result.ply"));
         if registered.is_file() && flow_only.is_file() {
             let welded = |p: Vec<Vec3>| match &run.source.loaded.file_order {
@@ -65,8 +78,18 @@ impl RunDir {
                 Some(order) if p.len() == order.file_vertices() => order.to_welded(&p),
                 _ => p,
             };
-            let a = welded(load_mesh(&registered, &LoadOptions::default()).map_err(|e| ExportError::Bad(e.to_string()))?.mesh.positions);
-            let b = welded(load_mesh(&flow_only, &LoadOptions::default()).map_err(|e| ExportError::Bad(e.to_string()))?.mesh.positions);
+            let a = welded(
+                load_mesh(&registered, &LoadOptions::default())
+                    .map_err(|e| ExportError::Bad(e.to_string()))?
+                    .mesh
+                    .positions,
+            );
+            let b = welded(
+                load_mesh(&flow_only, &LoadOptions::default())
+                    .map_err(|e| ExportError::Bad(e.to_string()))?
+                    .mesh
+                    .positions,
+            );
             if a.len() == b.len() && a.len() == run.source.normalized.mesh.vertex_count() {
                 run.refinement_offset = Some(a.iter().zip(&b).map(|(p, q)| *p - *q).collect());
             }
@@ -173,7 +196,12 @@ pub fn write_morph_glb(run: &RunDir, path: &Path, frames: usize, seconds: f32) -
 }
 
 /// Render the morph at `frames` times from one fixed camera framing every frame.
-pub fn render_sweep(run: &RunDir, frames: usize, width: u32, height: u32) -> Result<Vec<image::RgbaImage>, ExportError> {
+pub fn render_sweep(
+    run: &RunDir,
+    frames: usize,
+    width: u32,
+    height: u32,
+) -> Result<Vec<image::RgbaImage>, ExportError> {
     let frames = frames.max(1);
     let times: Vec<f32> = (0..frames).map(|k| if frames == 1 { 1.0 } else { k as f32 / (frames - 1) as f32 }).collect();
     let shapes = run.sweep(&times);
@@ -198,7 +226,13 @@ pub fn render_sweep(run: &RunDir, frames: usize, width: u32, height: u32) -> Res
         }
         let Some(g) = gpu_mesh.as_ref() else { continue };
         let style = DrawStyle { shading: Shading::Lit, tint: [0.96, 0.74, 0.42, 1.0], ..Default::default() };
-        renderer.render(&ctx, &target, &matrices, &[DrawItem { mesh: g, world_from_model: Mat4::IDENTITY, style, texture: None }], [0.055, 0.06, 0.075, 1.0]);
+        renderer.render(
+            &ctx,
+            &target,
+            &matrices,
+            &[DrawItem { mesh: g, world_from_model: Mat4::IDENTITY, style, texture: None }],
+            [0.055, 0.06, 0.075, 1.0],
+        );
         out.push(renderer.read_rgba(&ctx, &target).map_err(|e| ExportError::Bad(e.to_string()))?);
     }
     Ok(out)

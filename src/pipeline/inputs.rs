@@ -24,7 +24,6 @@ pub fn load_shape(path: &Path, weld: bool) -> Result<Shape, String> {
     Ok(Shape { loaded, normalized, generation: GENERATION.fetch_add(1, Ordering::Relaxed) })
 }
 
-
 impl Shape {
     /// The shape as the cameras see it: normalised, and for the target, aligned.
     pub fn aligned(&self, alignment: &Alignment) -> Mesh {

@@ -5,8 +5,8 @@ pub mod flow;
 pub mod inputs;
 pub mod morph;
 pub mod refine;
-pub mod splats;
 pub mod register;
+pub mod splats;
 pub mod trajectory;
 pub mod transfer;
 pub mod views;
@@ -15,11 +15,22 @@ pub mod views;
 /// burn panics on a name this build has no backend for; this says so instead.
 pub fn burn_device() -> Result<burn::prelude::Device, String> {
     if let Ok(name) = std::env::var("BURN_DEVICE") {
-        let enabled: &[(&str, bool)] = &[("flex", true), ("cuda", cfg!(feature = "burn-cuda")), ("wgpu", cfg!(feature = "burn-wgpu"))];
+        let enabled: &[(&str, bool)] =
+            &[("flex", true), ("cuda", cfg!(feature = "burn-cuda")), ("wgpu", cfg!(feature = "burn-wgpu"))];
         match enabled.iter().find(|(n, _)| name.eq_ignore_ascii_case(n)) {
             Some((_, true)) => {}
-            Some((n, false)) => return Err(format!("BURN_DEVICE={name}: this build has no {n} backend (build with --features burn-{n})")),
-            None => return Err(format!("BURN_DEVICE={name}: not a backend of this build (flex{}{})", if cfg!(feature = "burn-cuda") { ", cuda" } else { "" }, if cfg!(feature = "burn-wgpu") { ", wgpu" } else { "" })),
+            Some((n, false)) => {
+                return Err(format!(
+                    "BURN_DEVICE={name}: this build has no {n} backend (build with --features burn-{n})"
+                ));
+            }
+            None => {
+                return Err(format!(
+                    "BURN_DEVICE={name}: not a backend of this build (flex{}{})",
+                    if cfg!(feature = "burn-cuda") { ", cuda" } else { "" },
+                    if cfg!(feature = "burn-wgpu") { ", wgpu" } else { "" }
+                ));
+            }
         }
     }
     Ok(burn::prelude::Device::default())

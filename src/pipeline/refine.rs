@@ -142,11 +142,22 @@ pub fn refine_mesh(
     let chamfer_before = crate::geometry::spatial::chamfer_squared(start, target)?;
     let out = arap_icp::arap_icp(rest, faces, start, target, target_faces, &settings.arap_icp, cancel)?;
     let chamfer_after = crate::geometry::spatial::chamfer_squared(&out.positions, target)?;
-    Some(RefineOutcome { positions: out.positions, chamfer_before, chamfer_after, iterations: out.iterations, cancelled: out.cancelled })
+    Some(RefineOutcome {
+        positions: out.positions,
+        chamfer_before,
+        chamfer_after,
+        iterations: out.iterations,
+        cancelled: out.cancelled,
+    })
 }
 
 /// Deform `vertices` (the flow's output) onto `target` with the embedded deformation graph.
-pub fn refine(vertices: &[Vec3], target: &[Vec3], settings: &RefineSettings, cancel: &AtomicBool) -> Option<RefineOutcome> {
+pub fn refine(
+    vertices: &[Vec3],
+    target: &[Vec3],
+    settings: &RefineSettings,
+    cancel: &AtomicBool,
+) -> Option<RefineOutcome> {
     let n = vertices.len();
     if n < 4 || target.len() < 4 {
         return None;
@@ -184,7 +195,8 @@ pub fn refine(vertices: &[Vec3], target: &[Vec3], settings: &RefineSettings, can
     let mut pair_weight = Vec::with_capacity(n * 3);
     for v in vertices {
         let found = tree.query(&v.to_array()).nearest_n::<SquaredEuclidean<f32>>(k3).execute();
-        let mut ws: Vec<(usize, f32)> = found.iter().map(|r| (r.item as usize, (-r.distance / (2.0 * sigma * sigma)).exp())).collect();
+        let mut ws: Vec<(usize, f32)> =
+            found.iter().map(|r| (r.item as usize, (-r.distance / (2.0 * sigma * sigma)).exp())).collect();
         while ws.len() < 3 {
             ws.push((ws[0].0, 0.0));
         }
@@ -214,8 +226,14 @@ pub fn refine(vertices: &[Vec3], target: &[Vec3], settings: &RefineSettings, can
 
     let warp = |params: &NodeParams| -> (Tensor<2>, [Tensor<2>; 3]) {
         let rows = rotation_rows(params.axis_angle.val());
-        let pair_rows = [rows[0].clone().select(0, pair_node_t.clone()), rows[1].clone().select(0, pair_node_t.clone()), rows[2].clone().select(0, pair_node_t.clone())];
-        let moved = rotate(&pair_rows, offsets.clone()) + nodes_t.clone().select(0, pair_node_t.clone()) + params.translation.val().select(0, pair_node_t.clone());
+        let pair_rows = [
+            rows[0].clone().select(0, pair_node_t.clone()),
+            rows[1].clone().select(0, pair_node_t.clone()),
+            rows[2].clone().select(0, pair_node_t.clone()),
+        ];
+        let moved = rotate(&pair_rows, offsets.clone())
+            + nodes_t.clone().select(0, pair_node_t.clone())
+            + params.translation.val().select(0, pair_node_t.clone());
         let blended = (moved * weights.clone()).reshape([n, 3, 3]).sum_dim(1).reshape([n, 3]);
         (blended, rows)
     };
@@ -240,7 +258,11 @@ pub fn refine(vertices: &[Vec3], target: &[Vec3], settings: &RefineSettings, can
         // ARAP between nodes: (g_i + t_i) - (g_j + t_j) should be R_i (g_i - g_j).
         let t = params.translation.val();
         let moved_edges = rest_edges.clone() + t.clone().select(0, ei.clone()) - t.select(0, ej.clone());
-        let rows_i = [rows[0].clone().select(0, ei.clone()), rows[1].clone().select(0, ei.clone()), rows[2].clone().select(0, ei.clone())];
+        let rows_i = [
+            rows[0].clone().select(0, ei.clone()),
+            rows[1].clone().select(0, ei.clone()),
+            rows[2].clone().select(0, ei.clone()),
+        ];
         let arap = (moved_edges - rotate(&rows_i, rest_edges.clone())).powi_scalar(2).sum() / m as f32;
         let smooth = {
             let mut acc: Option<Tensor<1>> = None;
@@ -253,7 +275,10 @@ pub fn refine(vertices: &[Vec3], target: &[Vec3], settings: &RefineSettings, can
             }
             acc.unwrap_or_else(|| Tensor::<1>::zeros([1], &device))
         };
-        let loss = data * settings.data_weight + cd * settings.chamfer_weight + arap * settings.arap_weight + smooth * settings.smooth_weight;
+        let loss = data * settings.data_weight
+            + cd * settings.chamfer_weight
+            + arap * settings.arap_weight
+            + smooth * settings.smooth_weight;
         let grads = GradientsParams::from_grads(loss.backward(), &params);
         params = optimizer.step(settings.learning_rate, params, grads);
         done = it + 1;

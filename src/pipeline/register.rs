@@ -31,7 +31,8 @@ fn file_err(path: &Path, e: impl std::fmt::Display) -> RegisterError {
 /// The frame number in a file name: the last run of digits ("inter_12.ply" -> 12).
 pub fn frame_number(name: &str) -> Option<u64> {
     let stem = name.rsplit_once('.').map_or(name, |(s, _)| s);
-    let digits: String = stem.chars().rev().skip_while(|c| !c.is_ascii_digit()).take_while(|c| c.is_ascii_digit()).collect();
+    let digits: String =
+        stem.chars().rev().skip_while(|c| !c.is_ascii_digit()).take_while(|c| c.is_ascii_digit()).collect();
     digits.chars().rev().collect::<String>().parse().ok()
 }
 
@@ -60,8 +61,12 @@ pub fn load_guidance(dir: &Path, count: usize) -> Result<Vec<GuidanceCloud>, Reg
         .into_iter()
         .enumerate()
         .map(|(k, (_, path))| {
-            let cloud = load_mesh(&path, &LoadOptions::default()).map_err(|e| RegisterError::BadInput(e.to_string()))?;
-            Ok(GuidanceCloud { time: (k + 1) as f32 / (n + 1) as f32, points: clean_cloud(&cloud.mesh.positions, count) })
+            let cloud =
+                load_mesh(&path, &LoadOptions::default()).map_err(|e| RegisterError::BadInput(e.to_string()))?;
+            Ok(GuidanceCloud {
+                time: (k + 1) as f32 / (n + 1) as f32,
+                points: clean_cloud(&cloud.mesh.positions, count),
+            })
         })
         .collect()
 }
@@ -101,7 +106,8 @@ pub fn read_map(path: &Path, max_index: usize) -> Result<Vec<usize>, RegisterErr
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty())
         .map(|(n, l)| {
-            let i: usize = l.trim().parse().map_err(|_| file_err(path, format!("line {}: not an index: '{l}'", n + 1)))?;
+            let i: usize =
+                l.trim().parse().map_err(|_| file_err(path, format!("line {}: not an index: '{l}'", n + 1)))?;
             if i >= max_index {
                 return Err(file_err(path, format!("line {}: index {i} out of range (< {max_index})", n + 1)));
             }
@@ -167,7 +173,10 @@ pub fn register(
     std::fs::create_dir_all(out).map_err(|e| file_err(out, e))?;
     let src = &source.normalized.mesh;
     let alignment = match options.match_area {
-        true => options.alignment.with_matched_area(src, &target.normalized.mesh).ok_or_else(|| RegisterError::BadInput("a shape without surface area".into()))?,
+        true => options
+            .alignment
+            .with_matched_area(src, &target.normalized.mesh)
+            .ok_or_else(|| RegisterError::BadInput("a shape without surface area".into()))?,
         false => options.alignment,
     };
     let tgt_mesh = target.aligned(&alignment);
@@ -175,7 +184,8 @@ pub fn register(
         Some(dir) => load_guidance(dir, src.vertex_count())?,
         None => Vec::new(),
     };
-    let outcome = train_flow(&src.positions, &src.faces, &tgt_mesh.positions, &guidance, &options.flow, on_progress, cancel)?;
+    let outcome =
+        train_flow(&src.positions, &src.faces, &tgt_mesh.positions, &guidance, &options.flow, on_progress, cancel)?;
     let w = &outcome.weights;
     let mut times = options.trajectory_times.clone();
     times.retain(|t| (0.0..=1.0).contains(t));
@@ -187,38 +197,54 @@ pub fn register(
     let trajectory = w.trajectory(&src.positions, &times, options.inference_steps_per_unit);
     let flow_only = trajectory.last().cloned().unwrap_or_default();
     let refinement = match &options.refine {
-        Some(r) if !outcome.cancelled => refine_mesh(&src.positions, &src.faces, &flow_only, &tgt_mesh.positions, &tgt_mesh.faces, r, cancel),
+        Some(r) if !outcome.cancelled => {
+            refine_mesh(&src.positions, &src.faces, &flow_only, &tgt_mesh.positions, &tgt_mesh.faces, r, cancel)
+        }
         _ => None,
     };
     let deformed = refinement.as_ref().map_or_else(|| flow_only.clone(), |r| r.positions.clone());
-    let (s2t, t2s) = correspondence(&deformed, &tgt_mesh.positions).ok_or_else(|| RegisterError::BadInput("empty shapes".into()))?;
+    let (s2t, t2s) =
+        correspondence(&deformed, &tgt_mesh.positions).ok_or_else(|| RegisterError::BadInput("empty shapes".into()))?;
 
     let original_from_aligned = target.original_from_aligned(&alignment);
-    let to_original = |pts: &[Vec3]| -> Vec<Vec3> { pts.iter().map(|&p| original_from_aligned.transform_point3(p)).collect() };
+    let to_original =
+        |pts: &[Vec3]| -> Vec<Vec3> { pts.iter().map(|&p| original_from_aligned.transform_point3(p)).collect() };
     // Every file this writes is in the input files' own vertex order (welding is internal): line
     // i of s2t.txt and vertex i of registered.obj are the source file's vertex i.
     let src_order = source.loaded.file_order.as_ref();
     let in_file_order = |name: String, pts: &[Vec3]| -> Mesh {
         match src_order {
             Some(order) => order.file_mesh(&name, &to_original(pts)),
-            None => Mesh { name, positions: to_original(pts), faces: src.faces.clone(), uvs: source.loaded.mesh.uvs.clone().filter(|u| u.len() == src.vertex_count()), ..Default::default() },
+            None => Mesh {
+                name,
+                positions: to_original(pts),
+                faces: src.faces.clone(),
+                uvs: source.loaded.mesh.uvs.clone().filter(|u| u.len() == src.vertex_count()),
+                ..Default::default()
+            },
         }
     };
     let registered = in_file_order(format!("{}_registered", source.loaded.mesh.name), &deformed);
     w.save(&out.join("flow.safetensors"), &out.join("flow.json")).map_err(|e| file_err(out, e))?;
     save_mesh(&registered, &out.join("registered.obj")).map_err(|e| file_err(out, e))?;
-    save_ply(&registered, &out.join("registered.ply"), PlyEncoding::BinaryLittleEndian).map_err(|e| file_err(out, e))?;
+    save_ply(&registered, &out.join("registered.ply"), PlyEncoding::BinaryLittleEndian)
+        .map_err(|e| file_err(out, e))?;
     if refinement.is_some() {
         let flow_mesh = in_file_order(registered.name.clone(), &flow_only);
-        save_ply(&flow_mesh, &out.join("flow_result.ply"), PlyEncoding::BinaryLittleEndian).map_err(|e| file_err(out, e))?;
+        save_ply(&flow_mesh, &out.join("flow_result.ply"), PlyEncoding::BinaryLittleEndian)
+            .map_err(|e| file_err(out, e))?;
     }
     let tgt_order = target.loaded.file_order.as_ref();
     write_map(&out.join("s2t.txt"), &crate::geometry::map_in_file_order(&s2t, src_order, tgt_order))?;
     write_map(&out.join("t2s.txt"), &crate::geometry::map_in_file_order(&t2s, tgt_order, src_order))?;
     for (t, pts) in times.iter().zip(&trajectory) {
         let m = Mesh { uvs: None, texture: None, ..in_file_order(format!("s{t:.3}"), pts) };
-        save_ply(&m, &out.join(format!("trajectory_s{:03}.ply", (t * 100.0).round() as u32)), PlyEncoding::BinaryLittleEndian)
-            .map_err(|e| file_err(out, e))?;
+        save_ply(
+            &m,
+            &out.join(format!("trajectory_s{:03}.ply", (t * 100.0).round() as u32)),
+            PlyEncoding::BinaryLittleEndian,
+        )
+        .map_err(|e| file_err(out, e))?;
     }
     let last = outcome.history.last().copied().unwrap_or_default();
     let rows = glam::Mat4::from(original_from_aligned).transpose().to_cols_array_2d();
@@ -251,6 +277,7 @@ pub fn register(
     });
     let report_path = out.join("report.json");
     let text = serde_json::to_string_pretty(&report).map_err(|e| file_err(&report_path, e))?;
-    atomic_write(&report_path, |w| std::io::Write::write_all(w, text.as_bytes())).map_err(|e| file_err(&report_path, e))?;
+    atomic_write(&report_path, |w| std::io::Write::write_all(w, text.as_bytes()))
+        .map_err(|e| file_err(&report_path, e))?;
     Ok(RegisterResult { outcome, deformed, source_to_target: s2t, target_to_source: t2s, flow_only, refinement })
 }

@@ -25,9 +25,11 @@ impl TrajectoryCache {
         let net = super::flow::fast::FastNet::from_weights(weights);
         let (states, flow_velocities) = super::flow::fast::states_and_velocities(&net, &x, &times, steps_per_unit);
         let to_vec3 = |v: &[f32]| v.chunks_exact(3).map(|c| Vec3::new(c[0], c[1], c[2])).collect::<Vec<_>>();
-        let positions: Vec<Vec<Vec3>> = states.iter().map(|s| to_vec3(s).into_iter().map(|p| weights.from_flow_space(p)).collect()).collect();
+        let positions: Vec<Vec<Vec3>> =
+            states.iter().map(|s| to_vec3(s).into_iter().map(|p| weights.from_flow_space(p)).collect()).collect();
         // dy/ds = exp(out_log_scale) ⊙ T f(x, T s).
-        let velocities: Vec<Vec<Vec3>> = flow_velocities.iter().map(|v| to_vec3(v).into_iter().map(|v| out_scale * v).collect()).collect();
+        let velocities: Vec<Vec<Vec3>> =
+            flow_velocities.iter().map(|v| to_vec3(v).into_iter().map(|v| out_scale * v).collect()).collect();
         TrajectoryCache { times, positions, velocities }
     }
 
@@ -48,7 +50,8 @@ impl TrajectoryCache {
         let u = if h > 0.0 { (s - t0) / h } else { 0.0 };
         let (u2, u3) = (u * u, u * u * u);
         let (h00, h10, h01, h11) = (2.0 * u3 - 3.0 * u2 + 1.0, u3 - 2.0 * u2 + u, -2.0 * u3 + 3.0 * u2, u3 - u2);
-        let (p0, p1, v0, v1) = (&self.positions[k], &self.positions[k + 1], &self.velocities[k], &self.velocities[k + 1]);
+        let (p0, p1, v0, v1) =
+            (&self.positions[k], &self.positions[k + 1], &self.velocities[k], &self.velocities[k + 1]);
         (0..p0.len()).into_par_iter().map(|i| h00 * p0[i] + h10 * h * v0[i] + h01 * p1[i] + h11 * h * v1[i]).collect()
     }
 }

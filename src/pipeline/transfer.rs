@@ -27,14 +27,21 @@ pub fn principal_axis_uvs(points: &[Vec3]) -> Vec<Vec2> {
     let axis = |k: usize| {
         let v = eig.eigenvectors.column(order[k]);
         let mut a = DVec3::new(v[0], v[1], v[2]);
-        let big = if a.x.abs() >= a.y.abs() && a.x.abs() >= a.z.abs() { a.x } else if a.y.abs() >= a.z.abs() { a.y } else { a.z };
+        let big = if a.x.abs() >= a.y.abs() && a.x.abs() >= a.z.abs() {
+            a.x
+        } else if a.y.abs() >= a.z.abs() {
+            a.y
+        } else {
+            a.z
+        };
         if big < 0.0 {
             a = -a;
         }
         a
     };
     let (u_axis, v_axis) = (axis(0), axis(1));
-    let coords: Vec<(f64, f64)> = points.iter().map(|p| ((p.as_dvec3() - mean).dot(u_axis), (p.as_dvec3() - mean).dot(v_axis))).collect();
+    let coords: Vec<(f64, f64)> =
+        points.iter().map(|p| ((p.as_dvec3() - mean).dot(u_axis), (p.as_dvec3() - mean).dot(v_axis))).collect();
     let (mut lo, mut hi) = ((f64::INFINITY, f64::INFINITY), (f64::NEG_INFINITY, f64::NEG_INFINITY));
     for &(u, v) in &coords {
         lo = (lo.0.min(u), lo.1.min(v));
@@ -86,6 +93,10 @@ pub fn target_errors(target: &Mesh, t2s: &[usize], gt_s2t: &[usize]) -> Vec<f32>
 pub fn checkerboard(size: u32, cells: u32) -> image::RgbaImage {
     let cell = (size / cells.max(1)).max(1);
     image::RgbaImage::from_fn(size, size, |x, y| {
-        if ((x / cell) + (y / cell)).is_multiple_of(2) { image::Rgba([232, 230, 222, 255]) } else { image::Rgba([38, 84, 190, 255]) }
+        if ((x / cell) + (y / cell)).is_multiple_of(2) {
+            image::Rgba([232, 230, 222, 255])
+        } else {
+            image::Rgba([38, 84, 190, 255])
+        }
     })
 }

@@ -46,7 +46,8 @@ pub fn view_subset(k: usize) -> Result<Vec<usize>, ViewsError> {
             let mut chosen = vec![0usize];
             let mut min_dist: Vec<f32> = dirs.iter().map(|d| d.distance(dirs[0])).collect();
             while chosen.len() < k {
-                let (best, _) = min_dist.iter().enumerate().fold((0, -1.0f32), |acc, (i, &d)| if d > acc.1 { (i, d) } else { acc });
+                let (best, _) =
+                    min_dist.iter().enumerate().fold((0, -1.0f32), |acc, (i, &d)| if d > acc.1 { (i, d) } else { acc });
                 chosen.push(best);
                 for (i, d) in dirs.iter().enumerate() {
                     min_dist[i] = min_dist[i].min(d.distance(dirs[best]));
@@ -93,12 +94,17 @@ impl ViewCamera {
     /// OpenCV intrinsics, principal point at the image centre (pixel centres at +0.5).
     pub fn intrinsics(&self) -> Mat3 {
         let f = self.focal_px();
-        Mat3::from_cols(Vec3::new(f, 0.0, 0.0), Vec3::new(0.0, f, 0.0), Vec3::new(0.5 * self.width as f32, 0.5 * self.height as f32, 1.0))
+        Mat3::from_cols(
+            Vec3::new(f, 0.0, 0.0),
+            Vec3::new(0.0, f, 0.0),
+            Vec3::new(0.5 * self.width as f32, 0.5 * self.height as f32, 1.0),
+        )
     }
     pub fn matrices(&self) -> CameraMatrices {
         let aspect = self.width as f32 / self.height as f32;
         CameraMatrices {
-            clip_from_world: clip_from_view(self.fov_y_deg.to_radians(), aspect, 0.5, 20.0) * self.camera_from_world_gl(),
+            clip_from_world: clip_from_view(self.fov_y_deg.to_radians(), aspect, 0.5, 20.0)
+                * self.camera_from_world_gl(),
             eye: self.eye,
         }
     }
@@ -216,7 +222,9 @@ pub struct ShapeViews {
 impl ShapeViews {
     pub fn mask(&self, view: usize, width: u32, height: u32) -> image::GrayImage {
         let d = &self.depth[view];
-        image::GrayImage::from_fn(width, height, |x, y| image::Luma([if d[(y * width + x) as usize] > 0.0 { 255 } else { 0 }]))
+        image::GrayImage::from_fn(width, height, |x, y| {
+            image::Luma([if d[(y * width + x) as usize] > 0.0 { 255 } else { 0 }])
+        })
     }
 }
 
@@ -231,7 +239,8 @@ pub struct ViewsResult {
 
 /// A copy of `mesh` whose vertex colours are the height code of its own z range.
 pub fn height_coded(mesh: &Mesh, code: HeightCode) -> (Mesh, (f32, f32)) {
-    let (zmin, zmax) = mesh.positions.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), p| (lo.min(p.z), hi.max(p.z)));
+    let (zmin, zmax) =
+        mesh.positions.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), p| (lo.min(p.z), hi.max(p.z)));
     let mut out = mesh.clone();
     out.colors = Some(
         mesh.positions
@@ -262,15 +271,22 @@ pub fn render_views(
         let renderers = ViewRenderers::new(ctx, settings)?;
         let total = cameras.len() * 2;
         let mut done = 0;
-        let source_views = renderers.shape_views(ctx, source, "source", settings, &cameras, &mut done, total, progress, cancel)?;
-        let target_views = renderers.shape_views(ctx, target, "target", settings, &cameras, &mut done, total, progress, cancel)?;
+        let source_views =
+            renderers.shape_views(ctx, source, "source", settings, &cameras, &mut done, total, progress, cancel)?;
+        let target_views =
+            renderers.shape_views(ctx, target, "target", settings, &cameras, &mut done, total, progress, cancel)?;
         Ok(ViewsResult { settings: *settings, cameras, source: source_views, target: target_views })
     })
 }
 
 /// Render K views of one shape, as [`render_views`] renders each of its two (for shapes that
 /// are not a pair: the known in-betweens of the fidelity harness).
-pub fn render_shape_views(ctx: &GpuContext, mesh: &Mesh, settings: &ViewsSettings, cancel: &AtomicBool) -> Result<ShapeViews, ViewsError> {
+pub fn render_shape_views(
+    ctx: &GpuContext,
+    mesh: &Mesh,
+    settings: &ViewsSettings,
+    cancel: &AtomicBool,
+) -> Result<ShapeViews, ViewsError> {
     let cameras = cameras_for(settings)?;
     crate::render::gpu_scope(ctx, || {
         let renderers = ViewRenderers::new(ctx, settings)?;
@@ -361,7 +377,12 @@ fn rows(m: Mat4) -> [[f32; 4]; 4] {
 
 /// Write a stage directory: `src_view{ii}.png`, `tgt_view{ii}.png`, `*_depth{ii}.png` (16-bit,
 /// depth × DEPTH_SCALE), `*_mask{ii}.png` and `cameras.json` (ii = camera index of 32).
-pub fn write_views(result: &ViewsResult, dir: &Path, source: &ShapeFrame, target: &ShapeFrame) -> Result<(), ViewsError> {
+pub fn write_views(
+    result: &ViewsResult,
+    dir: &Path,
+    source: &ShapeFrame,
+    target: &ShapeFrame,
+) -> Result<(), ViewsError> {
     std::fs::create_dir_all(dir).map_err(|e| ViewsError::Io { path: dir.to_path_buf(), source: e })?;
     let io = |path: &Path| {
         let path = path.to_path_buf();
@@ -396,7 +417,12 @@ pub fn view_file_name(prefix: &str, kind: &str, index: usize) -> String {
 
 /// Write only the stage directory's `cameras.json` (e.g. into a morph folder, which carries
 /// stage 1's cameras unchanged).
-pub fn write_cameras_json(result: &ViewsResult, dir: &Path, source: &ShapeFrame, target: &ShapeFrame) -> Result<(), ViewsError> {
+pub fn write_cameras_json(
+    result: &ViewsResult,
+    dir: &Path,
+    source: &ShapeFrame,
+    target: &ShapeFrame,
+) -> Result<(), ViewsError> {
     let io = |path: &Path| {
         let path = path.to_path_buf();
         move |e: std::io::Error| ViewsError::Io { path, source: e }
@@ -449,7 +475,8 @@ pub fn write_cameras_json(result: &ViewsResult, dir: &Path, source: &ShapeFrame,
 
 /// Read a depth PNG written by [`write_views`] back to viewing-axis depths.
 pub fn read_depth_png(path: &Path) -> Result<(u32, u32, Vec<f32>), ViewsError> {
-    let img = image::open(path).map_err(|e| ViewsError::Io { path: path.to_path_buf(), source: std::io::Error::other(e.to_string()) })?;
+    let img = image::open(path)
+        .map_err(|e| ViewsError::Io { path: path.to_path_buf(), source: std::io::Error::other(e.to_string()) })?;
     let img = img.to_luma16();
     let (w, h) = img.dimensions();
     Ok((w, h, img.pixels().map(|p| p.0[0] as f32 / DEPTH_SCALE).collect()))
@@ -462,7 +489,8 @@ pub fn read_views(dir: &Path) -> Result<(ViewsResult, Option<crate::geometry::tr
     let bad = |msg: String| ViewsError::BadSettings(format!("{}: {msg}", path.display()));
     let text = std::fs::read_to_string(&path).map_err(|e| ViewsError::Io { path: path.clone(), source: e })?;
     let doc: serde_json::Value = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
-    let settings: ViewsSettings = serde_json::from_value(doc["settings"].clone()).map_err(|e| bad(format!("settings: {e}")))?;
+    let settings: ViewsSettings =
+        serde_json::from_value(doc["settings"].clone()).map_err(|e| bad(format!("settings: {e}")))?;
     let alignment = serde_json::from_value(doc["target"]["alignment"].clone()).ok();
     let z_range = |shape: &str| -> Result<(f32, f32), ViewsError> {
         let z = doc[shape]["z_range"].as_array().ok_or_else(|| bad(format!("{shape}.z_range missing")))?;
@@ -479,7 +507,8 @@ pub fn read_views(dir: &Path) -> Result<(ViewsResult, Option<crate::geometry::tr
         target: ShapeViews { color: Vec::new(), depth: Vec::new(), z_range: z_range("target")? },
     };
     for v in views {
-        let index = v["index"].as_u64().filter(|&i| i < 32).ok_or_else(|| bad("a view without a valid index".into()))? as usize;
+        let index =
+            v["index"].as_u64().filter(|&i| i < 32).ok_or_else(|| bad("a view without a valid index".into()))? as usize;
         let cam = ViewCamera::fibonacci(index, settings.size, settings.size);
         for (prefix, shape) in [("src", &mut result.source), ("tgt", &mut result.target)] {
             let color_path = dir.join(format!("{prefix}_view{index:02}.png"));

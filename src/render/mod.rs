@@ -67,7 +67,10 @@ pub struct GpuContext {
 impl GpuContext {
     /// Wrap a device someone else made (eframe's), asking its adapter what it can render to.
     pub fn from_adapter(adapter: &wgpu::Adapter, device: wgpu::Device, queue: wgpu::Queue) -> GpuContext {
-        let float_targets = adapter.get_texture_format_features(wgpu::TextureFormat::R32Float).allowed_usages.contains(wgpu::TextureUsages::RENDER_ATTACHMENT);
+        let float_targets = adapter
+            .get_texture_format_features(wgpu::TextureFormat::R32Float)
+            .allowed_usages
+            .contains(wgpu::TextureUsages::RENDER_ATTACHMENT);
         // Errors outside a `gpu_scope` (the viewport's frames) are logged, not panicked on:
         // the UI keeps running and the frame shows what it can.
         device.on_uncaptured_error(std::sync::Arc::new(|e: wgpu::Error| log::error!("wgpu: {e}")));
@@ -281,13 +284,21 @@ impl GpuMesh {
     pub fn new(ctx: &GpuContext, mesh: &Mesh) -> Result<GpuMesh, RenderError> {
         // Colours that do not match the vertices (a stale attribute) fall back to white
         // rather than indexing out of range later.
-        let colors = mesh.colors.clone().filter(|c| c.len() == mesh.positions.len()).unwrap_or_else(|| vec![[1.0; 3]; mesh.positions.len()]);
+        let colors = mesh
+            .colors
+            .clone()
+            .filter(|c| c.len() == mesh.positions.len())
+            .unwrap_or_else(|| vec![[1.0; 3]; mesh.positions.len()]);
         let normals = mesh.normals_or_computed();
         let limit = ctx.device.limits().max_buffer_size;
         let stride = std::mem::size_of::<GpuVertex>() as u64;
         let needed = mesh.faces.len() as u64 * 3 * stride;
         if needed > limit {
-            return Err(RenderError::TooLarge { what: format!("a mesh of {} triangles", mesh.faces.len()), needed, limit });
+            return Err(RenderError::TooLarge {
+                what: format!("a mesh of {} triangles", mesh.faces.len()),
+                needed,
+                limit,
+            });
         }
         let mut gm = GpuMesh {
             triangles: None,
@@ -405,7 +416,8 @@ impl MeshRenderer {
             min_filter: wgpu::FilterMode::Linear,
             ..Default::default()
         });
-        let white = make_texture(ctx, &texture_layout, &sampler, &image::RgbaImage::from_pixel(1, 1, image::Rgba([255; 4])));
+        let white =
+            make_texture(ctx, &texture_layout, &sampler, &image::RgbaImage::from_pixel(1, 1, image::Rgba([255; 4])));
         let make = |points: bool, blended: bool| {
             let buffers = [Some(wgpu::VertexBufferLayout {
                 array_stride: std::mem::size_of::<GpuVertex>() as u64,
@@ -507,7 +519,9 @@ impl MeshRenderer {
             "offscreen colour",
             self.color_format,
             1,
-            wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_SRC,
+            wgpu::TextureUsages::RENDER_ATTACHMENT
+                | wgpu::TextureUsages::TEXTURE_BINDING
+                | wgpu::TextureUsages::COPY_SRC,
         );
         let msaa_color = (self.sample_count > 1).then(|| {
             tex("offscreen colour msaa", self.color_format, self.sample_count, wgpu::TextureUsages::RENDER_ATTACHMENT)
@@ -525,9 +539,17 @@ impl MeshRenderer {
     }
 
     /// Draw `items` into `target` (opaque ones first, then blended ones in order) and submit.
-    pub fn render(&self, ctx: &GpuContext, target: &OffscreenTarget, camera: &CameraMatrices, items: &[DrawItem], clear: [f64; 4]) {
+    pub fn render(
+        &self,
+        ctx: &GpuContext,
+        target: &OffscreenTarget,
+        camera: &CameraMatrices,
+        items: &[DrawItem],
+        clear: [f64; 4],
+    ) {
         let bind_group = uniform_bind_group(ctx, &self.bind_group_layout, camera, items, target.width, target.height);
-        let mut encoder = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("offscreen render") });
+        let mut encoder =
+            ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("offscreen render") });
         {
             let (view, resolve) = match &target.msaa_color {
                 Some(msaa) => (msaa, Some(&target.color_view)),
@@ -618,7 +640,12 @@ fn texture_layout(device: &wgpu::Device) -> wgpu::BindGroupLayout {
     })
 }
 
-fn make_texture(ctx: &GpuContext, layout: &wgpu::BindGroupLayout, sampler: &wgpu::Sampler, image: &image::RgbaImage) -> GpuTexture {
+fn make_texture(
+    ctx: &GpuContext,
+    layout: &wgpu::BindGroupLayout,
+    sampler: &wgpu::Sampler,
+    image: &image::RgbaImage,
+) -> GpuTexture {
     let size = wgpu::Extent3d { width: image.width(), height: image.height(), depth_or_array_layers: 1 };
     let texture = ctx.device.create_texture(&wgpu::TextureDescriptor {
         label: Some("surface texture"),
@@ -631,9 +658,18 @@ fn make_texture(ctx: &GpuContext, layout: &wgpu::BindGroupLayout, sampler: &wgpu
         view_formats: &[],
     });
     ctx.queue.write_texture(
-        wgpu::TexelCopyTextureInfo { texture: &texture, mip_level: 0, origin: wgpu::Origin3d::ZERO, aspect: wgpu::TextureAspect::All },
+        wgpu::TexelCopyTextureInfo {
+            texture: &texture,
+            mip_level: 0,
+            origin: wgpu::Origin3d::ZERO,
+            aspect: wgpu::TextureAspect::All,
+        },
         image.as_raw(),
-        wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some(4 * image.width()), rows_per_image: Some(image.height()) },
+        wgpu::TexelCopyBufferLayout {
+            offset: 0,
+            bytes_per_row: Some(4 * image.width()),
+            rows_per_image: Some(image.height()),
+        },
         size,
     );
     let view = texture.create_view(&Default::default());
@@ -648,7 +684,11 @@ fn make_texture(ctx: &GpuContext, layout: &wgpu::BindGroupLayout, sampler: &wgpu
     GpuTexture { bind_group, width: image.width(), height: image.height() }
 }
 
-fn mesh_shader_and_layout(device: &wgpu::Device, label: &str, textures: Option<&wgpu::BindGroupLayout>) -> (wgpu::ShaderModule, wgpu::BindGroupLayout, wgpu::PipelineLayout) {
+fn mesh_shader_and_layout(
+    device: &wgpu::Device,
+    label: &str,
+    textures: Option<&wgpu::BindGroupLayout>,
+) -> (wgpu::ShaderModule, wgpu::BindGroupLayout, wgpu::PipelineLayout) {
     let shader = device.create_shader_module(wgpu::ShaderModuleDescriptor {
         label: Some(&format!("mesh.wgsl ({label})")),
         source: wgpu::ShaderSource::Wgsl(include_str!("../../shaders/mesh.wgsl").into()),
@@ -716,7 +756,11 @@ fn uniform_bind_group(
         layout,
         entries: &[wgpu::BindGroupEntry {
             binding: 0,
-            resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding { buffer: &buffer, offset: 0, size: wgpu::BufferSize::new(UNIFORM_STRIDE) }),
+            resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                buffer: &buffer,
+                offset: 0,
+                size: wgpu::BufferSize::new(UNIFORM_STRIDE),
+            }),
         }],
     }))
 }
@@ -750,8 +794,17 @@ impl DepthRenderer {
         let pipeline = device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
             label: Some("depth map"),
             layout: Some(&layout),
-            vertex: wgpu::VertexState { module: &shader, entry_point: Some("vs_triangles"), compilation_options: Default::default(), buffers: &buffers },
-            primitive: wgpu::PrimitiveState { topology: wgpu::PrimitiveTopology::TriangleList, cull_mode: None, ..Default::default() },
+            vertex: wgpu::VertexState {
+                module: &shader,
+                entry_point: Some("vs_triangles"),
+                compilation_options: Default::default(),
+                buffers: &buffers,
+            },
+            primitive: wgpu::PrimitiveState {
+                topology: wgpu::PrimitiveTopology::TriangleList,
+                cull_mode: None,
+                ..Default::default()
+            },
             depth_stencil: Some(wgpu::DepthStencilState {
                 format: DEPTH_FORMAT,
                 depth_write_enabled: Some(true),
@@ -773,7 +826,14 @@ impl DepthRenderer {
     }
 
     /// Render and read back a `width` x `height` depth map, rows top to bottom.
-    pub fn render(&self, ctx: &GpuContext, width: u32, height: u32, camera: &CameraMatrices, items: &[DrawItem]) -> Result<Vec<f32>, RenderError> {
+    pub fn render(
+        &self,
+        ctx: &GpuContext,
+        width: u32,
+        height: u32,
+        camera: &CameraMatrices,
+        items: &[DrawItem],
+    ) -> Result<Vec<f32>, RenderError> {
         check_target_size(ctx, width, height)?;
         let size = wgpu::Extent3d { width, height, depth_or_array_layers: 1 };
         let color = ctx.device.create_texture(&wgpu::TextureDescriptor {
@@ -798,7 +858,8 @@ impl DepthRenderer {
         });
         let (color_view, z_view) = (color.create_view(&Default::default()), zbuf.create_view(&Default::default()));
         let bind_group = uniform_bind_group(ctx, &self.bind_group_layout, camera, items, width, height);
-        let mut encoder = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("depth map") });
+        let mut encoder =
+            ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("depth map") });
         {
             let mut pass = encoder.begin_render_pass(&wgpu::RenderPassDescriptor {
                 label: Some("depth map pass"),
@@ -806,7 +867,10 @@ impl DepthRenderer {
                     view: &color_view,
                     depth_slice: None,
                     resolve_target: None,
-                    ops: wgpu::Operations { load: wgpu::LoadOp::Clear(wgpu::Color::TRANSPARENT), store: wgpu::StoreOp::Store },
+                    ops: wgpu::Operations {
+                        load: wgpu::LoadOp::Clear(wgpu::Color::TRANSPARENT),
+                        store: wgpu::StoreOp::Store,
+                    },
                 })],
                 depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
                     view: &z_view,
@@ -835,14 +899,23 @@ impl DepthRenderer {
             return Ok(bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect());
         }
         // Packed: little-endian 32-bit fixed point of depth / DEPTH_PACK_RANGE (see fs_depth_packed).
-        Ok(bytes.chunks_exact(4).map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]) as f32 / u32::MAX as f32 * DEPTH_PACK_RANGE).collect())
+        Ok(bytes
+            .chunks_exact(4)
+            .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]) as f32 / u32::MAX as f32 * DEPTH_PACK_RANGE)
+            .collect())
     }
 }
 
 /// Read a 4-byte-per-texel 2D texture (RGBA8 or BGRA8) back to the CPU as RGBA.
-pub fn read_texture_rgba8(ctx: &GpuContext, texture: &wgpu::Texture, width: u32, height: u32) -> Result<image::RgbaImage, RenderError> {
+pub fn read_texture_rgba8(
+    ctx: &GpuContext,
+    texture: &wgpu::Texture,
+    width: u32,
+    height: u32,
+) -> Result<image::RgbaImage, RenderError> {
     let bytes = read_texture_raw(ctx, texture, width, height, 4)?;
-    let mut img = image::RgbaImage::from_raw(width, height, bytes).ok_or_else(|| RenderError::Readback("size mismatch".into()))?;
+    let mut img = image::RgbaImage::from_raw(width, height, bytes)
+        .ok_or_else(|| RenderError::Readback("size mismatch".into()))?;
     if matches!(texture.format(), wgpu::TextureFormat::Bgra8Unorm | wgpu::TextureFormat::Bgra8UnormSrgb) {
         for p in img.pixels_mut() {
             p.0.swap(0, 2);
@@ -852,7 +925,13 @@ pub fn read_texture_rgba8(ctx: &GpuContext, texture: &wgpu::Texture, width: u32,
 }
 
 /// Raw texel bytes, rows tightly packed.
-pub fn read_texture_raw(ctx: &GpuContext, texture: &wgpu::Texture, width: u32, height: u32, bytes_per_texel: u32) -> Result<Vec<u8>, RenderError> {
+pub fn read_texture_raw(
+    ctx: &GpuContext,
+    texture: &wgpu::Texture,
+    width: u32,
+    height: u32,
+    bytes_per_texel: u32,
+) -> Result<Vec<u8>, RenderError> {
     let unpadded = width * bytes_per_texel;
     // Copies must use rows aligned to 256 bytes.
     let padded = unpadded.div_ceil(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT) * wgpu::COPY_BYTES_PER_ROW_ALIGNMENT;
@@ -864,10 +943,19 @@ pub fn read_texture_raw(ctx: &GpuContext, texture: &wgpu::Texture, width: u32, h
     });
     let mut encoder = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("readback") });
     encoder.copy_texture_to_buffer(
-        wgpu::TexelCopyTextureInfo { texture, mip_level: 0, origin: wgpu::Origin3d::ZERO, aspect: wgpu::TextureAspect::All },
+        wgpu::TexelCopyTextureInfo {
+            texture,
+            mip_level: 0,
+            origin: wgpu::Origin3d::ZERO,
+            aspect: wgpu::TextureAspect::All,
+        },
         wgpu::TexelCopyBufferInfo {
             buffer: &buffer,
-            layout: wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some(padded), rows_per_image: Some(height) },
+            layout: wgpu::TexelCopyBufferLayout {
+                offset: 0,
+                bytes_per_row: Some(padded),
+                rows_per_image: Some(height),
+            },
         },
         wgpu::Extent3d { width, height, depth_or_array_layers: 1 },
     );
@@ -876,12 +964,8 @@ pub fn read_texture_raw(ctx: &GpuContext, texture: &wgpu::Texture, width: u32, h
     buffer.slice(..).map_async(wgpu::MapMode::Read, move |r| {
         let _ = tx.send(r);
     });
-    ctx.device
-        .poll(wgpu::PollType::wait_indefinitely())
-        .map_err(|e| RenderError::Readback(e.to_string()))?;
-    rx.recv()
-        .map_err(|e| RenderError::Readback(e.to_string()))?
-        .map_err(|e| RenderError::Readback(e.to_string()))?;
+    ctx.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| RenderError::Readback(e.to_string()))?;
+    rx.recv().map_err(|e| RenderError::Readback(e.to_string()))?.map_err(|e| RenderError::Readback(e.to_string()))?;
     let data = buffer.get_mapped_range(..).map_err(|e| RenderError::Readback(e.to_string()))?;
     let mut out = Vec::with_capacity((unpadded * height) as usize);
     for row in data.chunks_exact(padded as usize) {

@@ -47,17 +47,28 @@ pub struct SplatRenderer {
 impl SplatRenderer {
     pub fn new(ctx: &GpuContext, color_format: wgpu::TextureFormat, sample_count: u32) -> SplatRenderer {
         let device = &ctx.device;
-        let shader = device.create_shader_module(wgpu::ShaderModuleDescriptor { label: Some("splats.wgsl"), source: wgpu::ShaderSource::Wgsl(include_str!("../../shaders/splats.wgsl").into()) });
+        let shader = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some("splats.wgsl"),
+            source: wgpu::ShaderSource::Wgsl(include_str!("../../shaders/splats.wgsl").into()),
+        });
         let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
             label: Some("splat uniforms"),
             entries: &[wgpu::BindGroupLayoutEntry {
                 binding: 0,
                 visibility: wgpu::ShaderStages::VERTEX,
-                ty: wgpu::BindingType::Buffer { ty: wgpu::BufferBindingType::Uniform, has_dynamic_offset: false, min_binding_size: None },
+                ty: wgpu::BindingType::Buffer {
+                    ty: wgpu::BufferBindingType::Uniform,
+                    has_dynamic_offset: false,
+                    min_binding_size: None,
+                },
                 count: None,
             }],
         });
-        let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor { label: Some("splats"), bind_group_layouts: &[Some(&layout)], immediate_size: 0 });
+        let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some("splats"),
+            bind_group_layouts: &[Some(&layout)],
+            immediate_size: 0,
+        });
         let attributes = wgpu::vertex_attr_array![0 => Float32x4, 1 => Float32x4, 2 => Float32x4, 3 => Float32x4];
         let pipeline = device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
             label: Some("splats"),
@@ -66,7 +77,11 @@ impl SplatRenderer {
                 module: &shader,
                 entry_point: Some("vs_splat"),
                 compilation_options: Default::default(),
-                buffers: &[Some(wgpu::VertexBufferLayout { array_stride: std::mem::size_of::<SplatInstance>() as u64, step_mode: wgpu::VertexStepMode::Instance, attributes: &attributes })],
+                buffers: &[Some(wgpu::VertexBufferLayout {
+                    array_stride: std::mem::size_of::<SplatInstance>() as u64,
+                    step_mode: wgpu::VertexStepMode::Instance,
+                    attributes: &attributes,
+                })],
             },
             fragment: Some(wgpu::FragmentState {
                 module: &shader,
@@ -78,7 +93,11 @@ impl SplatRenderer {
                     write_mask: wgpu::ColorWrites::ALL,
                 })],
             }),
-            primitive: wgpu::PrimitiveState { topology: wgpu::PrimitiveTopology::TriangleList, cull_mode: None, ..Default::default() },
+            primitive: wgpu::PrimitiveState {
+                topology: wgpu::PrimitiveTopology::TriangleList,
+                cull_mode: None,
+                ..Default::default()
+            },
             // The targets have a depth attachment; splats neither test nor write it.
             depth_stencil: Some(wgpu::DepthStencilState {
                 format: super::DEPTH_FORMAT,
@@ -106,11 +125,19 @@ impl SplatRenderer {
     }
 
     /// Draw `splats` into `target` (cleared to `clear`) and submit.
-    pub fn render(&mut self, ctx: &GpuContext, target: &OffscreenTarget, camera: &SplatCamera, splats: &[Splat], clear: [f64; 4]) {
+    pub fn render(
+        &mut self,
+        ctx: &GpuContext,
+        target: &OffscreenTarget,
+        camera: &SplatCamera,
+        splats: &[Splat],
+        clear: [f64; 4],
+    ) {
         let _ = &self.layout;
         // Back to front along the viewing axis.
         let view = camera.view_from_world;
-        let mut order: Vec<(f32, usize)> = splats.iter().enumerate().map(|(i, s)| (view.transform_point3(s.mean).z, i)).collect();
+        let mut order: Vec<(f32, usize)> =
+            splats.iter().enumerate().map(|(i, s)| (view.transform_point3(s.mean).z, i)).collect();
         order.sort_by(|a, b| a.0.total_cmp(&b.0));
         let instances: Vec<SplatInstance> = order
             .iter()
@@ -153,7 +180,8 @@ impl SplatRenderer {
             params: [camera.near, 3.0, 0.3, if self.srgb { 1.0 } else { 0.0 }],
         };
         ctx.queue.write_buffer(&self.uniforms, 0, bytemuck::bytes_of(&uniforms));
-        let mut encoder = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("splat render") });
+        let mut encoder =
+            ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("splat render") });
         {
             let (view_tex, resolve) = target.attachments();
             let mut pass = encoder.begin_render_pass(&wgpu::RenderPassDescriptor {
@@ -162,7 +190,10 @@ impl SplatRenderer {
                     view: view_tex,
                     depth_slice: None,
                     resolve_target: resolve,
-                    ops: wgpu::Operations { load: wgpu::LoadOp::Clear(wgpu::Color { r: clear[0], g: clear[1], b: clear[2], a: clear[3] }), store: wgpu::StoreOp::Store },
+                    ops: wgpu::Operations {
+                        load: wgpu::LoadOp::Clear(wgpu::Color { r: clear[0], g: clear[1], b: clear[2], a: clear[3] }),
+                        store: wgpu::StoreOp::Store,
+                    },
                 })],
                 depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
                     view: target.depth(),
@@ -178,7 +209,10 @@ impl SplatRenderer {
             {
                 pass.set_pipeline(&self.pipeline);
                 pass.set_bind_group(0, &self.bind_group, &[]);
-                pass.set_vertex_buffer(0, buffer.slice(..(instances.len() * std::mem::size_of::<SplatInstance>()) as u64));
+                pass.set_vertex_buffer(
+                    0,
+                    buffer.slice(..(instances.len() * std::mem::size_of::<SplatInstance>()) as u64),
+                );
                 pass.draw(0..6, 0..instances.len() as u32);
             }
         }

@@ -45,10 +45,18 @@ pub fn alignment_panel(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>
         if ui.button("Reset").clicked() {
             *a = Alignment::default();
         }
-        if ui.add_enabled(ready, egui::Button::new("Auto: PCA")).on_hover_text("Match principal axes, best of four sign choices").clicked() {
+        if ui
+            .add_enabled(ready, egui::Button::new("Auto: PCA"))
+            .on_hover_text("Match principal axes, best of four sign choices")
+            .clicked()
+        {
             auto = Some(false);
         }
-        if ui.add_enabled(ready, egui::Button::new("Auto: ICP")).on_hover_text("Iterative closest point from the current alignment").clicked() {
+        if ui
+            .add_enabled(ready, egui::Button::new("Auto: ICP"))
+            .on_hover_text("Iterative closest point from the current alignment")
+            .clicked()
+        {
             auto = Some(true);
         }
     });

@@ -47,7 +47,12 @@ pub fn inputs_panel(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
                         ui.end_row();
                         ui.label("attributes");
                         let mut attrs = Vec::new();
-                        for (has, name) in [(r.has_normals, "normals"), (r.has_uvs, "UVs"), (r.has_colors, "colours"), (r.has_texture, "texture")] {
+                        for (has, name) in [
+                            (r.has_normals, "normals"),
+                            (r.has_uvs, "UVs"),
+                            (r.has_colors, "colours"),
+                            (r.has_texture, "texture"),
+                        ] {
                             if has {
                                 attrs.push(name);
                             }
@@ -62,7 +67,11 @@ pub fn inputs_panel(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
             });
     }
     let mut weld = doc.state.weld;
-    if ui.checkbox(&mut weld, "Weld duplicate vertices").on_hover_text("Merge vertices at identical positions (reloads both inputs)").changed() {
+    if ui
+        .checkbox(&mut weld, "Weld duplicate vertices")
+        .on_hover_text("Merge vertices at identical positions (reloads both inputs)")
+        .changed()
+    {
         out.push(Command::SetWeld(weld));
     }
 }

@@ -1,9 +1,9 @@
 //! The menu bar: File (inputs, sessions, alignment files, ground truth, exports) and View.
 
+use crate::app::Role;
 use crate::app::document::{Command, Document};
 use crate::app::files::FilePurpose;
 use crate::app::view::{Layout, ViewShading};
-use crate::app::Role;
 
 pub fn menu_bar(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
     egui::MenuBar::new().ui(ui, |ui| {
@@ -13,7 +13,10 @@ pub fn menu_bar(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
             item(ui, out, "Open demo pair", Command::LoadDemoPair);
             item(ui, out, "Open session...", Command::PickFile(FilePurpose::OpenSession));
             let save_label = match &doc.session_dir {
-                Some(d) => format!("Save session ({})", d.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()),
+                Some(d) => format!(
+                    "Save session ({})",
+                    d.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
+                ),
                 None => "Save session".to_string(),
             };
             if ui.add_enabled(doc.session_dir.is_some(), egui::Button::new(save_label)).clicked() {
@@ -28,7 +31,11 @@ pub fn menu_bar(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
             ui.separator();
             item(ui, out, "Save alignment...", Command::PickFile(FilePurpose::SaveAlignment));
             item(ui, out, "Load alignment...", Command::PickFile(FilePurpose::LoadAlignment));
-            if ui.button("Load ground-truth map...").on_hover_text("A file of target vertex indices, one per source vertex").clicked() {
+            if ui
+                .button("Load ground-truth map...")
+                .on_hover_text("A file of target vertex indices, one per source vertex")
+                .clicked()
+            {
                 out.push(Command::PickFile(FilePurpose::LoadGroundTruth));
                 ui.close();
             }
@@ -57,7 +64,10 @@ pub fn menu_bar(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
                 }
                 ui.separator();
                 let has_morph = doc.morph.result.is_some();
-                for (label, purpose) in [("Morph frames as a morph folder...", FilePurpose::SaveMorph), ("Morph frames as an SC-GS dataset...", FilePurpose::ExportScgs)] {
+                for (label, purpose) in [
+                    ("Morph frames as a morph folder...", FilePurpose::SaveMorph),
+                    ("Morph frames as an SC-GS dataset...", FilePurpose::ExportScgs),
+                ] {
                     if ui.add_enabled(has_morph, egui::Button::new(label)).clicked() {
                         out.push(Command::PickFile(purpose));
                         ui.close();

@@ -6,10 +6,10 @@ use crate::app::document::{Command, Document};
 use crate::app::files::FilePurpose;
 use crate::app::stage::{Stage, StageSlot};
 use crate::app::stages::morph::{MorphStage, MorpherChoice};
-use crate::pipeline::morph::diffusion::morpher::DiffusionSettings;
-use crate::pipeline::morph::diffusion::scheduler::Sampler;
 use crate::pipeline::morph::MorphResult;
 use crate::pipeline::morph::classical::{Blend, ClassicalMorpher};
+use crate::pipeline::morph::diffusion::morpher::DiffusionSettings;
+use crate::pipeline::morph::diffusion::scheduler::Sampler;
 
 /// The tab's own state: textures per view and frame (made once per result), the blended
 /// textures for the current t, the selection.
@@ -57,7 +57,11 @@ impl MorphTabState {
                     .enumerate()
                     .map(|(j, img)| {
                         let size = [img.width() as usize, img.height() as usize];
-                        ctx.load_texture(format!("morph_view{:02}_frame{j:02}", v.camera.index), egui::ColorImage::from_rgba_unmultiplied(size, img.as_raw()), egui::TextureOptions::LINEAR)
+                        ctx.load_texture(
+                            format!("morph_view{:02}_frame{j:02}", v.camera.index),
+                            egui::ColorImage::from_rgba_unmultiplied(size, img.as_raw()),
+                            egui::TextureOptions::LINEAR,
+                        )
                     })
                     .collect()
             })
@@ -84,7 +88,13 @@ impl MorphTabState {
                     let (p, q) = (fa.get_pixel(x, y).0, fb.get_pixel(x, y).0);
                     image::Rgba([0, 1, 2, 3].map(|k| ((1.0 - w) * p[k] as f32 + w * q[k] as f32).round() as u8))
                 });
-                (v.camera.index, egui::ColorImage::from_rgba_unmultiplied([img.width() as usize, img.height() as usize], img.as_raw()))
+                (
+                    v.camera.index,
+                    egui::ColorImage::from_rgba_unmultiplied(
+                        [img.width() as usize, img.height() as usize],
+                        img.as_raw(),
+                    ),
+                )
             })
             .collect();
         // Scrubbing changes t every frame: refill the textures there are rather than make new ones.
@@ -93,7 +103,12 @@ impl MorphTabState {
                 tex.set(img, egui::TextureOptions::LINEAR);
             }
         } else {
-            self.blended = images.into_iter().map(|(index, img)| ctx.load_texture(format!("morph_blend{index:02}"), img, egui::TextureOptions::LINEAR)).collect();
+            self.blended = images
+                .into_iter()
+                .map(|(index, img)| {
+                    ctx.load_texture(format!("morph_blend{index:02}"), img, egui::TextureOptions::LINEAR)
+                })
+                .collect();
         }
     }
 }
@@ -112,13 +127,15 @@ fn diffusion_controls(ui: &mut egui::Ui, d: &mut DiffusionSettings, out: &mut Ve
         ui.add(egui::TextEdit::singleline(&mut d.prompt_target).desired_width(140.0)).labelled_by(l.id);
     });
     ui.horizontal_wrapped(|ui| {
-        egui::ComboBox::from_label("sampler").selected_text(match d.sampler {
-            Sampler::Pndm => "PNDM (reference)",
-            Sampler::Ddim => "DDIM (paper)",
-        }).show_ui(ui, |ui| {
-            ui.selectable_value(&mut d.sampler, Sampler::Pndm, "PNDM (reference)");
-            ui.selectable_value(&mut d.sampler, Sampler::Ddim, "DDIM (paper)");
-        });
+        egui::ComboBox::from_label("sampler")
+            .selected_text(match d.sampler {
+                Sampler::Pndm => "PNDM (reference)",
+                Sampler::Ddim => "DDIM (paper)",
+            })
+            .show_ui(ui, |ui| {
+                ui.selectable_value(&mut d.sampler, Sampler::Pndm, "PNDM (reference)");
+                ui.selectable_value(&mut d.sampler, Sampler::Ddim, "DDIM (paper)");
+            });
         let l = ui.label("steps");
         ui.add(egui::DragValue::new(&mut d.inference_steps).range(1..=200)).labelled_by(l.id);
         let l = ui.label("LoRA steps");
@@ -128,13 +145,21 @@ fn diffusion_controls(ui: &mut egui::Ui, d: &mut DiffusionSettings, out: &mut Ve
         let l = ui.label("attention lambda");
         ui.add(egui::DragValue::new(&mut d.attention_lambda).range(0.0..=1.0).speed(0.01)).labelled_by(l.id);
         ui.checkbox(&mut d.adain, "AdaIN");
-        ui.checkbox(&mut d.reschedule, "reschedule").on_hover_text("A second pass at alphas that spread the change between frames evenly (MSE in place of LPIPS)");
+        ui.checkbox(&mut d.reschedule, "reschedule").on_hover_text(
+            "A second pass at alphas that spread the change between frames evenly (MSE in place of LPIPS)",
+        );
         let l = ui.label("seed");
         ui.add(egui::DragValue::new(&mut d.seed)).labelled_by(l.id);
     });
 }
 
-pub fn morph_tab(ui: &mut egui::Ui, doc: &Document, tab: &mut MorphTabState, progress: Option<f32>, out: &mut Vec<Command>) {
+pub fn morph_tab(
+    ui: &mut egui::Ui,
+    doc: &Document,
+    tab: &mut MorphTabState,
+    progress: Option<f32>,
+    out: &mut Vec<Command>,
+) {
     tab.sync(ui.ctx(), &doc.morph);
     let mut settings = doc.state.morph.clone();
     ui.horizontal_wrapped(|ui| {
@@ -187,10 +212,17 @@ pub fn morph_tab(ui: &mut egui::Ui, doc: &Document, tab: &mut MorphTabState, pro
     if let Some(p) = progress {
         ui.add(egui::ProgressBar::new(p).show_percentage().text(format!("morphing {:.0}%", p * 100.0)));
     } else if doc.morph.is_stale(MorphStage::current_key(doc)) {
-        ui.colored_label(egui::Color32::from_rgb(240, 190, 80), "Stale: the views or the morph settings changed since this morph was made.");
+        ui.colored_label(
+            egui::Color32::from_rgb(240, 190, 80),
+            "Stale: the views or the morph settings changed since this morph was made.",
+        );
     }
     let Some(result) = doc.morph.result.clone() else {
-        ui.label(if doc.views.result.is_some() { "No morph yet: Morph now (or Run morph in the pipeline panel)." } else { "No morph yet: render the views first (Views tab)." });
+        ui.label(if doc.views.result.is_some() {
+            "No morph yet: Morph now (or Run morph in the pipeline panel)."
+        } else {
+            "No morph yet: render the views first (Views tab)."
+        });
         return;
     };
     let t = doc.state.timeline.t;
@@ -199,9 +231,21 @@ pub fn morph_tab(ui: &mut egui::Ui, doc: &Document, tab: &mut MorphTabState, pro
         tab.blend_textures(ui.ctx(), &result, t);
     }
     ui.label(if tab.blend && a != b {
-        format!("t = {t:.2}: frames {a} and {b} blended ({:.0} % of {b}); {} views x {} frames, {}", w * 100.0, result.views.len(), result.frame_count(), result.morpher)
+        format!(
+            "t = {t:.2}: frames {a} and {b} blended ({:.0} % of {b}); {} views x {} frames, {}",
+            w * 100.0,
+            result.views.len(),
+            result.frame_count(),
+            result.morpher
+        )
     } else {
-        format!("t = {t:.2}: frame {a} of {} (alpha {:.2}); {} views, {}", result.frame_count(), result.alphas[a], result.views.len(), result.morpher)
+        format!(
+            "t = {t:.2}: frame {a} of {} (alpha {:.2}); {} views, {}",
+            result.frame_count(),
+            result.alphas[a],
+            result.views.len(),
+            result.morpher
+        )
     });
     let thumb = 104.0;
     let columns = ((ui.available_width() / (thumb + 16.0)).floor() as usize).max(1);
@@ -214,13 +258,24 @@ pub fn morph_tab(ui: &mut egui::Ui, doc: &Document, tab: &mut MorphTabState, pro
                 let tex = if tab.blend { tab.blended.get(v) } else { tab.frames.get(v).and_then(|f| f.get(a)) };
                 let Some(tex) = tex else { continue };
                 let selected = tab.selected == Some(v);
-                let stroke = if selected { egui::Stroke::new(2.0, egui::Color32::from_rgb(255, 215, 50)) } else { ui.visuals().widgets.noninteractive.bg_stroke };
+                let stroke = if selected {
+                    egui::Stroke::new(2.0, egui::Color32::from_rgb(255, 215, 50))
+                } else {
+                    ui.visuals().widgets.noninteractive.bg_stroke
+                };
                 egui::Frame::group(ui.style()).stroke(stroke).show(ui, |ui| {
                     ui.vertical(|ui| {
                         ui.label(format!("camera {:02}", view.camera.index));
                         let name = format!("morph camera {:02}", view.camera.index);
-                        let hover = format!("camera {:02}, frame {a} of {} (alpha {:.2})", view.camera.index, result.frame_count(), result.alphas[a]);
-                        let r = ui.add(egui::Image::new((tex.id(), egui::vec2(thumb, thumb))).sense(egui::Sense::click())).on_hover_text(hover);
+                        let hover = format!(
+                            "camera {:02}, frame {a} of {} (alpha {:.2})",
+                            view.camera.index,
+                            result.frame_count(),
+                            result.alphas[a]
+                        );
+                        let r = ui
+                            .add(egui::Image::new((tex.id(), egui::vec2(thumb, thumb))).sense(egui::Sense::click()))
+                            .on_hover_text(hover);
                         r.widget_info(|| egui::WidgetInfo::labeled(egui::Role::Button, true, &name));
                         if r.clicked() {
                             tab.selected = Some(v);
@@ -238,20 +293,28 @@ pub fn morph_tab(ui: &mut egui::Ui, doc: &Document, tab: &mut MorphTabState, pro
         && let (Some(view), Some(textures)) = (result.views.get(v), tab.frames.get(v))
     {
         let mut open = true;
-        egui::Window::new(format!("Filmstrip: camera {:02}", view.camera.index)).open(&mut open).resizable(true).default_width(640.0).show(ui.ctx(), |ui| {
-            egui::ScrollArea::horizontal().show(ui, |ui| {
-                ui.horizontal(|ui| {
-                    for (j, tex) in textures.iter().enumerate() {
-                        ui.vertical(|ui| {
-                            let current = j == a || (tab.blend && j == b);
-                            let text = egui::RichText::new(format!("{j}: {:.2}", result.alphas[j]));
-                            ui.label(if current { text.strong().color(egui::Color32::from_rgb(255, 215, 50)) } else { text });
-                            ui.image((tex.id(), egui::vec2(120.0, 120.0)));
-                        });
-                    }
+        egui::Window::new(format!("Filmstrip: camera {:02}", view.camera.index))
+            .open(&mut open)
+            .resizable(true)
+            .default_width(640.0)
+            .show(ui.ctx(), |ui| {
+                egui::ScrollArea::horizontal().show(ui, |ui| {
+                    ui.horizontal(|ui| {
+                        for (j, tex) in textures.iter().enumerate() {
+                            ui.vertical(|ui| {
+                                let current = j == a || (tab.blend && j == b);
+                                let text = egui::RichText::new(format!("{j}: {:.2}", result.alphas[j]));
+                                ui.label(if current {
+                                    text.strong().color(egui::Color32::from_rgb(255, 215, 50))
+                                } else {
+                                    text
+                                });
+                                ui.image((tex.id(), egui::vec2(120.0, 120.0)));
+                            });
+                        }
+                    });
                 });
             });
-        });
         if !open {
             tab.selected = None;
         }

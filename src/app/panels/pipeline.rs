@@ -3,9 +3,9 @@
 //! settings, run/cancel, progress and loss curve, and the refinement.
 
 use crate::app::document::{Command, Document};
+use crate::app::files::FilePurpose;
 use crate::app::jobs::JobRunner;
 use crate::app::stage::{Stage, StageStatus};
-use crate::app::files::FilePurpose;
 use crate::app::stages::flow::FlowStage;
 use crate::app::stages::morph::{MorphStage, MorpherChoice};
 use crate::app::stages::refine::RefineStage;
@@ -36,7 +36,11 @@ fn stage_row(ui: &mut egui::Ui, name: &str, state: &str, color: egui::Color32) -
 pub fn pipeline_panel(ui: &mut egui::Ui, doc: &Document, jobs: &JobRunner<Document>, out: &mut Vec<Command>) {
     ui.heading("Pipeline");
     let busy = doc.stage_rows().iter().any(|r| r.3.is_some()) || !doc.run_when_ready.is_empty();
-    if ui.add_enabled(!busy, egui::Button::new("Run all")).on_hover_text("Views, morph, splats and flow in order, each when the one before is done").clicked() {
+    if ui
+        .add_enabled(!busy, egui::Button::new("Run all"))
+        .on_hover_text("Views, morph, splats and flow in order, each when the one before is done")
+        .clicked()
+    {
         out.push(Command::RunAll);
     }
     let rows = doc.stage_rows();
@@ -162,14 +166,30 @@ fn loss_plot(ui: &mut egui::Ui, losses: &[(usize, f32)]) {
     let pts: Vec<egui::Pos2> = losses
         .iter()
         .zip(&logs)
-        .map(|(&(s, _), &v)| egui::pos2(rect.min.x + rect.width() * s as f32 / last_step, rect.max.y - 4.0 - (rect.height() - 8.0) * (v - lo) / span))
+        .map(|(&(s, _), &v)| {
+            egui::pos2(
+                rect.min.x + rect.width() * s as f32 / last_step,
+                rect.max.y - 4.0 - (rect.height() - 8.0) * (v - lo) / span,
+            )
+        })
         .collect();
     painter.add(egui::Shape::line(pts, egui::Stroke::new(1.5, egui::Color32::from_rgb(120, 200, 255))));
     let font = egui::FontId::monospace(10.0);
-    painter.text(rect.left_top() + egui::vec2(4.0, 2.0), egui::Align2::LEFT_TOP, format!("{:.1e}", 10f32.powf(hi)), font.clone(), egui::Color32::GRAY);
-    painter.text(rect.left_bottom() + egui::vec2(4.0, -2.0), egui::Align2::LEFT_BOTTOM, format!("{:.1e}  (loss, log scale)", 10f32.powf(lo)), font, egui::Color32::GRAY);
+    painter.text(
+        rect.left_top() + egui::vec2(4.0, 2.0),
+        egui::Align2::LEFT_TOP,
+        format!("{:.1e}", 10f32.powf(hi)),
+        font.clone(),
+        egui::Color32::GRAY,
+    );
+    painter.text(
+        rect.left_bottom() + egui::vec2(4.0, -2.0),
+        egui::Align2::LEFT_BOTTOM,
+        format!("{:.1e}  (loss, log scale)", 10f32.powf(lo)),
+        font,
+        egui::Color32::GRAY,
+    );
 }
-
 
 /// Row 2's settings: frames per view and the morpher (the import one asks for its source).
 fn morph_settings(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {

@@ -20,7 +20,12 @@ pub struct SplatsTabState {
     made_for: Option<(u64, u32, usize, u64)>,
 }
 
-fn texture(ctx: &egui::Context, slot: &mut Option<egui::TextureHandle>, name: &str, img: &image::RgbaImage) -> egui::TextureId {
+fn texture(
+    ctx: &egui::Context,
+    slot: &mut Option<egui::TextureHandle>,
+    name: &str,
+    img: &image::RgbaImage,
+) -> egui::TextureId {
     let color = egui::ColorImage::from_rgba_unmultiplied([img.width() as usize, img.height() as usize], img.as_raw());
     match slot {
         Some(t) => {
@@ -36,7 +41,13 @@ fn texture(ctx: &egui::Context, slot: &mut Option<egui::TextureHandle>, name: &s
     }
 }
 
-pub fn splats_tab(ui: &mut egui::Ui, doc: &Document, tab: &mut SplatsTabState, progress: Option<f32>, out: &mut Vec<Command>) {
+pub fn splats_tab(
+    ui: &mut egui::Ui,
+    doc: &Document,
+    tab: &mut SplatsTabState,
+    progress: Option<f32>,
+    out: &mut Vec<Command>,
+) {
     let mut settings = doc.state.splats.clone();
     ui.horizontal_wrapped(|ui| {
         let l = ui.label("iterations");
@@ -61,10 +72,18 @@ pub fn splats_tab(ui: &mut egui::Ui, doc: &Document, tab: &mut SplatsTabState, p
         out.push(Command::SetSplatSettings(settings));
     }
     if let Some(p) = progress {
-        let text = doc.splats.progress.as_ref().and_then(SplatsStage::progress_text).unwrap_or_else(|| format!("{:.0}%", p * 100.0));
+        let text = doc
+            .splats
+            .progress
+            .as_ref()
+            .and_then(SplatsStage::progress_text)
+            .unwrap_or_else(|| format!("{:.0}%", p * 100.0));
         ui.add(egui::ProgressBar::new(p).text(text));
     } else if doc.splats.is_stale(SplatsStage::current_key(doc)) {
-        ui.colored_label(egui::Color32::from_rgb(240, 190, 80), "Stale: the morph or the splat settings changed since this fit.");
+        ui.colored_label(
+            egui::Color32::from_rgb(240, 190, 80),
+            "Stale: the morph or the splat settings changed since this fit.",
+        );
     }
     let Some(morph) = doc.morph.result.clone() else {
         ui.label("No morph yet: the splats are fitted to the morph's frames (Morph tab).");
@@ -77,14 +96,20 @@ pub fn splats_tab(ui: &mut egui::Ui, doc: &Document, tab: &mut SplatsTabState, p
     if tab.view >= morph.views.len() {
         tab.view = 0;
     }
-    egui::ComboBox::from_label("camera").selected_text(format!("camera {:02}", morph.views[tab.view].camera.index)).show_ui(ui, |ui| {
-        for (v, view) in morph.views.iter().enumerate() {
-            ui.selectable_value(&mut tab.view, v, format!("camera {:02}", view.camera.index));
-        }
-    });
+    egui::ComboBox::from_label("camera")
+        .selected_text(format!("camera {:02}", morph.views[tab.view].camera.index))
+        .show_ui(ui, |ui| {
+            for (v, view) in morph.views.iter().enumerate() {
+                ui.selectable_value(&mut tab.view, v, format!("camera {:02}", view.camera.index));
+            }
+        });
     let t = doc.state.timeline.t;
     let frame = morph.nearest_frame(t);
-    let size = doc.splats.result.as_ref().map_or(doc.state.splats.size, |r| r.cameras.first().map_or(doc.state.splats.size, |c| c.width));
+    let size = doc
+        .splats
+        .result
+        .as_ref()
+        .map_or(doc.state.splats.size, |r| r.cameras.first().map_or(doc.state.splats.size, |c| c.width));
     let cam = RasterCamera::from_view(&morph.views[tab.view].camera, size, size);
     let key = (doc.splats.generation, t.to_bits(), tab.view, doc.morph.generation);
     if tab.made_for != Some(key) || tab.splat_texture.is_none() {
@@ -124,7 +149,11 @@ pub fn splats_tab(ui: &mut egui::Ui, doc: &Document, tab: &mut SplatsTabState, p
                     let painter = ui.painter_at(r.rect);
                     let scale = side / size as f32;
                     for (u, v) in cloud.iter().filter_map(|&p| cam.project(p)) {
-                        painter.circle_filled(r.rect.min + egui::vec2(u * scale, v * scale), 1.2, egui::Color32::from_rgb(80, 230, 255));
+                        painter.circle_filled(
+                            r.rect.min + egui::vec2(u * scale, v * scale),
+                            1.2,
+                            egui::Color32::from_rgb(80, 230, 255),
+                        );
                     }
                 }
             });

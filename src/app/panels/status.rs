@@ -4,7 +4,15 @@
 use crate::app::document::{Command, Document};
 use crate::app::jobs::JobRunner;
 
-pub fn status_bar(ui: &mut egui::Ui, doc: &Document, jobs: &JobRunner<Document>, gpu: Result<String, String>, frame_ms: f32, render_ms: f32, out: &mut Vec<Command>) {
+pub fn status_bar(
+    ui: &mut egui::Ui,
+    doc: &Document,
+    jobs: &JobRunner<Document>,
+    gpu: Result<String, String>,
+    frame_ms: f32,
+    render_ms: f32,
+    out: &mut Vec<Command>,
+) {
     ui.horizontal(|ui| {
         match gpu {
             Ok(summary) => ui.label(format!("GPU: {summary}")),

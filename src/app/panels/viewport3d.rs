@@ -26,7 +26,8 @@ pub fn pick_command(doc: &Document, pos: egui::Pos2, rect: egui::Rect) -> Comman
     let pane_w = if side { rect.width() / 2.0 } else { rect.width() };
     let right_pane = side && pos.x >= rect.min.x + pane_w;
     let pane_min = egui::pos2(if right_pane { rect.min.x + pane_w } else { rect.min.x }, rect.min.y);
-    let ndc = glam::Vec2::new(2.0 * (pos.x - pane_min.x) / pane_w - 1.0, 1.0 - 2.0 * (pos.y - pane_min.y) / rect.height());
+    let ndc =
+        glam::Vec2::new(2.0 * (pos.x - pane_min.x) / pane_w - 1.0, 1.0 - 2.0 * (pos.y - pane_min.y) / rect.height());
     Command::Pick { ndc, aspect: pane_w / rect.height().max(1.0), right_pane }
 }
 
@@ -38,13 +39,11 @@ pub fn view_toolbar(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
         ui.selectable_value(&mut view.layout, Layout::SideBySide, "Side by side");
         ui.selectable_value(&mut view.layout, Layout::Overlay, "Overlay");
         ui.separator();
-        egui::ComboBox::from_label("Shading")
-            .selected_text(view.shading.label())
-            .show_ui(ui, |ui| {
-                for s in ViewShading::ALL {
-                    ui.selectable_value(&mut view.shading, s, s.label());
-                }
-            });
+        egui::ComboBox::from_label("Shading").selected_text(view.shading.label()).show_ui(ui, |ui| {
+            for s in ViewShading::ALL {
+                ui.selectable_value(&mut view.shading, s, s.label());
+            }
+        });
         ui.checkbox(&mut view.wireframe, "Wireframe");
         if view.layout == Layout::Overlay {
             ui.add(egui::Slider::new(&mut view.target_opacity, 0.05..=1.0).text("Target opacity"));
@@ -70,7 +69,15 @@ pub fn view_toolbar(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
     }
 }
 
-pub fn viewport_panel(ui: &mut egui::Ui, doc: &Document, display: Option<Arc<TransferDisplay>>, vp: Option<&mut Viewport>, state: &mut ViewportUi, selected_view: Option<usize>, out: &mut Vec<Command>) {
+pub fn viewport_panel(
+    ui: &mut egui::Ui,
+    doc: &Document,
+    display: Option<Arc<TransferDisplay>>,
+    vp: Option<&mut Viewport>,
+    state: &mut ViewportUi,
+    selected_view: Option<usize>,
+    out: &mut Vec<Command>,
+) {
     let mut camera = doc.state.camera;
     let rect = ui.available_rect_before_wrap();
     let response = ui.allocate_rect(rect, egui::Sense::click_and_drag());
@@ -114,7 +121,13 @@ pub fn viewport_panel(ui: &mut egui::Ui, doc: &Document, display: Option<Arc<Tra
     let height_range = doc.height_range();
     let Some(vp) = vp else {
         let msg = state.gpu_error.clone().unwrap_or_default();
-        painter.text(rect.center(), egui::Align2::CENTER_CENTER, msg, egui::FontId::proportional(16.0), egui::Color32::LIGHT_RED);
+        painter.text(
+            rect.center(),
+            egui::Align2::CENTER_CENTER,
+            msg,
+            egui::FontId::proportional(16.0),
+            egui::Color32::LIGHT_RED,
+        );
         return;
     };
     let mut upload_errors = Vec::new();
@@ -129,7 +142,9 @@ pub fn viewport_panel(ui: &mut egui::Ui, doc: &Document, display: Option<Arc<Tra
         }
         None => {
             for (is_source, shape) in [(true, doc.source.as_ref()), (false, doc.target.as_ref())] {
-                if let Err(e) = vp.sync_mesh(is_source, shape.map_or(0, |s| s.generation), shape.map(|s| &s.normalized.mesh)) {
+                if let Err(e) =
+                    vp.sync_mesh(is_source, shape.map_or(0, |s| s.generation), shape.map(|s| &s.normalized.mesh))
+                {
                     upload_errors.push(e.to_string());
                 }
             }
@@ -140,12 +155,20 @@ pub fn viewport_panel(ui: &mut egui::Ui, doc: &Document, display: Option<Arc<Tra
     }
     let markers_generation = match (doc.picked, &doc.source, &doc.target) {
         (Some(p), Some(s), Some(t)) => {
-            let sp = doc.shown_source.as_ref().and_then(|v| v.get(p.source_vertex)).or_else(|| s.normalized.mesh.positions.get(p.source_vertex)).copied();
+            let sp = doc
+                .shown_source
+                .as_ref()
+                .and_then(|v| v.get(p.source_vertex))
+                .or_else(|| s.normalized.mesh.positions.get(p.source_vertex))
+                .copied();
             let tp = t.normalized.mesh.positions.get(p.target_vertex).copied();
             match (sp, tp) {
                 (Some(sp), Some(tp)) => {
                     // Changes with the pick and with the pose the source marker sits on.
-                    let g = 1 + (p.source_vertex as u64) * 1_000_003 + p.target_vertex as u64 + ((sp.x.to_bits() as u64) << 20);
+                    let g = 1
+                        + (p.source_vertex as u64) * 1_000_003
+                        + p.target_vertex as u64
+                        + ((sp.x.to_bits() as u64) << 20);
                     if let Err(e) = vp.sync_markers(g, Some((&[sp], &[tp]))) {
                         upload_errors.push(e.to_string());
                     }
@@ -190,7 +213,8 @@ pub fn viewport_panel(ui: &mut egui::Ui, doc: &Document, display: Option<Arc<Tra
     let ppp = ui.ctx().pixels_per_point();
     let panes = if doc.state.view.layout == Layout::SideBySide { 2.0 } else { 1.0 };
     let pane_w = rect.width() / panes;
-    let size_px = [((pane_w * ppp).round() as u32).clamp(1, 4096), ((rect.height() * ppp).round() as u32).clamp(1, 4096)];
+    let size_px =
+        [((pane_w * ppp).round() as u32).clamp(1, 4096), ((rect.height() * ppp).round() as u32).clamp(1, 4096)];
     let key = SceneKey {
         camera,
         target_from_model: glam::Mat4::from(doc.state.alignment.to_affine()),
@@ -209,7 +233,10 @@ pub fn viewport_panel(ui: &mut egui::Ui, doc: &Document, display: Option<Arc<Tra
         Ok(textures) => {
             let uv = egui::Rect::from_min_max(egui::pos2(0.0, 0.0), egui::pos2(1.0, 1.0));
             for (i, tex) in textures.iter().enumerate() {
-                let pane = egui::Rect::from_min_size(rect.min + egui::vec2(i as f32 * pane_w, 0.0), egui::vec2(pane_w, rect.height()));
+                let pane = egui::Rect::from_min_size(
+                    rect.min + egui::vec2(i as f32 * pane_w, 0.0),
+                    egui::vec2(pane_w, rect.height()),
+                );
                 painter.image(*tex, pane, uv, egui::Color32::WHITE);
             }
             let caption = egui::FontId::proportional(14.0);
@@ -219,11 +246,33 @@ pub fn viewport_panel(ui: &mut egui::Ui, doc: &Document, display: Option<Arc<Tra
                 None => ("Source", "Target (aligned)"),
             };
             if doc.state.view.layout == Layout::SideBySide {
-                painter.text(rect.min + egui::vec2(10.0, 8.0), egui::Align2::LEFT_TOP, source_caption, caption.clone(), grey);
-                painter.text(rect.min + egui::vec2(pane_w + 10.0, 8.0), egui::Align2::LEFT_TOP, target_caption, caption.clone(), grey);
-                painter.vline(rect.min.x + pane_w, rect.y_range(), egui::Stroke::new(1.0, egui::Color32::from_gray(60)));
+                painter.text(
+                    rect.min + egui::vec2(10.0, 8.0),
+                    egui::Align2::LEFT_TOP,
+                    source_caption,
+                    caption.clone(),
+                    grey,
+                );
+                painter.text(
+                    rect.min + egui::vec2(pane_w + 10.0, 8.0),
+                    egui::Align2::LEFT_TOP,
+                    target_caption,
+                    caption.clone(),
+                    grey,
+                );
+                painter.vline(
+                    rect.min.x + pane_w,
+                    rect.y_range(),
+                    egui::Stroke::new(1.0, egui::Color32::from_gray(60)),
+                );
             } else {
-                painter.text(rect.min + egui::vec2(10.0, 8.0), egui::Align2::LEFT_TOP, "Source + target (overlay)", caption.clone(), grey);
+                painter.text(
+                    rect.min + egui::vec2(10.0, 8.0),
+                    egui::Align2::LEFT_TOP,
+                    "Source + target (overlay)",
+                    caption.clone(),
+                    grey,
+                );
             }
             if doc.state.view.shading == ViewShading::Height {
                 color_bar(&painter, rect, height_range, "z", turbo);
@@ -235,14 +284,28 @@ pub fn viewport_panel(ui: &mut egui::Ui, doc: &Document, display: Option<Arc<Tra
         Err(e) => upload_errors.push(e.to_string()),
     }
     for e in upload_errors {
-        painter.text(rect.center(), egui::Align2::CENTER_CENTER, &e, egui::FontId::proportional(14.0), egui::Color32::LIGHT_RED);
+        painter.text(
+            rect.center(),
+            egui::Align2::CENTER_CENTER,
+            &e,
+            egui::FontId::proportional(14.0),
+            egui::Color32::LIGHT_RED,
+        );
     }
 }
 
-
 /// A vertical turbo colour bar with the z range, at the viewport's right edge.
-fn color_bar(painter: &egui::Painter, rect: egui::Rect, (lo, hi): (f32, f32), quantity: &str, map: fn(f32) -> egui::Color32) {
-    let bar = egui::Rect::from_min_size(egui::pos2(rect.max.x - 38.0, rect.min.y + 40.0), egui::vec2(14.0, (rect.height() - 80.0).max(20.0)));
+fn color_bar(
+    painter: &egui::Painter,
+    rect: egui::Rect,
+    (lo, hi): (f32, f32),
+    quantity: &str,
+    map: fn(f32) -> egui::Color32,
+) {
+    let bar = egui::Rect::from_min_size(
+        egui::pos2(rect.max.x - 38.0, rect.min.y + 40.0),
+        egui::vec2(14.0, (rect.height() - 80.0).max(20.0)),
+    );
     let mut mesh = egui::Mesh::default();
     let steps = 32;
     for i in 0..=steps {
@@ -260,7 +323,18 @@ fn color_bar(painter: &egui::Painter, rect: egui::Rect, (lo, hi): (f32, f32), qu
     painter.add(egui::Shape::mesh(mesh));
     let font = egui::FontId::monospace(11.0);
     let c = egui::Color32::from_gray(210);
-    painter.text(bar.center_top() - egui::vec2(8.0, 4.0), egui::Align2::CENTER_BOTTOM, format!("{quantity} {hi:.2}"), font.clone(), c);
-    painter.text(bar.center_bottom() + egui::vec2(-8.0, 4.0), egui::Align2::CENTER_TOP, format!("{quantity} {lo:.2}"), font, c);
+    painter.text(
+        bar.center_top() - egui::vec2(8.0, 4.0),
+        egui::Align2::CENTER_BOTTOM,
+        format!("{quantity} {hi:.2}"),
+        font.clone(),
+        c,
+    );
+    painter.text(
+        bar.center_bottom() + egui::vec2(-8.0, 4.0),
+        egui::Align2::CENTER_TOP,
+        format!("{quantity} {lo:.2}"),
+        font,
+        c,
+    );
 }
-

@@ -29,12 +29,19 @@ impl ViewsTabState {
         };
         let to_texture = |name: String, img: &image::RgbaImage| {
             let size = [img.width() as usize, img.height() as usize];
-            ctx.load_texture(name, egui::ColorImage::from_rgba_unmultiplied(size, img.as_raw()), egui::TextureOptions::LINEAR)
+            ctx.load_texture(
+                name,
+                egui::ColorImage::from_rgba_unmultiplied(size, img.as_raw()),
+                egui::TextureOptions::LINEAR,
+            )
         };
         self.textures = (0..result.cameras.len())
             .map(|v| {
                 let idx = result.cameras[v].index;
-                [to_texture(format!("src_view{idx:02}"), &result.source.color[v]), to_texture(format!("tgt_view{idx:02}"), &result.target.color[v])]
+                [
+                    to_texture(format!("src_view{idx:02}"), &result.source.color[v]),
+                    to_texture(format!("tgt_view{idx:02}"), &result.target.color[v]),
+                ]
             })
             .collect();
         if self.selected.is_some_and(|s| s >= result.cameras.len()) {
@@ -44,7 +51,13 @@ impl ViewsTabState {
 }
 
 /// The tab's contents.
-pub fn views_tab(ui: &mut egui::Ui, doc: &Document, tab: &mut ViewsTabState, progress: Option<f32>, out: &mut Vec<Command>) {
+pub fn views_tab(
+    ui: &mut egui::Ui,
+    doc: &Document,
+    tab: &mut ViewsTabState,
+    progress: Option<f32>,
+    out: &mut Vec<Command>,
+) {
     tab.sync(ui.ctx(), &doc.views);
     let stale = doc.views.is_stale(doc.views_key());
     let mut settings = doc.state.views;
@@ -83,7 +96,10 @@ pub fn views_tab(ui: &mut egui::Ui, doc: &Document, tab: &mut ViewsTabState, pro
     if let Some(p) = progress {
         ui.add(egui::ProgressBar::new(p).show_percentage().text(format!("rendering views {:.0}%", p * 100.0)));
     } else if stale {
-        ui.colored_label(egui::Color32::from_rgb(240, 190, 80), "Stale: the inputs or the alignment changed since these views were rendered.");
+        ui.colored_label(
+            egui::Color32::from_rgb(240, 190, 80),
+            "Stale: the inputs or the alignment changed since these views were rendered.",
+        );
     }
     let Some(result) = doc.views.result.clone() else {
         ui.label("No views yet: load a source and a target.");
@@ -114,10 +130,15 @@ pub fn views_tab(ui: &mut egui::Ui, doc: &Document, tab: &mut ViewsTabState, pro
                 frame.show(ui, |ui| {
                     ui.vertical(|ui| {
                         ui.label(format!("camera {:02}", cam.index));
-                        let hover = format!("camera {:02}: eye ({:.2}, {:.2}, {:.2})", cam.index, cam.eye.x, cam.eye.y, cam.eye.z);
+                        let hover = format!(
+                            "camera {:02}: eye ({:.2}, {:.2}, {:.2})",
+                            cam.index, cam.eye.x, cam.eye.y, cam.eye.z
+                        );
                         for (which, tex) in [("source", src), ("target", tgt)] {
                             let name = format!("camera {:02} {which}", cam.index);
-                            let r = ui.add(egui::Image::new((tex.id(), egui::vec2(thumb, thumb))).sense(egui::Sense::click())).on_hover_text(&hover);
+                            let r = ui
+                                .add(egui::Image::new((tex.id(), egui::vec2(thumb, thumb))).sense(egui::Sense::click()))
+                                .on_hover_text(&hover);
                             r.widget_info(|| egui::WidgetInfo::labeled(egui::Role::Button, true, &name));
                             if r.clicked() {
                                 tab.selected = Some(v);
@@ -142,7 +163,13 @@ pub fn views_tab(ui: &mut egui::Ui, doc: &Document, tab: &mut ViewsTabState, pro
                     });
                 }
             });
-            ui.label(format!("eye ({:.3}, {:.3}, {:.3}), focal {:.1} px", cam.eye.x, cam.eye.y, cam.eye.z, cam.focal_px()));
+            ui.label(format!(
+                "eye ({:.3}, {:.3}, {:.3}), focal {:.1} px",
+                cam.eye.x,
+                cam.eye.y,
+                cam.eye.z,
+                cam.focal_px()
+            ));
         });
         if !open {
             tab.selected = None;

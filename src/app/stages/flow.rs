@@ -75,7 +75,11 @@ impl FlowStage {
     /// The end state the correspondences come from: refined when that is current.
     pub fn end_positions(&self) -> Option<Vec<glam::Vec3>> {
         match &self.refined {
-            Some((g, r)) if *g == self.cache_generation && self.cache.as_ref().is_some_and(|c| c.vertex_count() == r.len()) => Some(r.to_vec()),
+            Some((g, r))
+                if *g == self.cache_generation && self.cache.as_ref().is_some_and(|c| c.vertex_count() == r.len()) =>
+            {
+                Some(r.to_vec())
+            }
             _ => self.cache.as_ref().map(|c| c.sample(1.0)),
         }
     }
@@ -105,9 +109,18 @@ impl Stage for FlowStage {
 
     fn current_key(doc: &Document) -> Option<FlowKey> {
         let (s, t) = (doc.source.as_ref()?, doc.target.as_ref()?);
-        let splats_current = doc.splats.result.is_some() && doc.splats.finished && doc.splats.result_key.is_some() && doc.splats.result_key == super::splats::SplatsStage::current_key(doc);
+        let splats_current = doc.splats.result.is_some()
+            && doc.splats.finished
+            && doc.splats.result_key.is_some()
+            && doc.splats.result_key == super::splats::SplatsStage::current_key(doc);
         let guidance = splats_current.then_some(doc.splats.result_id);
-        Some(FlowKey { source_generation: s.generation, target_generation: t.generation, alignment: doc.state.alignment, settings: doc.state.flow, guidance })
+        Some(FlowKey {
+            source_generation: s.generation,
+            target_generation: t.generation,
+            alignment: doc.state.alignment,
+            settings: doc.state.flow,
+            guidance,
+        })
     }
     fn slot(doc: &Document) -> Option<&StageSlot<Self>> {
         Some(&doc.flow)
@@ -117,11 +130,17 @@ impl Stage for FlowStage {
     }
 
     fn prepare(doc: &Document, key: &FlowKey, tx: Sender<FlowMessage>) -> Result<StageWork<Self>, String> {
-        let (Some(s), Some(t)) = (&doc.source, &doc.target) else { return Err("the flow needs a source and a target".into()) };
+        let (Some(s), Some(t)) = (&doc.source, &doc.target) else {
+            return Err("the flow needs a source and a target".into());
+        };
         let source = s.normalized.mesh.clone();
         let target = t.aligned(&key.alignment).positions;
         let settings = key.settings;
-        let guidance = if key.guidance.is_some() { doc.splats.result.as_ref().map(|r| r.guidance()).unwrap_or_default() } else { Vec::new() };
+        let guidance = if key.guidance.is_some() {
+            doc.splats.result.as_ref().map(|r| r.guidance()).unwrap_or_default()
+        } else {
+            Vec::new()
+        };
         Ok(Box::new(move |ctl| {
             let mut on_progress = |p: &TrainProgress, preview: Option<&FlowWeights>| {
                 ctl.set_progress(p.step as f32 / p.steps.max(1) as f32);
@@ -132,7 +151,16 @@ impl Stage for FlowStage {
                     let _ = tx.send(FlowMessage::Preview(Arc::new(w.clone()), Arc::new(cache)));
                 }
             };
-            let out = train_flow(&source.positions, &source.faces, &target, &guidance, &settings, &mut on_progress, ctl.cancel_flag()).map_err(|e| e.to_string())?;
+            let out = train_flow(
+                &source.positions,
+                &source.faces,
+                &target,
+                &guidance,
+                &settings,
+                &mut on_progress,
+                ctl.cancel_flag(),
+            )
+            .map_err(|e| e.to_string())?;
             let cache = TrajectoryCache::build(&out.weights, &source.positions, 33, 32);
             Ok(FlowOutput { weights: out.weights, cache, cancelled: out.cancelled })
         }))
@@ -165,7 +193,9 @@ impl Stage for FlowStage {
         let (source_welded, source_vertices) = (s.loaded.report.was_welded(), s.normalized.mesh.vertex_count());
         let original_from_aligned = t.original_from_aligned(&doc.state.alignment);
         let refined = match (&doc.flow.refined, &doc.flow.cache) {
-            (Some((_, r)), Some(c)) if doc.flow.is_refined() => Some((r.to_vec(), c.sample(1.0), s.normalized.mesh.faces.clone())),
+            (Some((_, r)), Some(c)) if doc.flow.is_refined() => {
+                Some((r.to_vec(), c.sample(1.0), s.normalized.mesh.faces.clone()))
+            }
             _ => None,
         };
         Some(Box::new(move |ctx| {
@@ -184,9 +214,15 @@ impl Stage for FlowStage {
             };
             if let Some((refined, flow_end, faces)) = &refined {
                 use crate::geometry::io::{PlyEncoding, save_ply};
-                let mesh = |p: &[glam::Vec3]| crate::geometry::Mesh { positions: p.iter().map(|&q| original_from_aligned.transform_point3(q)).collect(), faces: faces.clone(), ..Default::default() };
-                save_ply(&mesh(refined), &dir.join("registered.ply"), PlyEncoding::BinaryLittleEndian).map_err(|e| e.to_string())?;
-                save_ply(&mesh(flow_end), &dir.join("flow_result.ply"), PlyEncoding::BinaryLittleEndian).map_err(|e| e.to_string())?;
+                let mesh = |p: &[glam::Vec3]| crate::geometry::Mesh {
+                    positions: p.iter().map(|&q| original_from_aligned.transform_point3(q)).collect(),
+                    faces: faces.clone(),
+                    ..Default::default()
+                };
+                save_ply(&mesh(refined), &dir.join("registered.ply"), PlyEncoding::BinaryLittleEndian)
+                    .map_err(|e| e.to_string())?;
+                save_ply(&mesh(flow_end), &dir.join("flow_result.ply"), PlyEncoding::BinaryLittleEndian)
+                    .map_err(|e| e.to_string())?;
                 record.refined = Some("registered.ply".into());
             }
             let report = serde_json::json!({
@@ -212,13 +248,18 @@ impl Stage for FlowStage {
         let record = match serde_json::from_value::<Option<FlowRecord>>(session.value["flow"].clone()) {
             Ok(Some(r)) => r,
             Ok(None) => return,
-            Err(e) => return doc.error(format!("session: flow: record not valid ({e}); the flow stage must be run again")),
+            Err(e) => {
+                return doc.error(format!("session: flow: record not valid ({e}); the flow stage must be run again"));
+            }
         };
         let weights = match FlowWeights::load(&session.dir.join(&record.weights)) {
             Ok(w) => w,
             Err(e) => return doc.error(format!("session: flow: {e}; the flow stage must be run again")),
         };
-        let current = !session.inputs_changed() && record.alignment == doc.state.alignment && record.settings == doc.state.flow && record.finished;
+        let current = !session.inputs_changed()
+            && record.alignment == doc.state.alignment
+            && record.settings == doc.state.flow
+            && record.finished;
         let mut refined = None;
         if let Some(rel) = &record.refined {
             match crate::geometry::io::load_mesh(&session.dir.join(rel), &crate::geometry::io::LoadOptions::default()) {
@@ -277,7 +318,14 @@ impl Stage for FlowStage {
     }
 }
 
-fn accept_restored(doc: &mut Document, key: FlowKey, w: FlowWeights, cache: TrajectoryCache, finished: bool, refined: Option<Vec<glam::Vec3>>) {
+fn accept_restored(
+    doc: &mut Document,
+    key: FlowKey,
+    w: FlowWeights,
+    cache: TrajectoryCache,
+    finished: bool,
+    refined: Option<Vec<glam::Vec3>>,
+) {
     doc.flow.data.take(w, cache);
     doc.flow.restore(key, true);
     doc.flow.finished = finished;
@@ -291,5 +339,9 @@ fn accept_restored(doc: &mut Document, key: FlowKey, w: FlowWeights, cache: Traj
         }
     }
     let stale = doc.flow.is_stale(doc.flow_key());
-    doc.info(if stale { "flow restored from the session (stale: its inputs or settings changed)" } else { "flow restored from the session" });
+    doc.info(if stale {
+        "flow restored from the session (stale: its inputs or settings changed)"
+    } else {
+        "flow restored from the session"
+    });
 }

@@ -98,15 +98,37 @@ impl Stage for MorphStage {
         Ok(Box::new(move |ctl| match &settings.morpher {
             MorpherChoice::Classical => {
                 let morpher = settings.classical;
-                morph_views(&views, &morpher, settings.frames, &|done, total| ctl.set_progress(done as f32 / total.max(1) as f32), ctl.cancel_flag()).map_err(|e| e.to_string())
+                morph_views(
+                    &views,
+                    &morpher,
+                    settings.frames,
+                    &|done, total| ctl.set_progress(done as f32 / total.max(1) as f32),
+                    ctl.cancel_flag(),
+                )
+                .map_err(|e| e.to_string())
             }
             MorpherChoice::Diffusion(diffusion) => {
                 // Loading Stable Diffusion takes a while too: it happens here, off the UI thread.
-                let morpher = DiffusionMorpher::load(diffusion.clone()).map_err(|e| format!("diffusion morpher: {e}"))?;
-                morph_views(&views, &morpher, settings.frames, &|done, total| ctl.set_progress(done as f32 / total.max(1) as f32), ctl.cancel_flag()).map_err(|e| e.to_string())
+                let morpher =
+                    DiffusionMorpher::load(diffusion.clone()).map_err(|e| format!("diffusion morpher: {e}"))?;
+                morph_views(
+                    &views,
+                    &morpher,
+                    settings.frames,
+                    &|done, total| ctl.set_progress(done as f32 / total.max(1) as f32),
+                    ctl.cancel_flag(),
+                )
+                .map_err(|e| e.to_string())
             }
             MorpherChoice::Import(path) => {
-                let source = if path.is_dir() { ImportSource::MorphFolder(path.clone()) } else { ImportSource::Npy { path: path.clone(), views: Some(views.cameras.iter().map(|c| c.index).collect()) } };
+                let source = if path.is_dir() {
+                    ImportSource::MorphFolder(path.clone())
+                } else {
+                    ImportSource::Npy {
+                        path: path.clone(),
+                        views: Some(views.cameras.iter().map(|c| c.index).collect()),
+                    }
+                };
                 let r = import(&source).map_err(|e| e.to_string())?;
                 let cams: Vec<usize> = r.views.iter().map(|v| v.camera.index).collect();
                 let expected: Vec<usize> = views.cameras.iter().map(|c| c.index).collect();
@@ -114,7 +136,14 @@ impl Stage for MorphStage {
                     return Err(format!("{}: views {cams:?}, the rendered views are {expected:?}", path.display()));
                 }
                 if r.size != [views.settings.size, views.settings.size] {
-                    return Err(format!("{}: frames are {}x{}, the views {}x{}", path.display(), r.size[0], r.size[1], views.settings.size, views.settings.size));
+                    return Err(format!(
+                        "{}: frames are {}x{}, the views {}x{}",
+                        path.display(),
+                        r.size[0],
+                        r.size[1],
+                        views.settings.size,
+                        views.settings.size
+                    ));
                 }
                 Ok(r)
             }

@@ -30,7 +30,8 @@ impl Stage for RefineStage {
 
     fn current_key(doc: &Document) -> Option<u64> {
         // Only a finished flow is refined.
-        (doc.flow.cache.is_some() && doc.flow.finished && doc.flow.running.is_none()).then_some(doc.flow.cache_generation)
+        (doc.flow.cache.is_some() && doc.flow.finished && doc.flow.running.is_none())
+            .then_some(doc.flow.cache_generation)
     }
     fn slot(doc: &Document) -> Option<&StageSlot<Self>> {
         Some(&doc.refine)
@@ -48,7 +49,15 @@ impl Stage for RefineStage {
         let Mesh { positions: target_positions, faces: target_faces, .. } = t.aligned(&doc.state.alignment);
         Ok(Box::new(move |ctl| {
             let end = cache.sample(1.0);
-            Ok(refine_mesh(&rest, &faces, &end, &target_positions, &target_faces, &RefineSettings::default(), ctl.cancel_flag()))
+            Ok(refine_mesh(
+                &rest,
+                &faces,
+                &end,
+                &target_positions,
+                &target_faces,
+                &RefineSettings::default(),
+                ctl.cancel_flag(),
+            ))
         }))
     }
 
@@ -56,7 +65,10 @@ impl Stage for RefineStage {
         match output {
             Some(r) if !r.cancelled => {
                 doc.flow.data.refine_report = Some((r.chamfer_before, r.chamfer_after, r.iterations));
-                doc.info(format!("refinement: Chamfer {:.5} -> {:.5} in {} iterations", r.chamfer_before, r.chamfer_after, r.iterations));
+                doc.info(format!(
+                    "refinement: Chamfer {:.5} -> {:.5} in {} iterations",
+                    r.chamfer_before, r.chamfer_after, r.iterations
+                ));
                 doc.flow.data.refined = Some((*key, Arc::new(r.positions)));
                 doc.shown_pose = None;
                 Accepted::Complete

@@ -63,7 +63,9 @@ impl Stage for SplatsStage {
         "Fitting the splats".into()
     }
     fn current_key(doc: &Document) -> Option<SplatsKey> {
-        let morph = doc.morph.result_key.clone().filter(|k| Some(k) == MorphStage::current_key(doc).as_ref() && doc.morph.result.is_some() && doc.morph.finished)?;
+        let morph = doc.morph.result_key.clone().filter(|k| {
+            Some(k) == MorphStage::current_key(doc).as_ref() && doc.morph.result.is_some() && doc.morph.finished
+        })?;
         Some(SplatsKey { morph, settings: doc.state.splats.clone() })
     }
     fn slot(doc: &Document) -> Option<&StageSlot<Self>> {
@@ -88,7 +90,17 @@ impl Stage for SplatsStage {
                     let _ = tx.send(SplatsMessage::Snapshot(Arc::new(m.clone())));
                 }
             };
-            run_splats(&morph, &source.positions, &source.faces, &settings, &ExtractSettings::default(), None, &mut on_progress, ctl.cancel_flag()).map_err(|e| e.to_string())
+            run_splats(
+                &morph,
+                &source.positions,
+                &source.faces,
+                &settings,
+                &ExtractSettings::default(),
+                None,
+                &mut on_progress,
+                ctl.cancel_flag(),
+            )
+            .map_err(|e| e.to_string())
         }))
     }
     fn on_start(slot: &mut StageSlot<Self>) {
@@ -111,7 +123,14 @@ impl Stage for SplatsStage {
     fn progress_text(p: &SplatProgress) -> Option<String> {
         Some(match p.phase {
             SplatPhase::Extract => format!("clouds: frame {}/{}", p.iteration, p.total),
-            phase => format!("{} {}/{} · PSNR {:.1} dB · {} Gaussians", if phase == SplatPhase::Warmup { "warm-up" } else { "fit" }, p.iteration, p.total, p.psnr, p.gaussians),
+            phase => format!(
+                "{} {}/{} · PSNR {:.1} dB · {} Gaussians",
+                if phase == SplatPhase::Warmup { "warm-up" } else { "fit" },
+                p.iteration,
+                p.total,
+                p.psnr,
+                p.gaussians
+            ),
         })
     }
     fn accept(doc: &mut Document, _key: &SplatsKey, output: SplatsResult, end: &JobEnd) -> Accepted {
@@ -121,7 +140,12 @@ impl Stage for SplatsStage {
             return Accepted::Discarded;
         }
         let psnr = output.report["psnr_mean"].as_f64().unwrap_or(0.0);
-        doc.info(format!("splats: {} Gaussians, mean PSNR {psnr:.1} dB, {} clouds of {} points", output.model.len(), output.clouds.len(), output.clouds.first().map_or(0, |c| c.len())));
+        doc.info(format!(
+            "splats: {} Gaussians, mean PSNR {psnr:.1} dB, {} clouds of {} points",
+            output.model.len(),
+            output.clouds.len(),
+            output.clouds.first().map_or(0, |c| c.len())
+        ));
         doc.splats.data.result = Some(Arc::new(output));
         doc.splats.data.result_id += 1;
         Accepted::Complete
@@ -145,7 +169,12 @@ impl Stage for SplatsStage {
                 doc.splats.data.generation += 1;
                 doc.splats.data.result_id += 1;
                 // Current if the morph came back current and the settings match; stale otherwise.
-                let key = SplatsStage::current_key(doc).or_else(|| doc.morph.result_key.clone().map(|morph| SplatsKey { morph, settings: SplatSettings { seed: u64::MAX, ..doc.state.splats.clone() } }));
+                let key = SplatsStage::current_key(doc).or_else(|| {
+                    doc.morph.result_key.clone().map(|morph| SplatsKey {
+                        morph,
+                        settings: SplatSettings { seed: u64::MAX, ..doc.state.splats.clone() },
+                    })
+                });
                 if let Some(k) = key {
                     doc.splats.restore(k, true);
                 }

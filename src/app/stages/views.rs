@@ -118,7 +118,12 @@ impl Stage for ViewsStage {
 
     fn current_key(doc: &Document) -> Option<ViewsKey> {
         let (s, t) = (doc.source.as_ref()?, doc.target.as_ref()?);
-        Some(ViewsKey { source_generation: s.generation, target_generation: t.generation, alignment: doc.state.alignment, settings: doc.state.views })
+        Some(ViewsKey {
+            source_generation: s.generation,
+            target_generation: t.generation,
+            alignment: doc.state.alignment,
+            settings: doc.state.views,
+        })
     }
     fn slot(doc: &Document) -> Option<&StageSlot<Self>> {
         Some(&doc.views)
@@ -128,7 +133,9 @@ impl Stage for ViewsStage {
     }
 
     fn prepare(doc: &Document, key: &ViewsKey, _events: Sender<()>) -> Result<StageWork<Self>, String> {
-        let (Some(s), Some(t)) = (&doc.source, &doc.target) else { return Err("views need a source and a target".into()) };
+        let (Some(s), Some(t)) = (&doc.source, &doc.target) else {
+            return Err("views need a source and a target".into());
+        };
         let source = s.normalized.mesh.clone();
         let target = t.aligned(&key.alignment);
         let gpu = doc.gpu.clone();
@@ -139,8 +146,15 @@ impl Stage for ViewsStage {
                 Some(g) => g.working_or_new().map_err(|e| e.to_string())?,
                 None => GpuContext::headless().map_err(|e| e.to_string())?,
             };
-            render_views(&gpu, &source, &target, &settings, &mut |done, total| ctl.set_progress(done as f32 / total as f32), ctl.cancel_flag())
-                .map_err(|e| e.to_string())
+            render_views(
+                &gpu,
+                &source,
+                &target,
+                &settings,
+                &mut |done, total| ctl.set_progress(done as f32 / total as f32),
+                ctl.cancel_flag(),
+            )
+            .map_err(|e| e.to_string())
         }))
     }
 
@@ -148,7 +162,8 @@ impl Stage for ViewsStage {
     fn session_save(doc: &Document) -> Option<SessionSaver> {
         let (result, sf, tf) = shape_frames(doc)?;
         Some(Box::new(move |ctx| {
-            crate::pipeline::views::write_views(&result, &ctx.dir.join("views"), &sf, &tf).map_err(|e| e.to_string())?;
+            crate::pipeline::views::write_views(&result, &ctx.dir.join("views"), &sf, &tf)
+                .map_err(|e| e.to_string())?;
             Ok(Some(("views", serde_json::json!("views"))))
         }))
     }
@@ -160,7 +175,10 @@ impl Stage for ViewsStage {
         let Some(key) = ViewsStage::current_key(doc) else { return };
         match read_views(&session.dir.join(rel)) {
             Ok((result, alignment)) => {
-                if !session.inputs_changed() && alignment == Some(doc.state.alignment) && result.settings == doc.state.views {
+                if !session.inputs_changed()
+                    && alignment == Some(doc.state.alignment)
+                    && result.settings == doc.state.views
+                {
                     doc.views.data.take(result);
                     doc.views.restore(key, true);
                     doc.info("views restored from the session");
@@ -185,7 +203,11 @@ impl Stage for ViewsStage {
 /// The frames the views are written with (the target's alignment as rendered).
 pub fn shape_frames(doc: &Document) -> Option<(Arc<ViewsResult>, ShapeFrame, ShapeFrame)> {
     let (result, s, t) = (doc.views.result.clone()?, doc.source.as_ref()?, doc.target.as_ref()?);
-    let frame = |sh: &crate::pipeline::inputs::Shape, a: Option<Alignment>| ShapeFrame { path: Some(sh.loaded.path.clone()), normalization: sh.normalized.normalization, alignment: a };
+    let frame = |sh: &crate::pipeline::inputs::Shape, a: Option<Alignment>| ShapeFrame {
+        path: Some(sh.loaded.path.clone()),
+        normalization: sh.normalized.normalization,
+        alignment: a,
+    };
     let alignment = doc.views.result_key.map(|k| k.alignment).unwrap_or(doc.state.alignment);
     Some((result, frame(s, None), frame(t, Some(alignment))))
 }

@@ -8,7 +8,9 @@ use super::*;
 pub(super) fn read_gltf(path: &Path, format: Format, notes: &mut Vec<String>) -> Result<Mesh, MeshIoError> {
     match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| read_gltf_checked(path, format, notes))) {
         Ok(result) => result,
-        Err(_) => Err(parse_err(path, format, "malformed glTF: the parser stopped on an inconsistent document".to_string())),
+        Err(_) => {
+            Err(parse_err(path, format, "malformed glTF: the parser stopped on an inconsistent document".to_string()))
+        }
     }
 }
 
@@ -58,7 +60,9 @@ fn read_gltf_checked(path: &Path, format: Format, notes: &mut Vec<String>) -> Re
                 let count = pos.len();
                 mesh.positions.extend(pos);
                 match reader.read_normals() {
-                    Some(n) if all_normals => normals.extend(n.map(|v| (normal_matrix * Vec3::from(v)).normalize_or(Vec3::Z))),
+                    Some(n) if all_normals => {
+                        normals.extend(n.map(|v| (normal_matrix * Vec3::from(v)).normalize_or(Vec3::Z)))
+                    }
                     _ => all_normals = false,
                 }
                 match reader.read_tex_coords(0) {
@@ -153,7 +157,12 @@ impl Default for GlbBuilder {
 
 impl GlbBuilder {
     pub fn new() -> Self {
-        GlbBuilder { bin: Vec::new(), buffer_views: Vec::new(), accessors: Vec::new(), top_level: serde_json::Map::new() }
+        GlbBuilder {
+            bin: Vec::new(),
+            buffer_views: Vec::new(),
+            accessors: Vec::new(),
+            top_level: serde_json::Map::new(),
+        }
     }
     fn align(&mut self) {
         while !self.bin.len().is_multiple_of(4) {
@@ -269,7 +278,8 @@ pub fn gltf_primitive(mesh: &Mesh, builder: &mut GlbBuilder) -> serde_json::Valu
         prim["indices"] = builder.add_indices(&idx).into();
         prim["mode"] = 4.into();
     }
-    let mut pbr = serde_json::json!({ "baseColorFactor": [1.0, 1.0, 1.0, 1.0], "metallicFactor": 0.0, "roughnessFactor": 1.0 });
+    let mut pbr =
+        serde_json::json!({ "baseColorFactor": [1.0, 1.0, 1.0, 1.0], "metallicFactor": 0.0, "roughnessFactor": 1.0 });
     if let Some(tex) = &mesh.texture {
         let mut png = Vec::new();
         if tex.image.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).is_ok() {

@@ -15,11 +15,11 @@ mod off;
 mod ply;
 
 pub use self::gltf::{GlbBuilder, gltf_primitive};
-pub use self::ply::{PlyEncoding, save_ply};
 use self::gltf::{read_gltf, write_glb};
 use self::obj::{read_obj, write_obj};
 use self::off::{read_off, write_off};
 use self::ply::read_ply;
+pub use self::ply::{PlyEncoding, save_ply};
 
 /// Why a mesh could not be read or written.
 #[derive(Debug, thiserror::Error)]

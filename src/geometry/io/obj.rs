@@ -66,14 +66,17 @@ pub(super) fn read_obj(path: &Path, notes: &mut Vec<String>) -> Result<Mesh, Mes
                                     return Err(parse_err(
                                         path,
                                         Format::Obj,
-                                        format!("line {line_no}: a face refers to a vertex that does not exist (index {i}, {count} defined)"),
+                                        format!(
+                                            "line {line_no}: a face refers to a vertex that does not exist (index {i}, {count} defined)"
+                                        ),
                                     ));
                                 }
                                 Ok(Some(idx as usize))
                             }
                         }
                     };
-                    let p = resolve(parts.next(), positions.len())?.ok_or_else(|| bad(line_no, "face corner without a vertex"))?;
+                    let p = resolve(parts.next(), positions.len())?
+                        .ok_or_else(|| bad(line_no, "face corner without a vertex"))?;
                     let t_idx = resolve(parts.next(), tex.len())?;
                     let n_idx = resolve(parts.next(), norms.len())?;
                     poly.push((p, t_idx, n_idx));
@@ -86,10 +89,9 @@ pub(super) fn read_obj(path: &Path, notes: &mut Vec<String>) -> Result<Mesh, Mes
                 }
             }
             "mtllib" => mtllibs.extend(toks.map(str::to_string)),
-            "usemtl"
-                if first_material.is_none() => {
-                    first_material = toks.next().map(str::to_string);
-                }
+            "usemtl" if first_material.is_none() => {
+                first_material = toks.next().map(str::to_string);
+            }
             "o" if name.is_empty() => name = toks.collect::<Vec<_>>().join(" "),
             // Groups, smoothing groups, lines, points, curves: nothing registration uses.
             _ => {}
@@ -101,7 +103,8 @@ pub(super) fn read_obj(path: &Path, notes: &mut Vec<String>) -> Result<Mesh, Mes
     let mut vertex_uv: Vec<Option<usize>> = vec![None; file_vertices];
     let mut vertex_n: Vec<Option<usize>> = vec![None; file_vertices];
     let mut claimed = vec![false; file_vertices];
-    let mut extra: std::collections::HashMap<(usize, Option<usize>, Option<usize>), u32> = std::collections::HashMap::new();
+    let mut extra: std::collections::HashMap<(usize, Option<usize>, Option<usize>), u32> =
+        std::collections::HashMap::new();
     let mut mesh = Mesh { name, ..Default::default() };
     mesh.positions = positions;
     let mut faces = Vec::with_capacity(corners.len());
@@ -178,9 +181,7 @@ pub(super) fn write_obj(mesh: &Mesh, path: &Path) -> Result<(), MeshIoError> {
     if let Some(tex) = &mesh.texture {
         let tex_name = format!("{stem}_diffuse.png");
         atomic_write(&dir.join(&tex_name), |w| {
-            tex.image
-                .write_to(w, image::ImageFormat::Png)
-                .map_err(|e| std::io::Error::other(e.to_string()))
+            tex.image.write_to(w, image::ImageFormat::Png).map_err(|e| std::io::Error::other(e.to_string()))
         })
         .map_err(io_err(path))?;
         let name = format!("{stem}.mtl");

@@ -1,7 +1,7 @@
 //! OFF (SHREC'07 style): polygons fan-triangulated, COFF colours.
 
-use super::*;
 use super::ply::push_polygon;
+use super::*;
 pub(super) fn read_off(path: &Path) -> Result<Mesh, MeshIoError> {
     let file = fs::File::open(path).map_err(io_err(path))?;
     let mut lines = Vec::new();
@@ -41,7 +41,8 @@ pub(super) fn read_off(path: &Path) -> Result<Mesh, MeshIoError> {
     let mut mesh = Mesh::default();
     let mut colors = Vec::new();
     for i in 0..nv {
-        let line = it.next().ok_or_else(|| parse_err(path, Format::Off, format!("file ends after {i} of {nv} vertices")))?;
+        let line =
+            it.next().ok_or_else(|| parse_err(path, Format::Off, format!("file ends after {i} of {nv} vertices")))?;
         let vals: Vec<f32> = line
             .split_whitespace()
             .map(|t| t.parse::<f32>())
@@ -59,7 +60,8 @@ pub(super) fn read_off(path: &Path) -> Result<Mesh, MeshIoError> {
         }
     }
     for fi in 0..nf {
-        let line = it.next().ok_or_else(|| parse_err(path, Format::Off, format!("file ends after {fi} of {nf} faces")))?;
+        let line =
+            it.next().ok_or_else(|| parse_err(path, Format::Off, format!("file ends after {fi} of {nf} faces")))?;
         let mut toks = line.split_whitespace();
         let n: usize = toks
             .next()
@@ -73,7 +75,8 @@ pub(super) fn read_off(path: &Path) -> Result<Mesh, MeshIoError> {
         if poly.len() != n {
             return Err(parse_err(path, Format::Off, format!("face {fi} lists {} of {n} indices", poly.len())));
         }
-        push_polygon(&mut mesh.faces, &poly, nv, fi).map_err(|problem| MeshIoError::Invalid { path: path.to_path_buf(), problem })?;
+        push_polygon(&mut mesh.faces, &poly, nv, fi)
+            .map_err(|problem| MeshIoError::Invalid { path: path.to_path_buf(), problem })?;
     }
     if with_color {
         mesh.colors = Some(colors);

@@ -38,7 +38,12 @@ fn prop_list(p: &Property) -> Option<Vec<i64>> {
 }
 
 /// Fan-triangulate a polygon, checking every index against the vertex count.
-pub(super) fn push_polygon(faces: &mut Vec<[u32; 3]>, poly: &[i64], vertex_count: usize, face_no: usize) -> Result<(), InvalidMesh> {
+pub(super) fn push_polygon(
+    faces: &mut Vec<[u32; 3]>,
+    poly: &[i64],
+    vertex_count: usize,
+    face_no: usize,
+) -> Result<(), InvalidMesh> {
     for &i in poly {
         if i < 0 || i as usize >= vertex_count {
             return Err(InvalidMesh::FaceIndexOutOfRange { face: face_no, index: i, vertex_count });
@@ -55,13 +60,14 @@ pub(super) fn read_ply(path: &Path) -> Result<Mesh, MeshIoError> {
     let mut reader = BufReader::new(file);
     let parser = ply_rs_bw::parser::Parser::<ply::DefaultElement>::new();
     let parsed = parser.read_ply(&mut reader).map_err(|e| parse_err(path, Format::Ply, e.to_string()))?;
-    let vertices = parsed
-        .payload
-        .get("vertex")
-        .ok_or_else(|| parse_err(path, Format::Ply, "no 'vertex' element"))?;
+    let vertices = parsed.payload.get("vertex").ok_or_else(|| parse_err(path, Format::Ply, "no 'vertex' element"))?;
     let declared = parsed.header.elements.get("vertex").map(|e| e.count).unwrap_or(0);
     if vertices.len() != declared {
-        return Err(parse_err(path, Format::Ply, format!("header declares {declared} vertices, file holds {}", vertices.len())));
+        return Err(parse_err(
+            path,
+            Format::Ply,
+            format!("header declares {declared} vertices, file holds {}", vertices.len()),
+        ));
     }
     let mut mesh = Mesh::default();
     let get = |v: &ply::DefaultElement, names: &[&str]| names.iter().find_map(|n| v.get(*n).and_then(prop_f32));
@@ -77,14 +83,21 @@ pub(super) fn read_ply(path: &Path) -> Result<Mesh, MeshIoError> {
         mesh.normals = Some(
             vertices
                 .iter()
-                .map(|v| Vec3::new(get(v, &["nx"]).unwrap_or(0.0), get(v, &["ny"]).unwrap_or(0.0), get(v, &["nz"]).unwrap_or(0.0)))
+                .map(|v| {
+                    Vec3::new(
+                        get(v, &["nx"]).unwrap_or(0.0),
+                        get(v, &["ny"]).unwrap_or(0.0),
+                        get(v, &["nz"]).unwrap_or(0.0),
+                    )
+                })
                 .collect(),
         );
     }
     const U: [&str; 3] = ["s", "u", "texture_u"];
     const V: [&str; 3] = ["t", "v", "texture_v"];
     if has(&U) && has(&V) {
-        mesh.uvs = Some(vertices.iter().map(|v| Vec2::new(get(v, &U).unwrap_or(0.0), get(v, &V).unwrap_or(0.0))).collect());
+        mesh.uvs =
+            Some(vertices.iter().map(|v| Vec2::new(get(v, &U).unwrap_or(0.0), get(v, &V).unwrap_or(0.0))).collect());
     }
     if has(&["red"]) && has(&["green"]) && has(&["blue"]) {
         let c = |v: &ply::DefaultElement, n: &str| v.get(n).and_then(prop_color).unwrap_or(0.0);

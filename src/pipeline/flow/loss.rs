@@ -3,9 +3,9 @@
 //! energy against the rest shape with per-vertex best-fit rotations.
 
 use crate::geometry::spatial::PointIndex;
-use glam::Vec3;
 use burn::prelude::*;
 use burn::tensor::TensorData;
+use glam::Vec3;
 use nalgebra::Matrix3;
 use rayon::prelude::*;
 
@@ -49,10 +49,14 @@ pub fn chamfer(pred: Tensor<2>, target: &CloudTarget) -> Tensor<1> {
     let device = pred.device();
     let pred_points = tensor_points(&pred);
     let to_target: Vec<usize> = target.index.nearest_all(&pred_points).into_iter().map(|(i, _)| i).collect();
-    let forward = (pred.clone() - target.tensor.clone().select(0, index_tensor(&to_target, &device))).powi_scalar(2).sum_dim(1).mean();
+    let forward = (pred.clone() - target.tensor.clone().select(0, index_tensor(&to_target, &device)))
+        .powi_scalar(2)
+        .sum_dim(1)
+        .mean();
     let Some(pred_index) = PointIndex::new(&pred_points) else { return forward };
     let to_pred: Vec<usize> = pred_index.nearest_all(&target.points).into_iter().map(|(i, _)| i).collect();
-    let backward = (pred.select(0, index_tensor(&to_pred, &device)) - target.tensor.clone()).powi_scalar(2).sum_dim(1).mean();
+    let backward =
+        (pred.select(0, index_tensor(&to_pred, &device)) - target.tensor.clone()).powi_scalar(2).sum_dim(1).mean();
     forward + backward
 }
 
@@ -81,7 +85,11 @@ impl Neighbourhood {
                 .enumerate()
                 .flat_map_iter(|(i, q)| {
                     let n = std::num::NonZeroUsize::new(k).unwrap_or(std::num::NonZeroUsize::MIN);
-                    tree.query(q).nearest_n::<kiddo::SquaredEuclidean<f32>>(n).execute().into_iter().map(move |r| (i, r.item as usize))
+                    tree.query(q)
+                        .nearest_n::<kiddo::SquaredEuclidean<f32>>(n)
+                        .execute()
+                        .into_iter()
+                        .map(move |r| (i, r.item as usize))
                 })
                 .collect(),
             Err(_) => Vec::new(),
@@ -156,7 +164,8 @@ pub fn best_fit_rotations(current: &[Vec3], nb: &Neighbourhood) -> Vec<Matrix3<f
     for &(i, j) in &nb.pairs {
         let e_now = current[i] - current[j];
         let e_rest = nb.rest[i] - nb.rest[j];
-        cov[i] += nalgebra::Vector3::new(e_now.x, e_now.y, e_now.z) * nalgebra::Vector3::new(e_rest.x, e_rest.y, e_rest.z).transpose();
+        cov[i] += nalgebra::Vector3::new(e_now.x, e_now.y, e_now.z)
+            * nalgebra::Vector3::new(e_rest.x, e_rest.y, e_rest.z).transpose();
     }
     cov.par_iter().map(crate::geometry::align::nearest_rotation).collect()
 }

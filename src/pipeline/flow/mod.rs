@@ -162,13 +162,21 @@ pub fn train_flow(
         return Err(FlowError::BadInput("source and target need at least 4 points each".into()));
     }
     if settings.hidden == 0 || settings.hidden > 4096 || settings.points == 0 {
-        return Err(FlowError::BadInput(format!("hidden size {} / points {}: out of range", settings.hidden, settings.points)));
+        return Err(FlowError::BadInput(format!(
+            "hidden size {} / points {}: out of range",
+            settings.hidden, settings.points
+        )));
     }
     if let Some(g) = guidance.iter().find(|g| !(g.time > 0.0 && g.time < 1.0) || g.points.is_empty()) {
-        return Err(FlowError::BadInput(format!("guidance cloud at time {} must lie strictly between 0 and 1 and hold points", g.time)));
+        return Err(FlowError::BadInput(format!(
+            "guidance cloud at time {} must lie strictly between 0 and 1 and hold points",
+            g.time
+        )));
     }
     match (settings.trainer, fast::supports(&settings.solver)) {
-        (Trainer::Fast, Some(steps_per_unit)) => train_flow_fast(source, source_faces, target, guidance, settings, steps_per_unit, on_progress, cancel),
+        (Trainer::Fast, Some(steps_per_unit)) => {
+            train_flow_fast(source, source_faces, target, guidance, settings, steps_per_unit, on_progress, cancel)
+        }
         _ => train_flow_burn(source, source_faces, target, guidance, settings, on_progress, cancel),
     }
 }
@@ -182,8 +190,17 @@ struct Problem {
     neighbourhood: Neighbourhood,
 }
 
-fn problem(source: &[Vec3], source_faces: &[[u32; 3]], target: &[Vec3], guidance: &[GuidanceCloud], settings: &FlowSettings, device: &Device) -> Problem {
-    let sample = |pts: &[Vec3]| -> Vec<Vec3> { farthest_point_sampling(pts, settings.points, 0).into_iter().map(|i| pts[i]).collect() };
+fn problem(
+    source: &[Vec3],
+    source_faces: &[[u32; 3]],
+    target: &[Vec3],
+    guidance: &[GuidanceCloud],
+    settings: &FlowSettings,
+    device: &Device,
+) -> Problem {
+    let sample = |pts: &[Vec3]| -> Vec<Vec3> {
+        farthest_point_sampling(pts, settings.points, 0).into_iter().map(|i| pts[i]).collect()
+    };
     let all_vertices = settings.points >= source.len();
     let train_src = sample(source);
     let neighbourhood = if all_vertices && !source_faces.is_empty() {
@@ -196,7 +213,13 @@ fn problem(source: &[Vec3], source_faces: &[[u32; 3]], target: &[Vec3], guidance
     let mut times = vec![0.0f32];
     times.extend(sorted.iter().map(|g| g.time));
     times.push(1.0);
-    Problem { intermediates: sorted.iter().map(|g| sample(&g.points)).collect(), target: sample(target), train_src, times, neighbourhood }
+    Problem {
+        intermediates: sorted.iter().map(|g| sample(&g.points)).collect(),
+        target: sample(target),
+        train_src,
+        times,
+        neighbourhood,
+    }
 }
 
 /// The fast path's side of one training problem: the clouds with their indices.
@@ -267,7 +290,8 @@ fn train_flow_fast(
     let device = crate::pipeline::burn_device().map_err(FlowError::BadInput)?;
     let fp = FastProblem::new(problem(source, source_faces, target, guidance, settings, &device))?;
     let mut batch = fp.batch(settings, steps_per_unit);
-    let mut net = fast::FastNet::from_weights(&FlowNet::new(settings.hidden, settings.layers, settings.seed, &device).snapshot());
+    let mut net =
+        fast::FastNet::from_weights(&FlowNet::new(settings.hidden, settings.layers, settings.seed, &device).snapshot());
     let mut adam = fast::Adam::new(net.params.len());
     let mut workspace = fast::Workspace::default();
     let (history, cancelled) = training_loop(settings, on_progress, cancel, &mut |step, lr, preview| {
@@ -298,7 +322,8 @@ fn train_flow_fast(
 /// One training step as a trainer runs it: given the step number, the learning rate and whether a preview is
 /// wanted, the step's loss terms (and the updated network's snapshot when asked), or None when
 /// the loss or its gradient is not finite.
-type TrainStep<'a> = dyn FnMut(usize, f64, bool) -> Result<Option<(TrainProgress, Option<FlowWeights>)>, FlowError> + 'a;
+type TrainStep<'a> =
+    dyn FnMut(usize, f64, bool) -> Result<Option<(TrainProgress, Option<FlowWeights>)>, FlowError> + 'a;
 
 /// What both trainers share around their step: cancel, the learning-rate schedule, step
 /// numbers, divergence, previews, history. Returns the history and whether it was cancelled.
@@ -315,7 +340,9 @@ fn training_loop(
         }
         let lr = learning_rate(settings, step);
         let wants_preview = settings.preview_every > 0 && (step + 1) % settings.preview_every == 0;
-        let Some((mut progress, preview)) = step_fn(step, lr, wants_preview)? else { return Err(FlowError::Diverged(step)) };
+        let Some((mut progress, preview)) = step_fn(step, lr, wants_preview)? else {
+            return Err(FlowError::Diverged(step));
+        };
         progress.step = step + 1;
         progress.learning_rate = lr;
         on_progress(&progress, preview.as_ref());
@@ -336,7 +363,8 @@ struct BurnProblem {
 
 impl BurnProblem {
     fn new(pb: Problem, device: &Device) -> Result<BurnProblem, FlowError> {
-        let cloud = |pts: Vec<Vec3>| CloudTarget::new(pts, device).ok_or_else(|| FlowError::BadInput("empty cloud".into()));
+        let cloud =
+            |pts: Vec<Vec3>| CloudTarget::new(pts, device).ok_or_else(|| FlowError::BadInput("empty cloud".into()));
         Ok(BurnProblem {
             src_tensor: points_tensor(&pb.train_src, device),
             source_target: cloud(pb.train_src)?,
@@ -349,7 +377,11 @@ impl BurnProblem {
 }
 
 /// The training loss on the burn graph, with its terms as numbers.
-fn burn_loss(net: &FlowNet, bp: &BurnProblem, settings: &FlowSettings) -> Result<(Tensor<1>, TrainProgress), FlowError> {
+fn burn_loss(
+    net: &FlowNet,
+    bp: &BurnProblem,
+    settings: &FlowSettings,
+) -> Result<(Tensor<1>, TrainProgress), FlowError> {
     let end_time = if settings.learn_end_time { net.end_time() } else { net.end_time().detach() };
     let end_time_2d = end_time.clone().unsqueeze_dim::<2>(0);
     let f = |x: Tensor<2>, s: f32| net.velocity(x, end_time.clone() * s) * end_time_2d.clone();
@@ -430,7 +462,8 @@ fn train_flow_burn(
         net = Some(updated);
         Ok(Some((progress, snapshot)))
     })?;
-    let weights = net.map(|n| n.snapshot()).ok_or_else(|| FlowError::BadInput("the network was lost in a failed step".into()))?;
+    let weights =
+        net.map(|n| n.snapshot()).ok_or_else(|| FlowError::BadInput("the network was lost in a failed step".into()))?;
     Ok(TrainOutcome { weights, history, cancelled, seconds: started.elapsed().as_secs_f64() })
 }
 
@@ -451,15 +484,22 @@ pub fn compare_gradients(
     let (total, progress) = burn_loss(&net, &bp, settings)?;
     let grads = total.backward();
     let burn_grad = net.flat_gradient(&grads);
-    let steps_per_unit = fast::supports(&settings.solver).ok_or_else(|| FlowError::BadInput("the fast path runs RK4 only".into()))?;
+    let steps_per_unit =
+        fast::supports(&settings.solver).ok_or_else(|| FlowError::BadInput("the fast path runs RK4 only".into()))?;
     let fp = FastProblem::new(problem(source, source_faces, target, guidance, settings, &device))?;
-    let fast_result = fast::loss_and_gradient(&fast::FastNet::from_weights(weights), &fp.batch(settings, steps_per_unit));
+    let fast_result =
+        fast::loss_and_gradient(&fast::FastNet::from_weights(weights), &fp.batch(settings, steps_per_unit));
     Ok(((progress, burn_grad), fast_result))
 }
 
 /// Evaluate the trained flow's states at `times` for `points` on the burn side (used by tests
 /// to check the plain evaluator against the training graph).
-pub fn states_with_net(net: &FlowNet, points: &[Vec3], times: &[f32], solver: &Solver) -> Result<Vec<Vec<Vec3>>, FlowError> {
+pub fn states_with_net(
+    net: &FlowNet,
+    points: &[Vec3],
+    times: &[f32],
+    solver: &Solver,
+) -> Result<Vec<Vec<Vec3>>, FlowError> {
     let device = crate::pipeline::burn_device().map_err(FlowError::BadInput)?.autodiff();
     let end_time = net.end_time();
     let end_time_2d = end_time.clone().unsqueeze_dim::<2>(0);

@@ -125,7 +125,10 @@ impl FlowNet {
             .layers
             .iter()
             .map(|l| ConcatSquash {
-                w: Param::from_tensor(Tensor::<2>::from_data(TensorData::new(l.w.clone(), [l.inputs, l.outputs]), device)),
+                w: Param::from_tensor(Tensor::<2>::from_data(
+                    TensorData::new(l.w.clone(), [l.inputs, l.outputs]),
+                    device,
+                )),
                 b: p1(&l.b),
                 gate_w: p1(&l.gate_w),
                 gate_b: p1(&l.gate_b),
@@ -212,11 +215,21 @@ impl FlowNet {
         let mut out = Vec::new();
         let push2 = |p: &Param<Tensor<2>>, out: &mut Vec<f32>| {
             let n = p.val().dims().iter().product::<usize>();
-            out.extend(p.val().grad(grads).and_then(|g| g.into_data().try_to_vec::<f32>().ok()).unwrap_or_else(|| vec![0.0; n]));
+            out.extend(
+                p.val()
+                    .grad(grads)
+                    .and_then(|g| g.into_data().try_to_vec::<f32>().ok())
+                    .unwrap_or_else(|| vec![0.0; n]),
+            );
         };
         let push1 = |p: &Param<Tensor<1>>, out: &mut Vec<f32>| {
             let n = p.val().dims()[0];
-            out.extend(p.val().grad(grads).and_then(|g| g.into_data().try_to_vec::<f32>().ok()).unwrap_or_else(|| vec![0.0; n]));
+            out.extend(
+                p.val()
+                    .grad(grads)
+                    .and_then(|g| g.into_data().try_to_vec::<f32>().ok())
+                    .unwrap_or_else(|| vec![0.0; n]),
+            );
         };
         for l in &self.layers {
             push2(&l.w, &mut out);

@@ -67,7 +67,9 @@ pub fn integrate(
                     }
                     y
                 }
-                Solver::Dopri5 { atol, rtol, max_steps } => dopri5_segment(f, x, s, t, atol, rtol, max_steps, &mut h_adaptive, &mut stats)?,
+                Solver::Dopri5 { atol, rtol, max_steps } => {
+                    dopri5_segment(f, x, s, t, atol, rtol, max_steps, &mut h_adaptive, &mut stats)?
+                }
             };
             s = t;
         }
@@ -96,7 +98,8 @@ const A: [&[f32]; 7] = [
     &[35.0 / 384.0, 0.0, 500.0 / 1113.0, 125.0 / 192.0, -2187.0 / 6784.0, 11.0 / 84.0],
 ];
 /// Fifth-order weights minus the embedded fourth-order ones: the local error estimate.
-const E: [f32; 7] = [71.0 / 57600.0, 0.0, -71.0 / 16695.0, 71.0 / 1920.0, -17253.0 / 339200.0, 22.0 / 525.0, -1.0 / 40.0];
+const E: [f32; 7] =
+    [71.0 / 57600.0, 0.0, -71.0 / 16695.0, 71.0 / 1920.0, -17253.0 / 339200.0, 22.0 / 525.0, -1.0 / 40.0];
 
 #[allow(clippy::too_many_arguments)]
 fn dopri5_segment(

@@ -100,7 +100,9 @@ impl FlowWeights {
     pub fn save(&self, weights_path: &Path, config_path: &Path) -> Result<(), WeightsError> {
         let err = |path: &Path, e: String| WeightsError::File { path: path.to_path_buf(), message: e };
         let mut tensors: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
-        let mut push = |name: String, shape: Vec<usize>, data: &[f32]| tensors.push((name, shape, bytemuck::cast_slice(data).to_vec()));
+        let mut push = |name: String, shape: Vec<usize>, data: &[f32]| {
+            tensors.push((name, shape, bytemuck::cast_slice(data).to_vec()))
+        };
         for (i, l) in self.layers.iter().enumerate() {
             push(format!("layers.{i}.weight"), vec![l.inputs, l.outputs], &l.w);
             push(format!("layers.{i}.bias"), vec![l.outputs], &l.b);
@@ -115,14 +117,22 @@ impl FlowWeights {
         push("end_time".into(), vec![1], &[self.end_time]);
         let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
             .iter()
-            .map(|(n, s, d)| safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), d).map(|v| (n.clone(), v)))
+            .map(|(n, s, d)| {
+                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), d).map(|v| (n.clone(), v))
+            })
             .collect::<Result<_, _>>()
             .map_err(|e| err(weights_path, e.to_string()))?;
         let bytes = safetensors::serialize(views, None).map_err(|e| err(weights_path, e.to_string()))?;
-        crate::geometry::io::atomic_write(weights_path, |w| std::io::Write::write_all(w, &bytes)).map_err(|e| err(weights_path, e.to_string()))?;
-        let config = FlowConfig { hidden: self.hidden(), layers: self.layers.len(), format: "srif-flow/1 (ConcatSquash, tanh, per-axis affine in/out, learnable T)".into() };
+        crate::geometry::io::atomic_write(weights_path, |w| std::io::Write::write_all(w, &bytes))
+            .map_err(|e| err(weights_path, e.to_string()))?;
+        let config = FlowConfig {
+            hidden: self.hidden(),
+            layers: self.layers.len(),
+            format: "srif-flow/1 (ConcatSquash, tanh, per-axis affine in/out, learnable T)".into(),
+        };
         let json = serde_json::to_string_pretty(&config).map_err(|e| err(config_path, e.to_string()))?;
-        crate::geometry::io::atomic_write(config_path, |w| std::io::Write::write_all(w, json.as_bytes())).map_err(|e| err(config_path, e.to_string()))
+        crate::geometry::io::atomic_write(config_path, |w| std::io::Write::write_all(w, json.as_bytes()))
+            .map_err(|e| err(config_path, e.to_string()))
     }
 
     /// Load what [`save`](Self::save) wrote.
@@ -135,10 +145,14 @@ impl FlowWeights {
             if view.dtype() != safetensors::Dtype::F32 {
                 return Err(err(format!("{name}: expected f32, found {:?}", view.dtype())));
             }
-            let data: Vec<f32> = view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+            let data: Vec<f32> =
+                view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
             map.insert(name, (view.shape().to_vec(), data));
         }
-        let take = |map: &mut HashMap<String, (Vec<usize>, Vec<f32>)>, name: &str, len: Option<usize>| -> Result<(Vec<usize>, Vec<f32>), WeightsError> {
+        let take = |map: &mut HashMap<String, (Vec<usize>, Vec<f32>)>,
+                    name: &str,
+                    len: Option<usize>|
+         -> Result<(Vec<usize>, Vec<f32>), WeightsError> {
             let (shape, data) = map.remove(name).ok_or_else(|| err(format!("missing tensor {name}")))?;
             if let Some(n) = len
                 && data.len() != n
@@ -162,7 +176,8 @@ impl FlowWeights {
                 return Err(err(format!("layers.{i}.weight: shape {shape:?} does not follow the previous layer")));
             }
             prev_out = outputs;
-            let get = |map: &mut HashMap<_, _>, n: &str| take(map, &format!("layers.{i}.{n}"), Some(outputs)).map(|(_, d)| d);
+            let get =
+                |map: &mut HashMap<_, _>, n: &str| take(map, &format!("layers.{i}.{n}"), Some(outputs)).map(|(_, d)| d);
             layers.push(LayerWeights {
                 inputs,
                 outputs,
@@ -197,6 +212,11 @@ impl FlowWeights {
 #[inline]
 pub fn tanh_via_exp(x: f32) -> f32 {
     // 2 sigmoid(2x) - 1, with the sigmoid written so that exp never overflows.
-    let s = if x >= 0.0 { 1.0 / (1.0 + (-2.0 * x).exp()) } else { let e = (2.0 * x).exp(); e / (1.0 + e) };
+    let s = if x >= 0.0 {
+        1.0 / (1.0 + (-2.0 * x).exp())
+    } else {
+        let e = (2.0 * x).exp();
+        e / (1.0 + e)
+    };
     2.0 * s - 1.0
 }

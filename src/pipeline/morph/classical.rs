@@ -7,7 +7,10 @@
 //! averaged) is kept for comparison: where the flows disagree it shows both shapes as ghosts.
 //! Deterministic; views run in parallel.
 
-use super::flow2d::{FlowField, FlowParams, bilinear, estimate_flow, features, fill_inconsistent, foreground, inconsistent, invertible_inverse, signed_distance, silhouette_affine};
+use super::flow2d::{
+    FlowField, FlowParams, bilinear, estimate_flow, features, fill_inconsistent, foreground, inconsistent,
+    invertible_inverse, signed_distance, silhouette_affine,
+};
 use super::{MorphError, MorphFrames, Morpher, ViewPair};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -51,7 +54,12 @@ pub struct PairFlows {
 }
 
 /// Both directions' flows of one view pair, made consistent.
-pub fn pair_flows(a: &image::RgbaImage, b: &image::RgbaImage, params: &FlowParams, cancel: &AtomicBool) -> Option<PairFlows> {
+pub fn pair_flows(
+    a: &image::RgbaImage,
+    b: &image::RgbaImage,
+    params: &FlowParams,
+    cancel: &AtomicBool,
+) -> Option<PairFlows> {
     let (ma, mb) = (foreground(a), foreground(b));
     let (fa, fb) = (features(a, &ma, params.edge_is_boundary), features(b, &mb, params.edge_is_boundary));
     let start = if params.affine_start { silhouette_affine(&fa, &fb, &ma, &mb) } else { None };
@@ -78,7 +86,9 @@ fn splat(img: &image::RgbaImage, mask: &[bool], flow: &FlowField, t: f32, share:
             let (fx, fy) = (px - x0, py - y0);
             let c = img.get_pixel(x as u32, y as u32).0;
             let m = if mask[i] { 1.0 } else { 0.0 };
-            for (dx, dy, wgt) in [(0, 0, (1.0 - fx) * (1.0 - fy)), (1, 0, fx * (1.0 - fy)), (0, 1, (1.0 - fx) * fy), (1, 1, fx * fy)] {
+            for (dx, dy, wgt) in
+                [(0, 0, (1.0 - fx) * (1.0 - fy)), (1, 0, fx * (1.0 - fy)), (0, 1, (1.0 - fx) * fy), (1, 1, fx * fy)]
+            {
                 let (tx, ty) = (x0 as i64 + dx, y0 as i64 + dy);
                 if wgt <= 1e-6 || tx < 0 || ty < 0 || tx >= w as i64 || ty >= h as i64 {
                     continue;
@@ -97,14 +107,21 @@ fn splat(img: &image::RgbaImage, mask: &[bool], flow: &FlowField, t: f32, share:
 
 /// The splat blend's in-between image at `alpha` and its mask: both images forward-splatted
 /// along their own flows and averaged.
-pub fn splat_blend_at(a: &image::RgbaImage, b: &image::RgbaImage, ab: &FlowField, ba: &FlowField, alpha: f32) -> (image::RgbaImage, image::GrayImage) {
+pub fn splat_blend_at(
+    a: &image::RgbaImage,
+    b: &image::RgbaImage,
+    ab: &FlowField,
+    ba: &FlowField,
+    alpha: f32,
+) -> (image::RgbaImage, image::GrayImage) {
     let (w, h) = (ab.width, ab.height);
     let (ma, mb) = (foreground(a), foreground(b));
     let mut acc = vec![[0.0f32; 5]; w * h];
     splat(a, &ma, ab, alpha, 1.0 - alpha, &mut acc);
     splat(b, &mb, ba, 1.0 - alpha, alpha, &mut acc);
     // Holes (stretched regions) take their neighbours' average until none is left.
-    let mut filled: Vec<Option<[f32; 4]>> = acc.iter().map(|a| (a[4] > 1e-3).then(|| [a[0] / a[4], a[1] / a[4], a[2] / a[4], a[3] / a[4]])).collect();
+    let mut filled: Vec<Option<[f32; 4]>> =
+        acc.iter().map(|a| (a[4] > 1e-3).then(|| [a[0] / a[4], a[1] / a[4], a[2] / a[4], a[3] / a[4]])).collect();
     for _ in 0..(w + h) {
         let holes: Vec<usize> = (0..w * h).filter(|&i| filled[i].is_none()).collect();
         if holes.is_empty() {
@@ -286,7 +303,13 @@ pub fn drop_small_components(mask: &mut [bool], w: usize, h: usize, min_share: f
 /// converged, its pixel passed the forward-backward check). Along that single map the two signed
 /// distances are interpolated (the frame's silhouette is their zero set, so a correspondence that
 /// is slightly off still gives one shape instead of two overlapping ones) and so are the colours.
-pub fn coherent_blend_at(a: &ShapePlanes, b: &ShapePlanes, flows: &PairFlows, alpha: f32, min_component: f32) -> (image::RgbaImage, image::GrayImage) {
+pub fn coherent_blend_at(
+    a: &ShapePlanes,
+    b: &ShapePlanes,
+    flows: &PairFlows,
+    alpha: f32,
+    min_component: f32,
+) -> (image::RgbaImage, image::GrayImage) {
     let (w, h) = (a.width, a.height);
     let (ab, ba) = (&flows.ab, &flows.ba);
     let samples: Vec<(f32, [f32; 3])> = (0..w * h)
@@ -306,7 +329,9 @@ pub fn coherent_blend_at(a: &ShapePlanes, b: &ShapePlanes, flows: &PairFlows, al
             let (qax, qay) = (px - alpha * u, py - alpha * v);
             let (qbx, qby) = (px + (1.0 - alpha) * u, py + (1.0 - alpha) * v);
             let sdf = (1.0 - alpha) * bilinear(&a.sdf, w, h, qax, qay) + alpha * bilinear(&b.sdf, w, h, qbx, qby);
-            let rgb = [0, 1, 2].map(|k| (1.0 - alpha) * bilinear(&a.rgb[k], w, h, qax, qay) + alpha * bilinear(&b.rgb[k], w, h, qbx, qby));
+            let rgb = [0, 1, 2].map(|k| {
+                (1.0 - alpha) * bilinear(&a.rgb[k], w, h, qax, qay) + alpha * bilinear(&b.rgb[k], w, h, qbx, qby)
+            });
             (sdf, rgb)
         })
         .collect();
@@ -329,7 +354,11 @@ impl ClassicalMorpher {
     /// The morpher before issue #28: the splat blend, silhouettes bounded by the background in
     /// the frame only, the flow started from zero.
     pub fn first_morpher() -> ClassicalMorpher {
-        ClassicalMorpher { blend: Blend::Splat, params: FlowParams { edge_is_boundary: false, affine_start: false, ..FlowParams::default() }, ..ClassicalMorpher::default() }
+        ClassicalMorpher {
+            blend: Blend::Splat,
+            params: FlowParams { edge_is_boundary: false, affine_start: false, ..FlowParams::default() },
+            ..ClassicalMorpher::default()
+        }
     }
 
     /// Every frame of one view pair at `alphas` (the ends are the renders themselves when their
@@ -337,7 +366,10 @@ impl ClassicalMorpher {
     pub fn morph_pair(&self, pair: &ViewPair, alphas: &[f32], cancel: &AtomicBool) -> Option<MorphFrames> {
         let flows = pair_flows(&pair.source, &pair.target, &self.params, cancel)?;
         let planes = match self.blend {
-            Blend::Coherent => Some((ShapePlanes::new(&pair.source, self.params.edge_is_boundary), ShapePlanes::new(&pair.target, self.params.edge_is_boundary))),
+            Blend::Coherent => Some((
+                ShapePlanes::new(&pair.source, self.params.edge_is_boundary),
+                ShapePlanes::new(&pair.target, self.params.edge_is_boundary),
+            )),
             Blend::Splat => None,
         };
         let last = alphas.len().saturating_sub(1);
@@ -369,7 +401,13 @@ impl Morpher for ClassicalMorpher {
         serde_json::to_value(self).unwrap_or_default()
     }
 
-    fn morph(&self, pairs: &[ViewPair], alphas: &[f32], progress: &(dyn Fn(usize, usize) + Sync), cancel: &AtomicBool) -> Result<Vec<MorphFrames>, MorphError> {
+    fn morph(
+        &self,
+        pairs: &[ViewPair],
+        alphas: &[f32],
+        progress: &(dyn Fn(usize, usize) + Sync),
+        cancel: &AtomicBool,
+    ) -> Result<Vec<MorphFrames>, MorphError> {
         let done = AtomicUsize::new(0);
         let out: Vec<Option<MorphFrames>> = pairs
             .par_iter()

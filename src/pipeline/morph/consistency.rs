@@ -72,7 +72,11 @@ pub fn morph_consistency(morph: &MorphResult, size: u32, grid: usize) -> Vec<Fra
                 .iter()
                 .map(|view| match view.masks.get(f) {
                     Some(m) => {
-                        let m = if m.dimensions() == (size, size) { m.clone() } else { image::imageops::resize(m, size, size, image::imageops::FilterType::Triangle) };
+                        let m = if m.dimensions() == (size, size) {
+                            m.clone()
+                        } else {
+                            image::imageops::resize(m, size, size, image::imageops::FilterType::Triangle)
+                        };
                         m.pixels().map(|p| p.0[0] > 127).collect()
                     }
                     None => vec![false; (size * size) as usize],
@@ -81,10 +85,12 @@ pub fn morph_consistency(morph: &MorphResult, size: u32, grid: usize) -> Vec<Fra
             let hull: Vec<Vec3> = cells
                 .par_iter()
                 .copied()
-                .filter(|&p| masks.iter().enumerate().all(|(v, m)| {
-                    let px = pixel(v, p);
-                    px == OUTSIDE || m[px as usize]
-                }))
+                .filter(|&p| {
+                    masks.iter().enumerate().all(|(v, m)| {
+                        let px = pixel(v, p);
+                        px == OUTSIDE || m[px as usize]
+                    })
+                })
                 .collect();
             let iou: Vec<f32> = masks
                 .iter()
@@ -107,7 +113,13 @@ pub fn morph_consistency(morph: &MorphResult, size: u32, grid: usize) -> Vec<Fra
                 .collect();
             let iou_min = iou.iter().copied().fold(1.0f32, f32::min);
             let iou_mean = iou.iter().sum::<f32>() / iou.len().max(1) as f32;
-            FrameConsistency { alpha: morph.alphas.get(f).copied().unwrap_or(0.0), iou, iou_min, iou_mean, hull_cells: hull.len() }
+            FrameConsistency {
+                alpha: morph.alphas.get(f).copied().unwrap_or(0.0),
+                iou,
+                iou_min,
+                iou_mean,
+                hull_cells: hull.len(),
+            }
         })
         .collect()
 }

@@ -51,28 +51,49 @@ impl KnownPair {
     /// the sphere scaled to (1, 1 - 0.55 alpha, 1 - 0.55 alpha).
     pub fn ellipsoids(subdivisions: u32) -> KnownPair {
         let base = crate::geometry::primitives::icosphere(subdivisions);
-        KnownPair { name: "ellipsoids".into(), base, motion: Motion::Scale { from: Vec3::ONE, to: Vec3::new(1.0, 0.45, 0.45) } }
+        KnownPair {
+            name: "ellipsoids".into(),
+            base,
+            motion: Motion::Scale { from: Vec3::ONE, to: Vec3::new(1.0, 0.45, 0.45) },
+        }
     }
 
     /// An ellipsoid (0.55, 0.35, 0.3) moved from x = -0.3 to x = +0.3 and up by 0.1.
     pub fn translated(subdivisions: u32) -> KnownPair {
         let base = scaled(&crate::geometry::primitives::icosphere(subdivisions), Vec3::new(0.55, 0.35, 0.3));
-        KnownPair { name: "translated".into(), base, motion: Motion::Translate { from: Vec3::new(-0.3, -0.05, 0.0), to: Vec3::new(0.3, 0.05, 0.0) } }
+        KnownPair {
+            name: "translated".into(),
+            base,
+            motion: Motion::Translate { from: Vec3::new(-0.3, -0.05, 0.0), to: Vec3::new(0.3, 0.05, 0.0) },
+        }
     }
 
     /// An ellipsoid (0.85, 0.45, 0.3) turned by 50 degrees about an oblique axis.
     pub fn rotated(subdivisions: u32) -> KnownPair {
         let base = scaled(&crate::geometry::primitives::icosphere(subdivisions), Vec3::new(0.85, 0.45, 0.3));
-        KnownPair { name: "rotated".into(), base, motion: Motion::Rotate { axis: Vec3::new(0.3, 1.0, 0.2).normalize(), angle: 50f32.to_radians() } }
+        KnownPair {
+            name: "rotated".into(),
+            base,
+            motion: Motion::Rotate { axis: Vec3::new(0.3, 1.0, 0.2).normalize(), angle: 50f32.to_radians() },
+        }
     }
 
     /// Two meshes with the same faces and vertex order (both in the views' space): the in-between
     /// is the vertex lerp.
     pub fn lerp(name: &str, source: &Mesh, target: &Mesh) -> Result<KnownPair, FidelityError> {
         if source.positions.len() != target.positions.len() || source.faces != target.faces {
-            return Err(FidelityError::Invalid(format!("{name}: a lerp pair needs the same vertices and faces ({} vs {} vertices)", source.positions.len(), target.positions.len())));
+            return Err(FidelityError::Invalid(format!(
+                "{name}: a lerp pair needs the same vertices and faces ({} vs {} vertices)",
+                source.positions.len(),
+                target.positions.len()
+            )));
         }
-        let base = Mesh { name: source.name.clone(), positions: source.positions.clone(), faces: source.faces.clone(), ..Default::default() };
+        let base = Mesh {
+            name: source.name.clone(),
+            positions: source.positions.clone(),
+            faces: source.faces.clone(),
+            ..Default::default()
+        };
         Ok(KnownPair { name: name.into(), base, motion: Motion::Lerp { target: target.positions.clone() } })
     }
 
@@ -91,9 +112,16 @@ impl KnownPair {
                 let q = Quat::from_axis_angle(*axis, angle * alpha);
                 self.base.positions.iter().map(|&p| q * p).collect()
             }
-            Motion::Lerp { target } => self.base.positions.iter().zip(target).map(|(&a, &b)| a.lerp(b, alpha)).collect(),
+            Motion::Lerp { target } => {
+                self.base.positions.iter().zip(target).map(|(&a, &b)| a.lerp(b, alpha)).collect()
+            }
         };
-        Mesh { name: format!("{} at {alpha:.2}", self.name), positions, faces: self.base.faces.clone(), ..Default::default() }
+        Mesh {
+            name: format!("{} at {alpha:.2}", self.name),
+            positions,
+            faces: self.base.faces.clone(),
+            ..Default::default()
+        }
     }
 
     pub fn source(&self) -> Mesh {
@@ -118,7 +146,12 @@ pub struct KnownRenders {
 }
 
 /// Render a known pair by stage 1 at every alpha.
-pub fn render_known(ctx: &GpuContext, pair: &KnownPair, settings: &ViewsSettings, alphas: &[f32]) -> Result<KnownRenders, FidelityError> {
+pub fn render_known(
+    ctx: &GpuContext,
+    pair: &KnownPair,
+    settings: &ViewsSettings,
+    alphas: &[f32],
+) -> Result<KnownRenders, FidelityError> {
     let never = AtomicBool::new(false);
     let views = render_views(ctx, &pair.source(), &pair.target(), settings, &mut |_, _| {}, &never)?;
     let mut truth = Vec::with_capacity(alphas.len());
@@ -143,7 +176,13 @@ impl KnownRenders {
                 masks: self.truth.iter().map(|t| mask_of(&t.color[v])).collect(),
             })
             .collect();
-        MorphResult { views, alphas: self.alphas.clone(), morpher: "known".into(), settings: serde_json::json!({}), size: [size, size] }
+        MorphResult {
+            views,
+            alphas: self.alphas.clone(),
+            morpher: "known".into(),
+            settings: serde_json::json!({}),
+            size: [size, size],
+        }
     }
 
     /// Run a morpher on the pair's views at the known alphas.
@@ -151,13 +190,25 @@ impl KnownRenders {
         let pairs = view_pairs(&self.views);
         let out = morpher.morph(&pairs, &self.alphas, &|_, _| {}, &AtomicBool::new(false))?;
         let size = self.views.settings.size;
-        Ok(MorphResult { views: out, alphas: self.alphas.clone(), morpher: morpher.name().into(), settings: morpher.settings(), size: [size, size] })
+        Ok(MorphResult {
+            views: out,
+            alphas: self.alphas.clone(),
+            morpher: morpher.name().into(),
+            settings: morpher.settings(),
+            size: [size, size],
+        })
     }
 
     /// Every view and frame of `morph` scored against the truth.
     pub fn score(&self, morph: &MorphResult) -> Result<Vec<FrameFidelity>, FidelityError> {
         if morph.views.len() != self.views.cameras.len() || morph.alphas.len() != self.alphas.len() {
-            return Err(FidelityError::Invalid(format!("the morph has {} views x {} frames, the truth {} x {}", morph.views.len(), morph.alphas.len(), self.views.cameras.len(), self.alphas.len())));
+            return Err(FidelityError::Invalid(format!(
+                "the morph has {} views x {} frames, the truth {} x {}",
+                morph.views.len(),
+                morph.alphas.len(),
+                self.views.cameras.len(),
+                self.alphas.len()
+            )));
         }
         let mut out = Vec::new();
         for (v, view) in morph.views.iter().enumerate() {
@@ -192,7 +243,12 @@ pub struct FrameFidelity {
 }
 
 /// Score one frame (`mask`: the frame's foreground) against the truth.
-pub fn frame_fidelity(frame: &image::RgbaImage, mask: &image::GrayImage, truth: &image::RgbaImage, truth_mask: &image::GrayImage) -> FrameFidelity {
+pub fn frame_fidelity(
+    frame: &image::RgbaImage,
+    mask: &image::GrayImage,
+    truth: &image::RgbaImage,
+    truth_mask: &image::GrayImage,
+) -> FrameFidelity {
     let (w, h) = (mask.width() as usize, mask.height() as usize);
     let on: Vec<bool> = mask.pixels().map(|p| p.0[0] > 127).collect();
     let true_on: Vec<bool> = truth_mask.pixels().map(|p| p.0[0] > 127).collect();
@@ -232,7 +288,8 @@ pub struct CloudFidelity {
 }
 
 pub fn cloud_fidelity(cloud: &[Vec3], truth: &Mesh) -> Result<CloudFidelity, FidelityError> {
-    let surface = SurfaceIndex::new(&truth.positions, &truth.faces).ok_or_else(|| FidelityError::Invalid("the true mesh has no vertices".into()))?;
+    let surface = SurfaceIndex::new(&truth.positions, &truth.faces)
+        .ok_or_else(|| FidelityError::Invalid("the true mesh has no vertices".into()))?;
     let points = PointIndex::new(cloud).ok_or_else(|| FidelityError::Invalid("the cloud is empty".into()))?;
     let to: f64 = surface.closest_all(cloud).iter().zip(cloud).map(|(s, &p)| s.point.distance(p) as f64).sum();
     let from: Vec<f32> = points.nearest_all(&truth.positions).iter().map(|&(_, d2)| d2.sqrt()).collect();

@@ -63,7 +63,15 @@ pub struct FlowParams {
 
 impl Default for FlowParams {
     fn default() -> Self {
-        FlowParams { smoothness: 3.0, warps: 3, iterations: 40, coarsest: 12, consistency_px: 1.0, edge_is_boundary: true, affine_start: true }
+        FlowParams {
+            smoothness: 3.0,
+            warps: 3,
+            iterations: 40,
+            coarsest: 12,
+            consistency_px: 1.0,
+            edge_is_boundary: true,
+            affine_start: true,
+        }
     }
 }
 
@@ -171,7 +179,10 @@ pub fn features(rgba: &image::RgbaImage, mask: &[bool], edge_is_boundary: bool) 
     let sdf = signed_distance(mask, w, h, edge_is_boundary);
     let scale = 0.25 * w.min(h) as f32;
     let red: Vec<f32> = rgba.pixels().map(|p| p.0[0] as f32 / 255.0 * scale).collect();
-    let luma: Vec<f32> = rgba.pixels().map(|p| (0.299 * p.0[0] as f32 + 0.587 * p.0[1] as f32 + 0.114 * p.0[2] as f32) / 255.0 * scale).collect();
+    let luma: Vec<f32> = rgba
+        .pixels()
+        .map(|p| (0.299 * p.0[0] as f32 + 0.587 * p.0[1] as f32 + 0.114 * p.0[2] as f32) / 255.0 * scale)
+        .collect();
     Features { width: w, height: h, planes: vec![(sdf, 1.0), (red, 0.5), (luma, 0.5)] }
 }
 
@@ -206,7 +217,13 @@ fn downsample(f: &Features) -> Features {
 
 /// The flow from `a` to `b`: pixel x of `a` corresponds to x + flow(x) in `b`.
 /// `start`: a map from `a` to `b` the coarsest level starts from (zero flow without one).
-pub fn estimate_flow(a: &Features, b: &Features, params: &FlowParams, start: Option<&Affine2>, cancel: &std::sync::atomic::AtomicBool) -> Option<FlowField> {
+pub fn estimate_flow(
+    a: &Features,
+    b: &Features,
+    params: &FlowParams,
+    start: Option<&Affine2>,
+    cancel: &std::sync::atomic::AtomicBool,
+) -> Option<FlowField> {
     assert_eq!((a.width, a.height), (b.width, b.height));
     let mut pyramid = vec![(a.clone(), b.clone())];
     while pyramid.last().is_some_and(|(p, _)| p.width.min(p.height) / 2 >= params.coarsest) {
@@ -251,7 +268,8 @@ fn refine_level(a: &Features, b: &Features, flow: &mut FlowField, params: &FlowP
     let (w, h) = (a.width, a.height);
     let n = w * h;
     // Structure tensor and right-hand side, summed over the planes.
-    let (mut jxx, mut jxy, mut jyy, mut jxt, mut jyt) = (vec![0.0f32; n], vec![0.0f32; n], vec![0.0f32; n], vec![0.0f32; n], vec![0.0f32; n]);
+    let (mut jxx, mut jxy, mut jyy, mut jxt, mut jyt) =
+        (vec![0.0f32; n], vec![0.0f32; n], vec![0.0f32; n], vec![0.0f32; n], vec![0.0f32; n]);
     for ((pa, weight), (pb, _)) in a.planes.iter().zip(&b.planes) {
         let mut warped = vec![0.0f32; n];
         for y in 0..h {
@@ -425,7 +443,10 @@ fn moments(mask: &[bool], w: usize) -> Option<(Vec2, Mat2)> {
         yy += dy * dy;
     }
     // A pixel's own extent (1/12 each way) keeps a one-pixel-wide line invertible.
-    let c = Mat2::from_cols(Vec2::new((xx / n + 1.0 / 12.0) as f32, (xy / n) as f32), Vec2::new((xy / n) as f32, (yy / n + 1.0 / 12.0) as f32));
+    let c = Mat2::from_cols(
+        Vec2::new((xx / n + 1.0 / 12.0) as f32, (xy / n) as f32),
+        Vec2::new((xy / n) as f32, (yy / n + 1.0 / 12.0) as f32),
+    );
     Some((Vec2::new(cx as f32, cy as f32), c))
 }
 

@@ -36,7 +36,13 @@ fn check_views(views: &[usize], what: &Path) -> Result<(), MorphError> {
     Ok(())
 }
 
-fn result_from(views: Vec<MorphFrames>, frames: usize, size: [u32; 2], morpher: &str, from: &Path) -> Result<MorphResult, MorphError> {
+fn result_from(
+    views: Vec<MorphFrames>,
+    frames: usize,
+    size: [u32; 2],
+    morpher: &str,
+    from: &Path,
+) -> Result<MorphResult, MorphError> {
     if frames < 2 {
         return Err(MorphError::file(from, format!("{frames} frame(s): a morph needs at least 2")));
     }
@@ -53,7 +59,8 @@ fn result_from(views: Vec<MorphFrames>, frames: usize, size: [u32; 2], morpher: 
 pub fn read_npy(path: &Path, views: Option<&[usize]>) -> Result<MorphResult, MorphError> {
     let file = std::fs::File::open(path).map_err(|e| MorphError::file(path, e.to_string()))?;
     let file_len = file.metadata().map_err(|e| MorphError::file(path, e.to_string()))?.len();
-    let npy = npyz::NpyFile::new(std::io::BufReader::new(file)).map_err(|e| MorphError::file(path, format!("not a .npy file: {e}")))?;
+    let npy = npyz::NpyFile::new(std::io::BufReader::new(file))
+        .map_err(|e| MorphError::file(path, format!("not a .npy file: {e}")))?;
     let dtype_ok = matches!(npy.dtype(), npyz::DType::Plain(ts) if ts.to_string() == "|u1");
     if !dtype_ok {
         return Err(MorphError::file(path, format!("dtype is {}, expected uint8 (|u1)", npy.dtype().descr())));
@@ -72,19 +79,30 @@ pub fn read_npy(path: &Path, views: Option<&[usize]>) -> Result<MorphResult, Mor
         return Err(MorphError::file(path, format!("image size {w}x{h} out of range")));
     }
     // A header may claim anything: check against the bytes there are before allocating.
-    let total = [frames, count, h, w, c].iter().try_fold(1u64, |acc, &d| acc.checked_mul(d)).ok_or_else(|| MorphError::file(path, "shape overflows"))?;
+    let total = [frames, count, h, w, c]
+        .iter()
+        .try_fold(1u64, |acc, &d| acc.checked_mul(d))
+        .ok_or_else(|| MorphError::file(path, "shape overflows"))?;
     if total > file_len {
-        return Err(MorphError::file(path, format!("the header claims {total} bytes of data, the file has {file_len}")));
+        return Err(MorphError::file(
+            path,
+            format!("the header claims {total} bytes of data, the file has {file_len}"),
+        ));
     }
     let cameras: Vec<usize> = match views {
         Some(v) => v.to_vec(),
-        None => view_subset(count as usize).map_err(|e| MorphError::file(path, format!("{count} views and no --views list: {e}")))?,
+        None => view_subset(count as usize)
+            .map_err(|e| MorphError::file(path, format!("{count} views and no --views list: {e}")))?,
     };
     if cameras.len() as u64 != count {
-        return Err(MorphError::file(path, format!("{count} views in the file, {} camera indices given", cameras.len())));
+        return Err(MorphError::file(
+            path,
+            format!("{count} views in the file, {} camera indices given", cameras.len()),
+        ));
     }
     check_views(&cameras, path)?;
-    let data: Vec<u8> = npy.into_vec().map_err(|e| MorphError::file(path, format!("truncated or unreadable data: {e}")))?;
+    let data: Vec<u8> =
+        npy.into_vec().map_err(|e| MorphError::file(path, format!("truncated or unreadable data: {e}")))?;
     if data.len() as u64 != total {
         return Err(MorphError::file(path, "truncated data"));
     }
@@ -112,7 +130,11 @@ pub fn write_npy(result: &MorphResult, path: &Path) -> Result<(), MorphError> {
     let (frames, count) = (result.frame_count(), result.views.len());
     crate::geometry::io::atomic_write(path, |file| {
         use npyz::WriterBuilder;
-        let mut writer = npyz::WriteOptions::<u8>::new().default_dtype().shape(&[frames as u64, count as u64, h as u64, w as u64, 3]).writer(file).begin_nd()?;
+        let mut writer = npyz::WriteOptions::<u8>::new()
+            .default_dtype()
+            .shape(&[frames as u64, count as u64, h as u64, w as u64, 3])
+            .writer(file)
+            .begin_nd()?;
         for j in 0..frames {
             for view in &result.views {
                 for p in view.frames[j].pixels() {
@@ -128,7 +150,15 @@ pub fn write_npy(result: &MorphResult, path: &Path) -> Result<(), MorphError> {
 /// The number in a file name (the last run of digits), for sorting frames.
 fn frame_number(path: &Path) -> Option<u64> {
     let stem = path.file_stem()?.to_str()?;
-    let digits: String = stem.chars().rev().skip_while(|c| !c.is_ascii_digit()).take_while(|c| c.is_ascii_digit()).collect::<Vec<_>>().into_iter().rev().collect();
+    let digits: String = stem
+        .chars()
+        .rev()
+        .skip_while(|c| !c.is_ascii_digit())
+        .take_while(|c| c.is_ascii_digit())
+        .collect::<Vec<_>>()
+        .into_iter()
+        .rev()
+        .collect();
     digits.parse().ok()
 }
 
@@ -159,7 +189,10 @@ fn folder_frames(dir: &Path) -> Result<Vec<PathBuf>, MorphError> {
 pub fn read_folders(folders: &[PathBuf], views: &[usize]) -> Result<MorphResult, MorphError> {
     let first = folders.first().ok_or_else(|| MorphError::Invalid("no frame folders given".into()))?;
     if folders.len() != views.len() {
-        return Err(MorphError::file(first, format!("{} folders but {} camera indices in --views", folders.len(), views.len())));
+        return Err(MorphError::file(
+            first,
+            format!("{} folders but {} camera indices in --views", folders.len(), views.len()),
+        ));
     }
     check_views(views, first)?;
     let mut out = Vec::new();
@@ -176,7 +209,12 @@ pub fn read_folders(folders: &[PathBuf], views: &[usize]) -> Result<MorphResult,
             let img = image::open(p).map_err(|e| MorphError::file(p, format!("not a readable image: {e}")))?.to_rgba8();
             let dims = img.dimensions();
             match expected {
-                Some((_, d)) if d != dims => return Err(MorphError::file(p, format!("is {}x{}, the other frames are {}x{}", dims.0, dims.1, d.0, d.1))),
+                Some((_, d)) if d != dims => {
+                    return Err(MorphError::file(
+                        p,
+                        format!("is {}x{}, the other frames are {}x{}", dims.0, dims.1, d.0, d.1),
+                    ));
+                }
                 _ => expected = Some((paths.len(), dims)),
             }
             ms.push(mask_of(&img));
@@ -204,5 +242,9 @@ pub fn import(source: &ImportSource) -> Result<MorphResult, MorphError> {
 
 /// A comma-separated list of camera indices.
 pub fn parse_views(list: &str) -> Result<Vec<usize>, MorphError> {
-    list.split(',').map(|s| s.trim().parse::<usize>().map_err(|_| MorphError::Invalid(format!("--views: '{s}' is not a camera index")))).collect()
+    list.split(',')
+        .map(|s| {
+            s.trim().parse::<usize>().map_err(|_| MorphError::Invalid(format!("--views: '{s}' is not a camera index")))
+        })
+        .collect()
 }

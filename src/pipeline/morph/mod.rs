@@ -88,7 +88,13 @@ pub trait Morpher: Sync {
     }
     /// What it ran with, for morph.json.
     fn settings(&self) -> serde_json::Value;
-    fn morph(&self, pairs: &[ViewPair], alphas: &[f32], progress: &(dyn Fn(usize, usize) + Sync), cancel: &AtomicBool) -> Result<Vec<MorphFrames>, MorphError>;
+    fn morph(
+        &self,
+        pairs: &[ViewPair],
+        alphas: &[f32],
+        progress: &(dyn Fn(usize, usize) + Sync),
+        cancel: &AtomicBool,
+    ) -> Result<Vec<MorphFrames>, MorphError>;
 }
 
 /// alpha_j = j / (F - 1).
@@ -113,20 +119,40 @@ pub fn view_pairs(views: &ViewsResult) -> Vec<ViewPair> {
         .cameras
         .iter()
         .enumerate()
-        .map(|(v, cam)| ViewPair { camera: *cam, source: views.source.color[v].clone(), target: views.target.color[v].clone() })
+        .map(|(v, cam)| ViewPair {
+            camera: *cam,
+            source: views.source.color[v].clone(),
+            target: views.target.color[v].clone(),
+        })
         .collect()
 }
 
 /// Run a morpher over every view of a stage-1 result.
-pub fn morph_views(views: &ViewsResult, morpher: &dyn Morpher, frames: usize, progress: &(dyn Fn(usize, usize) + Sync), cancel: &AtomicBool) -> Result<MorphResult, MorphError> {
+pub fn morph_views(
+    views: &ViewsResult,
+    morpher: &dyn Morpher,
+    frames: usize,
+    progress: &(dyn Fn(usize, usize) + Sync),
+    cancel: &AtomicBool,
+) -> Result<MorphResult, MorphError> {
     let alphas = default_alphas(frames)?;
     let pairs = view_pairs(views);
     let out = morpher.morph(&pairs, &alphas, progress, cancel)?;
-    Ok(MorphResult { views: out, alphas, morpher: morpher.name().into(), settings: morpher.settings(), size: [views.settings.size, views.settings.size] })
+    Ok(MorphResult {
+        views: out,
+        alphas,
+        morpher: morpher.name().into(),
+        settings: morpher.settings(),
+        size: [views.settings.size, views.settings.size],
+    })
 }
 
-fn png_write(path: &Path, write: impl Fn(&mut std::io::BufWriter<std::fs::File>) -> image::ImageResult<()>) -> Result<(), MorphError> {
-    atomic_write(path, |w| write(w).map_err(|e| std::io::Error::other(e.to_string()))).map_err(|e| MorphError::file(path, e.to_string()))
+fn png_write(
+    path: &Path,
+    write: impl Fn(&mut std::io::BufWriter<std::fs::File>) -> image::ImageResult<()>,
+) -> Result<(), MorphError> {
+    atomic_write(path, |w| write(w).map_err(|e| std::io::Error::other(e.to_string())))
+        .map_err(|e| MorphError::file(path, e.to_string()))
 }
 
 /// Write a morph folder. `cameras_json` is stage 1's cameras.json, copied unchanged. Frames
@@ -145,7 +171,8 @@ pub fn write_morph(result: &MorphResult, dir: &Path, cameras_json: Option<&Path>
         let dst = dir.join("cameras.json");
         if src != dst {
             let bytes = std::fs::read(src).map_err(|e| MorphError::file(src, e.to_string()))?;
-            atomic_write(&dst, |w| std::io::Write::write_all(w, &bytes)).map_err(|e| MorphError::file(&dst, e.to_string()))?;
+            atomic_write(&dst, |w| std::io::Write::write_all(w, &bytes))
+                .map_err(|e| MorphError::file(&dst, e.to_string()))?;
         }
     }
     let doc = serde_json::json!({
@@ -159,7 +186,8 @@ pub fn write_morph(result: &MorphResult, dir: &Path, cameras_json: Option<&Path>
     });
     let path = dir.join("morph.json");
     let text = serde_json::to_string_pretty(&doc).map_err(|e| MorphError::Invalid(e.to_string()))?;
-    atomic_write(&path, |w| std::io::Write::write_all(w, text.as_bytes())).map_err(|e| MorphError::file(&path, e.to_string()))
+    atomic_write(&path, |w| std::io::Write::write_all(w, text.as_bytes()))
+        .map_err(|e| MorphError::file(&path, e.to_string()))
 }
 
 fn read_png(path: &Path) -> Result<image::DynamicImage, MorphError> {
@@ -170,19 +198,33 @@ fn read_png(path: &Path) -> Result<image::DynamicImage, MorphError> {
 pub fn read_morph(dir: &Path) -> Result<MorphResult, MorphError> {
     let path = dir.join("morph.json");
     let text = std::fs::read_to_string(&path).map_err(|e| MorphError::file(&path, e.to_string()))?;
-    let doc: serde_json::Value = serde_json::from_str(&text).map_err(|e| MorphError::file(&path, format!("not JSON: {e}")))?;
+    let doc: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| MorphError::file(&path, format!("not JSON: {e}")))?;
     let bad = |m: &str| MorphError::file(&path, m.to_string());
     let frames = doc["frames"].as_u64().ok_or_else(|| bad("frames missing"))? as usize;
     if !(2..=10_000).contains(&frames) {
         return Err(bad("frames must be at least 2"));
     }
-    let size = doc["size"].as_array().and_then(|s| Some([s.first()?.as_u64()? as u32, s.get(1)?.as_u64()? as u32])).ok_or_else(|| bad("size missing"))?;
+    let size = doc["size"]
+        .as_array()
+        .and_then(|s| Some([s.first()?.as_u64()? as u32, s.get(1)?.as_u64()? as u32]))
+        .ok_or_else(|| bad("size missing"))?;
     if size[0] == 0 || size[1] == 0 || size[0] > 8192 || size[1] > 8192 {
         return Err(bad("size out of range"));
     }
-    let views: Vec<usize> = doc["views"].as_array().ok_or_else(|| bad("views missing"))?.iter().map(|v| v.as_u64().filter(|&i| i < 32).map(|i| i as usize)).collect::<Option<_>>().ok_or_else(|| bad("views must be camera indices 0..31"))?;
+    let views: Vec<usize> = doc["views"]
+        .as_array()
+        .ok_or_else(|| bad("views missing"))?
+        .iter()
+        .map(|v| v.as_u64().filter(|&i| i < 32).map(|i| i as usize))
+        .collect::<Option<_>>()
+        .ok_or_else(|| bad("views must be camera indices 0..31"))?;
     let alphas: Vec<f32> = match doc["alphas"].as_array() {
-        Some(a) => a.iter().map(|v| v.as_f64().map(|x| x as f32)).collect::<Option<_>>().ok_or_else(|| bad("alphas must be numbers"))?,
+        Some(a) => a
+            .iter()
+            .map(|v| v.as_f64().map(|x| x as f32))
+            .collect::<Option<_>>()
+            .ok_or_else(|| bad("alphas must be numbers"))?,
         None => default_alphas(frames)?,
     };
     if alphas.len() != frames {
@@ -196,7 +238,10 @@ pub fn read_morph(dir: &Path) -> Result<MorphResult, MorphError> {
             let fp = vdir.join(format!("frame{j:02}.png"));
             let img = read_png(&fp)?.to_rgba8();
             if img.dimensions() != (size[0], size[1]) {
-                return Err(MorphError::file(&fp, format!("is {}x{}, the morph is {}x{}", img.width(), img.height(), size[0], size[1])));
+                return Err(MorphError::file(
+                    &fp,
+                    format!("is {}x{}, the morph is {}x{}", img.width(), img.height(), size[0], size[1]),
+                ));
             }
             let mp = vdir.join(format!("mask{j:02}.png"));
             let mask = if mp.is_file() { read_png(&mp)?.to_luma8() } else { mask_of(&img) };

@@ -17,7 +17,8 @@ pub const FAR: f64 = 50.0;
 
 fn write_json(path: &Path, value: &serde_json::Value) -> Result<(), MorphError> {
     let text = serde_json::to_string_pretty(value).map_err(|e| MorphError::Invalid(e.to_string()))?;
-    atomic_write(path, |w| std::io::Write::write_all(w, text.as_bytes())).map_err(|e| MorphError::file(path, e.to_string()))
+    atomic_write(path, |w| std::io::Write::write_all(w, text.as_bytes()))
+        .map_err(|e| MorphError::file(path, e.to_string()))
 }
 
 /// The Nerfies camera of view `view` (OpenCV convention, pixels).
@@ -61,22 +62,43 @@ pub fn write_scgs(result: &MorphResult, dir: &Path, source_vertices: &[glam::Vec
                     image::DynamicImage::ImageRgba8(frame.clone()).to_rgb8()
                 } else {
                     let (w, h) = ((frame.width() / s).max(1), (frame.height() / s).max(1));
-                    image::imageops::resize(&image::DynamicImage::ImageRgba8(frame.clone()).to_rgb8(), w, h, image::imageops::FilterType::Triangle)
+                    image::imageops::resize(
+                        &image::DynamicImage::ImageRgba8(frame.clone()).to_rgb8(),
+                        w,
+                        h,
+                        image::imageops::FilterType::Triangle,
+                    )
                 };
                 let p = dir.join(format!("rgb/{s}x/{id}.png"));
-                atomic_write(&p, |w| img.write_to(w, image::ImageFormat::Png).map_err(|e| std::io::Error::other(e.to_string()))).map_err(|e| MorphError::file(&p, e.to_string()))?;
+                atomic_write(&p, |w| {
+                    img.write_to(w, image::ImageFormat::Png).map_err(|e| std::io::Error::other(e.to_string()))
+                })
+                .map_err(|e| MorphError::file(&p, e.to_string()))?;
             }
-            metadata.insert(id.clone(), serde_json::json!({ "time_id": i, "warp_id": i, "appearance_id": i, "camera_id": i }));
+            metadata.insert(
+                id.clone(),
+                serde_json::json!({ "time_id": i, "warp_id": i, "appearance_id": i, "camera_id": i }),
+            );
             ids.push(id);
         }
     }
-    write_json(&dir.join("dataset.json"), &serde_json::json!({ "count": ids.len(), "num_exemplars": ids.len(), "ids": ids, "train_ids": ids, "val_ids": [] }))?;
+    write_json(
+        &dir.join("dataset.json"),
+        &serde_json::json!({ "count": ids.len(), "num_exemplars": ids.len(), "ids": ids, "train_ids": ids, "val_ids": [] }),
+    )?;
     write_json(&dir.join("metadata.json"), &serde_json::Value::Object(metadata))?;
-    write_json(&dir.join("scene.json"), &serde_json::json!({ "scale": 1.0, "center": [0.0, 0.0, 0.0], "near": NEAR, "far": FAR }))?;
+    write_json(
+        &dir.join("scene.json"),
+        &serde_json::json!({ "scale": 1.0, "center": [0.0, 0.0, 0.0], "near": NEAR, "far": FAR }),
+    )?;
     let points = dir.join("points.npy");
     atomic_write(&points, |file| {
         use npyz::WriterBuilder;
-        let mut writer = npyz::WriteOptions::<f32>::new().default_dtype().shape(&[source_vertices.len() as u64, 3]).writer(file).begin_nd()?;
+        let mut writer = npyz::WriteOptions::<f32>::new()
+            .default_dtype()
+            .shape(&[source_vertices.len() as u64, 3])
+            .writer(file)
+            .begin_nd()?;
         for p in source_vertices {
             writer.extend(p.to_array())?;
         }

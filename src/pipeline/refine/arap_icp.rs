@@ -53,7 +53,15 @@ pub struct ArapIcpSettings {
 
 impl Default for ArapIcpSettings {
     fn default() -> Self {
-        ArapIcpSettings { stiffness_start: 100.0, stiffness_end: 1.0, stages: 5, iterations_per_stage: 80, reverse_weight: 1.0, max_pull: 0.3, settle_distance: 1e-5 }
+        ArapIcpSettings {
+            stiffness_start: 100.0,
+            stiffness_end: 1.0,
+            stages: 5,
+            iterations_per_stage: 80,
+            reverse_weight: 1.0,
+            max_pull: 0.3,
+            settle_distance: 1e-5,
+        }
     }
 }
 
@@ -112,14 +120,19 @@ pub fn arap_icp(
         let alpha = settings.stiffness_start * (settings.stiffness_end / settings.stiffness_start).powf(f);
         for _ in 0..settings.iterations_per_stage.max(1) {
             if cancel.load(Ordering::Relaxed) {
-                return Some(ArapIcpOutcome { positions: current.iter().map(|p| p.as_vec3()).collect(), iterations: done, cancelled: true });
+                return Some(ArapIcpOutcome {
+                    positions: current.iter().map(|p| p.as_vec3()).collect(),
+                    iterations: done,
+                    cancelled: true,
+                });
             }
             let now: Vec<Vec3> = current.iter().map(|p| p.as_vec3()).collect();
             // Pulls: each vertex to its closest target point, each target vertex on the closest
             // point of the deformed source (shared by that triangle's three vertices).
             let mut diag = vec![damping; n];
             let mut rhs: Vec<DVec3> = current.iter().map(|p| *p * damping).collect();
-            let mut triplets: Vec<Triplet<usize, usize, f64>> = Vec::with_capacity(n + 2 * edges.len() + 6 * target.len());
+            let mut triplets: Vec<Triplet<usize, usize, f64>> =
+                Vec::with_capacity(n + 2 * edges.len() + 6 * target.len());
             let max_pull_sq = settings.max_pull * settings.max_pull;
             for (i, c) in target_surface.closest_all(&now).into_iter().enumerate() {
                 if c.point.distance_squared(now[i]) > max_pull_sq {
@@ -180,5 +193,9 @@ pub fn arap_icp(
             }
         }
     }
-    Some(ArapIcpOutcome { positions: current.iter().map(|p| p.as_vec3()).collect(), iterations: done, cancelled: false })
+    Some(ArapIcpOutcome {
+        positions: current.iter().map(|p| p.as_vec3()).collect(),
+        iterations: done,
+        cancelled: false,
+    })
 }

@@ -29,7 +29,14 @@ pub struct ExtractSettings {
 
 impl Default for ExtractSettings {
     fn default() -> Self {
-        ExtractSettings { alpha_threshold: 0.5, mask_dilation: 1, mask_disagreements: 0, voxel: 0.0, outlier_neighbours: 10, outlier_sigmas: 2.0 }
+        ExtractSettings {
+            alpha_threshold: 0.5,
+            mask_dilation: 1,
+            mask_disagreements: 0,
+            voxel: 0.0,
+            outlier_neighbours: 10,
+            outlier_sigmas: 2.0,
+        }
     }
 }
 
@@ -53,7 +60,8 @@ fn inside(mask: &[f32], w: usize, h: usize, x: isize, y: isize, r: isize) -> boo
     for dy in -r..=r {
         for dx in -r..=r {
             let (xx, yy) = (x + dx, y + dy);
-            if xx >= 0 && yy >= 0 && (xx as usize) < w && (yy as usize) < h && mask[yy as usize * w + xx as usize] > 0.5 {
+            if xx >= 0 && yy >= 0 && (xx as usize) < w && (yy as usize) < h && mask[yy as usize * w + xx as usize] > 0.5
+            {
                 return true;
             }
         }
@@ -63,7 +71,13 @@ fn inside(mask: &[f32], w: usize, h: usize, x: isize, y: isize, r: isize) -> boo
 
 /// The surface cloud of frame `frame` (the model evaluated at that frame's time), resampled to
 /// `count` points.
-pub fn extract_cloud(model: &SplatModel, targets: &FitTargets, frame: usize, count: usize, settings: &ExtractSettings) -> ExtractedCloud {
+pub fn extract_cloud(
+    model: &SplatModel,
+    targets: &FitTargets,
+    frame: usize,
+    count: usize,
+    settings: &ExtractSettings,
+) -> ExtractedCloud {
     let raster = RasterSettings::default();
     let (splats, _) = model.splats(Some(targets.times[frame]));
     let per_view: Vec<Vec<Vec3>> = targets
@@ -137,7 +151,10 @@ pub fn extract_cloud(model: &SplatModel, targets: &FitTargets, frame: usize, cou
     voxels.sort_by_key(|v| v.0);
     let voxels: Vec<Vec3> = voxels.into_iter().map(|v| v.1).collect();
     counts.voxels = voxels.len();
-    let inliers: Vec<Vec3> = remove_outliers(&voxels, settings.outlier_neighbours, settings.outlier_sigmas).into_iter().map(|i| voxels[i]).collect();
+    let inliers: Vec<Vec3> = remove_outliers(&voxels, settings.outlier_neighbours, settings.outlier_sigmas)
+        .into_iter()
+        .map(|i| voxels[i])
+        .collect();
     counts.inliers = inliers.len();
     let points: Vec<Vec3> = farthest_point_sampling(&inliers, count, 0).into_iter().map(|i| inliers[i]).collect();
     counts.sampled = points.len();

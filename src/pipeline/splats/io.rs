@@ -2,7 +2,7 @@
 //! the whole dynamic model as safetensors.
 
 use super::SplatError;
-use super::model::{Dense, DeformNet, SplatModel};
+use super::model::{DeformNet, Dense, SplatModel};
 use super::raster::normalize_quat;
 use crate::geometry::io::atomic_write;
 use glam::Vec3;
@@ -11,8 +11,10 @@ use std::io::Write;
 use std::path::Path;
 
 /// The attributes of the 3DGS PLY layout, in the order written.
-pub const GAUSSIAN_PLY_PROPERTIES: [&str; 17] =
-    ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"];
+pub const GAUSSIAN_PLY_PROPERTIES: [&str; 17] = [
+    "x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2", "rot_0",
+    "rot_1", "rot_2", "rot_3",
+];
 
 /// Gaussians in file form: logit opacity, log scale, quaternion (w, x, y, z), SH degree 0.
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -43,17 +45,23 @@ impl GaussianCloud {
             f_dc: splats.iter().map(|s| (s.color - glam::Vec3::splat(0.5)) / super::model::SH_C0).collect(),
             opacity_logits: model.opacity_logits.clone(),
             log_scales: model.log_scales.clone(),
-            rotations: splats.iter().map(|s| {
-                let q = glam::Quat::from_mat3(&s.rotation).normalize();
-                [q.w, q.x, q.y, q.z]
-            }).collect(),
+            rotations: splats
+                .iter()
+                .map(|s| {
+                    let q = glam::Quat::from_mat3(&s.rotation).normalize();
+                    [q.w, q.x, q.y, q.z]
+                })
+                .collect(),
         }
     }
 }
 
 /// Write binary little-endian 3DGS PLY.
 pub fn write_gaussian_ply(cloud: &GaussianCloud, path: &Path) -> Result<(), SplatError> {
-    let mut header = format!("ply\nformat binary_little_endian 1.0\ncomment SRIF Studio splats (3DGS layout: logit opacity, log scale, rotation wxyz)\nelement vertex {}\n", cloud.len());
+    let mut header = format!(
+        "ply\nformat binary_little_endian 1.0\ncomment SRIF Studio splats (3DGS layout: logit opacity, log scale, rotation wxyz)\nelement vertex {}\n",
+        cloud.len()
+    );
     for p in GAUSSIAN_PLY_PROPERTIES {
         header.push_str(&format!("property float {p}\n"));
     }
@@ -65,7 +73,25 @@ pub fn write_gaussian_ply(cloud: &GaussianCloud, path: &Path) -> Result<(), Spla
             let c = cloud.f_dc[i];
             let s = cloud.log_scales[i];
             let q = normalize_quat(cloud.rotations[i]);
-            let row = [m.x, m.y, m.z, 0.0, 0.0, 0.0, c.x, c.y, c.z, cloud.opacity_logits[i], s.x, s.y, s.z, q[0], q[1], q[2], q[3]];
+            let row = [
+                m.x,
+                m.y,
+                m.z,
+                0.0,
+                0.0,
+                0.0,
+                c.x,
+                c.y,
+                c.z,
+                cloud.opacity_logits[i],
+                s.x,
+                s.y,
+                s.z,
+                q[0],
+                q[1],
+                q[2],
+                q[3],
+            ];
             for v in row {
                 w.write_all(&v.to_le_bytes())?;
             }
@@ -80,7 +106,10 @@ pub fn write_gaussian_ply(cloud: &GaussianCloud, path: &Path) -> Result<(), Spla
 pub fn read_gaussian_ply(path: &Path) -> Result<GaussianCloud, SplatError> {
     let bytes = std::fs::read(path).map_err(|e| SplatError::file(path, e.to_string()))?;
     let bad = |m: String| SplatError::file(path, m);
-    let end = bytes.windows(11).position(|w| w == b"end_header\n").ok_or_else(|| bad("not a PLY file (no end_header)".into()))?;
+    let end = bytes
+        .windows(11)
+        .position(|w| w == b"end_header\n")
+        .ok_or_else(|| bad("not a PLY file (no end_header)".into()))?;
     let header = std::str::from_utf8(&bytes[..end]).map_err(|_| bad("header is not text".into()))?;
     let mut lines = header.lines();
     if lines.next().map(str::trim) != Some("ply") {
@@ -92,7 +121,9 @@ pub fn read_gaussian_ply(path: &Path) -> Result<GaussianCloud, SplatError> {
     for line in lines {
         let words: Vec<&str> = line.split_whitespace().collect();
         match words.as_slice() {
-            ["format", f, _] if *f != "binary_little_endian" => return Err(bad(format!("format {f}: only binary_little_endian splat files are read"))),
+            ["format", f, _] if *f != "binary_little_endian" => {
+                return Err(bad(format!("format {f}: only binary_little_endian splat files are read")));
+            }
             ["element", "vertex", n] => {
                 if count.is_some() {
                     return Err(bad("two vertex elements".into()));
@@ -100,10 +131,9 @@ pub fn read_gaussian_ply(path: &Path) -> Result<GaussianCloud, SplatError> {
                 count = Some(n.parse().map_err(|_| bad(format!("vertex count {n}")))?);
                 in_vertex = true;
             }
-            ["element", ..]
-                if (in_vertex || count.is_none()) => {
-                    return Err(bad("the vertex element must come first".into()));
-                }
+            ["element", ..] if (in_vertex || count.is_none()) => {
+                return Err(bad("the vertex element must come first".into()));
+            }
             ["property", ty, name] if in_vertex => {
                 if *ty != "float" && *ty != "float32" {
                     return Err(bad(format!("property {name} is {ty}; splat properties are float")));
@@ -116,7 +146,13 @@ pub fn read_gaussian_ply(path: &Path) -> Result<GaussianCloud, SplatError> {
     let n = count.ok_or_else(|| bad("no vertex element".into()))?;
     let index: HashMap<&str, usize> = props.iter().enumerate().map(|(i, p)| (p.as_str(), i)).collect();
     let col = |name: &str| index.get(name).copied().ok_or_else(|| bad(format!("missing property {name}")));
-    let need: Vec<usize> = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"].iter().map(|p| col(p)).collect::<Result<_, _>>()?;
+    let need: Vec<usize> = [
+        "x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1",
+        "rot_2", "rot_3",
+    ]
+    .iter()
+    .map(|p| col(p))
+    .collect::<Result<_, _>>()?;
     let stride = props.len() * 4;
     let body = &bytes[end + 11..];
     if body.len() < n.saturating_mul(stride) {
@@ -165,15 +201,23 @@ pub fn save_model(model: &SplatModel, path: &Path) -> Result<(), SplatError> {
     tensors.push(("nodes.positions".into(), vec![m, 3], vec3s(&model.nodes)));
     tensors.push(("nodes.log_radius".into(), vec![m], model.node_log_radius.clone()));
     let k = model.node_neighbours.iter().map(|v| v.len()).max().unwrap_or(0);
-    tensors.push(("nodes.neighbours".into(), vec![m, k], model.node_neighbours.iter().flat_map(|v| (0..k).map(|j| v.get(j).map_or(-1.0, |&i| i as f32))).collect()));
+    tensors.push((
+        "nodes.neighbours".into(),
+        vec![m, k],
+        model.node_neighbours.iter().flat_map(|v| (0..k).map(|j| v.get(j).map_or(-1.0, |&i| i as f32))).collect(),
+    ));
     for (i, l) in model.net.layers.iter().enumerate() {
         tensors.push((format!("net.{i}.weight"), vec![l.outputs, l.inputs], l.weight.clone()));
         tensors.push((format!("net.{i}.bias"), vec![l.outputs], l.bias.clone()));
     }
-    let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = tensors.into_iter().map(|(name, shape, data)| (name, shape, bytemuck::cast_slice(&data).to_vec())).collect();
+    let bytes: Vec<(String, Vec<usize>, Vec<u8>)> =
+        tensors.into_iter().map(|(name, shape, data)| (name, shape, bytemuck::cast_slice(&data).to_vec())).collect();
     let views: Vec<(String, safetensors::tensor::TensorView)> = bytes
         .iter()
-        .map(|(name, shape, data)| safetensors::tensor::TensorView::new(safetensors::Dtype::F32, shape.clone(), data).map(|v| (name.clone(), v)))
+        .map(|(name, shape, data)| {
+            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, shape.clone(), data)
+                .map(|v| (name.clone(), v))
+        })
         .collect::<Result<_, _>>()
         .map_err(|e| SplatError::file(path, e.to_string()))?;
     let mut meta = HashMap::new();
@@ -197,12 +241,22 @@ pub fn load_model(path: &Path) -> Result<SplatModel, SplatError> {
     if meta.get("format").map(String::as_str) != Some(MODEL_FORMAT) {
         return Err(bad(format!("not a {MODEL_FORMAT} model")));
     }
-    let freq = |k: &str| meta.get(k).and_then(|v| v.parse::<usize>().ok()).filter(|&f| f <= 16).ok_or_else(|| bad(format!("{k} missing")));
+    let freq = |k: &str| {
+        meta.get(k)
+            .and_then(|v| v.parse::<usize>().ok())
+            .filter(|&f| f <= 16)
+            .ok_or_else(|| bad(format!("{k} missing")))
+    };
     let (pf, tf) = (freq("position_frequencies")?, freq("time_frequencies")?);
     // Models written before the anchor existed have none (their warp is the net's output).
     let anchor_time = match meta.get("anchor_time") {
         None => None,
-        Some(v) => Some(v.parse::<f32>().ok().filter(|t| t.is_finite()).ok_or_else(|| bad(format!("anchor_time {v:?} is not a number")))?),
+        Some(v) => Some(
+            v.parse::<f32>()
+                .ok()
+                .filter(|t| t.is_finite())
+                .ok_or_else(|| bad(format!("anchor_time {v:?} is not a number")))?,
+        ),
     };
     let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| bad(e.to_string()))?;
     let get = |name: &str, cols: Option<usize>| -> Result<(Vec<usize>, Vec<f32>), SplatError> {
@@ -210,7 +264,8 @@ pub fn load_model(path: &Path) -> Result<SplatModel, SplatError> {
         if view.dtype() != safetensors::Dtype::F32 {
             return Err(bad(format!("{name}: expected f32")));
         }
-        let data: Vec<f32> = view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+        let data: Vec<f32> =
+            view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
         if data.iter().any(|v| !v.is_finite()) {
             return Err(bad(format!("{name}: non-finite values")));
         }
@@ -227,7 +282,9 @@ pub fn load_model(path: &Path) -> Result<SplatModel, SplatError> {
     let n = shape[0];
     let m_shape = get("nodes.positions", Some(3))?;
     let m = m_shape.0[0];
-    let check = |name: &str, d: &[f32], want: usize| if d.len() == want { Ok(()) } else { Err(bad(format!("{name}: {} values, expected {want}", d.len()))) };
+    let check = |name: &str, d: &[f32], want: usize| {
+        if d.len() == want { Ok(()) } else { Err(bad(format!("{name}: {} values, expected {want}", d.len()))) }
+    };
     let log_scales = get("gaussians.log_scales", Some(3))?.1;
     check("gaussians.log_scales", &log_scales, 3 * n)?;
     let rotations = get("gaussians.rotations", Some(4))?.1;
@@ -285,7 +342,11 @@ pub fn load_model(path: &Path) -> Result<SplatModel, SplatError> {
         nodes: v3(m_shape.1),
         node_log_radius: radius,
         binding: binding.chunks_exact(3).map(|c| [c[0] as u32, c[1] as u32, c[2] as u32]).collect(),
-        node_neighbours: if k == 0 { vec![Vec::new(); m] } else { nbrs.chunks(k).map(|c| c.iter().filter(|&&v| v >= 0.0).map(|&v| v as u32).collect()).collect() },
+        node_neighbours: if k == 0 {
+            vec![Vec::new(); m]
+        } else {
+            nbrs.chunks(k).map(|c| c.iter().filter(|&&v| v >= 0.0).map(|&v| v as u32).collect()).collect()
+        },
         net: DeformNet { position_frequencies: pf, time_frequencies: tf, layers, anchor_time },
     })
 }

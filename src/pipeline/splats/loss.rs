@@ -77,7 +77,11 @@ pub fn ssim_channel(x: &[f32], y: &[f32], w: usize, h: usize, want_grad: bool) -
     let eyy = blur(&yy, w, h, &k);
     let exy = blur(&xy, w, h, &k);
     let mut total = 0.0f64;
-    let (mut g_m, mut g_xx, mut g_xy) = if want_grad { (vec![0.0f32; w * h], vec![0.0f32; w * h], vec![0.0f32; w * h]) } else { (Vec::new(), Vec::new(), Vec::new()) };
+    let (mut g_m, mut g_xx, mut g_xy) = if want_grad {
+        (vec![0.0f32; w * h], vec![0.0f32; w * h], vec![0.0f32; w * h])
+    } else {
+        (Vec::new(), Vec::new(), Vec::new())
+    };
     for i in 0..w * h {
         let (mux, muy) = (mx[i], my[i]);
         let sxx = exx[i] - mux * mux;
@@ -133,7 +137,13 @@ pub struct ImageLoss {
 }
 
 /// Loss of a render (`color`, `alpha`) against a frame (`target`, `mask` in [0, 1]).
-pub fn image_loss(color: &[[f32; 3]], alpha: &[f32], target: &Planes, mask: &[f32], weights: &LossWeights) -> ImageLoss {
+pub fn image_loss(
+    color: &[[f32; 3]],
+    alpha: &[f32],
+    target: &Planes,
+    mask: &[f32],
+    weights: &LossWeights,
+) -> ImageLoss {
     let (w, h) = (target.width, target.height);
     let n = (w * h) as f32;
     let rendered = Planes::from_rgb(w, h, color);

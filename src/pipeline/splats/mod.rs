@@ -89,7 +89,15 @@ pub fn run_splats(
         }
         let c = extract_cloud(&fitted.model, &targets, f, count, extract);
         on_progress(
-            &SplatProgress { phase: train::SplatPhase::Extract, iteration: f + 1, total: targets.frames(), loss: 0.0, psnr: 0.0, gaussians: fitted.model.len(), seconds: started.elapsed().as_secs_f32() },
+            &SplatProgress {
+                phase: train::SplatPhase::Extract,
+                iteration: f + 1,
+                total: targets.frames(),
+                loss: 0.0,
+                psnr: 0.0,
+                gaussians: fitted.model.len(),
+                seconds: started.elapsed().as_secs_f32(),
+            },
             None,
         );
         counts.push(c.counts);
@@ -98,7 +106,8 @@ pub fn run_splats(
     let extract_seconds = extract_started.elapsed().as_secs_f32();
     // What any one solid could reach on each frame's masks (see morph::consistency): the fit's
     // mask IoU read against it tells a lost part apart from views no shape explains.
-    let consistency = crate::pipeline::morph::consistency::morph_consistency(morph, settings.size, consistency_grid(settings.size));
+    let consistency =
+        crate::pipeline::morph::consistency::morph_consistency(morph, settings.size, consistency_grid(settings.size));
     let mean_psnr = {
         let all: Vec<f32> = fitted.psnr.iter().flatten().copied().collect();
         all.iter().sum::<f32>() / all.len().max(1) as f32
@@ -162,10 +171,14 @@ pub fn write_splats(result: &SplatsResult, dir: &Path) -> Result<(), SplatError>
     // Each frame's Gaussians once, for its PLY and its renders.
     let per_frame: Vec<Vec<raster::Splat>> = result.times.iter().map(|&t| result.model.splats(Some(t)).0).collect();
     for (f, splats) in per_frame.iter().enumerate() {
-        write_gaussian_ply(&GaussianCloud::from_splats(&result.model, splats), &dir.join("splats").join(format!("frame{f:02}.ply")))?;
+        write_gaussian_ply(
+            &GaussianCloud::from_splats(&result.model, splats),
+            &dir.join("splats").join(format!("frame{f:02}.ply")),
+        )?;
         let mesh = Mesh { name: format!("frame{f:02}"), positions: result.clouds[f].clone(), ..Default::default() };
         let cloud_path = dir.join("clouds").join(format!("frame{f:02}.ply"));
-        save_ply(&mesh, &cloud_path, PlyEncoding::BinaryLittleEndian).map_err(|e| SplatError::file(&cloud_path, e.to_string()))?;
+        save_ply(&mesh, &cloud_path, PlyEncoding::BinaryLittleEndian)
+            .map_err(|e| SplatError::file(&cloud_path, e.to_string()))?;
         if f > 0 && f + 1 < frames {
             let g = dir.join("guidance").join(format!("frame{f:02}.ply"));
             save_ply(&mesh, &g, PlyEncoding::BinaryLittleEndian).map_err(|e| SplatError::file(&g, e.to_string()))?;
@@ -175,7 +188,8 @@ pub fn write_splats(result: &SplatsResult, dir: &Path) -> Result<(), SplatError>
     write_renders(result, &per_frame, dir)?;
     let path = dir.join("report.json");
     let text = serde_json::to_string_pretty(&result.report).map_err(|e| SplatError::Invalid(e.to_string()))?;
-    atomic_write(&path, |w| std::io::Write::write_all(w, text.as_bytes())).map_err(|e| SplatError::file(&path, e.to_string()))
+    atomic_write(&path, |w| std::io::Write::write_all(w, text.as_bytes()))
+        .map_err(|e| SplatError::file(&path, e.to_string()))
 }
 
 /// `renders/view{ii}/frame{jj}.png`: the fitted model seen from every view at every frame, to
@@ -188,15 +202,21 @@ fn write_renders(result: &SplatsResult, per_frame: &[Vec<raster::Splat>], dir: &
         for (f, splats) in per_frame.iter().enumerate() {
             let img = render_image(cam, splats, &raster);
             let path = vdir.join(format!("frame{f:02}.png"));
-            atomic_write(&path, |w| img.write_to(w, image::ImageFormat::Png).map_err(|e| std::io::Error::other(e.to_string())))
-                .map_err(|e| SplatError::file(&path, e.to_string()))?;
+            atomic_write(&path, |w| {
+                img.write_to(w, image::ImageFormat::Png).map_err(|e| std::io::Error::other(e.to_string()))
+            })
+            .map_err(|e| SplatError::file(&path, e.to_string()))?;
         }
     }
     Ok(())
 }
 
 /// A render as an RGBA image (alpha = coverage).
-pub fn render_image(cam: &raster::RasterCamera, splats: &[raster::Splat], settings: &raster::RasterSettings) -> image::RgbaImage {
+pub fn render_image(
+    cam: &raster::RasterCamera,
+    splats: &[raster::Splat],
+    settings: &raster::RasterSettings,
+) -> image::RgbaImage {
     let out = raster::render(cam, splats, settings);
     let q = |v: f32| (v.clamp(0.0, 1.0) * 255.0).round() as u8;
     image::RgbaImage::from_fn(cam.width, cam.height, |x, y| {
@@ -217,7 +237,8 @@ pub fn source_normalization(dir: &Path) -> Option<crate::geometry::transform::Si
 pub fn read_splats(dir: &Path) -> Result<SplatsResult, SplatError> {
     let report_path = dir.join("report.json");
     let text = std::fs::read_to_string(&report_path).map_err(|e| SplatError::file(&report_path, e.to_string()))?;
-    let report: serde_json::Value = serde_json::from_str(&text).map_err(|e| SplatError::file(&report_path, format!("not JSON: {e}")))?;
+    let report: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| SplatError::file(&report_path, format!("not JSON: {e}")))?;
     let bad = |m: &str| SplatError::file(&report_path, m.to_string());
     if report["format"].as_str() != Some(SPLATS_FORMAT) {
         return Err(bad("not a splat report"));
@@ -228,17 +249,24 @@ pub fn read_splats(dir: &Path) -> Result<SplatsResult, SplatError> {
     if views.iter().any(|&v| v >= 32) || times.is_empty() {
         return Err(bad("views must be camera indices 0..31 and there must be frames"));
     }
-    let settings: SplatSettings = serde_json::from_value(report["settings"].clone()).map_err(|_| bad("settings missing"))?;
+    let settings: SplatSettings =
+        serde_json::from_value(report["settings"].clone()).map_err(|_| bad("settings missing"))?;
     let psnr: Vec<Vec<f32>> = serde_json::from_value(report["psnr"].clone()).unwrap_or_default();
     let counts: Vec<ExtractCounts> = serde_json::from_value(report["cloud_counts"].clone()).unwrap_or_default();
     let mut clouds = Vec::new();
     for f in 0..times.len() {
         let path = dir.join("clouds").join(format!("frame{f:02}.ply"));
-        let mesh = crate::geometry::io::load_mesh(&path, &Default::default()).map_err(|e| SplatError::file(&path, e.to_string()))?;
+        let mesh = crate::geometry::io::load_mesh(&path, &Default::default())
+            .map_err(|e| SplatError::file(&path, e.to_string()))?;
         clouds.push(mesh.mesh.positions);
     }
     let size = settings.size;
-    let cameras = views.iter().map(|&i| raster::RasterCamera::from_view(&crate::pipeline::views::ViewCamera::fibonacci(i, size, size), size, size)).collect();
+    let cameras = views
+        .iter()
+        .map(|&i| {
+            raster::RasterCamera::from_view(&crate::pipeline::views::ViewCamera::fibonacci(i, size, size), size, size)
+        })
+        .collect();
     Ok(SplatsResult { model, clouds, counts, times, psnr, cameras, view_indices: views, report })
 }
 
@@ -246,6 +274,8 @@ impl SplatsResult {
     /// The interior frames' clouds as the flow's guidance (the two ends are the shapes).
     pub fn guidance(&self) -> Vec<crate::pipeline::flow::GuidanceCloud> {
         let n = self.times.len();
-        (1..n.saturating_sub(1)).map(|f| crate::pipeline::flow::GuidanceCloud { time: self.times[f], points: self.clouds[f].clone() }).collect()
+        (1..n.saturating_sub(1))
+            .map(|f| crate::pipeline::flow::GuidanceCloud { time: self.times[f], points: self.clouds[f].clone() })
+            .collect()
     }
 }

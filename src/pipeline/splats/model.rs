@@ -260,7 +260,12 @@ impl SplatModel {
             }
         }
         let m = self.nodes.len();
-        let mut motion = NodeMotion { raw: Vec::with_capacity(m), rotation: Vec::with_capacity(m), matrix: Vec::with_capacity(m), translation: Vec::with_capacity(m) };
+        let mut motion = NodeMotion {
+            raw: Vec::with_capacity(m),
+            rotation: Vec::with_capacity(m),
+            matrix: Vec::with_capacity(m),
+            translation: Vec::with_capacity(m),
+        };
         for k in 0..m {
             let o = &out[k * 7..k * 7 + 7];
             let raw = [1.0 + o[0], o[1], o[2], o[3]];
@@ -351,7 +356,8 @@ impl SplatModel {
             .into_par_iter()
             .map(|i| {
                 let g = &grads[i];
-                let scale = Vec3::new(self.log_scales[i].x.exp(), self.log_scales[i].y.exp(), self.log_scales[i].z.exp());
+                let scale =
+                    Vec3::new(self.log_scales[i].x.exp(), self.log_scales[i].y.exp(), self.log_scales[i].z.exp());
                 let d_log_scale = g.scale * scale;
                 let op = sigmoid(self.opacity_logits[i]);
                 let d_logit = g.opacity * op * (1.0 - op);
@@ -384,7 +390,8 @@ impl SplatModel {
                     g_w[k] = g.mean.dot(y) + (0..4).map(|c| d_blend[c] * q[c]).sum::<f32>();
                     share.d_translation[k] = w[k] * g.mean;
                     let dx = x - p;
-                    share.d_matrix[k] = Mat3::from_cols(g.mean * (w[k] * dx.x), g.mean * (w[k] * dx.y), g.mean * (w[k] * dx.z));
+                    share.d_matrix[k] =
+                        Mat3::from_cols(g.mean * (w[k] * dx.x), g.mean * (w[k] * dx.y), g.mean * (w[k] * dx.z));
                     share.d_quat[k] = [w[k] * d_blend[0], w[k] * d_blend[1], w[k] * d_blend[2], w[k] * d_blend[3]];
                     d_x += w[k] * (r.transpose() * g.mean);
                 }

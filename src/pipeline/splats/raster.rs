@@ -191,7 +191,8 @@ fn footprint(cam: &RasterCamera, s: &Splat, settings: &RasterSettings) -> Footpr
     let wt = cam.camera_from_world.transpose();
     let (t0, t1) = (wt * j.r0, wt * j.r1);
     let sigma = covariance3(s);
-    let (x, y, z) = (t0.dot(sigma * t0) + settings.dilation, t0.dot(sigma * t1), t1.dot(sigma * t1) + settings.dilation);
+    let (x, y, z) =
+        (t0.dot(sigma * t0) + settings.dilation, t0.dot(sigma * t1), t1.dot(sigma * t1) + settings.dilation);
     Footprint { t, j, t0, t1, sigma, x, y, z }
 }
 
@@ -236,13 +237,32 @@ struct Packed {
     color: Vec3,
 }
 
-fn pack(list: &[u32], projected: &[Option<Projected>], splats: &[Splat], settings: &RasterSettings) -> Vec<Option<Packed>> {
+fn pack(
+    list: &[u32],
+    projected: &[Option<Projected>],
+    splats: &[Splat],
+    settings: &RasterSettings,
+) -> Vec<Option<Packed>> {
     list.iter()
         .map(|&gi| {
             let p = projected[gi as usize].as_ref()?;
             let s = &splats[gi as usize];
-            let power_min = if settings.alpha_min > 0.0 && s.opacity > 0.0 { (settings.alpha_min / s.opacity).ln() } else { f32::NEG_INFINITY };
-            Some(Packed { cx: p.center[0], cy: p.center[1], a: p.conic[0], b: p.conic[1], c: p.conic[2], opacity: s.opacity, power_min, depth: p.depth, color: s.color })
+            let power_min = if settings.alpha_min > 0.0 && s.opacity > 0.0 {
+                (settings.alpha_min / s.opacity).ln()
+            } else {
+                f32::NEG_INFINITY
+            };
+            Some(Packed {
+                cx: p.center[0],
+                cy: p.center[1],
+                a: p.conic[0],
+                b: p.conic[1],
+                c: p.conic[2],
+                opacity: s.opacity,
+                power_min,
+                depth: p.depth,
+                color: s.color,
+            })
         })
         .collect()
 }
@@ -253,7 +273,6 @@ fn packed_power(p: &Packed, px: f32, py: f32) -> (f32, f32, f32) {
     let dy = py - p.cy;
     (-0.5 * (p.a * dx * dx + p.c * dy * dy) - p.b * dx * dy, dx, dy)
 }
-
 
 /// Render `splats` from `cam`.
 pub fn render(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -> RenderOutput {
@@ -354,7 +373,14 @@ struct Grad2d {
 }
 
 /// Back-propagate dLoss/d(colour) and dLoss/d(alpha) per pixel to every Gaussian.
-pub fn backward(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings, out: &RenderOutput, d_color: &[[f32; 3]], d_alpha: &[f32]) -> Vec<SplatGrad> {
+pub fn backward(
+    cam: &RasterCamera,
+    splats: &[Splat],
+    settings: &RasterSettings,
+    out: &RenderOutput,
+    d_color: &[[f32; 3]],
+    d_alpha: &[f32],
+) -> Vec<SplatGrad> {
     let tiles_x = cam.width.div_ceil(TILE);
     let w = cam.width as usize;
     // Per tile: a gradient for each entry of its list, summed per Gaussian afterwards.
@@ -487,7 +513,14 @@ fn backward_projection(cam: &RasterCamera, s: &Splat, settings: &RasterSettings,
         d_scale[k] = d_m.col(k).dot(s.rotation.col(k));
         cols[k] = d_m.col(k) * s.scale[k];
     }
-    SplatGrad { mean: d_mean, scale: d_scale, rotation: Mat3::from_cols(cols[0], cols[1], cols[2]), opacity: g.opacity, color: g.color, screen: g.center }
+    SplatGrad {
+        mean: d_mean,
+        scale: d_scale,
+        rotation: Mat3::from_cols(cols[0], cols[1], cols[2]),
+        opacity: g.opacity,
+        color: g.color,
+        screen: g.center,
+    }
 }
 
 fn outer(a: Vec3, b: Vec3) -> Mat3 {
@@ -510,9 +543,14 @@ pub fn quat_to_mat_backward(q: [f32; 4], g: &Mat3) -> [f32; 4] {
     let e = |i, j| at(g, i, j);
     [
         2.0 * (-z * e(0, 1) + y * e(0, 2) + z * e(1, 0) - x * e(1, 2) - y * e(2, 0) + x * e(2, 1)),
-        2.0 * (y * e(0, 1) + z * e(0, 2) + y * e(1, 0) - 2.0 * x * e(1, 1) - w * e(1, 2) + z * e(2, 0) + w * e(2, 1) - 2.0 * x * e(2, 2)),
-        2.0 * (-2.0 * y * e(0, 0) + x * e(0, 1) + w * e(0, 2) + x * e(1, 0) + z * e(1, 2) - w * e(2, 0) + z * e(2, 1) - 2.0 * y * e(2, 2)),
-        2.0 * (-2.0 * z * e(0, 0) - w * e(0, 1) + x * e(0, 2) + w * e(1, 0) - 2.0 * z * e(1, 1) + y * e(1, 2) + x * e(2, 0) + y * e(2, 1)),
+        2.0 * (y * e(0, 1) + z * e(0, 2) + y * e(1, 0) - 2.0 * x * e(1, 1) - w * e(1, 2) + z * e(2, 0) + w * e(2, 1)
+            - 2.0 * x * e(2, 2)),
+        2.0 * (-2.0 * y * e(0, 0) + x * e(0, 1) + w * e(0, 2) + x * e(1, 0) + z * e(1, 2) - w * e(2, 0) + z * e(2, 1)
+            - 2.0 * y * e(2, 2)),
+        2.0 * (-2.0 * z * e(0, 0) - w * e(0, 1) + x * e(0, 2) + w * e(1, 0) - 2.0 * z * e(1, 1)
+            + y * e(1, 2)
+            + x * e(2, 0)
+            + y * e(2, 1)),
     ]
 }
 
@@ -527,5 +565,10 @@ pub fn normalize_quat_backward(raw: [f32; 4], d_unit: [f32; 4]) -> [f32; 4] {
     let n = (raw[0] * raw[0] + raw[1] * raw[1] + raw[2] * raw[2] + raw[3] * raw[3]).sqrt().max(1e-12);
     let q = [raw[0] / n, raw[1] / n, raw[2] / n, raw[3] / n];
     let dot = q[0] * d_unit[0] + q[1] * d_unit[1] + q[2] * d_unit[2] + q[3] * d_unit[3];
-    [(d_unit[0] - q[0] * dot) / n, (d_unit[1] - q[1] * dot) / n, (d_unit[2] - q[2] * dot) / n, (d_unit[3] - q[3] * dot) / n]
+    [
+        (d_unit[0] - q[0] * dot) / n,
+        (d_unit[1] - q[1] * dot) / n,
+        (d_unit[2] - q[2] * dot) / n,
+        (d_unit[3] - q[3] * dot) / n,
+    ]
 }

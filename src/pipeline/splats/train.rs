@@ -129,7 +129,18 @@ impl SplatSettings {
         if self.hidden == 0 || self.hidden > 1024 || self.depth == 0 || self.depth > 8 {
             return bad("network: hidden 1..1024, depth 1..8".into());
         }
-        let lrs = [self.lr_means, self.lr_scales, self.lr_rotations, self.lr_opacity, self.lr_color, self.lr_network, self.lr_radius, self.arap, self.loss.ssim, self.loss.mask];
+        let lrs = [
+            self.lr_means,
+            self.lr_scales,
+            self.lr_rotations,
+            self.lr_opacity,
+            self.lr_color,
+            self.lr_network,
+            self.lr_radius,
+            self.arap,
+            self.loss.ssim,
+            self.loss.mask,
+        ];
         if lrs.iter().any(|v| !v.is_finite() || *v < 0.0) || self.loss.ssim > 1.0 {
             return bad("learning rates and weights must be finite and non-negative (SSIM weight at most 1)".into());
         }
@@ -137,8 +148,13 @@ impl SplatSettings {
             return bad(format!("end-frame weight {}: choose 0 to 100", self.end_frame_weight));
         }
         let threshold_ok = self.densify_grad.is_finite() && self.densify_grad >= 0.0;
-        if !threshold_ok || !(0.0..=1.0).contains(&self.densify_until) || !(1.0..=16.0).contains(&self.densify_max_ratio) {
-            return bad("densification: gradient threshold finite and non-negative, until in 0..1, max ratio 1..16".into());
+        if !threshold_ok
+            || !(0.0..=1.0).contains(&self.densify_until)
+            || !(1.0..=16.0).contains(&self.densify_max_ratio)
+        {
+            return bad(
+                "densification: gradient threshold finite and non-negative, until in 0..1, max ratio 1..16".into()
+            );
         }
         Ok(())
     }
@@ -211,14 +227,22 @@ impl FitTargets {
         for view in &morph.views {
             cameras.push(RasterCamera::from_view(&view.camera, size, size));
             let resize = |img: &image::RgbaImage| {
-                if img.dimensions() == (size, size) { img.clone() } else { image::imageops::resize(img, size, size, image::imageops::FilterType::Triangle) }
+                if img.dimensions() == (size, size) {
+                    img.clone()
+                } else {
+                    image::imageops::resize(img, size, size, image::imageops::FilterType::Triangle)
+                }
             };
             images.push(view.frames.iter().map(|f| Planes::from_rgba8(&resize(f))).collect());
             masks.push(
                 view.masks
                     .iter()
                     .map(|m| {
-                        let m = if m.dimensions() == (size, size) { m.clone() } else { image::imageops::resize(m, size, size, image::imageops::FilterType::Triangle) };
+                        let m = if m.dimensions() == (size, size) {
+                            m.clone()
+                        } else {
+                            image::imageops::resize(m, size, size, image::imageops::FilterType::Triangle)
+                        };
                         m.pixels().map(|p| p.0[0] as f32 / 255.0).collect()
                     })
                     .collect(),
@@ -245,7 +269,10 @@ impl Adam {
         let (b1, b2, eps) = (0.9f32, 0.999f32, 1e-15f32);
         let c1 = 1.0 - b1.powi(step as i32);
         let c2 = 1.0 - b2.powi(step as i32);
-        debug_assert!(self.m.len() == params.len() && grads.len() == params.len(), "Adam state out of step with its parameters");
+        debug_assert!(
+            self.m.len() == params.len() && grads.len() == params.len(),
+            "Adam state out of step with its parameters"
+        );
         for i in 0..params.len() {
             let g = grads[i];
             if !g.is_finite() {
@@ -345,7 +372,10 @@ pub fn initial_points(positions: &[Vec3], faces: &[[u32; 3]], cap: usize, seed: 
 pub fn init_model(source: &[Vec3], targets: &FitTargets, settings: &SplatSettings) -> Result<SplatModel, SplatError> {
     let finite: Vec<Vec3> = source.iter().copied().filter(|p| p.is_finite()).collect();
     if finite.len() < 4 {
-        return Err(SplatError::Invalid(format!("the source has {} usable vertices; splats need at least 4", finite.len())));
+        return Err(SplatError::Invalid(format!(
+            "the source has {} usable vertices; splats need at least 4",
+            finite.len()
+        )));
     }
     let chosen = farthest_point_sampling(&finite, settings.gaussians, 0);
     let means: Vec<Vec3> = chosen.iter().map(|&i| finite[i]).collect();
@@ -405,7 +435,11 @@ pub fn init_model(source: &[Vec3], targets: &FitTargets, settings: &SplatSetting
         nodes,
         binding,
         node_neighbours,
-        net: DeformNet::new(settings.hidden, settings.depth, settings.seed).anchored_at(if settings.anchor_start { targets.times.first().copied() } else { None }),
+        net: DeformNet::new(settings.hidden, settings.depth, settings.seed).anchored_at(if settings.anchor_start {
+            targets.times.first().copied()
+        } else {
+            None
+        }),
         means,
     })
 }
@@ -442,7 +476,12 @@ impl Optimiser {
         let t = self.step;
         self.means.step(flat3(&mut model.means), flat3(&mut g.means), lr_means, t);
         self.scales.step(flat3(&mut model.log_scales), flat3(&mut g.log_scales), s.lr_scales, t);
-        self.rotations.step(bytemuck::cast_slice_mut(&mut model.rotations), bytemuck::cast_slice(&g.rotations), s.lr_rotations, t);
+        self.rotations.step(
+            bytemuck::cast_slice_mut(&mut model.rotations),
+            bytemuck::cast_slice(&g.rotations),
+            s.lr_rotations,
+            t,
+        );
         self.opacity.step(&mut model.opacity_logits, &g.opacity_logits, s.lr_opacity, t);
         self.color.step(flat3(&mut model.f_dc), flat3(&mut g.f_dc), s.lr_color, t);
         if dynamic {
@@ -476,7 +515,13 @@ impl Optimiser {
     /// Gaussians); a larger one is replaced by two drawn from itself, each 1/1.6 its size (a
     /// Gaussian stretched over detail it cannot follow). New Gaussians keep their parent's node
     /// binding and start with fresh optimiser moments. Returns (cloned, split).
-    fn densify(&mut self, model: &mut SplatModel, chosen: &[usize], split_above: f32, rng: &mut SeededRng) -> (usize, usize) {
+    fn densify(
+        &mut self,
+        model: &mut SplatModel,
+        chosen: &[usize],
+        split_above: f32,
+        rng: &mut SeededRng,
+    ) -> (usize, usize) {
         let n = model.len();
         let mut is_split = vec![false; n];
         let mut from: Vec<Option<usize>> = (0..n).map(Some).collect();
@@ -577,7 +622,15 @@ impl GradientStats {
     }
     /// The Gaussians whose mean gradient exceeds `threshold`, largest first, at most `budget`.
     fn chosen(&self, threshold: f32, budget: usize) -> Vec<usize> {
-        let mut over: Vec<(usize, f32)> = self.sum.iter().zip(&self.seen).enumerate().filter(|(_, (_, n))| **n > 0).map(|(i, (s, n))| (i, s / *n as f32)).filter(|(_, m)| *m > threshold).collect();
+        let mut over: Vec<(usize, f32)> = self
+            .sum
+            .iter()
+            .zip(&self.seen)
+            .enumerate()
+            .filter(|(_, (_, n))| **n > 0)
+            .map(|(i, (s, n))| (i, s / *n as f32))
+            .filter(|(_, m)| *m > threshold)
+            .collect();
         over.sort_by(|a, b| b.1.total_cmp(&a.1));
         over.truncate(budget);
         over.into_iter().map(|(i, _)| i).collect()
@@ -585,7 +638,16 @@ impl GradientStats {
 }
 
 /// One render + loss + backward of view `v`, frame `f` (`dynamic`: deformed at the frame's t).
-pub fn loss_and_grad(model: &SplatModel, targets: &FitTargets, v: usize, f: usize, dynamic: bool, weights: &LossWeights, arap: f32, raster: &RasterSettings) -> (ImageLoss, f32, ModelGrad) {
+pub fn loss_and_grad(
+    model: &SplatModel,
+    targets: &FitTargets,
+    v: usize,
+    f: usize,
+    dynamic: bool,
+    weights: &LossWeights,
+    arap: f32,
+    raster: &RasterSettings,
+) -> (ImageLoss, f32, ModelGrad) {
     let (splats, cache) = model.splats(dynamic.then(|| targets.times[f]));
     let cam = &targets.cameras[v];
     let out = render(cam, &splats, raster);
@@ -595,7 +657,11 @@ pub fn loss_and_grad(model: &SplatModel, targets: &FitTargets, v: usize, f: usiz
     let mut g = model.backward(&cache, &grads, if dynamic { arap } else { 0.0 });
     // NDC spans 2 over the frame, so d/d(ndc) = d/d(pixel) · side / 2.
     let (hx, hy) = (0.5 * cam.width as f32, 0.5 * cam.height as f32);
-    g.screen = grads.iter().enumerate().map(|(i, s)| out.is_visible(i).then(|| (s.screen[0] * hx).hypot(s.screen[1] * hy))).collect();
+    g.screen = grads
+        .iter()
+        .enumerate()
+        .map(|(i, s)| out.is_visible(i).then(|| (s.screen[0] * hx).hypot(s.screen[1] * hy)))
+        .collect();
     (loss, p, g)
 }
 
@@ -650,7 +716,8 @@ pub fn fit(
         let dynamic = it >= settings.warmup;
         let v = ((rng.next_f32() * views as f32) as usize).min(views - 1);
         let f = if dynamic { draw_frame(&mut rng, frames, settings.end_frame_weight) } else { 0 };
-        let progress_in_phase = if dynamic { (it - settings.warmup) as f32 / settings.iterations.max(1) as f32 } else { 0.0 };
+        let progress_in_phase =
+            if dynamic { (it - settings.warmup) as f32 / settings.iterations.max(1) as f32 } else { 0.0 };
         let arap = settings.arap * 0.1f32.powf(progress_in_phase);
         let (loss, p, mut g) = loss_and_grad(&model, targets, v, f, dynamic, &settings.loss, arap, &raster);
         if !loss.total.is_finite() {
@@ -662,7 +729,10 @@ pub fn fit(
         if dynamic && settings.densify_every > 0 {
             stats.add(&g.screen);
             let step = it + 1 - settings.warmup;
-            if step.is_multiple_of(settings.densify_every) && progress_in_phase < settings.densify_until && it + 1 < total {
+            if step.is_multiple_of(settings.densify_every)
+                && progress_in_phase < settings.densify_until
+                && it + 1 < total
+            {
                 let chosen = stats.chosen(settings.densify_grad, densify_cap.saturating_sub(model.len()));
                 let (c, sp) = opt.densify(&mut model, &chosen, split_above, &mut rng);
                 cloned += c;
@@ -675,7 +745,15 @@ pub fn fit(
             recent.remove(0);
         }
         if it % 10 == 0 || it + 1 == total {
-            history.push(SplatLogEntry { iteration: it, loss: loss.total, l1: loss.l1, ssim: loss.ssim, mask: loss.mask, psnr: p, arap: g.arap });
+            history.push(SplatLogEntry {
+                iteration: it,
+                loss: loss.total,
+                l1: loss.l1,
+                ssim: loss.ssim,
+                mask: loss.mask,
+                psnr: p,
+                arap: g.arap,
+            });
         }
         if settings.prune_every > 0 && (it + 1) % settings.prune_every == 0 && it + 1 < total {
             pruned += opt.prune(&mut model, settings.prune_opacity);
@@ -696,7 +774,17 @@ pub fn fit(
     }
     let seconds = start.elapsed().as_secs_f32();
     let (psnr_table, mask_iou) = evaluate(&model, targets, &raster);
-    Ok(SplatFit { model, history, psnr: psnr_table, mask_iou, seconds, seconds_per_iteration: seconds / total.max(1) as f32, pruned, cloned, split })
+    Ok(SplatFit {
+        model,
+        history,
+        psnr: psnr_table,
+        mask_iou,
+        seconds,
+        seconds_per_iteration: seconds / total.max(1) as f32,
+        pruned,
+        cloned,
+        split,
+    })
 }
 
 /// PSNR of every view and frame.

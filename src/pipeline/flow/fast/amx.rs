@@ -26,7 +26,10 @@ pub struct MatRef<'a> {
 pub enum Left<'a> {
     Plain(MatRef<'a>),
     /// Xᵀ for X (k x m) row-major with row stride `ld`.
-    Transposed { x: &'a [f32], ld: usize },
+    Transposed {
+        x: &'a [f32],
+        ld: usize,
+    },
 }
 
 /// The right-hand side, and whether it is a weight matrix worth keeping packed.
@@ -85,9 +88,8 @@ mod imp {
             }
             // CPUID leaf 7: EDX bit 22 is AMX-BF16, bit 24 AMX-TILE.
             // SAFETY: CPUID leaf 7 exists on every x86-64 CPU that has AVX-512 (checked first).
-            let has_cpu = std::arch::is_x86_feature_detected!("avx512f")
-                && std::arch::is_x86_feature_detected!("avx512bw")
-                && {
+            let has_cpu =
+                std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512bw") && {
                     let r = std::arch::x86_64::__cpuid_count(7, 0);
                     (r.edx >> 22) & 1 == 1 && (r.edx >> 24) & 1 == 1
                 };
@@ -101,7 +103,6 @@ mod imp {
             unsafe { libc::syscall(libc::SYS_arch_prctl, ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA) == 0 }
         })
     }
-
 
     use std::arch::x86_64::*;
 
@@ -219,7 +220,9 @@ mod imp {
                 let mut lo = [_mm512_setzero_si512(); 16];
                 for w in 0..16 {
                     let j = c * 32 + 2 * w;
-                    let row = |j: usize| if j < k && i < m { load16(&x[j * ld + i..j * ld + m]) } else { _mm512_setzero_ps() };
+                    let row = |j: usize| {
+                        if j < k && i < m { load16(&x[j * ld + i..j * ld + m]) } else { _mm512_setzero_ps() }
+                    };
                     let (h0, l0) = split16(row(j));
                     let (h1, l1) = split16(row(j + 1));
                     (hi[w], lo[w]) = (pair(h0, h1), pair(l0, l1));
@@ -246,7 +249,8 @@ mod imp {
             let j = g * 16;
             for p in 0..kp / 2 {
                 let r = 2 * p;
-                let row = |r: usize| if r < k && j < n { load16(&b[r * rs + j..r * rs + n]) } else { _mm512_setzero_ps() };
+                let row =
+                    |r: usize| if r < k && j < n { load16(&b[r * rs + j..r * rs + n]) } else { _mm512_setzero_ps() };
                 let (h0, l0) = split16(row(r));
                 let (h1, l1) = split16(row(r + 1));
                 let (c, pr) = (r / 32, p % 16);
@@ -345,7 +349,13 @@ mod imp {
             }
         };
     }
-    tile_block!(block_onto, "tileloadd tmm0, [{c} + {sc}*1]", "tileloadd tmm1, [{c} + {sc}*1 + 64]", "tileloadd tmm2, [{c2} + {sc}*1]", "tileloadd tmm3, [{c2} + {sc}*1 + 64]");
+    tile_block!(
+        block_onto,
+        "tileloadd tmm0, [{c} + {sc}*1]",
+        "tileloadd tmm1, [{c} + {sc}*1 + 64]",
+        "tileloadd tmm2, [{c2} + {sc}*1]",
+        "tileloadd tmm3, [{c2} + {sc}*1 + 64]"
+    );
     tile_block!(block_fresh, "tilezero tmm0", "tilezero tmm1", "tilezero tmm2", "tilezero tmm3");
 
     /// 32-deep slices of K per pass: the B'' piece of a 32-column panel (hi and lo, 2 x 2 x 4 KB)
@@ -429,7 +439,16 @@ mod imp {
     /// C (m x n, row-major, row stride ldc) = A B, or += with `accumulate`. Only call when
     /// [`available`] said yes.
     #[allow(clippy::too_many_arguments)] // the shape, two operands and the output's layout
-    pub fn matmul(m: usize, k: usize, n: usize, a_src: Left, b_src: Right, c: &mut [f32], ldc: usize, accumulate: bool) {
+    pub fn matmul(
+        m: usize,
+        k: usize,
+        n: usize,
+        a_src: Left,
+        b_src: Right,
+        c: &mut [f32],
+        ldc: usize,
+        accumulate: bool,
+    ) {
         assert!(available(), "the AMX path was called on a machine without it");
         if m == 0 || n == 0 {
             return;
@@ -448,10 +467,26 @@ mod imp {
             // SAFETY: available() checked AVX-512F/BW and AMX; the buffers are sized here.
             unsafe {
                 match a_src {
-                    Left::Plain(a_src) if a_src.cs == 1 => pack_a(m, k, a_src.data, a_src.rs, mp, kp, std::slice::from_raw_parts_mut(a.as_mut_ptr().cast::<u16>(), a.len() * 2)),
+                    Left::Plain(a_src) if a_src.cs == 1 => pack_a(
+                        m,
+                        k,
+                        a_src.data,
+                        a_src.rs,
+                        mp,
+                        kp,
+                        std::slice::from_raw_parts_mut(a.as_mut_ptr().cast::<u16>(), a.len() * 2),
+                    ),
                     Left::Plain(a_src) => {
                         a_src.copy_row_major(m, k, copy);
-                        pack_a(m, k, copy, k, mp, kp, std::slice::from_raw_parts_mut(a.as_mut_ptr().cast::<u16>(), a.len() * 2));
+                        pack_a(
+                            m,
+                            k,
+                            copy,
+                            k,
+                            mp,
+                            kp,
+                            std::slice::from_raw_parts_mut(a.as_mut_ptr().cast::<u16>(), a.len() * 2),
+                        );
                     }
                     Left::Transposed { x, ld } => pack_a_transposed(m, k, x, ld, mp, kp, a),
                 }
@@ -465,7 +500,11 @@ mod imp {
                 Right::Weights(b) => {
                     let span = &b.data[..(k - 1) * b.rs + (n - 1) * b.cs + 1];
                     let key = (span.as_ptr() as usize, b.rs, b.cs, k, n);
-                    let same = |w: &PackedWeights| w.key == key && w.source.len() == span.len() && w.source.iter().zip(span).all(|(s, v)| *s == v.to_bits());
+                    let same = |w: &PackedWeights| {
+                        w.key == key
+                            && w.source.len() == span.len()
+                            && w.source.iter().zip(span).all(|(s, v)| *s == v.to_bits())
+                    };
                     let epoch = FROZEN.get();
                     let unchanged = |w: &PackedWeights| epoch != 0 && w.epoch == epoch && w.key == key;
                     let at = match weights.iter().position(unchanged).or_else(|| weights.iter().position(same)) {
@@ -474,7 +513,11 @@ mod imp {
                             at
                         }
                         None => {
-                            let mut entry = if weights.len() >= KEPT_WEIGHTS { weights.pop().expect("full") } else { PackedWeights { key, epoch, source: Vec::new(), packed: Vec::new() } };
+                            let mut entry = if weights.len() >= KEPT_WEIGHTS {
+                                weights.pop().expect("full")
+                            } else {
+                                PackedWeights { key, epoch, source: Vec::new(), packed: Vec::new() }
+                            };
                             entry.key = key;
                             entry.epoch = epoch;
                             entry.source.clear();
@@ -560,4 +603,3 @@ mod imp {
 }
 
 pub use imp::{available, matmul, set_enabled, with_weights_frozen};
-

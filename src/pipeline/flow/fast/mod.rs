@@ -87,7 +87,10 @@ impl FastNet {
         let out_shift = push(&w.out_shift, &mut params);
         let log_end_time = push(&[w.end_time.ln()], &mut params);
         let len = params.len();
-        FastNet { layout: Layout { layers, in_log_scale, in_shift, out_log_scale, out_shift, log_end_time, len }, params }
+        FastNet {
+            layout: Layout { layers, in_log_scale, in_shift, out_log_scale, out_shift, log_end_time, len },
+            params,
+        }
     }
 
     pub fn to_weights(&self) -> FlowWeights {
@@ -136,7 +139,8 @@ fn exp_approx(x: f32) -> f32 {
     let shifted = x * std::f32::consts::LOG2_E + 12_582_912.0;
     let n = shifted - 12_582_912.0;
     let r = x - n * 0.693_145_75 - n * 1.428_606_8e-6;
-    let p = 1.0 + r * (1.0 + r * (0.5 + r * (0.166_666_67 + r * (0.041_666_668 + r * (0.008_333_334 + r * 0.001_388_889)))));
+    let p = 1.0
+        + r * (1.0 + r * (0.5 + r * (0.166_666_67 + r * (0.041_666_668 + r * (0.008_333_334 + r * 0.001_388_889)))));
     let bits = ((shifted.to_bits() as i32).wrapping_sub(0x4B40_0000).wrapping_add(127) as u32) << 23;
     p * f32::from_bits(bits)
 }
@@ -193,7 +197,8 @@ dispatch!(activate_rows_generic, activate_rows_wide, fn activate_rows(linear: &m
 fn gate_backward_rows_generic(up: &mut [f32], linear: &[f32], gate: &[f32], d_gate: &mut [f32], d_hyper: &mut [f32]) {
     let outs = gate.len();
     for (row, z) in up.chunks_exact_mut(outs).zip(linear.chunks_exact(outs)) {
-        for ((((u, &zv), &g), dg), dh) in row.iter_mut().zip(z).zip(gate).zip(d_gate.iter_mut()).zip(d_hyper.iter_mut()) {
+        for ((((u, &zv), &g), dg), dh) in row.iter_mut().zip(z).zip(gate).zip(d_gate.iter_mut()).zip(d_hyper.iter_mut())
+        {
             *dg += *u * zv;
             *dh += *u;
             *u *= g;
@@ -229,33 +234,120 @@ fn on_amx(points: usize, width_in: usize, width_out: usize) -> bool {
 fn matmul(n: usize, k: usize, m: usize, a: &[f32], b: &[f32], out: &mut [f32], accumulate: bool) {
     debug_assert!(a.len() >= n * k && b.len() >= k * m && out.len() >= n * m);
     if on_amx(n, k, m) {
-        return amx::matmul(n, k, m, amx::Left::Plain(amx::MatRef { data: a, rs: k, cs: 1 }), amx::Right::Weights(amx::MatRef { data: b, rs: m, cs: 1 }), out, m, accumulate);
+        return amx::matmul(
+            n,
+            k,
+            m,
+            amx::Left::Plain(amx::MatRef { data: a, rs: k, cs: 1 }),
+            amx::Right::Weights(amx::MatRef { data: b, rs: m, cs: 1 }),
+            out,
+            m,
+            accumulate,
+        );
     }
     // SAFETY: the slices hold the n x k, k x m and n x m row-major matrices the strides describe.
     unsafe {
-        gemm(n, m, k, out.as_mut_ptr(), 1, m as isize, accumulate, a.as_ptr(), 1, k as isize, b.as_ptr(), 1, m as isize, 1.0, 1.0, false, false, false, Parallelism::None);
+        gemm(
+            n,
+            m,
+            k,
+            out.as_mut_ptr(),
+            1,
+            m as isize,
+            accumulate,
+            a.as_ptr(),
+            1,
+            k as isize,
+            b.as_ptr(),
+            1,
+            m as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            Parallelism::None,
+        );
     }
 }
 
 /// out (k x m) += aᵀ · b, with a (n x k) and b (n x m).
 fn matmul_at_b(n: usize, k: usize, m: usize, a: &[f32], b: &[f32], out: &mut [f32]) {
     if on_amx(n, k, m) {
-        return amx::matmul(k, n, m, amx::Left::Transposed { x: a, ld: k }, amx::Right::Data(amx::MatRef { data: b, rs: m, cs: 1 }), out, m, true);
+        return amx::matmul(
+            k,
+            n,
+            m,
+            amx::Left::Transposed { x: a, ld: k },
+            amx::Right::Data(amx::MatRef { data: b, rs: m, cs: 1 }),
+            out,
+            m,
+            true,
+        );
     }
     // SAFETY: aᵀ is read through swapped strides of the same n x k buffer.
     unsafe {
-        gemm(k, m, n, out.as_mut_ptr(), 1, m as isize, true, a.as_ptr(), k as isize, 1, b.as_ptr(), 1, m as isize, 1.0, 1.0, false, false, false, Parallelism::None);
+        gemm(
+            k,
+            m,
+            n,
+            out.as_mut_ptr(),
+            1,
+            m as isize,
+            true,
+            a.as_ptr(),
+            k as isize,
+            1,
+            b.as_ptr(),
+            1,
+            m as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            Parallelism::None,
+        );
     }
 }
 
 /// out (n x k) = a (n x m) · bᵀ, with b (k x m).
 fn matmul_a_bt(n: usize, m: usize, k: usize, a: &[f32], b: &[f32], out: &mut [f32]) {
     if on_amx(n, m, k) {
-        return amx::matmul(n, m, k, amx::Left::Plain(amx::MatRef { data: a, rs: m, cs: 1 }), amx::Right::Weights(amx::MatRef { data: b, rs: 1, cs: m }), out, k, false);
+        return amx::matmul(
+            n,
+            m,
+            k,
+            amx::Left::Plain(amx::MatRef { data: a, rs: m, cs: 1 }),
+            amx::Right::Weights(amx::MatRef { data: b, rs: 1, cs: m }),
+            out,
+            k,
+            false,
+        );
     }
     // SAFETY: bᵀ is read through swapped strides of the same k x m buffer.
     unsafe {
-        gemm(n, k, m, out.as_mut_ptr(), 1, k as isize, false, a.as_ptr(), 1, m as isize, b.as_ptr(), m as isize, 1, 1.0, 1.0, false, false, false, Parallelism::None);
+        gemm(
+            n,
+            k,
+            m,
+            out.as_mut_ptr(),
+            1,
+            k as isize,
+            false,
+            a.as_ptr(),
+            1,
+            m as isize,
+            b.as_ptr(),
+            m as isize,
+            1,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            Parallelism::None,
+        );
     }
 }
 
@@ -285,7 +377,13 @@ impl Scratch {
             f: vec![0.0; n * 3],
         };
         let w = net.widest();
-        Scratch { acts: [mk(), mk(), mk(), mk()], stage_in: vec![0.0; n * 3], k: std::array::from_fn(|_| vec![0.0; n * 3]), grad_a: vec![0.0; n * w], grad_b: vec![0.0; n * w] }
+        Scratch {
+            acts: [mk(), mk(), mk(), mk()],
+            stage_in: vec![0.0; n * 3],
+            k: std::array::from_fn(|_| vec![0.0; n * 3]),
+            grad_a: vec![0.0; n * w],
+            grad_b: vec![0.0; n * w],
+        }
     }
 }
 
@@ -326,7 +424,17 @@ fn evaluate(net: &FastNet, n: usize, x: &[f32], s: f32, acts: &mut Activations, 
 
 /// The vector-Jacobian product of one evaluation: given dL/dF (n x 3), add dL/dx into `gx`
 /// and the parameters' gradients into `grads`; returns dL/dT through this evaluation.
-fn evaluate_backward(net: &FastNet, n: usize, s: f32, acts: &Activations, g_out: &[f32], gx: &mut [f32], grads: &mut [f32], scratch_a: &mut [f32], scratch_b: &mut [f32]) -> f32 {
+fn evaluate_backward(
+    net: &FastNet,
+    n: usize,
+    s: f32,
+    acts: &Activations,
+    g_out: &[f32],
+    gx: &mut [f32],
+    grads: &mut [f32],
+    scratch_a: &mut [f32],
+    scratch_b: &mut [f32],
+) -> f32 {
     let p = &net.params;
     let big_t = net.end_time();
     let t = s * big_t;
@@ -408,7 +516,16 @@ fn rk4_forward(net: &FastNet, n: usize, y: &mut [f32], s: f32, h: f32, sc: &mut 
 /// One RK4 step forward with the stage activations written into `acts` (a kept step's own
 /// storage during training, so nothing is copied afterwards).
 #[allow(clippy::too_many_arguments)]
-fn rk4_forward_into(net: &FastNet, n: usize, y: &mut [f32], s: f32, h: f32, acts: &mut [Activations; 4], stage_in: &mut [f32], k: &mut [Vec<f32>; 4]) {
+fn rk4_forward_into(
+    net: &FastNet,
+    n: usize,
+    y: &mut [f32],
+    s: f32,
+    h: f32,
+    acts: &mut [Activations; 4],
+    stage_in: &mut [f32],
+    k: &mut [Vec<f32>; 4],
+) {
     let coeff = [0.0, 0.5 * h, 0.5 * h, h];
     let offsets = [0.0, 0.5 * h, 0.5 * h, h];
     for stage in 0..4 {
@@ -431,7 +548,17 @@ fn rk4_forward_into(net: &FastNet, n: usize, y: &mut [f32], s: f32, h: f32, acts
 
 /// Backward through one RK4 step that started at `y0`: `adj` (dL/dy after the step) becomes
 /// dL/dy before it; parameter gradients accumulate into `grads`; returns dL/dT.
-fn rk4_backward(net: &FastNet, n: usize, y0: &[f32], s: f32, h: f32, adj: &mut [f32], grads: &mut [f32], sc: &mut Scratch, kept: Option<&[Activations; 4]>) -> f32 {
+fn rk4_backward(
+    net: &FastNet,
+    n: usize,
+    y0: &[f32],
+    s: f32,
+    h: f32,
+    adj: &mut [f32],
+    grads: &mut [f32],
+    sc: &mut Scratch,
+    kept: Option<&[Activations; 4]>,
+) -> f32 {
     // The forward sweep's activations when it kept them, else recomputed from the step's start.
     if kept.is_none() {
         let mut y = y0[..n * 3].to_vec();
@@ -481,7 +608,14 @@ struct BlockStore {
 
 impl BlockStore {
     fn new(net: &FastNet, points: usize) -> BlockStore {
-        BlockStore { points, widths: widths(net), states: Vec::new(), step_starts: Vec::new(), kept: Vec::new(), scratch: Scratch::new(points, net) }
+        BlockStore {
+            points,
+            widths: widths(net),
+            states: Vec::new(),
+            step_starts: Vec::new(),
+            kept: Vec::new(),
+            scratch: Scratch::new(points, net),
+        }
     }
 }
 
@@ -593,30 +727,39 @@ pub fn integrate_range(net: &FastNet, x: &mut [f32], s0: f32, s1: f32, steps: us
 /// Flow-space states and velocities F(x, s) of flat points at every time of `times` (ascending,
 /// from 0), `steps_per_unit` RK4 steps per unit of s; each block of points goes through all
 /// the times with one scratch space (the timeline's trajectory cache).
-pub fn states_and_velocities(net: &FastNet, x0: &[f32], times: &[f32], steps_per_unit: usize) -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
+pub fn states_and_velocities(
+    net: &FastNet,
+    x0: &[f32],
+    times: &[f32],
+    steps_per_unit: usize,
+) -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
     let grid = rk4_grid(times, steps_per_unit);
     let block = block_size(x0.len() / 3);
     type BlockGrads = (Vec<Vec<f32>>, Vec<Vec<f32>>);
     let per_block: Vec<BlockGrads> = x0
         .par_chunks(block * 3)
-        .map(|chunk| amx::with_weights_frozen(|| {
-            let n = chunk.len() / 3;
-            let mut sc = Scratch::new(n, net);
-            let mut y = chunk.to_vec();
-            let (mut states, mut velocities) = (Vec::with_capacity(times.len()), Vec::with_capacity(times.len()));
-            for (&(s0, steps, h), &t) in grid.iter().zip(times) {
-                for k in 0..steps {
-                    rk4_forward(net, n, &mut y, s0 + k as f32 * h, h, &mut sc);
+        .map(|chunk| {
+            amx::with_weights_frozen(|| {
+                let n = chunk.len() / 3;
+                let mut sc = Scratch::new(n, net);
+                let mut y = chunk.to_vec();
+                let (mut states, mut velocities) = (Vec::with_capacity(times.len()), Vec::with_capacity(times.len()));
+                for (&(s0, steps, h), &t) in grid.iter().zip(times) {
+                    for k in 0..steps {
+                        rk4_forward(net, n, &mut y, s0 + k as f32 * h, h, &mut sc);
+                    }
+                    let mut v = vec![0.0f32; n * 3];
+                    evaluate(net, n, &y, t, &mut sc.acts[0], &mut v);
+                    states.push(y.clone());
+                    velocities.push(v);
                 }
-                let mut v = vec![0.0f32; n * 3];
-                evaluate(net, n, &y, t, &mut sc.acts[0], &mut v);
-                states.push(y.clone());
-                velocities.push(v);
-            }
-            (states, velocities)
-        }))
+                (states, velocities)
+            })
+        })
         .collect();
-    let gather = |pick: &dyn Fn(&BlockGrads) -> &Vec<Vec<f32>>, k: usize| -> Vec<f32> { per_block.iter().flat_map(|b| pick(b)[k].iter().copied()).collect() };
+    let gather = |pick: &dyn Fn(&BlockGrads) -> &Vec<Vec<f32>>, k: usize| -> Vec<f32> {
+        per_block.iter().flat_map(|b| pick(b)[k].iter().copied()).collect()
+    };
     let states = (0..times.len()).map(|k| gather(&|b| &b.0, k)).collect();
     let velocities = (0..times.len()).map(|k| gather(&|b| &b.1, k)).collect();
     (states, velocities)

@@ -108,19 +108,32 @@ pub fn loss_and_gradient_in(net: &FastNet, batch: &Batch, workspace: &mut Worksp
     let ish = [p[lay.in_shift], p[lay.in_shift + 1], p[lay.in_shift + 2]];
     let ols = [p[lay.out_log_scale], p[lay.out_log_scale + 1], p[lay.out_log_scale + 2]];
     let osh = [p[lay.out_shift], p[lay.out_shift + 1], p[lay.out_shift + 2]];
-    let x0: Vec<f32> = batch.source.iter().flat_map(|q| (0..3).map(move |a| (q[a] - ish[a]) * (-ils[a]).exp())).collect();
+    let x0: Vec<f32> =
+        batch.source.iter().flat_map(|q| (0..3).map(move |a| (q[a] - ish[a]) * (-ils[a]).exp())).collect();
     let keep = keeps_activations(net, batch.source.len(), &grid);
     let block = block_size(batch.source.len());
     let sizes: Vec<usize> = x0.chunks(block * 3).map(|c| c.len() / 3).collect();
-    let mut blocks: Vec<(std::ops::Range<usize>, &mut super::BlockStore)> = workspace.blocks_for(net, &sizes).iter_mut().enumerate().map(|(b, store)| (b * block..b * block + store.points, store)).collect();
-    blocks.par_iter_mut().for_each(|(range, store)| block_forward(net, &x0[range.start * 3..range.end * 3], &grid, keep, store));
+    let mut blocks: Vec<(std::ops::Range<usize>, &mut super::BlockStore)> = workspace
+        .blocks_for(net, &sizes)
+        .iter_mut()
+        .enumerate()
+        .map(|(b, store)| (b * block..b * block + store.points, store))
+        .collect();
+    blocks
+        .par_iter_mut()
+        .for_each(|(range, store)| block_forward(net, &x0[range.start * 3..range.end * 3], &grid, keep, store));
     let k_states = batch.times.len();
     let last = k_states - 1;
     // States in shape space, and the losses' gradients with respect to them.
     let ys: Vec<Vec<Vec3>> = (0..k_states)
         .map(|k| {
             let flat: Vec<f32> = blocks.iter().flat_map(|(_, b)| b.states[k].iter().copied()).collect();
-            to_vec3(&flat).into_iter().map(|x| Vec3::new(x.x * ols[0].exp() + osh[0], x.y * ols[1].exp() + osh[1], x.z * ols[2].exp() + osh[2])).collect()
+            to_vec3(&flat)
+                .into_iter()
+                .map(|x| {
+                    Vec3::new(x.x * ols[0].exp() + osh[0], x.y * ols[1].exp() + osh[1], x.z * ols[2].exp() + osh[2])
+                })
+                .collect()
         })
         .collect();
     let n = batch.source.len();
@@ -173,24 +186,36 @@ pub fn loss_and_gradient_in(net: &FastNet, batch: &Batch, workspace: &mut Worksp
     // Backward sweep, block by block on every core.
     let block_grads: Vec<(Vec<f32>, Vec<f32>, f32)> = blocks
         .par_iter_mut()
-        .map(|(range, fwd)| super::amx::with_weights_frozen(|| {
-            let bn = range.len();
-            let mut g = vec![0.0f32; lay.len];
-            let mut adj = vec![0.0f32; bn * 3];
-            let mut d_big_t = 0.0f32;
-            for k in (0..k_states).rev() {
-                let dk = &flow_grads[k][range.start * 3..range.end * 3];
-                for (a, d) in adj.iter_mut().zip(dk) {
-                    *a += d;
+        .map(|(range, fwd)| {
+            super::amx::with_weights_frozen(|| {
+                let bn = range.len();
+                let mut g = vec![0.0f32; lay.len];
+                let mut adj = vec![0.0f32; bn * 3];
+                let mut d_big_t = 0.0f32;
+                for k in (0..k_states).rev() {
+                    let dk = &flow_grads[k][range.start * 3..range.end * 3];
+                    for (a, d) in adj.iter_mut().zip(dk) {
+                        *a += d;
+                    }
+                    let (s0, steps, h) = grid[k];
+                    for step in (0..steps).rev() {
+                        let super::BlockStore { step_starts, kept, scratch, .. } = &mut **fwd;
+                        d_big_t += rk4_backward(
+                            net,
+                            bn,
+                            &step_starts[k][step],
+                            s0 + step as f32 * h,
+                            h,
+                            &mut adj,
+                            &mut g,
+                            scratch,
+                            kept[k].get(step),
+                        );
+                    }
                 }
-                let (s0, steps, h) = grid[k];
-                for step in (0..steps).rev() {
-                    let super::BlockStore { step_starts, kept, scratch, .. } = &mut **fwd;
-                    d_big_t += rk4_backward(net, bn, &step_starts[k][step], s0 + step as f32 * h, h, &mut adj, &mut g, scratch, kept[k].get(step));
-                }
-            }
-            (g, adj, d_big_t)
-        }))
+                (g, adj, d_big_t)
+            })
+        })
         .collect();
     let mut d_big_t = 0.0f32;
     let mut adj0 = Vec::with_capacity(n * 3);
@@ -247,4 +272,3 @@ impl Adam {
         }
     }
 }
-

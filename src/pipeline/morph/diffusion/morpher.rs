@@ -127,8 +127,16 @@ impl DiffusionMorpher {
     /// Loads the model onto the default device with autodiff (LoRA training needs it; frozen
     /// weights carry no gradient state).
     pub fn load(settings: DiffusionSettings) -> Result<DiffusionMorpher, SdError> {
-        if settings.inference_steps == 0 || settings.lora_rank == 0 || !(0.0..=1.0).contains(&settings.attention_lambda) || settings.lora_lr.is_nan() || settings.lora_lr < 0.0 {
-            return Err(SdError::Unsupported("inference steps and LoRA rank must be positive, lambda in [0, 1], the learning rate not negative".into()));
+        if settings.inference_steps == 0
+            || settings.lora_rank == 0
+            || !(0.0..=1.0).contains(&settings.attention_lambda)
+            || settings.lora_lr.is_nan()
+            || settings.lora_lr < 0.0
+        {
+            return Err(SdError::Unsupported(
+                "inference steps and LoRA rank must be positive, lambda in [0, 1], the learning rate not negative"
+                    .into(),
+            ));
         }
         let device = crate::pipeline::burn_device().map_err(SdError::Unsupported)?.autodiff();
         let model = StableDiffusion::load(&settings.model, &device)?;
@@ -185,12 +193,20 @@ impl DiffusionMorpher {
 
     /// The LoRA training loss (noise-prediction MSE) of `lora` on `latent`, averaged over
     /// `draws` fixed (timestep, noise) draws of `seed`: a repeatable measure of the fit.
-    pub fn lora_loss(&self, latent: &Tensor<4>, embedding: &Tensor<3>, lora: &UnetLora, seed: u64, draws: usize) -> f32 {
+    pub fn lora_loss(
+        &self,
+        latent: &Tensor<4>,
+        embedding: &Tensor<3>,
+        lora: &UnetLora,
+        seed: u64,
+        draws: usize,
+    ) -> f32 {
         let mut rng = SeededRng::new(seed);
         let mut total = 0.0;
         for _ in 0..draws {
             let noise = noise_like(latent.dims(), &mut rng, &self.device);
-            let t = ((rng.next_f32() * self.schedule.train_timesteps() as f32) as usize).min(self.schedule.train_timesteps() - 1);
+            let t = ((rng.next_f32() * self.schedule.train_timesteps() as f32) as usize)
+                .min(self.schedule.train_timesteps() - 1);
             let a = self.schedule.alpha(t as i64);
             let noisy = latent.clone().mul_scalar(a.sqrt()) + noise.clone().mul_scalar((1.0 - a).sqrt());
             let predicted = self.model.unet.forward(noisy, t as f64, embedding, Some(lora), &mut AttnControl::Plain);
@@ -200,23 +216,33 @@ impl DiffusionMorpher {
     }
 
     /// DiffMorpher's LoRA fit to one image: returns the LoRA (frozen) and the loss per step.
-    pub fn train_lora(&self, image: &Tensor<4>, embedding: &Tensor<3>, seed: u64, calls: &mut dyn FnMut() -> Result<(), MorphError>) -> Result<(UnetLora, Vec<f32>), MorphError> {
+    pub fn train_lora(
+        &self,
+        image: &Tensor<4>,
+        embedding: &Tensor<3>,
+        seed: u64,
+        calls: &mut dyn FnMut() -> Result<(), MorphError>,
+    ) -> Result<(UnetLora, Vec<f32>), MorphError> {
         let s = &self.settings;
         let (mean, std) = self.model.vae.encode_distribution(image.clone());
         let (mean, std) = (mean.detach(), std.detach());
         let mut rng = SeededRng::new(seed);
         let mut lora = Some(UnetLora::new(&self.model.unet, s.lora_rank, seed, &self.device));
-        let mut optimizer = AdamWConfig::new().with_beta_1(0.9).with_beta_2(0.999).with_epsilon(1e-8).with_weight_decay(1e-2).init();
+        let mut optimizer =
+            AdamWConfig::new().with_beta_1(0.9).with_beta_2(0.999).with_epsilon(1e-8).with_weight_decay(1e-2).init();
         let mut losses = Vec::with_capacity(s.lora_steps);
         let shape = mean.dims();
         for _ in 0..s.lora_steps {
-            let current = lora.take().ok_or_else(|| MorphError::Invalid("the LoRA was lost in a failed step".into()))?;
+            let current =
+                lora.take().ok_or_else(|| MorphError::Invalid("the LoRA was lost in a failed step".into()))?;
             let latent = mean.clone() + std.clone() * noise_like(shape, &mut rng, &self.device);
             let noise = noise_like(shape, &mut rng, &self.device);
-            let t = ((rng.next_f32() * self.schedule.train_timesteps() as f32) as usize).min(self.schedule.train_timesteps() - 1);
+            let t = ((rng.next_f32() * self.schedule.train_timesteps() as f32) as usize)
+                .min(self.schedule.train_timesteps() - 1);
             let a = self.schedule.alpha(t as i64);
             let noisy = latent.mul_scalar(a.sqrt()) + noise.clone().mul_scalar((1.0 - a).sqrt());
-            let predicted = self.model.unet.forward(noisy, t as f64, embedding, Some(&current), &mut AttnControl::Plain);
+            let predicted =
+                self.model.unet.forward(noisy, t as f64, embedding, Some(&current), &mut AttnControl::Plain);
             let loss = (predicted - noise).square().mean();
             let value = loss.clone().into_scalar::<f32>();
             if !value.is_finite() {
@@ -236,7 +262,13 @@ impl DiffusionMorpher {
     }
 
     /// Latent to noise with the guidance-1 inversion of the chosen sampler.
-    pub fn invert(&self, latent: Tensor<4>, embedding: &Tensor<3>, lora: &UnetLora, calls: &mut dyn FnMut() -> Result<(), MorphError>) -> Result<Tensor<4>, MorphError> {
+    pub fn invert(
+        &self,
+        latent: Tensor<4>,
+        embedding: &Tensor<3>,
+        lora: &UnetLora,
+        calls: &mut dyn FnMut() -> Result<(), MorphError>,
+    ) -> Result<Tensor<4>, MorphError> {
         let mut x = latent;
         for &t in self.timesteps().iter().rev() {
             let eps = self.model.unet.forward(x.clone(), t as f64, embedding, Some(lora), &mut AttnControl::Plain);
@@ -247,7 +279,15 @@ impl DiffusionMorpher {
     }
 
     /// Noise to latent; `max_calls` stops early (recording runs need only the first calls).
-    pub fn sample(&self, noise: Tensor<4>, embedding: &Tensor<3>, lora: &UnetLora, control: &mut AttnControl, max_calls: usize, calls: &mut dyn FnMut() -> Result<(), MorphError>) -> Result<Tensor<4>, MorphError> {
+    pub fn sample(
+        &self,
+        noise: Tensor<4>,
+        embedding: &Tensor<3>,
+        lora: &UnetLora,
+        control: &mut AttnControl,
+        max_calls: usize,
+        calls: &mut dyn FnMut() -> Result<(), MorphError>,
+    ) -> Result<Tensor<4>, MorphError> {
         let mut state = SamplerState::new(self.settings.sampler, self.settings.inference_steps);
         let mut x = noise;
         for &t in self.timesteps().iter().take(max_calls) {
@@ -262,7 +302,10 @@ impl DiffusionMorpher {
     /// inverted noises and the endpoints' self-attention recordings.
     fn prepare(&self, pair: &ViewPair, seed: u64, calls: &mut Calls) -> Result<PreparedPair, MorphError> {
         let s = &self.settings;
-        let embeddings = [self.text_embedding(&s.prompt_source).map_err(sd_error)?, self.text_embedding(&s.prompt_target).map_err(sd_error)?];
+        let embeddings = [
+            self.text_embedding(&s.prompt_source).map_err(sd_error)?,
+            self.text_embedding(&s.prompt_target).map_err(sd_error)?,
+        ];
         let images = [self.image_tensor(&pair.source), self.image_tensor(&pair.target)];
         let (lora_a, _) = self.train_lora(&images[0], &embeddings[0], seed, &mut || calls.tick())?;
         let (lora_b, _) = self.train_lora(&images[1], &embeddings[1], seed.wrapping_add(1), &mut || calls.tick())?;
@@ -288,7 +331,13 @@ impl DiffusionMorpher {
     }
 
     /// The in-between images of a prepared pair at `alphas` (all strictly between 0 and 1).
-    fn generate(&self, p: &PreparedPair, alphas: &[f32], size: (u32, u32), calls: &mut Calls) -> Result<Vec<image::RgbaImage>, MorphError> {
+    fn generate(
+        &self,
+        p: &PreparedPair,
+        alphas: &[f32],
+        size: (u32, u32),
+        calls: &mut Calls,
+    ) -> Result<Vec<image::RgbaImage>, MorphError> {
         let mut frames = Vec::new();
         for &alpha in alphas {
             let alpha = alpha as f64;
@@ -320,8 +369,16 @@ struct PreparedPair {
 /// place of LPIPS (whose AlexNet weights are not here; DiffMorpher's own code keeps MSE as the
 /// commented-out alternative).
 fn image_distance(a: &image::RgbaImage, b: &image::RgbaImage) -> f64 {
-    let b = if a.dimensions() == b.dimensions() { b.clone() } else { image::imageops::resize(b, a.width(), a.height(), image::imageops::FilterType::Triangle) };
-    let sum: f64 = a.pixels().zip(b.pixels()).map(|(p, q)| (0..3).map(|c| ((p.0[c] as f64 - q.0[c] as f64) / 255.0).powi(2)).sum::<f64>()).sum();
+    let b = if a.dimensions() == b.dimensions() {
+        b.clone()
+    } else {
+        image::imageops::resize(b, a.width(), a.height(), image::imageops::FilterType::Triangle)
+    };
+    let sum: f64 = a
+        .pixels()
+        .zip(b.pixels())
+        .map(|(p, q)| (0..3).map(|c| ((p.0[c] as f64 - q.0[c] as f64) / 255.0).powi(2)).sum::<f64>())
+        .sum();
     sum / (3.0 * a.width() as f64 * a.height() as f64).max(1.0)
 }
 
@@ -366,7 +423,9 @@ impl Morpher for DiffusionMorpher {
         if self.settings.reschedule
             && let Ok(all) = self.view_alphas.lock()
         {
-            value["view_alphas"] = serde_json::json!(all.iter().map(|(camera, a)| serde_json::json!({"camera": camera, "alphas": a})).collect::<Vec<_>>());
+            value["view_alphas"] = serde_json::json!(
+                all.iter().map(|(camera, a)| serde_json::json!({"camera": camera, "alphas": a})).collect::<Vec<_>>()
+            );
         }
         value
     }
@@ -376,7 +435,13 @@ impl Morpher for DiffusionMorpher {
     }
 
     /// Views one after another (each call already uses every core).
-    fn morph(&self, pairs: &[ViewPair], alphas: &[f32], progress: &(dyn Fn(usize, usize) + Sync), cancel: &AtomicBool) -> Result<Vec<MorphFrames>, MorphError> {
+    fn morph(
+        &self,
+        pairs: &[ViewPair],
+        alphas: &[f32],
+        progress: &(dyn Fn(usize, usize) + Sync),
+        cancel: &AtomicBool,
+    ) -> Result<Vec<MorphFrames>, MorphError> {
         let inner: Vec<f32> = alphas.iter().copied().filter(|&a| a > 0.0 && a < 1.0).collect();
         let per_pair = calls_per_pair(&self.settings, inner.len());
         let total = per_pair * pairs.len();
@@ -393,7 +458,15 @@ impl Morpher for DiffusionMorpher {
                 let mut generated = generated.into_iter();
                 alphas
                     .iter()
-                    .map(|&a| if a <= 0.0 { pair.source.clone() } else if a >= 1.0 { pair.target.clone() } else { generated.next().unwrap_or_else(|| pair.source.clone()) })
+                    .map(|&a| {
+                        if a <= 0.0 {
+                            pair.source.clone()
+                        } else if a >= 1.0 {
+                            pair.target.clone()
+                        } else {
+                            generated.next().unwrap_or_else(|| pair.source.clone())
+                        }
+                    })
                     .collect()
             };
             let mut frames = with_ends(self.generate(&prepared, &inner, size, &mut calls)?);

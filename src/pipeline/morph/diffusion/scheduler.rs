@@ -109,9 +109,18 @@ impl NoiseSchedule {
         let ramp = |a: f64, b: f64| -> Vec<f64> { (0..n).map(|i| a + (b - a) * i as f64 / (n - 1) as f64).collect() };
         let betas: Vec<f64> = match config.beta_schedule.as_str() {
             "linear" => ramp(config.beta_start, config.beta_end),
-            "scaled_linear" => ramp(config.beta_start.sqrt(), config.beta_end.sqrt()).into_iter().map(|b| b * b).collect(),
-            "trained_betas" | "custom" => config.trained_betas.clone().ok_or_else(|| ScheduleError::Config("beta schedule with no trained_betas".into()))?,
-            other => return Err(ScheduleError::Config(format!("beta_schedule '{other}' is not supported (linear, scaled_linear)"))),
+            "scaled_linear" => {
+                ramp(config.beta_start.sqrt(), config.beta_end.sqrt()).into_iter().map(|b| b * b).collect()
+            }
+            "trained_betas" | "custom" => config
+                .trained_betas
+                .clone()
+                .ok_or_else(|| ScheduleError::Config("beta schedule with no trained_betas".into()))?,
+            other => {
+                return Err(ScheduleError::Config(format!(
+                    "beta_schedule '{other}' is not supported (linear, scaled_linear)"
+                )));
+            }
         };
         if betas.len() != n || betas.iter().any(|b| !(0.0..1.0).contains(b)) {
             return Err(ScheduleError::Config("betas must be in [0, 1), one per training timestep".into()));
@@ -134,7 +143,11 @@ impl NoiseSchedule {
 
     /// Alpha product at a timestep; negative timesteps are past the end ([`Self::final_alpha_cumprod`]).
     pub fn alpha(&self, t: i64) -> f64 {
-        if t < 0 { self.final_alpha_cumprod } else { self.alphas_cumprod[(t as usize).min(self.alphas_cumprod.len() - 1)] }
+        if t < 0 {
+            self.final_alpha_cumprod
+        } else {
+            self.alphas_cumprod[(t as usize).min(self.alphas_cumprod.len() - 1)]
+        }
     }
 
     /// Training-timestep spacing between sampling steps.
@@ -245,7 +258,10 @@ impl<L: Latent> SamplerState<L> {
                     }
                     (2, _) => h[1].scale_add(1.5, &h[0], -0.5),
                     (3, _) => h[2].scale_add(23.0 / 12.0, &h[1], -16.0 / 12.0).scale_add(1.0, &h[0], 5.0 / 12.0),
-                    _ => h[k - 1].scale_add(55.0 / 24.0, &h[k - 2], -59.0 / 24.0).scale_add(1.0, &h[k - 3], 37.0 / 24.0).scale_add(1.0, &h[k - 4], -9.0 / 24.0),
+                    _ => h[k - 1]
+                        .scale_add(55.0 / 24.0, &h[k - 2], -59.0 / 24.0)
+                        .scale_add(1.0, &h[k - 3], 37.0 / 24.0)
+                        .scale_add(1.0, &h[k - 4], -9.0 / 24.0),
                 };
                 self.counter += 1;
                 pndm_prev(schedule, &sample, &combined, t, prev)

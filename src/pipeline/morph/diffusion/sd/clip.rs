@@ -30,7 +30,13 @@ impl TextConfig {
         let quick_gelu = match activation.as_str() {
             "gelu" => false,
             "quick_gelu" => true,
-            other => return Err(SdError::Config { path: c.path.clone(), key: "hidden_act".into(), message: format!("{other} is not supported (gelu, quick_gelu)") }),
+            other => {
+                return Err(SdError::Config {
+                    path: c.path.clone(),
+                    key: "hidden_act".into(),
+                    message: format!("{other} is not supported (gelu, quick_gelu)"),
+                });
+            }
         };
         let config = TextConfig {
             vocab_size: c.usize("vocab_size", Some(49408))?,
@@ -43,7 +49,11 @@ impl TextConfig {
             layer_norm_eps: c.f64("layer_norm_eps", Some(1e-5))?,
         };
         if !config.hidden_size.is_multiple_of(config.heads) {
-            return Err(SdError::Config { path: c.path, key: "num_attention_heads".into(), message: format!("hidden_size {} does not split into {} heads", config.hidden_size, config.heads) });
+            return Err(SdError::Config {
+                path: c.path,
+                key: "num_attention_heads".into(),
+                message: format!("hidden_size {} does not split into {} heads", config.hidden_size, config.heads),
+            });
         }
         Ok(config)
     }
@@ -76,7 +86,8 @@ impl TextEncoder {
     pub fn from_weights(config: TextConfig, w: &mut Weights) -> Result<TextEncoder, SdError> {
         let (d, inner, eps) = (config.hidden_size, config.intermediate_size, config.layer_norm_eps);
         let token_embedding = w.take("text_model.embeddings.token_embedding.weight", [config.vocab_size, d])?;
-        let position_embedding = w.take("text_model.embeddings.position_embedding.weight", [config.max_positions, d])?;
+        let position_embedding =
+            w.take("text_model.embeddings.position_embedding.weight", [config.max_positions, d])?;
         w.skip("text_model.embeddings.position_ids");
         let layers = (0..config.layers)
             .map(|i| {
@@ -102,10 +113,16 @@ impl TextEncoder {
     pub fn forward(&self, ids: &[Vec<u32>]) -> Result<Tensor<3>, SdError> {
         let length = ids.first().map(Vec::len).unwrap_or(0);
         if length == 0 || length > self.config.max_positions || ids.iter().any(|r| r.len() != length) {
-            return Err(SdError::Unsupported(format!("token rows must share one length in 1..={}", self.config.max_positions)));
+            return Err(SdError::Unsupported(format!(
+                "token rows must share one length in 1..={}",
+                self.config.max_positions
+            )));
         }
         if let Some(bad) = ids.iter().flatten().find(|&&t| t as usize >= self.config.vocab_size) {
-            return Err(SdError::Unsupported(format!("token id {bad} outside the vocabulary of {}", self.config.vocab_size)));
+            return Err(SdError::Unsupported(format!(
+                "token id {bad} outside the vocabulary of {}",
+                self.config.vocab_size
+            )));
         }
         let device = self.token_embedding.device();
         let flat: Vec<i64> = ids.iter().flatten().map(|&t| t as i64).collect();
@@ -114,10 +131,17 @@ impl TextEncoder {
         let mut h = burn::tensor::module::embedding(self.token_embedding.clone(), indices) + positions;
         for layer in &self.layers {
             let normed = layer.norm1.forward(h.clone());
-            let attended = multi_head_attention(layer.q.forward(normed.clone()), layer.k.forward(normed.clone()), layer.v.forward(normed), self.config.heads, true);
+            let attended = multi_head_attention(
+                layer.q.forward(normed.clone()),
+                layer.k.forward(normed.clone()),
+                layer.v.forward(normed),
+                self.config.heads,
+                true,
+            );
             h = h + layer.out.forward(attended);
             let inner = layer.fc1.forward(layer.norm2.forward(h.clone()));
-            let activated = if self.config.quick_gelu { inner.clone() * sigmoid(inner.mul_scalar(1.702)) } else { gelu(inner) };
+            let activated =
+                if self.config.quick_gelu { inner.clone() * sigmoid(inner.mul_scalar(1.702)) } else { gelu(inner) };
             h = h + layer.fc2.forward(activated);
         }
         Ok(self.final_norm.forward(h))

@@ -69,12 +69,20 @@ impl UnetLora {
         let mut rng = SeededRng::new(seed);
         let mut layer = |d_in: usize, d_out: usize| {
             let down: Vec<f32> = (0..d_in * rank).map(|_| rng.normal() / rank as f32).collect();
-            LoraLinear { down: param(down, [d_in, rank], device), up: param(vec![0.0; rank * d_out], [rank, d_out], device) }
+            LoraLinear {
+                down: param(down, [d_in, rank], device),
+                up: param(vec![0.0; rank * d_out], [rank, d_out], device),
+            }
         };
         let attentions = unet
             .attention_names
             .iter()
-            .map(|(_, dim, kv_dim)| AttentionLora { to_q: layer(*dim, *dim), to_k: layer(*kv_dim, *dim), to_v: layer(*kv_dim, *dim), to_out: layer(*dim, *dim) })
+            .map(|(_, dim, kv_dim)| AttentionLora {
+                to_q: layer(*dim, *dim),
+                to_k: layer(*kv_dim, *dim),
+                to_v: layer(*kv_dim, *dim),
+                to_out: layer(*dim, *dim),
+            })
             .collect();
         UnetLora { attentions }
     }
@@ -102,14 +110,22 @@ impl UnetLora {
     /// separately, as DiffMorpher does); both must come from the same UNet and rank. The
     /// blend tracks no gradient.
     pub fn lerp(a: &UnetLora, b: &UnetLora, alpha: f64) -> UnetLora {
-        let blend = |x: &Param<Tensor<2>>, y: &Param<Tensor<2>>| constant(x.val().mul_scalar(1.0 - alpha) + y.val().mul_scalar(alpha));
-        let layer = |x: &LoraLinear, y: &LoraLinear| LoraLinear { down: blend(&x.down, &y.down), up: blend(&x.up, &y.up) };
+        let blend = |x: &Param<Tensor<2>>, y: &Param<Tensor<2>>| {
+            constant(x.val().mul_scalar(1.0 - alpha) + y.val().mul_scalar(alpha))
+        };
+        let layer =
+            |x: &LoraLinear, y: &LoraLinear| LoraLinear { down: blend(&x.down, &y.down), up: blend(&x.up, &y.up) };
         UnetLora {
             attentions: a
                 .attentions
                 .iter()
                 .zip(&b.attentions)
-                .map(|(x, y)| AttentionLora { to_q: layer(&x.to_q, &y.to_q), to_k: layer(&x.to_k, &y.to_k), to_v: layer(&x.to_v, &y.to_v), to_out: layer(&x.to_out, &y.to_out) })
+                .map(|(x, y)| AttentionLora {
+                    to_q: layer(&x.to_q, &y.to_q),
+                    to_k: layer(&x.to_k, &y.to_k),
+                    to_v: layer(&x.to_v, &y.to_v),
+                    to_out: layer(&x.to_out, &y.to_out),
+                })
                 .collect(),
         }
     }
@@ -119,7 +135,16 @@ impl UnetLora {
         let fix = |p: &Param<Tensor<2>>| constant(p.val());
         let layer = |l: &LoraLinear| LoraLinear { down: fix(&l.down), up: fix(&l.up) };
         UnetLora {
-            attentions: self.attentions.iter().map(|a| AttentionLora { to_q: layer(&a.to_q), to_k: layer(&a.to_k), to_v: layer(&a.to_v), to_out: layer(&a.to_out) }).collect(),
+            attentions: self
+                .attentions
+                .iter()
+                .map(|a| AttentionLora {
+                    to_q: layer(&a.to_q),
+                    to_k: layer(&a.to_k),
+                    to_v: layer(&a.to_v),
+                    to_out: layer(&a.to_out),
+                })
+                .collect(),
         }
     }
 
@@ -130,8 +155,16 @@ impl UnetLora {
             for (layer_name, layer) in attention.layers() {
                 let (down, [d_in, rank], up, [_, d_out]) = layer.host();
                 // torch stores Linear weights as [out, in]: down [rank, in], up [out, rank].
-                tensors.push((format!("{name}.processor.{layer_name}.down.weight"), vec![rank, d_in], transpose(&down, d_in, rank)));
-                tensors.push((format!("{name}.processor.{layer_name}.up.weight"), vec![d_out, rank], transpose(&up, rank, d_out)));
+                tensors.push((
+                    format!("{name}.processor.{layer_name}.down.weight"),
+                    vec![rank, d_in],
+                    transpose(&down, d_in, rank),
+                ));
+                tensors.push((
+                    format!("{name}.processor.{layer_name}.up.weight"),
+                    vec![d_out, rank],
+                    transpose(&up, rank, d_out),
+                ));
             }
         }
         write_safetensors(path, &tensors)
@@ -140,10 +173,18 @@ impl UnetLora {
     /// Reads a LoRA written by [`UnetLora::save`] (or by diffusers' `save_attn_procs`) for this
     /// UNet; every attention must be present with one rank, and no other tensor.
     pub fn load(unet: &Unet, path: &Path, device: &Device) -> Result<UnetLora, SdError> {
-        let bytes = std::fs::read(path).map_err(|e| SdError::File { path: path.to_path_buf(), message: e.to_string() })?;
+        let bytes =
+            std::fs::read(path).map_err(|e| SdError::File { path: path.to_path_buf(), message: e.to_string() })?;
         let mut w = Weights::from_bytes(&bytes, path.to_path_buf(), device)?;
-        let first = unet.attention_names.first().map(|(n, _, _)| format!("{n}.processor.to_q_lora.down.weight")).unwrap_or_default();
-        let rank = w.shape(&first).and_then(|s| s.first().copied()).ok_or_else(|| SdError::MissingKey { path: path.to_path_buf(), key: first.clone() })?;
+        let first = unet
+            .attention_names
+            .first()
+            .map(|(n, _, _)| format!("{n}.processor.to_q_lora.down.weight"))
+            .unwrap_or_default();
+        let rank = w
+            .shape(&first)
+            .and_then(|s| s.first().copied())
+            .ok_or_else(|| SdError::MissingKey { path: path.to_path_buf(), key: first.clone() })?;
         let mut attentions = Vec::new();
         for (name, dim, kv_dim) in &unet.attention_names {
             let mut layer = |which: &str, d_in: usize, d_out: usize| -> Result<LoraLinear, SdError> {

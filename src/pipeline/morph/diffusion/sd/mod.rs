@@ -23,7 +23,9 @@ pub enum SdError {
     Config { path: PathBuf, key: String, message: String },
     #[error("{path}: no tensor '{key}' (the weights do not match the config, or are of another model)")]
     MissingKey { path: PathBuf, key: String },
-    #[error("{path}: tensor '{key}' is not used by this model (the weights do not match the config, or are of another model)")]
+    #[error(
+        "{path}: tensor '{key}' is not used by this model (the weights do not match the config, or are of another model)"
+    )]
     UnexpectedKey { path: PathBuf, key: String },
     #[error("{path}: tensor '{key}' has shape {found:?}, the config needs {expected:?}")]
     Shape { path: PathBuf, key: String, expected: Vec<usize>, found: Vec<usize> },
@@ -51,7 +53,9 @@ impl StableDiffusion {
             if !dir.is_dir() {
                 return Err(SdError::File {
                     path: root.to_path_buf(),
-                    message: format!("no '{part}/' folder: expected a diffusers model folder (unet/, vae/, text_encoder/, tokenizer/, scheduler/)"),
+                    message: format!(
+                        "no '{part}/' folder: expected a diffusers model folder (unet/, vae/, text_encoder/, tokenizer/, scheduler/)"
+                    ),
                 });
             }
         }
@@ -60,7 +64,10 @@ impl StableDiffusion {
         let text_encoder = clip::TextEncoder::load(&root.join("text_encoder"), device)?;
         let tokenizer = tokenizer::ClipTokenizer::load(&root.join("tokenizer"))?;
         if tokenizer.max_length > text_encoder.config.max_positions {
-            return Err(SdError::Unsupported(format!("the tokenizer pads to {} tokens, the text encoder reads {}", tokenizer.max_length, text_encoder.config.max_positions)));
+            return Err(SdError::Unsupported(format!(
+                "the tokenizer pads to {} tokens, the text encoder reads {}",
+                tokenizer.max_length, text_encoder.config.max_positions
+            )));
         }
         let unet = unet::Unet::load(&root.join("unet"), device)?;
         if unet.config.cross_attention_dim != text_encoder.config.hidden_size {
@@ -70,7 +77,10 @@ impl StableDiffusion {
             )));
         }
         if unet.config.in_channels != vae.config.latent_channels {
-            return Err(SdError::Unsupported(format!("the UNet takes {} latent channels, the VAE makes {}", unet.config.in_channels, vae.config.latent_channels)));
+            return Err(SdError::Unsupported(format!(
+                "the UNet takes {} latent channels, the VAE makes {}",
+                unet.config.in_channels, vae.config.latent_channels
+            )));
         }
         Ok(StableDiffusion { root: root.to_path_buf(), unet, vae, text_encoder, tokenizer, schedule })
     }

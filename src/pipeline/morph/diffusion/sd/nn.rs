@@ -37,7 +37,15 @@ pub struct Conv2d {
 }
 
 impl Conv2d {
-    pub fn load(w: &mut Weights, prefix: &str, c_in: usize, c_out: usize, kernel: usize, stride: usize, padding: usize) -> Result<Conv2d, SdError> {
+    pub fn load(
+        w: &mut Weights,
+        prefix: &str,
+        c_in: usize,
+        c_out: usize,
+        kernel: usize,
+        stride: usize,
+        padding: usize,
+    ) -> Result<Conv2d, SdError> {
         Ok(Conv2d {
             weight: w.take(&format!("{prefix}.weight"), [c_out, c_in, kernel, kernel])?,
             bias: w.take(&format!("{prefix}.bias"), [c_out])?,
@@ -64,9 +72,16 @@ pub struct GroupNorm {
 impl GroupNorm {
     pub fn load(w: &mut Weights, prefix: &str, groups: usize, channels: usize, eps: f64) -> Result<GroupNorm, SdError> {
         if groups == 0 || !channels.is_multiple_of(groups) {
-            return Err(SdError::Unsupported(format!("{prefix}: {channels} channels do not split into {groups} groups")));
+            return Err(SdError::Unsupported(format!(
+                "{prefix}: {channels} channels do not split into {groups} groups"
+            )));
         }
-        Ok(GroupNorm { weight: w.take(&format!("{prefix}.weight"), [channels])?, bias: w.take(&format!("{prefix}.bias"), [channels])?, groups, eps })
+        Ok(GroupNorm {
+            weight: w.take(&format!("{prefix}.weight"), [channels])?,
+            bias: w.take(&format!("{prefix}.bias"), [channels])?,
+            groups,
+            eps,
+        })
     }
 
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
@@ -90,7 +105,11 @@ pub struct LayerNorm {
 
 impl LayerNorm {
     pub fn load(w: &mut Weights, prefix: &str, dim: usize, eps: f64) -> Result<LayerNorm, SdError> {
-        Ok(LayerNorm { weight: w.take(&format!("{prefix}.weight"), [dim])?, bias: w.take(&format!("{prefix}.bias"), [dim])?, eps })
+        Ok(LayerNorm {
+            weight: w.take(&format!("{prefix}.weight"), [dim])?,
+            bias: w.take(&format!("{prefix}.bias"), [dim])?,
+            eps,
+        })
     }
 
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {

@@ -118,8 +118,10 @@ fn model_index() -> serde_json::Value {
 }
 
 fn write_json(path: &Path, value: &serde_json::Value) -> Result<(), SdError> {
-    let text = serde_json::to_string_pretty(value).map_err(|e| SdError::File { path: path.to_path_buf(), message: e.to_string() })?;
-    crate::geometry::io::atomic_write(path, |f| std::io::Write::write_all(f, text.as_bytes())).map_err(|e| SdError::File { path: path.to_path_buf(), message: e.to_string() })
+    let text = serde_json::to_string_pretty(value)
+        .map_err(|e| SdError::File { path: path.to_path_buf(), message: e.to_string() })?;
+    crate::geometry::io::atomic_write(path, |f| std::io::Write::write_all(f, text.as_bytes()))
+        .map_err(|e| SdError::File { path: path.to_path_buf(), message: e.to_string() })
 }
 
 fn make_dir(dir: &Path) -> Result<(), SdError> {
@@ -141,11 +143,17 @@ pub fn write_parity_inputs(root: &Path) -> Result<(), SdError> {
     super::lora::UnetLora::random(&unet, 4, TINY_SEED, 0.05, &device).save(&unet, &dir.join("lora.safetensors"))?;
     let wave = |shape: &[usize], phase: f64, amplitude: f64| -> (String, Vec<usize>, Vec<f32>) {
         let n: usize = shape.iter().product();
-        let values = (0..n).map(|i| ((i as f64 * 0.618_034 + phase).sin() * amplitude + (i as f64 * 0.137 + 2.0 * phase).cos() * 0.3 * amplitude) as f32).collect();
+        let values = (0..n)
+            .map(|i| {
+                ((i as f64 * 0.618_034 + phase).sin() * amplitude
+                    + (i as f64 * 0.137 + 2.0 * phase).cos() * 0.3 * amplitude) as f32
+            })
+            .collect();
         (String::new(), shape.to_vec(), values)
     };
     let named = |name: &str, t: (String, Vec<usize>, Vec<f32>)| (name.to_string(), t.1, t.2);
-    let ids: Vec<f32> = (0..77).map(|i| if i == 0 { 0.0 } else { ((i * 37 + 11) % (TINY_VOCAB - 3) + 3) as f32 }).collect();
+    let ids: Vec<f32> =
+        (0..77).map(|i| if i == 0 { 0.0 } else { ((i * 37 + 11) % (TINY_VOCAB - 3) + 3) as f32 }).collect();
     let mut tensors = vec![
         named("latent", wave(&[1, 4, 8, 8], 0.1, 1.0)),
         named("latent_b", wave(&[1, 4, 8, 8], 1.3, 0.8)),
@@ -173,7 +181,10 @@ pub fn write_sd21_shaped_model(root: &Path, seed: u64) -> Result<(), SdError> {
         ("attention_head_dim", json!([5, 10, 20, 20])),
         ("block_out_channels", json!([320, 640, 1280, 1280])),
         ("cross_attention_dim", json!(1024)),
-        ("down_block_types", json!(["CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "DownBlock2D"])),
+        (
+            "down_block_types",
+            json!(["CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "DownBlock2D"]),
+        ),
         ("up_block_types", json!(["UpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D"])),
         ("norm_num_groups", json!(32)),
         ("sample_size", json!(64)),
@@ -183,7 +194,10 @@ pub fn write_sd21_shaped_model(root: &Path, seed: u64) -> Result<(), SdError> {
     let mut vae = vae_config();
     for (k, v) in [
         ("block_out_channels", json!([128, 256, 512, 512])),
-        ("down_block_types", json!(["DownEncoderBlock2D", "DownEncoderBlock2D", "DownEncoderBlock2D", "DownEncoderBlock2D"])),
+        (
+            "down_block_types",
+            json!(["DownEncoderBlock2D", "DownEncoderBlock2D", "DownEncoderBlock2D", "DownEncoderBlock2D"]),
+        ),
         ("up_block_types", json!(["UpDecoderBlock2D", "UpDecoderBlock2D", "UpDecoderBlock2D", "UpDecoderBlock2D"])),
         ("layers_per_block", json!(2)),
         ("norm_num_groups", json!(32)),
@@ -192,7 +206,14 @@ pub fn write_sd21_shaped_model(root: &Path, seed: u64) -> Result<(), SdError> {
         vae[k] = v;
     }
     let mut text = text_config();
-    for (k, v) in [("hidden_size", json!(1024)), ("intermediate_size", json!(4096)), ("num_hidden_layers", json!(23)), ("num_attention_heads", json!(16)), ("projection_dim", json!(512)), ("vocab_size", json!(49408))] {
+    for (k, v) in [
+        ("hidden_size", json!(1024)),
+        ("intermediate_size", json!(4096)),
+        ("num_hidden_layers", json!(23)),
+        ("num_attention_heads", json!(16)),
+        ("projection_dim", json!(512)),
+        ("vocab_size", json!(49408)),
+    ] {
         text[k] = v;
     }
     write_random_model(root, [unet, vae, text], seed)
@@ -208,7 +229,21 @@ fn write_random_model(root: &Path, [unet, vae, text]: [serde_json::Value; 3], se
         write_json(&dir.join("config.json"), &config)?;
     }
     // A few merges, so that some words are one token and others several.
-    let merges = [("c", "o"), ("co", "w</w>"), ("o", "f</w>"), ("s", "h"), ("a", "p"), ("ap", "e</w>"), ("sh", "ape</w>"), ("p", "h"), ("o", "t"), ("ot", "o</w>"), ("ph", "oto</w>"), ("t", "h"), ("th", "e</w>")];
+    let merges = [
+        ("c", "o"),
+        ("co", "w</w>"),
+        ("o", "f</w>"),
+        ("s", "h"),
+        ("a", "p"),
+        ("ap", "e</w>"),
+        ("sh", "ape</w>"),
+        ("p", "h"),
+        ("o", "t"),
+        ("ot", "o</w>"),
+        ("ph", "oto</w>"),
+        ("t", "h"),
+        ("th", "e</w>"),
+    ];
     super::tokenizer::write_clip_tokenizer(&root.join("tokenizer"), &merges, "!")?;
     make_dir(&root.join("scheduler"))?;
     write_json(&root.join("scheduler").join("scheduler_config.json"), &scheduler_config())?;

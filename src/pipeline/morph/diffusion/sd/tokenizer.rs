@@ -46,7 +46,13 @@ fn token_name(value: Option<&Value>) -> Option<String> {
 /// The fast tokenizer's JSON for CLIP's vocabulary and merges.
 /// `pad` is the pad token when it is neither the start nor the end token: the slow tokenizer
 /// treats it as special, so SD 2.x's `!` is always its own token wherever it appears.
-fn clip_tokenizer_json(vocab: Value, merges: Vec<String>, start_id: u32, end_id: u32, pad: Option<(u32, String)>) -> Value {
+fn clip_tokenizer_json(
+    vocab: Value,
+    merges: Vec<String>,
+    start_id: u32,
+    end_id: u32,
+    pad: Option<(u32, String)>,
+) -> Value {
     let special = |id: u32, content: &str| json!({"id": id, "content": content, "single_word": false, "lstrip": false, "rstrip": false, "normalized": false, "special": true});
     let mut added = vec![special(start_id, START_TOKEN), special(end_id, END_TOKEN)];
     if let Some((id, content)) = pad.filter(|(id, _)| *id != start_id && *id != end_id) {
@@ -80,20 +86,31 @@ impl ClipTokenizer {
         }
         let specials = read_json(&dir.join("special_tokens_map.json"))?;
         let config = read_json(&dir.join("tokenizer_config.json"))?;
-        let pad_name = token_name(specials.as_ref().and_then(|s| s.get("pad_token"))).or_else(|| token_name(config.as_ref().and_then(|c| c.get("pad_token"))));
+        let pad_name = token_name(specials.as_ref().and_then(|s| s.get("pad_token")))
+            .or_else(|| token_name(config.as_ref().and_then(|c| c.get("pad_token"))));
         let fast = dir.join("tokenizer.json");
         let tokenizer = if fast.is_file() {
             Tokenizer::from_file(&fast).map_err(|e| file_err(&fast, format!("not a tokenizer: {e}")))?
         } else {
             let vocab_path = dir.join("vocab.json");
             let merges_path = dir.join("merges.txt");
-            let vocab = read_json(&vocab_path)?.ok_or_else(|| file_err(dir, "neither tokenizer.json nor vocab.json + merges.txt"))?;
+            let vocab = read_json(&vocab_path)?
+                .ok_or_else(|| file_err(dir, "neither tokenizer.json nor vocab.json + merges.txt"))?;
             let ids = vocab.as_object().ok_or_else(|| file_err(&vocab_path, "not a token -> id map"))?;
-            let id_of = |name: &str| ids.get(name).and_then(Value::as_u64).map(|i| i as u32).ok_or_else(|| file_err(&vocab_path, format!("no {name} token")));
+            let id_of = |name: &str| {
+                ids.get(name)
+                    .and_then(Value::as_u64)
+                    .map(|i| i as u32)
+                    .ok_or_else(|| file_err(&vocab_path, format!("no {name} token")))
+            };
             let (start_id, end_id) = (id_of(START_TOKEN)?, id_of(END_TOKEN)?);
             let text = std::fs::read_to_string(&merges_path).map_err(|e| file_err(&merges_path, e.to_string()))?;
             // The first line is a "#version" header; blank lines carry nothing.
-            let merges: Vec<String> = text.lines().filter(|l| !l.starts_with("#version") && !l.trim().is_empty()).map(str::to_string).collect();
+            let merges: Vec<String> = text
+                .lines()
+                .filter(|l| !l.starts_with("#version") && !l.trim().is_empty())
+                .map(str::to_string)
+                .collect();
             if let Some(bad) = merges.iter().find(|m| m.split(' ').count() != 2) {
                 return Err(file_err(&merges_path, format!("not a merge (two symbols): '{bad}'")));
             }
@@ -102,21 +119,32 @@ impl ClipTokenizer {
                 None => None,
             };
             let json = clip_tokenizer_json(vocab, merges, start_id, end_id, pad).to_string();
-            json.parse::<Tokenizer>().map_err(|e| file_err(dir, format!("vocabulary and merges do not make a tokenizer: {e}")))?
+            json.parse::<Tokenizer>()
+                .map_err(|e| file_err(dir, format!("vocabulary and merges do not make a tokenizer: {e}")))?
         };
-        let id = |name: &str| tokenizer.token_to_id(name).ok_or_else(|| file_err(dir, format!("the vocabulary has no {name}")));
+        let id = |name: &str| {
+            tokenizer.token_to_id(name).ok_or_else(|| file_err(dir, format!("the vocabulary has no {name}")))
+        };
         let (start_id, end_id) = (id(START_TOKEN)?, id(END_TOKEN)?);
         let pad_id = match pad_name {
             Some(name) => id(&name)?,
             None => end_id,
         };
-        let max_length = config.as_ref().and_then(|c| c.get("model_max_length")).and_then(Value::as_u64).filter(|&n| (2..=4096).contains(&n)).unwrap_or(77) as usize;
+        let max_length = config
+            .as_ref()
+            .and_then(|c| c.get("model_max_length"))
+            .and_then(Value::as_u64)
+            .filter(|&n| (2..=4096).contains(&n))
+            .unwrap_or(77) as usize;
         Ok(ClipTokenizer { tokenizer, start_id, end_id, pad_id, max_length })
     }
 
     /// The prompt's tokens between the start and end tokens, unpadded.
     pub fn tokens(&self, prompt: &str) -> Result<Vec<u32>, SdError> {
-        let encoding = self.tokenizer.encode(prompt, true).map_err(|e| SdError::Unsupported(format!("cannot tokenize '{prompt}': {e}")))?;
+        let encoding = self
+            .tokenizer
+            .encode(prompt, true)
+            .map_err(|e| SdError::Unsupported(format!("cannot tokenize '{prompt}': {e}")))?;
         Ok(encoding.get_ids().to_vec())
     }
 
@@ -155,7 +183,8 @@ pub fn write_clip_tokenizer(dir: &Path, merges: &[(&str, &str)], pad_token: &str
     for (a, b) in merges {
         merges_text.push_str(&format!("{a} {b}\n"));
     }
-    let special = json!({"bos_token": START_TOKEN, "eos_token": END_TOKEN, "unk_token": END_TOKEN, "pad_token": pad_token});
+    let special =
+        json!({"bos_token": START_TOKEN, "eos_token": END_TOKEN, "unk_token": END_TOKEN, "pad_token": pad_token});
     let config = json!({
         "tokenizer_class": "CLIPTokenizer", "model_max_length": 77, "do_lower_case": true, "errors": "replace",
         "add_prefix_space": false, "bos_token": START_TOKEN, "eos_token": END_TOKEN, "unk_token": END_TOKEN, "pad_token": pad_token
@@ -167,7 +196,8 @@ pub fn write_clip_tokenizer(dir: &Path, merges: &[(&str, &str)], pad_token: &str
         (dir.join("tokenizer_config.json"), config.to_string()),
     ];
     for (path, text) in files {
-        crate::geometry::io::atomic_write(&path, |f| std::io::Write::write_all(f, text.as_bytes())).map_err(|e| file_err(&path, e.to_string()))?;
+        crate::geometry::io::atomic_write(&path, |f| std::io::Write::write_all(f, text.as_bytes()))
+            .map_err(|e| file_err(&path, e.to_string()))?;
     }
     Ok(vocab.len())
 }

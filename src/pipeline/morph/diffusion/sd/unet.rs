@@ -50,13 +50,21 @@ impl UnetConfig {
         let kinds = |key: &str, with: &str, without: &str| -> Result<Vec<bool>, SdError> {
             let list = c.strings(key)?;
             if list.len() != blocks {
-                return Err(SdError::Config { path: c.path.clone(), key: key.into(), message: format!("{} blocks for {blocks} block_out_channels", list.len()) });
+                return Err(SdError::Config {
+                    path: c.path.clone(),
+                    key: key.into(),
+                    message: format!("{} blocks for {blocks} block_out_channels", list.len()),
+                });
             }
             list.iter()
                 .map(|k| match k.as_str() {
                     k if k == with => Ok(true),
                     k if k == without => Ok(false),
-                    other => Err(SdError::Config { path: c.path.clone(), key: key.into(), message: format!("block type {other} is not supported ({with}, {without})") }),
+                    other => Err(SdError::Config {
+                        path: c.path.clone(),
+                        key: key.into(),
+                        message: format!("block type {other} is not supported ({with}, {without})"),
+                    }),
                 })
                 .collect()
         };
@@ -84,7 +92,15 @@ impl UnetConfig {
         ] {
             c.require(key, &allowed, what)?;
         }
-        for key in ["class_embed_type", "addition_embed_type", "time_cond_proj_dim", "encoder_hid_dim", "timestep_post_act", "time_embedding_dim", "num_class_embeds"] {
+        for key in [
+            "class_embed_type",
+            "addition_embed_type",
+            "time_cond_proj_dim",
+            "encoder_hid_dim",
+            "timestep_post_act",
+            "time_embedding_dim",
+            "num_class_embeds",
+        ] {
             c.require(key, &[], "only null")?;
         }
         let config = UnetConfig {
@@ -101,7 +117,9 @@ impl UnetConfig {
             use_linear_projection: c.bool("use_linear_projection", false)?,
             flip_sin_to_cos: c.bool("flip_sin_to_cos", true)?,
             freq_shift: c.f64("freq_shift", Some(0.0))?,
-            downsample_padding: c.usize("downsample_padding", Some(1)).or_else(|_| c.f64("downsample_padding", None).map(|p| p as usize))?,
+            downsample_padding: c
+                .usize("downsample_padding", Some(1))
+                .or_else(|_| c.f64("downsample_padding", None).map(|p| p as usize))?,
             sample_size: c.usize("sample_size", Some(64))?,
         };
         for (i, (&ch, &h)) in config.block_out_channels.iter().zip(&config.heads).enumerate() {
@@ -109,7 +127,10 @@ impl UnetConfig {
                 return Err(SdError::Config {
                     path: c.path.clone(),
                     key: "block_out_channels".into(),
-                    message: format!("block {i}: {ch} channels do not split into {h} heads and {} groups", config.norm_num_groups),
+                    message: format!(
+                        "block {i}: {ch} channels do not split into {h} heads and {} groups",
+                        config.norm_num_groups
+                    ),
                 });
             }
         }
@@ -132,14 +153,26 @@ pub(super) struct ResnetBlock {
 
 impl ResnetBlock {
     /// `temb_channels` None for the VAE's blocks, which have no time input.
-    pub(super) fn load(w: &mut Weights, prefix: &str, c_in: usize, c_out: usize, temb_channels: Option<usize>, groups: usize, eps: f64) -> Result<ResnetBlock, SdError> {
+    pub(super) fn load(
+        w: &mut Weights,
+        prefix: &str,
+        c_in: usize,
+        c_out: usize,
+        temb_channels: Option<usize>,
+        groups: usize,
+        eps: f64,
+    ) -> Result<ResnetBlock, SdError> {
         Ok(ResnetBlock {
             norm1: GroupNorm::load(w, &format!("{prefix}.norm1"), groups, c_in, eps)?,
             conv1: Conv2d::load(w, &format!("{prefix}.conv1"), c_in, c_out, 3, 1, 1)?,
-            time_emb_proj: temb_channels.map(|t| Linear::load(w, &format!("{prefix}.time_emb_proj"), t, c_out, true)).transpose()?,
+            time_emb_proj: temb_channels
+                .map(|t| Linear::load(w, &format!("{prefix}.time_emb_proj"), t, c_out, true))
+                .transpose()?,
             norm2: GroupNorm::load(w, &format!("{prefix}.norm2"), groups, c_out, eps)?,
             conv2: Conv2d::load(w, &format!("{prefix}.conv2"), c_out, c_out, 3, 1, 1)?,
-            conv_shortcut: (c_in != c_out).then(|| Conv2d::load(w, &format!("{prefix}.conv_shortcut"), c_in, c_out, 1, 1, 0)).transpose()?,
+            conv_shortcut: (c_in != c_out)
+                .then(|| Conv2d::load(w, &format!("{prefix}.conv_shortcut"), c_in, c_out, 1, 1, 0))
+                .transpose()?,
         })
     }
 
@@ -164,7 +197,11 @@ enum CallMode<'a> {
     /// Keep each up-block self-attention's input, one slot each.
     Record(&'a mut Vec<Option<Tensor<3>>>),
     /// Keys and values from (1 - alpha) first + alpha second.
-    Inject { first: &'a [Option<Tensor<3>>], second: &'a [Option<Tensor<3>>], alpha: f64 },
+    Inject {
+        first: &'a [Option<Tensor<3>>],
+        second: &'a [Option<Tensor<3>>],
+        alpha: f64,
+    },
 }
 
 /// The up-block self-attention inputs of consecutive UNet calls (one entry per call), up to a
@@ -183,7 +220,12 @@ pub enum AttnControl {
     Record(AttnRecord),
     /// Injects the lerp of two records into the next calls, as many as both hold; `call` counts
     /// the calls made so far.
-    Inject { first: Arc<AttnRecord>, second: Arc<AttnRecord>, alpha: f64, call: usize },
+    Inject {
+        first: Arc<AttnRecord>,
+        second: Arc<AttnRecord>,
+        alpha: f64,
+        call: usize,
+    },
 }
 
 impl AttnControl {
@@ -217,7 +259,13 @@ struct Attention {
 }
 
 impl Attention {
-    fn forward(&self, x: Tensor<3>, context: Option<&Tensor<3>>, lora: Option<&UnetLora>, mode: &mut CallMode) -> Tensor<3> {
+    fn forward(
+        &self,
+        x: Tensor<3>,
+        context: Option<&Tensor<3>>,
+        lora: Option<&UnetLora>,
+        mode: &mut CallMode,
+    ) -> Tensor<3> {
         let lora: Option<&AttentionLora> = lora.and_then(|l| l.attentions.get(self.lora_index));
         // The tensor keys and values come from: the context for cross-attention; for
         // self-attention the input, or the injected blend.
@@ -237,13 +285,14 @@ impl Attention {
                 }
             }
         }
-        let with_lora = |layer: &Linear, input: Tensor<3>, pick: fn(&AttentionLora) -> &super::lora::LoraLinear| -> Tensor<3> {
-            let base = layer.forward(input.clone());
-            match lora {
-                Some(l) => base + pick(l).forward(input),
-                None => base,
-            }
-        };
+        let with_lora =
+            |layer: &Linear, input: Tensor<3>, pick: fn(&AttentionLora) -> &super::lora::LoraLinear| -> Tensor<3> {
+                let base = layer.forward(input.clone());
+                match lora {
+                    Some(l) => base + pick(l).forward(input),
+                    None => base,
+                }
+            };
         let q = with_lora(&self.to_q, x, |l| &l.to_q);
         let k = with_lora(&self.to_k, kv_source.clone(), |l| &l.to_k);
         let v = with_lora(&self.to_v, kv_source, |l| &l.to_v);
@@ -296,7 +345,14 @@ pub(super) struct Builder<'a> {
 }
 
 impl Builder<'_> {
-    fn attention(&mut self, prefix: &str, dim: usize, kv_dim: usize, heads: usize, record: bool) -> Result<Attention, SdError> {
+    fn attention(
+        &mut self,
+        prefix: &str,
+        dim: usize,
+        kv_dim: usize,
+        heads: usize,
+        record: bool,
+    ) -> Result<Attention, SdError> {
         let attention = Attention {
             to_q: Linear::load(self.w, &format!("{prefix}.to_q"), dim, dim, false)?,
             to_k: Linear::load(self.w, &format!("{prefix}.to_k"), kv_dim, dim, false)?,
@@ -313,7 +369,14 @@ impl Builder<'_> {
         Ok(attention)
     }
 
-    fn transformer(&mut self, prefix: &str, channels: usize, heads: usize, config: &UnetConfig, up: bool) -> Result<Transformer2D, SdError> {
+    fn transformer(
+        &mut self,
+        prefix: &str,
+        channels: usize,
+        heads: usize,
+        config: &UnetConfig,
+        up: bool,
+    ) -> Result<Transformer2D, SdError> {
         let projection = |b: &mut Builder, name: &str| -> Result<Projection, SdError> {
             let key = format!("{prefix}.{name}");
             Ok(if config.use_linear_projection {
@@ -416,13 +479,37 @@ impl Unet {
             let mut attentions = Vec::new();
             for j in 0..config.layers_per_block {
                 let c_in = if j == 0 { in_channels } else { out_channels };
-                resnets.push(ResnetBlock::load(b.w, &format!("down_blocks.{i}.resnets.{j}"), c_in, out_channels, Some(temb), groups, eps)?);
+                resnets.push(ResnetBlock::load(
+                    b.w,
+                    &format!("down_blocks.{i}.resnets.{j}"),
+                    c_in,
+                    out_channels,
+                    Some(temb),
+                    groups,
+                    eps,
+                )?);
                 if config.down_attention[i] {
-                    attentions.push(b.transformer(&format!("down_blocks.{i}.attentions.{j}"), out_channels, config.heads[i], &config, false)?);
+                    attentions.push(b.transformer(
+                        &format!("down_blocks.{i}.attentions.{j}"),
+                        out_channels,
+                        config.heads[i],
+                        &config,
+                        false,
+                    )?);
                 }
             }
             let downsampler = (i + 1 < blocks)
-                .then(|| Conv2d::load(b.w, &format!("down_blocks.{i}.downsamplers.0.conv"), out_channels, out_channels, 3, 2, config.downsample_padding))
+                .then(|| {
+                    Conv2d::load(
+                        b.w,
+                        &format!("down_blocks.{i}.downsamplers.0.conv"),
+                        out_channels,
+                        out_channels,
+                        3,
+                        2,
+                        config.downsample_padding,
+                    )
+                })
                 .transpose()?;
             down.push(DownBlock { resnets, attentions, downsampler });
         }
@@ -448,20 +535,49 @@ impl Unet {
             for j in 0..layers {
                 let skip = if j + 1 == layers { input_channels } else { out_channels };
                 let c_in = if j == 0 { prev_output } else { out_channels };
-                resnets.push(ResnetBlock::load(b.w, &format!("up_blocks.{i}.resnets.{j}"), c_in + skip, out_channels, Some(temb), groups, eps)?);
+                resnets.push(ResnetBlock::load(
+                    b.w,
+                    &format!("up_blocks.{i}.resnets.{j}"),
+                    c_in + skip,
+                    out_channels,
+                    Some(temb),
+                    groups,
+                    eps,
+                )?);
                 if config.up_attention[i] {
-                    attentions.push(b.transformer(&format!("up_blocks.{i}.attentions.{j}"), out_channels, reversed_heads[i], &config, true)?);
+                    attentions.push(b.transformer(
+                        &format!("up_blocks.{i}.attentions.{j}"),
+                        out_channels,
+                        reversed_heads[i],
+                        &config,
+                        true,
+                    )?);
                 }
             }
             let upsampler = (i + 1 < blocks)
-                .then(|| Conv2d::load(b.w, &format!("up_blocks.{i}.upsamplers.0.conv"), out_channels, out_channels, 3, 1, 1))
+                .then(|| {
+                    Conv2d::load(b.w, &format!("up_blocks.{i}.upsamplers.0.conv"), out_channels, out_channels, 3, 1, 1)
+                })
                 .transpose()?;
             up.push(UpBlock { resnets, attentions, upsampler });
         }
         let conv_norm_out = GroupNorm::load(b.w, "conv_norm_out", groups, ch[0], eps)?;
         let conv_out = Conv2d::load(b.w, "conv_out", ch[0], config.out_channels, 3, 1, 1)?;
         let (attention_names, record_slots) = (b.attention_names, b.record_slots);
-        Ok(Unet { config, conv_in, time_linear_1, time_linear_2, down, mid_resnets, mid_attention, up, conv_norm_out, conv_out, attention_names, record_slots })
+        Ok(Unet {
+            config,
+            conv_in,
+            time_linear_1,
+            time_linear_2,
+            down,
+            mid_resnets,
+            mid_attention,
+            up,
+            conv_norm_out,
+            conv_out,
+            attention_names,
+            record_slots,
+        })
     }
 
     /// diffusers' sinusoidal timestep embedding (`get_timestep_embedding`) of one timestep for
@@ -486,7 +602,14 @@ impl Unet {
 
     /// The noise prediction for latents [B, C, H, W] at one timestep, conditioned on text
     /// embeddings [B, L, cross_attention_dim].
-    pub fn forward(&self, sample: Tensor<4>, timestep: f64, context: &Tensor<3>, lora: Option<&UnetLora>, control: &mut AttnControl) -> Tensor<4> {
+    pub fn forward(
+        &self,
+        sample: Tensor<4>,
+        timestep: f64,
+        context: &Tensor<3>,
+        lora: Option<&UnetLora>,
+        control: &mut AttnControl,
+    ) -> Tensor<4> {
         let mut record_call: Vec<Option<Tensor<3>>> = vec![None; self.record_slots];
         match control {
             AttnControl::Plain => self.run(sample, timestep, context, lora, &mut CallMode::Plain),
@@ -501,7 +624,13 @@ impl Unet {
             }
             AttnControl::Inject { first, second, alpha, call } => {
                 let out = match (first.calls.get(*call), second.calls.get(*call)) {
-                    (Some(a), Some(b)) => self.run(sample, timestep, context, lora, &mut CallMode::Inject { first: a, second: b, alpha: *alpha }),
+                    (Some(a), Some(b)) => self.run(
+                        sample,
+                        timestep,
+                        context,
+                        lora,
+                        &mut CallMode::Inject { first: a, second: b, alpha: *alpha },
+                    ),
                     _ => self.run(sample, timestep, context, lora, &mut CallMode::Plain),
                 };
                 *call += 1;
@@ -510,10 +639,19 @@ impl Unet {
         }
     }
 
-    fn run(&self, sample: Tensor<4>, timestep: f64, context: &Tensor<3>, lora: Option<&UnetLora>, mode: &mut CallMode) -> Tensor<4> {
+    fn run(
+        &self,
+        sample: Tensor<4>,
+        timestep: f64,
+        context: &Tensor<3>,
+        lora: Option<&UnetLora>,
+        mode: &mut CallMode,
+    ) -> Tensor<4> {
         let device = sample.device();
         let batch = sample.dims()[0];
-        let temb = self.time_linear_2.forward(silu(self.time_linear_1.forward(self.timestep_features(timestep, batch, &device))));
+        let temb = self
+            .time_linear_2
+            .forward(silu(self.time_linear_1.forward(self.timestep_features(timestep, batch, &device))));
         let temb_act = silu(temb);
         let mut h = self.conv_in.forward(sample);
         let mut skips = vec![h.clone()];

@@ -31,7 +31,11 @@ impl VaeConfig {
         for (key, kind) in [("down_block_types", "DownEncoderBlock2D"), ("up_block_types", "UpDecoderBlock2D")] {
             let kinds = c.strings(key)?;
             if kinds.len() != block_out_channels.len() || kinds.iter().any(|k| k != kind) {
-                return Err(SdError::Config { path: c.path.clone(), key: key.into(), message: format!("expected {} x {kind}", block_out_channels.len()) });
+                return Err(SdError::Config {
+                    path: c.path.clone(),
+                    key: key.into(),
+                    message: format!("expected {} x {kind}", block_out_channels.len()),
+                });
             }
         }
         c.require("act_fn", &[json!("silu")], "silu")?;
@@ -70,13 +74,25 @@ impl PixelAttention {
         let names = if old { ["query", "key", "value", "proj_attn"] } else { ["to_q", "to_k", "to_v", "to_out.0"] };
         let mut layer = |n: &str| Linear::load(w, &format!("{prefix}.{n}"), channels, channels, true);
         let (q, k, v, out) = (layer(names[0])?, layer(names[1])?, layer(names[2])?, layer(names[3])?);
-        Ok(PixelAttention { norm: GroupNorm::load(w, &format!("{prefix}.group_norm"), groups, channels, 1e-6)?, q, k, v, out })
+        Ok(PixelAttention {
+            norm: GroupNorm::load(w, &format!("{prefix}.group_norm"), groups, channels, 1e-6)?,
+            q,
+            k,
+            v,
+            out,
+        })
     }
 
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let [n, c, h, wd] = x.dims();
         let tokens = self.norm.forward(x.clone()).reshape([n, c, h * wd]).swap_dims(1, 2);
-        let attended = multi_head_attention(self.q.forward(tokens.clone()), self.k.forward(tokens.clone()), self.v.forward(tokens), 1, false);
+        let attended = multi_head_attention(
+            self.q.forward(tokens.clone()),
+            self.k.forward(tokens.clone()),
+            self.v.forward(tokens),
+            1,
+            false,
+        );
         self.out.forward(attended).swap_dims(1, 2).reshape([n, c, h, wd]) + x
     }
 }
@@ -138,10 +154,22 @@ impl Vae {
             let c_in = out;
             out = block_channels;
             let resnets = (0..config.layers_per_block)
-                .map(|j| ResnetBlock::load(w, &format!("encoder.down_blocks.{i}.resnets.{j}"), if j == 0 { c_in } else { out }, out, None, groups, 1e-6))
+                .map(|j| {
+                    ResnetBlock::load(
+                        w,
+                        &format!("encoder.down_blocks.{i}.resnets.{j}"),
+                        if j == 0 { c_in } else { out },
+                        out,
+                        None,
+                        groups,
+                        1e-6,
+                    )
+                })
                 .collect::<Result<_, _>>()?;
             // Stride 2 without padding, after a one-pixel zero pad on the right and bottom.
-            let resample = (i + 1 < blocks).then(|| Conv2d::load(w, &format!("encoder.down_blocks.{i}.downsamplers.0.conv"), out, out, 3, 2, 0)).transpose()?;
+            let resample = (i + 1 < blocks)
+                .then(|| Conv2d::load(w, &format!("encoder.down_blocks.{i}.downsamplers.0.conv"), out, out, 3, 2, 0))
+                .transpose()?;
             enc_down.push(Stage { resnets, resample });
         }
         let enc_mid = MidBlock::load(w, "encoder.mid_block", last, groups)?;
@@ -158,14 +186,40 @@ impl Vae {
             let c_in = out;
             out = block_channels;
             let resnets = (0..config.layers_per_block + 1)
-                .map(|j| ResnetBlock::load(w, &format!("decoder.up_blocks.{i}.resnets.{j}"), if j == 0 { c_in } else { out }, out, None, groups, 1e-6))
+                .map(|j| {
+                    ResnetBlock::load(
+                        w,
+                        &format!("decoder.up_blocks.{i}.resnets.{j}"),
+                        if j == 0 { c_in } else { out },
+                        out,
+                        None,
+                        groups,
+                        1e-6,
+                    )
+                })
                 .collect::<Result<_, _>>()?;
-            let resample = (i + 1 < blocks).then(|| Conv2d::load(w, &format!("decoder.up_blocks.{i}.upsamplers.0.conv"), out, out, 3, 1, 1)).transpose()?;
+            let resample = (i + 1 < blocks)
+                .then(|| Conv2d::load(w, &format!("decoder.up_blocks.{i}.upsamplers.0.conv"), out, out, 3, 1, 1))
+                .transpose()?;
             dec_up.push(Stage { resnets, resample });
         }
         let dec_norm_out = GroupNorm::load(w, "decoder.conv_norm_out", groups, ch[0], 1e-6)?;
         let dec_conv_out = Conv2d::load(w, "decoder.conv_out", ch[0], config.out_channels, 3, 1, 1)?;
-        Ok(Vae { config, enc_conv_in, enc_down, enc_mid, enc_norm_out, enc_conv_out, quant_conv, post_quant_conv, dec_conv_in, dec_mid, dec_up, dec_norm_out, dec_conv_out })
+        Ok(Vae {
+            config,
+            enc_conv_in,
+            enc_down,
+            enc_mid,
+            enc_norm_out,
+            enc_conv_out,
+            quant_conv,
+            post_quant_conv,
+            dec_conv_in,
+            dec_mid,
+            dec_up,
+            dec_norm_out,
+            dec_conv_out,
+        })
     }
 
     /// Images [B, 3, H, W] in [-1, 1] (H and W multiples of [`VaeConfig::downscale`]) to
@@ -190,13 +244,19 @@ impl Vae {
         let moments = self.quant_conv.forward(self.enc_conv_out.forward(silu(self.enc_norm_out.forward(h))));
         let latent = self.config.latent_channels;
         let mean = moments.clone().narrow(1, 0, latent).mul_scalar(self.config.scaling_factor);
-        let std = moments.narrow(1, latent, latent).clamp(-30.0, 20.0).mul_scalar(0.5).exp().mul_scalar(self.config.scaling_factor);
+        let std = moments
+            .narrow(1, latent, latent)
+            .clamp(-30.0, 20.0)
+            .mul_scalar(0.5)
+            .exp()
+            .mul_scalar(self.config.scaling_factor);
         (mean, std)
     }
 
     /// Latents back to images in about [-1, 1].
     pub fn decode(&self, latent: Tensor<4>) -> Tensor<4> {
-        let mut h = self.dec_conv_in.forward(self.post_quant_conv.forward(latent.div_scalar(self.config.scaling_factor)));
+        let mut h =
+            self.dec_conv_in.forward(self.post_quant_conv.forward(latent.div_scalar(self.config.scaling_factor)));
         h = self.dec_mid.forward(h);
         for stage in &self.dec_up {
             for resnet in &stage.resnets {

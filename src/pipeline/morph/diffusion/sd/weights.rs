@@ -24,9 +24,10 @@ pub struct ComponentConfig {
 impl ComponentConfig {
     pub fn load(dir: &Path) -> Result<ComponentConfig, SdError> {
         let path = dir.join("config.json");
-        let text = std::fs::read_to_string(&path).map_err(|e| SdError::File { path: path.clone(), message: e.to_string() })?;
-        let json: serde_json::Value =
-            serde_json::from_str(&text).map_err(|e| SdError::File { path: path.clone(), message: format!("not JSON: {e}") })?;
+        let text =
+            std::fs::read_to_string(&path).map_err(|e| SdError::File { path: path.clone(), message: e.to_string() })?;
+        let json: serde_json::Value = serde_json::from_str(&text)
+            .map_err(|e| SdError::File { path: path.clone(), message: format!("not JSON: {e}") })?;
         if !json.is_object() {
             return Err(SdError::File { path, message: "not a JSON object".into() });
         }
@@ -44,14 +45,20 @@ impl ComponentConfig {
     pub fn usize(&self, key: &str, default: Option<usize>) -> Result<usize, SdError> {
         match self.field(key) {
             None => default.ok_or_else(|| self.bad(key, "missing")),
-            Some(v) => v.as_u64().map(|n| n as usize).filter(|&n| n > 0).ok_or_else(|| self.bad(key, format!("{v}: expected a positive integer"))),
+            Some(v) => v
+                .as_u64()
+                .map(|n| n as usize)
+                .filter(|&n| n > 0)
+                .ok_or_else(|| self.bad(key, format!("{v}: expected a positive integer"))),
         }
     }
 
     pub fn f64(&self, key: &str, default: Option<f64>) -> Result<f64, SdError> {
         match self.field(key) {
             None => default.ok_or_else(|| self.bad(key, "missing")),
-            Some(v) => v.as_f64().filter(|x| x.is_finite()).ok_or_else(|| self.bad(key, format!("{v}: expected a number"))),
+            Some(v) => {
+                v.as_f64().filter(|x| x.is_finite()).ok_or_else(|| self.bad(key, format!("{v}: expected a number")))
+            }
         }
     }
 
@@ -71,14 +78,25 @@ impl ComponentConfig {
 
     pub fn strings(&self, key: &str) -> Result<Vec<String>, SdError> {
         let list = self.field(key).and_then(|v| v.as_array()).ok_or_else(|| self.bad(key, "missing or not a list"))?;
-        list.iter().map(|v| v.as_str().map(str::to_string).ok_or_else(|| self.bad(key, format!("{v}: expected a string")))).collect()
+        list.iter()
+            .map(|v| v.as_str().map(str::to_string).ok_or_else(|| self.bad(key, format!("{v}: expected a string"))))
+            .collect()
     }
 
     /// A non-empty list of positive integers.
     pub fn usizes(&self, key: &str) -> Result<Vec<usize>, SdError> {
-        let list = self.field(key).and_then(|v| v.as_array()).filter(|l| !l.is_empty()).ok_or_else(|| self.bad(key, "missing, empty or not a list"))?;
+        let list = self
+            .field(key)
+            .and_then(|v| v.as_array())
+            .filter(|l| !l.is_empty())
+            .ok_or_else(|| self.bad(key, "missing, empty or not a list"))?;
         list.iter()
-            .map(|v| v.as_u64().map(|n| n as usize).filter(|&n| n > 0).ok_or_else(|| self.bad(key, format!("{v}: expected a positive integer"))))
+            .map(|v| {
+                v.as_u64()
+                    .map(|n| n as usize)
+                    .filter(|&n| n > 0)
+                    .ok_or_else(|| self.bad(key, format!("{v}: expected a positive integer")))
+            })
             .collect()
     }
 
@@ -129,29 +147,45 @@ impl Weights {
     /// The weight file of a component folder (`diffusion_pytorch_model.safetensors` or
     /// `model.safetensors`); f32, f16 and bf16 tensors are read as f32.
     pub fn load(dir: &Path, device: &Device) -> Result<Weights, SdError> {
-        let path = WEIGHT_FILES.iter().map(|name| dir.join(name)).find(|p| p.is_file()).ok_or_else(|| SdError::File {
-            path: dir.to_path_buf(),
-            message: format!("no weights: expected {} (safetensors; .bin checkpoints are not read)", WEIGHT_FILES.join(" or ")),
-        })?;
+        let path =
+            WEIGHT_FILES.iter().map(|name| dir.join(name)).find(|p| p.is_file()).ok_or_else(|| SdError::File {
+                path: dir.to_path_buf(),
+                message: format!(
+                    "no weights: expected {} (safetensors; .bin checkpoints are not read)",
+                    WEIGHT_FILES.join(" or ")
+                ),
+            })?;
         let bytes = std::fs::read(&path).map_err(|e| SdError::File { path: path.clone(), message: e.to_string() })?;
         Self::from_bytes(&bytes, path, device)
     }
 
     pub fn from_bytes(bytes: &[u8], path: PathBuf, device: &Device) -> Result<Weights, SdError> {
-        let file = SafeTensors::deserialize(bytes).map_err(|e| SdError::File { path: path.clone(), message: format!("not a safetensors file: {e}") })?;
+        let file = SafeTensors::deserialize(bytes)
+            .map_err(|e| SdError::File { path: path.clone(), message: format!("not a safetensors file: {e}") })?;
         let mut entries = BTreeMap::new();
         for (name, view) in file.tensors() {
             let data = view.data();
             let values: Vec<f32> = match view.dtype() {
                 Dtype::F32 => data.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect(),
                 Dtype::F16 => data.chunks_exact(2).map(|b| f16_to_f32(u16::from_le_bytes([b[0], b[1]]))).collect(),
-                Dtype::BF16 => data.chunks_exact(2).map(|b| f32::from_bits((u16::from_le_bytes([b[0], b[1]]) as u32) << 16)).collect(),
+                Dtype::BF16 => data
+                    .chunks_exact(2)
+                    .map(|b| f32::from_bits((u16::from_le_bytes([b[0], b[1]]) as u32) << 16))
+                    .collect(),
                 // Integer buffers (CLIP's position_ids) carry no weights; they are accepted and ignored.
                 Dtype::I64 | Dtype::I32 => Vec::new(),
-                other => return Err(SdError::File { path: path.clone(), message: format!("tensor {name}: dtype {other:?} is not read") }),
+                other => {
+                    return Err(SdError::File {
+                        path: path.clone(),
+                        message: format!("tensor {name}: dtype {other:?} is not read"),
+                    });
+                }
             };
             if values.iter().any(|v| !v.is_finite()) {
-                return Err(SdError::File { path: path.clone(), message: format!("tensor {name} holds NaN or infinite values") });
+                return Err(SdError::File {
+                    path: path.clone(),
+                    message: format!("tensor {name} holds NaN or infinite values"),
+                });
             }
             entries.insert(name, Entry { shape: view.shape().to_vec(), values });
         }
@@ -161,7 +195,12 @@ impl Weights {
     /// A source that invents each requested tensor: norm scales near 1, biases and embeddings
     /// small, other weights uniform with variance 1 / fan-in (so activations stay of order 1).
     pub fn random(seed: u64, device: &Device) -> Weights {
-        Weights { path: PathBuf::from("<random>"), entries: BTreeMap::new(), device: device.clone(), random: Some((SeededRng::new(seed), Vec::new())) }
+        Weights {
+            path: PathBuf::from("<random>"),
+            entries: BTreeMap::new(),
+            device: device.clone(),
+            random: Some((SeededRng::new(seed), Vec::new())),
+        }
     }
 
     /// The tensors a random source handed out, in request order.
@@ -189,9 +228,15 @@ impl Weights {
             made.push((key.to_string(), shape.to_vec(), values.clone()));
             return Ok(Tensor::<D>::from_data(TensorData::new(values, shape), &self.device));
         }
-        let entry = self.entries.remove(key).ok_or_else(|| SdError::MissingKey { path: self.path.clone(), key: key.into() })?;
+        let entry =
+            self.entries.remove(key).ok_or_else(|| SdError::MissingKey { path: self.path.clone(), key: key.into() })?;
         if entry.shape != shape {
-            return Err(SdError::Shape { path: self.path.clone(), key: key.into(), expected: shape.to_vec(), found: entry.shape });
+            return Err(SdError::Shape {
+                path: self.path.clone(),
+                key: key.into(),
+                expected: shape.to_vec(),
+                found: entry.shape,
+            });
         }
         Ok(Tensor::<D>::from_data(TensorData::new(entry.values, shape), &self.device))
     }
@@ -227,11 +272,14 @@ pub fn load_component<C, T>(
 /// Writes f32 tensors (name, shape, row-major values) as one safetensors file, atomically.
 pub fn write_safetensors(path: &Path, tensors: &[NamedTensor]) -> Result<(), SdError> {
     let fail = |message: String| SdError::File { path: path.to_path_buf(), message };
-    let bytes: Vec<Vec<u8>> = tensors.iter().map(|(_, _, v)| v.iter().flat_map(|x| x.to_le_bytes()).collect()).collect();
+    let bytes: Vec<Vec<u8>> =
+        tensors.iter().map(|(_, _, v)| v.iter().flat_map(|x| x.to_le_bytes()).collect()).collect();
     let views = tensors
         .iter()
         .zip(&bytes)
-        .map(|((name, shape, _), b)| safetensors::tensor::TensorView::new(Dtype::F32, shape.clone(), b).map(|v| (name.clone(), v)))
+        .map(|((name, shape, _), b)| {
+            safetensors::tensor::TensorView::new(Dtype::F32, shape.clone(), b).map(|v| (name.clone(), v))
+        })
         .collect::<Result<Vec<_>, _>>()
         .map_err(|e| fail(e.to_string()))?;
     // transformers refuses safetensors files without this marker.
