@@ -4,7 +4,7 @@ use glam::Vec3;
 use srif_studio::pipeline::flow::net::SeededRng;
 use srif_studio::pipeline::splats::raster::{RasterCamera, RasterSettings, Splat, normalize_quat, quat_to_mat, render};
 use srif_studio::pipeline::views::ViewCamera;
-use srif_studio::render::splats::{SplatCamera, SplatRenderer};
+use srif_studio::render::splats::{DrawSplat, SplatCamera, SplatRenderer};
 use srif_studio::render::{GpuContext, MeshRenderer};
 
 #[test]
@@ -44,7 +44,10 @@ fn check(ctx: &GpuContext) {
         near: 0.2,
         far: 20.0,
     };
-    renderer.render(&ctx, &target, &camera, &splats, [0.0, 0.0, 0.0, 0.0]);
+    // The renderer's own splat type, made from the same Gaussians.
+    let draw: Vec<DrawSplat> =
+        splats.iter().map(|s| DrawSplat::from_axes(s.mean, s.scale, s.rotation, s.opacity, s.color)).collect();
+    renderer.render(&ctx, &target, &camera, &draw, [0.0, 0.0, 0.0, 0.0]);
     let gpu = meshes.read_rgba(&ctx, &target).expect("read back");
     let (mut sum, mut worst, mut covered) = (0.0f64, 0.0f32, 0);
     for y in 0..size {

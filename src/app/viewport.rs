@@ -54,7 +54,7 @@ pub struct Viewport {
     last_key: Option<SceneKey>,
     pub last_render_ms: f32,
     splat_renderer: crate::render::splats::SplatRenderer,
-    splats: Option<(u64, Vec<crate::pipeline::splats::raster::Splat>)>,
+    splats: Option<(u64, Vec<crate::render::splats::DrawSplat>)>,
 }
 
 impl Viewport {
@@ -84,7 +84,7 @@ impl Viewport {
 
     /// The Gaussians the source pane shows when the scene key asks for them (made by `make`
     /// only when `generation` changed).
-    pub fn sync_splats(&mut self, generation: u64, make: impl FnOnce() -> Vec<crate::pipeline::splats::raster::Splat>) {
+    pub fn sync_splats(&mut self, generation: u64, make: impl FnOnce() -> Vec<crate::render::splats::DrawSplat>) {
         if self.splats.as_ref().map(|(g, _)| *g) != Some(generation) {
             self.splats = Some((generation, make()));
             self.last_key = None;

@@ -3,8 +3,29 @@
 //! same offscreen targets as [`super::MeshRenderer`] (same colour format and sample count).
 
 use super::{GpuContext, OffscreenTarget};
-use crate::pipeline::splats::raster::Splat;
-use glam::{Mat3, Mat4};
+use glam::{Mat3, Mat4, Vec3};
+
+/// One Gaussian as this renderer draws it: its centre, its 3-D covariance, opacity and colour.
+/// The renderer's own type (it knows nothing of the pipeline's model); whoever holds Gaussians
+/// in another form says how to make this from them ([`DrawSplat::from_axes`] for scales along
+/// rotated axes).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DrawSplat {
+    pub mean: Vec3,
+    pub covariance: Mat3,
+    pub opacity: f32,
+    /// Linear RGB in [0, 1].
+    pub color: Vec3,
+}
+
+impl DrawSplat {
+    /// A Gaussian with standard deviations `scale` along the columns of `rotation`:
+    /// covariance R S Sᵀ Rᵀ.
+    pub fn from_axes(mean: Vec3, scale: Vec3, rotation: Mat3, opacity: f32, color: Vec3) -> DrawSplat {
+        let m = rotation * Mat3::from_diagonal(scale);
+        DrawSplat { mean, covariance: m * m.transpose(), opacity, color }
+    }
+}
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
@@ -130,7 +151,7 @@ impl SplatRenderer {
         ctx: &GpuContext,
         target: &OffscreenTarget,
         camera: &SplatCamera,
-        splats: &[Splat],
+        splats: &[DrawSplat],
         clear: [f64; 4],
     ) {
         let _ = &self.layout;
@@ -143,8 +164,7 @@ impl SplatRenderer {
             .iter()
             .map(|&(_, i)| {
                 let s = &splats[i];
-                let m = s.rotation * Mat3::from_diagonal(s.scale);
-                let c = m * m.transpose();
+                let c = s.covariance;
                 SplatInstance {
                     mean_opacity: [s.mean.x, s.mean.y, s.mean.z, s.opacity],
                     color: [s.color.x, s.color.y, s.color.z, 1.0],

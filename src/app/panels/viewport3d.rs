@@ -205,7 +205,15 @@ pub fn viewport_panel(
     let splats_generation = match (doc.state.tab, doc.splats.model()) {
         (crate::app::CentralTab::Splats, Some(model)) => {
             let g = 1 + (doc.splats.generation << 32) + doc.state.timeline.t.to_bits() as u64 % (1 << 31);
-            vp.sync_splats(g, || model.splats(Some(doc.state.timeline.t)).0);
+            vp.sync_splats(g, || {
+                let splats = model.splats(Some(doc.state.timeline.t)).0;
+                splats
+                    .iter()
+                    .map(|s| {
+                        crate::render::splats::DrawSplat::from_axes(s.mean, s.scale, s.rotation, s.opacity, s.color)
+                    })
+                    .collect()
+            });
             g
         }
         _ => 0,

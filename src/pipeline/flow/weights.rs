@@ -63,16 +63,8 @@ impl FlowWeights {
         x * Vec3::from(self.out_log_scale).exp() + Vec3::from(self.out_shift)
     }
 
-    /// Integrate points (in flow space) over s in [s0, s1] with `steps` RK4 steps, where
-    /// dx/ds = T f(x, T s): batched matrix kernels on every core ([`super::fast`]).
-    pub fn integrate_flow_space(&self, x: &mut [Vec3], s0: f32, s1: f32, steps: usize) {
-        let net = super::fast::FastNet::from_weights(self);
-        let mut flat: Vec<f32> = x.iter().flat_map(|p| p.to_array()).collect();
-        super::fast::integrate_range(&net, &mut flat, s0, s1, steps);
-        for (p, c) in x.iter_mut().zip(flat.chunks_exact(3)) {
-            *p = Vec3::new(c[0], c[1], c[2]);
-        }
-    }
+    // `integrate_flow_space` lives with the kernels it runs on (`super::fast`), so this file,
+    // the weights' format, depends on nothing above it.
 
     /// Where the flow carries `points` (source space) at each of `times` (s in [0, 1],
     /// ascending), with `steps_per_unit` RK4 steps per unit of s.

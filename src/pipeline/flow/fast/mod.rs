@@ -23,6 +23,19 @@ pub mod amx;
 mod train;
 pub use train::{Adam, Batch, Cloud, LossAndGradient, loss_and_gradient, loss_and_gradient_in};
 
+impl FlowWeights {
+    /// Integrate points (in flow space) over s in [s0, s1] with `steps` RK4 steps, where
+    /// dx/ds = T f(x, T s): batched matrix kernels on every core (this module's).
+    pub fn integrate_flow_space(&self, x: &mut [glam::Vec3], s0: f32, s1: f32, steps: usize) {
+        let net = FastNet::from_weights(self);
+        let mut flat: Vec<f32> = x.iter().flat_map(|p| p.to_array()).collect();
+        integrate_range(&net, &mut flat, s0, s1, steps);
+        for (p, c) in x.iter_mut().zip(flat.chunks_exact(3)) {
+            *p = glam::Vec3::new(c[0], c[1], c[2]);
+        }
+    }
+}
+
 /// Points per block: the points split evenly over the cores, at most 512 (the matrix
 /// kernels' sweet spot here: 512 gave 48 ms a step at N 1000 / H 128 against 55 ms for 256,
 /// fewer and longer parallel sections) and at least 64 (smaller blocks cost more in overhead

@@ -4,7 +4,6 @@
 //! processor layout (`<attention>.processor.to_q_lora.down.weight`, torch's [out, in]).
 
 use super::SdError;
-use super::unet::Unet;
 use super::weights::{Weights, write_safetensors};
 use crate::pipeline::flow::net::SeededRng;
 use burn::module::{Module, Param};
@@ -47,7 +46,7 @@ impl AttentionLora {
     }
 }
 
-/// The LoRA of a whole UNet, one entry per attention in [`Unet::attention_names`] order.
+/// The LoRA of a whole UNet, one entry per attention in its [`AttentionLayout`] order.
 #[derive(Module, Debug)]
 pub struct UnetLora {
     pub attentions: Vec<AttentionLora>,
@@ -59,13 +58,20 @@ fn constant(tensor: Tensor<2>) -> Param<Tensor<2>> {
     Param::initialized(burn::module::ParamId::new(), tensor.detach().set_require_grad(false))
 }
 
+/// What a LoRA needs of the network it adapts: every attention's name and its query and
+/// key/value widths, in the order the network calls them (the UNet implements it; this module
+/// depends on no network).
+pub trait AttentionLayout {
+    fn attention_names(&self) -> &[(String, usize, usize)];
+}
+
 fn param(values: Vec<f32>, shape: [usize; 2], device: &Device) -> Param<Tensor<2>> {
     Param::from_tensor(Tensor::<2>::from_data(TensorData::new(values, shape), device))
 }
 
 impl UnetLora {
     /// A fresh LoRA of this rank for `unet`: down N(0, 1/rank²), up zero (diffusers' init).
-    pub fn new(unet: &Unet, rank: usize, seed: u64, device: &Device) -> UnetLora {
+    pub fn new(unet: &impl AttentionLayout, rank: usize, seed: u64, device: &Device) -> UnetLora {
         let mut rng = SeededRng::new(seed);
         let mut layer = |d_in: usize, d_out: usize| {
             let down: Vec<f32> = (0..d_in * rank).map(|_| rng.normal() / rank as f32).collect();
@@ -75,7 +81,7 @@ impl UnetLora {
             }
         };
         let attentions = unet
-            .attention_names
+            .attention_names()
             .iter()
             .map(|(_, dim, kv_dim)| AttentionLora {
                 to_q: layer(*dim, *dim),
@@ -89,7 +95,7 @@ impl UnetLora {
 
     /// A LoRA whose up factors are non-zero too (uniform, up to `up_scale`), so that it
     /// changes the model: for tests and the parity fixture, where a fresh one would add zero.
-    pub fn random(unet: &Unet, rank: usize, seed: u64, up_scale: f32, device: &Device) -> UnetLora {
+    pub fn random(unet: &impl AttentionLayout, rank: usize, seed: u64, up_scale: f32, device: &Device) -> UnetLora {
         let mut lora = UnetLora::new(unet, rank, seed, device);
         let mut rng = SeededRng::new(seed ^ 0x5eed);
         for attention in &mut lora.attentions {
@@ -149,9 +155,9 @@ impl UnetLora {
     }
 
     /// Writes the LoRA as a diffusers attention-processor safetensors file (atomically).
-    pub fn save(&self, unet: &Unet, path: &Path) -> Result<(), SdError> {
+    pub fn save(&self, unet: &impl AttentionLayout, path: &Path) -> Result<(), SdError> {
         let mut tensors = Vec::new();
-        for ((name, _, _), attention) in unet.attention_names.iter().zip(&self.attentions) {
+        for ((name, _, _), attention) in unet.attention_names().iter().zip(&self.attentions) {
             for (layer_name, layer) in attention.layers() {
                 let (down, [d_in, rank], up, [_, d_out]) = layer.host();
                 // torch stores Linear weights as [out, in]: down [rank, in], up [out, rank].
@@ -172,12 +178,12 @@ impl UnetLora {
 
     /// Reads a LoRA written by [`UnetLora::save`] (or by diffusers' `save_attn_procs`) for this
     /// UNet; every attention must be present with one rank, and no other tensor.
-    pub fn load(unet: &Unet, path: &Path, device: &Device) -> Result<UnetLora, SdError> {
+    pub fn load(unet: &impl AttentionLayout, path: &Path, device: &Device) -> Result<UnetLora, SdError> {
         let bytes =
             std::fs::read(path).map_err(|e| SdError::File { path: path.to_path_buf(), message: e.to_string() })?;
         let mut w = Weights::from_bytes(&bytes, path.to_path_buf(), device)?;
         let first = unet
-            .attention_names
+            .attention_names()
             .first()
             .map(|(n, _, _)| format!("{n}.processor.to_q_lora.down.weight"))
             .unwrap_or_default();
@@ -186,7 +192,7 @@ impl UnetLora {
             .and_then(|s| s.first().copied())
             .ok_or_else(|| SdError::MissingKey { path: path.to_path_buf(), key: first.clone() })?;
         let mut attentions = Vec::new();
-        for (name, dim, kv_dim) in &unet.attention_names {
+        for (name, dim, kv_dim) in unet.attention_names() {
             let mut layer = |which: &str, d_in: usize, d_out: usize| -> Result<LoraLinear, SdError> {
                 let down = w.take(&format!("{name}.processor.{which}.down.weight"), [rank, d_in])?.transpose();
                 let up = w.take(&format!("{name}.processor.{which}.up.weight"), [d_out, rank])?.transpose();

@@ -8,7 +8,7 @@
 //! calls of an in-between frame, feeds the lerp of the two recordings as keys and values.
 
 use super::SdError;
-use super::lora::{AttentionLora, UnetLora};
+use super::lora::{AttentionLayout, AttentionLora, UnetLora};
 use super::nn::{Conv2d, GroupNorm, LayerNorm, Linear, multi_head_attention, upsample_nearest2};
 use super::weights::{ComponentConfig, Weights};
 use burn::prelude::*;
@@ -451,6 +451,12 @@ pub struct Unet {
     pub attention_names: Vec<(String, usize, usize)>,
     /// How many up-block self-attentions a record call holds.
     pub record_slots: usize,
+}
+
+impl AttentionLayout for Unet {
+    fn attention_names(&self) -> &[(String, usize, usize)] {
+        &self.attention_names
+    }
 }
 
 impl Unet {
