@@ -118,23 +118,3 @@ fn the_fast_path_gives_burns_loss_and_gradient_at_the_amx_widths() {
         check(&settings, &format!("ARAP, width {hidden}"));
     }
 }
-
-/// `srif bench --flow` names the vector unit this CPU has (an AVX2-only AMD EPYC was once called
-/// AVX-512 with twice its peak), and the peak follows from it.
-#[test]
-fn the_flow_benchmark_names_this_cpus_vector_unit_and_peak() {
-    let cpu = srif_studio::bench::CpuPeak::here();
-    #[cfg(target_arch = "x86_64")]
-    {
-        let expected = if std::arch::is_x86_feature_detected!("avx512f") {
-            ("AVX-512", 16)
-        } else if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-            ("AVX2", 8)
-        } else {
-            ("SSE/NEON", 4)
-        };
-        assert_eq!((cpu.isa, cpu.lanes), expected);
-    }
-    let nominal = cpu.cores as f64 * 2.0 * cpu.lanes as f64 * 2.0 * cpu.ghz;
-    assert!((cpu.gflops - nominal).abs() < 1e-9 && cpu.gflops > 0.0 && cpu.ghz > 0.1, "{cpu:?}");
-}

@@ -16,7 +16,7 @@ fn asset(name: &str) -> PathBuf {
 
 /// A torus with normals, UVs, colours and a small texture: every attribute a format can carry.
 fn rich_mesh() -> Mesh {
-    let mut m = srif_studio::bench::torus(400);
+    let mut m = srif_studio::geometry::primitives::torus(400);
     let n = m.positions.len();
     m.normals = Some(m.compute_vertex_normals());
     m.uvs = Some((0..n).map(|i| Vec2::new((i % 17) as f32 / 16.0, (i % 5) as f32 / 4.0)).collect());

@@ -115,7 +115,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
         return super::fidelity::run(quick, splats.as_ref(), pair.as_deref(), json.as_deref());
     }
     if diffusion {
-        return srif_studio::bench::diffusion(model.as_deref(), sd21_shaped, quick);
+        return super::benchmarks::diffusion(model.as_deref(), sd21_shaped, quick);
     }
     if let Some(dir) = write_tiny_model {
         use srif_studio::pipeline::morph::diffusion::sd::tiny;
@@ -125,16 +125,16 @@ pub fn run(args: BenchArgs) -> Result<()> {
         return Ok(());
     }
     if splats {
-        return srif_studio::bench::splats(quick);
+        return super::benchmarks::splats(quick);
     }
     if morph {
-        return srif_studio::bench::morph(quick);
+        return super::benchmarks::morph(quick);
     }
     if scrub {
-        return srif_studio::bench::scrubbing(quick);
+        return super::benchmarks::scrubbing(quick);
     }
     if !flow {
-        srif_studio::bench::run(quick)?;
+        super::benchmarks::run(quick)?;
     }
-    srif_studio::bench::flow_steps(quick, compare.as_deref(), torch_python.as_deref(), rounds, &rows)
+    super::benchmarks::flow_steps(quick, compare.as_deref(), torch_python.as_deref(), rounds, &rows)
 }

@@ -4,6 +4,7 @@
 
 pub mod app;
 pub mod bench;
+pub mod benchmarks;
 pub mod eval;
 pub mod export;
 pub mod fidelity;

@@ -82,3 +82,30 @@ pub fn grid(n: usize) -> Mesh {
     }
     m
 }
+
+/// A torus with about `triangles` triangles (a closed, smooth surface with both curvatures).
+pub fn torus(triangles: usize) -> Mesh {
+    let n = ((triangles as f64 / 2.0).sqrt() as usize).max(3);
+    let (rings, sides) = (n * 2, n.div_ceil(2).max(3));
+    let (big, small) = (0.7f32, 0.3f32);
+    let mut m = Mesh { name: format!("torus{triangles}"), ..Default::default() };
+    for i in 0..rings {
+        let u = i as f32 / rings as f32 * std::f32::consts::TAU;
+        for j in 0..sides {
+            let v = j as f32 / sides as f32 * std::f32::consts::TAU;
+            let r = big + small * v.cos();
+            m.positions.push(Vec3::new(r * u.cos(), small * v.sin(), r * u.sin()));
+        }
+    }
+    for i in 0..rings {
+        for j in 0..sides {
+            let a = (i * sides + j) as u32;
+            let b = (((i + 1) % rings) * sides + j) as u32;
+            let c = (((i + 1) % rings) * sides + (j + 1) % sides) as u32;
+            let d = (i * sides + (j + 1) % sides) as u32;
+            m.faces.push([a, b, c]);
+            m.faces.push([a, c, d]);
+        }
+    }
+    m
+}

@@ -1,39 +1,12 @@
-//! Benchmarks printed by `srif bench`: mesh loading and viewport frame times on the adapter
+//! Benchmarks printed by `srif bench` (in the binary, not the library: figures, not an API): mesh loading and viewport frame times on the adapter
 //! at hand. Figures, not pass/fail: speed targets live here, not in unit tests.
 
-use crate::geometry::Mesh;
-use crate::geometry::io::{LoadOptions, load_mesh, save_mesh};
-use crate::render::camera::OrbitCamera;
-use crate::render::{DrawItem, DrawStyle, GpuContext, GpuMesh, MeshRenderer, Shading, wait_idle};
 use glam::{Mat4, Vec3};
+use srif_studio::geometry::io::{LoadOptions, load_mesh, save_mesh};
+use srif_studio::geometry::primitives::torus;
+use srif_studio::render::camera::OrbitCamera;
+use srif_studio::render::{DrawItem, DrawStyle, GpuContext, GpuMesh, MeshRenderer, Shading, wait_idle};
 use std::time::Instant;
-
-/// A torus with about `triangles` triangles (a closed, smooth surface with both curvatures).
-pub fn torus(triangles: usize) -> Mesh {
-    let n = ((triangles as f64 / 2.0).sqrt() as usize).max(3);
-    let (rings, sides) = (n * 2, n.div_ceil(2).max(3));
-    let (big, small) = (0.7f32, 0.3f32);
-    let mut m = Mesh { name: format!("torus{triangles}"), ..Default::default() };
-    for i in 0..rings {
-        let u = i as f32 / rings as f32 * std::f32::consts::TAU;
-        for j in 0..sides {
-            let v = j as f32 / sides as f32 * std::f32::consts::TAU;
-            let r = big + small * v.cos();
-            m.positions.push(Vec3::new(r * u.cos(), small * v.sin(), r * u.sin()));
-        }
-    }
-    for i in 0..rings {
-        for j in 0..sides {
-            let a = (i * sides + j) as u32;
-            let b = (((i + 1) % rings) * sides + j) as u32;
-            let c = (((i + 1) % rings) * sides + (j + 1) % sides) as u32;
-            let d = (i * sides + (j + 1) % sides) as u32;
-            m.faces.push([a, b, c]);
-            m.faces.push([a, c, d]);
-        }
-    }
-    m
-}
 
 fn time<T>(f: impl FnOnce() -> T) -> (T, f64) {
     let t = Instant::now();
@@ -56,13 +29,13 @@ pub fn flow_steps(
         Some(p) => Some(serde_json::from_str(&std::fs::read_to_string(p)?)?),
         None => None,
     };
-    use crate::pipeline::flow::{FlowSettings, train_flow};
+    use srif_studio::pipeline::flow::{FlowSettings, train_flow};
     let target_mesh = torus(20_000);
     let source: Vec<Vec3> = target_mesh.positions.iter().map(|p| *p * 0.9).collect();
     let never = std::sync::atomic::AtomicBool::new(false);
     let points: &[usize] = if quick { &[1000] } else { &[1000, 2000, 5000] };
     let hidden: &[usize] = if quick { &[128] } else { &[128, 256, 512] };
-    use crate::pipeline::flow::Trainer;
+    use srif_studio::pipeline::flow::Trainer;
     let cpu = CpuPeak::here();
     let peak = cpu.gflops;
     let with_burn = std::env::var_os("SRIF_BENCH_BURN").is_some();
@@ -76,7 +49,7 @@ pub fn flow_steps(
     if rows.is_empty() {
         matmul_kernels(quick, &cpu);
     }
-    use crate::pipeline::flow::fast::amx;
+    use srif_studio::pipeline::flow::fast::amx;
     // This machine's timings move by 10-30 % from one minute to the next, so each row is
     // measured `rounds` times, alternating the default kernels with the f32-only ones where
     // the CPU has AMX, and the fastest of each is reported.
@@ -85,7 +58,7 @@ pub fn flow_steps(
     if ab {
         println!(
             "   each row: fastest of {rounds} rounds; 'default' uses AMX for widths >= {}, 'f32' the gemm crate only",
-            crate::pipeline::flow::fast::AMX_MIN_WIDTH
+            srif_studio::pipeline::flow::fast::AMX_MIN_WIDTH
         );
     }
     let table: Vec<(usize, usize)> = if rows.is_empty() {
@@ -232,7 +205,7 @@ fn torch_step(python: &std::path::Path, n: usize, h: usize) -> anyhow::Result<f6
 /// the f32 kernel (`gemm`) and on the AMX bf16x3 kernel, one core, in GFLOP/s.
 fn matmul_kernels(quick: bool, cpu: &CpuPeak) {
     let peak = cpu.gflops;
-    use crate::pipeline::flow::fast::amx;
+    use srif_studio::pipeline::flow::fast::amx;
     let widths: &[usize] = if quick { &[128] } else { &[128, 256, 512] };
     let one_core = peak / rayon::current_num_threads().max(1) as f64;
     println!("   matrix kernel, 512 x H by H x H on one core (f32 {} peak {one_core:.0} GFLOP/s):", cpu.isa);
@@ -298,8 +271,8 @@ fn matmul_kernels(quick: bool, cpu: &CpuPeak) {
 /// Scrubbing a large mesh: one Hermite sample of the trajectory cache against an exact
 /// integration of the flow to the same t (what the app does per frame, and once playback stops).
 pub fn scrubbing(quick: bool) -> anyhow::Result<()> {
-    use crate::pipeline::flow::net::FlowNet;
-    use crate::pipeline::trajectory::TrajectoryCache;
+    use srif_studio::pipeline::flow::net::FlowNet;
+    use srif_studio::pipeline::trajectory::TrajectoryCache;
     // torus(k) has about k / 2 vertices.
     let mesh = torus(if quick { 20_000 } else { 100_000 });
     let points = &mesh.positions;
@@ -384,13 +357,13 @@ pub fn run(quick: bool) -> anyhow::Result<()> {
         }
     }
     // Stage 1 on the bundled pair.
-    if let Some((a, b)) = crate::app::demo_pair() {
-        let src = crate::pipeline::inputs::load_shape(&a, true).map_err(anyhow::Error::msg)?;
-        let tgt = crate::pipeline::inputs::load_shape(&b, true).map_err(anyhow::Error::msg)?;
-        let settings = crate::pipeline::views::ViewsSettings::default();
+    if let Some((a, b)) = srif_studio::app::demo_pair() {
+        let src = srif_studio::pipeline::inputs::load_shape(&a, true).map_err(anyhow::Error::msg)?;
+        let tgt = srif_studio::pipeline::inputs::load_shape(&b, true).map_err(anyhow::Error::msg)?;
+        let settings = srif_studio::pipeline::views::ViewsSettings::default();
         let never = std::sync::atomic::AtomicBool::new(false);
         let run = || {
-            crate::pipeline::views::render_views(
+            srif_studio::pipeline::views::render_views(
                 &ctx,
                 &src.normalized.mesh,
                 &tgt.normalized.mesh,
@@ -418,20 +391,21 @@ fn tempfile_dir() -> anyhow::Result<std::path::PathBuf> {
 }
 
 /// The demo pair loaded and welded, and a headless device for its views.
-fn demo_inputs() -> anyhow::Result<(crate::pipeline::inputs::Shape, crate::pipeline::inputs::Shape, GpuContext)> {
+fn demo_inputs()
+-> anyhow::Result<(srif_studio::pipeline::inputs::Shape, srif_studio::pipeline::inputs::Shape, GpuContext)> {
     let (a, b) =
-        crate::app::demo_pair().ok_or_else(|| anyhow::anyhow!("the demo pair is not found (set SRIF_ASSETS)"))?;
-    let src = crate::pipeline::inputs::load_shape(&a, true).map_err(anyhow::Error::msg)?;
-    let tgt = crate::pipeline::inputs::load_shape(&b, true).map_err(anyhow::Error::msg)?;
+        srif_studio::app::demo_pair().ok_or_else(|| anyhow::anyhow!("the demo pair is not found (set SRIF_ASSETS)"))?;
+    let src = srif_studio::pipeline::inputs::load_shape(&a, true).map_err(anyhow::Error::msg)?;
+    let tgt = srif_studio::pipeline::inputs::load_shape(&b, true).map_err(anyhow::Error::msg)?;
     Ok((src, tgt, GpuContext::headless()?))
 }
 
 /// Stage 2: the classical morpher on the bundled pair (the cow and the bull), 16 views x 10 frames at 256² and 512²
 /// (views rendered first on the adapter at hand; only the morph is timed).
 pub fn morph(quick: bool) -> anyhow::Result<()> {
-    use crate::pipeline::morph::classical::ClassicalMorpher;
-    use crate::pipeline::morph::morph_views;
-    use crate::pipeline::views::{ViewsSettings, render_views};
+    use srif_studio::pipeline::morph::classical::ClassicalMorpher;
+    use srif_studio::pipeline::morph::morph_views;
+    use srif_studio::pipeline::views::{ViewsSettings, render_views};
     let (src, tgt, gpu) = demo_inputs()?;
     let never = std::sync::atomic::AtomicBool::new(false);
     println!("== stage 2, classical morpher: 16 views x 10 frames, {} threads", rayon::current_num_threads());
@@ -462,13 +436,13 @@ pub fn morph(quick: bool) -> anyhow::Result<()> {
 /// (goal: under 80 ms on 2 cores), then the demo-sized reconstruction end to end (16 views x 10
 /// frames at 128², 10k Gaussians; goal: under 10 minutes).
 pub fn splats(quick: bool) -> anyhow::Result<()> {
-    use crate::pipeline::morph::classical::ClassicalMorpher;
-    use crate::pipeline::morph::morph_views;
-    use crate::pipeline::splats::extract::ExtractSettings;
-    use crate::pipeline::splats::loss::image_loss;
-    use crate::pipeline::splats::raster::{RasterSettings, backward, render};
-    use crate::pipeline::splats::train::{FitTargets, SplatSettings, init_model, initial_points};
-    use crate::pipeline::views::{ViewsSettings, render_views};
+    use srif_studio::pipeline::morph::classical::ClassicalMorpher;
+    use srif_studio::pipeline::morph::morph_views;
+    use srif_studio::pipeline::splats::extract::ExtractSettings;
+    use srif_studio::pipeline::splats::loss::image_loss;
+    use srif_studio::pipeline::splats::raster::{RasterSettings, backward, render};
+    use srif_studio::pipeline::splats::train::{FitTargets, SplatSettings, init_model, initial_points};
+    use srif_studio::pipeline::views::{ViewsSettings, render_views};
     let (src, tgt, gpu) = demo_inputs()?;
     let never = std::sync::atomic::AtomicBool::new(false);
     let views = render_views(
@@ -517,7 +491,7 @@ pub fn splats(quick: bool) -> anyhow::Result<()> {
         f + b
     );
     let (result, seconds) = time(|| {
-        crate::pipeline::splats::run_splats(
+        srif_studio::pipeline::splats::run_splats(
             &morph,
             &m.positions,
             &m.faces,
@@ -554,21 +528,21 @@ fn synthetic_render(square: bool, side: u32) -> image::RgbaImage {
 /// written to a temporary folder): one UNet call, one LoRA training step, and a whole view
 /// pair at DiffMorpher's settings (10 frames), on the device burn runs on here.
 pub fn diffusion(model: Option<&std::path::Path>, sd21_shaped: bool, quick: bool) -> anyhow::Result<()> {
-    use crate::pipeline::morph::diffusion::morpher::{DiffusionMorpher, DiffusionSettings, calls_per_pair};
-    use crate::pipeline::morph::diffusion::sd::unet::AttnControl;
-    use crate::pipeline::morph::{Morpher, ViewPair};
+    use srif_studio::pipeline::morph::diffusion::morpher::{DiffusionMorpher, DiffusionSettings, calls_per_pair};
+    use srif_studio::pipeline::morph::diffusion::sd::unet::AttnControl;
+    use srif_studio::pipeline::morph::{Morpher, ViewPair};
     let tiny_dir = std::env::temp_dir().join(format!("srif-bench-tiny-sd-{}", std::process::id()));
     let (root, label) = match model {
         Some(m) => (m.to_path_buf(), m.display().to_string()),
         None if sd21_shaped => {
             println!("writing a random model shaped like SD 2.1-base to {} (about 5 GB)", tiny_dir.display());
-            crate::pipeline::morph::diffusion::sd::tiny::write_sd21_shaped_model(&tiny_dir, 0)?;
+            srif_studio::pipeline::morph::diffusion::sd::tiny::write_sd21_shaped_model(&tiny_dir, 0)?;
             (tiny_dir.clone(), "a random model with SD 2.1-base's configuration".to_string())
         }
         None => {
-            crate::pipeline::morph::diffusion::sd::tiny::write_tiny_model(
+            srif_studio::pipeline::morph::diffusion::sd::tiny::write_tiny_model(
                 &tiny_dir,
-                crate::pipeline::morph::diffusion::sd::tiny::TINY_SEED,
+                srif_studio::pipeline::morph::diffusion::sd::tiny::TINY_SEED,
             )?;
             (tiny_dir.clone(), "the tiny test model".to_string())
         }
@@ -578,7 +552,7 @@ pub fn diffusion(model: Option<&std::path::Path>, sd21_shaped: bool, quick: bool
     let side = m.image_size() as u32;
     println!(
         "== diffusion morpher: {label}, {side}x{side} images, burn device {:?}, {} threads; loaded in {load_s:.2} s",
-        crate::pipeline::burn_device().map_err(anyhow::Error::msg)?,
+        srif_studio::pipeline::burn_device().map_err(anyhow::Error::msg)?,
         rayon::current_num_threads()
     );
     let never = std::sync::atomic::AtomicBool::new(false);
@@ -606,7 +580,7 @@ pub fn diffusion(model: Option<&std::path::Path>, sd21_shaped: bool, quick: bool
     if !quick {
         // Hours on a CPU at SD's size (the estimate above says how long); --quick skips it.
         let pair = ViewPair {
-            camera: crate::pipeline::views::ViewCamera::fibonacci(0, side, side),
+            camera: srif_studio::pipeline::views::ViewCamera::fibonacci(0, side, side),
             source,
             target: synthetic_render(true, side),
         };
@@ -619,4 +593,29 @@ pub fn diffusion(model: Option<&std::path::Path>, sd21_shaped: bool, quick: bool
     }
     let _ = std::fs::remove_dir_all(&tiny_dir);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::CpuPeak;
+
+    /// `srif bench --flow` names the vector unit this CPU has (an AVX2-only AMD EPYC was once
+    /// called AVX-512 with twice its peak), and the peak follows from it.
+    #[test]
+    fn the_flow_benchmark_names_this_cpus_vector_unit_and_peak() {
+        let cpu = CpuPeak::here();
+        #[cfg(target_arch = "x86_64")]
+        {
+            let expected = if std::arch::is_x86_feature_detected!("avx512f") {
+                ("AVX-512", 16)
+            } else if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                ("AVX2", 8)
+            } else {
+                ("SSE/NEON", 4)
+            };
+            assert_eq!((cpu.isa, cpu.lanes), expected);
+        }
+        let nominal = cpu.cores as f64 * 2.0 * cpu.lanes as f64 * 2.0 * cpu.ghz;
+        assert!((cpu.gflops - nominal).abs() < 1e-9 && cpu.gflops > 0.0 && cpu.ghz > 0.1, "{cpu:?}");
+    }
 }
