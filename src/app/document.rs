@@ -524,21 +524,10 @@ impl Document {
     pub fn deformed_source_mesh(&self) -> Option<crate::geometry::Mesh> {
         let (pts, s, t) = (self.shown_source.as_ref()?, self.source.as_ref()?, self.target.as_ref()?);
         let original_from_aligned = t.original_from_aligned(&self.state.alignment);
-        let src = &s.loaded.mesh;
-        let name = format!("{}_t{:03}", src.name, (self.state.timeline.t * 100.0).round() as i32);
+        let name = format!("{}_t{:03}", s.loaded.mesh.name, (self.state.timeline.t * 100.0).round() as i32);
         let positions: Vec<glam::Vec3> = pts.iter().map(|&p| original_from_aligned.transform_point3(p)).collect();
         // In the source file's own vertex order (the app welds on load).
-        if let Some(order) = &s.loaded.file_order {
-            return Some(order.file_mesh(&name, &positions));
-        }
-        Some(crate::geometry::Mesh {
-            name,
-            positions,
-            faces: src.faces.clone(),
-            uvs: src.uvs.clone().filter(|u| u.len() == pts.len()),
-            texture: src.texture.clone(),
-            ..Default::default()
-        })
+        Some(s.loaded.with_positions(&name, &positions))
     }
 
     /// Everything that happens once per frame before the UI is drawn: finished jobs, streamed

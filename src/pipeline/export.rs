@@ -124,18 +124,9 @@ impl RunDir {
     /// The source's mesh (faces, UVs, texture) with positions at t, in the source file's own
     /// vertex order.
     pub fn mesh_at(&self, t: f32) -> Mesh {
-        let src = &self.source.loaded.mesh;
-        if let Some(order) = &self.source.loaded.file_order {
-            return order.file_mesh(&format!("{}_t{:03}", src.name, (t * 100.0).round() as i32), &self.positions_at(t));
-        }
-        Mesh {
-            name: format!("{}_t{:03}", src.name, (t * 100.0).round() as i32),
-            positions: self.positions_at(t),
-            faces: src.faces.clone(),
-            uvs: src.uvs.clone(),
-            texture: src.texture.clone(),
-            ..Default::default()
-        }
+        let loaded = &self.source.loaded;
+        loaded
+            .with_positions(&format!("{}_t{:03}", loaded.mesh.name, (t * 100.0).round() as i32), &self.positions_at(t))
     }
 }
 

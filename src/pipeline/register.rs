@@ -211,18 +211,10 @@ pub fn register(
         |pts: &[Vec3]| -> Vec<Vec3> { pts.iter().map(|&p| original_from_aligned.transform_point3(p)).collect() };
     // Every file this writes is in the input files' own vertex order (welding is internal): line
     // i of s2t.txt and vertex i of registered.obj are the source file's vertex i.
+    // The results carry the source's UVs but not its texture image.
     let src_order = source.loaded.file_order.as_ref();
     let in_file_order = |name: String, pts: &[Vec3]| -> Mesh {
-        match src_order {
-            Some(order) => order.file_mesh(&name, &to_original(pts)),
-            None => Mesh {
-                name,
-                positions: to_original(pts),
-                faces: src.faces.clone(),
-                uvs: source.loaded.mesh.uvs.clone().filter(|u| u.len() == src.vertex_count()),
-                ..Default::default()
-            },
-        }
+        Mesh { texture: None, ..source.loaded.with_positions(&name, &to_original(pts)) }
     };
     let registered = in_file_order(format!("{}_registered", source.loaded.mesh.name), &deformed);
     w.save(&out.join("flow.safetensors"), &out.join("flow.json")).map_err(|e| file_err(out, e))?;

@@ -119,6 +119,26 @@ pub struct LoadedMesh {
     pub file_order: Option<super::FileOrder>,
 }
 
+impl LoadedMesh {
+    /// This mesh with new per-vertex `positions` (one per vertex of `mesh`), written the way
+    /// every per-vertex result is: in the file's own vertex order when loading welded vertices
+    /// (the file's faces, UVs and texture), else with the mesh's faces, UVs (when they match) and
+    /// texture. Normals and colours are dropped: they belonged to the old positions.
+    pub fn with_positions(&self, name: &str, positions: &[glam::Vec3]) -> Mesh {
+        match &self.file_order {
+            Some(order) => order.file_mesh(name, positions),
+            None => Mesh {
+                name: name.to_string(),
+                positions: positions.to_vec(),
+                faces: self.mesh.faces.clone(),
+                uvs: self.mesh.uvs.clone().filter(|u| u.len() == positions.len()),
+                texture: self.mesh.texture.clone(),
+                ..Default::default()
+            },
+        }
+    }
+}
+
 pub(super) fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> MeshIoError + '_ {
     move |source| MeshIoError::Io { path: path.to_path_buf(), source }
 }

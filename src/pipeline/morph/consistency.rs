@@ -71,14 +71,7 @@ pub fn morph_consistency(morph: &MorphResult, size: u32, grid: usize) -> Vec<Fra
                 .views
                 .iter()
                 .map(|view| match view.masks.get(f) {
-                    Some(m) => {
-                        let m = if m.dimensions() == (size, size) {
-                            m.clone()
-                        } else {
-                            image::imageops::resize(m, size, size, image::imageops::FilterType::Triangle)
-                        };
-                        m.pixels().map(|p| p.0[0] > 127).collect()
-                    }
+                    Some(m) => super::at_size(m, size).pixels().map(|p| p.0[0] > 127).collect(),
                     None => vec![false; (size * size) as usize],
                 })
                 .collect();

@@ -63,6 +63,20 @@ pub struct MorphResult {
     pub size: [u32; 2],
 }
 
+/// A frame or mask at `size`²: resized with a triangle filter unless it already is (how the
+/// later stages take the morph at their own size).
+pub fn at_size<P>(img: &image::ImageBuffer<P, Vec<P::Subpixel>>, size: u32) -> image::ImageBuffer<P, Vec<P::Subpixel>>
+where
+    P: image::Pixel + 'static,
+    P::Subpixel: 'static,
+{
+    if img.dimensions() == (size, size) {
+        img.clone()
+    } else {
+        image::imageops::resize(img, size, size, image::imageops::FilterType::Triangle)
+    }
+}
+
 impl MorphResult {
     pub fn frame_count(&self) -> usize {
         self.alphas.len()

@@ -221,9 +221,6 @@ pub struct ModelGrad {
     pub net: Vec<(Vec<f32>, Vec<f32>)>,
     /// The ARAP energy that was added (0 when none).
     pub arap: f32,
-    /// Per Gaussian, |dLoss/d(projected centre)| in NDC units, or None when it was out of view
-    /// (filled by the fit's loss step; densification averages it over the views that saw it).
-    pub screen: Vec<Option<f32>>,
 }
 
 /// Per-Gaussian gradient contributions to its three nodes.
@@ -417,7 +414,6 @@ impl SplatModel {
             node_log_radius: vec![0.0; self.nodes.len()],
             net: Vec::new(),
             arap: 0.0,
-            screen: Vec::new(),
         };
         let m = self.nodes.len();
         let mut d_t = vec![Vec3::ZERO; m];

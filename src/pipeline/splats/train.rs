@@ -4,10 +4,10 @@
 use super::SplatError;
 use super::loss::{ImageLoss, LossWeights, Planes, image_loss, psnr};
 use super::model::{DeformNet, ModelGrad, SH_C0, SplatModel};
-use super::raster::{RasterCamera, RasterSettings, backward, render};
+use super::raster::{RasterCamera, RasterSettings, RenderOutput, SplatGrad, backward, render};
 use crate::geometry::sampling::farthest_point_sampling;
 use crate::pipeline::flow::net::SeededRng;
-use crate::pipeline::morph::MorphResult;
+use crate::pipeline::morph::{MorphResult, at_size};
 use glam::Vec3;
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use serde::{Deserialize, Serialize};
@@ -226,26 +226,9 @@ impl FitTargets {
         let mut cameras = Vec::new();
         for view in &morph.views {
             cameras.push(RasterCamera::from_view(&view.camera, size, size));
-            let resize = |img: &image::RgbaImage| {
-                if img.dimensions() == (size, size) {
-                    img.clone()
-                } else {
-                    image::imageops::resize(img, size, size, image::imageops::FilterType::Triangle)
-                }
-            };
-            images.push(view.frames.iter().map(|f| Planes::from_rgba8(&resize(f))).collect());
+            images.push(view.frames.iter().map(|f| Planes::from_rgba8(&at_size(f, size))).collect());
             masks.push(
-                view.masks
-                    .iter()
-                    .map(|m| {
-                        let m = if m.dimensions() == (size, size) {
-                            m.clone()
-                        } else {
-                            image::imageops::resize(m, size, size, image::imageops::FilterType::Triangle)
-                        };
-                        m.pixels().map(|p| p.0[0] as f32 / 255.0).collect()
-                    })
-                    .collect(),
+                view.masks.iter().map(|m| at_size(m, size).pixels().map(|p| p.0[0] as f32 / 255.0).collect()).collect(),
             );
         }
         FitTargets { cameras, images, masks, times: morph.alphas.clone() }
@@ -612,10 +595,13 @@ impl GradientStats {
     fn new(n: usize) -> GradientStats {
         GradientStats { sum: vec![0.0; n], seen: vec![0; n] }
     }
-    fn add(&mut self, screen: &[Option<f32>]) {
-        for (i, g) in screen.iter().enumerate() {
-            if let (Some(g), Some(sum)) = (g, self.sum.get_mut(i)) {
-                *sum += g;
+    /// One render's |dLoss/d(projected centre)| of every Gaussian in view, in NDC units (NDC
+    /// spans 2 over the frame, so d/d(ndc) = d/d(pixel) · side / 2).
+    fn add(&mut self, cam: &RasterCamera, grads: &[SplatGrad], out: &RenderOutput) {
+        let (hx, hy) = (0.5 * cam.width as f32, 0.5 * cam.height as f32);
+        for (i, (g, sum)) in grads.iter().zip(self.sum.iter_mut()).enumerate() {
+            if out.is_visible(i) {
+                *sum += (g.screen[0] * hx).hypot(g.screen[1] * hy);
                 self.seen[i] += 1;
             }
         }
@@ -648,21 +634,30 @@ pub fn loss_and_grad(
     arap: f32,
     raster: &RasterSettings,
 ) -> (ImageLoss, f32, ModelGrad) {
+    let (loss, p, g, _, _) = loss_step(model, targets, v, f, dynamic, weights, arap, raster);
+    (loss, p, g)
+}
+
+/// [`loss_and_grad`], also handing back the rasteriser's per-splat gradients and the render
+/// (what densification reads).
+fn loss_step(
+    model: &SplatModel,
+    targets: &FitTargets,
+    v: usize,
+    f: usize,
+    dynamic: bool,
+    weights: &LossWeights,
+    arap: f32,
+    raster: &RasterSettings,
+) -> (ImageLoss, f32, ModelGrad, Vec<SplatGrad>, RenderOutput) {
     let (splats, cache) = model.splats(dynamic.then(|| targets.times[f]));
     let cam = &targets.cameras[v];
     let out = render(cam, &splats, raster);
     let loss = image_loss(&out.color, &out.alpha, &targets.images[v][f], &targets.masks[v][f], weights);
     let p = psnr(&out.color, &targets.images[v][f]);
     let grads = backward(cam, &splats, raster, &out, &loss.d_color, &loss.d_alpha);
-    let mut g = model.backward(&cache, &grads, if dynamic { arap } else { 0.0 });
-    // NDC spans 2 over the frame, so d/d(ndc) = d/d(pixel) · side / 2.
-    let (hx, hy) = (0.5 * cam.width as f32, 0.5 * cam.height as f32);
-    g.screen = grads
-        .iter()
-        .enumerate()
-        .map(|(i, s)| out.is_visible(i).then(|| (s.screen[0] * hx).hypot(s.screen[1] * hy)))
-        .collect();
-    (loss, p, g)
+    let g = model.backward(&cache, &grads, if dynamic { arap } else { 0.0 });
+    (loss, p, g, grads, out)
 }
 
 /// A frame index with the first and last `end_weight` times as likely as each in-between.
@@ -719,7 +714,8 @@ pub fn fit(
         let progress_in_phase =
             if dynamic { (it - settings.warmup) as f32 / settings.iterations.max(1) as f32 } else { 0.0 };
         let arap = settings.arap * 0.1f32.powf(progress_in_phase);
-        let (loss, p, mut g) = loss_and_grad(&model, targets, v, f, dynamic, &settings.loss, arap, &raster);
+        let (loss, p, mut g, splat_grads, render_out) =
+            loss_step(&model, targets, v, f, dynamic, &settings.loss, arap, &raster);
         if !loss.total.is_finite() {
             return Err(SplatError::Diverged(it));
         }
@@ -727,7 +723,7 @@ pub fn fit(
         let lr_means = settings.lr_means * 0.01f32.powf(it as f32 / total.max(1) as f32);
         opt.apply(&mut model, &mut g, settings, lr_means, dynamic);
         if dynamic && settings.densify_every > 0 {
-            stats.add(&g.screen);
+            stats.add(&targets.cameras[v], &splat_grads, &render_out);
             let step = it + 1 - settings.warmup;
             if step.is_multiple_of(settings.densify_every)
                 && progress_in_phase < settings.densify_until
