@@ -219,7 +219,9 @@ fn srif_eval_on_a_two_pair_list_writes_every_output() {
     }
     let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
     let rows: Vec<Vec<&str>> = csv.lines().skip(1).map(|l| l.split(',').collect()).collect();
-    assert_eq!(rows.len(), 4, "{csv}");
+    // Per pair: the truth, srif, and srif's flow before its refinement.
+    assert_eq!(rows.len(), 6, "{csv}");
+    assert_eq!(rows.iter().filter(|r| r[0] == "srif (before refinement)").count(), 2, "{csv}");
     for r in rows.iter().filter(|r| r[0] == "truth") {
         assert_eq!(r[2], "1.50");
         assert_eq!(r[4].parse::<f64>().unwrap(), 0.0, "the truth has no error");
@@ -234,4 +236,55 @@ fn srif_eval_on_a_two_pair_list_writes_every_output() {
     assert!(md.contains("| truth | 2 |") && md.contains("| srif | 2 |"), "{md}");
     let png = image::open(out.join("curves.png")).unwrap();
     assert_eq!((png.width(), png.height()), (720, 480));
+}
+
+/// `--pipeline full`: every stage of `srif run` per pair (tiny settings), the run folders kept
+/// and resumed, the flow scored before and after its refinement; bad run flags refused first.
+#[test]
+fn srif_eval_pipeline_full_runs_every_stage_per_pair_and_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let gt = data("gt-dev");
+    let list = dir.path().join("pairs.txt");
+    std::fs::write(&list, format!("{0}/wuson_anim0_bind.obj {0}/wuson_anim0_t01.obj\n", gt.display())).unwrap();
+    let out = dir.path().join("eval");
+    let flags = "--views 4 --size 48 --frames 4 --splat-iterations 30 --splat-warmup 10 --gaussians 300 --nodes 16 \
+                 --splat-size 32 --flow-steps 12 --flow-hidden 16";
+    let eval = |flags: &str| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_srif"))
+            .args(["eval", list.to_str().unwrap(), "--out", out.to_str().unwrap(), "--samples", "20"])
+            .args(["--pipeline", "full", "--run-flags", flags])
+            .env("XDG_RUNTIME_DIR", std::env::var("XDG_RUNTIME_DIR").unwrap_or_else(|_| "/tmp".into()))
+            .output()
+            .unwrap()
+    };
+    let bad = eval("--views 5x");
+    assert!(!bad.status.success());
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("--run-flags") && err.contains("--views"), "{err}");
+    assert!(!out.join("runs").exists(), "nothing ran before the flags were checked");
+
+    let o = eval(flags);
+    let log = String::from_utf8_lossy(&o.stderr).into_owned() + &String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{log}");
+    let run = out.join("runs/wuson_anim0_bind__wuson_anim0_t01");
+    for stage in ["views", "morph", "splats", "register"] {
+        assert!(run.join(stage).join("stage.json").is_file(), "{stage} not finished:\n{log}");
+    }
+    assert_eq!(std::fs::read_dir(run.join("splats/tracks")).unwrap().count(), 4, "a track mesh per frame");
+    assert!(log.contains("stages: views"), "the cost of each stage is printed:\n{log}");
+    let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
+    let methods: Vec<&str> = csv.lines().skip(1).map(|l| l.split(',').next().unwrap()).collect();
+    assert_eq!(methods, ["srif full", "srif full (before refinement)"], "{csv}");
+    for row in csv.lines().skip(1) {
+        let e: f64 = row.split(',').nth(4).unwrap().parse().unwrap();
+        assert!(e.is_finite() && e > 0.0 && e < 1.0, "{row}");
+    }
+    // Pairs already scored are skipped; a run folder whose result is gone resumes from its stages.
+    std::fs::remove_dir_all(out.join("pairs")).unwrap();
+    let again = eval(flags);
+    let log = String::from_utf8_lossy(&again.stdout).into_owned();
+    assert!(again.status.success());
+    for stage in ["views", "morph", "splats", "flow"] {
+        assert!(log.contains(&format!("{stage}: up to date")), "{stage} recomputed:\n{log}");
+    }
 }

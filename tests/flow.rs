@@ -227,7 +227,7 @@ fn training_registers_a_twisted_copy_of_a_real_mesh() {
     let tgt: Vec<Vec3> = src.positions.iter().map(|&p| warp(p, 1.0)).collect();
     let guidance: Vec<GuidanceCloud> = [0.25f32, 0.5, 0.75]
         .iter()
-        .map(|&s| GuidanceCloud { time: s, points: src.positions.iter().map(|&p| warp(p, s)).collect() })
+        .map(|&s| GuidanceCloud { time: s, points: src.positions.iter().map(|&p| warp(p, s)).collect(), track: None })
         .collect();
     let before = mean_error(&src.positions, &tgt);
     let settings = FlowSettings { learning_rate: 5e-3, ..quick_settings(150, 300) };
@@ -321,7 +321,7 @@ fn training_reports_progress_and_cancels() {
     let a = train_flow(&src, &[], &tgt, &[], &quick_settings(3, 60), &mut |_, _| {}, &AtomicBool::new(false)).unwrap();
     let b = train_flow(&src, &[], &tgt, &[], &quick_settings(3, 60), &mut |_, _| {}, &AtomicBool::new(false)).unwrap();
     assert_eq!(a.weights, b.weights, "deterministic with a seed");
-    let bad = [GuidanceCloud { time: 1.5, points: src.clone() }];
+    let bad = [GuidanceCloud { time: 1.5, points: src.clone(), track: None }];
     assert!(
         train_flow(&src, &[], &tgt, &bad, &quick_settings(3, 60), &mut |_, _| {}, &AtomicBool::new(false)).is_err()
     );
@@ -494,4 +494,35 @@ fn the_stiff_start_falls_linearly_to_the_regulariser_weight() {
         assert_eq!(out.history.len(), 6);
         assert!(out.history.iter().all(|h| h.total.is_finite()));
     }
+}
+
+#[test]
+fn tracks_through_known_in_betweens_give_the_turn_that_clouds_cannot_see() {
+    // A sphere turned a quarter about y: every in-between surface is the same sphere, so the
+    // clouds (and Chamfer to the target) say nothing about where each vertex goes; the known
+    // in-between meshes do, vertex by vertex. Guidance with tracks must beat guidance without.
+    let sphere = srif_studio::geometry::primitives::icosphere(2);
+    let src = &sphere.positions;
+    let turn = |p: Vec3, a: f32| Quat::from_rotation_y(a * std::f32::consts::FRAC_PI_2) * p;
+    let truth: Vec<Vec3> = src.iter().map(|&p| turn(p, 1.0)).collect();
+    let in_between = |a: f32| -> Vec<Vec3> { src.iter().map(|&p| turn(p, a)).collect() };
+    let clouds: Vec<GuidanceCloud> =
+        [0.25f32, 0.5, 0.75].iter().map(|&s| GuidanceCloud { time: s, points: in_between(s), track: None }).collect();
+    let tracked: Vec<GuidanceCloud> =
+        clouds.iter().map(|g| GuidanceCloud { track: Some(in_between(g.time)), ..g.clone() }).collect();
+    let settings = FlowSettings { learning_rate: 5e-3, ..quick_settings(200, 400) };
+    let error = |guidance: &[GuidanceCloud]| {
+        let out = train_flow(src, &sphere.faces, &truth, guidance, &settings, &mut |_, _| {}, &AtomicBool::new(false))
+            .unwrap();
+        let last = out.history.last().copied().unwrap();
+        (mean_error(&out.weights.deform(src, 1.0, 16), &truth), last.track)
+    };
+    let (without, track_without) = error(&clouds);
+    let (with, track_with) = error(&tracked);
+    eprintln!(
+        "quarter turn: vertex error {without:.4} from clouds, {with:.4} with tracks (track term {track_with:.5})"
+    );
+    assert_eq!(track_without, 0.0, "no tracks, no track term");
+    assert!(without > 0.5, "the clouds alone leave the sphere about where it was: {without}");
+    assert!(with < 0.4 * without, "tracks carry the vertices round: {with} vs {without}");
 }

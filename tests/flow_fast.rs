@@ -16,7 +16,12 @@ fn shapes() -> (Vec<Vec3>, Vec<[u32; 3]>, Vec<Vec3>, Vec<GuidanceCloud>) {
     };
     let target: Vec<Vec3> = sphere.positions.iter().map(|&p| bend(p, 1.0)).collect();
     let mid: Vec<Vec3> = sphere.positions.iter().map(|&p| bend(p, 0.5)).collect();
-    (sphere.positions.clone(), sphere.faces.clone(), target, vec![GuidanceCloud { time: 0.4, points: mid }])
+    (
+        sphere.positions.clone(),
+        sphere.faces.clone(),
+        target,
+        vec![GuidanceCloud { time: 0.4, points: mid, track: None }],
+    )
 }
 
 /// Initial weights with the affines and T moved off their identity values, so every
@@ -34,9 +39,21 @@ fn weights(hidden: usize) -> srif_studio::pipeline::flow::weights::FlowWeights {
 
 fn check(settings: &FlowSettings, what: &str) {
     let (source, faces, target, guidance) = shapes();
+    check_on(settings, what, &source, &faces, &target, &guidance);
+}
+
+fn check_on(
+    settings: &FlowSettings,
+    what: &str,
+    source: &[Vec3],
+    faces: &[[u32; 3]],
+    target: &[Vec3],
+    guidance: &[GuidanceCloud],
+) {
     let w = weights(settings.hidden);
-    let ((burn_terms, burn_grad), fast) = compare_gradients(&w, &source, &faces, &target, &guidance, settings).unwrap();
+    let ((burn_terms, burn_grad), fast) = compare_gradients(&w, source, faces, target, guidance, settings).unwrap();
     let rel = |a: f32, b: f32| (a - b).abs() / a.abs().max(b.abs()).max(1e-12);
+    assert!(rel(burn_terms.track, fast.track) < 1e-4, "{what}: track term {} vs {}", burn_terms.track, fast.track);
     assert!(rel(burn_terms.total, fast.total) < 1e-4, "{what}: loss {} vs {}", burn_terms.total, fast.total);
     assert!(rel(burn_terms.regulariser, fast.regulariser) < 1e-4, "{what}: regulariser");
     assert!(rel(burn_terms.chamfer_intermediate, fast.chamfer_intermediate) < 1e-4, "{what}: intermediate Chamfer");
@@ -74,6 +91,24 @@ fn check(settings: &FlowSettings, what: &str) {
         burn_grad[last],
         fast.gradient[last]
     );
+}
+
+#[test]
+fn the_fast_path_gives_burns_loss_and_gradient_with_pointwise_tracks() {
+    // Every vertex has a track at the guidance time (a twisted copy, so the pull differs
+    // from the cloud's), and the term weighs like the Chamfer ones.
+    let (source, faces, target, mut guidance) = shapes();
+    let twist = |p: Vec3| Vec3::new(p.x * 0.9 - 0.2 * p.z, p.y + 0.1, p.z * 0.9 + 0.2 * p.x);
+    guidance[0].track = Some(source.iter().map(|&p| twist(p)).collect());
+    let settings = FlowSettings { hidden: 16, steps: 1, points: 200, track_weight: 3.0, ..Default::default() };
+    check_on(&settings, "ARAP and tracks", &source, &faces, &target, &guidance);
+    // With the weight at zero the term is off on both paths.
+    let w = weights(16);
+    let off = FlowSettings { track_weight: 0.0, ..settings };
+    let ((burn_terms, _), fast) = compare_gradients(&w, &source, &faces, &target, &guidance, &off).unwrap();
+    assert_eq!((burn_terms.track, fast.track), (0.0, 0.0));
+    let ((with_track, _), _) = compare_gradients(&w, &source, &faces, &target, &guidance, &settings).unwrap();
+    assert!(with_track.track > 1e-3, "the twisted track is far from the flow's state: {}", with_track.track);
 }
 
 #[test]

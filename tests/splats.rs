@@ -514,3 +514,42 @@ fn densification_adds_gaussians_where_the_frames_need_them_and_the_fit_improves(
     assert_eq!(dense.model.binding.len(), dense.model.len());
     assert!(p1 > p0 + 1.0, "densified {p1:.2} dB vs plain {p0:.2} dB");
 }
+
+#[test]
+fn the_warp_of_points_is_the_motion_the_models_own_gaussians_follow() {
+    // The source's vertices are carried by the same node blend as the Gaussians: warping the
+    // Gaussians' own canonical means (bound as the model binds them) gives the deformed
+    // Gaussians' means at every time, anchored or not.
+    for anchor in [None, Some(0.0)] {
+        let mut model = small_model();
+        model.net = model.net.clone().anchored_at(anchor);
+        assert_eq!(model.bind_points(&model.means), model.binding, "3 nearest nodes, as the model binds");
+        let times = [0.0f32, 0.3, 1.0];
+        let tracks = model.warp_points(&model.means, &model.binding, &times);
+        assert_eq!(tracks.len(), times.len());
+        let mut moved = 0.0f32;
+        for (t, track) in times.iter().zip(&tracks) {
+            let (splats, _) = model.splats(Some(*t));
+            for (p, s) in track.iter().zip(&splats) {
+                assert!(p.distance(s.mean) < 1e-5, "t = {t}: warp {p} vs Gaussian {}", s.mean);
+            }
+            moved = moved.max(track.iter().zip(&model.means).map(|(a, b)| a.distance(*b)).fold(0.0, f32::max));
+        }
+        assert!(moved > 1e-3, "the nodes move the points ({moved})");
+        if anchor.is_some() {
+            for (p, q) in tracks[0].iter().zip(&model.means) {
+                assert!(p.distance(*q) < 1e-6, "the anchored warp is the identity at t = 0");
+            }
+        }
+    }
+    // Points that are not Gaussians: one a hair from a Gaussian moves with it (the warp is
+    // continuous), and stays that hair away.
+    let model = small_model();
+    let offset = Vec3::new(1e-3, -1e-3, 5e-4);
+    let near = vec![model.means[5] + offset];
+    let binding = model.bind_points(&near);
+    let tracks = model.warp_points(&near, &binding, &[0.7]);
+    let (splats, _) = model.splats(Some(0.7));
+    let gap = tracks[0][0].distance(splats[5].mean);
+    assert!(gap < 10.0 * offset.length(), "{} vs {}: {gap}", tracks[0][0], splats[5].mean);
+}

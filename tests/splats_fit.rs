@@ -216,8 +216,9 @@ fn a_known_motion_is_reconstructed_frame_by_frame_and_guides_the_flow() {
     // The flow through those clouds passes nearer the true in-between shapes than without them.
     let flow = FlowSettings { steps: 250, points: 400, hidden: 48, preview_every: 0, ..Default::default() };
     let target = &truth[FRAMES - 1];
-    let guidance: Vec<GuidanceCloud> =
-        (1..FRAMES - 1).map(|f| GuidanceCloud { time: result.times[f], points: result.clouds[f].clone() }).collect();
+    let guidance: Vec<GuidanceCloud> = (1..FRAMES - 1)
+        .map(|f| GuidanceCloud { time: result.times[f], points: result.clouds[f].clone(), track: None })
+        .collect();
     let cancel = AtomicBool::new(false);
     let times: Vec<f32> = (1..FRAMES - 1).map(|f| result.times[f]).collect();
     let error = |g: &[GuidanceCloud]| -> f32 {

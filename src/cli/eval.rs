@@ -44,10 +44,83 @@ pub struct EvalArgs {
     pub match_area: bool,
     #[command(flatten)]
     pub flow: FlowArgs,
+    /// flow: the flow and its refinement alone, from the flags above (no views, morph or
+    /// splats); full: every stage of `srif run` per pair (views -> morph -> splats -> flow and
+    /// refinement) at `srif run`'s settings, resumable in OUT/runs/<pair>. Both also score the
+    /// flow's own result before the refinement.
+    #[arg(long, value_enum, default_value_t = PipelineArg::Flow)]
+    pub pipeline: PipelineArg,
+    /// With --pipeline full: `srif run` flags for every pair, e.g. "--views 8 --flow-steps 400".
+    #[arg(long, allow_hyphen_values = true)]
+    pub run_flags: Option<String>,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PipelineArg {
+    Flow,
+    Full,
+}
+
+/// What registers each pair.
+enum Runner {
+    /// `register` with these options.
+    Flow(Box<RegisterOptions>),
+    /// `srif run` with these flags after its positional arguments.
+    Full(Vec<String>),
+}
+
+/// `srif run`'s flags as a command line parses them: the same defaults as `srif run`.
+#[derive(clap::Parser)]
+struct RunCommandLine {
+    #[command(flatten)]
+    run: super::run::RunArgs,
+}
+
+fn run_args_for(
+    spec: &srif_studio::eval::dataset::PairSpec,
+    out: &Path,
+    flags: &[String],
+) -> Result<super::run::RunArgs> {
+    use clap::Parser;
+    let mut argv: Vec<std::ffi::OsString> =
+        vec!["srif run".into(), spec.source.clone().into(), spec.target.clone().into()];
+    argv.extend(["--out".into(), out.as_os_str().to_owned()]);
+    argv.extend(flags.iter().map(Into::into));
+    RunCommandLine::try_parse_from(argv)
+        .map(|c| c.run)
+        .map_err(|e| anyhow::anyhow!("--run-flags: {}", e.to_string().trim()))
+}
+
+/// Seconds each stage of a run folder took when it was made (a resumed run still counts what
+/// its skipped stages cost), in pipeline order.
+fn stage_seconds(run_dir: &Path) -> Vec<(String, f64)> {
+    ["views", "morph", "splats", "register"]
+        .iter()
+        .filter_map(|stage| {
+            let text = std::fs::read_to_string(run_dir.join(stage).join("stage.json")).ok()?;
+            let doc: serde_json::Value = serde_json::from_str(&text).ok()?;
+            Some((stage.to_string(), doc["seconds"].as_f64()?))
+        })
+        .collect()
 }
 
 pub fn run(args: EvalArgs) -> Result<()> {
-    let EvalArgs { pairs, out, shard, merge, maps, no_register, samples, one_based, refine, match_area, flow } = args;
+    let EvalArgs {
+        pairs,
+        out,
+        shard,
+        merge,
+        maps,
+        no_register,
+        samples,
+        one_based,
+        refine,
+        match_area,
+        flow,
+        pipeline,
+        run_flags,
+    } = args;
     if let Some(dir) = merge {
         return merge_and_report(&dir);
     }
@@ -63,7 +136,18 @@ pub fn run(args: EvalArgs) -> Result<()> {
         &maps,
         no_register,
         EvalSettings { samples, one_based_landmarks: one_based, ..Default::default() },
-        || RegisterOptions { flow: flow.settings(), refine: refine.settings(), match_area, ..Default::default() },
+        match pipeline {
+            PipelineArg::Flow if run_flags.is_some() => bail!("--run-flags is for --pipeline full"),
+            PipelineArg::Flow => Runner::Flow(Box::new(RegisterOptions {
+                flow: flow.settings(),
+                refine: refine.settings(),
+                match_area,
+                ..Default::default()
+            })),
+            PipelineArg::Full => {
+                Runner::Full(run_flags.unwrap_or_default().split_whitespace().map(str::to_string).collect())
+            }
+        },
     )
 }
 
@@ -83,10 +167,10 @@ fn run_eval(
     maps: &[String],
     no_register: bool,
     settings: EvalSettings,
-    options: impl Fn() -> RegisterOptions,
+    runner: Runner,
 ) -> Result<()> {
     use srif_studio::eval::dataset::read_pair_list;
-    use srif_studio::eval::harness::{load_pair, read_method_maps, register_pair, score_map};
+    use srif_studio::eval::harness::{load_pair, read_maps_in, read_method_maps, register_pair, score_map};
     use srif_studio::eval::shard::{Plan, new_pair_result, read_pair_result, write_pair_result, write_plan};
     let list = read_pair_list(pairs)?;
     let peers: Vec<(String, PathBuf)> = maps
@@ -99,12 +183,22 @@ fn run_eval(
     if no_register && peers.is_empty() {
         bail!("nothing to score: --no-register without --maps");
     }
-    let options = options();
-    let method = if options.refine.is_some() { "srif" } else { "srif (flow only)" };
+    // Flags are checked on the first pair before anything runs.
+    if let (Runner::Full(flags), Some(first)) = (&runner, list.first()) {
+        run_args_for(first, &out.join("runs").join(first.name()), flags)?;
+    }
+    let (method, run_settings) = match &runner {
+        Runner::Flow(o) => (
+            if o.refine.is_some() { "srif" } else { "srif (flow only)" },
+            serde_json::json!({ "pipeline": "flow", "flow": o.flow, "refine": o.refine }),
+        ),
+        Runner::Full(flags) => ("srif full", serde_json::json!({ "pipeline": "full", "run_flags": flags })),
+    };
+    let before_refinement = format!("{method} (before refinement)");
     let plan = Plan::new(
         list.iter().map(|s| s.name()).collect(),
         settings.clone(),
-        serde_json::json!({ "flow": options.flow, "refine": options.refine, "register": !no_register, "maps": peers }),
+        serde_json::json!({ "run": run_settings, "register": !no_register, "maps": peers }),
     );
     write_plan(out, &plan)?;
     let mut ran = 0;
@@ -132,33 +226,54 @@ fn run_eval(
             }
         };
         if !no_register {
-            let bar = indicatif::ProgressBar::new(options.flow.steps as u64);
-            bar.set_style(
-                indicatif::ProgressStyle::with_template(
-                    "  {bar:30} {pos}/{len} steps {elapsed_precise} (eta {eta}) {msg}",
-                )
-                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-            );
-            let run = register_pair(
-                spec,
-                &options,
-                &out.join("runs").join(&name),
-                &mut |p, _| {
-                    bar.set_position(p.step as u64);
-                    bar.set_message(format!("loss {:.5}", p.total));
-                },
-                &AtomicBool::new(false),
-            );
-            bar.finish_and_clear();
+            let run_dir = out.join("runs").join(&name);
+            let run: Result<(Vec<usize>, Vec<usize>, f64, PathBuf)> = match &runner {
+                Runner::Flow(options) => {
+                    let bar = indicatif::ProgressBar::new(options.flow.steps as u64);
+                    bar.set_style(
+                        indicatif::ProgressStyle::with_template(
+                            "  {bar:30} {pos}/{len} steps {elapsed_precise} (eta {eta}) {msg}",
+                        )
+                        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+                    );
+                    let r = register_pair(
+                        spec,
+                        options,
+                        &run_dir,
+                        &mut |p, _| {
+                            bar.set_position(p.step as u64);
+                            bar.set_message(format!("loss {:.5}", p.total));
+                        },
+                        &AtomicBool::new(false),
+                    );
+                    bar.finish_and_clear();
+                    r.map(|(s2t, t2s, seconds)| (s2t, t2s, seconds, run_dir.clone())).map_err(anyhow::Error::from)
+                }
+                Runner::Full(flags) => run_args_for(spec, &run_dir, flags).and_then(|args| {
+                    super::run::run(args)?;
+                    let register_dir = run_dir.join("register");
+                    let (s2t, t2s) = read_maps_in(&register_dir, &data, "")?;
+                    let t2s = t2s.ok_or_else(|| anyhow::anyhow!("{}: no t2s.txt", register_dir.display()))?;
+                    let stages = stage_seconds(&run_dir);
+                    let costs: Vec<String> = stages.iter().map(|(s, t)| format!("{s} {t:.0} s")).collect();
+                    eprintln!("  stages: {}", costs.join(", "));
+                    Ok((s2t, t2s, stages.iter().map(|(_, t)| t).sum(), register_dir))
+                }),
+            };
             match run {
-                Ok((s2t, t2s, seconds)) => {
+                Ok((s2t, t2s, seconds, register_dir)) => {
                     let s = score_map(&data, method, &s2t, Some(&t2s), Some(seconds), &settings);
                     eprintln!("  {method}: mean error {:.4}, {:.1} s", s.mean_error, seconds);
                     scores.push(s);
+                    if let Ok((s2t, t2s)) = read_maps_in(&register_dir, &data, "_flow") {
+                        let s = score_map(&data, &before_refinement, &s2t, t2s.as_deref(), None, &settings);
+                        eprintln!("  {before_refinement}: mean error {:.4}", s.mean_error);
+                        scores.push(s);
+                    }
                 }
                 Err(e) => {
-                    eprintln!("  {method} failed: {e}");
-                    failures.push(format!("{method} on {name}: {e}"));
+                    eprintln!("  {method} failed: {e:#}");
+                    failures.push(format!("{method} on {name}: {e:#}"));
                 }
             }
         }

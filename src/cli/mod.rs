@@ -102,6 +102,9 @@ pub struct FlowArgs {
     pub stiff_start: Option<f32>,
     #[arg(long)]
     pub stiff_fraction: Option<f32>,
+    /// Weight of the pointwise pull of each vertex to its guidance track (0: off; default 1).
+    #[arg(long)]
+    pub track_weight: Option<f32>,
     /// Adaptive Dormand–Prince instead of RK4 with 8 steps.
     #[arg(long)]
     pub dopri5: bool,
@@ -132,6 +135,7 @@ impl FlowArgs {
             neighbours: self.neighbours.unwrap_or(defaults.neighbours),
             stiff_start: self.stiff_start.unwrap_or(defaults.stiff_start),
             stiff_fraction: self.stiff_fraction.unwrap_or(defaults.stiff_fraction),
+            track_weight: self.track_weight.unwrap_or(defaults.track_weight),
             ..defaults
         }
     }

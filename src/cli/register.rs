@@ -16,6 +16,10 @@ pub struct RegisterArgs {
     /// Folder of intermediate PLY clouds (sorted by the frame number in their names).
     #[arg(long)]
     pub guidance: Option<PathBuf>,
+    /// Folder of tracks for the guidance clouds (the same file names; `srif splats` writes them
+    /// to its `tracks/`): source vertex i's position at that frame, pulled on with --track-weight.
+    #[arg(long, requires = "guidance")]
+    pub tracks: Option<PathBuf>,
     #[command(flatten)]
     pub flow: FlowArgs,
     #[command(flatten)]
@@ -29,12 +33,13 @@ pub struct RegisterArgs {
 }
 
 pub fn run(args: RegisterArgs) -> Result<()> {
-    let RegisterArgs { source, target, out, guidance, flow, refine, match_area, inputs } = args;
+    let RegisterArgs { source, target, out, guidance, tracks, flow, refine, match_area, inputs } = args;
     let steps = flow.steps;
     let flow = flow.settings();
     let options = RegisterOptions {
         flow,
         guidance,
+        tracks,
         alignment: inputs.alignment()?,
         refine: refine.settings(),
         match_area,

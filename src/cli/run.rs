@@ -66,6 +66,10 @@ pub struct RunArgs {
     pub flow_steps: Option<usize>,
     #[arg(long)]
     pub flow_hidden: Option<usize>,
+    /// Weight of the flow's pull of each source vertex to its track through the splat model's
+    /// warp (0: the clouds alone, as before tracks existed).
+    #[arg(long)]
+    pub track_weight: Option<f32>,
     /// Redo every stage even when its folder is up to date.
     #[arg(long)]
     pub force: bool,
@@ -101,6 +105,7 @@ impl RunArgs {
             hidden: self.flow_hidden.unwrap_or(hidden),
             decay_every: (steps / 2).max(1),
             preview_every: 0,
+            track_weight: self.track_weight.unwrap_or(FlowSettings::default().track_weight),
             ..Default::default()
         };
         Plan { views, frames: self.frames, splats, flow }
@@ -303,6 +308,8 @@ pub fn run(args: RunArgs) -> Result<()> {
             let model = load_model(&d.join("model.safetensors"))?;
             let guidance = std::fs::read_dir(d.join("guidance"))?.count();
             anyhow::ensure!(guidance == frames.saturating_sub(2), "{guidance} guidance clouds, expected {}", frames.saturating_sub(2));
+            let tracks = std::fs::read_dir(d.join("tracks")).map(|r| r.count()).unwrap_or(0);
+            anyhow::ensure!(tracks == frames, "{tracks} track meshes, expected {frames} (a folder from before tracks)");
             let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d.join("report.json"))?)?;
             Ok(serde_json::json!({ "gaussians": model.len(), "psnr_mean": report["psnr_mean"], "guidance_clouds": guidance }))
         },
@@ -350,7 +357,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         |d| {
             let src = load_shape(&args.source, weld).map_err(anyhow::Error::msg)?;
             let tgt = load_shape(&args.target, weld).map_err(anyhow::Error::msg)?;
-            let options = RegisterOptions { flow: plan.flow, guidance: Some(splats_dir.join("guidance")), alignment, refine: Some(refine), ..Default::default() };
+            let options = RegisterOptions { flow: plan.flow, guidance: Some(splats_dir.join("guidance")), tracks: Some(splats_dir.join("tracks")), alignment, refine: Some(refine), ..Default::default() };
             let b = bar(plan.flow.steps as u64, "flow");
             let r = register(&src, &tgt, &options, d, &mut |p, _| b.set_position(p.step as u64), &cancel)?;
             b.finish_and_clear();

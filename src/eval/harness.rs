@@ -169,25 +169,34 @@ pub fn read_method_maps(dir: &Path, data: &PairData) -> Result<MethodMaps, EvalE
     if let Ok(why) = std::fs::read_to_string(pair_dir.join("failed.txt")) {
         return Err(EvalError::Bad(format!("the method failed on this pair: {}", why.trim())));
     }
+    let (s2t, t2s) = read_maps_in(&pair_dir, data, "")?;
+    let seconds = std::fs::read_to_string(pair_dir.join("time.txt")).ok().and_then(|t| t.trim().parse().ok());
+    Ok((s2t, t2s, seconds))
+}
+
+/// `dir/s2t{suffix}.txt` (required) and `dir/t2s{suffix}.txt` (when there and of the target's
+/// length), checked against the pair's vertex counts: a registration folder's maps
+/// (`register` writes the flow's own as `s2t_flow.txt`).
+pub fn read_maps_in(dir: &Path, data: &PairData, suffix: &str) -> Result<(Vec<usize>, Option<Vec<usize>>), EvalError> {
     let bad = |e: crate::pipeline::register::RegisterError| EvalError::Bad(e.to_string());
-    let s2t = read_map(&pair_dir.join("s2t.txt"), data.target.vertex_count()).map_err(bad)?;
+    let s2t_path = dir.join(format!("s2t{suffix}.txt"));
+    let s2t = read_map(&s2t_path, data.target.vertex_count()).map_err(bad)?;
     if s2t.len() != data.source.vertex_count() {
         return Err(EvalError::Bad(format!(
             "{}: {} entries for {} source vertices",
-            pair_dir.join("s2t.txt").display(),
+            s2t_path.display(),
             s2t.len(),
             data.source.vertex_count()
         )));
     }
-    let t2s_path = pair_dir.join("t2s.txt");
+    let t2s_path = dir.join(format!("t2s{suffix}.txt"));
     let t2s = if t2s_path.exists() {
         let m = read_map(&t2s_path, data.source.vertex_count()).map_err(bad)?;
         (m.len() == data.target.vertex_count()).then_some(m)
     } else {
         None
     };
-    let seconds = std::fs::read_to_string(pair_dir.join("time.txt")).ok().and_then(|t| t.trim().parse().ok());
-    Ok((s2t, t2s, seconds))
+    Ok((s2t, t2s))
 }
 
 fn fmt_opt(v: Option<f64>, digits: usize) -> String {

@@ -31,6 +31,17 @@ impl PointIndex {
         let r = self.tree.query(&q.to_array()).nearest_one::<SquaredEuclidean<f32>>().execute();
         (r.item as usize, r.distance)
     }
+    /// Indices of the `k` nearest points (fewer when the set is smaller), nearest first.
+    pub fn nearest_k(&self, q: Vec3, k: usize) -> Vec<usize> {
+        let Some(k) = std::num::NonZeroUsize::new(k.min(self.len)) else { return Vec::new() };
+        self.tree
+            .query(&q.to_array())
+            .nearest_n::<SquaredEuclidean<f32>>(k)
+            .execute()
+            .into_iter()
+            .map(|r| r.item as usize)
+            .collect()
+    }
     /// Nearest point of every query, in parallel.
     pub fn nearest_all(&self, queries: &[Vec3]) -> Vec<(usize, f32)> {
         queries.par_iter().map(|&q| self.nearest(q)).collect()

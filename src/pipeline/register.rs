@@ -40,6 +40,17 @@ pub fn frame_number(name: &str) -> Option<u64> {
 /// order), each cleaned with the 10-NN outlier filter (mean + 2σ) and resampled by farthest
 /// point sampling to `count` points, then spread evenly over 0 < s < 1.
 pub fn load_guidance(dir: &Path, count: usize) -> Result<Vec<GuidanceCloud>, RegisterError> {
+    load_guidance_with_tracks(dir, None, count)
+}
+
+/// [`load_guidance`], and when `tracks` is given, each cloud's track from the file of the same
+/// name there: `count` points, the source's vertices in order at that frame (the splat stage
+/// writes them to `tracks/`). A missing track file leaves that cloud without one.
+pub fn load_guidance_with_tracks(
+    dir: &Path,
+    tracks: Option<&Path>,
+    count: usize,
+) -> Result<Vec<GuidanceCloud>, RegisterError> {
     let entries = std::fs::read_dir(dir).map_err(|e| file_err(dir, e))?;
     let mut files: Vec<(u64, PathBuf)> = Vec::new();
     for entry in entries {
@@ -57,15 +68,35 @@ pub fn load_guidance(dir: &Path, count: usize) -> Result<Vec<GuidanceCloud>, Reg
         return Err(file_err(&w[1].1, format!("frame {} appears twice", w[1].0)));
     }
     let n = files.len();
+    let read_points = |path: &Path| -> Result<Vec<Vec3>, RegisterError> {
+        load_mesh(path, &LoadOptions::default())
+            .map(|m| m.mesh.positions)
+            .map_err(|e| RegisterError::BadInput(e.to_string()))
+    };
     files
         .into_iter()
         .enumerate()
         .map(|(k, (_, path))| {
-            let cloud =
-                load_mesh(&path, &LoadOptions::default()).map_err(|e| RegisterError::BadInput(e.to_string()))?;
+            let track = match tracks.zip(path.file_name()).map(|(d, name)| d.join(name)) {
+                Some(track_path) if track_path.exists() => {
+                    let points = read_points(&track_path)?;
+                    if points.len() != count || points.iter().any(|p| !p.is_finite()) {
+                        return Err(file_err(
+                            &track_path,
+                            format!(
+                                "a track needs {count} finite points (one per source vertex), it has {}",
+                                points.len()
+                            ),
+                        ));
+                    }
+                    Some(points)
+                }
+                _ => None,
+            };
             Ok(GuidanceCloud {
                 time: (k + 1) as f32 / (n + 1) as f32,
-                points: clean_cloud(&cloud.mesh.positions, count),
+                points: clean_cloud(&read_points(&path)?, count),
+                track,
             })
         })
         .collect()
@@ -121,6 +152,9 @@ pub fn read_map(path: &Path, max_index: usize) -> Result<Vec<usize>, RegisterErr
 pub struct RegisterOptions {
     pub flow: FlowSettings,
     pub guidance: Option<PathBuf>,
+    /// A folder of tracks for the guidance clouds (same file names): the source's vertices
+    /// carried through the morph by the splat model's warp. Used when `flow.track_weight` > 0.
+    pub tracks: Option<PathBuf>,
     pub alignment: Alignment,
     /// Morph times at which the trajectory is written.
     pub trajectory_times: Vec<f32>,
@@ -137,6 +171,7 @@ impl Default for RegisterOptions {
         RegisterOptions {
             flow: FlowSettings::default(),
             guidance: None,
+            tracks: None,
             alignment: Alignment::default(),
             trajectory_times: vec![0.0, 0.25, 0.5, 0.75, 1.0],
             inference_steps_per_unit: 16,
@@ -160,7 +195,8 @@ pub struct RegisterResult {
 
 /// Train on `source` -> `target` (target aligned by `options.alignment`) and write the stage
 /// directory: `flow.safetensors` + `flow.json`, `registered.obj` / `.ply` (source faces,
-/// deformed positions, the target's original frame), `s2t.txt`, `t2s.txt`,
+/// deformed positions, the target's original frame), `s2t.txt`, `t2s.txt` (and the flow's own
+/// `s2t_flow.txt`, `t2s_flow.txt` when a refinement followed it),
 /// `trajectory_s{XXX}.ply`, `report.json`.
 pub fn register(
     source: &Shape,
@@ -181,7 +217,7 @@ pub fn register(
     };
     let tgt_mesh = target.aligned(&alignment);
     let guidance = match &options.guidance {
-        Some(dir) => load_guidance(dir, src.vertex_count())?,
+        Some(dir) => load_guidance_with_tracks(dir, options.tracks.as_deref(), src.vertex_count())?,
         None => Vec::new(),
     };
     let outcome =
@@ -229,6 +265,14 @@ pub fn register(
     let tgt_order = target.loaded.file_order.as_ref();
     write_map(&out.join("s2t.txt"), &crate::geometry::map_in_file_order(&s2t, src_order, tgt_order))?;
     write_map(&out.join("t2s.txt"), &crate::geometry::map_in_file_order(&t2s, tgt_order, src_order))?;
+    // The flow's own maps beside the refined ones, so a benchmark can tell what the refinement's
+    // pull to the nearest surface did to the flow's correspondence.
+    if refinement.is_some()
+        && let Some((s2t_flow, t2s_flow)) = correspondence(&flow_only, &tgt_mesh.positions)
+    {
+        write_map(&out.join("s2t_flow.txt"), &crate::geometry::map_in_file_order(&s2t_flow, src_order, tgt_order))?;
+        write_map(&out.join("t2s_flow.txt"), &crate::geometry::map_in_file_order(&t2s_flow, tgt_order, src_order))?;
+    }
     for (t, pts) in times.iter().zip(&trajectory) {
         let m = Mesh { uvs: None, texture: None, ..in_file_order(format!("s{t:.3}"), pts) };
         save_ply(

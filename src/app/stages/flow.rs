@@ -137,7 +137,12 @@ impl Stage for FlowStage {
         let target = t.aligned(&key.alignment).positions;
         let settings = key.settings;
         let guidance = if key.guidance.is_some() {
-            doc.splats.result.as_ref().map(|r| r.guidance()).unwrap_or_default()
+            let mut clouds = doc.splats.result.as_ref().map(|r| r.guidance()).unwrap_or_default();
+            // Tracks are the splat source's vertices; a source reloaded since has others.
+            for c in &mut clouds {
+                c.track = c.track.take().filter(|t| t.len() == source.positions.len());
+            }
+            clouds
         } else {
             Vec::new()
         };

@@ -79,6 +79,9 @@ pub struct FlowSettings {
     /// whole shape instead of stretching the end (the flow's sliding on thin shapes).
     pub stiff_start: f32,
     pub stiff_fraction: f32,
+    /// Weight of the pointwise term (mean squared distance of each training point's state to its
+    /// guidance track, per guidance time) against the Chamfer terms; 0 or no tracks: off.
+    pub track_weight: f32,
 }
 
 impl Default for FlowSettings {
@@ -102,15 +105,21 @@ impl Default for FlowSettings {
             trainer: Trainer::Fast,
             stiff_start: 1.0,
             stiff_fraction: 0.5,
+            track_weight: 1.0,
         }
     }
 }
 
 /// A point cloud the flow should pass through at morph time `time` (0 < time < 1).
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Default)]
 pub struct GuidanceCloud {
     pub time: f32,
     pub points: Vec<Vec3>,
+    /// Where each source vertex is at this time, when something knows (the splat model's node
+    /// warp applied to the source): a pointwise target the flow's own track of that vertex is
+    /// pulled to with `FlowSettings::track_weight`. The cloud alone says where the surface is,
+    /// not which of its points each vertex became.
+    pub track: Option<Vec<Vec3>>,
 }
 
 /// Loss terms after one step.
@@ -122,6 +131,9 @@ pub struct TrainProgress {
     pub chamfer_source: f32,
     pub chamfer_target: f32,
     pub chamfer_intermediate: f32,
+    /// The pointwise track term, summed over the guidance times (0 without tracks).
+    #[serde(default)]
+    pub track: f32,
     pub regulariser: f32,
     pub end_time: f32,
     pub learning_rate: f64,
@@ -173,6 +185,14 @@ pub fn train_flow(
             g.time
         )));
     }
+    if let Some(g) = guidance.iter().find(|g| g.track.as_ref().is_some_and(|t| t.len() != source.len())) {
+        return Err(FlowError::BadInput(format!(
+            "the guidance track at time {} has {} points for {} source vertices",
+            g.time,
+            g.track.as_ref().map_or(0, Vec::len),
+            source.len()
+        )));
+    }
     match (settings.trainer, fast::supports(&settings.solver)) {
         (Trainer::Fast, Some(steps_per_unit)) => {
             train_flow_fast(source, source_faces, target, guidance, settings, steps_per_unit, on_progress, cancel)
@@ -186,6 +206,8 @@ struct Problem {
     train_src: Vec<Vec3>,
     target: Vec<Vec3>,
     intermediates: Vec<Vec<Vec3>>,
+    /// Per intermediate, each training point's track target, when the cloud has a track.
+    tracks: Vec<Option<Vec<Vec3>>>,
     times: Vec<f32>,
     neighbourhood: Neighbourhood,
 }
@@ -202,7 +224,8 @@ fn problem(
         farthest_point_sampling(pts, settings.points, 0).into_iter().map(|i| pts[i]).collect()
     };
     let all_vertices = settings.points >= source.len();
-    let train_src = sample(source);
+    let train_indices = farthest_point_sampling(source, settings.points, 0);
+    let train_src: Vec<Vec3> = train_indices.iter().map(|&i| source[i]).collect();
     let neighbourhood = if all_vertices && !source_faces.is_empty() {
         Neighbourhood::mesh(&train_src, source_faces, settings.neighbours, device)
     } else {
@@ -213,7 +236,12 @@ fn problem(
     let mut times = vec![0.0f32];
     times.extend(sorted.iter().map(|g| g.time));
     times.push(1.0);
+    let track_of = |g: &GuidanceCloud| -> Option<Vec<Vec3>> {
+        let track = g.track.as_ref().filter(|t| t.len() == source.len() && settings.track_weight > 0.0)?;
+        Some(train_indices.iter().map(|&i| track[i]).collect())
+    };
     Problem {
+        tracks: sorted.iter().map(|g| track_of(g)).collect(),
         intermediates: sorted.iter().map(|g| sample(&g.points)).collect(),
         target: sample(target),
         train_src,
@@ -247,6 +275,8 @@ impl FastProblem {
             source_target: &self.source_target,
             target: &self.target,
             intermediates: &self.intermediates,
+            tracks: &self.pb.tracks,
+            track_weight: settings.track_weight,
             times: &self.pb.times,
             neighbourhood: &self.pb.neighbourhood,
             arap: settings.regulariser == Regulariser::Arap,
@@ -305,6 +335,7 @@ fn train_flow_fast(
             chamfer_source: lg.chamfer_source,
             chamfer_target: lg.chamfer_target,
             chamfer_intermediate: lg.chamfer_intermediate,
+            track: lg.track,
             regulariser: lg.regulariser,
             end_time,
             learning_rate: lr,
@@ -357,6 +388,7 @@ struct BurnProblem {
     source_target: CloudTarget,
     target: CloudTarget,
     intermediates: Vec<CloudTarget>,
+    tracks: Vec<Option<Tensor<2>>>,
     times: Vec<f32>,
     neighbourhood: Neighbourhood,
 }
@@ -370,6 +402,7 @@ impl BurnProblem {
             source_target: cloud(pb.train_src)?,
             target: cloud(pb.target)?,
             intermediates: pb.intermediates.into_iter().map(cloud).collect::<Result<_, _>>()?,
+            tracks: pb.tracks.iter().map(|t| t.as_ref().map(|t| points_tensor(t, device))).collect(),
             times: pb.times,
             neighbourhood: pb.neighbourhood,
         })
@@ -399,6 +432,16 @@ fn burn_loss(
             Some(acc) => acc + c,
         });
     }
+    let mut track: Option<Tensor<1>> = None;
+    for (k, t) in bp.tracks.iter().enumerate() {
+        let Some(t) = t else { continue };
+        let d = ys[k + 1].clone() - t.clone();
+        let e = (d.clone() * d).sum_dim(1).mean();
+        track = Some(match track {
+            None => e,
+            Some(acc) => acc + e,
+        });
+    }
     let mut reg: Option<Tensor<1>> = None;
     for y in &ys {
         let r = match settings.regulariser {
@@ -418,6 +461,9 @@ fn burn_loss(
     if let Some(r) = &reg {
         total = total + r.clone() * settings.regulariser_weight;
     }
+    if let Some(t) = &track {
+        total = total + t.clone() * settings.track_weight;
+    }
     let progress = TrainProgress {
         step: 0,
         steps: settings.steps,
@@ -425,6 +471,7 @@ fn burn_loss(
         chamfer_source: scalar(cd_source.detach()),
         chamfer_target: scalar(cd_target.detach()),
         chamfer_intermediate: cd_inter.map_or(0.0, |c| scalar(c.detach())),
+        track: track.map_or(0.0, |t| scalar(t.detach())),
         regulariser: reg.map_or(0.0, |r| scalar(r.detach())),
         end_time: scalar(end_time.detach()),
         learning_rate: 0.0,

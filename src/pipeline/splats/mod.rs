@@ -58,7 +58,17 @@ pub struct SplatsResult {
     /// The fit's cameras (at its size) and their indices among the 32.
     pub cameras: Vec<raster::RasterCamera>,
     pub view_indices: Vec<usize>,
+    /// The source's vertices carried through every frame by the model's node warp (empty when
+    /// read from a folder written before tracks existed), and the source's faces.
+    pub tracks: Tracks,
     pub report: serde_json::Value,
+}
+
+/// Per frame, where the warp takes each source vertex: one track per vertex over the morph.
+#[derive(Clone, Debug, Default)]
+pub struct Tracks {
+    pub frames: Vec<Vec<Vec3>>,
+    pub faces: Vec<[u32; 3]>,
 }
 
 /// Fit, extract and (when `out` is given) write the splat folder.
@@ -138,7 +148,13 @@ pub fn run_splats(
         "seconds": { "fit": fitted.seconds, "per_iteration": fitted.seconds_per_iteration, "extract": extract_seconds, "total": started.elapsed().as_secs_f32() },
         "space": "normalised (the views' frame: source normalised, target normalised and aligned)",
     });
+    let binding = fitted.model.bind_points(source_normalized);
+    let tracks = Tracks {
+        frames: fitted.model.warp_points(source_normalized, &binding, &targets.times),
+        faces: source_faces.to_vec(),
+    };
     let result = SplatsResult {
+        tracks,
         model: fitted.model,
         clouds,
         counts,
@@ -164,7 +180,7 @@ pub fn consistency_grid(size: u32) -> usize {
 /// Write the splat folder; `report.json` last.
 pub fn write_splats(result: &SplatsResult, dir: &Path) -> Result<(), SplatError> {
     let mkdir = |d: &Path| std::fs::create_dir_all(d).map_err(|e| SplatError::file(d, e.to_string()));
-    for sub in ["splats", "clouds", "guidance"] {
+    for sub in ["splats", "clouds", "guidance", "tracks"] {
         mkdir(&dir.join(sub))?;
     }
     let frames = result.times.len();
@@ -183,6 +199,18 @@ pub fn write_splats(result: &SplatsResult, dir: &Path) -> Result<(), SplatError>
             let g = dir.join("guidance").join(format!("frame{f:02}.ply"));
             save_ply(&mesh, &g, PlyEncoding::BinaryLittleEndian).map_err(|e| SplatError::file(&g, e.to_string()))?;
         }
+    }
+    // The source mesh as the warp carries it through each frame (vertex i is source vertex i,
+    // welded order, normalised space): the flow's pointwise guidance, and a mesh to look at.
+    for (f, positions) in result.tracks.frames.iter().enumerate() {
+        let mesh = Mesh {
+            name: format!("track{f:02}"),
+            positions: positions.clone(),
+            faces: result.tracks.faces.clone(),
+            ..Default::default()
+        };
+        let path = dir.join("tracks").join(format!("frame{f:02}.ply"));
+        save_ply(&mesh, &path, PlyEncoding::BinaryLittleEndian).map_err(|e| SplatError::file(&path, e.to_string()))?;
     }
     save_model(&result.model, &dir.join("model.safetensors"))?;
     write_renders(result, &per_frame, dir)?;
@@ -260,6 +288,16 @@ pub fn read_splats(dir: &Path) -> Result<SplatsResult, SplatError> {
             .map_err(|e| SplatError::file(&path, e.to_string()))?;
         clouds.push(mesh.mesh.positions);
     }
+    let mut tracks = Tracks::default();
+    for f in 0..times.len() {
+        let path = dir.join("tracks").join(format!("frame{f:02}.ply"));
+        let Ok(mesh) = crate::geometry::io::load_mesh(&path, &Default::default()) else { break };
+        tracks.faces = mesh.mesh.faces;
+        tracks.frames.push(mesh.mesh.positions);
+    }
+    if tracks.frames.len() != times.len() {
+        tracks = Tracks::default();
+    }
     let size = settings.size;
     let cameras = views
         .iter()
@@ -267,7 +305,7 @@ pub fn read_splats(dir: &Path) -> Result<SplatsResult, SplatError> {
             raster::RasterCamera::from_view(&crate::pipeline::views::ViewCamera::fibonacci(i, size, size), size, size)
         })
         .collect();
-    Ok(SplatsResult { model, clouds, counts, times, psnr, cameras, view_indices: views, report })
+    Ok(SplatsResult { model, clouds, counts, times, psnr, cameras, view_indices: views, tracks, report })
 }
 
 impl SplatsResult {
@@ -275,7 +313,11 @@ impl SplatsResult {
     pub fn guidance(&self) -> Vec<crate::pipeline::flow::GuidanceCloud> {
         let n = self.times.len();
         (1..n.saturating_sub(1))
-            .map(|f| crate::pipeline::flow::GuidanceCloud { time: self.times[f], points: self.clouds[f].clone() })
+            .map(|f| crate::pipeline::flow::GuidanceCloud {
+                time: self.times[f],
+                points: self.clouds[f].clone(),
+                track: self.tracks.frames.get(f).cloned(),
+            })
             .collect()
     }
 }

@@ -277,10 +277,14 @@ impl SplatModel {
 
     /// Binding weights of Gaussian i: normalised exp(-d²/2r²) and the squared distances.
     fn weights(&self, i: usize) -> ([f32; 3], [f32; 3]) {
-        let x = self.means[i];
+        self.weights_at(self.means[i], &self.binding[i])
+    }
+
+    /// Binding weights of a point `x` bound to `nodes`.
+    fn weights_at(&self, x: Vec3, nodes: &[u32; 3]) -> ([f32; 3], [f32; 3]) {
         let mut d2 = [0.0f32; 3];
         let mut loge = [0.0f32; 3];
-        for (k, &n) in self.binding[i].iter().enumerate() {
+        for (k, &n) in nodes.iter().enumerate() {
             d2[k] = x.distance_squared(self.nodes[n as usize]);
             let r = self.node_log_radius[n as usize].exp();
             loge[k] = -d2[k] / (2.0 * r * r);
@@ -312,6 +316,54 @@ impl SplatModel {
         }
     }
 
+    /// Where the nodes' motion takes a canonical point `x` bound to `nodes` with weights `w`:
+    /// Σ_k w_k (R_k (x - p_k) + p_k + t_k), the blend every Gaussian's mean follows.
+    fn blend_motion(&self, x: Vec3, nodes: &[u32; 3], w: &[f32; 3], motion: &NodeMotion) -> Vec3 {
+        let mut moved = Vec3::ZERO;
+        for (k, &n) in nodes.iter().enumerate() {
+            let n = n as usize;
+            let p = self.nodes[n];
+            moved += w[k] * (motion.matrix[n] * (x - p) + p + motion.translation[n]);
+        }
+        moved
+    }
+
+    /// Each point's three nearest nodes, as Gaussians are bound when the model is made.
+    pub fn bind_points(&self, points: &[Vec3]) -> Vec<[u32; 3]> {
+        let Some(index) = crate::geometry::spatial::PointIndex::new(&self.nodes) else {
+            return vec![[0; 3]; points.len()];
+        };
+        points
+            .par_iter()
+            .map(|&p| {
+                let near = index.nearest_k(p, 3);
+                let first = near.first().copied().unwrap_or(0) as u32;
+                std::array::from_fn(|k| near.get(k).map_or(first, |&n| n as u32))
+            })
+            .collect()
+    }
+
+    /// Canonical points carried by the node warp to each of `times`: the scene's deformation
+    /// applied to points that are not Gaussians (the source's vertices, whose Gaussians started
+    /// there), so that point i at every time is one track: a correspondence over the morph.
+    /// `binding` comes from [`SplatModel::bind_points`].
+    pub fn warp_points(&self, points: &[Vec3], binding: &[[u32; 3]], times: &[f32]) -> Vec<Vec<Vec3>> {
+        let weights: Vec<[f32; 3]> =
+            points.par_iter().zip(binding).map(|(&p, nodes)| self.weights_at(p, nodes).0).collect();
+        times
+            .iter()
+            .map(|&t| {
+                let (motion, _, _) = self.node_motion_with_anchor(t);
+                points
+                    .par_iter()
+                    .zip(binding)
+                    .zip(&weights)
+                    .map(|((&p, nodes), w)| self.blend_motion(p, nodes, w, &motion))
+                    .collect()
+            })
+            .collect()
+    }
+
     /// The Gaussians at time t (None: the canonical, undeformed scene).
     pub fn splats(&self, t: Option<f32>) -> (Vec<Splat>, DeformCache) {
         let Some(time) = t else {
@@ -324,13 +376,7 @@ impl SplatModel {
             .map(|i| {
                 let mut s = self.canonical_splat(i);
                 let (w, _) = self.weights(i);
-                let x = self.means[i];
-                let mut moved = Vec3::ZERO;
-                for (k, &n) in self.binding[i].iter().enumerate() {
-                    let n = n as usize;
-                    let p = self.nodes[n];
-                    moved += w[k] * (motion.matrix[n] * (x - p) + p + motion.translation[n]);
-                }
+                let moved = self.blend_motion(self.means[i], &self.binding[i], &w, &motion);
                 let blend = self.blended_rotation(i, &w, &motion);
                 s.mean = moved;
                 s.rotation = quat_to_mat(normalize_quat(blend)) * s.rotation;

@@ -13,6 +13,8 @@ pub struct LossAndGradient {
     pub chamfer_source: f32,
     pub chamfer_target: f32,
     pub chamfer_intermediate: f32,
+    /// The pointwise track term summed over the intermediates that have a track.
+    pub track: f32,
     pub regulariser: f32,
     pub gradient: Vec<f32>,
     pub evaluations: usize,
@@ -53,6 +55,18 @@ fn chamfer(pred: &[Vec3], target: &Cloud, weight: f32, grad: &mut [Vec3]) -> f32
     (forward / n as f64 + backward / m as f64) as f32
 }
 
+/// Mean squared distance of each point to its own target, adding `weight` x its gradient.
+fn track_term(pred: &[Vec3], target: &[Vec3], weight: f32, grad: &mut [Vec3]) -> f32 {
+    let n = pred.len().max(1) as f32;
+    let mut e = 0.0f64;
+    for ((p, t), g) in pred.iter().zip(target).zip(grad.iter_mut()) {
+        let d = *p - *t;
+        e += d.length_squared() as f64;
+        *g += weight * 2.0 * d / n;
+    }
+    (e / n as f64) as f32
+}
+
 /// The ARAP (or edge) energy of `x` over `nb`, adding `weight` x its gradient.
 fn regulariser(x: &[Vec3], nb: &Neighbourhood, arap: bool, weight: f32, grad: &mut [Vec3]) -> f32 {
     let n = nb.point_count().max(1) as f32;
@@ -83,6 +97,9 @@ pub struct Batch<'a> {
     pub source_target: &'a Cloud,
     pub target: &'a Cloud,
     pub intermediates: &'a [Cloud],
+    /// Per intermediate, each point's target position (a track through the morph), or None.
+    pub tracks: &'a [Option<Vec<Vec3>>],
+    pub track_weight: f32,
     /// Output times: 0, the intermediates', 1.
     pub times: &'a [f32],
     pub neighbourhood: &'a Neighbourhood,
@@ -138,24 +155,29 @@ pub fn loss_and_gradient_in(net: &FastNet, batch: &Batch, workspace: &mut Worksp
         .collect();
     let n = batch.source.len();
     let reg_weight = batch.regulariser_weight / k_states as f32;
-    let per_state: Vec<(f32, f32, Vec<Vec3>)> = (0..k_states)
+    let per_state: Vec<(f32, f32, Vec<Vec3>, f32)> = (0..k_states)
         .into_par_iter()
         .map(|k| {
             let mut g = vec![Vec3::ZERO; n];
+            let mut track = 0.0;
             let cd = if k == 0 {
                 chamfer(&ys[k], batch.source_target, batch.end_weight, &mut g)
             } else if k == last {
                 chamfer(&ys[k], batch.target, batch.end_weight, &mut g)
             } else {
+                if let Some(Some(t)) = batch.tracks.get(k - 1) {
+                    track = track_term(&ys[k], t, batch.track_weight, &mut g);
+                }
                 chamfer(&ys[k], &batch.intermediates[k - 1], 1.0, &mut g)
             };
             let reg = regulariser(&ys[k], batch.neighbourhood, batch.arap, reg_weight, &mut g);
-            (cd, reg, g)
+            (cd, reg, g, track)
         })
         .collect();
     let mut grad = vec![0.0f32; lay.len];
+    let track_sum: f32 = per_state.iter().map(|s| s.3).sum();
     let (mut cd_src, mut cd_tgt, mut cd_inter, mut reg_sum) = (0.0, 0.0, 0.0, 0.0);
-    for (k, (cd, reg, _)) in per_state.iter().enumerate() {
+    for (k, (cd, reg, _, _)) in per_state.iter().enumerate() {
         if k == 0 {
             cd_src = *cd;
         } else if k == last {
@@ -170,7 +192,7 @@ pub fn loss_and_gradient_in(net: &FastNet, batch: &Batch, workspace: &mut Worksp
     let flow_grads: Vec<Vec<f32>> = per_state
         .iter()
         .enumerate()
-        .map(|(k, (_, _, g))| {
+        .map(|(k, (_, _, g, _))| {
             let mut out = Vec::with_capacity(n * 3);
             for (i, gi) in g.iter().enumerate() {
                 for a in 0..3 {
@@ -237,10 +259,14 @@ pub fn loss_and_gradient_in(net: &FastNet, batch: &Batch, workspace: &mut Worksp
     grad[lay.log_end_time] = if batch.learn_end_time { d_big_t * net.end_time() } else { 0.0 };
     let evaluations = grid.iter().map(|g| 4 * g.1).sum();
     LossAndGradient {
-        total: batch.end_weight * (cd_src + cd_tgt) + cd_inter + batch.regulariser_weight * reg_mean,
+        total: batch.end_weight * (cd_src + cd_tgt)
+            + cd_inter
+            + batch.regulariser_weight * reg_mean
+            + batch.track_weight * track_sum,
         chamfer_source: cd_src,
         chamfer_target: cd_tgt,
         chamfer_intermediate: cd_inter,
+        track: track_sum,
         regulariser: reg_mean,
         gradient: grad,
         evaluations,
