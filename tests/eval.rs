@@ -288,3 +288,52 @@ fn srif_eval_pipeline_full_runs_every_stage_per_pair_and_resumes() {
         assert!(log.contains(&format!("{stage}: up to date")), "{stage} recomputed:\n{log}");
     }
 }
+
+/// The cross-category benchmark's own files: every pair loads, its landmark lists match line for
+/// line and its part labels cover every vertex; mismatched files are refused by name.
+#[test]
+fn the_semantic_benchmark_pairs_load_with_landmarks_and_parts() {
+    use srif_studio::eval::dataset::{GroundTruth, read_pair_list};
+    use srif_studio::eval::harness::{EvalSettings, load_pair, part_accuracy, read_parts};
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("bench/semantic");
+    let list = read_pair_list(&root.join("pairs.txt")).unwrap();
+    assert!(list.len() >= 8, "at least 8 cross-category pairs");
+    let settings = EvalSettings::default();
+    for spec in &list {
+        let data = load_pair(spec, &settings).unwrap_or_else(|e| panic!("{}: {e}", spec.name()));
+        assert!((6..=15).contains(&data.truth.len()), "{}: {} landmarks", spec.name(), data.truth.len());
+        let (ps, pt) = data.parts.as_ref().expect("part labels beside the landmarks");
+        assert_eq!((ps.len(), pt.len()), (data.source.vertex_count(), data.target.vertex_count()));
+        // The labels carry a part a researcher asks about on both sides.
+        assert!(ps.iter().any(|l| l == "head") && pt.iter().any(|l| l == "head"), "{}", spec.name());
+        // The truth's own landmark matches land in the same part, bar rules' edge cases.
+        let same = data.truth.iter().filter(|&&(i, j)| ps[i] == pt[j]).count();
+        assert!(
+            same * 10 >= data.truth.len() * 7,
+            "{}: {same} of {} landmarks in matching parts",
+            spec.name(),
+            data.truth.len()
+        );
+    }
+    // Refusals name the file and say what is wrong.
+    let dir = tempfile::tempdir().unwrap();
+    let spec = &list[0];
+    let GroundTruth::Landmarks { source, target } = &spec.truth else { panic!("landmark pairs") };
+    let short = dir.path().join("short.vts");
+    std::fs::write(&short, std::fs::read_to_string(target).unwrap().lines().take(3).collect::<Vec<_>>().join("\n"))
+        .unwrap();
+    let bad = srif_studio::eval::dataset::PairSpec {
+        truth: GroundTruth::Landmarks { source: source.clone(), target: short.clone() },
+        ..spec.clone()
+    };
+    let err = load_pair(&bad, &settings).err().expect("count mismatch refused").to_string();
+    assert!(err.contains("short.vts") && err.contains("landmarks"), "{err}");
+    let parts = dir.path().join("p.parts");
+    std::fs::write(&parts, "# two labels\nhead\nbody\n").unwrap();
+    let err = read_parts(&parts, 3).unwrap_err().to_string();
+    assert!(err.contains("p.parts") && err.contains("2 part labels") && err.contains("3 vertices"), "{err}");
+    let labels = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+    let (a, b) = (labels(&["head", "leg", "body"]), labels(&["body", "head", "leg"]));
+    assert_eq!(part_accuracy(&a, &b, &[1, 2, 0]), 1.0);
+    assert!((part_accuracy(&a, &b, &[0, 2, 0]) - 2.0 / 3.0).abs() < 1e-12);
+}

@@ -526,3 +526,59 @@ fn tracks_through_known_in_betweens_give_the_turn_that_clouds_cannot_see() {
     assert!(without > 0.5, "the clouds alone leave the sphere about where it was: {without}");
     assert!(with < 0.4 * without, "tracks carry the vertices round: {with} vs {without}");
 }
+
+/// `srif register --landmarks`: on a sphere turned a quarter about y the geometry says nothing
+/// of the turn; four picked pairs do, and the vertices nobody picked follow (scored on every
+/// other vertex, not the constrained ones). Files that do not match are refused by name.
+#[test]
+fn picked_landmarks_turn_the_registration_and_bad_files_are_refused() {
+    use srif_studio::geometry::io::save_mesh;
+    let dir = tempfile::tempdir().unwrap();
+    let sphere = srif_studio::geometry::primitives::icosphere(2);
+    let turn = Quat::from_rotation_y(std::f32::consts::FRAC_PI_2);
+    let turned = Mesh { positions: sphere.positions.iter().map(|&p| turn * p).collect(), ..sphere.clone() };
+    let (src, tgt) = (dir.path().join("a.obj"), dir.path().join("b.obj"));
+    save_mesh(&sphere, &src).unwrap();
+    save_mesh(&turned, &tgt).unwrap();
+    // Four vertices spread round the equator and the poles; the truth is the same index.
+    let picked = [0usize, 40, 90, 140];
+    let lines: String = picked.iter().map(|i| format!("{i}\n")).collect();
+    let (la, lb) = (dir.path().join("a.vts"), dir.path().join("b.vts"));
+    std::fs::write(&la, &lines).unwrap();
+    std::fs::write(&lb, &lines).unwrap();
+    let register = |out: &str, extra: &[&std::path::Path]| {
+        let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_srif"));
+        c.args(["register"]).arg(&src).arg(&tgt).arg("--out").arg(dir.path().join(out));
+        c.args(["--steps", "300", "--hidden", "32", "--lr", "5e-3"]);
+        if !extra.is_empty() {
+            c.arg("--landmarks").args(extra);
+        }
+        c.output().unwrap()
+    };
+    let error_off_landmarks = |out: &str| {
+        let m = load_mesh(&dir.path().join(out).join("registered.obj"), &LoadOptions::default()).unwrap().mesh;
+        let others: Vec<usize> = (0..m.positions.len()).filter(|i| !picked.contains(i)).collect();
+        others.iter().map(|&i| m.positions[i].distance(turned.positions[i])).sum::<f32>() / others.len() as f32
+    };
+    let plain = register("plain", &[]);
+    assert!(plain.status.success(), "{}", String::from_utf8_lossy(&plain.stderr));
+    let with = register("picked", &[&la, &lb]);
+    assert!(with.status.success(), "{}", String::from_utf8_lossy(&with.stderr));
+    let (e_plain, e_picked) = (error_off_landmarks("plain"), error_off_landmarks("picked"));
+    eprintln!("quarter turn, error on the vertices not picked: {e_plain:.4} without, {e_picked:.4} with 4 landmarks");
+    assert!(e_picked < 0.5 * e_plain, "landmarks carry the rest along: {e_picked} vs {e_plain}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("picked/report.json")).unwrap()).unwrap();
+    assert_eq!(report["landmarks"], 4);
+
+    let short = dir.path().join("short.vts");
+    std::fs::write(&short, "0\n40\n").unwrap();
+    let o = register("bad", &[&la, &short]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("short.vts") && err.contains("landmarks"), "{err}");
+    let far = dir.path().join("far.vts");
+    std::fs::write(&far, "0\n40\n90\n100000\n").unwrap();
+    let o = register("bad", &[&la, &far]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("far.vts") && err.contains("out of range"), "{err}");
+}

@@ -39,7 +39,7 @@ fn weights(hidden: usize) -> srif_studio::pipeline::flow::weights::FlowWeights {
 
 fn check(settings: &FlowSettings, what: &str) {
     let (source, faces, target, guidance) = shapes();
-    check_on(settings, what, &source, &faces, &target, &guidance);
+    check_on(settings, what, &source, &faces, &target, &guidance, &[]);
 }
 
 fn check_on(
@@ -49,11 +49,19 @@ fn check_on(
     faces: &[[u32; 3]],
     target: &[Vec3],
     guidance: &[GuidanceCloud],
+    landmarks: &[(usize, Vec3)],
 ) {
     let w = weights(settings.hidden);
-    let ((burn_terms, burn_grad), fast) = compare_gradients(&w, source, faces, target, guidance, settings).unwrap();
+    let ((burn_terms, burn_grad), fast) =
+        compare_gradients(&w, source, faces, target, guidance, landmarks, settings).unwrap();
     let rel = |a: f32, b: f32| (a - b).abs() / a.abs().max(b.abs()).max(1e-12);
     assert!(rel(burn_terms.track, fast.track) < 1e-4, "{what}: track term {} vs {}", burn_terms.track, fast.track);
+    assert!(
+        rel(burn_terms.landmarks, fast.landmarks) < 1e-4,
+        "{what}: landmark term {} vs {}",
+        burn_terms.landmarks,
+        fast.landmarks
+    );
     assert!(rel(burn_terms.total, fast.total) < 1e-4, "{what}: loss {} vs {}", burn_terms.total, fast.total);
     assert!(rel(burn_terms.regulariser, fast.regulariser) < 1e-4, "{what}: regulariser");
     assert!(rel(burn_terms.chamfer_intermediate, fast.chamfer_intermediate) < 1e-4, "{what}: intermediate Chamfer");
@@ -101,14 +109,27 @@ fn the_fast_path_gives_burns_loss_and_gradient_with_pointwise_tracks() {
     let twist = |p: Vec3| Vec3::new(p.x * 0.9 - 0.2 * p.z, p.y + 0.1, p.z * 0.9 + 0.2 * p.x);
     guidance[0].track = Some(source.iter().map(|&p| twist(p)).collect());
     let settings = FlowSettings { hidden: 16, steps: 1, points: 200, track_weight: 3.0, ..Default::default() };
-    check_on(&settings, "ARAP and tracks", &source, &faces, &target, &guidance);
+    check_on(&settings, "ARAP and tracks", &source, &faces, &target, &guidance, &[]);
     // With the weight at zero the term is off on both paths.
     let w = weights(16);
     let off = FlowSettings { track_weight: 0.0, ..settings };
-    let ((burn_terms, _), fast) = compare_gradients(&w, &source, &faces, &target, &guidance, &off).unwrap();
+    let ((burn_terms, _), fast) = compare_gradients(&w, &source, &faces, &target, &guidance, &[], &off).unwrap();
     assert_eq!((burn_terms.track, fast.track), (0.0, 0.0));
-    let ((with_track, _), _) = compare_gradients(&w, &source, &faces, &target, &guidance, &settings).unwrap();
+    let ((with_track, _), _) = compare_gradients(&w, &source, &faces, &target, &guidance, &[], &settings).unwrap();
     assert!(with_track.track > 1e-3, "the twisted track is far from the flow's state: {}", with_track.track);
+}
+
+#[test]
+fn the_fast_path_gives_burns_loss_and_gradient_with_landmarks() {
+    // Three constrained vertices (one of them not among the 60 sampled training points until
+    // the constraint adds it), pulled to points off the target.
+    let (source, faces, target, guidance) = shapes();
+    let landmarks = [(0, target[0] + Vec3::new(0.1, 0.0, 0.0)), (17, target[40]), (161, Vec3::new(0.0, 1.2, 0.3))];
+    let settings = FlowSettings { hidden: 16, steps: 1, points: 60, landmark_weight: 5.0, ..Default::default() };
+    check_on(&settings, "ARAP and landmarks", &source, &faces, &target, &guidance, &landmarks);
+    let w = weights(16);
+    let ((terms, _), fast) = compare_gradients(&w, &source, &faces, &target, &guidance, &landmarks, &settings).unwrap();
+    assert!(terms.landmarks > 1e-3 && fast.landmarks > 1e-3, "the landmarks pull: {}", fast.landmarks);
 }
 
 #[test]

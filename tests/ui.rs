@@ -500,3 +500,75 @@ fn texture_transfer_views_picking_and_exports_from_the_app() {
         harness.run_steps(2);
     }
 }
+
+/// Landmark pairs picked in the app: listed in the pipeline panel, drawn, kept in the session
+/// (its state and a `.vts` pair in the file's own vertex order), read back from the files, and
+/// handed to the flow (its key changes with them).
+#[test]
+fn landmark_pairs_are_picked_listed_saved_and_read_back() {
+    if !common::have_gpu() {
+        return;
+    }
+    use srif_studio::app::files::FilePurpose;
+    use srif_studio::app::landmarks::{LandmarkCommand, LandmarkPair, SOURCE_FILE, TARGET_FILE};
+    let dir = tempfile::tempdir().unwrap();
+    let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets");
+    let options = || AppOptions {
+        source: Some(assets.join("teapot_a.obj")),
+        target: Some(assets.join("teapot_b.obj")),
+        views_auto: Some(false),
+        ..demo_options()
+    };
+    let mut harness = app_harness(options(), 1400.0, 860.0);
+    let key_before = harness.state().flow_key();
+    {
+        let app = harness.state_mut();
+        app.landmark_command(LandmarkCommand::SetPicking(true));
+        app.landmark_click(None, Some(5));
+        assert!(app.state.landmarks.is_empty(), "a target click without a source vertex places nothing");
+        app.landmark_click(Some(10), None);
+        assert_eq!(app.pending_landmark, Some(10));
+        app.landmark_click(None, Some(20));
+        app.landmark_click(Some(300), None);
+        app.landmark_click(None, Some(400));
+        assert_eq!(
+            app.state.landmarks,
+            [LandmarkPair { source: 10, target: 20 }, LandmarkPair { source: 300, target: 400 }]
+        );
+        assert_eq!(app.landmark_ends().len(), 2);
+    }
+    harness.run();
+    assert!(harness.query_by_label("Landmarks (2)").is_some(), "the panel lists the pairs");
+    assert!(harness.query_by_label_contains("1: source 10 -> target 20").is_some());
+    assert_ne!(harness.state().flow_key(), key_before, "the flow's key changes with the landmarks");
+
+    let session = dir.path().join("session");
+    harness.state_mut().save_session(session.clone(), false);
+    wait_until(&mut harness, "the save", |a| !a.is_busy());
+    let source_vts = std::fs::read_to_string(session.join(SOURCE_FILE)).unwrap();
+    let lines: Vec<usize> = source_vts.lines().filter(|l| !l.starts_with('#')).map(|l| l.parse().unwrap()).collect();
+    // teapot_a has 792 file vertices and 529 welded: the file names each welded vertex by the
+    // file vertex it came from.
+    let order = harness.state().source.as_ref().unwrap().loaded.file_order.clone().expect("teapot_a is welded");
+    assert_eq!(lines, [order.file_index(10), order.file_index(300)]);
+    assert!(session.join(TARGET_FILE).is_file());
+    drop(harness);
+
+    // The session brings them back; a fresh app reads the .vts pair from the folder.
+    let mut reopened = app_harness(AppOptions { session: Some(session.clone()), ..options() }, 1400.0, 860.0);
+    wait_until(&mut reopened, "the session", |a| a.source.is_some() && a.target.is_some());
+    assert_eq!(reopened.state().state.landmarks.len(), 2);
+    drop(reopened);
+    let mut fresh = app_harness(options(), 1400.0, 860.0);
+    fresh.state_mut().file_picked(FilePurpose::LoadLandmarks, session.clone());
+    assert_eq!(
+        fresh.state().state.landmarks,
+        [LandmarkPair { source: 10, target: 20 }, LandmarkPair { source: 300, target: 400 }]
+    );
+    fresh.state_mut().file_picked(FilePurpose::LoadLandmarks, dir.path().to_path_buf());
+    assert!(
+        fresh.state().messages.iter().any(|(e, m)| *e && m.contains("landmarks not read") && m.contains(SOURCE_FILE)),
+        "{:?}",
+        fresh.state().messages
+    );
+}

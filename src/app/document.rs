@@ -77,6 +77,7 @@ pub enum Command {
         quiet: bool,
     },
     DismissMessage(usize),
+    Landmarks(super::landmarks::LandmarkCommand),
 }
 
 /// Source-to-target and target-to-source vertex maps, shared with the worker that made them.
@@ -118,6 +119,10 @@ pub struct Document {
     pub ground_truth: Option<(PathBuf, Vec<usize>)>,
     /// The vertex clicked last and its match on the other shape.
     pub picked: Option<Pick>,
+    /// Clicks place landmark pairs instead of showing matches.
+    pub landmark_picking: bool,
+    /// The source vertex of a landmark pair waiting for its target.
+    pub pending_landmark: Option<usize>,
     pub(crate) transfer_maps: Option<(super::transfer::TransferKey, Arc<TransferMaps>)>,
     pub(crate) transfer_display: Option<(u64, Arc<super::transfer::TransferDisplay>)>,
     /// The session folder that Save and autosave write to.
@@ -166,6 +171,8 @@ impl Document {
             pose_generation: 0,
             ground_truth: None,
             picked: None,
+            landmark_picking: false,
+            pending_landmark: None,
             transfer_maps: None,
             transfer_display: None,
             session_dir: None,
@@ -255,6 +262,7 @@ impl Document {
             super::stages::splats::SplatsStage::session_save(self),
             FlowStage::session_save(self),
         ];
+        savers.push(self.landmark_saver());
         savers.extend(self.extra.iter().map(|s| s.saver(self)));
         savers.into_iter().flatten().collect()
     }
@@ -363,6 +371,7 @@ impl Document {
             Command::FilePicked(purpose, path) => super::files::file_picked(self, jobs, purpose, path),
             Command::OpenSession(dir) => self.open_session(jobs, dir),
             Command::SaveSession { dir, quiet } => self.save_session(jobs, dir, quiet),
+            Command::Landmarks(c) => self.landmark_command(c),
             Command::DismissMessage(i) => {
                 if let Some(m) = self.messages.get_mut(i) {
                     m.0 = false;

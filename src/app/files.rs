@@ -33,6 +33,9 @@ pub enum FilePurpose {
     ExportScgs,
     /// A diffusers Stable Diffusion folder for the diffusion morpher.
     DiffusionModel,
+    /// A folder for the landmark pair's two `.vts` files, to write or to read.
+    SaveLandmarks,
+    LoadLandmarks,
 }
 
 /// A completion that reports a save.
@@ -95,6 +98,8 @@ pub fn pick_file(doc: &mut Document, jobs: &mut JobRunner<Document>, purpose: Fi
             | FilePurpose::SaveMorph
             | FilePurpose::ExportScgs
             | FilePurpose::DiffusionModel
+            | FilePurpose::SaveLandmarks
+            | FilePurpose::LoadLandmarks
     );
     doc.spawn(jobs, "File dialog", move |_| {
         let mut dialog = rfd::FileDialog::new();
@@ -117,7 +122,9 @@ pub fn pick_file(doc: &mut Document, jobs: &mut JobRunner<Document>, purpose: Fi
             | FilePurpose::ImportMorph
             | FilePurpose::SaveMorph
             | FilePurpose::ExportScgs
-            | FilePurpose::DiffusionModel => dialog,
+            | FilePurpose::DiffusionModel
+            | FilePurpose::SaveLandmarks
+            | FilePurpose::LoadLandmarks => dialog,
         };
         let path = if folder {
             dialog.pick_folder()
@@ -172,6 +179,24 @@ pub fn file_picked(doc: &mut Document, jobs: &mut JobRunner<Document>, purpose: 
             None => doc.error("nothing to export: train the flow first"),
         },
         FilePurpose::OpenSession => doc.open_session(jobs, path),
+        FilePurpose::SaveLandmarks => {
+            let (Some(s), Some(t)) = (&doc.source, &doc.target) else { return doc.error("load both shapes first") };
+            let texts = super::landmarks::vts_texts(s, t, &doc.valid_landmarks());
+            doc.spawn(jobs, "Saving landmarks", move |_| {
+                let what = format!("landmarks to {}", path.display());
+                saved(what, super::landmarks::write_vts(&path, &texts))
+            });
+        }
+        FilePurpose::LoadLandmarks => {
+            let (Some(s), Some(t)) = (&doc.source, &doc.target) else { return doc.error("load both shapes first") };
+            match super::landmarks::read_vts(&path, s, t) {
+                Ok(pairs) => {
+                    doc.info(format!("{} landmark pairs read from {}", pairs.len(), path.display()));
+                    doc.state.landmarks = pairs;
+                }
+                Err(e) => doc.error(format!("landmarks not read: {e}")),
+            }
+        }
         FilePurpose::DiffusionModel => {
             // Keep the other diffusion settings when only the model changes; nothing runs yet
             // (a diffusion morph is long: the user starts it).

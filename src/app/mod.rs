@@ -10,6 +10,7 @@
 pub mod document;
 pub mod files;
 pub mod jobs;
+pub mod landmarks;
 pub mod panels;
 pub mod pose;
 pub mod screenshot;
@@ -75,6 +76,8 @@ pub struct StudioState {
     pub timeline: timeline::Timeline,
     /// Run stage 5 (non-rigid refinement onto the target) when the flow finishes.
     pub refine_after_flow: bool,
+    /// The user's landmark pairs (soft constraints of the flow and the refinement).
+    pub landmarks: Vec<landmarks::LandmarkPair>,
 }
 
 /// Flow settings sized for interactive use on a CPU (the method's 4000 steps on 1000 points
@@ -111,6 +114,7 @@ impl Default for StudioState {
             flow: interactive_flow_settings(),
             timeline: timeline::Timeline::default(),
             refine_after_flow: true,
+            landmarks: Vec::new(),
         }
     }
 }
@@ -151,6 +155,8 @@ pub struct AppOptions {
     pub click: Option<(f32, f32)>,
     /// Override whether the refinement runs after the flow.
     pub refine_after_flow: Option<bool>,
+    /// Landmark pairs to read once the shapes are in (two `.vts` files, the source's first).
+    pub landmarks: Option<(PathBuf, PathBuf)>,
 }
 
 /// What the start-up options change in the state (screenshots, tests, the command line).
@@ -289,6 +295,15 @@ impl StudioApp {
         if let Some(s) = &options.run_splats {
             app.doc.state.splats = s.clone();
             app.doc.run_when_ready.push(stages::splats::SplatsStage::ID);
+        }
+        if let (Some((a, b)), Some(s), Some(t)) = (&options.landmarks, &app.doc.source, &app.doc.target) {
+            match crate::pipeline::register::landmark_pairs(s, t, a, b) {
+                Ok(pairs) => {
+                    app.doc.state.landmarks =
+                        pairs.into_iter().map(|(source, target)| landmarks::LandmarkPair { source, target }).collect()
+                }
+                Err(e) => app.doc.error(format!("landmarks not read: {e}")),
+            }
         }
         if options.run_flow {
             app.execute(Command::RunStage(stages::flow::FlowStage::ID));

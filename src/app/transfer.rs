@@ -189,10 +189,11 @@ impl Document {
     /// it is the right (target) pane of the side-by-side layout. Marks the nearest vertex of
     /// the surface under it and its match on the other shape through the current maps.
     pub fn pick(&mut self, ndc: glam::Vec2, aspect: f32, in_right: bool) {
-        let Some(maps) = self.transfer_maps() else {
+        let maps = self.transfer_maps();
+        if maps.is_none() && !self.landmark_picking {
             self.info("train the flow to see matches");
             return;
-        };
+        }
         let (Some(s), Some(t)) = (&self.source, &self.target) else { return };
         let side = self.state.view.layout == Layout::SideBySide;
         let cam = self.state.camera.matrices(aspect);
@@ -207,6 +208,18 @@ impl Document {
         let hit_target = (in_right || !side)
             .then(|| ray_nearest_vertex(near, dir, &target_positions, &t.normalized.mesh.faces))
             .flatten();
+        if self.landmark_picking {
+            // The nearer hit decides which side was clicked.
+            let (on_source, on_target) = match (hit_source, hit_target) {
+                (Some((ds, i)), Some((dt, _))) if ds <= dt => (Some(i), None),
+                (Some((_, i)), None) => (Some(i), None),
+                (_, Some((_, j))) => (None, Some(j)),
+                (None, None) => (None, None),
+            };
+            self.landmark_click(on_source, on_target);
+            return;
+        }
+        let Some(maps) = maps else { return };
         let from_source =
             |i: usize| maps.0.get(i).map(|&j| Pick { on_source: true, source_vertex: i, target_vertex: j });
         let from_target =

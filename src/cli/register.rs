@@ -20,6 +20,11 @@ pub struct RegisterArgs {
     /// to its `tracks/`): source vertex i's position at that frame, pulled on with --track-weight.
     #[arg(long, requires = "guidance")]
     pub tracks: Option<PathBuf>,
+    /// Corresponding points the user picked: two landmark files, line k of one matching line k
+    /// of the other (0-based vertex indices of the files, as the app saves them), used as soft
+    /// constraints at the end of the flow and in the refinement.
+    #[arg(long, num_args = 2, value_names = ["SOURCE_VTS", "TARGET_VTS"])]
+    pub landmarks: Option<Vec<PathBuf>>,
     #[command(flatten)]
     pub flow: FlowArgs,
     #[command(flatten)]
@@ -33,7 +38,7 @@ pub struct RegisterArgs {
 }
 
 pub fn run(args: RegisterArgs) -> Result<()> {
-    let RegisterArgs { source, target, out, guidance, tracks, flow, refine, match_area, inputs } = args;
+    let RegisterArgs { source, target, out, guidance, tracks, landmarks, flow, refine, match_area, inputs } = args;
     let steps = flow.steps;
     let flow = flow.settings();
     let options = RegisterOptions {
@@ -48,6 +53,13 @@ pub fn run(args: RegisterArgs) -> Result<()> {
     let weld = !inputs.no_weld;
     let src = load_shape(&source, weld).map_err(anyhow::Error::msg)?;
     let tgt = load_shape(&target, weld).map_err(anyhow::Error::msg)?;
+    let options = RegisterOptions {
+        landmarks: match landmarks.as_deref() {
+            Some([a, b]) => srif_studio::pipeline::register::landmark_pairs(&src, &tgt, a, b)?,
+            _ => Vec::new(),
+        },
+        ..options
+    };
     let bar = indicatif::ProgressBar::new(steps as u64);
     bar.set_style(
         indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} steps {elapsed_precise} (eta {eta}) {msg}")

@@ -70,6 +70,10 @@ pub struct RunArgs {
     /// warp (0: the clouds alone, as before tracks existed).
     #[arg(long)]
     pub track_weight: Option<f32>,
+    /// Corresponding points the user picked, two landmark files (see `srif register`): soft
+    /// constraints in the flow and the refinement.
+    #[arg(long, num_args = 2, value_names = ["SOURCE_VTS", "TARGET_VTS"])]
+    pub landmarks: Option<Vec<PathBuf>>,
     /// Redo every stage even when its folder is up to date.
     #[arg(long)]
     pub force: bool,
@@ -342,7 +346,12 @@ pub fn run(args: RunArgs) -> Result<()> {
 
     let register_dir = args.out.join("register");
     let refine = RefineSettings::default();
-    let register_key = key_of(&[b"register", splats_key.as_bytes(), &json_bytes(&plan.flow), &json_bytes(&refine)]);
+    let landmark_bytes = match args.landmarks.as_deref() {
+        Some([a, b]) => [read(a)?, b"\n--\n".to_vec(), read(b)?].concat(),
+        _ => Vec::new(),
+    };
+    let register_key =
+        key_of(&[b"register", splats_key.as_bytes(), &json_bytes(&plan.flow), &json_bytes(&refine), &landmark_bytes]);
     reports.push(stage(
         "flow",
         &register_dir,
@@ -357,7 +366,11 @@ pub fn run(args: RunArgs) -> Result<()> {
         |d| {
             let src = load_shape(&args.source, weld).map_err(anyhow::Error::msg)?;
             let tgt = load_shape(&args.target, weld).map_err(anyhow::Error::msg)?;
-            let options = RegisterOptions { flow: plan.flow, guidance: Some(splats_dir.join("guidance")), tracks: Some(splats_dir.join("tracks")), alignment, refine: Some(refine), ..Default::default() };
+            let landmarks = match args.landmarks.as_deref() {
+                Some([a, b]) => srif_studio::pipeline::register::landmark_pairs(&src, &tgt, a, b)?,
+                _ => Vec::new(),
+            };
+            let options = RegisterOptions { flow: plan.flow, guidance: Some(splats_dir.join("guidance")), tracks: Some(splats_dir.join("tracks")), alignment, refine: Some(refine), landmarks, ..Default::default() };
             let b = bar(plan.flow.steps as u64, "flow");
             let r = register(&src, &tgt, &options, d, &mut |p, _| b.set_position(p.step as u64), &cancel)?;
             b.finish_and_clear();

@@ -65,6 +65,9 @@ pub struct ScreenshotArgs {
     /// Click here (x,y in window pixels) before the screenshot: marks a vertex and its match.
     #[arg(long, value_delimiter = ',')]
     pub click: Option<Vec<f32>>,
+    /// Landmark pairs to show (and constrain --flow-steps with): two `.vts` files.
+    #[arg(long, num_args = 2, value_names = ["SOURCE_VTS", "TARGET_VTS"])]
+    pub landmarks: Option<Vec<PathBuf>>,
 }
 
 pub fn run(args: ScreenshotArgs) -> Result<()> {
@@ -91,6 +94,7 @@ pub fn run(args: ScreenshotArgs) -> Result<()> {
         no_weld,
         click,
         no_refine,
+        landmarks,
     } = args;
     if source.is_some() != target.is_some() {
         bail!("give both SRC and TGT, or neither for the demo pair");
@@ -151,6 +155,10 @@ pub fn run(args: ScreenshotArgs) -> Result<()> {
             None => None,
             Some([x, y]) => Some((*x, *y)),
             Some(_) => bail!("--click takes X,Y"),
+        },
+        landmarks: match landmarks.as_deref() {
+            Some([a, b]) => Some((a.clone(), b.clone())),
+            _ => None,
         },
     };
     let (image, errors) = screenshot_with_errors(options, width as f32, height as f32).map_err(anyhow::Error::msg)?;

@@ -41,6 +41,38 @@ pub struct PairData {
     pub geodesics: HeatGeodesics,
     /// (source vertex, its true target vertex).
     pub truth: Vec<(usize, usize)>,
+    /// Per-vertex part labels of both meshes (`NAME.parts` beside landmark files), when given.
+    pub parts: Option<(Vec<String>, Vec<String>)>,
+}
+
+/// A `.parts` file: one label per vertex in the file's order (`#` comments and blank lines
+/// skipped), `count` of them.
+pub fn read_parts(path: &Path, count: usize) -> Result<Vec<String>, EvalError> {
+    let text = std::fs::read_to_string(path).map_err(|e| io_err(path, e))?;
+    let labels: Vec<String> = text
+        .lines()
+        .map(|l| l.split('#').next().unwrap_or("").trim())
+        .filter(|l| !l.is_empty())
+        .map(str::to_string)
+        .collect();
+    if labels.len() != count {
+        return Err(EvalError::Bad(format!(
+            "{}: {} part labels for a mesh of {count} vertices",
+            path.display(),
+            labels.len()
+        )));
+    }
+    Ok(labels)
+}
+
+/// Share of source vertices whose match carries the same part label.
+pub fn part_accuracy(source_parts: &[String], target_parts: &[String], s2t: &[usize]) -> f64 {
+    let hits = s2t
+        .iter()
+        .enumerate()
+        .filter(|&(i, &j)| source_parts.get(i).is_some_and(|a| target_parts.get(j) == Some(a)))
+        .count();
+    hits as f64 / s2t.len().max(1) as f64
 }
 
 pub fn load_pair(spec: &PairSpec, settings: &EvalSettings) -> Result<PairData, EvalError> {
@@ -89,8 +121,16 @@ pub fn load_pair(spec: &PairSpec, settings: &EvalSettings) -> Result<PairData, E
             a.into_iter().zip(b).collect()
         }
     };
+    // Part labels ride with landmark files: NAME.parts beside NAME.vts.
+    let parts = match &spec.truth {
+        GroundTruth::Landmarks { source: ls, target: lt } => {
+            let (ps, pt) = (ls.with_extension("parts"), lt.with_extension("parts"));
+            if ps.is_file() && pt.is_file() { Some((read_parts(&ps, ns)?, read_parts(&pt, nt)?)) } else { None }
+        }
+        _ => None,
+    };
     let geodesics = HeatGeodesics::new(&target, super::HEAT_TIME_FACTOR)?;
-    Ok(PairData { spec: spec.clone(), source, target, geodesics, truth })
+    Ok(PairData { spec: spec.clone(), source, target, geodesics, truth, parts })
 }
 
 /// NaN (no finite error) stored as null in JSON and read back as NaN.
@@ -126,6 +166,9 @@ pub struct MapScore {
     pub missing: usize,
     /// The cumulative error curve at the settings' thresholds.
     pub curve: Vec<f64>,
+    /// Share of source vertices mapped into their own part, when the pair has part labels.
+    #[serde(default)]
+    pub part_accuracy: Option<f64>,
 }
 
 pub fn score_map(
@@ -156,6 +199,7 @@ pub fn score_map(
         cross_component: g.cross_component,
         missing: g.missing,
         curve: cumulative_curve(&g.errors, &settings.thresholds),
+        part_accuracy: data.parts.as_ref().map(|(a, b)| part_accuracy(a, b, s2t)),
     }
 }
 
@@ -214,6 +258,8 @@ pub struct MethodSummary {
     pub bijectivity: Option<f64>,
     pub dirichlet: f64,
     pub curve: Vec<f64>,
+    /// Mean over the pairs with part labels, and how many had them.
+    pub part_accuracy: Option<(f64, usize)>,
 }
 
 pub fn summarise(scores: &[MapScore]) -> Vec<MethodSummary> {
@@ -243,6 +289,10 @@ pub fn summarise(scores: &[MapScore]) -> Vec<MethodSummary> {
                 coverage: mean(&|r| r.coverage),
                 bijectivity: mean_opt(&|r| r.bijectivity),
                 dirichlet: mean(&|r| r.dirichlet),
+                part_accuracy: {
+                    let v: Vec<f64> = rows.iter().filter_map(|r| r.part_accuracy).collect();
+                    (!v.is_empty()).then(|| (v.iter().sum::<f64>() / v.len() as f64, v.len()))
+                },
                 curve,
                 method: m,
             }
@@ -265,11 +315,11 @@ pub fn write_outputs(
     std::fs::create_dir_all(out.join("curves")).map_err(|e| io_err(out, e))?;
     let csv_path = out.join("results.csv");
     let mut csv = String::from(
-        "method,pair,seconds,landmarks,mean_error,median_error,under_0.05,coverage,bijectivity,dirichlet,cross_component,missing\n",
+        "method,pair,seconds,landmarks,mean_error,median_error,under_0.05,coverage,bijectivity,dirichlet,cross_component,missing,part_accuracy\n",
     );
     for s in scores {
         csv += &format!(
-            "{},{},{},{},{:.6},{:.6},{:.4},{:.4},{},{:.4},{},{}\n",
+            "{},{},{},{},{:.6},{:.6},{:.4},{:.4},{},{:.4},{},{},{}\n",
             s.method,
             s.pair,
             fmt_opt(s.seconds, 2),
@@ -281,18 +331,25 @@ pub fn write_outputs(
             fmt_opt(s.bijectivity, 6),
             s.dirichlet,
             s.cross_component,
-            s.missing
+            s.missing,
+            fmt_opt(s.part_accuracy, 4)
         );
     }
     atomic_write(&csv_path, |w| std::io::Write::write_all(w, csv.as_bytes())).map_err(|e| io_err(&csv_path, e))?;
 
     let summary = summarise(scores);
     let mut md = String::from(
-        "| method | pairs | time (s) | mean error | share < 0.05 | coverage | bijectivity | Dirichlet |\n|---|---|---|---|---|---|---|---|\n",
+        "| method | pairs | time (s) | mean error | share < 0.05 | coverage | bijectivity | Dirichlet | right part |\n|---|---|---|---|---|---|---|---|---|\n",
     );
     for m in &summary {
+        let parts = m.part_accuracy.map_or_else(
+            || "-".to_string(),
+            |(a, n)| {
+                if n < m.pairs { format!("{:.1} % ({n} pairs)", 100.0 * a) } else { format!("{:.1} %", 100.0 * a) }
+            },
+        );
         md += &format!(
-            "| {} | {} | {} | {:.4} | {:.1} % | {:.3} | {} | {:.3} |\n",
+            "| {} | {} | {} | {:.4} | {:.1} % | {:.3} | {} | {:.3} | {parts} |\n",
             m.method,
             m.pairs,
             fmt_opt(m.seconds, 1),
@@ -303,11 +360,11 @@ pub fn write_outputs(
             m.dirichlet
         );
     }
-    md += "\nErrors are geodesic distances on the target between the mapped point and the true match, divided by sqrt(area of the target), averaged over the evaluation points of each pair, then over pairs. Coverage: share of target vertices hit by the source-to-target map. Bijectivity: mean round-trip displacement S->T->S and T->S->T over sqrt(area) (0 is a bijection). Dirichlet: energy of the map's target coordinates with the source's cotangent weights, over the target's area.\n\n";
-    md += "| pair | method | time (s) | points | mean error | median | share < 0.05 | coverage | bijectivity | cross-component |\n|---|---|---|---|---|---|---|---|---|---|\n";
+    md += "\nErrors are geodesic distances on the target between the mapped point and the true match, divided by sqrt(area of the target), averaged over the evaluation points of each pair, then over pairs. Coverage: share of target vertices hit by the source-to-target map. Bijectivity: mean round-trip displacement S->T->S and T->S->T over sqrt(area) (0 is a bijection). Dirichlet: energy of the map's target coordinates with the source's cotangent weights, over the target's area. Right part: share of source vertices mapped into the part (head, legs, tail, body, ...) their own label names, on pairs with `.parts` files.\n\n";
+    md += "| pair | method | time (s) | points | mean error | median | share < 0.05 | coverage | bijectivity | cross-component | right part |\n|---|---|---|---|---|---|---|---|---|---|---|\n";
     for s in scores {
         md += &format!(
-            "| {} | {} | {} | {} | {:.4} | {:.4} | {:.1} % | {:.3} | {} | {} |\n",
+            "| {} | {} | {} | {} | {:.4} | {:.4} | {:.1} % | {:.3} | {} | {} | {} |\n",
             s.pair,
             s.method,
             fmt_opt(s.seconds, 1),
@@ -317,7 +374,8 @@ pub fn write_outputs(
             100.0 * s.under_005,
             s.coverage,
             fmt_opt(s.bijectivity, 4),
-            s.cross_component
+            s.cross_component,
+            s.part_accuracy.map_or_else(|| "-".to_string(), |a| format!("{:.1} %", 100.0 * a))
         );
     }
     if !failures.is_empty() {

@@ -133,6 +133,22 @@ pub fn refine_mesh(
     settings: &RefineSettings,
     cancel: &AtomicBool,
 ) -> Option<RefineOutcome> {
+    refine_mesh_with_landmarks(rest, faces, start, target, target_faces, &[], settings, cancel)
+}
+
+/// [`refine_mesh`] with the user's landmark pairs (source vertex, target point) as soft pulls
+/// (ARAP-ICP only; the graph refinement ignores them).
+#[allow(clippy::too_many_arguments)]
+pub fn refine_mesh_with_landmarks(
+    rest: &[Vec3],
+    faces: &[[u32; 3]],
+    start: &[Vec3],
+    target: &[Vec3],
+    target_faces: &[[u32; 3]],
+    landmarks: &[(usize, Vec3)],
+    settings: &RefineSettings,
+    cancel: &AtomicBool,
+) -> Option<RefineOutcome> {
     if settings.method == RefineMethod::Graph || faces.is_empty() || rest.len() != start.len() {
         return refine(start, target, settings, cancel);
     }
@@ -140,7 +156,16 @@ pub fn refine_mesh(
         return None;
     }
     let chamfer_before = crate::geometry::spatial::chamfer_squared(start, target)?;
-    let out = arap_icp::arap_icp(rest, faces, start, target, target_faces, &settings.arap_icp, cancel)?;
+    let out = arap_icp::arap_icp_with_landmarks(
+        rest,
+        faces,
+        start,
+        target,
+        target_faces,
+        landmarks,
+        &settings.arap_icp,
+        cancel,
+    )?;
     let chamfer_after = crate::geometry::spatial::chamfer_squared(&out.positions, target)?;
     Some(RefineOutcome {
         positions: out.positions,

@@ -2,9 +2,9 @@
 //! dense correspondences and the trajectory out, all as files.
 
 use super::flow::weights::FlowWeights;
-use super::flow::{FlowError, FlowSettings, GuidanceCloud, TrainOutcome, TrainProgress, train_flow};
+use super::flow::{FlowError, FlowSettings, GuidanceCloud, TrainOutcome, TrainProgress, train_flow_with_landmarks};
 use super::inputs::Shape;
-use super::refine::{RefineOutcome, RefineSettings, refine_mesh};
+use super::refine::{RefineOutcome, RefineSettings, refine_mesh_with_landmarks};
 use crate::geometry::Mesh;
 use crate::geometry::io::{LoadOptions, PlyEncoding, atomic_write, load_mesh, save_mesh, save_ply};
 use crate::geometry::sampling::{farthest_point_sampling, remove_outliers};
@@ -102,6 +102,35 @@ pub fn load_guidance_with_tracks(
         .collect()
 }
 
+/// Landmark files of a pair (line k of one matches line k of the other; vertex indices of the
+/// files as written, 0-based, or faces + barycentrics, or positions) as vertex pairs of the
+/// meshes as loaded (a welded mesh's vertex for a file vertex merged into it).
+pub fn landmark_pairs(
+    source: &Shape,
+    target: &Shape,
+    source_file: &Path,
+    target_file: &Path,
+) -> Result<Vec<(usize, usize)>, RegisterError> {
+    let read = |shape: &Shape, path: &Path| -> Result<Vec<usize>, RegisterError> {
+        let order = shape.loaded.file_order.as_ref();
+        let file_mesh = order.map_or(&shape.loaded.mesh, |o| &o.file);
+        let file_indices =
+            crate::geometry::io::landmarks::read_landmarks(path, file_mesh, false).map_err(|e| file_err(path, e))?;
+        Ok(file_indices.into_iter().map(|i| order.map_or(i, |o| o.welded_of[i] as usize)).collect())
+    };
+    let (a, b) = (read(source, source_file)?, read(target, target_file)?);
+    if a.len() != b.len() {
+        return Err(RegisterError::BadInput(format!(
+            "{} has {} landmarks but {} has {}: line k of one must match line k of the other",
+            source_file.display(),
+            a.len(),
+            target_file.display(),
+            b.len()
+        )));
+    }
+    Ok(a.into_iter().zip(b).collect())
+}
+
 /// 10-NN outlier filter (mean + 2σ), then farthest point sampling to `count` points.
 pub fn clean_cloud(points: &[Vec3], count: usize) -> Vec<Vec3> {
     let kept: Vec<Vec3> = remove_outliers(points, 10, 2.0).into_iter().map(|i| points[i]).collect();
@@ -164,6 +193,10 @@ pub struct RegisterOptions {
     /// Rescale and recentre the aligned target to the source's surface area and centroid
     /// ([`Alignment::with_matched_area`]) before training.
     pub match_area: bool,
+    /// The user's corresponding points, (source vertex, target vertex) of the meshes as loaded
+    /// (welded when they were welded; [`landmark_pairs`] reads them from files): soft
+    /// constraints at the end of the flow and in the refinement.
+    pub landmarks: Vec<(usize, usize)>,
 }
 
 impl Default for RegisterOptions {
@@ -177,6 +210,7 @@ impl Default for RegisterOptions {
             inference_steps_per_unit: 16,
             refine: Some(RefineSettings::default()),
             match_area: false,
+            landmarks: Vec::new(),
         }
     }
 }
@@ -220,8 +254,27 @@ pub fn register(
         Some(dir) => load_guidance_with_tracks(dir, options.tracks.as_deref(), src.vertex_count())?,
         None => Vec::new(),
     };
-    let outcome =
-        train_flow(&src.positions, &src.faces, &tgt_mesh.positions, &guidance, &options.flow, on_progress, cancel)?;
+    if let Some(&(i, j)) =
+        options.landmarks.iter().find(|&&(i, j)| i >= src.vertex_count() || j >= tgt_mesh.vertex_count())
+    {
+        return Err(RegisterError::BadInput(format!(
+            "landmark pair ({i}, {j}) out of range: the meshes have {} and {} vertices",
+            src.vertex_count(),
+            tgt_mesh.vertex_count()
+        )));
+    }
+    let landmark_ends: Vec<(usize, Vec3)> =
+        options.landmarks.iter().map(|&(i, j)| (i, tgt_mesh.positions[j])).collect();
+    let outcome = train_flow_with_landmarks(
+        &src.positions,
+        &src.faces,
+        &tgt_mesh.positions,
+        &guidance,
+        &landmark_ends,
+        &options.flow,
+        on_progress,
+        cancel,
+    )?;
     let w = &outcome.weights;
     let mut times = options.trajectory_times.clone();
     times.retain(|t| (0.0..=1.0).contains(t));
@@ -233,9 +286,16 @@ pub fn register(
     let trajectory = w.trajectory(&src.positions, &times, options.inference_steps_per_unit);
     let flow_only = trajectory.last().cloned().unwrap_or_default();
     let refinement = match &options.refine {
-        Some(r) if !outcome.cancelled => {
-            refine_mesh(&src.positions, &src.faces, &flow_only, &tgt_mesh.positions, &tgt_mesh.faces, r, cancel)
-        }
+        Some(r) if !outcome.cancelled => refine_mesh_with_landmarks(
+            &src.positions,
+            &src.faces,
+            &flow_only,
+            &tgt_mesh.positions,
+            &tgt_mesh.faces,
+            &landmark_ends,
+            r,
+            cancel,
+        ),
         _ => None,
     };
     let deformed = refinement.as_ref().map_or_else(|| flow_only.clone(), |r| r.positions.clone());
@@ -296,6 +356,8 @@ pub fn register(
         "alignment": alignment,
         "settings": options.flow,
         "guidance_clouds": guidance.len(),
+        "guidance_tracks": guidance.iter().filter(|g| g.track.is_some()).count(),
+        "landmarks": options.landmarks.len(),
         "guidance_times": guidance.iter().map(|g| g.time).collect::<Vec<_>>(),
         "steps_done": outcome.history.len(),
         "cancelled": outcome.cancelled,

@@ -152,6 +152,59 @@ pub fn pipeline_panel(ui: &mut egui::Ui, doc: &Document, jobs: &JobRunner<Docume
     if let Some((before, after, iterations)) = flow.refine_report {
         ui.label(format!("Chamfer {before:.5} -> {after:.5} ({iterations} iterations)"));
     }
+    ui.separator();
+    landmarks_section(ui, doc, out);
+}
+
+/// The user's landmark pairs: picking on or off, the list (each removable), files.
+fn landmarks_section(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
+    use crate::app::files::FilePurpose;
+    use crate::app::landmarks::LandmarkCommand;
+    let pairs = &doc.state.landmarks;
+    ui.label(egui::RichText::new(format!("Landmarks ({})", pairs.len())).strong())
+        .on_hover_text("Corresponding points you pick: soft constraints of the flow and the refinement");
+    let mut picking = doc.landmark_picking;
+    if ui
+        .checkbox(&mut picking, "Pick landmarks")
+        .on_hover_text("Click a point on the source, then its match on the target")
+        .changed()
+    {
+        out.push(Command::Landmarks(LandmarkCommand::SetPicking(picking)));
+    }
+    if let Some(i) = doc.pending_landmark {
+        ui.label(format!("source vertex {i}: now click its match on the target"));
+    }
+    let valid = doc.valid_landmarks();
+    egui::ScrollArea::vertical().id_salt("landmarks").max_height(120.0).show(ui, |ui| {
+        for (k, p) in pairs.iter().enumerate() {
+            ui.horizontal(|ui| {
+                let text = format!("{}: source {} -> target {}", k + 1, p.source, p.target);
+                if valid.contains(p) {
+                    ui.label(text)
+                } else {
+                    ui.weak(format!("{text} (not on these meshes)"))
+                };
+                if ui.small_button("x").on_hover_text("Remove this pair").clicked() {
+                    out.push(Command::Landmarks(LandmarkCommand::Remove(k)));
+                }
+            });
+        }
+    });
+    ui.horizontal(|ui| {
+        if ui.add_enabled(!pairs.is_empty(), egui::Button::new("Clear")).clicked() {
+            out.push(Command::Landmarks(LandmarkCommand::Clear));
+        }
+        if ui
+            .add_enabled(!valid.is_empty(), egui::Button::new("Save .vts…"))
+            .on_hover_text("A folder for landmarks_source.vts and landmarks_target.vts (the files' vertex order)")
+            .clicked()
+        {
+            out.push(Command::PickFile(FilePurpose::SaveLandmarks));
+        }
+        if ui.add_enabled(doc.source.is_some() && doc.target.is_some(), egui::Button::new("Load .vts…")).clicked() {
+            out.push(Command::PickFile(FilePurpose::LoadLandmarks));
+        }
+    });
 }
 
 /// Total loss against step, log scale.

@@ -153,28 +153,45 @@ pub fn viewport_panel(
     if let Err(e) = vp.sync_texture(display_key, display.as_ref().and_then(|d| d.texture.as_ref())) {
         upload_errors.push(e.to_string());
     }
-    let markers_generation = match (doc.picked, &doc.source, &doc.target) {
-        (Some(p), Some(s), Some(t)) => {
-            let sp = doc
-                .shown_source
-                .as_ref()
-                .and_then(|v| v.get(p.source_vertex))
-                .or_else(|| s.normalized.mesh.positions.get(p.source_vertex))
-                .copied();
-            let tp = t.normalized.mesh.positions.get(p.target_vertex).copied();
-            match (sp, tp) {
-                (Some(sp), Some(tp)) => {
-                    // Changes with the pick and with the pose the source marker sits on.
-                    let g = 1
-                        + (p.source_vertex as u64) * 1_000_003
-                        + p.target_vertex as u64
-                        + ((sp.x.to_bits() as u64) << 20);
-                    if let Err(e) = vp.sync_markers(g, Some((&[sp], &[tp]))) {
-                        upload_errors.push(e.to_string());
-                    }
-                    g
+    // Markers: the last pick and its match, every landmark pair, and a landmark waiting for its
+    // target (source side only).
+    let markers_generation = match (&doc.source, &doc.target) {
+        (Some(s), Some(t)) => {
+            let source_at = |i: usize| {
+                doc.shown_source.as_ref().and_then(|v| v.get(i)).or_else(|| s.normalized.mesh.positions.get(i)).copied()
+            };
+            let target_at = |j: usize| t.normalized.mesh.positions.get(j).copied();
+            let mut on_source = Vec::new();
+            let mut on_target = Vec::new();
+            let pairs = doc
+                .picked
+                .map(|p| (p.source_vertex, p.target_vertex))
+                .into_iter()
+                .chain(doc.valid_landmarks().into_iter().map(|l| (l.source, l.target)));
+            for (i, j) in pairs {
+                if let (Some(a), Some(b)) = (source_at(i), target_at(j)) {
+                    on_source.push(a);
+                    on_target.push(b);
                 }
-                _ => 0,
+            }
+            if let Some(a) = doc.pending_landmark.and_then(source_at) {
+                on_source.push(a);
+            }
+            if on_source.is_empty() && on_target.is_empty() {
+                0
+            } else {
+                // Changes with the marked vertices and with the pose the source markers sit on.
+                use std::hash::{Hash, Hasher};
+                let mut h = std::collections::hash_map::DefaultHasher::new();
+                for p in on_source.iter().chain(&on_target) {
+                    p.to_array().map(f32::to_bits).hash(&mut h);
+                }
+                on_source.len().hash(&mut h);
+                let g = h.finish() | 1;
+                if let Err(e) = vp.sync_markers(g, Some((&on_source, &on_target))) {
+                    upload_errors.push(e.to_string());
+                }
+                g
             }
         }
         _ => 0,

@@ -9,7 +9,7 @@ use crate::app::session::{FlowRecord, LoadedSession, SessionSaver};
 use crate::app::stage::{Accepted, Stage, StageSlot, StageWork};
 use crate::geometry::transform::Alignment;
 use crate::pipeline::flow::weights::FlowWeights;
-use crate::pipeline::flow::{FlowSettings, TrainProgress, train_flow};
+use crate::pipeline::flow::{FlowSettings, TrainProgress, train_flow_with_landmarks};
 use crate::pipeline::trajectory::TrajectoryCache;
 use std::sync::Arc;
 use std::sync::mpsc::Sender;
@@ -23,6 +23,19 @@ pub struct FlowKey {
     pub settings: FlowSettings,
     /// The splat result whose clouds guide the flow (its generation), when stage 3 is current.
     pub guidance: Option<u64>,
+    /// A hash of the landmark pairs the flow is constrained by (0: none).
+    pub landmarks: u64,
+}
+
+/// 0 for no pairs, else a hash of the pairs (they change the flow's key).
+pub fn landmarks_hash(pairs: &[crate::app::landmarks::LandmarkPair]) -> u64 {
+    use std::hash::{Hash, Hasher};
+    if pairs.is_empty() {
+        return 0;
+    }
+    let mut h = std::collections::hash_map::DefaultHasher::new();
+    pairs.iter().for_each(|p| (p.source, p.target).hash(&mut h));
+    h.finish() | 1
 }
 
 /// Streamed from the training worker.
@@ -120,6 +133,7 @@ impl Stage for FlowStage {
             alignment: doc.state.alignment,
             settings: doc.state.flow,
             guidance,
+            landmarks: landmarks_hash(&doc.valid_landmarks()),
         })
     }
     fn slot(doc: &Document) -> Option<&StageSlot<Self>> {
@@ -136,6 +150,7 @@ impl Stage for FlowStage {
         let source = s.normalized.mesh.clone();
         let target = t.aligned(&key.alignment).positions;
         let settings = key.settings;
+        let landmarks = doc.landmark_ends();
         let guidance = if key.guidance.is_some() {
             let mut clouds = doc.splats.result.as_ref().map(|r| r.guidance()).unwrap_or_default();
             // Tracks are the splat source's vertices; a source reloaded since has others.
@@ -156,11 +171,12 @@ impl Stage for FlowStage {
                     let _ = tx.send(FlowMessage::Preview(Arc::new(w.clone()), Arc::new(cache)));
                 }
             };
-            let out = train_flow(
+            let out = train_flow_with_landmarks(
                 &source.positions,
                 &source.faces,
                 &target,
                 &guidance,
+                &landmarks,
                 &settings,
                 &mut on_progress,
                 ctl.cancel_flag(),

@@ -7,7 +7,7 @@ use crate::app::document::Document;
 use crate::app::jobs::JobEnd;
 use crate::app::stage::{Accepted, Stage, StageSlot, StageWork};
 use crate::geometry::Mesh;
-use crate::pipeline::refine::{RefineOutcome, RefineSettings, refine_mesh};
+use crate::pipeline::refine::{RefineOutcome, RefineSettings, refine_mesh_with_landmarks};
 use std::sync::Arc;
 use std::sync::mpsc::Sender;
 
@@ -47,14 +47,16 @@ impl Stage for RefineStage {
         // Only positions and faces go to the worker: textures and attributes are not needed.
         let (rest, faces) = (s.normalized.mesh.positions.clone(), s.normalized.mesh.faces.clone());
         let Mesh { positions: target_positions, faces: target_faces, .. } = t.aligned(&doc.state.alignment);
+        let landmarks = doc.landmark_ends();
         Ok(Box::new(move |ctl| {
             let end = cache.sample(1.0);
-            Ok(refine_mesh(
+            Ok(refine_mesh_with_landmarks(
                 &rest,
                 &faces,
                 &end,
                 &target_positions,
                 &target_faces,
+                &landmarks,
                 &RefineSettings::default(),
                 ctl.cancel_flag(),
             ))

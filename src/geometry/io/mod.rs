@@ -10,6 +10,7 @@ use std::io::{BufRead, BufReader, BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 mod gltf;
+pub mod landmarks;
 mod obj;
 mod off;
 mod ply;

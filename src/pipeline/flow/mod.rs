@@ -82,6 +82,9 @@ pub struct FlowSettings {
     /// Weight of the pointwise term (mean squared distance of each training point's state to its
     /// guidance track, per guidance time) against the Chamfer terms; 0 or no tracks: off.
     pub track_weight: f32,
+    /// Weight of the user's landmark pairs at the end of the flow (mean squared distance of each
+    /// constrained source vertex to its target point), like the end Chamfer's.
+    pub landmark_weight: f32,
 }
 
 impl Default for FlowSettings {
@@ -106,6 +109,7 @@ impl Default for FlowSettings {
             stiff_start: 1.0,
             stiff_fraction: 0.5,
             track_weight: 1.0,
+            landmark_weight: 10.0,
         }
     }
 }
@@ -134,6 +138,9 @@ pub struct TrainProgress {
     /// The pointwise track term, summed over the guidance times (0 without tracks).
     #[serde(default)]
     pub track: f32,
+    /// The landmark term at the end (0 without landmarks).
+    #[serde(default)]
+    pub landmarks: f32,
     pub regulariser: f32,
     pub end_time: f32,
     pub learning_rate: f64,
@@ -170,6 +177,29 @@ pub fn train_flow(
     on_progress: &mut dyn FnMut(&TrainProgress, Option<&FlowWeights>),
     cancel: &AtomicBool,
 ) -> Result<TrainOutcome, FlowError> {
+    train_flow_with_landmarks(source, source_faces, target, guidance, &[], settings, on_progress, cancel)
+}
+
+/// [`train_flow`] with soft landmark constraints: (source vertex, where it must end), pulled on at
+/// the end of the flow with `settings.landmark_weight`. Every constrained vertex is a training
+/// point.
+#[allow(clippy::too_many_arguments)]
+pub fn train_flow_with_landmarks(
+    source: &[Vec3],
+    source_faces: &[[u32; 3]],
+    target: &[Vec3],
+    guidance: &[GuidanceCloud],
+    landmarks: &[(usize, Vec3)],
+    settings: &FlowSettings,
+    on_progress: &mut dyn FnMut(&TrainProgress, Option<&FlowWeights>),
+    cancel: &AtomicBool,
+) -> Result<TrainOutcome, FlowError> {
+    if let Some(&(i, q)) = landmarks.iter().find(|&&(i, q)| i >= source.len() || !q.is_finite()) {
+        return Err(FlowError::BadInput(format!(
+            "landmark on source vertex {i} (the source has {}) at {q}: out of range or not finite",
+            source.len()
+        )));
+    }
     if source.len() < 4 || target.len() < 4 {
         return Err(FlowError::BadInput("source and target need at least 4 points each".into()));
     }
@@ -194,10 +224,19 @@ pub fn train_flow(
         )));
     }
     match (settings.trainer, fast::supports(&settings.solver)) {
-        (Trainer::Fast, Some(steps_per_unit)) => {
-            train_flow_fast(source, source_faces, target, guidance, settings, steps_per_unit, on_progress, cancel)
-        }
-        _ => train_flow_burn(source, source_faces, target, guidance, settings, on_progress, cancel),
+        (Trainer::Fast, Some(steps_per_unit)) => train_flow_fast(
+            problem(source, source_faces, target, guidance, landmarks, settings, &device()?),
+            settings,
+            steps_per_unit,
+            on_progress,
+            cancel,
+        ),
+        _ => train_flow_burn(
+            problem(source, source_faces, target, guidance, landmarks, settings, &device()?),
+            settings,
+            on_progress,
+            cancel,
+        ),
     }
 }
 
@@ -210,6 +249,12 @@ struct Problem {
     tracks: Vec<Option<Vec<Vec3>>>,
     times: Vec<f32>,
     neighbourhood: Neighbourhood,
+    /// (training point, where it must end) for the user's landmarks.
+    landmarks: Vec<(usize, Vec3)>,
+}
+
+fn device() -> Result<Device, FlowError> {
+    crate::pipeline::burn_device().map_err(FlowError::BadInput)
 }
 
 fn problem(
@@ -217,6 +262,7 @@ fn problem(
     source_faces: &[[u32; 3]],
     target: &[Vec3],
     guidance: &[GuidanceCloud],
+    landmarks: &[(usize, Vec3)],
     settings: &FlowSettings,
     device: &Device,
 ) -> Problem {
@@ -224,8 +270,19 @@ fn problem(
         farthest_point_sampling(pts, settings.points, 0).into_iter().map(|i| pts[i]).collect()
     };
     let all_vertices = settings.points >= source.len();
-    let train_indices = farthest_point_sampling(source, settings.points, 0);
+    let mut train_indices = farthest_point_sampling(source, settings.points, 0);
+    // A constrained vertex must be trained, or its constraint pulls on nothing.
+    for &(i, _) in landmarks {
+        if !train_indices.contains(&i) {
+            train_indices.push(i);
+        }
+    }
     let train_src: Vec<Vec3> = train_indices.iter().map(|&i| source[i]).collect();
+    let landmarks: Vec<(usize, Vec3)> = if settings.landmark_weight > 0.0 {
+        landmarks.iter().filter_map(|&(i, q)| train_indices.iter().position(|&k| k == i).map(|k| (k, q))).collect()
+    } else {
+        Vec::new()
+    };
     let neighbourhood = if all_vertices && !source_faces.is_empty() {
         Neighbourhood::mesh(&train_src, source_faces, settings.neighbours, device)
     } else {
@@ -247,6 +304,7 @@ fn problem(
         train_src,
         times,
         neighbourhood,
+        landmarks,
     }
 }
 
@@ -277,6 +335,8 @@ impl FastProblem {
             intermediates: &self.intermediates,
             tracks: &self.pb.tracks,
             track_weight: settings.track_weight,
+            landmarks: &self.pb.landmarks,
+            landmark_weight: settings.landmark_weight,
             times: &self.pb.times,
             neighbourhood: &self.pb.neighbourhood,
             arap: settings.regulariser == Regulariser::Arap,
@@ -307,18 +367,15 @@ fn learning_rate(settings: &FlowSettings, step: usize) -> f64 {
 /// Training with the hand-written forward and backward ([`fast`]).
 #[allow(clippy::too_many_arguments)]
 fn train_flow_fast(
-    source: &[Vec3],
-    source_faces: &[[u32; 3]],
-    target: &[Vec3],
-    guidance: &[GuidanceCloud],
+    pb: Problem,
     settings: &FlowSettings,
     steps_per_unit: usize,
     on_progress: &mut dyn FnMut(&TrainProgress, Option<&FlowWeights>),
     cancel: &AtomicBool,
 ) -> Result<TrainOutcome, FlowError> {
     let started = std::time::Instant::now();
-    let device = crate::pipeline::burn_device().map_err(FlowError::BadInput)?;
-    let fp = FastProblem::new(problem(source, source_faces, target, guidance, settings, &device))?;
+    let device = device()?;
+    let fp = FastProblem::new(pb)?;
     let mut batch = fp.batch(settings, steps_per_unit);
     let mut net =
         fast::FastNet::from_weights(&FlowNet::new(settings.hidden, settings.layers, settings.seed, &device).snapshot());
@@ -336,6 +393,7 @@ fn train_flow_fast(
             chamfer_target: lg.chamfer_target,
             chamfer_intermediate: lg.chamfer_intermediate,
             track: lg.track,
+            landmarks: lg.landmarks,
             regulariser: lg.regulariser,
             end_time,
             learning_rate: lr,
@@ -389,6 +447,8 @@ struct BurnProblem {
     target: CloudTarget,
     intermediates: Vec<CloudTarget>,
     tracks: Vec<Option<Tensor<2>>>,
+    /// The landmarks' training points and where they must end.
+    landmark_rows: Option<(Tensor<1, Int>, Tensor<2>)>,
     times: Vec<f32>,
     neighbourhood: Neighbourhood,
 }
@@ -403,6 +463,14 @@ impl BurnProblem {
             target: cloud(pb.target)?,
             intermediates: pb.intermediates.into_iter().map(cloud).collect::<Result<_, _>>()?,
             tracks: pb.tracks.iter().map(|t| t.as_ref().map(|t| points_tensor(t, device))).collect(),
+            landmark_rows: (!pb.landmarks.is_empty()).then(|| {
+                let rows: Vec<i64> = pb.landmarks.iter().map(|&(k, _)| k as i64).collect();
+                let ends: Vec<Vec3> = pb.landmarks.iter().map(|&(_, q)| q).collect();
+                (
+                    Tensor::<1, Int>::from_data(burn::tensor::TensorData::new(rows, [pb.landmarks.len()]), device),
+                    points_tensor(&ends, device),
+                )
+            }),
             times: pb.times,
             neighbourhood: pb.neighbourhood,
         })
@@ -464,6 +532,13 @@ fn burn_loss(
     if let Some(t) = &track {
         total = total + t.clone() * settings.track_weight;
     }
+    let landmarks = bp.landmark_rows.as_ref().map(|(rows, ends)| {
+        let d = ys[last].clone().select(0, rows.clone()) - ends.clone();
+        (d.clone() * d).sum_dim(1).mean()
+    });
+    if let Some(l) = &landmarks {
+        total = total + l.clone() * settings.landmark_weight;
+    }
     let progress = TrainProgress {
         step: 0,
         steps: settings.steps,
@@ -472,6 +547,7 @@ fn burn_loss(
         chamfer_target: scalar(cd_target.detach()),
         chamfer_intermediate: cd_inter.map_or(0.0, |c| scalar(c.detach())),
         track: track.map_or(0.0, |t| scalar(t.detach())),
+        landmarks: landmarks.map_or(0.0, |l| scalar(l.detach())),
         regulariser: reg.map_or(0.0, |r| scalar(r.detach())),
         end_time: scalar(end_time.detach()),
         learning_rate: 0.0,
@@ -482,20 +558,17 @@ fn burn_loss(
 
 /// Training through burn's autodiff (the reference path); [`train_flow`] checks the inputs.
 fn train_flow_burn(
-    source: &[Vec3],
-    source_faces: &[[u32; 3]],
-    target: &[Vec3],
-    guidance: &[GuidanceCloud],
+    pb: Problem,
     settings: &FlowSettings,
     on_progress: &mut dyn FnMut(&TrainProgress, Option<&FlowWeights>),
     cancel: &AtomicBool,
 ) -> Result<TrainOutcome, FlowError> {
     let started = std::time::Instant::now();
-    let device = crate::pipeline::burn_device().map_err(FlowError::BadInput)?.autodiff();
+    let device = device()?.autodiff();
     // In an Option because burn's optimiser takes the network by value and hands back the new one.
     let mut net = Some(FlowNet::new(settings.hidden, settings.layers, settings.seed, &device));
     let mut optimizer = AdamConfig::new().with_epsilon(1e-8).init();
-    let bp = BurnProblem::new(problem(source, source_faces, target, guidance, settings, &device), &device)?;
+    let bp = BurnProblem::new(pb, &device)?;
     let (history, cancelled) = training_loop(settings, on_progress, cancel, &mut |step, lr, preview| {
         let current = net.take().ok_or_else(|| FlowError::BadInput("the network was lost in a failed step".into()))?;
         let at_step = FlowSettings { regulariser_weight: regulariser_weight(settings, step), ..*settings };
@@ -523,17 +596,18 @@ pub fn compare_gradients(
     source_faces: &[[u32; 3]],
     target: &[Vec3],
     guidance: &[GuidanceCloud],
+    landmarks: &[(usize, Vec3)],
     settings: &FlowSettings,
 ) -> Result<((TrainProgress, Vec<f32>), fast::LossAndGradient), FlowError> {
     let device = crate::pipeline::burn_device().map_err(FlowError::BadInput)?.autodiff();
     let net = FlowNet::from_weights(weights, &device);
-    let bp = BurnProblem::new(problem(source, source_faces, target, guidance, settings, &device), &device)?;
+    let bp = BurnProblem::new(problem(source, source_faces, target, guidance, landmarks, settings, &device), &device)?;
     let (total, progress) = burn_loss(&net, &bp, settings)?;
     let grads = total.backward();
     let burn_grad = net.flat_gradient(&grads);
     let steps_per_unit =
         fast::supports(&settings.solver).ok_or_else(|| FlowError::BadInput("the fast path runs RK4 only".into()))?;
-    let fp = FastProblem::new(problem(source, source_faces, target, guidance, settings, &device))?;
+    let fp = FastProblem::new(problem(source, source_faces, target, guidance, landmarks, settings, &device))?;
     let fast_result =
         fast::loss_and_gradient(&fast::FastNet::from_weights(weights), &fp.batch(settings, steps_per_unit));
     Ok(((progress, burn_grad), fast_result))

@@ -49,6 +49,9 @@ pub struct ArapIcpSettings {
     pub max_pull: f32,
     /// A stage ends early once a round moves the vertices less than this on average.
     pub settle_distance: f64,
+    /// Weight of each user landmark's pull (its source vertex to its target point) against one
+    /// vertex's closest-point pull: a landmark is a few vertices' say against thousands.
+    pub landmark_weight: f64,
 }
 
 impl Default for ArapIcpSettings {
@@ -61,6 +64,7 @@ impl Default for ArapIcpSettings {
             reverse_weight: 1.0,
             max_pull: 0.3,
             settle_distance: 1e-5,
+            landmark_weight: 50.0,
         }
     }
 }
@@ -97,6 +101,23 @@ pub fn arap_icp(
     start: &[Vec3],
     target: &[Vec3],
     target_faces: &[[u32; 3]],
+    settings: &ArapIcpSettings,
+    cancel: &AtomicBool,
+) -> Option<ArapIcpOutcome> {
+    arap_icp_with_landmarks(rest, faces, start, target, target_faces, &[], settings, cancel)
+}
+
+/// [`arap_icp`] with soft landmark pulls: (source vertex, target point), each weighing
+/// `settings.landmark_weight` in every round, whatever its distance (a landmark the user set is
+/// not an outlier). Out-of-range vertices are skipped.
+#[allow(clippy::too_many_arguments)]
+pub fn arap_icp_with_landmarks(
+    rest: &[Vec3],
+    faces: &[[u32; 3]],
+    start: &[Vec3],
+    target: &[Vec3],
+    target_faces: &[[u32; 3]],
+    landmarks: &[(usize, Vec3)],
     settings: &ArapIcpSettings,
     cancel: &AtomicBool,
 ) -> Option<ArapIcpOutcome> {
@@ -140,6 +161,10 @@ pub fn arap_icp(
                 }
                 diag[i] += 1.0;
                 rhs[i] += c.point.as_dvec3();
+            }
+            for &(i, q) in landmarks.iter().filter(|(i, q)| *i < n && q.is_finite()) {
+                diag[i] += settings.landmark_weight;
+                rhs[i] += q.as_dvec3() * settings.landmark_weight;
             }
             let current_surface = SurfaceIndex::new(&now, faces)?;
             for (q, c) in target.iter().zip(current_surface.closest_all(target)) {

@@ -15,6 +15,8 @@ pub struct LossAndGradient {
     pub chamfer_intermediate: f32,
     /// The pointwise track term summed over the intermediates that have a track.
     pub track: f32,
+    /// The landmark term at the end.
+    pub landmarks: f32,
     pub regulariser: f32,
     pub gradient: Vec<f32>,
     pub evaluations: usize,
@@ -67,6 +69,18 @@ fn track_term(pred: &[Vec3], target: &[Vec3], weight: f32, grad: &mut [Vec3]) ->
     (e / n as f64) as f32
 }
 
+/// Mean squared distance of the constrained points to their ends, adding `weight` x its gradient.
+fn landmark_term(pred: &[Vec3], landmarks: &[(usize, Vec3)], weight: f32, grad: &mut [Vec3]) -> f32 {
+    let n = landmarks.len().max(1) as f32;
+    let mut e = 0.0f64;
+    for &(i, q) in landmarks {
+        let d = pred[i] - q;
+        e += d.length_squared() as f64;
+        grad[i] += weight * 2.0 * d / n;
+    }
+    (e / n as f64) as f32
+}
+
 /// The ARAP (or edge) energy of `x` over `nb`, adding `weight` x its gradient.
 fn regulariser(x: &[Vec3], nb: &Neighbourhood, arap: bool, weight: f32, grad: &mut [Vec3]) -> f32 {
     let n = nb.point_count().max(1) as f32;
@@ -100,6 +114,9 @@ pub struct Batch<'a> {
     /// Per intermediate, each point's target position (a track through the morph), or None.
     pub tracks: &'a [Option<Vec<Vec3>>],
     pub track_weight: f32,
+    /// (point, where it must end): soft constraints at the last state.
+    pub landmarks: &'a [(usize, Vec3)],
+    pub landmark_weight: f32,
     /// Output times: 0, the intermediates', 1.
     pub times: &'a [f32],
     pub neighbourhood: &'a Neighbourhood,
@@ -163,6 +180,9 @@ pub fn loss_and_gradient_in(net: &FastNet, batch: &Batch, workspace: &mut Worksp
             let cd = if k == 0 {
                 chamfer(&ys[k], batch.source_target, batch.end_weight, &mut g)
             } else if k == last {
+                if !batch.landmarks.is_empty() {
+                    track = landmark_term(&ys[k], batch.landmarks, batch.landmark_weight, &mut g);
+                }
                 chamfer(&ys[k], batch.target, batch.end_weight, &mut g)
             } else {
                 if let Some(Some(t)) = batch.tracks.get(k - 1) {
@@ -175,7 +195,9 @@ pub fn loss_and_gradient_in(net: &FastNet, batch: &Batch, workspace: &mut Worksp
         })
         .collect();
     let mut grad = vec![0.0f32; lay.len];
-    let track_sum: f32 = per_state.iter().map(|s| s.3).sum();
+    // The last state's fourth slot holds the landmark term, the others their track terms.
+    let track_sum: f32 = per_state[..last].iter().map(|s| s.3).sum();
+    let landmark_term_value = per_state[last].3;
     let (mut cd_src, mut cd_tgt, mut cd_inter, mut reg_sum) = (0.0, 0.0, 0.0, 0.0);
     for (k, (cd, reg, _, _)) in per_state.iter().enumerate() {
         if k == 0 {
@@ -262,11 +284,13 @@ pub fn loss_and_gradient_in(net: &FastNet, batch: &Batch, workspace: &mut Worksp
         total: batch.end_weight * (cd_src + cd_tgt)
             + cd_inter
             + batch.regulariser_weight * reg_mean
-            + batch.track_weight * track_sum,
+            + batch.track_weight * track_sum
+            + batch.landmark_weight * landmark_term_value,
         chamfer_source: cd_src,
         chamfer_target: cd_tgt,
         chamfer_intermediate: cd_inter,
         track: track_sum,
+        landmarks: landmark_term_value,
         regulariser: reg_mean,
         gradient: grad,
         evaluations,
