@@ -510,7 +510,7 @@ fn tracks_through_known_in_betweens_give_the_turn_that_clouds_cannot_see() {
         [0.25f32, 0.5, 0.75].iter().map(|&s| GuidanceCloud { time: s, points: in_between(s), track: None }).collect();
     let tracked: Vec<GuidanceCloud> =
         clouds.iter().map(|g| GuidanceCloud { track: Some(in_between(g.time)), ..g.clone() }).collect();
-    let settings = FlowSettings { learning_rate: 5e-3, ..quick_settings(200, 400) };
+    let settings = FlowSettings { learning_rate: 5e-3, track_weight: 1.0, ..quick_settings(200, 400) };
     let error = |guidance: &[GuidanceCloud]| {
         let out = train_flow(src, &sphere.faces, &truth, guidance, &settings, &mut |_, _| {}, &AtomicBool::new(false))
             .unwrap();
@@ -581,4 +581,42 @@ fn picked_landmarks_turn_the_registration_and_bad_files_are_refused() {
     let o = register("bad", &[&la, &far]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("far.vts") && err.contains("out of range"), "{err}");
+}
+
+/// The splat warp's own correspondence as soft landmarks: the last track (highest frame number,
+/// not the directory's order), at spread source vertices, snapped to the target's vertices.
+#[test]
+fn warp_landmarks_come_from_the_last_track_snapped_to_the_target() {
+    use srif_studio::pipeline::register::warp_landmark_ends;
+    let dir = tempfile::tempdir().unwrap();
+    let sphere = srif_studio::geometry::primitives::icosphere(2);
+    let src = sphere.positions.clone();
+    let shifted =
+        |d: f32| Mesh { positions: src.iter().map(|&p| p + Vec3::new(d, 0.0, 0.0)).collect(), ..sphere.clone() };
+    // frame10 is the last (a name sort would put it before frame9); the target is the sphere
+    // moved by 1, the last track nearly there.
+    for (name, d) in [("frame00.ply", 0.0), ("frame9.ply", 0.5), ("frame10.ply", 0.98)] {
+        save_ply(&shifted(d), &dir.path().join(name), PlyEncoding::BinaryLittleEndian).unwrap();
+    }
+    let target = shifted(1.0).positions;
+    let pairs = warp_landmark_ends(dir.path(), &src, &target, 30).unwrap();
+    assert_eq!(pairs.len(), 30);
+    for &(i, q) in &pairs {
+        assert!(target.contains(&q), "snapped to a target vertex");
+        assert!(q.distance(target[i]) < 1e-6, "vertex {i}: its own moved copy, {q} vs {}", target[i]);
+    }
+    let mut seen: Vec<usize> = pairs.iter().map(|p| p.0).collect();
+    seen.sort();
+    seen.dedup();
+    assert_eq!(seen.len(), 30, "spread over distinct vertices");
+    // A track of the wrong size is refused by name; no tracks folder gives no pairs.
+    save_ply(
+        &Mesh { positions: src[..10].to_vec(), ..Default::default() },
+        &dir.path().join("frame11.ply"),
+        PlyEncoding::BinaryLittleEndian,
+    )
+    .unwrap();
+    let err = warp_landmark_ends(dir.path(), &src, &target, 30).unwrap_err().to_string();
+    assert!(err.contains("frame11.ply"), "{err}");
+    assert!(warp_landmark_ends(&dir.path().join("none"), &src, &target, 30).unwrap().is_empty());
 }

@@ -68,7 +68,19 @@ fn run_resumes_and_redoes_only_what_is_damaged() {
     let (first, _) = run(&out);
     let names: Vec<String> = statuses(&first).into_iter().map(|(n, s)| format!("{n}:{s}")).collect();
     assert_eq!(names, ["views:ran", "morph:ran", "splats:ran", "flow:ran"]);
+    // `srif status` reads the folder back: every stage done, with its key and figures.
+    let status = Command::new(env!("CARGO_BIN_EXE_srif")).arg("status").arg(&out).output().expect("srif status");
+    let text = String::from_utf8_lossy(&status.stdout);
+    assert!(status.status.success(), "{text}");
+    for stage in ["views", "morph", "splats", "flow"] {
+        let line =
+            text.lines().find(|l| l.trim_start().starts_with(stage)).unwrap_or_else(|| panic!("{stage}: {text}"));
+        assert!(line.contains("done") && line.contains("key "), "{line}");
+    }
+    assert!(text.contains("psnr_mean"), "the splat figures are shown: {text}");
     for f in [
+        "splats/tracks/frame00.ply",
+        "splats/tracks/frame03.ply",
         "views/cameras.json",
         "morph/morph.json",
         "splats/model.safetensors",

@@ -102,7 +102,7 @@ pub struct FlowArgs {
     pub stiff_start: Option<f32>,
     #[arg(long)]
     pub stiff_fraction: Option<f32>,
-    /// Weight of the pointwise pull of each vertex to its guidance track (0: off; default 1).
+    /// Weight of the pointwise pull of each vertex to its guidance track (default 0: off).
     #[arg(long)]
     pub track_weight: Option<f32>,
     /// Adaptive Dormand–Prince instead of RK4 with 8 steps.

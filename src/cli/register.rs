@@ -20,6 +20,10 @@ pub struct RegisterArgs {
     /// to its `tracks/`): source vertex i's position at that frame, pulled on with --track-weight.
     #[arg(long, requires = "guidance")]
     pub tracks: Option<PathBuf>,
+    /// With --tracks: this many source vertices whose warp at the last frame (snapped to the
+    /// target) become soft landmarks of the flow's end and the refinement (0: off).
+    #[arg(long, default_value_t = 0)]
+    pub warp_landmarks: usize,
     /// Corresponding points the user picked: two landmark files, line k of one matching line k
     /// of the other (0-based vertex indices of the files, as the app saves them), used as soft
     /// constraints at the end of the flow and in the refinement.
@@ -38,13 +42,26 @@ pub struct RegisterArgs {
 }
 
 pub fn run(args: RegisterArgs) -> Result<()> {
-    let RegisterArgs { source, target, out, guidance, tracks, landmarks, flow, refine, match_area, inputs } = args;
+    let RegisterArgs {
+        source,
+        target,
+        out,
+        guidance,
+        tracks,
+        warp_landmarks,
+        landmarks,
+        flow,
+        refine,
+        match_area,
+        inputs,
+    } = args;
     let steps = flow.steps;
     let flow = flow.settings();
     let options = RegisterOptions {
         flow,
         guidance,
         tracks,
+        warp_landmarks,
         alignment: inputs.alignment()?,
         refine: refine.settings(),
         match_area,

@@ -67,13 +67,17 @@ pub struct RunArgs {
     #[arg(long)]
     pub flow_hidden: Option<usize>,
     /// Weight of the flow's pull of each source vertex to its track through the splat model's
-    /// warp (0: the clouds alone, as before tracks existed).
+    /// warp at the interior frames (default 0: the clouds alone).
     #[arg(long)]
     pub track_weight: Option<f32>,
     /// Corresponding points the user picked, two landmark files (see `srif register`): soft
     /// constraints in the flow and the refinement.
     #[arg(long, num_args = 2, value_names = ["SOURCE_VTS", "TARGET_VTS"])]
     pub landmarks: Option<Vec<PathBuf>>,
+    /// Source vertices whose splat warp at the last frame (snapped to the target) become soft
+    /// landmarks of the flow's end and the refinement (0: off).
+    #[arg(long, default_value_t = 200)]
+    pub warp_landmarks: usize,
     /// Redo every stage even when its folder is up to date.
     #[arg(long)]
     pub force: bool,
@@ -370,7 +374,7 @@ pub fn run(args: RunArgs) -> Result<()> {
                 Some([a, b]) => srif_studio::pipeline::register::landmark_pairs(&src, &tgt, a, b)?,
                 _ => Vec::new(),
             };
-            let options = RegisterOptions { flow: plan.flow, guidance: Some(splats_dir.join("guidance")), tracks: Some(splats_dir.join("tracks")), alignment, refine: Some(refine), landmarks, ..Default::default() };
+            let options = RegisterOptions { flow: plan.flow, guidance: Some(splats_dir.join("guidance")), tracks: Some(splats_dir.join("tracks")), alignment, refine: Some(refine), landmarks, warp_landmarks: args.warp_landmarks, ..Default::default() };
             let b = bar(plan.flow.steps as u64, "flow");
             let r = register(&src, &tgt, &options, d, &mut |p, _| b.set_position(p.step as u64), &cancel)?;
             b.finish_and_clear();
@@ -403,5 +407,67 @@ pub fn run(args: RunArgs) -> Result<()> {
         register_dir.join("registered.obj").display(),
         path.display()
     );
+    Ok(())
+}
+
+#[derive(clap::Args)]
+pub struct StatusArgs {
+    /// A `srif run` folder or an app session folder.
+    pub dir: PathBuf,
+}
+
+/// The stage folders of a run, in pipeline order, with the names `srif run` reports them by.
+const RUN_STAGES: [(&str, &str); 4] =
+    [("views", "views"), ("morph", "morph"), ("splats", "splats"), ("flow", "register")];
+
+/// `srif status DIR`: each stage's status, key and figures, for a run folder or a session.
+pub fn status(args: StatusArgs) -> Result<()> {
+    let dir = &args.dir;
+    anyhow::ensure!(dir.is_dir(), "{}: not a folder", dir.display());
+    let session_file = dir.join("session.json");
+    if session_file.is_file() {
+        let text =
+            std::fs::read_to_string(&session_file).with_context(|| format!("reading {}", session_file.display()))?;
+        let doc: serde_json::Value =
+            serde_json::from_str(&text).with_context(|| format!("{}: not JSON", session_file.display()))?;
+        println!("{}: app session ({})", dir.display(), doc["format"].as_str().unwrap_or("?"));
+        for (role, key) in [("source", "source"), ("target", "target")] {
+            println!("  {role}: {}", doc[key]["path"].as_str().unwrap_or("-"));
+        }
+        let skip = ["format", "saved_unix_seconds", "source", "target", "state", "files"];
+        let stages: Vec<&String> =
+            doc.as_object().map(|o| o.keys().filter(|k| !skip.contains(&k.as_str())).collect()).unwrap_or_default();
+        for stage in ["views", "morph", "splats", "flow"] {
+            let done = stages.iter().any(|k| k.as_str() == stage);
+            println!("  {stage:<7} {}", if done { "saved" } else { "not saved" });
+        }
+        let landmarks = doc["state"]["landmarks"].as_array().map_or(0, Vec::len);
+        if landmarks > 0 {
+            println!("  landmarks: {landmarks} pairs");
+        }
+        return Ok(());
+    }
+    let report: Option<serde_json::Value> =
+        std::fs::read_to_string(dir.join("report.json")).ok().and_then(|t| serde_json::from_str(&t).ok());
+    let figures = |name: &str| -> Option<serde_json::Value> {
+        report.as_ref()?["stages"].as_array()?.iter().find(|s| s["stage"] == name).map(|s| s["figures"].clone())
+    };
+    println!("{}: srif run folder", dir.display());
+    for (name, folder) in RUN_STAGES {
+        let stage_dir = dir.join(folder);
+        let record: Option<serde_json::Value> =
+            std::fs::read_to_string(stage_dir.join("stage.json")).ok().and_then(|t| serde_json::from_str(&t).ok());
+        let line = match (&record, stage_dir.is_dir()) {
+            (Some(r), _) => format!(
+                "done     key {}  {:.1} s{}",
+                r["key"].as_str().map_or("?", |k| &k[..k.len().min(12)]),
+                r["seconds"].as_f64().unwrap_or(0.0),
+                figures(name).map_or(String::new(), |f| format!("  {f}"))
+            ),
+            (None, true) => "incomplete (no stage.json: `srif run` redoes it)".to_string(),
+            (None, false) => "not run".to_string(),
+        };
+        println!("  {name:<7} {line}");
+    }
     Ok(())
 }

@@ -131,6 +131,30 @@ pub fn landmark_pairs(
     Ok(a.into_iter().zip(b).collect())
 }
 
+/// The last track of a tracks folder (the highest frame number: the warp at the end of the
+/// morph) at `count` source vertices spread by farthest point sampling, each snapped to its
+/// nearest target vertex: (source vertex, target point) pairs. None found: no pairs.
+pub fn warp_landmark_ends(
+    tracks: &Path,
+    source: &[Vec3],
+    target: &[Vec3],
+    count: usize,
+) -> Result<Vec<(usize, Vec3)>, RegisterError> {
+    let Ok(entries) = std::fs::read_dir(tracks) else { return Ok(Vec::new()) };
+    let last = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().and_then(|e| e.to_str()).is_some_and(|e| e.eq_ignore_ascii_case("ply")))
+        .filter_map(|p| frame_number(p.file_name()?.to_str()?).map(|f| (f, p)))
+        .max();
+    let Some((_, path)) = last else { return Ok(Vec::new()) };
+    let end = load_mesh(&path, &LoadOptions::default()).map_err(|e| file_err(&path, e))?.mesh.positions;
+    if end.len() != source.len() || end.iter().any(|p| !p.is_finite()) {
+        return Err(file_err(&path, format!("a track needs {} finite points, it has {}", source.len(), end.len())));
+    }
+    let Some(index) = PointIndex::new(target) else { return Ok(Vec::new()) };
+    Ok(farthest_point_sampling(source, count, 0).into_iter().map(|i| (i, target[index.nearest(end[i]).0])).collect())
+}
+
 /// 10-NN outlier filter (mean + 2σ), then farthest point sampling to `count` points.
 pub fn clean_cloud(points: &[Vec3], count: usize) -> Vec<Vec3> {
     let kept: Vec<Vec3> = remove_outliers(points, 10, 2.0).into_iter().map(|i| points[i]).collect();
@@ -197,6 +221,10 @@ pub struct RegisterOptions {
     /// (welded when they were welded; [`landmark_pairs`] reads them from files): soft
     /// constraints at the end of the flow and in the refinement.
     pub landmarks: Vec<(usize, usize)>,
+    /// With tracks: this many source vertices (farthest point sampling) whose track at the last
+    /// frame, snapped to the nearest target vertex, become soft landmarks of the flow's end and
+    /// of the refinement, the splat warp's own correspondence (0: off).
+    pub warp_landmarks: usize,
 }
 
 impl Default for RegisterOptions {
@@ -211,6 +239,7 @@ impl Default for RegisterOptions {
             refine: Some(RefineSettings::default()),
             match_area: false,
             landmarks: Vec::new(),
+            warp_landmarks: 0,
         }
     }
 }
@@ -263,8 +292,13 @@ pub fn register(
             tgt_mesh.vertex_count()
         )));
     }
-    let landmark_ends: Vec<(usize, Vec3)> =
+    let mut landmark_ends: Vec<(usize, Vec3)> =
         options.landmarks.iter().map(|&(i, j)| (i, tgt_mesh.positions[j])).collect();
+    let warp_pairs = match (&options.tracks, options.warp_landmarks) {
+        (Some(dir), n) if n > 0 => warp_landmark_ends(dir, &src.positions, &tgt_mesh.positions, n)?,
+        _ => Vec::new(),
+    };
+    landmark_ends.extend(warp_pairs.iter().copied());
     let outcome = train_flow_with_landmarks(
         &src.positions,
         &src.faces,
@@ -358,6 +392,7 @@ pub fn register(
         "guidance_clouds": guidance.len(),
         "guidance_tracks": guidance.iter().filter(|g| g.track.is_some()).count(),
         "landmarks": options.landmarks.len(),
+        "warp_landmarks": warp_pairs.len(),
         "guidance_times": guidance.iter().map(|g| g.time).collect::<Vec<_>>(),
         "steps_done": outcome.history.len(),
         "cancelled": outcome.cancelled,

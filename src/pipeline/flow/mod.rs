@@ -80,7 +80,8 @@ pub struct FlowSettings {
     pub stiff_start: f32,
     pub stiff_fraction: f32,
     /// Weight of the pointwise term (mean squared distance of each training point's state to its
-    /// guidance track, per guidance time) against the Chamfer terms; 0 or no tracks: off.
+    /// guidance track, per guidance time) against the Chamfer terms; 0 (the default) or no
+    /// tracks: off.
     pub track_weight: f32,
     /// Weight of the user's landmark pairs at the end of the flow (mean squared distance of each
     /// constrained source vertex to its target point), like the end Chamfer's.
@@ -108,7 +109,9 @@ impl Default for FlowSettings {
             trainer: Trainer::Fast,
             stiff_start: 1.0,
             stiff_fraction: 0.5,
-            track_weight: 1.0,
+            // Off by default: on the cross-category benchmark the tracks did not move the result
+            // (BENCHMARKS.md, issue #26); the warp's end correspondence does (warp landmarks).
+            track_weight: 0.0,
             landmark_weight: 10.0,
         }
     }
