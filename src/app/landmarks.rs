@@ -83,6 +83,20 @@ impl Document {
         self.valid_landmarks().into_iter().filter_map(|p| aligned.get(p.target).map(|&q| (p.source, q))).collect()
     }
 
+    /// The splat warp's end correspondence as soft landmarks, as `srif run` takes them: the
+    /// source as the splats carried it to the last frame, at spread vertices, snapped to the
+    /// aligned target. Empty without a splat result with tracks.
+    pub fn warp_landmark_ends(&self) -> Vec<(usize, glam::Vec3)> {
+        let (Some(s), Some(t)) = (&self.source, &self.target) else { return Vec::new() };
+        let Some(end) = self.splats.result.as_ref().and_then(|r| r.tracks.frames.last()) else { return Vec::new() };
+        crate::pipeline::register::warp_landmark_pairs(
+            end,
+            &s.normalized.mesh.positions,
+            &t.aligned(&self.state.alignment).positions,
+            crate::pipeline::register::DEFAULT_WARP_LANDMARKS,
+        )
+    }
+
     pub fn landmark_command(&mut self, c: LandmarkCommand) {
         match c {
             LandmarkCommand::SetPicking(on) => {

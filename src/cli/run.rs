@@ -76,7 +76,7 @@ pub struct RunArgs {
     pub landmarks: Option<Vec<PathBuf>>,
     /// Source vertices whose splat warp at the last frame (snapped to the target) become soft
     /// landmarks of the flow's end and the refinement (0: off).
-    #[arg(long, default_value_t = 200)]
+    #[arg(long, default_value_t = srif_studio::pipeline::register::DEFAULT_WARP_LANDMARKS)]
     pub warp_landmarks: usize,
     /// Redo every stage even when its folder is up to date.
     #[arg(long)]

@@ -151,9 +151,21 @@ pub fn warp_landmark_ends(
     if end.len() != source.len() || end.iter().any(|p| !p.is_finite()) {
         return Err(file_err(&path, format!("a track needs {} finite points, it has {}", source.len(), end.len())));
     }
-    let Some(index) = PointIndex::new(target) else { return Ok(Vec::new()) };
-    Ok(farthest_point_sampling(source, count, 0).into_iter().map(|i| (i, target[index.nearest(end[i]).0])).collect())
+    Ok(warp_landmark_pairs(&end, source, target, count))
 }
+
+/// `count` source vertices spread by farthest point sampling, each with the target vertex
+/// nearest to where `end` (the source's vertices as the warp leaves them) puts it.
+pub fn warp_landmark_pairs(end: &[Vec3], source: &[Vec3], target: &[Vec3], count: usize) -> Vec<(usize, Vec3)> {
+    let Some(index) = PointIndex::new(target) else { return Vec::new() };
+    if end.len() != source.len() {
+        return Vec::new();
+    }
+    farthest_point_sampling(source, count, 0).into_iter().map(|i| (i, target[index.nearest(end[i]).0])).collect()
+}
+
+/// How many warp landmarks `srif run` and the app take when the splats are current.
+pub const DEFAULT_WARP_LANDMARKS: usize = 200;
 
 /// 10-NN outlier filter (mean + 2σ), then farthest point sampling to `count` points.
 pub fn clean_cloud(points: &[Vec3], count: usize) -> Vec<Vec3> {

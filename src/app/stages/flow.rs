@@ -150,7 +150,10 @@ impl Stage for FlowStage {
         let source = s.normalized.mesh.clone();
         let target = t.aligned(&key.alignment).positions;
         let settings = key.settings;
-        let landmarks = doc.landmark_ends();
+        let mut landmarks = doc.landmark_ends();
+        if key.guidance.is_some() {
+            landmarks.extend(doc.warp_landmark_ends());
+        }
         let guidance = if key.guidance.is_some() {
             let mut clouds = doc.splats.result.as_ref().map(|r| r.guidance()).unwrap_or_default();
             // Tracks are the splat source's vertices; a source reloaded since has others.

@@ -47,7 +47,11 @@ impl Stage for RefineStage {
         // Only positions and faces go to the worker: textures and attributes are not needed.
         let (rest, faces) = (s.normalized.mesh.positions.clone(), s.normalized.mesh.faces.clone());
         let Mesh { positions: target_positions, faces: target_faces, .. } = t.aligned(&doc.state.alignment);
-        let landmarks = doc.landmark_ends();
+        // The flow's own constraints: the user's pairs, and the splat warp's when it guided it.
+        let mut landmarks = doc.landmark_ends();
+        if doc.flow.result_key.is_some_and(|k| k.guidance.is_some()) {
+            landmarks.extend(doc.warp_landmark_ends());
+        }
         Ok(Box::new(move |ctl| {
             let end = cache.sample(1.0);
             Ok(refine_mesh_with_landmarks(
