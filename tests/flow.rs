@@ -619,4 +619,12 @@ fn warp_landmarks_come_from_the_last_track_snapped_to_the_target() {
     let err = warp_landmark_ends(dir.path(), &src, &target, 30).unwrap_err().to_string();
     assert!(err.contains("frame11.ply"), "{err}");
     assert!(warp_landmark_ends(&dir.path().join("none"), &src, &target, 30).unwrap().is_empty());
+    // The gate reads the splat report beside the tracks folder: the last frame's worst view.
+    use srif_studio::pipeline::register::last_frame_iou;
+    let splats = tempfile::tempdir().unwrap();
+    let tracks = splats.path().join("tracks");
+    std::fs::create_dir_all(&tracks).unwrap();
+    assert_eq!(last_frame_iou(&tracks), None, "no report: no gate");
+    std::fs::write(splats.path().join("report.json"), r#"{"mask_iou_min_per_frame": [0.95, 0.8, 0.79]}"#).unwrap();
+    assert_eq!(last_frame_iou(&tracks), Some(0.79));
 }

@@ -88,7 +88,13 @@ impl Document {
     /// aligned target. Empty without a splat result with tracks.
     pub fn warp_landmark_ends(&self) -> Vec<(usize, glam::Vec3)> {
         let (Some(s), Some(t)) = (&self.source, &self.target) else { return Vec::new() };
-        let Some(end) = self.splats.result.as_ref().and_then(|r| r.tracks.frames.last()) else { return Vec::new() };
+        let Some(result) = self.splats.result.as_ref() else { return Vec::new() };
+        let Some(end) = result.tracks.frames.last() else { return Vec::new() };
+        // Only a fit that reproduces the last frame's silhouettes (see DEFAULT_WARP_MIN_IOU).
+        let iou = result.report["mask_iou_min_per_frame"].as_array().and_then(|a| a.last()).and_then(|v| v.as_f64());
+        if iou.is_some_and(|iou| (iou as f32) < crate::pipeline::register::DEFAULT_WARP_MIN_IOU) {
+            return Vec::new();
+        }
         crate::pipeline::register::warp_landmark_pairs(
             end,
             &s.normalized.mesh.positions,

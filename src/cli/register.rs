@@ -24,6 +24,10 @@ pub struct RegisterArgs {
     /// target) become soft landmarks of the flow's end and the refinement (0: off).
     #[arg(long, default_value_t = 0)]
     pub warp_landmarks: usize,
+    /// The splat fit's worst-view mask IoU at the last frame (its report beside --tracks) below
+    /// which the warp landmarks are not used.
+    #[arg(long, default_value_t = srif_studio::pipeline::register::DEFAULT_WARP_MIN_IOU)]
+    pub warp_min_iou: f32,
     /// Corresponding points the user picked: two landmark files, line k of one matching line k
     /// of the other (0-based vertex indices of the files, as the app saves them), used as soft
     /// constraints at the end of the flow and in the refinement.
@@ -49,6 +53,7 @@ pub fn run(args: RegisterArgs) -> Result<()> {
         guidance,
         tracks,
         warp_landmarks,
+        warp_min_iou,
         landmarks,
         flow,
         refine,
@@ -62,6 +67,7 @@ pub fn run(args: RegisterArgs) -> Result<()> {
         guidance,
         tracks,
         warp_landmarks,
+        warp_min_iou,
         alignment: inputs.alignment()?,
         refine: refine.settings(),
         match_area,

@@ -78,6 +78,10 @@ pub struct RunArgs {
     /// landmarks of the flow's end and the refinement (0: off).
     #[arg(long, default_value_t = srif_studio::pipeline::register::DEFAULT_WARP_LANDMARKS)]
     pub warp_landmarks: usize,
+    /// The splat fit's worst-view mask IoU at the last frame below which its warp landmarks
+    /// are not used.
+    #[arg(long, default_value_t = srif_studio::pipeline::register::DEFAULT_WARP_MIN_IOU)]
+    pub warp_min_iou: f32,
     /// Redo every stage even when its folder is up to date.
     #[arg(long)]
     pub force: bool,
@@ -354,8 +358,15 @@ pub fn run(args: RunArgs) -> Result<()> {
         Some([a, b]) => [read(a)?, b"\n--\n".to_vec(), read(b)?].concat(),
         _ => Vec::new(),
     };
-    let register_key =
-        key_of(&[b"register", splats_key.as_bytes(), &json_bytes(&plan.flow), &json_bytes(&refine), &landmark_bytes]);
+    let register_key = key_of(&[
+        b"register",
+        splats_key.as_bytes(),
+        &json_bytes(&plan.flow),
+        &json_bytes(&refine),
+        &landmark_bytes,
+        &args.warp_landmarks.to_le_bytes(),
+        &args.warp_min_iou.to_le_bytes(),
+    ]);
     reports.push(stage(
         "flow",
         &register_dir,
@@ -374,7 +385,7 @@ pub fn run(args: RunArgs) -> Result<()> {
                 Some([a, b]) => srif_studio::pipeline::register::landmark_pairs(&src, &tgt, a, b)?,
                 _ => Vec::new(),
             };
-            let options = RegisterOptions { flow: plan.flow, guidance: Some(splats_dir.join("guidance")), tracks: Some(splats_dir.join("tracks")), alignment, refine: Some(refine), landmarks, warp_landmarks: args.warp_landmarks, ..Default::default() };
+            let options = RegisterOptions { flow: plan.flow, guidance: Some(splats_dir.join("guidance")), tracks: Some(splats_dir.join("tracks")), alignment, refine: Some(refine), landmarks, warp_landmarks: args.warp_landmarks, warp_min_iou: args.warp_min_iou, ..Default::default() };
             let b = bar(plan.flow.steps as u64, "flow");
             let r = register(&src, &tgt, &options, d, &mut |p, _| b.set_position(p.step as u64), &cancel)?;
             b.finish_and_clear();

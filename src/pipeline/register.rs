@@ -167,6 +167,18 @@ pub fn warp_landmark_pairs(end: &[Vec3], source: &[Vec3], target: &[Vec3], count
 /// How many warp landmarks `srif run` and the app take when the splats are current.
 pub const DEFAULT_WARP_LANDMARKS: usize = 200;
 
+/// The last frame's worst-view mask IoU a splat fit needs for its warp landmarks (on the
+/// semantic benchmark the fits whose warp helped had 0.86-0.91, the one it misled 0.79).
+pub const DEFAULT_WARP_MIN_IOU: f32 = 0.85;
+
+/// The worst view's mask IoU at the last frame, from the splat report in the folder above a
+/// tracks folder (`splats/report.json` beside `splats/tracks`).
+pub fn last_frame_iou(tracks: &Path) -> Option<f32> {
+    let text = std::fs::read_to_string(tracks.parent()?.join("report.json")).ok()?;
+    let report: serde_json::Value = serde_json::from_str(&text).ok()?;
+    report["mask_iou_min_per_frame"].as_array()?.last()?.as_f64().map(|v| v as f32)
+}
+
 /// 10-NN outlier filter (mean + 2σ), then farthest point sampling to `count` points.
 pub fn clean_cloud(points: &[Vec3], count: usize) -> Vec<Vec3> {
     let kept: Vec<Vec3> = remove_outliers(points, 10, 2.0).into_iter().map(|i| points[i]).collect();
@@ -237,6 +249,10 @@ pub struct RegisterOptions {
     /// frame, snapped to the nearest target vertex, become soft landmarks of the flow's end and
     /// of the refinement, the splat warp's own correspondence (0: off).
     pub warp_landmarks: usize,
+    /// Warp landmarks are taken only when the splat fit's last frame has a worst-view mask IoU
+    /// of at least this against the morph (the report beside `tracks`): a warp that does not
+    /// reproduce the target's silhouettes carries the wrong correspondence.
+    pub warp_min_iou: f32,
 }
 
 impl Default for RegisterOptions {
@@ -252,6 +268,7 @@ impl Default for RegisterOptions {
             match_area: false,
             landmarks: Vec::new(),
             warp_landmarks: 0,
+            warp_min_iou: DEFAULT_WARP_MIN_IOU,
         }
     }
 }
@@ -306,8 +323,11 @@ pub fn register(
     }
     let mut landmark_ends: Vec<(usize, Vec3)> =
         options.landmarks.iter().map(|&(i, j)| (i, tgt_mesh.positions[j])).collect();
+    let warp_iou = options.tracks.as_deref().and_then(last_frame_iou);
     let warp_pairs = match (&options.tracks, options.warp_landmarks) {
-        (Some(dir), n) if n > 0 => warp_landmark_ends(dir, &src.positions, &tgt_mesh.positions, n)?,
+        (Some(dir), n) if n > 0 && warp_iou.is_none_or(|iou| iou >= options.warp_min_iou) => {
+            warp_landmark_ends(dir, &src.positions, &tgt_mesh.positions, n)?
+        }
         _ => Vec::new(),
     };
     landmark_ends.extend(warp_pairs.iter().copied());
@@ -405,6 +425,7 @@ pub fn register(
         "guidance_tracks": guidance.iter().filter(|g| g.track.is_some()).count(),
         "landmarks": options.landmarks.len(),
         "warp_landmarks": warp_pairs.len(),
+        "warp_last_frame_iou": warp_iou,
         "guidance_times": guidance.iter().map(|g| g.time).collect::<Vec<_>>(),
         "steps_done": outcome.history.len(),
         "cancelled": outcome.cancelled,
