@@ -535,7 +535,8 @@ fn landmark_pairs_are_picked_listed_saved_and_read_back() {
             app.state.landmarks,
             [LandmarkPair { source: 10, target: 20 }, LandmarkPair { source: 300, target: 400 }]
         );
-        assert_eq!(app.landmark_ends().len(), 2);
+        let aligned = app.target.as_ref().unwrap().aligned(&app.state.alignment).positions;
+        assert_eq!(app.landmark_ends(&aligned).len(), 2);
     }
     harness.run();
     assert!(harness.query_by_label("Landmarks (2)").is_some(), "the panel lists the pairs");

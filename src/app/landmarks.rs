@@ -62,7 +62,17 @@ pub fn write_vts(dir: &Path, texts: &(String, String)) -> Result<(), String> {
 
 /// Read `dir`'s `.vts` pair onto the loaded shapes.
 pub fn read_vts(dir: &Path, source: &Shape, target: &Shape) -> Result<Vec<LandmarkPair>, String> {
-    crate::pipeline::register::landmark_pairs(source, target, &dir.join(SOURCE_FILE), &dir.join(TARGET_FILE))
+    read_vts_files(source, target, &dir.join(SOURCE_FILE), &dir.join(TARGET_FILE))
+}
+
+/// Read a `.vts` pair (the source's file first) onto the loaded shapes.
+pub fn read_vts_files(
+    source: &Shape,
+    target: &Shape,
+    source_file: &Path,
+    target_file: &Path,
+) -> Result<Vec<LandmarkPair>, String> {
+    crate::pipeline::register::landmark_pairs(source, target, source_file, target_file)
         .map(|pairs| pairs.into_iter().map(|(source, target)| LandmarkPair { source, target }).collect())
         .map_err(|e| e.to_string())
 }
@@ -75,19 +85,17 @@ impl Document {
         self.state.landmarks.iter().copied().filter(|p| p.source < ns && p.target < nt).collect()
     }
 
-    /// (source vertex, its target point in the aligned target's frame) for the flow and the
-    /// refinement.
-    pub fn landmark_ends(&self) -> Vec<(usize, glam::Vec3)> {
-        let Some(t) = &self.target else { return Vec::new() };
-        let aligned = t.aligned(&self.state.alignment).positions;
+    /// (source vertex, its target point) for the flow and the refinement; `aligned` is the
+    /// target's positions under the alignment they train with.
+    pub fn landmark_ends(&self, aligned: &[glam::Vec3]) -> Vec<(usize, glam::Vec3)> {
         self.valid_landmarks().into_iter().filter_map(|p| aligned.get(p.target).map(|&q| (p.source, q))).collect()
     }
 
     /// The splat warp's end correspondence as soft landmarks, as `srif run` takes them: the
     /// source as the splats carried it to the last frame, at spread vertices, snapped to the
     /// aligned target. Empty without a splat result with tracks.
-    pub fn warp_landmark_ends(&self) -> Vec<(usize, glam::Vec3)> {
-        let (Some(s), Some(t)) = (&self.source, &self.target) else { return Vec::new() };
+    pub fn warp_landmark_ends(&self, aligned: &[glam::Vec3]) -> Vec<(usize, glam::Vec3)> {
+        let Some(s) = &self.source else { return Vec::new() };
         let Some(result) = self.splats.result.as_ref() else { return Vec::new() };
         let Some(end) = result.tracks.frames.last() else { return Vec::new() };
         // Only a fit that reproduces the last frame's silhouettes (see DEFAULT_WARP_MIN_IOU).
@@ -98,7 +106,7 @@ impl Document {
         crate::pipeline::register::warp_landmark_pairs(
             end,
             &s.normalized.mesh.positions,
-            &t.aligned(&self.state.alignment).positions,
+            aligned,
             crate::pipeline::register::DEFAULT_WARP_LANDMARKS,
         )
     }

@@ -297,11 +297,8 @@ impl StudioApp {
             app.doc.run_when_ready.push(stages::splats::SplatsStage::ID);
         }
         if let (Some((a, b)), Some(s), Some(t)) = (&options.landmarks, &app.doc.source, &app.doc.target) {
-            match crate::pipeline::register::landmark_pairs(s, t, a, b) {
-                Ok(pairs) => {
-                    app.doc.state.landmarks =
-                        pairs.into_iter().map(|(source, target)| landmarks::LandmarkPair { source, target }).collect()
-                }
+            match landmarks::read_vts_files(s, t, a, b) {
+                Ok(pairs) => app.doc.state.landmarks = pairs,
                 Err(e) => app.doc.error(format!("landmarks not read: {e}")),
             }
         }

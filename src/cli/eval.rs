@@ -95,12 +95,10 @@ fn run_args_for(
 /// Seconds each stage of a run folder took when it was made (a resumed run still counts what
 /// its skipped stages cost), in pipeline order.
 fn stage_seconds(run_dir: &Path) -> Vec<(String, f64)> {
-    ["views", "morph", "splats", "register"]
+    super::run::RUN_STAGES
         .iter()
-        .filter_map(|stage| {
-            let text = std::fs::read_to_string(run_dir.join(stage).join("stage.json")).ok()?;
-            let doc: serde_json::Value = serde_json::from_str(&text).ok()?;
-            Some((stage.to_string(), doc["seconds"].as_f64()?))
+        .filter_map(|&(_, folder)| {
+            Some((folder.to_string(), super::run::stage_record(&run_dir.join(folder))?["seconds"].as_f64()?))
         })
         .collect()
 }

@@ -139,9 +139,12 @@ fn json_bytes<T: serde::Serialize>(v: &T) -> Vec<u8> {
 
 /// The key recorded in a stage folder, if the folder is complete.
 fn recorded_key(dir: &Path) -> Option<String> {
-    let text = std::fs::read_to_string(dir.join("stage.json")).ok()?;
-    let doc: serde_json::Value = serde_json::from_str(&text).ok()?;
-    doc["key"].as_str().map(str::to_string)
+    stage_record(dir)?["key"].as_str().map(str::to_string)
+}
+
+/// A stage folder's `stage.json` (key and seconds), if it reads.
+pub fn stage_record(dir: &Path) -> Option<serde_json::Value> {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("stage.json")).ok()?).ok()
 }
 
 fn record(dir: &Path, key: &str, seconds: f64) -> Result<()> {
@@ -428,7 +431,7 @@ pub struct StatusArgs {
 }
 
 /// The stage folders of a run, in pipeline order, with the names `srif run` reports them by.
-const RUN_STAGES: [(&str, &str); 4] =
+pub const RUN_STAGES: [(&str, &str); 4] =
     [("views", "views"), ("morph", "morph"), ("splats", "splats"), ("flow", "register")];
 
 /// `srif status DIR`: each stage's status, key and figures, for a run folder or a session.
@@ -466,9 +469,7 @@ pub fn status(args: StatusArgs) -> Result<()> {
     println!("{}: srif run folder", dir.display());
     for (name, folder) in RUN_STAGES {
         let stage_dir = dir.join(folder);
-        let record: Option<serde_json::Value> =
-            std::fs::read_to_string(stage_dir.join("stage.json")).ok().and_then(|t| serde_json::from_str(&t).ok());
-        let line = match (&record, stage_dir.is_dir()) {
+        let line = match (stage_record(&stage_dir), stage_dir.is_dir()) {
             (Some(r), _) => format!(
                 "done     key {}  {:.1} s{}",
                 r["key"].as_str().map_or("?", |k| &k[..k.len().min(12)]),

@@ -78,19 +78,7 @@ pub fn load_guidance_with_tracks(
         .enumerate()
         .map(|(k, (_, path))| {
             let track = match tracks.zip(path.file_name()).map(|(d, name)| d.join(name)) {
-                Some(track_path) if track_path.exists() => {
-                    let points = read_points(&track_path)?;
-                    if points.len() != count || points.iter().any(|p| !p.is_finite()) {
-                        return Err(file_err(
-                            &track_path,
-                            format!(
-                                "a track needs {count} finite points (one per source vertex), it has {}",
-                                points.len()
-                            ),
-                        ));
-                    }
-                    Some(points)
-                }
+                Some(track_path) if track_path.exists() => Some(read_track(&track_path, count)?),
                 _ => None,
             };
             Ok(GuidanceCloud {
@@ -147,11 +135,20 @@ pub fn warp_landmark_ends(
         .filter_map(|p| frame_number(p.file_name()?.to_str()?).map(|f| (f, p)))
         .max();
     let Some((_, path)) = last else { return Ok(Vec::new()) };
-    let end = load_mesh(&path, &LoadOptions::default()).map_err(|e| file_err(&path, e))?.mesh.positions;
-    if end.len() != source.len() || end.iter().any(|p| !p.is_finite()) {
-        return Err(file_err(&path, format!("a track needs {} finite points, it has {}", source.len(), end.len())));
-    }
+    let end = read_track(&path, source.len())?;
     Ok(warp_landmark_pairs(&end, source, target, count))
+}
+
+/// A track file: `count` finite points, one per source vertex in order.
+fn read_track(path: &Path, count: usize) -> Result<Vec<Vec3>, RegisterError> {
+    let points = load_mesh(path, &LoadOptions::default()).map_err(|e| file_err(path, e))?.mesh.positions;
+    if points.len() != count || points.iter().any(|p| !p.is_finite()) {
+        return Err(file_err(
+            path,
+            format!("a track needs {count} finite points (one per source vertex), it has {}", points.len()),
+        ));
+    }
+    Ok(points)
 }
 
 /// `count` source vertices spread by farthest point sampling, each with the target vertex

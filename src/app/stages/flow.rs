@@ -150,9 +150,9 @@ impl Stage for FlowStage {
         let source = s.normalized.mesh.clone();
         let target = t.aligned(&key.alignment).positions;
         let settings = key.settings;
-        let mut landmarks = doc.landmark_ends();
+        let mut landmarks = doc.landmark_ends(&target);
         if key.guidance.is_some() {
-            landmarks.extend(doc.warp_landmark_ends());
+            landmarks.extend(doc.warp_landmark_ends(&target));
         }
         let guidance = if key.guidance.is_some() {
             let mut clouds = doc.splats.result.as_ref().map(|r| r.guidance()).unwrap_or_default();

@@ -48,9 +48,9 @@ impl Stage for RefineStage {
         let (rest, faces) = (s.normalized.mesh.positions.clone(), s.normalized.mesh.faces.clone());
         let Mesh { positions: target_positions, faces: target_faces, .. } = t.aligned(&doc.state.alignment);
         // The flow's own constraints: the user's pairs, and the splat warp's when it guided it.
-        let mut landmarks = doc.landmark_ends();
+        let mut landmarks = doc.landmark_ends(&target_positions);
         if doc.flow.result_key.is_some_and(|k| k.guidance.is_some()) {
-            landmarks.extend(doc.warp_landmark_ends());
+            landmarks.extend(doc.warp_landmark_ends(&target_positions));
         }
         Ok(Box::new(move |ctl| {
             let end = cache.sample(1.0);

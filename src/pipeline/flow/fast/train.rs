@@ -57,23 +57,17 @@ fn chamfer(pred: &[Vec3], target: &Cloud, weight: f32, grad: &mut [Vec3]) -> f32
     (forward / n as f64 + backward / m as f64) as f32
 }
 
-/// Mean squared distance of each point to its own target, adding `weight` x its gradient.
-fn track_term(pred: &[Vec3], target: &[Vec3], weight: f32, grad: &mut [Vec3]) -> f32 {
-    let n = pred.len().max(1) as f32;
+/// Mean squared distance of points to their own targets, (point, target) pairs, adding `weight`
+/// x its gradient: the tracks (every point) and the landmarks (a few) alike.
+fn pull_term(
+    pred: &[Vec3],
+    pairs: impl ExactSizeIterator<Item = (usize, Vec3)>,
+    weight: f32,
+    grad: &mut [Vec3],
+) -> f32 {
+    let n = pairs.len().max(1) as f32;
     let mut e = 0.0f64;
-    for ((p, t), g) in pred.iter().zip(target).zip(grad.iter_mut()) {
-        let d = *p - *t;
-        e += d.length_squared() as f64;
-        *g += weight * 2.0 * d / n;
-    }
-    (e / n as f64) as f32
-}
-
-/// Mean squared distance of the constrained points to their ends, adding `weight` x its gradient.
-fn landmark_term(pred: &[Vec3], landmarks: &[(usize, Vec3)], weight: f32, grad: &mut [Vec3]) -> f32 {
-    let n = landmarks.len().max(1) as f32;
-    let mut e = 0.0f64;
-    for &(i, q) in landmarks {
+    for (i, q) in pairs {
         let d = pred[i] - q;
         e += d.length_squared() as f64;
         grad[i] += weight * 2.0 * d / n;
@@ -172,30 +166,31 @@ pub fn loss_and_gradient_in(net: &FastNet, batch: &Batch, workspace: &mut Worksp
         .collect();
     let n = batch.source.len();
     let reg_weight = batch.regulariser_weight / k_states as f32;
+    // Per state: Chamfer, regulariser, the gradient, and the pull to point targets (the tracks at
+    // an intermediate, the landmarks at the end).
     let per_state: Vec<(f32, f32, Vec<Vec3>, f32)> = (0..k_states)
         .into_par_iter()
         .map(|k| {
             let mut g = vec![Vec3::ZERO; n];
-            let mut track = 0.0;
+            let mut pull = 0.0;
             let cd = if k == 0 {
                 chamfer(&ys[k], batch.source_target, batch.end_weight, &mut g)
             } else if k == last {
                 if !batch.landmarks.is_empty() {
-                    track = landmark_term(&ys[k], batch.landmarks, batch.landmark_weight, &mut g);
+                    pull = pull_term(&ys[k], batch.landmarks.iter().copied(), batch.landmark_weight, &mut g);
                 }
                 chamfer(&ys[k], batch.target, batch.end_weight, &mut g)
             } else {
                 if let Some(Some(t)) = batch.tracks.get(k - 1) {
-                    track = track_term(&ys[k], t, batch.track_weight, &mut g);
+                    pull = pull_term(&ys[k], t.iter().copied().enumerate(), batch.track_weight, &mut g);
                 }
                 chamfer(&ys[k], &batch.intermediates[k - 1], 1.0, &mut g)
             };
             let reg = regulariser(&ys[k], batch.neighbourhood, batch.arap, reg_weight, &mut g);
-            (cd, reg, g, track)
+            (cd, reg, g, pull)
         })
         .collect();
     let mut grad = vec![0.0f32; lay.len];
-    // The last state's fourth slot holds the landmark term, the others their track terms.
     let track_sum: f32 = per_state[..last].iter().map(|s| s.3).sum();
     let landmark_term_value = per_state[last].3;
     let (mut cd_src, mut cd_tgt, mut cd_inter, mut reg_sum) = (0.0, 0.0, 0.0, 0.0);
