@@ -231,6 +231,108 @@ fn renders_of_one_shape_are_consistent_and_a_view_that_disagrees_is_not() {
     assert_eq!(bad[2], truth[2]);
 }
 
+/// The multi-view reconciliation (stage 2's `--multiview hull`): renders of one shape come
+/// through nearly unchanged; a view whose in-between disagrees with the others is outvoted and
+/// redrawn as the others' solid, so the frame becomes consistent; `none` changes nothing; both
+/// are recorded in the morph's settings; a cancel stops it.
+#[test]
+fn the_hull_makes_a_frame_one_shape_and_outvotes_a_view_that_disagrees() {
+    use srif_studio::pipeline::morph::consistency::{Multiview, MultiviewSettings, morph_consistency, reconcile_morph};
+    use srif_studio::pipeline::splats::consistency_grid;
+    let Some(ctx) = common::gpu() else { return };
+    let settings = ViewsSettings { views: 8, size: 64, ..Default::default() };
+    let renders =
+        render_known(&ctx, &KnownPair::lerp("wuson", &wuson(0), &wuson(1)).expect("pair"), &settings, &[0.0, 0.5, 1.0])
+            .expect("render");
+    let never = std::sync::atomic::AtomicBool::new(false);
+    let perfect = renders.perfect_morph();
+    let hull = MultiviewSettings::default();
+    assert_eq!(hull.mode, Multiview::Hull);
+    let mut same = perfect.clone();
+    let report = reconcile_morph(&mut same, &hull, &never).expect("reconcile").expect("a report");
+    println!("renders of one shape: kept IoU per frame {:?}", report.kept_iou_min);
+    assert!(report.kept_iou_min[1] > 0.9, "{report:?}");
+    for (a, b) in same.views.iter().zip(&perfect.views) {
+        assert_eq!(a.frames[0], b.frames[0], "the end frames are stage 1's renders and stay");
+        assert_eq!(a.frames[2], b.frames[2]);
+    }
+    assert_eq!(same.settings["multiview"]["mode"], "hull");
+
+    // View 0's middle mask (and frame) slid sideways by a tenth of the image, plus a ghost blob.
+    let mut broken = perfect.clone();
+    let slide = |img: &image::GrayImage| {
+        image::GrayImage::from_fn(img.width(), img.height(), |x, y| {
+            let ghost = (x as i32 - 6).pow(2) + (y as i32 - 6).pow(2) < 16;
+            if ghost {
+                image::Luma([255])
+            } else if x >= 6 {
+                *img.get_pixel(x - 6, y)
+            } else {
+                image::Luma([0])
+            }
+        })
+    };
+    broken.views[0].masks[1] = slide(&broken.views[0].masks[1]);
+    let f = broken.views[0].frames[1].clone();
+    broken.views[0].frames[1] = image::RgbaImage::from_fn(f.width(), f.height(), |x, y| {
+        if broken.views[0].masks[1].get_pixel(x, y).0[0] == 0 {
+            image::Rgba([0, 0, 0, 255])
+        } else if x >= 6 {
+            *f.get_pixel(x - 6, y)
+        } else {
+            image::Rgba([90, 90, 40, 255])
+        }
+    });
+    let truth_mask = |m: &srif_studio::pipeline::morph::MorphResult| m.views[0].masks[1].clone();
+    let iou = |a: &image::GrayImage, b: &image::GrayImage| {
+        let (mut i, mut u) = (0, 0);
+        for (p, q) in a.pixels().zip(b.pixels()) {
+            i += usize::from(p.0[0] > 127 && q.0[0] > 127);
+            u += usize::from(p.0[0] > 127 || q.0[0] > 127);
+        }
+        i as f32 / u.max(1) as f32
+    };
+    let before = iou(&truth_mask(&broken), &truth_mask(&perfect));
+    // The strict hull: the ghost is carved away by the other views.
+    let mut fixed = broken.clone();
+    reconcile_morph(&mut fixed, &hull, &never).expect("reconcile");
+    // One view outvoted: the slid view is redrawn as the others' solid.
+    let mut outvoted = broken.clone();
+    reconcile_morph(&mut outvoted, &MultiviewSettings { tolerance: 1, ..hull }, &never).expect("reconcile");
+    let after = iou(&truth_mask(&outvoted), &truth_mask(&perfect));
+    let size = 64;
+    let (c_broken, c_fixed) = (
+        morph_consistency(&broken, size, consistency_grid(size)),
+        morph_consistency(&fixed, size, consistency_grid(size)),
+    );
+    println!(
+        "view 0 against its true mask: {before:.3} -> {after:.3}; frame consistency {:.3} -> {:.3}",
+        c_broken[1].iou_min, c_fixed[1].iou_min
+    );
+    assert!(after > before + 0.2, "the disagreeing view is redrawn: {before} -> {after}");
+    assert!(c_fixed[1].iou_min > 0.93 && c_fixed[1].iou_min > c_broken[1].iou_min + 0.05, "{c_fixed:?}");
+    let (_, pieces) = srif_studio::pipeline::morph::classical::mask_components(
+        &fixed.views[0].masks[1].pixels().map(|p| p.0[0] > 127).collect::<Vec<_>>(),
+        64,
+        64,
+    );
+    assert_eq!(pieces.len(), 1, "the ghost is gone: {pieces:?}");
+    // Outside the new mask the frame is background.
+    let (frame, mask) = (&fixed.views[0].frames[1], &fixed.views[0].masks[1]);
+    assert!(frame.pixels().zip(mask.pixels()).all(|(c, m)| m.0[0] > 127 || c.0[..3] == [0, 0, 0]));
+
+    // none: nothing changes but the record.
+    let mut untouched = broken.clone();
+    assert!(reconcile_morph(&mut untouched, &MultiviewSettings::off(), &never).expect("none").is_none());
+    assert_eq!(untouched.views[0].masks[1], broken.views[0].masks[1]);
+    assert_eq!(untouched.settings["multiview"]["mode"], "none");
+    let cancelled = std::sync::atomic::AtomicBool::new(true);
+    assert!(matches!(
+        reconcile_morph(&mut broken.clone(), &hull, &cancelled),
+        Err(srif_studio::pipeline::morph::MorphError::Cancelled)
+    ));
+}
+
 fn wuson(pose: usize) -> Mesh {
     let path = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join(format!("tests/data/gt-dev/wuson_anim0_t{pose:02}.obj"));

@@ -367,6 +367,92 @@ fn sessions_round_trip_and_broken_sessions_open_with_clear_messages() {
     );
 }
 
+/// A `srif run` folder opens in the app as a session: every finished stage shown done and
+/// current, nothing recomputed, the refinement in the welded order the app holds; the app
+/// writes nothing into the run's folder; an input changed since the run makes its stages stale.
+#[test]
+fn a_srif_run_folder_opens_in_the_app_with_every_stage_done() {
+    if !common::have_gpu() {
+        return;
+    }
+    use srif_studio::app::stage::Stage;
+    use srif_studio::app::stages::morph::MorphStage;
+    use srif_studio::app::stages::splats::SplatsStage;
+    let dir = tempfile::tempdir().unwrap();
+    let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets");
+    let (src, tgt) = (dir.path().join("a.obj"), dir.path().join("b.obj"));
+    std::fs::copy(assets.join("teapot_a.obj"), &src).unwrap();
+    std::fs::copy(assets.join("teapot_b.obj"), &tgt).unwrap();
+    let out = dir.path().join("run");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_srif"))
+        .arg("run")
+        .arg(&src)
+        .arg(&tgt)
+        .arg("--out")
+        .arg(&out)
+        .args(["--views", "4", "--size", "48", "--frames", "4", "--splat-iterations", "40", "--splat-warmup", "10"])
+        .args([
+            "--gaussians",
+            "300",
+            "--nodes",
+            "16",
+            "--splat-size",
+            "32",
+            "--flow-steps",
+            "12",
+            "--flow-hidden",
+            "16",
+        ])
+        .env("XDG_RUNTIME_DIR", std::env::var("XDG_RUNTIME_DIR").unwrap_or_else(|_| "/tmp".into()))
+        .output()
+        .expect("srif runs");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let before: Vec<_> = std::fs::read_dir(&out).unwrap().map(|e| e.unwrap().file_name()).collect();
+
+    let reopen = || AppOptions { session: Some(out.clone()), views_auto: Some(false), ..demo_options() };
+    let mut harness = app_harness(reopen(), 1400.0, 860.0);
+    wait_until(&mut harness, "the restored run", |a| a.flow.cache.is_some() && !a.is_busy());
+    for _ in 0..5 {
+        harness.step();
+    }
+    {
+        let app = harness.state();
+        let report: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+        let flow: srif_studio::pipeline::flow::FlowSettings =
+            serde_json::from_value(report["settings"]["flow"].clone()).unwrap();
+        assert_eq!(app.state.flow, flow, "the run's flow settings are the app's");
+        assert_eq!(app.state.views.views, 4);
+        assert_eq!(app.state.morph.frames, 4);
+        let views = app.views.result.as_ref().expect("views restored");
+        assert_eq!(views.cameras.len(), 4);
+        assert!(!app.views.is_stale(app.views_key()), "views current");
+        let morph = app.morph.result.as_ref().expect("morph restored");
+        assert_eq!(morph.frame_count(), 4);
+        assert!(!app.morph.is_stale(MorphStage::current_key(app)), "morph current");
+        assert!(app.splats.result.is_some(), "splats restored");
+        assert!(!app.splats.is_stale(SplatsStage::current_key(app)), "splats current");
+        assert!(app.flow.finished && app.flow.progress.is_none(), "the flow came back, none trained");
+        assert!(!app.flow.is_stale(app.flow_key()), "the flow is current: {:?}", app.messages);
+        assert!(app.flow.is_refined(), "the refinement came back (792 file vertices as 529 welded)");
+        assert!(app.messages.iter().any(|(_, m)| m.contains("run folder")), "{:?}", app.messages);
+        assert!(app.session_dir.is_none(), "the app does not save into a run folder");
+    }
+    drop(harness);
+    let after: Vec<_> = std::fs::read_dir(&out).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert_eq!(before, after, "nothing written into the run folder");
+
+    // An input edited since the run: its stages come back stale, and the message says why.
+    let mut text = std::fs::read_to_string(&src).unwrap();
+    text.push_str("\n# edited\n");
+    std::fs::write(&src, text).unwrap();
+    let mut harness = app_harness(reopen(), 1400.0, 860.0);
+    wait_until(&mut harness, "the restored run", |a| a.flow.cache.is_some() && !a.is_busy());
+    let app = harness.state();
+    assert!(app.flow.is_stale(app.flow_key()), "stale after the source changed");
+    assert!(app.messages.iter().any(|(e, m)| *e && m.contains("changed since the run")), "{:?}", app.messages);
+}
+
 /// The texture-transfer views on a ground-truth pair: the target wears the source's UVs
 /// through the flow's T->S map, the error view measures against the truth, a click marks a
 /// match, and File > Export writes the morph, the sweep and the maps.

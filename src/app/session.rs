@@ -64,7 +64,12 @@ pub struct SessionFile {
 /// SHA-256 of a file's bytes, hex.
 pub fn file_sha256(path: &Path) -> Result<String, String> {
     let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    Ok(sha2::Sha256::digest(&bytes).iter().map(|b| format!("{b:02x}")).collect())
+    Ok(sha256_hex(&bytes))
+}
+
+/// SHA-256 of some bytes, hex (what sessions and run reports record of their inputs).
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    sha2::Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
 }
 
 /// What a stage's saver sees: the folder and the inputs as recorded (path and hash).
@@ -229,6 +234,9 @@ pub struct LoadedSession {
     pub input_changed: [bool; 2],
     /// One line per thing that could not be restored.
     pub problems: Vec<String>,
+    /// Read from a `srif run` folder: the app shows it but does not save into it (a save goes
+    /// to a session folder the user picks).
+    pub run_folder: bool,
 }
 
 impl LoadedSession {
@@ -263,8 +271,131 @@ fn lenient<T: Serialize + serde::de::DeserializeOwned + Default>(
     serde_json::from_value(serde_json::Value::Object(merged)).unwrap_or_default()
 }
 
-/// Read a session folder. Fails only when there is no readable `session.json` at all.
+/// The format of the report `srif run` writes into its folder.
+pub const RUN_FORMAT: &str = "srif-run/1";
+/// A run folder's report file.
+pub const RUN_REPORT: &str = "report.json";
+
+/// Whether `dir` is a `srif run` folder (its report names the run format).
+pub fn is_run_folder(dir: &Path) -> bool {
+    std::fs::read_to_string(dir.join(RUN_REPORT))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .is_some_and(|v| v["format"].as_str() == Some(RUN_FORMAT))
+}
+
+/// A `srif run` folder read as a session: its inputs (checked against the hashes the run
+/// recorded), the settings every stage ran with as the app's state, and a record for each
+/// stage whose folder is complete (`stage.json` written last), so the app shows those stages
+/// done and recomputes nothing. The stage folders are the ones a session holds (`views/`,
+/// `morph/`, `splats/`), the flow's is `register/`.
+pub fn read_run_folder(dir: &Path) -> Result<LoadedSession, String> {
+    let path = dir.join(RUN_REPORT);
+    let text = std::fs::read_to_string(&path).map_err(|e| format!("{}: not a run folder ({e})", dir.display()))?;
+    let report: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| format!("{}: corrupt run report: {e}", path.display()))?;
+    if report["format"].as_str() != Some(RUN_FORMAT) {
+        return Err(format!("{}: format is {}, expected {RUN_FORMAT}", path.display(), report["format"]));
+    }
+    let mut problems = Vec::new();
+    let mut state = StudioState::default();
+    let mut value = serde_json::json!({ "format": SESSION_FORMAT });
+    let mut input_changed = [false; 2];
+    let mut hashes = [String::new(), String::new()];
+    for (k, role) in ["source", "target"].into_iter().enumerate() {
+        let p = PathBuf::from(report[role].as_str().ok_or_else(|| format!("{}: no {role} path", path.display()))?);
+        let recorded = report[format!("{role}_sha256")].as_str();
+        match file_sha256(&p) {
+            Ok(h) => {
+                match recorded {
+                    Some(r) if r == h => {}
+                    Some(_) => {
+                        problems.push(format!(
+                            "{role}: {} changed since the run; stages made from it are stale",
+                            p.display()
+                        ));
+                        input_changed[k] = true;
+                    }
+                    None => problems.push(format!(
+                        "{role}: the run did not record its input's hash (made before runs did); taken as unchanged"
+                    )),
+                }
+                hashes[k] = recorded.unwrap_or(&h).to_string();
+            }
+            Err(e) => {
+                problems.push(format!("{role}: {e}"));
+                input_changed[k] = true;
+            }
+        }
+        value[role] = serde_json::json!({ "path": p, "sha256": hashes[k] });
+        if k == 0 {
+            state.source_path = Some(p);
+        } else {
+            state.target_path = Some(p);
+        }
+    }
+    let settings = &report["settings"];
+    state.weld = report["weld"].as_bool().unwrap_or(true);
+    state.views = lenient(&settings["views"], "settings.views", &mut problems);
+    state.views_auto = false;
+    state.splats = lenient(&settings["splats"], "settings.splats", &mut problems);
+    state.flow = lenient(&settings["flow"], "settings.flow", &mut problems);
+    if let Some(frames) = settings["frames"].as_u64() {
+        state.morph.frames = frames as usize;
+    }
+    let done = |stage: &str| dir.join(stage).join("stage.json").is_file();
+    if done("views") {
+        value["views"] = "views".into();
+        // The alignment the target was rendered with is the run's.
+        let cameras = std::fs::read_to_string(dir.join("views").join("cameras.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
+        match cameras.and_then(|c| serde_json::from_value::<Alignment>(c["target"]["alignment"].clone()).ok()) {
+            Some(a) => state.alignment = a,
+            None => problems.push("views/cameras.json: no target alignment; the default is used".into()),
+        }
+    }
+    if done("morph") {
+        value["morph"] = "morph".into();
+        let morph = std::fs::read_to_string(dir.join("morph").join("morph.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+            .unwrap_or_default();
+        if morph["morpher"].as_str() == Some("classical") {
+            state.morph.classical = lenient(&morph["settings"], "morph settings", &mut problems);
+        }
+        state.morph.multiview = if morph["settings"]["multiview"].is_object() {
+            lenient(&morph["settings"]["multiview"], "morph multiview", &mut problems)
+        } else {
+            // Morphs made before the reconciliation existed had none.
+            crate::pipeline::morph::consistency::MultiviewSettings::off()
+        };
+    }
+    if done("splats") {
+        value["splats"] = "splats".into();
+    }
+    if done("register") {
+        let record = FlowRecord {
+            weights: "register/flow.safetensors".into(),
+            config: "register/flow.json".into(),
+            settings: state.flow,
+            alignment: state.alignment,
+            source_sha256: hashes[0].clone(),
+            target_sha256: hashes[1].clone(),
+            finished: true,
+            refined: dir.join("register").join("registered.ply").is_file().then(|| "register/registered.ply".into()),
+        };
+        value["flow"] = serde_json::to_value(record).map_err(|e| e.to_string())?;
+    }
+    Ok(LoadedSession { dir: dir.to_path_buf(), state, value, input_changed, problems, run_folder: true })
+}
+
+/// Read a session folder, or a `srif run` folder as one ([`read_run_folder`]). Fails only
+/// when there is no readable `session.json` (or run report) at all.
 pub fn read_session(dir: &Path) -> Result<LoadedSession, String> {
+    if !dir.join(SESSION_FILE).is_file() && is_run_folder(dir) {
+        return read_run_folder(dir);
+    }
     // A save killed part-way is finished or undone first (an error here leaves it as it is).
     if let Err(e) = recover_session_folder(dir) {
         log::warn!("recovering the session folder: {e}");
@@ -306,7 +437,7 @@ pub fn read_session(dir: &Path) -> Result<LoadedSession, String> {
             state.target_path = Some(p);
         }
     }
-    Ok(LoadedSession { dir: dir.to_path_buf(), state, value, input_changed, problems })
+    Ok(LoadedSession { dir: dir.to_path_buf(), state, value, input_changed, problems, run_folder: false })
 }
 
 // ---------------------------------------------------------------- the document's sessions
@@ -386,9 +517,17 @@ impl Document {
             self.error(format!("session: {p}"));
         }
         self.state = ls.state.clone();
+        let run_folder = ls.run_folder;
         self.restoring = Some(ls);
-        self.info(format!("session {} opened", dir.display()));
-        self.session_dir = Some(dir);
+        if run_folder {
+            // A run folder belongs to `srif run` (its stage keys vouch for its files): the app
+            // reads it and saves elsewhere.
+            self.info(format!("run folder {} opened (Save session writes a session folder of its own)", dir.display()));
+            self.session_dir = None;
+        } else {
+            self.info(format!("session {} opened", dir.display()));
+            self.session_dir = Some(dir);
+        }
     }
 
     /// Open a session folder: its state, its inputs (loaded anew) and its stage results.

@@ -4,6 +4,7 @@
 use anyhow::Result;
 use srif_studio::pipeline::morph::MorphResult;
 use srif_studio::pipeline::morph::classical::{Blend, ClassicalMorpher};
+use srif_studio::pipeline::morph::consistency::{MultiviewSettings, reconcile_morph};
 use srif_studio::pipeline::morph::fidelity::{
     CloudFidelity, FrameFidelity, KnownPair, KnownRenders, cloud_fidelity, render_known, summarize,
 };
@@ -192,6 +193,28 @@ pub fn run(quick: bool, splats: Option<&SplatRuns>, only: Option<&str>, json: Op
                 coherent_morph = Some(morph);
             }
         }
+        // The coherent morph made multi-view consistent (stage 2's reconciliation), strict and
+        // at the default tolerance.
+        let mut reconciled_morph = None;
+        if let Some(coherent) = &coherent_morph {
+            for tolerance in [0, MultiviewSettings::default().tolerance] {
+                let mut m = coherent.clone();
+                let started = std::time::Instant::now();
+                let multiview = MultiviewSettings { tolerance, ..Default::default() };
+                reconcile_morph(&mut m, &multiview, &AtomicBool::new(false))?;
+                let seconds = started.elapsed().as_secs_f32();
+                let scores = renders.score(&m)?;
+                print_frames(&format!("coherent + multi-view hull, tolerance {tolerance} ({seconds:.1} s)"), &scores);
+                if pair.name == "ellipsoids" {
+                    let worst = scores.iter().filter(|s| s.frame == 2).map(|s| s.iou).fold(1.0f32, f32::min);
+                    println!("    middle frame, worst view IoU {worst:.3}");
+                }
+                entry[format!("classical_coherent_hull_tolerance{tolerance}")] = serde_json::to_value(&scores)?;
+                if multiview == MultiviewSettings::default() {
+                    reconciled_morph = Some(m);
+                }
+            }
+        }
         if let Some(runs) = splats {
             let perfect = renders.perfect_morph();
             let (c, psnr, seconds) = clouds(&renders, &pair, &perfect, quick, runs)?;
@@ -201,6 +224,11 @@ pub fn run(quick: bool, splats: Option<&SplatRuns>, only: Option<&str>, json: Op
                 let (c, psnr, seconds) = clouds(&renders, &pair, m, quick, runs)?;
                 print_clouds("the classical (coherent) morph", &c, psnr, seconds);
                 entry["clouds_classical"] = serde_json::json!({ "frames": c, "psnr_mean": psnr, "seconds": seconds });
+            }
+            if let Some(m) = reconciled_morph.as_ref().filter(|_| !runs.perfect_only) {
+                let (c, psnr, seconds) = clouds(&renders, &pair, m, quick, runs)?;
+                print_clouds("the coherent morph made multi-view consistent", &c, psnr, seconds);
+                entry["clouds_reconciled"] = serde_json::json!({ "frames": c, "psnr_mean": psnr, "seconds": seconds });
             }
         }
         report.push(entry);

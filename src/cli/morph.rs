@@ -5,6 +5,7 @@ use super::InputArgs;
 use anyhow::{Context, Result, bail};
 use srif_studio::app::load_shape;
 use srif_studio::pipeline::morph::classical::{Blend, ClassicalMorpher};
+use srif_studio::pipeline::morph::consistency::{Multiview, MultiviewSettings, reconcile_morph};
 use srif_studio::pipeline::morph::diffusion::morpher::{DiffusionMorpher, DiffusionSettings};
 use srif_studio::pipeline::morph::diffusion::scheduler::Sampler;
 use srif_studio::pipeline::morph::flow2d::FlowParams;
@@ -61,6 +62,31 @@ impl ClassicalArgs {
             ..Default::default()
         };
         ClassicalMorpher { blend: self.blend, min_component: self.min_component, params }
+    }
+}
+
+/// How a morph's in-between frames are made to agree across views (after any morpher).
+#[derive(clap::Args, Clone)]
+pub struct MultiviewArgs {
+    /// hull: every in-between mask becomes the projection of one solid (the views' visual hull,
+    /// see --hull-tolerance), the colours kept inside it; none: each view as its morpher made it.
+    /// Default: hull for the classical and diffusion morphers, none for --morpher import.
+    #[arg(long, value_enum)]
+    pub multiview: Option<Multiview>,
+    /// With --multiview hull: views a hull cell may fall outside the mask of (where at least four
+    /// times as many see it) and still be kept; 0 is the strict visual hull.
+    #[arg(long, default_value_t = MultiviewSettings::default().tolerance)]
+    pub hull_tolerance: usize,
+}
+
+impl MultiviewArgs {
+    pub fn settings(&self, morpher: MorpherArg) -> MultiviewSettings {
+        let default_mode = if morpher == MorpherArg::Import { Multiview::None } else { Multiview::Hull };
+        MultiviewSettings {
+            mode: self.multiview.unwrap_or(default_mode),
+            tolerance: self.hull_tolerance,
+            ..Default::default()
+        }
     }
 }
 
@@ -181,6 +207,8 @@ pub struct MorphArgs {
     pub diffusion: DiffusionArgs,
     #[command(flatten)]
     pub classical: ClassicalArgs,
+    #[command(flatten)]
+    pub multiview: MultiviewArgs,
     /// With --morpher import: a reference `.npy`, a morph folder, or a folder of per-view frame folders.
     #[arg(long)]
     pub from: Option<PathBuf>,
@@ -237,8 +265,9 @@ pub fn run(args: MorphArgs) -> Result<()> {
         }
         _ => bail!("give a views folder, or SRC and TGT"),
     };
+    let multiview = args.multiview.settings(args.morpher);
     let cancel = AtomicBool::new(false);
-    let result = match choice {
+    let mut result = match choice {
         Some(choice) => {
             let Some(views) = &views_result else { bail!("morphing needs views") };
             let morpher = choice.build()?;
@@ -290,6 +319,13 @@ pub fn run(args: MorphArgs) -> Result<()> {
             r
         }
     };
+    if let Some(r) = reconcile_morph(&mut result, &multiview, &cancel)? {
+        println!(
+            "multi-view hull (grid {}): worst view's IoU of its new mask with the morpher's per frame {}",
+            r.grid,
+            r.kept_iou_min.iter().map(|v| format!("{v:.2}")).collect::<Vec<_>>().join(" ")
+        );
+    }
     write_morph(&result, &args.out, cameras_json.as_deref().filter(|p| p.is_file()))?;
     println!(
         "wrote {} views x {} frames ({}) to {}",

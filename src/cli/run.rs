@@ -5,7 +5,7 @@
 //! written after everything else in it, and a folder whose files no longer read back is redone.
 
 use super::InputArgs;
-use super::morph::{ClassicalArgs, DiffusionArgs, MorpherArg, MorpherChoice};
+use super::morph::{ClassicalArgs, DiffusionArgs, MorpherArg, MorpherChoice, MultiviewArgs};
 use super::splats::normalized_source;
 use anyhow::{Context, Result};
 use sha2::{Digest, Sha256};
@@ -49,6 +49,8 @@ pub struct RunArgs {
     pub diffusion: DiffusionArgs,
     #[command(flatten)]
     pub classical: ClassicalArgs,
+    #[command(flatten)]
+    pub multiview: MultiviewArgs,
     #[arg(long)]
     pub splat_iterations: Option<usize>,
     #[arg(long)]
@@ -241,6 +243,34 @@ pub fn run(args: RunArgs) -> Result<()> {
     let started = Instant::now();
     let mut reports = Vec::new();
 
+    // The report is written first without stages, so that a run stopped part-way is still a
+    // run folder the app can open (with the stages that finished), and again at the end.
+    let write_report = |stages: serde_json::Value, seconds: Option<f64>| -> Result<PathBuf> {
+        let doc = serde_json::json!({
+            "format": srif_studio::app::session::RUN_FORMAT,
+            // Absolute, with their hashes: the app opens a run folder as a session and checks them.
+            "source": std::path::absolute(&args.source).unwrap_or_else(|_| args.source.clone()),
+            "target": std::path::absolute(&args.target).unwrap_or_else(|_| args.target.clone()),
+            "source_sha256": srif_studio::app::session::sha256_hex(&src_bytes),
+            "target_sha256": srif_studio::app::session::sha256_hex(&tgt_bytes),
+            "weld": weld,
+            "full_settings": args.full,
+            "settings": { "views": plan.views, "frames": plan.frames, "splats": plan.splats, "flow": plan.flow },
+            "stages": stages,
+            "finished": seconds.is_some(),
+            "seconds": seconds,
+            "result": args.out.join("register").join("registered.obj"),
+        });
+        let path = args.out.join("report.json");
+        std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+        atomic_write(&path, |w| {
+            std::io::Write::write_all(w, serde_json::to_string_pretty(&doc).unwrap_or_default().as_bytes())
+        })
+        .with_context(|| format!("writing {}", path.display()))?;
+        Ok(path)
+    };
+    write_report(serde_json::json!([]), None)?;
+
     let views_dir = args.out.join("views");
     let views_key = key_of(&[
         b"views",
@@ -278,8 +308,14 @@ pub fn run(args: RunArgs) -> Result<()> {
     )?);
 
     let morph_dir = args.out.join("morph");
-    let morph_key =
-        key_of(&[b"morph", views_key.as_bytes(), &plan.frames.to_le_bytes(), &json_bytes(&choice.settings_json())]);
+    let multiview = args.multiview.settings(args.morpher);
+    let morph_key = key_of(&[
+        b"morph",
+        views_key.as_bytes(),
+        &plan.frames.to_le_bytes(),
+        &json_bytes(&choice.settings_json()),
+        &json_bytes(&multiview),
+    ]);
     let mut choice = Some(choice);
     reports.push(stage(
         "morph",
@@ -294,7 +330,7 @@ pub fn run(args: RunArgs) -> Result<()> {
             let (v, _) = read_views(&views_dir)?;
             let morpher = choice.take().context("the morph stage ran twice")?.build()?;
             let b = bar(0, morpher.progress_unit());
-            let m = morph_views(
+            let mut m = morph_views(
                 &v,
                 morpher.as_ref(),
                 plan.frames,
@@ -305,6 +341,7 @@ pub fn run(args: RunArgs) -> Result<()> {
                 &cancel,
             )?;
             b.finish_and_clear();
+            srif_studio::pipeline::morph::consistency::reconcile_morph(&mut m, &multiview, &cancel)?;
             write_morph(&m, d, Some(&views_dir.join("cameras.json")))?;
             Ok(serde_json::json!({ "views": m.views.len(), "frames": m.frame_count(), "morpher": m.morpher }))
         },
@@ -401,21 +438,7 @@ pub fn run(args: RunArgs) -> Result<()> {
     )?);
 
     let total = started.elapsed().as_secs_f64();
-    let doc = serde_json::json!({
-        "format": "srif-run/1",
-        "source": args.source,
-        "target": args.target,
-        "full_settings": args.full,
-        "settings": { "views": plan.views, "frames": plan.frames, "splats": plan.splats, "flow": plan.flow },
-        "stages": reports,
-        "seconds": total,
-        "result": register_dir.join("registered.obj"),
-    });
-    let path = args.out.join("report.json");
-    atomic_write(&path, |w| {
-        std::io::Write::write_all(w, serde_json::to_string_pretty(&doc).unwrap_or_default().as_bytes())
-    })
-    .with_context(|| format!("writing {}", path.display()))?;
+    let path = write_report(serde_json::to_value(&reports)?, Some(total))?;
     println!(
         "all stages done in {total:.1} s; result {}; report {}",
         register_dir.join("registered.obj").display(),

@@ -8,6 +8,7 @@ use crate::app::stage::{Stage, StageSlot};
 use crate::app::stages::morph::{MorphStage, MorpherChoice};
 use crate::pipeline::morph::MorphResult;
 use crate::pipeline::morph::classical::{Blend, ClassicalMorpher};
+use crate::pipeline::morph::consistency::Multiview;
 use crate::pipeline::morph::diffusion::morpher::DiffusionSettings;
 use crate::pipeline::morph::diffusion::scheduler::Sampler;
 
@@ -199,6 +200,12 @@ pub fn morph_tab(
             let mut coherent = settings.classical.blend == Blend::Coherent;
             if ui.checkbox(&mut coherent, "Coherent in-betweens").on_hover_text("One map per frame and the silhouette interpolated as a shape (off: the first morpher's average of both renders splatted along their own flows, which shows both shapes where the flows disagree)").changed() {
                 settings.classical = if coherent { ClassicalMorpher::default() } else { ClassicalMorpher::first_morpher() };
+            }
+        }
+        if !matches!(settings.morpher, MorpherChoice::Import(_)) {
+            let mut hull = settings.multiview.mode == Multiview::Hull;
+            if ui.checkbox(&mut hull, "One shape across views").on_hover_text("Each in-between frame's masks made the views of one solid (the views' visual hull, strict), so the splats are not asked for a shape no solid has (off: each view as the morpher made it)").changed() {
+                settings.multiview.mode = if hull { Multiview::Hull } else { Multiview::None };
             }
         }
     });

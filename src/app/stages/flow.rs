@@ -287,7 +287,7 @@ impl Stage for FlowStage {
         let mut refined = None;
         if let Some(rel) = &record.refined {
             match crate::geometry::io::load_mesh(&session.dir.join(rel), &crate::geometry::io::LoadOptions::default()) {
-                Ok(m) => refined = Some(m.mesh.positions).filter(|_| current),
+                Ok(m) => refined = Some(welded_order(doc, m.mesh.positions)).filter(|_| current),
                 Err(e) => doc.error(format!("session: refinement: {e}; stage 5 must be run again")),
             }
         }
@@ -339,6 +339,18 @@ impl Stage for FlowStage {
 
     fn progress_text(p: &TrainProgress) -> Option<String> {
         Some(format!("step {}/{}", p.step, p.steps))
+    }
+}
+
+/// Positions saved per vertex of the source file (a `srif run` folder's `registered.ply`) as
+/// per vertex of the welded source the app holds; anything else as it is.
+fn welded_order(doc: &Document, positions: Vec<glam::Vec3>) -> Vec<glam::Vec3> {
+    let order = doc.source.as_ref().and_then(|s| s.loaded.file_order.as_ref());
+    match order {
+        Some(o) if o.file_vertices() == positions.len() && o.first_file_vertex.len() != positions.len() => {
+            o.to_welded(&positions)
+        }
+        _ => positions,
     }
 }
 

@@ -10,6 +10,7 @@ use crate::app::session::{LoadedSession, SessionSaver};
 use crate::app::stage::{Accepted, Stage, StageSlot, StageWork};
 use crate::app::stages::views::ViewsKey;
 use crate::pipeline::morph::classical::ClassicalMorpher;
+use crate::pipeline::morph::consistency::{MultiviewSettings, reconcile_morph};
 use crate::pipeline::morph::diffusion::morpher::{DiffusionMorpher, DiffusionSettings};
 use crate::pipeline::morph::import::{ImportSource, import};
 use crate::pipeline::morph::{MorphResult, morph_views};
@@ -37,11 +38,19 @@ pub struct MorphSettings {
     pub morpher: MorpherChoice,
     /// What the classical morpher runs with (app states saved before it existed get the default).
     pub classical: ClassicalMorpher,
+    /// How the classical and diffusion morphs are made to agree across views (imports are
+    /// shown as they were made).
+    pub multiview: MultiviewSettings,
 }
 
 impl Default for MorphSettings {
     fn default() -> Self {
-        MorphSettings { frames: 10, morpher: MorpherChoice::Classical, classical: ClassicalMorpher::default() }
+        MorphSettings {
+            frames: 10,
+            morpher: MorpherChoice::Classical,
+            classical: ClassicalMorpher::default(),
+            multiview: MultiviewSettings::default(),
+        }
     }
 }
 
@@ -98,27 +107,31 @@ impl Stage for MorphStage {
         Ok(Box::new(move |ctl| match &settings.morpher {
             MorpherChoice::Classical => {
                 let morpher = settings.classical;
-                morph_views(
+                let mut m = morph_views(
                     &views,
                     &morpher,
                     settings.frames,
                     &|done, total| ctl.set_progress(done as f32 / total.max(1) as f32),
                     ctl.cancel_flag(),
                 )
-                .map_err(|e| e.to_string())
+                .map_err(|e| e.to_string())?;
+                reconcile_morph(&mut m, &settings.multiview, ctl.cancel_flag()).map_err(|e| e.to_string())?;
+                Ok(m)
             }
             MorpherChoice::Diffusion(diffusion) => {
                 // Loading Stable Diffusion takes a while too: it happens here, off the UI thread.
                 let morpher =
                     DiffusionMorpher::load(diffusion.clone()).map_err(|e| format!("diffusion morpher: {e}"))?;
-                morph_views(
+                let mut m = morph_views(
                     &views,
                     &morpher,
                     settings.frames,
                     &|done, total| ctl.set_progress(done as f32 / total.max(1) as f32),
                     ctl.cancel_flag(),
                 )
-                .map_err(|e| e.to_string())
+                .map_err(|e| e.to_string())?;
+                reconcile_morph(&mut m, &settings.multiview, ctl.cancel_flag()).map_err(|e| e.to_string())?;
+                Ok(m)
             }
             MorpherChoice::Import(path) => {
                 let source = if path.is_dir() {
