@@ -369,7 +369,8 @@ fn sessions_round_trip_and_broken_sessions_open_with_clear_messages() {
 
 /// A `srif run` folder opens in the app as a session: every finished stage shown done and
 /// current, nothing recomputed, the refinement in the welded order the app holds; the app
-/// writes nothing into the run's folder; an input changed since the run makes its stages stale.
+/// writes nothing into the run's folder; saved as a session, `srif run --resume` continues it
+/// without redoing the stages the app had; an input changed since the run makes its stages stale.
 #[test]
 fn a_srif_run_folder_opens_in_the_app_with_every_stage_done() {
     if !common::have_gpu() {
@@ -438,9 +439,36 @@ fn a_srif_run_folder_opens_in_the_app_with_every_stage_done() {
         assert!(app.messages.iter().any(|(_, m)| m.contains("run folder")), "{:?}", app.messages);
         assert!(app.session_dir.is_none(), "the app does not save into a run folder");
     }
+    // Saved as a session of its own, the folder is one `srif run --resume` continues: the
+    // current stages the app saved are kept (their keys are the run's), the flow runs.
+    let session = dir.path().join("session");
+    harness.state_mut().save_session(session.clone(), false);
+    wait_until(&mut harness, "the save", |a| !a.is_busy());
     drop(harness);
     let after: Vec<_> = std::fs::read_dir(&out).unwrap().map(|e| e.unwrap().file_name()).collect();
     assert_eq!(before, after, "nothing written into the run folder");
+    let resume = |folder: &Path| {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_srif"))
+            .args(["run", "--resume"])
+            .arg(folder)
+            .env("XDG_RUNTIME_DIR", std::env::var("XDG_RUNTIME_DIR").unwrap_or_else(|_| "/tmp".into()))
+            .output()
+            .expect("srif runs");
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let report: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(folder.join("report.json")).unwrap()).unwrap();
+        report["stages"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|s| format!("{}:{}", s["stage"].as_str().unwrap(), s["status"].as_str().unwrap()))
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(resume(&session), ["views:skipped", "morph:skipped", "splats:skipped", "flow:ran"]);
+    assert!(session.join("register").join("registered.obj").is_file());
+    assert!(session.join("session.json").is_file(), "still the app's session");
+    // A run folder resumed: everything current.
+    assert_eq!(resume(&out), ["views:skipped", "morph:skipped", "splats:skipped", "flow:skipped"]);
 
     // An input edited since the run: its stages come back stale, and the message says why.
     let mut text = std::fs::read_to_string(&src).unwrap();

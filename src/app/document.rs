@@ -264,6 +264,8 @@ impl Document {
         ];
         savers.push(self.landmark_saver());
         savers.extend(self.extra.iter().map(|s| s.saver(self)));
+        // After the stages' own files: the keys that let `srif run --resume` continue the folder.
+        savers.push(super::session::stage_keys_saver(self));
         savers.into_iter().flatten().collect()
     }
 

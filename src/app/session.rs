@@ -361,8 +361,16 @@ pub fn read_run_folder(dir: &Path) -> Result<LoadedSession, String> {
             .ok()
             .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
             .unwrap_or_default();
-        if morph["morpher"].as_str() == Some("classical") {
-            state.morph.classical = lenient(&morph["settings"], "morph settings", &mut problems);
+        match morph["morpher"].as_str() {
+            Some("classical") => state.morph.classical = lenient(&morph["settings"], "morph settings", &mut problems),
+            Some("diffusion") => {
+                state.morph.morpher = super::stages::morph::MorpherChoice::Diffusion(lenient(
+                    &morph["settings"],
+                    "morph settings",
+                    &mut problems,
+                ))
+            }
+            other => problems.push(format!("morph: made by {other:?}, which the app does not run; shown as it is")),
         }
         state.morph.multiview = if morph["settings"]["multiview"].is_object() {
             lenient(&morph["settings"]["multiview"], "morph multiview", &mut problems)
@@ -438,6 +446,73 @@ pub fn read_session(dir: &Path) -> Result<LoadedSession, String> {
         }
     }
     Ok(LoadedSession { dir: dir.to_path_buf(), state, value, input_changed, problems, run_folder: false })
+}
+
+/// Writes `stage.json` into the session's `views/`, `morph/` and `splats/` with the keys
+/// `srif run` gives them (`pipeline::stage_keys`), for each stage whose result is current and
+/// finished, in a chain (a stage is keyed only when the one before it is): `srif run --resume`
+/// then skips them instead of recomputing. The flow is not keyed: the app trains it with its
+/// own settings and keeps it at the folder's root, and `srif run` trains its own in `register/`.
+pub fn stage_keys_saver(doc: &super::document::Document) -> Option<SessionSaver> {
+    use super::stage::Stage;
+    use super::stages::morph::{MorphStage, MorpherChoice};
+    use super::stages::splats::SplatsStage;
+    use super::stages::views::ViewsStage;
+    use crate::pipeline::splats::extract::ExtractSettings;
+    let views = doc
+        .views
+        .result_key
+        .filter(|k| doc.views.result.is_some() && doc.views.finished && Some(*k) == ViewsStage::current_key(doc))?;
+    let weld = doc.state.weld;
+    let morph = doc
+        .morph
+        .result_key
+        .clone()
+        .filter(|k| doc.morph.result.is_some() && doc.morph.finished && Some(k.clone()) == MorphStage::current_key(doc))
+        .and_then(|k| {
+            let morpher = match &k.settings.morpher {
+                MorpherChoice::Classical => serde_json::to_value(k.settings.classical).ok()?,
+                MorpherChoice::Diffusion(d) => serde_json::to_value(d).ok()?,
+                // `srif run` does not import; an imported morph has no run key.
+                MorpherChoice::Import(_) => return None,
+            };
+            Some((k.settings.frames, morpher, k.settings.multiview))
+        });
+    let splats = doc
+        .splats
+        .result_key
+        .clone()
+        .filter(|k| {
+            doc.splats.result.is_some() && doc.splats.finished && Some(k.clone()) == SplatsStage::current_key(doc)
+        })
+        .map(|k| k.settings);
+    Some(Box::new(move |ctx| {
+        use crate::pipeline::stage_keys::{morph_key, splats_key, views_key, write_stage_record};
+        let (Some(src), Some(tgt)) = (ctx.source, ctx.target) else { return Ok(None) };
+        let read = |p: &Path| std::fs::read(p).map_err(|e| format!("{}: {e}", p.display()));
+        let (src_bytes, tgt_bytes) = (read(&src.path)?, read(&tgt.path)?);
+        // The bytes keyed must be the ones the stages were made from.
+        if sha256_hex(&src_bytes) != src.sha256 || sha256_hex(&tgt_bytes) != tgt.sha256 {
+            return Ok(None);
+        }
+        let write = |stage: &str, key: &str| {
+            let dir = ctx.dir.join(stage);
+            if dir.is_dir() {
+                write_stage_record(&dir, key, 0.0).map_err(|e| format!("{}: {e}", dir.display()))
+            } else {
+                Ok(())
+            }
+        };
+        let vk = views_key(&src_bytes, &tgt_bytes, &views.alignment, weld, &views.settings);
+        write("views", &vk)?;
+        let Some((frames, morpher, multiview)) = morph else { return Ok(None) };
+        let mk = morph_key(&vk, frames, &morpher, &multiview);
+        write("morph", &mk)?;
+        if let Some(settings) = splats {
+            write("splats", &splats_key(&mk, &settings, &ExtractSettings::default()))?;
+        }
+        Ok(None)
+    }))
 }
 
 // ---------------------------------------------------------------- the document's sessions

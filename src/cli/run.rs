@@ -8,10 +8,11 @@ use super::InputArgs;
 use super::morph::{ClassicalArgs, DiffusionArgs, MorpherArg, MorpherChoice, MultiviewArgs};
 use super::splats::normalized_source;
 use anyhow::{Context, Result};
-use sha2::{Digest, Sha256};
 use srif_studio::app::load_shape;
 use srif_studio::geometry::io::atomic_write;
+use srif_studio::geometry::transform::Alignment;
 use srif_studio::pipeline::flow::FlowSettings;
+use srif_studio::pipeline::morph::consistency::MultiviewSettings;
 use srif_studio::pipeline::morph::{morph_views, read_morph, write_morph};
 use srif_studio::pipeline::refine::RefineSettings;
 use srif_studio::pipeline::register::{RegisterOptions, register};
@@ -19,6 +20,9 @@ use srif_studio::pipeline::splats::extract::ExtractSettings;
 use srif_studio::pipeline::splats::io::load_model;
 use srif_studio::pipeline::splats::run_splats;
 use srif_studio::pipeline::splats::train::{SplatPhase, SplatSettings};
+use srif_studio::pipeline::stage_keys::{
+    STAGE_FILE, morph_key, read_stage_record, register_key, splats_key, views_key, write_stage_record,
+};
 use srif_studio::pipeline::views::{ViewsSettings, read_views};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
@@ -26,10 +30,17 @@ use std::time::Instant;
 
 #[derive(clap::Args)]
 pub struct RunArgs {
-    pub source: PathBuf,
-    pub target: PathBuf,
-    #[arg(long)]
-    pub out: PathBuf,
+    #[arg(required_unless_present = "resume")]
+    pub source: Option<PathBuf>,
+    #[arg(required_unless_present = "resume")]
+    pub target: Option<PathBuf>,
+    #[arg(long, required_unless_present = "resume")]
+    pub out: Option<PathBuf>,
+    /// Continue the run or app session in DIR with its own inputs and settings (the stage
+    /// flags are then ignored; the landmark flags still apply): the stages it holds that are
+    /// current are kept, the rest run into it (the flow into DIR/register).
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["source", "target", "out"])]
+    pub resume: Option<PathBuf>,
     /// The method's full settings (512² views, 4000 flow steps of width 512, a longer splat
     /// fit at 256²): hours on a laptop CPU instead of about ten minutes.
     #[arg(long)]
@@ -126,36 +137,18 @@ impl RunArgs {
     }
 }
 
-fn key_of(parts: &[&[u8]]) -> String {
-    let mut h = Sha256::new();
-    for p in parts {
-        h.update((p.len() as u64).to_le_bytes());
-        h.update(p);
-    }
-    format!("{:x}", h.finalize())
-}
-
-fn json_bytes<T: serde::Serialize>(v: &T) -> Vec<u8> {
-    serde_json::to_vec(v).unwrap_or_default()
-}
-
 /// The key recorded in a stage folder, if the folder is complete.
 fn recorded_key(dir: &Path) -> Option<String> {
-    stage_record(dir)?["key"].as_str().map(str::to_string)
+    read_stage_record(dir).map(|r| r.key)
 }
 
 /// A stage folder's `stage.json` (key and seconds), if it reads.
 pub fn stage_record(dir: &Path) -> Option<serde_json::Value> {
-    serde_json::from_str(&std::fs::read_to_string(dir.join("stage.json")).ok()?).ok()
+    serde_json::to_value(read_stage_record(dir)?).ok()
 }
 
 fn record(dir: &Path, key: &str, seconds: f64) -> Result<()> {
-    let doc = serde_json::json!({ "format": "srif-stage/1", "key": key, "seconds": seconds });
-    let path = dir.join("stage.json");
-    atomic_write(&path, |w| {
-        std::io::Write::write_all(w, serde_json::to_string_pretty(&doc).unwrap_or_default().as_bytes())
-    })
-    .with_context(|| format!("writing {}", path.display()))
+    write_stage_record(dir, key, seconds).with_context(|| format!("writing {}", dir.join(STAGE_FILE).display()))
 }
 
 /// What happened to one stage.
@@ -226,19 +219,73 @@ fn bar(len: u64, what: &str) -> indicatif::ProgressBar {
     b
 }
 
-pub fn run(args: RunArgs) -> Result<()> {
-    let plan = args.plan();
-    // The morpher's settings are checked before anything runs.
-    if args.morpher == MorpherArg::Import {
-        anyhow::bail!(
-            "srif run morphs with --morpher classical or diffusion; import a morph with `srif morph --morpher import` and run the later stages from it"
-        );
+/// What a run runs: from the flags, or from the folder `--resume` continues.
+struct Resolved {
+    source: PathBuf,
+    target: PathBuf,
+    out: PathBuf,
+    plan: Plan,
+    choice: MorpherChoice,
+    multiview: MultiviewSettings,
+    alignment: Alignment,
+    weld: bool,
+}
+
+fn resolve(args: &RunArgs) -> Result<Resolved> {
+    let Some(dir) = &args.resume else {
+        // The morpher's settings are checked before anything runs.
+        if args.morpher == MorpherArg::Import {
+            anyhow::bail!(
+                "srif run morphs with --morpher classical or diffusion; import a morph with `srif morph --morpher import` and run the later stages from it"
+            );
+        }
+        let missing = |what: &str| anyhow::anyhow!("srif run needs {what} (or --resume DIR)");
+        return Ok(Resolved {
+            source: args.source.clone().ok_or_else(|| missing("SOURCE"))?,
+            target: args.target.clone().ok_or_else(|| missing("TARGET"))?,
+            out: args.out.clone().ok_or_else(|| missing("--out DIR"))?,
+            plan: args.plan(),
+            choice: MorpherChoice::new(args.morpher, &args.diffusion, &args.classical)?,
+            multiview: args.multiview.settings(args.morpher),
+            alignment: args.inputs.alignment()?,
+            weld: !args.inputs.no_weld,
+        });
+    };
+    // A run folder or an app session: the same reader the app opens them with.
+    let session = srif_studio::app::session::read_session(dir).map_err(anyhow::Error::msg)?;
+    for p in &session.problems {
+        eprintln!("{}: {p}", dir.display());
     }
-    let choice = MorpherChoice::new(args.morpher, &args.diffusion, &args.classical)?;
-    let alignment = args.inputs.alignment()?;
-    let weld = !args.inputs.no_weld;
+    let state = session.state;
+    let input = |p: Option<PathBuf>, role: &str| {
+        p.ok_or_else(|| anyhow::anyhow!("{}: the folder names no {role} mesh", dir.display()))
+    };
+    use srif_studio::app::stages::morph::MorpherChoice as AppMorpher;
+    let choice = match state.morph.morpher {
+        AppMorpher::Classical => MorpherChoice::Classical(state.morph.classical),
+        AppMorpher::Diffusion(d) => MorpherChoice::Diffusion(d),
+        AppMorpher::Import(p) => anyhow::bail!(
+            "{}: its morph was imported from {}; srif run morphs itself (import with `srif morph --morpher import`)",
+            dir.display(),
+            p.display()
+        ),
+    };
+    Ok(Resolved {
+        source: input(state.source_path, "source")?,
+        target: input(state.target_path, "target")?,
+        out: dir.clone(),
+        plan: Plan { views: state.views, frames: state.morph.frames, splats: state.splats, flow: state.flow },
+        choice,
+        multiview: state.morph.multiview,
+        alignment: state.alignment,
+        weld: state.weld,
+    })
+}
+
+pub fn run(args: RunArgs) -> Result<()> {
+    let Resolved { source, target, out, plan, choice, multiview, alignment, weld } = resolve(&args)?;
     let read = |p: &Path| std::fs::read(p).with_context(|| format!("reading {}", p.display()));
-    let (src_bytes, tgt_bytes) = (read(&args.source)?, read(&args.target)?);
+    let (src_bytes, tgt_bytes) = (read(&source)?, read(&target)?);
     let cancel = AtomicBool::new(false);
     let started = Instant::now();
     let mut reports = Vec::new();
@@ -249,8 +296,8 @@ pub fn run(args: RunArgs) -> Result<()> {
         let doc = serde_json::json!({
             "format": srif_studio::app::session::RUN_FORMAT,
             // Absolute, with their hashes: the app opens a run folder as a session and checks them.
-            "source": std::path::absolute(&args.source).unwrap_or_else(|_| args.source.clone()),
-            "target": std::path::absolute(&args.target).unwrap_or_else(|_| args.target.clone()),
+            "source": std::path::absolute(&source).unwrap_or_else(|_| source.clone()),
+            "target": std::path::absolute(&target).unwrap_or_else(|_| target.clone()),
             "source_sha256": srif_studio::app::session::sha256_hex(&src_bytes),
             "target_sha256": srif_studio::app::session::sha256_hex(&tgt_bytes),
             "weld": weld,
@@ -259,10 +306,10 @@ pub fn run(args: RunArgs) -> Result<()> {
             "stages": stages,
             "finished": seconds.is_some(),
             "seconds": seconds,
-            "result": args.out.join("register").join("registered.obj"),
+            "result": out.join("register").join("registered.obj"),
         });
-        let path = args.out.join("report.json");
-        std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+        let path = out.join("report.json");
+        std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
         atomic_write(&path, |w| {
             std::io::Write::write_all(w, serde_json::to_string_pretty(&doc).unwrap_or_default().as_bytes())
         })
@@ -271,15 +318,8 @@ pub fn run(args: RunArgs) -> Result<()> {
     };
     write_report(serde_json::json!([]), None)?;
 
-    let views_dir = args.out.join("views");
-    let views_key = key_of(&[
-        b"views",
-        &src_bytes,
-        &tgt_bytes,
-        &json_bytes(&alignment),
-        &[u8::from(weld)],
-        &json_bytes(&plan.views),
-    ]);
+    let views_dir = out.join("views");
+    let views_key = views_key(&src_bytes, &tgt_bytes, &alignment, weld, &plan.views);
     reports.push(stage(
         "views",
         &views_dir,
@@ -294,8 +334,8 @@ pub fn run(args: RunArgs) -> Result<()> {
             let b = bar(2 * plan.views.views as u64, "views");
             let result = super::render::render_and_write(
                 &ctx,
-                &args.source,
-                &args.target,
+                &source,
+                &target,
                 d,
                 &plan.views,
                 alignment,
@@ -307,15 +347,8 @@ pub fn run(args: RunArgs) -> Result<()> {
         },
     )?);
 
-    let morph_dir = args.out.join("morph");
-    let multiview = args.multiview.settings(args.morpher);
-    let morph_key = key_of(&[
-        b"morph",
-        views_key.as_bytes(),
-        &plan.frames.to_le_bytes(),
-        &json_bytes(&choice.settings_json()),
-        &json_bytes(&multiview),
-    ]);
+    let morph_dir = out.join("morph");
+    let morph_key = morph_key(&views_key, plan.frames, &choice.settings_json(), &multiview);
     let mut choice = Some(choice);
     reports.push(stage(
         "morph",
@@ -347,9 +380,9 @@ pub fn run(args: RunArgs) -> Result<()> {
         },
     )?);
 
-    let splats_dir = args.out.join("splats");
+    let splats_dir = out.join("splats");
     let extract = ExtractSettings::default();
-    let splats_key = key_of(&[b"splats", morph_key.as_bytes(), &json_bytes(&plan.splats), &json_bytes(&extract)]);
+    let splats_key = splats_key(&morph_key, &plan.splats, &extract);
     let frames = plan.frames;
     reports.push(stage(
         "splats",
@@ -367,7 +400,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         },
         |d| {
             let morph = read_morph(&morph_dir)?;
-            let (source, faces) = normalized_source(&args.source, Some(&morph_dir), weld)?;
+            let (source, faces) = normalized_source(&source, Some(&morph_dir), weld)?;
             let b = bar((plan.splats.warmup + plan.splats.iterations) as u64, "splats");
             let r = run_splats(
                 &morph,
@@ -392,21 +425,14 @@ pub fn run(args: RunArgs) -> Result<()> {
         },
     )?);
 
-    let register_dir = args.out.join("register");
+    let register_dir = out.join("register");
     let refine = RefineSettings::default();
     let landmark_bytes = match args.landmarks.as_deref() {
         Some([a, b]) => [read(a)?, b"\n--\n".to_vec(), read(b)?].concat(),
         _ => Vec::new(),
     };
-    let register_key = key_of(&[
-        b"register",
-        splats_key.as_bytes(),
-        &json_bytes(&plan.flow),
-        &json_bytes(&refine),
-        &landmark_bytes,
-        &args.warp_landmarks.to_le_bytes(),
-        &args.warp_min_iou.to_le_bytes(),
-    ]);
+    let register_key =
+        register_key(&splats_key, &plan.flow, &refine, &landmark_bytes, args.warp_landmarks, args.warp_min_iou);
     reports.push(stage(
         "flow",
         &register_dir,
@@ -419,8 +445,8 @@ pub fn run(args: RunArgs) -> Result<()> {
             Ok(serde_json::json!({ "final": report["final"], "refinement": report["refinement"], "guidance_clouds": report["guidance_clouds"] }))
         },
         |d| {
-            let src = load_shape(&args.source, weld).map_err(anyhow::Error::msg)?;
-            let tgt = load_shape(&args.target, weld).map_err(anyhow::Error::msg)?;
+            let src = load_shape(&source, weld).map_err(anyhow::Error::msg)?;
+            let tgt = load_shape(&target, weld).map_err(anyhow::Error::msg)?;
             let landmarks = match args.landmarks.as_deref() {
                 Some([a, b]) => srif_studio::pipeline::register::landmark_pairs(&src, &tgt, a, b)?,
                 _ => Vec::new(),

@@ -7,6 +7,7 @@ pub mod morph;
 pub mod refine;
 pub mod register;
 pub mod splats;
+pub mod stage_keys;
 pub mod trajectory;
 pub mod transfer;
 pub mod views;
