@@ -153,4 +153,30 @@ fn register_and_export_write_per_vertex_results_in_the_files_vertex_order() {
     let worst =
         exported.positions.iter().zip(&registered.positions).map(|(p, q)| p.distance(*q)).fold(0.0f32, f32::max);
     assert!(worst < 1e-3, "export at t = 1 differs from registered.obj by {worst}");
+
+    // A report that is not one (a field of the wrong type, another format): refused, naming it.
+    let report_path = run.join("report.json");
+    for broken in [
+        report.as_object().map(|o| {
+            let mut o = o.clone();
+            o.insert("source_vertices".into(), "many".into());
+            serde_json::Value::Object(o)
+        }),
+        report.as_object().map(|o| {
+            let mut o = o.clone();
+            o.insert("format".into(), "srif-register/0".into());
+            serde_json::Value::Object(o)
+        }),
+    ] {
+        std::fs::write(&report_path, serde_json::to_string(&broken.unwrap()).unwrap()).unwrap();
+        let out = Command::new(env!("CARGO_BIN_EXE_srif"))
+            .arg("export")
+            .arg(&run)
+            .args(["--t", "1", "--obj"])
+            .arg(&obj)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains("report.json"), "{err}");
+    }
 }

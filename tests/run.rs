@@ -96,6 +96,22 @@ fn run_resumes_and_redoes_only_what_is_damaged() {
         serde_json::from_str(&std::fs::read_to_string(out.join("register/report.json")).expect("register report"))
             .expect("json");
     assert_eq!(reg["guidance_clouds"], 2);
+    // The typed readers take both reports back: every figure the run wrote, and the run's
+    // own settings and input hashes.
+    let typed =
+        srif_studio::pipeline::register::RegisterReport::read(&out.join("register/report.json")).expect("typed");
+    let figures = typed.run.as_ref().expect("a registration that ran has figures");
+    assert_eq!((figures.guidance_clouds, figures.steps_done), (2, 12));
+    assert!(figures.refinement.is_some());
+    assert_eq!(typed.file_vertices.map(|f| f.source), Some(792));
+    let run_report = srif_studio::pipeline::run_folder::RunReport::read(&out).expect("run report");
+    assert!(run_report.finished && run_report.stages.len() == 4);
+    assert_eq!(run_report.settings.flow.steps, 12);
+    assert_eq!(
+        run_report.source_sha256.as_deref(),
+        Some(srif_studio::app::session::file_sha256(&asset("teapot_a.obj")).expect("hash").as_str())
+    );
+    assert!(run_report.source.is_absolute());
     // teapot_a's OBJ repeats vertices (792 in the file, welded to 529 inside): the results are
     // written per vertex of the file.
     let file_vertices = srif_studio::pipeline::inputs::load_shape(&asset("teapot_a.obj"), false)

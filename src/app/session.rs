@@ -271,18 +271,7 @@ fn lenient<T: Serialize + serde::de::DeserializeOwned + Default>(
     serde_json::from_value(serde_json::Value::Object(merged)).unwrap_or_default()
 }
 
-/// The format of the report `srif run` writes into its folder.
-pub const RUN_FORMAT: &str = "srif-run/1";
-/// A run folder's report file.
-pub const RUN_REPORT: &str = "report.json";
-
-/// Whether `dir` is a `srif run` folder (its report names the run format).
-pub fn is_run_folder(dir: &Path) -> bool {
-    std::fs::read_to_string(dir.join(RUN_REPORT))
-        .ok()
-        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-        .is_some_and(|v| v["format"].as_str() == Some(RUN_FORMAT))
-}
+pub use crate::pipeline::run_folder::{RUN_FORMAT, RUN_REPORT, is_run_folder};
 
 /// A `srif run` folder read as a session: its inputs (checked against the hashes the run
 /// recorded), the settings every stage ran with as the app's state, and a record for each
@@ -290,21 +279,18 @@ pub fn is_run_folder(dir: &Path) -> bool {
 /// done and recomputes nothing. The stage folders are the ones a session holds (`views/`,
 /// `morph/`, `splats/`), the flow's is `register/`.
 pub fn read_run_folder(dir: &Path) -> Result<LoadedSession, String> {
-    let path = dir.join(RUN_REPORT);
-    let text = std::fs::read_to_string(&path).map_err(|e| format!("{}: not a run folder ({e})", dir.display()))?;
-    let report: serde_json::Value =
-        serde_json::from_str(&text).map_err(|e| format!("{}: corrupt run report: {e}", path.display()))?;
-    if report["format"].as_str() != Some(RUN_FORMAT) {
-        return Err(format!("{}: format is {}, expected {RUN_FORMAT}", path.display(), report["format"]));
-    }
+    let report = crate::pipeline::run_folder::RunReport::read(dir)?;
     let mut problems = Vec::new();
     let mut state = StudioState::default();
     let mut value = serde_json::json!({ "format": SESSION_FORMAT });
     let mut input_changed = [false; 2];
     let mut hashes = [String::new(), String::new()];
     for (k, role) in ["source", "target"].into_iter().enumerate() {
-        let p = PathBuf::from(report[role].as_str().ok_or_else(|| format!("{}: no {role} path", path.display()))?);
-        let recorded = report[format!("{role}_sha256")].as_str();
+        let (p, recorded) = if k == 0 {
+            (report.source.clone(), report.source_sha256.as_deref())
+        } else {
+            (report.target.clone(), report.target_sha256.as_deref())
+        };
         match file_sha256(&p) {
             Ok(h) => {
                 match recorded {
@@ -334,15 +320,12 @@ pub fn read_run_folder(dir: &Path) -> Result<LoadedSession, String> {
             state.target_path = Some(p);
         }
     }
-    let settings = &report["settings"];
-    state.weld = report["weld"].as_bool().unwrap_or(true);
-    state.views = lenient(&settings["views"], "settings.views", &mut problems);
+    state.weld = report.weld;
+    state.views = report.settings.views;
     state.views_auto = false;
-    state.splats = lenient(&settings["splats"], "settings.splats", &mut problems);
-    state.flow = lenient(&settings["flow"], "settings.flow", &mut problems);
-    if let Some(frames) = settings["frames"].as_u64() {
-        state.morph.frames = frames as usize;
-    }
+    state.splats = report.settings.splats;
+    state.flow = report.settings.flow;
+    state.morph.frames = report.settings.frames;
     let done = |stage: &str| dir.join(stage).join("stage.json").is_file();
     if done("views") {
         value["views"] = "views".into();
@@ -449,7 +432,7 @@ pub fn read_session(dir: &Path) -> Result<LoadedSession, String> {
 }
 
 /// Writes `stage.json` into the session's `views/`, `morph/` and `splats/` with the keys
-/// `srif run` gives them (`pipeline::stage_keys`), for each stage whose result is current and
+/// `srif run` gives them (`pipeline::run_folder`), for each stage whose result is current and
 /// finished, in a chain (a stage is keyed only when the one before it is): `srif run --resume`
 /// then skips them instead of recomputing. The flow is not keyed: the app trains it with its
 /// own settings and keeps it at the folder's root, and `srif run` trains its own in `register/`.
@@ -487,7 +470,7 @@ pub fn stage_keys_saver(doc: &super::document::Document) -> Option<SessionSaver>
         })
         .map(|k| k.settings);
     Some(Box::new(move |ctx| {
-        use crate::pipeline::stage_keys::{morph_key, splats_key, views_key, write_stage_record};
+        use crate::pipeline::run_folder::{morph_key, splats_key, views_key, write_stage_record};
         let (Some(src), Some(tgt)) = (ctx.source, ctx.target) else { return Ok(None) };
         let read = |p: &Path| std::fs::read(p).map_err(|e| format!("{}: {e}", p.display()));
         let (src_bytes, tgt_bytes) = (read(&src.path)?, read(&tgt.path)?);

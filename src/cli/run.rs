@@ -9,20 +9,20 @@ use super::morph::{ClassicalArgs, DiffusionArgs, MorpherArg, MorpherChoice, Mult
 use super::splats::normalized_source;
 use anyhow::{Context, Result};
 use srif_studio::app::load_shape;
-use srif_studio::geometry::io::atomic_write;
 use srif_studio::geometry::transform::Alignment;
 use srif_studio::pipeline::flow::FlowSettings;
 use srif_studio::pipeline::morph::consistency::MultiviewSettings;
 use srif_studio::pipeline::morph::{morph_views, read_morph, write_morph};
 use srif_studio::pipeline::refine::RefineSettings;
 use srif_studio::pipeline::register::{RegisterOptions, register};
+use srif_studio::pipeline::run_folder::{
+    RUN_FORMAT, RUN_REPORT, RunReport, RunSettings, STAGE_FILE, morph_key, read_stage_record, register_key, splats_key,
+    views_key, write_stage_record,
+};
 use srif_studio::pipeline::splats::extract::ExtractSettings;
 use srif_studio::pipeline::splats::io::load_model;
 use srif_studio::pipeline::splats::run_splats;
 use srif_studio::pipeline::splats::train::{SplatPhase, SplatSettings};
-use srif_studio::pipeline::stage_keys::{
-    STAGE_FILE, morph_key, read_stage_record, register_key, splats_key, views_key, write_stage_record,
-};
 use srif_studio::pipeline::views::{ViewsSettings, read_views};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
@@ -102,16 +102,8 @@ pub struct RunArgs {
     pub inputs: InputArgs,
 }
 
-/// Every stage's settings, resolved from the flags.
-struct Plan {
-    views: ViewsSettings,
-    frames: usize,
-    splats: SplatSettings,
-    flow: FlowSettings,
-}
-
 impl RunArgs {
-    fn plan(&self) -> Plan {
+    fn plan(&self) -> RunSettings {
         let (size, splat_size, iterations, steps, hidden) =
             if self.full { (512, 256, 20_000, 4000, 512) } else { (256, 128, 6000, 800, 128) };
         let views =
@@ -133,7 +125,7 @@ impl RunArgs {
             track_weight: self.track_weight.unwrap_or(FlowSettings::default().track_weight),
             ..Default::default()
         };
-        Plan { views, frames: self.frames, splats, flow }
+        RunSettings { views, frames: self.frames, splats, flow }
     }
 }
 
@@ -224,7 +216,7 @@ struct Resolved {
     source: PathBuf,
     target: PathBuf,
     out: PathBuf,
-    plan: Plan,
+    plan: RunSettings,
     choice: MorpherChoice,
     multiview: MultiviewSettings,
     alignment: Alignment,
@@ -274,7 +266,7 @@ fn resolve(args: &RunArgs) -> Result<Resolved> {
         source: input(state.source_path, "source")?,
         target: input(state.target_path, "target")?,
         out: dir.clone(),
-        plan: Plan { views: state.views, frames: state.morph.frames, splats: state.splats, flow: state.flow },
+        plan: RunSettings { views: state.views, frames: state.morph.frames, splats: state.splats, flow: state.flow },
         choice,
         multiview: state.morph.multiview,
         alignment: state.alignment,
@@ -292,31 +284,26 @@ pub fn run(args: RunArgs) -> Result<()> {
 
     // The report is written first without stages, so that a run stopped part-way is still a
     // run folder the app can open (with the stages that finished), and again at the end.
-    let write_report = |stages: serde_json::Value, seconds: Option<f64>| -> Result<PathBuf> {
-        let doc = serde_json::json!({
-            "format": srif_studio::app::session::RUN_FORMAT,
+    let write_report = |stages: Vec<serde_json::Value>, seconds: Option<f64>| -> Result<PathBuf> {
+        let report = RunReport {
+            format: RUN_FORMAT.into(),
             // Absolute, with their hashes: the app opens a run folder as a session and checks them.
-            "source": std::path::absolute(&source).unwrap_or_else(|_| source.clone()),
-            "target": std::path::absolute(&target).unwrap_or_else(|_| target.clone()),
-            "source_sha256": srif_studio::app::session::sha256_hex(&src_bytes),
-            "target_sha256": srif_studio::app::session::sha256_hex(&tgt_bytes),
-            "weld": weld,
-            "full_settings": args.full,
-            "settings": { "views": plan.views, "frames": plan.frames, "splats": plan.splats, "flow": plan.flow },
-            "stages": stages,
-            "finished": seconds.is_some(),
-            "seconds": seconds,
-            "result": out.join("register").join("registered.obj"),
-        });
-        let path = out.join("report.json");
+            source: std::path::absolute(&source).unwrap_or_else(|_| source.clone()),
+            target: std::path::absolute(&target).unwrap_or_else(|_| target.clone()),
+            source_sha256: Some(srif_studio::app::session::sha256_hex(&src_bytes)),
+            target_sha256: Some(srif_studio::app::session::sha256_hex(&tgt_bytes)),
+            weld,
+            full_settings: args.full,
+            settings: plan.clone(),
+            stages,
+            finished: seconds.is_some(),
+            seconds,
+            result: Some(out.join("register").join("registered.obj")),
+        };
         std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-        atomic_write(&path, |w| {
-            std::io::Write::write_all(w, serde_json::to_string_pretty(&doc).unwrap_or_default().as_bytes())
-        })
-        .with_context(|| format!("writing {}", path.display()))?;
-        Ok(path)
+        report.write(&out).with_context(|| format!("writing {}", out.join(RUN_REPORT).display()))
     };
-    write_report(serde_json::json!([]), None)?;
+    write_report(Vec::new(), None)?;
 
     let views_dir = out.join("views");
     let views_key = views_key(&src_bytes, &tgt_bytes, &alignment, weld, &plan.views);
@@ -439,10 +426,11 @@ pub fn run(args: RunArgs) -> Result<()> {
         &register_key,
         args.force,
         |d| {
-            let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d.join("report.json"))?)?;
+            let report = srif_studio::pipeline::register::RegisterReport::read(&d.join("report.json"))?;
             srif_studio::geometry::io::load_mesh(&d.join("registered.ply"), &Default::default())?;
             srif_studio::pipeline::flow::weights::FlowWeights::load(&d.join("flow.safetensors"))?;
-            Ok(serde_json::json!({ "final": report["final"], "refinement": report["refinement"], "guidance_clouds": report["guidance_clouds"] }))
+            let figures = report.run.context("the registration report has no figures")?;
+            Ok(serde_json::json!({ "final": figures.last, "refinement": figures.refinement, "guidance_clouds": figures.guidance_clouds }))
         },
         |d| {
             let src = load_shape(&source, weld).map_err(anyhow::Error::msg)?;
@@ -464,7 +452,8 @@ pub fn run(args: RunArgs) -> Result<()> {
     )?);
 
     let total = started.elapsed().as_secs_f64();
-    let path = write_report(serde_json::to_value(&reports)?, Some(total))?;
+    let stages = reports.iter().map(serde_json::to_value).collect::<Result<Vec<_>, _>>()?;
+    let path = write_report(stages, Some(total))?;
     println!(
         "all stages done in {total:.1} s; result {}; report {}",
         register_dir.join("registered.obj").display(),
@@ -510,11 +499,8 @@ pub fn status(args: StatusArgs) -> Result<()> {
         }
         return Ok(());
     }
-    let report: Option<serde_json::Value> =
-        std::fs::read_to_string(dir.join("report.json")).ok().and_then(|t| serde_json::from_str(&t).ok());
-    let figures = |name: &str| -> Option<serde_json::Value> {
-        report.as_ref()?["stages"].as_array()?.iter().find(|s| s["stage"] == name).map(|s| s["figures"].clone())
-    };
+    let report = RunReport::read(dir).ok();
+    let figures = |name: &str| -> Option<serde_json::Value> { report.as_ref()?.figures(name).cloned() };
     println!("{}: srif run folder", dir.display());
     for (name, folder) in RUN_STAGES {
         let stage_dir = dir.join(folder);

@@ -38,30 +38,24 @@ pub struct RunDir {
 impl RunDir {
     pub fn open(dir: &Path) -> Result<RunDir, ExportError> {
         let report_path = dir.join("report.json");
-        let text = std::fs::read_to_string(&report_path)
-            .map_err(|e| file_err(&report_path, format!("not a registration run directory ({e})")))?;
-        let report: serde_json::Value = serde_json::from_str(&text).map_err(|e| file_err(&report_path, e))?;
-        let source_path = report["source"].as_str().ok_or_else(|| file_err(&report_path, "no source path"))?;
-        let weld = report["source_welded"].as_bool().unwrap_or(false);
-        let source = load_shape(Path::new(source_path), weld).map_err(ExportError::Bad)?;
-        if let Some(n) = report["source_vertices"].as_u64()
-            && n as usize != source.normalized.mesh.vertex_count()
-        {
+        if !report_path.is_file() {
+            return Err(file_err(&report_path, "not a registration run directory (no report.json)"));
+        }
+        let report = crate::pipeline::register::RegisterReport::read(&report_path)
+            .map_err(|e| ExportError::Bad(e.to_string()))?;
+        let source_path = report.source.as_path();
+        let source = load_shape(source_path, report.source_welded).map_err(ExportError::Bad)?;
+        if report.source_vertices != source.normalized.mesh.vertex_count() {
             return Err(file_err(
-                Path::new(source_path),
-                format!("has {} vertices now, the run had {n}", source.normalized.mesh.vertex_count()),
+                source_path,
+                format!(
+                    "has {} vertices now, the run had {}",
+                    source.normalized.mesh.vertex_count(),
+                    report.source_vertices
+                ),
             ));
         }
-        let rows = report["original_from_aligned"]
-            .as_array()
-            .ok_or_else(|| file_err(&report_path, "no original_from_aligned"))?;
-        let mut m = [[0f32; 4]; 4];
-        for (r, row) in rows.iter().enumerate().take(4) {
-            for c in 0..4 {
-                m[r][c] = row[c].as_f64().ok_or_else(|| file_err(&report_path, "bad matrix"))? as f32;
-            }
-        }
-        let original_from_aligned = Affine3A::from_mat4(Mat4::from_cols_array_2d(&m).transpose());
+        let original_from_aligned = report.original_from_aligned();
         let weights = FlowWeights::load(&dir.join("flow.safetensors")).map_err(|e| ExportError::Bad(e.to_string()))?;
         let mut run = RunDir {
             dir: dir.to_path_buf(),

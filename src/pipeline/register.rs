@@ -270,6 +270,104 @@ impl Default for RegisterOptions {
     }
 }
 
+/// The format of a registration folder's `report.json`.
+pub const REGISTER_FORMAT: &str = "srif-register/1";
+
+/// A registration folder's `report.json` (`srif register`, `srif run`'s `register/`, an app
+/// session's root): what the per-vertex files are and how to take them back to the inputs'
+/// frames, and, for a registration that ran here, its figures.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RegisterReport {
+    pub format: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub written_by: Option<String>,
+    pub source: PathBuf,
+    pub target: PathBuf,
+    pub source_welded: bool,
+    /// The welded source's vertex count (what the flow moved).
+    pub source_vertices: usize,
+    /// What the per-vertex files are indexed by (reports before this field: the welded source).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub file_vertices: Option<FileVertexCounts>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vertex_order: Option<String>,
+    /// Row-major 4x4: the target's original frame from the normalised, aligned frame.
+    pub original_from_aligned: [[f32; 4]; 4],
+    pub alignment: Alignment,
+    pub settings: FlowSettings,
+    /// Absent in an app session's report (the session records its own).
+    #[serde(flatten, skip_serializing_if = "Option::is_none")]
+    pub run: Option<RegisterFigures>,
+}
+
+/// Vertices of each input file.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct FileVertexCounts {
+    pub source: usize,
+    pub target: usize,
+}
+
+/// What a registration that ran did.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RegisterFigures {
+    pub guidance_clouds: usize,
+    #[serde(default)]
+    pub guidance_tracks: usize,
+    #[serde(default)]
+    pub landmarks: usize,
+    #[serde(default)]
+    pub warp_landmarks: usize,
+    #[serde(default)]
+    pub warp_last_frame_iou: Option<f32>,
+    #[serde(default)]
+    pub guidance_times: Vec<f32>,
+    pub steps_done: usize,
+    pub cancelled: bool,
+    pub seconds: f64,
+    /// The loss terms of the last step.
+    #[serde(rename = "final")]
+    pub last: TrainProgress,
+    #[serde(default)]
+    pub end_time: f32,
+    #[serde(default)]
+    pub refinement: Option<RefinementFigures>,
+    #[serde(default)]
+    pub trajectory_times: Vec<f32>,
+    #[serde(default)]
+    pub frames: String,
+}
+
+/// The refinement's part of a register report.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RefinementFigures {
+    pub settings: Option<RefineSettings>,
+    pub chamfer_before: f32,
+    pub chamfer_after: f32,
+    pub iterations: usize,
+}
+
+impl RegisterReport {
+    /// The target's original frame from the flow's.
+    pub fn original_from_aligned(&self) -> glam::Affine3A {
+        glam::Affine3A::from_mat4(glam::Mat4::from_cols_array_2d(&self.original_from_aligned).transpose())
+    }
+    /// Read a `report.json`; malformed or of another format: refused with the file's name.
+    pub fn read(path: &Path) -> Result<RegisterReport, RegisterError> {
+        let text = std::fs::read_to_string(path).map_err(|e| file_err(path, e))?;
+        let report: RegisterReport =
+            serde_json::from_str(&text).map_err(|e| file_err(path, format!("not a registration report: {e}")))?;
+        if report.format != REGISTER_FORMAT {
+            return Err(file_err(path, format!("format is {:?}, expected {REGISTER_FORMAT}", report.format)));
+        }
+        Ok(report)
+    }
+    /// Write it atomically.
+    pub fn write(&self, path: &Path) -> Result<(), RegisterError> {
+        let text = serde_json::to_string_pretty(self).map_err(|e| file_err(path, e))?;
+        atomic_write(path, |w| std::io::Write::write_all(w, text.as_bytes())).map_err(|e| file_err(path, e))
+    }
+}
+
 /// What a registration run produced (also written to its directory).
 pub struct RegisterResult {
     pub outcome: TrainOutcome,
@@ -407,40 +505,43 @@ pub fn register(
     }
     let last = outcome.history.last().copied().unwrap_or_default();
     let rows = glam::Mat4::from(original_from_aligned).transpose().to_cols_array_2d();
-    let report = serde_json::json!({
-        "format": "srif-register/1",
-        "source": source.loaded.path, "target": target.loaded.path,
-        "source_welded": source.loaded.report.was_welded(),
-        "source_vertices": src.vertex_count(),
-        // What the per-vertex files are indexed by.
-        "file_vertices": { "source": src_order.map_or(src.vertex_count(), |o| o.file_vertices()), "target": tgt_order.map_or(tgt_mesh.vertex_count(), |o| o.file_vertices()) },
-        "vertex_order": "the input files' own (welded vertices written once per file vertex)",
-        "original_from_aligned": rows,
-        "alignment": alignment,
-        "settings": options.flow,
-        "guidance_clouds": guidance.len(),
-        "guidance_tracks": guidance.iter().filter(|g| g.track.is_some()).count(),
-        "landmarks": options.landmarks.len(),
-        "warp_landmarks": warp_pairs.len(),
-        "warp_last_frame_iou": warp_iou,
-        "guidance_times": guidance.iter().map(|g| g.time).collect::<Vec<_>>(),
-        "steps_done": outcome.history.len(),
-        "cancelled": outcome.cancelled,
-        "seconds": outcome.seconds,
-        "final": last,
-        "end_time": w.end_time,
-        "refinement": refinement.as_ref().map(|r| serde_json::json!({
-            "settings": options.refine,
-            "chamfer_before": r.chamfer_before,
-            "chamfer_after": r.chamfer_after,
-            "iterations": r.iterations,
-        })),
-        "trajectory_times": times,
-        "frames": "registered.* and trajectory_*.ply are in the target's original frame",
-    });
-    let report_path = out.join("report.json");
-    let text = serde_json::to_string_pretty(&report).map_err(|e| file_err(&report_path, e))?;
-    atomic_write(&report_path, |w| std::io::Write::write_all(w, text.as_bytes()))
-        .map_err(|e| file_err(&report_path, e))?;
+    let report = RegisterReport {
+        format: REGISTER_FORMAT.into(),
+        written_by: None,
+        source: source.loaded.path.clone(),
+        target: target.loaded.path.clone(),
+        source_welded: source.loaded.report.was_welded(),
+        source_vertices: src.vertex_count(),
+        file_vertices: Some(FileVertexCounts {
+            source: src_order.map_or(src.vertex_count(), |o| o.file_vertices()),
+            target: tgt_order.map_or(tgt_mesh.vertex_count(), |o| o.file_vertices()),
+        }),
+        vertex_order: Some("the input files' own (welded vertices written once per file vertex)".into()),
+        original_from_aligned: rows,
+        alignment,
+        settings: options.flow,
+        run: Some(RegisterFigures {
+            guidance_clouds: guidance.len(),
+            guidance_tracks: guidance.iter().filter(|g| g.track.is_some()).count(),
+            landmarks: options.landmarks.len(),
+            warp_landmarks: warp_pairs.len(),
+            warp_last_frame_iou: warp_iou,
+            guidance_times: guidance.iter().map(|g| g.time).collect(),
+            steps_done: outcome.history.len(),
+            cancelled: outcome.cancelled,
+            seconds: outcome.seconds,
+            last,
+            end_time: w.end_time,
+            refinement: refinement.as_ref().map(|r| RefinementFigures {
+                settings: options.refine,
+                chamfer_before: r.chamfer_before,
+                chamfer_after: r.chamfer_after,
+                iterations: r.iterations,
+            }),
+            trajectory_times: times.clone(),
+            frames: "registered.* and trajectory_*.ply are in the target's original frame".into(),
+        }),
+    };
+    report.write(&out.join("report.json"))?;
     Ok(RegisterResult { outcome, deformed, source_to_target: s2t, target_to_source: t2s, flow_only, refinement })
 }

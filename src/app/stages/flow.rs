@@ -249,18 +249,21 @@ impl Stage for FlowStage {
                     .map_err(|e| e.to_string())?;
                 record.refined = Some("registered.ply".into());
             }
-            let report = serde_json::json!({
-                "format": "srif-register/1",
-                "written_by": "SRIF Studio session",
-                "source": src.path,
-                "target": tgt.path,
-                "source_welded": source_welded,
-                "source_vertices": source_vertices,
-                "original_from_aligned": glam::Mat4::from(original_from_aligned).transpose().to_cols_array_2d(),
-                "alignment": key.alignment,
-                "settings": key.settings,
-            });
-            crate::app::session::write_json(&dir.join("report.json"), &report)?;
+            let report = crate::pipeline::register::RegisterReport {
+                format: crate::pipeline::register::REGISTER_FORMAT.into(),
+                written_by: Some("SRIF Studio session".into()),
+                source: src.path.clone(),
+                target: tgt.path.clone(),
+                source_welded,
+                source_vertices,
+                file_vertices: None,
+                vertex_order: None,
+                original_from_aligned: glam::Mat4::from(original_from_aligned).transpose().to_cols_array_2d(),
+                alignment: key.alignment,
+                settings: key.settings,
+                run: None,
+            };
+            report.write(&dir.join("report.json")).map_err(|e| e.to_string())?;
             Ok(Some(("flow", serde_json::to_value(&record).map_err(|e| e.to_string())?)))
         }))
     }

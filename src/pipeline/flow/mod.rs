@@ -130,7 +130,7 @@ pub struct GuidanceCloud {
 }
 
 /// Loss terms after one step.
-#[derive(Clone, Copy, Debug, Default, Serialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct TrainProgress {
     pub step: usize,
     pub steps: usize,

@@ -1,7 +1,8 @@
-//! What makes a stage folder current: the key of each stage (a SHA-256 over its inputs, its
-//! settings and the key of the stage before it) and the `stage.json` that records it, written
-//! last into the folder. `srif run` and the app's session saves key their folders the same
-//! way, so either can continue the other's folder without recomputing what is current.
+//! A run folder (`srif run --out DIR`): its `report.json` ([`RunReport`]), and what makes each
+//! stage folder in it current: the stage's key (a SHA-256 over its inputs, its settings and
+//! the key of the stage before it) in the `stage.json` written last into the folder. `srif run`
+//! and the app's session saves key their folders the same way, so either can continue the
+//! other's folder without recomputing what is current.
 
 use crate::geometry::io::atomic_write;
 use crate::geometry::transform::Alignment;
@@ -13,7 +14,7 @@ use crate::pipeline::splats::train::SplatSettings;
 use crate::pipeline::views::ViewsSettings;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 pub const STAGE_FORMAT: &str = "srif-stage/1";
 pub const STAGE_FILE: &str = "stage.json";
@@ -100,4 +101,82 @@ pub fn write_stage_record(dir: &Path, key: &str, seconds: f64) -> std::io::Resul
     let record = StageRecord { format: STAGE_FORMAT.into(), key: key.into(), seconds };
     let text = serde_json::to_string_pretty(&record).map_err(std::io::Error::other)?;
     atomic_write(&dir.join(STAGE_FILE), |w| std::io::Write::write_all(w, text.as_bytes()))
+}
+
+/// The format of a run folder's `report.json`.
+pub const RUN_FORMAT: &str = "srif-run/1";
+/// A run folder's report file.
+pub const RUN_REPORT: &str = "report.json";
+
+/// The settings every stage of a run ran with.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RunSettings {
+    pub views: ViewsSettings,
+    pub frames: usize,
+    pub splats: SplatSettings,
+    pub flow: FlowSettings,
+}
+
+/// A run folder's `report.json`: written when the run starts (no stages yet) and again when it
+/// ends, so a run stopped part-way is still a folder the app opens.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RunReport {
+    pub format: String,
+    /// Absolute paths of the inputs (reports before this were as given on the command line).
+    pub source: PathBuf,
+    pub target: PathBuf,
+    /// SHA-256 of the inputs' bytes when the run started (absent in older reports).
+    #[serde(default)]
+    pub source_sha256: Option<String>,
+    #[serde(default)]
+    pub target_sha256: Option<String>,
+    #[serde(default = "weld_default")]
+    pub weld: bool,
+    #[serde(default)]
+    pub full_settings: bool,
+    pub settings: RunSettings,
+    /// Per stage: name, folder, status ("ran" or "skipped"), why it ran again, seconds, figures.
+    #[serde(default)]
+    pub stages: Vec<serde_json::Value>,
+    /// False while the run is under way (or was stopped); reports before this: finished.
+    #[serde(default = "weld_default")]
+    pub finished: bool,
+    #[serde(default)]
+    pub seconds: Option<f64>,
+    #[serde(default)]
+    pub result: Option<PathBuf>,
+}
+
+fn weld_default() -> bool {
+    true
+}
+
+impl RunReport {
+    /// Read `dir/report.json`; malformed or of another format: refused with the file's name.
+    pub fn read(dir: &Path) -> Result<RunReport, String> {
+        let path = dir.join(RUN_REPORT);
+        let text = std::fs::read_to_string(&path).map_err(|e| format!("{}: not a run folder ({e})", dir.display()))?;
+        let report: RunReport =
+            serde_json::from_str(&text).map_err(|e| format!("{}: not a run report: {e}", path.display()))?;
+        if report.format != RUN_FORMAT {
+            return Err(format!("{}: format is {:?}, expected {RUN_FORMAT}", path.display(), report.format));
+        }
+        Ok(report)
+    }
+    /// Write `dir/report.json` atomically.
+    pub fn write(&self, dir: &Path) -> std::io::Result<PathBuf> {
+        let path = dir.join(RUN_REPORT);
+        let text = serde_json::to_string_pretty(self).map_err(std::io::Error::other)?;
+        atomic_write(&path, |w| std::io::Write::write_all(w, text.as_bytes()))?;
+        Ok(path)
+    }
+    /// The figures a stage reported, by its name.
+    pub fn figures(&self, stage: &str) -> Option<&serde_json::Value> {
+        self.stages.iter().find(|s| s["stage"] == stage).map(|s| &s["figures"])
+    }
+}
+
+/// Whether `dir` is a run folder (its report reads as one).
+pub fn is_run_folder(dir: &Path) -> bool {
+    RunReport::read(dir).is_ok()
 }
