@@ -464,6 +464,12 @@ fn a_srif_run_folder_opens_in_the_app_with_every_stage_done() {
             .map(|s| format!("{}:{}", s["stage"].as_str().unwrap(), s["status"].as_str().unwrap()))
             .collect::<Vec<_>>()
     };
+    let status = std::process::Command::new(env!("CARGO_BIN_EXE_srif")).arg("status").arg(&session).output().unwrap();
+    let text = String::from_utf8_lossy(&status.stdout);
+    for stage in ["views", "morph", "splats"] {
+        let line = text.lines().find(|l| l.trim_start().starts_with(stage)).unwrap_or_else(|| panic!("{text}"));
+        assert!(line.contains("saved") && line.contains("key "), "{line}");
+    }
     assert_eq!(resume(&session), ["views:skipped", "morph:skipped", "splats:skipped", "flow:ran"]);
     assert!(session.join("register").join("registered.obj").is_file());
     assert!(session.join("session.json").is_file(), "still the app's session");

@@ -476,26 +476,24 @@ pub const RUN_STAGES: [(&str, &str); 4] =
 pub fn status(args: StatusArgs) -> Result<()> {
     let dir = &args.dir;
     anyhow::ensure!(dir.is_dir(), "{}: not a folder", dir.display());
-    let session_file = dir.join("session.json");
-    if session_file.is_file() {
-        let text =
-            std::fs::read_to_string(&session_file).with_context(|| format!("reading {}", session_file.display()))?;
-        let doc: serde_json::Value =
-            serde_json::from_str(&text).with_context(|| format!("{}: not JSON", session_file.display()))?;
-        println!("{}: app session ({})", dir.display(), doc["format"].as_str().unwrap_or("?"));
-        for (role, key) in [("source", "source"), ("target", "target")] {
-            println!("  {role}: {}", doc[key]["path"].as_str().unwrap_or("-"));
+    if dir.join(srif_studio::app::session::SESSION_FILE).is_file() {
+        // The app's reader (lenient: what does not parse is named and skipped).
+        let session = srif_studio::app::session::read_session(dir).map_err(anyhow::Error::msg)?;
+        println!("{}: app session ({})", dir.display(), session.value["format"].as_str().unwrap_or("?"));
+        for (role, path) in [("source", &session.state.source_path), ("target", &session.state.target_path)] {
+            println!("  {role}: {}", path.as_ref().map_or("-".to_string(), |p| p.display().to_string()));
         }
-        let skip = ["format", "saved_unix_seconds", "source", "target", "state", "files"];
-        let stages: Vec<&String> =
-            doc.as_object().map(|o| o.keys().filter(|k| !skip.contains(&k.as_str())).collect()).unwrap_or_default();
+        for p in &session.problems {
+            println!("  ! {p}");
+        }
         for stage in ["views", "morph", "splats", "flow"] {
-            let done = stages.iter().any(|k| k.as_str() == stage);
-            println!("  {stage:<7} {}", if done { "saved" } else { "not saved" });
+            let saved = !session.value[stage].is_null();
+            // The keys `srif run --resume` continues from (the app writes them for current stages).
+            let key = read_stage_record(&dir.join(stage)).map(|r| format!("  key {}", &r.key[..r.key.len().min(12)]));
+            println!("  {stage:<7} {}{}", if saved { "saved" } else { "not saved" }, key.unwrap_or_default());
         }
-        let landmarks = doc["state"]["landmarks"].as_array().map_or(0, Vec::len);
-        if landmarks > 0 {
-            println!("  landmarks: {landmarks} pairs");
+        if !session.state.landmarks.is_empty() {
+            println!("  landmarks: {} pairs", session.state.landmarks.len());
         }
         return Ok(());
     }
