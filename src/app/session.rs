@@ -13,7 +13,6 @@ use crate::geometry::io::atomic_write;
 use crate::geometry::transform::Alignment;
 use crate::pipeline::flow::FlowSettings;
 use serde::{Deserialize, Serialize};
-use sha2::Digest;
 use std::path::{Path, PathBuf};
 
 pub const SESSION_FORMAT: &str = "srif-session/1";
@@ -67,10 +66,7 @@ pub fn file_sha256(path: &Path) -> Result<String, String> {
     Ok(sha256_hex(&bytes))
 }
 
-/// SHA-256 of some bytes, hex (what sessions and run reports record of their inputs).
-pub fn sha256_hex(bytes: &[u8]) -> String {
-    sha2::Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
-}
+pub use crate::pipeline::run_folder::sha256_hex;
 
 /// What a stage's saver sees: the folder and the inputs as recorded (path and hash).
 pub struct SaveContext<'a> {

@@ -6,11 +6,12 @@ use anyhow::{Context, Result, bail};
 use srif_studio::app::load_shape;
 use srif_studio::pipeline::morph::classical::{Blend, ClassicalMorpher};
 use srif_studio::pipeline::morph::consistency::{Multiview, MultiviewSettings, reconcile_morph};
-use srif_studio::pipeline::morph::diffusion::morpher::{DiffusionMorpher, DiffusionSettings};
+use srif_studio::pipeline::morph::diffusion::morpher::DiffusionSettings;
 use srif_studio::pipeline::morph::diffusion::scheduler::Sampler;
 use srif_studio::pipeline::morph::flow2d::FlowParams;
 use srif_studio::pipeline::morph::import::{ImportSource, import, parse_views, write_npy};
-use srif_studio::pipeline::morph::{Morpher, morph_views, read_morph, scgs::write_scgs, write_morph};
+use srif_studio::pipeline::morph::{morph_views, read_morph, scgs::write_scgs, write_morph};
+use srif_studio::pipeline::run_folder::runner::MorpherSpec;
 use srif_studio::pipeline::views::{ViewsSettings, read_views};
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
@@ -128,67 +129,37 @@ pub struct DiffusionArgs {
     pub seed: u64,
 }
 
-/// The morpher a command asked for, its settings known before any model is loaded (so that a
-/// resumed `srif run` can key the stage without loading Stable Diffusion).
-pub enum MorpherChoice {
-    Classical(ClassicalMorpher),
-    Diffusion(DiffusionSettings),
-}
-
-impl MorpherChoice {
-    pub fn new(kind: MorpherArg, d: &DiffusionArgs, c: &ClassicalArgs) -> Result<MorpherChoice> {
-        if !(0.0..1.0).contains(&c.min_component) {
-            bail!("--min-component {}: choose a share in [0, 1)", c.min_component);
+/// The morpher a command asked for, its settings checked and known before any model is loaded
+/// (so that a resumed `srif run` can key the stage without loading Stable Diffusion).
+pub fn morpher_spec(kind: MorpherArg, d: &DiffusionArgs, c: &ClassicalArgs) -> Result<MorpherSpec> {
+    if !(0.0..1.0).contains(&c.min_component) {
+        bail!("--min-component {}: choose a share in [0, 1)", c.min_component);
+    }
+    Ok(match kind {
+        MorpherArg::Diffusion => {
+            let Some(model) = &d.model else {
+                bail!("--morpher diffusion needs --model SD_DIR: a diffusers Stable Diffusion folder (see the README)")
+            };
+            MorpherSpec::Diffusion(DiffusionSettings {
+                model: model.clone(),
+                prompt_source: d.prompt_source.clone(),
+                prompt_target: d.prompt_target.clone(),
+                sampler: match d.sampler {
+                    SamplerArg::Pndm => Sampler::Pndm,
+                    SamplerArg::Ddim => Sampler::Ddim,
+                },
+                inference_steps: d.inference_steps,
+                lora_steps: d.lora_steps,
+                lora_rank: d.lora_rank,
+                lora_lr: d.lora_lr,
+                attention_lambda: d.attention_lambda,
+                adain: !d.no_adain,
+                reschedule: d.reschedule,
+                seed: d.seed,
+            })
         }
-        Ok(match kind {
-            MorpherArg::Diffusion => {
-                let Some(model) = &d.model else {
-                    bail!(
-                        "--morpher diffusion needs --model SD_DIR: a diffusers Stable Diffusion folder (see the README)"
-                    )
-                };
-                MorpherChoice::Diffusion(DiffusionSettings {
-                    model: model.clone(),
-                    prompt_source: d.prompt_source.clone(),
-                    prompt_target: d.prompt_target.clone(),
-                    sampler: match d.sampler {
-                        SamplerArg::Pndm => Sampler::Pndm,
-                        SamplerArg::Ddim => Sampler::Ddim,
-                    },
-                    inference_steps: d.inference_steps,
-                    lora_steps: d.lora_steps,
-                    lora_rank: d.lora_rank,
-                    lora_lr: d.lora_lr,
-                    attention_lambda: d.attention_lambda,
-                    adain: !d.no_adain,
-                    reschedule: d.reschedule,
-                    seed: d.seed,
-                })
-            }
-            _ => MorpherChoice::Classical(c.morpher()),
-        })
-    }
-
-    pub fn settings_json(&self) -> serde_json::Value {
-        match self {
-            MorpherChoice::Classical(m) => m.settings(),
-            MorpherChoice::Diffusion(s) => serde_json::to_value(s).unwrap_or_default(),
-        }
-    }
-
-    /// The morpher itself (for diffusion: the model loaded and checked).
-    pub fn build(self) -> Result<Box<dyn Morpher>> {
-        Ok(match self {
-            MorpherChoice::Classical(m) => Box::new(m),
-            MorpherChoice::Diffusion(s) => {
-                let model = s.model.display().to_string();
-                Box::new(
-                    DiffusionMorpher::load(s)
-                        .with_context(|| format!("loading the Stable Diffusion model in {model}"))?,
-                )
-            }
-        })
-    }
+        _ => MorpherSpec::Classical(c.morpher()),
+    })
 }
 
 #[derive(clap::Args)]
@@ -238,7 +209,7 @@ pub fn run(args: MorphArgs) -> Result<()> {
     // Settings are checked before anything is rendered.
     let choice = match args.morpher {
         MorpherArg::Import => None,
-        kind => Some(MorpherChoice::new(kind, &args.diffusion, &args.classical)?),
+        kind => Some(morpher_spec(kind, &args.diffusion, &args.classical)?),
     };
     let (views_result, cameras_json) = match args.inputs.as_slice() {
         [dir] => {
@@ -250,7 +221,7 @@ pub fn run(args: MorphArgs) -> Result<()> {
             let views_dir = args.out.join("views");
             let settings = ViewsSettings { views: args.render_views, size: args.size, ..Default::default() };
             let ctx = srif_studio::render::GpuContext::headless()?;
-            super::render::render_and_write(
+            srif_studio::pipeline::views::render_and_write_views(
                 &ctx,
                 source,
                 target,
@@ -259,6 +230,7 @@ pub fn run(args: MorphArgs) -> Result<()> {
                 args.input.alignment()?,
                 !args.input.no_weld,
                 &mut |_, _| {},
+                &AtomicBool::new(false),
             )?;
             let (v, _) = read_views(&views_dir)?;
             (Some(v), Some(views_dir.join("cameras.json")))
@@ -270,7 +242,7 @@ pub fn run(args: MorphArgs) -> Result<()> {
     let mut result = match choice {
         Some(choice) => {
             let Some(views) = &views_result else { bail!("morphing needs views") };
-            let morpher = choice.build()?;
+            let morpher = choice.build().map_err(anyhow::Error::msg)?;
             let bar = progress_bar(0, morpher.progress_unit());
             let r = morph_views(
                 views,

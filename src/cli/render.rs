@@ -2,12 +2,9 @@
 
 use super::{CodeArg, InputArgs, ViewShadingArg};
 use anyhow::Result;
-use srif_studio::app::load_shape;
-use srif_studio::geometry::transform::Alignment;
 use srif_studio::pipeline::views::{self, ViewsSettings};
 use srif_studio::render::GpuContext;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::AtomicBool;
 
 #[derive(clap::Args)]
 pub struct RenderArgs {
@@ -58,42 +55,18 @@ fn run_render(source: &Path, target: &Path, out: &Path, settings: &ViewsSettings
         indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} images  {elapsed_precise}")
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
-    let result =
-        render_and_write(&ctx, source, target, out, settings, inputs.alignment()?, !inputs.no_weld, &mut |done, _| {
-            bar.set_position(done as u64)
-        })?;
+    let result = srif_studio::pipeline::views::render_and_write_views(
+        &ctx,
+        source,
+        target,
+        out,
+        settings,
+        inputs.alignment()?,
+        !inputs.no_weld,
+        &mut |done, _| bar.set_position(done as u64),
+        &std::sync::atomic::AtomicBool::new(false),
+    )?;
     bar.finish_and_clear();
     println!("wrote {} views of both shapes to {}", result.cameras.len(), out.display());
     Ok(())
-}
-
-/// Stage 1 as every command runs it: load both shapes (welded or not), render the normalised
-/// source and the aligned target, and write the stage directory with each shape's frame.
-pub fn render_and_write(
-    ctx: &GpuContext,
-    source: &Path,
-    target: &Path,
-    out: &Path,
-    settings: &ViewsSettings,
-    alignment: Alignment,
-    weld: bool,
-    progress: &mut dyn FnMut(usize, usize),
-) -> Result<views::ViewsResult> {
-    let src = load_shape(source, weld).map_err(anyhow::Error::msg)?;
-    let tgt = load_shape(target, weld).map_err(anyhow::Error::msg)?;
-    let result = views::render_views(
-        ctx,
-        &src.normalized.mesh,
-        &tgt.aligned(&alignment),
-        settings,
-        progress,
-        &AtomicBool::new(false),
-    )?;
-    let frame = |s: &srif_studio::pipeline::inputs::Shape, a: Option<Alignment>| views::ShapeFrame {
-        path: Some(s.loaded.path.clone()),
-        normalization: s.normalized.normalization,
-        alignment: a,
-    };
-    views::write_views(&result, out, &frame(&src, None), &frame(&tgt, Some(alignment)))?;
-    Ok(result)
 }

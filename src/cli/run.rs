@@ -5,28 +5,19 @@
 //! written after everything else in it, and a folder whose files no longer read back is redone.
 
 use super::InputArgs;
-use super::morph::{ClassicalArgs, DiffusionArgs, MorpherArg, MorpherChoice, MultiviewArgs};
-use super::splats::normalized_source;
-use anyhow::{Context, Result};
-use srif_studio::app::load_shape;
+use super::morph::{ClassicalArgs, DiffusionArgs, MorpherArg, MultiviewArgs, morpher_spec};
+use anyhow::Result;
 use srif_studio::geometry::transform::Alignment;
 use srif_studio::pipeline::flow::FlowSettings;
 use srif_studio::pipeline::morph::consistency::MultiviewSettings;
-use srif_studio::pipeline::morph::{morph_views, read_morph, write_morph};
 use srif_studio::pipeline::refine::RefineSettings;
-use srif_studio::pipeline::register::{RegisterOptions, register};
-use srif_studio::pipeline::run_folder::{
-    RUN_FORMAT, RUN_REPORT, RunReport, RunSettings, STAGE_FILE, morph_key, read_stage_record, register_key, splats_key,
-    views_key, write_stage_record,
-};
+use srif_studio::pipeline::run_folder::runner::{MorpherSpec, RunEvent, RunPlan, run_pipeline};
+use srif_studio::pipeline::run_folder::{RUN_REPORT, RunReport, RunSettings, read_stage_record};
 use srif_studio::pipeline::splats::extract::ExtractSettings;
-use srif_studio::pipeline::splats::io::load_model;
-use srif_studio::pipeline::splats::run_splats;
-use srif_studio::pipeline::splats::train::{SplatPhase, SplatSettings};
-use srif_studio::pipeline::views::{ViewsSettings, read_views};
+use srif_studio::pipeline::splats::train::SplatSettings;
+use srif_studio::pipeline::views::ViewsSettings;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
-use std::time::Instant;
 
 #[derive(clap::Args)]
 pub struct RunArgs {
@@ -129,75 +120,9 @@ impl RunArgs {
     }
 }
 
-/// The key recorded in a stage folder, if the folder is complete.
-fn recorded_key(dir: &Path) -> Option<String> {
-    read_stage_record(dir).map(|r| r.key)
-}
-
 /// A stage folder's `stage.json` (key and seconds), if it reads.
 pub fn stage_record(dir: &Path) -> Option<serde_json::Value> {
     serde_json::to_value(read_stage_record(dir)?).ok()
-}
-
-fn record(dir: &Path, key: &str, seconds: f64) -> Result<()> {
-    write_stage_record(dir, key, seconds).with_context(|| format!("writing {}", dir.join(STAGE_FILE).display()))
-}
-
-/// What happened to one stage.
-#[derive(serde::Serialize)]
-struct StageReport {
-    stage: &'static str,
-    folder: PathBuf,
-    /// "ran", or "skipped" (up to date).
-    status: &'static str,
-    /// Why a stage that had a folder ran again.
-    reason: Option<String>,
-    seconds: f64,
-    figures: serde_json::Value,
-}
-
-/// Run `work` into `dir` unless `dir` holds a complete result for `key` that `check` reads back.
-fn stage(
-    name: &'static str,
-    dir: &Path,
-    key: &str,
-    force: bool,
-    check: impl Fn(&Path) -> Result<serde_json::Value>,
-    work: impl FnOnce(&Path) -> Result<serde_json::Value>,
-) -> Result<StageReport> {
-    let mut reason = None;
-    if !force && let Some(found) = recorded_key(dir) {
-        if found == key {
-            match check(dir) {
-                Ok(figures) => {
-                    println!("{name}: up to date in {}, skipped", dir.display());
-                    return Ok(StageReport {
-                        stage: name,
-                        folder: dir.to_path_buf(),
-                        status: "skipped",
-                        reason: None,
-                        seconds: 0.0,
-                        figures,
-                    });
-                }
-                Err(e) => reason = Some(format!("its files do not read back: {e:#}")),
-            }
-        } else {
-            reason = Some("inputs or settings changed".into());
-        }
-    }
-    if let Some(r) = &reason {
-        println!("{name}: redoing ({r})");
-    }
-    // A stale stage.json must not vouch for a half-rewritten folder.
-    let _ = std::fs::remove_file(dir.join("stage.json"));
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let started = Instant::now();
-    let figures = work(dir).with_context(|| format!("stage {name}"))?;
-    let seconds = started.elapsed().as_secs_f64();
-    record(dir, key, seconds)?;
-    println!("{name}: done in {seconds:.1} s");
-    Ok(StageReport { stage: name, folder: dir.to_path_buf(), status: "ran", reason, seconds, figures })
 }
 
 fn bar(len: u64, what: &str) -> indicatif::ProgressBar {
@@ -212,18 +137,7 @@ fn bar(len: u64, what: &str) -> indicatif::ProgressBar {
 }
 
 /// What a run runs: from the flags, or from the folder `--resume` continues.
-struct Resolved {
-    source: PathBuf,
-    target: PathBuf,
-    out: PathBuf,
-    plan: RunSettings,
-    choice: MorpherChoice,
-    multiview: MultiviewSettings,
-    alignment: Alignment,
-    weld: bool,
-}
-
-fn resolve(args: &RunArgs) -> Result<Resolved> {
+fn resolve(args: &RunArgs) -> Result<RunPlan> {
     let Some(dir) = &args.resume else {
         // The morpher's settings are checked before anything runs.
         if args.morpher == MorpherArg::Import {
@@ -232,15 +146,17 @@ fn resolve(args: &RunArgs) -> Result<Resolved> {
             );
         }
         let missing = |what: &str| anyhow::anyhow!("srif run needs {what} (or --resume DIR)");
-        return Ok(Resolved {
+        return Ok(RunPlan {
             source: args.source.clone().ok_or_else(|| missing("SOURCE"))?,
             target: args.target.clone().ok_or_else(|| missing("TARGET"))?,
             out: args.out.clone().ok_or_else(|| missing("--out DIR"))?,
-            plan: args.plan(),
-            choice: MorpherChoice::new(args.morpher, &args.diffusion, &args.classical)?,
+            settings: args.plan(),
+            morpher: morpher_spec(args.morph_kind(), &args.diffusion, &args.classical)?,
             multiview: args.multiview.settings(args.morpher),
             alignment: args.inputs.alignment()?,
             weld: !args.inputs.no_weld,
+            full_settings: args.full,
+            ..args.common(PathBuf::new())
         });
     };
     // A run folder or an app session: the same reader the app opens them with.
@@ -253,211 +169,100 @@ fn resolve(args: &RunArgs) -> Result<Resolved> {
         p.ok_or_else(|| anyhow::anyhow!("{}: the folder names no {role} mesh", dir.display()))
     };
     use srif_studio::app::stages::morph::MorpherChoice as AppMorpher;
-    let choice = match state.morph.morpher {
-        AppMorpher::Classical => MorpherChoice::Classical(state.morph.classical),
-        AppMorpher::Diffusion(d) => MorpherChoice::Diffusion(d),
+    let morpher = match state.morph.morpher {
+        AppMorpher::Classical => MorpherSpec::Classical(state.morph.classical),
+        AppMorpher::Diffusion(d) => MorpherSpec::Diffusion(d),
         AppMorpher::Import(p) => anyhow::bail!(
             "{}: its morph was imported from {}; srif run morphs itself (import with `srif morph --morpher import`)",
             dir.display(),
             p.display()
         ),
     };
-    Ok(Resolved {
+    Ok(RunPlan {
         source: input(state.source_path, "source")?,
         target: input(state.target_path, "target")?,
-        out: dir.clone(),
-        plan: RunSettings { views: state.views, frames: state.morph.frames, splats: state.splats, flow: state.flow },
-        choice,
+        settings: RunSettings {
+            views: state.views,
+            frames: state.morph.frames,
+            splats: state.splats,
+            flow: state.flow,
+        },
+        morpher,
         multiview: state.morph.multiview,
         alignment: state.alignment,
         weld: state.weld,
+        ..args.common(dir.clone())
     })
 }
 
+impl RunArgs {
+    /// The plan's parts that always come from the command line (the landmark flags, --force).
+    fn common(&self, out: PathBuf) -> RunPlan {
+        RunPlan {
+            source: PathBuf::new(),
+            target: PathBuf::new(),
+            out,
+            settings: self.plan(),
+            morpher: MorpherSpec::Classical(self.classical.morpher()),
+            multiview: MultiviewSettings::default(),
+            alignment: Alignment::default(),
+            weld: true,
+            full_settings: false,
+            extract: ExtractSettings::default(),
+            refine: RefineSettings::default(),
+            landmarks: self.landmarks.as_deref().and_then(|l| Some([l.first()?.clone(), l.get(1)?.clone()])),
+            warp_landmarks: self.warp_landmarks,
+            warp_min_iou: self.warp_min_iou,
+            force: self.force,
+        }
+    }
+    /// The morpher the flags ask for (import is refused before this).
+    fn morph_kind(&self) -> MorpherArg {
+        self.morpher
+    }
+}
+
 pub fn run(args: RunArgs) -> Result<()> {
-    let Resolved { source, target, out, plan, choice, multiview, alignment, weld } = resolve(&args)?;
-    let read = |p: &Path| std::fs::read(p).with_context(|| format!("reading {}", p.display()));
-    let (src_bytes, tgt_bytes) = (read(&source)?, read(&target)?);
-    let cancel = AtomicBool::new(false);
-    let started = Instant::now();
-    let mut reports = Vec::new();
-
-    // The report is written first without stages, so that a run stopped part-way is still a
-    // run folder the app can open (with the stages that finished), and again at the end.
-    let write_report = |stages: Vec<serde_json::Value>, seconds: Option<f64>| -> Result<PathBuf> {
-        let report = RunReport {
-            format: RUN_FORMAT.into(),
-            // Absolute, with their hashes: the app opens a run folder as a session and checks them.
-            source: std::path::absolute(&source).unwrap_or_else(|_| source.clone()),
-            target: std::path::absolute(&target).unwrap_or_else(|_| target.clone()),
-            source_sha256: Some(srif_studio::app::session::sha256_hex(&src_bytes)),
-            target_sha256: Some(srif_studio::app::session::sha256_hex(&tgt_bytes)),
-            weld,
-            full_settings: args.full,
-            settings: plan.clone(),
-            stages,
-            finished: seconds.is_some(),
-            seconds,
-            result: Some(out.join("register").join("registered.obj")),
-        };
-        std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-        report.write(&out).with_context(|| format!("writing {}", out.join(RUN_REPORT).display()))
+    let plan = resolve(&args)?;
+    // One progress bar per stage, made when its work first reports.
+    let bars: std::sync::Mutex<Option<(&'static str, indicatif::ProgressBar)>> = std::sync::Mutex::new(None);
+    let finish_bar = || {
+        if let Some((_, b)) = bars.lock().ok().and_then(|mut g| g.take()) {
+            b.finish_and_clear();
+        }
     };
-    write_report(Vec::new(), None)?;
-
-    let views_dir = out.join("views");
-    let views_key = views_key(&src_bytes, &tgt_bytes, &alignment, weld, &plan.views);
-    reports.push(stage(
-        "views",
-        &views_dir,
-        &views_key,
-        args.force,
-        |d| {
-            let (v, _) = read_views(d)?;
-            Ok(serde_json::json!({ "views": v.cameras.len(), "size": v.settings.size }))
-        },
-        |d| {
-            let ctx = srif_studio::render::GpuContext::headless()?;
-            let b = bar(2 * plan.views.views as u64, "views");
-            let result = super::render::render_and_write(
-                &ctx,
-                &source,
-                &target,
-                d,
-                &plan.views,
-                alignment,
-                weld,
-                &mut |done, _| b.set_position(done as u64),
-            )?;
-            b.finish_and_clear();
-            Ok(serde_json::json!({ "views": result.cameras.len(), "size": plan.views.size }))
-        },
-    )?);
-
-    let morph_dir = out.join("morph");
-    let morph_key = morph_key(&views_key, plan.frames, &choice.settings_json(), &multiview);
-    let mut choice = Some(choice);
-    reports.push(stage(
-        "morph",
-        &morph_dir,
-        &morph_key,
-        args.force,
-        |d| {
-            let m = read_morph(d)?;
-            Ok(serde_json::json!({ "views": m.views.len(), "frames": m.frame_count(), "morpher": m.morpher }))
-        },
-        |d| {
-            let (v, _) = read_views(&views_dir)?;
-            let morpher = choice.take().context("the morph stage ran twice")?.build()?;
-            let b = bar(0, morpher.progress_unit());
-            let mut m = morph_views(
-                &v,
-                morpher.as_ref(),
-                plan.frames,
-                &|done, total| {
-                    b.set_length(total as u64);
-                    b.set_position(done as u64)
-                },
-                &cancel,
-            )?;
-            b.finish_and_clear();
-            srif_studio::pipeline::morph::consistency::reconcile_morph(&mut m, &multiview, &cancel)?;
-            write_morph(&m, d, Some(&views_dir.join("cameras.json")))?;
-            Ok(serde_json::json!({ "views": m.views.len(), "frames": m.frame_count(), "morpher": m.morpher }))
-        },
-    )?);
-
-    let splats_dir = out.join("splats");
-    let extract = ExtractSettings::default();
-    let splats_key = splats_key(&morph_key, &plan.splats, &extract);
-    let frames = plan.frames;
-    reports.push(stage(
-        "splats",
-        &splats_dir,
-        &splats_key,
-        args.force,
-        |d| {
-            let model = load_model(&d.join("model.safetensors"))?;
-            let guidance = std::fs::read_dir(d.join("guidance"))?.count();
-            anyhow::ensure!(guidance == frames.saturating_sub(2), "{guidance} guidance clouds, expected {}", frames.saturating_sub(2));
-            let tracks = std::fs::read_dir(d.join("tracks")).map(|r| r.count()).unwrap_or(0);
-            anyhow::ensure!(tracks == frames, "{tracks} track meshes, expected {frames} (a folder from before tracks)");
-            let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d.join("report.json"))?)?;
-            Ok(serde_json::json!({ "gaussians": model.len(), "psnr_mean": report["psnr_mean"], "guidance_clouds": guidance }))
-        },
-        |d| {
-            let morph = read_morph(&morph_dir)?;
-            let (source, faces) = normalized_source(&source, Some(&morph_dir), weld)?;
-            let b = bar((plan.splats.warmup + plan.splats.iterations) as u64, "splats");
-            let r = run_splats(
-                &morph,
-                &source,
-                &faces,
-                &plan.splats,
-                &extract,
-                Some(d),
-                &mut |p, _| match p.phase {
-                    SplatPhase::Extract => b.set_message(format!("clouds {}/{}", p.iteration, p.total)),
-                    _ => {
-                        b.set_position(p.iteration as u64);
-                        if p.iteration % 25 == 0 {
-                            b.set_message(format!("PSNR {:.1} dB", p.psnr));
-                        }
-                    }
-                },
-                &cancel,
-            )?;
-            b.finish_and_clear();
-            Ok(serde_json::json!({ "gaussians": r.model.len(), "psnr_mean": r.report["psnr_mean"], "guidance_clouds": r.clouds.len().saturating_sub(2), "seconds": r.report["seconds"] }))
-        },
-    )?);
-
-    let register_dir = out.join("register");
-    let refine = RefineSettings::default();
-    let landmark_bytes = match args.landmarks.as_deref() {
-        Some([a, b]) => [read(a)?, b"\n--\n".to_vec(), read(b)?].concat(),
-        _ => Vec::new(),
+    let events = |e: RunEvent| match e {
+        RunEvent::Skipped { stage, dir } => println!("{stage}: up to date in {}, skipped", dir.display()),
+        RunEvent::Redoing { stage, reason } => println!("{stage}: redoing ({reason})"),
+        RunEvent::Progress { stage, unit, done, total, message } => {
+            let Ok(mut guard) = bars.lock() else { return };
+            if guard.as_ref().is_none_or(|(s, _)| *s != stage) {
+                if let Some((_, b)) = guard.take() {
+                    b.finish_and_clear();
+                }
+                *guard = Some((stage, bar(total, unit)));
+            }
+            if let Some((_, b)) = guard.as_ref() {
+                b.set_length(total);
+                b.set_position(done);
+                if let Some(m) = message {
+                    b.set_message(m);
+                }
+            }
+        }
+        RunEvent::Done { stage, seconds } => {
+            finish_bar();
+            println!("{stage}: done in {seconds:.1} s");
+        }
     };
-    let register_key =
-        register_key(&splats_key, &plan.flow, &refine, &landmark_bytes, args.warp_landmarks, args.warp_min_iou);
-    reports.push(stage(
-        "flow",
-        &register_dir,
-        &register_key,
-        args.force,
-        |d| {
-            let report = srif_studio::pipeline::register::RegisterReport::read(&d.join("report.json"))?;
-            srif_studio::geometry::io::load_mesh(&d.join("registered.ply"), &Default::default())?;
-            srif_studio::pipeline::flow::weights::FlowWeights::load(&d.join("flow.safetensors"))?;
-            let figures = report.run.context("the registration report has no figures")?;
-            Ok(serde_json::json!({ "final": figures.last, "refinement": figures.refinement, "guidance_clouds": figures.guidance_clouds }))
-        },
-        |d| {
-            let src = load_shape(&source, weld).map_err(anyhow::Error::msg)?;
-            let tgt = load_shape(&target, weld).map_err(anyhow::Error::msg)?;
-            let landmarks = match args.landmarks.as_deref() {
-                Some([a, b]) => srif_studio::pipeline::register::landmark_pairs(&src, &tgt, a, b)?,
-                _ => Vec::new(),
-            };
-            let options = RegisterOptions { flow: plan.flow, guidance: Some(splats_dir.join("guidance")), tracks: Some(splats_dir.join("tracks")), alignment, refine: Some(refine), landmarks, warp_landmarks: args.warp_landmarks, warp_min_iou: args.warp_min_iou, ..Default::default() };
-            let b = bar(plan.flow.steps as u64, "flow");
-            let r = register(&src, &tgt, &options, d, &mut |p, _| b.set_position(p.step as u64), &cancel)?;
-            b.finish_and_clear();
-            let last = r.outcome.history.last().copied().unwrap_or_default();
-            Ok(serde_json::json!({
-                "final": { "total": last.total, "chamfer_target": last.chamfer_target, "chamfer_intermediate": last.chamfer_intermediate },
-                "refinement": r.refinement.as_ref().map(|x| serde_json::json!({ "chamfer_before": x.chamfer_before, "chamfer_after": x.chamfer_after })),
-            }))
-        },
-    )?);
-
-    let total = started.elapsed().as_secs_f64();
-    let stages = reports.iter().map(serde_json::to_value).collect::<Result<Vec<_>, _>>()?;
-    let path = write_report(stages, Some(total))?;
+    let report = run_pipeline(&plan, &events, &AtomicBool::new(false));
+    finish_bar();
+    let report = report?;
     println!(
-        "all stages done in {total:.1} s; result {}; report {}",
-        register_dir.join("registered.obj").display(),
-        path.display()
+        "all stages done in {:.1} s; result {}; report {}",
+        report.seconds.unwrap_or(0.0),
+        plan.out.join("register").join("registered.obj").display(),
+        plan.out.join(RUN_REPORT).display()
     );
     Ok(())
 }
@@ -468,9 +273,7 @@ pub struct StatusArgs {
     pub dir: PathBuf,
 }
 
-/// The stage folders of a run, in pipeline order, with the names `srif run` reports them by.
-pub const RUN_STAGES: [(&str, &str); 4] =
-    [("views", "views"), ("morph", "morph"), ("splats", "splats"), ("flow", "register")];
+pub use srif_studio::pipeline::run_folder::runner::RUN_STAGES;
 
 /// `srif status DIR`: each stage's status, key and figures, for a run folder or a session.
 pub fn status(args: StatusArgs) -> Result<()> {

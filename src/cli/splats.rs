@@ -109,24 +109,15 @@ impl SplatsArgs {
     }
 }
 
-/// The source's vertices in the views' normalised frame: with the normalisation recorded in
-/// `dir`/cameras.json when there is one, so they match the renders exactly.
-pub fn normalized_source(source: &Path, dir: Option<&Path>, weld: bool) -> Result<(Vec<glam::Vec3>, Vec<[u32; 3]>)> {
-    let shape = load_shape(source, weld).map_err(anyhow::Error::msg)?;
-    let positions = match dir.and_then(source_normalization) {
-        Some(sim) => shape.loaded.mesh.positions.iter().map(|&p| sim.apply(p)).collect(),
-        None => shape.normalized.mesh.positions.clone(),
-    };
-    Ok((positions, shape.loaded.mesh.faces.clone()))
-}
-
 pub fn run(args: SplatsArgs) -> Result<()> {
     if let Some(dir) = &args.import {
         return import_clouds(&args, dir);
     }
     let Some(morph_dir) = &args.morph else { bail!("give a morph folder (or --import DIR)") };
     let morph = read_morph(morph_dir).with_context(|| format!("reading the morph in {}", morph_dir.display()))?;
-    let (source, faces) = normalized_source(&args.source, Some(morph_dir), !args.no_weld)?;
+    let (source, faces) =
+        srif_studio::pipeline::splats::source_in_views_frame(&args.source, Some(morph_dir), !args.no_weld)
+            .map_err(anyhow::Error::msg)?;
     let settings = args.settings();
     let bar = indicatif::ProgressBar::new((settings.warmup + settings.iterations) as u64);
     bar.set_style(

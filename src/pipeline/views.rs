@@ -526,3 +526,29 @@ pub fn read_views(dir: &Path) -> Result<(ViewsResult, Option<crate::geometry::tr
     }
     Ok((result, alignment))
 }
+
+/// Stage 1 from files: load both meshes (welded or not), render the target in `alignment`, and
+/// write the views folder `out` (its cameras.json records both shapes' frames).
+#[allow(clippy::too_many_arguments)]
+pub fn render_and_write_views(
+    ctx: &GpuContext,
+    source: &Path,
+    target: &Path,
+    out: &Path,
+    settings: &ViewsSettings,
+    alignment: crate::geometry::transform::Alignment,
+    weld: bool,
+    progress: &mut dyn FnMut(usize, usize),
+    cancel: &AtomicBool,
+) -> Result<ViewsResult, ViewsError> {
+    let load = |p: &Path| crate::pipeline::inputs::load_shape(p, weld).map_err(ViewsError::BadSettings);
+    let (src, tgt) = (load(source)?, load(target)?);
+    let result = render_views(ctx, &src.normalized.mesh, &tgt.aligned(&alignment), settings, progress, cancel)?;
+    let frame = |s: &crate::pipeline::inputs::Shape, a: Option<crate::geometry::transform::Alignment>| ShapeFrame {
+        path: Some(s.loaded.path.clone()),
+        normalization: s.normalized.normalization,
+        alignment: a,
+    };
+    write_views(&result, out, &frame(&src, None), &frame(&tgt, Some(alignment)))?;
+    Ok(result)
+}

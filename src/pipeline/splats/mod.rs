@@ -261,6 +261,21 @@ pub fn source_normalization(dir: &Path) -> Option<crate::geometry::transform::Si
     serde_json::from_value(doc["source"]["normalized_from_original"].clone()).ok()
 }
 
+/// The source mesh's vertices in the views' normalised frame (with the normalisation recorded
+/// in `dir`/cameras.json when there is one, so they match the renders exactly) and its faces.
+pub fn source_in_views_frame(
+    source: &Path,
+    dir: Option<&Path>,
+    weld: bool,
+) -> Result<(Vec<glam::Vec3>, Vec<[u32; 3]>), String> {
+    let shape = crate::pipeline::inputs::load_shape(source, weld)?;
+    let positions = match dir.and_then(source_normalization) {
+        Some(sim) => shape.loaded.mesh.positions.iter().map(|&p| sim.apply(p)).collect(),
+        None => shape.normalized.mesh.positions.clone(),
+    };
+    Ok((positions, shape.loaded.mesh.faces))
+}
+
 /// Read a splat folder written by [`write_splats`] back (model, clouds, report).
 pub fn read_splats(dir: &Path) -> Result<SplatsResult, SplatError> {
     let report_path = dir.join("report.json");

@@ -19,6 +19,13 @@ use std::path::{Path, PathBuf};
 pub const STAGE_FORMAT: &str = "srif-stage/1";
 pub const STAGE_FILE: &str = "stage.json";
 
+pub mod runner;
+
+/// SHA-256 of some bytes, hex (what run reports and sessions record of their inputs).
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
+}
+
 /// SHA-256 over length-prefixed parts, hex.
 pub fn key_of(parts: &[&[u8]]) -> String {
     let mut h = Sha256::new();
