@@ -11,9 +11,10 @@ use crate::app::stage::{Accepted, Stage, StageSlot, StageWork};
 use crate::app::stages::views::ViewsKey;
 use crate::pipeline::morph::classical::ClassicalMorpher;
 use crate::pipeline::morph::consistency::{MultiviewSettings, reconcile_morph};
-use crate::pipeline::morph::diffusion::morpher::{DiffusionMorpher, DiffusionSettings};
+use crate::pipeline::morph::diffusion::morpher::DiffusionSettings;
 use crate::pipeline::morph::import::{ImportSource, import};
 use crate::pipeline::morph::{MorphResult, morph_views};
+use crate::pipeline::run_folder::runner::MorpherSpec;
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -104,62 +105,25 @@ impl Stage for MorphStage {
     fn prepare(doc: &Document, key: &MorphKey, _events: Sender<()>) -> Result<StageWork<Self>, String> {
         let views = doc.views.result.clone().ok_or("render the views first")?;
         let settings = key.settings.clone();
-        Ok(Box::new(move |ctl| match &settings.morpher {
-            MorpherChoice::Classical => {
-                let morpher = settings.classical;
-                let mut m = morph_views(
-                    &views,
-                    &morpher,
-                    settings.frames,
-                    &|done, total| ctl.set_progress(done as f32 / total.max(1) as f32),
-                    ctl.cancel_flag(),
-                )
-                .map_err(|e| e.to_string())?;
-                reconcile_morph(&mut m, &settings.multiview, ctl.cancel_flag()).map_err(|e| e.to_string())?;
-                Ok(m)
-            }
-            MorpherChoice::Diffusion(diffusion) => {
-                // Loading Stable Diffusion takes a while too: it happens here, off the UI thread.
-                let morpher =
-                    DiffusionMorpher::load(diffusion.clone()).map_err(|e| format!("diffusion morpher: {e}"))?;
-                let mut m = morph_views(
-                    &views,
-                    &morpher,
-                    settings.frames,
-                    &|done, total| ctl.set_progress(done as f32 / total.max(1) as f32),
-                    ctl.cancel_flag(),
-                )
-                .map_err(|e| e.to_string())?;
-                reconcile_morph(&mut m, &settings.multiview, ctl.cancel_flag()).map_err(|e| e.to_string())?;
-                Ok(m)
-            }
-            MorpherChoice::Import(path) => {
-                let source = if path.is_dir() {
-                    ImportSource::MorphFolder(path.clone())
-                } else {
-                    ImportSource::Npy {
-                        path: path.clone(),
-                        views: Some(views.cameras.iter().map(|c| c.index).collect()),
-                    }
-                };
-                let r = import(&source).map_err(|e| e.to_string())?;
-                let cams: Vec<usize> = r.views.iter().map(|v| v.camera.index).collect();
-                let expected: Vec<usize> = views.cameras.iter().map(|c| c.index).collect();
-                if cams != expected {
-                    return Err(format!("{}: views {cams:?}, the rendered views are {expected:?}", path.display()));
-                }
-                if r.size != [views.settings.size, views.settings.size] {
-                    return Err(format!(
-                        "{}: frames are {}x{}, the views {}x{}",
-                        path.display(),
-                        r.size[0],
-                        r.size[1],
-                        views.settings.size,
-                        views.settings.size
-                    ));
-                }
-                Ok(r)
-            }
+        Ok(Box::new(move |ctl| {
+            let spec = match &settings.morpher {
+                MorpherChoice::Classical => MorpherSpec::Classical(settings.classical),
+                MorpherChoice::Diffusion(d) => MorpherSpec::Diffusion(d.clone()),
+                MorpherChoice::Import(path) => return import_morph(&views, path),
+            };
+            // Loading Stable Diffusion takes a while too: it happens here, off the UI thread.
+            // (Only the diffusion morpher can fail to build: its model folder.)
+            let morpher = spec.build().map_err(|e| format!("diffusion morpher: {e}"))?;
+            let mut m = morph_views(
+                &views,
+                morpher.as_ref(),
+                settings.frames,
+                &|done, total| ctl.set_progress(done as f32 / total.max(1) as f32),
+                ctl.cancel_flag(),
+            )
+            .map_err(|e| e.to_string())?;
+            reconcile_morph(&mut m, &settings.multiview, ctl.cancel_flag()).map_err(|e| e.to_string())?;
+            Ok(m)
         }))
     }
 
@@ -205,4 +169,30 @@ impl Stage for MorphStage {
         doc.morph.data.take(output);
         Accepted::Complete
     }
+}
+
+/// A morph folder or a reference `.npy`, checked against the rendered views.
+fn import_morph(views: &crate::pipeline::views::ViewsResult, path: &std::path::Path) -> Result<MorphResult, String> {
+    let source = if path.is_dir() {
+        ImportSource::MorphFolder(path.to_path_buf())
+    } else {
+        ImportSource::Npy { path: path.to_path_buf(), views: Some(views.cameras.iter().map(|c| c.index).collect()) }
+    };
+    let r = import(&source).map_err(|e| e.to_string())?;
+    let cams: Vec<usize> = r.views.iter().map(|v| v.camera.index).collect();
+    let expected: Vec<usize> = views.cameras.iter().map(|c| c.index).collect();
+    if cams != expected {
+        return Err(format!("{}: views {cams:?}, the rendered views are {expected:?}", path.display()));
+    }
+    if r.size != [views.settings.size, views.settings.size] {
+        return Err(format!(
+            "{}: frames are {}x{}, the views {}x{}",
+            path.display(),
+            r.size[0],
+            r.size[1],
+            views.settings.size,
+            views.settings.size
+        ));
+    }
+    Ok(r)
 }
