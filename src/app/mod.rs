@@ -229,8 +229,8 @@ pub struct UiState {
     pub splats_tab: panels::splats_tab::SplatsTabState,
     pub views_tab: ViewsTabState,
     pub morph_tab: panels::morph_tab::MorphTabState,
+    /// Smoothed milliseconds spent building a frame (UI, commands, viewport render).
     frame_ms: f32,
-    last_frame: Option<std::time::Instant>,
 }
 
 /// The application: the document, the UI state, the job runner and the GPU viewport.
@@ -433,11 +433,9 @@ impl StudioApp {
 
 impl eframe::App for StudioApp {
     fn ui(&mut self, ui: &mut egui::Ui, _frame: &mut eframe::Frame) {
-        let now = std::time::Instant::now();
-        if let Some(prev) = self.ui.last_frame {
-            self.ui.frame_ms = 0.9 * self.ui.frame_ms + 0.1 * (now - prev).as_secs_f32() * 1000.0;
-        }
-        self.ui.last_frame = Some(now);
+        // What a frame costs: the time spent building it (measured below, shown next frame),
+        // not the interval between repaints, which an idle app stretches to seconds.
+        let frame_started = std::time::Instant::now();
         let ctx = ui.ctx().clone();
         self.check_device();
         let dt = ctx.input(|i| i.stable_dt).min(0.1);
@@ -528,6 +526,8 @@ impl eframe::App for StudioApp {
         if self.is_busy() {
             ctx.request_repaint_after(std::time::Duration::from_millis(50));
         }
+        let spent = frame_started.elapsed().as_secs_f32() * 1000.0;
+        self.ui.frame_ms = if self.ui.frame_ms == 0.0 { spent } else { 0.9 * self.ui.frame_ms + 0.1 * spent };
     }
 
     fn save(&mut self, storage: &mut dyn eframe::Storage) {
