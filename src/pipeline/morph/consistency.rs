@@ -37,25 +37,10 @@ const OUTSIDE: u32 = u32::MAX;
 pub fn morph_consistency(morph: &MorphResult, size: u32, grid: usize) -> Vec<FrameConsistency> {
     let size = size.max(1);
     let grid = grid.clamp(2, 1024);
-    let step = 2.0 / grid as f32;
-    let cells: Vec<Vec3> = (0..grid * grid * grid)
-        .into_par_iter()
-        .filter_map(|i| {
-            let (x, y, z) = (i % grid, (i / grid) % grid, i / (grid * grid));
-            let p = Vec3::new(x as f32 + 0.5, y as f32 + 0.5, z as f32 + 0.5) * step - Vec3::ONE;
-            (p.length_squared() <= 1.0).then_some(p)
-        })
-        .collect();
+    let (cells, _) = ball_cells(grid, 1.0);
     // Per view, where each cell projects (recomputed per frame rather than stored: 16 views of
     // a few million cells would hold hundreds of MB).
-    let projectors: Vec<_> = morph
-        .views
-        .iter()
-        .map(|view| {
-            let cam = ViewCamera { width: size, height: size, ..view.camera };
-            (cam.world_from_camera_cv().inverse(), cam.focal_px(), 0.5 * size as f32)
-        })
-        .collect();
+    let projectors = projectors(morph, size);
     let pixel = |v: usize, p: Vec3| -> u32 {
         let (camera_from_world, f, c) = &projectors[v];
         let q = camera_from_world.transform_point3(p);
@@ -167,6 +152,18 @@ pub struct ReconcileReport {
     pub kept_iou_min: Vec<f32>,
 }
 
+/// Per view: camera from world, focal length and principal point in pixels at `size`².
+fn projectors(morph: &MorphResult, size: u32) -> Vec<(glam::Mat4, f32, f32)> {
+    morph
+        .views
+        .iter()
+        .map(|view| {
+            let cam = ViewCamera { width: size, height: size, ..view.camera };
+            (cam.world_from_camera_cv().inverse(), cam.focal_px(), 0.5 * size as f32)
+        })
+        .collect()
+}
+
 /// The hull cells (centres) of a `grid`³ lattice over [-r, r]³ inside the ball of radius r.
 fn ball_cells(grid: usize, radius: f32) -> (Vec<Vec3>, f32) {
     let step = 2.0 * radius / grid as f32;
@@ -203,14 +200,7 @@ pub fn reconcile_morph(
     let grid = (size as usize * 5 / 4).clamp(16, settings.max_grid.max(16));
     // A little past the unit ball: an in-between may bulge past both shapes' bounds.
     let (cells, step) = ball_cells(grid, 1.05);
-    let projectors: Vec<_> = morph
-        .views
-        .iter()
-        .map(|view| {
-            let cam = ViewCamera { width: size, height: size, ..view.camera };
-            (cam.world_from_camera_cv().inverse(), cam.focal_px(), 0.5 * size as f32)
-        })
-        .collect();
+    let projectors = projectors(morph, size);
     let n = (size * size) as usize;
     let frames = morph.frame_count();
     let mut kept = vec![1.0f32; frames];
