@@ -246,8 +246,7 @@ fn the_hull_makes_a_frame_one_shape_and_outvotes_a_view_that_disagrees() {
             .expect("render");
     let never = std::sync::atomic::AtomicBool::new(false);
     let perfect = renders.perfect_morph();
-    let hull = MultiviewSettings::default();
-    assert_eq!(hull.mode, Multiview::Hull);
+    let hull = MultiviewSettings { mode: Multiview::Hull, tolerance: 0, ..Default::default() };
     let mut same = perfect.clone();
     let report = reconcile_morph(&mut same, &hull, &never).expect("reconcile").expect("a report");
     println!("renders of one shape: kept IoU per frame {:?}", report.kept_iou_min);

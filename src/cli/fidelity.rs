@@ -4,7 +4,7 @@
 use anyhow::Result;
 use srif_studio::pipeline::morph::MorphResult;
 use srif_studio::pipeline::morph::classical::{Blend, ClassicalMorpher};
-use srif_studio::pipeline::morph::consistency::{MultiviewSettings, reconcile_morph};
+use srif_studio::pipeline::morph::consistency::{Multiview, MultiviewSettings, reconcile_morph};
 use srif_studio::pipeline::morph::fidelity::{
     CloudFidelity, FrameFidelity, KnownPair, KnownRenders, cloud_fidelity, render_known, summarize,
 };
@@ -193,14 +193,14 @@ pub fn run(quick: bool, splats: Option<&SplatRuns>, only: Option<&str>, json: Op
                 coherent_morph = Some(morph);
             }
         }
-        // The coherent morph made multi-view consistent (stage 2's reconciliation), strict and
-        // at the default tolerance.
+        // The coherent morph made multi-view consistent (stage 2's reconciliation): the strict hull
+        // and one view outvoted.
         let mut reconciled_morph = None;
         if let Some(coherent) = &coherent_morph {
-            for tolerance in [0, MultiviewSettings::default().tolerance] {
+            for tolerance in [0, 1] {
                 let mut m = coherent.clone();
                 let started = std::time::Instant::now();
-                let multiview = MultiviewSettings { tolerance, ..Default::default() };
+                let multiview = MultiviewSettings { mode: Multiview::Hull, tolerance, ..Default::default() };
                 reconcile_morph(&mut m, &multiview, &AtomicBool::new(false))?;
                 let seconds = started.elapsed().as_secs_f32();
                 let scores = renders.score(&m)?;
@@ -210,7 +210,7 @@ pub fn run(quick: bool, splats: Option<&SplatRuns>, only: Option<&str>, json: Op
                     println!("    middle frame, worst view IoU {worst:.3}");
                 }
                 entry[format!("classical_coherent_hull_tolerance{tolerance}")] = serde_json::to_value(&scores)?;
-                if multiview == MultiviewSettings::default() {
+                if tolerance == 0 {
                     reconciled_morph = Some(m);
                 }
             }

@@ -5,7 +5,7 @@ use super::InputArgs;
 use anyhow::{Context, Result, bail};
 use srif_studio::app::load_shape;
 use srif_studio::pipeline::morph::classical::{Blend, ClassicalMorpher};
-use srif_studio::pipeline::morph::consistency::{Multiview, MultiviewSettings, reconcile_morph};
+use srif_studio::pipeline::morph::consistency::{DEFAULT_MULTIVIEW, Multiview, MultiviewSettings, reconcile_morph};
 use srif_studio::pipeline::morph::diffusion::morpher::DiffusionSettings;
 use srif_studio::pipeline::morph::diffusion::scheduler::Sampler;
 use srif_studio::pipeline::morph::flow2d::FlowParams;
@@ -82,7 +82,7 @@ pub struct MultiviewArgs {
 
 impl MultiviewArgs {
     pub fn settings(&self, morpher: MorpherArg) -> MultiviewSettings {
-        let default_mode = if morpher == MorpherArg::Import { Multiview::None } else { Multiview::Hull };
+        let default_mode = if morpher == MorpherArg::Import { Multiview::None } else { DEFAULT_MULTIVIEW };
         MultiviewSettings {
             mode: self.multiview.unwrap_or(default_mode),
             tolerance: self.hull_tolerance,

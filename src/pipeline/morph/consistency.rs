@@ -131,9 +131,13 @@ pub struct MultiviewSettings {
     pub min_component: f32,
 }
 
+/// What stage 2 does after the classical and diffusion morphers unless told otherwise (see
+/// BENCHMARKS.md, "One shape across views", for the figures behind the choice).
+pub const DEFAULT_MULTIVIEW: Multiview = Multiview::Hull;
+
 impl Default for MultiviewSettings {
     fn default() -> Self {
-        MultiviewSettings { mode: Multiview::Hull, tolerance: 0, max_grid: 256, min_component: 0.02 }
+        MultiviewSettings { mode: DEFAULT_MULTIVIEW, tolerance: 0, max_grid: 256, min_component: 0.02 }
     }
 }
 
