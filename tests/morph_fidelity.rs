@@ -183,6 +183,17 @@ fn srif_morph_records_the_blend_and_keeps_the_first_morpher_reachable() {
     assert_eq!(new.settings["edge_is_boundary"], true);
     assert_eq!(new.settings["affine_start"], true);
     assert_eq!(new.settings["smoothness"], 3.0);
+    // The multi-view reconciliation is recorded, off by default and one flag away.
+    assert_eq!(new.settings["multiview"]["mode"], "none");
+    let o = srif("hull", &["--multiview", "hull", "--hull-tolerance", "1"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("multi-view hull"));
+    let hull = srif_studio::pipeline::morph::read_morph(&dir.path().join("hull")).expect("morph folder");
+    assert_eq!(
+        (&hull.settings["multiview"]["mode"], &hull.settings["multiview"]["tolerance"]),
+        (&"hull".into(), &1.into())
+    );
+    assert_eq!(hull.settings["multiview_kept_iou_min"].as_array().map(Vec::len), Some(3));
     let o = srif("old", &["--blend", "splat", "--open-frame-edge", "--no-affine-start"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let old = srif_studio::pipeline::morph::read_morph(&dir.path().join("old")).expect("morph folder");

@@ -71,7 +71,7 @@ impl ClassicalArgs {
 pub struct MultiviewArgs {
     /// hull: every in-between mask becomes the projection of one solid (the views' visual hull,
     /// see --hull-tolerance), the colours kept inside it; none: each view as its morpher made it.
-    /// Default: hull for the classical and diffusion morphers, none for --morpher import.
+    /// Default: none (see BENCHMARKS.md, "One shape across views").
     #[arg(long, value_enum)]
     pub multiview: Option<Multiview>,
     /// With --multiview hull: views a hull cell may fall outside the mask of (where at least four
@@ -82,6 +82,7 @@ pub struct MultiviewArgs {
 
 impl MultiviewArgs {
     pub fn settings(&self, morpher: MorpherArg) -> MultiviewSettings {
+        // An import is shown as it was made unless asked.
         let default_mode = if morpher == MorpherArg::Import { Multiview::None } else { DEFAULT_MULTIVIEW };
         MultiviewSettings {
             mode: self.multiview.unwrap_or(default_mode),

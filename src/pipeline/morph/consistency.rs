@@ -103,7 +103,7 @@ pub fn morph_consistency(morph: &MorphResult, size: u32, grid: usize) -> Vec<Fra
 }
 
 /// How the in-between frames are made to agree across views (stage 2, after the morpher).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Multiview {
     /// Each view's in-betweens as its morpher made them.
@@ -111,7 +111,6 @@ pub enum Multiview {
     /// Every in-between mask replaced by the projection of one solid: the cells that all views
     /// (or all but `tolerance` of them) see inside their masks. The frames' colours are kept inside
     /// the new masks (carried outward where a mask grew) and cleared outside.
-    #[default]
     Hull,
 }
 
@@ -131,9 +130,12 @@ pub struct MultiviewSettings {
     pub min_component: f32,
 }
 
-/// What stage 2 does after the classical and diffusion morphers unless told otherwise (see
-/// BENCHMARKS.md, "One shape across views", for the figures behind the choice).
-pub const DEFAULT_MULTIVIEW: Multiview = Multiview::Hull;
+/// What stage 2 does after the classical and diffusion morphers unless told otherwise: nothing.
+/// The hull makes the in-betweens consistent and the splat fits reach 0.94-0.97 mask IoU in the
+/// middle frames, but it carves the parts some views' morphs lost from every view, and the fits'
+/// last frames got worse; on the cross-category pairs the registration was worse on average
+/// (BENCHMARKS.md, "One shape across views").
+pub const DEFAULT_MULTIVIEW: Multiview = Multiview::None;
 
 impl Default for MultiviewSettings {
     fn default() -> Self {
