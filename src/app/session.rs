@@ -336,23 +336,30 @@ pub fn read_run_folder(dir: &Path) -> Result<LoadedSession, String> {
     }
     if done("morph") {
         value["morph"] = "morph".into();
-        let morph = std::fs::read_to_string(dir.join("morph").join("morph.json"))
-            .ok()
-            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-            .unwrap_or_default();
-        match morph["morpher"].as_str() {
-            Some("classical") => state.morph.classical = lenient(&morph["settings"], "morph settings", &mut problems),
-            Some("diffusion") => {
-                state.morph.morpher = super::stages::morph::MorpherChoice::Diffusion(lenient(
-                    &morph["settings"],
-                    "morph settings",
-                    &mut problems,
-                ))
+        let settings = match crate::pipeline::morph::MorphFile::read(&dir.join("morph")) {
+            Ok(file) => {
+                match file.morpher.as_str() {
+                    "classical" => state.morph.classical = lenient(&file.settings, "morph settings", &mut problems),
+                    "diffusion" => {
+                        state.morph.morpher = super::stages::morph::MorpherChoice::Diffusion(lenient(
+                            &file.settings,
+                            "morph settings",
+                            &mut problems,
+                        ))
+                    }
+                    other => {
+                        problems.push(format!("morph: made by {other:?}, which the app does not run; shown as it is"))
+                    }
+                }
+                file.settings
             }
-            other => problems.push(format!("morph: made by {other:?}, which the app does not run; shown as it is")),
-        }
-        state.morph.multiview = if morph["settings"]["multiview"].is_object() {
-            lenient(&morph["settings"]["multiview"], "morph multiview", &mut problems)
+            Err(e) => {
+                problems.push(format!("morph: {e}"));
+                serde_json::Value::Null
+            }
+        };
+        state.morph.multiview = if settings["multiview"].is_object() {
+            lenient(&settings["multiview"], "morph multiview", &mut problems)
         } else {
             // Morphs made before the reconciliation existed had none.
             crate::pipeline::morph::consistency::MultiviewSettings::off()

@@ -169,6 +169,58 @@ fn png_write(
         .map_err(|e| MorphError::file(path, e.to_string()))
 }
 
+/// A morph folder's `morph.json`.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct MorphFile {
+    pub format: String,
+    pub frames: usize,
+    /// Camera indices of the views, in the morph's order.
+    pub views: Vec<usize>,
+    pub size: [u32; 2],
+    #[serde(default = "unknown_morpher")]
+    pub morpher: String,
+    /// What the morpher ran with (its own settings, plus `multiview` and its figures).
+    #[serde(default)]
+    pub settings: serde_json::Value,
+    /// One per frame (files before this field: evenly spaced).
+    #[serde(default)]
+    pub alphas: Option<Vec<f32>>,
+}
+
+fn unknown_morpher() -> String {
+    "unknown".into()
+}
+
+impl MorphFile {
+    /// Read `dir/morph.json`: malformed, or counts and sizes out of range, refused by name.
+    pub fn read(dir: &Path) -> Result<MorphFile, MorphError> {
+        let path = dir.join("morph.json");
+        let text = std::fs::read_to_string(&path).map_err(|e| MorphError::file(&path, e.to_string()))?;
+        let file: MorphFile =
+            serde_json::from_str(&text).map_err(|e| MorphError::file(&path, format!("not a morph file: {e}")))?;
+        let bad = |m: String| Err(MorphError::file(&path, m));
+        if file.format != MORPH_FORMAT {
+            // Files before the format field was checked carry it too; anything else is not ours.
+            return bad(format!("format is {:?}, expected {MORPH_FORMAT}", file.format));
+        }
+        if !(2..=10_000).contains(&file.frames) {
+            return bad(format!("{} frames: a morph has 2 to 10,000", file.frames));
+        }
+        if file.size.iter().any(|&s| s == 0 || s > 8192) {
+            return bad(format!("size {:?} out of range", file.size));
+        }
+        if file.views.iter().any(|&v| v >= 32) {
+            return bad("views must be camera indices 0..31".into());
+        }
+        if let Some(a) = &file.alphas
+            && a.len() != file.frames
+        {
+            return bad(format!("{} alphas for {} frames", a.len(), file.frames));
+        }
+        Ok(file)
+    }
+}
+
 /// Write a morph folder. `cameras_json` is stage 1's cameras.json, copied unchanged. Frames
 /// first, `morph.json` last (atomically), so a folder with a morph.json is complete.
 pub fn write_morph(result: &MorphResult, dir: &Path, cameras_json: Option<&Path>) -> Result<(), MorphError> {
@@ -189,15 +241,15 @@ pub fn write_morph(result: &MorphResult, dir: &Path, cameras_json: Option<&Path>
                 .map_err(|e| MorphError::file(&dst, e.to_string()))?;
         }
     }
-    let doc = serde_json::json!({
-        "format": MORPH_FORMAT,
-        "frames": result.frame_count(),
-        "views": result.views.iter().map(|v| v.camera.index).collect::<Vec<_>>(),
-        "size": result.size,
-        "morpher": result.morpher,
-        "settings": result.settings,
-        "alphas": result.alphas,
-    });
+    let doc = MorphFile {
+        format: MORPH_FORMAT.into(),
+        frames: result.frame_count(),
+        views: result.views.iter().map(|v| v.camera.index).collect(),
+        size: result.size,
+        morpher: result.morpher.clone(),
+        settings: result.settings.clone(),
+        alphas: Some(result.alphas.clone()),
+    };
     let path = dir.join("morph.json");
     let text = serde_json::to_string_pretty(&doc).map_err(|e| MorphError::Invalid(e.to_string()))?;
     atomic_write(&path, |w| std::io::Write::write_all(w, text.as_bytes()))
@@ -210,40 +262,12 @@ fn read_png(path: &Path) -> Result<image::DynamicImage, MorphError> {
 
 /// Read a morph folder back; every count, size and file is checked.
 pub fn read_morph(dir: &Path) -> Result<MorphResult, MorphError> {
-    let path = dir.join("morph.json");
-    let text = std::fs::read_to_string(&path).map_err(|e| MorphError::file(&path, e.to_string()))?;
-    let doc: serde_json::Value =
-        serde_json::from_str(&text).map_err(|e| MorphError::file(&path, format!("not JSON: {e}")))?;
-    let bad = |m: &str| MorphError::file(&path, m.to_string());
-    let frames = doc["frames"].as_u64().ok_or_else(|| bad("frames missing"))? as usize;
-    if !(2..=10_000).contains(&frames) {
-        return Err(bad("frames must be at least 2"));
-    }
-    let size = doc["size"]
-        .as_array()
-        .and_then(|s| Some([s.first()?.as_u64()? as u32, s.get(1)?.as_u64()? as u32]))
-        .ok_or_else(|| bad("size missing"))?;
-    if size[0] == 0 || size[1] == 0 || size[0] > 8192 || size[1] > 8192 {
-        return Err(bad("size out of range"));
-    }
-    let views: Vec<usize> = doc["views"]
-        .as_array()
-        .ok_or_else(|| bad("views missing"))?
-        .iter()
-        .map(|v| v.as_u64().filter(|&i| i < 32).map(|i| i as usize))
-        .collect::<Option<_>>()
-        .ok_or_else(|| bad("views must be camera indices 0..31"))?;
-    let alphas: Vec<f32> = match doc["alphas"].as_array() {
-        Some(a) => a
-            .iter()
-            .map(|v| v.as_f64().map(|x| x as f32))
-            .collect::<Option<_>>()
-            .ok_or_else(|| bad("alphas must be numbers"))?,
+    let file = MorphFile::read(dir)?;
+    let (frames, size, views) = (file.frames, file.size, file.views);
+    let alphas = match file.alphas {
+        Some(a) => a,
         None => default_alphas(frames)?,
     };
-    if alphas.len() != frames {
-        return Err(bad(&format!("{} alphas for {frames} frames", alphas.len())));
-    }
     let mut out = Vec::new();
     for &index in &views {
         let vdir = dir.join(format!("view{index:02}"));
@@ -267,11 +291,5 @@ pub fn read_morph(dir: &Path) -> Result<MorphResult, MorphError> {
         }
         out.push(MorphFrames { camera: ViewCamera::fibonacci(index, size[0], size[1]), frames: fr, masks: ms });
     }
-    Ok(MorphResult {
-        views: out,
-        alphas,
-        morpher: doc["morpher"].as_str().unwrap_or("unknown").to_string(),
-        settings: doc["settings"].clone(),
-        size,
-    })
+    Ok(MorphResult { views: out, alphas, morpher: file.morpher, settings: file.settings, size })
 }
