@@ -157,6 +157,8 @@ pub struct AppOptions {
     pub refine_after_flow: Option<bool>,
     /// Landmark pairs to read once the shapes are in (two `.vts` files, the source's first).
     pub landmarks: Option<(PathBuf, PathBuf)>,
+    /// Override the morph's multi-view reconciliation.
+    pub multiview: Option<crate::pipeline::morph::consistency::Multiview>,
 }
 
 /// What the start-up options change in the state (screenshots, tests, the command line).
@@ -184,6 +186,9 @@ fn apply_options(state: &mut StudioState, options: &AppOptions) {
     }
     if let Some(r) = options.refine_after_flow {
         state.refine_after_flow = r;
+    }
+    if let Some(m) = options.multiview {
+        state.morph.multiview.mode = m;
     }
     if let Some(t) = options.time {
         state.timeline.t = t.clamp(0.0, 1.0);

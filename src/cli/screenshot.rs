@@ -44,6 +44,9 @@ pub struct ScreenshotArgs {
     /// Number of views for the views tab.
     #[arg(long, default_value_t = 16)]
     pub views: usize,
+    /// With --morph: how the in-betweens are made to agree across views (see `srif morph`).
+    #[arg(long, value_enum)]
+    pub multiview: Option<srif_studio::pipeline::morph::consistency::Multiview>,
     /// Train the flow for this many steps before the screenshot.
     #[arg(long)]
     pub flow_steps: Option<usize>,
@@ -87,6 +90,7 @@ pub fn run(args: ScreenshotArgs) -> Result<()> {
         splats,
         size,
         views: view_count,
+        multiview,
         flow_steps,
         time,
         session,
@@ -160,6 +164,7 @@ pub fn run(args: ScreenshotArgs) -> Result<()> {
             Some([a, b]) => Some((a.clone(), b.clone())),
             _ => None,
         },
+        multiview,
     };
     let (image, errors) = screenshot_with_errors(options, width as f32, height as f32).map_err(anyhow::Error::msg)?;
     write_png(&image, &out)?;
