@@ -270,19 +270,17 @@ fn the_hull_makes_a_frame_one_shape_and_outvotes_a_view_that_disagrees() {
 
     // View 0's middle mask (and frame) slid sideways by a tenth of the image, plus a ghost blob.
     let mut broken = perfect.clone();
-    let slide = |img: &image::GrayImage| {
-        image::GrayImage::from_fn(img.width(), img.height(), |x, y| {
-            let ghost = (x as i32 - 6).pow(2) + (y as i32 - 6).pow(2) < 16;
-            if ghost {
-                image::Luma([255])
-            } else if x >= 6 {
-                *img.get_pixel(x - 6, y)
-            } else {
-                image::Luma([0])
-            }
-        })
-    };
-    broken.views[0].masks[1] = slide(&broken.views[0].masks[1]);
+    let img = broken.views[0].masks[1].clone();
+    broken.views[0].masks[1] = image::GrayImage::from_fn(img.width(), img.height(), |x, y| {
+        let ghost = (x as i32 - 6).pow(2) + (y as i32 - 6).pow(2) < 16;
+        if ghost {
+            image::Luma([255])
+        } else if x >= 6 {
+            *img.get_pixel(x - 6, y)
+        } else {
+            image::Luma([0])
+        }
+    });
     let f = broken.views[0].frames[1].clone();
     broken.views[0].frames[1] = image::RgbaImage::from_fn(f.width(), f.height(), |x, y| {
         if broken.views[0].masks[1].get_pixel(x, y).0[0] == 0 {
