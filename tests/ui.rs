@@ -445,6 +445,18 @@ fn a_srif_run_folder_opens_in_the_app_with_every_stage_done() {
     harness.state_mut().save_session(session.clone(), false);
     wait_until(&mut harness, "the save", |a| !a.is_busy());
     drop(harness);
+    // `srif screenshot --session` on the run folder: no error (its views settings are the run's,
+    // not the command's defaults, so nothing turns stale), and still nothing written into it.
+    let shot = dir.path().join("shot.png");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_srif"))
+        .args(["screenshot", "--session"])
+        .arg(&out)
+        .arg("--out")
+        .arg(&shot)
+        .env("XDG_RUNTIME_DIR", std::env::var("XDG_RUNTIME_DIR").unwrap_or_else(|_| "/tmp".into()))
+        .output()
+        .expect("srif screenshot runs");
+    assert!(o.status.success() && shot.is_file(), "{}", String::from_utf8_lossy(&o.stderr));
     let after: Vec<_> = std::fs::read_dir(&out).unwrap().map(|e| e.unwrap().file_name()).collect();
     assert_eq!(before, after, "nothing written into the run folder");
     let resume = |folder: &Path| {

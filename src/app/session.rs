@@ -233,6 +233,8 @@ pub struct LoadedSession {
     /// Read from a `srif run` folder: the app shows it but does not save into it (a save goes
     /// to a session folder the user picks).
     pub run_folder: bool,
+    /// What the user should know but that restores fine (shown as information, not errors).
+    pub notes: Vec<String>,
 }
 
 impl LoadedSession {
@@ -276,7 +278,7 @@ pub use crate::pipeline::run_folder::{RUN_FORMAT, RUN_REPORT, is_run_folder};
 /// `morph/`, `splats/`), the flow's is `register/`.
 pub fn read_run_folder(dir: &Path) -> Result<LoadedSession, String> {
     let report = crate::pipeline::run_folder::RunReport::read(dir)?;
-    let mut problems = Vec::new();
+    let (mut problems, mut notes) = (Vec::new(), Vec::new());
     let mut state = StudioState::default();
     let mut value = serde_json::json!({ "format": SESSION_FORMAT });
     let mut input_changed = [false; 2];
@@ -298,7 +300,7 @@ pub fn read_run_folder(dir: &Path) -> Result<LoadedSession, String> {
                         ));
                         input_changed[k] = true;
                     }
-                    None => problems.push(format!(
+                    None => notes.push(format!(
                         "{role}: the run did not record its input's hash (made before runs did); taken as unchanged"
                     )),
                 }
@@ -381,7 +383,7 @@ pub fn read_run_folder(dir: &Path) -> Result<LoadedSession, String> {
         };
         value["flow"] = serde_json::to_value(record).map_err(|e| e.to_string())?;
     }
-    Ok(LoadedSession { dir: dir.to_path_buf(), state, value, input_changed, problems, run_folder: true })
+    Ok(LoadedSession { dir: dir.to_path_buf(), state, value, input_changed, problems, run_folder: true, notes })
 }
 
 /// Read a session folder, or a `srif run` folder as one ([`read_run_folder`]). Fails only
@@ -431,7 +433,15 @@ pub fn read_session(dir: &Path) -> Result<LoadedSession, String> {
             state.target_path = Some(p);
         }
     }
-    Ok(LoadedSession { dir: dir.to_path_buf(), state, value, input_changed, problems, run_folder: false })
+    Ok(LoadedSession {
+        dir: dir.to_path_buf(),
+        state,
+        value,
+        input_changed,
+        problems,
+        run_folder: false,
+        notes: Vec::new(),
+    })
 }
 
 /// Writes `stage.json` into the session's `views/`, `morph/` and `splats/` with the keys
@@ -576,6 +586,9 @@ impl Document {
     pub fn adopt_session(&mut self, dir: PathBuf, ls: LoadedSession) {
         for p in &ls.problems {
             self.error(format!("session: {p}"));
+        }
+        for n in &ls.notes {
+            self.info(format!("session: {n}"));
         }
         self.state = ls.state.clone();
         let run_folder = ls.run_folder;

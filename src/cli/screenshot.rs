@@ -38,7 +38,7 @@ pub struct ScreenshotArgs {
     /// Fit the splats for this many iterations (after the morph, which this implies).
     #[arg(long)]
     pub splats: Option<usize>,
-    /// Image side of the views (and so of the morph frames).
+    /// Image side of the views (and so of the morph frames); with --session, the session's.
     #[arg(long, default_value_t = 512)]
     pub size: u32,
     /// Number of views for the views tab.
@@ -136,7 +136,9 @@ pub fn run(args: ScreenshotArgs) -> Result<()> {
         view: Some(view),
         alignment,
         tab: Some(tab),
-        views: Some(ViewsSettings { views: view_count, size, ..Default::default() }),
+        // A session (or run folder) brings its own views settings: overriding them would make
+        // its views, and every stage after them, stale.
+        views: session.is_none().then_some(ViewsSettings { views: view_count, size, ..Default::default() }),
         run_morph: morph,
         run_splats: splats.map(|iterations| srif_studio::pipeline::splats::train::SplatSettings {
             iterations,

@@ -80,7 +80,7 @@ pub fn pipeline_panel(ui: &mut egui::Ui, doc: &Document, jobs: &JobRunner<Docume
         ui.add(egui::DragValue::new(&mut settings.points).range(16..=20000)).labelled_by(l.id);
         ui.end_row();
         let l = ui.label("hidden width");
-        ui.add(egui::DragValue::new(&mut settings.hidden).range(4..=1024)).labelled_by(l.id);
+        ui.add(egui::DragValue::new(&mut settings.hidden).range(1..=4096)).labelled_by(l.id);
         ui.end_row();
         let l = ui.label("learning rate");
         ui.add(egui::DragValue::new(&mut settings.learning_rate).range(1e-5..=1e-1).speed(1e-4)).labelled_by(l.id);
