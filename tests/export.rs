@@ -140,13 +140,16 @@ fn register_and_export_write_per_vertex_results_in_the_files_vertex_order() {
 
     // The export at t = 1 is the registered mesh, in the same order.
     let obj = dir.path().join("t1.obj");
-    let out = Command::new(env!("CARGO_BIN_EXE_srif"))
-        .arg("export")
-        .arg(&run)
-        .args(["--t", "1", "--obj"])
-        .arg(&obj)
-        .output()
-        .unwrap();
+    let export_at_1 = || {
+        Command::new(env!("CARGO_BIN_EXE_srif"))
+            .arg("export")
+            .arg(&run)
+            .args(["--t", "1", "--obj"])
+            .arg(&obj)
+            .output()
+            .unwrap()
+    };
+    let out = export_at_1();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let exported = load_mesh(&obj, &LoadOptions::default()).unwrap().mesh;
     assert_eq!((exported.vertex_count(), &exported.faces), (file_vertices, &registered.faces));
@@ -156,26 +159,11 @@ fn register_and_export_write_per_vertex_results_in_the_files_vertex_order() {
 
     // A report that is not one (a field of the wrong type, another format): refused, naming it.
     let report_path = run.join("report.json");
-    for broken in [
-        report.as_object().map(|o| {
-            let mut o = o.clone();
-            o.insert("source_vertices".into(), "many".into());
-            serde_json::Value::Object(o)
-        }),
-        report.as_object().map(|o| {
-            let mut o = o.clone();
-            o.insert("format".into(), "srif-register/0".into());
-            serde_json::Value::Object(o)
-        }),
-    ] {
-        std::fs::write(&report_path, serde_json::to_string(&broken.unwrap()).unwrap()).unwrap();
-        let out = Command::new(env!("CARGO_BIN_EXE_srif"))
-            .arg("export")
-            .arg(&run)
-            .args(["--t", "1", "--obj"])
-            .arg(&obj)
-            .output()
-            .unwrap();
+    for (field, value) in [("source_vertices", "many"), ("format", "srif-register/0")] {
+        let mut broken = report.clone();
+        broken[field] = value.into();
+        std::fs::write(&report_path, serde_json::to_string(&broken).unwrap()).unwrap();
+        let out = export_at_1();
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(!out.status.success() && err.contains("report.json"), "{err}");
     }

@@ -66,7 +66,7 @@ pub fn file_sha256(path: &Path) -> Result<String, String> {
     Ok(sha256_hex(&bytes))
 }
 
-pub use crate::pipeline::run_folder::sha256_hex;
+use crate::pipeline::run_folder::sha256_hex;
 
 /// What a stage's saver sees: the folder and the inputs as recorded (path and hash).
 pub struct SaveContext<'a> {
@@ -269,7 +269,7 @@ fn lenient<T: Serialize + serde::de::DeserializeOwned + Default>(
     serde_json::from_value(serde_json::Value::Object(merged)).unwrap_or_default()
 }
 
-pub use crate::pipeline::run_folder::{RUN_FORMAT, RUN_REPORT, is_run_folder};
+use crate::pipeline::run_folder::is_run_folder;
 
 /// A `srif run` folder read as a session: its inputs (checked against the hashes the run
 /// recorded), the settings every stage ran with as the app's state, and a record for each
@@ -324,7 +324,7 @@ pub fn read_run_folder(dir: &Path) -> Result<LoadedSession, String> {
     state.splats = report.settings.splats;
     state.flow = report.settings.flow;
     state.morph.frames = report.settings.frames;
-    let done = |stage: &str| dir.join(stage).join("stage.json").is_file();
+    let done = |stage: &str| crate::pipeline::run_folder::read_stage_record(&dir.join(stage)).is_some();
     if done("views") {
         value["views"] = "views".into();
         // The alignment the target was rendered with is the run's.
@@ -455,32 +455,24 @@ pub fn stage_keys_saver(doc: &super::document::Document) -> Option<SessionSaver>
     use super::stages::splats::SplatsStage;
     use super::stages::views::ViewsStage;
     use crate::pipeline::splats::extract::ExtractSettings;
-    let views = doc
-        .views
-        .result_key
-        .filter(|k| doc.views.result.is_some() && doc.views.finished && Some(*k) == ViewsStage::current_key(doc))?;
+    let views = doc.views.current_result_key(ViewsStage::current_key(doc)).filter(|_| doc.views.result.is_some())?;
     let weld = doc.state.weld;
-    let morph = doc
-        .morph
-        .result_key
-        .clone()
-        .filter(|k| doc.morph.result.is_some() && doc.morph.finished && Some(k.clone()) == MorphStage::current_key(doc))
-        .and_then(|k| {
-            let morpher = match &k.settings.morpher {
-                MorpherChoice::Classical => serde_json::to_value(k.settings.classical).ok()?,
-                MorpherChoice::Diffusion(d) => serde_json::to_value(d).ok()?,
-                // `srif run` does not import; an imported morph has no run key.
-                MorpherChoice::Import(_) => return None,
-            };
-            Some((k.settings.frames, morpher, k.settings.multiview))
-        });
+    let morph =
+        doc.morph.current_result_key(MorphStage::current_key(doc)).filter(|_| doc.morph.result.is_some()).and_then(
+            |k| {
+                let morpher = match &k.settings.morpher {
+                    MorpherChoice::Classical => serde_json::to_value(k.settings.classical).ok()?,
+                    MorpherChoice::Diffusion(d) => serde_json::to_value(d).ok()?,
+                    // `srif run` does not import; an imported morph has no run key.
+                    MorpherChoice::Import(_) => return None,
+                };
+                Some((k.settings.frames, morpher, k.settings.multiview))
+            },
+        );
     let splats = doc
         .splats
-        .result_key
-        .clone()
-        .filter(|k| {
-            doc.splats.result.is_some() && doc.splats.finished && Some(k.clone()) == SplatsStage::current_key(doc)
-        })
+        .current_result_key(SplatsStage::current_key(doc))
+        .filter(|_| doc.splats.result.is_some())
         .map(|k| k.settings);
     Some(Box::new(move |ctx| {
         use crate::pipeline::run_folder::{morph_key, splats_key, views_key, write_stage_record};

@@ -156,6 +156,12 @@ impl<S: Stage> StageSlot<S> {
         self.result_key.is_some() && self.finished && self.result_key != current
     }
 
+    /// The key of a complete result made from `current` (what the document would give the
+    /// stage now): the result is current and may be built on or keyed by what follows it.
+    pub fn current_result_key(&self, current: Option<S::Key>) -> Option<S::Key> {
+        self.result_key.clone().filter(|k| self.finished && current.as_ref() == Some(k))
+    }
+
     pub fn status(&self, current: Option<S::Key>) -> StageStatus {
         if self.running.is_some() {
             StageStatus::Running

@@ -98,7 +98,8 @@ fn stage_seconds(run_dir: &Path) -> Vec<(String, f64)> {
     super::run::RUN_STAGES
         .iter()
         .filter_map(|&(_, folder)| {
-            Some((folder.to_string(), super::run::stage_record(&run_dir.join(folder))?["seconds"].as_f64()?))
+            let record = srif_studio::pipeline::run_folder::read_stage_record(&run_dir.join(folder))?;
+            Some((folder.to_string(), record.seconds))
         })
         .collect()
 }

@@ -16,7 +16,7 @@ use srif_studio::pipeline::run_folder::{RUN_REPORT, RunReport, RunSettings, read
 use srif_studio::pipeline::splats::extract::ExtractSettings;
 use srif_studio::pipeline::splats::train::SplatSettings;
 use srif_studio::pipeline::views::ViewsSettings;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
 
 #[derive(clap::Args)]
@@ -120,9 +120,9 @@ impl RunArgs {
     }
 }
 
-/// A stage folder's `stage.json` (key and seconds), if it reads.
-pub fn stage_record(dir: &Path) -> Option<serde_json::Value> {
-    serde_json::to_value(read_stage_record(dir)?).ok()
+/// A key as `srif status` shows it: its first 12 hex digits.
+fn short_key(key: &str) -> &str {
+    &key[..key.len().min(12)]
 }
 
 fn bar(len: u64, what: &str) -> indicatif::ProgressBar {
@@ -136,90 +136,99 @@ fn bar(len: u64, what: &str) -> indicatif::ProgressBar {
     b
 }
 
-/// What a run runs: from the flags, or from the folder `--resume` continues.
-fn resolve(args: &RunArgs) -> Result<RunPlan> {
-    let Some(dir) = &args.resume else {
-        // The morpher's settings are checked before anything runs.
-        if args.morpher == MorpherArg::Import {
-            anyhow::bail!(
-                "srif run morphs with --morpher classical or diffusion; import a morph with `srif morph --morpher import` and run the later stages from it"
-            );
-        }
-        let missing = |what: &str| anyhow::anyhow!("srif run needs {what} (or --resume DIR)");
-        return Ok(RunPlan {
-            source: args.source.clone().ok_or_else(|| missing("SOURCE"))?,
-            target: args.target.clone().ok_or_else(|| missing("TARGET"))?,
-            out: args.out.clone().ok_or_else(|| missing("--out DIR"))?,
-            settings: args.plan(),
-            morpher: morpher_spec(args.morph_kind(), &args.diffusion, &args.classical)?,
-            multiview: args.multiview.settings(args.morpher),
-            alignment: args.inputs.alignment()?,
-            weld: !args.inputs.no_weld,
-            full_settings: args.full,
-            ..args.common(PathBuf::new())
-        });
-    };
-    // A run folder or an app session: the same reader the app opens them with.
-    let session = srif_studio::app::session::read_session(dir).map_err(anyhow::Error::msg)?;
-    for p in &session.problems {
-        eprintln!("{}: {p}", dir.display());
-    }
-    let state = session.state;
-    let input = |p: Option<PathBuf>, role: &str| {
-        p.ok_or_else(|| anyhow::anyhow!("{}: the folder names no {role} mesh", dir.display()))
-    };
-    use srif_studio::app::stages::morph::MorpherChoice as AppMorpher;
-    let morpher = match state.morph.morpher {
-        AppMorpher::Classical => MorpherSpec::Classical(state.morph.classical),
-        AppMorpher::Diffusion(d) => MorpherSpec::Diffusion(d),
-        AppMorpher::Import(p) => anyhow::bail!(
-            "{}: its morph was imported from {}; srif run morphs itself (import with `srif morph --morpher import`)",
-            dir.display(),
-            p.display()
-        ),
-    };
-    Ok(RunPlan {
-        source: input(state.source_path, "source")?,
-        target: input(state.target_path, "target")?,
-        settings: RunSettings {
-            views: state.views,
-            frames: state.morph.frames,
-            splats: state.splats,
-            flow: state.flow,
-        },
-        morpher,
-        multiview: state.morph.multiview,
-        alignment: state.alignment,
-        weld: state.weld,
-        ..args.common(dir.clone())
-    })
+/// The part of a run's plan that comes from the flags or from the folder `--resume` continues.
+struct Inputs {
+    source: PathBuf,
+    target: PathBuf,
+    out: PathBuf,
+    settings: RunSettings,
+    morpher: MorpherSpec,
+    multiview: MultiviewSettings,
+    alignment: Alignment,
+    weld: bool,
+    full_settings: bool,
 }
 
-impl RunArgs {
-    /// The plan's parts that always come from the command line (the landmark flags, --force).
-    fn common(&self, out: PathBuf) -> RunPlan {
-        RunPlan {
-            source: PathBuf::new(),
-            target: PathBuf::new(),
-            out,
-            settings: self.plan(),
-            morpher: MorpherSpec::Classical(self.classical.morpher()),
-            multiview: MultiviewSettings::default(),
-            alignment: Alignment::default(),
-            weld: true,
-            full_settings: false,
-            extract: ExtractSettings::default(),
-            refine: RefineSettings::default(),
-            landmarks: self.landmarks.as_deref().and_then(|l| Some([l.first()?.clone(), l.get(1)?.clone()])),
-            warp_landmarks: self.warp_landmarks,
-            warp_min_iou: self.warp_min_iou,
-            force: self.force,
+/// What a run runs: its inputs and settings from the flags or from the folder `--resume`
+/// continues; the landmark flags and --force always from the command line.
+fn resolve(args: &RunArgs) -> Result<RunPlan> {
+    let inputs = match &args.resume {
+        None => {
+            // The morpher's settings are checked before anything runs.
+            if args.morpher == MorpherArg::Import {
+                anyhow::bail!(
+                    "srif run morphs with --morpher classical or diffusion; import a morph with `srif morph --morpher import` and run the later stages from it"
+                );
+            }
+            let missing = |what: &str| anyhow::anyhow!("srif run needs {what} (or --resume DIR)");
+            Inputs {
+                source: args.source.clone().ok_or_else(|| missing("SOURCE"))?,
+                target: args.target.clone().ok_or_else(|| missing("TARGET"))?,
+                out: args.out.clone().ok_or_else(|| missing("--out DIR"))?,
+                settings: args.plan(),
+                morpher: morpher_spec(args.morpher, &args.diffusion, &args.classical)?,
+                multiview: args.multiview.settings(args.morpher),
+                alignment: args.inputs.alignment()?,
+                weld: !args.inputs.no_weld,
+                full_settings: args.full,
+            }
         }
-    }
-    /// The morpher the flags ask for (import is refused before this).
-    fn morph_kind(&self) -> MorpherArg {
-        self.morpher
-    }
+        Some(dir) => {
+            // A run folder or an app session: the same reader the app opens them with.
+            let session = srif_studio::app::session::read_session(dir).map_err(anyhow::Error::msg)?;
+            for p in &session.problems {
+                eprintln!("{}: {p}", dir.display());
+            }
+            let state = session.state;
+            let input = |p: Option<PathBuf>, role: &str| {
+                p.ok_or_else(|| anyhow::anyhow!("{}: the folder names no {role} mesh", dir.display()))
+            };
+            use srif_studio::app::stages::morph::MorpherChoice as AppMorpher;
+            let morpher = match state.morph.morpher {
+                AppMorpher::Classical => MorpherSpec::Classical(state.morph.classical),
+                AppMorpher::Diffusion(d) => MorpherSpec::Diffusion(d),
+                AppMorpher::Import(p) => anyhow::bail!(
+                    "{}: its morph was imported from {}; srif run morphs itself (import with `srif morph --morpher import`)",
+                    dir.display(),
+                    p.display()
+                ),
+            };
+            Inputs {
+                source: input(state.source_path, "source")?,
+                target: input(state.target_path, "target")?,
+                out: dir.clone(),
+                settings: RunSettings {
+                    views: state.views,
+                    frames: state.morph.frames,
+                    splats: state.splats,
+                    flow: state.flow,
+                },
+                morpher,
+                multiview: state.morph.multiview,
+                alignment: state.alignment,
+                weld: state.weld,
+                full_settings: false,
+            }
+        }
+    };
+    let Inputs { source, target, out, settings, morpher, multiview, alignment, weld, full_settings } = inputs;
+    Ok(RunPlan {
+        source,
+        target,
+        out,
+        settings,
+        morpher,
+        multiview,
+        alignment,
+        weld,
+        full_settings,
+        extract: ExtractSettings::default(),
+        refine: RefineSettings::default(),
+        landmarks: args.landmarks.as_deref().and_then(|l| Some([l.first()?.clone(), l.get(1)?.clone()])),
+        warp_landmarks: args.warp_landmarks,
+        warp_min_iou: args.warp_min_iou,
+        force: args.force,
+    })
 }
 
 pub fn run(args: RunArgs) -> Result<()> {
@@ -292,7 +301,7 @@ pub fn status(args: StatusArgs) -> Result<()> {
         for stage in ["views", "morph", "splats", "flow"] {
             let saved = !session.value[stage].is_null();
             // The keys `srif run --resume` continues from (the app writes them for current stages).
-            let key = read_stage_record(&dir.join(stage)).map(|r| format!("  key {}", &r.key[..r.key.len().min(12)]));
+            let key = read_stage_record(&dir.join(stage)).map(|r| format!("  key {}", short_key(&r.key)));
             println!("  {stage:<7} {}{}", if saved { "saved" } else { "not saved" }, key.unwrap_or_default());
         }
         if !session.state.landmarks.is_empty() {
@@ -305,11 +314,11 @@ pub fn status(args: StatusArgs) -> Result<()> {
     println!("{}: srif run folder", dir.display());
     for (name, folder) in RUN_STAGES {
         let stage_dir = dir.join(folder);
-        let line = match (stage_record(&stage_dir), stage_dir.is_dir()) {
+        let line = match (read_stage_record(&stage_dir), stage_dir.is_dir()) {
             (Some(r), _) => format!(
                 "done     key {}  {:.1} s{}",
-                r["key"].as_str().map_or("?", |k| &k[..k.len().min(12)]),
-                r["seconds"].as_f64().unwrap_or(0.0),
+                short_key(&r.key),
+                r.seconds,
                 figures(name).map_or(String::new(), |f| format!("  {f}"))
             ),
             (None, true) => "incomplete (no stage.json: `srif run` redoes it)".to_string(),

@@ -347,6 +347,11 @@ pub struct RefinementFigures {
 }
 
 impl RegisterReport {
+    /// `original_from_aligned` as the report stores it (row-major), the inverse of
+    /// [`RegisterReport::original_from_aligned`].
+    pub fn matrix_rows(original_from_aligned: glam::Affine3A) -> [[f32; 4]; 4] {
+        glam::Mat4::from(original_from_aligned).transpose().to_cols_array_2d()
+    }
     /// The target's original frame from the flow's.
     pub fn original_from_aligned(&self) -> glam::Affine3A {
         glam::Affine3A::from_mat4(glam::Mat4::from_cols_array_2d(&self.original_from_aligned).transpose())
@@ -504,7 +509,6 @@ pub fn register(
         .map_err(|e| file_err(out, e))?;
     }
     let last = outcome.history.last().copied().unwrap_or_default();
-    let rows = glam::Mat4::from(original_from_aligned).transpose().to_cols_array_2d();
     let report = RegisterReport {
         format: REGISTER_FORMAT.into(),
         written_by: None,
@@ -517,7 +521,7 @@ pub fn register(
             target: tgt_order.map_or(tgt_mesh.vertex_count(), |o| o.file_vertices()),
         }),
         vertex_order: Some("the input files' own (welded vertices written once per file vertex)".into()),
-        original_from_aligned: rows,
+        original_from_aligned: RegisterReport::matrix_rows(original_from_aligned),
         alignment,
         settings: options.flow,
         run: Some(RegisterFigures {

@@ -123,9 +123,7 @@ impl Stage for FlowStage {
     fn current_key(doc: &Document) -> Option<FlowKey> {
         let (s, t) = (doc.source.as_ref()?, doc.target.as_ref()?);
         let splats_current = doc.splats.result.is_some()
-            && doc.splats.finished
-            && doc.splats.result_key.is_some()
-            && doc.splats.result_key == super::splats::SplatsStage::current_key(doc);
+            && doc.splats.current_result_key(super::splats::SplatsStage::current_key(doc)).is_some();
         let guidance = splats_current.then_some(doc.splats.result_id);
         Some(FlowKey {
             source_generation: s.generation,
@@ -258,7 +256,7 @@ impl Stage for FlowStage {
                 source_vertices,
                 file_vertices: None,
                 vertex_order: None,
-                original_from_aligned: glam::Mat4::from(original_from_aligned).transpose().to_cols_array_2d(),
+                original_from_aligned: crate::pipeline::register::RegisterReport::matrix_rows(original_from_aligned),
                 alignment: key.alignment,
                 settings: key.settings,
                 run: None,

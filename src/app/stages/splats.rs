@@ -63,9 +63,8 @@ impl Stage for SplatsStage {
         "Fitting the splats".into()
     }
     fn current_key(doc: &Document) -> Option<SplatsKey> {
-        let morph = doc.morph.result_key.clone().filter(|k| {
-            Some(k) == MorphStage::current_key(doc).as_ref() && doc.morph.result.is_some() && doc.morph.finished
-        })?;
+        let morph =
+            doc.morph.current_result_key(MorphStage::current_key(doc)).filter(|_| doc.morph.result.is_some())?;
         Some(SplatsKey { morph, settings: doc.state.splats.clone() })
     }
     fn slot(doc: &Document) -> Option<&StageSlot<Self>> {

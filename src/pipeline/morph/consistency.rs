@@ -42,13 +42,10 @@ pub fn morph_consistency(morph: &MorphResult, size: u32, grid: usize) -> Vec<Fra
     // a few million cells would hold hundreds of MB).
     let projectors = projectors(morph, size);
     let pixel = |v: usize, p: Vec3| -> u32 {
-        let (camera_from_world, f, c) = &projectors[v];
-        let q = camera_from_world.transform_point3(p);
-        if q.z <= 1e-6 {
-            return OUTSIDE;
+        match project(&projectors[v], p) {
+            Some((u, w, _)) if u >= 0.0 && w >= 0.0 && u < size as f32 && w < size as f32 => w as u32 * size + u as u32,
+            _ => OUTSIDE,
         }
-        let (u, w) = (q.x / q.z * f + c, q.y / q.z * f + c);
-        if u < 0.0 || w < 0.0 || u >= size as f32 || w >= size as f32 { OUTSIDE } else { w as u32 * size + u as u32 }
     };
     (0..morph.frame_count())
         .map(|f| {
@@ -81,12 +78,7 @@ pub fn morph_consistency(morph: &MorphResult, size: u32, grid: usize) -> Vec<Fra
                             covered[px as usize] = true;
                         }
                     }
-                    let (mut inter, mut union) = (0usize, 0usize);
-                    for (a, b) in covered.iter().zip(m) {
-                        inter += usize::from(*a && *b);
-                        union += usize::from(*a || *b);
-                    }
-                    if union == 0 { 1.0 } else { inter as f32 / union as f32 }
+                    mask_iou(&covered, m)
                 })
                 .collect();
             let iou_min = iou.iter().copied().fold(1.0f32, f32::min);
@@ -158,8 +150,27 @@ pub struct ReconcileReport {
     pub kept_iou_min: Vec<f32>,
 }
 
+/// One view's camera from world, focal length and principal point, in pixels.
+type Projector = (glam::Mat4, f32, f32);
+
+/// Where `p` lands in a view: pixel coordinates (u right, r down) and depth, if in front of it.
+fn project((camera_from_world, f, c): &Projector, p: Vec3) -> Option<(f32, f32, f32)> {
+    let q = camera_from_world.transform_point3(p);
+    (q.z > 1e-6).then(|| (q.x / q.z * f + c, q.y / q.z * f + c, q.z))
+}
+
+/// IoU of two masks of one size (1 when both are empty).
+fn mask_iou(a: &[bool], b: &[bool]) -> f32 {
+    let (mut inter, mut union) = (0usize, 0usize);
+    for (x, y) in a.iter().zip(b) {
+        inter += usize::from(*x && *y);
+        union += usize::from(*x || *y);
+    }
+    if union == 0 { 1.0 } else { inter as f32 / union as f32 }
+}
+
 /// Per view: camera from world, focal length and principal point in pixels at `size`².
-fn projectors(morph: &MorphResult, size: u32) -> Vec<(glam::Mat4, f32, f32)> {
+fn projectors(morph: &MorphResult, size: u32) -> Vec<Projector> {
     morph
         .views
         .iter()
@@ -217,7 +228,9 @@ pub fn reconcile_morph(
         let masks: Vec<Vec<bool>> = morph
             .views
             .iter()
-            .map(|view| view.masks.get(f).map(|m| m.pixels().map(|p| p.0[0] > 127).collect()).unwrap_or(vec![false; n]))
+            .map(|view| {
+                view.masks.get(f).map(|m| m.pixels().map(|p| p.0[0] > 127).collect()).unwrap_or_else(|| vec![false; n])
+            })
             .collect();
         // A cell is kept when at most `tolerance` of the views that see it put it outside
         // their mask, and at least one view sees it.
@@ -226,12 +239,8 @@ pub fn reconcile_morph(
             .copied()
             .filter(|&p| {
                 let (mut seen, mut misses) = (0usize, 0usize);
-                for (v, (camera_from_world, fpx, c)) in projectors.iter().enumerate() {
-                    let q = camera_from_world.transform_point3(p);
-                    if q.z <= 1e-6 {
-                        continue;
-                    }
-                    let (u, r) = (q.x / q.z * fpx + c, q.y / q.z * fpx + c);
+                for (v, projector) in projectors.iter().enumerate() {
+                    let Some((u, r, _)) = project(projector, p) else { continue };
                     if u < 0.0 || r < 0.0 || u >= size as f32 || r >= size as f32 {
                         continue;
                     }
@@ -245,18 +254,15 @@ pub fn reconcile_morph(
                 seen > 0 && (misses == 0 || (misses <= settings.tolerance && misses * 4 <= seen))
             })
             .collect();
-        // Each view's new mask: every hull cell drawn as the square its side covers on screen.
+        // Each view's new mask: every hull cell drawn as the square its side covers on screen,
+        // then pieces too small to be part of the shape dropped.
         let new_masks: Vec<Vec<bool>> = projectors
             .par_iter()
-            .map(|(camera_from_world, fpx, c)| {
+            .map(|projector| {
                 let mut m = vec![false; n];
                 for &p in &hull {
-                    let q = camera_from_world.transform_point3(p);
-                    if q.z <= 1e-6 {
-                        continue;
-                    }
-                    let (u, r) = (q.x / q.z * fpx + c, q.y / q.z * fpx + c);
-                    let half = 0.5 * step * fpx / q.z;
+                    let Some((u, r, depth)) = project(projector, p) else { continue };
+                    let half = 0.5 * step * projector.1 / depth;
                     // Pixel centres (x + 0.5) inside [u - half, u + half].
                     let x0 = (u - half - 0.5).ceil().max(0.0) as i64;
                     let x1 = (u + half - 0.5).floor().min(size as f32 - 1.0) as i64;
@@ -268,22 +274,14 @@ pub fn reconcile_morph(
                         }
                     }
                 }
+                super::classical::drop_small_components(&mut m, size as usize, size as usize, settings.min_component);
                 m
             })
             .collect();
-        let mut new_masks = new_masks;
-        new_masks.par_iter_mut().for_each(|m| {
-            super::classical::drop_small_components(m, size as usize, size as usize, settings.min_component)
-        });
         let mut worst = 1.0f32;
         for (v, view) in morph.views.iter_mut().enumerate() {
             let (old, new) = (&masks[v], &new_masks[v]);
-            let (mut inter, mut union) = (0usize, 0usize);
-            for (a, b) in old.iter().zip(new) {
-                inter += usize::from(*a && *b);
-                union += usize::from(*a || *b);
-            }
-            worst = worst.min(if union == 0 { 1.0 } else { inter as f32 / union as f32 });
+            worst = worst.min(mask_iou(old, new));
             if let Some(frame) = view.frames.get_mut(f) {
                 *frame = recolour(frame, old, new, size as usize);
             }
