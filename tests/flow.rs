@@ -626,5 +626,9 @@ fn warp_landmarks_come_from_the_last_track_snapped_to_the_target() {
     std::fs::create_dir_all(&tracks).unwrap();
     assert_eq!(last_frame_iou(&tracks), None, "no report: no gate");
     std::fs::write(splats.path().join("report.json"), r#"{"mask_iou_min_per_frame": [0.95, 0.8, 0.79]}"#).unwrap();
+    assert_eq!(last_frame_iou(&tracks), None, "not a splat report: no gate");
+    let report = r#"{"format": "srif-splats/1", "settings": {}, "views": [0, 5], "times": [0, 0.5, 1],
+        "mask_iou_min_per_frame": [0.95, 0.8, 0.79]}"#;
+    std::fs::write(splats.path().join("report.json"), report).unwrap();
     assert_eq!(last_frame_iou(&tracks), Some(0.79));
 }

@@ -112,6 +112,26 @@ fn run_resumes_and_redoes_only_what_is_damaged() {
         Some(srif_studio::app::session::file_sha256(&asset("teapot_a.obj")).expect("hash").as_str())
     );
     assert!(run_report.source.is_absolute());
+    // The splat report is typed too: what the folder's reader returns is the file, its settings
+    // the run's, and one that is not a splat report is refused naming the file.
+    let splat_report = srif_studio::pipeline::splats::SplatReport::read(&out.join("splats")).expect("splat report");
+    assert_eq!(splat_report.settings, run_report.settings.splats);
+    assert_eq!((splat_report.times.len(), splat_report.views.len()), (4, 4));
+    assert_eq!(splat_report.mask_iou_min_per_frame.len(), 4);
+    assert!(splat_report.psnr_mean > 0.0 && splat_report.seconds.total > 0.0);
+    let read_back = srif_studio::pipeline::splats::read_splats(&out.join("splats")).expect("splats");
+    assert_eq!(read_back.report, splat_report);
+    let broken = dir.path().join("broken_splats");
+    std::fs::create_dir_all(&broken).expect("dir");
+    for (text, why) in [
+        (r#"{"format": "srif-morph/1"}"#, "not a splat report"),
+        (r#"{"format": "srif-splats/1", "settings": {}, "views": "four", "times": []}"#, "not a splat report"),
+        ("{", "not JSON"),
+    ] {
+        std::fs::write(broken.join("report.json"), text).expect("write");
+        let err = srif_studio::pipeline::splats::SplatReport::read(&broken).expect_err("refused").to_string();
+        assert!(err.contains("report.json") && err.contains(why), "{err}");
+    }
     // teapot_a's OBJ repeats vertices (792 in the file, welded to 529 inside): the results are
     // written per vertex of the file.
     let file_vertices = srif_studio::pipeline::inputs::load_shape(&asset("teapot_a.obj"), false)

@@ -152,29 +152,20 @@ fn a_known_motion_is_reconstructed_frame_by_frame_and_guides_the_flow() {
         srif_studio::pipeline::splats::write_splats(&result, &PathBuf::from(&keep).join("splats"))
             .expect("write splats");
     }
-    let psnr = result.report["psnr_mean"].as_f64().expect("psnr");
+    let report = &result.report;
+    let psnr = report.psnr_mean;
     println!("mean PSNR {psnr:.2} dB, {} Gaussians", result.model.len());
     assert!(psnr > 20.0, "the fit does not reproduce its frames: {psnr} dB");
     // The report scores every frame's silhouette too (the worst view per frame).
-    let iou: Vec<f64> = result.report["mask_iou_min_per_frame"]
-        .as_array()
-        .expect("mask IoU per frame")
-        .iter()
-        .map(|v| v.as_f64().expect("number"))
-        .collect();
+    let iou = &report.mask_iou_min_per_frame;
     println!("mask IoU, worst view per frame: {iou:.3?}");
     assert_eq!(iou.len(), FRAMES);
     assert!(iou.iter().all(|&x| x > 0.8 && x <= 1.0), "a frame's silhouette is lost: {iou:?}");
-    assert_eq!(result.report["mask_iou"].as_array().map(|a| a.len()), Some(morph.views.len()));
-    assert_eq!(result.report["psnr_mean_per_frame"].as_array().map(|a| a.len()), Some(FRAMES));
+    assert_eq!(report.mask_iou.len(), morph.views.len());
+    assert_eq!(report.psnr_mean_per_frame.len(), FRAMES);
     // The frames are renders of one shape each, so the morph itself is consistent: its hull
     // explains every view (the ceiling the fit's IoU is read against).
-    let ceiling: Vec<f64> = result.report["morph_consistency_min_per_frame"]
-        .as_array()
-        .expect("consistency per frame")
-        .iter()
-        .map(|v| v.as_f64().expect("number"))
-        .collect();
+    let ceiling = &report.morph_consistency_min_per_frame;
     println!("morph consistency, worst view per frame: {ceiling:.3?}");
     assert!(ceiling.len() == FRAMES && ceiling.iter().all(|&c| c > 0.9), "{ceiling:?}");
 

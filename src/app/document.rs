@@ -59,6 +59,9 @@ pub enum Command {
     SetRefineAfterFlow(bool),
     SetMorphSettings(super::stages::morph::MorphSettings),
     SetSplatSettings(crate::pipeline::splats::train::SplatSettings),
+    /// One of the library's run presets (`RunSettings::default()`, `preview()`, `paper()`):
+    /// the views', the morph's frame count, the splats' and the flow's settings at once.
+    ApplyRunSettings(Box<crate::pipeline::run_folder::RunSettings>),
     /// Run views, morph, splats and flow in order (each waits for the one before).
     RunAll,
     /// Put the 3D camera where view `v` of the last render was (and show the frustums).
@@ -355,6 +358,13 @@ impl Document {
             Command::SetRefineAfterFlow(r) => self.state.refine_after_flow = r,
             Command::SetMorphSettings(m) => self.state.morph = m,
             Command::SetSplatSettings(s) => self.state.splats = s,
+            Command::ApplyRunSettings(run) => {
+                let run = *run;
+                self.state.views = run.views;
+                self.state.morph.frames = run.frames;
+                self.state.splats = run.splats;
+                self.state.flow = run.flow;
+            }
             Command::RunAll => {
                 // Each stage starts once the one before it has a current result.
                 self.update_views(jobs, self.views.result_key != self.views_key() || self.views.result.is_none());

@@ -99,8 +99,7 @@ impl Document {
         let Some(result) = self.splats.result.as_ref() else { return Vec::new() };
         let Some(end) = result.tracks.frames.last() else { return Vec::new() };
         // Only a fit that reproduces the last frame's silhouettes (see DEFAULT_WARP_MIN_IOU).
-        let iou = result.report["mask_iou_min_per_frame"].as_array().and_then(|a| a.last()).and_then(|v| v.as_f64());
-        if iou.is_some_and(|iou| (iou as f32) < crate::pipeline::register::DEFAULT_WARP_MIN_IOU) {
+        if result.report.last_frame_iou().is_some_and(|iou| iou < crate::pipeline::register::DEFAULT_WARP_MIN_IOU) {
             return Vec::new();
         }
         crate::pipeline::register::warp_landmark_pairs(

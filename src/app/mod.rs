@@ -80,12 +80,6 @@ pub struct StudioState {
     pub landmarks: Vec<landmarks::LandmarkPair>,
 }
 
-/// Flow settings sized for interactive use on a CPU (the method's 4000 steps on 1000 points
-/// take about half an hour on two cores; the panel changes them).
-pub fn interactive_flow_settings() -> FlowSettings {
-    FlowSettings { steps: 600, points: 400, hidden: 64, decay_every: 300, preview_every: 25, ..FlowSettings::default() }
-}
-
 /// What the central area shows.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
 pub enum CentralTab {
@@ -97,7 +91,10 @@ pub enum CentralTab {
 }
 
 impl Default for StudioState {
+    /// The app starts at the library's run settings, the ones `srif run` has with no flags, so
+    /// an app session and a run of the same pair make the same stage keys.
     fn default() -> Self {
+        let run = crate::pipeline::run_folder::RunSettings::default();
         StudioState {
             source_path: None,
             target_path: None,
@@ -105,13 +102,13 @@ impl Default for StudioState {
             view: view::ViewSettings::default(),
             camera: OrbitCamera::default(),
             weld: true,
-            views: ViewsSettings::default(),
+            views: run.views,
             views_auto: true,
             morph: stages::morph::MorphSettings::default(),
-            splats: stages::splats::interactive_splat_settings(),
+            splats: run.splats,
             show_cameras: false,
             tab: CentralTab::Viewport,
-            flow: interactive_flow_settings(),
+            flow: run.flow,
             timeline: timeline::Timeline::default(),
             refine_after_flow: true,
             landmarks: Vec::new(),

@@ -503,12 +503,12 @@ pub fn splats(quick: bool) -> anyhow::Result<()> {
         )
     });
     let result = result?;
-    let per = result.report["seconds"]["per_iteration"].as_f64().unwrap_or(0.0) * 1e3;
+    let per = result.report.seconds.per_iteration * 1e3;
     println!(
         "reconstruction, 16 views x 10 frames at 128², {} iterations (+{} warm-up): {seconds:.1} s ({per:.0} ms an iteration, everything included), mean PSNR {:.2} dB{}",
         settings.iterations,
         settings.warmup,
-        result.report["psnr_mean"].as_f64().unwrap_or(0.0),
+        result.report.psnr_mean,
         if quick { "" } else { " (goal: under 10 minutes)" }
     );
     Ok(())

@@ -112,19 +112,15 @@ fn clouds(
             c.unprojected, c.inside_masks, c.voxels, c.inliers, c.sampled
         );
     }
-    let per_frame = |key: &str| -> Vec<String> {
-        result.report[key]
-            .as_array()
-            .map(|a| a.iter().map(|v| format!("{:.3}", v.as_f64().unwrap_or(0.0))).collect())
-            .unwrap_or_default()
-    };
+    let per_frame = |values: &[f32]| values.iter().map(|v| format!("{v:.3}")).collect::<Vec<_>>().join(" ");
+    let r = &result.report;
     println!(
         "    per frame: PSNR mean {} dB; mask IoU, worst view {} (the morph's consistency {})",
-        per_frame("psnr_mean_per_frame").join(" "),
-        per_frame("mask_iou_min_per_frame").join(" "),
-        per_frame("morph_consistency_min_per_frame").join(" ")
+        per_frame(&r.psnr_mean_per_frame),
+        per_frame(&r.mask_iou_min_per_frame),
+        per_frame(&r.morph_consistency_min_per_frame)
     );
-    Ok((out, result.report["psnr_mean"].as_f64().unwrap_or(0.0) as f32, seconds))
+    Ok((out, r.psnr_mean, seconds))
 }
 
 fn print_clouds(label: &str, c: &[CloudFidelity], psnr: f32, seconds: f32) {

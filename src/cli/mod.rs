@@ -5,6 +5,8 @@
 pub mod app;
 pub mod bench;
 pub mod benchmarks;
+#[cfg(test)]
+mod defaults;
 pub mod eval;
 pub mod export;
 pub mod fidelity;
@@ -43,18 +45,6 @@ pub enum ShadingArg {
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
-pub enum RegArg {
-    Arap,
-    Edge,
-}
-
-#[derive(Clone, Copy, clap::ValueEnum)]
-pub enum RefineMethodArg {
-    Graph,
-    ArapIcp,
-}
-
-#[derive(Clone, Copy, clap::ValueEnum)]
 pub enum TabArg {
     Viewport,
     Views,
@@ -62,34 +52,22 @@ pub enum TabArg {
     Splats,
 }
 
-#[derive(Clone, Copy, clap::ValueEnum)]
-pub enum ViewShadingArg {
-    Lit,
-    Unlit,
-}
-
-#[derive(Clone, Copy, clap::ValueEnum)]
-pub enum CodeArg {
-    Paper,
-    Reference,
-}
-
 /// The flow's training settings, shared by `register` and `eval`.
 #[derive(clap::Args)]
 pub struct FlowArgs {
-    #[arg(long, default_value_t = 4000)]
+    #[arg(long, default_value_t = FlowSettings::default().steps)]
     pub steps: usize,
     /// Training points (farthest point sampling of the source).
-    #[arg(long, default_value_t = 1000)]
+    #[arg(long, default_value_t = FlowSettings::default().points)]
     pub points: usize,
     /// Hidden width (the reference uses 512; 128 is the CPU default).
-    #[arg(long, default_value_t = 128)]
+    #[arg(long, default_value_t = FlowSettings::default().hidden)]
     pub hidden: usize,
-    #[arg(long, default_value_t = 1e-3)]
+    #[arg(long, default_value_t = FlowSettings::default().learning_rate)]
     pub lr: f64,
     /// Regulariser: arap (the paper) or edge (the reference code).
-    #[arg(long, value_enum, default_value_t = RegArg::Arap)]
-    pub regulariser: RegArg,
+    #[arg(long, value_enum, default_value_t = FlowSettings::default().regulariser)]
+    pub regulariser: Regulariser,
     /// Weight of the regulariser against the Chamfer terms (default: the app's, 2).
     #[arg(long)]
     pub regulariser_weight: Option<f32>,
@@ -108,7 +86,7 @@ pub struct FlowArgs {
     /// Adaptive Dormand–Prince instead of RK4 with 8 steps.
     #[arg(long)]
     pub dopri5: bool,
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = FlowSettings::default().seed)]
     pub seed: u64,
 }
 
@@ -121,10 +99,7 @@ impl FlowArgs {
             hidden: self.hidden,
             learning_rate: self.lr,
             decay_every: (self.steps / 2).max(1),
-            regulariser: match self.regulariser {
-                RegArg::Arap => Regulariser::Arap,
-                RegArg::Edge => Regulariser::Edge,
-            },
+            regulariser: self.regulariser,
             solver: if self.dopri5 {
                 Solver::Dopri5 { atol: 1e-5, rtol: 1e-5, max_steps: 1000 }
             } else {
@@ -150,7 +125,7 @@ pub struct RefineArgs {
     /// graph: the reference's embedded deformation graph on the flow's output; arap-icp:
     /// non-rigid ICP on the mesh, as rigid as possible to the source, stiffness falling.
     #[arg(long, value_enum)]
-    pub refine_method: Option<RefineMethodArg>,
+    pub refine_method: Option<RefineMethod>,
     /// arap-icp: ARAP weight against the data term at the first and last stage.
     #[arg(long)]
     pub stiffness_start: Option<f64>,
@@ -177,11 +152,7 @@ impl RefineArgs {
         let defaults = RefineSettings::default();
         let a = defaults.arap_icp;
         Some(RefineSettings {
-            method: match self.refine_method {
-                None => defaults.method,
-                Some(RefineMethodArg::Graph) => RefineMethod::Graph,
-                Some(RefineMethodArg::ArapIcp) => RefineMethod::ArapIcp,
-            },
+            method: self.refine_method.unwrap_or(defaults.method),
             arap_icp: ArapIcpSettings {
                 stiffness_start: self.stiffness_start.unwrap_or(a.stiffness_start),
                 stiffness_end: self.stiffness_end.unwrap_or(a.stiffness_end),

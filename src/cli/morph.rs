@@ -11,6 +11,7 @@ use srif_studio::pipeline::morph::diffusion::scheduler::Sampler;
 use srif_studio::pipeline::morph::flow2d::FlowParams;
 use srif_studio::pipeline::morph::import::{ImportSource, import, parse_views, write_npy};
 use srif_studio::pipeline::morph::{morph_views, read_morph, scgs::write_scgs, write_morph};
+use srif_studio::pipeline::run_folder::RunSettings;
 use srif_studio::pipeline::run_folder::runner::MorpherSpec;
 use srif_studio::pipeline::views::{ViewsSettings, read_views};
 use std::path::PathBuf;
@@ -22,14 +23,6 @@ pub enum MorpherArg {
     /// DiffMorpher on a Stable Diffusion model (--model).
     Diffusion,
     Import,
-}
-
-#[derive(Clone, Copy, clap::ValueEnum)]
-pub enum SamplerArg {
-    /// PLMS over PNDM's timesteps, as DiffMorpher runs SD 2.1-base (the reference's results).
-    Pndm,
-    /// Deterministic DDIM, as the paper describes it.
-    Ddim,
 }
 
 /// The classical morpher's settings.
@@ -105,19 +98,19 @@ pub struct DiffusionArgs {
     /// Prompt describing the target renders.
     #[arg(long, default_value = "")]
     pub prompt_target: String,
-    #[arg(long, value_enum, default_value_t = SamplerArg::Pndm)]
-    pub sampler: SamplerArg,
-    #[arg(long, default_value_t = 50)]
+    #[arg(long, value_enum, default_value_t = DiffusionSettings::default().sampler)]
+    pub sampler: Sampler,
+    #[arg(long, default_value_t = DiffusionSettings::default().inference_steps)]
     pub inference_steps: usize,
     /// LoRA training steps per render.
-    #[arg(long, default_value_t = 200)]
+    #[arg(long, default_value_t = DiffusionSettings::default().lora_steps)]
     pub lora_steps: usize,
-    #[arg(long, default_value_t = 16)]
+    #[arg(long, default_value_t = DiffusionSettings::default().lora_rank)]
     pub lora_rank: usize,
-    #[arg(long, default_value_t = 2e-4)]
+    #[arg(long, default_value_t = DiffusionSettings::default().lora_lr)]
     pub lora_lr: f64,
     /// Share of the sampling calls whose self-attention uses the endpoints' (DiffMorpher's lambda).
-    #[arg(long, default_value_t = 0.6)]
+    #[arg(long, default_value_t = DiffusionSettings::default().attention_lambda)]
     pub attention_lambda: f64,
     /// Plain slerp of the inverted noises, without AdaIN.
     #[arg(long)]
@@ -126,7 +119,7 @@ pub struct DiffusionArgs {
     /// reschedule, with MSE in place of LPIPS); twice the sampling.
     #[arg(long)]
     pub reschedule: bool,
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = DiffusionSettings::default().seed)]
     pub seed: u64,
 }
 
@@ -145,10 +138,7 @@ pub fn morpher_spec(kind: MorpherArg, d: &DiffusionArgs, c: &ClassicalArgs) -> R
                 model: model.clone(),
                 prompt_source: d.prompt_source.clone(),
                 prompt_target: d.prompt_target.clone(),
-                sampler: match d.sampler {
-                    SamplerArg::Pndm => Sampler::Pndm,
-                    SamplerArg::Ddim => Sampler::Ddim,
-                },
+                sampler: d.sampler,
                 inference_steps: d.inference_steps,
                 lora_steps: d.lora_steps,
                 lora_rank: d.lora_rank,
@@ -171,7 +161,7 @@ pub struct MorphArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Frames per view, both renders included.
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = srif_studio::pipeline::morph::DEFAULT_FRAMES)]
     pub frames: usize,
     #[arg(long, value_enum, default_value_t = MorpherArg::Classical)]
     pub morpher: MorpherArg,
@@ -188,10 +178,10 @@ pub struct MorphArgs {
     #[arg(long)]
     pub views: Option<String>,
     /// With SRC TGT: number of views to render.
-    #[arg(long, default_value_t = 16)]
+    #[arg(long, default_value_t = RunSettings::default().views.views)]
     pub render_views: usize,
     /// With SRC TGT: image side in pixels.
-    #[arg(long, default_value_t = 256)]
+    #[arg(long, default_value_t = RunSettings::default().views.size)]
     pub size: u32,
     #[command(flatten)]
     pub input: InputArgs,

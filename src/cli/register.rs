@@ -21,9 +21,10 @@ pub struct RegisterArgs {
     #[arg(long, requires = "guidance")]
     pub tracks: Option<PathBuf>,
     /// With --tracks: this many source vertices whose warp at the last frame (snapped to the
-    /// target) become soft landmarks of the flow's end and the refinement (0: off).
-    #[arg(long, default_value_t = 0)]
-    pub warp_landmarks: usize,
+    /// target) become soft landmarks of the flow's end and the refinement (0: off; default
+    /// `srif run`'s, 200).
+    #[arg(long, requires = "tracks")]
+    pub warp_landmarks: Option<usize>,
     /// The splat fit's worst-view mask IoU at the last frame (its report beside --tracks) below
     /// which the warp landmarks are not used.
     #[arg(long, default_value_t = srif_studio::pipeline::register::DEFAULT_WARP_MIN_IOU)]
@@ -65,8 +66,13 @@ pub fn run(args: RegisterArgs) -> Result<()> {
     let options = RegisterOptions {
         flow,
         guidance,
+        // Without tracks there is no warp to take landmarks from.
+        warp_landmarks: warp_landmarks.unwrap_or(if tracks.is_some() {
+            srif_studio::pipeline::register::DEFAULT_WARP_LANDMARKS
+        } else {
+            0
+        }),
         tracks,
-        warp_landmarks,
         warp_min_iou,
         alignment: inputs.alignment()?,
         refine: refine.settings(),

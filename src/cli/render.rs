@@ -1,7 +1,8 @@
 //! `srif render`: stage 1, the height-coded views, depth maps and masks of both shapes.
 
-use super::{CodeArg, InputArgs, ViewShadingArg};
+use super::InputArgs;
 use anyhow::Result;
+use srif_studio::pipeline::run_folder::RunSettings;
 use srif_studio::pipeline::views::{self, ViewsSettings};
 use srif_studio::render::GpuContext;
 use std::path::{Path, PathBuf};
@@ -13,38 +14,36 @@ pub struct RenderArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Number of views: 4, 8, 16 (the reference's subset) or 32.
-    #[arg(long, default_value_t = 16)]
+    #[arg(long, default_value_t = RunSettings::default().views.views)]
     pub views: usize,
-    /// Image side in pixels (up to 2048).
-    #[arg(long, default_value_t = 512)]
+    /// Image side in pixels (up to 2048; the paper's is 512).
+    #[arg(long, default_value_t = RunSettings::default().views.size)]
     pub size: u32,
-    #[arg(long, value_enum, default_value_t = ViewShadingArg::Lit)]
-    pub shading: ViewShadingArg,
+    #[arg(long, value_enum, default_value_t = RunSettings::default().views.shading)]
+    pub shading: views::ViewShading,
     /// Height colour code: the paper's (divisor 256) or the reference code's (255).
-    #[arg(long, value_enum, default_value_t = CodeArg::Paper)]
-    pub code: CodeArg,
+    #[arg(long, value_enum, default_value_t = RunSettings::default().views.code)]
+    pub code: views::HeightCode,
     #[arg(long)]
     pub no_antialias: bool,
     #[command(flatten)]
     pub inputs: InputArgs,
 }
 
+impl RenderArgs {
+    pub fn settings(&self) -> ViewsSettings {
+        ViewsSettings {
+            views: self.views,
+            size: self.size,
+            shading: self.shading,
+            code: self.code,
+            antialias: !self.no_antialias,
+        }
+    }
+}
+
 pub fn run(args: RenderArgs) -> Result<()> {
-    let RenderArgs { source, target, out, views, size, shading, code, no_antialias, inputs } = args;
-    let settings = ViewsSettings {
-        views,
-        size,
-        shading: match shading {
-            ViewShadingArg::Lit => views::ViewShading::Lit,
-            ViewShadingArg::Unlit => views::ViewShading::Unlit,
-        },
-        code: match code {
-            CodeArg::Paper => views::HeightCode::Paper,
-            CodeArg::Reference => views::HeightCode::Reference,
-        },
-        antialias: !no_antialias,
-    };
-    run_render(&source, &target, &out, &settings, &inputs)
+    run_render(&args.source, &args.target, &args.out, &args.settings(), &args.inputs)
 }
 
 fn run_render(source: &Path, target: &Path, out: &Path, settings: &ViewsSettings, inputs: &InputArgs) -> Result<()> {

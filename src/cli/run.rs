@@ -42,9 +42,9 @@ pub struct RunArgs {
     /// Side of the rendered views and morph frames.
     #[arg(long)]
     pub size: Option<u32>,
-    /// Morph frames per view, both ends included.
-    #[arg(long, default_value_t = 10)]
-    pub frames: usize,
+    /// Morph frames per view, both ends included (default 10).
+    #[arg(long)]
+    pub frames: Option<usize>,
     #[arg(long, value_enum, default_value_t = MorpherArg::Classical)]
     pub morpher: MorpherArg,
     #[command(flatten)]
@@ -94,29 +94,32 @@ pub struct RunArgs {
 }
 
 impl RunArgs {
-    fn plan(&self) -> RunSettings {
-        let (size, splat_size, iterations, steps, hidden) =
-            if self.full { (512, 256, 20_000, 4000, 512) } else { (256, 128, 6000, 800, 128) };
-        let views =
-            ViewsSettings { views: self.views.unwrap_or(16), size: self.size.unwrap_or(size), ..Default::default() };
+    /// The library's run settings (`RunSettings::default()`, or `paper()` with `--full`) with
+    /// the flags given laid over them: every default lives there, none here.
+    pub fn plan(&self) -> RunSettings {
+        let base = if self.full { RunSettings::paper() } else { RunSettings::default() };
+        let views = ViewsSettings {
+            views: self.views.unwrap_or(base.views.views),
+            size: self.size.unwrap_or(base.views.size),
+            ..base.views
+        };
         let splats = self.splat_behaviour.apply(SplatSettings {
-            iterations: self.splat_iterations.unwrap_or(iterations),
-            warmup: self.splat_warmup.unwrap_or(SplatSettings::default().warmup),
-            nodes: self.nodes.unwrap_or(SplatSettings::default().nodes),
-            gaussians: self.gaussians.unwrap_or(10_000),
-            size: self.splat_size.unwrap_or(splat_size),
-            ..Default::default()
+            iterations: self.splat_iterations.unwrap_or(base.splats.iterations),
+            warmup: self.splat_warmup.unwrap_or(base.splats.warmup),
+            nodes: self.nodes.unwrap_or(base.splats.nodes),
+            gaussians: self.gaussians.unwrap_or(base.splats.gaussians),
+            size: self.splat_size.unwrap_or(base.splats.size),
+            ..base.splats
         });
-        let steps = self.flow_steps.unwrap_or(steps);
+        let steps = self.flow_steps.unwrap_or(base.flow.steps);
         let flow = FlowSettings {
             steps,
-            hidden: self.flow_hidden.unwrap_or(hidden),
-            decay_every: (steps / 2).max(1),
-            preview_every: 0,
-            track_weight: self.track_weight.unwrap_or(FlowSettings::default().track_weight),
-            ..Default::default()
+            hidden: self.flow_hidden.unwrap_or(base.flow.hidden),
+            decay_every: if self.flow_steps.is_some() { (steps / 2).max(1) } else { base.flow.decay_every },
+            track_weight: self.track_weight.unwrap_or(base.flow.track_weight),
+            ..base.flow
         };
-        RunSettings { views, frames: self.frames, splats, flow }
+        RunSettings { views, frames: self.frames.unwrap_or(base.frames), splats, flow }
     }
 }
 

@@ -4,6 +4,7 @@ use super::{LayoutArg, ShadingArg, TabArg, write_png};
 use anyhow::{Result, bail};
 use srif_studio::app::{AppOptions, load_alignment, screenshot::screenshot_with_errors, viewport};
 use srif_studio::pipeline::flow::FlowSettings;
+use srif_studio::pipeline::run_folder::RunSettings;
 use srif_studio::pipeline::views::ViewsSettings;
 use std::path::PathBuf;
 
@@ -39,10 +40,10 @@ pub struct ScreenshotArgs {
     #[arg(long)]
     pub splats: Option<usize>,
     /// Image side of the views (and so of the morph frames); with --session, the session's.
-    #[arg(long, default_value_t = 512)]
+    #[arg(long, default_value_t = RunSettings::default().views.size)]
     pub size: u32,
     /// Number of views for the views tab.
-    #[arg(long, default_value_t = 16)]
+    #[arg(long, default_value_t = RunSettings::default().views.views)]
     pub views: usize,
     /// With --morph: how the in-betweens are made to agree across views (see `srif morph`).
     #[arg(long, value_enum)]
@@ -142,14 +143,10 @@ pub fn run(args: ScreenshotArgs) -> Result<()> {
         run_morph: morph,
         run_splats: splats.map(|iterations| srif_studio::pipeline::splats::train::SplatSettings {
             iterations,
-            ..srif_studio::app::stages::splats::interactive_splat_settings()
+            ..RunSettings::default().splats
         }),
         show_cameras: cameras,
-        flow: flow_steps.map(|steps| FlowSettings {
-            steps,
-            decay_every: steps / 2,
-            ..srif_studio::app::interactive_flow_settings()
-        }),
+        flow: flow_steps.map(|steps| FlowSettings { steps, decay_every: steps / 2, ..RunSettings::default().flow }),
         views_auto: None,
         run_flow: flow_steps.is_some(),
         time,

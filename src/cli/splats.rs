@@ -7,6 +7,7 @@ use srif_studio::geometry::Mesh;
 use srif_studio::geometry::io::{PlyEncoding, atomic_write, save_ply};
 use srif_studio::pipeline::morph::read_morph;
 use srif_studio::pipeline::register::{clean_cloud, frame_number};
+use srif_studio::pipeline::run_folder::RunSettings;
 use srif_studio::pipeline::splats::extract::ExtractSettings;
 use srif_studio::pipeline::splats::train::{SplatPhase, SplatSettings};
 use srif_studio::pipeline::splats::{run_splats, source_normalization};
@@ -23,21 +24,21 @@ pub struct SplatsArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Dynamic-phase iterations (one view of one frame each).
-    #[arg(long, default_value_t = SplatSettings::default().iterations)]
+    #[arg(long, default_value_t = RunSettings::default().splats.iterations)]
     pub iterations: usize,
     /// Static warm-up iterations on frame 0.
-    #[arg(long, default_value_t = SplatSettings::default().warmup)]
+    #[arg(long, default_value_t = RunSettings::default().splats.warmup)]
     pub warmup: usize,
     /// Cap on the number of Gaussians.
-    #[arg(long, default_value_t = SplatSettings::default().gaussians)]
+    #[arg(long, default_value_t = RunSettings::default().splats.gaussians)]
     pub gaussians: usize,
     /// Control nodes.
-    #[arg(long, default_value_t = SplatSettings::default().nodes)]
+    #[arg(long, default_value_t = RunSettings::default().splats.nodes)]
     pub nodes: usize,
     /// Side of the (square) images the fit uses; frames are resized to it.
-    #[arg(long, default_value_t = SplatSettings::default().size)]
+    #[arg(long, default_value_t = RunSettings::default().splats.size)]
     pub size: u32,
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = RunSettings::default().splats.seed)]
     pub seed: u64,
     /// Instead of fitting: a folder of per-frame point clouds (PLY, frame number in the name,
     /// e.g. from the official SC-GS), cleaned and resampled into OUT/guidance.
@@ -104,7 +105,7 @@ impl SplatsArgs {
             nodes: self.nodes,
             size: self.size,
             seed: self.seed,
-            ..Default::default()
+            ..RunSettings::default().splats
         })
     }
 }
@@ -147,18 +148,13 @@ pub fn run(args: SplatsArgs) -> Result<()> {
         &cancel,
     )?;
     bar.finish_and_clear();
-    let per_frame = |key: &str| -> String {
-        result.report[key]
-            .as_array()
-            .map(|a| a.iter().map(|v| format!("{:.2}", v.as_f64().unwrap_or(0.0))).collect::<Vec<_>>().join(" "))
-            .unwrap_or_default()
-    };
-    println!("per frame, worst view: mask IoU {}", per_frame("mask_iou_min_per_frame"));
+    let per_frame = |values: &[f32]| values.iter().map(|v| format!("{v:.2}")).collect::<Vec<_>>().join(" ");
+    println!("per frame, worst view: mask IoU {}", per_frame(&result.report.mask_iou_min_per_frame));
     println!(
         "  the morph's own consistency (the most one shape can reach) {}",
-        per_frame("morph_consistency_min_per_frame")
+        per_frame(&result.report.morph_consistency_min_per_frame)
     );
-    let mean_psnr = result.report["psnr_mean"].as_f64().unwrap_or(0.0);
+    let mean_psnr = result.report.psnr_mean;
     println!(
         "{} Gaussians, {} nodes, mean PSNR {:.2} dB over {} views x {} frames; {} clouds of {} points; wrote {}",
         result.model.len(),

@@ -21,7 +21,7 @@ pub mod arap_icp;
 pub use arap_icp::ArapIcpSettings;
 
 /// Which refinement runs after the flow.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum RefineMethod {
     /// Embedded deformation graph on the flow's output, Adam on data + Chamfer + node ARAP

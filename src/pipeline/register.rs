@@ -171,9 +171,7 @@ pub const DEFAULT_WARP_MIN_IOU: f32 = 0.85;
 /// The worst view's mask IoU at the last frame, from the splat report in the folder above a
 /// tracks folder (`splats/report.json` beside `splats/tracks`).
 pub fn last_frame_iou(tracks: &Path) -> Option<f32> {
-    let text = std::fs::read_to_string(tracks.parent()?.join("report.json")).ok()?;
-    let report: serde_json::Value = serde_json::from_str(&text).ok()?;
-    report["mask_iou_min_per_frame"].as_array()?.last()?.as_f64().map(|v| v as f32)
+    crate::pipeline::splats::SplatReport::read(tracks.parent()?).ok()?.last_frame_iou()
 }
 
 /// 10-NN outlier filter (mean + 2σ), then farthest point sampling to `count` points.

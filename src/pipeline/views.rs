@@ -125,7 +125,7 @@ impl ViewCamera {
 }
 
 /// SRIF's colour code for height.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum HeightCode {
     /// The paper's: d = floor(t * 65535), R = G = floor(d / 256), B = d mod 256. Exactly
@@ -166,7 +166,7 @@ impl HeightCode {
 }
 
 /// Colour-coded views as the image model sees them, or as exact codes.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum ViewShading {
     /// Code colours times a plain diffuse head light: closer to the reference's lit renders.

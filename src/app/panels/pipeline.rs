@@ -33,6 +33,34 @@ fn stage_row(ui: &mut egui::Ui, name: &str, state: &str, color: egui::Color32) -
     .response
 }
 
+/// The library's three run presets as buttons; the one the settings match is selected.
+fn presets(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
+    use crate::pipeline::run_folder::RunSettings;
+    let current = RunSettings {
+        views: doc.state.views,
+        frames: doc.state.morph.frames,
+        splats: doc.state.splats.clone(),
+        flow: doc.state.flow,
+    };
+    ui.horizontal(|ui| {
+        ui.label("Settings");
+        let presets = [
+            ("Default", RunSettings::default(), "srif run's: 16 views at 256², 800 flow steps (about ten minutes)"),
+            ("Preview", RunSettings::preview(), "A quick look: a shorter splat fit, a smaller flow on fewer points"),
+            ("Paper", RunSettings::paper(), "The method's scale (srif run --full): 512² views, 4000 flow steps; hours"),
+        ];
+        for (name, mut preset, hint) in presets {
+            // How often the viewer gets a snapshot changes no result: a preset keeps the current
+            // cadence, so choosing one never makes a finished stage stale for that alone.
+            preset.flow.preview_every = current.flow.preview_every;
+            preset.splats.snapshot_every = current.splats.snapshot_every;
+            if ui.selectable_label(current == preset, name).on_hover_text(hint).clicked() && current != preset {
+                out.push(Command::ApplyRunSettings(Box::new(preset)));
+            }
+        }
+    });
+}
+
 pub fn pipeline_panel(ui: &mut egui::Ui, doc: &Document, jobs: &JobRunner<Document>, out: &mut Vec<Command>) {
     ui.heading("Pipeline");
     let busy = doc.stage_rows().iter().any(|r| r.3.is_some()) || !doc.run_when_ready.is_empty();
@@ -43,6 +71,7 @@ pub fn pipeline_panel(ui: &mut egui::Ui, doc: &Document, jobs: &JobRunner<Docume
     {
         out.push(Command::RunAll);
     }
+    presets(ui, doc, out);
     let rows = doc.stage_rows();
     for (id, label, status, job, progress_text) in rows.iter() {
         let row = stage_row(ui, label, status.label(), status_color(status));
@@ -102,7 +131,6 @@ pub fn pipeline_panel(ui: &mut egui::Ui, doc: &Document, jobs: &JobRunner<Docume
             settings.solver = Solver::Dopri5 { atol: 1e-5, rtol: 1e-5, max_steps: 1000 };
         }
     });
-    settings.decay_every = settings.steps / 2;
     settings.decay_every = settings.steps / 2;
     if settings != doc.state.flow {
         out.push(Command::SetFlowSettings(settings));

@@ -47,7 +47,7 @@ pub struct MorphSettings {
 impl Default for MorphSettings {
     fn default() -> Self {
         MorphSettings {
-            frames: 10,
+            frames: crate::pipeline::morph::DEFAULT_FRAMES,
             morpher: MorpherChoice::Classical,
             classical: ClassicalMorpher::default(),
             multiview: MultiviewSettings::default(),

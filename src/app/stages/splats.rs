@@ -15,11 +15,6 @@ use crate::pipeline::splats::{SplatsResult, read_splats, run_splats, write_splat
 use std::sync::Arc;
 use std::sync::mpsc::Sender;
 
-/// Splat settings sized for the app on a CPU (about a minute and a half on two cores).
-pub fn interactive_splat_settings() -> SplatSettings {
-    SplatSettings { iterations: 2000, warmup: 300, gaussians: 8000, snapshot_every: 50, ..SplatSettings::default() }
-}
-
 #[derive(Clone, Debug, PartialEq)]
 pub struct SplatsKey {
     pub morph: MorphKey,
@@ -138,7 +133,7 @@ impl Stage for SplatsStage {
         if end.cancelled {
             return Accepted::Discarded;
         }
-        let psnr = output.report["psnr_mean"].as_f64().unwrap_or(0.0);
+        let psnr = output.report.psnr_mean;
         doc.info(format!(
             "splats: {} Gaussians, mean PSNR {psnr:.1} dB, {} clouds of {} points",
             output.model.len(),

@@ -23,7 +23,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use weights::FlowWeights;
 
 /// Which shape-preserving term regularises the flow.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Regulariser {
     /// As-rigid-as-possible against the source shape, per-vertex best-fit rotations (the paper).
@@ -105,7 +105,8 @@ impl Default for FlowSettings {
             solver: Solver::default(),
             learn_end_time: true,
             seed: 0,
-            preview_every: 100,
+            // Often enough for the app to show the network as it learns; a snapshot costs little.
+            preview_every: 25,
             trainer: Trainer::Fast,
             stiff_start: 1.0,
             stiff_fraction: 0.5,

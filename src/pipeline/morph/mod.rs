@@ -111,6 +111,10 @@ pub trait Morpher: Sync {
     ) -> Result<Vec<MorphFrames>, MorphError>;
 }
 
+/// Frames per view, both renders included, when nothing says otherwise (`srif morph`, `srif
+/// run`, the app).
+pub const DEFAULT_FRAMES: usize = 10;
+
 /// alpha_j = j / (F - 1).
 pub fn default_alphas(frames: usize) -> Result<Vec<f32>, MorphError> {
     if frames < 2 {

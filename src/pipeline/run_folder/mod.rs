@@ -80,7 +80,8 @@ pub fn register_key(
     key_of(&[
         b"register",
         splats_key.as_bytes(),
-        &json_bytes(flow),
+        // How often a viewer is handed a snapshot changes nothing the flow computes.
+        &json_bytes(&FlowSettings { preview_every: 0, ..*flow }),
         &json_bytes(refine),
         landmark_bytes,
         &warp_landmarks.to_le_bytes(),
@@ -122,6 +123,49 @@ pub struct RunSettings {
     pub frames: usize,
     pub splats: SplatSettings,
     pub flow: FlowSettings,
+}
+
+impl Default for RunSettings {
+    /// The one set of defaults of a whole run, written only here: `srif run`'s and `srif eval
+    /// --pipeline full`'s with no flags, the app's when it starts and `srif screenshot`'s. Sized
+    /// for a laptop CPU (about ten minutes a pair on 2 cores): 16 views at 256² instead of the
+    /// paper's 512², 800 flow steps instead of 4000; everything else is each stage's own default
+    /// (`ViewsSettings`, `SplatSettings`, `FlowSettings`).
+    fn default() -> Self {
+        let steps = 800;
+        RunSettings {
+            views: ViewsSettings { size: 256, ..Default::default() },
+            frames: crate::pipeline::morph::DEFAULT_FRAMES,
+            splats: SplatSettings { iterations: 6000, ..Default::default() },
+            flow: FlowSettings { steps, decay_every: steps / 2, ..Default::default() },
+        }
+    }
+}
+
+impl RunSettings {
+    /// A quick look (the app's *Preview* preset): a third of the splat fit, a smaller flow on
+    /// fewer points; a few minutes on 2 cores instead of about ten, coarser results.
+    pub fn preview() -> Self {
+        let base = RunSettings::default();
+        let steps = 600;
+        RunSettings {
+            splats: SplatSettings { iterations: 2000, warmup: 300, gaussians: 8000, ..base.splats },
+            flow: FlowSettings { steps, decay_every: steps / 2, points: 400, hidden: 64, ..base.flow },
+            ..base
+        }
+    }
+    /// The method's own scale (`srif run --full`): 512² views, a longer splat fit at 256², the
+    /// paper's 4000 flow steps at the reference's width 512; hours on a laptop CPU.
+    pub fn paper() -> Self {
+        let base = RunSettings::default();
+        let steps = 4000;
+        RunSettings {
+            views: ViewsSettings { size: 512, ..base.views },
+            splats: SplatSettings { iterations: 20_000, size: 256, ..base.splats },
+            flow: FlowSettings { steps, decay_every: steps / 2, hidden: 512, ..base.flow },
+            ..base
+        }
+    }
 }
 
 /// A run folder's `report.json`: written when the run starts (no stages yet) and again when it
@@ -186,4 +230,31 @@ impl RunReport {
 /// Whether `dir` is a run folder (its report reads as one).
 pub fn is_run_folder(dir: &Path) -> bool {
     RunReport::read(dir).is_ok()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_register_key_follows_what_the_flow_computes_not_how_often_a_viewer_looks() {
+        let flow = RunSettings::default().flow;
+        let key = |f: &FlowSettings| register_key("splats", f, &RefineSettings::default(), b"", 200, 0.85);
+        assert_eq!(key(&flow), key(&FlowSettings { preview_every: 0, ..flow }));
+        assert_ne!(key(&flow), key(&FlowSettings { steps: flow.steps + 1, ..flow }));
+    }
+
+    #[test]
+    fn the_presets_differ_from_the_default_only_in_their_sizes() {
+        let d = RunSettings::default();
+        let paper = RunSettings::paper();
+        assert_eq!((paper.views.size, paper.flow.steps, paper.flow.hidden), (512, 4000, 512));
+        assert_eq!(ViewsSettings { size: d.views.size, ..paper.views }, d.views);
+        let preview = RunSettings::preview();
+        assert_eq!(preview.views, d.views);
+        assert!(preview.flow.steps < d.flow.steps && preview.splats.iterations < d.splats.iterations);
+        for run in [&d, &paper, &preview] {
+            assert_eq!(run.flow.decay_every, run.flow.steps / 2);
+        }
+    }
 }

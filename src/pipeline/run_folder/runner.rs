@@ -17,7 +17,7 @@ use crate::pipeline::register::{RegisterOptions, RegisterReport, landmark_pairs,
 use crate::pipeline::splats::extract::ExtractSettings;
 use crate::pipeline::splats::io::load_model;
 use crate::pipeline::splats::train::SplatPhase;
-use crate::pipeline::splats::{run_splats, source_in_views_frame};
+use crate::pipeline::splats::{SplatReport, run_splats, source_in_views_frame};
 use crate::pipeline::views::{read_views, render_and_write_views};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
@@ -300,9 +300,8 @@ pub fn run_pipeline(plan: &RunPlan, events: Events, cancel: &AtomicBool) -> Resu
             if tracks != frames {
                 return Err(format!("{tracks} track meshes, expected {frames} (a folder from before tracks)"));
             }
-            let report: serde_json::Value =
-                serde_json::from_str(&std::fs::read_to_string(d.join("report.json")).map_err(text)?).map_err(text)?;
-            Ok(serde_json::json!({ "gaussians": model.len(), "psnr_mean": report["psnr_mean"], "guidance_clouds": guidance }))
+            let report = SplatReport::read(d).map_err(text)?;
+            Ok(serde_json::json!({ "gaussians": model.len(), "psnr_mean": report.psnr_mean, "guidance_clouds": guidance }))
         },
         |d| {
             let morph = read_morph(&morph_dir).map_err(text)?;
@@ -325,7 +324,7 @@ pub fn run_pipeline(plan: &RunPlan, events: Events, cancel: &AtomicBool) -> Resu
                 cancel,
             )
             .map_err(text)?;
-            Ok(serde_json::json!({ "gaussians": r.model.len(), "psnr_mean": r.report["psnr_mean"], "guidance_clouds": r.clouds.len().saturating_sub(2), "seconds": r.report["seconds"] }))
+            Ok(serde_json::json!({ "gaussians": r.model.len(), "psnr_mean": r.report.psnr_mean, "guidance_clouds": r.clouds.len().saturating_sub(2), "seconds": r.report.seconds }))
         },
     )?);
 

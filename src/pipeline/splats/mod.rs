@@ -22,6 +22,7 @@ use extract::{ExtractCounts, ExtractSettings, extract_cloud};
 use glam::Vec3;
 use io::{GaussianCloud, save_model, write_gaussian_ply};
 use model::SplatModel;
+use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
@@ -61,7 +62,89 @@ pub struct SplatsResult {
     /// The source's vertices carried through every frame by the model's node warp (empty when
     /// read from a folder written before tracks existed), and the source's faces.
     pub tracks: Tracks,
-    pub report: serde_json::Value,
+    pub report: SplatReport,
+}
+
+/// What a fit cost, in seconds.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct SplatSeconds {
+    pub fit: f32,
+    pub per_iteration: f32,
+    pub extract: f32,
+    pub total: f32,
+}
+
+/// A splat folder's `report.json` (`srif-splats/1`): what the fit ran with and what it scored.
+/// Tables are [view][frame]; the figures a folder written before one existed lacks read as empty.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SplatReport {
+    pub format: String,
+    pub settings: SplatSettings,
+    #[serde(default)]
+    pub extract: ExtractSettings,
+    /// Camera indices (0..31) of the views, in the morph's order.
+    pub views: Vec<usize>,
+    /// Morph time of each frame.
+    pub times: Vec<f32>,
+    #[serde(default)]
+    pub gaussians_initial: usize,
+    #[serde(default)]
+    pub gaussians_final: usize,
+    #[serde(default)]
+    pub pruned: usize,
+    #[serde(default)]
+    pub cloned: usize,
+    #[serde(default)]
+    pub split: usize,
+    #[serde(default)]
+    pub nodes: usize,
+    #[serde(default)]
+    pub network_parameters: usize,
+    #[serde(default)]
+    pub psnr_mean: f32,
+    #[serde(default)]
+    pub psnr: Vec<Vec<f32>>,
+    #[serde(default)]
+    pub mask_iou: Vec<Vec<f32>>,
+    /// Per frame, the worst view's mask IoU: a part lost in some frames shows here as a number.
+    #[serde(default)]
+    pub mask_iou_min_per_frame: Vec<f32>,
+    /// What any one solid could reach on each frame's masks (see `morph::consistency`): the
+    /// fit's mask IoU read against it tells a lost part apart from views no shape explains.
+    #[serde(default)]
+    pub morph_consistency: Vec<Vec<f32>>,
+    #[serde(default)]
+    pub morph_consistency_min_per_frame: Vec<f32>,
+    #[serde(default)]
+    pub psnr_mean_per_frame: Vec<f32>,
+    #[serde(default)]
+    pub history: Vec<train::SplatLogEntry>,
+    #[serde(default)]
+    pub cloud_counts: Vec<ExtractCounts>,
+    #[serde(default)]
+    pub seconds: SplatSeconds,
+    #[serde(default)]
+    pub space: String,
+}
+
+impl SplatReport {
+    /// Read `dir/report.json`; unreadable, malformed or of another format: refused with the
+    /// file's name.
+    pub fn read(dir: &Path) -> Result<SplatReport, SplatError> {
+        let path = dir.join("report.json");
+        let text = std::fs::read_to_string(&path).map_err(|e| SplatError::file(&path, e.to_string()))?;
+        let value: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| SplatError::file(&path, format!("not JSON: {e}")))?;
+        if value["format"].as_str() != Some(SPLATS_FORMAT) {
+            return Err(SplatError::file(&path, "not a splat report"));
+        }
+        serde_json::from_value(value).map_err(|e| SplatError::file(&path, format!("not a splat report: {e}")))
+    }
+    /// The last frame's worst-view mask IoU (how well the fit reproduces the target's renders).
+    pub fn last_frame_iou(&self) -> Option<f32> {
+        self.mask_iou_min_per_frame.last().copied()
+    }
 }
 
 /// Per frame, where the warp takes each source vertex: one track per vertex over the morph.
@@ -122,32 +205,45 @@ pub fn run_splats(
         let all: Vec<f32> = fitted.psnr.iter().flatten().copied().collect();
         all.iter().sum::<f32>() / all.len().max(1) as f32
     };
-    let report = serde_json::json!({
-        "format": SPLATS_FORMAT,
-        "settings": settings,
-        "extract": extract,
-        "views": morph.views.iter().map(|v| v.camera.index).collect::<Vec<_>>(),
-        "times": targets.times,
-        "gaussians_initial": initial_gaussians,
-        "gaussians_final": fitted.model.len(),
-        "pruned": fitted.pruned,
-        "cloned": fitted.cloned,
-        "split": fitted.split,
-        "nodes": fitted.model.nodes.len(),
-        "network_parameters": fitted.model.net.parameter_count(),
-        "psnr_mean": mean_psnr,
-        "psnr": fitted.psnr,
-        "mask_iou": fitted.mask_iou,
-        // Per frame, the worst view: a part lost in some frames shows here as a number.
-        "mask_iou_min_per_frame": (0..targets.frames()).map(|f| fitted.mask_iou.iter().map(|row| row.get(f).copied().unwrap_or(0.0)).fold(1.0f32, f32::min)).collect::<Vec<_>>(),
-        "morph_consistency": (0..morph.views.len()).map(|v| consistency.iter().map(|c| c.iou.get(v).copied().unwrap_or(0.0)).collect::<Vec<_>>()).collect::<Vec<_>>(),
-        "morph_consistency_min_per_frame": consistency.iter().map(|c| c.iou_min).collect::<Vec<_>>(),
-        "psnr_mean_per_frame": (0..targets.frames()).map(|f| { let col: Vec<f32> = fitted.psnr.iter().filter_map(|row| row.get(f).copied()).collect(); col.iter().sum::<f32>() / col.len().max(1) as f32 }).collect::<Vec<_>>(),
-        "history": fitted.history,
-        "cloud_counts": counts,
-        "seconds": { "fit": fitted.seconds, "per_iteration": fitted.seconds_per_iteration, "extract": extract_seconds, "total": started.elapsed().as_secs_f32() },
-        "space": "normalised (the views' frame: source normalised, target normalised and aligned)",
-    });
+    let frames = targets.frames();
+    let worst_iou =
+        |f: usize| fitted.mask_iou.iter().map(|row| row.get(f).copied().unwrap_or(0.0)).fold(1.0f32, f32::min);
+    let mean_psnr_at = |f: usize| {
+        let col: Vec<f32> = fitted.psnr.iter().filter_map(|row| row.get(f).copied()).collect();
+        col.iter().sum::<f32>() / col.len().max(1) as f32
+    };
+    let report = SplatReport {
+        format: SPLATS_FORMAT.into(),
+        settings: settings.clone(),
+        extract: extract.clone(),
+        views: morph.views.iter().map(|v| v.camera.index).collect(),
+        times: targets.times.clone(),
+        gaussians_initial: initial_gaussians,
+        gaussians_final: fitted.model.len(),
+        pruned: fitted.pruned,
+        cloned: fitted.cloned,
+        split: fitted.split,
+        nodes: fitted.model.nodes.len(),
+        network_parameters: fitted.model.net.parameter_count(),
+        psnr_mean: mean_psnr,
+        psnr: fitted.psnr.clone(),
+        mask_iou: fitted.mask_iou.clone(),
+        mask_iou_min_per_frame: (0..frames).map(worst_iou).collect(),
+        morph_consistency: (0..morph.views.len())
+            .map(|v| consistency.iter().map(|c| c.iou.get(v).copied().unwrap_or(0.0)).collect())
+            .collect(),
+        morph_consistency_min_per_frame: consistency.iter().map(|c| c.iou_min).collect(),
+        psnr_mean_per_frame: (0..frames).map(mean_psnr_at).collect(),
+        history: fitted.history.clone(),
+        cloud_counts: counts.clone(),
+        seconds: SplatSeconds {
+            fit: fitted.seconds,
+            per_iteration: fitted.seconds_per_iteration,
+            extract: extract_seconds,
+            total: started.elapsed().as_secs_f32(),
+        },
+        space: "normalised (the views' frame: source normalised, target normalised and aligned)".into(),
+    };
     let binding = fitted.model.bind_points(source_normalized);
     let tracks = Tracks {
         frames: fitted.model.warp_points(source_normalized, &binding, &targets.times),
@@ -278,24 +374,15 @@ pub fn source_in_views_frame(
 
 /// Read a splat folder written by [`write_splats`] back (model, clouds, report).
 pub fn read_splats(dir: &Path) -> Result<SplatsResult, SplatError> {
+    let report = SplatReport::read(dir)?;
     let report_path = dir.join("report.json");
-    let text = std::fs::read_to_string(&report_path).map_err(|e| SplatError::file(&report_path, e.to_string()))?;
-    let report: serde_json::Value =
-        serde_json::from_str(&text).map_err(|e| SplatError::file(&report_path, format!("not JSON: {e}")))?;
     let bad = |m: &str| SplatError::file(&report_path, m.to_string());
-    if report["format"].as_str() != Some(SPLATS_FORMAT) {
-        return Err(bad("not a splat report"));
-    }
     let model = io::load_model(&dir.join("model.safetensors"))?;
-    let times: Vec<f32> = serde_json::from_value(report["times"].clone()).map_err(|_| bad("times missing"))?;
-    let views: Vec<usize> = serde_json::from_value(report["views"].clone()).map_err(|_| bad("views missing"))?;
+    let (times, views) = (report.times.clone(), report.views.clone());
     if views.iter().any(|&v| v >= 32) || times.is_empty() {
         return Err(bad("views must be camera indices 0..31 and there must be frames"));
     }
-    let settings: SplatSettings =
-        serde_json::from_value(report["settings"].clone()).map_err(|_| bad("settings missing"))?;
-    let psnr: Vec<Vec<f32>> = serde_json::from_value(report["psnr"].clone()).unwrap_or_default();
-    let counts: Vec<ExtractCounts> = serde_json::from_value(report["cloud_counts"].clone()).unwrap_or_default();
+    let (psnr, counts) = (report.psnr.clone(), report.cloud_counts.clone());
     let mut clouds = Vec::new();
     for f in 0..times.len() {
         let path = dir.join("clouds").join(format!("frame{f:02}.ply"));
@@ -313,7 +400,7 @@ pub fn read_splats(dir: &Path) -> Result<SplatsResult, SplatError> {
     if tracks.frames.len() != times.len() {
         tracks = Tracks::default();
     }
-    let size = settings.size;
+    let size = report.settings.size;
     let cameras = views
         .iter()
         .map(|&i| {

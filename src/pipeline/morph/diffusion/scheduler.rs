@@ -188,7 +188,7 @@ impl NoiseSchedule {
 }
 
 /// Which sampler turns noise into a frame.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Sampler {
     /// PLMS over PNDM's timesteps, as DiffMorpher runs it with SD 2.1-base.

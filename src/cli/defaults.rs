@@ -1,0 +1,97 @@
+//! Every setting has one default: the library's. These tests parse each command line with no
+//! settings flags and compare what it would run with to the library's values, and the app's
+//! starting state to the same ones, so a default retyped anywhere (a literal in a flag, a
+//! number in the app) fails here instead of making the CLI and the app disagree.
+
+use crate::{Cli, Command};
+use clap::Parser;
+use srif_studio::app::StudioState;
+use srif_studio::pipeline::flow::FlowSettings;
+use srif_studio::pipeline::morph::classical::ClassicalMorpher;
+use srif_studio::pipeline::morph::consistency::MultiviewSettings;
+use srif_studio::pipeline::morph::diffusion::morpher::DiffusionSettings;
+use srif_studio::pipeline::refine::RefineSettings;
+use srif_studio::pipeline::run_folder::RunSettings;
+use srif_studio::pipeline::run_folder::runner::MorpherSpec;
+
+fn parse(args: &[&str]) -> Command {
+    let cli =
+        Cli::try_parse_from(std::iter::once("srif").chain(args.iter().copied())).expect("the command line parses");
+    cli.command.expect("a subcommand")
+}
+
+#[test]
+fn srif_run_with_no_flags_runs_the_library_run_settings_and_full_the_paper_ones() {
+    let Command::Run(args) = parse(&["run", "a.obj", "b.obj", "--out", "o"]) else { panic!("not run") };
+    assert_eq!(args.plan(), RunSettings::default());
+    let Command::Run(args) = parse(&["run", "a.obj", "b.obj", "--out", "o", "--full"]) else { panic!("not run") };
+    assert_eq!(args.plan(), RunSettings::paper());
+    // A flag changes what it names and nothing else.
+    let Command::Run(args) = parse(&["run", "a.obj", "b.obj", "--out", "o", "--flow-steps", "300"]) else {
+        panic!("not run")
+    };
+    let expected = RunSettings::default();
+    let expected = RunSettings { flow: FlowSettings { steps: 300, decay_every: 150, ..expected.flow }, ..expected };
+    assert_eq!(args.plan(), expected);
+}
+
+#[test]
+fn srif_run_morphs_with_the_library_morphers_defaults() {
+    let Command::Run(args) = parse(&["run", "a.obj", "b.obj", "--out", "o"]) else { panic!("not run") };
+    let spec = super::morph::morpher_spec(args.morpher, &args.diffusion, &args.classical).expect("spec");
+    let MorpherSpec::Classical(classical) = spec else { panic!("the default morpher is the classical one") };
+    assert_eq!(classical, ClassicalMorpher::default());
+    assert_eq!(args.multiview.settings(args.morpher), MultiviewSettings::default());
+    let Command::Run(args) = parse(&["run", "a.obj", "b.obj", "--out", "o", "--morpher", "diffusion", "--model", "sd"])
+    else {
+        panic!("not run")
+    };
+    let spec = super::morph::morpher_spec(args.morpher, &args.diffusion, &args.classical).expect("spec");
+    let MorpherSpec::Diffusion(diffusion) = spec else { panic!("asked for diffusion") };
+    assert_eq!(diffusion, DiffusionSettings { model: "sd".into(), ..DiffusionSettings::default() });
+}
+
+#[test]
+fn the_app_starts_at_the_library_run_settings() {
+    let state = StudioState::default();
+    let run = RunSettings::default();
+    assert_eq!(state.views, run.views);
+    assert_eq!(state.morph.frames, run.frames);
+    assert_eq!(state.splats, run.splats);
+    assert_eq!(state.flow, run.flow);
+    assert_eq!(state.morph.classical, ClassicalMorpher::default());
+    assert_eq!(state.morph.multiview, MultiviewSettings::default());
+}
+
+#[test]
+fn the_stage_commands_at_their_defaults_chain_into_what_srif_run_makes() {
+    let run = RunSettings::default();
+    let Command::Render(args) = parse(&["render", "a.obj", "b.obj", "--out", "o"]) else { panic!("not render") };
+    assert_eq!(args.settings(), run.views);
+    let Command::Morph(args) = parse(&["morph", "a.obj", "b.obj", "--out", "o"]) else { panic!("not morph") };
+    assert_eq!((args.frames, args.render_views, args.size), (run.frames, run.views.views, run.views.size));
+    let spec = super::morph::morpher_spec(args.morpher, &args.diffusion, &args.classical).expect("spec");
+    assert!(matches!(spec, MorpherSpec::Classical(c) if c == ClassicalMorpher::default()));
+    let Command::Splats(args) = parse(&["splats", "m", "--source", "a.obj", "--out", "o"]) else {
+        panic!("not splats")
+    };
+    assert_eq!(args.settings(), run.splats);
+    let Command::Screenshot(args) = parse(&["screenshot", "--out", "s.png"]) else { panic!("not screenshot") };
+    assert_eq!((args.views, args.size), (run.views.views, run.views.size));
+}
+
+#[test]
+fn register_and_eval_fit_the_flow_stage_at_its_own_defaults() {
+    let Command::Register(args) = parse(&["register", "a.obj", "b.obj", "--out", "o"]) else { panic!("not register") };
+    assert_eq!(args.flow.settings(), FlowSettings::default());
+    assert_eq!(args.refine.settings(), Some(RefineSettings::default()));
+    let Command::Eval(args) = parse(&["eval", "pairs.txt", "--out", "o"]) else { panic!("not eval") };
+    assert_eq!(args.flow.settings(), FlowSettings::default());
+    assert_eq!(args.refine.settings(), Some(RefineSettings::default()));
+    // The run's flow is the flow stage's but for its length (the paper's 4000 steps take half an
+    // hour on 2 cores): nothing else may drift apart.
+    let run = RunSettings::default().flow;
+    let stage = FlowSettings::default();
+    assert_eq!(FlowSettings { steps: stage.steps, decay_every: stage.decay_every, ..run }, stage);
+    assert_eq!(run.decay_every, run.steps / 2);
+}
