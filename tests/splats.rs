@@ -553,3 +553,67 @@ fn the_warp_of_points_is_the_motion_the_models_own_gaussians_follow() {
     let gap = tracks[0][0].distance(splats[5].mean);
     assert!(gap < 10.0 * offset.length(), "{} vs {}: {gap}", tracks[0][0], splats[5].mean);
 }
+
+#[test]
+fn the_flattening_term_thins_each_gaussian_s_smallest_axis_and_zero_changes_nothing() {
+    use srif_studio::pipeline::splats::train::{SplatSettings, fit, init_model};
+    // A thin slab of round Gaussians seen by four cameras: the fit starts from round Gaussians.
+    let mut rng = SeededRng::new(5);
+    let n = 200;
+    let mut truth = small_model();
+    truth.means = (0..n).map(|_| Vec3::new(rng.uniform(0.5), rng.uniform(0.5), rng.uniform(0.02))).collect();
+    truth.log_scales = vec![Vec3::splat(0.04f32.ln()); n];
+    truth.rotations = vec![[1.0, 0.0, 0.0, 0.0]; n];
+    truth.opacity_logits = vec![3.0; n];
+    truth.f_dc = (0..n).map(|_| Vec3::new(rng.uniform(1.7), rng.uniform(1.7), rng.uniform(1.7))).collect();
+    truth.binding = vec![[0, 1, 2]; n];
+    let size = 32;
+    let cams: Vec<RasterCamera> = [0usize, 5, 9, 14]
+        .iter()
+        .map(|&i| RasterCamera::from_view(&ViewCamera::fibonacci(i, size, size), size, size))
+        .collect();
+    let (splats, _) = truth.splats(None);
+    let (mut images, mut masks) = (Vec::new(), Vec::new());
+    for cam in &cams {
+        let out = render(cam, &splats, &RasterSettings::default());
+        let image = Planes::from_rgb(size as usize, size as usize, &out.color);
+        let mask: Vec<f32> = out.alpha.iter().map(|&a| if a > 0.5 { 1.0 } else { 0.0 }).collect();
+        images.push(vec![image.clone(), image]);
+        masks.push(vec![mask.clone(), mask]);
+    }
+    let targets = FitTargets { cameras: cams, images, masks, times: vec![0.0, 1.0] };
+    let start: Vec<Vec3> = truth.means.iter().step_by(2).copied().collect();
+    let base = SplatSettings {
+        iterations: 200,
+        warmup: 50,
+        gaussians: start.len(),
+        nodes: 8,
+        size,
+        hidden: 16,
+        depth: 1,
+        snapshot_every: 0,
+        prune_every: 0,
+        ..Default::default()
+    };
+    let run = |settings: &SplatSettings| {
+        let model = init_model(&start, &targets, settings).expect("init");
+        fit(model, &targets, settings, &mut |_, _| {}, &std::sync::atomic::AtomicBool::new(false)).expect("fit")
+    };
+    let smallest = |m: &SplatModel| {
+        m.log_scales.iter().map(|l| l.x.min(l.y).min(l.z).exp()).sum::<f32>() / m.log_scales.len() as f32
+    };
+    let plain = run(&base);
+    let again = run(&SplatSettings { flatten: 0.0, ..base.clone() });
+    assert_eq!(plain.model.log_scales, again.model.log_scales, "weight 0 is the fit without the term");
+    let flat = run(&SplatSettings { flatten: 10.0, ..base.clone() });
+    let (s0, s1) = (smallest(&plain.model), smallest(&flat.model));
+    eprintln!("mean smallest scale: plain {s0:.4}, flattened {s1:.4}");
+    assert!(s1 < 0.7 * s0, "flattened {s1} vs plain {s0}");
+    // The largest axes are not what it shrinks.
+    let largest = |m: &SplatModel| {
+        m.log_scales.iter().map(|l| l.x.max(l.y).max(l.z).exp()).sum::<f32>() / m.log_scales.len() as f32
+    };
+    assert!(largest(&flat.model) > 0.6 * largest(&plain.model));
+    let bad = SplatSettings { flatten: f32::NAN, ..base };
+    assert!(bad.validate().is_err());
+}

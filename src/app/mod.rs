@@ -81,7 +81,7 @@ pub struct StudioState {
 }
 
 /// What the central area shows.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
 pub enum CentralTab {
     #[default]
     Viewport,

@@ -4,7 +4,7 @@
 use serde::{Deserialize, Serialize};
 
 /// Source and target next to each other, or the target over the source.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
 pub enum Layout {
     #[default]
     SideBySide,
@@ -13,7 +13,7 @@ pub enum Layout {
 
 /// Shading as offered in the UI (points are a way of drawing, not a colouring, to the
 /// renderer; to a user they are one more mode).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
 pub enum ViewShading {
     #[default]
     Lit,
@@ -27,6 +27,7 @@ pub enum ViewShading {
     /// A colour per source position, pulled back onto the target the same way.
     PositionTransfer,
     /// Per-vertex error against a loaded ground-truth map, with a colour bar.
+    #[value(name = "gt-error")]
     GroundTruthError,
 }
 

@@ -78,6 +78,8 @@ fn the_stage_commands_at_their_defaults_chain_into_what_srif_run_makes() {
     assert_eq!(args.settings(), run.splats);
     let Command::Screenshot(args) = parse(&["screenshot", "--out", "s.png"]) else { panic!("not screenshot") };
     assert_eq!((args.views, args.size), (run.views.views, run.views.size));
+    let view = srif_studio::app::viewport::ViewSettings::default();
+    assert_eq!((args.layout, args.shading, args.tab), (view.layout, view.shading, StudioState::default().tab));
 }
 
 #[test]

@@ -26,32 +26,6 @@ use srif_studio::pipeline::flow::{FlowSettings, Regulariser};
 use srif_studio::pipeline::refine::{ArapIcpSettings, RefineMethod, RefineSettings};
 use std::path::{Path, PathBuf};
 
-#[derive(Clone, Copy, clap::ValueEnum)]
-pub enum LayoutArg {
-    SideBySide,
-    Overlay,
-}
-
-#[derive(Clone, Copy, clap::ValueEnum)]
-pub enum ShadingArg {
-    Lit,
-    Flat,
-    Height,
-    Normals,
-    Points,
-    TextureTransfer,
-    PositionTransfer,
-    GtError,
-}
-
-#[derive(Clone, Copy, clap::ValueEnum)]
-pub enum TabArg {
-    Viewport,
-    Views,
-    Morph,
-    Splats,
-}
-
 /// The flow's training settings, shared by `register` and `eval`.
 #[derive(clap::Args)]
 pub struct FlowArgs {

@@ -1,6 +1,6 @@
 //! `srif screenshot`: the real app rendered to a PNG without a display.
 
-use super::{LayoutArg, ShadingArg, TabArg, write_png};
+use super::write_png;
 use anyhow::{Result, bail};
 use srif_studio::app::{AppOptions, load_alignment, screenshot::screenshot_with_errors, viewport};
 use srif_studio::pipeline::flow::FlowSettings;
@@ -18,18 +18,18 @@ pub struct ScreenshotArgs {
     pub width: u32,
     #[arg(long, default_value_t = 860)]
     pub height: u32,
-    #[arg(long, value_enum, default_value_t = LayoutArg::SideBySide)]
-    pub layout: LayoutArg,
-    #[arg(long, value_enum, default_value_t = ShadingArg::Lit)]
-    pub shading: ShadingArg,
+    #[arg(long, value_enum, default_value_t = viewport::ViewSettings::default().layout)]
+    pub layout: viewport::Layout,
+    #[arg(long, value_enum, default_value_t = viewport::ViewSettings::default().shading)]
+    pub shading: viewport::ViewShading,
     #[arg(long)]
     pub wireframe: bool,
     /// Alignment JSON (as saved by the app) to apply to the target.
     #[arg(long)]
     pub alignment: Option<PathBuf>,
     /// Which central tab to show.
-    #[arg(long, value_enum, default_value_t = TabArg::Viewport)]
-    pub tab: TabArg,
+    #[arg(long, value_enum, default_value_t = srif_studio::app::CentralTab::default())]
+    pub tab: srif_studio::app::CentralTab,
     /// Draw the views stage's cameras in the 3D view.
     #[arg(long)]
     pub cameras: bool,
@@ -104,31 +104,8 @@ pub fn run(args: ScreenshotArgs) -> Result<()> {
     if source.is_some() != target.is_some() {
         bail!("give both SRC and TGT, or neither for the demo pair");
     }
-    let view = viewport::ViewSettings {
-        layout: match layout {
-            LayoutArg::SideBySide => viewport::Layout::SideBySide,
-            LayoutArg::Overlay => viewport::Layout::Overlay,
-        },
-        shading: match shading {
-            ShadingArg::Lit => viewport::ViewShading::Lit,
-            ShadingArg::Flat => viewport::ViewShading::Flat,
-            ShadingArg::Height => viewport::ViewShading::Height,
-            ShadingArg::Normals => viewport::ViewShading::Normals,
-            ShadingArg::Points => viewport::ViewShading::Points,
-            ShadingArg::TextureTransfer => viewport::ViewShading::TextureTransfer,
-            ShadingArg::PositionTransfer => viewport::ViewShading::PositionTransfer,
-            ShadingArg::GtError => viewport::ViewShading::GroundTruthError,
-        },
-        wireframe,
-        ..Default::default()
-    };
+    let view = viewport::ViewSettings { layout, shading, wireframe, ..Default::default() };
     let alignment = alignment.map(|p| load_alignment(&p)).transpose().map_err(anyhow::Error::msg)?;
-    let tab = match tab {
-        TabArg::Viewport => srif_studio::app::CentralTab::Viewport,
-        TabArg::Views => srif_studio::app::CentralTab::Views,
-        TabArg::Morph => srif_studio::app::CentralTab::Morph,
-        TabArg::Splats => srif_studio::app::CentralTab::Splats,
-    };
     let options = AppOptions {
         source,
         target,

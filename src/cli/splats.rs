@@ -76,6 +76,10 @@ pub struct SplatBehaviourArgs {
     /// frames alike, the fit before this setting).
     #[arg(long, value_name = "W")]
     pub end_frame_weight: Option<f32>,
+    /// Weight of a flattening term (each Gaussian's smallest scale, in pixel footprints), which
+    /// makes the Gaussians discs lying on the surface (0: off).
+    #[arg(long, value_name = "W")]
+    pub flatten: Option<f32>,
 }
 
 impl SplatBehaviourArgs {
@@ -91,6 +95,9 @@ impl SplatBehaviourArgs {
         }
         if let Some(w) = self.end_frame_weight {
             settings.end_frame_weight = w;
+        }
+        if let Some(w) = self.flatten {
+            settings.flatten = w;
         }
         settings
     }

@@ -68,6 +68,11 @@ pub struct SplatSettings {
     pub densify_every: usize,
     /// Densify until this share of the dynamic phase (3DGS: 15k of 30k iterations).
     pub densify_until: f32,
+    /// Weight of the flattening term: the mean over Gaussians of the smallest of its three
+    /// scales, in pixel footprints at the cameras' distance (as PGSR and 2DGS flatten theirs, so
+    /// each Gaussian becomes a disc on the surface and its depth is the surface's). 0: off.
+    #[serde(default)]
+    pub flatten: f32,
     /// Mean screen-space gradient (of the loss in NDC units, per time seen) above which a
     /// Gaussian is densified (3DGS: 0.0002 on its mean-normalised loss).
     pub densify_grad: f32,
@@ -109,6 +114,7 @@ impl Default for SplatSettings {
             densify_until: 0.5,
             densify_grad: 2e-4,
             densify_max_ratio: 1.5,
+            flatten: 0.0,
         }
     }
 }
@@ -143,6 +149,9 @@ impl SplatSettings {
         ];
         if lrs.iter().any(|v| !v.is_finite() || *v < 0.0) || self.loss.ssim > 1.0 {
             return bad("learning rates and weights must be finite and non-negative (SSIM weight at most 1)".into());
+        }
+        if !(self.flatten.is_finite() && (0.0..=100.0).contains(&self.flatten)) {
+            return bad(format!("flattening weight {}: choose 0 to 100", self.flatten));
         }
         if !(self.end_frame_weight.is_finite() && (0.0..=100.0).contains(&self.end_frame_weight)) {
             return bad(format!("end-frame weight {}: choose 0 to 100", self.end_frame_weight));
@@ -660,6 +669,25 @@ fn loss_step(
     (loss, p, g, grads, out)
 }
 
+/// The flattening term's gradient, `weight` per unit of the mean smallest scale: on each
+/// Gaussian's smallest log-scale, weight / N * that scale (d exp(l) / dl = exp(l)).
+fn add_flattening(model: &SplatModel, g: &mut ModelGrad, weight: f32) {
+    let n = model.log_scales.len();
+    if g.log_scales.len() != n || n == 0 {
+        return;
+    }
+    for (l, d) in model.log_scales.iter().zip(g.log_scales.iter_mut()) {
+        let axis = if l.x <= l.y && l.x <= l.z {
+            0
+        } else if l.y <= l.z {
+            1
+        } else {
+            2
+        };
+        d[axis] += weight / n as f32 * l[axis].exp();
+    }
+}
+
 /// A frame index with the first and last `end_weight` times as likely as each in-between.
 fn draw_frame(rng: &mut SeededRng, frames: usize, end_weight: f32) -> usize {
     if frames <= 2 || end_weight == 1.0 {
@@ -703,7 +731,8 @@ pub fn fit(
     let (mut cloned, mut split) = (0usize, 0usize);
     // Split rather than clone a Gaussian wider than two pixels at the cameras' distance: finer
     // than that a split cannot add detail the frames resolve (3DGS uses 1 % of the scene).
-    let split_above = targets.cameras.first().map_or(0.01, |c| 2.0 * c.translation.length() / c.focal.max(1e-6));
+    let footprint = targets.cameras.first().map_or(0.01, |c| c.translation.length() / c.focal.max(1e-6));
+    let split_above = 2.0 * footprint;
     for it in 0..total {
         if cancel.load(Ordering::Relaxed) {
             return Err(SplatError::Cancelled);
@@ -718,6 +747,9 @@ pub fn fit(
             loss_step(&model, targets, v, f, dynamic, &settings.loss, arap, &raster);
         if !loss.total.is_finite() {
             return Err(SplatError::Diverged(it));
+        }
+        if settings.flatten > 0.0 {
+            add_flattening(&model, &mut g, settings.flatten / footprint);
         }
         // Means: exponential decay to 1% over the whole run (3DGS's schedule shape).
         let lr_means = settings.lr_means * 0.01f32.powf(it as f32 / total.max(1) as f32);
