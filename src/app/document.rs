@@ -16,6 +16,7 @@ use crate::geometry::transform::Alignment;
 pub use crate::pipeline::inputs::{Shape, load_shape};
 use crate::render::GpuContext;
 use crate::render::camera::OrbitCamera;
+use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -25,6 +26,67 @@ pub struct Pick {
     pub on_source: bool,
     pub source_vertex: usize,
     pub target_vertex: usize,
+}
+
+#[derive(Clone, Copy, Debug)]
+pub enum FilePurpose {
+    Open(Role),
+    SaveAlignment,
+    LoadAlignment,
+    ExportTarget,
+    SaveViews,
+    ExportDeformed,
+    OpenSession,
+    SaveSessionAs,
+    ExportMorphGlb,
+    ExportGif,
+    ExportPngSweep,
+    ExportMaps,
+    LoadGroundTruth,
+    /// A morph folder for the import morpher.
+    ImportMorph,
+    /// The reference's .npy for the import morpher.
+    ImportMorphNpy,
+    SaveMorph,
+    ExportScgs,
+    /// A diffusers Stable Diffusion folder for the diffusion morpher.
+    DiffusionModel,
+    /// A folder for the landmark pair's two `.vts` files, to write or to read.
+    SaveLandmarks,
+    LoadLandmarks,
+}
+
+/// One pair: vertices of the shapes as the app loaded them (welded when welding is on).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LandmarkPair {
+    pub source: usize,
+    pub target: usize,
+}
+
+/// What the landmark panel asks for.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum LandmarkCommand {
+    /// Clicks place landmarks (on) or show matches (off).
+    SetPicking(bool),
+    Remove(usize),
+    Clear,
+}
+
+/// What the transfer maps were computed from.
+pub type TransferKey = (u64, u64, Alignment);
+
+/// Source and target coloured for a transfer view.
+pub struct TransferDisplay {
+    pub source: crate::geometry::Mesh,
+    pub target: crate::geometry::Mesh,
+    pub surface: super::view::Surface,
+    pub texture: Option<image::RgbaImage>,
+    pub source_caption: String,
+    pub target_caption: String,
+    /// The error colour bar's top value, in the error view.
+    pub error_max: Option<f32>,
+    /// Mean target error, in the error view with a map.
+    pub mean_error: Option<f32>,
 }
 
 /// What the UI asks the document to do. Applied once per frame, in order.
@@ -57,7 +119,7 @@ pub enum Command {
     },
     SetFlowSettings(crate::pipeline::flow::FlowSettings),
     SetRefineAfterFlow(bool),
-    SetMorphSettings(super::stages::morph::MorphSettings),
+    SetMorphSettings(super::MorphSettings),
     SetSplatSettings(crate::pipeline::splats::train::SplatSettings),
     /// One of the library's run presets (`RunSettings::default()`, `preview()`, `paper()`):
     /// the views', the morph's frame count, the splats' and the flow's settings at once.
@@ -72,15 +134,15 @@ pub enum Command {
         aspect: f32,
         right_pane: bool,
     },
-    PickFile(super::files::FilePurpose),
-    FilePicked(super::files::FilePurpose, PathBuf),
+    PickFile(FilePurpose),
+    FilePicked(FilePurpose, PathBuf),
     OpenSession(PathBuf),
     SaveSession {
         dir: PathBuf,
         quiet: bool,
     },
     DismissMessage(usize),
-    Landmarks(super::landmarks::LandmarkCommand),
+    Landmarks(LandmarkCommand),
 }
 
 /// Source-to-target and target-to-source vertex maps, shared with the worker that made them.
@@ -126,8 +188,8 @@ pub struct Document {
     pub landmark_picking: bool,
     /// The source vertex of a landmark pair waiting for its target.
     pub pending_landmark: Option<usize>,
-    pub(crate) transfer_maps: Option<(super::transfer::TransferKey, Arc<TransferMaps>)>,
-    pub(crate) transfer_display: Option<(u64, Arc<super::transfer::TransferDisplay>)>,
+    pub(crate) transfer_maps: Option<(TransferKey, Arc<TransferMaps>)>,
+    pub(crate) transfer_display: Option<(u64, Arc<TransferDisplay>)>,
     /// The session folder that Save and autosave write to.
     pub session_dir: Option<PathBuf>,
     /// A session whose stage results wait for both inputs to load.
@@ -188,6 +250,19 @@ impl Document {
             queued: Vec::new(),
             run_when_ready: Vec::new(),
         }
+    }
+
+    /// The pairs whose vertices exist on the shapes now loaded (a reloaded mesh may have fewer).
+    pub fn valid_landmarks(&self) -> Vec<LandmarkPair> {
+        let (Some(s), Some(t)) = (&self.source, &self.target) else { return Vec::new() };
+        let (ns, nt) = (s.normalized.mesh.vertex_count(), t.normalized.mesh.vertex_count());
+        self.state.landmarks.iter().copied().filter(|p| p.source < ns && p.target < nt).collect()
+    }
+
+    /// (source vertex, its target point) for the flow and the refinement; `aligned` is the
+    /// target's positions under the alignment they train with.
+    pub fn landmark_ends(&self, aligned: &[glam::Vec3]) -> Vec<(usize, glam::Vec3)> {
+        self.valid_landmarks().into_iter().filter_map(|p| aligned.get(p.target).map(|&q| (p.source, q))).collect()
     }
 
     pub fn info(&mut self, msg: impl Into<String>) {
@@ -253,23 +328,8 @@ impl Document {
         builtin.into_iter().chain(self.extra.iter().map(|s| &**s))
     }
 
-    fn any_stage(&self, id: &str) -> Option<&dyn AnyStage> {
+    pub(crate) fn any_stage(&self, id: &str) -> Option<&dyn AnyStage> {
         self.stages().find(|s| s.id() == id)
-    }
-
-    /// Every stage's session saver, in pipeline order (the refinement saves with the flow).
-    pub fn session_savers(&self) -> Vec<super::session::SessionSaver> {
-        let mut savers = vec![
-            ViewsStage::session_save(self),
-            MorphStage::session_save(self),
-            super::stages::splats::SplatsStage::session_save(self),
-            FlowStage::session_save(self),
-        ];
-        savers.push(self.landmark_saver());
-        savers.extend(self.extra.iter().map(|s| s.saver(self)));
-        // After the stages' own files: the keys that let `srif run --resume` continue the folder.
-        savers.push(super::session::stage_keys_saver(self));
-        savers.into_iter().flatten().collect()
     }
 
     /// Take what the running stages streamed since the last frame.
@@ -299,95 +359,6 @@ impl Document {
             Err(e) => {
                 self.error(e);
                 None
-            }
-        }
-    }
-
-    /// Apply one command.
-    pub fn apply(&mut self, command: Command, jobs: &mut JobRunner<Document>) {
-        match command {
-            Command::Load(role, path) => self.start_load(jobs, role, path),
-            Command::LoadDemoPair => match super::demo_pair() {
-                Some((a, b)) => {
-                    self.start_load(jobs, Role::Source, a);
-                    self.start_load(jobs, Role::Target, b);
-                }
-                None => self.error("demo meshes not found (set SRIF_ASSETS to the assets folder)"),
-            },
-            Command::SetAlignment(a) => self.state.alignment = a,
-            Command::AutoAlign { icp } => self.start_auto_align(jobs, icp),
-            Command::SetWeld(weld) => {
-                self.state.weld = weld;
-                for role in [Role::Source, Role::Target] {
-                    if let Some(p) = self.path_of(role).cloned() {
-                        self.start_load(jobs, role, p);
-                    }
-                }
-            }
-            Command::SwapInputs => {
-                std::mem::swap(&mut self.source, &mut self.target);
-                std::mem::swap(&mut self.state.source_path, &mut self.state.target_path);
-                self.state.alignment = Alignment::default();
-            }
-            Command::RunStage(id) => self.run_stage(jobs, id),
-            Command::CancelStage(id) => {
-                if let Some(job) = self.any_stage(id).and_then(|s| s.job()) {
-                    jobs.cancel(job);
-                }
-            }
-            Command::CancelAllJobs => jobs.cancel_all(),
-            Command::Time(c) => self.state.timeline.command(c),
-            Command::SetTimelineOptions { looping, speed } => {
-                self.state.timeline.looping = looping;
-                self.state.timeline.speed = speed;
-            }
-            Command::SetView(v) => self.state.view = v,
-            Command::SetCamera(c) => self.state.camera = c,
-            Command::SetShowCameras(show) => {
-                if show && !self.state.show_cameras {
-                    self.state.camera.fit(glam::Vec3::ZERO, 3.9);
-                }
-                self.state.show_cameras = show;
-            }
-            Command::SetTab(t) => self.state.tab = t,
-            Command::SetViewsSettings { settings, auto } => {
-                self.state.views = settings;
-                self.state.views_auto = auto;
-            }
-            Command::SetFlowSettings(f) => self.state.flow = f,
-            Command::SetRefineAfterFlow(r) => self.state.refine_after_flow = r,
-            Command::SetMorphSettings(m) => self.state.morph = m,
-            Command::SetSplatSettings(s) => self.state.splats = s,
-            Command::ApplyRunSettings(run) => {
-                let run = *run;
-                self.state.views = run.views;
-                self.state.morph.frames = run.frames;
-                self.state.splats = run.splats;
-                self.state.flow = run.flow;
-            }
-            Command::RunAll => {
-                // Each stage starts once the one before it has a current result.
-                self.update_views(jobs, self.views.result_key != self.views_key() || self.views.result.is_none());
-                for id in [MorphStage::ID, super::stages::splats::SplatsStage::ID, FlowStage::ID] {
-                    if !self.run_when_ready.contains(&id) {
-                        self.run_when_ready.push(id);
-                    }
-                }
-            }
-            Command::GoToView(v) => {
-                self.state.show_cameras = true;
-                self.go_to_view(v);
-            }
-            Command::Pick { ndc, aspect, right_pane } => self.pick(ndc, aspect, right_pane),
-            Command::PickFile(purpose) => super::files::pick_file(self, jobs, purpose),
-            Command::FilePicked(purpose, path) => super::files::file_picked(self, jobs, purpose, path),
-            Command::OpenSession(dir) => self.open_session(jobs, dir),
-            Command::SaveSession { dir, quiet } => self.save_session(jobs, dir, quiet),
-            Command::Landmarks(c) => self.landmark_command(c),
-            Command::DismissMessage(i) => {
-                if let Some(m) = self.messages.get_mut(i) {
-                    m.0 = false;
-                }
             }
         }
     }
@@ -473,7 +444,7 @@ impl Document {
         }
     }
 
-    fn start_auto_align(&mut self, jobs: &mut JobRunner<Document>, icp: bool) {
+    pub(crate) fn start_auto_align(&mut self, jobs: &mut JobRunner<Document>, icp: bool) {
         let (Some(s), Some(t)) = (&self.source, &self.target) else {
             self.error("automatic alignment needs both a source and a target");
             return;
@@ -551,27 +522,8 @@ impl Document {
         Some(s.loaded.with_positions(&name, &positions))
     }
 
-    /// Everything that happens once per frame before the UI is drawn: finished jobs, streamed
-    /// messages, queued commands, session restores, the debounced views render, the timeline
-    /// and the posed source.
-    /// Returns how long to wait for the next frame when something waits on time.
-    pub fn tick(&mut self, jobs: &mut JobRunner<Document>, dt: f32) -> Option<std::time::Duration> {
-        jobs.apply_finished(self);
-        self.drain_stage_messages();
-        for c in std::mem::take(&mut self.queued) {
-            self.apply(c, jobs);
-        }
-        self.restore_when_ready(jobs);
-        self.autosave(jobs);
-        self.update_views(jobs, false);
-        self.start_when_ready(jobs);
-        self.state.timeline.apply(dt);
-        self.update_pose();
-        self.refine_pose_when_idle(jobs)
-    }
-
     /// Start the stages waiting in `run_when_ready` whose inputs have arrived.
-    fn start_when_ready(&mut self, jobs: &mut JobRunner<Document>) {
+    pub(crate) fn start_when_ready(&mut self, jobs: &mut JobRunner<Document>) {
         let waiting = std::mem::take(&mut self.run_when_ready);
         for id in waiting {
             let ready = match id {

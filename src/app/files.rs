@@ -4,39 +4,13 @@
 
 use super::document::{Command, Document};
 use super::jobs::{Completion, JobRunner, completion};
-use super::{Role, load_shape};
+use super::load_shape;
 use crate::geometry::io::save_mesh;
 use crate::geometry::transform::Alignment;
 use crate::pipeline::views::write_views;
 use std::path::{Path, PathBuf};
 
-#[derive(Clone, Copy, Debug)]
-pub enum FilePurpose {
-    Open(Role),
-    SaveAlignment,
-    LoadAlignment,
-    ExportTarget,
-    SaveViews,
-    ExportDeformed,
-    OpenSession,
-    SaveSessionAs,
-    ExportMorphGlb,
-    ExportGif,
-    ExportPngSweep,
-    ExportMaps,
-    LoadGroundTruth,
-    /// A morph folder for the import morpher.
-    ImportMorph,
-    /// The reference's .npy for the import morpher.
-    ImportMorphNpy,
-    SaveMorph,
-    ExportScgs,
-    /// A diffusers Stable Diffusion folder for the diffusion morpher.
-    DiffusionModel,
-    /// A folder for the landmark pair's two `.vts` files, to write or to read.
-    SaveLandmarks,
-    LoadLandmarks,
-}
+pub use super::document::FilePurpose;
 
 /// A completion that reports a save.
 fn saved(what: String, result: Result<(), String>) -> Completion<Document> {

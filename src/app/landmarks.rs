@@ -6,28 +6,13 @@
 use super::document::Document;
 use crate::geometry::io::atomic_write;
 use crate::pipeline::inputs::Shape;
-use serde::{Deserialize, Serialize};
 use std::path::Path;
 
-/// One pair: vertices of the shapes as the app loaded them (welded when welding is on).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-pub struct LandmarkPair {
-    pub source: usize,
-    pub target: usize,
-}
+pub use super::document::{LandmarkCommand, LandmarkPair};
 
 /// The file names a landmark pair is saved under (in a session folder or one the user picks).
 pub const SOURCE_FILE: &str = "landmarks_source.vts";
 pub const TARGET_FILE: &str = "landmarks_target.vts";
-
-/// What the landmark panel asks for.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub enum LandmarkCommand {
-    /// Clicks place landmarks (on) or show matches (off).
-    SetPicking(bool),
-    Remove(usize),
-    Clear,
-}
 
 /// A vertex of a loaded shape as the file's own index.
 fn file_index(shape: &Shape, vertex: usize) -> usize {
@@ -78,38 +63,6 @@ pub fn read_vts_files(
 }
 
 impl Document {
-    /// The pairs whose vertices exist on the shapes now loaded (a reloaded mesh may have fewer).
-    pub fn valid_landmarks(&self) -> Vec<LandmarkPair> {
-        let (Some(s), Some(t)) = (&self.source, &self.target) else { return Vec::new() };
-        let (ns, nt) = (s.normalized.mesh.vertex_count(), t.normalized.mesh.vertex_count());
-        self.state.landmarks.iter().copied().filter(|p| p.source < ns && p.target < nt).collect()
-    }
-
-    /// (source vertex, its target point) for the flow and the refinement; `aligned` is the
-    /// target's positions under the alignment they train with.
-    pub fn landmark_ends(&self, aligned: &[glam::Vec3]) -> Vec<(usize, glam::Vec3)> {
-        self.valid_landmarks().into_iter().filter_map(|p| aligned.get(p.target).map(|&q| (p.source, q))).collect()
-    }
-
-    /// The splat warp's end correspondence as soft landmarks, as `srif run` takes them: the
-    /// source as the splats carried it to the last frame, at spread vertices, snapped to the
-    /// aligned target. Empty without a splat result with tracks.
-    pub fn warp_landmark_ends(&self, aligned: &[glam::Vec3]) -> Vec<(usize, glam::Vec3)> {
-        let Some(s) = &self.source else { return Vec::new() };
-        let Some(result) = self.splats.result.as_ref() else { return Vec::new() };
-        let Some(end) = result.tracks.frames.last() else { return Vec::new() };
-        // Only a fit that reproduces the last frame's silhouettes (see DEFAULT_WARP_MIN_IOU).
-        if result.report.last_frame_iou().is_some_and(|iou| iou < crate::pipeline::register::DEFAULT_WARP_MIN_IOU) {
-            return Vec::new();
-        }
-        crate::pipeline::register::warp_landmark_pairs(
-            end,
-            &s.normalized.mesh.positions,
-            aligned,
-            crate::pipeline::register::DEFAULT_WARP_LANDMARKS,
-        )
-    }
-
     pub fn landmark_command(&mut self, c: LandmarkCommand) {
         match c {
             LandmarkCommand::SetPicking(on) => {

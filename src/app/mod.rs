@@ -7,7 +7,9 @@
 //! 3D view. [`StudioApp`] holds those four and nothing per stage. It dereferences to the
 //! document so scripts and tests can read (and, as a test hook, poke) it directly.
 
+pub mod commands;
 pub mod document;
+pub mod document_session;
 pub mod files;
 pub mod jobs;
 pub mod landmarks;
@@ -25,6 +27,9 @@ pub mod viewport;
 use crate::geometry::transform::Alignment;
 use crate::pipeline::flow::FlowSettings;
 pub use crate::pipeline::inputs::{Shape, load_shape};
+use crate::pipeline::morph::classical::ClassicalMorpher;
+use crate::pipeline::morph::consistency::MultiviewSettings;
+use crate::pipeline::morph::diffusion::morpher::DiffusionSettings;
 use crate::pipeline::views::ViewsSettings;
 use crate::render::GpuContext;
 use crate::render::camera::OrbitCamera;
@@ -68,7 +73,7 @@ pub struct StudioState {
     pub weld: bool,
     pub views: ViewsSettings,
     pub views_auto: bool,
-    pub morph: stages::morph::MorphSettings,
+    pub morph: MorphSettings,
     pub splats: crate::pipeline::splats::train::SplatSettings,
     pub show_cameras: bool,
     pub tab: CentralTab,
@@ -78,6 +83,41 @@ pub struct StudioState {
     pub refine_after_flow: bool,
     /// The user's landmark pairs (soft constraints of the flow and the refinement).
     pub landmarks: Vec<landmarks::LandmarkPair>,
+}
+
+/// Which morpher the stage runs.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
+pub enum MorpherChoice {
+    #[default]
+    Classical,
+    /// A morph folder (with morph.json) or a reference `.npy` (16-camera subset order).
+    Import(PathBuf),
+    /// DiffMorpher on the Stable Diffusion folder in the settings.
+    Diffusion(DiffusionSettings),
+}
+
+/// The morph stage's settings (saved with the app state).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct MorphSettings {
+    pub frames: usize,
+    pub morpher: MorpherChoice,
+    /// What the classical morpher runs with (app states saved before it existed get the default).
+    pub classical: ClassicalMorpher,
+    /// How the classical and diffusion morphs are made to agree across views (imports are
+    /// shown as they were made).
+    pub multiview: MultiviewSettings,
+}
+
+impl Default for MorphSettings {
+    fn default() -> Self {
+        MorphSettings {
+            frames: crate::pipeline::morph::DEFAULT_FRAMES,
+            morpher: MorpherChoice::Classical,
+            classical: ClassicalMorpher::default(),
+            multiview: MultiviewSettings::default(),
+        }
+    }
 }
 
 /// What the central area shows.
@@ -104,7 +144,7 @@ impl Default for StudioState {
             weld: true,
             views: run.views,
             views_auto: true,
-            morph: stages::morph::MorphSettings::default(),
+            morph: MorphSettings::default(),
             splats: run.splats,
             show_cameras: false,
             tab: CentralTab::Viewport,

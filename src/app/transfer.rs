@@ -4,26 +4,10 @@
 
 use super::document::{Document, Pick};
 use super::view::{Layout, Surface, ViewShading, error_rgb};
-use crate::geometry::transform::Alignment;
 use std::path::Path;
 use std::sync::Arc;
 
-/// What the transfer maps were computed from.
-pub type TransferKey = (u64, u64, Alignment);
-
-/// Source and target coloured for a transfer view.
-pub struct TransferDisplay {
-    pub source: crate::geometry::Mesh,
-    pub target: crate::geometry::Mesh,
-    pub surface: Surface,
-    pub texture: Option<image::RgbaImage>,
-    pub source_caption: String,
-    pub target_caption: String,
-    /// The error colour bar's top value, in the error view.
-    pub error_max: Option<f32>,
-    /// Mean target error, in the error view with a map.
-    pub mean_error: Option<f32>,
-}
+pub use super::document::{TransferDisplay, TransferKey};
 
 impl Document {
     /// The maps of the flow's end state (None without a flow).

@@ -28,7 +28,7 @@ pub struct FlowKey {
 }
 
 /// 0 for no pairs, else a hash of the pairs (they change the flow's key).
-pub fn landmarks_hash(pairs: &[crate::app::landmarks::LandmarkPair]) -> u64 {
+pub fn landmarks_hash(pairs: &[crate::app::document::LandmarkPair]) -> u64 {
     use std::hash::{Hash, Hasher};
     if pairs.is_empty() {
         return 0;

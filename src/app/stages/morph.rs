@@ -9,51 +9,14 @@ use crate::app::jobs::JobRunner;
 use crate::app::session::{LoadedSession, SessionSaver};
 use crate::app::stage::{Accepted, Stage, StageSlot, StageWork};
 use crate::app::stages::views::ViewsKey;
-use crate::pipeline::morph::classical::ClassicalMorpher;
-use crate::pipeline::morph::consistency::{MultiviewSettings, reconcile_morph};
-use crate::pipeline::morph::diffusion::morpher::DiffusionSettings;
+use crate::pipeline::morph::consistency::reconcile_morph;
 use crate::pipeline::morph::import::{ImportSource, import};
 use crate::pipeline::morph::{MorphResult, morph_views};
 use crate::pipeline::run_folder::runner::MorpherSpec;
-use serde::{Deserialize, Serialize};
-use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::mpsc::Sender;
 
-/// Which morpher the stage runs.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
-pub enum MorpherChoice {
-    #[default]
-    Classical,
-    /// A morph folder (with morph.json) or a reference `.npy` (16-camera subset order).
-    Import(PathBuf),
-    /// DiffMorpher on the Stable Diffusion folder in the settings.
-    Diffusion(DiffusionSettings),
-}
-
-/// The morph stage's settings (saved with the app state).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct MorphSettings {
-    pub frames: usize,
-    pub morpher: MorpherChoice,
-    /// What the classical morpher runs with (app states saved before it existed get the default).
-    pub classical: ClassicalMorpher,
-    /// How the classical and diffusion morphs are made to agree across views (imports are
-    /// shown as they were made).
-    pub multiview: MultiviewSettings,
-}
-
-impl Default for MorphSettings {
-    fn default() -> Self {
-        MorphSettings {
-            frames: crate::pipeline::morph::DEFAULT_FRAMES,
-            morpher: MorpherChoice::Classical,
-            classical: ClassicalMorpher::default(),
-            multiview: MultiviewSettings::default(),
-        }
-    }
-}
+pub use crate::app::{MorphSettings, MorpherChoice};
 
 /// What a morph was made from.
 #[derive(Clone, Debug, PartialEq)]

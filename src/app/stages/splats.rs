@@ -178,3 +178,24 @@ impl Stage for SplatsStage {
         }
     }
 }
+
+impl Document {
+    /// The splat warp's end correspondence as soft landmarks, as `srif run` takes them: the
+    /// source as the splats carried it to the last frame, at spread vertices, snapped to the
+    /// aligned target. Empty without a splat result with tracks.
+    pub fn warp_landmark_ends(&self, aligned: &[glam::Vec3]) -> Vec<(usize, glam::Vec3)> {
+        let Some(s) = &self.source else { return Vec::new() };
+        let Some(result) = self.splats.result.as_ref() else { return Vec::new() };
+        let Some(end) = result.tracks.frames.last() else { return Vec::new() };
+        // Only a fit that reproduces the last frame's silhouettes (see DEFAULT_WARP_MIN_IOU).
+        if result.report.last_frame_iou().is_some_and(|iou| iou < crate::pipeline::register::DEFAULT_WARP_MIN_IOU) {
+            return Vec::new();
+        }
+        crate::pipeline::register::warp_landmark_pairs(
+            end,
+            &s.normalized.mesh.positions,
+            aligned,
+            crate::pipeline::register::DEFAULT_WARP_LANDMARKS,
+        )
+    }
+}

@@ -1,0 +1,138 @@
+//! What the document does when told: each [`Command`] applied, and everything that happens
+//! once a frame before the UI is drawn. It sits above every part of the app it reaches (files,
+//! landmarks, transfer and picking, sessions, the posed source), so the document itself knows
+//! none of them.
+
+use super::Role;
+use super::document::{Command, Document};
+use super::jobs::JobRunner;
+use super::stage::Stage;
+use super::stages::flow::FlowStage;
+use super::stages::morph::MorphStage;
+use super::stages::views::ViewsStage;
+use crate::geometry::transform::Alignment;
+
+impl Document {
+    /// Apply one command.
+    pub fn apply(&mut self, command: Command, jobs: &mut JobRunner<Document>) {
+        match command {
+            Command::Load(role, path) => self.start_load(jobs, role, path),
+            Command::LoadDemoPair => match super::demo_pair() {
+                Some((a, b)) => {
+                    self.start_load(jobs, Role::Source, a);
+                    self.start_load(jobs, Role::Target, b);
+                }
+                None => self.error("demo meshes not found (set SRIF_ASSETS to the assets folder)"),
+            },
+            Command::SetAlignment(a) => self.state.alignment = a,
+            Command::AutoAlign { icp } => self.start_auto_align(jobs, icp),
+            Command::SetWeld(weld) => {
+                self.state.weld = weld;
+                for role in [Role::Source, Role::Target] {
+                    if let Some(p) = self.path_of(role).cloned() {
+                        self.start_load(jobs, role, p);
+                    }
+                }
+            }
+            Command::SwapInputs => {
+                std::mem::swap(&mut self.source, &mut self.target);
+                std::mem::swap(&mut self.state.source_path, &mut self.state.target_path);
+                self.state.alignment = Alignment::default();
+            }
+            Command::RunStage(id) => self.run_stage(jobs, id),
+            Command::CancelStage(id) => {
+                if let Some(job) = self.any_stage(id).and_then(|s| s.job()) {
+                    jobs.cancel(job);
+                }
+            }
+            Command::CancelAllJobs => jobs.cancel_all(),
+            Command::Time(c) => self.state.timeline.command(c),
+            Command::SetTimelineOptions { looping, speed } => {
+                self.state.timeline.looping = looping;
+                self.state.timeline.speed = speed;
+            }
+            Command::SetView(v) => self.state.view = v,
+            Command::SetCamera(c) => self.state.camera = c,
+            Command::SetShowCameras(show) => {
+                if show && !self.state.show_cameras {
+                    self.state.camera.fit(glam::Vec3::ZERO, 3.9);
+                }
+                self.state.show_cameras = show;
+            }
+            Command::SetTab(t) => self.state.tab = t,
+            Command::SetViewsSettings { settings, auto } => {
+                self.state.views = settings;
+                self.state.views_auto = auto;
+            }
+            Command::SetFlowSettings(f) => self.state.flow = f,
+            Command::SetRefineAfterFlow(r) => self.state.refine_after_flow = r,
+            Command::SetMorphSettings(m) => self.state.morph = m,
+            Command::SetSplatSettings(s) => self.state.splats = s,
+            Command::ApplyRunSettings(run) => {
+                let run = *run;
+                self.state.views = run.views;
+                self.state.morph.frames = run.frames;
+                self.state.splats = run.splats;
+                self.state.flow = run.flow;
+            }
+            Command::RunAll => {
+                // Each stage starts once the one before it has a current result.
+                self.update_views(jobs, self.views.result_key != self.views_key() || self.views.result.is_none());
+                for id in [MorphStage::ID, super::stages::splats::SplatsStage::ID, FlowStage::ID] {
+                    if !self.run_when_ready.contains(&id) {
+                        self.run_when_ready.push(id);
+                    }
+                }
+            }
+            Command::GoToView(v) => {
+                self.state.show_cameras = true;
+                self.go_to_view(v);
+            }
+            Command::Pick { ndc, aspect, right_pane } => self.pick(ndc, aspect, right_pane),
+            Command::PickFile(purpose) => super::files::pick_file(self, jobs, purpose),
+            Command::FilePicked(purpose, path) => super::files::file_picked(self, jobs, purpose, path),
+            Command::OpenSession(dir) => self.open_session(jobs, dir),
+            Command::SaveSession { dir, quiet } => self.save_session(jobs, dir, quiet),
+            Command::Landmarks(c) => self.landmark_command(c),
+            Command::DismissMessage(i) => {
+                if let Some(m) = self.messages.get_mut(i) {
+                    m.0 = false;
+                }
+            }
+        }
+    }
+
+    /// Everything that happens once per frame before the UI is drawn: finished jobs, streamed
+    /// messages, queued commands, session restores, the debounced views render, the timeline
+    /// and the posed source.
+    /// Returns how long to wait for the next frame when something waits on time.
+    pub fn tick(&mut self, jobs: &mut JobRunner<Document>, dt: f32) -> Option<std::time::Duration> {
+        jobs.apply_finished(self);
+        self.drain_stage_messages();
+        for c in std::mem::take(&mut self.queued) {
+            self.apply(c, jobs);
+        }
+        self.restore_when_ready(jobs);
+        self.autosave(jobs);
+        self.update_views(jobs, false);
+        self.start_when_ready(jobs);
+        self.state.timeline.apply(dt);
+        self.update_pose();
+        self.refine_pose_when_idle(jobs)
+    }
+
+    /// Every stage's session saver, in pipeline order (the refinement saves with the flow).
+    pub fn session_savers(&self) -> Vec<super::session::SessionSaver> {
+        let mut savers = vec![
+            ViewsStage::session_save(self),
+            MorphStage::session_save(self),
+            super::stages::splats::SplatsStage::session_save(self),
+            FlowStage::session_save(self),
+        ];
+        savers.push(self.landmark_saver());
+        savers.extend(self.extra.iter().map(|s| s.saver(self)));
+        // After the stages' own files: the keys that let `srif run --resume` continue the folder.
+        savers.push(super::document_session::stage_keys_saver(self));
+        savers.into_iter().flatten().collect()
+    }
+}

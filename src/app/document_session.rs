@@ -1,0 +1,199 @@
+//! The document's side of sessions: saving and autosaving it, opening one, restoring each
+//! stage from it once the inputs are in, and the stage keys a save writes for `srif run
+//! --resume`. The session folder's format itself is [`super::session`].
+
+use super::session::{LoadedSession, SessionSaver, read_session, save_session};
+use crate::pipeline::run_folder::sha256_hex;
+use std::path::{Path, PathBuf};
+
+/// Writes `stage.json` into the session's `views/`, `morph/` and `splats/` with the keys
+/// `srif run` gives them (`pipeline::run_folder`), for each stage whose result is current and
+/// finished, in a chain (a stage is keyed only when the one before it is): `srif run --resume`
+/// then skips them instead of recomputing. The flow is not keyed: the app trains it with its
+/// own settings and keeps it at the folder's root, and `srif run` trains its own in `register/`.
+pub fn stage_keys_saver(doc: &super::document::Document) -> Option<SessionSaver> {
+    use super::stage::Stage;
+    use super::stages::morph::{MorphStage, MorpherChoice};
+    use super::stages::splats::SplatsStage;
+    use super::stages::views::ViewsStage;
+    use crate::pipeline::splats::extract::ExtractSettings;
+    let views = doc.views.current_result_key(ViewsStage::current_key(doc)).filter(|_| doc.views.result.is_some())?;
+    let weld = doc.state.weld;
+    let morph =
+        doc.morph.current_result_key(MorphStage::current_key(doc)).filter(|_| doc.morph.result.is_some()).and_then(
+            |k| {
+                let morpher = match &k.settings.morpher {
+                    MorpherChoice::Classical => serde_json::to_value(k.settings.classical).ok()?,
+                    MorpherChoice::Diffusion(d) => serde_json::to_value(d).ok()?,
+                    // `srif run` does not import; an imported morph has no run key.
+                    MorpherChoice::Import(_) => return None,
+                };
+                Some((k.settings.frames, morpher, k.settings.multiview))
+            },
+        );
+    let splats = doc
+        .splats
+        .current_result_key(SplatsStage::current_key(doc))
+        .filter(|_| doc.splats.result.is_some())
+        .map(|k| k.settings);
+    Some(Box::new(move |ctx| {
+        use crate::pipeline::run_folder::{morph_key, splats_key, views_key, write_stage_record};
+        let (Some(src), Some(tgt)) = (ctx.source, ctx.target) else { return Ok(None) };
+        let read = |p: &Path| std::fs::read(p).map_err(|e| format!("{}: {e}", p.display()));
+        let (src_bytes, tgt_bytes) = (read(&src.path)?, read(&tgt.path)?);
+        // The bytes keyed must be the ones the stages were made from.
+        if sha256_hex(&src_bytes) != src.sha256 || sha256_hex(&tgt_bytes) != tgt.sha256 {
+            return Ok(None);
+        }
+        let write = |stage: &str, key: &str| {
+            let dir = ctx.dir.join(stage);
+            if dir.is_dir() {
+                write_stage_record(&dir, key, 0.0).map_err(|e| format!("{}: {e}", dir.display()))
+            } else {
+                Ok(())
+            }
+        };
+        let vk = views_key(&src_bytes, &tgt_bytes, &views.alignment, weld, &views.settings);
+        write("views", &vk)?;
+        let Some((frames, morpher, multiview)) = morph else { return Ok(None) };
+        let mk = morph_key(&vk, frames, &morpher, &multiview);
+        write("morph", &mk)?;
+        if let Some(settings) = splats {
+            write("splats", &splats_key(&mk, &settings, &ExtractSettings::default()))?;
+        }
+        Ok(None)
+    }))
+}
+
+use super::document::Document;
+use super::jobs::{JobRunner, completion};
+
+impl Document {
+    /// Save the session to `dir` on a worker (quiet: an autosave, no message on success).
+    pub fn save_session(&mut self, jobs: &mut JobRunner<Document>, dir: PathBuf, quiet: bool) {
+        if self.saving_session {
+            return;
+        }
+        let state = self.state.clone();
+        let savers = self.session_savers();
+        self.saving_session = true;
+        self.autosaved = Some((
+            serde_json::to_string(&self.state).unwrap_or_default(),
+            self.flow.result_generation() + (self.morph.generation << 32),
+        ));
+        self.last_autosave = std::time::Instant::now();
+        let started =
+            self.spawn(jobs, if quiet { "Autosaving the session" } else { "Saving the session" }, move |_| {
+                let result = save_session(&dir, &state, savers).map(|f| {
+                    let kept: Vec<&str> = f.stages.keys().map(|k| k.as_str()).collect();
+                    format!(
+                        "{} ({})",
+                        dir.display(),
+                        if kept.is_empty() { "no stage results".to_string() } else { kept.join(", ") }
+                    )
+                });
+                completion(move |doc: &mut Document, _| {
+                    doc.saving_session = false;
+                    match result {
+                        Ok(summary) => {
+                            if !quiet {
+                                doc.info(format!("session saved: {summary}"));
+                            }
+                            doc.session_dir = Some(dir);
+                        }
+                        Err(e) => doc.error(format!("session not saved: {e}")),
+                    }
+                })
+            });
+        if started.is_none() {
+            self.saving_session = false;
+        }
+    }
+
+    /// Autosave every 10 s while a session folder is set and something changed (never while
+    /// a stage that the session holds is running).
+    pub fn autosave(&mut self, jobs: &mut JobRunner<Document>) {
+        let Some(dir) = self.session_dir.clone() else { return };
+        if self.last_autosave.elapsed() < std::time::Duration::from_secs(10)
+            || self.flow.running.is_some()
+            || self.refine.running.is_some()
+            || self.morph.running.is_some()
+            || self.saving_session
+        {
+            return;
+        }
+        let now = (
+            serde_json::to_string(&self.state).unwrap_or_default(),
+            self.flow.result_generation() + (self.morph.generation << 32),
+        );
+        if self.autosaved.as_ref() != Some(&now) {
+            self.save_session(jobs, dir, true);
+        } else {
+            self.last_autosave = std::time::Instant::now();
+        }
+    }
+
+    /// Take what a session held: its state, its stage results (restored once the inputs are
+    /// in), its folder for saving; what could not be restored becomes messages.
+    pub fn adopt_session(&mut self, dir: PathBuf, ls: LoadedSession) {
+        for p in &ls.problems {
+            self.error(format!("session: {p}"));
+        }
+        for n in &ls.notes {
+            self.info(format!("session: {n}"));
+        }
+        self.state = ls.state.clone();
+        let run_folder = ls.run_folder;
+        self.restoring = Some(ls);
+        if run_folder {
+            // A run folder belongs to `srif run` (its stage keys vouch for its files): the app
+            // reads it and saves elsewhere.
+            self.info(format!("run folder {} opened (Save session writes a session folder of its own)", dir.display()));
+            self.session_dir = None;
+        } else {
+            self.info(format!("session {} opened", dir.display()));
+            self.session_dir = Some(dir);
+        }
+    }
+
+    /// Open a session folder: its state, its inputs (loaded anew) and its stage results.
+    pub fn open_session(&mut self, jobs: &mut JobRunner<Document>, dir: PathBuf) {
+        match read_session(&dir) {
+            Ok(ls) => {
+                self.flow = Default::default();
+                self.views = Default::default();
+                self.refine = Default::default();
+                self.morph = Default::default();
+                self.shown_source = None;
+                self.source = None;
+                self.target = None;
+                self.adopt_session(dir, ls);
+                for role in [super::Role::Source, super::Role::Target] {
+                    if let Some(p) = self.path_of(role).cloned() {
+                        self.start_load(jobs, role, p);
+                    }
+                }
+                self.autosaved = Some((serde_json::to_string(&self.state).unwrap_or_default(), 0));
+            }
+            Err(e) => self.error(e),
+        }
+    }
+
+    /// Once both inputs are in, every stage takes its result from the session being restored:
+    /// done if its key still matches, stale otherwise, not run if its files were missing.
+    pub fn restore_when_ready(&mut self, jobs: &mut JobRunner<Document>) {
+        if self.restoring.is_none() || self.source.is_none() || self.target.is_none() {
+            return;
+        }
+        let Some(ls) = self.restoring.take() else { return };
+        use super::stage::Stage;
+        super::stages::views::ViewsStage::session_restore(self, jobs, &ls);
+        super::stages::morph::MorphStage::session_restore(self, jobs, &ls);
+        super::stages::splats::SplatsStage::session_restore(self, jobs, &ls);
+        super::stages::flow::FlowStage::session_restore(self, jobs, &ls);
+        let extra: Vec<_> = self.extra.iter().map(|s| s.restorer()).collect();
+        for restore in extra {
+            restore(self, jobs, &ls);
+        }
+    }
+}
