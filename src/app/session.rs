@@ -220,12 +220,41 @@ pub fn write_json(path: &Path, value: &serde_json::Value) -> Result<(), String> 
         .map_err(|e| format!("{}: {e}", path.display()))
 }
 
+/// What the built-in stages keep in `session.json`, each under its own key: the folder their
+/// files are in (views, morph, splats) or the flow's record. Read once, typed, when the session
+/// is read; a stage added through the slot API reads its own key from [`LoadedSession::value`].
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct StageRecords {
+    pub views: Option<String>,
+    pub morph: Option<String>,
+    pub splats: Option<String>,
+    /// Err: a flow record that does not read, and why.
+    pub flow: Option<Result<FlowRecord, String>>,
+}
+
+impl StageRecords {
+    pub fn read(value: &serde_json::Value) -> StageRecords {
+        let folder = |key: &str| value[key].as_str().map(str::to_string);
+        StageRecords {
+            views: folder("views"),
+            morph: folder("morph"),
+            splats: folder("splats"),
+            flow: match serde_json::from_value::<Option<FlowRecord>>(value["flow"].clone()) {
+                Ok(record) => record.map(Ok),
+                Err(e) => Some(Err(format!("record not valid ({e})"))),
+            },
+        }
+    }
+}
+
 /// A session as read back: its state, its raw file (each stage reads its own record from it
 /// when it is restored), which inputs changed, and what could not be read.
 pub struct LoadedSession {
     pub dir: PathBuf,
     pub state: StudioState,
     pub value: serde_json::Value,
+    /// The built-in stages' records in it.
+    pub records: StageRecords,
     /// Inputs whose file is missing or changed since saving (source, target).
     pub input_changed: [bool; 2],
     /// One line per thing that could not be restored.
@@ -380,7 +409,17 @@ pub fn read_run_folder(dir: &Path) -> Result<LoadedSession, String> {
         };
         value["flow"] = serde_json::to_value(record).map_err(|e| e.to_string())?;
     }
-    Ok(LoadedSession { dir: dir.to_path_buf(), state, value, input_changed, problems, run_folder: true, notes })
+    let records = StageRecords::read(&value);
+    Ok(LoadedSession {
+        dir: dir.to_path_buf(),
+        state,
+        records,
+        value,
+        input_changed,
+        problems,
+        run_folder: true,
+        notes,
+    })
 }
 
 /// Read a session folder, or a `srif run` folder as one ([`read_run_folder`]). Fails only
@@ -433,10 +472,38 @@ pub fn read_session(dir: &Path) -> Result<LoadedSession, String> {
     Ok(LoadedSession {
         dir: dir.to_path_buf(),
         state,
+        records: StageRecords::read(&value),
         value,
         input_changed,
         problems,
         run_folder: false,
         notes: Vec::new(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_built_in_stage_records_read_typed_and_a_broken_one_says_why() {
+        let record = FlowRecord {
+            weights: "flow.safetensors".into(),
+            config: "flow.json".into(),
+            settings: FlowSettings::default(),
+            alignment: Alignment::default(),
+            source_sha256: "a".into(),
+            target_sha256: "b".into(),
+            finished: true,
+            refined: None,
+        };
+        let value = serde_json::json!({ "views": "views", "morph": "morph", "flow": record, "custom": 3 });
+        let r = StageRecords::read(&value);
+        assert_eq!((r.views.as_deref(), r.morph.as_deref(), r.splats.as_deref()), (Some("views"), Some("morph"), None));
+        assert_eq!(r.flow, Some(Ok(record)));
+        let broken = StageRecords::read(&serde_json::json!({ "views": 7, "flow": { "weights": 1 } }));
+        assert_eq!(broken.views, None, "a folder that is not a string is no record");
+        assert!(matches!(&broken.flow, Some(Err(e)) if e.contains("not valid")), "{:?}", broken.flow);
+        assert_eq!(StageRecords::read(&serde_json::json!({})), StageRecords::default());
+    }
 }

@@ -270,12 +270,10 @@ impl Stage for FlowStage {
     /// blocks): done if the inputs, alignment and settings it was trained on still hold, stale
     /// otherwise; the refinement with it when the flow is current.
     fn session_restore(doc: &mut Document, jobs: &mut JobRunner<Document>, session: &LoadedSession) {
-        let record = match serde_json::from_value::<Option<FlowRecord>>(session.value["flow"].clone()) {
-            Ok(Some(r)) => r,
-            Ok(None) => return,
-            Err(e) => {
-                return doc.error(format!("session: flow: record not valid ({e}); the flow stage must be run again"));
-            }
+        let record = match &session.records.flow {
+            Some(Ok(r)) => r.clone(),
+            None => return,
+            Some(Err(e)) => return doc.error(format!("session: flow: {e}; the flow stage must be run again")),
         };
         let weights = match FlowWeights::load(&session.dir.join(&record.weights)) {
             Ok(w) => w,

@@ -104,7 +104,7 @@ impl Stage for MorphStage {
 
     /// Done if the views came back current and the settings match; shown but stale otherwise.
     fn session_restore(doc: &mut Document, _jobs: &mut JobRunner<Document>, session: &LoadedSession) {
-        let Some(rel) = session.value["morph"].as_str() else { return };
+        let Some(rel) = session.records.morph.as_deref() else { return };
         let result = match crate::pipeline::morph::read_morph(&session.dir.join(rel)) {
             Ok(r) => r,
             Err(e) => return doc.error(format!("session: morph: {e}; stage 2 must be run again")),

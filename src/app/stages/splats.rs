@@ -156,7 +156,7 @@ impl Stage for SplatsStage {
         }))
     }
     fn session_restore(doc: &mut Document, _jobs: &mut JobRunner<Document>, session: &LoadedSession) {
-        let Some(rel) = session.value["splats"].as_str() else { return };
+        let Some(rel) = session.records.splats.as_deref() else { return };
         match read_splats(&session.dir.join(rel)) {
             Ok(r) => {
                 doc.splats.data.result = Some(Arc::new(r));

@@ -171,7 +171,7 @@ impl Stage for ViewsStage {
     /// Renders of changed inputs, another alignment or other settings are not reused: the
     /// views are rendered again instead.
     fn session_restore(doc: &mut Document, _jobs: &mut JobRunner<Document>, session: &LoadedSession) {
-        let Some(rel) = session.value["views"].as_str() else { return };
+        let Some(rel) = session.records.views.as_deref() else { return };
         let Some(key) = ViewsStage::current_key(doc) else { return };
         match read_views(&session.dir.join(rel)) {
             Ok((result, alignment)) => {
