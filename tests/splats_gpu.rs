@@ -76,3 +76,67 @@ fn check(ctx: &GpuContext) {
         ctx.adapter_summary()
     );
 }
+
+/// The compositing pass on the device computes what the CPU rasteriser does: colour, alpha,
+/// median depth and the median Gaussian, pixel for pixel, on every backend there is.
+#[test]
+fn the_compute_rasteriser_matches_the_cpu_forward_pass_on_every_backend() {
+    use srif_studio::pipeline::splats::gpu::GpuRasteriser;
+    let mut tried = 0;
+    for backends in [wgpu::Backends::VULKAN, wgpu::Backends::GL, wgpu::Backends::METAL, wgpu::Backends::DX12] {
+        let Ok(ctx) = GpuContext::headless_on(backends) else { continue };
+        let gpu = GpuRasteriser::new(&ctx).expect("the compositing pipeline builds");
+        tried += 1;
+        // Sizes that are not multiples of the tile (partial tiles at the right and bottom), a
+        // scene dense enough to reach the early stop, and an empty one.
+        for (size, count, seed) in [(96u32, 400usize, 31u64), (53, 1500, 32), (40, 0, 33)] {
+            let mut rng = SeededRng::new(seed);
+            let splats: Vec<Splat> = (0..count)
+                .map(|_| Splat {
+                    mean: Vec3::new(rng.uniform(0.5), rng.uniform(0.5), rng.uniform(0.5)),
+                    scale: Vec3::new(
+                        0.02 + 0.05 * rng.next_f32(),
+                        0.02 + 0.05 * rng.next_f32(),
+                        0.01 + 0.03 * rng.next_f32(),
+                    ),
+                    rotation: quat_to_mat(normalize_quat([1.0, rng.uniform(1.0), rng.uniform(1.0), rng.uniform(1.0)])),
+                    opacity: 0.2 + 0.79 * rng.next_f32(),
+                    color: Vec3::new(rng.next_f32(), rng.next_f32(), rng.next_f32()),
+                })
+                .collect();
+            let cam = RasterCamera::from_view(&ViewCamera::fibonacci(9, size, size), size, size);
+            let settings = RasterSettings::default();
+            let cpu = render(&cam, &splats, &settings);
+            let out = gpu.render(&ctx, &cam, &splats, &settings).expect("the device renders");
+            assert_eq!((out.width, out.height, out.color.len()), (size, size, (size * size) as usize));
+            let (mut worst, mut depth_differs, mut covered) = (0.0f32, 0, 0);
+            for i in 0..(size * size) as usize {
+                for c in 0..3 {
+                    worst = worst.max((out.color[i][c] - cpu.color[i][c]).abs());
+                }
+                worst = worst.max((out.alpha[i] - cpu.alpha[i]).abs());
+                // The median is a threshold: a device's exp may put a pixel's crossing one
+                // Gaussian later. Allow a few such pixels, not a pattern.
+                if out.median_depth[i] != cpu.median_depth[i] || out.median_splat[i] != cpu.median_splat[i] {
+                    depth_differs += 1;
+                }
+                if cpu.alpha[i] > 0.5 {
+                    covered += 1;
+                    assert!(out.median_splat[i] < count as u32, "a covered pixel names its median Gaussian");
+                }
+            }
+            println!(
+                "{}: {size}² with {count} Gaussians: worst difference {worst:.2e}, {depth_differs} medians differ, {covered} covered",
+                ctx.adapter_summary()
+            );
+            assert!(worst < 2e-4, "{}: colour or alpha differs by {worst}", ctx.adapter_summary());
+            assert!(depth_differs <= (size * size) as usize / 500, "{depth_differs} medians differ");
+            if count > 0 {
+                assert!(covered > 200, "the scene covers the image ({covered} pixels)");
+            } else {
+                assert!(out.alpha.iter().all(|&a| a == 0.0) && out.median_splat.iter().all(|&m| m == u32::MAX));
+            }
+        }
+    }
+    assert!(tried > 0, "no adapter on any backend");
+}

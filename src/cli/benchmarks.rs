@@ -490,6 +490,31 @@ pub fn splats(quick: bool) -> anyhow::Result<()> {
         model.len(),
         f + b
     );
+    // The forward pass with its compositing on the device (issue #29): binning and the sort on
+    // the CPU, the per-pixel loop as a compute shader. On lavapipe the "device" is these cores.
+    let device = srif_studio::pipeline::splats::gpu::GpuRasteriser::new(&gpu)?;
+    for size in [128u32, 256] {
+        let cam = srif_studio::pipeline::splats::raster::RasterCamera::from_view(&morph.views[0].camera, size, size);
+        let (mut cpu_ms, mut bin_ms, mut device_ms) = (Vec::new(), Vec::new(), Vec::new());
+        for _ in 0..reps.min(10) {
+            let t = std::time::Instant::now();
+            let _ = render(&cam, &splats, &raster);
+            cpu_ms.push(t.elapsed().as_secs_f64());
+            let t = std::time::Instant::now();
+            let _ = srif_studio::pipeline::splats::raster::composite_inputs(&cam, &splats, &raster);
+            bin_ms.push(t.elapsed().as_secs_f64());
+            let t = std::time::Instant::now();
+            device.render(&gpu, &cam, &splats, &raster)?;
+            device_ms.push(t.elapsed().as_secs_f64());
+        }
+        let (c, bn, d) = (median(&mut cpu_ms), median(&mut bin_ms), median(&mut device_ms));
+        println!(
+            "forward at {size}², {} Gaussians: CPU {c:.1} ms; compositing on {}: {d:.1} ms (binning and sort on the CPU {bn:.1} ms of it): {:.2}x",
+            model.len(),
+            gpu.adapter_summary(),
+            c / d.max(1e-9)
+        );
+    }
     let (result, seconds) = time(|| {
         srif_studio::pipeline::splats::run_splats(
             &morph,

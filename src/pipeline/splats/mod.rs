@@ -9,6 +9,7 @@
 //! point counts, timings; written last, so a folder with a report is complete).
 
 pub mod extract;
+pub mod gpu;
 pub mod io;
 pub mod loss;
 pub mod model;

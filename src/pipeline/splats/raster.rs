@@ -117,6 +117,8 @@ pub struct RenderOutput {
     pub alpha: Vec<f32>,
     /// Camera z of the Gaussian at which transmittance first fell below ½ (0: never).
     pub median_depth: Vec<f32>,
+    /// Index (into the rendered splats) of that Gaussian; `u32::MAX` where there is none.
+    pub median_splat: Vec<u32>,
     final_t: Vec<f32>,
     /// Per pixel: how many entries of its tile's list it went through.
     last: Vec<u32>,
@@ -274,8 +276,9 @@ fn packed_power(p: &Packed, px: f32, py: f32) -> (f32, f32, f32) {
     (-0.5 * (p.a * dx * dx + p.c * dy * dy) - p.b * dx * dy, dx, dy)
 }
 
-/// Render `splats` from `cam`.
-pub fn render(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -> RenderOutput {
+/// Project every Gaussian and list, per 16×16 tile, the ones whose footprint touches it,
+/// nearest first (ties by index, so the order is the same on every run and device).
+fn bin(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -> (Vec<Option<Projected>>, Vec<Vec<u32>>) {
     let projected: Vec<Option<Projected>> = splats.par_iter().map(|s| project(cam, s, settings)).collect();
     let tiles_x = cam.width.div_ceil(TILE);
     let tiles_y = cam.height.div_ceil(TILE);
@@ -295,9 +298,59 @@ pub fn render(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -
             list.into_iter().map(|(_, i)| i).collect()
         })
         .collect();
+    (projected, tile_lists)
+}
+
+/// One Gaussian as a compositing pass on another device reads it, twelve 32-bit words: centre
+/// (x, y), conic (a, b, c), opacity, the power below which it is skipped, camera depth, colour
+/// (r, g, b) and its index among the splats (as bits).
+pub type CompositeEntry = [u32; 12];
+
+/// What compositing needs, every tile's Gaussians nearest first: tile t's entries are
+/// `entries[tile_start[t]..tile_start[t + 1]]`, tiles row-major, `tiles_x` to a row.
+pub struct CompositeInputs {
+    pub tiles_x: u32,
+    pub tiles_y: u32,
+    pub tile_start: Vec<u32>,
+    pub entries: Vec<CompositeEntry>,
+}
+
+/// The forward pass up to compositing, as [`render`] does it (projection, the low-pass, culling,
+/// binning, the depth sort, the alpha floor), flattened for a compositing pass elsewhere.
+pub fn composite_inputs(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -> CompositeInputs {
+    let (projected, tile_lists) = bin(cam, splats, settings);
+    let mut tile_start = Vec::with_capacity(tile_lists.len() + 1);
+    let mut entries = Vec::new();
+    for list in &tile_lists {
+        tile_start.push(entries.len() as u32);
+        for (&gi, p) in list.iter().zip(pack(list, &projected, splats, settings)) {
+            let Some(p) = p else { continue };
+            // A device may not carry an infinity through a buffer: "never skipped" is a power
+            // no Gaussian reaches.
+            let power_min = if p.power_min.is_finite() { p.power_min } else { -1e30 };
+            let words = [p.cx, p.cy, p.a, p.b, p.c, p.opacity, power_min, p.depth, p.color.x, p.color.y, p.color.z];
+            let mut entry = [0u32; 12];
+            for (e, w) in entry.iter_mut().zip(words) {
+                *e = w.to_bits();
+            }
+            entry[11] = gi;
+            entries.push(entry);
+        }
+    }
+    tile_start.push(entries.len() as u32);
+    CompositeInputs { tiles_x: cam.width.div_ceil(TILE), tiles_y: cam.height.div_ceil(TILE), tile_start, entries }
+}
+
+/// Render `splats` from `cam`.
+pub fn render(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -> RenderOutput {
+    let (projected, tile_lists) = bin(cam, splats, settings);
+    let tiles_x = cam.width.div_ceil(TILE);
     let (w, h) = (cam.width as usize, cam.height as usize);
+    /// One pixel: its index, colour, final transmittance, (median depth, median Gaussian) and
+    /// how many of its tile's entries it walked.
+    type PixelOut = (usize, [f32; 3], f32, (f32, u32), u32);
     struct TileOut {
-        pixels: Vec<(usize, [f32; 3], f32, f32, u32)>,
+        pixels: Vec<PixelOut>,
     }
     let per_tile: Vec<TileOut> = tile_lists
         .par_iter()
@@ -311,7 +364,7 @@ pub fn render(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -
                     let (px, py) = (x as f32 + 0.5, y as f32 + 0.5);
                     let mut t = 1.0f32;
                     let mut c = [0.0f32; 3];
-                    let mut median = 0.0f32;
+                    let mut median = (0.0f32, u32::MAX);
                     let mut last = 0u32;
                     for (k, p) in packed.iter().enumerate() {
                         let Some(p) = p else { continue };
@@ -329,7 +382,7 @@ pub fn render(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -
                         c[1] += weight * p.color.y;
                         c[2] += weight * p.color.z;
                         if t >= 0.5 && next_t < 0.5 {
-                            median = p.depth;
+                            median = (p.depth, list[k]);
                         }
                         t = next_t;
                         last = k as u32 + 1;
@@ -346,6 +399,7 @@ pub fn render(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -
         color: vec![[0.0; 3]; w * h],
         alpha: vec![0.0; w * h],
         median_depth: vec![0.0; w * h],
+        median_splat: vec![u32::MAX; w * h],
         final_t: vec![1.0; w * h],
         last: vec![0; w * h],
         tile_lists,
@@ -356,7 +410,7 @@ pub fn render(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -
             out.color[i] = c;
             out.alpha[i] = 1.0 - t;
             out.final_t[i] = t;
-            out.median_depth[i] = m;
+            (out.median_depth[i], out.median_splat[i]) = m;
             out.last[i] = last;
         }
     }

@@ -1,0 +1,80 @@
+// Front-to-back compositing of binned, depth-sorted Gaussians: the per-pixel loop of
+// `pipeline/splats/raster.rs::render`, one workgroup of 16x16 invocations per 16x16 tile.
+// Projection, binning and the sort happen before (`raster::composite_inputs`); the same
+// constants, the same skip and stop rules and the same median rule keep the two in step.
+
+struct Entry {
+    cx: f32,
+    cy: f32,
+    a: f32,
+    b: f32,
+    c: f32,
+    opacity: f32,
+    // Below this power the Gaussian's alpha is under the floor: skipped.
+    power_min: f32,
+    depth: f32,
+    r: f32,
+    g: f32,
+    bl: f32,
+    index: u32,
+}
+
+struct Dims {
+    width: u32,
+    height: u32,
+    tiles_x: u32,
+    pad: u32,
+}
+
+@group(0) @binding(0) var<storage, read> entries: array<Entry>;
+@group(0) @binding(1) var<storage, read> tile_start: array<u32>;
+// Per pixel: r, g, b, final transmittance.
+@group(0) @binding(2) var<storage, read_write> color_t: array<vec4<f32>>;
+// Per pixel: the median depth's bits (0.0: never reached) and the median Gaussian's index
+// (u32 max: none), as integers so that nothing is changed on the way back.
+@group(0) @binding(3) var<storage, read_write> median: array<vec2<u32>>;
+@group(0) @binding(4) var<uniform> dims: Dims;
+
+// Composited alpha never exceeds this (the backward pass divides by 1 - alpha).
+const ALPHA_MAX: f32 = 0.99;
+// A pixel stops when its transmittance would fall below this.
+const T_MIN: f32 = 1e-4;
+
+@compute @workgroup_size(16, 16)
+fn composite(@builtin(workgroup_id) tile: vec3<u32>, @builtin(local_invocation_id) local: vec3<u32>) {
+    let x = tile.x * 16u + local.x;
+    let y = tile.y * 16u + local.y;
+    if x >= dims.width || y >= dims.height {
+        return;
+    }
+    let t_index = tile.y * dims.tiles_x + tile.x;
+    let px = f32(x) + 0.5;
+    let py = f32(y) + 0.5;
+    var t = 1.0;
+    var c = vec3<f32>(0.0);
+    var median_depth = 0.0;
+    var median_index = 0xffffffffu;
+    for (var k = tile_start[t_index]; k < tile_start[t_index + 1u]; k = k + 1u) {
+        let e = entries[k];
+        let dx = px - e.cx;
+        let dy = py - e.cy;
+        let power = -0.5 * (e.a * dx * dx + e.c * dy * dy) - e.b * dx * dy;
+        if power > 0.0 || power < e.power_min {
+            continue;
+        }
+        let alpha = min(e.opacity * exp(power), ALPHA_MAX);
+        let next_t = t * (1.0 - alpha);
+        if next_t < T_MIN {
+            break;
+        }
+        c = c + alpha * t * vec3<f32>(e.r, e.g, e.bl);
+        if t >= 0.5 && next_t < 0.5 {
+            median_depth = e.depth;
+            median_index = e.index;
+        }
+        t = next_t;
+    }
+    let i = y * dims.width + x;
+    color_t[i] = vec4<f32>(c, t);
+    median[i] = vec2<u32>(bitcast<u32>(median_depth), median_index);
+}

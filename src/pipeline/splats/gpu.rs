@@ -1,0 +1,194 @@
+//! The splat rasteriser's forward pass on a wgpu device (issue #29, first part): projection,
+//! binning and the per-tile depth sort stay on the CPU, exactly as [`raster::render`] does
+//! them ([`raster::composite_inputs`]); the per-pixel compositing, which is most of a render's
+//! work, runs as a compute shader (`shaders/splat_composite.wgsl`, one workgroup per tile).
+//! The CPU rasteriser stays the reference: the tests hold this one to it on lavapipe.
+
+use super::raster::{self, RasterCamera, RasterSettings, Splat};
+use crate::render::{GpuContext, RenderError, gpu_scope};
+use wgpu::util::DeviceExt;
+
+/// A render as the compositing pass returns it.
+pub struct GpuRender {
+    pub width: u32,
+    pub height: u32,
+    pub color: Vec<[f32; 3]>,
+    /// 1 - final transmittance.
+    pub alpha: Vec<f32>,
+    /// Camera z of the Gaussian at which transmittance first fell below ½ (0: never).
+    pub median_depth: Vec<f32>,
+    /// That Gaussian's index among the splats (`u32::MAX`: none).
+    pub median_splat: Vec<u32>,
+}
+
+/// The compositing pipeline, made once per device.
+pub struct GpuRasteriser {
+    pipeline: wgpu::ComputePipeline,
+    layout: wgpu::BindGroupLayout,
+}
+
+fn storage(binding: u32, read_only: bool) -> wgpu::BindGroupLayoutEntry {
+    wgpu::BindGroupLayoutEntry {
+        binding,
+        visibility: wgpu::ShaderStages::COMPUTE,
+        ty: wgpu::BindingType::Buffer {
+            ty: wgpu::BufferBindingType::Storage { read_only },
+            has_dynamic_offset: false,
+            min_binding_size: None,
+        },
+        count: None,
+    }
+}
+
+impl GpuRasteriser {
+    pub fn new(ctx: &GpuContext) -> Result<GpuRasteriser, RenderError> {
+        gpu_scope(ctx, || {
+            let device = &ctx.device;
+            let shader = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+                label: Some("splat_composite.wgsl"),
+                source: wgpu::ShaderSource::Wgsl(include_str!("../../../shaders/splat_composite.wgsl").into()),
+            });
+            let uniform = wgpu::BindGroupLayoutEntry {
+                binding: 4,
+                visibility: wgpu::ShaderStages::COMPUTE,
+                ty: wgpu::BindingType::Buffer {
+                    ty: wgpu::BufferBindingType::Uniform,
+                    has_dynamic_offset: false,
+                    min_binding_size: None,
+                },
+                count: None,
+            };
+            let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+                label: Some("splat composite"),
+                entries: &[storage(0, true), storage(1, true), storage(2, false), storage(3, false), uniform],
+            });
+            let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+                label: Some("splat composite"),
+                bind_group_layouts: &[Some(&layout)],
+                immediate_size: 0,
+            });
+            let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                label: Some("splat composite"),
+                layout: Some(&pipeline_layout),
+                module: &shader,
+                entry_point: Some("composite"),
+                compilation_options: Default::default(),
+                cache: None,
+            });
+            Ok(GpuRasteriser { pipeline, layout })
+        })
+    }
+
+    /// Render `splats` from `cam` (what [`raster::render`] computes for the forward pass).
+    pub fn render(
+        &self,
+        ctx: &GpuContext,
+        cam: &RasterCamera,
+        splats: &[Splat],
+        settings: &RasterSettings,
+    ) -> Result<GpuRender, RenderError> {
+        let inputs = raster::composite_inputs(cam, splats, settings);
+        let pixels = cam.width as u64 * cam.height as u64;
+        let limits = ctx.device.limits();
+        let entries_bytes = (inputs.entries.len().max(1) * std::mem::size_of::<raster::CompositeEntry>()) as u64;
+        let largest = entries_bytes.max(pixels * 16);
+        if largest > limits.max_storage_buffer_binding_size || largest > limits.max_buffer_size {
+            return Err(RenderError::Gpu(format!(
+                "a {}x{} splat render with {} tile entries needs a {largest}-byte buffer; this device allows {}",
+                cam.width,
+                cam.height,
+                inputs.entries.len(),
+                limits.max_storage_buffer_binding_size
+            )));
+        }
+        gpu_scope(ctx, || {
+            let device = &ctx.device;
+            // An empty buffer cannot be bound: one unused entry stands in for none.
+            let entries: &[raster::CompositeEntry] =
+                if inputs.entries.is_empty() { &[[0u32; 12]] } else { &inputs.entries };
+            let entry_buffer = device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some("splat entries"),
+                contents: bytemuck::cast_slice(entries),
+                usage: wgpu::BufferUsages::STORAGE,
+            });
+            let start_buffer = device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some("tile starts"),
+                contents: bytemuck::cast_slice(&inputs.tile_start),
+                usage: wgpu::BufferUsages::STORAGE,
+            });
+            let dims = [cam.width, cam.height, inputs.tiles_x, 0];
+            let dims_buffer = device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some("composite dims"),
+                contents: bytemuck::cast_slice(&dims),
+                usage: wgpu::BufferUsages::UNIFORM,
+            });
+            let output = |label, size| {
+                device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some(label),
+                    size,
+                    usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
+                    mapped_at_creation: false,
+                })
+            };
+            let color_t = output("colour and transmittance", pixels * 16);
+            let median = output("median", pixels * 8);
+            let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some("splat composite"),
+                layout: &self.layout,
+                entries: &[
+                    wgpu::BindGroupEntry { binding: 0, resource: entry_buffer.as_entire_binding() },
+                    wgpu::BindGroupEntry { binding: 1, resource: start_buffer.as_entire_binding() },
+                    wgpu::BindGroupEntry { binding: 2, resource: color_t.as_entire_binding() },
+                    wgpu::BindGroupEntry { binding: 3, resource: median.as_entire_binding() },
+                    wgpu::BindGroupEntry { binding: 4, resource: dims_buffer.as_entire_binding() },
+                ],
+            });
+            let mut encoder =
+                device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("splat composite") });
+            {
+                let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: Some("splat composite"),
+                    timestamp_writes: None,
+                });
+                pass.set_pipeline(&self.pipeline);
+                pass.set_bind_group(0, &bind_group, &[]);
+                pass.dispatch_workgroups(inputs.tiles_x, inputs.tiles_y, 1);
+            }
+            ctx.queue.submit([encoder.finish()]);
+            let color_t: Vec<f32> = bytemuck::cast_slice(&read_buffer(ctx, &color_t, pixels * 16)?).to_vec();
+            let median: Vec<u32> = bytemuck::cast_slice(&read_buffer(ctx, &median, pixels * 8)?).to_vec();
+            Ok(GpuRender {
+                width: cam.width,
+                height: cam.height,
+                color: color_t.chunks_exact(4).map(|p| [p[0], p[1], p[2]]).collect(),
+                alpha: color_t.chunks_exact(4).map(|p| 1.0 - p[3]).collect(),
+                median_depth: median.chunks_exact(2).map(|m| f32::from_bits(m[0])).collect(),
+                median_splat: median.chunks_exact(2).map(|m| m[1]).collect(),
+            })
+        })
+    }
+}
+
+/// A storage buffer's bytes, copied to a mappable one and read back.
+fn read_buffer(ctx: &GpuContext, buffer: &wgpu::Buffer, size: u64) -> Result<Vec<u8>, RenderError> {
+    let staging = ctx.device.create_buffer(&wgpu::BufferDescriptor {
+        label: Some("splat readback"),
+        size,
+        usage: wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::MAP_READ,
+        mapped_at_creation: false,
+    });
+    let mut encoder = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("readback") });
+    encoder.copy_buffer_to_buffer(buffer, 0, &staging, 0, size);
+    ctx.queue.submit([encoder.finish()]);
+    let (tx, rx) = std::sync::mpsc::channel();
+    staging.slice(..).map_async(wgpu::MapMode::Read, move |r| {
+        let _ = tx.send(r);
+    });
+    ctx.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| RenderError::Readback(e.to_string()))?;
+    rx.recv().map_err(|e| RenderError::Readback(e.to_string()))?.map_err(|e| RenderError::Readback(e.to_string()))?;
+    let data = staging.get_mapped_range(..).map_err(|e| RenderError::Readback(e.to_string()))?;
+    let out = data.to_vec();
+    drop(data);
+    staging.unmap();
+    Ok(out)
+}
