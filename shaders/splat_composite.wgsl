@@ -30,9 +30,10 @@ struct Dims {
 @group(0) @binding(1) var<storage, read> tile_start: array<u32>;
 // Per pixel: r, g, b, final transmittance.
 @group(0) @binding(2) var<storage, read_write> color_t: array<vec4<f32>>;
-// Per pixel: the median depth's bits (0.0: never reached) and the median Gaussian's index
-// (u32 max: none), as integers so that nothing is changed on the way back.
-@group(0) @binding(3) var<storage, read_write> median: array<vec2<u32>>;
+// Per pixel: the median depth's bits (0.0: never reached), the median Gaussian's index (u32
+// max: none) and how many of the tile's entries the pixel walked (what the backward pass walks
+// back), as integers so that nothing is changed on the way back.
+@group(0) @binding(3) var<storage, read_write> median: array<vec4<u32>>;
 @group(0) @binding(4) var<uniform> dims: Dims;
 
 // Composited alpha never exceeds this (the backward pass divides by 1 - alpha).
@@ -54,7 +55,9 @@ fn composite(@builtin(workgroup_id) tile: vec3<u32>, @builtin(local_invocation_i
     var c = vec3<f32>(0.0);
     var median_depth = 0.0;
     var median_index = 0xffffffffu;
-    for (var k = tile_start[t_index]; k < tile_start[t_index + 1u]; k = k + 1u) {
+    var last = 0u;
+    let start = tile_start[t_index];
+    for (var k = start; k < tile_start[t_index + 1u]; k = k + 1u) {
         let e = entries[k];
         let dx = px - e.cx;
         let dy = py - e.cy;
@@ -73,8 +76,9 @@ fn composite(@builtin(workgroup_id) tile: vec3<u32>, @builtin(local_invocation_i
             median_index = e.index;
         }
         t = next_t;
+        last = k - start + 1u;
     }
     let i = y * dims.width + x;
     color_t[i] = vec4<f32>(c, t);
-    median[i] = vec2<u32>(bitcast<u32>(median_depth), median_index);
+    median[i] = vec4<u32>(bitcast<u32>(median_depth), median_index, last, 0u);
 }

@@ -443,4 +443,16 @@ fn splat_behaviour_flags_reach_the_fit_and_are_recorded() {
     let model = load_model(&old.join("splats/model.safetensors")).expect("model");
     assert_eq!(model.net.anchor_time, None);
     assert!(model.f_dc_rate.is_some());
+
+    // The fit on the wgpu device (lavapipe here) and the flattening term are recorded too; the
+    // CPU fit says it was the CPU.
+    let report = |out: &Path| srif_studio::pipeline::splats::SplatReport::read(&out.join("splats")).expect("report");
+    assert_eq!(report(&default).device, "cpu");
+    assert_eq!(report(&default).settings.flatten, 0.0);
+    let on_device = dir.path().join("device");
+    run_with(&on_device, &["--device", "gpu", "--flatten", "0.5"]);
+    let r = report(&on_device);
+    assert!(r.device != "cpu" && r.device.contains('('), "{}", r.device);
+    assert_eq!(r.settings.flatten, 0.5);
+    assert!(r.psnr_mean > 5.0, "the device fit reproduces its frames somewhat ({} dB)", r.psnr_mean);
 }

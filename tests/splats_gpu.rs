@@ -140,3 +140,164 @@ fn the_compute_rasteriser_matches_the_cpu_forward_pass_on_every_backend() {
     }
     assert!(tried > 0, "no adapter on any backend");
 }
+
+/// The backward pass with its per-pixel walk on the device gives every Gaussian the gradient
+/// the CPU rasteriser gives it (mean, scale, rotation, opacity, colour, screen position).
+#[test]
+fn the_compute_backward_pass_matches_the_cpu_gradients_on_every_backend() {
+    use srif_studio::pipeline::splats::gpu::GpuRasteriser;
+    use srif_studio::pipeline::splats::raster::backward;
+    let mut tried = 0;
+    for backends in [wgpu::Backends::VULKAN, wgpu::Backends::GL, wgpu::Backends::METAL, wgpu::Backends::DX12] {
+        let Ok(ctx) = GpuContext::headless_on(backends) else { continue };
+        let gpu = GpuRasteriser::new(&ctx).expect("the pipelines build");
+        tried += 1;
+        for (size, count, seed) in [(48u32, 300usize, 41u64), (37, 800, 42)] {
+            let mut rng = SeededRng::new(seed);
+            let splats: Vec<Splat> = (0..count)
+                .map(|_| Splat {
+                    mean: Vec3::new(rng.uniform(0.5), rng.uniform(0.5), rng.uniform(0.5)),
+                    scale: Vec3::new(
+                        0.02 + 0.05 * rng.next_f32(),
+                        0.02 + 0.05 * rng.next_f32(),
+                        0.01 + 0.03 * rng.next_f32(),
+                    ),
+                    rotation: quat_to_mat(normalize_quat([1.0, rng.uniform(1.0), rng.uniform(1.0), rng.uniform(1.0)])),
+                    opacity: 0.2 + 0.79 * rng.next_f32(),
+                    color: Vec3::new(rng.next_f32(), rng.next_f32(), rng.next_f32()),
+                })
+                .collect();
+            let cam = RasterCamera::from_view(&ViewCamera::fibonacci(4, size, size), size, size);
+            let settings = RasterSettings::default();
+            let n = (size * size) as usize;
+            let d_color: Vec<[f32; 3]> =
+                (0..n).map(|_| [rng.uniform(1.0), rng.uniform(1.0), rng.uniform(1.0)]).collect();
+            let d_alpha: Vec<f32> = (0..n).map(|_| rng.uniform(1.0)).collect();
+            let cpu_out = render(&cam, &splats, &settings);
+            let cpu = backward(&cam, &splats, &settings, &cpu_out, &d_color, &d_alpha);
+            let out = gpu.render(&ctx, &cam, &splats, &settings).expect("forward");
+            let dev = gpu.backward(&ctx, &cam, &splats, &settings, &out, &d_color, &d_alpha).expect("backward");
+            assert_eq!(dev.len(), cpu.len());
+            // Sums in another order: compare against each quantity's own scale.
+            let flat = |g: &srif_studio::pipeline::splats::raster::SplatGrad| {
+                let mut v = vec![g.opacity, g.screen[0], g.screen[1]];
+                v.extend(g.mean.to_array());
+                v.extend(g.scale.to_array());
+                v.extend(g.color.to_array());
+                v.extend(g.rotation.to_cols_array());
+                v
+            };
+            let (mut worst, mut scale, mut nonzero) = (0.0f32, 0.0f32, 0);
+            for (c, d) in cpu.iter().zip(&dev) {
+                let (c, d) = (flat(c), flat(d));
+                if c.iter().any(|v| *v != 0.0) {
+                    nonzero += 1;
+                }
+                for (a, b) in c.iter().zip(&d) {
+                    worst = worst.max((a - b).abs());
+                    scale = scale.max(a.abs());
+                }
+            }
+            println!(
+                "{}: {size}² with {count} Gaussians: worst gradient difference {worst:.2e} of a largest {scale:.2e}, {nonzero} Gaussians with a gradient",
+                ctx.adapter_summary()
+            );
+            assert!(nonzero > count / 4, "most Gaussians get a gradient ({nonzero})");
+            assert!(
+                worst <= 1e-4 * scale.max(1.0),
+                "{}: gradients differ by {worst} (scale {scale})",
+                ctx.adapter_summary()
+            );
+        }
+        // Gradients of another size than the render are refused, not read out of bounds.
+        let cam = RasterCamera::from_view(&ViewCamera::fibonacci(4, 16, 16), 16, 16);
+        let out = gpu.render(&ctx, &cam, &[], &RasterSettings::default()).expect("forward");
+        assert!(gpu.backward(&ctx, &cam, &[], &RasterSettings::default(), &out, &[[0.0; 3]; 3], &[0.0; 3]).is_err());
+    }
+    assert!(tried > 0, "no adapter on any backend");
+}
+
+/// A fit that rasterises on the device follows the CPU fit step for step (a short one: rounding
+/// differences grow with every Adam step), and `auto` keeps to the CPU on a software adapter.
+#[test]
+fn a_fit_on_the_device_follows_the_cpu_fit_and_auto_keeps_to_the_cpu_on_lavapipe() {
+    use srif_studio::pipeline::splats::loss::Planes;
+    use srif_studio::pipeline::splats::train::{
+        DeviceChoice, FitDevice, FitTargets, SplatSettings, fit_on, init_model,
+    };
+    let Ok(ctx) = GpuContext::headless() else {
+        assert!(std::env::var_os("SRIF_REQUIRE_GPU").is_none(), "no adapter");
+        return;
+    };
+    // Auto takes the GPU only where the adapter is a real one.
+    let auto = DeviceChoice::Auto.resolve(|| Ok(ctx.clone())).expect("auto");
+    let software = ctx.adapter_info.device_type == wgpu::DeviceType::Cpu;
+    assert_eq!(matches!(auto, FitDevice::Cpu), software, "auto on {}", ctx.adapter_summary());
+    let failing = || Err(srif_studio::render::RenderError::Device("no adapter here".into()));
+    assert!(matches!(DeviceChoice::Auto.resolve(failing), Ok(FitDevice::Cpu)), "auto without an adapter: the CPU");
+    let err = DeviceChoice::Gpu.resolve(failing).err().expect("gpu without an adapter is refused").to_string();
+    assert!(err.contains("no adapter here"), "{err}");
+    let device = DeviceChoice::Gpu.resolve(|| Ok(ctx.clone())).expect("gpu");
+    assert!(device.describe().contains("llvmpipe") || !software);
+
+    // The frames: 150 coloured Gaussians seen by four cameras at 32².
+    let mut rng = SeededRng::new(8);
+    let truth: Vec<Splat> = (0..150)
+        .map(|_| Splat {
+            mean: Vec3::new(rng.uniform(0.5), rng.uniform(0.5), rng.uniform(0.2)),
+            scale: Vec3::splat(0.04),
+            rotation: glam::Mat3::IDENTITY,
+            opacity: 0.9,
+            color: Vec3::new(rng.next_f32(), rng.next_f32(), rng.next_f32()),
+        })
+        .collect();
+    let size = 32;
+    let cameras: Vec<RasterCamera> = [0usize, 5, 9, 14]
+        .iter()
+        .map(|&i| RasterCamera::from_view(&ViewCamera::fibonacci(i, size, size), size, size))
+        .collect();
+    let (mut images, mut masks) = (Vec::new(), Vec::new());
+    for cam in &cameras {
+        let out = render(cam, &truth, &RasterSettings::default());
+        let image = Planes::from_rgb(size as usize, size as usize, &out.color);
+        let mask: Vec<f32> = out.alpha.iter().map(|&a| if a > 0.5 { 1.0 } else { 0.0 }).collect();
+        images.push(vec![image.clone(), image]);
+        masks.push(vec![mask.clone(), mask]);
+    }
+    let targets = FitTargets { cameras, images, masks, times: vec![0.0, 1.0] };
+    let start: Vec<Vec3> = truth.iter().step_by(2).map(|s| s.mean).collect();
+    let settings = SplatSettings {
+        iterations: 30,
+        warmup: 10,
+        gaussians: start.len(),
+        nodes: 8,
+        size,
+        hidden: 16,
+        depth: 1,
+        snapshot_every: 0,
+        prune_every: 0,
+        ..Default::default()
+    };
+    let never = std::sync::atomic::AtomicBool::new(false);
+    let run = |device: &FitDevice| {
+        let model = init_model(&start, &targets, &settings).expect("init");
+        fit_on(model, &targets, &settings, device, &mut |_, _| {}, &never).expect("fit")
+    };
+    let cpu = run(&FitDevice::Cpu);
+    let dev = run(&device);
+    assert_eq!(cpu.history.len(), dev.history.len());
+    for (a, b) in cpu.history.iter().zip(&dev.history) {
+        assert!(
+            (a.loss - b.loss).abs() <= 1e-3 * a.loss.abs().max(1e-3),
+            "iteration {}: loss {} vs {}",
+            a.iteration,
+            a.loss,
+            b.loss
+        );
+    }
+    let worst = cpu.model.means.iter().zip(&dev.model.means).map(|(a, b)| a.distance(*b)).fold(0.0f32, f32::max);
+    println!("{}: the fits' means differ by at most {worst:.2e}", ctx.adapter_summary());
+    assert!(worst < 1e-3, "the device fit went elsewhere: {worst}");
+    let moved = cpu.model.means.iter().zip(&start).map(|(a, b)| a.distance(*b)).fold(0.0f32, f32::max);
+    assert!(moved > 10.0 * worst, "the fit moved the Gaussians ({moved}) more than the devices differ ({worst})");
+}

@@ -490,29 +490,38 @@ pub fn splats(quick: bool) -> anyhow::Result<()> {
         model.len(),
         f + b
     );
-    // The forward pass with its compositing on the device (issue #29): binning and the sort on
-    // the CPU, the per-pixel loop as a compute shader. On lavapipe the "device" is these cores.
+    // The rasteriser on the device (issue #29): binning and the sort on the CPU, the per-pixel
+    // loops forward and backward as compute shaders. On lavapipe the "device" is these cores.
     let device = srif_studio::pipeline::splats::gpu::GpuRasteriser::new(&gpu)?;
     for size in [128u32, 256] {
         let cam = srif_studio::pipeline::splats::raster::RasterCamera::from_view(&morph.views[0].camera, size, size);
-        let (mut cpu_ms, mut bin_ms, mut device_ms) = (Vec::new(), Vec::new(), Vec::new());
+        let n = (size * size) as usize;
+        let (d_color, d_alpha) = (vec![[1e-3f32; 3]; n], vec![1e-3f32; n]);
+        let (mut cpu_f, mut cpu_b, mut bin_ms, mut dev_f, mut dev_b) = (vec![], vec![], vec![], vec![], vec![]);
         for _ in 0..reps.min(10) {
             let t = std::time::Instant::now();
-            let _ = render(&cam, &splats, &raster);
-            cpu_ms.push(t.elapsed().as_secs_f64());
+            let out = render(&cam, &splats, &raster);
+            cpu_f.push(t.elapsed().as_secs_f64());
+            let t = std::time::Instant::now();
+            let _ = backward(&cam, &splats, &raster, &out, &d_color, &d_alpha);
+            cpu_b.push(t.elapsed().as_secs_f64());
             let t = std::time::Instant::now();
             let _ = srif_studio::pipeline::splats::raster::composite_inputs(&cam, &splats, &raster);
             bin_ms.push(t.elapsed().as_secs_f64());
             let t = std::time::Instant::now();
-            device.render(&gpu, &cam, &splats, &raster)?;
-            device_ms.push(t.elapsed().as_secs_f64());
+            let out = device.render(&gpu, &cam, &splats, &raster)?;
+            dev_f.push(t.elapsed().as_secs_f64());
+            let t = std::time::Instant::now();
+            device.backward(&gpu, &cam, &splats, &raster, &out, &d_color, &d_alpha)?;
+            dev_b.push(t.elapsed().as_secs_f64());
         }
-        let (c, bn, d) = (median(&mut cpu_ms), median(&mut bin_ms), median(&mut device_ms));
+        let (cf, cb, bn) = (median(&mut cpu_f), median(&mut cpu_b), median(&mut bin_ms));
+        let (df, db) = (median(&mut dev_f), median(&mut dev_b));
         println!(
-            "forward at {size}², {} Gaussians: CPU {c:.1} ms; compositing on {}: {d:.1} ms (binning and sort on the CPU {bn:.1} ms of it): {:.2}x",
+            "rasteriser at {size}², {} Gaussians: CPU {cf:.1} + {cb:.1} ms; on {}: {df:.1} + {db:.1} ms (forward + backward; binning and the sort on the CPU {bn:.1} ms of the forward): {:.2}x",
             model.len(),
             gpu.adapter_summary(),
-            c / d.max(1e-9)
+            (cf + cb) / (df + db).max(1e-9)
         );
     }
     let (result, seconds) = time(|| {

@@ -14,7 +14,7 @@ use srif_studio::pipeline::refine::RefineSettings;
 use srif_studio::pipeline::run_folder::runner::{MorpherSpec, RunEvent, RunPlan, run_pipeline};
 use srif_studio::pipeline::run_folder::{RUN_REPORT, RunReport, RunSettings, read_stage_record};
 use srif_studio::pipeline::splats::extract::ExtractSettings;
-use srif_studio::pipeline::splats::train::SplatSettings;
+use srif_studio::pipeline::splats::train::{DeviceChoice, SplatSettings};
 use srif_studio::pipeline::views::ViewsSettings;
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
@@ -89,6 +89,10 @@ pub struct RunArgs {
     /// Redo every stage even when its folder is up to date.
     #[arg(long)]
     pub force: bool,
+    /// Where the splat fit rasterises: cpu (the reference), gpu (wgpu compute shaders on any
+    /// adapter) or auto (the GPU when the adapter is not a software one).
+    #[arg(long, value_enum, default_value_t = DeviceChoice::default())]
+    pub device: DeviceChoice,
     #[command(flatten)]
     pub inputs: InputArgs,
 }
@@ -231,6 +235,7 @@ fn resolve(args: &RunArgs) -> Result<RunPlan> {
         warp_landmarks: args.warp_landmarks,
         warp_min_iou: args.warp_min_iou,
         force: args.force,
+        device: args.device,
     })
 }
 

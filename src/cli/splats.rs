@@ -9,8 +9,8 @@ use srif_studio::pipeline::morph::read_morph;
 use srif_studio::pipeline::register::{clean_cloud, frame_number};
 use srif_studio::pipeline::run_folder::RunSettings;
 use srif_studio::pipeline::splats::extract::ExtractSettings;
+use srif_studio::pipeline::splats::source_normalization;
 use srif_studio::pipeline::splats::train::{SplatPhase, SplatSettings};
-use srif_studio::pipeline::splats::{run_splats, source_normalization};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 
@@ -56,6 +56,10 @@ pub struct SplatsArgs {
     pub no_weld: bool,
     #[command(flatten)]
     pub behaviour: SplatBehaviourArgs,
+    /// Where the fit rasterises: cpu (the reference), gpu (wgpu compute shaders on any
+    /// adapter) or auto (the GPU when the adapter is not a software one).
+    #[arg(long, value_enum, default_value_t = srif_studio::pipeline::splats::train::DeviceChoice::default())]
+    pub device: srif_studio::pipeline::splats::train::DeviceChoice,
 }
 
 /// Switches back to the fit's earlier behaviour (shared by `srif splats` and `srif run`).
@@ -133,12 +137,15 @@ pub fn run(args: SplatsArgs) -> Result<()> {
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     let cancel = AtomicBool::new(false);
-    let result = run_splats(
+    let device = args.device.resolve(srif_studio::render::GpuContext::headless)?;
+    eprintln!("fitting on {}", device.describe());
+    let result = srif_studio::pipeline::splats::run_splats_on(
         &morph,
         &source,
         &faces,
         &settings,
         &ExtractSettings::default(),
+        &device,
         Some(&args.out),
         &mut |p, _| match p.phase {
             SplatPhase::Extract => bar.set_message(format!("extracting frame {}/{}", p.iteration, p.total)),

@@ -17,7 +17,7 @@ use crate::pipeline::register::{RegisterOptions, RegisterReport, landmark_pairs,
 use crate::pipeline::splats::extract::ExtractSettings;
 use crate::pipeline::splats::io::load_model;
 use crate::pipeline::splats::train::SplatPhase;
-use crate::pipeline::splats::{SplatReport, run_splats, source_in_views_frame};
+use crate::pipeline::splats::{SplatReport, run_splats_on, source_in_views_frame};
 use crate::pipeline::views::{read_views, render_and_write_views};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
@@ -87,6 +87,9 @@ pub struct RunPlan {
     pub warp_min_iou: f32,
     /// Redo every stage even when its folder is current.
     pub force: bool,
+    /// Where the splat fit rasterises (not part of the stage's key: the devices agree within
+    /// float rounding).
+    pub device: crate::pipeline::splats::train::DeviceChoice,
 }
 
 /// What a run is doing, for the caller to show (a progress bar per stage in `srif run`).
@@ -307,12 +310,14 @@ pub fn run_pipeline(plan: &RunPlan, events: Events, cancel: &AtomicBool) -> Resu
             let morph = read_morph(&morph_dir).map_err(text)?;
             let (source, faces) = source_in_views_frame(&plan.source, Some(&morph_dir), weld)?;
             let total = (settings.splats.warmup + settings.splats.iterations) as u64;
-            let r = run_splats(
+            let device = plan.device.resolve(crate::render::GpuContext::headless).map_err(text)?;
+            let r = run_splats_on(
                 &morph,
                 &source,
                 &faces,
                 &settings.splats,
                 &plan.extract,
+                &device,
                 Some(d),
                 &mut |p, _| {
                     let (done, message) = match p.phase {

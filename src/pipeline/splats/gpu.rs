@@ -19,12 +19,39 @@ pub struct GpuRender {
     pub median_depth: Vec<f32>,
     /// That Gaussian's index among the splats (`u32::MAX`: none).
     pub median_splat: Vec<u32>,
+    /// What the backward pass reads: the binned entries and the forward's buffers on the device.
+    inputs: raster::CompositeInputs,
+    buffers: ForwardBuffers,
 }
 
-/// The compositing pipeline, made once per device.
+struct ForwardBuffers {
+    entries: wgpu::Buffer,
+    tile_start: wgpu::Buffer,
+    dims: wgpu::Buffer,
+    color_t: wgpu::Buffer,
+    median: wgpu::Buffer,
+}
+
+impl GpuRender {
+    /// Which of `count` splats were in view (binned to a tile), as the CPU render's
+    /// `is_visible` says.
+    pub fn visible(&self, count: usize) -> Vec<bool> {
+        let mut seen = vec![false; count];
+        for e in &self.inputs.entries {
+            if let Some(s) = seen.get_mut(e[11] as usize) {
+                *s = true;
+            }
+        }
+        seen
+    }
+}
+
+/// The compositing pipeline and its backward pass, made once per device.
 pub struct GpuRasteriser {
     pipeline: wgpu::ComputePipeline,
     layout: wgpu::BindGroupLayout,
+    backward_pipeline: wgpu::ComputePipeline,
+    backward_layout: wgpu::BindGroupLayout,
 }
 
 fn storage(binding: u32, read_only: bool) -> wgpu::BindGroupLayoutEntry {
@@ -40,6 +67,43 @@ fn storage(binding: u32, read_only: bool) -> wgpu::BindGroupLayoutEntry {
     }
 }
 
+fn uniform(binding: u32) -> wgpu::BindGroupLayoutEntry {
+    wgpu::BindGroupLayoutEntry {
+        binding,
+        visibility: wgpu::ShaderStages::COMPUTE,
+        ty: wgpu::BindingType::Buffer {
+            ty: wgpu::BufferBindingType::Uniform,
+            has_dynamic_offset: false,
+            min_binding_size: None,
+        },
+        count: None,
+    }
+}
+
+fn compute_pipeline(
+    device: &wgpu::Device,
+    shader: &wgpu::ShaderModule,
+    entry_point: &str,
+    entries: &[wgpu::BindGroupLayoutEntry],
+) -> (wgpu::ComputePipeline, wgpu::BindGroupLayout) {
+    let layout =
+        device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor { label: Some(entry_point), entries });
+    let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+        label: Some(entry_point),
+        bind_group_layouts: &[Some(&layout)],
+        immediate_size: 0,
+    });
+    let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+        label: Some(entry_point),
+        layout: Some(&pipeline_layout),
+        module: shader,
+        entry_point: Some(entry_point),
+        compilation_options: Default::default(),
+        cache: None,
+    });
+    (pipeline, layout)
+}
+
 impl GpuRasteriser {
     pub fn new(ctx: &GpuContext) -> Result<GpuRasteriser, RenderError> {
         gpu_scope(ctx, || {
@@ -48,34 +112,31 @@ impl GpuRasteriser {
                 label: Some("splat_composite.wgsl"),
                 source: wgpu::ShaderSource::Wgsl(include_str!("../../../shaders/splat_composite.wgsl").into()),
             });
-            let uniform = wgpu::BindGroupLayoutEntry {
-                binding: 4,
-                visibility: wgpu::ShaderStages::COMPUTE,
-                ty: wgpu::BindingType::Buffer {
-                    ty: wgpu::BufferBindingType::Uniform,
-                    has_dynamic_offset: false,
-                    min_binding_size: None,
-                },
-                count: None,
-            };
-            let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-                label: Some("splat composite"),
-                entries: &[storage(0, true), storage(1, true), storage(2, false), storage(3, false), uniform],
+            let (pipeline, layout) = compute_pipeline(
+                device,
+                &shader,
+                "composite",
+                &[storage(0, true), storage(1, true), storage(2, false), storage(3, false), uniform(4)],
+            );
+            let backward_shader = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+                label: Some("splat_backward.wgsl"),
+                source: wgpu::ShaderSource::Wgsl(include_str!("../../../shaders/splat_backward.wgsl").into()),
             });
-            let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-                label: Some("splat composite"),
-                bind_group_layouts: &[Some(&layout)],
-                immediate_size: 0,
-            });
-            let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                label: Some("splat composite"),
-                layout: Some(&pipeline_layout),
-                module: &shader,
-                entry_point: Some("composite"),
-                compilation_options: Default::default(),
-                cache: None,
-            });
-            Ok(GpuRasteriser { pipeline, layout })
+            let (backward_pipeline, backward_layout) = compute_pipeline(
+                device,
+                &backward_shader,
+                "backward",
+                &[
+                    storage(0, true),
+                    storage(1, true),
+                    storage(2, true),
+                    storage(3, true),
+                    storage(4, false),
+                    uniform(5),
+                    storage(6, true),
+                ],
+            );
+            Ok(GpuRasteriser { pipeline, layout, backward_pipeline, backward_layout })
         })
     }
 
@@ -131,7 +192,7 @@ impl GpuRasteriser {
                 })
             };
             let color_t = output("colour and transmittance", pixels * 16);
-            let median = output("median", pixels * 8);
+            let median = output("median", pixels * 16);
             let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
                 label: Some("splat composite"),
                 layout: &self.layout,
@@ -155,17 +216,112 @@ impl GpuRasteriser {
                 pass.dispatch_workgroups(inputs.tiles_x, inputs.tiles_y, 1);
             }
             ctx.queue.submit([encoder.finish()]);
-            let color_t: Vec<f32> = bytemuck::cast_slice(&read_buffer(ctx, &color_t, pixels * 16)?).to_vec();
-            let median: Vec<u32> = bytemuck::cast_slice(&read_buffer(ctx, &median, pixels * 8)?).to_vec();
+            let colour_words: Vec<f32> = bytemuck::pod_collect_to_vec(&read_buffer(ctx, &color_t, pixels * 16)?);
+            let median_words: Vec<u32> = bytemuck::pod_collect_to_vec(&read_buffer(ctx, &median, pixels * 16)?);
             Ok(GpuRender {
                 width: cam.width,
                 height: cam.height,
-                color: color_t.chunks_exact(4).map(|p| [p[0], p[1], p[2]]).collect(),
-                alpha: color_t.chunks_exact(4).map(|p| 1.0 - p[3]).collect(),
-                median_depth: median.chunks_exact(2).map(|m| f32::from_bits(m[0])).collect(),
-                median_splat: median.chunks_exact(2).map(|m| m[1]).collect(),
+                color: colour_words.chunks_exact(4).map(|p| [p[0], p[1], p[2]]).collect(),
+                alpha: colour_words.chunks_exact(4).map(|p| 1.0 - p[3]).collect(),
+                median_depth: median_words.chunks_exact(4).map(|m| f32::from_bits(m[0])).collect(),
+                median_splat: median_words.chunks_exact(4).map(|m| m[1]).collect(),
+                buffers: ForwardBuffers {
+                    entries: entry_buffer,
+                    tile_start: start_buffer,
+                    dims: dims_buffer,
+                    color_t,
+                    median,
+                },
+                inputs,
             })
         })
+    }
+
+    /// Back-propagate dLoss/d(colour) and dLoss/d(alpha) per pixel of `render` (made by
+    /// [`GpuRasteriser::render`] from the same camera and splats) to every Gaussian: the
+    /// per-pixel walk on the device, the sums per Gaussian and the projection's chain rule on
+    /// the CPU ([`raster::backward_from_entries`]), as [`raster::backward`] computes them.
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward(
+        &self,
+        ctx: &GpuContext,
+        cam: &RasterCamera,
+        splats: &[Splat],
+        settings: &RasterSettings,
+        render: &GpuRender,
+        d_color: &[[f32; 3]],
+        d_alpha: &[f32],
+    ) -> Result<Vec<raster::SplatGrad>, RenderError> {
+        let pixels = (render.width * render.height) as usize;
+        if d_color.len() != pixels
+            || d_alpha.len() != pixels
+            || (cam.width, cam.height) != (render.width, render.height)
+        {
+            return Err(RenderError::Gpu(format!(
+                "the gradients ({} colours, {} alphas) are not of the {}x{} render",
+                d_color.len(),
+                d_alpha.len(),
+                render.width,
+                render.height
+            )));
+        }
+        let grads_len = render.inputs.entries.len().max(1) * 9;
+        let grad_bytes = (grads_len * 4) as u64;
+        if grad_bytes > ctx.device.limits().max_storage_buffer_binding_size {
+            return Err(RenderError::Gpu(format!(
+                "{grad_bytes} bytes of entry gradients: more than this device binds"
+            )));
+        }
+        let entry_grads = gpu_scope(ctx, || {
+            let device = &ctx.device;
+            let d_pixel: Vec<[f32; 4]> = d_color.iter().zip(d_alpha).map(|(c, &a)| [c[0], c[1], c[2], a]).collect();
+            let d_buffer = device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some("pixel gradients"),
+                contents: bytemuck::cast_slice(&d_pixel),
+                usage: wgpu::BufferUsages::STORAGE,
+            });
+            // Zeroed by wgpu: entries no pixel walked keep a zero gradient.
+            let grads = device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("entry gradients"),
+                size: grad_bytes,
+                usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
+                mapped_at_creation: false,
+            });
+            let b = &render.buffers;
+            let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some("splat backward"),
+                layout: &self.backward_layout,
+                entries: &[
+                    wgpu::BindGroupEntry { binding: 0, resource: b.entries.as_entire_binding() },
+                    wgpu::BindGroupEntry { binding: 1, resource: b.tile_start.as_entire_binding() },
+                    wgpu::BindGroupEntry { binding: 2, resource: d_buffer.as_entire_binding() },
+                    wgpu::BindGroupEntry { binding: 3, resource: b.color_t.as_entire_binding() },
+                    wgpu::BindGroupEntry { binding: 4, resource: grads.as_entire_binding() },
+                    wgpu::BindGroupEntry { binding: 5, resource: b.dims.as_entire_binding() },
+                    wgpu::BindGroupEntry { binding: 6, resource: b.median.as_entire_binding() },
+                ],
+            });
+            let mut encoder =
+                device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("splat backward") });
+            {
+                let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: Some("splat backward"),
+                    timestamp_writes: None,
+                });
+                pass.set_pipeline(&self.backward_pipeline);
+                pass.set_bind_group(0, &bind_group, &[]);
+                pass.dispatch_workgroups(render.inputs.tiles_x, render.inputs.tiles_y, 1);
+            }
+            ctx.queue.submit([encoder.finish()]);
+            let words: Vec<f32> = bytemuck::pod_collect_to_vec(&read_buffer(ctx, &grads, grad_bytes)?);
+            Ok::<_, RenderError>(words)
+        })?;
+        let per_entry: Vec<raster::EntryGrad> = entry_grads
+            .chunks_exact(9)
+            .take(render.inputs.entries.len())
+            .map(|c| [c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7], c[8]])
+            .collect();
+        Ok(raster::backward_from_entries(cam, splats, settings, &render.inputs, &per_entry))
     }
 }
 

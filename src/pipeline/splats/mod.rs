@@ -27,7 +27,7 @@ use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
-use train::{FitTargets, SplatProgress, SplatSettings, fit, init_model};
+use train::{FitTargets, SplatProgress, SplatSettings, init_model};
 
 pub const SPLATS_FORMAT: &str = "srif-splats/1";
 
@@ -41,6 +41,8 @@ pub enum SplatError {
     Diverged(usize),
     #[error("cancelled")]
     Cancelled,
+    #[error("the GPU rasteriser failed: {0}")]
+    Device(String),
 }
 
 impl SplatError {
@@ -127,6 +129,13 @@ pub struct SplatReport {
     pub seconds: SplatSeconds,
     #[serde(default)]
     pub space: String,
+    /// Where the fit rasterised: "cpu" or the wgpu adapter (reports before this: the CPU).
+    #[serde(default = "cpu_device")]
+    pub device: String,
+}
+
+fn cpu_device() -> String {
+    "cpu".into()
 }
 
 impl SplatReport {
@@ -155,7 +164,7 @@ pub struct Tracks {
     pub faces: Vec<[u32; 3]>,
 }
 
-/// Fit, extract and (when `out` is given) write the splat folder.
+/// Fit, extract and (when `out` is given) write the splat folder, on the CPU rasteriser.
 pub fn run_splats(
     morph: &MorphResult,
     source_normalized: &[Vec3],
@@ -166,13 +175,31 @@ pub fn run_splats(
     on_progress: &mut dyn FnMut(&SplatProgress, Option<&SplatModel>),
     cancel: &AtomicBool,
 ) -> Result<SplatsResult, SplatError> {
+    let device = train::FitDevice::Cpu;
+    run_splats_on(morph, source_normalized, source_faces, settings, extract, &device, out, on_progress, cancel)
+}
+
+/// [`run_splats`] with the fit rasterising on `device` (the clouds and the scores are taken with
+/// the CPU rasteriser either way).
+#[allow(clippy::too_many_arguments)]
+pub fn run_splats_on(
+    morph: &MorphResult,
+    source_normalized: &[Vec3],
+    source_faces: &[[u32; 3]],
+    settings: &SplatSettings,
+    extract: &ExtractSettings,
+    device: &train::FitDevice,
+    out: Option<&Path>,
+    on_progress: &mut dyn FnMut(&SplatProgress, Option<&SplatModel>),
+    cancel: &AtomicBool,
+) -> Result<SplatsResult, SplatError> {
     settings.validate()?;
     let started = Instant::now();
     let targets = FitTargets::new(morph, settings.size);
     let start_points = train::initial_points(source_normalized, source_faces, settings.gaussians, settings.seed);
     let model = init_model(&start_points, &targets, settings)?;
     let initial_gaussians = model.len();
-    let fitted = fit(model, &targets, settings, on_progress, cancel)?;
+    let fitted = train::fit_on(model, &targets, settings, device, on_progress, cancel)?;
     let extract_started = Instant::now();
     let count = source_normalized.len();
     let mut clouds = Vec::new();
@@ -244,6 +271,7 @@ pub fn run_splats(
             total: started.elapsed().as_secs_f32(),
         },
         space: "normalised (the views' frame: source normalised, target normalised and aligned)".into(),
+        device: device.describe(),
     };
     let binding = fitted.model.bind_points(source_normalized);
     let tracks = Tracks {

@@ -4,7 +4,7 @@
 use super::SplatError;
 use super::loss::{ImageLoss, LossWeights, Planes, image_loss, psnr};
 use super::model::{DeformNet, ModelGrad, SH_C0, SplatModel};
-use super::raster::{RasterCamera, RasterSettings, RenderOutput, SplatGrad, backward, render};
+use super::raster::{RasterCamera, RasterSettings, SplatGrad, backward, render};
 use crate::geometry::sampling::farthest_point_sampling;
 use crate::pipeline::flow::net::SeededRng;
 use crate::pipeline::morph::{MorphResult, at_size};
@@ -606,10 +606,10 @@ impl GradientStats {
     }
     /// One render's |dLoss/d(projected centre)| of every Gaussian in view, in NDC units (NDC
     /// spans 2 over the frame, so d/d(ndc) = d/d(pixel) · side / 2).
-    fn add(&mut self, cam: &RasterCamera, grads: &[SplatGrad], out: &RenderOutput) {
+    fn add(&mut self, cam: &RasterCamera, grads: &[SplatGrad], visible: &[bool]) {
         let (hx, hy) = (0.5 * cam.width as f32, 0.5 * cam.height as f32);
         for (i, (g, sum)) in grads.iter().zip(self.sum.iter_mut()).enumerate() {
-            if out.is_visible(i) {
+            if visible.get(i).copied().unwrap_or(false) {
                 *sum += (g.screen[0] * hx).hypot(g.screen[1] * hy);
                 self.seen[i] += 1;
             }
@@ -643,12 +643,77 @@ pub fn loss_and_grad(
     arap: f32,
     raster: &RasterSettings,
 ) -> (ImageLoss, f32, ModelGrad) {
-    let (loss, p, g, _, _) = loss_step(model, targets, v, f, dynamic, weights, arap, raster);
+    let (splats, cache) = model.splats(dynamic.then(|| targets.times[f]));
+    let cam = &targets.cameras[v];
+    let out = render(cam, &splats, raster);
+    let loss = image_loss(&out.color, &out.alpha, &targets.images[v][f], &targets.masks[v][f], weights);
+    let p = psnr(&out.color, &targets.images[v][f]);
+    let grads = backward(cam, &splats, raster, &out, &loss.d_color, &loss.d_alpha);
+    let g = model.backward(&cache, &grads, if dynamic { arap } else { 0.0 });
     (loss, p, g)
 }
 
-/// [`loss_and_grad`], also handing back the rasteriser's per-splat gradients and the render
-/// (what densification reads).
+/// Where a fit rasterises: the CPU rasteriser (the reference), or the compute shaders of
+/// [`super::gpu`] on a wgpu device (the same forward and backward, within float rounding).
+#[derive(Clone, Default)]
+pub enum FitDevice {
+    #[default]
+    Cpu,
+    Gpu(std::sync::Arc<(crate::render::GpuContext, super::gpu::GpuRasteriser)>),
+}
+
+impl FitDevice {
+    /// The device's pipelines built on `ctx`.
+    pub fn gpu(ctx: &crate::render::GpuContext) -> Result<FitDevice, SplatError> {
+        let raster = super::gpu::GpuRasteriser::new(ctx).map_err(|e| SplatError::Device(e.to_string()))?;
+        Ok(FitDevice::Gpu(std::sync::Arc::new((ctx.clone(), raster))))
+    }
+    /// What it is, for reports: "cpu" or the adapter.
+    pub fn describe(&self) -> String {
+        match self {
+            FitDevice::Cpu => "cpu".into(),
+            FitDevice::Gpu(d) => d.0.adapter_summary(),
+        }
+    }
+}
+
+/// Where the user asked the fit to rasterise.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum DeviceChoice {
+    /// The GPU when the adapter is a real one, the CPU rasteriser on a software one (lavapipe,
+    /// llvmpipe, WARP) or none.
+    Auto,
+    /// The CPU rasteriser, the reference (the default).
+    #[default]
+    Cpu,
+    /// The compute shaders on the wgpu adapter, whatever it is (lavapipe too: slowly).
+    Gpu,
+}
+
+impl DeviceChoice {
+    /// The device to fit on; `gpu` is asked for only when the choice needs one.
+    pub fn resolve(
+        self,
+        gpu: impl FnOnce() -> Result<crate::render::GpuContext, crate::render::RenderError>,
+    ) -> Result<FitDevice, SplatError> {
+        match self {
+            DeviceChoice::Cpu => Ok(FitDevice::Cpu),
+            DeviceChoice::Gpu => FitDevice::gpu(&gpu().map_err(|e| SplatError::Device(e.to_string()))?),
+            DeviceChoice::Auto => match gpu() {
+                Ok(ctx) if ctx.adapter_info.device_type != wgpu::DeviceType::Cpu => FitDevice::gpu(&ctx),
+                _ => Ok(FitDevice::Cpu),
+            },
+        }
+    }
+}
+
+/// One fit step's image loss, PSNR, model gradient, per-splat gradients and visibility.
+type Step = (ImageLoss, f32, ModelGrad, Vec<SplatGrad>, Vec<bool>);
+
+/// [`loss_and_grad`] on `device`, also handing back the rasteriser's per-splat gradients and
+/// which Gaussians were in view (what densification reads).
+#[allow(clippy::too_many_arguments)]
 fn loss_step(
     model: &SplatModel,
     targets: &FitTargets,
@@ -658,15 +723,33 @@ fn loss_step(
     weights: &LossWeights,
     arap: f32,
     raster: &RasterSettings,
-) -> (ImageLoss, f32, ModelGrad, Vec<SplatGrad>, RenderOutput) {
+    device: &FitDevice,
+) -> Result<Step, SplatError> {
     let (splats, cache) = model.splats(dynamic.then(|| targets.times[f]));
     let cam = &targets.cameras[v];
-    let out = render(cam, &splats, raster);
-    let loss = image_loss(&out.color, &out.alpha, &targets.images[v][f], &targets.masks[v][f], weights);
-    let p = psnr(&out.color, &targets.images[v][f]);
-    let grads = backward(cam, &splats, raster, &out, &loss.d_color, &loss.d_alpha);
+    let (loss, p, grads, visible) = match device {
+        FitDevice::Cpu => {
+            let out = render(cam, &splats, raster);
+            let loss = image_loss(&out.color, &out.alpha, &targets.images[v][f], &targets.masks[v][f], weights);
+            let p = psnr(&out.color, &targets.images[v][f]);
+            let grads = backward(cam, &splats, raster, &out, &loss.d_color, &loss.d_alpha);
+            let visible = (0..splats.len()).map(|i| out.is_visible(i)).collect();
+            (loss, p, grads, visible)
+        }
+        FitDevice::Gpu(d) => {
+            let (ctx, gpu) = (&d.0, &d.1);
+            let device_error = |e: crate::render::RenderError| SplatError::Device(e.to_string());
+            let out = gpu.render(ctx, cam, &splats, raster).map_err(device_error)?;
+            let loss = image_loss(&out.color, &out.alpha, &targets.images[v][f], &targets.masks[v][f], weights);
+            let p = psnr(&out.color, &targets.images[v][f]);
+            let grads =
+                gpu.backward(ctx, cam, &splats, raster, &out, &loss.d_color, &loss.d_alpha).map_err(device_error)?;
+            let visible = out.visible(splats.len());
+            (loss, p, grads, visible)
+        }
+    };
     let g = model.backward(&cache, &grads, if dynamic { arap } else { 0.0 });
-    (loss, p, g, grads, out)
+    Ok((loss, p, g, grads, visible))
 }
 
 /// The flattening term's gradient, `weight` per unit of the mean smallest scale: on each
@@ -704,11 +787,23 @@ fn draw_frame(rng: &mut SeededRng, frames: usize, end_weight: f32) -> usize {
     }
 }
 
-/// Fit a model to the targets, starting from `model`.
+/// Fit a model to the targets, starting from `model`, on the CPU rasteriser.
 pub fn fit(
+    model: SplatModel,
+    targets: &FitTargets,
+    settings: &SplatSettings,
+    on_progress: &mut dyn FnMut(&SplatProgress, Option<&SplatModel>),
+    cancel: &AtomicBool,
+) -> Result<SplatFit, SplatError> {
+    fit_on(model, targets, settings, &FitDevice::Cpu, on_progress, cancel)
+}
+
+/// [`fit`], rasterising on `device`.
+pub fn fit_on(
     mut model: SplatModel,
     targets: &FitTargets,
     settings: &SplatSettings,
+    device: &FitDevice,
     on_progress: &mut dyn FnMut(&SplatProgress, Option<&SplatModel>),
     cancel: &AtomicBool,
 ) -> Result<SplatFit, SplatError> {
@@ -743,8 +838,8 @@ pub fn fit(
         let progress_in_phase =
             if dynamic { (it - settings.warmup) as f32 / settings.iterations.max(1) as f32 } else { 0.0 };
         let arap = settings.arap * 0.1f32.powf(progress_in_phase);
-        let (loss, p, mut g, splat_grads, render_out) =
-            loss_step(&model, targets, v, f, dynamic, &settings.loss, arap, &raster);
+        let (loss, p, mut g, splat_grads, visible) =
+            loss_step(&model, targets, v, f, dynamic, &settings.loss, arap, &raster, device)?;
         if !loss.total.is_finite() {
             return Err(SplatError::Diverged(it));
         }
@@ -755,7 +850,7 @@ pub fn fit(
         let lr_means = settings.lr_means * 0.01f32.powf(it as f32 / total.max(1) as f32);
         opt.apply(&mut model, &mut g, settings, lr_means, dynamic);
         if dynamic && settings.densify_every > 0 {
-            stats.add(&targets.cameras[v], &splat_grads, &render_out);
+            stats.add(&targets.cameras[v], &splat_grads, &visible);
             let step = it + 1 - settings.warmup;
             if step.is_multiple_of(settings.densify_every)
                 && progress_in_phase < settings.densify_until
