@@ -95,6 +95,22 @@ fn run_all_fits_the_splats_between_morph_and_flow_and_sessions_keep_them() {
         assert!(session.join(f).is_file(), "{f} missing from the session");
     }
     let saved = result.model.clone();
+    assert_eq!(result.report.device, "cpu", "the app fits on the CPU rasteriser unless told");
+    // The GPU choice in the tab: the fit runs on the app's wgpu device (lavapipe here), with the
+    // same settings, and says so.
+    harness.get_by_label("Where the fit rasterises").click_accesskit();
+    harness.run_steps(1);
+    harness.state_mut().execute(Command::SetSplatDevice(srif_studio::pipeline::splats::train::DeviceChoice::Gpu));
+    harness.state_mut().execute(Command::RunStage("splats"));
+    harness.run_steps(2);
+    settle(&mut harness, std::time::Duration::from_secs(300));
+    harness.run_steps(2);
+    let on_device = harness.state().splats.result.clone().expect("a splat result from the device");
+    assert!(on_device.report.device.contains('('), "{:?}: {:?}", on_device.report.device, harness.state().messages);
+    assert_eq!(on_device.report.settings, result.report.settings);
+    let (a, b) = (on_device.report.psnr_mean, result.report.psnr_mean);
+    assert!((a - b).abs() < 0.5, "the device fit scores as the CPU fit does: {a} vs {b} dB");
+    harness.state_mut().execute(Command::SetSplatDevice(srif_studio::pipeline::splats::train::DeviceChoice::Cpu));
     // Other splat settings make the fit stale.
     harness.state_mut().execute(Command::SetSplatSettings(SplatSettings { iterations: 61, ..tiny_splats() }));
     harness.run_steps(2);

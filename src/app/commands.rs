@@ -68,6 +68,7 @@ impl Document {
             Command::SetRefineAfterFlow(r) => self.state.refine_after_flow = r,
             Command::SetMorphSettings(m) => self.state.morph = m,
             Command::SetSplatSettings(s) => self.state.splats = s,
+            Command::SetSplatDevice(d) => self.state.splat_device = d,
             Command::ApplyRunSettings(run) => {
                 let run = *run;
                 self.state.views = run.views;

@@ -121,6 +121,7 @@ pub enum Command {
     SetRefineAfterFlow(bool),
     SetMorphSettings(super::MorphSettings),
     SetSplatSettings(crate::pipeline::splats::train::SplatSettings),
+    SetSplatDevice(crate::pipeline::splats::train::DeviceChoice),
     /// One of the library's run presets (`RunSettings::default()`, `preview()`, `paper()`):
     /// the views', the morph's frame count, the splats' and the flow's settings at once.
     ApplyRunSettings(Box<crate::pipeline::run_folder::RunSettings>),

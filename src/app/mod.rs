@@ -75,6 +75,8 @@ pub struct StudioState {
     pub views_auto: bool,
     pub morph: MorphSettings,
     pub splats: crate::pipeline::splats::train::SplatSettings,
+    /// Where the splat fit rasterises (the CPU unless the user picks the GPU or auto).
+    pub splat_device: crate::pipeline::splats::train::DeviceChoice,
     pub show_cameras: bool,
     pub tab: CentralTab,
     pub flow: FlowSettings,
@@ -146,6 +148,7 @@ impl Default for StudioState {
             views_auto: true,
             morph: MorphSettings::default(),
             splats: run.splats,
+            splat_device: Default::default(),
             show_cameras: false,
             tab: CentralTab::Viewport,
             flow: run.flow,

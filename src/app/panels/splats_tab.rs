@@ -67,6 +67,26 @@ pub fn splats_tab(
             out.push(Command::CancelStage(SplatsStage::ID));
         }
         ui.checkbox(&mut tab.show_cloud, "Surface cloud");
+        use crate::pipeline::splats::train::DeviceChoice;
+        let mut device = doc.state.splat_device;
+        egui::ComboBox::from_id_salt("splat-device")
+            .selected_text(match device {
+                DeviceChoice::Cpu => "CPU",
+                DeviceChoice::Gpu => "GPU",
+                DeviceChoice::Auto => "auto",
+            })
+            .show_ui(ui, |ui| {
+                ui.selectable_value(&mut device, DeviceChoice::Cpu, "CPU").on_hover_text("The reference rasteriser");
+                ui.selectable_value(&mut device, DeviceChoice::Gpu, "GPU")
+                    .on_hover_text("Compute shaders on the app's wgpu device, whatever it is");
+                ui.selectable_value(&mut device, DeviceChoice::Auto, "auto")
+                    .on_hover_text("The GPU when the adapter is a real one, the CPU on a software one");
+            })
+            .response
+            .on_hover_text("Where the fit rasterises");
+        if device != doc.state.splat_device {
+            out.push(Command::SetSplatDevice(device));
+        }
     });
     if settings != doc.state.splats {
         out.push(Command::SetSplatSettings(settings));

@@ -11,7 +11,7 @@ use crate::app::stages::morph::{MorphKey, MorphStage};
 use crate::pipeline::splats::extract::ExtractSettings;
 use crate::pipeline::splats::model::SplatModel;
 use crate::pipeline::splats::train::{SplatPhase, SplatProgress, SplatSettings};
-use crate::pipeline::splats::{SplatsResult, read_splats, run_splats, write_splats};
+use crate::pipeline::splats::{SplatsResult, read_splats, write_splats};
 use std::sync::Arc;
 use std::sync::mpsc::Sender;
 
@@ -72,7 +72,15 @@ impl Stage for SplatsStage {
         let morph = doc.morph.result.clone().ok_or("morph the views first")?;
         let source = doc.source.as_ref().ok_or("the splats need the source")?.normalized.mesh.clone();
         let settings = key.settings.clone();
+        // The app's own device (eframe's, shared) when the fit is to rasterise on the GPU.
+        let (choice, gpu) = (doc.state.splat_device, doc.gpu.clone());
         Ok(Box::new(move |ctl| {
+            let device = choice
+                .resolve(|| match gpu {
+                    Some(g) => g.working_or_new(),
+                    None => crate::render::GpuContext::headless(),
+                })
+                .map_err(|e| e.to_string())?;
             let mut on_progress = |p: &SplatProgress, snapshot: Option<&SplatModel>| {
                 let fraction = match p.phase {
                     SplatPhase::Extract => 0.95 + 0.05 * p.iteration as f32 / p.total.max(1) as f32,
@@ -84,12 +92,13 @@ impl Stage for SplatsStage {
                     let _ = tx.send(SplatsMessage::Snapshot(Arc::new(m.clone())));
                 }
             };
-            run_splats(
+            crate::pipeline::splats::run_splats_on(
                 &morph,
                 &source.positions,
                 &source.faces,
                 &settings,
                 &ExtractSettings::default(),
+                &device,
                 None,
                 &mut on_progress,
                 ctl.cancel_flag(),
