@@ -9,6 +9,9 @@ use srif_studio::app::document::Document;
 use srif_studio::app::jobs::{JobEnd, JobRunner, completion};
 use srif_studio::app::screenshot::app_harness;
 use srif_studio::app::stage::{Accepted, Stage, StageSlot, StageStatus, StageWork};
+use srif_studio::app::stages::flow::FlowStage;
+use srif_studio::app::stages::refine::RefineStage;
+use srif_studio::app::stages::views::ViewsStage;
 use srif_studio::app::{AppOptions, StudioApp};
 use srif_studio::geometry::transform::Alignment;
 use std::path::Path;
@@ -32,6 +35,7 @@ struct DummyKey {
 static STEPS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(5);
 
 impl Stage for DummyStage {
+    type Host = Document;
     type Key = DummyKey;
     type Output = usize;
     type Message = usize;
@@ -221,22 +225,28 @@ fn a_session_written_before_the_restructure_still_opens() {
         ..Default::default()
     };
     let mut harness = app_harness(options, 1400.0, 860.0);
-    step_until(&mut harness, "the restored flow", |h| h.state().flow.cache.is_some() && !h.state().is_busy());
+    step_until(&mut harness, "the restored flow", |h| {
+        h.state().slot::<FlowStage>().unwrap().cache.is_some() && !h.state().is_busy()
+    });
     let app = harness.state();
     let errors: Vec<&String> = app.messages.iter().filter(|(e, _)| *e).map(|(_, m)| m).collect();
     assert!(errors.is_empty(), "{errors:?}");
     assert_eq!(app.state.alignment.euler_deg, [10.0, 0.0, 0.0]);
     assert!((app.state.timeline.t - 0.4).abs() < 1e-6);
-    assert_eq!(**app.flow.weights.as_ref().unwrap(), saved, "the saved network, not a retrained one");
-    assert!(app.flow.progress.is_none(), "nothing trained");
-    assert_eq!(app.flow.status(app.flow_key()), StageStatus::Done);
-    assert!(app.flow.is_refined(), "stage 5 came back");
     assert_eq!(
-        app.refine.status(srif_studio::app::stages::refine::RefineStage::current_key(&app.doc)),
+        **app.slot::<FlowStage>().unwrap().weights.as_ref().unwrap(),
+        saved,
+        "the saved network, not a retrained one"
+    );
+    assert!(app.slot::<FlowStage>().unwrap().progress.is_none(), "nothing trained");
+    assert_eq!(app.slot::<FlowStage>().unwrap().status(FlowStage::current_key(app)), StageStatus::Done);
+    assert!(app.slot::<FlowStage>().unwrap().is_refined(), "stage 5 came back");
+    assert_eq!(
+        app.slot::<RefineStage>().unwrap().status(srif_studio::app::stages::refine::RefineStage::current_key(&app.doc)),
         StageStatus::Done
     );
-    assert_eq!(app.views.status(app.views_key()), StageStatus::Done);
-    assert_eq!(app.views.cameras().len(), 4);
+    assert_eq!(app.slot::<ViewsStage>().unwrap().status(ViewsStage::current_key(app)), StageStatus::Done);
+    assert_eq!(app.slot::<ViewsStage>().unwrap().cameras().len(), 4);
     assert_eq!(harness.query_all_by_label("done").count(), 3, "views, flow and refine rows say done");
     // The restored flow moves the source.
     let shown = app.shown_source.clone().expect("a posed source at t = 0.4");

@@ -70,7 +70,7 @@ fn the_app_turns_its_viewport_off_after_a_device_loss_and_the_views_still_render
     };
     let mut harness = app_harness(options, 1000.0, 700.0);
     settle(&mut harness, std::time::Duration::from_secs(60));
-    let views_status = |app: &StudioApp| app.views.status(ViewsStage::current_key(&app.doc));
+    let views_status = |app: &StudioApp| app.slot::<ViewsStage>().unwrap().status(ViewsStage::current_key(&app.doc));
     let gpu = harness.state().gpu().expect("the viewport's device").clone();
     gpu.device.destroy();
     // wgpu reports the loss once the work already queued has finished: a few frames.
@@ -90,7 +90,7 @@ fn the_app_turns_its_viewport_off_after_a_device_loss_and_the_views_still_render
     settle(&mut harness, std::time::Duration::from_secs(60));
     let app = harness.state();
     assert_eq!(views_status(app), StageStatus::Done, "{:?}", app.doc.messages);
-    assert_eq!(app.views.result.as_ref().map(|r| r.cameras.len()), Some(4));
+    assert_eq!(app.slot::<ViewsStage>().unwrap().result.as_ref().map(|r| r.cameras.len()), Some(4));
     // And the window still draws (the viewport says why it is off).
     harness.run_steps(2);
 }

@@ -4,6 +4,11 @@ mod common;
 
 use egui_kittest::kittest::Queryable;
 use srif_studio::app::screenshot::app_harness;
+use srif_studio::app::stage::Stage;
+use srif_studio::app::stages::flow::FlowStage;
+use srif_studio::app::stages::morph::MorphStage;
+use srif_studio::app::stages::splats::SplatsStage;
+use srif_studio::app::stages::views::ViewsStage;
 use srif_studio::app::{AppOptions, Role};
 use std::path::Path;
 
@@ -117,10 +122,10 @@ fn views_tab_renders_in_background_and_a_thumbnail_moves_the_camera() {
     };
     let mut harness = app_harness(options, 1280.0, 800.0);
     settle(&mut harness, std::time::Duration::from_secs(60));
-    let cams: Vec<usize> = harness.state().views.cameras().iter().map(|c| c.index).collect();
+    let cams: Vec<usize> = harness.state().slot::<ViewsStage>().unwrap().cameras().iter().map(|c| c.index).collect();
     assert_eq!(cams.len(), 4, "four views rendered in the background");
-    let key = harness.state().views_key();
-    assert!(!harness.state().views.is_stale(key));
+    let key = ViewsStage::current_key(harness.state());
+    assert!(!harness.state().slot::<ViewsStage>().unwrap().is_stale(key));
 
     let second = cams[1];
     harness.get_by_label(&format!("camera {second:02} target")).click_accesskit();
@@ -132,11 +137,11 @@ fn views_tab_renders_in_background_and_a_thumbnail_moves_the_camera() {
     // A new alignment makes the views stale, and they are rendered again.
     harness.get_by_role_and_label(egui::accesskit::Role::Slider, "Rotate Y").set_value_accesskit(30.0);
     harness.run_steps(2);
-    assert!(harness.state().views.is_stale(harness.state().views_key()));
+    assert!(harness.state().slot::<ViewsStage>().unwrap().is_stale(ViewsStage::current_key(harness.state())));
     settle(&mut harness, std::time::Duration::from_secs(60));
     let app = harness.state();
-    assert!(!app.views.is_stale(app.views_key()));
-    assert_eq!(app.views.result_key.unwrap().alignment.euler_deg[1], 30.0);
+    assert!(!app.slot::<ViewsStage>().unwrap().is_stale(ViewsStage::current_key(app)));
+    assert_eq!(app.slot::<ViewsStage>().unwrap().result_key.unwrap().alignment.euler_deg[1], 30.0);
 }
 
 #[test]
@@ -155,7 +160,9 @@ fn pipeline_trains_a_flow_with_live_progress_and_the_timeline_moves_the_source()
     let mut saw_progress = false;
     for _ in 0..2000 {
         harness.step();
-        if harness.state().flow.running.is_some() && harness.state().flow.progress.is_some() {
+        if harness.state().slot::<FlowStage>().unwrap().running.is_some()
+            && harness.state().slot::<FlowStage>().unwrap().progress.is_some()
+        {
             saw_progress = harness.query_by_label_contains("step ").is_some();
             if saw_progress {
                 break;
@@ -165,7 +172,11 @@ fn pipeline_trains_a_flow_with_live_progress_and_the_timeline_moves_the_source()
     }
     assert!(saw_progress, "the pipeline panel shows progress while the flow trains");
     settle(&mut harness, std::time::Duration::from_secs(120));
-    assert!(harness.state().flow.finished && harness.state().flow.cache.is_some(), "the flow finished");
+    assert!(
+        harness.state().slot::<FlowStage>().unwrap().finished
+            && harness.state().slot::<FlowStage>().unwrap().cache.is_some(),
+        "the flow finished"
+    );
 
     // Scrubbing the timeline changes the displayed geometry.
     let (at0, at1) = shown_at_both_ends(&mut harness);
@@ -197,7 +208,7 @@ fn pipeline_trains_a_flow_with_live_progress_and_the_timeline_moves_the_source()
     harness.get_by_label("Run flow").click_accesskit();
     for _ in 0..2000 {
         harness.step();
-        if harness.state().flow.progress.is_some_and(|p| p.steps == 100_000) {
+        if harness.state().slot::<FlowStage>().unwrap().progress.is_some_and(|p| p.steps == 100_000) {
             break;
         }
         std::thread::sleep(std::time::Duration::from_millis(5));
@@ -205,8 +216,11 @@ fn pipeline_trains_a_flow_with_live_progress_and_the_timeline_moves_the_source()
     harness.get_by_label("Cancel flow").click_accesskit();
     settle(&mut harness, std::time::Duration::from_secs(60));
     let app = harness.state();
-    assert!(app.flow.running.is_none() && !app.flow.finished, "cancel stops the run");
-    assert!(app.flow.progress.is_some_and(|p| p.step < 100_000));
+    assert!(
+        app.slot::<FlowStage>().unwrap().running.is_none() && !app.slot::<FlowStage>().unwrap().finished,
+        "cancel stops the run"
+    );
+    assert!(app.slot::<FlowStage>().unwrap().progress.is_some_and(|p| p.step < 100_000));
 }
 
 /// The source as shown with the t slider moved to 0, then to 1.
@@ -265,7 +279,9 @@ fn sessions_round_trip_and_broken_sessions_open_with_clear_messages() {
     let mut harness = app_harness(options, 1400.0, 860.0);
     harness.state_mut().update_views(true);
     wait_until(&mut harness, "the flow, its refinement and the views", |a| {
-        a.flow.finished && a.flow.is_refined() && a.views.result.is_some()
+        a.slot::<FlowStage>().unwrap().finished
+            && a.slot::<FlowStage>().unwrap().is_refined()
+            && a.slot::<ViewsStage>().unwrap().result.is_some()
     });
     harness.state_mut().state.timeline.t = 0.3;
     let session = dir.path().join("session");
@@ -288,27 +304,34 @@ fn sessions_round_trip_and_broken_sessions_open_with_clear_messages() {
     ] {
         assert!(session.join(f).is_file(), "{f}");
     }
-    let trained = harness.state().flow.weights.clone().unwrap();
+    let trained = harness.state().slot::<FlowStage>().unwrap().weights.clone().unwrap();
     drop(harness);
 
     // Open: everything back, nothing retrained, and the slider moves the restored flow.
     let reopen = || AppOptions { session: Some(session.clone()), views_auto: Some(false), ..demo_options() };
     let mut harness = app_harness(reopen(), 1400.0, 860.0);
-    wait_until(&mut harness, "the restored flow", |a| a.flow.cache.is_some());
+    wait_until(&mut harness, "the restored flow", |a| a.slot::<FlowStage>().unwrap().cache.is_some());
     {
         let app = harness.state();
         assert_eq!(app.state.alignment, alignment);
         assert_eq!(app.state.flow, tiny);
         assert!((app.state.timeline.t - 0.3).abs() < 1e-6);
         assert_eq!(app.state.source_path.as_deref(), Some(std::path::absolute(&src).unwrap().as_path()));
-        assert_eq!(**app.flow.weights.as_ref().unwrap(), *trained, "the same network, not a retrained one");
-        assert!(app.flow.progress.is_none(), "no training ran");
-        assert!(!app.flow.is_stale(app.flow_key()), "inputs unchanged: the flow is current");
-        assert!(app.flow.is_refined(), "the refinement came back too");
+        assert_eq!(
+            **app.slot::<FlowStage>().unwrap().weights.as_ref().unwrap(),
+            *trained,
+            "the same network, not a retrained one"
+        );
+        assert!(app.slot::<FlowStage>().unwrap().progress.is_none(), "no training ran");
+        assert!(
+            !app.slot::<FlowStage>().unwrap().is_stale(FlowStage::current_key(app)),
+            "inputs unchanged: the flow is current"
+        );
+        assert!(app.slot::<FlowStage>().unwrap().is_refined(), "the refinement came back too");
         // The views come back from their files: automatic rendering is off and none ran.
-        let views = app.views.result.as_ref().expect("the views restored");
+        let views = app.slot::<ViewsStage>().unwrap().result.as_ref().expect("the views restored");
         assert_eq!(views.cameras.len(), 4);
-        assert!(!app.views.is_stale(app.views_key()));
+        assert!(!app.slot::<ViewsStage>().unwrap().is_stale(ViewsStage::current_key(app)));
         assert!(app.messages.iter().any(|(_, m)| m.contains("views restored")), "{:?}", app.messages);
     }
     let (at0, at1) = shown_at_both_ends(&mut harness);
@@ -328,9 +351,9 @@ fn sessions_round_trip_and_broken_sessions_open_with_clear_messages() {
     text.push_str("\n# edited\n");
     std::fs::write(&src, text).unwrap();
     let mut harness = app_harness(reopen(), 1400.0, 860.0);
-    wait_until(&mut harness, "the restored flow", |a| a.flow.cache.is_some());
+    wait_until(&mut harness, "the restored flow", |a| a.slot::<FlowStage>().unwrap().cache.is_some());
     let app = harness.state();
-    assert!(app.flow.is_stale(app.flow_key()), "stale after the source changed");
+    assert!(app.slot::<FlowStage>().unwrap().is_stale(FlowStage::current_key(app)), "stale after the source changed");
     assert!(
         app.messages.iter().any(|(e, m)| *e && m.contains("changed since the session was saved")),
         "{:?}",
@@ -347,7 +370,7 @@ fn sessions_round_trip_and_broken_sessions_open_with_clear_messages() {
     let mut harness = app_harness(reopen(), 1400.0, 860.0);
     wait_until(&mut harness, "the inputs", |a| a.source.is_some() && a.target.is_some() && !a.is_busy());
     let app = harness.state();
-    assert!(app.flow.weights.is_none());
+    assert!(app.slot::<FlowStage>().unwrap().weights.is_none());
     let errors: Vec<&String> = app.messages.iter().filter(|(e, _)| *e).map(|(_, m)| m).collect();
     assert!(
         errors.iter().any(|m| m.contains("flow") && m.contains("flow.safetensors") && m.contains("run again")),
@@ -376,9 +399,6 @@ fn a_srif_run_folder_opens_in_the_app_with_every_stage_done() {
     if !common::have_gpu() {
         return;
     }
-    use srif_studio::app::stage::Stage;
-    use srif_studio::app::stages::morph::MorphStage;
-    use srif_studio::app::stages::splats::SplatsStage;
     let dir = tempfile::tempdir().unwrap();
     let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets");
     let (src, tgt) = (dir.path().join("a.obj"), dir.path().join("b.obj"));
@@ -412,7 +432,7 @@ fn a_srif_run_folder_opens_in_the_app_with_every_stage_done() {
 
     let reopen = || AppOptions { session: Some(out.clone()), views_auto: Some(false), ..demo_options() };
     let mut harness = app_harness(reopen(), 1400.0, 860.0);
-    wait_until(&mut harness, "the restored run", |a| a.flow.cache.is_some() && !a.is_busy());
+    wait_until(&mut harness, "the restored run", |a| a.slot::<FlowStage>().unwrap().cache.is_some() && !a.is_busy());
     for _ in 0..5 {
         harness.step();
     }
@@ -425,17 +445,27 @@ fn a_srif_run_folder_opens_in_the_app_with_every_stage_done() {
         assert_eq!(app.state.flow, flow, "the run's flow settings are the app's");
         assert_eq!(app.state.views.views, 4);
         assert_eq!(app.state.morph.frames, 4);
-        let views = app.views.result.as_ref().expect("views restored");
+        let views = app.slot::<ViewsStage>().unwrap().result.as_ref().expect("views restored");
         assert_eq!(views.cameras.len(), 4);
-        assert!(!app.views.is_stale(app.views_key()), "views current");
-        let morph = app.morph.result.as_ref().expect("morph restored");
+        assert!(!app.slot::<ViewsStage>().unwrap().is_stale(ViewsStage::current_key(app)), "views current");
+        let morph = app.slot::<MorphStage>().unwrap().result.as_ref().expect("morph restored");
         assert_eq!(morph.frame_count(), 4);
-        assert!(!app.morph.is_stale(MorphStage::current_key(app)), "morph current");
-        assert!(app.splats.result.is_some(), "splats restored");
-        assert!(!app.splats.is_stale(SplatsStage::current_key(app)), "splats current");
-        assert!(app.flow.finished && app.flow.progress.is_none(), "the flow came back, none trained");
-        assert!(!app.flow.is_stale(app.flow_key()), "the flow is current: {:?}", app.messages);
-        assert!(app.flow.is_refined(), "the refinement came back (792 file vertices as 529 welded)");
+        assert!(!app.slot::<MorphStage>().unwrap().is_stale(MorphStage::current_key(app)), "morph current");
+        assert!(app.slot::<SplatsStage>().unwrap().result.is_some(), "splats restored");
+        assert!(!app.slot::<SplatsStage>().unwrap().is_stale(SplatsStage::current_key(app)), "splats current");
+        assert!(
+            app.slot::<FlowStage>().unwrap().finished && app.slot::<FlowStage>().unwrap().progress.is_none(),
+            "the flow came back, none trained"
+        );
+        assert!(
+            !app.slot::<FlowStage>().unwrap().is_stale(FlowStage::current_key(app)),
+            "the flow is current: {:?}",
+            app.messages
+        );
+        assert!(
+            app.slot::<FlowStage>().unwrap().is_refined(),
+            "the refinement came back (792 file vertices as 529 welded)"
+        );
         assert!(app.messages.iter().any(|(_, m)| m.contains("run folder")), "{:?}", app.messages);
         assert!(app.session_dir.is_none(), "the app does not save into a run folder");
     }
@@ -493,9 +523,9 @@ fn a_srif_run_folder_opens_in_the_app_with_every_stage_done() {
     text.push_str("\n# edited\n");
     std::fs::write(&src, text).unwrap();
     let mut harness = app_harness(reopen(), 1400.0, 860.0);
-    wait_until(&mut harness, "the restored run", |a| a.flow.cache.is_some() && !a.is_busy());
+    wait_until(&mut harness, "the restored run", |a| a.slot::<FlowStage>().unwrap().cache.is_some() && !a.is_busy());
     let app = harness.state();
-    assert!(app.flow.is_stale(app.flow_key()), "stale after the source changed");
+    assert!(app.slot::<FlowStage>().unwrap().is_stale(FlowStage::current_key(app)), "stale after the source changed");
     assert!(app.messages.iter().any(|(e, m)| *e && m.contains("changed since the run")), "{:?}", app.messages);
 }
 
@@ -532,13 +562,13 @@ fn texture_transfer_views_picking_and_exports_from_the_app() {
         ..demo_options()
     };
     let mut harness = app_harness(options, 1400.0, 860.0);
-    wait_until(&mut harness, "the flow", |a| a.flow.finished);
+    wait_until(&mut harness, "the flow", |a| a.slot::<FlowStage>().unwrap().finished);
     assert!(harness.query_by_label("5 Refine").is_some(), "stage 5 is listed");
-    wait_until(&mut harness, "the refinement", |a| a.flow.is_refined());
+    wait_until(&mut harness, "the refinement", |a| a.slot::<FlowStage>().unwrap().is_refined());
     // At t = 1 the source sits on the refined end state; the maps come from it.
     harness.get_by_role_and_label(egui::accesskit::Role::Slider, "t").set_value_accesskit(1.0);
     harness.run_steps(2);
-    let refined = harness.state().flow.refined.as_ref().unwrap().1.clone();
+    let refined = harness.state().slot::<FlowStage>().unwrap().refined.as_ref().unwrap().1.clone();
     let shown = harness.state().shown_source.clone().unwrap();
     assert!(shown.iter().zip(refined.iter()).all(|(a, b)| a.distance(*b) < 1e-5), "t = 1 shows the refined mesh");
     // Once t rests, the exact integration replaces the cache's interpolation.
@@ -550,9 +580,10 @@ fn texture_transfer_views_picking_and_exports_from_the_app() {
     wait_until(&mut harness, "the exact pose", |a| a.exact_pose.is_some());
     let app = harness.state();
     let points = &app.source.as_ref().unwrap().normalized.mesh.positions;
-    let offset = app.flow.refinement_offset().unwrap();
+    let offset = app.slot::<FlowStage>().unwrap().refinement_offset().unwrap();
     let exact: Vec<glam::Vec3> = app
-        .flow
+        .slot::<FlowStage>()
+        .unwrap()
         .weights
         .as_ref()
         .unwrap()
@@ -567,7 +598,7 @@ fn texture_transfer_views_picking_and_exports_from_the_app() {
     assert!(gap < 1e-3, "and the Hermite sample was close to it: {gap}");
     harness.get_by_role_and_label(egui::accesskit::Role::Slider, "t").set_value_accesskit(1.0);
     harness.run_steps(2);
-    let (before, after, _) = harness.state().flow.refine_report.unwrap();
+    let (before, after, _) = harness.state().slot::<FlowStage>().unwrap().refine_report.unwrap();
     assert!(after < before, "refinement lowers the Chamfer distance: {before} -> {after}");
     harness.state_mut().load_ground_truth(&identity).unwrap();
     harness.state_mut().state.view.shading = ViewShading::TextureTransfer;
@@ -652,7 +683,7 @@ fn landmark_pairs_are_picked_listed_saved_and_read_back() {
         ..demo_options()
     };
     let mut harness = app_harness(options(), 1400.0, 860.0);
-    let key_before = harness.state().flow_key();
+    let key_before = FlowStage::current_key(harness.state());
     {
         let app = harness.state_mut();
         app.landmark_command(LandmarkCommand::SetPicking(true));
@@ -673,7 +704,7 @@ fn landmark_pairs_are_picked_listed_saved_and_read_back() {
     harness.run();
     assert!(harness.query_by_label("Landmarks (2)").is_some(), "the panel lists the pairs");
     assert!(harness.query_by_label_contains("1: source 10 -> target 20").is_some());
-    assert_ne!(harness.state().flow_key(), key_before, "the flow's key changes with the landmarks");
+    assert_ne!(FlowStage::current_key(harness.state()), key_before, "the flow's key changes with the landmarks");
 
     let session = dir.path().join("session");
     harness.state_mut().save_session(session.clone(), false);

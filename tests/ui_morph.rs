@@ -8,12 +8,13 @@ use egui_kittest::kittest::Queryable;
 use srif_studio::app::screenshot::{app_harness, settle};
 use srif_studio::app::stage::{Stage, StageStatus};
 use srif_studio::app::stages::morph::MorphStage;
+use srif_studio::app::stages::views::ViewsStage;
 use srif_studio::app::{AppOptions, CentralTab, StudioApp};
 use srif_studio::pipeline::views::{ViewsSettings, fibonacci_eye};
 use std::path::Path;
 
 fn morph_status(app: &StudioApp) -> StageStatus {
-    app.morph.status(MorphStage::current_key(&app.doc))
+    app.slot::<MorphStage>().unwrap().status(MorphStage::current_key(&app.doc))
 }
 
 fn set_t(harness: &mut egui_kittest::Harness<'static, StudioApp>, t: f64) {
@@ -45,8 +46,8 @@ fn the_morph_tab_follows_the_timeline_and_sessions_keep_the_morph() {
     assert_eq!(morph_status(harness.state()), StageStatus::Done, "{:?}", harness.state().messages);
     {
         let app = harness.state();
-        let morph = app.morph.result.clone().expect("a morph");
-        let views = app.views.result.clone().unwrap();
+        let morph = app.slot::<MorphStage>().unwrap().result.clone().expect("a morph");
+        let views = app.slot::<ViewsStage>().unwrap().result.clone().unwrap();
         assert_eq!((morph.views.len(), morph.frame_count()), (4, 10));
         for (v, m) in morph.views.iter().enumerate() {
             assert_eq!(m.frames[0], views.source.color[v], "frame 0 is the source render");
@@ -83,7 +84,7 @@ fn the_morph_tab_follows_the_timeline_and_sessions_keep_the_morph() {
     assert_eq!(morph_status(harness.state()), StageStatus::Done);
 
     // A thumbnail opens its filmstrip and moves the 3D camera to that view.
-    let cam = harness.state().morph.result.as_ref().unwrap().views[2].camera.index;
+    let cam = harness.state().slot::<MorphStage>().unwrap().result.as_ref().unwrap().views[2].camera.index;
     harness.get_by_label(&format!("morph camera {cam:02}")).click_accesskit();
     harness.run_steps(3);
     assert!(harness.query_by_label(&format!("Filmstrip: camera {cam:02}")).is_some());
@@ -94,7 +95,7 @@ fn the_morph_tab_follows_the_timeline_and_sessions_keep_the_morph() {
     harness.state_mut().save_session(session.clone(), false);
     settle(&mut harness, std::time::Duration::from_secs(60));
     assert!(session.join("morph/morph.json").is_file() && session.join("morph/cameras.json").is_file());
-    let saved = harness.state().morph.result.clone().unwrap();
+    let saved = harness.state().slot::<MorphStage>().unwrap().result.clone().unwrap();
 
     // New views (another alignment) make the morph stale.
     harness.get_by_role_and_label(egui::accesskit::Role::Slider, "Rotate Y").set_value_accesskit(30.0);
@@ -110,7 +111,7 @@ fn the_morph_tab_follows_the_timeline_and_sessions_keep_the_morph() {
     let app = harness.state();
     assert!(app.messages.iter().any(|(_, m)| m.contains("morph restored")), "{:?}", app.messages);
     assert_eq!(morph_status(app), StageStatus::Done);
-    let back = app.morph.result.clone().unwrap();
+    let back = app.slot::<MorphStage>().unwrap().result.clone().unwrap();
     for (a, b) in back.views.iter().zip(&saved.views) {
         assert_eq!(a.frames, b.frames);
     }
@@ -146,7 +147,7 @@ fn the_diffusion_morpher_runs_in_the_app_on_a_tiny_model() {
         panic!("the diffusion morpher is chosen")
     };
     assert_eq!(settings.model, model);
-    assert!(harness.state().morph.running.is_none());
+    assert!(harness.state().slot::<MorphStage>().unwrap().running.is_none());
     assert!(harness.query_by_label("source prompt").is_some(), "its settings are shown");
     // Small settings for the test, then Morph now.
     settings.lora_steps = 3;
@@ -161,9 +162,9 @@ fn the_diffusion_morpher_runs_in_the_app_on_a_tiny_model() {
     settle(&mut harness, std::time::Duration::from_secs(120));
     let app = harness.state();
     assert_eq!(morph_status(app), StageStatus::Done, "{:?}", app.messages);
-    let result = app.morph.result.clone().unwrap();
+    let result = app.slot::<MorphStage>().unwrap().result.clone().unwrap();
     assert_eq!((result.morpher.as_str(), result.views.len(), result.frame_count()), ("diffusion", 4, 3));
-    assert_eq!(result.views[0].frames[0], app.views.result.as_ref().unwrap().source.color[0]);
+    assert_eq!(result.views[0].frames[0], app.slot::<ViewsStage>().unwrap().result.as_ref().unwrap().source.color[0]);
 
     // A folder that is not a model: a clear message, no panic, the old result kept.
     let mut morph = app.state.morph.clone();
@@ -181,5 +182,5 @@ fn the_diffusion_morpher_runs_in_the_app_on_a_tiny_model() {
         "{:?}",
         app.messages
     );
-    assert!(app.morph.result.is_some());
+    assert!(app.slot::<MorphStage>().unwrap().result.is_some());
 }

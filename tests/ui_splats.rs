@@ -9,7 +9,10 @@ use egui_kittest::kittest::Queryable;
 use srif_studio::app::document::Command;
 use srif_studio::app::screenshot::{app_harness, settle};
 use srif_studio::app::stage::{Stage, StageStatus};
+use srif_studio::app::stages::flow::FlowStage;
+use srif_studio::app::stages::morph::MorphStage;
 use srif_studio::app::stages::splats::SplatsStage;
+use srif_studio::app::stages::views::ViewsStage;
 use srif_studio::app::{AppOptions, CentralTab, StudioApp};
 use srif_studio::pipeline::flow::FlowSettings;
 use srif_studio::pipeline::splats::train::SplatSettings;
@@ -17,7 +20,7 @@ use srif_studio::pipeline::views::ViewsSettings;
 use std::path::Path;
 
 fn splats_status(app: &StudioApp) -> StageStatus {
-    app.splats.status(SplatsStage::current_key(&app.doc))
+    app.slot::<SplatsStage>().unwrap().status(SplatsStage::current_key(&app.doc))
 }
 
 fn tiny_splats() -> SplatSettings {
@@ -66,15 +69,19 @@ fn run_all_fits_the_splats_between_morph_and_flow_and_sessions_keep_them() {
     harness.run_steps(3);
     let app = harness.state();
     assert_eq!(splats_status(app), StageStatus::Done, "{:?}", app.messages);
-    let result = app.splats.result.clone().expect("a splat result");
+    let result = app.slot::<SplatsStage>().unwrap().result.clone().expect("a splat result");
     assert_eq!(result.clouds.len(), 4, "a cloud per morph frame");
     assert!(result.clouds.iter().all(|c| c.len() == app.source.as_ref().unwrap().normalized.mesh.vertex_count()));
-    assert!(app.splats.generation > 3, "snapshots streamed while fitting (generation {})", app.splats.generation);
-    assert!(app.splats.losses.len() >= 60, "the loss of every iteration reached the slot");
+    assert!(
+        app.slot::<SplatsStage>().unwrap().generation > 3,
+        "snapshots streamed while fitting (generation {})",
+        app.slot::<SplatsStage>().unwrap().generation
+    );
+    assert!(app.slot::<SplatsStage>().unwrap().losses.len() >= 60, "the loss of every iteration reached the slot");
     // The flow ran after the splats, through their two interior clouds.
-    let flow_key = app.flow.result_key.expect("the flow ran");
-    assert_eq!(flow_key.guidance, Some(app.splats.result_id));
-    assert!(app.flow.weights.is_some());
+    let flow_key = app.slot::<FlowStage>().unwrap().result_key.expect("the flow ran");
+    assert_eq!(flow_key.guidance, Some(app.slot::<SplatsStage>().unwrap().result_id));
+    assert!(app.slot::<FlowStage>().unwrap().weights.is_some());
     // The tab: the morph frame and the splats at t, with the cloud on request.
     assert!(harness.query_by_label("morph frame at t").is_some() && harness.query_by_label("splats at t").is_some());
     assert!(
@@ -105,7 +112,8 @@ fn run_all_fits_the_splats_between_morph_and_flow_and_sessions_keep_them() {
     harness.run_steps(2);
     settle(&mut harness, std::time::Duration::from_secs(300));
     harness.run_steps(2);
-    let on_device = harness.state().splats.result.clone().expect("a splat result from the device");
+    let on_device =
+        harness.state().slot::<SplatsStage>().unwrap().result.clone().expect("a splat result from the device");
     assert!(on_device.report.device.contains('('), "{:?}: {:?}", on_device.report.device, harness.state().messages);
     assert_eq!(on_device.report.settings, result.report.settings);
     let (a, b) = (on_device.report.psnr_mean, result.report.psnr_mean);
@@ -125,14 +133,14 @@ fn run_all_fits_the_splats_between_morph_and_flow_and_sessions_keep_them() {
     let app = harness.state();
     assert!(app.messages.iter().any(|(_, m)| m.contains("splats restored")), "{:?}", app.messages);
     assert_eq!(splats_status(app), StageStatus::Done);
-    assert_eq!(app.splats.result.as_ref().unwrap().model, saved);
+    assert_eq!(app.slot::<SplatsStage>().unwrap().result.as_ref().unwrap().model, saved);
     // Nothing refitted or retrained (the idle exact-pose job of the timeline may be running).
     let labels: Vec<&str> = app.jobs.running().iter().map(|j| j.label.as_str()).collect();
     assert!(
-        app.splats.running.is_none()
-            && app.flow.running.is_none()
-            && app.morph.running.is_none()
-            && app.views.running.is_none(),
+        app.slot::<SplatsStage>().unwrap().running.is_none()
+            && app.slot::<FlowStage>().unwrap().running.is_none()
+            && app.slot::<MorphStage>().unwrap().running.is_none()
+            && app.slot::<ViewsStage>().unwrap().running.is_none(),
         "running: {labels:?}"
     );
 }

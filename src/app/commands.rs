@@ -9,7 +9,7 @@ use super::jobs::JobRunner;
 use super::stage::Stage;
 use super::stages::flow::FlowStage;
 use super::stages::morph::MorphStage;
-use super::stages::views::ViewsStage;
+use super::stages::views::{self, ViewsStage};
 use crate::geometry::transform::Alignment;
 
 impl Document {
@@ -78,7 +78,9 @@ impl Document {
             }
             Command::RunAll => {
                 // Each stage starts once the one before it has a current result.
-                self.update_views(jobs, self.views.result_key != self.views_key() || self.views.result.is_none());
+                let current = ViewsStage::current_key(self);
+                let fresh = self.slot::<ViewsStage>().is_some_and(|v| v.result.is_some() && v.result_key == current);
+                views::update_views(self, jobs, !fresh);
                 for id in [MorphStage::ID, super::stages::splats::SplatsStage::ID, FlowStage::ID] {
                     if !self.run_when_ready.contains(&id) {
                         self.run_when_ready.push(id);
@@ -87,7 +89,7 @@ impl Document {
             }
             Command::GoToView(v) => {
                 self.state.show_cameras = true;
-                self.go_to_view(v);
+                views::go_to_view(self, v);
             }
             Command::Pick { ndc, aspect, right_pane } => self.pick(ndc, aspect, right_pane),
             Command::PickFile(purpose) => super::files::pick_file(self, jobs, purpose),
@@ -115,7 +117,7 @@ impl Document {
         }
         self.restore_when_ready(jobs);
         self.autosave(jobs);
-        self.update_views(jobs, false);
+        views::update_views(self, jobs, false);
         self.start_when_ready(jobs);
         self.state.timeline.apply(dt);
         self.update_pose();
@@ -124,14 +126,9 @@ impl Document {
 
     /// Every stage's session saver, in pipeline order (the refinement saves with the flow).
     pub fn session_savers(&self) -> Vec<super::session::SessionSaver> {
-        let mut savers = vec![
-            ViewsStage::session_save(self),
-            MorphStage::session_save(self),
-            super::stages::splats::SplatsStage::session_save(self),
-            FlowStage::session_save(self),
-        ];
+        use super::stage::StageHost;
+        let mut savers: Vec<_> = self.stage_slots().iter().map(|s| s.saver(self)).collect();
         savers.push(self.landmark_saver());
-        savers.extend(self.extra.iter().map(|s| s.saver(self)));
         // After the stages' own files: the keys that let `srif run --resume` continue the folder.
         savers.push(super::document_session::stage_keys_saver(self));
         savers.into_iter().flatten().collect()

@@ -4,11 +4,7 @@
 //! completions of the jobs they start are what change it.
 
 use super::jobs::{Completion, JobEnd, JobId, JobRunner, completion};
-use super::stage::{AnyStage, Stage, StageSlot, StageStatus, start_stage};
-use super::stages::flow::{FlowKey, FlowStage};
-use super::stages::morph::MorphStage;
-use super::stages::refine::RefineStage;
-use super::stages::views::{ViewsKey, ViewsStage};
+use super::stage::{AnyStage, Stage, StageHost, StageSlot, StageStatus, ready_to_start};
 use super::timeline::TimeCommand;
 use super::{CentralTab, Role, StudioState, session};
 use crate::geometry::align::{icp_align, pca_align};
@@ -160,17 +156,10 @@ pub struct Document {
     pub target: Option<Shape>,
     /// Messages for the user, newest last; errors stay until dismissed.
     pub messages: Vec<(bool, String)>,
-    /// Stage 1.
-    pub views: StageSlot<ViewsStage>,
-    /// Stage 2.
-    pub morph: StageSlot<MorphStage>,
-    pub splats: StageSlot<super::stages::splats::SplatsStage>,
-    /// Stage 4.
-    pub flow: StageSlot<FlowStage>,
-    /// Stage 5 (its result lives with the flow's, which it corrects).
-    pub refine: StageSlot<RefineStage>,
-    /// Stages added through the public slot API, listed after the built-in ones.
-    pub extra: Vec<Box<dyn AnyStage>>,
+    /// The registry: every stage's slot in pipeline order, the built-in ones
+    /// (`app/stages/mod.rs`) first, then those added through [`Document::add_stage`]. A stage
+    /// is found by its type ([`Document::slot`]) or its id, never by a field.
+    stages: Vec<Box<dyn AnyStage<Document>>>,
     /// The source as shown: deformed by the flow at the timeline's t (None: at rest).
     pub shown_source: Option<Vec<glam::Vec3>>,
     /// The pose `shown_source` holds: (flow cache generation, source generation, t, refined).
@@ -210,25 +199,38 @@ pub struct Document {
     pub(crate) queued: Vec<Command>,
 }
 
-/// Run all queued the flow after the splats: hold it while they are queued or running.
-fn waiting_for_splats(doc: &Document) -> bool {
-    use super::stages::splats::SplatsStage;
-    doc.splats.running.is_some() || doc.run_when_ready.contains(&SplatsStage::ID)
+impl StageHost for Document {
+    fn stage_slots(&self) -> &[Box<dyn AnyStage<Document>>] {
+        &self.stages
+    }
+    fn stage_slots_mut(&mut self) -> &mut [Box<dyn AnyStage<Document>>] {
+        &mut self.stages
+    }
+    fn queued_stages(&self) -> &[&'static str] {
+        &self.run_when_ready
+    }
+    fn report_info(&mut self, message: String) {
+        self.info(message)
+    }
+    fn report_error(&mut self, message: String) {
+        self.error(message)
+    }
 }
 
 impl Document {
-    pub fn new(state: StudioState, blocking: bool, gpu: Option<GpuContext>) -> Document {
+    /// A document holding the stages of `registry`, in its order.
+    pub fn new(
+        state: StudioState,
+        blocking: bool,
+        gpu: Option<GpuContext>,
+        registry: Vec<Box<dyn AnyStage<Document>>>,
+    ) -> Document {
         Document {
             state,
             source: None,
             target: None,
             messages: Vec::new(),
-            views: StageSlot::default(),
-            morph: StageSlot::default(),
-            splats: StageSlot::default(),
-            flow: StageSlot::default(),
-            refine: StageSlot::default(),
-            extra: Vec::new(),
+            stages: registry,
             shown_source: None,
             shown_pose: None,
             exact_pose: None,
@@ -300,54 +302,50 @@ impl Document {
         glam::Mat4::from(self.state.alignment.to_affine())
     }
 
-    /// What the views stage would be rendered from now (None until both inputs are loaded).
-    pub fn views_key(&self) -> Option<ViewsKey> {
-        ViewsStage::current_key(self)
-    }
-
-    /// What the flow would be trained from now.
-    pub fn flow_key(&self) -> Option<FlowKey> {
-        FlowStage::current_key(self)
-    }
-
-    /// Add a stage through the public slot API; it is listed in the pipeline panel after the
-    /// built-in ones and runs like them.
-    pub fn add_stage<S: Stage>(&mut self) {
+    /// Add a stage to the registry, after those there; it is listed in the pipeline panel
+    /// and runs like them. A stage already there is not added twice.
+    pub fn add_stage<S: Stage<Host = Document>>(&mut self) {
         if S::slot(self).is_none() {
-            self.extra.push(Box::new(StageSlot::<S>::default()));
+            self.stages.push(Box::new(StageSlot::<S>::default()));
         }
+    }
+
+    /// A stage's slot, found by its type (None: not registered).
+    pub fn slot<S: Stage<Host = Document>>(&self) -> Option<&StageSlot<S>> {
+        S::slot(self)
+    }
+
+    pub fn slot_mut<S: Stage<Host = Document>>(&mut self) -> Option<&mut StageSlot<S>> {
+        S::slot_mut(self)
     }
 
     /// Every stage for the pipeline panel: id, label, status, job.
     pub fn stage_rows(&self) -> Vec<StageRow> {
-        self.stages().map(|s| (s.id(), s.label(), s.status(self), s.job(), s.progress_text())).collect()
+        self.stages.iter().map(|s| (s.id(), s.label(), s.status(self), s.job(), s.progress_text())).collect()
     }
 
-    /// Every stage in pipeline order: the built-in ones, then the added ones.
-    fn stages(&self) -> impl Iterator<Item = &dyn AnyStage> {
-        let builtin: [&dyn AnyStage; 5] = [&self.views, &self.morph, &self.splats, &self.flow, &self.refine];
-        builtin.into_iter().chain(self.extra.iter().map(|s| &**s))
+    pub fn any_stage(&self, id: &str) -> Option<&dyn AnyStage<Document>> {
+        self.stages.iter().find(|s| s.id() == id).map(|s| &**s)
     }
 
-    pub(crate) fn any_stage(&self, id: &str) -> Option<&dyn AnyStage> {
-        self.stages().find(|s| s.id() == id)
+    /// Forget every stage's results (another document is opened).
+    pub(crate) fn clear_stages(&mut self) {
+        self.stages.iter_mut().for_each(|s| s.clear());
     }
 
     /// Take what the running stages streamed since the last frame.
     pub fn drain_stage_messages(&mut self) {
-        self.views.drain();
-        self.morph.drain();
-        self.splats.drain();
-        self.flow.drain();
-        self.refine.drain();
-        for s in &mut self.extra {
-            s.drain();
-        }
+        self.stages.iter_mut().for_each(|s| s.drain());
+    }
+
+    /// A stage's run is planned and waits on time (a debounced re-render).
+    pub fn stage_waiting(&self) -> bool {
+        self.stages.iter().any(|s| s.is_waiting())
     }
 
     /// Work in flight or about to start (a debounced re-render).
     pub fn is_busy(&self, jobs: &JobRunner<Document>) -> bool {
-        !jobs.is_idle() || self.views.is_waiting() || !self.queued.is_empty() || !self.run_when_ready.is_empty()
+        !jobs.is_idle() || self.stage_waiting() || !self.queued.is_empty() || !self.run_when_ready.is_empty()
     }
 
     /// Spawn a job; a thread that cannot start becomes an error message.
@@ -364,13 +362,8 @@ impl Document {
         }
     }
 
-    /// Start a stage by id. The views stage renders now (its automatic re-render is planned
-    /// each frame by [`Document::update_views`]).
+    /// Start a stage by id (each stage says what "now" means: [`Stage::run_now`]).
     pub fn run_stage(&mut self, jobs: &mut JobRunner<Document>, id: &str) {
-        if id == ViewsStage::ID {
-            self.update_views(jobs, true);
-            return;
-        }
         // A stage already running answers with its job (see `start_stage`).
         let result = match self.any_stage(id).map(|s| s.starter()) {
             Some(start) => start(self, jobs),
@@ -378,29 +371,6 @@ impl Document {
         };
         if let Err(e) = result {
             self.error(e);
-        }
-    }
-
-    /// Start, cancel or wait for the background views render (`force`: render now).
-    pub fn update_views(&mut self, jobs: &mut JobRunner<Document>, force: bool) {
-        use super::stages::views::ViewsAction;
-        let key = self.views_key();
-        let running = self.views.running;
-        match self.views.data.plan(
-            key,
-            running,
-            self.views.result_key,
-            self.state.views_auto,
-            force,
-            std::time::Instant::now(),
-        ) {
-            ViewsAction::None => {}
-            ViewsAction::CancelRunning(id) => jobs.cancel(id),
-            ViewsAction::Start => {
-                if let Err(e) = start_stage::<ViewsStage>(self, jobs) {
-                    self.error(e);
-                }
-            }
         }
     }
 
@@ -424,7 +394,7 @@ impl Document {
         });
     }
 
-    pub fn apply_loaded(&mut self, role: Role, path: PathBuf, result: Result<Shape, String>) {
+    fn apply_loaded(&mut self, role: Role, path: PathBuf, result: Result<Shape, String>) {
         match result {
             Ok(shape) => {
                 let r = &shape.loaded.report;
@@ -501,18 +471,6 @@ impl Document {
         if lo < hi { (lo, hi) } else { (-1.0, 1.0) }
     }
 
-    /// Put the 3D camera where view `v` of the last render was.
-    pub fn go_to_view(&mut self, v: usize) {
-        let Some(cam) = self.views.cameras().get(v).copied() else { return };
-        let r = cam.eye.length();
-        let c = &mut self.state.camera;
-        c.target = glam::Vec3::ZERO;
-        c.distance = r;
-        c.pitch = (cam.eye.y / r).clamp(-1.0, 1.0).asin();
-        c.yaw = cam.eye.x.atan2(cam.eye.z);
-        c.fov_y_deg = cam.fov_y_deg;
-    }
-
     /// The source's mesh at the timeline's t, in the target's original frame (None without a flow).
     pub fn deformed_source_mesh(&self) -> Option<crate::geometry::Mesh> {
         let (pts, s, t) = (self.shown_source.as_ref()?, self.source.as_ref()?, self.target.as_ref()?);
@@ -523,22 +481,12 @@ impl Document {
         Some(s.loaded.with_positions(&name, &positions))
     }
 
-    /// Start the stages waiting in `run_when_ready` whose inputs have arrived.
+    /// Start the stages waiting in `run_when_ready` that are ready (see [`ready_to_start`]).
     pub(crate) fn start_when_ready(&mut self, jobs: &mut JobRunner<Document>) {
         let waiting = std::mem::take(&mut self.run_when_ready);
         for id in waiting {
-            let ready = match id {
-                MorphStage::ID => MorphStage::current_key(self).is_some() && self.views.running.is_none(),
-                super::stages::splats::SplatsStage::ID => {
-                    use super::stages::splats::SplatsStage;
-                    // Wait while the morph runs or has yet to start.
-                    SplatsStage::current_key(self).is_some()
-                        && self.morph.running.is_none()
-                        && !self.run_when_ready.contains(&MorphStage::ID)
-                }
-                FlowStage::ID if waiting_for_splats(self) => false,
-                _ => true,
-            };
+            // The stages put back so far, still waiting, hold those that read them.
+            let ready = self.any_stage(id).is_none_or(|s| ready_to_start(self, s));
             if ready {
                 self.run_stage(jobs, id);
             } else {

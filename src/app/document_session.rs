@@ -17,24 +17,24 @@ pub fn stage_keys_saver(doc: &super::document::Document) -> Option<SessionSaver>
     use super::stages::splats::SplatsStage;
     use super::stages::views::ViewsStage;
     use crate::pipeline::splats::extract::ExtractSettings;
-    let views = doc.views.current_result_key(ViewsStage::current_key(doc)).filter(|_| doc.views.result.is_some())?;
+    let slot = doc.slot::<ViewsStage>()?;
+    let views = slot.current_result_key(ViewsStage::current_key(doc)).filter(|_| slot.result.is_some())?;
     let weld = doc.state.weld;
-    let morph =
-        doc.morph.current_result_key(MorphStage::current_key(doc)).filter(|_| doc.morph.result.is_some()).and_then(
-            |k| {
-                let morpher = match &k.settings.morpher {
-                    MorpherChoice::Classical => serde_json::to_value(k.settings.classical).ok()?,
-                    MorpherChoice::Diffusion(d) => serde_json::to_value(d).ok()?,
-                    // `srif run` does not import; an imported morph has no run key.
-                    MorpherChoice::Import(_) => return None,
-                };
-                Some((k.settings.frames, morpher, k.settings.multiview))
-            },
-        );
+    let morph = doc
+        .slot::<MorphStage>()
+        .and_then(|m| m.current_result_key(MorphStage::current_key(doc)).filter(|_| m.result.is_some()))
+        .and_then(|k| {
+            let morpher = match &k.settings.morpher {
+                MorpherChoice::Classical => serde_json::to_value(k.settings.classical).ok()?,
+                MorpherChoice::Diffusion(d) => serde_json::to_value(d).ok()?,
+                // `srif run` does not import; an imported morph has no run key.
+                MorpherChoice::Import(_) => return None,
+            };
+            Some((k.settings.frames, morpher, k.settings.multiview))
+        });
     let splats = doc
-        .splats
-        .current_result_key(SplatsStage::current_key(doc))
-        .filter(|_| doc.splats.result.is_some())
+        .slot::<SplatsStage>()
+        .and_then(|sp| sp.current_result_key(SplatsStage::current_key(doc)).filter(|_| sp.result.is_some()))
         .map(|k| k.settings);
     Some(Box::new(move |ctx| {
         use crate::pipeline::run_folder::{morph_key, splats_key, views_key, write_stage_record};
@@ -77,10 +77,7 @@ impl Document {
         let state = self.state.clone();
         let savers = self.session_savers();
         self.saving_session = true;
-        self.autosaved = Some((
-            serde_json::to_string(&self.state).unwrap_or_default(),
-            self.flow.result_generation() + (self.morph.generation << 32),
-        ));
+        self.autosaved = Some((serde_json::to_string(&self.state).unwrap_or_default(), self.results_generation()));
         self.last_autosave = std::time::Instant::now();
         let started =
             self.spawn(jobs, if quiet { "Autosaving the session" } else { "Saving the session" }, move |_| {
@@ -110,22 +107,25 @@ impl Document {
         }
     }
 
+    /// Changes whenever a result a session holds does: the flow's (with its refinement) or
+    /// the morph's.
+    fn results_generation(&self) -> u64 {
+        use super::stages::{flow::FlowStage, morph::MorphStage};
+        let flow = self.slot::<FlowStage>().map_or(0, |f| f.result_generation());
+        flow + (self.slot::<MorphStage>().map_or(0, |m| m.generation) << 32)
+    }
+
     /// Autosave every 10 s while a session folder is set and something changed (never while
-    /// a stage that the session holds is running).
+    /// a stage is running: its result is about to change).
     pub fn autosave(&mut self, jobs: &mut JobRunner<Document>) {
         let Some(dir) = self.session_dir.clone() else { return };
         if self.last_autosave.elapsed() < std::time::Duration::from_secs(10)
-            || self.flow.running.is_some()
-            || self.refine.running.is_some()
-            || self.morph.running.is_some()
+            || self.stage_rows().iter().any(|row| row.3.is_some())
             || self.saving_session
         {
             return;
         }
-        let now = (
-            serde_json::to_string(&self.state).unwrap_or_default(),
-            self.flow.result_generation() + (self.morph.generation << 32),
-        );
+        let now = (serde_json::to_string(&self.state).unwrap_or_default(), self.results_generation());
         if self.autosaved.as_ref() != Some(&now) {
             self.save_session(jobs, dir, true);
         } else {
@@ -160,10 +160,7 @@ impl Document {
     pub fn open_session(&mut self, jobs: &mut JobRunner<Document>, dir: PathBuf) {
         match read_session(&dir) {
             Ok(ls) => {
-                self.flow = Default::default();
-                self.views = Default::default();
-                self.refine = Default::default();
-                self.morph = Default::default();
+                self.clear_stages();
                 self.shown_source = None;
                 self.source = None;
                 self.target = None;
@@ -186,13 +183,10 @@ impl Document {
             return;
         }
         let Some(ls) = self.restoring.take() else { return };
-        use super::stage::Stage;
-        super::stages::views::ViewsStage::session_restore(self, jobs, &ls);
-        super::stages::morph::MorphStage::session_restore(self, jobs, &ls);
-        super::stages::splats::SplatsStage::session_restore(self, jobs, &ls);
-        super::stages::flow::FlowStage::session_restore(self, jobs, &ls);
-        let extra: Vec<_> = self.extra.iter().map(|s| s.restorer()).collect();
-        for restore in extra {
+        use super::stage::StageHost;
+        // In pipeline order: each stage keys its result to those before it.
+        let restorers: Vec<_> = self.stage_slots().iter().map(|s| s.restorer()).collect();
+        for restore in restorers {
             restore(self, jobs, &ls);
         }
     }

@@ -32,16 +32,17 @@ fn exported(what: String, result: Result<String, String>) -> Completion<Document
 
 /// The current flow as a run, for the exporters (the source is read again from its file).
 fn current_run(doc: &Document) -> Result<crate::pipeline::export::RunDir, String> {
-    let (Some(w), Some(s), Some(t)) = (&doc.flow.weights, &doc.source, &doc.target) else {
+    let flow = doc.slot::<super::stages::flow::FlowStage>();
+    let (Some(flow), Some(w), Some(s), Some(t)) =
+        (flow, flow.and_then(|f| f.weights.as_ref()), &doc.source, &doc.target)
+    else {
         return Err("nothing to export: train the flow first".into());
     };
     let original_from_aligned = t.original_from_aligned(&doc.state.alignment);
     let source = load_shape(&s.loaded.path, doc.state.weld)?;
     // The refinement's correction, as a vector field in the target's original frame.
-    let refinement_offset = doc
-        .flow
-        .refinement_offset()
-        .map(|off| off.iter().map(|&d| original_from_aligned.transform_vector3(d)).collect());
+    let refinement_offset =
+        flow.refinement_offset().map(|off| off.iter().map(|&d| original_from_aligned.transform_vector3(d)).collect());
     Ok(crate::pipeline::export::RunDir {
         dir: PathBuf::new(),
         source,
@@ -187,9 +188,11 @@ pub fn file_picked(doc: &mut Document, jobs: &mut JobRunner<Document>, purpose: 
             doc.run_stage(jobs, "morph");
         }
         FilePurpose::SaveMorph | FilePurpose::ExportScgs => {
-            let (Some(morph), Some(frames), Some(s)) =
-                (doc.morph.result.clone(), super::stages::views::shape_frames(doc), &doc.source)
-            else {
+            let (Some(morph), Some(frames), Some(s)) = (
+                doc.slot::<super::stages::morph::MorphStage>().and_then(|m| m.result.clone()),
+                super::stages::views::shape_frames(doc),
+                &doc.source,
+            ) else {
                 return doc.error("no morph to save: run the morph stage first");
             };
             let points = s.normalized.mesh.positions.clone();

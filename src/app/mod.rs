@@ -314,7 +314,7 @@ impl StudioApp {
         };
         let gpu = viewport.as_ref().map(|v| v.gpu.clone());
         let mut app = StudioApp {
-            doc: Document::new(state, options.blocking_load, gpu),
+            doc: Document::new(state, options.blocking_load, gpu, stages::builtin_registry()),
             ui: UiState::default(),
             jobs: JobRunner::new(Document::panic_completion),
             viewport,
@@ -383,7 +383,7 @@ impl StudioApp {
     }
 
     /// Add a stage through the public slot API (see [`stage::Stage`]).
-    pub fn add_stage<S: stage::Stage>(&mut self) {
+    pub fn add_stage<S: stage::Stage<Host = Document>>(&mut self) {
         self.doc.add_stage::<S>();
     }
 
@@ -393,7 +393,7 @@ impl StudioApp {
 
     /// Start, cancel or wait for the background views render (`force`: now).
     pub fn update_views(&mut self, force: bool) {
-        self.doc.update_views(&mut self.jobs, force);
+        stages::views::update_views(&mut self.doc, &mut self.jobs, force);
     }
 
     /// Save the session to `dir` on a worker (quiet: an autosave, no message on success).
@@ -519,16 +519,15 @@ impl eframe::App for StudioApp {
             let mut tab = self.doc.state.tab;
             ui.horizontal(|ui| {
                 ui.selectable_value(&mut tab, CentralTab::Viewport, "3D view");
-                let stale = self.doc.views.is_stale(self.doc.views_key());
-                ui.selectable_value(&mut tab, CentralTab::Views, if stale { "Views (stale)" } else { "Views" });
-                let morph_stale = self.doc.morph.is_stale(stages::morph::MorphStage::current_key(&self.doc));
-                ui.selectable_value(&mut tab, CentralTab::Morph, if morph_stale { "Morph (stale)" } else { "Morph" });
-                let splats_stale = self.doc.splats.is_stale(stages::splats::SplatsStage::current_key(&self.doc));
-                ui.selectable_value(
-                    &mut tab,
-                    CentralTab::Splats,
-                    if splats_stale { "Splats (stale)" } else { "Splats" },
-                );
+                let stale =
+                    |id: &str| self.doc.any_stage(id).is_some_and(|s| s.status(&self.doc) == stage::StageStatus::Stale);
+                for (t, id, label, stale_label) in [
+                    (CentralTab::Views, stages::views::ViewsStage::ID, "Views", "Views (stale)"),
+                    (CentralTab::Morph, stages::morph::MorphStage::ID, "Morph", "Morph (stale)"),
+                    (CentralTab::Splats, stages::splats::SplatsStage::ID, "Splats", "Splats (stale)"),
+                ] {
+                    ui.selectable_value(&mut tab, t, if stale(id) { stale_label } else { label });
+                }
             });
             if tab != self.doc.state.tab {
                 out.push(Command::SetTab(tab));
@@ -537,11 +536,12 @@ impl eframe::App for StudioApp {
             match self.doc.state.tab {
                 CentralTab::Viewport => self.view_3d(ui, &display, &mut out),
                 CentralTab::Views | CentralTab::Morph | CentralTab::Splats => {
-                    let job = match self.doc.state.tab {
-                        CentralTab::Views => self.doc.views.job(),
-                        CentralTab::Morph => self.doc.morph.job(),
-                        _ => self.doc.splats.job(),
+                    let id = match self.doc.state.tab {
+                        CentralTab::Views => stages::views::ViewsStage::ID,
+                        CentralTab::Morph => stages::morph::MorphStage::ID,
+                        _ => stages::splats::SplatsStage::ID,
                     };
+                    let job = self.doc.any_stage(id).and_then(|s| s.job());
                     let progress = job.and_then(|id| self.jobs.progress(id));
                     // Thumbnails on the left, the 3D view on the right, so a click on a
                     // thumbnail visibly moves the camera.
@@ -565,7 +565,7 @@ impl eframe::App for StudioApp {
         for command in out {
             self.execute(command);
         }
-        if self.doc.views.is_waiting() {
+        if self.doc.stage_waiting() {
             ctx.request_repaint_after(std::time::Duration::from_millis(100));
         }
         if self.is_busy() {

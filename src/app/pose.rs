@@ -4,6 +4,7 @@
 
 use super::document::Document;
 use super::jobs::{JobRunner, completion};
+use super::stages::flow::FlowStage;
 
 impl Document {
     fn set_shown(&mut self, positions: Option<Vec<glam::Vec3>>) {
@@ -13,7 +14,9 @@ impl Document {
 
     /// Deform the shown source to the timeline's t when the cache or t changed.
     pub fn update_pose(&mut self) {
-        let (Some(cache), Some(s)) = (self.flow.cache.clone(), self.source.as_ref()) else {
+        let flow = self.slot::<FlowStage>();
+        let (Some(flow), Some(cache), Some(s)) = (flow, flow.and_then(|f| f.cache.clone()), self.source.as_ref())
+        else {
             if self.shown_source.is_some() {
                 self.set_shown(None);
             }
@@ -28,13 +31,13 @@ impl Document {
             self.shown_pose = None;
             return;
         }
-        let pose = (self.flow.cache_generation, s.generation, self.state.timeline.t, self.flow.is_refined());
+        let pose = (flow.cache_generation, s.generation, self.state.timeline.t, flow.is_refined());
         if self.shown_pose == Some(pose) {
             return;
         }
         let t = self.state.timeline.t;
         let mut positions = cache.sample(t);
-        if let Some(offset) = self.flow.refinement_offset() {
+        if let Some(offset) = flow.refinement_offset() {
             for (p, d) in positions.iter_mut().zip(offset) {
                 *p += t * d;
             }
@@ -53,7 +56,7 @@ impl Document {
         if self.exact_pose == Some(pose)
             || self.exact_running
             || self.state.timeline.playing
-            || self.flow.running.is_some()
+            || self.slot::<FlowStage>().is_none_or(|f| f.running.is_some())
         {
             return None;
         }
@@ -61,9 +64,10 @@ impl Document {
         if self.pose_changed_at.elapsed() < rest {
             return Some(rest);
         }
-        let (Some(w), Some(s)) = (self.flow.weights.clone(), &self.source) else { return None };
+        let flow = self.slot::<FlowStage>()?;
+        let (Some(w), Some(s)) = (flow.weights.clone(), &self.source) else { return None };
         let points = s.normalized.mesh.positions.clone();
-        let offset = self.flow.refinement_offset();
+        let offset = flow.refinement_offset();
         let t = pose.2;
         self.exact_running = true;
         self.spawn(jobs, "Exact pose", move |_| {

@@ -197,7 +197,7 @@ fn retire_old_folder(old: &Path, dir: &Path) -> Result<(), String> {
 /// Finish or undo a save that was killed part-way: a folder whose swap did not happen gets the
 /// complete one back (the new one when its `session.json` was written, else the old one), and
 /// an old folder left after a swap hands back the user's files and goes.
-pub fn recover_session_folder(dir: &Path) -> Result<(), String> {
+fn recover_session_folder(dir: &Path) -> Result<(), String> {
     let dir = std::path::absolute(dir).map_err(io(dir))?;
     let (saving, old) = (sibling(&dir, SAVING_SUFFIX)?, sibling(&dir, OLD_SUFFIX)?);
     if !dir.exists() {
@@ -305,7 +305,7 @@ use crate::pipeline::run_folder::is_run_folder;
 /// stage whose folder is complete (`stage.json` written last), so the app shows those stages
 /// done and recomputes nothing. The stage folders are the ones a session holds (`views/`,
 /// `morph/`, `splats/`), the flow's is `register/`.
-pub fn read_run_folder(dir: &Path) -> Result<LoadedSession, String> {
+fn read_run_folder(dir: &Path) -> Result<LoadedSession, String> {
     let report = crate::pipeline::run_folder::RunReport::read(dir)?;
     let (mut problems, mut notes) = (Vec::new(), Vec::new());
     let mut state = StudioState::default();

@@ -4,8 +4,12 @@
 //! stage shares: the key the result was made from (so "stale" is computed, never tracked by
 //! hand), the job in flight, streamed progress, the last error. The pipeline panel lists the
 //! slots through [`AnyStage`] without knowing what they are.
+//!
+//! This file knows no document: a stage names the [`StageHost`] it lives in (the app's
+//! `Document`), which holds the registry, the slots in pipeline order. Built-in stages are
+//! registered exactly as added ones are (`app/stages/mod.rs`), and a stage finds the slots it
+//! reads by type ([`Stage::slot`]), so nothing lists the stages but the registry.
 
-use super::document::Document;
 use super::jobs::{JobCtl, JobEnd, JobId, JobRunner, completion};
 use super::session::{LoadedSession, SessionSaver};
 use std::any::Any;
@@ -37,6 +41,25 @@ impl StageStatus {
     }
 }
 
+/// What holds the stages: the registry, in pipeline order, and where messages go.
+pub trait StageHost: Sized + 'static {
+    fn stage_slots(&self) -> &[Box<dyn AnyStage<Self>>];
+    fn stage_slots_mut(&mut self) -> &mut [Box<dyn AnyStage<Self>>];
+    /// Stages asked to start as soon as the ones they read are done (see [`ready_to_start`]).
+    fn queued_stages(&self) -> &[&'static str];
+    fn report_info(&mut self, message: String);
+    fn report_error(&mut self, message: String);
+}
+
+/// What happened to a stage's result, as the stages after it hear it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ResultEvent {
+    /// A run finished with a complete result.
+    Completed,
+    /// A result came back from a session.
+    Restored,
+}
+
 /// The work a stage's run does on its worker, with everything it needs moved in.
 pub type StageWork<S> = Box<dyn FnOnce(&JobCtl) -> Result<<S as Stage>::Output, String> + Send>;
 
@@ -52,6 +75,8 @@ pub enum Accepted {
 
 /// A pipeline stage. Implemented once per stage; the slot and the runner do the rest.
 pub trait Stage: Default + Send + 'static {
+    /// The document the stage lives in.
+    type Host: StageHost;
     /// What a result is made from: input generations, alignment, settings.
     type Key: Clone + PartialEq + std::fmt::Debug + Send + 'static;
     /// What a finished run hands back.
@@ -64,36 +89,49 @@ pub trait Stage: Default + Send + 'static {
     const ID: &'static str;
     /// The pipeline panel's row label.
     const LABEL: &'static str;
+    /// The stages whose results this one is made from (their ids): a queued run waits for
+    /// them, and they hear nothing from it.
+    const READS: &'static [&'static str] = &[];
 
     /// What the status bar calls a running job of this stage.
     fn job_label(_key: &Self::Key) -> String {
         format!("Running {}", Self::LABEL)
     }
     /// The key a run would have now; None while its inputs are missing.
-    fn current_key(doc: &Document) -> Option<Self::Key>;
-    /// The slot in the document (built-in stages are fields; added ones live in `extra`).
-    fn slot(doc: &Document) -> Option<&StageSlot<Self>> {
-        doc.extra.iter().find_map(|s| s.as_any().downcast_ref::<StageSlot<Self>>())
+    fn current_key(doc: &Self::Host) -> Option<Self::Key>;
+    /// The stage's slot in the registry (None: the stage is not registered).
+    fn slot(doc: &Self::Host) -> Option<&StageSlot<Self>> {
+        doc.stage_slots().iter().find_map(|s| s.as_any().downcast_ref::<StageSlot<Self>>())
     }
-    fn slot_mut(doc: &mut Document) -> Option<&mut StageSlot<Self>> {
-        doc.extra.iter_mut().find_map(|s| s.as_any_mut().downcast_mut::<StageSlot<Self>>())
+    fn slot_mut(doc: &mut Self::Host) -> Option<&mut StageSlot<Self>> {
+        doc.stage_slots_mut().iter_mut().find_map(|s| s.as_any_mut().downcast_mut::<StageSlot<Self>>())
     }
     /// Copy out of the document what the run needs; `events` streams to the slot.
-    fn prepare(doc: &Document, key: &Self::Key, events: Sender<Self::Message>) -> Result<StageWork<Self>, String>;
+    fn prepare(doc: &Self::Host, key: &Self::Key, events: Sender<Self::Message>) -> Result<StageWork<Self>, String>;
     /// Take a finished run's output into the document.
-    fn accept(doc: &mut Document, key: &Self::Key, output: Self::Output, end: &JobEnd) -> Accepted;
+    fn accept(doc: &mut Self::Host, key: &Self::Key, output: Self::Output, end: &JobEnd) -> Accepted;
+    /// Run now, as the Run button asks (a stage with its own schedule overrides it).
+    fn run_now(doc: &mut Self::Host, jobs: &mut JobRunner<Self::Host>) -> Result<(), String> {
+        start_stage::<Self>(doc, jobs).map(|_| ())
+    }
+    /// A run is planned but waits on time (a debounce): the document is not idle.
+    fn is_waiting(_slot: &StageSlot<Self>) -> bool {
+        false
+    }
+    /// A stage this one reads has a new result (`stage` is its id).
+    fn upstream_result(_doc: &mut Self::Host, _stage: &'static str, _event: ResultEvent) {}
     /// A run is starting (reset what belongs to the last run).
     fn on_start(_slot: &mut StageSlot<Self>) {}
     /// One streamed message (called once per frame for each).
     fn receive(_slot: &mut StageSlot<Self>, _message: Self::Message) {}
     /// This stage's part of a session save: made from the document now, run on the saving
     /// worker (files into the folder, a record for `session.json`). None: nothing to keep.
-    fn session_save(_doc: &Document) -> Option<SessionSaver> {
+    fn session_save(_doc: &Self::Host) -> Option<SessionSaver> {
         None
     }
     /// Take this stage's result back from a session once the inputs are in: done if the key
     /// it was made from still matches, stale otherwise; a problem becomes a message.
-    fn session_restore(_doc: &mut Document, _jobs: &mut JobRunner<Document>, _session: &LoadedSession) {}
+    fn session_restore(_doc: &mut Self::Host, _jobs: &mut JobRunner<Self::Host>, _session: &LoadedSession) {}
     /// A one-line summary of the streamed progress for the panel.
     fn progress_text(_progress: &Self::Progress) -> Option<String> {
         None
@@ -202,7 +240,7 @@ impl<S: Stage> StageSlot<S> {
 
 /// Start a stage's run on a worker for the document's current key. Returns the job, or why
 /// it could not start (the slot's error says so too).
-pub fn start_stage<S: Stage>(doc: &mut Document, jobs: &mut JobRunner<Document>) -> Result<JobId, String> {
+pub fn start_stage<S: Stage>(doc: &mut S::Host, jobs: &mut JobRunner<S::Host>) -> Result<JobId, String> {
     let Some(slot) = S::slot(doc) else { return Err(format!("{}: no such stage", S::ID)) };
     // A run in flight is the answer to a second start, whatever its inputs are doing now.
     if let Some(id) = slot.job() {
@@ -216,7 +254,7 @@ pub fn start_stage<S: Stage>(doc: &mut Document, jobs: &mut JobRunner<Document>)
     let job_key = key.clone();
     let id = jobs.spawn(S::job_label(&key), move |ctl| {
         let output = work(ctl);
-        completion(move |doc: &mut Document, end: &JobEnd| finish_stage::<S>(doc, job_key, output, end))
+        completion(move |doc: &mut S::Host, end: &JobEnd| finish_stage::<S>(doc, job_key, output, end))
     })?;
     if let Some(slot) = S::slot_mut(doc) {
         slot.running = Some((id, key));
@@ -229,7 +267,7 @@ pub fn start_stage<S: Stage>(doc: &mut Document, jobs: &mut JobRunner<Document>)
 }
 
 /// The shared part of every stage's completion.
-fn finish_stage<S: Stage>(doc: &mut Document, key: S::Key, output: Result<S::Output, String>, end: &JobEnd) {
+fn finish_stage<S: Stage>(doc: &mut S::Host, key: S::Key, output: Result<S::Output, String>, end: &JobEnd) {
     // Messages streamed before the end belong to this run.
     if let Some(slot) = S::slot_mut(doc) {
         slot.drain();
@@ -247,15 +285,18 @@ fn finish_stage<S: Stage>(doc: &mut Document, key: S::Key, output: Result<S::Out
                     Accepted::Discarded => slot.cancelled = end.cancelled,
                 }
             }
+            if matches!(accepted, Accepted::Complete) {
+                announce_result(doc, S::ID, ResultEvent::Completed);
+            }
         }
         Err(e) if !end.cancelled => {
-            doc.error(format!("{}: {e}", S::LABEL));
+            doc.report_error(format!("{}: {e}", S::LABEL));
             if let Some(slot) = S::slot_mut(doc) {
                 slot.error = Some(e);
             }
         }
         Err(_) => {
-            doc.info(format!("{}: cancelled", S::LABEL));
+            doc.report_info(format!("{}: cancelled", S::LABEL));
             if let Some(slot) = S::slot_mut(doc) {
                 slot.cancelled = true;
             }
@@ -263,33 +304,66 @@ fn finish_stage<S: Stage>(doc: &mut Document, key: S::Key, output: Result<S::Out
     }
 }
 
+/// Tell every stage that reads `stage` that it has a new result (a stage's `READS`).
+pub fn announce_result<H: StageHost>(doc: &mut H, stage: &'static str, event: ResultEvent) {
+    let listeners: Vec<_> =
+        doc.stage_slots().iter().filter(|s| s.reads().contains(&stage)).map(|s| s.result_listener()).collect();
+    for listen in listeners {
+        listen(doc, stage, event);
+    }
+}
+
+/// Whether a queued stage may start now: its inputs are there, and none of the stages it
+/// reads is running or queued (their results would make its own stale at once).
+pub fn ready_to_start<H: StageHost>(doc: &H, stage: &dyn AnyStage<H>) -> bool {
+    stage.has_key(doc)
+        && stage.reads().iter().all(|id| {
+            !doc.queued_stages().contains(id) && doc.stage_slots().iter().all(|s| s.id() != *id || s.job().is_none())
+        })
+}
+
 /// A stage as the pipeline panel and the command loop see it, whatever its type.
-pub trait AnyStage: Send {
+pub trait AnyStage<H>: Send {
     fn id(&self) -> &'static str;
     fn label(&self) -> &'static str;
-    fn status(&self, doc: &Document) -> StageStatus;
+    /// The ids of the stages it reads (see [`Stage::READS`]).
+    fn reads(&self) -> &'static [&'static str];
+    fn status(&self, doc: &H) -> StageStatus;
+    /// Its inputs are there: a run would have a key.
+    fn has_key(&self, doc: &H) -> bool;
     fn job(&self) -> Option<JobId>;
     fn progress_text(&self) -> Option<String>;
     fn drain(&mut self);
+    fn is_waiting(&self) -> bool;
+    /// Forget every result, error and job (another document is opened).
+    fn clear(&mut self);
     /// This stage's session saver (see [`Stage::session_save`]).
-    fn saver(&self, doc: &Document) -> Option<SessionSaver>;
+    fn saver(&self, doc: &H) -> Option<SessionSaver>;
     /// This stage's session restore (see [`Stage::session_restore`]).
-    fn restorer(&self) -> fn(&mut Document, &mut JobRunner<Document>, &LoadedSession);
-    /// Start this stage (a function of the document, so it can borrow it whole).
-    fn starter(&self) -> fn(&mut Document, &mut JobRunner<Document>) -> Result<JobId, String>;
+    fn restorer(&self) -> fn(&mut H, &mut JobRunner<H>, &LoadedSession);
+    /// Run this stage now (a function of the document, so it can borrow it whole).
+    fn starter(&self) -> fn(&mut H, &mut JobRunner<H>) -> Result<(), String>;
+    /// What it does when a stage it reads has a new result (see [`Stage::upstream_result`]).
+    fn result_listener(&self) -> fn(&mut H, &'static str, ResultEvent);
     fn as_any(&self) -> &dyn Any;
     fn as_any_mut(&mut self) -> &mut dyn Any;
 }
 
-impl<S: Stage> AnyStage for StageSlot<S> {
+impl<S: Stage> AnyStage<S::Host> for StageSlot<S> {
     fn id(&self) -> &'static str {
         S::ID
     }
     fn label(&self) -> &'static str {
         S::LABEL
     }
-    fn status(&self, doc: &Document) -> StageStatus {
+    fn reads(&self) -> &'static [&'static str] {
+        S::READS
+    }
+    fn status(&self, doc: &S::Host) -> StageStatus {
         StageSlot::status(self, S::current_key(doc))
+    }
+    fn has_key(&self, doc: &S::Host) -> bool {
+        S::current_key(doc).is_some()
     }
     fn job(&self) -> Option<JobId> {
         StageSlot::job(self)
@@ -300,19 +374,150 @@ impl<S: Stage> AnyStage for StageSlot<S> {
     fn drain(&mut self) {
         StageSlot::drain(self)
     }
-    fn starter(&self) -> fn(&mut Document, &mut JobRunner<Document>) -> Result<JobId, String> {
-        start_stage::<S>
+    fn is_waiting(&self) -> bool {
+        S::is_waiting(self)
     }
-    fn saver(&self, doc: &Document) -> Option<SessionSaver> {
+    fn clear(&mut self) {
+        *self = StageSlot::default();
+    }
+    fn starter(&self) -> fn(&mut S::Host, &mut JobRunner<S::Host>) -> Result<(), String> {
+        S::run_now
+    }
+    fn saver(&self, doc: &S::Host) -> Option<SessionSaver> {
         S::session_save(doc)
     }
-    fn restorer(&self) -> fn(&mut Document, &mut JobRunner<Document>, &LoadedSession) {
+    fn restorer(&self) -> fn(&mut S::Host, &mut JobRunner<S::Host>, &LoadedSession) {
         S::session_restore
+    }
+    fn result_listener(&self) -> fn(&mut S::Host, &'static str, ResultEvent) {
+        S::upstream_result
     }
     fn as_any(&self) -> &dyn Any {
         self
     }
     fn as_any_mut(&mut self) -> &mut dyn Any {
         self
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    //! The slot machinery on a host of its own: nothing here needs the app's document.
+    use super::*;
+
+    #[derive(Default)]
+    struct Host {
+        slots: Vec<Box<dyn AnyStage<Host>>>,
+        queued: Vec<&'static str>,
+        inputs: bool,
+        heard: Vec<(&'static str, ResultEvent)>,
+        messages: Vec<String>,
+    }
+
+    impl StageHost for Host {
+        fn stage_slots(&self) -> &[Box<dyn AnyStage<Host>>] {
+            &self.slots
+        }
+        fn stage_slots_mut(&mut self) -> &mut [Box<dyn AnyStage<Host>>] {
+            &mut self.slots
+        }
+        fn queued_stages(&self) -> &[&'static str] {
+            &self.queued
+        }
+        fn report_info(&mut self, message: String) {
+            self.messages.push(message);
+        }
+        fn report_error(&mut self, message: String) {
+            self.messages.push(message);
+        }
+    }
+
+    #[derive(Default)]
+    struct First;
+    #[derive(Default)]
+    struct Second;
+
+    impl Stage for First {
+        type Host = Host;
+        type Key = ();
+        type Output = ();
+        type Message = ();
+        type Progress = ();
+        const ID: &'static str = "first";
+        const LABEL: &'static str = "First";
+        fn current_key(doc: &Host) -> Option<()> {
+            doc.inputs.then_some(())
+        }
+        fn prepare(_: &Host, _: &(), _: Sender<()>) -> Result<StageWork<Self>, String> {
+            Ok(Box::new(|_| Ok(())))
+        }
+        fn accept(_: &mut Host, _: &(), _: (), _: &JobEnd) -> Accepted {
+            Accepted::Complete
+        }
+    }
+
+    impl Stage for Second {
+        type Host = Host;
+        type Key = ();
+        type Output = ();
+        type Message = ();
+        type Progress = ();
+        const ID: &'static str = "second";
+        const LABEL: &'static str = "Second";
+        const READS: &'static [&'static str] = &[First::ID];
+        fn current_key(doc: &Host) -> Option<()> {
+            doc.inputs.then_some(())
+        }
+        fn prepare(_: &Host, _: &(), _: Sender<()>) -> Result<StageWork<Self>, String> {
+            Ok(Box::new(|_| Ok(())))
+        }
+        fn accept(_: &mut Host, _: &(), _: (), _: &JobEnd) -> Accepted {
+            Accepted::Complete
+        }
+        fn upstream_result(doc: &mut Host, stage: &'static str, event: ResultEvent) {
+            doc.heard.push((stage, event));
+        }
+    }
+
+    fn host() -> Host {
+        Host {
+            slots: vec![Box::new(StageSlot::<First>::default()), Box::new(StageSlot::<Second>::default())],
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn a_queued_stage_waits_for_its_inputs_and_for_the_stages_it_reads() {
+        let mut doc = host();
+        let second = |doc: &Host| doc.slots.iter().position(|s| s.id() == Second::ID).unwrap();
+        assert!(!ready_to_start(&doc, &*doc.slots[second(&doc)]), "no inputs: no key");
+        doc.inputs = true;
+        assert!(ready_to_start(&doc, &*doc.slots[second(&doc)]));
+        doc.queued.push(First::ID);
+        assert!(!ready_to_start(&doc, &*doc.slots[second(&doc)]), "what it reads is queued");
+        doc.queued.clear();
+        First::slot_mut(&mut doc).unwrap().running = Some((7, ()));
+        assert!(!ready_to_start(&doc, &*doc.slots[second(&doc)]), "what it reads is running");
+        // The first reads nothing: only its inputs hold it.
+        assert!(ready_to_start(&doc, &*doc.slots[0]));
+    }
+
+    #[test]
+    fn a_finished_run_is_announced_to_the_stages_that_read_it_and_only_to_them() {
+        let mut doc = host();
+        doc.inputs = true;
+        let end = JobEnd { id: 1, label: "first".into(), cancelled: false };
+        First::slot_mut(&mut doc).unwrap().running = Some((1, ()));
+        finish_stage::<First>(&mut doc, (), Ok(()), &end);
+        assert_eq!(doc.heard, [(First::ID, ResultEvent::Completed)]);
+        assert_eq!(First::slot(&doc).unwrap().status(Some(())), StageStatus::Done);
+        // The second's own result is heard by nobody (nothing reads it), a failure by nobody.
+        finish_stage::<Second>(&mut doc, (), Ok(()), &JobEnd { id: 2, ..end.clone() });
+        finish_stage::<First>(&mut doc, (), Err("broken".into()), &JobEnd { id: 3, ..end });
+        assert_eq!(doc.heard.len(), 1);
+        assert_eq!(First::slot(&doc).unwrap().status(Some(())), StageStatus::Failed("broken".into()));
+        assert!(doc.messages.iter().any(|m| m.contains("First: broken")), "{:?}", doc.messages);
+        announce_result(&mut doc, First::ID, ResultEvent::Restored);
+        assert_eq!(doc.heard.last(), Some(&(First::ID, ResultEvent::Restored)));
     }
 }

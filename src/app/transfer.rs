@@ -3,6 +3,7 @@
 //! a vertex with its match.
 
 use super::document::{Document, Pick};
+use super::stages::flow::FlowStage;
 use super::view::{Layout, Surface, ViewShading, error_rgb};
 use std::path::Path;
 use std::sync::Arc;
@@ -14,16 +15,17 @@ impl Document {
     pub fn transfer_maps(&mut self) -> Option<Arc<(Vec<usize>, Vec<usize>)>> {
         let (s, t) = (self.source.as_ref()?, self.target.as_ref()?);
         // A flow of another source (reloaded since) has no maps for this one.
-        if self.flow.cache.as_ref()?.vertex_count() != s.normalized.mesh.vertex_count() {
+        let flow = self.slot::<FlowStage>()?;
+        if flow.cache.as_ref()?.vertex_count() != s.normalized.mesh.vertex_count() {
             return None;
         }
-        let key = (self.flow.result_generation(), s.generation * 1_000_003 + t.generation, self.state.alignment);
+        let key = (flow.result_generation(), s.generation * 1_000_003 + t.generation, self.state.alignment);
         if let Some((k, m)) = &self.transfer_maps
             && *k == key
         {
             return Some(m.clone());
         }
-        let deformed = self.flow.end_positions()?;
+        let deformed = flow.end_positions()?;
         let maps = Arc::new(crate::pipeline::register::correspondence(
             &deformed,
             &t.aligned(&self.state.alignment).positions,

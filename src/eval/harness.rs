@@ -262,7 +262,7 @@ pub struct MethodSummary {
     pub part_accuracy: Option<(f64, usize)>,
 }
 
-pub fn summarise(scores: &[MapScore]) -> Vec<MethodSummary> {
+fn summarise(scores: &[MapScore]) -> Vec<MethodSummary> {
     let mut methods: Vec<String> = Vec::new();
     for s in scores {
         if !methods.contains(&s.method) {

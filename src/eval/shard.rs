@@ -96,7 +96,7 @@ fn io(path: &Path, e: impl std::fmt::Display) -> EvalError {
     EvalError::Bad(format!("{}: {e}", path.display()))
 }
 
-pub fn pair_result_path(out: &Path, pair: &str) -> PathBuf {
+fn pair_result_path(out: &Path, pair: &str) -> PathBuf {
     out.join("pairs").join(format!("{pair}.json"))
 }
 
@@ -118,7 +118,7 @@ pub fn write_plan(out: &Path, plan: &Plan) -> Result<(), EvalError> {
     atomic_write(&path, |w| std::io::Write::write_all(w, text.as_bytes())).map_err(|e| io(&path, e))
 }
 
-pub fn read_plan(out: &Path) -> Result<Plan, EvalError> {
+fn read_plan(out: &Path) -> Result<Plan, EvalError> {
     let path = out.join("plan.json");
     let text = std::fs::read_to_string(&path).map_err(|e| io(&path, format!("{e} (no evaluation here?)")))?;
     let plan: Plan = serde_json::from_str(&text).map_err(|e| io(&path, e))?;

@@ -34,7 +34,7 @@ pub fn farthest_point_sampling(points: &[Vec3], k: usize, start: usize) -> Vec<u
 }
 
 /// Mean distance from each point to its `k` nearest other points.
-pub fn mean_knn_distance(points: &[Vec3], k: usize) -> Vec<f32> {
+fn mean_knn_distance(points: &[Vec3], k: usize) -> Vec<f32> {
     if points.len() < 2 || k == 0 {
         return vec![0.0; points.len()];
     }

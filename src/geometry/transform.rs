@@ -120,7 +120,7 @@ impl Alignment {
         let [x, y, z] = self.euler_deg.map(f32::to_radians);
         Quat::from_euler(EulerRot::XYZ, x, y, z)
     }
-    pub fn flip_matrix(&self) -> Mat3 {
+    fn flip_matrix(&self) -> Mat3 {
         let s = |b: bool| if b { -1.0 } else { 1.0 };
         Mat3::from_diagonal(Vec3::new(s(self.flip[0]), s(self.flip[1]), s(self.flip[2])))
     }

@@ -92,7 +92,7 @@ impl RunDir {
     }
 
     /// Positions at morph time t (0 = source, 1 = registered), in the target's original frame.
-    pub fn positions_at(&self, t: f32) -> Vec<Vec3> {
+    fn positions_at(&self, t: f32) -> Vec<Vec3> {
         self.sweep(&[t]).pop().unwrap_or_default()
     }
 

@@ -46,7 +46,7 @@ pub fn load_guidance(dir: &Path, count: usize) -> Result<Vec<GuidanceCloud>, Reg
 /// [`load_guidance`], and when `tracks` is given, each cloud's track from the file of the same
 /// name there: `count` points, the source's vertices in order at that frame (the splat stage
 /// writes them to `tracks/`). A missing track file leaves that cloud without one.
-pub fn load_guidance_with_tracks(
+fn load_guidance_with_tracks(
     dir: &Path,
     tracks: Option<&Path>,
     count: usize,

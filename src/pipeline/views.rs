@@ -238,7 +238,7 @@ pub struct ViewsResult {
 }
 
 /// A copy of `mesh` whose vertex colours are the height code of its own z range.
-pub fn height_coded(mesh: &Mesh, code: HeightCode) -> (Mesh, (f32, f32)) {
+fn height_coded(mesh: &Mesh, code: HeightCode) -> (Mesh, (f32, f32)) {
     let (zmin, zmax) =
         mesh.positions.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), p| (lo.min(p.z), hi.max(p.z)));
     let mut out = mesh.clone();
@@ -411,7 +411,7 @@ pub fn write_views(
 }
 
 /// `src_view07.png`, `tgt_depth07.png`, ...: the stage directory's file names.
-pub fn view_file_name(prefix: &str, kind: &str, index: usize) -> String {
+fn view_file_name(prefix: &str, kind: &str, index: usize) -> String {
     format!("{prefix}_{kind}{index:02}.png")
 }
 

@@ -907,7 +907,7 @@ impl DepthRenderer {
 }
 
 /// Read a 4-byte-per-texel 2D texture (RGBA8 or BGRA8) back to the CPU as RGBA.
-pub fn read_texture_rgba8(
+fn read_texture_rgba8(
     ctx: &GpuContext,
     texture: &wgpu::Texture,
     width: u32,
@@ -925,7 +925,7 @@ pub fn read_texture_rgba8(
 }
 
 /// Raw texel bytes, rows tightly packed.
-pub fn read_texture_raw(
+fn read_texture_raw(
     ctx: &GpuContext,
     texture: &wgpu::Texture,
     width: u32,

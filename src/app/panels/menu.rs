@@ -3,6 +3,7 @@
 use crate::app::Role;
 use crate::app::document::{Command, Document};
 use crate::app::files::FilePurpose;
+use crate::app::stages::morph::MorphStage;
 use crate::app::view::{Layout, ViewShading};
 
 pub fn menu_bar(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
@@ -63,7 +64,7 @@ pub fn menu_bar(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
                     ui.label("Train the flow (Pipeline panel) to export the morph.");
                 }
                 ui.separator();
-                let has_morph = doc.morph.result.is_some();
+                let has_morph = doc.slot::<MorphStage>().is_some_and(|m| m.result.is_some());
                 for (label, purpose) in [
                     ("Morph frames as a morph folder...", FilePurpose::SaveMorph),
                     ("Morph frames as an SC-GS dataset...", FilePurpose::ExportScgs),

@@ -6,6 +6,7 @@ use crate::app::document::{Command, Document};
 use crate::app::files::FilePurpose;
 use crate::app::stage::{Stage, StageSlot};
 use crate::app::stages::morph::{MorphStage, MorpherChoice};
+use crate::app::stages::views::ViewsStage;
 use crate::pipeline::morph::MorphResult;
 use crate::pipeline::morph::classical::{Blend, ClassicalMorpher};
 use crate::pipeline::morph::consistency::Multiview;
@@ -26,7 +27,7 @@ pub struct MorphTabState {
 }
 
 /// Which frames (and weight of the second) show at `t`.
-pub fn frames_at(result: &MorphResult, t: f32, blend: bool) -> (usize, usize, f32) {
+fn frames_at(result: &MorphResult, t: f32, blend: bool) -> (usize, usize, f32) {
     if !blend {
         let j = result.nearest_frame(t);
         return (j, j, 0.0);
@@ -161,7 +162,11 @@ pub fn morph_tab(
     progress: Option<f32>,
     out: &mut Vec<Command>,
 ) {
-    tab.sync(ui.ctx(), &doc.morph);
+    let (Some(morph), Some(views)) = (doc.slot::<MorphStage>(), doc.slot::<ViewsStage>()) else {
+        ui.label("The morph stage is not registered.");
+        return;
+    };
+    tab.sync(ui.ctx(), morph);
     let mut settings = doc.state.morph.clone();
     ui.horizontal_wrapped(|ui| {
         let l = ui.label("frames");
@@ -187,7 +192,7 @@ pub fn morph_tab(
             out.push(Command::PickFile(FilePurpose::DiffusionModel));
         }
         ui.separator();
-        let running = doc.morph.running.is_some();
+        let running = morph.running.is_some();
         if ui.add_enabled(!running, egui::Button::new("Morph now")).clicked() {
             out.push(Command::RunStage(MorphStage::ID));
         }
@@ -218,14 +223,14 @@ pub fn morph_tab(
     }
     if let Some(p) = progress {
         ui.add(egui::ProgressBar::new(p).show_percentage().text(format!("morphing {:.0}%", p * 100.0)));
-    } else if doc.morph.is_stale(MorphStage::current_key(doc)) {
+    } else if morph.is_stale(MorphStage::current_key(doc)) {
         ui.colored_label(
             egui::Color32::from_rgb(240, 190, 80),
             "Stale: the views or the morph settings changed since this morph was made.",
         );
     }
-    let Some(result) = doc.morph.result.clone() else {
-        ui.label(if doc.views.result.is_some() {
+    let Some(result) = morph.result.clone() else {
+        ui.label(if views.result.is_some() {
             "No morph yet: Morph now (or Run morph in the pipeline panel)."
         } else {
             "No morph yet: render the views first (Views tab)."
@@ -287,7 +292,7 @@ pub fn morph_tab(
                         if r.clicked() {
                             tab.selected = Some(v);
                             // The morph's camera v is the views stage's camera v (same order).
-                            if let Some(k) = doc.views.cameras().iter().position(|c| c.index == view.camera.index) {
+                            if let Some(k) = views.cameras().iter().position(|c| c.index == view.camera.index) {
                                 out.push(Command::GoToView(k));
                             }
                         }

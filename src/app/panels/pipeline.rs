@@ -15,7 +15,7 @@ use crate::pipeline::flow::ode::Solver;
 
 const AMBER: egui::Color32 = egui::Color32::from_rgb(240, 190, 80);
 
-pub fn status_color(status: &StageStatus) -> egui::Color32 {
+fn status_color(status: &StageStatus) -> egui::Color32 {
     match status {
         StageStatus::NotRun => egui::Color32::GRAY,
         StageStatus::Running => egui::Color32::LIGHT_BLUE,
@@ -135,7 +135,7 @@ pub fn pipeline_panel(ui: &mut egui::Ui, doc: &Document, jobs: &JobRunner<Docume
     if settings != doc.state.flow {
         out.push(Command::SetFlowSettings(settings));
     }
-    let flow = &doc.flow;
+    let Some(flow) = doc.slot::<FlowStage>() else { return };
     ui.horizontal(|ui| {
         if ui.add_enabled(flow.running.is_none(), egui::Button::new("Run flow")).clicked() {
             out.push(Command::RunStage(FlowStage::ID));
@@ -164,7 +164,7 @@ pub fn pipeline_panel(ui: &mut egui::Ui, doc: &Document, jobs: &JobRunner<Docume
     if ui.checkbox(&mut refine_after, "Refine after the flow").changed() {
         out.push(Command::SetRefineAfterFlow(refine_after));
     }
-    let refining = doc.refine.running.is_some();
+    let refining = doc.slot::<RefineStage>().is_some_and(|r| r.running.is_some());
     ui.horizontal(|ui| {
         let can = flow.finished && flow.running.is_none() && !refining;
         if ui.add_enabled(can, egui::Button::new("Run refinement")).clicked() {

@@ -5,6 +5,7 @@
 
 use crate::app::document::{Command, Document};
 use crate::app::stage::Stage;
+use crate::app::stages::morph::MorphStage;
 use crate::app::stages::splats::SplatsStage;
 use crate::pipeline::splats::raster::{RasterCamera, RasterSettings};
 use crate::pipeline::splats::render_image;
@@ -48,6 +49,10 @@ pub fn splats_tab(
     progress: Option<f32>,
     out: &mut Vec<Command>,
 ) {
+    let (Some(splats), Some(morph_slot)) = (doc.slot::<SplatsStage>(), doc.slot::<MorphStage>()) else {
+        ui.label("The splats stage is not registered.");
+        return;
+    };
     let mut settings = doc.state.splats.clone();
     ui.horizontal_wrapped(|ui| {
         let l = ui.label("iterations");
@@ -59,7 +64,7 @@ pub fn splats_tab(
         let l = ui.label("size");
         ui.add(egui::DragValue::new(&mut settings.size).range(16..=1024)).labelled_by(l.id);
         ui.separator();
-        let running = doc.splats.running.is_some();
+        let running = splats.running.is_some();
         if ui.add_enabled(!running, egui::Button::new("Fit splats")).clicked() {
             out.push(Command::RunStage(SplatsStage::ID));
         }
@@ -92,24 +97,23 @@ pub fn splats_tab(
         out.push(Command::SetSplatSettings(settings));
     }
     if let Some(p) = progress {
-        let text = doc
-            .splats
+        let text = splats
             .progress
             .as_ref()
             .and_then(SplatsStage::progress_text)
             .unwrap_or_else(|| format!("{:.0}%", p * 100.0));
         ui.add(egui::ProgressBar::new(p).text(text));
-    } else if doc.splats.is_stale(SplatsStage::current_key(doc)) {
+    } else if splats.is_stale(SplatsStage::current_key(doc)) {
         ui.colored_label(
             egui::Color32::from_rgb(240, 190, 80),
             "Stale: the morph or the splat settings changed since this fit.",
         );
     }
-    let Some(morph) = doc.morph.result.clone() else {
+    let Some(morph) = morph_slot.result.clone() else {
         ui.label("No morph yet: the splats are fitted to the morph's frames (Morph tab).");
         return;
     };
-    let Some(model) = doc.splats.model() else {
+    let Some(model) = splats.model() else {
         ui.label("No splats yet: Fit splats (or Run splats in the pipeline panel).");
         return;
     };
@@ -125,13 +129,12 @@ pub fn splats_tab(
         });
     let t = doc.state.timeline.t;
     let frame = morph.nearest_frame(t);
-    let size = doc
-        .splats
+    let size = splats
         .result
         .as_ref()
         .map_or(doc.state.splats.size, |r| r.cameras.first().map_or(doc.state.splats.size, |c| c.width));
     let cam = RasterCamera::from_view(&morph.views[tab.view].camera, size, size);
-    let key = (doc.splats.generation, t.to_bits(), tab.view, doc.morph.generation);
+    let key = (splats.generation, t.to_bits(), tab.view, morph_slot.generation);
     if tab.made_for != Some(key) || tab.splat_texture.is_none() {
         tab.made_for = Some(key);
         let (splats, _) = model.splats(Some(t));
@@ -144,7 +147,7 @@ pub fn splats_tab(
         texture(ui.ctx(), &mut tab.splat_texture, "splats_render", &flat);
         texture(ui.ctx(), &mut tab.morph_texture, "splats_morph_frame", &morph.views[tab.view].frames[frame]);
     }
-    let psnr = doc.splats.result.as_ref().and_then(|r| r.psnr.get(tab.view)?.get(frame).copied());
+    let psnr = splats.result.as_ref().and_then(|r| r.psnr.get(tab.view)?.get(frame).copied());
     ui.label(format!(
         "t = {t:.2}: frame {frame} of {} · {} Gaussians, {} nodes{}",
         morph.frame_count(),
@@ -163,7 +166,7 @@ pub fn splats_tab(
                 r.widget_info(|| egui::WidgetInfo::labeled(egui::Role::Image, true, &name));
                 if title == "Splats"
                     && tab.show_cloud
-                    && let Some(result) = &doc.splats.result
+                    && let Some(result) = &splats.result
                     && let Some(cloud) = result.clouds.get(frame)
                 {
                     let painter = ui.painter_at(r.rect);
@@ -179,7 +182,7 @@ pub fn splats_tab(
             });
         }
     });
-    if let Some(r) = &doc.splats.result
+    if let Some(r) = &splats.result
         && let Some(c) = r.counts.get(frame)
     {
         ui.label(format!(

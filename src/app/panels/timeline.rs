@@ -2,12 +2,14 @@
 //! is a command; the document applies them once per frame.
 
 use crate::app::document::{Command, Document};
+use crate::app::stages::{flow::FlowStage, morph::MorphStage};
 use crate::app::timeline::TimeCommand;
 
 pub fn timeline_bar(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
     let timeline = &doc.state.timeline;
     // The flow moves the source over t; the morph tab shows its frames at t.
-    let available = doc.flow.cache.is_some() || doc.morph.result.is_some();
+    let available = doc.slot::<FlowStage>().is_some_and(|f| f.cache.is_some())
+        || doc.slot::<MorphStage>().is_some_and(|m| m.result.is_some());
     ui.add_enabled_ui(available, |ui| {
         ui.horizontal(|ui| {
             let mut time = |c: TimeCommand| out.push(Command::Time(c));

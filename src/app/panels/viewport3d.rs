@@ -2,7 +2,9 @@
 //! rendered offscreen by the viewport and composited as textures with captions and colour bars.
 
 use crate::app::document::{Command, Document};
-use crate::app::stages::views::frustum_mesh;
+use crate::app::stages::flow::FlowStage;
+use crate::app::stages::splats::SplatsStage;
+use crate::app::stages::views::{ViewsStage, cameras, frustum_mesh};
 use crate::app::transfer::TransferDisplay;
 use crate::app::viewport::{Layout, SceneKey, Surface, ViewShading, Viewport, error_color, turbo};
 use std::sync::Arc;
@@ -48,7 +50,7 @@ pub fn view_toolbar(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
         if view.layout == Layout::Overlay {
             ui.add(egui::Slider::new(&mut view.target_opacity, 0.05..=1.0).text("Target opacity"));
         }
-        let has_cameras = !doc.views.cameras().is_empty();
+        let has_cameras = !cameras(doc).is_empty();
         let toggled = ui
             .add_enabled(has_cameras, egui::Checkbox::new(&mut show_cameras, "Cameras"))
             .on_hover_text("Draw the views stage's camera frustums")
@@ -108,7 +110,7 @@ pub fn viewport_panel(
         out.push(pick_command(doc, pos, rect));
     }
     if let Some((x, y)) = state.pending_click
-        && doc.flow.finished
+        && doc.slot::<FlowStage>().is_some_and(|f| f.finished)
     {
         state.pending_click = None;
         out.push(pick_command(doc, egui::pos2(x, y), rect));
@@ -203,14 +205,15 @@ pub fn viewport_panel(
     if let (Some(pts), Some(s)) = (&doc.shown_source, &doc.source) {
         vp.pose_source(pts, &s.normalized.mesh.faces);
     }
-    let cameras_generation = if doc.state.show_cameras && !doc.views.cameras().is_empty() {
+    let views_generation = doc.slot::<ViewsStage>().map_or(0, |v| v.generation);
+    let cameras_generation = if doc.state.show_cameras && !cameras(doc).is_empty() {
         // Changes with the camera set and with the selection.
-        doc.views.generation * 1024 + selected_view.map_or(0, |s| s as u64 + 1)
+        views_generation * 1024 + selected_view.map_or(0, |s| s as u64 + 1)
     } else {
         0
     };
     if cameras_generation != 0 {
-        let mesh = frustum_mesh(doc.views.cameras(), selected_view);
+        let mesh = frustum_mesh(cameras(doc), selected_view);
         if let Err(e) = vp.sync_cameras(cameras_generation, Some(&mesh)) {
             upload_errors.push(e.to_string());
         }
@@ -219,9 +222,11 @@ pub fn viewport_panel(
     }
     // On the Splats tab the source pane shows stage 3's Gaussians at the timeline's t (live
     // while the fit runs); the target pane stays the target.
-    let splats_generation = match (doc.state.tab, doc.splats.model()) {
+    let splats = doc.slot::<SplatsStage>();
+    let splats_generation = match (doc.state.tab, splats.and_then(|s| s.model())) {
         (crate::app::CentralTab::Splats, Some(model)) => {
-            let g = 1 + (doc.splats.generation << 32) + doc.state.timeline.t.to_bits() as u64 % (1 << 31);
+            let generation = splats.map_or(0, |s| s.generation);
+            let g = 1 + (generation << 32) + doc.state.timeline.t.to_bits() as u64 % (1 << 31);
             vp.sync_splats(g, || {
                 let splats = model.splats(Some(doc.state.timeline.t)).0;
                 splats

@@ -58,8 +58,12 @@ pub fn views_tab(
     progress: Option<f32>,
     out: &mut Vec<Command>,
 ) {
-    tab.sync(ui.ctx(), &doc.views);
-    let stale = doc.views.is_stale(doc.views_key());
+    let Some(views) = doc.slot::<ViewsStage>() else {
+        ui.label("The views stage is not registered.");
+        return;
+    };
+    tab.sync(ui.ctx(), views);
+    let stale = views.is_stale(ViewsStage::current_key(doc));
     let mut settings = doc.state.views;
     let mut auto = doc.state.views_auto;
     ui.horizontal_wrapped(|ui| {
@@ -86,7 +90,7 @@ pub fn views_tab(
         if ui.button("Render now").clicked() {
             out.push(Command::RunStage(ViewsStage::ID));
         }
-        if ui.add_enabled(doc.views.result.is_some(), egui::Button::new("Save views...")).clicked() {
+        if ui.add_enabled(views.result.is_some(), egui::Button::new("Save views...")).clicked() {
             out.push(Command::PickFile(FilePurpose::SaveViews));
         }
     });
@@ -101,7 +105,7 @@ pub fn views_tab(
             "Stale: the inputs or the alignment changed since these views were rendered.",
         );
     }
-    let Some(result) = doc.views.result.clone() else {
+    let Some(result) = views.result.clone() else {
         ui.label("No views yet: load a source and a target.");
         return;
     };

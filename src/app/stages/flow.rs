@@ -3,10 +3,11 @@
 //! frame; the finished network comes with a full trajectory cache for scrubbing. The flow's
 //! data also holds stage 5's refined end state, since that is a correction of this result.
 
-use crate::app::document::{Command, Document};
+use crate::app::document::Document;
 use crate::app::jobs::{JobEnd, JobRunner, completion};
 use crate::app::session::{FlowRecord, LoadedSession, SessionSaver};
-use crate::app::stage::{Accepted, Stage, StageSlot, StageWork};
+use crate::app::stage::{Accepted, ResultEvent, Stage, StageSlot, StageWork, announce_result};
+use crate::app::stages::splats::SplatsStage;
 use crate::geometry::transform::Alignment;
 use crate::pipeline::flow::weights::FlowWeights;
 use crate::pipeline::flow::{FlowSettings, TrainProgress, train_flow_with_landmarks};
@@ -28,7 +29,7 @@ pub struct FlowKey {
 }
 
 /// 0 for no pairs, else a hash of the pairs (they change the flow's key).
-pub fn landmarks_hash(pairs: &[crate::app::document::LandmarkPair]) -> u64 {
+fn landmarks_hash(pairs: &[crate::app::document::LandmarkPair]) -> u64 {
     use std::hash::{Hash, Hasher};
     if pairs.is_empty() {
         return 0;
@@ -109,12 +110,14 @@ impl FlowStage {
 }
 
 impl Stage for FlowStage {
+    type Host = Document;
     type Key = FlowKey;
     type Output = FlowOutput;
     type Message = FlowMessage;
     type Progress = TrainProgress;
     const ID: &'static str = "flow";
     const LABEL: &'static str = "4 Flow";
+    const READS: &'static [&'static str] = &[SplatsStage::ID];
 
     fn job_label(_key: &FlowKey) -> String {
         "Training the flow".into()
@@ -122,9 +125,11 @@ impl Stage for FlowStage {
 
     fn current_key(doc: &Document) -> Option<FlowKey> {
         let (s, t) = (doc.source.as_ref()?, doc.target.as_ref()?);
-        let splats_current = doc.splats.result.is_some()
-            && doc.splats.current_result_key(super::splats::SplatsStage::current_key(doc)).is_some();
-        let guidance = splats_current.then_some(doc.splats.result_id);
+        // Guided by the splats' clouds when they are current.
+        let guidance = doc
+            .slot::<SplatsStage>()
+            .filter(|sp| sp.result.is_some() && sp.current_result_key(SplatsStage::current_key(doc)).is_some())
+            .map(|sp| sp.result_id);
         Some(FlowKey {
             source_generation: s.generation,
             target_generation: t.generation,
@@ -133,12 +138,6 @@ impl Stage for FlowStage {
             guidance,
             landmarks: landmarks_hash(&doc.valid_landmarks()),
         })
-    }
-    fn slot(doc: &Document) -> Option<&StageSlot<Self>> {
-        Some(&doc.flow)
-    }
-    fn slot_mut(doc: &mut Document) -> Option<&mut StageSlot<Self>> {
-        Some(&mut doc.flow)
     }
 
     fn prepare(doc: &Document, key: &FlowKey, tx: Sender<FlowMessage>) -> Result<StageWork<Self>, String> {
@@ -153,7 +152,8 @@ impl Stage for FlowStage {
             landmarks.extend(doc.warp_landmark_ends(&target));
         }
         let guidance = if key.guidance.is_some() {
-            let mut clouds = doc.splats.result.as_ref().map(|r| r.guidance()).unwrap_or_default();
+            let mut clouds =
+                doc.slot::<SplatsStage>().and_then(|sp| sp.result.as_ref()).map(|r| r.guidance()).unwrap_or_default();
             // Tracks are the splat source's vertices; a source reloaded since has others.
             for c in &mut clouds {
                 c.track = c.track.take().filter(|t| t.len() == source.positions.len());
@@ -188,16 +188,15 @@ impl Stage for FlowStage {
         }))
     }
 
+    /// (The refinement, which reads the flow, hears of a complete result and may follow it.)
     fn accept(doc: &mut Document, _key: &FlowKey, output: FlowOutput, _end: &JobEnd) -> Accepted {
-        doc.flow.data.take(output.weights, output.cache);
+        let Some(flow) = doc.slot_mut::<FlowStage>() else { return Accepted::Discarded };
+        flow.data.take(output.weights, output.cache);
         if output.cancelled {
             doc.info("flow: cancelled; showing the network as it was");
             Accepted::Partial
         } else {
             doc.info("flow trained");
-            if doc.state.refine_after_flow {
-                doc.queued.push(Command::RunStage(super::refine::RefineStage::ID));
-            }
             Accepted::Complete
         }
     }
@@ -206,16 +205,17 @@ impl Stage for FlowStage {
     /// `flow_result.ply`) and `report.json`, as `srif register` writes them, so `srif export`
     /// reads a session folder as a run; record "flow" ([`FlowRecord`]).
     fn session_save(doc: &Document) -> Option<SessionSaver> {
-        let (w, key) = (doc.flow.weights.clone()?, doc.flow.result_key?);
-        if doc.flow.running.is_some() {
+        let flow = doc.slot::<FlowStage>()?;
+        let (w, key) = (flow.weights.clone()?, flow.result_key?);
+        if flow.running.is_some() {
             return None;
         }
-        let finished = doc.flow.finished;
+        let finished = flow.finished;
         let (s, t) = (doc.source.as_ref()?, doc.target.as_ref()?);
         let (source_welded, source_vertices) = (s.loaded.report.was_welded(), s.normalized.mesh.vertex_count());
         let original_from_aligned = t.original_from_aligned(&doc.state.alignment);
-        let refined = match (&doc.flow.refined, &doc.flow.cache) {
-            (Some((_, r)), Some(c)) if doc.flow.is_refined() => {
+        let refined = match (&flow.refined, &flow.cache) {
+            (Some((_, r)), Some(c)) if flow.is_refined() => {
                 Some((r.to_vec(), c.sample(1.0), s.normalized.mesh.faces.clone()))
             }
             _ => None,
@@ -361,19 +361,21 @@ fn accept_restored(
     finished: bool,
     refined: Option<Vec<glam::Vec3>>,
 ) {
-    doc.flow.data.take(w, cache);
-    doc.flow.restore(key, true);
-    doc.flow.finished = finished;
-    if let (Some(refined), Some(t)) = (refined, &doc.target) {
-        let aligned_from_original = t.original_from_aligned(&doc.state.alignment).inverse();
+    let aligned_from_original = doc.target.as_ref().map(|t| t.original_from_aligned(&doc.state.alignment).inverse());
+    let current = FlowStage::current_key(doc);
+    let Some(flow) = doc.slot_mut::<FlowStage>() else { return };
+    flow.data.take(w, cache);
+    flow.restore(key, true);
+    flow.finished = finished;
+    if let (Some(refined), Some(aligned_from_original)) = (refined, aligned_from_original) {
         let r: Vec<glam::Vec3> = refined.iter().map(|&p| aligned_from_original.transform_point3(p)).collect();
-        if doc.flow.cache.as_ref().is_some_and(|c| c.vertex_count() == r.len()) {
-            let generation = doc.flow.cache_generation;
-            doc.flow.data.refined = Some((generation, Arc::new(r)));
-            doc.refine.restore(generation, true);
+        if flow.cache.as_ref().is_some_and(|c| c.vertex_count() == r.len()) {
+            flow.data.refined = Some((flow.cache_generation, Arc::new(r)));
         }
     }
-    let stale = doc.flow.is_stale(doc.flow_key());
+    let stale = flow.is_stale(current);
+    // The refinement takes its restored result from here.
+    announce_result(doc, FlowStage::ID, ResultEvent::Restored);
     doc.info(if stale {
         "flow restored from the session (stale: its inputs or settings changed)"
     } else {

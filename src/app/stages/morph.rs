@@ -7,8 +7,8 @@ use crate::app::document::Document;
 use crate::app::jobs::JobEnd;
 use crate::app::jobs::JobRunner;
 use crate::app::session::{LoadedSession, SessionSaver};
-use crate::app::stage::{Accepted, Stage, StageSlot, StageWork};
-use crate::app::stages::views::ViewsKey;
+use crate::app::stage::{Accepted, Stage, StageWork};
+use crate::app::stages::views::{ViewsKey, ViewsStage};
 use crate::pipeline::morph::consistency::reconcile_morph;
 use crate::pipeline::morph::import::{ImportSource, import};
 use crate::pipeline::morph::{MorphResult, morph_views};
@@ -46,27 +46,24 @@ impl MorphStage {
 }
 
 impl Stage for MorphStage {
+    type Host = Document;
     type Key = MorphKey;
     type Output = MorphResult;
     type Message = ();
     type Progress = ();
     const ID: &'static str = "morph";
     const LABEL: &'static str = "2 Morph";
+    const READS: &'static [&'static str] = &[ViewsStage::ID];
 
     fn current_key(doc: &Document) -> Option<MorphKey> {
         // Morphs are made from views that are current.
-        let views = doc.views.result_key.filter(|k| Some(*k) == doc.views_key() && doc.views.result.is_some())?;
+        let views = doc.slot::<ViewsStage>()?;
+        let views = views.result_key.filter(|k| Some(*k) == ViewsStage::current_key(doc) && views.result.is_some())?;
         Some(MorphKey { views, settings: doc.state.morph.clone() })
-    }
-    fn slot(doc: &Document) -> Option<&StageSlot<Self>> {
-        Some(&doc.morph)
-    }
-    fn slot_mut(doc: &mut Document) -> Option<&mut StageSlot<Self>> {
-        Some(&mut doc.morph)
     }
 
     fn prepare(doc: &Document, key: &MorphKey, _events: Sender<()>) -> Result<StageWork<Self>, String> {
-        let views = doc.views.result.clone().ok_or("render the views first")?;
+        let views = doc.slot::<ViewsStage>().and_then(|v| v.result.clone()).ok_or("render the views first")?;
         let settings = key.settings.clone();
         Ok(Box::new(move |ctl| {
             let spec = match &settings.morpher {
@@ -92,7 +89,7 @@ impl Stage for MorphStage {
 
     /// `morph/`: a morph folder (with the views' cameras.json); record "morph" (the folder).
     fn session_save(doc: &Document) -> Option<SessionSaver> {
-        let morph = doc.morph.result.clone()?;
+        let morph = doc.slot::<MorphStage>()?.result.clone()?;
         let (views, sf, tf) = crate::app::stages::views::shape_frames(doc)?;
         Some(Box::new(move |ctx| {
             let dir = ctx.dir.join("morph");
@@ -109,17 +106,16 @@ impl Stage for MorphStage {
             Ok(r) => r,
             Err(e) => return doc.error(format!("session: morph: {e}; stage 2 must be run again")),
         };
-        let key = MorphStage::current_key(doc);
-        doc.morph.data.take(result);
-        match key {
-            Some(k) => doc.morph.restore(k, true),
-            None => {
-                // No current views to key it to: a key no input has.
-                if let Some(mut v) = doc.views.result_key.or_else(|| doc.views_key()) {
-                    v.source_generation = 0;
-                    doc.morph.restore(MorphKey { views: v, settings: doc.state.morph.clone() }, true);
-                }
-            }
+        // With no current views to key it to, a key no input has.
+        let key = MorphStage::current_key(doc).or_else(|| {
+            let mut views = doc.slot::<ViewsStage>()?.result_key.or_else(|| ViewsStage::current_key(doc))?;
+            views.source_generation = 0;
+            Some(MorphKey { views, settings: doc.state.morph.clone() })
+        });
+        let Some(morph) = doc.slot_mut::<MorphStage>() else { return };
+        morph.data.take(result);
+        if let Some(k) = key {
+            morph.restore(k, true);
         }
         doc.info("morph restored from the session");
     }
@@ -129,7 +125,8 @@ impl Stage for MorphStage {
             return Accepted::Discarded;
         }
         doc.info(format!("morph: {} views x {} frames ({})", output.views.len(), output.frame_count(), output.morpher));
-        doc.morph.data.take(output);
+        let Some(morph) = doc.slot_mut::<MorphStage>() else { return Accepted::Discarded };
+        morph.data.take(output);
         Accepted::Complete
     }
 }

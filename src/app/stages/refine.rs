@@ -3,9 +3,10 @@
 //! a new flow makes it stale; its result is kept with the flow's (`FlowStage::refined`), which
 //! blends it in over t.
 
-use crate::app::document::Document;
+use crate::app::document::{Command, Document};
 use crate::app::jobs::JobEnd;
-use crate::app::stage::{Accepted, Stage, StageSlot, StageWork};
+use crate::app::stage::{Accepted, ResultEvent, Stage, StageWork};
+use crate::app::stages::flow::FlowStage;
 use crate::geometry::Mesh;
 use crate::pipeline::refine::{RefineOutcome, RefineSettings, refine_mesh_with_landmarks};
 use std::sync::Arc;
@@ -16,6 +17,7 @@ use std::sync::mpsc::Sender;
 pub struct RefineStage;
 
 impl Stage for RefineStage {
+    type Host = Document;
     /// The flow cache generation it refines.
     type Key = u64;
     type Output = Option<RefineOutcome>;
@@ -23,6 +25,7 @@ impl Stage for RefineStage {
     type Progress = ();
     const ID: &'static str = "refine";
     const LABEL: &'static str = "5 Refine";
+    const READS: &'static [&'static str] = &[FlowStage::ID];
 
     fn job_label(_key: &u64) -> String {
         "Refining onto the target".into()
@@ -30,18 +33,31 @@ impl Stage for RefineStage {
 
     fn current_key(doc: &Document) -> Option<u64> {
         // Only a finished flow is refined.
-        (doc.flow.cache.is_some() && doc.flow.finished && doc.flow.running.is_none())
-            .then_some(doc.flow.cache_generation)
+        let flow = doc.slot::<FlowStage>()?;
+        (flow.cache.is_some() && flow.finished && flow.running.is_none()).then_some(flow.cache_generation)
     }
-    fn slot(doc: &Document) -> Option<&StageSlot<Self>> {
-        Some(&doc.refine)
-    }
-    fn slot_mut(doc: &mut Document) -> Option<&mut StageSlot<Self>> {
-        Some(&mut doc.refine)
+
+    /// A flow trained to the end is refined next when the settings ask for it; a flow restored
+    /// from a session brings its refinement with it.
+    fn upstream_result(doc: &mut Document, _stage: &'static str, event: ResultEvent) {
+        match event {
+            ResultEvent::Completed if doc.state.refine_after_flow => doc.queued.push(Command::RunStage(Self::ID)),
+            ResultEvent::Completed => {}
+            ResultEvent::Restored => {
+                let Some(generation) = doc.slot::<FlowStage>().filter(|f| f.is_refined()).map(|f| f.cache_generation)
+                else {
+                    return;
+                };
+                if let Some(slot) = Self::slot_mut(doc) {
+                    slot.restore(generation, true);
+                }
+            }
+        }
     }
 
     fn prepare(doc: &Document, _key: &u64, _events: Sender<()>) -> Result<StageWork<Self>, String> {
-        let (Some(cache), Some(s), Some(t)) = (doc.flow.cache.clone(), &doc.source, &doc.target) else {
+        let flow = doc.slot::<FlowStage>();
+        let (Some(cache), Some(s), Some(t)) = (flow.and_then(|f| f.cache.clone()), &doc.source, &doc.target) else {
             return Err("the refinement needs a trained flow".into());
         };
         // Only positions and faces go to the worker: textures and attributes are not needed.
@@ -49,7 +65,7 @@ impl Stage for RefineStage {
         let Mesh { positions: target_positions, faces: target_faces, .. } = t.aligned(&doc.state.alignment);
         // The flow's own constraints: the user's pairs, and the splat warp's when it guided it.
         let mut landmarks = doc.landmark_ends(&target_positions);
-        if doc.flow.result_key.is_some_and(|k| k.guidance.is_some()) {
+        if flow.and_then(|f| f.result_key).is_some_and(|k| k.guidance.is_some()) {
             landmarks.extend(doc.warp_landmark_ends(&target_positions));
         }
         Ok(Box::new(move |ctl| {
@@ -70,12 +86,14 @@ impl Stage for RefineStage {
     fn accept(doc: &mut Document, key: &u64, output: Option<RefineOutcome>, _end: &JobEnd) -> Accepted {
         match output {
             Some(r) if !r.cancelled => {
-                doc.flow.data.refine_report = Some((r.chamfer_before, r.chamfer_after, r.iterations));
-                doc.info(format!(
+                let message = format!(
                     "refinement: Chamfer {:.5} -> {:.5} in {} iterations",
                     r.chamfer_before, r.chamfer_after, r.iterations
-                ));
-                doc.flow.data.refined = Some((*key, Arc::new(r.positions)));
+                );
+                let Some(flow) = doc.slot_mut::<FlowStage>() else { return Accepted::Discarded };
+                flow.data.refine_report = Some((r.chamfer_before, r.chamfer_after, r.iterations));
+                flow.data.refined = Some((*key, Arc::new(r.positions)));
+                doc.info(message);
                 doc.shown_pose = None;
                 Accepted::Complete
             }

@@ -47,29 +47,25 @@ impl SplatsStage {
 }
 
 impl Stage for SplatsStage {
+    type Host = Document;
     type Key = SplatsKey;
     type Output = SplatsResult;
     type Message = SplatsMessage;
     type Progress = SplatProgress;
     const ID: &'static str = "splats";
     const LABEL: &'static str = "3 Splats";
+    const READS: &'static [&'static str] = &[MorphStage::ID];
 
     fn job_label(_key: &SplatsKey) -> String {
         "Fitting the splats".into()
     }
     fn current_key(doc: &Document) -> Option<SplatsKey> {
-        let morph =
-            doc.morph.current_result_key(MorphStage::current_key(doc)).filter(|_| doc.morph.result.is_some())?;
+        let slot = doc.slot::<MorphStage>()?;
+        let morph = slot.current_result_key(MorphStage::current_key(doc)).filter(|_| slot.result.is_some())?;
         Some(SplatsKey { morph, settings: doc.state.splats.clone() })
     }
-    fn slot(doc: &Document) -> Option<&StageSlot<Self>> {
-        Some(&doc.splats)
-    }
-    fn slot_mut(doc: &mut Document) -> Option<&mut StageSlot<Self>> {
-        Some(&mut doc.splats)
-    }
     fn prepare(doc: &Document, key: &SplatsKey, tx: Sender<SplatsMessage>) -> Result<StageWork<Self>, String> {
-        let morph = doc.morph.result.clone().ok_or("morph the views first")?;
+        let morph = doc.slot::<MorphStage>().and_then(|m| m.result.clone()).ok_or("morph the views first")?;
         let source = doc.source.as_ref().ok_or("the splats need the source")?.normalized.mesh.clone();
         let settings = key.settings.clone();
         // The app's own device (eframe's, shared) when the fit is to rasterise on the GPU.
@@ -137,26 +133,29 @@ impl Stage for SplatsStage {
         })
     }
     fn accept(doc: &mut Document, _key: &SplatsKey, output: SplatsResult, end: &JobEnd) -> Accepted {
-        doc.splats.data.live = None;
-        doc.splats.data.generation += 1;
+        let message = format!(
+            "splats: {} Gaussians, mean PSNR {:.1} dB, {} clouds of {} points",
+            output.model.len(),
+            output.report.psnr_mean,
+            output.clouds.len(),
+            output.clouds.first().map_or(0, |c| c.len())
+        );
+        let Some(splats) = doc.slot_mut::<SplatsStage>() else { return Accepted::Discarded };
+        splats.data.live = None;
+        splats.data.generation += 1;
         if end.cancelled {
             return Accepted::Discarded;
         }
-        let psnr = output.report.psnr_mean;
-        doc.info(format!(
-            "splats: {} Gaussians, mean PSNR {psnr:.1} dB, {} clouds of {} points",
-            output.model.len(),
-            output.clouds.len(),
-            output.clouds.first().map_or(0, |c| c.len())
-        ));
-        doc.splats.data.result = Some(Arc::new(output));
-        doc.splats.data.result_id += 1;
+        splats.data.result = Some(Arc::new(output));
+        splats.data.result_id += 1;
+        doc.info(message);
         Accepted::Complete
     }
     /// `splats/`: the splat folder (the same files `srif splats` writes); record "splats".
     fn session_save(doc: &Document) -> Option<SessionSaver> {
-        let result = doc.splats.result.clone()?;
-        if !doc.splats.finished {
+        let splats = doc.slot::<SplatsStage>()?;
+        let result = splats.result.clone()?;
+        if !splats.finished {
             return None;
         }
         Some(Box::new(move |ctx| {
@@ -168,18 +167,19 @@ impl Stage for SplatsStage {
         let Some(rel) = session.records.splats.as_deref() else { return };
         match read_splats(&session.dir.join(rel)) {
             Ok(r) => {
-                doc.splats.data.result = Some(Arc::new(r));
-                doc.splats.data.generation += 1;
-                doc.splats.data.result_id += 1;
                 // Current if the morph came back current and the settings match; stale otherwise.
                 let key = SplatsStage::current_key(doc).or_else(|| {
-                    doc.morph.result_key.clone().map(|morph| SplatsKey {
+                    doc.slot::<MorphStage>()?.result_key.clone().map(|morph| SplatsKey {
                         morph,
                         settings: SplatSettings { seed: u64::MAX, ..doc.state.splats.clone() },
                     })
                 });
+                let Some(splats) = doc.slot_mut::<SplatsStage>() else { return };
+                splats.data.result = Some(Arc::new(r));
+                splats.data.generation += 1;
+                splats.data.result_id += 1;
                 if let Some(k) = key {
-                    doc.splats.restore(k, true);
+                    splats.restore(k, true);
                 }
                 doc.info("splats restored from the session");
             }
@@ -194,7 +194,7 @@ impl Document {
     /// aligned target. Empty without a splat result with tracks.
     pub fn warp_landmark_ends(&self, aligned: &[glam::Vec3]) -> Vec<(usize, glam::Vec3)> {
         let Some(s) = &self.source else { return Vec::new() };
-        let Some(result) = self.splats.result.as_ref() else { return Vec::new() };
+        let Some(result) = self.slot::<SplatsStage>().and_then(|s| s.result.as_ref()) else { return Vec::new() };
         let Some(end) = result.tracks.frames.last() else { return Vec::new() };
         // Only a fit that reproduces the last frame's silhouettes (see DEFAULT_WARP_MIN_IOU).
         if result.report.last_frame_iou().is_some_and(|iou| iou < crate::pipeline::register::DEFAULT_WARP_MIN_IOU) {

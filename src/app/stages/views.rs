@@ -6,7 +6,7 @@ use crate::app::document::Document;
 use crate::app::jobs::JobEnd;
 use crate::app::jobs::JobRunner;
 use crate::app::session::{LoadedSession, SessionSaver};
-use crate::app::stage::{Accepted, Stage, StageSlot, StageWork};
+use crate::app::stage::{Accepted, Stage, StageSlot, StageWork, start_stage};
 use crate::geometry::Mesh;
 use crate::geometry::transform::Alignment;
 use crate::pipeline::views::{ShapeFrame, ViewCamera, ViewsResult, ViewsSettings, read_views, render_views};
@@ -105,6 +105,7 @@ impl ViewsStage {
 }
 
 impl Stage for ViewsStage {
+    type Host = Document;
     type Key = ViewsKey;
     type Output = ViewsResult;
     type Message = ();
@@ -125,11 +126,16 @@ impl Stage for ViewsStage {
             settings: doc.state.views,
         })
     }
-    fn slot(doc: &Document) -> Option<&StageSlot<Self>> {
-        Some(&doc.views)
+
+    /// Renders now, whatever the debounce says (the automatic re-render is planned each frame
+    /// by [`update_views`]).
+    fn run_now(doc: &mut Document, jobs: &mut JobRunner<Document>) -> Result<(), String> {
+        update_views(doc, jobs, true);
+        Ok(())
     }
-    fn slot_mut(doc: &mut Document) -> Option<&mut StageSlot<Self>> {
-        Some(&mut doc.views)
+
+    fn is_waiting(slot: &StageSlot<Self>) -> bool {
+        slot.data.is_waiting()
     }
 
     fn prepare(doc: &Document, key: &ViewsKey, _events: Sender<()>) -> Result<StageWork<Self>, String> {
@@ -178,9 +184,10 @@ impl Stage for ViewsStage {
                 if !session.inputs_changed()
                     && alignment == Some(doc.state.alignment)
                     && result.settings == doc.state.views
+                    && let Some(views) = doc.slot_mut::<ViewsStage>()
                 {
-                    doc.views.data.take(result);
-                    doc.views.restore(key, true);
+                    views.data.take(result);
+                    views.restore(key, true);
                     doc.info("views restored from the session");
                 }
             }
@@ -194,7 +201,8 @@ impl Stage for ViewsStage {
             return Accepted::Discarded;
         }
         let n = output.cameras.len();
-        doc.views.data.take(output);
+        let Some(views) = doc.slot_mut::<ViewsStage>() else { return Accepted::Discarded };
+        views.data.take(output);
         doc.info(format!("rendered {n} views of both shapes"));
         Accepted::Complete
     }
@@ -202,14 +210,49 @@ impl Stage for ViewsStage {
 
 /// The frames the views are written with (the target's alignment as rendered).
 pub fn shape_frames(doc: &Document) -> Option<(Arc<ViewsResult>, ShapeFrame, ShapeFrame)> {
-    let (result, s, t) = (doc.views.result.clone()?, doc.source.as_ref()?, doc.target.as_ref()?);
+    let views = doc.slot::<ViewsStage>()?;
+    let (result, s, t) = (views.result.clone()?, doc.source.as_ref()?, doc.target.as_ref()?);
     let frame = |sh: &crate::pipeline::inputs::Shape, a: Option<Alignment>| ShapeFrame {
         path: Some(sh.loaded.path.clone()),
         normalization: sh.normalized.normalization,
         alignment: a,
     };
-    let alignment = doc.views.result_key.map(|k| k.alignment).unwrap_or(doc.state.alignment);
+    let alignment = views.result_key.map(|k| k.alignment).unwrap_or(doc.state.alignment);
     Some((result, frame(s, None), frame(t, Some(alignment))))
+}
+
+/// Start, cancel or wait for the background views render (`force`: render now).
+pub fn update_views(doc: &mut Document, jobs: &mut JobRunner<Document>, force: bool) {
+    let key = ViewsStage::current_key(doc);
+    let auto = doc.state.views_auto;
+    let Some(views) = doc.slot_mut::<ViewsStage>() else { return };
+    let (running, result_key) = (views.running, views.result_key);
+    match views.data.plan(key, running, result_key, auto, force, Instant::now()) {
+        ViewsAction::None => {}
+        ViewsAction::CancelRunning(id) => jobs.cancel(id),
+        ViewsAction::Start => {
+            if let Err(e) = start_stage::<ViewsStage>(doc, jobs) {
+                doc.error(e);
+            }
+        }
+    }
+}
+
+/// The cameras of the last render (none before one).
+pub fn cameras(doc: &Document) -> &[ViewCamera] {
+    doc.slot::<ViewsStage>().map_or(&[], |v| v.cameras())
+}
+
+/// Put the 3D camera where view `v` of the last render was.
+pub fn go_to_view(doc: &mut Document, v: usize) {
+    let Some(cam) = cameras(doc).get(v).copied() else { return };
+    let r = cam.eye.length();
+    let c = &mut doc.state.camera;
+    c.target = Vec3::ZERO;
+    c.distance = r;
+    c.pitch = (cam.eye.y / r).clamp(-1.0, 1.0).asin();
+    c.yaw = cam.eye.x.atan2(cam.eye.z);
+    c.fov_y_deg = cam.fov_y_deg;
 }
 
 /// A mesh of small pyramids, one per camera (apex at the eye), for drawing the camera set in

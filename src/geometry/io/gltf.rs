@@ -170,7 +170,7 @@ impl GlbBuilder {
         }
     }
     /// Append raw bytes as a buffer view; returns its index.
-    pub fn add_view(&mut self, bytes: &[u8], target: Option<u32>) -> usize {
+    fn add_view(&mut self, bytes: &[u8], target: Option<u32>) -> usize {
         self.align();
         let offset = self.bin.len();
         self.bin.extend_from_slice(bytes);

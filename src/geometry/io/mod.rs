@@ -69,7 +69,7 @@ impl Format {
             Format::Glb => "GLB",
         }
     }
-    pub fn from_extension(path: &Path) -> Option<Format> {
+    fn from_extension(path: &Path) -> Option<Format> {
         let ext = path.extension()?.to_str()?.to_ascii_lowercase();
         Some(match ext.as_str() {
             "obj" => Format::Obj,
@@ -81,7 +81,7 @@ impl Format {
         })
     }
     /// Guess from the first bytes, for files with a missing or odd extension.
-    pub fn sniff(head: &[u8]) -> Option<Format> {
+    fn sniff(head: &[u8]) -> Option<Format> {
         if head.starts_with(b"ply") {
             Some(Format::Ply)
         } else if head.starts_with(b"glTF") {

@@ -54,7 +54,7 @@ pub struct PairFlows {
 }
 
 /// Both directions' flows of one view pair, made consistent.
-pub fn pair_flows(
+fn pair_flows(
     a: &image::RgbaImage,
     b: &image::RgbaImage,
     params: &FlowParams,
@@ -107,7 +107,7 @@ fn splat(img: &image::RgbaImage, mask: &[bool], flow: &FlowField, t: f32, share:
 
 /// The splat blend's in-between image at `alpha` and its mask: both images forward-splatted
 /// along their own flows and averaged.
-pub fn splat_blend_at(
+fn splat_blend_at(
     a: &image::RgbaImage,
     b: &image::RgbaImage,
     ab: &FlowField,
@@ -303,7 +303,7 @@ pub fn drop_small_components(mask: &mut [bool], w: usize, h: usize, min_share: f
 /// converged, its pixel passed the forward-backward check). Along that single map the two signed
 /// distances are interpolated (the frame's silhouette is their zero set, so a correspondence that
 /// is slightly off still gives one shape instead of two overlapping ones) and so are the colours.
-pub fn coherent_blend_at(
+fn coherent_blend_at(
     a: &ShapePlanes,
     b: &ShapePlanes,
     flows: &PairFlows,

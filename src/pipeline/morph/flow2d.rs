@@ -383,7 +383,7 @@ pub fn fill_inconsistent(flow: &mut FlowField, bad: &[bool], sweeps: usize) {
 /// A plane affine map (pixel coordinates) as a flow field at a level `scale_x`, `scale_y`
 /// times coarser than the full image (pixel centres mapped to full-resolution coordinates and
 /// back).
-pub fn affine_flow_field(map: &Affine2, w: usize, h: usize, scale_x: f32, scale_y: f32) -> FlowField {
+fn affine_flow_field(map: &Affine2, w: usize, h: usize, scale_x: f32, scale_y: f32) -> FlowField {
     let mut f = FlowField::zeros(w, h);
     for y in 0..h {
         for x in 0..w {

@@ -22,7 +22,7 @@ fn write_json(path: &Path, value: &serde_json::Value) -> Result<(), MorphError> 
 }
 
 /// The Nerfies camera of view `view` (OpenCV convention, pixels).
-pub fn nerfies_camera(cam: &crate::pipeline::views::ViewCamera) -> serde_json::Value {
+fn nerfies_camera(cam: &crate::pipeline::views::ViewCamera) -> serde_json::Value {
     let world_from_camera = cam.world_from_camera_cv();
     let r = glam::Mat3::from_mat4(world_from_camera).transpose();
     let (w, h) = (cam.width as f64, cam.height as f64);

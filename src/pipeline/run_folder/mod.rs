@@ -27,7 +27,7 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
 }
 
 /// SHA-256 over length-prefixed parts, hex.
-pub fn key_of(parts: &[&[u8]]) -> String {
+fn key_of(parts: &[&[u8]]) -> String {
     let mut h = Sha256::new();
     for p in parts {
         h.update((p.len() as u64).to_le_bytes());

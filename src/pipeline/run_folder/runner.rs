@@ -45,7 +45,7 @@ pub enum MorpherSpec {
 
 impl MorpherSpec {
     /// What the morpher records as its settings (the morph stage's key hashes these).
-    pub fn settings_json(&self) -> serde_json::Value {
+    fn settings_json(&self) -> serde_json::Value {
         match self {
             MorpherSpec::Classical(m) => m.settings(),
             MorpherSpec::Diffusion(s) => serde_json::to_value(s).unwrap_or_default(),

@@ -86,7 +86,7 @@ impl DeformNet {
     pub fn anchored_at(self, t: Option<f32>) -> DeformNet {
         DeformNet { anchor_time: t, ..self }
     }
-    pub fn input_width(&self) -> usize {
+    fn input_width(&self) -> usize {
         3 * (1 + 2 * self.position_frequencies) + (1 + 2 * self.time_frequencies)
     }
     fn inputs(&self, nodes: &[Vec3], t: f32) -> Vec<f32> {

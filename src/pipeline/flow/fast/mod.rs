@@ -722,7 +722,7 @@ pub fn supports(solver: &Solver) -> Option<usize> {
 
 /// Integrate flat flow-space points over s in [s0, s1] with `steps` RK4 steps, blocks on every
 /// core (the evaluator behind inference, previews and the timeline's cache).
-pub fn integrate_range(net: &FastNet, x: &mut [f32], s0: f32, s1: f32, steps: usize) {
+fn integrate_range(net: &FastNet, x: &mut [f32], s0: f32, s1: f32, steps: usize) {
     let steps = steps.max(1);
     let h = (s1 - s0) / steps as f32;
     let block = block_size(x.len() / 3);

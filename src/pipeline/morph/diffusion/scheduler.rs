@@ -151,7 +151,7 @@ impl NoiseSchedule {
     }
 
     /// Training-timestep spacing between sampling steps.
-    pub fn step_ratio(&self, steps: usize) -> usize {
+    fn step_ratio(&self, steps: usize) -> usize {
         self.train_timesteps() / steps.max(1)
     }
 

@@ -163,7 +163,7 @@ impl ClipTokenizer {
 
 /// GPT-2's reversible map from bytes to printable characters, in CLIP's vocabulary order:
 /// the printable ranges first, then the other bytes shifted past 255.
-pub fn byte_symbols() -> Vec<char> {
+fn byte_symbols() -> Vec<char> {
     let printable = |b: u32| (33..=126).contains(&b) || (161..=172).contains(&b) || (174..=255).contains(&b);
     let shifted = (0..256u32).filter(|&b| !printable(b)).count() as u32;
     (0..256u32).filter(|&b| printable(b)).chain(256..256 + shifted).filter_map(char::from_u32).collect()

@@ -137,7 +137,7 @@ impl UnetConfig {
         Ok(config)
     }
 
-    pub fn time_embed_dim(&self) -> usize {
+    fn time_embed_dim(&self) -> usize {
         self.block_out_channels[0] * 4
     }
 }
