@@ -109,7 +109,7 @@ impl Document {
     /// messages, queued commands, session restores, the debounced views render, the timeline
     /// and the posed source.
     /// Returns how long to wait for the next frame when something waits on time.
-    pub fn tick(&mut self, jobs: &mut JobRunner<Document>, dt: f32) -> Option<std::time::Duration> {
+    pub(crate) fn tick(&mut self, jobs: &mut JobRunner<Document>, dt: f32) -> Option<std::time::Duration> {
         jobs.apply_finished(self);
         self.drain_stage_messages();
         for c in std::mem::take(&mut self.queued) {
@@ -125,7 +125,7 @@ impl Document {
     }
 
     /// Every stage's session saver, in pipeline order (the refinement saves with the flow).
-    pub fn session_savers(&self) -> Vec<super::session::SessionSaver> {
+    pub(crate) fn session_savers(&self) -> Vec<super::session::SessionSaver> {
         use super::stage::StageHost;
         let mut savers: Vec<_> = self.stage_slots().iter().map(|s| s.saver(self)).collect();
         savers.push(self.landmark_saver());

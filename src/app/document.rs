@@ -256,7 +256,7 @@ impl Document {
     }
 
     /// The pairs whose vertices exist on the shapes now loaded (a reloaded mesh may have fewer).
-    pub fn valid_landmarks(&self) -> Vec<LandmarkPair> {
+    pub(crate) fn valid_landmarks(&self) -> Vec<LandmarkPair> {
         let (Some(s), Some(t)) = (&self.source, &self.target) else { return Vec::new() };
         let (ns, nt) = (s.normalized.mesh.vertex_count(), t.normalized.mesh.vertex_count());
         self.state.landmarks.iter().copied().filter(|p| p.source < ns && p.target < nt).collect()
@@ -279,11 +279,11 @@ impl Document {
     }
 
     /// What a panicking job becomes.
-    pub fn panic_completion(message: String) -> Completion<Document> {
+    pub(crate) fn panic_completion(message: String) -> Completion<Document> {
         completion(move |doc: &mut Document, _| doc.error(message))
     }
 
-    pub fn path_of(&self, role: Role) -> Option<&PathBuf> {
+    pub(crate) fn path_of(&self, role: Role) -> Option<&PathBuf> {
         match role {
             Role::Source => self.state.source_path.as_ref(),
             Role::Target => self.state.target_path.as_ref(),
@@ -324,7 +324,7 @@ impl Document {
         self.stages.iter().map(|s| (s.id(), s.label(), s.status(self), s.job(), s.progress_text())).collect()
     }
 
-    pub fn any_stage(&self, id: &str) -> Option<&dyn AnyStage<Document>> {
+    pub(crate) fn any_stage(&self, id: &str) -> Option<&dyn AnyStage<Document>> {
         self.stages.iter().find(|s| s.id() == id).map(|s| &**s)
     }
 
@@ -334,12 +334,12 @@ impl Document {
     }
 
     /// Take what the running stages streamed since the last frame.
-    pub fn drain_stage_messages(&mut self) {
+    pub(crate) fn drain_stage_messages(&mut self) {
         self.stages.iter_mut().for_each(|s| s.drain());
     }
 
     /// A stage's run is planned and waits on time (a debounced re-render).
-    pub fn stage_waiting(&self) -> bool {
+    pub(crate) fn stage_waiting(&self) -> bool {
         self.stages.iter().any(|s| s.is_waiting())
     }
 
@@ -363,7 +363,7 @@ impl Document {
     }
 
     /// Start a stage by id (each stage says what "now" means: [`Stage::run_now`]).
-    pub fn run_stage(&mut self, jobs: &mut JobRunner<Document>, id: &str) {
+    pub(crate) fn run_stage(&mut self, jobs: &mut JobRunner<Document>, id: &str) {
         // A stage already running answers with its job (see `start_stage`).
         let result = match self.any_stage(id).map(|s| s.starter()) {
             Some(start) => start(self, jobs),
@@ -451,7 +451,7 @@ impl Document {
     }
 
     /// The z range of both shapes (the target aligned), for the height colour map.
-    pub fn height_range(&self) -> (f32, f32) {
+    pub(crate) fn height_range(&self) -> (f32, f32) {
         let affine = self.state.alignment.to_affine();
         let mut lo = f32::INFINITY;
         let mut hi = f32::NEG_INFINITY;

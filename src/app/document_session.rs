@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 /// finished, in a chain (a stage is keyed only when the one before it is): `srif run --resume`
 /// then skips them instead of recomputing. The flow is not keyed: the app trains it with its
 /// own settings and keeps it at the folder's root, and `srif run` trains its own in `register/`.
-pub fn stage_keys_saver(doc: &super::document::Document) -> Option<SessionSaver> {
+pub(crate) fn stage_keys_saver(doc: &super::document::Document) -> Option<SessionSaver> {
     use super::stage::Stage;
     use super::stages::morph::{MorphStage, MorpherChoice};
     use super::stages::splats::SplatsStage;
@@ -117,7 +117,7 @@ impl Document {
 
     /// Autosave every 10 s while a session folder is set and something changed (never while
     /// a stage is running: its result is about to change).
-    pub fn autosave(&mut self, jobs: &mut JobRunner<Document>) {
+    pub(crate) fn autosave(&mut self, jobs: &mut JobRunner<Document>) {
         let Some(dir) = self.session_dir.clone() else { return };
         if self.last_autosave.elapsed() < std::time::Duration::from_secs(10)
             || self.stage_rows().iter().any(|row| row.3.is_some())
@@ -135,7 +135,7 @@ impl Document {
 
     /// Take what a session held: its state, its stage results (restored once the inputs are
     /// in), its folder for saving; what could not be restored becomes messages.
-    pub fn adopt_session(&mut self, dir: PathBuf, ls: LoadedSession) {
+    pub(crate) fn adopt_session(&mut self, dir: PathBuf, ls: LoadedSession) {
         for p in &ls.problems {
             self.error(format!("session: {p}"));
         }
@@ -157,7 +157,7 @@ impl Document {
     }
 
     /// Open a session folder: its state, its inputs (loaded anew) and its stage results.
-    pub fn open_session(&mut self, jobs: &mut JobRunner<Document>, dir: PathBuf) {
+    pub(crate) fn open_session(&mut self, jobs: &mut JobRunner<Document>, dir: PathBuf) {
         match read_session(&dir) {
             Ok(ls) => {
                 self.clear_stages();
@@ -178,7 +178,7 @@ impl Document {
 
     /// Once both inputs are in, every stage takes its result from the session being restored:
     /// done if its key still matches, stale otherwise, not run if its files were missing.
-    pub fn restore_when_ready(&mut self, jobs: &mut JobRunner<Document>) {
+    pub(crate) fn restore_when_ready(&mut self, jobs: &mut JobRunner<Document>) {
         if self.restoring.is_none() || self.source.is_none() || self.target.is_none() {
             return;
         }

@@ -53,7 +53,7 @@ fn current_run(doc: &Document) -> Result<crate::pipeline::export::RunDir, String
     })
 }
 
-pub fn pick_file(doc: &mut Document, jobs: &mut JobRunner<Document>, purpose: FilePurpose) {
+pub(crate) fn pick_file(doc: &mut Document, jobs: &mut JobRunner<Document>, purpose: FilePurpose) {
     let save = matches!(
         purpose,
         FilePurpose::SaveAlignment

@@ -20,7 +20,7 @@ pub struct JobCtl {
 }
 
 impl JobCtl {
-    pub fn cancel_flag(&self) -> &AtomicBool {
+    pub(crate) fn cancel_flag(&self) -> &AtomicBool {
         &self.cancelled
     }
     pub fn is_cancelled(&self) -> bool {
@@ -113,7 +113,7 @@ impl<T: 'static> JobRunner<T> {
     }
 
     /// Every job that finished since the last call, with its completion, in finishing order.
-    pub fn drain(&mut self) -> Vec<(JobEnd, Completion<T>)> {
+    pub(crate) fn drain(&mut self) -> Vec<(JobEnd, Completion<T>)> {
         let mut done = Vec::new();
         while let Ok((id, completion)) = self.rx.try_recv() {
             let Some(pos) = self.running.iter().position(|j| j.id == id) else { continue };
@@ -139,7 +139,7 @@ impl<T: 'static> JobRunner<T> {
         }
     }
 
-    pub fn cancel_all(&self) {
+    pub(crate) fn cancel_all(&self) {
         for j in &self.running {
             j.ctl.cancel();
         }

@@ -20,7 +20,7 @@ fn file_index(shape: &Shape, vertex: usize) -> usize {
 }
 
 /// The `.vts` texts of the pairs (file vertex indices, one per line, a comment naming the mesh).
-pub fn vts_texts(source: &Shape, target: &Shape, pairs: &[LandmarkPair]) -> (String, String) {
+pub(crate) fn vts_texts(source: &Shape, target: &Shape, pairs: &[LandmarkPair]) -> (String, String) {
     let text = |shape: &Shape, pick: &dyn Fn(&LandmarkPair) -> usize| -> String {
         let mut t = format!(
             "# {}: 0-based vertex indices of the file; line k matches line k of the other file\n",
@@ -35,7 +35,7 @@ pub fn vts_texts(source: &Shape, target: &Shape, pairs: &[LandmarkPair]) -> (Str
 }
 
 /// Write the pair of `.vts` files into `dir` (atomically, each).
-pub fn write_vts(dir: &Path, texts: &(String, String)) -> Result<(), String> {
+pub(crate) fn write_vts(dir: &Path, texts: &(String, String)) -> Result<(), String> {
     std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
     for (name, text) in [(SOURCE_FILE, &texts.0), (TARGET_FILE, &texts.1)] {
         let path = dir.join(name);
@@ -46,12 +46,12 @@ pub fn write_vts(dir: &Path, texts: &(String, String)) -> Result<(), String> {
 }
 
 /// Read `dir`'s `.vts` pair onto the loaded shapes.
-pub fn read_vts(dir: &Path, source: &Shape, target: &Shape) -> Result<Vec<LandmarkPair>, String> {
+pub(crate) fn read_vts(dir: &Path, source: &Shape, target: &Shape) -> Result<Vec<LandmarkPair>, String> {
     read_vts_files(source, target, &dir.join(SOURCE_FILE), &dir.join(TARGET_FILE))
 }
 
 /// Read a `.vts` pair (the source's file first) onto the loaded shapes.
-pub fn read_vts_files(
+pub(crate) fn read_vts_files(
     source: &Shape,
     target: &Shape,
     source_file: &Path,
@@ -105,7 +105,7 @@ impl Document {
     }
 
     /// The session saver for the `.vts` pair (None without landmarks or shapes).
-    pub fn landmark_saver(&self) -> Option<super::session::SessionSaver> {
+    pub(crate) fn landmark_saver(&self) -> Option<super::session::SessionSaver> {
         let (Some(s), Some(t)) = (&self.source, &self.target) else { return None };
         let pairs = self.valid_landmarks();
         if pairs.is_empty() {

@@ -13,7 +13,7 @@ impl Document {
     }
 
     /// Deform the shown source to the timeline's t when the cache or t changed.
-    pub fn update_pose(&mut self) {
+    pub(crate) fn update_pose(&mut self) {
         let flow = self.slot::<FlowStage>();
         let (Some(flow), Some(cache), Some(s)) = (flow, flow.and_then(|f| f.cache.clone()), self.source.as_ref())
         else {
@@ -51,7 +51,7 @@ impl Document {
     /// Once t has rested (not playing, not training, 150 ms without a change), integrate the
     /// flow exactly to t on a worker and show that instead of the cache's interpolation.
     /// Returns how long to wait before asking again, when it is still waiting.
-    pub fn refine_pose_when_idle(&mut self, jobs: &mut JobRunner<Document>) -> Option<std::time::Duration> {
+    pub(crate) fn refine_pose_when_idle(&mut self, jobs: &mut JobRunner<Document>) -> Option<std::time::Duration> {
         let pose = self.shown_pose?;
         if self.exact_pose == Some(pose)
             || self.exact_running

@@ -268,7 +268,7 @@ pub struct LoadedSession {
 
 impl LoadedSession {
     /// Whether either input changed since saving.
-    pub fn inputs_changed(&self) -> bool {
+    pub(crate) fn inputs_changed(&self) -> bool {
         self.input_changed.iter().any(|&c| c)
     }
 }

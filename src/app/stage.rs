@@ -196,7 +196,7 @@ impl<S: Stage> StageSlot<S> {
 
     /// The key of a complete result made from `current` (what the document would give the
     /// stage now): the result is current and may be built on or keyed by what follows it.
-    pub fn current_result_key(&self, current: Option<S::Key>) -> Option<S::Key> {
+    pub(crate) fn current_result_key(&self, current: Option<S::Key>) -> Option<S::Key> {
         self.result_key.clone().filter(|k| self.finished && current.as_ref() == Some(k))
     }
 
@@ -227,7 +227,7 @@ impl<S: Stage> StageSlot<S> {
     }
 
     /// Take every message the worker streamed since the last frame.
-    pub fn drain(&mut self) {
+    pub(crate) fn drain(&mut self) {
         while let Ok(m) = self.rx.try_recv() {
             S::receive(self, m);
         }
@@ -240,7 +240,7 @@ impl<S: Stage> StageSlot<S> {
 
 /// Start a stage's run on a worker for the document's current key. Returns the job, or why
 /// it could not start (the slot's error says so too).
-pub fn start_stage<S: Stage>(doc: &mut S::Host, jobs: &mut JobRunner<S::Host>) -> Result<JobId, String> {
+pub(crate) fn start_stage<S: Stage>(doc: &mut S::Host, jobs: &mut JobRunner<S::Host>) -> Result<JobId, String> {
     let Some(slot) = S::slot(doc) else { return Err(format!("{}: no such stage", S::ID)) };
     // A run in flight is the answer to a second start, whatever its inputs are doing now.
     if let Some(id) = slot.job() {
@@ -305,7 +305,7 @@ fn finish_stage<S: Stage>(doc: &mut S::Host, key: S::Key, output: Result<S::Outp
 }
 
 /// Tell every stage that reads `stage` that it has a new result (a stage's `READS`).
-pub fn announce_result<H: StageHost>(doc: &mut H, stage: &'static str, event: ResultEvent) {
+pub(crate) fn announce_result<H: StageHost>(doc: &mut H, stage: &'static str, event: ResultEvent) {
     let listeners: Vec<_> =
         doc.stage_slots().iter().filter(|s| s.reads().contains(&stage)).map(|s| s.result_listener()).collect();
     for listen in listeners {
@@ -315,7 +315,7 @@ pub fn announce_result<H: StageHost>(doc: &mut H, stage: &'static str, event: Re
 
 /// Whether a queued stage may start now: its inputs are there, and none of the stages it
 /// reads is running or queued (their results would make its own stale at once).
-pub fn ready_to_start<H: StageHost>(doc: &H, stage: &dyn AnyStage<H>) -> bool {
+pub(crate) fn ready_to_start<H: StageHost>(doc: &H, stage: &dyn AnyStage<H>) -> bool {
     stage.has_key(doc)
         && stage.reads().iter().all(|id| {
             !doc.queued_stages().contains(id) && doc.stage_slots().iter().all(|s| s.id() != *id || s.job().is_none())

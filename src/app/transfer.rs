@@ -167,7 +167,7 @@ impl Document {
     }
 
     /// The key of the shown transfer display (0: none), for the viewport's upload cache.
-    pub fn transfer_display_key(&self) -> u64 {
+    pub(crate) fn transfer_display_key(&self) -> u64 {
         self.transfer_display.as_ref().map_or(0, |(k, _)| *k)
     }
 

@@ -55,7 +55,7 @@ impl ViewShading {
         }
     }
     /// Modes whose colours come from the correspondence, not from the shape alone.
-    pub fn is_transfer(self) -> bool {
+    pub(crate) fn is_transfer(self) -> bool {
         matches!(self, ViewShading::TextureTransfer | ViewShading::PositionTransfer | ViewShading::GroundTruthError)
     }
 }
@@ -103,12 +103,12 @@ pub const BACKGROUND: [f64; 4] = [0.055, 0.06, 0.075, 1.0];
 
 /// The error colour map: turbo from its blue on, so that zero error stays visible against the
 /// dark background (turbo starts near black).
-pub fn error_rgb(t: f32) -> [u8; 3] {
+pub(crate) fn error_rgb(t: f32) -> [u8; 3] {
     turbo_rgb(0.18 + 0.82 * t.clamp(0.0, 1.0))
 }
 
 /// CPU copy of the shader's turbo map, for the colour bar.
-pub fn turbo_rgb(t: f32) -> [u8; 3] {
+pub(crate) fn turbo_rgb(t: f32) -> [u8; 3] {
     let t = t.clamp(0.0, 1.0);
     let (t2, t3) = (t * t, t * t * t);
     let (t4, t5) = (t2 * t2, t2 * t3);

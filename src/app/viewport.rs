@@ -84,7 +84,11 @@ impl Viewport {
 
     /// The Gaussians the source pane shows when the scene key asks for them (made by `make`
     /// only when `generation` changed).
-    pub fn sync_splats(&mut self, generation: u64, make: impl FnOnce() -> Vec<crate::render::splats::DrawSplat>) {
+    pub(crate) fn sync_splats(
+        &mut self,
+        generation: u64,
+        make: impl FnOnce() -> Vec<crate::render::splats::DrawSplat>,
+    ) {
         if self.splats.as_ref().map(|(g, _)| *g) != Some(generation) {
             self.splats = Some((generation, make()));
             self.last_key = None;
@@ -93,7 +97,12 @@ impl Viewport {
 
     /// Upload a mesh if its generation changed. Errors (e.g. too large for the GPU) leave
     /// the previous upload in place.
-    pub fn sync_mesh(&mut self, is_source: bool, generation: u64, mesh: Option<&Mesh>) -> Result<(), RenderError> {
+    pub(crate) fn sync_mesh(
+        &mut self,
+        is_source: bool,
+        generation: u64,
+        mesh: Option<&Mesh>,
+    ) -> Result<(), RenderError> {
         let slot = if is_source { &mut self.source_mesh } else { &mut self.target_mesh };
         match mesh {
             None => *slot = None,
@@ -112,12 +121,12 @@ impl Viewport {
     }
 
     /// The shown pose changed: upload it on the next `pose_source`.
-    pub fn invalidate_source_pose(&mut self) {
+    pub(crate) fn invalidate_source_pose(&mut self) {
         self.source_posed = false;
     }
 
     /// Show the source at `positions` (same vertices, its own faces for the normals).
-    pub fn pose_source(&mut self, positions: &[glam::Vec3], faces: &[[u32; 3]]) {
+    pub(crate) fn pose_source(&mut self, positions: &[glam::Vec3], faces: &[[u32; 3]]) {
         if self.source_posed {
             return;
         }
@@ -131,7 +140,7 @@ impl Viewport {
     }
 
     /// The camera frustums to draw (None hides them).
-    pub fn sync_cameras(&mut self, generation: u64, mesh: Option<&Mesh>) -> Result<(), RenderError> {
+    pub(crate) fn sync_cameras(&mut self, generation: u64, mesh: Option<&Mesh>) -> Result<(), RenderError> {
         match mesh {
             None => self.cameras_mesh = None,
             Some(m) => {
@@ -145,7 +154,11 @@ impl Viewport {
     }
 
     /// The image [`Surface::Textured`] samples (None removes it).
-    pub fn sync_texture(&mut self, generation: u64, image: Option<&image::RgbaImage>) -> Result<(), RenderError> {
+    pub(crate) fn sync_texture(
+        &mut self,
+        generation: u64,
+        image: Option<&image::RgbaImage>,
+    ) -> Result<(), RenderError> {
         match image {
             None => self.texture = None,
             Some(img) => {
@@ -159,7 +172,7 @@ impl Viewport {
     }
 
     /// Points to mark on the source and on the target (model space of each), drawn as discs.
-    pub fn sync_markers(
+    pub(crate) fn sync_markers(
         &mut self,
         generation: u64,
         points: Option<(&[glam::Vec3], &[glam::Vec3])>,
@@ -328,13 +341,13 @@ impl Viewport {
 }
 
 /// The error colour map for egui painting (see [`super::view::error_rgb`]).
-pub fn error_color(t: f32) -> egui::Color32 {
+pub(crate) fn error_color(t: f32) -> egui::Color32 {
     let [r, g, b] = super::view::error_rgb(t);
     egui::Color32::from_rgb(r, g, b)
 }
 
 /// The turbo colour map for egui painting (see [`super::view::turbo_rgb`]).
-pub fn turbo(t: f32) -> egui::Color32 {
+pub(crate) fn turbo(t: f32) -> egui::Color32 {
     let [r, g, b] = super::view::turbo_rgb(t);
     egui::Color32::from_rgb(r, g, b)
 }

@@ -136,7 +136,7 @@ pub fn load_pair(spec: &PairSpec, settings: &EvalSettings) -> Result<PairData, E
 /// NaN (no finite error) stored as null in JSON and read back as NaN.
 mod nan_as_null {
     use serde::{Deserialize, Deserializer, Serializer};
-    pub fn serialize<S: Serializer>(v: &f64, s: S) -> Result<S::Ok, S::Error> {
+    pub(crate) fn serialize<S: Serializer>(v: &f64, s: S) -> Result<S::Ok, S::Error> {
         if v.is_finite() { s.serialize_f64(*v) } else { s.serialize_none() }
     }
     pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
@@ -306,7 +306,7 @@ fn io_err(path: &Path, e: impl std::fmt::Display) -> EvalError {
 
 /// Write `results.csv` (one row per method and pair), `results.md` (summary and per-pair
 /// tables), `curves.png` (mean cumulative curve per method) and `curves/<pair>.png`.
-pub fn write_outputs(
+pub(crate) fn write_outputs(
     out: &Path,
     scores: &[MapScore],
     settings: &EvalSettings,

@@ -15,7 +15,7 @@ fn plot_err(e: impl std::fmt::Display) -> EvalError {
 }
 
 /// Draw one curve per (name, fractions at `thresholds`) and write a PNG atomically.
-pub fn write_curves_png(
+pub(crate) fn write_curves_png(
     path: &Path,
     title: &str,
     thresholds: &[f64],

@@ -157,7 +157,7 @@ pub fn icp_align(
 
 /// The rotation nearest to `m` (Kabsch: U V^T from its SVD, with the last column of U flipped
 /// when that would be a reflection); the identity when the SVD fails. ARAP's local step.
-pub fn nearest_rotation<T: nalgebra::RealField + Copy>(m: &Matrix3<T>) -> Matrix3<T> {
+pub(crate) fn nearest_rotation<T: nalgebra::RealField + Copy>(m: &Matrix3<T>) -> Matrix3<T> {
     let svd = m.svd(true, true);
     let (Some(u), Some(vt)) = (svd.u, svd.v_t) else { return Matrix3::identity() };
     let r = u * vt;

@@ -100,7 +100,7 @@ pub struct Aabb {
 }
 
 impl Aabb {
-    pub fn from_points(points: &[Vec3]) -> Option<Aabb> {
+    pub(crate) fn from_points(points: &[Vec3]) -> Option<Aabb> {
         let first = *points.first()?;
         let mut bb = Aabb { min: first, max: first };
         for p in points {
@@ -149,7 +149,7 @@ impl Mesh {
     }
 
     /// Normals from the file when present and consistent, else computed ones.
-    pub fn normals_or_computed(&self) -> Vec<Vec3> {
+    pub(crate) fn normals_or_computed(&self) -> Vec<Vec3> {
         match &self.normals {
             Some(n) if n.len() == self.positions.len() => n.clone(),
             _ => self.compute_vertex_normals(),
@@ -181,13 +181,13 @@ impl Mesh {
 
     /// Number of connected components (vertices joined by faces; isolated vertices count
     /// as their own component, so a point cloud has one component per point).
-    pub fn connected_components(&self) -> usize {
+    pub(crate) fn connected_components(&self) -> usize {
         let labels = self.component_labels();
         labels.iter().copied().max().map_or(0, |m| m + 1)
     }
 
     /// Component label of every vertex, 0..components, numbered in order of first vertex.
-    pub fn component_labels(&self) -> Vec<usize> {
+    pub(crate) fn component_labels(&self) -> Vec<usize> {
         let n = self.positions.len();
         let mut parent: Vec<u32> = (0..n as u32).collect();
         fn find(parent: &mut [u32], mut x: u32) -> u32 {
@@ -305,7 +305,7 @@ impl Mesh {
     }
 
     /// A copy with every position mapped through `sim` (normals rotated accordingly).
-    pub fn transformed(&self, sim: &Similarity) -> Mesh {
+    pub(crate) fn transformed(&self, sim: &Similarity) -> Mesh {
         let mut out = self.clone();
         out.positions = self.positions.iter().map(|&p| sim.apply(p)).collect();
         if let Some(n) = &self.normals {

@@ -65,7 +65,7 @@ fn mean_knn_distance(points: &[Vec3], k: usize) -> Vec<f32> {
 
 /// Keep points whose mean distance to their `k` nearest neighbours is below mean + `sigmas`·σ
 /// of that quantity over the whole set (the reference uses k = 10, 2σ). Returns kept indices.
-pub fn remove_outliers(points: &[Vec3], k: usize, sigmas: f32) -> Vec<usize> {
+pub(crate) fn remove_outliers(points: &[Vec3], k: usize, sigmas: f32) -> Vec<usize> {
     let d = mean_knn_distance(points, k);
     if d.is_empty() {
         return Vec::new();

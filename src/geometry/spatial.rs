@@ -32,7 +32,7 @@ impl PointIndex {
         (r.item as usize, r.distance)
     }
     /// Indices of the `k` nearest points (fewer when the set is smaller), nearest first.
-    pub fn nearest_k(&self, q: Vec3, k: usize) -> Vec<usize> {
+    pub(crate) fn nearest_k(&self, q: Vec3, k: usize) -> Vec<usize> {
         let Some(k) = std::num::NonZeroUsize::new(k.min(self.len)) else { return Vec::new() };
         self.tree
             .query(&q.to_array())
@@ -57,7 +57,7 @@ pub fn chamfer_squared(a: &[Vec3], b: &[Vec3]) -> Option<f32> {
 }
 
 /// Every `len / max`-th point, so at most about `max` remain (deterministic).
-pub fn stride_subsample(points: &[Vec3], max: usize) -> Vec<Vec3> {
+pub(crate) fn stride_subsample(points: &[Vec3], max: usize) -> Vec<Vec3> {
     if points.len() <= max || max == 0 {
         return points.to_vec();
     }
@@ -187,7 +187,7 @@ impl<'a> SurfaceIndex<'a> {
     }
 
     /// [`SurfaceIndex::closest`] of every query, in parallel.
-    pub fn closest_all(&self, queries: &[Vec3]) -> Vec<SurfacePoint> {
+    pub(crate) fn closest_all(&self, queries: &[Vec3]) -> Vec<SurfacePoint> {
         queries.par_iter().map(|&q| self.closest(q)).collect()
     }
 }

@@ -22,10 +22,10 @@ impl Similarity {
     pub fn apply(&self, p: Vec3) -> Vec3 {
         self.scale * (self.rotation * p) + self.translation
     }
-    pub fn apply_normal(&self, n: Vec3) -> Vec3 {
+    pub(crate) fn apply_normal(&self, n: Vec3) -> Vec3 {
         (self.rotation * n).normalize_or(Vec3::Z)
     }
-    pub fn inverse(&self) -> Similarity {
+    pub(crate) fn inverse(&self) -> Similarity {
         let inv_rot = self.rotation.inverse();
         let inv_scale = 1.0 / self.scale;
         Similarity { scale: inv_scale, rotation: inv_rot, translation: -(inv_scale * (inv_rot * self.translation)) }
@@ -146,7 +146,7 @@ impl Alignment {
             if r <= -180.0 { r + 360.0 } else { r }
         });
     }
-    pub fn set_rotation(&mut self, q: Quat) {
+    pub(crate) fn set_rotation(&mut self, q: Quat) {
         let (x, y, z) = q.normalize().to_euler(EulerRot::XYZ);
         self.euler_deg = [x.to_degrees(), y.to_degrees(), z.to_degrees()];
     }

@@ -68,7 +68,7 @@ pub struct MeshReport {
 
 impl MeshReport {
     /// Whether loading merged duplicate vertices (so vertex indices are no longer the file's).
-    pub fn was_welded(&self) -> bool {
+    pub(crate) fn was_welded(&self) -> bool {
         self.warnings.iter().any(|w| matches!(w, Warning::Welded { .. }))
     }
 }

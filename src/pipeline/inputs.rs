@@ -32,7 +32,7 @@ impl Shape {
 
     /// This shape's original frame from the normalised, aligned frame the stages work in
     /// (undo the alignment, then the normalisation): where results on the target go back to.
-    pub fn original_from_aligned(&self, alignment: &Alignment) -> glam::Affine3A {
+    pub(crate) fn original_from_aligned(&self, alignment: &Alignment) -> glam::Affine3A {
         self.normalized.original_from_normalized().to_affine() * alignment.to_affine().inverse()
     }
 }

@@ -8,6 +8,7 @@ pub mod refine;
 pub mod register;
 pub mod run_folder;
 pub mod splats;
+pub mod stages;
 pub mod trajectory;
 pub mod transfer;
 pub mod views;

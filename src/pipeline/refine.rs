@@ -139,7 +139,7 @@ pub fn refine_mesh(
 /// [`refine_mesh`] with the user's landmark pairs (source vertex, target point) as soft pulls
 /// (ARAP-ICP only; the graph refinement ignores them).
 #[allow(clippy::too_many_arguments)]
-pub fn refine_mesh_with_landmarks(
+pub(crate) fn refine_mesh_with_landmarks(
     rest: &[Vec3],
     faces: &[[u32; 3]],
     start: &[Vec3],

@@ -153,7 +153,7 @@ fn read_track(path: &Path, count: usize) -> Result<Vec<Vec3>, RegisterError> {
 
 /// `count` source vertices spread by farthest point sampling, each with the target vertex
 /// nearest to where `end` (the source's vertices as the warp leaves them) puts it.
-pub fn warp_landmark_pairs(end: &[Vec3], source: &[Vec3], target: &[Vec3], count: usize) -> Vec<(usize, Vec3)> {
+pub(crate) fn warp_landmark_pairs(end: &[Vec3], source: &[Vec3], target: &[Vec3], count: usize) -> Vec<(usize, Vec3)> {
     let Some(index) = PointIndex::new(target) else { return Vec::new() };
     if end.len() != source.len() {
         return Vec::new();
@@ -192,7 +192,7 @@ pub fn correspondence(deformed_source: &[Vec3], target: &[Vec3]) -> Option<(Vec<
 }
 
 /// One index per line.
-pub fn write_map(path: &Path, map: &[usize]) -> Result<(), RegisterError> {
+pub(crate) fn write_map(path: &Path, map: &[usize]) -> Result<(), RegisterError> {
     atomic_write(path, |w| {
         for i in map {
             std::io::Write::write_all(w, format!("{i}\n").as_bytes())?;
@@ -347,11 +347,11 @@ pub struct RefinementFigures {
 impl RegisterReport {
     /// `original_from_aligned` as the report stores it (row-major), the inverse of
     /// [`RegisterReport::original_from_aligned`].
-    pub fn matrix_rows(original_from_aligned: glam::Affine3A) -> [[f32; 4]; 4] {
+    pub(crate) fn matrix_rows(original_from_aligned: glam::Affine3A) -> [[f32; 4]; 4] {
         glam::Mat4::from(original_from_aligned).transpose().to_cols_array_2d()
     }
     /// The target's original frame from the flow's.
-    pub fn original_from_aligned(&self) -> glam::Affine3A {
+    pub(crate) fn original_from_aligned(&self) -> glam::Affine3A {
         glam::Affine3A::from_mat4(glam::Mat4::from_cols_array_2d(&self.original_from_aligned).transpose())
     }
     /// Read a `report.json`; malformed or of another format: refused with the file's name.

@@ -281,7 +281,7 @@ pub fn render_views(
 
 /// Render K views of one shape, as [`render_views`] renders each of its two (for shapes that
 /// are not a pair: the known in-betweens of the fidelity harness).
-pub fn render_shape_views(
+pub(crate) fn render_shape_views(
     ctx: &GpuContext,
     mesh: &Mesh,
     settings: &ViewsSettings,
@@ -417,7 +417,7 @@ fn view_file_name(prefix: &str, kind: &str, index: usize) -> String {
 
 /// Write only the stage directory's `cameras.json` (e.g. into a morph folder, which carries
 /// stage 1's cameras unchanged).
-pub fn write_cameras_json(
+pub(crate) fn write_cameras_json(
     result: &ViewsResult,
     dir: &Path,
     source: &ShapeFrame,

@@ -84,7 +84,7 @@ impl OrbitCamera {
         self.pitch = (self.pitch + dy * 0.008).clamp(-1.55, 1.55);
     }
     /// Move the target in the view plane by a drag of (dx, dy) pixels in a view `height` high.
-    pub fn pan(&mut self, dx: f32, dy: f32, height: f32) {
+    pub(crate) fn pan(&mut self, dx: f32, dy: f32, height: f32) {
         let view = self.view_from_world();
         let right = Vec3::new(view.x_axis.x, view.y_axis.x, view.z_axis.x);
         let up = Vec3::new(view.x_axis.y, view.y_axis.y, view.z_axis.y);
@@ -92,7 +92,7 @@ impl OrbitCamera {
         self.target += (-dx * right + dy * up) * world_per_pixel;
     }
     /// Multiply the distance (scroll: factor < 1 moves closer).
-    pub fn zoom(&mut self, factor: f32) {
+    pub(crate) fn zoom(&mut self, factor: f32) {
         self.distance = (self.distance * factor).clamp(1e-3, 1e4);
     }
     /// Frame a sphere so it fills the view with a small margin.

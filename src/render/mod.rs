@@ -66,7 +66,7 @@ pub struct GpuContext {
 
 impl GpuContext {
     /// Wrap a device someone else made (eframe's), asking its adapter what it can render to.
-    pub fn from_adapter(adapter: &wgpu::Adapter, device: wgpu::Device, queue: wgpu::Queue) -> GpuContext {
+    pub(crate) fn from_adapter(adapter: &wgpu::Adapter, device: wgpu::Device, queue: wgpu::Queue) -> GpuContext {
         let float_targets = adapter
             .get_texture_format_features(wgpu::TextureFormat::R32Float)
             .allowed_usages
@@ -328,7 +328,7 @@ impl GpuMesh {
 
     /// Replace the vertex positions and normals (same vertex count and faces): what
     /// animating a deformation needs, without rebuilding buffers.
-    pub fn update_positions(&mut self, ctx: &GpuContext, positions: &[Vec3], normals: &[Vec3]) {
+    pub(crate) fn update_positions(&mut self, ctx: &GpuContext, positions: &[Vec3], normals: &[Vec3]) {
         if positions.len() != self.point_count as usize || normals.len() != positions.len() {
             log::warn!("update_positions: {} positions for a mesh of {} vertices", positions.len(), self.point_count);
             return;
@@ -378,7 +378,7 @@ impl OffscreenTarget {
     pub fn color_texture(&self) -> &wgpu::Texture {
         &self.color
     }
-    pub fn color_view(&self) -> &wgpu::TextureView {
+    pub(crate) fn color_view(&self) -> &wgpu::TextureView {
         &self.color_view
     }
 }

@@ -4,7 +4,7 @@
 use crate::app::document::{Command, Document};
 use crate::geometry::transform::Alignment;
 
-pub fn alignment_panel(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
+pub(crate) fn alignment_panel(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
     ui.heading("Alignment");
     ui.label("Target relative to source (normalised space)");
     let mut edited = doc.state.alignment;

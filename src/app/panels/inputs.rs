@@ -4,7 +4,7 @@ use crate::app::Role;
 use crate::app::document::{Command, Document};
 use crate::app::view::{SOURCE_TINT, TARGET_TINT};
 
-pub fn inputs_panel(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
+pub(crate) fn inputs_panel(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
     ui.heading("Inputs");
     for role in [Role::Source, Role::Target] {
         let tint = match role {

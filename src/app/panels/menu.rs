@@ -6,7 +6,7 @@ use crate::app::files::FilePurpose;
 use crate::app::stages::morph::MorphStage;
 use crate::app::view::{Layout, ViewShading};
 
-pub fn menu_bar(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
+pub(crate) fn menu_bar(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
     egui::MenuBar::new().ui(ui, |ui| {
         ui.menu_button("File", |ui| {
             item(ui, out, "Open source...", Command::PickFile(FilePurpose::Open(Role::Source)));

@@ -155,7 +155,7 @@ fn diffusion_controls(ui: &mut egui::Ui, d: &mut DiffusionSettings, out: &mut Ve
     });
 }
 
-pub fn morph_tab(
+pub(crate) fn morph_tab(
     ui: &mut egui::Ui,
     doc: &Document,
     tab: &mut MorphTabState,

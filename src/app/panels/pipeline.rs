@@ -61,7 +61,7 @@ fn presets(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
     });
 }
 
-pub fn pipeline_panel(ui: &mut egui::Ui, doc: &Document, jobs: &JobRunner<Document>, out: &mut Vec<Command>) {
+pub(crate) fn pipeline_panel(ui: &mut egui::Ui, doc: &Document, jobs: &JobRunner<Document>, out: &mut Vec<Command>) {
     ui.heading("Pipeline");
     let busy = doc.stage_rows().iter().any(|r| r.3.is_some()) || !doc.run_when_ready.is_empty();
     if ui

@@ -42,7 +42,7 @@ fn texture(
     }
 }
 
-pub fn splats_tab(
+pub(crate) fn splats_tab(
     ui: &mut egui::Ui,
     doc: &Document,
     tab: &mut SplatsTabState,

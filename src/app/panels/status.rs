@@ -4,7 +4,7 @@
 use crate::app::document::{Command, Document};
 use crate::app::jobs::JobRunner;
 
-pub fn status_bar(
+pub(crate) fn status_bar(
     ui: &mut egui::Ui,
     doc: &Document,
     jobs: &JobRunner<Document>,

@@ -5,7 +5,7 @@ use crate::app::document::{Command, Document};
 use crate::app::stages::{flow::FlowStage, morph::MorphStage};
 use crate::app::timeline::TimeCommand;
 
-pub fn timeline_bar(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
+pub(crate) fn timeline_bar(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
     let timeline = &doc.state.timeline;
     // The flow moves the source over t; the morph tab shows its frames at t.
     let available = doc.slot::<FlowStage>().is_some_and(|f| f.cache.is_some())

@@ -23,7 +23,7 @@ pub struct ViewportUi {
 }
 
 /// The pick command for a click at window position `pos` on a viewport laid out at `rect`.
-pub fn pick_command(doc: &Document, pos: egui::Pos2, rect: egui::Rect) -> Command {
+pub(crate) fn pick_command(doc: &Document, pos: egui::Pos2, rect: egui::Rect) -> Command {
     let side = doc.state.view.layout == Layout::SideBySide;
     let pane_w = if side { rect.width() / 2.0 } else { rect.width() };
     let right_pane = side && pos.x >= rect.min.x + pane_w;
@@ -33,7 +33,7 @@ pub fn pick_command(doc: &Document, pos: egui::Pos2, rect: egui::Rect) -> Comman
     Command::Pick { ndc, aspect: pane_w / rect.height().max(1.0), right_pane }
 }
 
-pub fn view_toolbar(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
+pub(crate) fn view_toolbar(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
     let mut view = doc.state.view;
     let mut camera = doc.state.camera;
     let mut show_cameras = doc.state.show_cameras;
@@ -71,7 +71,7 @@ pub fn view_toolbar(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
     }
 }
 
-pub fn viewport_panel(
+pub(crate) fn viewport_panel(
     ui: &mut egui::Ui,
     doc: &Document,
     display: Option<Arc<TransferDisplay>>,

@@ -51,7 +51,7 @@ impl ViewsTabState {
 }
 
 /// The tab's contents.
-pub fn views_tab(
+pub(crate) fn views_tab(
     ui: &mut egui::Ui,
     doc: &Document,
     tab: &mut ViewsTabState,

@@ -11,6 +11,7 @@ use crate::app::stages::splats::SplatsStage;
 use crate::geometry::transform::Alignment;
 use crate::pipeline::flow::weights::FlowWeights;
 use crate::pipeline::flow::{FlowSettings, TrainProgress, train_flow_with_landmarks};
+use crate::pipeline::stages;
 use crate::pipeline::trajectory::TrajectoryCache;
 use std::sync::Arc;
 use std::sync::mpsc::Sender;
@@ -87,7 +88,7 @@ impl FlowStage {
     }
 
     /// The end state the correspondences come from: refined when that is current.
-    pub fn end_positions(&self) -> Option<Vec<glam::Vec3>> {
+    pub(crate) fn end_positions(&self) -> Option<Vec<glam::Vec3>> {
         match &self.refined {
             Some((g, r))
                 if *g == self.cache_generation && self.cache.as_ref().is_some_and(|c| c.vertex_count() == r.len()) =>
@@ -99,7 +100,7 @@ impl FlowStage {
     }
 
     /// Changes whenever the shown result does: a new flow cache, or its refinement arriving.
-    pub fn result_generation(&self) -> u64 {
+    pub(crate) fn result_generation(&self) -> u64 {
         self.cache_generation * 2 + u64::from(self.is_refined())
     }
 
@@ -115,9 +116,9 @@ impl Stage for FlowStage {
     type Output = FlowOutput;
     type Message = FlowMessage;
     type Progress = TrainProgress;
-    const ID: &'static str = "flow";
-    const LABEL: &'static str = "4 Flow";
-    const READS: &'static [&'static str] = &[SplatsStage::ID];
+    const ID: &'static str = stages::FLOW.id;
+    const LABEL: &'static str = stages::FLOW.label;
+    const READS: &'static [&'static str] = stages::FLOW.reads;
 
     fn job_label(_key: &FlowKey) -> String {
         "Training the flow".into()

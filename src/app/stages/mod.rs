@@ -12,7 +12,7 @@ use super::document::Document;
 use super::stage::{AnyStage, StageSlot};
 
 /// The built-in stages in pipeline order: the document's registry when the app starts.
-pub fn builtin_registry() -> Vec<Box<dyn AnyStage<Document>>> {
+pub(crate) fn builtin_registry() -> Vec<Box<dyn AnyStage<Document>>> {
     vec![
         Box::new(StageSlot::<views::ViewsStage>::default()),
         Box::new(StageSlot::<morph::MorphStage>::default()),
@@ -26,13 +26,19 @@ pub fn builtin_registry() -> Vec<Box<dyn AnyStage<Document>>> {
 mod tests {
     use super::*;
 
-    /// The registry is the pipeline's order: every stage reads only stages listed before it,
-    /// so a queued stage never waits on one that comes after it.
+    /// The registry is the pipeline's order, as the library describes it: every stage reads
+    /// only stages listed before it, so a queued stage never waits on one that comes after it.
     #[test]
     fn the_builtin_registry_lists_each_stage_after_the_stages_it_reads() {
         let registry = builtin_registry();
         let ids: Vec<&str> = registry.iter().map(|s| s.id()).collect();
         assert_eq!(ids, ["views", "morph", "splats", "flow", "refine"]);
+        // The library's description of the pipeline, stage for stage.
+        let library = crate::pipeline::stages::PIPELINE;
+        assert_eq!(ids, library.map(|s| s.id));
+        for (stage, info) in registry.iter().zip(library) {
+            assert_eq!((stage.label(), stage.reads()), (info.label, info.reads), "{}", info.id);
+        }
         for (i, stage) in registry.iter().enumerate() {
             for read in stage.reads() {
                 let at = ids.iter().position(|id| id == read);

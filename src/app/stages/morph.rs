@@ -9,10 +9,10 @@ use crate::app::jobs::JobRunner;
 use crate::app::session::{LoadedSession, SessionSaver};
 use crate::app::stage::{Accepted, Stage, StageWork};
 use crate::app::stages::views::{ViewsKey, ViewsStage};
-use crate::pipeline::morph::consistency::reconcile_morph;
+use crate::pipeline::morph::MorphResult;
 use crate::pipeline::morph::import::{ImportSource, import};
-use crate::pipeline::morph::{MorphResult, morph_views};
-use crate::pipeline::run_folder::runner::MorpherSpec;
+use crate::pipeline::stages;
+use crate::pipeline::stages::{MorpherSpec, run_morph};
 use std::sync::Arc;
 use std::sync::mpsc::Sender;
 
@@ -51,9 +51,9 @@ impl Stage for MorphStage {
     type Output = MorphResult;
     type Message = ();
     type Progress = ();
-    const ID: &'static str = "morph";
-    const LABEL: &'static str = "2 Morph";
-    const READS: &'static [&'static str] = &[ViewsStage::ID];
+    const ID: &'static str = stages::MORPH.id;
+    const LABEL: &'static str = stages::MORPH.label;
+    const READS: &'static [&'static str] = stages::MORPH.reads;
 
     fn current_key(doc: &Document) -> Option<MorphKey> {
         // Morphs are made from views that are current.
@@ -72,18 +72,14 @@ impl Stage for MorphStage {
                 MorpherChoice::Import(path) => return import_morph(&views, path),
             };
             // Loading Stable Diffusion takes a while too: it happens here, off the UI thread.
-            // (Only the diffusion morpher can fail to build: its model folder.)
-            let morpher = spec.build().map_err(|e| format!("diffusion morpher: {e}"))?;
-            let mut m = morph_views(
+            run_morph(
                 &views,
-                morpher.as_ref(),
+                spec,
                 settings.frames,
-                &|done, total| ctl.set_progress(done as f32 / total.max(1) as f32),
+                &settings.multiview,
+                &|_, done, total| ctl.set_progress(done as f32 / total.max(1) as f32),
                 ctl.cancel_flag(),
             )
-            .map_err(|e| e.to_string())?;
-            reconcile_morph(&mut m, &settings.multiview, ctl.cancel_flag()).map_err(|e| e.to_string())?;
-            Ok(m)
         }))
     }
 

@@ -9,6 +9,7 @@ use crate::app::stage::{Accepted, ResultEvent, Stage, StageWork};
 use crate::app::stages::flow::FlowStage;
 use crate::geometry::Mesh;
 use crate::pipeline::refine::{RefineOutcome, RefineSettings, refine_mesh_with_landmarks};
+use crate::pipeline::stages;
 use std::sync::Arc;
 use std::sync::mpsc::Sender;
 
@@ -23,9 +24,9 @@ impl Stage for RefineStage {
     type Output = Option<RefineOutcome>;
     type Message = ();
     type Progress = ();
-    const ID: &'static str = "refine";
-    const LABEL: &'static str = "5 Refine";
-    const READS: &'static [&'static str] = &[FlowStage::ID];
+    const ID: &'static str = stages::REFINE.id;
+    const LABEL: &'static str = stages::REFINE.label;
+    const READS: &'static [&'static str] = stages::REFINE.reads;
 
     fn job_label(_key: &u64) -> String {
         "Refining onto the target".into()

@@ -12,6 +12,7 @@ use crate::pipeline::splats::extract::ExtractSettings;
 use crate::pipeline::splats::model::SplatModel;
 use crate::pipeline::splats::train::{SplatPhase, SplatProgress, SplatSettings};
 use crate::pipeline::splats::{SplatsResult, read_splats, write_splats};
+use crate::pipeline::stages;
 use std::sync::Arc;
 use std::sync::mpsc::Sender;
 
@@ -52,9 +53,9 @@ impl Stage for SplatsStage {
     type Output = SplatsResult;
     type Message = SplatsMessage;
     type Progress = SplatProgress;
-    const ID: &'static str = "splats";
-    const LABEL: &'static str = "3 Splats";
-    const READS: &'static [&'static str] = &[MorphStage::ID];
+    const ID: &'static str = stages::SPLATS.id;
+    const LABEL: &'static str = stages::SPLATS.label;
+    const READS: &'static [&'static str] = stages::SPLATS.reads;
 
     fn job_label(_key: &SplatsKey) -> String {
         "Fitting the splats".into()

@@ -9,6 +9,7 @@ use crate::app::session::{LoadedSession, SessionSaver};
 use crate::app::stage::{Accepted, Stage, StageSlot, StageWork, start_stage};
 use crate::geometry::Mesh;
 use crate::geometry::transform::Alignment;
+use crate::pipeline::stages;
 use crate::pipeline::views::{ShapeFrame, ViewCamera, ViewsResult, ViewsSettings, read_views, render_views};
 use crate::render::GpuContext;
 use glam::Vec3;
@@ -90,7 +91,7 @@ impl ViewsStage {
         }
     }
 
-    pub fn is_waiting(&self) -> bool {
+    pub(crate) fn is_waiting(&self) -> bool {
         self.pending.is_some()
     }
 
@@ -110,8 +111,8 @@ impl Stage for ViewsStage {
     type Output = ViewsResult;
     type Message = ();
     type Progress = ();
-    const ID: &'static str = "views";
-    const LABEL: &'static str = "1 Views";
+    const ID: &'static str = stages::VIEWS.id;
+    const LABEL: &'static str = stages::VIEWS.label;
 
     fn job_label(key: &ViewsKey) -> String {
         format!("Rendering {} views", key.settings.views)
@@ -209,7 +210,7 @@ impl Stage for ViewsStage {
 }
 
 /// The frames the views are written with (the target's alignment as rendered).
-pub fn shape_frames(doc: &Document) -> Option<(Arc<ViewsResult>, ShapeFrame, ShapeFrame)> {
+pub(crate) fn shape_frames(doc: &Document) -> Option<(Arc<ViewsResult>, ShapeFrame, ShapeFrame)> {
     let views = doc.slot::<ViewsStage>()?;
     let (result, s, t) = (views.result.clone()?, doc.source.as_ref()?, doc.target.as_ref()?);
     let frame = |sh: &crate::pipeline::inputs::Shape, a: Option<Alignment>| ShapeFrame {
@@ -244,7 +245,7 @@ pub fn cameras(doc: &Document) -> &[ViewCamera] {
 }
 
 /// Put the 3D camera where view `v` of the last render was.
-pub fn go_to_view(doc: &mut Document, v: usize) {
+pub(crate) fn go_to_view(doc: &mut Document, v: usize) {
     let Some(cam) = cameras(doc).get(v).copied() else { return };
     let r = cam.eye.length();
     let c = &mut doc.state.camera;
@@ -257,7 +258,7 @@ pub fn go_to_view(doc: &mut Document, v: usize) {
 
 /// A mesh of small pyramids, one per camera (apex at the eye), for drawing the camera set in
 /// the 3D viewport. The selected one is yellow.
-pub fn frustum_mesh(cameras: &[ViewCamera], selected: Option<usize>) -> Mesh {
+pub(crate) fn frustum_mesh(cameras: &[ViewCamera], selected: Option<usize>) -> Mesh {
     let mut m = Mesh { name: "cameras".into(), ..Default::default() };
     let mut colors = Vec::new();
     let length = 0.6f32;

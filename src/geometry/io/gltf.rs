@@ -188,7 +188,7 @@ impl GlbBuilder {
     }
     /// Append float data that is not a vertex attribute (animation keyframes and values): its
     /// view has no target, as glTF requires for data a sampler reads.
-    pub fn add_f32_untargeted(&mut self, data: &[f32], components: usize, with_bounds: bool) -> usize {
+    pub(crate) fn add_f32_untargeted(&mut self, data: &[f32], components: usize, with_bounds: bool) -> usize {
         self.add_f32_in_view(data, components, with_bounds, None)
     }
     fn add_f32_in_view(&mut self, data: &[f32], components: usize, with_bounds: bool, target: Option<u32>) -> usize {

@@ -125,7 +125,7 @@ impl LoadedMesh {
     /// every per-vertex result is: in the file's own vertex order when loading welded vertices
     /// (the file's faces, UVs and texture), else with the mesh's faces, UVs (when they match) and
     /// texture. Normals and colours are dropped: they belonged to the old positions.
-    pub fn with_positions(&self, name: &str, positions: &[glam::Vec3]) -> Mesh {
+    pub(crate) fn with_positions(&self, name: &str, positions: &[glam::Vec3]) -> Mesh {
         match &self.file_order {
             Some(order) => order.file_mesh(name, positions),
             None => Mesh {

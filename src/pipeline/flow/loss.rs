@@ -24,7 +24,7 @@ pub fn scalar(t: Tensor<1>) -> f32 {
     t.into_data().try_to_vec::<f32>().ok().and_then(|v| v.first().copied()).unwrap_or(f32::NAN)
 }
 
-pub fn index_tensor(idx: &[usize], device: &Device) -> Tensor<1, Int> {
+pub(crate) fn index_tensor(idx: &[usize], device: &Device) -> Tensor<1, Int> {
     let v: Vec<i64> = idx.iter().map(|&i| i as i64).collect();
     Tensor::<1, Int>::from_data(TensorData::new(v, [idx.len()]), device)
 }
@@ -123,14 +123,14 @@ impl Neighbourhood {
         Neighbourhood::from_pairs(pairs, rest.to_vec(), device)
     }
 
-    pub fn point_count(&self) -> usize {
+    pub(crate) fn point_count(&self) -> usize {
         self.rest.len()
     }
 }
 
 /// The reference's "ARAP" term: sum of squared neighbour distances / N (a membrane energy
 /// with no rest shape: it shrinks everything a little).
-pub fn edge_energy(x: Tensor<2>, nb: &Neighbourhood) -> Tensor<1> {
+pub(crate) fn edge_energy(x: Tensor<2>, nb: &Neighbourhood) -> Tensor<1> {
     let n = nb.point_count().max(1) as f32;
     (x.clone().select(0, nb.i.clone()) - x.select(0, nb.j.clone())).powi_scalar(2).sum() / n
 }
@@ -158,7 +158,7 @@ pub fn arap_energy(x: Tensor<2>, nb: &Neighbourhood) -> Tensor<1> {
 
 /// Each point's best-fit rotation of its rest neighbourhood onto its current one (Kabsch via
 /// SVD of M_i = sum_j e'_ij e_ij^T, reflections flipped out): ARAP's local step.
-pub fn best_fit_rotations(current: &[Vec3], nb: &Neighbourhood) -> Vec<Matrix3<f32>> {
+pub(crate) fn best_fit_rotations(current: &[Vec3], nb: &Neighbourhood) -> Vec<Matrix3<f32>> {
     let n = nb.point_count();
     let mut cov = vec![Matrix3::<f32>::zeros(); n];
     for &(i, j) in &nb.pairs {

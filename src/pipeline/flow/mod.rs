@@ -188,7 +188,7 @@ pub fn train_flow(
 /// the end of the flow with `settings.landmark_weight`. Every constrained vertex is a training
 /// point.
 #[allow(clippy::too_many_arguments)]
-pub fn train_flow_with_landmarks(
+pub(crate) fn train_flow_with_landmarks(
     source: &[Vec3],
     source_faces: &[[u32; 3]],
     target: &[Vec3],

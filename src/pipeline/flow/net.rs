@@ -71,7 +71,7 @@ impl SeededRng {
         (2.0 * self.next_f32() - 1.0) * bound
     }
     /// A standard normal sample (Box-Muller from two uniforms).
-    pub fn normal(&mut self) -> f32 {
+    pub(crate) fn normal(&mut self) -> f32 {
         let u1 = self.next_f32().max(1e-7);
         (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * self.next_f32()).cos()
     }
@@ -211,7 +211,7 @@ impl FlowNet {
 
     /// Every parameter's gradient from a backward pass, flat in [`super::fast::Layout`]'s order
     /// (zeros where a parameter took no part).
-    pub fn flat_gradient(&self, grads: &burn::tensor::Gradients) -> Vec<f32> {
+    pub(crate) fn flat_gradient(&self, grads: &burn::tensor::Gradients) -> Vec<f32> {
         let mut out = Vec::new();
         let push2 = |p: &Param<Tensor<2>>, out: &mut Vec<f32>| {
             let n = p.val().dims().iter().product::<usize>();

@@ -18,7 +18,7 @@ pub struct FlowField {
 }
 
 impl FlowField {
-    pub fn zeros(width: usize, height: usize) -> FlowField {
+    pub(crate) fn zeros(width: usize, height: usize) -> FlowField {
         FlowField { width, height, u: vec![0.0; width * height], v: vec![0.0; width * height] }
     }
 
@@ -75,7 +75,7 @@ impl Default for FlowParams {
     }
 }
 
-pub fn bilinear(plane: &[f32], w: usize, h: usize, x: f32, y: f32) -> f32 {
+pub(crate) fn bilinear(plane: &[f32], w: usize, h: usize, x: f32, y: f32) -> f32 {
     let x = x.clamp(0.0, (w - 1) as f32);
     let y = y.clamp(0.0, (h - 1) as f32);
     let (x0, y0) = (x.floor() as usize, y.floor() as usize);
@@ -146,7 +146,7 @@ fn distance_to(inside: &[bool], w: usize, h: usize) -> Vec<f32> {
 /// distances count to the edge as well as to the background); otherwise only the background
 /// pixels in the frame bound it, and a shape that fills the frame has its deepest inside at the
 /// edges, far from where its boundary really is.
-pub fn signed_distance(mask: &[bool], w: usize, h: usize, edge_is_boundary: bool) -> Vec<f32> {
+pub(crate) fn signed_distance(mask: &[bool], w: usize, h: usize, edge_is_boundary: bool) -> Vec<f32> {
     if !mask.iter().any(|&m| m) {
         return vec![-((w + h) as f32); w * h];
     }
@@ -167,14 +167,14 @@ pub fn signed_distance(mask: &[bool], w: usize, h: usize, edge_is_boundary: bool
 }
 
 /// A pixel is foreground when it is not (almost) black.
-pub fn foreground(rgba: &image::RgbaImage) -> Vec<bool> {
+pub(crate) fn foreground(rgba: &image::RgbaImage) -> Vec<bool> {
     rgba.pixels().map(|p| p.0[0] as u32 + p.0[1] as u32 + p.0[2] as u32 > 6).collect()
 }
 
 /// The feature planes the flow matches: signed distance (weight 1, pixel units), the height
 /// code's coarse channel and the luminance (scaled so a shape's range of values spans about
 /// as much as its size in pixels).
-pub fn features(rgba: &image::RgbaImage, mask: &[bool], edge_is_boundary: bool) -> Features {
+pub(crate) fn features(rgba: &image::RgbaImage, mask: &[bool], edge_is_boundary: bool) -> Features {
     let (w, h) = (rgba.width() as usize, rgba.height() as usize);
     let sdf = signed_distance(mask, w, h, edge_is_boundary);
     let scale = 0.25 * w.min(h) as f32;
@@ -217,7 +217,7 @@ fn downsample(f: &Features) -> Features {
 
 /// The flow from `a` to `b`: pixel x of `a` corresponds to x + flow(x) in `b`.
 /// `start`: a map from `a` to `b` the coarsest level starts from (zero flow without one).
-pub fn estimate_flow(
+pub(crate) fn estimate_flow(
     a: &Features,
     b: &Features,
     params: &FlowParams,
@@ -337,7 +337,7 @@ fn refine_level(a: &Features, b: &Features, flow: &mut FlowField, params: &FlowP
 }
 
 /// Where the forward and backward flows disagree (true: inconsistent).
-pub fn inconsistent(forward: &FlowField, backward: &FlowField, params: &FlowParams) -> Vec<bool> {
+pub(crate) fn inconsistent(forward: &FlowField, backward: &FlowField, params: &FlowParams) -> Vec<bool> {
     let (w, h) = (forward.width, forward.height);
     (0..w * h)
         .map(|i| {
@@ -352,7 +352,7 @@ pub fn inconsistent(forward: &FlowField, backward: &FlowField, params: &FlowPara
 
 /// Replace the flow at `bad` pixels by a smooth fill from the good ones (membrane
 /// interpolation: Jacobi sweeps with the good pixels held fixed).
-pub fn fill_inconsistent(flow: &mut FlowField, bad: &[bool], sweeps: usize) {
+pub(crate) fn fill_inconsistent(flow: &mut FlowField, bad: &[bool], sweeps: usize) {
     let (w, h) = (flow.width, flow.height);
     if !bad.iter().any(|&b| b) || bad.iter().all(|&b| b) {
         return;
@@ -397,7 +397,7 @@ fn affine_flow_field(map: &Affine2, w: usize, h: usize, scale_x: f32, scale_y: f
 }
 
 /// The inverse of a map whose linear part is far from singular.
-pub fn invertible_inverse(map: &Affine2) -> Option<Affine2> {
+pub(crate) fn invertible_inverse(map: &Affine2) -> Option<Affine2> {
     let det = map.matrix2.determinant();
     if det.abs() < 1e-12 || !det.is_finite() {
         return None;
@@ -475,7 +475,7 @@ fn match_cost(a: &Features, b: &Features, mask_a: &[bool], map: &Affine2) -> f64
 /// within a quarter turn either way (the views of a pre-aligned pair never turn over) by the
 /// feature match on A's silhouette, a larger turn paying a little so ties go to the smaller one.
 /// None when the identity matches better or a silhouette is empty.
-pub fn silhouette_affine(a: &Features, b: &Features, mask_a: &[bool], mask_b: &[bool]) -> Option<Affine2> {
+pub(crate) fn silhouette_affine(a: &Features, b: &Features, mask_a: &[bool], mask_b: &[bool]) -> Option<Affine2> {
     let w = a.width;
     let (ca, cov_a) = moments(mask_a, w)?;
     let (cb, cov_b) = moments(mask_b, w)?;

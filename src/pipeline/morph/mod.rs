@@ -65,7 +65,10 @@ pub struct MorphResult {
 
 /// A frame or mask at `size`²: resized with a triangle filter unless it already is (how the
 /// later stages take the morph at their own size).
-pub fn at_size<P>(img: &image::ImageBuffer<P, Vec<P::Subpixel>>, size: u32) -> image::ImageBuffer<P, Vec<P::Subpixel>>
+pub(crate) fn at_size<P>(
+    img: &image::ImageBuffer<P, Vec<P::Subpixel>>,
+    size: u32,
+) -> image::ImageBuffer<P, Vec<P::Subpixel>>
 where
     P: image::Pixel + 'static,
     P::Subpixel: 'static,
@@ -82,7 +85,7 @@ impl MorphResult {
         self.alphas.len()
     }
     /// The frame of view `v` nearest to `t` in [0, 1].
-    pub fn nearest_frame(&self, t: f32) -> usize {
+    pub(crate) fn nearest_frame(&self, t: f32) -> usize {
         let mut best = 0;
         for (j, a) in self.alphas.iter().enumerate() {
             if (a - t).abs() < (self.alphas[best] - t).abs() {
@@ -132,7 +135,7 @@ pub fn mask_of(img: &image::RgbaImage) -> image::GrayImage {
 }
 
 /// The view pairs of a stage-1 result.
-pub fn view_pairs(views: &ViewsResult) -> Vec<ViewPair> {
+pub(crate) fn view_pairs(views: &ViewsResult) -> Vec<ViewPair> {
     views
         .cameras
         .iter()

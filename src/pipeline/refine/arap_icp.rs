@@ -111,7 +111,7 @@ pub fn arap_icp(
 /// `settings.landmark_weight` in every round, whatever its distance (a landmark the user set is
 /// not an outlier). Out-of-range vertices are skipped.
 #[allow(clippy::too_many_arguments)]
-pub fn arap_icp_with_landmarks(
+pub(crate) fn arap_icp_with_landmarks(
     rest: &[Vec3],
     faces: &[[u32; 3]],
     start: &[Vec3],

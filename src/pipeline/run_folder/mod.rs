@@ -22,7 +22,7 @@ pub const STAGE_FILE: &str = "stage.json";
 pub mod runner;
 
 /// SHA-256 of some bytes, hex (what run reports and sessions record of their inputs).
-pub fn sha256_hex(bytes: &[u8]) -> String {
+pub(crate) fn sha256_hex(bytes: &[u8]) -> String {
     Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
 }
 
@@ -41,13 +41,19 @@ fn json_bytes<T: Serialize>(v: &T) -> Vec<u8> {
 }
 
 /// Stage 1: both input files' bytes, the target's alignment, welding and the views' settings.
-pub fn views_key(source: &[u8], target: &[u8], alignment: &Alignment, weld: bool, views: &ViewsSettings) -> String {
+pub(crate) fn views_key(
+    source: &[u8],
+    target: &[u8],
+    alignment: &Alignment,
+    weld: bool,
+    views: &ViewsSettings,
+) -> String {
     key_of(&[b"views", source, target, &json_bytes(alignment), &[u8::from(weld)], &json_bytes(views)])
 }
 
 /// Stage 2: the views' key, the frame count, what the morpher ran with (its `settings()`) and
 /// the multi-view reconciliation.
-pub fn morph_key(
+pub(crate) fn morph_key(
     views_key: &str,
     frames: usize,
     morpher_settings: &serde_json::Value,
@@ -63,13 +69,13 @@ pub fn morph_key(
 }
 
 /// Stage 3: the morph's key, the fit's and the extraction's settings.
-pub fn splats_key(morph_key: &str, splats: &SplatSettings, extract: &ExtractSettings) -> String {
+pub(crate) fn splats_key(morph_key: &str, splats: &SplatSettings, extract: &ExtractSettings) -> String {
     key_of(&[b"splats", morph_key.as_bytes(), &json_bytes(splats), &json_bytes(extract)])
 }
 
 /// Stages 4-5 as `srif run` runs them (`register/`): the splats' key, the flow's and the
 /// refinement's settings, the user's landmark files' bytes and the warp-landmark settings.
-pub fn register_key(
+pub(crate) fn register_key(
     splats_key: &str,
     flow: &FlowSettings,
     refine: &RefineSettings,
@@ -105,7 +111,7 @@ pub fn read_stage_record(dir: &Path) -> Option<StageRecord> {
 }
 
 /// Write `dir/stage.json` (atomically; after everything else in the folder).
-pub fn write_stage_record(dir: &Path, key: &str, seconds: f64) -> std::io::Result<()> {
+pub(crate) fn write_stage_record(dir: &Path, key: &str, seconds: f64) -> std::io::Result<()> {
     let record = StageRecord { format: STAGE_FORMAT.into(), key: key.into(), seconds };
     let text = serde_json::to_string_pretty(&record).map_err(std::io::Error::other)?;
     atomic_write(&dir.join(STAGE_FILE), |w| std::io::Write::write_all(w, text.as_bytes()))
@@ -228,7 +234,7 @@ impl RunReport {
 }
 
 /// Whether `dir` is a run folder (its report reads as one).
-pub fn is_run_folder(dir: &Path) -> bool {
+pub(crate) fn is_run_folder(dir: &Path) -> bool {
     RunReport::read(dir).is_ok()
 }
 

@@ -8,16 +8,16 @@ use super::{
     write_stage_record,
 };
 use crate::geometry::transform::Alignment;
-use crate::pipeline::morph::classical::ClassicalMorpher;
-use crate::pipeline::morph::consistency::{MultiviewSettings, reconcile_morph};
-use crate::pipeline::morph::diffusion::morpher::{DiffusionMorpher, DiffusionSettings};
-use crate::pipeline::morph::{Morpher, morph_views, read_morph, write_morph};
+use crate::pipeline::morph::consistency::MultiviewSettings;
+use crate::pipeline::morph::{read_morph, write_morph};
 use crate::pipeline::refine::RefineSettings;
 use crate::pipeline::register::{RegisterOptions, RegisterReport, landmark_pairs, register};
 use crate::pipeline::splats::extract::ExtractSettings;
 use crate::pipeline::splats::io::load_model;
 use crate::pipeline::splats::train::SplatPhase;
 use crate::pipeline::splats::{SplatReport, run_splats_on, source_in_views_frame};
+pub use crate::pipeline::stages::MorpherSpec;
+use crate::pipeline::stages::{FLOW, MORPH, SPLATS, VIEWS, run_morph};
 use crate::pipeline::views::{read_views, render_and_write_views};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
@@ -33,37 +33,6 @@ pub enum RunError {
     Stage { stage: &'static str, message: String },
     #[error("{0}")]
     Invalid(String),
-}
-
-/// The morpher a run uses, its settings known before anything heavy loads (so a resumed run
-/// keys its morph stage without loading Stable Diffusion).
-#[derive(Clone, Debug)]
-pub enum MorpherSpec {
-    Classical(ClassicalMorpher),
-    Diffusion(DiffusionSettings),
-}
-
-impl MorpherSpec {
-    /// What the morpher records as its settings (the morph stage's key hashes these).
-    fn settings_json(&self) -> serde_json::Value {
-        match self {
-            MorpherSpec::Classical(m) => m.settings(),
-            MorpherSpec::Diffusion(s) => serde_json::to_value(s).unwrap_or_default(),
-        }
-    }
-    /// The morpher itself (for diffusion: the model loaded and checked).
-    pub fn build(self) -> Result<Box<dyn Morpher>, String> {
-        Ok(match self {
-            MorpherSpec::Classical(m) => Box::new(m),
-            MorpherSpec::Diffusion(s) => {
-                let model = s.model.display().to_string();
-                Box::new(
-                    DiffusionMorpher::load(s)
-                        .map_err(|e| format!("loading the Stable Diffusion model in {model}: {e}"))?,
-                )
-            }
-        })
-    }
 }
 
 /// Everything a run needs.
@@ -118,9 +87,10 @@ pub struct StageOutcome {
     pub figures: serde_json::Value,
 }
 
-/// The stage folders of a run, in pipeline order, with the names the report gives them.
+/// The stage folders of a run, in pipeline order, with the names the report gives them (the
+/// refinement runs inside the flow's folder).
 pub const RUN_STAGES: [(&str, &str); 4] =
-    [("views", "views"), ("morph", "morph"), ("splats", "splats"), ("flow", "register")];
+    [(VIEWS.id, VIEWS.folder), (MORPH.id, MORPH.folder), (SPLATS.id, SPLATS.folder), (FLOW.id, FLOW.folder)];
 
 type Events<'e> = &'e (dyn Fn(RunEvent) + Sync);
 
@@ -207,10 +177,10 @@ pub fn run_pipeline(plan: &RunPlan, events: Events, cancel: &AtomicBool) -> Resu
     write_report(Vec::new(), None)?;
     let mut outcomes = Vec::new();
 
-    let views_dir = out.join("views");
+    let views_dir = out.join(VIEWS.folder);
     let views_key = views_key(&src_bytes, &tgt_bytes, &alignment, weld, &settings.views);
     outcomes.push(stage(
-        "views",
+        VIEWS.id,
         &views_dir,
         &views_key,
         plan.force,
@@ -232,7 +202,7 @@ pub fn run_pipeline(plan: &RunPlan, events: Events, cancel: &AtomicBool) -> Resu
                 weld,
                 &mut |done, _| {
                     events(RunEvent::Progress {
-                        stage: "views",
+                        stage: VIEWS.id,
                         unit: "images",
                         done: done as u64,
                         total,
@@ -246,10 +216,10 @@ pub fn run_pipeline(plan: &RunPlan, events: Events, cancel: &AtomicBool) -> Resu
         },
     )?);
 
-    let morph_dir = out.join("morph");
+    let morph_dir = out.join(MORPH.folder);
     let morph_key = morph_key(&views_key, settings.frames, &plan.morpher.settings_json(), &plan.multiview);
     outcomes.push(stage(
-        "morph",
+        MORPH.id,
         &morph_dir,
         &morph_key,
         plan.force,
@@ -260,15 +230,14 @@ pub fn run_pipeline(plan: &RunPlan, events: Events, cancel: &AtomicBool) -> Resu
         },
         |d| {
             let (v, _) = read_views(&views_dir).map_err(text)?;
-            let morpher = plan.morpher.clone().build()?;
-            let unit = morpher.progress_unit();
-            let mut m = morph_views(
+            let m = run_morph(
                 &v,
-                morpher.as_ref(),
+                plan.morpher.clone(),
                 settings.frames,
-                &|done, total| {
+                &plan.multiview,
+                &|unit, done, total| {
                     events(RunEvent::Progress {
-                        stage: "morph",
+                        stage: MORPH.id,
                         unit,
                         done: done as u64,
                         total: total as u64,
@@ -276,19 +245,17 @@ pub fn run_pipeline(plan: &RunPlan, events: Events, cancel: &AtomicBool) -> Resu
                     })
                 },
                 cancel,
-            )
-            .map_err(text)?;
-            reconcile_morph(&mut m, &plan.multiview, cancel).map_err(text)?;
+            )?;
             write_morph(&m, d, Some(&views_dir.join("cameras.json"))).map_err(text)?;
             Ok(serde_json::json!({ "views": m.views.len(), "frames": m.frame_count(), "morpher": m.morpher }))
         },
     )?);
 
-    let splats_dir = out.join("splats");
+    let splats_dir = out.join(SPLATS.folder);
     let splats_key = splats_key(&morph_key, &settings.splats, &plan.extract);
     let frames = settings.frames;
     outcomes.push(stage(
-        "splats",
+        SPLATS.id,
         &splats_dir,
         &splats_key,
         plan.force,
@@ -324,7 +291,7 @@ pub fn run_pipeline(plan: &RunPlan, events: Events, cancel: &AtomicBool) -> Resu
                         SplatPhase::Extract => (total, Some(format!("clouds {}/{}", p.iteration, p.total))),
                         _ => (p.iteration as u64, (p.iteration % 25 == 0).then(|| format!("PSNR {:.1} dB", p.psnr))),
                     };
-                    events(RunEvent::Progress { stage: "splats", unit: "iterations", done, total, message })
+                    events(RunEvent::Progress { stage: SPLATS.id, unit: "iterations", done, total, message })
                 },
                 cancel,
             )
@@ -333,7 +300,7 @@ pub fn run_pipeline(plan: &RunPlan, events: Events, cancel: &AtomicBool) -> Resu
         },
     )?);
 
-    let register_dir = out.join("register");
+    let register_dir = out.join(FLOW.folder);
     let landmark_bytes = match &plan.landmarks {
         Some([a, b]) => [read(a)?, b"\n--\n".to_vec(), read(b)?].concat(),
         None => Vec::new(),
@@ -347,7 +314,7 @@ pub fn run_pipeline(plan: &RunPlan, events: Events, cancel: &AtomicBool) -> Resu
         plan.warp_min_iou,
     );
     outcomes.push(stage(
-        "flow",
+        FLOW.id,
         &register_dir,
         &register_key,
         plan.force,
@@ -384,7 +351,7 @@ pub fn run_pipeline(plan: &RunPlan, events: Events, cancel: &AtomicBool) -> Resu
                 &options,
                 d,
                 &mut |p, _| {
-                    events(RunEvent::Progress { stage: "flow", unit: "steps", done: p.step as u64, total, message: None })
+                    events(RunEvent::Progress { stage: FLOW.id, unit: "steps", done: p.step as u64, total, message: None })
                 },
                 cancel,
             )

@@ -71,7 +71,7 @@ fn inside(mask: &[f32], w: usize, h: usize, x: isize, y: isize, r: isize) -> boo
 
 /// The surface cloud of frame `frame` (the model evaluated at that frame's time), resampled to
 /// `count` points.
-pub fn extract_cloud(
+pub(crate) fn extract_cloud(
     model: &SplatModel,
     targets: &FitTargets,
     frame: usize,

@@ -38,7 +38,7 @@ impl GaussianCloud {
         Self::from_splats(model, &model.splats(t).0)
     }
     /// The model's Gaussians as already evaluated (`splats` from [`SplatModel::splats`]).
-    pub fn from_splats(model: &SplatModel, splats: &[super::raster::Splat]) -> GaussianCloud {
+    pub(crate) fn from_splats(model: &SplatModel, splats: &[super::raster::Splat]) -> GaussianCloud {
         GaussianCloud {
             means: splats.iter().map(|s| s.mean).collect(),
             // The colour as evaluated (it changes over t when the model has a colour rate).

@@ -15,7 +15,7 @@ impl Planes {
         let channels = (0..3).map(|c| rgb.iter().map(|p| p[c]).collect()).collect();
         Planes { width, height, channels }
     }
-    pub fn from_rgba8(img: &image::RgbaImage) -> Planes {
+    pub(crate) fn from_rgba8(img: &image::RgbaImage) -> Planes {
         let (w, h) = (img.width() as usize, img.height() as usize);
         let channels = (0..3).map(|c| img.pixels().map(|p| p.0[c] as f32 / 255.0).collect()).collect();
         Planes { width: w, height: h, channels }

@@ -365,7 +365,7 @@ fn write_renders(result: &SplatsResult, per_frame: &[Vec<raster::Splat>], dir: &
 }
 
 /// A render as an RGBA image (alpha = coverage).
-pub fn render_image(
+pub(crate) fn render_image(
     cam: &raster::RasterCamera,
     splats: &[raster::Splat],
     settings: &raster::RasterSettings,

@@ -10,7 +10,7 @@ use rayon::prelude::*;
 /// The SH degree-0 constant: colour = 0.5 + C0 · f_dc (the 3DGS PLY convention).
 pub const SH_C0: f32 = 0.282_094_8;
 
-pub fn sigmoid(x: f32) -> f32 {
+pub(crate) fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())
 }
 
@@ -159,7 +159,7 @@ impl DeformNet {
         grads.reverse();
         grads
     }
-    pub fn parameter_count(&self) -> usize {
+    pub(crate) fn parameter_count(&self) -> usize {
         self.layers.iter().map(|l| l.weight.len() + l.bias.len()).sum()
     }
 }

@@ -133,7 +133,7 @@ impl RenderOutput {
         self.projected.iter().filter(|p| p.is_some()).count()
     }
     /// Whether Gaussian i was in view (projected in front of the camera, inside the frame).
-    pub fn is_visible(&self, i: usize) -> bool {
+    pub(crate) fn is_visible(&self, i: usize) -> bool {
         self.projected.get(i).is_some_and(|p| p.is_some())
     }
 }
@@ -522,7 +522,7 @@ pub type EntryGrad = [f32; 9];
 /// The backward pass's last part, from every tile entry's image-space gradient (what the
 /// per-pixel walk of [`backward`] sums per entry) to each Gaussian's parameters: the entries of
 /// one Gaussian summed, then through its EWA projection.
-pub fn backward_from_entries(
+pub(crate) fn backward_from_entries(
     cam: &RasterCamera,
     splats: &[Splat],
     settings: &RasterSettings,
@@ -628,7 +628,7 @@ pub fn quat_to_mat(q: [f32; 4]) -> Mat3 {
 }
 
 /// dLoss/dq of [`quat_to_mat`] given dLoss/dR (q treated as unconstrained).
-pub fn quat_to_mat_backward(q: [f32; 4], g: &Mat3) -> [f32; 4] {
+pub(crate) fn quat_to_mat_backward(q: [f32; 4], g: &Mat3) -> [f32; 4] {
     let [w, x, y, z] = q;
     let e = |i, j| at(g, i, j);
     [
@@ -651,7 +651,7 @@ pub fn normalize_quat(q: [f32; 4]) -> [f32; 4] {
 }
 
 /// dLoss/d(raw) of q = raw/|raw| given dLoss/dq.
-pub fn normalize_quat_backward(raw: [f32; 4], d_unit: [f32; 4]) -> [f32; 4] {
+pub(crate) fn normalize_quat_backward(raw: [f32; 4], d_unit: [f32; 4]) -> [f32; 4] {
     let n = (raw[0] * raw[0] + raw[1] * raw[1] + raw[2] * raw[2] + raw[3] * raw[3]).sqrt().max(1e-12);
     let q = [raw[0] / n, raw[1] / n, raw[2] / n, raw[3] / n];
     let dot = q[0] * d_unit[0] + q[1] * d_unit[1] + q[2] * d_unit[2] + q[3] * d_unit[3];

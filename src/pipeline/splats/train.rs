@@ -917,7 +917,11 @@ pub fn evaluate_psnr(model: &SplatModel, targets: &FitTargets, raster: &RasterSe
 
 /// PSNR and mask IoU (rendered alpha > 0.5 against the frame's mask > 0.5) of every view and
 /// frame: [view][frame] each. A part the fit lost (a leg in the later frames) shows in the IoU.
-pub fn evaluate(model: &SplatModel, targets: &FitTargets, raster: &RasterSettings) -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
+pub(crate) fn evaluate(
+    model: &SplatModel,
+    targets: &FitTargets,
+    raster: &RasterSettings,
+) -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
     let per_frame: Vec<Vec<super::raster::Splat>> = targets.times.iter().map(|&t| model.splats(Some(t)).0).collect();
     let mut psnr_table = Vec::with_capacity(targets.cameras.len());
     let mut iou_table = Vec::with_capacity(targets.cameras.len());

@@ -106,7 +106,7 @@ impl FastNet {
         }
     }
 
-    pub fn to_weights(&self) -> FlowWeights {
+    pub(crate) fn to_weights(&self) -> FlowWeights {
         let p = &self.params;
         let v3 = |at: usize| [p[at], p[at + 1], p[at + 2]];
         FlowWeights {
@@ -505,7 +505,7 @@ fn evaluate_backward(
 
 /// How the fixed-step RK4 grid covers the output times: per segment, the step count and size
 /// (as `ode::integrate` does it).
-pub fn rk4_grid(times: &[f32], steps_per_unit: usize) -> Vec<(f32, usize, f32)> {
+pub(crate) fn rk4_grid(times: &[f32], steps_per_unit: usize) -> Vec<(f32, usize, f32)> {
     let mut s = 0.0f32;
     let mut out = Vec::new();
     for &t in times {
@@ -713,7 +713,7 @@ fn block_forward_frozen(net: &FastNet, x0: &[f32], grid: &[(f32, usize, f32)], k
 }
 
 /// Whether the fast path covers these settings (fixed-step RK4).
-pub fn supports(solver: &Solver) -> Option<usize> {
+pub(crate) fn supports(solver: &Solver) -> Option<usize> {
     match solver {
         Solver::Rk4 { steps_per_unit } => Some(*steps_per_unit),
         Solver::Dopri5 { .. } => None,
@@ -740,7 +740,7 @@ fn integrate_range(net: &FastNet, x: &mut [f32], s0: f32, s1: f32, steps: usize)
 /// Flow-space states and velocities F(x, s) of flat points at every time of `times` (ascending,
 /// from 0), `steps_per_unit` RK4 steps per unit of s; each block of points goes through all
 /// the times with one scratch space (the timeline's trajectory cache).
-pub fn states_and_velocities(
+pub(crate) fn states_and_velocities(
     net: &FastNet,
     x0: &[f32],
     times: &[f32],

@@ -137,7 +137,7 @@ impl UnetLora {
     }
 
     /// A copy whose tensors track no gradient (for inference after training).
-    pub fn frozen(&self) -> UnetLora {
+    pub(crate) fn frozen(&self) -> UnetLora {
         let fix = |p: &Param<Tensor<2>>| constant(p.val());
         let layer = |l: &LoraLinear| LoraLinear { down: fix(&l.down), up: fix(&l.up) };
         UnetLora {

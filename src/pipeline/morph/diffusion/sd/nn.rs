@@ -121,13 +121,13 @@ impl LayerNorm {
 }
 
 /// Nearest-neighbour upsampling by two (torch's `F.interpolate(scale_factor=2.0, mode="nearest")`).
-pub fn upsample_nearest2(x: Tensor<4>) -> Tensor<4> {
+pub(crate) fn upsample_nearest2(x: Tensor<4>) -> Tensor<4> {
     let [_, _, h, w] = x.dims();
     interpolate(x, InterpolateOptions::new(InterpolateMode::Nearest).with_output_size([2 * h, 2 * w]))
 }
 
 /// Multi-head scaled dot-product attention of [B, Lq, C] queries over [B, Lk, C] keys and values.
-pub fn multi_head_attention(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, heads: usize, causal: bool) -> Tensor<3> {
+pub(crate) fn multi_head_attention(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, heads: usize, causal: bool) -> Tensor<3> {
     let [b, lq, c] = q.dims();
     let lk = k.dims()[1];
     let d = c / heads;

@@ -171,7 +171,7 @@ fn byte_symbols() -> Vec<char> {
 
 /// Writes a small CLIP tokenizer folder in the slow tokenizer's format: every byte symbol, alone
 /// and with `</w>`, then `merges`' results, then the start and end tokens (CLIP's id order).
-pub fn write_clip_tokenizer(dir: &Path, merges: &[(&str, &str)], pad_token: &str) -> Result<usize, SdError> {
+pub(crate) fn write_clip_tokenizer(dir: &Path, merges: &[(&str, &str)], pad_token: &str) -> Result<usize, SdError> {
     std::fs::create_dir_all(dir).map_err(|e| file_err(dir, e.to_string()))?;
     let mut vocab: Vec<String> = byte_symbols().iter().map(char::to_string).collect();
     vocab.extend(byte_symbols().iter().map(|c| format!("{c}</w>")));

@@ -52,7 +52,7 @@ impl VaeConfig {
     }
 
     /// How many times the encoder halves the image side.
-    pub fn downscale(&self) -> usize {
+    pub(crate) fn downscale(&self) -> usize {
         1 << (self.block_out_channels.len() - 1)
     }
 }
@@ -230,7 +230,7 @@ impl Vae {
 
     /// The posterior's mean and standard deviation, both times the scaling factor (the log
     /// variance clamped to [-30, 20] as diffusers does).
-    pub fn encode_distribution(&self, image: Tensor<4>) -> (Tensor<4>, Tensor<4>) {
+    pub(crate) fn encode_distribution(&self, image: Tensor<4>) -> (Tensor<4>, Tensor<4>) {
         let mut h = self.enc_conv_in.forward(image);
         for stage in &self.enc_down {
             for resnet in &stage.resnets {

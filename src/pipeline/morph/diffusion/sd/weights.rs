@@ -69,14 +69,14 @@ impl ComponentConfig {
         }
     }
 
-    pub fn string(&self, key: &str, default: Option<&str>) -> Result<String, SdError> {
+    pub(crate) fn string(&self, key: &str, default: Option<&str>) -> Result<String, SdError> {
         match self.field(key) {
             None => default.map(str::to_string).ok_or_else(|| self.bad(key, "missing")),
             Some(v) => v.as_str().map(str::to_string).ok_or_else(|| self.bad(key, format!("{v}: expected a string"))),
         }
     }
 
-    pub fn strings(&self, key: &str) -> Result<Vec<String>, SdError> {
+    pub(crate) fn strings(&self, key: &str) -> Result<Vec<String>, SdError> {
         let list = self.field(key).and_then(|v| v.as_array()).ok_or_else(|| self.bad(key, "missing or not a list"))?;
         list.iter()
             .map(|v| v.as_str().map(str::to_string).ok_or_else(|| self.bad(key, format!("{v}: expected a string"))))
@@ -84,7 +84,7 @@ impl ComponentConfig {
     }
 
     /// A non-empty list of positive integers.
-    pub fn usizes(&self, key: &str) -> Result<Vec<usize>, SdError> {
+    pub(crate) fn usizes(&self, key: &str) -> Result<Vec<usize>, SdError> {
         let list = self
             .field(key)
             .and_then(|v| v.as_array())
@@ -101,7 +101,7 @@ impl ComponentConfig {
     }
 
     /// A field that is either one integer for every block or a list with one per block.
-    pub fn per_block(&self, key: &str, blocks: usize) -> Result<Option<Vec<usize>>, SdError> {
+    pub(crate) fn per_block(&self, key: &str, blocks: usize) -> Result<Option<Vec<usize>>, SdError> {
         match self.field(key) {
             None => Ok(None),
             Some(v) if v.is_u64() => Ok(Some(vec![self.usize(key, None)?; blocks])),
@@ -116,7 +116,7 @@ impl ComponentConfig {
     }
 
     /// Fails when a field is present with a value other than the ones this port implements.
-    pub fn require(&self, key: &str, allowed: &[serde_json::Value], what: &str) -> Result<(), SdError> {
+    pub(crate) fn require(&self, key: &str, allowed: &[serde_json::Value], what: &str) -> Result<(), SdError> {
         match self.field(key) {
             Some(v) if !allowed.contains(v) => Err(self.bad(key, format!("{v} is not supported ({what})"))),
             _ => Ok(()),
@@ -159,7 +159,7 @@ impl Weights {
         Self::from_bytes(&bytes, path, device)
     }
 
-    pub fn from_bytes(bytes: &[u8], path: PathBuf, device: &Device) -> Result<Weights, SdError> {
+    pub(crate) fn from_bytes(bytes: &[u8], path: PathBuf, device: &Device) -> Result<Weights, SdError> {
         let file = SafeTensors::deserialize(bytes)
             .map_err(|e| SdError::File { path: path.clone(), message: format!("not a safetensors file: {e}") })?;
         let mut entries = BTreeMap::new();
@@ -204,7 +204,7 @@ impl Weights {
     }
 
     /// The tensors a random source handed out, in request order.
-    pub fn into_invented(self) -> Vec<NamedTensor> {
+    pub(crate) fn into_invented(self) -> Vec<NamedTensor> {
         self.random.map(|(_, made)| made).unwrap_or_default()
     }
 
@@ -256,7 +256,7 @@ impl Weights {
 }
 
 /// A network from a component folder: its config, then its weights, every tensor used.
-pub fn load_component<C, T>(
+pub(crate) fn load_component<C, T>(
     dir: &Path,
     device: &Device,
     config: impl FnOnce(&Path) -> Result<C, SdError>,
