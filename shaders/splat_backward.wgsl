@@ -1,9 +1,21 @@
 // The backward pass of the per-pixel compositing (`pipeline/splats/raster.rs::backward`): each
 // pixel walks its contributors back to front from its final transmittance, and every tile
 // entry's image-space gradient (centre, conic, opacity, colour) is the sum over the tile's
-// pixels, reduced in workgroup memory (WGSL has no float atomics). One workgroup per tile; the
-// walk over entries is in step across the workgroup so that every invocation reaches the
-// barriers.
+// pixels (WGSL has no float atomics). One workgroup per tile; the walk over entries is in step
+// across the workgroup so that every invocation reaches the barriers.
+//
+// This file is the walk. How a gradient is summed over the workgroup, `store_entry_sums`, and
+// the entry point come from one of two files appended to it (`pipeline/splats/gpu.rs`):
+// splat_reduce_workgroup.wgsl (a tree in workgroup memory, 9 barriers an entry, any device) or
+// splat_reduce_subgroups.wgsl (subgroup sums, 2 barriers an entry, where the device has
+// subgroups).
+
+/// Where an invocation sits among the workgroup's subgroups (zeros without subgroups).
+struct Lane {
+    subgroup: u32,
+    index: u32,
+    subgroups: u32,
+}
 
 struct Entry {
     cx: f32,
@@ -42,16 +54,10 @@ struct Dims {
 const ALPHA_MAX: f32 = 0.99;
 const GRADS: u32 = 9u;
 
-var<workgroup> partial: array<f32, 2304>;
 var<workgroup> longest: atomic<u32>;
 var<workgroup> longest_plain: u32;
 
-@compute @workgroup_size(16, 16)
-fn backward(
-    @builtin(workgroup_id) tile: vec3<u32>,
-    @builtin(local_invocation_id) local: vec3<u32>,
-    @builtin(local_invocation_index) li: u32,
-) {
+fn walk(tile: vec3<u32>, local: vec3<u32>, li: u32, lane: Lane) {
     let x = tile.x * 16u + local.x;
     let y = tile.y * 16u + local.y;
     let inside = x < dims.width && y < dims.height;
@@ -116,23 +122,6 @@ fn backward(
                 }
             }
         }
-        for (var j = 0u; j < GRADS; j = j + 1u) {
-            partial[li * GRADS + j] = g[j];
-        }
-        workgroupBarrier();
-        for (var stride = 128u; stride > 0u; stride = stride / 2u) {
-            if li < stride {
-                for (var j = 0u; j < GRADS; j = j + 1u) {
-                    partial[li * GRADS + j] = partial[li * GRADS + j] + partial[(li + stride) * GRADS + j];
-                }
-            }
-            workgroupBarrier();
-        }
-        if li == 0u {
-            for (var j = 0u; j < GRADS; j = j + 1u) {
-                entry_grads[(start + k) * GRADS + j] = partial[j];
-            }
-        }
-        workgroupBarrier();
+        store_entry_sums(li, lane, (start + k) * GRADS, g);
     }
 }

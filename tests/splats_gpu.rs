@@ -142,16 +142,34 @@ fn the_compute_rasteriser_matches_the_cpu_forward_pass_on_every_backend() {
 }
 
 /// The backward pass with its per-pixel walk on the device gives every Gaussian the gradient
-/// the CPU rasteriser gives it (mean, scale, rotation, opacity, colour, screen position).
+/// the CPU rasteriser gives it (mean, scale, rotation, opacity, colour, screen position), with
+/// either way of summing over a tile (workgroup memory everywhere, subgroups where the device
+/// has them); a reduction the device lacks is refused.
 #[test]
 fn the_compute_backward_pass_matches_the_cpu_gradients_on_every_backend() {
-    use srif_studio::pipeline::splats::gpu::GpuRasteriser;
-    use srif_studio::pipeline::splats::raster::backward;
+    use srif_studio::pipeline::splats::gpu::{BackwardReduction, GpuRasteriser};
     let mut tried = 0;
     for backends in [wgpu::Backends::VULKAN, wgpu::Backends::GL, wgpu::Backends::METAL, wgpu::Backends::DX12] {
         let Ok(ctx) = GpuContext::headless_on(backends) else { continue };
-        let gpu = GpuRasteriser::new(&ctx).expect("the pipelines build");
+        let best = GpuRasteriser::new(&ctx).expect("the pipelines build").reduction();
+        assert_eq!(best, BackwardReduction::best_for(&ctx));
+        for reduction in [BackwardReduction::Workgroup, BackwardReduction::Subgroups] {
+            if !reduction.is_available(&ctx) {
+                assert!(GpuRasteriser::with_reduction(&ctx, reduction).is_err(), "{reduction:?} refused");
+                println!("{}: no {reduction:?} reduction", ctx.adapter_summary());
+                continue;
+            }
+            let gpu = GpuRasteriser::with_reduction(&ctx, reduction).expect("the pipelines build");
+            check_backward(&ctx, &gpu);
+        }
         tried += 1;
+    }
+    assert!(tried > 0, "no adapter on any backend");
+}
+
+fn check_backward(ctx: &GpuContext, gpu: &srif_studio::pipeline::splats::gpu::GpuRasteriser) {
+    use srif_studio::pipeline::splats::raster::backward;
+    {
         for (size, count, seed) in [(48u32, 300usize, 41u64), (37, 800, 42)] {
             let mut rng = SeededRng::new(seed);
             let splats: Vec<Splat> = (0..count)
@@ -175,8 +193,8 @@ fn the_compute_backward_pass_matches_the_cpu_gradients_on_every_backend() {
             let d_alpha: Vec<f32> = (0..n).map(|_| rng.uniform(1.0)).collect();
             let cpu_out = render(&cam, &splats, &settings);
             let cpu = backward(&cam, &splats, &settings, &cpu_out, &d_color, &d_alpha);
-            let out = gpu.render(&ctx, &cam, &splats, &settings).expect("forward");
-            let dev = gpu.backward(&ctx, &cam, &splats, &settings, &out, &d_color, &d_alpha).expect("backward");
+            let out = gpu.render(ctx, &cam, &splats, &settings).expect("forward");
+            let dev = gpu.backward(ctx, &cam, &splats, &settings, &out, &d_color, &d_alpha).expect("backward");
             assert_eq!(dev.len(), cpu.len());
             // Sums in another order: compare against each quantity's own scale.
             let flat = |g: &srif_studio::pipeline::splats::raster::SplatGrad| {
@@ -199,8 +217,9 @@ fn the_compute_backward_pass_matches_the_cpu_gradients_on_every_backend() {
                 }
             }
             println!(
-                "{}: {size}² with {count} Gaussians: worst gradient difference {worst:.2e} of a largest {scale:.2e}, {nonzero} Gaussians with a gradient",
-                ctx.adapter_summary()
+                "{} ({:?}): {size}² with {count} Gaussians: worst gradient difference {worst:.2e} of a largest {scale:.2e}, {nonzero} Gaussians with a gradient",
+                ctx.adapter_summary(),
+                gpu.reduction()
             );
             assert!(nonzero > count / 4, "most Gaussians get a gradient ({nonzero})");
             assert!(
@@ -211,10 +230,9 @@ fn the_compute_backward_pass_matches_the_cpu_gradients_on_every_backend() {
         }
         // Gradients of another size than the render are refused, not read out of bounds.
         let cam = RasterCamera::from_view(&ViewCamera::fibonacci(4, 16, 16), 16, 16);
-        let out = gpu.render(&ctx, &cam, &[], &RasterSettings::default()).expect("forward");
-        assert!(gpu.backward(&ctx, &cam, &[], &RasterSettings::default(), &out, &[[0.0; 3]; 3], &[0.0; 3]).is_err());
+        let out = gpu.render(ctx, &cam, &[], &RasterSettings::default()).expect("forward");
+        assert!(gpu.backward(ctx, &cam, &[], &RasterSettings::default(), &out, &[[0.0; 3]; 3], &[0.0; 3]).is_err());
     }
-    assert!(tried > 0, "no adapter on any backend");
 }
 
 /// A fit that rasterises on the device follows the CPU fit step for step (a short one: rounding

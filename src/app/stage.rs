@@ -90,7 +90,7 @@ pub trait Stage: Default + Send + 'static {
     /// The pipeline panel's row label.
     const LABEL: &'static str;
     /// The stages whose results this one is made from (their ids): a queued run waits for
-    /// them, and they hear nothing from it.
+    /// them, and their new results are announced to it ([`Stage::upstream_result`]).
     const READS: &'static [&'static str] = &[];
 
     /// What the status bar calls a running job of this stage.

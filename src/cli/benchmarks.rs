@@ -492,12 +492,21 @@ pub fn splats(quick: bool) -> anyhow::Result<()> {
     );
     // The rasteriser on the device (issue #29): binning and the sort on the CPU, the per-pixel
     // loops forward and backward as compute shaders. On lavapipe the "device" is these cores.
-    let device = srif_studio::pipeline::splats::gpu::GpuRasteriser::new(&gpu)?;
+    use srif_studio::pipeline::splats::gpu::{BackwardReduction, GpuRasteriser};
+    let device = GpuRasteriser::new(&gpu)?;
+    // Every backward reduction the device has, timed side by side.
+    let mut others = Vec::new();
+    for r in [BackwardReduction::Workgroup, BackwardReduction::Subgroups] {
+        if r != device.reduction() && r.is_available(&gpu) {
+            others.push(GpuRasteriser::with_reduction(&gpu, r)?);
+        }
+    }
     for size in [128u32, 256] {
         let cam = srif_studio::pipeline::splats::raster::RasterCamera::from_view(&morph.views[0].camera, size, size);
         let n = (size * size) as usize;
         let (d_color, d_alpha) = (vec![[1e-3f32; 3]; n], vec![1e-3f32; n]);
         let (mut cpu_f, mut cpu_b, mut bin_ms, mut dev_f, mut dev_b) = (vec![], vec![], vec![], vec![], vec![]);
+        let mut other_b: Vec<Vec<f64>> = vec![Vec::new(); others.len()];
         for _ in 0..reps.min(10) {
             let t = std::time::Instant::now();
             let out = render(&cam, &splats, &raster);
@@ -514,15 +523,24 @@ pub fn splats(quick: bool) -> anyhow::Result<()> {
             let t = std::time::Instant::now();
             device.backward(&gpu, &cam, &splats, &raster, &out, &d_color, &d_alpha)?;
             dev_b.push(t.elapsed().as_secs_f64());
+            for (other, times) in others.iter().zip(&mut other_b) {
+                let t = std::time::Instant::now();
+                other.backward(&gpu, &cam, &splats, &raster, &out, &d_color, &d_alpha)?;
+                times.push(t.elapsed().as_secs_f64());
+            }
         }
         let (cf, cb, bn) = (median(&mut cpu_f), median(&mut cpu_b), median(&mut bin_ms));
         let (df, db) = (median(&mut dev_f), median(&mut dev_b));
         println!(
-            "rasteriser at {size}², {} Gaussians: CPU {cf:.1} + {cb:.1} ms; on {}: {df:.1} + {db:.1} ms (forward + backward; binning and the sort on the CPU {bn:.1} ms of the forward): {:.2}x",
+            "rasteriser at {size}², {} Gaussians: CPU {cf:.1} + {cb:.1} ms; on {}: {df:.1} + {db:.1} ms (forward + backward with the {:?} reduction; binning and the sort on the CPU {bn:.1} ms of the forward): {:.2}x",
             model.len(),
             gpu.adapter_summary(),
+            device.reduction(),
             (cf + cb) / (df + db).max(1e-9)
         );
+        for (other, times) in others.iter().zip(&mut other_b) {
+            println!("   backward with the {:?} reduction: {:.1} ms", other.reduction(), median(times));
+        }
     }
     let (result, seconds) = time(|| {
         srif_studio::pipeline::splats::run_splats(

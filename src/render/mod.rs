@@ -147,6 +147,8 @@ impl GpuContext {
         let limits = wgpu::Limits { max_buffer_size: adapter.limits().max_buffer_size, ..limits };
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("srif headless device"),
+            // Subgroups where the adapter has them: the splat backward pass sums with them.
+            required_features: adapter.features() & wgpu::Features::SUBGROUP,
             required_limits: limits,
             ..Default::default()
         }))

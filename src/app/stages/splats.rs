@@ -69,13 +69,16 @@ impl Stage for SplatsStage {
         let morph = doc.slot::<MorphStage>().and_then(|m| m.result.clone()).ok_or("morph the views first")?;
         let source = doc.source.as_ref().ok_or("the splats need the source")?.normalized.mesh.clone();
         let settings = key.settings.clone();
-        // The app's own device (eframe's, shared) when the fit is to rasterise on the GPU.
+        // The app's own device (eframe's, shared) when the fit is to rasterise on the GPU and
+        // that device was made with room for compute; a device of the stage's own otherwise.
         let (choice, gpu) = (doc.state.splat_device, doc.gpu.clone());
         Ok(Box::new(move |ctl| {
+            use crate::pipeline::splats::gpu::GpuRasteriser;
             let device = choice
-                .resolve(|| match gpu {
-                    Some(g) => g.working_or_new(),
-                    None => crate::render::GpuContext::headless(),
+                .resolve(|| match gpu.map(|g| g.working_or_new()) {
+                    Some(Ok(g)) if GpuRasteriser::can_run_on(&g).is_ok() => Ok(g),
+                    Some(Err(e)) => Err(e),
+                    _ => crate::render::GpuContext::headless(),
                 })
                 .map_err(|e| e.to_string())?;
             let mut on_progress = |p: &SplatProgress, snapshot: Option<&SplatModel>| {

@@ -52,6 +52,44 @@ pub struct GpuRasteriser {
     layout: wgpu::BindGroupLayout,
     backward_pipeline: wgpu::ComputePipeline,
     backward_layout: wgpu::BindGroupLayout,
+    reduction: BackwardReduction,
+}
+
+/// How the backward pass sums each tile entry's gradient over the tile's pixels.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BackwardReduction {
+    /// A tree in workgroup memory: any device (9 barriers an entry).
+    Workgroup,
+    /// Subgroup sums, then the subgroups' sums: devices with subgroups of 4 or more
+    /// invocations (2 barriers an entry).
+    Subgroups,
+}
+
+impl BackwardReduction {
+    /// The faster one this device has.
+    pub fn best_for(ctx: &GpuContext) -> BackwardReduction {
+        if Self::Subgroups.is_available(ctx) { Self::Subgroups } else { Self::Workgroup }
+    }
+
+    pub fn is_available(self, ctx: &GpuContext) -> bool {
+        match self {
+            Self::Workgroup => true,
+            // The shader keeps room for 64 subgroups of a 256-invocation workgroup.
+            Self::Subgroups => {
+                ctx.device.features().contains(wgpu::Features::SUBGROUP) && ctx.adapter_info.subgroup_min_size >= 4
+            }
+        }
+    }
+
+    /// The backward shader with this reduction appended.
+    fn shader_source(self) -> String {
+        let walk = include_str!("../../../shaders/splat_backward.wgsl");
+        match self {
+            Self::Workgroup => format!("{walk}\n{}", include_str!("../../../shaders/splat_reduce_workgroup.wgsl")),
+            // Naga takes subgroup operations on the device's feature, without `enable subgroups;`.
+            Self::Subgroups => format!("{walk}\n{}", include_str!("../../../shaders/splat_reduce_subgroups.wgsl")),
+        }
+    }
 }
 
 fn storage(binding: u32, read_only: bool) -> wgpu::BindGroupLayoutEntry {
@@ -105,7 +143,37 @@ fn compute_pipeline(
 }
 
 impl GpuRasteriser {
+    /// The rasteriser with the device's best backward reduction ([`BackwardReduction::best_for`]).
     pub fn new(ctx: &GpuContext) -> Result<GpuRasteriser, RenderError> {
+        Self::with_reduction(ctx, BackwardReduction::best_for(ctx))
+    }
+
+    /// Whether `ctx`'s limits let the compute passes run: seven storage buffers a stage and
+    /// 16 x 16 workgroups (a device made for drawing, as eframe's on OpenGL, may allow none).
+    pub fn can_run_on(ctx: &GpuContext) -> Result<(), String> {
+        let l = ctx.device.limits();
+        if l.max_storage_buffers_per_shader_stage < 7
+            || l.max_compute_invocations_per_workgroup < 256
+            || l.max_compute_workgroup_size_x < 16
+            || l.max_compute_workgroup_size_y < 16
+            || l.max_compute_workgroup_storage_size < 10_240
+        {
+            return Err(format!(
+                "{} was made without what the splat compute passes need ({} storage buffers a stage, {} invocations a workgroup)",
+                ctx.adapter_summary(),
+                l.max_storage_buffers_per_shader_stage,
+                l.max_compute_invocations_per_workgroup
+            ));
+        }
+        Ok(())
+    }
+
+    /// The rasteriser with a given backward reduction (refused where the device lacks it).
+    pub fn with_reduction(ctx: &GpuContext, reduction: BackwardReduction) -> Result<GpuRasteriser, RenderError> {
+        Self::can_run_on(ctx).map_err(RenderError::Gpu)?;
+        if !reduction.is_available(ctx) {
+            return Err(RenderError::Gpu(format!("{reduction:?} reduction: not on {}", ctx.adapter_summary())));
+        }
         gpu_scope(ctx, || {
             let device = &ctx.device;
             let shader = device.create_shader_module(wgpu::ShaderModuleDescriptor {
@@ -120,7 +188,7 @@ impl GpuRasteriser {
             );
             let backward_shader = device.create_shader_module(wgpu::ShaderModuleDescriptor {
                 label: Some("splat_backward.wgsl"),
-                source: wgpu::ShaderSource::Wgsl(include_str!("../../../shaders/splat_backward.wgsl").into()),
+                source: wgpu::ShaderSource::Wgsl(reduction.shader_source().into()),
             });
             let (backward_pipeline, backward_layout) = compute_pipeline(
                 device,
@@ -136,8 +204,13 @@ impl GpuRasteriser {
                     storage(6, true),
                 ],
             );
-            Ok(GpuRasteriser { pipeline, layout, backward_pipeline, backward_layout })
+            Ok(GpuRasteriser { pipeline, layout, backward_pipeline, backward_layout, reduction })
         })
+    }
+
+    /// How this rasteriser's backward pass sums gradients.
+    pub fn reduction(&self) -> BackwardReduction {
+        self.reduction
     }
 
     /// Render `splats` from `cam` (what [`raster::render`] computes for the forward pass).
