@@ -700,11 +700,24 @@ impl DeviceChoice {
         match self {
             DeviceChoice::Cpu => Ok(FitDevice::Cpu),
             DeviceChoice::Gpu => FitDevice::gpu(&gpu().map_err(|e| SplatError::Device(e.to_string()))?),
-            DeviceChoice::Auto => match gpu() {
-                Ok(ctx) if ctx.adapter_info.device_type != wgpu::DeviceType::Cpu => FitDevice::gpu(&ctx),
-                _ => Ok(FitDevice::Cpu),
-            },
+            DeviceChoice::Auto => Ok(auto_device(gpu(), |ctx| ctx.adapter_info.device_type != wgpu::DeviceType::Cpu)),
         }
+    }
+}
+
+/// What `auto` fits on, given the device `gpu` made and whether its adapter counts as a real
+/// GPU: that device when its pipelines build there, the CPU rasteriser otherwise (no device, a
+/// software one, one made without room for compute, a shader it refuses), said in the log.
+fn auto_device(
+    gpu: Result<crate::render::GpuContext, crate::render::RenderError>,
+    real: impl Fn(&crate::render::GpuContext) -> bool,
+) -> FitDevice {
+    match gpu {
+        Ok(ctx) if real(&ctx) => FitDevice::gpu(&ctx).unwrap_or_else(|e| {
+            log::warn!("splats: {e}; auto fits on the CPU rasteriser instead");
+            FitDevice::Cpu
+        }),
+        _ => FitDevice::Cpu,
     }
 }
 
@@ -948,6 +961,37 @@ pub(crate) fn evaluate(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// `auto` takes the device where the rasteriser builds, and falls back to the CPU where it
+    /// cannot (here: a device made with WebGL2's limits, no storage buffers, as eframe's GL one
+    /// is); `gpu` on that device fails instead, saying why.
+    #[test]
+    fn auto_falls_back_to_the_cpu_where_the_rasteriser_cannot_run() {
+        let Ok(ctx) = crate::render::GpuContext::headless() else {
+            assert!(std::env::var_os("SRIF_REQUIRE_GPU").is_none(), "no adapter");
+            return;
+        };
+        assert!(matches!(auto_device(Ok(ctx.clone()), |_| true), FitDevice::Gpu(_)), "a device that can: the GPU");
+        assert!(matches!(auto_device(Ok(ctx.clone()), |_| false), FitDevice::Cpu), "a software adapter: the CPU");
+        let no_device = Err(crate::render::RenderError::NoAdapter("none".into()));
+        assert!(matches!(auto_device(no_device, |_| true), FitDevice::Cpu));
+        // The same adapter, a device made for drawing only.
+        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+        let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
+            force_fallback_adapter: ctx.adapter_info.device_type == wgpu::DeviceType::Cpu,
+            ..Default::default()
+        }))
+        .expect("the adapter again");
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            required_limits: wgpu::Limits::downlevel_webgl2_defaults().using_resolution(adapter.limits()),
+            ..Default::default()
+        }))
+        .expect("a drawing device");
+        let drawing = crate::render::GpuContext::from_adapter(&adapter, device, queue);
+        assert!(matches!(auto_device(Ok(drawing.clone()), |_| true), FitDevice::Cpu), "no compute: the CPU");
+        let refused = DeviceChoice::Gpu.resolve(|| Ok(drawing)).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(refused.contains("storage buffers"), "{refused}");
+    }
 
     #[test]
     fn end_frames_are_drawn_as_often_as_their_weight_says() {
