@@ -6,7 +6,7 @@
 use super::Role;
 use super::document::{Command, Document};
 use super::jobs::JobRunner;
-use super::stage::Stage;
+use super::stage::{Stage, StageHost};
 use super::stages::flow::FlowStage;
 use super::stages::morph::MorphStage;
 use super::stages::views::{self, ViewsStage};

@@ -324,10 +324,6 @@ impl Document {
         self.stages.iter().map(|s| (s.id(), s.label(), s.status(self), s.job(), s.progress_text())).collect()
     }
 
-    pub(crate) fn any_stage(&self, id: &str) -> Option<&dyn AnyStage<Document>> {
-        self.stages.iter().find(|s| s.id() == id).map(|s| &**s)
-    }
-
     /// Forget every stage's results (another document is opened).
     pub(crate) fn clear_stages(&mut self) {
         self.stages.iter_mut().for_each(|s| s.clear());

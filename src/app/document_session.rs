@@ -118,9 +118,10 @@ impl Document {
     /// Autosave every 10 s while a session folder is set and something changed (never while
     /// a stage is running: its result is about to change).
     pub(crate) fn autosave(&mut self, jobs: &mut JobRunner<Document>) {
+        use super::stage::StageHost;
         let Some(dir) = self.session_dir.clone() else { return };
         if self.last_autosave.elapsed() < std::time::Duration::from_secs(10)
-            || self.stage_rows().iter().any(|row| row.3.is_some())
+            || self.any_stage_running()
             || self.saving_session
         {
             return;

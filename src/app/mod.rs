@@ -39,7 +39,7 @@ use jobs::JobRunner;
 use panels::viewport3d::ViewportUi;
 use panels::views_tab::ViewsTabState;
 use serde::{Deserialize, Serialize};
-use stage::Stage;
+use stage::{Stage, StageHost};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 pub use transfer::{TransferDisplay, ray_nearest_vertex};

@@ -49,6 +49,16 @@ pub trait StageHost: Sized + 'static {
     fn queued_stages(&self) -> &[&'static str];
     fn report_info(&mut self, message: String);
     fn report_error(&mut self, message: String);
+
+    /// A stage found by its id.
+    fn any_stage(&self, id: &str) -> Option<&dyn AnyStage<Self>> {
+        self.stage_slots().iter().find(|s| s.id() == id).map(|s| &**s)
+    }
+
+    /// Some stage has a job in flight.
+    fn any_stage_running(&self) -> bool {
+        self.stage_slots().iter().any(|s| s.job().is_some())
+    }
 }
 
 /// What happened to a stage's result, as the stages after it hear it.
@@ -317,9 +327,10 @@ pub(crate) fn announce_result<H: StageHost>(doc: &mut H, stage: &'static str, ev
 /// reads is running or queued (their results would make its own stale at once).
 pub(crate) fn ready_to_start<H: StageHost>(doc: &H, stage: &dyn AnyStage<H>) -> bool {
     stage.has_key(doc)
-        && stage.reads().iter().all(|id| {
-            !doc.queued_stages().contains(id) && doc.stage_slots().iter().all(|s| s.id() != *id || s.job().is_none())
-        })
+        && stage
+            .reads()
+            .iter()
+            .all(|id| !doc.queued_stages().contains(id) && doc.any_stage(id).is_none_or(|s| s.job().is_none()))
 }
 
 /// A stage as the pipeline panel and the command loop see it, whatever its type.

@@ -5,7 +5,7 @@
 use crate::app::document::{Command, Document};
 use crate::app::files::FilePurpose;
 use crate::app::jobs::JobRunner;
-use crate::app::stage::{Stage, StageStatus};
+use crate::app::stage::{Stage, StageHost, StageStatus};
 use crate::app::stages::flow::FlowStage;
 use crate::app::stages::morph::{MorphStage, MorpherChoice};
 use crate::app::stages::refine::RefineStage;
@@ -63,7 +63,7 @@ fn presets(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
 
 pub(crate) fn pipeline_panel(ui: &mut egui::Ui, doc: &Document, jobs: &JobRunner<Document>, out: &mut Vec<Command>) {
     ui.heading("Pipeline");
-    let busy = doc.stage_rows().iter().any(|r| r.3.is_some()) || !doc.run_when_ready.is_empty();
+    let busy = doc.any_stage_running() || !doc.run_when_ready.is_empty();
     if ui
         .add_enabled(!busy, egui::Button::new("Run all"))
         .on_hover_text("Views, morph, splats and flow in order, each when the one before is done")

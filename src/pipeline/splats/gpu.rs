@@ -83,12 +83,12 @@ impl BackwardReduction {
 
     /// The backward shader with this reduction appended.
     fn shader_source(self) -> String {
-        let walk = include_str!("../../../shaders/splat_backward.wgsl");
-        match self {
-            Self::Workgroup => format!("{walk}\n{}", include_str!("../../../shaders/splat_reduce_workgroup.wgsl")),
+        let reduce = match self {
+            Self::Workgroup => include_str!("../../../shaders/splat_reduce_workgroup.wgsl"),
             // Naga takes subgroup operations on the device's feature, without `enable subgroups;`.
-            Self::Subgroups => format!("{walk}\n{}", include_str!("../../../shaders/splat_reduce_subgroups.wgsl")),
-        }
+            Self::Subgroups => include_str!("../../../shaders/splat_reduce_subgroups.wgsl"),
+        };
+        format!("{}\n{reduce}", include_str!("../../../shaders/splat_backward.wgsl"))
     }
 }
 
