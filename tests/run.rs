@@ -193,6 +193,20 @@ fn run_resumes_and_redoes_only_what_is_damaged() {
     let s = statuses(&fourth);
     assert_eq!((s[2].1.as_str(), s[3].1.as_str()), ("skipped", "ran"));
     assert!(fourth["stages"][3]["reason"].as_str().unwrap_or("").contains("changed"));
+
+    // Lifted landmarks (off by default) are part of the flow's key, and what they did is in its
+    // report: the views' matches, the landmarks taken, the matches' own map per file vertex.
+    let (fifth, stdout) = run_with(&out, &["--lift-landmarks", "30", "--lift-min-views", "2"]);
+    let s = statuses(&fifth);
+    assert_eq!((s[0].1.as_str(), s[2].1.as_str(), s[3].1.as_str()), ("skipped", "skipped", "ran"), "{stdout}");
+    let typed =
+        srif_studio::pipeline::register::RegisterReport::read(&out.join("register/report.json")).expect("typed");
+    let figures = typed.run.expect("figures");
+    assert!(figures.lift_matched.is_some_and(|m| m >= 30) && figures.lift_landmarks == 30, "{figures:?}");
+    let lifted = std::fs::read_to_string(out.join("register/s2t_lift.txt")).expect("s2t_lift");
+    assert_eq!(lifted.lines().count(), file_vertices);
+    let (sixth, _) = run_with(&out, &["--lift-landmarks", "30", "--lift-min-views", "2"]);
+    assert!(statuses(&sixth).iter().all(|(_, s)| s == "skipped"));
 }
 
 #[test]

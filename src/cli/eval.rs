@@ -53,6 +53,13 @@ pub struct EvalArgs {
     /// With --pipeline full: `srif run` flags for every pair, e.g. "--views 8 --flow-steps 400".
     #[arg(long, allow_hyphen_values = true)]
     pub run_flags: Option<String>,
+    /// With --pipeline flow: render each pair's views (`srif run`'s: 16 at 256²) and take this
+    /// many matches lifted from their 2-D flows as soft landmarks (see `srif register
+    /// --views`); the matches' own map is scored as well (0: off).
+    #[arg(long, default_value_t = 0)]
+    pub lift_landmarks: usize,
+    #[command(flatten)]
+    pub lift: super::register::LiftArgs,
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
@@ -119,6 +126,8 @@ pub fn run(args: EvalArgs) -> Result<()> {
         flow,
         pipeline,
         run_flags,
+        lift_landmarks,
+        lift,
     } = args;
     if let Some(dir) = merge {
         return merge_and_report(&dir);
@@ -141,13 +150,37 @@ pub fn run(args: EvalArgs) -> Result<()> {
                 flow: flow.settings(),
                 refine: refine.settings(),
                 match_area,
+                lift_landmarks,
+                lift: lift.settings(),
                 ..Default::default()
             })),
+            PipelineArg::Full if lift_landmarks > 0 => {
+                bail!("--lift-landmarks is for --pipeline flow (pass it to srif run with --run-flags)")
+            }
             PipelineArg::Full => {
                 Runner::Full(run_flags.unwrap_or_default().split_whitespace().map(str::to_string).collect())
             }
         },
     )
+}
+
+/// A pair's views as `srif run` renders them (its default settings, the files as given, not
+/// welded, as the flow pipeline loads them), into `dir`.
+fn render_pair_views(spec: &srif_studio::eval::dataset::PairSpec, dir: &Path) -> Result<PathBuf> {
+    let ctx = srif_studio::render::GpuContext::headless()?;
+    let settings = srif_studio::pipeline::run_folder::RunSettings::default().views;
+    srif_studio::pipeline::views::render_and_write_views(
+        &ctx,
+        &spec.source,
+        &spec.target,
+        dir,
+        &settings,
+        Default::default(),
+        false,
+        &mut |_, _| {},
+        &AtomicBool::new(false),
+    )?;
+    Ok(dir.to_path_buf())
 }
 
 fn merge_and_report(out: &Path) -> Result<()> {
@@ -189,11 +222,17 @@ fn run_eval(
     let (method, run_settings) = match &runner {
         Runner::Flow(o) => (
             if o.refine.is_some() { "srif" } else { "srif (flow only)" },
-            serde_json::json!({ "pipeline": "flow", "flow": o.flow, "refine": o.refine }),
+            match o.lift_landmarks {
+                0 => serde_json::json!({ "pipeline": "flow", "flow": o.flow, "refine": o.refine }),
+                n => {
+                    serde_json::json!({ "pipeline": "flow", "flow": o.flow, "refine": o.refine, "lift_landmarks": n, "lift": o.lift })
+                }
+            },
         ),
         Runner::Full(flags) => ("srif full", serde_json::json!({ "pipeline": "full", "run_flags": flags })),
     };
     let before_refinement = format!("{method} (before refinement)");
+    let lift_alone = format!("{method} (lifted matches alone)");
     let plan = Plan::new(
         list.iter().map(|s| s.name()).collect(),
         settings.clone(),
@@ -235,9 +274,14 @@ fn run_eval(
                         )
                         .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
                     );
+                    let lifted = match options.lift_landmarks {
+                        0 => Ok(None),
+                        _ => render_pair_views(spec, &run_dir.join("views")).map(Some),
+                    };
+                    let options = RegisterOptions { views: lifted?, ..(**options).clone() };
                     let r = register_pair(
                         spec,
-                        options,
+                        &options,
                         &run_dir,
                         &mut |p, _| {
                             bar.set_position(p.step as u64);
@@ -267,6 +311,11 @@ fn run_eval(
                     if let Ok((s2t, t2s)) = read_maps_in(&register_dir, &data, "_flow") {
                         let s = score_map(&data, &before_refinement, &s2t, t2s.as_deref(), None, &settings);
                         eprintln!("  {before_refinement}: mean error {:.4}", s.mean_error);
+                        scores.push(s);
+                    }
+                    if let Ok((s2t, _)) = read_maps_in(&register_dir, &data, "_lift") {
+                        let s = score_map(&data, &lift_alone, &s2t, None, None, &settings);
+                        eprintln!("  {lift_alone}: mean error {:.4}", s.mean_error);
                         scores.push(s);
                     }
                 }

@@ -3,6 +3,7 @@
 use super::{FlowArgs, InputArgs, RefineArgs};
 use anyhow::Result;
 use srif_studio::app::load_shape;
+use srif_studio::pipeline::morph::lift::LiftSettings;
 use srif_studio::pipeline::register::{RegisterOptions, register};
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
@@ -29,6 +30,17 @@ pub struct RegisterArgs {
     /// which the warp landmarks are not used.
     #[arg(long, default_value_t = srif_studio::pipeline::register::DEFAULT_WARP_MIN_IOU)]
     pub warp_min_iou: f32,
+    /// A views folder (`srif render`'s, or a run folder's `views/`): its 2-D flows between the
+    /// source's and the target's render of each view are lifted to 3-D matches, and
+    /// --lift-landmarks of them become soft landmarks (the matches' own map is written as
+    /// `s2t_lift.txt`).
+    #[arg(long, value_name = "DIR")]
+    pub views: Option<PathBuf>,
+    /// With --views: how many lifted matches become landmarks (0: only the map is written).
+    #[arg(long, requires = "views", default_value_t = srif_studio::pipeline::register::DEFAULT_LIFT_LANDMARKS)]
+    pub lift_landmarks: usize,
+    #[command(flatten)]
+    pub lift: LiftArgs,
     /// Corresponding points the user picked: two landmark files, line k of one matching line k
     /// of the other (0-based vertex indices of the files, as the app saves them), used as soft
     /// constraints at the end of the flow and in the refinement.
@@ -46,6 +58,39 @@ pub struct RegisterArgs {
     pub inputs: InputArgs,
 }
 
+/// How matches are lifted from the views' flows (shared by `srif register` and `srif run`);
+/// each flag's default is the library's.
+#[derive(clap::Args, Clone, Debug, Default)]
+pub struct LiftArgs {
+    /// Views that must see a vertex and agree on its match.
+    #[arg(long, value_name = "N")]
+    pub lift_min_views: Option<usize>,
+    /// Views agree when their target points lie within this distance (unit-sphere units) of
+    /// their medoid.
+    #[arg(long, value_name = "D")]
+    pub lift_agreement: Option<f32>,
+    /// Of the views that see a vertex, the share that must agree.
+    #[arg(long, value_name = "S")]
+    pub lift_min_share: Option<f32>,
+    /// A view's flow counts where the target's flow back misses home by at most this many
+    /// pixels (plus a tenth of the flow's length).
+    #[arg(long, value_name = "PX")]
+    pub lift_round_trip: Option<f32>,
+}
+
+impl LiftArgs {
+    pub fn settings(&self) -> LiftSettings {
+        let base = LiftSettings::default();
+        LiftSettings {
+            min_views: self.lift_min_views.unwrap_or(base.min_views),
+            agreement: self.lift_agreement.unwrap_or(base.agreement),
+            min_share: self.lift_min_share.unwrap_or(base.min_share),
+            round_trip_px: self.lift_round_trip.unwrap_or(base.round_trip_px),
+            ..base
+        }
+    }
+}
+
 pub fn run(args: RegisterArgs) -> Result<()> {
     let RegisterArgs {
         source,
@@ -55,6 +100,9 @@ pub fn run(args: RegisterArgs) -> Result<()> {
         tracks,
         warp_landmarks,
         warp_min_iou,
+        views,
+        lift_landmarks,
+        lift,
         landmarks,
         flow,
         refine,
@@ -74,6 +122,9 @@ pub fn run(args: RegisterArgs) -> Result<()> {
         }),
         tracks,
         warp_min_iou,
+        lift_landmarks: if views.is_some() { lift_landmarks } else { 0 },
+        lift: lift.settings(),
+        views,
         alignment: inputs.alignment()?,
         refine: refine.settings(),
         match_area,

@@ -86,6 +86,14 @@ pub struct RunArgs {
     /// are not used.
     #[arg(long, default_value_t = srif_studio::pipeline::register::DEFAULT_WARP_MIN_IOU)]
     pub warp_min_iou: f32,
+    /// Source vertices whose match lifted from the views' 2-D flows (the views of each vertex
+    /// agreeing on one target point) becomes a soft landmark of the flow's end and the
+    /// refinement (0: off, the default: on the semantic benchmark they helped two pairs of
+    /// eight and cost the mean; see BENCHMARKS.md).
+    #[arg(long, default_value_t = 0)]
+    pub lift_landmarks: usize,
+    #[command(flatten)]
+    pub lift: super::register::LiftArgs,
     /// Redo every stage even when its folder is up to date.
     #[arg(long)]
     pub force: bool,
@@ -234,6 +242,8 @@ fn resolve(args: &RunArgs) -> Result<RunPlan> {
         landmarks: args.landmarks.as_deref().and_then(|l| Some([l.first()?.clone(), l.get(1)?.clone()])),
         warp_landmarks: args.warp_landmarks,
         warp_min_iou: args.warp_min_iou,
+        lift_landmarks: args.lift_landmarks,
+        lift: args.lift.settings(),
         force: args.force,
         device: args.device,
     })

@@ -10,6 +10,7 @@ use crate::geometry::io::{LoadOptions, PlyEncoding, atomic_write, load_mesh, sav
 use crate::geometry::sampling::{farthest_point_sampling, remove_outliers};
 use crate::geometry::spatial::PointIndex;
 use crate::geometry::transform::Alignment;
+use crate::pipeline::morph::lift::{self, LiftSettings};
 use glam::Vec3;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
@@ -22,6 +23,8 @@ pub enum RegisterError {
     Flow(#[from] FlowError),
     #[error("{0}")]
     BadInput(String),
+    #[error("cancelled")]
+    Cancelled,
 }
 
 fn file_err(path: &Path, e: impl std::fmt::Display) -> RegisterError {
@@ -161,6 +164,39 @@ pub(crate) fn warp_landmark_pairs(end: &[Vec3], source: &[Vec3], target: &[Vec3]
     farthest_point_sampling(source, count, 0).into_iter().map(|i| (i, target[index.nearest(end[i]).0])).collect()
 }
 
+/// What the views' flows gave: landmarks, the matches' own map, how many vertices matched.
+struct Lifted {
+    landmarks: Vec<(usize, Vec3)>,
+    map: Option<Vec<usize>>,
+    matched: usize,
+}
+
+/// Lift the views folder's flows to matches of `source`'s vertices (views frame) on `target`
+/// (aligned, as rendered).
+fn lift_from_views(
+    dir: &Path,
+    source: &[Vec3],
+    target: &[Vec3],
+    count: usize,
+    settings: &LiftSettings,
+    cancel: &AtomicBool,
+) -> Result<Lifted, RegisterError> {
+    let (views, _) = crate::pipeline::views::read_views(dir).map_err(|e| file_err(dir, e))?;
+    let params = crate::pipeline::morph::flow2d::FlowParams::default();
+    let Some(flows) = lift::view_flows(&views, &params, cancel) else {
+        return Err(RegisterError::Cancelled);
+    };
+    let matches = lift::lift_matches(&views, &flows, source, settings);
+    Ok(Lifted {
+        landmarks: lift::lifted_landmarks(&matches, source, target, count),
+        map: lift::lifted_map(&matches, source, target),
+        matched: matches.iter().filter(|m| m.is_some()).count(),
+    })
+}
+
+/// How many lifted landmarks `srif register --views` takes unless told.
+pub const DEFAULT_LIFT_LANDMARKS: usize = 200;
+
 /// How many warp landmarks `srif run` and the app take when the splats are current.
 pub const DEFAULT_WARP_LANDMARKS: usize = 200;
 
@@ -248,6 +284,14 @@ pub struct RegisterOptions {
     /// of at least this against the morph (the report beside `tracks`): a warp that does not
     /// reproduce the target's silhouettes carries the wrong correspondence.
     pub warp_min_iou: f32,
+    /// The views folder (stage 1) whose 2-D flows are lifted to 3-D matches
+    /// ([`crate::pipeline::morph::lift`]) when `lift_landmarks` > 0.
+    pub views: Option<PathBuf>,
+    /// This many matched source vertices (farthest point sampling over the matched ones), each
+    /// with the target vertex nearest its match, become soft landmarks of the flow's end and of
+    /// the refinement (0: off).
+    pub lift_landmarks: usize,
+    pub lift: LiftSettings,
 }
 
 impl Default for RegisterOptions {
@@ -264,6 +308,9 @@ impl Default for RegisterOptions {
             landmarks: Vec::new(),
             warp_landmarks: 0,
             warp_min_iou: DEFAULT_WARP_MIN_IOU,
+            views: None,
+            lift_landmarks: 0,
+            lift: LiftSettings::default(),
         }
     }
 }
@@ -317,6 +364,11 @@ pub struct RegisterFigures {
     pub warp_landmarks: usize,
     #[serde(default)]
     pub warp_last_frame_iou: Option<f32>,
+    /// Landmarks lifted from the views' flows, and how many source vertices the views matched.
+    #[serde(default)]
+    pub lift_landmarks: usize,
+    #[serde(default)]
+    pub lift_matched: Option<usize>,
     #[serde(default)]
     pub guidance_times: Vec<f32>,
     pub steps_done: usize,
@@ -429,6 +481,15 @@ pub fn register(
         _ => Vec::new(),
     };
     landmark_ends.extend(warp_pairs.iter().copied());
+    let lifted = match (&options.views, options.lift_landmarks) {
+        (Some(dir), n) if n > 0 => {
+            Some(lift_from_views(dir, &src.positions, &tgt_mesh.positions, n, &options.lift, cancel)?)
+        }
+        _ => None,
+    };
+    if let Some(l) = &lifted {
+        landmark_ends.extend(l.landmarks.iter().copied());
+    }
     let outcome = train_flow_with_landmarks(
         &src.positions,
         &src.faces,
@@ -497,6 +558,10 @@ pub fn register(
         write_map(&out.join("s2t_flow.txt"), &crate::geometry::map_in_file_order(&s2t_flow, src_order, tgt_order))?;
         write_map(&out.join("t2s_flow.txt"), &crate::geometry::map_in_file_order(&t2s_flow, tgt_order, src_order))?;
     }
+    // The lifted matches' own map, so a benchmark can score what the views alone know.
+    if let Some(map) = lifted.as_ref().and_then(|l| l.map.as_ref()) {
+        write_map(&out.join("s2t_lift.txt"), &crate::geometry::map_in_file_order(map, src_order, tgt_order))?;
+    }
     for (t, pts) in times.iter().zip(&trajectory) {
         let m = Mesh { uvs: None, texture: None, ..in_file_order(format!("s{t:.3}"), pts) };
         save_ply(
@@ -528,6 +593,8 @@ pub fn register(
             landmarks: options.landmarks.len(),
             warp_landmarks: warp_pairs.len(),
             warp_last_frame_iou: warp_iou,
+            lift_landmarks: lifted.as_ref().map_or(0, |l| l.landmarks.len()),
+            lift_matched: lifted.as_ref().map(|l| l.matched),
             guidance_times: guidance.iter().map(|g| g.time).collect(),
             steps_done: outcome.history.len(),
             cancelled: outcome.cancelled,

@@ -54,7 +54,7 @@ pub struct PairFlows {
 }
 
 /// Both directions' flows of one view pair, made consistent.
-fn pair_flows(
+pub(crate) fn pair_flows(
     a: &image::RgbaImage,
     b: &image::RgbaImage,
     params: &FlowParams,

@@ -12,6 +12,7 @@ pub mod diffusion;
 pub mod fidelity;
 pub mod flow2d;
 pub mod import;
+pub mod lift;
 pub mod scgs;
 
 use crate::geometry::io::atomic_write;

@@ -8,6 +8,7 @@ use crate::geometry::io::atomic_write;
 use crate::geometry::transform::Alignment;
 use crate::pipeline::flow::FlowSettings;
 use crate::pipeline::morph::consistency::MultiviewSettings;
+use crate::pipeline::morph::lift::LiftSettings;
 use crate::pipeline::refine::RefineSettings;
 use crate::pipeline::splats::extract::ExtractSettings;
 use crate::pipeline::splats::train::SplatSettings;
@@ -82,7 +83,15 @@ pub(crate) fn register_key(
     landmark_bytes: &[u8],
     warp_landmarks: usize,
     warp_min_iou: f32,
+    lift: Option<(usize, &LiftSettings)>,
 ) -> String {
+    // Lifted landmarks enter the key only when on, so folders made before them stay current.
+    let lift_bytes = match lift {
+        Some((count, settings)) if count > 0 => {
+            [b"lift".to_vec(), count.to_le_bytes().to_vec(), json_bytes(settings)].concat()
+        }
+        _ => Vec::new(),
+    };
     key_of(&[
         b"register",
         splats_key.as_bytes(),
@@ -92,6 +101,7 @@ pub(crate) fn register_key(
         landmark_bytes,
         &warp_landmarks.to_le_bytes(),
         &warp_min_iou.to_le_bytes(),
+        &lift_bytes,
     ])
 }
 
@@ -245,7 +255,7 @@ mod tests {
     #[test]
     fn the_register_key_follows_what_the_flow_computes_not_how_often_a_viewer_looks() {
         let flow = RunSettings::default().flow;
-        let key = |f: &FlowSettings| register_key("splats", f, &RefineSettings::default(), b"", 200, 0.85);
+        let key = |f: &FlowSettings| register_key("splats", f, &RefineSettings::default(), b"", 200, 0.85, None);
         assert_eq!(key(&flow), key(&FlowSettings { preview_every: 0, ..flow }));
         assert_ne!(key(&flow), key(&FlowSettings { steps: flow.steps + 1, ..flow }));
     }

@@ -54,6 +54,10 @@ pub struct RunPlan {
     pub landmarks: Option<[PathBuf; 2]>,
     pub warp_landmarks: usize,
     pub warp_min_iou: f32,
+    /// Source vertices whose match lifted from the views' 2-D flows becomes a soft landmark of
+    /// the flow and refinement (0: off), and how matches are lifted.
+    pub lift_landmarks: usize,
+    pub lift: crate::pipeline::morph::lift::LiftSettings,
     /// Redo every stage even when its folder is current.
     pub force: bool,
     /// Where the splat fit rasterises (not part of the stage's key: the devices agree within
@@ -312,6 +316,7 @@ pub fn run_pipeline(plan: &RunPlan, events: Events, cancel: &AtomicBool) -> Resu
         &landmark_bytes,
         plan.warp_landmarks,
         plan.warp_min_iou,
+        Some((plan.lift_landmarks, &plan.lift)),
     );
     outcomes.push(stage(
         FLOW.id,
@@ -342,6 +347,9 @@ pub fn run_pipeline(plan: &RunPlan, events: Events, cancel: &AtomicBool) -> Resu
                 landmarks,
                 warp_landmarks: plan.warp_landmarks,
                 warp_min_iou: plan.warp_min_iou,
+                views: Some(views_dir.clone()),
+                lift_landmarks: plan.lift_landmarks,
+                lift: plan.lift,
                 ..Default::default()
             };
             let total = settings.flow.steps as u64;
