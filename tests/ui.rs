@@ -223,6 +223,44 @@ fn pipeline_trains_a_flow_with_live_progress_and_the_timeline_moves_the_source()
     assert!(app.slot::<FlowStage>().unwrap().progress.is_some_and(|p| p.step < 100_000));
 }
 
+/// Lifted landmarks in the app, as `srif run --lift-landmarks` takes them: the flow waits for
+/// the views, trains with the matches lifted from their flows and keeps them for the
+/// refinement; the count and the views' result are part of the flow's key.
+#[test]
+fn the_flow_trains_with_landmarks_lifted_from_the_views() {
+    if !common::have_gpu() {
+        return;
+    }
+    use srif_studio::pipeline::flow::FlowSettings;
+    let tiny =
+        FlowSettings { steps: 20, points: 80, hidden: 8, preview_every: 0, decay_every: 0, ..Default::default() };
+    let options = AppOptions { flow: Some(tiny), ..demo_options() };
+    let mut harness = app_harness(options, 1400.0, 860.0);
+    harness.state_mut().state.views.size = 96;
+    harness.state_mut().state.refine_after_flow = false;
+    harness.run_steps(2);
+    wait_until(&mut harness, "the views", |app| {
+        app.slot::<ViewsStage>().is_some_and(|v| v.result.is_some() && v.running.is_none())
+    });
+    let without = FlowStage::current_key(harness.state()).expect("a flow key");
+    assert_eq!(without.lift, None, "off by default");
+    harness.get_by_role_and_label(egui::accesskit::Role::SpinButton, "lifted landmarks").set_value_accesskit(40.0);
+    harness.run_steps(2);
+    assert_eq!(harness.state().state.lift_landmarks, 40);
+    let with = FlowStage::current_key(harness.state()).expect("a flow key");
+    assert!(with.lift.is_some_and(|(n, _)| n == 40) && with != without, "the count and the views are in the key");
+    harness.get_by_label("Run flow").click_accesskit();
+    wait_until(&mut harness, "the flow", |app| {
+        app.slot::<FlowStage>().is_some_and(|f| (f.finished && f.running.is_none()) || f.error.is_some())
+    });
+    let flow = harness.state().slot::<FlowStage>().expect("flow");
+    assert!(flow.finished && flow.result_key == Some(with), "the flow trained with its key: {:?}", flow.error);
+    assert_eq!(flow.lifted.len(), 40, "40 lifted landmarks");
+    assert!(harness.query_by_label_contains("trained with 40 of 40 lifted landmarks").is_some());
+    let source_vertices = harness.state().source.as_ref().expect("source").normalized.mesh.vertex_count();
+    assert!(flow.lifted.iter().all(|(i, p)| *i < source_vertices && p.is_finite()));
+}
+
 /// The source as shown with the t slider moved to 0, then to 1.
 fn shown_at_both_ends(
     harness: &mut egui_kittest::Harness<'static, srif_studio::app::StudioApp>,

@@ -66,6 +66,7 @@ impl Document {
             }
             Command::SetFlowSettings(f) => self.state.flow = f,
             Command::SetRefineAfterFlow(r) => self.state.refine_after_flow = r,
+            Command::SetLiftLandmarks(n) => self.state.lift_landmarks = n,
             Command::SetMorphSettings(m) => self.state.morph = m,
             Command::SetSplatSettings(s) => self.state.splats = s,
             Command::SetSplatDevice(d) => self.state.splat_device = d,

@@ -115,6 +115,8 @@ pub enum Command {
     },
     SetFlowSettings(crate::pipeline::flow::FlowSettings),
     SetRefineAfterFlow(bool),
+    /// How many matches lifted from the views guide the flow (0: off).
+    SetLiftLandmarks(usize),
     SetMorphSettings(super::MorphSettings),
     SetSplatSettings(crate::pipeline::splats::train::SplatSettings),
     SetSplatDevice(crate::pipeline::splats::train::DeviceChoice),

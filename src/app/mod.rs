@@ -85,6 +85,9 @@ pub struct StudioState {
     pub refine_after_flow: bool,
     /// The user's landmark pairs (soft constraints of the flow and the refinement).
     pub landmarks: Vec<landmarks::LandmarkPair>,
+    /// Matches lifted from the views' 2-D flows taken as soft landmarks of the flow and the
+    /// refinement when the views are current (`srif run --lift-landmarks`; 0: off).
+    pub lift_landmarks: usize,
 }
 
 /// Which morpher the stage runs.
@@ -155,6 +158,7 @@ impl Default for StudioState {
             timeline: timeline::Timeline::default(),
             refine_after_flow: true,
             landmarks: Vec::new(),
+            lift_landmarks: 0,
         }
     }
 }

@@ -182,15 +182,12 @@ fn lift_from_views(
     cancel: &AtomicBool,
 ) -> Result<Lifted, RegisterError> {
     let (views, _) = crate::pipeline::views::read_views(dir).map_err(|e| file_err(dir, e))?;
-    let params = crate::pipeline::morph::flow2d::FlowParams::default();
-    let Some(flows) = lift::view_flows(&views, &params, cancel) else {
-        return Err(RegisterError::Cancelled);
-    };
-    let matches = lift::lift_matches(&views, &flows, source, settings);
+    let lifted =
+        lift::lift_from_views(&views, source, target, count, settings, cancel).ok_or(RegisterError::Cancelled)?;
     Ok(Lifted {
-        landmarks: lift::lifted_landmarks(&matches, source, target, count),
-        map: lift::lifted_map(&matches, source, target),
-        matched: matches.iter().filter(|m| m.is_some()).count(),
+        map: lift::lifted_map(&lifted.matches, source, target),
+        matched: lifted.matches.iter().filter(|m| m.is_some()).count(),
+        landmarks: lifted.landmarks,
     })
 }
 

@@ -30,8 +30,10 @@ pub struct StageInfo {
 pub const VIEWS: StageInfo = StageInfo { id: "views", label: "1 Views", folder: "views", reads: &[] };
 pub const MORPH: StageInfo = StageInfo { id: "morph", label: "2 Morph", folder: "morph", reads: &[VIEWS.id] };
 pub const SPLATS: StageInfo = StageInfo { id: "splats", label: "3 Splats", folder: "splats", reads: &[MORPH.id] };
-/// Guided by the splats' clouds when they are there; the flow runs without them too.
-pub const FLOW: StageInfo = StageInfo { id: "flow", label: "4 Flow", folder: "register", reads: &[SPLATS.id] };
+/// Guided by the splats' clouds when they are there, and by matches lifted from the views when
+/// asked; the flow runs without either too.
+pub const FLOW: StageInfo =
+    StageInfo { id: "flow", label: "4 Flow", folder: "register", reads: &[VIEWS.id, SPLATS.id] };
 pub const REFINE: StageInfo = StageInfo { id: "refine", label: "5 Refine", folder: "register", reads: &[FLOW.id] };
 
 /// Every stage in pipeline order: each reads only stages before it.

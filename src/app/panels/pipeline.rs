@@ -158,6 +158,19 @@ pub(crate) fn pipeline_panel(ui: &mut egui::Ui, doc: &Document, jobs: &JobRunner
     if flow.losses.len() > 1 {
         loss_plot(ui, &flow.losses);
     }
+    let mut lift = doc.state.lift_landmarks;
+    ui.horizontal(|ui| {
+        let l = ui.label("lifted landmarks");
+        let r = ui.add(egui::DragValue::new(&mut lift).range(0..=5000)).labelled_by(l.id).on_hover_text(
+            "Matches lifted from the views' 2-D flows taken as soft landmarks of the flow and the refinement (0: off)",
+        );
+        if r.changed() {
+            out.push(Command::SetLiftLandmarks(lift));
+        }
+    });
+    if let Some(key) = flow.result_key.filter(|k| k.lift.is_some()) {
+        ui.label(format!("trained with {} of {} lifted landmarks", flow.lifted.len(), key.lift.map_or(0, |l| l.0)));
+    }
     ui.separator();
     ui.label(egui::RichText::new("Refinement").strong());
     let mut refine_after = doc.state.refine_after_flow;

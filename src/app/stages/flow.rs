@@ -8,9 +8,11 @@ use crate::app::jobs::{JobEnd, JobRunner, completion};
 use crate::app::session::{FlowRecord, LoadedSession, SessionSaver};
 use crate::app::stage::{Accepted, ResultEvent, Stage, StageSlot, StageWork, announce_result};
 use crate::app::stages::splats::SplatsStage;
+use crate::app::stages::views::ViewsStage;
 use crate::geometry::transform::Alignment;
 use crate::pipeline::flow::weights::FlowWeights;
 use crate::pipeline::flow::{FlowSettings, TrainProgress, train_flow_with_landmarks};
+use crate::pipeline::morph::lift::{LiftSettings, lift_from_views};
 use crate::pipeline::stages;
 use crate::pipeline::trajectory::TrajectoryCache;
 use std::sync::Arc;
@@ -27,6 +29,9 @@ pub struct FlowKey {
     pub guidance: Option<u64>,
     /// A hash of the landmark pairs the flow is constrained by (0: none).
     pub landmarks: u64,
+    /// How many lifted landmarks, and the views result (its id) they are lifted from, when
+    /// the settings ask for them and the views are current.
+    pub lift: Option<(usize, u64)>,
 }
 
 /// 0 for no pairs, else a hash of the pairs (they change the flow's key).
@@ -60,6 +65,9 @@ pub struct FlowStage {
     pub refined: Option<(u64, Arc<Vec<glam::Vec3>>)>,
     /// Chamfer before and after, iterations of the last refinement.
     pub refine_report: Option<(f32, f32, usize)>,
+    /// The lifted landmarks the shown flow trained with (none after a session restore: they
+    /// are not saved, and the restored refinement does not need them).
+    pub lifted: Vec<(usize, glam::Vec3)>,
 }
 
 /// A finished run: the network, its trajectory cache, and whether it was cancelled part-way.
@@ -67,6 +75,8 @@ pub struct FlowOutput {
     pub weights: FlowWeights,
     pub cache: TrajectoryCache,
     pub cancelled: bool,
+    /// The lifted landmarks it trained with (the refinement takes the same).
+    pub lifted: Vec<(usize, glam::Vec3)>,
 }
 
 impl FlowStage {
@@ -138,6 +148,13 @@ impl Stage for FlowStage {
             settings: doc.state.flow,
             guidance,
             landmarks: landmarks_hash(&doc.valid_landmarks()),
+            lift: match doc.state.lift_landmarks {
+                0 => None,
+                n => doc
+                    .slot::<ViewsStage>()
+                    .filter(|v| v.result.is_some() && v.current_result_key(ViewsStage::current_key(doc)).is_some())
+                    .map(|v| (n, v.generation)),
+            },
         })
     }
 
@@ -152,6 +169,7 @@ impl Stage for FlowStage {
         if key.guidance.is_some() {
             landmarks.extend(doc.warp_landmark_ends(&target));
         }
+        let lift_from = key.lift.and_then(|(n, _)| Some((n, doc.slot::<ViewsStage>()?.result.clone()?)));
         let guidance = if key.guidance.is_some() {
             let mut clouds =
                 doc.slot::<SplatsStage>().and_then(|sp| sp.result.as_ref()).map(|r| r.guidance()).unwrap_or_default();
@@ -164,6 +182,23 @@ impl Stage for FlowStage {
             Vec::new()
         };
         Ok(Box::new(move |ctl| {
+            // The views' matches first (seconds: every view's 2-D flow), as `srif run` takes them.
+            let lifted = match &lift_from {
+                Some((count, views)) => {
+                    let lifted = lift_from_views(
+                        views,
+                        &source.positions,
+                        &target,
+                        *count,
+                        &LiftSettings::default(),
+                        ctl.cancel_flag(),
+                    );
+                    lifted.ok_or("cancelled")?.landmarks
+                }
+                None => Vec::new(),
+            };
+            let mut landmarks = landmarks;
+            landmarks.extend(lifted.iter().copied());
             let mut on_progress = |p: &TrainProgress, preview: Option<&FlowWeights>| {
                 ctl.set_progress(p.step as f32 / p.steps.max(1) as f32);
                 let _ = tx.send(FlowMessage::Progress(*p));
@@ -185,7 +220,7 @@ impl Stage for FlowStage {
             )
             .map_err(|e| e.to_string())?;
             let cache = TrajectoryCache::build(&out.weights, &source.positions, 33, 32);
-            Ok(FlowOutput { weights: out.weights, cache, cancelled: out.cancelled })
+            Ok(FlowOutput { weights: out.weights, cache, cancelled: out.cancelled, lifted })
         }))
     }
 
@@ -193,6 +228,7 @@ impl Stage for FlowStage {
     fn accept(doc: &mut Document, _key: &FlowKey, output: FlowOutput, _end: &JobEnd) -> Accepted {
         let Some(flow) = doc.slot_mut::<FlowStage>() else { return Accepted::Discarded };
         flow.data.take(output.weights, output.cache);
+        flow.data.lifted = output.lifted;
         if output.cancelled {
             doc.info("flow: cancelled; showing the network as it was");
             Accepted::Partial

@@ -69,6 +69,9 @@ impl Stage for RefineStage {
         if flow.and_then(|f| f.result_key).is_some_and(|k| k.guidance.is_some()) {
             landmarks.extend(doc.warp_landmark_ends(&target_positions));
         }
+        if let Some(f) = flow.filter(|f| f.result_key.is_some_and(|k| k.lift.is_some())) {
+            landmarks.extend(f.lifted.iter().copied());
+        }
         Ok(Box::new(move |ctl| {
             let end = cache.sample(1.0);
             Ok(refine_mesh_with_landmarks(

@@ -167,6 +167,30 @@ pub fn lift_matches(
     source.par_iter().map(|&p| consensus(&candidates(views, flows, p, settings), settings)).collect()
 }
 
+/// What a views result gives a source.
+pub struct ViewsLift {
+    /// Every source vertex's match, or None.
+    pub matches: Vec<Option<LiftedMatch>>,
+    /// The landmarks taken from them ([`lifted_landmarks`]).
+    pub landmarks: Vec<(usize, Vec3)>,
+}
+
+/// Every source vertex's match from a views result, and `count` of them as landmarks; None when
+/// cancelled. `source` in the views' frame, `target` the aligned target as rendered.
+pub fn lift_from_views(
+    views: &ViewsResult,
+    source: &[Vec3],
+    target: &[Vec3],
+    count: usize,
+    settings: &LiftSettings,
+    cancel: &AtomicBool,
+) -> Option<ViewsLift> {
+    let flows = view_flows(views, &FlowParams::default(), cancel)?;
+    let matches = lift_matches(views, &flows, source, settings);
+    let landmarks = lifted_landmarks(&matches, source, target, count);
+    Some(ViewsLift { matches, landmarks })
+}
+
 /// `count` matched source vertices spread by farthest point sampling over the matched ones,
 /// each with the target vertex nearest its match: soft landmarks for the flow and refinement.
 pub fn lifted_landmarks(
