@@ -239,8 +239,10 @@ fn the_flow_trains_with_landmarks_lifted_from_the_views() {
     harness.state_mut().state.views.size = 96;
     harness.state_mut().state.refine_after_flow = false;
     harness.run_steps(2);
+    // The views at the size just set (a render at the start size may come first).
     wait_until(&mut harness, "the views", |app| {
-        app.slot::<ViewsStage>().is_some_and(|v| v.result.is_some() && v.running.is_none())
+        app.slot::<ViewsStage>()
+            .is_some_and(|v| v.running.is_none() && v.result.as_ref().is_some_and(|r| r.settings.size == 96))
     });
     let without = FlowStage::current_key(harness.state()).expect("a flow key");
     assert_eq!(without.lift, None, "off by default");
