@@ -124,6 +124,14 @@ fn run_all_fits_the_splats_between_morph_and_flow_and_sessions_keep_them() {
     harness.run_steps(2);
     assert_eq!(splats_status(harness.state()), StageStatus::Stale);
     assert!(harness.query_by_label("Splats (stale)").is_some());
+    settle(&mut harness, std::time::Duration::from_secs(60));
+    // Autosave (every 10 s once a session folder is set) may have written the device's fit over
+    // the one saved by hand when the fits took longer than that (a loaded machine): the folder
+    // holds one of the two, and the app must open exactly that.
+    let in_folder = srif_studio::pipeline::splats::io::load_model(&session.join("splats/model.safetensors"))
+        .expect("the session's model");
+    assert!(in_folder == saved || in_folder == on_device.model, "the session holds a model the app fitted");
+    let saved = in_folder;
     drop(harness);
 
     let options =
