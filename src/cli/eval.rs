@@ -220,15 +220,15 @@ fn run_eval(
         run_args_for(first, &out.join("runs").join(first.name()), flags)?;
     }
     let (method, run_settings) = match &runner {
-        Runner::Flow(o) => (
-            if o.refine.is_some() { "srif" } else { "srif (flow only)" },
-            match o.lift_landmarks {
-                0 => serde_json::json!({ "pipeline": "flow", "flow": o.flow, "refine": o.refine }),
-                n => {
-                    serde_json::json!({ "pipeline": "flow", "flow": o.flow, "refine": o.refine, "lift_landmarks": n, "lift": o.lift })
-                }
-            },
-        ),
+        Runner::Flow(o) => (if o.refine.is_some() { "srif" } else { "srif (flow only)" }, {
+            let mut settings = serde_json::json!({ "pipeline": "flow", "flow": o.flow, "refine": o.refine });
+            // Only when on, so evaluations made before lifted landmarks keep their plan key.
+            if o.lift_landmarks > 0 {
+                settings["lift_landmarks"] = o.lift_landmarks.into();
+                settings["lift"] = serde_json::to_value(o.lift).unwrap_or_default();
+            }
+            settings
+        }),
         Runner::Full(flags) => ("srif full", serde_json::json!({ "pipeline": "full", "run_flags": flags })),
     };
     let before_refinement = format!("{method} (before refinement)");

@@ -33,6 +33,26 @@ pub fn farthest_point_sampling(points: &[Vec3], k: usize, start: usize) -> Vec<u
     chosen
 }
 
+/// Soft landmarks from end points of source vertices: `count` of the given `(vertex, end)`
+/// pairs spread over the source by farthest point sampling (among the given vertices, from the
+/// first), each vertex paired with the target vertex nearest its end. Empty without a target.
+pub fn spread_snapped_pairs(
+    source: &[Vec3],
+    ends: &[(usize, Vec3)],
+    target: &[Vec3],
+    count: usize,
+) -> Vec<(usize, Vec3)> {
+    let Some(index) = crate::geometry::spatial::PointIndex::new(target) else { return Vec::new() };
+    let points: Vec<Vec3> = ends.iter().map(|&(i, _)| source[i]).collect();
+    farthest_point_sampling(&points, count, 0)
+        .into_iter()
+        .map(|k| {
+            let (i, end) = ends[k];
+            (i, target[index.nearest(end).0])
+        })
+        .collect()
+}
+
 /// Mean distance from each point to its `k` nearest other points.
 fn mean_knn_distance(points: &[Vec3], k: usize) -> Vec<f32> {
     if points.len() < 2 || k == 0 {

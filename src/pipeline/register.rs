@@ -7,7 +7,7 @@ use super::inputs::Shape;
 use super::refine::{RefineOutcome, RefineSettings, refine_mesh_with_landmarks};
 use crate::geometry::Mesh;
 use crate::geometry::io::{LoadOptions, PlyEncoding, atomic_write, load_mesh, save_mesh, save_ply};
-use crate::geometry::sampling::{farthest_point_sampling, remove_outliers};
+use crate::geometry::sampling::{farthest_point_sampling, remove_outliers, spread_snapped_pairs};
 use crate::geometry::spatial::PointIndex;
 use crate::geometry::transform::Alignment;
 use crate::pipeline::morph::lift::{self, LiftSettings};
@@ -157,11 +157,11 @@ fn read_track(path: &Path, count: usize) -> Result<Vec<Vec3>, RegisterError> {
 /// `count` source vertices spread by farthest point sampling, each with the target vertex
 /// nearest to where `end` (the source's vertices as the warp leaves them) puts it.
 pub(crate) fn warp_landmark_pairs(end: &[Vec3], source: &[Vec3], target: &[Vec3], count: usize) -> Vec<(usize, Vec3)> {
-    let Some(index) = PointIndex::new(target) else { return Vec::new() };
     if end.len() != source.len() {
         return Vec::new();
     }
-    farthest_point_sampling(source, count, 0).into_iter().map(|i| (i, target[index.nearest(end[i]).0])).collect()
+    let ends: Vec<(usize, Vec3)> = end.iter().copied().enumerate().collect();
+    spread_snapped_pairs(source, &ends, target, count)
 }
 
 /// What the views' flows gave: landmarks, the matches' own map, how many vertices matched.
@@ -173,7 +173,7 @@ struct Lifted {
 
 /// Lift the views folder's flows to matches of `source`'s vertices (views frame) on `target`
 /// (aligned, as rendered).
-fn lift_from_views(
+fn lift_views_folder(
     dir: &Path,
     source: &[Vec3],
     target: &[Vec3],
@@ -480,7 +480,7 @@ pub fn register(
     landmark_ends.extend(warp_pairs.iter().copied());
     let lifted = match (&options.views, options.lift_landmarks) {
         (Some(dir), n) if n > 0 => {
-            Some(lift_from_views(dir, &src.positions, &tgt_mesh.positions, n, &options.lift, cancel)?)
+            Some(lift_views_folder(dir, &src.positions, &tgt_mesh.positions, n, &options.lift, cancel)?)
         }
         _ => None,
     };

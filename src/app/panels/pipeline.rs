@@ -168,8 +168,8 @@ pub(crate) fn pipeline_panel(ui: &mut egui::Ui, doc: &Document, jobs: &JobRunner
             out.push(Command::SetLiftLandmarks(lift));
         }
     });
-    if let Some(key) = flow.result_key.filter(|k| k.lift.is_some()) {
-        ui.label(format!("trained with {} of {} lifted landmarks", flow.lifted.len(), key.lift.map_or(0, |l| l.0)));
+    if let Some((asked, _)) = flow.result_key.and_then(|k| k.lift) {
+        ui.label(format!("trained with {} of {asked} lifted landmarks", flow.lifted.len()));
     }
     ui.separator();
     ui.label(egui::RichText::new("Refinement").strong());

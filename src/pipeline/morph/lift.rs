@@ -11,7 +11,7 @@
 
 use super::classical::pair_flows;
 use super::flow2d::{FlowField, FlowParams};
-use crate::geometry::sampling::farthest_point_sampling;
+use crate::geometry::sampling::spread_snapped_pairs;
 use crate::geometry::spatial::PointIndex;
 use crate::pipeline::views::ViewsResult;
 use glam::Vec3;
@@ -191,6 +191,11 @@ pub fn lift_from_views(
     Some(ViewsLift { matches, landmarks })
 }
 
+/// The matched vertices, each with its match.
+fn matched_ends(matches: &[Option<LiftedMatch>], source: &[Vec3]) -> Vec<(usize, Vec3)> {
+    matches.iter().take(source.len()).enumerate().filter_map(|(i, m)| m.map(|m| (i, m.target))).collect()
+}
+
 /// `count` matched source vertices spread by farthest point sampling over the matched ones,
 /// each with the target vertex nearest its match: soft landmarks for the flow and refinement.
 pub fn lifted_landmarks(
@@ -199,16 +204,7 @@ pub fn lifted_landmarks(
     target: &[Vec3],
     count: usize,
 ) -> Vec<(usize, Vec3)> {
-    let Some(index) = PointIndex::new(target) else { return Vec::new() };
-    let matched: Vec<usize> = (0..source.len().min(matches.len())).filter(|&i| matches[i].is_some()).collect();
-    let points: Vec<Vec3> = matched.iter().map(|&i| source[i]).collect();
-    farthest_point_sampling(&points, count.min(points.len()), 0)
-        .into_iter()
-        .filter_map(|k| {
-            let i = matched[k];
-            matches[i].map(|m| (i, target[index.nearest(m.target).0]))
-        })
-        .collect()
+    spread_snapped_pairs(source, &matched_ends(matches, source), target, count)
 }
 
 /// A dense map from the matches alone: a matched vertex goes to the target vertex nearest its
@@ -216,11 +212,10 @@ pub fn lifted_landmarks(
 /// when nothing matched.
 pub fn lifted_map(matches: &[Option<LiftedMatch>], source: &[Vec3], target: &[Vec3]) -> Option<Vec<usize>> {
     let target_index = PointIndex::new(target)?;
-    let matched: Vec<usize> = (0..source.len().min(matches.len())).filter(|&i| matches[i].is_some()).collect();
-    let matched_points: Vec<Vec3> = matched.iter().map(|&i| source[i]).collect();
+    let ends = matched_ends(matches, source);
+    let matched_points: Vec<Vec3> = ends.iter().map(|&(i, _)| source[i]).collect();
     let matched_index = PointIndex::new(&matched_points)?;
-    let of_matched: Vec<usize> =
-        matched.iter().filter_map(|&i| matches[i].map(|m| target_index.nearest(m.target).0)).collect();
+    let of_matched: Vec<usize> = ends.iter().map(|&(_, end)| target_index.nearest(end).0).collect();
     Some(source.iter().map(|&p| of_matched[matched_index.nearest(p).0]).collect())
 }
 
