@@ -37,7 +37,8 @@ pub(crate) fn stage_keys_saver(doc: &super::document::Document) -> Option<Sessio
         .and_then(|sp| sp.current_result_key(SplatsStage::current_key(doc)).filter(|_| sp.result.is_some()))
         .map(|k| k.settings);
     Some(Box::new(move |ctx| {
-        use crate::pipeline::run_folder::{morph_key, splats_key, views_key, write_stage_record};
+        use crate::pipeline::run_folder::write_stage_record;
+        use crate::pipeline::stages::{morph::morph_key, splats::splats_key, views::views_key};
         let (Some(src), Some(tgt)) = (ctx.source, ctx.target) else { return Ok(None) };
         let read = |p: &Path| std::fs::read(p).map_err(|e| format!("{}: {e}", p.display()));
         let (src_bytes, tgt_bytes) = (read(&src.path)?, read(&tgt.path)?);

@@ -104,9 +104,9 @@ fn run_args_for(
 fn stage_seconds(run_dir: &Path) -> Vec<(String, f64)> {
     super::run::RUN_STAGES
         .iter()
-        .filter_map(|&(_, folder)| {
-            let record = srif_studio::pipeline::run_folder::read_stage_record(&run_dir.join(folder))?;
-            Some((folder.to_string(), record.seconds))
+        .filter_map(|stage| {
+            let record = srif_studio::pipeline::run_folder::read_stage_record(&run_dir.join(stage.folder))?;
+            Some((stage.folder.to_string(), record.seconds))
         })
         .collect()
 }

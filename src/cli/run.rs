@@ -15,6 +15,9 @@ use srif_studio::pipeline::run_folder::runner::{MorpherSpec, RunEvent, RunPlan, 
 use srif_studio::pipeline::run_folder::{RUN_REPORT, RunReport, RunSettings, read_stage_record};
 use srif_studio::pipeline::splats::extract::ExtractSettings;
 use srif_studio::pipeline::splats::train::{DeviceChoice, SplatSettings};
+use srif_studio::pipeline::stages::{
+    morph::MorphViews, register::FlowAndRefine, splats::FitSplats, views::RenderViews,
+};
 use srif_studio::pipeline::views::ViewsSettings;
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
@@ -231,21 +234,27 @@ fn resolve(args: &RunArgs) -> Result<RunPlan> {
         source,
         target,
         out,
-        settings,
-        morpher,
-        multiview,
         alignment,
         weld,
         full_settings,
-        extract: ExtractSettings::default(),
-        refine: RefineSettings::default(),
-        landmarks: args.landmarks.as_deref().and_then(|l| Some([l.first()?.clone(), l.get(1)?.clone()])),
-        warp_landmarks: args.warp_landmarks,
-        warp_min_iou: args.warp_min_iou,
-        lift_landmarks: args.lift_landmarks,
-        lift: args.lift.settings(),
         force: args.force,
-        device: args.device,
+        views: RenderViews { settings: settings.views },
+        morph: MorphViews { frames: settings.frames, morpher, multiview },
+        splats: FitSplats {
+            fit: settings.splats,
+            extract: ExtractSettings::default(),
+            frames: settings.frames,
+            device: args.device,
+        },
+        register: FlowAndRefine {
+            flow: settings.flow,
+            refine: RefineSettings::default(),
+            landmarks: args.landmarks.as_deref().and_then(|l| Some([l.first()?.clone(), l.get(1)?.clone()])),
+            warp_landmarks: args.warp_landmarks,
+            warp_min_iou: args.warp_min_iou,
+            lift_landmarks: args.lift_landmarks,
+            lift: args.lift.settings(),
+        },
     })
 }
 
@@ -330,8 +339,8 @@ pub fn status(args: StatusArgs) -> Result<()> {
     let report = RunReport::read(dir).ok();
     let figures = |name: &str| -> Option<serde_json::Value> { report.as_ref()?.figures(name).cloned() };
     println!("{}: srif run folder", dir.display());
-    for (name, folder) in RUN_STAGES {
-        let stage_dir = dir.join(folder);
+    for stage in RUN_STAGES {
+        let (name, stage_dir) = (stage.id, dir.join(stage.folder));
         let line = match (read_stage_record(&stage_dir), stage_dir.is_dir()) {
             (Some(r), _) => format!(
                 "done     key {}  {:.1} s{}",

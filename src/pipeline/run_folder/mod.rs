@@ -1,16 +1,12 @@
 //! A run folder (`srif run --out DIR`): its `report.json` ([`RunReport`]), and what makes each
-//! stage folder in it current: the stage's key (a SHA-256 over its inputs, its settings and
-//! the key of the stage before it) in the `stage.json` written last into the folder. `srif run`
-//! and the app's session saves key their folders the same way, so either can continue the
-//! other's folder without recomputing what is current.
+//! stage folder in it current: the stage's key ([`crate::pipeline::stages::FolderStage::key`]:
+//! a SHA-256 over its inputs, its settings and the key of the stage before it) in the
+//! `stage.json` written last into the folder. `srif run` and the app's session saves key their
+//! folders the same way, so either can continue the other's folder without recomputing what is
+//! current. [`runner`] runs the stages into it.
 
 use crate::geometry::io::atomic_write;
-use crate::geometry::transform::Alignment;
 use crate::pipeline::flow::FlowSettings;
-use crate::pipeline::morph::consistency::MultiviewSettings;
-use crate::pipeline::morph::lift::LiftSettings;
-use crate::pipeline::refine::RefineSettings;
-use crate::pipeline::splats::extract::ExtractSettings;
 use crate::pipeline::splats::train::SplatSettings;
 use crate::pipeline::views::ViewsSettings;
 use serde::{Deserialize, Serialize};
@@ -25,84 +21,6 @@ pub mod runner;
 /// SHA-256 of some bytes, hex (what run reports and sessions record of their inputs).
 pub(crate) fn sha256_hex(bytes: &[u8]) -> String {
     Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
-}
-
-/// SHA-256 over length-prefixed parts, hex.
-fn key_of(parts: &[&[u8]]) -> String {
-    let mut h = Sha256::new();
-    for p in parts {
-        h.update((p.len() as u64).to_le_bytes());
-        h.update(p);
-    }
-    format!("{:x}", h.finalize())
-}
-
-fn json_bytes<T: Serialize>(v: &T) -> Vec<u8> {
-    serde_json::to_vec(v).unwrap_or_default()
-}
-
-/// Stage 1: both input files' bytes, the target's alignment, welding and the views' settings.
-pub(crate) fn views_key(
-    source: &[u8],
-    target: &[u8],
-    alignment: &Alignment,
-    weld: bool,
-    views: &ViewsSettings,
-) -> String {
-    key_of(&[b"views", source, target, &json_bytes(alignment), &[u8::from(weld)], &json_bytes(views)])
-}
-
-/// Stage 2: the views' key, the frame count, what the morpher ran with (its `settings()`) and
-/// the multi-view reconciliation.
-pub(crate) fn morph_key(
-    views_key: &str,
-    frames: usize,
-    morpher_settings: &serde_json::Value,
-    multiview: &MultiviewSettings,
-) -> String {
-    key_of(&[
-        b"morph",
-        views_key.as_bytes(),
-        &frames.to_le_bytes(),
-        &json_bytes(morpher_settings),
-        &json_bytes(multiview),
-    ])
-}
-
-/// Stage 3: the morph's key, the fit's and the extraction's settings.
-pub(crate) fn splats_key(morph_key: &str, splats: &SplatSettings, extract: &ExtractSettings) -> String {
-    key_of(&[b"splats", morph_key.as_bytes(), &json_bytes(splats), &json_bytes(extract)])
-}
-
-/// Stages 4-5 as `srif run` runs them (`register/`): the splats' key, the flow's and the
-/// refinement's settings, the user's landmark files' bytes and the warp-landmark settings.
-pub(crate) fn register_key(
-    splats_key: &str,
-    flow: &FlowSettings,
-    refine: &RefineSettings,
-    landmark_bytes: &[u8],
-    warp_landmarks: usize,
-    warp_min_iou: f32,
-    lift: Option<(usize, &LiftSettings)>,
-) -> String {
-    // Lifted landmarks enter the key only when on, so folders made before them stay current.
-    let lift_bytes = match lift {
-        Some((count, settings)) if count > 0 => {
-            [b"lift".to_vec(), count.to_le_bytes().to_vec(), json_bytes(settings)].concat()
-        }
-        _ => Vec::new(),
-    };
-    key_of(&[
-        b"register",
-        splats_key.as_bytes(),
-        // How often a viewer is handed a snapshot changes nothing the flow computes.
-        &json_bytes(&FlowSettings { preview_every: 0, ..*flow }),
-        &json_bytes(refine),
-        landmark_bytes,
-        &warp_landmarks.to_le_bytes(),
-        &warp_min_iou.to_le_bytes(),
-        &lift_bytes,
-    ])
 }
 
 /// A stage folder's `stage.json`.
@@ -251,14 +169,6 @@ pub(crate) fn is_run_folder(dir: &Path) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn the_register_key_follows_what_the_flow_computes_not_how_often_a_viewer_looks() {
-        let flow = RunSettings::default().flow;
-        let key = |f: &FlowSettings| register_key("splats", f, &RefineSettings::default(), b"", 200, 0.85, None);
-        assert_eq!(key(&flow), key(&FlowSettings { preview_every: 0, ..flow }));
-        assert_ne!(key(&flow), key(&FlowSettings { steps: flow.steps + 1, ..flow }));
-    }
 
     #[test]
     fn the_presets_differ_from_the_default_only_in_their_sizes() {

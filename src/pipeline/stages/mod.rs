@@ -1,0 +1,146 @@
+//! The pipeline's stages as the library names and runs them. [`StageInfo`] gives each one's id,
+//! label, run-folder folder and the stages it reads, in pipeline order ([`PIPELINE`]); the app's
+//! stage slots take their ids, order and dependencies from it. [`FolderStage`] is a stage as a
+//! run folder holds it: one type per stage, its fields its settings, with its key (its inputs,
+//! its settings and the key of the stage before it), the check that its folder reads back, and
+//! its work ([`views::RenderViews`], [`morph::MorphViews`], [`splats::FitSplats`],
+//! [`register::FlowAndRefine`]). The run folder's runner (`srif run`, `srif eval --pipeline
+//! full`) drives them in order; the app calls the same library functions for the work and the
+//! same key functions when it saves a session, so either continues the other's folder.
+use crate::geometry::transform::Alignment;
+use serde::Serialize;
+use sha2::{Digest, Sha256};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+
+pub mod morph;
+pub mod register;
+pub mod splats;
+pub mod views;
+
+pub use morph::{MorpherSpec, run_morph};
+
+/// What names a stage and places it in the pipeline.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct StageInfo {
+    /// Stable identifier (commands, sessions, run reports).
+    pub id: &'static str,
+    /// How the app's pipeline panel lists it.
+    pub label: &'static str,
+    /// Its folder in a run folder (the flow and its refinement share `register/`).
+    pub folder: &'static str,
+    /// The ids of the stages whose results it is made from.
+    pub reads: &'static [&'static str],
+}
+
+pub const VIEWS: StageInfo = StageInfo { id: "views", label: "1 Views", folder: "views", reads: &[] };
+pub const MORPH: StageInfo = StageInfo { id: "morph", label: "2 Morph", folder: "morph", reads: &[VIEWS.id] };
+pub const SPLATS: StageInfo = StageInfo { id: "splats", label: "3 Splats", folder: "splats", reads: &[MORPH.id] };
+/// Guided by the splats' clouds when they are there, and by matches lifted from the views when
+/// asked; the flow runs without either too.
+pub const FLOW: StageInfo =
+    StageInfo { id: "flow", label: "4 Flow", folder: "register", reads: &[VIEWS.id, SPLATS.id] };
+pub const REFINE: StageInfo = StageInfo { id: "refine", label: "5 Refine", folder: "register", reads: &[FLOW.id] };
+
+/// Every stage in pipeline order: each reads only stages before it.
+pub const PIPELINE: [StageInfo; 5] = [VIEWS, MORPH, SPLATS, FLOW, REFINE];
+
+/// What every stage of a run is made from: the two input files (their bytes read once, so every
+/// key is of the same bytes) and how they are read, and the run folder, in which a stage finds
+/// what it reads in the folders of the stages before it.
+#[derive(Clone, Debug)]
+pub struct RunInputs {
+    pub source: PathBuf,
+    pub target: PathBuf,
+    pub source_bytes: Vec<u8>,
+    pub target_bytes: Vec<u8>,
+    pub alignment: Alignment,
+    pub weld: bool,
+    pub out: PathBuf,
+}
+
+impl RunInputs {
+    /// The inputs' bytes read; a file that does not read is named.
+    pub fn read(source: &Path, target: &Path, alignment: Alignment, weld: bool, out: &Path) -> Result<Self, String> {
+        let read = |p: &Path| std::fs::read(p).map_err(|e| format!("{}: {e}", p.display()));
+        Ok(RunInputs {
+            source: source.to_path_buf(),
+            target: target.to_path_buf(),
+            source_bytes: read(source)?,
+            target_bytes: read(target)?,
+            alignment,
+            weld,
+            out: out.to_path_buf(),
+        })
+    }
+    /// The folder of a stage in this run.
+    pub fn folder(&self, stage: &StageInfo) -> PathBuf {
+        self.out.join(stage.folder)
+    }
+}
+
+/// A stage's work advanced: `done` of `total` `unit`s (the total may grow), with a line to show.
+#[derive(Clone, Debug)]
+pub struct Advance<'a> {
+    pub unit: &'a str,
+    pub done: u64,
+    pub total: u64,
+    pub message: Option<String>,
+}
+
+/// Where a stage reports its advances.
+pub type Progress<'p> = &'p (dyn Fn(Advance) + Sync);
+
+/// A stage as a run folder holds it. The runner keys each stage with [`FolderStage::key`] and
+/// keeps its folder when the key recorded there matches and [`FolderStage::read_back`] reads
+/// it; otherwise it calls [`FolderStage::run`] into the emptied-of-its-record folder. Both
+/// return the stage's figures for the run report.
+pub trait FolderStage: Send + Sync {
+    fn info(&self) -> StageInfo;
+    /// A SHA-256 over the stage's inputs and settings and `before`, the key of the stage before
+    /// it (empty for the first): a change anywhere upstream changes every key after it.
+    fn key(&self, inputs: &RunInputs, before: &str) -> Result<String, String>;
+    /// The figures of a complete folder, or why it is not one.
+    fn read_back(&self, inputs: &RunInputs, dir: &Path) -> Result<serde_json::Value, String>;
+    /// Do the stage's work into `dir`; its figures.
+    fn run(
+        &self,
+        inputs: &RunInputs,
+        dir: &Path,
+        progress: Progress,
+        cancel: &AtomicBool,
+    ) -> Result<serde_json::Value, String>;
+}
+
+/// SHA-256 over length-prefixed parts, hex.
+fn key_of(parts: &[&[u8]]) -> String {
+    let mut h = Sha256::new();
+    for p in parts {
+        h.update((p.len() as u64).to_le_bytes());
+        h.update(p);
+    }
+    format!("{:x}", h.finalize())
+}
+
+fn json_bytes<T: Serialize>(v: &T) -> Vec<u8> {
+    serde_json::to_vec(v).unwrap_or_default()
+}
+
+fn text<E: std::fmt::Display>(e: E) -> String {
+    e.to_string()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_stage_reads_only_stages_before_it() {
+        for (i, stage) in PIPELINE.iter().enumerate() {
+            for read in stage.reads {
+                let at = PIPELINE.iter().position(|s| s.id == *read);
+                assert!(at.is_some_and(|at| at < i), "{} reads {read}", stage.id);
+            }
+        }
+    }
+}

@@ -1,0 +1,154 @@
+//! Stages 4 and 5 as a run folder holds them (`register/`): the flow guided by the splats'
+//! clouds (and by the views' lifted matches when asked), then its refinement onto the target,
+//! through [`crate::pipeline::register::register`], which writes the result files.
+
+use super::{Advance, FLOW, FolderStage, Progress, RunInputs, SPLATS, StageInfo, VIEWS, json_bytes, key_of, text};
+use crate::pipeline::flow::FlowSettings;
+use crate::pipeline::morph::lift::LiftSettings;
+use crate::pipeline::refine::RefineSettings;
+use crate::pipeline::register::{RegisterOptions, RegisterReport, landmark_pairs, register};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+
+/// The flow-and-refinement stage with its settings.
+#[derive(Clone, Debug)]
+pub struct FlowAndRefine {
+    pub flow: FlowSettings,
+    pub refine: RefineSettings,
+    /// The user's landmark files (source, target), soft constraints of the flow and refinement.
+    pub landmarks: Option<[PathBuf; 2]>,
+    pub warp_landmarks: usize,
+    pub warp_min_iou: f32,
+    /// Source vertices whose match lifted from the views' 2-D flows becomes a soft landmark of
+    /// the flow and refinement (0: off), and how matches are lifted.
+    pub lift_landmarks: usize,
+    pub lift: LiftSettings,
+}
+
+/// The flow's key: the splats' key, the flow's and the refinement's settings, the user's
+/// landmark files' bytes, the warp-landmark settings and the lift's when it is on.
+pub(crate) fn register_key(
+    splats_key: &str,
+    flow: &FlowSettings,
+    refine: &RefineSettings,
+    landmark_bytes: &[u8],
+    warp_landmarks: usize,
+    warp_min_iou: f32,
+    lift: Option<(usize, &LiftSettings)>,
+) -> String {
+    // Lifted landmarks enter the key only when on, so folders made before them stay current.
+    let lift_bytes = match lift {
+        Some((count, settings)) if count > 0 => {
+            [b"lift".to_vec(), count.to_le_bytes().to_vec(), json_bytes(settings)].concat()
+        }
+        _ => Vec::new(),
+    };
+    key_of(&[
+        b"register",
+        splats_key.as_bytes(),
+        // How often a viewer is handed a snapshot changes nothing the flow computes.
+        &json_bytes(&FlowSettings { preview_every: 0, ..*flow }),
+        &json_bytes(refine),
+        landmark_bytes,
+        &warp_landmarks.to_le_bytes(),
+        &warp_min_iou.to_le_bytes(),
+        &lift_bytes,
+    ])
+}
+
+impl FolderStage for FlowAndRefine {
+    fn info(&self) -> StageInfo {
+        FLOW
+    }
+    fn key(&self, _inputs: &RunInputs, before: &str) -> Result<String, String> {
+        let read = |p: &Path| std::fs::read(p).map_err(|e| format!("{}: {e}", p.display()));
+        let landmark_bytes = match &self.landmarks {
+            Some([a, b]) => [read(a)?, b"\n--\n".to_vec(), read(b)?].concat(),
+            None => Vec::new(),
+        };
+        Ok(register_key(
+            before,
+            &self.flow,
+            &self.refine,
+            &landmark_bytes,
+            self.warp_landmarks,
+            self.warp_min_iou,
+            Some((self.lift_landmarks, &self.lift)),
+        ))
+    }
+    fn read_back(&self, _inputs: &RunInputs, dir: &Path) -> Result<serde_json::Value, String> {
+        let report = RegisterReport::read(&dir.join("report.json")).map_err(text)?;
+        crate::geometry::io::load_mesh(&dir.join("registered.ply"), &Default::default()).map_err(text)?;
+        crate::pipeline::flow::weights::FlowWeights::load(&dir.join("flow.safetensors")).map_err(text)?;
+        let figures = report.run.ok_or("the registration report has no figures")?;
+        Ok(serde_json::json!({
+            "final": figures.last,
+            "refinement": figures.refinement,
+            "guidance_clouds": figures.guidance_clouds,
+        }))
+    }
+    fn run(
+        &self,
+        inputs: &RunInputs,
+        dir: &Path,
+        progress: Progress,
+        cancel: &AtomicBool,
+    ) -> Result<serde_json::Value, String> {
+        let src = crate::pipeline::inputs::load_shape(&inputs.source, inputs.weld)?;
+        let tgt = crate::pipeline::inputs::load_shape(&inputs.target, inputs.weld)?;
+        let landmarks = match &self.landmarks {
+            Some([a, b]) => landmark_pairs(&src, &tgt, a, b).map_err(text)?,
+            None => Vec::new(),
+        };
+        let splats_dir = inputs.folder(&SPLATS);
+        let options = RegisterOptions {
+            flow: self.flow,
+            guidance: Some(splats_dir.join("guidance")),
+            tracks: Some(splats_dir.join("tracks")),
+            alignment: inputs.alignment,
+            refine: Some(self.refine),
+            landmarks,
+            warp_landmarks: self.warp_landmarks,
+            warp_min_iou: self.warp_min_iou,
+            views: Some(inputs.folder(&VIEWS)),
+            lift_landmarks: self.lift_landmarks,
+            lift: self.lift,
+            ..Default::default()
+        };
+        let total = self.flow.steps as u64;
+        let r = register(
+            &src,
+            &tgt,
+            &options,
+            dir,
+            &mut |p, _| progress(Advance { unit: "steps", done: p.step as u64, total, message: None }),
+            cancel,
+        )
+        .map_err(text)?;
+        let last = r.outcome.history.last().copied().unwrap_or_default();
+        Ok(serde_json::json!({
+            "final": {
+                "total": last.total,
+                "chamfer_target": last.chamfer_target,
+                "chamfer_intermediate": last.chamfer_intermediate,
+            },
+            "refinement": r.refinement.as_ref().map(|x| serde_json::json!({
+                "chamfer_before": x.chamfer_before,
+                "chamfer_after": x.chamfer_after,
+            })),
+        }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_register_key_follows_what_the_flow_computes_not_how_often_a_viewer_looks() {
+        let flow = FlowSettings::default();
+        let key = |f: &FlowSettings| register_key("splats", f, &RefineSettings::default(), b"", 200, 0.85, None);
+        assert_eq!(key(&flow), key(&FlowSettings { preview_every: 0, ..flow }));
+        assert_ne!(key(&flow), key(&FlowSettings { steps: flow.steps + 1, ..flow }));
+    }
+}

@@ -1,0 +1,89 @@
+//! Stage 3: the dynamic splat fit over every view and morph frame, with its guidance clouds and
+//! the source's tracks through its warp (`splats/`).
+
+use super::{Advance, FolderStage, MORPH, Progress, RunInputs, SPLATS, StageInfo, json_bytes, key_of, text};
+use crate::pipeline::morph::read_morph;
+use crate::pipeline::splats::extract::ExtractSettings;
+use crate::pipeline::splats::io::load_model;
+use crate::pipeline::splats::train::{DeviceChoice, SplatPhase, SplatSettings};
+use crate::pipeline::splats::{SplatReport, run_splats_on, source_in_views_frame};
+use std::path::Path;
+use std::sync::atomic::AtomicBool;
+
+/// The splat stage with its settings: the fit's and the cloud extraction's, the morph's frame
+/// count (what a complete folder holds a cloud and a track of), and where it rasterises (not in
+/// the key: the devices agree within float rounding).
+#[derive(Clone, Debug)]
+pub struct FitSplats {
+    pub fit: SplatSettings,
+    pub extract: ExtractSettings,
+    pub frames: usize,
+    pub device: DeviceChoice,
+}
+
+/// The splats' key: the morph's key, the fit's and the extraction's settings (the app's
+/// session save keys its splats with it too).
+pub(crate) fn splats_key(morph_key: &str, splats: &SplatSettings, extract: &ExtractSettings) -> String {
+    key_of(&[b"splats", morph_key.as_bytes(), &json_bytes(splats), &json_bytes(extract)])
+}
+
+impl FolderStage for FitSplats {
+    fn info(&self) -> StageInfo {
+        SPLATS
+    }
+    fn key(&self, _inputs: &RunInputs, before: &str) -> Result<String, String> {
+        Ok(splats_key(before, &self.fit, &self.extract))
+    }
+    fn read_back(&self, _inputs: &RunInputs, dir: &Path) -> Result<serde_json::Value, String> {
+        let model = load_model(&dir.join("model.safetensors")).map_err(text)?;
+        // The end frames are the shapes themselves: clouds only for the interior ones.
+        let interior = self.frames.saturating_sub(2);
+        let guidance = std::fs::read_dir(dir.join("guidance")).map_err(text)?.count();
+        if guidance != interior {
+            return Err(format!("{guidance} guidance clouds, expected {interior}"));
+        }
+        let tracks = std::fs::read_dir(dir.join("tracks")).map(|r| r.count()).unwrap_or(0);
+        if tracks != self.frames {
+            return Err(format!("{tracks} track meshes, expected {} (a folder from before tracks)", self.frames));
+        }
+        let report = SplatReport::read(dir).map_err(text)?;
+        Ok(serde_json::json!({ "gaussians": model.len(), "psnr_mean": report.psnr_mean, "guidance_clouds": guidance }))
+    }
+    fn run(
+        &self,
+        inputs: &RunInputs,
+        dir: &Path,
+        progress: Progress,
+        cancel: &AtomicBool,
+    ) -> Result<serde_json::Value, String> {
+        let morph_dir = inputs.folder(&MORPH);
+        let morph = read_morph(&morph_dir).map_err(text)?;
+        let (source, faces) = source_in_views_frame(&inputs.source, Some(&morph_dir), inputs.weld)?;
+        let total = (self.fit.warmup + self.fit.iterations) as u64;
+        let device = self.device.resolve(crate::render::GpuContext::headless).map_err(text)?;
+        let r = run_splats_on(
+            &morph,
+            &source,
+            &faces,
+            &self.fit,
+            &self.extract,
+            &device,
+            Some(dir),
+            &mut |p, _| {
+                let (done, message) = match p.phase {
+                    SplatPhase::Extract => (total, Some(format!("clouds {}/{}", p.iteration, p.total))),
+                    _ => (p.iteration as u64, (p.iteration % 25 == 0).then(|| format!("PSNR {:.1} dB", p.psnr))),
+                };
+                progress(Advance { unit: "iterations", done, total, message })
+            },
+            cancel,
+        )
+        .map_err(text)?;
+        Ok(serde_json::json!({
+            "gaussians": r.model.len(),
+            "psnr_mean": r.report.psnr_mean,
+            "guidance_clouds": r.clouds.len().saturating_sub(2),
+            "seconds": r.report.seconds,
+        }))
+    }
+}

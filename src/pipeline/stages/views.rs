@@ -1,0 +1,66 @@
+//! Stage 1 in a run folder: both shapes rendered from the views' cameras into `views/`.
+
+use super::{FolderStage, Progress, RunInputs, StageInfo, VIEWS, json_bytes, key_of, text};
+use crate::geometry::transform::Alignment;
+use crate::pipeline::views::{ViewsSettings, read_views, render_and_write_views};
+use std::path::Path;
+use std::sync::atomic::AtomicBool;
+
+/// The views stage with its settings.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RenderViews {
+    pub settings: ViewsSettings,
+}
+
+/// The views' key: both input files' bytes, the target's alignment, welding and the settings
+/// (the app's session save keys its views with it too).
+pub(crate) fn views_key(
+    source: &[u8],
+    target: &[u8],
+    alignment: &Alignment,
+    weld: bool,
+    views: &ViewsSettings,
+) -> String {
+    key_of(&[b"views", source, target, &json_bytes(alignment), &[u8::from(weld)], &json_bytes(views)])
+}
+
+fn figures(views: usize, size: u32) -> serde_json::Value {
+    serde_json::json!({ "views": views, "size": size })
+}
+
+impl FolderStage for RenderViews {
+    fn info(&self) -> StageInfo {
+        VIEWS
+    }
+    fn key(&self, inputs: &RunInputs, _before: &str) -> Result<String, String> {
+        Ok(views_key(&inputs.source_bytes, &inputs.target_bytes, &inputs.alignment, inputs.weld, &self.settings))
+    }
+    fn read_back(&self, _inputs: &RunInputs, dir: &Path) -> Result<serde_json::Value, String> {
+        let (v, _) = read_views(dir).map_err(text)?;
+        Ok(figures(v.cameras.len(), v.settings.size))
+    }
+    fn run(
+        &self,
+        inputs: &RunInputs,
+        dir: &Path,
+        progress: Progress,
+        cancel: &AtomicBool,
+    ) -> Result<serde_json::Value, String> {
+        let ctx = crate::render::GpuContext::headless().map_err(text)?;
+        // A source and a target image per view.
+        let total = 2 * self.settings.views as u64;
+        let result = render_and_write_views(
+            &ctx,
+            &inputs.source,
+            &inputs.target,
+            dir,
+            &self.settings,
+            inputs.alignment,
+            inputs.weld,
+            &mut |done, _| progress(super::Advance { unit: "images", done: done as u64, total, message: None }),
+            cancel,
+        )
+        .map_err(text)?;
+        Ok(figures(result.cameras.len(), self.settings.size))
+    }
+}
