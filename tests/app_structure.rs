@@ -14,6 +14,7 @@ use srif_studio::app::stages::refine::RefineStage;
 use srif_studio::app::stages::views::ViewsStage;
 use srif_studio::app::{AppOptions, StudioApp};
 use srif_studio::geometry::transform::Alignment;
+use srif_studio::pipeline::settings::SettingInfo;
 use std::path::Path;
 use std::sync::mpsc::Sender;
 
@@ -81,7 +82,20 @@ impl Stage for DummyStage {
     fn progress_text(p: &(usize, usize)) -> Option<String> {
         Some(format!("dummy step {}/{}", p.0, p.1))
     }
+
+    /// Its one setting, described like the library's, so the panel draws a field for it.
+    fn settings(_doc: &Document) -> Vec<(SettingInfo, f64)> {
+        vec![(DUMMY_STEPS, STEPS.load(std::sync::atomic::Ordering::Relaxed) as f64)]
+    }
+
+    fn set_setting(_doc: &mut Document, name: &str, value: f64) {
+        if name == DUMMY_STEPS.name {
+            STEPS.store(value as usize, std::sync::atomic::Ordering::Relaxed);
+        }
+    }
 }
+
+const DUMMY_STEPS: SettingInfo = SettingInfo::count("run length", "10 ms steps a run takes", 1.0, 5000.0);
 
 fn dummy_status(app: &StudioApp) -> StageStatus {
     DummyStage::slot(&app.doc).map(|s| s.status(DummyStage::current_key(&app.doc))).expect("the dummy stage is there")
@@ -134,6 +148,28 @@ fn a_stage_added_through_the_slot_api_runs_shows_progress_cancels_and_goes_stale
     assert_eq!(dummy_status(harness.state()), StageStatus::Done);
     assert_eq!(DummyStage::slot(&harness.state().doc).unwrap().counted, Some(2903), "the welded cow's vertices");
     assert!(harness.query_by_label("done").is_some());
+
+    // Its described setting is a field of its row, as a built-in stage's are: a change there
+    // reaches the stage and, the key being made of it, makes the result stale; the field holds
+    // the value to the described range.
+    let steps_field = |h: &egui_kittest::Harness<'static, StudioApp>| {
+        h.get_by_role_and_label(egui::accesskit::Role::SpinButton, "run length").value()
+    };
+    // Each stage's settings sit under a collapsed header of its row; the added stage's is last.
+    harness.get_all_by_label("settings").last().expect("the added stage's settings header").click_accesskit();
+    harness.run_steps(2);
+    assert_eq!(steps_field(&harness), Some("5".into()));
+    harness.get_by_role_and_label(egui::accesskit::Role::SpinButton, "run length").set_value_accesskit(7.0);
+    harness.run_steps(3);
+    assert_eq!(STEPS.load(std::sync::atomic::Ordering::Relaxed), 7);
+    assert_eq!(steps_field(&harness), Some("7".into()));
+    assert_eq!(dummy_status(harness.state()), StageStatus::Stale);
+    harness.get_by_role_and_label(egui::accesskit::Role::SpinButton, "run length").set_value_accesskit(1e9);
+    harness.run_steps(3);
+    assert_eq!(STEPS.load(std::sync::atomic::Ordering::Relaxed), 5000);
+    STEPS.store(5, std::sync::atomic::Ordering::Relaxed);
+    harness.run_steps(2);
+    assert_eq!(dummy_status(harness.state()), StageStatus::Done);
 
     // An input change makes it stale: nothing tracked it by hand.
     harness.get_by_role_and_label(egui::accesskit::Role::Slider, "Rotate Z").set_value_accesskit(20.0);
@@ -252,4 +288,34 @@ fn a_session_written_before_the_restructure_still_opens() {
     let shown = app.shown_source.clone().expect("a posed source at t = 0.4");
     let rest = &app.source.as_ref().unwrap().normalized.mesh.positions;
     assert!(shown.iter().zip(rest).any(|(a, b)| a.distance(*b) > 1e-4));
+}
+
+#[test]
+fn the_flow_fields_offer_exactly_the_range_the_flow_accepts() {
+    if !common::have_gpu() {
+        return;
+    }
+    use srif_studio::pipeline::flow::FlowSettings;
+    use srif_studio::pipeline::settings::{Describe, check_ranges};
+    let options = AppOptions { blocking_load: true, views_auto: Some(false), ..Default::default() };
+    let mut harness = app_harness(options, 1280.0, 900.0);
+    harness.run_steps(2);
+    let width = FlowSettings::SETTINGS.iter().find(|s| s.info.name == "hidden width").expect("described").info;
+    let field = |h: &egui_kittest::Harness<'static, StudioApp>| {
+        h.get_by_role_and_label(egui::accesskit::Role::SpinButton, "hidden width").value()
+    };
+    // Past either end the field holds the described end, which the flow's own check accepts.
+    for (asked, held) in [(1e9, width.max), (-5.0, width.min)] {
+        harness.get_by_role_and_label(egui::accesskit::Role::SpinButton, "hidden width").set_value_accesskit(asked);
+        harness.run_steps(3);
+        let flow = harness.state().doc.state.flow;
+        assert_eq!(flow.hidden as f64, held, "asked {asked}");
+        assert_eq!(field(&harness), Some(format!("{held}")));
+        assert!(check_ranges(&flow).is_ok());
+    }
+    // The steps' field keeps the learning-rate decay at half the steps, as the presets do.
+    harness.get_by_role_and_label(egui::accesskit::Role::SpinButton, "steps").set_value_accesskit(300.0);
+    harness.run_steps(3);
+    let flow = harness.state().doc.state.flow;
+    assert_eq!((flow.steps, flow.decay_every), (300, 150));
 }

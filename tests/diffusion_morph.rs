@@ -185,7 +185,8 @@ fn cancel_stops_and_bad_folders_are_refused() {
     })
     .err()
     .unwrap();
-    assert!(err.to_string().contains("must be positive"), "{err}");
+    // Refused by the described range, which names the setting.
+    assert!(err.to_string().contains("inference steps 0: choose 1"), "{err}");
 }
 
 #[test]

@@ -77,6 +77,9 @@ fn run_resumes_and_redoes_only_what_is_damaged() {
             text.lines().find(|l| l.trim_start().starts_with(stage)).unwrap_or_else(|| panic!("{stage}: {text}"));
         assert!(line.contains("done") && line.contains("key "), "{line}");
     }
+    // The refinement ran inside the flow's folder: its own line, with its figures.
+    let refine = text.lines().find(|l| l.trim_start().starts_with("refine")).unwrap_or_else(|| panic!("{text}"));
+    assert!(refine.contains("done") && refine.contains("chamfer_after"), "{refine}");
     assert!(text.contains("psnr_mean"), "the splat figures are shown: {text}");
     for f in [
         "splats/tracks/frame00.ply",

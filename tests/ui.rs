@@ -152,7 +152,8 @@ fn pipeline_trains_a_flow_with_live_progress_and_the_timeline_moves_the_source()
     use srif_studio::app::screenshot::settle;
     use srif_studio::pipeline::flow::FlowSettings;
     let tiny =
-        FlowSettings { steps: 30, points: 80, hidden: 8, preview_every: 5, decay_every: 0, ..Default::default() };
+        // Long enough (about a second here) that a frame falls inside the run on a loaded machine.
+        FlowSettings { steps: 200, points: 80, hidden: 8, preview_every: 5, decay_every: 0, ..Default::default() };
     let options = AppOptions { flow: Some(tiny), ..demo_options() };
     let mut harness = app_harness(options, 1400.0, 860.0);
     harness.get_by_label("Run flow").click_accesskit();

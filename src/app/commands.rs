@@ -65,6 +65,11 @@ impl Document {
                 self.state.views_auto = auto;
             }
             Command::SetFlowSettings(f) => self.state.flow = f,
+            Command::SetStageSetting { stage, name, value } => {
+                if let Some(set) = self.any_stage(stage).map(|s| s.setting_setter()) {
+                    set(self, name, value);
+                }
+            }
             Command::SetRefineAfterFlow(r) => self.state.refine_after_flow = r,
             Command::SetLiftLandmarks(n) => self.state.lift_landmarks = n,
             Command::SetMorphSettings(m) => self.state.morph = m,

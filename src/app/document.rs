@@ -114,6 +114,12 @@ pub enum Command {
         auto: bool,
     },
     SetFlowSettings(crate::pipeline::flow::FlowSettings),
+    /// One described setting of a stage (`Stage::settings`), by the stage's id and its name.
+    SetStageSetting {
+        stage: &'static str,
+        name: &'static str,
+        value: f64,
+    },
     SetRefineAfterFlow(bool),
     /// How many matches lifted from the views guide the flow (0: off).
     SetLiftLandmarks(usize),

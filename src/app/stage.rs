@@ -12,6 +12,7 @@
 
 use super::jobs::{JobCtl, JobEnd, JobId, JobRunner, completion};
 use super::session::{LoadedSession, SessionSaver};
+use crate::pipeline::settings::SettingInfo;
 use std::any::Any;
 use std::sync::mpsc::{Receiver, Sender, channel};
 
@@ -120,6 +121,14 @@ pub trait Stage: Default + Send + 'static {
     fn prepare(doc: &Self::Host, key: &Self::Key, events: Sender<Self::Message>) -> Result<StageWork<Self>, String>;
     /// Take a finished run's output into the document.
     fn accept(doc: &mut Self::Host, key: &Self::Key, output: Self::Output, end: &JobEnd) -> Accepted;
+    /// The stage's numeric settings with their values, as the library describes them
+    /// (`pipeline::settings`): the panels draw its fields from this, whatever the stage. Empty:
+    /// none to set.
+    fn settings(_doc: &Self::Host) -> Vec<(SettingInfo, f64)> {
+        Vec::new()
+    }
+    /// Set one of [`Stage::settings`] by name (a panel's field changed).
+    fn set_setting(_doc: &mut Self::Host, _name: &str, _value: f64) {}
     /// Run now, as the Run button asks (a stage with its own schedule overrides it).
     fn run_now(doc: &mut Self::Host, jobs: &mut JobRunner<Self::Host>) -> Result<(), String> {
         start_stage::<Self>(doc, jobs).map(|_| ())
@@ -356,6 +365,10 @@ pub trait AnyStage<H>: Send {
     fn starter(&self) -> fn(&mut H, &mut JobRunner<H>) -> Result<(), String>;
     /// What it does when a stage it reads has a new result (see [`Stage::upstream_result`]).
     fn result_listener(&self) -> fn(&mut H, &'static str, ResultEvent);
+    /// Its described settings and their values (see [`Stage::settings`]).
+    fn settings(&self, doc: &H) -> Vec<(SettingInfo, f64)>;
+    /// Set one of them (see [`Stage::set_setting`]).
+    fn setting_setter(&self) -> fn(&mut H, &str, f64);
     fn as_any(&self) -> &dyn Any;
     fn as_any_mut(&mut self) -> &mut dyn Any;
 }
@@ -402,6 +415,12 @@ impl<S: Stage> AnyStage<S::Host> for StageSlot<S> {
     }
     fn result_listener(&self) -> fn(&mut S::Host, &'static str, ResultEvent) {
         S::upstream_result
+    }
+    fn settings(&self, doc: &S::Host) -> Vec<(SettingInfo, f64)> {
+        S::settings(doc)
+    }
+    fn setting_setter(&self) -> fn(&mut S::Host, &str, f64) {
+        S::set_setting
     }
     fn as_any(&self) -> &dyn Any {
         self

@@ -341,17 +341,29 @@ pub fn status(args: StatusArgs) -> Result<()> {
     println!("{}: srif run folder", dir.display());
     for stage in RUN_STAGES {
         let (name, stage_dir) = (stage.id, dir.join(stage.folder));
-        let line = match (read_stage_record(&stage_dir), stage_dir.is_dir()) {
+        let record = read_stage_record(&stage_dir);
+        let mut figures = figures(name);
+        // The refinement runs in the flow's folder; its figures get a line of their own.
+        let refinement =
+            figures.as_mut().and_then(|f| f.as_object_mut()?.remove("refinement")).filter(|r| !r.is_null());
+        let line = match (&record, stage_dir.is_dir()) {
             (Some(r), _) => format!(
                 "done     key {}  {:.1} s{}",
                 short_key(&r.key),
                 r.seconds,
-                figures(name).map_or(String::new(), |f| format!("  {f}"))
+                figures.map_or(String::new(), |f| format!("  {f}"))
             ),
             (None, true) => "incomplete (no stage.json: `srif run` redoes it)".to_string(),
             (None, false) => "not run".to_string(),
         };
         println!("  {name:<7} {line}");
+        if stage.id == srif_studio::pipeline::stages::FLOW.id {
+            let refine = srif_studio::pipeline::stages::REFINE.id;
+            match (&record, refinement) {
+                (Some(_), Some(r)) => println!("  {refine:<7} done     (with the flow)  {r}"),
+                _ => println!("  {refine:<7} not run"),
+            }
+        }
     }
     Ok(())
 }

@@ -7,6 +7,7 @@ pub mod morph;
 pub mod refine;
 pub mod register;
 pub mod run_folder;
+pub mod settings;
 pub mod splats;
 pub mod stages;
 pub mod trajectory;

@@ -445,6 +445,12 @@ pub fn register(
     on_progress: &mut dyn FnMut(&TrainProgress, Option<&FlowWeights>),
     cancel: &AtomicBool,
 ) -> Result<RegisterResult, RegisterError> {
+    // Settings are checked before anything is written or trained.
+    crate::pipeline::settings::check_ranges(&options.flow).map_err(RegisterError::BadInput)?;
+    if options.lift_landmarks > 0 {
+        crate::pipeline::settings::check_ranges(&options.lift)
+            .map_err(|e| RegisterError::BadInput(format!("lifting matches: {e}")))?;
+    }
     std::fs::create_dir_all(out).map_err(|e| file_err(out, e))?;
     let src = &source.normalized.mesh;
     let alignment = match options.match_area {

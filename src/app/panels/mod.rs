@@ -6,6 +6,7 @@ pub mod inputs;
 pub mod menu;
 pub mod morph_tab;
 pub mod pipeline;
+pub mod settings;
 pub mod splats_tab;
 pub mod status;
 pub mod timeline;

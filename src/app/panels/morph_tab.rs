@@ -138,20 +138,11 @@ fn diffusion_controls(ui: &mut egui::Ui, d: &mut DiffusionSettings, out: &mut Ve
                 ui.selectable_value(&mut d.sampler, Sampler::Pndm, "PNDM (reference)");
                 ui.selectable_value(&mut d.sampler, Sampler::Ddim, "DDIM (paper)");
             });
-        let l = ui.label("steps");
-        ui.add(egui::DragValue::new(&mut d.inference_steps).range(1..=200)).labelled_by(l.id);
-        let l = ui.label("LoRA steps");
-        ui.add(egui::DragValue::new(&mut d.lora_steps).range(0..=2000)).labelled_by(l.id);
-        let l = ui.label("LoRA rank");
-        ui.add(egui::DragValue::new(&mut d.lora_rank).range(1..=128)).labelled_by(l.id);
-        let l = ui.label("attention lambda");
-        ui.add(egui::DragValue::new(&mut d.attention_lambda).range(0.0..=1.0).speed(0.01)).labelled_by(l.id);
+        super::settings::edit_settings_row(ui, d);
         ui.checkbox(&mut d.adain, "AdaIN");
         ui.checkbox(&mut d.reschedule, "reschedule").on_hover_text(
             "A second pass at alphas that spread the change between frames evenly (MSE in place of LPIPS)",
         );
-        let l = ui.label("seed");
-        ui.add(egui::DragValue::new(&mut d.seed)).labelled_by(l.id);
     });
 }
 
@@ -169,8 +160,10 @@ pub(crate) fn morph_tab(
     tab.sync(ui.ctx(), morph);
     let mut settings = doc.state.morph.clone();
     ui.horizontal_wrapped(|ui| {
-        let l = ui.label("frames");
-        ui.add(egui::DragValue::new(&mut settings.frames).range(2..=64)).labelled_by(l.id);
+        let frames = crate::pipeline::morph::FRAMES;
+        if let Some(v) = super::settings::setting_field(ui, &frames, settings.frames as f64) {
+            settings.frames = v as usize;
+        }
         ui.separator();
         if ui.radio(settings.morpher == MorpherChoice::Classical, "Classical (optical flow)").clicked() {
             settings.morpher = MorpherChoice::Classical;

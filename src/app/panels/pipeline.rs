@@ -78,12 +78,20 @@ pub(crate) fn pipeline_panel(ui: &mut egui::Ui, doc: &Document, jobs: &JobRunner
         if let StageStatus::Failed(e) = status {
             row.on_hover_text(e.as_str());
         }
-        // Built-in stages have their own controls below; added ones get generic ones here.
+        // The views are set in their tab and the flow and refinement have their own section
+        // below; every other stage, built-in or added, gets its described settings here.
         if [ViewsStage::ID, FlowStage::ID, RefineStage::ID].contains(id) {
             continue;
         }
+        // Under a collapsed header each, so the panel stays one screen tall.
+        let values = doc.any_stage(id).map(|s| s.settings(doc)).unwrap_or_default();
+        if !values.is_empty() {
+            egui::CollapsingHeader::new("settings")
+                .id_salt((id, "settings"))
+                .show(ui, |ui| super::settings::stage_settings_grid(ui, id, &values, out));
+        }
         if *id == MorphStage::ID {
-            morph_settings(ui, doc, out);
+            morpher_choice(ui, doc, out);
         }
         ui.horizontal(|ui| {
             if ui.add_enabled(job.is_none(), egui::Button::new(format!("Run {id}"))).clicked() {
@@ -101,23 +109,7 @@ pub(crate) fn pipeline_panel(ui: &mut egui::Ui, doc: &Document, jobs: &JobRunner
     let mut settings = doc.state.flow;
     ui.separator();
     ui.label(egui::RichText::new("Flow settings").strong());
-    egui::Grid::new("flow-settings").num_columns(2).show(ui, |ui| {
-        let l = ui.label("steps");
-        ui.add(egui::DragValue::new(&mut settings.steps).range(1..=20000)).labelled_by(l.id);
-        ui.end_row();
-        let l = ui.label("training points");
-        ui.add(egui::DragValue::new(&mut settings.points).range(16..=20000)).labelled_by(l.id);
-        ui.end_row();
-        let l = ui.label("hidden width");
-        ui.add(egui::DragValue::new(&mut settings.hidden).range(1..=4096)).labelled_by(l.id);
-        ui.end_row();
-        let l = ui.label("learning rate");
-        ui.add(egui::DragValue::new(&mut settings.learning_rate).range(1e-5..=1e-1).speed(1e-4)).labelled_by(l.id);
-        ui.end_row();
-        let l = ui.label("seed");
-        ui.add(egui::DragValue::new(&mut settings.seed)).labelled_by(l.id);
-        ui.end_row();
-    });
+    super::settings::stage_settings_grid(ui, FlowStage::ID, &FlowStage::settings(doc), out);
     ui.horizontal(|ui| {
         ui.radio_value(&mut settings.regulariser, Regulariser::Arap, "ARAP");
         ui.radio_value(&mut settings.regulariser, Regulariser::Edge, "Edge (reference)");
@@ -285,12 +277,10 @@ fn loss_plot(ui: &mut egui::Ui, losses: &[(usize, f32)]) {
     );
 }
 
-/// Row 2's settings: frames per view and the morpher (the import one asks for its source).
-fn morph_settings(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
+/// Row 2's morpher (the import one asks for its source).
+fn morpher_choice(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {
     let mut settings = doc.state.morph.clone();
     ui.horizontal(|ui| {
-        let l = ui.label("morph frames");
-        ui.add(egui::DragValue::new(&mut settings.frames).range(2..=64)).labelled_by(l.id);
         let name = match settings.morpher {
             MorpherChoice::Classical => "classical",
             MorpherChoice::Import(_) => "import",

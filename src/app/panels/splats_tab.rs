@@ -55,14 +55,7 @@ pub(crate) fn splats_tab(
     };
     let mut settings = doc.state.splats.clone();
     ui.horizontal_wrapped(|ui| {
-        let l = ui.label("iterations");
-        ui.add(egui::DragValue::new(&mut settings.iterations).range(0..=200_000)).labelled_by(l.id);
-        let l = ui.label("Gaussians");
-        ui.add(egui::DragValue::new(&mut settings.gaussians).range(16..=500_000)).labelled_by(l.id);
-        let l = ui.label("nodes");
-        ui.add(egui::DragValue::new(&mut settings.nodes).range(3..=4096)).labelled_by(l.id);
-        let l = ui.label("size");
-        ui.add(egui::DragValue::new(&mut settings.size).range(16..=1024)).labelled_by(l.id);
+        super::settings::edit_settings_row(ui, &mut settings);
         ui.separator();
         let running = splats.running.is_some();
         if ui.add_enabled(!running, egui::Button::new("Fit splats")).clicked() {

@@ -13,6 +13,7 @@ use crate::geometry::transform::Alignment;
 use crate::pipeline::flow::weights::FlowWeights;
 use crate::pipeline::flow::{FlowSettings, TrainProgress, train_flow_with_landmarks};
 use crate::pipeline::morph::lift::{LiftSettings, lift_from_views};
+use crate::pipeline::settings::{self, SettingInfo};
 use crate::pipeline::stages;
 use crate::pipeline::trajectory::TrajectoryCache;
 use std::sync::Arc;
@@ -129,6 +130,15 @@ impl Stage for FlowStage {
     const ID: &'static str = stages::FLOW.id;
     const LABEL: &'static str = stages::FLOW.label;
     const READS: &'static [&'static str] = stages::FLOW.reads;
+    fn settings(doc: &Document) -> Vec<(SettingInfo, f64)> {
+        settings::values(&doc.state.flow)
+    }
+    fn set_setting(doc: &mut Document, name: &str, value: f64) {
+        let flow = &mut doc.state.flow;
+        settings::set(flow, name, value);
+        // The learning rate decays once, half-way, whatever the step count.
+        flow.decay_every = flow.steps / 2;
+    }
 
     fn job_label(_key: &FlowKey) -> String {
         "Training the flow".into()

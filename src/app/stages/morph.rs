@@ -11,6 +11,7 @@ use crate::app::stage::{Accepted, Stage, StageWork};
 use crate::app::stages::views::{ViewsKey, ViewsStage};
 use crate::pipeline::morph::MorphResult;
 use crate::pipeline::morph::import::{ImportSource, import};
+use crate::pipeline::settings::{self, SettingInfo};
 use crate::pipeline::stages;
 use crate::pipeline::stages::{MorpherSpec, run_morph};
 use std::sync::Arc;
@@ -54,6 +55,24 @@ impl Stage for MorphStage {
     const ID: &'static str = stages::MORPH.id;
     const LABEL: &'static str = stages::MORPH.label;
     const READS: &'static [&'static str] = stages::MORPH.reads;
+    /// The frame count, and the diffusion morpher's settings when it is the one chosen.
+    fn settings(doc: &Document) -> Vec<(SettingInfo, f64)> {
+        let morph = &doc.state.morph;
+        let mut all = vec![(crate::pipeline::morph::FRAMES, morph.frames as f64)];
+        if let MorpherChoice::Diffusion(d) = &morph.morpher {
+            all.extend(settings::values(d));
+        }
+        all
+    }
+    fn set_setting(doc: &mut Document, name: &str, value: f64) {
+        let morph = &mut doc.state.morph;
+        let frames = crate::pipeline::morph::FRAMES;
+        if name == frames.name {
+            morph.frames = value.clamp(frames.min, frames.max).round() as usize;
+        } else if let MorpherChoice::Diffusion(d) = &mut morph.morpher {
+            settings::set(d, name, value);
+        }
+    }
 
     fn current_key(doc: &Document) -> Option<MorphKey> {
         // Morphs are made from views that are current.

@@ -8,6 +8,7 @@ use crate::app::jobs::{JobEnd, JobRunner};
 use crate::app::session::{LoadedSession, SessionSaver};
 use crate::app::stage::{Accepted, Stage, StageSlot, StageWork};
 use crate::app::stages::morph::{MorphKey, MorphStage};
+use crate::pipeline::settings::{self, SettingInfo};
 use crate::pipeline::splats::extract::ExtractSettings;
 use crate::pipeline::splats::model::SplatModel;
 use crate::pipeline::splats::train::{SplatPhase, SplatProgress, SplatSettings};
@@ -56,6 +57,12 @@ impl Stage for SplatsStage {
     const ID: &'static str = stages::SPLATS.id;
     const LABEL: &'static str = stages::SPLATS.label;
     const READS: &'static [&'static str] = stages::SPLATS.reads;
+    fn settings(doc: &Document) -> Vec<(SettingInfo, f64)> {
+        settings::values(&doc.state.splats)
+    }
+    fn set_setting(doc: &mut Document, name: &str, value: f64) {
+        settings::set(&mut doc.state.splats, name, value);
+    }
 
     fn job_label(_key: &SplatsKey) -> String {
         "Fitting the splats".into()

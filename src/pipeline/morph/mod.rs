@@ -119,10 +119,14 @@ pub trait Morpher: Sync {
 /// run`, the app).
 pub const DEFAULT_FRAMES: usize = 10;
 
+/// The frame count as a setting (the morph makes and a morph folder holds 2 to this many).
+pub const FRAMES: crate::pipeline::settings::SettingInfo =
+    crate::pipeline::settings::SettingInfo::count("morph frames", "Frames per view, both ends included", 2.0, 1000.0);
+
 /// alpha_j = j / (F - 1).
 pub fn default_alphas(frames: usize) -> Result<Vec<f32>, MorphError> {
-    if frames < 2 {
-        return Err(MorphError::Invalid(format!("a morph needs at least 2 frames, not {frames}")));
+    if !FRAMES.accepts(frames as f64) {
+        return Err(MorphError::Invalid(format!("a morph has {} to {} frames, not {frames}", FRAMES.min, FRAMES.max)));
     }
     Ok((0..frames).map(|j| j as f32 / (frames - 1) as f32).collect())
 }

@@ -123,18 +123,8 @@ impl SplatSettings {
     /// Check before a long run starts.
     pub fn validate(&self) -> Result<(), SplatError> {
         let bad = |m: String| Err(SplatError::Invalid(m));
-        if self.gaussians == 0 || self.gaussians > 2_000_000 {
-            return bad(format!("{} Gaussians: choose 1 to 2,000,000", self.gaussians));
-        }
-        if self.nodes < 3 || self.nodes > 20_000 {
-            return bad(format!("{} nodes: choose 3 to 20,000", self.nodes));
-        }
-        if !(8..=2048).contains(&self.size) {
-            return bad(format!("size {}: choose 8 to 2048", self.size));
-        }
-        if self.hidden == 0 || self.hidden > 1024 || self.depth == 0 || self.depth > 8 {
-            return bad("network: hidden 1..1024, depth 1..8".into());
-        }
+        // The described settings (counts, sizes, the flattening and end-frame weights), then the rest.
+        crate::pipeline::settings::check_ranges(self).map_err(SplatError::Invalid)?;
         let lrs = [
             self.lr_means,
             self.lr_scales,
@@ -150,12 +140,6 @@ impl SplatSettings {
         if lrs.iter().any(|v| !v.is_finite() || *v < 0.0) || self.loss.ssim > 1.0 {
             return bad("learning rates and weights must be finite and non-negative (SSIM weight at most 1)".into());
         }
-        if !(self.flatten.is_finite() && (0.0..=100.0).contains(&self.flatten)) {
-            return bad(format!("flattening weight {}: choose 0 to 100", self.flatten));
-        }
-        if !(self.end_frame_weight.is_finite() && (0.0..=100.0).contains(&self.end_frame_weight)) {
-            return bad(format!("end-frame weight {}: choose 0 to 100", self.end_frame_weight));
-        }
         let threshold_ok = self.densify_grad.is_finite() && self.densify_grad >= 0.0;
         if !threshold_ok
             || !(0.0..=1.0).contains(&self.densify_until)
@@ -167,6 +151,85 @@ impl SplatSettings {
         }
         Ok(())
     }
+}
+
+impl crate::pipeline::settings::Describe for SplatSettings {
+    const SETTINGS: &'static [crate::pipeline::settings::Setting<Self>] = {
+        use crate::pipeline::settings::{Setting, SettingInfo};
+        &[
+            Setting {
+                info: SettingInfo::count("iterations", "Iterations of the dynamic fit (after the warm-up)", 0.0, 1e7),
+                get: |s| s.iterations as f64,
+                set: |s, v| s.iterations = v as usize,
+            },
+            Setting {
+                info: SettingInfo::count("Gaussians", "Gaussians, started on the source's surface", 1.0, 2e6),
+                get: |s| s.gaussians as f64,
+                set: |s, v| s.gaussians = v as usize,
+            },
+            Setting {
+                info: SettingInfo::count("nodes", "Control nodes of the deformation", 3.0, 20_000.0),
+                get: |s| s.nodes as f64,
+                set: |s, v| s.nodes = v as usize,
+            },
+            Setting {
+                info: SettingInfo::count("size", "Side of the images the splats are fitted at", 8.0, 2048.0),
+                get: |s| s.size as f64,
+                set: |s, v| s.size = v as u32,
+            },
+            Setting {
+                info: SettingInfo::count("warm-up", "Static iterations on the source's frame first", 0.0, 1e7)
+                    .advanced(),
+                get: |s| s.warmup as f64,
+                set: |s, v| s.warmup = v as usize,
+            },
+            Setting {
+                info: SettingInfo::count("network width", "Hidden width of the deformation network", 1.0, 1024.0)
+                    .advanced(),
+                get: |s| s.hidden as f64,
+                set: |s, v| s.hidden = v as usize,
+            },
+            Setting {
+                info: SettingInfo::count("network depth", "Hidden layers of the deformation network", 1.0, 8.0)
+                    .advanced(),
+                get: |s| s.depth as f64,
+                set: |s, v| s.depth = v as usize,
+            },
+            Setting {
+                info: SettingInfo::real("node ARAP", "Weight of the nodes' as-rigid-as-possible term", 0.0, 1e6)
+                    .advanced(),
+                get: |s| s.arap as f64,
+                set: |s, v| s.arap = v as f32,
+            },
+            Setting {
+                info: SettingInfo::real(
+                    "flattening",
+                    "Weight that flattens the Gaussians onto the surface",
+                    0.0,
+                    100.0,
+                )
+                .advanced(),
+                get: |s| s.flatten as f64,
+                set: |s, v| s.flatten = v as f32,
+            },
+            Setting {
+                info: SettingInfo::real(
+                    "end-frame weight",
+                    "Weight of the two end frames (the shapes themselves)",
+                    0.0,
+                    100.0,
+                )
+                .advanced(),
+                get: |s| s.end_frame_weight as f64,
+                set: |s, v| s.end_frame_weight = v as f32,
+            },
+            Setting {
+                info: SettingInfo::count("seed", "Initial Gaussians and sampling", 0.0, u32::MAX as f64).advanced(),
+                get: |s| s.seed as f64,
+                set: |s, v| s.seed = v as u64,
+            },
+        ]
+    };
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
