@@ -4,7 +4,7 @@
 
 use super::session::{LoadedSession, SessionSaver, read_session, save_session};
 use crate::pipeline::run_folder::sha256_hex;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 /// Writes `stage.json` into the session's `views/`, `morph/` and `splats/` with the keys
 /// `srif run` gives them (`pipeline::run_folder`), for each stage whose result is current and
@@ -16,51 +16,56 @@ pub(crate) fn stage_keys_saver(doc: &super::document::Document) -> Option<Sessio
     use super::stages::morph::{MorphStage, MorpherChoice};
     use super::stages::splats::SplatsStage;
     use super::stages::views::ViewsStage;
-    use crate::pipeline::splats::extract::ExtractSettings;
+    use crate::pipeline::stages::{
+        FolderStage, MorpherSpec, RunInputs, morph::MorphViews, splats::FitSplats, views::RenderViews,
+    };
+    // The library's stages with the settings the app's results were made with: their keys are
+    // the ones `srif run` gives its folders.
     let slot = doc.slot::<ViewsStage>()?;
     let views = slot.current_result_key(ViewsStage::current_key(doc)).filter(|_| slot.result.is_some())?;
-    let weld = doc.state.weld;
+    let (alignment, weld) = (views.alignment, doc.state.weld);
+    let views = RenderViews { settings: views.settings };
     let morph = doc
         .slot::<MorphStage>()
         .and_then(|m| m.current_result_key(MorphStage::current_key(doc)).filter(|_| m.result.is_some()))
         .and_then(|k| {
             let morpher = match &k.settings.morpher {
-                MorpherChoice::Classical => serde_json::to_value(k.settings.classical).ok()?,
-                MorpherChoice::Diffusion(d) => serde_json::to_value(d).ok()?,
+                MorpherChoice::Classical => MorpherSpec::Classical(k.settings.classical),
+                MorpherChoice::Diffusion(d) => MorpherSpec::Diffusion(d.clone()),
                 // `srif run` does not import; an imported morph has no run key.
                 MorpherChoice::Import(_) => return None,
             };
-            Some((k.settings.frames, morpher, k.settings.multiview))
+            Some(MorphViews { frames: k.settings.frames, morpher, multiview: k.settings.multiview })
         });
     let splats = doc
         .slot::<SplatsStage>()
         .and_then(|sp| sp.current_result_key(SplatsStage::current_key(doc)).filter(|_| sp.result.is_some()))
-        .map(|k| k.settings);
+        .zip(morph.as_ref())
+        .map(|(k, m)| FitSplats {
+            fit: k.settings,
+            extract: Default::default(),
+            frames: m.frames,
+            device: Default::default(),
+        });
     Some(Box::new(move |ctx| {
         use crate::pipeline::run_folder::write_stage_record;
-        use crate::pipeline::stages::{morph::morph_key, splats::splats_key, views::views_key};
         let (Some(src), Some(tgt)) = (ctx.source, ctx.target) else { return Ok(None) };
-        let read = |p: &Path| std::fs::read(p).map_err(|e| format!("{}: {e}", p.display()));
-        let (src_bytes, tgt_bytes) = (read(&src.path)?, read(&tgt.path)?);
+        let inputs = RunInputs::read(&src.path, &tgt.path, alignment, weld, ctx.dir)?;
         // The bytes keyed must be the ones the stages were made from.
-        if sha256_hex(&src_bytes) != src.sha256 || sha256_hex(&tgt_bytes) != tgt.sha256 {
+        if sha256_hex(&inputs.source_bytes) != src.sha256 || sha256_hex(&inputs.target_bytes) != tgt.sha256 {
             return Ok(None);
         }
-        let write = |stage: &str, key: &str| {
-            let dir = ctx.dir.join(stage);
+        // Each stage keyed after the one before it, as the runner does; a folder that is not
+        // there is not keyed.
+        let mut key = String::new();
+        let chain: [Option<&dyn FolderStage>; 3] =
+            [Some(&views), morph.as_ref().map(|m| m as _), splats.as_ref().map(|s| s as _)];
+        for stage in chain.into_iter().map_while(|s| s) {
+            key = stage.key(&inputs, &key)?;
+            let dir = inputs.folder(&stage.info());
             if dir.is_dir() {
-                write_stage_record(&dir, key, 0.0).map_err(|e| format!("{}: {e}", dir.display()))
-            } else {
-                Ok(())
+                write_stage_record(&dir, &key, 0.0).map_err(|e| format!("{}: {e}", dir.display()))?;
             }
-        };
-        let vk = views_key(&src_bytes, &tgt_bytes, &views.alignment, weld, &views.settings);
-        write("views", &vk)?;
-        let Some((frames, morpher, multiview)) = morph else { return Ok(None) };
-        let mk = morph_key(&vk, frames, &morpher, &multiview);
-        write("morph", &mk)?;
-        if let Some(settings) = splats {
-            write("splats", &splats_key(&mk, &settings, &ExtractSettings::default()))?;
         }
         Ok(None)
     }))

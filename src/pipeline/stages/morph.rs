@@ -71,8 +71,8 @@ pub struct MorphViews {
 }
 
 /// The morph's key: the views' key, the frame count, what the morpher runs with (its
-/// `settings()`) and the reconciliation (the app's session save keys its morph with it too).
-pub(crate) fn morph_key(
+/// `settings()`) and the reconciliation.
+fn morph_key(
     views_key: &str,
     frames: usize,
     morpher_settings: &serde_json::Value,

@@ -27,7 +27,7 @@ pub struct FlowAndRefine {
 
 /// The flow's key: the splats' key, the flow's and the refinement's settings, the user's
 /// landmark files' bytes, the warp-landmark settings and the lift's when it is on.
-pub(crate) fn register_key(
+fn register_key(
     splats_key: &str,
     flow: &FlowSettings,
     refine: &RefineSettings,

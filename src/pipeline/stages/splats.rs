@@ -21,9 +21,8 @@ pub struct FitSplats {
     pub device: DeviceChoice,
 }
 
-/// The splats' key: the morph's key, the fit's and the extraction's settings (the app's
-/// session save keys its splats with it too).
-pub(crate) fn splats_key(morph_key: &str, splats: &SplatSettings, extract: &ExtractSettings) -> String {
+/// The splats' key: the morph's key, the fit's and the extraction's settings.
+fn splats_key(morph_key: &str, splats: &SplatSettings, extract: &ExtractSettings) -> String {
     key_of(&[b"splats", morph_key.as_bytes(), &json_bytes(splats), &json_bytes(extract)])
 }
 

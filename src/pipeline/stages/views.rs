@@ -12,15 +12,8 @@ pub struct RenderViews {
     pub settings: ViewsSettings,
 }
 
-/// The views' key: both input files' bytes, the target's alignment, welding and the settings
-/// (the app's session save keys its views with it too).
-pub(crate) fn views_key(
-    source: &[u8],
-    target: &[u8],
-    alignment: &Alignment,
-    weld: bool,
-    views: &ViewsSettings,
-) -> String {
+/// The views' key: both input files' bytes, the target's alignment, welding and the settings.
+fn views_key(source: &[u8], target: &[u8], alignment: &Alignment, weld: bool, views: &ViewsSettings) -> String {
     key_of(&[b"views", source, target, &json_bytes(alignment), &[u8::from(weld)], &json_bytes(views)])
 }
 
