@@ -37,6 +37,10 @@ pub struct BenchArgs {
     pub splat_seed: u64,
     #[command(flatten)]
     pub splat_behaviour: super::splats::SplatBehaviourArgs,
+    /// With --with-splats: extract each fit's clouds again with each of these smoothing
+    /// neighbourhoods (the extraction's `smooth_neighbours`; 0: off) and score them too.
+    #[arg(long, value_delimiter = ',', value_name = "K,K,...")]
+    pub extract_smooth: Vec<usize>,
     /// With --morph-fidelity: only the pairs whose names contain this (ellipsoids, translated,
     /// rotated, wuson).
     #[arg(long, value_name = "NAME")]
@@ -95,6 +99,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
         perfect_only,
         splat_seed,
         splat_behaviour,
+        extract_smooth,
         pair,
         json,
         compare,
@@ -111,6 +116,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
             perfect_only,
             seed: splat_seed,
             behaviour: splat_behaviour,
+            extract_smooth,
         });
         return super::fidelity::run(quick, splats.as_ref(), pair.as_deref(), json.as_deref());
     }

@@ -56,6 +56,8 @@ pub struct SplatRuns {
     pub perfect_only: bool,
     pub seed: u64,
     pub behaviour: super::splats::SplatBehaviourArgs,
+    /// Smoothing neighbourhoods to extract each fit's clouds again with (no refit).
+    pub extract_smooth: Vec<usize>,
 }
 
 fn clouds(
@@ -113,6 +115,29 @@ fn clouds(
         );
     }
     let per_frame = |values: &[f32]| values.iter().map(|v| format!("{v:.3}")).collect::<Vec<_>>().join(" ");
+    for &k in &runs.extract_smooth {
+        let extract = ExtractSettings { smooth_neighbours: k, ..Default::default() };
+        let again = srif_studio::pipeline::splats::extract_clouds(
+            &result.model,
+            morph,
+            settings.size,
+            source.positions.len(),
+            &extract,
+        );
+        let scored: Vec<CloudFidelity> = again
+            .iter()
+            .enumerate()
+            .map(|(j, c)| cloud_fidelity(&c.points, &pair.at(renders.alphas[j])))
+            .collect::<Result<_, _>>()?;
+        let line = |f: &dyn Fn(&CloudFidelity) -> f32| {
+            scored.iter().map(|c| format!("{:.4}", f(c))).collect::<Vec<_>>().join(" ")
+        };
+        println!(
+            "    re-extracted, smoothing over {k} neighbours: cloud->surface {}; surface->cloud {}",
+            line(&|c| c.to_surface),
+            line(&|c| c.from_surface)
+        );
+    }
     let r = &result.report;
     println!(
         "    per frame: PSNR mean {} dB; mask IoU, worst view {} (the morph's consistency {})",

@@ -25,6 +25,15 @@ pub struct ExtractSettings {
     pub voxel: f32,
     pub outlier_neighbours: usize,
     pub outlier_sigmas: f32,
+    /// Move each sampled point onto the plane fitted to its this many nearest inliers (a
+    /// moving-least-squares step; 0: off). Left out of the settings' record when off, so
+    /// keys made before it stay current.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub smooth_neighbours: usize,
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 impl Default for ExtractSettings {
@@ -36,6 +45,7 @@ impl Default for ExtractSettings {
             voxel: 0.0,
             outlier_neighbours: 10,
             outlier_sigmas: 2.0,
+            smooth_neighbours: 0,
         }
     }
 }
@@ -156,7 +166,86 @@ pub(crate) fn extract_cloud(
         .map(|i| voxels[i])
         .collect();
     counts.inliers = inliers.len();
-    let points: Vec<Vec3> = farthest_point_sampling(&inliers, count, 0).into_iter().map(|i| inliers[i]).collect();
+    let mut points: Vec<Vec3> = farthest_point_sampling(&inliers, count, 0).into_iter().map(|i| inliers[i]).collect();
     counts.sampled = points.len();
+    if settings.smooth_neighbours >= 3 {
+        points = project_to_local_planes(&points, &inliers, settings.smooth_neighbours);
+    }
     ExtractedCloud { points, counts }
+}
+
+/// Each point moved along the normal of the plane that best fits its `k` nearest points of
+/// `support` onto that plane: what the unprojected depths scatter across the surface goes, the
+/// points' spacing along it stays (farthest point sampling picked them for that).
+fn project_to_local_planes(points: &[Vec3], support: &[Vec3], k: usize) -> Vec<Vec3> {
+    let Some(index) = crate::geometry::spatial::PointIndex::new(support) else { return points.to_vec() };
+    points
+        .par_iter()
+        .map(|&p| {
+            let near: Vec<Vec3> = index.nearest_k(p, k).into_iter().map(|i| support[i]).collect();
+            if near.len() < 3 {
+                return p;
+            }
+            let centre = near.iter().copied().sum::<Vec3>() / near.len() as f32;
+            let mut cov = glam::Mat3::ZERO;
+            for q in &near {
+                let d = *q - centre;
+                cov += glam::Mat3::from_cols(d * d.x, d * d.y, d * d.z);
+            }
+            match smallest_eigenvector(cov) {
+                Some(normal) => p - normal * normal.dot(p - centre),
+                None => p,
+            }
+        })
+        .collect()
+}
+
+/// The unit eigenvector of a symmetric 3x3 matrix's smallest eigenvalue, by inverse iteration
+/// (None for a degenerate neighbourhood: all points on a line or one point).
+fn smallest_eigenvector(m: glam::Mat3) -> Option<Vec3> {
+    let trace = m.x_axis.x + m.y_axis.y + m.z_axis.z;
+    if !(trace > 0.0) {
+        return None;
+    }
+    // A small shift keeps the inverse finite when the neighbourhood is exactly planar.
+    let inverse = (m + glam::Mat3::from_diagonal(Vec3::splat(1e-6 * trace))).inverse();
+    if !inverse.is_finite() {
+        return None;
+    }
+    let mut v = Vec3::new(0.577, 0.577, 0.577);
+    for _ in 0..12 {
+        v = (inverse * v).try_normalize()?;
+    }
+    Some(v)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn points_scattered_across_a_plane_are_moved_onto_it_and_not_along_it() {
+        // A grid on z = 0 with depth noise, and the points to project lifted off it.
+        let mut state = 7u32;
+        let mut noise = || {
+            state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            (state >> 8) as f32 / (1u32 << 24) as f32 - 0.5
+        };
+        let support: Vec<Vec3> =
+            (0..400).map(|i| Vec3::new((i % 20) as f32 * 0.01, (i / 20) as f32 * 0.01, 0.002 * noise())).collect();
+        let points = [Vec3::new(0.1, 0.1, 0.004), Vec3::new(0.05, 0.12, -0.003)];
+        let moved = project_to_local_planes(&points, &support, 24);
+        for (p, q) in points.iter().zip(&moved) {
+            assert!(q.z.abs() < 0.001, "{q} still off the plane");
+            assert!((p.truncate() - q.truncate()).length() < 0.001, "{p} -> {q} moved along the plane");
+        }
+    }
+
+    #[test]
+    fn the_normal_of_a_flat_neighbourhood_is_found_and_an_empty_one_has_none() {
+        let flat = glam::Mat3::from_diagonal(Vec3::new(2.0, 1.0, 0.0));
+        let n = smallest_eigenvector(flat).expect("a plane has a normal");
+        assert!(n.z.abs() > 0.999, "{n}");
+        assert!(smallest_eigenvector(glam::Mat3::ZERO).is_none());
+    }
 }

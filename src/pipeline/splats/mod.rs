@@ -295,6 +295,20 @@ pub fn run_splats_on(
     Ok(result)
 }
 
+/// The surface clouds of a fitted model extracted again with other settings, without a refit:
+/// one per frame of `morph` (the morph it was fitted to, at the fit's `size`), each resampled to
+/// `count` points.
+pub fn extract_clouds(
+    model: &SplatModel,
+    morph: &MorphResult,
+    size: u32,
+    count: usize,
+    extract: &ExtractSettings,
+) -> Vec<extract::ExtractedCloud> {
+    let targets = FitTargets::new(morph, size);
+    (0..targets.frames()).map(|f| extract_cloud(model, &targets, f, count, extract)).collect()
+}
+
 /// The hull grid for the consistency figures at a fit of `size`²: a cell a little finer than a
 /// pixel at the origin (the views' 30° field of view at radius 3.5), so the projected hull has
 /// no holes and the end frames (renders of one shape) score about 0.99.
