@@ -204,7 +204,7 @@ fn project_to_local_planes(points: &[Vec3], support: &[Vec3], k: usize) -> Vec<V
 /// (None for a degenerate neighbourhood: all points on a line or one point).
 fn smallest_eigenvector(m: glam::Mat3) -> Option<Vec3> {
     let trace = m.x_axis.x + m.y_axis.y + m.z_axis.z;
-    if !(trace > 0.0) {
+    if trace.is_nan() || trace <= 0.0 {
         return None;
     }
     // A small shift keeps the inverse finite when the neighbourhood is exactly planar.
