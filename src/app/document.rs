@@ -151,10 +151,10 @@ pub enum Command {
 }
 
 /// Source-to-target and target-to-source vertex maps, shared with the worker that made them.
-pub type TransferMaps = (Vec<usize>, Vec<usize>);
+pub(crate) type TransferMaps = (Vec<usize>, Vec<usize>);
 
 /// One row of the pipeline panel: stage name, its label, status, its running job, a detail.
-pub type StageRow = (&'static str, &'static str, StageStatus, Option<JobId>, Option<String>);
+pub(crate) type StageRow = (&'static str, &'static str, StageStatus, Option<JobId>, Option<String>);
 
 /// The app's document.
 pub struct Document {

@@ -9,7 +9,7 @@ use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 use std::sync::mpsc::{Receiver, Sender, channel};
 
 /// A job's number, unique for the runner's lifetime.
-pub type JobId = u64;
+pub(crate) type JobId = u64;
 
 /// What a worker sees of its job: the cancel flag and where to report progress.
 #[derive(Clone, Default)]
@@ -47,7 +47,7 @@ pub struct JobEnd {
 }
 
 /// What a worker returns: applied to the document `T` on the UI thread.
-pub type Completion<T> = Box<dyn FnOnce(&mut T, &JobEnd) + Send>;
+pub(crate) type Completion<T> = Box<dyn FnOnce(&mut T, &JobEnd) + Send>;
 
 /// A job's completion from a plain closure.
 pub fn completion<T, F: FnOnce(&mut T, &JobEnd) + Send + 'static>(f: F) -> Completion<T> {

@@ -15,7 +15,7 @@ use crate::pipeline::flow::FlowSettings;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
-pub const SESSION_FORMAT: &str = "srif-session/1";
+pub(crate) const SESSION_FORMAT: &str = "srif-session/1";
 pub const SESSION_FILE: &str = "session.json";
 
 /// An input as it was when the session was saved.

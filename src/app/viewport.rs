@@ -14,7 +14,7 @@ pub use super::view::{BACKGROUND, Layout, SOURCE_TINT, Surface, TARGET_TINT, Vie
 /// Everything that decides what the viewport shows: when it is unchanged, the last frame
 /// is shown again instead of re-rendering (software rasterising is not free).
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct SceneKey {
+pub(crate) struct SceneKey {
     pub camera: OrbitCamera,
     pub target_from_model: Mat4,
     pub settings: ViewSettings,
@@ -38,7 +38,7 @@ struct Pane {
 }
 
 /// GPU state of the viewport.
-pub struct Viewport {
+pub(crate) struct Viewport {
     pub gpu: GpuContext,
     renderer: MeshRenderer,
     egui_renderer: Arc<RwLock<egui_wgpu::Renderer>>,

@@ -206,7 +206,7 @@ pub fn score_map(
 /// Read a method's maps for a pair from `dir/<pair>/s2t.txt` (required), `t2s.txt` and
 /// `time.txt` (optional), as bench/peers/run_peers.py writes them.
 /// A method's s2t map, its t2s map if it wrote one, and its seconds if it recorded them.
-pub type MethodMaps = (Vec<usize>, Option<Vec<usize>>, Option<f64>);
+pub(crate) type MethodMaps = (Vec<usize>, Option<Vec<usize>>, Option<f64>);
 
 pub fn read_method_maps(dir: &Path, data: &PairData) -> Result<MethodMaps, EvalError> {
     let pair_dir = dir.join(data.spec.name());
@@ -248,7 +248,7 @@ fn fmt_opt(v: Option<f64>, digits: usize) -> String {
 }
 
 /// Per-method means over the pairs it was scored on.
-pub struct MethodSummary {
+pub(crate) struct MethodSummary {
     pub method: String,
     pub pairs: usize,
     pub seconds: Option<f64>,

@@ -36,7 +36,7 @@ pub fn farthest_point_sampling(points: &[Vec3], k: usize, start: usize) -> Vec<u
 /// Soft landmarks from end points of source vertices: `count` of the given `(vertex, end)`
 /// pairs spread over the source by farthest point sampling (among the given vertices, from the
 /// first), each vertex paired with the target vertex nearest its end. Empty without a target.
-pub fn spread_snapped_pairs(
+pub(crate) fn spread_snapped_pairs(
     source: &[Vec3],
     ends: &[(usize, Vec3)],
     target: &[Vec3],

@@ -313,7 +313,7 @@ impl Default for RegisterOptions {
 }
 
 /// The format of a registration folder's `report.json`.
-pub const REGISTER_FORMAT: &str = "srif-register/1";
+pub(crate) const REGISTER_FORMAT: &str = "srif-register/1";
 
 /// A registration folder's `report.json` (`srif register`, `srif run`'s `register/`, an app
 /// session's root): what the per-vertex files are and how to take them back to the inputs'

@@ -14,13 +14,13 @@ use std::sync::atomic::{AtomicBool, Ordering};
 /// Cameras on the Fibonacci sphere.
 pub const FIBONACCI_VIEWS: usize = 32;
 /// Distance of every camera from the origin (the normalised shape sits in the unit sphere).
-pub const CAMERA_RADIUS: f32 = 3.5;
+pub(crate) const CAMERA_RADIUS: f32 = 3.5;
 /// Vertical field of view.
-pub const FOV_Y_DEG: f32 = 30.0;
+pub(crate) const FOV_Y_DEG: f32 = 30.0;
 /// The 16 of 32 views the reference pipeline keeps.
 pub const SRIF_SUBSET_16: [usize; 16] = [0, 5, 6, 7, 8, 9, 12, 15, 16, 18, 19, 21, 22, 28, 29, 30];
 /// Largest image side accepted.
-pub const MAX_SIZE: u32 = 2048;
+pub(crate) const MAX_SIZE: u32 = 2048;
 /// Depth PNGs store round(depth * DEPTH_SCALE) as 16-bit; 0 means no surface.
 pub const DEPTH_SCALE: f32 = 10_000.0;
 

@@ -400,7 +400,7 @@ pub struct MeshRenderer {
     points_blended: wgpu::RenderPipeline,
 }
 
-pub const DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;
+pub(crate) const DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;
 
 impl MeshRenderer {
     /// `color_format`: Rgba8UnormSrgb to show in egui, Rgba8Unorm for exact colour codes.
@@ -770,7 +770,7 @@ fn uniform_bind_group(
 /// Renders depth maps: per pixel, the distance along the camera's viewing axis of the nearest
 /// surface (0 where nothing was hit). One sample per pixel: averaging depths across a
 /// silhouette would invent points between foreground and background.
-pub struct DepthRenderer {
+pub(crate) struct DepthRenderer {
     bind_group_layout: wgpu::BindGroupLayout,
     pipeline: wgpu::RenderPipeline,
     /// R32Float, or RGBA8 holding the depth as 32-bit fixed point where floats cannot be rendered.
@@ -778,7 +778,7 @@ pub struct DepthRenderer {
 }
 
 /// Depths packed into RGBA8 cover 0..DEPTH_PACK_RANGE (the cameras sit at 3.5; far is 20).
-pub const DEPTH_PACK_RANGE: f32 = 32.0;
+pub(crate) const DEPTH_PACK_RANGE: f32 = 32.0;
 
 impl DepthRenderer {
     pub fn new(ctx: &GpuContext) -> DepthRenderer {

@@ -22,7 +22,7 @@ pub struct LayerWeights {
 
 /// Architecture and fixed settings saved next to the weights.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct FlowConfig {
+pub(crate) struct FlowConfig {
     pub hidden: usize,
     /// Number of ConcatSquash layers (3 -> H -> ... -> 3).
     pub layers: usize,

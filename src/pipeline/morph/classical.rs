@@ -46,7 +46,7 @@ impl Default for ClassicalMorpher {
 }
 
 /// Both directions' flows of one view pair, made consistent, and where each was not.
-pub struct PairFlows {
+pub(crate) struct PairFlows {
     pub ab: FlowField,
     pub ba: FlowField,
     pub bad_ab: Vec<bool>,
@@ -171,7 +171,7 @@ fn splat_blend_at(
 /// carried outward past the silhouette (each outside pixel takes the colour of an interior pixel
 /// it is reached from by breadth-first growth), so a sample that lands just outside the shape
 /// still has the shape's colour rather than the background's.
-pub struct ShapePlanes {
+pub(crate) struct ShapePlanes {
     pub width: usize,
     pub height: usize,
     pub sdf: Vec<f32>,

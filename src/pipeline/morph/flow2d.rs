@@ -30,7 +30,7 @@ impl FlowField {
 
 /// Feature planes of one image, all of one size.
 #[derive(Clone, Debug)]
-pub struct Features {
+pub(crate) struct Features {
     pub width: usize,
     pub height: usize,
     /// Each plane row-major, with the weight its data term gets.

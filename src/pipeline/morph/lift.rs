@@ -216,7 +216,7 @@ pub fn lift_matches(
 }
 
 /// What a views result gives a source.
-pub struct ViewsLift {
+pub(crate) struct ViewsLift {
     /// Every source vertex's match, or None.
     pub matches: Vec<Option<LiftedMatch>>,
     /// The landmarks taken from them ([`lifted_landmarks`]).
@@ -225,7 +225,7 @@ pub struct ViewsLift {
 
 /// Every source vertex's match from a views result, and `count` of them as landmarks; None when
 /// cancelled. `source` in the views' frame, `target` the aligned target as rendered.
-pub fn lift_from_views(
+pub(crate) fn lift_from_views(
     views: &ViewsResult,
     source: &[Vec3],
     target: &[Vec3],
@@ -258,7 +258,7 @@ pub fn lifted_landmarks(
 /// A dense map from the matches alone: a matched vertex goes to the target vertex nearest its
 /// match, an unmatched one to where its nearest matched neighbour (on the source) goes. None
 /// when nothing matched.
-pub fn lifted_map(matches: &[Option<LiftedMatch>], source: &[Vec3], target: &[Vec3]) -> Option<Vec<usize>> {
+pub(crate) fn lifted_map(matches: &[Option<LiftedMatch>], source: &[Vec3], target: &[Vec3]) -> Option<Vec<usize>> {
     let target_index = PointIndex::new(target)?;
     let ends = matched_ends(matches, source);
     let matched_points: Vec<Vec3> = ends.iter().map(|&(i, _)| source[i]).collect();

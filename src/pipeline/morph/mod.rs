@@ -20,7 +20,7 @@ use crate::pipeline::views::{ViewCamera, ViewsResult};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 
-pub const MORPH_FORMAT: &str = "srif-morph/1";
+pub(crate) const MORPH_FORMAT: &str = "srif-morph/1";
 
 /// Why a morph could not be made, read or written.
 #[derive(Debug, thiserror::Error)]
@@ -183,7 +183,7 @@ fn png_write(
 
 /// A morph folder's `morph.json`.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct MorphFile {
+pub(crate) struct MorphFile {
     pub format: String,
     pub frames: usize,
     /// Camera indices of the views, in the morph's order.

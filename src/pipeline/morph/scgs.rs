@@ -12,8 +12,8 @@ use crate::geometry::io::atomic_write;
 use std::path::Path;
 
 /// The reference's near and far planes.
-pub const NEAR: f64 = 0.00837;
-pub const FAR: f64 = 50.0;
+pub(crate) const NEAR: f64 = 0.00837;
+pub(crate) const FAR: f64 = 50.0;
 
 fn write_json(path: &Path, value: &serde_json::Value) -> Result<(), MorphError> {
     let text = serde_json::to_string_pretty(value).map_err(|e| MorphError::Invalid(e.to_string()))?;

@@ -13,8 +13,8 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::path::{Path, PathBuf};
 
-pub const STAGE_FORMAT: &str = "srif-stage/1";
-pub const STAGE_FILE: &str = "stage.json";
+pub(crate) const STAGE_FORMAT: &str = "srif-stage/1";
+pub(crate) const STAGE_FILE: &str = "stage.json";
 
 pub mod runner;
 
@@ -46,7 +46,7 @@ pub(crate) fn write_stage_record(dir: &Path, key: &str, seconds: f64) -> std::io
 }
 
 /// The format of a run folder's `report.json`.
-pub const RUN_FORMAT: &str = "srif-run/1";
+pub(crate) const RUN_FORMAT: &str = "srif-run/1";
 /// A run folder's report file.
 pub const RUN_REPORT: &str = "report.json";
 

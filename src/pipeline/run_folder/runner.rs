@@ -76,7 +76,7 @@ pub enum RunEvent<'a> {
 
 /// What happened to one stage (the run report's `stages`).
 #[derive(Clone, Debug, Serialize)]
-pub struct StageOutcome {
+pub(crate) struct StageOutcome {
     pub stage: &'static str,
     pub folder: PathBuf,
     /// "ran", or "skipped" (up to date).

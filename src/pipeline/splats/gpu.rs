@@ -150,7 +150,7 @@ impl GpuRasteriser {
 
     /// Whether `ctx`'s limits let the compute passes run: seven storage buffers a stage and
     /// 16 x 16 workgroups (a device made for drawing, as eframe's on OpenGL, may allow none).
-    pub fn can_run_on(ctx: &GpuContext) -> Result<(), String> {
+    pub(crate) fn can_run_on(ctx: &GpuContext) -> Result<(), String> {
         let l = ctx.device.limits();
         if l.max_storage_buffers_per_shader_stage < 7
             || l.max_compute_invocations_per_workgroup < 256

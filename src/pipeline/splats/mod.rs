@@ -29,7 +29,7 @@ use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 use train::{FitTargets, SplatProgress, SplatSettings, init_model};
 
-pub const SPLATS_FORMAT: &str = "srif-splats/1";
+pub(crate) const SPLATS_FORMAT: &str = "srif-splats/1";
 
 #[derive(Debug, thiserror::Error)]
 pub enum SplatError {

@@ -8,7 +8,7 @@ use glam::{Mat3, Vec3};
 use rayon::prelude::*;
 
 /// The SH degree-0 constant: colour = 0.5 + C0 · f_dc (the 3DGS PLY convention).
-pub const SH_C0: f32 = 0.282_094_8;
+pub(crate) const SH_C0: f32 = 0.282_094_8;
 
 pub(crate) fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())

@@ -10,7 +10,7 @@ use crate::pipeline::views::ViewCamera;
 use glam::{Mat3, Vec3};
 use rayon::prelude::*;
 
-pub const TILE: u32 = 16;
+pub(crate) const TILE: u32 = 16;
 /// Composited alpha never exceeds this, so the backward pass can divide by 1 - alpha.
 const ALPHA_MAX: f32 = 0.99;
 /// Stop compositing a pixel when its transmittance falls below this.
@@ -304,7 +304,7 @@ fn bin(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -> (Vec<
 /// One Gaussian as a compositing pass on another device reads it, twelve 32-bit words: centre
 /// (x, y), conic (a, b, c), opacity, the power below which it is skipped, camera depth, colour
 /// (r, g, b) and its index among the splats (as bits).
-pub type CompositeEntry = [u32; 12];
+pub(crate) type CompositeEntry = [u32; 12];
 
 /// What compositing needs, every tile's Gaussians nearest first: tile t's entries are
 /// `entries[tile_start[t]..tile_start[t + 1]]`, tiles row-major, `tiles_x` to a row.
@@ -517,7 +517,7 @@ pub fn backward(
 
 /// The image-space gradient of one tile entry as another device returns it: centre (x, y), conic
 /// (a, b, c), opacity, colour (r, g, b), in [`CompositeInputs::entries`]' order.
-pub type EntryGrad = [f32; 9];
+pub(crate) type EntryGrad = [f32; 9];
 
 /// The backward pass's last part, from every tile entry's image-space gradient (what the
 /// per-pixel walk of [`backward`] sums per entry) to each Gaussian's parameters: the entries of

@@ -10,7 +10,7 @@ use burn::tensor::ops::{ConvOptions, InterpolateMode, InterpolateOptions};
 
 /// A torch `nn.Linear`: the file's [out, in] weight, kept transposed for `x · W`.
 #[derive(Clone, Debug)]
-pub struct Linear {
+pub(crate) struct Linear {
     pub weight: Tensor<2>,
     pub bias: Option<Tensor<1>>,
 }
@@ -29,7 +29,7 @@ impl Linear {
 
 /// A torch `nn.Conv2d` with square kernel, stride and padding.
 #[derive(Clone, Debug)]
-pub struct Conv2d {
+pub(crate) struct Conv2d {
     pub weight: Tensor<4>,
     pub bias: Tensor<1>,
     stride: usize,
@@ -62,7 +62,7 @@ impl Conv2d {
 
 /// torch's `nn.GroupNorm` over [N, C, H, W] (biased variance, as torch).
 #[derive(Clone, Debug)]
-pub struct GroupNorm {
+pub(crate) struct GroupNorm {
     pub weight: Tensor<1>,
     pub bias: Tensor<1>,
     groups: usize,
@@ -97,7 +97,7 @@ impl GroupNorm {
 
 /// torch's `nn.LayerNorm` over the last axis.
 #[derive(Clone, Debug)]
-pub struct LayerNorm {
+pub(crate) struct LayerNorm {
     pub weight: Tensor<1>,
     pub bias: Tensor<1>,
     eps: f64,

@@ -11,8 +11,8 @@ use serde_json::{Value, json};
 use std::path::{Path, PathBuf};
 use tokenizers::Tokenizer;
 
-pub const START_TOKEN: &str = "<|startoftext|>";
-pub const END_TOKEN: &str = "<|endoftext|>";
+pub(crate) const START_TOKEN: &str = "<|startoftext|>";
+pub(crate) const END_TOKEN: &str = "<|endoftext|>";
 
 pub struct ClipTokenizer {
     tokenizer: Tokenizer,

@@ -16,7 +16,7 @@ use std::path::{Path, PathBuf};
 const WEIGHT_FILES: [&str; 2] = ["diffusion_pytorch_model.safetensors", "model.safetensors"];
 
 /// A component's `config.json` as JSON, with readers that name the file and the field on error.
-pub struct ComponentConfig {
+pub(crate) struct ComponentConfig {
     pub path: PathBuf,
     pub json: serde_json::Value,
 }
@@ -131,7 +131,7 @@ struct Entry {
 }
 
 /// A tensor as written: name, shape, row-major values.
-pub type NamedTensor = (String, Vec<usize>, Vec<f32>);
+pub(crate) type NamedTensor = (String, Vec<usize>, Vec<f32>);
 
 /// The tensors of one safetensors file, taken by name.
 pub struct Weights {
