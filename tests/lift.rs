@@ -9,7 +9,9 @@ use srif_studio::geometry::spatial::PointIndex;
 use srif_studio::pipeline::flow::FlowSettings;
 use srif_studio::pipeline::inputs::load_shape;
 use srif_studio::pipeline::morph::flow2d::FlowParams;
-use srif_studio::pipeline::morph::lift::{LiftSettings, lift_matches, lifted_landmarks, view_flows};
+use srif_studio::pipeline::morph::lift::{
+    LiftSettings, keep_cycle_consistent, lift_matches, lifted_landmarks, view_flows,
+};
 use srif_studio::pipeline::register::{RegisterOptions, register};
 use srif_studio::pipeline::views::{ViewsSettings, render_and_write_views, render_views};
 use std::path::{Path, PathBuf};
@@ -54,6 +56,31 @@ fn the_views_flows_lift_to_the_true_match_where_nearest_points_do_not() {
     for m in matches.iter().flatten() {
         assert!(m.views_agreeing >= 3 && m.views_agreeing <= m.views_seeing && m.spread <= 0.15);
     }
+
+    // The cycle check keeps a subset, at least as near the truth, and drops a match planted on
+    // the far side of the target (nothing there points back at its vertex).
+    let mut checked = matches.clone();
+    let planted = matched[matched.len() / 2];
+    let far = (0..tgt.positions.len())
+        .max_by(|&x, &y| {
+            let d = |j: usize| tgt.positions[j].distance(tgt.positions[planted]);
+            d(x).total_cmp(&d(y))
+        })
+        .expect("a target");
+    if let Some(m) = checked[planted].as_mut() {
+        m.target = tgt.positions[far];
+    }
+    let cycle = LiftSettings { cycle: 0.05, ..Default::default() };
+    keep_cycle_consistent(&mut checked, &views, &flows, &src.positions, &tgt.positions, &cycle);
+    assert!(checked[planted].is_none(), "the planted match survived the cycle check");
+    let kept: Vec<usize> = (0..checked.len()).filter(|&i| checked[i].is_some()).collect();
+    assert!(kept.iter().all(|&i| matches[i].is_some()) && !kept.is_empty() && kept.len() < matched.len());
+    let kept_error = mean_distance(
+        &kept.iter().filter_map(|&i| checked[i].map(|m| m.target)).collect::<Vec<_>>(),
+        &kept.iter().map(|&i| tgt.positions[i]).collect::<Vec<_>>(),
+    );
+    eprintln!("cycle check kept {} of {}: {kept_error:.4} from the truth", kept.len(), matched.len());
+    assert!(kept_error <= lift_error * 1.05, "kept {kept_error} against all {lift_error}");
 
     // Landmarks are spread over the matched vertices and snapped to target vertices.
     let landmarks = lifted_landmarks(&matches, &src.positions, &tgt.positions, 40);

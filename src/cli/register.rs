@@ -76,6 +76,10 @@ pub struct LiftArgs {
     /// pixels (plus a tenth of the flow's length).
     #[arg(long, value_name = "PX")]
     pub lift_round_trip: Option<f32>,
+    /// Keep a match only where the target vertex nearest it, lifted back the same way, lands
+    /// within this distance of home (a cycle-consistency check; 0, the default: off).
+    #[arg(long, value_name = "D")]
+    pub lift_cycle: Option<f32>,
 }
 
 impl LiftArgs {
@@ -86,6 +90,7 @@ impl LiftArgs {
             agreement: self.lift_agreement.unwrap_or(base.agreement),
             min_share: self.lift_min_share.unwrap_or(base.min_share),
             round_trip_px: self.lift_round_trip.unwrap_or(base.round_trip_px),
+            cycle: self.lift_cycle.unwrap_or(base.cycle),
             ..base
         }
     }

@@ -169,6 +169,8 @@ struct Lifted {
     landmarks: Vec<(usize, Vec3)>,
     map: Option<Vec<usize>>,
     matched: usize,
+    /// 1 for each source vertex with a match, 0 for one without.
+    matched_mask: Vec<usize>,
 }
 
 /// Lift the views folder's flows to matches of `source`'s vertices (views frame) on `target`
@@ -187,6 +189,7 @@ fn lift_views_folder(
     Ok(Lifted {
         map: lift::lifted_map(&lifted.matches, source, target),
         matched: lifted.matches.iter().filter(|m| m.is_some()).count(),
+        matched_mask: lifted.matches.iter().map(|m| usize::from(m.is_some())).collect(),
         landmarks: lifted.landmarks,
     })
 }
@@ -564,6 +567,13 @@ pub fn register(
     // The lifted matches' own map, so a benchmark can score what the views alone know.
     if let Some(map) = lifted.as_ref().and_then(|l| l.map.as_ref()) {
         write_map(&out.join("s2t_lift.txt"), &crate::geometry::map_in_file_order(map, src_order, tgt_order))?;
+    }
+    // Which of its lines are matches (1) and which were filled in from them (0).
+    if let Some(l) = lifted.as_ref().filter(|l| l.map.is_some()) {
+        write_map(
+            &out.join("s2t_lift_matched.txt"),
+            &crate::geometry::map_in_file_order(&l.matched_mask, src_order, None),
+        )?;
     }
     for (t, pts) in times.iter().zip(&trajectory) {
         let m = Mesh { uvs: None, texture: None, ..in_file_order(format!("s{t:.3}"), pts) };

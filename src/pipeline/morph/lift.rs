@@ -35,11 +35,20 @@ pub struct LiftSettings {
     /// home by at most this many pixels (plus a tenth of the flow's length); 0: the morph's own
     /// one-pixel check instead.
     pub round_trip_px: f32,
+    /// Keep a match only when the target vertex nearest it, lifted back to the source the same
+    /// way, lands within this distance of the source vertex (a cycle-consistency check; 0: off).
+    /// Left out of the settings' record when off, so keys made before it stay current.
+    #[serde(skip_serializing_if = "is_off")]
+    pub cycle: f32,
+}
+
+fn is_off(v: &f32) -> bool {
+    *v == 0.0
 }
 
 impl Default for LiftSettings {
     fn default() -> Self {
-        LiftSettings { min_views: 3, agreement: 0.15, min_share: 0.5, visibility: 0.02, round_trip_px: 3.0 }
+        LiftSettings { min_views: 3, agreement: 0.15, min_share: 0.5, visibility: 0.02, round_trip_px: 3.0, cycle: 0.0 }
     }
 }
 
@@ -79,6 +88,16 @@ impl crate::pipeline::settings::Describe for LiftSettings {
             },
             Setting {
                 info: SettingInfo::real(
+                    "cycle",
+                    "Distance the match lifted back may land from home (0: off)",
+                    0.0,
+                    2.0,
+                ),
+                get: |s| s.cycle as f64,
+                set: |s, v| s.cycle = v as f32,
+            },
+            Setting {
+                info: SettingInfo::real(
                     "round trip",
                     "Pixels the flow back may miss home by (0: the morph's check)",
                     0.0,
@@ -96,8 +115,21 @@ impl crate::pipeline::settings::Describe for LiftSettings {
 pub struct ViewFlow {
     pub flow: FlowField,
     pub inconsistent: Vec<bool>,
-    /// The target's flow back to the source.
+    /// The target's flow back to the source, and where its check failed.
     pub back: FlowField,
+    pub inconsistent_back: Vec<bool>,
+}
+
+impl ViewFlow {
+    /// The same view's flows with the shapes' roles exchanged (target -> source).
+    fn reversed(&self) -> ViewFlow {
+        ViewFlow {
+            flow: self.back.clone(),
+            inconsistent: self.inconsistent_back.clone(),
+            back: self.flow.clone(),
+            inconsistent_back: self.inconsistent.clone(),
+        }
+    }
 }
 
 /// A source vertex's match: the target point its agreeing views give (their mean).
@@ -120,7 +152,12 @@ pub fn view_flows(views: &ViewsResult, params: &FlowParams, cancel: &AtomicBool)
         .into_par_iter()
         .map(|v| {
             let flows = pair_flows(&views.source.color[v], &views.target.color[v], params, cancel)?;
-            Some(ViewFlow { flow: flows.ab, inconsistent: flows.bad_ab, back: flows.ba })
+            Some(ViewFlow {
+                flow: flows.ab,
+                inconsistent: flows.bad_ab,
+                back: flows.ba,
+                inconsistent_back: flows.bad_ba,
+            })
         })
         .collect()
 }
@@ -234,9 +271,37 @@ pub(crate) fn lift_from_views(
     cancel: &AtomicBool,
 ) -> Option<ViewsLift> {
     let flows = view_flows(views, &FlowParams::default(), cancel)?;
-    let matches = lift_matches(views, &flows, source, settings);
+    let mut matches = lift_matches(views, &flows, source, settings);
+    if settings.cycle > 0.0 {
+        keep_cycle_consistent(&mut matches, views, &flows, source, target, settings);
+    }
     let landmarks = lifted_landmarks(&matches, source, target, count);
     Some(ViewsLift { matches, landmarks })
+}
+
+/// Drop every match whose nearest target vertex, lifted back through the same views with the
+/// shapes' roles exchanged, does not come home within `settings.cycle`: a wrong match seldom
+/// has a right one pointing back at it.
+pub fn keep_cycle_consistent(
+    matches: &mut [Option<LiftedMatch>],
+    views: &ViewsResult,
+    flows: &[ViewFlow],
+    source: &[Vec3],
+    target: &[Vec3],
+    settings: &LiftSettings,
+) {
+    let reversed_views = ViewsResult { source: views.target.clone(), target: views.source.clone(), ..views.clone() };
+    let reversed_flows: Vec<ViewFlow> = flows.iter().map(ViewFlow::reversed).collect();
+    let back = lift_matches(&reversed_views, &reversed_flows, target, settings);
+    let Some(index) = crate::geometry::spatial::PointIndex::new(target) else { return };
+    for (i, m) in matches.iter_mut().enumerate() {
+        let Some(found) = m else { continue };
+        let (j, _) = index.nearest(found.target);
+        let home = back.get(j).copied().flatten().map(|b| b.target);
+        if !home.zip(source.get(i)).is_some_and(|(h, &p)| h.distance(p) <= settings.cycle) {
+            *m = None;
+        }
+    }
 }
 
 /// The matched vertices, each with its match.
