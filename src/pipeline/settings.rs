@@ -45,6 +45,18 @@ pub struct Setting<S> {
     pub set: fn(&mut S, f64),
 }
 
+/// A [`Setting`] of a struct's field: `setting!(info, field)` for an `f64` field,
+/// `setting!(info, field as T)` for one of another numeric type `T`.
+macro_rules! setting {
+    ($info:expr, $field:ident) => {
+        Setting { info: $info, get: |s| s.$field, set: |s, v| s.$field = v }
+    };
+    ($info:expr, $field:ident as $ty:ty) => {
+        Setting { info: $info, get: |s| s.$field as f64, set: |s, v| s.$field = v as $ty }
+    };
+}
+pub(crate) use setting;
+
 /// A settings struct whose numeric settings are described.
 pub trait Describe: Sized + 'static {
     /// The described settings, in the order a panel shows them.

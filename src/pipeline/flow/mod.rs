@@ -118,106 +118,73 @@ impl Default for FlowSettings {
     }
 }
 
-use crate::pipeline::settings::{Describe, Setting, SettingInfo};
+use crate::pipeline::settings::{Describe, Setting, SettingInfo, setting};
 
 impl Describe for FlowSettings {
     const SETTINGS: &'static [Setting<Self>] = &[
-        Setting {
-            info: SettingInfo::count("steps", "Adam steps (the paper: 4000)", 1.0, 1e6),
-            get: |s| s.steps as f64,
-            set: |s, v| s.steps = v as usize,
-        },
-        Setting {
-            info: SettingInfo::count(
+        setting!(SettingInfo::count("steps", "Adam steps (the paper: 4000)", 1.0, 1e6), steps as usize),
+        setting!(
+            SettingInfo::count(
                 "training points",
                 "Source points the flow is trained on (farthest point sampling; each guidance cloud is sampled to as many)",
                 4.0,
-                1e6,
+                1e6
             ),
-            get: |s| s.points as f64,
-            set: |s, v| s.points = v as usize,
-        },
-        Setting {
-            info: SettingInfo::count(
-                "hidden width",
-                "Width of the ConcatSquash layers (the reference: 512)",
-                1.0,
-                4096.0,
-            ),
-            get: |s| s.hidden as f64,
-            set: |s, v| s.hidden = v as usize,
-        },
-        Setting {
-            info: SettingInfo::real("learning rate", "Adam's learning rate (the paper: 1e-3)", 1e-6, 1.0),
-            get: |s| s.learning_rate,
-            set: |s, v| s.learning_rate = v,
-        },
-        Setting {
-            info: SettingInfo::count("seed", "Initial weights and point sampling", 0.0, u32::MAX as f64),
-            get: |s| s.seed as f64,
-            set: |s, v| s.seed = v as u64,
-        },
-        Setting {
-            info: SettingInfo::count("layers", "ConcatSquash layers (4: 3 -> H -> H -> H -> 3)", 2.0, 16.0).advanced(),
-            get: |s| s.layers as f64,
-            set: |s, v| s.layers = v as usize,
-        },
-        Setting {
-            info: SettingInfo::real("regulariser weight", "Weight of the ARAP or edge-length energy", 0.0, 1e6)
+            points as usize
+        ),
+        setting!(
+            SettingInfo::count("hidden width", "Width of the ConcatSquash layers (the reference: 512)", 1.0, 4096.0),
+            hidden as usize
+        ),
+        setting!(
+            SettingInfo::real("learning rate", "Adam's learning rate (the paper: 1e-3)", 1e-6, 1.0),
+            learning_rate
+        ),
+        setting!(SettingInfo::count("seed", "Initial weights and point sampling", 0.0, u32::MAX as f64), seed as u64),
+        setting!(
+            SettingInfo::count("layers", "ConcatSquash layers (4: 3 -> H -> H -> H -> 3)", 2.0, 16.0).advanced(),
+            layers as usize
+        ),
+        setting!(
+            SettingInfo::real("regulariser weight", "Weight of the ARAP or edge-length energy", 0.0, 1e6).advanced(),
+            regulariser_weight as f32
+        ),
+        setting!(
+            SettingInfo::count("neighbours", "Neighbours per point of the regulariser", 1.0, 64.0).advanced(),
+            neighbours as usize
+        ),
+        setting!(
+            SettingInfo::real("end weight", "Chamfer weight at the source and target (intermediates: 1)", 0.0, 1e6)
                 .advanced(),
-            get: |s| s.regulariser_weight as f64,
-            set: |s, v| s.regulariser_weight = v as f32,
-        },
-        Setting {
-            info: SettingInfo::count("neighbours", "Neighbours per point of the regulariser", 1.0, 64.0).advanced(),
-            get: |s| s.neighbours as f64,
-            set: |s, v| s.neighbours = v as usize,
-        },
-        Setting {
-            info: SettingInfo::real(
-                "end weight",
-                "Chamfer weight at the source and target (intermediates: 1)",
-                0.0,
-                1e6,
-            )
-            .advanced(),
-            get: |s| s.end_weight as f64,
-            set: |s, v| s.end_weight = v as f32,
-        },
-        Setting {
-            info: SettingInfo::real("landmark weight", "Weight of the landmark pairs at the flow's end", 0.0, 1e6)
-                .advanced(),
-            get: |s| s.landmark_weight as f64,
-            set: |s, v| s.landmark_weight = v as f32,
-        },
-        Setting {
-            info: SettingInfo::real(
+            end_weight as f32
+        ),
+        setting!(
+            SettingInfo::real("landmark weight", "Weight of the landmark pairs at the flow's end", 0.0, 1e6).advanced(),
+            landmark_weight as f32
+        ),
+        setting!(
+            SettingInfo::real(
                 "track weight",
                 "Pull of each point to its track through the splat warp at the interior frames (0: off)",
                 0.0,
-                1e6,
+                1e6
             )
             .advanced(),
-            get: |s| s.track_weight as f64,
-            set: |s, v| s.track_weight = v as f32,
-        },
-        Setting {
-            info: SettingInfo::real("stiff start", "Regulariser multiplier at step 0, falling to 1", 1.0, 1e4)
+            track_weight as f32
+        ),
+        setting!(
+            SettingInfo::real("stiff start", "Regulariser multiplier at step 0, falling to 1", 1.0, 1e4).advanced(),
+            stiff_start as f32
+        ),
+        setting!(
+            SettingInfo::real("stiff fraction", "Share of the steps over which the stiff start falls", 0.0, 1.0)
                 .advanced(),
-            get: |s| s.stiff_start as f64,
-            set: |s, v| s.stiff_start = v as f32,
-        },
-        Setting {
-            info: SettingInfo::real("stiff fraction", "Share of the steps over which the stiff start falls", 0.0, 1.0)
-                .advanced(),
-            get: |s| s.stiff_fraction as f64,
-            set: |s, v| s.stiff_fraction = v as f32,
-        },
-        Setting {
-            info: SettingInfo::real("decay factor", "Learning-rate multiplier at each decay", 0.0, 1.0).advanced(),
-            get: |s| s.decay_factor,
-            set: |s, v| s.decay_factor = v,
-        },
+            stiff_fraction as f32
+        ),
+        setting!(
+            SettingInfo::real("decay factor", "Learning-rate multiplier at each decay", 0.0, 1.0).advanced(),
+            decay_factor
+        ),
     ];
 }
 

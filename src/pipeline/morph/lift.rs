@@ -54,58 +54,42 @@ impl Default for LiftSettings {
 
 impl crate::pipeline::settings::Describe for LiftSettings {
     const SETTINGS: &'static [crate::pipeline::settings::Setting<Self>] = {
-        use crate::pipeline::settings::{Setting, SettingInfo};
+        use crate::pipeline::settings::{Setting, SettingInfo, setting};
         &[
-            Setting {
-                info: SettingInfo::count("min views", "Views that must see a vertex and agree on its match", 1.0, 32.0),
-                get: |s| s.min_views as f64,
-                set: |s, v| s.min_views = v as usize,
-            },
-            Setting {
-                info: SettingInfo::real(
-                    "agreement",
-                    "Distance of a view's candidate to the medoid that agrees",
-                    0.0,
-                    2.0,
-                ),
-                get: |s| s.agreement as f64,
-                set: |s, v| s.agreement = v as f32,
-            },
-            Setting {
-                info: SettingInfo::real("min share", "Share of the seeing views that must agree", 0.0, 1.0),
-                get: |s| s.min_share as f64,
-                set: |s, v| s.min_share = v as f32,
-            },
-            Setting {
-                info: SettingInfo::real(
+            setting!(
+                SettingInfo::count("min views", "Views that must see a vertex and agree on its match", 1.0, 32.0),
+                min_views as usize
+            ),
+            setting!(
+                SettingInfo::real("agreement", "Distance of a view's candidate to the medoid that agrees", 0.0, 2.0),
+                agreement as f32
+            ),
+            setting!(
+                SettingInfo::real("min share", "Share of the seeing views that must agree", 0.0, 1.0),
+                min_share as f32
+            ),
+            setting!(
+                SettingInfo::real(
                     "visibility",
                     "Distance to a view's depth map within which it sees a vertex",
                     0.0,
-                    1.0,
+                    1.0
                 ),
-                get: |s| s.visibility as f64,
-                set: |s, v| s.visibility = v as f32,
-            },
-            Setting {
-                info: SettingInfo::real(
-                    "cycle",
-                    "Distance the match lifted back may land from home (0: off)",
-                    0.0,
-                    2.0,
-                ),
-                get: |s| s.cycle as f64,
-                set: |s, v| s.cycle = v as f32,
-            },
-            Setting {
-                info: SettingInfo::real(
+                visibility as f32
+            ),
+            setting!(
+                SettingInfo::real("cycle", "Distance the match lifted back may land from home (0: off)", 0.0, 2.0),
+                cycle as f32
+            ),
+            setting!(
+                SettingInfo::real(
                     "round trip",
                     "Pixels the flow back may miss home by (0: the morph's check)",
                     0.0,
-                    1000.0,
+                    1000.0
                 ),
-                get: |s| s.round_trip_px as f64,
-                set: |s, v| s.round_trip_px = v as f32,
-            },
+                round_trip_px as f32
+            ),
         ]
     };
 }

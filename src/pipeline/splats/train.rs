@@ -155,79 +155,56 @@ impl SplatSettings {
 
 impl crate::pipeline::settings::Describe for SplatSettings {
     const SETTINGS: &'static [crate::pipeline::settings::Setting<Self>] = {
-        use crate::pipeline::settings::{Setting, SettingInfo};
+        use crate::pipeline::settings::{Setting, SettingInfo, setting};
         &[
-            Setting {
-                info: SettingInfo::count("iterations", "Iterations of the dynamic fit (after the warm-up)", 0.0, 1e7),
-                get: |s| s.iterations as f64,
-                set: |s, v| s.iterations = v as usize,
-            },
-            Setting {
-                info: SettingInfo::count("Gaussians", "Gaussians, started on the source's surface", 1.0, 2e6),
-                get: |s| s.gaussians as f64,
-                set: |s, v| s.gaussians = v as usize,
-            },
-            Setting {
-                info: SettingInfo::count("nodes", "Control nodes of the deformation", 3.0, 20_000.0),
-                get: |s| s.nodes as f64,
-                set: |s, v| s.nodes = v as usize,
-            },
-            Setting {
-                info: SettingInfo::count("size", "Side of the images the splats are fitted at", 8.0, 2048.0),
-                get: |s| s.size as f64,
-                set: |s, v| s.size = v as u32,
-            },
-            Setting {
-                info: SettingInfo::count("warm-up", "Static iterations on the source's frame first", 0.0, 1e7)
+            setting!(
+                SettingInfo::count("iterations", "Iterations of the dynamic fit (after the warm-up)", 0.0, 1e7),
+                iterations as usize
+            ),
+            setting!(
+                SettingInfo::count("Gaussians", "Gaussians, started on the source's surface", 1.0, 2e6),
+                gaussians as usize
+            ),
+            setting!(SettingInfo::count("nodes", "Control nodes of the deformation", 3.0, 20_000.0), nodes as usize),
+            setting!(
+                SettingInfo::count("size", "Side of the images the splats are fitted at", 8.0, 2048.0),
+                size as u32
+            ),
+            setting!(
+                SettingInfo::count("warm-up", "Static iterations on the source's frame first", 0.0, 1e7).advanced(),
+                warmup as usize
+            ),
+            setting!(
+                SettingInfo::count("network width", "Hidden width of the deformation network", 1.0, 1024.0).advanced(),
+                hidden as usize
+            ),
+            setting!(
+                SettingInfo::count("network depth", "Hidden layers of the deformation network", 1.0, 8.0).advanced(),
+                depth as usize
+            ),
+            setting!(
+                SettingInfo::real("node ARAP", "Weight of the nodes' as-rigid-as-possible term", 0.0, 1e6).advanced(),
+                arap as f32
+            ),
+            setting!(
+                SettingInfo::real("flattening", "Weight that flattens the Gaussians onto the surface", 0.0, 100.0)
                     .advanced(),
-                get: |s| s.warmup as f64,
-                set: |s, v| s.warmup = v as usize,
-            },
-            Setting {
-                info: SettingInfo::count("network width", "Hidden width of the deformation network", 1.0, 1024.0)
-                    .advanced(),
-                get: |s| s.hidden as f64,
-                set: |s, v| s.hidden = v as usize,
-            },
-            Setting {
-                info: SettingInfo::count("network depth", "Hidden layers of the deformation network", 1.0, 8.0)
-                    .advanced(),
-                get: |s| s.depth as f64,
-                set: |s, v| s.depth = v as usize,
-            },
-            Setting {
-                info: SettingInfo::real("node ARAP", "Weight of the nodes' as-rigid-as-possible term", 0.0, 1e6)
-                    .advanced(),
-                get: |s| s.arap as f64,
-                set: |s, v| s.arap = v as f32,
-            },
-            Setting {
-                info: SettingInfo::real(
-                    "flattening",
-                    "Weight that flattens the Gaussians onto the surface",
-                    0.0,
-                    100.0,
-                )
-                .advanced(),
-                get: |s| s.flatten as f64,
-                set: |s, v| s.flatten = v as f32,
-            },
-            Setting {
-                info: SettingInfo::real(
+                flatten as f32
+            ),
+            setting!(
+                SettingInfo::real(
                     "end-frame weight",
                     "Weight of the two end frames (the shapes themselves)",
                     0.0,
-                    100.0,
+                    100.0
                 )
                 .advanced(),
-                get: |s| s.end_frame_weight as f64,
-                set: |s, v| s.end_frame_weight = v as f32,
-            },
-            Setting {
-                info: SettingInfo::count("seed", "Initial Gaussians and sampling", 0.0, u32::MAX as f64).advanced(),
-                get: |s| s.seed as f64,
-                set: |s, v| s.seed = v as u64,
-            },
+                end_frame_weight as f32
+            ),
+            setting!(
+                SettingInfo::count("seed", "Initial Gaussians and sampling", 0.0, u32::MAX as f64).advanced(),
+                seed as u64
+            ),
         ]
     };
 }

@@ -73,48 +73,26 @@ impl Default for DiffusionSettings {
 
 impl crate::pipeline::settings::Describe for DiffusionSettings {
     const SETTINGS: &'static [crate::pipeline::settings::Setting<Self>] = {
-        use crate::pipeline::settings::{Setting, SettingInfo};
+        use crate::pipeline::settings::{Setting, SettingInfo, setting};
         &[
-            Setting {
-                info: SettingInfo::count("inference steps", "Denoising steps of each frame", 1.0, 1000.0),
-                get: |s| s.inference_steps as f64,
-                set: |s, v| s.inference_steps = v as usize,
-            },
-            Setting {
-                info: SettingInfo::count(
-                    "LoRA steps",
-                    "Fine-tuning steps of each end's LoRA (0: none)",
-                    0.0,
-                    100_000.0,
-                ),
-                get: |s| s.lora_steps as f64,
-                set: |s, v| s.lora_steps = v as usize,
-            },
-            Setting {
-                info: SettingInfo::count("LoRA rank", "Rank of the LoRA updates", 1.0, 1024.0),
-                get: |s| s.lora_rank as f64,
-                set: |s, v| s.lora_rank = v as usize,
-            },
-            Setting {
-                info: SettingInfo::real(
-                    "attention lambda",
-                    "Where the attention interpolation switches on (0..1)",
-                    0.0,
-                    1.0,
-                ),
-                get: |s| s.attention_lambda,
-                set: |s, v| s.attention_lambda = v,
-            },
-            Setting {
-                info: SettingInfo::real("LoRA learning rate", "Adam's learning rate of the LoRA", 0.0, 1.0).advanced(),
-                get: |s| s.lora_lr,
-                set: |s, v| s.lora_lr = v,
-            },
-            Setting {
-                info: SettingInfo::count("seed", "The shared starting noise", 0.0, u32::MAX as f64),
-                get: |s| s.seed as f64,
-                set: |s, v| s.seed = v as u64,
-            },
+            setting!(
+                SettingInfo::count("inference steps", "Denoising steps of each frame", 1.0, 1000.0),
+                inference_steps as usize
+            ),
+            setting!(
+                SettingInfo::count("LoRA steps", "Fine-tuning steps of each end's LoRA (0: none)", 0.0, 100_000.0),
+                lora_steps as usize
+            ),
+            setting!(SettingInfo::count("LoRA rank", "Rank of the LoRA updates", 1.0, 1024.0), lora_rank as usize),
+            setting!(
+                SettingInfo::real("attention lambda", "Where the attention interpolation switches on (0..1)", 0.0, 1.0),
+                attention_lambda
+            ),
+            setting!(
+                SettingInfo::real("LoRA learning rate", "Adam's learning rate of the LoRA", 0.0, 1.0).advanced(),
+                lora_lr
+            ),
+            setting!(SettingInfo::count("seed", "The shared starting noise", 0.0, u32::MAX as f64), seed as u64),
         ]
     };
 }
