@@ -194,37 +194,19 @@ fn resolve(args: &RunArgs) -> Result<RunPlan> {
         Some(dir) => {
             // A run folder or an app session: the same reader the app opens them with.
             let session = srif_studio::app::session::read_session(dir).map_err(anyhow::Error::msg)?;
-            for p in &session.problems {
+            let plan = session.resume_plan().map_err(anyhow::Error::msg)?;
+            for p in &plan.problems {
                 eprintln!("{}: {p}", dir.display());
             }
-            let state = session.state;
-            let input = |p: Option<PathBuf>, role: &str| {
-                p.ok_or_else(|| anyhow::anyhow!("{}: the folder names no {role} mesh", dir.display()))
-            };
-            use srif_studio::app::stages::morph::MorpherChoice as AppMorpher;
-            let morpher = match state.morph.morpher {
-                AppMorpher::Classical => MorpherSpec::Classical(state.morph.classical),
-                AppMorpher::Diffusion(d) => MorpherSpec::Diffusion(d),
-                AppMorpher::Import(p) => anyhow::bail!(
-                    "{}: its morph was imported from {}; srif run morphs itself (import with `srif morph --morpher import`)",
-                    dir.display(),
-                    p.display()
-                ),
-            };
             Inputs {
-                source: input(state.source_path, "source")?,
-                target: input(state.target_path, "target")?,
+                source: plan.source,
+                target: plan.target,
                 out: dir.clone(),
-                settings: RunSettings {
-                    views: state.views,
-                    frames: state.morph.frames,
-                    splats: state.splats,
-                    flow: state.flow,
-                },
-                morpher,
-                multiview: state.morph.multiview,
-                alignment: state.alignment,
-                weld: state.weld,
+                settings: plan.settings,
+                morpher: plan.morpher,
+                multiview: plan.multiview,
+                alignment: plan.alignment,
+                weld: plan.weld,
                 full_settings: false,
             }
         }
