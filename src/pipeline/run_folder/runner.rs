@@ -277,6 +277,16 @@ mod tests {
         assert_eq!(changed(keys(&p, b"source")), [false, false, false, false]);
     }
 
+    /// The keys' format is a promise to every run folder on disk: a change redoes their stages.
+    /// These are the keys the code of session 15 (5e230a5) gave the default plan; session 16's
+    /// lift had changed the flow's (an empty part is still hashed), which srif run then redid.
+    #[test]
+    fn the_keys_of_folders_made_before_stay_what_they_were() {
+        let keys = keys(&plan(), b"source");
+        let short: Vec<&str> = keys.iter().map(|k| &k[..16]).collect();
+        assert_eq!(short, ["9ad54040a5406dc5", "d420e86c835deb9c", "eba20bca7bf14eac", "da057dd4f7ba1f7f"], "{keys:?}");
+    }
+
     #[test]
     fn unreadable_landmark_files_are_named_when_the_flow_is_keyed() {
         let mut p = plan();

@@ -36,24 +36,31 @@ fn register_key(
     warp_min_iou: f32,
     lift: Option<(usize, &LiftSettings)>,
 ) -> String {
-    // Lifted landmarks enter the key only when on, so folders made before them stay current.
+    let flow_bytes = json_bytes(&FlowSettings { preview_every: 0, ..*flow });
+    let refine_bytes = json_bytes(refine);
+    let (warp, iou) = (warp_landmarks.to_le_bytes(), warp_min_iou.to_le_bytes());
+    let mut parts: Vec<&[u8]> = vec![
+        b"register",
+        splats_key.as_bytes(),
+        // How often a viewer is handed a snapshot changes nothing the flow computes.
+        &flow_bytes,
+        &refine_bytes,
+        landmark_bytes,
+        &warp,
+        &iou,
+    ];
+    // Lifted landmarks enter the key only when on (not even as an empty part: every part is
+    // hashed with its length), so folders made before them stay current.
     let lift_bytes = match lift {
         Some((count, settings)) if count > 0 => {
             [b"lift".to_vec(), count.to_le_bytes().to_vec(), json_bytes(settings)].concat()
         }
         _ => Vec::new(),
     };
-    key_of(&[
-        b"register",
-        splats_key.as_bytes(),
-        // How often a viewer is handed a snapshot changes nothing the flow computes.
-        &json_bytes(&FlowSettings { preview_every: 0, ..*flow }),
-        &json_bytes(refine),
-        landmark_bytes,
-        &warp_landmarks.to_le_bytes(),
-        &warp_min_iou.to_le_bytes(),
-        &lift_bytes,
-    ])
+    if !lift_bytes.is_empty() {
+        parts.push(&lift_bytes);
+    }
+    key_of(&parts)
 }
 
 impl FolderStage for FlowAndRefine {
