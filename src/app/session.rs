@@ -424,56 +424,6 @@ fn read_run_folder(dir: &Path) -> Result<LoadedSession, String> {
 
 /// Read a session folder, or a `srif run` folder as one ([`read_run_folder`]). Fails only
 /// when there is no readable `session.json` (or run report) at all.
-/// What `srif run --resume DIR` continues: the inputs and settings of a run folder or an app
-/// session, read as the app reads them (what does not parse is in `problems`).
-pub struct ResumePlan {
-    pub source: PathBuf,
-    pub target: PathBuf,
-    pub settings: crate::pipeline::run_folder::RunSettings,
-    pub morpher: crate::pipeline::stages::MorpherSpec,
-    pub multiview: crate::pipeline::morph::consistency::MultiviewSettings,
-    pub alignment: crate::geometry::transform::Alignment,
-    pub weld: bool,
-    pub problems: Vec<String>,
-}
-
-impl LoadedSession {
-    /// The run this folder continues; refused when it names no input or its morph was imported
-    /// (`srif run` morphs itself).
-    pub fn resume_plan(self) -> Result<ResumePlan, String> {
-        use crate::app::stages::morph::MorpherChoice;
-        use crate::pipeline::stages::MorpherSpec;
-        let dir = self.dir.display().to_string();
-        let state = self.state;
-        let input = |p: Option<PathBuf>, role: &str| p.ok_or_else(|| format!("{dir}: the folder names no {role} mesh"));
-        let morpher = match state.morph.morpher {
-            MorpherChoice::Classical => MorpherSpec::Classical(state.morph.classical),
-            MorpherChoice::Diffusion(d) => MorpherSpec::Diffusion(d),
-            MorpherChoice::Import(p) => {
-                return Err(format!(
-                    "{dir}: its morph was imported from {}; srif run morphs itself (import with `srif morph --morpher import`)",
-                    p.display()
-                ));
-            }
-        };
-        Ok(ResumePlan {
-            source: input(state.source_path, "source")?,
-            target: input(state.target_path, "target")?,
-            settings: crate::pipeline::run_folder::RunSettings {
-                views: state.views,
-                frames: state.morph.frames,
-                splats: state.splats,
-                flow: state.flow,
-            },
-            morpher,
-            multiview: state.morph.multiview,
-            alignment: state.alignment,
-            weld: state.weld,
-            problems: self.problems,
-        })
-    }
-}
-
 pub fn read_session(dir: &Path) -> Result<LoadedSession, String> {
     if !dir.join(SESSION_FILE).is_file() && is_run_folder(dir) {
         return read_run_folder(dir);
