@@ -197,6 +197,29 @@ fn a_known_motion_is_reconstructed_frame_by_frame_and_guides_the_flow() {
             );
         }
     }
+    // Extracting again from the fitted model without a refit gives the same clouds at the same
+    // settings, and smoothed ones that stay on the surface.
+    let again = srif_studio::pipeline::splats::extract_clouds(
+        &result.model,
+        &morph,
+        settings.size,
+        source.vertex_count(),
+        &ExtractSettings::default(),
+    );
+    assert!(again.iter().zip(&result.clouds).all(|(a, c)| a.points == *c), "a re-extraction differs");
+    let smooth = ExtractSettings { smooth_neighbours: 16, ..Default::default() };
+    let smoothed = srif_studio::pipeline::splats::extract_clouds(
+        &result.model,
+        &morph,
+        settings.size,
+        source.vertex_count(),
+        &smooth,
+    );
+    for (f, c) in smoothed.iter().enumerate() {
+        let accuracy = one_sided(&c.points, &surface(&truth[f], 20_000));
+        assert!(c.points.len() == source.vertex_count() && accuracy < 3e-3, "frame {f}: smoothed {accuracy}");
+    }
+
     // Files: every frame as 3DGS PLY, the interior frames as guidance.
     let splat = read_gaussian_ply(&dir.path().join("splats/frame05.ply")).expect("3DGS PLY");
     assert_eq!(splat.len(), result.model.len());
