@@ -553,6 +553,8 @@ fn a_srif_run_folder_opens_in_the_app_with_every_stage_done() {
         let line = text.lines().find(|l| l.trim_start().starts_with(stage)).unwrap_or_else(|| panic!("{text}"));
         assert!(line.contains("saved") && line.contains("key "), "{line}");
     }
+    let refine = text.lines().find(|l| l.trim_start().starts_with("refine")).unwrap_or_else(|| panic!("{text}"));
+    assert!(refine.contains("saved (with the flow)"), "the run's refinement came with it: {refine}");
     assert_eq!(resume(&session), ["views:skipped", "morph:skipped", "splats:skipped", "flow:ran"]);
     assert!(session.join("register").join("registered.obj").is_file());
     assert!(session.join("session.json").is_file(), "still the app's session");

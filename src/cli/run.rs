@@ -313,6 +313,9 @@ pub fn status(args: StatusArgs) -> Result<()> {
             let key = read_stage_record(&dir.join(stage)).map(|r| format!("  key {}", short_key(&r.key)));
             println!("  {stage:<7} {}{}", if saved { "saved" } else { "not saved" }, key.unwrap_or_default());
         }
+        // The refinement is saved with the flow's record (its refined end state).
+        let refined = matches!(&session.records.flow, Some(Ok(f)) if f.refined.is_some());
+        println!("  {:<7} {}", "refine", if refined { "saved (with the flow)" } else { "not saved" });
         if !session.state.landmarks.is_empty() {
             println!("  landmarks: {} pairs", session.state.landmarks.len());
         }
