@@ -5,8 +5,10 @@
 //! its settings and the key of the stage before it), the check that its folder reads back, and
 //! its work ([`views::RenderViews`], [`morph::MorphViews`], [`splats::FitSplats`],
 //! [`register::FlowAndRefine`]). The run folder's runner (`srif run`, `srif eval --pipeline
-//! full`) drives them in order; the app calls the same library functions for the work and the
-//! same key functions when it saves a session, so either continues the other's folder.
+//! full`) drives them in order; the app calls the same library functions for the work and keys
+//! the folders of a saved session through these same stage values, so either continues the
+//! other's folder.
+
 use crate::geometry::transform::Alignment;
 use serde::Serialize;
 use sha2::{Digest, Sha256};
