@@ -3,13 +3,13 @@
 //! landmarks, transfer and picking, sessions, the posed source), so the document itself knows
 //! none of them.
 
-use super::Role;
 use super::document::{Command, Document};
 use super::jobs::JobRunner;
 use super::stage::{Stage, StageHost};
 use super::stages::flow::FlowStage;
 use super::stages::morph::MorphStage;
 use super::stages::views::{self, ViewsStage};
+use super::state::Role;
 use crate::geometry::transform::Alignment;
 
 impl Document {

@@ -4,15 +4,15 @@
 //! completions of the jobs they start are what change it.
 
 use super::jobs::{Completion, JobEnd, JobId, JobRunner, completion};
+use super::session;
 use super::stage::{AnyStage, Stage, StageHost, StageSlot, StageStatus, ready_to_start};
+use super::state::{CentralTab, Role, StudioState};
 use super::timeline::TimeCommand;
-use super::{CentralTab, Role, StudioState, session};
 use crate::geometry::align::{icp_align, pca_align};
 use crate::geometry::transform::Alignment;
 pub use crate::pipeline::inputs::{Shape, load_shape};
 use crate::render::GpuContext;
 use crate::render::camera::OrbitCamera;
-use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -52,12 +52,7 @@ pub enum FilePurpose {
     LoadLandmarks,
 }
 
-/// One pair: vertices of the shapes as the app loaded them (welded when welding is on).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-pub struct LandmarkPair {
-    pub source: usize,
-    pub target: usize,
-}
+pub use super::state::LandmarkPair;
 
 /// What the landmark panel asks for.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -123,7 +118,7 @@ pub enum Command {
     SetRefineAfterFlow(bool),
     /// How many matches lifted from the views guide the flow (0: off).
     SetLiftLandmarks(usize),
-    SetMorphSettings(super::MorphSettings),
+    SetMorphSettings(super::state::MorphSettings),
     SetSplatSettings(crate::pipeline::splats::train::SplatSettings),
     SetSplatDevice(crate::pipeline::splats::train::DeviceChoice),
     /// One of the library's run presets (`RunSettings::default()`, `preview()`, `paper()`):

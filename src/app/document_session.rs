@@ -172,7 +172,7 @@ impl Document {
                 self.source = None;
                 self.target = None;
                 self.adopt_session(dir, ls);
-                for role in [super::Role::Source, super::Role::Target] {
+                for role in [super::state::Role::Source, super::state::Role::Target] {
                     if let Some(p) = self.path_of(role).cloned() {
                         self.start_load(jobs, role, p);
                     }

@@ -4,9 +4,9 @@
 
 use super::document::{Command, Document};
 use super::jobs::{Completion, JobRunner, completion};
-use super::load_shape;
 use crate::geometry::io::save_mesh;
 use crate::geometry::transform::Alignment;
+use crate::pipeline::inputs::load_shape;
 use crate::pipeline::views::write_views;
 use std::path::{Path, PathBuf};
 

@@ -19,6 +19,7 @@ pub mod screenshot;
 pub mod session;
 pub mod stage;
 pub mod stages;
+pub mod state;
 pub mod timeline;
 pub mod transfer;
 pub mod view;
@@ -27,141 +28,19 @@ pub mod viewport;
 use crate::geometry::transform::Alignment;
 use crate::pipeline::flow::FlowSettings;
 pub use crate::pipeline::inputs::{Shape, load_shape};
-use crate::pipeline::morph::classical::ClassicalMorpher;
-use crate::pipeline::morph::consistency::MultiviewSettings;
-use crate::pipeline::morph::diffusion::morpher::DiffusionSettings;
 use crate::pipeline::views::ViewsSettings;
 use crate::render::GpuContext;
-use crate::render::camera::OrbitCamera;
 pub use document::{Command, Document, Pick};
 pub use files::{FilePurpose, load_alignment, save_alignment};
 use jobs::JobRunner;
 use panels::viewport3d::ViewportUi;
 use panels::views_tab::ViewsTabState;
-use serde::{Deserialize, Serialize};
 use stage::{Stage, StageHost};
+pub use state::{CentralTab, MorphSettings, MorpherChoice, Role, StudioState};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 pub use transfer::{TransferDisplay, ray_nearest_vertex};
 use viewport::Viewport;
-
-/// Which input a thing belongs to.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-pub enum Role {
-    Source,
-    Target,
-}
-
-impl Role {
-    pub fn label(self) -> &'static str {
-        match self {
-            Role::Source => "Source",
-            Role::Target => "Target",
-        }
-    }
-}
-
-/// What persists between runs (eframe storage) and goes into alignment files.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-#[serde(default)]
-pub struct StudioState {
-    pub source_path: Option<PathBuf>,
-    pub target_path: Option<PathBuf>,
-    pub alignment: Alignment,
-    pub view: view::ViewSettings,
-    pub camera: OrbitCamera,
-    pub weld: bool,
-    pub views: ViewsSettings,
-    pub views_auto: bool,
-    pub morph: MorphSettings,
-    pub splats: crate::pipeline::splats::train::SplatSettings,
-    /// Where the splat fit rasterises (the CPU unless the user picks the GPU or auto).
-    pub splat_device: crate::pipeline::splats::train::DeviceChoice,
-    pub show_cameras: bool,
-    pub tab: CentralTab,
-    pub flow: FlowSettings,
-    pub timeline: timeline::Timeline,
-    /// Run stage 5 (non-rigid refinement onto the target) when the flow finishes.
-    pub refine_after_flow: bool,
-    /// The user's landmark pairs (soft constraints of the flow and the refinement).
-    pub landmarks: Vec<landmarks::LandmarkPair>,
-    /// Matches lifted from the views' 2-D flows taken as soft landmarks of the flow and the
-    /// refinement when the views are current (`srif run --lift-landmarks`; 0: off).
-    pub lift_landmarks: usize,
-}
-
-/// Which morpher the stage runs.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
-pub enum MorpherChoice {
-    #[default]
-    Classical,
-    /// A morph folder (with morph.json) or a reference `.npy` (16-camera subset order).
-    Import(PathBuf),
-    /// DiffMorpher on the Stable Diffusion folder in the settings.
-    Diffusion(DiffusionSettings),
-}
-
-/// The morph stage's settings (saved with the app state).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct MorphSettings {
-    pub frames: usize,
-    pub morpher: MorpherChoice,
-    /// What the classical morpher runs with (app states saved before it existed get the default).
-    pub classical: ClassicalMorpher,
-    /// How the classical and diffusion morphs are made to agree across views (imports are
-    /// shown as they were made).
-    pub multiview: MultiviewSettings,
-}
-
-impl Default for MorphSettings {
-    fn default() -> Self {
-        MorphSettings {
-            frames: crate::pipeline::morph::DEFAULT_FRAMES,
-            morpher: MorpherChoice::Classical,
-            classical: ClassicalMorpher::default(),
-            multiview: MultiviewSettings::default(),
-        }
-    }
-}
-
-/// What the central area shows.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
-pub enum CentralTab {
-    #[default]
-    Viewport,
-    Views,
-    Morph,
-    Splats,
-}
-
-impl Default for StudioState {
-    /// The app starts at the library's run settings, the ones `srif run` has with no flags, so
-    /// an app session and a run of the same pair make the same stage keys.
-    fn default() -> Self {
-        let run = crate::pipeline::run_folder::RunSettings::default();
-        StudioState {
-            source_path: None,
-            target_path: None,
-            alignment: Alignment::default(),
-            view: view::ViewSettings::default(),
-            camera: OrbitCamera::default(),
-            weld: true,
-            views: run.views,
-            views_auto: true,
-            morph: MorphSettings::default(),
-            splats: run.splats,
-            splat_device: Default::default(),
-            show_cameras: false,
-            tab: CentralTab::Viewport,
-            flow: run.flow,
-            timeline: timeline::Timeline::default(),
-            refine_after_flow: true,
-            landmarks: Vec::new(),
-            lift_landmarks: 0,
-        }
-    }
-}
 
 /// How the app starts.
 #[derive(Clone, Debug, Default)]

@@ -8,7 +8,7 @@
 //! a missing or corrupt stage file leaves that stage "not run" with a message, and an input
 //! whose hash changed marks the stages trained on it stale. Nothing in a bad session panics.
 
-use super::StudioState;
+use super::state::StudioState;
 use crate::geometry::io::atomic_write;
 use crate::geometry::transform::Alignment;
 use crate::pipeline::flow::FlowSettings;
@@ -372,8 +372,11 @@ fn read_run_folder(dir: &Path) -> Result<LoadedSession, String> {
                 match file.morpher.as_str() {
                     "classical" => state.morph.classical = lenient(&file.settings, "morph settings", &mut problems),
                     "diffusion" => {
-                        state.morph.morpher =
-                            super::MorpherChoice::Diffusion(lenient(&file.settings, "morph settings", &mut problems))
+                        state.morph.morpher = super::state::MorpherChoice::Diffusion(lenient(
+                            &file.settings,
+                            "morph settings",
+                            &mut problems,
+                        ))
                     }
                     other => {
                         problems.push(format!("morph: made by {other:?}, which the app does not run; shown as it is"))

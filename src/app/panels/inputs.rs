@@ -1,7 +1,7 @@
 //! The inputs panel: what each loaded shape is, its warnings, and welding.
 
-use crate::app::Role;
 use crate::app::document::{Command, Document};
+use crate::app::state::Role;
 use crate::app::view::{SOURCE_TINT, TARGET_TINT};
 
 pub(crate) fn inputs_panel(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {

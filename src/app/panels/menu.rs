@@ -1,9 +1,9 @@
 //! The menu bar: File (inputs, sessions, alignment files, ground truth, exports) and View.
 
-use crate::app::Role;
 use crate::app::document::{Command, Document};
 use crate::app::files::FilePurpose;
 use crate::app::stages::morph::MorphStage;
+use crate::app::state::Role;
 use crate::app::view::{Layout, ViewShading};
 
 pub(crate) fn menu_bar(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) {

@@ -224,7 +224,7 @@ pub(crate) fn viewport_panel(
     // while the fit runs); the target pane stays the target.
     let splats = doc.slot::<SplatsStage>();
     let splats_generation = match (doc.state.tab, splats.and_then(|s| s.model())) {
-        (crate::app::CentralTab::Splats, Some(model)) => {
+        (crate::app::state::CentralTab::Splats, Some(model)) => {
             let generation = splats.map_or(0, |s| s.generation);
             let g = 1 + (generation << 32) + doc.state.timeline.t.to_bits() as u64 % (1 << 31);
             vp.sync_splats(g, || {

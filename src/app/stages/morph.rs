@@ -17,7 +17,7 @@ use crate::pipeline::stages::{MorpherSpec, run_morph};
 use std::sync::Arc;
 use std::sync::mpsc::Sender;
 
-pub use crate::app::{MorphSettings, MorpherChoice};
+pub use crate::app::state::{MorphSettings, MorpherChoice};
 
 /// What a morph was made from.
 #[derive(Clone, Debug, PartialEq)]
