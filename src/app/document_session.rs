@@ -40,13 +40,7 @@ pub(crate) fn stage_keys_saver(doc: &super::document::Document) -> Option<Sessio
     let splats = doc
         .slot::<SplatsStage>()
         .and_then(|sp| sp.current_result_key(SplatsStage::current_key(doc)).filter(|_| sp.result.is_some()))
-        .zip(morph.as_ref())
-        .map(|(k, m)| FitSplats {
-            fit: k.settings,
-            extract: Default::default(),
-            frames: m.frames,
-            device: Default::default(),
-        });
+        .map(|k| FitSplats { fit: k.settings, extract: Default::default(), device: Default::default() });
     Some(Box::new(move |ctx| {
         use crate::pipeline::run_folder::write_stage_record;
         let (Some(src), Some(tgt)) = (ctx.source, ctx.target) else { return Ok(None) };

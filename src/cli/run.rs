@@ -222,12 +222,7 @@ fn resolve(args: &RunArgs) -> Result<RunPlan> {
         force: args.force,
         views: RenderViews { settings: settings.views },
         morph: MorphViews { frames: settings.frames, morpher, multiview },
-        splats: FitSplats {
-            fit: settings.splats,
-            extract: ExtractSettings::default(),
-            frames: settings.frames,
-            device: args.device,
-        },
+        splats: FitSplats { fit: settings.splats, extract: ExtractSettings::default(), device: args.device },
         register: FlowAndRefine {
             flow: settings.flow,
             refine: RefineSettings::default(),

@@ -168,7 +168,6 @@ pub(crate) fn warp_landmark_pairs(end: &[Vec3], source: &[Vec3], target: &[Vec3]
 struct Lifted {
     landmarks: Vec<(usize, Vec3)>,
     map: Option<Vec<usize>>,
-    matched: usize,
     /// 1 for each source vertex with a match, 0 for one without.
     matched_mask: Vec<usize>,
 }
@@ -188,7 +187,6 @@ fn lift_views_folder(
         lift::lift_from_views(&views, source, target, count, settings, cancel).ok_or(RegisterError::Cancelled)?;
     Ok(Lifted {
         map: lift::lifted_map(&lifted.matches, source, target),
-        matched: lifted.matches.iter().filter(|m| m.is_some()).count(),
         matched_mask: lifted.matches.iter().map(|m| usize::from(m.is_some())).collect(),
         landmarks: lifted.landmarks,
     })
@@ -607,7 +605,7 @@ pub fn register(
             warp_landmarks: warp_pairs.len(),
             warp_last_frame_iou: warp_iou,
             lift_landmarks: lifted.as_ref().map_or(0, |l| l.landmarks.len()),
-            lift_matched: lifted.as_ref().map(|l| l.matched),
+            lift_matched: lifted.as_ref().map(|l| l.matched_mask.iter().sum()),
             guidance_times: guidance.iter().map(|g| g.time).collect(),
             steps_done: outcome.history.len(),
             cancelled: outcome.cancelled,

@@ -32,6 +32,11 @@ impl SettingInfo {
     pub const fn advanced(self) -> Self {
         SettingInfo { advanced: true, ..self }
     }
+    /// `value` brought into the range (and rounded, for a count).
+    pub fn clamp(&self, value: f64) -> f64 {
+        let value = value.clamp(self.min, self.max);
+        if self.integer { value.round() } else { value }
+    }
     /// Whether `value` is one the stage accepts.
     pub fn accepts(&self, value: f64) -> bool {
         value.is_finite() && value >= self.min && value <= self.max && (!self.integer || value.fract() == 0.0)
@@ -75,8 +80,7 @@ pub fn set<S: Describe>(settings: &mut S, name: &str, value: f64) -> bool {
     if !value.is_finite() {
         return true;
     }
-    let value = value.clamp(s.info.min, s.info.max);
-    (s.set)(settings, if s.info.integer { value.round() } else { value });
+    (s.set)(settings, s.info.clamp(value));
     true
 }
 

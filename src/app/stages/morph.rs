@@ -68,7 +68,7 @@ impl Stage for MorphStage {
         let morph = &mut doc.state.morph;
         let frames = crate::pipeline::morph::FRAMES;
         if name == frames.name {
-            morph.frames = value.clamp(frames.min, frames.max).round() as usize;
+            morph.frames = frames.clamp(value) as usize;
         } else if let MorpherChoice::Diffusion(d) = &mut morph.morpher {
             settings::set(d, name, value);
         }

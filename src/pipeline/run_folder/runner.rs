@@ -208,12 +208,7 @@ mod tests {
                 morpher: MorpherSpec::Classical(ClassicalMorpher::default()),
                 multiview: Default::default(),
             },
-            splats: FitSplats {
-                fit: settings.splats,
-                extract: Default::default(),
-                frames: settings.frames,
-                device: Default::default(),
-            },
+            splats: FitSplats { fit: settings.splats, extract: Default::default(), device: Default::default() },
             register: FlowAndRefine {
                 flow: settings.flow,
                 refine: Default::default(),

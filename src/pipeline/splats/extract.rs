@@ -201,7 +201,7 @@ fn project_to_local_planes(points: &[Vec3], support: &[Vec3], k: usize) -> Vec<V
 }
 
 /// The unit eigenvector of a symmetric 3x3 matrix's smallest eigenvalue, by inverse iteration
-/// (None for a degenerate neighbourhood: all points on a line or one point).
+/// (None for a neighbourhood without spread, or one whose matrix does not invert).
 fn smallest_eigenvector(m: glam::Mat3) -> Option<Vec3> {
     let trace = m.x_axis.x + m.y_axis.y + m.z_axis.z;
     if trace.is_nan() || trace <= 0.0 {

@@ -10,14 +10,12 @@ use crate::pipeline::splats::{SplatReport, run_splats_on, source_in_views_frame}
 use std::path::Path;
 use std::sync::atomic::AtomicBool;
 
-/// The splat stage with its settings: the fit's and the cloud extraction's, the morph's frame
-/// count (what a complete folder holds a cloud and a track of), and where it rasterises (not in
-/// the key: the devices agree within float rounding).
+/// The splat stage with its settings: the fit's and the cloud extraction's, and where it
+/// rasterises (not in the key: the devices agree within float rounding).
 #[derive(Clone, Debug)]
 pub struct FitSplats {
     pub fit: SplatSettings,
     pub extract: ExtractSettings,
-    pub frames: usize,
     pub device: DeviceChoice,
 }
 
@@ -35,17 +33,19 @@ impl FolderStage for FitSplats {
     }
     fn read_back(&self, _inputs: &RunInputs, dir: &Path) -> Result<serde_json::Value, String> {
         let model = load_model(&dir.join("model.safetensors")).map_err(text)?;
+        // The report has a time per frame it was fitted to (the key holds the morph's count).
+        let report = SplatReport::read(dir).map_err(text)?;
+        let frames = report.times.len();
         // The end frames are the shapes themselves: clouds only for the interior ones.
-        let interior = self.frames.saturating_sub(2);
+        let interior = frames.saturating_sub(2);
         let guidance = std::fs::read_dir(dir.join("guidance")).map_err(text)?.count();
         if guidance != interior {
             return Err(format!("{guidance} guidance clouds, expected {interior}"));
         }
         let tracks = std::fs::read_dir(dir.join("tracks")).map(|r| r.count()).unwrap_or(0);
-        if tracks != self.frames {
-            return Err(format!("{tracks} track meshes, expected {} (a folder from before tracks)", self.frames));
+        if tracks != frames {
+            return Err(format!("{tracks} track meshes, expected {frames} (a folder from before tracks)"));
         }
-        let report = SplatReport::read(dir).map_err(text)?;
         Ok(serde_json::json!({ "gaussians": model.len(), "psnr_mean": report.psnr_mean, "guidance_clouds": guidance }))
     }
     fn run(
