@@ -17,7 +17,10 @@ pub(crate) fn stage_keys_saver(doc: &super::document::Document) -> Option<Sessio
     use super::stages::splats::SplatsStage;
     use super::stages::views::ViewsStage;
     use crate::pipeline::stages::{
-        FolderStage, MorpherSpec, RunInputs, morph::MorphViews, splats::FitSplats, views::RenderViews,
+        FolderStage, RunInputs,
+        morph::{MorphViews, MorpherSpec},
+        splats::FitSplats,
+        views::RenderViews,
     };
     // The library's stages with the settings the app's results were made with: their keys are
     // the ones `srif run` gives its folders.
@@ -199,7 +202,7 @@ pub struct ResumePlan {
     pub source: PathBuf,
     pub target: PathBuf,
     pub settings: crate::pipeline::run_folder::RunSettings,
-    pub morpher: crate::pipeline::stages::MorpherSpec,
+    pub morpher: crate::pipeline::stages::morph::MorpherSpec,
     pub multiview: crate::pipeline::morph::consistency::MultiviewSettings,
     pub alignment: crate::geometry::transform::Alignment,
     pub weld: bool,
@@ -211,7 +214,7 @@ impl super::session::LoadedSession {
     /// (`srif run` morphs itself).
     pub fn resume_plan(self) -> Result<ResumePlan, String> {
         use crate::app::stages::morph::MorpherChoice;
-        use crate::pipeline::stages::MorpherSpec;
+        use crate::pipeline::stages::morph::MorpherSpec;
         let dir = self.dir.display().to_string();
         let state = self.state;
         let input = |p: Option<PathBuf>, role: &str| p.ok_or_else(|| format!("{dir}: the folder names no {role} mesh"));

@@ -1,6 +1,6 @@
 //! Simple meshes with known geometry, for tests, benchmarks and demos.
 
-use super::Mesh;
+use super::mesh::Mesh;
 use glam::Vec3;
 
 /// A unit icosphere: the icosahedron with each triangle split in four `subdivisions` times.

@@ -1,6 +1,6 @@
 //! Normalisation into the unit sphere and the manual/automatic alignment transform.
 
-use super::{Aabb, Mesh};
+use super::mesh::{Aabb, Mesh};
 use glam::{Affine3A, EulerRot, Mat3, Quat, Vec3};
 use serde::{Deserialize, Serialize};
 
@@ -182,6 +182,19 @@ impl Alignment {
             for f in &mut out.faces {
                 f.swap(1, 2);
             }
+        }
+        out
+    }
+}
+
+// Beside the similarity it applies, so the mesh type needs nothing from here.
+impl Mesh {
+    /// A copy with every position mapped through `sim` (normals rotated accordingly).
+    pub(crate) fn transformed(&self, sim: &Similarity) -> Mesh {
+        let mut out = self.clone();
+        out.positions = self.positions.iter().map(|&p| sim.apply(p)).collect();
+        if let Some(n) = &self.normals {
+            out.normals = Some(n.iter().map(|&v| sim.apply_normal(v)).collect());
         }
         out
     }

@@ -1,6 +1,6 @@
 //! Checks that turn bad input into clear errors, and odd-but-usable input into warnings.
 
-use super::Mesh;
+use super::mesh::Mesh;
 use serde::Serialize;
 use std::collections::HashMap;
 
@@ -149,7 +149,7 @@ pub fn report(mesh: &Mesh) -> MeshReport {
     if components > 1 && !mesh.faces.is_empty() {
         warnings.push(Warning::MultipleComponents(components));
     }
-    let bb = mesh.bbox().unwrap_or(super::Aabb { min: glam::Vec3::ZERO, max: glam::Vec3::ZERO });
+    let bb = mesh.bbox().unwrap_or(super::mesh::Aabb { min: glam::Vec3::ZERO, max: glam::Vec3::ZERO });
     MeshReport {
         vertices: mesh.vertex_count(),
         faces: mesh.face_count(),

@@ -13,7 +13,7 @@ use crate::pipeline::morph::MorphResult;
 use crate::pipeline::morph::import::{ImportSource, import};
 use crate::pipeline::settings::{self, SettingInfo};
 use crate::pipeline::stages;
-use crate::pipeline::stages::{MorpherSpec, run_morph};
+use crate::pipeline::stages::morph::{MorpherSpec, run_morph};
 use std::sync::Arc;
 use std::sync::mpsc::Sender;
 

@@ -1,7 +1,11 @@
 //! glTF / GLB: every primitive with node transforms applied, base-colour texture; the GLB
 //! builder shared with the morph export.
 
-use super::*;
+use super::file::*;
+use crate::geometry::mesh::{Mesh, Texture};
+use glam::{Mat3, Mat4, Vec2, Vec3};
+use std::io::Write;
+use std::path::Path;
 
 /// Read a glTF or GLB file. The gltf crate's validation can index out of bounds on some
 /// malformed files (found by tests/fuzz.rs); such a panic becomes this file's parse error.

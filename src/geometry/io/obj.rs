@@ -1,7 +1,12 @@
 //! OBJ: our own reader (vertex order kept, seams appended after the file's vertices), MTL
 //! through tobj, and the writer (OBJ + MTL + PNG texture).
 
-use super::*;
+use super::file::*;
+use crate::geometry::mesh::{Mesh, Texture};
+use glam::{Vec2, Vec3};
+use std::fs;
+use std::io::{BufRead, BufReader, Write};
+use std::path::Path;
 /// OBJ reader. Vertices keep the file's order: ground-truth correspondences between OBJ files
 /// are "vertex i matches vertex i", and tobj renumbers vertices by first use in a face (and
 /// drops vertices no face uses), so only the MTL library is read with tobj. A position used

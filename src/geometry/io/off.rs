@@ -1,7 +1,12 @@
 //! OFF (SHREC'07 style): polygons fan-triangulated, COFF colours.
 
+use super::file::*;
 use super::ply::push_polygon;
-use super::*;
+use crate::geometry::mesh::Mesh;
+use glam::Vec3;
+use std::fs;
+use std::io::{BufRead, BufReader, Write};
+use std::path::Path;
 pub(super) fn read_off(path: &Path) -> Result<Mesh, MeshIoError> {
     let file = fs::File::open(path).map_err(io_err(path))?;
     let mut lines = Vec::new();

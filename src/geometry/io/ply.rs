@@ -1,7 +1,13 @@
 //! PLY, ASCII and binary, through ply-rs-bw: faces optional (point clouds), colours, UVs.
 
-use super::*;
+use super::file::*;
+use crate::geometry::mesh::Mesh;
+use crate::geometry::validate::InvalidMesh;
+use glam::{Vec2, Vec3};
 use ply_rs_bw::ply::{self, Addable, ElementDef, Encoding, Property, PropertyDef, PropertyType, ScalarType};
+use std::fs;
+use std::io::BufReader;
+use std::path::Path;
 
 fn prop_f32(p: &Property) -> Option<f32> {
     Some(match *p {

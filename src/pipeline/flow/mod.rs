@@ -380,14 +380,15 @@ fn problem(
 /// The fast path's side of one training problem: the clouds with their indices.
 struct FastProblem {
     pb: Problem,
-    source_target: fast::Cloud,
-    target: fast::Cloud,
-    intermediates: Vec<fast::Cloud>,
+    source_target: fast::train::Cloud,
+    target: fast::train::Cloud,
+    intermediates: Vec<fast::train::Cloud>,
 }
 
 impl FastProblem {
     fn new(pb: Problem) -> Result<FastProblem, FlowError> {
-        let cloud = |pts: Vec<Vec3>| fast::Cloud::new(pts).ok_or_else(|| FlowError::BadInput("empty cloud".into()));
+        let cloud =
+            |pts: Vec<Vec3>| fast::train::Cloud::new(pts).ok_or_else(|| FlowError::BadInput("empty cloud".into()));
         Ok(FastProblem {
             source_target: cloud(pb.train_src.clone())?,
             target: cloud(pb.target.clone())?,
@@ -396,8 +397,8 @@ impl FastProblem {
         })
     }
 
-    fn batch(&self, settings: &FlowSettings, steps_per_unit: usize) -> fast::Batch<'_> {
-        fast::Batch {
+    fn batch(&self, settings: &FlowSettings, steps_per_unit: usize) -> fast::train::Batch<'_> {
+        fast::train::Batch {
             source: &self.pb.train_src,
             source_target: &self.source_target,
             target: &self.target,
@@ -448,12 +449,12 @@ fn train_flow_fast(
     let mut batch = fp.batch(settings, steps_per_unit);
     let mut net =
         fast::FastNet::from_weights(&FlowNet::new(settings.hidden, settings.layers, settings.seed, &device).snapshot());
-    let mut adam = fast::Adam::new(net.params.len());
+    let mut adam = fast::train::Adam::new(net.params.len());
     let mut workspace = fast::Workspace::default();
     let (history, cancelled) = training_loop(settings, on_progress, cancel, &mut |step, lr, preview| {
         let end_time = net.end_time();
         batch.regulariser_weight = regulariser_weight(settings, step);
-        let lg = fast::loss_and_gradient_in(&net, &batch, &mut workspace);
+        let lg = fast::train::loss_and_gradient_in(&net, &batch, &mut workspace);
         let progress = TrainProgress {
             step: 0,
             steps: settings.steps,
@@ -667,7 +668,7 @@ pub fn compare_gradients(
     guidance: &[GuidanceCloud],
     landmarks: &[(usize, Vec3)],
     settings: &FlowSettings,
-) -> Result<((TrainProgress, Vec<f32>), fast::LossAndGradient), FlowError> {
+) -> Result<((TrainProgress, Vec<f32>), fast::train::LossAndGradient), FlowError> {
     let device = crate::pipeline::burn_device().map_err(FlowError::BadInput)?.autodiff();
     let net = FlowNet::from_weights(weights, &device);
     let bp = BurnProblem::new(problem(source, source_faces, target, guidance, landmarks, settings, &device), &device)?;
@@ -678,7 +679,7 @@ pub fn compare_gradients(
         fast::supports(&settings.solver).ok_or_else(|| FlowError::BadInput("the fast path runs RK4 only".into()))?;
     let fp = FastProblem::new(problem(source, source_faces, target, guidance, landmarks, settings, &device))?;
     let fast_result =
-        fast::loss_and_gradient(&fast::FastNet::from_weights(weights), &fp.batch(settings, steps_per_unit));
+        fast::train::loss_and_gradient(&fast::FastNet::from_weights(weights), &fp.batch(settings, steps_per_unit));
     Ok(((progress, burn_grad), fast_result))
 }
 

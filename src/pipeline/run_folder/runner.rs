@@ -5,8 +5,8 @@
 
 use super::{RUN_FORMAT, RunReport, RunSettings, STAGE_FILE, read_stage_record, write_stage_record};
 use crate::geometry::transform::Alignment;
-pub use crate::pipeline::stages::MorpherSpec;
 use crate::pipeline::stages::morph::MorphViews;
+pub use crate::pipeline::stages::morph::MorpherSpec;
 use crate::pipeline::stages::register::FlowAndRefine;
 use crate::pipeline::stages::splats::FitSplats;
 use crate::pipeline::stages::views::RenderViews;

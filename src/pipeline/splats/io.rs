@@ -1,7 +1,7 @@
 //! Files of the splat stage: Gaussians as the standard 3DGS PLY (what splat viewers open) and
 //! the whole dynamic model as safetensors.
 
-use super::SplatError;
+use super::error::SplatError;
 use super::model::{DeformNet, Dense, SplatModel};
 use super::raster::normalize_quat;
 use crate::geometry::io::atomic_write;

@@ -8,6 +8,7 @@
 //! --guidance` spreads over 0 < s < 1), `report.json` (settings, losses, PSNR per view and frame,
 //! point counts, timings; written last, so a folder with a report is complete).
 
+mod error;
 pub mod extract;
 pub mod gpu;
 pub mod io;
@@ -24,32 +25,14 @@ use glam::Vec3;
 use io::{GaussianCloud, save_model, write_gaussian_ply};
 use model::SplatModel;
 use serde::{Deserialize, Serialize};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 use train::{FitTargets, SplatProgress, SplatSettings, init_model};
 
+pub use error::SplatError;
+
 pub(crate) const SPLATS_FORMAT: &str = "srif-splats/1";
-
-#[derive(Debug, thiserror::Error)]
-pub enum SplatError {
-    #[error("{}: {message}", path.display())]
-    File { path: PathBuf, message: String },
-    #[error("{0}")]
-    Invalid(String),
-    #[error("the fit diverged at iteration {0} (non-finite loss)")]
-    Diverged(usize),
-    #[error("cancelled")]
-    Cancelled,
-    #[error("the GPU rasteriser failed: {0}")]
-    Device(String),
-}
-
-impl SplatError {
-    pub fn file(path: &Path, message: impl Into<String>) -> SplatError {
-        SplatError::File { path: path.to_path_buf(), message: message.into() }
-    }
-}
 
 /// Everything stage 3 produced.
 pub struct SplatsResult {

@@ -1,7 +1,7 @@
 //! Fitting the dynamic Gaussians to a morph: a static warm-up on frame 0 (the source's own
 //! renders), then the dynamic fit over every view and frame, with Adam and pruning.
 
-use super::SplatError;
+use super::error::SplatError;
 use super::loss::{ImageLoss, LossWeights, Planes, image_loss, psnr};
 use super::model::{DeformNet, ModelGrad, SH_C0, SplatModel};
 use super::raster::{RasterCamera, RasterSettings, SplatGrad, backward, render};

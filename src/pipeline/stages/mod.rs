@@ -20,8 +20,6 @@ pub mod register;
 pub mod splats;
 pub mod views;
 
-pub use morph::{MorpherSpec, run_morph};
-
 /// What names a stage and places it in the pipeline.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct StageInfo {

@@ -20,8 +20,7 @@ use gemm::{Parallelism, gemm};
 use rayon::prelude::*;
 
 pub mod amx;
-mod train;
-pub use train::{Adam, Batch, Cloud, LossAndGradient, loss_and_gradient, loss_and_gradient_in};
+pub(crate) mod train;
 
 impl FlowWeights {
     /// Integrate points (in flow space) over s in [s0, s1] with `steps` RK4 steps, where

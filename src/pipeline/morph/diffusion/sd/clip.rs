@@ -3,7 +3,7 @@
 //! on. Causal self-attention; the activation is read from the config (`gelu`, exact as SD 2.x
 //! uses it, or `quick_gelu`).
 
-use super::SdError;
+use super::error::SdError;
 use super::nn::{LayerNorm, Linear, multi_head_attention};
 use super::weights::{ComponentConfig, Weights};
 use burn::prelude::*;

@@ -3,7 +3,7 @@
 //! zero, so a fresh LoRA leaves the model as it is. Saved and read in diffusers' attention-
 //! processor layout (`<attention>.processor.to_q_lora.down.weight`, torch's [out, in]).
 
-use super::SdError;
+use super::error::SdError;
 use super::weights::{Weights, write_safetensors};
 use crate::pipeline::flow::net::SeededRng;
 use burn::module::{Module, Param};

@@ -5,6 +5,7 @@
 //! fit. Everything runs on whatever burn device it is loaded on (flex on the CPU here).
 
 pub mod clip;
+mod error;
 pub mod lora;
 pub mod nn;
 pub mod tiny;
@@ -15,25 +16,7 @@ pub mod weights;
 
 use std::path::{Path, PathBuf};
 
-#[derive(Debug, thiserror::Error)]
-pub enum SdError {
-    #[error("{path}: {message}")]
-    File { path: PathBuf, message: String },
-    #[error("{path}: field '{key}': {message}")]
-    Config { path: PathBuf, key: String, message: String },
-    #[error("{path}: no tensor '{key}' (the weights do not match the config, or are of another model)")]
-    MissingKey { path: PathBuf, key: String },
-    #[error(
-        "{path}: tensor '{key}' is not used by this model (the weights do not match the config, or are of another model)"
-    )]
-    UnexpectedKey { path: PathBuf, key: String },
-    #[error("{path}: tensor '{key}' has shape {found:?}, the config needs {expected:?}")]
-    Shape { path: PathBuf, key: String, expected: Vec<usize>, found: Vec<usize> },
-    #[error("{0}")]
-    Unsupported(String),
-    #[error(transparent)]
-    Schedule(#[from] super::scheduler::ScheduleError),
-}
+pub use error::SdError;
 
 /// The networks and the noise schedule of one model folder.
 pub struct StableDiffusion {

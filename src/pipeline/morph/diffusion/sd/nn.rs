@@ -2,7 +2,7 @@
 //! diffusers file (plain tensors, not parameters: autodiff tracks only what requires a
 //! gradient, so a frozen network costs no gradient memory while LoRA factors train through it).
 
-use super::SdError;
+use super::error::SdError;
 use super::weights::Weights;
 use burn::prelude::*;
 use burn::tensor::module::{conv2d, interpolate, linear};

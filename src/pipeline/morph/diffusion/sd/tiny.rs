@@ -5,8 +5,8 @@
 //! text encoder, the SD 2.1-base scheduler config. Every tensor is drawn from one seed, so
 //! the same seed writes the same files.
 
-use super::SdError;
 use super::clip::{TextConfig, TextEncoder};
+use super::error::SdError;
 use super::unet::{Unet, UnetConfig};
 use super::vae::{Vae, VaeConfig};
 use super::weights::{Weights, write_safetensors};

@@ -6,7 +6,7 @@
 //! tokens around the text). Prompts are padded to the text encoder's 77 positions with the
 //! folder's pad token (`!` for SD 2.x, the end token for SD 1.x) and cut to fit if longer.
 
-use super::SdError;
+use super::error::SdError;
 use serde_json::{Value, json};
 use std::path::{Path, PathBuf};
 use tokenizers::Tokenizer;

@@ -7,7 +7,7 @@
 //! of every up-block self-attention while generating the two endpoints and, for the first
 //! calls of an in-between frame, feeds the lerp of the two recordings as keys and values.
 
-use super::SdError;
+use super::error::SdError;
 use super::lora::{AttentionLayout, AttentionLora, UnetLora};
 use super::nn::{Conv2d, GroupNorm, LayerNorm, Linear, multi_head_attention, upsample_nearest2};
 use super::weights::{ComponentConfig, Weights};

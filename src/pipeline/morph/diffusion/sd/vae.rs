@@ -3,7 +3,7 @@
 //! either key scheme diffusers has used (`query`/`key`/`value`/`proj_attn`, as the SD 2.1
 //! files carry, or `to_q`/`to_k`/`to_v`/`to_out.0`).
 
-use super::SdError;
+use super::error::SdError;
 use super::nn::{Conv2d, GroupNorm, Linear, multi_head_attention, upsample_nearest2};
 use super::unet::ResnetBlock;
 use super::weights::{ComponentConfig, Weights};

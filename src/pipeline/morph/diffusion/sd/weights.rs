@@ -4,7 +4,7 @@
 //! parameter took, so weights of another model (or a config that does not match its weights)
 //! fail with the first offending key named instead of loading half a network.
 
-use super::SdError;
+use super::error::SdError;
 use crate::pipeline::flow::net::SeededRng;
 use burn::prelude::*;
 use burn::tensor::TensorData;
