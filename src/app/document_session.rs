@@ -13,37 +13,25 @@ use std::path::PathBuf;
 /// own settings and keeps it at the folder's root, and `srif run` trains its own in `register/`.
 pub(crate) fn stage_keys_saver(doc: &super::document::Document) -> Option<SessionSaver> {
     use super::stage::Stage;
-    use super::stages::morph::{MorphStage, MorpherChoice};
+    use super::stages::morph::MorphStage;
     use super::stages::splats::SplatsStage;
     use super::stages::views::ViewsStage;
-    use crate::pipeline::stages::{
-        FolderStage, RunInputs,
-        morph::{MorphViews, MorpherSpec},
-        splats::FitSplats,
-        views::RenderViews,
-    };
+    use crate::pipeline::stages::{FolderStage, RunInputs};
     // The library's stages with the settings the app's results were made with: their keys are
     // the ones `srif run` gives its folders.
     let slot = doc.slot::<ViewsStage>()?;
     let views = slot.current_result_key(ViewsStage::current_key(doc)).filter(|_| slot.result.is_some())?;
     let (alignment, weld) = (views.alignment, doc.state.weld);
-    let views = RenderViews { settings: views.settings };
+    let views = views.stage();
+    // `srif run` does not import: an imported morph has no run key.
     let morph = doc
         .slot::<MorphStage>()
         .and_then(|m| m.current_result_key(MorphStage::current_key(doc)).filter(|_| m.result.is_some()))
-        .and_then(|k| {
-            let morpher = match &k.settings.morpher {
-                MorpherChoice::Classical => MorpherSpec::Classical(k.settings.classical),
-                MorpherChoice::Diffusion(d) => MorpherSpec::Diffusion(d.clone()),
-                // `srif run` does not import; an imported morph has no run key.
-                MorpherChoice::Import(_) => return None,
-            };
-            Some(MorphViews { frames: k.settings.frames, morpher, multiview: k.settings.multiview })
-        });
+        .and_then(|k| k.stage());
     let splats = doc
         .slot::<SplatsStage>()
         .and_then(|sp| sp.current_result_key(SplatsStage::current_key(doc)).filter(|_| sp.result.is_some()))
-        .map(|k| FitSplats { fit: k.settings, extract: Default::default(), device: Default::default() });
+        .map(|k| k.stage(Default::default()));
     Some(Box::new(move |ctx| {
         use crate::pipeline::run_folder::write_stage_record;
         let (Some(src), Some(tgt)) = (ctx.source, ctx.target) else { return Ok(None) };

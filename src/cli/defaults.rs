@@ -95,5 +95,39 @@ fn register_and_eval_fit_the_flow_stage_at_its_own_defaults() {
     let run = RunSettings::default().flow;
     let stage = FlowSettings::default();
     assert_eq!(FlowSettings { steps: stage.steps, decay_every: stage.decay_every, ..run }, stage);
-    assert_eq!(run.decay_every, run.steps / 2);
+    assert_eq!(run.decay_every, FlowSettings::half_way_decay(run.steps));
+}
+
+#[test]
+fn the_apps_slots_run_the_stages_srif_run_plans() {
+    use srif_studio::app::stages::flow::FlowKey;
+    use srif_studio::app::stages::views::ViewsKey;
+    use srif_studio::pipeline::stages::register::FlowAndRefine;
+    let Command::Run(args) = parse(&["run", "a.obj", "b.obj", "--out", "o"]) else { panic!("not run") };
+    let plan = super::run::resolve(&args).expect("a plan");
+    let state = StudioState::default();
+    // The app's views slot renders with the stage `srif run` renders with.
+    let views =
+        ViewsKey { source_generation: 1, target_generation: 1, alignment: state.alignment, settings: state.views };
+    assert_eq!(views.stage(), plan.views);
+    // The flow and refinement: `srif run`'s at its own length (see above), the app's at the flow
+    // stage's, and otherwise the same stage, lift and warp landmarks included.
+    assert_eq!(plan.register, FlowAndRefine::with_flow(plan.register.flow));
+    let flow = FlowKey {
+        source_generation: 1,
+        target_generation: 1,
+        alignment: state.alignment,
+        settings: state.flow,
+        guidance: Some(1),
+        landmarks: 0,
+        lift: None,
+    };
+    assert_eq!(flow.stage(), FlowAndRefine::with_flow(state.flow));
+    // Lifted landmarks asked of the app turn the stage's lift on, as `--lift-landmarks` does.
+    let lifted = FlowKey { lift: Some((50, 1)), ..flow }.stage();
+    let Command::Run(args) = parse(&["run", "a.obj", "b.obj", "--out", "o", "--lift-landmarks", "50"]) else {
+        panic!("not run")
+    };
+    let plan = super::run::resolve(&args).expect("a plan");
+    assert_eq!(FlowAndRefine { flow: plan.register.flow, ..lifted }, plan.register);
 }

@@ -72,7 +72,7 @@ impl FlowArgs {
             points: self.points,
             hidden: self.hidden,
             learning_rate: self.lr,
-            decay_every: (self.steps / 2).max(1),
+            decay_every: FlowSettings::half_way_decay(self.steps),
             regulariser: self.regulariser,
             solver: if self.dopri5 {
                 Solver::Dopri5 { atol: 1e-5, rtol: 1e-5, max_steps: 1000 }

@@ -130,7 +130,11 @@ impl RunArgs {
         let flow = FlowSettings {
             steps,
             hidden: self.flow_hidden.unwrap_or(base.flow.hidden),
-            decay_every: if self.flow_steps.is_some() { (steps / 2).max(1) } else { base.flow.decay_every },
+            decay_every: if self.flow_steps.is_some() {
+                FlowSettings::half_way_decay(steps)
+            } else {
+                base.flow.decay_every
+            },
             track_weight: self.track_weight.unwrap_or(base.flow.track_weight),
             ..base.flow
         };
@@ -169,7 +173,7 @@ struct Inputs {
 
 /// What a run runs: its inputs and settings from the flags or from the folder `--resume`
 /// continues; the landmark flags and --force always from the command line.
-fn resolve(args: &RunArgs) -> Result<RunPlan> {
+pub(crate) fn resolve(args: &RunArgs) -> Result<RunPlan> {
     let inputs = match &args.resume {
         None => {
             // The morpher's settings are checked before anything runs.

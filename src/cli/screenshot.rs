@@ -123,7 +123,11 @@ pub fn run(args: ScreenshotArgs) -> Result<()> {
             ..RunSettings::default().splats
         }),
         show_cameras: cameras,
-        flow: flow_steps.map(|steps| FlowSettings { steps, decay_every: steps / 2, ..RunSettings::default().flow }),
+        flow: flow_steps.map(|steps| FlowSettings {
+            steps,
+            decay_every: FlowSettings::half_way_decay(steps),
+            ..RunSettings::default().flow
+        }),
         views_auto: None,
         run_flow: flow_steps.is_some(),
         time,

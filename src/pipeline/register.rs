@@ -202,6 +202,12 @@ pub const DEFAULT_WARP_LANDMARKS: usize = 200;
 /// semantic benchmark the fits whose warp helped had 0.86-0.91, the one it misled 0.79).
 pub const DEFAULT_WARP_MIN_IOU: f32 = 0.85;
 
+/// Whether a splat fit's warp may give landmarks: the worst view's mask IoU at its last frame,
+/// when known, reaches `min_iou` (a fit that lost the target's silhouettes would mislead).
+pub fn warp_is_trusted(last_frame_iou: Option<f32>, min_iou: f32) -> bool {
+    last_frame_iou.is_none_or(|iou| iou >= min_iou)
+}
+
 /// The worst view's mask IoU at the last frame, from the splat report in the folder above a
 /// tracks folder (`splats/report.json` beside `splats/tracks`).
 pub fn last_frame_iou(tracks: &Path) -> Option<f32> {
@@ -479,7 +485,7 @@ pub fn register(
         options.landmarks.iter().map(|&(i, j)| (i, tgt_mesh.positions[j])).collect();
     let warp_iou = options.tracks.as_deref().and_then(last_frame_iou);
     let warp_pairs = match (&options.tracks, options.warp_landmarks) {
-        (Some(dir), n) if n > 0 && warp_iou.is_none_or(|iou| iou >= options.warp_min_iou) => {
+        (Some(dir), n) if n > 0 && warp_is_trusted(warp_iou, options.warp_min_iou) => {
             warp_landmark_ends(dir, &src.positions, &tgt_mesh.positions, n)?
         }
         _ => Vec::new(),

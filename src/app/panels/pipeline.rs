@@ -123,7 +123,6 @@ pub(crate) fn pipeline_panel(ui: &mut egui::Ui, doc: &Document, jobs: &JobRunner
             settings.solver = Solver::Dopri5 { atol: 1e-5, rtol: 1e-5, max_steps: 1000 };
         }
     });
-    settings.decay_every = settings.steps / 2;
     if settings != doc.state.flow {
         out.push(Command::SetFlowSettings(settings));
     }

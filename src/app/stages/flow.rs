@@ -11,10 +11,10 @@ use crate::app::stages::splats::SplatsStage;
 use crate::app::stages::views::ViewsStage;
 use crate::geometry::transform::Alignment;
 use crate::pipeline::flow::weights::FlowWeights;
-use crate::pipeline::flow::{FlowSettings, TrainProgress, train_flow_with_landmarks};
-use crate::pipeline::morph::lift::{LiftSettings, lift_from_views};
+use crate::pipeline::flow::{FlowSettings, TrainProgress};
 use crate::pipeline::settings::{self, SettingInfo};
 use crate::pipeline::stages;
+use crate::pipeline::stages::register::FlowAndRefine;
 use crate::pipeline::trajectory::TrajectoryCache;
 use std::sync::Arc;
 use std::sync::mpsc::Sender;
@@ -33,6 +33,15 @@ pub struct FlowKey {
     /// How many lifted landmarks, and the views result (its id) they are lifted from, when
     /// the settings ask for them and the views are current.
     pub lift: Option<(usize, u64)>,
+}
+
+impl FlowKey {
+    /// The library's flow-and-refinement stage with the settings this key holds (the lift on
+    /// when the key has lifted landmarks): what the flow slot trains with and the refinement
+    /// slot refines with, as `srif run` does.
+    pub fn stage(&self) -> FlowAndRefine {
+        FlowAndRefine { lift_landmarks: self.lift.map_or(0, |(n, _)| n), ..FlowAndRefine::with_flow(self.settings) }
+    }
 }
 
 /// 0 for no pairs, else a hash of the pairs (they change the flow's key).
@@ -137,7 +146,7 @@ impl Stage for FlowStage {
         let flow = &mut doc.state.flow;
         settings::set(flow, name, value);
         // The learning rate decays once, half-way, whatever the step count.
-        flow.decay_every = flow.steps / 2;
+        flow.decay_every = FlowSettings::half_way_decay(flow.steps);
     }
 
     fn job_label(_key: &FlowKey) -> String {
@@ -174,12 +183,12 @@ impl Stage for FlowStage {
         };
         let source = s.normalized.mesh.clone();
         let target = t.aligned(&key.alignment).positions;
-        let settings = key.settings;
+        let stage = key.stage();
         let mut landmarks = doc.landmark_ends(&target);
         if key.guidance.is_some() {
-            landmarks.extend(doc.warp_landmark_ends(&target));
+            landmarks.extend(doc.warp_landmark_ends(&stage, &target));
         }
-        let lift_from = key.lift.and_then(|(n, _)| Some((n, doc.slot::<ViewsStage>()?.result.clone()?)));
+        let lift_from = key.lift.and_then(|_| doc.slot::<ViewsStage>()?.result.clone());
         let guidance = if key.guidance.is_some() {
             let mut clouds =
                 doc.slot::<SplatsStage>().and_then(|sp| sp.result.as_ref()).map(|r| r.guidance()).unwrap_or_default();
@@ -194,17 +203,7 @@ impl Stage for FlowStage {
         Ok(Box::new(move |ctl| {
             // The views' matches first (seconds: every view's 2-D flow), as `srif run` takes them.
             let lifted = match &lift_from {
-                Some((count, views)) => {
-                    let lifted = lift_from_views(
-                        views,
-                        &source.positions,
-                        &target,
-                        *count,
-                        &LiftSettings::default(),
-                        ctl.cancel_flag(),
-                    );
-                    lifted.ok_or("cancelled")?.landmarks
-                }
+                Some(views) => stage.lifted(views, &source.positions, &target, ctl.cancel_flag()).ok_or("cancelled")?,
                 None => Vec::new(),
             };
             let mut landmarks = landmarks;
@@ -218,17 +217,7 @@ impl Stage for FlowStage {
                     let _ = tx.send(FlowMessage::Preview(Arc::new(w.clone()), Arc::new(cache)));
                 }
             };
-            let out = train_flow_with_landmarks(
-                &source.positions,
-                &source.faces,
-                &target,
-                &guidance,
-                &landmarks,
-                &settings,
-                &mut on_progress,
-                ctl.cancel_flag(),
-            )
-            .map_err(|e| e.to_string())?;
+            let out = stage.train(&source, &target, &guidance, &landmarks, &mut on_progress, ctl.cancel_flag())?;
             let cache = TrajectoryCache::build(&out.weights, &source.positions, 33, 32);
             Ok(FlowOutput { weights: out.weights, cache, cancelled: out.cancelled, lifted })
         }))

@@ -13,7 +13,7 @@ use crate::pipeline::morph::MorphResult;
 use crate::pipeline::morph::import::{ImportSource, import};
 use crate::pipeline::settings::{self, SettingInfo};
 use crate::pipeline::stages;
-use crate::pipeline::stages::morph::{MorpherSpec, run_morph};
+use crate::pipeline::stages::morph::{MorphViews, MorpherSpec};
 use std::sync::Arc;
 use std::sync::mpsc::Sender;
 
@@ -24,6 +24,20 @@ pub use crate::app::state::{MorphSettings, MorpherChoice};
 pub struct MorphKey {
     pub views: ViewsKey,
     pub settings: MorphSettings,
+}
+
+impl MorphKey {
+    /// The library's morph stage with the settings this key holds (None for an imported morph,
+    /// which is read, not made): what the slot runs, and what keys the session's `morph/` folder
+    /// as `srif run` keys its own.
+    pub fn stage(&self) -> Option<MorphViews> {
+        let morpher = match &self.settings.morpher {
+            MorpherChoice::Classical => MorpherSpec::Classical(self.settings.classical),
+            MorpherChoice::Diffusion(d) => MorpherSpec::Diffusion(d.clone()),
+            MorpherChoice::Import(_) => return None,
+        };
+        Some(MorphViews { frames: self.settings.frames, morpher, multiview: self.settings.multiview })
+    }
 }
 
 /// The morph stage's results.
@@ -83,22 +97,16 @@ impl Stage for MorphStage {
 
     fn prepare(doc: &Document, key: &MorphKey, _events: Sender<()>) -> Result<StageWork<Self>, String> {
         let views = doc.slot::<ViewsStage>().and_then(|v| v.result.clone()).ok_or("render the views first")?;
-        let settings = key.settings.clone();
-        Ok(Box::new(move |ctl| {
-            let spec = match &settings.morpher {
-                MorpherChoice::Classical => MorpherSpec::Classical(settings.classical),
-                MorpherChoice::Diffusion(d) => MorpherSpec::Diffusion(d.clone()),
-                MorpherChoice::Import(path) => return import_morph(&views, path),
-            };
+        let (stage, import) = (key.stage(), key.settings.morpher.clone());
+        Ok(Box::new(move |ctl| match (&stage, &import) {
+            (_, MorpherChoice::Import(path)) => import_morph(&views, path),
             // Loading Stable Diffusion takes a while too: it happens here, off the UI thread.
-            run_morph(
+            (Some(stage), _) => stage.morph(
                 &views,
-                spec,
-                settings.frames,
-                &settings.multiview,
                 &|_, done, total| ctl.set_progress(done as f32 / total.max(1) as f32),
                 ctl.cancel_flag(),
-            )
+            ),
+            (None, _) => Err("no morpher".into()),
         }))
     }
 

@@ -8,7 +8,7 @@ use crate::app::jobs::JobEnd;
 use crate::app::stage::{Accepted, ResultEvent, Stage, StageWork};
 use crate::app::stages::flow::FlowStage;
 use crate::geometry::Mesh;
-use crate::pipeline::refine::{RefineOutcome, RefineSettings, refine_mesh_with_landmarks};
+use crate::pipeline::refine::RefineOutcome;
 use crate::pipeline::stages;
 use std::sync::Arc;
 use std::sync::mpsc::Sender;
@@ -63,27 +63,25 @@ impl Stage for RefineStage {
         };
         // Only positions and faces go to the worker: textures and attributes are not needed.
         let (rest, faces) = (s.normalized.mesh.positions.clone(), s.normalized.mesh.faces.clone());
-        let Mesh { positions: target_positions, faces: target_faces, .. } = t.aligned(&doc.state.alignment);
-        // The flow's own constraints: the user's pairs, and the splat warp's when it guided it.
-        let mut landmarks = doc.landmark_ends(&target_positions);
-        if flow.and_then(|f| f.result_key).is_some_and(|k| k.guidance.is_some()) {
-            landmarks.extend(doc.warp_landmark_ends(&target_positions));
+        // Only positions and faces of the target too.
+        let target = t.aligned(&doc.state.alignment);
+        let target = Mesh { positions: target.positions, faces: target.faces, ..Default::default() };
+        // The stage the flow was trained as, and its own constraints: the user's pairs, and the
+        // splat warp's when it guided it.
+        let Some(flow_key) = flow.and_then(|f| f.result_key) else {
+            return Err("the refinement needs a trained flow".into());
+        };
+        let stage = flow_key.stage();
+        let mut landmarks = doc.landmark_ends(&target.positions);
+        if flow_key.guidance.is_some() {
+            landmarks.extend(doc.warp_landmark_ends(&stage, &target.positions));
         }
         if let Some(f) = flow.filter(|f| f.result_key.is_some_and(|k| k.lift.is_some())) {
             landmarks.extend(f.lifted.iter().copied());
         }
         Ok(Box::new(move |ctl| {
             let end = cache.sample(1.0);
-            Ok(refine_mesh_with_landmarks(
-                &rest,
-                &faces,
-                &end,
-                &target_positions,
-                &target_faces,
-                &landmarks,
-                &RefineSettings::default(),
-                ctl.cancel_flag(),
-            ))
+            Ok(stage.refine_end(&rest, &faces, &end, &target, &landmarks, ctl.cancel_flag()))
         }))
     }
 

@@ -11,9 +11,11 @@ use crate::app::stages::morph::{MorphKey, MorphStage};
 use crate::pipeline::settings::{self, SettingInfo};
 use crate::pipeline::splats::extract::ExtractSettings;
 use crate::pipeline::splats::model::SplatModel;
-use crate::pipeline::splats::train::{SplatPhase, SplatProgress, SplatSettings};
+use crate::pipeline::splats::train::{DeviceChoice, SplatPhase, SplatProgress, SplatSettings};
 use crate::pipeline::splats::{SplatsResult, read_splats, write_splats};
 use crate::pipeline::stages;
+use crate::pipeline::stages::register::FlowAndRefine;
+use crate::pipeline::stages::splats::FitSplats;
 use std::sync::Arc;
 use std::sync::mpsc::Sender;
 
@@ -21,6 +23,15 @@ use std::sync::mpsc::Sender;
 pub struct SplatsKey {
     pub morph: MorphKey,
     pub settings: SplatSettings,
+}
+
+impl SplatsKey {
+    /// The library's splat stage with the settings this key holds, fitting on `device`: what
+    /// the slot runs, and what keys the session's `splats/` folder as `srif run` keys its own
+    /// (the device is not in the key).
+    pub fn stage(&self, device: DeviceChoice) -> FitSplats {
+        FitSplats { fit: self.settings.clone(), extract: ExtractSettings::default(), device }
+    }
 }
 
 pub enum SplatsMessage {
@@ -75,19 +86,17 @@ impl Stage for SplatsStage {
     fn prepare(doc: &Document, key: &SplatsKey, tx: Sender<SplatsMessage>) -> Result<StageWork<Self>, String> {
         let morph = doc.slot::<MorphStage>().and_then(|m| m.result.clone()).ok_or("morph the views first")?;
         let source = doc.source.as_ref().ok_or("the splats need the source")?.normalized.mesh.clone();
-        let settings = key.settings.clone();
+        let stage = key.stage(doc.state.splat_device);
         // The app's own device (eframe's, shared) when the fit is to rasterise on the GPU and
         // that device was made with room for compute; a device of the stage's own otherwise.
-        let (choice, gpu) = (doc.state.splat_device, doc.gpu.clone());
+        let gpu = doc.gpu.clone();
         Ok(Box::new(move |ctl| {
             use crate::pipeline::splats::gpu::GpuRasteriser;
-            let device = choice
-                .resolve(|| match gpu.map(|g| g.working_or_new()) {
-                    Some(Ok(g)) if GpuRasteriser::can_run_on(&g).is_ok() => Ok(g),
-                    Some(Err(e)) => Err(e),
-                    _ => crate::render::GpuContext::headless(),
-                })
-                .map_err(|e| e.to_string())?;
+            let gpu = || match gpu.map(|g| g.working_or_new()) {
+                Some(Ok(g)) if GpuRasteriser::can_run_on(&g).is_ok() => Ok(g),
+                Some(Err(e)) => Err(e),
+                _ => crate::render::GpuContext::headless(),
+            };
             let mut on_progress = |p: &SplatProgress, snapshot: Option<&SplatModel>| {
                 let fraction = match p.phase {
                     SplatPhase::Extract => 0.95 + 0.05 * p.iteration as f32 / p.total.max(1) as f32,
@@ -99,18 +108,7 @@ impl Stage for SplatsStage {
                     let _ = tx.send(SplatsMessage::Snapshot(Arc::new(m.clone())));
                 }
             };
-            crate::pipeline::splats::run_splats_on(
-                &morph,
-                &source.positions,
-                &source.faces,
-                &settings,
-                &ExtractSettings::default(),
-                &device,
-                None,
-                &mut on_progress,
-                ctl.cancel_flag(),
-            )
-            .map_err(|e| e.to_string())
+            stage.fit(&morph, &source.positions, &source.faces, gpu, None, &mut on_progress, ctl.cancel_flag())
         }))
     }
     fn on_start(slot: &mut StageSlot<Self>) {
@@ -200,22 +198,14 @@ impl Stage for SplatsStage {
 }
 
 impl Document {
-    /// The splat warp's end correspondence as soft landmarks, as `srif run` takes them: the
-    /// source as the splats carried it to the last frame, at spread vertices, snapped to the
-    /// aligned target. Empty without a splat result with tracks.
-    pub fn warp_landmark_ends(&self, aligned: &[glam::Vec3]) -> Vec<(usize, glam::Vec3)> {
+    /// The splat warp's end correspondence as soft landmarks, as `stage` takes them (and `srif
+    /// run` with it): the source as the splats carried it to the last frame, at spread vertices,
+    /// snapped to the aligned target. Empty without a splat result with tracks, or from a fit
+    /// that lost the last frame's silhouettes.
+    pub fn warp_landmark_ends(&self, stage: &FlowAndRefine, aligned: &[glam::Vec3]) -> Vec<(usize, glam::Vec3)> {
         let Some(s) = &self.source else { return Vec::new() };
         let Some(result) = self.slot::<SplatsStage>().and_then(|s| s.result.as_ref()) else { return Vec::new() };
         let Some(end) = result.tracks.frames.last() else { return Vec::new() };
-        // Only a fit that reproduces the last frame's silhouettes (see DEFAULT_WARP_MIN_IOU).
-        if result.report.last_frame_iou().is_some_and(|iou| iou < crate::pipeline::register::DEFAULT_WARP_MIN_IOU) {
-            return Vec::new();
-        }
-        crate::pipeline::register::warp_landmark_pairs(
-            end,
-            &s.normalized.mesh.positions,
-            aligned,
-            crate::pipeline::register::DEFAULT_WARP_LANDMARKS,
-        )
+        stage.warp_pairs(end, result.report.last_frame_iou(), &s.normalized.mesh.positions, aligned)
     }
 }

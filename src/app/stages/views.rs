@@ -10,7 +10,8 @@ use crate::app::stage::{Accepted, Stage, StageSlot, StageWork, start_stage};
 use crate::geometry::Mesh;
 use crate::geometry::transform::Alignment;
 use crate::pipeline::stages;
-use crate::pipeline::views::{ShapeFrame, ViewCamera, ViewsResult, ViewsSettings, read_views, render_views};
+use crate::pipeline::stages::views::RenderViews;
+use crate::pipeline::views::{ShapeFrame, ViewCamera, ViewsResult, ViewsSettings, read_views};
 use crate::render::GpuContext;
 use glam::Vec3;
 use std::sync::Arc;
@@ -24,6 +25,14 @@ pub struct ViewsKey {
     pub target_generation: u64,
     pub alignment: Alignment,
     pub settings: ViewsSettings,
+}
+
+impl ViewsKey {
+    /// The library's views stage with the settings this key holds: what the slot runs, and what
+    /// keys the session's `views/` folder as `srif run` keys its own.
+    pub fn stage(&self) -> RenderViews {
+        RenderViews { settings: self.settings }
+    }
 }
 
 /// Wait this long after the last change before re-rendering (dragging a slider changes the
@@ -146,22 +155,20 @@ impl Stage for ViewsStage {
         let source = s.normalized.mesh.clone();
         let target = t.aligned(&key.alignment);
         let gpu = doc.gpu.clone();
-        let settings = key.settings;
+        let stage = key.stage();
         Ok(Box::new(move |ctl| {
             // The app's device, unless it was lost: then a new one of our own.
             let gpu = match gpu {
                 Some(g) => g.working_or_new().map_err(|e| e.to_string())?,
                 None => GpuContext::headless().map_err(|e| e.to_string())?,
             };
-            render_views(
+            stage.render(
                 &gpu,
                 &source,
                 &target,
-                &settings,
                 &mut |done, total| ctl.set_progress(done as f32 / total as f32),
                 ctl.cancel_flag(),
             )
-            .map_err(|e| e.to_string())
         }))
     }
 

@@ -88,6 +88,14 @@ pub struct FlowSettings {
     pub landmark_weight: f32,
 }
 
+impl FlowSettings {
+    /// How often the learning rate decays for `steps` steps: once, half-way (the reference's
+    /// 2000 of 4000). The CLI and the app apply it whenever the step count is chosen.
+    pub fn half_way_decay(steps: usize) -> usize {
+        (steps / 2).max(1)
+    }
+}
+
 impl Default for FlowSettings {
     fn default() -> Self {
         FlowSettings {
@@ -95,7 +103,7 @@ impl Default for FlowSettings {
             layers: 4,
             steps: 4000,
             learning_rate: 1e-3,
-            decay_every: 2000,
+            decay_every: FlowSettings::half_way_decay(4000),
             decay_factor: 0.1,
             points: 1000,
             regulariser: Regulariser::Arap,

@@ -5,9 +5,12 @@
 //! its settings and the key of the stage before it), the check that its folder reads back, and
 //! its work ([`views::RenderViews`], [`morph::MorphViews`], [`splats::FitSplats`],
 //! [`register::FlowAndRefine`]). The run folder's runner (`srif run`, `srif eval --pipeline
-//! full`) drives them in order; the app calls the same library functions for the work and keys
-//! the folders of a saved session through these same stage values, so either continues the
-//! other's folder.
+//! full`) drives them in order. The app's stage slots run the same values: each stage's work is
+//! a method of its type on results in memory (`RenderViews::render`, `MorphViews::morph`,
+//! `FitSplats::fit`, `FlowAndRefine::train` and `refine_end`), streaming the stage's own typed
+//! progress, which [`FolderStage::run`] calls on what the run folder holds before it writes the
+//! stage's folder; the app keeps its results in memory and keys the folders of a saved session
+//! through the same values, so either continues the other's folder.
 
 use crate::geometry::transform::Alignment;
 use serde::Serialize;

@@ -1,5 +1,5 @@
 //! Stage 2: every view's source render morphed into its target render (`morph/`), the work the
-//! run folder's runner and the app's morph slot both do through [`run_morph`].
+//! run folder's runner and the app's morph slot both do through [`MorphViews::morph`].
 
 use super::{Advance, FolderStage, MORPH, Progress, RunInputs, StageInfo, VIEWS, json_bytes, key_of, text};
 use crate::pipeline::morph::classical::ClassicalMorpher;
@@ -41,26 +41,6 @@ impl MorpherSpec {
     }
 }
 
-/// Stage 2's work: the morpher built (Stable Diffusion loaded, for the diffusion one), every
-/// view morphed into `frames` frames, then the multi-view reconciliation. `progress` hears the
-/// morpher's unit ("frames", "steps", ...) with each advance.
-pub fn run_morph(
-    views: &ViewsResult,
-    morpher: MorpherSpec,
-    frames: usize,
-    multiview: &MultiviewSettings,
-    progress: &(dyn Fn(&'static str, usize, usize) + Sync),
-    cancel: &AtomicBool,
-) -> Result<MorphResult, String> {
-    // Only the diffusion morpher can fail to build (its model folder).
-    let morpher = morpher.build().map_err(|e| format!("diffusion morpher: {e}"))?;
-    let unit = morpher.progress_unit();
-    let mut m = morph_views(views, morpher.as_ref(), frames, &|done, total| progress(unit, done, total), cancel)
-        .map_err(|e| e.to_string())?;
-    reconcile_morph(&mut m, multiview, cancel).map_err(|e| e.to_string())?;
-    Ok(m)
-}
-
 /// The morph stage with its settings: the frames per view (both ends included), the morpher,
 /// and the multi-view reconciliation after it.
 #[derive(Clone, Debug)]
@@ -68,6 +48,29 @@ pub struct MorphViews {
     pub frames: usize,
     pub morpher: MorpherSpec,
     pub multiview: MultiviewSettings,
+}
+
+impl MorphViews {
+    /// Stage 2's work on views in memory: the morpher built (Stable Diffusion loaded, for the
+    /// diffusion one), every view morphed into `frames` frames, then the multi-view
+    /// reconciliation. What the app's morph slot runs, and [`FolderStage::run`] on the views it
+    /// reads from the run folder. `progress` hears the morpher's unit ("frames", "steps", ...)
+    /// with each advance.
+    pub fn morph(
+        &self,
+        views: &ViewsResult,
+        progress: &(dyn Fn(&'static str, usize, usize) + Sync),
+        cancel: &AtomicBool,
+    ) -> Result<MorphResult, String> {
+        // Only the diffusion morpher can fail to build (its model folder).
+        let morpher = self.morpher.clone().build().map_err(|e| format!("diffusion morpher: {e}"))?;
+        let unit = morpher.progress_unit();
+        let mut m =
+            morph_views(views, morpher.as_ref(), self.frames, &|done, total| progress(unit, done, total), cancel)
+                .map_err(|e| e.to_string())?;
+        reconcile_morph(&mut m, &self.multiview, cancel).map_err(|e| e.to_string())?;
+        Ok(m)
+    }
 }
 
 /// The morph's key: the views' key, the frame count, what the morpher runs with (its
@@ -110,11 +113,8 @@ impl FolderStage for MorphViews {
     ) -> Result<serde_json::Value, String> {
         let views_dir = inputs.folder(&VIEWS);
         let (views, _) = read_views(&views_dir).map_err(text)?;
-        let m = run_morph(
+        let m = self.morph(
             &views,
-            self.morpher.clone(),
-            self.frames,
-            &self.multiview,
             &|unit, done, total| progress(Advance { unit, done: done as u64, total: total as u64, message: None }),
             cancel,
         )?;

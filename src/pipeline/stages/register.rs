@@ -3,15 +3,22 @@
 //! through [`crate::pipeline::register::register`], which writes the result files.
 
 use super::{Advance, FLOW, FolderStage, Progress, RunInputs, SPLATS, StageInfo, VIEWS, json_bytes, key_of, text};
-use crate::pipeline::flow::FlowSettings;
-use crate::pipeline::morph::lift::LiftSettings;
-use crate::pipeline::refine::RefineSettings;
-use crate::pipeline::register::{RegisterOptions, RegisterReport, landmark_pairs, register};
+use crate::geometry::Mesh;
+use crate::pipeline::flow::weights::FlowWeights;
+use crate::pipeline::flow::{FlowSettings, GuidanceCloud, TrainOutcome, TrainProgress, train_flow_with_landmarks};
+use crate::pipeline::morph::lift::{LiftSettings, lift_from_views};
+use crate::pipeline::refine::{RefineOutcome, RefineSettings, refine_mesh_with_landmarks};
+use crate::pipeline::register::{
+    DEFAULT_WARP_LANDMARKS, DEFAULT_WARP_MIN_IOU, RegisterOptions, RegisterReport, landmark_pairs, register,
+    warp_is_trusted, warp_landmark_pairs,
+};
+use crate::pipeline::views::ViewsResult;
+use glam::Vec3;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 
 /// The flow-and-refinement stage with its settings.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct FlowAndRefine {
     pub flow: FlowSettings,
     pub refine: RefineSettings,
@@ -23,6 +30,93 @@ pub struct FlowAndRefine {
     /// the flow and refinement (0: off), and how matches are lifted.
     pub lift_landmarks: usize,
     pub lift: LiftSettings,
+}
+
+impl FlowAndRefine {
+    /// The flow-and-refinement stage as the app and `srif run` take it by default: no landmark
+    /// files, the splat warp's landmarks at their defaults, no lifted matches.
+    pub fn with_flow(flow: FlowSettings) -> FlowAndRefine {
+        FlowAndRefine {
+            flow,
+            refine: RefineSettings::default(),
+            landmarks: None,
+            warp_landmarks: DEFAULT_WARP_LANDMARKS,
+            warp_min_iou: DEFAULT_WARP_MIN_IOU,
+            lift_landmarks: 0,
+            lift: LiftSettings::default(),
+        }
+    }
+
+    /// The splat warp's end correspondence as this stage takes it: `warp_landmarks` pairs from
+    /// `end` (the source's vertices as the warp leaves them, views frame), snapped to `target`;
+    /// none when the fit's last frame fell under `warp_min_iou`.
+    pub fn warp_pairs(
+        &self,
+        end: &[Vec3],
+        last_frame_iou: Option<f32>,
+        source: &[Vec3],
+        target: &[Vec3],
+    ) -> Vec<(usize, Vec3)> {
+        if self.warp_landmarks == 0 || !warp_is_trusted(last_frame_iou, self.warp_min_iou) {
+            return Vec::new();
+        }
+        warp_landmark_pairs(end, source, target, self.warp_landmarks)
+    }
+
+    /// Matches lifted from the views' 2-D flows as this stage takes them (`lift_landmarks` of
+    /// them with its lift settings; none when off). None: cancelled.
+    pub fn lifted(
+        &self,
+        views: &ViewsResult,
+        source: &[Vec3],
+        target: &[Vec3],
+        cancel: &AtomicBool,
+    ) -> Option<Vec<(usize, Vec3)>> {
+        if self.lift_landmarks == 0 {
+            return Some(Vec::new());
+        }
+        lift_from_views(views, source, target, self.lift_landmarks, &self.lift, cancel).map(|l| l.landmarks)
+    }
+
+    /// Stage 4's work on shapes in memory (source normalised, target aligned, both in the views'
+    /// frame): the flow trained through the guidance clouds, held to `landmarks`. What the app's
+    /// flow slot runs, streaming its progress and network snapshots.
+    pub fn train(
+        &self,
+        source: &Mesh,
+        target: &[Vec3],
+        guidance: &[GuidanceCloud],
+        landmarks: &[(usize, Vec3)],
+        on_progress: &mut dyn FnMut(&TrainProgress, Option<&FlowWeights>),
+        cancel: &AtomicBool,
+    ) -> Result<TrainOutcome, String> {
+        train_flow_with_landmarks(
+            &source.positions,
+            &source.faces,
+            target,
+            guidance,
+            landmarks,
+            &self.flow,
+            on_progress,
+            cancel,
+        )
+        .map_err(text)
+    }
+
+    /// Stage 5's work: the flow's `end` state of the source (`rest`, `faces`) refined onto the
+    /// aligned target with this stage's refinement, held to the same landmarks. None: shapes too
+    /// small to refine.
+    pub fn refine_end(
+        &self,
+        rest: &[Vec3],
+        faces: &[[u32; 3]],
+        end: &[Vec3],
+        target: &Mesh,
+        landmarks: &[(usize, Vec3)],
+        cancel: &AtomicBool,
+    ) -> Option<RefineOutcome> {
+        refine_mesh_with_landmarks(rest, faces, end, &target.positions, &target.faces, landmarks, &self.refine, cancel)
+    }
 }
 
 /// The flow's key: the splats' key, the flow's and the refinement's settings, the user's

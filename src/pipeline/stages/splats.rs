@@ -2,11 +2,16 @@
 //! the source's tracks through its warp (`splats/`).
 
 use super::{Advance, FolderStage, MORPH, Progress, RunInputs, SPLATS, StageInfo, json_bytes, key_of, text};
+use crate::pipeline::morph::MorphResult;
 use crate::pipeline::morph::read_morph;
 use crate::pipeline::splats::extract::ExtractSettings;
 use crate::pipeline::splats::io::load_model;
+use crate::pipeline::splats::model::SplatModel;
+use crate::pipeline::splats::train::SplatProgress;
 use crate::pipeline::splats::train::{DeviceChoice, SplatPhase, SplatSettings};
-use crate::pipeline::splats::{SplatReport, run_splats_on, source_in_views_frame};
+use crate::pipeline::splats::{SplatReport, SplatsResult, run_splats_on, source_in_views_frame};
+use crate::render::{GpuContext, RenderError};
+use glam::Vec3;
 use std::path::Path;
 use std::sync::atomic::AtomicBool;
 
@@ -17,6 +22,27 @@ pub struct FitSplats {
     pub fit: SplatSettings,
     pub extract: ExtractSettings,
     pub device: DeviceChoice,
+}
+
+impl FitSplats {
+    /// Stage 3's work on a morph in memory, fitted around the source (normalised as the views
+    /// were), on the device its choice resolves to (`gpu` is asked for one only when needed):
+    /// what the app's splat slot runs, streaming the fit's progress and model snapshots to its
+    /// live view, and what [`FolderStage::run`] runs into the stage's folder (`out`).
+    #[allow(clippy::too_many_arguments)]
+    pub fn fit(
+        &self,
+        morph: &MorphResult,
+        source: &[Vec3],
+        faces: &[[u32; 3]],
+        gpu: impl FnOnce() -> Result<GpuContext, RenderError>,
+        out: Option<&Path>,
+        on_progress: &mut dyn FnMut(&SplatProgress, Option<&SplatModel>),
+        cancel: &AtomicBool,
+    ) -> Result<SplatsResult, String> {
+        let device = self.device.resolve(gpu).map_err(text)?;
+        run_splats_on(morph, source, faces, &self.fit, &self.extract, &device, out, on_progress, cancel).map_err(text)
+    }
 }
 
 /// The splats' key: the morph's key, the fit's and the extraction's settings.
@@ -59,14 +85,11 @@ impl FolderStage for FitSplats {
         let morph = read_morph(&morph_dir).map_err(text)?;
         let (source, faces) = source_in_views_frame(&inputs.source, Some(&morph_dir), inputs.weld)?;
         let total = (self.fit.warmup + self.fit.iterations) as u64;
-        let device = self.device.resolve(crate::render::GpuContext::headless).map_err(text)?;
-        let r = run_splats_on(
+        let r = self.fit(
             &morph,
             &source,
             &faces,
-            &self.fit,
-            &self.extract,
-            &device,
+            GpuContext::headless,
             Some(dir),
             &mut |p, _| {
                 let (done, message) = match p.phase {
@@ -76,8 +99,7 @@ impl FolderStage for FitSplats {
                 progress(Advance { unit: "iterations", done, total, message })
             },
             cancel,
-        )
-        .map_err(text)?;
+        )?;
         Ok(serde_json::json!({
             "gaussians": r.model.len(),
             "psnr_mean": r.report.psnr_mean,

@@ -1,8 +1,11 @@
 //! Stage 1 in a run folder: both shapes rendered from the views' cameras into `views/`.
 
 use super::{FolderStage, Progress, RunInputs, StageInfo, VIEWS, json_bytes, key_of, text};
+use crate::geometry::Mesh;
 use crate::geometry::transform::Alignment;
-use crate::pipeline::views::{ViewsSettings, read_views, render_and_write_views};
+use crate::pipeline::inputs::{Shape, load_shape};
+use crate::pipeline::views::{ShapeFrame, ViewsResult, ViewsSettings, read_views, render_views, write_views};
+use crate::render::GpuContext;
 use std::path::Path;
 use std::sync::atomic::AtomicBool;
 
@@ -15,6 +18,22 @@ pub struct RenderViews {
 /// The views' key: both input files' bytes, the target's alignment, welding and the settings.
 fn views_key(source: &[u8], target: &[u8], alignment: &Alignment, weld: bool, views: &ViewsSettings) -> String {
     key_of(&[b"views", source, target, &json_bytes(alignment), &[u8::from(weld)], &json_bytes(views)])
+}
+
+impl RenderViews {
+    /// Stage 1's work on shapes in memory (the source normalised, the target aligned): what the
+    /// app's views slot runs on its own device, and what [`FolderStage::run`] runs on shapes
+    /// read from the run's files before it writes the folder.
+    pub fn render(
+        &self,
+        gpu: &GpuContext,
+        source: &Mesh,
+        target: &Mesh,
+        progress: &mut dyn FnMut(usize, usize),
+        cancel: &AtomicBool,
+    ) -> Result<ViewsResult, String> {
+        render_views(gpu, source, target, &self.settings, progress, cancel).map_err(text)
+    }
 }
 
 fn figures(views: usize, size: u32) -> serde_json::Value {
@@ -39,21 +58,23 @@ impl FolderStage for RenderViews {
         progress: Progress,
         cancel: &AtomicBool,
     ) -> Result<serde_json::Value, String> {
-        let ctx = crate::render::GpuContext::headless().map_err(text)?;
+        let ctx = GpuContext::headless().map_err(text)?;
+        let (source, target) = (load_shape(&inputs.source, inputs.weld)?, load_shape(&inputs.target, inputs.weld)?);
         // A source and a target image per view.
         let total = 2 * self.settings.views as u64;
-        let result = render_and_write_views(
+        let result = self.render(
             &ctx,
-            &inputs.source,
-            &inputs.target,
-            dir,
-            &self.settings,
-            inputs.alignment,
-            inputs.weld,
+            &source.normalized.mesh,
+            &target.aligned(&inputs.alignment),
             &mut |done, _| progress(super::Advance { unit: "images", done: done as u64, total, message: None }),
             cancel,
-        )
-        .map_err(text)?;
+        )?;
+        let frame = |s: &Shape, alignment| ShapeFrame {
+            path: Some(s.loaded.path.clone()),
+            normalization: s.normalized.normalization,
+            alignment,
+        };
+        write_views(&result, dir, &frame(&source, None), &frame(&target, Some(inputs.alignment))).map_err(text)?;
         Ok(figures(result.cameras.len(), self.settings.size))
     }
 }
