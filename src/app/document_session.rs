@@ -184,9 +184,10 @@ impl Document {
     }
 }
 
-/// What `srif run --resume DIR` continues: the inputs and settings of a run folder or an app
-/// session, read as the app reads them (what does not parse is in `problems`).
-pub struct ResumePlan {
+/// A run's inputs and settings, before its folder: what `srif run` takes from its flags, or,
+/// for `--resume DIR`, what a run folder or an app session holds, read as the app reads them
+/// (what does not parse is in `problems`).
+pub struct PlannedRun {
     pub source: PathBuf,
     pub target: PathBuf,
     pub settings: crate::pipeline::run_folder::RunSettings,
@@ -200,7 +201,7 @@ pub struct ResumePlan {
 impl super::session::LoadedSession {
     /// The run this folder continues; refused when it names no input or its morph was imported
     /// (`srif run` morphs itself).
-    pub fn resume_plan(self) -> Result<ResumePlan, String> {
+    pub fn resume_plan(self) -> Result<PlannedRun, String> {
         use crate::app::stages::morph::MorpherChoice;
         use crate::pipeline::stages::morph::MorpherSpec;
         let dir = self.dir.display().to_string();
@@ -216,7 +217,7 @@ impl super::session::LoadedSession {
                 ));
             }
         };
-        Ok(ResumePlan {
+        Ok(PlannedRun {
             source: input(state.source_path, "source")?,
             target: input(state.target_path, "target")?,
             settings: crate::pipeline::run_folder::RunSettings {

@@ -7,11 +7,10 @@
 use super::InputArgs;
 use super::morph::{ClassicalArgs, DiffusionArgs, MorpherArg, MultiviewArgs, morpher_spec};
 use anyhow::Result;
-use srif_studio::geometry::transform::Alignment;
+use srif_studio::app::document_session::PlannedRun;
 use srif_studio::pipeline::flow::FlowSettings;
-use srif_studio::pipeline::morph::consistency::MultiviewSettings;
 use srif_studio::pipeline::refine::RefineSettings;
-use srif_studio::pipeline::run_folder::runner::{MorpherSpec, RunEvent, RunPlan, run_pipeline};
+use srif_studio::pipeline::run_folder::runner::{RunEvent, RunPlan, run_pipeline};
 use srif_studio::pipeline::run_folder::{RUN_REPORT, RunReport, RunSettings, read_stage_record};
 use srif_studio::pipeline::splats::extract::ExtractSettings;
 use srif_studio::pipeline::splats::train::{DeviceChoice, SplatSettings};
@@ -158,23 +157,10 @@ fn bar(len: u64, what: &str) -> indicatif::ProgressBar {
     b
 }
 
-/// The part of a run's plan that comes from the flags or from the folder `--resume` continues.
-struct Inputs {
-    source: PathBuf,
-    target: PathBuf,
-    out: PathBuf,
-    settings: RunSettings,
-    morpher: MorpherSpec,
-    multiview: MultiviewSettings,
-    alignment: Alignment,
-    weld: bool,
-    full_settings: bool,
-}
-
 /// What a run runs: its inputs and settings from the flags or from the folder `--resume`
 /// continues; the landmark flags and --force always from the command line.
 pub(crate) fn resolve(args: &RunArgs) -> Result<RunPlan> {
-    let inputs = match &args.resume {
+    let (planned, out, full_settings) = match &args.resume {
         None => {
             // The morpher's settings are checked before anything runs.
             if args.morpher == MorpherArg::Import {
@@ -183,39 +169,29 @@ pub(crate) fn resolve(args: &RunArgs) -> Result<RunPlan> {
                 );
             }
             let missing = |what: &str| anyhow::anyhow!("srif run needs {what} (or --resume DIR)");
-            Inputs {
+            let planned = PlannedRun {
                 source: args.source.clone().ok_or_else(|| missing("SOURCE"))?,
                 target: args.target.clone().ok_or_else(|| missing("TARGET"))?,
-                out: args.out.clone().ok_or_else(|| missing("--out DIR"))?,
                 settings: args.plan(),
                 morpher: morpher_spec(args.morpher, &args.diffusion, &args.classical)?,
                 multiview: args.multiview.settings(args.morpher),
                 alignment: args.inputs.alignment()?,
                 weld: !args.inputs.no_weld,
-                full_settings: args.full,
-            }
+                problems: Vec::new(),
+            };
+            (planned, args.out.clone().ok_or_else(|| missing("--out DIR"))?, args.full)
         }
         Some(dir) => {
             // A run folder or an app session: the same reader the app opens them with.
             let session = srif_studio::app::session::read_session(dir).map_err(anyhow::Error::msg)?;
-            let plan = session.resume_plan().map_err(anyhow::Error::msg)?;
-            for p in &plan.problems {
+            let planned = session.resume_plan().map_err(anyhow::Error::msg)?;
+            for p in &planned.problems {
                 eprintln!("{}: {p}", dir.display());
             }
-            Inputs {
-                source: plan.source,
-                target: plan.target,
-                out: dir.clone(),
-                settings: plan.settings,
-                morpher: plan.morpher,
-                multiview: plan.multiview,
-                alignment: plan.alignment,
-                weld: plan.weld,
-                full_settings: false,
-            }
+            (planned, dir.clone(), false)
         }
     };
-    let Inputs { source, target, out, settings, morpher, multiview, alignment, weld, full_settings } = inputs;
+    let PlannedRun { source, target, settings, morpher, multiview, alignment, weld, .. } = planned;
     Ok(RunPlan {
         source,
         target,

@@ -84,6 +84,10 @@ pub struct SplatBehaviourArgs {
     /// makes the Gaussians discs lying on the surface (0: off).
     #[arg(long, value_name = "W")]
     pub flatten: Option<f32>,
+    /// A curriculum over time: for this share of the fit the later frames open up one by one,
+    /// from the first two to all (0: every frame from the start).
+    #[arg(long, value_name = "SHARE")]
+    pub time_curriculum: Option<f32>,
 }
 
 impl SplatBehaviourArgs {
@@ -102,6 +106,9 @@ impl SplatBehaviourArgs {
         }
         if let Some(w) = self.flatten {
             settings.flatten = w;
+        }
+        if let Some(c) = self.time_curriculum {
+            settings.time_curriculum = c;
         }
         settings
     }

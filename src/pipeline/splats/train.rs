@@ -78,6 +78,16 @@ pub struct SplatSettings {
     pub densify_grad: f32,
     /// Cap on the Gaussians densification may add, as a multiple of the initial count.
     pub densify_max_ratio: f32,
+    /// A curriculum over time: for this share of the dynamic phase the frames drawn open up
+    /// one after the other, from the first two to all of them, so the warp learns the motion a
+    /// step at a time instead of being asked for the last shape at once (0: off, every frame
+    /// from the start; left out of the record when off, so folders fitted before it stay current).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub time_curriculum: f32,
+}
+
+fn is_zero(x: &f32) -> bool {
+    *x == 0.0
 }
 
 fn unit_weight() -> f32 {
@@ -115,6 +125,7 @@ impl Default for SplatSettings {
             densify_grad: 2e-4,
             densify_max_ratio: 1.5,
             flatten: 0.0,
+            time_curriculum: 0.0,
         }
     }
 }
@@ -200,6 +211,16 @@ impl crate::pipeline::settings::Describe for SplatSettings {
                 )
                 .advanced(),
                 end_frame_weight as f32
+            ),
+            setting!(
+                SettingInfo::real(
+                    "time curriculum",
+                    "Share of the fit over which the later frames open up one by one (0: all at once)",
+                    0.0,
+                    1.0
+                )
+                .advanced(),
+                time_curriculum as f32
             ),
             setting!(
                 SettingInfo::count("seed", "Initial Gaussians and sampling", 0.0, u32::MAX as f64).advanced(),
@@ -840,6 +861,16 @@ fn draw_frame(rng: &mut SeededRng, frames: usize, end_weight: f32) -> usize {
     }
 }
 
+/// How many frames (from the first) the dynamic phase draws from at `progress` (0..1 of the
+/// phase) under a time curriculum over the share `curriculum` of it: two at the start, one more
+/// at each equal step, all of them from `curriculum` on.
+fn frames_open(frames: usize, progress: f32, curriculum: f32) -> usize {
+    if curriculum <= 0.0 || progress >= curriculum || frames <= 2 {
+        return frames;
+    }
+    (2 + (progress / curriculum * (frames - 1) as f32) as usize).min(frames)
+}
+
 /// Fit a model to the targets, starting from `model`, on the CPU rasteriser.
 pub fn fit(
     model: SplatModel,
@@ -887,9 +918,10 @@ pub fn fit_on(
         }
         let dynamic = it >= settings.warmup;
         let v = ((rng.next_f32() * views as f32) as usize).min(views - 1);
-        let f = if dynamic { draw_frame(&mut rng, frames, settings.end_frame_weight) } else { 0 };
         let progress_in_phase =
             if dynamic { (it - settings.warmup) as f32 / settings.iterations.max(1) as f32 } else { 0.0 };
+        let open = frames_open(frames, progress_in_phase, settings.time_curriculum);
+        let f = if dynamic { draw_frame(&mut rng, open, settings.end_frame_weight) } else { 0 };
         let arap = settings.arap * 0.1f32.powf(progress_in_phase);
         let (loss, p, mut g, splat_grads, visible) =
             loss_step(&model, targets, v, f, dynamic, &settings.loss, arap, &raster, device)?;
@@ -1031,6 +1063,20 @@ mod tests {
         assert!(matches!(auto_device(Ok(drawing.clone()), |_| true), FitDevice::Cpu), "no compute: the CPU");
         let refused = DeviceChoice::Gpu.resolve(|| Ok(drawing)).err().map(|e| e.to_string()).unwrap_or_default();
         assert!(refused.contains("storage buffers"), "{refused}");
+    }
+
+    #[test]
+    fn a_time_curriculum_opens_the_frames_one_by_one_then_all() {
+        // Off: every frame at once.
+        assert_eq!(frames_open(10, 0.0, 0.0), 10);
+        // Over the first half: two at the start, growing with the phase, all from half-way.
+        let open: Vec<usize> = (0..=20).map(|i| frames_open(10, i as f32 / 20.0, 0.5)).collect();
+        assert_eq!(open[0], 2);
+        assert!(open.windows(2).all(|w| w[0] <= w[1]), "never closes a frame: {open:?}");
+        assert!(open[5] > 2 && open[5] < 10, "part-way: {open:?}");
+        assert!(open[10..].iter().all(|&n| n == 10), "all from half-way: {open:?}");
+        // Two frames (the shapes alone) are always both open.
+        assert_eq!(frames_open(2, 0.0, 0.5), 2);
     }
 
     #[test]
