@@ -35,7 +35,7 @@ struct ForwardBuffers {
 impl GpuRender {
     /// Which of `count` splats were in view (binned to a tile), as the CPU render's
     /// `is_visible` says.
-    pub fn visible(&self, count: usize) -> Vec<bool> {
+    pub(crate) fn visible(&self, count: usize) -> Vec<bool> {
         let mut seen = vec![false; count];
         for e in &self.inputs.entries {
             if let Some(s) = seen.get_mut(e[11] as usize) {

@@ -34,7 +34,8 @@ impl GaussianCloud {
         self.means.is_empty()
     }
     /// The model's Gaussians at time t (None: canonical).
-    pub fn from_model(model: &SplatModel, t: Option<f32>) -> GaussianCloud {
+    #[cfg(test)]
+    pub(crate) fn from_model(model: &SplatModel, t: Option<f32>) -> GaussianCloud {
         Self::from_splats(model, &model.splats(t).0)
     }
     /// The model's Gaussians as already evaluated (`splats` from [`SplatModel::splats`]).

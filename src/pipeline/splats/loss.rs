@@ -65,7 +65,7 @@ const C1: f32 = 0.01 * 0.01;
 const C2: f32 = 0.03 * 0.03;
 
 /// Mean SSIM of one channel pair and, if asked, dSSIM/dx.
-pub fn ssim_channel(x: &[f32], y: &[f32], w: usize, h: usize, want_grad: bool) -> (f32, Option<Vec<f32>>) {
+pub(crate) fn ssim_channel(x: &[f32], y: &[f32], w: usize, h: usize, want_grad: bool) -> (f32, Option<Vec<f32>>) {
     let k = window();
     let n = (w * h) as f32;
     let mx = blur(x, w, h, &k);

@@ -15,6 +15,8 @@ pub mod io;
 pub mod loss;
 pub mod model;
 pub mod raster;
+#[cfg(test)]
+mod tests;
 pub mod train;
 
 use crate::geometry::Mesh;

@@ -83,7 +83,7 @@ impl DeformNet {
         DeformNet { position_frequencies: pf, time_frequencies: tf, layers, anchor_time: None }
     }
     /// The same network with its warp held to the identity at `t` (see [`DeformNet::anchor_time`]).
-    pub fn anchored_at(self, t: Option<f32>) -> DeformNet {
+    pub(crate) fn anchored_at(self, t: Option<f32>) -> DeformNet {
         DeformNet { anchor_time: t, ..self }
     }
     fn input_width(&self) -> usize {
@@ -241,7 +241,8 @@ impl SplatModel {
     }
 
     /// Node rotations and translations at time t.
-    pub fn node_motion(&self, t: f32) -> (NodeMotion, Vec<Vec<f32>>) {
+    #[cfg(test)]
+    pub(crate) fn node_motion(&self, t: f32) -> (NodeMotion, Vec<Vec<f32>>) {
         let (motion, acts, _) = self.node_motion_with_anchor(t);
         (motion, acts)
     }

@@ -129,7 +129,8 @@ pub struct RenderOutput {
 
 impl RenderOutput {
     /// How many Gaussians were in view.
-    pub fn visible(&self) -> usize {
+    #[cfg(test)]
+    pub(crate) fn visible(&self) -> usize {
         self.projected.iter().filter(|p| p.is_some()).count()
     }
     /// Whether Gaussian i was in view (projected in front of the camera, inside the frame).

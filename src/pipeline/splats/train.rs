@@ -694,7 +694,8 @@ impl GradientStats {
 }
 
 /// One render + loss + backward of view `v`, frame `f` (`dynamic`: deformed at the frame's t).
-pub fn loss_and_grad(
+#[cfg(test)]
+pub(crate) fn loss_and_grad(
     model: &SplatModel,
     targets: &FitTargets,
     v: usize,

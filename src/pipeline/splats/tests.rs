@@ -1,18 +1,19 @@
-//! Stage 3: the rasteriser's gradients against finite differences, the analytic footprint of
-//! one Gaussian, the model's chain rule, SSIM, and the files.
+//! Stage 3's unit tests: the rasteriser's gradients against finite differences, the analytic
+//! footprint of one Gaussian, the model's chain rule, SSIM, and the files (unit tests, so the
+//! internals they check stay private to the crate).
 
 use glam::{Mat3, Vec3};
-use srif_studio::pipeline::flow::net::SeededRng;
-use srif_studio::pipeline::splats::io::{
+use crate::pipeline::flow::net::SeededRng;
+use crate::pipeline::splats::io::{
     GAUSSIAN_PLY_PROPERTIES, GaussianCloud, load_model, read_gaussian_ply, save_model, write_gaussian_ply,
 };
-use srif_studio::pipeline::splats::loss::{LossWeights, Planes, image_loss, ssim_channel};
-use srif_studio::pipeline::splats::model::{DeformNet, SplatModel};
-use srif_studio::pipeline::splats::raster::{
+use crate::pipeline::splats::loss::{LossWeights, Planes, image_loss, ssim_channel};
+use crate::pipeline::splats::model::{DeformNet, SplatModel};
+use crate::pipeline::splats::raster::{
     RasterCamera, RasterSettings, Splat, backward, normalize_quat, quat_to_mat, render,
 };
-use srif_studio::pipeline::splats::train::{FitTargets, loss_and_grad};
-use srif_studio::pipeline::views::ViewCamera;
+use crate::pipeline::splats::train::{FitTargets, loss_and_grad};
+use crate::pipeline::views::ViewCamera;
 
 /// No thresholds: the forward is smooth, so central differences apply.
 fn smooth() -> RasterSettings {
@@ -443,7 +444,7 @@ fn model_file_round_trips_and_evaluates_the_same() {
 
 #[test]
 fn densification_adds_gaussians_where_the_frames_need_them_and_the_fit_improves() {
-    use srif_studio::pipeline::splats::train::{SplatSettings, fit, init_model};
+    use crate::pipeline::splats::train::{SplatSettings, fit, init_model};
     // The frames: 400 small, strongly coloured Gaussians in a slab, seen by four cameras.
     let mut rng = SeededRng::new(3);
     let n = 400;
@@ -556,7 +557,7 @@ fn the_warp_of_points_is_the_motion_the_models_own_gaussians_follow() {
 
 #[test]
 fn the_flattening_term_thins_each_gaussian_s_smallest_axis_and_zero_changes_nothing() {
-    use srif_studio::pipeline::splats::train::{SplatSettings, fit, init_model};
+    use crate::pipeline::splats::train::{SplatSettings, fit, init_model};
     // A thin slab of round Gaussians seen by four cameras: the fit starts from round Gaussians.
     let mut rng = SeededRng::new(5);
     let n = 200;
