@@ -88,6 +88,16 @@ pub struct SplatBehaviourArgs {
     /// from the first two to all (0: every frame from the start).
     #[arg(long, value_name = "SHARE")]
     pub time_curriculum: Option<f32>,
+    /// Weight of the control nodes' as-rigid-as-possible term at the start of the dynamic phase
+    /// (it decays to a tenth by the end; the stage's default 1).
+    #[arg(long, value_name = "W")]
+    pub node_arap: Option<f32>,
+    /// Frequencies of t in the deformation network's input (the default 6).
+    #[arg(long, value_name = "N")]
+    pub time_frequencies: Option<usize>,
+    /// Scale t by this before its encoding (the default 1, at which t = 1 encodes nearly as t = 0).
+    #[arg(long, value_name = "S")]
+    pub time_scale: Option<f32>,
 }
 
 impl SplatBehaviourArgs {
@@ -109,6 +119,15 @@ impl SplatBehaviourArgs {
         }
         if let Some(c) = self.time_curriculum {
             settings.time_curriculum = c;
+        }
+        if let Some(w) = self.node_arap {
+            settings.arap = w;
+        }
+        if let Some(n) = self.time_frequencies {
+            settings.time_frequencies = n;
+        }
+        if let Some(s) = self.time_scale {
+            settings.time_scale = s;
         }
         settings
     }

@@ -225,6 +225,10 @@ pub fn save_model(model: &SplatModel, path: &Path) -> Result<(), SplatError> {
     meta.insert("format".to_string(), MODEL_FORMAT.to_string());
     meta.insert("position_frequencies".to_string(), model.net.position_frequencies.to_string());
     meta.insert("time_frequencies".to_string(), model.net.time_frequencies.to_string());
+    // Written only when not 1, as models before it were.
+    if model.net.time_scale != 1.0 {
+        meta.insert("time_scale".to_string(), model.net.time_scale.to_string());
+    }
     if let Some(t0) = model.net.anchor_time {
         meta.insert("anchor_time".to_string(), t0.to_string());
     }
@@ -258,6 +262,14 @@ pub fn load_model(path: &Path) -> Result<SplatModel, SplatError> {
                 .filter(|t| t.is_finite())
                 .ok_or_else(|| bad(format!("anchor_time {v:?} is not a number")))?,
         ),
+    };
+    let time_scale = match meta.get("time_scale") {
+        None => 1.0,
+        Some(v) => v
+            .parse::<f32>()
+            .ok()
+            .filter(|s| s.is_finite() && *s > 0.0)
+            .ok_or_else(|| bad(format!("time_scale {v:?} is not a positive number")))?,
     };
     let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| bad(e.to_string()))?;
     let get = |name: &str, cols: Option<usize>| -> Result<(Vec<usize>, Vec<f32>), SplatError> {
@@ -348,6 +360,6 @@ pub fn load_model(path: &Path) -> Result<SplatModel, SplatError> {
         } else {
             nbrs.chunks(k).map(|c| c.iter().filter(|&&v| v >= 0.0).map(|&v| v as u32).collect()).collect()
         },
-        net: DeformNet { position_frequencies: pf, time_frequencies: tf, layers, anchor_time },
+        net: DeformNet { position_frequencies: pf, time_frequencies: tf, layers, anchor_time, time_scale },
     })
 }

@@ -53,6 +53,10 @@ pub struct DeformNet {
     /// source's own render, and a free warp there lets the in-betweens pull the source frame
     /// away from what the warm-up fitted (cow -> bull: frame 0 fell from 28 to 21 dB).
     pub anchor_time: Option<f32>,
+    /// t is multiplied by this before its encoding. At 1 (the first models) every frequency but
+    /// the lowest has a whole number of periods over [0, 1], so t = 1 encodes as t = 0 does but
+    /// for two of its features; another scale tells the last frame from the first in all of them.
+    pub time_scale: f32,
 }
 
 /// [x, sin(2^i π x), cos(2^i π x)] per component.
@@ -69,7 +73,17 @@ fn encode(values: &[f32], frequencies: usize, out: &mut Vec<f32>) {
 
 impl DeformNet {
     pub fn new(hidden: usize, depth: usize, seed: u64) -> DeformNet {
-        let (pf, tf) = (6, 6);
+        DeformNet::with_time_encoding(hidden, depth, seed, 6, 1.0)
+    }
+    /// [`DeformNet::new`] with `time_frequencies` frequencies of t (scaled by `time_scale`).
+    pub fn with_time_encoding(
+        hidden: usize,
+        depth: usize,
+        seed: u64,
+        time_frequencies: usize,
+        time_scale: f32,
+    ) -> DeformNet {
+        let (pf, tf) = (6, time_frequencies);
         let inputs = 3 * (1 + 2 * pf) + (1 + 2 * tf);
         let mut rng = SeededRng::new(seed);
         let mut layers = Vec::new();
@@ -80,7 +94,7 @@ impl DeformNet {
         }
         // A near-zero head, so training starts from the rest pose (SC-GS inits its heads at ~1e-5).
         layers.push(Dense::new(width, 7, 1e-4, &mut rng));
-        DeformNet { position_frequencies: pf, time_frequencies: tf, layers, anchor_time: None }
+        DeformNet { position_frequencies: pf, time_frequencies: tf, layers, anchor_time: None, time_scale }
     }
     /// The same network with its warp held to the identity at `t` (see [`DeformNet::anchor_time`]).
     pub(crate) fn anchored_at(self, t: Option<f32>) -> DeformNet {
@@ -93,7 +107,7 @@ impl DeformNet {
         let mut x = Vec::with_capacity(nodes.len() * self.input_width());
         for p in nodes {
             encode(&p.to_array(), self.position_frequencies, &mut x);
-            encode(&[t], self.time_frequencies, &mut x);
+            encode(&[t * self.time_scale], self.time_frequencies, &mut x);
         }
         x
     }
@@ -544,5 +558,26 @@ impl SplatModel {
             }
         }
         energy * scale
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Why the time scale exists: at scale 1 every frequency above the lowest has whole periods
+    /// over [0, 1], so t = 1 and t = 0 share all but two of their features; at 0.7 none match.
+    #[test]
+    fn a_time_scale_tells_the_last_frame_from_the_first() {
+        let features = |t: f32, scale: f32| {
+            let mut x = Vec::new();
+            encode(&[t * scale], 6, &mut x);
+            x
+        };
+        let same = |scale: f32| {
+            features(0.0, scale).iter().zip(features(1.0, scale)).filter(|(a, b)| (**a - b).abs() < 1e-4).count()
+        };
+        assert_eq!(same(1.0), 13 - 2, "at scale 1 only t itself and cos(πt) differ");
+        assert_eq!(same(0.7), 0);
     }
 }

@@ -2,7 +2,6 @@
 //! footprint of one Gaussian, the model's chain rule, SSIM, and the files (unit tests, so the
 //! internals they check stay private to the crate).
 
-use glam::{Mat3, Vec3};
 use crate::pipeline::flow::net::SeededRng;
 use crate::pipeline::splats::io::{
     GAUSSIAN_PLY_PROPERTIES, GaussianCloud, load_model, read_gaussian_ply, save_model, write_gaussian_ply,
@@ -14,6 +13,7 @@ use crate::pipeline::splats::raster::{
 };
 use crate::pipeline::splats::train::{FitTargets, loss_and_grad};
 use crate::pipeline::views::ViewCamera;
+use glam::{Mat3, Vec3};
 
 /// No thresholds: the forward is smooth, so central differences apply.
 fn smooth() -> RasterSettings {
@@ -435,6 +435,13 @@ fn model_file_round_trips_and_evaluates_the_same() {
     assert_eq!(back.f_dc_rate, anchored.f_dc_rate);
     assert_eq!(back.splats(Some(0.7)).0, anchored.splats(Some(0.7)).0);
     assert_ne!(anchored.splats(Some(0.7)).0, a);
+    // So does a time scale (it changes what every t encodes as).
+    let mut scaled = model.clone();
+    scaled.net.time_scale = 0.7;
+    save_model(&scaled, &path).expect("save scaled");
+    let back = load_model(&path).expect("load scaled");
+    assert_eq!(back.net.time_scale, 0.7);
+    assert_eq!(back.splats(Some(0.7)).0, scaled.splats(Some(0.7)).0);
 
     // A damaged file is an error, not a panic.
     let bytes = std::fs::read(&path).expect("read");

@@ -84,10 +84,30 @@ pub struct SplatSettings {
     /// from the start; left out of the record when off, so folders fitted before it stay current).
     #[serde(default, skip_serializing_if = "is_zero")]
     pub time_curriculum: f32,
+    /// Frequencies of t in the deformation network's input (sin and cos of 2^i π t, i below
+    /// this). Left out of the record at the default 6, so folders fitted before it stay current.
+    #[serde(default = "six", skip_serializing_if = "is_six")]
+    pub time_frequencies: usize,
+    /// t is scaled by this before its encoding (see `DeformNet::time_scale`); left out of the
+    /// record at the default 1.
+    #[serde(default = "unit_weight", skip_serializing_if = "is_one")]
+    pub time_scale: f32,
 }
 
 fn is_zero(x: &f32) -> bool {
     *x == 0.0
+}
+
+fn is_one(x: &f32) -> bool {
+    *x == 1.0
+}
+
+fn six() -> usize {
+    6
+}
+
+fn is_six(n: &usize) -> bool {
+    *n == 6
 }
 
 fn unit_weight() -> f32 {
@@ -126,6 +146,8 @@ impl Default for SplatSettings {
             densify_max_ratio: 1.5,
             flatten: 0.0,
             time_curriculum: 0.0,
+            time_frequencies: 6,
+            time_scale: 1.0,
         }
     }
 }
@@ -159,6 +181,13 @@ impl SplatSettings {
             return bad(
                 "densification: gradient threshold finite and non-negative, until in 0..1, max ratio 1..16".into()
             );
+        }
+        // The model file refuses more than 16 frequencies.
+        if self.time_frequencies > 16 || !(self.time_scale.is_finite() && self.time_scale > 0.0) {
+            return bad(format!(
+                "time encoding: {} frequencies (0 to 16) scaled by {} (finite, above 0)",
+                self.time_frequencies, self.time_scale
+            ));
         }
         Ok(())
     }
@@ -488,11 +517,14 @@ pub fn init_model(source: &[Vec3], targets: &FitTargets, settings: &SplatSetting
         nodes,
         binding,
         node_neighbours,
-        net: DeformNet::new(settings.hidden, settings.depth, settings.seed).anchored_at(if settings.anchor_start {
-            targets.times.first().copied()
-        } else {
-            None
-        }),
+        net: DeformNet::with_time_encoding(
+            settings.hidden,
+            settings.depth,
+            settings.seed,
+            settings.time_frequencies,
+            settings.time_scale,
+        )
+        .anchored_at(if settings.anchor_start { targets.times.first().copied() } else { None }),
         means,
     })
 }
