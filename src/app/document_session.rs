@@ -203,20 +203,16 @@ impl super::session::LoadedSession {
     /// (`srif run` morphs itself).
     pub fn resume_plan(self) -> Result<PlannedRun, String> {
         use crate::app::stages::morph::MorpherChoice;
-        use crate::pipeline::stages::morph::MorpherSpec;
         let dir = self.dir.display().to_string();
         let state = self.state;
         let input = |p: Option<PathBuf>, role: &str| p.ok_or_else(|| format!("{dir}: the folder names no {role} mesh"));
-        let morpher = match state.morph.morpher {
-            MorpherChoice::Classical => MorpherSpec::Classical(state.morph.classical),
-            MorpherChoice::Diffusion(d) => MorpherSpec::Diffusion(d),
-            MorpherChoice::Import(p) => {
-                return Err(format!(
-                    "{dir}: its morph was imported from {}; srif run morphs itself (import with `srif morph --morpher import`)",
-                    p.display()
-                ));
-            }
-        };
+        if let MorpherChoice::Import(p) = &state.morph.morpher {
+            return Err(format!(
+                "{dir}: its morph was imported from {}; srif run morphs itself (import with `srif morph --morpher import`)",
+                p.display()
+            ));
+        }
+        let morpher = state.morph.morpher_spec().ok_or_else(|| format!("{dir}: no morpher chosen"))?;
         Ok(PlannedRun {
             source: input(state.source_path, "source")?,
             target: input(state.target_path, "target")?,

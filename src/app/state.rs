@@ -6,6 +6,7 @@ use crate::pipeline::flow::FlowSettings;
 use crate::pipeline::morph::classical::ClassicalMorpher;
 use crate::pipeline::morph::consistency::MultiviewSettings;
 use crate::pipeline::morph::diffusion::morpher::DiffusionSettings;
+use crate::pipeline::stages::morph::MorpherSpec;
 use crate::pipeline::views::ViewsSettings;
 use crate::render::camera::OrbitCamera;
 use serde::{Deserialize, Serialize};
@@ -78,6 +79,18 @@ pub struct MorphSettings {
     /// How the classical and diffusion morphs are made to agree across views (imports are
     /// shown as they were made).
     pub multiview: MultiviewSettings,
+}
+
+impl MorphSettings {
+    /// The library's morpher these settings choose; None for an imported morph, which is read,
+    /// not made (and which `srif run` therefore cannot key or continue).
+    pub fn morpher_spec(&self) -> Option<MorpherSpec> {
+        match &self.morpher {
+            MorpherChoice::Classical => Some(MorpherSpec::Classical(self.classical)),
+            MorpherChoice::Diffusion(d) => Some(MorpherSpec::Diffusion(d.clone())),
+            MorpherChoice::Import(_) => None,
+        }
+    }
 }
 
 impl Default for MorphSettings {

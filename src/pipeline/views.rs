@@ -371,6 +371,14 @@ pub struct ShapeFrame {
     pub alignment: Option<Alignment>,
 }
 
+impl ShapeFrame {
+    /// The frame of a loaded shape: its file, its normalisation, and for the target the
+    /// alignment it was rendered with.
+    pub fn of(shape: &crate::pipeline::inputs::Shape, alignment: Option<Alignment>) -> ShapeFrame {
+        ShapeFrame { path: Some(shape.loaded.path.clone()), normalization: shape.normalized.normalization, alignment }
+    }
+}
+
 fn rows(m: Mat4) -> [[f32; 4]; 4] {
     m.transpose().to_cols_array_2d()
 }
@@ -544,11 +552,6 @@ pub fn render_and_write_views(
     let load = |p: &Path| crate::pipeline::inputs::load_shape(p, weld).map_err(ViewsError::BadSettings);
     let (src, tgt) = (load(source)?, load(target)?);
     let result = render_views(ctx, &src.normalized.mesh, &tgt.aligned(&alignment), settings, progress, cancel)?;
-    let frame = |s: &crate::pipeline::inputs::Shape, a: Option<crate::geometry::transform::Alignment>| ShapeFrame {
-        path: Some(s.loaded.path.clone()),
-        normalization: s.normalized.normalization,
-        alignment: a,
-    };
-    write_views(&result, out, &frame(&src, None), &frame(&tgt, Some(alignment)))?;
+    write_views(&result, out, &ShapeFrame::of(&src, None), &ShapeFrame::of(&tgt, Some(alignment)))?;
     Ok(result)
 }

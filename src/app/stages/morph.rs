@@ -13,7 +13,7 @@ use crate::pipeline::morph::MorphResult;
 use crate::pipeline::morph::import::{ImportSource, import};
 use crate::pipeline::settings::{self, SettingInfo};
 use crate::pipeline::stages;
-use crate::pipeline::stages::morph::{MorphViews, MorpherSpec};
+use crate::pipeline::stages::morph::MorphViews;
 use std::sync::Arc;
 use std::sync::mpsc::Sender;
 
@@ -31,11 +31,7 @@ impl MorphKey {
     /// which is read, not made): what the slot runs, and what keys the session's `morph/` folder
     /// as `srif run` keys its own.
     pub fn stage(&self) -> Option<MorphViews> {
-        let morpher = match &self.settings.morpher {
-            MorpherChoice::Classical => MorpherSpec::Classical(self.settings.classical),
-            MorpherChoice::Diffusion(d) => MorpherSpec::Diffusion(d.clone()),
-            MorpherChoice::Import(_) => return None,
-        };
+        let morpher = self.settings.morpher_spec()?;
         Some(MorphViews { frames: self.settings.frames, morpher, multiview: self.settings.multiview })
     }
 }
@@ -97,16 +93,18 @@ impl Stage for MorphStage {
 
     fn prepare(doc: &Document, key: &MorphKey, _events: Sender<()>) -> Result<StageWork<Self>, String> {
         let views = doc.slot::<ViewsStage>().and_then(|v| v.result.clone()).ok_or("render the views first")?;
-        let (stage, import) = (key.stage(), key.settings.morpher.clone());
-        Ok(Box::new(move |ctl| match (&stage, &import) {
-            (_, MorpherChoice::Import(path)) => import_morph(&views, path),
-            // Loading Stable Diffusion takes a while too: it happens here, off the UI thread.
-            (Some(stage), _) => stage.morph(
+        if let MorpherChoice::Import(path) = &key.settings.morpher {
+            let path = path.clone();
+            return Ok(Box::new(move |_| import_morph(&views, &path)));
+        }
+        let stage = key.stage().ok_or("no morpher chosen")?;
+        // Loading Stable Diffusion takes a while too: it happens in the work, off the UI thread.
+        Ok(Box::new(move |ctl| {
+            stage.morph(
                 &views,
                 &|_, done, total| ctl.set_progress(done as f32 / total.max(1) as f32),
                 ctl.cancel_flag(),
-            ),
-            (None, _) => Err("no morpher".into()),
+            )
         }))
     }
 

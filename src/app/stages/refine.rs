@@ -76,7 +76,7 @@ impl Stage for RefineStage {
         if flow_key.guidance.is_some() {
             landmarks.extend(doc.warp_landmark_ends(&stage, &target.positions));
         }
-        if let Some(f) = flow.filter(|f| f.result_key.is_some_and(|k| k.lift.is_some())) {
+        if let Some(f) = flow.filter(|_| flow_key.lift.is_some()) {
             landmarks.extend(f.lifted.iter().copied());
         }
         Ok(Box::new(move |ctl| {

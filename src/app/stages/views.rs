@@ -220,13 +220,8 @@ impl Stage for ViewsStage {
 pub(crate) fn shape_frames(doc: &Document) -> Option<(Arc<ViewsResult>, ShapeFrame, ShapeFrame)> {
     let views = doc.slot::<ViewsStage>()?;
     let (result, s, t) = (views.result.clone()?, doc.source.as_ref()?, doc.target.as_ref()?);
-    let frame = |sh: &crate::pipeline::inputs::Shape, a: Option<Alignment>| ShapeFrame {
-        path: Some(sh.loaded.path.clone()),
-        normalization: sh.normalized.normalization,
-        alignment: a,
-    };
     let alignment = views.result_key.map(|k| k.alignment).unwrap_or(doc.state.alignment);
-    Some((result, frame(s, None), frame(t, Some(alignment))))
+    Some((result, ShapeFrame::of(s, None), ShapeFrame::of(t, Some(alignment))))
 }
 
 /// Start, cancel or wait for the background views render (`force`: render now).

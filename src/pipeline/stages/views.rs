@@ -3,8 +3,7 @@
 use super::{FolderStage, Progress, RunInputs, StageInfo, VIEWS, json_bytes, key_of, text};
 use crate::geometry::Mesh;
 use crate::geometry::transform::Alignment;
-use crate::pipeline::inputs::{Shape, load_shape};
-use crate::pipeline::views::{ShapeFrame, ViewsResult, ViewsSettings, read_views, render_views, write_views};
+use crate::pipeline::views::{ViewsResult, ViewsSettings, read_views, render_and_write_views, render_views};
 use crate::render::GpuContext;
 use std::path::Path;
 use std::sync::atomic::AtomicBool;
@@ -22,8 +21,9 @@ fn views_key(source: &[u8], target: &[u8], alignment: &Alignment, weld: bool, vi
 
 impl RenderViews {
     /// Stage 1's work on shapes in memory (the source normalised, the target aligned): what the
-    /// app's views slot runs on its own device, and what [`FolderStage::run`] runs on shapes
-    /// read from the run's files before it writes the folder.
+    /// app's views slot runs on its own device. [`FolderStage::run`] renders the same way
+    /// through `render_and_write_views`, which reads the shapes from the run's files first and
+    /// writes the folder after.
     pub fn render(
         &self,
         gpu: &GpuContext,
@@ -59,22 +59,21 @@ impl FolderStage for RenderViews {
         cancel: &AtomicBool,
     ) -> Result<serde_json::Value, String> {
         let ctx = GpuContext::headless().map_err(text)?;
-        let (source, target) = (load_shape(&inputs.source, inputs.weld)?, load_shape(&inputs.target, inputs.weld)?);
         // A source and a target image per view.
         let total = 2 * self.settings.views as u64;
-        let result = self.render(
+        // The shapes read from the run's files, rendered as `render` renders them, and written.
+        let result = render_and_write_views(
             &ctx,
-            &source.normalized.mesh,
-            &target.aligned(&inputs.alignment),
+            &inputs.source,
+            &inputs.target,
+            dir,
+            &self.settings,
+            inputs.alignment,
+            inputs.weld,
             &mut |done, _| progress(super::Advance { unit: "images", done: done as u64, total, message: None }),
             cancel,
-        )?;
-        let frame = |s: &Shape, alignment| ShapeFrame {
-            path: Some(s.loaded.path.clone()),
-            normalization: s.normalized.normalization,
-            alignment,
-        };
-        write_views(&result, dir, &frame(&source, None), &frame(&target, Some(inputs.alignment))).map_err(text)?;
+        )
+        .map_err(text)?;
         Ok(figures(result.cameras.len(), self.settings.size))
     }
 }
