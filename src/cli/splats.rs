@@ -98,6 +98,15 @@ pub struct SplatBehaviourArgs {
     /// Scale t by this before its encoding (the default 1, at which t = 1 encodes nearly as t = 0).
     #[arg(long, value_name = "S")]
     pub time_scale: Option<f32>,
+    /// Let each Gaussian's opacity dip or swell over the in-betweens, never at the two ends
+    /// (thin parts the in-betweens lack fade there and stay on the two shapes).
+    #[arg(long)]
+    pub opacity_bump: bool,
+    /// Rounds of growing Gaussians where the last frame's masks stay uncovered (parts the
+    /// target has that the warp did not carry there), from three quarters of the fit on, the
+    /// warp frozen from the first (0: none, the fit before growing; the stage's default 2).
+    #[arg(long, value_name = "N")]
+    pub grow_rounds: Option<usize>,
 }
 
 impl SplatBehaviourArgs {
@@ -128,6 +137,12 @@ impl SplatBehaviourArgs {
         }
         if let Some(s) = self.time_scale {
             settings.time_scale = s;
+        }
+        if self.opacity_bump {
+            settings.opacity_bump = true;
+        }
+        if let Some(n) = self.grow_rounds {
+            settings.grow_rounds = n;
         }
         settings
     }

@@ -275,11 +275,23 @@ mod tests {
     /// The keys' format is a promise to every run folder on disk: a change redoes their stages.
     /// These are the keys the code of session 15 (5e230a5) gave the default plan; session 16's
     /// lift had changed the flow's (an empty part is still hashed), which srif run then redid.
+    /// Session 19 made growing Gaussians a default of stage 3: a folder fitted before records no
+    /// growing rounds (read back as 0), and with 0 its keys are still the ones it was made with;
+    /// today's default plan keys its splats, and so its flow, anew.
     #[test]
     fn the_keys_of_folders_made_before_stay_what_they_were() {
-        let keys = keys(&plan(), b"source");
-        let short: Vec<&str> = keys.iter().map(|k| &k[..16]).collect();
-        assert_eq!(short, ["9ad54040a5406dc5", "d420e86c835deb9c", "eba20bca7bf14eac", "da057dd4f7ba1f7f"], "{keys:?}");
+        let mut before = plan();
+        before.splats.fit.grow_rounds = 0;
+        let keys_before = keys(&before, b"source");
+        let short: Vec<&str> = keys_before.iter().map(|k| &k[..16]).collect();
+        assert_eq!(
+            short,
+            ["9ad54040a5406dc5", "d420e86c835deb9c", "eba20bca7bf14eac", "da057dd4f7ba1f7f"],
+            "{keys_before:?}"
+        );
+        let today = keys(&plan(), b"source");
+        let changed: Vec<bool> = keys_before.iter().zip(&today).map(|(a, b)| a != b).collect();
+        assert_eq!(changed, [false, false, true, true]);
     }
 
     #[test]

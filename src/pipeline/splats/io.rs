@@ -44,7 +44,14 @@ impl GaussianCloud {
             means: splats.iter().map(|s| s.mean).collect(),
             // The colour as evaluated (it changes over t when the model has a colour rate).
             f_dc: splats.iter().map(|s| (s.color - glam::Vec3::splat(0.5)) / super::model::SH_C0).collect(),
-            opacity_logits: model.opacity_logits.clone(),
+            // The opacity as evaluated (it changes over t when the model has an opacity over time).
+            opacity_logits: splats
+                .iter()
+                .map(|s| {
+                    let o = s.opacity.clamp(1e-7, 1.0 - 1e-7);
+                    (o / (1.0 - o)).ln()
+                })
+                .collect(),
             log_scales: model.log_scales.clone(),
             rotations: splats
                 .iter()
@@ -198,6 +205,9 @@ pub fn save_model(model: &SplatModel, path: &Path) -> Result<(), SplatError> {
     if let Some(rate) = &model.f_dc_rate {
         tensors.push(("gaussians.f_dc_rate".into(), vec![n, 3], vec3s(rate)));
     }
+    if let Some(time) = &model.opacity_time {
+        tensors.push(("gaussians.opacity_time".into(), vec![n, 2], time.iter().flatten().copied().collect()));
+    }
     tensors.push(("gaussians.binding".into(), vec![n, 3], model.binding.iter().flatten().map(|&i| i as f32).collect()));
     tensors.push(("nodes.positions".into(), vec![m, 3], vec3s(&model.nodes)));
     tensors.push(("nodes.log_radius".into(), vec![m], model.node_log_radius.clone()));
@@ -232,7 +242,7 @@ pub fn save_model(model: &SplatModel, path: &Path) -> Result<(), SplatError> {
     if let Some(t0) = model.net.anchor_time {
         meta.insert("anchor_time".to_string(), t0.to_string());
     }
-    meta.insert("layout".to_string(), "rotations wxyz unnormalised; colour = 0.5 + 0.2820948 (f_dc + t f_dc_rate); opacity = sigmoid(logit); scale = exp(log); warp x' = sum_k w_k (R_k (x - p_k) + p_k + T_k) with the net's [PE(p_k), PE(t)] -> (dq, T), minus its output at anchor_time when that is set".to_string());
+    meta.insert("layout".to_string(), "rotations wxyz unnormalised; colour = 0.5 + 0.2820948 (f_dc + t f_dc_rate); opacity = sigmoid(logit + rise t + bump 4t(1-t)) with (rise, bump) = opacity_time when present; scale = exp(log); warp x' = sum_k w_k (R_k (x - p_k) + p_k + T_k) with the net's [PE(p_k), PE(t)] -> (dq, T), minus its output at anchor_time when that is set".to_string());
     let out = safetensors::serialize(views, Some(meta)).map_err(|e| SplatError::file(path, e.to_string()))?;
     atomic_write(path, |w| w.write_all(&out)).map_err(|e| SplatError::file(path, e.to_string()))
 }
@@ -315,6 +325,15 @@ pub fn load_model(path: &Path) -> Result<SplatModel, SplatError> {
         }
         Err(_) => None,
     };
+    // Nor had models before the opacity over time.
+    let opacity_time = match st.tensor("gaussians.opacity_time") {
+        Ok(_) => {
+            let time = get("gaussians.opacity_time", Some(2))?.1;
+            check("gaussians.opacity_time", &time, 2 * n)?;
+            Some(time.chunks_exact(2).map(|c| [c[0], c[1]]).collect())
+        }
+        Err(_) => None,
+    };
     let binding = get("gaussians.binding", Some(3))?.1;
     check("gaussians.binding", &binding, 3 * n)?;
     if binding.iter().any(|&b| b < 0.0 || b as usize >= m || b.fract() != 0.0) {
@@ -352,6 +371,7 @@ pub fn load_model(path: &Path) -> Result<SplatModel, SplatError> {
         opacity_logits: opacity,
         f_dc: v3(f_dc),
         f_dc_rate,
+        opacity_time,
         nodes: v3(m_shape.1),
         node_log_radius: radius,
         binding: binding.chunks_exact(3).map(|c| [c[0] as u32, c[1] as u32, c[2] as u32]).collect(),

@@ -11,6 +11,7 @@
 mod error;
 pub mod extract;
 pub mod gpu;
+pub mod grow;
 pub mod io;
 pub mod loss;
 pub mod model;
@@ -85,6 +86,13 @@ pub struct SplatReport {
     pub cloned: usize,
     #[serde(default)]
     pub split: usize,
+    /// Gaussians grown for the last frame's uncovered parts (`SplatSettings::grow_rounds`).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub grown: usize,
+    /// When some were grown: the last frame's worst-view mask IoU of the source's own
+    /// Gaussians alone, what the warp carried there (the warp's map is gated on it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source_last_frame_iou: Option<f32>,
     #[serde(default)]
     pub nodes: usize,
     #[serde(default)]
@@ -119,6 +127,10 @@ pub struct SplatReport {
     pub device: String,
 }
 
+fn is_zero(n: &usize) -> bool {
+    *n == 0
+}
+
 fn cpu_device() -> String {
     "cpu".into()
 }
@@ -136,9 +148,10 @@ impl SplatReport {
         }
         serde_json::from_value(value).map_err(|e| SplatError::file(&path, format!("not a splat report: {e}")))
     }
-    /// The last frame's worst-view mask IoU (how well the fit reproduces the target's renders).
+    /// The last frame's worst-view mask IoU of what the warp carried there (how well the
+    /// source's Gaussians reproduce the target's renders; with grown Gaussians, theirs alone).
     pub fn last_frame_iou(&self) -> Option<f32> {
-        self.mask_iou_min_per_frame.last().copied()
+        self.source_last_frame_iou.or_else(|| self.mask_iou_min_per_frame.last().copied())
     }
 }
 
@@ -236,6 +249,8 @@ pub fn run_splats_on(
         pruned: fitted.pruned,
         cloned: fitted.cloned,
         split: fitted.split,
+        grown: fitted.grown,
+        source_last_frame_iou: fitted.source_last_iou.iter().copied().reduce(f32::min),
         nodes: fitted.model.nodes.len(),
         network_parameters: fitted.model.net.parameter_count(),
         psnr_mean: mean_psnr,

@@ -191,6 +191,12 @@ pub struct SplatModel {
     /// frames are height codes, and a Gaussian that moves from one shape's height range into
     /// the other's must change colour; a constant one cannot show the target's own code.
     pub f_dc_rate: Option<Vec<Vec3>>,
+    /// When set, each Gaussian's opacity logit changes over the morph: logit + rise · t +
+    /// bump · 4t(1 - t). The bump leaves both ends alone, so a thin part the in-betweens lack
+    /// may fade there and still show on the two shapes; the rise is 0 for every Gaussian but
+    /// those grown for the last frame (see `train::grow_uncovered`), which start unseen at t = 0
+    /// and appear toward t = 1, so the source's own Gaussians cannot fade out at the end.
+    pub opacity_time: Option<Vec<[f32; 2]>>,
     pub nodes: Vec<Vec3>,
     pub node_log_radius: Vec<f32>,
     /// Each Gaussian's 3 nearest nodes.
@@ -231,6 +237,9 @@ pub struct ModelGrad {
     pub f_dc: Vec<Vec3>,
     /// Empty unless the model has a colour rate and the pass was at a time.
     pub f_dc_rate: Vec<Vec3>,
+    /// (rise, bump) of each Gaussian; empty unless the model has an opacity over time and the
+    /// pass was at a time. The rise's is 0 for a Gaussian whose rise is 0 (it stays 0).
+    pub opacity_time: Vec<[f32; 2]>,
     pub node_log_radius: Vec<f32>,
     pub net: Vec<(Vec<f32>, Vec<f32>)>,
     /// The ARAP energy that was added (0 when none).
@@ -321,6 +330,26 @@ impl SplatModel {
         blend
     }
 
+    /// Gaussian i's opacity logit at time t (None: canonical).
+    pub fn opacity_logit_at(&self, i: usize, t: Option<f32>) -> f32 {
+        let logit = self.opacity_logits[i];
+        match (t, &self.opacity_time) {
+            (Some(t), Some(time)) => logit + time[i][0] * t + time[i][1] * 4.0 * t * (1.0 - t),
+            _ => logit,
+        }
+    }
+
+    /// Gaussian i's largest opacity logit over the morph (what pruning reads: a Gaussian
+    /// grown for the last frame is unseen at t = 0 and must not be pruned for it).
+    pub fn peak_opacity_logit(&self, i: usize) -> f32 {
+        [0.0, 0.25, 0.5, 0.75, 1.0].iter().map(|&t| self.opacity_logit_at(i, Some(t))).fold(f32::MIN, f32::max)
+    }
+
+    /// Whether Gaussian i was grown for the last frame (its opacity rises over t).
+    pub fn is_grown(&self, i: usize) -> bool {
+        self.opacity_time.as_ref().is_some_and(|time| time[i][0] != 0.0)
+    }
+
     fn canonical_splat(&self, i: usize) -> Splat {
         Splat {
             mean: self.means[i],
@@ -398,6 +427,9 @@ impl SplatModel {
                 if let Some(rate) = &self.f_dc_rate {
                     s.color += SH_C0 * time * rate[i];
                 }
+                if self.opacity_time.is_some() {
+                    s.opacity = sigmoid(self.opacity_logit_at(i, Some(time)));
+                }
                 s
             })
             .collect();
@@ -417,7 +449,7 @@ impl SplatModel {
                 let scale =
                     Vec3::new(self.log_scales[i].x.exp(), self.log_scales[i].y.exp(), self.log_scales[i].z.exp());
                 let d_log_scale = g.scale * scale;
-                let op = sigmoid(self.opacity_logits[i]);
+                let op = sigmoid(self.opacity_logit_at(i, cache.t));
                 let d_logit = g.opacity * op * (1.0 - op);
                 let d_fdc = g.color * SH_C0;
                 let qc = normalize_quat(self.rotations[i]);
@@ -472,6 +504,7 @@ impl SplatModel {
             opacity_logits: Vec::with_capacity(n),
             f_dc: Vec::with_capacity(n),
             f_dc_rate: Vec::new(),
+            opacity_time: Vec::new(),
             node_log_radius: vec![0.0; self.nodes.len()],
             net: Vec::new(),
             arap: 0.0,
@@ -500,6 +533,15 @@ impl SplatModel {
         }
         if let (Some(t), Some(_)) = (cache.t, &self.f_dc_rate) {
             out.f_dc_rate = out.f_dc.iter().map(|&d| d * t).collect();
+        }
+        if let (Some(t), Some(time)) = (cache.t, &self.opacity_time) {
+            let bump = 4.0 * t * (1.0 - t);
+            out.opacity_time = out
+                .opacity_logits
+                .iter()
+                .zip(time)
+                .map(|(&d, rb)| [if rb[0] != 0.0 { d * t } else { 0.0 }, d * bump])
+                .collect();
         }
         let Some(motion) = &cache.motion else { return out };
         if arap_weight > 0.0 {

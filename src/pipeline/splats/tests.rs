@@ -228,6 +228,7 @@ fn small_model() -> SplatModel {
         opacity_logits: (0..n).map(|_| rng.uniform(1.0)).collect(),
         f_dc: (0..n).map(|_| Vec3::new(rng.uniform(1.0), rng.uniform(1.0), rng.uniform(1.0))).collect(),
         f_dc_rate: None,
+        opacity_time: None,
         node_log_radius: vec![(0.15f32).ln(); m],
         node_neighbours: (0..m).map(|k| (0..m as u32).filter(|&j| j as usize != k).take(3).collect()).collect(),
         binding,
@@ -280,6 +281,35 @@ fn anchored_model_gradients_match_finite_differences_and_the_anchor_is_the_rest_
     // Away from it the same network does move them (the anchor does not freeze the warp).
     let (later, _) = model.splats(Some(0.6));
     assert!(rest.iter().zip(&later).any(|(a, b)| a.mean.distance(b.mean) > 1e-3));
+    check_model_gradients(model);
+}
+
+#[test]
+fn opacity_over_time_leaves_the_ends_alone_and_its_gradients_match_finite_differences() {
+    let mut model = small_model();
+    model.net = model.net.anchored_at(Some(0.0));
+    let mut rng = SeededRng::new(8);
+    // Every other Gaussian rises (as grown ones do); every one has a bump.
+    model.opacity_time = Some(
+        (0..model.len()).map(|i| [if i % 2 == 1 { 2.0 + rng.uniform(1.0) } else { 0.0 }, rng.uniform(2.0)]).collect(),
+    );
+    let plain = SplatModel { opacity_time: None, ..model.clone() };
+    let opacity = |m: &SplatModel, t: f32| m.splats(Some(t)).0.iter().map(|s| s.opacity).collect::<Vec<f32>>();
+    // At t = 0 nothing changes; at t = 1 only the rise does (the bump is 0 at both ends).
+    assert_eq!(opacity(&model, 0.0), opacity(&plain, 0.0));
+    for (i, (a, b)) in opacity(&model, 1.0).iter().zip(opacity(&plain, 1.0)).enumerate() {
+        if i % 2 == 0 {
+            assert!((a - b).abs() < 1e-6, "Gaussian {i}: {a} vs {b}");
+        } else {
+            assert!(*a > b + 0.01, "a rising Gaussian is more opaque at the end: {a} vs {b}");
+        }
+    }
+    // In between the bump shows.
+    assert!(opacity(&model, 0.5).iter().zip(opacity(&plain, 0.5)).any(|(a, b)| (a - b).abs() > 0.05));
+    // Pruning reads the peak over t: a Gaussian unseen at 0 that rises is kept.
+    let i = 1;
+    assert!(model.peak_opacity_logit(i) >= model.opacity_logit_at(i, Some(1.0)));
+    assert!(model.is_grown(1) && !model.is_grown(0));
     check_model_gradients(model);
 }
 
@@ -341,6 +371,26 @@ fn check_model_gradients(model: SplatModel) {
         assert_close(&format!("log scale {i}"), grad.log_scales[i].y, fd(&|m, e| m.log_scales[i].y += e), biggest(&sc));
         let fc: Vec<f32> = grad.f_dc.iter().flat_map(|v| v.to_array()).collect();
         assert_close(&format!("f_dc {i}"), grad.f_dc[i].x, fd(&|m, e| m.f_dc[i].x += e), biggest(&fc));
+        if let Some(time) = &model.opacity_time {
+            let flat: Vec<f32> = grad.opacity_time.iter().flatten().copied().collect();
+            // A rise of 0 (a source Gaussian's) is held there: its gradient is 0 by design.
+            if time[i][0] != 0.0 {
+                assert_close(
+                    &format!("opacity rise {i}"),
+                    grad.opacity_time[i][0],
+                    fd(&|m, e| m.opacity_time.as_mut().expect("time")[i][0] += e),
+                    biggest(&flat),
+                );
+            } else {
+                assert_eq!(grad.opacity_time[i][0], 0.0, "a source Gaussian's rise stays 0");
+            }
+            assert_close(
+                &format!("opacity bump {i}"),
+                grad.opacity_time[i][1],
+                fd(&|m, e| m.opacity_time.as_mut().expect("time")[i][1] += e),
+                biggest(&flat),
+            );
+        }
         if model.f_dc_rate.is_some() {
             let rc: Vec<f32> = grad.f_dc_rate.iter().flat_map(|v| v.to_array()).collect();
             assert_close(
@@ -442,6 +492,14 @@ fn model_file_round_trips_and_evaluates_the_same() {
     let back = load_model(&path).expect("load scaled");
     assert_eq!(back.net.time_scale, 0.7);
     assert_eq!(back.splats(Some(0.7)).0, scaled.splats(Some(0.7)).0);
+    // And an opacity over time.
+    let mut timed = model.clone();
+    timed.opacity_time = Some((0..timed.len()).map(|i| [if i % 3 == 0 { 8.0 } else { 0.0 }, -0.5]).collect());
+    save_model(&timed, &path).expect("save timed");
+    let back = load_model(&path).expect("load timed");
+    assert_eq!(back.opacity_time, timed.opacity_time);
+    assert_eq!(back.splats(Some(0.7)).0, timed.splats(Some(0.7)).0);
+    assert_ne!(timed.splats(Some(0.7)).0, a);
 
     // A damaged file is an error, not a panic.
     let bytes = std::fs::read(&path).expect("read");
@@ -449,9 +507,38 @@ fn model_file_round_trips_and_evaluates_the_same() {
     assert!(load_model(&path).is_err());
 }
 
+/// A fit small enough for a unit test: 50 warm-up iterations, 8 nodes, a one-layer network of
+/// 16, no pruning, snapshots or growing (each test turns on what it is about).
+fn tiny_fit(iterations: usize, gaussians: usize, size: u32) -> crate::pipeline::splats::train::SplatSettings {
+    crate::pipeline::splats::train::SplatSettings {
+        iterations,
+        warmup: 50,
+        gaussians,
+        nodes: 8,
+        size,
+        hidden: 16,
+        depth: 1,
+        snapshot_every: 0,
+        prune_every: 0,
+        grow_rounds: 0,
+        ..Default::default()
+    }
+}
+
+/// A model made from `start` and fitted to `targets`.
+fn fit_from(
+    start: &[Vec3],
+    targets: &FitTargets,
+    settings: &crate::pipeline::splats::train::SplatSettings,
+) -> crate::pipeline::splats::train::SplatFit {
+    use crate::pipeline::splats::train::{fit, init_model};
+    let model = init_model(start, targets, settings).expect("init");
+    fit(model, targets, settings, &mut |_, _| {}, &std::sync::atomic::AtomicBool::new(false)).expect("fit")
+}
+
 #[test]
 fn densification_adds_gaussians_where_the_frames_need_them_and_the_fit_improves() {
-    use crate::pipeline::splats::train::{SplatSettings, fit, init_model};
+    use crate::pipeline::splats::train::SplatSettings;
     // The frames: 400 small, strongly coloured Gaussians in a slab, seen by four cameras.
     let mut rng = SeededRng::new(3);
     let n = 400;
@@ -481,24 +568,12 @@ fn densification_adds_gaussians_where_the_frames_need_them_and_the_fit_improves(
     // The fit starts from a tenth of them: most of the slab's colour has no Gaussian of its own.
     let start: Vec<Vec3> = truth.means.iter().step_by(10).copied().collect();
     let base = SplatSettings {
-        iterations: 500,
-        warmup: 50,
-        gaussians: start.len(),
-        nodes: 8,
-        size,
-        hidden: 16,
-        depth: 1,
-        snapshot_every: 0,
-        prune_every: 0,
         densify_every: 50,
         densify_until: 0.8,
         densify_max_ratio: 4.0,
-        ..Default::default()
+        ..tiny_fit(500, start.len(), size)
     };
-    let run = |settings: &SplatSettings| {
-        let model = init_model(&start, &targets, settings).expect("init");
-        fit(model, &targets, settings, &mut |_, _| {}, &std::sync::atomic::AtomicBool::new(false)).expect("fit")
-    };
+    let run = |settings: &SplatSettings| fit_from(&start, &targets, settings);
     let plain = run(&SplatSettings { densify_every: 0, ..base.clone() });
     let dense = run(&base);
     let mean = |t: &[Vec<f32>]| t.iter().flatten().sum::<f32>() / t.iter().flatten().count() as f32;
@@ -521,6 +596,110 @@ fn densification_adds_gaussians_where_the_frames_need_them_and_the_fit_improves(
     );
     assert_eq!(dense.model.binding.len(), dense.model.len());
     assert!(p1 > p0 + 1.0, "densified {p1:.2} dB vs plain {p0:.2} dB");
+}
+
+#[test]
+fn grown_gaussians_fill_what_the_last_frame_shows_and_the_source_lacks() {
+    use crate::pipeline::splats::grow::{LastFrame, grow_uncovered};
+    use crate::pipeline::splats::train::SplatSettings;
+    // Frame 0: a slab of 300 Gaussians; frame 1: the same slab with a ball of 80 more floating
+    // above its middle, which the source's Gaussians could reach only by tearing the slab.
+    let mut rng = SeededRng::new(5);
+    let n = 300;
+    let horn = 80;
+    let mut truth = small_model();
+    let mut means: Vec<Vec3> =
+        (0..n).map(|_| Vec3::new(rng.uniform(0.3), rng.uniform(0.3), rng.uniform(0.04))).collect();
+    for _ in 0..horn {
+        means.push(Vec3::new(rng.uniform(0.07), rng.uniform(0.07), 0.55 + rng.uniform(0.07)));
+    }
+    truth.means = means;
+    let all = n + horn;
+    truth.log_scales = vec![Vec3::splat(0.035f32.ln()); all];
+    truth.rotations = vec![[1.0, 0.0, 0.0, 0.0]; all];
+    truth.opacity_logits = vec![3.0; all];
+    truth.f_dc = vec![Vec3::new(0.8, 0.8, -0.5); all];
+    truth.binding = vec![[0, 1, 2]; all];
+    let slab = SplatModel {
+        means: truth.means[..n].to_vec(),
+        log_scales: truth.log_scales[..n].to_vec(),
+        rotations: truth.rotations[..n].to_vec(),
+        opacity_logits: truth.opacity_logits[..n].to_vec(),
+        f_dc: truth.f_dc[..n].to_vec(),
+        binding: truth.binding[..n].to_vec(),
+        ..truth.clone()
+    };
+    let size = 32;
+    let cams: Vec<RasterCamera> = [0usize, 3, 5, 9, 12, 14, 17, 20, 24, 27]
+        .iter()
+        .map(|&i| RasterCamera::from_view(&ViewCamera::fibonacci(i, size, size), size, size))
+        .collect();
+    let mut images = Vec::new();
+    let mut masks = Vec::new();
+    for cam in &cams {
+        let mut view_images = Vec::new();
+        let mut view_masks = Vec::new();
+        for m in [&slab, &truth] {
+            let out = render(cam, &m.splats(None).0, &RasterSettings::default());
+            view_images.push(Planes::from_rgb(size as usize, size as usize, &out.color));
+            view_masks.push(out.alpha.iter().map(|&a| if a > 0.5 { 1.0 } else { 0.0 }).collect::<Vec<f32>>());
+        }
+        images.push(view_images);
+        masks.push(view_masks);
+    }
+    let targets = FitTargets { cameras: cams, images, masks, times: vec![0.0, 1.0] };
+
+    // Grown straight onto the slab: new Gaussians by the horn only, placed so that the warp at
+    // t = 1 takes them there, unseen at t = 0.
+    let frame = LastFrame {
+        time: 1.0,
+        cameras: &targets.cameras,
+        images: targets.images.iter().map(|v| &v[1]).collect(),
+        masks: targets.masks.iter().map(|v| v[1].as_slice()).collect(),
+    };
+    let mut grown_slab = slab.clone();
+    // A warp that moves nothing: the horn is all the last frame adds.
+    let head = grown_slab.net.layers.last_mut().expect("head");
+    head.weight.iter_mut().for_each(|w| *w = 0.0);
+    head.bias.iter_mut().for_each(|b| *b = 0.0);
+    let grown = grow_uncovered(&grown_slab, &frame, 40);
+    assert!(grown.uncovered_pixels > 0 && !grown.means.is_empty(), "{} uncovered pixels", grown.uncovered_pixels);
+    let at_end = grown_slab.warp_points(&grown.means, &grown.bindings, &[1.0]).remove(0);
+    // The hull of ten views at 32² is looser than the horn, so some land beside it; most on it.
+    let by_horn = at_end.iter().filter(|p| p.distance(Vec3::new(0.0, 0.0, 0.55)) < 0.2).count();
+    eprintln!("{by_horn} of {} grown Gaussians by the ball: {at_end:?}", at_end.len());
+    assert!(by_horn * 5 >= at_end.len() * 4, "{by_horn} of {} grown Gaussians by the ball", at_end.len());
+    assert_eq!(grown_slab.push_grown(&grown), grown.means.len());
+    let start = grown_slab.splats(Some(0.0)).0;
+    assert!(start[n..].iter().all(|s| s.opacity < 0.01), "grown Gaussians are unseen at t = 0");
+
+    // In a fit: the last frame's horn is reproduced with growing, and is not without it.
+    let base = SplatSettings { prune_every: 200, ..tiny_fit(600, n, size) };
+    let run = |settings: &SplatSettings| fit_from(&slab.means, &targets, settings);
+    let plain = run(&base);
+    let grew = run(&SplatSettings { grow_rounds: 2, ..base.clone() });
+    let worst = |fit: &crate::pipeline::splats::train::SplatFit, f: usize| {
+        fit.mask_iou.iter().map(|row| row[f]).fold(1.0f32, f32::min)
+    };
+    eprintln!(
+        "last frame worst IoU: plain {:.3}, grown {:.3} (+{} Gaussians; source's own {:?}); first frame {:.3} / {:.3}",
+        worst(&plain, 1),
+        worst(&grew, 1),
+        grew.grown,
+        grew.source_last_iou,
+        worst(&plain, 0),
+        worst(&grew, 0)
+    );
+    assert_eq!(plain.grown, 0);
+    assert!(plain.source_last_iou.is_empty());
+    assert!(grew.grown > 0);
+    let still_grown = (0..grew.model.len()).filter(|&i| grew.model.is_grown(i)).count();
+    assert!(still_grown * 2 >= grew.grown, "pruning kept {still_grown} of {} grown Gaussians", grew.grown);
+    assert!(worst(&grew, 1) > worst(&plain, 1) + 0.03, "growing fills the ball");
+    assert!(worst(&grew, 0) > worst(&plain, 0) - 0.02, "and leaves the first frame as it was");
+    // The source's own Gaussians alone score what the plain fit does, not the grown total.
+    let own = grew.source_last_iou.iter().copied().fold(1.0f32, f32::min);
+    assert!(own < worst(&grew, 1), "source's own {own} vs with grown {}", worst(&grew, 1));
 }
 
 #[test]
@@ -564,7 +743,7 @@ fn the_warp_of_points_is_the_motion_the_models_own_gaussians_follow() {
 
 #[test]
 fn the_flattening_term_thins_each_gaussian_s_smallest_axis_and_zero_changes_nothing() {
-    use crate::pipeline::splats::train::{SplatSettings, fit, init_model};
+    use crate::pipeline::splats::train::SplatSettings;
     // A thin slab of round Gaussians seen by four cameras: the fit starts from round Gaussians.
     let mut rng = SeededRng::new(5);
     let n = 200;
@@ -591,22 +770,8 @@ fn the_flattening_term_thins_each_gaussian_s_smallest_axis_and_zero_changes_noth
     }
     let targets = FitTargets { cameras: cams, images, masks, times: vec![0.0, 1.0] };
     let start: Vec<Vec3> = truth.means.iter().step_by(2).copied().collect();
-    let base = SplatSettings {
-        iterations: 200,
-        warmup: 50,
-        gaussians: start.len(),
-        nodes: 8,
-        size,
-        hidden: 16,
-        depth: 1,
-        snapshot_every: 0,
-        prune_every: 0,
-        ..Default::default()
-    };
-    let run = |settings: &SplatSettings| {
-        let model = init_model(&start, &targets, settings).expect("init");
-        fit(model, &targets, settings, &mut |_, _| {}, &std::sync::atomic::AtomicBool::new(false)).expect("fit")
-    };
+    let base = tiny_fit(200, start.len(), size);
+    let run = |settings: &SplatSettings| fit_from(&start, &targets, settings);
     let smallest = |m: &SplatModel| {
         m.log_scales.iter().map(|l| l.x.min(l.y).min(l.z).exp()).sum::<f32>() / m.log_scales.len() as f32
     };

@@ -92,7 +92,38 @@ pub struct SplatSettings {
     /// record at the default 1.
     #[serde(default = "unit_weight", skip_serializing_if = "is_one")]
     pub time_scale: f32,
+    /// Each Gaussian's opacity may dip (or swell) over the in-betweens and not at the two ends
+    /// (the bump of `SplatModel::opacity_time`): a thin part the in-betweens lack fades there
+    /// without fading on the shapes themselves. Off by default: on cow -> bull it lifts the end
+    /// frames by 3-4 dB, but on the known-answer pair it lets parts the warp is slow to move
+    /// fade in the in-betweens, and their clouds lose coverage (BENCHMARKS.md, session 19).
+    /// Left out of the record when off.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub opacity_bump: bool,
+    /// Rounds of growing Gaussians where the last frame's masks stay uncovered (see
+    /// [`super::grow`]), each adding at most [`GROW_SHARE`] of `gaussians`: the first at
+    /// [`GROW_FROM`] of the dynamic phase, the others spread over the next fifth of it. The warp
+    /// (node network and radii) is frozen from the first round on, so the grown Gaussians fill
+    /// only what the warp could not reach, and the source's own Gaussians stay where the warp
+    /// took them (what the flow's warp landmarks read). 0: off, left out of the record (so a
+    /// folder fitted before keeps its key); default 2.
+    #[serde(default, skip_serializing_if = "is_zero_count")]
+    pub grow_rounds: usize,
 }
+
+fn is_false(b: &bool) -> bool {
+    !*b
+}
+
+fn is_zero_count(n: &usize) -> bool {
+    *n == 0
+}
+
+/// The most Gaussians one growing round adds, as a share of the initial count.
+pub const GROW_SHARE: f32 = 0.05;
+
+/// Where in the dynamic phase the first growing round runs (and the warp is frozen).
+pub const GROW_FROM: f32 = 0.75;
 
 fn is_zero(x: &f32) -> bool {
     *x == 0.0
@@ -148,11 +179,18 @@ impl Default for SplatSettings {
             time_curriculum: 0.0,
             time_frequencies: 6,
             time_scale: 1.0,
+            opacity_bump: false,
+            grow_rounds: 2,
         }
     }
 }
 
 impl SplatSettings {
+    /// Whether the model carries an opacity over time (`SplatModel::opacity_time`).
+    pub fn needs_opacity_time(&self) -> bool {
+        self.opacity_bump || self.grow_rounds > 0
+    }
+
     /// Check before a long run starts.
     pub fn validate(&self) -> Result<(), SplatError> {
         let bad = |m: String| Err(SplatError::Invalid(m));
@@ -172,6 +210,9 @@ impl SplatSettings {
         ];
         if lrs.iter().any(|v| !v.is_finite() || *v < 0.0) || self.loss.ssim > 1.0 {
             return bad("learning rates and weights must be finite and non-negative (SSIM weight at most 1)".into());
+        }
+        if self.grow_rounds > 16 {
+            return bad(format!("grow rounds {}: choose 0 to 16", self.grow_rounds));
         }
         let threshold_ok = self.densify_grad.is_finite() && self.densify_grad >= 0.0;
         if !threshold_ok
@@ -307,6 +348,11 @@ pub struct SplatFit {
     /// Gaussians densification cloned, and split in two.
     pub cloned: usize,
     pub split: usize,
+    /// Gaussians grown for the last frame's uncovered parts (see [`super::grow`]).
+    pub grown: usize,
+    /// When some were grown: per view, the last frame's mask IoU of the source's own Gaussians
+    /// alone (what the warp carried there; the grown ones explain the rest).
+    pub source_last_iou: Vec<f32>,
 }
 
 /// The frames a fit is scored against, at the fit's size.
@@ -512,6 +558,7 @@ pub fn init_model(source: &[Vec3], targets: &FitTargets, settings: &SplatSetting
         rotations: vec![[1.0, 0.0, 0.0, 0.0]; n],
         opacity_logits: vec![(initial_opacity / (1.0 - initial_opacity)).ln(); n],
         f_dc_rate: settings.colour_over_time.then(|| vec![Vec3::ZERO; n]),
+        opacity_time: settings.needs_opacity_time().then(|| vec![[0.0; 2]; n]),
         f_dc,
         node_log_radius: vec![(0.1 * range).max(1e-3).ln(); nodes.len()],
         nodes,
@@ -536,6 +583,7 @@ struct Optimiser {
     opacity: Adam,
     color: Adam,
     color_rate: Adam,
+    opacity_time: Adam,
     radius: Adam,
     net: Vec<(Adam, Adam)>,
     step: usize,
@@ -551,12 +599,22 @@ impl Optimiser {
             opacity: Adam::new(n),
             color: Adam::new(3 * n),
             color_rate: Adam::new(if model.f_dc_rate.is_some() { 3 * n } else { 0 }),
+            opacity_time: Adam::new(if model.opacity_time.is_some() { 2 * n } else { 0 }),
             radius: Adam::new(model.nodes.len()),
             net: model.net.layers.iter().map(|l| (Adam::new(l.weight.len()), Adam::new(l.bias.len()))).collect(),
             step: 0,
         }
     }
-    fn apply(&mut self, model: &mut SplatModel, g: &mut ModelGrad, s: &SplatSettings, lr_means: f32, dynamic: bool) {
+    /// One Adam step; `dynamic`: the time-dependent parameters too, and `warp` the warp's.
+    fn apply(
+        &mut self,
+        model: &mut SplatModel,
+        g: &mut ModelGrad,
+        s: &SplatSettings,
+        lr_means: f32,
+        dynamic: bool,
+        warp: bool,
+    ) {
         self.step += 1;
         let t = self.step;
         self.means.step(flat3(&mut model.means), flat3(&mut g.means), lr_means, t);
@@ -573,6 +631,20 @@ impl Optimiser {
             if let Some(rate) = model.f_dc_rate.as_mut().filter(|_| !g.f_dc_rate.is_empty()) {
                 self.color_rate.step(flat3(rate), flat3(&mut g.f_dc_rate), s.lr_color, t);
             }
+            if !s.opacity_bump {
+                // The bump is a setting of its own: growing alone trains the rise only.
+                g.opacity_time.iter_mut().for_each(|d| d[1] = 0.0);
+            }
+            if let Some(time) = model.opacity_time.as_mut().filter(|_| !g.opacity_time.is_empty()) {
+                self.opacity_time.step(
+                    bytemuck::cast_slice_mut(time),
+                    bytemuck::cast_slice(&g.opacity_time),
+                    s.lr_opacity,
+                    t,
+                );
+            }
+        }
+        if dynamic && warp {
             self.radius.step(&mut model.node_log_radius, &g.node_log_radius, s.lr_radius, t);
             for ((layer, (aw, ab)), (dw, db)) in model.net.layers.iter_mut().zip(&mut self.net).zip(&g.net) {
                 aw.step(&mut layer.weight, dw, s.lr_network, t);
@@ -586,7 +658,7 @@ impl Optimiser {
     /// Drop near-transparent Gaussians (keeping at least one). Returns how many went.
     fn prune(&mut self, model: &mut SplatModel, threshold: f32) -> usize {
         let logit = (threshold / (1.0 - threshold)).ln();
-        let keep: Vec<bool> = model.opacity_logits.iter().map(|&o| o >= logit).collect();
+        let keep: Vec<bool> = (0..model.len()).map(|i| model.peak_opacity_logit(i) >= logit).collect();
         let kept = keep.iter().filter(|k| **k).count();
         if kept == 0 || kept == keep.len() {
             return 0;
@@ -630,19 +702,43 @@ impl Optimiser {
             }
         }
         // The new Gaussians' moments, then the split parents dropped from every buffer.
-        self.means.gather(3, &from);
-        self.scales.gather(3, &from);
-        self.rotations.gather(4, &from);
-        self.opacity.gather(1, &from);
-        self.color.gather(3, &from);
-        if model.f_dc_rate.is_some() {
-            self.color_rate.gather(3, &from);
-        }
+        self.gather_gaussians(model, n, &from);
         if split > 0 {
             let keep: Vec<bool> = (0..model.len()).map(|j| j >= n || !is_split[j]).collect();
             self.remove(model, &keep);
         }
         (cloned, split)
+    }
+
+    /// Add the grown Gaussians (fresh moments), unseen at t = 0 and rising toward the end.
+    fn append_grown(&mut self, model: &mut SplatModel, grown: &super::grow::Grown) -> usize {
+        let n = model.len();
+        let added = model.push_grown(grown);
+        if added == 0 {
+            return 0;
+        }
+        let from: Vec<Option<usize>> = (0..n).map(Some).chain(std::iter::repeat_n(None, added)).collect();
+        self.gather_gaussians(model, n, &from);
+        added
+    }
+
+    /// Rebuild every per-Gaussian moment buffer for the model's new Gaussians (entry j from old
+    /// entry `from[j]` of `before` Gaussians, or fresh), a buffer the model gained just now too.
+    fn gather_gaussians(&mut self, model: &SplatModel, before: usize, from: &[Option<usize>]) {
+        self.means.gather(3, from);
+        self.scales.gather(3, from);
+        self.rotations.gather(4, from);
+        self.opacity.gather(1, from);
+        self.color.gather(3, from);
+        if model.f_dc_rate.is_some() {
+            self.color_rate.gather(3, from);
+        }
+        if model.opacity_time.is_some() {
+            if self.opacity_time.m.len() != 2 * before {
+                self.opacity_time = Adam::new(2 * before);
+            }
+            self.opacity_time.gather(2, from);
+        }
     }
 
     /// Drop the Gaussians whose `keep` is false from the model and every optimiser buffer.
@@ -663,6 +759,10 @@ impl Optimiser {
             filter(rate, keep);
             self.color_rate.retain(3, keep);
         }
+        if let Some(time) = model.opacity_time.as_mut() {
+            filter(time, keep);
+            self.opacity_time.retain(2, keep);
+        }
         filter(&mut model.binding, keep);
         self.means.retain(3, keep);
         self.scales.retain(3, keep);
@@ -682,6 +782,10 @@ fn push_copy(model: &mut SplatModel, i: usize, mean: Vec3, log_scale: Vec3) {
     if let Some(rate) = model.f_dc_rate.as_mut() {
         let r = rate[i];
         rate.push(r);
+    }
+    if let Some(time) = model.opacity_time.as_mut() {
+        let r = time[i];
+        time.push(r);
     }
     model.binding.push(model.binding[i]);
 }
@@ -945,6 +1049,16 @@ pub fn fit_on(
     // than that a split cannot add detail the frames resolve (3DGS uses 1 % of the scene).
     let footprint = targets.cameras.first().map_or(0.01, |c| c.translation.length() / c.focal.max(1e-6));
     let split_above = 2.0 * footprint;
+    // The dynamic iterations after which a growing round runs.
+    let grow_after: Vec<usize> = (0..settings.grow_rounds)
+        .map(|k| {
+            let share = GROW_FROM + 0.2 * k as f32 / settings.grow_rounds as f32;
+            settings.warmup + (settings.iterations as f32 * share) as usize
+        })
+        .collect();
+    let grow_budget = ((settings.gaussians as f32 * GROW_SHARE) as usize).max(1);
+    let mut grown = 0usize;
+    let mut warp_frozen = false;
     for it in 0..total {
         if cancel.load(Ordering::Relaxed) {
             return Err(SplatError::Cancelled);
@@ -966,7 +1080,7 @@ pub fn fit_on(
         }
         // Means: exponential decay to 1% over the whole run (3DGS's schedule shape).
         let lr_means = settings.lr_means * 0.01f32.powf(it as f32 / total.max(1) as f32);
-        opt.apply(&mut model, &mut g, settings, lr_means, dynamic);
+        opt.apply(&mut model, &mut g, settings, lr_means, dynamic, !warp_frozen);
         if dynamic && settings.densify_every > 0 {
             stats.add(&targets.cameras[v], &splat_grads, &visible);
             let step = it + 1 - settings.warmup;
@@ -1000,6 +1114,24 @@ pub fn fit_on(
             pruned += opt.prune(&mut model, settings.prune_opacity);
             stats = GradientStats::new(model.len());
         }
+        if grow_after.contains(&(it + 1)) && it + 1 < total {
+            let last = frames - 1;
+            let frame = super::grow::LastFrame {
+                time: targets.times[last],
+                cameras: &targets.cameras,
+                images: targets.images.iter().map(|v| &v[last]).collect(),
+                masks: targets.masks.iter().map(|v| v[last].as_slice()).collect(),
+            };
+            let new = super::grow::grow_uncovered(&model, &frame, grow_budget);
+            let added = opt.append_grown(&mut model, &new);
+            log::info!(
+                "splats: grew {added} Gaussians for {} uncovered pixels of the last frame",
+                new.uncovered_pixels
+            );
+            grown += added;
+            warp_frozen = true;
+            stats = GradientStats::new(model.len());
+        }
         let snapshot = settings.snapshot_every > 0 && ((it + 1) % settings.snapshot_every == 0 || it + 1 == total);
         let n = recent.len() as f32;
         let progress = SplatProgress {
@@ -1015,6 +1147,7 @@ pub fn fit_on(
     }
     let seconds = start.elapsed().as_secs_f32();
     let (psnr_table, mask_iou) = evaluate(&model, targets, &raster);
+    let source_last_iou = if grown > 0 { source_last_frame_iou(&model, targets, &raster) } else { Vec::new() };
     Ok(SplatFit {
         model,
         history,
@@ -1025,7 +1158,34 @@ pub fn fit_on(
         pruned,
         cloned,
         split,
+        grown,
+        source_last_iou,
     })
+}
+
+/// Per view, the last frame's mask IoU of the model without its grown Gaussians.
+fn source_last_frame_iou(model: &SplatModel, targets: &FitTargets, raster: &RasterSettings) -> Vec<f32> {
+    let (Some(&t), Some(last)) = (targets.times.last(), targets.frames().checked_sub(1)) else { return Vec::new() };
+    let (splats, _) = model.splats(Some(t));
+    let own: Vec<super::raster::Splat> =
+        splats.into_iter().enumerate().filter(|(i, _)| !model.is_grown(*i)).map(|(_, s)| s).collect();
+    targets
+        .cameras
+        .iter()
+        .enumerate()
+        .map(|(v, cam)| mask_iou(&render(cam, &own, raster).alpha, &targets.masks[v][last]))
+        .collect()
+}
+
+/// IoU of rendered alpha > 0.5 against a mask > 0.5 (1 when both are empty).
+fn mask_iou(alpha: &[f32], mask: &[f32]) -> f32 {
+    let (mut inter, mut union) = (0usize, 0usize);
+    for (a, m) in alpha.iter().zip(mask) {
+        let (x, y) = (*a > 0.5, *m > 0.5);
+        inter += usize::from(x && y);
+        union += usize::from(x || y);
+    }
+    if union == 0 { 1.0 } else { inter as f32 / union as f32 }
 }
 
 /// PSNR of every view and frame.
@@ -1049,13 +1209,7 @@ pub(crate) fn evaluate(
         for (f, splats) in per_frame.iter().enumerate() {
             let out = render(cam, splats, raster);
             psnr_row.push(psnr(&out.color, &targets.images[v][f]));
-            let (mut inter, mut union) = (0usize, 0usize);
-            for (a, m) in out.alpha.iter().zip(&targets.masks[v][f]) {
-                let (x, y) = (*a > 0.5, *m > 0.5);
-                inter += usize::from(x && y);
-                union += usize::from(x || y);
-            }
-            iou_row.push(if union == 0 { 1.0 } else { inter as f32 / union as f32 });
+            iou_row.push(mask_iou(&out.alpha, &targets.masks[v][f]));
         }
         psnr_table.push(psnr_row);
         iou_table.push(iou_row);
