@@ -211,9 +211,6 @@ impl SplatSettings {
         if lrs.iter().any(|v| !v.is_finite() || *v < 0.0) || self.loss.ssim > 1.0 {
             return bad("learning rates and weights must be finite and non-negative (SSIM weight at most 1)".into());
         }
-        if self.grow_rounds > 16 {
-            return bad(format!("grow rounds {}: choose 0 to 16", self.grow_rounds));
-        }
         let threshold_ok = self.densify_grad.is_finite() && self.densify_grad >= 0.0;
         if !threshold_ok
             || !(0.0..=1.0).contains(&self.densify_until)
@@ -271,6 +268,16 @@ impl crate::pipeline::settings::Describe for SplatSettings {
                 SettingInfo::real("flattening", "Weight that flattens the Gaussians onto the surface", 0.0, 100.0)
                     .advanced(),
                 flatten as f32
+            ),
+            setting!(
+                SettingInfo::count(
+                    "growing rounds",
+                    "Rounds of Gaussians grown where the last frame's masks stay uncovered (0: none)",
+                    0.0,
+                    16.0
+                )
+                .advanced(),
+                grow_rounds as usize
             ),
             setting!(
                 SettingInfo::real(
