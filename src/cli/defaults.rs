@@ -35,6 +35,23 @@ fn srif_run_with_no_flags_runs_the_library_run_settings_and_full_the_paper_ones(
     assert_eq!(args.plan(), expected);
 }
 
+/// `--seed` belongs to the diffusion morpher; the splat fit and the flow have seeds of their own
+/// (a spread over seeds of `srif run` or `srif eval --pipeline full` needs them).
+#[test]
+fn srif_run_seeds_the_splats_and_the_flow_apart() {
+    let Command::Run(args) = parse(&["run", "a.obj", "b.obj", "--out", "o", "--splat-seed", "3", "--flow-seed", "5"])
+    else {
+        panic!("not run")
+    };
+    let base = RunSettings::default();
+    let expected = RunSettings {
+        splats: srif_studio::pipeline::splats::train::SplatSettings { seed: 3, ..base.splats.clone() },
+        flow: FlowSettings { seed: 5, ..base.flow },
+        ..base
+    };
+    assert_eq!(args.plan(), expected);
+}
+
 #[test]
 fn srif_run_morphs_with_the_library_morphers_defaults() {
     let Command::Run(args) = parse(&["run", "a.obj", "b.obj", "--out", "o"]) else { panic!("not run") };

@@ -119,6 +119,7 @@ pub struct DiffusionArgs {
     /// reschedule, with MSE in place of LPIPS); twice the sampling.
     #[arg(long)]
     pub reschedule: bool,
+    /// The diffusion morpher's seed (its noise and LoRA initialisation).
     #[arg(long, default_value_t = DiffusionSettings::default().seed)]
     pub seed: u64,
 }

@@ -66,6 +66,12 @@ pub struct RunArgs {
     /// Side of the images the splats are fitted at.
     #[arg(long)]
     pub splat_size: Option<u32>,
+    /// The splat fit's seed (`--seed` is the diffusion morpher's; one run is not a figure).
+    #[arg(long)]
+    pub splat_seed: Option<u64>,
+    /// The flow's seed (its network's initialisation and the points it samples).
+    #[arg(long)]
+    pub flow_seed: Option<u64>,
     #[command(flatten)]
     pub splat_behaviour: super::splats::SplatBehaviourArgs,
     #[arg(long)]
@@ -123,6 +129,7 @@ impl RunArgs {
             nodes: self.nodes.unwrap_or(base.splats.nodes),
             gaussians: self.gaussians.unwrap_or(base.splats.gaussians),
             size: self.splat_size.unwrap_or(base.splats.size),
+            seed: self.splat_seed.unwrap_or(base.splats.seed),
             ..base.splats
         });
         let steps = self.flow_steps.unwrap_or(base.flow.steps);
@@ -135,6 +142,7 @@ impl RunArgs {
                 base.flow.decay_every
             },
             track_weight: self.track_weight.unwrap_or(base.flow.track_weight),
+            seed: self.flow_seed.unwrap_or(base.flow.seed),
             ..base.flow
         };
         RunSettings { views, frames: self.frames.unwrap_or(base.frames), splats, flow }
