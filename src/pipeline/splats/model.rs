@@ -194,7 +194,7 @@ pub struct SplatModel {
     /// When set, each Gaussian's opacity logit changes over the morph: logit + rise · t +
     /// bump · 4t(1 - t). The bump leaves both ends alone, so a thin part the in-betweens lack
     /// may fade there and still show on the two shapes; the rise is 0 for every Gaussian but
-    /// those grown for the last frame (see `train::grow_uncovered`), which start unseen at t = 0
+    /// those grown for the last frame (see `grow::grow_uncovered`), which start unseen at t = 0
     /// and appear toward t = 1, so the source's own Gaussians cannot fade out at the end.
     pub opacity_time: Option<Vec<[f32; 2]>>,
     pub nodes: Vec<Vec3>,
@@ -534,13 +534,14 @@ impl SplatModel {
         if let (Some(t), Some(_)) = (cache.t, &self.f_dc_rate) {
             out.f_dc_rate = out.f_dc.iter().map(|&d| d * t).collect();
         }
-        if let (Some(t), Some(time)) = (cache.t, &self.opacity_time) {
+        if let (Some(t), Some(_)) = (cache.t, &self.opacity_time) {
             let bump = 4.0 * t * (1.0 - t);
+            // A source Gaussian's rise is held at 0 (it may not fade out at the end).
             out.opacity_time = out
                 .opacity_logits
                 .iter()
-                .zip(time)
-                .map(|(&d, rb)| [if rb[0] != 0.0 { d * t } else { 0.0 }, d * bump])
+                .enumerate()
+                .map(|(i, &d)| [if self.is_grown(i) { d * t } else { 0.0 }, d * bump])
                 .collect();
         }
         let Some(motion) = &cache.motion else { return out };

@@ -606,15 +606,15 @@ fn grown_gaussians_fill_what_the_last_frame_shows_and_the_source_lacks() {
     // above its middle, which the source's Gaussians could reach only by tearing the slab.
     let mut rng = SeededRng::new(5);
     let n = 300;
-    let horn = 80;
+    let ball = 80;
     let mut truth = small_model();
     let mut means: Vec<Vec3> =
         (0..n).map(|_| Vec3::new(rng.uniform(0.3), rng.uniform(0.3), rng.uniform(0.04))).collect();
-    for _ in 0..horn {
+    for _ in 0..ball {
         means.push(Vec3::new(rng.uniform(0.07), rng.uniform(0.07), 0.55 + rng.uniform(0.07)));
     }
     truth.means = means;
-    let all = n + horn;
+    let all = n + ball;
     truth.log_scales = vec![Vec3::splat(0.035f32.ln()); all];
     truth.rotations = vec![[1.0, 0.0, 0.0, 0.0]; all];
     truth.opacity_logits = vec![3.0; all];
@@ -649,7 +649,7 @@ fn grown_gaussians_fill_what_the_last_frame_shows_and_the_source_lacks() {
     }
     let targets = FitTargets { cameras: cams, images, masks, times: vec![0.0, 1.0] };
 
-    // Grown straight onto the slab: new Gaussians by the horn only, placed so that the warp at
+    // Grown straight onto the slab: new Gaussians by the ball only, placed so that the warp at
     // t = 1 takes them there, unseen at t = 0.
     let frame = LastFrame {
         time: 1.0,
@@ -658,22 +658,22 @@ fn grown_gaussians_fill_what_the_last_frame_shows_and_the_source_lacks() {
         masks: targets.masks.iter().map(|v| v[1].as_slice()).collect(),
     };
     let mut grown_slab = slab.clone();
-    // A warp that moves nothing: the horn is all the last frame adds.
+    // A warp that moves nothing: the ball is all the last frame adds.
     let head = grown_slab.net.layers.last_mut().expect("head");
     head.weight.iter_mut().for_each(|w| *w = 0.0);
     head.bias.iter_mut().for_each(|b| *b = 0.0);
     let grown = grow_uncovered(&grown_slab, &frame, 40);
     assert!(grown.uncovered_pixels > 0 && !grown.means.is_empty(), "{} uncovered pixels", grown.uncovered_pixels);
     let at_end = grown_slab.warp_points(&grown.means, &grown.bindings, &[1.0]).remove(0);
-    // The hull of ten views at 32² is looser than the horn, so some land beside it; most on it.
-    let by_horn = at_end.iter().filter(|p| p.distance(Vec3::new(0.0, 0.0, 0.55)) < 0.2).count();
-    eprintln!("{by_horn} of {} grown Gaussians by the ball: {at_end:?}", at_end.len());
-    assert!(by_horn * 5 >= at_end.len() * 4, "{by_horn} of {} grown Gaussians by the ball", at_end.len());
+    // The hull of ten views at 32² is looser than the ball, so some land beside it; most on it.
+    let by_ball = at_end.iter().filter(|p| p.distance(Vec3::new(0.0, 0.0, 0.55)) < 0.2).count();
+    eprintln!("{by_ball} of {} grown Gaussians by the ball: {at_end:?}", at_end.len());
+    assert!(by_ball * 5 >= at_end.len() * 4, "{by_ball} of {} grown Gaussians by the ball", at_end.len());
     assert_eq!(grown_slab.push_grown(&grown), grown.means.len());
     let start = grown_slab.splats(Some(0.0)).0;
     assert!(start[n..].iter().all(|s| s.opacity < 0.01), "grown Gaussians are unseen at t = 0");
 
-    // In a fit: the last frame's horn is reproduced with growing, and is not without it.
+    // In a fit: the last frame's ball is reproduced with growing, and is not without it.
     let base = SplatSettings { prune_every: 200, ..tiny_fit(600, n, size) };
     let run = |settings: &SplatSettings| fit_from(&slab.means, &targets, settings);
     let plain = run(&base);
