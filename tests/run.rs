@@ -109,7 +109,8 @@ fn run_resumes_and_redoes_only_what_is_damaged() {
     assert_eq!(typed.file_vertices.map(|f| f.source), Some(792));
     let run_report = srif_studio::pipeline::run_folder::RunReport::read(&out).expect("run report");
     assert!(run_report.finished && run_report.stages.len() == 4);
-    assert_eq!(run_report.settings.flow.steps, 12);
+    assert_eq!(run_report.run_settings().flow.steps, 12);
+    assert_eq!(run_report.settings["flow"]["flow"]["steps"], 12, "the settings keyed by stage");
     assert_eq!(
         run_report.source_sha256.as_deref(),
         Some(srif_studio::app::session::file_sha256(&asset("teapot_a.obj")).expect("hash").as_str())
@@ -118,7 +119,7 @@ fn run_resumes_and_redoes_only_what_is_damaged() {
     // The splat report is typed too: what the folder's reader returns is the file, its settings
     // the run's, and one that is not a splat report is refused naming the file.
     let splat_report = srif_studio::pipeline::splats::SplatReport::read(&out.join("splats")).expect("splat report");
-    assert_eq!(splat_report.settings, run_report.settings.splats);
+    assert_eq!(splat_report.settings, run_report.run_settings().splats);
     assert_eq!((splat_report.times.len(), splat_report.views.len()), (4, 4));
     assert_eq!(splat_report.mask_iou_min_per_frame.len(), 4);
     assert!(splat_report.psnr_mean > 0.0 && splat_report.seconds.total > 0.0);

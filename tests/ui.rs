@@ -431,6 +431,84 @@ fn sessions_round_trip_and_broken_sessions_open_with_clear_messages() {
     );
 }
 
+/// *Run all into a folder*: the app drives `srif run`'s runner with its own settings (its
+/// landmark pairs as the files `--landmarks` takes) into a run folder, off the UI thread, then
+/// opens the folder with every stage done and current; `srif status` reads it as a run folder,
+/// and a second run into it keeps every stage.
+#[test]
+fn the_app_runs_every_stage_into_a_run_folder_through_srif_runs_runner() {
+    if !common::have_gpu() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets");
+    let (src, tgt) = (dir.path().join("a.obj"), dir.path().join("b.obj"));
+    std::fs::copy(assets.join("teapot_a.obj"), &src).unwrap();
+    std::fs::copy(assets.join("teapot_b.obj"), &tgt).unwrap();
+    let options =
+        AppOptions { source: Some(src.clone()), target: Some(tgt.clone()), views_auto: Some(false), ..demo_options() };
+    let mut harness = app_harness(options, 1400.0, 860.0);
+    {
+        let state = &mut harness.state_mut().state;
+        state.views.views = 4;
+        state.views.size = 48;
+        state.morph.frames = 4;
+        state.splats.iterations = 40;
+        state.splats.warmup = 10;
+        state.splats.gaussians = 300;
+        state.splats.nodes = 16;
+        state.splats.size = 32;
+        state.flow.steps = 12;
+        state.flow.hidden = 16;
+        state.flow.decay_every = 6;
+        state.landmarks = vec![srif_studio::app::state::LandmarkPair { source: 0, target: 0 }];
+    }
+    let out = dir.path().join("run");
+    let statuses = |out: &Path| -> Vec<String> {
+        let report: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+        report["stages"].as_array().unwrap().iter().map(|s| s["status"].as_str().unwrap().to_string()).collect()
+    };
+    harness.state_mut().execute(srif_studio::app::Command::RunIntoFolder(out.clone()));
+    wait_until(&mut harness, "the run and the folder opened", |a| {
+        a.slot::<FlowStage>().unwrap().cache.is_some() && !a.is_busy()
+    });
+    assert_eq!(statuses(&out), ["ran"; 4], "the runner ran every stage");
+    {
+        let app = harness.state();
+        assert!(app.messages.iter().any(|(_, m)| m.contains("run folder")), "opened: {:?}", app.messages);
+        for (stage, current) in [
+            ("views", !app.slot::<ViewsStage>().unwrap().is_stale(ViewsStage::current_key(app))),
+            ("morph", !app.slot::<MorphStage>().unwrap().is_stale(MorphStage::current_key(app))),
+            ("splats", !app.slot::<SplatsStage>().unwrap().is_stale(SplatsStage::current_key(app))),
+        ] {
+            assert!(current, "{stage} is current after opening the run: {:?}", app.messages);
+        }
+        assert!(app.slot::<FlowStage>().unwrap().finished, "the run's flow came back");
+        assert_eq!(app.state.morph.frames, 4, "the run's settings are the app's");
+    }
+    // The picked pair went in as the landmark files, recorded with the flow's settings.
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert!(out.join("landmarks").join("landmarks_source.vts").is_file());
+    assert!(report["settings"]["flow"]["landmarks"].is_array(), "{}", report["settings"]["flow"]);
+    let status = std::process::Command::new(env!("CARGO_BIN_EXE_srif")).arg("status").arg(&out).output().unwrap();
+    let text = String::from_utf8_lossy(&status.stdout);
+    assert!(text.contains("srif run folder"), "{text}");
+    for stage in ["views", "morph", "splats", "flow", "refine"] {
+        let line = text.lines().find(|l| l.trim_start().starts_with(stage)).unwrap_or_else(|| panic!("{text}"));
+        assert!(line.contains("done"), "{line}");
+    }
+    // Run into it again with the same settings (the pair picked again: a run folder opens
+    // without the app's picks): every stage is current and kept.
+    harness.state_mut().state.landmarks = vec![srif_studio::app::state::LandmarkPair { source: 0, target: 0 }];
+    harness.state_mut().execute(srif_studio::app::Command::RunIntoFolder(out.clone()));
+    wait_until(&mut harness, "the second run", |a| {
+        !a.is_busy() && a.messages.iter().filter(|(_, m)| m.contains("run into")).count() >= 2
+    });
+    assert_eq!(statuses(&out), ["skipped"; 4], "{:?}", harness.state().messages);
+}
+
 /// A `srif run` folder opens in the app as a session: every finished stage shown done and
 /// current, nothing recomputed, the refinement in the welded order the app holds; the app
 /// writes nothing into the run's folder; saved as a session, `srif run --resume` continues it
@@ -482,7 +560,7 @@ fn a_srif_run_folder_opens_in_the_app_with_every_stage_done() {
         let report: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
         let flow: srif_studio::pipeline::flow::FlowSettings =
-            serde_json::from_value(report["settings"]["flow"].clone()).unwrap();
+            serde_json::from_value(report["settings"]["flow"]["flow"].clone()).unwrap();
         assert_eq!(app.state.flow, flow, "the run's flow settings are the app's");
         assert_eq!(app.state.views.views, 4);
         assert_eq!(app.state.morph.frames, 4);

@@ -101,6 +101,7 @@ impl Document {
             Command::PickFile(purpose) => super::files::pick_file(self, jobs, purpose),
             Command::FilePicked(purpose, path) => super::files::file_picked(self, jobs, purpose, path),
             Command::OpenSession(dir) => self.open_session(jobs, dir),
+            Command::RunIntoFolder(dir) => self.run_into_folder(jobs, dir),
             Command::SaveSession { dir, quiet } => self.save_session(jobs, dir, quiet),
             Command::Landmarks(c) => self.landmark_command(c),
             Command::DismissMessage(i) => {

@@ -34,6 +34,7 @@ pub enum FilePurpose {
     ExportDeformed,
     OpenSession,
     SaveSessionAs,
+    RunIntoFolder,
     ExportMorphGlb,
     ExportGif,
     ExportPngSweep,
@@ -137,6 +138,8 @@ pub enum Command {
     PickFile(FilePurpose),
     FilePicked(FilePurpose, PathBuf),
     OpenSession(PathBuf),
+    /// Every stage through the run folder's runner into this folder, then opened as a session.
+    RunIntoFolder(PathBuf),
     SaveSession {
         dir: PathBuf,
         quiet: bool,

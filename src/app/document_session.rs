@@ -198,21 +198,24 @@ pub struct PlannedRun {
     pub problems: Vec<String>,
 }
 
-impl super::session::LoadedSession {
-    /// The run this folder continues; refused when it names no input or its morph was imported
-    /// (`srif run` morphs itself).
-    pub fn resume_plan(self) -> Result<PlannedRun, String> {
+impl PlannedRun {
+    /// What the app is set to, as a run (`folder` names where it came from in errors): its
+    /// inputs, the built-in stages' settings, the morpher, the alignment and welding. Refused
+    /// when it names no input or its morph is imported (`srif run` morphs itself).
+    pub fn of_state(
+        state: super::state::StudioState,
+        folder: &str,
+        problems: Vec<String>,
+    ) -> Result<PlannedRun, String> {
         use crate::app::stages::morph::MorpherChoice;
-        let dir = self.dir.display().to_string();
-        let state = self.state;
-        let input = |p: Option<PathBuf>, role: &str| p.ok_or_else(|| format!("{dir}: the folder names no {role} mesh"));
+        let input = |p: Option<PathBuf>, role: &str| p.ok_or_else(|| format!("{folder}: no {role} mesh file"));
         if let MorpherChoice::Import(p) = &state.morph.morpher {
             return Err(format!(
-                "{dir}: its morph was imported from {}; srif run morphs itself (import with `srif morph --morpher import`)",
+                "{folder}: its morph was imported from {}; srif run morphs itself (import with `srif morph --morpher import`)",
                 p.display()
             ));
         }
-        let morpher = state.morph.morpher_spec().ok_or_else(|| format!("{dir}: no morpher chosen"))?;
+        let morpher = state.morph.morpher_spec().ok_or_else(|| format!("{folder}: no morpher chosen"))?;
         Ok(PlannedRun {
             source: input(state.source_path, "source")?,
             target: input(state.target_path, "target")?,
@@ -226,7 +229,114 @@ impl super::session::LoadedSession {
             multiview: state.morph.multiview,
             alignment: state.alignment,
             weld: state.weld,
-            problems: self.problems,
+            problems,
         })
+    }
+
+    /// The run into `out`: the built-in stages from these settings (the flow stage's other
+    /// options, landmarks and lift, from `register`; the splats rasterising on `device`), and
+    /// every other stage of the registry from what `recorded` holds for it (a resumed folder's
+    /// report) or at its defaults. `srif run` and the app's *Run into folder* both plan so.
+    pub fn into_plan(
+        self,
+        out: PathBuf,
+        register: crate::pipeline::stages::register::FlowAndRefine,
+        device: crate::pipeline::splats::train::DeviceChoice,
+        recorded: Option<&crate::pipeline::stages::StageSettings>,
+    ) -> Result<crate::pipeline::run_folder::runner::RunPlan, String> {
+        use crate::pipeline::run_folder::runner::RunPlan;
+        use crate::pipeline::stages::{
+            FolderStage, morph::MorphViews, register::FlowAndRefine, splats::FitSplats, views::RenderViews,
+        };
+        let PlannedRun { source, target, settings, morpher, multiview, alignment, weld, .. } = self;
+        let given: Vec<Box<dyn FolderStage>> = vec![
+            Box::new(RenderViews { settings: settings.views }),
+            Box::new(MorphViews { frames: settings.frames, morpher, multiview }),
+            Box::new(FitSplats { fit: settings.splats, device, ..Default::default() }),
+            Box::new(FlowAndRefine { flow: settings.flow, ..register }),
+        ];
+        Ok(RunPlan {
+            source,
+            target,
+            out,
+            alignment,
+            weld,
+            full_settings: false,
+            force: false,
+            stages: RunPlan::registry_stages(given, recorded).map_err(|e| e.to_string())?,
+        })
+    }
+}
+
+impl super::session::LoadedSession {
+    /// The run this folder continues; refused when it names no input or its morph was imported
+    /// (`srif run` morphs itself).
+    pub fn resume_plan(self) -> Result<PlannedRun, String> {
+        let dir = self.dir.display().to_string();
+        PlannedRun::of_state(self.state, &dir, self.problems)
+    }
+}
+
+impl super::document::Document {
+    /// *Run into folder*: every stage with what the app is set to, through the run folder's
+    /// runner (`srif run`'s), into `dir`, off the UI thread with progress and cancel; the folder
+    /// is then opened as a session, every stage done. A folder holding a run already is
+    /// continued (its current stages kept), as `srif run --resume` would.
+    pub(crate) fn run_into_folder(&mut self, jobs: &mut super::jobs::JobRunner<Document>, dir: PathBuf) {
+        use crate::pipeline::run_folder::runner::{RunEvent, run_pipeline};
+        use crate::pipeline::stages::registry::RUN_REGISTRY;
+        let folder = dir.display().to_string();
+        let planned = match PlannedRun::of_state(self.state.clone(), &folder, Vec::new()) {
+            Ok(p) => p,
+            Err(e) => return self.error(format!("run into folder: {e}")),
+        };
+        // The flow stage as the app's flow slot runs it; the landmark pairs picked here go in as
+        // the files `srif run --landmarks` takes, written into the folder.
+        let pairs = self.valid_landmarks();
+        let landmark_files = match (&self.source, &self.target) {
+            (Some(s), Some(t)) if !pairs.is_empty() => Some(super::landmarks::vts_texts(s, t, &pairs)),
+            _ => None,
+        };
+        let landmarks_dir = dir.join("landmarks");
+        let register = crate::pipeline::stages::register::FlowAndRefine {
+            lift_landmarks: self.state.lift_landmarks,
+            landmarks: landmark_files.as_ref().map(|_| {
+                [landmarks_dir.join(super::landmarks::SOURCE_FILE), landmarks_dir.join(super::landmarks::TARGET_FILE)]
+            }),
+            ..crate::pipeline::stages::register::FlowAndRefine::with_flow(self.state.flow)
+        };
+        let plan = match planned.into_plan(dir.clone(), register, self.state.splat_device, None) {
+            Ok(p) => p,
+            Err(e) => return self.error(format!("run into folder: {e}")),
+        };
+        self.spawn(jobs, format!("Running every stage into {folder}"), move |ctl| {
+            if let Some(texts) = &landmark_files
+                && let Err(e) = super::landmarks::write_vts(&landmarks_dir, texts)
+            {
+                return super::jobs::completion(move |doc: &mut Document, _| {
+                    doc.error(format!("run into folder: {e}"))
+                });
+            }
+            let stages = RUN_REGISTRY.len() as f32;
+            let at = |stage: &str| RUN_REGISTRY.iter().position(|s| s.info.id == stage).unwrap_or(0) as f32;
+            let events = |e: RunEvent| match e {
+                RunEvent::Progress { stage, done, total, .. } => {
+                    ctl.set_progress((at(stage) + done as f32 / total.max(1) as f32) / stages)
+                }
+                RunEvent::Skipped { stage, .. } | RunEvent::Done { stage, .. } => {
+                    ctl.set_progress((at(stage) + 1.0) / stages)
+                }
+                RunEvent::Redoing { .. } => {}
+            };
+            let result = run_pipeline(&plan, &events, ctl.cancel_flag());
+            super::jobs::completion(move |doc: &mut Document, end| match result {
+                _ if end.cancelled => doc.info(format!("{}: cancelled (what finished is kept)", end.label)),
+                Ok(report) => {
+                    doc.info(format!("run into {folder}: done in {:.1} s", report.seconds.unwrap_or(0.0)));
+                    doc.queued.push(super::document::Command::OpenSession(dir));
+                }
+                Err(e) => doc.error(format!("run into {folder}: {e}")),
+            })
+        });
     }
 }

@@ -68,6 +68,7 @@ pub(crate) fn pick_file(doc: &mut Document, jobs: &mut JobRunner<Document>, purp
         FilePurpose::SaveViews
             | FilePurpose::OpenSession
             | FilePurpose::SaveSessionAs
+            | FilePurpose::RunIntoFolder
             | FilePurpose::ExportPngSweep
             | FilePurpose::ImportMorph
             | FilePurpose::SaveMorph
@@ -93,6 +94,7 @@ pub(crate) fn pick_file(doc: &mut Document, jobs: &mut JobRunner<Document>, purp
             FilePurpose::SaveViews
             | FilePurpose::OpenSession
             | FilePurpose::SaveSessionAs
+            | FilePurpose::RunIntoFolder
             | FilePurpose::ExportPngSweep
             | FilePurpose::ImportMorph
             | FilePurpose::SaveMorph
@@ -220,6 +222,7 @@ pub fn file_picked(doc: &mut Document, jobs: &mut JobRunner<Document>, purpose: 
             }
         }
         FilePurpose::SaveSessionAs => doc.save_session(jobs, path, false),
+        FilePurpose::RunIntoFolder => doc.run_into_folder(jobs, path),
         FilePurpose::ExportMorphGlb | FilePurpose::ExportGif | FilePurpose::ExportPngSweep => {
             let run = match current_run(doc) {
                 Ok(r) => r,

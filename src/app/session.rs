@@ -348,11 +348,12 @@ fn read_run_folder(dir: &Path) -> Result<LoadedSession, String> {
         }
     }
     state.weld = report.weld;
-    state.views = report.settings.views;
+    let settings = report.run_settings();
+    state.views = settings.views;
     state.views_auto = false;
-    state.splats = report.settings.splats;
-    state.flow = report.settings.flow;
-    state.morph.frames = report.settings.frames;
+    state.splats = settings.splats;
+    state.flow = settings.flow;
+    state.morph.frames = settings.frames;
     let done = |stage: &str| crate::pipeline::run_folder::read_stage_record(&dir.join(stage)).is_some();
     if done("views") {
         value["views"] = "views".into();

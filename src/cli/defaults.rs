@@ -126,10 +126,14 @@ fn the_apps_slots_run_the_stages_srif_run_plans() {
     // The app's views slot renders with the stage `srif run` renders with.
     let views =
         ViewsKey { source_generation: 1, target_generation: 1, alignment: state.alignment, settings: state.views };
-    assert_eq!(views.stage(), plan.views);
+    use srif_studio::pipeline::stages::views::RenderViews;
+    assert_eq!(Some(&views.stage()), plan.stage::<RenderViews>());
     // The flow and refinement: `srif run`'s at its own length (see above), the app's at the flow
     // stage's, and otherwise the same stage, lift and warp landmarks included.
-    assert_eq!(plan.register, FlowAndRefine::with_flow(plan.register.flow));
+    let register = plan.stage::<FlowAndRefine>().expect("a flow stage");
+    assert_eq!(*register, FlowAndRefine::with_flow(register.flow));
+    // With no flags every stage is the registry's default, the one the library runs.
+    assert_eq!(plan.settings(), srif_studio::pipeline::run_folder::RunSettings::default().stage_settings());
     let flow = FlowKey {
         source_generation: 1,
         target_generation: 1,
@@ -146,5 +150,6 @@ fn the_apps_slots_run_the_stages_srif_run_plans() {
         panic!("not run")
     };
     let plan = super::run::resolve(&args).expect("a plan");
-    assert_eq!(FlowAndRefine { flow: plan.register.flow, ..lifted }, plan.register);
+    let register = plan.stage::<FlowAndRefine>().expect("a flow stage");
+    assert_eq!(FlowAndRefine { flow: register.flow, ..lifted }, *register);
 }

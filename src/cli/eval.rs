@@ -102,8 +102,9 @@ fn run_args_for(
 /// Seconds each stage of a run folder took when it was made (a resumed run still counts what
 /// its skipped stages cost), in pipeline order.
 fn stage_seconds(run_dir: &Path) -> Vec<(String, f64)> {
-    super::run::RUN_STAGES
+    srif_studio::pipeline::stages::registry::RUN_REGISTRY
         .iter()
+        .map(|entry| entry.info)
         .filter_map(|stage| {
             let record = srif_studio::pipeline::run_folder::read_stage_record(&run_dir.join(stage.folder))?;
             Some((stage.folder.to_string(), record.seconds))

@@ -10,9 +10,11 @@ use srif_studio::pipeline::morph::diffusion::morpher::DiffusionSettings;
 use srif_studio::pipeline::morph::diffusion::scheduler::Sampler;
 use srif_studio::pipeline::morph::flow2d::FlowParams;
 use srif_studio::pipeline::morph::import::{ImportSource, import, parse_views, write_npy};
-use srif_studio::pipeline::morph::{morph_views, read_morph, scgs::write_scgs, write_morph};
+use srif_studio::pipeline::morph::{read_morph, scgs::write_scgs, write_morph};
 use srif_studio::pipeline::run_folder::RunSettings;
-use srif_studio::pipeline::run_folder::runner::MorpherSpec;
+use srif_studio::pipeline::stages::RunInputs;
+use srif_studio::pipeline::stages::morph::{MorphViews, MorpherSpec};
+use srif_studio::pipeline::stages::views::RenderViews;
 use srif_studio::pipeline::views::{ViewsSettings, read_views};
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
@@ -213,40 +215,38 @@ pub fn run(args: MorphArgs) -> Result<()> {
             let views_dir = args.out.join("views");
             let settings = ViewsSettings { views: args.render_views, size: args.size, ..Default::default() };
             let ctx = srif_studio::render::GpuContext::headless()?;
-            srif_studio::pipeline::views::render_and_write_views(
-                &ctx,
-                source,
-                target,
-                &views_dir,
-                &settings,
-                args.input.alignment()?,
-                !args.input.no_weld,
-                &mut |_, _| {},
-                &AtomicBool::new(false),
-            )?;
-            let (v, _) = read_views(&views_dir)?;
+            let run = RunInputs::read(source, target, args.input.alignment()?, !args.input.no_weld, &args.out)
+                .map_err(anyhow::Error::msg)?;
+            let v = RenderViews { settings }
+                .render_into(&ctx, &run, &views_dir, &mut |_, _| {}, &AtomicBool::new(false))
+                .map_err(anyhow::Error::msg)?;
             (Some(v), Some(views_dir.join("cameras.json")))
         }
         _ => bail!("give a views folder, or SRC and TGT"),
     };
     let multiview = args.multiview.settings(args.morpher);
     let cancel = AtomicBool::new(false);
-    let mut result = match choice {
-        Some(choice) => {
+    let (result, reconciled) = match choice {
+        Some(morpher) => {
             let Some(views) = &views_result else { bail!("morphing needs views") };
-            let morpher = choice.build().map_err(anyhow::Error::msg)?;
-            let bar = progress_bar(0, morpher.progress_unit());
-            let r = morph_views(
-                views,
-                morpher.as_ref(),
-                args.frames,
-                &|done, total| {
-                    bar.set_length(total as u64);
-                    bar.set_position(done as u64)
-                },
-                &cancel,
-            )?;
-            bar.finish_and_clear();
+            // Stage 2 as `srif run` runs it: the morph, then the reconciliation.
+            let stage = MorphViews { frames: args.frames, morpher, multiview };
+            let bar = std::sync::Mutex::new(None::<indicatif::ProgressBar>);
+            let r = stage
+                .morph_reporting(
+                    views,
+                    &|unit, done, total| {
+                        let Ok(mut bar) = bar.lock() else { return };
+                        let bar = bar.get_or_insert_with(|| progress_bar(0, unit));
+                        bar.set_length(total as u64);
+                        bar.set_position(done as u64)
+                    },
+                    &cancel,
+                )
+                .map_err(anyhow::Error::msg)?;
+            if let Some(bar) = bar.into_inner().ok().flatten() {
+                bar.finish_and_clear();
+            }
             r
         }
         None => {
@@ -280,10 +280,12 @@ pub fn run(args: MorphArgs) -> Result<()> {
                     v.settings.size
                 );
             }
-            r
+            let mut r = r;
+            let reconciled = reconcile_morph(&mut r, &multiview, &cancel)?;
+            (r, reconciled)
         }
     };
-    if let Some(r) = reconcile_morph(&mut result, &multiview, &cancel)? {
+    if let Some(r) = reconciled {
         println!(
             "multi-view hull (grid {}): worst view's IoU of its new mask with the morpher's per frame {}",
             r.grid,

@@ -3,9 +3,12 @@
 use super::InputArgs;
 use anyhow::Result;
 use srif_studio::pipeline::run_folder::RunSettings;
+use srif_studio::pipeline::stages::RunInputs;
+use srif_studio::pipeline::stages::views::RenderViews;
 use srif_studio::pipeline::views::{self, ViewsSettings};
 use srif_studio::render::GpuContext;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
 
 #[derive(clap::Args)]
 pub struct RenderArgs {
@@ -54,18 +57,12 @@ fn run_render(source: &Path, target: &Path, out: &Path, settings: &ViewsSettings
         indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} images  {elapsed_precise}")
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
-    let result = srif_studio::pipeline::views::render_and_write_views(
-        &ctx,
-        source,
-        target,
-        out,
-        settings,
-        inputs.alignment()?,
-        !inputs.no_weld,
-        &mut |done, _| bar.set_position(done as u64),
-        &std::sync::atomic::AtomicBool::new(false),
-    )?;
+    // Stage 1 as `srif run` runs it, into OUT instead of a run folder's views/.
+    let run = RunInputs::read(source, target, inputs.alignment()?, !inputs.no_weld, out).map_err(anyhow::Error::msg)?;
+    let figures = RenderViews { settings: *settings }
+        .render_into(&ctx, &run, out, &mut |done, _| bar.set_position(done as u64), &AtomicBool::new(false))
+        .map_err(anyhow::Error::msg)?;
     bar.finish_and_clear();
-    println!("wrote {} views of both shapes to {}", result.cameras.len(), out.display());
+    println!("wrote {} views of both shapes to {}", figures.cameras.len(), out.display());
     Ok(())
 }

@@ -9,14 +9,10 @@ use super::morph::{ClassicalArgs, DiffusionArgs, MorpherArg, MultiviewArgs, morp
 use anyhow::Result;
 use srif_studio::app::document_session::PlannedRun;
 use srif_studio::pipeline::flow::FlowSettings;
-use srif_studio::pipeline::refine::RefineSettings;
 use srif_studio::pipeline::run_folder::runner::{RunEvent, RunPlan, run_pipeline};
 use srif_studio::pipeline::run_folder::{RUN_REPORT, RunReport, RunSettings, read_stage_record};
-use srif_studio::pipeline::splats::extract::ExtractSettings;
 use srif_studio::pipeline::splats::train::{DeviceChoice, SplatSettings};
-use srif_studio::pipeline::stages::{
-    morph::MorphViews, register::FlowAndRefine, splats::FitSplats, views::RenderViews,
-};
+use srif_studio::pipeline::stages::{register::FlowAndRefine, registry::RUN_REGISTRY};
 use srif_studio::pipeline::views::ViewsSettings;
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
@@ -168,6 +164,8 @@ fn bar(len: u64, what: &str) -> indicatif::ProgressBar {
 /// What a run runs: its inputs and settings from the flags or from the folder `--resume`
 /// continues; the landmark flags and --force always from the command line.
 pub(crate) fn resolve(args: &RunArgs) -> Result<RunPlan> {
+    // What a resumed run folder recorded of its stages (those the flags do not set come from it).
+    let mut recorded = None;
     let (planned, out, full_settings) = match &args.resume {
         None => {
             // The morpher's settings are checked before anything runs.
@@ -196,31 +194,23 @@ pub(crate) fn resolve(args: &RunArgs) -> Result<RunPlan> {
             for p in &planned.problems {
                 eprintln!("{}: {p}", dir.display());
             }
+            // An app session has no run report: its stages are all built-in ones.
+            recorded = RunReport::read(dir).ok().map(|r| r.settings);
             (planned, dir.clone(), false)
         }
     };
-    let PlannedRun { source, target, settings, morpher, multiview, alignment, weld, .. } = planned;
-    Ok(RunPlan {
-        source,
-        target,
-        out,
-        alignment,
-        weld,
-        full_settings,
-        force: args.force,
-        views: RenderViews { settings: settings.views },
-        morph: MorphViews { frames: settings.frames, morpher, multiview },
-        splats: FitSplats { fit: settings.splats, extract: ExtractSettings::default(), device: args.device },
-        register: FlowAndRefine {
-            flow: settings.flow,
-            refine: RefineSettings::default(),
-            landmarks: args.landmarks.as_deref().and_then(|l| Some([l.first()?.clone(), l.get(1)?.clone()])),
-            warp_landmarks: args.warp_landmarks,
-            warp_min_iou: args.warp_min_iou,
-            lift_landmarks: args.lift_landmarks,
-            lift: args.lift.settings(),
-        },
-    })
+    let register = FlowAndRefine {
+        landmarks: args.landmarks.as_deref().and_then(|l| Some([l.first()?.clone(), l.get(1)?.clone()])),
+        warp_landmarks: args.warp_landmarks,
+        warp_min_iou: args.warp_min_iou,
+        lift_landmarks: args.lift_landmarks,
+        lift: args.lift.settings(),
+        ..Default::default()
+    };
+    let mut plan = planned.into_plan(out, register, args.device, recorded.as_ref()).map_err(anyhow::Error::msg)?;
+    plan.full_settings = full_settings;
+    plan.force = args.force;
+    Ok(plan)
 }
 
 pub fn run(args: RunArgs) -> Result<()> {
@@ -274,8 +264,6 @@ pub struct StatusArgs {
     pub dir: PathBuf,
 }
 
-pub use srif_studio::pipeline::run_folder::runner::RUN_STAGES;
-
 /// `srif status DIR`: each stage's status, key and figures, for a run folder or a session.
 pub fn status(args: StatusArgs) -> Result<()> {
     let dir = &args.dir;
@@ -290,7 +278,7 @@ pub fn status(args: StatusArgs) -> Result<()> {
         for p in &session.problems {
             println!("  ! {p}");
         }
-        for stage in ["views", "morph", "splats", "flow"] {
+        for stage in RUN_REGISTRY.map(|s| s.info.id) {
             let saved = !session.value[stage].is_null();
             // The keys `srif run --resume` continues from (the app writes them for current stages).
             let key = read_stage_record(&dir.join(stage)).map(|r| format!("  key {}", short_key(&r.key)));
@@ -307,7 +295,7 @@ pub fn status(args: StatusArgs) -> Result<()> {
     let report = RunReport::read(dir).ok();
     let figures = |name: &str| -> Option<serde_json::Value> { report.as_ref()?.figures(name).cloned() };
     println!("{}: srif run folder", dir.display());
-    for stage in RUN_STAGES {
+    for stage in RUN_REGISTRY.map(|s| s.info) {
         let (name, stage_dir) = (stage.id, dir.join(stage.folder));
         let record = read_stage_record(&stage_dir);
         let mut figures = figures(name);

@@ -11,6 +11,7 @@ use srif_studio::pipeline::run_folder::RunSettings;
 use srif_studio::pipeline::splats::extract::ExtractSettings;
 use srif_studio::pipeline::splats::source_normalization;
 use srif_studio::pipeline::splats::train::{SplatPhase, SplatSettings};
+use srif_studio::pipeline::stages::splats::FitSplats;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 
@@ -178,30 +179,32 @@ pub fn run(args: SplatsArgs) -> Result<()> {
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     let cancel = AtomicBool::new(false);
+    // Stage 3 as `srif run` runs it, from the morph folder given and into OUT.
+    let stage = FitSplats { fit: settings, extract: ExtractSettings::default(), device: args.device };
     let device = args.device.resolve(srif_studio::render::GpuContext::headless)?;
     eprintln!("fitting on {}", device.describe());
-    let result = srif_studio::pipeline::splats::run_splats_on(
-        &morph,
-        &source,
-        &faces,
-        &settings,
-        &ExtractSettings::default(),
-        &device,
-        Some(&args.out),
-        &mut |p, _| match p.phase {
-            SplatPhase::Extract => bar.set_message(format!("extracting frame {}/{}", p.iteration, p.total)),
-            _ => {
-                bar.set_position(p.iteration as u64);
-                if p.iteration % 20 == 0 {
-                    bar.set_message(format!(
-                        "{:?} loss {:.4} PSNR {:.1} dB, {} Gaussians",
-                        p.phase, p.loss, p.psnr, p.gaussians
-                    ));
+    let result = stage
+        .fit_on(
+            &device,
+            &morph,
+            &source,
+            &faces,
+            Some(&args.out),
+            &mut |p, _| match p.phase {
+                SplatPhase::Extract => bar.set_message(format!("extracting frame {}/{}", p.iteration, p.total)),
+                _ => {
+                    bar.set_position(p.iteration as u64);
+                    if p.iteration % 20 == 0 {
+                        bar.set_message(format!(
+                            "{:?} loss {:.4} PSNR {:.1} dB, {} Gaussians",
+                            p.phase, p.loss, p.psnr, p.gaussians
+                        ));
+                    }
                 }
-            }
-        },
-        &cancel,
-    )?;
+            },
+            &cancel,
+        )
+        .map_err(anyhow::Error::msg)?;
     bar.finish_and_clear();
     let per_frame = |values: &[f32]| values.iter().map(|v| format!("{v:.2}")).collect::<Vec<_>>().join(" ");
     println!("per frame, worst view: mask IoU {}", per_frame(&result.report.mask_iou_min_per_frame));

@@ -27,6 +27,17 @@ pub(crate) fn menu_bar(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>
                 ui.close();
             }
             item(ui, out, "Save session as...", Command::PickFile(FilePurpose::SaveSessionAs));
+            if ui
+                .button("Run all into a folder...")
+                .on_hover_text(
+                    "Every stage with these settings through srif run's runner, into a run folder \
+                     (a folder with a run continues it), then opened here",
+                )
+                .clicked()
+            {
+                out.push(Command::PickFile(FilePurpose::RunIntoFolder));
+                ui.close();
+            }
             ui.separator();
             item(ui, out, "Swap source and target", Command::SwapInputs);
             ui.separator();

@@ -8,6 +8,12 @@
 use crate::geometry::io::atomic_write;
 use crate::pipeline::flow::FlowSettings;
 use crate::pipeline::splats::train::SplatSettings;
+use crate::pipeline::stages::morph::MorphViews;
+use crate::pipeline::stages::register::FlowAndRefine;
+use crate::pipeline::stages::registry::RUN_REGISTRY;
+use crate::pipeline::stages::splats::FitSplats;
+use crate::pipeline::stages::views::RenderViews;
+use crate::pipeline::stages::{FLOW, MORPH, SPLATS, StageSettings, VIEWS};
 use crate::pipeline::views::ViewsSettings;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
@@ -45,12 +51,15 @@ pub(crate) fn write_stage_record(dir: &Path, key: &str, seconds: f64) -> std::io
     atomic_write(&dir.join(STAGE_FILE), |w| std::io::Write::write_all(w, text.as_bytes()))
 }
 
-/// The format of a run folder's `report.json`.
-pub(crate) const RUN_FORMAT: &str = "srif-run/1";
+/// The format of a run folder's `report.json`: its settings keyed by stage (`/1`, whose settings
+/// named the four built-in stages' main ones, still reads).
+pub(crate) const RUN_FORMAT: &str = "srif-run/2";
+const RUN_FORMAT_1: &str = "srif-run/1";
 /// A run folder's report file.
 pub const RUN_REPORT: &str = "report.json";
 
-/// The settings every stage of a run ran with.
+/// The main settings of the built-in stages, what the app's presets set and its panels edit; a
+/// run report records every stage's whole settings ([`RunReport::settings`]).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RunSettings {
     pub views: ViewsSettings,
@@ -60,23 +69,33 @@ pub struct RunSettings {
 }
 
 impl Default for RunSettings {
-    /// The one set of defaults of a whole run, written only here: `srif run`'s and `srif eval
-    /// --pipeline full`'s with no flags, the app's when it starts and `srif screenshot`'s. Sized
-    /// for a laptop CPU (about ten minutes a pair on 2 cores): 16 views at 256² instead of the
-    /// paper's 512², 800 flow steps instead of 4000; everything else is each stage's own default
-    /// (`ViewsSettings`, `SplatSettings`, `FlowSettings`).
+    /// The one set of defaults of a whole run: the stage types' own (`RenderViews::default()`,
+    /// ...), `srif run`'s and `srif eval --pipeline full`'s with no flags, the app's when it
+    /// starts and `srif screenshot`'s. Sized for a laptop CPU (about ten minutes a pair on 2
+    /// cores): 16 views at 256² instead of the paper's 512², 800 flow steps instead of 4000.
     fn default() -> Self {
-        let steps = 800;
         RunSettings {
-            views: ViewsSettings { size: 256, ..Default::default() },
-            frames: crate::pipeline::morph::DEFAULT_FRAMES,
-            splats: SplatSettings { iterations: 6000, ..Default::default() },
-            flow: FlowSettings { steps, decay_every: steps / 2, ..Default::default() },
+            views: RenderViews::default().settings,
+            frames: MorphViews::default().frames,
+            splats: FitSplats::default().fit,
+            flow: FlowAndRefine::default().flow,
         }
     }
 }
 
 impl RunSettings {
+    /// These settings as the stages' records of a run report (`srif-run/1`'s settings read so):
+    /// the other settings of each stage at the run's defaults.
+    pub fn stage_settings(&self) -> StageSettings {
+        use crate::pipeline::stages::FolderStage;
+        let stages: [&dyn FolderStage; 4] = [
+            &RenderViews { settings: self.views },
+            &MorphViews { frames: self.frames, ..Default::default() },
+            &FitSplats { fit: self.splats.clone(), ..Default::default() },
+            &FlowAndRefine { flow: self.flow, ..Default::default() },
+        ];
+        stages.iter().map(|s| (s.info().id.to_string(), s.settings())).collect()
+    }
     /// A quick look (the app's *Preview* preset): a third of the splat fit, a smaller flow on
     /// fewer points; a few minutes on 2 cores instead of about ten, coarser results.
     pub fn preview() -> Self {
@@ -119,7 +138,8 @@ pub struct RunReport {
     pub weld: bool,
     #[serde(default)]
     pub full_settings: bool,
-    pub settings: RunSettings,
+    /// Each stage's settings under its id ([`crate::pipeline::stages::FolderStage::settings`]).
+    pub settings: StageSettings,
     /// Per stage: name, folder, status ("ran" or "skipped"), why it ran again, seconds, figures.
     #[serde(default)]
     pub stages: Vec<serde_json::Value>,
@@ -137,16 +157,46 @@ fn weld_default() -> bool {
 }
 
 impl RunReport {
-    /// Read `dir/report.json`; malformed or of another format: refused with the file's name.
+    /// Read `dir/report.json` (`srif-run/1`'s settings read as the stages they were); malformed,
+    /// of another format or with a stage's settings that do not read: refused with the file's
+    /// name.
     pub fn read(dir: &Path) -> Result<RunReport, String> {
         let path = dir.join(RUN_REPORT);
         let text = std::fs::read_to_string(&path).map_err(|e| format!("{}: not a run folder ({e})", dir.display()))?;
-        let report: RunReport =
-            serde_json::from_str(&text).map_err(|e| format!("{}: not a run report: {e}", path.display()))?;
-        if report.format != RUN_FORMAT {
-            return Err(format!("{}: format is {:?}, expected {RUN_FORMAT}", path.display(), report.format));
+        let bad = |e: String| format!("{}: not a run report: {e}", path.display());
+        let mut value: serde_json::Value = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
+        match value["format"].as_str() {
+            Some(RUN_FORMAT) => {}
+            Some(RUN_FORMAT_1) => {
+                let old: RunSettings =
+                    serde_json::from_value(value["settings"].take()).map_err(|e| bad(format!("settings: {e}")))?;
+                value["settings"] = serde_json::to_value(old.stage_settings()).map_err(|e| bad(e.to_string()))?;
+            }
+            other => {
+                return Err(format!("{}: format is {other:?}, expected {RUN_FORMAT}", path.display()));
+            }
+        }
+        let report: RunReport = serde_json::from_value(value).map_err(|e| bad(e.to_string()))?;
+        // Every stage's record must be that stage's settings (a stage this build does not know
+        // is kept as it is).
+        for entry in RUN_REGISTRY {
+            (entry.from_settings)(report.settings.get(entry.info.id)).map_err(bad)?;
         }
         Ok(report)
+    }
+    /// The built-in stages' main settings as the report recorded them (a stage not recorded:
+    /// the run's defaults).
+    pub fn run_settings(&self) -> RunSettings {
+        fn stage<S: serde::de::DeserializeOwned + Default>(settings: &StageSettings, id: &str) -> S {
+            // `read` has checked each record.
+            settings.get(id).and_then(|v| serde_json::from_value(v.clone()).ok()).unwrap_or_default()
+        }
+        RunSettings {
+            views: stage::<RenderViews>(&self.settings, VIEWS.id).settings,
+            frames: stage::<MorphViews>(&self.settings, MORPH.id).frames,
+            splats: stage::<FitSplats>(&self.settings, SPLATS.id).fit,
+            flow: stage::<FlowAndRefine>(&self.settings, FLOW.id).flow,
+        }
     }
     /// Write `dir/report.json` atomically.
     pub fn write(&self, dir: &Path) -> std::io::Result<PathBuf> {
@@ -169,6 +219,33 @@ pub(crate) fn is_run_folder(dir: &Path) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A report `srif run` wrote before its settings were keyed by stage still reads: its
+    /// settings become the four stages' records, the rest of each at the run's defaults.
+    #[test]
+    fn a_run_report_of_format_1_reads_as_its_stages() {
+        let dir = std::env::temp_dir().join(format!("srif-run-report-1-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("a folder");
+        let mut old = RunSettings::default();
+        old.flow.steps = 12;
+        old.frames = 4;
+        let text = serde_json::json!({
+            "format": "srif-run/1", "source": "/a.obj", "target": "/b.obj", "settings": old, "stages": [],
+        });
+        std::fs::write(dir.join(RUN_REPORT), text.to_string()).expect("write");
+        let report = RunReport::read(&dir).expect("a /1 report reads");
+        assert_eq!(report.run_settings(), old);
+        assert_eq!(report.settings["morph"]["morpher"]["morpher"], "classical");
+        assert_eq!(report.settings.keys().collect::<Vec<_>>(), ["flow", "morph", "splats", "views"]);
+        // A stage's record that is not its settings is refused with the file's name.
+        let broken = serde_json::json!({
+            "format": RUN_FORMAT, "source": "/a.obj", "target": "/b.obj", "settings": { "flow": { "flow": 3 } },
+        });
+        std::fs::write(dir.join(RUN_REPORT), broken.to_string()).expect("write");
+        let err = RunReport::read(&dir).expect_err("refused");
+        assert!(err.contains("report.json") && err.contains("stage flow"), "{err}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 
     #[test]
     fn the_presets_differ_from_the_default_only_in_their_sizes() {

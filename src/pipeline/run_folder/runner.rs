@@ -3,14 +3,11 @@
 //! (with everything after it) otherwise. `srif run`, `srif run --resume` and `srif eval
 //! --pipeline full` drive it; what it does is streamed as [`RunEvent`]s for the caller to show.
 
-use super::{RUN_FORMAT, RunReport, RunSettings, STAGE_FILE, read_stage_record, write_stage_record};
+use super::{RUN_FORMAT, RunReport, STAGE_FILE, read_stage_record, write_stage_record};
 use crate::geometry::transform::Alignment;
-use crate::pipeline::stages::morph::MorphViews;
 pub use crate::pipeline::stages::morph::MorpherSpec;
-use crate::pipeline::stages::register::FlowAndRefine;
-use crate::pipeline::stages::splats::FitSplats;
-use crate::pipeline::stages::views::RenderViews;
-use crate::pipeline::stages::{FLOW, FolderStage, MORPH, RunInputs, SPLATS, StageInfo, VIEWS};
+use crate::pipeline::stages::registry::RUN_REGISTRY;
+use crate::pipeline::stages::{FLOW, FolderStage, RunInputs, StageSettings};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
@@ -27,8 +24,7 @@ pub enum RunError {
     Invalid(String),
 }
 
-/// Everything a run needs: its inputs, and its stages with their settings.
-#[derive(Clone, Debug)]
+/// Everything a run needs: its inputs, and its stages with their settings, in pipeline order.
 pub struct RunPlan {
     pub source: PathBuf,
     pub target: PathBuf,
@@ -39,25 +35,44 @@ pub struct RunPlan {
     pub full_settings: bool,
     /// Redo every stage even when its folder is current.
     pub force: bool,
-    pub views: RenderViews,
-    pub morph: MorphViews,
-    pub splats: FitSplats,
-    pub register: FlowAndRefine,
+    /// What the runner runs, one after the other (see [`RunPlan::registry_stages`]).
+    pub stages: Vec<Box<dyn FolderStage>>,
 }
 
 impl RunPlan {
-    /// The stages in pipeline order: what the runner runs, one after the other.
-    pub fn stages(&self) -> [&dyn FolderStage; 4] {
-        [&self.views, &self.morph, &self.splats, &self.register]
-    }
-    /// The settings the report records.
-    pub fn settings(&self) -> RunSettings {
-        RunSettings {
-            views: self.views.settings,
-            frames: self.morph.frames,
-            splats: self.splats.fit.clone(),
-            flow: self.register.flow,
+    /// The registry's stages ([`RUN_REGISTRY`]) in its order: those in `given` (the ones a
+    /// command line set) as given, each other one from what `recorded` holds for it (the report
+    /// of the run `--resume` continues) or at its defaults. A given stage the registry does not
+    /// hold is refused.
+    pub fn registry_stages(
+        mut given: Vec<Box<dyn FolderStage>>,
+        recorded: Option<&StageSettings>,
+    ) -> Result<Vec<Box<dyn FolderStage>>, RunError> {
+        let mut stages = Vec::new();
+        for entry in RUN_REGISTRY {
+            match given.iter().position(|s| s.info().id == entry.info.id) {
+                Some(at) => stages.push(given.remove(at)),
+                None => stages.push(
+                    (entry.from_settings)(recorded.and_then(|r| r.get(entry.info.id))).map_err(RunError::Invalid)?,
+                ),
+            }
         }
+        if let Some(extra) = given.first() {
+            return Err(RunError::Invalid(format!("stage {} is not in the run registry", extra.info().id)));
+        }
+        Ok(stages)
+    }
+    /// The stage of type `S`, if the plan has one.
+    pub fn stage<S: FolderStage>(&self) -> Option<&S> {
+        self.stages.iter().find_map(|s| (&**s as &dyn std::any::Any).downcast_ref::<S>())
+    }
+    /// The stage of type `S`, to change its settings.
+    pub fn stage_mut<S: FolderStage>(&mut self) -> Option<&mut S> {
+        self.stages.iter_mut().find_map(|s| (&mut **s as &mut dyn std::any::Any).downcast_mut::<S>())
+    }
+    /// The settings the report records: each stage's under its id.
+    pub fn settings(&self) -> StageSettings {
+        self.stages.iter().map(|s| (s.info().id.to_string(), s.settings())).collect()
     }
 }
 
@@ -86,10 +101,6 @@ pub(crate) struct StageOutcome {
     pub seconds: f64,
     pub figures: serde_json::Value,
 }
-
-/// The stages a run folder holds, in pipeline order (the refinement runs inside the flow's
-/// folder): those of [`RunPlan::stages`].
-pub const RUN_STAGES: [StageInfo; 4] = [VIEWS, MORPH, SPLATS, FLOW];
 
 type Events<'e> = &'e (dyn Fn(RunEvent) + Sync);
 
@@ -178,7 +189,8 @@ pub fn run_pipeline(plan: &RunPlan, events: Events, cancel: &AtomicBool) -> Resu
     let mut outcomes = Vec::new();
     // Each key covers the one before it: a change upstream redoes every stage after it.
     let mut key = String::new();
-    for stage in plan.stages() {
+    for stage in &plan.stages {
+        let stage = &**stage;
         let info = stage.info();
         key = stage.key(&inputs, &key).map_err(|message| RunError::Stage { stage: info.id, message })?;
         outcomes.push(run_stage(stage, &inputs, &key, plan.force, events, cancel)?);
@@ -190,35 +202,28 @@ pub fn run_pipeline(plan: &RunPlan, events: Events, cancel: &AtomicBool) -> Resu
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::pipeline::morph::classical::ClassicalMorpher;
+    use crate::pipeline::run_folder::RunSettings;
+    use crate::pipeline::stages::morph::MorphViews;
+    use crate::pipeline::stages::register::FlowAndRefine;
+    use crate::pipeline::stages::splats::FitSplats;
+    use crate::pipeline::stages::{PIPELINE, Progress, REFINE, StageInfo};
 
-    fn plan() -> RunPlan {
-        let settings = RunSettings::default();
+    fn plan_of(stages: Vec<Box<dyn FolderStage>>, out: &Path) -> RunPlan {
         RunPlan {
             source: "s.obj".into(),
             target: "t.obj".into(),
-            out: "run".into(),
+            out: out.to_path_buf(),
             alignment: Alignment::default(),
             weld: true,
             full_settings: false,
             force: false,
-            views: RenderViews { settings: settings.views },
-            morph: MorphViews {
-                frames: settings.frames,
-                morpher: MorpherSpec::Classical(ClassicalMorpher::default()),
-                multiview: Default::default(),
-            },
-            splats: FitSplats { fit: settings.splats, extract: Default::default(), device: Default::default() },
-            register: FlowAndRefine {
-                flow: settings.flow,
-                refine: Default::default(),
-                landmarks: None,
-                warp_landmarks: 200,
-                warp_min_iou: 0.85,
-                lift_landmarks: 0,
-                lift: Default::default(),
-            },
+            stages,
         }
+    }
+
+    /// The registry's stages at their defaults: `srif run`'s plan with no flags.
+    fn plan() -> RunPlan {
+        plan_of(RunPlan::registry_stages(Vec::new(), None).expect("the registry's defaults"), Path::new("run"))
     }
 
     /// The keys of a plan's stages in order, each chained to the one before it.
@@ -233,7 +238,7 @@ mod tests {
             out: plan.out.clone(),
         };
         let mut key = String::new();
-        plan.stages()
+        plan.stages
             .iter()
             .map(|s| {
                 key = s.key(&inputs, &key).unwrap_or_default();
@@ -244,9 +249,32 @@ mod tests {
 
     #[test]
     fn the_plans_stages_are_the_run_folders_in_pipeline_order() {
-        let infos: Vec<StageInfo> = plan().stages().iter().map(|s| s.info()).collect();
-        assert_eq!(infos, RUN_STAGES);
-        assert_eq!(plan().settings(), RunSettings::default());
+        let infos: Vec<StageInfo> = plan().stages.iter().map(|s| s.info()).collect();
+        let pipeline: Vec<StageInfo> = PIPELINE.into_iter().filter(|s| *s != REFINE).collect();
+        assert_eq!(infos, pipeline);
+        // The report's typed view of the defaults' records is the run's defaults.
+        let report = RunReport {
+            format: RUN_FORMAT.into(),
+            source: "s".into(),
+            target: "t".into(),
+            source_sha256: None,
+            target_sha256: None,
+            weld: true,
+            full_settings: false,
+            settings: plan().settings(),
+            stages: Vec::new(),
+            finished: true,
+            seconds: None,
+            result: None,
+        };
+        assert_eq!(report.run_settings(), RunSettings::default());
+        assert_eq!(RunSettings::default().stage_settings(), plan().settings());
+        // A stage given by the command line replaces the registry's; one it does not hold is refused.
+        let frames = MorphViews { frames: 3, ..Default::default() };
+        let given = RunPlan::registry_stages(vec![Box::new(frames.clone())], None).expect("a plan");
+        assert_eq!(plan_of(given, Path::new("run")).stage::<MorphViews>(), Some(&frames));
+        let err = RunPlan::registry_stages(vec![Box::new(Tally::new("tally", 1))], None).err().expect("refused");
+        assert!(err.to_string().contains("tally"), "{err}");
     }
 
     #[test]
@@ -258,17 +286,17 @@ mod tests {
         let changed = |after: Vec<String>| -> Vec<bool> { before.iter().zip(&after).map(|(a, b)| a != b).collect() };
         assert_eq!(changed(keys(&base, b"another source")), [true, true, true, true]);
         let mut p = plan();
-        p.morph.frames += 1;
+        p.stage_mut::<MorphViews>().expect("morph").frames += 1;
         assert_eq!(changed(keys(&p, b"source")), [false, true, true, true]);
         let mut p = plan();
-        p.splats.fit.iterations += 1;
+        p.stage_mut::<FitSplats>().expect("splats").fit.iterations += 1;
         assert_eq!(changed(keys(&p, b"source")), [false, false, true, true]);
         let mut p = plan();
-        p.register.flow.steps += 1;
+        p.stage_mut::<FlowAndRefine>().expect("flow").flow.steps += 1;
         assert_eq!(changed(keys(&p, b"source")), [false, false, false, true]);
         // Where the splats rasterise is not part of any key.
         let mut p = plan();
-        p.splats.device = crate::pipeline::splats::train::DeviceChoice::Gpu;
+        p.stage_mut::<FitSplats>().expect("splats").device = crate::pipeline::splats::train::DeviceChoice::Gpu;
         assert_eq!(changed(keys(&p, b"source")), [false, false, false, false]);
     }
 
@@ -281,7 +309,7 @@ mod tests {
     #[test]
     fn the_keys_of_folders_made_before_stay_what_they_were() {
         let mut before = plan();
-        before.splats.fit.grow_rounds = 0;
+        before.stage_mut::<FitSplats>().expect("splats").fit.grow_rounds = 0;
         let keys_before = keys(&before, b"source");
         let short: Vec<&str> = keys_before.iter().map(|k| &k[..16]).collect();
         assert_eq!(
@@ -296,12 +324,93 @@ mod tests {
 
     #[test]
     fn unreadable_landmark_files_are_named_when_the_flow_is_keyed() {
-        let mut p = plan();
-        p.register.landmarks = Some(["/nonexistent/a.vts".into(), "/nonexistent/b.vts".into()]);
+        let flow = FlowAndRefine {
+            landmarks: Some(["/nonexistent/a.vts".into(), "/nonexistent/b.vts".into()]),
+            ..Default::default()
+        };
         let inputs =
             RunInputs::read(Path::new(file!()), Path::new(file!()), Alignment::default(), true, Path::new("run"))
                 .expect("this source file reads");
-        let err = p.register.key(&inputs, "splats").expect_err("missing landmark file");
+        let err = flow.key(&inputs, "splats").expect_err("missing landmark file");
         assert!(err.contains("/nonexistent/a.vts"), "{err}");
+    }
+
+    /// A stage of the test's own: it writes `count` lines into `tally.txt` (one more than the
+    /// stage before it wrote, when it reads one), so a run of a plan of them shows that the
+    /// runner drives any stage, not only the built-in ones.
+    #[derive(Clone, Debug, PartialEq)]
+    struct Tally {
+        id: &'static str,
+        count: usize,
+    }
+
+    impl Tally {
+        fn new(id: &'static str, count: usize) -> Tally {
+            Tally { id, count }
+        }
+        fn info_of(id: &'static str) -> StageInfo {
+            StageInfo { id, label: id, folder: id, reads: &[] }
+        }
+    }
+
+    impl FolderStage for Tally {
+        fn info(&self) -> StageInfo {
+            Tally::info_of(self.id)
+        }
+        fn settings(&self) -> serde_json::Value {
+            serde_json::json!({ "count": self.count })
+        }
+        fn key(&self, _inputs: &RunInputs, before: &str) -> Result<String, String> {
+            Ok(format!("{before}/{}", self.count))
+        }
+        fn read_back(&self, _inputs: &RunInputs, dir: &Path) -> Result<serde_json::Value, String> {
+            let text = std::fs::read_to_string(dir.join("tally.txt")).map_err(|e| e.to_string())?;
+            Ok(serde_json::json!({ "lines": text.lines().count() }))
+        }
+        fn run(
+            &self,
+            _inputs: &RunInputs,
+            dir: &Path,
+            progress: Progress,
+            _cancel: &AtomicBool,
+        ) -> Result<serde_json::Value, String> {
+            progress(crate::pipeline::stages::Advance { unit: "lines", done: 0, total: 1, message: None });
+            std::fs::write(dir.join("tally.txt"), "x\n".repeat(self.count)).map_err(|e| e.to_string())?;
+            Ok(serde_json::json!({ "lines": self.count }))
+        }
+    }
+
+    #[test]
+    fn the_runner_runs_any_stage_records_its_settings_and_skips_it_when_current() {
+        let out = std::env::temp_dir().join(format!("srif-runner-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&out);
+        let mut plan = plan_of(vec![Box::new(Tally::new("first", 2)), Box::new(Tally::new("second", 3))], &out);
+        plan.source = file!().into();
+        plan.target = file!().into();
+        let ran = |plan: &RunPlan| -> (RunReport, Vec<String>) {
+            let events = std::sync::Mutex::new(Vec::new());
+            let report = run_pipeline(
+                plan,
+                &|e| {
+                    if let RunEvent::Done { stage, .. } = e {
+                        events.lock().expect("events").push(stage.to_string())
+                    }
+                },
+                &AtomicBool::new(false),
+            )
+            .expect("the run");
+            (report, events.into_inner().expect("events"))
+        };
+        let (report, done) = ran(&plan);
+        assert_eq!(done, ["first", "second"]);
+        assert_eq!(report.settings["second"], serde_json::json!({ "count": 3 }));
+        assert_eq!(report.figures("second"), Some(&serde_json::json!({ "lines": 3 })));
+        // The report on disk is the one returned, its settings keyed by stage.
+        assert_eq!(RunReport::read(&out).expect("the report reads").settings, report.settings);
+        // Run again: both current. Change the second: only it runs.
+        assert!(ran(&plan).1.is_empty());
+        plan.stages[1] = Box::new(Tally::new("second", 4));
+        assert_eq!(ran(&plan).1, ["second"]);
+        let _ = std::fs::remove_dir_all(&out);
     }
 }

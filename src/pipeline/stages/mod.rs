@@ -14,12 +14,16 @@
 
 use crate::geometry::transform::Alignment;
 use serde::Serialize;
+use serde::de::DeserializeOwned;
 use sha2::{Digest, Sha256};
+use std::any::Any;
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 
 pub mod morph;
 pub mod register;
+pub mod registry;
 pub mod splats;
 pub mod views;
 
@@ -98,8 +102,11 @@ pub type Progress<'p> = &'p (dyn Fn(Advance) + Sync);
 /// keeps its folder when the key recorded there matches and [`FolderStage::read_back`] reads
 /// it; otherwise it calls [`FolderStage::run`] into the emptied-of-its-record folder. Both
 /// return the stage's figures for the run report.
-pub trait FolderStage: Send + Sync {
+pub trait FolderStage: Any + Send + Sync {
     fn info(&self) -> StageInfo;
+    /// Everything the stage runs with, as the run report records it under the stage's id (and
+    /// [`RunStage::from_settings`] reads it back for `srif run --resume`).
+    fn settings(&self) -> serde_json::Value;
     /// A SHA-256 over the stage's inputs and settings and `before`, the key of the stage before
     /// it (empty for the first): a change anywhere upstream changes every key after it.
     fn key(&self, inputs: &RunInputs, before: &str) -> Result<String, String>;
@@ -113,6 +120,46 @@ pub trait FolderStage: Send + Sync {
         progress: Progress,
         cancel: &AtomicBool,
     ) -> Result<serde_json::Value, String>;
+}
+
+/// What a run report records of its stages' settings: each stage's [`FolderStage::settings`]
+/// under its id.
+pub type StageSettings = BTreeMap<String, serde_json::Value>;
+
+/// A stage of a run folder as the registry holds it: its place in the pipeline, and how a run
+/// gets it from the settings a report recorded for it (none recorded: its defaults, the run's).
+#[derive(Clone, Copy)]
+pub struct RunStage {
+    pub info: StageInfo,
+    pub from_settings: StageFromSettings,
+}
+
+/// How the registry makes a stage from its recorded settings (see [`RunStage`]).
+pub type StageFromSettings = fn(Option<&serde_json::Value>) -> Result<Box<dyn FolderStage>, String>;
+
+impl RunStage {
+    /// The registry's entry for a stage type: its `Default` is the run's defaults, and its serde
+    /// form (missing fields at their defaults) is what it records.
+    pub const fn of<S: FolderStage + Default + DeserializeOwned>(info: StageInfo) -> RunStage {
+        RunStage { info, from_settings: stage_from_settings::<S> }
+    }
+}
+
+fn stage_from_settings<S: FolderStage + Default + DeserializeOwned>(
+    recorded: Option<&serde_json::Value>,
+) -> Result<Box<dyn FolderStage>, String> {
+    match recorded {
+        None => Ok(Box::new(S::default())),
+        Some(v) => match serde_json::from_value::<S>(v.clone()) {
+            Ok(stage) => Ok(Box::new(stage)),
+            Err(e) => Err(format!("the settings of stage {}: {e}", S::default().info().id)),
+        },
+    }
+}
+
+/// A stage's settings as it records them.
+fn recorded<T: Serialize>(stage: &T) -> serde_json::Value {
+    serde_json::to_value(stage).unwrap_or_default()
 }
 
 /// SHA-256 over length-prefixed parts, hex.

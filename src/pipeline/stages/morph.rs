@@ -1,9 +1,9 @@
 //! Stage 2: every view's source render morphed into its target render (`morph/`), the work the
 //! run folder's runner and the app's morph slot both do through [`MorphViews::morph`].
 
-use super::{Advance, FolderStage, MORPH, Progress, RunInputs, StageInfo, VIEWS, json_bytes, key_of, text};
+use super::{Advance, FolderStage, MORPH, Progress, RunInputs, StageInfo, VIEWS, json_bytes, key_of, recorded, text};
 use crate::pipeline::morph::classical::ClassicalMorpher;
-use crate::pipeline::morph::consistency::{MultiviewSettings, reconcile_morph};
+use crate::pipeline::morph::consistency::{MultiviewSettings, ReconcileReport, reconcile_morph};
 use crate::pipeline::morph::diffusion::morpher::{DiffusionMorpher, DiffusionSettings};
 use crate::pipeline::morph::{MorphResult, Morpher, morph_views, read_morph, write_morph};
 use crate::pipeline::views::{ViewsResult, read_views};
@@ -12,7 +12,8 @@ use std::sync::atomic::AtomicBool;
 
 /// The morpher a run uses, its settings known before anything heavy loads (so a resumed run
 /// keys its morph stage without loading Stable Diffusion).
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(tag = "morpher", content = "settings", rename_all = "lowercase")]
 pub enum MorpherSpec {
     Classical(ClassicalMorpher),
     Diffusion(DiffusionSettings),
@@ -43,11 +44,24 @@ impl MorpherSpec {
 
 /// The morph stage with its settings: the frames per view (both ends included), the morpher,
 /// and the multi-view reconciliation after it.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
 pub struct MorphViews {
     pub frames: usize,
     pub morpher: MorpherSpec,
     pub multiview: MultiviewSettings,
+}
+
+impl Default for MorphViews {
+    /// A run's morph: the classical morpher at its defaults, the default frame count and
+    /// reconciliation.
+    fn default() -> Self {
+        MorphViews {
+            frames: crate::pipeline::morph::DEFAULT_FRAMES,
+            morpher: MorpherSpec::Classical(ClassicalMorpher::default()),
+            multiview: MultiviewSettings::default(),
+        }
+    }
 }
 
 impl MorphViews {
@@ -62,14 +76,25 @@ impl MorphViews {
         progress: &(dyn Fn(&'static str, usize, usize) + Sync),
         cancel: &AtomicBool,
     ) -> Result<MorphResult, String> {
+        self.morph_reporting(views, progress, cancel).map(|(m, _)| m)
+    }
+
+    /// [`MorphViews::morph`] with what the reconciliation changed (none when it is off): what
+    /// `srif morph` prints.
+    pub fn morph_reporting(
+        &self,
+        views: &ViewsResult,
+        progress: &(dyn Fn(&'static str, usize, usize) + Sync),
+        cancel: &AtomicBool,
+    ) -> Result<(MorphResult, Option<ReconcileReport>), String> {
         // Only the diffusion morpher can fail to build (its model folder).
         let morpher = self.morpher.clone().build().map_err(|e| format!("diffusion morpher: {e}"))?;
         let unit = morpher.progress_unit();
         let mut m =
             morph_views(views, morpher.as_ref(), self.frames, &|done, total| progress(unit, done, total), cancel)
                 .map_err(|e| e.to_string())?;
-        reconcile_morph(&mut m, &self.multiview, cancel).map_err(|e| e.to_string())?;
-        Ok(m)
+        let reconciled = reconcile_morph(&mut m, &self.multiview, cancel).map_err(|e| e.to_string())?;
+        Ok((m, reconciled))
     }
 }
 
@@ -97,6 +122,9 @@ fn figures(m: &MorphResult) -> serde_json::Value {
 impl FolderStage for MorphViews {
     fn info(&self) -> StageInfo {
         MORPH
+    }
+    fn settings(&self) -> serde_json::Value {
+        recorded(self)
     }
     fn key(&self, _inputs: &RunInputs, before: &str) -> Result<String, String> {
         Ok(morph_key(before, self.frames, &self.morpher.settings_json(), &self.multiview))

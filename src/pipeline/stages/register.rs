@@ -2,7 +2,9 @@
 //! clouds (and by the views' lifted matches when asked), then its refinement onto the target,
 //! through [`crate::pipeline::register::register`], which writes the result files.
 
-use super::{Advance, FLOW, FolderStage, Progress, RunInputs, SPLATS, StageInfo, VIEWS, json_bytes, key_of, text};
+use super::{
+    Advance, FLOW, FolderStage, Progress, RunInputs, SPLATS, StageInfo, VIEWS, json_bytes, key_of, recorded, text,
+};
 use crate::geometry::Mesh;
 use crate::pipeline::flow::weights::FlowWeights;
 use crate::pipeline::flow::{FlowSettings, GuidanceCloud, TrainOutcome, TrainProgress, train_flow_with_landmarks};
@@ -18,7 +20,8 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 
 /// The flow-and-refinement stage with its settings.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
 pub struct FlowAndRefine {
     pub flow: FlowSettings,
     pub refine: RefineSettings,
@@ -30,6 +33,20 @@ pub struct FlowAndRefine {
     /// the flow and refinement (0: off), and how matches are lifted.
     pub lift_landmarks: usize,
     pub lift: LiftSettings,
+}
+
+impl Default for FlowAndRefine {
+    /// A run's flow: 800 steps (the paper's 4000 take half an hour on 2 cores; `RunSettings::
+    /// paper`) with the learning rate decayed once half-way, otherwise the flow's defaults; the
+    /// refinement and the landmarks as [`FlowAndRefine::with_flow`] takes them.
+    fn default() -> Self {
+        let steps = 800;
+        FlowAndRefine::with_flow(FlowSettings {
+            steps,
+            decay_every: FlowSettings::half_way_decay(steps),
+            ..Default::default()
+        })
+    }
 }
 
 impl FlowAndRefine {
@@ -160,6 +177,9 @@ fn register_key(
 impl FolderStage for FlowAndRefine {
     fn info(&self) -> StageInfo {
         FLOW
+    }
+    fn settings(&self) -> serde_json::Value {
+        recorded(self)
     }
     fn key(&self, _inputs: &RunInputs, before: &str) -> Result<String, String> {
         let read = |p: &Path| std::fs::read(p).map_err(|e| format!("{}: {e}", p.display()));

@@ -1,14 +1,14 @@
 //! Stage 3: the dynamic splat fit over every view and morph frame, with its guidance clouds and
 //! the source's tracks through its warp (`splats/`).
 
-use super::{Advance, FolderStage, MORPH, Progress, RunInputs, SPLATS, StageInfo, json_bytes, key_of, text};
+use super::{Advance, FolderStage, MORPH, Progress, RunInputs, SPLATS, StageInfo, json_bytes, key_of, recorded, text};
 use crate::pipeline::morph::MorphResult;
 use crate::pipeline::morph::read_morph;
 use crate::pipeline::splats::extract::ExtractSettings;
 use crate::pipeline::splats::io::load_model;
 use crate::pipeline::splats::model::SplatModel;
 use crate::pipeline::splats::train::SplatProgress;
-use crate::pipeline::splats::train::{DeviceChoice, SplatPhase, SplatSettings};
+use crate::pipeline::splats::train::{DeviceChoice, FitDevice, SplatPhase, SplatSettings};
 use crate::pipeline::splats::{SplatReport, SplatsResult, run_splats_on, source_in_views_frame};
 use crate::render::{GpuContext, RenderError};
 use glam::Vec3;
@@ -17,11 +17,24 @@ use std::sync::atomic::AtomicBool;
 
 /// The splat stage with its settings: the fit's and the cloud extraction's, and where it
 /// rasterises (not in the key: the devices agree within float rounding).
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
 pub struct FitSplats {
     pub fit: SplatSettings,
     pub extract: ExtractSettings,
     pub device: DeviceChoice,
+}
+
+impl Default for FitSplats {
+    /// A run's splat fit: 6000 iterations (with the fit's own warm-up), everything else the
+    /// fit's and the extraction's defaults, on the CPU unless asked.
+    fn default() -> Self {
+        FitSplats {
+            fit: SplatSettings { iterations: 6000, ..Default::default() },
+            extract: ExtractSettings::default(),
+            device: DeviceChoice::default(),
+        }
+    }
 }
 
 impl FitSplats {
@@ -41,7 +54,23 @@ impl FitSplats {
         cancel: &AtomicBool,
     ) -> Result<SplatsResult, String> {
         let device = self.device.resolve(gpu).map_err(text)?;
-        run_splats_on(morph, source, faces, &self.fit, &self.extract, &device, out, on_progress, cancel).map_err(text)
+        self.fit_on(&device, morph, source, faces, out, on_progress, cancel)
+    }
+
+    /// [`FitSplats::fit`] on a device already resolved from this stage's choice (`srif splats`
+    /// names it before the fit starts).
+    #[allow(clippy::too_many_arguments)]
+    pub fn fit_on(
+        &self,
+        device: &FitDevice,
+        morph: &MorphResult,
+        source: &[Vec3],
+        faces: &[[u32; 3]],
+        out: Option<&Path>,
+        on_progress: &mut dyn FnMut(&SplatProgress, Option<&SplatModel>),
+        cancel: &AtomicBool,
+    ) -> Result<SplatsResult, String> {
+        run_splats_on(morph, source, faces, &self.fit, &self.extract, device, out, on_progress, cancel).map_err(text)
     }
 }
 
@@ -53,6 +82,9 @@ fn splats_key(morph_key: &str, splats: &SplatSettings, extract: &ExtractSettings
 impl FolderStage for FitSplats {
     fn info(&self) -> StageInfo {
         SPLATS
+    }
+    fn settings(&self) -> serde_json::Value {
+        recorded(self)
     }
     fn key(&self, _inputs: &RunInputs, before: &str) -> Result<String, String> {
         Ok(splats_key(before, &self.fit, &self.extract))

@@ -1,6 +1,6 @@
 //! Stage 1 in a run folder: both shapes rendered from the views' cameras into `views/`.
 
-use super::{FolderStage, Progress, RunInputs, StageInfo, VIEWS, json_bytes, key_of, text};
+use super::{FolderStage, Progress, RunInputs, StageInfo, VIEWS, json_bytes, key_of, recorded, text};
 use crate::geometry::Mesh;
 use crate::geometry::transform::Alignment;
 use crate::pipeline::views::{ViewsResult, ViewsSettings, read_views, render_and_write_views, render_views};
@@ -9,9 +9,18 @@ use std::path::Path;
 use std::sync::atomic::AtomicBool;
 
 /// The views stage with its settings.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
 pub struct RenderViews {
     pub settings: ViewsSettings,
+}
+
+impl Default for RenderViews {
+    /// A run's views: 16 at 256² (the paper renders 512²; `RunSettings::paper`), otherwise the
+    /// views' own defaults.
+    fn default() -> Self {
+        RenderViews { settings: ViewsSettings { size: 256, ..Default::default() } }
+    }
 }
 
 /// The views' key: both input files' bytes, the target's alignment, welding and the settings.
@@ -34,6 +43,31 @@ impl RenderViews {
     ) -> Result<ViewsResult, String> {
         render_views(gpu, source, target, &self.settings, progress, cancel).map_err(text)
     }
+
+    /// Stage 1's work on the run's files into `dir` (a run folder's `views/`, or `srif render
+    /// --out`): the shapes read as `inputs` says (welded, the target aligned), rendered as
+    /// [`RenderViews::render`] renders them, and written.
+    pub fn render_into(
+        &self,
+        gpu: &GpuContext,
+        inputs: &RunInputs,
+        dir: &Path,
+        progress: &mut dyn FnMut(usize, usize),
+        cancel: &AtomicBool,
+    ) -> Result<ViewsResult, String> {
+        render_and_write_views(
+            gpu,
+            &inputs.source,
+            &inputs.target,
+            dir,
+            &self.settings,
+            inputs.alignment,
+            inputs.weld,
+            progress,
+            cancel,
+        )
+        .map_err(text)
+    }
 }
 
 fn figures(views: usize, size: u32) -> serde_json::Value {
@@ -43,6 +77,9 @@ fn figures(views: usize, size: u32) -> serde_json::Value {
 impl FolderStage for RenderViews {
     fn info(&self) -> StageInfo {
         VIEWS
+    }
+    fn settings(&self) -> serde_json::Value {
+        recorded(self)
     }
     fn key(&self, inputs: &RunInputs, _before: &str) -> Result<String, String> {
         Ok(views_key(&inputs.source_bytes, &inputs.target_bytes, &inputs.alignment, inputs.weld, &self.settings))
@@ -61,19 +98,13 @@ impl FolderStage for RenderViews {
         let ctx = GpuContext::headless().map_err(text)?;
         // A source and a target image per view.
         let total = 2 * self.settings.views as u64;
-        // The shapes read from the run's files, rendered as `render` renders them, and written.
-        let result = render_and_write_views(
+        let result = self.render_into(
             &ctx,
-            &inputs.source,
-            &inputs.target,
+            inputs,
             dir,
-            &self.settings,
-            inputs.alignment,
-            inputs.weld,
             &mut |done, _| progress(super::Advance { unit: "images", done: done as u64, total, message: None }),
             cancel,
-        )
-        .map_err(text)?;
+        )?;
         Ok(figures(result.cameras.len(), self.settings.size))
     }
 }
