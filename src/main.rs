@@ -42,7 +42,7 @@ enum Command {
     /// stages whose folder is up to date are skipped, so an interrupted run resumes.
     Run(cli::run::RunArgs),
     /// Each stage's status, key and figures in a `srif run` folder or an app session folder.
-    Status(cli::run::StatusArgs),
+    Status(cli::status::StatusArgs),
     /// Stage 4: fit the flow from source to target (through guidance clouds) and write the
     /// registered mesh, the correspondences and the trajectory.
     Register(cli::register::RegisterArgs),
@@ -94,7 +94,7 @@ fn run(cli: Cli) -> Result<()> {
         Some(Command::MorphExport(a)) => cli::morph::run_export(a),
         Some(Command::Splats(a)) => cli::splats::run(a),
         Some(Command::Run(a)) => cli::run::run(a),
-        Some(Command::Status(a)) => cli::run::status(a),
+        Some(Command::Status(a)) => cli::status::status(a),
         Some(Command::Register(a)) => cli::register::run(a),
         Some(Command::Export(a)) => cli::export::run(a),
         Some(Command::Eval(a)) => cli::eval::run(a),

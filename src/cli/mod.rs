@@ -17,6 +17,7 @@ pub mod render;
 pub mod run;
 pub mod screenshot;
 pub mod splats;
+pub mod status;
 
 use anyhow::{Context, Result, bail};
 use srif_studio::app::load_alignment;

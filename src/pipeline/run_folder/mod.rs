@@ -140,9 +140,9 @@ pub struct RunReport {
     pub full_settings: bool,
     /// Each stage's settings under its id ([`crate::pipeline::stages::FolderStage::settings`]).
     pub settings: StageSettings,
-    /// Per stage: name, folder, status ("ran" or "skipped"), why it ran again, seconds, figures.
+    /// What became of each stage, in pipeline order.
     #[serde(default)]
-    pub stages: Vec<serde_json::Value>,
+    pub stages: Vec<StageOutcome>,
     /// False while the run is under way (or was stopped); reports before this: finished.
     #[serde(default = "weld_default")]
     pub finished: bool,
@@ -150,6 +150,32 @@ pub struct RunReport {
     pub seconds: Option<f64>,
     #[serde(default)]
     pub result: Option<PathBuf>,
+}
+
+/// Whether a stage of a run ran or was kept.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum StageRun {
+    Ran,
+    /// Its folder was current.
+    Skipped,
+}
+
+/// What happened to one stage of a run (the run report's `stages`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StageOutcome {
+    /// The stage's id.
+    pub stage: String,
+    pub folder: PathBuf,
+    pub status: StageRun,
+    /// Why a stage that had a folder ran again.
+    #[serde(default)]
+    pub reason: Option<String>,
+    #[serde(default)]
+    pub seconds: f64,
+    /// What the stage reports of its result (each stage its own).
+    #[serde(default)]
+    pub figures: serde_json::Value,
 }
 
 fn weld_default() -> bool {
@@ -207,7 +233,7 @@ impl RunReport {
     }
     /// The figures a stage reported, by its name.
     pub fn figures(&self, stage: &str) -> Option<&serde_json::Value> {
-        self.stages.iter().find(|s| s["stage"] == stage).map(|s| &s["figures"])
+        self.stages.iter().find(|s| s.stage == stage).map(|s| &s.figures)
     }
 }
 

@@ -3,12 +3,11 @@
 //! (with everything after it) otherwise. `srif run`, `srif run --resume` and `srif eval
 //! --pipeline full` drive it; what it does is streamed as [`RunEvent`]s for the caller to show.
 
-use super::{RUN_FORMAT, RunReport, STAGE_FILE, read_stage_record, write_stage_record};
+use super::{RUN_FORMAT, RunReport, STAGE_FILE, StageOutcome, StageRun, read_stage_record, write_stage_record};
 use crate::geometry::transform::Alignment;
 pub use crate::pipeline::stages::morph::MorpherSpec;
 use crate::pipeline::stages::registry::RUN_REGISTRY;
 use crate::pipeline::stages::{FLOW, FolderStage, RunInputs, StageSettings};
-use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
@@ -89,19 +88,6 @@ pub enum RunEvent<'a> {
     Done { stage: &'static str, seconds: f64 },
 }
 
-/// What happened to one stage (the run report's `stages`).
-#[derive(Clone, Debug, Serialize)]
-pub(crate) struct StageOutcome {
-    pub stage: &'static str,
-    pub folder: PathBuf,
-    /// "ran", or "skipped" (up to date).
-    pub status: &'static str,
-    /// Why a stage that had a folder ran again.
-    pub reason: Option<String>,
-    pub seconds: f64,
-    pub figures: serde_json::Value,
-}
-
 type Events<'e> = &'e (dyn Fn(RunEvent) + Sync);
 
 /// Run `stage` into its folder unless the folder holds a complete result for `key` that the
@@ -123,9 +109,9 @@ fn run_stage(
                 Ok(figures) => {
                     events(RunEvent::Skipped { stage: name, dir });
                     return Ok(StageOutcome {
-                        stage: name,
+                        stage: name.into(),
                         folder: dir.to_path_buf(),
-                        status: "skipped",
+                        status: StageRun::Skipped,
                         reason: None,
                         seconds: 0.0,
                         figures,
@@ -153,7 +139,7 @@ fn run_stage(
     let seconds = started.elapsed().as_secs_f64();
     write_stage_record(dir, key, seconds).map_err(|e| file(&dir.join(STAGE_FILE), e))?;
     events(RunEvent::Done { stage: name, seconds });
-    Ok(StageOutcome { stage: name, folder: dir.to_path_buf(), status: "ran", reason, seconds, figures })
+    Ok(StageOutcome { stage: name.into(), folder: dir.to_path_buf(), status: StageRun::Ran, reason, seconds, figures })
 }
 
 /// Run every stage of `plan` into `plan.out` (see the module's doc). The report is written
@@ -164,7 +150,7 @@ pub fn run_pipeline(plan: &RunPlan, events: Events, cancel: &AtomicBool) -> Resu
     let inputs =
         RunInputs::read(&plan.source, &plan.target, plan.alignment, plan.weld, out).map_err(RunError::Invalid)?;
     let started = Instant::now();
-    let write_report = |stages: Vec<serde_json::Value>, seconds: Option<f64>| -> Result<RunReport, RunError> {
+    let write_report = |stages: Vec<StageOutcome>, seconds: Option<f64>| -> Result<RunReport, RunError> {
         let report = RunReport {
             format: RUN_FORMAT.into(),
             // Absolute, with their hashes: the app opens a run folder as a session and checks them.
@@ -195,8 +181,7 @@ pub fn run_pipeline(plan: &RunPlan, events: Events, cancel: &AtomicBool) -> Resu
         key = stage.key(&inputs, &key).map_err(|message| RunError::Stage { stage: info.id, message })?;
         outcomes.push(run_stage(stage, &inputs, &key, plan.force, events, cancel)?);
     }
-    let stages = outcomes.iter().map(|o| serde_json::to_value(o).unwrap_or_default()).collect();
-    write_report(stages, Some(started.elapsed().as_secs_f64()))
+    write_report(outcomes, Some(started.elapsed().as_secs_f64()))
 }
 
 #[cfg(test)]
