@@ -300,10 +300,7 @@ fn sessions_round_trip_and_broken_sessions_open_with_clear_messages() {
     use srif_studio::pipeline::flow::FlowSettings;
     let dir = tempfile::tempdir().unwrap();
     // Inputs in a folder of our own, so one can be edited later.
-    let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets");
-    let (src, tgt) = (dir.path().join("a.obj"), dir.path().join("b.obj"));
-    std::fs::copy(assets.join("teapot_a.obj"), &src).unwrap();
-    std::fs::copy(assets.join("teapot_b.obj"), &tgt).unwrap();
+    let (src, tgt) = common::teapot_pair(dir.path());
     let tiny =
         FlowSettings { steps: 25, points: 80, hidden: 8, preview_every: 0, decay_every: 12, ..Default::default() };
     let alignment = srif_studio::geometry::transform::Alignment { euler_deg: [10.0, 0.0, 0.0], ..Default::default() };
@@ -441,10 +438,7 @@ fn the_app_runs_every_stage_into_a_run_folder_through_srif_runs_runner() {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
-    let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets");
-    let (src, tgt) = (dir.path().join("a.obj"), dir.path().join("b.obj"));
-    std::fs::copy(assets.join("teapot_a.obj"), &src).unwrap();
-    std::fs::copy(assets.join("teapot_b.obj"), &tgt).unwrap();
+    let (src, tgt) = common::teapot_pair(dir.path());
     let options =
         AppOptions { source: Some(src.clone()), target: Some(tgt.clone()), views_auto: Some(false), ..demo_options() };
     let mut harness = app_harness(options, 1400.0, 860.0);
@@ -519,10 +513,7 @@ fn a_srif_run_folder_opens_in_the_app_with_every_stage_done() {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
-    let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets");
-    let (src, tgt) = (dir.path().join("a.obj"), dir.path().join("b.obj"));
-    std::fs::copy(assets.join("teapot_a.obj"), &src).unwrap();
-    std::fs::copy(assets.join("teapot_b.obj"), &tgt).unwrap();
+    let (src, tgt) = common::teapot_pair(dir.path());
     let out = dir.path().join("run");
     let o = std::process::Command::new(env!("CARGO_BIN_EXE_srif"))
         .arg("run")

@@ -28,10 +28,7 @@ fn the_morph_tab_follows_the_timeline_and_sessions_keep_the_morph() {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
-    let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets");
-    let (src, tgt) = (dir.path().join("a.obj"), dir.path().join("b.obj"));
-    std::fs::copy(assets.join("teapot_a.obj"), &src).unwrap();
-    std::fs::copy(assets.join("teapot_b.obj"), &tgt).unwrap();
+    let (src, tgt) = common::teapot_pair(dir.path());
     let options = AppOptions {
         source: Some(src),
         target: Some(tgt),

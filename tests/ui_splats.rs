@@ -17,7 +17,6 @@ use srif_studio::app::{AppOptions, CentralTab, StudioApp};
 use srif_studio::pipeline::flow::FlowSettings;
 use srif_studio::pipeline::splats::train::SplatSettings;
 use srif_studio::pipeline::views::ViewsSettings;
-use std::path::Path;
 
 fn splats_status(app: &StudioApp) -> StageStatus {
     app.slot::<SplatsStage>().unwrap().status(SplatsStage::current_key(&app.doc))
@@ -41,10 +40,7 @@ fn run_all_fits_the_splats_between_morph_and_flow_and_sessions_keep_them() {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
-    let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets");
-    let (src, tgt) = (dir.path().join("a.obj"), dir.path().join("b.obj"));
-    std::fs::copy(assets.join("teapot_a.obj"), &src).unwrap();
-    std::fs::copy(assets.join("teapot_b.obj"), &tgt).unwrap();
+    let (src, tgt) = common::teapot_pair(dir.path());
     let options = AppOptions {
         source: Some(src),
         target: Some(tgt),

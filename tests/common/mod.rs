@@ -24,3 +24,13 @@ pub fn gpu() -> Option<GpuContext> {
 pub fn have_gpu() -> bool {
     gpu().is_some()
 }
+
+/// The bundled teapots copied into `dir` as `a.obj` and `b.obj` (inputs of a test's own, which
+/// it may edit or delete).
+pub fn teapot_pair(dir: &std::path::Path) -> (std::path::PathBuf, std::path::PathBuf) {
+    let assets = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets");
+    let (src, tgt) = (dir.join("a.obj"), dir.join("b.obj"));
+    std::fs::copy(assets.join("teapot_a.obj"), &src).expect("the bundled teapot");
+    std::fs::copy(assets.join("teapot_b.obj"), &tgt).expect("the bundled teapot");
+    (src, tgt)
+}
