@@ -23,9 +23,18 @@ mod tests {
 
     #[test]
     fn the_registry_holds_the_run_folders_stages_in_pipeline_order_and_their_settings_read_back() {
+        // The built-in stages are all there, in the pipeline's order (the refinement runs in
+        // the flow's folder); a stage added to the registry alone may sit anywhere after what
+        // it reads.
         let ids: Vec<&str> = RUN_REGISTRY.iter().map(|s| s.info.id).collect();
+        let builtin: Vec<&str> = ids.iter().copied().filter(|id| PIPELINE.iter().any(|s| s.id == *id)).collect();
         let pipeline: Vec<&str> = PIPELINE.iter().map(|s| s.id).filter(|id| *id != REFINE.id).collect();
-        assert_eq!(ids, pipeline);
+        assert_eq!(builtin, pipeline);
+        for (i, entry) in RUN_REGISTRY.iter().enumerate() {
+            for read in entry.info.reads {
+                assert!(ids[..i].contains(read), "{} reads {read}, which does not run before it", entry.info.id);
+            }
+        }
         for entry in RUN_REGISTRY {
             let stage = (entry.from_settings)(None).expect("the defaults");
             assert_eq!(stage.info(), entry.info);
