@@ -153,3 +153,37 @@ fn the_apps_slots_run_the_stages_srif_run_plans() {
     let register = plan.stage::<FlowAndRefine>().expect("a flow stage");
     assert_eq!(FlowAndRefine { flow: register.flow, ..lifted }, *register);
 }
+
+/// `srif run --resume` continues a run with its own flow options (a run folder's report records
+/// them): the warp and lift options not given on the command line are the run's, those given
+/// replace them.
+#[test]
+fn srif_run_resume_keeps_the_runs_own_flow_options_unless_given() {
+    use srif_studio::pipeline::stages::register::FlowAndRefine;
+    let dir = std::env::temp_dir().join(format!("srif-resume-options-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("a folder");
+    let assets = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets");
+    let mut stages = RunSettings::default().stage_settings();
+    let made = FlowAndRefine { warp_landmarks: 50, lift_landmarks: 30, ..Default::default() };
+    stages.insert("flow".into(), serde_json::to_value(&made).expect("json"));
+    let report = serde_json::json!({
+        "format": "srif-run/2",
+        "source": assets.join("teapot_a.obj"),
+        "target": assets.join("teapot_b.obj"),
+        "settings": stages,
+        "stages": [],
+        "finished": false,
+    });
+    std::fs::write(dir.join("report.json"), report.to_string()).expect("write");
+    let resumed = |extra: &[&str]| -> FlowAndRefine {
+        let dir = dir.to_string_lossy().into_owned();
+        let args: Vec<&str> = ["run", "--resume", dir.as_str()].into_iter().chain(extra.iter().copied()).collect();
+        let Command::Run(args) = parse(&args) else { panic!("not run") };
+        super::run::resolve(&args).expect("a plan").stage::<FlowAndRefine>().expect("a flow stage").clone()
+    };
+    let kept = resumed(&[]);
+    assert_eq!((kept.warp_landmarks, kept.lift_landmarks), (50, 30));
+    let given = resumed(&["--warp-landmarks", "70"]);
+    assert_eq!((given.warp_landmarks, given.lift_landmarks), (70, 30));
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -84,7 +84,10 @@ pub struct LiftArgs {
 
 impl LiftArgs {
     pub fn settings(&self) -> LiftSettings {
-        let base = LiftSettings::default();
+        self.settings_over(LiftSettings::default())
+    }
+    /// `base` with the flags given laid over it (`srif run --resume`: the folder's lift).
+    pub fn settings_over(&self, base: LiftSettings) -> LiftSettings {
         LiftSettings {
             min_views: self.lift_min_views.unwrap_or(base.min_views),
             agreement: self.lift_agreement.unwrap_or(base.agreement),

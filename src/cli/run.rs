@@ -26,8 +26,9 @@ pub struct RunArgs {
     #[arg(long, required_unless_present = "resume")]
     pub out: Option<PathBuf>,
     /// Continue the run or app session in DIR with its own inputs and settings (the stage
-    /// flags are then ignored; the landmark flags still apply): the stages it holds that are
-    /// current are kept, the rest run into it (the flow into DIR/register).
+    /// flags are then ignored; the landmark, warp and lift flags given still apply, those not
+    /// given are the run's own): the stages it holds that are current are kept, the rest run
+    /// into it (the flow into DIR/register).
     #[arg(long, value_name = "DIR", conflicts_with_all = ["source", "target", "out"])]
     pub resume: Option<PathBuf>,
     /// The method's full settings (512² views, 4000 flow steps of width 512, a longer splat
@@ -83,19 +84,19 @@ pub struct RunArgs {
     #[arg(long, num_args = 2, value_names = ["SOURCE_VTS", "TARGET_VTS"])]
     pub landmarks: Option<Vec<PathBuf>>,
     /// Source vertices whose splat warp at the last frame (snapped to the target) become soft
-    /// landmarks of the flow's end and the refinement (0: off).
-    #[arg(long, default_value_t = srif_studio::pipeline::register::DEFAULT_WARP_LANDMARKS)]
-    pub warp_landmarks: usize,
+    /// landmarks of the flow's end and the refinement (0: off; default 200).
+    #[arg(long)]
+    pub warp_landmarks: Option<usize>,
     /// The splat fit's worst-view mask IoU at the last frame below which its warp landmarks
-    /// are not used.
-    #[arg(long, default_value_t = srif_studio::pipeline::register::DEFAULT_WARP_MIN_IOU)]
-    pub warp_min_iou: f32,
+    /// are not used (default 0.85).
+    #[arg(long)]
+    pub warp_min_iou: Option<f32>,
     /// Source vertices whose match lifted from the views' 2-D flows (the views of each vertex
     /// agreeing on one target point) becomes a soft landmark of the flow's end and the
     /// refinement (0: off, the default: on the semantic benchmark they helped two pairs of
     /// eight and cost the mean; see BENCHMARKS.md).
-    #[arg(long, default_value_t = 0)]
-    pub lift_landmarks: usize,
+    #[arg(long)]
+    pub lift_landmarks: Option<usize>,
     #[command(flatten)]
     pub lift: super::register::LiftArgs,
     /// Redo every stage even when its folder is up to date.
@@ -194,12 +195,21 @@ pub(crate) fn resolve(args: &RunArgs) -> Result<RunPlan> {
             (planned, dir.clone(), false)
         }
     };
+    // The flow stage's options the flags give, over the resumed run's own (a run folder records
+    // them) or the defaults.
+    let base = recorded
+        .as_ref()
+        .and_then(|r| r.get(srif_studio::pipeline::stages::FLOW.id))
+        .and_then(|v| serde_json::from_value::<FlowAndRefine>(v.clone()).ok())
+        .unwrap_or_default();
+    let landmarks = args.landmarks.as_deref().and_then(|l| Some([l.first()?.clone(), l.get(1)?.clone()]));
     let register = FlowAndRefine {
-        landmarks: args.landmarks.as_deref().and_then(|l| Some([l.first()?.clone(), l.get(1)?.clone()])),
-        warp_landmarks: args.warp_landmarks,
-        warp_min_iou: args.warp_min_iou,
-        lift_landmarks: args.lift_landmarks,
-        lift: args.lift.settings(),
+        landmarks: landmarks.or(base.landmarks),
+        warp_landmarks: args.warp_landmarks.unwrap_or(base.warp_landmarks),
+        warp_min_iou: args.warp_min_iou.unwrap_or(base.warp_min_iou),
+        lift_landmarks: args.lift_landmarks.unwrap_or(base.lift_landmarks),
+        lift: args.lift.settings_over(base.lift),
+        refine: base.refine,
         ..Default::default()
     };
     let mut plan = planned.into_plan(out, register, args.device, recorded.as_ref()).map_err(anyhow::Error::msg)?;
