@@ -493,9 +493,9 @@ fn the_app_runs_every_stage_into_a_run_folder_through_srif_runs_runner() {
         let line = text.lines().find(|l| l.trim_start().starts_with(stage)).unwrap_or_else(|| panic!("{text}"));
         assert!(line.contains("done"), "{line}");
     }
-    // Run into it again with the same settings (the pair picked again: a run folder opens
-    // without the app's picks): every stage is current and kept.
-    harness.state_mut().state.landmarks = vec![srif_studio::app::state::LandmarkPair { source: 0, target: 0 }];
+    // The opened run brought its landmark pair back (from its files). Run into it again with the
+    // same settings: every stage is current and kept.
+    assert_eq!(harness.state().state.landmarks, [srif_studio::app::state::LandmarkPair { source: 0, target: 0 }]);
     harness.state_mut().execute(srif_studio::app::Command::RunIntoFolder(out.clone()));
     wait_until(&mut harness, "the second run", |a| {
         !a.is_busy() && a.messages.iter().filter(|(_, m)| m.contains("run into")).count() >= 2

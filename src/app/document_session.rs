@@ -175,6 +175,13 @@ impl Document {
             return;
         }
         let Some(ls) = self.restoring.take() else { return };
+        // Before the flow keys itself: the run's landmark pairs are part of its key.
+        if let (Some([a, b]), Some(s), Some(t)) = (&ls.landmark_files, &self.source, &self.target) {
+            match super::landmarks::read_vts_files(s, t, a, b) {
+                Ok(pairs) => self.state.landmarks = pairs,
+                Err(e) => self.error(format!("the run's landmarks not restored: {e}")),
+            }
+        }
         use super::stage::StageHost;
         // In pipeline order: each stage keys its result to those before it.
         let restorers: Vec<_> = self.stage_slots().iter().map(|s| s.restorer()).collect();

@@ -264,6 +264,8 @@ pub struct LoadedSession {
     pub run_folder: bool,
     /// What the user should know but that restores fine (shown as information, not errors).
     pub notes: Vec<String>,
+    /// A run folder's landmark files (its flow's), read onto the shapes once they are in.
+    pub landmark_files: Option<[PathBuf; 2]>,
 }
 
 impl LoadedSession {
@@ -354,6 +356,15 @@ fn read_run_folder(dir: &Path) -> Result<LoadedSession, String> {
     state.splats = settings.splats;
     state.flow = settings.flow;
     state.morph.frames = settings.frames;
+    // The flow's options the app has: its lifted landmarks, and the run's landmark files.
+    let flow = report
+        .settings
+        .get(crate::pipeline::stages::FLOW.id)
+        .and_then(|v| serde_json::from_value::<crate::pipeline::stages::register::FlowAndRefine>(v.clone()).ok());
+    let landmark_files = flow.as_ref().and_then(|f| f.landmarks.clone());
+    if let Some(f) = &flow {
+        state.lift_landmarks = f.lift_landmarks;
+    }
     let done = |stage: &str| crate::pipeline::run_folder::read_stage_record(&dir.join(stage)).is_some();
     if done("views") {
         value["views"] = "views".into();
@@ -423,6 +434,7 @@ fn read_run_folder(dir: &Path) -> Result<LoadedSession, String> {
         problems,
         run_folder: true,
         notes,
+        landmark_files,
     })
 }
 
@@ -482,6 +494,7 @@ pub fn read_session(dir: &Path) -> Result<LoadedSession, String> {
         problems,
         run_folder: false,
         notes: Vec::new(),
+        landmark_files: None,
     })
 }
 
