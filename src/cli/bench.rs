@@ -41,6 +41,14 @@ pub struct BenchArgs {
     /// neighbourhoods (the extraction's `smooth_neighbours`; 0: off) and score them too.
     #[arg(long, value_delimiter = ',', value_name = "K,K,...")]
     pub extract_smooth: Vec<usize>,
+    /// With --with-splats: extract each fit's clouds again with each of these free-space
+    /// tolerances (the extraction's `depth_tolerance`, normalised units) and score them too.
+    #[arg(long, value_delimiter = ',', value_name = "D,D,...")]
+    pub extract_depth: Vec<f32>,
+    /// With --extract-depth: how many other views may see a point in front of their surface
+    /// (each tolerance is tried with each of these).
+    #[arg(long, value_delimiter = ',', value_name = "N,N,...", default_value = "0")]
+    pub extract_depth_disagreements: Vec<usize>,
     /// With --morph-fidelity: only the pairs whose names contain this (ellipsoids, translated,
     /// rotated, wuson).
     #[arg(long, value_name = "NAME")]
@@ -100,6 +108,8 @@ pub fn run(args: BenchArgs) -> Result<()> {
         splat_seed,
         splat_behaviour,
         extract_smooth,
+        extract_depth,
+        extract_depth_disagreements,
         pair,
         json,
         compare,
@@ -117,6 +127,8 @@ pub fn run(args: BenchArgs) -> Result<()> {
             seed: splat_seed,
             behaviour: splat_behaviour,
             extract_smooth,
+            extract_depth,
+            extract_depth_disagreements,
         });
         return super::fidelity::run(quick, splats.as_ref(), pair.as_deref(), json.as_deref());
     }

@@ -58,6 +58,10 @@ pub struct SplatRuns {
     pub behaviour: super::splats::SplatBehaviourArgs,
     /// Smoothing neighbourhoods to extract each fit's clouds again with (no refit).
     pub extract_smooth: Vec<usize>,
+    /// Free-space tolerances to extract each fit's clouds again with, and how many views may
+    /// disagree.
+    pub extract_depth: Vec<f32>,
+    pub extract_depth_disagreements: Vec<usize>,
 }
 
 fn clouds(
@@ -115,14 +119,26 @@ fn clouds(
         );
     }
     let per_frame = |values: &[f32]| values.iter().map(|v| format!("{v:.3}")).collect::<Vec<_>>().join(" ");
-    for &k in &runs.extract_smooth {
-        let extract = ExtractSettings { smooth_neighbours: k, ..Default::default() };
+    let variants: Vec<(String, ExtractSettings)> = runs
+        .extract_smooth
+        .iter()
+        .map(|&k| {
+            (format!("smoothing over {k} neighbours"), ExtractSettings { smooth_neighbours: k, ..Default::default() })
+        })
+        .chain(runs.extract_depth.iter().flat_map(|&d| {
+            runs.extract_depth_disagreements.iter().map(move |&n| {
+                let extract = ExtractSettings { depth_tolerance: d, depth_disagreements: n, ..Default::default() };
+                (format!("free space {d} (at most {n} views disagreeing)"), extract)
+            })
+        }))
+        .collect();
+    for (what, extract) in &variants {
         let again = srif_studio::pipeline::splats::extract_clouds(
             &result.model,
             morph,
             settings.size,
             source.positions.len(),
-            &extract,
+            extract,
         );
         let scored: Vec<CloudFidelity> = again
             .iter()
@@ -133,9 +149,10 @@ fn clouds(
             scored.iter().map(|c| format!("{:.4}", f(c))).collect::<Vec<_>>().join(" ")
         };
         println!(
-            "    re-extracted, smoothing over {k} neighbours: cloud->surface {}; surface->cloud {}",
+            "    re-extracted, {what}: cloud->surface {}; surface->cloud {}; inside the masks and free space {}",
             line(&|c| c.to_surface),
-            line(&|c| c.from_surface)
+            line(&|c| c.from_surface),
+            again.iter().map(|c| c.counts.inside_masks.to_string()).collect::<Vec<_>>().join(" ")
         );
     }
     let r = &result.report;

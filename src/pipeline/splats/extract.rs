@@ -4,7 +4,7 @@
 //! 10-NN outlier filter (mean + 2σ) and farthest point sampling, as the reference does.
 
 use super::model::SplatModel;
-use super::raster::{RasterSettings, render};
+use super::raster::{RasterCamera, RasterSettings, render};
 use super::train::FitTargets;
 use crate::geometry::sampling::{farthest_point_sampling, remove_outliers};
 use glam::Vec3;
@@ -30,10 +30,23 @@ pub struct ExtractSettings {
     /// keys made before it stay current.
     #[serde(skip_serializing_if = "is_zero")]
     pub smooth_neighbours: usize,
+    /// Free-space check (0: off): a point lying more than this (normalised units) in front of
+    /// the surface another view's render shows where it projects would float in what that view
+    /// sees as empty, so it counts against the point. Left out of the record when off.
+    #[serde(skip_serializing_if = "is_zero_f32")]
+    pub depth_tolerance: f32,
+    /// With the free-space check: how many other views may see a point in front of their
+    /// surface before it is dropped.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub depth_disagreements: usize,
 }
 
 fn is_zero(n: &usize) -> bool {
     *n == 0
+}
+
+fn is_zero_f32(x: &f32) -> bool {
+    *x == 0.0
 }
 
 impl Default for ExtractSettings {
@@ -46,6 +59,8 @@ impl Default for ExtractSettings {
             outlier_neighbours: 10,
             outlier_sigmas: 2.0,
             smooth_neighbours: 0,
+            depth_tolerance: 0.0,
+            depth_disagreements: 0,
         }
     }
 }
@@ -90,7 +105,8 @@ pub(crate) fn extract_cloud(
 ) -> ExtractedCloud {
     let raster = RasterSettings::default();
     let (splats, _) = model.splats(Some(targets.times[frame]));
-    let per_view: Vec<Vec<Vec3>> = targets
+    // Each view's points, and (for the free-space check) its render's median depth where opaque.
+    let per_view: Vec<(Vec<Vec3>, Vec<f32>)> = targets
         .cameras
         .par_iter()
         .map(|cam| {
@@ -109,19 +125,29 @@ pub(crate) fn extract_cloud(
                     }
                 }
             }
-            pts
+            let surface: Vec<f32> = if settings.depth_tolerance > 0.0 {
+                out.median_depth
+                    .iter()
+                    .zip(&out.alpha)
+                    .map(|(&d, &a)| if a > settings.alpha_threshold && d > 0.0 { d } else { 0.0 })
+                    .collect()
+            } else {
+                Vec::new()
+            };
+            (pts, surface)
         })
         .collect();
-    let mut counts = ExtractCounts { unprojected: per_view.iter().map(|p| p.len()).sum(), ..Default::default() };
+    let mut counts = ExtractCounts { unprojected: per_view.iter().map(|p| p.0.len()).sum(), ..Default::default() };
     let r = settings.mask_dilation as isize;
+    let per_view = &per_view;
     let kept: Vec<Vec3> = per_view
         .par_iter()
         .enumerate()
-        .flat_map_iter(|(v, pts)| {
+        .flat_map_iter(|(v, (pts, _))| {
             pts.iter()
                 .copied()
                 .filter(move |&p| {
-                    let mut disagree = 0;
+                    let (mut disagree, mut in_front) = (0, 0);
                     for (u, cam) in targets.cameras.iter().enumerate() {
                         if u == v {
                             continue;
@@ -134,8 +160,14 @@ pub(crate) fn extract_cloud(
                         if !inside(&targets.masks[u][frame], w, h, px as isize, py as isize, r) {
                             disagree += 1;
                         }
+                        if settings.depth_tolerance > 0.0
+                            && floats_in_front(p, cam, &per_view[u].1, settings.depth_tolerance)
+                        {
+                            in_front += 1;
+                        }
                     }
                     disagree <= settings.mask_disagreements
+                        && (settings.depth_tolerance <= 0.0 || in_front <= settings.depth_disagreements)
                 })
                 .collect::<Vec<_>>()
         })
@@ -172,6 +204,20 @@ pub(crate) fn extract_cloud(
         points = project_to_local_planes(&points, &inliers, settings.smooth_neighbours);
     }
     ExtractedCloud { points, counts }
+}
+
+/// Whether `p` lies more than `tolerance` in front of the surface `cam`'s render shows at the
+/// pixel it projects to (`surface`: that render's depth per pixel, 0 where it shows nothing): a
+/// point there would float in what the view sees as empty space.
+fn floats_in_front(p: Vec3, cam: &RasterCamera, surface: &[f32], tolerance: f32) -> bool {
+    let Some((px, py)) = cam.project(p) else { return false };
+    let (w, h) = (cam.width as usize, cam.height as usize);
+    if px < 0.0 || py < 0.0 || px >= w as f32 || py >= h as f32 {
+        return false;
+    }
+    let seen = surface.get(py as usize * w + px as usize).copied().unwrap_or(0.0);
+    let depth = (cam.camera_from_world * p + cam.translation).z;
+    seen > 0.0 && depth < seen - tolerance
 }
 
 /// Each point moved along the normal of the plane that best fits its `k` nearest points of
@@ -222,6 +268,33 @@ fn smallest_eigenvector(m: glam::Mat3) -> Option<Vec3> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_point_in_front_of_what_another_view_sees_floats_and_one_on_or_behind_it_does_not() {
+        // A camera at the origin looking down +z (world = camera), 8x8 pixels, a surface 3 away
+        // everywhere but the top-left pixel, which shows nothing.
+        let cam = RasterCamera {
+            width: 8,
+            height: 8,
+            focal: 8.0,
+            cx: 4.0,
+            cy: 4.0,
+            camera_from_world: glam::Mat3::IDENTITY,
+            translation: Vec3::ZERO,
+        };
+        let mut surface = vec![3.0; 64];
+        surface[0] = 0.0;
+        let on_axis = |z: f32| Vec3::new(0.0, 0.0, z);
+        assert!(floats_in_front(on_axis(2.0), &cam, &surface, 0.05), "a metre in front");
+        assert!(!floats_in_front(on_axis(2.97), &cam, &surface, 0.05), "within the tolerance");
+        assert!(!floats_in_front(on_axis(4.0), &cam, &surface, 0.05), "behind: hidden, not floating");
+        // Where the view shows nothing, or outside it, or behind the camera: no evidence.
+        let top_left = Vec3::new(-3.5 / 8.0 * 2.0, -3.5 / 8.0 * 2.0, 2.0);
+        assert_eq!(cam.project(top_left).map(|(x, y)| (x as usize, y as usize)), Some((0, 0)));
+        assert!(!floats_in_front(top_left, &cam, &surface, 0.05));
+        assert!(!floats_in_front(Vec3::new(10.0, 0.0, 2.0), &cam, &surface, 0.05));
+        assert!(!floats_in_front(on_axis(-2.0), &cam, &surface, 0.05));
+    }
 
     #[test]
     fn points_scattered_across_a_plane_are_moved_onto_it_and_not_along_it() {
