@@ -49,6 +49,10 @@ pub struct BenchArgs {
     /// (each tolerance is tried with each of these).
     #[arg(long, value_delimiter = ',', value_name = "N,N,...", default_value = "0")]
     pub extract_depth_disagreements: Vec<usize>,
+    /// With --with-splats: extract each fit's clouds again taking each pixel's depth where its
+    /// transmittance first falls below each of these (the median: 0.5).
+    #[arg(long, value_delimiter = ',', value_name = "T,T,...")]
+    pub extract_depth_at: Vec<f32>,
     /// With --morph-fidelity: only the pairs whose names contain this (ellipsoids, translated,
     /// rotated, wuson).
     #[arg(long, value_name = "NAME")]
@@ -110,6 +114,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
         extract_smooth,
         extract_depth,
         extract_depth_disagreements,
+        extract_depth_at,
         pair,
         json,
         compare,
@@ -129,6 +134,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
             extract_smooth,
             extract_depth,
             extract_depth_disagreements,
+            extract_depth_at,
         });
         return super::fidelity::run(quick, splats.as_ref(), pair.as_deref(), json.as_deref());
     }

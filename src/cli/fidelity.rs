@@ -62,6 +62,8 @@ pub struct SplatRuns {
     /// disagree.
     pub extract_depth: Vec<f32>,
     pub extract_depth_disagreements: Vec<usize>,
+    /// Transmittances at which to take each pixel's depth, extracting again.
+    pub extract_depth_at: Vec<f32>,
 }
 
 fn clouds(
@@ -130,6 +132,9 @@ fn clouds(
                 let extract = ExtractSettings { depth_tolerance: d, depth_disagreements: n, ..Default::default() };
                 (format!("free space {d} (at most {n} views disagreeing)"), extract)
             })
+        }))
+        .chain(runs.extract_depth_at.iter().map(|&t| {
+            (format!("depth at transmittance {t}"), ExtractSettings { depth_transmittance: t, ..Default::default() })
         }))
         .collect();
     for (what, extract) in &variants {

@@ -288,13 +288,16 @@ mod tests {
     /// The keys' format is a promise to every run folder on disk: a change redoes their stages.
     /// These are the keys the code of session 15 (5e230a5) gave the default plan; session 16's
     /// lift had changed the flow's (an empty part is still hashed), which srif run then redid.
-    /// Session 19 made growing Gaussians a default of stage 3: a folder fitted before records no
-    /// growing rounds (read back as 0), and with 0 its keys are still the ones it was made with;
-    /// today's default plan keys its splats, and so its flow, anew.
+    /// Session 19 made growing Gaussians a default of stage 3, session 20 the clouds' depth
+    /// taken at transmittance 0.85: a folder fitted before records neither (read back as 0), and
+    /// with 0 its keys are still the ones it was made with; today's default plan keys its splats,
+    /// and so its flow, anew.
     #[test]
     fn the_keys_of_folders_made_before_stay_what_they_were() {
         let mut before = plan();
-        before.stage_mut::<FitSplats>().expect("splats").fit.grow_rounds = 0;
+        let splats = before.stage_mut::<FitSplats>().expect("splats");
+        splats.fit.grow_rounds = 0;
+        splats.extract.depth_transmittance = 0.0;
         let keys_before = keys(&before, b"source");
         let short: Vec<&str> = keys_before.iter().map(|k| &k[..16]).collect();
         assert_eq!(

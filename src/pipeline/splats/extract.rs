@@ -39,7 +39,16 @@ pub struct ExtractSettings {
     /// surface before it is dropped.
     #[serde(skip_serializing_if = "is_zero")]
     pub depth_disagreements: usize,
+    /// The transmittance at which each pixel's depth is taken (0: the median, ½, as before
+    /// session 20; higher takes the front of the fitted shell of Gaussians, which lies nearer
+    /// the true surface: BENCHMARKS.md "Stage 3, session 20"). Left out of the record when 0,
+    /// and a record without it reads as 0 (what it was made with).
+    #[serde(skip_serializing_if = "is_zero_f32", default)]
+    pub depth_transmittance: f32,
 }
+
+/// The extraction's default [`ExtractSettings::depth_transmittance`].
+pub const DEFAULT_DEPTH_TRANSMITTANCE: f32 = 0.85;
 
 fn is_zero(n: &usize) -> bool {
     *n == 0
@@ -61,6 +70,7 @@ impl Default for ExtractSettings {
             smooth_neighbours: 0,
             depth_tolerance: 0.0,
             depth_disagreements: 0,
+            depth_transmittance: DEFAULT_DEPTH_TRANSMITTANCE,
         }
     }
 }
@@ -103,7 +113,11 @@ pub(crate) fn extract_cloud(
     count: usize,
     settings: &ExtractSettings,
 ) -> ExtractedCloud {
-    let raster = RasterSettings::default();
+    let raster = if settings.depth_transmittance > 0.0 {
+        RasterSettings { depth_at: settings.depth_transmittance, ..Default::default() }
+    } else {
+        RasterSettings::default()
+    };
     let (splats, _) = model.splats(Some(targets.times[frame]));
     // Each view's points, and (for the free-space check) its render's median depth where opaque.
     let per_view: Vec<(Vec<Vec3>, Vec<f32>)> = targets
@@ -268,6 +282,17 @@ fn smallest_eigenvector(m: glam::Mat3) -> Option<Vec3> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_depth_is_taken_at_the_front_by_default_and_a_record_from_before_reads_as_the_median() {
+        assert_eq!(ExtractSettings::default().depth_transmittance, DEFAULT_DEPTH_TRANSMITTANCE);
+        let before: ExtractSettings = serde_json::from_str(r#"{"alpha_threshold": 0.5}"#).expect("a record");
+        assert_eq!(before.depth_transmittance, 0.0, "made with the median depth");
+        assert_eq!(before.outlier_neighbours, 10, "the rest at the defaults");
+        // Off, it is left out of the record (so keys made before stay what they were).
+        let off = ExtractSettings { depth_transmittance: 0.0, ..Default::default() };
+        assert!(serde_json::to_value(&off).expect("json").get("depth_transmittance").is_none());
+    }
 
     #[test]
     fn a_point_in_front_of_what_another_view_sees_floats_and_one_on_or_behind_it_does_not() {

@@ -50,11 +50,15 @@ pub struct RasterSettings {
     pub near: f32,
     /// Added to the 2-D covariance's diagonal (pixels²): the anti-aliasing low-pass of 3DGS.
     pub dilation: f32,
+    /// The transmittance at which a pixel's depth is taken: ½ gives the median depth; the
+    /// cloud extraction may take it nearer the front. The CPU rasteriser's alone (the GPU one
+    /// takes ½; the fit never changes it).
+    pub depth_at: f32,
 }
 
 impl Default for RasterSettings {
     fn default() -> Self {
-        RasterSettings { alpha_min: 1.0 / 255.0, sigma_cutoff: 3.0, near: 0.2, dilation: 0.3 }
+        RasterSettings { alpha_min: 1.0 / 255.0, sigma_cutoff: 3.0, near: 0.2, dilation: 0.3, depth_at: 0.5 }
     }
 }
 
@@ -382,7 +386,7 @@ pub fn render(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -
                         c[0] += weight * p.color.x;
                         c[1] += weight * p.color.y;
                         c[2] += weight * p.color.z;
-                        if t >= 0.5 && next_t < 0.5 {
+                        if t >= settings.depth_at && next_t < settings.depth_at {
                             median = (p.depth, list[k]);
                         }
                         t = next_t;
