@@ -176,7 +176,9 @@ impl Document {
         }
         let Some(ls) = self.restoring.take() else { return };
         // Before the flow keys itself: the run's landmark pairs are part of its key.
-        if let (Some([a, b]), Some(s), Some(t)) = (&ls.landmark_files, &self.source, &self.target) {
+        use crate::pipeline::stages::{recorded_stage, register::FlowAndRefine};
+        let landmark_files = ls.run_stages.as_ref().and_then(recorded_stage::<FlowAndRefine>).and_then(|f| f.landmarks);
+        if let (Some([a, b]), Some(s), Some(t)) = (&landmark_files, &self.source, &self.target) {
             match super::landmarks::read_vts_files(s, t, a, b) {
                 Ok(pairs) => self.state.landmarks = pairs,
                 Err(e) => self.error(format!("the run's landmarks not restored: {e}")),

@@ -264,8 +264,10 @@ pub struct LoadedSession {
     pub run_folder: bool,
     /// What the user should know but that restores fine (shown as information, not errors).
     pub notes: Vec<String>,
-    /// A run folder's landmark files (its flow's), read onto the shapes once they are in.
-    pub landmark_files: Option<[PathBuf; 2]>,
+    /// A run folder's record of every stage's settings (its report's): what `srif run
+    /// --resume` continues with, and the landmark files its flow used, read onto the shapes once
+    /// they are in.
+    pub run_stages: Option<crate::pipeline::stages::StageSettings>,
 }
 
 impl LoadedSession {
@@ -356,13 +358,9 @@ fn read_run_folder(dir: &Path) -> Result<LoadedSession, String> {
     state.splats = settings.splats;
     state.flow = settings.flow;
     state.morph.frames = settings.frames;
-    // The flow's options the app has: its lifted landmarks, and the run's landmark files.
-    let flow = report
-        .settings
-        .get(crate::pipeline::stages::FLOW.id)
-        .and_then(|v| serde_json::from_value::<crate::pipeline::stages::register::FlowAndRefine>(v.clone()).ok());
-    let landmark_files = flow.as_ref().and_then(|f| f.landmarks.clone());
-    if let Some(f) = &flow {
+    // The flow's option the app has (its landmark files come back once the shapes are in).
+    use crate::pipeline::stages::{recorded_stage, register::FlowAndRefine};
+    if let Some(f) = recorded_stage::<FlowAndRefine>(&report.settings) {
         state.lift_landmarks = f.lift_landmarks;
     }
     let done = |stage: &str| crate::pipeline::run_folder::read_stage_record(&dir.join(stage)).is_some();
@@ -434,7 +432,7 @@ fn read_run_folder(dir: &Path) -> Result<LoadedSession, String> {
         problems,
         run_folder: true,
         notes,
-        landmark_files,
+        run_stages: Some(report.settings),
     })
 }
 
@@ -494,7 +492,7 @@ pub fn read_session(dir: &Path) -> Result<LoadedSession, String> {
         problems,
         run_folder: false,
         notes: Vec::new(),
-        landmark_files: None,
+        run_stages: None,
     })
 }
 

@@ -268,7 +268,7 @@ pub fn run(args: MorphArgs) -> Result<()> {
                 };
                 ImportSource::Folders { folders, views }
             };
-            let r = import(&source)?;
+            let mut r = import(&source)?;
             if let Some(v) = &views_result
                 && [v.settings.size, v.settings.size] != r.size
             {
@@ -280,7 +280,6 @@ pub fn run(args: MorphArgs) -> Result<()> {
                     v.settings.size
                 );
             }
-            let mut r = r;
             let reconciled = reconcile_morph(&mut r, &multiview, &cancel)?;
             (r, reconciled)
         }

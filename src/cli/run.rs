@@ -10,7 +10,7 @@ use anyhow::Result;
 use srif_studio::app::document_session::PlannedRun;
 use srif_studio::pipeline::flow::FlowSettings;
 use srif_studio::pipeline::run_folder::runner::{RunEvent, RunPlan, run_pipeline};
-use srif_studio::pipeline::run_folder::{RUN_REPORT, RunReport, RunSettings};
+use srif_studio::pipeline::run_folder::{RUN_REPORT, RunSettings};
 use srif_studio::pipeline::splats::train::{DeviceChoice, SplatSettings};
 use srif_studio::pipeline::stages::register::FlowAndRefine;
 use srif_studio::pipeline::views::ViewsSettings;
@@ -186,22 +186,19 @@ pub(crate) fn resolve(args: &RunArgs) -> Result<RunPlan> {
         Some(dir) => {
             // A run folder or an app session: the same reader the app opens them with.
             let session = srif_studio::app::session::read_session(dir).map_err(anyhow::Error::msg)?;
+            // An app session has no run report: its stages are all built-in ones.
+            recorded = session.run_stages.clone();
             let planned = session.resume_plan().map_err(anyhow::Error::msg)?;
             for p in &planned.problems {
                 eprintln!("{}: {p}", dir.display());
             }
-            // An app session has no run report: its stages are all built-in ones.
-            recorded = RunReport::read(dir).ok().map(|r| r.settings);
             (planned, dir.clone(), false)
         }
     };
     // The flow stage's options the flags give, over the resumed run's own (a run folder records
     // them) or the defaults.
-    let base = recorded
-        .as_ref()
-        .and_then(|r| r.get(srif_studio::pipeline::stages::FLOW.id))
-        .and_then(|v| serde_json::from_value::<FlowAndRefine>(v.clone()).ok())
-        .unwrap_or_default();
+    let base: FlowAndRefine =
+        recorded.as_ref().and_then(srif_studio::pipeline::stages::recorded_stage).unwrap_or_default();
     let landmarks = args.landmarks.as_deref().and_then(|l| Some([l.first()?.clone(), l.get(1)?.clone()]));
     let register = FlowAndRefine {
         landmarks: landmarks.or(base.landmarks),

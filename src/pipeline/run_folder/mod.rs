@@ -13,7 +13,7 @@ use crate::pipeline::stages::register::FlowAndRefine;
 use crate::pipeline::stages::registry::RUN_REGISTRY;
 use crate::pipeline::stages::splats::FitSplats;
 use crate::pipeline::stages::views::RenderViews;
-use crate::pipeline::stages::{FLOW, MORPH, SPLATS, StageSettings, VIEWS};
+use crate::pipeline::stages::{StageSettings, recorded_stage};
 use crate::pipeline::views::ViewsSettings;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
@@ -213,15 +213,13 @@ impl RunReport {
     /// The built-in stages' main settings as the report recorded them (a stage not recorded:
     /// the run's defaults).
     pub fn run_settings(&self) -> RunSettings {
-        fn stage<S: serde::de::DeserializeOwned + Default>(settings: &StageSettings, id: &str) -> S {
-            // `read` has checked each record.
-            settings.get(id).and_then(|v| serde_json::from_value(v.clone()).ok()).unwrap_or_default()
-        }
+        // `read` has checked each record.
+        let s = &self.settings;
         RunSettings {
-            views: stage::<RenderViews>(&self.settings, VIEWS.id).settings,
-            frames: stage::<MorphViews>(&self.settings, MORPH.id).frames,
-            splats: stage::<FitSplats>(&self.settings, SPLATS.id).fit,
-            flow: stage::<FlowAndRefine>(&self.settings, FLOW.id).flow,
+            views: recorded_stage::<RenderViews>(s).unwrap_or_default().settings,
+            frames: recorded_stage::<MorphViews>(s).unwrap_or_default().frames,
+            splats: recorded_stage::<FitSplats>(s).unwrap_or_default().fit,
+            flow: recorded_stage::<FlowAndRefine>(s).unwrap_or_default().flow,
         }
     }
     /// Write `dir/report.json` atomically.

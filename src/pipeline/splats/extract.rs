@@ -119,7 +119,7 @@ pub(crate) fn extract_cloud(
         RasterSettings::default()
     };
     let (splats, _) = model.splats(Some(targets.times[frame]));
-    // Each view's points, and (for the free-space check) its render's median depth where opaque.
+    // Each view's points, and (for the free-space check) its render's depth where opaque.
     let per_view: Vec<(Vec<Vec3>, Vec<f32>)> = targets
         .cameras
         .par_iter()

@@ -157,6 +157,11 @@ fn stage_from_settings<S: FolderStage + Default + DeserializeOwned>(
     }
 }
 
+/// Stage `S` as `settings` record it, when they hold a record of it that reads.
+pub fn recorded_stage<S: FolderStage + Default + DeserializeOwned>(settings: &StageSettings) -> Option<S> {
+    serde_json::from_value(settings.get(S::default().info().id)?.clone()).ok()
+}
+
 /// A stage's settings as it records them.
 fn recorded<T: Serialize>(stage: &T) -> serde_json::Value {
     serde_json::to_value(stage).unwrap_or_default()
