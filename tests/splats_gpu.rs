@@ -318,4 +318,10 @@ fn a_fit_on_the_device_follows_the_cpu_fit_and_auto_keeps_to_the_cpu_on_lavapipe
     assert!(worst < 1e-3, "the device fit went elsewhere: {worst}");
     let moved = cpu.model.means.iter().zip(&start).map(|(a, b)| a.distance(*b)).fold(0.0f32, f32::max);
     assert!(moved > 10.0 * worst, "the fit moved the Gaussians ({moved}) more than the devices differ ({worst})");
+    // The depth-distortion term has no device backward: asked for there, the fit is refused at once.
+    let with_distortion = SplatSettings { depth_distortion: 1.0, ..settings.clone() };
+    let model = init_model(&start, &targets, &with_distortion).expect("init");
+    let refused = fit_on(model, &targets, &with_distortion, &device, &mut |_, _| {}, &never);
+    let message = refused.err().map(|e| e.to_string()).unwrap_or_default();
+    assert!(message.contains("CPU rasteriser only"), "{message}");
 }

@@ -35,6 +35,10 @@ pub struct BenchArgs {
     /// With --with-splats: the fit's seed (one run is not a figure: compare seeds).
     #[arg(long, default_value_t = 0)]
     pub splat_seed: u64,
+    /// With --with-splats: the fit's dynamic iterations (default: `srif splats`' own; the
+    /// figures before session 21 were made at 3000).
+    #[arg(long, value_name = "N")]
+    pub splat_iterations: Option<usize>,
     #[command(flatten)]
     pub splat_behaviour: super::splats::SplatBehaviourArgs,
     /// With --with-splats: extract each fit's clouds again with each of these smoothing
@@ -53,6 +57,15 @@ pub struct BenchArgs {
     /// transmittance first falls below each of these (the median: 0.5).
     #[arg(long, value_delimiter = ',', value_name = "T,T,...")]
     pub extract_depth_at: Vec<f32>,
+    /// With --with-splats: extract each fit's clouds again taking each pixel's depth where its
+    /// Gaussian's density peaks along the pixel's ray (at each --extract-depth-at, or the
+    /// default transmittance).
+    #[arg(long)]
+    pub extract_ray_depth: bool,
+    /// With --with-splats: extract each fit's clouds again after fitting each frame's Gaussians
+    /// this many more steps to that frame's views alone (the extraction's polish).
+    #[arg(long, value_delimiter = ',', value_name = "N,N,...")]
+    pub extract_polish: Vec<usize>,
     /// With --morph-fidelity: only the pairs whose names contain this (ellipsoids, translated,
     /// rotated, wuson).
     #[arg(long, value_name = "NAME")]
@@ -110,11 +123,14 @@ pub fn run(args: BenchArgs) -> Result<()> {
         with_splats,
         perfect_only,
         splat_seed,
+        splat_iterations,
         splat_behaviour,
         extract_smooth,
         extract_depth,
         extract_depth_disagreements,
         extract_depth_at,
+        extract_ray_depth,
+        extract_polish,
         pair,
         json,
         compare,
@@ -130,11 +146,14 @@ pub fn run(args: BenchArgs) -> Result<()> {
         let splats = with_splats.then_some(super::fidelity::SplatRuns {
             perfect_only,
             seed: splat_seed,
+            iterations: splat_iterations,
             behaviour: splat_behaviour,
             extract_smooth,
             extract_depth,
             extract_depth_disagreements,
             extract_depth_at,
+            extract_ray_depth,
+            extract_polish,
         });
         return super::fidelity::run(quick, splats.as_ref(), pair.as_deref(), json.as_deref());
     }

@@ -55,6 +55,8 @@ fn print_frames(label: &str, scores: &[FrameFidelity]) {
 pub struct SplatRuns {
     pub perfect_only: bool,
     pub seed: u64,
+    /// The fit's dynamic iterations (None: `srif splats`' default).
+    pub iterations: Option<usize>,
     pub behaviour: super::splats::SplatBehaviourArgs,
     /// Smoothing neighbourhoods to extract each fit's clouds again with (no refit).
     pub extract_smooth: Vec<usize>,
@@ -64,6 +66,11 @@ pub struct SplatRuns {
     pub extract_depth_disagreements: Vec<usize>,
     /// Transmittances at which to take each pixel's depth, extracting again.
     pub extract_depth_at: Vec<f32>,
+    /// Extract again with each pixel's depth where its Gaussian peaks along the ray, at each of
+    /// `extract_depth_at` (or the default transmittance).
+    pub extract_ray_depth: bool,
+    /// Extract again after polishing each frame's Gaussians this many steps.
+    pub extract_polish: Vec<usize>,
 }
 
 fn clouds(
@@ -97,7 +104,9 @@ fn clouds(
     let settings = runs.behaviour.apply(if quick {
         SplatSettings { iterations: 300, warmup: 100, gaussians: 3000, seed: runs.seed, ..Default::default() }
     } else {
-        SplatSettings { seed: runs.seed, ..Default::default() }
+        // `srif splats` at its defaults (those of a run's splat stage).
+        let defaults = srif_studio::pipeline::stages::splats::FitSplats::default().fit;
+        SplatSettings { seed: runs.seed, iterations: runs.iterations.unwrap_or(defaults.iterations), ..defaults }
     });
     let started = std::time::Instant::now();
     let result = run_splats(
@@ -136,6 +145,10 @@ fn clouds(
         .chain(runs.extract_depth_at.iter().map(|&t| {
             (format!("depth at transmittance {t}"), ExtractSettings { depth_transmittance: t, ..Default::default() })
         }))
+        .chain(runs.extract_ray_depth.then(|| ray_depth_variants(&runs.extract_depth_at)).into_iter().flatten())
+        .chain(runs.extract_polish.iter().map(|&n| {
+            (format!("polished {n} steps a frame"), ExtractSettings { polish_iterations: n, ..Default::default() })
+        }))
         .collect();
     for (what, extract) in &variants {
         let again = srif_studio::pipeline::splats::extract_clouds(
@@ -168,6 +181,18 @@ fn clouds(
         per_frame(&r.morph_consistency_min_per_frame)
     );
     Ok((out, r.psnr_mean, seconds))
+}
+
+/// The ray-depth extractions `--extract-ray-depth` asks for: at each transmittance given, or the
+/// default one.
+fn ray_depth_variants(at: &[f32]) -> Vec<(String, ExtractSettings)> {
+    let at = if at.is_empty() { vec![ExtractSettings::default().depth_transmittance] } else { at.to_vec() };
+    at.into_iter()
+        .map(|t| {
+            let extract = ExtractSettings { depth_transmittance: t, ray_depth: true, ..Default::default() };
+            (format!("ray depth at transmittance {t}"), extract)
+        })
+        .collect()
 }
 
 fn print_clouds(label: &str, c: &[CloudFidelity], psnr: f32, seconds: f32) {

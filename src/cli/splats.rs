@@ -85,6 +85,11 @@ pub struct SplatBehaviourArgs {
     /// makes the Gaussians discs lying on the surface (0: off).
     #[arg(long, value_name = "W")]
     pub flatten: Option<f32>,
+    /// Weight of a depth-distortion term (2DGS's: the contributors of each pixel pulled
+    /// together in depth, so the surface is one thin layer of Gaussians, not a shell; 0: off).
+    /// CPU rasteriser only.
+    #[arg(long, value_name = "W")]
+    pub depth_distortion: Option<f32>,
     /// A curriculum over time: for this share of the fit the later frames open up one by one,
     /// from the first two to all (0: every frame from the start).
     #[arg(long, value_name = "SHARE")]
@@ -126,6 +131,9 @@ impl SplatBehaviourArgs {
         }
         if let Some(w) = self.flatten {
             settings.flatten = w;
+        }
+        if let Some(w) = self.depth_distortion {
+            settings.depth_distortion = w;
         }
         if let Some(c) = self.time_curriculum {
             settings.time_curriculum = c;
@@ -181,7 +189,7 @@ pub fn run(args: SplatsArgs) -> Result<()> {
     let cancel = AtomicBool::new(false);
     // Stage 3 as `srif run` runs it, from the morph folder given and into OUT.
     let stage = FitSplats { fit: settings, extract: ExtractSettings::default(), device: args.device };
-    let device = args.device.resolve(srif_studio::render::GpuContext::headless)?;
+    let device = stage.device_choice().resolve(srif_studio::render::GpuContext::headless)?;
     eprintln!("fitting on {}", device.describe());
     let result = stage
         .fit_on(

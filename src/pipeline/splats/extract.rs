@@ -45,6 +45,23 @@ pub struct ExtractSettings {
     /// and a record without it reads as 0 (what it was made with).
     #[serde(skip_serializing_if = "is_zero_f32", default)]
     pub depth_transmittance: f32,
+    /// Take each pixel's depth where the chosen Gaussian's density peaks along the pixel's ray
+    /// (its intersection with the ray, as 2DGS and RaDe-GS take theirs) rather than at the
+    /// camera depth of its centre: a Gaussian lying tilted on the surface then gives the
+    /// surface's depth across its footprint, not one depth for all of it. Off: left out of the
+    /// record, and a record without it reads as off.
+    #[serde(skip_serializing_if = "is_false", default)]
+    pub ray_depth: bool,
+    /// Before a frame's cloud is taken, fit that frame's Gaussians (as the warp puts them) this
+    /// many more steps to its views alone, each free of the warp (see `splats::polish`): the
+    /// cloud is read where the frame's views put the surface, not where the warp could reach.
+    /// The model, its tracks and renders stay as fitted. 0: off, left out of the record.
+    #[serde(skip_serializing_if = "is_zero", default)]
+    pub polish_iterations: usize,
+}
+
+fn is_false(b: &bool) -> bool {
+    !*b
 }
 
 /// The extraction's default [`ExtractSettings::depth_transmittance`].
@@ -71,6 +88,8 @@ impl Default for ExtractSettings {
             depth_tolerance: 0.0,
             depth_disagreements: 0,
             depth_transmittance: DEFAULT_DEPTH_TRANSMITTANCE,
+            ray_depth: false,
+            polish_iterations: 0,
         }
     }
 }
@@ -119,6 +138,7 @@ pub(crate) fn extract_cloud(
         RasterSettings::default()
     };
     let (splats, _) = model.splats(Some(targets.times[frame]));
+    let splats = super::polish::polish_frame(&splats, targets, frame, settings.polish_iterations);
     // Each view's points, and (for the free-space check) its render's depth where opaque.
     let per_view: Vec<(Vec<Vec3>, Vec<f32>)> = targets
         .cameras
@@ -130,7 +150,11 @@ pub(crate) fn extract_cloud(
             for y in 0..h {
                 for x in 0..w {
                     let i = y * w + x;
-                    let d = out.median_depth[i];
+                    let mut d = out.median_depth[i];
+                    if settings.ray_depth && d > 0.0 {
+                        let chosen = splats.get(out.median_splat[i] as usize);
+                        d = chosen.and_then(|s| peak_depth_on_ray(cam, s, x as f32 + 0.5, y as f32 + 0.5)).unwrap_or(d);
+                    }
                     if out.alpha[i] > settings.alpha_threshold && d > 0.0 {
                         let cx = (x as f32 + 0.5 - cam.cx) / cam.focal * d;
                         let cy = (y as f32 + 0.5 - cam.cy) / cam.focal * d;
@@ -220,6 +244,25 @@ pub(crate) fn extract_cloud(
     ExtractedCloud { points, counts }
 }
 
+/// The camera depth at which `splat`'s density peaks along the ray through pixel (`px`, `py`)
+/// (pixel units, centres at +0.5): the ray's point nearest the Gaussian's centre in the metric
+/// of its covariance. None where that is not defined, or lies more than three of its largest
+/// standard deviations from its centre's depth (a ray grazing a flat Gaussian).
+pub(crate) fn peak_depth_on_ray(cam: &RasterCamera, splat: &super::raster::Splat, px: f32, py: f32) -> Option<f32> {
+    // The ray in camera space is z·r with r.z = 1, so its parameter is the camera depth.
+    let r = Vec3::new((px - cam.cx) / cam.focal, (py - cam.cy) / cam.focal, 1.0);
+    let to_camera = cam.camera_from_world;
+    let centre = to_camera * splat.mean + cam.translation;
+    // Both in the Gaussian's own axes, each axis weighted by its inverse variance.
+    let axes = to_camera * splat.rotation;
+    let (a, b) = (axes.transpose() * r, axes.transpose() * centre);
+    let inverse_variance = Vec3::ONE / (splat.scale * splat.scale).max(Vec3::splat(1e-12));
+    let (num, den) = ((a * b * inverse_variance).element_sum(), (a * a * inverse_variance).element_sum());
+    let depth = num / den;
+    let reach = 3.0 * splat.scale.max_element();
+    (depth.is_finite() && depth > 0.0 && (depth - centre.z).abs() <= reach).then_some(depth)
+}
+
 /// Whether `p` lies more than `tolerance` in front of the surface `cam`'s render shows at the
 /// pixel it projects to (`surface`: that render's depth per pixel, 0 where it shows nothing): a
 /// point there would float in what the view sees as empty space.
@@ -292,6 +335,47 @@ mod tests {
         // Off, it is left out of the record (so keys made before stay what they were).
         let off = ExtractSettings { depth_transmittance: 0.0, ..Default::default() };
         assert!(serde_json::to_value(&off).expect("json").get("depth_transmittance").is_none());
+    }
+
+    #[test]
+    fn a_ray_meets_a_tilted_flat_gaussian_on_its_plane_and_a_round_one_at_its_centre() {
+        // A camera at the origin looking down +z (world = camera), 64x64 pixels.
+        let cam = RasterCamera {
+            width: 64,
+            height: 64,
+            focal: 64.0,
+            cx: 32.0,
+            cy: 32.0,
+            camera_from_world: glam::Mat3::IDENTITY,
+            translation: Vec3::ZERO,
+        };
+        // A flat disc at depth 3, its normal tilted 45° about y: the plane z = 3 + x.
+        let normal = Vec3::new(-1.0, 0.0, 1.0).normalize();
+        let along = Vec3::new(1.0, 0.0, 1.0).normalize();
+        let disc = super::super::raster::Splat {
+            mean: Vec3::new(0.0, 0.0, 3.0),
+            scale: Vec3::new(0.2, 0.2, 1e-4),
+            rotation: glam::Mat3::from_cols(along, Vec3::Y, normal),
+            opacity: 1.0,
+            color: Vec3::ONE,
+        };
+        for px in [28.5f32, 32.5, 36.5] {
+            let d = peak_depth_on_ray(&cam, &disc, px, 32.5).expect("the ray meets the disc");
+            // The ray (u z, v z, z) with u = (px - 32) / 64 meets z = 3 + x at z = 3 / (1 - u).
+            let u = (px - 32.0) / 64.0;
+            assert!((d - 3.0 / (1.0 - u)).abs() < 1e-3, "pixel {px}: {d} against {}", 3.0 / (1.0 - u));
+        }
+        // Its centre's depth would be 3 everywhere: off by about 0.2 at the footprint's side.
+        assert!((peak_depth_on_ray(&cam, &disc, 36.5, 32.5).unwrap_or(3.0) - 3.0).abs() > 0.15);
+        // A round Gaussian peaks where the ray passes nearest its centre: about its depth.
+        let ball = super::super::raster::Splat { scale: Vec3::splat(0.05), rotation: glam::Mat3::IDENTITY, ..disc };
+        let d = peak_depth_on_ray(&cam, &ball, 33.5, 32.5).expect("near the centre");
+        // (the point of the ray nearest (0, 0, 3): 3 / (1 + u² + v²), 2.998 here)
+        assert!((d - 3.0).abs() < 5e-3, "{d}");
+        // A disc seen edge on: the ray runs along the plane; refused rather than made up.
+        let edge_on =
+            super::super::raster::Splat { rotation: glam::Mat3::from_cols(Vec3::Z, Vec3::Y, Vec3::X), ..disc };
+        assert!(peak_depth_on_ray(&cam, &edge_on, 40.5, 32.5).is_none());
     }
 
     #[test]

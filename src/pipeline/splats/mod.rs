@@ -15,6 +15,7 @@ pub mod grow;
 pub mod io;
 pub mod loss;
 pub mod model;
+pub(crate) mod polish;
 pub mod raster;
 #[cfg(test)]
 mod tests;

@@ -123,6 +123,12 @@ pub struct RenderOutput {
     pub median_depth: Vec<f32>,
     /// Index (into the rendered splats) of that Gaussian; `u32::MAX` where there is none.
     pub median_splat: Vec<u32>,
+    /// Per pixel, the depth distortion of its contributors: Σᵢ Σⱼ wᵢ wⱼ |zᵢ - zⱼ| over their
+    /// compositing weights w and camera depths z (2DGS's distortion loss, here on the depths of
+    /// the Gaussians' centres): zero where one Gaussian, or one depth, makes the pixel.
+    pub distortion: Vec<f32>,
+    /// Per pixel, Σ w z (what the distortion's backward pass needs besides the final alpha).
+    depth_sum: Vec<f32>,
     final_t: Vec<f32>,
     /// Per pixel: how many entries of its tile's list it went through.
     last: Vec<u32>,
@@ -351,9 +357,9 @@ pub fn render(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -
     let (projected, tile_lists) = bin(cam, splats, settings);
     let tiles_x = cam.width.div_ceil(TILE);
     let (w, h) = (cam.width as usize, cam.height as usize);
-    /// One pixel: its index, colour, final transmittance, (median depth, median Gaussian) and
-    /// how many of its tile's entries it walked.
-    type PixelOut = (usize, [f32; 3], f32, (f32, u32), u32);
+    /// One pixel: its index, colour, final transmittance, (median depth, median Gaussian),
+    /// how many of its tile's entries it walked, and (Σ w z, the depth distortion).
+    type PixelOut = (usize, [f32; 3], f32, (f32, u32), u32, (f32, f32));
     struct TileOut {
         pixels: Vec<PixelOut>,
     }
@@ -371,6 +377,9 @@ pub fn render(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -
                     let mut c = [0.0f32; 3];
                     let mut median = (0.0f32, u32::MAX);
                     let mut last = 0u32;
+                    // Σ w and Σ w z of the contributors so far, and the distortion: each new
+                    // contributor i (depths ascend) adds 2 wᵢ Σⱼ₍ⱼ₍ᵢ₎ wⱼ (zᵢ - zⱼ).
+                    let (mut weight_sum, mut depth_sum, mut distortion) = (0.0f32, 0.0f32, 0.0f32);
                     for (k, p) in packed.iter().enumerate() {
                         let Some(p) = p else { continue };
                         let (power, _, _) = packed_power(p, px, py);
@@ -389,10 +398,13 @@ pub fn render(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -
                         if t >= settings.depth_at && next_t < settings.depth_at {
                             median = (p.depth, list[k]);
                         }
+                        distortion += 2.0 * weight * (p.depth * weight_sum - depth_sum);
+                        weight_sum += weight;
+                        depth_sum += weight * p.depth;
                         t = next_t;
                         last = k as u32 + 1;
                     }
-                    pixels.push((y as usize * w + x as usize, c, t, median, last));
+                    pixels.push((y as usize * w + x as usize, c, t, median, last, (depth_sum, distortion)));
                 }
             }
             TileOut { pixels }
@@ -405,14 +417,18 @@ pub fn render(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -
         alpha: vec![0.0; w * h],
         median_depth: vec![0.0; w * h],
         median_splat: vec![u32::MAX; w * h],
+        distortion: vec![0.0; w * h],
+        depth_sum: vec![0.0; w * h],
         final_t: vec![1.0; w * h],
         last: vec![0; w * h],
         tile_lists,
         projected,
     };
     for tile in per_tile {
-        for (i, c, t, m, last) in tile.pixels {
+        for (i, c, t, m, last, (depth_sum, distortion)) in tile.pixels {
             out.color[i] = c;
+            out.depth_sum[i] = depth_sum;
+            out.distortion[i] = distortion;
             out.alpha[i] = 1.0 - t;
             out.final_t[i] = t;
             (out.median_depth[i], out.median_splat[i]) = m;
@@ -422,13 +438,14 @@ pub fn render(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -
     out
 }
 
-/// Gradients in image space of one Gaussian: centre, conic, opacity, colour.
+/// Gradients in image space of one Gaussian: centre, conic, opacity, colour, camera depth.
 #[derive(Clone, Copy, Default)]
 struct Grad2d {
     center: [f32; 2],
     conic: [f32; 3],
     opacity: f32,
     color: Vec3,
+    depth: f32,
 }
 
 /// Back-propagate dLoss/d(colour) and dLoss/d(alpha) per pixel to every Gaussian.
@@ -439,6 +456,22 @@ pub fn backward(
     out: &RenderOutput,
     d_color: &[[f32; 3]],
     d_alpha: &[f32],
+) -> Vec<SplatGrad> {
+    backward_with_distortion(cam, splats, settings, out, d_color, d_alpha, 0.0)
+}
+
+/// [`backward`] of a loss that also holds `distortion` × Σ over pixels of
+/// [`RenderOutput::distortion`]: the term pulls each pixel's contributors together in depth (its
+/// gradient moves their centres along the ray and their weights towards the dominant one), so
+/// a surface is made by one thin layer of Gaussians rather than a shell.
+pub fn backward_with_distortion(
+    cam: &RasterCamera,
+    splats: &[Splat],
+    settings: &RasterSettings,
+    out: &RenderOutput,
+    d_color: &[[f32; 3]],
+    d_alpha: &[f32],
+    distortion: f32,
 ) -> Vec<SplatGrad> {
     let tiles_x = cam.width.div_ceil(TILE);
     let w = cam.width as usize;
@@ -464,6 +497,11 @@ pub fn backward(
                     let mut t = t_final;
                     // Σ over contributors behind the current one of colour × weight.
                     let mut behind = Vec3::ZERO;
+                    // The distortion's sums over the contributors behind: Σ w, Σ w z, and
+                    // Σ (dL/dw) w (what a weight's change does to those behind it, as `behind`
+                    // does for colour). Those in front follow from the forward's totals.
+                    let (front_weight_total, front_depth_total) = (1.0 - t_final, out.depth_sum[pix]);
+                    let (mut w_behind, mut wz_behind, mut gw_behind) = (0.0f32, 0.0f32, 0.0f32);
                     for k in (0..out.last[pix] as usize).rev() {
                         let Some(p) = &packed[k] else { continue };
                         let (power, dx, dy) = packed_power(p, px, py);
@@ -475,10 +513,22 @@ pub fn backward(
                         let alpha = raw.min(ALPHA_MAX);
                         t /= 1.0 - alpha;
                         let weight = alpha * t;
-                        let entry = &mut grads[k];
-                        entry.color += dc * weight;
-                        let d_alpha_k = dc.dot(p.color * t - behind / (1.0 - alpha)) + da * t_final / (1.0 - alpha);
+                        grads[k].color += dc * weight;
+                        let mut d_alpha_k = dc.dot(p.color * t - behind / (1.0 - alpha)) + da * t_final / (1.0 - alpha);
                         behind += p.color * weight;
+                        if distortion != 0.0 {
+                            let z = p.depth;
+                            let w_front = front_weight_total - w_behind - weight;
+                            let wz_front = front_depth_total - wz_behind - weight * z;
+                            // dL/dwₖ = 2 Σⱼ wⱼ |zₖ - zⱼ|, split into the ones in front and behind.
+                            let d_weight = 2.0 * (z * w_front - wz_front + wz_behind - z * w_behind);
+                            d_alpha_k += distortion * (d_weight * t - gw_behind / (1.0 - alpha));
+                            grads[k].depth += distortion * 2.0 * weight * (w_front - w_behind);
+                            w_behind += weight;
+                            wz_behind += weight * z;
+                            gw_behind += d_weight * weight;
+                        }
+                        let entry = &mut grads[k];
                         if raw >= ALPHA_MAX {
                             continue;
                         }
@@ -507,6 +557,7 @@ pub fn backward(
             }
             s.opacity += g.opacity;
             s.color += g.color;
+            s.depth += g.depth;
         }
     }
     splats
@@ -594,6 +645,8 @@ fn backward_projection(cam: &RasterCamera, s: &Splat, settings: &RasterSettings,
             d_cam.z += d_j * 2.0 * f * tc / (t.z * t.z * t.z);
         }
     }
+    // The depth the distortion term reads is the centre's camera z.
+    d_cam.z += g.depth;
     // Centre: u = f x/z + cx.
     d_cam.x += g.center[0] * f / t.z;
     d_cam.y += g.center[1] * f / t.z;

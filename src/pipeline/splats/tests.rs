@@ -9,7 +9,7 @@ use crate::pipeline::splats::io::{
 use crate::pipeline::splats::loss::{LossWeights, Planes, image_loss, ssim_channel};
 use crate::pipeline::splats::model::{DeformNet, SplatModel};
 use crate::pipeline::splats::raster::{
-    RasterCamera, RasterSettings, Splat, backward, normalize_quat, quat_to_mat, render,
+    RasterCamera, RasterSettings, Splat, backward, backward_with_distortion, normalize_quat, quat_to_mat, render,
 };
 use crate::pipeline::splats::train::{FitTargets, loss_and_grad};
 use crate::pipeline::views::ViewCamera;
@@ -139,6 +139,49 @@ fn rasteriser_gradients_match_finite_differences() {
         }
     }
     assert!(checked >= 36);
+}
+
+/// The depth distortion's gradient (alone: no colour or alpha loss) against finite differences
+/// of the forward's per-pixel distortion, summed; and it is zero for a single Gaussian.
+#[test]
+fn depth_distortion_gradients_match_finite_differences() {
+    let cam = camera(40, 32);
+    let splats = scene();
+    let eval = |s: &[Splat]| -> f64 { render(&cam, s, &smooth()).distortion.iter().map(|&d| d as f64).sum() };
+    let out = render(&cam, &splats, &smooth());
+    let n = out.color.len();
+    let total = eval(&splats);
+    assert!(total > 1e-3, "three overlapping Gaussians at different depths: distortion {total}");
+    let alone = render(&cam, &splats[..1], &smooth());
+    assert!(alone.distortion.iter().all(|&d| d.abs() < 1e-6), "one Gaussian has no distortion");
+    let grads = backward_with_distortion(&cam, &splats, &smooth(), &out, &vec![[0.0; 3]; n], &vec![0.0; n], 1.0);
+    let eps = 1e-3f32;
+    let fd = |f: &dyn Fn(&mut Vec<Splat>, f32)| -> f64 {
+        let mut a = splats.clone();
+        let mut b = splats.clone();
+        f(&mut a, eps);
+        f(&mut b, -eps);
+        (eval(&a) - eval(&b)) / (2.0 * eps as f64)
+    };
+    let mean_scale = grads.iter().map(|g| g.mean.abs().max_element()).fold(0.0, f32::max) as f64;
+    let scale_scale = grads.iter().map(|g| g.scale.abs().max_element()).fold(0.0, f32::max) as f64;
+    assert!(mean_scale > 1e-2, "the term moves the centres");
+    for i in 0..splats.len() {
+        for axis in 0..3 {
+            let numeric = fd(&|s, e| s[i].mean[axis] += e);
+            assert_close(&format!("mean[{i}][{axis}]"), grads[i].mean[axis], numeric, mean_scale);
+            let numeric = fd(&|s, e| s[i].scale[axis] += e);
+            assert_close(&format!("scale[{i}][{axis}]"), grads[i].scale[axis], numeric, scale_scale);
+            assert_eq!(grads[i].color[axis], 0.0, "colour does not enter the distortion");
+        }
+        let numeric = fd(&|s, e| s[i].opacity += e);
+        assert_close(&format!("opacity[{i}]"), grads[i].opacity, numeric, 1.0);
+    }
+    // Weight zero is the plain backward pass.
+    let loss = LinearLoss::new(n);
+    let plain = backward(&cam, &splats, &smooth(), &out, &loss.wc, &loss.wa);
+    let zero = backward_with_distortion(&cam, &splats, &smooth(), &out, &loss.wc, &loss.wa, 0.0);
+    assert_eq!(plain, zero);
 }
 
 #[test]
@@ -741,10 +784,9 @@ fn the_warp_of_points_is_the_motion_the_models_own_gaussians_follow() {
     assert!(gap < 10.0 * offset.length(), "{} vs {}: {gap}", tracks[0][0], splats[5].mean);
 }
 
-#[test]
-fn the_flattening_term_thins_each_gaussian_s_smallest_axis_and_zero_changes_nothing() {
-    use crate::pipeline::splats::train::SplatSettings;
-    // A thin slab of round Gaussians seen by four cameras: the fit starts from round Gaussians.
+/// A thin slab of round Gaussians seen by four cameras at 32², the fit's start (every other
+/// Gaussian's centre) and the slab's own Gaussians.
+fn slab_targets() -> (FitTargets, Vec<Vec3>, Vec<Splat>) {
     let mut rng = SeededRng::new(5);
     let n = 200;
     let mut truth = small_model();
@@ -769,8 +811,15 @@ fn the_flattening_term_thins_each_gaussian_s_smallest_axis_and_zero_changes_noth
         masks.push(vec![mask.clone(), mask]);
     }
     let targets = FitTargets { cameras: cams, images, masks, times: vec![0.0, 1.0] };
-    let start: Vec<Vec3> = truth.means.iter().step_by(2).copied().collect();
-    let base = tiny_fit(200, start.len(), size);
+    (targets, truth.means.iter().step_by(2).copied().collect(), splats)
+}
+
+#[test]
+fn the_flattening_term_thins_each_gaussian_s_smallest_axis_and_zero_changes_nothing() {
+    use crate::pipeline::splats::train::SplatSettings;
+    // The fit starts from round Gaussians.
+    let (targets, start, _) = slab_targets();
+    let base = tiny_fit(200, start.len(), 32);
     let run = |settings: &SplatSettings| fit_from(&start, &targets, settings);
     let smallest = |m: &SplatModel| {
         m.log_scales.iter().map(|l| l.x.min(l.y).min(l.z).exp()).sum::<f32>() / m.log_scales.len() as f32
@@ -789,4 +838,74 @@ fn the_flattening_term_thins_each_gaussian_s_smallest_axis_and_zero_changes_noth
     assert!(largest(&flat.model) > 0.6 * largest(&plain.model));
     let bad = SplatSettings { flatten: f32::NAN, ..base };
     assert!(bad.validate().is_err());
+}
+
+#[test]
+fn the_depth_distortion_term_gathers_each_ray_s_gaussians_and_zero_changes_nothing() {
+    use crate::pipeline::splats::train::SplatSettings;
+    let (targets, start, _) = slab_targets();
+    let base = tiny_fit(200, start.len(), 32);
+    let run = |settings: &SplatSettings| fit_from(&start, &targets, settings);
+    // The rendered distortion per covered pixel, over the four views.
+    let spread = |m: &SplatModel| {
+        let (splats, _) = m.splats(None);
+        let (mut sum, mut covered) = (0.0f32, 0usize);
+        for cam in &targets.cameras {
+            let out = render(cam, &splats, &RasterSettings::default());
+            sum += out.distortion.iter().sum::<f32>();
+            covered += out.alpha.iter().filter(|&&a| a > 0.5).count();
+        }
+        sum / covered.max(1) as f32
+    };
+    let plain = run(&base);
+    let again = run(&SplatSettings { depth_distortion: 0.0, ..base.clone() });
+    assert_eq!(plain.model.means, again.model.means, "weight 0 is the fit without the term");
+    let gathered = run(&SplatSettings { depth_distortion: 10.0, ..base.clone() });
+    let (d0, d1) = (spread(&plain.model), spread(&gathered.model));
+    let psnr = |f: &crate::pipeline::splats::train::SplatFit| {
+        f.psnr.iter().flatten().sum::<f32>() / f.psnr.iter().flatten().count() as f32
+    };
+    eprintln!(
+        "distortion per covered pixel: plain {d0:.5}, with the term {d1:.5}; PSNR {:.2} / {:.2} dB",
+        psnr(&plain),
+        psnr(&gathered)
+    );
+    assert!(d1 < 0.8 * d0, "with the term {d1} vs plain {d0}");
+    // It thins the layer, not the picture.
+    assert!(psnr(&gathered) > psnr(&plain) - 3.0);
+    let bad = SplatSettings { depth_distortion: -1.0, ..base };
+    assert!(bad.validate().is_err());
+}
+
+#[test]
+fn the_polish_brings_a_frame_s_displaced_gaussians_back_to_what_its_views_show() {
+    use crate::pipeline::splats::polish::polish_frame;
+    let (targets, _, truth) = slab_targets();
+    // The slab's own Gaussians moved 0.02 off it (about a pixel), as a warp that missed
+    // would leave them.
+    let shift = Vec3::new(0.0, 0.0, 0.02);
+    let displaced: Vec<Splat> = truth.iter().map(|s| Splat { mean: s.mean + shift, ..*s }).collect();
+    let loss_of = |splats: &[Splat]| -> f32 {
+        (0..targets.cameras.len())
+            .map(|v| {
+                let out = render(&targets.cameras[v], splats, &RasterSettings::default());
+                image_loss(&out.color, &out.alpha, &targets.images[v][0], &targets.masks[v][0], &LossWeights::default())
+                    .total
+            })
+            .sum()
+    };
+    let off = |splats: &[Splat]| -> f32 {
+        splats.iter().zip(&truth).map(|(a, b)| a.mean.distance(b.mean)).sum::<f32>() / truth.len() as f32
+    };
+    let polished = polish_frame(&displaced, &targets, 0, 200);
+    let (before, after) = (loss_of(&displaced), loss_of(&polished));
+    eprintln!(
+        "loss {before:.4} -> {after:.4}; mean distance to the slab's Gaussians {:.4} -> {:.4}",
+        off(&displaced),
+        off(&polished)
+    );
+    assert!(after < 0.6 * before, "loss {before} -> {after}");
+    assert!(off(&polished) < 0.7 * off(&displaced), "{} -> {}", off(&displaced), off(&polished));
+    // None: the same Gaussians back.
+    assert_eq!(polish_frame(&displaced, &targets, 0, 0), displaced);
 }

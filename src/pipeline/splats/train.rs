@@ -4,7 +4,7 @@
 use super::error::SplatError;
 use super::loss::{ImageLoss, LossWeights, Planes, image_loss, psnr};
 use super::model::{DeformNet, ModelGrad, SH_C0, SplatModel};
-use super::raster::{RasterCamera, RasterSettings, SplatGrad, backward, render};
+use super::raster::{RasterCamera, RasterSettings, SplatGrad, backward_with_distortion, render};
 use crate::geometry::sampling::farthest_point_sampling;
 use crate::pipeline::flow::net::SeededRng;
 use crate::pipeline::morph::{MorphResult, at_size};
@@ -73,6 +73,12 @@ pub struct SplatSettings {
     /// each Gaussian becomes a disc on the surface and its depth is the surface's). 0: off.
     #[serde(default)]
     pub flatten: f32,
+    /// Weight of the depth-distortion term (2DGS's): per pixel, Σᵢ Σⱼ wᵢ wⱼ |zᵢ - zⱼ| over the
+    /// contributors' compositing weights and camera depths, averaged over the pixels. It pulls
+    /// the Gaussians a ray meets into one thin layer, so each view's depth is the surface's and
+    /// not somewhere inside a shell. CPU rasteriser only. 0: off, left out of the record.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub depth_distortion: f32,
     /// Mean screen-space gradient (of the loss in NDC units, per time seen) above which a
     /// Gaussian is densified (3DGS: 0.0002 on its mean-normalised loss).
     pub densify_grad: f32,
@@ -176,6 +182,7 @@ impl Default for SplatSettings {
             densify_grad: 2e-4,
             densify_max_ratio: 1.5,
             flatten: 0.0,
+            depth_distortion: 0.0,
             time_curriculum: 0.0,
             time_frequencies: 6,
             time_scale: 1.0,
@@ -268,6 +275,16 @@ impl crate::pipeline::settings::Describe for SplatSettings {
                 SettingInfo::real("flattening", "Weight that flattens the Gaussians onto the surface", 0.0, 100.0)
                     .advanced(),
                 flatten as f32
+            ),
+            setting!(
+                SettingInfo::real(
+                    "depth distortion",
+                    "Weight that gathers the Gaussians along each ray into one thin layer (0: off)",
+                    0.0,
+                    1e4
+                )
+                .advanced(),
+                depth_distortion as f32
             ),
             setting!(
                 SettingInfo::count(
@@ -391,16 +408,16 @@ impl FitTargets {
 }
 
 /// Adam state for one parameter buffer.
-struct Adam {
+pub(crate) struct Adam {
     m: Vec<f32>,
     v: Vec<f32>,
 }
 
 impl Adam {
-    fn new(n: usize) -> Adam {
+    pub(crate) fn new(n: usize) -> Adam {
         Adam { m: vec![0.0; n], v: vec![0.0; n] }
     }
-    fn step(&mut self, params: &mut [f32], grads: &[f32], lr: f32, step: usize) {
+    pub(crate) fn step(&mut self, params: &mut [f32], grads: &[f32], lr: f32, step: usize) {
         let (b1, b2, eps) = (0.9f32, 0.999f32, 1e-15f32);
         let c1 = 1.0 - b1.powi(step as i32);
         let c2 = 1.0 - b2.powi(step as i32);
@@ -853,7 +870,7 @@ pub(crate) fn loss_and_grad(
     let out = render(cam, &splats, raster);
     let loss = image_loss(&out.color, &out.alpha, &targets.images[v][f], &targets.masks[v][f], weights);
     let p = psnr(&out.color, &targets.images[v][f]);
-    let grads = backward(cam, &splats, raster, &out, &loss.d_color, &loss.d_alpha);
+    let grads = super::raster::backward(cam, &splats, raster, &out, &loss.d_color, &loss.d_alpha);
     let g = model.backward(&cache, &grads, if dynamic { arap } else { 0.0 });
     (loss, p, g)
 }
@@ -940,6 +957,7 @@ fn loss_step(
     dynamic: bool,
     weights: &LossWeights,
     arap: f32,
+    distortion: f32,
     raster: &RasterSettings,
     device: &FitDevice,
 ) -> Result<Step, SplatError> {
@@ -950,7 +968,9 @@ fn loss_step(
             let out = render(cam, &splats, raster);
             let loss = image_loss(&out.color, &out.alpha, &targets.images[v][f], &targets.masks[v][f], weights);
             let p = psnr(&out.color, &targets.images[v][f]);
-            let grads = backward(cam, &splats, raster, &out, &loss.d_color, &loss.d_alpha);
+            // The distortion as a mean over the pixels, as the image loss is.
+            let per_pixel = distortion / out.color.len().max(1) as f32;
+            let grads = backward_with_distortion(cam, &splats, raster, &out, &loss.d_color, &loss.d_alpha, per_pixel);
             let visible = (0..splats.len()).map(|i| out.is_visible(i)).collect();
             (loss, p, grads, visible)
         }
@@ -1036,6 +1056,12 @@ pub fn fit_on(
     cancel: &AtomicBool,
 ) -> Result<SplatFit, SplatError> {
     settings.validate()?;
+    if settings.depth_distortion > 0.0 && matches!(device, FitDevice::Gpu(_)) {
+        return Err(SplatError::Invalid(
+            "the depth-distortion term runs on the CPU rasteriser only: fit on the CPU (--device cpu) or set it to 0"
+                .into(),
+        ));
+    }
     let raster = RasterSettings::default();
     let mut opt = Optimiser::new(&model);
     let mut rng = SeededRng::new(settings.seed ^ 0x5EED);
@@ -1077,8 +1103,18 @@ pub fn fit_on(
         let open = frames_open(frames, progress_in_phase, settings.time_curriculum);
         let f = if dynamic { draw_frame(&mut rng, open, settings.end_frame_weight) } else { 0 };
         let arap = settings.arap * 0.1f32.powf(progress_in_phase);
-        let (loss, p, mut g, splat_grads, visible) =
-            loss_step(&model, targets, v, f, dynamic, &settings.loss, arap, &raster, device)?;
+        let (loss, p, mut g, splat_grads, visible) = loss_step(
+            &model,
+            targets,
+            v,
+            f,
+            dynamic,
+            &settings.loss,
+            arap,
+            settings.depth_distortion,
+            &raster,
+            device,
+        )?;
         if !loss.total.is_finite() {
             return Err(SplatError::Diverged(it));
         }

@@ -53,8 +53,18 @@ impl FitSplats {
         on_progress: &mut dyn FnMut(&SplatProgress, Option<&SplatModel>),
         cancel: &AtomicBool,
     ) -> Result<SplatsResult, String> {
-        let device = self.device.resolve(gpu).map_err(text)?;
+        let device = self.device_choice().resolve(gpu).map_err(text)?;
         self.fit_on(&device, morph, source, faces, out, on_progress, cancel)
+    }
+
+    /// Where this fit rasterises: the stage's choice, except that `auto` keeps to the CPU when a
+    /// term only the CPU rasteriser has is on (the depth distortion; an explicit `gpu` is then
+    /// refused by the fit, saying so).
+    pub fn device_choice(&self) -> DeviceChoice {
+        match self.device {
+            DeviceChoice::Auto if self.fit.depth_distortion > 0.0 => DeviceChoice::Cpu,
+            choice => choice,
+        }
     }
 
     /// [`FitSplats::fit`] on a device already resolved from this stage's choice (`srif splats`
@@ -138,5 +148,23 @@ impl FolderStage for FitSplats {
             "guidance_clouds": r.clouds.len().saturating_sub(2),
             "seconds": r.report.seconds,
         }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn auto_keeps_to_the_cpu_when_a_cpu_only_term_is_on() {
+        let with = |device, depth_distortion| FitSplats {
+            fit: SplatSettings { depth_distortion, ..Default::default() },
+            device,
+            ..Default::default()
+        };
+        assert_eq!(with(DeviceChoice::Auto, 0.0).device_choice(), DeviceChoice::Auto);
+        assert_eq!(with(DeviceChoice::Auto, 10.0).device_choice(), DeviceChoice::Cpu);
+        // Asked for by name, the GPU stays the choice (and the fit refuses it, saying why).
+        assert_eq!(with(DeviceChoice::Gpu, 10.0).device_choice(), DeviceChoice::Gpu);
     }
 }
