@@ -151,6 +151,7 @@ fn clouds(
         }))
         .collect();
     for (what, extract) in &variants {
+        let extract_started = std::time::Instant::now();
         let again = srif_studio::pipeline::splats::extract_clouds(
             &result.model,
             morph,
@@ -167,10 +168,11 @@ fn clouds(
             scored.iter().map(|c| format!("{:.4}", f(c))).collect::<Vec<_>>().join(" ")
         };
         println!(
-            "    re-extracted, {what}: cloud->surface {}; surface->cloud {}; inside the masks and free space {}",
+            "    re-extracted, {what}: cloud->surface {}; surface->cloud {}; inside the masks and free space {}; {:.1} s",
             line(&|c| c.to_surface),
             line(&|c| c.from_surface),
-            again.iter().map(|c| c.counts.inside_masks.to_string()).collect::<Vec<_>>().join(" ")
+            again.iter().map(|c| c.counts.inside_masks.to_string()).collect::<Vec<_>>().join(" "),
+            extract_started.elapsed().as_secs_f32()
         );
     }
     let r = &result.report;

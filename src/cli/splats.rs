@@ -57,6 +57,12 @@ pub struct SplatsArgs {
     pub no_weld: bool,
     #[command(flatten)]
     pub behaviour: SplatBehaviourArgs,
+    /// Before each frame's cloud is taken, fit that frame's Gaussians this many more steps to
+    /// its views alone, free of the warp (the clouds lie nearer the true surfaces: about 1000
+    /// brings every frame of the known answers under 0.012, at about 37 s a frame on 2 cores;
+    /// 0: off, the default).
+    #[arg(long, value_name = "N", default_value_t = ExtractSettings::default().polish_iterations)]
+    pub polish: usize,
     /// Where the fit rasterises: cpu (the reference), gpu (wgpu compute shaders on any
     /// adapter) or auto (the GPU when the adapter is not a software one).
     #[arg(long, value_enum, default_value_t = srif_studio::pipeline::splats::train::DeviceChoice::default())]
@@ -188,7 +194,8 @@ pub fn run(args: SplatsArgs) -> Result<()> {
     );
     let cancel = AtomicBool::new(false);
     // Stage 3 as `srif run` runs it, from the morph folder given and into OUT.
-    let stage = FitSplats { fit: settings, extract: ExtractSettings::default(), device: args.device };
+    let extract = ExtractSettings { polish_iterations: args.polish, ..Default::default() };
+    let stage = FitSplats { fit: settings, extract, device: args.device };
     let device = stage.device_choice().resolve(srif_studio::render::GpuContext::headless)?;
     eprintln!("fitting on {}", device.describe());
     let result = stage

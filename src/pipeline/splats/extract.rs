@@ -335,6 +335,13 @@ mod tests {
         // Off, it is left out of the record (so keys made before stay what they were).
         let off = ExtractSettings { depth_transmittance: 0.0, ..Default::default() };
         assert!(serde_json::to_value(&off).expect("json").get("depth_transmittance").is_none());
+        // So are the ray depth and the polish when off (their defaults), and they read back off.
+        let record = serde_json::to_value(ExtractSettings::default()).expect("json");
+        assert!(record.get("ray_depth").is_none() && record.get("polish_iterations").is_none(), "{record}");
+        assert!(!before.ray_depth && before.polish_iterations == 0);
+        let on = ExtractSettings { polish_iterations: 300, ..Default::default() };
+        let back: ExtractSettings = serde_json::from_value(serde_json::to_value(&on).expect("json")).expect("read");
+        assert_eq!(back, on);
     }
 
     #[test]

@@ -12,9 +12,10 @@ use super::raster::{RasterSettings, Splat, backward, render};
 use super::train::{Adam, FitTargets};
 use glam::Vec3;
 
-/// Learning rates of the polish: the centres' is the dynamic fit's start (4e-4) halved, and it
-/// decays to a tenth over the polish, so the Gaussians settle rather than wander.
-const LR_MEANS: f32 = 2e-4;
+/// Learning rates of the polish: the centres' is the dynamic fit's start (4e-4; half of it was
+/// measured worse at the same steps), decaying to a tenth over the polish so the Gaussians
+/// settle rather than wander; the others are the fit's.
+const LR_MEANS: f32 = 4e-4;
 const LR_LOG_SCALES: f32 = 5e-3;
 const LR_OPACITY_LOGITS: f32 = 0.05;
 const LR_COLOURS: f32 = 5e-3;
