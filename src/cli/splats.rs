@@ -58,9 +58,9 @@ pub struct SplatsArgs {
     #[command(flatten)]
     pub behaviour: SplatBehaviourArgs,
     /// Before each frame's cloud is taken, fit that frame's Gaussians this many more steps to
-    /// its views alone, free of the warp (the clouds lie nearer the true surfaces: about 1000
-    /// brings every frame of the known answers under 0.012, at about 37 s a frame on 2 cores;
-    /// 0: off, the default).
+    /// its views alone, free of the warp (the clouds lie nearer the true surfaces: 300-1000
+    /// bring the known answers' frames under 0.012, at 10-37 s a frame on 2 cores; 0: off, the
+    /// default).
     #[arg(long, value_name = "N", default_value_t = ExtractSettings::default().polish_iterations)]
     pub polish: usize,
     /// Where the fit rasterises: cpu (the reference), gpu (wgpu compute shaders on any

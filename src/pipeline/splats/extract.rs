@@ -124,13 +124,15 @@ fn inside(mask: &[f32], w: usize, h: usize, x: isize, y: isize, r: isize) -> boo
 }
 
 /// The surface cloud of frame `frame` (the model evaluated at that frame's time), resampled to
-/// `count` points.
+/// `count` points. `polish` carries the polish from one frame to the next (None before the
+/// first): what this frame's polish changed is left there for the next one to start from.
 pub(crate) fn extract_cloud(
     model: &SplatModel,
     targets: &FitTargets,
     frame: usize,
     count: usize,
     settings: &ExtractSettings,
+    polish: &mut Option<super::polish::PolishOffsets>,
 ) -> ExtractedCloud {
     let raster = if settings.depth_transmittance > 0.0 {
         RasterSettings { depth_at: settings.depth_transmittance, ..Default::default() }
@@ -138,7 +140,9 @@ pub(crate) fn extract_cloud(
         RasterSettings::default()
     };
     let (splats, _) = model.splats(Some(targets.times[frame]));
-    let splats = super::polish::polish_frame(&splats, targets, frame, settings.polish_iterations);
+    let (splats, offsets) =
+        super::polish::polish_frame(&splats, targets, frame, settings.polish_iterations, polish.as_ref());
+    *polish = Some(offsets);
     // Each view's points, and (for the free-space check) its render's depth where opaque.
     let per_view: Vec<(Vec<Vec3>, Vec<f32>)> = targets
         .cameras

@@ -203,11 +203,13 @@ pub fn run_splats_on(
     let count = source_normalized.len();
     let mut clouds = Vec::new();
     let mut counts = Vec::new();
+    // Frames in order, each polish starting where the one before left its Gaussians.
+    let mut polish = None;
     for f in 0..targets.frames() {
         if cancel.load(std::sync::atomic::Ordering::Relaxed) {
             return Err(SplatError::Cancelled);
         }
-        let c = extract_cloud(&fitted.model, &targets, f, count, extract);
+        let c = extract_cloud(&fitted.model, &targets, f, count, extract, &mut polish);
         on_progress(
             &SplatProgress {
                 phase: train::SplatPhase::Extract,
@@ -307,7 +309,8 @@ pub fn extract_clouds(
     extract: &ExtractSettings,
 ) -> Vec<extract::ExtractedCloud> {
     let targets = FitTargets::new(morph, size);
-    (0..targets.frames()).map(|f| extract_cloud(model, &targets, f, count, extract)).collect()
+    let mut polish = None;
+    (0..targets.frames()).map(|f| extract_cloud(model, &targets, f, count, extract, &mut polish)).collect()
 }
 
 /// The hull grid for the consistency figures at a fit of `size`²: a cell a little finer than a

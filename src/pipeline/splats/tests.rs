@@ -897,7 +897,7 @@ fn the_polish_brings_a_frame_s_displaced_gaussians_back_to_what_its_views_show()
     let off = |splats: &[Splat]| -> f32 {
         splats.iter().zip(&truth).map(|(a, b)| a.mean.distance(b.mean)).sum::<f32>() / truth.len() as f32
     };
-    let polished = polish_frame(&displaced, &targets, 0, 200);
+    let (polished, offsets) = polish_frame(&displaced, &targets, 0, 200, None);
     let (before, after) = (loss_of(&displaced), loss_of(&polished));
     eprintln!(
         "loss {before:.4} -> {after:.4}; mean distance to the slab's Gaussians {:.4} -> {:.4}",
@@ -906,6 +906,10 @@ fn the_polish_brings_a_frame_s_displaced_gaussians_back_to_what_its_views_show()
     );
     assert!(after < 0.6 * before, "loss {before} -> {after}");
     assert!(off(&polished) < 0.7 * off(&displaced), "{} -> {}", off(&displaced), off(&polished));
-    // None: the same Gaussians back.
-    assert_eq!(polish_frame(&displaced, &targets, 0, 0), displaced);
+    // No steps: the same Gaussians back.
+    assert_eq!(polish_frame(&displaced, &targets, 0, 0, None).0, displaced);
+    // Started from what it changed, a polish of one step is already about where 200 took it:
+    // the offsets carry a frame's polish to the next.
+    let (carried, _) = polish_frame(&displaced, &targets, 0, 1, Some(&offsets));
+    assert!(off(&carried) < 0.75 * off(&displaced), "carried {} vs {}", off(&carried), off(&displaced));
 }
