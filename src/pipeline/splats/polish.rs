@@ -9,8 +9,10 @@
 //! its tracks and its renders are left as fitted: this moves only what the cloud is read from.
 
 use super::loss::{LossWeights, image_loss};
+use super::model::sigmoid;
 use super::raster::{RasterSettings, Splat, backward, render};
-use super::train::{Adam, FitTargets};
+use super::train::{Adam, FitTargets, flat3};
+use bytemuck::cast_slice;
 use glam::Vec3;
 
 /// Learning rates of the polish: the centres' is the dynamic fit's start (4e-4; half of it was
@@ -21,19 +23,51 @@ const LR_LOG_SCALES: f32 = 5e-3;
 const LR_OPACITY_LOGITS: f32 = 0.05;
 const LR_COLOURS: f32 = 5e-3;
 
-/// What the polish of one frame changed, per Gaussian and in the polish's own parameters
-/// (centre, log scale, opacity logit, colour): the next frame's polish starts from its warped
-/// Gaussians plus these, since where the warp misses one frame it misses the next one alike.
+/// The polish's parameters of every Gaussian: centre, log scale, opacity logit, colour (the
+/// rotation is kept as the warp put it).
 #[derive(Clone, Debug, Default, PartialEq)]
-pub(crate) struct PolishOffsets {
-    values: Vec<f32>,
+struct Parameters {
+    means: Vec<Vec3>,
+    log_scales: Vec<Vec3>,
+    logits: Vec<f32>,
+    colours: Vec<Vec3>,
 }
 
-/// One Gaussian's polished parameters, 10 numbers: centre, log scale, opacity logit, colour.
-fn parameters(s: &Splat) -> [f32; 10] {
-    let l = s.scale.max(Vec3::splat(1e-8)).ln();
-    [s.mean.x, s.mean.y, s.mean.z, l.x, l.y, l.z, logit(s.opacity), s.color.x, s.color.y, s.color.z]
+impl Parameters {
+    fn of(splats: &[Splat]) -> Parameters {
+        Parameters {
+            means: splats.iter().map(|s| s.mean).collect(),
+            log_scales: splats.iter().map(|s| s.scale.max(Vec3::splat(1e-8)).ln()).collect(),
+            logits: splats.iter().map(|s| logit(s.opacity)).collect(),
+            colours: splats.iter().map(|s| s.color).collect(),
+        }
+    }
+    /// Set `splats` (as many as these parameters) to them.
+    fn write_into(&self, splats: &mut [Splat]) {
+        for (i, s) in splats.iter_mut().enumerate() {
+            s.mean = self.means[i];
+            s.scale = self.log_scales[i].exp();
+            s.opacity = sigmoid(self.logits[i]);
+            s.color = self.colours[i].clamp(Vec3::ZERO, Vec3::ONE);
+        }
+    }
+    /// These parameters plus `sign` times `other`'s, entry by entry.
+    fn plus(&self, other: &Parameters, sign: f32) -> Parameters {
+        let vec3 = |a: &[Vec3], b: &[Vec3]| a.iter().zip(b).map(|(x, y)| *x + sign * *y).collect();
+        Parameters {
+            means: vec3(&self.means, &other.means),
+            log_scales: vec3(&self.log_scales, &other.log_scales),
+            logits: self.logits.iter().zip(&other.logits).map(|(x, y)| x + sign * y).collect(),
+            colours: vec3(&self.colours, &other.colours),
+        }
+    }
 }
+
+/// What the polish of one frame changed, per Gaussian and in the polish's own parameters: the
+/// next frame's polish starts from its warped Gaussians plus these, since where the warp misses
+/// one frame it misses the next one alike.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub(crate) struct PolishOffsets(Parameters);
 
 /// `splats` (frame `frame`'s Gaussians, as the warp puts them) after `iterations` steps of Adam
 /// on the image loss of that frame's views, taken in turn, started from `start` (the previous
@@ -52,29 +86,13 @@ pub(crate) fn polish_frame(
     let raster = RasterSettings::default();
     let weights = LossWeights::default();
     let n = splats.len();
-    let warped: Vec<f32> = splats.iter().flat_map(parameters).collect();
-    let mut begin = warped.clone();
-    if let Some(offsets) = start.filter(|o| o.values.len() == begin.len()) {
-        begin.iter_mut().zip(&offsets.values).for_each(|(p, o)| *p += o);
-    }
-    let column = |k: usize, width: usize| -> Vec<f32> {
-        begin.chunks_exact(10).flat_map(|p| p[k..k + width].to_vec()).collect()
+    let warped = Parameters::of(splats);
+    let mut params = match start {
+        Some(PolishOffsets(offsets)) if offsets.means.len() == n => warped.plus(offsets, 1.0),
+        _ => warped.clone(),
     };
-    let mut means = column(0, 3);
-    let mut log_scales = column(3, 3);
-    let mut logits = column(6, 1);
-    let mut colours = column(7, 3);
-    let mut current: Vec<Splat> = splats
-        .iter()
-        .enumerate()
-        .map(|(i, s)| Splat {
-            mean: Vec3::from_slice(&means[3 * i..3 * i + 3]),
-            scale: Vec3::from_slice(&log_scales[3 * i..3 * i + 3]).exp(),
-            opacity: sigmoid(logits[i]),
-            color: Vec3::from_slice(&colours[3 * i..3 * i + 3]).clamp(Vec3::ZERO, Vec3::ONE),
-            ..*s
-        })
-        .collect();
+    let mut current = splats.to_vec();
+    params.write_into(&mut current);
     let (mut adam_means, mut adam_scales) = (Adam::new(3 * n), Adam::new(3 * n));
     let (mut adam_logits, mut adam_colours) = (Adam::new(n), Adam::new(3 * n));
     for it in 0..iterations {
@@ -86,36 +104,26 @@ pub(crate) fn polish_frame(
             break;
         }
         let grads = backward(cam, &current, &raster, &out, &loss.d_color, &loss.d_alpha);
-        let d_means: Vec<f32> = grads.iter().flat_map(|g| g.mean.to_array()).collect();
+        let d_means: Vec<Vec3> = grads.iter().map(|g| g.mean).collect();
         // Through s = exp(l) and o = sigmoid(l).
-        let d_log_scales: Vec<f32> =
-            grads.iter().zip(&current).flat_map(|(g, s)| (g.scale * s.scale).to_array()).collect();
+        let d_log_scales: Vec<Vec3> = grads.iter().zip(&current).map(|(g, s)| g.scale * s.scale).collect();
         let d_logits: Vec<f32> =
             grads.iter().zip(&current).map(|(g, s)| g.opacity * s.opacity * (1.0 - s.opacity)).collect();
-        let d_colours: Vec<f32> = grads.iter().flat_map(|g| g.color.to_array()).collect();
+        let d_colours: Vec<Vec3> = grads.iter().map(|g| g.color).collect();
         let step = it + 1;
         let decay = 0.1f32.powf(it as f32 / iterations as f32);
-        adam_means.step(&mut means, &d_means, LR_MEANS * decay, step);
-        adam_scales.step(&mut log_scales, &d_log_scales, LR_LOG_SCALES, step);
-        adam_logits.step(&mut logits, &d_logits, LR_OPACITY_LOGITS, step);
-        adam_colours.step(&mut colours, &d_colours, LR_COLOURS, step);
-        for (i, s) in current.iter_mut().enumerate() {
-            s.mean = Vec3::from_slice(&means[3 * i..3 * i + 3]);
-            s.scale = Vec3::from_slice(&log_scales[3 * i..3 * i + 3]).exp();
-            s.opacity = sigmoid(logits[i]);
-            s.color = Vec3::from_slice(&colours[3 * i..3 * i + 3]).clamp(Vec3::ZERO, Vec3::ONE);
-        }
+        adam_means.step(flat3(&mut params.means), cast_slice(&d_means), LR_MEANS * decay, step);
+        adam_scales.step(flat3(&mut params.log_scales), cast_slice(&d_log_scales), LR_LOG_SCALES, step);
+        adam_logits.step(&mut params.logits, &d_logits, LR_OPACITY_LOGITS, step);
+        adam_colours.step(flat3(&mut params.colours), cast_slice(&d_colours), LR_COLOURS, step);
+        params.write_into(&mut current);
     }
-    let polished: Vec<f32> = current.iter().flat_map(parameters).collect();
-    let values = polished.iter().zip(&warped).map(|(p, w)| p - w).collect();
-    (current, PolishOffsets { values })
+    // Against the Gaussians as they stand (colours clamped), so the next start is this result.
+    let offsets = Parameters::of(&current).plus(&warped, -1.0);
+    (current, PolishOffsets(offsets))
 }
 
 fn logit(p: f32) -> f32 {
     let p = p.clamp(1e-6, 1.0 - 1e-6);
     (p / (1.0 - p)).ln()
-}
-
-fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
 }

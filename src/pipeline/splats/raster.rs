@@ -54,11 +54,23 @@ pub struct RasterSettings {
     /// cloud extraction may take it nearer the front. The CPU rasteriser's alone (the GPU one
     /// takes ½; the fit never changes it).
     pub depth_at: f32,
+    /// Sum each pixel's depth distortion in the forward pass ([`RenderOutput::distortion`]), which
+    /// [`backward_with_distortion`] needs: off unless a fit weighs that term, so a render that
+    /// does not weigh it pays nothing for it (summed always, the forward of `srif bench --splats --quick`
+    /// measured about a tenth slower, near its noise). CPU rasteriser only.
+    pub track_distortion: bool,
 }
 
 impl Default for RasterSettings {
     fn default() -> Self {
-        RasterSettings { alpha_min: 1.0 / 255.0, sigma_cutoff: 3.0, near: 0.2, dilation: 0.3, depth_at: 0.5 }
+        RasterSettings {
+            alpha_min: 1.0 / 255.0,
+            sigma_cutoff: 3.0,
+            near: 0.2,
+            dilation: 0.3,
+            depth_at: 0.5,
+            track_distortion: false,
+        }
     }
 }
 
@@ -125,9 +137,11 @@ pub struct RenderOutput {
     pub median_splat: Vec<u32>,
     /// Per pixel, the depth distortion of its contributors: Σᵢ Σⱼ wᵢ wⱼ |zᵢ - zⱼ| over their
     /// compositing weights w and camera depths z (2DGS's distortion loss, here on the depths of
-    /// the Gaussians' centres): zero where one Gaussian, or one depth, makes the pixel.
+    /// the Gaussians' centres): zero where one Gaussian, or one depth, makes the pixel. Empty
+    /// unless [`RasterSettings::track_distortion`].
     pub distortion: Vec<f32>,
-    /// Per pixel, Σ w z (what the distortion's backward pass needs besides the final alpha).
+    /// Per pixel, Σ w z (what the distortion's backward pass needs besides the final alpha);
+    /// empty unless tracked.
     depth_sum: Vec<f32>,
     final_t: Vec<f32>,
     /// Per pixel: how many entries of its tile's list it went through.
@@ -398,9 +412,11 @@ pub fn render(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -
                         if t >= settings.depth_at && next_t < settings.depth_at {
                             median = (p.depth, list[k]);
                         }
-                        distortion += 2.0 * weight * (p.depth * weight_sum - depth_sum);
-                        weight_sum += weight;
-                        depth_sum += weight * p.depth;
+                        if settings.track_distortion {
+                            distortion += 2.0 * weight * (p.depth * weight_sum - depth_sum);
+                            weight_sum += weight;
+                            depth_sum += weight * p.depth;
+                        }
                         t = next_t;
                         last = k as u32 + 1;
                     }
@@ -417,8 +433,8 @@ pub fn render(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -
         alpha: vec![0.0; w * h],
         median_depth: vec![0.0; w * h],
         median_splat: vec![u32::MAX; w * h],
-        distortion: vec![0.0; w * h],
-        depth_sum: vec![0.0; w * h],
+        distortion: if settings.track_distortion { vec![0.0; w * h] } else { Vec::new() },
+        depth_sum: if settings.track_distortion { vec![0.0; w * h] } else { Vec::new() },
         final_t: vec![1.0; w * h],
         last: vec![0; w * h],
         tile_lists,
@@ -427,8 +443,10 @@ pub fn render(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -
     for tile in per_tile {
         for (i, c, t, m, last, (depth_sum, distortion)) in tile.pixels {
             out.color[i] = c;
-            out.depth_sum[i] = depth_sum;
-            out.distortion[i] = distortion;
+            if settings.track_distortion {
+                out.depth_sum[i] = depth_sum;
+                out.distortion[i] = distortion;
+            }
             out.alpha[i] = 1.0 - t;
             out.final_t[i] = t;
             (out.median_depth[i], out.median_splat[i]) = m;
@@ -463,7 +481,8 @@ pub fn backward(
 /// [`backward`] of a loss that also holds `distortion` × Σ over pixels of
 /// [`RenderOutput::distortion`]: the term pulls each pixel's contributors together in depth (its
 /// gradient moves their centres along the ray and their weights towards the dominant one), so
-/// a surface is made by one thin layer of Gaussians rather than a shell.
+/// a surface is made by one thin layer of Gaussians rather than a shell. The render must have
+/// tracked it ([`RasterSettings::track_distortion`]) for a weight other than 0.
 pub fn backward_with_distortion(
     cam: &RasterCamera,
     splats: &[Splat],
@@ -473,6 +492,12 @@ pub fn backward_with_distortion(
     d_alpha: &[f32],
     distortion: f32,
 ) -> Vec<SplatGrad> {
+    debug_assert!(
+        distortion == 0.0 || !out.depth_sum.is_empty(),
+        "a distortion weight on a render that did not track it"
+    );
+    // A render that did not track the distortion has no sums to read: the term is left out.
+    let distortion = if out.depth_sum.is_empty() { 0.0 } else { distortion };
     let tiles_x = cam.width.div_ceil(TILE);
     let w = cam.width as usize;
     // Per tile: a gradient for each entry of its list, summed per Gaussian afterwards.
@@ -500,7 +525,8 @@ pub fn backward_with_distortion(
                     // The distortion's sums over the contributors behind: Σ w, Σ w z, and
                     // Σ (dL/dw) w (what a weight's change does to those behind it, as `behind`
                     // does for colour). Those in front follow from the forward's totals.
-                    let (front_weight_total, front_depth_total) = (1.0 - t_final, out.depth_sum[pix]);
+                    let front_weight_total = 1.0 - t_final;
+                    let front_depth_total = out.depth_sum.get(pix).copied().unwrap_or(0.0);
                     let (mut w_behind, mut wz_behind, mut gw_behind) = (0.0f32, 0.0f32, 0.0f32);
                     for k in (0..out.last[pix] as usize).rev() {
                         let Some(p) = &packed[k] else { continue };

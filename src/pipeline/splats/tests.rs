@@ -147,14 +147,20 @@ fn rasteriser_gradients_match_finite_differences() {
 fn depth_distortion_gradients_match_finite_differences() {
     let cam = camera(40, 32);
     let splats = scene();
-    let eval = |s: &[Splat]| -> f64 { render(&cam, s, &smooth()).distortion.iter().map(|&d| d as f64).sum() };
-    let out = render(&cam, &splats, &smooth());
+    let tracked = RasterSettings { track_distortion: true, ..smooth() };
+    let eval = |s: &[Splat]| -> f64 { render(&cam, s, &tracked).distortion.iter().map(|&d| d as f64).sum() };
+    let out = render(&cam, &splats, &tracked);
     let n = out.color.len();
     let total = eval(&splats);
     assert!(total > 1e-3, "three overlapping Gaussians at different depths: distortion {total}");
-    let alone = render(&cam, &splats[..1], &smooth());
+    let alone = render(&cam, &splats[..1], &tracked);
+    assert_eq!(alone.distortion.len(), n);
     assert!(alone.distortion.iter().all(|&d| d.abs() < 1e-6), "one Gaussian has no distortion");
-    let grads = backward_with_distortion(&cam, &splats, &smooth(), &out, &vec![[0.0; 3]; n], &vec![0.0; n], 1.0);
+    // Untracked (the default), a render sums none, and its colours are the same.
+    let untracked = render(&cam, &splats, &smooth());
+    assert!(untracked.distortion.is_empty());
+    assert_eq!(untracked.color, out.color);
+    let grads = backward_with_distortion(&cam, &splats, &tracked, &out, &vec![[0.0; 3]; n], &vec![0.0; n], 1.0);
     let eps = 1e-3f32;
     let fd = |f: &dyn Fn(&mut Vec<Splat>, f32)| -> f64 {
         let mut a = splats.clone();
@@ -851,7 +857,7 @@ fn the_depth_distortion_term_gathers_each_ray_s_gaussians_and_zero_changes_nothi
         let (splats, _) = m.splats(None);
         let (mut sum, mut covered) = (0.0f32, 0usize);
         for cam in &targets.cameras {
-            let out = render(cam, &splats, &RasterSettings::default());
+            let out = render(cam, &splats, &RasterSettings { track_distortion: true, ..Default::default() });
             sum += out.distortion.iter().sum::<f32>();
             covered += out.alpha.iter().filter(|&&a| a > 0.5).count();
         }

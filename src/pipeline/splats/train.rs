@@ -455,7 +455,7 @@ impl Adam {
     }
 }
 
-fn flat3(v: &mut [Vec3]) -> &mut [f32] {
+pub(crate) fn flat3(v: &mut [Vec3]) -> &mut [f32] {
     bytemuck::cast_slice_mut(v)
 }
 
@@ -1062,7 +1062,8 @@ pub fn fit_on(
                 .into(),
         ));
     }
-    let raster = RasterSettings::default();
+    // The distortion's sums only where the fit weighs it (they cost the forward pass).
+    let raster = RasterSettings { track_distortion: settings.depth_distortion > 0.0, ..Default::default() };
     let mut opt = Optimiser::new(&model);
     let mut rng = SeededRng::new(settings.seed ^ 0x5EED);
     let start = Instant::now();
