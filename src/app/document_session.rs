@@ -243,14 +243,15 @@ impl PlannedRun {
     }
 
     /// The run into `out`: the built-in stages from these settings (the flow stage's other
-    /// options, landmarks and lift, from `register`; the splats rasterising on `device`), and
-    /// every other stage of the registry from what `recorded` holds for it (a resumed folder's
-    /// report) or at its defaults. `srif run` and the app's *Run into folder* both plan so.
+    /// options, landmarks and lift, from `register`; the splat stage's extraction and device
+    /// from `splats`, its fit from these settings), and every other stage of the registry from
+    /// what `recorded` holds for it (a resumed folder's report) or at its defaults. `srif run`
+    /// and the app's *Run into folder* both plan so.
     pub fn into_plan(
         self,
         out: PathBuf,
         register: crate::pipeline::stages::register::FlowAndRefine,
-        device: crate::pipeline::splats::train::DeviceChoice,
+        splats: crate::pipeline::stages::splats::FitSplats,
         recorded: Option<&crate::pipeline::stages::StageSettings>,
     ) -> Result<crate::pipeline::run_folder::runner::RunPlan, String> {
         use crate::pipeline::run_folder::runner::RunPlan;
@@ -261,7 +262,7 @@ impl PlannedRun {
         let given: Vec<Box<dyn FolderStage>> = vec![
             Box::new(RenderViews { settings: settings.views }),
             Box::new(MorphViews { frames: settings.frames, morpher, multiview }),
-            Box::new(FitSplats { fit: settings.splats, device, ..Default::default() }),
+            Box::new(FitSplats { fit: settings.splats, ..splats }),
             Box::new(FlowAndRefine { flow: settings.flow, ..register }),
         ];
         Ok(RunPlan {
@@ -314,7 +315,10 @@ impl super::document::Document {
             }),
             ..crate::pipeline::stages::register::FlowAndRefine::with_flow(self.state.flow)
         };
-        let plan = match planned.into_plan(dir.clone(), register, self.state.splat_device, None) {
+        // The app's splat slot extracts at the defaults (`SplatsKey::stage`).
+        let splats =
+            crate::pipeline::stages::splats::FitSplats { device: self.state.splat_device, ..Default::default() };
+        let plan = match planned.into_plan(dir.clone(), register, splats, None) {
             Ok(p) => p,
             Err(e) => return self.error(format!("run into folder: {e}")),
         };

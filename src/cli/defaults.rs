@@ -187,3 +187,51 @@ fn srif_run_resume_keeps_the_runs_own_flow_options_unless_given() {
     assert_eq!((given.warp_landmarks, given.lift_landmarks), (70, 30));
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `srif run --resume` keeps the splat stage's own extraction (a folder fitted with a polish
+/// would otherwise be keyed anew and refitted) and device, unless a flag gives one.
+#[test]
+fn srif_run_resume_keeps_the_runs_own_splat_extraction_unless_given() {
+    use srif_studio::pipeline::splats::extract::ExtractSettings;
+    use srif_studio::pipeline::splats::train::DeviceChoice;
+    use srif_studio::pipeline::stages::splats::FitSplats;
+    let dir = std::env::temp_dir().join(format!("srif-resume-extract-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("a folder");
+    let assets = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets");
+    let mut stages = RunSettings::default().stage_settings();
+    let made = FitSplats {
+        extract: ExtractSettings { polish_iterations: 40, ..Default::default() },
+        device: DeviceChoice::Auto,
+        ..Default::default()
+    };
+    stages.insert("splats".into(), serde_json::to_value(&made).expect("json"));
+    let report = serde_json::json!({
+        "format": "srif-run/2",
+        "source": assets.join("teapot_a.obj"),
+        "target": assets.join("teapot_b.obj"),
+        "settings": stages,
+        "stages": [],
+        "finished": false,
+    });
+    std::fs::write(dir.join("report.json"), report.to_string()).expect("write");
+    let resumed = |extra: &[&str]| -> FitSplats {
+        let dir = dir.to_string_lossy().into_owned();
+        let args: Vec<&str> = ["run", "--resume", dir.as_str()].into_iter().chain(extra.iter().copied()).collect();
+        let Command::Run(args) = parse(&args) else { panic!("not run") };
+        super::run::resolve(&args).expect("a plan").stage::<FitSplats>().expect("a splat stage").clone()
+    };
+    assert_eq!(resumed(&[]), made);
+    let given = resumed(&["--polish", "7", "--device", "cpu"]);
+    assert_eq!((given.extract.polish_iterations, given.device), (7, DeviceChoice::Cpu));
+    assert_eq!(ExtractSettings { polish_iterations: 40, ..given.extract }, made.extract);
+    // A new run: the stage's defaults, and the flags over them.
+    let Command::Run(args) = parse(&["run", "a.obj", "b.obj", "--out", "o", "--polish", "5"]) else {
+        panic!("not run")
+    };
+    let fresh = super::run::resolve(&args).expect("a plan").stage::<FitSplats>().expect("a splat stage").clone();
+    assert_eq!(
+        fresh,
+        FitSplats { extract: ExtractSettings { polish_iterations: 5, ..Default::default() }, ..Default::default() }
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

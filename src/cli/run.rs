@@ -11,8 +11,10 @@ use srif_studio::app::document_session::PlannedRun;
 use srif_studio::pipeline::flow::FlowSettings;
 use srif_studio::pipeline::run_folder::runner::{RunEvent, RunPlan, run_pipeline};
 use srif_studio::pipeline::run_folder::{RUN_REPORT, RunSettings};
+use srif_studio::pipeline::splats::extract::ExtractSettings;
 use srif_studio::pipeline::splats::train::{DeviceChoice, SplatSettings};
 use srif_studio::pipeline::stages::register::FlowAndRefine;
+use srif_studio::pipeline::stages::splats::FitSplats;
 use srif_studio::pipeline::views::ViewsSettings;
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
@@ -99,13 +101,23 @@ pub struct RunArgs {
     pub lift_landmarks: Option<usize>,
     #[command(flatten)]
     pub lift: super::register::LiftArgs,
+    /// Take the splat warp's landmarks only where the views' lifted matches agree with them
+    /// within this distance (unit-sphere units; default 0: off, or the resumed run's own).
+    #[arg(long, value_name = "D")]
+    pub landmark_consensus: Option<f32>,
     /// Redo every stage even when its folder is up to date.
     #[arg(long)]
     pub force: bool,
+    /// Before each frame's guidance cloud is taken, fit that frame's Gaussians this many more
+    /// steps to its views alone (see `srif splats --polish`; default 0: off, or the resumed
+    /// run's own).
+    #[arg(long, value_name = "N")]
+    pub polish: Option<usize>,
     /// Where the splat fit rasterises: cpu (the reference), gpu (wgpu compute shaders on any
-    /// adapter) or auto (the GPU when the adapter is not a software one).
-    #[arg(long, value_enum, default_value_t = DeviceChoice::default())]
-    pub device: DeviceChoice,
+    /// adapter) or auto (the GPU when the adapter is not a software one). Default: cpu, or the
+    /// resumed run's own.
+    #[arg(long, value_enum)]
+    pub device: Option<DeviceChoice>,
     #[command(flatten)]
     pub inputs: InputArgs,
 }
@@ -206,10 +218,22 @@ pub(crate) fn resolve(args: &RunArgs) -> Result<RunPlan> {
         warp_min_iou: args.warp_min_iou.unwrap_or(base.warp_min_iou),
         lift_landmarks: args.lift_landmarks.unwrap_or(base.lift_landmarks),
         lift: args.lift.settings_over(base.lift),
+        landmark_consensus: args.landmark_consensus.unwrap_or(base.landmark_consensus),
         refine: base.refine,
         ..Default::default()
     };
-    let mut plan = planned.into_plan(out, register, args.device, recorded.as_ref()).map_err(anyhow::Error::msg)?;
+    // The splat stage's extraction and device likewise (its fit is in the planned settings): a
+    // resumed folder made with a polish keeps it, and so its key.
+    let base: FitSplats = recorded.as_ref().and_then(srif_studio::pipeline::stages::recorded_stage).unwrap_or_default();
+    let splats = FitSplats {
+        extract: ExtractSettings {
+            polish_iterations: args.polish.unwrap_or(base.extract.polish_iterations),
+            ..base.extract
+        },
+        device: args.device.unwrap_or(base.device),
+        ..base
+    };
+    let mut plan = planned.into_plan(out, register, splats, recorded.as_ref()).map_err(anyhow::Error::msg)?;
     plan.full_settings = full_settings;
     plan.force = args.force;
     Ok(plan)

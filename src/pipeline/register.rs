@@ -131,15 +131,50 @@ pub fn warp_landmark_ends(
     target: &[Vec3],
     count: usize,
 ) -> Result<Vec<(usize, Vec3)>, RegisterError> {
-    let Ok(entries) = std::fs::read_dir(tracks) else { return Ok(Vec::new()) };
+    Ok(last_track(tracks, source.len())?.map_or_else(Vec::new, |end| warp_landmark_pairs(&end, source, target, count)))
+}
+
+/// The last track of a tracks folder (the highest frame number), `count` points; None when the
+/// folder holds no track.
+fn last_track(tracks: &Path, count: usize) -> Result<Option<Vec<Vec3>>, RegisterError> {
+    let Ok(entries) = std::fs::read_dir(tracks) else { return Ok(None) };
     let last = entries
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| p.extension().and_then(|e| e.to_str()).is_some_and(|e| e.eq_ignore_ascii_case("ply")))
         .filter_map(|p| frame_number(p.file_name()?.to_str()?).map(|f| (f, p)))
         .max();
-    let Some((_, path)) = last else { return Ok(Vec::new()) };
-    let end = read_track(&path, source.len())?;
-    Ok(warp_landmark_pairs(&end, source, target, count))
+    let Some((_, path)) = last else { return Ok(None) };
+    read_track(&path, count).map(Some)
+}
+
+/// Landmarks where two independent readings of the morph agree: of the source vertices the
+/// views' 2-D flows matched (`matches`), those whose match lies within `tolerance` of the target
+/// vertex nearest where the splat warp leaves them (`end`); `count` of them spread by farthest
+/// point sampling, each with the warp's snapped target vertex, and how many agreed. Each
+/// reading alone helps some pairs and misleads others (BENCHMARKS.md, issue #26); where both
+/// say the same, the correspondence is more likely right than either's.
+pub(crate) fn consensus_pairs(
+    end: &[Vec3],
+    matches: &[Option<lift::LiftedMatch>],
+    source: &[Vec3],
+    target: &[Vec3],
+    tolerance: f32,
+    count: usize,
+) -> (usize, Vec<(usize, Vec3)>) {
+    let Some(index) = PointIndex::new(target) else { return (0, Vec::new()) };
+    if end.len() != source.len() || matches.len() != source.len() {
+        return (0, Vec::new());
+    }
+    let agreeing: Vec<(usize, Vec3)> = end
+        .iter()
+        .zip(matches)
+        .enumerate()
+        .filter_map(|(i, (&e, m))| {
+            let m = m.as_ref()?;
+            (target[index.nearest(e).0].distance(m.target) < tolerance).then_some((i, e))
+        })
+        .collect();
+    (agreeing.len(), spread_snapped_pairs(source, &agreeing, target, count))
 }
 
 /// A track file: `count` finite points, one per source vertex in order.
@@ -167,6 +202,7 @@ pub(crate) fn warp_landmark_pairs(end: &[Vec3], source: &[Vec3], target: &[Vec3]
 /// What the views' flows gave: landmarks, the matches' own map, how many vertices matched.
 struct Lifted {
     landmarks: Vec<(usize, Vec3)>,
+    matches: Vec<Option<lift::LiftedMatch>>,
     map: Option<Vec<usize>>,
     /// 1 for each source vertex with a match, 0 for one without.
     matched_mask: Vec<usize>,
@@ -189,6 +225,7 @@ fn lift_views_folder(
         map: lift::lifted_map(&lifted.matches, source, target),
         matched_mask: lifted.matches.iter().map(|m| usize::from(m.is_some())).collect(),
         landmarks: lifted.landmarks,
+        matches: lifted.matches,
     })
 }
 
@@ -296,6 +333,10 @@ pub struct RegisterOptions {
     /// the refinement (0: off).
     pub lift_landmarks: usize,
     pub lift: LiftSettings,
+    /// Instead of the warp's and the lifted landmarks: `warp_landmarks` of the source vertices
+    /// where the two agree within this distance (unit-sphere units; [`consensus_pairs`]). Needs
+    /// `tracks` and `views`; the warp's trust gate still applies (0: off).
+    pub landmark_consensus: f32,
 }
 
 impl Default for RegisterOptions {
@@ -315,6 +356,7 @@ impl Default for RegisterOptions {
             views: None,
             lift_landmarks: 0,
             lift: LiftSettings::default(),
+            landmark_consensus: 0.0,
         }
     }
 }
@@ -356,6 +398,15 @@ pub struct FileVertexCounts {
     pub target: usize,
 }
 
+/// The landmarks a consensus of the warp and the lifted matches gave.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ConsensusFigures {
+    pub tolerance: f32,
+    /// Source vertices both matched and whose matches agreed.
+    pub agreeing: usize,
+    pub landmarks: usize,
+}
+
 /// What a registration that ran did.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct RegisterFigures {
@@ -373,6 +424,9 @@ pub struct RegisterFigures {
     pub lift_landmarks: usize,
     #[serde(default)]
     pub lift_matched: Option<usize>,
+    /// Landmarks where the warp and the lifted matches agreed, and how many vertices did.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub consensus: Option<ConsensusFigures>,
     #[serde(default)]
     pub guidance_times: Vec<f32>,
     pub steps_done: usize,
@@ -454,7 +508,19 @@ pub fn register(
 ) -> Result<RegisterResult, RegisterError> {
     // Settings are checked before anything is written or trained.
     crate::pipeline::settings::check_ranges(&options.flow).map_err(RegisterError::BadInput)?;
-    if options.lift_landmarks > 0 {
+    let consensus = options.landmark_consensus > 0.0 && options.warp_landmarks > 0;
+    if !(options.landmark_consensus.is_finite() && options.landmark_consensus >= 0.0) {
+        return Err(RegisterError::BadInput(format!(
+            "the landmark consensus is a distance >= 0, not {}",
+            options.landmark_consensus
+        )));
+    }
+    if consensus && (options.tracks.is_none() || options.views.is_none()) {
+        return Err(RegisterError::BadInput(
+            "a landmark consensus needs the splat tracks and the views (a full run's folders)".into(),
+        ));
+    }
+    if options.lift_landmarks > 0 || consensus {
         crate::pipeline::settings::check_ranges(&options.lift)
             .map_err(|e| RegisterError::BadInput(format!("lifting matches: {e}")))?;
     }
@@ -484,20 +550,42 @@ pub fn register(
     let mut landmark_ends: Vec<(usize, Vec3)> =
         options.landmarks.iter().map(|&(i, j)| (i, tgt_mesh.positions[j])).collect();
     let warp_iou = options.tracks.as_deref().and_then(last_frame_iou);
-    let warp_pairs = match (&options.tracks, options.warp_landmarks) {
-        (Some(dir), n) if n > 0 && warp_is_trusted(warp_iou, options.warp_min_iou) => {
-            warp_landmark_ends(dir, &src.positions, &tgt_mesh.positions, n)?
-        }
-        _ => Vec::new(),
+    let warp_trusted = warp_is_trusted(warp_iou, options.warp_min_iou);
+    // The source's vertices where the warp leaves them, when it is used at all.
+    let warp_end = match &options.tracks {
+        Some(dir) if options.warp_landmarks > 0 && warp_trusted => last_track(dir, src.vertex_count())?,
+        _ => None,
     };
-    landmark_ends.extend(warp_pairs.iter().copied());
-    let lifted = match (&options.views, options.lift_landmarks) {
+    let lifted = match (&options.views, options.lift_landmarks.max(if consensus { options.warp_landmarks } else { 0 }))
+    {
         (Some(dir), n) if n > 0 => {
             Some(lift_views_folder(dir, &src.positions, &tgt_mesh.positions, n, &options.lift, cancel)?)
         }
         _ => None,
     };
-    if let Some(l) = &lifted {
+    let mut consensus_figures = None;
+    let warp_pairs = match (&warp_end, &lifted) {
+        (Some(end), Some(l)) if consensus => {
+            let (agreeing, pairs) = consensus_pairs(
+                end,
+                &l.matches,
+                &src.positions,
+                &tgt_mesh.positions,
+                options.landmark_consensus,
+                options.warp_landmarks,
+            );
+            consensus_figures =
+                Some(ConsensusFigures { tolerance: options.landmark_consensus, agreeing, landmarks: pairs.len() });
+            pairs
+        }
+        (Some(end), _) if !consensus => {
+            warp_landmark_pairs(end, &src.positions, &tgt_mesh.positions, options.warp_landmarks)
+        }
+        _ => Vec::new(),
+    };
+    landmark_ends.extend(warp_pairs.iter().copied());
+    // With a consensus the lifted matches only vote; without, their own landmarks go in.
+    if let Some(l) = lifted.as_ref().filter(|_| !consensus && options.lift_landmarks > 0) {
         landmark_ends.extend(l.landmarks.iter().copied());
     }
     let outcome = train_flow_with_landmarks(
@@ -572,6 +660,14 @@ pub fn register(
     if let Some(map) = lifted.as_ref().and_then(|l| l.map.as_ref()) {
         write_map(&out.join("s2t_lift.txt"), &crate::geometry::map_in_file_order(map, src_order, tgt_order))?;
     }
+    // The splat warp's own map (each source vertex to the target vertex nearest where the warp
+    // leaves it), so a benchmark can score what the splats alone know.
+    if let Some(end) = &warp_end
+        && let Some(index) = PointIndex::new(&tgt_mesh.positions)
+    {
+        let map: Vec<usize> = index.nearest_all(end).into_iter().map(|(i, _)| i).collect();
+        write_map(&out.join("s2t_warp.txt"), &crate::geometry::map_in_file_order(&map, src_order, tgt_order))?;
+    }
     // Which of its lines are matches (1) and which were filled in from them (0).
     if let Some(l) = lifted.as_ref().filter(|l| l.map.is_some()) {
         write_map(
@@ -610,7 +706,8 @@ pub fn register(
             landmarks: options.landmarks.len(),
             warp_landmarks: warp_pairs.len(),
             warp_last_frame_iou: warp_iou,
-            lift_landmarks: lifted.as_ref().map_or(0, |l| l.landmarks.len()),
+            lift_landmarks: lifted.as_ref().filter(|_| !consensus).map_or(0, |l| l.landmarks.len()),
+            consensus: consensus_figures,
             lift_matched: lifted.as_ref().map(|l| l.matched_mask.iter().sum()),
             guidance_times: guidance.iter().map(|g| g.time).collect(),
             steps_done: outcome.history.len(),
@@ -630,4 +727,44 @@ pub fn register(
     };
     report.write(&out.join("report.json"))?;
     Ok(RegisterResult { outcome, deformed, source_to_target: s2t, target_to_source: t2s, flow_only, refinement })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn matched(target: Vec3) -> Option<lift::LiftedMatch> {
+        Some(lift::LiftedMatch { target, views_seeing: 4, views_agreeing: 4, spread: 0.0 })
+    }
+
+    #[test]
+    fn a_consensus_keeps_only_the_vertices_the_warp_and_the_lift_agree_on() {
+        // Ten source points on a line; the target is the line moved by 1 in y, and the warp
+        // carries every point nearly onto its own moved copy.
+        let source: Vec<Vec3> = (0..10).map(|i| Vec3::new(i as f32, 0.0, 0.0)).collect();
+        let target: Vec<Vec3> = source.iter().map(|&p| p + Vec3::Y).collect();
+        let end: Vec<Vec3> = target.iter().map(|&p| p + Vec3::splat(0.01)).collect();
+        // The lift: agrees on 0-4 (within 0.1 of the warp's snapped vertex), names another
+        // vertex for 5-7, matched nothing for 8-9.
+        let matches: Vec<_> = (0..10)
+            .map(|i| match i {
+                0..=4 => matched(target[i] + Vec3::new(0.05, 0.0, 0.0)),
+                5..=7 => matched(target[(i + 3) % 10]),
+                _ => None,
+            })
+            .collect();
+        let (agreeing, pairs) = consensus_pairs(&end, &matches, &source, &target, 0.1, 100);
+        assert_eq!(agreeing, 5);
+        let mut kept: Vec<usize> = pairs.iter().map(|p| p.0).collect();
+        kept.sort();
+        assert_eq!(kept, vec![0, 1, 2, 3, 4]);
+        for &(i, q) in &pairs {
+            assert_eq!(q, target[i], "vertex {i} goes to the warp's snapped target vertex");
+        }
+        // A count below the agreeing ones spreads them; a tighter tolerance keeps fewer.
+        assert_eq!(consensus_pairs(&end, &matches, &source, &target, 0.1, 2).1.len(), 2);
+        assert_eq!(consensus_pairs(&end, &matches, &source, &target, 0.01, 100).0, 0);
+        // Readings of another mesh give nothing rather than a wrong pairing.
+        assert_eq!(consensus_pairs(&end[..5], &matches, &source, &target, 0.1, 100).0, 0);
+    }
 }

@@ -33,6 +33,15 @@ pub struct FlowAndRefine {
     /// the flow and refinement (0: off), and how matches are lifted.
     pub lift_landmarks: usize,
     pub lift: LiftSettings,
+    /// Take the warp's landmarks only where the views' lifted matches agree with them within
+    /// this distance (unit-sphere units; 0: off, left out of the record and the key, so folders
+    /// made before it stay current). See [`RegisterOptions::landmark_consensus`].
+    #[serde(skip_serializing_if = "is_zero", default)]
+    pub landmark_consensus: f32,
+}
+
+fn is_zero(x: &f32) -> bool {
+    *x == 0.0
 }
 
 impl Default for FlowAndRefine {
@@ -61,6 +70,7 @@ impl FlowAndRefine {
             warp_min_iou: DEFAULT_WARP_MIN_IOU,
             lift_landmarks: 0,
             lift: LiftSettings::default(),
+            landmark_consensus: 0.0,
         }
     }
 
@@ -146,6 +156,7 @@ fn register_key(
     warp_landmarks: usize,
     warp_min_iou: f32,
     lift: Option<(usize, &LiftSettings)>,
+    landmark_consensus: f32,
 ) -> String {
     let flow_bytes = json_bytes(&FlowSettings { preview_every: 0, ..*flow });
     let refine_bytes = json_bytes(refine);
@@ -171,6 +182,16 @@ fn register_key(
     if !lift_bytes.is_empty() {
         parts.push(&lift_bytes);
     }
+    // Likewise the consensus (the lift's settings shape its votes, so they go in with it).
+    let consensus_bytes = match lift {
+        Some((_, settings)) if landmark_consensus > 0.0 => {
+            [b"consensus".to_vec(), landmark_consensus.to_le_bytes().to_vec(), json_bytes(settings)].concat()
+        }
+        _ => Vec::new(),
+    };
+    if !consensus_bytes.is_empty() {
+        parts.push(&consensus_bytes);
+    }
     key_of(&parts)
 }
 
@@ -195,6 +216,7 @@ impl FolderStage for FlowAndRefine {
             self.warp_landmarks,
             self.warp_min_iou,
             Some((self.lift_landmarks, &self.lift)),
+            self.landmark_consensus,
         ))
     }
     fn read_back(&self, _inputs: &RunInputs, dir: &Path) -> Result<serde_json::Value, String> {
@@ -234,6 +256,7 @@ impl FolderStage for FlowAndRefine {
             views: Some(inputs.folder(&VIEWS)),
             lift_landmarks: self.lift_landmarks,
             lift: self.lift,
+            landmark_consensus: self.landmark_consensus,
             ..Default::default()
         };
         let total = self.flow.steps as u64;
@@ -268,8 +291,15 @@ mod tests {
     #[test]
     fn the_register_key_follows_what_the_flow_computes_not_how_often_a_viewer_looks() {
         let flow = FlowSettings::default();
-        let key = |f: &FlowSettings| register_key("splats", f, &RefineSettings::default(), b"", 200, 0.85, None);
+        let key = |f: &FlowSettings| register_key("splats", f, &RefineSettings::default(), b"", 200, 0.85, None, 0.0);
         assert_eq!(key(&flow), key(&FlowSettings { preview_every: 0, ..flow }));
         assert_ne!(key(&flow), key(&FlowSettings { steps: flow.steps + 1, ..flow }));
+        // The consensus keys the folder only when on.
+        let lift = LiftSettings::default();
+        let with =
+            |c: f32| register_key("splats", &flow, &RefineSettings::default(), b"", 200, 0.85, Some((0, &lift)), c);
+        assert_eq!(with(0.0), register_key("splats", &flow, &RefineSettings::default(), b"", 200, 0.85, None, 0.0));
+        assert_ne!(with(0.05), with(0.0));
+        assert_ne!(with(0.05), with(0.1));
     }
 }
