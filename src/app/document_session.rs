@@ -211,7 +211,7 @@ impl PlannedRun {
     /// What the app is set to, as a run (`folder` names where it came from in errors): its
     /// inputs, the built-in stages' settings, the morpher, the alignment and welding. Refused
     /// when it names no input or its morph is imported (`srif run` morphs itself).
-    pub fn of_state(
+    pub(crate) fn of_state(
         state: super::state::StudioState,
         folder: &str,
         problems: Vec<String>,

@@ -30,7 +30,7 @@ impl Similarity {
         let inv_scale = 1.0 / self.scale;
         Similarity { scale: inv_scale, rotation: inv_rot, translation: -(inv_scale * (inv_rot * self.translation)) }
     }
-    pub fn to_affine(&self) -> Affine3A {
+    pub(crate) fn to_affine(self) -> Affine3A {
         Affine3A::from_scale_rotation_translation(Vec3::splat(self.scale), self.rotation, self.translation)
     }
     /// self after other: x -> self(other(x)).
@@ -125,7 +125,7 @@ impl Alignment {
         Mat3::from_diagonal(Vec3::new(s(self.flip[0]), s(self.flip[1]), s(self.flip[2])))
     }
     /// aligned_from_target (target in normalised coordinates).
-    pub fn to_affine(&self) -> Affine3A {
+    pub(crate) fn to_affine(self) -> Affine3A {
         let linear = Mat3::from_quat(self.rotation()) * (self.scale * self.flip_matrix());
         Affine3A::from_mat3_translation(linear, Vec3::from(self.translation))
     }

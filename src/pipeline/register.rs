@@ -241,7 +241,7 @@ pub const DEFAULT_WARP_MIN_IOU: f32 = 0.85;
 
 /// Whether a splat fit's warp may give landmarks: the worst view's mask IoU at its last frame,
 /// when known, reaches `min_iou` (a fit that lost the target's silhouettes would mislead).
-pub fn warp_is_trusted(last_frame_iou: Option<f32>, min_iou: f32) -> bool {
+pub(crate) fn warp_is_trusted(last_frame_iou: Option<f32>, min_iou: f32) -> bool {
     last_frame_iou.is_none_or(|iou| iou >= min_iou)
 }
 

@@ -10,7 +10,7 @@ use burn::tensor::activation::sigmoid;
 
 /// out = (x W + b) ⊙ sigmoid(w_g t + b_g) + w_b t, for a scalar time t.
 #[derive(Module, Debug)]
-pub struct ConcatSquash {
+pub(crate) struct ConcatSquash {
     w: Param<Tensor<2>>,
     b: Param<Tensor<1>>,
     gate_w: Param<Tensor<1>>,
@@ -19,12 +19,6 @@ pub struct ConcatSquash {
 }
 
 impl ConcatSquash {
-    pub fn forward(&self, x: Tensor<2>, t: Tensor<1>) -> Tensor<2> {
-        let linear = x.matmul(self.w.val()) + self.b.val().unsqueeze_dim(0);
-        let gate = sigmoid(self.gate_w.val() * t.clone() + self.gate_b.val());
-        linear * gate.unsqueeze_dim(0) + (self.hyper_w.val() * t).unsqueeze_dim(0)
-    }
-
     /// The same layer with the network's tanh folded into cheap weight-side operations, so that
     /// each hidden activation is one `sigmoid` over the N x H activations (see
     /// [`FlowNet::velocity`]): with `input_is_sigmoid` the input is s where the true input is

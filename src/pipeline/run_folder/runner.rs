@@ -43,7 +43,7 @@ impl RunPlan {
     /// command line set) as given, each other one from what `recorded` holds for it (the report
     /// of the run `--resume` continues) or at its defaults. A given stage the registry does not
     /// hold is refused.
-    pub fn registry_stages(
+    pub(crate) fn registry_stages(
         mut given: Vec<Box<dyn FolderStage>>,
         recorded: Option<&StageSettings>,
     ) -> Result<Vec<Box<dyn FolderStage>>, RunError> {

@@ -65,7 +65,7 @@ fn is_false(b: &bool) -> bool {
 }
 
 /// The extraction's default [`ExtractSettings::depth_transmittance`].
-pub const DEFAULT_DEPTH_TRANSMITTANCE: f32 = 0.85;
+pub(crate) const DEFAULT_DEPTH_TRANSMITTANCE: f32 = 0.85;
 
 fn is_zero(n: &usize) -> bool {
     *n == 0

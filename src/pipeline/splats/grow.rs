@@ -19,12 +19,12 @@ use rayon::prelude::*;
 
 /// Opacity logit at t = 0 and its rise over [0, 1] for a grown Gaussian: about 0.25 % opaque
 /// at the source's frame, half at t = 0.75 and 88 % at the last.
-pub const GROWN_LOGIT: f32 = -6.0;
-pub const GROWN_RISE: f32 = 8.0;
+pub(crate) const GROWN_LOGIT: f32 = -6.0;
+pub(crate) const GROWN_RISE: f32 = 8.0;
 
 /// New Gaussians in the model's canonical frame (positions, log scales, colour coefficients).
 #[derive(Clone, Debug, Default)]
-pub struct Grown {
+pub(crate) struct Grown {
     pub means: Vec<Vec3>,
     pub log_scales: Vec<Vec3>,
     pub f_dc: Vec<Vec3>,
@@ -38,7 +38,7 @@ pub struct Grown {
 const COVERED_ALPHA: f32 = 0.5;
 
 /// The last frame of a fit: its time, and per view the camera, image and mask.
-pub struct LastFrame<'a> {
+pub(crate) struct LastFrame<'a> {
     pub time: f32,
     pub cameras: &'a [RasterCamera],
     pub images: Vec<&'a Planes>,
@@ -66,7 +66,7 @@ fn core(open: &[bool], w: usize, h: usize) -> Vec<bool> {
 }
 
 /// At most `budget` Gaussians for the last frame's uncovered parts of the masks.
-pub fn grow_uncovered(model: &SplatModel, frame: &LastFrame, budget: usize) -> Grown {
+pub(crate) fn grow_uncovered(model: &SplatModel, frame: &LastFrame, budget: usize) -> Grown {
     let t = frame.time;
     let Some(cam0) = frame.cameras.first() else { return Grown::default() };
     if budget == 0 || model.is_empty() || frame.images.len() != frame.cameras.len() {
@@ -169,7 +169,7 @@ pub fn grow_uncovered(model: &SplatModel, frame: &LastFrame, budget: usize) -> G
 impl SplatModel {
     /// Append `grown` as Gaussians unseen at t = 0 whose opacity rises toward the end (the
     /// model gains an opacity over time if it had none). Returns how many were added.
-    pub fn push_grown(&mut self, grown: &Grown) -> usize {
+    pub(crate) fn push_grown(&mut self, grown: &Grown) -> usize {
         let n = self.len();
         let added = grown.means.len().min(grown.log_scales.len()).min(grown.f_dc.len()).min(grown.bindings.len());
         if added == 0 {

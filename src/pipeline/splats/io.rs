@@ -193,7 +193,7 @@ fn vec3s(v: &[Vec3]) -> Vec<f32> {
 }
 
 /// Save the whole model (canonical Gaussians, nodes, binding, network) as safetensors.
-pub fn save_model(model: &SplatModel, path: &Path) -> Result<(), SplatError> {
+pub(crate) fn save_model(model: &SplatModel, path: &Path) -> Result<(), SplatError> {
     let mut tensors: Vec<(String, Vec<usize>, Vec<f32>)> = Vec::new();
     let n = model.len();
     let m = model.nodes.len();

@@ -181,7 +181,7 @@ pub fn run_splats(
 /// [`run_splats`] with the fit rasterising on `device` (the clouds and the scores are taken with
 /// the CPU rasteriser either way).
 #[allow(clippy::too_many_arguments)]
-pub fn run_splats_on(
+pub(crate) fn run_splats_on(
     morph: &MorphResult,
     source_normalized: &[Vec3],
     source_faces: &[[u32; 3]],

@@ -76,7 +76,7 @@ impl DeformNet {
         DeformNet::with_time_encoding(hidden, depth, seed, 6, 1.0)
     }
     /// [`DeformNet::new`] with `time_frequencies` frequencies of t (scaled by `time_scale`).
-    pub fn with_time_encoding(
+    pub(crate) fn with_time_encoding(
         hidden: usize,
         depth: usize,
         seed: u64,
@@ -331,7 +331,7 @@ impl SplatModel {
     }
 
     /// Gaussian i's opacity logit at time t (None: canonical).
-    pub fn opacity_logit_at(&self, i: usize, t: Option<f32>) -> f32 {
+    pub(crate) fn opacity_logit_at(&self, i: usize, t: Option<f32>) -> f32 {
         let logit = self.opacity_logits[i];
         match (t, &self.opacity_time) {
             (Some(t), Some(time)) => logit + time[i][0] * t + time[i][1] * 4.0 * t * (1.0 - t),
@@ -341,12 +341,12 @@ impl SplatModel {
 
     /// Gaussian i's largest opacity logit over the morph (what pruning reads: a Gaussian
     /// grown for the last frame is unseen at t = 0 and must not be pruned for it).
-    pub fn peak_opacity_logit(&self, i: usize) -> f32 {
+    pub(crate) fn peak_opacity_logit(&self, i: usize) -> f32 {
         [0.0, 0.25, 0.5, 0.75, 1.0].iter().map(|&t| self.opacity_logit_at(i, Some(t))).fold(f32::MIN, f32::max)
     }
 
     /// Whether Gaussian i was grown for the last frame (its opacity rises over t).
-    pub fn is_grown(&self, i: usize) -> bool {
+    pub(crate) fn is_grown(&self, i: usize) -> bool {
         self.opacity_time.as_ref().is_some_and(|time| time[i][0] != 0.0)
     }
 
@@ -373,7 +373,7 @@ impl SplatModel {
     }
 
     /// Each point's three nearest nodes, as Gaussians are bound when the model is made.
-    pub fn bind_points(&self, points: &[Vec3]) -> Vec<[u32; 3]> {
+    pub(crate) fn bind_points(&self, points: &[Vec3]) -> Vec<[u32; 3]> {
         let Some(index) = crate::geometry::spatial::PointIndex::new(&self.nodes) else {
             return vec![[0; 3]; points.len()];
         };
@@ -391,7 +391,7 @@ impl SplatModel {
     /// applied to points that are not Gaussians (the source's vertices, whose Gaussians started
     /// there), so that point i at every time is one track: a correspondence over the morph.
     /// `binding` comes from [`SplatModel::bind_points`].
-    pub fn warp_points(&self, points: &[Vec3], binding: &[[u32; 3]], times: &[f32]) -> Vec<Vec<Vec3>> {
+    pub(crate) fn warp_points(&self, points: &[Vec3], binding: &[[u32; 3]], times: &[f32]) -> Vec<Vec<Vec3>> {
         let weights: Vec<[f32; 3]> =
             points.par_iter().zip(binding).map(|(&p, nodes)| self.weights_at(p, nodes).0).collect();
         times

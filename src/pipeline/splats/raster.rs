@@ -483,7 +483,7 @@ pub fn backward(
 /// gradient moves their centres along the ray and their weights towards the dominant one), so
 /// a surface is made by one thin layer of Gaussians rather than a shell. The render must have
 /// tracked it ([`RasterSettings::track_distortion`]) for a weight other than 0.
-pub fn backward_with_distortion(
+pub(crate) fn backward_with_distortion(
     cam: &RasterCamera,
     splats: &[Splat],
     settings: &RasterSettings,

@@ -126,10 +126,10 @@ fn is_zero_count(n: &usize) -> bool {
 }
 
 /// The most Gaussians one growing round adds, as a share of the initial count.
-pub const GROW_SHARE: f32 = 0.05;
+pub(crate) const GROW_SHARE: f32 = 0.05;
 
 /// Where in the dynamic phase the first growing round runs (and the warp is frozen).
-pub const GROW_FROM: f32 = 0.75;
+pub(crate) const GROW_FROM: f32 = 0.75;
 
 fn is_zero(x: &f32) -> bool {
     *x == 0.0
@@ -194,7 +194,7 @@ impl Default for SplatSettings {
 
 impl SplatSettings {
     /// Whether the model carries an opacity over time (`SplatModel::opacity_time`).
-    pub fn needs_opacity_time(&self) -> bool {
+    pub(crate) fn needs_opacity_time(&self) -> bool {
         self.opacity_bump || self.grow_rounds > 0
     }
 

@@ -40,9 +40,10 @@ pub struct StageInfo {
     pub reads: &'static [&'static str],
 }
 
-pub const VIEWS: StageInfo = StageInfo { id: "views", label: "1 Views", folder: "views", reads: &[] };
-pub const MORPH: StageInfo = StageInfo { id: "morph", label: "2 Morph", folder: "morph", reads: &[VIEWS.id] };
-pub const SPLATS: StageInfo = StageInfo { id: "splats", label: "3 Splats", folder: "splats", reads: &[MORPH.id] };
+pub(crate) const VIEWS: StageInfo = StageInfo { id: "views", label: "1 Views", folder: "views", reads: &[] };
+pub(crate) const MORPH: StageInfo = StageInfo { id: "morph", label: "2 Morph", folder: "morph", reads: &[VIEWS.id] };
+pub(crate) const SPLATS: StageInfo =
+    StageInfo { id: "splats", label: "3 Splats", folder: "splats", reads: &[MORPH.id] };
 /// Guided by the splats' clouds when they are there, and by matches lifted from the views when
 /// asked; the flow runs without either too.
 pub const FLOW: StageInfo =
@@ -124,7 +125,7 @@ pub trait FolderStage: Any + Send + Sync {
 
 /// What a run report records of its stages' settings: each stage's [`FolderStage::settings`]
 /// under its id.
-pub type StageSettings = BTreeMap<String, serde_json::Value>;
+pub(crate) type StageSettings = BTreeMap<String, serde_json::Value>;
 
 /// A stage of a run folder as the registry holds it: its place in the pipeline, and how a run
 /// gets it from the settings a report recorded for it (none recorded: its defaults, the run's).
@@ -135,7 +136,7 @@ pub struct RunStage {
 }
 
 /// How the registry makes a stage from its recorded settings (see [`RunStage`]).
-pub type StageFromSettings = fn(Option<&serde_json::Value>) -> Result<Box<dyn FolderStage>, String>;
+pub(crate) type StageFromSettings = fn(Option<&serde_json::Value>) -> Result<Box<dyn FolderStage>, String>;
 
 impl RunStage {
     /// The registry's entry for a stage type: its `Default` is the run's defaults, and its serde

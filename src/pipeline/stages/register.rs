@@ -77,7 +77,7 @@ impl FlowAndRefine {
     /// The splat warp's end correspondence as this stage takes it: `warp_landmarks` pairs from
     /// `end` (the source's vertices as the warp leaves them, views frame), snapped to `target`;
     /// none when the fit's last frame fell under `warp_min_iou`.
-    pub fn warp_pairs(
+    pub(crate) fn warp_pairs(
         &self,
         end: &[Vec3],
         last_frame_iou: Option<f32>,
@@ -133,7 +133,7 @@ impl FlowAndRefine {
     /// Stage 5's work: the flow's `end` state of the source (`rest`, `faces`) refined onto the
     /// aligned target with this stage's refinement, held to the same landmarks. None: shapes too
     /// small to refine.
-    pub fn refine_end(
+    pub(crate) fn refine_end(
         &self,
         rest: &[Vec3],
         faces: &[[u32; 3]],

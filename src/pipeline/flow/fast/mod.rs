@@ -68,7 +68,7 @@ pub struct LayerSlots {
 
 /// The network's parameters as one flat vector.
 #[derive(Clone, Debug)]
-pub struct FastNet {
+pub(crate) struct FastNet {
     pub layout: Layout,
     pub params: Vec<f32>,
 }
@@ -638,7 +638,7 @@ fn widths(net: &FastNet) -> Vec<(usize, usize)> {
 /// The buffers training steps reuse (one [`BlockStore`] per block of points); a trainer keeps
 /// one for its whole run. Buffers that no longer fit the step's shape are replaced.
 #[derive(Default)]
-pub struct Workspace {
+pub(crate) struct Workspace {
     blocks: Vec<BlockStore>,
 }
 

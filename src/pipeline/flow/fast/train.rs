@@ -23,7 +23,7 @@ pub struct LossAndGradient {
 }
 
 /// A cloud to match, with its index.
-pub struct Cloud {
+pub(crate) struct Cloud {
     pub points: Vec<Vec3>,
     index: PointIndex,
 }
@@ -100,7 +100,7 @@ fn to_vec3(v: &[f32]) -> Vec<Vec3> {
 }
 
 /// What one training step is evaluated on.
-pub struct Batch<'a> {
+pub(crate) struct Batch<'a> {
     pub source: &'a [Vec3],
     pub source_target: &'a Cloud,
     pub target: &'a Cloud,
@@ -122,13 +122,13 @@ pub struct Batch<'a> {
 }
 
 /// The training loss and its gradient with respect to every parameter.
-pub fn loss_and_gradient(net: &FastNet, batch: &Batch) -> LossAndGradient {
+pub(crate) fn loss_and_gradient(net: &FastNet, batch: &Batch) -> LossAndGradient {
     loss_and_gradient_in(net, batch, &mut Workspace::default())
 }
 
 /// [`loss_and_gradient`] with the buffers of `workspace` (kept by a trainer from one step to
 /// the next, so the step allocates and faults in nothing).
-pub fn loss_and_gradient_in(net: &FastNet, batch: &Batch, workspace: &mut Workspace) -> LossAndGradient {
+pub(crate) fn loss_and_gradient_in(net: &FastNet, batch: &Batch, workspace: &mut Workspace) -> LossAndGradient {
     let p = &net.params;
     let lay = &net.layout;
     let grid = rk4_grid(batch.times, batch.steps_per_unit);
