@@ -24,6 +24,8 @@ struct Cli {
     session: Option<PathBuf>,
 }
 
+// Parsed once per process: the size of the largest variant's flags costs nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Subcommand)]
 enum Command {
     /// Render the app window to a PNG without a display.
