@@ -258,10 +258,12 @@ fn the_flow_trains_with_landmarks_lifted_from_the_views() {
     });
     let flow = harness.state().slot::<FlowStage>().expect("flow");
     assert!(flow.finished && flow.result_key == Some(with), "the flow trained with its key: {:?}", flow.error);
-    assert_eq!(flow.lifted.len(), 40, "40 lifted landmarks");
-    assert!(harness.query_by_label_contains("trained with 40 of 40 lifted landmarks").is_some());
+    // No splats here, so the morph's landmarks are the lifted ones alone.
+    let taken = flow.morph_landmarks.clone().expect("the flow's landmarks from the morph");
+    assert_eq!(taken.len(), 40, "40 lifted landmarks");
+    assert!(harness.query_by_label_contains("trained with 40 landmarks from the morph (40 lifted)").is_some());
     let source_vertices = harness.state().source.as_ref().expect("source").normalized.mesh.vertex_count();
-    assert!(flow.lifted.iter().all(|(i, p)| *i < source_vertices && p.is_finite()));
+    assert!(taken.iter().all(|(i, p)| *i < source_vertices && p.is_finite()));
 }
 
 /// The source as shown with the t slider moved to 0, then to 1.

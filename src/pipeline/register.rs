@@ -147,6 +147,49 @@ fn last_track(tracks: &Path, count: usize) -> Result<Option<Vec<Vec3>>, Register
     read_track(&path, count).map(Some)
 }
 
+/// The soft landmarks the morph's two readings give the flow's end and the refinement.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct MorphLandmarks {
+    /// The splat warp's (with a consensus: those the lifted matches agree with).
+    pub warp: Vec<(usize, Vec3)>,
+    /// The lifted matches' own (none with a consensus: there they only vote).
+    pub lifted: Vec<(usize, Vec3)>,
+    pub consensus: Option<ConsensusFigures>,
+}
+
+impl MorphLandmarks {
+    pub fn all(&self) -> impl Iterator<Item = (usize, Vec3)> + '_ {
+        self.warp.iter().chain(&self.lifted).copied()
+    }
+}
+
+/// The one rule by which `srif run`, `srif register` and the app take landmarks from the morph:
+/// `warp_count` pairs from the warp's end (`warp_end`: the source's vertices where the warp
+/// leaves them, None when off or gated); the lift's own landmarks (`lift`: every vertex's match
+/// and the landmarks taken from them) beside them, or, with a `consensus` tolerance and both
+/// readings there, only the warp's pairs the lift agrees with ([`consensus_pairs`]).
+pub(crate) fn morph_landmarks(
+    warp_end: Option<&[Vec3]>,
+    lift: Option<(&[Option<lift::LiftedMatch>], &[(usize, Vec3)])>,
+    source: &[Vec3],
+    target: &[Vec3],
+    warp_count: usize,
+    consensus: f32,
+) -> MorphLandmarks {
+    match (warp_end, lift) {
+        (Some(end), Some((matches, _))) if consensus > 0.0 => {
+            let (agreeing, warp) = consensus_pairs(end, matches, source, target, consensus, warp_count);
+            let figures = ConsensusFigures { tolerance: consensus, agreeing, landmarks: warp.len() };
+            MorphLandmarks { warp, lifted: Vec::new(), consensus: Some(figures) }
+        }
+        _ => MorphLandmarks {
+            warp: warp_end.map_or_else(Vec::new, |end| warp_landmark_pairs(end, source, target, warp_count)),
+            lifted: lift.map_or_else(Vec::new, |(_, landmarks)| landmarks.to_vec()),
+            consensus: None,
+        },
+    }
+}
+
 /// Landmarks where two independent readings of the morph agree: of the source vertices the
 /// views' 2-D flows matched (`matches`), those whose match lies within `tolerance` of the target
 /// vertex nearest where the splat warp leaves them (`end`); `count` of them spread by farthest
@@ -556,38 +599,27 @@ pub fn register(
         Some(dir) if options.warp_landmarks > 0 && warp_trusted => last_track(dir, src.vertex_count())?,
         _ => None,
     };
-    let lifted = match (&options.views, options.lift_landmarks.max(if consensus { options.warp_landmarks } else { 0 }))
-    {
-        (Some(dir), n) if n > 0 => {
-            Some(lift_views_folder(dir, &src.positions, &tgt_mesh.positions, n, &options.lift, cancel)?)
-        }
+    // The views' matches, for their own landmarks or to vote on the warp's.
+    let lifted = match &options.views {
+        Some(dir) if options.lift_landmarks > 0 || (consensus && warp_end.is_some()) => Some(lift_views_folder(
+            dir,
+            &src.positions,
+            &tgt_mesh.positions,
+            options.lift_landmarks,
+            &options.lift,
+            cancel,
+        )?),
         _ => None,
     };
-    let mut consensus_figures = None;
-    let warp_pairs = match (&warp_end, &lifted) {
-        (Some(end), Some(l)) if consensus => {
-            let (agreeing, pairs) = consensus_pairs(
-                end,
-                &l.matches,
-                &src.positions,
-                &tgt_mesh.positions,
-                options.landmark_consensus,
-                options.warp_landmarks,
-            );
-            consensus_figures =
-                Some(ConsensusFigures { tolerance: options.landmark_consensus, agreeing, landmarks: pairs.len() });
-            pairs
-        }
-        (Some(end), _) if !consensus => {
-            warp_landmark_pairs(end, &src.positions, &tgt_mesh.positions, options.warp_landmarks)
-        }
-        _ => Vec::new(),
-    };
-    landmark_ends.extend(warp_pairs.iter().copied());
-    // With a consensus the lifted matches only vote; without, their own landmarks go in.
-    if let Some(l) = lifted.as_ref().filter(|_| !consensus && options.lift_landmarks > 0) {
-        landmark_ends.extend(l.landmarks.iter().copied());
-    }
+    let chosen = morph_landmarks(
+        warp_end.as_deref(),
+        lifted.as_ref().map(|l| (l.matches.as_slice(), l.landmarks.as_slice())),
+        &src.positions,
+        &tgt_mesh.positions,
+        options.warp_landmarks,
+        options.landmark_consensus,
+    );
+    landmark_ends.extend(chosen.all());
     let outcome = train_flow_with_landmarks(
         &src.positions,
         &src.faces,
@@ -704,10 +736,10 @@ pub fn register(
             guidance_clouds: guidance.len(),
             guidance_tracks: guidance.iter().filter(|g| g.track.is_some()).count(),
             landmarks: options.landmarks.len(),
-            warp_landmarks: warp_pairs.len(),
+            warp_landmarks: chosen.warp.len(),
             warp_last_frame_iou: warp_iou,
-            lift_landmarks: lifted.as_ref().filter(|_| !consensus).map_or(0, |l| l.landmarks.len()),
-            consensus: consensus_figures,
+            lift_landmarks: chosen.lifted.len(),
+            consensus: chosen.consensus,
             lift_matched: lifted.as_ref().map(|l| l.matched_mask.iter().sum()),
             guidance_times: guidance.iter().map(|g| g.time).collect(),
             steps_done: outcome.history.len(),
@@ -766,5 +798,22 @@ mod tests {
         assert_eq!(consensus_pairs(&end, &matches, &source, &target, 0.01, 100).0, 0);
         // Readings of another mesh give nothing rather than a wrong pairing.
         assert_eq!(consensus_pairs(&end[..5], &matches, &source, &target, 0.1, 100).0, 0);
+
+        // The rule the CLI and the app share: without a consensus both readings' landmarks go
+        // in; with one, only the agreeing warp pairs (the lift votes); with one reading missing,
+        // the other's own.
+        let lifted_own = vec![(9, target[2])];
+        let lift = Some((matches.as_slice(), lifted_own.as_slice()));
+        let both = morph_landmarks(Some(&end), lift, &source, &target, 100, 0.0);
+        assert_eq!((both.warp.len(), both.lifted, both.consensus), (10, lifted_own.clone(), None));
+        let voted = morph_landmarks(Some(&end), lift, &source, &target, 100, 0.1);
+        assert_eq!(voted.warp.len(), 5);
+        assert!(voted.lifted.is_empty());
+        assert_eq!(voted.consensus, Some(ConsensusFigures { tolerance: 0.1, agreeing: 5, landmarks: 5 }));
+        assert_eq!(voted.all().count(), 5);
+        let warp_only = morph_landmarks(Some(&end), None, &source, &target, 100, 0.1);
+        assert_eq!((warp_only.warp.len(), warp_only.consensus), (10, None));
+        let gated = morph_landmarks(None, lift, &source, &target, 100, 0.1);
+        assert_eq!((gated.warp.len(), gated.lifted), (0, lifted_own));
     }
 }

@@ -159,8 +159,17 @@ pub(crate) fn pipeline_panel(ui: &mut egui::Ui, doc: &Document, jobs: &JobRunner
             out.push(Command::SetLiftLandmarks(lift));
         }
     });
-    if let Some((asked, _)) = flow.result_key.and_then(|k| k.lift) {
-        ui.label(format!("trained with {} of {asked} lifted landmarks", flow.lifted.len()));
+    // What the shown flow took from the morph: the splat warp's landmarks (or those the lift
+    // agreed with) and the lifted ones asked for.
+    let asked = flow.result_key.and_then(|k| k.lift).map(|(n, _)| n);
+    match (flow.morph_landmarks.as_ref().map(Vec::len), asked) {
+        (Some(taken), Some(asked)) => {
+            ui.label(format!("trained with {taken} landmarks from the morph ({asked} lifted)"));
+        }
+        (Some(taken), None) if taken > 0 => {
+            ui.label(format!("trained with {taken} landmarks from the morph"));
+        }
+        _ => {}
     }
     ui.separator();
     ui.label(egui::RichText::new("Refinement").strong());

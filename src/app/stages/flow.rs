@@ -75,9 +75,9 @@ pub struct FlowStage {
     pub refined: Option<(u64, Arc<Vec<glam::Vec3>>)>,
     /// Chamfer before and after, iterations of the last refinement.
     pub refine_report: Option<(f32, f32, usize)>,
-    /// The lifted landmarks the shown flow trained with (none after a session restore: they
-    /// are not saved, and the restored refinement does not need them).
-    pub lifted: Vec<(usize, glam::Vec3)>,
+    /// The landmarks the shown flow took from the morph (the splat warp's, the lifted ones);
+    /// None after a session restore (not saved: a refinement run again takes them anew).
+    pub morph_landmarks: Option<Vec<(usize, glam::Vec3)>>,
 }
 
 /// A finished run: the network, its trajectory cache, and whether it was cancelled part-way.
@@ -85,8 +85,8 @@ pub struct FlowOutput {
     pub weights: FlowWeights,
     pub cache: TrajectoryCache,
     pub cancelled: bool,
-    /// The lifted landmarks it trained with (the refinement takes the same).
-    pub lifted: Vec<(usize, glam::Vec3)>,
+    /// The landmarks it took from the morph (the refinement takes the same).
+    pub morph_landmarks: Option<Vec<(usize, glam::Vec3)>>,
 }
 
 impl FlowStage {
@@ -184,11 +184,8 @@ impl Stage for FlowStage {
         let source = s.normalized.mesh.clone();
         let target = t.aligned(&key.alignment).positions;
         let stage = key.stage();
-        let mut landmarks = doc.landmark_ends(&target);
-        if key.guidance.is_some() {
-            landmarks.extend(doc.warp_landmark_ends(&stage, &target));
-        }
-        let lift_from = key.lift.and_then(|_| doc.slot::<ViewsStage>()?.result.clone());
+        let landmarks = doc.landmark_ends(&target);
+        let morph = doc.morph_landmark_inputs(&stage, key.guidance.is_some(), key.lift.is_some());
         let guidance = if key.guidance.is_some() {
             let mut clouds =
                 doc.slot::<SplatsStage>().and_then(|sp| sp.result.as_ref()).map(|r| r.guidance()).unwrap_or_default();
@@ -201,13 +198,12 @@ impl Stage for FlowStage {
             Vec::new()
         };
         Ok(Box::new(move |ctl| {
-            // The views' matches first (seconds: every view's 2-D flow), as `srif run` takes them.
-            let lifted = match &lift_from {
-                Some(views) => stage.lifted(views, &source.positions, &target, ctl.cancel_flag()).ok_or("cancelled")?,
-                None => Vec::new(),
-            };
+            // The morph's landmarks first (the lift: seconds, every view's 2-D flow), as `srif run`
+            // takes them.
+            let from_morph =
+                morph.landmarks(&stage, &source.positions, &target, ctl.cancel_flag()).ok_or("cancelled")?;
             let mut landmarks = landmarks;
-            landmarks.extend(lifted.iter().copied());
+            landmarks.extend(from_morph.iter().copied());
             let mut on_progress = |p: &TrainProgress, preview: Option<&FlowWeights>| {
                 ctl.set_progress(p.step as f32 / p.steps.max(1) as f32);
                 let _ = tx.send(FlowMessage::Progress(*p));
@@ -219,7 +215,7 @@ impl Stage for FlowStage {
             };
             let out = stage.train(&source, &target, &guidance, &landmarks, &mut on_progress, ctl.cancel_flag())?;
             let cache = TrajectoryCache::build(&out.weights, &source.positions, 33, 32);
-            Ok(FlowOutput { weights: out.weights, cache, cancelled: out.cancelled, lifted })
+            Ok(FlowOutput { weights: out.weights, cache, cancelled: out.cancelled, morph_landmarks: Some(from_morph) })
         }))
     }
 
@@ -227,7 +223,7 @@ impl Stage for FlowStage {
     fn accept(doc: &mut Document, _key: &FlowKey, output: FlowOutput, _end: &JobEnd) -> Accepted {
         let Some(flow) = doc.slot_mut::<FlowStage>() else { return Accepted::Discarded };
         flow.data.take(output.weights, output.cache);
-        flow.data.lifted = output.lifted;
+        flow.data.morph_landmarks = output.morph_landmarks;
         if output.cancelled {
             doc.info("flow: cancelled; showing the network as it was");
             Accepted::Partial

@@ -73,13 +73,15 @@ impl Stage for RefineStage {
         };
         let stage = flow_key.stage();
         let mut landmarks = doc.landmark_ends(&target.positions);
-        if flow_key.guidance.is_some() {
-            landmarks.extend(doc.warp_landmark_ends(&stage, &target.positions));
-        }
-        if let Some(f) = flow.filter(|_| flow_key.lift.is_some()) {
-            landmarks.extend(f.lifted.iter().copied());
-        }
+        // The morph's landmarks the flow took, or (a restored flow) the same taken anew.
+        let known = flow.and_then(|f| f.morph_landmarks.clone());
+        let morph = doc.morph_landmark_inputs(&stage, flow_key.guidance.is_some(), flow_key.lift.is_some());
         Ok(Box::new(move |ctl| {
+            let from_morph = match known {
+                Some(l) => l,
+                None => morph.landmarks(&stage, &rest, &target.positions, ctl.cancel_flag()).unwrap_or_default(),
+            };
+            landmarks.extend(from_morph);
             let end = cache.sample(1.0);
             Ok(stage.refine_end(&rest, &faces, &end, &target, &landmarks, ctl.cancel_flag()))
         }))

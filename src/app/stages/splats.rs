@@ -197,15 +197,43 @@ impl Stage for SplatsStage {
     }
 }
 
+/// What the morph's landmarks are taken from in the app (a flow or refinement job takes them
+/// with it): the splat warp's end and its fit's last-frame IoU when the splats guide the flow,
+/// and the views result when the lift or the consensus needs it.
+#[derive(Clone, Default)]
+pub struct MorphLandmarkInputs {
+    warp_end: Option<Arc<Vec<glam::Vec3>>>,
+    last_frame_iou: Option<f32>,
+    views: Option<Arc<crate::pipeline::views::ViewsResult>>,
+}
+
+impl MorphLandmarkInputs {
+    /// The landmarks `stage` takes from these, source and aligned target in the views' frame, as
+    /// `srif run` takes them ([`FlowAndRefine::morph_landmarks`]). None: cancelled.
+    pub fn landmarks(
+        &self,
+        stage: &FlowAndRefine,
+        source: &[glam::Vec3],
+        target: &[glam::Vec3],
+        cancel: &std::sync::atomic::AtomicBool,
+    ) -> Option<Vec<(usize, glam::Vec3)>> {
+        let end = self.warp_end.as_deref().map(Vec::as_slice);
+        let chosen = stage.morph_landmarks(end, self.last_frame_iou, self.views.as_deref(), source, target, cancel)?;
+        Some(chosen.all().collect())
+    }
+}
+
 impl Document {
-    /// The splat warp's end correspondence as soft landmarks, as `stage` takes them (and `srif
-    /// run` with it): the source as the splats carried it to the last frame, at spread vertices,
-    /// snapped to the aligned target. Empty without a splat result with tracks, or from a fit
-    /// that lost the last frame's silhouettes.
-    pub fn warp_landmark_ends(&self, stage: &FlowAndRefine, aligned: &[glam::Vec3]) -> Vec<(usize, glam::Vec3)> {
-        let Some(s) = &self.source else { return Vec::new() };
-        let Some(result) = self.slot::<SplatsStage>().and_then(|s| s.result.as_ref()) else { return Vec::new() };
-        let Some(end) = result.tracks.frames.last() else { return Vec::new() };
-        stage.warp_pairs(end, result.report.last_frame_iou(), &s.normalized.mesh.positions, aligned)
+    /// The inputs of the morph's landmarks for a flow keyed with `guidance` (the splats current)
+    /// and `lift` (lifted landmarks asked for, the views current): the warp's end of the
+    /// current splat result, and the views result the lift or `stage`'s consensus reads.
+    pub fn morph_landmark_inputs(&self, stage: &FlowAndRefine, guidance: bool, lift: bool) -> MorphLandmarkInputs {
+        use crate::app::stages::views::ViewsStage;
+        let splats = self.slot::<SplatsStage>().and_then(|s| s.result.as_ref()).filter(|_| guidance);
+        let warp_end = splats.and_then(|r| r.tracks.frames.last()).map(|end| Arc::new(end.clone()));
+        // The splats are current only when the views they were fitted through are.
+        let votes = guidance && stage.landmark_consensus > 0.0 && warp_end.is_some();
+        let views = self.slot::<ViewsStage>().and_then(|v| v.result.clone()).filter(|_| lift || votes);
+        MorphLandmarkInputs { warp_end, last_frame_iou: splats.and_then(|r| r.report.last_frame_iou()), views }
     }
 }

@@ -11,8 +11,8 @@ use crate::pipeline::flow::{FlowSettings, GuidanceCloud, TrainOutcome, TrainProg
 use crate::pipeline::morph::lift::{LiftSettings, lift_from_views};
 use crate::pipeline::refine::{RefineOutcome, RefineSettings, refine_mesh_with_landmarks};
 use crate::pipeline::register::{
-    DEFAULT_WARP_LANDMARKS, DEFAULT_WARP_MIN_IOU, RegisterOptions, RegisterReport, landmark_pairs, register,
-    warp_is_trusted, warp_landmark_pairs,
+    DEFAULT_WARP_LANDMARKS, DEFAULT_WARP_MIN_IOU, MorphLandmarks, RegisterOptions, RegisterReport, landmark_pairs,
+    morph_landmarks, register, warp_is_trusted,
 };
 use crate::pipeline::views::ViewsResult;
 use glam::Vec3;
@@ -74,35 +74,37 @@ impl FlowAndRefine {
         }
     }
 
-    /// The splat warp's end correspondence as this stage takes it: `warp_landmarks` pairs from
-    /// `end` (the source's vertices as the warp leaves them, views frame), snapped to `target`;
-    /// none when the fit's last frame fell under `warp_min_iou`.
-    pub(crate) fn warp_pairs(
+    /// The landmarks this stage takes from the morph, by the rule `srif run` and `srif register`
+    /// follow ([`morph_landmarks`]): the splat warp's end correspondence (`warp_end`: the
+    /// source's vertices as the warp leaves them, views frame; unused when off or when the fit's
+    /// last frame fell under `warp_min_iou`), and the matches lifted from `views` when lifted
+    /// landmarks or the consensus ask for them (seconds: every view's 2-D flow). `source` and
+    /// `target` in the views' frame. None: cancelled.
+    pub fn morph_landmarks(
         &self,
-        end: &[Vec3],
+        warp_end: Option<&[Vec3]>,
         last_frame_iou: Option<f32>,
-        source: &[Vec3],
-        target: &[Vec3],
-    ) -> Vec<(usize, Vec3)> {
-        if self.warp_landmarks == 0 || !warp_is_trusted(last_frame_iou, self.warp_min_iou) {
-            return Vec::new();
-        }
-        warp_landmark_pairs(end, source, target, self.warp_landmarks)
-    }
-
-    /// Matches lifted from the views' 2-D flows as this stage takes them (`lift_landmarks` of
-    /// them with its lift settings; none when off). None: cancelled.
-    pub fn lifted(
-        &self,
-        views: &ViewsResult,
+        views: Option<&ViewsResult>,
         source: &[Vec3],
         target: &[Vec3],
         cancel: &AtomicBool,
-    ) -> Option<Vec<(usize, Vec3)>> {
-        if self.lift_landmarks == 0 {
-            return Some(Vec::new());
-        }
-        lift_from_views(views, source, target, self.lift_landmarks, &self.lift, cancel).map(|l| l.landmarks)
+    ) -> Option<MorphLandmarks> {
+        let trusted = self.warp_landmarks > 0 && warp_is_trusted(last_frame_iou, self.warp_min_iou);
+        let end = warp_end.filter(|e| trusted && e.len() == source.len());
+        let lift = match views {
+            Some(v) if self.lift_landmarks > 0 || (self.landmark_consensus > 0.0 && end.is_some()) => {
+                Some(lift_from_views(v, source, target, self.lift_landmarks, &self.lift, cancel)?)
+            }
+            _ => None,
+        };
+        Some(morph_landmarks(
+            end,
+            lift.as_ref().map(|l| (l.matches.as_slice(), l.landmarks.as_slice())),
+            source,
+            target,
+            self.warp_landmarks,
+            self.landmark_consensus,
+        ))
     }
 
     /// Stage 4's work on shapes in memory (source normalised, target aligned, both in the views'
