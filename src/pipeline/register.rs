@@ -163,6 +163,14 @@ impl MorphLandmarks {
     }
 }
 
+/// The views' lifted matches as [`morph_landmarks`] reads them: every source vertex's match, and
+/// the landmarks taken from them.
+#[derive(Clone, Copy)]
+pub(crate) struct LiftReading<'a> {
+    pub matches: &'a [Option<lift::LiftedMatch>],
+    pub landmarks: &'a [(usize, Vec3)],
+}
+
 /// The one rule by which `srif run`, `srif register` and the app take landmarks from the morph:
 /// `warp_count` pairs from the warp's end (`warp_end`: the source's vertices where the warp
 /// leaves them, None when off or gated); the lift's own landmarks (`lift`: every vertex's match
@@ -170,21 +178,21 @@ impl MorphLandmarks {
 /// readings there, only the warp's pairs the lift agrees with ([`consensus_pairs`]).
 pub(crate) fn morph_landmarks(
     warp_end: Option<&[Vec3]>,
-    lift: Option<(&[Option<lift::LiftedMatch>], &[(usize, Vec3)])>,
+    lift: Option<LiftReading>,
     source: &[Vec3],
     target: &[Vec3],
     warp_count: usize,
     consensus: f32,
 ) -> MorphLandmarks {
     match (warp_end, lift) {
-        (Some(end), Some((matches, _))) if consensus > 0.0 => {
-            let (agreeing, warp) = consensus_pairs(end, matches, source, target, consensus, warp_count);
+        (Some(end), Some(lift)) if consensus > 0.0 => {
+            let (agreeing, warp) = consensus_pairs(end, lift.matches, source, target, consensus, warp_count);
             let figures = ConsensusFigures { tolerance: consensus, agreeing, landmarks: warp.len() };
             MorphLandmarks { warp, lifted: Vec::new(), consensus: Some(figures) }
         }
         _ => MorphLandmarks {
             warp: warp_end.map_or_else(Vec::new, |end| warp_landmark_pairs(end, source, target, warp_count)),
-            lifted: lift.map_or_else(Vec::new, |(_, landmarks)| landmarks.to_vec()),
+            lifted: lift.map_or_else(Vec::new, |l| l.landmarks.to_vec()),
             consensus: None,
         },
     }
@@ -613,7 +621,7 @@ pub fn register(
     };
     let chosen = morph_landmarks(
         warp_end.as_deref(),
-        lifted.as_ref().map(|l| (l.matches.as_slice(), l.landmarks.as_slice())),
+        lifted.as_ref().map(|l| LiftReading { matches: &l.matches, landmarks: &l.landmarks }),
         &src.positions,
         &tgt_mesh.positions,
         options.warp_landmarks,
@@ -803,7 +811,7 @@ mod tests {
         // in; with one, only the agreeing warp pairs (the lift votes); with one reading missing,
         // the other's own.
         let lifted_own = vec![(9, target[2])];
-        let lift = Some((matches.as_slice(), lifted_own.as_slice()));
+        let lift = Some(LiftReading { matches: &matches, landmarks: &lifted_own });
         let both = morph_landmarks(Some(&end), lift, &source, &target, 100, 0.0);
         assert_eq!((both.warp.len(), both.lifted, both.consensus), (10, lifted_own.clone(), None));
         let voted = morph_landmarks(Some(&end), lift, &source, &target, 100, 0.1);

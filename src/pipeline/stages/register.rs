@@ -11,8 +11,8 @@ use crate::pipeline::flow::{FlowSettings, GuidanceCloud, TrainOutcome, TrainProg
 use crate::pipeline::morph::lift::{LiftSettings, lift_from_views};
 use crate::pipeline::refine::{RefineOutcome, RefineSettings, refine_mesh_with_landmarks};
 use crate::pipeline::register::{
-    DEFAULT_WARP_LANDMARKS, DEFAULT_WARP_MIN_IOU, MorphLandmarks, RegisterOptions, RegisterReport, landmark_pairs,
-    morph_landmarks, register, warp_is_trusted,
+    DEFAULT_WARP_LANDMARKS, DEFAULT_WARP_MIN_IOU, LiftReading, MorphLandmarks, RegisterOptions, RegisterReport,
+    landmark_pairs, morph_landmarks, register, warp_is_trusted,
 };
 use crate::pipeline::views::ViewsResult;
 use glam::Vec3;
@@ -99,7 +99,7 @@ impl FlowAndRefine {
         };
         Some(morph_landmarks(
             end,
-            lift.as_ref().map(|l| (l.matches.as_slice(), l.landmarks.as_slice())),
+            lift.as_ref().map(|l| LiftReading { matches: &l.matches, landmarks: &l.landmarks }),
             source,
             target,
             self.warp_landmarks,
