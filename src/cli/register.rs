@@ -41,6 +41,11 @@ pub struct RegisterArgs {
     pub lift_landmarks: usize,
     #[command(flatten)]
     pub lift: LiftArgs,
+    /// With --tracks and --views: take the warp's landmarks only where the views' lifted
+    /// matches agree with them within this distance (unit-sphere units; 0: off; default
+    /// `srif run`'s, 0.05, when both are given).
+    #[arg(long, value_name = "D", requires_all = ["tracks", "views"])]
+    pub landmark_consensus: Option<f32>,
     /// Corresponding points the user picked: two landmark files, line k of one matching line k
     /// of the other (0-based vertex indices of the files, as the app saves them), used as soft
     /// constraints at the end of the flow and in the refinement.
@@ -111,6 +116,7 @@ pub fn run(args: RegisterArgs) -> Result<()> {
         views,
         lift_landmarks,
         lift,
+        landmark_consensus,
         landmarks,
         flow,
         refine,
@@ -119,6 +125,11 @@ pub fn run(args: RegisterArgs) -> Result<()> {
     } = args;
     let steps = flow.steps;
     let flow = flow.settings();
+    // The run's consensus when both readings are there, as `srif run` takes it.
+    let landmark_consensus = landmark_consensus.unwrap_or(match (&tracks, &views) {
+        (Some(_), Some(_)) => srif_studio::pipeline::register::DEFAULT_LANDMARK_CONSENSUS,
+        _ => 0.0,
+    });
     let options = RegisterOptions {
         flow,
         guidance,
@@ -132,6 +143,7 @@ pub fn run(args: RegisterArgs) -> Result<()> {
         warp_min_iou,
         lift_landmarks: if views.is_some() { lift_landmarks } else { 0 },
         lift: lift.settings(),
+        landmark_consensus,
         views,
         alignment: inputs.alignment()?,
         refine: refine.settings(),

@@ -102,7 +102,7 @@ pub struct RunArgs {
     #[command(flatten)]
     pub lift: super::register::LiftArgs,
     /// Take the splat warp's landmarks only where the views' lifted matches agree with them
-    /// within this distance (unit-sphere units; default 0: off, or the resumed run's own).
+    /// within this distance (unit-sphere units; 0: off; default 0.05, or the resumed run's own).
     #[arg(long, value_name = "D")]
     pub landmark_consensus: Option<f32>,
     /// Redo every stage even when its folder is up to date.

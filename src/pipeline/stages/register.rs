@@ -11,8 +11,8 @@ use crate::pipeline::flow::{FlowSettings, GuidanceCloud, TrainOutcome, TrainProg
 use crate::pipeline::morph::lift::{LiftSettings, lift_from_views};
 use crate::pipeline::refine::{RefineOutcome, RefineSettings, refine_mesh_with_landmarks};
 use crate::pipeline::register::{
-    DEFAULT_WARP_LANDMARKS, DEFAULT_WARP_MIN_IOU, LiftReading, MorphLandmarks, RegisterOptions, RegisterReport,
-    landmark_pairs, morph_landmarks, register, warp_is_trusted,
+    DEFAULT_LANDMARK_CONSENSUS, DEFAULT_WARP_LANDMARKS, DEFAULT_WARP_MIN_IOU, LiftReading, MorphLandmarks,
+    RegisterOptions, RegisterReport, landmark_pairs, morph_landmarks, register, warp_is_trusted,
 };
 use crate::pipeline::views::ViewsResult;
 use glam::Vec3;
@@ -34,8 +34,9 @@ pub struct FlowAndRefine {
     pub lift_landmarks: usize,
     pub lift: LiftSettings,
     /// Take the warp's landmarks only where the views' lifted matches agree with them within
-    /// this distance (unit-sphere units; 0: off, left out of the record and the key, so folders
-    /// made before it stay current). See [`RegisterOptions::landmark_consensus`].
+    /// this distance (unit-sphere units; see [`RegisterOptions::landmark_consensus`]). 0 (off)
+    /// is left out of the record and the key, and a record without it reads as 0, what it was
+    /// made with, so folders made before it stay current.
     #[serde(skip_serializing_if = "is_zero", default)]
     pub landmark_consensus: f32,
 }
@@ -60,7 +61,8 @@ impl Default for FlowAndRefine {
 
 impl FlowAndRefine {
     /// The flow-and-refinement stage as the app and `srif run` take it by default: no landmark
-    /// files, the splat warp's landmarks at their defaults, no lifted matches.
+    /// files, the splat warp's landmarks at their defaults where the views' matches agree with
+    /// them, no lifted landmarks of their own.
     pub fn with_flow(flow: FlowSettings) -> FlowAndRefine {
         FlowAndRefine {
             flow,
@@ -70,7 +72,7 @@ impl FlowAndRefine {
             warp_min_iou: DEFAULT_WARP_MIN_IOU,
             lift_landmarks: 0,
             lift: LiftSettings::default(),
-            landmark_consensus: 0.0,
+            landmark_consensus: DEFAULT_LANDMARK_CONSENSUS,
         }
     }
 
@@ -303,5 +305,21 @@ mod tests {
         assert_eq!(with(0.0), register_key("splats", &flow, &RefineSettings::default(), b"", 200, 0.85, None, 0.0));
         assert_ne!(with(0.05), with(0.0));
         assert_ne!(with(0.05), with(0.1));
+    }
+
+    #[test]
+    fn a_flow_record_without_the_consensus_reads_as_made_without_it() {
+        let today = FlowAndRefine::default();
+        assert_eq!(today.landmark_consensus, DEFAULT_LANDMARK_CONSENSUS);
+        let record = serde_json::to_value(&today).expect("json");
+        assert_eq!(serde_json::from_value::<FlowAndRefine>(record.clone()).expect("read"), today);
+        // A record from before the consensus has no such field: off, as it was made.
+        let mut before = record;
+        before.as_object_mut().expect("an object").remove("landmark_consensus");
+        let read: FlowAndRefine = serde_json::from_value(before).expect("read");
+        assert_eq!(read, FlowAndRefine { landmark_consensus: 0.0, ..today.clone() });
+        // Off is left out of the record, so such a folder's record stays what it was.
+        let off = serde_json::to_value(FlowAndRefine { landmark_consensus: 0.0, ..today }).expect("json");
+        assert!(off.get("landmark_consensus").is_none());
     }
 }
