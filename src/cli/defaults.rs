@@ -154,18 +154,21 @@ fn the_apps_slots_run_the_stages_srif_run_plans() {
     assert_eq!(FlowAndRefine { flow: register.flow, ..lifted }, *register);
 }
 
-/// `srif run --resume` continues a run with its own flow options (a run folder's report records
-/// them): the warp and lift options not given on the command line are the run's, those given
-/// replace them.
-#[test]
-fn srif_run_resume_keeps_the_runs_own_flow_options_unless_given() {
-    use srif_studio::pipeline::stages::register::FlowAndRefine;
-    let dir = std::env::temp_dir().join(format!("srif-resume-options-{}", std::process::id()));
+/// A run folder (in a temporary folder named `name`) whose report records `made` as its stage's
+/// settings, every other stage at the run's defaults, and the plan `srif run --resume` makes of
+/// it with the flags `extra`.
+fn resumed_with<S>(
+    name: &str,
+    made: &S,
+) -> (std::path::PathBuf, impl Fn(&[&str]) -> srif_studio::pipeline::run_folder::runner::RunPlan)
+where
+    S: srif_studio::pipeline::stages::FolderStage + serde::Serialize,
+{
+    let dir = std::env::temp_dir().join(format!("srif-resume-{name}-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("a folder");
     let assets = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets");
     let mut stages = RunSettings::default().stage_settings();
-    let made = FlowAndRefine { warp_landmarks: 50, lift_landmarks: 30, ..Default::default() };
-    stages.insert("flow".into(), serde_json::to_value(&made).expect("json"));
+    stages.insert(made.info().id.into(), serde_json::to_value(made).expect("json"));
     let report = serde_json::json!({
         "format": "srif-run/2",
         "source": assets.join("teapot_a.obj"),
@@ -175,16 +178,28 @@ fn srif_run_resume_keeps_the_runs_own_flow_options_unless_given() {
         "finished": false,
     });
     std::fs::write(dir.join("report.json"), report.to_string()).expect("write");
-    let resumed = |extra: &[&str]| -> FlowAndRefine {
-        let dir = dir.to_string_lossy().into_owned();
-        let args: Vec<&str> = ["run", "--resume", dir.as_str()].into_iter().chain(extra.iter().copied()).collect();
+    let folder = dir.to_string_lossy().into_owned();
+    let resumed = move |extra: &[&str]| {
+        let args: Vec<&str> = ["run", "--resume", folder.as_str()].into_iter().chain(extra.iter().copied()).collect();
         let Command::Run(args) = parse(&args) else { panic!("not run") };
-        super::run::resolve(&args).expect("a plan").stage::<FlowAndRefine>().expect("a flow stage").clone()
+        super::run::resolve(&args).expect("a plan")
     };
-    let kept = resumed(&[]);
-    assert_eq!((kept.warp_landmarks, kept.lift_landmarks), (50, 30));
-    let given = resumed(&["--warp-landmarks", "70"]);
-    assert_eq!((given.warp_landmarks, given.lift_landmarks), (70, 30));
+    (dir, resumed)
+}
+
+/// `srif run --resume` continues a run with its own flow options (a run folder's report records
+/// them): the warp and lift options not given on the command line are the run's, those given
+/// replace them.
+#[test]
+fn srif_run_resume_keeps_the_runs_own_flow_options_unless_given() {
+    use srif_studio::pipeline::stages::register::FlowAndRefine;
+    let made = FlowAndRefine { warp_landmarks: 50, lift_landmarks: 30, landmark_consensus: 0.0, ..Default::default() };
+    let (dir, resumed) = resumed_with("flow", &made);
+    let flow = |extra: &[&str]| resumed(extra).stage::<FlowAndRefine>().expect("a flow stage").clone();
+    let kept = flow(&[]);
+    assert_eq!((kept.warp_landmarks, kept.lift_landmarks, kept.landmark_consensus), (50, 30, 0.0));
+    let given = flow(&["--warp-landmarks", "70", "--landmark-consensus", "0.2"]);
+    assert_eq!((given.warp_landmarks, given.lift_landmarks, given.landmark_consensus), (70, 30, 0.2));
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -195,33 +210,15 @@ fn srif_run_resume_keeps_the_runs_own_splat_extraction_unless_given() {
     use srif_studio::pipeline::splats::extract::ExtractSettings;
     use srif_studio::pipeline::splats::train::DeviceChoice;
     use srif_studio::pipeline::stages::splats::FitSplats;
-    let dir = std::env::temp_dir().join(format!("srif-resume-extract-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).expect("a folder");
-    let assets = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets");
-    let mut stages = RunSettings::default().stage_settings();
     let made = FitSplats {
         extract: ExtractSettings { polish_iterations: 40, ..Default::default() },
         device: DeviceChoice::Auto,
         ..Default::default()
     };
-    stages.insert("splats".into(), serde_json::to_value(&made).expect("json"));
-    let report = serde_json::json!({
-        "format": "srif-run/2",
-        "source": assets.join("teapot_a.obj"),
-        "target": assets.join("teapot_b.obj"),
-        "settings": stages,
-        "stages": [],
-        "finished": false,
-    });
-    std::fs::write(dir.join("report.json"), report.to_string()).expect("write");
-    let resumed = |extra: &[&str]| -> FitSplats {
-        let dir = dir.to_string_lossy().into_owned();
-        let args: Vec<&str> = ["run", "--resume", dir.as_str()].into_iter().chain(extra.iter().copied()).collect();
-        let Command::Run(args) = parse(&args) else { panic!("not run") };
-        super::run::resolve(&args).expect("a plan").stage::<FitSplats>().expect("a splat stage").clone()
-    };
-    assert_eq!(resumed(&[]), made);
-    let given = resumed(&["--polish", "7", "--device", "cpu"]);
+    let (dir, resumed) = resumed_with("extract", &made);
+    let splats = |extra: &[&str]| resumed(extra).stage::<FitSplats>().expect("a splat stage").clone();
+    assert_eq!(splats(&[]), made);
+    let given = splats(&["--polish", "7", "--device", "cpu"]);
     assert_eq!((given.extract.polish_iterations, given.device), (7, DeviceChoice::Cpu));
     assert_eq!(ExtractSettings { polish_iterations: 40, ..given.extract }, made.extract);
     // A new run: the stage's defaults, and the flags over them.
