@@ -28,9 +28,10 @@ pub struct RunArgs {
     #[arg(long, required_unless_present = "resume")]
     pub out: Option<PathBuf>,
     /// Continue the run or app session in DIR with its own inputs and settings (the stage
-    /// flags are then ignored; the landmark, warp and lift flags given still apply, those not
-    /// given are the run's own): the stages it holds that are current are kept, the rest run
-    /// into it (the flow into DIR/register).
+    /// flags are then ignored, --flow-seed and --splat-seed among them; the landmark, warp,
+    /// lift, consensus, polish and device flags given still apply, those not given are the
+    /// run's own): the stages it holds that are current are kept, the rest run into it (the
+    /// flow into DIR/register).
     #[arg(long, value_name = "DIR", conflicts_with_all = ["source", "target", "out"])]
     pub resume: Option<PathBuf>,
     /// The method's full settings (512² views, 4000 flow steps of width 512, a longer splat
