@@ -285,8 +285,9 @@ pub const DEFAULT_LIFT_LANDMARKS: usize = 200;
 
 /// The tolerance of the consensus between the splat warp's landmarks and the views' lifted
 /// matches that `srif run` and the app take (unit-sphere units): on the semantic benchmark the
-/// pairs whose fits pass the warp's gate went from 0.099 to 0.081 mean error with it, 0.03 and
-/// 0.1 being worse (BENCHMARKS.md, "A consensus of the warp and the lift").
+/// four pairs whose fits pass the warp's gate went from 0.106 to 0.090 mean error with it over
+/// three flow seeds, 0.03 and 0.1 being worse (BENCHMARKS.md, "A consensus of the warp and the
+/// lift").
 pub const DEFAULT_LANDMARK_CONSENSUS: f32 = 0.05;
 
 /// How many warp landmarks `srif run` and the app take when the splats are current.
