@@ -210,29 +210,30 @@ pub(crate) fn resolve(args: &RunArgs) -> Result<RunPlan> {
     };
     // The flow stage's options the flags give, over the resumed run's own (a run folder records
     // them) or the defaults.
-    let base: FlowAndRefine =
+    let flow_base: FlowAndRefine =
         recorded.as_ref().and_then(srif_studio::pipeline::stages::recorded_stage).unwrap_or_default();
     let landmarks = args.landmarks.as_deref().and_then(|l| Some([l.first()?.clone(), l.get(1)?.clone()]));
     let register = FlowAndRefine {
-        landmarks: landmarks.or(base.landmarks),
-        warp_landmarks: args.warp_landmarks.unwrap_or(base.warp_landmarks),
-        warp_min_iou: args.warp_min_iou.unwrap_or(base.warp_min_iou),
-        lift_landmarks: args.lift_landmarks.unwrap_or(base.lift_landmarks),
-        lift: args.lift.settings_over(base.lift),
-        landmark_consensus: args.landmark_consensus.unwrap_or(base.landmark_consensus),
-        refine: base.refine,
+        landmarks: landmarks.or(flow_base.landmarks),
+        warp_landmarks: args.warp_landmarks.unwrap_or(flow_base.warp_landmarks),
+        warp_min_iou: args.warp_min_iou.unwrap_or(flow_base.warp_min_iou),
+        lift_landmarks: args.lift_landmarks.unwrap_or(flow_base.lift_landmarks),
+        lift: args.lift.settings_over(flow_base.lift),
+        landmark_consensus: args.landmark_consensus.unwrap_or(flow_base.landmark_consensus),
+        refine: flow_base.refine,
         ..Default::default()
     };
     // The splat stage's extraction and device likewise (its fit is in the planned settings): a
     // resumed folder made with a polish keeps it, and so its key.
-    let base: FitSplats = recorded.as_ref().and_then(srif_studio::pipeline::stages::recorded_stage).unwrap_or_default();
+    let splats_base: FitSplats =
+        recorded.as_ref().and_then(srif_studio::pipeline::stages::recorded_stage).unwrap_or_default();
     let splats = FitSplats {
         extract: ExtractSettings {
-            polish_iterations: args.polish.unwrap_or(base.extract.polish_iterations),
-            ..base.extract
+            polish_iterations: args.polish.unwrap_or(splats_base.extract.polish_iterations),
+            ..splats_base.extract
         },
-        device: args.device.unwrap_or(base.device),
-        ..base
+        device: args.device.unwrap_or(splats_base.device),
+        ..splats_base
     };
     let mut plan = planned.into_plan(out, register, splats, recorded.as_ref()).map_err(anyhow::Error::msg)?;
     plan.full_settings = full_settings;

@@ -297,10 +297,17 @@ pub const DEFAULT_WARP_LANDMARKS: usize = 200;
 /// semantic benchmark the fits whose warp helped had 0.86-0.91, the one it misled 0.79).
 pub const DEFAULT_WARP_MIN_IOU: f32 = 0.85;
 
-/// Whether a splat fit's warp may give landmarks: the worst view's mask IoU at its last frame,
-/// when known, reaches `min_iou` (a fit that lost the target's silhouettes would mislead).
-pub(crate) fn warp_is_trusted(last_frame_iou: Option<f32>, min_iou: f32) -> bool {
-    last_frame_iou.is_none_or(|iou| iou >= min_iou)
+/// Whether the splat warp gives landmarks: `warp_landmarks` are asked for and the worst view's
+/// mask IoU at the fit's last frame, when known, reaches `min_iou` (a fit that lost the target's
+/// silhouettes would mislead). Part of the rule [`morph_landmarks`] completes.
+pub(crate) fn warp_is_used(warp_landmarks: usize, last_frame_iou: Option<f32>, min_iou: f32) -> bool {
+    warp_landmarks > 0 && last_frame_iou.is_none_or(|iou| iou >= min_iou)
+}
+
+/// Whether the views' matches are lifted for the morph's landmarks: for `lift_landmarks` of
+/// their own, or, with a `consensus`, to vote on a warp end that is there (`have_warp_end`).
+pub(crate) fn lift_is_needed(lift_landmarks: usize, consensus: f32, have_warp_end: bool) -> bool {
+    lift_landmarks > 0 || (consensus > 0.0 && have_warp_end)
 }
 
 /// The worst view's mask IoU at the last frame, from the splat report in the folder above a
@@ -608,22 +615,18 @@ pub fn register(
     let mut landmark_ends: Vec<(usize, Vec3)> =
         options.landmarks.iter().map(|&(i, j)| (i, tgt_mesh.positions[j])).collect();
     let warp_iou = options.tracks.as_deref().and_then(last_frame_iou);
-    let warp_trusted = warp_is_trusted(warp_iou, options.warp_min_iou);
     // The source's vertices where the warp leaves them, when it is used at all.
     let warp_end = match &options.tracks {
-        Some(dir) if options.warp_landmarks > 0 && warp_trusted => last_track(dir, src.vertex_count())?,
+        Some(dir) if warp_is_used(options.warp_landmarks, warp_iou, options.warp_min_iou) => {
+            last_track(dir, src.vertex_count())?
+        }
         _ => None,
     };
     // The views' matches, for their own landmarks or to vote on the warp's.
     let lifted = match &options.views {
-        Some(dir) if options.lift_landmarks > 0 || (consensus && warp_end.is_some()) => Some(lift_views_folder(
-            dir,
-            &src.positions,
-            &tgt_mesh.positions,
-            options.lift_landmarks,
-            &options.lift,
-            cancel,
-        )?),
+        Some(dir) if lift_is_needed(options.lift_landmarks, options.landmark_consensus, warp_end.is_some()) => Some(
+            lift_views_folder(dir, &src.positions, &tgt_mesh.positions, options.lift_landmarks, &options.lift, cancel)?,
+        ),
         _ => None,
     };
     let chosen = morph_landmarks(

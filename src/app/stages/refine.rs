@@ -73,13 +73,15 @@ impl Stage for RefineStage {
         };
         let stage = flow_key.stage();
         let mut landmarks = doc.landmark_ends(&target.positions);
-        // The morph's landmarks the flow took, or (a restored flow) the same taken anew.
-        let known = flow.and_then(|f| f.morph_landmarks.clone());
-        let morph = doc.morph_landmark_inputs(&stage, flow_key.guidance.is_some(), flow_key.lift.is_some());
+        // The morph's landmarks the flow took, or (a restored flow) the same taken anew from
+        // inputs gathered only then.
+        let known = flow
+            .and_then(|f| f.morph_landmarks.clone())
+            .ok_or_else(|| doc.morph_landmark_inputs(&stage, flow_key.guidance.is_some(), flow_key.lift.is_some()));
         Ok(Box::new(move |ctl| {
             let from_morph = match known {
-                Some(l) => l,
-                None => morph.landmarks(&stage, &rest, &target.positions, ctl.cancel_flag()).unwrap_or_default(),
+                Ok(l) => l,
+                Err(morph) => morph.landmarks(&stage, &rest, &target.positions, ctl.cancel_flag()).unwrap_or_default(),
             };
             landmarks.extend(from_morph);
             let end = cache.sample(1.0);

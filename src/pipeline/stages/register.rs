@@ -12,7 +12,7 @@ use crate::pipeline::morph::lift::{LiftSettings, lift_from_views};
 use crate::pipeline::refine::{RefineOutcome, RefineSettings, refine_mesh_with_landmarks};
 use crate::pipeline::register::{
     DEFAULT_LANDMARK_CONSENSUS, DEFAULT_WARP_LANDMARKS, DEFAULT_WARP_MIN_IOU, LiftReading, MorphLandmarks,
-    RegisterOptions, RegisterReport, landmark_pairs, morph_landmarks, register, warp_is_trusted,
+    RegisterOptions, RegisterReport, landmark_pairs, lift_is_needed, morph_landmarks, register, warp_is_used,
 };
 use crate::pipeline::views::ViewsResult;
 use glam::Vec3;
@@ -91,10 +91,10 @@ impl FlowAndRefine {
         target: &[Vec3],
         cancel: &AtomicBool,
     ) -> Option<MorphLandmarks> {
-        let trusted = self.warp_landmarks > 0 && warp_is_trusted(last_frame_iou, self.warp_min_iou);
-        let end = warp_end.filter(|e| trusted && e.len() == source.len());
+        let used = warp_is_used(self.warp_landmarks, last_frame_iou, self.warp_min_iou);
+        let end = warp_end.filter(|e| used && e.len() == source.len());
         let lift = match views {
-            Some(v) if self.lift_landmarks > 0 || (self.landmark_consensus > 0.0 && end.is_some()) => {
+            Some(v) if lift_is_needed(self.lift_landmarks, self.landmark_consensus, end.is_some()) => {
                 Some(lift_from_views(v, source, target, self.lift_landmarks, &self.lift, cancel)?)
             }
             _ => None,
@@ -151,7 +151,8 @@ impl FlowAndRefine {
 }
 
 /// The flow's key: the splats' key, the flow's and the refinement's settings, the user's
-/// landmark files' bytes, the warp-landmark settings and the lift's when it is on.
+/// landmark files' bytes, the warp-landmark settings, and the lift's (`lift_landmarks` with the
+/// lift's settings) and the consensus's when each is on.
 fn register_key(
     splats_key: &str,
     flow: &FlowSettings,
@@ -159,7 +160,8 @@ fn register_key(
     landmark_bytes: &[u8],
     warp_landmarks: usize,
     warp_min_iou: f32,
-    lift: Option<(usize, &LiftSettings)>,
+    lift_landmarks: usize,
+    lift: &LiftSettings,
     landmark_consensus: f32,
 ) -> String {
     let flow_bytes = json_bytes(&FlowSettings { preview_every: 0, ..*flow });
@@ -175,27 +177,14 @@ fn register_key(
         &warp,
         &iou,
     ];
-    // Lifted landmarks enter the key only when on (not even as an empty part: every part is
-    // hashed with its length), so folders made before them stay current.
-    let lift_bytes = match lift {
-        Some((count, settings)) if count > 0 => {
-            [b"lift".to_vec(), count.to_le_bytes().to_vec(), json_bytes(settings)].concat()
-        }
-        _ => Vec::new(),
-    };
-    if !lift_bytes.is_empty() {
-        parts.push(&lift_bytes);
-    }
-    // Likewise the consensus (the lift's settings shape its votes, so they go in with it).
-    let consensus_bytes = match lift {
-        Some((_, settings)) if landmark_consensus > 0.0 => {
-            [b"consensus".to_vec(), landmark_consensus.to_le_bytes().to_vec(), json_bytes(settings)].concat()
-        }
-        _ => Vec::new(),
-    };
-    if !consensus_bytes.is_empty() {
-        parts.push(&consensus_bytes);
-    }
+    // Lifted landmarks and the consensus enter the key only when on (not even as an empty part:
+    // every part is hashed with its length), so folders made before them stay current. The
+    // lift's settings shape the consensus's votes too, so they go in with it.
+    let lift_bytes = (lift_landmarks > 0)
+        .then(|| [b"lift".to_vec(), lift_landmarks.to_le_bytes().to_vec(), json_bytes(lift)].concat());
+    let consensus_bytes = (landmark_consensus > 0.0)
+        .then(|| [b"consensus".to_vec(), landmark_consensus.to_le_bytes().to_vec(), json_bytes(lift)].concat());
+    parts.extend(lift_bytes.iter().chain(&consensus_bytes).map(Vec::as_slice));
     key_of(&parts)
 }
 
@@ -219,7 +208,8 @@ impl FolderStage for FlowAndRefine {
             &landmark_bytes,
             self.warp_landmarks,
             self.warp_min_iou,
-            Some((self.lift_landmarks, &self.lift)),
+            self.lift_landmarks,
+            &self.lift,
             self.landmark_consensus,
         ))
     }
@@ -295,14 +285,14 @@ mod tests {
     #[test]
     fn the_register_key_follows_what_the_flow_computes_not_how_often_a_viewer_looks() {
         let flow = FlowSettings::default();
-        let key = |f: &FlowSettings| register_key("splats", f, &RefineSettings::default(), b"", 200, 0.85, None, 0.0);
+        let lift = LiftSettings::default();
+        let key =
+            |f: &FlowSettings| register_key("splats", f, &RefineSettings::default(), b"", 200, 0.85, 0, &lift, 0.0);
         assert_eq!(key(&flow), key(&FlowSettings { preview_every: 0, ..flow }));
         assert_ne!(key(&flow), key(&FlowSettings { steps: flow.steps + 1, ..flow }));
         // The consensus keys the folder only when on.
-        let lift = LiftSettings::default();
-        let with =
-            |c: f32| register_key("splats", &flow, &RefineSettings::default(), b"", 200, 0.85, Some((0, &lift)), c);
-        assert_eq!(with(0.0), register_key("splats", &flow, &RefineSettings::default(), b"", 200, 0.85, None, 0.0));
+        let with = |c: f32| register_key("splats", &flow, &RefineSettings::default(), b"", 200, 0.85, 0, &lift, c);
+        assert_eq!(with(0.0), key(&flow));
         assert_ne!(with(0.05), with(0.0));
         assert_ne!(with(0.05), with(0.1));
     }
