@@ -147,4 +147,13 @@ fn run_all_fits_the_splats_between_morph_and_flow_and_sessions_keep_them() {
             && app.slot::<ViewsStage>().unwrap().running.is_none(),
         "running: {labels:?}"
     );
+    // How the clouds are taken is the stage's setting too (the pipeline panel's fields): a new
+    // polish makes the fit stale, and the splat stage a run into a folder plans extracts so.
+    assert_eq!(harness.state().state.splat_extract, Default::default());
+    harness.state_mut().execute(Command::SetStageSetting { stage: "splats", name: "cloud polish", value: 3.0 });
+    harness.run_steps(1);
+    assert_eq!(harness.state().state.splat_extract.polish_iterations, 3);
+    assert_eq!(splats_status(harness.state()), StageStatus::Stale);
+    let key = SplatsStage::current_key(&harness.state().doc).expect("a key");
+    assert_eq!(key.stage(Default::default()).extract.polish_iterations, 3);
 }

@@ -315,9 +315,12 @@ impl super::document::Document {
             }),
             ..crate::pipeline::stages::register::FlowAndRefine::with_flow(self.state.flow)
         };
-        // The app's splat slot extracts at the defaults (`SplatsKey::stage`).
-        let splats =
-            crate::pipeline::stages::splats::FitSplats { device: self.state.splat_device, ..Default::default() };
+        // The splat stage as the app's splat slot runs it (`SplatsKey::stage`).
+        let splats = crate::pipeline::stages::splats::FitSplats {
+            extract: self.state.splat_extract.clone(),
+            device: self.state.splat_device,
+            ..Default::default()
+        };
         let plan = match planned.into_plan(dir.clone(), register, splats, None) {
             Ok(p) => p,
             Err(e) => return self.error(format!("run into folder: {e}")),

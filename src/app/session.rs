@@ -363,6 +363,11 @@ fn read_run_folder(dir: &Path) -> Result<LoadedSession, String> {
     if let Some(f) = recorded_stage::<FlowAndRefine>(&report.settings) {
         state.lift_landmarks = f.lift_landmarks;
     }
+    // The splat stage's extraction and device are the run's too (its clouds were taken so).
+    if let Some(s) = recorded_stage::<crate::pipeline::stages::splats::FitSplats>(&report.settings) {
+        state.splat_extract = s.extract;
+        state.splat_device = s.device;
+    }
     let done = |stage: &str| crate::pipeline::run_folder::read_stage_record(&dir.join(stage)).is_some();
     if done("views") {
         value["views"] = "views".into();

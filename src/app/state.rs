@@ -44,6 +44,8 @@ pub struct StudioState {
     pub splats: crate::pipeline::splats::train::SplatSettings,
     /// Where the splat fit rasterises (the CPU unless the user picks the GPU or auto).
     pub splat_device: crate::pipeline::splats::train::DeviceChoice,
+    /// How each frame's surface cloud is taken from the fitted splats (a run's defaults).
+    pub splat_extract: crate::pipeline::splats::extract::ExtractSettings,
     pub show_cameras: bool,
     pub tab: CentralTab,
     pub flow: FlowSettings,
@@ -131,6 +133,7 @@ impl Default for StudioState {
             morph: MorphSettings::default(),
             splats: run.splats,
             splat_device: Default::default(),
+            splat_extract: crate::pipeline::stages::splats::FitSplats::default().extract,
             show_cameras: false,
             tab: CentralTab::Viewport,
             flow: run.flow,

@@ -75,6 +75,8 @@ fn the_app_starts_at_the_library_run_settings() {
     assert_eq!(state.views, run.views);
     assert_eq!(state.morph.frames, run.frames);
     assert_eq!(state.splats, run.splats);
+    let splat_stage = srif_studio::pipeline::stages::splats::FitSplats::default();
+    assert_eq!((&state.splat_extract, state.splat_device), (&splat_stage.extract, splat_stage.device));
     assert_eq!(state.flow, run.flow);
     assert_eq!(state.morph.classical, ClassicalMorpher::default());
     assert_eq!(state.morph.multiview, MultiviewSettings::default());
@@ -200,6 +202,38 @@ fn srif_run_resume_keeps_the_runs_own_flow_options_unless_given() {
     assert_eq!((kept.warp_landmarks, kept.lift_landmarks, kept.landmark_consensus), (50, 30, 0.0));
     let given = flow(&["--warp-landmarks", "70", "--landmark-consensus", "0.2"]);
     assert_eq!((given.warp_landmarks, given.lift_landmarks, given.landmark_consensus), (70, 30, 0.2));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `srif run --resume` with a stage flag reruns from that stage with the flag's value and the
+/// run's own settings for the rest (a seed given on resume was once silently ignored).
+#[test]
+fn srif_run_resume_lays_the_stage_flags_given_over_the_runs_own_settings() {
+    use srif_studio::pipeline::stages::register::FlowAndRefine;
+    use srif_studio::pipeline::stages::splats::FitSplats;
+    let made = FlowAndRefine {
+        flow: FlowSettings { seed: 3, steps: 120, ..RunSettings::default().flow },
+        ..Default::default()
+    };
+    let (dir, resumed) = resumed_with("seed", &made);
+    let flow = |extra: &[&str]| resumed(extra).stage::<FlowAndRefine>().expect("a flow stage").flow;
+    assert_eq!((flow(&[]).seed, flow(&[]).steps), (3, 120));
+    let given = flow(&["--flow-seed", "9"]);
+    assert_eq!((given.seed, given.steps, given.decay_every), (9, 120, made.flow.decay_every));
+    // A splat flag reaches the splat stage; the flow stage keeps what the run made it with.
+    let plan = resumed(&["--node-arap", "0.25", "--splat-seed", "4"]);
+    let fit = plan.stage::<FitSplats>().expect("a splat stage").fit.clone();
+    assert_eq!((fit.arap, fit.seed), (0.25, 4));
+    assert_eq!(fit.iterations, RunSettings::default().splats.iterations);
+    assert_eq!(plan.stage::<FlowAndRefine>().expect("a flow stage").flow.seed, 3);
+    // The morph is the run's own: a morpher flag on resume is refused, --full is a clap conflict.
+    let folder = dir.to_string_lossy().into_owned();
+    let Command::Run(args) = parse(&["run", "--resume", folder.as_str(), "--morpher", "diffusion"]) else {
+        panic!("not run")
+    };
+    let err = super::run::resolve(&args).err().expect("refused").to_string();
+    assert!(err.contains("--morpher"), "{err}");
+    assert!(Cli::try_parse_from(["srif", "run", "--resume", folder.as_str(), "--full"]).is_err());
     let _ = std::fs::remove_dir_all(&dir);
 }
 

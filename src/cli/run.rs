@@ -27,12 +27,12 @@ pub struct RunArgs {
     pub target: Option<PathBuf>,
     #[arg(long, required_unless_present = "resume")]
     pub out: Option<PathBuf>,
-    /// Continue the run or app session in DIR with its own inputs and settings (the stage
-    /// flags are then ignored, --flow-seed and --splat-seed among them; the landmark, warp,
-    /// lift, consensus, polish and device flags given still apply, those not given are the
-    /// run's own): the stages it holds that are current are kept, the rest run into it (the
-    /// flow into DIR/register).
-    #[arg(long, value_name = "DIR", conflicts_with_all = ["source", "target", "out"])]
+    /// Continue the run or app session in DIR with its own inputs and settings: the stage
+    /// flags given (--flow-seed, --splat-seed, --flow-steps, --views, the landmark, warp, lift,
+    /// consensus, polish and device flags, ...) replace the run's own, which keeps the rest;
+    /// the morph's flags do not apply (the run's morph is kept). The stages it holds that are
+    /// still current are kept, the rest run into it (the flow into DIR/register).
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["source", "target", "out", "full"])]
     pub resume: Option<PathBuf>,
     /// The method's full settings (512² views, 4000 flow steps of width 512, a longer splat
     /// fit at 256²): hours on a laptop CPU instead of about ten minutes.
@@ -127,7 +127,12 @@ impl RunArgs {
     /// The library's run settings (`RunSettings::default()`, or `paper()` with `--full`) with
     /// the flags given laid over them: every default lives there, none here.
     pub fn plan(&self) -> RunSettings {
-        let base = if self.full { RunSettings::paper() } else { RunSettings::default() };
+        self.plan_over(if self.full { RunSettings::paper() } else { RunSettings::default() })
+    }
+
+    /// `base` (the defaults, or a resumed run's own settings) with the stage flags given laid
+    /// over it; what no flag gives stays as `base` has it.
+    pub fn plan_over(&self, base: RunSettings) -> RunSettings {
         let views = ViewsSettings {
             views: self.views.unwrap_or(base.views.views),
             size: self.size.unwrap_or(base.views.size),
@@ -175,6 +180,8 @@ fn bar(len: u64, what: &str) -> indicatif::ProgressBar {
 pub(crate) fn resolve(args: &RunArgs) -> Result<RunPlan> {
     // What a resumed run folder recorded of its stages (those the flags do not set come from it).
     let mut recorded = None;
+    // The splat stage's extraction and device the resumed run or app session was made with.
+    let mut splats_base = FitSplats::default();
     let (planned, out, full_settings) = match &args.resume {
         None => {
             // The morpher's settings are checked before anything runs.
@@ -201,7 +208,18 @@ pub(crate) fn resolve(args: &RunArgs) -> Result<RunPlan> {
             let session = srif_studio::app::session::read_session(dir).map_err(anyhow::Error::msg)?;
             // An app session has no run report: its stages are all built-in ones.
             recorded = session.run_stages.clone();
-            let planned = session.resume_plan().map_err(anyhow::Error::msg)?;
+            // A run folder's report gives the session these (`read_session`); an app session
+            // saved them itself.
+            splats_base.extract = session.state.splat_extract.clone();
+            splats_base.device = session.state.splat_device;
+            let mut planned = session.resume_plan().map_err(anyhow::Error::msg)?;
+            // The morph is the run's own: its flags are refused rather than silently ignored.
+            if args.morpher != MorpherArg::Classical {
+                anyhow::bail!(
+                    "srif run --resume keeps the run's own morph; --morpher does not apply (start a new run with --out)"
+                );
+            }
+            planned.settings = args.plan_over(planned.settings);
             for p in &planned.problems {
                 eprintln!("{}: {p}", dir.display());
             }
@@ -225,8 +243,6 @@ pub(crate) fn resolve(args: &RunArgs) -> Result<RunPlan> {
     };
     // The splat stage's extraction and device likewise (its fit is in the planned settings): a
     // resumed folder made with a polish keeps it, and so its key.
-    let splats_base: FitSplats =
-        recorded.as_ref().and_then(srif_studio::pipeline::stages::recorded_stage).unwrap_or_default();
     let splats = FitSplats {
         extract: ExtractSettings {
             polish_iterations: args.polish.unwrap_or(splats_base.extract.polish_iterations),

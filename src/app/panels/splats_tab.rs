@@ -54,8 +54,10 @@ pub(crate) fn splats_tab(
         return;
     };
     let mut settings = doc.state.splats.clone();
+    let mut extract = doc.state.splat_extract.clone();
     ui.horizontal_wrapped(|ui| {
         super::settings::edit_settings_row(ui, &mut settings);
+        super::settings::edit_settings_row(ui, &mut extract);
         ui.separator();
         let running = splats.running.is_some();
         if ui.add_enabled(!running, egui::Button::new("Fit splats")).clicked() {
@@ -88,6 +90,9 @@ pub(crate) fn splats_tab(
     });
     if settings != doc.state.splats {
         out.push(Command::SetSplatSettings(settings));
+    }
+    if extract != doc.state.splat_extract {
+        out.push(Command::SetSplatExtract(extract));
     }
     if let Some(p) = progress {
         let text = splats

@@ -23,6 +23,8 @@ use std::sync::mpsc::Sender;
 pub struct SplatsKey {
     pub morph: MorphKey,
     pub settings: SplatSettings,
+    /// How the clouds are taken from the fit.
+    pub extract: ExtractSettings,
 }
 
 impl SplatsKey {
@@ -30,7 +32,7 @@ impl SplatsKey {
     /// the slot runs, and what keys the session's `splats/` folder as `srif run` keys its own
     /// (the device is not in the key).
     pub fn stage(&self, device: DeviceChoice) -> FitSplats {
-        FitSplats { fit: self.settings.clone(), extract: ExtractSettings::default(), device }
+        FitSplats { fit: self.settings.clone(), extract: self.extract.clone(), device }
     }
 }
 
@@ -69,10 +71,14 @@ impl Stage for SplatsStage {
     const LABEL: &'static str = stages::SPLATS.label;
     const READS: &'static [&'static str] = stages::SPLATS.reads;
     fn settings(doc: &Document) -> Vec<(SettingInfo, f64)> {
-        settings::values(&doc.state.splats)
+        let mut all = settings::values(&doc.state.splats);
+        all.extend(settings::values(&doc.state.splat_extract));
+        all
     }
     fn set_setting(doc: &mut Document, name: &str, value: f64) {
-        settings::set(&mut doc.state.splats, name, value);
+        if !settings::set(&mut doc.state.splats, name, value) {
+            settings::set(&mut doc.state.splat_extract, name, value);
+        }
     }
 
     fn job_label(_key: &SplatsKey) -> String {
@@ -81,7 +87,7 @@ impl Stage for SplatsStage {
     fn current_key(doc: &Document) -> Option<SplatsKey> {
         let slot = doc.slot::<MorphStage>()?;
         let morph = slot.current_result_key(MorphStage::current_key(doc)).filter(|_| slot.result.is_some())?;
-        Some(SplatsKey { morph, settings: doc.state.splats.clone() })
+        Some(SplatsKey { morph, settings: doc.state.splats.clone(), extract: doc.state.splat_extract.clone() })
     }
     fn prepare(doc: &Document, key: &SplatsKey, tx: Sender<SplatsMessage>) -> Result<StageWork<Self>, String> {
         let morph = doc.slot::<MorphStage>().and_then(|m| m.result.clone()).ok_or("morph the views first")?;
@@ -181,6 +187,7 @@ impl Stage for SplatsStage {
                     doc.slot::<MorphStage>()?.result_key.clone().map(|morph| SplatsKey {
                         morph,
                         settings: SplatSettings { seed: u64::MAX, ..doc.state.splats.clone() },
+                        extract: doc.state.splat_extract.clone(),
                     })
                 });
                 let Some(splats) = doc.slot_mut::<SplatsStage>() else { return };

@@ -94,6 +94,35 @@ impl Default for ExtractSettings {
     }
 }
 
+impl crate::pipeline::settings::Describe for ExtractSettings {
+    /// What the app offers of the extraction (the rest stays at the defaults `srif splats`
+    /// flags change); named apart from the fit's settings, beside which the app lists them.
+    const SETTINGS: &'static [crate::pipeline::settings::Setting<Self>] = {
+        use crate::pipeline::settings::{Setting, SettingInfo, setting};
+        &[
+            setting!(
+                SettingInfo::count(
+                    "cloud polish",
+                    "Steps fitting each frame's Gaussians to its views alone before its cloud is taken (0: off)",
+                    0.0,
+                    1e6
+                ),
+                polish_iterations as usize
+            ),
+            setting!(
+                SettingInfo::real(
+                    "cloud depth transmittance",
+                    "Transmittance at which each pixel's depth is read (0: the median)",
+                    0.0,
+                    0.99
+                )
+                .advanced(),
+                depth_transmittance as f32
+            ),
+        ]
+    };
+}
+
 /// How many points each step left.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct ExtractCounts {
