@@ -148,7 +148,8 @@ fn run_all_fits_the_splats_between_morph_and_flow_and_sessions_keep_them() {
         "running: {labels:?}"
     );
     // How the clouds are taken is the stage's setting too (the pipeline panel's fields): a new
-    // polish makes the fit stale, and the splat stage a run into a folder plans extracts so.
+    // polish makes the fit stale, and the splat stage a saved session is keyed with and the one
+    // a run into a folder plans extract so.
     assert_eq!(harness.state().state.splat_extract, Default::default());
     harness.state_mut().execute(Command::SetStageSetting { stage: "splats", name: "cloud polish", value: 3.0 });
     harness.run_steps(1);
@@ -156,4 +157,5 @@ fn run_all_fits_the_splats_between_morph_and_flow_and_sessions_keep_them() {
     assert_eq!(splats_status(harness.state()), StageStatus::Stale);
     let key = SplatsStage::current_key(&harness.state().doc).expect("a key");
     assert_eq!(key.stage(Default::default()).extract.polish_iterations, 3);
+    assert_eq!(harness.state().state.splat_stage().extract.polish_iterations, 3);
 }

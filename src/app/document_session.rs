@@ -316,11 +316,7 @@ impl super::document::Document {
             ..crate::pipeline::stages::register::FlowAndRefine::with_flow(self.state.flow)
         };
         // The splat stage as the app's splat slot runs it (`SplatsKey::stage`).
-        let splats = crate::pipeline::stages::splats::FitSplats {
-            extract: self.state.splat_extract.clone(),
-            device: self.state.splat_device,
-            ..Default::default()
-        };
+        let splats = self.state.splat_stage();
         let plan = match planned.into_plan(dir.clone(), register, splats, None) {
             Ok(p) => p,
             Err(e) => return self.error(format!("run into folder: {e}")),

@@ -59,6 +59,19 @@ pub struct StudioState {
     pub lift_landmarks: usize,
 }
 
+impl StudioState {
+    /// The library's splat stage as the app is set to run it: its fit, its extraction and its
+    /// device (what *Run all into a folder* plans, and what `srif run --resume` of a session
+    /// continues with).
+    pub fn splat_stage(&self) -> crate::pipeline::stages::splats::FitSplats {
+        crate::pipeline::stages::splats::FitSplats {
+            fit: self.splats.clone(),
+            extract: self.splat_extract.clone(),
+            device: self.splat_device,
+        }
+    }
+}
+
 /// Which morpher the stage runs.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
 pub enum MorpherChoice {

@@ -180,7 +180,8 @@ fn bar(len: u64, what: &str) -> indicatif::ProgressBar {
 pub(crate) fn resolve(args: &RunArgs) -> Result<RunPlan> {
     // What a resumed run folder recorded of its stages (those the flags do not set come from it).
     let mut recorded = None;
-    // The splat stage's extraction and device the resumed run or app session was made with.
+    // The splat stage the resumed run or app session was made with (its fit comes from the
+    // planned settings, its extraction and device from here).
     let mut splats_base = FitSplats::default();
     let (planned, out, full_settings) = match &args.resume {
         None => {
@@ -204,21 +205,21 @@ pub(crate) fn resolve(args: &RunArgs) -> Result<RunPlan> {
             (planned, args.out.clone().ok_or_else(|| missing("--out DIR"))?, args.full)
         }
         Some(dir) => {
-            // A run folder or an app session: the same reader the app opens them with.
-            let session = srif_studio::app::session::read_session(dir).map_err(anyhow::Error::msg)?;
-            // An app session has no run report: its stages are all built-in ones.
-            recorded = session.run_stages.clone();
-            // A run folder's report gives the session these (`read_session`); an app session
-            // saved them itself.
-            splats_base.extract = session.state.splat_extract.clone();
-            splats_base.device = session.state.splat_device;
-            let mut planned = session.resume_plan().map_err(anyhow::Error::msg)?;
-            // The morph is the run's own: its flags are refused rather than silently ignored.
+            // The morph is the run's own: its flags are refused rather than silently ignored
+            // (before the folder is read).
             if args.morpher != MorpherArg::Classical {
                 anyhow::bail!(
                     "srif run --resume keeps the run's own morph; --morpher does not apply (start a new run with --out)"
                 );
             }
+            // A run folder or an app session: the same reader the app opens them with.
+            let session = srif_studio::app::session::read_session(dir).map_err(anyhow::Error::msg)?;
+            // An app session has no run report: its stages are all built-in ones.
+            recorded = session.run_stages.clone();
+            // A run folder's report gives the session its splat stage (`read_session`); an app
+            // session saved it itself.
+            splats_base = session.state.splat_stage();
+            let mut planned = session.resume_plan().map_err(anyhow::Error::msg)?;
             planned.settings = args.plan_over(planned.settings);
             for p in &planned.problems {
                 eprintln!("{}: {p}", dir.display());
