@@ -43,14 +43,14 @@ pub(crate) fn spread_snapped_pairs(
     count: usize,
 ) -> Vec<(usize, Vec3)> {
     let Some(index) = crate::geometry::spatial::PointIndex::new(target) else { return Vec::new() };
-    let points: Vec<Vec3> = ends.iter().map(|&(i, _)| source[i]).collect();
-    farthest_point_sampling(&points, count, 0)
-        .into_iter()
-        .map(|k| {
-            let (i, end) = ends[k];
-            (i, target[index.nearest(end).0])
-        })
-        .collect()
+    spread_pairs(source, ends, count).into_iter().map(|(i, end)| (i, target[index.nearest(end).0])).collect()
+}
+
+/// `count` of the given `(vertex, point)` pairs spread over the source by farthest point
+/// sampling (among the given vertices, from the first), as they are.
+pub(crate) fn spread_pairs(source: &[Vec3], pairs: &[(usize, Vec3)], count: usize) -> Vec<(usize, Vec3)> {
+    let points: Vec<Vec3> = pairs.iter().map(|&(i, _)| source[i]).collect();
+    farthest_point_sampling(&points, count, 0).into_iter().map(|k| pairs[k]).collect()
 }
 
 /// Mean distance from each point to its `k` nearest other points.

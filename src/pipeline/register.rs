@@ -7,7 +7,7 @@ use super::inputs::Shape;
 use super::refine::{RefineOutcome, RefineSettings, refine_mesh_with_landmarks};
 use crate::geometry::Mesh;
 use crate::geometry::io::{LoadOptions, PlyEncoding, atomic_write, load_mesh, save_mesh, save_ply};
-use crate::geometry::sampling::{farthest_point_sampling, remove_outliers, spread_snapped_pairs};
+use crate::geometry::sampling::{farthest_point_sampling, remove_outliers, spread_pairs, spread_snapped_pairs};
 use crate::geometry::spatial::PointIndex;
 use crate::geometry::transform::Alignment;
 use crate::pipeline::morph::lift::{self, LiftSettings};
@@ -216,16 +216,18 @@ pub(crate) fn consensus_pairs(
     if end.len() != source.len() || matches.len() != source.len() {
         return (0, Vec::new());
     }
+    // Each agreeing vertex with the target vertex its warp end snaps to (snapped once, here).
     let agreeing: Vec<(usize, Vec3)> = end
         .iter()
         .zip(matches)
         .enumerate()
         .filter_map(|(i, (&e, m))| {
             let m = m.as_ref()?;
-            (target[index.nearest(e).0].distance(m.target) < tolerance).then_some((i, e))
+            let snapped = target[index.nearest(e).0];
+            (snapped.distance(m.target) < tolerance).then_some((i, snapped))
         })
         .collect();
-    (agreeing.len(), spread_snapped_pairs(source, &agreeing, target, count))
+    (agreeing.len(), spread_pairs(source, &agreeing, count))
 }
 
 /// A track file: `count` finite points, one per source vertex in order.
