@@ -226,3 +226,80 @@ fn srif_eval_keeps_the_slid_rope_under_a_hundredth() {
     eprintln!("rope, srif eval at 150 steps: mean geodesic error {error:.4}");
     assert!(error < 0.01, "{csv}");
 }
+
+/// A square sheet of `n` x `n` vertices over [-1, 1]^2 at height `z`, its normals along `up`
+/// (+z when true) by its winding.
+fn sheet(n: usize, z: f32, up: bool) -> (Vec<Vec3>, Vec<[u32; 3]>) {
+    let at = |i: usize| -1.0 + 2.0 * i as f32 / (n - 1) as f32;
+    let positions = (0..n * n).map(|k| Vec3::new(at(k % n), at(k / n), z)).collect();
+    let mut faces = Vec::new();
+    for y in 0..n - 1 {
+        for x in 0..n - 1 {
+            let v = |dx: usize, dy: usize| ((y + dy) * n + x + dx) as u32;
+            let (a, b, c, d) = (v(0, 0), v(1, 0), v(1, 1), v(0, 1));
+            if up {
+                faces.extend([[a, b, c], [a, c, d]]);
+            } else {
+                faces.extend([[a, c, b], [a, d, c]]);
+            }
+        }
+    }
+    (positions, faces)
+}
+
+#[test]
+fn the_normal_test_keeps_a_sheet_off_the_back_face_it_is_nearest() {
+    // The target is a thin shell: a top sheet facing up at z = 1 and a bottom sheet facing down
+    // at z = 0.95. The source sheet faces up and sits at 0.97, nearer the bottom sheet's back.
+    // Closest points alone pull it onto the face that looks away from it; with the normal test
+    // only the up-facing top sheet pulls, and it lands there.
+    let (source, source_faces) = sheet(11, 0.97, true);
+    let (top, top_faces) = sheet(11, 1.0, true);
+    let (bottom, bottom_faces) = sheet(11, 0.95, false);
+    let offset = top.len() as u32;
+    let target: Vec<Vec3> = top.iter().chain(&bottom).copied().collect();
+    let target_faces: Vec<[u32; 3]> =
+        top_faces.iter().copied().chain(bottom_faces.iter().map(|f| f.map(|i| i + offset))).collect();
+    let cancel = AtomicBool::new(false);
+    let mean_height = |settings: &ArapIcpSettings| {
+        let out =
+            arap_icp(&source, &source_faces, &source, &target, &target_faces, settings, &cancel).expect("a solve");
+        out.positions.iter().map(|p| p.z).sum::<f32>() / out.positions.len() as f32
+    };
+    let off = ArapIcpSettings::default();
+    assert!(off.max_normal_angle >= 180.0, "off by default");
+    let without = mean_height(&off);
+    let with = mean_height(&ArapIcpSettings { max_normal_angle: 60.0, ..off });
+    assert!(without < 0.97, "closest points pull the sheet onto the back face: {without}");
+    assert!((with - 1.0).abs() < 0.003, "the normal test leaves it on the facing sheet: {with}");
+    // The target stored inside out (every face's winding flipped) is turned back by its volume.
+    let flipped_faces: Vec<[u32; 3]> = target_faces.iter().map(|&[a, b, c]| [a, c, b]).collect();
+    let out = arap_icp(
+        &source,
+        &source_faces,
+        &source,
+        &target,
+        &flipped_faces,
+        &ArapIcpSettings { max_normal_angle: 60.0, ..off },
+        &cancel,
+    )
+    .expect("a solve");
+    let flipped = out.positions.iter().map(|p| p.z).sum::<f32>() / out.positions.len() as f32;
+    assert!((flipped - with).abs() < 1e-4, "an inside-out target reads as the right one: {flipped} vs {with}");
+}
+
+#[test]
+fn an_arap_icp_record_without_the_normal_test_reads_as_off() {
+    let off = ArapIcpSettings::default();
+    let record = serde_json::to_value(off).expect("json");
+    assert!(record.get("max_normal_angle").is_none(), "off is left out of the record: {record}");
+    let on = ArapIcpSettings { max_normal_angle: 60.0, ..off };
+    let record = serde_json::to_value(on).expect("json");
+    assert_eq!(record.get("max_normal_angle").and_then(|v| v.as_f64()), Some(60.0));
+    let read: ArapIcpSettings = serde_json::from_value(record).expect("read");
+    assert_eq!(read, on);
+    let mut old = serde_json::to_value(on).expect("json");
+    old.as_object_mut().expect("an object").remove("max_normal_angle");
+    let read: ArapIcpSettings = serde_json::from_value(old).expect("read");
+    assert_eq!(read, off);
+}

@@ -233,6 +233,20 @@ fn srif_run_resume_lays_the_stage_flags_given_over_the_runs_own_settings() {
     };
     let err = super::run::resolve(&args).err().expect("refused").to_string();
     assert!(err.contains("--morpher"), "{err}");
+    // So is a setting of the morph's (it has a clap default, so it is told from an absent one
+    // by comparing with the flags parsed from nothing).
+    for flag in [
+        &["--blend", "splat"][..],
+        &["--multiview", "hull"],
+        &["--min-component", "0.2"],
+        &["--prompt-source", "a cow"],
+    ] {
+        let Command::Run(args) = parse(&[&["run", "--resume", folder.as_str()][..], flag].concat()) else {
+            panic!("not run")
+        };
+        let err = super::run::resolve(&args).err().expect("refused").to_string();
+        assert!(err.contains("morph's flags do not apply"), "{flag:?}: {err}");
+    }
     assert!(Cli::try_parse_from(["srif", "run", "--resume", folder.as_str(), "--full"]).is_err());
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -117,6 +117,10 @@ pub struct RefineArgs {
     /// arap-icp: pulls longer than this (unit-sphere units) are dropped.
     #[arg(long)]
     pub max_pull: Option<f32>,
+    /// arap-icp: pulls between surfaces facing more than this many degrees apart are dropped
+    /// (180: off).
+    #[arg(long)]
+    pub max_normal_angle: Option<f32>,
 }
 
 impl RefineArgs {
@@ -135,6 +139,7 @@ impl RefineArgs {
                 iterations_per_stage: self.refine_iterations.unwrap_or(a.iterations_per_stage),
                 reverse_weight: self.reverse_weight.unwrap_or(a.reverse_weight),
                 max_pull: self.max_pull.unwrap_or(a.max_pull),
+                max_normal_angle: self.max_normal_angle.unwrap_or(a.max_normal_angle),
                 ..a
             },
             ..defaults

@@ -28,7 +28,7 @@ pub enum MorpherArg {
 }
 
 /// The classical morpher's settings.
-#[derive(clap::Args, Clone)]
+#[derive(clap::Args, Clone, PartialEq)]
 pub struct ClassicalArgs {
     /// With --morpher classical: how in-betweens are made. coherent: one map for the frame and
     /// the silhouette interpolated as a shape; splat: the first morpher's average of both
@@ -62,7 +62,7 @@ impl ClassicalArgs {
 }
 
 /// How a morph's in-between frames are made to agree across views (after any morpher).
-#[derive(clap::Args, Clone)]
+#[derive(clap::Args, Clone, PartialEq)]
 pub struct MultiviewArgs {
     /// hull: every in-between mask becomes the projection of one solid (the views' visual hull,
     /// see --hull-tolerance), the colours kept inside it; none: each view as its morpher made it.
@@ -88,7 +88,7 @@ impl MultiviewArgs {
 }
 
 /// The diffusion morpher's settings (DiffMorpher's defaults).
-#[derive(clap::Args, Clone)]
+#[derive(clap::Args, Clone, PartialEq)]
 pub struct DiffusionArgs {
     /// With --morpher diffusion: a diffusers Stable Diffusion folder (unet/, vae/, text_encoder/,
     /// tokenizer/, scheduler/; safetensors), e.g. stabilityai/stable-diffusion-2-1-base.
@@ -124,6 +124,26 @@ pub struct DiffusionArgs {
     /// The diffusion morpher's seed (its noise and LoRA initialisation).
     #[arg(long, default_value_t = DiffusionSettings::default().seed)]
     pub seed: u64,
+}
+
+/// The morph's flags as they parse from an empty command line: what `srif run --resume` compares
+/// the given ones with (the morph is the resumed run's own, so a morph flag given is refused
+/// rather than silently ignored; one given at its default value cannot be told apart and is
+/// harmless only when the run was made at the defaults too).
+#[derive(clap::Parser, PartialEq)]
+pub struct MorphFlags {
+    #[command(flatten)]
+    pub diffusion: DiffusionArgs,
+    #[command(flatten)]
+    pub classical: ClassicalArgs,
+    #[command(flatten)]
+    pub multiview: MultiviewArgs,
+}
+
+impl MorphFlags {
+    pub fn unset() -> MorphFlags {
+        <MorphFlags as clap::Parser>::parse_from(["srif"])
+    }
 }
 
 /// The morpher a command asked for, its settings checked and known before any model is loaded

@@ -5,7 +5,7 @@
 //! written after everything else in it, and a folder whose files no longer read back is redone.
 
 use super::InputArgs;
-use super::morph::{ClassicalArgs, DiffusionArgs, MorpherArg, MultiviewArgs, morpher_spec};
+use super::morph::{ClassicalArgs, DiffusionArgs, MorphFlags, MorpherArg, MultiviewArgs, morpher_spec};
 use anyhow::Result;
 use srif_studio::app::document_session::PlannedRun;
 use srif_studio::pipeline::flow::FlowSettings;
@@ -30,7 +30,7 @@ pub struct RunArgs {
     /// Continue the run or app session in DIR with its own inputs and settings: the stage
     /// flags given (--flow-seed, --splat-seed, --flow-steps, --views, the landmark, warp, lift,
     /// consensus, polish and device flags, ...) replace the run's own, which keeps the rest;
-    /// the morph's flags do not apply (the run's morph is kept). The stages it holds that are
+    /// the morph's flags are refused (the run's morph is kept). The stages it holds that are
     /// still current are kept, the rest run into it (the flow into DIR/register).
     #[arg(long, value_name = "DIR", conflicts_with_all = ["source", "target", "out", "full"])]
     pub resume: Option<PathBuf>,
@@ -205,11 +205,15 @@ pub(crate) fn resolve(args: &RunArgs) -> Result<RunPlan> {
             (planned, args.out.clone().ok_or_else(|| missing("--out DIR"))?, args.full)
         }
         Some(dir) => {
-            // The morph is the run's own: its flags are refused rather than silently ignored
-            // (before the folder is read).
-            if args.morpher != MorpherArg::Classical {
+            // The morph is the run's own: its flags (the morpher and its settings) are refused
+            // rather than silently ignored (before the folder is read).
+            let unset = MorphFlags::unset();
+            let morph_flag_given = args.diffusion != unset.diffusion
+                || args.classical != unset.classical
+                || args.multiview != unset.multiview;
+            if args.morpher != MorpherArg::Classical || morph_flag_given {
                 anyhow::bail!(
-                    "srif run --resume keeps the run's own morph; --morpher does not apply (start a new run with --out)"
+                    "srif run --resume keeps the run's own morph; --morpher and the morph's flags do not apply (start a new run with --out)"
                 );
             }
             // A run folder or an app session: the same reader the app opens them with.

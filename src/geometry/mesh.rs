@@ -123,16 +123,7 @@ impl Mesh {
 
     /// Area-weighted vertex normals (zero-area faces contribute nothing).
     pub fn compute_vertex_normals(&self) -> Vec<Vec3> {
-        let mut normals = vec![Vec3::ZERO; self.positions.len()];
-        for f in &self.faces {
-            let [a, b, c] = f.map(|i| self.positions[i as usize]);
-            // Unnormalised cross product = 2 * area * unit normal, i.e. area weighting for free.
-            let n = (b - a).cross(c - a);
-            for &i in f {
-                normals[i as usize] += n;
-            }
-        }
-        normals.iter().map(|n| n.normalize_or(Vec3::Z)).collect()
+        vertex_normals(&self.positions, &self.faces)
     }
 
     /// Normals from the file when present and consistent, else computed ones.
@@ -290,4 +281,35 @@ impl Mesh {
             .collect();
         Some(FileOrder { welded_of: remap, first_file_vertex: kept.iter().map(|&i| i as u32).collect(), file })
     }
+}
+
+/// Area-weighted vertex normals of a triangle soup over `positions` (faces naming a vertex out of
+/// range are skipped; a vertex no face touches gets +z).
+pub fn vertex_normals(positions: &[Vec3], faces: &[[u32; 3]]) -> Vec<Vec3> {
+    let n = positions.len();
+    let mut normals = vec![Vec3::ZERO; n];
+    for f in faces.iter().filter(|f| f.iter().all(|&i| (i as usize) < n)) {
+        let [a, b, c] = f.map(|i| positions[i as usize]);
+        // Unnormalised cross product = 2 * area * unit normal, i.e. area weighting for free.
+        let face_normal = (b - a).cross(c - a);
+        for &i in f {
+            normals[i as usize] += face_normal;
+        }
+    }
+    normals.iter().map(|v| v.normalize_or(Vec3::Z)).collect()
+}
+
+/// Six times the signed volume the faces enclose (summed in f64): positive when the winding
+/// makes the normals point out of a closed surface. Open or messy meshes still give the sign
+/// most of their surface agrees on.
+pub fn signed_volume6(positions: &[Vec3], faces: &[[u32; 3]]) -> f64 {
+    let n = positions.len();
+    faces
+        .iter()
+        .filter(|f| f.iter().all(|&i| (i as usize) < n))
+        .map(|f| {
+            let [a, b, c] = f.map(|i| positions[i as usize].as_dvec3());
+            a.dot(b.cross(c))
+        })
+        .sum()
 }

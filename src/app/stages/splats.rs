@@ -28,6 +28,11 @@ pub struct SplatsKey {
 }
 
 impl SplatsKey {
+    /// The key of a fit of `morph` at the settings the document holds now.
+    fn at_settings_of(doc: &Document, morph: MorphKey) -> SplatsKey {
+        SplatsKey { morph, settings: doc.state.splats.clone(), extract: doc.state.splat_extract.clone() }
+    }
+
     /// The library's splat stage with the settings this key holds, fitting on `device`: what
     /// the slot runs, and what keys the session's `splats/` folder as `srif run` keys its own
     /// (the device is not in the key).
@@ -87,7 +92,7 @@ impl Stage for SplatsStage {
     fn current_key(doc: &Document) -> Option<SplatsKey> {
         let slot = doc.slot::<MorphStage>()?;
         let morph = slot.current_result_key(MorphStage::current_key(doc)).filter(|_| slot.result.is_some())?;
-        Some(SplatsKey { morph, settings: doc.state.splats.clone(), extract: doc.state.splat_extract.clone() })
+        Some(SplatsKey::at_settings_of(doc, morph))
     }
     fn prepare(doc: &Document, key: &SplatsKey, tx: Sender<SplatsMessage>) -> Result<StageWork<Self>, String> {
         let morph = doc.slot::<MorphStage>().and_then(|m| m.result.clone()).ok_or("morph the views first")?;
@@ -184,11 +189,11 @@ impl Stage for SplatsStage {
             Ok(r) => {
                 // Current if the morph came back current and the settings match; stale otherwise.
                 let key = SplatsStage::current_key(doc).or_else(|| {
-                    doc.slot::<MorphStage>()?.result_key.clone().map(|morph| SplatsKey {
-                        morph,
-                        settings: SplatSettings { seed: u64::MAX, ..doc.state.splats.clone() },
-                        extract: doc.state.splat_extract.clone(),
-                    })
+                    let mut stale = SplatsKey::at_settings_of(doc, doc.slot::<MorphStage>()?.result_key.clone()?);
+                    // A seed no fit is run with: the key matches no setting, so the fit shows
+                    // as stale until it is run again.
+                    stale.settings.seed = u64::MAX;
+                    Some(stale)
                 });
                 let Some(splats) = doc.slot_mut::<SplatsStage>() else { return };
                 splats.data.result = Some(Arc::new(r));

@@ -8,7 +8,7 @@
 //! Adam steps for a 40:1 tube). Here the rest shape is the source, so a stretch costs, and
 //! every step is a global solve: a rope pulled at both ends slides as a whole (issue #17).
 
-use crate::geometry::spatial::SurfaceIndex;
+use crate::geometry::spatial::{SurfaceIndex, SurfacePoint};
 use faer::linalg::solvers::Solve;
 use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
 use faer::sparse::{SparseColMat, Triplet};
@@ -52,6 +52,41 @@ pub struct ArapIcpSettings {
     /// Weight of each user landmark's pull (its source vertex to its target point) against one
     /// vertex's closest-point pull: a landmark is a few vertices' say against thousands.
     pub landmark_weight: f64,
+    /// A pull whose two ends face directions more than this many degrees apart is dropped (the
+    /// deformed vertex's normal against the surface's at the point it would be pulled to): a
+    /// heel is not pulled onto an ankle's side, nor a sheet onto its back face. 180 (or more) is
+    /// off, the refinement as it was made before this setting; off is left out of the record and
+    /// a record without it reads as off, so folders made before it keep their keys.
+    #[serde(skip_serializing_if = "normal_test_is_off", default = "normal_test_off")]
+    pub max_normal_angle: f32,
+}
+
+fn normal_test_off() -> f32 {
+    180.0
+}
+
+fn normal_test_is_off(angle: &f32) -> bool {
+    *angle >= 180.0 || angle.is_nan()
+}
+
+/// Vertex normals turned to point out of the shape: area-weighted, flipped as a whole where the
+/// faces' winding encloses a negative volume (a mesh stored inside out still compares with a
+/// right one). None without faces (a point cloud has no normals here).
+fn outward_normals(positions: &[Vec3], faces: &[[u32; 3]]) -> Option<Vec<Vec3>> {
+    if faces.is_empty() {
+        return None;
+    }
+    let normals = crate::geometry::mesh::vertex_normals(positions, faces);
+    Some(if crate::geometry::mesh::signed_volume6(positions, faces) < 0.0 {
+        normals.into_iter().map(|n| -n).collect()
+    } else {
+        normals
+    })
+}
+
+/// The normal at a closest point, blended from its triangle's vertex normals.
+fn normal_at(normals: &[Vec3], c: &SurfacePoint) -> Vec3 {
+    (0..3).map(|a| normals[c.vertices[a]] * c.weights[a]).sum::<Vec3>().normalize_or_zero()
 }
 
 impl Default for ArapIcpSettings {
@@ -65,6 +100,7 @@ impl Default for ArapIcpSettings {
             max_pull: 0.3,
             settle_distance: 1e-5,
             landmark_weight: 50.0,
+            max_normal_angle: normal_test_off(),
         }
     }
 }
@@ -130,6 +166,15 @@ pub(crate) fn arap_icp_with_landmarks(
     let mut current: Vec<DVec3> = start.iter().map(|p| p.as_dvec3()).collect();
     let target_surface = SurfaceIndex::new(target, target_faces)?;
     let reverse_scale = settings.reverse_weight * n as f64 / target.len() as f64;
+    // The normal test needs faces on both sides; the source's winding is judged on its rest
+    // shape once (a fold the flow made must not flip the whole mesh's normals).
+    let normal_test = (settings.max_normal_angle < 180.0)
+        .then(|| {
+            let target_normals = outward_normals(target, target_faces)?;
+            let rest_sign = if crate::geometry::mesh::signed_volume6(rest, faces) < 0.0 { -1.0 } else { 1.0 };
+            (!faces.is_empty()).then_some((target_normals, rest_sign, settings.max_normal_angle.to_radians().cos()))
+        })
+        .flatten();
     // A small pull to the current position keeps vertices without pulls (a component that
     // nothing matched) where they are, and the matrix positive definite.
     let damping = 1e-4;
@@ -148,6 +193,19 @@ pub(crate) fn arap_icp_with_landmarks(
                 });
             }
             let now: Vec<Vec3> = current.iter().map(|p| p.as_vec3()).collect();
+            let current_normals: Option<Vec<Vec3>> = normal_test.as_ref().map(|(_, sign, _)| {
+                crate::geometry::mesh::vertex_normals(&now, faces).into_iter().map(|v| v * *sign).collect()
+            });
+            // Whether a pull is kept: the deformed vertex `i` to closest point `c` on the target,
+            // and target vertex `k` to closest point `c` on the deformed source.
+            let forward_kept = |i: usize, c: &SurfacePoint| match (&normal_test, &current_normals) {
+                (Some((target_normals, _, min_cos)), Some(own)) => own[i].dot(normal_at(target_normals, c)) >= *min_cos,
+                _ => true,
+            };
+            let reverse_kept = |k: usize, c: &SurfacePoint| match (&normal_test, &current_normals) {
+                (Some((target_normals, _, min_cos)), Some(own)) => target_normals[k].dot(normal_at(own, c)) >= *min_cos,
+                _ => true,
+            };
             // Pulls: each vertex to its closest target point, each target vertex on the closest
             // point of the deformed source (shared by that triangle's three vertices).
             let mut diag = vec![damping; n];
@@ -156,7 +214,7 @@ pub(crate) fn arap_icp_with_landmarks(
                 Vec::with_capacity(n + 2 * edges.len() + 6 * target.len());
             let max_pull_sq = settings.max_pull * settings.max_pull;
             for (i, c) in target_surface.closest_all(&now).into_iter().enumerate() {
-                if c.point.distance_squared(now[i]) > max_pull_sq {
+                if c.point.distance_squared(now[i]) > max_pull_sq || !forward_kept(i, &c) {
                     continue;
                 }
                 diag[i] += 1.0;
@@ -167,8 +225,8 @@ pub(crate) fn arap_icp_with_landmarks(
                 rhs[i] += q.as_dvec3() * settings.landmark_weight;
             }
             let current_surface = SurfaceIndex::new(&now, faces)?;
-            for (q, c) in target.iter().zip(current_surface.closest_all(target)) {
-                if c.point.distance_squared(*q) > max_pull_sq {
+            for (k, (q, c)) in target.iter().zip(current_surface.closest_all(target)).enumerate() {
+                if c.point.distance_squared(*q) > max_pull_sq || !reverse_kept(k, &c) {
                     continue;
                 }
                 for a in 0..3 {
