@@ -546,15 +546,16 @@ fn picked_landmarks_turn_the_registration_and_bad_files_are_refused() {
     let (la, lb) = (dir.path().join("a.vts"), dir.path().join("b.vts"));
     std::fs::write(&la, &lines).unwrap();
     std::fs::write(&lb, &lines).unwrap();
-    let register = |out: &str, extra: &[&std::path::Path]| {
+    let register_with = |out: &str, extra: &[&std::path::Path], flags: &[&str]| {
         let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_srif"));
         c.args(["register"]).arg(&src).arg(&tgt).arg("--out").arg(dir.path().join(out));
-        c.args(["--steps", "300", "--hidden", "32", "--lr", "5e-3"]);
+        c.args(["--steps", "300", "--hidden", "32", "--lr", "5e-3"]).args(flags);
         if !extra.is_empty() {
             c.arg("--landmarks").args(extra);
         }
         c.output().unwrap()
     };
+    let register = |out: &str, extra: &[&std::path::Path]| register_with(out, extra, &[]);
     let error_off_landmarks = |out: &str| {
         let m = load_mesh(&dir.path().join(out).join("registered.obj"), &LoadOptions::default()).unwrap().mesh;
         let others: Vec<usize> = (0..m.positions.len()).filter(|i| !picked.contains(i)).collect();
@@ -570,6 +571,26 @@ fn picked_landmarks_turn_the_registration_and_bad_files_are_refused() {
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("picked/report.json")).unwrap()).unwrap();
     assert_eq!(report["landmarks"], 4);
+    assert_eq!(report["user_landmarks_in_flow"], false);
+    // By default the picked pairs act in the refinement alone: the flow is the plain run's, to
+    // the bit (same seed, same clouds). With --user-landmarks-in-flow they hold its end too,
+    // and the flow alone already turns.
+    let flow_of = |out: &str| {
+        load_mesh(&dir.path().join(out).join("flow_result.ply"), &LoadOptions::default()).unwrap().mesh.positions
+    };
+    assert_eq!(flow_of("picked"), flow_of("plain"), "the flow is not held to the user's landmarks by default");
+    let in_flow = register_with("in_flow", &[&la, &lb], &["--user-landmarks-in-flow"]);
+    assert!(in_flow.status.success(), "{}", String::from_utf8_lossy(&in_flow.stderr));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("in_flow/report.json")).unwrap()).unwrap();
+    assert_eq!(report["user_landmarks_in_flow"], true);
+    let flow_error = |out: &str| {
+        let p = flow_of(out);
+        p.iter().zip(&turned.positions).map(|(a, b)| a.distance(*b)).sum::<f32>() / p.len() as f32
+    };
+    let (f_plain, f_in) = (flow_error("plain"), flow_error("in_flow"));
+    assert!(f_in < 0.5 * f_plain, "held in the flow, the flow alone turns: {f_in} vs {f_plain}");
+    assert!(error_off_landmarks("in_flow") < 0.5 * e_plain);
 
     let short = dir.path().join("short.vts");
     std::fs::write(&short, "0\n40\n").unwrap();

@@ -48,9 +48,12 @@ pub struct RegisterArgs {
     pub landmark_consensus: Option<f32>,
     /// Corresponding points the user picked: two landmark files, line k of one matching line k
     /// of the other (0-based vertex indices of the files, as the app saves them), used as soft
-    /// constraints at the end of the flow and in the refinement.
+    /// constraints in the refinement (and at the end of the flow with --user-landmarks-in-flow).
     #[arg(long, num_args = 2, value_names = ["SOURCE_VTS", "TARGET_VTS"])]
     pub landmarks: Option<Vec<PathBuf>>,
+    /// The --landmarks hold the flow's end too, not only the refinement.
+    #[arg(long)]
+    pub user_landmarks_in_flow: bool,
     #[command(flatten)]
     pub flow: FlowArgs,
     #[command(flatten)]
@@ -118,6 +121,7 @@ pub fn run(args: RegisterArgs) -> Result<()> {
         lift,
         landmark_consensus,
         landmarks,
+        user_landmarks_in_flow,
         flow,
         refine,
         match_area,
@@ -148,6 +152,7 @@ pub fn run(args: RegisterArgs) -> Result<()> {
         alignment: inputs.alignment()?,
         refine: refine.settings(),
         match_area,
+        user_landmarks_in_flow,
         ..Default::default()
     };
     let weld = !inputs.no_weld;

@@ -83,9 +83,13 @@ pub struct RunArgs {
     #[arg(long)]
     pub track_weight: Option<f32>,
     /// Corresponding points the user picked, two landmark files (see `srif register`): soft
-    /// constraints in the flow and the refinement.
+    /// constraints in the refinement (and the flow's end with --user-landmarks-in-flow).
     #[arg(long, num_args = 2, value_names = ["SOURCE_VTS", "TARGET_VTS"])]
     pub landmarks: Option<Vec<PathBuf>>,
+    /// The --landmarks hold the flow's end too, not only the refinement (how they were used
+    /// before session 24; see BENCHMARKS.md, "Landmarks from the user").
+    #[arg(long)]
+    pub user_landmarks_in_flow: bool,
     /// Source vertices whose splat warp at the last frame (snapped to the target) become soft
     /// landmarks of the flow's end and the refinement (0: off; default 200).
     #[arg(long)]
@@ -236,7 +240,11 @@ pub(crate) fn resolve(args: &RunArgs) -> Result<RunPlan> {
     let flow_base: FlowAndRefine =
         recorded.as_ref().and_then(srif_studio::pipeline::stages::recorded_stage).unwrap_or_default();
     let landmarks = args.landmarks.as_deref().and_then(|l| Some([l.first()?.clone(), l.get(1)?.clone()]));
+    // A resumed run's choice holds for its own landmarks; new ones are used as the flag says.
+    let keeps_its_landmarks = landmarks.is_none() && flow_base.landmarks.is_some();
     let register = FlowAndRefine {
+        user_landmarks_in_flow: args.user_landmarks_in_flow
+            || (keeps_its_landmarks && flow_base.user_landmarks_in_flow),
         landmarks: landmarks.or(flow_base.landmarks),
         warp_landmarks: args.warp_landmarks.unwrap_or(flow_base.warp_landmarks),
         warp_min_iou: args.warp_min_iou.unwrap_or(flow_base.warp_min_iou),

@@ -299,6 +299,17 @@ pub const DEFAULT_WARP_LANDMARKS: usize = 200;
 /// semantic benchmark the fits whose warp helped had 0.86-0.91, the one it misled 0.79).
 pub const DEFAULT_WARP_MIN_IOU: f32 = 0.85;
 
+/// The landmarks the flow's end is held to: the morph's, and the user's when they are to
+/// constrain the flow as well as the refinement (which always takes both).
+pub(crate) fn flow_landmarks(
+    user_in_flow: bool,
+    user: &[(usize, Vec3)],
+    morph: &[(usize, Vec3)],
+) -> Vec<(usize, Vec3)> {
+    let user = if user_in_flow { user } else { &[] };
+    user.iter().chain(morph).copied().collect()
+}
+
 /// Whether the splat warp gives landmarks: `warp_landmarks` are asked for and the worst view's
 /// mask IoU at the fit's last frame, when known, reaches `min_iou` (a fit that lost the target's
 /// silhouettes would mislead). Part of the rule [`morph_landmarks`] completes.
@@ -382,8 +393,12 @@ pub struct RegisterOptions {
     pub match_area: bool,
     /// The user's corresponding points, (source vertex, target vertex) of the meshes as loaded
     /// (welded when they were welded; [`landmark_pairs`] reads them from files): soft
-    /// constraints at the end of the flow and in the refinement.
+    /// constraints of the refinement, and of the flow's end with `user_landmarks_in_flow`.
     pub landmarks: Vec<(usize, usize)>,
+    /// The user's landmarks constrain the flow's end too, not only the refinement (the morph's
+    /// landmarks always do both). Off by default: a flow pulled to a point far from where the
+    /// clouds carry it drags its neighbourhood along (BENCHMARKS.md, "Landmarks from the user").
+    pub user_landmarks_in_flow: bool,
     /// With tracks: this many source vertices (farthest point sampling) whose track at the last
     /// frame, snapped to the nearest target vertex, become soft landmarks of the flow's end and
     /// of the refinement, the splat warp's own correspondence (0: off).
@@ -418,6 +433,7 @@ impl Default for RegisterOptions {
             refine: Some(RefineSettings::default()),
             match_area: false,
             landmarks: Vec::new(),
+            user_landmarks_in_flow: false,
             warp_landmarks: 0,
             warp_min_iou: DEFAULT_WARP_MIN_IOU,
             views: None,
@@ -474,6 +490,10 @@ pub struct ConsensusFigures {
     pub landmarks: usize,
 }
 
+fn made_before_the_choice() -> bool {
+    true
+}
+
 /// What a registration that ran did.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct RegisterFigures {
@@ -482,6 +502,10 @@ pub struct RegisterFigures {
     pub guidance_tracks: usize,
     #[serde(default)]
     pub landmarks: usize,
+    /// Whether the user's landmarks held the flow's end too (a report without it was made
+    /// before the choice, when they did).
+    #[serde(default = "made_before_the_choice")]
+    pub user_landmarks_in_flow: bool,
     #[serde(default)]
     pub warp_landmarks: usize,
     #[serde(default)]
@@ -614,8 +638,7 @@ pub fn register(
             tgt_mesh.vertex_count()
         )));
     }
-    let mut landmark_ends: Vec<(usize, Vec3)> =
-        options.landmarks.iter().map(|&(i, j)| (i, tgt_mesh.positions[j])).collect();
+    let user_ends: Vec<(usize, Vec3)> = options.landmarks.iter().map(|&(i, j)| (i, tgt_mesh.positions[j])).collect();
     let warp_iou = options.tracks.as_deref().and_then(last_frame_iou);
     // The source's vertices where the warp leaves them, when it is used at all.
     let warp_end = match &options.tracks {
@@ -639,13 +662,15 @@ pub fn register(
         options.warp_landmarks,
         options.landmark_consensus,
     );
-    landmark_ends.extend(chosen.all());
+    let morph_ends: Vec<(usize, Vec3)> = chosen.all().collect();
+    let flow_landmarks = flow_landmarks(options.user_landmarks_in_flow, &user_ends, &morph_ends);
+    let landmark_ends: Vec<(usize, Vec3)> = user_ends.iter().chain(&morph_ends).copied().collect();
     let outcome = train_flow_with_landmarks(
         &src.positions,
         &src.faces,
         &tgt_mesh.positions,
         &guidance,
-        &landmark_ends,
+        &flow_landmarks,
         &options.flow,
         on_progress,
         cancel,
@@ -756,6 +781,7 @@ pub fn register(
             guidance_clouds: guidance.len(),
             guidance_tracks: guidance.iter().filter(|g| g.track.is_some()).count(),
             landmarks: options.landmarks.len(),
+            user_landmarks_in_flow: options.user_landmarks_in_flow,
             warp_landmarks: chosen.warp.len(),
             warp_last_frame_iou: warp_iou,
             lift_landmarks: chosen.lifted.len(),

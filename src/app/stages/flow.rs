@@ -202,8 +202,6 @@ impl Stage for FlowStage {
             // takes them.
             let from_morph =
                 morph.landmarks(&stage, &source.positions, &target, ctl.cancel_flag()).ok_or("cancelled")?;
-            let mut landmarks = landmarks;
-            landmarks.extend(from_morph.iter().copied());
             let mut on_progress = |p: &TrainProgress, preview: Option<&FlowWeights>| {
                 ctl.set_progress(p.step as f32 / p.steps.max(1) as f32);
                 let _ = tx.send(FlowMessage::Progress(*p));
@@ -213,7 +211,15 @@ impl Stage for FlowStage {
                     let _ = tx.send(FlowMessage::Preview(Arc::new(w.clone()), Arc::new(cache)));
                 }
             };
-            let out = stage.train(&source, &target, &guidance, &landmarks, &mut on_progress, ctl.cancel_flag())?;
+            let out = stage.train(
+                &source,
+                &target,
+                &guidance,
+                &landmarks,
+                &from_morph,
+                &mut on_progress,
+                ctl.cancel_flag(),
+            )?;
             let cache = TrajectoryCache::build(&out.weights, &source.positions, 33, 32);
             Ok(FlowOutput { weights: out.weights, cache, cancelled: out.cancelled, morph_landmarks: Some(from_morph) })
         }))

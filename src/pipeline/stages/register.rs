@@ -25,8 +25,15 @@ use std::sync::atomic::AtomicBool;
 pub struct FlowAndRefine {
     pub flow: FlowSettings,
     pub refine: RefineSettings,
-    /// The user's landmark files (source, target), soft constraints of the flow and refinement.
+    /// The user's landmark files (source, target), soft constraints of the refinement, and of
+    /// the flow's end with `user_landmarks_in_flow`.
     pub landmarks: Option<[PathBuf; 2]>,
+    /// The user's landmarks hold the flow's end too (off: the refinement alone takes them; see
+    /// [`RegisterOptions::user_landmarks_in_flow`]). A record without it was made when they
+    /// did, so it reads as on, and it enters the key only off and with landmarks, so folders
+    /// made before it stay current.
+    #[serde(default = "made_before_the_choice")]
+    pub user_landmarks_in_flow: bool,
     pub warp_landmarks: usize,
     pub warp_min_iou: f32,
     /// Source vertices whose match lifted from the views' 2-D flows becomes a soft landmark of
@@ -43,6 +50,10 @@ pub struct FlowAndRefine {
 
 fn is_zero(x: &f32) -> bool {
     *x == 0.0
+}
+
+fn made_before_the_choice() -> bool {
+    true
 }
 
 impl Default for FlowAndRefine {
@@ -68,6 +79,7 @@ impl FlowAndRefine {
             flow,
             refine: RefineSettings::default(),
             landmarks: None,
+            user_landmarks_in_flow: false,
             warp_landmarks: DEFAULT_WARP_LANDMARKS,
             warp_min_iou: DEFAULT_WARP_MIN_IOU,
             lift_landmarks: 0,
@@ -110,14 +122,16 @@ impl FlowAndRefine {
     }
 
     /// Stage 4's work on shapes in memory (source normalised, target aligned, both in the views'
-    /// frame): the flow trained through the guidance clouds, held to `landmarks`. What the app's
+    /// frame): the flow trained through the guidance clouds, held to the morph's landmarks and,
+    /// with `user_landmarks_in_flow`, the user's. What the app's
     /// flow slot runs, streaming its progress and network snapshots.
     pub fn train(
         &self,
         source: &Mesh,
         target: &[Vec3],
         guidance: &[GuidanceCloud],
-        landmarks: &[(usize, Vec3)],
+        user_landmarks: &[(usize, Vec3)],
+        morph_landmarks: &[(usize, Vec3)],
         on_progress: &mut dyn FnMut(&TrainProgress, Option<&FlowWeights>),
         cancel: &AtomicBool,
     ) -> Result<TrainOutcome, String> {
@@ -126,7 +140,7 @@ impl FlowAndRefine {
             &source.faces,
             target,
             guidance,
-            landmarks,
+            &crate::pipeline::register::flow_landmarks(self.user_landmarks_in_flow, user_landmarks, morph_landmarks),
             &self.flow,
             on_progress,
             cancel,
@@ -198,7 +212,12 @@ impl FolderStage for FlowAndRefine {
     fn key(&self, _inputs: &RunInputs, before: &str) -> Result<String, String> {
         let read = |p: &Path| std::fs::read(p).map_err(|e| format!("{}: {e}", p.display()));
         let landmark_bytes = match &self.landmarks {
-            Some([a, b]) => [read(a)?, b"\n--\n".to_vec(), read(b)?].concat(),
+            // Where the user's landmarks act is part of what they do; said only when they are
+            // kept out of the flow, so folders made before the choice keep their keys.
+            Some([a, b]) => {
+                let only_refine: &[u8] = if self.user_landmarks_in_flow { b"" } else { b"\n--refinement only" };
+                [read(a)?, b"\n--\n".to_vec(), read(b)?, only_refine.to_vec()].concat()
+            }
             None => Vec::new(),
         };
         Ok(register_key(
@@ -245,6 +264,7 @@ impl FolderStage for FlowAndRefine {
             alignment: inputs.alignment,
             refine: Some(self.refine),
             landmarks,
+            user_landmarks_in_flow: self.user_landmarks_in_flow,
             warp_landmarks: self.warp_landmarks,
             warp_min_iou: self.warp_min_iou,
             views: Some(inputs.folder(&VIEWS)),
@@ -311,5 +331,63 @@ mod tests {
         // Off is left out of the record, so such a folder's record stays what it was.
         let off = serde_json::to_value(FlowAndRefine { landmark_consensus: 0.0, ..today }).expect("json");
         assert!(off.get("landmark_consensus").is_none());
+    }
+
+    /// The user's landmarks act in the refinement alone by default; a record from before the
+    /// choice (they held the flow too) reads as made, and its key stays; the choice keys a
+    /// folder only where there are landmarks for it to act on.
+    #[test]
+    fn the_user_landmarks_in_the_flow_read_as_made_and_key_only_with_landmarks() {
+        let today = FlowAndRefine::default();
+        assert!(!today.user_landmarks_in_flow);
+        let mut before = serde_json::to_value(&today).expect("json");
+        before.as_object_mut().expect("an object").remove("user_landmarks_in_flow");
+        let read: FlowAndRefine = serde_json::from_value(before).expect("read");
+        assert!(read.user_landmarks_in_flow, "a record from before the choice had them in the flow");
+
+        let dir = tempfile::tempdir().expect("a folder");
+        let (a, b) = (dir.path().join("a.vts"), dir.path().join("b.vts"));
+        std::fs::write(&a, "0\n").and_then(|_| std::fs::write(&b, "1\n")).expect("written");
+        let inputs = RunInputs {
+            source: "s".into(),
+            target: "t".into(),
+            source_bytes: Vec::new(),
+            target_bytes: Vec::new(),
+            alignment: Default::default(),
+            weld: true,
+            out: dir.path().into(),
+        };
+        let key = |landmarks: Option<[PathBuf; 2]>, in_flow: bool| {
+            FlowAndRefine { landmarks, user_landmarks_in_flow: in_flow, ..today.clone() }
+                .key(&inputs, "splats")
+                .expect("a key")
+        };
+        assert_eq!(key(None, true), key(None, false), "no landmarks: nothing for the choice to change");
+        let files = Some([a, b]);
+        assert_ne!(key(files.clone(), true), key(files.clone(), false));
+        // On, the landmark part is the files' bytes as before the choice existed.
+        let before_the_choice = register_key(
+            "splats",
+            &today.flow,
+            &today.refine,
+            b"0\n\n--\n1\n",
+            today.warp_landmarks,
+            today.warp_min_iou,
+            today.lift_landmarks,
+            &today.lift,
+            today.landmark_consensus,
+        );
+        assert_eq!(key(files, true), before_the_choice);
+    }
+
+    #[test]
+    fn the_flow_takes_the_users_landmarks_only_when_told() {
+        let user = [(1usize, Vec3::X)];
+        let morph = [(2usize, Vec3::Y), (3, Vec3::Z)];
+        assert_eq!(crate::pipeline::register::flow_landmarks(false, &user, &morph), morph.to_vec());
+        assert_eq!(
+            crate::pipeline::register::flow_landmarks(true, &user, &morph),
+            [user.to_vec(), morph.to_vec()].concat()
+        );
     }
 }
