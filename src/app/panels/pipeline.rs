@@ -203,7 +203,7 @@ fn landmarks_section(ui: &mut egui::Ui, doc: &Document, out: &mut Vec<Command>) 
     use crate::app::landmarks::LandmarkCommand;
     let pairs = &doc.state.landmarks;
     ui.label(egui::RichText::new(format!("Landmarks ({})", pairs.len())).strong())
-        .on_hover_text("Corresponding points you pick: soft constraints of the flow and the refinement");
+        .on_hover_text("Corresponding points you pick: soft constraints of the refinement (srif run --landmarks takes them the same way)");
     let mut picking = doc.landmark_picking;
     if ui
         .checkbox(&mut picking, "Pick landmarks")
