@@ -52,7 +52,7 @@ pub struct StudioState {
     pub timeline: super::timeline::Timeline,
     /// Run stage 5 (non-rigid refinement onto the target) when the flow finishes.
     pub refine_after_flow: bool,
-    /// The user's landmark pairs (soft constraints of the flow and the refinement).
+    /// The user's landmark pairs (soft constraints of the refinement, as `srif run --landmarks`).
     pub landmarks: Vec<LandmarkPair>,
     /// Matches lifted from the views' 2-D flows taken as soft landmarks of the flow and the
     /// refinement when the views are current (`srif run --lift-landmarks`; 0: off).
