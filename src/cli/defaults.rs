@@ -55,15 +55,15 @@ fn srif_run_seeds_the_splats_and_the_flow_apart() {
 #[test]
 fn srif_run_morphs_with_the_library_morphers_defaults() {
     let Command::Run(args) = parse(&["run", "a.obj", "b.obj", "--out", "o"]) else { panic!("not run") };
-    let spec = super::morph::morpher_spec(args.morpher, &args.diffusion, &args.classical).expect("spec");
+    let spec = super::morph::morpher_spec(args.morpher, &args.morph.diffusion, &args.morph.classical).expect("spec");
     let MorpherSpec::Classical(classical) = spec else { panic!("the default morpher is the classical one") };
     assert_eq!(classical, ClassicalMorpher::default());
-    assert_eq!(args.multiview.settings(args.morpher), MultiviewSettings::default());
+    assert_eq!(args.morph.multiview.settings(args.morpher), MultiviewSettings::default());
     let Command::Run(args) = parse(&["run", "a.obj", "b.obj", "--out", "o", "--morpher", "diffusion", "--model", "sd"])
     else {
         panic!("not run")
     };
-    let spec = super::morph::morpher_spec(args.morpher, &args.diffusion, &args.classical).expect("spec");
+    let spec = super::morph::morpher_spec(args.morpher, &args.morph.diffusion, &args.morph.classical).expect("spec");
     let MorpherSpec::Diffusion(diffusion) = spec else { panic!("asked for diffusion") };
     assert_eq!(diffusion, DiffusionSettings { model: "sd".into(), ..DiffusionSettings::default() });
 }
@@ -89,7 +89,7 @@ fn the_stage_commands_at_their_defaults_chain_into_what_srif_run_makes() {
     assert_eq!(args.settings(), run.views);
     let Command::Morph(args) = parse(&["morph", "a.obj", "b.obj", "--out", "o"]) else { panic!("not morph") };
     assert_eq!((args.frames, args.render_views, args.size), (run.frames, run.views.views, run.views.size));
-    let spec = super::morph::morpher_spec(args.morpher, &args.diffusion, &args.classical).expect("spec");
+    let spec = super::morph::morpher_spec(args.morpher, &args.morph.diffusion, &args.morph.classical).expect("spec");
     assert!(matches!(spec, MorpherSpec::Classical(c) if c == ClassicalMorpher::default()));
     let Command::Splats(args) = parse(&["splats", "m", "--source", "a.obj", "--out", "o"]) else {
         panic!("not splats")

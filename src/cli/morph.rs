@@ -126,11 +126,13 @@ pub struct DiffusionArgs {
     pub seed: u64,
 }
 
-/// The morph's flags as they parse from an empty command line: what `srif run --resume` compares
-/// the given ones with (the morph is the resumed run's own, so a morph flag given is refused
-/// rather than silently ignored; one given at its default value cannot be told apart and is
-/// harmless only when the run was made at the defaults too).
-#[derive(clap::Parser, PartialEq)]
+/// The morph's settings as flags (the diffusion morpher's, the classical one's, the multi-view
+/// step's), one group for `srif morph` and `srif run`. [`MorphFlags::unset`] is them parsed
+/// from an empty command line: what `srif run --resume` compares the given ones with (the morph
+/// is the resumed run's own, so a morph flag given is refused rather than silently ignored; one
+/// given at its default value cannot be told apart and is harmless only when the run was made at
+/// the defaults too).
+#[derive(clap::Args, Clone, PartialEq)]
 pub struct MorphFlags {
     #[command(flatten)]
     pub diffusion: DiffusionArgs,
@@ -142,7 +144,12 @@ pub struct MorphFlags {
 
 impl MorphFlags {
     pub fn unset() -> MorphFlags {
-        <MorphFlags as clap::Parser>::parse_from(["srif"])
+        #[derive(clap::Parser)]
+        struct Nothing {
+            #[command(flatten)]
+            flags: MorphFlags,
+        }
+        <Nothing as clap::Parser>::parse_from(["srif"]).flags
     }
 }
 
@@ -189,11 +196,7 @@ pub struct MorphArgs {
     #[arg(long, value_enum, default_value_t = MorpherArg::Classical)]
     pub morpher: MorpherArg,
     #[command(flatten)]
-    pub diffusion: DiffusionArgs,
-    #[command(flatten)]
-    pub classical: ClassicalArgs,
-    #[command(flatten)]
-    pub multiview: MultiviewArgs,
+    pub morph: MorphFlags,
     /// With --morpher import: a reference `.npy`, a morph folder, or a folder of per-view frame folders.
     #[arg(long)]
     pub from: Option<PathBuf>,
@@ -223,7 +226,7 @@ pub fn run(args: MorphArgs) -> Result<()> {
     // Settings are checked before anything is rendered.
     let choice = match args.morpher {
         MorpherArg::Import => None,
-        kind => Some(morpher_spec(kind, &args.diffusion, &args.classical)?),
+        kind => Some(morpher_spec(kind, &args.morph.diffusion, &args.morph.classical)?),
     };
     let (views_result, cameras_json) = match args.inputs.as_slice() {
         [dir] => {
@@ -244,7 +247,7 @@ pub fn run(args: MorphArgs) -> Result<()> {
         }
         _ => bail!("give a views folder, or SRC and TGT"),
     };
-    let multiview = args.multiview.settings(args.morpher);
+    let multiview = args.morph.multiview.settings(args.morpher);
     let cancel = AtomicBool::new(false);
     let (result, reconciled) = match choice {
         Some(morpher) => {

@@ -5,7 +5,7 @@
 //! written after everything else in it, and a folder whose files no longer read back is redone.
 
 use super::InputArgs;
-use super::morph::{ClassicalArgs, DiffusionArgs, MorphFlags, MorpherArg, MultiviewArgs, morpher_spec};
+use super::morph::{MorphFlags, MorpherArg, morpher_spec};
 use anyhow::Result;
 use srif_studio::app::document_session::PlannedRun;
 use srif_studio::pipeline::flow::FlowSettings;
@@ -50,11 +50,7 @@ pub struct RunArgs {
     #[arg(long, value_enum, default_value_t = MorpherArg::Classical)]
     pub morpher: MorpherArg,
     #[command(flatten)]
-    pub diffusion: DiffusionArgs,
-    #[command(flatten)]
-    pub classical: ClassicalArgs,
-    #[command(flatten)]
-    pub multiview: MultiviewArgs,
+    pub morph: MorphFlags,
     #[arg(long)]
     pub splat_iterations: Option<usize>,
     #[arg(long)]
@@ -200,8 +196,8 @@ pub(crate) fn resolve(args: &RunArgs) -> Result<RunPlan> {
                 source: args.source.clone().ok_or_else(|| missing("SOURCE"))?,
                 target: args.target.clone().ok_or_else(|| missing("TARGET"))?,
                 settings: args.plan(),
-                morpher: morpher_spec(args.morpher, &args.diffusion, &args.classical)?,
-                multiview: args.multiview.settings(args.morpher),
+                morpher: morpher_spec(args.morpher, &args.morph.diffusion, &args.morph.classical)?,
+                multiview: args.morph.multiview.settings(args.morpher),
                 alignment: args.inputs.alignment()?,
                 weld: !args.inputs.no_weld,
                 problems: Vec::new(),
@@ -211,11 +207,7 @@ pub(crate) fn resolve(args: &RunArgs) -> Result<RunPlan> {
         Some(dir) => {
             // The morph is the run's own: its flags (the morpher and its settings) are refused
             // rather than silently ignored (before the folder is read).
-            let unset = MorphFlags::unset();
-            let morph_flag_given = args.diffusion != unset.diffusion
-                || args.classical != unset.classical
-                || args.multiview != unset.multiview;
-            if args.morpher != MorpherArg::Classical || morph_flag_given {
+            if args.morpher != MorpherArg::Classical || args.morph != MorphFlags::unset() {
                 anyhow::bail!(
                     "srif run --resume keeps the run's own morph; --morpher and the morph's flags do not apply (start a new run with --out)"
                 );
