@@ -490,7 +490,9 @@ pub struct ConsensusFigures {
     pub landmarks: usize,
 }
 
-fn made_before_the_choice() -> bool {
+/// What a record from before the user's landmarks could be kept out of the flow reads as:
+/// they held it (the register report's figures and the flow stage's settings both use it).
+pub(crate) fn made_before_the_choice() -> bool {
     true
 }
 

@@ -76,12 +76,13 @@ fn outward_normals(positions: &[Vec3], faces: &[[u32; 3]]) -> Option<Vec<Vec3>> 
     if faces.is_empty() {
         return None;
     }
-    let normals = crate::geometry::mesh::vertex_normals(positions, faces);
-    Some(if crate::geometry::mesh::signed_volume6(positions, faces) < 0.0 {
-        normals.into_iter().map(|n| -n).collect()
-    } else {
-        normals
-    })
+    let sign = outward_sign(positions, faces);
+    Some(crate::geometry::mesh::vertex_normals(positions, faces).into_iter().map(|n| n * sign).collect())
+}
+
+/// -1 where the faces' winding encloses a negative volume (normals point in), else 1.
+fn outward_sign(positions: &[Vec3], faces: &[[u32; 3]]) -> f32 {
+    if crate::geometry::mesh::signed_volume6(positions, faces) < 0.0 { -1.0 } else { 1.0 }
 }
 
 /// The normal at a closest point, blended from its triangle's vertex normals.
@@ -168,10 +169,10 @@ pub(crate) fn arap_icp_with_landmarks(
     let reverse_scale = settings.reverse_weight * n as f64 / target.len() as f64;
     // The normal test needs faces on both sides; the source's winding is judged on its rest
     // shape once (a fold the flow made must not flip the whole mesh's normals).
-    let normal_test = (settings.max_normal_angle < 180.0)
+    let normal_test = (!normal_test_is_off(&settings.max_normal_angle))
         .then(|| {
             let target_normals = outward_normals(target, target_faces)?;
-            let rest_sign = if crate::geometry::mesh::signed_volume6(rest, faces) < 0.0 { -1.0 } else { 1.0 };
+            let rest_sign = outward_sign(rest, faces);
             (!faces.is_empty()).then_some((target_normals, rest_sign, settings.max_normal_angle.to_radians().cos()))
         })
         .flatten();

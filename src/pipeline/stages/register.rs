@@ -32,7 +32,7 @@ pub struct FlowAndRefine {
     /// [`RegisterOptions::user_landmarks_in_flow`]). A record without it was made when they
     /// did, so it reads as on, and it enters the key only off and with landmarks, so folders
     /// made before it stay current.
-    #[serde(default = "made_before_the_choice")]
+    #[serde(default = "crate::pipeline::register::made_before_the_choice")]
     pub user_landmarks_in_flow: bool,
     pub warp_landmarks: usize,
     pub warp_min_iou: f32,
@@ -50,10 +50,6 @@ pub struct FlowAndRefine {
 
 fn is_zero(x: &f32) -> bool {
     *x == 0.0
-}
-
-fn made_before_the_choice() -> bool {
-    true
 }
 
 impl Default for FlowAndRefine {
