@@ -288,6 +288,21 @@ fn a_session_written_before_the_restructure_still_opens() {
     let shown = app.shown_source.clone().expect("a posed source at t = 0.4");
     let rest = &app.source.as_ref().unwrap().normalized.mesh.positions;
     assert!(shown.iter().zip(rest).any(|(a, b)| a.distance(*b) > 1e-4));
+    // A landmark pair picked now constrains the refinement alone: the flow stays done (a new
+    // one would train the same network), the refinement is stale.
+    let flow_key = FlowStage::current_key(harness.state());
+    {
+        use srif_studio::app::landmarks::LandmarkCommand;
+        let app = harness.state_mut();
+        app.landmark_command(LandmarkCommand::SetPicking(true));
+        app.landmark_click(Some(10), None);
+        app.landmark_click(None, Some(20));
+        assert_eq!(app.state.landmarks.len(), 1);
+    }
+    let app = harness.state();
+    assert_eq!(FlowStage::current_key(app), flow_key);
+    assert_eq!(app.slot::<FlowStage>().unwrap().status(FlowStage::current_key(app)), StageStatus::Done);
+    assert_eq!(app.slot::<RefineStage>().unwrap().status(RefineStage::current_key(&app.doc)), StageStatus::Stale);
 }
 
 #[test]

@@ -303,3 +303,81 @@ fn an_arap_icp_record_without_the_normal_test_reads_as_off() {
     let read: ArapIcpSettings = serde_json::from_value(old).expect("read");
     assert_eq!(read, off);
 }
+
+/// A tail the closest-point pull cannot carry is carried by the extremity matching: the source
+/// is a body with four legs, a head and a tail straight back (spikes on a sphere), the target
+/// the same body with its tail bent up, as a cow's hanging tail and a bull's raised one. The
+/// flow has done nothing (it starts from the source), so the first pass leaves the tail where
+/// no target surface is near enough to pull it; the second pulls its tip to the tail tip the
+/// legs' distances single out.
+#[test]
+fn extremity_matching_carries_a_tail_the_closest_point_pull_leaves_behind() {
+    let legs = [
+        Vec3::new(1.0, -1.0, 0.6),
+        Vec3::new(1.0, -1.0, -0.6),
+        Vec3::new(-1.0, -1.0, 0.6),
+        Vec3::new(-1.0, -1.0, -0.6),
+    ];
+    let head = Vec3::new(1.0, 0.4, 0.0).normalize();
+    let back = Vec3::new(-1.0, 0.0, 0.0);
+    let spikes: Vec<(Vec3, f32)> =
+        legs.iter().map(|&d| (d.normalize(), 1.5)).chain([(head, 0.8), (back, 1.2)]).collect();
+    let sphere = icosphere(4);
+    let rest: Vec<Vec3> = sphere
+        .positions
+        .iter()
+        .map(|&p| {
+            let n = p.normalize();
+            n * (1.0 + spikes.iter().map(|&(d, l)| l * ((n.dot(d) - 0.9) / 0.1).max(0.0).powf(1.5)).sum::<f32>())
+        })
+        .collect();
+    let faces = sphere.faces.clone();
+    // The target's tail bent up about its root, the more the further out (its distances to the
+    // legs change little).
+    let root = back;
+    let target: Vec<Vec3> = rest
+        .iter()
+        .map(|&p| {
+            let out = (p.length() - 1.0).max(0.0) / 1.2;
+            if p.normalize().dot(back) <= 0.9 || out == 0.0 {
+                return p;
+            }
+            root + Quat::from_axis_angle(Vec3::Z, -100f32.to_radians() * out) * (p - root)
+        })
+        .collect();
+    let extreme = |points: &[Vec3], d: Vec3| {
+        (0..points.len()).max_by(|&a, &b| points[a].dot(d).total_cmp(&points[b].dot(d))).expect("vertices")
+    };
+    // The same vertex on both: the target is the source bent.
+    let tip = extreme(&rest, back);
+    let target_tip = tip;
+    let cancel = AtomicBool::new(false);
+    let refined = |settings: &RefineSettings| {
+        refine_mesh(&rest, &faces, &rest, &target, &faces, settings, &cancel).expect("a refinement")
+    };
+    let one_pass = refined(&RefineSettings { extremities: None, ..RefineSettings::default() });
+    let matched = refined(&RefineSettings::default());
+    let found = matched.extremities.as_ref().expect("the matching ran");
+    let off = |r: &srif_studio::pipeline::refine::RefineOutcome| r.positions[tip].distance(target[target_tip]);
+    eprintln!(
+        "tail tip off by {:.3} after one pass, {:.3} with the matching; {found:?}",
+        off(&one_pass),
+        off(&matched)
+    );
+    assert!(off(&one_pass) > 0.5, "one pass leaves the tail behind");
+    // One match: the source's tail tip with a vertex of the target's outer tail (the target is
+    // the source bent, so its vertex order is the ground truth), and the second pass takes the
+    // tip there. (The bend stretches the curl's outer side, so the target's most extreme vertex
+    // is one of the tip's neighbours there, not the tip's own.)
+    let &[(s, t, _)] = &found.matched[..] else { panic!("one match: {found:?}") };
+    assert!(found.anchors.len() >= 4, "{found:?}");
+    assert_eq!(s, tip);
+    assert!(rest[t].normalize().dot(back) > 0.9 && rest[t].length() > 1.8, "{}", rest[t]);
+    assert!(matched.positions[tip].distance(target[t]) < 0.05);
+    assert!(off(&matched) < off(&one_pass) - 0.3);
+    // The feet stay on the feet.
+    for d in legs {
+        let (foot, target_foot) = (extreme(&rest, d), extreme(&target, d));
+        assert!(matched.positions[foot].distance(target[target_foot]) < 0.1);
+    }
+}

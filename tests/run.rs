@@ -105,7 +105,10 @@ fn run_resumes_and_redoes_only_what_is_damaged() {
         srif_studio::pipeline::register::RegisterReport::read(&out.join("register/report.json")).expect("typed");
     let figures = typed.run.as_ref().expect("a registration that ran has figures");
     assert_eq!((figures.guidance_clouds, figures.steps_done), (2, 12));
-    assert!(figures.refinement.is_some());
+    // A new run's refinement matches the shapes' extremities and says what it found.
+    let refinement = figures.refinement.as_ref().expect("a refinement");
+    assert!(refinement.settings.is_some_and(|s| s.extremities.is_some()));
+    assert!(refinement.extremities.is_some(), "the extremity matching's figures");
     assert_eq!(typed.file_vertices.map(|f| f.source), Some(792));
     let run_report = srif_studio::pipeline::run_folder::RunReport::read(&out).expect("run report");
     assert!(run_report.finished && run_report.stages.len() == 4);

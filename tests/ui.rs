@@ -780,7 +780,7 @@ fn texture_transfer_views_picking_and_exports_from_the_app() {
 
 /// Landmark pairs picked in the app: listed in the pipeline panel, drawn, kept in the session
 /// (its state and a `.vts` pair in the file's own vertex order), read back from the files, and
-/// handed to the flow (its key changes with them).
+/// left out of the flow's key (they constrain the refinement).
 #[test]
 fn landmark_pairs_are_picked_listed_saved_and_read_back() {
     if !common::have_gpu() {
@@ -818,7 +818,9 @@ fn landmark_pairs_are_picked_listed_saved_and_read_back() {
     harness.run();
     assert!(harness.query_by_label("Landmarks (2)").is_some(), "the panel lists the pairs");
     assert!(harness.query_by_label_contains("1: source 10 -> target 20").is_some());
-    assert_ne!(FlowStage::current_key(harness.state()), key_before, "the flow's key changes with the landmarks");
+    // They constrain the refinement alone (its key has them: tests/app_structure.rs), so the
+    // flow is not trained again for them.
+    assert_eq!(FlowStage::current_key(harness.state()), key_before, "the flow's key is not the landmarks'");
 
     let session = dir.path().join("session");
     harness.state_mut().save_session(session.clone(), false);

@@ -280,3 +280,34 @@ fn srif_run_resume_keeps_the_runs_own_splat_extraction_unless_given() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The refinement's extremity matching: on for a new run and `srif register`, off with
+/// `--extremities false`; a resumed run made before it (its record has none) keeps doing
+/// without, and so its key, unless `--extremities true` asks for it.
+#[test]
+fn extremity_matching_is_on_by_default_and_a_run_made_without_keeps_without() {
+    use srif_studio::pipeline::refine::ExtremitySettings;
+    use srif_studio::pipeline::stages::register::FlowAndRefine;
+    let default = Some(ExtremitySettings::default());
+    assert_eq!(RefineSettings::default().extremities, default);
+    let Command::Register(args) = parse(&["register", "a.obj", "b.obj", "--out", "o", "--extremities", "false"]) else {
+        panic!("not register")
+    };
+    let off = args.refine.settings().expect("a refinement");
+    assert_eq!(off, RefineSettings { extremities: None, ..RefineSettings::default() });
+    let Command::Run(args) = parse(&["run", "a.obj", "b.obj", "--out", "o"]) else { panic!("not run") };
+    let fresh = super::run::resolve(&args).expect("a plan");
+    assert_eq!(fresh.stage::<FlowAndRefine>().expect("a flow stage").refine.extremities, default);
+    // A record from before the setting: its refinement reads without the matching.
+    let mut record = serde_json::to_value(FlowAndRefine::default()).expect("json");
+    record["refine"].as_object_mut().expect("an object").remove("extremities");
+    let made: FlowAndRefine = serde_json::from_value(record).expect("an old record reads");
+    assert_eq!(made.refine.extremities, None);
+    let (dir, resumed) = resumed_with("extremities", &made);
+    let extremities =
+        |extra: &[&str]| resumed(extra).stage::<FlowAndRefine>().expect("a flow stage").refine.extremities;
+    assert_eq!(extremities(&[]), None);
+    assert_eq!(extremities(&["--extremities", "true"]), default);
+    assert_eq!(extremities(&["--extremities", "false"]), None);
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -24,7 +24,7 @@ use srif_studio::app::load_alignment;
 use srif_studio::geometry::transform::Alignment;
 use srif_studio::pipeline::flow::ode::Solver;
 use srif_studio::pipeline::flow::{FlowSettings, Regulariser};
-use srif_studio::pipeline::refine::{ArapIcpSettings, RefineMethod, RefineSettings};
+use srif_studio::pipeline::refine::{ArapIcpSettings, ExtremitySettings, RefineMethod, RefineSettings};
 use std::path::{Path, PathBuf};
 
 /// The flow's training settings, shared by `register` and `eval`.
@@ -121,6 +121,10 @@ pub struct RefineArgs {
     /// (180: off).
     #[arg(long)]
     pub max_normal_angle: Option<f32>,
+    /// arap-icp: match the shapes' extremities (tips of legs, tails, heads) through the first
+    /// pass's map and refine again with the new matches as landmarks (default true).
+    #[arg(long, value_name = "BOOL", action = clap::ArgAction::Set)]
+    pub extremities: Option<bool>,
 }
 
 impl RefineArgs {
@@ -142,8 +146,19 @@ impl RefineArgs {
                 max_normal_angle: self.max_normal_angle.unwrap_or(a.max_normal_angle),
                 ..a
             },
+            extremities: extremities_over(self.extremities, defaults.extremities),
             ..defaults
         })
+    }
+}
+
+/// The extremity matching `--extremities BOOL` asks for, over `base` (the defaults or a resumed
+/// run's own): true keeps base's settings or takes the defaults, false turns it off.
+pub(crate) fn extremities_over(flag: Option<bool>, base: Option<ExtremitySettings>) -> Option<ExtremitySettings> {
+    match flag {
+        Some(true) => Some(base.unwrap_or_default()),
+        Some(false) => None,
+        None => base,
     }
 }
 

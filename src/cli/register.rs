@@ -191,6 +191,15 @@ pub fn run(args: RegisterArgs) -> Result<()> {
             "refinement: Chamfer {:.6} -> {:.6} in {} iterations",
             r.chamfer_before, r.chamfer_after, r.iterations
         );
+        if let Some(x) = &r.extremities {
+            println!(
+                "extremities: {} on the source, {} on the target, {} anchored by the map, {} matched as landmarks of a second pass",
+                x.source_extremities,
+                x.target_extremities,
+                x.anchors.len(),
+                x.matched.len()
+            );
+        }
     }
     println!(
         "trained {} steps in {:.1} s: final loss {:.5} (Chamfer to target {:.5}); wrote {}",

@@ -9,6 +9,7 @@ use super::morph::{MorphFlags, MorpherArg, morpher_spec};
 use anyhow::Result;
 use srif_studio::app::document_session::PlannedRun;
 use srif_studio::pipeline::flow::FlowSettings;
+use srif_studio::pipeline::refine::RefineSettings;
 use srif_studio::pipeline::run_folder::runner::{RunEvent, RunPlan, run_pipeline};
 use srif_studio::pipeline::run_folder::{RUN_REPORT, RunSettings};
 use srif_studio::pipeline::splats::extract::ExtractSettings;
@@ -106,6 +107,11 @@ pub struct RunArgs {
     /// within this distance (unit-sphere units; 0: off; default 0.05, or the resumed run's own).
     #[arg(long, value_name = "D")]
     pub landmark_consensus: Option<f32>,
+    /// Match the shapes' extremities (tips of legs, tails, heads) through the refinement's map
+    /// and refine again with the new matches as landmarks (default true, or the resumed run's
+    /// own; a run made before this setting did without).
+    #[arg(long, value_name = "BOOL", action = clap::ArgAction::Set)]
+    pub extremities: Option<bool>,
     /// Redo every stage even when its folder is up to date.
     #[arg(long)]
     pub force: bool,
@@ -243,7 +249,10 @@ pub(crate) fn resolve(args: &RunArgs) -> Result<RunPlan> {
         lift_landmarks: args.lift_landmarks.unwrap_or(flow_base.lift_landmarks),
         lift: args.lift.settings_over(flow_base.lift),
         landmark_consensus: args.landmark_consensus.unwrap_or(flow_base.landmark_consensus),
-        refine: flow_base.refine,
+        refine: RefineSettings {
+            extremities: super::extremities_over(args.extremities, flow_base.refine.extremities),
+            ..flow_base.refine
+        },
         ..Default::default()
     };
     // The splat stage's extraction and device likewise (its fit is in the planned settings): a

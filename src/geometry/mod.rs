@@ -3,6 +3,7 @@
 //! Pure computation: nothing here knows about the GPU or the UI.
 
 pub mod align;
+pub mod geodesic;
 pub mod io;
 pub mod mesh;
 pub mod primitives;

@@ -18,7 +18,9 @@ use std::num::NonZeroUsize;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 pub mod arap_icp;
+pub mod extremities;
 pub use arap_icp::ArapIcpSettings;
+pub use extremities::{ExtremityMatches, ExtremitySettings};
 
 /// Which refinement runs after the flow.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -55,6 +57,12 @@ pub struct RefineSettings {
     pub method: RefineMethod,
     /// Settings of [`RefineMethod::ArapIcp`].
     pub arap_icp: ArapIcpSettings,
+    /// After ARAP-ICP, match the shapes' extremities given its map and refine again from the
+    /// flow's result with the new matches as landmarks ([`extremities`]); None: one pass, as
+    /// the refinement was made before this setting. None is left out of the record and a record
+    /// without it reads as None, so folders made before it keep their keys.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub extremities: Option<ExtremitySettings>,
 }
 
 impl Default for RefineSettings {
@@ -72,6 +80,7 @@ impl Default for RefineSettings {
             sigma_spacing: 20.0,
             method: RefineMethod::default(),
             arap_icp: ArapIcpSettings::default(),
+            extremities: Some(ExtremitySettings::default()),
         }
     }
 }
@@ -119,6 +128,8 @@ pub struct RefineOutcome {
     pub chamfer_after: f32,
     pub iterations: usize,
     pub cancelled: bool,
+    /// What the extremity matching found (None: not asked for, or the graph refinement).
+    pub extremities: Option<ExtremityMatches>,
 }
 
 /// Refine the flow's output `start` onto the target mesh by `settings.method`. `rest` and
@@ -156,24 +167,61 @@ pub(crate) fn refine_mesh_with_landmarks(
         return None;
     }
     let chamfer_before = crate::geometry::spatial::chamfer_squared(start, target)?;
-    let out = arap_icp::arap_icp_with_landmarks(
-        rest,
-        faces,
-        start,
-        target,
-        target_faces,
-        landmarks,
-        &settings.arap_icp,
-        cancel,
-    )?;
+    let arap_icp = |landmarks: &[(usize, Vec3)]| {
+        arap_icp::arap_icp_with_landmarks(
+            rest,
+            faces,
+            start,
+            target,
+            target_faces,
+            landmarks,
+            &settings.arap_icp,
+            cancel,
+        )
+    };
+    let mut out = arap_icp(landmarks)?;
+    let mut iterations = out.iterations;
+    let mut found = None;
+    if let Some(x) = &settings.extremities
+        && !out.cancelled
+    {
+        let matches = match_extremities_after(rest, faces, &out.positions, target, target_faces, x);
+        if !matches.matched.is_empty() {
+            // The second pass starts from the flow's result again, not from the first pass's:
+            // what the first pass pulled onto the wrong limb would otherwise have to be pulled off.
+            let with: Vec<(usize, Vec3)> =
+                landmarks.iter().copied().chain(matches.matched.iter().map(|&(i, j, _)| (i, target[j]))).collect();
+            out = arap_icp(&with)?;
+            iterations += out.iterations;
+        }
+        found = Some(matches);
+    }
     let chamfer_after = crate::geometry::spatial::chamfer_squared(&out.positions, target)?;
     Some(RefineOutcome {
         positions: out.positions,
         chamfer_before,
         chamfer_after,
-        iterations: out.iterations,
+        iterations,
         cancelled: out.cancelled,
+        extremities: found,
     })
+}
+
+/// The extremities of the source (at rest) and the target matched through the map that
+/// `deformed` (the source after a refinement) gives: each vertex to its nearest target vertex.
+fn match_extremities_after(
+    rest: &[Vec3],
+    faces: &[[u32; 3]],
+    deformed: &[Vec3],
+    target: &[Vec3],
+    target_faces: &[[u32; 3]],
+    settings: &ExtremitySettings,
+) -> ExtremityMatches {
+    let Some(index) = PointIndex::new(target) else { return ExtremityMatches::default() };
+    let s2t: Vec<usize> = index.nearest_all(deformed).into_iter().map(|(j, _)| j).collect();
+    let source = extremities::ShapeExtremities::find(rest, faces, settings.radius);
+    let target = extremities::ShapeExtremities::find(target, target_faces, settings.radius);
+    extremities::match_extremities(&source, &target, &s2t, settings)
 }
 
 /// Deform `vertices` (the flow's output) onto `target` with the embedded deformation graph.
@@ -310,5 +358,5 @@ pub fn refine(
     }
     let positions = tensor_points(&warp(&params).0);
     let chamfer_after = crate::geometry::spatial::chamfer_squared(&positions, target)?;
-    Some(RefineOutcome { positions, chamfer_before, chamfer_after, iterations: done, cancelled })
+    Some(RefineOutcome { positions, chamfer_before, chamfer_after, iterations: done, cancelled, extremities: None })
 }

@@ -545,6 +545,31 @@ pub struct RefinementFigures {
     pub chamfer_before: f32,
     pub chamfer_after: f32,
     pub iterations: usize,
+    /// What the extremity matching found, when it ran.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub extremities: Option<ExtremityFigures>,
+}
+
+/// The extremity matching's figures in a register report (vertex indices in the welded meshes'
+/// order, the flow's own).
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ExtremityFigures {
+    pub source_extremities: usize,
+    pub target_extremities: usize,
+    pub anchors: usize,
+    /// The matched pairs (source vertex, target vertex) that the second pass took as landmarks.
+    pub matched: Vec<[usize; 2]>,
+}
+
+impl ExtremityFigures {
+    pub fn of(m: &crate::pipeline::refine::ExtremityMatches) -> ExtremityFigures {
+        ExtremityFigures {
+            source_extremities: m.source_extremities,
+            target_extremities: m.target_extremities,
+            anchors: m.anchors.len(),
+            matched: m.matched.iter().map(|&(i, j, _)| [i, j]).collect(),
+        }
+    }
 }
 
 impl RegisterReport {
@@ -800,6 +825,7 @@ pub fn register(
                 chamfer_before: r.chamfer_before,
                 chamfer_after: r.chamfer_after,
                 iterations: r.iterations,
+                extremities: r.extremities.as_ref().map(ExtremityFigures::of),
             }),
             trajectory_times: times.clone(),
             frames: "registered.* and trajectory_*.ply are in the target's original frame".into(),

@@ -28,7 +28,9 @@ pub struct FlowKey {
     pub settings: FlowSettings,
     /// The splat result whose clouds guide the flow (its generation), when stage 3 is current.
     pub guidance: Option<u64>,
-    /// A hash of the landmark pairs the flow is constrained by (0: none).
+    /// A hash of the user's landmark pairs when they hold the flow's end (0: none, or they act
+    /// in the refinement alone, as the app's stage takes them: then they are the refinement's
+    /// key, and a new pair refines again without training a flow it would not change).
     pub landmarks: u64,
     /// How many lifted landmarks, and the views result (its id) they are lifted from, when
     /// the settings ask for them and the views are current.
@@ -44,8 +46,8 @@ impl FlowKey {
     }
 }
 
-/// 0 for no pairs, else a hash of the pairs (they change the flow's key).
-fn landmarks_hash(pairs: &[crate::app::document::LandmarkPair]) -> u64 {
+/// 0 for no pairs, else a hash of the pairs (they change the key of the stages they constrain).
+pub(crate) fn landmarks_hash(pairs: &[crate::app::document::LandmarkPair]) -> u64 {
     use std::hash::{Hash, Hasher};
     if pairs.is_empty() {
         return 0;
@@ -160,13 +162,13 @@ impl Stage for FlowStage {
             .slot::<SplatsStage>()
             .filter(|sp| sp.result.is_some() && sp.current_result_key(SplatsStage::current_key(doc)).is_some())
             .map(|sp| sp.result_id);
-        Some(FlowKey {
+        let key = FlowKey {
             source_generation: s.generation,
             target_generation: t.generation,
             alignment: doc.state.alignment,
             settings: doc.state.flow,
             guidance,
-            landmarks: landmarks_hash(&doc.valid_landmarks()),
+            landmarks: 0,
             lift: match doc.state.lift_landmarks {
                 0 => None,
                 n => doc
@@ -174,7 +176,9 @@ impl Stage for FlowStage {
                     .filter(|v| v.result.is_some() && v.current_result_key(ViewsStage::current_key(doc)).is_some())
                     .map(|v| (n, v.generation)),
             },
-        })
+        };
+        let in_flow = key.stage().user_landmarks_in_flow;
+        Some(FlowKey { landmarks: if in_flow { landmarks_hash(&doc.valid_landmarks()) } else { 0 }, ..key })
     }
 
     fn prepare(doc: &Document, key: &FlowKey, tx: Sender<FlowMessage>) -> Result<StageWork<Self>, String> {

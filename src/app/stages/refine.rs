@@ -6,7 +6,7 @@
 use crate::app::document::{Command, Document};
 use crate::app::jobs::JobEnd;
 use crate::app::stage::{Accepted, ResultEvent, Stage, StageWork};
-use crate::app::stages::flow::FlowStage;
+use crate::app::stages::flow::{FlowStage, landmarks_hash};
 use crate::geometry::Mesh;
 use crate::pipeline::refine::RefineOutcome;
 use crate::pipeline::stages;
@@ -19,8 +19,10 @@ pub struct RefineStage;
 
 impl Stage for RefineStage {
     type Host = Document;
-    /// The flow cache generation it refines.
-    type Key = u64;
+    /// The flow cache generation it refines, and a hash of the user's landmark pairs, which
+    /// constrain the refinement (and not the flow: see
+    /// [`FlowKey::landmarks`](crate::app::stages::flow::FlowKey::landmarks)).
+    type Key = (u64, u64);
     type Output = Option<RefineOutcome>;
     type Message = ();
     type Progress = ();
@@ -28,14 +30,15 @@ impl Stage for RefineStage {
     const LABEL: &'static str = stages::REFINE.label;
     const READS: &'static [&'static str] = stages::REFINE.reads;
 
-    fn job_label(_key: &u64) -> String {
+    fn job_label(_key: &(u64, u64)) -> String {
         "Refining onto the target".into()
     }
 
-    fn current_key(doc: &Document) -> Option<u64> {
+    fn current_key(doc: &Document) -> Option<(u64, u64)> {
         // Only a finished flow is refined.
         let flow = doc.slot::<FlowStage>()?;
-        (flow.cache.is_some() && flow.finished && flow.running.is_none()).then_some(flow.cache_generation)
+        (flow.cache.is_some() && flow.finished && flow.running.is_none())
+            .then(|| (flow.cache_generation, landmarks_hash(&doc.valid_landmarks())))
     }
 
     /// A flow trained to the end is refined next when the settings ask for it; a flow restored
@@ -49,14 +52,16 @@ impl Stage for RefineStage {
                 else {
                     return;
                 };
+                // The session's pairs came back with it: the refinement it saved took them.
+                let landmarks = landmarks_hash(&doc.valid_landmarks());
                 if let Some(slot) = Self::slot_mut(doc) {
-                    slot.restore(generation, true);
+                    slot.restore((generation, landmarks), true);
                 }
             }
         }
     }
 
-    fn prepare(doc: &Document, _key: &u64, _events: Sender<()>) -> Result<StageWork<Self>, String> {
+    fn prepare(doc: &Document, _key: &(u64, u64), _events: Sender<()>) -> Result<StageWork<Self>, String> {
         let flow = doc.slot::<FlowStage>();
         let (Some(cache), Some(s), Some(t)) = (flow.and_then(|f| f.cache.clone()), &doc.source, &doc.target) else {
             return Err("the refinement needs a trained flow".into());
@@ -89,16 +94,26 @@ impl Stage for RefineStage {
         }))
     }
 
-    fn accept(doc: &mut Document, key: &u64, output: Option<RefineOutcome>, _end: &JobEnd) -> Accepted {
+    fn accept(doc: &mut Document, key: &(u64, u64), output: Option<RefineOutcome>, _end: &JobEnd) -> Accepted {
         match output {
             Some(r) if !r.cancelled => {
+                // The extremity matching's second pass, when it ran, is part of the figures.
+                let extremities = r.extremities.as_ref().map_or(String::new(), |x| {
+                    format!(
+                        "; extremities {} and {}, {} anchored by the map, {} matched by their distances to the anchors",
+                        x.source_extremities,
+                        x.target_extremities,
+                        x.anchors.len(),
+                        x.matched.len()
+                    )
+                });
                 let message = format!(
-                    "refinement: Chamfer {:.5} -> {:.5} in {} iterations",
+                    "refinement: Chamfer {:.5} -> {:.5} in {} iterations{extremities}",
                     r.chamfer_before, r.chamfer_after, r.iterations
                 );
                 let Some(flow) = doc.slot_mut::<FlowStage>() else { return Accepted::Discarded };
                 flow.data.refine_report = Some((r.chamfer_before, r.chamfer_after, r.iterations));
-                flow.data.refined = Some((*key, Arc::new(r.positions)));
+                flow.data.refined = Some((key.0, Arc::new(r.positions)));
                 doc.info(message);
                 doc.shown_pose = None;
                 Accepted::Complete
