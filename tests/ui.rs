@@ -714,6 +714,10 @@ fn texture_transfer_views_picking_and_exports_from_the_app() {
     harness.run_steps(2);
     let (before, after, _) = harness.state().slot::<FlowStage>().unwrap().refine_report.unwrap();
     assert!(after < before, "refinement lowers the Chamfer distance: {before} -> {after}");
+    // The extremity matching ran, and the pipeline panel says what it found.
+    let found = harness.state().slot::<FlowStage>().unwrap().refine_extremities.clone().expect("the matching ran");
+    let line = format!("Extremities {} / {}:", found.source_extremities, found.target_extremities);
+    assert!(harness.query_by_label_contains(&line).is_some(), "{line}");
     harness.state_mut().load_ground_truth(&identity).unwrap();
     harness.state_mut().state.view.shading = ViewShading::TextureTransfer;
     harness.run_steps(3);

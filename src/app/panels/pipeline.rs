@@ -193,6 +193,18 @@ pub(crate) fn pipeline_panel(ui: &mut egui::Ui, doc: &Document, jobs: &JobRunner
     if let Some((before, after, iterations)) = flow.refine_report {
         ui.label(format!("Chamfer {before:.5} -> {after:.5} ({iterations} iterations)"));
     }
+    if let Some(x) = &flow.refine_extremities {
+        ui.label(format!(
+            "Extremities {} / {}: {} anchored, {} matched",
+            x.source_extremities,
+            x.target_extremities,
+            x.anchors.len(),
+            x.matched.len()
+        ))
+        .on_hover_text(
+            "Tips of limbs, tails and heads on the source / the target; those the refinement's map takes to each other anchor the rest, which are matched by their distances to the anchors and pull a second pass",
+        );
+    }
     ui.separator();
     landmarks_section(ui, doc, out);
 }

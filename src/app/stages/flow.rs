@@ -77,6 +77,8 @@ pub struct FlowStage {
     pub refined: Option<(u64, Arc<Vec<glam::Vec3>>)>,
     /// Chamfer before and after, iterations of the last refinement.
     pub refine_report: Option<(f32, f32, usize)>,
+    /// What the last refinement's extremity matching found (None: it did not run).
+    pub refine_extremities: Option<crate::pipeline::refine::ExtremityMatches>,
     /// The landmarks the shown flow took from the morph (the splat warp's, the lifted ones);
     /// None after a session restore (not saved: a refinement run again takes them anew).
     pub morph_landmarks: Option<Vec<(usize, glam::Vec3)>>,

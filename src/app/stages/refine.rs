@@ -113,6 +113,7 @@ impl Stage for RefineStage {
                 );
                 let Some(flow) = doc.slot_mut::<FlowStage>() else { return Accepted::Discarded };
                 flow.data.refine_report = Some((r.chamfer_before, r.chamfer_after, r.iterations));
+                flow.data.refine_extremities = r.extremities;
                 flow.data.refined = Some((key.0, Arc::new(r.positions)));
                 doc.info(message);
                 doc.shown_pose = None;
