@@ -282,6 +282,9 @@ mod tests {
         let mut p = plan();
         p.stage_mut::<FlowAndRefine>().expect("flow").landmark_consensus = 0.1;
         assert_eq!(changed(keys(&p, b"source")), [false, false, false, true]);
+        let mut p = plan();
+        p.stage_mut::<FlowAndRefine>().expect("flow").refine.extremities = None;
+        assert_eq!(changed(keys(&p, b"source")), [false, false, false, true]);
         // Where the splats rasterise is not part of any key.
         let mut p = plan();
         p.stage_mut::<FitSplats>().expect("splats").device = crate::pipeline::splats::train::DeviceChoice::Gpu;
@@ -293,16 +296,18 @@ mod tests {
     /// lift had changed the flow's (an empty part is still hashed), which srif run then redid.
     /// Session 19 made growing Gaussians a default of stage 3, session 20 the clouds' depth
     /// taken at transmittance 0.85, session 22 the consensus of the warp's landmarks and the
-    /// lift: a folder made before records none of them (read back as 0), and with 0 its keys are
-    /// still the ones it was made with; today's default plan keys its splats, and so its flow,
-    /// anew.
+    /// lift, session 25 the refinement's extremity matching: a folder made before records none
+    /// of them (read back as 0 or none), and so its keys are still the ones it was made with;
+    /// today's default plan keys its splats, and so its flow, anew.
     #[test]
     fn the_keys_of_folders_made_before_stay_what_they_were() {
         let mut before = plan();
         let splats = before.stage_mut::<FitSplats>().expect("splats");
         splats.fit.grow_rounds = 0;
         splats.extract.depth_transmittance = 0.0;
-        before.stage_mut::<FlowAndRefine>().expect("flow").landmark_consensus = 0.0;
+        let flow = before.stage_mut::<FlowAndRefine>().expect("flow");
+        flow.landmark_consensus = 0.0;
+        flow.refine.extremities = None;
         let keys_before = keys(&before, b"source");
         let short: Vec<&str> = keys_before.iter().map(|k| &k[..16]).collect();
         assert_eq!(
