@@ -80,6 +80,7 @@ fn run_resumes_and_redoes_only_what_is_damaged() {
     // The refinement ran inside the flow's folder: its own line, with its figures.
     let refine = text.lines().find(|l| l.trim_start().starts_with("refine")).unwrap_or_else(|| panic!("{text}"));
     assert!(refine.contains("done") && refine.contains("chamfer_after"), "{refine}");
+    assert!(refine.contains("\"extremities\":{\"anchors\":"), "what the extremity matching found: {refine}");
     assert!(text.contains("psnr_mean"), "the splat figures are shown: {text}");
     for f in [
         "splats/tracks/frame00.ply",

@@ -289,6 +289,11 @@ impl FolderStage for FlowAndRefine {
             "refinement": r.refinement.as_ref().map(|x| serde_json::json!({
                 "chamfer_before": x.chamfer_before,
                 "chamfer_after": x.chamfer_after,
+                // null when the matching did not run.
+                "extremities": x.extremities.as_ref().map(|e| serde_json::json!({
+                    "anchors": e.anchors.len(),
+                    "matched": e.matched.len(),
+                })),
             })),
         }))
     }
