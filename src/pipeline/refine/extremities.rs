@@ -109,33 +109,57 @@ impl ShapeExtremities {
     }
 }
 
-/// Mean geodesic distance of every vertex from spread sources (farthest point sampling along
-/// the surface); infinite for a vertex no source reaches.
+/// Mean geodesic distance of every vertex of the largest connected component from spread
+/// sources in it (farthest point sampling along the surface); infinite elsewhere. The body
+/// carries the limbs; the loose pieces of a scan (Wuson has 51: eyes, horns) would otherwise
+/// each take a source and leave the body few.
 fn average_geodesic_distance(graph: &EdgeGraph) -> Vec<f32> {
     let n = graph.vertex_count();
-    let first = graph.distances_from(&[0]);
-    let mut source = farthest(&first).unwrap_or(0);
+    let Some(start) = vertex_of_largest_component(graph) else { return Vec::new() };
+    let first = graph.distances_from(&[start]);
+    let mut source = farthest(&first).unwrap_or(start);
     let mut nearest_source = vec![f32::INFINITY; n];
-    let (mut sum, mut reached) = (vec![0.0f32; n], vec![0u32; n]);
+    let mut sum = vec![0.0f32; n];
     for _ in 0..AVERAGE_SOURCES.min(n) {
         let d = graph.distances_from(&[source]);
         for v in 0..n {
-            if d[v].is_finite() {
-                sum[v] += d[v];
-                reached[v] += 1;
-            }
+            sum[v] += d[v];
             nearest_source[v] = nearest_source[v].min(d[v]);
         }
-        // A vertex no source has reached yet (another component) is the farthest of all.
-        source = match nearest_source.iter().position(|d| d.is_infinite()) {
-            Some(v) => v,
-            None => match farthest(&nearest_source) {
-                Some(v) => v,
-                None => break,
-            },
-        };
+        match farthest(&nearest_source) {
+            Some(v) => source = v,
+            None => break,
+        }
     }
-    sum.iter().zip(&reached).map(|(&s, &r)| if r > 0 { s / r as f32 } else { f32::INFINITY }).collect()
+    // Vertices of other components summed infinities: they stay infinite.
+    sum.iter().map(|&s| s / AVERAGE_SOURCES.min(n) as f32).collect()
+}
+
+/// A vertex of the connected component with the most vertices (None for no vertices).
+fn vertex_of_largest_component(graph: &EdgeGraph) -> Option<usize> {
+    let n = graph.vertex_count();
+    let mut seen = vec![false; n];
+    let mut best: Option<(usize, usize)> = None;
+    for start in 0..n {
+        if seen[start] {
+            continue;
+        }
+        seen[start] = true;
+        let (mut stack, mut size) = (vec![start], 0usize);
+        while let Some(v) = stack.pop() {
+            size += 1;
+            for u in graph.ring(v) {
+                if !seen[u] {
+                    seen[u] = true;
+                    stack.push(u);
+                }
+            }
+        }
+        if best.is_none_or(|(_, s)| size > s) {
+            best = Some((start, size));
+        }
+    }
+    best.map(|(v, _)| v)
 }
 
 fn farthest(distances: &[f32]) -> Option<usize> {
@@ -286,8 +310,22 @@ mod tests {
         for &t in &tips {
             assert!(found.vertices[..6].contains(&t), "tip {t} not among {:?}", found.vertices);
         }
-        // A plain sphere has no extremity to speak of beyond noise; a point cloud has none.
+        // A point cloud has none.
         assert!(ShapeExtremities::find(&positions, &[], 0.15).vertices.is_empty());
+        // Loose pieces beside the body (a scan's eyes and horns) change nothing: the sources of
+        // the average stay on the body, and the pieces have no extremities.
+        let (mut loose, mut loose_faces) = (positions.clone(), faces.clone());
+        for k in 0..40u32 {
+            let base = loose.len() as u32;
+            let at = Vec3::new(5.0 + k as f32, 0.0, 0.0);
+            loose.extend([at, at + Vec3::X * 0.1, at + Vec3::Y * 0.1]);
+            loose_faces.push([base, base + 1, base + 2]);
+        }
+        let with_pieces = ShapeExtremities::find(&loose, &loose_faces, ExtremitySettings::default().radius);
+        assert!(with_pieces.vertices.iter().all(|&v| v < positions.len()), "{:?}", with_pieces.vertices);
+        for &t in &tips {
+            assert!(with_pieces.vertices[..6].contains(&t), "tip {t} not among {:?}", with_pieces.vertices);
+        }
     }
 
     /// The map a refinement gives when it has pulled a part onto the wrong surface: the identity,
