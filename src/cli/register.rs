@@ -192,13 +192,7 @@ pub fn run(args: RegisterArgs) -> Result<()> {
             r.chamfer_before, r.chamfer_after, r.iterations
         );
         if let Some(x) = &r.extremities {
-            println!(
-                "extremities: {} on the source, {} on the target, {} anchored by the map, {} matched as landmarks of a second pass",
-                x.source_extremities,
-                x.target_extremities,
-                x.anchors.len(),
-                x.matched.len()
-            );
+            println!("extremities: {}", x.describe());
         }
     }
     println!(

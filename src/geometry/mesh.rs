@@ -148,13 +148,7 @@ impl Mesh {
 
     /// Total surface area.
     pub fn area(&self) -> f32 {
-        self.faces
-            .iter()
-            .map(|f| {
-                let [a, b, c] = f.map(|i| self.positions[i as usize]);
-                0.5 * (b - a).cross(c - a).length()
-            })
-            .sum()
+        surface_area(&self.positions, &self.faces)
     }
 
     /// Number of connected components (vertices joined by faces; isolated vertices count
@@ -166,36 +160,7 @@ impl Mesh {
 
     /// Component label of every vertex, 0..components, numbered in order of first vertex.
     pub(crate) fn component_labels(&self) -> Vec<usize> {
-        let n = self.positions.len();
-        let mut parent: Vec<u32> = (0..n as u32).collect();
-        fn find(parent: &mut [u32], mut x: u32) -> u32 {
-            while parent[x as usize] != x {
-                let up = parent[parent[x as usize] as usize];
-                parent[x as usize] = up;
-                x = up;
-            }
-            x
-        }
-        for f in &self.faces {
-            for k in 1..3 {
-                let (ra, rb) = (find(&mut parent, f[0]), find(&mut parent, f[k]));
-                if ra != rb {
-                    parent[ra as usize] = rb;
-                }
-            }
-        }
-        let mut label_of_root = vec![usize::MAX; n];
-        let mut next = 0;
-        (0..n as u32)
-            .map(|i| {
-                let r = find(&mut parent, i) as usize;
-                if label_of_root[r] == usize::MAX {
-                    label_of_root[r] = next;
-                    next += 1;
-                }
-                label_of_root[r]
-            })
-            .collect()
+        component_labels(self.positions.len(), &self.faces)
     }
 
     /// Merge vertices whose positions are within `tolerance` of each other (0 merges only
@@ -312,4 +277,50 @@ pub fn signed_volume6(positions: &[Vec3], faces: &[[u32; 3]]) -> f64 {
             a.dot(b.cross(c))
         })
         .sum()
+}
+
+/// Total area of the triangles `faces` over `positions` (summed in f32, face by face).
+pub fn surface_area(positions: &[Vec3], faces: &[[u32; 3]]) -> f32 {
+    faces
+        .iter()
+        .map(|f| {
+            let [a, b, c] = f.map(|i| positions[i as usize]);
+            0.5 * (b - a).cross(c - a).length()
+        })
+        .sum()
+}
+
+/// Component label of each of `vertex_count` vertices joined by `faces` (an isolated vertex is
+/// a component of its own), 0..components, numbered in order of first vertex.
+pub(crate) fn component_labels(vertex_count: usize, faces: &[[u32; 3]]) -> Vec<usize> {
+    let n = vertex_count;
+    let mut parent: Vec<u32> = (0..n as u32).collect();
+    fn find(parent: &mut [u32], mut x: u32) -> u32 {
+        while parent[x as usize] != x {
+            let up = parent[parent[x as usize] as usize];
+            parent[x as usize] = up;
+            x = up;
+        }
+        x
+    }
+    for f in faces {
+        for k in 1..3 {
+            let (ra, rb) = (find(&mut parent, f[0]), find(&mut parent, f[k]));
+            if ra != rb {
+                parent[ra as usize] = rb;
+            }
+        }
+    }
+    let mut label_of_root = vec![usize::MAX; n];
+    let mut next = 0;
+    (0..n as u32)
+        .map(|i| {
+            let r = find(&mut parent, i) as usize;
+            if label_of_root[r] == usize::MAX {
+                label_of_root[r] = next;
+                next += 1;
+            }
+            label_of_root[r]
+        })
+        .collect()
 }

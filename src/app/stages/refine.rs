@@ -98,15 +98,8 @@ impl Stage for RefineStage {
         match output {
             Some(r) if !r.cancelled => {
                 // The extremity matching's second pass, when it ran, is part of the figures.
-                let extremities = r.extremities.as_ref().map_or(String::new(), |x| {
-                    format!(
-                        "; extremities {} and {}, {} anchored by the map, {} matched by their distances to the anchors",
-                        x.source_extremities,
-                        x.target_extremities,
-                        x.anchors.len(),
-                        x.matched.len()
-                    )
-                });
+                let extremities =
+                    r.extremities.as_ref().map_or(String::new(), |x| format!("; extremities: {}", x.describe()));
                 let message = format!(
                     "refinement: Chamfer {:.5} -> {:.5} in {} iterations{extremities}",
                     r.chamfer_before, r.chamfer_after, r.iterations

@@ -11,6 +11,7 @@
 //! landmark pair of a second refinement.
 
 use crate::geometry::geodesic::EdgeGraph;
+use crate::geometry::mesh::{component_labels, surface_area};
 use glam::Vec3;
 use serde::{Deserialize, Serialize};
 
@@ -63,20 +64,17 @@ impl ShapeExtremities {
     /// The extremities of a mesh; empty for a point cloud or a shape without area.
     pub fn find(positions: &[Vec3], faces: &[[u32; 3]], radius: f32) -> ShapeExtremities {
         let empty = ShapeExtremities { vertices: Vec::new(), distances: Vec::new() };
-        let area: f32 = faces
-            .iter()
-            .filter(|f| f.iter().all(|&i| (i as usize) < positions.len()))
-            .map(|f| {
-                let [a, b, c] = f.map(|i| positions[i as usize]);
-                0.5 * (b - a).cross(c - a).length()
-            })
-            .sum();
-        if positions.is_empty() || !(area.is_finite() && area > 0.0) {
+        // (Validated meshes have no face out of range; one that had would find nothing.)
+        if positions.is_empty() || faces.iter().flatten().any(|&i| i as usize >= positions.len()) {
+            return empty;
+        }
+        let area = surface_area(positions, faces);
+        if !(area.is_finite() && area > 0.0) {
             return empty;
         }
         let scale = area.sqrt();
         let graph = EdgeGraph::new(positions, faces);
-        let average = average_geodesic_distance(&graph);
+        let average = average_geodesic_distance(&graph, &component_labels(positions.len(), faces));
         let mut ranked: Vec<usize> = (0..positions.len()).filter(|&v| average[v].is_finite()).collect();
         ranked.sort_by(|&a, &b| average[b].total_cmp(&average[a]));
         let Some(&median) = ranked.get(ranked.len() / 2) else { return empty };
@@ -113,9 +111,9 @@ impl ShapeExtremities {
 /// sources in it (farthest point sampling along the surface); infinite elsewhere. The body
 /// carries the limbs; the loose pieces of a scan (Wuson has 51: eyes, horns) would otherwise
 /// each take a source and leave the body few.
-fn average_geodesic_distance(graph: &EdgeGraph) -> Vec<f32> {
+fn average_geodesic_distance(graph: &EdgeGraph, components: &[usize]) -> Vec<f32> {
     let n = graph.vertex_count();
-    let Some(start) = vertex_of_largest_component(graph) else { return Vec::new() };
+    let Some(start) = vertex_of_largest_component(components) else { return Vec::new() };
     let first = graph.distances_from(&[start]);
     let mut source = farthest(&first).unwrap_or(start);
     let mut nearest_source = vec![f32::INFINITY; n];
@@ -135,31 +133,13 @@ fn average_geodesic_distance(graph: &EdgeGraph) -> Vec<f32> {
     sum.iter().map(|&s| s / AVERAGE_SOURCES.min(n) as f32).collect()
 }
 
-/// A vertex of the connected component with the most vertices (None for no vertices).
-fn vertex_of_largest_component(graph: &EdgeGraph) -> Option<usize> {
-    let n = graph.vertex_count();
-    let mut seen = vec![false; n];
-    let mut best: Option<(usize, usize)> = None;
-    for start in 0..n {
-        if seen[start] {
-            continue;
-        }
-        seen[start] = true;
-        let (mut stack, mut size) = (vec![start], 0usize);
-        while let Some(v) = stack.pop() {
-            size += 1;
-            for u in graph.ring(v) {
-                if !seen[u] {
-                    seen[u] = true;
-                    stack.push(u);
-                }
-            }
-        }
-        if best.is_none_or(|(_, s)| size > s) {
-            best = Some((start, size));
-        }
-    }
-    best.map(|(v, _)| v)
+/// The first vertex of the connected component with the most vertices (the first such
+/// component on a tie; None for no vertices), from each vertex's component label.
+fn vertex_of_largest_component(components: &[usize]) -> Option<usize> {
+    let mut size = vec![0usize; components.iter().copied().max()? + 1];
+    components.iter().for_each(|&c| size[c] += 1);
+    let largest = (0..size.len()).max_by(|&a, &b| size[a].cmp(&size[b]).then(b.cmp(&a)))?;
+    components.iter().position(|&c| c == largest)
 }
 
 fn farthest(distances: &[f32]) -> Option<usize> {
@@ -176,6 +156,20 @@ pub struct ExtremityMatches {
     /// Extremities matched by their distances to the anchors (the new landmarks), with their
     /// profile difference.
     pub matched: Vec<(usize, usize, f32)>,
+}
+
+impl ExtremityMatches {
+    /// What was found, in one short line for `srif register` and the app's status line (the
+    /// matched ones are the second pass's landmarks).
+    pub fn describe(&self) -> String {
+        format!(
+            "{} on the source and {} on the target, {} anchored, {} matched",
+            self.source_extremities,
+            self.target_extremities,
+            self.anchors.len(),
+            self.matched.len()
+        )
+    }
 }
 
 /// Match the extremities of the two shapes given `s2t` (each source vertex's target vertex).
@@ -204,28 +198,24 @@ pub fn match_extremities(
             nearest(source.distances.iter().map(|ds| ds[preimage]))
         })
         .collect();
-    let mut source_anchored = vec![false; source.vertices.len()];
-    let mut target_anchored = vec![false; target.vertices.len()];
+    // Anchors as (source extremity, target extremity) indices.
+    let mut anchors: Vec<(usize, usize)> = Vec::new();
     for (e, &v) in source.vertices.iter().enumerate() {
         let Some(f) = nearest(target.distances.iter().map(|dt| dt[s2t[v]])) else { continue };
         if target.distances[f][s2t[v]] < settings.anchor_distance && preimage_extremity[f] == Some(e) {
-            found.anchors.push((v, target.vertices[f]));
-            source_anchored[e] = true;
-            target_anchored[f] = true;
+            anchors.push((e, f));
         }
     }
-    if found.anchors.len() < settings.min_anchors.max(1) {
+    found.anchors = anchors.iter().map(|&(e, f)| (source.vertices[e], target.vertices[f])).collect();
+    if anchors.len() < settings.min_anchors.max(1) {
         return found;
     }
-    let anchors_s: Vec<usize> = (0..source.vertices.len()).filter(|&e| source_anchored[e]).collect();
-    let anchors_t: Vec<usize> =
-        found.anchors.iter().filter_map(|&(_, t)| target.vertices.iter().position(|&x| x == t)).collect();
-    let free_s: Vec<usize> = (0..source.vertices.len()).filter(|&e| !source_anchored[e]).collect();
-    let free_t: Vec<usize> = (0..target.vertices.len()).filter(|&f| !target_anchored[f]).collect();
+    let free_s: Vec<usize> = (0..source.vertices.len()).filter(|&e| anchors.iter().all(|a| a.0 != e)).collect();
+    let free_t: Vec<usize> = (0..target.vertices.len()).filter(|&f| anchors.iter().all(|a| a.1 != f)).collect();
     // Relative L1 difference of the two extremities' distances to the anchors.
     let difference = |e: usize, f: usize| -> f32 {
         let (mut diff, mut total) = (0.0f32, 0.0f32);
-        for (&a, &b) in anchors_s.iter().zip(&anchors_t) {
+        for &(a, b) in &anchors {
             let (ds, dt) = (source.distances[e][source.vertices[a]], target.distances[f][target.vertices[b]]);
             diff += (ds - dt).abs();
             total += 0.5 * (ds + dt);
