@@ -550,8 +550,8 @@ pub struct RefinementFigures {
     pub extremities: Option<ExtremityFigures>,
 }
 
-/// The extremity matching's figures in a register report (vertex indices in the welded meshes'
-/// order, the flow's own).
+/// The extremity matching's figures in a register report (vertex indices of the input files,
+/// as in `s2t.txt`: a welded vertex by the first file vertex it came from).
 #[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ExtremityFigures {
     pub source_extremities: usize,
@@ -562,12 +562,18 @@ pub struct ExtremityFigures {
 }
 
 impl ExtremityFigures {
-    pub fn of(m: &crate::pipeline::refine::ExtremityMatches) -> ExtremityFigures {
+    /// The figures of `m` (welded indices) with its vertices named in the files' order.
+    pub fn of(
+        m: &crate::pipeline::refine::ExtremityMatches,
+        source_order: Option<&crate::geometry::FileOrder>,
+        target_order: Option<&crate::geometry::FileOrder>,
+    ) -> ExtremityFigures {
+        let in_file = |order: Option<&crate::geometry::FileOrder>, v: usize| order.map_or(v, |o| o.file_index(v));
         ExtremityFigures {
             source_extremities: m.source_extremities,
             target_extremities: m.target_extremities,
             anchors: m.anchors.len(),
-            matched: m.matched.iter().map(|&(i, j, _)| [i, j]).collect(),
+            matched: m.matched.iter().map(|&(i, j, _)| [in_file(source_order, i), in_file(target_order, j)]).collect(),
         }
     }
 }
@@ -825,7 +831,7 @@ pub fn register(
                 chamfer_before: r.chamfer_before,
                 chamfer_after: r.chamfer_after,
                 iterations: r.iterations,
-                extremities: r.extremities.as_ref().map(ExtremityFigures::of),
+                extremities: r.extremities.as_ref().map(|x| ExtremityFigures::of(x, src_order, tgt_order)),
             }),
             trajectory_times: times.clone(),
             frames: "registered.* and trajectory_*.ply are in the target's original frame".into(),
@@ -889,5 +895,26 @@ mod tests {
         assert_eq!((warp_only.warp.len(), warp_only.consensus), (10, None));
         let gated = morph_landmarks(None, lift, &source, &target, 100, 0.1);
         assert_eq!((gated.warp.len(), gated.lifted), (0, lifted_own));
+    }
+
+    /// The report names matched vertices as `s2t.txt` does: by the input file's own indices.
+    #[test]
+    fn matched_extremities_are_written_with_the_files_vertex_indices() {
+        let m = crate::pipeline::refine::ExtremityMatches {
+            source_extremities: 3,
+            target_extremities: 2,
+            anchors: vec![(0, 0)],
+            matched: vec![(1, 1, 0.05), (2, 0, 0.1)],
+        };
+        // The source file repeated its vertex 1 as 2, so welded 1 is file 1 and welded 2 file 3.
+        let source_order = crate::geometry::FileOrder {
+            welded_of: vec![0, 1, 1, 2],
+            first_file_vertex: vec![0, 1, 3],
+            file: Mesh::default(),
+        };
+        let figures = ExtremityFigures::of(&m, Some(&source_order), None);
+        assert_eq!(figures.matched, [[1, 1], [3, 0]]);
+        assert_eq!((figures.source_extremities, figures.target_extremities, figures.anchors), (3, 2, 1));
+        assert_eq!(ExtremityFigures::of(&m, None, None).matched, [[1, 1], [2, 0]]);
     }
 }
