@@ -8,6 +8,7 @@ use egui_kittest::kittest::Queryable;
 use srif_studio::app::document::Document;
 use srif_studio::app::jobs::{JobEnd, JobRunner, completion};
 use srif_studio::app::screenshot::app_harness;
+use srif_studio::app::stage::StageHost;
 use srif_studio::app::stage::{Accepted, Stage, StageSlot, StageStatus, StageWork};
 use srif_studio::app::stages::flow::FlowStage;
 use srif_studio::app::stages::refine::RefineStage;
@@ -15,6 +16,7 @@ use srif_studio::app::stages::views::ViewsStage;
 use srif_studio::app::{AppOptions, StudioApp};
 use srif_studio::geometry::transform::Alignment;
 use srif_studio::pipeline::settings::SettingInfo;
+use srif_studio::pipeline::stages::{Advance, FLOW, FolderStage, Progress, RunInputs, RunStage, StageInfo};
 use std::path::Path;
 use std::sync::mpsc::Sender;
 
@@ -333,4 +335,160 @@ fn the_flow_fields_offer_exactly_the_range_the_flow_accepts() {
     harness.run_steps(3);
     let flow = harness.state().doc.state.flow;
     assert_eq!((flow.steps, flow.decay_every), (300, 150));
+}
+
+/// A stage of the run folder that is not part of the method and has no slot of its own in the
+/// app: it counts the lines of the flow's `s2t.txt` into `count/count.txt`.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+struct CountMatches {
+    #[serde(default)]
+    tag: u32,
+}
+
+const COUNT: StageInfo = StageInfo { id: "count", label: "6 Count", folder: "count", reads: &[FLOW.id] };
+
+impl FolderStage for CountMatches {
+    fn info(&self) -> StageInfo {
+        COUNT
+    }
+    fn settings(&self) -> serde_json::Value {
+        serde_json::to_value(self).unwrap_or_default()
+    }
+    fn key(&self, _inputs: &RunInputs, before: &str) -> Result<String, String> {
+        Ok(format!("{before}/count{}", self.tag))
+    }
+    fn read_back(&self, _inputs: &RunInputs, dir: &Path) -> Result<serde_json::Value, String> {
+        let text = std::fs::read_to_string(dir.join("count.txt")).map_err(|e| e.to_string())?;
+        let lines: usize = text.trim().parse().map_err(|e: std::num::ParseIntError| e.to_string())?;
+        Ok(serde_json::json!({ "lines": lines }))
+    }
+    fn run(
+        &self,
+        inputs: &RunInputs,
+        dir: &Path,
+        progress: Progress,
+        _cancel: &std::sync::atomic::AtomicBool,
+    ) -> Result<serde_json::Value, String> {
+        let s2t = std::fs::read_to_string(inputs.folder(&FLOW).join("s2t.txt")).map_err(|e| e.to_string())?;
+        progress(Advance { unit: "file", done: 1, total: 1, message: None });
+        std::fs::write(dir.join("count.txt"), s2t.lines().count().to_string()).map_err(|e| e.to_string())?;
+        self.read_back(inputs, dir)
+    }
+}
+
+fn count_status(app: &StudioApp) -> StageStatus {
+    app.doc.any_stage(COUNT.id).map(|s| s.status(&app.doc)).expect("the count stage is listed")
+}
+
+/// A stage written once, in the library's terms (a `FolderStage` and its registry entry), runs in
+/// the app with no app code of its own: *Run into folder* runs it after the flow as `srif run`
+/// would, the pipeline panel lists it with the status its folder gives it and its figures, a
+/// change of settings makes it stale at once, and its Run goes through the runner into the
+/// opened folder (redoing only what the change touched).
+#[test]
+fn a_run_folder_stage_without_an_app_slot_runs_in_the_app_through_the_runner() {
+    if !common::have_gpu() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let (src, tgt) = common::teapot_pair(dir.path());
+    let options = AppOptions {
+        source: Some(src),
+        target: Some(tgt),
+        blocking_load: true,
+        views_auto: Some(false),
+        ..Default::default()
+    };
+    let mut harness = app_harness(options, 1400.0, 900.0);
+    {
+        let state = &mut harness.state_mut().state;
+        state.views.views = 4;
+        state.views.size = 48;
+        state.morph.frames = 4;
+        state.splats.iterations = 40;
+        state.splats.warmup = 10;
+        state.splats.gaussians = 300;
+        state.splats.nodes = 16;
+        state.splats.size = 32;
+        state.flow.steps = 12;
+        state.flow.hidden = 16;
+        state.flow.decay_every = 6;
+    }
+    harness.state_mut().add_folder_stage(RunStage::of::<CountMatches>(COUNT));
+    harness.run_steps(2);
+    assert!(harness.query_by_label("6 Count").is_some(), "the panel lists the stage");
+    assert_eq!(count_status(harness.state()), StageStatus::NotRun);
+
+    // With no folder to keep its result in, Run says what it needs.
+    harness.get_by_label("Run count").click_accesskit();
+    harness.run_steps(2);
+    assert!(
+        matches!(count_status(harness.state()), StageStatus::Failed(e) if e.contains("save the session")),
+        "{:?}",
+        count_status(harness.state())
+    );
+
+    // *Run into folder*: the runner runs it after the flow; the folder opened, its slot reads it.
+    let out = dir.path().join("run");
+    harness.state_mut().execute(srif_studio::app::Command::RunIntoFolder(out.clone()));
+    step_until(&mut harness, "the run and the folder opened", |h| {
+        let app = h.state();
+        app.doc.slot::<FlowStage>().is_some_and(|f| f.cache.is_some()) && !app.is_busy()
+    });
+    harness.run_steps(2);
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).expect("report")).expect("json");
+    let ran: Vec<&str> = report["stages"].as_array().unwrap().iter().map(|s| s["stage"].as_str().unwrap()).collect();
+    let ran = ran.into_iter().map(String::from).collect::<Vec<_>>();
+    assert_eq!(ran, ["views", "morph", "splats", "flow", "count"]);
+    assert_eq!(std::fs::read_to_string(out.join("count/count.txt")).unwrap(), "792", "one line per file vertex");
+    assert_eq!(count_status(harness.state()), StageStatus::Done, "{:?}", harness.state().doc.messages);
+    assert!(harness.query_by_label_contains("\"lines\":792").is_some(), "its figures under its row");
+
+    // A change of the flow's settings: stale at once, nothing tracked it by hand.
+    harness.state_mut().state.flow.steps = 13;
+    harness.run_steps(2);
+    assert_eq!(count_status(harness.state()), StageStatus::Stale);
+    let flow_key = || std::fs::read_to_string(out.join("register/stage.json")).expect("the flow's record");
+    let (views_key, old_flow_key) = (std::fs::read_to_string(out.join("views/stage.json")).unwrap(), flow_key());
+
+    // Its Run goes through the runner into the opened folder: the flow is redone, the views kept.
+    harness.get_by_label("Run count").click_accesskit();
+    harness.run_steps(1);
+    assert_eq!(count_status(harness.state()), StageStatus::Running);
+    step_until(&mut harness, "the count's run", |h| {
+        !h.state().is_busy() && count_status(h.state()) != StageStatus::Running
+    });
+    assert_eq!(count_status(harness.state()), StageStatus::Done, "{:?}", harness.state().doc.messages);
+    assert_ne!(flow_key(), old_flow_key, "the flow ran again with the new steps");
+    assert_eq!(std::fs::read_to_string(out.join("views/stage.json")).unwrap(), views_key, "the views were kept");
+    // The run's report says what its folders now hold: the flow's new settings, the count's run.
+    let report = srif_studio::pipeline::run_folder::RunReport::read(&out).expect("the run's report");
+    assert_eq!(report.run_settings().flow.steps, 13);
+    assert_eq!(report.stages.iter().map(|s| s.stage.as_str()).collect::<Vec<_>>(), ran);
+
+    // Opened again with its file gone, it reads as not run.
+    std::fs::remove_file(out.join("count/count.txt")).unwrap();
+    harness.state_mut().execute(srif_studio::app::Command::OpenSession(out.clone()));
+    step_until(&mut harness, "the folder opened again", |h| {
+        !h.state().is_busy() && h.state().doc.slot::<FlowStage>().is_some_and(|f| f.cache.is_some())
+    });
+    harness.run_steps(2);
+    assert_eq!(count_status(harness.state()), StageStatus::NotRun);
+    assert_eq!(harness.state().state.flow.steps, 13, "the report's settings came back");
+
+    // In a session folder it runs the same way; the session's own report (the app's
+    // registration report, which `srif export` reads) is left as the app wrote it.
+    let session = dir.path().join("session");
+    harness.state_mut().save_session(session.clone(), false);
+    step_until(&mut harness, "the save", |h| !h.state().is_busy());
+    let app_report = std::fs::read_to_string(session.join("report.json")).expect("the app's report");
+    harness.get_by_label("Run count").click_accesskit();
+    harness.run_steps(1);
+    step_until(&mut harness, "the count's run in the session", |h| {
+        !h.state().is_busy() && count_status(h.state()) != StageStatus::Running
+    });
+    assert_eq!(count_status(harness.state()), StageStatus::Done, "{:?}", harness.state().doc.messages);
+    assert_eq!(std::fs::read_to_string(session.join("count/count.txt")).unwrap(), "792");
+    assert_eq!(std::fs::read_to_string(session.join("report.json")).unwrap(), app_report);
 }

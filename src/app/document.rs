@@ -189,6 +189,14 @@ pub struct Document {
     pub(crate) transfer_display: Option<(u64, Arc<TransferDisplay>)>,
     /// The session folder that Save and autosave write to.
     pub session_dir: Option<PathBuf>,
+    /// The `srif run` folder opened last (the app reads it and saves elsewhere); the stages
+    /// of [`Document::run_registry`] without a slot of their own run in it when no session
+    /// folder is set.
+    pub run_folder: Option<PathBuf>,
+    /// The run folder's stages as this document plans them: the library's registry
+    /// (`pipeline::stages::registry::RUN_REGISTRY`) and those added at run time
+    /// (`app::stages::folder::add_folder_stage`).
+    pub(crate) run_registry: Vec<crate::pipeline::stages::RunStage>,
     /// A session whose stage results wait for both inputs to load.
     pub(crate) restoring: Option<session::LoadedSession>,
     /// What the last session save wrote (state JSON, flow result generation) and when.
@@ -251,6 +259,8 @@ impl Document {
             transfer_maps: None,
             transfer_display: None,
             session_dir: None,
+            run_folder: None,
+            run_registry: crate::pipeline::stages::registry::RUN_REGISTRY.to_vec(),
             restoring: None,
             autosaved: None,
             last_autosave: std::time::Instant::now(),
@@ -317,6 +327,11 @@ impl Document {
         }
     }
 
+    /// Add a slot to the registry, after those there (see [`Document::add_stage`]).
+    pub(crate) fn push_stage(&mut self, slot: Box<dyn AnyStage<Document>>) {
+        self.stages.push(slot);
+    }
+
     /// A stage's slot, found by its type (None: not registered).
     pub fn slot<S: Stage<Host = Document>>(&self) -> Option<&StageSlot<S>> {
         S::slot(self)
@@ -368,8 +383,8 @@ impl Document {
     /// Start a stage by id (each stage says what "now" means: [`Stage::run_now`]).
     pub(crate) fn run_stage(&mut self, jobs: &mut JobRunner<Document>, id: &str) {
         // A stage already running answers with its job (see `start_stage`).
-        let result = match self.any_stage(id).map(|s| s.starter()) {
-            Some(start) => start(self, jobs),
+        let result = match self.any_stage(id).map(|s| (s.starter(), s.id())) {
+            Some((start, id)) => start(self, jobs, id),
             None => Err(format!("no stage named {id}")),
         };
         if let Err(e) = result {

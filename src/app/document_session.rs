@@ -137,6 +137,7 @@ impl Document {
         self.state = ls.state.clone();
         let run_folder = ls.run_folder;
         self.restoring = Some(ls);
+        self.run_folder = run_folder.then(|| dir.clone());
         if run_folder {
             // A run folder belongs to `srif run` (its stage keys vouch for its files): the app
             // reads it and saves elsewhere.
@@ -254,6 +255,19 @@ impl PlannedRun {
         splats: crate::pipeline::stages::splats::FitSplats,
         recorded: Option<&crate::pipeline::stages::StageSettings>,
     ) -> Result<crate::pipeline::run_folder::runner::RunPlan, String> {
+        self.into_plan_of(&crate::pipeline::stages::registry::RUN_REGISTRY, out, register, splats, recorded)
+    }
+
+    /// [`PlannedRun::into_plan`] with the stages of `registry` (the app's: the run registry and
+    /// the stages added to it at run time).
+    pub fn into_plan_of(
+        self,
+        registry: &[crate::pipeline::stages::RunStage],
+        out: PathBuf,
+        register: crate::pipeline::stages::register::FlowAndRefine,
+        splats: crate::pipeline::stages::splats::FitSplats,
+        recorded: Option<&crate::pipeline::stages::StageSettings>,
+    ) -> Result<crate::pipeline::run_folder::runner::RunPlan, String> {
         use crate::pipeline::run_folder::runner::RunPlan;
         use crate::pipeline::stages::{
             FolderStage, morph::MorphViews, register::FlowAndRefine, splats::FitSplats, views::RenderViews,
@@ -273,7 +287,7 @@ impl PlannedRun {
             weld,
             full_settings: false,
             force: false,
-            stages: RunPlan::registry_stages(given, recorded).map_err(|e| e.to_string())?,
+            stages: RunPlan::stages_of(registry, given, recorded).map_err(|e| e.to_string())?,
         })
     }
 }
@@ -287,27 +301,28 @@ impl super::session::LoadedSession {
     }
 }
 
+/// The landmark files a run into a folder writes first: where, and their two texts.
+pub(crate) type LandmarkFiles = Option<(PathBuf, (String, String))>;
+
 impl super::document::Document {
-    /// *Run into folder*: every stage with what the app is set to, through the run folder's
-    /// runner (`srif run`'s), into `dir`, off the UI thread with progress and cancel; the folder
-    /// is then opened as a session, every stage done. A folder holding a run already is
-    /// continued (its current stages kept), as `srif run --resume` would.
-    pub(crate) fn run_into_folder(&mut self, jobs: &mut super::jobs::JobRunner<Document>, dir: PathBuf) {
-        use crate::pipeline::run_folder::runner::{RunEvent, run_pipeline};
-        use crate::pipeline::stages::registry::RUN_REGISTRY;
+    /// The run the app is set to, into `dir`, through the document's run registry: the flow
+    /// stage as the app's flow slot runs it (the landmark pairs picked here go in as the files
+    /// `srif run --landmarks` takes, to be written into the folder first: the second value), the
+    /// splat stage as its slot runs it.
+    pub(crate) fn folder_plan(
+        &self,
+        dir: &std::path::Path,
+    ) -> Result<(crate::pipeline::run_folder::runner::RunPlan, LandmarkFiles), String> {
         let folder = dir.display().to_string();
-        let planned = match PlannedRun::of_state(self.state.clone(), &folder, Vec::new()) {
-            Ok(p) => p,
-            Err(e) => return self.error(format!("run into folder: {e}")),
-        };
-        // The flow stage as the app's flow slot runs it; the landmark pairs picked here go in as
-        // the files `srif run --landmarks` takes, written into the folder.
+        let planned = PlannedRun::of_state(self.state.clone(), &folder, Vec::new())?;
         let pairs = self.valid_landmarks();
+        let landmarks_dir = dir.join("landmarks");
         let landmark_files = match (&self.source, &self.target) {
-            (Some(s), Some(t)) if !pairs.is_empty() => Some(super::landmarks::vts_texts(s, t, &pairs)),
+            (Some(s), Some(t)) if !pairs.is_empty() => {
+                Some((landmarks_dir.clone(), super::landmarks::vts_texts(s, t, &pairs)))
+            }
             _ => None,
         };
-        let landmarks_dir = dir.join("landmarks");
         let register = crate::pipeline::stages::register::FlowAndRefine {
             lift_landmarks: self.state.lift_landmarks,
             landmarks: landmark_files.as_ref().map(|_| {
@@ -317,20 +332,32 @@ impl super::document::Document {
         };
         // The splat stage as the app's splat slot runs it (`SplatsKey::stage`).
         let splats = self.state.splat_stage();
-        let plan = match planned.into_plan(dir.clone(), register, splats, None) {
+        let plan = planned.into_plan_of(&self.run_registry, dir.to_path_buf(), register, splats, None)?;
+        Ok((plan, landmark_files))
+    }
+
+    /// *Run into folder*: every stage with what the app is set to, through the run folder's
+    /// runner (`srif run`'s), into `dir`, off the UI thread with progress and cancel; the folder
+    /// is then opened as a session, every stage done. A folder holding a run already is
+    /// continued (its current stages kept), as `srif run --resume` would.
+    pub(crate) fn run_into_folder(&mut self, jobs: &mut super::jobs::JobRunner<Document>, dir: PathBuf) {
+        use crate::pipeline::run_folder::runner::{RunEvent, run_pipeline};
+        let folder = dir.display().to_string();
+        let (plan, landmark_files) = match self.folder_plan(&dir) {
             Ok(p) => p,
             Err(e) => return self.error(format!("run into folder: {e}")),
         };
+        let ids: Vec<&'static str> = plan.stages.iter().map(|s| s.info().id).collect();
         self.spawn(jobs, format!("Running every stage into {folder}"), move |ctl| {
-            if let Some(texts) = &landmark_files
-                && let Err(e) = super::landmarks::write_vts(&landmarks_dir, texts)
+            if let Some((landmarks_dir, texts)) = &landmark_files
+                && let Err(e) = super::landmarks::write_vts(landmarks_dir, texts)
             {
                 return super::jobs::completion(move |doc: &mut Document, _| {
                     doc.error(format!("run into folder: {e}"))
                 });
             }
-            let stages = RUN_REGISTRY.len() as f32;
-            let at = |stage: &str| RUN_REGISTRY.iter().position(|s| s.info.id == stage).unwrap_or(0) as f32;
+            let stages = ids.len() as f32;
+            let at = |stage: &str| ids.iter().position(|s| *s == stage).unwrap_or(0) as f32;
             let events = |e: RunEvent| match e {
                 RunEvent::Progress { stage, done, total, .. } => {
                     ctl.set_progress((at(stage) + done as f32 / total.max(1) as f32) / stages)

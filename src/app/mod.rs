@@ -203,6 +203,8 @@ impl StudioApp {
             viewport,
         };
         app.ui.viewport.gpu_error = gpu_error;
+        // A stage of the run registry that no slot shows gets the slot every such stage shares.
+        stages::folder::add_folder_slots(&mut app.doc);
         // A session's state replaces the restored one; the options override both.
         if let Some(dir) = &options.session {
             match session::read_session(dir) {
@@ -268,6 +270,12 @@ impl StudioApp {
     /// Add a stage through the public slot API (see [`stage::Stage`]).
     pub fn add_stage<S: stage::Stage<Host = Document>>(&mut self) {
         self.doc.add_stage::<S>();
+    }
+
+    /// Add a stage of the run folder with no slot of its own (see
+    /// [`stages::folder::add_folder_stage`]).
+    pub fn add_folder_stage(&mut self, entry: crate::pipeline::stages::RunStage) {
+        stages::folder::add_folder_stage(&mut self.doc, entry);
     }
 
     pub fn start_load(&mut self, role: Role, path: PathBuf) {

@@ -342,6 +342,9 @@ pub(crate) fn ready_to_start<H: StageHost>(doc: &H, stage: &dyn AnyStage<H>) -> 
             .all(|id| !doc.queued_stages().contains(id) && doc.any_stage(id).is_none_or(|s| s.job().is_none()))
 }
 
+/// How a slot starts its stage: on the document, its job runner and the stage's id.
+pub type Starter<H> = fn(&mut H, &mut JobRunner<H>, &'static str) -> Result<(), String>;
+
 /// A stage as the pipeline panel and the command loop see it, whatever its type.
 pub trait AnyStage<H>: Send {
     fn id(&self) -> &'static str;
@@ -353,6 +356,11 @@ pub trait AnyStage<H>: Send {
     fn has_key(&self, doc: &H) -> bool;
     fn job(&self) -> Option<JobId>;
     fn progress_text(&self) -> Option<String>;
+    /// What its last result's figures say, for a line under its row (None: no such line; the
+    /// built-in stages show theirs in their own panels).
+    fn figures(&self) -> Option<String> {
+        None
+    }
     fn drain(&mut self);
     fn is_waiting(&self) -> bool;
     /// Forget every result, error and job (another document is opened).
@@ -361,8 +369,9 @@ pub trait AnyStage<H>: Send {
     fn saver(&self, doc: &H) -> Option<SessionSaver>;
     /// This stage's session restore (see [`Stage::session_restore`]).
     fn restorer(&self) -> fn(&mut H, &mut JobRunner<H>, &LoadedSession);
-    /// Run this stage now (a function of the document, so it can borrow it whole).
-    fn starter(&self) -> fn(&mut H, &mut JobRunner<H>) -> Result<(), String>;
+    /// Run this stage now (a function of the document, so it can borrow it whole; it is handed
+    /// the stage's id, so one function can serve slots of one type).
+    fn starter(&self) -> Starter<H>;
     /// What it does when a stage it reads has a new result (see [`Stage::upstream_result`]).
     fn result_listener(&self) -> fn(&mut H, &'static str, ResultEvent);
     /// Its described settings and their values (see [`Stage::settings`]).
@@ -404,8 +413,8 @@ impl<S: Stage> AnyStage<S::Host> for StageSlot<S> {
     fn clear(&mut self) {
         *self = StageSlot::default();
     }
-    fn starter(&self) -> fn(&mut S::Host, &mut JobRunner<S::Host>) -> Result<(), String> {
-        S::run_now
+    fn starter(&self) -> Starter<S::Host> {
+        |doc, jobs, _id| S::run_now(doc, jobs)
     }
     fn saver(&self, doc: &S::Host) -> Option<SessionSaver> {
         S::session_save(doc)

@@ -78,6 +78,9 @@ pub(crate) fn pipeline_panel(ui: &mut egui::Ui, doc: &Document, jobs: &JobRunner
         if let StageStatus::Failed(e) = status {
             row.on_hover_text(e.as_str());
         }
+        if let Some(figures) = doc.any_stage(id).and_then(|s| s.figures()) {
+            ui.label(egui::RichText::new(figures).small()).on_hover_text("Its figures, as its folder holds them");
+        }
         // The views are set in their tab and the flow and refinement have their own section
         // below; every other stage, built-in or added, gets its described settings here.
         if [ViewsStage::ID, FlowStage::ID, RefineStage::ID].contains(id) {

@@ -3,6 +3,7 @@
 //! [`builtin_registry`]; nothing else names the stages.
 
 pub mod flow;
+pub mod folder;
 pub mod morph;
 pub mod refine;
 pub mod splats;

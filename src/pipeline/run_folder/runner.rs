@@ -6,8 +6,9 @@
 use super::{RUN_FORMAT, RunReport, STAGE_FILE, StageOutcome, StageRun, read_stage_record, write_stage_record};
 use crate::geometry::transform::Alignment;
 pub use crate::pipeline::stages::morph::MorpherSpec;
+#[cfg(test)]
 use crate::pipeline::stages::registry::RUN_REGISTRY;
-use crate::pipeline::stages::{FLOW, FolderStage, RunInputs, StageSettings};
+use crate::pipeline::stages::{FLOW, FolderStage, RunInputs, RunStage, StageSettings};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
@@ -34,21 +35,22 @@ pub struct RunPlan {
     pub full_settings: bool,
     /// Redo every stage even when its folder is current.
     pub force: bool,
-    /// What the runner runs, one after the other (see [`RunPlan::registry_stages`]).
+    /// What the runner runs, one after the other (see [`RunPlan::stages_of`]).
     pub stages: Vec<Box<dyn FolderStage>>,
 }
 
 impl RunPlan {
-    /// The registry's stages ([`RUN_REGISTRY`]) in its order: those in `given` (the ones a
-    /// command line set) as given, each other one from what `recorded` holds for it (the report
-    /// of the run `--resume` continues) or at its defaults. A given stage the registry does not
-    /// hold is refused.
-    pub(crate) fn registry_stages(
+    /// The stages of `registry` (the library's is [`RUN_REGISTRY`]; the app's adds those added
+    /// to it at run time) in its order: those in `given` (the ones a command line set) as
+    /// given, each other one from what `recorded` holds for it (the report of the run `--resume`
+    /// continues) or at its defaults. A given stage the registry does not hold is refused.
+    pub fn stages_of(
+        registry: &[RunStage],
         mut given: Vec<Box<dyn FolderStage>>,
         recorded: Option<&StageSettings>,
     ) -> Result<Vec<Box<dyn FolderStage>>, RunError> {
         let mut stages = Vec::new();
-        for entry in RUN_REGISTRY {
+        for entry in registry {
             match given.iter().position(|s| s.info().id == entry.info.id) {
                 Some(at) => stages.push(given.remove(at)),
                 None => stages.push(
@@ -172,16 +174,57 @@ pub fn run_pipeline(plan: &RunPlan, events: Events, cancel: &AtomicBool) -> Resu
         Ok(report)
     };
     write_report(Vec::new(), None)?;
-    let mut outcomes = Vec::new();
-    // Each key covers the one before it: a change upstream redoes every stage after it.
-    let mut key = String::new();
-    for stage in &plan.stages {
-        let stage = &**stage;
-        let info = stage.info();
-        key = stage.key(&inputs, &key).map_err(|message| RunError::Stage { stage: info.id, message })?;
-        outcomes.push(run_stage(stage, &inputs, &key, plan.force, events, cancel)?);
-    }
+    let outcomes = run_stages(plan, &inputs, events, cancel)?;
     write_report(outcomes, Some(started.elapsed().as_secs_f64()))
+}
+
+/// Each stage of `plan` in order into its folder under `inputs.out` (kept when current), with
+/// no report written: [`run_pipeline`]'s loop, and how the app runs a stage of the registry
+/// that has no slot of its own into its session folder (whose `report.json` is the app's).
+pub fn run_stages(
+    plan: &RunPlan,
+    inputs: &RunInputs,
+    events: Events,
+    cancel: &AtomicBool,
+) -> Result<Vec<StageOutcome>, RunError> {
+    let mut outcomes = Vec::new();
+    for (stage, key) in plan.stages.iter().zip(stage_keys(plan, inputs)?) {
+        outcomes.push(run_stage(&**stage, inputs, &key, plan.force, events, cancel)?);
+    }
+    Ok(outcomes)
+}
+
+/// Record in the run folder's report what [`run_stages`] did there: the plan's stages' settings
+/// and outcomes replace theirs (or are added, in the plan's order), every other stage's stay.
+/// The report then says what the folder holds, so `srif run --resume` and the app read the
+/// settings its stages were made with.
+pub fn record_in_report(plan: &RunPlan, outcomes: Vec<StageOutcome>) -> Result<(), RunError> {
+    let mut report = RunReport::read(&plan.out).map_err(RunError::Invalid)?;
+    for stage in &plan.stages {
+        report.settings.insert(stage.info().id.to_string(), stage.settings());
+    }
+    for outcome in outcomes {
+        match report.stages.iter_mut().find(|s| s.stage == outcome.stage) {
+            Some(recorded) => *recorded = outcome,
+            None => report.stages.push(outcome),
+        }
+    }
+    report
+        .write(&plan.out)
+        .map_err(|e| RunError::File { path: plan.out.join(super::RUN_REPORT), message: e.to_string() })?;
+    Ok(())
+}
+
+/// The key of every stage of `plan`, in order: each covers the one before it, so a change
+/// upstream redoes every stage after it.
+pub fn stage_keys(plan: &RunPlan, inputs: &RunInputs) -> Result<Vec<String>, RunError> {
+    let mut key = String::new();
+    let mut keys = Vec::new();
+    for stage in &plan.stages {
+        key = stage.key(inputs, &key).map_err(|message| RunError::Stage { stage: stage.info().id, message })?;
+        keys.push(key.clone());
+    }
+    Ok(keys)
 }
 
 #[cfg(test)]
@@ -208,7 +251,7 @@ mod tests {
 
     /// The registry's stages at their defaults: `srif run`'s plan with no flags.
     fn plan() -> RunPlan {
-        plan_of(RunPlan::registry_stages(Vec::new(), None).expect("the registry's defaults"), Path::new("run"))
+        plan_of(RunPlan::stages_of(&RUN_REGISTRY, Vec::new(), None).expect("the registry's defaults"), Path::new("run"))
     }
 
     /// The keys of a plan's stages in order, each chained to the one before it.
@@ -256,9 +299,10 @@ mod tests {
         assert_eq!(RunSettings::default().stage_settings(), plan().settings());
         // A stage given by the command line replaces the registry's; one it does not hold is refused.
         let frames = MorphViews { frames: 3, ..Default::default() };
-        let given = RunPlan::registry_stages(vec![Box::new(frames.clone())], None).expect("a plan");
+        let given = RunPlan::stages_of(&RUN_REGISTRY, vec![Box::new(frames.clone())], None).expect("a plan");
         assert_eq!(plan_of(given, Path::new("run")).stage::<MorphViews>(), Some(&frames));
-        let err = RunPlan::registry_stages(vec![Box::new(Tally::new("tally", 1))], None).err().expect("refused");
+        let err =
+            RunPlan::stages_of(&RUN_REGISTRY, vec![Box::new(Tally::new("tally", 1))], None).err().expect("refused");
         assert!(err.to_string().contains("tally"), "{err}");
     }
 
