@@ -400,20 +400,7 @@ fn a_run_folder_stage_without_an_app_slot_runs_in_the_app_through_the_runner() {
         ..Default::default()
     };
     let mut harness = app_harness(options, 1400.0, 900.0);
-    {
-        let state = &mut harness.state_mut().state;
-        state.views.views = 4;
-        state.views.size = 48;
-        state.morph.frames = 4;
-        state.splats.iterations = 40;
-        state.splats.warmup = 10;
-        state.splats.gaussians = 300;
-        state.splats.nodes = 16;
-        state.splats.size = 32;
-        state.flow.steps = 12;
-        state.flow.hidden = 16;
-        state.flow.decay_every = 6;
-    }
+    common::tiny_pipeline(&mut harness.state_mut().state);
     harness.state_mut().add_folder_stage(RunStage::of::<CountMatches>(COUNT));
     harness.run_steps(2);
     assert!(harness.query_by_label("6 Count").is_some(), "the panel lists the stage");

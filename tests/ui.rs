@@ -446,17 +446,7 @@ fn the_app_runs_every_stage_into_a_run_folder_through_srif_runs_runner() {
     let mut harness = app_harness(options, 1400.0, 860.0);
     {
         let state = &mut harness.state_mut().state;
-        state.views.views = 4;
-        state.views.size = 48;
-        state.morph.frames = 4;
-        state.splats.iterations = 40;
-        state.splats.warmup = 10;
-        state.splats.gaussians = 300;
-        state.splats.nodes = 16;
-        state.splats.size = 32;
-        state.flow.steps = 12;
-        state.flow.hidden = 16;
-        state.flow.decay_every = 6;
+        common::tiny_pipeline(state);
         state.landmarks = vec![srif_studio::app::state::LandmarkPair { source: 0, target: 0 }];
     }
     let out = dir.path().join("run");

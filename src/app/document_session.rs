@@ -347,7 +347,6 @@ impl super::document::Document {
             Ok(p) => p,
             Err(e) => return self.error(format!("run into folder: {e}")),
         };
-        let ids: Vec<&'static str> = plan.stages.iter().map(|s| s.info().id).collect();
         self.spawn(jobs, format!("Running every stage into {folder}"), move |ctl| {
             if let Some((landmarks_dir, texts)) = &landmark_files
                 && let Err(e) = super::landmarks::write_vts(landmarks_dir, texts)
@@ -356,16 +355,10 @@ impl super::document::Document {
                     doc.error(format!("run into folder: {e}"))
                 });
             }
-            let stages = ids.len() as f32;
-            let at = |stage: &str| ids.iter().position(|s| *s == stage).unwrap_or(0) as f32;
-            let events = |e: RunEvent| match e {
-                RunEvent::Progress { stage, done, total, .. } => {
-                    ctl.set_progress((at(stage) + done as f32 / total.max(1) as f32) / stages)
+            let events = |e: RunEvent| {
+                if let Some(fraction) = plan.fraction_done(&e) {
+                    ctl.set_progress(fraction)
                 }
-                RunEvent::Skipped { stage, .. } | RunEvent::Done { stage, .. } => {
-                    ctl.set_progress((at(stage) + 1.0) / stages)
-                }
-                RunEvent::Redoing { .. } => {}
             };
             let result = run_pipeline(&plan, &events, ctl.cancel_flag());
             super::jobs::completion(move |doc: &mut Document, end| match result {

@@ -34,3 +34,19 @@ pub fn teapot_pair(dir: &std::path::Path) -> (std::path::PathBuf, std::path::Pat
     std::fs::copy(assets.join("teapot_b.obj"), &tgt).expect("the bundled teapot");
     (src, tgt)
 }
+
+/// The app set to run every stage at test sizes (4 views at 48², 4 frames, a 40-iteration fit of
+/// 300 Gaussians, a 12-step flow of width 16): seconds through the whole pipeline.
+pub fn tiny_pipeline(state: &mut srif_studio::app::state::StudioState) {
+    state.views.views = 4;
+    state.views.size = 48;
+    state.morph.frames = 4;
+    state.splats.iterations = 40;
+    state.splats.warmup = 10;
+    state.splats.gaussians = 300;
+    state.splats.nodes = 16;
+    state.splats.size = 32;
+    state.flow.steps = 12;
+    state.flow.hidden = 16;
+    state.flow.decay_every = 6;
+}

@@ -190,17 +190,10 @@ fn start(doc: &mut Document, jobs: &mut JobRunner<Document>, id: &'static str) -
     let record_in_report = doc.session_dir.is_none();
     let folder = plan.out.display().to_string();
     let job = doc.spawn(jobs, format!("Running {label} in {folder}"), move |ctl| {
-        let ids: Vec<&'static str> = plan.stages.iter().map(|s| s.info().id).collect();
-        let at = |stage: &str| ids.iter().position(|s| *s == stage).unwrap_or(0) as f32;
-        let stages = ids.len() as f32;
-        let events = |e: RunEvent| match e {
-            RunEvent::Progress { stage, done, total, .. } => {
-                ctl.set_progress((at(stage) + done as f32 / total.max(1) as f32) / stages)
+        let events = |e: RunEvent| {
+            if let Some(fraction) = plan.fraction_done(&e) {
+                ctl.set_progress(fraction)
             }
-            RunEvent::Skipped { stage, .. } | RunEvent::Done { stage, .. } => {
-                ctl.set_progress((at(stage) + 1.0) / stages)
-            }
-            RunEvent::Redoing { .. } => {}
         };
         let result = (|| -> Result<FolderFound, String> {
             if let Some((dir, texts)) = &landmark_files {

@@ -71,6 +71,22 @@ impl RunPlan {
     pub fn stage_mut<S: FolderStage>(&mut self) -> Option<&mut S> {
         self.stages.iter_mut().find_map(|s| (&mut **s as &mut dyn std::any::Any).downcast_mut::<S>())
     }
+    /// How far a run of this plan is, in [0, 1], once `event` happened (each stage an equal
+    /// share): what the app's progress bars show. None: the event says nothing of it.
+    pub fn fraction_done(&self, event: &RunEvent) -> Option<f32> {
+        let at = |stage: &str| self.stages.iter().position(|s| s.info().id == stage).unwrap_or(0) as f32;
+        let stages = self.stages.len().max(1) as f32;
+        match *event {
+            RunEvent::Progress { stage, done, total, .. } => {
+                {
+                    // A count past its total (a total that grew late) stays within the stage's share.
+                    Some((at(stage) + (done as f32 / total.max(1) as f32).min(1.0)) / stages)
+                }
+            }
+            RunEvent::Skipped { stage, .. } | RunEvent::Done { stage, .. } => Some((at(stage) + 1.0) / stages),
+            RunEvent::Redoing { .. } => None,
+        }
+    }
     /// The settings the report records: each stage's under its id.
     pub fn settings(&self) -> StageSettings {
         self.stages.iter().map(|s| (s.info().id.to_string(), s.settings())).collect()
@@ -273,6 +289,18 @@ mod tests {
                 key.clone()
             })
             .collect()
+    }
+
+    #[test]
+    fn a_runs_progress_gives_each_stage_an_equal_share() {
+        let plan = plan();
+        let progress = |stage, done, total| RunEvent::Progress { stage, unit: "step", done, total, message: None };
+        assert_eq!(plan.fraction_done(&progress("views", 0, 10)), Some(0.0));
+        assert_eq!(plan.fraction_done(&progress("morph", 5, 10)), Some(1.5 / 4.0));
+        assert_eq!(plan.fraction_done(&progress("splats", 3, 0)), Some(0.75), "within the stage's share");
+        assert_eq!(plan.fraction_done(&RunEvent::Skipped { stage: "views", dir: Path::new("v") }), Some(0.25));
+        assert_eq!(plan.fraction_done(&RunEvent::Done { stage: "flow", seconds: 1.0 }), Some(1.0));
+        assert_eq!(plan.fraction_done(&RunEvent::Redoing { stage: "flow", reason: "changed" }), None);
     }
 
     #[test]
