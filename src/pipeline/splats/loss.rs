@@ -41,23 +41,44 @@ fn blur(src: &[f32], w: usize, h: usize, k: &[f32; 11]) -> Vec<f32> {
     blur_axis(&blur_axis(src, w, h, k, true), w, h, k, false)
 }
 
-/// One 1-D pass of [`blur`], along rows (`horizontal`) or columns.
+/// One 1-D pass of [`blur`], along rows (`horizontal`) or columns. Each output sums its taps in
+/// the window's order from 0.0, skipping those past the edge (zero padding), so the loops below
+/// (taps outer, pixels inner, which the compiler vectorises; the splat fit calls this 24 times an
+/// iteration) give the same bits as a tap-by-tap sum per pixel.
 fn blur_axis(src: &[f32], w: usize, h: usize, k: &[f32; 11], horizontal: bool) -> Vec<f32> {
-    let (len, step) = if horizontal { (w, 1) } else { (h, w) };
     let mut out = vec![0.0f32; w * h];
-    for y in 0..h {
-        for x in 0..w {
-            let (at, base) = if horizontal { (x, y * w) } else { (y, x) };
-            let mut s = 0.0;
-            for (i, kv) in k.iter().enumerate() {
-                let p = at as isize + i as isize - 5;
-                if p >= 0 && (p as usize) < len {
-                    s += kv * src[base + p as usize * step];
+    if horizontal {
+        for (row_in, row_out) in src.chunks_exact(w).zip(out.chunks_exact_mut(w)) {
+            for (i, &kv) in k.iter().enumerate() {
+                // Output x reads input x + i - 5.
+                let (lo, hi) = ((5usize.saturating_sub(i)).min(w), (w + 5).saturating_sub(i).min(w));
+                if lo >= hi {
+                    continue;
+                }
+                let input = &row_in[lo + i - 5..hi + i - 5];
+                for (o, &v) in row_out[lo..hi].iter_mut().zip(input) {
+                    *o += kv * v;
                 }
             }
-            out[y * w + x] = s;
+        }
+    } else {
+        for (y, row_out) in out.chunks_exact_mut(w).enumerate() {
+            for (i, &kv) in k.iter().enumerate() {
+                let Some(p) = (y + i).checked_sub(5).filter(|&p| p < h) else { continue };
+                for (o, &v) in row_out.iter_mut().zip(&src[p * w..(p + 1) * w]) {
+                    *o += kv * v;
+                }
+            }
         }
     }
+    out
+}
+
+/// [`blur`] of each of `images`, in parallel.
+fn blur_all<const N: usize>(images: [&[f32]; N], w: usize, h: usize, k: &[f32; 11]) -> [Vec<f32>; N] {
+    use rayon::prelude::*;
+    let mut out: [Vec<f32>; N] = std::array::from_fn(|_| Vec::new());
+    out.par_iter_mut().zip(images.par_iter()).for_each(|(o, src)| *o = blur(src, w, h, k));
     out
 }
 
@@ -68,14 +89,11 @@ const C2: f32 = 0.03 * 0.03;
 pub(crate) fn ssim_channel(x: &[f32], y: &[f32], w: usize, h: usize, want_grad: bool) -> (f32, Option<Vec<f32>>) {
     let k = window();
     let n = (w * h) as f32;
-    let mx = blur(x, w, h, &k);
-    let my = blur(y, w, h, &k);
     let xx: Vec<f32> = x.iter().map(|v| v * v).collect();
     let yy: Vec<f32> = y.iter().map(|v| v * v).collect();
     let xy: Vec<f32> = x.iter().zip(y).map(|(a, b)| a * b).collect();
-    let exx = blur(&xx, w, h, &k);
-    let eyy = blur(&yy, w, h, &k);
-    let exy = blur(&xy, w, h, &k);
+    // The five moments' blurs are independent: on the cores the rasteriser leaves idle here.
+    let [mx, my, exx, eyy, exy] = blur_all([x, y, &xx, &yy, &xy], w, h, &k);
     let mut total = 0.0f64;
     let (mut g_m, mut g_xx, mut g_xy) = if want_grad {
         (vec![0.0f32; w * h], vec![0.0f32; w * h], vec![0.0f32; w * h])
@@ -104,9 +122,7 @@ pub(crate) fn ssim_channel(x: &[f32], y: &[f32], w: usize, h: usize, want_grad: 
     if !want_grad {
         return (mean, None);
     }
-    let bm = blur(&g_m, w, h, &k);
-    let bxx = blur(&g_xx, w, h, &k);
-    let bxy = blur(&g_xy, w, h, &k);
+    let [bm, bxx, bxy] = blur_all([&g_m, &g_xx, &g_xy], w, h, &k);
     let grad = (0..w * h).map(|p| (bm[p] + 2.0 * x[p] * bxx[p] + y[p] * bxy[p]) / n).collect();
     (mean, Some(grad))
 }
@@ -151,6 +167,14 @@ pub fn image_loss(
     let mut l1 = 0.0f64;
     let mut ssim = 0.0f32;
     let lambda = weights.ssim;
+    // The three channels' SSIM in parallel (most of the loss's time); everything is then summed
+    // in the channel order the serial loop had, so the figures are the same to the bit.
+    let ssims: Vec<(f32, Option<Vec<f32>>)> = if lambda > 0.0 {
+        use rayon::prelude::*;
+        (0..3).into_par_iter().map(|c| ssim_channel(&rendered.channels[c], &target.channels[c], w, h, true)).collect()
+    } else {
+        Vec::new()
+    };
     for c in 0..3 {
         let (x, y) = (&rendered.channels[c], &target.channels[c]);
         for i in 0..w * h {
@@ -158,8 +182,7 @@ pub fn image_loss(
             l1 += d.abs() as f64;
             d_color[i][c] += (1.0 - lambda) * d.signum() / (3.0 * n);
         }
-        if lambda > 0.0 {
-            let (s, g) = ssim_channel(x, y, w, h, true);
+        if let Some((s, g)) = ssims.get(c) {
             ssim += s / 3.0;
             if let Some(g) = g {
                 for i in 0..w * h {
@@ -193,4 +216,44 @@ pub fn psnr(color: &[[f32; 3]], target: &Planes) -> f32 {
     }
     let mse = se / (3.0 * color.len().max(1) as f64);
     if mse <= 1e-12 { 120.0 } else { (10.0 * (1.0 / mse).log10()) as f32 }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The blur as first written: each output a tap-by-tap sum, taps past the edge skipped.
+    fn blur_axis_per_pixel(src: &[f32], w: usize, h: usize, k: &[f32; 11], horizontal: bool) -> Vec<f32> {
+        let (len, step) = if horizontal { (w, 1) } else { (h, w) };
+        let mut out = vec![0.0f32; w * h];
+        for y in 0..h {
+            for x in 0..w {
+                let (at, base) = if horizontal { (x, y * w) } else { (y, x) };
+                let mut s = 0.0;
+                for (i, kv) in k.iter().enumerate() {
+                    let p = at as isize + i as isize - 5;
+                    if p >= 0 && (p as usize) < len {
+                        s += kv * src[base + p as usize * step];
+                    }
+                }
+                out[y * w + x] = s;
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn the_vectorised_blur_gives_the_per_pixel_sums_bits() {
+        let k = window();
+        // Sizes below, at and above the window, square and not.
+        for (w, h) in [(1, 1), (3, 7), (11, 11), (12, 5), (37, 64), (128, 128)] {
+            let src: Vec<f32> = (0..w * h).map(|i| ((i * 7919 % 1013) as f32 / 1013.0).sin()).collect();
+            for horizontal in [true, false] {
+                let fast = blur_axis(&src, w, h, &k, horizontal);
+                let slow = blur_axis_per_pixel(&src, w, h, &k, horizontal);
+                let same = fast.iter().zip(&slow).all(|(a, b)| a.to_bits() == b.to_bits());
+                assert!(same, "{w}x{h}, horizontal {horizontal}");
+            }
+        }
+    }
 }
