@@ -391,14 +391,7 @@ fn a_run_folder_stage_without_an_app_slot_runs_in_the_app_through_the_runner() {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
-    let (src, tgt) = common::teapot_pair(dir.path());
-    let options = AppOptions {
-        source: Some(src),
-        target: Some(tgt),
-        blocking_load: true,
-        views_auto: Some(false),
-        ..Default::default()
-    };
+    let options = AppOptions { views_auto: Some(false), ..common::teapot_app(dir.path()) };
     let mut harness = app_harness(options, 1400.0, 900.0);
     common::tiny_pipeline(&mut harness.state_mut().state);
     harness.state_mut().add_folder_stage(RunStage::of::<CountMatches>(COUNT));

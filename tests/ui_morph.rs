@@ -28,15 +28,11 @@ fn the_morph_tab_follows_the_timeline_and_sessions_keep_the_morph() {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
-    let (src, tgt) = common::teapot_pair(dir.path());
     let options = AppOptions {
-        source: Some(src),
-        target: Some(tgt),
-        blocking_load: true,
         tab: Some(CentralTab::Morph),
         views: Some(ViewsSettings { views: 4, size: 64, ..Default::default() }),
         run_morph: true,
-        ..Default::default()
+        ..common::teapot_app(dir.path())
     };
     let mut harness = app_harness(options, 1400.0, 860.0);
     settle(&mut harness, std::time::Duration::from_secs(120));

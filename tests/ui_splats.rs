@@ -40,17 +40,13 @@ fn run_all_fits_the_splats_between_morph_and_flow_and_sessions_keep_them() {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
-    let (src, tgt) = common::teapot_pair(dir.path());
     let options = AppOptions {
-        source: Some(src),
-        target: Some(tgt),
-        blocking_load: true,
         tab: Some(CentralTab::Splats),
         views: Some(ViewsSettings { views: 4, size: 48, ..Default::default() }),
         views_auto: Some(false),
         flow: Some(FlowSettings { steps: 15, points: 100, hidden: 16, preview_every: 0, ..FlowSettings::default() }),
         refine_after_flow: Some(false),
-        ..Default::default()
+        ..common::teapot_app(dir.path())
     };
     let mut harness = app_harness(options, 1400.0, 860.0);
     harness.state_mut().execute(Command::SetSplatSettings(tiny_splats()));

@@ -187,9 +187,9 @@ impl Document {
         }
         use super::stage::StageHost;
         // In pipeline order: each stage keys its result to those before it.
-        let restorers: Vec<_> = self.stage_slots().iter().map(|s| s.restorer()).collect();
-        for restore in restorers {
-            restore(self, jobs, &ls);
+        let restorers: Vec<_> = self.stage_slots().iter().map(|s| (s.restorer(), s.id())).collect();
+        for (restore, id) in restorers {
+            restore(self, jobs, &ls, id);
         }
     }
 }

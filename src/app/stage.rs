@@ -345,6 +345,10 @@ pub(crate) fn ready_to_start<H: StageHost>(doc: &H, stage: &dyn AnyStage<H>) -> 
 /// How a slot starts its stage: on the document, its job runner and the stage's id.
 pub type Starter<H> = fn(&mut H, &mut JobRunner<H>, &'static str) -> Result<(), String>;
 
+/// How a slot takes its result back from a session: on the document, its job runner, the
+/// session and the stage's id.
+pub type Restorer<H> = fn(&mut H, &mut JobRunner<H>, &LoadedSession, &'static str);
+
 /// A stage as the pipeline panel and the command loop see it, whatever its type.
 pub trait AnyStage<H>: Send {
     fn id(&self) -> &'static str;
@@ -367,8 +371,9 @@ pub trait AnyStage<H>: Send {
     fn clear(&mut self);
     /// This stage's session saver (see [`Stage::session_save`]).
     fn saver(&self, doc: &H) -> Option<SessionSaver>;
-    /// This stage's session restore (see [`Stage::session_restore`]).
-    fn restorer(&self) -> fn(&mut H, &mut JobRunner<H>, &LoadedSession);
+    /// This stage's session restore (see [`Stage::session_restore`]; handed the stage's id, as
+    /// the starter is).
+    fn restorer(&self) -> Restorer<H>;
     /// Run this stage now (a function of the document, so it can borrow it whole; it is handed
     /// the stage's id, so one function can serve slots of one type).
     fn starter(&self) -> Starter<H>;
@@ -419,8 +424,8 @@ impl<S: Stage> AnyStage<S::Host> for StageSlot<S> {
     fn saver(&self, doc: &S::Host) -> Option<SessionSaver> {
         S::session_save(doc)
     }
-    fn restorer(&self) -> fn(&mut S::Host, &mut JobRunner<S::Host>, &LoadedSession) {
-        S::session_restore
+    fn restorer(&self) -> Restorer<S::Host> {
+        |doc, jobs, session, _id| S::session_restore(doc, jobs, session)
     }
     fn result_listener(&self) -> fn(&mut S::Host, &'static str, ResultEvent) {
         S::upstream_result

@@ -35,6 +35,13 @@ pub fn teapot_pair(dir: &std::path::Path) -> (std::path::PathBuf, std::path::Pat
     (src, tgt)
 }
 
+/// The app on the bundled teapots copied into `dir` (see [`teapot_pair`]), loaded before the
+/// first frame; a test sets the rest with `..teapot_app(dir)`.
+pub fn teapot_app(dir: &std::path::Path) -> srif_studio::app::AppOptions {
+    let (src, tgt) = teapot_pair(dir);
+    srif_studio::app::AppOptions { source: Some(src), target: Some(tgt), blocking_load: true, ..Default::default() }
+}
+
 /// The app set to run every stage at test sizes (4 views at 48², 4 frames, a 40-iteration fit of
 /// 300 Gaussians, a 12-step flow of width 16): seconds through the whole pipeline.
 pub fn tiny_pipeline(state: &mut srif_studio::app::state::StudioState) {

@@ -16,13 +16,11 @@ use crate::app::document::Document;
 use crate::app::document_session::LandmarkFiles;
 use crate::app::jobs::{JobEnd, JobId, JobRunner, completion};
 use crate::app::session::{LoadedSession, SessionSaver};
-use crate::app::stage::{AnyStage, ResultEvent, StageHost, StageStatus, Starter};
-use crate::pipeline::run_folder::runner::{
-    RunEvent, RunPlan, record_in_report as record_in_report_of, run_stages, stage_keys,
-};
+use crate::app::stage::{AnyStage, Restorer, ResultEvent, StageHost, StageStatus, Starter};
+use crate::pipeline::run_folder::runner::{RunEvent, RunPlan, record_in_report, run_stages, stage_keys};
 use crate::pipeline::run_folder::{read_stage_record, sha256_hex};
 use crate::pipeline::settings::SettingInfo;
-use crate::pipeline::stages::{RunInputs, RunStage};
+use crate::pipeline::stages::RunStage;
 use std::any::Any;
 use std::path::PathBuf;
 
@@ -50,11 +48,6 @@ pub struct FolderSlot {
 impl FolderSlot {
     pub(crate) fn new(entry: RunStage) -> FolderSlot {
         FolderSlot { entry, found: None, running: None, error: None, cancelled: false }
-    }
-
-    /// What its folder held when last read or run (None: not looked at yet).
-    pub fn found(&self) -> Option<&FolderFound> {
-        self.found.as_ref().map(|(_, f)| f)
     }
 }
 
@@ -98,10 +91,9 @@ fn plan_until(doc: &Document, id: &str) -> Result<(RunPlan, LandmarkFiles), Stri
     Ok((plan, landmarks))
 }
 
-/// What the plan up to stage `id` is made from, hashed: its settings, its inputs as loaded (a
-/// reload is a new generation) and its folder. None while it cannot be planned.
-fn fingerprint(doc: &Document, id: &str) -> Option<String> {
-    let (plan, _) = plan_until(doc, id).ok()?;
+/// What `plan` (the document's, see [`plan_until`]) is made from, hashed: its settings, its
+/// inputs as loaded (a reload is a new generation) and its folder.
+fn fingerprint(doc: &Document, plan: &RunPlan) -> Option<String> {
     let generations = (doc.source.as_ref()?.generation, doc.target.as_ref()?.generation);
     let made_of = (plan.settings(), &plan.out, &plan.source, &plan.target, plan.alignment, plan.weld, generations);
     Some(sha256_hex(serde_json::to_string(&made_of).ok()?.as_bytes()))
@@ -117,7 +109,7 @@ fn folder_slot_mut<'d>(doc: &'d mut Document, id: &str) -> Option<&'d mut Folder
 
 /// Read what the plan's last stage has in its folder (worker side).
 fn read_folder(plan: &RunPlan) -> Result<FolderFound, String> {
-    let inputs = RunInputs::read(&plan.source, &plan.target, plan.alignment, plan.weld, &plan.out)?;
+    let inputs = plan.inputs()?;
     let keys = stage_keys(plan, &inputs).map_err(|e| e.to_string())?;
     let (Some(stage), Some(key)) = (plan.stages.last(), keys.last()) else { return Ok(FolderFound::Absent) };
     let dir = inputs.folder(&stage.info());
@@ -131,10 +123,11 @@ fn read_folder(plan: &RunPlan) -> Result<FolderFound, String> {
     })
 }
 
-/// Look at the folder of stage `id` again (off the UI thread unless the document loads on
-/// its own, as screenshots and tests do).
-fn check(doc: &mut Document, jobs: &mut JobRunner<Document>, id: &'static str) {
-    let (Ok((plan, _)), Some(fingerprint)) = (plan_until(doc, id), fingerprint(doc, id)) else {
+/// Look at the folder of stage `id` again, as a session or run folder comes in (off the UI
+/// thread unless the document loads on its own, as screenshots and tests do).
+fn check(doc: &mut Document, jobs: &mut JobRunner<Document>, _session: &LoadedSession, id: &'static str) {
+    let planned = plan_until(doc, id).ok().and_then(|(plan, _)| Some((fingerprint(doc, &plan)?, plan)));
+    let Some((fingerprint, plan)) = planned else {
         if let Some(slot) = folder_slot_mut(doc, id) {
             slot.found = None;
         }
@@ -161,15 +154,6 @@ fn check(doc: &mut Document, jobs: &mut JobRunner<Document>, id: &'static str) {
     });
 }
 
-/// Every stage of this kind looks at its folder again (a session or run folder came in).
-fn check_all(doc: &mut Document, jobs: &mut JobRunner<Document>, _session: &LoadedSession) {
-    let ids: Vec<&'static str> =
-        doc.stage_slots().iter().filter(|s| s.as_any().is::<FolderSlot>()).map(|s| s.id()).collect();
-    for id in ids {
-        check(doc, jobs, id);
-    }
-}
-
 /// Run stage `id` through the runner into the working folder, with progress and cancel.
 fn start(doc: &mut Document, jobs: &mut JobRunner<Document>, id: &'static str) -> Result<(), String> {
     let slot = folder_slot(doc, id).ok_or_else(|| format!("{id}: no such stage"))?;
@@ -184,10 +168,10 @@ fn start(doc: &mut Document, jobs: &mut JobRunner<Document>, id: &'static str) -
         }
         e
     })?;
-    let fingerprint = fingerprint(doc, id).unwrap_or_default();
+    let fingerprint = fingerprint(doc, &plan).unwrap_or_default();
     // In a `srif run` folder the run's report is brought up to date (in a session folder the
     // report is the app's, and session.json records the settings).
-    let record_in_report = doc.session_dir.is_none();
+    let in_run_folder = doc.session_dir.is_none();
     let folder = plan.out.display().to_string();
     let job = doc.spawn(jobs, format!("Running {label} in {folder}"), move |ctl| {
         let events = |e: RunEvent| {
@@ -199,11 +183,11 @@ fn start(doc: &mut Document, jobs: &mut JobRunner<Document>, id: &'static str) -
             if let Some((dir, texts)) = &landmark_files {
                 crate::app::landmarks::write_vts(dir, texts)?;
             }
-            let inputs = RunInputs::read(&plan.source, &plan.target, plan.alignment, plan.weld, &plan.out)?;
+            let inputs = plan.inputs()?;
             let outcomes = run_stages(&plan, &inputs, &events, ctl.cancel_flag()).map_err(|e| e.to_string())?;
             let figures = outcomes.last().map(|o| o.figures.clone()).unwrap_or_default();
-            if record_in_report {
-                record_in_report_of(&plan, outcomes).map_err(|e| e.to_string())?;
+            if in_run_folder {
+                record_in_report(&plan, outcomes).map_err(|e| e.to_string())?;
             }
             Ok(FolderFound::Current(figures))
         })();
@@ -260,11 +244,8 @@ impl AnyStage<Document> for FolderSlot {
             None | Some((_, FolderFound::Absent)) => StageStatus::NotRun,
             Some((_, FolderFound::Other)) => StageStatus::Stale,
             Some((made_of, FolderFound::Current(_))) => {
-                if fingerprint(doc, self.id()).as_ref() == Some(made_of) {
-                    StageStatus::Done
-                } else {
-                    StageStatus::Stale
-                }
+                let now = plan_until(doc, self.id()).ok().and_then(|(plan, _)| fingerprint(doc, &plan));
+                if now.as_ref() == Some(made_of) { StageStatus::Done } else { StageStatus::Stale }
             }
         }
     }
@@ -297,8 +278,8 @@ impl AnyStage<Document> for FolderSlot {
         // Its results are its folder's files, already in the session folder.
         None
     }
-    fn restorer(&self) -> fn(&mut Document, &mut JobRunner<Document>, &LoadedSession) {
-        check_all
+    fn restorer(&self) -> Restorer<Document> {
+        check
     }
     fn starter(&self) -> Starter<Document> {
         start

@@ -71,6 +71,11 @@ impl RunPlan {
     pub fn stage_mut<S: FolderStage>(&mut self) -> Option<&mut S> {
         self.stages.iter_mut().find_map(|s| (&mut **s as &mut dyn std::any::Any).downcast_mut::<S>())
     }
+    /// What its stages are made from: the inputs' bytes read (once, so every key is of the same
+    /// bytes), how they are read, and the run folder.
+    pub fn inputs(&self) -> Result<RunInputs, String> {
+        RunInputs::read(&self.source, &self.target, self.alignment, self.weld, &self.out)
+    }
     /// How far a run of this plan is, in [0, 1], once `event` happened (each stage an equal
     /// share): what the app's progress bars show. None: the event says nothing of it.
     pub fn fraction_done(&self, event: &RunEvent) -> Option<f32> {
@@ -165,8 +170,7 @@ fn run_stage(
 /// complete, at the end; it is returned.
 pub fn run_pipeline(plan: &RunPlan, events: Events, cancel: &AtomicBool) -> Result<RunReport, RunError> {
     let out = &plan.out;
-    let inputs =
-        RunInputs::read(&plan.source, &plan.target, plan.alignment, plan.weld, out).map_err(RunError::Invalid)?;
+    let inputs = plan.inputs().map_err(RunError::Invalid)?;
     let started = Instant::now();
     let write_report = |stages: Vec<StageOutcome>, seconds: Option<f64>| -> Result<RunReport, RunError> {
         let report = RunReport {
