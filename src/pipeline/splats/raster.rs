@@ -144,10 +144,11 @@ pub struct RenderOutput {
     /// empty unless tracked.
     depth_sum: Vec<f32>,
     final_t: Vec<f32>,
-    /// Per pixel: how many entries of its tile's list it went through.
+    /// Per pixel: how many of its tile's packed entries (those that reach the tile) it went
+    /// through.
     last: Vec<u32>,
-    /// Per tile: Gaussian indices, front to back.
-    tile_lists: Vec<Vec<u32>>,
+    /// Per tile: the Gaussians that reach it, front to back.
+    tiles: Vec<Vec<TileEntry>>,
     projected: Vec<Option<Projected>>,
 }
 
@@ -264,34 +265,155 @@ struct Packed {
     color: Vec3,
 }
 
-fn pack(
-    list: &[u32],
-    projected: &[Option<Projected>],
-    splats: &[Splat],
-    settings: &RasterSettings,
-) -> Vec<Option<Packed>> {
-    list.iter()
-        .map(|&gi| {
-            let p = projected[gi as usize].as_ref()?;
-            let s = &splats[gi as usize];
-            let power_min = if settings.alpha_min > 0.0 && s.opacity > 0.0 {
-                (settings.alpha_min / s.opacity).ln()
-            } else {
-                f32::NEG_INFINITY
-            };
-            Some(Packed {
-                cx: p.center[0],
-                cy: p.center[1],
-                a: p.conic[0],
-                b: p.conic[1],
-                c: p.conic[2],
-                opacity: s.opacity,
-                power_min,
-                depth: p.depth,
-                color: s.color,
-            })
-        })
-        .collect()
+/// One tile's pixels: columns `x0..x1`, rows `y0..y1`.
+#[derive(Clone, Copy)]
+struct TileRect {
+    x0: u32,
+    x1: u32,
+    y0: u32,
+    y1: u32,
+}
+
+impl TileRect {
+    fn of(cam: &RasterCamera, tile: usize) -> TileRect {
+        let tiles_x = cam.width.div_ceil(TILE);
+        let (tx, ty) = (tile as u32 % tiles_x, tile as u32 / tiles_x);
+        TileRect {
+            x0: tx * TILE,
+            x1: ((tx + 1) * TILE).min(cam.width),
+            y0: ty * TILE,
+            y1: ((ty + 1) * TILE).min(cam.height),
+        }
+    }
+    fn width(&self) -> usize {
+        (self.x1 - self.x0) as usize
+    }
+    fn pixels(&self) -> usize {
+        self.width() * (self.y1 - self.y0) as usize
+    }
+    /// Index of pixel (x, y) among the tile's, row-major.
+    fn local(&self, x: u32, y: u32) -> usize {
+        (y - self.y0) as usize * self.width() + (x - self.x0) as usize
+    }
+}
+
+/// One entry of a tile's list as the compositing loops read it: its position in the list, the
+/// Gaussian, and the part of the tile it can reach.
+///
+/// The binning lists a Gaussian on every tile its bounding square touches, and a pixel used to
+/// test every entry of its tile until it was opaque: most of those tests were of Gaussians
+/// whose ellipse is nowhere near the pixel (a profile of the fit: the compositing was most of
+/// its time). The binning now lists a Gaussian only on the tiles it can reach
+/// ([`tile_reach`]), each entry carries the rows, and per row the columns, where its alpha can
+/// reach the floor, and the loops visit only those pixels, entry by entry, nearest first
+/// forward and farthest first backward, so each pixel still meets its Gaussians in the same
+/// order. The reach is a superset of the pixels the per-pixel test passes (computed in f64 with
+/// a margin well above the f32 rounding of the per-pixel power), and that test still decides:
+/// the render and its gradient keep their bits.
+#[derive(Clone, Copy)]
+struct TileEntry {
+    /// Index of the Gaussian among the rendered splats.
+    splat: u32,
+    p: Packed,
+    /// The quadratic form dᵀ conic d at or below which the per-pixel test can pass (power =
+    /// -½ the form); infinite where every pixel must be tried.
+    reach: f64,
+    /// The tile's rows the entry can reach: `rows[0]..rows[1]`.
+    rows: [u32; 2],
+}
+
+/// Below this power a Gaussian's alpha is under the floor: the per-pixel test skips it there
+/// (no floor: -∞).
+fn power_floor(s: &Splat, settings: &RasterSettings) -> f32 {
+    if settings.alpha_min > 0.0 && s.opacity > 0.0 { (settings.alpha_min / s.opacity).ln() } else { f32::NEG_INFINITY }
+}
+
+/// Where in one tile a Gaussian (centre, conic, power floor) can pass the per-pixel test: the
+/// bound on its quadratic form and the rows; `None` where it can reach no pixel of the tile.
+fn tile_reach(center: [f32; 2], conic: [f32; 3], power_min: f32, rect: &TileRect) -> Option<(f64, [u32; 2])> {
+    let (a, b, c) = (conic[0] as f64, conic[1] as f64, conic[2] as f64);
+    let det = a * c - b * b;
+    // No alpha floor, or a conic that is not positive definite (which projection never gives):
+    // every pixel is tried, as before.
+    if !(power_min.is_finite() && a > 0.0 && c > 0.0 && det > 0.0) {
+        return Some((f64::INFINITY, [rect.y0, rect.y1]));
+    }
+    let (cx, cy) = (center[0] as f64, center[1] as f64);
+    // The pixel centres span [x0 + ½, x1 - ½] × [y0 + ½, y1 - ½], offsets from the centre:
+    let dx = [rect.x0 as f64 + 0.5 - cx, rect.x1 as f64 - 0.5 - cx];
+    let dy = [rect.y0 as f64 + 0.5 - cy, rect.y1 as f64 - 0.5 - cy];
+    // The largest magnitude the per-pixel sum's terms reach in the tile bounds its rounding.
+    let (mx, my) = (dx[0].abs().max(dx[1].abs()), dy[0].abs().max(dy[1].abs()));
+    let magnitude = a * mx * mx + c * my * my + 2.0 * b.abs() * mx * my;
+    let margin = 0.01 + 1e-5 * magnitude;
+    let reach = 2.0 * (margin - power_min as f64);
+    if reach <= 0.0 {
+        return None;
+    }
+    let form = |dx: f64, dy: f64| a * dx * dx + 2.0 * b * dx * dy + c * dy * dy;
+    let inside = dx[0] <= 0.0 && dx[1] >= 0.0 && dy[0] <= 0.0 && dy[1] >= 0.0;
+    if !inside {
+        // With the centre outside, the (convex) form's least value over the rectangle is on an
+        // edge: along each edge, its minimum clamped to the edge.
+        let mut least = f64::INFINITY;
+        for x in dx {
+            least = least.min(form(x, (-b * x / c).clamp(dy[0], dy[1])));
+        }
+        for y in dy {
+            least = least.min(form((-b * y / a).clamp(dx[0], dx[1]), y));
+        }
+        if least > reach {
+            return None;
+        }
+    }
+    // Over a row at dy the form's least value is dy² det / a.
+    let dy_max = (a * reach / det).sqrt();
+    let first = ceil_within(cy - dy_max - 0.5, rect.y0, rect.y1);
+    let end = floor_within(cy + dy_max - 0.5, rect.y0, rect.y1 - 1) + 1;
+    (first < end).then_some((reach, [first, end]))
+}
+
+/// ⌈v⌉ clamped to `lo..=hi` (without libm's `ceil`: this runs for every tile entry).
+#[inline]
+fn ceil_within(v: f64, lo: u32, hi: u32) -> u32 {
+    // max before min: a NaN becomes `lo`.
+    let v = v.max(lo as f64).min(hi as f64);
+    let i = v as u32;
+    if (i as f64) < v { i + 1 } else { i }
+}
+
+/// ⌊v⌋ clamped to `lo..=hi`.
+#[inline]
+fn floor_within(v: f64, lo: u32, hi: u32) -> u32 {
+    v.max(lo as f64).min(hi as f64) as u32
+}
+
+impl TileEntry {
+    /// The columns `x0..x1` of row `y` the entry can reach.
+    #[inline]
+    fn columns(&self, y: u32, rect: &TileRect) -> (u32, u32) {
+        if !self.reach.is_finite() {
+            return (rect.x0, rect.x1);
+        }
+        let p = &self.p;
+        let (a, b, c) = (p.a as f64, p.b as f64, p.c as f64);
+        let dy = y as f64 + 0.5 - p.cy as f64;
+        // a dx² + 2 b dy dx + c dy² <= reach between the roots.
+        let disc = a * self.reach - dy * dy * (a * c - b * b);
+        if disc < 0.0 {
+            return (rect.x0, rect.x0);
+        }
+        let root = disc.sqrt();
+        let (lo, hi) = ((-b * dy - root) / a, (-b * dy + root) / a);
+        let first = ceil_within(p.cx as f64 + lo - 0.5, rect.x0, rect.x1);
+        // A root left of the tile clamps to its first column; that column is then in reach
+        // only if the other root is inside.
+        if p.cx as f64 + hi - 0.5 < rect.x0 as f64 {
+            return (rect.x0, rect.x0);
+        }
+        let end = floor_within(p.cx as f64 + hi - 0.5, rect.x0, rect.x1 - 1) + 1;
+        (first, end.max(first))
+    }
 }
 
 #[inline]
@@ -301,29 +423,70 @@ fn packed_power(p: &Packed, px: f32, py: f32) -> (f32, f32, f32) {
     (-0.5 * (p.a * dx * dx + p.c * dy * dy) - p.b * dx * dy, dx, dy)
 }
 
-/// Project every Gaussian and list, per 16×16 tile, the ones whose footprint touches it,
-/// nearest first (ties by index, so the order is the same on every run and device).
-fn bin(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -> (Vec<Option<Projected>>, Vec<Vec<u32>>) {
+/// Project every Gaussian and list, per 16×16 tile, the ones that can reach its pixels
+/// ([`tile_reach`]), nearest first (ties by index, so the order is the same on every run and
+/// device).
+fn bin(
+    cam: &RasterCamera,
+    splats: &[Splat],
+    settings: &RasterSettings,
+) -> (Vec<Option<Projected>>, Vec<Vec<TileEntry>>) {
     let projected: Vec<Option<Projected>> = splats.par_iter().map(|s| project(cam, s, settings)).collect();
     let tiles_x = cam.width.div_ceil(TILE);
-    let tiles_y = cam.height.div_ceil(TILE);
-    let mut binned: Vec<Vec<(f32, u32)>> = vec![Vec::new(); (tiles_x * tiles_y) as usize];
-    for (i, p) in projected.iter().enumerate() {
-        let Some(p) = p else { continue };
-        for ty in p.tiles[2]..p.tiles[3] {
-            for tx in p.tiles[0]..p.tiles[1] {
-                binned[(ty * tiles_x + tx) as usize].push((p.depth, i as u32));
-            }
-        }
-    }
-    let tile_lists: Vec<Vec<u32>> = binned
-        .into_par_iter()
-        .map(|mut list| {
-            list.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-            list.into_iter().map(|(_, i)| i).collect()
+    let tiles = (tiles_x * cam.height.div_ceil(TILE)) as usize;
+    // Every (tile, Gaussian) pair in reach, then one sort by tile, depth and index (the key sort
+    // of GPU rasterisers): both run on every core, where a per-tile push ran on one.
+    type Pair = (u32, f32, u32, f64, [u32; 2]);
+    let mut pairs: Vec<Pair> = projected
+        .par_iter()
+        .enumerate()
+        .flat_map_iter(|(i, p)| {
+            let power_min = power_floor(&splats[i], settings);
+            p.iter().flat_map(move |p| {
+                (p.tiles[2]..p.tiles[3]).flat_map(move |ty| {
+                    (p.tiles[0]..p.tiles[1]).filter_map(move |tx| {
+                        let tile = ty * tiles_x + tx;
+                        let (reach, rows) =
+                            tile_reach(p.center, p.conic, power_min, &TileRect::of(cam, tile as usize))?;
+                        Some((tile, p.depth, i as u32, reach, rows))
+                    })
+                })
+            })
         })
         .collect();
-    (projected, tile_lists)
+    pairs.par_sort_unstable_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)).then(a.2.cmp(&b.2)));
+    let mut start = vec![0usize; tiles + 1];
+    for pair in &pairs {
+        start[pair.0 as usize + 1] += 1;
+    }
+    for t in 0..tiles {
+        start[t + 1] += start[t];
+    }
+    let lists: Vec<Vec<TileEntry>> = (0..tiles)
+        .into_par_iter()
+        .map(|t| {
+            pairs[start[t]..start[t + 1]]
+                .iter()
+                .filter_map(|&(_, _, i, reach, rows)| {
+                    let p = projected[i as usize].as_ref()?;
+                    let s = &splats[i as usize];
+                    let packed = Packed {
+                        cx: p.center[0],
+                        cy: p.center[1],
+                        a: p.conic[0],
+                        b: p.conic[1],
+                        c: p.conic[2],
+                        opacity: s.opacity,
+                        power_min: power_floor(s, settings),
+                        depth: p.depth,
+                        color: s.color,
+                    };
+                    Some(TileEntry { splat: i, p: packed, reach, rows })
+                })
+                .collect()
+        })
+        .collect();
+    (projected, lists)
 }
 
 /// One Gaussian as a compositing pass on another device reads it, twelve 32-bit words: centre
@@ -343,13 +506,12 @@ pub struct CompositeInputs {
 /// The forward pass up to compositing, as [`render`] does it (projection, the low-pass, culling,
 /// binning, the depth sort, the alpha floor), flattened for a compositing pass elsewhere.
 pub fn composite_inputs(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -> CompositeInputs {
-    let (projected, tile_lists) = bin(cam, splats, settings);
-    let mut tile_start = Vec::with_capacity(tile_lists.len() + 1);
+    let (_, tiles) = bin(cam, splats, settings);
+    let mut tile_start = Vec::with_capacity(tiles.len() + 1);
     let mut entries = Vec::new();
-    for list in &tile_lists {
+    for list in &tiles {
         tile_start.push(entries.len() as u32);
-        for (&gi, p) in list.iter().zip(pack(list, &projected, splats, settings)) {
-            let Some(p) = p else { continue };
+        for &TileEntry { splat: gi, p, .. } in list {
             // A device may not carry an infinity through a buffer: "never skipped" is a power
             // no Gaussian reaches.
             let power_min = if p.power_min.is_finite() { p.power_min } else { -1e30 };
@@ -368,8 +530,7 @@ pub fn composite_inputs(cam: &RasterCamera, splats: &[Splat], settings: &RasterS
 
 /// Render `splats` from `cam`.
 pub fn render(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -> RenderOutput {
-    let (projected, tile_lists) = bin(cam, splats, settings);
-    let tiles_x = cam.width.div_ceil(TILE);
+    let (projected, tiles) = bin(cam, splats, settings);
     let (w, h) = (cam.width as usize, cam.height as usize);
     /// One pixel: its index, colour, final transmittance, (median depth, median Gaussian),
     /// how many of its tile's entries it walked, and (Σ w z, the depth distortion).
@@ -377,50 +538,76 @@ pub fn render(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -
     struct TileOut {
         pixels: Vec<PixelOut>,
     }
-    let per_tile: Vec<TileOut> = tile_lists
+    let per_tile: Vec<TileOut> = tiles
         .par_iter()
         .enumerate()
-        .map(|(tile, list)| {
-            let (tx, ty) = (tile as u32 % tiles_x, tile as u32 / tiles_x);
-            let mut pixels = Vec::with_capacity((TILE * TILE) as usize);
-            let packed = pack(list, &projected, splats, settings);
-            for y in ty * TILE..((ty + 1) * TILE).min(cam.height) {
-                for x in tx * TILE..((tx + 1) * TILE).min(cam.width) {
-                    let (px, py) = (x as f32 + 0.5, y as f32 + 0.5);
-                    let mut t = 1.0f32;
-                    let mut c = [0.0f32; 3];
-                    let mut median = (0.0f32, u32::MAX);
-                    let mut last = 0u32;
-                    // Σ w and Σ w z of the contributors so far, and the distortion: each new
-                    // contributor i (depths ascend) adds 2 wᵢ Σⱼ₍ⱼ₍ᵢ₎ wⱼ (zᵢ - zⱼ).
-                    let (mut weight_sum, mut depth_sum, mut distortion) = (0.0f32, 0.0f32, 0.0f32);
-                    for (k, p) in packed.iter().enumerate() {
-                        let Some(p) = p else { continue };
-                        let (power, _, _) = packed_power(p, px, py);
+        .map(|(tile, entries)| {
+            let rect = TileRect::of(cam, tile);
+            let n = rect.pixels();
+            let mut t = vec![1.0f32; n];
+            let mut c = vec![[0.0f32; 3]; n];
+            let mut median = vec![(0.0f32, u32::MAX); n];
+            let mut last = vec![0u32; n];
+            let mut done = vec![false; n];
+            // Σ w and Σ w z of each pixel's contributors so far, and its distortion: each new
+            // contributor i (depths ascend) adds 2 wᵢ Σⱼ₍ⱼ₍ᵢ₎ wⱼ (zᵢ - zⱼ).
+            let mut weight_sum = vec![0.0f32; n];
+            let mut depth_sum = vec![0.0f32; n];
+            let mut distortion = vec![0.0f32; n];
+            let mut open = n;
+            for (j, e) in entries.iter().enumerate() {
+                if open == 0 {
+                    break;
+                }
+                let p = &e.p;
+                for y in e.rows[0]..e.rows[1] {
+                    let py = y as f32 + 0.5;
+                    let (x0, x1) = e.columns(y, &rect);
+                    for x in x0..x1 {
+                        let i = rect.local(x, y);
+                        if done[i] {
+                            continue;
+                        }
+                        let (power, _, _) = packed_power(p, x as f32 + 0.5, py);
                         if power > 0.0 || power < p.power_min {
                             continue;
                         }
                         let alpha = (p.opacity * power.exp()).min(ALPHA_MAX);
-                        let next_t = t * (1.0 - alpha);
+                        let next_t = t[i] * (1.0 - alpha);
                         if next_t < T_MIN {
-                            break;
+                            done[i] = true;
+                            open -= 1;
+                            continue;
                         }
-                        let weight = alpha * t;
-                        c[0] += weight * p.color.x;
-                        c[1] += weight * p.color.y;
-                        c[2] += weight * p.color.z;
-                        if t >= settings.depth_at && next_t < settings.depth_at {
-                            median = (p.depth, list[k]);
+                        let weight = alpha * t[i];
+                        c[i][0] += weight * p.color.x;
+                        c[i][1] += weight * p.color.y;
+                        c[i][2] += weight * p.color.z;
+                        if t[i] >= settings.depth_at && next_t < settings.depth_at {
+                            median[i] = (p.depth, e.splat);
                         }
                         if settings.track_distortion {
-                            distortion += 2.0 * weight * (p.depth * weight_sum - depth_sum);
-                            weight_sum += weight;
-                            depth_sum += weight * p.depth;
+                            distortion[i] += 2.0 * weight * (p.depth * weight_sum[i] - depth_sum[i]);
+                            weight_sum[i] += weight;
+                            depth_sum[i] += weight * p.depth;
                         }
-                        t = next_t;
-                        last = k as u32 + 1;
+                        t[i] = next_t;
+                        last[i] = j as u32 + 1;
                     }
-                    pixels.push((y as usize * w + x as usize, c, t, median, last, (depth_sum, distortion)));
+                }
+            }
+            let mut pixels = Vec::with_capacity(n);
+            for y in rect.y0..rect.y1 {
+                for x in rect.x0..rect.x1 {
+                    let i = rect.local(x, y);
+                    pixels.push((
+                        y as usize * w + x as usize,
+                        c[i],
+                        t[i],
+                        median[i],
+                        last[i],
+                        (depth_sum[i], distortion[i]),
+                    ));
                 }
             }
             TileOut { pixels }
@@ -437,7 +624,7 @@ pub fn render(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -
         depth_sum: if settings.track_distortion { vec![0.0; w * h] } else { Vec::new() },
         final_t: vec![1.0; w * h],
         last: vec![0; w * h],
-        tile_lists,
+        tiles,
         projected,
     };
     for tile in per_tile {
@@ -498,61 +685,80 @@ pub(crate) fn backward_with_distortion(
     );
     // A render that did not track the distortion has no sums to read: the term is left out.
     let distortion = if out.depth_sum.is_empty() { 0.0 } else { distortion };
-    let tiles_x = cam.width.div_ceil(TILE);
     let w = cam.width as usize;
     // Per tile: a gradient for each entry of its list, summed per Gaussian afterwards.
     let per_tile: Vec<Vec<Grad2d>> = out
-        .tile_lists
+        .tiles
         .par_iter()
         .enumerate()
-        .map(|(tile, list)| {
-            let mut grads = vec![Grad2d::default(); list.len()];
-            if list.is_empty() {
+        .map(|(tile, entries)| {
+            let mut grads = vec![Grad2d::default(); entries.len()];
+            if entries.is_empty() {
                 return grads;
             }
-            let (tx, ty) = (tile as u32 % tiles_x, tile as u32 / tiles_x);
-            let packed = pack(list, &out.projected, splats, settings);
-            for y in ty * TILE..((ty + 1) * TILE).min(cam.height) {
-                for x in tx * TILE..((tx + 1) * TILE).min(cam.width) {
+            let rect = TileRect::of(cam, tile);
+            let n = rect.pixels();
+            // Each pixel's walk, back to front from its final transmittance: its transmittance,
+            // Σ over the contributors behind the current one of colour × weight, and the
+            // distortion's sums over them: Σ w, Σ w z, and Σ (dL/dw) w (what a weight's change
+            // does to those behind it, as `behind` does for colour). Those in front follow from
+            // the forward's totals.
+            let mut t = vec![0.0f32; n];
+            let mut walked = vec![0u32; n];
+            for y in rect.y0..rect.y1 {
+                for x in rect.x0..rect.x1 {
                     let pix = y as usize * w + x as usize;
-                    let (px, py) = (x as f32 + 0.5, y as f32 + 0.5);
-                    let dc = Vec3::from(d_color[pix]);
-                    let da = d_alpha[pix];
-                    let t_final = out.final_t[pix];
-                    let mut t = t_final;
-                    // Σ over contributors behind the current one of colour × weight.
-                    let mut behind = Vec3::ZERO;
-                    // The distortion's sums over the contributors behind: Σ w, Σ w z, and
-                    // Σ (dL/dw) w (what a weight's change does to those behind it, as `behind`
-                    // does for colour). Those in front follow from the forward's totals.
-                    let front_weight_total = 1.0 - t_final;
-                    let front_depth_total = out.depth_sum.get(pix).copied().unwrap_or(0.0);
-                    let (mut w_behind, mut wz_behind, mut gw_behind) = (0.0f32, 0.0f32, 0.0f32);
-                    for k in (0..out.last[pix] as usize).rev() {
-                        let Some(p) = &packed[k] else { continue };
-                        let (power, dx, dy) = packed_power(p, px, py);
+                    t[rect.local(x, y)] = out.final_t[pix];
+                    walked[rect.local(x, y)] = out.last[pix];
+                }
+            }
+            let mut behind = vec![Vec3::ZERO; n];
+            let mut w_behind = vec![0.0f32; n];
+            let mut wz_behind = vec![0.0f32; n];
+            let mut gw_behind = vec![0.0f32; n];
+            let deepest = walked.iter().copied().max().unwrap_or(0) as usize;
+            for j in (0..deepest).rev() {
+                let e = &entries[j];
+                let k = j;
+                let p = &e.p;
+                for y in e.rows[0]..e.rows[1] {
+                    let py = y as f32 + 0.5;
+                    let (x0, x1) = e.columns(y, &rect);
+                    for x in x0..x1 {
+                        let i = rect.local(x, y);
+                        if j >= walked[i] as usize {
+                            continue;
+                        }
+                        let (power, dx, dy) = packed_power(p, x as f32 + 0.5, py);
                         if power > 0.0 || power < p.power_min {
                             continue;
                         }
+                        let pix = y as usize * w + x as usize;
+                        let dc = Vec3::from(d_color[pix]);
+                        let da = d_alpha[pix];
+                        let t_final = out.final_t[pix];
                         let g = power.exp();
                         let raw = p.opacity * g;
                         let alpha = raw.min(ALPHA_MAX);
-                        t /= 1.0 - alpha;
-                        let weight = alpha * t;
+                        t[i] /= 1.0 - alpha;
+                        let weight = alpha * t[i];
                         grads[k].color += dc * weight;
-                        let mut d_alpha_k = dc.dot(p.color * t - behind / (1.0 - alpha)) + da * t_final / (1.0 - alpha);
-                        behind += p.color * weight;
+                        let mut d_alpha_k =
+                            dc.dot(p.color * t[i] - behind[i] / (1.0 - alpha)) + da * t_final / (1.0 - alpha);
+                        behind[i] += p.color * weight;
                         if distortion != 0.0 {
                             let z = p.depth;
-                            let w_front = front_weight_total - w_behind - weight;
-                            let wz_front = front_depth_total - wz_behind - weight * z;
+                            let front_weight_total = 1.0 - t_final;
+                            let front_depth_total = out.depth_sum.get(pix).copied().unwrap_or(0.0);
+                            let w_front = front_weight_total - w_behind[i] - weight;
+                            let wz_front = front_depth_total - wz_behind[i] - weight * z;
                             // dL/dwₖ = 2 Σⱼ wⱼ |zₖ - zⱼ|, split into the ones in front and behind.
-                            let d_weight = 2.0 * (z * w_front - wz_front + wz_behind - z * w_behind);
-                            d_alpha_k += distortion * (d_weight * t - gw_behind / (1.0 - alpha));
-                            grads[k].depth += distortion * 2.0 * weight * (w_front - w_behind);
-                            w_behind += weight;
-                            wz_behind += weight * z;
-                            gw_behind += d_weight * weight;
+                            let d_weight = 2.0 * (z * w_front - wz_front + wz_behind[i] - z * w_behind[i]);
+                            d_alpha_k += distortion * (d_weight * t[i] - gw_behind[i] / (1.0 - alpha));
+                            grads[k].depth += distortion * 2.0 * weight * (w_front - w_behind[i]);
+                            w_behind[i] += weight;
+                            wz_behind[i] += weight * z;
+                            gw_behind[i] += d_weight * weight;
                         }
                         let entry = &mut grads[k];
                         if raw >= ALPHA_MAX {
@@ -573,9 +779,9 @@ pub(crate) fn backward_with_distortion(
         })
         .collect();
     let mut sums = vec![Grad2d::default(); splats.len()];
-    for (list, grads) in out.tile_lists.iter().zip(&per_tile) {
-        for (&gi, g) in list.iter().zip(grads) {
-            let s = &mut sums[gi as usize];
+    for (entries, grads) in out.tiles.iter().zip(&per_tile) {
+        for (e, g) in entries.iter().zip(grads) {
+            let s = &mut sums[e.splat as usize];
             s.center[0] += g.center[0];
             s.center[1] += g.center[1];
             for k in 0..3 {
@@ -745,4 +951,188 @@ pub(crate) fn normalize_quat_backward(raw: [f32; 4], d_unit: [f32; 4]) -> [f32; 
         (d_unit[2] - q[2] * dot) / n,
         (d_unit[3] - q[3] * dot) / n,
     ]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pipeline::flow::net::SeededRng;
+    use crate::pipeline::views::ViewCamera;
+
+    /// Many Gaussians of every shape the fit makes: round and needle-thin, faint (some under the
+    /// alpha floor, one transparent) and opaque, inside the frame and across its edges.
+    fn crowd(n: usize) -> Vec<Splat> {
+        let mut rng = SeededRng::new(11);
+        (0..n)
+            .map(|i| {
+                let q = normalize_quat([rng.uniform(1.0), rng.uniform(1.0), rng.uniform(1.0), rng.uniform(1.0)]);
+                let thin = if i % 3 == 0 { 0.02 } else { 1.0 };
+                let base = 0.01 + 0.08 * rng.next_f32();
+                Splat {
+                    mean: Vec3::new(rng.uniform(0.5), rng.uniform(0.4), rng.uniform(0.4)),
+                    scale: Vec3::new(base, base * (0.3 + rng.next_f32()), base * thin),
+                    rotation: quat_to_mat(q),
+                    opacity: match i % 7 {
+                        0 => 0.002,
+                        1 if i == 1 => 0.0,
+                        _ => rng.next_f32(),
+                    },
+                    color: Vec3::new(rng.next_f32(), rng.next_f32(), rng.next_f32()),
+                }
+            })
+            .collect()
+    }
+
+    /// Compositing as it was before the reach: every pixel tests, front to back, every Gaussian
+    /// whose bounding square touches its tile. Returns the render and each pixel's contributors
+    /// (with their transmittance before them), which the reference backward walks.
+    #[allow(clippy::type_complexity)]
+    fn every_pixel_every_entry(
+        cam: &RasterCamera,
+        splats: &[Splat],
+        settings: &RasterSettings,
+    ) -> (Vec<[f32; 3]>, Vec<f32>, Vec<(f32, u32)>, Vec<Vec<usize>>) {
+        let projected: Vec<Option<Projected>> = splats.iter().map(|s| project(cam, s, settings)).collect();
+        let n = (cam.width * cam.height) as usize;
+        let (mut color, mut final_t, mut median, mut contributors) =
+            (vec![[0.0f32; 3]; n], vec![1.0f32; n], vec![(0.0f32, u32::MAX); n], vec![Vec::new(); n]);
+        for y in 0..cam.height {
+            for x in 0..cam.width {
+                let (tx, ty) = (x / TILE, y / TILE);
+                let mut list: Vec<usize> = (0..splats.len())
+                    .filter(|&i| {
+                        projected[i].as_ref().is_some_and(|p| {
+                            (p.tiles[0]..p.tiles[1]).contains(&tx) && (p.tiles[2]..p.tiles[3]).contains(&ty)
+                        })
+                    })
+                    .collect();
+                list.sort_by(|&a, &b| {
+                    let (pa, pb) = (projected[a].unwrap(), projected[b].unwrap());
+                    pa.depth.total_cmp(&pb.depth).then(a.cmp(&b))
+                });
+                let pix = (y * cam.width + x) as usize;
+                let (px, py) = (x as f32 + 0.5, y as f32 + 0.5);
+                let mut t = 1.0f32;
+                for i in list {
+                    let p = projected[i].unwrap();
+                    let (dx, dy) = (px - p.center[0], py - p.center[1]);
+                    let power = -0.5 * (p.conic[0] * dx * dx + p.conic[2] * dy * dy) - p.conic[1] * dx * dy;
+                    if power > 0.0 || power < power_floor(&splats[i], settings) {
+                        continue;
+                    }
+                    let alpha = (splats[i].opacity * power.exp()).min(ALPHA_MAX);
+                    let next_t = t * (1.0 - alpha);
+                    if next_t < T_MIN {
+                        break;
+                    }
+                    let weight = alpha * t;
+                    for c in 0..3 {
+                        color[pix][c] += weight * splats[i].color[c];
+                    }
+                    if t >= settings.depth_at && next_t < settings.depth_at {
+                        median[pix] = (p.depth, i as u32);
+                    }
+                    contributors[pix].push(i);
+                    t = next_t;
+                }
+                final_t[pix] = t;
+            }
+        }
+        (color, final_t, median, contributors)
+    }
+
+    #[test]
+    fn compositing_only_where_a_gaussian_reaches_changes_no_bit_of_the_render_or_its_gradient() {
+        // Ragged tiles on two sides; a camera near enough that footprints span several tiles.
+        let (w, h) = (70, 45);
+        let cam = RasterCamera::from_view(&ViewCamera::fibonacci(3, w, h), w, h);
+        let splats = crowd(400);
+        let settings = RasterSettings::default();
+        let out = render(&cam, &splats, &settings);
+        let (color, final_t, median, contributors) = every_pixel_every_entry(&cam, &splats, &settings);
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        let flat = |v: &[[f32; 3]]| v.iter().flatten().copied().collect::<Vec<f32>>();
+        assert_eq!(bits(&flat(&out.color)), bits(&flat(&color)), "colour");
+        assert_eq!(bits(&out.final_t), bits(&final_t), "transmittance");
+        assert_eq!(out.median_splat, median.iter().map(|m| m.1).collect::<Vec<_>>(), "median Gaussian");
+        // The scene exercises the reach: most listed (tile, Gaussian) pairs touch few pixels.
+        let covered = out.alpha.iter().filter(|&&a| a > 0.5).count();
+        assert!(covered > 300 && covered < (w * h) as usize, "{covered} opaque pixels of {}", w * h);
+        let listed: usize = out.tiles.iter().map(|t| t.len()).sum();
+        let in_square: usize = out
+            .projected
+            .iter()
+            .flatten()
+            .map(|p| ((p.tiles[1] - p.tiles[0]) * (p.tiles[3] - p.tiles[2])) as usize)
+            .sum();
+        assert!(listed < in_square, "the reach culled no tile entry ({listed} of {in_square})");
+
+        // The backward pass against the same walk, pixel by pixel, back to front.
+        let mut rng = SeededRng::new(5);
+        let n = (w * h) as usize;
+        let d_color: Vec<[f32; 3]> = (0..n).map(|_| [rng.uniform(1.0), rng.uniform(1.0), rng.uniform(1.0)]).collect();
+        let d_alpha: Vec<f32> = (0..n).map(|_| rng.uniform(1.0)).collect();
+        let grads = backward(&cam, &splats, &settings, &out, &d_color, &d_alpha);
+        let mut sums = vec![Grad2d::default(); splats.len()];
+        for pix in 0..n {
+            let (x, y) = ((pix as u32 % w) as f32 + 0.5, (pix as u32 / w) as f32 + 0.5);
+            let dc = Vec3::from(d_color[pix]);
+            let mut t = final_t[pix];
+            let mut behind = Vec3::ZERO;
+            for &i in contributors[pix].iter().rev() {
+                let p = out.projected[i].unwrap();
+                let s = &splats[i];
+                let (dx, dy) = (x - p.center[0], y - p.center[1]);
+                let power = -0.5 * (p.conic[0] * dx * dx + p.conic[2] * dy * dy) - p.conic[1] * dx * dy;
+                let g = power.exp();
+                let raw = s.opacity * g;
+                let alpha = raw.min(ALPHA_MAX);
+                t /= 1.0 - alpha;
+                let weight = alpha * t;
+                sums[i].color += dc * weight;
+                let d_alpha_i =
+                    dc.dot(s.color * t - behind / (1.0 - alpha)) + d_alpha[pix] * final_t[pix] / (1.0 - alpha);
+                behind += s.color * weight;
+                if raw >= ALPHA_MAX {
+                    continue;
+                }
+                let d_power = d_alpha_i * s.opacity * g;
+                sums[i].opacity += d_alpha_i * g;
+                sums[i].center[0] += d_power * (p.conic[0] * dx + p.conic[1] * dy);
+                sums[i].center[1] += d_power * (p.conic[1] * dx + p.conic[2] * dy);
+                sums[i].conic[0] += d_power * (-0.5 * dx * dx);
+                sums[i].conic[1] += d_power * (-dx * dy);
+                sums[i].conic[2] += d_power * (-0.5 * dy * dy);
+            }
+        }
+        let reference: Vec<SplatGrad> = splats
+            .iter()
+            .zip(&sums)
+            .zip(&out.projected)
+            .map(
+                |((s, g), p)| {
+                    if p.is_some() { backward_projection(&cam, s, &settings, g) } else { SplatGrad::default() }
+                },
+            )
+            .collect();
+        // The sums add the same terms in another order (pixel by pixel here, tile by tile
+        // there), so they agree to rounding, not bits.
+        let largest = |f: &dyn Fn(&SplatGrad) -> f32| reference.iter().map(f).fold(0.0f32, f32::max);
+        let (mean_scale, colour_scale, opacity_scale) = (
+            largest(&|g| g.mean.abs().max_element()),
+            largest(&|g| g.color.abs().max_element()),
+            largest(&|g| g.opacity.abs()),
+        );
+        assert!(mean_scale > 0.0 && colour_scale > 0.0 && opacity_scale > 0.0);
+        for (i, (a, b)) in grads.iter().zip(&reference).enumerate() {
+            assert!(
+                (a.mean - b.mean).abs().max_element() <= 1e-4 * mean_scale,
+                "mean of {i}: {} vs {}",
+                a.mean,
+                b.mean
+            );
+            assert!((a.color - b.color).abs().max_element() <= 1e-4 * colour_scale, "colour of {i}");
+            assert!((a.opacity - b.opacity).abs() <= 1e-4 * opacity_scale, "opacity of {i}");
+        }
+    }
 }
