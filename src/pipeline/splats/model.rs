@@ -30,12 +30,27 @@ impl Dense {
     }
     /// rows × inputs -> rows × outputs.
     fn forward(&self, x: &[f32], rows: usize) -> Vec<f32> {
-        let mut y = vec![0.0f32; rows * self.outputs];
-        y.par_chunks_mut(self.outputs).enumerate().for_each(|(r, out)| {
-            let xi = &x[r * self.inputs..(r + 1) * self.inputs];
-            for (o, v) in out.iter_mut().enumerate() {
-                let w = &self.weight[o * self.inputs..(o + 1) * self.inputs];
-                *v = self.bias[o] + w.iter().zip(xi).map(|(a, b)| a * b).sum::<f32>();
+        let (ni, no) = (self.inputs, self.outputs);
+        // Each output's dot product summed in one chain ran at an add's latency; with the
+        // weights transposed, one input's share of every output is a sweep the compiler
+        // vectorises. Each output still adds its products in input order, starting from -0.0
+        // as the iterator's sum does, so the results are the same bits.
+        let mut transposed = vec![0.0f32; ni * no];
+        for o in 0..no {
+            for i in 0..ni {
+                transposed[i * no + o] = self.weight[o * ni + i];
+            }
+        }
+        let mut y = vec![0.0f32; rows * no];
+        y.par_chunks_mut(no).with_min_len(16).enumerate().for_each(|(r, out)| {
+            out.fill(-0.0);
+            for (i, &xv) in x[r * ni..(r + 1) * ni].iter().enumerate() {
+                for (acc, w) in out.iter_mut().zip(&transposed[i * no..(i + 1) * no]) {
+                    *acc += w * xv;
+                }
+            }
+            for (v, b) in out.iter_mut().zip(&self.bias) {
+                *v += b;
             }
         });
         y

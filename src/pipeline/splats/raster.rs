@@ -7,7 +7,7 @@
 //! to front from the final transmittance.
 
 use crate::pipeline::views::ViewCamera;
-use glam::{Mat3, Vec3};
+use glam::{Mat3, Vec3, Vec4};
 use rayon::prelude::*;
 
 pub(crate) const TILE: u32 = 16;
@@ -121,6 +121,8 @@ struct Projected {
     depth: f32,
     /// Tile rectangle [x0, x1) × [y0, y1).
     tiles: [u32; 4],
+    /// [`power_floor`] of the Gaussian.
+    power_min: f32,
 }
 
 /// A render and what the backward pass needs of it.
@@ -144,11 +146,10 @@ pub struct RenderOutput {
     /// empty unless tracked.
     depth_sum: Vec<f32>,
     final_t: Vec<f32>,
-    /// Per pixel: how many of its tile's packed entries (those that reach the tile) it went
-    /// through.
-    last: Vec<u32>,
     /// Per tile: the Gaussians that reach it, front to back.
     tiles: Vec<Vec<TileEntry>>,
+    /// Per tile: where each of its entries contributed (what the backward pass replays).
+    contributions: Vec<TileContributions>,
     projected: Vec<Option<Projected>>,
 }
 
@@ -247,7 +248,7 @@ fn project(cam: &RasterCamera, s: &Splat, settings: &RasterSettings) -> Option<P
     if x0 >= x1 || y0 >= y1 {
         return None;
     }
-    Some(Projected { center: [u, v], conic, depth: t.z, tiles: [x0, x1, y0, y1] })
+    Some(Projected { center: [u, v], conic, depth: t.z, tiles: [x0, x1, y0, y1], power_min: power_floor(s, settings) })
 }
 
 /// What the per-pixel loops read of one Gaussian, packed per tile so they walk memory in order.
@@ -322,6 +323,23 @@ struct TileEntry {
     rows: [u32; 2],
 }
 
+/// One pixel an entry contributed to in the forward pass: the pixel (row-major within its tile)
+/// and the Gaussian's value there, exp(power).
+#[derive(Clone, Copy)]
+struct Contribution {
+    pixel: u16,
+    gaussian: f32,
+}
+
+/// A tile's contributions, entry by entry: entry j's are `list[start[j]..start[j + 1]]`, in
+/// the order the forward met them (rows down, columns right). The backward pass replays them
+/// back to front instead of testing every pixel an entry reaches again; the values are the
+/// forward's own, so its gradient is the same bits.
+struct TileContributions {
+    start: Vec<u32>,
+    list: Vec<Contribution>,
+}
+
 /// Below this power a Gaussian's alpha is under the floor: the per-pixel test skips it there
 /// (no floor: -∞).
 fn power_floor(s: &Splat, settings: &RasterSettings) -> f32 {
@@ -371,6 +389,12 @@ fn tile_reach(center: [f32; 2], conic: [f32; 3], power_min: f32, rect: &TileRect
     let first = ceil_within(cy - dy_max - 0.5, rect.y0, rect.y1);
     let end = floor_within(cy + dy_max - 0.5, rect.y0, rect.y1 - 1) + 1;
     (first < end).then_some((reach, [first, end]))
+}
+
+/// The bits of `v` as an unsigned integer that orders as [`f32::total_cmp`] orders the floats.
+fn ordered_bits(v: f32) -> u32 {
+    let b = v.to_bits();
+    if b >> 31 == 1 { !b } else { b | 0x8000_0000 }
 }
 
 /// ⌈v⌉ clamped to `lo..=hi` (without libm's `ceil`: this runs for every tile entry).
@@ -436,28 +460,29 @@ fn bin(
     let tiles = (tiles_x * cam.height.div_ceil(TILE)) as usize;
     // Every (tile, Gaussian) pair in reach, then one sort by tile, depth and index (the key sort
     // of GPU rasterisers): both run on every core, where a per-tile push ran on one.
-    type Pair = (u32, f32, u32, f64, [u32; 2]);
+    // The key is the tile above the depth's bits (as `total_cmp` orders them), the index
+    // breaks ties.
+    type Pair = (u64, u32, f64, [u32; 2]);
     let mut pairs: Vec<Pair> = projected
         .par_iter()
         .enumerate()
         .flat_map_iter(|(i, p)| {
-            let power_min = power_floor(&splats[i], settings);
             p.iter().flat_map(move |p| {
                 (p.tiles[2]..p.tiles[3]).flat_map(move |ty| {
                     (p.tiles[0]..p.tiles[1]).filter_map(move |tx| {
                         let tile = ty * tiles_x + tx;
                         let (reach, rows) =
-                            tile_reach(p.center, p.conic, power_min, &TileRect::of(cam, tile as usize))?;
-                        Some((tile, p.depth, i as u32, reach, rows))
+                            tile_reach(p.center, p.conic, p.power_min, &TileRect::of(cam, tile as usize))?;
+                        Some(((tile as u64) << 32 | ordered_bits(p.depth) as u64, i as u32, reach, rows))
                     })
                 })
             })
         })
         .collect();
-    pairs.par_sort_unstable_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)).then(a.2.cmp(&b.2)));
+    pairs.par_sort_unstable_by_key(|pair| (pair.0, pair.1));
     let mut start = vec![0usize; tiles + 1];
     for pair in &pairs {
-        start[pair.0 as usize + 1] += 1;
+        start[(pair.0 >> 32) as usize + 1] += 1;
     }
     for t in 0..tiles {
         start[t + 1] += start[t];
@@ -467,7 +492,7 @@ fn bin(
         .map(|t| {
             pairs[start[t]..start[t + 1]]
                 .iter()
-                .filter_map(|&(_, _, i, reach, rows)| {
+                .filter_map(|&(_, i, reach, rows)| {
                     let p = projected[i as usize].as_ref()?;
                     let s = &splats[i as usize];
                     let packed = Packed {
@@ -477,7 +502,7 @@ fn bin(
                         b: p.conic[1],
                         c: p.conic[2],
                         opacity: s.opacity,
-                        power_min: power_floor(s, settings),
+                        power_min: p.power_min,
                         depth: p.depth,
                         color: s.color,
                     };
@@ -533,10 +558,11 @@ pub fn render(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -
     let (projected, tiles) = bin(cam, splats, settings);
     let (w, h) = (cam.width as usize, cam.height as usize);
     /// One pixel: its index, colour, final transmittance, (median depth, median Gaussian),
-    /// how many of its tile's entries it walked, and (Σ w z, the depth distortion).
-    type PixelOut = (usize, [f32; 3], f32, (f32, u32), u32, (f32, f32));
+    /// and (Σ w z, the depth distortion).
+    type PixelOut = (usize, [f32; 3], f32, (f32, u32), (f32, f32));
     struct TileOut {
         pixels: Vec<PixelOut>,
+        contributions: TileContributions,
     }
     let per_tile: Vec<TileOut> = tiles
         .par_iter()
@@ -547,15 +573,17 @@ pub fn render(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -
             let mut t = vec![1.0f32; n];
             let mut c = vec![[0.0f32; 3]; n];
             let mut median = vec![(0.0f32, u32::MAX); n];
-            let mut last = vec![0u32; n];
             let mut done = vec![false; n];
+            let mut contributions =
+                TileContributions { start: Vec::with_capacity(entries.len() + 1), list: Vec::new() };
             // Σ w and Σ w z of each pixel's contributors so far, and its distortion: each new
             // contributor i (depths ascend) adds 2 wᵢ Σⱼ₍ⱼ₍ᵢ₎ wⱼ (zᵢ - zⱼ).
             let mut weight_sum = vec![0.0f32; n];
             let mut depth_sum = vec![0.0f32; n];
             let mut distortion = vec![0.0f32; n];
             let mut open = n;
-            for (j, e) in entries.iter().enumerate() {
+            for e in entries {
+                contributions.start.push(contributions.list.len() as u32);
                 if open == 0 {
                     break;
                 }
@@ -572,7 +600,8 @@ pub fn render(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -
                         if power > 0.0 || power < p.power_min {
                             continue;
                         }
-                        let alpha = (p.opacity * power.exp()).min(ALPHA_MAX);
+                        let gaussian = power.exp();
+                        let alpha = (p.opacity * gaussian).min(ALPHA_MAX);
                         let next_t = t[i] * (1.0 - alpha);
                         if next_t < T_MIN {
                             done[i] = true;
@@ -592,25 +621,19 @@ pub fn render(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -
                             depth_sum[i] += weight * p.depth;
                         }
                         t[i] = next_t;
-                        last[i] = j as u32 + 1;
+                        contributions.list.push(Contribution { pixel: i as u16, gaussian });
                     }
                 }
             }
+            contributions.start.resize(entries.len() + 1, contributions.list.len() as u32);
             let mut pixels = Vec::with_capacity(n);
             for y in rect.y0..rect.y1 {
                 for x in rect.x0..rect.x1 {
                     let i = rect.local(x, y);
-                    pixels.push((
-                        y as usize * w + x as usize,
-                        c[i],
-                        t[i],
-                        median[i],
-                        last[i],
-                        (depth_sum[i], distortion[i]),
-                    ));
+                    pixels.push((y as usize * w + x as usize, c[i], t[i], median[i], (depth_sum[i], distortion[i])));
                 }
             }
-            TileOut { pixels }
+            TileOut { pixels, contributions }
         })
         .collect();
     let mut out = RenderOutput {
@@ -623,12 +646,13 @@ pub fn render(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -
         distortion: if settings.track_distortion { vec![0.0; w * h] } else { Vec::new() },
         depth_sum: if settings.track_distortion { vec![0.0; w * h] } else { Vec::new() },
         final_t: vec![1.0; w * h],
-        last: vec![0; w * h],
         tiles,
+        contributions: Vec::with_capacity(per_tile.len()),
         projected,
     };
     for tile in per_tile {
-        for (i, c, t, m, last, (depth_sum, distortion)) in tile.pixels {
+        out.contributions.push(tile.contributions);
+        for (i, c, t, m, (depth_sum, distortion)) in tile.pixels {
             out.color[i] = c;
             if settings.track_distortion {
                 out.depth_sum[i] = depth_sum;
@@ -637,7 +661,6 @@ pub fn render(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -
             out.alpha[i] = 1.0 - t;
             out.final_t[i] = t;
             (out.median_depth[i], out.median_splat[i]) = m;
-            out.last[i] = last;
         }
     }
     out
@@ -698,81 +721,70 @@ pub(crate) fn backward_with_distortion(
             }
             let rect = TileRect::of(cam, tile);
             let n = rect.pixels();
+            let width = rect.width();
+            let record = &out.contributions[tile];
             // Each pixel's walk, back to front from its final transmittance: its transmittance,
             // Σ over the contributors behind the current one of colour × weight, and the
             // distortion's sums over them: Σ w, Σ w z, and Σ (dL/dw) w (what a weight's change
             // does to those behind it, as `behind` does for colour). Those in front follow from
             // the forward's totals.
             let mut t = vec![0.0f32; n];
-            let mut walked = vec![0u32; n];
             for y in rect.y0..rect.y1 {
                 for x in rect.x0..rect.x1 {
-                    let pix = y as usize * w + x as usize;
-                    t[rect.local(x, y)] = out.final_t[pix];
-                    walked[rect.local(x, y)] = out.last[pix];
+                    t[rect.local(x, y)] = out.final_t[y as usize * w + x as usize];
                 }
             }
             let mut behind = vec![Vec3::ZERO; n];
             let mut w_behind = vec![0.0f32; n];
             let mut wz_behind = vec![0.0f32; n];
             let mut gw_behind = vec![0.0f32; n];
-            let deepest = walked.iter().copied().max().unwrap_or(0) as usize;
-            for j in (0..deepest).rev() {
-                let e = &entries[j];
-                let k = j;
+            for (k, e) in entries.iter().enumerate().rev() {
                 let p = &e.p;
-                for y in e.rows[0]..e.rows[1] {
-                    let py = y as f32 + 0.5;
-                    let (x0, x1) = e.columns(y, &rect);
-                    for x in x0..x1 {
-                        let i = rect.local(x, y);
-                        if j >= walked[i] as usize {
-                            continue;
-                        }
-                        let (power, dx, dy) = packed_power(p, x as f32 + 0.5, py);
-                        if power > 0.0 || power < p.power_min {
-                            continue;
-                        }
-                        let pix = y as usize * w + x as usize;
-                        let dc = Vec3::from(d_color[pix]);
-                        let da = d_alpha[pix];
-                        let t_final = out.final_t[pix];
-                        let g = power.exp();
-                        let raw = p.opacity * g;
-                        let alpha = raw.min(ALPHA_MAX);
-                        t[i] /= 1.0 - alpha;
-                        let weight = alpha * t[i];
-                        grads[k].color += dc * weight;
-                        let mut d_alpha_k =
-                            dc.dot(p.color * t[i] - behind[i] / (1.0 - alpha)) + da * t_final / (1.0 - alpha);
-                        behind[i] += p.color * weight;
-                        if distortion != 0.0 {
-                            let z = p.depth;
-                            let front_weight_total = 1.0 - t_final;
-                            let front_depth_total = out.depth_sum.get(pix).copied().unwrap_or(0.0);
-                            let w_front = front_weight_total - w_behind[i] - weight;
-                            let wz_front = front_depth_total - wz_behind[i] - weight * z;
-                            // dL/dwₖ = 2 Σⱼ wⱼ |zₖ - zⱼ|, split into the ones in front and behind.
-                            let d_weight = 2.0 * (z * w_front - wz_front + wz_behind[i] - z * w_behind[i]);
-                            d_alpha_k += distortion * (d_weight * t[i] - gw_behind[i] / (1.0 - alpha));
-                            grads[k].depth += distortion * 2.0 * weight * (w_front - w_behind[i]);
-                            w_behind[i] += weight;
-                            wz_behind[i] += weight * z;
-                            gw_behind[i] += d_weight * weight;
-                        }
-                        let entry = &mut grads[k];
-                        if raw >= ALPHA_MAX {
-                            continue;
-                        }
-                        entry.opacity += d_alpha_k * g;
-                        let d_power = d_alpha_k * p.opacity * g;
-                        let (a, b, c) = (p.a, p.b, p.c);
-                        entry.center[0] += d_power * (a * dx + b * dy);
-                        entry.center[1] += d_power * (b * dx + c * dy);
-                        entry.conic[0] += d_power * (-0.5 * dx * dx);
-                        entry.conic[1] += d_power * (-dx * dy);
-                        entry.conic[2] += d_power * (-0.5 * dy * dy);
+                let (first, end) = (record.start[k] as usize, record.start[k + 1] as usize);
+                for &Contribution { pixel, gaussian: g } in &record.list[first..end] {
+                    let i = pixel as usize;
+                    let (x, y) = (rect.x0 + (i % width) as u32, rect.y0 + (i / width) as u32);
+                    let (dx, dy) = (x as f32 + 0.5 - p.cx, y as f32 + 0.5 - p.cy);
+                    let pix = y as usize * w + x as usize;
+                    let dc = Vec3::from(d_color[pix]);
+                    let da = d_alpha[pix];
+                    let t_final = out.final_t[pix];
+                    let raw = p.opacity * g;
+                    let alpha = raw.min(ALPHA_MAX);
+                    // The four divisions by 1 - alpha in one (each lane is its own IEEE division).
+                    let over = Vec4::new(t[i], behind[i].x, behind[i].y, behind[i].z) / Vec4::splat(1.0 - alpha);
+                    t[i] = over.x;
+                    let behind_over = Vec3::new(over.y, over.z, over.w);
+                    let weight = alpha * t[i];
+                    grads[k].color += dc * weight;
+                    let mut d_alpha_k = dc.dot(p.color * t[i] - behind_over) + da * t_final / (1.0 - alpha);
+                    behind[i] += p.color * weight;
+                    if distortion != 0.0 {
+                        let z = p.depth;
+                        let front_weight_total = 1.0 - t_final;
+                        let front_depth_total = out.depth_sum.get(pix).copied().unwrap_or(0.0);
+                        let w_front = front_weight_total - w_behind[i] - weight;
+                        let wz_front = front_depth_total - wz_behind[i] - weight * z;
+                        // dL/dwₖ = 2 Σⱼ wⱼ |zₖ - zⱼ|, split into the ones in front and behind.
+                        let d_weight = 2.0 * (z * w_front - wz_front + wz_behind[i] - z * w_behind[i]);
+                        d_alpha_k += distortion * (d_weight * t[i] - gw_behind[i] / (1.0 - alpha));
+                        grads[k].depth += distortion * 2.0 * weight * (w_front - w_behind[i]);
+                        w_behind[i] += weight;
+                        wz_behind[i] += weight * z;
+                        gw_behind[i] += d_weight * weight;
                     }
+                    let entry = &mut grads[k];
+                    if raw >= ALPHA_MAX {
+                        continue;
+                    }
+                    entry.opacity += d_alpha_k * g;
+                    let d_power = d_alpha_k * p.opacity * g;
+                    let (a, b, c) = (p.a, p.b, p.c);
+                    entry.center[0] += d_power * (a * dx + b * dy);
+                    entry.center[1] += d_power * (b * dx + c * dy);
+                    entry.conic[0] += d_power * (-0.5 * dx * dx);
+                    entry.conic[1] += d_power * (-dx * dy);
+                    entry.conic[2] += d_power * (-0.5 * dy * dy);
                 }
             }
             grads
@@ -1039,6 +1051,16 @@ mod tests {
             }
         }
         (color, final_t, median, contributors)
+    }
+
+    #[test]
+    fn depth_keys_order_as_total_cmp_does() {
+        let values = [f32::NEG_INFINITY, -3.5, -1e-30, -0.0, 0.0, 1e-30, 0.2, 0.2000001, 7.0, f32::INFINITY];
+        for a in values {
+            for b in values {
+                assert_eq!(ordered_bits(a).cmp(&ordered_bits(b)), a.total_cmp(&b), "{a} against {b}");
+            }
+        }
     }
 
     #[test]
