@@ -298,8 +298,8 @@ impl TileRect {
     }
 }
 
-/// One entry of a tile's list as the compositing loops read it: its position in the list, the
-/// Gaussian, and the part of the tile it can reach.
+/// One entry of a tile's list as the compositing loops read it: which Gaussian, what the loops
+/// read of it, and the part of the tile it can reach.
 ///
 /// The binning lists a Gaussian on every tile its bounding square touches, and a pixel used to
 /// test every entry of its tile until it was opaque: most of those tests were of Gaussians
@@ -440,11 +440,17 @@ impl TileEntry {
     }
 }
 
+/// The Gaussian's power (log of its value) at offset (dx, dy) from its centre.
 #[inline]
-fn packed_power(p: &Packed, px: f32, py: f32) -> (f32, f32, f32) {
-    let dx = px - p.cx;
-    let dy = py - p.cy;
-    (-0.5 * (p.a * dx * dx + p.c * dy * dy) - p.b * dx * dy, dx, dy)
+fn packed_power(p: &Packed, dx: f32, dy: f32) -> f32 {
+    -0.5 * (p.a * dx * dx + p.c * dy * dy) - p.b * dx * dy
+}
+
+/// Pixel (x, y)'s centre less the Gaussian's: the one offset the forward tests and the backward
+/// differentiates at, so the replayed gradient is taken where the forward was.
+#[inline]
+fn pixel_offset(p: &Packed, x: u32, y: u32) -> (f32, f32) {
+    (x as f32 + 0.5 - p.cx, y as f32 + 0.5 - p.cy)
 }
 
 /// Project every Gaussian and list, per 16×16 tile, the ones that can reach its pixels
@@ -589,14 +595,14 @@ pub fn render(cam: &RasterCamera, splats: &[Splat], settings: &RasterSettings) -
                 }
                 let p = &e.p;
                 for y in e.rows[0]..e.rows[1] {
-                    let py = y as f32 + 0.5;
                     let (x0, x1) = e.columns(y, &rect);
                     for x in x0..x1 {
                         let i = rect.local(x, y);
                         if done[i] {
                             continue;
                         }
-                        let (power, _, _) = packed_power(p, x as f32 + 0.5, py);
+                        let (dx, dy) = pixel_offset(p, x, y);
+                        let power = packed_power(p, dx, dy);
                         if power > 0.0 || power < p.power_min {
                             continue;
                         }
@@ -744,7 +750,7 @@ pub(crate) fn backward_with_distortion(
                 for &Contribution { pixel, gaussian: g } in &record.list[first..end] {
                     let i = pixel as usize;
                     let (x, y) = (rect.x0 + (i % width) as u32, rect.y0 + (i / width) as u32);
-                    let (dx, dy) = (x as f32 + 0.5 - p.cx, y as f32 + 0.5 - p.cy);
+                    let (dx, dy) = pixel_offset(p, x, y);
                     let pix = y as usize * w + x as usize;
                     let dc = Vec3::from(d_color[pix]);
                     let da = d_alpha[pix];
@@ -996,8 +1002,9 @@ mod tests {
     }
 
     /// Compositing as it was before the reach: every pixel tests, front to back, every Gaussian
-    /// whose bounding square touches its tile. Returns the render and each pixel's contributors
-    /// (with their transmittance before them), which the reference backward walks.
+    /// whose bounding square touches its tile. Returns the colour, final transmittance and median
+    /// (depth, Gaussian) of each pixel, and its contributors front to back, which the reference
+    /// backward walks.
     #[allow(clippy::type_complexity)]
     fn every_pixel_every_entry(
         cam: &RasterCamera,
