@@ -109,16 +109,20 @@ fn the_compute_rasteriser_matches_the_cpu_forward_pass_on_every_backend() {
             let cpu = render(&cam, &splats, &settings);
             let out = gpu.render(&ctx, &cam, &splats, &settings).expect("the device renders");
             assert_eq!((out.width, out.height, out.color.len()), (size, size, (size * size) as usize));
-            let (mut worst, mut depth_differs, mut covered) = (0.0f32, 0, 0);
+            let (mut worst, mut depth_differs, mut covered, mut worst_depth) = (0.0f32, 0, 0, 0.0f32);
             for i in 0..(size * size) as usize {
                 for c in 0..3 {
                     worst = worst.max((out.color[i][c] - cpu.color[i][c]).abs());
                 }
                 worst = worst.max((out.alpha[i] - cpu.alpha[i]).abs());
                 // The median is a threshold: a device's exp may put a pixel's crossing one
-                // Gaussian later. Allow a few such pixels, not a pattern.
-                if out.median_depth[i] != cpu.median_depth[i] || out.median_splat[i] != cpu.median_splat[i] {
+                // Gaussian later. Allow a few such pixels, not a pattern. Where the median
+                // Gaussian is the same, its depth is the device's own projection of it (the
+                // rounding of another order of operations).
+                if out.median_splat[i] != cpu.median_splat[i] {
                     depth_differs += 1;
+                } else {
+                    worst_depth = worst_depth.max((out.median_depth[i] - cpu.median_depth[i]).abs());
                 }
                 if cpu.alpha[i] > 0.5 {
                     covered += 1;
@@ -126,9 +130,10 @@ fn the_compute_rasteriser_matches_the_cpu_forward_pass_on_every_backend() {
                 }
             }
             println!(
-                "{}: {size}² with {count} Gaussians: worst difference {worst:.2e}, {depth_differs} medians differ, {covered} covered",
+                "{}: {size}² with {count} Gaussians: worst difference {worst:.2e}, {depth_differs} medians differ (the same median's depth by at most {worst_depth:.1e}), {covered} covered",
                 ctx.adapter_summary()
             );
+            assert!(worst_depth < 1e-5, "median depths differ by {worst_depth}");
             assert!(worst < 2e-4, "{}: colour or alpha differs by {worst}", ctx.adapter_summary());
             assert!(depth_differs <= (size * size) as usize / 500, "{depth_differs} medians differ");
             if count > 0 {
@@ -139,6 +144,105 @@ fn the_compute_rasteriser_matches_the_cpu_forward_pass_on_every_backend() {
         }
     }
     assert!(tried > 0, "no adapter on any backend");
+}
+
+/// The device's radix sort orders (tile, depth) keys as the CPU's sort of the same keys does,
+/// ties by input position: block edges (255, 256, 257 keys), many ties, every bit of both words
+/// in use, and nothing at all.
+#[test]
+fn the_device_sort_orders_keys_as_a_stable_cpu_sort_does() {
+    use srif_studio::pipeline::splats::gpu::GpuRasteriser;
+    let Ok(ctx) = GpuContext::headless() else {
+        assert!(std::env::var_os("SRIF_REQUIRE_GPU").is_none(), "no adapter");
+        return;
+    };
+    let gpu = GpuRasteriser::new(&ctx).expect("the pipelines build");
+    let mut rng = SeededRng::new(5);
+    let mut word = |range: u32| ((rng.next_f32() as f64 * range as f64) as u32).min(range - 1);
+    for (n, hi_range, lo_range) in [
+        (0usize, 1u32, 1u32),
+        (1, 1, 1),
+        (255, 4, 3),
+        (256, 1, 7),
+        (257, 3, 1),
+        (5000, 64, 50),
+        (20_000, 70_000, u32::MAX),
+    ] {
+        let hi: Vec<u32> = (0..n).map(|_| word(hi_range)).collect();
+        let lo: Vec<u32> = (0..n)
+            .map(|_| if lo_range == u32::MAX { word(1 << 16) << 16 | word(1 << 16) } else { word(lo_range) })
+            .collect();
+        let mut expected: Vec<u32> = (0..n as u32).collect();
+        expected.sort_by_key(|&i| (hi[i as usize], lo[i as usize], i));
+        let got = gpu.sort_order(&ctx, &hi, &lo).expect("the device sorts");
+        assert_eq!(got, expected, "{n} keys (high words below {hi_range}, low below {lo_range})");
+    }
+    assert!(gpu.sort_order(&ctx, &[1, 2], &[3]).is_err(), "keys of two lengths are refused");
+}
+
+/// The device bins every (tile, Gaussian) pair the CPU rasteriser bins, in the CPU's order (by
+/// depth, ties by index); what it lists besides (its tile test has a wider margin) reaches no
+/// pixel, which the forward test's pixel parity shows.
+#[test]
+fn the_device_bins_every_pair_the_cpu_bins_in_the_cpu_order() {
+    use srif_studio::pipeline::splats::gpu::GpuRasteriser;
+    use srif_studio::pipeline::splats::raster::composite_inputs;
+    let Ok(ctx) = GpuContext::headless() else {
+        assert!(std::env::var_os("SRIF_REQUIRE_GPU").is_none(), "no adapter");
+        return;
+    };
+    let gpu = GpuRasteriser::new(&ctx).expect("the pipelines build");
+    for (size, count, seed) in [(96u32, 400usize, 51u64), (53, 1500, 52), (40, 0, 53)] {
+        let mut rng = SeededRng::new(seed);
+        let mut splats: Vec<Splat> = (0..count)
+            .map(|_| Splat {
+                mean: Vec3::new(rng.uniform(0.7), rng.uniform(0.7), rng.uniform(0.7)),
+                scale: Vec3::new(
+                    0.005 + 0.06 * rng.next_f32(),
+                    0.005 + 0.06 * rng.next_f32(),
+                    0.002 + 0.03 * rng.next_f32(),
+                ),
+                rotation: quat_to_mat(normalize_quat([1.0, rng.uniform(1.0), rng.uniform(1.0), rng.uniform(1.0)])),
+                opacity: 0.001 + 0.99 * rng.next_f32(),
+                color: Vec3::new(rng.next_f32(), rng.next_f32(), rng.next_f32()),
+            })
+            .collect();
+        // Equal depths (ties broken by index), one behind the camera, one transparent.
+        if count > 10 {
+            splats[7] = Splat { mean: splats[3].mean, ..splats[7] };
+            splats[8].mean = Vec3::splat(40.0);
+            splats[9].opacity = 0.0;
+        }
+        let cam = RasterCamera::from_view(&ViewCamera::fibonacci(9, size, size), size, size);
+        let settings = RasterSettings::default();
+        let cpu = composite_inputs(&cam, &splats, &settings);
+        let out = gpu.render(&ctx, &cam, &splats, &settings).expect("the device renders");
+        let lists = out.tile_lists(&ctx).expect("read back");
+        assert_eq!(lists.len(), (cpu.tiles_x * cpu.tiles_y) as usize);
+        let (mut cpu_pairs, mut extra) = (0usize, 0usize);
+        for (t, list) in lists.iter().enumerate() {
+            let cpu_list: Vec<u32> =
+                cpu.entries[cpu.tile_start[t] as usize..cpu.tile_start[t + 1] as usize].iter().map(|e| e[11]).collect();
+            // The CPU's list, in its order, within the device's.
+            let mut rest = list.iter();
+            for g in &cpu_list {
+                assert!(
+                    rest.any(|d| d == g),
+                    "tile {t}: Gaussian {g} of the CPU's {cpu_list:?} not in order in {list:?}"
+                );
+            }
+            cpu_pairs += cpu_list.len();
+            extra += list.len() - cpu_list.len();
+        }
+        println!(
+            "{}: {size}² with {count} Gaussians: {cpu_pairs} pairs on the CPU, {extra} more on the device",
+            ctx.adapter_summary()
+        );
+        assert!(extra * 10 <= cpu_pairs.max(10), "the device's tile test lists far more ({extra} beyond {cpu_pairs})");
+        if count > 0 {
+            assert!(cpu_pairs > count, "the scene reaches several tiles a Gaussian ({cpu_pairs})");
+        }
+    }
 }
 
 /// The backward pass with its per-pixel walk on the device gives every Gaussian the gradient

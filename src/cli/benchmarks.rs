@@ -490,8 +490,9 @@ pub fn splats(quick: bool) -> anyhow::Result<()> {
         model.len(),
         f + b
     );
-    // The rasteriser on the device (issue #29): binning and the sort on the CPU, the per-pixel
-    // loops forward and backward as compute shaders. On lavapipe the "device" is these cores.
+    // The rasteriser on the device (issue #29): projection, binning, the radix sort, the per-pixel
+    // loops forward and backward and the projection's chain rule as compute shaders (the CPU's
+    // binning alone timed beside them). On lavapipe the "device" is these cores.
     use srif_studio::pipeline::splats::gpu::{BackwardReduction, GpuRasteriser};
     let device = GpuRasteriser::new(&gpu)?;
     // Every backward reduction the device has, timed side by side.
@@ -532,7 +533,7 @@ pub fn splats(quick: bool) -> anyhow::Result<()> {
         let (cf, cb, bn) = (median(&mut cpu_f), median(&mut cpu_b), median(&mut bin_ms));
         let (df, db) = (median(&mut dev_f), median(&mut dev_b));
         println!(
-            "rasteriser at {size}², {} Gaussians: CPU {cf:.1} + {cb:.1} ms; on {}: {df:.1} + {db:.1} ms (forward + backward with the {:?} reduction; binning and the sort on the CPU {bn:.1} ms of the forward): {:.2}x",
+            "rasteriser at {size}², {} Gaussians: CPU {cf:.1} + {cb:.1} ms; on {}: {df:.1} + {db:.1} ms (forward + backward with the {:?} reduction; the CPU's binning alone {bn:.1} ms): {:.2}x",
             model.len(),
             gpu.adapter_summary(),
             device.reduction(),

@@ -1,9 +1,11 @@
-//! The splat rasteriser's forward pass on a wgpu device (issue #29, first part): projection,
-//! binning and the per-tile depth sort stay on the CPU, exactly as [`raster::render`] does
-//! them ([`raster::composite_inputs`]); the per-pixel compositing, which is most of a render's
-//! work, runs as a compute shader (`shaders/splat_composite.wgsl`, one workgroup per tile).
-//! The CPU rasteriser stays the reference: the tests hold this one to it on lavapipe.
+//! The splat rasteriser on a wgpu device (issue #29): projection, binning and the depth sort
+//! ([`gpu_bin`](super::gpu_bin): a radix sort of the (tile, depth) keys), the per-pixel
+//! compositing (`shaders/splat_composite.wgsl`, one workgroup per tile), its backward walk
+//! (`shaders/splat_backward.wgsl`) and each Gaussian's gradient through its projection, all as
+//! compute shaders; the CPU sends the Gaussians and reads back the images or the gradients.
+//! The CPU rasteriser ([`raster`]) stays the reference: the tests hold this one to it on lavapipe.
 
+use super::gpu_bin::{Bins, GpuBinner, read_range};
 use super::raster::{self, RasterCamera, RasterSettings, Splat};
 use crate::render::{GpuContext, RenderError, gpu_scope};
 use wgpu::util::DeviceExt;
@@ -19,30 +21,36 @@ pub struct GpuRender {
     pub median_depth: Vec<f32>,
     /// That Gaussian's index among the splats (`u32::MAX`: none).
     pub median_splat: Vec<u32>,
+    /// Per Gaussian, whether it was in view (projected in front of the camera, inside the
+    /// frame), as the CPU render's `is_visible` says.
+    visible: Vec<bool>,
     /// What the backward pass reads: the binned entries and the forward's buffers on the device.
-    inputs: raster::CompositeInputs,
-    buffers: ForwardBuffers,
-}
-
-struct ForwardBuffers {
-    entries: wgpu::Buffer,
-    tile_start: wgpu::Buffer,
+    bins: Bins,
     dims: wgpu::Buffer,
     color_t: wgpu::Buffer,
     median: wgpu::Buffer,
 }
 
 impl GpuRender {
-    /// Which of `count` splats were in view (binned to a tile), as the CPU render's
-    /// `is_visible` says.
+    /// Which of `count` splats were in view.
     pub(crate) fn visible(&self, count: usize) -> Vec<bool> {
-        let mut seen = vec![false; count];
-        for e in &self.inputs.entries {
-            if let Some(s) = seen.get_mut(e[11] as usize) {
-                *s = true;
-            }
-        }
-        seen
+        (0..count).map(|i| self.visible.get(i).copied().unwrap_or(false)).collect()
+    }
+
+    /// Every tile's list of Gaussians (their indices, nearest first) as the device binned and
+    /// sorted them, tiles row-major: what the tests hold against the CPU's binning.
+    pub fn tile_lists(&self, ctx: &GpuContext) -> Result<Vec<Vec<u32>>, RenderError> {
+        let tiles = (self.bins.tiles_x * self.bins.tiles_y) as usize;
+        let start: Vec<u32> =
+            bytemuck::pod_collect_to_vec(&read_range(ctx, &self.bins.tile_start, 0, (tiles as u64 + 1) * 4)?);
+        let entries: Vec<u32> = if self.bins.pairs == 0 {
+            Vec::new()
+        } else {
+            bytemuck::pod_collect_to_vec(&read_range(ctx, &self.bins.entries, 0, self.bins.pairs as u64 * 48)?)
+        };
+        Ok((0..tiles)
+            .map(|t| (start[t]..start[t + 1]).filter_map(|k| entries.get(k as usize * 12 + 11).copied()).collect())
+            .collect())
     }
 }
 
@@ -53,6 +61,7 @@ pub struct GpuRasteriser {
     backward_pipeline: wgpu::ComputePipeline,
     backward_layout: wgpu::BindGroupLayout,
     reduction: BackwardReduction,
+    binner: GpuBinner,
 }
 
 /// How the backward pass sums each tile entry's gradient over the tile's pixels.
@@ -204,13 +213,21 @@ impl GpuRasteriser {
                     storage(6, true),
                 ],
             );
-            Ok(GpuRasteriser { pipeline, layout, backward_pipeline, backward_layout, reduction })
+            let binner = GpuBinner::new(ctx)?;
+            Ok(GpuRasteriser { pipeline, layout, backward_pipeline, backward_layout, reduction, binner })
         })
     }
 
     /// How this rasteriser's backward pass sums gradients.
     pub fn reduction(&self) -> BackwardReduction {
         self.reduction
+    }
+
+    /// The stable radix sort the binning uses, on its own: the input positions in the order
+    /// that sorts the keys `(hi[i], lo[i])`, ties by position (what the tests hold against the
+    /// CPU's sort).
+    pub fn sort_order(&self, ctx: &GpuContext, hi: &[u32], lo: &[u32]) -> Result<Vec<u32>, RenderError> {
+        self.binner.sort_order(ctx, hi, lo)
     }
 
     /// Render `splats` from `cam` (what [`raster::render`] computes for the forward pass).
@@ -221,36 +238,21 @@ impl GpuRasteriser {
         splats: &[Splat],
         settings: &RasterSettings,
     ) -> Result<GpuRender, RenderError> {
-        let inputs = raster::composite_inputs(cam, splats, settings);
         let pixels = cam.width as u64 * cam.height as u64;
         let limits = ctx.device.limits();
-        let entries_bytes = (inputs.entries.len().max(1) * std::mem::size_of::<raster::CompositeEntry>()) as u64;
-        let largest = entries_bytes.max(pixels * 16);
-        if largest > limits.max_storage_buffer_binding_size || largest > limits.max_buffer_size {
+        if pixels * 16 > limits.max_storage_buffer_binding_size || pixels * 16 > limits.max_buffer_size {
             return Err(RenderError::Gpu(format!(
-                "a {}x{} splat render with {} tile entries needs a {largest}-byte buffer; this device allows {}",
+                "a {}x{} splat render needs a {}-byte buffer; this device allows {}",
                 cam.width,
                 cam.height,
-                inputs.entries.len(),
+                pixels * 16,
                 limits.max_storage_buffer_binding_size
             )));
         }
+        let bins = self.binner.bin(ctx, cam, splats, settings)?;
         gpu_scope(ctx, || {
             let device = &ctx.device;
-            // An empty buffer cannot be bound: one unused entry stands in for none.
-            let entries: &[raster::CompositeEntry] =
-                if inputs.entries.is_empty() { &[[0u32; 12]] } else { &inputs.entries };
-            let entry_buffer = device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                label: Some("splat entries"),
-                contents: bytemuck::cast_slice(entries),
-                usage: wgpu::BufferUsages::STORAGE,
-            });
-            let start_buffer = device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                label: Some("tile starts"),
-                contents: bytemuck::cast_slice(&inputs.tile_start),
-                usage: wgpu::BufferUsages::STORAGE,
-            });
-            let dims = [cam.width, cam.height, inputs.tiles_x, 0];
+            let dims = [cam.width, cam.height, bins.tiles_x, 0];
             let dims_buffer = device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
                 label: Some("composite dims"),
                 contents: bytemuck::cast_slice(&dims),
@@ -264,14 +266,14 @@ impl GpuRasteriser {
                     mapped_at_creation: false,
                 })
             };
-            let color_t = output("colour and transmittance", pixels * 16);
-            let median = output("median", pixels * 16);
+            let color_t = output("colour and transmittance", pixels.max(1) * 16);
+            let median = output("median", pixels.max(1) * 16);
             let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
                 label: Some("splat composite"),
                 layout: &self.layout,
                 entries: &[
-                    wgpu::BindGroupEntry { binding: 0, resource: entry_buffer.as_entire_binding() },
-                    wgpu::BindGroupEntry { binding: 1, resource: start_buffer.as_entire_binding() },
+                    wgpu::BindGroupEntry { binding: 0, resource: bins.entries.as_entire_binding() },
+                    wgpu::BindGroupEntry { binding: 1, resource: bins.tile_start.as_entire_binding() },
                     wgpu::BindGroupEntry { binding: 2, resource: color_t.as_entire_binding() },
                     wgpu::BindGroupEntry { binding: 3, resource: median.as_entire_binding() },
                     wgpu::BindGroupEntry { binding: 4, resource: dims_buffer.as_entire_binding() },
@@ -286,11 +288,13 @@ impl GpuRasteriser {
                 });
                 pass.set_pipeline(&self.pipeline);
                 pass.set_bind_group(0, &bind_group, &[]);
-                pass.dispatch_workgroups(inputs.tiles_x, inputs.tiles_y, 1);
+                pass.dispatch_workgroups(bins.tiles_x, bins.tiles_y, 1);
             }
             ctx.queue.submit([encoder.finish()]);
-            let colour_words: Vec<f32> = bytemuck::pod_collect_to_vec(&read_buffer(ctx, &color_t, pixels * 16)?);
-            let median_words: Vec<u32> = bytemuck::pod_collect_to_vec(&read_buffer(ctx, &median, pixels * 16)?);
+            let colour_words: Vec<f32> = bytemuck::pod_collect_to_vec(&read_range(ctx, &color_t, 0, pixels * 16)?);
+            let median_words: Vec<u32> = bytemuck::pod_collect_to_vec(&read_range(ctx, &median, 0, pixels * 16)?);
+            let rects: Vec<u32> =
+                bytemuck::pod_collect_to_vec(&read_range(ctx, &bins.rects, 0, bins.gaussians as u64 * 16)?);
             Ok(GpuRender {
                 width: cam.width,
                 height: cam.height,
@@ -298,29 +302,26 @@ impl GpuRasteriser {
                 alpha: colour_words.chunks_exact(4).map(|p| 1.0 - p[3]).collect(),
                 median_depth: median_words.chunks_exact(4).map(|m| f32::from_bits(m[0])).collect(),
                 median_splat: median_words.chunks_exact(4).map(|m| m[1]).collect(),
-                buffers: ForwardBuffers {
-                    entries: entry_buffer,
-                    tile_start: start_buffer,
-                    dims: dims_buffer,
-                    color_t,
-                    median,
-                },
-                inputs,
+                visible: rects.chunks_exact(4).take(splats.len()).map(|r| r[0] < r[1]).collect(),
+                bins,
+                dims: dims_buffer,
+                color_t,
+                median,
             })
         })
     }
 
     /// Back-propagate dLoss/d(colour) and dLoss/d(alpha) per pixel of `render` (made by
-    /// [`GpuRasteriser::render`] from the same camera and splats) to every Gaussian: the
-    /// per-pixel walk on the device, the sums per Gaussian and the projection's chain rule on
-    /// the CPU ([`raster::backward_from_entries`]), as [`raster::backward`] computes them.
+    /// [`GpuRasteriser::render`] from the same camera and splats) to every Gaussian, as
+    /// [`raster::backward`] computes it: the per-pixel walk sums each tile entry's gradient, then
+    /// each Gaussian's entries are summed and taken through its projection, all on the device.
     #[allow(clippy::too_many_arguments)]
     pub fn backward(
         &self,
         ctx: &GpuContext,
         cam: &RasterCamera,
         splats: &[Splat],
-        settings: &RasterSettings,
+        _settings: &RasterSettings,
         render: &GpuRender,
         d_color: &[[f32; 3]],
         d_alpha: &[f32],
@@ -329,17 +330,20 @@ impl GpuRasteriser {
         if d_color.len() != pixels
             || d_alpha.len() != pixels
             || (cam.width, cam.height) != (render.width, render.height)
+            || splats.len() != render.bins.gaussians as usize
         {
             return Err(RenderError::Gpu(format!(
-                "the gradients ({} colours, {} alphas) are not of the {}x{} render",
+                "the gradients ({} colours, {} alphas, {} Gaussians) are not of the {}x{} render of {} Gaussians",
                 d_color.len(),
                 d_alpha.len(),
+                splats.len(),
                 render.width,
-                render.height
+                render.height,
+                render.bins.gaussians
             )));
         }
-        let grads_len = render.inputs.entries.len().max(1) * 9;
-        let grad_bytes = (grads_len * 4) as u64;
+        let grads_len = render.bins.pairs.max(1) as u64 * 9;
+        let grad_bytes = grads_len * 4;
         if grad_bytes > ctx.device.limits().max_storage_buffer_binding_size {
             return Err(RenderError::Gpu(format!(
                 "{grad_bytes} bytes of entry gradients: more than this device binds"
@@ -350,7 +354,7 @@ impl GpuRasteriser {
             let d_pixel: Vec<[f32; 4]> = d_color.iter().zip(d_alpha).map(|(c, &a)| [c[0], c[1], c[2], a]).collect();
             let d_buffer = device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
                 label: Some("pixel gradients"),
-                contents: bytemuck::cast_slice(&d_pixel),
+                contents: bytemuck::cast_slice(if d_pixel.is_empty() { &[[0.0f32; 4]] } else { &d_pixel }),
                 usage: wgpu::BufferUsages::STORAGE,
             });
             // Zeroed by wgpu: entries no pixel walked keep a zero gradient.
@@ -360,7 +364,7 @@ impl GpuRasteriser {
                 usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
                 mapped_at_creation: false,
             });
-            let b = &render.buffers;
+            let b = &render.bins;
             let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
                 label: Some("splat backward"),
                 layout: &self.backward_layout,
@@ -368,10 +372,10 @@ impl GpuRasteriser {
                     wgpu::BindGroupEntry { binding: 0, resource: b.entries.as_entire_binding() },
                     wgpu::BindGroupEntry { binding: 1, resource: b.tile_start.as_entire_binding() },
                     wgpu::BindGroupEntry { binding: 2, resource: d_buffer.as_entire_binding() },
-                    wgpu::BindGroupEntry { binding: 3, resource: b.color_t.as_entire_binding() },
+                    wgpu::BindGroupEntry { binding: 3, resource: render.color_t.as_entire_binding() },
                     wgpu::BindGroupEntry { binding: 4, resource: grads.as_entire_binding() },
-                    wgpu::BindGroupEntry { binding: 5, resource: b.dims.as_entire_binding() },
-                    wgpu::BindGroupEntry { binding: 6, resource: b.median.as_entire_binding() },
+                    wgpu::BindGroupEntry { binding: 5, resource: render.dims.as_entire_binding() },
+                    wgpu::BindGroupEntry { binding: 6, resource: render.median.as_entire_binding() },
                 ],
             });
             let mut encoder =
@@ -383,41 +387,11 @@ impl GpuRasteriser {
                 });
                 pass.set_pipeline(&self.backward_pipeline);
                 pass.set_bind_group(0, &bind_group, &[]);
-                pass.dispatch_workgroups(render.inputs.tiles_x, render.inputs.tiles_y, 1);
+                pass.dispatch_workgroups(b.tiles_x, b.tiles_y, 1);
             }
             ctx.queue.submit([encoder.finish()]);
-            let words: Vec<f32> = bytemuck::pod_collect_to_vec(&read_buffer(ctx, &grads, grad_bytes)?);
-            Ok::<_, RenderError>(words)
+            Ok::<_, RenderError>(grads)
         })?;
-        let per_entry: Vec<raster::EntryGrad> = entry_grads
-            .chunks_exact(9)
-            .take(render.inputs.entries.len())
-            .map(|c| [c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7], c[8]])
-            .collect();
-        Ok(raster::backward_from_entries(cam, splats, settings, &render.inputs, &per_entry))
+        self.binner.gaussian_grads(ctx, &render.bins, &entry_grads)
     }
-}
-
-/// A storage buffer's bytes, copied to a mappable one and read back.
-fn read_buffer(ctx: &GpuContext, buffer: &wgpu::Buffer, size: u64) -> Result<Vec<u8>, RenderError> {
-    let staging = ctx.device.create_buffer(&wgpu::BufferDescriptor {
-        label: Some("splat readback"),
-        size,
-        usage: wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::MAP_READ,
-        mapped_at_creation: false,
-    });
-    let mut encoder = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("readback") });
-    encoder.copy_buffer_to_buffer(buffer, 0, &staging, 0, size);
-    ctx.queue.submit([encoder.finish()]);
-    let (tx, rx) = std::sync::mpsc::channel();
-    staging.slice(..).map_async(wgpu::MapMode::Read, move |r| {
-        let _ = tx.send(r);
-    });
-    ctx.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| RenderError::Readback(e.to_string()))?;
-    rx.recv().map_err(|e| RenderError::Readback(e.to_string()))?.map_err(|e| RenderError::Readback(e.to_string()))?;
-    let data = staging.get_mapped_range(..).map_err(|e| RenderError::Readback(e.to_string()))?;
-    let out = data.to_vec();
-    drop(data);
-    staging.unmap();
-    Ok(out)
 }

@@ -11,6 +11,7 @@
 mod error;
 pub mod extract;
 pub mod gpu;
+mod gpu_bin;
 pub mod grow;
 pub mod io;
 pub mod loss;

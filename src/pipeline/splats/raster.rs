@@ -821,42 +821,6 @@ pub(crate) fn backward_with_distortion(
         .collect()
 }
 
-/// The image-space gradient of one tile entry as another device returns it: centre (x, y), conic
-/// (a, b, c), opacity, colour (r, g, b), in [`CompositeInputs::entries`]' order.
-pub(crate) type EntryGrad = [f32; 9];
-
-/// The backward pass's last part, from every tile entry's image-space gradient (what the
-/// per-pixel walk of [`backward`] sums per entry) to each Gaussian's parameters: the entries of
-/// one Gaussian summed, then through its EWA projection.
-pub(crate) fn backward_from_entries(
-    cam: &RasterCamera,
-    splats: &[Splat],
-    settings: &RasterSettings,
-    inputs: &CompositeInputs,
-    entry_grads: &[EntryGrad],
-) -> Vec<SplatGrad> {
-    let mut sums = vec![Grad2d::default(); splats.len()];
-    let mut seen = vec![false; splats.len()];
-    for (e, g) in inputs.entries.iter().zip(entry_grads) {
-        let gi = e[11] as usize;
-        let Some(s) = sums.get_mut(gi) else { continue };
-        seen[gi] = true;
-        s.center[0] += g[0];
-        s.center[1] += g[1];
-        for k in 0..3 {
-            s.conic[k] += g[2 + k];
-        }
-        s.opacity += g[5];
-        s.color += Vec3::new(g[6], g[7], g[8]);
-    }
-    splats
-        .par_iter()
-        .zip(sums.par_iter())
-        .zip(seen.par_iter())
-        .map(|((s, g), &seen)| if seen { backward_projection(cam, s, settings, g) } else { SplatGrad::default() })
-        .collect()
-}
-
 /// From image-space gradients to the Gaussian's parameters, through the EWA projection.
 fn backward_projection(cam: &RasterCamera, s: &Splat, settings: &RasterSettings, g: &Grad2d) -> SplatGrad {
     let w = cam.camera_from_world;
