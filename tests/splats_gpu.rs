@@ -151,11 +151,18 @@ fn the_compute_rasteriser_matches_the_cpu_forward_pass_on_every_backend() {
 /// in use, and nothing at all.
 #[test]
 fn the_device_sort_orders_keys_as_a_stable_cpu_sort_does() {
+    let mut tried = 0;
+    for backends in [wgpu::Backends::VULKAN, wgpu::Backends::GL, wgpu::Backends::METAL, wgpu::Backends::DX12] {
+        let Ok(ctx) = GpuContext::headless_on(backends) else { continue };
+        check_sort(&ctx);
+        tried += 1;
+    }
+    assert!(tried > 0, "no adapter on any backend");
+}
+
+fn check_sort(ctx: &GpuContext) {
     use srif_studio::pipeline::splats::gpu::GpuRasteriser;
-    let Ok(ctx) = GpuContext::headless() else {
-        assert!(std::env::var_os("SRIF_REQUIRE_GPU").is_none(), "no adapter");
-        return;
-    };
+    let ctx = ctx.clone();
     let gpu = GpuRasteriser::new(&ctx).expect("the pipelines build");
     let mut rng = SeededRng::new(5);
     let mut word = |range: u32| ((rng.next_f32() as f64 * range as f64) as u32).min(range - 1);
@@ -185,12 +192,19 @@ fn the_device_sort_orders_keys_as_a_stable_cpu_sort_does() {
 /// pixel, which the forward test's pixel parity shows.
 #[test]
 fn the_device_bins_every_pair_the_cpu_bins_in_the_cpu_order() {
+    let mut tried = 0;
+    for backends in [wgpu::Backends::VULKAN, wgpu::Backends::GL, wgpu::Backends::METAL, wgpu::Backends::DX12] {
+        let Ok(ctx) = GpuContext::headless_on(backends) else { continue };
+        check_binning(&ctx);
+        tried += 1;
+    }
+    assert!(tried > 0, "no adapter on any backend");
+}
+
+fn check_binning(ctx: &GpuContext) {
     use srif_studio::pipeline::splats::gpu::GpuRasteriser;
     use srif_studio::pipeline::splats::raster::composite_inputs;
-    let Ok(ctx) = GpuContext::headless() else {
-        assert!(std::env::var_os("SRIF_REQUIRE_GPU").is_none(), "no adapter");
-        return;
-    };
+    let ctx = ctx.clone();
     let gpu = GpuRasteriser::new(&ctx).expect("the pipelines build");
     for (size, count, seed) in [(96u32, 400usize, 51u64), (53, 1500, 52), (40, 0, 53)] {
         let mut rng = SeededRng::new(seed);

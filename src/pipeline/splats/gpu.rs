@@ -239,6 +239,9 @@ impl GpuRasteriser {
         settings: &RasterSettings,
     ) -> Result<GpuRender, RenderError> {
         let pixels = cam.width as u64 * cam.height as u64;
+        if pixels == 0 {
+            return Err(RenderError::Gpu(format!("a {}x{} splat render has no pixels", cam.width, cam.height)));
+        }
         let limits = ctx.device.limits();
         if pixels * 16 > limits.max_storage_buffer_binding_size || pixels * 16 > limits.max_buffer_size {
             return Err(RenderError::Gpu(format!(

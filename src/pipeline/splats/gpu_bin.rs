@@ -367,7 +367,7 @@ impl GpuBinner {
                 let mut pass = encoder.begin_compute_pass(&Default::default());
                 dispatch(&mut pass, &self.emit, &emit, n.div_ceil(GROUP));
                 if pairs > 0 {
-                    let sorted = self.encode_sort(device, &mut pass, &sort, pairs, bits(tiles - 1));
+                    let sorted = self.encode_sort(device, &mut pass, &sort, pairs, bits(tiles.saturating_sub(1)));
                     let ranges = bind(device, &self.ranges, &[(4, &camera), (10, &sort.hi[sorted]), (11, &tile_start)]);
                     let gather = bind(
                         device,
