@@ -8,35 +8,13 @@
 // the entry point come from one of two files appended to it (`pipeline/splats/gpu.rs`):
 // splat_reduce_workgroup.wgsl (a tree in workgroup memory, 9 barriers an entry, any device) or
 // splat_reduce_subgroups.wgsl (subgroup sums, 2 barriers an entry, where the device has
-// subgroups).
+// subgroups). The structs `Entry` and `Dims` come from splat_entry.wgsl, put before it.
 
 /// Where an invocation sits among the workgroup's subgroups (zeros without subgroups).
 struct Lane {
     subgroup: u32,
     index: u32,
     subgroups: u32,
-}
-
-struct Entry {
-    cx: f32,
-    cy: f32,
-    a: f32,
-    b: f32,
-    c: f32,
-    opacity: f32,
-    power_min: f32,
-    depth: f32,
-    r: f32,
-    g: f32,
-    bl: f32,
-    index: u32,
-}
-
-struct Dims {
-    width: u32,
-    height: u32,
-    tiles_x: u32,
-    pad: u32,
 }
 
 @group(0) @binding(0) var<storage, read> entries: array<Entry>;

@@ -3,6 +3,7 @@
 // every Gaussian-tile pair (`emit`, after `radix_sort.wgsl`'s scan of the counts), each tile's
 // range of the sorted pairs (`ranges`), the entries the compositing reads (`gather`), and, after
 // the backward walk, each Gaussian's gradient through its projection (`gaussian_grads`).
+// The structs `Entry` and `Dims` come from splat_entry.wgsl, put before this file.
 // It follows `pipeline/splats/raster.rs` (`project`, `tile_reach`, `backward_projection`): the
 // same clamps, low-pass, culling and alpha floor; the CPU rasteriser is the reference the tests
 // hold this to.
@@ -33,22 +34,6 @@ struct Camera {
     dims: vec4<u32>,
     // Gaussians, tiles, pairs, 0.
     counts: vec4<u32>,
-}
-
-// What the compositing passes read of one Gaussian (`raster::CompositeEntry`).
-struct Entry {
-    cx: f32,
-    cy: f32,
-    a: f32,
-    b: f32,
-    c: f32,
-    opacity: f32,
-    power_min: f32,
-    depth: f32,
-    r: f32,
-    g: f32,
-    bl: f32,
-    index: u32,
 }
 
 @group(0) @binding(0) var<storage, read> splats_in: array<SplatIn>;

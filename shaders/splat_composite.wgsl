@@ -1,30 +1,8 @@
 // Front-to-back compositing of binned, depth-sorted Gaussians: the per-pixel loop of
 // `pipeline/splats/raster.rs::render`, one workgroup of 16x16 invocations per 16x16 tile.
-// Projection, binning and the sort happen before (`raster::composite_inputs`); the same
+// Projection, binning and the sort happen before (splat_bin.wgsl, radix_sort.wgsl); the same
 // constants, the same skip and stop rules and the same median rule keep the two in step.
-
-struct Entry {
-    cx: f32,
-    cy: f32,
-    a: f32,
-    b: f32,
-    c: f32,
-    opacity: f32,
-    // Below this power the Gaussian's alpha is under the floor: skipped.
-    power_min: f32,
-    depth: f32,
-    r: f32,
-    g: f32,
-    bl: f32,
-    index: u32,
-}
-
-struct Dims {
-    width: u32,
-    height: u32,
-    tiles_x: u32,
-    pad: u32,
-}
+// The structs `Entry` and `Dims` come from splat_entry.wgsl, put before this file.
 
 @group(0) @binding(0) var<storage, read> entries: array<Entry>;
 @group(0) @binding(1) var<storage, read> tile_start: array<u32>;

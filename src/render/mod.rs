@@ -962,6 +962,17 @@ fn read_texture_raw(
         wgpu::Extent3d { width, height, depth_or_array_layers: 1 },
     );
     ctx.queue.submit([encoder.finish()]);
+    let data = read_mapped(ctx, &buffer)?;
+    let mut out = Vec::with_capacity((unpadded * height) as usize);
+    for row in data.chunks_exact(padded as usize) {
+        out.extend_from_slice(&row[..unpadded as usize]);
+    }
+    Ok(out)
+}
+
+/// The bytes of a `MAP_READ` buffer once the work submitted before has written it: mapped,
+/// waited for, copied out and unmapped.
+pub(crate) fn read_mapped(ctx: &GpuContext, buffer: &wgpu::Buffer) -> Result<Vec<u8>, RenderError> {
     let (tx, rx) = std::sync::mpsc::channel();
     buffer.slice(..).map_async(wgpu::MapMode::Read, move |r| {
         let _ = tx.send(r);
@@ -969,10 +980,7 @@ fn read_texture_raw(
     ctx.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| RenderError::Readback(e.to_string()))?;
     rx.recv().map_err(|e| RenderError::Readback(e.to_string()))?.map_err(|e| RenderError::Readback(e.to_string()))?;
     let data = buffer.get_mapped_range(..).map_err(|e| RenderError::Readback(e.to_string()))?;
-    let mut out = Vec::with_capacity((unpadded * height) as usize);
-    for row in data.chunks_exact(padded as usize) {
-        out.extend_from_slice(&row[..unpadded as usize]);
-    }
+    let out = data.to_vec();
     drop(data);
     buffer.unmap();
     Ok(out)

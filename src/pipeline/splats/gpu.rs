@@ -10,6 +10,14 @@ use super::raster::{self, RasterCamera, RasterSettings, Splat};
 use crate::render::{GpuContext, RenderError, gpu_scope};
 use wgpu::util::DeviceExt;
 
+/// The structs the splat shaders share (`shaders/splat_entry.wgsl`), put before each of them.
+pub(crate) const ENTRY_WGSL: &str = include_str!("../../../shaders/splat_entry.wgsl");
+
+/// A splat shader with the shared structs before it.
+pub(crate) fn with_entry(source: &str) -> String {
+    format!("{ENTRY_WGSL}\n{source}")
+}
+
 /// A render as the compositing pass returns it.
 pub struct GpuRender {
     pub width: u32,
@@ -97,7 +105,7 @@ impl BackwardReduction {
             // Naga takes subgroup operations on the device's feature, without `enable subgroups;`.
             Self::Subgroups => include_str!("../../../shaders/splat_reduce_subgroups.wgsl"),
         };
-        format!("{}\n{reduce}", include_str!("../../../shaders/splat_backward.wgsl"))
+        format!("{}\n{}\n{reduce}", ENTRY_WGSL, include_str!("../../../shaders/splat_backward.wgsl"))
     }
 }
 
@@ -187,7 +195,9 @@ impl GpuRasteriser {
             let device = &ctx.device;
             let shader = device.create_shader_module(wgpu::ShaderModuleDescriptor {
                 label: Some("splat_composite.wgsl"),
-                source: wgpu::ShaderSource::Wgsl(include_str!("../../../shaders/splat_composite.wgsl").into()),
+                source: wgpu::ShaderSource::Wgsl(
+                    with_entry(include_str!("../../../shaders/splat_composite.wgsl")).into(),
+                ),
             });
             let (pipeline, layout) = compute_pipeline(
                 device,

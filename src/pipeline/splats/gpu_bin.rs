@@ -11,7 +11,7 @@
 //! order the CPU's one integer key sort gives.
 
 use super::raster::{RasterCamera, RasterSettings, Splat, SplatGrad, TILE};
-use crate::render::{GpuContext, RenderError, gpu_scope};
+use crate::render::{GpuContext, RenderError, gpu_scope, read_mapped};
 use glam::{Mat3, Vec3};
 use wgpu::util::DeviceExt;
 
@@ -139,7 +139,9 @@ impl GpuBinner {
             let device = &ctx.device;
             let bin = device.create_shader_module(wgpu::ShaderModuleDescriptor {
                 label: Some("splat_bin.wgsl"),
-                source: wgpu::ShaderSource::Wgsl(include_str!("../../../shaders/splat_bin.wgsl").into()),
+                source: wgpu::ShaderSource::Wgsl(
+                    super::gpu::with_entry(include_str!("../../../shaders/splat_bin.wgsl")).into(),
+                ),
             });
             let sort = device.create_shader_module(wgpu::ShaderModuleDescriptor {
                 label: Some("radix_sort.wgsl"),
@@ -468,15 +470,5 @@ pub(crate) fn read_range(
     let mut encoder = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("readback") });
     encoder.copy_buffer_to_buffer(buffer, offset, &staging, 0, size);
     ctx.queue.submit([encoder.finish()]);
-    let (tx, rx) = std::sync::mpsc::channel();
-    staging.slice(..).map_async(wgpu::MapMode::Read, move |r| {
-        let _ = tx.send(r);
-    });
-    ctx.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| RenderError::Readback(e.to_string()))?;
-    rx.recv().map_err(|e| RenderError::Readback(e.to_string()))?.map_err(|e| RenderError::Readback(e.to_string()))?;
-    let data = staging.get_mapped_range(..).map_err(|e| RenderError::Readback(e.to_string()))?;
-    let out = data.to_vec();
-    drop(data);
-    staging.unmap();
-    Ok(out)
+    read_mapped(ctx, &staging)
 }
