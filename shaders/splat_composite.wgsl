@@ -19,13 +19,23 @@ const ALPHA_MAX: f32 = 0.99;
 // A pixel stops when its transmittance would fall below this.
 const T_MIN: f32 = 1e-4;
 
+// Entries are read a batch at a time into workgroup memory, each invocation fetching one, so a
+// tile's 256 pixels read each entry once between them (as 3DGS rasterisers do); each pixel then
+// walks the batch in order exactly as before. The workgroup stops when every pixel has.
+const BATCH: u32 = 256u;
+var<workgroup> batch: array<Entry, 256>;
+var<workgroup> open_pixels: atomic<u32>;
+var<workgroup> open_plain: u32;
+
 @compute @workgroup_size(16, 16)
-fn composite(@builtin(workgroup_id) tile: vec3<u32>, @builtin(local_invocation_id) local: vec3<u32>) {
+fn composite(
+    @builtin(workgroup_id) tile: vec3<u32>,
+    @builtin(local_invocation_id) local: vec3<u32>,
+    @builtin(local_invocation_index) li: u32,
+) {
     let x = tile.x * 16u + local.x;
     let y = tile.y * 16u + local.y;
-    if x >= dims.width || y >= dims.height {
-        return;
-    }
+    let inside = x < dims.width && y < dims.height;
     let t_index = tile.y * dims.tiles_x + tile.x;
     let px = f32(x) + 0.5;
     let py = f32(y) + 0.5;
@@ -34,27 +44,57 @@ fn composite(@builtin(workgroup_id) tile: vec3<u32>, @builtin(local_invocation_i
     var median_depth = 0.0;
     var median_index = 0xffffffffu;
     var last = 0u;
+    var done = !inside;
     let start = tile_start[t_index];
-    for (var k = start; k < tile_start[t_index + 1u]; k = k + 1u) {
-        let e = entries[k];
-        let dx = px - e.cx;
-        let dy = py - e.cy;
-        let power = -0.5 * (e.a * dx * dx + e.c * dy * dy) - e.b * dx * dy;
-        if power > 0.0 || power < e.power_min {
-            continue;
+    let end = tile_start[t_index + 1u];
+    for (var base = start; base < end; base = base + BATCH) {
+        // Stop once no pixel of the tile is still open.
+        if li == 0u {
+            atomicStore(&open_pixels, 0u);
         }
-        let alpha = min(e.opacity * exp(power), ALPHA_MAX);
-        let next_t = t * (1.0 - alpha);
-        if next_t < T_MIN {
+        workgroupBarrier();
+        if !done {
+            atomicAdd(&open_pixels, 1u);
+        }
+        workgroupBarrier();
+        if li == 0u {
+            open_plain = atomicLoad(&open_pixels);
+        }
+        if workgroupUniformLoad(&open_plain) == 0u {
             break;
         }
-        c = c + alpha * t * vec3<f32>(e.r, e.g, e.bl);
-        if t >= 0.5 && next_t < 0.5 {
-            median_depth = e.depth;
-            median_index = e.index;
+        if base + li < end {
+            batch[li] = entries[base + li];
         }
-        t = next_t;
-        last = k - start + 1u;
+        workgroupBarrier();
+        let count = min(BATCH, end - base);
+        for (var j = 0u; j < count && !done; j = j + 1u) {
+            let e = batch[j];
+            let dx = px - e.cx;
+            let dy = py - e.cy;
+            let power = -0.5 * (e.a * dx * dx + e.c * dy * dy) - e.b * dx * dy;
+            if power > 0.0 || power < e.power_min {
+                continue;
+            }
+            let alpha = min(e.opacity * exp(power), ALPHA_MAX);
+            let next_t = t * (1.0 - alpha);
+            if next_t < T_MIN {
+                done = true;
+                break;
+            }
+            c = c + alpha * t * vec3<f32>(e.r, e.g, e.bl);
+            if t >= 0.5 && next_t < 0.5 {
+                median_depth = e.depth;
+                median_index = e.index;
+            }
+            t = next_t;
+            last = base + j - start + 1u;
+        }
+        // The batch is read by every pixel before the next one overwrites it.
+        workgroupBarrier();
+    }
+    if !inside {
+        return;
     }
     let i = y * dims.width + x;
     color_t[i] = vec4<f32>(c, t);

@@ -88,8 +88,9 @@ fn the_compute_rasteriser_matches_the_cpu_forward_pass_on_every_backend() {
         let gpu = GpuRasteriser::new(&ctx).expect("the compositing pipeline builds");
         tried += 1;
         // Sizes that are not multiples of the tile (partial tiles at the right and bottom), a
-        // scene dense enough to reach the early stop, and an empty one.
-        for (size, count, seed) in [(96u32, 400usize, 31u64), (53, 1500, 32), (40, 0, 33)] {
+        // scene dense enough to reach the early stop, one with hundreds of entries a tile (the
+        // compositing reads them 256 at a time) and an empty one.
+        for (size, count, seed) in [(96u32, 400usize, 31u64), (53, 1500, 32), (32, 3000, 34), (40, 0, 33)] {
             let mut rng = SeededRng::new(seed);
             let splats: Vec<Splat> = (0..count)
                 .map(|_| Splat {

@@ -165,15 +165,16 @@ impl GpuRasteriser {
         Self::with_reduction(ctx, BackwardReduction::best_for(ctx))
     }
 
-    /// Whether `ctx`'s limits let the compute passes run: seven storage buffers a stage and
-    /// 16 x 16 workgroups (a device made for drawing, as eframe's on OpenGL, may allow none).
+    /// Whether `ctx`'s limits let the compute passes run: seven storage buffers a stage, 16 x 16
+    /// workgroups and room for the compositing's batch of 256 entries (12 KiB) in workgroup
+    /// memory (a device made for drawing, as eframe's on OpenGL, may allow none).
     pub(crate) fn can_run_on(ctx: &GpuContext) -> Result<(), String> {
         let l = ctx.device.limits();
         if l.max_storage_buffers_per_shader_stage < 7
             || l.max_compute_invocations_per_workgroup < 256
             || l.max_compute_workgroup_size_x < 16
             || l.max_compute_workgroup_size_y < 16
-            || l.max_compute_workgroup_storage_size < 10_240
+            || l.max_compute_workgroup_storage_size < 12_800
         {
             return Err(format!(
                 "{} was made without what the splat compute passes need ({} storage buffers a stage, {} invocations a workgroup)",
