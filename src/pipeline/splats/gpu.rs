@@ -5,18 +5,10 @@
 //! compute shaders; the CPU sends the Gaussians and reads back the images or the gradients.
 //! The CPU rasteriser ([`raster`]) stays the reference: the tests hold this one to it on lavapipe.
 
-use super::gpu_bin::{Bins, GpuBinner, read_range};
+use super::gpu_bin::{Bins, ENTRY_WGSL, GpuBinner, read_range, with_entry};
 use super::raster::{self, RasterCamera, RasterSettings, Splat};
 use crate::render::{GpuContext, RenderError, gpu_scope};
 use wgpu::util::DeviceExt;
-
-/// The structs the splat shaders share (`shaders/splat_entry.wgsl`), put before each of them.
-pub(crate) const ENTRY_WGSL: &str = include_str!("../../../shaders/splat_entry.wgsl");
-
-/// A splat shader with the shared structs before it.
-pub(crate) fn with_entry(source: &str) -> String {
-    format!("{ENTRY_WGSL}\n{source}")
-}
 
 /// A render as the compositing pass returns it.
 pub struct GpuRender {

@@ -15,6 +15,14 @@ use crate::render::{GpuContext, RenderError, gpu_scope, read_mapped};
 use glam::{Mat3, Vec3};
 use wgpu::util::DeviceExt;
 
+/// The structs the splat shaders share (`shaders/splat_entry.wgsl`), put before each of them.
+pub(crate) const ENTRY_WGSL: &str = include_str!("../../../shaders/splat_entry.wgsl");
+
+/// A splat shader with the shared structs before it.
+pub(crate) fn with_entry(source: &str) -> String {
+    format!("{ENTRY_WGSL}\n{source}")
+}
+
 /// Invocations in a workgroup of every pass here.
 const GROUP: u32 = 256;
 /// Words of one Gaussian as the projection reads it.
@@ -139,9 +147,7 @@ impl GpuBinner {
             let device = &ctx.device;
             let bin = device.create_shader_module(wgpu::ShaderModuleDescriptor {
                 label: Some("splat_bin.wgsl"),
-                source: wgpu::ShaderSource::Wgsl(
-                    super::gpu::with_entry(include_str!("../../../shaders/splat_bin.wgsl")).into(),
-                ),
+                source: wgpu::ShaderSource::Wgsl(with_entry(include_str!("../../../shaders/splat_bin.wgsl")).into()),
             });
             let sort = device.create_shader_module(wgpu::ShaderModuleDescriptor {
                 label: Some("radix_sort.wgsl"),
