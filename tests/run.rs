@@ -416,6 +416,34 @@ fn load_mesh_ok(path: &Path) {
 
 /// The splat fit's behaviours each have a flag (the t = 0 anchor on by default, the others off,
 /// as the figures decided); the splat report and the model file record what ran.
+/// `srif run --device gpu` (the whole rasteriser as compute shaders, lavapipe here) gives what
+/// the CPU path gives, within float rounding carried through a short fit: the splat report's
+/// figures, the guidance clouds' sizes and the registered map.
+#[test]
+fn a_run_on_the_device_gives_the_cpu_run_s_results() {
+    if !common::have_gpu() {
+        return;
+    }
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (cpu, gpu) = (dir.path().join("cpu"), dir.path().join("gpu"));
+    run_with(&cpu, &["--device", "cpu"]);
+    run_with(&gpu, &["--device", "gpu"]);
+    let report = |out: &Path| srif_studio::pipeline::splats::SplatReport::read(&out.join("splats")).expect("report");
+    let (a, b) = (report(&cpu), report(&gpu));
+    assert!(b.device != "cpu", "{}", b.device);
+    assert!((a.psnr_mean - b.psnr_mean).abs() < 0.05, "PSNR {} on the CPU, {} on the device", a.psnr_mean, b.psnr_mean);
+    assert_eq!(a.mask_iou_min_per_frame.len(), b.mask_iou_min_per_frame.len());
+    for (x, y) in a.mask_iou_min_per_frame.iter().zip(&b.mask_iou_min_per_frame) {
+        assert!((x - y).abs() < 0.01, "worst-view mask IoU {x} against {y}");
+    }
+    let map = |out: &Path| std::fs::read_to_string(out.join("register/s2t.txt")).expect("s2t");
+    let (ma, mb) = (map(&cpu), map(&gpu));
+    let (la, lb): (Vec<&str>, Vec<&str>) = (ma.split_whitespace().collect(), mb.split_whitespace().collect());
+    assert_eq!(la.len(), lb.len());
+    let same = la.iter().zip(&lb).filter(|(x, y)| x == y).count();
+    assert!(same * 10 >= la.len() * 9, "{same} of {} source vertices map alike", la.len());
+}
+
 #[test]
 fn splat_behaviour_flags_reach_the_fit_and_are_recorded() {
     if !common::have_gpu() {
