@@ -5,7 +5,7 @@
 //! compute shaders; the CPU sends the Gaussians and reads back the images or the gradients.
 //! The CPU rasteriser ([`raster`]) stays the reference: the tests hold this one to it on lavapipe.
 
-use super::gpu_bin::{Bins, ENTRY_WGSL, GpuBinner, read_range, with_entry};
+use super::gpu_bin::{Bins, ENTRY_WGSL, GpuBinner, read_range, read_ranges, with_entry};
 use super::raster::{self, RasterCamera, RasterSettings, Splat};
 use crate::render::{GpuContext, RenderError, gpu_scope};
 use wgpu::util::DeviceExt;
@@ -297,10 +297,13 @@ impl GpuRasteriser {
                 pass.dispatch_workgroups(bins.tiles_x, bins.tiles_y, 1);
             }
             ctx.queue.submit([encoder.finish()]);
-            let colour_words: Vec<f32> = bytemuck::pod_collect_to_vec(&read_range(ctx, &color_t, 0, pixels * 16)?);
-            let median_words: Vec<u32> = bytemuck::pod_collect_to_vec(&read_range(ctx, &median, 0, pixels * 16)?);
-            let rects: Vec<u32> =
-                bytemuck::pod_collect_to_vec(&read_range(ctx, &bins.rects, 0, bins.gaussians as u64 * 16)?);
+            let read = read_ranges(
+                ctx,
+                &[(&color_t, 0, pixels * 16), (&median, 0, pixels * 16), (&bins.rects, 0, bins.gaussians as u64 * 16)],
+            )?;
+            let colour_words: Vec<f32> = bytemuck::pod_collect_to_vec(&read[0]);
+            let median_words: Vec<u32> = bytemuck::pod_collect_to_vec(&read[1]);
+            let rects: Vec<u32> = bytemuck::pod_collect_to_vec(&read[2]);
             Ok(GpuRender {
                 width: cam.width,
                 height: cam.height,
