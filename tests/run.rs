@@ -442,6 +442,14 @@ fn a_run_on_the_device_gives_the_cpu_run_s_results() {
     assert_eq!(la.len(), lb.len());
     let same = la.iter().zip(&lb).filter(|(x, y)| x == y).count();
     assert!(same * 10 >= la.len() * 9, "{same} of {} source vertices map alike", la.len());
+    // The flow trained on the device too, and its report says so.
+    let flow_device = |out: &Path| {
+        let r =
+            srif_studio::pipeline::register::RegisterReport::read(&out.join("register/report.json")).expect("report");
+        r.run.expect("figures").flow_device
+    };
+    assert_eq!(flow_device(&cpu), "cpu");
+    assert_eq!(flow_device(&gpu), b.device, "the flow's device against the splats'");
 }
 
 #[test]

@@ -75,6 +75,7 @@ impl Document {
             Command::SetMorphSettings(m) => self.state.morph = m,
             Command::SetSplatSettings(s) => self.state.splats = s,
             Command::SetSplatDevice(d) => self.state.splat_device = d,
+            Command::SetFlowDevice(d) => self.state.flow_device = d,
             Command::SetSplatExtract(e) => self.state.splat_extract = e,
             Command::ApplyRunSettings(run) => {
                 let run = *run;

@@ -122,6 +122,7 @@ pub enum Command {
     SetMorphSettings(super::state::MorphSettings),
     SetSplatSettings(crate::pipeline::splats::train::SplatSettings),
     SetSplatDevice(crate::pipeline::splats::train::DeviceChoice),
+    SetFlowDevice(crate::pipeline::device::DeviceChoice),
     SetSplatExtract(crate::pipeline::splats::extract::ExtractSettings),
     /// One of the library's run presets (`RunSettings::default()`, `preview()`, `paper()`):
     /// the views', the morph's frame count, the splats' and the flow's settings at once.

@@ -328,6 +328,7 @@ impl super::document::Document {
             landmarks: landmark_files.as_ref().map(|_| {
                 [landmarks_dir.join(super::landmarks::SOURCE_FILE), landmarks_dir.join(super::landmarks::TARGET_FILE)]
             }),
+            device: self.state.flow_device,
             ..crate::pipeline::stages::register::FlowAndRefine::with_flow(self.state.flow)
         };
         // The splat stage as the app's splat slot runs it (`SplatsKey::stage`).

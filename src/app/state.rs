@@ -49,6 +49,8 @@ pub struct StudioState {
     pub show_cameras: bool,
     pub tab: CentralTab,
     pub flow: FlowSettings,
+    /// Where the flow trains (the CPU unless the user picks the GPU or auto).
+    pub flow_device: crate::pipeline::device::DeviceChoice,
     pub timeline: super::timeline::Timeline,
     /// Run stage 5 (non-rigid refinement onto the target) when the flow finishes.
     pub refine_after_flow: bool,
@@ -146,6 +148,7 @@ impl Default for StudioState {
             morph: MorphSettings::default(),
             splats: run.splats,
             splat_device: Default::default(),
+            flow_device: Default::default(),
             splat_extract: crate::pipeline::stages::splats::FitSplats::default().extract,
             show_cameras: false,
             tab: CentralTab::Viewport,

@@ -11,6 +11,10 @@ pub struct BenchArgs {
     /// Only the flow training-step benchmark.
     #[arg(long)]
     pub flow: bool,
+    /// With --flow: train on this device (gpu or auto: each row on the device beside the CPU,
+    /// with the device's share of its peak).
+    #[arg(long, value_enum, default_value_t = srif_studio::pipeline::device::DeviceChoice::Cpu)]
+    pub device: srif_studio::pipeline::device::DeviceChoice,
     /// Only the scrubbing benchmark (trajectory cache against exact integration).
     #[arg(long)]
     pub scrub: bool,
@@ -116,6 +120,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
     let BenchArgs {
         quick,
         flow,
+        device,
         scrub,
         morph,
         splats,
@@ -179,5 +184,5 @@ pub fn run(args: BenchArgs) -> Result<()> {
     if !flow {
         super::benchmarks::run(quick)?;
     }
-    super::benchmarks::flow_steps(quick, compare.as_deref(), torch_python.as_deref(), rounds, &rows)
+    super::benchmarks::flow_steps(quick, compare.as_deref(), torch_python.as_deref(), rounds, &rows, device)
 }

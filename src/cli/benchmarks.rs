@@ -23,7 +23,11 @@ pub fn flow_steps(
     torch_python: Option<&std::path::Path>,
     rounds: usize,
     rows: &[(usize, usize)],
+    device: srif_studio::pipeline::device::DeviceChoice,
 ) -> anyhow::Result<()> {
+    if device != srif_studio::pipeline::device::DeviceChoice::Cpu {
+        return flow_steps_on_device(quick, rounds, rows, device);
+    }
     // Timings of the same step in PyTorch (bench/torch_flow.py), keyed "N,H".
     let torch: Option<std::collections::HashMap<String, f64>> = match compare {
         Some(p) => Some(serde_json::from_str(&std::fs::read_to_string(p)?)?),
@@ -109,9 +113,7 @@ pub fn flow_steps(
             }
         }
         let ms = best;
-        // Useful FLOPs: forward (32 evaluations of the four layers' products) and its backward (2x).
-        let forward = 32.0 * 2.0 * n as f64 * (3.0 * h as f64 + 2.0 * (h * h) as f64 + 3.0 * h as f64);
-        let gflops = 3.0 * forward / (ms * 1e-3) / 1e9;
+        let gflops = flow_step_flops(n, h) / (ms * 1e-3) / 1e9;
         let burn = if with_burn { format!(", burn {:8.1} ms", time_step(Trainer::Burn, 2)?) } else { String::new() };
         let f32_only = if ab { format!(" (f32 only {best_f32:.1} ms)") } else { String::new() };
         let torch_ms = if best_torch.is_finite() {
@@ -130,6 +132,113 @@ pub fn flow_steps(
                 100.0 * gflops / peak
             ),
         }
+    }
+    Ok(())
+}
+
+/// Useful FLOPs of one training step at N points and width H (RK4, 8 steps = 32 evaluations
+/// of the four layers' products, and the backward's two products per forward one).
+fn flow_step_flops(n: usize, h: usize) -> f64 {
+    let forward = 32.0 * 2.0 * n as f64 * (3.0 * h as f64 + 2.0 * (h * h) as f64 + 3.0 * h as f64);
+    3.0 * forward
+}
+
+/// The nominal f32 (non-tensor-core) peak of a few data-centre and desktop GPUs by adapter
+/// name, in GFLOP/s (vendors' figures); `SRIF_DEVICE_PEAK_GFLOPS` names any other.
+fn device_peak_gflops(adapter: &str) -> Option<f64> {
+    if let Some(v) = std::env::var("SRIF_DEVICE_PEAK_GFLOPS").ok().and_then(|v| v.trim().parse().ok()) {
+        return Some(v);
+    }
+    let name = adapter.to_ascii_uppercase();
+    let table: [(&str, f64); 7] = [
+        ("H100 PCIE", 51_200.0),
+        ("H100", 66_900.0),
+        ("H200", 66_900.0),
+        ("A100", 19_500.0),
+        ("L40S", 91_600.0),
+        ("RTX 4090", 82_600.0),
+        ("RTX 3090", 35_600.0),
+    ];
+    table.iter().find(|(key, _)| name.contains(key)).map(|&(_, v)| v)
+}
+
+/// `srif bench --flow --device gpu|auto`: per row, a training step with the sweeps on the
+/// device beside the CPU's, the device's useful GFLOP/s and its share of the device's f32 peak
+/// where the adapter is known, and the two steps' losses (they must agree).
+fn flow_steps_on_device(
+    quick: bool,
+    rounds: usize,
+    rows: &[(usize, usize)],
+    choice: srif_studio::pipeline::device::DeviceChoice,
+) -> anyhow::Result<()> {
+    use srif_studio::pipeline::flow::gpu::FlowDevice;
+    use srif_studio::pipeline::flow::{FlowSettings, train_flow_with_landmarks};
+    let device = FlowDevice::resolve(choice, srif_studio::render::GpuContext::headless)?;
+    let adapter = device.describe();
+    let peak = device_peak_gflops(&adapter);
+    let cpu = CpuPeak::here();
+    println!(
+        "== flow training step on {adapter} (RK4 8 steps = 32 evaluations, ARAP; the losses on the CPU); device f32 peak {}; CPU beside it: {} cores {}",
+        peak.map_or("unknown (set SRIF_DEVICE_PEAK_GFLOPS)".to_string(), |p| format!("{p:.0} GFLOP/s")),
+        cpu.cores,
+        cpu.isa
+    );
+    let target_mesh = torus(20_000);
+    let source: Vec<Vec3> = target_mesh.positions.iter().map(|p| *p * 0.9).collect();
+    let never = std::sync::atomic::AtomicBool::new(false);
+    let table: Vec<(usize, usize)> = if !rows.is_empty() {
+        rows.to_vec()
+    } else if quick {
+        vec![(1000, 128)]
+    } else {
+        vec![(1000, 128), (1000, 512), (2000, 512), (5000, 512)]
+    };
+    for &(n, h) in &table {
+        let steps = if quick { 3 } else { 6 };
+        let time_step = |on: &FlowDevice| -> anyhow::Result<(f64, f32)> {
+            let settings =
+                FlowSettings { steps: steps + 1, points: n, hidden: h, preview_every: 0, ..Default::default() };
+            let mut first = None;
+            let started = std::time::Instant::now();
+            let out = train_flow_with_landmarks(
+                &source,
+                &[],
+                &target_mesh.positions,
+                &[],
+                &[],
+                &settings,
+                on,
+                &mut |p, _| {
+                    if p.step == 1 {
+                        first = Some(started.elapsed().as_secs_f64());
+                    }
+                },
+                &never,
+            )?;
+            let ms = (started.elapsed().as_secs_f64() - first.unwrap_or(0.0)) * 1000.0 / steps as f64;
+            Ok((ms, out.history.last().map_or(f32::NAN, |p| p.total)))
+        };
+        let (mut best_gpu, mut best_cpu) = ((f64::INFINITY, f32::NAN), (f64::INFINITY, f32::NAN));
+        for _ in 0..rounds.max(1) {
+            let g = time_step(&device)?;
+            if g.0 < best_gpu.0 {
+                best_gpu = g;
+            }
+            let c = time_step(&FlowDevice::Cpu)?;
+            if c.0 < best_cpu.0 {
+                best_cpu = c;
+            }
+        }
+        let gflops = flow_step_flops(n, h) / (best_gpu.0 * 1e-3) / 1e9;
+        let share = peak.map_or(String::new(), |p| format!(" ({:.1} % of its f32 peak)", 100.0 * gflops / p));
+        println!(
+            "   N = {n:5}, H = {h:3}: device {:8.1} ms/step, {gflops:.0} GFLOP/s{share}; CPU {:8.1} ms/step; CPU / device {:.2}; loss after {steps} steps: device {:.6}, CPU {:.6}",
+            best_gpu.0,
+            best_cpu.0,
+            best_cpu.0 / best_gpu.0,
+            best_gpu.1,
+            best_cpu.1
+        );
     }
     Ok(())
 }

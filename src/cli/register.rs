@@ -62,6 +62,10 @@ pub struct RegisterArgs {
     /// the alignment's rotation and flips).
     #[arg(long)]
     pub match_area: bool,
+    /// Where the flow trains: cpu (the reference), gpu (wgpu compute shaders on any adapter;
+    /// RK4 only) or auto (the GPU when the adapter is not a software one).
+    #[arg(long, value_enum, default_value_t = srif_studio::pipeline::device::DeviceChoice::Cpu)]
+    pub device: srif_studio::pipeline::device::DeviceChoice,
     #[command(flatten)]
     pub inputs: InputArgs,
 }
@@ -125,8 +129,14 @@ pub fn run(args: RegisterArgs) -> Result<()> {
         flow,
         refine,
         match_area,
+        device,
         inputs,
     } = args;
+    let flow_device =
+        srif_studio::pipeline::flow::gpu::FlowDevice::resolve(device, srif_studio::render::GpuContext::headless)?;
+    if device != srif_studio::pipeline::device::DeviceChoice::Cpu {
+        println!("flow: training on {}", flow_device.describe());
+    }
     let steps = flow.steps;
     let flow = flow.settings();
     // The run's consensus when both readings are there, as `srif run` takes it.
@@ -136,6 +146,7 @@ pub fn run(args: RegisterArgs) -> Result<()> {
     });
     let options = RegisterOptions {
         flow,
+        flow_device,
         guidance,
         // Without tracks there is no warp to take landmarks from.
         warp_landmarks: warp_landmarks.unwrap_or(if tracks.is_some() {

@@ -120,9 +120,9 @@ pub struct RunArgs {
     /// run's own).
     #[arg(long, value_name = "N")]
     pub polish: Option<usize>,
-    /// Where the splat fit rasterises: cpu (the reference), gpu (wgpu compute shaders on any
-    /// adapter) or auto (the GPU when the adapter is not a software one). Default: cpu, or the
-    /// resumed run's own.
+    /// Where the splat fit rasterises and the flow trains: cpu (the reference), gpu (wgpu
+    /// compute shaders on any adapter) or auto (the GPU when the adapter is not a software one).
+    /// Default: cpu, or the resumed run's own.
     #[arg(long, value_enum)]
     pub device: Option<DeviceChoice>,
     #[command(flatten)]
@@ -253,6 +253,7 @@ pub(crate) fn resolve(args: &RunArgs) -> Result<RunPlan> {
             extremities: super::extremities_over(args.extremities, flow_base.refine.extremities),
             ..flow_base.refine
         },
+        device: args.device.unwrap_or(flow_base.device),
         ..Default::default()
     };
     // The splat stage's extraction and device likewise (its fit is in the planned settings): a

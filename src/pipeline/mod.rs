@@ -1,5 +1,6 @@
 //! The SRIF pipeline stages: pure computation (the GPU only where a stage renders), no UI.
 
+pub mod device;
 pub mod export;
 pub mod flow;
 pub mod inputs;

@@ -378,6 +378,8 @@ pub fn read_map(path: &Path, max_index: usize) -> Result<Vec<usize>, RegisterErr
 #[derive(Clone, Debug)]
 pub struct RegisterOptions {
     pub flow: FlowSettings,
+    /// Where the flow trains (the CPU by default).
+    pub flow_device: crate::pipeline::flow::gpu::FlowDevice,
     pub guidance: Option<PathBuf>,
     /// A folder of tracks for the guidance clouds (same file names): the source's vertices
     /// carried through the morph by the splat model's warp. Used when `flow.track_weight` > 0.
@@ -425,6 +427,7 @@ impl Default for RegisterOptions {
     fn default() -> Self {
         RegisterOptions {
             flow: FlowSettings::default(),
+            flow_device: Default::default(),
             guidance: None,
             tracks: None,
             alignment: Alignment::default(),
@@ -496,6 +499,10 @@ pub(crate) fn made_before_the_choice() -> bool {
     true
 }
 
+fn on_the_cpu() -> String {
+    "cpu".into()
+}
+
 /// What a registration that ran did.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct RegisterFigures {
@@ -525,6 +532,9 @@ pub struct RegisterFigures {
     pub steps_done: usize,
     pub cancelled: bool,
     pub seconds: f64,
+    /// Where the flow trained: "cpu" or the adapter (a report without it: the CPU).
+    #[serde(default = "on_the_cpu")]
+    pub flow_device: String,
     /// The loss terms of the last step.
     #[serde(rename = "final")]
     pub last: TrainProgress,
@@ -705,6 +715,7 @@ pub fn register(
         &guidance,
         &flow_landmarks,
         &options.flow,
+        &options.flow_device,
         on_progress,
         cancel,
     )?;
@@ -824,6 +835,7 @@ pub fn register(
             steps_done: outcome.history.len(),
             cancelled: outcome.cancelled,
             seconds: outcome.seconds,
+            flow_device: options.flow_device.describe(),
             last,
             end_time: w.end_time,
             refinement: refinement.as_ref().map(|r| RefinementFigures {

@@ -144,7 +144,13 @@ impl GpuContext {
         })
         .map_err(|e| RenderError::NoAdapter(e.to_string()))?;
         let limits = wgpu::Limits::default().using_resolution(adapter.limits());
-        let limits = wgpu::Limits { max_buffer_size: adapter.limits().max_buffer_size, ..limits };
+        // The adapter's own buffer sizes: the flow's work buffer at large sizes needs more
+        // than the defaults' 128 MiB a binding.
+        let limits = wgpu::Limits {
+            max_buffer_size: adapter.limits().max_buffer_size,
+            max_storage_buffer_binding_size: adapter.limits().max_storage_buffer_binding_size,
+            ..limits
+        };
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("srif headless device"),
             // Subgroups where the adapter has them: the splat backward pass sums with them.
@@ -983,6 +989,45 @@ pub(crate) fn read_mapped(ctx: &GpuContext, buffer: &wgpu::Buffer) -> Result<Vec
     let out = data.to_vec();
     drop(data);
     buffer.unmap();
+    Ok(out)
+}
+
+/// `size` bytes of a buffer from `offset`, copied to a mappable buffer and read back.
+pub(crate) fn read_range(
+    ctx: &GpuContext,
+    buffer: &wgpu::Buffer,
+    offset: u64,
+    size: u64,
+) -> Result<Vec<u8>, RenderError> {
+    Ok(read_ranges(ctx, &[(buffer, offset, size)])?.pop().unwrap_or_default())
+}
+
+/// Several (buffer, offset, size) ranges read back with one copy each into one mappable buffer
+/// and one wait, so a render that needs three results waits for the device once.
+pub(crate) fn read_ranges(ctx: &GpuContext, ranges: &[(&wgpu::Buffer, u64, u64)]) -> Result<Vec<Vec<u8>>, RenderError> {
+    // Each range padded to a whole number of words (copies move multiples of four bytes).
+    let sizes: Vec<u64> = ranges.iter().map(|&(_, _, size)| size.max(4).next_multiple_of(4)).collect();
+    let total: u64 = sizes.iter().sum();
+    let staging = ctx.device.create_buffer(&wgpu::BufferDescriptor {
+        label: Some("readback"),
+        size: total,
+        usage: wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::MAP_READ,
+        mapped_at_creation: false,
+    });
+    let mut encoder = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("readback") });
+    let mut at = 0;
+    for (&(buffer, offset, _), &size) in ranges.iter().zip(&sizes) {
+        encoder.copy_buffer_to_buffer(buffer, offset, &staging, at, size);
+        at += size;
+    }
+    ctx.queue.submit([encoder.finish()]);
+    let bytes = read_mapped(ctx, &staging)?;
+    let mut out = Vec::with_capacity(ranges.len());
+    let mut at = 0usize;
+    for (&(_, _, size), &padded) in ranges.iter().zip(&sizes) {
+        out.push(bytes[at..at + size as usize].to_vec());
+        at += padded as usize;
+    }
     Ok(out)
 }
 

@@ -129,6 +129,19 @@ pub(crate) fn pipeline_panel(ui: &mut egui::Ui, doc: &Document, jobs: &JobRunner
     if settings != doc.state.flow {
         out.push(Command::SetFlowSettings(settings));
     }
+    use crate::pipeline::device::DeviceChoice;
+    let mut device = doc.state.flow_device;
+    ui.horizontal(|ui| {
+        ui.label("Train on");
+        ui.radio_value(&mut device, DeviceChoice::Cpu, "CPU").on_hover_text("The reference sweeps, every core");
+        ui.radio_value(&mut device, DeviceChoice::Gpu, "GPU")
+            .on_hover_text("Compute shaders on the app's wgpu device, whatever it is (RK4 only)");
+        ui.radio_value(&mut device, DeviceChoice::Auto, "auto")
+            .on_hover_text("The GPU when the adapter is a real one, the CPU on a software one");
+    });
+    if device != doc.state.flow_device {
+        out.push(Command::SetFlowDevice(device));
+    }
     let Some(flow) = doc.slot::<FlowStage>() else { return };
     ui.horizontal(|ui| {
         if ui.add_enabled(flow.running.is_none(), egui::Button::new("Run flow")).clicked() {

@@ -190,6 +190,10 @@ impl Stage for FlowStage {
         let source = s.normalized.mesh.clone();
         let target = t.aligned(&key.alignment).positions;
         let stage = key.stage();
+        let device_choice = doc.state.flow_device;
+        // The app's own device (eframe's, shared) when the flow is to train on the GPU and that
+        // device was made with room for the flow's compute passes; one of the stage's own otherwise.
+        let gpu = doc.gpu.clone();
         let landmarks = doc.landmark_ends(&target);
         let morph = doc.morph_landmark_inputs(&stage, key.guidance.is_some(), key.lift.is_some());
         let guidance = if key.guidance.is_some() {
@@ -217,7 +221,15 @@ impl Stage for FlowStage {
                     let _ = tx.send(FlowMessage::Preview(Arc::new(w.clone()), Arc::new(cache)));
                 }
             };
+            use crate::pipeline::flow::gpu::{FlowDevice, GpuFlow};
+            let gpu = || match gpu.map(|g| g.working_or_new()) {
+                Some(Ok(g)) if GpuFlow::can_run_on(&g).is_ok() => Ok(g),
+                Some(Err(e)) => Err(e),
+                _ => crate::render::GpuContext::headless(),
+            };
+            let device = FlowDevice::resolve(device_choice, gpu).map_err(|e| e.to_string())?;
             let out = stage.train(
+                &device,
                 &source,
                 &target,
                 &guidance,

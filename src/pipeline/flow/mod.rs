@@ -6,6 +6,7 @@
 //! t = T down to 0 with the source at T; the two are the same flow with time reversed.)
 
 pub mod fast;
+pub mod gpu;
 pub mod loss;
 pub mod net;
 pub mod ode;
@@ -246,6 +247,8 @@ pub enum FlowError {
     Ode(#[from] ode::OdeError),
     #[error("the loss became non-finite at step {0} (try a lower learning rate)")]
     Diverged(usize),
+    #[error("the flow's device failed: {0}")]
+    Device(String),
 }
 
 /// Fit the flow. `source` and `target` are in normalised space (the target aligned);
@@ -259,20 +262,32 @@ pub fn train_flow(
     on_progress: &mut dyn FnMut(&TrainProgress, Option<&FlowWeights>),
     cancel: &AtomicBool,
 ) -> Result<TrainOutcome, FlowError> {
-    train_flow_with_landmarks(source, source_faces, target, guidance, &[], settings, on_progress, cancel)
+    train_flow_with_landmarks(
+        source,
+        source_faces,
+        target,
+        guidance,
+        &[],
+        settings,
+        &gpu::FlowDevice::Cpu,
+        on_progress,
+        cancel,
+    )
 }
 
 /// [`train_flow`] with soft landmark constraints: (source vertex, where it must end), pulled on at
 /// the end of the flow with `settings.landmark_weight`. Every constrained vertex is a training
-/// point.
+/// point. The fast trainer runs its sweeps on `device`; burn's (Dormand-Prince) is CPU-only,
+/// and refused on a GPU.
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn train_flow_with_landmarks(
+pub fn train_flow_with_landmarks(
     source: &[Vec3],
     source_faces: &[[u32; 3]],
     target: &[Vec3],
     guidance: &[GuidanceCloud],
     landmarks: &[(usize, Vec3)],
     settings: &FlowSettings,
+    on: &gpu::FlowDevice,
     on_progress: &mut dyn FnMut(&TrainProgress, Option<&FlowWeights>),
     cancel: &AtomicBool,
 ) -> Result<TrainOutcome, FlowError> {
@@ -300,15 +315,22 @@ pub(crate) fn train_flow_with_landmarks(
             source.len()
         )));
     }
-    match (settings.trainer, fast::supports(&settings.solver)) {
-        (Trainer::Fast, Some(steps_per_unit)) => train_flow_fast(
+    let fast_steps = fast::supports(&settings.solver).filter(|_| settings.trainer == Trainer::Fast);
+    if fast_steps.is_none() && matches!(on, gpu::FlowDevice::Gpu(_)) {
+        return Err(FlowError::BadInput(
+            "the flow trains on a GPU with the fast trainer and fixed-step RK4 only (device cpu for the others)".into(),
+        ));
+    }
+    match fast_steps {
+        Some(steps_per_unit) => train_flow_fast(
             problem(source, source_faces, target, guidance, landmarks, settings, &device()?),
             settings,
             steps_per_unit,
+            on,
             on_progress,
             cancel,
         ),
-        _ => train_flow_burn(
+        None => train_flow_burn(
             problem(source, source_faces, target, guidance, landmarks, settings, &device()?),
             settings,
             on_progress,
@@ -448,6 +470,7 @@ fn train_flow_fast(
     pb: Problem,
     settings: &FlowSettings,
     steps_per_unit: usize,
+    on: &gpu::FlowDevice,
     on_progress: &mut dyn FnMut(&TrainProgress, Option<&FlowWeights>),
     cancel: &AtomicBool,
 ) -> Result<TrainOutcome, FlowError> {
@@ -458,11 +481,11 @@ fn train_flow_fast(
     let mut net =
         fast::FastNet::from_weights(&FlowNet::new(settings.hidden, settings.layers, settings.seed, &device).snapshot());
     let mut adam = fast::train::Adam::new(net.params.len());
-    let mut workspace = fast::Workspace::default();
+    let mut sweeps = on.sweeps();
     let (history, cancelled) = training_loop(settings, on_progress, cancel, &mut |step, lr, preview| {
         let end_time = net.end_time();
         batch.regulariser_weight = regulariser_weight(settings, step);
-        let lg = fast::train::loss_and_gradient_in(&net, &batch, &mut workspace);
+        let lg = fast::train::loss_and_gradient_in(&net, &batch, sweeps.as_mut()).map_err(FlowError::Device)?;
         let progress = TrainProgress {
             step: 0,
             steps: settings.steps,
@@ -689,6 +712,27 @@ pub fn compare_gradients(
     let fast_result =
         fast::train::loss_and_gradient(&fast::FastNet::from_weights(weights), &fp.batch(settings, steps_per_unit));
     Ok(((progress, burn_grad), fast_result))
+}
+
+/// One fast-path loss evaluation and every parameter's gradient with the sweeps on `on` (the
+/// device parity tests and `srif bench --flow --device` hold the GPU's to the CPU's with it).
+#[allow(clippy::too_many_arguments)]
+pub fn loss_and_gradient_on(
+    on: &gpu::FlowDevice,
+    weights: &FlowWeights,
+    source: &[Vec3],
+    source_faces: &[[u32; 3]],
+    target: &[Vec3],
+    guidance: &[GuidanceCloud],
+    landmarks: &[(usize, Vec3)],
+    settings: &FlowSettings,
+) -> Result<fast::train::LossAndGradient, FlowError> {
+    let steps_per_unit =
+        fast::supports(&settings.solver).ok_or_else(|| FlowError::BadInput("the fast path runs RK4 only".into()))?;
+    let fp = FastProblem::new(problem(source, source_faces, target, guidance, landmarks, settings, &device()?))?;
+    let net = fast::FastNet::from_weights(weights);
+    fast::train::loss_and_gradient_in(&net, &fp.batch(settings, steps_per_unit), on.sweeps().as_mut())
+        .map_err(FlowError::Device)
 }
 
 /// Evaluate the trained flow's states at `times` for `points` on the burn side (used by tests

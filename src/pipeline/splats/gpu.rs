@@ -5,9 +5,9 @@
 //! compute shaders; the CPU sends the Gaussians and reads back the images or the gradients.
 //! The CPU rasteriser ([`raster`]) stays the reference: the tests hold this one to it on lavapipe.
 
-use super::gpu_bin::{Bins, ENTRY_WGSL, GpuBinner, read_range, read_ranges, with_entry};
+use super::gpu_bin::{Bins, ENTRY_WGSL, GpuBinner, with_entry};
 use super::raster::{self, RasterCamera, RasterSettings, Splat};
-use crate::render::{GpuContext, RenderError, gpu_scope};
+use crate::render::{GpuContext, RenderError, gpu_scope, read_range, read_ranges};
 use wgpu::util::DeviceExt;
 
 /// A render as the compositing pass returns it.

@@ -11,7 +11,7 @@
 //! order the CPU's one integer key sort gives.
 
 use super::raster::{RasterCamera, RasterSettings, Splat, SplatGrad, TILE};
-use crate::render::{GpuContext, RenderError, gpu_scope, read_mapped};
+use crate::render::{GpuContext, RenderError, gpu_scope, read_range};
 use glam::{Mat3, Vec3};
 use wgpu::util::DeviceExt;
 
@@ -457,43 +457,4 @@ impl GpuBinner {
                 .collect())
         })
     }
-}
-
-/// `size` bytes of a buffer from `offset`, copied to a mappable buffer and read back.
-pub(crate) fn read_range(
-    ctx: &GpuContext,
-    buffer: &wgpu::Buffer,
-    offset: u64,
-    size: u64,
-) -> Result<Vec<u8>, RenderError> {
-    Ok(read_ranges(ctx, &[(buffer, offset, size)])?.pop().unwrap_or_default())
-}
-
-/// Several (buffer, offset, size) ranges read back with one copy each into one mappable buffer
-/// and one wait, so a render that needs three results waits for the device once.
-pub(crate) fn read_ranges(ctx: &GpuContext, ranges: &[(&wgpu::Buffer, u64, u64)]) -> Result<Vec<Vec<u8>>, RenderError> {
-    // Each range padded to a whole number of words (copies move multiples of four bytes).
-    let sizes: Vec<u64> = ranges.iter().map(|&(_, _, size)| size.max(4).next_multiple_of(4)).collect();
-    let total: u64 = sizes.iter().sum();
-    let staging = ctx.device.create_buffer(&wgpu::BufferDescriptor {
-        label: Some("splat readback"),
-        size: total,
-        usage: wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::MAP_READ,
-        mapped_at_creation: false,
-    });
-    let mut encoder = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("readback") });
-    let mut at = 0;
-    for (&(buffer, offset, _), &size) in ranges.iter().zip(&sizes) {
-        encoder.copy_buffer_to_buffer(buffer, offset, &staging, at, size);
-        at += size;
-    }
-    ctx.queue.submit([encoder.finish()]);
-    let bytes = read_mapped(ctx, &staging)?;
-    let mut out = Vec::with_capacity(ranges.len());
-    let mut at = 0usize;
-    for (&(_, _, size), &padded) in ranges.iter().zip(&sizes) {
-        out.push(bytes[at..at + size as usize].to_vec());
-        at += padded as usize;
-    }
-    Ok(out)
 }

@@ -899,19 +899,7 @@ impl FitDevice {
     }
 }
 
-/// Where the user asked the fit to rasterise.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum DeviceChoice {
-    /// The GPU when the adapter is a real one, the CPU rasteriser on a software one (lavapipe,
-    /// llvmpipe, WARP) or none.
-    Auto,
-    /// The CPU rasteriser, the reference (the default).
-    #[default]
-    Cpu,
-    /// The compute shaders on the wgpu adapter, whatever it is (lavapipe too: slowly).
-    Gpu,
-}
+pub use crate::pipeline::device::DeviceChoice;
 
 impl DeviceChoice {
     /// The device to fit on; `gpu` is asked for only when the choice needs one.
@@ -922,7 +910,7 @@ impl DeviceChoice {
         match self {
             DeviceChoice::Cpu => Ok(FitDevice::Cpu),
             DeviceChoice::Gpu => FitDevice::gpu(&gpu().map_err(|e| SplatError::Device(e.to_string()))?),
-            DeviceChoice::Auto => Ok(auto_device(gpu(), |ctx| ctx.adapter_info.device_type != wgpu::DeviceType::Cpu)),
+            DeviceChoice::Auto => Ok(auto_device(gpu(), crate::pipeline::device::is_real_gpu)),
         }
     }
 }

@@ -6,6 +6,8 @@ use super::{
     Advance, FLOW, FolderStage, Progress, RunInputs, SPLATS, StageInfo, VIEWS, json_bytes, key_of, recorded, text,
 };
 use crate::geometry::Mesh;
+use crate::pipeline::device::DeviceChoice;
+use crate::pipeline::flow::gpu::FlowDevice;
 use crate::pipeline::flow::weights::FlowWeights;
 use crate::pipeline::flow::{FlowSettings, GuidanceCloud, TrainOutcome, TrainProgress, train_flow_with_landmarks};
 use crate::pipeline::morph::lift::{LiftSettings, lift_from_views};
@@ -46,6 +48,8 @@ pub struct FlowAndRefine {
     /// made with, so folders made before it stay current.
     #[serde(skip_serializing_if = "is_zero", default)]
     pub landmark_consensus: f32,
+    /// Where the flow trains (not in the key: the devices agree within float rounding).
+    pub device: DeviceChoice,
 }
 
 fn is_zero(x: &f32) -> bool {
@@ -81,6 +85,7 @@ impl FlowAndRefine {
             lift_landmarks: 0,
             lift: LiftSettings::default(),
             landmark_consensus: DEFAULT_LANDMARK_CONSENSUS,
+            device: DeviceChoice::default(),
         }
     }
 
@@ -120,9 +125,12 @@ impl FlowAndRefine {
     /// Stage 4's work on shapes in memory (source normalised, target aligned, both in the views'
     /// frame): the flow trained through the guidance clouds, held to the morph's landmarks and,
     /// with `user_landmarks_in_flow`, the user's. What the app's
-    /// flow slot runs, streaming its progress and network snapshots.
+    /// flow slot runs on `device` (resolved from [`FlowAndRefine::device`] by the caller, which
+    /// may share its own GPU), streaming its progress and network snapshots.
+    #[allow(clippy::too_many_arguments)]
     pub fn train(
         &self,
+        device: &FlowDevice,
         source: &Mesh,
         target: &[Vec3],
         guidance: &[GuidanceCloud],
@@ -138,6 +146,7 @@ impl FlowAndRefine {
             guidance,
             &crate::pipeline::register::flow_landmarks(self.user_landmarks_in_flow, user_landmarks, morph_landmarks),
             &self.flow,
+            device,
             on_progress,
             cancel,
         )
@@ -253,8 +262,10 @@ impl FolderStage for FlowAndRefine {
             None => Vec::new(),
         };
         let splats_dir = inputs.folder(&SPLATS);
+        let flow_device = FlowDevice::resolve(self.device, crate::render::GpuContext::headless).map_err(text)?;
         let options = RegisterOptions {
             flow: self.flow,
+            flow_device,
             guidance: Some(splats_dir.join("guidance")),
             tracks: Some(splats_dir.join("tracks")),
             alignment: inputs.alignment,

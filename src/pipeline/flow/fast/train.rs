@@ -121,14 +121,123 @@ pub(crate) struct Batch<'a> {
     pub steps_per_unit: usize,
 }
 
-/// The training loss and its gradient with respect to every parameter.
+/// The training loss and its gradient with respect to every parameter, on the CPU.
 pub(crate) fn loss_and_gradient(net: &FastNet, batch: &Batch) -> LossAndGradient {
-    loss_and_gradient_in(net, batch, &mut Workspace::default())
+    match loss_and_gradient_in(net, batch, &mut Workspace::default()) {
+        Ok(lg) => lg,
+        // The CPU sweeps do not fail.
+        Err(e) => unreachable!("the CPU sweeps failed: {e}"),
+    }
 }
 
-/// [`loss_and_gradient`] with the buffers of `workspace` (kept by a trainer from one step to
-/// the next, so the step allocates and faults in nothing).
-pub(crate) fn loss_and_gradient_in(net: &FastNet, batch: &Batch, workspace: &mut Workspace) -> LossAndGradient {
+/// The two sweeps of a training step through the RK4 steps: forward from the start states to
+/// the states at the output times, and back from the losses' gradients at those times. The CPU
+/// ([`Workspace`], blocks of points on every core) and the device (`flow::gpu`) run them; the
+/// losses between them stay on the CPU either way.
+pub(crate) trait Sweeps {
+    /// The flow-space states at the grid's output times (flat n x 3 each), from the flat start
+    /// states `x0`, keeping what the backward needs.
+    fn forward(&mut self, net: &FastNet, x0: &[f32], grid: &[(f32, usize, f32)]) -> Result<Vec<Vec<f32>>, String>;
+    /// From dL/d(state) at each output time (flat n x 3 each, flow space) back through the
+    /// last forward: the layers' parameter gradients (in a vector of the layout's length),
+    /// dL/dx0 and dL/dT.
+    fn backward(
+        &mut self,
+        net: &FastNet,
+        grid: &[(f32, usize, f32)],
+        state_grads: &[Vec<f32>],
+    ) -> Result<SweepGradient, String>;
+}
+
+/// What the backward sweep gives: the layers' gradients, dL/dx0 (flat) and dL/dT.
+pub(crate) struct SweepGradient {
+    pub params: Vec<f32>,
+    pub start: Vec<f32>,
+    pub end_time: f32,
+}
+
+impl Sweeps for Workspace {
+    fn forward(&mut self, net: &FastNet, x0: &[f32], grid: &[(f32, usize, f32)]) -> Result<Vec<Vec<f32>>, String> {
+        let n = x0.len() / 3;
+        let keep = keeps_activations(net, n, grid);
+        let block = block_size(n);
+        let sizes: Vec<usize> = x0.chunks(block * 3).map(|c| c.len() / 3).collect();
+        let stores = self.blocks_for(net, &sizes);
+        stores.par_iter_mut().enumerate().for_each(|(b, store)| {
+            let start = b * block;
+            block_forward(net, &x0[start * 3..(start + store.points) * 3], grid, keep, store)
+        });
+        Ok((0..grid.len()).map(|k| stores.iter().flat_map(|b| b.states[k].iter().copied()).collect()).collect())
+    }
+
+    fn backward(
+        &mut self,
+        net: &FastNet,
+        grid: &[(f32, usize, f32)],
+        state_grads: &[Vec<f32>],
+    ) -> Result<SweepGradient, String> {
+        let lay = &net.layout;
+        let k_states = grid.len();
+        let mut starts = Vec::with_capacity(self.blocks.len());
+        let mut at = 0;
+        for b in &self.blocks {
+            starts.push(at);
+            at += b.points;
+        }
+        let block_grads: Vec<(Vec<f32>, Vec<f32>, f32)> = self
+            .blocks
+            .par_iter_mut()
+            .zip(starts)
+            .map(|(fwd, start)| {
+                super::amx::with_weights_frozen(|| {
+                    let bn = fwd.points;
+                    let mut g = vec![0.0f32; lay.len];
+                    let mut adj = vec![0.0f32; bn * 3];
+                    let mut d_big_t = 0.0f32;
+                    for k in (0..k_states).rev() {
+                        let dk = &state_grads[k][start * 3..(start + bn) * 3];
+                        for (a, d) in adj.iter_mut().zip(dk) {
+                            *a += d;
+                        }
+                        let (s0, steps, h) = grid[k];
+                        for step in (0..steps).rev() {
+                            let super::BlockStore { step_starts, kept, scratch, .. } = &mut *fwd;
+                            d_big_t += rk4_backward(
+                                net,
+                                bn,
+                                &step_starts[k][step],
+                                s0 + step as f32 * h,
+                                h,
+                                &mut adj,
+                                &mut g,
+                                scratch,
+                                kept[k].get(step),
+                            );
+                        }
+                    }
+                    (g, adj, d_big_t)
+                })
+            })
+            .collect();
+        let mut out = SweepGradient { params: vec![0.0f32; lay.len], start: Vec::new(), end_time: 0.0 };
+        for (g, adj, dt) in block_grads {
+            for (a, b) in out.params.iter_mut().zip(&g) {
+                *a += b;
+            }
+            out.start.extend(adj);
+            out.end_time += dt;
+        }
+        Ok(out)
+    }
+}
+
+/// [`loss_and_gradient`] through the given sweeps (a trainer keeps its [`Workspace`] or device
+/// buffers from one step to the next, so the step allocates and faults in nothing).
+pub(crate) fn loss_and_gradient_in(
+    net: &FastNet,
+    batch: &Batch,
+    sweeps: &mut dyn Sweeps,
+) -> Result<LossAndGradient, String> {
     let p = &net.params;
     let lay = &net.layout;
     let grid = rk4_grid(batch.times, batch.steps_per_unit);
@@ -138,25 +247,14 @@ pub(crate) fn loss_and_gradient_in(net: &FastNet, batch: &Batch, workspace: &mut
     let osh = [p[lay.out_shift], p[lay.out_shift + 1], p[lay.out_shift + 2]];
     let x0: Vec<f32> =
         batch.source.iter().flat_map(|q| (0..3).map(move |a| (q[a] - ish[a]) * (-ils[a]).exp())).collect();
-    let keep = keeps_activations(net, batch.source.len(), &grid);
-    let block = block_size(batch.source.len());
-    let sizes: Vec<usize> = x0.chunks(block * 3).map(|c| c.len() / 3).collect();
-    let mut blocks: Vec<(std::ops::Range<usize>, &mut super::BlockStore)> = workspace
-        .blocks_for(net, &sizes)
-        .iter_mut()
-        .enumerate()
-        .map(|(b, store)| (b * block..b * block + store.points, store))
-        .collect();
-    blocks
-        .par_iter_mut()
-        .for_each(|(range, store)| block_forward(net, &x0[range.start * 3..range.end * 3], &grid, keep, store));
+    let flow_states = sweeps.forward(net, &x0, &grid)?;
     let k_states = batch.times.len();
     let last = k_states - 1;
     // States in shape space, and the losses' gradients with respect to them.
-    let ys: Vec<Vec<Vec3>> = (0..k_states)
-        .map(|k| {
-            let flat: Vec<f32> = blocks.iter().flat_map(|(_, b)| b.states[k].iter().copied()).collect();
-            to_vec3(&flat)
+    let ys: Vec<Vec<Vec3>> = flow_states
+        .iter()
+        .map(|flat| {
+            to_vec3(flat)
                 .into_iter()
                 .map(|x| {
                     Vec3::new(x.x * ols[0].exp() + osh[0], x.y * ols[1].exp() + osh[1], x.z * ols[2].exp() + osh[2])
@@ -222,49 +320,11 @@ pub(crate) fn loss_and_gradient_in(net: &FastNet, batch: &Batch, workspace: &mut
             out
         })
         .collect();
-    // Backward sweep, block by block on every core.
-    let block_grads: Vec<(Vec<f32>, Vec<f32>, f32)> = blocks
-        .par_iter_mut()
-        .map(|(range, fwd)| {
-            super::amx::with_weights_frozen(|| {
-                let bn = range.len();
-                let mut g = vec![0.0f32; lay.len];
-                let mut adj = vec![0.0f32; bn * 3];
-                let mut d_big_t = 0.0f32;
-                for k in (0..k_states).rev() {
-                    let dk = &flow_grads[k][range.start * 3..range.end * 3];
-                    for (a, d) in adj.iter_mut().zip(dk) {
-                        *a += d;
-                    }
-                    let (s0, steps, h) = grid[k];
-                    for step in (0..steps).rev() {
-                        let super::BlockStore { step_starts, kept, scratch, .. } = &mut **fwd;
-                        d_big_t += rk4_backward(
-                            net,
-                            bn,
-                            &step_starts[k][step],
-                            s0 + step as f32 * h,
-                            h,
-                            &mut adj,
-                            &mut g,
-                            scratch,
-                            kept[k].get(step),
-                        );
-                    }
-                }
-                (g, adj, d_big_t)
-            })
-        })
-        .collect();
-    let mut d_big_t = 0.0f32;
-    let mut adj0 = Vec::with_capacity(n * 3);
-    for (g, adj, dt) in block_grads {
-        for (a, b) in grad.iter_mut().zip(&g) {
-            *a += b;
-        }
-        adj0.extend(adj);
-        d_big_t += dt;
+    let back = sweeps.backward(net, &grid, &flow_grads)?;
+    for (a, b) in grad.iter_mut().zip(&back.params) {
+        *a += b;
     }
+    let (adj0, d_big_t) = (back.start, back.end_time);
     // Through the input affine: x0 = (y0 - ish) exp(-ils).
     for i in 0..n {
         for a in 0..3 {
@@ -275,7 +335,7 @@ pub(crate) fn loss_and_gradient_in(net: &FastNet, batch: &Batch, workspace: &mut
     }
     grad[lay.log_end_time] = if batch.learn_end_time { d_big_t * net.end_time() } else { 0.0 };
     let evaluations = grid.iter().map(|g| 4 * g.1).sum();
-    LossAndGradient {
+    Ok(LossAndGradient {
         total: batch.end_weight * (cd_src + cd_tgt)
             + cd_inter
             + batch.regulariser_weight * reg_mean
@@ -289,7 +349,7 @@ pub(crate) fn loss_and_gradient_in(net: &FastNet, batch: &Batch, workspace: &mut
         regulariser: reg_mean,
         gradient: grad,
         evaluations,
-    }
+    })
 }
 
 /// Adam, as burn's optimiser runs it (bias-corrected moments, epsilon outside the root).

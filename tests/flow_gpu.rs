@@ -1,0 +1,220 @@
+//! The flow's training sweeps on a wgpu device (issue #29) against the CPU's, the reference:
+//! the same loss and every parameter's gradient on the same weights and batch, on every backend
+//! here (lavapipe's Vulkan, llvmpipe's GL), and a short fit that follows the CPU's curve.
+
+use glam::Vec3;
+use srif_studio::geometry::primitives::icosphere;
+use srif_studio::pipeline::device::DeviceChoice;
+use srif_studio::pipeline::flow::gpu::FlowDevice;
+use srif_studio::pipeline::flow::net::FlowNet;
+use srif_studio::pipeline::flow::ode::Solver;
+use srif_studio::pipeline::flow::{
+    FlowError, FlowSettings, GuidanceCloud, Regulariser, loss_and_gradient_on, train_flow_with_landmarks,
+};
+use srif_studio::render::GpuContext;
+use std::sync::atomic::AtomicBool;
+
+/// Every device the backends here give (at least one, or the test fails where GPUs are required).
+fn devices() -> Vec<(String, FlowDevice)> {
+    let mut out = Vec::new();
+    for backends in [wgpu::Backends::VULKAN, wgpu::Backends::GL, wgpu::Backends::METAL, wgpu::Backends::DX12] {
+        if let Ok(ctx) = GpuContext::headless_on(backends) {
+            match FlowDevice::gpu(&ctx) {
+                Ok(d) => out.push((ctx.adapter_summary(), d)),
+                Err(e) => panic!("{}: the flow's pipelines did not build: {e}", ctx.adapter_summary()),
+            }
+        }
+    }
+    if out.is_empty() && std::env::var_os("SRIF_REQUIRE_GPU").is_some() {
+        panic!("no GPU adapter on any backend, and SRIF_REQUIRE_GPU is set");
+    }
+    out
+}
+
+/// A sphere and a bent, stretched copy of it, and an intermediate cloud part-way.
+fn shapes() -> (Vec<Vec3>, Vec<[u32; 3]>, Vec<Vec3>, Vec<GuidanceCloud>) {
+    let sphere = icosphere(2);
+    let bend = |p: Vec3, a: f32| {
+        Vec3::new(p.x * (1.0 + 0.3 * a), p.y + a * 0.4 * p.x * p.x, p.z * (1.0 - 0.2 * a))
+            + Vec3::new(0.1 * a, 0.0, 0.0)
+    };
+    let target: Vec<Vec3> = sphere.positions.iter().map(|&p| bend(p, 1.0)).collect();
+    let mid: Vec<Vec3> = sphere.positions.iter().map(|&p| bend(p, 0.4)).collect();
+    (
+        sphere.positions.clone(),
+        sphere.faces.clone(),
+        target,
+        vec![GuidanceCloud { time: 0.4, points: mid, track: None }],
+    )
+}
+
+/// Initial weights with the affines and T off their identity values, so every parameter's
+/// gradient is generic.
+fn weights(hidden: usize, layers: usize) -> srif_studio::pipeline::flow::weights::FlowWeights {
+    let mut w = FlowNet::new(hidden, layers, 3, &burn::prelude::Device::default()).snapshot();
+    w.in_log_scale = [0.1, -0.05, 0.2];
+    w.in_shift = [0.02, -0.03, 0.01];
+    w.out_log_scale = [-0.1, 0.05, 0.0];
+    w.out_shift = [0.01, 0.0, -0.02];
+    w.end_time = 0.7;
+    w
+}
+
+fn same_loss_and_gradient(settings: &FlowSettings, layers: usize, what: &str) {
+    let (source, faces, target, guidance) = shapes();
+    let w = weights(settings.hidden, layers);
+    let landmarks = [(5usize, Vec3::new(0.9, 0.1, 0.0)), (40, Vec3::new(-0.5, 0.6, 0.2))];
+    let run = |on: &FlowDevice| {
+        loss_and_gradient_on(on, &w, &source, &faces, &target, &guidance, &landmarks, settings).expect("loss")
+    };
+    let cpu = run(&FlowDevice::Cpu);
+    let devices = devices();
+    for (name, device) in &devices {
+        let gpu = run(device);
+        let rel = |a: f32, b: f32| (a - b).abs() / a.abs().max(b.abs()).max(1e-12);
+        for (term, a, b) in [
+            ("total", cpu.total, gpu.total),
+            ("source Chamfer", cpu.chamfer_source, gpu.chamfer_source),
+            ("target Chamfer", cpu.chamfer_target, gpu.chamfer_target),
+            ("intermediate Chamfer", cpu.chamfer_intermediate, gpu.chamfer_intermediate),
+            ("regulariser", cpu.regulariser, gpu.regulariser),
+            ("landmarks", cpu.landmarks, gpu.landmarks),
+        ] {
+            assert!(rel(a, b) < 1e-4, "{what} on {name}: {term} {a} (CPU) vs {b} (device)");
+        }
+        assert_eq!(cpu.gradient.len(), gpu.gradient.len());
+        // Every entry against the CPU's, relative to the largest entry (entries near zero carry
+        // only rounding): the layers' weights, biases, gates and time terms, the affines, T.
+        let scale = cpu.gradient.iter().fold(0.0f32, |m, g| m.max(g.abs()));
+        assert!(scale > 0.0, "{what}: a zero gradient tests nothing");
+        let mut worst = (0.0f32, 0usize);
+        for (k, (a, b)) in cpu.gradient.iter().zip(&gpu.gradient).enumerate() {
+            let e = (a - b).abs() / (a.abs().max(b.abs()) + 1e-3 * scale);
+            if e > worst.0 {
+                worst = (e, k);
+            }
+        }
+        assert!(
+            worst.0 < 1e-3,
+            "{what} on {name}: gradient entry {} CPU {} device {} (relative {})",
+            worst.1,
+            cpu.gradient[worst.1],
+            gpu.gradient[worst.1],
+            worst.0
+        );
+        // The end time's gradient (the last entry) is summed from per-column parts on the device.
+        let (a, b) = (cpu.gradient[cpu.gradient.len() - 1], gpu.gradient[gpu.gradient.len() - 1]);
+        assert!(a != 0.0 && rel(a, b) < 1e-3, "{what} on {name}: dL/dlog T {a} (CPU) vs {b} (device)");
+        println!(
+            "{what} on {name}: loss {} vs {}, worst gradient entry relative {:.2e}",
+            cpu.total, gpu.total, worst.0
+        );
+    }
+}
+
+#[test]
+fn the_device_sweeps_give_the_cpu_loss_and_every_gradient_on_every_backend() {
+    // 100 training points (not a whole number of 64-point tiles), width 40 (nor of 16-wide
+    // columns), ARAP, an intermediate cloud, landmarks and a learnt end time.
+    let settings = FlowSettings { hidden: 40, points: 100, preview_every: 0, ..Default::default() };
+    same_loss_and_gradient(&settings, 4, "4 layers, ARAP");
+    // More layers, the edge energy, a finer RK4 grid.
+    let settings = FlowSettings {
+        hidden: 24,
+        points: 70,
+        regulariser: Regulariser::Edge,
+        solver: Solver::Rk4 { steps_per_unit: 5 },
+        preview_every: 0,
+        ..Default::default()
+    };
+    same_loss_and_gradient(&settings, 6, "6 layers, edge energy, 5 steps a unit");
+}
+
+#[test]
+fn a_short_fit_on_the_device_follows_the_cpu_curve() {
+    let (source, faces, target, guidance) = shapes();
+    let settings = FlowSettings { hidden: 32, points: 100, steps: 20, preview_every: 0, seed: 4, ..Default::default() };
+    let never = AtomicBool::new(false);
+    let fit = |on: &FlowDevice| {
+        train_flow_with_landmarks(&source, &faces, &target, &guidance, &[], &settings, on, &mut |_, _| {}, &never)
+            .expect("fit")
+    };
+    let cpu = fit(&FlowDevice::Cpu);
+    let first = cpu.history[0].total;
+    let last = cpu.history.last().map(|p| p.total).unwrap_or(f32::NAN);
+    assert!(last < 0.9 * first, "the CPU fit itself must learn: {first} -> {last}");
+    for (name, device) in devices() {
+        let gpu = fit(&device);
+        assert_eq!(gpu.history.len(), cpu.history.len());
+        for (a, b) in cpu.history.iter().zip(&gpu.history) {
+            let rel = (a.total - b.total).abs() / a.total.abs().max(1e-12);
+            assert!(rel < 1e-2, "{name}: step {} loss {} (CPU) vs {} (device)", a.step, a.total, b.total);
+        }
+        // The learnt networks move the source to nearly the same place.
+        let ends = |w: &srif_studio::pipeline::flow::weights::FlowWeights| {
+            w.trajectory(&source, &[1.0], 16).pop().unwrap_or_default()
+        };
+        let (a, b) = (ends(&cpu.weights), ends(&gpu.weights));
+        let worst = a.iter().zip(&b).map(|(p, q)| p.distance(*q)).fold(0.0f32, f32::max);
+        assert!(worst < 1e-3, "{name}: the fitted flows' ends differ by up to {worst}");
+        println!(
+            "{name}: {} steps, final loss {} (CPU) vs {} (device), ends within {worst:.2e}",
+            settings.steps,
+            last,
+            gpu.history.last().map_or(f32::NAN, |p| p.total)
+        );
+    }
+}
+
+#[test]
+fn auto_trains_on_the_cpu_on_a_software_adapter_and_the_gpu_on_a_real_one() {
+    let Ok(ctx) = GpuContext::headless() else {
+        assert!(std::env::var_os("SRIF_REQUIRE_GPU").is_none(), "no adapter, and SRIF_REQUIRE_GPU is set");
+        return;
+    };
+    let software = ctx.adapter_info.device_type == wgpu::DeviceType::Cpu;
+    let device = FlowDevice::resolve(DeviceChoice::Auto, || Ok(ctx.clone())).expect("auto never fails");
+    assert_eq!(
+        matches!(device, FlowDevice::Cpu),
+        software,
+        "auto on {} gave {}",
+        ctx.adapter_summary(),
+        device.describe()
+    );
+    // An explicit gpu takes the adapter whatever it is; cpu never asks for one.
+    assert!(matches!(FlowDevice::resolve(DeviceChoice::Gpu, || Ok(ctx.clone())).expect("gpu"), FlowDevice::Gpu(_)));
+    let asked = std::cell::Cell::new(false);
+    let cpu = FlowDevice::resolve(DeviceChoice::Cpu, || {
+        asked.set(true);
+        Ok(ctx.clone())
+    })
+    .expect("cpu");
+    assert!(matches!(cpu, FlowDevice::Cpu) && !asked.get());
+    // No adapter: auto falls back to the CPU, gpu fails with the reason.
+    let none = || Err(srif_studio::render::RenderError::NoAdapter("none here".into()));
+    assert!(matches!(FlowDevice::resolve(DeviceChoice::Auto, none).expect("auto"), FlowDevice::Cpu));
+    let refused = FlowDevice::resolve(DeviceChoice::Gpu, none).err().map(|e| e.to_string()).unwrap_or_default();
+    assert!(refused.contains("none here"), "{refused}");
+}
+
+#[test]
+fn the_device_refuses_what_it_cannot_train_with_a_clear_error() {
+    let (source, faces, target, _) = shapes();
+    let never = AtomicBool::new(false);
+    for (name, device) in devices() {
+        let settings = FlowSettings {
+            hidden: 16,
+            points: 50,
+            steps: 2,
+            solver: Solver::Dopri5 { atol: 1e-5, rtol: 1e-5, max_steps: 100 },
+            ..Default::default()
+        };
+        let err =
+            train_flow_with_landmarks(&source, &faces, &target, &[], &[], &settings, &device, &mut |_, _| {}, &never)
+                .err();
+        assert!(
+            matches!(&err, Some(FlowError::BadInput(m)) if m.contains("RK4")),
+            "{name}: Dormand-Prince on the device gave {err:?}"
+        );
+    }
+}
