@@ -218,3 +218,52 @@ fn the_device_refuses_what_it_cannot_train_with_a_clear_error() {
         );
     }
 }
+
+#[test]
+fn a_device_lost_mid_training_fails_the_fit_with_the_reason_and_the_cpu_still_trains() {
+    let Ok(ctx) = GpuContext::headless() else {
+        assert!(std::env::var_os("SRIF_REQUIRE_GPU").is_none(), "no adapter, and SRIF_REQUIRE_GPU is set");
+        return;
+    };
+    let (source, faces, target, guidance) = shapes();
+    let device = FlowDevice::gpu(&ctx).expect("pipelines");
+    let settings = FlowSettings { hidden: 16, points: 60, steps: 6, preview_every: 0, ..Default::default() };
+    let never = AtomicBool::new(false);
+    // The device goes away after the second step: the fit fails at the next, naming the loss.
+    let mut seen = 0;
+    let err = train_flow_with_landmarks(
+        &source,
+        &faces,
+        &target,
+        &guidance,
+        &[],
+        &settings,
+        &device,
+        &mut |p, _| {
+            seen = p.step;
+            if p.step == 2 {
+                ctx.device.destroy();
+            }
+        },
+        &never,
+    )
+    .err();
+    assert!(
+        matches!(&err, Some(FlowError::Device(m)) if m.contains("device was lost")),
+        "a lost device gave {err:?} after {seen} steps"
+    );
+    assert_eq!(seen, 2, "no step reported after the loss");
+    let cpu = train_flow_with_landmarks(
+        &source,
+        &faces,
+        &target,
+        &guidance,
+        &[],
+        &settings,
+        &FlowDevice::Cpu,
+        &mut |_, _| {},
+        &never,
+    )
+    .expect("the CPU trains on");
+    assert_eq!(cpu.history.len(), settings.steps);
+}

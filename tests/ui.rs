@@ -204,6 +204,33 @@ fn pipeline_trains_a_flow_with_live_progress_and_the_timeline_moves_the_source()
     harness.run_steps(10);
     assert!(harness.state().state.timeline.t > 0.0, "playing moves t");
 
+    // Trained on the GPU (the panel's *Train on* choice; the app's lavapipe device here): the
+    // CPU's flow within float rounding (20 steps each: lavapipe is slow).
+    harness.state_mut().state.flow.steps = 20;
+    harness.get_by_label("Run flow").click_accesskit();
+    harness.run_steps(2);
+    settle(&mut harness, std::time::Duration::from_secs(120));
+    let cpu_weights = harness.state().slot::<FlowStage>().unwrap().weights.clone().expect("the CPU's weights");
+    let source = harness.state().source.as_ref().unwrap().normalized.mesh.positions.clone();
+    harness.get_by_label("GPU").click_accesskit();
+    harness.run_steps(2);
+    assert_eq!(harness.state().state.flow_device, srif_studio::pipeline::device::DeviceChoice::Gpu);
+    harness.get_by_label("Run flow").click_accesskit();
+    harness.run_steps(2);
+    settle(&mut harness, std::time::Duration::from_secs(300));
+    let gpu_weights = harness.state().slot::<FlowStage>().unwrap().weights.clone().expect("the device's weights");
+    assert!(
+        !std::sync::Arc::ptr_eq(&cpu_weights, &gpu_weights),
+        "the flow trained again: {:?}",
+        harness.state().messages
+    );
+    let end = |w: &srif_studio::pipeline::flow::weights::FlowWeights| w.trajectory(&source, &[1.0], 16).pop().unwrap();
+    let (a, b) = (end(&cpu_weights), end(&gpu_weights));
+    let worst = a.iter().zip(&b).map(|(p, q)| p.distance(*q)).fold(0.0f32, f32::max);
+    assert!(worst < 1e-3, "the device's flow ends up to {worst} from the CPU's");
+    harness.get_by_label("CPU").click_accesskit();
+    harness.run_steps(2);
+
     // A long run is cancelled from the panel.
     harness.state_mut().state.flow.steps = 100_000;
     harness.get_by_label("Run flow").click_accesskit();
