@@ -2,39 +2,15 @@
 //! loss and the same gradient for every parameter, and training curves stay close.
 
 use glam::Vec3;
-use srif_studio::geometry::primitives::icosphere;
-use srif_studio::pipeline::flow::net::FlowNet;
 use srif_studio::pipeline::flow::{FlowSettings, GuidanceCloud, Regulariser, Trainer, compare_gradients, train_flow};
 use std::sync::atomic::AtomicBool;
 
-/// A sphere and a bent, stretched copy of it, and an intermediate cloud halfway.
-fn shapes() -> (Vec<Vec3>, Vec<[u32; 3]>, Vec<Vec3>, Vec<GuidanceCloud>) {
-    let sphere = icosphere(2);
-    let bend = |p: Vec3, a: f32| {
-        Vec3::new(p.x * (1.0 + 0.3 * a), p.y + a * 0.4 * p.x * p.x, p.z * (1.0 - 0.2 * a))
-            + Vec3::new(0.1 * a, 0.0, 0.0)
-    };
-    let target: Vec<Vec3> = sphere.positions.iter().map(|&p| bend(p, 1.0)).collect();
-    let mid: Vec<Vec3> = sphere.positions.iter().map(|&p| bend(p, 0.5)).collect();
-    (
-        sphere.positions.clone(),
-        sphere.faces.clone(),
-        target,
-        vec![GuidanceCloud { time: 0.4, points: mid, track: None }],
-    )
-}
+mod common;
 
-/// Initial weights with the affines and T moved off their identity values, so every
-/// parameter's gradient is generic.
+use common::{bent_sphere as shapes, offset_flow_weights};
+
 fn weights(hidden: usize) -> srif_studio::pipeline::flow::weights::FlowWeights {
-    let device = burn::prelude::Device::default();
-    let mut w = FlowNet::new(hidden, 4, 3, &device).snapshot();
-    w.in_log_scale = [0.1, -0.05, 0.2];
-    w.in_shift = [0.02, -0.03, 0.01];
-    w.out_log_scale = [-0.1, 0.05, 0.0];
-    w.out_shift = [0.01, 0.0, -0.02];
-    w.end_time = 0.7;
-    w
+    offset_flow_weights(hidden, 4)
 }
 
 fn check(settings: &FlowSettings, what: &str) {

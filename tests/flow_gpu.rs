@@ -2,14 +2,14 @@
 //! the same loss and every parameter's gradient on the same weights and batch, on every backend
 //! here (lavapipe's Vulkan, llvmpipe's GL), and a short fit that follows the CPU's curve.
 
+mod common;
+
 use glam::Vec3;
-use srif_studio::geometry::primitives::icosphere;
 use srif_studio::pipeline::device::DeviceChoice;
 use srif_studio::pipeline::flow::gpu::FlowDevice;
-use srif_studio::pipeline::flow::net::FlowNet;
 use srif_studio::pipeline::flow::ode::Solver;
 use srif_studio::pipeline::flow::{
-    FlowError, FlowSettings, GuidanceCloud, Regulariser, loss_and_gradient_on, train_flow_with_landmarks,
+    FlowError, FlowSettings, Regulariser, loss_and_gradient_on, train_flow_with_landmarks,
 };
 use srif_studio::render::GpuContext;
 use std::sync::atomic::AtomicBool;
@@ -31,34 +31,7 @@ fn devices() -> Vec<(String, FlowDevice)> {
     out
 }
 
-/// A sphere and a bent, stretched copy of it, and an intermediate cloud part-way.
-fn shapes() -> (Vec<Vec3>, Vec<[u32; 3]>, Vec<Vec3>, Vec<GuidanceCloud>) {
-    let sphere = icosphere(2);
-    let bend = |p: Vec3, a: f32| {
-        Vec3::new(p.x * (1.0 + 0.3 * a), p.y + a * 0.4 * p.x * p.x, p.z * (1.0 - 0.2 * a))
-            + Vec3::new(0.1 * a, 0.0, 0.0)
-    };
-    let target: Vec<Vec3> = sphere.positions.iter().map(|&p| bend(p, 1.0)).collect();
-    let mid: Vec<Vec3> = sphere.positions.iter().map(|&p| bend(p, 0.4)).collect();
-    (
-        sphere.positions.clone(),
-        sphere.faces.clone(),
-        target,
-        vec![GuidanceCloud { time: 0.4, points: mid, track: None }],
-    )
-}
-
-/// Initial weights with the affines and T off their identity values, so every parameter's
-/// gradient is generic.
-fn weights(hidden: usize, layers: usize) -> srif_studio::pipeline::flow::weights::FlowWeights {
-    let mut w = FlowNet::new(hidden, layers, 3, &burn::prelude::Device::default()).snapshot();
-    w.in_log_scale = [0.1, -0.05, 0.2];
-    w.in_shift = [0.02, -0.03, 0.01];
-    w.out_log_scale = [-0.1, 0.05, 0.0];
-    w.out_shift = [0.01, 0.0, -0.02];
-    w.end_time = 0.7;
-    w
-}
+use common::{bent_sphere as shapes, offset_flow_weights as weights};
 
 fn same_loss_and_gradient(settings: &FlowSettings, layers: usize, what: &str) {
     let (source, faces, target, guidance) = shapes();

@@ -992,6 +992,20 @@ pub(crate) fn read_mapped(ctx: &GpuContext, buffer: &wgpu::Buffer) -> Result<Vec
     Ok(out)
 }
 
+/// A compute shader's storage-buffer binding (read-only or read-write, no dynamic offset).
+pub(crate) fn storage_entry(binding: u32, read_only: bool) -> wgpu::BindGroupLayoutEntry {
+    wgpu::BindGroupLayoutEntry {
+        binding,
+        visibility: wgpu::ShaderStages::COMPUTE,
+        ty: wgpu::BindingType::Buffer {
+            ty: wgpu::BufferBindingType::Storage { read_only },
+            has_dynamic_offset: false,
+            min_binding_size: None,
+        },
+        count: None,
+    }
+}
+
 /// `size` bytes of a buffer from `offset`, copied to a mappable buffer and read back.
 pub(crate) fn read_range(
     ctx: &GpuContext,

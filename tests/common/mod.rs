@@ -57,3 +57,32 @@ pub fn tiny_pipeline(state: &mut srif_studio::app::state::StudioState) {
     state.flow.hidden = 16;
     state.flow.decay_every = 6;
 }
+
+/// A sphere, a bent and stretched copy of it, and an intermediate cloud (the half-way bend at
+/// time 0.4): the flow tests' training problem (faces: the sphere's).
+pub fn bent_sphere()
+-> (Vec<glam::Vec3>, Vec<[u32; 3]>, Vec<glam::Vec3>, Vec<srif_studio::pipeline::flow::GuidanceCloud>) {
+    use glam::Vec3;
+    let sphere = srif_studio::geometry::primitives::icosphere(2);
+    let bend = |p: Vec3, a: f32| {
+        Vec3::new(p.x * (1.0 + 0.3 * a), p.y + a * 0.4 * p.x * p.x, p.z * (1.0 - 0.2 * a))
+            + Vec3::new(0.1 * a, 0.0, 0.0)
+    };
+    let target: Vec<Vec3> = sphere.positions.iter().map(|&p| bend(p, 1.0)).collect();
+    let mid: Vec<Vec3> = sphere.positions.iter().map(|&p| bend(p, 0.5)).collect();
+    let guidance = vec![srif_studio::pipeline::flow::GuidanceCloud { time: 0.4, points: mid, track: None }];
+    (sphere.positions.clone(), sphere.faces.clone(), target, guidance)
+}
+
+/// Initial flow weights (seed 3) with the affines and T moved off their identity values, so
+/// every parameter's gradient is generic.
+pub fn offset_flow_weights(hidden: usize, layers: usize) -> srif_studio::pipeline::flow::weights::FlowWeights {
+    let device = burn::prelude::Device::default();
+    let mut w = srif_studio::pipeline::flow::net::FlowNet::new(hidden, layers, 3, &device).snapshot();
+    w.in_log_scale = [0.1, -0.05, 0.2];
+    w.in_shift = [0.02, -0.03, 0.01];
+    w.out_log_scale = [-0.1, 0.05, 0.0];
+    w.out_shift = [0.01, 0.0, -0.02];
+    w.end_time = 0.7;
+    w
+}

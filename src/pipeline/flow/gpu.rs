@@ -102,18 +102,7 @@ pub struct GpuFlow {
     layout: wgpu::BindGroupLayout,
 }
 
-fn storage(binding: u32, read_only: bool) -> wgpu::BindGroupLayoutEntry {
-    wgpu::BindGroupLayoutEntry {
-        binding,
-        visibility: wgpu::ShaderStages::COMPUTE,
-        ty: wgpu::BindingType::Buffer {
-            ty: wgpu::BufferBindingType::Storage { read_only },
-            has_dynamic_offset: false,
-            min_binding_size: None,
-        },
-        count: None,
-    }
-}
+use crate::render::storage_entry as storage;
 
 impl GpuFlow {
     /// Whether `ctx`'s limits let the sweeps run: four storage buffers a stage, 256-invocation

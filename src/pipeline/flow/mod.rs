@@ -706,11 +706,16 @@ pub fn compare_gradients(
     let (total, progress) = burn_loss(&net, &bp, settings)?;
     let grads = total.backward();
     let burn_grad = net.flat_gradient(&grads);
-    let steps_per_unit =
-        fast::supports(&settings.solver).ok_or_else(|| FlowError::BadInput("the fast path runs RK4 only".into()))?;
-    let fp = FastProblem::new(problem(source, source_faces, target, guidance, landmarks, settings, &device))?;
-    let fast_result =
-        fast::train::loss_and_gradient(&fast::FastNet::from_weights(weights), &fp.batch(settings, steps_per_unit));
+    let fast_result = loss_and_gradient_on(
+        &gpu::FlowDevice::Cpu,
+        weights,
+        source,
+        source_faces,
+        target,
+        guidance,
+        landmarks,
+        settings,
+    )?;
     Ok(((progress, burn_grad), fast_result))
 }
 

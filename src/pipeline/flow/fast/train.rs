@@ -121,15 +121,6 @@ pub(crate) struct Batch<'a> {
     pub steps_per_unit: usize,
 }
 
-/// The training loss and its gradient with respect to every parameter, on the CPU.
-pub(crate) fn loss_and_gradient(net: &FastNet, batch: &Batch) -> LossAndGradient {
-    match loss_and_gradient_in(net, batch, &mut Workspace::default()) {
-        Ok(lg) => lg,
-        // The CPU sweeps do not fail.
-        Err(e) => unreachable!("the CPU sweeps failed: {e}"),
-    }
-}
-
 /// The two sweeps of a training step through the RK4 steps: forward from the start states to
 /// the states at the output times, and back from the losses' gradients at those times. The CPU
 /// ([`Workspace`], blocks of points on every core) and the device (`flow::gpu`) run them; the
@@ -231,8 +222,9 @@ impl Sweeps for Workspace {
     }
 }
 
-/// [`loss_and_gradient`] through the given sweeps (a trainer keeps its [`Workspace`] or device
-/// buffers from one step to the next, so the step allocates and faults in nothing).
+/// The training loss and its gradient with respect to every parameter, through the given
+/// sweeps (a trainer keeps its [`Workspace`] or device buffers from one step to the next, so
+/// the step allocates and faults in nothing).
 pub(crate) fn loss_and_gradient_in(
     net: &FastNet,
     batch: &Batch,
