@@ -88,8 +88,12 @@ fn end_time() -> f32 {
 // of 16 through workgroup memory.
 const TILE: u32 = 64u;
 const KSTEP: u32 = 16u;
-var<workgroup> tile_a: array<f32, 1024>; // 64 rows x 16
-var<workgroup> tile_b: array<f32, 1024>; // 16 x 64 columns
+// Rows padded by one (17 and 65 floats) so that neither the loads below, whichever way they walk
+// a tile, nor the products' reads fall on one memory bank.
+const A_STRIDE: u32 = 17u;
+const B_STRIDE: u32 = 65u;
+var<workgroup> tile_a: array<f32, 1088>; // 64 rows x 16 (+1)
+var<workgroup> tile_b: array<f32, 1040>; // 16 x 64 columns (+1)
 
 @compute @workgroup_size(16, 16)
 fn matmul(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
@@ -101,32 +105,43 @@ fn matmul(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) li
         acc[q] = 0.0;
     }
     for (var k0 = 0u; k0 < op.inner; k0 += KSTEP) {
-        // Each invocation loads four elements of each tile (zero outside the matrices).
+        // Each invocation loads four elements of each tile (zero outside the matrices),
+        // neighbouring invocations along whichever index is contiguous in memory (the
+        // transposed operands of the backward's products walk the other way), so a
+        // subgroup's loads coalesce.
         for (var q = 0u; q < 4u; q++) {
             let e = flat + q * 256u;
-            let ar = e / KSTEP;
-            let ak = e % KSTEP;
+            var ar = e / KSTEP;
+            var ak = e % KSTEP;
+            if op.a_cs != 1u {
+                ar = e % TILE;
+                ak = e / TILE;
+            }
             var va = 0.0;
             if row0 + ar < op.rows && k0 + ak < op.inner {
                 va = read_a(op.a_off + (row0 + ar) * op.a_rs + (k0 + ak) * op.a_cs);
             }
-            tile_a[e] = va;
-            let bk = e / TILE;
-            let bc = e % TILE;
+            tile_a[ar * A_STRIDE + ak] = va;
+            var bk = e / TILE;
+            var bc = e % TILE;
+            if op.b_cs != 1u {
+                bk = e % KSTEP;
+                bc = e / KSTEP;
+            }
             var vb = 0.0;
             if k0 + bk < op.inner && col0 + bc < op.cols {
                 vb = read_b(op.b_off + (k0 + bk) * op.b_rs + (col0 + bc) * op.b_cs);
             }
-            tile_b[e] = vb;
+            tile_b[bk * B_STRIDE + bc] = vb;
         }
         workgroupBarrier();
         for (var k = 0u; k < KSTEP; k++) {
             var bv: array<f32, 4>;
             for (var c = 0u; c < 4u; c++) {
-                bv[c] = tile_b[k * TILE + lid.x + c * 16u];
+                bv[c] = tile_b[k * B_STRIDE + lid.x + c * 16u];
             }
             for (var r = 0u; r < 4u; r++) {
-                let av = tile_a[(lid.y + r * 16u) * KSTEP + k];
+                let av = tile_a[(lid.y + r * 16u) * A_STRIDE + k];
                 for (var c = 0u; c < 4u; c++) {
                     acc[r * 4u + c] = fma(av, bv[c], acc[r * 4u + c]);
                 }
@@ -210,58 +225,63 @@ var<workgroup> sum_gate: array<f32, 256>;
 var<workgroup> sum_hyper: array<f32, 256>;
 var<workgroup> sum_f: array<f32, 256>;
 
-// The gate's backward for one column of a layer (one workgroup a column): with u the upstream
-// gradient of the layer's output (the last layer: T dL/dF, read from b_off), the gate's
-// and the time term's gradients summed over the points, the bias's (gate x the hyper's),
-// d z = u gate written back in place at a_off, and the column's share of dL/dT into its
+// The gate's backward for 16 columns of a layer (one workgroup of 16 x 16: x the column, y a
+// lane of rows, so neighbouring invocations read neighbouring columns of a row): with u the
+// upstream gradient of the layer's output (the last layer: T dL/dF, read from b_off), the gate's
+// and the time term's gradients summed over the points, the bias's (gate x the hyper's), d z =
+// u gate written back in place at a_off, and each column's share of dL/dT into its
 // time-gradient slot (s (d pre-gate w_gate + d hyper w_hyper), plus dL/dF . f for the last layer).
-@compute @workgroup_size(256)
+@compute @workgroup_size(16, 16)
 fn gate_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
-    let j = wg.x;
+    let j = wg.x * 16u + lid.x;
     let outs = op.cols;
     let big_t = end_time();
     let t = op.s * big_t;
-    let gw = params[op.gate_w + j];
-    let hw = params[op.hyper_w + j];
-    let gate = sigmoid(gw * t + params[op.gate_b + j]);
     let last = (op.flags & LAST_LAYER) != 0u;
     var dg = 0.0;
     var dh = 0.0;
     var df = 0.0;
-    for (var r = lid.x; r < op.rows; r += 256u) {
-        let idx = r * outs + j;
-        var u: f32;
-        if last {
-            let g = work[op.b_off + idx];
-            df += g * work[op.aux2_off + idx];
-            u = g * big_t;
-        } else {
-            u = work[op.a_off + idx];
+    var gate = 0.0;
+    if j < outs {
+        gate = sigmoid(params[op.gate_w + j] * t + params[op.gate_b + j]);
+        for (var r = lid.y; r < op.rows; r += 16u) {
+            let idx = r * outs + j;
+            var u: f32;
+            if last {
+                let g = work[op.b_off + idx];
+                df += g * work[op.aux2_off + idx];
+                u = g * big_t;
+            } else {
+                u = work[op.a_off + idx];
+            }
+            dg += u * work[op.aux_off + idx];
+            dh += u;
+            work[op.a_off + idx] = u * gate;
         }
-        dg += u * work[op.aux_off + idx];
-        dh += u;
-        work[op.a_off + idx] = u * gate;
     }
-    sum_gate[lid.x] = dg;
-    sum_hyper[lid.x] = dh;
-    sum_f[lid.x] = df;
+    let at = lid.y * 16u + lid.x;
+    sum_gate[at] = dg;
+    sum_hyper[at] = dh;
+    sum_f[at] = df;
     workgroupBarrier();
-    for (var half = 128u; half > 0u; half >>= 1u) {
-        if lid.x < half {
-            sum_gate[lid.x] += sum_gate[lid.x + half];
-            sum_hyper[lid.x] += sum_hyper[lid.x + half];
-            sum_f[lid.x] += sum_f[lid.x + half];
+    for (var half = 8u; half > 0u; half >>= 1u) {
+        if lid.y < half {
+            sum_gate[at] += sum_gate[at + half * 16u];
+            sum_hyper[at] += sum_hyper[at + half * 16u];
+            sum_f[at] += sum_f[at + half * 16u];
         }
         workgroupBarrier();
     }
-    if lid.x == 0u {
-        let d_gate = sum_gate[0];
-        let d_hyper = sum_hyper[0];
+    if lid.y == 0u && j < outs {
+        let gw = params[op.gate_w + j];
+        let hw = params[op.hyper_w + j];
+        let d_gate = sum_gate[lid.x];
+        let d_hyper = sum_hyper[lid.x];
         let d_pre = d_gate * gate * (1.0 - gate);
         grads[op.gate_w + j] += d_pre * t;
         grads[op.gate_b + j] += d_pre;
         grads[op.hyper_w + j] += d_hyper * t;
         grads[op.bias_off + j] += gate * d_hyper;
-        time_grad[op.slot + j] = op.s * (d_pre * gw + d_hyper * hw) + sum_f[0];
+        time_grad[op.slot + j] = op.s * (d_pre * gw + d_hyper * hw) + sum_f[lid.x];
     }
 }

@@ -106,14 +106,14 @@ use crate::render::storage_entry as storage;
 
 impl GpuFlow {
     /// Whether `ctx`'s limits let the sweeps run: four storage buffers a stage, 256-invocation
-    /// (16 x 16) workgroups and 8 KiB of workgroup memory (the product's two tiles).
+    /// (16 x 16) workgroups and 8.3 KiB of workgroup memory (the product's two padded tiles).
     pub(crate) fn can_run_on(ctx: &GpuContext) -> Result<(), String> {
         let l = ctx.device.limits();
         if l.max_storage_buffers_per_shader_stage < 4
             || l.max_compute_invocations_per_workgroup < 256
             || l.max_compute_workgroup_size_x < 256
             || l.max_compute_workgroup_size_y < 16
-            || l.max_compute_workgroup_storage_size < 8192
+            || l.max_compute_workgroup_storage_size < 8512
             || l.max_uniform_buffer_binding_size < OP_BYTES
         {
             return Err(format!(
@@ -400,7 +400,7 @@ impl Table<'_> {
                 flags: if i == last { LAST_LAYER } else { 0 },
                 ..Self::layer_op(&l, s)
             };
-            self.push(Kernel::GateBackward, op, [outs, 1], list);
+            self.push(Kernel::GateBackward, op, [outs.div_ceil(16), 1], list);
             // dW += inputᵀ d linear.
             self.matmul(
                 list,
