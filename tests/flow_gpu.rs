@@ -189,6 +189,10 @@ fn the_device_refuses_what_it_cannot_train_with_a_clear_error() {
             matches!(&err, Some(FlowError::BadInput(m)) if m.contains("RK4")),
             "{name}: Dormand-Prince on the device gave {err:?}"
         );
+        // `auto` keeps such settings on the CPU rather than failing on a real GPU.
+        assert_eq!(FlowDevice::choice_for(DeviceChoice::Auto, &settings), DeviceChoice::Cpu);
+        assert_eq!(FlowDevice::choice_for(DeviceChoice::Gpu, &settings), DeviceChoice::Gpu);
+        assert_eq!(FlowDevice::choice_for(DeviceChoice::Auto, &FlowSettings::default()), DeviceChoice::Auto);
     }
 }
 

@@ -132,8 +132,9 @@ pub fn run(args: RegisterArgs) -> Result<()> {
         device,
         inputs,
     } = args;
-    let flow_device =
-        srif_studio::pipeline::flow::gpu::FlowDevice::resolve(device, srif_studio::render::GpuContext::headless)?;
+    use srif_studio::pipeline::flow::gpu::FlowDevice;
+    let choice = FlowDevice::choice_for(device, &flow.settings());
+    let flow_device = FlowDevice::resolve(choice, srif_studio::render::GpuContext::headless)?;
     if device != srif_studio::pipeline::device::DeviceChoice::Cpu {
         println!("flow: training on {}", flow_device.describe());
     }

@@ -190,7 +190,7 @@ impl Stage for FlowStage {
         let source = s.normalized.mesh.clone();
         let target = t.aligned(&key.alignment).positions;
         let stage = key.stage();
-        let device_choice = doc.state.flow_device;
+        let device_choice = crate::pipeline::flow::gpu::FlowDevice::choice_for(doc.state.flow_device, &key.settings);
         // The app's own device (eframe's, shared) when the flow is to train on the GPU and that
         // device was made with room for the flow's compute passes; one of the stage's own otherwise.
         let gpu = doc.gpu.clone();

@@ -723,6 +723,21 @@ impl FlowDevice {
         }
     }
 
+    /// Where `choice` trains a flow with `settings`: `auto` keeps to the CPU when the settings
+    /// need a trainer the device does not run (Dormand-Prince, the burn trainer; an explicit
+    /// `gpu` is then refused by the training, saying so).
+    pub fn choice_for(
+        choice: crate::pipeline::device::DeviceChoice,
+        settings: &super::FlowSettings,
+    ) -> crate::pipeline::device::DeviceChoice {
+        use crate::pipeline::device::DeviceChoice;
+        let on_device = settings.trainer == super::Trainer::Fast && super::fast::supports(&settings.solver).is_some();
+        match choice {
+            DeviceChoice::Auto if !on_device => DeviceChoice::Cpu,
+            other => other,
+        }
+    }
+
     /// The device `choice` names (`gpu` is asked for a device only when the choice needs one):
     /// `auto` takes a real adapter whose pipelines build and the CPU otherwise (a software
     /// adapter such as lavapipe, none, one made without room for compute), said in the log.

@@ -262,7 +262,8 @@ impl FolderStage for FlowAndRefine {
             None => Vec::new(),
         };
         let splats_dir = inputs.folder(&SPLATS);
-        let flow_device = FlowDevice::resolve(self.device, crate::render::GpuContext::headless).map_err(text)?;
+        let choice = FlowDevice::choice_for(self.device, &self.flow);
+        let flow_device = FlowDevice::resolve(choice, crate::render::GpuContext::headless).map_err(text)?;
         let options = RegisterOptions {
             flow: self.flow,
             flow_device,
