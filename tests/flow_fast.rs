@@ -44,14 +44,7 @@ fn check_on(
     assert_eq!(burn_grad.len(), fast.gradient.len());
     // Every gradient entry against burn's, relative to the largest entry of its parameter
     // block's scale (entries near zero carry only rounding).
-    let scale = burn_grad.iter().fold(0.0f32, |m, g| m.max(g.abs()));
-    let mut worst = (0.0f32, 0usize);
-    for (k, (b, f)) in burn_grad.iter().zip(&fast.gradient).enumerate() {
-        let e = (b - f).abs() / (b.abs().max(f.abs()) + 1e-3 * scale);
-        if e > worst.0 {
-            worst = (e, k);
-        }
-    }
+    let worst = common::worst_gradient_entry(&burn_grad, &fast.gradient);
     assert!(
         worst.0 < 1e-3,
         "{what}: gradient {} burn {} fast {} (relative {})",

@@ -60,13 +60,7 @@ fn same_loss_and_gradient(settings: &FlowSettings, layers: usize, what: &str) {
         // only rounding): the layers' weights, biases, gates and time terms, the affines, T.
         let scale = cpu.gradient.iter().fold(0.0f32, |m, g| m.max(g.abs()));
         assert!(scale > 0.0, "{what}: a zero gradient tests nothing");
-        let mut worst = (0.0f32, 0usize);
-        for (k, (a, b)) in cpu.gradient.iter().zip(&gpu.gradient).enumerate() {
-            let e = (a - b).abs() / (a.abs().max(b.abs()) + 1e-3 * scale);
-            if e > worst.0 {
-                worst = (e, k);
-            }
-        }
+        let worst = common::worst_gradient_entry(&cpu.gradient, &gpu.gradient);
         assert!(
             worst.0 < 1e-3,
             "{what} on {name}: gradient entry {} CPU {} device {} (relative {})",

@@ -33,10 +33,10 @@ pub fn flow_steps(
         Some(p) => Some(serde_json::from_str(&std::fs::read_to_string(p)?)?),
         None => None,
     };
-    use srif_studio::pipeline::flow::{FlowSettings, train_flow};
+    use srif_studio::pipeline::flow::FlowSettings;
+    use srif_studio::pipeline::flow::gpu::FlowDevice;
     let target_mesh = torus(20_000);
     let source: Vec<Vec3> = target_mesh.positions.iter().map(|p| *p * 0.9).collect();
-    let never = std::sync::atomic::AtomicBool::new(false);
     let points: &[usize] = if quick { &[1000] } else { &[1000, 2000, 5000] };
     let hidden: &[usize] = if quick { &[128] } else { &[128, 256, 512] };
     use srif_studio::pipeline::flow::Trainer;
@@ -73,31 +73,8 @@ pub fn flow_steps(
     for &(n, h) in &table {
         let steps = if quick { 3 } else { 6 };
         let time_step = |trainer, steps: usize| -> anyhow::Result<f64> {
-            // One extra step pays for the first allocations; the rest are timed.
-            let settings = FlowSettings {
-                steps: steps + 1,
-                points: n,
-                hidden: h,
-                preview_every: 0,
-                trainer,
-                ..Default::default()
-            };
-            let mut first = None;
-            let started = std::time::Instant::now();
-            train_flow(
-                &source,
-                &[],
-                &target_mesh.positions,
-                &[],
-                &settings,
-                &mut |p, _| {
-                    if p.step == 1 {
-                        first = Some(started.elapsed().as_secs_f64());
-                    }
-                },
-                &never,
-            )?;
-            Ok((started.elapsed().as_secs_f64() - first.unwrap_or(0.0)) * 1000.0 / steps as f64)
+            let settings = FlowSettings { points: n, hidden: h, trainer, ..Default::default() };
+            Ok(time_flow_steps(&source, &target_mesh.positions, settings, steps, &FlowDevice::Cpu)?.0)
         };
         let (mut best, mut best_f32, mut best_torch) = (f64::INFINITY, f64::INFINITY, f64::INFINITY);
         for _ in 0..rounds.max(1) {
@@ -136,6 +113,39 @@ pub fn flow_steps(
     Ok(())
 }
 
+/// Milliseconds a training step of `settings` takes on `on` (`steps` timed after one untimed
+/// step, which pays for the first allocations), and the last step's loss: what both flow
+/// benches time.
+fn time_flow_steps(
+    source: &[Vec3],
+    target: &[Vec3],
+    settings: srif_studio::pipeline::flow::FlowSettings,
+    steps: usize,
+    on: &srif_studio::pipeline::flow::gpu::FlowDevice,
+) -> anyhow::Result<(f64, f32)> {
+    let settings = srif_studio::pipeline::flow::FlowSettings { steps: steps + 1, preview_every: 0, ..settings };
+    let never = std::sync::atomic::AtomicBool::new(false);
+    let mut first = None;
+    let started = std::time::Instant::now();
+    let out = srif_studio::pipeline::flow::train_flow_with_landmarks(
+        source,
+        &[],
+        target,
+        &[],
+        &[],
+        &settings,
+        on,
+        &mut |p, _| {
+            if p.step == 1 {
+                first = Some(started.elapsed().as_secs_f64());
+            }
+        },
+        &never,
+    )?;
+    let ms = (started.elapsed().as_secs_f64() - first.unwrap_or(0.0)) * 1000.0 / steps as f64;
+    Ok((ms, out.history.last().map_or(f32::NAN, |p| p.total)))
+}
+
 /// Useful FLOPs of one training step at N points and width H (RK4, 8 steps = 32 evaluations
 /// of the four layers' products, and the backward's two products per forward one).
 fn flow_step_flops(n: usize, h: usize) -> f64 {
@@ -171,8 +181,8 @@ fn flow_steps_on_device(
     rows: &[(usize, usize)],
     choice: srif_studio::pipeline::device::DeviceChoice,
 ) -> anyhow::Result<()> {
+    use srif_studio::pipeline::flow::FlowSettings;
     use srif_studio::pipeline::flow::gpu::FlowDevice;
-    use srif_studio::pipeline::flow::{FlowSettings, train_flow_with_landmarks};
     let device = FlowDevice::resolve(choice, srif_studio::render::GpuContext::headless)?;
     let adapter = device.describe();
     let peak = device_peak_gflops(&adapter);
@@ -185,7 +195,6 @@ fn flow_steps_on_device(
     );
     let target_mesh = torus(20_000);
     let source: Vec<Vec3> = target_mesh.positions.iter().map(|p| *p * 0.9).collect();
-    let never = std::sync::atomic::AtomicBool::new(false);
     let table: Vec<(usize, usize)> = if !rows.is_empty() {
         rows.to_vec()
     } else if quick {
@@ -195,28 +204,9 @@ fn flow_steps_on_device(
     };
     for &(n, h) in &table {
         let steps = if quick { 3 } else { 6 };
-        let time_step = |on: &FlowDevice| -> anyhow::Result<(f64, f32)> {
-            let settings =
-                FlowSettings { steps: steps + 1, points: n, hidden: h, preview_every: 0, ..Default::default() };
-            let mut first = None;
-            let started = std::time::Instant::now();
-            let out = train_flow_with_landmarks(
-                &source,
-                &[],
-                &target_mesh.positions,
-                &[],
-                &[],
-                &settings,
-                on,
-                &mut |p, _| {
-                    if p.step == 1 {
-                        first = Some(started.elapsed().as_secs_f64());
-                    }
-                },
-                &never,
-            )?;
-            let ms = (started.elapsed().as_secs_f64() - first.unwrap_or(0.0)) * 1000.0 / steps as f64;
-            Ok((ms, out.history.last().map_or(f32::NAN, |p| p.total)))
+        let time_step = |on: &FlowDevice| {
+            let settings = FlowSettings { points: n, hidden: h, ..Default::default() };
+            time_flow_steps(&source, &target_mesh.positions, settings, steps, on)
         };
         let (mut best_gpu, mut best_cpu) = ((f64::INFINITY, f32::NAN), (f64::INFINITY, f32::NAN));
         for _ in 0..rounds.max(1) {

@@ -86,3 +86,18 @@ pub fn offset_flow_weights(hidden: usize, layers: usize) -> srif_studio::pipelin
     w.end_time = 0.7;
     w
 }
+
+/// The gradient entry of `other` farthest from `reference`'s, relative to the larger of the two
+/// plus a thousandth of `reference`'s largest entry (entries near zero carry only rounding):
+/// (that relative difference, the entry's index).
+pub fn worst_gradient_entry(reference: &[f32], other: &[f32]) -> (f32, usize) {
+    let scale = reference.iter().fold(0.0f32, |m, g| m.max(g.abs()));
+    let mut worst = (0.0f32, 0usize);
+    for (k, (a, b)) in reference.iter().zip(other).enumerate() {
+        let e = (a - b).abs() / (a.abs().max(b.abs()) + 1e-3 * scale);
+        if e > worst.0 {
+            worst = (e, k);
+        }
+    }
+    worst
+}

@@ -16,7 +16,7 @@
 use super::FlowError;
 use super::fast::train::{SweepGradient, Sweeps};
 use super::fast::{FastNet, LayerSlots};
-use crate::render::{GpuContext, RenderError, gpu_scope, read_ranges};
+use crate::render::{GpuContext, RenderError, gpu_scope, read_ranges, storage_entry as storage};
 use std::sync::Arc;
 
 /// Bytes of one dispatch record in the table (the dynamic-offset alignment every device
@@ -101,8 +101,6 @@ pub struct GpuFlow {
     pipelines: Vec<wgpu::ComputePipeline>,
     layout: wgpu::BindGroupLayout,
 }
-
-use crate::render::storage_entry as storage;
 
 impl GpuFlow {
     /// Whether `ctx`'s limits let the sweeps run: four storage buffers a stage, 256-invocation

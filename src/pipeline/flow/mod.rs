@@ -720,7 +720,8 @@ pub fn compare_gradients(
 }
 
 /// One fast-path loss evaluation and every parameter's gradient with the sweeps on `on` (the
-/// device parity tests and `srif bench --flow --device` hold the GPU's to the CPU's with it).
+/// device parity tests hold the GPU's to the CPU's with it, and `compare_gradients` the CPU's
+/// to burn's).
 #[allow(clippy::too_many_arguments)]
 pub fn loss_and_gradient_on(
     on: &gpu::FlowDevice,

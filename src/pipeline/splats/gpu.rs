@@ -7,7 +7,7 @@
 
 use super::gpu_bin::{Bins, ENTRY_WGSL, GpuBinner, with_entry};
 use super::raster::{self, RasterCamera, RasterSettings, Splat};
-use crate::render::{GpuContext, RenderError, gpu_scope, read_range, read_ranges};
+use crate::render::{GpuContext, RenderError, gpu_scope, read_range, read_ranges, storage_entry as storage};
 use wgpu::util::DeviceExt;
 
 /// A render as the compositing pass returns it.
@@ -100,8 +100,6 @@ impl BackwardReduction {
         format!("{}\n{}\n{reduce}", ENTRY_WGSL, include_str!("../../../shaders/splat_backward.wgsl"))
     }
 }
-
-use crate::render::storage_entry as storage;
 
 fn uniform(binding: u32) -> wgpu::BindGroupLayoutEntry {
     wgpu::BindGroupLayoutEntry {
