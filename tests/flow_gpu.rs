@@ -149,7 +149,8 @@ fn auto_trains_on_the_cpu_on_a_software_adapter_and_the_gpu_on_a_real_one() {
         device.describe()
     );
     // An explicit gpu takes the adapter whatever it is; cpu never asks for one.
-    assert!(matches!(FlowDevice::resolve(DeviceChoice::Gpu, || Ok(ctx.clone())).expect("gpu"), FlowDevice::Gpu(_)));
+    let explicit = FlowDevice::resolve(DeviceChoice::Gpu, || Ok(ctx.clone())).expect("gpu");
+    assert!(explicit.is_gpu() && !explicit.falls_back(), "an explicit gpu fails where its device fails");
     let asked = std::cell::Cell::new(false);
     let cpu = FlowDevice::resolve(DeviceChoice::Cpu, || {
         asked.set(true);
@@ -237,4 +238,33 @@ fn a_device_lost_mid_training_fails_the_fit_with_the_reason_and_the_cpu_still_tr
     )
     .expect("the CPU trains on");
     assert_eq!(cpu.history.len(), settings.steps);
+    assert_eq!(cpu.device, "cpu");
+
+    // The device `auto` takes: the same loss, and the training runs again from the start on the
+    // CPU, to the CPU's very weights, saying where it ran.
+    let ctx = GpuContext::headless().expect("a second device");
+    let auto = FlowDevice::gpu_or_cpu_on_failure(&ctx).expect("pipelines");
+    assert!(auto.falls_back());
+    let mut steps = Vec::new();
+    let fell_back = train_flow_with_landmarks(
+        &source,
+        &faces,
+        &target,
+        &guidance,
+        &[],
+        &settings,
+        &auto,
+        &mut |p, _| {
+            steps.push(p.step);
+            if p.step == 2 && steps.len() == 2 {
+                ctx.device.destroy();
+            }
+        },
+        &never,
+    )
+    .expect("auto trains on on the CPU");
+    assert_eq!(fell_back.device, "cpu", "the outcome says where it trained");
+    assert_eq!(steps.len(), 2 + settings.steps, "two steps on the device, then all again: {steps:?}");
+    assert_eq!(steps[2], 1, "the CPU starts from the first step");
+    assert_eq!(fell_back.weights, cpu.weights, "the same flow as the CPU's from the start");
 }

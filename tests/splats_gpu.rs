@@ -358,10 +358,7 @@ fn check_backward(ctx: &GpuContext, gpu: &srif_studio::pipeline::splats::gpu::Gp
 /// differences grow with every Adam step), and `auto` keeps to the CPU on a software adapter.
 #[test]
 fn a_fit_on_the_device_follows_the_cpu_fit_and_auto_keeps_to_the_cpu_on_lavapipe() {
-    use srif_studio::pipeline::splats::loss::Planes;
-    use srif_studio::pipeline::splats::train::{
-        DeviceChoice, FitDevice, FitTargets, SplatSettings, fit_on, init_model,
-    };
+    use srif_studio::pipeline::splats::train::{DeviceChoice, FitDevice, SplatSettings, fit_on, init_model};
     let Ok(ctx) = GpuContext::headless() else {
         assert!(std::env::var_os("SRIF_REQUIRE_GPU").is_none(), "no adapter");
         return;
@@ -377,7 +374,43 @@ fn a_fit_on_the_device_follows_the_cpu_fit_and_auto_keeps_to_the_cpu_on_lavapipe
     let device = DeviceChoice::Gpu.resolve(|| Ok(ctx.clone())).expect("gpu");
     assert!(device.describe().contains("llvmpipe") || !software);
 
-    // The frames: 150 coloured Gaussians seen by four cameras at 32².
+    let (targets, start, settings) = four_view_frames();
+    let never = std::sync::atomic::AtomicBool::new(false);
+    let run = |device: &FitDevice| {
+        let model = init_model(&start, &targets, &settings).expect("init");
+        fit_on(model, &targets, &settings, device, &mut |_, _| {}, &never).expect("fit")
+    };
+    let cpu = run(&FitDevice::Cpu);
+    let dev = run(&device);
+    assert_eq!(cpu.history.len(), dev.history.len());
+    for (a, b) in cpu.history.iter().zip(&dev.history) {
+        assert!(
+            (a.loss - b.loss).abs() <= 1e-3 * a.loss.abs().max(1e-3),
+            "iteration {}: loss {} vs {}",
+            a.iteration,
+            a.loss,
+            b.loss
+        );
+    }
+    let worst = cpu.model.means.iter().zip(&dev.model.means).map(|(a, b)| a.distance(*b)).fold(0.0f32, f32::max);
+    println!("{}: the fits' means differ by at most {worst:.2e}", ctx.adapter_summary());
+    assert!(worst < 1e-3, "the device fit went elsewhere: {worst}");
+    let moved = cpu.model.means.iter().zip(&start).map(|(a, b)| a.distance(*b)).fold(0.0f32, f32::max);
+    assert!(moved > 10.0 * worst, "the fit moved the Gaussians ({moved}) more than the devices differ ({worst})");
+    // The depth-distortion term has no device backward: asked for there, the fit is refused at once.
+    let with_distortion = SplatSettings { depth_distortion: 1.0, ..settings.clone() };
+    let model = init_model(&start, &targets, &with_distortion).expect("init");
+    let refused = fit_on(model, &targets, &with_distortion, &device, &mut |_, _| {}, &never);
+    let message = refused.err().map(|e| e.to_string()).unwrap_or_default();
+    assert!(message.contains("CPU rasteriser only"), "{message}");
+}
+
+/// A small fit problem: 150 coloured Gaussians seen by four cameras at 32², two frames; the fit
+/// starts from every other Gaussian's mean, with short settings.
+fn four_view_frames()
+-> (srif_studio::pipeline::splats::train::FitTargets, Vec<Vec3>, srif_studio::pipeline::splats::train::SplatSettings) {
+    use srif_studio::pipeline::splats::loss::Planes;
+    use srif_studio::pipeline::splats::train::{FitTargets, SplatSettings};
     let mut rng = SeededRng::new(8);
     let truth: Vec<Splat> = (0..150)
         .map(|_| Splat {
@@ -415,32 +448,55 @@ fn a_fit_on_the_device_follows_the_cpu_fit_and_auto_keeps_to_the_cpu_on_lavapipe
         prune_every: 0,
         ..Default::default()
     };
-    let never = std::sync::atomic::AtomicBool::new(false);
-    let run = |device: &FitDevice| {
-        let model = init_model(&start, &targets, &settings).expect("init");
-        fit_on(model, &targets, &settings, device, &mut |_, _| {}, &never).expect("fit")
-    };
-    let cpu = run(&FitDevice::Cpu);
-    let dev = run(&device);
-    assert_eq!(cpu.history.len(), dev.history.len());
-    for (a, b) in cpu.history.iter().zip(&dev.history) {
-        assert!(
-            (a.loss - b.loss).abs() <= 1e-3 * a.loss.abs().max(1e-3),
-            "iteration {}: loss {} vs {}",
-            a.iteration,
-            a.loss,
-            b.loss
-        );
+    (targets, start, settings)
+}
+
+/// A device lost part-way through a fit: an explicit `gpu` fails the fit naming the loss; the
+/// device `auto` takes fits again from the start on the CPU, to the CPU fit's very numbers, and
+/// says so in what it returns (the splat report's device).
+#[test]
+fn a_device_lost_mid_fit_fails_gpu_and_auto_fits_again_on_the_cpu() {
+    use srif_studio::pipeline::splats::SplatError;
+    use srif_studio::pipeline::splats::train::{FitDevice, fit_on, init_model};
+    if GpuContext::headless().is_err() {
+        assert!(std::env::var_os("SRIF_REQUIRE_GPU").is_none(), "no adapter");
+        return;
     }
-    let worst = cpu.model.means.iter().zip(&dev.model.means).map(|(a, b)| a.distance(*b)).fold(0.0f32, f32::max);
-    println!("{}: the fits' means differ by at most {worst:.2e}", ctx.adapter_summary());
-    assert!(worst < 1e-3, "the device fit went elsewhere: {worst}");
-    let moved = cpu.model.means.iter().zip(&start).map(|(a, b)| a.distance(*b)).fold(0.0f32, f32::max);
-    assert!(moved > 10.0 * worst, "the fit moved the Gaussians ({moved}) more than the devices differ ({worst})");
-    // The depth-distortion term has no device backward: asked for there, the fit is refused at once.
-    let with_distortion = SplatSettings { depth_distortion: 1.0, ..settings.clone() };
-    let model = init_model(&start, &targets, &with_distortion).expect("init");
-    let refused = fit_on(model, &targets, &with_distortion, &device, &mut |_, _| {}, &never);
-    let message = refused.err().map(|e| e.to_string()).unwrap_or_default();
-    assert!(message.contains("CPU rasteriser only"), "{message}");
+    let (targets, start, settings) = four_view_frames();
+    let never = std::sync::atomic::AtomicBool::new(false);
+    // Each try on a device of its own, destroyed after the fifth iteration.
+    let fit_losing_the_device = |make: fn(&GpuContext) -> Result<FitDevice, SplatError>| {
+        let ctx = GpuContext::headless().expect("a device");
+        let device = make(&ctx).expect("pipelines");
+        let model = init_model(&start, &targets, &settings).expect("init");
+        let mut iterations = Vec::new();
+        let fit = fit_on(
+            model,
+            &targets,
+            &settings,
+            &device,
+            &mut |p, _| {
+                iterations.push(p.iteration);
+                if p.iteration == 5 && iterations.len() == 5 {
+                    ctx.device.destroy();
+                }
+            },
+            &never,
+        );
+        (fit, iterations)
+    };
+    let (explicit, seen) = fit_losing_the_device(FitDevice::gpu);
+    let message = explicit.err().map(|e| e.to_string()).unwrap_or_default();
+    assert!(message.contains("device was lost"), "an explicit gpu after the loss: {message:?}");
+    assert_eq!(seen.len(), 5, "no iteration reported after the loss");
+    let (auto, seen) = fit_losing_the_device(FitDevice::gpu_or_cpu_on_failure);
+    let auto = auto.expect("auto's fit carries on on the CPU");
+    assert_eq!(auto.device, "cpu", "the fit says where it ran");
+    let total = settings.warmup + settings.iterations;
+    assert_eq!(seen.len(), 5 + total, "five on the device, then the whole fit again: {seen:?}");
+    assert_eq!(seen[5], 1, "the CPU fit starts from the first iteration");
+    let model = init_model(&start, &targets, &settings).expect("init");
+    let cpu = fit_on(model, &targets, &settings, &FitDevice::Cpu, &mut |_, _| {}, &never).expect("cpu fit");
+    assert_eq!(auto.model, cpu.model, "the same fit as on the CPU from the start");
+    assert_eq!(auto.psnr, cpu.psnr);
 }

@@ -21,3 +21,25 @@ pub enum DeviceChoice {
 pub fn is_real_gpu(ctx: &crate::render::GpuContext) -> bool {
     ctx.adapter_info.device_type != wgpu::DeviceType::Cpu
 }
+
+/// Runs a stage's `work` on `device`, and when that device fails part-way (lost, out of memory,
+/// a pass it refuses) and the device came from `auto` (`cpu_on_failure`), once more from the
+/// start on `cpu`, saying so in the log: the user asked for a result wherever it can be had.
+/// An explicit `gpu` fails with the device's reason instead. Only failures `is_device_failure`
+/// names fall back: bad input or a cancel ends the stage as it would on the CPU.
+pub(crate) fn or_cpu_on_failure<D, T, E: std::fmt::Display>(
+    what: &str,
+    device: &D,
+    cpu_on_failure: bool,
+    cpu: impl FnOnce() -> D,
+    is_device_failure: impl Fn(&E) -> bool,
+    mut work: impl FnMut(&D) -> Result<T, E>,
+) -> Result<T, E> {
+    match work(device) {
+        Err(e) if cpu_on_failure && is_device_failure(&e) => {
+            log::warn!("{what}: {e}; auto runs it again on the CPU");
+            work(&cpu())
+        }
+        done => done,
+    }
+}

@@ -835,7 +835,7 @@ pub fn register(
             steps_done: outcome.history.len(),
             cancelled: outcome.cancelled,
             seconds: outcome.seconds,
-            flow_device: options.flow_device.describe(),
+            flow_device: outcome.device.clone(),
             last,
             end_time: w.end_time,
             refinement: refinement.as_ref().map(|r| RefinementFigures {

@@ -689,7 +689,9 @@ impl Sweeps for GpuSweeps {
 pub enum FlowDevice {
     #[default]
     Cpu,
-    Gpu(Arc<(GpuContext, GpuFlow)>),
+    /// The sweeps' pipelines on a device; `cpu_on_failure` when `auto` chose it, so that a
+    /// device failing part-way has the training run again on the CPU instead of failing.
+    Gpu { device: Arc<(GpuContext, GpuFlow)>, cpu_on_failure: bool },
 }
 
 impl std::fmt::Debug for FlowDevice {
@@ -702,14 +704,33 @@ impl FlowDevice {
     /// The sweeps' pipelines built on `ctx`.
     pub fn gpu(ctx: &GpuContext) -> Result<FlowDevice, FlowError> {
         let flow = GpuFlow::new(ctx).map_err(|e| FlowError::Device(e.to_string()))?;
-        Ok(FlowDevice::Gpu(Arc::new((ctx.clone(), flow))))
+        Ok(FlowDevice::Gpu { device: Arc::new((ctx.clone(), flow)), cpu_on_failure: false })
+    }
+
+    /// [`FlowDevice::gpu`] as `auto` takes it: should the device fail part-way through a
+    /// training, the training runs again from the start on the CPU.
+    pub fn gpu_or_cpu_on_failure(ctx: &GpuContext) -> Result<FlowDevice, FlowError> {
+        Ok(match FlowDevice::gpu(ctx)? {
+            FlowDevice::Gpu { device, .. } => FlowDevice::Gpu { device, cpu_on_failure: true },
+            cpu => cpu,
+        })
+    }
+
+    /// Whether a failure of this device has the work run again on the CPU (`auto`'s device).
+    pub fn falls_back(&self) -> bool {
+        matches!(self, FlowDevice::Gpu { cpu_on_failure: true, .. })
+    }
+
+    /// Whether this is a device (not the CPU sweeps).
+    pub fn is_gpu(&self) -> bool {
+        matches!(self, FlowDevice::Gpu { .. })
     }
 
     /// What it is, for reports and logs: "cpu" or the adapter.
     pub fn describe(&self) -> String {
         match self {
             FlowDevice::Cpu => "cpu".into(),
-            FlowDevice::Gpu(d) => d.0.adapter_summary(),
+            FlowDevice::Gpu { device, .. } => device.0.adapter_summary(),
         }
     }
 
@@ -717,7 +738,7 @@ impl FlowDevice {
     pub(crate) fn sweeps(&self) -> Box<dyn Sweeps> {
         match self {
             FlowDevice::Cpu => Box::new(super::fast::Workspace::default()),
-            FlowDevice::Gpu(d) => Box::new(GpuSweeps::new(d.clone())),
+            FlowDevice::Gpu { device, .. } => Box::new(GpuSweeps::new(device.clone())),
         }
     }
 
@@ -738,7 +759,8 @@ impl FlowDevice {
 
     /// The device `choice` names (`gpu` is asked for a device only when the choice needs one):
     /// `auto` takes a real adapter whose pipelines build and the CPU otherwise (a software
-    /// adapter such as lavapipe, none, one made without room for compute), said in the log.
+    /// adapter such as lavapipe, none, one made without room for compute), said in the log, and
+    /// should that device fail part-way, the training runs again on the CPU.
     pub fn resolve(
         choice: crate::pipeline::device::DeviceChoice,
         gpu: impl FnOnce() -> Result<GpuContext, RenderError>,
@@ -748,10 +770,11 @@ impl FlowDevice {
             DeviceChoice::Cpu => Ok(FlowDevice::Cpu),
             DeviceChoice::Gpu => FlowDevice::gpu(&gpu().map_err(|e| FlowError::Device(e.to_string()))?),
             DeviceChoice::Auto => match gpu() {
-                Ok(ctx) if crate::pipeline::device::is_real_gpu(&ctx) => FlowDevice::gpu(&ctx).or_else(|e| {
-                    log::warn!("flow: {e}; auto trains on the CPU instead");
-                    Ok(FlowDevice::Cpu)
-                }),
+                Ok(ctx) if crate::pipeline::device::is_real_gpu(&ctx) => FlowDevice::gpu_or_cpu_on_failure(&ctx)
+                    .or_else(|e| {
+                        log::warn!("flow: {e}; auto trains on the CPU instead");
+                        Ok(FlowDevice::Cpu)
+                    }),
                 _ => Ok(FlowDevice::Cpu),
             },
         }

@@ -237,6 +237,9 @@ pub struct TrainOutcome {
     pub history: Vec<TrainProgress>,
     pub cancelled: bool,
     pub seconds: f64,
+    /// What trained it ([`gpu::FlowDevice::describe`]): "cpu" or the adapter, the CPU also
+    /// where `auto`'s device failed part-way and the training ran again there.
+    pub device: String,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -316,19 +319,22 @@ pub fn train_flow_with_landmarks(
         )));
     }
     let fast_steps = fast::supports(&settings.solver).filter(|_| settings.trainer == Trainer::Fast);
-    if fast_steps.is_none() && matches!(on, gpu::FlowDevice::Gpu(_)) {
+    if fast_steps.is_none() && on.is_gpu() {
         return Err(FlowError::BadInput(
             "the flow trains on a GPU with the fast trainer and fixed-step RK4 only (device cpu for the others)".into(),
         ));
     }
     match fast_steps {
-        Some(steps_per_unit) => train_flow_fast(
-            problem(source, source_faces, target, guidance, landmarks, settings, &device()?),
-            settings,
-            steps_per_unit,
+        Some(steps_per_unit) => crate::pipeline::device::or_cpu_on_failure(
+            "flow",
             on,
-            on_progress,
-            cancel,
+            on.falls_back(),
+            || gpu::FlowDevice::Cpu,
+            |e| matches!(e, FlowError::Device(_)),
+            |on| {
+                let pb = problem(source, source_faces, target, guidance, landmarks, settings, &device()?);
+                train_flow_fast(pb, settings, steps_per_unit, on, on_progress, cancel)
+            },
         ),
         None => train_flow_burn(
             problem(source, source_faces, target, guidance, landmarks, settings, &device()?),
@@ -506,7 +512,13 @@ fn train_flow_fast(
         adam.step(&mut net.params, &lg.gradient, lr as f32);
         Ok(Some((progress, preview.then(|| net.to_weights()))))
     })?;
-    Ok(TrainOutcome { weights: net.to_weights(), history, cancelled, seconds: started.elapsed().as_secs_f64() })
+    Ok(TrainOutcome {
+        weights: net.to_weights(),
+        history,
+        cancelled,
+        seconds: started.elapsed().as_secs_f64(),
+        device: on.describe(),
+    })
 }
 
 /// One training step as a trainer runs it: given the step number, the learning rate and whether a preview is
@@ -685,7 +697,7 @@ fn train_flow_burn(
     })?;
     let weights =
         net.map(|n| n.snapshot()).ok_or_else(|| FlowError::BadInput("the network was lost in a failed step".into()))?;
-    Ok(TrainOutcome { weights, history, cancelled, seconds: started.elapsed().as_secs_f64() })
+    Ok(TrainOutcome { weights, history, cancelled, seconds: started.elapsed().as_secs_f64(), device: "cpu".into() })
 }
 
 /// One loss evaluation and every parameter's gradient on both paths, for the same weights and

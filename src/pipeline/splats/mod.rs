@@ -275,7 +275,7 @@ pub(crate) fn run_splats_on(
             total: started.elapsed().as_secs_f32(),
         },
         space: "normalised (the views' frame: source normalised, target normalised and aligned)".into(),
-        device: device.describe(),
+        device: fitted.device.clone(),
     };
     let binding = fitted.model.bind_points(source_normalized);
     let tracks = Tracks {

@@ -377,6 +377,9 @@ pub struct SplatFit {
     /// When some were grown: per view, the last frame's mask IoU of the source's own Gaussians
     /// alone (what the warp carried there; the grown ones explain the rest).
     pub source_last_iou: Vec<f32>,
+    /// What fitted it ([`FitDevice::describe`]): "cpu" or the adapter, the CPU also where
+    /// `auto`'s device failed part-way and the fit ran again there.
+    pub device: String,
 }
 
 /// The frames a fit is scored against, at the fit's size.
@@ -881,20 +884,41 @@ pub(crate) fn loss_and_grad(
 pub enum FitDevice {
     #[default]
     Cpu,
-    Gpu(std::sync::Arc<(crate::render::GpuContext, super::gpu::GpuRasteriser)>),
+    /// The rasteriser's pipelines on a device; `cpu_on_failure` when `auto` chose it, so that a
+    /// device failing part-way has the fit run again on the CPU instead of failing.
+    Gpu { device: std::sync::Arc<(crate::render::GpuContext, super::gpu::GpuRasteriser)>, cpu_on_failure: bool },
 }
 
 impl FitDevice {
     /// The device's pipelines built on `ctx`.
     pub fn gpu(ctx: &crate::render::GpuContext) -> Result<FitDevice, SplatError> {
         let raster = super::gpu::GpuRasteriser::new(ctx).map_err(|e| SplatError::Device(e.to_string()))?;
-        Ok(FitDevice::Gpu(std::sync::Arc::new((ctx.clone(), raster))))
+        Ok(FitDevice::Gpu { device: std::sync::Arc::new((ctx.clone(), raster)), cpu_on_failure: false })
+    }
+
+    /// [`FitDevice::gpu`] as `auto` takes it: should the device fail part-way through a fit,
+    /// the fit runs again from the start on the CPU rasteriser.
+    pub fn gpu_or_cpu_on_failure(ctx: &crate::render::GpuContext) -> Result<FitDevice, SplatError> {
+        Ok(match FitDevice::gpu(ctx)? {
+            FitDevice::Gpu { device, .. } => FitDevice::Gpu { device, cpu_on_failure: true },
+            cpu => cpu,
+        })
+    }
+
+    /// Whether a failure of this device has the fit run again on the CPU (`auto`'s device).
+    pub fn falls_back(&self) -> bool {
+        matches!(self, FitDevice::Gpu { cpu_on_failure: true, .. })
+    }
+
+    /// Whether this is a device (not the CPU rasteriser).
+    pub fn is_gpu(&self) -> bool {
+        matches!(self, FitDevice::Gpu { .. })
     }
     /// What it is, for reports: "cpu" or the adapter.
     pub fn describe(&self) -> String {
         match self {
             FitDevice::Cpu => "cpu".into(),
-            FitDevice::Gpu(d) => d.0.adapter_summary(),
+            FitDevice::Gpu { device, .. } => device.0.adapter_summary(),
         }
     }
 }
@@ -923,7 +947,7 @@ fn auto_device(
     real: impl Fn(&crate::render::GpuContext) -> bool,
 ) -> FitDevice {
     match gpu {
-        Ok(ctx) if real(&ctx) => FitDevice::gpu(&ctx).unwrap_or_else(|e| {
+        Ok(ctx) if real(&ctx) => FitDevice::gpu_or_cpu_on_failure(&ctx).unwrap_or_else(|e| {
             log::warn!("splats: {e}; auto fits on the CPU rasteriser instead");
             FitDevice::Cpu
         }),
@@ -962,8 +986,8 @@ fn loss_step(
             let visible = (0..splats.len()).map(|i| out.is_visible(i)).collect();
             (loss, p, grads, visible)
         }
-        FitDevice::Gpu(d) => {
-            let (ctx, gpu) = (&d.0, &d.1);
+        FitDevice::Gpu { device, .. } => {
+            let (ctx, gpu) = (&device.0, &device.1);
             let device_error = |e: crate::render::RenderError| SplatError::Device(e.to_string());
             let out = gpu.render(ctx, cam, &splats, raster).map_err(device_error)?;
             let loss = image_loss(&out.color, &out.alpha, &targets.images[v][f], &targets.masks[v][f], weights);
@@ -1034,8 +1058,34 @@ pub fn fit(
     fit_on(model, targets, settings, &FitDevice::Cpu, on_progress, cancel)
 }
 
-/// [`fit`], rasterising on `device`.
+/// [`fit`], rasterising on `device` (and, where `auto` chose it and it fails part-way, again
+/// from `model` on the CPU).
 pub fn fit_on(
+    model: SplatModel,
+    targets: &FitTargets,
+    settings: &SplatSettings,
+    device: &FitDevice,
+    on_progress: &mut dyn FnMut(&SplatProgress, Option<&SplatModel>),
+    cancel: &AtomicBool,
+) -> Result<SplatFit, SplatError> {
+    // A copy of the starting model only where a second start may need it.
+    let spare = device.falls_back().then(|| model.clone());
+    let mut starts = std::iter::once(model).chain(spare);
+    crate::pipeline::device::or_cpu_on_failure(
+        "splats",
+        device,
+        device.falls_back(),
+        || FitDevice::Cpu,
+        |e| matches!(e, SplatError::Device(_)),
+        |on| {
+            let start = starts.next().ok_or_else(|| SplatError::Invalid("no starting model left to fit".into()))?;
+            fit_from(start, targets, settings, on, on_progress, cancel)
+        },
+    )
+}
+
+/// One fit of `model` on `device`, start to end.
+fn fit_from(
     mut model: SplatModel,
     targets: &FitTargets,
     settings: &SplatSettings,
@@ -1044,7 +1094,7 @@ pub fn fit_on(
     cancel: &AtomicBool,
 ) -> Result<SplatFit, SplatError> {
     settings.validate()?;
-    if settings.depth_distortion > 0.0 && matches!(device, FitDevice::Gpu(_)) {
+    if settings.depth_distortion > 0.0 && device.is_gpu() {
         return Err(SplatError::Invalid(
             "the depth-distortion term runs on the CPU rasteriser only: fit on the CPU (--device cpu) or set it to 0"
                 .into(),
@@ -1192,6 +1242,7 @@ pub fn fit_on(
         split,
         grown,
         source_last_iou,
+        device: device.describe(),
     })
 }
 
@@ -1262,7 +1313,10 @@ mod tests {
             assert!(std::env::var_os("SRIF_REQUIRE_GPU").is_none(), "no adapter");
             return;
         };
-        assert!(matches!(auto_device(Ok(ctx.clone()), |_| true), FitDevice::Gpu(_)), "a device that can: the GPU");
+        assert!(
+            auto_device(Ok(ctx.clone()), |_| true).falls_back(),
+            "a device that can: the GPU, the CPU should it fail"
+        );
         assert!(matches!(auto_device(Ok(ctx.clone()), |_| false), FitDevice::Cpu), "a software adapter: the CPU");
         let no_device = Err(crate::render::RenderError::NoAdapter("none".into()));
         assert!(matches!(auto_device(no_device, |_| true), FitDevice::Cpu));
