@@ -91,6 +91,8 @@ pub struct FlowOutput {
     pub cancelled: bool,
     /// The landmarks it took from the morph (the refinement takes the same).
     pub morph_landmarks: Option<Vec<(usize, glam::Vec3)>>,
+    /// What trained it: "cpu" or the adapter (the CPU where `auto`'s device failed part-way).
+    pub device: String,
 }
 
 impl FlowStage {
@@ -239,7 +241,13 @@ impl Stage for FlowStage {
                 ctl.cancel_flag(),
             )?;
             let cache = TrajectoryCache::build(&out.weights, &source.positions, 33, 32);
-            Ok(FlowOutput { weights: out.weights, cache, cancelled: out.cancelled, morph_landmarks: Some(from_morph) })
+            Ok(FlowOutput {
+                weights: out.weights,
+                cache,
+                cancelled: out.cancelled,
+                morph_landmarks: Some(from_morph),
+                device: out.device,
+            })
         }))
     }
 
@@ -252,7 +260,7 @@ impl Stage for FlowStage {
             doc.info("flow: cancelled; showing the network as it was");
             Accepted::Partial
         } else {
-            doc.info("flow trained");
+            doc.info(format!("flow trained on {}", output.device));
             Accepted::Complete
         }
     }

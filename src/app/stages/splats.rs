@@ -154,11 +154,12 @@ impl Stage for SplatsStage {
     }
     fn accept(doc: &mut Document, _key: &SplatsKey, output: SplatsResult, end: &JobEnd) -> Accepted {
         let message = format!(
-            "splats: {} Gaussians, mean PSNR {:.1} dB, {} clouds of {} points",
+            "splats: {} Gaussians, mean PSNR {:.1} dB, {} clouds of {} points (fitted on {})",
             output.model.len(),
             output.report.psnr_mean,
             output.clouds.len(),
-            output.clouds.first().map_or(0, |c| c.len())
+            output.clouds.first().map_or(0, |c| c.len()),
+            output.report.device
         );
         let Some(splats) = doc.slot_mut::<SplatsStage>() else { return Accepted::Discarded };
         splats.data.live = None;
