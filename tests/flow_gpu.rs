@@ -243,7 +243,7 @@ fn a_device_lost_mid_training_fails_the_fit_with_the_reason_and_the_cpu_still_tr
     // The device `auto` takes: the same loss, and the training runs again from the start on the
     // CPU, to the CPU's very weights, saying where it ran.
     let ctx = GpuContext::headless().expect("a second device");
-    let auto = FlowDevice::gpu_or_cpu_on_failure(&ctx).expect("pipelines");
+    let auto = FlowDevice::gpu(&ctx).expect("pipelines").or_cpu_on_failure();
     assert!(auto.falls_back());
     let mut steps = Vec::new();
     let fell_back = train_flow_with_landmarks(

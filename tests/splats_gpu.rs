@@ -369,7 +369,7 @@ fn a_fit_on_the_device_follows_the_cpu_fit_and_auto_keeps_to_the_cpu_on_lavapipe
     assert_eq!(matches!(auto, FitDevice::Cpu), software, "auto on {}", ctx.adapter_summary());
     let failing = || Err(srif_studio::render::RenderError::Device("no adapter here".into()));
     assert!(matches!(DeviceChoice::Auto.resolve(failing), Ok(FitDevice::Cpu)), "auto without an adapter: the CPU");
-    let err = DeviceChoice::Gpu.resolve(failing).err().expect("gpu without an adapter is refused").to_string();
+    let err = DeviceChoice::Gpu.resolve(failing).expect_err("gpu without an adapter is refused").to_string();
     assert!(err.contains("no adapter here"), "{err}");
     let device = DeviceChoice::Gpu.resolve(|| Ok(ctx.clone())).expect("gpu");
     assert!(device.describe().contains("llvmpipe") || !software);
@@ -489,7 +489,7 @@ fn a_device_lost_mid_fit_fails_gpu_and_auto_fits_again_on_the_cpu() {
     let message = explicit.err().map(|e| e.to_string()).unwrap_or_default();
     assert!(message.contains("device was lost"), "an explicit gpu after the loss: {message:?}");
     assert_eq!(seen.len(), 5, "no iteration reported after the loss");
-    let (auto, seen) = fit_losing_the_device(FitDevice::gpu_or_cpu_on_failure);
+    let (auto, seen) = fit_losing_the_device(|ctx| FitDevice::gpu(ctx).map(FitDevice::or_cpu_on_failure));
     let auto = auto.expect("auto's fit carries on on the CPU");
     assert_eq!(auto.device, "cpu", "the fit says where it ran");
     let total = settings.warmup + settings.iterations;

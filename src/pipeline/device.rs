@@ -22,24 +22,89 @@ pub fn is_real_gpu(ctx: &crate::render::GpuContext) -> bool {
     ctx.adapter_info.device_type != wgpu::DeviceType::Cpu
 }
 
-/// Runs a stage's `work` on `device`, and when that device fails part-way (lost, out of memory,
-/// a pass it refuses) and the device came from `auto` (`cpu_on_failure`), once more from the
-/// start on `cpu`, saying so in the log: the user asked for a result wherever it can be had.
-/// An explicit `gpu` fails with the device's reason instead. Only failures `is_device_failure`
-/// names fall back: bad input or a cancel ends the stage as it would on the CPU.
-pub(crate) fn or_cpu_on_failure<D, T, E: std::fmt::Display>(
-    what: &str,
-    device: &D,
-    cpu_on_failure: bool,
-    cpu: impl FnOnce() -> D,
-    is_device_failure: impl Fn(&E) -> bool,
-    mut work: impl FnMut(&D) -> Result<T, E>,
-) -> Result<T, E> {
-    match work(device) {
-        Err(e) if cpu_on_failure && is_device_failure(&e) => {
-            log::warn!("{what}: {e}; auto runs it again on the CPU");
-            work(&cpu())
+/// Where a stage computes: its CPU implementation (the reference), or a wgpu device with the
+/// stage's pipelines (`P`) built on it. `cpu_on_failure` when `auto` chose the device, so that a
+/// device failing part-way has the stage run again on the CPU instead of failing (see
+/// [`Compute::run`]). The splat fit's [`FitDevice`](crate::pipeline::splats::train::FitDevice)
+/// and the flow's [`FlowDevice`](crate::pipeline::flow::gpu::FlowDevice) are this.
+#[derive(Default)]
+pub enum Compute<P> {
+    #[default]
+    Cpu,
+    Gpu {
+        device: std::sync::Arc<(crate::render::GpuContext, P)>,
+        cpu_on_failure: bool,
+    },
+}
+
+// By hand: the derive would ask the pipelines to be Clone too.
+impl<P> Clone for Compute<P> {
+    fn clone(&self) -> Self {
+        match self {
+            Compute::Cpu => Compute::Cpu,
+            Compute::Gpu { device, cpu_on_failure } => {
+                Compute::Gpu { device: device.clone(), cpu_on_failure: *cpu_on_failure }
+            }
         }
-        done => done,
+    }
+}
+
+impl<P> std::fmt::Debug for Compute<P> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.describe())
+    }
+}
+
+impl<P> Compute<P> {
+    /// `pipelines` on `ctx`'s device; a failure there fails the stage.
+    pub fn on(ctx: &crate::render::GpuContext, pipelines: P) -> Self {
+        Compute::Gpu { device: std::sync::Arc::new((ctx.clone(), pipelines)), cpu_on_failure: false }
+    }
+
+    /// The same device as `auto` takes it: should it fail part-way, the stage runs again from
+    /// the start on the CPU.
+    pub fn or_cpu_on_failure(self) -> Self {
+        match self {
+            Compute::Gpu { device, .. } => Compute::Gpu { device, cpu_on_failure: true },
+            cpu => cpu,
+        }
+    }
+
+    /// Whether a failure of this device has the work run again on the CPU (`auto`'s device).
+    pub fn falls_back(&self) -> bool {
+        matches!(self, Compute::Gpu { cpu_on_failure: true, .. })
+    }
+
+    /// Whether this is a device (not the CPU implementation).
+    pub fn is_gpu(&self) -> bool {
+        matches!(self, Compute::Gpu { .. })
+    }
+
+    /// What it is, for reports and logs: "cpu" or the adapter.
+    pub fn describe(&self) -> String {
+        match self {
+            Compute::Cpu => "cpu".into(),
+            Compute::Gpu { device, .. } => device.0.adapter_summary(),
+        }
+    }
+
+    /// Runs a stage's `work` on this device, and when the device fails part-way (lost, out of
+    /// memory, a pass it refuses) and came from `auto`, once more from the start on the CPU,
+    /// saying so in the log: the user asked for a result wherever it can be had. An explicit
+    /// `gpu` fails with the device's reason instead. Only failures `is_device_failure` names fall
+    /// back: bad input or a cancel ends the stage as it would on the CPU.
+    pub(crate) fn run<T, E: std::fmt::Display>(
+        &self,
+        what: &str,
+        is_device_failure: impl Fn(&E) -> bool,
+        mut work: impl FnMut(&Self) -> Result<T, E>,
+    ) -> Result<T, E> {
+        match work(self) {
+            Err(e) if self.falls_back() && is_device_failure(&e) => {
+                log::warn!("{what}: {e}; auto runs it again on the CPU");
+                work(&Compute::Cpu)
+            }
+            done => done,
+        }
     }
 }

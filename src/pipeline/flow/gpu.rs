@@ -685,53 +685,13 @@ impl Sweeps for GpuSweeps {
 }
 
 /// Where the flow trains: the CPU sweeps (the reference) or the compute shaders on a device.
-#[derive(Clone, Default)]
-pub enum FlowDevice {
-    #[default]
-    Cpu,
-    /// The sweeps' pipelines on a device; `cpu_on_failure` when `auto` chose it, so that a
-    /// device failing part-way has the training run again on the CPU instead of failing.
-    Gpu { device: Arc<(GpuContext, GpuFlow)>, cpu_on_failure: bool },
-}
-
-impl std::fmt::Debug for FlowDevice {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(&self.describe())
-    }
-}
+pub type FlowDevice = crate::pipeline::device::Compute<GpuFlow>;
 
 impl FlowDevice {
     /// The sweeps' pipelines built on `ctx`.
     pub fn gpu(ctx: &GpuContext) -> Result<FlowDevice, FlowError> {
         let flow = GpuFlow::new(ctx).map_err(|e| FlowError::Device(e.to_string()))?;
-        Ok(FlowDevice::Gpu { device: Arc::new((ctx.clone(), flow)), cpu_on_failure: false })
-    }
-
-    /// [`FlowDevice::gpu`] as `auto` takes it: should the device fail part-way through a
-    /// training, the training runs again from the start on the CPU.
-    pub fn gpu_or_cpu_on_failure(ctx: &GpuContext) -> Result<FlowDevice, FlowError> {
-        Ok(match FlowDevice::gpu(ctx)? {
-            FlowDevice::Gpu { device, .. } => FlowDevice::Gpu { device, cpu_on_failure: true },
-            cpu => cpu,
-        })
-    }
-
-    /// Whether a failure of this device has the work run again on the CPU (`auto`'s device).
-    pub fn falls_back(&self) -> bool {
-        matches!(self, FlowDevice::Gpu { cpu_on_failure: true, .. })
-    }
-
-    /// Whether this is a device (not the CPU sweeps).
-    pub fn is_gpu(&self) -> bool {
-        matches!(self, FlowDevice::Gpu { .. })
-    }
-
-    /// What it is, for reports and logs: "cpu" or the adapter.
-    pub fn describe(&self) -> String {
-        match self {
-            FlowDevice::Cpu => "cpu".into(),
-            FlowDevice::Gpu { device, .. } => device.0.adapter_summary(),
-        }
+        Ok(FlowDevice::on(ctx, flow))
     }
 
     /// The sweeps a trainer runs on this device.
@@ -770,11 +730,12 @@ impl FlowDevice {
             DeviceChoice::Cpu => Ok(FlowDevice::Cpu),
             DeviceChoice::Gpu => FlowDevice::gpu(&gpu().map_err(|e| FlowError::Device(e.to_string()))?),
             DeviceChoice::Auto => match gpu() {
-                Ok(ctx) if crate::pipeline::device::is_real_gpu(&ctx) => FlowDevice::gpu_or_cpu_on_failure(&ctx)
-                    .or_else(|e| {
+                Ok(ctx) if crate::pipeline::device::is_real_gpu(&ctx) => {
+                    FlowDevice::gpu(&ctx).map(FlowDevice::or_cpu_on_failure).or_else(|e| {
                         log::warn!("flow: {e}; auto trains on the CPU instead");
                         Ok(FlowDevice::Cpu)
-                    }),
+                    })
+                }
                 _ => Ok(FlowDevice::Cpu),
             },
         }

@@ -325,11 +325,8 @@ pub fn train_flow_with_landmarks(
         ));
     }
     match fast_steps {
-        Some(steps_per_unit) => crate::pipeline::device::or_cpu_on_failure(
+        Some(steps_per_unit) => on.run(
             "flow",
-            on,
-            on.falls_back(),
-            || gpu::FlowDevice::Cpu,
             |e| matches!(e, FlowError::Device(_)),
             |on| {
                 let pb = problem(source, source_faces, target, guidance, landmarks, settings, &device()?);

@@ -880,46 +880,13 @@ pub(crate) fn loss_and_grad(
 
 /// Where a fit rasterises: the CPU rasteriser (the reference), or the compute shaders of
 /// [`super::gpu`] on a wgpu device (the same forward and backward, within float rounding).
-#[derive(Clone, Default)]
-pub enum FitDevice {
-    #[default]
-    Cpu,
-    /// The rasteriser's pipelines on a device; `cpu_on_failure` when `auto` chose it, so that a
-    /// device failing part-way has the fit run again on the CPU instead of failing.
-    Gpu { device: std::sync::Arc<(crate::render::GpuContext, super::gpu::GpuRasteriser)>, cpu_on_failure: bool },
-}
+pub type FitDevice = crate::pipeline::device::Compute<super::gpu::GpuRasteriser>;
 
 impl FitDevice {
     /// The device's pipelines built on `ctx`.
     pub fn gpu(ctx: &crate::render::GpuContext) -> Result<FitDevice, SplatError> {
         let raster = super::gpu::GpuRasteriser::new(ctx).map_err(|e| SplatError::Device(e.to_string()))?;
-        Ok(FitDevice::Gpu { device: std::sync::Arc::new((ctx.clone(), raster)), cpu_on_failure: false })
-    }
-
-    /// [`FitDevice::gpu`] as `auto` takes it: should the device fail part-way through a fit,
-    /// the fit runs again from the start on the CPU rasteriser.
-    pub fn gpu_or_cpu_on_failure(ctx: &crate::render::GpuContext) -> Result<FitDevice, SplatError> {
-        Ok(match FitDevice::gpu(ctx)? {
-            FitDevice::Gpu { device, .. } => FitDevice::Gpu { device, cpu_on_failure: true },
-            cpu => cpu,
-        })
-    }
-
-    /// Whether a failure of this device has the fit run again on the CPU (`auto`'s device).
-    pub fn falls_back(&self) -> bool {
-        matches!(self, FitDevice::Gpu { cpu_on_failure: true, .. })
-    }
-
-    /// Whether this is a device (not the CPU rasteriser).
-    pub fn is_gpu(&self) -> bool {
-        matches!(self, FitDevice::Gpu { .. })
-    }
-    /// What it is, for reports: "cpu" or the adapter.
-    pub fn describe(&self) -> String {
-        match self {
-            FitDevice::Cpu => "cpu".into(),
-            FitDevice::Gpu { device, .. } => device.0.adapter_summary(),
-        }
+        Ok(FitDevice::on(ctx, raster))
     }
 }
 
@@ -947,7 +914,7 @@ fn auto_device(
     real: impl Fn(&crate::render::GpuContext) -> bool,
 ) -> FitDevice {
     match gpu {
-        Ok(ctx) if real(&ctx) => FitDevice::gpu_or_cpu_on_failure(&ctx).unwrap_or_else(|e| {
+        Ok(ctx) if real(&ctx) => FitDevice::gpu(&ctx).map(FitDevice::or_cpu_on_failure).unwrap_or_else(|e| {
             log::warn!("splats: {e}; auto fits on the CPU rasteriser instead");
             FitDevice::Cpu
         }),
@@ -1071,11 +1038,8 @@ pub fn fit_on(
     // A copy of the starting model only where a second start may need it.
     let spare = device.falls_back().then(|| model.clone());
     let mut starts = std::iter::once(model).chain(spare);
-    crate::pipeline::device::or_cpu_on_failure(
+    device.run(
         "splats",
-        device,
-        device.falls_back(),
-        || FitDevice::Cpu,
         |e| matches!(e, SplatError::Device(_)),
         |on| {
             let start = starts.next().ok_or_else(|| SplatError::Invalid("no starting model left to fit".into()))?;
