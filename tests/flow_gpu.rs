@@ -198,45 +198,41 @@ fn a_device_lost_mid_training_fails_the_fit_with_the_reason_and_the_cpu_still_tr
         return;
     };
     let (source, faces, target, guidance) = shapes();
-    let device = FlowDevice::gpu(&ctx).expect("pipelines");
     let settings = FlowSettings { hidden: 16, points: 60, steps: 6, preview_every: 0, ..Default::default() };
     let never = AtomicBool::new(false);
-    // The device goes away after the second step: the fit fails at the next, naming the loss.
-    let mut seen = 0;
-    let err = train_flow_with_landmarks(
-        &source,
-        &faces,
-        &target,
-        &guidance,
-        &[],
-        &settings,
-        &device,
-        &mut |p, _| {
-            seen = p.step;
-            if p.step == 2 {
+    let train = |device: &FlowDevice, on_step: &mut dyn FnMut(usize)| {
+        train_flow_with_landmarks(
+            &source,
+            &faces,
+            &target,
+            &guidance,
+            &[],
+            &settings,
+            device,
+            &mut |p, _| on_step(p.step),
+            &never,
+        )
+    };
+    // The device goes away after the second step it reports: the training fails at the next,
+    // naming the loss; every step it reported, in order.
+    let losing = |ctx: GpuContext, device: FlowDevice| {
+        let mut steps = Vec::new();
+        let trained = train(&device, &mut |step| {
+            steps.push(step);
+            if steps.len() == 2 {
                 ctx.device.destroy();
             }
-        },
-        &never,
-    )
-    .err();
+        });
+        (trained, steps)
+    };
+    let (err, seen) = losing(ctx.clone(), FlowDevice::gpu(&ctx).expect("pipelines"));
+    let err = err.err();
     assert!(
         matches!(&err, Some(FlowError::Device(m)) if m.contains("device was lost")),
-        "a lost device gave {err:?} after {seen} steps"
+        "a lost device gave {err:?} after {seen:?}"
     );
-    assert_eq!(seen, 2, "no step reported after the loss");
-    let cpu = train_flow_with_landmarks(
-        &source,
-        &faces,
-        &target,
-        &guidance,
-        &[],
-        &settings,
-        &FlowDevice::Cpu,
-        &mut |_, _| {},
-        &never,
-    )
-    .expect("the CPU trains on");
+    assert_eq!(seen, [1, 2], "no step reported after the loss");
+    let cpu = train(&FlowDevice::Cpu, &mut |_| {}).expect("the CPU trains on");
     assert_eq!(cpu.history.len(), settings.steps);
     assert_eq!(cpu.device, "cpu");
 
@@ -245,24 +241,8 @@ fn a_device_lost_mid_training_fails_the_fit_with_the_reason_and_the_cpu_still_tr
     let ctx = GpuContext::headless().expect("a second device");
     let auto = FlowDevice::gpu(&ctx).expect("pipelines").or_cpu_on_failure();
     assert!(auto.falls_back());
-    let mut steps = Vec::new();
-    let fell_back = train_flow_with_landmarks(
-        &source,
-        &faces,
-        &target,
-        &guidance,
-        &[],
-        &settings,
-        &auto,
-        &mut |p, _| {
-            steps.push(p.step);
-            if p.step == 2 && steps.len() == 2 {
-                ctx.device.destroy();
-            }
-        },
-        &never,
-    )
-    .expect("auto trains on on the CPU");
+    let (fell_back, steps) = losing(ctx, auto);
+    let fell_back = fell_back.expect("auto trains on on the CPU");
     assert_eq!(fell_back.device, "cpu", "the outcome says where it trained");
     assert_eq!(steps.len(), 2 + settings.steps, "two steps on the device, then all again: {steps:?}");
     assert_eq!(steps[2], 1, "the CPU starts from the first step");
