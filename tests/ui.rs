@@ -228,6 +228,12 @@ fn pipeline_trains_a_flow_with_live_progress_and_the_timeline_moves_the_source()
     let (a, b) = (end(&cpu_weights), end(&gpu_weights));
     let worst = a.iter().zip(&b).map(|(p, q)| p.distance(*q)).fold(0.0f32, f32::max);
     assert!(worst < 1e-3, "the device's flow ends up to {worst} from the CPU's");
+    // The log says where each ran: the CPU, then an adapter (the app's, or one of the flow's
+    // own where the app's was made without room for compute).
+    let trained: Vec<&String> =
+        harness.state().messages.iter().filter(|(_, m)| m.starts_with("flow trained on ")).map(|(_, m)| m).collect();
+    let [.., on_cpu, on_device] = trained.as_slice() else { panic!("two trainings logged: {trained:?}") };
+    assert!(on_cpu.ends_with(" on cpu") && !on_device.ends_with(" on cpu"), "{trained:?}");
     harness.get_by_label("CPU").click_accesskit();
     harness.run_steps(2);
 
