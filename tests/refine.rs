@@ -7,7 +7,7 @@ use srif_studio::app::load_shape;
 use srif_studio::geometry::Mesh;
 use srif_studio::geometry::primitives::icosphere;
 use srif_studio::geometry::spatial::{SurfaceIndex, closest_point_on_triangle};
-use srif_studio::pipeline::refine::arap_icp::{ArapIcpSettings, arap_icp, mesh_edges};
+use srif_studio::pipeline::refine::arap_icp::{ArapIcpSettings, RefineProblem, arap_icp, mesh_edges};
 use srif_studio::pipeline::refine::{RefineMethod, RefineSettings, refine, refine_mesh};
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
@@ -110,28 +110,50 @@ fn arap_icp_recovers_a_small_rigid_motion_and_keeps_a_perfect_fit() {
     let motion = |p: Vec3| Quat::from_rotation_z(0.12) * p + Vec3::new(0.05, -0.03, 0.02);
     let target: Vec<Vec3> = squashed.iter().map(|&p| motion(p)).collect();
     let cancel = AtomicBool::new(false);
-    let out =
-        arap_icp(&squashed, &sphere.faces, &squashed, &target, &sphere.faces, &ArapIcpSettings::default(), &cancel)
-            .unwrap();
+    let problem = RefineProblem::new(&squashed, &sphere.faces, &squashed, &target, &sphere.faces);
+    let out = arap_icp(&problem, &ArapIcpSettings::default(), &cancel).unwrap();
     let before = mean_distance(&squashed, &target);
     let after = mean_distance(&out.positions, &target);
     eprintln!("rigid motion: per-vertex error {before:.4} -> {after:.5} in {} rounds", out.iterations);
     assert!(after < 0.05 * before, "{before} -> {after}");
-    let still = arap_icp(&target, &sphere.faces, &target, &target, &sphere.faces, &ArapIcpSettings::default(), &cancel)
-        .unwrap();
+    let on_target = RefineProblem::new(&target, &sphere.faces, &target, &target, &sphere.faces);
+    let still = arap_icp(&on_target, &ArapIcpSettings::default(), &cancel).unwrap();
     assert!(mean_distance(&still.positions, &target) < 1e-5);
     // A cancelled run stops before its first round and says so.
-    let cancelled = arap_icp(
-        &squashed,
-        &sphere.faces,
-        &squashed,
-        &target,
-        &sphere.faces,
-        &ArapIcpSettings::default(),
-        &AtomicBool::new(true),
-    )
-    .unwrap();
+    let cancelled = arap_icp(&problem, &ArapIcpSettings::default(), &AtomicBool::new(true)).unwrap();
     assert!(cancelled.cancelled && cancelled.iterations == 0);
+}
+
+/// A sphere turned about its axis is the same surface, so closest points cannot see the turn:
+/// without landmarks ARAP-ICP leaves it in place; four landmark pulls (vertices to where the
+/// turn takes them) turn the whole sphere, and the refinement passes them on alike.
+#[test]
+fn landmark_pulls_turn_a_sphere_that_closest_points_cannot_see_turned() {
+    let sphere = icosphere(3);
+    let turn = Quat::from_rotation_z(0.3);
+    let turned: Vec<Vec3> = sphere.positions.iter().map(|&p| turn * p).collect();
+    let cancel = AtomicBool::new(false);
+    let problem = RefineProblem::new(&sphere.positions, &sphere.faces, &sphere.positions, &turned, &sphere.faces);
+    let still = arap_icp(&problem, &ArapIcpSettings::default(), &cancel).expect("a solve");
+    let moved = mean_distance(&still.positions, &sphere.positions);
+    assert!(moved < 0.01, "no pull sees the turn: moved {moved}");
+    // Four vertices spread over the sphere, each pulled to its turned place.
+    let n = sphere.positions.len();
+    let landmarks: Vec<(usize, Vec3)> = [0, n / 4, n / 2, 3 * n / 4].iter().map(|&i| (i, turned[i])).collect();
+    let with = problem.with_landmarks(&landmarks);
+    let out = arap_icp(&with, &ArapIcpSettings::default(), &cancel).expect("a solve");
+    let error = mean_distance(&out.positions, &turned);
+    let before = mean_distance(&sphere.positions, &turned);
+    eprintln!("landmarks: per-vertex error to the turned sphere {before:.4} -> {error:.4}");
+    assert!(error < 0.2 * before, "the landmarks turn it: {before} -> {error}");
+    let refined = refine_mesh(&with, &RefineSettings::default(), &cancel).expect("a refinement");
+    let refined_error = mean_distance(&refined.positions, &turned);
+    assert!(refined_error < 0.2 * before, "refine_mesh keeps the landmarks: {before} -> {refined_error}");
+    // A landmark on a vertex that does not exist, or at a point that is not one, is skipped.
+    let bad = [(n + 7, Vec3::ZERO), (1, Vec3::NAN)];
+    let skipped = arap_icp(&problem.with_landmarks(&bad), &ArapIcpSettings::default(), &cancel).expect("a solve");
+    assert!(skipped.positions.iter().all(|p| p.is_finite()));
+    assert!(mean_distance(&skipped.positions, &sphere.positions) < 0.01);
 }
 
 /// Parts that nothing pulls (a far component of the source with no target near it, an
@@ -147,16 +169,8 @@ fn arap_icp_keeps_unmatched_parts_finite() {
     let mut faces = sphere.faces.clone();
     faces.extend(sphere.faces.iter().map(|f| f.map(|i| i + n)));
     let target: Vec<Vec3> = sphere.positions.iter().map(|p| *p * 1.1).collect();
-    let out = arap_icp(
-        &positions,
-        &faces,
-        &positions,
-        &target,
-        &sphere.faces,
-        &ArapIcpSettings::default(),
-        &AtomicBool::new(false),
-    )
-    .unwrap();
+    let problem = RefineProblem::new(&positions, &faces, &positions, &target, &sphere.faces);
+    let out = arap_icp(&problem, &ArapIcpSettings::default(), &AtomicBool::new(false)).unwrap();
     assert!(out.positions.iter().all(|p| p.is_finite()));
     assert!(
         out.positions.last().unwrap().distance(Vec3::new(0.0, 50.0, 0.0)) < 1e-3,
@@ -167,7 +181,8 @@ fn arap_icp_keeps_unmatched_parts_finite() {
     assert!(far_moved < 1e-3, "the far sphere stays: {far_moved}");
     let near = mean_distance(&out.positions[..n as usize], &target);
     assert!(near < 0.01, "the near sphere reaches the target: {near}");
-    assert!(arap_icp(&[], &[], &[], &target, &[], &ArapIcpSettings::default(), &AtomicBool::new(false)).is_none());
+    let nothing = RefineProblem::new(&[], &[], &[], &target, &[]);
+    assert!(arap_icp(&nothing, &ArapIcpSettings::default(), &AtomicBool::new(false)).is_none());
 }
 
 /// Issue #17's sliding case, reproduced: a rope slid 4 % of its length along its own curve
@@ -182,9 +197,12 @@ fn the_slid_rope_is_recovered_by_arap_icp_and_not_by_the_graph() {
     assert_eq!(s.vertex_count(), t.vertex_count());
     let cancel = AtomicBool::new(false);
     let start = mean_distance(&s.positions, &t.positions);
-    let icp =
-        refine_mesh(&s.positions, &s.faces, &s.positions, &t.positions, &t.faces, &RefineSettings::default(), &cancel)
-            .unwrap();
+    let icp = refine_mesh(
+        &RefineProblem::new(&s.positions, &s.faces, &s.positions, &t.positions, &t.faces),
+        &RefineSettings::default(),
+        &cancel,
+    )
+    .unwrap();
     let graph = refine(
         &s.positions,
         &t.positions,
@@ -262,8 +280,8 @@ fn the_normal_test_keeps_a_sheet_off_the_back_face_it_is_nearest() {
         top_faces.iter().copied().chain(bottom_faces.iter().map(|f| f.map(|i| i + offset))).collect();
     let cancel = AtomicBool::new(false);
     let mean_height = |settings: &ArapIcpSettings| {
-        let out =
-            arap_icp(&source, &source_faces, &source, &target, &target_faces, settings, &cancel).expect("a solve");
+        let problem = RefineProblem::new(&source, &source_faces, &source, &target, &target_faces);
+        let out = arap_icp(&problem, settings, &cancel).expect("a solve");
         out.positions.iter().map(|p| p.z).sum::<f32>() / out.positions.len() as f32
     };
     let off = ArapIcpSettings::default();
@@ -274,16 +292,8 @@ fn the_normal_test_keeps_a_sheet_off_the_back_face_it_is_nearest() {
     assert!((with - 1.0).abs() < 0.003, "the normal test leaves it on the facing sheet: {with}");
     // The target stored inside out (every face's winding flipped) is turned back by its volume.
     let flipped_faces: Vec<[u32; 3]> = target_faces.iter().map(|&[a, b, c]| [a, c, b]).collect();
-    let out = arap_icp(
-        &source,
-        &source_faces,
-        &source,
-        &target,
-        &flipped_faces,
-        &ArapIcpSettings { max_normal_angle: 60.0, ..off },
-        &cancel,
-    )
-    .expect("a solve");
+    let inside_out = RefineProblem::new(&source, &source_faces, &source, &target, &flipped_faces);
+    let out = arap_icp(&inside_out, &ArapIcpSettings { max_normal_angle: 60.0, ..off }, &cancel).expect("a solve");
     let flipped = out.positions.iter().map(|p| p.z).sum::<f32>() / out.positions.len() as f32;
     assert!((flipped - with).abs() < 1e-4, "an inside-out target reads as the right one: {flipped} vs {with}");
 }
@@ -353,7 +363,8 @@ fn extremity_matching_carries_a_tail_the_closest_point_pull_leaves_behind() {
     let target_tip = tip;
     let cancel = AtomicBool::new(false);
     let refined = |settings: &RefineSettings| {
-        refine_mesh(&rest, &faces, &rest, &target, &faces, settings, &cancel).expect("a refinement")
+        refine_mesh(&RefineProblem::new(&rest, &faces, &rest, &target, &faces), settings, &cancel)
+            .expect("a refinement")
     };
     let one_pass = refined(&RefineSettings { extremities: None, ..RefineSettings::default() });
     let matched = refined(&RefineSettings::default());

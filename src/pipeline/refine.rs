@@ -19,7 +19,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 pub mod arap_icp;
 pub mod extremities;
-pub use arap_icp::ArapIcpSettings;
+pub use arap_icp::{ArapIcpSettings, RefineProblem};
 pub use extremities::{ExtremityMatches, ExtremitySettings};
 
 /// Which refinement runs after the flow.
@@ -132,34 +132,11 @@ pub struct RefineOutcome {
     pub extremities: Option<ExtremityMatches>,
 }
 
-/// Refine the flow's output `start` onto the target mesh by `settings.method`. `rest` and
-/// `faces` are the source mesh before the flow (ARAP-ICP keeps its shape; a source point
-/// cloud, with no faces, falls back to the deformation graph).
-pub fn refine_mesh(
-    rest: &[Vec3],
-    faces: &[[u32; 3]],
-    start: &[Vec3],
-    target: &[Vec3],
-    target_faces: &[[u32; 3]],
-    settings: &RefineSettings,
-    cancel: &AtomicBool,
-) -> Option<RefineOutcome> {
-    refine_mesh_with_landmarks(rest, faces, start, target, target_faces, &[], settings, cancel)
-}
-
-/// [`refine_mesh`] with the user's landmark pairs (source vertex, target point) as soft pulls
-/// (ARAP-ICP only; the graph refinement ignores them).
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn refine_mesh_with_landmarks(
-    rest: &[Vec3],
-    faces: &[[u32; 3]],
-    start: &[Vec3],
-    target: &[Vec3],
-    target_faces: &[[u32; 3]],
-    landmarks: &[(usize, Vec3)],
-    settings: &RefineSettings,
-    cancel: &AtomicBool,
-) -> Option<RefineOutcome> {
+/// Refine the flow's output (`problem.start`) onto the target mesh by `settings.method`. The
+/// problem's rest mesh is the source before the flow (ARAP-ICP keeps its shape; a source point
+/// cloud, with no faces, falls back to the deformation graph, which ignores the landmarks).
+pub fn refine_mesh(problem: &RefineProblem, settings: &RefineSettings, cancel: &AtomicBool) -> Option<RefineOutcome> {
+    let RefineProblem { rest, faces, start, target, target_faces, landmarks } = *problem;
     if settings.method == RefineMethod::Graph || faces.is_empty() || rest.len() != start.len() {
         return refine(start, target, settings, cancel);
     }
@@ -167,19 +144,10 @@ pub(crate) fn refine_mesh_with_landmarks(
         return None;
     }
     let chamfer_before = crate::geometry::spatial::chamfer_squared(start, target)?;
-    let arap_icp = |landmarks: &[(usize, Vec3)]| {
-        arap_icp::arap_icp_with_landmarks(
-            rest,
-            faces,
-            start,
-            target,
-            target_faces,
-            landmarks,
-            &settings.arap_icp,
-            cancel,
-        )
+    let solve = |landmarks: &[(usize, Vec3)]| {
+        arap_icp::arap_icp(&problem.with_landmarks(landmarks), &settings.arap_icp, cancel)
     };
-    let mut out = arap_icp(landmarks)?;
+    let mut out = solve(landmarks)?;
     let mut iterations = out.iterations;
     let mut found = None;
     if let Some(x) = &settings.extremities
@@ -191,7 +159,7 @@ pub(crate) fn refine_mesh_with_landmarks(
             // what the first pass pulled onto the wrong limb would otherwise have to be pulled off.
             let with: Vec<(usize, Vec3)> =
                 landmarks.iter().copied().chain(matches.matched.iter().map(|&(i, j, _)| (i, target[j]))).collect();
-            out = arap_icp(&with)?;
+            out = solve(&with)?;
             iterations += out.iterations;
         }
         found = Some(matches);

@@ -4,7 +4,7 @@
 use super::flow::weights::FlowWeights;
 use super::flow::{FlowError, FlowSettings, GuidanceCloud, TrainOutcome, TrainProgress, train_flow_with_landmarks};
 use super::inputs::Shape;
-use super::refine::{RefineOutcome, RefineSettings, refine_mesh_with_landmarks};
+use super::refine::{RefineOutcome, RefineProblem, RefineSettings, refine_mesh};
 use crate::geometry::Mesh;
 use crate::geometry::io::{LoadOptions, PlyEncoding, atomic_write, load_mesh, save_mesh, save_ply};
 use crate::geometry::sampling::{farthest_point_sampling, remove_outliers, spread_pairs, spread_snapped_pairs};
@@ -730,13 +730,9 @@ pub fn register(
     let trajectory = w.trajectory(&src.positions, &times, options.inference_steps_per_unit);
     let flow_only = trajectory.last().cloned().unwrap_or_default();
     let refinement = match &options.refine {
-        Some(r) if !outcome.cancelled => refine_mesh_with_landmarks(
-            &src.positions,
-            &src.faces,
-            &flow_only,
-            &tgt_mesh.positions,
-            &tgt_mesh.faces,
-            &landmark_ends,
+        Some(r) if !outcome.cancelled => refine_mesh(
+            &RefineProblem::new(&src.positions, &src.faces, &flow_only, &tgt_mesh.positions, &tgt_mesh.faces)
+                .with_landmarks(&landmark_ends),
             r,
             cancel,
         ),

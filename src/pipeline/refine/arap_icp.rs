@@ -127,37 +127,45 @@ fn rotations(rest: &[DVec3], current: &[DVec3], edges: &[(usize, usize)]) -> Vec
     cov.par_iter().map(crate::geometry::align::nearest_rotation).collect()
 }
 
-/// Deform the mesh (`rest` positions and `faces`, starting at `start`) onto the target mesh
-/// (`target`, `target_faces`; no faces: a point cloud). The pulls go to the closest points on
-/// the surfaces, not to the nearest vertices: a vertex grid would hold a sliding shape in place.
-/// None when there is nothing to solve (no vertices or no target points) or the factorisation
-/// fails.
-pub fn arap_icp(
-    rest: &[Vec3],
-    faces: &[[u32; 3]],
-    start: &[Vec3],
-    target: &[Vec3],
-    target_faces: &[[u32; 3]],
-    settings: &ArapIcpSettings,
-    cancel: &AtomicBool,
-) -> Option<ArapIcpOutcome> {
-    arap_icp_with_landmarks(rest, faces, start, target, target_faces, &[], settings, cancel)
+/// What a refinement deforms and onto what: the source mesh at rest (`rest`, `faces`: the shape
+/// ARAP keeps), where it starts (`start`, the flow's output, one position per rest vertex), the
+/// target (`target`, `target_faces`; no faces: a point cloud) and soft landmark pulls
+/// (source vertex, target point). One value instead of six arguments, so a caller names each.
+#[derive(Clone, Copy, Debug)]
+pub struct RefineProblem<'a> {
+    pub rest: &'a [Vec3],
+    pub faces: &'a [[u32; 3]],
+    pub start: &'a [Vec3],
+    pub target: &'a [Vec3],
+    pub target_faces: &'a [[u32; 3]],
+    /// Each weighs `landmark_weight` in every round, whatever its distance (a landmark the user
+    /// set is not an outlier); out-of-range vertices and non-finite points are skipped.
+    pub landmarks: &'a [(usize, Vec3)],
 }
 
-/// [`arap_icp`] with soft landmark pulls: (source vertex, target point), each weighing
-/// `settings.landmark_weight` in every round, whatever its distance (a landmark the user set is
-/// not an outlier). Out-of-range vertices are skipped.
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn arap_icp_with_landmarks(
-    rest: &[Vec3],
-    faces: &[[u32; 3]],
-    start: &[Vec3],
-    target: &[Vec3],
-    target_faces: &[[u32; 3]],
-    landmarks: &[(usize, Vec3)],
-    settings: &ArapIcpSettings,
-    cancel: &AtomicBool,
-) -> Option<ArapIcpOutcome> {
+impl<'a> RefineProblem<'a> {
+    /// Deform `rest` (starting at `start`) onto `target`, no landmarks.
+    pub fn new(
+        rest: &'a [Vec3],
+        faces: &'a [[u32; 3]],
+        start: &'a [Vec3],
+        target: &'a [Vec3],
+        target_faces: &'a [[u32; 3]],
+    ) -> Self {
+        RefineProblem { rest, faces, start, target, target_faces, landmarks: &[] }
+    }
+    /// The same problem with these landmark pulls.
+    pub fn with_landmarks(self, landmarks: &'a [(usize, Vec3)]) -> Self {
+        RefineProblem { landmarks, ..self }
+    }
+}
+
+/// Deform the problem's mesh onto its target. The pulls go to the closest points on the
+/// surfaces, not to the nearest vertices: a vertex grid would hold a sliding shape in place.
+/// None when there is nothing to solve (no vertices or no target points) or the factorisation
+/// fails.
+pub fn arap_icp(problem: &RefineProblem, settings: &ArapIcpSettings, cancel: &AtomicBool) -> Option<ArapIcpOutcome> {
+    let RefineProblem { rest, faces, start, target, target_faces, landmarks } = *problem;
     let n = rest.len();
     if n == 0 || start.len() != n || target.is_empty() {
         return None;

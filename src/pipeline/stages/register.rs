@@ -11,7 +11,7 @@ use crate::pipeline::flow::gpu::FlowDevice;
 use crate::pipeline::flow::weights::FlowWeights;
 use crate::pipeline::flow::{FlowSettings, GuidanceCloud, TrainOutcome, TrainProgress, train_flow_with_landmarks};
 use crate::pipeline::morph::lift::{LiftSettings, lift_from_views};
-use crate::pipeline::refine::{RefineOutcome, RefineSettings, refine_mesh_with_landmarks};
+use crate::pipeline::refine::{RefineOutcome, RefineProblem, RefineSettings, refine_mesh};
 use crate::pipeline::register::{
     DEFAULT_LANDMARK_CONSENSUS, DEFAULT_WARP_LANDMARKS, DEFAULT_WARP_MIN_IOU, LiftReading, MorphLandmarks,
     RegisterOptions, RegisterReport, landmark_pairs, lift_is_needed, morph_landmarks, register, warp_is_used,
@@ -165,7 +165,8 @@ impl FlowAndRefine {
         landmarks: &[(usize, Vec3)],
         cancel: &AtomicBool,
     ) -> Option<RefineOutcome> {
-        refine_mesh_with_landmarks(rest, faces, end, &target.positions, &target.faces, landmarks, &self.refine, cancel)
+        let problem = RefineProblem::new(rest, faces, end, &target.positions, &target.faces).with_landmarks(landmarks);
+        refine_mesh(&problem, &self.refine, cancel)
     }
 }
 
