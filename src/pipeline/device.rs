@@ -70,6 +70,25 @@ impl<P> Compute<P> {
         }
     }
 
+    /// What `auto` computes on, given the device `gpu` made and whether its adapter counts as a
+    /// real GPU (`real`: [`is_real_gpu`] outside tests): the device `build` makes there, run again
+    /// on the CPU should it fail part-way; the CPU otherwise (no device, a software one, one made
+    /// without room for compute, a shader it refuses), a failed build said in the log.
+    pub(crate) fn auto<E: std::fmt::Display>(
+        what: &str,
+        gpu: Result<crate::render::GpuContext, crate::render::RenderError>,
+        real: impl Fn(&crate::render::GpuContext) -> bool,
+        build: impl FnOnce(&crate::render::GpuContext) -> Result<Self, E>,
+    ) -> Self {
+        match gpu {
+            Ok(ctx) if real(&ctx) => build(&ctx).map(Self::or_cpu_on_failure).unwrap_or_else(|e| {
+                log::warn!("{what}: {e}; auto runs it on the CPU instead");
+                Compute::Cpu
+            }),
+            _ => Compute::Cpu,
+        }
+    }
+
     /// Whether a failure of this device has the work run again on the CPU (`auto`'s device).
     pub fn falls_back(&self) -> bool {
         matches!(self, Compute::Gpu { cpu_on_failure: true, .. })

@@ -729,15 +729,9 @@ impl FlowDevice {
         match choice {
             DeviceChoice::Cpu => Ok(FlowDevice::Cpu),
             DeviceChoice::Gpu => FlowDevice::gpu(&gpu().map_err(|e| FlowError::Device(e.to_string()))?),
-            DeviceChoice::Auto => match gpu() {
-                Ok(ctx) if crate::pipeline::device::is_real_gpu(&ctx) => {
-                    FlowDevice::gpu(&ctx).map(FlowDevice::or_cpu_on_failure).or_else(|e| {
-                        log::warn!("flow: {e}; auto trains on the CPU instead");
-                        Ok(FlowDevice::Cpu)
-                    })
-                }
-                _ => Ok(FlowDevice::Cpu),
-            },
+            DeviceChoice::Auto => {
+                Ok(FlowDevice::auto("flow", gpu(), crate::pipeline::device::is_real_gpu, FlowDevice::gpu))
+            }
         }
     }
 }

@@ -901,24 +901,10 @@ impl DeviceChoice {
         match self {
             DeviceChoice::Cpu => Ok(FitDevice::Cpu),
             DeviceChoice::Gpu => FitDevice::gpu(&gpu().map_err(|e| SplatError::Device(e.to_string()))?),
-            DeviceChoice::Auto => Ok(auto_device(gpu(), crate::pipeline::device::is_real_gpu)),
+            DeviceChoice::Auto => {
+                Ok(FitDevice::auto("splats", gpu(), crate::pipeline::device::is_real_gpu, FitDevice::gpu))
+            }
         }
-    }
-}
-
-/// What `auto` fits on, given the device `gpu` made and whether its adapter counts as a real
-/// GPU: that device when its pipelines build there, the CPU rasteriser otherwise (no device, a
-/// software one, one made without room for compute, a shader it refuses), said in the log.
-fn auto_device(
-    gpu: Result<crate::render::GpuContext, crate::render::RenderError>,
-    real: impl Fn(&crate::render::GpuContext) -> bool,
-) -> FitDevice {
-    match gpu {
-        Ok(ctx) if real(&ctx) => FitDevice::gpu(&ctx).map(FitDevice::or_cpu_on_failure).unwrap_or_else(|e| {
-            log::warn!("splats: {e}; auto fits on the CPU rasteriser instead");
-            FitDevice::Cpu
-        }),
-        _ => FitDevice::Cpu,
     }
 }
 
@@ -1277,6 +1263,8 @@ mod tests {
             assert!(std::env::var_os("SRIF_REQUIRE_GPU").is_none(), "no adapter");
             return;
         };
+        let auto_device =
+            |gpu, real: fn(&crate::render::GpuContext) -> bool| FitDevice::auto("splats", gpu, real, FitDevice::gpu);
         assert!(
             auto_device(Ok(ctx.clone()), |_| true).falls_back(),
             "a device that can: the GPU, the CPU should it fail"
