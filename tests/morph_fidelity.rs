@@ -183,8 +183,13 @@ fn srif_morph_records_the_blend_and_keeps_the_first_morpher_reachable() {
     assert_eq!(new.settings["edge_is_boundary"], true);
     assert_eq!(new.settings["affine_start"], true);
     assert_eq!(new.settings["smoothness"], 3.0);
-    // The multi-view reconciliation is recorded, off by default and one flag away.
+    // The multi-view reconciliation is recorded, off by default and one flag away (outvoting
+    // two views unless told otherwise).
     assert_eq!(new.settings["multiview"]["mode"], "none");
+    let o = srif("tolerant", &["--multiview", "hull"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let tolerant = srif_studio::pipeline::morph::read_morph(&dir.path().join("tolerant")).expect("morph folder");
+    assert_eq!(tolerant.settings["multiview"]["tolerance"], 2);
     let o = srif("hull", &["--multiview", "hull", "--hull-tolerance", "1"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(String::from_utf8_lossy(&o.stdout).contains("multi-view hull"));

@@ -204,7 +204,10 @@ fn run_resumes_and_redoes_only_what_is_damaged() {
 
     // Lifted landmarks (off by default) are part of the flow's key, and what they did is in its
     // report: the views' matches, the landmarks taken, the matches' own map per file vertex.
-    let (fifth, stdout) = run_with(&out, &["--lift-landmarks", "30", "--lift-min-views", "2"]);
+    // The warp's landmarks are off here: where the fit passes their gate, the lifted matches
+    // only vote on them (the consensus) and are no landmarks of their own.
+    let lift = ["--lift-landmarks", "30", "--lift-min-views", "2", "--warp-landmarks", "0"];
+    let (fifth, stdout) = run_with(&out, &lift);
     let s = statuses(&fifth);
     assert_eq!((s[0].1.as_str(), s[2].1.as_str(), s[3].1.as_str()), ("skipped", "skipped", "ran"), "{stdout}");
     let typed =
@@ -213,7 +216,7 @@ fn run_resumes_and_redoes_only_what_is_damaged() {
     assert!(figures.lift_matched.is_some_and(|m| m >= 30) && figures.lift_landmarks == 30, "{figures:?}");
     let lifted = std::fs::read_to_string(out.join("register/s2t_lift.txt")).expect("s2t_lift");
     assert_eq!(lifted.lines().count(), file_vertices);
-    let (sixth, _) = run_with(&out, &["--lift-landmarks", "30", "--lift-min-views", "2"]);
+    let (sixth, _) = run_with(&out, &lift);
     assert!(statuses(&sixth).iter().all(|(_, s)| s == "skipped"));
 }
 

@@ -94,11 +94,71 @@ fn the_stage_commands_at_their_defaults_chain_into_what_srif_run_makes() {
     let Command::Splats(args) = parse(&["splats", "m", "--source", "a.obj", "--out", "o"]) else {
         panic!("not splats")
     };
-    assert_eq!(args.settings(), run.splats);
+    // On the run's default morph (the hull's in-betweens) the fit is the run's.
+    let made_for_hull = srif_studio::pipeline::stages::splats::FitSplats::fit_for(
+        srif_studio::pipeline::morph::consistency::DEFAULT_MULTIVIEW,
+    );
+    assert_eq!(args.settings(made_for_hull), run.splats);
     let Command::Screenshot(args) = parse(&["screenshot", "--out", "s.png"]) else { panic!("not screenshot") };
     assert_eq!((args.views, args.size), (run.views.views, run.views.size));
     let view = srif_studio::app::viewport::ViewSettings::default();
     assert_eq!((args.layout, args.shading, args.tab), (view.layout, view.shading, StudioState::default().tab));
+}
+
+#[test]
+fn the_splat_fit_follows_the_kind_of_in_betweens_it_is_given() {
+    use srif_studio::pipeline::morph::MorphResult;
+    use srif_studio::pipeline::morph::consistency::Multiview;
+    use srif_studio::pipeline::splats::train::SplatSettings;
+    use srif_studio::pipeline::stages::splats::{FitSplats, morph_multiview};
+    let plan = |extra: &[&str]| {
+        let mut words = vec!["run", "a.obj", "b.obj", "--out", "o"];
+        words.extend_from_slice(extra);
+        let Command::Run(args) = parse(&words) else { panic!("not run") };
+        args.plan().splats
+    };
+    // The run's default morph leaves each view's own: the plain fit, the run's.
+    let per_view = plan(&[]);
+    assert_eq!(per_view, FitSplats::per_view_fit());
+    assert_eq!(per_view, RunSettings::default().splats);
+    assert!(!per_view.opacity_bump && !per_view.end_fade);
+    // The hull's in-betweens get the fit made for them: the bump, the end fade, the heavier
+    // mask, a longer fit; flags still override either.
+    let hull = plan(&["--multiview", "hull"]);
+    assert_eq!(hull, FitSplats::reconciled_fit());
+    assert!(hull.opacity_bump && hull.end_fade && hull.loss.mask > SplatSettings::default().loss.mask);
+    assert!(per_view.iterations < hull.iterations);
+    assert!(!plan(&["--multiview", "hull", "--opacity-bump", "false"]).opacity_bump);
+    assert!(plan(&["--opacity-bump"]).opacity_bump);
+    assert!(plan(&["--end-fade", "--mask-weight", "2"]).end_fade);
+    assert_eq!(plan(&["--multiview", "hull", "--mask-weight", "2"]).loss.mask, 2.0);
+    assert_eq!(plan(&["--multiview", "hull", "--splat-iterations", "900"]).iterations, 900);
+    let full = plan(&["--full", "--multiview", "hull"]);
+    assert_eq!(
+        (full.iterations, full.size),
+        (RunSettings::paper().splats.iterations, RunSettings::paper().splats.size)
+    );
+    assert!(full.opacity_bump && full.end_fade);
+    // `srif splats` reads the kind from the morph's record; one without a record is per view.
+    let morph = |settings: serde_json::Value| MorphResult {
+        views: Vec::new(),
+        alphas: Vec::new(),
+        morpher: "classical".into(),
+        settings,
+        size: [8, 8],
+    };
+    let hull_settings = MultiviewSettings { mode: Multiview::Hull, ..Default::default() };
+    let recorded = morph(serde_json::json!({ "multiview": hull_settings }));
+    assert_eq!(morph_multiview(&recorded), Multiview::Hull);
+    assert_eq!(FitSplats::fit_for_morph(&recorded), FitSplats::reconciled_fit());
+    assert_eq!(morph_multiview(&morph(serde_json::json!({}))), Multiview::None);
+    assert_eq!(morph_multiview(&morph(serde_json::json!({ "multiview": "garbled" }))), Multiview::None);
+    // Switching the app's hull asks the fit what the kind asks, its length kept.
+    let preview = RunSettings::preview().splats;
+    let switched = FitSplats::with_behaviour_for(preview.clone(), Multiview::Hull);
+    assert_eq!((switched.iterations, switched.opacity_bump, switched.end_fade), (preview.iterations, true, true));
+    assert_eq!(switched.loss, FitSplats::reconciled_fit().loss);
+    assert_eq!(FitSplats::with_behaviour_for(switched, Multiview::None), preview);
 }
 
 #[test]

@@ -104,8 +104,9 @@ fn clouds(
     let settings = runs.behaviour.apply(if quick {
         SplatSettings { iterations: 300, warmup: 100, gaussians: 3000, seed: runs.seed, ..Default::default() }
     } else {
-        // `srif splats` at its defaults (those of a run's splat stage).
-        let defaults = srif_studio::pipeline::stages::splats::FitSplats::default().fit;
+        // `srif splats` at its defaults for in-betweens that are not the hull's (true
+        // in-between renders, or the morph's own frames).
+        let defaults = srif_studio::pipeline::stages::splats::FitSplats::per_view_fit();
         SplatSettings { seed: runs.seed, iterations: runs.iterations.unwrap_or(defaults.iterations), ..defaults }
     });
     let started = std::time::Instant::now();

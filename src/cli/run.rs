@@ -133,7 +133,16 @@ impl RunArgs {
     /// The library's run settings (`RunSettings::default()`, or `paper()` with `--full`) with
     /// the flags given laid over them: every default lives there, none here.
     pub fn plan(&self) -> RunSettings {
-        self.plan_over(if self.full { RunSettings::paper() } else { RunSettings::default() })
+        let mut base = if self.full { RunSettings::paper() } else { RunSettings::default() };
+        // A morph left each view's own gets the fit made for such in-betweens (the defaults'
+        // is the hull's), at the run's own scale with --full.
+        let mode = self.morph.multiview.settings(self.morpher).mode;
+        if mode != srif_studio::pipeline::morph::consistency::DEFAULT_MULTIVIEW {
+            let fit = FitSplats::fit_for(mode);
+            let iterations = if self.full { base.splats.iterations } else { fit.iterations };
+            base.splats = SplatSettings { iterations, size: base.splats.size, ..fit };
+        }
+        self.plan_over(base)
     }
 
     /// `base` (the defaults, or a resumed run's own settings) with the stage flags given laid

@@ -118,9 +118,12 @@ pub fn run(args: ScreenshotArgs) -> Result<()> {
         // its views, and every stage after them, stale.
         views: session.is_none().then_some(ViewsSettings { views: view_count, size, ..Default::default() }),
         run_morph: morph,
+        // The fit made for the morph's kind of in-betweens (the hull's unless --multiview says).
         run_splats: splats.map(|iterations| srif_studio::pipeline::splats::train::SplatSettings {
             iterations,
-            ..RunSettings::default().splats
+            ..srif_studio::pipeline::stages::splats::FitSplats::fit_for(
+                multiview.unwrap_or(srif_studio::pipeline::morph::consistency::DEFAULT_MULTIVIEW),
+            )
         }),
         show_cameras: cameras,
         flow: flow_steps.map(|steps| FlowSettings {

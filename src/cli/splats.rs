@@ -24,9 +24,10 @@ pub struct SplatsArgs {
     pub source: PathBuf,
     #[arg(long)]
     pub out: PathBuf,
-    /// Dynamic-phase iterations (one view of one frame each).
-    #[arg(long, default_value_t = RunSettings::default().splats.iterations)]
-    pub iterations: usize,
+    /// Dynamic-phase iterations (one view of one frame each). Default: 14000 on a morph the hull
+    /// reconciled (the run's default), 6000 on one whose in-betweens are each view's own.
+    #[arg(long)]
+    pub iterations: Option<usize>,
     /// Static warm-up iterations on frame 0.
     #[arg(long, default_value_t = RunSettings::default().splats.warmup)]
     pub warmup: usize,
@@ -111,14 +112,25 @@ pub struct SplatBehaviourArgs {
     #[arg(long, value_name = "S")]
     pub time_scale: Option<f32>,
     /// Let each Gaussian's opacity dip or swell over the in-betweens, never at the two ends
-    /// (thin parts the in-betweens lack fade there and stay on the two shapes).
-    #[arg(long)]
-    pub opacity_bump: bool,
+    /// (thin parts the in-betweens lack fade there and stay on the two shapes). Default: on for
+    /// a morph the hull reconciled, off otherwise; `--opacity-bump false` turns it off.
+    #[arg(long, value_name = "BOOL", num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
+    pub opacity_bump: Option<bool>,
     /// Rounds of growing Gaussians where the last frame's masks stay uncovered (parts the
     /// target has that the warp did not carry there), from three quarters of the fit on, the
     /// warp frozen from the first (0: none, the fit before growing; the stage's default 2).
     #[arg(long, value_name = "N")]
     pub grow_rounds: Option<usize>,
+    /// Once growing has frozen the warp, let the source's own Gaussians fade out toward the
+    /// last frame (parts the source has and the target lacks need not be packed into it).
+    /// Default: on for a morph the hull reconciled, off otherwise.
+    #[arg(long, value_name = "BOOL", num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
+    pub end_fade: Option<bool>,
+    /// Weight of the mask term (mean |alpha - mask|) against the colour terms (default 1.5 on a
+    /// morph the hull reconciled, 0.5 otherwise). The frames are height codes, dark toward the shapes' feet, so thin dark
+    /// parts (legs, hooves) are seen by the mask term more than by the colour.
+    #[arg(long, value_name = "W")]
+    pub mask_weight: Option<f32>,
 }
 
 impl SplatBehaviourArgs {
@@ -153,26 +165,33 @@ impl SplatBehaviourArgs {
         if let Some(s) = self.time_scale {
             settings.time_scale = s;
         }
-        if self.opacity_bump {
-            settings.opacity_bump = true;
+        if let Some(on) = self.opacity_bump {
+            settings.opacity_bump = on;
         }
         if let Some(n) = self.grow_rounds {
             settings.grow_rounds = n;
+        }
+        if let Some(on) = self.end_fade {
+            settings.end_fade = on;
+        }
+        if let Some(w) = self.mask_weight {
+            settings.loss.mask = w;
         }
         settings
     }
 }
 
 impl SplatsArgs {
-    pub fn settings(&self) -> SplatSettings {
+    /// The fit these flags ask for over `base` (the fit for the morph's kind of in-betweens).
+    pub fn settings(&self, base: SplatSettings) -> SplatSettings {
         self.behaviour.apply(SplatSettings {
-            iterations: self.iterations,
+            iterations: self.iterations.unwrap_or(base.iterations),
             warmup: self.warmup,
             gaussians: self.gaussians,
             nodes: self.nodes,
             size: self.size,
             seed: self.seed,
-            ..RunSettings::default().splats
+            ..base
         })
     }
 }
@@ -186,7 +205,9 @@ pub fn run(args: SplatsArgs) -> Result<()> {
     let (source, faces) =
         srif_studio::pipeline::splats::source_in_views_frame(&args.source, Some(morph_dir), !args.no_weld)
             .map_err(anyhow::Error::msg)?;
-    let settings = args.settings();
+    // The hull's in-betweens get the fit made for them, an imported or per-view morph the
+    // plain one (`FitSplats::fit_for`); the flags override either.
+    let settings = args.settings(FitSplats::fit_for_morph(&morph));
     let bar = indicatif::ProgressBar::new((settings.warmup + settings.iterations) as u64);
     bar.set_style(
         indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} {msg} {elapsed_precise}")

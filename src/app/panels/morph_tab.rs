@@ -202,8 +202,16 @@ pub(crate) fn morph_tab(
         }
         if !matches!(settings.morpher, MorpherChoice::Import(_)) {
             let mut hull = settings.multiview.mode == Multiview::Hull;
-            if ui.checkbox(&mut hull, "One shape across views").on_hover_text("Each in-between frame's masks made the views of one solid (the views' visual hull, strict), so the splats are not asked for a shape no solid has (off: each view as the morpher made it)").changed() {
+            if ui.checkbox(&mut hull, "One shape across views").on_hover_text("Each in-between frame's masks made the views of one solid (the views' visual hull, outvoting two views; the splat fit is then the one made for such in-betweens), so the splats are not asked for a shape no solid has (off: each view as the morpher made it)").changed() {
                 settings.multiview.mode = if hull { Multiview::Hull } else { Multiview::None };
+                // The splat fit follows the kind of in-betweens it will be given.
+                let fit = crate::pipeline::stages::splats::FitSplats::with_behaviour_for(
+                    doc.state.splats.clone(),
+                    settings.multiview.mode,
+                );
+                if fit != doc.state.splats {
+                    out.push(Command::SetSplatSettings(fit));
+                }
             }
         }
     });

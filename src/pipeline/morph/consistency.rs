@@ -123,15 +123,27 @@ pub struct MultiviewSettings {
 }
 
 /// What stage 2 does after the classical and diffusion morphers unless told otherwise: nothing.
-/// The hull makes the in-betweens consistent and the splat fits reach 0.94-0.97 mask IoU in the
-/// middle frames, but it carves the parts some views' morphs lost from every view, and the fits'
-/// last frames got worse; on the cross-category pairs the registration was worse on average
-/// (BENCHMARKS.md, "One shape across views").
+/// The hull makes the in-betweens consistent and, with the splat fit made for its in-betweens
+/// (`stages::splats::FitSplats::reconciled_fit`), cow -> bull's fit reaches 30 dB and 0.95 mask
+/// IoU on every frame, but the registration over the cross-category pairs was worse with it at
+/// every setting measured: the strict hull by 8 %, the one outvoting two views by 1 % with the
+/// plain fit and by more with the fit made for it, whose better warps pass the warp gate where
+/// they mislead (BENCHMARKS.md, "One shape across views", sessions 30-32).
 pub const DEFAULT_MULTIVIEW: Multiview = Multiview::None;
+
+/// Views a hull cell may fall outside the mask of unless told (see [`MultiviewSettings::tolerance`]):
+/// two, which kept the registration within the seeds' spread where the strict hull cost 8 %
+/// (session 31).
+pub const DEFAULT_HULL_TOLERANCE: usize = 2;
 
 impl Default for MultiviewSettings {
     fn default() -> Self {
-        MultiviewSettings { mode: DEFAULT_MULTIVIEW, tolerance: 0, max_grid: 256, min_component: 0.02 }
+        MultiviewSettings {
+            mode: DEFAULT_MULTIVIEW,
+            tolerance: DEFAULT_HULL_TOLERANCE,
+            max_grid: 256,
+            min_component: 0.02,
+        }
     }
 }
 

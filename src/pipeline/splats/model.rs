@@ -208,9 +208,10 @@ pub struct SplatModel {
     pub f_dc_rate: Option<Vec<Vec3>>,
     /// When set, each Gaussian's opacity logit changes over the morph: logit + rise · t +
     /// bump · 4t(1 - t). The bump leaves both ends alone, so a thin part the in-betweens lack
-    /// may fade there and still show on the two shapes; the rise is 0 for every Gaussian but
-    /// those grown for the last frame (see `grow::grow_uncovered`), which start unseen at t = 0
-    /// and appear toward t = 1, so the source's own Gaussians cannot fade out at the end.
+    /// may fade there and still show on the two shapes. The rise is above 0 for the Gaussians
+    /// grown for the last frame alone (see `grow::grow_uncovered`), which start unseen at t = 0
+    /// and appear toward t = 1; a source Gaussian's is 0, or below 0 where the fit let it fade
+    /// out toward the end once the warp was frozen (`SplatSettings::end_fade`).
     pub opacity_time: Option<Vec<[f32; 2]>>,
     pub nodes: Vec<Vec3>,
     pub node_log_radius: Vec<f32>,
@@ -362,7 +363,7 @@ impl SplatModel {
 
     /// Whether Gaussian i was grown for the last frame (its opacity rises over t).
     pub(crate) fn is_grown(&self, i: usize) -> bool {
-        self.opacity_time.as_ref().is_some_and(|time| time[i][0] != 0.0)
+        self.opacity_time.as_ref().is_some_and(|time| time[i][0] > 0.0)
     }
 
     fn canonical_splat(&self, i: usize) -> Splat {
@@ -551,13 +552,9 @@ impl SplatModel {
         }
         if let (Some(t), Some(_)) = (cache.t, &self.opacity_time) {
             let bump = 4.0 * t * (1.0 - t);
-            // A source Gaussian's rise is held at 0 (it may not fade out at the end).
-            out.opacity_time = out
-                .opacity_logits
-                .iter()
-                .enumerate()
-                .map(|(i, &d)| [if self.is_grown(i) { d * t } else { 0.0 }, d * bump])
-                .collect();
+            // The true gradient of every rise: which ones train is the optimiser's choice
+            // (a source Gaussian's only with `SplatSettings::end_fade`, once the warp is frozen).
+            out.opacity_time = out.opacity_logits.iter().map(|&d| [d * t, d * bump]).collect();
         }
         let Some(motion) = &cache.motion else { return out };
         if arap_weight > 0.0 {

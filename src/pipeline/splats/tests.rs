@@ -420,19 +420,16 @@ fn check_model_gradients(model: SplatModel) {
         assert_close(&format!("log scale {i}"), grad.log_scales[i].y, fd(&|m, e| m.log_scales[i].y += e), biggest(&sc));
         let fc: Vec<f32> = grad.f_dc.iter().flat_map(|v| v.to_array()).collect();
         assert_close(&format!("f_dc {i}"), grad.f_dc[i].x, fd(&|m, e| m.f_dc[i].x += e), biggest(&fc));
-        if let Some(time) = &model.opacity_time {
+        if model.opacity_time.is_some() {
             let flat: Vec<f32> = grad.opacity_time.iter().flatten().copied().collect();
-            // A rise of 0 (a source Gaussian's) is held there: its gradient is 0 by design.
-            if time[i][0] != 0.0 {
-                assert_close(
-                    &format!("opacity rise {i}"),
-                    grad.opacity_time[i][0],
-                    fd(&|m, e| m.opacity_time.as_mut().expect("time")[i][0] += e),
-                    biggest(&flat),
-                );
-            } else {
-                assert_eq!(grad.opacity_time[i][0], 0.0, "a source Gaussian's rise stays 0");
-            }
+            // Every rise's gradient is the true one, a source Gaussian's (rise 0) too: which
+            // rises train is the optimiser's choice.
+            assert_close(
+                &format!("opacity rise {i}"),
+                grad.opacity_time[i][0],
+                fd(&|m, e| m.opacity_time.as_mut().expect("time")[i][0] += e),
+                biggest(&flat),
+            );
             assert_close(
                 &format!("opacity bump {i}"),
                 grad.opacity_time[i][1],
@@ -647,12 +644,10 @@ fn densification_adds_gaussians_where_the_frames_need_them_and_the_fit_improves(
     assert!(p1 > p0 + 1.0, "densified {p1:.2} dB vs plain {p0:.2} dB");
 }
 
-#[test]
-fn grown_gaussians_fill_what_the_last_frame_shows_and_the_source_lacks() {
-    use crate::pipeline::splats::grow::{LastFrame, grow_uncovered};
-    use crate::pipeline::splats::train::SplatSettings;
-    // Frame 0: a slab of 300 Gaussians; frame 1: the same slab with a ball of 80 more floating
-    // above its middle, which the source's Gaussians could reach only by tearing the slab.
+/// A slab of 300 Gaussians and the same slab with a ball of 80 more floating above its middle,
+/// seen by ten cameras at 32²: (the slab, slab and ball, frames with the slab at t = 0 and the
+/// ball added at t = 1, or the other way round with `ball_first`).
+fn slab_and_ball(ball_first: bool) -> (SplatModel, SplatModel, FitTargets) {
     let mut rng = SeededRng::new(5);
     let n = 300;
     let ball = 80;
@@ -688,7 +683,8 @@ fn grown_gaussians_fill_what_the_last_frame_shows_and_the_source_lacks() {
     for cam in &cams {
         let mut view_images = Vec::new();
         let mut view_masks = Vec::new();
-        for m in [&slab, &truth] {
+        let order = if ball_first { [&truth, &slab] } else { [&slab, &truth] };
+        for m in order {
             let out = render(cam, &m.splats(None).0, &RasterSettings::default());
             view_images.push(Planes::from_rgb(size as usize, size as usize, &out.color));
             view_masks.push(out.alpha.iter().map(|&a| if a > 0.5 { 1.0 } else { 0.0 }).collect::<Vec<f32>>());
@@ -696,7 +692,18 @@ fn grown_gaussians_fill_what_the_last_frame_shows_and_the_source_lacks() {
         images.push(view_images);
         masks.push(view_masks);
     }
-    let targets = FitTargets { cameras: cams, images, masks, times: vec![0.0, 1.0] };
+    (slab, truth, FitTargets { cameras: cams, images, masks, times: vec![0.0, 1.0] })
+}
+
+#[test]
+fn grown_gaussians_fill_what_the_last_frame_shows_and_the_source_lacks() {
+    use crate::pipeline::splats::grow::{LastFrame, grow_uncovered};
+    use crate::pipeline::splats::train::SplatSettings;
+    // Frame 0: the slab; frame 1: the slab with a ball above its middle, which the source's
+    // Gaussians could reach only by tearing the slab.
+    let (slab, _, targets) = slab_and_ball(false);
+    let n = slab.len();
+    let size = 32;
 
     // Grown straight onto the slab: new Gaussians by the ball only, placed so that the warp at
     // t = 1 takes them there, unseen at t = 0.
@@ -749,6 +756,52 @@ fn grown_gaussians_fill_what_the_last_frame_shows_and_the_source_lacks() {
     // The source's own Gaussians alone score what the plain fit does, not the grown total.
     let own = grew.source_last_iou.iter().copied().fold(1.0f32, f32::min);
     assert!(own < worst(&grew, 1), "source's own {own} vs with grown {}", worst(&grew, 1));
+}
+
+#[test]
+fn end_fade_lets_what_only_the_source_has_fade_at_the_end_and_leaves_the_warp_alone() {
+    use crate::pipeline::splats::train::SplatSettings;
+    // Frame 0: the slab with the ball above it (the source, where the Gaussians start); frame
+    // 1: the slab alone. Without end fade the ball's Gaussians must be carried into the slab or
+    // stay where frame 1 shows background.
+    let (_, truth, targets) = slab_and_ball(true);
+    let slab_len = 300;
+    let base = SplatSettings { grow_rounds: 2, prune_every: 0, ..tiny_fit(600, truth.len(), 32) };
+    let run = |settings: &SplatSettings| fit_from(&truth.means, &targets, settings);
+    let kept = run(&base);
+    let faded = run(&SplatSettings { end_fade: true, ..base.clone() });
+    let rises = |fit: &crate::pipeline::splats::train::SplatFit| -> Vec<f32> {
+        fit.model.opacity_time.as_ref().expect("growing gives an opacity over time").iter().map(|r| r[0]).collect()
+    };
+    let (kept_rise, faded_rise) = (rises(&kept), rises(&faded));
+    let sources = truth.len();
+    assert!(kept_rise[..sources].iter().all(|&r| r == 0.0), "without end fade a source Gaussian's rise stays 0");
+    assert!(faded_rise[..sources].iter().all(|&r| r <= 0.0), "a source Gaussian may only fade out");
+    assert!(faded_rise[sources..].iter().all(|&r| r > 0.0), "a grown one still rises (and reads as grown)");
+    let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len().max(1) as f32;
+    let (slab_rise, ball_rise) = (mean(&faded_rise[..slab_len]), mean(&faded_rise[slab_len..sources]));
+    eprintln!("mean rise: slab {slab_rise:.3}, ball {ball_rise:.3}");
+    assert!(ball_rise < slab_rise - 0.5, "the ball fades more than the slab: {ball_rise} vs {slab_rise}");
+    let worst = |fit: &crate::pipeline::splats::train::SplatFit, f: usize| {
+        fit.mask_iou.iter().map(|row| row[f]).fold(1.0f32, f32::min)
+    };
+    eprintln!(
+        "worst IoU frame 0 / 1: kept {:.3} / {:.3}, faded {:.3} / {:.3}",
+        worst(&kept, 0),
+        worst(&kept, 1),
+        worst(&faded, 0),
+        worst(&faded, 1)
+    );
+    // Here the warp had already packed most of the ball into the slab before the freeze (0.97
+    // at frame 1 without fading), so fading may only add a little.
+    assert!(worst(&faded, 1) >= worst(&kept, 1) - 0.005, "fading does not cost the last frame");
+    assert!(worst(&faded, 0) > worst(&kept, 0) - 0.02, "and leaves the source's frame as it was");
+    // The warp froze at the same step of the same fit: what the warp landmarks read is the same.
+    for (a, b) in kept.model.net.layers.iter().zip(&faded.model.net.layers) {
+        assert_eq!(a.weight, b.weight);
+        assert_eq!(a.bias, b.bias);
+    }
+    assert_eq!(kept.model.node_log_radius, faded.model.node_log_radius);
 }
 
 #[test]

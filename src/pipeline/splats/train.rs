@@ -115,6 +115,14 @@ pub struct SplatSettings {
     /// folder fitted before keeps its key); default 2.
     #[serde(default, skip_serializing_if = "is_zero_count")]
     pub grow_rounds: usize,
+    /// Once the warp is frozen (the first growing round), let each of the source's own
+    /// Gaussians fade toward t = 1 (a rise of its opacity logit over t held at or below 0): a
+    /// part the source has and the target lacks (a cow's udder) need not be packed into the
+    /// target's body by the warp. Only after the freeze, so the warp, which the flow's warp
+    /// landmarks read, was trained with every source Gaussian seen at the end. Needs growing
+    /// (the freeze). Off by default; left out of the record when off.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub end_fade: bool,
 }
 
 fn is_false(b: &bool) -> bool {
@@ -127,6 +135,9 @@ fn is_zero_count(n: &usize) -> bool {
 
 /// The most Gaussians one growing round adds, as a share of the initial count.
 pub(crate) const GROW_SHARE: f32 = 0.05;
+
+/// The least rise a grown Gaussian keeps (a rise above 0 is what marks a Gaussian grown).
+const GROWN_RISE_FLOOR: f32 = 1e-3;
 
 /// Where in the dynamic phase the first growing round runs (and the warp is frozen).
 pub(crate) const GROW_FROM: f32 = 0.75;
@@ -188,6 +199,7 @@ impl Default for SplatSettings {
             time_scale: 1.0,
             opacity_bump: false,
             grow_rounds: 2,
+            end_fade: false,
         }
     }
 }
@@ -663,12 +675,24 @@ impl Optimiser {
                 g.opacity_time.iter_mut().for_each(|d| d[1] = 0.0);
             }
             if let Some(time) = model.opacity_time.as_mut().filter(|_| !g.opacity_time.is_empty()) {
+                // A source Gaussian's rise trains only with `end_fade` and the warp frozen, and
+                // only downward; a grown one's stays above 0 (which is what marks it grown).
+                let grown: Vec<bool> = time.iter().map(|r| r[0] > 0.0).collect();
+                let fade = s.end_fade && !warp;
+                for (d, &is_grown) in g.opacity_time.iter_mut().zip(&grown) {
+                    if !is_grown && !fade {
+                        d[0] = 0.0;
+                    }
+                }
                 self.opacity_time.step(
                     bytemuck::cast_slice_mut(time),
                     bytemuck::cast_slice(&g.opacity_time),
                     s.lr_opacity,
                     t,
                 );
+                for (r, &is_grown) in time.iter_mut().zip(&grown) {
+                    r[0] = if is_grown { r[0].max(GROWN_RISE_FLOOR) } else { r[0].min(0.0) };
+                }
             }
         }
         if dynamic && warp {

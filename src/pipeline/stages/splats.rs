@@ -3,9 +3,11 @@
 
 use super::{Advance, FolderStage, MORPH, Progress, RunInputs, SPLATS, StageInfo, json_bytes, key_of, recorded, text};
 use crate::pipeline::morph::MorphResult;
+use crate::pipeline::morph::consistency::{DEFAULT_MULTIVIEW, Multiview};
 use crate::pipeline::morph::read_morph;
 use crate::pipeline::splats::extract::ExtractSettings;
 use crate::pipeline::splats::io::load_model;
+use crate::pipeline::splats::loss::LossWeights;
 use crate::pipeline::splats::model::SplatModel;
 use crate::pipeline::splats::train::SplatProgress;
 use crate::pipeline::splats::train::{DeviceChoice, FitDevice, SplatPhase, SplatSettings};
@@ -26,11 +28,11 @@ pub struct FitSplats {
 }
 
 impl Default for FitSplats {
-    /// A run's splat fit: 6000 iterations (with the fit's own warm-up), everything else the
-    /// fit's and the extraction's defaults, on the CPU unless asked.
+    /// A run's splat fit for the run's default morph ([`FitSplats::fit_for`] the default
+    /// reconciliation: none, so the plain fit), the extraction's defaults, on the CPU unless asked.
     fn default() -> Self {
         FitSplats {
-            fit: SplatSettings { iterations: 6000, ..Default::default() },
+            fit: FitSplats::fit_for(DEFAULT_MULTIVIEW),
             extract: ExtractSettings::default(),
             device: DeviceChoice::default(),
         }
@@ -38,6 +40,53 @@ impl Default for FitSplats {
 }
 
 impl FitSplats {
+    /// The fit for in-betweens that are each view's own (an imported morph, the hull off, true
+    /// in-between renders): 6000 iterations, everything else the fit's defaults; what sessions
+    /// 11-31 measured as the run's fit and the known-answer harness measures.
+    pub fn per_view_fit() -> SplatSettings {
+        SplatSettings { iterations: 6000, ..Default::default() }
+    }
+
+    /// The fit for in-betweens that are the views of one solid (the hull's, the run's default
+    /// morph): 14000 iterations, the opacity bump (the hull's in-betweens lack thin parts the
+    /// two shapes have; on true in-betweens it costs the clouds coverage, session 19), the
+    /// source's own Gaussians free to fade toward the last frame once the warp is frozen, and
+    /// the mask term at 1.5 (the height codes are dark toward the feet, where legs and hooves
+    /// are seen by the mask more than by the colour). On cow -> bull: 30.3-30.8 dB and the least
+    /// mask IoU per frame 0.956-0.961 over two seeds (BENCHMARKS.md, session 32).
+    pub fn reconciled_fit() -> SplatSettings {
+        let fit = SplatSettings::default();
+        SplatSettings {
+            iterations: 14_000,
+            opacity_bump: true,
+            end_fade: true,
+            loss: LossWeights { mask: 1.5, ..fit.loss },
+            ..fit
+        }
+    }
+
+    /// The fit for a morph reconciled as `mode` says.
+    pub fn fit_for(mode: Multiview) -> SplatSettings {
+        match mode {
+            Multiview::Hull => Self::reconciled_fit(),
+            Multiview::None => Self::per_view_fit(),
+        }
+    }
+
+    /// `fit` asked what the fit for `mode`'s in-betweens is asked (the opacity bump, the end
+    /// fade, the loss's weights), its length and sizes kept: what the app sets when its hull
+    /// is switched.
+    pub fn with_behaviour_for(fit: SplatSettings, mode: Multiview) -> SplatSettings {
+        let made_for = Self::fit_for(mode);
+        SplatSettings { opacity_bump: made_for.opacity_bump, end_fade: made_for.end_fade, loss: made_for.loss, ..fit }
+    }
+
+    /// The fit for the morph given, from what its record says of its reconciliation (a morph
+    /// made before the record had one was each view's own).
+    pub fn fit_for_morph(morph: &MorphResult) -> SplatSettings {
+        Self::fit_for(morph_multiview(morph))
+    }
+
     /// Stage 3's work on a morph in memory, fitted around the source (normalised as the views
     /// were), on the device its choice resolves to (`gpu` is asked for one only when needed):
     /// what the app's splat slot runs, streaming the fit's progress and model snapshots to its
@@ -149,6 +198,16 @@ impl FolderStage for FitSplats {
             "seconds": r.report.seconds,
         }))
     }
+}
+
+/// How a morph's in-betweens were reconciled, from its record (`morph.json`'s `multiview`; none
+/// where it has none or it does not read).
+pub fn morph_multiview(morph: &MorphResult) -> Multiview {
+    morph
+        .settings
+        .get("multiview")
+        .and_then(|m| serde_json::from_value::<crate::pipeline::morph::consistency::MultiviewSettings>(m.clone()).ok())
+        .map_or(Multiview::None, |m| m.mode)
 }
 
 #[cfg(test)]
