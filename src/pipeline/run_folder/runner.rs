@@ -365,6 +365,14 @@ mod tests {
         let mut p = plan();
         p.stage_mut::<FitSplats>().expect("splats").device = crate::pipeline::splats::train::DeviceChoice::Gpu;
         assert_eq!(changed(keys(&p, b"source")), [false, false, false, false]);
+        // Nor is the hull's tolerance while the hull is off; with it on, it is.
+        use crate::pipeline::morph::consistency::Multiview;
+        use crate::pipeline::stages::morph::MorphViews;
+        let mut p = plan();
+        p.stage_mut::<MorphViews>().expect("morph").multiview.tolerance = 3;
+        assert_eq!(changed(keys(&p, b"source")), [false, false, false, false]);
+        p.stage_mut::<MorphViews>().expect("morph").multiview.mode = Multiview::Hull;
+        assert_eq!(changed(keys(&p, b"source")), [false, true, true, true]);
     }
 
     /// The keys' format is a promise to every run folder on disk: a change redoes their stages.
@@ -374,7 +382,8 @@ mod tests {
     /// taken at transmittance 0.85, session 22 the consensus of the warp's landmarks and the
     /// lift, session 25 the refinement's extremity matching: a folder made before records none
     /// of them (read back as 0 or none), and so its keys are still the ones it was made with;
-    /// today's default plan keys its splats, and so its flow, anew.
+    /// today's default plan keys its splats, and so its flow, anew. Session 32 made the hull's
+    /// tolerance 2 unless told, which with the hull off (the default) is keyed as before.
     #[test]
     fn the_keys_of_folders_made_before_stay_what_they_were() {
         let mut before = plan();

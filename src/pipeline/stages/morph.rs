@@ -3,7 +3,7 @@
 
 use super::{Advance, FolderStage, MORPH, Progress, RunInputs, StageInfo, VIEWS, json_bytes, key_of, recorded, text};
 use crate::pipeline::morph::classical::ClassicalMorpher;
-use crate::pipeline::morph::consistency::{MultiviewSettings, ReconcileReport, reconcile_morph};
+use crate::pipeline::morph::consistency::{Multiview, MultiviewSettings, ReconcileReport, reconcile_morph};
 use crate::pipeline::morph::diffusion::morpher::{DiffusionMorpher, DiffusionSettings};
 use crate::pipeline::morph::{MorphResult, Morpher, morph_views, read_morph, write_morph};
 use crate::pipeline::views::{ViewsResult, read_views};
@@ -106,13 +106,13 @@ fn morph_key(
     morpher_settings: &serde_json::Value,
     multiview: &MultiviewSettings,
 ) -> String {
-    key_of(&[
-        b"morph",
-        views_key.as_bytes(),
-        &frames.to_le_bytes(),
-        &json_bytes(morpher_settings),
-        &json_bytes(multiview),
-    ])
+    // With the hull off its tolerance does nothing: keyed as the folders made before session
+    // 32 (when the tolerance's default became 2) recorded it, 0, so they stay current.
+    let keyed = match multiview.mode {
+        Multiview::None => MultiviewSettings { tolerance: 0, ..*multiview },
+        Multiview::Hull => *multiview,
+    };
+    key_of(&[b"morph", views_key.as_bytes(), &frames.to_le_bytes(), &json_bytes(morpher_settings), &json_bytes(&keyed)])
 }
 
 fn figures(m: &MorphResult) -> serde_json::Value {
