@@ -94,7 +94,7 @@ fn the_stage_commands_at_their_defaults_chain_into_what_srif_run_makes() {
     let Command::Splats(args) = parse(&["splats", "m", "--source", "a.obj", "--out", "o"]) else {
         panic!("not splats")
     };
-    // On the run's default morph (the hull's in-betweens) the fit is the run's.
+    // On a morph of the run's default kind the fit is the run's.
     let made_for_hull = srif_studio::pipeline::stages::splats::FitSplats::fit_for(
         srif_studio::pipeline::morph::consistency::DEFAULT_MULTIVIEW,
     );

@@ -134,14 +134,11 @@ impl RunArgs {
     /// the flags given laid over them: every default lives there, none here.
     pub fn plan(&self) -> RunSettings {
         let mut base = if self.full { RunSettings::paper() } else { RunSettings::default() };
-        // A morph left each view's own gets the fit made for such in-betweens (the defaults'
-        // is the hull's), at the run's own scale with --full.
-        let mode = self.morph.multiview.settings(self.morpher).mode;
-        if mode != srif_studio::pipeline::morph::consistency::DEFAULT_MULTIVIEW {
-            let fit = FitSplats::fit_for(mode);
-            let iterations = if self.full { base.splats.iterations } else { fit.iterations };
-            base.splats = SplatSettings { iterations, size: base.splats.size, ..fit };
-        }
+        // The splat fit made for the morph's kind of in-betweens (the plain one for the default
+        // morph, which is what the base has), at the run's own scale with --full.
+        let fit = FitSplats::fit_for(self.morph.multiview.settings(self.morpher).mode);
+        let iterations = if self.full { base.splats.iterations } else { fit.iterations };
+        base.splats = SplatSettings { iterations, size: base.splats.size, ..fit };
         self.plan_over(base)
     }
 

@@ -118,7 +118,7 @@ pub fn run(args: ScreenshotArgs) -> Result<()> {
         // its views, and every stage after them, stale.
         views: session.is_none().then_some(ViewsSettings { views: view_count, size, ..Default::default() }),
         run_morph: morph,
-        // The fit made for the morph's kind of in-betweens (the hull's unless --multiview says).
+        // The fit made for the morph's kind of in-betweens (per view unless --multiview says).
         run_splats: splats.map(|iterations| srif_studio::pipeline::splats::train::SplatSettings {
             iterations,
             ..srif_studio::pipeline::stages::splats::FitSplats::fit_for(

@@ -25,7 +25,7 @@ pub struct SplatsArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Dynamic-phase iterations (one view of one frame each). Default: 14000 on a morph the hull
-    /// reconciled (the run's default), 6000 on one whose in-betweens are each view's own.
+    /// reconciled, 6000 on one whose in-betweens are each view's own (the run's default).
     #[arg(long)]
     pub iterations: Option<usize>,
     /// Static warm-up iterations on frame 0.
@@ -127,8 +127,9 @@ pub struct SplatBehaviourArgs {
     #[arg(long, value_name = "BOOL", num_args = 0..=1, default_missing_value = "true", action = clap::ArgAction::Set)]
     pub end_fade: Option<bool>,
     /// Weight of the mask term (mean |alpha - mask|) against the colour terms (default 1.5 on a
-    /// morph the hull reconciled, 0.5 otherwise). The frames are height codes, dark toward the shapes' feet, so thin dark
-    /// parts (legs, hooves) are seen by the mask term more than by the colour.
+    /// morph the hull reconciled, 0.5 otherwise). The frames are height codes, dark toward the
+    /// shapes' feet, so thin dark parts (legs, hooves) are seen by the mask term more than by
+    /// the colour.
     #[arg(long, value_name = "W")]
     pub mask_weight: Option<f32>,
 }

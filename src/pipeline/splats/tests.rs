@@ -644,6 +644,11 @@ fn densification_adds_gaussians_where_the_frames_need_them_and_the_fit_improves(
     assert!(p1 > p0 + 1.0, "densified {p1:.2} dB vs plain {p0:.2} dB");
 }
 
+/// The worst view's mask IoU of a fit at frame `f`.
+fn worst_view_iou(fit: &crate::pipeline::splats::train::SplatFit, f: usize) -> f32 {
+    fit.mask_iou.iter().map(|row| row[f]).fold(1.0f32, f32::min)
+}
+
 /// A slab of 300 Gaussians and the same slab with a ball of 80 more floating above its middle,
 /// seen by ten cameras at 32²: (the slab, slab and ball, frames with the slab at t = 0 and the
 /// ball added at t = 1, or the other way round with `ball_first`).
@@ -734,28 +739,25 @@ fn grown_gaussians_fill_what_the_last_frame_shows_and_the_source_lacks() {
     let run = |settings: &SplatSettings| fit_from(&slab.means, &targets, settings);
     let plain = run(&base);
     let grew = run(&SplatSettings { grow_rounds: 2, ..base.clone() });
-    let worst = |fit: &crate::pipeline::splats::train::SplatFit, f: usize| {
-        fit.mask_iou.iter().map(|row| row[f]).fold(1.0f32, f32::min)
-    };
     eprintln!(
         "last frame worst IoU: plain {:.3}, grown {:.3} (+{} Gaussians; source's own {:?}); first frame {:.3} / {:.3}",
-        worst(&plain, 1),
-        worst(&grew, 1),
+        worst_view_iou(&plain, 1),
+        worst_view_iou(&grew, 1),
         grew.grown,
         grew.source_last_iou,
-        worst(&plain, 0),
-        worst(&grew, 0)
+        worst_view_iou(&plain, 0),
+        worst_view_iou(&grew, 0)
     );
     assert_eq!(plain.grown, 0);
     assert!(plain.source_last_iou.is_empty());
     assert!(grew.grown > 0);
     let still_grown = (0..grew.model.len()).filter(|&i| grew.model.is_grown(i)).count();
     assert!(still_grown * 2 >= grew.grown, "pruning kept {still_grown} of {} grown Gaussians", grew.grown);
-    assert!(worst(&grew, 1) > worst(&plain, 1) + 0.03, "growing fills the ball");
-    assert!(worst(&grew, 0) > worst(&plain, 0) - 0.02, "and leaves the first frame as it was");
+    assert!(worst_view_iou(&grew, 1) > worst_view_iou(&plain, 1) + 0.03, "growing fills the ball");
+    assert!(worst_view_iou(&grew, 0) > worst_view_iou(&plain, 0) - 0.02, "and leaves the first frame as it was");
     // The source's own Gaussians alone score what the plain fit does, not the grown total.
     let own = grew.source_last_iou.iter().copied().fold(1.0f32, f32::min);
-    assert!(own < worst(&grew, 1), "source's own {own} vs with grown {}", worst(&grew, 1));
+    assert!(own < worst_view_iou(&grew, 1), "source's own {own} vs with grown {}", worst_view_iou(&grew, 1));
 }
 
 #[test]
@@ -782,20 +784,17 @@ fn end_fade_lets_what_only_the_source_has_fade_at_the_end_and_leaves_the_warp_al
     let (slab_rise, ball_rise) = (mean(&faded_rise[..slab_len]), mean(&faded_rise[slab_len..sources]));
     eprintln!("mean rise: slab {slab_rise:.3}, ball {ball_rise:.3}");
     assert!(ball_rise < slab_rise - 0.5, "the ball fades more than the slab: {ball_rise} vs {slab_rise}");
-    let worst = |fit: &crate::pipeline::splats::train::SplatFit, f: usize| {
-        fit.mask_iou.iter().map(|row| row[f]).fold(1.0f32, f32::min)
-    };
     eprintln!(
         "worst IoU frame 0 / 1: kept {:.3} / {:.3}, faded {:.3} / {:.3}",
-        worst(&kept, 0),
-        worst(&kept, 1),
-        worst(&faded, 0),
-        worst(&faded, 1)
+        worst_view_iou(&kept, 0),
+        worst_view_iou(&kept, 1),
+        worst_view_iou(&faded, 0),
+        worst_view_iou(&faded, 1)
     );
     // Here the warp had already packed most of the ball into the slab before the freeze (0.97
     // at frame 1 without fading), so fading may only add a little.
-    assert!(worst(&faded, 1) >= worst(&kept, 1) - 0.005, "fading does not cost the last frame");
-    assert!(worst(&faded, 0) > worst(&kept, 0) - 0.02, "and leaves the source's frame as it was");
+    assert!(worst_view_iou(&faded, 1) >= worst_view_iou(&kept, 1) - 0.005, "fading does not cost the last frame");
+    assert!(worst_view_iou(&faded, 0) > worst_view_iou(&kept, 0) - 0.02, "and leaves the source's frame as it was");
     // The warp froze at the same step of the same fit: what the warp landmarks read is the same.
     for (a, b) in kept.model.net.layers.iter().zip(&faded.model.net.layers) {
         assert_eq!(a.weight, b.weight);

@@ -47,8 +47,8 @@ impl FitSplats {
         SplatSettings { iterations: 6000, ..Default::default() }
     }
 
-    /// The fit for in-betweens that are the views of one solid (the hull's, the run's default
-    /// morph): 14000 iterations, the opacity bump (the hull's in-betweens lack thin parts the
+    /// The fit for in-betweens that are the views of one solid (the hull's, `--multiview hull`):
+    /// 14000 iterations, the opacity bump (the hull's in-betweens lack thin parts the
     /// two shapes have; on true in-betweens it costs the clouds coverage, session 19), the
     /// source's own Gaussians free to fade toward the last frame once the warp is frozen, and
     /// the mask term at 1.5 (the height codes are dark toward the feet, where legs and hooves
